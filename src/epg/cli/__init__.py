@@ -1,0 +1,1 @@
+"""The `epg` command line."""

@@ -1,0 +1,64 @@
+"""Argument types shared by the commands (parsed once, with argparse's own error messages)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def float_list(n: int | tuple[int, ...]):
+    """argparse type: comma-separated floats, e.g. `0,0,1` (n values, or one of the counts)."""
+    counts = (n,) if isinstance(n, int) else n
+
+    def parse(text: str) -> tuple[float, ...]:
+        try:
+            values = tuple(float(v) for v in text.split(","))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got '{text}'") from None
+        if len(values) not in counts:
+            want = " or ".join(str(c) for c in counts)
+            raise argparse.ArgumentTypeError(f"expected {want} comma-separated numbers, got '{text}'")
+        return values
+
+    return parse
+
+
+def frame_range(text: str) -> slice:
+    """argparse type: `A:B` (B exclusive; either may be empty) selecting frame indices."""
+    parts = text.split(":")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        start = int(parts[0]) if parts[0] else None
+        stop = int(parts[1]) if parts[1] else None
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a frame range A:B, got '{text}'") from None
+    if start is not None and stop is not None and stop <= start:
+        raise argparse.ArgumentTypeError(f"empty frame range '{text}'")
+    return slice(start, stop)
+
+
+def output_path(text: str) -> Path:
+    """argparse type: a file to write whose folder must exist."""
+    path = Path(text)
+    if not path.parent.exists():
+        raise argparse.ArgumentTypeError(f"{path}: folder '{path.parent}' does not exist")
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{path}: is a folder, expected a file name")
+    return path
+
+
+def existing_path(text: str) -> Path:
+    """argparse type: a file or folder that must exist."""
+    path = Path(text)
+    if not path.exists():
+        raise argparse.ArgumentTypeError(f"{path}: no such file or folder")
+    return path
+
+
+def print_json(data: Any) -> None:
+    json.dump(data, sys.stdout, indent=2)
+    sys.stdout.write("\n")

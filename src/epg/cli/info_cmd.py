@@ -1,0 +1,48 @@
+"""`epg info MAP`: what a map holds, how it was built and how big it is."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from epg.cli.args import print_json
+from epg.graph.storage import load_map
+
+
+def add_parser(sub: Any) -> argparse.ArgumentParser:
+    p = sub.add_parser("info", help="describe a map", description=__doc__)
+    p.add_argument("map", type=Path, metavar="MAP.epg")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    return p
+
+
+def _mb(n: int) -> str:
+    return f"{n / 1e6:.3f} MB" if n >= 1e5 else f"{n / 1e3:.1f} kB"
+
+
+def run(args: argparse.Namespace) -> int:
+    graph = load_map(args.map)
+    info = graph.summary() | {"file": str(args.map), "file_bytes": args.map.stat().st_size}
+    if args.json:
+        print_json(info)
+        return 0
+    grid = info["grid"]
+    print(f"{args.map}  ({info['software']}, {_mb(info['file_bytes'])})")
+    print(f"  nodes            {info['nodes']}  (from {info['frames_seen']} frames; "
+          f"{info['frames_encoded']} encoded = {info['encoded_fraction']:.1%})")
+    print(f"  grid             dl {grid['dl']} m, dtheta {grid['dtheta_deg']} deg, "
+          f"dphi {grid['dphi_deg']} deg, up {grid['up']}")
+    for modality, enc in info["encoders"].items():
+        print(f"  {modality:<16} {enc['name']} ({enc['dim']}-d)")
+    if not info["encoders"]:
+        print("  encoders         none (poses only)")
+    edges = ", ".join(f"{c} {k}" for k, c in info["edges"].items()) or "none"
+    print(f"  edges            {edges}")
+    print(f"  node table       {_mb(info['node_table_bytes'])}")
+    print(f"  model state      {_mb(info['model_state_bytes'])}")
+    if info["extras"]:
+        print(f"  extras           {_mb(info['extras_bytes'])}  {info['extras']}")
+    for s in info["sequences"]:
+        print(f"  sequence         {s['name']} [{s['format']}] {s['root']} offset {s['offset']}")
+    return 0

@@ -1,0 +1,64 @@
+"""`epg` entry point: one sub-command per module listed in COMMANDS.
+
+Each command module has `add_parser(subparsers) -> argparse.ArgumentParser` and
+`run(args) -> int`. User mistakes raise EpgError: printed as one line, exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import signal
+import sys
+from collections.abc import Sequence
+from types import FrameType
+
+from epg import __version__
+from epg.errors import EpgError
+
+COMMANDS = [
+    "epg.cli.build_cmd",
+    "epg.cli.info_cmd",
+    "epg.cli.merge_cmd",
+]
+
+
+def _raise_interrupt(signum: int, frame: FrameType | None) -> None:
+    raise KeyboardInterrupt
+
+
+class OneLineErrorParser(argparse.ArgumentParser):
+    """Reports a usage mistake as one line (`epg build: error: ...`) and exits with 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+def make_parser() -> argparse.ArgumentParser:
+    parser = OneLineErrorParser(
+        prog="epg", description="Embedding Pose Graphs: build, query and evaluate compact maps.")
+    parser.add_argument("--version", action="version", version=f"epg {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for module_name in COMMANDS:
+        module = importlib.import_module(module_name)
+        module.add_parser(sub).set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI; returns the exit status (0 ok, 2 user error, 130 interrupted)."""
+    signal.signal(signal.SIGTERM, _raise_interrupt)
+    parser = make_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except EpgError as exc:
+        print(f"epg {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"epg {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

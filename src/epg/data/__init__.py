@@ -1,0 +1,1 @@
+"""Dataset readers: posed image sequences in, lazily loaded frames out."""

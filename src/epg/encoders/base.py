@@ -1,0 +1,178 @@
+"""The encoder plugin interface and its registry (entry point group `epg.encoders`).
+
+An encoder turns RGB images (and, for semantic encoders, texts) into L2-normalised float32
+rows. Maps store the encoder's name, config and fitted state, so a query rebuilds exactly the
+encoder the map was built with (`Encoder.from_saved`).
+
+Encoders whose output depends on the map itself (a VLAD vocabulary, a PCA) take part in the
+build in three steps: `fit_prior(sample)` before encoding (vocabulary), `map_features(batch)`
+for every batch of node images (raw descriptors), and `fit_map(raw)` once all nodes are in
+(fits the projection and returns the final node embeddings).
+"""
+
+from __future__ import annotations
+
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from importlib.metadata import entry_points
+from typing import Any, ClassVar, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from epg.errors import EncoderError
+
+Modality = Literal["semantic", "localization"]
+ENTRY_POINT_GROUP = "epg.encoders"
+
+
+def l2_normalize(x: NDArray[Any], axis: int = -1, eps: float = 1e-12) -> NDArray[np.float32]:
+    """Rows scaled to unit L2 norm (zero rows stay zero), as float32."""
+    x = np.asarray(x, dtype=np.float32)
+    n = np.linalg.norm(x, axis=axis, keepdims=True)
+    return x / np.maximum(n, eps)
+
+
+class Encoder(ABC):
+    """Images (RGB uint8 [H, W, 3]) in, L2-normalised float32 [n, dim] out."""
+
+    name: ClassVar[str]
+    """Registry name (`epg build --localization NAME`)."""
+    modality: ClassVar[Modality]
+    """Which embedding of a node it fills: `semantic` (text + image) or `localization`."""
+
+    @property
+    @abstractmethod
+    def dim(self) -> int:
+        """Length of the final embedding."""
+
+    @abstractmethod
+    def config(self) -> dict[str, Any]:
+        """JSON-able settings that, with `state_dict()`, rebuild this encoder exactly."""
+
+    @abstractmethod
+    def encode(self, images: Sequence[NDArray[np.uint8]]) -> NDArray[np.float32]:
+        """Final embeddings [n, dim] of `images`; requires the fitted state when there is one."""
+
+    def encode_text(self, texts: Sequence[str]) -> NDArray[np.float32]:
+        """Embeddings [n, dim] of `texts` in the image embedding space (semantic encoders)."""
+        raise EncoderError(f"encoder '{self.name}' has no text tower; use a semantic encoder")
+
+    @property
+    def supports_text(self) -> bool:
+        return type(self).encode_text is not Encoder.encode_text
+
+    def weights_source(self) -> str:
+        """Where the weights come from (a path, a package), for the CLI to print."""
+        return "none (weight-free)"
+
+    # --- map-fitted state -------------------------------------------------------------------
+    @property
+    def needs_prior_fit(self) -> bool:
+        """True when `fit_prior` must run before `map_features` (e.g. a VLAD vocabulary)."""
+        return False
+
+    @property
+    def is_fitted(self) -> bool:
+        return True
+
+    def fit_prior(self, images: Sequence[NDArray[np.uint8]]) -> None:
+        """Fit state that encoding needs (vocabulary) on a sample of the map's images."""
+
+    def map_features(self, images: Sequence[NDArray[np.uint8]]) -> NDArray[np.float32]:
+        """Raw features of node images, before any projection fitted on the whole map."""
+        return self.encode(images)
+
+    def fit_map(self, features: NDArray[np.float32]) -> NDArray[np.float32]:
+        """Fit the map-level projection (PCA) on all node features; return final embeddings."""
+        return features
+
+    def state_dict(self) -> dict[str, NDArray[Any]]:
+        """Fitted arrays saved in the map (empty for encoders without fitted state)."""
+        return {}
+
+    def load_state_dict(self, state: dict[str, NDArray[Any]]) -> None:
+        """Restore what `state_dict` returned."""
+        if state:
+            raise EncoderError(f"encoder '{self.name}' has no fitted state but the map has some")
+
+    # --- construction -----------------------------------------------------------------------
+    @classmethod
+    def from_config(cls, config: dict[str, Any], **runtime: Any) -> Encoder:
+        """Rebuild from `config()` plus runtime-only options (`device`, `batch_size`) that never
+        enter a map; the default passes both as keyword arguments."""
+        return cls(**config, **runtime)
+
+    @classmethod
+    def weights_available(cls) -> bool:
+        """Whether this machine has what the encoder needs to run (without downloading)."""
+        return True
+
+    def describe(self) -> dict[str, Any]:
+        return {"name": self.name, "modality": self.modality, "dim": self.dim,
+                "config": self.config()}
+
+
+@dataclass
+class EncoderTimer:
+    """Counts images and seconds spent in an encoder during a build."""
+
+    images: int = 0
+    seconds: float = 0.0
+    _start: float = field(default=0.0, repr=False)
+
+    def __enter__(self) -> EncoderTimer:
+        self._start = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.seconds += time.perf_counter() - self._start
+
+
+def registered_encoders() -> dict[str, type[Encoder]]:
+    """All encoders installed through the `epg.encoders` entry point group, by name."""
+    found: dict[str, type[Encoder]] = {}
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        try:
+            cls = ep.load()
+        except ImportError as exc:  # a plugin whose optional dependency is missing
+            found.setdefault(ep.name, _missing_encoder(ep.name, str(exc)))
+            continue
+        found[ep.name] = cls
+    return found
+
+
+def _missing_encoder(name: str, reason: str) -> type[Encoder]:
+    def fail(*_: object, **__: object) -> None:
+        raise EncoderError(f"encoder '{name}' is not usable here: {reason}")
+
+    return type(f"Missing_{name}", (), {"name": name, "__init__": fail, "missing": reason,
+                                        "weights_available": classmethod(lambda cls: False)})
+
+
+def encoder_class(name: str) -> type[Encoder]:
+    """The encoder class registered as `name`; unknown names list the known ones."""
+    known = registered_encoders()
+    if name not in known:
+        raise EncoderError(f"unknown encoder '{name}'; installed: {', '.join(sorted(known))}")
+    return known[name]
+
+
+def create_encoder(name: str, **options: Any) -> Encoder:
+    """An encoder by registry name with the given settings and runtime options."""
+    return encoder_class(name).from_config(options)
+
+
+def encoder_from_saved(description: dict[str, Any], state: dict[str, NDArray[Any]],
+                       **runtime: Any) -> Encoder:
+    """The encoder a map was built with, from its saved description and fitted state."""
+    cls = encoder_class(description["name"])
+    encoder = cls.from_config(dict(description["config"]), **runtime)
+    encoder.load_state_dict(state)
+    if encoder.dim != int(description["dim"]):
+        raise EncoderError(
+            f"encoder '{description['name']}' now gives {encoder.dim}-d embeddings but the map "
+            f"stores {description['dim']}-d ones")
+    return encoder

@@ -1,0 +1,42 @@
+"""Synthetic camera trajectories with ground truth, for benchmarks and tests."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.ndimage import gaussian_filter1d
+from scipy.spatial.transform import Rotation
+
+
+def smooth_noise(rng: np.random.Generator, n: int, sigma_frames: float) -> NDArray[np.float64]:
+    """Gaussian-smoothed white noise scaled to unit standard deviation (a head's slow wander)."""
+    x = gaussian_filter1d(rng.normal(size=n), sigma_frames, mode="wrap")
+    return x / max(float(x.std()), 1e-12)
+
+
+def random_walk(n: int, rate_hz: float = 30.0, speed: float = 0.7, turn_deg_s: float = 40.0,
+                bound: float = 5.0, seed: int = 0) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A hand-held-like random walk (z up, OpenCV camera axes): poses [n, 4, 4], times [n].
+
+    Heading and head yaw/pitch drift smoothly (integrated noise); the walker turns back towards
+    the origin when it leaves a `bound` metre box, so it revisits places.
+    """
+    rng = np.random.default_rng(seed)
+    dt = 1.0 / rate_hz
+    heading = np.cumsum(np.radians(turn_deg_s) * smooth_noise(rng, n, 2.0 * rate_hz) * dt)
+    free = np.cumsum(speed * dt * np.stack([np.cos(heading), np.sin(heading)], axis=1), axis=0)
+    # fold the free walk into the box by mirror reflection: continuous, and it comes back
+    u = np.mod(free + bound, 4 * bound)
+    xy = bound - np.abs(u - 2 * bound)
+    sign = np.where(u < 2 * bound, 1.0, -1.0)
+    heading = np.arctan2(sign[:, 1] * np.sin(heading), sign[:, 0] * np.cos(heading))
+    look_yaw = heading + np.radians(35) * smooth_noise(rng, n, 1.5 * rate_hz)
+    look_pitch = np.radians(12) * smooth_noise(rng, n, 2.0 * rate_hz)
+    z = 1.4 + 0.03 * np.sin(np.arange(n) * dt * 2 * np.pi * 1.8)
+    forward_to_world = Rotation.from_euler("ZY", np.stack([look_yaw, -look_pitch], 1)).as_matrix()
+    # columns: camera x (right), y (down), z (forward) in a frame where forward = +x, up = +z
+    camera_axes = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], dtype=np.float64)
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, :3, :3] = forward_to_world @ camera_axes
+    poses[:, :3, 3] = np.column_stack([xy, z])
+    return poses, np.arange(n) * dt

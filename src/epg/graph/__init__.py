@@ -1,0 +1,1 @@
+"""The Embedding Pose Graph: nodes, edges, embeddings and their file storage."""

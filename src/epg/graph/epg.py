@@ -1,0 +1,186 @@
+"""The Embedding Pose Graph in memory: a node table, edges, embeddings and their provenance."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from epg.errors import MapFileError
+from epg.mapping.grid import GridConfig
+
+EDGE_TRAVERSAL = 0
+"""Consecutive stored nodes of one sequence: the camera really moved between them."""
+EDGE_SPATIAL = 1
+"""Nodes in adjacent position cells with close viewing directions."""
+EDGE_KINDS = {EDGE_TRAVERSAL: "traversal", EDGE_SPATIAL: "spatial"}
+
+
+@dataclass
+class EmbeddingPoseGraph:
+    """Nodes (visited poses, one per grid cell) with per-modality fp16 embeddings.
+
+    Node arrays share the first dimension N. `sequence[n]` indexes `sequences`, whose entries
+    describe the dataset each node came from (root, format, world offset, frame range), so
+    `frame_paths[n]` (dataset-relative) finds the node's image again.
+    """
+
+    grid: GridConfig
+    poses: NDArray[np.float64]
+    """[N, 4, 4] T_world_cam (world offsets of the sequences applied)."""
+    keys: NDArray[np.int32]
+    """[N, 5] grid keys (i, j, k, l, m)."""
+    timestamps: NDArray[np.float64]
+    """[N] seconds, in the node's own sequence."""
+    frame_index: NDArray[np.int32]
+    """[N] frame index in the node's sequence."""
+    sequence: NDArray[np.int16]
+    """[N] index into `sequences`."""
+    scores: NDArray[np.float32]
+    """[N] centering score of the node's frame in its cell."""
+    frame_paths: list[str]
+    """[N] dataset-relative image paths."""
+    embeddings: dict[str, NDArray[np.float16]] = field(default_factory=dict)
+    """Modality (`semantic`, `localization`) -> [N, d] fp16, L2-normalised rows."""
+    encoders: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """Modality -> encoder description (name, modality, dim, config)."""
+    encoder_state: dict[str, dict[str, NDArray[Any]]] = field(default_factory=dict)
+    """Modality -> fitted arrays of the encoder (vocabulary, PCA)."""
+    edges: NDArray[np.int32] = field(default_factory=lambda: np.zeros((0, 2), np.int32))
+    """[E, 2] node index pairs (undirected, a < b)."""
+    edge_kind: NDArray[np.uint8] = field(default_factory=lambda: np.zeros(0, np.uint8))
+    edge_length: NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))
+    """[E] metres travelled between the nodes (trajectory arc length or straight distance)."""
+    sequences: list[dict[str, Any]] = field(default_factory=list)
+    build: dict[str, Any] = field(default_factory=dict)
+    """How the map was built: sampler settings and counts (frames seen, frames encoded...)."""
+    extras: dict[str, NDArray[Any]] = field(default_factory=dict)
+    """Optional arrays stored with the map, e.g. `scene_points` [M, 3] float32."""
+    software: str = ""
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def __len__(self) -> int:
+        return int(self.poses.shape[0])
+
+    @property
+    def num_nodes(self) -> int:
+        return len(self)
+
+    @property
+    def positions(self) -> NDArray[np.float64]:
+        return self.poses[:, :3, 3]
+
+    @property
+    def directions(self) -> NDArray[np.float64]:
+        return self.poses[:, :3, 2]
+
+    def embedding(self, modality: str) -> NDArray[np.float16]:
+        """The [N, d] embeddings of `modality`; a clear error when the map has none."""
+        if modality not in self.embeddings:
+            have = ", ".join(sorted(self.embeddings)) or "none"
+            raise MapFileError(f"map has no {modality} embeddings (it has: {have}); "
+                               f"rebuild it with --{modality} ENCODER")
+        return self.embeddings[modality]
+
+    def validate(self) -> None:
+        """Shapes and dtypes agree; raises MapFileError otherwise."""
+        n = self.poses.shape[0]
+        expect = {
+            "poses": (self.poses, (n, 4, 4)),
+            "keys": (self.keys, (n, 5)),
+            "timestamps": (self.timestamps, (n,)),
+            "frame_index": (self.frame_index, (n,)),
+            "sequence": (self.sequence, (n,)),
+            "scores": (self.scores, (n,)),
+        }
+        for name, (array, shape) in expect.items():
+            if tuple(array.shape) != shape:
+                raise MapFileError(f"node array '{name}' has shape {array.shape}, expected {shape}")
+        if len(self.frame_paths) != n:
+            raise MapFileError(f"{len(self.frame_paths)} frame paths for {n} nodes")
+        for modality, emb in self.embeddings.items():
+            if emb.ndim != 2 or emb.shape[0] != n:
+                raise MapFileError(f"{modality} embeddings have shape {emb.shape}, expected ({n}, d)")
+            if emb.dtype != np.float16:
+                raise MapFileError(f"{modality} embeddings are {emb.dtype}, expected float16")
+            described = self.encoders.get(modality, {}).get("dim")
+            if described is not None and int(described) != emb.shape[1]:
+                raise MapFileError(f"{modality} embeddings are {emb.shape[1]}-d but the encoder "
+                                   f"'{self.encoders[modality].get('name')}' gives {described}-d")
+        e = self.edges.shape[0]
+        if self.edges.shape != (e, 2) or self.edge_kind.shape != (e,) or self.edge_length.shape != (e,):
+            raise MapFileError("edge arrays disagree in length")
+        if e and (self.edges.min() < 0 or self.edges.max() >= n):
+            raise MapFileError("an edge points at a node that does not exist")
+        if n and (self.sequence.min() < 0 or self.sequence.max() >= max(len(self.sequences), 1)):
+            raise MapFileError("a node refers to a sequence the map does not describe")
+
+    def node_table_bytes(self) -> int:
+        """Bytes of the per-node arrays: poses, keys, times, frame refs, scores, embeddings."""
+        arrays = [self.poses[:, :3, :].astype(np.float64), self.keys, self.timestamps,
+                  self.frame_index, self.sequence, self.scores, *self.embeddings.values()]
+        from epg.graph.storage import path_affixes
+
+        prefix, suffix = path_affixes(self.frame_paths)
+        shared = len(prefix.encode()) + len(suffix.encode())
+        paths = sum(len(p.encode()) - shared + 4 for p in self.frame_paths)
+        return int(sum(a.nbytes for a in arrays) + paths)
+
+    def edge_bytes(self) -> int:
+        return int(self.edges.nbytes + self.edge_kind.nbytes + self.edge_length.nbytes)
+
+    def model_state_bytes(self) -> int:
+        return int(sum(a.nbytes for s in self.encoder_state.values() for a in s.values()))
+
+    def extras_bytes(self) -> int:
+        return int(sum(a.nbytes for a in self.extras.values()))
+
+    def subset(self, nodes: NDArray[np.int64]) -> EmbeddingPoseGraph:
+        """A map of the given nodes only (edges between kept nodes survive, renumbered)."""
+        nodes = np.asarray(nodes, dtype=np.int64)
+        remap = np.full(len(self), -1, dtype=np.int64)
+        remap[nodes] = np.arange(nodes.size)
+        keep = (remap[self.edges[:, 0]] >= 0) & (remap[self.edges[:, 1]] >= 0) if len(
+            self.edges) else np.zeros(0, bool)
+        return EmbeddingPoseGraph(
+            grid=self.grid, poses=self.poses[nodes], keys=self.keys[nodes],
+            timestamps=self.timestamps[nodes], frame_index=self.frame_index[nodes],
+            sequence=self.sequence[nodes], scores=self.scores[nodes],
+            frame_paths=[self.frame_paths[i] for i in nodes.tolist()],
+            embeddings={m: e[nodes] for m, e in self.embeddings.items()},
+            encoders=self.encoders, encoder_state=self.encoder_state,
+            edges=remap[self.edges[keep]].astype(np.int32), edge_kind=self.edge_kind[keep],
+            edge_length=self.edge_length[keep], sequences=self.sequences, build=self.build,
+            extras=self.extras, software=self.software)
+
+    def summary(self) -> dict[str, Any]:
+        """What `epg info --json` prints."""
+        stats = self.build.get("stats", {})
+        seen = int(stats.get("frames_seen", 0))
+        encoded = int(stats.get("frames_encoded", 0))
+        kinds, counts = np.unique(self.edge_kind, return_counts=True)
+        return {
+            "nodes": len(self),
+            "frames_seen": seen,
+            "frames_encoded": encoded,
+            "encoded_fraction": encoded / seen if seen else 0.0,
+            "node_table_bytes": self.node_table_bytes(),
+            "edge_bytes": self.edge_bytes(),
+            "model_state_bytes": self.model_state_bytes(),
+            "extras_bytes": self.extras_bytes(),
+            "edges": {EDGE_KINDS.get(int(k), str(k)): int(c) for k, c in zip(kinds, counts)},
+            "grid": {"dl": self.grid.dl, "dtheta_deg": self.grid.dtheta_deg,
+                     "dphi_deg": self.grid.dphi_deg, "up": list(self.grid.up)},
+            "encoders": {m: {"name": d["name"], "dim": d["dim"], "config": d.get("config", {})}
+                         for m, d in self.encoders.items()},
+            "sequences": [{"name": s.get("name"), "format": s.get("format"), "root": s.get("root"),
+                           "offset": s.get("offset"), "frames": s.get("frames")}
+                          for s in self.sequences],
+            "build": {k: v for k, v in self.build.items() if k != "stats"} | {"stats": stats},
+            "extras": {k: list(v.shape) for k, v in self.extras.items()},
+            "software": self.software,
+        }

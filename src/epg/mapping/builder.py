@@ -1,0 +1,236 @@
+"""Build an EPG from posed sequences (paper Sec. III-B).
+
+Two passes, so the encoders run once per stored node and never on a frame that a later visit
+replaces:
+
+1. pose pass: every pose streams through the CellSampler in time order (no image decoded);
+   the writes that hold their cells at the end are the nodes;
+2. encoding pass: the node frames are decoded in time order and encoded in batches by each
+   encoder (after `fit_prior` on a sample of node frames for encoders with a vocabulary, and
+   with `fit_map` on all node features for encoders with a map-level projection).
+
+Several sequences make one map: each gets a world offset, and each starts later in sampler
+time than the previous one ended, so a shared cell follows the newest sequence under `latest`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from epg import __version__
+from epg.data.frame import PosedSequence
+from epg.encoders.base import Encoder, EncoderTimer
+from epg.geometry.poses import translation
+from epg.graph.edges import build_edges
+from epg.graph.epg import EmbeddingPoseGraph
+from epg.mapping.grid import Grid, GridConfig
+from epg.mapping.sampler import POSE_CHUNK, CellSampler, Policy, SamplerStats, final_selection
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    """Everything that decides which frames become nodes and how they are joined."""
+
+    grid: GridConfig = field(default_factory=GridConfig)
+    min_revisit_s: float = 10.0
+    policy: Policy = "latest"
+    edge_max_angle_deg: float | None = None
+    """Spatial edges join nodes whose directions differ by at most this; default 2 cells."""
+    prior_fit_frames: int = 200
+    """Node frames (evenly spaced) that fit a vocabulary for encoders that need one."""
+
+    @property
+    def edge_angle_deg(self) -> float:
+        if self.edge_max_angle_deg is not None:
+            return self.edge_max_angle_deg
+        return 2.0 * max(self.grid.dtheta_deg, self.grid.dphi_deg)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"grid": self.grid.to_dict(), "min_revisit_s": self.min_revisit_s,
+                "policy": self.policy, "edge_max_angle_deg": self.edge_angle_deg,
+                "prior_fit_frames": self.prior_fit_frames}
+
+
+@dataclass
+class SequenceInput:
+    """One sequence of a build: its frames range and where it sits in the map's world."""
+
+    sequence: PosedSequence
+    name: str = ""
+    frames: slice | None = None
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass
+class NodePlan:
+    """The frames that become nodes, in time order, with what the graph needs of them."""
+
+    sequence: NDArray[np.int16]
+    frame_index: NDArray[np.int32]
+    timestamps: NDArray[np.float64]
+    poses: NDArray[np.float64]
+    keys: NDArray[np.int64]
+    scores: NDArray[np.float32]
+    arc_length: NDArray[np.float64]
+    stats: SamplerStats
+    frames_per_sequence: list[int]
+
+
+@dataclass
+class BuildReport:
+    """Wall-clock figures of a build: printed, never stored in the map (maps are reproducible)."""
+
+    pose_pass_s: float = 0.0
+    encode_s: dict[str, float] = field(default_factory=dict)
+    fit_s: dict[str, float] = field(default_factory=dict)
+    decode_s: float = 0.0
+    total_s: float = 0.0
+
+
+def plan_nodes(inputs: Sequence[SequenceInput], config: BuildConfig) -> NodePlan:
+    """Pose pass: stream all poses through the sampler and keep the final write of each cell."""
+    grid = Grid(config.grid)
+    sampler = CellSampler(grid, config.min_revisit_s, config.policy)
+    writes = []
+    seq_of, index_of, time_of, pose_of, arc_of = [], [], [], [], []
+    frames_per_sequence = []
+    base = 0
+    clock = 0.0
+    for s, item in enumerate(inputs):
+        table = item.sequence.pose_table().select(item.frames)
+        n = len(table)
+        frames_per_sequence.append(n)
+        if n == 0:
+            continue
+        poses = translation(item.offset) @ table.poses
+        steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+        shift = clock - table.timestamps[0]
+        for a in range(0, n, POSE_CHUNK):
+            b = min(a + POSE_CHUNK, n)
+            writes += sampler.push(poses[a:b], table.timestamps[a:b] + shift,
+                                   np.arange(base + a, base + b))
+        writes += sampler.reset_visit()
+        clock = table.timestamps[-1] + shift + config.min_revisit_s + 1.0
+        seq_of.append(np.full(n, s, np.int16))
+        index_of.append(table.indices.astype(np.int32))
+        time_of.append(table.timestamps)
+        pose_of.append(poses)
+        arc_of.append(np.concatenate(([0.0], np.cumsum(steps))))
+        base += n
+    writes += sampler.close()
+    chosen = np.array(sorted(w.frame for w in final_selection(writes).values()), dtype=np.int64)
+
+    def cat(parts: list[NDArray[Any]], empty_shape: tuple[int, ...], dtype: Any) -> NDArray[Any]:
+        return np.concatenate(parts)[chosen] if parts else np.zeros(empty_shape, dtype)
+
+    poses = cat(pose_of, (0, 4, 4), np.float64)
+    keys = grid.pose_keys(poses)
+    return NodePlan(
+        sequence=cat(seq_of, (0,), np.int16), frame_index=cat(index_of, (0,), np.int32),
+        timestamps=cat(time_of, (0,), np.float64), poses=poses, keys=keys,
+        scores=grid.centering_scores(poses[:, :3, 3], poses[:, :3, 2], keys).astype(np.float32),
+        arc_length=cat(arc_of, (0,), np.float64), stats=sampler.stats,
+        frames_per_sequence=frames_per_sequence)
+
+
+def _decode_batches(inputs: Sequence[SequenceInput], plan: NodePlan, rows: NDArray[np.int64],
+                    batch_size: int) -> Iterator[list[NDArray[np.uint8]]]:
+    """RGB images of plan rows in batches, decoded by a small thread pool ahead of use."""
+    def load(row: int) -> NDArray[np.uint8]:
+        seq = inputs[int(plan.sequence[row])].sequence
+        return seq.frame(int(plan.frame_index[row])).image()
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        for a in range(0, len(rows), batch_size):
+            yield list(pool.map(load, rows[a:a + batch_size].tolist()))
+
+
+def build_map(inputs: Sequence[SequenceInput], encoders: Mapping[str, Encoder],
+              config: BuildConfig = BuildConfig(), batch_size: int = 16, progress: bool = True,
+              log: Callable[[str], None] | None = None) -> tuple[EmbeddingPoseGraph, BuildReport]:
+    """Build a map of `inputs` with one encoder per modality (`semantic`, `localization`)."""
+    for modality, encoder in encoders.items():
+        if encoder.modality != modality:
+            raise ValueError(f"encoder '{encoder.name}' is a {encoder.modality} encoder, "
+                             f"not {modality}")
+    report = BuildReport()
+    start = time.perf_counter()
+    plan = plan_nodes(inputs, config)
+    report.pose_pass_s = time.perf_counter() - start
+    n = plan.poses.shape[0]
+    say = log or (lambda _msg: None)
+    say(f"{plan.stats.frames} frames, {plan.stats.visits} cell visits -> {n} nodes to encode")
+
+    timers = {m: EncoderTimer() for m in encoders}
+    prior_frames = 0
+    for modality, encoder in encoders.items():
+        if encoder.needs_prior_fit and not encoder.is_fitted and n:
+            rows = np.unique(np.linspace(0, n - 1, min(n, config.prior_fit_frames)).astype(np.int64))
+            say(f"fitting the {encoder.name} vocabulary on {len(rows)} node frames")
+            images = [im for batch in _decode_batches(inputs, plan, rows, batch_size) for im in batch]
+            t0 = time.perf_counter()
+            encoder.fit_prior(images)
+            report.fit_s[modality] = time.perf_counter() - t0
+            prior_frames = max(prior_frames, len(rows))
+
+    features: dict[str, list[NDArray[np.float32]]] = {m: [] for m in encoders}
+    if encoders and n:
+        bar = tqdm(total=n, desc="encoding nodes", unit="img", disable=not progress, leave=False)
+        t_decode = time.perf_counter()
+        for images in _decode_batches(inputs, plan, np.arange(n), batch_size):
+            report.decode_s += time.perf_counter() - t_decode
+            for modality, encoder in encoders.items():
+                with timers[modality]:
+                    features[modality].append(np.asarray(encoder.map_features(images), np.float32))
+                timers[modality].images += len(images)
+            bar.update(len(images))
+            t_decode = time.perf_counter()
+        bar.close()
+
+    embeddings: dict[str, NDArray[np.float16]] = {}
+    for modality, encoder in encoders.items():
+        raw = np.concatenate(features[modality]) if features[modality] else np.zeros((0, 0), np.float32)
+        t0 = time.perf_counter()
+        final = encoder.fit_map(raw) if n else np.zeros((0, encoder.dim), np.float32)
+        report.fit_s[modality] = report.fit_s.get(modality, 0.0) + time.perf_counter() - t0
+        embeddings[modality] = np.asarray(final, dtype=np.float16)
+        report.encode_s[modality] = timers[modality].seconds
+
+    edges, edge_kind, edge_length = build_edges(
+        plan.sequence, plan.timestamps, plan.arc_length, plan.keys, plan.poses[:, :3, 3],
+        plan.poses[:, :3, 2], config.edge_angle_deg)
+    frames_seen = int(sum(item.sequence.num_frames if item.frames is None else
+                          len(range(item.sequence.num_frames)[item.frames]) for item in inputs))
+    stats = asdict(plan.stats) | {
+        "frames_seen": frames_seen,
+        "frames_with_pose": int(sum(plan.frames_per_sequence)),
+        "frames_encoded": int(n if encoders else 0),
+        "prior_fit_frames": int(prior_frames),
+    }
+    sequences = []
+    for item, used in zip(inputs, plan.frames_per_sequence):
+        desc = item.sequence.describe()
+        frames = item.frames or slice(None)
+        sequences.append(desc | {"name": item.name or desc.get("format", ""),
+                                 "offset": [float(v) for v in item.offset],
+                                 "frames": [frames.start, frames.stop], "frames_used": used})
+    paths = [inputs[int(s)].sequence.frame(int(i)).frame_id
+             for s, i in zip(plan.sequence, plan.frame_index)]
+    graph = EmbeddingPoseGraph(
+        grid=config.grid, poses=plan.poses, keys=plan.keys.astype(np.int32),
+        timestamps=plan.timestamps, frame_index=plan.frame_index, sequence=plan.sequence,
+        scores=plan.scores, frame_paths=paths, embeddings=embeddings,
+        encoders={m: e.describe() for m, e in encoders.items()},
+        encoder_state={m: e.state_dict() for m, e in encoders.items() if e.state_dict()},
+        edges=edges, edge_kind=edge_kind, edge_length=edge_length, sequences=sequences,
+        build={"config": config.to_dict(), "stats": stats}, software=f"epg {__version__}")
+    report.total_s = time.perf_counter() - start
+    return graph, report

@@ -1,0 +1,1 @@
+"""What a map answers: text and image queries, disambiguation, navigation, re-localization."""

@@ -1,0 +1,187 @@
+"""`epg build`, `epg info`, `epg merge`: outputs, and user mistakes as one-line errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from epg.cli import build_cmd
+from epg.cli.main import main
+from epg.encoders.histogram import ColorHistogramEncoder
+from epg.geometry.trajectory import random_walk
+
+
+def write_folder_dataset(root: Path, n: int = 300, seed: int = 0) -> Path:
+    """A generic-folder dataset: camera.json, poses.csv and small images."""
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "images").mkdir(exist_ok=True)
+    (root / "camera.json").write_text(json.dumps(
+        {"fx": 40, "fy": 40, "cx": 32, "cy": 24, "width": 64, "height": 48, "up": [0, 0, 1]}))
+    poses, times = random_walk(n, seed=seed, bound=2.0)
+    rng = np.random.default_rng(seed)
+    with open(root / "poses.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["image", "timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw"])
+        for i, (T, t) in enumerate(zip(poses, times)):
+            name = f"images/{i:05d}.png"
+            cv2.imwrite(str(root / name), rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
+            q = Rotation.from_matrix(T[:3, :3]).as_quat()
+            w.writerow([name, f"{t:.6f}", *T[:3, 3], *q])
+    return root
+
+
+def run_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "epg.cli.main", *args], capture_output=True,
+                          text=True, timeout=120)
+
+
+def assert_one_line_error(result: subprocess.CompletedProcess, *needles: str) -> None:
+    """Exit 2, no traceback, and the problem in exactly one line: the last one (progress lines
+    such as the detected format may come before it)."""
+    assert result.returncode == 2, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    errors = [line for line in lines if ": error: " in line]
+    assert len(errors) == 1 and errors[0] == lines[-1], result.stderr
+    assert "Traceback" not in result.stderr
+    for needle in needles:
+        assert needle in errors[0], errors[0]
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_folder_dataset(tmp_path_factory.mktemp("data") / "walk")
+
+
+class TestBuildAndInfo:
+    def test_build_then_info_json(self, folder: Path, tmp_path: Path) -> None:
+        out = tmp_path / "m.epg"
+        assert main(["build", str(folder), "-o", str(out), "--quiet", "--dl", "0.5"]) == 0
+        result = run_cli("info", str(out), "--json")
+        assert result.returncode == 0, result.stderr
+        info = json.loads(result.stdout)
+        for key in ("nodes", "frames_seen", "frames_encoded", "node_table_bytes",
+                    "model_state_bytes", "grid", "encoders"):
+            assert key in info
+        assert info["frames_seen"] == 300 and 0 < info["nodes"] == info["frames_encoded"] < 300
+        assert info["grid"] == {"dl": 0.5, "dtheta_deg": 30.0, "dphi_deg": 30.0, "up": [0.0, 0.0, 1.0]}
+        assert info["encoders"]["localization"]["name"] == "color-histogram"
+        text = run_cli("info", str(out))
+        assert "nodes" in text.stdout and "node table" in text.stdout
+
+    def test_says_which_format_and_encoders_it_uses(self, folder: Path, tmp_path: Path) -> None:
+        result = run_cli("build", str(folder), "-o", str(tmp_path / "m.epg"), "--quiet")
+        assert result.returncode == 0, result.stderr
+        assert "format folder (detected)" in result.stderr
+        assert "localization encoder: color-histogram" in result.stderr
+        assert "semantic encoder: none" in result.stderr
+
+    def test_frames_and_policy_options(self, folder: Path, tmp_path: Path) -> None:
+        out = tmp_path / "m.epg"
+        assert main(["build", str(folder), "-o", str(out), "--quiet", "--frames", "0:100",
+                     "--policy", "keep-best", "--min-revisit-s", "2", "--localization", "none"]) == 0
+        info = json.loads(run_cli("info", str(out), "--json").stdout)
+        assert info["frames_seen"] == 100 and info["encoders"] == {}
+        assert info["build"]["config"]["policy"] == "keep-best"
+
+    def test_two_datasets_with_offsets_then_merge(self, folder: Path, tmp_path: Path) -> None:
+        both = tmp_path / "both.epg"
+        assert main(["build", str(folder), str(folder), "-o", str(both), "--quiet",
+                     "--offset", "0,0,0", "--offset", "20,0,0"]) == 0
+        single = tmp_path / "one.epg"
+        assert main(["build", str(folder), "-o", str(single), "--quiet"]) == 0
+        merged = tmp_path / "merged.epg"
+        assert main(["merge", str(single), str(single), "-o", str(merged), "--offset", "20,0,0"]) == 0
+        info_both = json.loads(run_cli("info", str(both), "--json").stdout)
+        info_merged = json.loads(run_cli("info", str(merged), "--json").stdout)
+        assert info_both["nodes"] == info_merged["nodes"] == 2 * json.loads(
+            run_cli("info", str(single), "--json").stdout)["nodes"]
+
+
+class TestUserMistakes:
+    def test_missing_dataset(self, tmp_path: Path) -> None:
+        out = tmp_path / "m.epg"
+        assert_one_line_error(run_cli("build", str(tmp_path / "nowhere"), "-o", str(out)), "nowhere")
+        assert not out.exists()
+
+    def test_unknown_format(self, folder: Path, tmp_path: Path) -> None:
+        assert_one_line_error(run_cli("build", str(folder), "-o", str(tmp_path / "m.epg"),
+                                      "--format", "lidar"), "lidar")
+
+    def test_output_in_missing_folder(self, folder: Path, tmp_path: Path) -> None:
+        assert_one_line_error(run_cli("build", str(folder), "-o", str(tmp_path / "no" / "m.epg")),
+                              "does not exist")
+
+    def test_unreadable_image(self, tmp_path: Path) -> None:
+        data = write_folder_dataset(tmp_path / "broken", n=120)
+        for image in (data / "images").iterdir():
+            image.write_bytes(b"not a png")
+        out = tmp_path / "m.epg"
+        assert_one_line_error(run_cli("build", str(data), "-o", str(out)), "cannot decode image")
+        assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+    def test_bad_pose_file(self, tmp_path: Path) -> None:
+        data = write_folder_dataset(tmp_path / "badposes", n=20)
+        lines = (data / "poses.csv").read_text().splitlines()
+        lines[5] = "images/00004.png,0.13,1.0,oops,0,0,0,0,1"
+        (data / "poses.csv").write_text("\n".join(lines) + "\n")
+        assert_one_line_error(run_cli("build", str(data), "-o", str(tmp_path / "m.epg")), "poses.csv")
+
+    def test_bad_grid_values(self, folder: Path, tmp_path: Path) -> None:
+        assert_one_line_error(run_cli("build", str(folder), "-o", str(tmp_path / "m.epg"), "--dl", "0"),
+                              "dl must be")
+        assert_one_line_error(run_cli("build", str(folder), "-o", str(tmp_path / "m.epg"),
+                                      "--up", "0,0"), "--up")
+
+    def test_unknown_encoder(self, folder: Path, tmp_path: Path) -> None:
+        assert_one_line_error(run_cli("build", str(folder), "-o", str(tmp_path / "m.epg"),
+                                      "--localization", "nope"), "unknown encoder 'nope'")
+
+    def test_info_on_a_non_map(self, tmp_path: Path) -> None:
+        junk = tmp_path / "x.epg"
+        junk.write_text("hello")
+        assert_one_line_error(run_cli("info", str(junk)), "not an epg map")
+        assert_one_line_error(run_cli("info", str(tmp_path / "none.epg")), "no such map")
+
+
+class InterruptingEncoder(ColorHistogramEncoder):
+    """Sends SIGTERM to its own process after the first batch, like `kill` would."""
+
+    def encode(self, images):
+        out = super().encode(images)
+        os.kill(os.getpid(), signal.SIGTERM)
+        return out
+
+
+class TestInterrupt:
+    def test_killed_build_leaves_no_map(self, folder: Path, tmp_path: Path,
+                                        monkeypatch: pytest.MonkeyPatch) -> None:
+        monkeypatch.setattr(build_cmd, "create_encoder", lambda name, **kw: InterruptingEncoder())
+        out = tmp_path / "m.epg"
+        previous = signal.getsignal(signal.SIGTERM)
+        try:
+            assert main(["build", str(folder), "-o", str(out), "--quiet"]) == 130
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+        assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.realdata
+class TestRedKitchen:
+    def test_two_builds_are_byte_identical(self, redkitchen: Path, tmp_path: Path) -> None:
+        a, b = tmp_path / "a.epg", tmp_path / "b.epg"
+        for out in (a, b):
+            assert main(["build", str(redkitchen), "-o", str(out), "--quiet"]) == 0
+        assert a.read_bytes() == b.read_bytes()
+        info = json.loads(run_cli("info", str(a), "--json").stdout)
+        assert info["frames_seen"] == 1000 and 20 < info["nodes"] < 200
+        assert info["sequences"][0]["format"] == "7scenes"

@@ -1,0 +1,181 @@
+"""The .epg file: round trip, memory mapping, atomic writes, validation, size."""
+
+from __future__ import annotations
+
+import json
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+from safetensors.numpy import load_file, save_file
+
+from epg.errors import MapFileError
+from epg.geometry.trajectory import random_walk
+from epg.graph import storage
+from epg.graph.edges import build_edges
+from epg.graph.epg import EmbeddingPoseGraph
+from epg.graph.storage import FORMAT_VERSION, load_map, read_header, save_map
+from epg.mapping.grid import Grid, GridConfig
+
+
+def make_graph(n: int = 50, dims: dict[str, int] | None = None, seed: int = 0) -> EmbeddingPoseGraph:
+    dims = {"semantic": 768, "localization": 512} if dims is None else dims
+    rng = np.random.default_rng(seed)
+    poses, times = random_walk(n, seed=seed)
+    grid_config = GridConfig()
+    grid = Grid(grid_config)
+    keys = grid.pose_keys(poses)
+    emb = {}
+    for m, d in dims.items():
+        x = rng.normal(size=(n, d)).astype(np.float32)
+        emb[m] = (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float16)
+    edges, kind, length = build_edges(np.zeros(n, np.int16), times, np.arange(n, dtype=float), keys,
+                                      poses[:, :3, 3], poses[:, :3, 2], 60.0)
+    return EmbeddingPoseGraph(
+        grid=grid_config, poses=poses, keys=keys.astype(np.int32), timestamps=times,
+        frame_index=np.arange(n, dtype=np.int32), sequence=np.zeros(n, np.int16),
+        scores=grid.centering_scores(poses[:, :3, 3], poses[:, :3, 2]).astype(np.float32),
+        frame_paths=[f"color/frame-{i:06d}.jpg" for i in range(n)], embeddings=emb,
+        encoders={m: {"name": f"enc-{m}", "modality": m, "dim": d, "config": {"a": 1}}
+                  for m, d in dims.items()},
+        encoder_state={"localization": {"centroids": rng.normal(size=(4, 8)).astype(np.float32)}},
+        edges=edges, edge_kind=kind, edge_length=length,
+        sequences=[{"name": "walk", "format": "memory", "root": "/data/walk", "offset": [0, 0, 0]}],
+        build={"config": {"policy": "latest"}, "stats": {"frames_seen": 10 * n, "frames_encoded": n}},
+        extras={"scene_points": rng.normal(size=(100, 3)).astype(np.float32)}, software="epg test")
+
+
+class TestRoundTrip:
+    def test_everything_survives(self, tmp_path: Path) -> None:
+        g = make_graph()
+        g.frame_paths[3] = "ünïcode/é.png"
+        path = save_map(g, tmp_path / "m.epg")
+        h = load_map(path)
+        np.testing.assert_array_equal(h.poses, g.poses)
+        for name in ("keys", "timestamps", "frame_index", "sequence", "scores", "edges",
+                     "edge_kind", "edge_length"):
+            np.testing.assert_array_equal(getattr(h, name), getattr(g, name), err_msg=name)
+        assert h.frame_paths == g.frame_paths
+        for m in g.embeddings:
+            np.testing.assert_array_equal(h.embeddings[m], g.embeddings[m])
+        np.testing.assert_array_equal(h.encoder_state["localization"]["centroids"],
+                                      g.encoder_state["localization"]["centroids"])
+        np.testing.assert_array_equal(h.extras["scene_points"], g.extras["scene_points"])
+        assert h.grid == g.grid and h.encoders == g.encoders and h.sequences == g.sequences
+        assert h.build == g.build
+        assert h.software.startswith("epg ")
+
+    def test_arrays_are_memory_mapped_read_only(self, tmp_path: Path) -> None:
+        h = load_map(save_map(make_graph(), tmp_path / "m.epg"))
+        emb = h.embeddings["semantic"]
+        assert isinstance(emb, np.memmap) and not emb.flags.writeable
+        copy = load_map(tmp_path / "m.epg", mmap=False)
+        np.testing.assert_array_equal(copy.embeddings["semantic"], emb)
+
+    def test_same_graph_same_bytes(self, tmp_path: Path) -> None:
+        a = save_map(make_graph(), tmp_path / "a.epg").read_bytes()
+        b = save_map(make_graph(), tmp_path / "b.epg").read_bytes()
+        assert a == b
+
+    def test_readable_by_the_safetensors_library(self, tmp_path: Path) -> None:
+        g = make_graph()
+        tensors = load_file(str(save_map(g, tmp_path / "m.epg")))
+        np.testing.assert_array_equal(tensors["embedding/localization"], g.embeddings["localization"])
+        assert tensors["node/pose"].shape == (len(g), 3, 4)
+
+    def test_empty_map(self, tmp_path: Path) -> None:
+        g = make_graph(50).subset(np.zeros(0, np.int64))
+        h = load_map(save_map(g, tmp_path / "e.epg"))
+        assert len(h) == 0 and h.embeddings["semantic"].shape == (0, 768)
+
+
+class TestAtomicWrite:
+    def test_failure_leaves_nothing(self, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+        def broken(tensors, filename, metadata=None):
+            Path(filename).write_bytes(b"half a map")
+            raise KeyboardInterrupt
+
+        monkeypatch.setattr(storage, "save_file", broken)
+        with pytest.raises(KeyboardInterrupt):
+            save_map(make_graph(), tmp_path / "m.epg")
+        assert list(tmp_path.iterdir()) == []
+
+    def test_failure_keeps_the_previous_map(self, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+        path = save_map(make_graph(seed=1), tmp_path / "m.epg")
+        before = path.read_bytes()
+        monkeypatch.setattr(storage, "save_file", lambda *a, **k: (_ for _ in ()).throw(OSError("disk full")))
+        with pytest.raises(OSError):
+            save_map(make_graph(seed=2), path)
+        assert path.read_bytes() == before and len(list(tmp_path.iterdir())) == 1
+
+    def test_missing_folder(self, tmp_path: Path) -> None:
+        with pytest.raises(MapFileError, match="does not exist"):
+            save_map(make_graph(), tmp_path / "nope" / "m.epg")
+
+
+class TestValidation:
+    def test_not_a_map(self, tmp_path: Path) -> None:
+        junk = tmp_path / "junk.epg"
+        junk.write_bytes(b"hello world, not a map at all")
+        with pytest.raises(MapFileError, match="not an epg map"):
+            load_map(junk)
+        with pytest.raises(MapFileError, match="no such map"):
+            load_map(tmp_path / "missing.epg")
+
+    def test_plain_safetensors_file(self, tmp_path: Path) -> None:
+        path = tmp_path / "weights.safetensors"
+        save_file({"w": np.zeros(3, np.float32)}, str(path))
+        with pytest.raises(MapFileError, match="without epg metadata"):
+            load_map(path)
+
+    def test_truncated(self, tmp_path: Path) -> None:
+        path = save_map(make_graph(), tmp_path / "m.epg")
+        data = path.read_bytes()
+        path.write_bytes(data[: len(data) // 2])
+        with pytest.raises(MapFileError, match="corrupt or truncated"):
+            load_map(path)
+
+    def rewrite_meta(self, path: Path, change) -> None:
+        data = path.read_bytes()
+        (size,) = struct.unpack("<Q", data[:8])
+        header = json.loads(data[8:8 + size])
+        meta = json.loads(header["__metadata__"]["epg"])
+        change(meta)
+        header["__metadata__"]["epg"] = json.dumps(meta)
+        text = json.dumps(header).encode()
+        text += b" " * (-len(text) % 8)
+        path.write_bytes(struct.pack("<Q", len(text)) + text + data[8 + size:])
+
+    def test_other_format_version_is_refused(self, tmp_path: Path) -> None:
+        path = save_map(make_graph(), tmp_path / "m.epg")
+        self.rewrite_meta(path, lambda m: m.update(format_version=FORMAT_VERSION + 1))
+        with pytest.raises(MapFileError, match=f"format version {FORMAT_VERSION + 1}"):
+            load_map(path)
+
+    def test_dimension_mismatch_is_refused(self, tmp_path: Path) -> None:
+        path = save_map(make_graph(), tmp_path / "m.epg")
+        self.rewrite_meta(path, lambda m: m["encoders"]["semantic"].update(dim=1024))
+        with pytest.raises(MapFileError, match="768-d but the encoder"):
+            load_map(path)
+
+    def test_header_only_read(self, tmp_path: Path) -> None:
+        _, meta, _ = read_header(save_map(make_graph(), tmp_path / "m.epg"))
+        assert meta["nodes"] == 50 and meta["format"] == "epg"
+
+    def test_in_memory_validation(self) -> None:
+        g = make_graph()
+        g.embeddings["semantic"] = g.embeddings["semantic"].astype(np.float32)
+        with pytest.raises(MapFileError, match="expected float16"):
+            g.validate()
+
+
+class TestSize:
+    def test_node_table_is_within_5_percent_of_the_embeddings_plus_poses(self, tmp_path: Path) -> None:
+        n = 1200
+        g = make_graph(n)
+        path = save_map(g, tmp_path / "big.epg")
+        embeddings_and_poses = n * (768 + 512) * 2 + n * 12 * 8
+        assert g.node_table_bytes() <= 1.05 * embeddings_and_poses
+        overhead = path.stat().st_size - g.node_table_bytes() - g.edge_bytes() - g.model_state_bytes() - g.extras_bytes()
+        assert 0 < overhead < 20_000
