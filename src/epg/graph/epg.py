@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from epg.data.frame import Intrinsics
 from epg.errors import MapFileError
 from epg.mapping.grid import GridConfig
 
@@ -85,6 +87,15 @@ class EmbeddingPoseGraph:
             raise MapFileError(f"map has no {modality} embeddings (it has: {have}); "
                                f"rebuild it with --{modality} ENCODER")
         return self.embeddings[modality]
+
+    def image_path(self, node: int, data_root: str | Path | None = None) -> Path:
+        """Where node `node`'s image lies: its sequence root (or `data_root`) / frame path."""
+        root = data_root if data_root is not None else self.sequences[int(self.sequence[node])]["root"]
+        return Path(root) / self.frame_paths[node]
+
+    def intrinsics(self, node: int) -> Intrinsics:
+        """Colour intrinsics of the camera that took node `node`."""
+        return Intrinsics.from_dict(self.sequences[int(self.sequence[node])]["intrinsics"])
 
     def validate(self) -> None:
         """Shapes and dtypes agree; raises MapFileError otherwise."""

@@ -1,0 +1,53 @@
+"""`epg navigate MAP "TEXT" --from X,Y,Z[,YAW]`: a visited goal pose and waypoints along the graph."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from epg.cli.args import float_list, output_path, print_json
+from epg.cli.search_args import add_search_options, hit_line, open_search, save_grid
+from epg.tasks.extract import extract_query
+from epg.tasks.navigate import components, navigate
+from epg.viz.topdown import plot_topdown
+
+
+def add_parser(sub: Any) -> argparse.ArgumentParser:
+    p = sub.add_parser("navigate", help="plan a route to what a text names", description=__doc__)
+    add_search_options(p)
+    p.set_defaults(k=10)
+    p.add_argument("text", help='the goal, e.g. "the kitchen sink" or "Take me to the sofa"')
+    p.add_argument("--from", dest="start", required=True, type=float_list((3, 4)),
+                   metavar="X,Y,Z[,YAW_DEG]", help="where the robot is (and its heading)")
+    p.add_argument("--plot", type=output_path, metavar="PNG", help="top-down plot of the route")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    search = open_search(args)
+    query = extract_query(args.text)
+    start, yaw = args.start[:3], (args.start[3] if len(args.start) == 4 else None)
+    nav = navigate(search, query, start, yaw, k=args.k)
+    if args.plot:
+        plot_topdown(search.graph, args.plot, nav.route.nodes, nav.goal.node, start,
+                     title=f'route to "{query}"')
+    if args.save_grid:
+        save_grid(search, [nav.goal], args.save_grid, args.data_root)
+    if args.json:
+        print_json(nav.to_json())
+        return 0 if nav.route.reachable else 1
+    print(f'goal for "{query}":')
+    print(hit_line(1, nav.goal))
+    if not nav.route.reachable:
+        count, _ = components(search.graph)
+        print(f"unreachable: the goal is not connected to the node nearest the start "
+              f"(node {nav.route.start}; the map has {count} separate components)")
+        if nav.alternative is not None:
+            print("best reachable alternative:")
+            print(hit_line(1, nav.alternative))
+        return 1
+    print(f"route: {len(nav.waypoints)} waypoints, {nav.route.length_m:.2f} m")
+    for i, w in enumerate(nav.waypoints):
+        x, y, z = w.position
+        print(f"  {i:>3}. node {w.node:<6} ({x:.2f}, {y:.2f}, {z:.2f}) yaw {w.yaw_deg:6.1f}")
+    return 0

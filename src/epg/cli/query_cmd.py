@@ -1,0 +1,45 @@
+"""`epg query MAP "TEXT"` or `epg query MAP --image PATH`: the nodes that best match."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from epg.cli.args import existing_path, print_json
+from epg.cli.search_args import add_search_options, hit_line, open_search, save_grid
+from epg.data.frame import read_rgb
+from epg.errors import EpgError
+
+
+def add_parser(sub: Any) -> argparse.ArgumentParser:
+    p = sub.add_parser("query", help="ask a map in words or with a picture", description=__doc__)
+    add_search_options(p)
+    p.add_argument("text", nargs="?", help="what to look for (semantic embeddings)")
+    p.add_argument("--image", type=existing_path, metavar="PATH",
+                   help="an image to look for instead (localization embeddings)")
+    p.add_argument("--modality", choices=["localization", "semantic"], default="localization",
+                   help="embeddings an image query uses (localization)")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    if (args.text is None) == (args.image is None):
+        raise EpgError("give either a TEXT query or --image PATH")
+    search = open_search(args)
+    if args.image is not None:
+        hits = search.image(read_rgb(args.image), args.k, args.modality)
+        query, modality = str(args.image), args.modality
+    else:
+        hits = search.text(args.text, args.k)
+        query, modality = args.text, "semantic"
+    if args.save_grid:
+        save_grid(search, hits, args.save_grid, args.data_root)
+    if args.json:
+        print_json({"query": query, "kind": "image" if args.image is not None else "text",
+                    "modality": modality, "results": [h.to_json() for h in hits]})
+    else:
+        what = f"image {args.image}" if args.image is not None else f'"{args.text}"'
+        print(f"{what}: {len(hits)} results")
+        for rank, hit in enumerate(hits, 1):
+            print(hit_line(rank, hit))
+    return 0

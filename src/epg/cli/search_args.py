@@ -1,0 +1,47 @@
+"""Options and helpers shared by the commands that query a map (query, ask, navigate)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from epg.cli.args import output_path
+from epg.graph.storage import load_map
+from epg.tasks.index import DEFAULT_NPROBE, INDEX_KINDS
+from epg.tasks.query import MapSearch, QueryHit
+from epg.viz.sheet import contact_sheet, read_image_or_none, write_image
+
+
+def add_search_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("map", type=Path, metavar="MAP.epg")
+    p.add_argument("-k", type=int, default=5, help="number of results (5)")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.add_argument("--save-grid", type=output_path, metavar="IMAGE",
+                   help="write a contact sheet of the result images (.jpg or .png)")
+    p.add_argument("--data-root", type=Path, metavar="DIR",
+                   help="where the map's dataset lies now, if it moved")
+    p.add_argument("--index", choices=INDEX_KINDS, default="auto", help="search index (auto)")
+    p.add_argument("--nprobe", type=int, default=DEFAULT_NPROBE, help="ivf lists probed per query")
+    p.add_argument("--device", default=None, help="torch device for the encoder (auto)")
+
+
+def open_search(args: argparse.Namespace) -> MapSearch:
+    return MapSearch(load_map(args.map), device=args.device, index_kind=args.index, nprobe=args.nprobe)
+
+
+def save_grid(search: MapSearch, hits: list[QueryHit], path: Path, data_root: Path | None,
+              captions: list[str] | None = None) -> None:
+    """Contact sheet of the hits' images, captioned with rank, node and score."""
+    images = [read_image_or_none(search.image_path(h.node, data_root)) for h in hits]
+    labels = captions or [f"#{i + 1} node {h.node} score {h.score:.3f}" for i, h in enumerate(hits)]
+    write_image(contact_sheet(images, labels), path)
+    missing = sum(im is None for im in images)
+    note = f" ({missing} images not found; pass --data-root)" if missing else ""
+    print(f"wrote {path}{note}", file=sys.stderr)
+
+
+def hit_line(rank: int, hit: QueryHit) -> str:
+    x, y, z = hit.position
+    return (f"{rank:>3}. node {hit.node:<6} score {hit.score:.4f}  at ({x:.2f}, {y:.2f}, {z:.2f}) "
+            f"yaw {hit.yaw_deg:6.1f} pitch {hit.pitch_deg:5.1f}  {hit.frame}")

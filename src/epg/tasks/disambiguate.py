@@ -1,0 +1,150 @@
+""""Which one?": group a query's top results by field-of-view overlap (paper Sec. IV-B).
+
+Results whose views overlap show the same thing; results in groups that do not overlap show
+different instances, so the user is asked to pick one representative per group.
+
+Overlap between two views is the IoU of what they see:
+- with a scene point cloud (`graph.extras["scene_points"]`): IoU of the visible point sets;
+- otherwise: IoU of the view frustums (up to `max_range`), estimated by sampling each frustum
+  uniformly in volume and testing the samples against the other camera.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components
+
+from epg.data.frame import Intrinsics
+from epg.graph.epg import EmbeddingPoseGraph
+from epg.tasks.query import MapSearch, QueryHit
+
+OverlapFn = Callable[[EmbeddingPoseGraph, NDArray[np.int64]], NDArray[np.float64]]
+
+
+def frustum_samples(intrinsics: Intrinsics, near: float, far: float, per_axis: int = 8,
+                    depths: int = 8, seed: int = 0) -> NDArray[np.float64]:
+    """Points [M, 3] in the camera frame, uniform in the volume of the view frustum."""
+    rng = np.random.default_rng(seed)
+    m = per_axis * per_axis * depths
+    u = rng.uniform(0, intrinsics.width, m)
+    v = rng.uniform(0, intrinsics.height, m)
+    z = np.cbrt(near**3 + rng.uniform(0, 1, m) * (far**3 - near**3))
+    return np.stack([(u - intrinsics.cx) / intrinsics.fx * z,
+                     (v - intrinsics.cy) / intrinsics.fy * z, z], axis=1)
+
+
+def in_frustum(points_world: NDArray[np.float64], T_world_cam: NDArray[np.float64],
+               intrinsics: Intrinsics, near: float, far: float) -> NDArray[np.bool_]:
+    """Which world points lie inside the camera's view frustum between `near` and `far`."""
+    R, t = T_world_cam[:3, :3], T_world_cam[:3, 3]
+    p = (points_world - t) @ R
+    z = p[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = intrinsics.fx * p[:, 0] / z + intrinsics.cx
+        v = intrinsics.fy * p[:, 1] / z + intrinsics.cy
+    return (z > near) & (z < far) & (u >= 0) & (u < intrinsics.width) & (v >= 0) & (v < intrinsics.height)
+
+
+def frustum_overlaps(graph: EmbeddingPoseGraph, nodes: NDArray[np.int64], max_range: float = 3.0,
+                     near: float = 0.1) -> NDArray[np.float64]:
+    """Symmetric matrix of frustum IoUs between the given nodes."""
+    n = len(nodes)
+    samples = []
+    for node in nodes:
+        local = frustum_samples(graph.intrinsics(int(node)), near, max_range, seed=int(node))
+        T = graph.poses[node]
+        samples.append(local @ T[:3, :3].T + T[:3, 3])
+    inside = np.zeros((n, n))
+    for a in range(n):
+        for b in range(n):
+            if a != b:
+                inside[a, b] = in_frustum(samples[a], graph.poses[nodes[b]],
+                                          graph.intrinsics(int(nodes[b])), near, max_range).mean()
+    f = (inside + inside.T) / 2
+    iou = f / np.maximum(2 - f, 1e-9)
+    np.fill_diagonal(iou, 1.0)
+    return iou
+
+
+@dataclass
+class Group:
+    """Results that see the same place; `representative` is the best-scored of them."""
+
+    representative: QueryHit
+    members: list[QueryHit]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"representative": self.representative.to_json(),
+                "members": [m.node for m in self.members],
+                "best_score": self.representative.score}
+
+
+@dataclass
+class Disambiguation:
+    query: str
+    groups: list[Group]
+    overlap_method: str
+    candidates: list[QueryHit] = field(default_factory=list)
+
+    @property
+    def ambiguous(self) -> bool:
+        return len(self.groups) > 1
+
+    def to_json(self) -> dict[str, Any]:
+        return {"query": self.query, "ambiguous": self.ambiguous, "overlap": self.overlap_method,
+                "groups": [g.to_json() for g in self.groups]}
+
+
+def group_hits(graph: EmbeddingPoseGraph, hits: list[QueryHit], overlap_threshold: float = 0.2,
+               overlap: OverlapFn | None = None) -> list[Group]:
+    """Connected components of the 'views overlap' graph over `hits`, best group first."""
+    if not hits:
+        return []
+    nodes = np.array([h.node for h in hits], dtype=np.int64)
+    matrix = (overlap or frustum_overlaps)(graph, nodes)
+    count, labels = connected_components(csr_matrix(matrix > overlap_threshold), directed=False)
+    groups = []
+    for label in range(count):
+        members = [h for h, lab in zip(hits, labels) if lab == label]
+        members.sort(key=lambda h: -h.score)
+        groups.append(Group(members[0], members))
+    groups.sort(key=lambda g: -g.representative.score)
+    return groups
+
+
+def relevant_hits(search: MapSearch, text: str, k: int, margin: float) -> list[QueryHit]:
+    """The top-k hits that stand out: score >= best - margin * (best - median score of all
+    nodes), so only results nearly as good as the best can start a group of their own."""
+    hits = search.text(text, k)
+    if not hits:
+        return []
+    encoder = search.encoder("semantic")
+    all_scores = search.graph.embedding("semantic").astype(np.float32) @ encoder.encode_text([text])[0]
+    floor = hits[0].score - margin * (hits[0].score - float(np.median(all_scores)))
+    return [h for h in hits if h.score >= floor]
+
+
+def disambiguate(search: MapSearch, text: str, k: int = 10, margin: float = 0.35,
+                 overlap_threshold: float = 0.2, max_range: float | None = None) -> Disambiguation:
+    """Group the relevant results of a text query by what their views see."""
+    graph = search.graph
+    hits = relevant_hits(search, text, k, margin)
+    scene = graph.extras.get("scene_points")
+    reach = max_range if max_range is not None else max(3.0, 7.5 * graph.grid.dl)
+    if scene is not None:
+        from epg.eval.redundancy import point_overlaps
+
+        def fn(g: EmbeddingPoseGraph, nodes: NDArray[np.int64]) -> NDArray[np.float64]:
+            return point_overlaps(g, nodes, np.asarray(scene), max_range=reach)
+        method = "visible-points"
+    else:
+        def fn(g: EmbeddingPoseGraph, nodes: NDArray[np.int64]) -> NDArray[np.float64]:
+            return frustum_overlaps(g, nodes, max_range=reach)
+        method = "frustum"
+    return Disambiguation(text, group_hits(graph, hits, overlap_threshold, fn), method, hits)

@@ -1,0 +1,109 @@
+"""Nearest-embedding search over map nodes with FAISS (paper Sec. IV-A: a vector database).
+
+- `exact`: `IndexFlatIP` over float32 copies, the same ranking as a numpy brute force;
+- `ivf`: an inverted file with fp16 storage (`IVF{nlist},SQfp16`), nlist ~ 4 sqrt(N), probing
+  `nprobe` lists per query: what keeps million-node maps interactive (an exact scan is bound
+  by memory bandwidth). Chosen over HNSW (slow to build at 1 M on 2 cores) and IVF-PQ (slow to
+  train, lower recall) by measurement, see benchmarks/bench_query.py.
+- `auto`: exact below `AUTO_EXACT_MAX` nodes, ivf above.
+
+A built index serialises to a uint8 array, so `epg index` can store it in the map and loading
+is instant.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import faiss
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from epg.errors import EpgError
+
+IndexKind = Literal["auto", "exact", "ivf"]
+INDEX_KINDS: tuple[IndexKind, ...] = ("auto", "exact", "ivf")
+AUTO_EXACT_MAX = 50_000
+DEFAULT_NPROBE = 16
+
+
+def ivf_lists(n: int) -> int:
+    """Number of inverted lists for n vectors: about 4 sqrt(n), with >= 39 training points each."""
+    return int(max(16, min(65536, round(4 * math.sqrt(n)), n // 39)))
+
+
+@dataclass
+class SearchResult:
+    """Best-first scores (cosine) and node ids for each query; id -1 where fewer than k exist."""
+
+    scores: NDArray[np.float32]
+    ids: NDArray[np.int64]
+
+
+class EmbeddingIndex:
+    """Inner-product search over L2-normalised rows (cosine similarity)."""
+
+    def __init__(self, vectors: ArrayLike, kind: IndexKind = "auto", nprobe: int = DEFAULT_NPROBE,
+                 seed: int = 0) -> None:
+        x = np.ascontiguousarray(vectors, dtype=np.float32)
+        if x.ndim != 2:
+            raise EpgError(f"index needs a [N, d] matrix, got shape {x.shape}")
+        if kind not in INDEX_KINDS:
+            raise EpgError(f"unknown index kind '{kind}', expected one of {INDEX_KINDS}")
+        self.size, self.dim = x.shape
+        resolved = ("exact" if self.size <= AUTO_EXACT_MAX else "ivf") if kind == "auto" else kind
+        if resolved == "ivf" and self.size < 1000:
+            resolved = "exact"
+        self.kind: str = resolved
+        if resolved == "exact":
+            self.index = faiss.IndexFlatIP(self.dim)
+        else:
+            nlist = ivf_lists(self.size)
+            self.index = faiss.index_factory(self.dim, f"IVF{nlist},SQfp16", faiss.METRIC_INNER_PRODUCT)
+            rng = np.random.default_rng(seed)
+            sample = min(self.size, 40 * nlist)
+            train = x if sample == self.size else x[np.sort(rng.choice(self.size, sample, replace=False))]
+            self.index.cp.seed = seed
+            self.index.train(train)
+        self.index.add(x)
+        self.nprobe = nprobe
+
+    @property
+    def nprobe(self) -> int:
+        return self._nprobe
+
+    @nprobe.setter
+    def nprobe(self, value: int) -> None:
+        self._nprobe = int(value)
+        if self.kind == "ivf":
+            faiss.extract_index_ivf(self.index).nprobe = self._nprobe
+
+    def search(self, queries: ArrayLike, k: int = 10) -> SearchResult:
+        """Top-k nodes for each query row ([q, d] or [d])."""
+        q = np.ascontiguousarray(np.atleast_2d(queries), dtype=np.float32)
+        if q.shape[1] != self.dim:
+            raise EpgError(f"query embedding is {q.shape[1]}-d but the map's are {self.dim}-d")
+        k = max(1, min(int(k), self.size)) if self.size else 1
+        if self.size == 0:
+            return SearchResult(np.zeros((len(q), 0), np.float32), np.zeros((len(q), 0), np.int64))
+        scores, ids = self.index.search(q, k)
+        return SearchResult(scores, ids.astype(np.int64))
+
+    def to_bytes(self) -> NDArray[np.uint8]:
+        """The index serialised (to store in a map)."""
+        return faiss.serialize_index(self.index)
+
+    @classmethod
+    def from_bytes(cls, data: NDArray[np.uint8], nprobe: int = DEFAULT_NPROBE) -> EmbeddingIndex:
+        self = cls.__new__(cls)
+        self.index = faiss.deserialize_index(np.asarray(data, dtype=np.uint8))
+        self.size, self.dim = int(self.index.ntotal), int(self.index.d)
+        try:
+            faiss.extract_index_ivf(self.index)
+            self.kind = "ivf"
+        except RuntimeError:
+            self.kind = "exact"
+        self.nprobe = nprobe
+        return self

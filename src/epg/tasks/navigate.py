@@ -1,0 +1,113 @@
+"""Language-directed navigation over the node graph (paper Sec. IV-C, teach-and-repeat).
+
+The goal is a stored node, a pose that was really visited and so reachable; the waypoints are
+a shortest path (metres along the edges) from the node nearest to the robot to the goal.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components, dijkstra
+
+from epg.graph.epg import EmbeddingPoseGraph
+from epg.tasks.query import MapSearch, QueryHit
+
+YAW_METRES_PER_DEG = 0.01
+"""When a start yaw is given, 1 deg of heading difference counts like 1 cm of distance."""
+
+
+def adjacency(graph: EmbeddingPoseGraph) -> csr_matrix:
+    """Symmetric sparse matrix of edge lengths (metres; tiny positive for zero-length edges)."""
+    n = len(graph)
+    w = np.maximum(np.asarray(graph.edge_length, dtype=np.float64), 1e-6)
+    i, j = graph.edges[:, 0], graph.edges[:, 1]
+    return csr_matrix((np.concatenate([w, w]), (np.concatenate([i, j]), np.concatenate([j, i]))),
+                      shape=(n, n))
+
+
+def components(graph: EmbeddingPoseGraph) -> tuple[int, NDArray[np.int32]]:
+    """Number of connected components and the component of each node."""
+    count, labels = connected_components(adjacency(graph), directed=False)
+    return int(count), labels.astype(np.int32)
+
+
+def nearest_node(search: MapSearch, position: ArrayLike, yaw_deg: float | None = None) -> int:
+    """The node closest to `position` (and, when given, to heading `yaw_deg`)."""
+    graph = search.graph
+    cost = np.linalg.norm(graph.positions - np.asarray(position, dtype=np.float64), axis=1)
+    if yaw_deg is not None:
+        dyaw = np.abs((search._yaw_deg - yaw_deg + 180.0) % 360.0 - 180.0)
+        cost = cost + YAW_METRES_PER_DEG * dyaw
+    return int(np.argmin(cost))
+
+
+@dataclass
+class Route:
+    """A shortest path of nodes from `start` to `goal` and its length."""
+
+    start: int
+    goal: int
+    nodes: list[int]
+    length_m: float
+
+    @property
+    def reachable(self) -> bool:
+        return bool(self.nodes)
+
+
+def _route(dist: NDArray[np.float64], pred: NDArray[np.int32], start: int, goal: int) -> Route:
+    if not np.isfinite(dist[goal]):
+        return Route(start, goal, [], float("inf"))
+    path = [goal]
+    while path[-1] != start:
+        path.append(int(pred[path[-1]]))
+    return Route(start, goal, path[::-1], float(dist[goal]))
+
+
+def shortest_route(graph: EmbeddingPoseGraph, start: int, goal: int) -> Route:
+    """Dijkstra over the node graph; an empty route when the goal is in another component."""
+    dist, pred = dijkstra(adjacency(graph), directed=False, indices=start, return_predecessors=True)
+    return _route(dist, pred, start, goal)
+
+
+@dataclass
+class Navigation:
+    query: str
+    goal: QueryHit
+    route: Route
+    waypoints: list[QueryHit]
+    alternative: QueryHit | None
+    """When the best goal is unreachable: the best-scored goal that is reachable, if any."""
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "query": self.query, "goal": self.goal.to_json(), "reachable": self.route.reachable,
+            "start_node": self.route.start,
+            "waypoints": [{"node": w.node, "position": list(w.position), "yaw_deg": w.yaw_deg}
+                          for w in self.waypoints],
+            "length_m": self.route.length_m if self.route.reachable else None}
+        if not self.route.reachable:
+            out["alternative"] = None if self.alternative is None else self.alternative.to_json()
+        return out
+
+
+def navigate(search: MapSearch, text: str, start_position: ArrayLike, start_yaw_deg: float | None = None,
+             k: int = 10) -> Navigation:
+    """Goal = the best match of `text`; waypoints = the shortest path to it from the robot."""
+    hits = search.text(text, k)
+    if not hits:
+        raise ValueError("the map has no nodes")
+    start = nearest_node(search, start_position, start_yaw_deg)
+    dist, pred = dijkstra(adjacency(search.graph), directed=False, indices=start,
+                          return_predecessors=True)
+    route = _route(dist, pred, start, hits[0].node)
+    alternative = None
+    if not route.reachable:
+        alternative = next((h for h in hits[1:] if np.isfinite(dist[h.node])), None)
+    waypoints = [search.hit(n, 0.0) for n in route.nodes]
+    return Navigation(text, hits[0], route, waypoints, alternative)

@@ -1,0 +1,1 @@
+"""Pictures of maps and answers: contact sheets, top-down plots, 3-D views."""

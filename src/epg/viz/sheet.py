@@ -1,0 +1,54 @@
+"""Contact sheets: the images of ranked results with their scores, in one picture."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from epg.errors import EpgError
+from epg.graph.storage import atomic_output
+
+TILE = (320, 240)
+
+
+def write_image(image_rgb: NDArray[np.uint8], path: str | Path) -> Path:
+    """Write an RGB image atomically; the format follows the extension (.jpg, .png)."""
+    path = Path(path)
+    ok, data = cv2.imencode(path.suffix or ".png", cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise EpgError(f"cannot write an image with extension '{path.suffix}'", path)
+    with atomic_output(path) as tmp:
+        tmp.write_bytes(data.tobytes())
+    return path
+
+
+def contact_sheet(images: Sequence[NDArray[np.uint8] | None], labels: Sequence[str],
+                  columns: int = 4, tile: tuple[int, int] = TILE) -> NDArray[np.uint8]:
+    """Tiles of `images` (None draws a grey 'missing' tile) captioned with `labels`."""
+    w, h = tile
+    rows = max(1, -(-len(images) // columns))
+    cols = min(columns, max(1, len(images)))
+    sheet = np.full((rows * (h + 28), cols * w, 3), 255, np.uint8)
+    for n, (image, label) in enumerate(zip(images, labels)):
+        r, c = divmod(n, cols)
+        y, x = r * (h + 28), c * w
+        if image is None:
+            tile_img = np.full((h, w, 3), 200, np.uint8)
+            cv2.putText(tile_img, "image not found", (10, h // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.6,
+                        (80, 80, 80), 1, cv2.LINE_AA)
+        else:
+            tile_img = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+        sheet[y:y + h, x:x + w] = tile_img
+        cv2.putText(sheet, label, (x + 6, y + h + 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (20, 20, 20), 1,
+                    cv2.LINE_AA)
+    return sheet
+
+
+def read_image_or_none(path: Path) -> NDArray[np.uint8] | None:
+    """An RGB image, or None when the file is missing (the dataset moved)."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    return None if image is None else cv2.cvtColor(image, cv2.COLOR_BGR2RGB)

@@ -1,0 +1,65 @@
+"""Top-down plot of a map: nodes with their viewing directions, edges, a path and its goal."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from epg.geometry.poses import horizontal_basis
+from epg.graph.epg import EDGE_TRAVERSAL, EmbeddingPoseGraph
+from epg.graph.storage import atomic_output
+
+
+def horizontal(graph: EmbeddingPoseGraph, points: ArrayLike) -> NDArray[np.float64]:
+    """World points [N, 3] -> 2-D coordinates on the horizontal plane of the map's up vector."""
+    e1, e2 = horizontal_basis(graph.grid.up)
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    return np.stack([p @ e1, p @ e2], axis=1)
+
+
+def plot_topdown(graph: EmbeddingPoseGraph, path: str | Path, route: Sequence[int] = (),
+                 goal: int | None = None, start_position: ArrayLike | None = None,
+                 scores: ArrayLike | None = None, title: str = "") -> Path:
+    """Save a PNG of the map seen from above (matplotlib, no display needed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    xy = horizontal(graph, graph.positions)
+    d = horizontal(graph, graph.directions)
+    fig, ax = plt.subplots(figsize=(8, 8), dpi=110)
+    for (a, b), kind in zip(graph.edges, graph.edge_kind):
+        ax.plot(*xy[[a, b]].T, color="#9ecae1" if kind == EDGE_TRAVERSAL else "#e0e0e0",
+                lw=0.8 if kind == EDGE_TRAVERSAL else 0.5, zorder=1)
+    arrows = {"angles": "xy", "scale_units": "xy", "scale": 1 / max(0.25, graph.grid.dl * 0.6),
+              "width": 0.003, "zorder": 2}
+    if scores is None:
+        ax.quiver(xy[:, 0], xy[:, 1], d[:, 0], d[:, 1], color="#3182bd", **arrows)
+    else:
+        ax.quiver(xy[:, 0], xy[:, 1], d[:, 0], d[:, 1], np.asarray(scores), cmap="viridis", **arrows)
+    ax.scatter(xy[:, 0], xy[:, 1], s=6, c="#08519c", zorder=3)
+    if len(route):
+        r = xy[list(route)]
+        ax.plot(r[:, 0], r[:, 1], color="#e6550d", lw=2.5, zorder=4, label="path")
+    if start_position is not None:
+        s = horizontal(graph, start_position)[0]
+        ax.scatter(*s, marker="o", s=120, facecolor="none", edgecolor="#31a354", lw=2.5, zorder=5,
+                   label="start")
+    if goal is not None:
+        ax.scatter(*xy[goal], marker="*", s=320, c="#de2d26", zorder=6, label="goal")
+    ax.set_aspect("equal")
+    ax.set_xlabel("horizontal axis 1 (m)")
+    ax.set_ylabel("horizontal axis 2 (m)")
+    ax.set_title(title or f"{len(graph)} nodes")
+    if len(route) or goal is not None:
+        ax.legend(loc="best")
+    fig.tight_layout()
+    out = Path(path)
+    with atomic_output(out) as tmp:
+        fig.savefig(tmp, format=out.suffix.lstrip(".") or "png")
+    plt.close(fig)
+    return out
