@@ -20,9 +20,12 @@ COMMANDS = [
     "epg.cli.build_cmd",
     "epg.cli.info_cmd",
     "epg.cli.merge_cmd",
+    "epg.cli.cloud_cmd",
+    "epg.cli.world_cmd",
     "epg.cli.query_cmd",
     "epg.cli.ask_cmd",
     "epg.cli.navigate_cmd",
+    "epg.cli.view_cmd",
     "epg.cli.index_cmd",
 ]
 
