@@ -23,8 +23,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--llm-timeout", type=float, default=10.0, help="seconds (10)")
     p.add_argument("--overlap", type=float, default=0.2,
                    help="views overlapping more than this IoU show the same place (0.2)")
-    p.add_argument("--margin", type=float, default=0.35,
-                   help="how close to the best score a result must be to count (0.35)")
+    p.add_argument("--margin", type=float, default=0.7,
+                   help="results count when above best - MARGIN * (best - median score) (0.7)")
     return p
 
 

@@ -130,7 +130,7 @@ def relevant_hits(search: MapSearch, text: str, k: int, margin: float) -> list[Q
     return [h for h in hits if h.score >= floor]
 
 
-def disambiguate(search: MapSearch, text: str, k: int = 10, margin: float = 0.35,
+def disambiguate(search: MapSearch, text: str, k: int = 10, margin: float = 0.7,
                  overlap_threshold: float = 0.2, max_range: float | None = None) -> Disambiguation:
     """Group the relevant results of a text query by what their views see."""
     graph = search.graph

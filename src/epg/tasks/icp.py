@@ -10,7 +10,8 @@ Defaults (measured on 7-Scenes RedKitchen, queries perturbed by 0.1-0.5 m and 5-
 `benchmarks/bench_icp.py`): GICP coarse-to-fine, a 0.2 m stage with correspondences up to
 1.0 m (wide basin) then a 0.1 m stage up to 0.25 m, a few ms per refinement on one core.
 Point-to-point ICP converges slowly and point-to-plane stops early from far guesses; VGICP
-was faster but less accurate on voxels this coarse. `precise=True` adds a 0.05 m stage
+is fast but its basin is narrow on voxels this coarse (it finds correspondences only in the
+voxel a point falls in), so it suits guesses within a few cm. `precise=True` adds a 0.05 m stage
 (about 3x the time, ~0.5 cm closer to a fine ICP).
 
 A refinement is accepted only if, after ICP, at least `min_fitness` of the source points lie
@@ -129,11 +130,13 @@ class IcpRefiner:
     `voxel` / `max_correspondence` set the final stage; with `coarse` a first stage at twice
     the voxel and four times the correspondence distance widens the basin of convergence.
     `stages` overrides both with explicit (voxel, max_correspondence) pairs, coarse first.
+    `num_threads` is small_gicp's OpenMP team per call; keep 1 on a shared machine (2 threads
+    on a loaded 2-core box were 18x slower than 1) and parallelise over frames instead.
     """
 
     def __init__(self, scene_points: ArrayLike, voxel: float = 0.1, max_correspondence: float = 0.25,
                  method: Method = "gicp", coarse: bool = True, precise: bool = False,
-                 stages: Sequence[tuple[float, float]] | None = None, max_iterations: int = 30,
+                 stages: Sequence[tuple[float, float]] | None = None, max_iterations: int = 20,
                  num_neighbors: int = 10, num_threads: int = 1, inlier_distance: float = 0.05,
                  min_fitness: float = 0.6, max_jump_m: float = 1.0,
                  max_jump_deg: float = 45.0) -> None:
