@@ -177,5 +177,6 @@ class TestSize:
         path = save_map(g, tmp_path / "big.epg")
         embeddings_and_poses = n * (768 + 512) * 2 + n * 12 * 8
         assert g.node_table_bytes() <= 1.05 * embeddings_and_poses
-        overhead = path.stat().st_size - g.node_table_bytes() - g.edge_bytes() - g.model_state_bytes() - g.extras_bytes()
+        stored = g.node_table_bytes() + g.edge_bytes() + g.model_state_bytes() + g.extras_bytes()
+        overhead = path.stat().st_size - stored
         assert 0 < overhead < 20_000

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from epg.cli.args import float_list, frame_range, output_path
+from epg.cli.args import existing_path, float_list, frame_range, output_path
 from epg.data.detect import FORMATS, detect_format, open_sequence
 from epg.data.frame import PosedSequence
 from epg.encoders.base import Encoder, create_encoder
@@ -48,6 +48,11 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help=f"semantic encoder or 'none' (default {DEFAULT_SEMANTIC})")
     p.add_argument("--localization", default=DEFAULT_LOCALIZATION, metavar="NAME",
                    help=f"localization encoder or 'none' (default {DEFAULT_LOCALIZATION})")
+    p.add_argument("--scene-cloud", type=float, nargs="?", const=0.05, default=None, metavar="VOXEL",
+                   help="store a scene cloud (dataset mesh, else fused depth; voxel 0.05 m) for ICP "
+                        "re-localization and visible-point disambiguation")
+    p.add_argument("--vocab", type=existing_path, metavar="VOCAB.safetensors",
+                   help="a vocabulary from 'epg fit-vocab' for the localization encoder")
     p.add_argument("--device", default=None, help="torch device for the encoders (auto)")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -79,7 +84,22 @@ def make_encoders(args: argparse.Namespace) -> dict[str, Encoder]:
             raise EpgError(f"'{name}' is a {encoder.modality} encoder; it cannot be the "
                            f"{modality} one")
         encoders[modality] = encoder
+    if args.vocab is not None:
+        localization = encoders.get("localization")
+        if localization is None or not hasattr(localization, "load_vocabulary"):
+            raise EpgError("--vocab needs a VLAD localization encoder", args.vocab)
+        localization.load_vocabulary(args.vocab)
     return encoders
+
+
+def attach_cloud(graph: Any, inputs: list[SequenceInput], voxel: float, log: Any) -> None:
+    """Fuse (or read) each sequence's scene cloud in the map world and store it with the map."""
+    from epg.geometry.cloud import attach_scene_cloud, merge_clouds, scene_cloud_for
+
+    clouds = [scene_cloud_for(i.sequence, voxel=voxel, offset=i.offset, frames=i.frames) for i in inputs]
+    cloud = merge_clouds(clouds, voxel if len(clouds) > 1 else None)
+    attach_scene_cloud(graph, cloud)
+    log(f"scene cloud: {len(cloud.points)} points, {cloud.nbytes / 1e6:.2f} MB")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -119,6 +139,8 @@ def run(args: argparse.Namespace) -> int:
 
     graph, report = build_map(inputs, encoders, config, batch_size=args.batch_size,
                               progress=not args.quiet, log=log)
+    if args.scene_cloud is not None:
+        attach_cloud(graph, inputs, args.scene_cloud, log)
     save_map(graph, args.output)
     stats = graph.build["stats"]
     timing = ", ".join(f"{m} {report.encode_s[m]:.1f} s" for m in report.encode_s)

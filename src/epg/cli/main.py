@@ -21,12 +21,15 @@ COMMANDS = [
     "epg.cli.info_cmd",
     "epg.cli.merge_cmd",
     "epg.cli.cloud_cmd",
+    "epg.cli.encoders_cmd",
+    "epg.cli.embed_cmd",
     "epg.cli.world_cmd",
     "epg.cli.query_cmd",
     "epg.cli.ask_cmd",
     "epg.cli.navigate_cmd",
     "epg.cli.view_cmd",
     "epg.cli.index_cmd",
+    "epg.cli.fit_vocab_cmd",
 ]
 
 

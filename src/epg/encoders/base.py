@@ -12,6 +12,7 @@ for every batch of node images (raw descriptors), and `fit_map(raw)` once all no
 
 from __future__ import annotations
 
+import inspect
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
@@ -89,6 +90,11 @@ class Encoder(ABC):
         """Fit the map-level projection (PCA) on all node features; return final embeddings."""
         return features
 
+    def project(self, features: NDArray[np.float32]) -> NDArray[np.float32]:
+        """Final embeddings of raw `map_features` with the fitted projection (so a frame is
+        encoded once and compared with several databases)."""
+        return features
+
     def state_dict(self) -> dict[str, NDArray[Any]]:
         """Fitted arrays saved in the map (empty for encoders without fitted state)."""
         return {}
@@ -102,8 +108,11 @@ class Encoder(ABC):
     @classmethod
     def from_config(cls, config: dict[str, Any], **runtime: Any) -> Encoder:
         """Rebuild from `config()` plus runtime-only options (`device`, `batch_size`) that never
-        enter a map; the default passes both as keyword arguments."""
-        return cls(**config, **runtime)
+        enter a map; runtime options the encoder does not take (a weight-free encoder has no
+        device) are dropped."""
+        accepted = inspect.signature(cls.__init__).parameters
+        takes_any = any(p.kind is p.VAR_KEYWORD for p in accepted.values())
+        return cls(**config, **{k: v for k, v in runtime.items() if takes_any or k in accepted})
 
     @classmethod
     def weights_available(cls) -> bool:
@@ -160,9 +169,15 @@ def encoder_class(name: str) -> type[Encoder]:
     return known[name]
 
 
+RUNTIME_OPTIONS = ("device", "batch_size")
+"""Options that say how to run an encoder, not what it computes; they never enter a map."""
+
+
 def create_encoder(name: str, **options: Any) -> Encoder:
     """An encoder by registry name with the given settings and runtime options."""
-    return encoder_class(name).from_config(options)
+    config = {k: v for k, v in options.items() if k not in RUNTIME_OPTIONS}
+    runtime = {k: v for k, v in options.items() if k in RUNTIME_OPTIONS}
+    return encoder_class(name).from_config(config, **runtime)
 
 
 def encoder_from_saved(description: dict[str, Any], state: dict[str, NDArray[Any]],

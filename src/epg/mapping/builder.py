@@ -141,16 +141,20 @@ def plan_nodes(inputs: Sequence[SequenceInput], config: BuildConfig) -> NodePlan
         frames_per_sequence=frames_per_sequence)
 
 
+def image_batches(loaders: Sequence[Callable[[], NDArray[np.uint8]]],
+                  batch_size: int) -> Iterator[list[NDArray[np.uint8]]]:
+    """Images in batches, decoded by a small thread pool (cv2 releases the GIL)."""
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        for a in range(0, len(loaders), batch_size):
+            yield list(pool.map(lambda load: load(), loaders[a:a + batch_size]))
+
+
 def _decode_batches(inputs: Sequence[SequenceInput], plan: NodePlan, rows: NDArray[np.int64],
                     batch_size: int) -> Iterator[list[NDArray[np.uint8]]]:
-    """RGB images of plan rows in batches, decoded by a small thread pool ahead of use."""
-    def load(row: int) -> NDArray[np.uint8]:
-        seq = inputs[int(plan.sequence[row])].sequence
-        return seq.frame(int(plan.frame_index[row])).image()
-
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        for a in range(0, len(rows), batch_size):
-            yield list(pool.map(load, rows[a:a + batch_size].tolist()))
+    """RGB images of plan rows in batches."""
+    loaders = [inputs[int(plan.sequence[r])].sequence.frame(int(plan.frame_index[r])).image
+               for r in rows.tolist()]
+    return image_batches(loaders, batch_size)
 
 
 def build_map(inputs: Sequence[SequenceInput], encoders: Mapping[str, Encoder],
