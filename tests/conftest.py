@@ -33,3 +33,20 @@ def redkitchen() -> Path:
 def nerf_fox() -> Path:
     """instant-ngp fox, 67 photos with NeRF poses (skips when absent)."""
     return dataset_path("nerf-fox")
+
+
+@pytest.fixture(scope="session")
+def small_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A generated 2-room world (two walks of 400 frames at 160x120); skips without EGL."""
+    pytest.importorskip("moderngl")
+    from epg.errors import EpgError
+    from epg.world.generate import generate_world
+
+    out = tmp_path_factory.mktemp("worlds") / "small"
+    try:
+        generate_world(out, seed=1, rooms=2, frames=400, width=160, height=120)
+    except EpgError as exc:
+        if "EGL" in str(exc):
+            pytest.skip(f"no EGL here: {exc}")
+        raise
+    return out

@@ -76,8 +76,7 @@ def make_map(positions: list, targets: list, words: list[str], sequence: list[in
 
 
 def search_of(graph: EmbeddingPoseGraph) -> MapSearch:
-    search = MapSearch(graph)
-    search._encoders["semantic"] = WordEncoder()
+    search = MapSearch(graph, encoders={"semantic": WordEncoder()})
     return search
 
 

@@ -141,8 +141,7 @@ def map_file(tmp_path: Path) -> Path:
 
 
 def route_scene(graph: EmbeddingPoseGraph):
-    search = MapSearch(graph)
-    search._encoders["semantic"] = WordEncoder()
+    search = MapSearch(graph, encoders={"semantic": WordEncoder()})
     nav = navigate(search, "sofa", START)
     return build_scene(graph, scores=text_scores(search, "sofa"), path=nav.route.nodes,
                        goal=nav.goal.node, start=START, caption='route to "sofa"'), nav
@@ -293,8 +292,7 @@ class TestHtml:
 class TestLiveViewer:
     def test_serves_the_client_on_a_free_port_and_answers_queries(self) -> None:
         graph = room_map()
-        search = MapSearch(graph)
-        search._encoders["semantic"] = WordEncoder()
+        search = MapSearch(graph, encoders={"semantic": WordEncoder()})
         assert text_query_problem(search) is None
         assert "no semantic embeddings" in (text_query_problem(MapSearch(room_map(semantic=False))) or "")
         scene = build_scene(graph)

@@ -29,6 +29,8 @@ COMMANDS = [
     "epg.cli.navigate_cmd",
     "epg.cli.view_cmd",
     "epg.cli.index_cmd",
+    "epg.cli.eval_cmd",
+    "epg.cli.locate_cmd",
     "epg.cli.fit_vocab_cmd",
 ]
 

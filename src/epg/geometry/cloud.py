@@ -333,6 +333,37 @@ def _read_ply(path: Path) -> tuple[NDArray[np.float32], NDArray[np.float32] | No
     return points, normals, voxel
 
 
+def read_mesh_faces(path: Path) -> NDArray[np.int64] | None:
+    """Triangles [F, 3] of a PLY mesh (polygons fanned into triangles), None without faces."""
+    plyfile = _ply_module()
+    data = plyfile.PlyData.read(str(path))
+    if "face" not in data:
+        return None
+    face = data["face"].data
+    name = next((n for n in ("vertex_indices", "vertex_index") if n in (face.dtype.names or ())), None)
+    if name is None or len(face) == 0:
+        return None
+    triangles = [[poly[0], poly[i], poly[i + 1]] for poly in face[name] for i in range(1, len(poly) - 1)]
+    return np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+
+
+def sample_mesh_surface(vertices: ArrayLike, triangles: ArrayLike, spacing: float,
+                        seed: int = 0) -> NDArray[np.float64]:
+    """Points spread over the triangles, about one per `spacing`^2 of area (deterministic):
+    a mesh's vertices alone say nothing about its large flat faces (walls of a box)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    tri = v[np.asarray(triangles, dtype=np.int64)]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    counts = np.ceil(area / spacing**2).astype(np.int64)
+    rng = np.random.default_rng(seed)
+    which = np.repeat(np.arange(len(tri)), counts)
+    r1, r2 = rng.random(len(which)), rng.random(len(which))
+    flip = r1 + r2 > 1
+    r1[flip], r2[flip] = 1 - r1[flip], 1 - r2[flip]
+    t = tri[which]
+    return t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
+
+
 def _write_ply(path: Path, points: NDArray[np.float32], normals: NDArray[np.float32] | None,
                comments: Iterable[str]) -> None:
     plyfile = _ply_module()
@@ -413,16 +444,21 @@ def save_scene_cloud(cloud: SceneCloud, path: str | Path) -> Path:
 
 def scene_cloud_for(sequence: PosedSequence, voxel: float = 0.02,
                     offset: ArrayLike = (0.0, 0.0, 0.0), **fuse: Any) -> SceneCloud:
-    """The dataset's mesh vertices when it ships one, else a cloud fused from its depth.
+    """The dataset's mesh when it ships one (its vertices plus points sampled on its faces),
+    else a cloud fused from its depth.
 
-    Mesh vertices are averaged on `voxel` too (even density); the `fuse` options
+    Mesh points are averaged on `voxel` too (even density); the `fuse` options
     (`fuse_scene_cloud`'s frames, every, max_depth...) only apply to fusion.
     """
     mesh = sequence.scene_mesh_path
     if mesh is not None and Path(mesh).is_file():
         start = time.perf_counter()
         cloud = load_scene_cloud(mesh)
-        points = voxel_downsample(cloud.points.astype(np.float64) + np.asarray(offset), voxel)
+        surface = cloud.points.astype(np.float64)
+        faces = read_mesh_faces(Path(mesh)) if Path(mesh).suffix.lower() == ".ply" else None
+        if faces is not None:
+            surface = np.concatenate([surface, sample_mesh_surface(surface, faces, voxel / 2)])
+        points = voxel_downsample(surface + np.asarray(offset), voxel)
         return SceneCloud(points=points.astype(np.float32), voxel=voxel, source=f"mesh {mesh}",
                           build_seconds=time.perf_counter() - start,
                           info={"mesh_vertices": len(cloud)})

@@ -124,9 +124,7 @@ def relevant_hits(search: MapSearch, text: str, k: int, margin: float) -> list[Q
     hits = search.text(text, k)
     if not hits:
         return []
-    encoder = search.encoder("semantic")
-    all_scores = search.graph.embedding("semantic").astype(np.float32) @ encoder.encode_text([text])[0]
-    floor = hits[0].score - margin * (hits[0].score - float(np.median(all_scores)))
+    floor = hits[0].score - margin * (hits[0].score - float(np.median(search.text_scores(text))))
     return [h for h in hits if h.score >= floor]
 
 

@@ -6,6 +6,7 @@ and one index per modality on first use, so a robot querying in a loop pays for 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -42,12 +43,14 @@ class MapSearch:
     """Queries over one map; encoders and indexes are built lazily and cached."""
 
     def __init__(self, graph: EmbeddingPoseGraph, device: str | None = None,
-                 index_kind: IndexKind = "auto", nprobe: int = DEFAULT_NPROBE) -> None:
+                 index_kind: IndexKind = "auto", nprobe: int = DEFAULT_NPROBE,
+                 encoders: Mapping[str, Encoder] | None = None) -> None:
+        """`encoders`: the map's encoders when already in memory (e.g. right after a build)."""
         self.graph = graph
         self.device = device
         self.index_kind = index_kind
         self.nprobe = nprobe
-        self._encoders: dict[str, Encoder] = {}
+        self._encoders: dict[str, Encoder] = dict(encoders or {})
         self._indexes: dict[str, EmbeddingIndex] = {}
         yaw, pitch = pose_yaw_pitch(graph.poses, graph.grid.up) if len(graph) else ([], [])
         self._yaw_deg = np.degrees(np.asarray(yaw))
@@ -85,12 +88,20 @@ class MapSearch:
         return [[self.hit(n, s) for n, s in zip(ids, scores) if n >= 0]
                 for ids, scores in zip(result.ids.tolist(), result.scores.tolist())]
 
-    def text(self, text: str, k: int = 5) -> list[QueryHit]:
-        """Nodes whose images best match `text` (semantic embeddings)."""
+    def text_embedding(self, text: str) -> NDArray[np.float32]:
+        """`text` in the map's semantic space [1, d] (a clear error without a text tower)."""
         encoder = self.encoder("semantic")
         if not encoder.supports_text:
             raise EncoderError(f"the map's semantic encoder '{encoder.name}' cannot embed text")
-        return self.search("semantic", encoder.encode_text([text]), k)[0]
+        return encoder.encode_text([text])
+
+    def text(self, text: str, k: int = 5) -> list[QueryHit]:
+        """Nodes whose images best match `text` (semantic embeddings)."""
+        return self.search("semantic", self.text_embedding(text), k)[0]
+
+    def text_scores(self, text: str) -> NDArray[np.float32]:
+        """Cosine similarity of every node with `text` ([N], exact)."""
+        return self.graph.embedding("semantic").astype(np.float32) @ self.text_embedding(text)[0]
 
     def images(self, images: list[NDArray[np.uint8]], k: int = 5,
                modality: str = "localization") -> list[list[QueryHit]]:

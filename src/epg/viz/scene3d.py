@@ -25,7 +25,6 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from epg.data.frame import Intrinsics
-from epg.errors import EncoderError
 from epg.geometry.poses import direction_from_yaw_pitch, horizontal_basis
 from epg.graph.epg import EDGE_KINDS, EmbeddingPoseGraph
 from epg.mapping.grid import AngularPartition, GridConfig
@@ -345,10 +344,5 @@ def build_scene(graph: EmbeddingPoseGraph, scores: ArrayLike | None = None, path
 
 
 def text_scores(search: MapSearch, text: str) -> NDArray[np.float32]:
-    """Cosine similarity of every node's semantic embedding with `text` ([N]); raises
-    EpgError subclasses when the map has no text-capable semantic encoder."""
-    encoder = search.encoder("semantic")
-    if not encoder.supports_text:
-        raise EncoderError(f"the map's semantic encoder '{encoder.name}' cannot embed text")
-    query = encoder.encode_text([text])[0].astype(np.float32)
-    return search.graph.embedding("semantic").astype(np.float32) @ query
+    """Cosine similarity of every node's semantic embedding with `text` ([N])."""
+    return search.text_scores(text)

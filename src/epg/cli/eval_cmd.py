@@ -1,0 +1,81 @@
+"""`epg eval reloc|redundancy`: reproduce the paper's Table II (re-localization) and Table I
+(size and redundancy) on your data."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from epg.cli.args import output_path, print_json
+from epg.eval import redundancy
+from epg.eval.protocol import Protocol, builtin_protocols, default_data_root
+from epg.eval.reloc import METHODS, EvalOptions, evaluate
+from epg.graph.storage import atomic_output
+
+
+def add_parser(sub: Any) -> argparse.ArgumentParser:
+    p = sub.add_parser("eval", help="reproduce the paper's tables", description=__doc__)
+    inner = p.add_subparsers(dest="eval_command", metavar="WHAT", required=True)
+
+    r = inner.add_parser("reloc", help="re-localization Recall@K (Table II)",
+                         description="Build the protocol's map, re-localize its queries with every "
+                                     "method and print the Table II layout.")
+    r.add_argument("--protocol", required=True, metavar="NAME|FILE",
+                   help=f"built-in ({', '.join(builtin_protocols())}) or a protocol .json")
+    r.add_argument("--root", type=Path, default=None, metavar="DIR",
+                   help="folder holding the protocol's datasets (default $EPG_DATA or ../shared/data)")
+    r.add_argument("--semantic", default="none", help="ignored by re-localization (kept 'none')")
+    r.add_argument("--localization", default="effnet-vlad", metavar="NAME")
+    r.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset")
+    r.add_argument("--bundle-estimate", choices=["best", "mean"], default=None,
+                   help="bundle estimate: best vote (paper) or mean of its neighbours (protocol's)")
+    r.add_argument("--max-queries", type=int, default=None)
+    r.add_argument("--alignment", type=Path, default=None, metavar="JSON",
+                   help="per-scene 4x4 world transforms for cross-sequence pairs")
+    r.add_argument("--device", default=None)
+    r.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    r.add_argument("--csv", type=output_path, metavar="PATH", help="per-query results")
+    r.add_argument("--quiet", action="store_true")
+    r.set_defaults(_eval=run_reloc)
+
+    d = inner.add_parser("redundancy", help="size and redundancy sweep (Table I)",
+                         description="N_p, size, R_50 and R_25 for a sweep of grid sizes.")
+    redundancy.add_arguments(d)
+    d.set_defaults(_eval=redundancy.run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    return int(args._eval(args) or 0)
+
+
+def run_reloc(args: argparse.Namespace) -> int:
+    protocol = Protocol.load(args.protocol)
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        from epg.errors import EpgError
+
+        raise EpgError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(METHODS)}")
+    options = EvalOptions(localization=args.localization, methods=methods, device=args.device,
+                          max_queries=args.max_queries, bundle_estimate=args.bundle_estimate,
+                          data_root=args.root or default_data_root(), alignment_file=args.alignment)
+
+    def log(message: str) -> None:
+        if not args.quiet:
+            print(message, file=sys.stderr)
+
+    report = evaluate(protocol, options, progress=not args.quiet, log=log)
+    for note in report.notes:
+        print(f"note: {note}", file=sys.stderr)
+    if args.csv:
+        with atomic_output(args.csv) as tmp:
+            report.write_csv(tmp)
+        print(f"wrote {args.csv}", file=sys.stderr)
+    if args.json:
+        print_json(report.to_json())
+    else:
+        print(report.markdown())
+    return 0

@@ -1,0 +1,85 @@
+"""Recall@K of pose estimates (paper Sec. V-D) and the query selection rules of the protocol."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+
+from epg.geometry.poses import pose_errors
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """An estimate is correct when within `*_m` metres (and `angle_deg`, when set)."""
+
+    coarse_m: float = 0.8
+    fine_m: float = 0.3
+    angle_deg: float | None = None
+
+
+def correct_at_k(estimates: ArrayLike, truth: ArrayLike, max_m: float, max_deg: float | None,
+                 ks: tuple[int, ...] = (1, 5)) -> dict[int, bool]:
+    """Whether one of the first k estimates ([n, 4, 4], best first) is within the thresholds."""
+    E = np.asarray(estimates, dtype=np.float64).reshape(-1, 4, 4)
+    if E.shape[0] == 0:
+        return {k: False for k in ks}
+    dxyz, dang = pose_errors(E, np.repeat(np.asarray(truth, np.float64)[None], len(E), 0))
+    ok = dxyz <= max_m
+    if max_deg is not None:
+        ok &= dang <= max_deg
+    return {k: bool(ok[:k].any()) for k in ks}
+
+
+def recall_at_k(correct: ArrayLike) -> float:
+    """Percentage of queries marked correct."""
+    c = np.asarray(correct, dtype=bool)
+    return 100.0 * float(c.mean()) if c.size else 0.0
+
+
+def near_map(query_positions: ArrayLike, map_positions: ArrayLike, max_m: float) -> NDArray[np.bool_]:
+    """Queries within `max_m` of at least one map node (the protocol drops the others)."""
+    q = np.asarray(query_positions, dtype=np.float64).reshape(-1, 3)
+    m = np.asarray(map_positions, dtype=np.float64).reshape(-1, 3)
+    if len(m) == 0:
+        return np.zeros(len(q), bool)
+    dist, _ = cKDTree(m).query(q, k=1)
+    return dist <= max_m
+
+
+def thin_queries(poses: ArrayLike, min_distance_m: float, min_angle_deg: float) -> NDArray[np.int64]:
+    """Indices of queries kept in order so that every kept pair is at least `min_distance_m`
+    apart or differs by at least `min_angle_deg` in viewing direction."""
+    T = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    kept: list[int] = []
+    cos_limit = np.cos(np.radians(min_angle_deg))
+    for i in range(len(T)):
+        if kept:
+            K = T[kept]
+            close = np.linalg.norm(K[:, :3, 3] - T[i, :3, 3], axis=1) < min_distance_m
+            same_way = K[:, :3, 2] @ T[i, :3, 2] > cos_limit
+            if np.any(close & same_way):
+                continue
+        kept.append(i)
+    return np.array(kept, dtype=np.int64)
+
+
+def chance_recall(map_poses: ArrayLike, query_truth: ArrayLike, max_m: float, max_deg: float | None,
+                  k: int, draws: int = 200, seed: int = 0) -> float:
+    """Recall@k of k uniformly random map nodes per query, averaged over `draws` draws."""
+    M = np.asarray(map_poses, dtype=np.float64).reshape(-1, 4, 4)
+    Q = np.asarray(query_truth, dtype=np.float64).reshape(-1, 4, 4)
+    if len(M) == 0 or len(Q) == 0:
+        return 0.0
+    ok = np.zeros((len(Q), len(M)), bool)
+    for i, T in enumerate(Q):
+        dxyz, dang = pose_errors(M, np.repeat(T[None], len(M), 0))
+        ok[i] = (dxyz <= max_m) & (True if max_deg is None else dang <= max_deg)
+    rng = np.random.default_rng(seed)
+    hits = np.zeros(len(Q))
+    for _ in range(draws):
+        picks = np.stack([rng.choice(len(M), size=min(k, len(M)), replace=False) for _ in Q])
+        hits += np.take_along_axis(ok, picks, axis=1).any(axis=1)
+    return 100.0 * float(hits.mean() / draws)

@@ -1,0 +1,417 @@
+"""`epg eval reloc`: the paper's re-localization benchmark (Table II) on any protocol.
+
+For one localization encoder, on the same queries:
+- `anyloc`: every map frame in the database with its full VLAD (AnyLoc);
+- `anyloc-pca`: every map frame, VLAD reduced by a PCA fitted on all map frames;
+- `simple`: the EPG's nodes (PCA fitted on the nodes), top-1 node;
+- `bundle`: Spatial Gaussian Votes over K_b frames around the query, K_c candidates each;
+- `icp`: the K_c candidates of the query refined by ICP of its depth against the scene cloud;
+- `icp-bundle`: votes over ICP-refined candidates of every bundle frame;
+- `chance`: uniformly random nodes (averaged over many draws).
+
+Queries: frames of the query scenes within the coarse threshold of a map node, thinned to be
+at least `thin` apart. Bundles use the ground-truth relative poses as odometry, as the paper.
+Each frame is encoded once (raw descriptors), then projected for each database.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from epg.encoders.base import Encoder, create_encoder, l2_normalize
+from epg.errors import EpgError
+from epg.eval.protocol import Protocol, Scene, load_alignments, open_scenes
+from epg.eval.recall import chance_recall, correct_at_k, near_map, thin_queries
+from epg.geometry.poses import pose_errors
+from epg.graph.epg import EmbeddingPoseGraph
+from epg.mapping.builder import BuildConfig, SequenceInput, build_map, image_batches
+from epg.mapping.grid import GridConfig
+from epg.tasks.index import EmbeddingIndex
+from epg.tasks.query import MapSearch
+from epg.tasks.relocalize import BundleConfig, bundle_estimate, candidate_ids, node_poses
+
+METHODS = ("anyloc", "anyloc-pca", "simple", "bundle", "icp", "icp-bundle")
+ICP_METHODS = ("icp", "icp-bundle")
+KS = (1, 5)
+
+
+@dataclass
+class EvalOptions:
+    localization: str = "effnet-vlad"
+    methods: tuple[str, ...] = METHODS
+    device: str | None = None
+    batch_size: int = 16
+    max_queries: int | None = None
+    chance_draws: int = 200
+    icp_voxel: float = 0.1
+    cloud_voxel: float = 0.05
+    bundle_estimate: str | None = None
+    """Override of the protocol's bundle estimate (`best` or `mean`)."""
+    data_root: Path = Path(".")
+    alignment_file: Path | None = None
+
+
+@dataclass
+class MethodResult:
+    method: str
+    coarse_r1: float
+    coarse_r5: float
+    fine_r1: float
+    fine_r5: float
+    descriptors: int
+    bytes: int
+    seconds_per_query: float
+    confidence: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class QueryRow:
+    query: str
+    method: str
+    estimate: list[float]
+    error_m: float
+    error_deg: float
+    correct: dict[str, bool]
+    confidence: float
+
+
+@dataclass
+class EvalReport:
+    protocol: Protocol
+    encoder: str
+    queries: int
+    methods: list[MethodResult]
+    rows: list[QueryRow]
+    notes: list[str]
+    map_info: dict[str, Any]
+    timings: dict[str, float]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"protocol": self.protocol.name, "encoder": self.encoder, "queries": self.queries,
+                "thresholds": asdict(self.protocol.thresholds),
+                "methods": [asdict(m) for m in self.methods], "map": self.map_info,
+                "notes": self.notes, "timings": self.timings}
+
+    def markdown(self) -> str:
+        t = self.protocol.thresholds
+        ang = f", {t.angle_deg:g} deg" if t.angle_deg is not None else ""
+        lines = [f"Re-localization on {self.protocol.name} ({self.queries} queries, encoder "
+                 f"{self.encoder}; coarse {t.coarse_m:g} m{ang}, fine {t.fine_m:g} m{ang})", "",
+                 "| method | coarse R@1 | coarse R@5 | fine R@1 | fine R@5 | descriptors | size | s/query |",
+                 "|---|---|---|---|---|---|---|---|"]
+        for m in self.methods:
+            size = f"{m.bytes / 2**20:.2f} MiB" if m.bytes else "-"
+            desc = str(m.descriptors) if m.descriptors else "-"
+            secs = f"{m.seconds_per_query:.3f}" if m.seconds_per_query else "-"
+            lines.append(f"| {m.method} | {m.coarse_r1:.1f} | {m.coarse_r5:.1f} | {m.fine_r1:.1f} | "
+                         f"{m.fine_r5:.1f} | {desc} | {size} | {secs} |")
+        return "\n".join(lines)
+
+    def write_csv(self, path: Path) -> None:
+        with open(path, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["query", "method", "x", "y", "z", "error_m", "error_deg", "coarse@1", "coarse@5",
+                        "fine@1", "fine@5", "confidence"])
+            for r in self.rows:
+                w.writerow([r.query, r.method, *(f"{v:.4f}" for v in r.estimate), f"{r.error_m:.4f}",
+                            f"{r.error_deg:.2f}", *(int(r.correct[k]) for k in
+                                                    ("coarse@1", "coarse@5", "fine@1", "fine@5")),
+                            f"{r.confidence:.5g}"])
+
+
+def precision_by_confidence(confidence: NDArray[np.float64], correct: NDArray[np.bool_]) -> dict[str, Any]:
+    """How well a confidence separates right from wrong estimates: precision when keeping the
+    most confident 25/50/75/100 % of queries, and average precision."""
+    if len(confidence) == 0:
+        return {}
+    order = np.argsort(-confidence, kind="stable")
+    hits = correct[order].astype(float)
+    precision = np.cumsum(hits) / np.arange(1, len(hits) + 1)
+    ap = float((precision * hits).sum() / max(hits.sum(), 1))
+    return {"average_precision": 100 * ap,
+            **{f"precision_at_{p}pct": 100 * float(precision[max(0, int(np.ceil(len(hits) * p / 100)) - 1)])
+               for p in (25, 50, 75, 100)}}
+
+
+def _select_queries(protocol: Protocol, scenes: list[Scene], graph: EmbeddingPoseGraph,
+                    max_queries: int | None) -> list[tuple[int, int]]:
+    """(scene, row) of the queries kept by the protocol's filtering and thinning."""
+    picked: list[tuple[int, int]] = []
+    for s, scene in enumerate(scenes):
+        poses = scene.table.poses
+        near = np.flatnonzero(near_map(poses[:, :3, 3], graph.positions, protocol.thresholds.coarse_m))
+        kept = near[thin_queries(poses[near], protocol.thin_distance_m, protocol.thin_angle_deg)]
+        picked += [(s, int(r)) for r in kept]
+    if max_queries is not None and len(picked) > max_queries:
+        step = len(picked) / max_queries
+        picked = [picked[int(i * step)] for i in range(max_queries)]
+    return picked
+
+
+class FeatureCache:
+    """Raw features of frames, each computed once: (scene list id, scene, row) -> vector."""
+
+    def __init__(self, encoder: Encoder, batch_size: int, progress: bool) -> None:
+        self.encoder, self.batch_size, self.progress = encoder, batch_size, progress
+        self.features: dict[tuple[str, int, int], NDArray[np.float32]] = {}
+        self.seconds = 0.0
+        self.frames = 0
+
+    def compute(self, kind: str, scenes: list[Scene], wanted: list[tuple[int, int]], label: str) -> None:
+        todo = sorted({w for w in wanted if (kind, *w) not in self.features})
+        loaders = [scenes[s].sequence.frame(int(scenes[s].table.indices[r])).image for s, r in todo]
+        bar = tqdm(total=len(todo), desc=label, unit="img", disable=not self.progress, leave=False)
+        done = 0
+        for images in image_batches(loaders, self.batch_size):
+            t0 = time.perf_counter()
+            raw = np.asarray(self.encoder.map_features(images), dtype=np.float32)
+            self.seconds += time.perf_counter() - t0
+            for key, vector in zip(todo[done:done + len(images)], raw):
+                self.features[(kind, *key)] = vector
+            done += len(images)
+            bar.update(len(images))
+        bar.close()
+        self.frames += len(todo)
+
+    def matrix(self, kind: str, keys: list[tuple[int, int]]) -> NDArray[np.float32]:
+        return np.stack([self.features[(kind, *k)] for k in keys])
+
+    @property
+    def seconds_per_frame(self) -> float:
+        return self.seconds / max(self.frames, 1)
+
+
+@dataclass
+class EvalContext:
+    """Everything expensive of a protocol run, computed once: the map, the queries, their
+    raw features, the ICP target. `score` then evaluates any set of methods on it."""
+
+    protocol: Protocol
+    options: EvalOptions
+    maps: list[Scene]
+    query_scenes: list[Scene]
+    graph: EmbeddingPoseGraph
+    search: MapSearch
+    encoder: Encoder
+    queries: list[tuple[int, int]]
+    cache: FeatureCache
+    map_rows: list[tuple[int, int]]
+    methods: tuple[str, ...]
+    notes: list[str]
+    timings: dict[str, float]
+    refiner: Any = None
+    cloud_bytes: int = 0
+    prepared: dict[tuple[int, int], Any] = field(default_factory=dict)
+
+    def window(self, q: tuple[int, int], bundle: BundleConfig) -> tuple[list[tuple[int, int]], int]:
+        """Frames of the bundle around query q (every `stride`-th) and the query's place in it."""
+        s, r = q
+        n = len(self.query_scenes[s].table)
+        span = (bundle.k_b - 1) * bundle.stride + 1
+        if span > n:
+            rows = list(range(0, n, max(1, n // bundle.k_b)))[: bundle.k_b]
+        else:
+            start = min(max(0, r - (span // 2)), n - span)
+            rows = list(range(start, start + span, bundle.stride))
+        if r not in rows:
+            rows[int(np.argmin(np.abs(np.array(rows) - r)))] = r
+        return [(s, x) for x in rows], rows.index(r)
+
+    def prepared_cloud(self, key: tuple[int, int]) -> Any:
+        from epg.tasks.icp import frame_cloud
+
+        if key not in self.prepared:
+            s, r = key
+            frame = self.query_scenes[s].sequence.frame(int(self.query_scenes[s].table.indices[r]))
+            self.prepared[key] = self.refiner.prepare(frame_cloud(frame, voxel=self.options.icp_voxel / 2))
+        return self.prepared[key]
+
+    def refine(self, key: tuple[int, int], initial: NDArray[np.float64]) -> NDArray[np.float64]:
+        """ICP of frame `key`'s depth (camera frame) against the scene cloud (map world) from
+        each initial pose; rejected refinements keep their initial pose."""
+        out = initial.copy()
+        ok = np.isfinite(initial).all(axis=(1, 2))
+        if ok.any():
+            results = self.refiner.refine_many(self.prepared_cloud(key), initial[ok])
+            out[ok] = np.stack([res.pose for res in results])
+        return out
+
+
+def prepare(protocol: Protocol, options: EvalOptions, progress: bool = True,
+            log: Callable[[str], None] = lambda _m: None) -> EvalContext:
+    """Build the protocol's EPG, select the queries and encode every frame that is needed."""
+    timings: dict[str, float] = {}
+    maps, query_scenes, notes = open_scenes(protocol, options.data_root,
+                                            load_alignments(options.alignment_file))
+    up = next((s.sequence.up for s in maps if s.sequence.up is not None), None)
+    world_up = tuple(float(v) for v in (maps[0].world[:3, :3] @ up)) if up is not None else (0.0, 0.0, 1.0)
+    grid = GridConfig(protocol.grid["dl"], protocol.grid["dtheta_deg"], protocol.grid["dphi_deg"],
+                      world_up)  # type: ignore[arg-type]
+    encoder = create_encoder(options.localization, **({"device": options.device} if options.device else {}))
+    if encoder.modality != "localization":
+        raise EpgError(f"'{options.localization}' is not a localization encoder")
+    inputs = [SequenceInput(s.sequence, s.name, s.frames, tuple(s.world[:3, 3])) for s in maps]
+    t0 = time.perf_counter()
+    graph, _ = build_map(inputs, {"localization": encoder}, BuildConfig(grid=grid),
+                         batch_size=options.batch_size, progress=progress, log=log)
+    timings["build_s"] = time.perf_counter() - t0
+    search = MapSearch(graph, encoders={"localization": encoder})
+    methods = tuple(m for m in options.methods if m in METHODS)
+    if any(m in ICP_METHODS for m in methods) and not all(s.sequence.has_depth for s in maps + query_scenes):
+        notes.append("icp methods skipped: the protocol's scenes have no depth")
+        methods = tuple(m for m in methods if m not in ICP_METHODS)
+
+    queries = _select_queries(protocol, query_scenes, graph, options.max_queries)
+    log(f"{len(queries)} queries after filtering and thinning; map has {len(graph)} nodes")
+    map_rows = [(s, r) for s, scene in enumerate(maps) for r in range(len(scene.table))]
+    ctx = EvalContext(protocol, options, maps, query_scenes, graph, search, encoder, queries,
+                      FeatureCache(encoder, options.batch_size, progress), map_rows, methods, notes, timings)
+    wanted = set(queries)
+    if any(m in ("bundle", "icp-bundle") for m in methods):
+        for q in queries:
+            wanted.update(ctx.window(q, protocol.bundle)[0])
+    ctx.cache.compute("query", query_scenes, sorted(wanted), "encoding queries")
+    if any(m.startswith("anyloc") for m in methods):
+        ctx.cache.compute("map", maps, map_rows, "encoding map frames")
+    timings["encode_s_per_frame"] = ctx.cache.seconds_per_frame
+    if any(m in ICP_METHODS for m in methods):
+        ctx.refiner, ctx.cloud_bytes = _icp_refiner(maps, options, timings, log)
+    return ctx
+
+
+def score(ctx: EvalContext, methods: tuple[str, ...] | None = None, bundle: BundleConfig | None = None,
+          progress: bool = False) -> EvalReport:
+    """Recall@K of each method on the prepared queries (the table's rows)."""
+    protocol, options, graph, search, cache = ctx.protocol, ctx.options, ctx.graph, ctx.search, ctx.cache
+    methods = tuple(m for m in (methods or ctx.methods) if m in ctx.methods)
+    bundle = bundle or (replace(protocol.bundle, estimate=options.bundle_estimate)
+                        if options.bundle_estimate else protocol.bundle)
+    queries, query_scenes, maps = ctx.queries, ctx.query_scenes, ctx.maps
+    k_c = bundle.k_c
+    truth = {q: query_scenes[q[0]].table.poses[q[1]] for q in queries}
+    estimates: dict[str, dict[tuple[int, int], tuple[NDArray[np.float64], float]]] = {m: {} for m in methods}
+    compute_s: dict[str, float] = {m: 0.0 for m in methods}
+    frames_per_query = {m: (bundle.k_b if m in ("bundle", "icp-bundle") else 1) for m in methods}
+    sizes: dict[str, tuple[int, int]] = {}
+    node_bytes = graph.node_table_bytes()
+    keys = sorted(k[1:] for k in cache.features if k[0] == "query")
+    query_emb = dict(zip(keys, ctx.encoder.project(cache.matrix("query", keys)), strict=True))
+
+    for name in ("anyloc", "anyloc-pca"):
+        if name not in methods:
+            continue
+        db_raw = cache.matrix("map", ctx.map_rows)
+        q_raw = cache.matrix("query", queries)
+        if name == "anyloc":
+            db, qv = l2_normalize(db_raw), l2_normalize(q_raw)
+        else:
+            from epg.encoders.vlad import fit_pca
+
+            dim = int(getattr(ctx.encoder, "pca_dim", 0) or ctx.encoder.dim)
+            pca = fit_pca(db_raw, min(dim, len(db_raw) - 1))
+            db, qv = l2_normalize(pca(db_raw)), l2_normalize(pca(q_raw))
+        db_poses = np.concatenate([s.table.poses for s in maps])
+        t0 = time.perf_counter()
+        result = EmbeddingIndex(db, "exact").search(qv, max(KS))
+        compute_s[name] = time.perf_counter() - t0
+        for q, ids, scores in zip(queries, result.ids, result.scores):
+            estimates[name][q] = (db_poses[ids[ids >= 0]], float(scores[0]))
+        sizes[name] = (len(db), int(db.shape[0] * db.shape[1] * 4 + db_poses.shape[0] * 96))
+
+    for q in tqdm(queries, desc="methods", unit="query", disable=not progress, leave=False):
+        if "simple" in methods or "icp" in methods:
+            t0 = time.perf_counter()
+            result = search.index("localization").search(query_emb[q][None], max(KS))
+            dt = time.perf_counter() - t0
+            ids = result.ids[0][result.ids[0] >= 0]
+            if "simple" in methods:
+                estimates["simple"][q] = (graph.poses[ids], float(result.scores[0][0]))
+                compute_s["simple"] += dt
+            if "icp" in methods:
+                t0 = time.perf_counter()
+                estimates["icp"][q] = (ctx.refine(q, graph.poses[ids[:k_c]]), float(result.scores[0][0]))
+                compute_s["icp"] += dt + time.perf_counter() - t0
+        for name in ("bundle", "icp-bundle"):
+            if name not in methods:
+                continue
+            frames, middle = ctx.window(q, bundle)
+            t0 = time.perf_counter()
+            ids = candidate_ids(search, np.stack([query_emb[k] for k in frames]), k_c)
+            candidates = node_poses(search, ids)
+            if name == "icp-bundle":
+                candidates = np.stack([ctx.refine(k, c) for k, c in zip(frames, candidates)])
+            odometry = np.stack([query_scenes[k[0]].table.poses[k[1]] for k in frames])
+            result_b = bundle_estimate(candidates, odometry, bundle, ids, name, middle)
+            compute_s[name] += time.perf_counter() - t0
+            estimates[name][q] = (np.stack([m.pose for m in result_b.modes]), result_b.estimate.confidence)
+
+    for name in ("simple", "bundle", "icp", "icp-bundle"):
+        if name in methods:
+            sizes[name] = (len(graph), node_bytes + (ctx.cloud_bytes if name in ICP_METHODS else 0))
+
+    thr = protocol.thresholds
+    results, rows = [], []
+    labels = {q: f"{query_scenes[q[0]].name}:{int(query_scenes[q[0]].table.indices[q[1]])}" for q in queries}
+    for name in methods:
+        flags: dict[str, list[bool]] = {k: [] for k in ("coarse@1", "coarse@5", "fine@1", "fine@5")}
+        confidences = []
+        for q in queries:
+            poses, conf = estimates[name][q]
+            coarse = correct_at_k(poses, truth[q], thr.coarse_m, thr.angle_deg, KS)
+            fine = correct_at_k(poses, truth[q], thr.fine_m, thr.angle_deg, KS)
+            correct = {"coarse@1": coarse[1], "coarse@5": coarse[5], "fine@1": fine[1], "fine@5": fine[5]}
+            for k, v in correct.items():
+                flags[k].append(v)
+            confidences.append(conf)
+            err_m, err_deg = pose_errors(poses[0], truth[q]) if len(poses) else ([np.inf], [np.inf])
+            rows.append(QueryRow(labels[q], name, list(poses[0][:3, 3]) if len(poses) else [np.nan] * 3,
+                                 float(err_m[0]), float(err_deg[0]), correct, conf))
+        n_desc, n_bytes = sizes.get(name, (0, 0))
+        per_query = compute_s[name] / max(len(queries), 1) + frames_per_query[name] * cache.seconds_per_frame
+        results.append(MethodResult(
+            name, *(100 * float(np.mean(flags[k])) if queries else 0.0
+                    for k in ("coarse@1", "coarse@5", "fine@1", "fine@5")),
+            n_desc, n_bytes, per_query,
+            precision_by_confidence(np.array(confidences), np.array(flags["coarse@1"]))))
+    truth_stack = np.stack([truth[q] for q in queries]) if queries else np.zeros((0, 4, 4))
+    chance = [chance_recall(graph.poses, truth_stack, m, thr.angle_deg, k, options.chance_draws)
+              for m in (thr.coarse_m, thr.fine_m) for k in KS]
+    results.append(MethodResult("chance", chance[0], chance[1], chance[2], chance[3], 0, 0, 0.0))
+    map_info = {"nodes": len(graph), "map_frames": len(ctx.map_rows), "node_table_bytes": node_bytes,
+                "encoder": graph.encoders["localization"], "bundle": asdict(bundle)}
+    return EvalReport(protocol, options.localization, len(queries), results, rows, list(ctx.notes),
+                      map_info, dict(ctx.timings))
+
+
+def evaluate(protocol: Protocol, options: EvalOptions, progress: bool = True,
+             log: Callable[[str], None] = lambda _m: None) -> EvalReport:
+    """Run the protocol: build the EPG, encode queries once, score every method."""
+    return score(prepare(protocol, options, progress, log), progress=progress)
+
+
+def _icp_refiner(maps: list[Scene], options: EvalOptions, timings: dict[str, float],
+                 log: Callable[[str], None]) -> tuple[Any, int]:
+    """The scene cloud of the map scenes (mesh or fused depth, map world) and its ICP target."""
+    from epg.geometry.cloud import merge_clouds, scene_cloud_for
+    from epg.tasks.icp import IcpRefiner
+
+    t0 = time.perf_counter()
+    clouds = [scene_cloud_for(s.sequence, voxel=options.cloud_voxel, offset=s.world[:3, 3],
+                              frames=s.frames) for s in maps]
+    cloud = merge_clouds(clouds)
+    timings["scene_cloud_s"] = time.perf_counter() - t0
+    log(f"scene cloud: {len(cloud.points)} points, {cloud.nbytes / 1e6:.1f} MB, "
+        f"{timings['scene_cloud_s']:.1f} s")
+    t0 = time.perf_counter()
+    refiner = IcpRefiner(cloud.points, voxel=options.icp_voxel)
+    timings["icp_prepare_s"] = time.perf_counter() - t0
+    return refiner, int(cloud.nbytes)

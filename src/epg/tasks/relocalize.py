@@ -1,0 +1,209 @@
+"""Re-localization after a reboot (paper Sec. IV-E): simple, bundle (Spatial Gaussian Votes),
+ICP and ICP-bundle.
+
+- simple: the top-1 image-query node is the estimate (its pose, a pose that was visited);
+- bundle: `K_b` successive query frames with local odometry `T_i` (poses in any odometry
+  frame), `K_c` candidates each; every candidate pose `C` of frame i becomes a vote for the
+  middle frame: `V = C inv(T_i) T_mid`. A vote's score is the sum over all votes of
+  `exp(-|dx|^2 / 2 sigma_xyz^2) exp(-dang^2 / 2 sigma_ang^2)` (dang: angle between viewing
+  directions, the paper's theta-phi space); the best-scored vote is the estimate and its
+  score the confidence; distinct modes (non-maximum suppression) rank the R@K estimates;
+- icp / icp-bundle: each candidate refined by ICP of the frame's depth against the scene
+  before ranking / voting (see `epg.tasks.icp`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from epg.tasks.query import MapSearch
+
+INDOOR_SIGMA_XYZ = 0.45
+OUTDOOR_SIGMA_XYZ = 2.2
+SIGMA_ANG_DEG = 20.0
+
+
+@dataclass(frozen=True)
+class BundleConfig:
+    k_b: int = 15
+    """Frames in a bundle."""
+    k_c: int = 5
+    """Candidates per frame."""
+    sigma_xyz: float = INDOOR_SIGMA_XYZ
+    sigma_ang_deg: float = SIGMA_ANG_DEG
+    estimate: str = "mean"
+    """`best`: the best-scored vote (paper); `mean` (default): the vote-score weighted mean of
+    the votes within one sigma of it (a mean-shift step)."""
+    modes: int = 5
+    """Distinct modes returned for Recall@K."""
+    weighting: str = "rank"
+    """Vote weights: `uniform` (paper), or `rank` (default: 1 / (1 + retrieval rank) of the
+    candidate, so a frame's best match counts most and a sparse map's far-off 5th candidates
+    do not outvote it)."""
+    stride: int = 1
+    """Use every `stride`-th frame of the query sequence in a bundle (1: K_b consecutive frames,
+    as the paper). Protocols space bundle frames about 1/3 s apart: consecutive 30 Hz frames
+    are near duplicates whose retrieval errors agree, which voting cannot correct."""
+
+
+@dataclass
+class PoseEstimate:
+    """An estimated T_world_cam with a confidence (cosine for simple, vote score for bundles)."""
+
+    pose: NDArray[np.float64]
+    confidence: float
+    method: str
+    node: int = -1
+    """Map node the estimate comes from (-1 when it is a blend)."""
+    refined: bool = False
+
+    def to_json(self) -> dict[str, Any]:
+        return {"method": self.method, "confidence": self.confidence, "node": self.node,
+                "refined": self.refined, "position": self.pose[:3, 3].tolist(),
+                "pose": self.pose.tolist()}
+
+
+@dataclass
+class BundleResult:
+    modes: list[PoseEstimate]
+    votes: NDArray[np.float64]
+    """[K_b * K_c, 4, 4] candidate poses moved to the middle frame."""
+    scores: NDArray[np.float64]
+    """[K_b * K_c] vote scores."""
+    middle: int
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def estimate(self) -> PoseEstimate:
+        return self.modes[0]
+
+
+def move_to_middle(candidates: ArrayLike, odometry: ArrayLike, middle: int) -> NDArray[np.float64]:
+    """Votes `C inv(T_i) T_mid` for candidates [K_b, K_c, 4, 4] and odometry poses [K_b, 4, 4]."""
+    C = np.asarray(candidates, dtype=np.float64)
+    T = np.asarray(odometry, dtype=np.float64)
+    to_mid = np.linalg.inv(T) @ T[middle]
+    return C @ to_mid[:, None]
+
+
+def vote_scores(votes: ArrayLike, sigma_xyz: float, sigma_ang_deg: float,
+                weights: ArrayLike | None = None) -> NDArray[np.float64]:
+    """Sum of Gaussian kernels in position and viewing direction over all (weighted) votes."""
+    V = np.asarray(votes, dtype=np.float64).reshape(-1, 4, 4)
+    p, d = V[:, :3, 3], V[:, :3, 2]
+    d2 = np.sum((p[:, None] - p[None]) ** 2, axis=-1)
+    cos = np.clip(d @ d.T, -1.0, 1.0)
+    ang = np.arccos(cos)
+    kernel = np.exp(-d2 / (2 * sigma_xyz**2)) * np.exp(-ang**2 / (2 * np.radians(sigma_ang_deg) ** 2))
+    w = np.ones(len(V)) if weights is None else np.asarray(weights, dtype=np.float64)
+    return kernel @ w
+
+
+def distinct_modes(votes: NDArray[np.float64], scores: NDArray[np.float64], count: int,
+                   min_distance: float, min_angle_deg: float) -> list[int]:
+    """Indices of the best votes, skipping any within `min_distance` and `min_angle_deg` of a
+    better one already taken (non-maximum suppression)."""
+    order = np.argsort(-scores, kind="stable")
+    taken: list[int] = []
+    for i in order:
+        p, d = votes[i, :3, 3], votes[i, :3, 2]
+        close = any(np.linalg.norm(p - votes[j, :3, 3]) < min_distance
+                    and np.degrees(np.arccos(np.clip(d @ votes[j, :3, 2], -1, 1))) < min_angle_deg
+                    for j in taken)
+        if not close:
+            taken.append(int(i))
+            if len(taken) == count:
+                break
+    return taken
+
+
+def blend_near(votes: NDArray[np.float64], scores: NDArray[np.float64], centre: int, sigma_xyz: float,
+               sigma_ang_deg: float) -> NDArray[np.float64]:
+    """Score-weighted mean pose of the votes within one sigma of vote `centre`."""
+    from scipy.spatial.transform import Rotation
+
+    c = votes[centre]
+    near = (np.linalg.norm(votes[:, :3, 3] - c[:3, 3], axis=1) <= sigma_xyz) & (
+        np.degrees(np.arccos(np.clip(votes[:, :3, 2] @ c[:3, 2], -1, 1))) <= sigma_ang_deg)
+    w = scores[near] / scores[near].sum()
+    T = np.eye(4)
+    T[:3, 3] = w @ votes[near, :3, 3]
+    T[:3, :3] = Rotation.from_matrix(votes[near, :3, :3]).mean(weights=w).as_matrix()
+    return T
+
+
+def bundle_estimate(candidates: ArrayLike, odometry: ArrayLike, config: BundleConfig = BundleConfig(),
+                    candidate_nodes: ArrayLike | None = None, method: str = "bundle",
+                    middle: int | None = None) -> BundleResult:
+    """Spatial Gaussian Votes over a bundle: candidates [K_b, K_c, 4, 4] (NaN rows = no
+    candidate), odometry [K_b, 4, 4]; votes are for frame `middle` (default K_b // 2)."""
+    C = np.asarray(candidates, dtype=np.float64)
+    middle = C.shape[0] // 2 if middle is None else int(middle)
+    votes = move_to_middle(C, odometry, middle).reshape(-1, 4, 4)
+    nodes = (np.full(votes.shape[0], -1) if candidate_nodes is None
+             else np.asarray(candidate_nodes).reshape(-1))
+    rank = np.tile(np.arange(C.shape[1]), C.shape[0])
+    weights = 1.0 / (1.0 + rank) if config.weighting == "rank" else np.ones(len(rank))
+    valid = np.isfinite(votes).all(axis=(1, 2))
+    votes, nodes, weights = votes[valid], nodes[valid], weights[valid]
+    scores = vote_scores(votes, config.sigma_xyz, config.sigma_ang_deg, weights)
+    picks = distinct_modes(votes, scores, config.modes, 2 * config.sigma_xyz, 2 * config.sigma_ang_deg)
+    modes = []
+    for rank, i in enumerate(picks):
+        pose = votes[i]
+        if config.estimate == "mean":
+            pose = blend_near(votes, scores, i, config.sigma_xyz, config.sigma_ang_deg)
+        modes.append(PoseEstimate(pose, float(scores[i]), method,
+                                  int(nodes[i]) if config.estimate == "best" or rank else -1))
+    return BundleResult(modes, votes, scores, middle)
+
+
+def candidate_ids(search: MapSearch, embeddings: NDArray[np.float32], k: int,
+                  modality: str = "localization") -> NDArray[np.int64]:
+    """Top-k node ids [n, k] of each embedding row (-1 where the map has fewer nodes)."""
+    result = search.index(modality).search(embeddings, k)
+    ids = np.full((len(embeddings), k), -1, np.int64)
+    ids[:, : result.ids.shape[1]] = result.ids
+    return ids
+
+
+def node_poses(search: MapSearch, ids: NDArray[np.int64]) -> NDArray[np.float64]:
+    """Poses [..., 4, 4] of node ids (NaN where id is -1)."""
+    poses = search.graph.poses[np.maximum(ids, 0)].copy()
+    poses[ids < 0] = np.nan
+    return poses
+
+
+def simple_estimates(search: MapSearch, embedding: NDArray[np.float32], k: int = 5) -> list[PoseEstimate]:
+    """The top-k nodes of an image query (its localization embedding) as ranked estimates."""
+    return [PoseEstimate(search.graph.poses[h.node].copy(), h.score, "simple", h.node)
+            for h in search.search("localization", np.atleast_2d(embedding), k)[0]]
+
+
+Refine = Callable[[int, NDArray[np.float64]], tuple[NDArray[np.float64], bool]]
+"""(frame position in the bundle, initial pose) -> (refined pose, whether refinement succeeded)."""
+
+
+def bundle_relocalize(search: MapSearch, embeddings: NDArray[np.float32], odometry: ArrayLike,
+                      config: BundleConfig = BundleConfig(), refine: Refine | None = None,
+                      middle: int | None = None) -> BundleResult:
+    """Bundle (or, with `refine`, ICP-bundle) re-localization of frame `middle` of a bundle
+    given each frame's localization embedding [K_b, d] and odometry poses [K_b, 4, 4]."""
+    ids = candidate_ids(search, embeddings, config.k_c)
+    candidates = node_poses(search, ids)
+    refined = 0
+    if refine is not None:
+        for i in range(candidates.shape[0]):
+            for j in range(candidates.shape[1]):
+                if ids[i, j] >= 0:
+                    candidates[i, j], ok = refine(i, candidates[i, j])
+                    refined += int(ok)
+    result = bundle_estimate(candidates, odometry, config, ids,
+                             "icp-bundle" if refine is not None else "bundle", middle)
+    result.extra["refined"] = refined
+    return result

@@ -1,0 +1,116 @@
+"""`epg eval reloc`, `epg locate` and protocols, end to end on a generated world."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from epg.cli.main import main
+from epg.errors import DatasetError, EpgError
+from epg.eval.protocol import Protocol, builtin_protocols, open_scenes
+from epg.eval.reloc import EvalOptions, evaluate, precision_by_confidence
+
+
+class TestProtocols:
+    def test_builtin_protocols_load(self) -> None:
+        assert {"7scenes-redkitchen", "scannet-16", "kitti-6", "world"} <= set(builtin_protocols())
+        scannet = Protocol.load("scannet-16")
+        assert len(scannet.map) == len(scannet.queries) == 16
+        assert scannet.queries[0]["scene"] == "scene0588_01"
+        assert scannet.queries[0]["map_scene"] == "scene0588_00"
+        kitti = Protocol.load("kitti-6")
+        assert len(kitti.queries) == 6 and len(kitti.map) == 5  # seq00[0:1234] is shared
+        assert kitti.thresholds.coarse_m == 15 and kitti.bundle.sigma_xyz == 2.2
+        offsets = [tuple(m["offset"]) for m in scannet.map]
+        assert len(set(offsets)) == 16
+
+    def test_missing_datasets_are_listed(self, tmp_path: Path) -> None:
+        with pytest.raises(DatasetError, match="needs 32 dataset folders that are missing") as err:
+            open_scenes(Protocol.load("scannet-16"), tmp_path)
+        assert "scene0588_00" in str(err.value)
+
+    def test_unknown_protocol(self) -> None:
+        with pytest.raises(EpgError, match="unknown protocol 'nope'"):
+            Protocol.load("nope")
+
+    def test_cross_sequence_pairs_without_alignment_are_skipped(self, tmp_path: Path) -> None:
+        protocol = Protocol.load("kitti-6")
+        assert [q["needs_alignment"] for q in protocol.queries] == [False] * 4 + [True] * 2
+
+
+class TestConfidence:
+    def test_precision_by_confidence(self) -> None:
+        stats = precision_by_confidence(np.array([0.9, 0.8, 0.1, 0.2]), np.array([True, True, False, True]))
+        assert stats["precision_at_50pct"] == 100.0 and stats["precision_at_100pct"] == 75.0
+        assert 0 < stats["average_precision"] <= 100
+
+
+class TestRelocOnAWorld:
+    def test_eval_runs_every_method_and_writes_outputs(self, small_world: Path, tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture) -> None:
+        out_csv = tmp_path / "q.csv"
+        assert main(["eval", "reloc", "--protocol", "world", "--root", str(small_world),
+                     "--localization", "color-histogram", "--json", "--csv", str(out_csv), "--quiet"]) == 0
+        report = json.loads(capsys.readouterr().out)
+        assert report["protocol"] == "world" and report["queries"] > 10
+        names = [m["method"] for m in report["methods"]]
+        assert names == ["anyloc", "anyloc-pca", "simple", "bundle", "icp", "icp-bundle", "chance"]
+        for m in report["methods"]:
+            for key in ("coarse_r1", "coarse_r5", "fine_r1", "fine_r5", "descriptors", "bytes",
+                        "seconds_per_query"):
+                assert key in m
+            assert 0 <= m["coarse_r1"] <= m["coarse_r5"] <= 100
+            assert m["fine_r1"] <= m["coarse_r1"]
+        by = {m["method"]: m for m in report["methods"]}
+        assert by["anyloc"]["descriptors"] > 5 * by["simple"]["descriptors"]
+        assert by["icp"]["bytes"] > by["simple"]["bytes"]  # the scene cloud counts
+        assert by["simple"]["coarse_r1"] > by["chance"]["coarse_r1"]
+        rows = list(csv.DictReader(out_csv.open()))
+        assert len(rows) == report["queries"] * 6
+        assert {"query", "method", "error_m", "coarse@1", "confidence"} <= set(rows[0])
+
+    def test_icp_refines_estimates(self, small_world: Path) -> None:
+        options = EvalOptions(localization="color-histogram", methods=("simple", "icp"),
+                              data_root=small_world)
+        report = evaluate(Protocol.load("world"), options, progress=False)
+        rows = {(r.query, r.method): r for r in report.rows}
+        pairs = [(rows[(q, "simple")].error_m, rows[(q, "icp")].error_m)
+                 for q in {r.query for r in report.rows}]
+        improved = [s - i for s, i in pairs if s < 0.8]
+        assert np.median(improved) > 0  # ICP moves near-enough guesses closer
+
+
+class TestLocate:
+    def test_image_sequence_and_icp(self, small_world: Path, tmp_path: Path,
+                                    capsys: pytest.CaptureFixture) -> None:
+        out = tmp_path / "m.epg"
+        assert main(["build", str(small_world / "walk1"), "-o", str(out), "--quiet",
+                     "--scene-cloud"]) == 0
+        capsys.readouterr()
+        walk = small_world / "walk1"
+        image, depth = walk / "images" / "000120.jpg", walk / "depth" / "000120.png"
+        assert main(["locate", str(out), "--image", str(image), "--json"]) == 0
+        simple = json.loads(capsys.readouterr().out)
+        assert simple["method"] == "simple" and len(simple["position"]) == 3
+        assert main(["locate", str(out), "--image", str(image), "--depth", str(depth), "--json"]) == 0
+        icp = json.loads(capsys.readouterr().out)
+        assert icp["method"] == "icp"
+        for method in ("bundle", "icp-bundle"):
+            assert main(["locate", str(out), "--sequence", str(walk), "--frames", "110:125",
+                         "--method", method, "--truth", "--json"]) == 0
+            result = json.loads(capsys.readouterr().out)
+            assert result["method"] == method and result["frame"] == "images/000117.jpg"
+            assert "error_m" in result and np.isfinite(result["confidence"])
+
+    def test_locate_mistakes(self, small_world: Path, tmp_path: Path) -> None:
+        out = tmp_path / "m.epg"
+        assert main(["build", str(small_world / "walk1"), "-o", str(out), "--quiet"]) == 0
+        image = small_world / "walk1" / "images" / "000010.jpg"
+        depth = small_world / "walk1" / "depth" / "000010.png"
+        assert main(["locate", str(out)]) == 2
+        assert main(["locate", str(out), "--image", str(image), "--depth", str(depth)]) == 2  # no cloud
+        assert main(["locate", str(out), "--image", str(image), "--method", "bundle"]) == 2
