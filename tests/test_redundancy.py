@@ -19,7 +19,6 @@ from epg.eval.redundancy import (
     main,
     overlap_matrix,
     plot_sweep,
-    point_overlaps,
     redundancy_index,
     redundancy_sweep,
     table_markdown,
@@ -126,14 +125,17 @@ def test_graph_overlaps_use_node_intrinsics() -> None:
     assert O.nnz > 0 and O.max() <= 1.0
 
 
-def test_point_overlaps_of_selected_nodes() -> None:
+def test_disambiguation_overlaps_of_selected_nodes() -> None:
+    """Disambiguation's overlap (share of the smaller view) is at least the IoU of eq. 5."""
+    from epg.tasks.disambiguate import visible_point_overlaps
+
     graph, _ = build_map([SequenceInput(room_sequence(40))], {}, progress=False)
     nodes = np.array([0, 1, len(graph) - 1])
-    O = point_overlaps(graph, nodes, room_points(0.1), max_range=8.0)
+    O = visible_point_overlaps(graph, nodes, room_points(0.1), max_range=8.0)
     assert O.shape == (3, 3) and np.all(np.diag(O) == 1.0)
     np.testing.assert_allclose(O, O.T)
     full = graph_overlaps(graph, SceneCloud(points=room_points(0.1).astype(np.float32))).toarray()
-    assert O[0, 1] == pytest.approx(full[0, 1], abs=0.05)
+    assert O[0, 1] >= full[0, 1] - 0.05 and O.max() <= 1.0
 
 
 def test_row_round_trip() -> None:

@@ -228,26 +228,40 @@ def test_missing_egl_is_a_one_line_user_error(tmp_path: Path,
     monkeypatch.setattr(moderngl, "create_standalone_context", no_egl)
     out = tmp_path / "world"
     with pytest.raises(EpgError) as err:
-        generate_world(out, **{**TINY, "frames": 3})
+        generate_world(out, **{**TINY, "frames": 3}, isolate=False)
     assert render.EGL_PACKAGES in str(err.value) and "\n" not in str(err.value)
     assert not out.exists() and not list(tmp_path.iterdir())
 
 
 def test_failure_leaves_no_half_written_output(tmp_path: Path,
                                                monkeypatch: pytest.MonkeyPatch) -> None:
-    calls = {"n": 0}
-    original = render.Renderer.render
+    from epg.world import generate
 
-    def flaky(self: render.Renderer, T: np.ndarray) -> render.RenderedFrame:
-        calls["n"] += 1
-        if calls["n"] > 5:
-            raise KeyboardInterrupt
-        return original(self, T)
+    class FlakyRenderer:
+        """Stands in for the EGL renderer (none in this process): 5 frames, then Ctrl-C."""
 
-    monkeypatch.setattr(render.Renderer, "render", flaky)
+        def __init__(self, scene: object, intrinsics: object) -> None:
+            self.calls = 0
+            self.shape = (TINY["height"], TINY["width"])
+
+        def __enter__(self) -> FlakyRenderer:
+            return self
+
+        def __exit__(self, *exc: object) -> None:
+            return None
+
+        def render(self, T: np.ndarray) -> render.RenderedFrame:
+            self.calls += 1
+            if self.calls > 5:
+                raise KeyboardInterrupt
+            h, w = self.shape
+            return render.RenderedFrame(np.zeros((h, w, 3), np.uint8), np.ones((h, w), np.float32),
+                                        np.zeros((h, w), np.uint16))
+
+    monkeypatch.setattr(generate, "Renderer", FlakyRenderer)
     out = tmp_path / "world"
     with pytest.raises(KeyboardInterrupt):
-        generate_world(out, **{**TINY, "frames": 10})
+        generate_world(out, **{**TINY, "frames": 10}, isolate=False)
     assert not list(tmp_path.iterdir())
 
 

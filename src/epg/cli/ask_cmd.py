@@ -21,8 +21,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="OpenAI-compatible endpoint to extract the query (e.g. http://127.0.0.1:8080/v1)")
     p.add_argument("--llm-model", default="default", help="model name sent to the endpoint")
     p.add_argument("--llm-timeout", type=float, default=10.0, help="seconds (10)")
-    p.add_argument("--overlap", type=float, default=0.2,
-                   help="views overlapping more than this IoU show the same place (0.2)")
+    p.add_argument("--overlap", type=float, default=0.1,
+                   help="views sharing more than this part of the smaller view show the same place (0.1)")
     p.add_argument("--margin", type=float, default=0.7,
                    help="results count when above best - MARGIN * (best - median score) (0.7)")
     return p

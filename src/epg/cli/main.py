@@ -17,6 +17,7 @@ from epg import __version__
 from epg.errors import EpgError
 
 COMMANDS = [
+    "epg.cli.demo_cmd",
     "epg.cli.build_cmd",
     "epg.cli.info_cmd",
     "epg.cli.merge_cmd",

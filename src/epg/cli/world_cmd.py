@@ -77,14 +77,15 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     return parser
 
 
-def run_generate(args: argparse.Namespace) -> int:
-    """Generate the world and print a JSON summary on stdout."""
+def run_generate(args: argparse.Namespace, isolate: bool = True) -> int:
+    """Generate the world and print a JSON summary on stdout (rendered in a child process
+    unless `isolate` is False, see `generate_world`)."""
     from epg.world.generate import generate_world
 
     info = generate_world(args.output, seed=args.seed, rooms=args.rooms, frames=args.frames,
                           width=args.width, height=args.height, image_format=args.image_format,
                           jpeg_quality=args.jpeg_quality, ceiling=not args.no_ceiling,
-                          overwrite=args.overwrite, progress=not args.quiet)
+                          overwrite=args.overwrite, progress=not args.quiet, isolate=isolate)
     print_json({"world": str(info.path), "walks": {k: str(v) for k, v in info.walks.items()},
                 "seed": info.seed, "rooms": info.rooms, "frames_per_walk": info.frames,
                 "size": [info.width, info.height], "timings": info.timings})

@@ -18,6 +18,7 @@ but only through its similarity to those class names. The paper's semantic encod
 from __future__ import annotations
 
 from collections.abc import Sequence
+from contextlib import suppress
 from functools import lru_cache
 from importlib.resources import files
 from itertools import pairwise
@@ -77,6 +78,10 @@ def load_sentence_model(device: str) -> Any:
         raise EncoderError("conse needs sentence-transformers: pip install "
                            "sentence-transformers (or epg[offline])") from None
     with hf_offline():
+        with suppress(ImportError):
+            from transformers.utils import logging as transformers_logging
+
+            transformers_logging.disable_progress_bar()
         return SentenceTransformer(sentence_model_path(), device=device)
 
 

@@ -24,7 +24,7 @@ import math
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +37,6 @@ from scipy.spatial import cKDTree
 from epg.data.frame import Intrinsics
 from epg.errors import EpgError
 from epg.geometry.cloud import (
-    SCENE_VOXEL_KEY,
     SceneCloud,
     depth_intrinsics,
     key_centres,
@@ -255,26 +254,6 @@ def graph_overlaps(graph: Any, cloud: SceneCloud,
     V = visibility_matrix(cloud.points, graph.poses, [graph.intrinsics(n) for n in range(len(graph))],
                           config, spacing=cloud.voxel)
     return overlap_matrix(V)
-
-
-def point_overlaps(graph: Any, nodes: ArrayLike, points: ArrayLike, max_range: float | None = None,
-                   config: VisibilityConfig = VisibilityConfig(),
-                   spacing: float | None = None) -> NDArray[np.float64]:
-    """Dense IoU [K, K] of the visible point sets of `nodes` of a map, ones on the diagonal.
-
-    What disambiguation groups query results by. `spacing` defaults to the voxel stored with
-    the map's scene cloud, else it is estimated from the points.
-    """
-    idx = np.asarray(nodes, dtype=np.int64).reshape(-1)
-    if max_range is not None:
-        config = replace(config, max_range=float(max_range))
-    if spacing is None and SCENE_VOXEL_KEY in graph.extras:
-        spacing = float(np.asarray(graph.extras[SCENE_VOXEL_KEY]).reshape(-1)[0])
-    V = visibility_matrix(points, graph.poses[idx], [graph.intrinsics(int(n)) for n in idx],
-                          config, spacing=spacing)
-    iou = overlap_matrix(V).toarray().astype(np.float64)
-    np.fill_diagonal(iou, 1.0)
-    return iou
 
 
 def inputs_scene_cloud(inputs: Sequence[SequenceInput], voxel: float = 0.05,

@@ -3,10 +3,13 @@
 Results whose views overlap show the same thing; results in groups that do not overlap show
 different instances, so the user is asked to pick one representative per group.
 
-Overlap between two views is the IoU of what they see:
-- with a scene point cloud (`graph.extras["scene_points"]`): IoU of the visible point sets;
-- otherwise: IoU of the view frustums (up to `max_range`), estimated by sampling each frustum
+Overlap between two views is the share of the smaller view that the other one also sees
+(|A & B| / min(|A|, |B|): views of one object from two sides share little of the room, so IoU
+would split them):
+- with a scene point cloud (`graph.extras["scene_points"]`): the visible point sets;
+- otherwise: the view frustums (up to `max_range`), estimated by sampling each frustum
   uniformly in volume and testing the samples against the other camera.
+The paper asks "which one?" when views do not overlap; a small threshold (0.1) says that.
 """
 
 from __future__ import annotations
@@ -53,7 +56,8 @@ def in_frustum(points_world: NDArray[np.float64], T_world_cam: NDArray[np.float6
 
 def frustum_overlaps(graph: EmbeddingPoseGraph, nodes: NDArray[np.int64], max_range: float = 3.0,
                      near: float = 0.1) -> NDArray[np.float64]:
-    """Symmetric matrix of frustum IoUs between the given nodes."""
+    """Symmetric matrix of frustum overlaps (shared share of the smaller frustum; the frustums
+    of one camera model have equal volumes)."""
     n = len(nodes)
     samples = []
     for node in nodes:
@@ -66,10 +70,9 @@ def frustum_overlaps(graph: EmbeddingPoseGraph, nodes: NDArray[np.int64], max_ra
             if a != b:
                 inside[a, b] = in_frustum(samples[a], graph.poses[nodes[b]],
                                           graph.intrinsics(int(nodes[b])), near, max_range).mean()
-    f = (inside + inside.T) / 2
-    iou = f / np.maximum(2 - f, 1e-9)
-    np.fill_diagonal(iou, 1.0)
-    return iou
+    overlap = (inside + inside.T) / 2
+    np.fill_diagonal(overlap, 1.0)
+    return overlap
 
 
 @dataclass
@@ -101,7 +104,27 @@ class Disambiguation:
                 "groups": [g.to_json() for g in self.groups]}
 
 
-def group_hits(graph: EmbeddingPoseGraph, hits: list[QueryHit], overlap_threshold: float = 0.2,
+def visible_point_overlaps(graph: EmbeddingPoseGraph, nodes: NDArray[np.int64], points: NDArray[np.float32],
+                           max_range: float) -> NDArray[np.float64]:
+    """Shared share of the smaller visible point set, for each pair of nodes."""
+    from dataclasses import replace
+
+    from epg.eval.redundancy import VisibilityConfig, visibility_matrix
+    from epg.geometry.cloud import SCENE_VOXEL_KEY
+
+    voxel = graph.extras.get(SCENE_VOXEL_KEY)
+    spacing = None if voxel is None else float(np.asarray(voxel).reshape(-1)[0])
+    config = replace(VisibilityConfig(), max_range=float(max_range))
+    V = visibility_matrix(points, graph.poses[nodes], [graph.intrinsics(int(n)) for n in nodes], config,
+                          spacing=spacing).astype(np.float64)
+    inter = (V @ V.T).toarray()
+    sizes = np.asarray(V.sum(axis=1)).reshape(-1)
+    overlap = inter / np.maximum(np.minimum(sizes[:, None], sizes[None]), 1.0)
+    np.fill_diagonal(overlap, 1.0)
+    return overlap
+
+
+def group_hits(graph: EmbeddingPoseGraph, hits: list[QueryHit], overlap_threshold: float = 0.1,
                overlap: OverlapFn | None = None) -> list[Group]:
     """Connected components of the 'views overlap' graph over `hits`, best group first."""
     if not hits:
@@ -129,17 +152,15 @@ def relevant_hits(search: MapSearch, text: str, k: int, margin: float) -> list[Q
 
 
 def disambiguate(search: MapSearch, text: str, k: int = 10, margin: float = 0.7,
-                 overlap_threshold: float = 0.2, max_range: float | None = None) -> Disambiguation:
+                 overlap_threshold: float = 0.1, max_range: float | None = None) -> Disambiguation:
     """Group the relevant results of a text query by what their views see."""
     graph = search.graph
     hits = relevant_hits(search, text, k, margin)
     scene = graph.extras.get("scene_points")
     reach = max_range if max_range is not None else max(3.0, 7.5 * graph.grid.dl)
     if scene is not None:
-        from epg.eval.redundancy import point_overlaps
-
         def fn(g: EmbeddingPoseGraph, nodes: NDArray[np.int64]) -> NDArray[np.float64]:
-            return point_overlaps(g, nodes, np.asarray(scene), max_range=reach)
+            return visible_point_overlaps(g, nodes, np.asarray(scene), reach)
         method = "visible-points"
     else:
         def fn(g: EmbeddingPoseGraph, nodes: NDArray[np.int64]) -> NDArray[np.float64]:

@@ -6,6 +6,7 @@ a shortest path (metres along the edges) from the node nearest to the robot to t
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -96,18 +97,26 @@ class Navigation:
         return out
 
 
+def navigate_to(search: MapSearch, goal: QueryHit, start_position: ArrayLike,
+                start_yaw_deg: float | None = None, alternatives: Sequence[QueryHit] = (),
+                query: str = "") -> Navigation:
+    """The shortest route from the node nearest the robot to `goal` (e.g. the place the user
+    picked after "which one?"); `alternatives` are offered when the goal is unreachable."""
+    start = nearest_node(search, start_position, start_yaw_deg)
+    dist, pred = dijkstra(adjacency(search.graph), directed=False, indices=start,
+                          return_predecessors=True)
+    route = _route(dist, pred, start, goal.node)
+    alternative = None
+    if not route.reachable:
+        alternative = next((h for h in alternatives if np.isfinite(dist[h.node])), None)
+    waypoints = [search.hit(n, 0.0) for n in route.nodes]
+    return Navigation(query, goal, route, waypoints, alternative)
+
+
 def navigate(search: MapSearch, text: str, start_position: ArrayLike, start_yaw_deg: float | None = None,
              k: int = 10) -> Navigation:
     """Goal = the best match of `text`; waypoints = the shortest path to it from the robot."""
     hits = search.text(text, k)
     if not hits:
         raise ValueError("the map has no nodes")
-    start = nearest_node(search, start_position, start_yaw_deg)
-    dist, pred = dijkstra(adjacency(search.graph), directed=False, indices=start,
-                          return_predecessors=True)
-    route = _route(dist, pred, start, hits[0].node)
-    alternative = None
-    if not route.reachable:
-        alternative = next((h for h in hits[1:] if np.isfinite(dist[h.node])), None)
-    waypoints = [search.hit(n, 0.0) for n in route.nodes]
-    return Navigation(text, hits[0], route, waypoints, alternative)
+    return navigate_to(search, hits[0], start_position, start_yaw_deg, hits[1:], text)

@@ -31,7 +31,10 @@ def plot_topdown(graph: EmbeddingPoseGraph, path: str | Path, route: Sequence[in
 
     xy = horizontal(graph, graph.positions)
     d = horizontal(graph, graph.directions)
-    fig, ax = plt.subplots(figsize=(8, 8), dpi=110)
+    extent = np.ptp(xy, axis=0) + 1.0 if len(xy) else np.ones(2)
+    width = 9.0
+    height = float(np.clip(width * extent[1] / extent[0], 3.0, 9.0))
+    fig, ax = plt.subplots(figsize=(width, height + 0.8), dpi=100)
     for (a, b), kind in zip(graph.edges, graph.edge_kind):
         ax.plot(*xy[[a, b]].T, color="#9ecae1" if kind == EDGE_TRAVERSAL else "#e0e0e0",
                 lw=0.8 if kind == EDGE_TRAVERSAL else 0.5, zorder=1)

@@ -21,6 +21,7 @@ import argparse
 import json
 import os
 import shutil
+import subprocess
 import sys
 import time
 from collections import deque
@@ -172,12 +173,49 @@ def generate_world(out_dir: str | Path, seed: int = DEFAULT_SEED, rooms: int = D
                    frames: int = DEFAULT_FRAMES, width: int = DEFAULT_WIDTH,
                    height: int = DEFAULT_HEIGHT, image_format: str = "jpg",
                    jpeg_quality: int = DEFAULT_JPEG_QUALITY, ceiling: bool = True,
-                   overwrite: bool = False, progress: bool = False) -> WorldInfo:
+                   overwrite: bool = False, progress: bool = False, isolate: bool = True) -> WorldInfo:
     """Generate a world of `rooms` rooms and two walks of `frames` frames each into `out_dir`.
 
     Raises EpgError for bad arguments, an existing output (unless `overwrite` and it is an
-    earlier world or empty) or a missing EGL/OpenGL driver.
+    earlier world or empty) or a missing EGL/OpenGL driver. With `isolate` (default) the
+    rendering runs in a fresh child process: Mesa's EGL/llvmpipe in a process crashes later
+    imports of torch-based libraries there (segmentation fault seen with sentence-transformers).
     """
+    if isolate:
+        return _generate_in_child(Path(out_dir), seed=seed, rooms=rooms, frames=frames, width=width,
+                                  height=height, image_format=image_format, jpeg_quality=jpeg_quality,
+                                  ceiling=ceiling, overwrite=overwrite, progress=progress)
+    return _generate(out_dir, seed, rooms, frames, width, height, image_format, jpeg_quality, ceiling,
+                     overwrite, progress)
+
+
+def _generate_in_child(out_dir: Path, **options: Any) -> WorldInfo:
+    """Run `python -m epg.world.generate` (a fresh interpreter) and read back what it wrote."""
+    args = [sys.executable, "-m", "epg.world.generate", "-o", str(out_dir)]
+    for key in ("seed", "rooms", "frames", "width", "height", "image_format", "jpeg_quality"):
+        args.append(f"--{key.replace('_', '-')}={options[key]}")
+    args += [flag for flag, on in (("--no-ceiling", not options["ceiling"]),
+                                   ("--overwrite", options["overwrite"]),
+                                   ("--quiet", not options["progress"])) if on]
+    done = subprocess.run(args, stdout=subprocess.DEVNULL, stderr=None if options["progress"] else
+                          subprocess.PIPE, text=True)
+    if done.returncode != 0:
+        lines = (done.stderr or "").strip().splitlines()
+        message = lines[-1].split(": error: ", 1)[-1] if lines else f"exit status {done.returncode}"
+        if done.returncode == 130:
+            raise KeyboardInterrupt
+        raise EpgError(message)
+    meta = json.loads((out_dir / "world.json").read_text())
+    labels = json.loads((out_dir / "labels.json").read_text())
+    return WorldInfo(out_dir, meta["seed"], meta["rooms"], meta["frames"], meta["width"], meta["height"],
+                     {name: out_dir / w["folder"] for name, w in meta["walks"].items()},
+                     {int(i): n for i, n in labels["labels"].items()}, labels["objects"],
+                     meta.get("timings", {}))
+
+
+def _generate(out_dir: str | Path, seed: int, rooms: int, frames: int, width: int, height: int,
+              image_format: str, jpeg_quality: int, ceiling: bool, overwrite: bool,
+              progress: bool) -> WorldInfo:
     out_dir = Path(out_dir)
     if not 1 <= rooms <= MAX_ROOMS:
         raise EpgError(f"rooms must be between 1 and {MAX_ROOMS}, got {rooms}")
@@ -273,7 +311,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     world_cmd.add_generate_arguments(parser)
     args: argparse.Namespace = parser.parse_args(argv)
     try:
-        return world_cmd.run_generate(args)
+        return world_cmd.run_generate(args, isolate=False)
     except EpgError as exc:
         print(f"{parser.prog}: error: {exc}", file=sys.stderr)
         return 2

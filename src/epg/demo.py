@@ -1,0 +1,295 @@
+"""`epg demo`: every capability on a generated world, no data and no network needed.
+
+1. generate (or reuse) a small multi-room world with two walks (`epg world generate`);
+2. build a map of walk 1 with the offline encoders (conse + effnet-vlad) and a scene cloud;
+3. a text query, a disambiguation case (the cat photo hangs in two rooms), an image query
+   with a walk-2 frame, a navigation request, and bundle / ICP-bundle re-localization of
+   walk-2 frames;
+4. `report.html` with the answers and their images, a top-down plot with the path, the 3-D
+   view and the timings. The world's labels say whether each answer is right.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from epg import __version__
+from epg.data.folder import FolderSequence
+from epg.encoders.base import create_encoder
+from epg.geometry.cloud import attach_scene_cloud, scene_cloud_for
+from epg.geometry.poses import pose_errors
+from epg.graph.storage import save_map
+from epg.mapping.builder import BuildConfig, SequenceInput, build_map
+from epg.mapping.grid import GridConfig
+from epg.tasks.disambiguate import disambiguate
+from epg.tasks.extract import extract_query
+from epg.tasks.icp import IcpRefiner, frame_cloud
+from epg.tasks.navigate import navigate_to
+from epg.tasks.query import MapSearch, QueryHit
+from epg.tasks.relocalize import BundleConfig, bundle_relocalize
+from epg.viz.report import Report, file_data_uri, image_data_uri
+from epg.viz.topdown import plot_topdown
+
+WORLD = {"seed": 10, "rooms": 3, "frames": 900, "width": 320, "height": 240}
+"""Seed 10 hangs the cat photo in rooms 0 and 2 and the coffee photo in room 1."""
+TEXT_QUERY = ("a sofa", "sofa")
+ASK = ("Where is the cat?", "picture:cat")
+"""Then the user picks the first place and the robot navigates there."""
+RELOC_FRAMES = (0.1, 0.25, 0.4, 0.55, 0.7, 0.85)
+"""Where along walk 2 the re-localized frames are (fractions of the walk)."""
+BUNDLE = BundleConfig(stride=10)
+"""15 frames 1/3 s apart (the world protocol's bundle)."""
+
+
+@dataclass
+class DemoResult:
+    out_dir: Path
+    report: Path
+    timings: dict[str, float] = field(default_factory=dict)
+    facts: dict[str, Any] = field(default_factory=dict)
+
+
+@contextmanager
+def _timed(timings: dict[str, float], name: str, say: Callable[[str], None]) -> Iterator[None]:
+    say(f"[demo] {name} ...")
+    t0 = time.perf_counter()
+    yield
+    timings[name] = time.perf_counter() - t0
+    say(f"[demo] {name}: {timings[name]:.1f} s")
+
+
+def _world(out: Path, say: Callable[[str], None]) -> Path:
+    """The demo world under `out/world`, generated once and reused while its settings match."""
+    from epg.world.generate import generate_world
+
+    world = out / "world"
+    meta = world / "world.json"
+    if meta.is_file():
+        info = json.loads(meta.read_text())
+        if all(info.get(k) == v for k, v in WORLD.items()):
+            say(f"[demo] reusing the world in {world}")
+            return world
+    generate_world(world, overwrite=True, **WORLD)  # type: ignore[arg-type]
+    return world
+
+
+class Labels:
+    """What a frame of the world really shows, from its per-pixel label image."""
+
+    def __init__(self, world: Path) -> None:
+        data = json.loads((world / "labels.json").read_text())
+        self.ids = {name: int(i) for i, name in data["labels"].items()}
+
+    def share(self, walk: Path, frame_path: str, label: str) -> float:
+        """Fraction of the frame's pixels that show `label`."""
+        name = Path(frame_path).with_suffix(".png").name
+        image = cv2.imread(str(walk / "labels" / name), cv2.IMREAD_UNCHANGED)
+        return float(np.mean(image == self.ids[label])) if image is not None else 0.0
+
+
+def _thumb(search: MapSearch, hit: QueryHit) -> str:
+    image = cv2.cvtColor(cv2.imread(str(search.image_path(hit.node))), cv2.COLOR_BGR2RGB)
+    return image_data_uri(image, 320)
+
+
+def run_demo(out_dir: str | Path = "epg-demo", progress: bool = True,
+             log: Callable[[str], None] | None = None) -> DemoResult:
+    """Run the whole demo into `out_dir` and return where the report is."""
+    say = log or (lambda m: print(m, file=sys.stderr))
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+    facts: dict[str, Any] = {}
+    report = Report(f"epg {__version__} demo: an Embedding Pose Graph of a generated world")
+
+    with _timed(timings, "world", say):
+        world = _world(out, say)
+    walk1, walk2 = world / "walk1", world / "walk2"
+    labels = Labels(world)
+    map_seq, query_seq = FolderSequence(walk1), FolderSequence(walk2)
+
+    with _timed(timings, "build map", say):
+        encoders = {"semantic": create_encoder("conse"), "localization": create_encoder("effnet-vlad")}
+        grid = GridConfig(0.4, 30.0, 30.0, tuple(map_seq.up if map_seq.up is not None else (0, 0, 1)))
+        graph, build = build_map([SequenceInput(map_seq, "walk1")], encoders, BuildConfig(grid=grid),
+                                 progress=progress, log=say)
+        cloud = scene_cloud_for(map_seq, voxel=0.05)
+        attach_scene_cloud(graph, cloud)
+        map_path = save_map(graph, out / "map.epg")
+    stats = graph.build["stats"]
+    facts["map"] = {"nodes": len(graph), "frames_seen": stats["frames_seen"],
+                    "frames_encoded": stats["frames_encoded"], "file_bytes": map_path.stat().st_size,
+                    "node_table_bytes": graph.node_table_bytes(), "cloud_points": len(cloud.points)}
+    report.heading("1. The map")
+    seen, encoded = stats["frames_seen"], stats["frames_encoded"]
+    report.paragraph(
+        f"Walk 1 of a {WORLD['rooms']}-room world ({seen} frames at 30 Hz) became {len(graph)} nodes, "
+        "one per cell of the 5-D grid (dl 0.4 m, 30 deg x 30 deg); the encoders ran on "
+        f"{encoded} frames only ({encoded / seen:.1%}). Node table {graph.node_table_bytes() / 1e3:.1f} kB, "
+        f"map file {map_path.stat().st_size / 1e6:.2f} MB (with a {len(cloud.points)}-point scene cloud "
+        "for ICP). Encoders: conse (offline ConSE: ImageNet classes only) and effnet-vlad "
+        "(EfficientNet-Lite0 VLAD + PCA).")
+    search = MapSearch(graph, encoders=encoders)
+
+    text, target = TEXT_QUERY
+    with _timed(timings, "text query", say):
+        hits = search.text(text, 4)
+    report.heading(f'2. Text query: "{text}"')
+    report.figures([(_thumb(search, h), f"#{i + 1} node {h.node} score {h.score:.3f}; "
+                     f"{_share(labels, walk1, h, target)}") for i, h in enumerate(hits)])
+    facts["text_query"] = {"top_node": hits[0].node,
+                           "target_share": labels.share(walk1, hits[0].frame, target)}
+
+    sentence, target = ASK
+    with _timed(timings, "disambiguation", say):
+        question = extract_query(sentence)
+        answer = disambiguate(search, question)
+    report.heading(f'3. Disambiguation: "{sentence}" -> "{question}"')
+    rooms = [_room_of(world, g.representative.position) for g in answer.groups]
+    report.paragraph(
+        f"{len(answer.groups)} groups of results whose views do not overlap ({answer.overlap_method} "
+        f"IoU): {'the robot asks which one' if answer.ambiguous else 'one answer'}; rooms {rooms}.")
+    report.figures([(_thumb(search, g.representative), f"[{i + 1}] node {g.representative.node}, room "
+                     f"{rooms[i]}, {len(g.members)} views; {_share(labels, walk1, g.representative, target)}")
+                    for i, g in enumerate(answer.groups)])
+    facts["disambiguation"] = {"groups": len(answer.groups), "rooms": rooms}
+
+    query_index = _richest_frame(query_seq, walk2)
+    query_frame = query_seq.frame(query_index)
+    with _timed(timings, "image query", say):
+        image_hits = search.image(query_frame.image(), 3)
+    err = np.linalg.norm(graph.positions[image_hits[0].node] - query_frame.pose[:3, 3])
+    report.heading("4. Image query with a walk-2 frame")
+    report.figures([(image_data_uri(query_frame.image(), 320), f"query: walk 2 frame {query_index}")]
+                   + [(_thumb(search, h), f"#{i + 1} node {h.node} score {h.score:.3f}")
+                      for i, h in enumerate(image_hits)])
+    report.paragraph(f"The top node is {err:.2f} m from where the query was taken.")
+    facts["image_query"] = {"top1_distance_m": float(err)}
+
+    start = query_seq.frame(0).pose[:3, 3]
+    picked = answer.groups[0].representative
+    with _timed(timings, "navigation", say):
+        nav = navigate_to(search, picked, start, query=question)
+        plot = plot_topdown(graph, out / "route.png", nav.route.nodes, nav.goal.node, start,
+                            title=f"route to the {question} the user picked")
+    report.heading("5. Navigation: the user picks [1], the robot goes there from walk 2's start")
+    report.paragraph(
+        f"Goal: node {nav.goal.node}, a pose walk 1 really visited "
+        f"({_share(labels, walk1, nav.goal, ASK[1])}). "
+        + (f"Route: {len(nav.waypoints)} waypoints along the graph, {nav.route.length_m:.1f} m."
+           if nav.route.reachable else "Unreachable from the start."))
+    report.figures([(file_data_uri(plot, "image/png"), "top-down: nodes, edges, route, goal")], wide=True)
+    report.figures([(_thumb(search, nav.goal), f"goal node {nav.goal.node}")])
+    facts["navigation"] = {"reachable": nav.route.reachable, "waypoints": len(nav.waypoints),
+                           "length_m": nav.route.length_m}
+
+    with _timed(timings, "re-localization", say):
+        rows, reloc = _relocalize(search, query_seq, cloud.points)
+    report.heading("6. Re-localization of walk-2 frames after a 'reboot'")
+    report.paragraph(f"Each bundle: {BUNDLE.k_b} frames {BUNDLE.stride / 30:.2f} s apart, {BUNDLE.k_c} "
+                     "candidates each, Spatial Gaussian Votes (odometry: the walk's relative poses); "
+                     "ICP-bundle refines every candidate against the scene cloud first.")
+    report.table(["walk-2 frame", "simple error", "bundle error", "icp-bundle error", "confidence"], rows)
+    within = {m: sum(r[f"{m}_m"] <= 0.3 for r in reloc) for m in ("simple", "bundle", "icp_bundle")}
+    report.paragraph(f"Within 0.3 m: simple {within['simple']}/{len(reloc)}, bundle {within['bundle']}/"
+                     f"{len(reloc)}, ICP-bundle {within['icp_bundle']}/{len(reloc)}. The full benchmark on "
+                     "this world: epg eval reloc --protocol world --root " + str(world))
+    facts["relocalization"] = reloc
+
+    with _timed(timings, "3-D view", say):
+        view = _view(search, out / "view.html", cloud.points, nav)
+    report.heading("7. The map in 3-D")
+    report.iframe(view.name, "node frustums coloured by the cat query, the route, the scene cloud and "
+                  "the grid's angular partition (drag to orbit; opens offline)")
+
+    total = sum(timings.values())
+    report.heading("Timings")
+    report.table(["step", "seconds"], [[k, f"{v:.1f}"] for k, v in timings.items()]
+                 + [["total", f"{total:.1f}"]])
+    report.paragraph(f"Build: pose pass {build.pose_pass_s * 1e3:.0f} ms, encoders "
+                     + ", ".join(f"{m} {s:.1f} s" for m, s in build.encode_s.items()) + ".")
+    path = report.write(out / "report.html")
+    (out / "demo.json").write_text(json.dumps({"timings": timings, "facts": facts}, indent=2))
+    return DemoResult(out, path, timings, facts)
+
+
+def _share(labels: Labels, walk: Path, hit: QueryHit, label: str) -> str:
+    return f"{label.split(':')[-1]} covers {labels.share(walk, hit.frame, label):.0%} of the view"
+
+
+def _richest_frame(sequence: FolderSequence, walk: Path) -> int:
+    """The walk frame that shows the most different things (a telling image query)."""
+    best, best_count = 0, -1
+    for i in range(0, sequence.num_frames, 15):
+        name = Path(sequence.frame(i).frame_id).with_suffix(".png").name
+        image = cv2.imread(str(walk / "labels" / name), cv2.IMREAD_UNCHANGED)
+        _, counts = np.unique(image, return_counts=True)
+        count = int(np.sum(counts > 0.02 * image.size))
+        if count > best_count:
+            best, best_count = i, count
+    return best
+
+
+def _room_of(world: Path, position: tuple[float, float, float]) -> int:
+    """Index of the room that contains a position (from world.json's room layout)."""
+    layout = json.loads((world / "world.json").read_text())["room_layout"]
+    for room in layout:
+        lo, hi = room["min"], room["max"]
+        if lo[0] <= position[0] <= hi[0] and lo[1] <= position[1] <= hi[1]:
+            return int(room["index"])
+    return -1
+
+
+def _relocalize(search: MapSearch, sequence: FolderSequence, cloud: np.ndarray
+                ) -> tuple[list[list[object]], list[dict[str, float]]]:
+    """Simple, bundle and ICP-bundle estimates for bundles centred on RELOC_FRAMES."""
+    refiner = IcpRefiner(cloud)
+    encoder = search.encoder("localization")
+    rows, facts = [], []
+    half = BUNDLE.k_b // 2
+    span = half * BUNDLE.stride
+    for fraction in RELOC_FRAMES:
+        centre = int(np.clip(fraction * sequence.num_frames, span, sequence.num_frames - 1 - span))
+        indices = list(range(centre - span, centre + span + 1, BUNDLE.stride))
+        frames = [sequence.frame(i) for i in indices]
+        embeddings = encoder.encode([f.image() for f in frames])
+        odometry = np.stack([f.pose for f in frames])
+        truth = frames[half].pose
+        clouds: dict[int, Any] = {}
+
+        def refine(i: int, initial: np.ndarray, frames: list = frames, clouds: dict = clouds
+                   ) -> tuple[np.ndarray, bool]:
+            if i not in clouds:
+                clouds[i] = refiner.prepare(frame_cloud(frames[i]))
+            result = refiner.refine(clouds[i], initial)
+            return result.pose, bool(result.accepted)
+
+        simple = search.graph.poses[search.search("localization", embeddings[half:half + 1], 1)[0][0].node]
+        bundle = bundle_relocalize(search, embeddings, odometry, BUNDLE)
+        icp = bundle_relocalize(search, embeddings, odometry, BUNDLE, refine)
+        errs = [pose_errors(T, truth) for T in (simple, bundle.estimate.pose, icp.estimate.pose)]
+        rows.append([centre] + [f"{e[0][0]:.2f} m / {e[1][0]:.0f} deg" for e in errs]
+                    + [f"{icp.estimate.confidence:.1f}"])
+        facts.append({"frame": centre, "simple_m": float(errs[0][0][0]), "bundle_m": float(errs[1][0][0]),
+                      "icp_bundle_m": float(errs[2][0][0]), "icp_bundle_deg": float(errs[2][1][0])})
+    return rows, facts
+
+
+def _view(search: MapSearch, path: Path, cloud: np.ndarray, nav: Any) -> Path:
+    from epg.viz.scene3d import build_scene
+    from epg.viz.viewer import export_html
+
+    scene = build_scene(search.graph, scores=search.text_scores("cat"), path=nav.route.nodes,
+                        goal=nav.goal.node, points=cloud, max_points=60_000,
+                        title="epg demo", caption="nodes coloured by the 'cat' query")
+    return export_html(scene, path)
