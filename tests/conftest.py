@@ -23,13 +23,13 @@ def dataset_path(name: str) -> Path:
     return path
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def redkitchen() -> Path:
     """7-Scenes RedKitchen, 1000 RGB-D frames (skips when absent)."""
     return dataset_path("7scenes-redkitchen")
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def nerf_fox() -> Path:
     """instant-ngp fox, 67 photos with NeRF poses (skips when absent)."""
     return dataset_path("nerf-fox")

@@ -54,7 +54,9 @@ class TestRelocOnAWorld:
                                                        capsys: pytest.CaptureFixture) -> None:
         out_csv = tmp_path / "q.csv"
         assert main(["eval", "reloc", "--protocol", "world", "--root", str(small_world),
-                     "--localization", "color-histogram", "--json", "--csv", str(out_csv), "--quiet"]) == 0
+                     "--localization", "color-histogram", "--json", "--csv", str(out_csv), "--quiet",
+                     "--pr-curve", str(tmp_path / "pr.png")]) == 0
+        assert (tmp_path / "pr.png").read_bytes()[:4] == b"\x89PNG"
         report = json.loads(capsys.readouterr().out)
         assert report["protocol"] == "world" and report["queries"] > 10
         names = [m["method"] for m in report["methods"]]

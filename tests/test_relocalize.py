@@ -100,3 +100,17 @@ class TestModes:
         votes[3, :3, :3] = Rotation.from_euler("x", 90, degrees=True).as_matrix()  # looks elsewhere
         taken = distinct_modes(votes, np.array([4.0, 3.0, 2.0, 1.0]), 5, 0.9, 40)
         assert taken == [0, 2, 3]
+
+
+class TestWeighting:
+    def test_rank_weights_let_each_frames_best_match_win(self) -> None:
+        rng = np.random.default_rng(5)
+        truth = walk(15, rng)
+        elsewhere = truth.copy()
+        elsewhere[:, :3, 3] += [4, 0, 0]
+        candidates = np.stack([[jitter(T, rng, 0.05, 2), jitter(E, rng, 0.05, 2)]
+                               for T, E in zip(truth, elsewhere)])
+        config = BundleConfig(k_b=15, k_c=2, weighting="rank", estimate="best")
+        result = bundle_estimate(candidates, truth, config)
+        assert np.linalg.norm(result.estimate.pose[:3, 3] - truth[7, :3, 3]) < 0.3
+        assert result.modes[1].confidence < 0.6 * result.estimate.confidence

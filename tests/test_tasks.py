@@ -2,17 +2,18 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import threading
-from collections.abc import Sequence
 from http.server import BaseHTTPRequestHandler, HTTPServer
 from pathlib import Path
 
 import numpy as np
 import pytest
+from fakes import WordEncoder
 
 from epg.cli.main import main
-from epg.encoders.base import Encoder, l2_normalize
+from epg.encoders.base import l2_normalize
 from epg.errors import EpgError, MapFileError
 from epg.geometry.poses import look_at
 from epg.graph.edges import build_edges
@@ -26,28 +27,7 @@ from epg.tasks.navigate import components, navigate, nearest_node, shortest_rout
 from epg.tasks.query import MapSearch
 
 INTR = {"fx": 300.0, "fy": 300.0, "cx": 160.0, "cy": 120.0, "width": 320, "height": 240}
-WORDS = ["cat", "car", "sofa", "sink", "plant", "door"]
-
-
-class WordEncoder(Encoder):
-    """A stand-in semantic encoder: one dimension per known word."""
-
-    name = "words"
-    modality = "semantic"
-
-    @property
-    def dim(self) -> int:
-        return len(WORDS)
-
-    def config(self) -> dict:
-        return {}
-
-    def encode(self, images: Sequence[np.ndarray]) -> np.ndarray:
-        raise NotImplementedError
-
-    def encode_text(self, texts: Sequence[str]) -> np.ndarray:
-        rows = [[1.0 if w in t else 0.05 for w in WORDS] for t in texts]
-        return l2_normalize(np.array(rows, np.float32))
+WORDS = list(WordEncoder.words)
 
 
 def make_map(positions: list, targets: list, words: list[str], sequence: list[int] | None = None,
@@ -232,7 +212,7 @@ class TestNavigation:
         assert nav.goal.node == 5 and nav.route.start == 0
         assert nav.route.nodes[0] == 0 and nav.route.nodes[-1] == 5
         neighbours = {tuple(sorted(e)) for e in graph.edges.tolist()}
-        for a, b in zip(nav.route.nodes[:-1], nav.route.nodes[1:]):
+        for a, b in itertools.pairwise(nav.route.nodes):
             assert (min(a, b), max(a, b)) in neighbours
         assert nav.route.length_m == pytest.approx(2.0, abs=1e-5)
         out = nav.to_json()

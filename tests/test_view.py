@@ -9,17 +9,17 @@ import signal
 import subprocess
 import sys
 import urllib.request
-from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
+import fakes
 import numpy as np
 import pytest
 from browser import find_chromium, render_in_browser
 
 from epg.cli.main import main
 from epg.encoders import base as encoder_base
-from epg.encoders.base import Encoder, l2_normalize
+from epg.encoders.base import l2_normalize
 from epg.geometry.poses import look_at
 from epg.graph.edges import build_edges
 from epg.graph.epg import EDGE_KINDS, EmbeddingPoseGraph
@@ -49,24 +49,11 @@ ROOM = (3.0, 2.5, 2.6)
 START = (-2.0, -1.5, 1.3)
 
 
-class WordEncoder(Encoder):
+class WordEncoder(fakes.WordEncoder):
     """A stand-in text-capable semantic encoder: one dimension per wall word."""
 
     name = "view-test-words"
-    modality = "semantic"
-
-    @property
-    def dim(self) -> int:
-        return len(WORDS)
-
-    def config(self) -> dict:
-        return {}
-
-    def encode(self, images: Sequence[np.ndarray]) -> np.ndarray:
-        raise NotImplementedError
-
-    def encode_text(self, texts: Sequence[str]) -> np.ndarray:
-        return l2_normalize(np.array([[1.0 if w in t else 0.05 for w in WORDS] for t in texts]))
+    words = tuple(WORDS)
 
 
 def wall_word(direction: np.ndarray) -> str:

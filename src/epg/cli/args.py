@@ -51,6 +51,16 @@ def output_path(text: str) -> Path:
     return path
 
 
+def output_folder(text: str) -> Path:
+    """argparse type: a folder to create whose parent folder must exist."""
+    path = Path(text)
+    if not path.parent.is_dir():
+        raise argparse.ArgumentTypeError(f"{path}: folder '{path.parent}' does not exist")
+    if path.is_file():
+        raise argparse.ArgumentTypeError(f"{path}: is a file, expected a folder to create")
+    return path
+
+
 def existing_path(text: str) -> Path:
     """argparse type: a file or folder that must exist."""
     path = Path(text)

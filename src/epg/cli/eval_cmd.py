@@ -11,7 +11,7 @@ from typing import Any
 from epg.cli.args import output_path, print_json
 from epg.eval import redundancy
 from epg.eval.protocol import Protocol, builtin_protocols, default_data_root
-from epg.eval.reloc import METHODS, EvalOptions, evaluate
+from epg.eval.reloc import METHODS, EvalOptions, evaluate, plot_confidence
 from epg.graph.storage import atomic_output
 
 
@@ -37,6 +37,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     r.add_argument("--device", default=None)
     r.add_argument("--json", action="store_true", help="print JSON instead of the table")
     r.add_argument("--csv", type=output_path, metavar="PATH", help="per-query results")
+    r.add_argument("--pr-curve", type=output_path, metavar="PNG",
+                   help="precision against coverage by confidence, per method")
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(_eval=run_reloc)
 
@@ -74,6 +76,9 @@ def run_reloc(args: argparse.Namespace) -> int:
         with atomic_output(args.csv) as tmp:
             report.write_csv(tmp)
         print(f"wrote {args.csv}", file=sys.stderr)
+    if args.pr_curve:
+        plot_confidence(report.rows, args.pr_curve)
+        print(f"wrote {args.pr_curve}", file=sys.stderr)
     if args.json:
         print_json(report.to_json())
     else:

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
-from epg.cli.args import print_json
+from epg.cli.args import output_folder, print_json
 
 GENERATE_DESCRIPTION = (
     "Render a synthetic multi-room indoor world offscreen (moderngl + EGL, works on a CPU) and "
@@ -31,21 +30,11 @@ def _int_at_least(low: int, high: int | None = None):
     return parse
 
 
-def _output_folder(text: str) -> Path:
-    """argparse type: a folder to create whose parent folder must exist."""
-    path = Path(text)
-    if not path.parent.is_dir():
-        raise argparse.ArgumentTypeError(f"{path}: folder '{path.parent}' does not exist")
-    if path.is_file():
-        raise argparse.ArgumentTypeError(f"{path}: is a file, expected a folder to create")
-    return path
-
-
 def add_generate_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of `world generate` (shared with `python -m epg.world.generate`)."""
     import epg.world as g
 
-    parser.add_argument("-o", "--output", required=True, type=_output_folder, metavar="DIR",
+    parser.add_argument("-o", "--output", required=True, type=output_folder, metavar="DIR",
                         help="folder to create (must not exist, see --overwrite)")
     parser.add_argument("--seed", type=_int_at_least(0), default=g.DEFAULT_SEED,
                         help="random seed (default %(default)s)")

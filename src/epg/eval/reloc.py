@@ -60,6 +60,35 @@ class EvalOptions:
     alignment_file: Path | None = None
 
 
+def plot_confidence(rows: list[QueryRow], path: Path, key: str = "coarse@1") -> Path:
+    """Precision against coverage (queries kept, most confident first) for each method: how far
+    a robot can trust an estimate when it acts only above a confidence threshold."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from epg.graph.storage import atomic_output
+
+    fig, ax = plt.subplots(figsize=(6, 4.5), dpi=110)
+    for method in dict.fromkeys(r.method for r in rows):
+        mine = [r for r in rows if r.method == method]
+        order = np.argsort([-r.confidence for r in mine], kind="stable")
+        hits = np.array([mine[i].correct[key] for i in order], dtype=float)
+        n = np.arange(1, len(hits) + 1)
+        ax.plot(100 * n / len(hits), 100 * np.cumsum(hits) / n, label=method)
+    ax.set_xlabel("queries kept, most confident first (%)")
+    ax.set_ylabel(f"precision, {key} (%)")
+    ax.set_ylim(0, 102)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return path
+
+
 @dataclass
 class MethodResult:
     method: str
