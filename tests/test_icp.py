@@ -105,3 +105,23 @@ class TestRedKitchen:
         result = refiner.refine(frame_cloud(frame), guess)
         assert not result.accepted
         np.testing.assert_array_equal(result.pose, guess)
+
+
+def test_align_scans_recovers_a_rescan_from_four_yaw_starts() -> None:
+    from epg.tasks.icp import align_scans
+
+    rng = np.random.default_rng(0)
+    # an L-shaped room with furniture: walls, floor and two boxes (not symmetric under yaw)
+    wall = [np.c_[rng.uniform(0, 6, 3000), np.zeros(3000), rng.uniform(0, 2.5, 3000)],
+            np.c_[np.zeros(2000), rng.uniform(0, 4, 2000), rng.uniform(0, 2.5, 2000)],
+            np.c_[rng.uniform(0, 6, 3000), rng.uniform(0, 4, 3000), np.zeros(3000)],
+            np.c_[rng.uniform(1, 2, 800), rng.uniform(1, 1.8, 800), rng.uniform(0, 0.8, 800)],
+            np.c_[rng.uniform(4, 5.5, 800), rng.uniform(2.5, 3.0, 800), rng.uniform(0, 1.5, 800)]]
+    room = np.concatenate(wall)
+    truth = np.eye(4)
+    truth[:3, :3] = Rotation.from_euler("z", 172, degrees=True).as_matrix()
+    truth[:3, 3] = [3.0, -1.0, 0.0]
+    rescan = (room - truth[:3, 3]) @ truth[:3, :3]  # the room in a frame rotated by `truth`
+    result = align_scans(room, rescan + rng.normal(scale=0.005, size=rescan.shape))
+    dxyz, dang = pose_errors(result.T, truth)
+    assert dxyz[0] < 0.05 and dang[0] < 1.0 and result.fitness > 0.8

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -26,11 +27,17 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help=f"built-in ({', '.join(builtin_protocols())}) or a protocol .json")
     r.add_argument("--root", type=Path, default=None, metavar="DIR",
                    help="folder holding the protocol's datasets (default $EPG_DATA or ../shared/data)")
-    r.add_argument("--semantic", default="none", help="ignored by re-localization (kept 'none')")
+    r.add_argument("--semantic", default="none",
+                   help="accepted like epg build's; re-localization uses the localization encoder only")
     r.add_argument("--localization", default="effnet-vlad", metavar="NAME")
     r.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset")
     r.add_argument("--bundle-estimate", choices=["best", "mean"], default=None,
                    help="bundle estimate: best vote (paper) or mean of its neighbours (protocol's)")
+    r.add_argument("--k-c", type=int, default=None, help="candidates per bundle frame (protocol's)")
+    r.add_argument("--stride", type=int, default=None,
+                   help="frames between bundle frames (protocol's; 1 = consecutive, the paper)")
+    r.add_argument("--weighting", choices=["uniform", "rank", "score"], default=None,
+                   help="vote weights (protocol's; uniform = the paper)")
     r.add_argument("--max-queries", type=int, default=None)
     r.add_argument("--alignment", type=Path, default=None, metavar="JSON",
                    help="per-scene 4x4 world transforms for cross-sequence pairs")
@@ -55,6 +62,10 @@ def run(args: argparse.Namespace) -> int:
 
 def run_reloc(args: argparse.Namespace) -> int:
     protocol = Protocol.load(args.protocol)
+    overrides = {k: v for k, v in (("k_c", args.k_c), ("stride", args.stride),
+                                   ("weighting", args.weighting)) if v is not None}
+    if overrides:
+        protocol = replace(protocol, bundle=replace(protocol.bundle, **overrides))
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     unknown = [m for m in methods if m not in METHODS]
     if unknown:

@@ -45,6 +45,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="a posed sequence whose frames --frames form the bundle "
                         "(its poses serve as odometry)")
     p.add_argument("--frames", type=frame_range, metavar="A:B")
+    p.add_argument("--stride", type=int, default=1,
+                   help="use every STRIDE-th frame of A:B in the bundle (1)")
     p.add_argument("--method", choices=METHODS, default=None,
                    help="default: icp with --depth and a cloud, simple for an image, bundle for a sequence")
     p.add_argument("--cloud", type=existing_path, metavar="CLOUD",
@@ -130,7 +132,10 @@ def _locate_sequence(args: argparse.Namespace, search: MapSearch) -> int:
     if method not in ("bundle", "icp-bundle"):
         raise EpgError(f"--method {method} locates one image; use --image")
     sequence = open_sequence(args.sequence)
-    table = sequence.pose_table().select(args.frames)
+    if args.stride < 1:
+        raise EpgError(f"--stride must be at least 1, got {args.stride}")
+    frames_range = args.frames or slice(None)
+    table = sequence.pose_table().select(slice(frames_range.start, frames_range.stop, args.stride))
     if len(table) < 2:
         raise EpgError("the bundle needs at least 2 frames with poses (check --frames)", args.sequence)
     sigma = args.sigma_xyz or (OUTDOOR_SIGMA_XYZ if search.graph.grid.dl >= 1.5 else INDOOR_SIGMA_XYZ)

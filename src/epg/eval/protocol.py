@@ -141,6 +141,9 @@ def open_scenes(protocol: Protocol, root: Path, alignments: dict[str, Any] | Non
             continue
         elif target is None:
             raise EpgError(f"query scene {name} names no map scene")
+        elif protocol.alignment == "icp-4-yaw":
+            world, note = _icp_alignment(target, _open(spec, root))
+            notes.append(f"{name}: aligned to {target.name} by ICP ({note})")
         else:
             world = target.world
         seq = _open(spec, root)
@@ -149,6 +152,18 @@ def open_scenes(protocol: Protocol, root: Path, alignments: dict[str, Any] | Non
         scene.table = PoseTable(world @ table.poses, table.timestamps, table.indices)
         queries.append(scene)
     return maps, queries, notes
+
+
+def _icp_alignment(target: Scene, query: PosedSequence) -> tuple[NDArray[np.float64], str]:
+    """World transform of a rescan: its scan aligned onto the map scene's (paper Sec. V-A)."""
+    from epg.geometry.cloud import scene_cloud_for
+    from epg.tasks.icp import align_scans
+
+    up = target.sequence.up if target.sequence.up is not None else np.array([0.0, 0.0, 1.0])
+    fixed = scene_cloud_for(target.sequence, voxel=0.05).points
+    moving = scene_cloud_for(query, voxel=0.05).points
+    result = align_scans(fixed, moving, up)
+    return target.world @ result.T, f"fitness {result.fitness:.2f}"
 
 
 def load_alignments(path: Path | None) -> dict[str, Any]:

@@ -37,7 +37,7 @@ from epg.mapping.builder import BuildConfig, SequenceInput, build_map, image_bat
 from epg.mapping.grid import GridConfig
 from epg.tasks.index import EmbeddingIndex
 from epg.tasks.query import MapSearch
-from epg.tasks.relocalize import BundleConfig, bundle_estimate, candidate_ids, node_poses
+from epg.tasks.relocalize import BundleConfig, bundle_estimate, candidates_of, node_poses
 
 METHODS = ("anyloc", "anyloc-pca", "simple", "bundle", "icp", "icp-bundle")
 ICP_METHODS = ("icp", "icp-bundle")
@@ -374,12 +374,12 @@ def score(ctx: EvalContext, methods: tuple[str, ...] | None = None, bundle: Bund
                 continue
             frames, middle = ctx.window(q, bundle)
             t0 = time.perf_counter()
-            ids = candidate_ids(search, np.stack([query_emb[k] for k in frames]), k_c)
+            ids, cand_scores = candidates_of(search, np.stack([query_emb[k] for k in frames]), k_c)
             candidates = node_poses(search, ids)
             if name == "icp-bundle":
                 candidates = np.stack([ctx.refine(k, c) for k, c in zip(frames, candidates)])
             odometry = np.stack([query_scenes[k[0]].table.poses[k[1]] for k in frames])
-            result_b = bundle_estimate(candidates, odometry, bundle, ids, name, middle)
+            result_b = bundle_estimate(candidates, odometry, bundle, ids, name, middle, cand_scores)
             compute_s[name] += time.perf_counter() - t0
             estimates[name][q] = (np.stack([m.pose for m in result_b.modes]), result_b.estimate.confidence)
 

@@ -248,3 +248,30 @@ class IcpRefiner:
         prepared = source if isinstance(source, PreparedCloud) else self.prepare(source)
         inits = np.asarray(T_inits, dtype=np.float64).reshape(-1, 4, 4)
         return [self.refine(prepared, T) for T in inits]
+
+
+def align_scans(target_points: ArrayLike, source_points: ArrayLike, up: ArrayLike = (0.0, 0.0, 1.0),
+                yaws_deg: Sequence[float] = (0.0, 90.0, 180.0, 270.0), voxel: float = 0.1,
+                ) -> IcpResult:
+    """The transform that puts a second scan of a room (`source`, its own world frame) onto the
+    first (`target`): GICP from centroid-aligned starts rotated about `up` by each of `yaws_deg`
+    (the paper's ScanNet pairing), keeping the best fit. Rescans share gravity, not heading."""
+    from scipy.spatial.transform import Rotation
+
+    target = np.asarray(target_points, dtype=np.float64).reshape(-1, 3)
+    source = np.asarray(source_points, dtype=np.float64).reshape(-1, 3)
+    refiner = IcpRefiner(target, voxel=voxel, max_correspondence=2.5 * voxel, min_fitness=0.0,
+                         max_jump_m=math.inf, max_jump_deg=360.0, inlier_distance=voxel)
+    prepared = refiner.prepare(source)
+    axis = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+    best: IcpResult | None = None
+    for yaw in yaws_deg:
+        R = Rotation.from_rotvec(np.radians(yaw) * axis).as_matrix()
+        T0 = np.eye(4)
+        T0[:3, :3] = R
+        T0[:3, 3] = target.mean(axis=0) - R @ source.mean(axis=0)
+        result = refiner.refine(prepared, T0)
+        if best is None or result.fitness > best.fitness:
+            best = result
+    assert best is not None
+    return best

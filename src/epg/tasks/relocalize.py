@@ -26,6 +26,8 @@ from epg.tasks.query import MapSearch
 INDOOR_SIGMA_XYZ = 0.45
 OUTDOOR_SIGMA_XYZ = 2.2
 SIGMA_ANG_DEG = 20.0
+SCORE_TEMPERATURE = 0.02
+"""`score` weighting: a candidate 0.02 below its frame's best cosine counts e^-1 as much."""
 
 
 @dataclass(frozen=True)
@@ -42,9 +44,9 @@ class BundleConfig:
     modes: int = 5
     """Distinct modes returned for Recall@K."""
     weighting: str = "rank"
-    """Vote weights: `uniform` (paper), or `rank` (default: 1 / (1 + retrieval rank) of the
+    """Vote weights: `uniform` (paper), `rank` (default: 1 / (1 + retrieval rank) of the
     candidate, so a frame's best match counts most and a sparse map's far-off 5th candidates
-    do not outvote it)."""
+    do not outvote it), or `score` (softmax of each frame's cosine scores, SCORE_TEMPERATURE)."""
     stride: int = 1
     """Use every `stride`-th frame of the query sequence in a bundle (1: K_b consecutive frames,
     as the paper). Protocols space bundle frames about 1/3 s apart: consecutive 30 Hz frames
@@ -139,7 +141,8 @@ def blend_near(votes: NDArray[np.float64], scores: NDArray[np.float64], centre: 
 
 def bundle_estimate(candidates: ArrayLike, odometry: ArrayLike, config: BundleConfig = BundleConfig(),
                     candidate_nodes: ArrayLike | None = None, method: str = "bundle",
-                    middle: int | None = None) -> BundleResult:
+                    middle: int | None = None, candidate_scores: ArrayLike | None = None,
+                    ) -> BundleResult:
     """Spatial Gaussian Votes over a bundle: candidates [K_b, K_c, 4, 4] (NaN rows = no
     candidate), odometry [K_b, 4, 4]; votes are for frame `middle` (default K_b // 2)."""
     C = np.asarray(candidates, dtype=np.float64)
@@ -148,7 +151,14 @@ def bundle_estimate(candidates: ArrayLike, odometry: ArrayLike, config: BundleCo
     nodes = (np.full(votes.shape[0], -1) if candidate_nodes is None
              else np.asarray(candidate_nodes).reshape(-1))
     rank = np.tile(np.arange(C.shape[1]), C.shape[0])
-    weights = 1.0 / (1.0 + rank) if config.weighting == "rank" else np.ones(len(rank))
+    if config.weighting == "rank":
+        weights = 1.0 / (1.0 + rank)
+    elif config.weighting == "score" and candidate_scores is not None:
+        s = np.asarray(candidate_scores, dtype=np.float64)
+        weights = np.exp((s - np.nanmax(s, axis=1, keepdims=True)) / SCORE_TEMPERATURE).reshape(-1)
+        weights = np.nan_to_num(weights)
+    else:
+        weights = np.ones(len(rank))
     valid = np.isfinite(votes).all(axis=(1, 2))
     votes, nodes, weights = votes[valid], nodes[valid], weights[valid]
     scores = vote_scores(votes, config.sigma_xyz, config.sigma_ang_deg, weights)
@@ -163,13 +173,16 @@ def bundle_estimate(candidates: ArrayLike, odometry: ArrayLike, config: BundleCo
     return BundleResult(modes, votes, scores, middle)
 
 
-def candidate_ids(search: MapSearch, embeddings: NDArray[np.float32], k: int,
-                  modality: str = "localization") -> NDArray[np.int64]:
-    """Top-k node ids [n, k] of each embedding row (-1 where the map has fewer nodes)."""
+def candidates_of(search: MapSearch, embeddings: NDArray[np.float32], k: int,
+                  modality: str = "localization") -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Top-k node ids [n, k] of each embedding row (-1 where the map has fewer nodes) and their
+    cosine scores (NaN there)."""
     result = search.index(modality).search(embeddings, k)
     ids = np.full((len(embeddings), k), -1, np.int64)
+    scores = np.full((len(embeddings), k), np.nan)
     ids[:, : result.ids.shape[1]] = result.ids
-    return ids
+    scores[:, : result.ids.shape[1]] = result.scores
+    return ids, scores
 
 
 def node_poses(search: MapSearch, ids: NDArray[np.int64]) -> NDArray[np.float64]:
@@ -194,7 +207,7 @@ def bundle_relocalize(search: MapSearch, embeddings: NDArray[np.float32], odomet
                       middle: int | None = None) -> BundleResult:
     """Bundle (or, with `refine`, ICP-bundle) re-localization of frame `middle` of a bundle
     given each frame's localization embedding [K_b, d] and odometry poses [K_b, 4, 4]."""
-    ids = candidate_ids(search, embeddings, config.k_c)
+    ids, scores = candidates_of(search, embeddings, config.k_c)
     candidates = node_poses(search, ids)
     refined = 0
     if refine is not None:
@@ -204,6 +217,6 @@ def bundle_relocalize(search: MapSearch, embeddings: NDArray[np.float32], odomet
                     candidates[i, j], ok = refine(i, candidates[i, j])
                     refined += int(ok)
     result = bundle_estimate(candidates, odometry, config, ids,
-                             "icp-bundle" if refine is not None else "bundle", middle)
+                             "icp-bundle" if refine is not None else "bundle", middle, scores)
     result.extra["refined"] = refined
     return result
