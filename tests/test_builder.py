@@ -242,3 +242,30 @@ class TestMerge:
                       progress=False)[0]
         with pytest.raises(MapFileError, match="fitted separately"):
             merge_maps(a, b)
+
+
+class TestOnline:
+    def test_live_build_gives_the_offline_map(self) -> None:
+        from epg.mapping.online import OnlineBuilder
+
+        seq = walk_sequence(2500, seed=4)
+        offline, _ = build_map([SequenceInput(seq)], {"localization": ColorHistogramEncoder()},
+                               progress=False)
+        live = OnlineBuilder({"localization": ColorHistogramEncoder()}, batch_size=5)
+        for frame in seq.frames():
+            live.add(frame)
+            assert len(live.frames) <= 7  # only the open visit's best and queued frames stay
+        graph = live.finish()
+        np.testing.assert_array_equal(graph.frame_index, offline.frame_index)
+        np.testing.assert_array_equal(graph.keys, offline.keys)
+        np.testing.assert_array_equal(graph.embeddings["localization"], offline.embeddings["localization"])
+        np.testing.assert_array_equal(graph.edges, offline.edges)
+        stats = graph.build["stats"]
+        assert stats["frames_encoded"] == stats["writes"] >= len(graph)
+
+    def test_a_vocabulary_is_needed_up_front(self) -> None:
+        from epg.errors import EncoderError
+        from epg.mapping.online import OnlineBuilder
+
+        with pytest.raises(EncoderError, match="needs its vocabulary"):
+            OnlineBuilder({"localization": FittedEncoder()})

@@ -122,6 +122,11 @@ class CellSampler:
                           last_time[r])
         return writes
 
+    @property
+    def open_best_frame(self) -> int | None:
+        """Frame number of the best-centred frame of the visit in progress, if any."""
+        return None if self._open is None else self._open[1]
+
     def close(self) -> list[Write]:
         """End the stream: flush the visit in progress."""
         writes: list[Write] = []
