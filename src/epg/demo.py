@@ -33,7 +33,7 @@ from epg.mapping.builder import BuildConfig, SequenceInput, build_map
 from epg.mapping.grid import GridConfig
 from epg.tasks.disambiguate import disambiguate
 from epg.tasks.extract import extract_query
-from epg.tasks.icp import IcpRefiner, frame_cloud
+from epg.tasks.icp import FrameClouds, IcpRefiner
 from epg.tasks.navigate import navigate_to
 from epg.tasks.query import MapSearch, QueryHit
 from epg.tasks.relocalize import BundleConfig, bundle_relocalize
@@ -253,7 +253,7 @@ def _room_of(world: Path, position: tuple[float, float, float]) -> int:
 def _relocalize(search: MapSearch, sequence: FolderSequence, cloud: np.ndarray
                 ) -> tuple[list[list[object]], list[dict[str, float]]]:
     """Simple, bundle and ICP-bundle estimates for bundles centred on RELOC_FRAMES."""
-    refiner = IcpRefiner(cloud)
+    clouds = FrameClouds(IcpRefiner(cloud))
     encoder = search.encoder("localization")
     rows, facts = [], []
     half = BUNDLE.k_b // 2
@@ -265,15 +265,7 @@ def _relocalize(search: MapSearch, sequence: FolderSequence, cloud: np.ndarray
         embeddings = encoder.encode([f.image() for f in frames])
         odometry = np.stack([f.pose for f in frames])
         truth = frames[half].pose
-        clouds: dict[int, Any] = {}
-
-        def refine(i: int, initial: np.ndarray, frames: list = frames, clouds: dict = clouds
-                   ) -> tuple[np.ndarray, bool]:
-            if i not in clouds:
-                clouds[i] = refiner.prepare(frame_cloud(frames[i]))
-            result = refiner.refine(clouds[i], initial)
-            return result.pose, bool(result.accepted)
-
+        refine = clouds.bundle_refine(indices, frames)
         simple = search.graph.poses[search.search("localization", embeddings[half:half + 1], 1)[0][0].node]
         bundle = bundle_relocalize(search, embeddings, odometry, BUNDLE)
         icp = bundle_relocalize(search, embeddings, odometry, BUNDLE, refine)

@@ -145,16 +145,9 @@ def _locate_sequence(args: argparse.Namespace, search: MapSearch) -> int:
     embeddings = search.encoder("localization").encode([f.image() for f in frames])
     refine = None
     if method == "icp-bundle":
-        from epg.tasks.icp import frame_cloud
+        from epg.tasks.icp import FrameClouds
 
-        refiner = _refiner(search.graph, args.cloud)
-        clouds = {}
-
-        def refine(i: int, initial: np.ndarray) -> tuple[np.ndarray, bool]:
-            if i not in clouds:
-                clouds[i] = refiner.prepare(frame_cloud(frames[i]))
-            result = refiner.refine(clouds[i], initial)
-            return result.pose, bool(result.accepted)
+        refine = FrameClouds(_refiner(search.graph, args.cloud)).bundle_refine(range(len(frames)), frames)
 
     result = bundle_relocalize(search, embeddings, table.poses, config, refine)
     extra: dict[str, Any] = {"frame": frames[result.middle].frame_id, "modes": len(result.modes)}

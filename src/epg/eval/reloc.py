@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
+from epg.data.frame import Frame
 from epg.encoders.base import Encoder, create_encoder, l2_normalize
 from epg.errors import EpgError
 from epg.eval.protocol import Protocol, Scene, load_alignments, open_scenes
@@ -35,9 +36,10 @@ from epg.geometry.poses import pose_errors
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.mapping.builder import BuildConfig, SequenceInput, build_map, image_batches
 from epg.mapping.grid import GridConfig
+from epg.tasks.icp import FrameClouds
 from epg.tasks.index import EmbeddingIndex
 from epg.tasks.query import MapSearch
-from epg.tasks.relocalize import BundleConfig, bundle_estimate, candidates_of, node_poses
+from epg.tasks.relocalize import BundleConfig, bundle_relocalize
 
 METHODS = ("anyloc", "anyloc-pca", "simple", "bundle", "icp", "icp-bundle")
 ICP_METHODS = ("icp", "icp-bundle")
@@ -237,9 +239,9 @@ class EvalContext:
     methods: tuple[str, ...]
     notes: list[str]
     timings: dict[str, float]
-    refiner: Any = None
+    clouds: Any = None
+    """`FrameClouds` of the query frames for the ICP methods (each frame prepared once)."""
     cloud_bytes: int = 0
-    prepared: dict[tuple[int, int], Any] = field(default_factory=dict)
 
     def window(self, q: tuple[int, int], bundle: BundleConfig) -> tuple[list[tuple[int, int]], int]:
         """Frames of the bundle around query q (every `stride`-th) and the query's place in it."""
@@ -255,24 +257,10 @@ class EvalContext:
             rows[int(np.argmin(np.abs(np.array(rows) - r)))] = r
         return [(s, x) for x in rows], rows.index(r)
 
-    def prepared_cloud(self, key: tuple[int, int]) -> Any:
-        from epg.tasks.icp import frame_cloud
-
-        if key not in self.prepared:
-            s, r = key
-            frame = self.query_scenes[s].sequence.frame(int(self.query_scenes[s].table.indices[r]))
-            self.prepared[key] = self.refiner.prepare(frame_cloud(frame, voxel=self.options.icp_voxel / 2))
-        return self.prepared[key]
-
-    def refine(self, key: tuple[int, int], initial: NDArray[np.float64]) -> NDArray[np.float64]:
-        """ICP of frame `key`'s depth (camera frame) against the scene cloud (map world) from
-        each initial pose; rejected refinements keep their initial pose."""
-        out = initial.copy()
-        ok = np.isfinite(initial).all(axis=(1, 2))
-        if ok.any():
-            results = self.refiner.refine_many(self.prepared_cloud(key), initial[ok])
-            out[ok] = np.stack([res.pose for res in results])
-        return out
+    def frame_loader(self, key: tuple[int, int]) -> Callable[[], Frame]:
+        """Reads query frame `key` (scene, row) when called."""
+        scene = self.query_scenes[key[0]]
+        return lambda: scene.sequence.frame(int(scene.table.indices[key[1]]))
 
 
 def prepare(protocol: Protocol, options: EvalOptions, progress: bool = True,
@@ -313,7 +301,8 @@ def prepare(protocol: Protocol, options: EvalOptions, progress: bool = True,
         ctx.cache.compute("map", maps, map_rows, "encoding map frames")
     timings["encode_s_per_frame"] = ctx.cache.seconds_per_frame
     if any(m in ICP_METHODS for m in methods):
-        ctx.refiner, ctx.cloud_bytes = _icp_refiner(maps, options, timings, log)
+        refiner, ctx.cloud_bytes = _icp_refiner(maps, options, timings, log)
+        ctx.clouds = FrameClouds(refiner, voxel=options.icp_voxel / 2)
     return ctx
 
 
@@ -367,19 +356,19 @@ def score(ctx: EvalContext, methods: tuple[str, ...] | None = None, bundle: Bund
                 compute_s["simple"] += dt
             if "icp" in methods:
                 t0 = time.perf_counter()
-                estimates["icp"][q] = (ctx.refine(q, graph.poses[ids[:k_c]]), float(result.scores[0][0]))
+                refined = [ctx.clouds.refine(q, ctx.frame_loader(q), T).pose for T in graph.poses[ids[:k_c]]]
+                estimates["icp"][q] = (np.stack(refined), float(result.scores[0][0]))
                 compute_s["icp"] += dt + time.perf_counter() - t0
         for name in ("bundle", "icp-bundle"):
             if name not in methods:
                 continue
             frames, middle = ctx.window(q, bundle)
             t0 = time.perf_counter()
-            ids, cand_scores = candidates_of(search, np.stack([query_emb[k] for k in frames]), k_c)
-            candidates = node_poses(search, ids)
-            if name == "icp-bundle":
-                candidates = np.stack([ctx.refine(k, c) for k, c in zip(frames, candidates)])
+            refine = (ctx.clouds.bundle_refine(frames, [ctx.frame_loader(k) for k in frames])
+                      if name == "icp-bundle" else None)
             odometry = np.stack([query_scenes[k[0]].table.poses[k[1]] for k in frames])
-            result_b = bundle_estimate(candidates, odometry, bundle, ids, name, middle, cand_scores)
+            result_b = bundle_relocalize(search, np.stack([query_emb[k] for k in frames]), odometry,
+                                         bundle, refine, middle)
             compute_s[name] += time.perf_counter() - t0
             estimates[name][q] = (np.stack([m.pose for m in result_b.modes]), result_b.estimate.confidence)
 

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -275,3 +275,29 @@ def align_scans(target_points: ArrayLike, source_points: ArrayLike, up: ArrayLik
             best = result
     assert best is not None
     return best
+
+
+class FrameClouds:
+    """Query frames' depth clouds, each prepared once for `refiner` and kept by key: bundles
+    share frames, and a frame's K_c candidates share its cloud."""
+
+    def __init__(self, refiner: IcpRefiner, voxel: float = 0.05) -> None:
+        self.refiner = refiner
+        self.voxel = voxel
+        self._prepared: dict[Hashable, PreparedCloud] = {}
+
+    def refine(self, key: Hashable, frame: Frame | Callable[[], Frame], T_init: ArrayLike) -> IcpResult:
+        """Refine a guess of frame `key` (`frame` is read only the first time the key is seen)."""
+        if key not in self._prepared:
+            loaded = frame if isinstance(frame, Frame) else frame()
+            self._prepared[key] = self.refiner.prepare(frame_cloud(loaded, voxel=self.voxel))
+        return self.refiner.refine(self._prepared[key], T_init)
+
+    def bundle_refine(self, keys: Sequence[Hashable], frames: Sequence[Frame | Callable[[], Frame]],
+                      ) -> Callable[[int, NDArray[np.float64]], tuple[NDArray[np.float64], bool]]:
+        """The `refine` callback of `bundle_relocalize` for bundle frames `frames` (keys alike)."""
+        def refine(i: int, initial: NDArray[np.float64]) -> tuple[NDArray[np.float64], bool]:
+            result = self.refine(keys[i], frames[i], initial)
+            return result.pose, bool(result.accepted)
+
+        return refine
