@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,8 @@ import pytest
 from epg.cli.main import main
 from epg.errors import DatasetError, EpgError
 from epg.eval.protocol import Protocol, builtin_protocols, open_scenes
-from epg.eval.reloc import EvalOptions, evaluate, precision_by_confidence
+from epg.eval.recall import correct_at_k
+from epg.eval.reloc import EvalOptions, evaluate, precision_by_confidence, prepare
 
 
 class TestProtocols:
@@ -37,6 +39,13 @@ class TestProtocols:
         with pytest.raises(EpgError, match="unknown protocol 'nope'"):
             Protocol.load("nope")
 
+    def test_bad_query_filter_is_refused(self, tmp_path: Path) -> None:
+        raw = json.loads((Path(__file__).parents[1] / "src/epg/eval/protocols/world.json").read_text())
+        path = tmp_path / "p.json"
+        path.write_text(json.dumps({**raw, "query_filter": "nearby"}))
+        with pytest.raises(EpgError, match="query_filter must be one of pose, position"):
+            Protocol.load(path)
+
     def test_cross_sequence_pairs_without_alignment_are_skipped(self, tmp_path: Path) -> None:
         protocol = Protocol.load("kitti-6")
         assert [q["needs_alignment"] for q in protocol.queries] == [False] * 4 + [True] * 2
@@ -58,7 +67,7 @@ class TestRelocOnAWorld:
                      "--pr-curve", str(tmp_path / "pr.png")]) == 0
         assert (tmp_path / "pr.png").read_bytes()[:4] == b"\x89PNG"
         report = json.loads(capsys.readouterr().out)
-        assert report["protocol"] == "world" and report["queries"] > 10
+        assert report["protocol"] == "world" and report["queries"] >= 5
         names = [m["method"] for m in report["methods"]]
         assert names == ["anyloc", "anyloc-pca", "simple", "bundle", "icp", "icp-bundle", "chance"]
         for m in report["methods"]:
@@ -84,6 +93,23 @@ class TestRelocOnAWorld:
                  for q in {r.query for r in report.rows}]
         improved = [s - i for s, i in pairs if s < 0.8]
         assert np.median(improved) > 0  # ICP moves near-enough guesses closer
+
+
+class TestQueryFilter:
+    def test_pose_filter_keeps_only_queries_the_map_can_answer(self, small_world: Path) -> None:
+        protocol = Protocol.load("world")
+        options = EvalOptions(localization="color-histogram", methods=("simple",), data_root=small_world)
+        by_pose = prepare(protocol, options, progress=False)
+        by_position = prepare(replace(protocol, query_filter="position"), options, progress=False)
+        t = protocol.thresholds
+        truth = np.stack([by_pose.query_scenes[s].table.poses[r] for s, r in by_pose.queries])
+        covered = [correct_at_k(by_pose.graph.poses, T, t.coarse_m, t.angle_deg, (len(by_pose.graph),))
+                   for T in truth]
+        assert all(c[len(by_pose.graph)] for c in covered)
+        truth_p = np.stack([by_position.query_scenes[s].table.poses[r] for s, r in by_position.queries])
+        missed = [not correct_at_k(by_position.graph.poses, T, t.coarse_m, t.angle_deg,
+                                   (len(by_position.graph),))[len(by_position.graph)] for T in truth_p]
+        assert any(missed)  # the walks face different ways in places: the position rule keeps those
 
 
 class TestLocate:
@@ -116,3 +142,60 @@ class TestLocate:
         assert main(["locate", str(out)]) == 2
         assert main(["locate", str(out), "--image", str(image), "--depth", str(depth)]) == 2  # no cloud
         assert main(["locate", str(out), "--image", str(image), "--method", "bundle"]) == 2
+
+
+ScanNetPairs = tuple[Path, Path, np.ndarray]
+
+
+@pytest.fixture(scope="module")
+def scannet_pairs(small_world: Path, tmp_path_factory: pytest.TempPathFactory) -> ScanNetPairs:
+    """Two ScanNet-layout scene pairs from two generated worlds (the rescans moved by a known
+    yaw and shift, as real rescans have their own frames) and a 2-pair scannet-16 protocol."""
+    from scipy.spatial.transform import Rotation
+
+    from epg.world.generate import generate_world
+    from tests.layouts import write_scannet_scene
+
+    root = tmp_path_factory.mktemp("scannet")
+    second = root / "world2"
+    generate_world(second, seed=2, rooms=2, frames=400, width=160, height=120)
+    moved = np.eye(4)
+    moved[:3, :3] = Rotation.from_euler("z", 97, degrees=True).as_matrix()
+    moved[:3, 3] = [1.5, -2.0, 0.0]
+    protocol = json.loads((Path(__file__).parents[1] / "src/epg/eval/protocols/scannet-16.json").read_text())
+    protocol["name"] = "scannet-2"
+    protocol["map"], protocol["queries"] = [], []
+    for k, (scene, world) in enumerate((("scene0000", small_world), ("scene0001", second))):
+        write_scannet_scene(world / "walk1", root / "scans" / f"{scene}_00")
+        write_scannet_scene(world / "walk2", root / "scans" / f"{scene}_01", moved)
+        protocol["map"].append({"scene": f"{scene}_00", "path": f"scans/{scene}_00", "format": "scannet",
+                                "frames": None, "offset": [50.0 * k, 0.0, 0.0]})
+        protocol["queries"].append({"scene": f"{scene}_01", "path": f"scans/{scene}_01", "format": "scannet",
+                                    "frames": None, "map_scene": f"{scene}_00"})
+    path = root / "scannet-2.json"
+    path.write_text(json.dumps(protocol))
+    return root, path, moved
+
+
+class TestScanNetProtocol:
+    def test_rescans_are_aligned_to_their_map_scene(self, scannet_pairs: ScanNetPairs) -> None:
+        root, path, moved = scannet_pairs
+        maps, queries, notes = open_scenes(Protocol.load(path), root)
+        assert [m.world[0, 3] for m in maps] == [0.0, 50.0]
+        for m, q in zip(maps, queries, strict=True):
+            expected = m.world @ np.linalg.inv(moved)
+            assert np.abs(q.world[:3, 3] - expected[:3, 3]).max() < 0.05
+            assert np.degrees(np.arccos(np.clip((np.trace(q.world[:3, :3].T @ expected[:3, :3]) - 1) / 2,
+                                                -1, 1))) < 1.0
+        assert len(notes) == 2 and "aligned to scene0000_00 by ICP" in notes[0]
+
+    def test_eval_reloc_on_the_combined_map(self, scannet_pairs: ScanNetPairs,
+                                            capsys: pytest.CaptureFixture) -> None:
+        root, path, _ = scannet_pairs
+        assert main(["eval", "reloc", "--protocol", str(path), "--root", str(root), "--localization",
+                     "color-histogram", "--methods", "simple,bundle,icp-bundle", "--json", "--quiet"]) == 0
+        report = json.loads(capsys.readouterr().out)
+        by = {m["method"]: m for m in report["methods"]}
+        assert report["map"]["nodes"] > 0 and report["queries"] > 10
+        assert by["icp-bundle"]["fine_r1"] > by["chance"]["fine_r1"] + 30
+        assert by["icp-bundle"]["coarse_r1"] >= by["simple"]["coarse_r1"]

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from epg.eval.recall import chance_recall, correct_at_k, near_map, recall_at_k, thin_queries
+from epg.eval.recall import chance_recall, correct_at_k, covered_by_map, recall_at_k, thin_queries
 from epg.geometry.poses import translation
 
 
@@ -39,8 +39,18 @@ class TestCorrectAtK:
 
 class TestQuerySelection:
     def test_queries_far_from_every_node_are_dropped(self) -> None:
-        keep = near_map([[0, 0, 0], [0.7, 0, 0], [0.9, 0, 0], [5, 5, 5]], [[0, 0, 0]], 0.8)
-        assert keep.tolist() == [True, True, False, False]
+        queries = [pose(0), pose(0.7), pose(0.9), pose(5)]
+        assert covered_by_map(queries, [pose(0)], 0.8).tolist() == [True, True, False, False]
+
+    def test_pose_filter_needs_one_node_near_in_place_and_angle(self) -> None:
+        nodes = [pose(0, 0), pose(2, 90)]
+        queries = [pose(0.5, 20), pose(0.5, 90), pose(1.5, 90), pose(1.5, 0)]
+        # the second query is near node 0 in place and node 1 in angle, but no node in both
+        assert covered_by_map(queries, nodes, 0.8, 30.0).tolist() == [True, False, True, False]
+        assert covered_by_map(queries, nodes, 0.8).tolist() == [True, True, True, True]
+
+    def test_empty_map_covers_nothing(self) -> None:
+        assert covered_by_map([pose(0)], np.zeros((0, 4, 4)), 0.8, 30.0).tolist() == [False]
 
     def test_thinning_keeps_poses_apart_in_place_or_direction(self) -> None:
         poses = [pose(0), pose(0.1), pose(0.1, 30), pose(0.35), pose(0.4), pose(0.2, 10)]

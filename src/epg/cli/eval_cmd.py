@@ -11,7 +11,7 @@ from typing import Any
 
 from epg.cli.args import output_path, print_json
 from epg.eval import redundancy
-from epg.eval.protocol import Protocol, builtin_protocols, default_data_root
+from epg.eval.protocol import QUERY_FILTERS, Protocol, builtin_protocols, default_data_root
 from epg.eval.reloc import METHODS, EvalOptions, evaluate, plot_confidence
 from epg.graph.storage import atomic_output
 
@@ -38,6 +38,9 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="frames between bundle frames (protocol's; 1 = consecutive, the paper)")
     r.add_argument("--weighting", choices=["uniform", "rank", "score"], default=None,
                    help="vote weights (protocol's; uniform = the paper)")
+    r.add_argument("--query-filter", choices=list(QUERY_FILTERS), default=None,
+                   help="keep queries with a map node within the coarse distance and angle (pose) "
+                        "or the distance alone (position, the paper's rule); the protocol's by default")
     r.add_argument("--max-queries", type=int, default=None)
     r.add_argument("--alignment", type=Path, default=None, metavar="JSON",
                    help="per-scene 4x4 world transforms for cross-sequence pairs")
@@ -66,6 +69,8 @@ def run_reloc(args: argparse.Namespace) -> int:
                                    ("weighting", args.weighting)) if v is not None}
     if overrides:
         protocol = replace(protocol, bundle=replace(protocol.bundle, **overrides))
+    if args.query_filter:
+        protocol = replace(protocol, query_filter=args.query_filter)
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     unknown = [m for m in methods if m not in METHODS]
     if unknown:

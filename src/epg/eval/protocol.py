@@ -48,6 +48,11 @@ class Protocol:
     bundle: BundleConfig
     alignment: str = "same-frame"
     source: str = ""
+    query_filter: str = "pose"
+    """Which queries are kept before thinning: `pose` (default), those with a map node within
+    the coarse threshold in distance and, when the thresholds set one, angle, so every query
+    has an answer in the map; `position`, distance alone (the paper's rule; the same when the
+    thresholds have no angle)."""
 
     @classmethod
     def load(cls, name_or_path: str | Path) -> Protocol:
@@ -78,9 +83,19 @@ class Protocol:
                 bundle=BundleConfig(k_b=int(b["k_b"]), k_c=int(b["k_c"]), sigma_xyz=float(b["sigma_xyz"]),
                                     sigma_ang_deg=float(b["sigma_ang_deg"]), stride=int(b.get("stride", 1)),
                                     weighting=b.get("weighting", "rank"), estimate=b.get("estimate", "mean")),
-                alignment=raw.get("alignment", "same-frame"), source=source)
+                alignment=raw.get("alignment", "same-frame"), source=source,
+                query_filter=_query_filter(raw.get("query_filter", "pose")))
         except (KeyError, TypeError, ValueError) as exc:
             raise EpgError(f"protocol '{text}' is missing or has a bad field ({exc})") from None
+
+
+QUERY_FILTERS = ("pose", "position")
+
+
+def _query_filter(value: str) -> str:
+    if value not in QUERY_FILTERS:
+        raise ValueError(f"query_filter must be one of {', '.join(QUERY_FILTERS)}, not '{value}'")
+    return value
 
 
 @dataclass
@@ -133,20 +148,20 @@ def open_scenes(protocol: Protocol, root: Path, alignments: dict[str, Any] | Non
     for spec in protocol.queries:
         target = by_name.get(spec.get("map_scene", ""), maps[0] if len(maps) == 1 else None)
         name = spec.get("scene", spec["path"])
-        if name in alignments:
-            world = np.asarray(alignments[name], float)
-        elif spec.get("needs_alignment"):
+        if spec.get("needs_alignment") and name not in alignments:
             notes.append(f"{name}: skipped, needs a world alignment to {spec.get('map_scene')} "
                          "(give it with --alignment FILE)")
             continue
+        seq = _open(spec, root)
+        if name in alignments:
+            world = np.asarray(alignments[name], float)
         elif target is None:
             raise EpgError(f"query scene {name} names no map scene")
         elif protocol.alignment == "icp-4-yaw":
-            world, note = _icp_alignment(target, _open(spec, root))
+            world, note = _icp_alignment(target, seq)
             notes.append(f"{name}: aligned to {target.name} by ICP ({note})")
         else:
             world = target.world
-        seq = _open(spec, root)
         scene = Scene(spec, seq, PoseTable(np.zeros((0, 4, 4)), np.zeros(0), np.zeros(0, np.int64)), world)
         table = seq.pose_table().select(scene.frames)
         scene.table = PoseTable(world @ table.poses, table.timestamps, table.indices)

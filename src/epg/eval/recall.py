@@ -39,14 +39,19 @@ def recall_at_k(correct: ArrayLike) -> float:
     return 100.0 * float(c.mean()) if c.size else 0.0
 
 
-def near_map(query_positions: ArrayLike, map_positions: ArrayLike, max_m: float) -> NDArray[np.bool_]:
-    """Queries within `max_m` of at least one map node (the protocol drops the others)."""
-    q = np.asarray(query_positions, dtype=np.float64).reshape(-1, 3)
-    m = np.asarray(map_positions, dtype=np.float64).reshape(-1, 3)
-    if len(m) == 0:
-        return np.zeros(len(q), bool)
-    dist, _ = cKDTree(m).query(q, k=1)
-    return dist <= max_m
+def covered_by_map(query_poses: ArrayLike, map_poses: ArrayLike, max_m: float,
+                   max_deg: float | None = None) -> NDArray[np.bool_]:
+    """Queries with at least one map node within `max_m` and, when set, `max_deg` of rotation:
+    the queries the map can answer under that threshold (the protocol drops the others)."""
+    Q = np.asarray(query_poses, dtype=np.float64).reshape(-1, 4, 4)
+    M = np.asarray(map_poses, dtype=np.float64).reshape(-1, 4, 4)
+    if len(M) == 0:
+        return np.zeros(len(Q), bool)
+    near = cKDTree(M[:, :3, 3]).query_ball_point(Q[:, :3, 3], max_m)
+    if max_deg is None:
+        return np.array([len(n) > 0 for n in near])
+    return np.array([len(n) > 0 and bool(np.any(pose_errors(M[n], T)[1] <= max_deg))
+                     for T, n in zip(Q, near, strict=True)])
 
 
 def thin_queries(poses: ArrayLike, min_distance_m: float, min_angle_deg: float) -> NDArray[np.int64]:

@@ -31,7 +31,7 @@ from epg.data.frame import Frame
 from epg.encoders.base import Encoder, create_encoder, l2_normalize
 from epg.errors import EpgError
 from epg.eval.protocol import Protocol, Scene, load_alignments, open_scenes
-from epg.eval.recall import chance_recall, correct_at_k, near_map, thin_queries
+from epg.eval.recall import chance_recall, correct_at_k, covered_by_map, thin_queries
 from epg.geometry.poses import pose_errors
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.mapping.builder import BuildConfig, SequenceInput, build_map, image_batches
@@ -129,14 +129,16 @@ class EvalReport:
     def to_json(self) -> dict[str, Any]:
         return {"protocol": self.protocol.name, "encoder": self.encoder, "queries": self.queries,
                 "thresholds": asdict(self.protocol.thresholds),
+                "query_filter": self.protocol.query_filter,
                 "methods": [asdict(m) for m in self.methods], "map": self.map_info,
                 "notes": self.notes, "timings": self.timings}
 
     def markdown(self) -> str:
         t = self.protocol.thresholds
         ang = f", {t.angle_deg:g} deg" if t.angle_deg is not None else ""
-        lines = [f"Re-localization on {self.protocol.name} ({self.queries} queries, encoder "
-                 f"{self.encoder}; coarse {t.coarse_m:g} m{ang}, fine {t.fine_m:g} m{ang})", "",
+        lines = [f"Re-localization on {self.protocol.name} ({self.queries} queries, "
+                 f"{self.protocol.query_filter} filter, encoder {self.encoder}; "
+                 f"coarse {t.coarse_m:g} m{ang}, fine {t.fine_m:g} m{ang})", "",
                  "| method | coarse R@1 | coarse R@5 | fine R@1 | fine R@5 | descriptors | size | s/query |",
                  "|---|---|---|---|---|---|---|---|"]
         for m in self.methods:
@@ -174,13 +176,19 @@ def precision_by_confidence(confidence: NDArray[np.float64], correct: NDArray[np
 
 
 def _select_queries(protocol: Protocol, scenes: list[Scene], graph: EmbeddingPoseGraph,
-                    max_queries: int | None) -> list[tuple[int, int]]:
+                    max_queries: int | None, log: Callable[[str], None] = lambda _m: None,
+                    ) -> list[tuple[int, int]]:
     """(scene, row) of the queries kept by the protocol's filtering and thinning."""
+    t = protocol.thresholds
+    max_deg = t.angle_deg if protocol.query_filter == "pose" else None
     picked: list[tuple[int, int]] = []
     for s, scene in enumerate(scenes):
         poses = scene.table.poses
-        near = np.flatnonzero(near_map(poses[:, :3, 3], graph.positions, protocol.thresholds.coarse_m))
-        kept = near[thin_queries(poses[near], protocol.thin_distance_m, protocol.thin_angle_deg)]
+        covered = np.flatnonzero(covered_by_map(poses, graph.poses, t.coarse_m, max_deg))
+        kept = covered[thin_queries(poses[covered], protocol.thin_distance_m, protocol.thin_angle_deg)]
+        log(f"{scene.name}: {len(poses)} frames, {len(covered)} with a map node within "
+            f"{t.coarse_m:g} m{f' and {max_deg:g} deg' if max_deg is not None else ''}, "
+            f"{len(kept)} after thinning")
         picked += [(s, int(r)) for r in kept]
     if max_queries is not None and len(picked) > max_queries:
         step = len(picked) / max_queries
@@ -287,7 +295,7 @@ def prepare(protocol: Protocol, options: EvalOptions, progress: bool = True,
         notes.append("icp methods skipped: the protocol's scenes have no depth")
         methods = tuple(m for m in methods if m not in ICP_METHODS)
 
-    queries = _select_queries(protocol, query_scenes, graph, options.max_queries)
+    queries = _select_queries(protocol, query_scenes, graph, options.max_queries, log)
     log(f"{len(queries)} queries after filtering and thinning; map has {len(graph)} nodes")
     map_rows = [(s, r) for s, scene in enumerate(maps) for r in range(len(scene.table))]
     ctx = EvalContext(protocol, options, maps, query_scenes, graph, search, encoder, queries,

@@ -1,0 +1,52 @@
+"""Dataset layouts written from a generated world, so protocols for datasets we cannot ship
+(ScanNet, KITTI) run end to end through their real readers."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from epg.data.folder import FolderSequence
+
+
+def _link(source: Path, target: Path) -> None:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    os.symlink(source.resolve(), target)
+
+
+def _transformed_mesh(mesh: Path, out: Path, transform: NDArray[np.float64]) -> None:
+    import plyfile
+
+    data = plyfile.PlyData.read(str(mesh))
+    vertex = data["vertex"].data
+    xyz = np.stack([vertex[a] for a in "xyz"], axis=1).astype(np.float64)
+    moved = xyz @ transform[:3, :3].T + transform[:3, 3]
+    for i, a in enumerate("xyz"):
+        vertex[a] = moved[:, i].astype(vertex[a].dtype)
+    data.write(str(out))
+
+
+def write_scannet_scene(walk: Path, out: Path, transform: NDArray[np.float64] | None = None) -> Path:
+    """A SensReader-style ScanNet scene folder `out` (color/ depth/ pose/ intrinsic/ and
+    `<name>_vh_clean_2.ply`) from a world walk, its whole world moved by `transform` (a rescan
+    has its own frame)."""
+    T = np.eye(4) if transform is None else np.asarray(transform, dtype=np.float64)
+    seq = FolderSequence(walk)
+    K = np.eye(4)
+    K[:3, :3] = seq.intrinsics.K
+    (out / "intrinsic").mkdir(parents=True)
+    (out / "pose").mkdir()
+    for name in ("intrinsic_color.txt", "intrinsic_depth.txt"):
+        np.savetxt(out / "intrinsic" / name, K)
+    for i in range(seq.num_frames):
+        frame = seq.frame(i)
+        _link(frame.image_path, out / "color" / f"{i}.jpg")
+        assert frame.depth_path is not None
+        _link(frame.depth_path, out / "depth" / f"{i}.png")
+        np.savetxt(out / "pose" / f"{i}.txt", T @ frame.pose)
+    assert seq.scene_mesh_path is not None
+    _transformed_mesh(seq.scene_mesh_path, out / f"{out.name}_vh_clean_2.ply", T)
+    return out
