@@ -50,3 +50,28 @@ def write_scannet_scene(walk: Path, out: Path, transform: NDArray[np.float64] | 
     assert seq.scene_mesh_path is not None
     _transformed_mesh(seq.scene_mesh_path, out / f"{out.name}_vh_clean_2.ply", T)
     return out
+
+
+def write_kitti_sequence(walks: list[Path], root: Path, number: str) -> NDArray[np.float64]:
+    """KITTI odometry sequence `root/sequences/<number>` (image_2 PNGs, calib.txt, times.txt)
+    and `root/poses/<number>.txt` from world walks played one after the other, in the world of
+    the first camera as KITTI stores it. Returns that first camera's world pose."""
+    import cv2
+
+    seqs = [FolderSequence(w) for w in walks]
+    frames = [s.frame(i) for s in seqs for i in range(s.num_frames)]
+    first = frames[0].pose
+    out = root / "sequences" / number
+    (out / "image_2").mkdir(parents=True)
+    (root / "poses").mkdir(exist_ok=True)
+    K = seqs[0].intrinsics.K
+    P = np.hstack([K, np.zeros((3, 1))]).ravel()
+    (out / "calib.txt").write_text("".join(f"P{k}: " + " ".join(f"{v:.6e}" for v in P) + "\n"
+                                           for k in range(4)))
+    rows = []
+    for i, frame in enumerate(frames):
+        cv2.imwrite(str(out / "image_2" / f"{i:06d}.png"), cv2.imread(str(frame.image_path)))
+        rows.append(" ".join(f"{v:.9e}" for v in (np.linalg.inv(first) @ frame.pose)[:3].ravel()))
+    (root / "poses" / f"{number}.txt").write_text("\n".join(rows) + "\n")
+    (out / "times.txt").write_text("".join(f"{i / 10:.6e}\n" for i in range(len(frames))))
+    return first

@@ -11,10 +11,12 @@ import numpy as np
 import pytest
 
 from epg.cli.main import main
+from epg.data.folder import FolderSequence
 from epg.errors import DatasetError, EpgError
 from epg.eval.protocol import Protocol, builtin_protocols, open_scenes
 from epg.eval.recall import correct_at_k
 from epg.eval.reloc import EvalOptions, evaluate, precision_by_confidence, prepare
+from epg.geometry.poses import translation
 
 
 class TestProtocols:
@@ -199,3 +201,63 @@ class TestScanNetProtocol:
         assert report["map"]["nodes"] > 0 and report["queries"] > 10
         assert by["icp-bundle"]["fine_r1"] > by["chance"]["fine_r1"] + 30
         assert by["icp-bundle"]["coarse_r1"] >= by["simple"]["coarse_r1"]
+
+
+KittiRoot = tuple[Path, Path, dict]
+
+
+@pytest.fixture(scope="module")
+def kitti_root(small_world: Path, tmp_path_factory: pytest.TempPathFactory) -> KittiRoot:
+    """KITTI layout: sequence 00 = walk1 then walk2 (a pair split inside one sequence, like
+    pairs 1-4) and 01 = walk2 alone in its own frame (a cross-sequence pair, like 5-6), with
+    the 01 -> 00 world transform a GPS alignment would give; a 2-pair kitti-6 protocol."""
+    from tests.layouts import write_kitti_sequence
+
+    root = tmp_path_factory.mktemp("kitti")
+    first00 = write_kitti_sequence([small_world / "walk1", small_world / "walk2"], root, "00")
+    first01 = write_kitti_sequence([small_world / "walk2"], root, "01")
+    n = len(FolderSequence(small_world / "walk1").pose_table().poses)
+    protocol = json.loads((Path(__file__).parents[1] / "src/epg/eval/protocols/kitti-6.json").read_text())
+    protocol.update(name="kitti-2", thresholds={"coarse_m": 0.8, "fine_m": 0.3, "angle_deg": 30.0},
+                    thin={"min_distance_m": 0.3, "min_angle_deg": 20.0},
+                    grid={"dl": 0.4, "dtheta_deg": 30.0, "dphi_deg": 30.0})
+    protocol["bundle"].update(sigma_xyz=0.45, stride=10)
+    protocol["map"] = [{"scene": f"seq00[0:{n}]", "path": "sequences/00", "format": "kitti",
+                        "frames": [0, n], "offset": [100.0, 0.0, 0.0], "sequence": "00"}]
+    protocol["queries"] = [
+        {"scene": f"seq00[{n}:]", "path": "sequences/00", "format": "kitti", "frames": [n, 2 * n],
+         "map_scene": f"seq00[0:{n}]", "sequence": "00", "needs_alignment": False},
+        {"scene": "seq01", "path": "sequences/01", "format": "kitti", "frames": None,
+         "map_scene": f"seq00[0:{n}]", "sequence": "01", "needs_alignment": True}]
+    path = root / "kitti-2.json"
+    path.write_text(json.dumps(protocol))
+    world00 = translation([100.0, 0.0, 0.0])
+    alignment = {"01": (world00 @ np.linalg.inv(first00) @ first01).tolist()}
+    return root, path, alignment
+
+
+class TestKittiProtocol:
+    def _run(self, root: Path, protocol: Path, extra: list[str], capsys: pytest.CaptureFixture) -> dict:
+        assert main(["eval", "reloc", "--protocol", str(protocol), "--root", str(root), "--localization",
+                     "color-histogram", "--json", "--quiet", *extra]) == 0
+        return json.loads(capsys.readouterr().out)
+
+    def test_cross_sequence_pair_waits_for_an_alignment(self, kitti_root: KittiRoot, tmp_path: Path,
+                                                        capsys: pytest.CaptureFixture) -> None:
+        root, protocol, alignment = kitti_root
+        alone = self._run(root, protocol, [], capsys)
+        assert any("seq01: skipped, needs a world alignment" in n for n in alone["notes"])
+        assert any("icp methods skipped" in n for n in alone["notes"])
+        assert [m["method"] for m in alone["methods"]] == ["anyloc", "anyloc-pca", "simple", "bundle",
+                                                           "chance"]
+        file = tmp_path / "gps.json"
+        file.write_text(json.dumps(alignment))
+        both = self._run(root, protocol, ["--alignment", str(file)], capsys)
+        assert not any("seq01" in n for n in both["notes"])
+        # seq01 replays the query half of seq00: aligned, it adds the same queries again
+        assert both["queries"] == 2 * alone["queries"] > 10
+        by_alone = {m["method"]: m for m in alone["methods"]}
+        by_both = {m["method"]: m for m in both["methods"]}
+        for method in ("simple", "anyloc"):
+            assert by_both[method]["coarse_r1"] == pytest.approx(by_alone[method]["coarse_r1"], abs=1e-6)
+        assert by_both["simple"]["coarse_r1"] > by_both["chance"]["coarse_r1"] + 20

@@ -43,7 +43,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                         "or the distance alone (position, the paper's rule); the protocol's by default")
     r.add_argument("--max-queries", type=int, default=None)
     r.add_argument("--alignment", type=Path, default=None, metavar="JSON",
-                   help="per-scene 4x4 world transforms for cross-sequence pairs")
+                   help="4x4 world transforms by scene name or sequence (e.g. KITTI \"07\" from GPS) "
+                        "for cross-sequence pairs")
     r.add_argument("--device", default=None)
     r.add_argument("--json", action="store_true", help="print JSON instead of the table")
     r.add_argument("--csv", type=output_path, metavar="PATH", help="per-query results")

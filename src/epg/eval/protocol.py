@@ -136,8 +136,8 @@ def open_scenes(protocol: Protocol, root: Path, alignments: dict[str, Any] | Non
     by_name: dict[str, Scene] = {}
     for spec in protocol.map:
         seq = _open(spec, root)
-        world = np.asarray(alignments.get(spec.get("scene")), float) if spec.get("scene") in alignments \
-            else translation(spec.get("offset", (0, 0, 0)))
+        aligned = _alignment_of(spec, alignments)
+        world = aligned if aligned is not None else translation(spec.get("offset", (0, 0, 0)))
         scene = Scene(spec, seq, PoseTable(np.zeros((0, 4, 4)), np.zeros(0), np.zeros(0, np.int64)), world)
         table = seq.pose_table().select(scene.frames)
         scene.table = PoseTable(world @ table.poses, table.timestamps, table.indices)
@@ -148,13 +148,14 @@ def open_scenes(protocol: Protocol, root: Path, alignments: dict[str, Any] | Non
     for spec in protocol.queries:
         target = by_name.get(spec.get("map_scene", ""), maps[0] if len(maps) == 1 else None)
         name = spec.get("scene", spec["path"])
-        if spec.get("needs_alignment") and name not in alignments:
+        aligned = _alignment_of(spec, alignments)
+        if spec.get("needs_alignment") and aligned is None:
             notes.append(f"{name}: skipped, needs a world alignment to {spec.get('map_scene')} "
                          "(give it with --alignment FILE)")
             continue
         seq = _open(spec, root)
-        if name in alignments:
-            world = np.asarray(alignments[name], float)
+        if aligned is not None:
+            world = aligned
         elif target is None:
             raise EpgError(f"query scene {name} names no map scene")
         elif protocol.alignment == "icp-4-yaw":
@@ -181,8 +182,17 @@ def _icp_alignment(target: Scene, query: PosedSequence) -> tuple[NDArray[np.floa
     return target.world @ result.T, f"fitness {result.fitness:.2f}"
 
 
+def _alignment_of(spec: dict[str, Any], alignments: dict[str, Any]) -> NDArray[np.float64] | None:
+    """The world transform given for a protocol scene, by its scene name or its sequence."""
+    for key in (spec.get("scene"), spec.get("sequence")):
+        if key is not None and key in alignments:
+            return np.asarray(alignments[key], dtype=np.float64)
+    return None
+
+
 def load_alignments(path: Path | None) -> dict[str, Any]:
-    """`{scene name: 4x4 world transform}` from a JSON file (ScanNet/KITTI world alignment)."""
+    """`{scene name or sequence: 4x4 world transform}` from a JSON file (ScanNet/KITTI world
+    alignment, e.g. from GPS)."""
     if path is None:
         return {}
     try:
