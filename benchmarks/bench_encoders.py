@@ -29,7 +29,7 @@ import resource
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -120,18 +120,28 @@ def print_recall_table(rows: list[tuple[str, dict[str, float]]]) -> None:
         print(f"{label:34s} " + " ".join(f"{r[c]:13.1f}" for c in cols))
 
 
+def usable_encoders(names: Sequence[str], device: str | None) -> Iterator[tuple[str, Encoder]]:
+    """The named encoders that can run here; the others are reported as skipped, with why."""
+    for name in names:
+        try:
+            enc = create_encoder(name, **({"device": device} if device else {}))
+        except EpgError as exc:
+            print(f"{name}: skipped, {exc}")
+            continue
+        if not type(enc).weights_available():
+            print(f"{name}: skipped, {enc.weights_source()}")
+            continue
+        yield name, enc
+
+
 def bench_recall(split: Split, names: Sequence[str], device: str | None) -> None:
     chance, bound = chance_and_bound(split)
     print(f"\n## Recall, 7-Scenes RedKitchen: {len(split.db)} database frames, "
           f"{len(split.queries)} queries (R@K %)")
     rows: list[tuple[str, dict[str, float]]] = [("chance (random database frame)", chance),
                                                 ("bound (query has a correct frame)", bound)]
-    for name in names:
+    for name, enc in usable_encoders(names, device):
         try:
-            enc = create_encoder(name, **({"device": device} if device else {}))
-            if not type(enc).weights_available():
-                print(f"{name}: skipped, {enc.weights_source()}")
-                continue
             t0 = time.perf_counter()
             enc.fit_prior(split.db_images)
             db_raw = enc.map_features(split.db_images)
@@ -208,12 +218,8 @@ def bench_captions(names: Sequence[str], device: str | None) -> None:
     captions = [c for _, _, c in photos]
     print(f"\n## Photo -> caption, {len(photos)} photos from package sample data "
           "(right caption ranked first among all)")
-    for name in names:
+    for name, enc in usable_encoders(names, device):
         try:
-            enc = create_encoder(name, **({"device": device} if device else {}))
-            if not type(enc).weights_available():
-                print(f"{name}: skipped, {enc.weights_source()}")
-                continue
             scores = enc.encode([p for _, p, _ in photos]) @ enc.encode_text(captions).T
         except EpgError as exc:
             print(f"{name}: skipped, {exc}")

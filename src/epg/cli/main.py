@@ -11,7 +11,7 @@ import importlib
 import os
 import signal
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from types import FrameType
 
 from epg import __version__
@@ -59,22 +59,27 @@ def make_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run the CLI; returns the exit status (0 ok, 2 user error, 130 interrupted)."""
+def run_command(name: str, run: Callable[[], int | None]) -> int:
+    """Run a command the way every epg entry point does: a user error is one line on stderr
+    and exit 2, Ctrl-C or SIGTERM exit 130, a closed output pipe is not an error."""
     signal.signal(signal.SIGTERM, _raise_interrupt)
-    parser = make_parser()
-    args = parser.parse_args(argv)
     try:
-        return int(args._run(args) or 0)
+        return int(run() or 0)
     except EpgError as exc:
-        print(f"epg {args.command}: error: {exc}", file=sys.stderr)
+        print(f"{name}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"epg {args.command}: interrupted", file=sys.stderr)
+        print(f"{name}: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:  # output piped into a reader that stopped early (`| head`)
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI; returns the exit status (0 ok, 2 user error, 130 interrupted)."""
+    args = make_parser().parse_args(argv)
+    return run_command(f"epg {args.command}", lambda: args._run(args))
 
 
 if __name__ == "__main__":

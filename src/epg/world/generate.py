@@ -304,20 +304,13 @@ def _replace(tmp: Path, out_dir: Path) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """`python -m epg.world.generate`: the same options as `epg world generate`."""
     from epg.cli import world_cmd
-    from epg.cli.main import OneLineErrorParser
+    from epg.cli.main import OneLineErrorParser, run_command
 
     parser = OneLineErrorParser(prog="python -m epg.world.generate",
                                 description=world_cmd.GENERATE_DESCRIPTION)
     world_cmd.add_generate_arguments(parser)
     args: argparse.Namespace = parser.parse_args(argv)
-    try:
-        return world_cmd.run_generate(args, isolate=False)
-    except EpgError as exc:
-        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{parser.prog}: interrupted", file=sys.stderr)
-        return 130
+    return run_command(parser.prog, lambda: world_cmd.run_generate(args, isolate=False))
 
 
 if __name__ == "__main__":
