@@ -153,10 +153,10 @@ ScanNetPairs = tuple[Path, Path, np.ndarray]
 def scannet_pairs(small_world: Path, tmp_path_factory: pytest.TempPathFactory) -> ScanNetPairs:
     """Two ScanNet-layout scene pairs from two generated worlds (the rescans moved by a known
     yaw and shift, as real rescans have their own frames) and a 2-pair scannet-16 protocol."""
+    from layouts import write_scannet_scene
     from scipy.spatial.transform import Rotation
 
     from epg.world.generate import generate_world
-    from tests.layouts import write_scannet_scene
 
     root = tmp_path_factory.mktemp("scannet")
     second = root / "world2"
@@ -211,7 +211,7 @@ def kitti_root(small_world: Path, tmp_path_factory: pytest.TempPathFactory) -> K
     """KITTI layout: sequence 00 = walk1 then walk2 (a pair split inside one sequence, like
     pairs 1-4) and 01 = walk2 alone in its own frame (a cross-sequence pair, like 5-6), with
     the 01 -> 00 world transform a GPS alignment would give; a 2-pair kitti-6 protocol."""
-    from tests.layouts import write_kitti_sequence
+    from layouts import write_kitti_sequence
 
     root = tmp_path_factory.mktemp("kitti")
     first00 = write_kitti_sequence([small_world / "walk1", small_world / "walk2"], root, "00")
