@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 from pathlib import Path
 
 import numpy as np
@@ -11,22 +10,11 @@ import pytest
 from epg.data.frame import read_rgb
 from epg.encoders.base import Encoder, create_encoder
 
-pytestmark = pytest.mark.realdata
+pytestmark = [pytest.mark.realdata, pytest.mark.usefixtures("no_network")]
 
 FIT_FRAMES = list(range(10, 1000, 50))
 ANCHORS = (100, 400, 500)
 """Frames whose +300 frame lies more than 1 m away (the camera loops around one table)."""
-
-
-@pytest.fixture(autouse=True)
-def no_network(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Any socket connection fails the test: nothing may be downloaded."""
-
-    def refuse(*args: object, **kwargs: object) -> None:
-        raise AssertionError(f"network access attempted: {args[1:] or kwargs}")
-
-    monkeypatch.setattr(socket.socket, "connect", refuse)
-    monkeypatch.setattr(socket, "create_connection", refuse)
 
 
 def frame(root: Path, i: int) -> np.ndarray:

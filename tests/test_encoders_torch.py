@@ -4,7 +4,6 @@ clip (tiny random open_clip model saved to disk and loaded through the real code
 from __future__ import annotations
 
 import json
-import socket
 from pathlib import Path
 
 import numpy as np
@@ -18,14 +17,8 @@ from epg.errors import EncoderError  # noqa: E402
 
 
 @pytest.fixture(autouse=True)
-def no_network(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    """Fail any socket connection, and point the weight caches at an empty folder."""
-
-    def refuse(*args: object, **kwargs: object) -> None:
-        raise AssertionError(f"network access attempted: {args[1:] or kwargs}")
-
-    monkeypatch.setattr(socket.socket, "connect", refuse)
-    monkeypatch.setattr(socket, "create_connection", refuse)
+def offline(no_network: None, monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """No network, and the weight caches pointed at an empty folder."""
     import huggingface_hub.constants as hf_constants
 
     monkeypatch.setattr(hf_constants, "HF_HUB_CACHE", str(tmp_path / "hf-cache"))

@@ -13,9 +13,9 @@ import pytest
 from epg.cli.main import main
 from epg.data.folder import FolderSequence
 from epg.errors import DatasetError, EpgError
-from epg.eval.protocol import Protocol, builtin_protocols, open_scenes
-from epg.eval.recall import correct_at_k
-from epg.eval.reloc import EvalOptions, evaluate, precision_by_confidence, prepare
+from epg.eval.protocol import Protocol, builtin_protocol_data, builtin_protocols, open_scenes
+from epg.eval.recall import within
+from epg.eval.reloc import EvalOptions, evaluate, precision_by_confidence, prepare, select_queries
 from epg.geometry.poses import translation
 
 
@@ -42,7 +42,7 @@ class TestProtocols:
             Protocol.load("nope")
 
     def test_bad_query_filter_is_refused(self, tmp_path: Path) -> None:
-        raw = json.loads((Path(__file__).parents[1] / "src/epg/eval/protocols/world.json").read_text())
+        raw = builtin_protocol_data("world")
         path = tmp_path / "p.json"
         path.write_text(json.dumps({**raw, "query_filter": "nearby"}))
         with pytest.raises(EpgError, match="query_filter must be one of pose, position"):
@@ -101,17 +101,17 @@ class TestQueryFilter:
     def test_pose_filter_keeps_only_queries_the_map_can_answer(self, small_world: Path) -> None:
         protocol = Protocol.load("world")
         options = EvalOptions(localization="color-histogram", methods=("simple",), data_root=small_world)
-        by_pose = prepare(protocol, options, progress=False)
-        by_position = prepare(replace(protocol, query_filter="position"), options, progress=False)
-        t = protocol.thresholds
-        truth = np.stack([by_pose.query_scenes[s].table.poses[r] for s, r in by_pose.queries])
-        covered = [correct_at_k(by_pose.graph.poses, T, t.coarse_m, t.angle_deg, (len(by_pose.graph),))
-                   for T in truth]
-        assert all(c[len(by_pose.graph)] for c in covered)
-        truth_p = np.stack([by_position.query_scenes[s].table.poses[r] for s, r in by_position.queries])
-        missed = [not correct_at_k(by_position.graph.poses, T, t.coarse_m, t.angle_deg,
-                                   (len(by_position.graph),))[len(by_position.graph)] for T in truth_p]
-        assert any(missed)  # the walks face different ways in places: the position rule keeps those
+        ctx = prepare(protocol, options, progress=False)
+        t, nodes = protocol.thresholds, ctx.graph.poses
+
+        def answerable(queries: list[tuple[int, int]]) -> list[bool]:
+            return [bool(within(nodes, ctx.query_scenes[s].table.poses[r], t.coarse_m, t.angle_deg).any())
+                    for s, r in queries]
+
+        assert all(answerable(ctx.queries))
+        by_position = select_queries(replace(protocol, query_filter="position"), ctx.query_scenes,
+                                     ctx.graph, None)
+        assert not all(answerable(by_position))  # the walks face different ways in places
 
 
 class TestLocate:
@@ -164,7 +164,7 @@ def scannet_pairs(small_world: Path, tmp_path_factory: pytest.TempPathFactory) -
     moved = np.eye(4)
     moved[:3, :3] = Rotation.from_euler("z", 97, degrees=True).as_matrix()
     moved[:3, 3] = [1.5, -2.0, 0.0]
-    protocol = json.loads((Path(__file__).parents[1] / "src/epg/eval/protocols/scannet-16.json").read_text())
+    protocol = builtin_protocol_data("scannet-16")
     protocol["name"] = "scannet-2"
     protocol["map"], protocol["queries"] = [], []
     for k, (scene, world) in enumerate((("scene0000", small_world), ("scene0001", second))):
@@ -217,7 +217,7 @@ def kitti_root(small_world: Path, tmp_path_factory: pytest.TempPathFactory) -> K
     first00 = write_kitti_sequence([small_world / "walk1", small_world / "walk2"], root, "00")
     first01 = write_kitti_sequence([small_world / "walk2"], root, "01")
     n = len(FolderSequence(small_world / "walk1").pose_table().poses)
-    protocol = json.loads((Path(__file__).parents[1] / "src/epg/eval/protocols/kitti-6.json").read_text())
+    protocol = builtin_protocol_data("kitti-6")
     protocol.update(name="kitti-2", thresholds={"coarse_m": 0.8, "fine_m": 0.3, "angle_deg": 30.0},
                     thin={"min_distance_m": 0.3, "min_angle_deg": 20.0},
                     grid={"dl": 0.4, "dtheta_deg": 30.0, "dphi_deg": 30.0})

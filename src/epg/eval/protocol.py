@@ -30,6 +30,11 @@ def builtin_protocols() -> list[str]:
                   if p.name.endswith(".json"))
 
 
+def builtin_protocol_data(name: str) -> dict[str, Any]:
+    """The JSON of a built-in protocol, as a dict (a starting point for a custom protocol)."""
+    return json.loads(resources.files("epg.eval.protocols").joinpath(f"{name}.json").read_text())
+
+
 def default_data_root() -> Path:
     return Path(os.environ.get("EPG_DATA", "../shared/data"))
 
@@ -59,7 +64,7 @@ class Protocol:
         """A built-in protocol by name, or a protocol JSON file."""
         text = str(name_or_path)
         if text in builtin_protocols():
-            raw = json.loads(resources.files("epg.eval.protocols").joinpath(f"{text}.json").read_text())
+            raw = builtin_protocol_data(text)
             source = f"built-in:{text}"
         else:
             path = Path(text)
@@ -122,6 +127,14 @@ def _open(spec: dict[str, Any], root: Path) -> PosedSequence:
     return open_sequence(root / spec["path"], spec.get("format", "auto"))
 
 
+def _placed(spec: dict[str, Any], seq: PosedSequence, world: NDArray[np.float64]) -> Scene:
+    """The scene of `spec` with its selected frames' poses moved into the map world by `world`."""
+    scene = Scene(spec, seq, PoseTable(np.zeros((0, 4, 4)), np.zeros(0), np.zeros(0, np.int64)), world)
+    table = seq.pose_table().select(scene.frames)
+    scene.table = PoseTable(world @ table.poses, table.timestamps, table.indices)
+    return scene
+
+
 def open_scenes(protocol: Protocol, root: Path, alignments: dict[str, Any] | None = None,
                 ) -> tuple[list[Scene], list[Scene], list[str]]:
     """The protocol's map and query scenes under `root` (missing ones listed in one error),
@@ -138,9 +151,7 @@ def open_scenes(protocol: Protocol, root: Path, alignments: dict[str, Any] | Non
         seq = _open(spec, root)
         aligned = _alignment_of(spec, alignments)
         world = aligned if aligned is not None else translation(spec.get("offset", (0, 0, 0)))
-        scene = Scene(spec, seq, PoseTable(np.zeros((0, 4, 4)), np.zeros(0), np.zeros(0, np.int64)), world)
-        table = seq.pose_table().select(scene.frames)
-        scene.table = PoseTable(world @ table.poses, table.timestamps, table.indices)
+        scene = _placed(spec, seq, world)
         maps.append(scene)
         by_name[scene.name] = scene
     queries: list[Scene] = []
@@ -163,10 +174,7 @@ def open_scenes(protocol: Protocol, root: Path, alignments: dict[str, Any] | Non
             notes.append(f"{name}: aligned to {target.name} by ICP ({note})")
         else:
             world = target.world
-        scene = Scene(spec, seq, PoseTable(np.zeros((0, 4, 4)), np.zeros(0), np.zeros(0, np.int64)), world)
-        table = seq.pose_table().select(scene.frames)
-        scene.table = PoseTable(world @ table.poses, table.timestamps, table.indices)
-        queries.append(scene)
+        queries.append(_placed(spec, seq, world))
     return maps, queries, notes
 
 

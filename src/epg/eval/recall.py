@@ -20,16 +20,20 @@ class Thresholds:
     angle_deg: float | None = None
 
 
-def correct_at_k(estimates: ArrayLike, truth: ArrayLike, max_m: float, max_deg: float | None,
-                 ks: tuple[int, ...] = (1, 5)) -> dict[int, bool]:
-    """Whether one of the first k estimates ([n, 4, 4], best first) is within the thresholds."""
-    E = np.asarray(estimates, dtype=np.float64).reshape(-1, 4, 4)
-    if E.shape[0] == 0:
-        return {k: False for k in ks}
-    dxyz, dang = pose_errors(E, np.repeat(np.asarray(truth, np.float64)[None], len(E), 0))
+def within(poses: ArrayLike, truth: ArrayLike, max_m: float, max_deg: float | None) -> NDArray[np.bool_]:
+    """Which poses ([n, 4, 4]) are within `max_m` of `truth` and, when set, `max_deg` of rotation."""
+    P = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    dxyz, dang = pose_errors(P, np.repeat(np.asarray(truth, np.float64).reshape(1, 4, 4), len(P), 0))
     ok = dxyz <= max_m
     if max_deg is not None:
         ok &= dang <= max_deg
+    return ok
+
+
+def correct_at_k(estimates: ArrayLike, truth: ArrayLike, max_m: float, max_deg: float | None,
+                 ks: tuple[int, ...] = (1, 5)) -> dict[int, bool]:
+    """Whether one of the first k estimates ([n, 4, 4], best first) is within the thresholds."""
+    ok = within(estimates, truth, max_m, max_deg)
     return {k: bool(ok[:k].any()) for k in ks}
 
 
@@ -48,10 +52,8 @@ def covered_by_map(query_poses: ArrayLike, map_poses: ArrayLike, max_m: float,
     if len(M) == 0:
         return np.zeros(len(Q), bool)
     near = cKDTree(M[:, :3, 3]).query_ball_point(Q[:, :3, 3], max_m)
-    if max_deg is None:
-        return np.array([len(n) > 0 for n in near])
-    return np.array([len(n) > 0 and bool(np.any(pose_errors(M[n], T)[1] <= max_deg))
-                     for T, n in zip(Q, near, strict=True)])
+    return np.array([bool(within(M[n], T, max_m, max_deg).any()) for T, n in zip(Q, near, strict=True)],
+                    dtype=bool)
 
 
 def thin_queries(poses: ArrayLike, min_distance_m: float, min_angle_deg: float) -> NDArray[np.int64]:
@@ -78,10 +80,7 @@ def chance_recall(map_poses: ArrayLike, query_truth: ArrayLike, max_m: float, ma
     Q = np.asarray(query_truth, dtype=np.float64).reshape(-1, 4, 4)
     if len(M) == 0 or len(Q) == 0:
         return 0.0
-    ok = np.zeros((len(Q), len(M)), bool)
-    for i, T in enumerate(Q):
-        dxyz, dang = pose_errors(M, np.repeat(T[None], len(M), 0))
-        ok[i] = (dxyz <= max_m) & (True if max_deg is None else dang <= max_deg)
+    ok = np.stack([within(M, T, max_m, max_deg) for T in Q])
     rng = np.random.default_rng(seed)
     hits = np.zeros(len(Q))
     for _ in range(draws):

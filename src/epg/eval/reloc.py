@@ -175,9 +175,9 @@ def precision_by_confidence(confidence: NDArray[np.float64], correct: NDArray[np
                for p in (25, 50, 75, 100)}}
 
 
-def _select_queries(protocol: Protocol, scenes: list[Scene], graph: EmbeddingPoseGraph,
-                    max_queries: int | None, log: Callable[[str], None] = lambda _m: None,
-                    ) -> list[tuple[int, int]]:
+def select_queries(protocol: Protocol, scenes: list[Scene], graph: EmbeddingPoseGraph,
+                   max_queries: int | None, log: Callable[[str], None] = lambda _m: None,
+                   ) -> list[tuple[int, int]]:
     """(scene, row) of the queries kept by the protocol's filtering and thinning."""
     t = protocol.thresholds
     max_deg = t.angle_deg if protocol.query_filter == "pose" else None
@@ -295,7 +295,7 @@ def prepare(protocol: Protocol, options: EvalOptions, progress: bool = True,
         notes.append("icp methods skipped: the protocol's scenes have no depth")
         methods = tuple(m for m in methods if m not in ICP_METHODS)
 
-    queries = _select_queries(protocol, query_scenes, graph, options.max_queries, log)
+    queries = select_queries(protocol, query_scenes, graph, options.max_queries, log)
     log(f"{len(queries)} queries after filtering and thinning; map has {len(graph)} nodes")
     map_rows = [(s, r) for s, scene in enumerate(maps) for r in range(len(scene.table))]
     ctx = EvalContext(protocol, options, maps, query_scenes, graph, search, encoder, queries,
