@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
+from epg.geometry.grid import Grid, GridConfig
 from epg.geometry.trajectory import random_walk
 from epg.mapping.builder import BuildConfig, SequenceInput, plan_nodes
-from epg.mapping.grid import Grid, GridConfig
 from epg.mapping.sampler import POSE_CHUNK, CellSampler, final_selection
 
 

@@ -32,7 +32,8 @@ from scipy.spatial.transform import Rotation
 
 from epg.data.detect import open_sequence
 from epg.data.frame import PosedSequence
-from epg.geometry.cloud import backproject, fuse_scene_cloud
+from epg.data.fusion import fuse_scene_cloud
+from epg.geometry.camera import backproject
 from epg.geometry.poses import pose_errors
 from epg.tasks.icp import METHODS, IcpRefiner, frame_cloud
 

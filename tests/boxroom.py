@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from epg.data.frame import Intrinsics
 from epg.data.memory import InMemorySequence
+from epg.geometry.camera import Intrinsics
 from epg.geometry.poses import look_at
 
 LOW = np.array([0.013, 0.029, 0.007])

@@ -7,17 +7,17 @@ from collections.abc import Sequence
 import numpy as np
 import pytest
 
-from epg.data.frame import Intrinsics
 from epg.data.memory import InMemorySequence
 from epg.encoders.base import Encoder, l2_normalize
 from epg.encoders.histogram import ColorHistogramEncoder
 from epg.errors import MapFileError
+from epg.geometry.camera import Intrinsics
+from epg.geometry.grid import Grid, GridConfig
 from epg.geometry.trajectory import random_walk
 from epg.graph.edges import build_edges
 from epg.graph.epg import EDGE_SPATIAL, EDGE_TRAVERSAL
-from epg.graph.merge import merge_maps
 from epg.mapping.builder import BuildConfig, SequenceInput, build_map, plan_nodes
-from epg.mapping.grid import Grid, GridConfig
+from epg.mapping.merge import merge_maps
 from epg.mapping.sampler import CellSampler, final_selection
 
 INTRINSICS = Intrinsics(50.0, 50.0, 32.0, 24.0, 64, 48)

@@ -10,24 +10,14 @@ from boxroom import CAMERA, HIGH, LOW, camera, room_depth, room_sequence
 from scipy.spatial import cKDTree
 
 from epg.cli.main import main
+from epg.data.cloudfile import load_scene_cloud, save_scene_cloud
 from epg.data.detect import open_sequence
-from epg.errors import DatasetError, EpgError
-from epg.geometry import cloud as cloud_module
-from epg.geometry.cloud import (
-    CloudFileError,
-    SceneCloud,
-    VoxelAccumulator,
-    attach_scene_cloud,
-    backproject,
-    fuse_scene_cloud,
-    graph_scene_cloud,
-    load_scene_cloud,
-    project,
-    save_scene_cloud,
-    scene_cloud_for,
-    voxel_downsample,
-    voxel_keys,
-)
+from epg.data.fusion import fuse_scene_cloud, scene_cloud_for
+from epg.errors import CloudFileError, DatasetError, EpgError
+from epg.geometry import points as cloud_module
+from epg.geometry.camera import backproject, project
+from epg.geometry.points import SceneCloud, VoxelAccumulator, voxel_downsample, voxel_keys
+from epg.graph.scene import attach_scene_cloud, graph_scene_cloud
 from epg.graph.storage import load_map, save_map
 from epg.mapping.builder import SequenceInput, build_map
 

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from epg.geometry.grid import AngularPartition, Grid, GridConfig
 from epg.geometry.poses import direction_from_yaw_pitch, yaw_pitch
-from epg.mapping.grid import AngularPartition, Grid, GridConfig
 
 cell_deg = st.sampled_from([10.0, 15.0, 20.0, 30.0, 40.0, 45.0, 60.0, 90.0])
 ups = st.sampled_from([(0, 0, 1), (0, -1, 0), (0, 0, -1), (1, 1, 1), (0.3, -0.2, 0.9)])

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from epg.data.detect import open_sequence
 from epg.errors import EpgError
-from epg.geometry.cloud import backproject
+from epg.geometry.camera import backproject
 from epg.geometry.poses import pose_errors
 from epg.tasks.icp import METHODS, IcpRefiner, frame_cloud
 

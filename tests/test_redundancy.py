@@ -10,22 +10,19 @@ import pytest
 from boxroom import CAMERA, LOW, camera, room_depth, room_points, room_sequence
 from scipy import sparse
 
+from epg.cli.main import main as cli_main
 from epg.eval.redundancy import (
     PAPER_BYTES_PER_NODE,
     SweepRow,
-    VisibilityConfig,
     graph_overlaps,
     inputs_scene_cloud,
-    main,
-    overlap_matrix,
     plot_sweep,
     redundancy_index,
     redundancy_sweep,
     table_markdown,
-    visibility_matrix,
-    visible_points,
 )
-from epg.geometry.cloud import SceneCloud
+from epg.geometry.points import SceneCloud
+from epg.geometry.visibility import VisibilityConfig, overlap_matrix, visibility_matrix, visible_points
 from epg.mapping.builder import SequenceInput, build_map
 
 CENTRE = LOW + [2.0, 2.0, 1.5]
@@ -146,8 +143,8 @@ def test_row_round_trip() -> None:
 @pytest.mark.realdata
 def test_redkitchen_redundancy_falls_with_coarser_grids(redkitchen: Path,
                                                         capsys: pytest.CaptureFixture[str]) -> None:
-    assert main([str(redkitchen), "--frames", "0:600", "--setting", "0.2,30,30",
-                 "--setting", "0.8,30,30", "--setting", "0.8,60,60", "--json"]) == 0
+    assert cli_main(["eval", "redundancy", str(redkitchen), "--frames", "0:600", "--setting", "0.2,30,30",
+                     "--setting", "0.8,30,30", "--setting", "0.8,60,60", "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)
     r50 = [r["r"]["50.0"] for r in rows]
     r25 = [r["r"]["25.0"] for r in rows]

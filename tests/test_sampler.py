@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from epg.geometry.grid import Grid, GridConfig
 from epg.geometry.poses import look_at
 from epg.geometry.trajectory import random_walk
-from epg.mapping.grid import Grid, GridConfig
 from epg.mapping.sampler import CellSampler, final_selection
 
 GRID = Grid(GridConfig(dl=1.0, dtheta_deg=30, dphi_deg=30))

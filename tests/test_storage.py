@@ -11,12 +11,12 @@ import pytest
 from safetensors.numpy import load_file, save_file
 
 from epg.errors import MapFileError
+from epg.geometry.grid import Grid, GridConfig
 from epg.geometry.trajectory import random_walk
 from epg.graph import storage
 from epg.graph.edges import build_edges
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.storage import FORMAT_VERSION, load_map, read_header, save_map
-from epg.mapping.grid import Grid, GridConfig
 
 
 def make_graph(n: int = 50, dims: dict[str, int] | None = None, seed: int = 0) -> EmbeddingPoseGraph:

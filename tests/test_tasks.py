@@ -15,11 +15,11 @@ from fakes import WordEncoder
 from epg.cli.main import main
 from epg.encoders.base import l2_normalize
 from epg.errors import EpgError, MapFileError
+from epg.geometry.grid import Grid, GridConfig
 from epg.geometry.poses import look_at
 from epg.graph.edges import build_edges
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.storage import load_map, save_map
-from epg.mapping.grid import Grid, GridConfig
 from epg.tasks.disambiguate import disambiguate, frustum_overlaps, group_hits
 from epg.tasks.extract import extract_query, extract_query_llm, query_from_sentence
 from epg.tasks.index import EmbeddingIndex

@@ -20,11 +20,11 @@ from browser import find_chromium, render_in_browser
 from epg.cli.main import main
 from epg.encoders import base as encoder_base
 from epg.encoders.base import l2_normalize
+from epg.geometry.grid import AngularPartition, Grid, GridConfig
 from epg.geometry.poses import look_at
 from epg.graph.edges import build_edges
 from epg.graph.epg import EDGE_KINDS, EmbeddingPoseGraph
 from epg.graph.storage import save_map
-from epg.mapping.grid import AngularPartition, Grid, GridConfig
 from epg.tasks.navigate import navigate
 from epg.tasks.query import MapSearch
 from epg.viz.scene3d import (

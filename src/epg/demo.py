@@ -25,12 +25,13 @@ import numpy as np
 
 from epg import __version__
 from epg.data.folder import FolderSequence
+from epg.data.fusion import scene_cloud_for
 from epg.encoders.base import create_encoder
-from epg.geometry.cloud import attach_scene_cloud, scene_cloud_for
+from epg.geometry.grid import GridConfig
 from epg.geometry.poses import pose_errors
+from epg.graph.scene import attach_scene_cloud
 from epg.graph.storage import save_map
 from epg.mapping.builder import BuildConfig, SequenceInput, build_map
-from epg.mapping.grid import GridConfig
 from epg.tasks.disambiguate import disambiguate
 from epg.tasks.extract import extract_query
 from epg.tasks.icp import FrameClouds, IcpRefiner

@@ -23,3 +23,7 @@ class MapFileError(EpgError):
 
 class EncoderError(EpgError):
     """An encoder is unknown, not installed, or its weights are missing."""
+
+
+class CloudFileError(EpgError):
+    """A scene cloud file is missing, of an unknown type, or holds no usable points."""

@@ -14,9 +14,9 @@ from epg.data.detect import FORMATS, detect_format, open_sequence
 from epg.data.frame import PosedSequence
 from epg.encoders.base import Encoder, create_encoder
 from epg.errors import EpgError
+from epg.geometry.grid import GridConfig
 from epg.graph.storage import save_map
 from epg.mapping.builder import BuildConfig, SequenceInput, build_map
-from epg.mapping.grid import GridConfig
 from epg.mapping.sampler import POLICIES
 
 DEFAULT_SEMANTIC = "none"
@@ -94,7 +94,9 @@ def make_encoders(args: argparse.Namespace) -> dict[str, Encoder]:
 
 def attach_cloud(graph: Any, inputs: list[SequenceInput], voxel: float, log: Any) -> None:
     """Fuse (or read) each sequence's scene cloud in the map world and store it with the map."""
-    from epg.geometry.cloud import attach_scene_cloud, merge_clouds, scene_cloud_for
+    from epg.data.fusion import scene_cloud_for
+    from epg.geometry.points import merge_clouds
+    from epg.graph.scene import attach_scene_cloud
 
     clouds = [scene_cloud_for(i.sequence, voxel=voxel, offset=i.offset, frames=i.frames) for i in inputs]
     cloud = merge_clouds(clouds, voxel if len(clouds) > 1 else None)

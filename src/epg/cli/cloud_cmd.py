@@ -11,9 +11,10 @@ import sys
 from typing import Any
 
 from epg.cli.args import existing_path, frame_range, output_path
+from epg.data.cloudfile import save_scene_cloud
 from epg.data.detect import FORMATS, detect_format, open_sequence
+from epg.data.fusion import fuse_scene_cloud, scene_cloud_for
 from epg.errors import EpgError
-from epg.geometry.cloud import fuse_scene_cloud, save_scene_cloud, scene_cloud_for
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:

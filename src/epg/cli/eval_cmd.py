@@ -9,11 +9,12 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from epg.cli.args import output_path, print_json
+from epg.cli.args import existing_path, frame_range, output_path, print_json
 from epg.eval import redundancy
 from epg.eval.protocol import QUERY_FILTERS, Protocol, builtin_protocols, default_data_root
 from epg.eval.reloc import METHODS, EvalOptions, evaluate, plot_confidence
-from epg.graph.storage import atomic_output
+from epg.geometry.visibility import VisibilityConfig
+from epg.io.atomic import atomic_output
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -55,8 +56,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
     d = inner.add_parser("redundancy", help="size and redundancy sweep (Table I)",
                          description="N_p, size, R_50 and R_25 for a sweep of grid sizes.")
-    redundancy.add_arguments(d)
-    d.set_defaults(_eval=redundancy.run)
+    add_redundancy_arguments(d)
+    d.set_defaults(_eval=run_redundancy)
     return p
 
 
@@ -100,4 +101,47 @@ def run_reloc(args: argparse.Namespace) -> int:
         print_json(report.to_json())
     else:
         print(report.markdown())
+    return 0
+
+
+def _setting(text: str) -> tuple[float, float, float]:
+    try:
+        dl, dtheta, dphi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected DL,DTHETA_DEG,DPHI_DEG, got '{text}'") from None
+    return dl, dtheta, dphi
+
+
+def add_redundancy_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Options of `epg eval redundancy`."""
+    parser.add_argument("datasets", nargs="+", type=existing_path, metavar="DATASET")
+    parser.add_argument("--setting", type=_setting, action="append", metavar="DL,DTHETA,DPHI",
+                        help="grid cell sizes (metres, degrees, degrees); repeat; "
+                             "default: the paper's four indoor rows")
+    parser.add_argument("--frames", type=frame_range, metavar="A:B")
+    parser.add_argument("--cloud", type=existing_path, metavar="CLOUD.ply|.npz",
+                        help="scene cloud (default: the dataset mesh, else fused from depth)")
+    parser.add_argument("--voxel", type=float, default=0.05,
+                        help="voxel of the scene cloud used for visibility (0.05 m)")
+    parser.add_argument("--max-range", type=float, default=VisibilityConfig.max_range)
+    parser.add_argument("--use-depth", action="store_true",
+                        help="occlusion against each node's depth image instead of a z-buffer")
+    parser.add_argument("--plot", type=output_path, metavar="PNG")
+    parser.add_argument("--json", action="store_true", help="machine-readable rows")
+    return parser
+
+
+def run_redundancy(args: argparse.Namespace) -> int:
+    """Print Table I for the datasets (one map of all of them, offsets not applied)."""
+    rows, cloud = redundancy.main(args.datasets, args.setting or redundancy.PAPER_SETTINGS,
+                                  frames=args.frames, cloud=args.cloud, voxel=args.voxel,
+                                  config=VisibilityConfig(max_range=args.max_range),
+                                  use_depth=args.use_depth, plot=args.plot)
+    print(f"scene cloud: {cloud.describe()}", file=sys.stderr)
+    if args.json:
+        print_json([r.to_dict() for r in rows])
+    else:
+        print(redundancy.table_markdown(rows, ", ".join(Path(p).name for p in args.datasets)))
+    if args.plot:
+        print(f"plot: {args.plot}", file=sys.stderr)
     return 0

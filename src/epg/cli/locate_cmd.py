@@ -12,11 +12,13 @@ from typing import Any
 import numpy as np
 
 from epg.cli.args import existing_path, float_list, frame_range, print_json
+from epg.data.cloudfile import load_scene_cloud
 from epg.data.detect import open_sequence
-from epg.data.frame import Frame, Intrinsics, read_rgb
+from epg.data.frame import Frame, read_rgb
 from epg.errors import EpgError
-from epg.geometry.cloud import graph_scene_cloud, load_scene_cloud
+from epg.geometry.camera import Intrinsics
 from epg.geometry.poses import pose_errors, pose_yaw_pitch
+from epg.graph.scene import graph_scene_cloud
 from epg.graph.storage import load_map
 from epg.tasks.query import MapSearch
 from epg.tasks.relocalize import (

@@ -8,8 +8,8 @@ from pathlib import Path
 from typing import Any
 
 from epg.cli.args import float_list, output_path
-from epg.graph.merge import merge_maps
 from epg.graph.storage import load_map, save_map
+from epg.mapping.merge import merge_maps
 from epg.mapping.sampler import POLICIES
 
 

@@ -49,7 +49,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 def _cloud_points(path: Path | None) -> Any:
     if path is None:
         return None
-    from epg.geometry.cloud import load_scene_cloud
+    from epg.data.cloudfile import load_scene_cloud
 
     return load_scene_cloud(path).points
 

@@ -31,7 +31,7 @@ def _int_at_least(low: int, high: int | None = None):
 
 
 def add_generate_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options of `world generate` (shared with `python -m epg.world.generate`)."""
+    """The options of `epg world generate`."""
     import epg.world as g
 
     parser.add_argument("-o", "--output", required=True, type=output_folder, metavar="DIR",

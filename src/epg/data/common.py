@@ -16,8 +16,9 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from epg.data.frame import Frame, Intrinsics, PosedSequence, PoseTable, SkippedPose
+from epg.data.frame import Frame, PosedSequence, PoseTable, SkippedPose
 from epg.errors import DatasetError
+from epg.geometry.camera import Intrinsics
 from epg.geometry.poses import normalize_vector, orthonormalize, pose_problems
 
 

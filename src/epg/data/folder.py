@@ -19,8 +19,8 @@ from epg.data.common import (
     read_json,
     read_numbers,
 )
-from epg.data.frame import Intrinsics
 from epg.errors import DatasetError
+from epg.geometry.camera import Intrinsics
 from epg.geometry.poses import kitti_row_to_matrix, tum_to_matrix
 
 QUATERNION_COLUMNS = ("tx", "ty", "tz", "qx", "qy", "qz", "qw")

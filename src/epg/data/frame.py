@@ -13,36 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from epg.errors import DatasetError
-
-
-@dataclass(frozen=True)
-class Intrinsics:
-    """Pinhole intrinsics in pixels for an image of `width` x `height` (no distortion)."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-
-    @property
-    def K(self) -> NDArray[np.float64]:  # noqa: N802
-        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
-
-    def scaled(self, width: int, height: int) -> Intrinsics:
-        """The same camera for an image resized to `width` x `height`."""
-        sx, sy = width / self.width, height / self.height
-        return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, width, height)
-
-    def to_dict(self) -> dict[str, float]:
-        return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy,
-                "width": self.width, "height": self.height}
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> Intrinsics:
-        return cls(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]),
-                   int(d["width"]), int(d["height"]))
+from epg.geometry.camera import Intrinsics
 
 
 def read_rgb(path: Path) -> NDArray[np.uint8]:

@@ -12,8 +12,9 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from epg.data.frame import Frame, Intrinsics, PosedSequence, PoseTable, SkippedPose
+from epg.data.frame import Frame, PosedSequence, PoseTable, SkippedPose
 from epg.errors import DatasetError
+from epg.geometry.camera import Intrinsics
 from epg.geometry.poses import normalize_vector, pose_problems
 
 

@@ -12,8 +12,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from epg.data.common import ListedSequence, image_size, json_number, read_json
-from epg.data.frame import Intrinsics
 from epg.errors import DatasetError
+from epg.geometry.camera import Intrinsics
 from epg.geometry.poses import normalize_vector, opengl_to_opencv
 
 DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")

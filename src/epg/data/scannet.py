@@ -10,8 +10,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from epg.data.common import ListedSequence, image_size, intrinsics_from_matrix, read_matrix
-from epg.data.frame import Intrinsics
 from epg.errors import DatasetError
+from epg.geometry.camera import Intrinsics
 
 MESH_SUFFIX = "_vh_clean_2.ply"
 

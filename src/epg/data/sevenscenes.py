@@ -11,8 +11,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from epg.data.common import ListedSequence, intrinsics_from_matrix, read_matrix
-from epg.data.frame import Intrinsics
 from epg.errors import DatasetError
+from epg.geometry.camera import Intrinsics
 from epg.geometry.poses import normalize_vector
 
 DEFAULT_INTRINSICS = Intrinsics(585.0, 585.0, 320.0, 240.0, 640, 480)

@@ -17,8 +17,8 @@ from epg.data.common import (
     read_lines,
     read_rows,
 )
-from epg.data.frame import Intrinsics
 from epg.errors import DatasetError
+from epg.geometry.camera import Intrinsics
 from epg.geometry.poses import tum_to_matrix
 
 DEFAULT_INTRINSICS: dict[str, Intrinsics] = {

@@ -180,7 +180,7 @@ def open_scenes(protocol: Protocol, root: Path, alignments: dict[str, Any] | Non
 
 def _icp_alignment(target: Scene, query: PosedSequence) -> tuple[NDArray[np.float64], str]:
     """World transform of a rescan: its scan aligned onto the map scene's (paper Sec. V-A)."""
-    from epg.geometry.cloud import scene_cloud_for
+    from epg.data.fusion import scene_cloud_for
     from epg.tasks.icp import align_scans
 
     up = target.sequence.up if target.sequence.up is not None else np.array([0.0, 0.0, 1.0])

@@ -32,10 +32,10 @@ from epg.encoders.base import Encoder, create_encoder, l2_normalize
 from epg.errors import EpgError
 from epg.eval.protocol import Protocol, Scene, load_alignments, open_scenes
 from epg.eval.recall import chance_recall, correct_at_k, covered_by_map, thin_queries
+from epg.geometry.grid import GridConfig
 from epg.geometry.poses import pose_errors
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.mapping.builder import BuildConfig, SequenceInput, build_map, image_batches
-from epg.mapping.grid import GridConfig
 from epg.tasks.icp import FrameClouds
 from epg.tasks.index import EmbeddingIndex
 from epg.tasks.query import MapSearch
@@ -70,7 +70,7 @@ def plot_confidence(rows: list[QueryRow], path: Path, key: str = "coarse@1") -> 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from epg.graph.storage import atomic_output
+    from epg.io.atomic import atomic_output
 
     fig, ax = plt.subplots(figsize=(6, 4.5), dpi=110)
     for method in dict.fromkeys(r.method for r in rows):
@@ -427,7 +427,8 @@ def evaluate(protocol: Protocol, options: EvalOptions, progress: bool = True,
 def _icp_refiner(maps: list[Scene], options: EvalOptions, timings: dict[str, float],
                  log: Callable[[str], None]) -> tuple[Any, int]:
     """The scene cloud of the map scenes (mesh or fused depth, map world) and its ICP target."""
-    from epg.geometry.cloud import merge_clouds, scene_cloud_for
+    from epg.data.fusion import scene_cloud_for
+    from epg.geometry.points import merge_clouds
     from epg.tasks.icp import IcpRefiner
 
     t0 = time.perf_counter()

@@ -9,9 +9,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from epg.data.frame import Intrinsics
 from epg.errors import MapFileError
-from epg.mapping.grid import GridConfig
+from epg.geometry.camera import Intrinsics
+from epg.geometry.grid import GridConfig
 
 EDGE_TRAVERSAL = 0
 """Consecutive stored nodes of one sequence: the camera really moved between them."""

@@ -17,11 +17,9 @@ time, so building the same data twice gives identical bytes.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import struct
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -31,8 +29,9 @@ from safetensors.numpy import save_file
 
 from epg import __version__
 from epg.errors import MapFileError
+from epg.geometry.grid import GridConfig
 from epg.graph.epg import EmbeddingPoseGraph
-from epg.mapping.grid import GridConfig
+from epg.io.atomic import atomic_output
 
 FORMAT_NAME = "epg"
 FORMAT_VERSION = 1
@@ -43,21 +42,6 @@ _NODE_DTYPES = {"node/pose": np.float64, "node/key": np.int32, "node/timestamp":
                 "node/frame": np.int32, "node/sequence": np.int16, "node/score": np.float32,
                 "node/path_bytes": np.uint8, "node/path_end": np.int32, "edge/index": np.int32,
                 "edge/kind": np.uint8, "edge/length": np.float32}
-
-
-@contextlib.contextmanager
-def atomic_output(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary path beside `path`; move it onto `path` only if the block succeeds."""
-    target = Path(path)
-    tmp = target.with_name(f".{target.name}.partial-{os.getpid()}")
-    try:
-        yield tmp
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, target)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
 
 
 def path_affixes(paths: list[str]) -> tuple[str, str]:

@@ -28,10 +28,10 @@ from tqdm import tqdm
 from epg import __version__
 from epg.data.frame import PosedSequence
 from epg.encoders.base import Encoder, EncoderTimer
+from epg.geometry.grid import Grid, GridConfig
 from epg.geometry.poses import translation
 from epg.graph.edges import build_edges
 from epg.graph.epg import EmbeddingPoseGraph
-from epg.mapping.grid import Grid, GridConfig
 from epg.mapping.sampler import POSE_CHUNK, CellSampler, Policy, SamplerStats, final_selection
 
 

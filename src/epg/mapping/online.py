@@ -24,10 +24,10 @@ from epg import __version__
 from epg.data.frame import Frame
 from epg.encoders.base import Encoder
 from epg.errors import EncoderError
+from epg.geometry.grid import Grid
 from epg.graph.edges import build_edges
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.mapping.builder import BuildConfig
-from epg.mapping.grid import Grid
 from epg.mapping.sampler import CellSampler, Key, Write
 
 

@@ -19,7 +19,7 @@ from typing import Literal, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from epg.mapping.grid import Grid
+from epg.geometry.grid import Grid
 
 Policy = Literal["latest", "keep-best"]
 POLICIES: tuple[Policy, ...] = ("latest", "keep-best")

@@ -15,7 +15,7 @@ The paper asks "which one?" when views do not overlap; a small threshold (0.1) s
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -23,35 +23,18 @@ from numpy.typing import NDArray
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
-from epg.data.frame import Intrinsics
+from epg.geometry.visibility import (
+    VisibilityConfig,
+    frustum_samples,
+    in_view,
+    shared_fraction,
+    visibility_matrix,
+)
 from epg.graph.epg import EmbeddingPoseGraph
+from epg.graph.scene import SCENE_POINTS_KEY, SCENE_VOXEL_KEY
 from epg.tasks.query import MapSearch, QueryHit
 
 OverlapFn = Callable[[EmbeddingPoseGraph, NDArray[np.int64]], NDArray[np.float64]]
-
-
-def frustum_samples(intrinsics: Intrinsics, near: float, far: float, per_axis: int = 8,
-                    depths: int = 8, seed: int = 0) -> NDArray[np.float64]:
-    """Points [M, 3] in the camera frame, uniform in the volume of the view frustum."""
-    rng = np.random.default_rng(seed)
-    m = per_axis * per_axis * depths
-    u = rng.uniform(0, intrinsics.width, m)
-    v = rng.uniform(0, intrinsics.height, m)
-    z = np.cbrt(near**3 + rng.uniform(0, 1, m) * (far**3 - near**3))
-    return np.stack([(u - intrinsics.cx) / intrinsics.fx * z,
-                     (v - intrinsics.cy) / intrinsics.fy * z, z], axis=1)
-
-
-def in_frustum(points_world: NDArray[np.float64], T_world_cam: NDArray[np.float64],
-               intrinsics: Intrinsics, near: float, far: float) -> NDArray[np.bool_]:
-    """Which world points lie inside the camera's view frustum between `near` and `far`."""
-    R, t = T_world_cam[:3, :3], T_world_cam[:3, 3]
-    p = (points_world - t) @ R
-    z = p[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = intrinsics.fx * p[:, 0] / z + intrinsics.cx
-        v = intrinsics.fy * p[:, 1] / z + intrinsics.cy
-    return (z > near) & (z < far) & (u >= 0) & (u < intrinsics.width) & (v >= 0) & (v < intrinsics.height)
 
 
 def frustum_overlaps(graph: EmbeddingPoseGraph, nodes: NDArray[np.int64], max_range: float = 3.0,
@@ -68,8 +51,8 @@ def frustum_overlaps(graph: EmbeddingPoseGraph, nodes: NDArray[np.int64], max_ra
     for a in range(n):
         for b in range(n):
             if a != b:
-                inside[a, b] = in_frustum(samples[a], graph.poses[nodes[b]],
-                                          graph.intrinsics(int(nodes[b])), near, max_range).mean()
+                inside[a, b] = in_view(samples[a], graph.poses[nodes[b]],
+                                       graph.intrinsics(int(nodes[b])), near, max_range)[0].mean()
     overlap = (inside + inside.T) / 2
     np.fill_diagonal(overlap, 1.0)
     return overlap
@@ -107,22 +90,12 @@ class Disambiguation:
 def visible_point_overlaps(graph: EmbeddingPoseGraph, nodes: NDArray[np.int64], points: NDArray[np.float32],
                            max_range: float) -> NDArray[np.float64]:
     """Shared share of the smaller visible point set, for each pair of nodes."""
-    from dataclasses import replace
-
-    from epg.eval.redundancy import VisibilityConfig, visibility_matrix
-    from epg.geometry.cloud import SCENE_VOXEL_KEY
-
     voxel = graph.extras.get(SCENE_VOXEL_KEY)
     spacing = None if voxel is None else float(np.asarray(voxel).reshape(-1)[0])
     config = replace(VisibilityConfig(), max_range=float(max_range))
     V = visibility_matrix(points, graph.poses[nodes], [graph.intrinsics(int(n)) for n in nodes], config,
-                          spacing=spacing).astype(np.float64)
-    inter = (V @ V.T).toarray()
-    sizes = np.asarray(V.sum(axis=1)).reshape(-1)
-    overlap = inter / np.maximum(np.minimum(sizes[:, None], sizes[None]), 1.0)
-    np.fill_diagonal(overlap, 1.0)
-    return overlap
-
+                          spacing=spacing)
+    return shared_fraction(V)
 
 def group_hits(graph: EmbeddingPoseGraph, hits: list[QueryHit], overlap_threshold: float = 0.1,
                overlap: OverlapFn | None = None) -> list[Group]:
@@ -156,7 +129,7 @@ def disambiguate(search: MapSearch, text: str, k: int = 10, margin: float = 0.7,
     """Group the relevant results of a text query by what their views see."""
     graph = search.graph
     hits = relevant_hits(search, text, k, margin)
-    scene = graph.extras.get("scene_points")
+    scene = graph.extras.get(SCENE_POINTS_KEY)
     reach = max_range if max_range is not None else max(3.0, 7.5 * graph.grid.dl)
     if scene is not None:
         def fn(g: EmbeddingPoseGraph, nodes: NDArray[np.int64]) -> NDArray[np.float64]:

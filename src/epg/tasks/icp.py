@@ -33,14 +33,10 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from epg.data.frame import Frame
+from epg.data.fusion import auto_stride, depth_intrinsics
 from epg.errors import EpgError
-from epg.geometry.cloud import (
-    auto_stride,
-    backproject,
-    depth_intrinsics,
-    transform_points,
-    voxel_downsample,
-)
+from epg.geometry.camera import backproject, transform_points
+from epg.geometry.points import voxel_downsample
 from epg.geometry.poses import pose_errors
 
 Method = Literal["gicp", "vgicp", "icp", "plane"]

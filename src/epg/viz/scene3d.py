@@ -24,10 +24,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from epg.data.frame import Intrinsics
+from epg.geometry.camera import Intrinsics
+from epg.geometry.grid import AngularPartition, GridConfig
 from epg.geometry.poses import direction_from_yaw_pitch, horizontal_basis
 from epg.graph.epg import EDGE_KINDS, EmbeddingPoseGraph
-from epg.mapping.grid import AngularPartition, GridConfig
 
 if TYPE_CHECKING:
     from epg.tasks.query import MapSearch
@@ -318,7 +318,7 @@ def build_scene(graph: EmbeddingPoseGraph, scores: ArrayLike | None = None, path
              for kind, name in EDGE_KINDS.items()}
     pairs = np.array([path[:-1], path[1:]], dtype=np.int64).T.reshape(-1, 2)
     if points is None:
-        points = graph.extras.get("scene_points")  # epg.geometry.cloud.SCENE_POINTS_KEY
+        points = graph.extras.get("scene_points")  # epg.graph.scene.SCENE_POINTS_KEY
     cloud = subsample_points(points if points is not None else np.zeros((0, 3)), max_points, seed)
     node_lo = positions.min(axis=0) if n else np.zeros(3)
     node_hi = positions.max(axis=0) if n else np.zeros(3)

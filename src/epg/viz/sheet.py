@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from epg.errors import EpgError
-from epg.graph.storage import atomic_output
+from epg.io.atomic import atomic_output
 
 TILE = (320, 240)
 

@@ -10,7 +10,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from epg.geometry.poses import horizontal_basis
 from epg.graph.epg import EDGE_TRAVERSAL, EmbeddingPoseGraph
-from epg.graph.storage import atomic_output
+from epg.io.atomic import atomic_output
 
 
 def horizontal(graph: EmbeddingPoseGraph, points: ArrayLike) -> NDArray[np.float64]:

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from epg.errors import EpgError
-from epg.graph.storage import atomic_output
+from epg.io.atomic import atomic_output
 from epg.viz.scene3d import (
     EDGE_RGB,
     GOAL_RGB,

@@ -17,15 +17,14 @@ so the output folder is never left half-written.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
 from collections import deque
-from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,8 +37,8 @@ from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from epg import __version__
-from epg.data.frame import Intrinsics
 from epg.errors import EpgError
+from epg.geometry.camera import Intrinsics
 from epg.geometry.poses import tum_to_matrix
 from epg.world import (
     DEFAULT_FRAMES,
@@ -190,13 +189,9 @@ def generate_world(out_dir: str | Path, seed: int = DEFAULT_SEED, rooms: int = D
 
 
 def _generate_in_child(out_dir: Path, **options: Any) -> WorldInfo:
-    """Run `python -m epg.world.generate` (a fresh interpreter) and read back what it wrote."""
-    args = [sys.executable, "-m", "epg.world.generate", "-o", str(out_dir)]
-    for key in ("seed", "rooms", "frames", "width", "height", "image_format", "jpeg_quality"):
-        args.append(f"--{key.replace('_', '-')}={options[key]}")
-    args += [flag for flag, on in (("--no-ceiling", not options["ceiling"]),
-                                   ("--overwrite", options["overwrite"]),
-                                   ("--quiet", not options["progress"])) if on]
+    """Run `_generate` in a fresh interpreter (`python -m epg.world.generate OPTIONS_JSON`) and
+    read back what it wrote."""
+    args = [sys.executable, "-m", "epg.world.generate", json.dumps({"out_dir": str(out_dir), **options})]
     done = subprocess.run(args, stdout=subprocess.DEVNULL, stderr=None if options["progress"] else
                           subprocess.PIPE, text=True)
     if done.returncode != 0:
@@ -301,17 +296,22 @@ def _replace(tmp: Path, out_dir: Path) -> None:
         shutil.rmtree(old)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """`python -m epg.world.generate`: the same options as `epg world generate`."""
-    from epg.cli import world_cmd
-    from epg.cli.main import OneLineErrorParser, run_command
+def _child_main(options_json: str) -> int:
+    """The child side of `_generate_in_child`: one line on stderr and exit 2 for a user error."""
+    def interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
 
-    parser = OneLineErrorParser(prog="python -m epg.world.generate",
-                                description=world_cmd.GENERATE_DESCRIPTION)
-    world_cmd.add_generate_arguments(parser)
-    args: argparse.Namespace = parser.parse_args(argv)
-    return run_command(parser.prog, lambda: world_cmd.run_generate(args, isolate=False))
+    signal.signal(signal.SIGTERM, interrupt)
+    options = json.loads(options_json)
+    try:
+        _generate(Path(options.pop("out_dir")), **options)
+    except EpgError as exc:
+        print(f"epg world generate: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(_child_main(sys.argv[1]))

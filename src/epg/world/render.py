@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from epg.data.frame import Intrinsics
 from epg.errors import EpgError
+from epg.geometry.camera import Intrinsics
 from epg.world.scene import Scene
 
 EGL_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri"

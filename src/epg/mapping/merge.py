@@ -9,10 +9,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from epg.errors import MapFileError
+from epg.geometry.grid import Grid
 from epg.geometry.poses import translation
 from epg.graph.edges import build_edges
 from epg.graph.epg import EDGE_TRAVERSAL, EmbeddingPoseGraph
-from epg.mapping.grid import Grid
 from epg.mapping.sampler import POLICIES, Policy
 
 

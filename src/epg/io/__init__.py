@@ -1,0 +1,1 @@
+"""File helpers below every layer: atomic outputs."""
