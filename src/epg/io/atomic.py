@@ -12,7 +12,6 @@ from pathlib import Path
 
 
 @contextlib.contextmanager
-@contextlib.contextmanager
 def atomic_output(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside `path`; move it onto `path` only if the block succeeds."""
     target = Path(path)

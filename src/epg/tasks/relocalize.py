@@ -21,10 +21,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from epg.presets import INDOOR, OUTDOOR
 from epg.tasks.query import MapSearch
 
-INDOOR_SIGMA_XYZ = 0.45
-OUTDOOR_SIGMA_XYZ = 2.2
+INDOOR_SIGMA_XYZ = INDOOR.sigma_xyz
+OUTDOOR_SIGMA_XYZ = OUTDOOR.sigma_xyz
 SIGMA_ANG_DEG = 20.0
 SCORE_TEMPERATURE = 0.02
 """`score` weighting: a candidate 0.02 below its frame's best cosine counts e^-1 as much."""
