@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -75,3 +77,39 @@ def test_embed_errors_are_one_line(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["embed", "--encoder", "rootsift-vlad", "--text", "x"]) == 2
     err = capsys.readouterr().err.strip()
     assert "no text tower" in err and len(err.splitlines()) == 1
+
+
+class TestWithoutTorch:
+    """torch is an optional dependency: hidden from the import system, nothing breaks."""
+
+    HIDE = ("import sys\n"
+            "class Hide:\n"
+            "    def find_spec(self, name, path=None, target=None):\n"
+            "        if name.split('.')[0] in ('torch', 'torchvision'):\n"
+            "            raise ImportError(f'No module named {name!r} (hidden by the test)')\n"
+            "sys.meta_path.insert(0, Hide())\n"
+            "from epg.cli.main import main\n"
+            "sys.exit(main(sys.argv[1:]))")
+
+    def run(self, *args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-c", self.HIDE, *args], capture_output=True, text=True,
+                              timeout=120)
+
+    def test_encoders_lists_torch_encoders_as_unavailable(self) -> None:
+        done = self.run("encoders", "--json")
+        assert done.returncode == 0, done.stderr
+        rows = {r["name"]: r for r in json.loads(done.stdout)}
+        for name in ("clip", "dinov2-vlad", "conse", "effnet-vlad"):
+            assert rows[name]["weights_available"] is False
+            assert "epg[offline]" in rows[name]["weights"], rows[name]
+        assert rows["rootsift-vlad"]["weights_available"] is True
+
+    def test_build_that_needs_torch_is_one_line(self, tmp_path: Path) -> None:
+        from test_cli_build import write_folder_dataset
+
+        dataset = write_folder_dataset(tmp_path / "ds")
+        done = self.run("build", str(dataset), "-o", str(tmp_path / "m.epg"), "--localization", "effnet-vlad")
+        assert done.returncode == 2
+        assert len(done.stderr.strip().splitlines()) == 1 and "Traceback" not in done.stderr
+        assert "epg[offline]" in done.stderr
+        assert not (tmp_path / "m.epg").exists()

@@ -23,7 +23,7 @@ from typing import Any, ClassVar, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from epg.errors import EncoderError
+from epg.errors import EncoderError, EpgError
 
 Modality = Literal["semantic", "localization"]
 ENTRY_POINT_GROUP = "epg.encoders"
@@ -167,6 +167,41 @@ def encoder_class(name: str) -> type[Encoder]:
     if name not in known:
         raise EncoderError(f"unknown encoder '{name}'; installed: {', '.join(sorted(known))}")
     return known[name]
+
+
+ENCODER_NOTES = {
+    "clip": "paper semantic encoder (OpenCLIP ViT-L/14, DataComp-1B); text queries",
+    "dinov2-vlad": "paper localization encoder (DINOv2 ViT-g/14-reg values, AnyLoc VLAD + PCA)",
+    "conse": "offline semantic encoder; its image side only knows ImageNet's 1000 classes",
+    "effnet-vlad": "offline localization encoder (ImageNet EfficientNet-Lite0 features, VLAD)",
+    "rootsift-vlad": "weight-free localization baseline (dense RootSIFT, VLAD)",
+    "color-histogram": "weight-free toy localization encoder (HSV histogram)",
+}
+
+
+def describe_encoders() -> list[dict[str, Any]]:
+    """One description per registered encoder (default settings), never loading weights."""
+    rows = []
+    for name, cls in sorted(registered_encoders().items()):
+        row: dict[str, Any] = {"name": name, "modality": getattr(cls, "modality", None),
+                               "dim": None, "text": False, "map_fitted": False,
+                               "weights_available": False, "weights": None,
+                               "note": ENCODER_NOTES.get(name, "")}
+        missing = getattr(cls, "missing", None)
+        if missing is not None:
+            row["weights"] = f"not usable: {missing}"
+            rows.append(row)
+            continue
+        try:
+            encoder = cls()
+            row.update(dim=encoder.dim, text=encoder.supports_text,
+                       map_fitted=encoder.needs_prior_fit or not encoder.is_fitted,
+                       weights_available=bool(cls.weights_available()),
+                       weights=encoder.weights_source(), config=encoder.config())
+        except EpgError as exc:
+            row["weights"] = f"not usable: {exc}"
+        rows.append(row)
+    return rows
 
 
 RUNTIME_OPTIONS = ("device", "batch_size")

@@ -35,6 +35,7 @@ from epg.encoders.device import (
     check_images,
     hf_cached_file,
     hf_offline,
+    import_torch,
     select_device,
 )
 from epg.errors import EncoderError
@@ -253,14 +254,14 @@ class ClipEncoder(Encoder):
         self._preprocess, self._tokenizer = preprocess, tokenizer
         self._dim = self._config_dim()
         if self._dim is None:
-            import torch
+            torch = import_torch()
 
             with torch.inference_mode():
                 self._dim = int(model.encode_text(tokenizer(["a"]).to(self.device)).shape[-1])
         return self._model, self._dim
 
     def encode(self, images: Sequence[NDArray[np.uint8]]) -> NDArray[np.float32]:
-        import torch
+        torch = import_torch()
         from PIL import Image
 
         check_images(images)
@@ -273,7 +274,7 @@ class ClipEncoder(Encoder):
         return l2_normalize(np.concatenate(out))
 
     def encode_text(self, texts: Sequence[str]) -> NDArray[np.float32]:
-        import torch
+        torch = import_torch()
 
         model, dim = self._load()
         out = [np.zeros((0, dim), dtype=np.float32)]

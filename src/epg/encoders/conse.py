@@ -35,6 +35,7 @@ from epg.encoders.device import (
     batches,
     check_images,
     hf_offline,
+    import_torch,
     select_device,
     square_tiles,
     to_tensor,
@@ -156,7 +157,7 @@ class ConseEncoder(Encoder):
         Squares, not the squashed frame: on the benchmark's 14 caption photos squashing took
         accuracy from 79 % to 57 % (the cat became an astronaut); tiling rather than one centre
         crop keeps objects at the sides of a 4:3 frame visible to text queries (same 79 %)."""
-        import torch
+        torch = import_torch()
 
         check_images(images)
         model = effnet.load_backbone(str(self.device))

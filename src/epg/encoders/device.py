@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 from collections.abc import Iterator, Sequence
 from contextlib import AbstractContextManager, contextmanager, nullcontext, suppress
+from types import ModuleType
 from typing import TYPE_CHECKING, TypeVar
 
 import cv2
@@ -26,9 +27,22 @@ DEVICE_ENV = "EPG_DEVICE"
 DEFAULT_BATCH_SIZE = 8
 
 
+TORCH_MISSING = ("needs torch, which is not installed: pip install 'epg[offline]' ('epg[paper]' for "
+                 "clip and dinov2-vlad; the README says which torch wheel to take)")
+
+
+def import_torch() -> ModuleType:
+    """The torch module, or an EncoderError saying how to install it (an optional dependency)."""
+    try:
+        import torch
+    except ImportError:
+        raise EncoderError(f"this encoder {TORCH_MISSING}") from None
+    return torch
+
+
 def select_device(device: str | torch.device | None = None) -> torch.device:
     """`device` if given, else $EPG_DEVICE, else the best available: cuda > mps > cpu."""
-    import torch
+    torch = import_torch()
 
     choice = device if device is not None else os.environ.get(DEVICE_ENV) or None
     if choice is None:
@@ -51,7 +65,7 @@ def select_device(device: str | torch.device | None = None) -> torch.device:
 
 def autocast(device: torch.device) -> AbstractContextManager[object]:
     """fp16 autocast on CUDA; full precision elsewhere (CPU fp16/bf16 is slower or inexact)."""
-    import torch
+    torch = import_torch()
 
     if device.type == "cuda":
         return torch.autocast("cuda", dtype=torch.float16)
@@ -98,7 +112,7 @@ def to_tensor(images: Sequence[NDArray[np.uint8]], width: int, height: int,
               mean: Sequence[float], std: Sequence[float],
               device: torch.device) -> torch.Tensor:
     """Resize RGB images to `width` x `height`, scale to [0, 1], normalise: [n, 3, H, W] float32."""
-    import torch
+    torch = import_torch()
 
     batch = np.stack([resize_rgb(np.asarray(im), width, height) for im in images])
     x = torch.from_numpy(batch).to(device).permute(0, 3, 1, 2).float().div_(255.0)
@@ -146,7 +160,7 @@ def hf_cached_file(repo_id: str, filenames: Sequence[str]) -> str | None:
 
 def peak_memory_bytes(device: torch.device) -> int | None:
     """Peak torch allocation on a CUDA device since the last reset; None elsewhere."""
-    import torch
+    torch = import_torch()
 
     if device.type == "cuda":
         return int(torch.cuda.max_memory_allocated(device))

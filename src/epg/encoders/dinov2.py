@@ -31,6 +31,7 @@ from epg.encoders.device import (
     check_images,
     hf_cached_file,
     hf_offline,
+    import_torch,
     resize_rgb,
     select_device,
 )
@@ -64,7 +65,7 @@ def _timm() -> Any:
 @lru_cache(maxsize=8)
 def architecture(model: str) -> tuple[int, int, int, int]:
     """(embed_dim, depth, num_prefix_tokens, patch_size) of a timm ViT, built on the meta device."""
-    import torch
+    torch = import_torch()
 
     timm = _timm()
     try:
@@ -99,7 +100,7 @@ def resolve_weights(model: str, weights: str | os.PathLike[str] | None) -> str:
         return found
     url = getattr(cfg, "url", None)
     if url:
-        import torch
+        torch = import_torch()
 
         cached = Path(torch.hub.get_dir()) / "checkpoints" / os.path.basename(url)
         if cached.is_file():
@@ -197,7 +198,7 @@ class DinoV2VladEncoder(VladPcaEncoder):
 
     def patch_features(self, images: Sequence[NDArray[np.uint8]]) -> torch.Tensor:
         """Facet features [n, patches, D] of the hooked layer (not normalised), on the device."""
-        import torch
+        torch = import_torch()
 
         check_images(images)
         net = self.model
@@ -230,7 +231,7 @@ class DinoV2VladEncoder(VladPcaEncoder):
         return captured[0].float()
 
     def local_descriptors(self, images: Sequence[NDArray[np.uint8]]) -> list[NDArray[np.float32]]:
-        import torch
+        torch = import_torch()
 
         if not images:
             return []

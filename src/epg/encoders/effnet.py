@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from epg.encoders.device import autocast, check_images, select_device, to_tensor
+from epg.encoders.device import autocast, check_images, import_torch, select_device, to_tensor
 from epg.encoders.vlad import DEFAULT_CLUSTERS, DEFAULT_PCA_DIM, VladPcaEncoder
 from epg.errors import EncoderError
 
@@ -66,7 +66,7 @@ def load_backbone(device: str) -> torch.nn.Module:
 
     Built with dynamic 'same' padding so any input size is handled exactly.
     """
-    import torch
+    torch = import_torch()
 
     try:
         from efficientnet_lite_pytorch import EfficientNet
@@ -127,7 +127,7 @@ class EffNetVladEncoder(VladPcaEncoder):
         return self._model
 
     def local_descriptors(self, images: Sequence[NDArray[np.uint8]]) -> list[NDArray[np.float32]]:
-        import torch
+        torch = import_torch()
 
         check_images(images)
         if not images:
