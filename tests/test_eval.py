@@ -261,3 +261,31 @@ class TestKittiProtocol:
         for method in ("simple", "anyloc"):
             assert by_both[method]["coarse_r1"] == pytest.approx(by_alone[method]["coarse_r1"], abs=1e-6)
         assert by_both["simple"]["coarse_r1"] > by_both["chance"]["coarse_r1"] + 20
+
+
+class TestMergedMapKeepsItsCloud:
+    def test_merged_map_still_does_icp_bundle(self, small_world: Path, tmp_path: Path,
+                                              capsys: pytest.CaptureFixture) -> None:
+        from epg.graph.scene import graph_scene_cloud
+        from epg.graph.storage import load_map
+
+        walk = small_world / "walk1"
+        a, b, merged = tmp_path / "a.epg", tmp_path / "b.epg", tmp_path / "ab.epg"
+        for out, frames in ((a, "0:200"), (b, "200:400")):
+            assert main(["build", str(walk), "-o", str(out), "--quiet", "--frames", frames,
+                         "--scene-cloud"]) == 0
+        assert main(["index", str(a), "--kind", "exact"]) == 0
+        capsys.readouterr()
+        assert main(["merge", str(a), str(b), "-o", str(merged)]) == 0
+        assert "rebuilding" in capsys.readouterr().err
+        graph = load_map(merged)
+        cloud, cloud_a = graph_scene_cloud(graph), graph_scene_cloud(load_map(a))
+        assert cloud is not None and cloud_a is not None and len(cloud) >= len(cloud_a)
+        assert "index/localization" in graph.extras
+        assert main(["locate", str(merged), "--sequence", str(walk), "--frames", "110:125",
+                     "--method", "icp-bundle", "--truth", "--json"]) == 0
+        result = json.loads(capsys.readouterr().out)
+        assert result["method"] == "icp-bundle" and result["error_m"] < 0.3
+        assert main(["merge", str(a), str(b), "-o", str(merged), "--offset", "100,0,0"]) == 0
+        shifted = graph_scene_cloud(load_map(merged))
+        assert shifted is not None and shifted.points[:, 0].max() > 90 > cloud_a.points[:, 0].max()

@@ -15,7 +15,8 @@ import pytest
 SRC = Path(__file__).resolve().parents[1] / "src" / "epg"
 
 LAYERS: list[set[str]] = [
-    {"__init__", "errors", "io", "presets"},
+    {"__init__", "errors"},
+    {"io", "presets"},
     {"geometry"},
     {"data"},
     {"encoders"},

@@ -4,13 +4,11 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
 from epg.graph.storage import load_map, save_map
-from epg.tasks.index import EmbeddingIndex
-from epg.tasks.query import STORED_INDEX_PREFIX
+from epg.tasks.index import StoredIndex, store_indexes
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -21,18 +19,15 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     return p
 
 
+def describe(stored: StoredIndex) -> str:
+    return (f"{stored.modality}: {stored.kind} index over {stored.nodes} nodes, "
+            f"{stored.nbytes / 1e6:.2f} MB, built in {stored.build_seconds:.1f} s")
+
+
 def run(args: argparse.Namespace) -> int:
     graph = load_map(args.map, mmap=False)
-    extras = {k: v for k, v in graph.extras.items() if not k.startswith(STORED_INDEX_PREFIX)}
-    if args.kind != "none":
-        for modality, embedding in graph.embeddings.items():
-            t0 = time.perf_counter()
-            index = EmbeddingIndex(embedding, args.kind)
-            extras[STORED_INDEX_PREFIX + modality] = index.to_bytes()
-            print(f"{modality}: {index.kind} index over {index.size} nodes, "
-                  f"{extras[STORED_INDEX_PREFIX + modality].nbytes / 1e6:.2f} MB, "
-                  f"built in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
-    graph.extras = extras
+    for stored in store_indexes(graph, args.kind):
+        print(describe(stored), file=sys.stderr)
     save_map(graph, args.map)
     print(f"wrote {args.map}", file=sys.stderr)
     return 0

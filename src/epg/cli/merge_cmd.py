@@ -8,9 +8,12 @@ from pathlib import Path
 from typing import Any
 
 from epg.cli.args import float_list, output_path
+from epg.cli.index_cmd import describe
+from epg.graph.epg import STORED_INDEX_PREFIX
 from epg.graph.storage import load_map, save_map
 from epg.mapping.merge import merge_maps
 from epg.mapping.sampler import POLICIES
+from epg.tasks.index import store_indexes
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -27,8 +30,16 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     merged = merge_maps(load_map(args.first), load_map(args.second), args.offset, args.policy)
-    save_map(merged, args.output)
     info = merged.build["merged"]
+    if any(name.startswith(STORED_INDEX_PREFIX) for name in info["dropped_extras"]):
+        print("the inputs' stored search indexes describe their old nodes: rebuilding them",
+              file=sys.stderr)
+        for stored in store_indexes(merged, "auto"):
+            print(describe(stored), file=sys.stderr)
+    others = [n for n in info["dropped_extras"] if not n.startswith(STORED_INDEX_PREFIX)]
+    if others:
+        print(f"not kept (they differ between the maps): {', '.join(others)}", file=sys.stderr)
+    save_map(merged, args.output)
     print(f"wrote {args.output}: {len(merged)} nodes ({info['nodes_a']} + {info['nodes_b']} "
           f"before shared cells were resolved by '{args.policy}')", file=sys.stderr)
     return 0

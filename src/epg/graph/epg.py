@@ -18,6 +18,8 @@ EDGE_TRAVERSAL = 0
 EDGE_SPATIAL = 1
 """Nodes in adjacent position cells with close viewing directions."""
 EDGE_KINDS = {EDGE_TRAVERSAL: "traversal", EDGE_SPATIAL: "spatial"}
+STORED_INDEX_PREFIX = "index/"
+"""`extras` keys of search indexes stored with a map (`index/<modality>`, serialised FAISS)."""
 
 
 @dataclass

@@ -25,12 +25,11 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
-from epg import __version__
 from epg.data.frame import PosedSequence
 from epg.encoders.base import Encoder, EncoderTimer
 from epg.geometry.grid import Grid, GridConfig
 from epg.geometry.poses import translation
-from epg.graph.edges import build_edges
+from epg.graph.assemble import assemble_graph
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.mapping.sampler import POSE_CHUNK, CellSampler, Policy, SamplerStats, final_selection
 
@@ -208,9 +207,6 @@ def build_map(inputs: Sequence[SequenceInput], encoders: Mapping[str, Encoder],
         embeddings[modality] = np.asarray(final, dtype=np.float16)
         report.encode_s[modality] = timers[modality].seconds
 
-    edges, edge_kind, edge_length = build_edges(
-        plan.sequence, plan.timestamps, plan.arc_length, plan.keys, plan.poses[:, :3, 3],
-        plan.poses[:, :3, 2], config.edge_angle_deg)
     frames_seen = int(sum(item.sequence.num_frames if item.frames is None else
                           len(range(item.sequence.num_frames)[item.frames]) for item in inputs))
     stats = asdict(plan.stats) | {
@@ -228,13 +224,10 @@ def build_map(inputs: Sequence[SequenceInput], encoders: Mapping[str, Encoder],
                                  "frames": [frames.start, frames.stop], "frames_used": used})
     paths = [inputs[int(s)].sequence.frame(int(i)).frame_id
              for s, i in zip(plan.sequence, plan.frame_index)]
-    graph = EmbeddingPoseGraph(
-        grid=config.grid, poses=plan.poses, keys=plan.keys.astype(np.int32),
-        timestamps=plan.timestamps, frame_index=plan.frame_index, sequence=plan.sequence,
-        scores=plan.scores, frame_paths=paths, embeddings=embeddings,
-        encoders={m: e.describe() for m, e in encoders.items()},
-        encoder_state={m: e.state_dict() for m, e in encoders.items() if e.state_dict()},
-        edges=edges, edge_kind=edge_kind, edge_length=edge_length, sequences=sequences,
-        build={"config": config.to_dict(), "stats": stats}, software=f"epg {__version__}")
+    graph = assemble_graph(
+        config.grid, plan.poses, plan.timestamps, plan.frame_index, plan.sequence, plan.arc_length,
+        paths, embeddings, {m: e.describe() for m, e in encoders.items()},
+        {m: e.state_dict() for m, e in encoders.items()}, sequences,
+        {"config": config.to_dict(), "stats": stats}, config.edge_angle_deg)
     report.total_s = time.perf_counter() - start
     return graph, report

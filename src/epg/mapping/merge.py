@@ -10,9 +10,11 @@ from numpy.typing import NDArray
 
 from epg.errors import MapFileError
 from epg.geometry.grid import Grid
+from epg.geometry.points import SceneCloud, merge_clouds
 from epg.geometry.poses import translation
-from epg.graph.edges import build_edges
-from epg.graph.epg import EDGE_TRAVERSAL, EmbeddingPoseGraph
+from epg.graph.assemble import assemble_graph
+from epg.graph.epg import EDGE_TRAVERSAL, STORED_INDEX_PREFIX, EmbeddingPoseGraph
+from epg.graph.scene import graph_scene_cloud, scene_cloud_extras
 from epg.mapping.sampler import POLICIES, Policy
 
 
@@ -83,26 +85,48 @@ def merge_maps(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph,
     sequences_b = [s | {"offset": list(np.add(s.get("offset", [0, 0, 0]), offset_b))}
                    for s in b.sequences]
     poses = both(a.poses, poses_b)
-    sequence = both(a.sequence, seq_b)
-    timestamps = both(a.timestamps, b.timestamps)
-    arc = both(arc_lengths(a), arc_lengths(b))
     edge_angle = float(a.build.get("config", {}).get("edge_max_angle_deg",
                                                      2 * max(a.grid.dtheta_deg, a.grid.dphi_deg)))
-    edges, kind, length = build_edges(sequence, timestamps, arc, keys[keep], poses[:, :3, 3],
-                                      poses[:, :3, 2], edge_angle)
     paths = [*a.frame_paths, *b.frame_paths]
     stats_a, stats_b = a.build.get("stats", {}), b.build.get("stats", {})
     stats = {k: stats_a.get(k, 0) + stats_b.get(k, 0) for k in set(stats_a) | set(stats_b)
              if isinstance(stats_a.get(k, 0), int | float)}
-    return EmbeddingPoseGraph(
-        grid=a.grid, poses=poses, keys=keys[keep], timestamps=timestamps,
-        frame_index=both(a.frame_index, b.frame_index), sequence=sequence,
-        scores=scores[keep], frame_paths=[paths[i] for i in keep.tolist()],
-        embeddings={m: both(a.embeddings[m], b.embeddings[m]).astype(np.float16)
-                    for m in a.embeddings},
-        encoders=a.encoders, encoder_state=a.encoder_state, edges=edges, edge_kind=kind,
-        edge_length=length, sequences=[*a.sequences, *sequences_b],
-        build={"config": a.build.get("config", {}), "stats": stats,
-               "merged": {"policy": policy, "nodes_a": len(a), "nodes_b": len(b),
-                          "offset_b": list(offset_b)}},
-        extras={}, software=a.software)
+    extras, dropped = merged_extras(a, b, offset_b)
+    return assemble_graph(
+        a.grid, poses, both(a.timestamps, b.timestamps), both(a.frame_index, b.frame_index),
+        both(a.sequence, seq_b), both(arc_lengths(a), arc_lengths(b)),
+        [paths[i] for i in keep.tolist()], {m: both(a.embeddings[m], b.embeddings[m]) for m in a.embeddings},
+        a.encoders, a.encoder_state, [*a.sequences, *sequences_b],
+        {"config": a.build.get("config", {}), "stats": stats,
+         "merged": {"policy": policy, "nodes_a": len(a), "nodes_b": len(b),
+                    "offset_b": [float(v) for v in offset_b], "dropped_extras": dropped}},
+        edge_angle, extras)
+
+
+def merged_extras(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph, offset_b: tuple[float, float, float]
+                  ) -> tuple[dict[str, NDArray[Any]], list[str]]:
+    """The extras of the merged map and the names of those that could not be kept.
+
+    Scene clouds are joined (b's moved by its offset, re-averaged on the finer voxel) so ICP
+    and visible-point grouping keep working; stored search indexes describe the old node sets
+    and are dropped (rebuild them with `epg index`); other extras are kept only when both maps
+    hold equal arrays.
+    """
+    ca, cb = graph_scene_cloud(a), graph_scene_cloud(b)
+    extras: dict[str, NDArray[Any]] = {}
+    if ca is not None and cb is not None:
+        moved = SceneCloud(points=(cb.points + np.asarray(offset_b, np.float32)).astype(np.float32),
+                           voxel=cb.voxel, source=cb.source)
+        voxels = [v for v in (ca.voxel, cb.voxel) if v is not None]
+        extras.update(scene_cloud_extras(merge_clouds([ca, moved], min(voxels) if voxels else None)))
+    dropped = []
+    for name in sorted(set(a.extras) | set(b.extras)):
+        if name in extras:
+            continue
+        va, vb = a.extras.get(name), b.extras.get(name)
+        if (not name.startswith(STORED_INDEX_PREFIX) and va is not None and vb is not None
+                and va.shape == vb.shape and np.array_equal(va, vb)):
+            extras[name] = va
+        else:
+            dropped.append(name)
+    return extras, dropped

@@ -20,12 +20,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from epg import __version__
 from epg.data.frame import Frame
 from epg.encoders.base import Encoder
 from epg.errors import EncoderError
 from epg.geometry.grid import Grid
-from epg.graph.edges import build_edges
+from epg.graph.assemble import assemble_graph
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.mapping.builder import BuildConfig
 from epg.mapping.sampler import CellSampler, Key, Write
@@ -94,7 +93,6 @@ class OnlineBuilder:
         order = sorted(self.nodes, key=lambda k: self.nodes[k][0].index)
         frames = [self.nodes[k][0] for k in order]
         poses = np.stack([f.pose for f in frames]) if frames else np.zeros((0, 4, 4))
-        keys = self.grid.pose_keys(poses).astype(np.int32)
         embeddings = {}
         for modality, encoder in self.encoders.items():
             raw = np.stack([self.nodes[k][1][modality] for k in order]) if order else np.zeros((0, 0))
@@ -103,20 +101,14 @@ class OnlineBuilder:
         times = np.array([f.timestamp for f in frames], dtype=np.float64)
         sequence = np.zeros(len(frames), np.int16)
         arc = np.array([self.arc[f.index] for f in frames])
-        edges, kind, length = build_edges(sequence, times, arc, keys, poses[:, :3, 3], poses[:, :3, 2],
-                                          self.config.edge_angle_deg)
         stats = asdict(self.sampler.stats) | {"frames_seen": self.sampler.stats.frames,
                                               "frames_with_pose": self.sampler.stats.frames,
                                               "frames_encoded": self.frames_encoded, "prior_fit_frames": 0}
         intrinsics = frames[0].intrinsics.to_dict() if frames else None
-        return EmbeddingPoseGraph(
-            grid=self.config.grid, poses=poses, keys=keys, timestamps=times,
-            frame_index=np.array([f.index for f in frames], np.int32), sequence=sequence,
-            scores=self.grid.centering_scores(poses[:, :3, 3], poses[:, :3, 2], keys).astype(np.float32),
-            frame_paths=[f.frame_id for f in frames], embeddings=embeddings,
-            encoders={m: e.describe() for m, e in self.encoders.items()},
-            encoder_state={m: e.state_dict() for m, e in self.encoders.items() if e.state_dict()},
-            edges=edges, edge_kind=kind, edge_length=length,
-            sequences=[self.sequence | {"intrinsics": intrinsics}],
-            build={"config": self.config.to_dict(), "stats": stats, "online": True},
-            software=f"epg {__version__}")
+        return assemble_graph(
+            self.config.grid, poses, times, np.array([f.index for f in frames], np.int32), sequence,
+            arc, [f.frame_id for f in frames], embeddings,
+            {m: e.describe() for m, e in self.encoders.items()},
+            {m: e.state_dict() for m, e in self.encoders.items()},
+            [self.sequence | {"intrinsics": intrinsics}],
+            {"config": self.config.to_dict(), "stats": stats, "online": True}, self.config.edge_angle_deg)

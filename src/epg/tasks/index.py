@@ -14,6 +14,7 @@ is instant.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from typing import Literal
 
@@ -22,6 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from epg.errors import EpgError
+from epg.graph.epg import STORED_INDEX_PREFIX, EmbeddingPoseGraph
 
 IndexKind = Literal["auto", "exact", "ivf"]
 INDEX_KINDS: tuple[IndexKind, ...] = ("auto", "exact", "ivf")
@@ -107,3 +109,33 @@ class EmbeddingIndex:
             self.kind = "exact"
         self.nprobe = nprobe
         return self
+
+
+@dataclass
+class StoredIndex:
+    """What `store_indexes` put in a map for one modality."""
+
+    modality: str
+    kind: str
+    nodes: int
+    nbytes: int
+    build_seconds: float
+
+
+def store_indexes(graph: EmbeddingPoseGraph, kind: IndexKind | Literal["none"] = "auto") -> list[StoredIndex]:
+    """Build a search index per modality and keep it in `graph.extras` (saved with the map,
+    so loading it is instant); `none` removes stored indexes. Returns what was stored."""
+    if kind != "none" and kind not in INDEX_KINDS:
+        raise EpgError(f"unknown index kind '{kind}' (expected {', '.join(INDEX_KINDS)} or none)")
+    graph.extras = {k: v for k, v in graph.extras.items() if not k.startswith(STORED_INDEX_PREFIX)}
+    stored: list[StoredIndex] = []
+    if kind == "none":
+        return stored
+    for modality, embedding in graph.embeddings.items():
+        start = time.perf_counter()
+        index = EmbeddingIndex(embedding, kind)
+        data = index.to_bytes()
+        graph.extras[STORED_INDEX_PREFIX + modality] = data
+        stored.append(StoredIndex(modality, index.kind, index.size, int(data.nbytes),
+                                  time.perf_counter() - start))
+    return stored

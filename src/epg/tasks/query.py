@@ -17,10 +17,8 @@ from numpy.typing import NDArray
 from epg.encoders.base import Encoder, encoder_from_saved
 from epg.errors import EncoderError
 from epg.geometry.poses import pose_yaw_pitch
-from epg.graph.epg import EmbeddingPoseGraph
+from epg.graph.epg import STORED_INDEX_PREFIX, EmbeddingPoseGraph
 from epg.tasks.index import DEFAULT_NPROBE, EmbeddingIndex, IndexKind
-
-STORED_INDEX_PREFIX = "index/"
 
 
 @dataclass(frozen=True)
