@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from epg.cli import build_cmd
 from epg.cli.main import main
 from epg.encoders.histogram import ColorHistogramEncoder
 from epg.geometry.trajectory import random_walk
+from epg.mapping import build
 
 
 def write_folder_dataset(root: Path, n: int = 300, seed: int = 0) -> Path:
@@ -165,7 +165,7 @@ class InterruptingEncoder(ColorHistogramEncoder):
 class TestInterrupt:
     def test_killed_build_leaves_no_map(self, folder: Path, tmp_path: Path,
                                         monkeypatch: pytest.MonkeyPatch) -> None:
-        monkeypatch.setattr(build_cmd, "create_encoder", lambda name, **kw: InterruptingEncoder())
+        monkeypatch.setattr(build, "create_encoder", lambda name, **kw: InterruptingEncoder())
         out = tmp_path / "m.epg"
         previous = signal.getsignal(signal.SIGTERM)
         try:

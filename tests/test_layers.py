@@ -68,7 +68,8 @@ class TestLayers:
             if target == own or target not in RANK:
                 continue
             if RANK[target] >= RANK[own]:
-                bad.append(f"line {line}: epg.{own} imports epg.{target} (layer {RANK[target]} >= {RANK[own]})")
+                bad.append(f"line {line}: epg.{own} imports epg.{target} "
+                           f"(layer {RANK[target]} >= {RANK[own]})")
         assert not bad, "\n".join(bad)
 
     def test_no_two_units_import_each_other(self) -> None:

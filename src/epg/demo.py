@@ -27,11 +27,10 @@ from epg import __version__
 from epg.data.folder import FolderSequence
 from epg.data.fusion import scene_cloud_for
 from epg.encoders.base import create_encoder
-from epg.geometry.grid import GridConfig
 from epg.geometry.poses import pose_errors
 from epg.graph.scene import attach_scene_cloud
 from epg.graph.storage import save_map
-from epg.mapping.builder import BuildConfig, SequenceInput, build_map
+from epg.mapping.builder import SequenceInput, build_map
 from epg.tasks.disambiguate import disambiguate
 from epg.tasks.extract import extract_query
 from epg.tasks.icp import FrameClouds, IcpRefiner
@@ -121,9 +120,7 @@ def run_demo(out_dir: str | Path = "epg-demo", progress: bool = True,
 
     with _timed(timings, "build map", say):
         encoders = {"semantic": create_encoder("conse"), "localization": create_encoder("effnet-vlad")}
-        grid = GridConfig(0.4, 30.0, 30.0, tuple(map_seq.up if map_seq.up is not None else (0, 0, 1)))
-        graph, build = build_map([SequenceInput(map_seq, "walk1")], encoders, BuildConfig(grid=grid),
-                                 progress=progress, log=say)
+        graph, build = build_map([SequenceInput(map_seq, "walk1")], encoders, progress=progress, log=say)
         cloud = scene_cloud_for(map_seq, voxel=0.05)
         attach_scene_cloud(graph, cloud)
         map_path = save_map(graph, out / "map.epg")

@@ -7,20 +7,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from epg.cli.args import existing_path, float_list, frame_range, output_path
-from epg.data.detect import FORMATS, detect_format, open_sequence
-from epg.data.frame import PosedSequence
-from epg.encoders.base import Encoder, create_encoder
-from epg.errors import EpgError
-from epg.geometry.grid import GridConfig
-from epg.graph.storage import save_map
-from epg.mapping.builder import BuildConfig, SequenceInput, build_map
+from epg.data.detect import FORMATS
+from epg.mapping import build
 from epg.mapping.sampler import POLICIES
 
-DEFAULT_SEMANTIC = "none"
-DEFAULT_LOCALIZATION = "color-histogram"
+DEFAULT_SEMANTIC = build.DEFAULT_SEMANTIC or "none"
+DEFAULT_LOCALIZATION = build.DEFAULT_LOCALIZATION or "none"
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -59,91 +52,19 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     return p
 
 
-def resolve_up(args: argparse.Namespace, sequences: list[PosedSequence]) -> tuple[
-        tuple[float, float, float], str]:
-    """The up vector and where it came from (flag, dataset, or the default +z)."""
-    if args.up is not None:
-        return args.up, "--up"
-    ups = [s.up for s in sequences if s.up is not None]
-    if not ups:
-        return (0.0, 0.0, 1.0), "default; the dataset defines none, set --up"
-    if any(not np.allclose(u, ups[0], atol=1e-6) for u in ups):
-        raise EpgError("the datasets define different up vectors; pass --up")
-    return tuple(float(v) for v in ups[0]), "dataset"  # type: ignore[return-value]
-
-
-def make_encoders(args: argparse.Namespace) -> dict[str, Encoder]:
-    runtime = {k: v for k, v in (("device", args.device),) if v is not None}
-    encoders: dict[str, Encoder] = {}
-    for modality in ("semantic", "localization"):
-        name = getattr(args, modality)
-        if name == "none":
-            continue
-        encoder = create_encoder(name, **runtime)
-        if encoder.modality != modality:
-            raise EpgError(f"'{name}' is a {encoder.modality} encoder; it cannot be the "
-                           f"{modality} one")
-        encoders[modality] = encoder
-    if args.vocab is not None:
-        localization = encoders.get("localization")
-        if localization is None or not hasattr(localization, "load_vocabulary"):
-            raise EpgError("--vocab needs a VLAD localization encoder", args.vocab)
-        localization.load_vocabulary(args.vocab)
-    return encoders
-
-
-def attach_cloud(graph: Any, inputs: list[SequenceInput], voxel: float, log: Any) -> None:
-    """Fuse (or read) each sequence's scene cloud in the map world and store it with the map."""
-    from epg.data.fusion import scene_cloud_for
-    from epg.geometry.points import merge_clouds
-    from epg.graph.scene import attach_scene_cloud
-
-    clouds = [scene_cloud_for(i.sequence, voxel=voxel, offset=i.offset, frames=i.frames) for i in inputs]
-    cloud = merge_clouds(clouds, voxel if len(clouds) > 1 else None)
-    attach_scene_cloud(graph, cloud)
-    log(f"scene cloud: {len(cloud.points)} points, {cloud.nbytes / 1e6:.2f} MB")
-
-
 def run(args: argparse.Namespace) -> int:
-    offsets = args.offset or []
-    if offsets and len(offsets) != len(args.datasets):
-        raise EpgError(f"{len(offsets)} --offset for {len(args.datasets)} datasets")
-    opened = []
-    for path in args.datasets:
-        fmt = detect_format(path) if args.format == "auto" else args.format
-        opened.append((path, fmt, open_sequence(path, fmt)))
-    up, up_source = resolve_up(args, [sequence for _, _, sequence in opened])
-    try:
-        grid = GridConfig(args.dl, args.dtheta_deg, args.dphi_deg, up)
-        config = BuildConfig(grid=grid, min_revisit_s=args.min_revisit_s, policy=args.policy)
-    except ValueError as exc:
-        raise EpgError(str(exc)) from None
-    encoders = make_encoders(args)
-
-    inputs = []
-    for n, (path, fmt, sequence) in enumerate(opened):
-        how = "detected" if args.format == "auto" else "given"
-        skipped = f", {len(sequence.skipped)} unusable poses skipped" if sequence.skipped else ""
-        print(f"dataset {path}: format {fmt} ({how}), {sequence.num_frames} frames{skipped}",
-              file=sys.stderr)
-        inputs.append(SequenceInput(sequence, name=path.name, frames=args.frames,
-                                    offset=offsets[n] if offsets else (0.0, 0.0, 0.0)))
-    print(f"grid: dl {grid.dl} m, dtheta {grid.dtheta_deg} deg, dphi {grid.dphi_deg} deg, "
-          f"up {tuple(round(v, 4) for v in grid.up)} ({up_source})", file=sys.stderr)
-    for modality in ("semantic", "localization"):
-        enc = encoders.get(modality)
-        used = f"{enc.name} (weights: {enc.weights_source()})" if enc else "none"
-        print(f"{modality} encoder: {used}", file=sys.stderr)
-
     def log(message: str) -> None:
         if not args.quiet:
             print(message, file=sys.stderr)
 
-    graph, report = build_map(inputs, encoders, config, batch_size=args.batch_size,
-                              progress=not args.quiet, log=log)
-    if args.scene_cloud is not None:
-        attach_cloud(graph, inputs, args.scene_cloud, log)
-    save_map(graph, args.output)
+    result = build.main(
+        args.datasets, args.output, semantic=args.semantic, localization=args.localization,
+        format=args.format, frames=args.frames, offsets=args.offset, up=args.up,
+        scene_cloud=args.scene_cloud, vocab=args.vocab, device=args.device, batch_size=args.batch_size,
+        progress=not args.quiet, log=log, info=lambda m: print(m, file=sys.stderr),
+        dl=args.dl, dtheta_deg=args.dtheta_deg, dphi_deg=args.dphi_deg,
+        min_revisit_s=args.min_revisit_s, policy=args.policy)
+    graph, report = result.graph, result.report
     stats = graph.build["stats"]
     timing = ", ".join(f"{m} {report.encode_s[m]:.1f} s" for m in report.encode_s)
     fraction = stats["frames_encoded"] / max(stats["frames_seen"], 1)

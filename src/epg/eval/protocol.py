@@ -22,6 +22,7 @@ from epg.data.frame import PosedSequence, PoseTable
 from epg.errors import DatasetError, EpgError
 from epg.eval.recall import Thresholds
 from epg.geometry.poses import translation
+from epg.mapping.builder import world_up
 from epg.tasks.relocalize import BundleConfig
 
 
@@ -183,7 +184,7 @@ def _icp_alignment(target: Scene, query: PosedSequence) -> tuple[NDArray[np.floa
     from epg.data.fusion import scene_cloud_for
     from epg.tasks.icp import align_scans
 
-    up = target.sequence.up if target.sequence.up is not None else np.array([0.0, 0.0, 1.0])
+    up = np.asarray(world_up([target.sequence.up])[0])
     fixed = scene_cloud_for(target.sequence, voxel=0.05).points
     moving = scene_cloud_for(query, voxel=0.05).points
     result = align_scans(fixed, moving, up)

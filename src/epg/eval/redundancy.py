@@ -23,11 +23,11 @@ from scipy import sparse
 
 from epg.data.cloudfile import load_scene_cloud
 from epg.data.detect import open_sequence
-from epg.data.fusion import depth_intrinsics, scene_cloud_for
+from epg.data.fusion import depth_intrinsics
 from epg.errors import EpgError
 from epg.geometry.camera import Intrinsics
 from epg.geometry.grid import GridConfig
-from epg.geometry.points import SceneCloud, merge_clouds
+from epg.geometry.points import SceneCloud
 from epg.geometry.visibility import (
     PointBlocks,
     VisibilityConfig,
@@ -35,7 +35,7 @@ from epg.geometry.visibility import (
     point_spacing,
     visibility_matrix,
 )
-from epg.mapping.builder import BuildConfig, SequenceInput, plan_nodes
+from epg.mapping.builder import BuildConfig, SequenceInput, inputs_scene_cloud, inputs_up, plan_nodes
 
 PAPER_BYTES_PER_NODE = (768 + 512) * 2
 """Embedding bytes per node in the paper's Table I (OpenCLIP 768 + PCA-VLAD 512, fp16)."""
@@ -43,22 +43,6 @@ PAPER_SETTINGS: tuple[tuple[float, float, float], ...] = (
     (0.2, 30.0, 30.0), (0.4, 30.0, 30.0), (0.8, 30.0, 30.0), (0.8, 60.0, 60.0))
 """The indoor (ScanNet) rows of Table I: (dl metres, dtheta degrees, dphi degrees)."""
 MIB = float(1 << 20)
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
 
 
 def redundancy_index(overlaps: sparse.spmatrix | NDArray[np.floating[Any]], o: float) -> float:
@@ -84,14 +68,6 @@ def graph_overlaps(graph: Any, cloud: SceneCloud,
     return overlap_matrix(V)
 
 
-def inputs_scene_cloud(inputs: Sequence[SequenceInput], voxel: float = 0.05,
-                       **fuse: Any) -> SceneCloud:
-    """One scene cloud of a map's inputs (each sequence's mesh or fused depth, at its offset)."""
-    clouds = [scene_cloud_for(item.sequence, voxel=voxel, offset=item.offset, frames=item.frames,
-                              **fuse) for item in inputs]
-    return clouds[0] if len(clouds) == 1 else merge_clouds(clouds, voxel)
-
-
 @dataclass
 class SweepRow:
     """One row of Table I."""
@@ -112,15 +88,6 @@ class SweepRow:
         return asdict(self) | {"r": {str(k): v for k, v in self.r.items()}}
 
 
-def _resolve_up(inputs: Sequence[SequenceInput], up: ArrayLike | None) -> tuple[float, float, float]:
-    if up is not None:
-        return tuple(float(v) for v in np.asarray(up).reshape(3))  # type: ignore[return-value]
-    for item in inputs:
-        if item.sequence.up is not None:
-            return tuple(float(v) for v in item.sequence.up)  # type: ignore[return-value]
-    return (0.0, 0.0, 1.0)
-
-
 def redundancy_sweep(inputs: Sequence[SequenceInput], cloud: SceneCloud,
                      settings: Sequence[tuple[float, float, float]] = PAPER_SETTINGS,
                      base: BuildConfig | None = None, up: ArrayLike | None = None,
@@ -137,7 +104,7 @@ def redundancy_sweep(inputs: Sequence[SequenceInput], cloud: SceneCloud,
     is tested against each node's depth image.
     """
     base = base or BuildConfig()
-    grid_up = _resolve_up(inputs, up)
+    grid_up = inputs_up(inputs, up)[0]
     blocks = PointBlocks(cloud.points, max(config.max_range / 4, 0.5))
     spacing = cloud.voxel if cloud.voxel is not None else point_spacing(cloud.points)
     rows = []

@@ -35,7 +35,7 @@ from epg.eval.recall import chance_recall, correct_at_k, covered_by_map, thin_qu
 from epg.geometry.grid import GridConfig
 from epg.geometry.poses import pose_errors
 from epg.graph.epg import EmbeddingPoseGraph
-from epg.mapping.builder import BuildConfig, SequenceInput, build_map, image_batches
+from epg.mapping.builder import BuildConfig, SequenceInput, build_map, image_batches, world_up
 from epg.tasks.icp import FrameClouds
 from epg.tasks.index import EmbeddingIndex
 from epg.tasks.query import MapSearch
@@ -277,10 +277,8 @@ def prepare(protocol: Protocol, options: EvalOptions, progress: bool = True,
     timings: dict[str, float] = {}
     maps, query_scenes, notes = open_scenes(protocol, options.data_root,
                                             load_alignments(options.alignment_file))
-    up = next((s.sequence.up for s in maps if s.sequence.up is not None), None)
-    world_up = tuple(float(v) for v in (maps[0].world[:3, :3] @ up)) if up is not None else (0.0, 0.0, 1.0)
-    grid = GridConfig(protocol.grid["dl"], protocol.grid["dtheta_deg"], protocol.grid["dphi_deg"],
-                      world_up)  # type: ignore[arg-type]
+    up, _ = world_up([None if s.sequence.up is None else s.world[:3, :3] @ s.sequence.up for s in maps])
+    grid = GridConfig(protocol.grid["dl"], protocol.grid["dtheta_deg"], protocol.grid["dphi_deg"], up)
     encoder = create_encoder(options.localization, **({"device": options.device} if options.device else {}))
     if encoder.modality != "localization":
         raise EpgError(f"'{options.localization}' is not a localization encoder")

@@ -22,13 +22,16 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from tqdm import tqdm
 
 from epg.data.frame import PosedSequence
+from epg.data.fusion import scene_cloud_for
 from epg.encoders.base import Encoder, EncoderTimer
+from epg.errors import EpgError
 from epg.geometry.grid import Grid, GridConfig
-from epg.geometry.poses import translation
+from epg.geometry.points import SceneCloud, merge_clouds
+from epg.geometry.poses import normalize_vector, translation
 from epg.graph.assemble import assemble_graph
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.mapping.sampler import POSE_CHUNK, CellSampler, Policy, SamplerStats, final_selection
@@ -58,6 +61,36 @@ class BuildConfig:
                 "prior_fit_frames": self.prior_fit_frames}
 
 
+DEFAULT_UP = (0.0, 0.0, 1.0)
+UP_AGREEMENT_DEG = 5.0
+
+
+def world_up(ups: Sequence[ArrayLike | None], override: ArrayLike | None = None
+             ) -> tuple[tuple[float, float, float], str]:
+    """The up vector of a map of several datasets and where it came from.
+
+    `override` (the user's `--up`) wins; else the datasets' own up vectors (given in the map's
+    world), which must agree within `UP_AGREEMENT_DEG` (measured gravity differs a little
+    between recordings of one place; their mean is used); else +z, said so. Every build,
+    evaluation and sweep takes the up vector from here.
+    """
+    if override is not None:
+        return _unit3(override), "given"
+    given = [np.asarray(_unit3(u)) for u in ups if u is not None]
+    if not given:
+        return DEFAULT_UP, "default +z; the dataset defines none, set --up"
+    mean = np.mean(given, axis=0)
+    worst = max(float(np.degrees(np.arccos(np.clip(u @ given[0], -1.0, 1.0)))) for u in given)
+    if worst > UP_AGREEMENT_DEG or np.linalg.norm(mean) < 1e-6:
+        raise EpgError(f"the datasets define up vectors {worst:.1f} deg apart; pass --up X,Y,Z")
+    return _unit3(mean), "dataset" if len(given) == 1 else f"mean of {len(given)} datasets"
+
+
+def _unit3(v: ArrayLike) -> tuple[float, float, float]:
+    x, y, z = (float(c) for c in normalize_vector(np.asarray(v, dtype=np.float64).reshape(3), "up"))
+    return x, y, z
+
+
 @dataclass
 class SequenceInput:
     """One sequence of a build: its frames range and where it sits in the map's world."""
@@ -66,6 +99,30 @@ class SequenceInput:
     name: str = ""
     frames: slice | None = None
     offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+def inputs_up(inputs: Sequence[SequenceInput], override: ArrayLike | None = None
+              ) -> tuple[tuple[float, float, float], str]:
+    """`world_up` of the inputs' sequences (offsets translate, so their up is the map's)."""
+    return world_up([item.sequence.up for item in inputs], override)
+
+
+def default_build_config(inputs: Sequence[SequenceInput], up: ArrayLike | None = None,
+                         **settings: Any) -> BuildConfig:
+    """The build configuration the CLI uses for these inputs: their up vector (see `world_up`)
+    and the default grid cells, with `settings` (BuildConfig fields, or `dl`, `dtheta_deg`,
+    `dphi_deg` for the grid) applied on top."""
+    grid_fields = {k: settings.pop(k) for k in ("dl", "dtheta_deg", "dphi_deg") if k in settings}
+    grid = GridConfig(**grid_fields, up=inputs_up(inputs, up)[0])
+    return BuildConfig(grid=grid, **settings)
+
+
+def inputs_scene_cloud(inputs: Sequence[SequenceInput], voxel: float = 0.05, **fuse: Any) -> SceneCloud:
+    """One scene cloud of a map's inputs in the map's world (each sequence's mesh or fused
+    depth within its frame range, moved by its offset; several are re-averaged on `voxel`)."""
+    clouds = [scene_cloud_for(item.sequence, voxel=voxel, offset=item.offset, frames=item.frames,
+                              **fuse) for item in inputs]
+    return clouds[0] if len(clouds) == 1 else merge_clouds(clouds, voxel)
 
 
 @dataclass
@@ -157,9 +214,14 @@ def _decode_batches(inputs: Sequence[SequenceInput], plan: NodePlan, rows: NDArr
 
 
 def build_map(inputs: Sequence[SequenceInput], encoders: Mapping[str, Encoder],
-              config: BuildConfig = BuildConfig(), batch_size: int = 16, progress: bool = True,
+              config: BuildConfig | None = None, batch_size: int = 16, progress: bool = True,
               log: Callable[[str], None] | None = None) -> tuple[EmbeddingPoseGraph, BuildReport]:
-    """Build a map of `inputs` with one encoder per modality (`semantic`, `localization`)."""
+    """Build a map of `inputs` with one encoder per modality (`semantic`, `localization`).
+
+    Without `config`, the inputs' own defaults apply (`default_build_config`: the datasets'
+    up vector, as `epg build` does).
+    """
+    config = config if config is not None else default_build_config(inputs)
     for modality, encoder in encoders.items():
         if encoder.modality != modality:
             raise ValueError(f"encoder '{encoder.name}' is a {encoder.modality} encoder, "

@@ -1,0 +1,137 @@
+"""`epg build` as one library call: datasets on disk in, a saved map out.
+
+hloc-style step: `main()` does what the command does (open and describe the datasets, pick the
+up vector, create the encoders, build, optionally store a scene cloud, write atomically); the
+CLI only parses flags and prints. A Python user calling it gets the same bytes as the command.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from numpy.typing import ArrayLike
+
+from epg.data.detect import detect_format, open_sequence
+from epg.encoders.base import Encoder, create_encoder
+from epg.errors import EpgError
+from epg.graph.epg import EmbeddingPoseGraph
+from epg.graph.scene import attach_scene_cloud
+from epg.graph.storage import save_map
+from epg.mapping.builder import (
+    BuildConfig,
+    BuildReport,
+    SequenceInput,
+    build_map,
+    default_build_config,
+    inputs_scene_cloud,
+    inputs_up,
+)
+
+DEFAULT_SEMANTIC: str | None = None
+DEFAULT_LOCALIZATION: str | None = "color-histogram"
+
+
+@dataclass
+class OpenedDataset:
+    """A dataset of a build: where it is, the format it was read as, and how that was decided."""
+
+    path: Path
+    format: str
+    detected: bool
+    input: SequenceInput
+
+
+@dataclass
+class BuildResult:
+    graph: EmbeddingPoseGraph
+    report: BuildReport
+    datasets: list[OpenedDataset]
+    up_source: str
+    encoders: dict[str, Encoder]
+    notes: list[str] = field(default_factory=list)
+
+
+def open_datasets(paths: Sequence[str | Path], format: str = "auto", frames: slice | None = None,
+                  offsets: Sequence[tuple[float, float, float]] | None = None) -> list[OpenedDataset]:
+    """Open each dataset (its format detected unless given) as an input of one map."""
+    if offsets and len(offsets) != len(paths):
+        raise EpgError(f"{len(offsets)} offsets for {len(paths)} datasets")
+    opened = []
+    for n, raw in enumerate(paths):
+        path = Path(raw)
+        fmt = detect_format(path) if format == "auto" else format
+        sequence = open_sequence(path, fmt)
+        offset = tuple(float(v) for v in offsets[n]) if offsets else (0.0, 0.0, 0.0)
+        opened.append(OpenedDataset(path, fmt, format == "auto",
+                                    SequenceInput(sequence, name=path.name, frames=frames,
+                                                  offset=offset)))  # type: ignore[arg-type]
+    return opened
+
+
+def create_map_encoders(semantic: str | None = DEFAULT_SEMANTIC,
+                        localization: str | None = DEFAULT_LOCALIZATION, vocab: str | Path | None = None,
+                        device: str | None = None) -> dict[str, Encoder]:
+    """The encoders of a map by registry name (None or 'none' for no encoder of a modality),
+    with a fitted vocabulary from `epg fit-vocab` loaded into the localization encoder."""
+    runtime = {"device": device} if device is not None else {}
+    encoders: dict[str, Encoder] = {}
+    for modality, name in (("semantic", semantic), ("localization", localization)):
+        if name is None or name == "none":
+            continue
+        encoder = create_encoder(name, **runtime)
+        if encoder.modality != modality:
+            raise EpgError(f"'{name}' is a {encoder.modality} encoder; it cannot be the {modality} one")
+        encoders[modality] = encoder
+    if vocab is not None:
+        loc = encoders.get("localization")
+        if loc is None or not hasattr(loc, "load_vocabulary"):
+            raise EpgError("a vocabulary needs a VLAD localization encoder", vocab)
+        loc.load_vocabulary(vocab)
+    return encoders
+
+
+def main(datasets: Sequence[str | Path], output: str | Path, semantic: str | None = DEFAULT_SEMANTIC,
+         localization: str | None = DEFAULT_LOCALIZATION, format: str = "auto",
+         frames: slice | None = None, offsets: Sequence[tuple[float, float, float]] | None = None,
+         up: ArrayLike | None = None, scene_cloud: float | None = None, vocab: str | Path | None = None,
+         device: str | None = None, batch_size: int = 16, progress: bool = True,
+         log: Callable[[str], None] | None = None, info: Callable[[str], None] | None = None,
+         **settings: Any) -> BuildResult:
+    """Build and save the map of `datasets` exactly as `epg build` does.
+
+    `settings` are BuildConfig fields or grid cell sizes (`dl`, `dtheta_deg`, `dphi_deg`);
+    `scene_cloud` is the voxel (metres) of a scene cloud stored with the map, None for none.
+    `info` receives what was decided before the work starts (formats, grid, encoders), `log`
+    the progress messages of the build.
+    """
+    say = log or (lambda _m: None)
+    tell = info or (lambda _m: None)
+    opened = open_datasets(datasets, format, frames, offsets)
+    inputs = [d.input for d in opened]
+    _, up_source = inputs_up(inputs, up)
+    try:
+        config: BuildConfig = default_build_config(inputs, up, **settings)
+    except ValueError as exc:
+        raise EpgError(str(exc)) from None
+    encoders = create_map_encoders(semantic, localization, vocab, device)
+    for d in opened:
+        seq = d.input.sequence
+        skipped = f", {len(seq.skipped)} unusable poses skipped" if seq.skipped else ""
+        tell(f"dataset {d.path}: format {d.format} ({'detected' if d.detected else 'given'}), "
+             f"{seq.num_frames} frames{skipped}")
+    grid = config.grid
+    tell(f"grid: dl {grid.dl} m, dtheta {grid.dtheta_deg} deg, dphi {grid.dphi_deg} deg, "
+         f"up {tuple(round(v, 4) for v in grid.up)} ({up_source})")
+    for modality in ("semantic", "localization"):
+        enc = encoders.get(modality)
+        tell(f"{modality} encoder: " + (f"{enc.name} (weights: {enc.weights_source()})" if enc else "none"))
+    graph, report = build_map(inputs, encoders, config, batch_size=batch_size, progress=progress, log=log)
+    if scene_cloud is not None:
+        cloud = inputs_scene_cloud(inputs, scene_cloud)
+        attach_scene_cloud(graph, cloud)
+        say(f"scene cloud: {len(cloud.points)} points, {cloud.nbytes / 1e6:.2f} MB")
+    save_map(graph, output)
+    return BuildResult(graph, report, opened, up_source, encoders)
