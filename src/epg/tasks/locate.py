@@ -1,0 +1,123 @@
+"""Where am I? One call per query kind, the same for `epg locate`, the HTTP API and Python.
+
+- `locate_image`: one image (simple: the top image-query node), optionally with depth (icp:
+  every candidate refined by ICP against the map's scene cloud, best first);
+- `locate_bundle`: a short posed sequence, odometry between its frames (bundle: Spatial
+  Gaussian Votes; icp-bundle: candidates ICP-refined before voting).
+The vote sigma follows the map's environment (`epg.presets`) unless given.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from epg.data.cloudfile import load_scene_cloud
+from epg.data.frame import Frame
+from epg.errors import EpgError
+from epg.geometry.camera import Intrinsics
+from epg.geometry.poses import pose_errors, pose_yaw_pitch
+from epg.graph.epg import EmbeddingPoseGraph
+from epg.graph.scene import graph_scene_cloud
+from epg.presets import environment_of_grid
+from epg.tasks.icp import FrameClouds, IcpRefiner, frame_cloud
+from epg.tasks.query import MapSearch
+from epg.tasks.relocalize import BundleConfig, PoseEstimate, bundle_relocalize, simple_estimates
+
+IMAGE_METHODS = ("simple", "icp")
+BUNDLE_METHODS = ("bundle", "icp-bundle")
+METHODS = (*IMAGE_METHODS, *BUNDLE_METHODS)
+
+
+@dataclass
+class Location:
+    """An answer of `epg locate`: the best estimate and what it was made from."""
+
+    estimate: PoseEstimate
+    up: tuple[float, float, float]
+    details: dict[str, Any] = field(default_factory=dict)
+    """Method-specific figures (alternatives, modes, refined candidates, the bundle's frame...)."""
+
+    def to_json(self) -> dict[str, Any]:
+        yaw, pitch = pose_yaw_pitch(self.estimate.pose, self.up)
+        return self.estimate.to_json() | {"yaw_deg": float(np.degrees(yaw[0])),
+                                          "pitch_deg": float(np.degrees(pitch[0]))} | self.details
+
+
+def bundle_sigma(graph: EmbeddingPoseGraph) -> float:
+    """The vote position sigma of a map's environment (indoor or outdoor, from its cell size)."""
+    return environment_of_grid(graph.grid.dl).sigma_xyz
+
+
+def scene_refiner(graph: EmbeddingPoseGraph, cloud: str | Path | None = None) -> IcpRefiner:
+    """An ICP refiner on the cloud file `cloud`, else on the scene cloud stored with the map."""
+    scene = load_scene_cloud(cloud) if cloud else graph_scene_cloud(graph)
+    if scene is None:
+        raise EpgError("ICP needs a scene cloud: build the map with --scene-cloud, or pass a cloud "
+                       "file (make one with 'epg cloud DATASET -o cloud.ply')")
+    return IcpRefiner(scene.points)
+
+
+def refine_estimates(refiner: IcpRefiner, frame: Frame, estimates: Sequence[PoseEstimate]) -> None:
+    """ICP-refine each estimate in place from the frame's depth cloud (method becomes `icp`)."""
+    prepared = refiner.prepare(frame_cloud(frame))
+    results = refiner.refine_many(prepared, np.stack([e.pose for e in estimates]))
+    for est, res in zip(estimates, results):
+        est.pose, est.refined, est.method = res.pose, bool(res.accepted), "icp"
+
+
+def locate_image(search: MapSearch, image: NDArray[np.uint8], depth: str | Path | None = None,
+                 depth_scale: float = 0.001, intrinsics: Intrinsics | None = None,
+                 method: str | None = None, k: int = 5, cloud: str | Path | None = None,
+                 image_id: str = "query") -> Location:
+    """Re-localize one RGB image (with its depth image file for `icp`); default method: icp
+    with depth, simple without."""
+    method = method or ("icp" if depth is not None else "simple")
+    if method not in IMAGE_METHODS:
+        raise EpgError(f"method '{method}' needs a bundle of frames (a sequence), not one image")
+    if k < 1:
+        raise EpgError(f"k must be at least 1, got {k}")
+    embedding = search.encoder("localization").encode([image])[0]
+    estimates = simple_estimates(search, embedding, k)
+    if not estimates:
+        raise EpgError("the map has no nodes")
+    if method == "icp":
+        if depth is None:
+            raise EpgError("method icp needs a depth image")
+        camera = intrinsics or search.graph.intrinsics(0)
+        frame = Frame(0, image_id, 0.0, np.eye(4), camera, Path(image_id), Path(depth), depth_scale)
+        refine_estimates(scene_refiner(search.graph, cloud), frame, estimates)
+    return Location(estimates[0], search.graph.grid.up, {"alternatives": len(estimates) - 1})
+
+
+def locate_bundle(search: MapSearch, frames: Sequence[Frame], odometry: ArrayLike | None = None,
+                  method: str = "bundle", k: int = 5, sigma_xyz: float | None = None,
+                  weighting: str = "uniform", cloud: str | Path | None = None,
+                  truth: bool = False) -> Location:
+    """Re-localize a bundle of frames whose relative poses (`odometry`, default the frames' own
+    poses) are known; `truth` adds the estimate's error when those poses share the map's world."""
+    if method not in BUNDLE_METHODS:
+        raise EpgError(f"method '{method}' locates one image, not a bundle")
+    if len(frames) < 2:
+        raise EpgError("a bundle needs at least 2 frames with poses")
+    poses = np.stack([f.pose for f in frames]) if odometry is None else np.asarray(odometry, np.float64)
+    config = replace(BundleConfig(), k_b=len(frames), k_c=k,
+                     sigma_xyz=sigma_xyz if sigma_xyz is not None else bundle_sigma(search.graph),
+                     weighting=weighting)
+    embeddings = search.encoder("localization").encode([f.image() for f in frames])
+    refine = None
+    if method == "icp-bundle":
+        refine = FrameClouds(scene_refiner(search.graph, cloud)).bundle_refine(range(len(frames)), frames)
+    result = bundle_relocalize(search, embeddings, poses, config, refine)
+    details: dict[str, Any] = {"frame": frames[result.middle].frame_id, "modes": len(result.modes)}
+    if method == "icp-bundle":
+        details["refined_candidates"] = result.extra["refined"]
+    if truth:
+        dxyz, dang = pose_errors(result.estimate.pose, poses[result.middle])
+        details["error_m"], details["error_deg"] = round(float(dxyz[0]), 4), round(float(dang[0]), 2)
+    return Location(result.estimate, search.graph.grid.up, details)
