@@ -41,15 +41,14 @@ from epg.tasks.index import EmbeddingIndex
 from epg.tasks.query import MapSearch
 from epg.tasks.relocalize import BundleConfig, bundle_relocalize
 
-METHODS = ("anyloc", "anyloc-pca", "simple", "bundle", "icp", "icp-bundle")
-ICP_METHODS = ("icp", "icp-bundle")
 KS = (1, 5)
 
 
 @dataclass
 class EvalOptions:
     localization: str = "effnet-vlad"
-    methods: tuple[str, ...] = METHODS
+    methods: tuple[str, ...] = field(default_factory=lambda: tuple(METHOD_REGISTRY))
+    """Methods to score (default: every registered one, see `register_method`)."""
     device: str | None = None
     batch_size: int = 16
     max_queries: int | None = None
@@ -288,10 +287,14 @@ def prepare(protocol: Protocol, options: EvalOptions, progress: bool = True,
                          batch_size=options.batch_size, progress=progress, log=log)
     timings["build_s"] = time.perf_counter() - t0
     search = MapSearch(graph, encoders={"localization": encoder})
-    methods = tuple(m for m in options.methods if m in METHODS)
-    if any(m in ICP_METHODS for m in methods) and not all(s.sequence.has_depth for s in maps + query_scenes):
+    unknown = [m for m in options.methods if m not in METHOD_REGISTRY]
+    if unknown:
+        raise EpgError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(METHOD_REGISTRY)}")
+    methods = tuple(options.methods)
+    if any(METHOD_REGISTRY[m].depth for m in methods) and not all(s.sequence.has_depth
+                                                                 for s in maps + query_scenes):
         notes.append("icp methods skipped: the protocol's scenes have no depth")
-        methods = tuple(m for m in methods if m not in ICP_METHODS)
+        methods = tuple(m for m in methods if not METHOD_REGISTRY[m].depth)
 
     queries = select_queries(protocol, query_scenes, graph, options.max_queries, log)
     log(f"{len(queries)} queries after filtering and thinning; map has {len(graph)} nodes")
@@ -299,97 +302,207 @@ def prepare(protocol: Protocol, options: EvalOptions, progress: bool = True,
     ctx = EvalContext(protocol, options, maps, query_scenes, graph, search, encoder, queries,
                       FeatureCache(encoder, options.batch_size, progress), map_rows, methods, notes, timings)
     wanted = set(queries)
-    if any(m in ("bundle", "icp-bundle") for m in methods):
+    if any(METHOD_REGISTRY[m].bundle for m in methods):
         for q in queries:
             wanted.update(ctx.window(q, protocol.bundle)[0])
     ctx.cache.compute("query", query_scenes, sorted(wanted), "encoding queries")
-    if any(m.startswith("anyloc") for m in methods):
+    if any(METHOD_REGISTRY[m].map_frames for m in methods):
         ctx.cache.compute("map", maps, map_rows, "encoding map frames")
     timings["encode_s_per_frame"] = ctx.cache.seconds_per_frame
-    if any(m in ICP_METHODS for m in methods):
+    if any(METHOD_REGISTRY[m].depth for m in methods):
         refiner, ctx.cloud_bytes = _icp_refiner(maps, options, timings, log)
         ctx.clouds = FrameClouds(refiner, voxel=options.icp_voxel / 2)
     return ctx
 
 
+Estimates = dict[tuple[int, int], tuple[NDArray[np.float64], float]]
+"""Per query: candidate poses best first ([n, 4, 4]) and the confidence of the first."""
+
+
+@dataclass
+class MethodRun:
+    """What one method produced on the prepared queries."""
+
+    estimates: Estimates
+    seconds: float
+    """Compute time over all queries, encoding excluded (added per frame in the table)."""
+    descriptors: int
+    nbytes: int
+
+
+@dataclass
+class Scoring:
+    """What every method reads: the prepared context, the bundle settings, projected queries."""
+
+    ctx: EvalContext
+    bundle: BundleConfig
+    query_embeddings: dict[tuple[int, int], NDArray[np.float32]]
+    progress: bool = False
+
+    def map_run(self, estimates: Estimates, seconds: float, with_cloud: bool = False) -> MethodRun:
+        """A run over the EPG's nodes (its size: the node table, plus the cloud for ICP)."""
+        nbytes = self.ctx.graph.node_table_bytes() + (self.ctx.cloud_bytes if with_cloud else 0)
+        return MethodRun(estimates, seconds, len(self.ctx.graph), nbytes)
+
+    def queries(self, desc: str) -> Any:
+        return tqdm(self.ctx.queries, desc=desc, unit="query", disable=not self.progress, leave=False)
+
+
+@dataclass(frozen=True)
+class Method:
+    """A re-localization method of the table: its function and what it needs prepared."""
+
+    name: str
+    run: Callable[[Scoring], MethodRun]
+    depth: bool = False
+    """Needs depth images and a scene cloud (ICP)."""
+    map_frames: bool = False
+    """Needs every map frame encoded (the AnyLoc baselines)."""
+    bundle: bool = False
+    """Votes over a bundle of frames around each query."""
+
+    def frames_per_query(self, bundle: BundleConfig) -> int:
+        return bundle.k_b if self.bundle else 1
+
+
+METHOD_REGISTRY: dict[str, Method] = {}
+
+
+def register_method(name: str, depth: bool = False, map_frames: bool = False, bundle: bool = False
+                    ) -> Callable[[Callable[[Scoring], MethodRun]], Callable[[Scoring], MethodRun]]:
+    """Add a method to the table under `name` (the order of registration is the table's)."""
+    def add(fn: Callable[[Scoring], MethodRun]) -> Callable[[Scoring], MethodRun]:
+        METHOD_REGISTRY[name] = Method(name, fn, depth, map_frames, bundle)
+        return fn
+
+    return add
+
+
+def _anyloc(scoring: Scoring, pca: bool) -> MethodRun:
+    ctx = scoring.ctx
+    db_raw = ctx.cache.matrix("map", ctx.map_rows)
+    q_raw = ctx.cache.matrix("query", ctx.queries)
+    if not pca:
+        db, qv = l2_normalize(db_raw), l2_normalize(q_raw)
+    else:
+        from epg.encoders.vlad import fit_pca
+
+        dim = int(getattr(ctx.encoder, "pca_dim", 0) or ctx.encoder.dim)
+        project = fit_pca(db_raw, min(dim, len(db_raw) - 1))
+        db, qv = l2_normalize(project(db_raw)), l2_normalize(project(q_raw))
+    db_poses = np.concatenate([s.table.poses for s in ctx.maps])
+    t0 = time.perf_counter()
+    result = EmbeddingIndex(db, "exact").search(qv, max(KS))
+    seconds = time.perf_counter() - t0
+    estimates = {q: (db_poses[ids[ids >= 0]], float(scores[0]))
+                 for q, ids, scores in zip(ctx.queries, result.ids, result.scores)}
+    return MethodRun(estimates, seconds, len(db), int(db.shape[0] * db.shape[1] * 4 + db_poses.shape[0] * 96))
+
+
+@register_method("anyloc", map_frames=True)
+def anyloc(scoring: Scoring) -> MethodRun:
+    """Every map frame in the database with its full VLAD (AnyLoc)."""
+    return _anyloc(scoring, pca=False)
+
+
+@register_method("anyloc-pca", map_frames=True)
+def anyloc_pca(scoring: Scoring) -> MethodRun:
+    """Every map frame, VLAD reduced by a PCA fitted on all map frames."""
+    return _anyloc(scoring, pca=True)
+
+
+def _node_search(scoring: Scoring, q: tuple[int, int]) -> tuple[NDArray[np.int64], float, float]:
+    """(node ids best first, top score, seconds) of a query's image search over the map."""
+    t0 = time.perf_counter()
+    result = scoring.ctx.search.index("localization").search(scoring.query_embeddings[q][None], max(KS))
+    ids = result.ids[0][result.ids[0] >= 0]
+    return ids, float(result.scores[0][0]), time.perf_counter() - t0
+
+
+@register_method("simple")
+def simple(scoring: Scoring) -> MethodRun:
+    """The EPG's nodes; the top-1 node is the estimate."""
+    estimates: Estimates = {}
+    seconds = 0.0
+    for q in scoring.queries("simple"):
+        ids, top, dt = _node_search(scoring, q)
+        estimates[q] = (scoring.ctx.graph.poses[ids], top)
+        seconds += dt
+    return scoring.map_run(estimates, seconds)
+
+
+def _bundle(scoring: Scoring, icp: bool) -> MethodRun:
+    ctx = scoring.ctx
+    estimates: Estimates = {}
+    seconds = 0.0
+    for q in scoring.queries("icp-bundle" if icp else "bundle"):
+        frames, middle = ctx.window(q, scoring.bundle)
+        t0 = time.perf_counter()
+        refine = ctx.clouds.bundle_refine(frames, [ctx.frame_loader(k) for k in frames]) if icp else None
+        odometry = np.stack([ctx.query_scenes[k[0]].table.poses[k[1]] for k in frames])
+        result = bundle_relocalize(ctx.search, np.stack([scoring.query_embeddings[k] for k in frames]),
+                                   odometry, scoring.bundle, refine, middle)
+        seconds += time.perf_counter() - t0
+        estimates[q] = (np.stack([m.pose for m in result.modes]), result.estimate.confidence)
+    return scoring.map_run(estimates, seconds, with_cloud=icp)
+
+
+@register_method("bundle", bundle=True)
+def bundle(scoring: Scoring) -> MethodRun:
+    """Spatial Gaussian Votes over K_b frames around the query, K_c candidates each."""
+    return _bundle(scoring, icp=False)
+
+
+@register_method("icp", depth=True)
+def icp(scoring: Scoring) -> MethodRun:
+    """The K_c candidates of the query refined by ICP of its depth against the scene cloud."""
+    ctx = scoring.ctx
+    estimates: Estimates = {}
+    seconds = 0.0
+    for q in scoring.queries("icp"):
+        ids, top, dt = _node_search(scoring, q)
+        t0 = time.perf_counter()
+        refined = [ctx.clouds.refine(q, ctx.frame_loader(q), T).pose
+                   for T in ctx.graph.poses[ids[:scoring.bundle.k_c]]]
+        estimates[q] = (np.stack(refined), top)
+        seconds += dt + time.perf_counter() - t0
+    return scoring.map_run(estimates, seconds, with_cloud=True)
+
+
+@register_method("icp-bundle", depth=True, bundle=True)
+def icp_bundle(scoring: Scoring) -> MethodRun:
+    """Votes over ICP-refined candidates of every bundle frame."""
+    return _bundle(scoring, icp=True)
+
+
+METHODS = tuple(METHOD_REGISTRY)
+"""The table's methods, in order (the registry's keys)."""
+ICP_METHODS = tuple(m.name for m in METHOD_REGISTRY.values() if m.depth)
+
+
 def score(ctx: EvalContext, methods: tuple[str, ...] | None = None, bundle: BundleConfig | None = None,
           progress: bool = False) -> EvalReport:
     """Recall@K of each method on the prepared queries (the table's rows)."""
-    protocol, options, graph, search, cache = ctx.protocol, ctx.options, ctx.graph, ctx.search, ctx.cache
+    protocol, options, graph, cache = ctx.protocol, ctx.options, ctx.graph, ctx.cache
     methods = tuple(m for m in (methods or ctx.methods) if m in ctx.methods)
     bundle = bundle or (replace(protocol.bundle, estimate=options.bundle_estimate)
                         if options.bundle_estimate else protocol.bundle)
-    queries, query_scenes, maps = ctx.queries, ctx.query_scenes, ctx.maps
-    k_c = bundle.k_c
+    queries, query_scenes = ctx.queries, ctx.query_scenes
     truth = {q: query_scenes[q[0]].table.poses[q[1]] for q in queries}
-    estimates: dict[str, dict[tuple[int, int], tuple[NDArray[np.float64], float]]] = {m: {} for m in methods}
-    compute_s: dict[str, float] = {m: 0.0 for m in methods}
-    frames_per_query = {m: (bundle.k_b if m in ("bundle", "icp-bundle") else 1) for m in methods}
-    sizes: dict[str, tuple[int, int]] = {}
-    node_bytes = graph.node_table_bytes()
     keys = sorted(k[1:] for k in cache.features if k[0] == "query")
-    query_emb = dict(zip(keys, ctx.encoder.project(cache.matrix("query", keys)), strict=True))
-
-    for name in ("anyloc", "anyloc-pca"):
-        if name not in methods:
-            continue
-        db_raw = cache.matrix("map", ctx.map_rows)
-        q_raw = cache.matrix("query", queries)
-        if name == "anyloc":
-            db, qv = l2_normalize(db_raw), l2_normalize(q_raw)
-        else:
-            from epg.encoders.vlad import fit_pca
-
-            dim = int(getattr(ctx.encoder, "pca_dim", 0) or ctx.encoder.dim)
-            pca = fit_pca(db_raw, min(dim, len(db_raw) - 1))
-            db, qv = l2_normalize(pca(db_raw)), l2_normalize(pca(q_raw))
-        db_poses = np.concatenate([s.table.poses for s in maps])
-        t0 = time.perf_counter()
-        result = EmbeddingIndex(db, "exact").search(qv, max(KS))
-        compute_s[name] = time.perf_counter() - t0
-        for q, ids, scores in zip(queries, result.ids, result.scores):
-            estimates[name][q] = (db_poses[ids[ids >= 0]], float(scores[0]))
-        sizes[name] = (len(db), int(db.shape[0] * db.shape[1] * 4 + db_poses.shape[0] * 96))
-
-    for q in tqdm(queries, desc="methods", unit="query", disable=not progress, leave=False):
-        if "simple" in methods or "icp" in methods:
-            t0 = time.perf_counter()
-            result = search.index("localization").search(query_emb[q][None], max(KS))
-            dt = time.perf_counter() - t0
-            ids = result.ids[0][result.ids[0] >= 0]
-            if "simple" in methods:
-                estimates["simple"][q] = (graph.poses[ids], float(result.scores[0][0]))
-                compute_s["simple"] += dt
-            if "icp" in methods:
-                t0 = time.perf_counter()
-                refined = [ctx.clouds.refine(q, ctx.frame_loader(q), T).pose for T in graph.poses[ids[:k_c]]]
-                estimates["icp"][q] = (np.stack(refined), float(result.scores[0][0]))
-                compute_s["icp"] += dt + time.perf_counter() - t0
-        for name in ("bundle", "icp-bundle"):
-            if name not in methods:
-                continue
-            frames, middle = ctx.window(q, bundle)
-            t0 = time.perf_counter()
-            refine = (ctx.clouds.bundle_refine(frames, [ctx.frame_loader(k) for k in frames])
-                      if name == "icp-bundle" else None)
-            odometry = np.stack([query_scenes[k[0]].table.poses[k[1]] for k in frames])
-            result_b = bundle_relocalize(search, np.stack([query_emb[k] for k in frames]), odometry,
-                                         bundle, refine, middle)
-            compute_s[name] += time.perf_counter() - t0
-            estimates[name][q] = (np.stack([m.pose for m in result_b.modes]), result_b.estimate.confidence)
-
-    for name in ("simple", "bundle", "icp", "icp-bundle"):
-        if name in methods:
-            sizes[name] = (len(graph), node_bytes + (ctx.cloud_bytes if name in ICP_METHODS else 0))
+    scoring = Scoring(ctx, bundle, dict(zip(keys, ctx.encoder.project(cache.matrix("query", keys)),
+                                            strict=True)), progress)
+    runs = {name: METHOD_REGISTRY[name].run(scoring) for name in methods}
 
     thr = protocol.thresholds
     results, rows = [], []
     labels = {q: f"{query_scenes[q[0]].name}:{int(query_scenes[q[0]].table.indices[q[1]])}" for q in queries}
     for name in methods:
+        run = runs[name]
         flags: dict[str, list[bool]] = {k: [] for k in ("coarse@1", "coarse@5", "fine@1", "fine@5")}
         confidences = []
         for q in queries:
-            poses, conf = estimates[name][q]
+            poses, conf = run.estimates[q]
             coarse = correct_at_k(poses, truth[q], thr.coarse_m, thr.angle_deg, KS)
             fine = correct_at_k(poses, truth[q], thr.fine_m, thr.angle_deg, KS)
             correct = {"coarse@1": coarse[1], "coarse@5": coarse[5], "fine@1": fine[1], "fine@5": fine[5]}
@@ -399,19 +512,20 @@ def score(ctx: EvalContext, methods: tuple[str, ...] | None = None, bundle: Bund
             err_m, err_deg = pose_errors(poses[0], truth[q]) if len(poses) else ([np.inf], [np.inf])
             rows.append(QueryRow(labels[q], name, list(poses[0][:3, 3]) if len(poses) else [np.nan] * 3,
                                  float(err_m[0]), float(err_deg[0]), correct, conf))
-        n_desc, n_bytes = sizes.get(name, (0, 0))
-        per_query = compute_s[name] / max(len(queries), 1) + frames_per_query[name] * cache.seconds_per_frame
+        per_query = (run.seconds / max(len(queries), 1)
+                     + METHOD_REGISTRY[name].frames_per_query(bundle) * cache.seconds_per_frame)
         results.append(MethodResult(
             name, *(100 * float(np.mean(flags[k])) if queries else 0.0
                     for k in ("coarse@1", "coarse@5", "fine@1", "fine@5")),
-            n_desc, n_bytes, per_query,
+            run.descriptors, run.nbytes, per_query,
             precision_by_confidence(np.array(confidences), np.array(flags["coarse@1"]))))
     truth_stack = np.stack([truth[q] for q in queries]) if queries else np.zeros((0, 4, 4))
     chance = [chance_recall(graph.poses, truth_stack, m, thr.angle_deg, k, options.chance_draws)
               for m in (thr.coarse_m, thr.fine_m) for k in KS]
     results.append(MethodResult("chance", chance[0], chance[1], chance[2], chance[3], 0, 0, 0.0))
-    map_info = {"nodes": len(graph), "map_frames": len(ctx.map_rows), "node_table_bytes": node_bytes,
-                "encoder": graph.encoders["localization"], "bundle": asdict(bundle)}
+    map_info = {"nodes": len(graph), "map_frames": len(ctx.map_rows),
+                "node_table_bytes": graph.node_table_bytes(), "encoder": graph.encoders["localization"],
+                "bundle": asdict(bundle)}
     return EvalReport(protocol, options.localization, len(queries), results, rows, list(ctx.notes),
                       map_info, dict(ctx.timings))
 
