@@ -136,11 +136,18 @@ class TestGridKeys:
         keys = grid.keys(np.array([[0.1, -0.1, 1.49], [-1.0, 0.5, 0.0]]), np.array([[1.0, 0, 0]] * 2))
         assert keys[:, :3].tolist() == [[0, -1, 2], [-2, 1, 0]]
 
-    def test_a_million_keys_are_vectorised(self) -> None:
-        grid = Grid(GridConfig())
+    def test_batched_keys_equal_one_at_a_time(self) -> None:
+        """The vectorised path gives each row the key it gets alone, in any order (its speed is
+        measured in benchmarks/bench_builder.py, not here)."""
+        grid = Grid(GridConfig(dl=0.3, dtheta_deg=20.0, dphi_deg=25.0, up=(0.2, -0.1, 0.97)))
         rng = np.random.default_rng(0)
-        keys = grid.keys(rng.normal(size=(1_000_000, 3)), random_unit(rng, 1_000_000))
-        assert keys.shape == (1_000_000, 5) and keys.dtype == np.int64
+        p, d = rng.normal(scale=5.0, size=(3000, 3)), random_unit(rng, 3000)
+        batched = grid.keys(p, d)
+        alone = np.concatenate([grid.keys(p[i:i + 1], d[i:i + 1]) for i in range(0, 3000, 7)])
+        np.testing.assert_array_equal(batched[::7], alone)
+        order = rng.permutation(3000)
+        np.testing.assert_array_equal(grid.keys(p[order], d[order]), batched[order])
+        assert batched.dtype == np.int64 and len(np.unique(batched, axis=0)) > 1000
 
     def test_pose_keys_use_the_camera_z_axis(self) -> None:
         grid = Grid(GridConfig())
