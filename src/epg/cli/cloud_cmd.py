@@ -11,10 +11,8 @@ import sys
 from typing import Any
 
 from epg.cli.args import existing_path, frame_range, output_path
-from epg.data.cloudfile import save_scene_cloud
-from epg.data.detect import FORMATS, detect_format, open_sequence
-from epg.data.fusion import fuse_scene_cloud, scene_cloud_for
-from epg.errors import EpgError
+from epg.data import fusion
+from epg.data.detect import FORMATS
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -35,16 +33,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.output.suffix.lower() not in (".ply", ".npz"):
-        raise EpgError("output must end in .ply or .npz", args.output)
-    if args.voxel <= 0 or args.every < 1 or args.max_depth <= 0:
-        raise EpgError("--voxel and --max-depth must be positive and --every at least 1")
-    fmt = detect_format(args.dataset) if args.format == "auto" else args.format
-    sequence = open_sequence(args.dataset, fmt)
-    fuse = {"frames": args.frames, "every": args.every, "max_depth": args.max_depth,
-            "min_frames": args.min_frames}
-    cloud = (fuse_scene_cloud(sequence, voxel=args.voxel, **fuse) if args.fuse
-             else scene_cloud_for(sequence, voxel=args.voxel, **fuse))
-    save_scene_cloud(cloud, args.output)
+    cloud = fusion.main(args.dataset, args.output, args.voxel, args.frames, args.every, args.max_depth,
+                        args.min_frames, args.fuse, args.format)
     print(f"wrote {args.output}: {cloud.describe()}", file=sys.stderr)
     return 0

@@ -8,13 +8,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from epg.cli.args import frame_range, output_path
-from epg.data.detect import FORMATS, detect_format, open_sequence
-from epg.encoders.base import create_encoder
-from epg.errors import EpgError
-from epg.mapping.builder import image_batches
+from epg.data.detect import FORMATS
+from epg.mapping import vocab
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -31,19 +27,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    encoder = create_encoder(args.localization, **({"device": args.device} if args.device else {}))
-    if not hasattr(encoder, "save_vocabulary") or not encoder.needs_prior_fit:
-        raise EpgError(f"encoder '{args.localization}' has no vocabulary to fit")
-    loaders = []
-    for path in args.datasets:
-        sequence = open_sequence(path, detect_format(path) if args.format == "auto" else args.format)
-        loaders += [sequence.frame(int(i)).image for i in sequence.pose_table().select(args.frames).indices]
-    if not loaders:
-        raise EpgError("no frames with poses in the given datasets")
-    rows = np.unique(np.linspace(0, len(loaders) - 1, min(args.images, len(loaders))).astype(int))
-    images = [im for batch in image_batches([loaders[r] for r in rows], 16) for im in batch]
-    print(f"fitting the {encoder.name} vocabulary on {len(images)} frames", file=sys.stderr)
-    encoder.fit_prior(images)
-    encoder.save_vocabulary(args.output)
+    vocab.main(args.datasets, args.output, args.localization, args.images, args.frames, args.format,
+               args.device, log=lambda m: print(m, file=sys.stderr))
     print(f"wrote {args.output}", file=sys.stderr)
     return 0
