@@ -185,3 +185,25 @@ class TestRedKitchen:
         info = json.loads(run_cli("info", str(a), "--json").stdout)
         assert info["frames_seen"] == 1000 and 20 < info["nodes"] < 200
         assert info["sequences"][0]["format"] == "7scenes"
+
+
+class TestFitVocab:
+    def test_fitted_vocabulary_is_the_one_a_build_uses(self, folder: Path, tmp_path: Path) -> None:
+        from epg.encoders.vlad import load_vocabulary
+        from epg.graph.storage import load_map
+
+        vocab = tmp_path / "vocab.safetensors"
+        assert main(["fit-vocab", str(folder), "-o", str(vocab), "--localization", "rootsift-vlad",
+                     "--images", "20"]) == 0
+        centroids, meta = load_vocabulary(vocab)
+        assert meta["encoder"] == "rootsift-vlad" and centroids.shape[0] > 1
+        out = tmp_path / "m.epg"
+        assert main(["build", str(folder), "-o", str(out), "--quiet", "--localization", "rootsift-vlad",
+                     "--vocab", str(vocab)]) == 0
+        state = load_map(out).encoder_state["localization"]
+        stored = next(v for k, v in state.items() if "centroid" in k)
+        np.testing.assert_array_equal(np.asarray(stored), centroids)
+
+    def test_encoder_without_vocabulary_is_refused(self, folder: Path, tmp_path: Path) -> None:
+        assert_one_line_error(run_cli("fit-vocab", str(folder), "-o", str(tmp_path / "v.safetensors"),
+                                      "--localization", "color-histogram"), "no vocabulary")
