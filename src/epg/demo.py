@@ -25,6 +25,7 @@ import numpy as np
 
 from epg import __version__
 from epg.data.folder import FolderSequence
+from epg.data.frame import read_rgb
 from epg.data.fusion import scene_cloud_for
 from epg.encoders.base import create_encoder
 from epg.geometry.poses import pose_errors
@@ -98,8 +99,7 @@ class Labels:
 
 
 def _thumb(search: MapSearch, hit: QueryHit) -> str:
-    image = cv2.cvtColor(cv2.imread(str(search.image_path(hit.node))), cv2.COLOR_BGR2RGB)
-    return image_data_uri(image, 320)
+    return image_data_uri(read_rgb(search.image_path(hit.node)), 320)
 
 
 def run_demo(out_dir: str | Path = "epg-demo", progress: bool = True,
@@ -231,6 +231,8 @@ def _richest_frame(sequence: FolderSequence, walk: Path) -> int:
     for i in range(0, sequence.num_frames, 15):
         name = Path(sequence.frame(i).frame_id).with_suffix(".png").name
         image = cv2.imread(str(walk / "labels" / name), cv2.IMREAD_UNCHANGED)
+        if image is None:
+            continue
         _, counts = np.unique(image, return_counts=True)
         count = int(np.sum(counts > 0.02 * image.size))
         if count > best_count:
@@ -249,11 +251,12 @@ def _room_of(world: Path, position: tuple[float, float, float]) -> int:
 
 
 def _relocalize(search: MapSearch, sequence: FolderSequence, cloud: np.ndarray
-                ) -> tuple[list[list[object]], list[dict[str, float]]]:
+                ) -> tuple[list[list[str | int]], list[dict[str, float]]]:
     """Simple, bundle and ICP-bundle estimates for bundles centred on RELOC_FRAMES."""
     clouds = FrameClouds(IcpRefiner(cloud))
     encoder = search.encoder("localization")
-    rows, facts = [], []
+    rows: list[list[str | int]] = []
+    facts: list[dict[str, float]] = []
     half = BUNDLE.k_b // 2
     span = half * BUNDLE.stride
     for fraction in RELOC_FRAMES:

@@ -5,11 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 
-def float_list(n: int | tuple[int, ...]):
+def float_list(n: int | tuple[int, ...]) -> Callable[[str], tuple[float, ...]]:
     """argparse type: comma-separated floats, e.g. `0,0,1` (n values, or one of the counts)."""
     counts = (n,) if isinstance(n, int) else n
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 from typing import Any
 
 from epg.cli.args import output_folder, print_json
@@ -15,7 +16,7 @@ GENERATE_DESCRIPTION = (
     "Deterministic for a seed.")
 
 
-def _int_at_least(low: int, high: int | None = None):
+def _int_at_least(low: int, high: int | None = None) -> Callable[[str], int]:
     """argparse type: an integer in [low, high]."""
     def parse(text: str) -> int:
         try:

@@ -133,7 +133,7 @@ def save_scene_cloud(cloud: SceneCloud, path: str | Path) -> Path:
             arrays["normals"] = np.asarray(cloud.normals, np.float32)
         if cloud.voxel is not None:
             arrays["voxel"] = np.float64(cloud.voxel)
-        np.savez(path, **arrays)
+        np.savez(path, allow_pickle=False, **arrays)
     else:
         raise CloudFileError(f"unknown cloud file type '{path.suffix}' (expected .ply or .npz)", path)
     return path

@@ -58,7 +58,8 @@ def read_rows(path: Path, counts: int | Sequence[int], comment: str = "#",
     Commas count as separators, so `1,2,3` and `1 2 3` both parse.
     """
     allowed = (counts,) if isinstance(counts, int) else tuple(counts)
-    rows, numbers = [], []
+    rows: list[list[float]] = []
+    numbers: list[int] = []
     for number, line in read_lines(path, comment):
         values = parse_floats(line.replace(",", " ").split(), path, number)
         if (rows and len(values) != len(rows[0])) or len(values) not in allowed:

@@ -98,6 +98,7 @@ class FolderSequence(ListedSequence):
         column = {name: i for i, name in enumerate(header)}
         if "image" not in column:
             raise DatasetError("header has no 'image' column", path)
+        pose_columns: tuple[str, ...]
         if all(c in column for c in MATRIX_COLUMNS):
             pose_columns, to_matrix = MATRIX_COLUMNS, kitti_row_to_matrix
         elif all(c in column for c in QUATERNION_COLUMNS):

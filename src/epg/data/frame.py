@@ -6,7 +6,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, cast
 
 import cv2
 import numpy as np
@@ -22,7 +22,7 @@ def read_rgb(path: Path) -> NDArray[np.uint8]:
     if image is None:
         problem = "image file is missing" if not Path(path).exists() else "cannot decode image"
         raise DatasetError(problem, path)
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    return cast(NDArray[np.uint8], cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
 
 
 def read_depth(path: Path, scale: float, invalid: Sequence[int] = (0,)) -> NDArray[np.float32]:

@@ -131,8 +131,8 @@ class TumSequence(ListedSequence):
             T[:, :3, :3] = R.as_matrix()
             T[:, :3, 3] = a[:, 1:4] + alpha[:, None] * (b[:, 1:4] - a[:, 1:4])
             poses[interp] = T
-        for i in np.flatnonzero(~interp & ~use_near):
-            self._skip(int(i), sources[i], f"no groundtruth pose within {self.max_dt:g} s")
+        for i in map(int, np.flatnonzero(~interp & ~use_near)):
+            self._skip(i, sources[i], f"no groundtruth pose within {self.max_dt:g} s")
         return poses
 
     def _camera(self) -> tuple[Intrinsics, float]:

@@ -22,7 +22,7 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -49,6 +49,14 @@ DEFAULT_PRETRAINED = "datacomp_xl_s13b_b90k"
 CHECKPOINT_NAMES = ("open_clip_model.safetensors", "open_clip_pytorch_model.bin",
                     "open_clip_pytorch_model.safetensors", "open_clip_pytorch_model.pth")
 LOCAL_DIR, HF_HUB = "local-dir:", "hf-hub:"
+
+
+class ClipModel(Protocol):
+    """The part of an open_clip model that the encoder calls (open_clip ships no type hints)."""
+
+    def encode_image(self, image: torch.Tensor) -> torch.Tensor: ...
+
+    def encode_text(self, text: torch.Tensor) -> torch.Tensor: ...
 
 
 def _open_clip() -> Any:
@@ -96,12 +104,12 @@ def resolve_weights(model: str, pretrained: str | None, weights: str | os.PathLi
         if p.is_dir():
             if (p / "open_clip_config.json").is_file():
                 return ClipSource(f"{LOCAL_DIR}{p}", None, f"open_clip folder {p} ({origin})")
-            ckpt = _checkpoint_in(p)
-            if ckpt is None:
+            ckpt_file = _checkpoint_in(p)
+            if ckpt_file is None:
                 names = ", ".join(CHECKPOINT_NAMES)
                 raise EncoderError(f"clip: folder {p} ({origin}) has neither "
                                    f"open_clip_config.json nor one of {names}")
-            return ClipSource(model, str(ckpt), f"checkpoint {ckpt} ({origin})")
+            return ClipSource(model, str(ckpt_file), f"checkpoint {ckpt_file} ({origin})")
         if p.is_file():
             return ClipSource(model, str(p), f"checkpoint {p} ({origin})")
         raise EncoderError(f"clip: weights path {p} ({origin}) does not exist")
@@ -159,7 +167,7 @@ class ClipEncoder(Encoder):
         self.allow_download = bool(allow_download)
         self.batch_size = max(1, int(batch_size))
         self.device = select_device(device)
-        self._model: torch.nn.Module | None = None
+        self._model: ClipModel | None = None
         self._preprocess: Any = None
         self._tokenizer: Any = None
         self._dim: int | None = None
@@ -222,7 +230,7 @@ class ClipEncoder(Encoder):
                 cfg = _open_clip().get_model_config(self.model_name)
         return int(cfg["embed_dim"]) if cfg and "embed_dim" in cfg else None
 
-    def _load(self) -> tuple[torch.nn.Module, int]:
+    def _load(self) -> tuple[ClipModel, int]:
         if self._model is not None:
             return self._model, int(self._dim or 0)
         open_clip = _open_clip()

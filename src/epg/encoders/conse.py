@@ -161,7 +161,7 @@ class ConseEncoder(Encoder):
 
         check_images(images)
         model = effnet.load_backbone(str(self.device))
-        out = []
+        out: list[NDArray[np.float32]] = []
         for batch in batches(images, self.batch_size):
             tiles = [square_tiles(np.asarray(im)) for im in batch]
             x = to_tensor([t for ts in tiles for t in ts], self.image_size, self.image_size,

@@ -11,7 +11,7 @@ import os
 from collections.abc import Iterator, Sequence
 from contextlib import AbstractContextManager, contextmanager, nullcontext, suppress
 from types import ModuleType
-from typing import TYPE_CHECKING, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar, cast
 
 import cv2
 import numpy as np
@@ -93,8 +93,8 @@ def resize_rgb(image: NDArray[np.uint8], width: int, height: int) -> NDArray[np.
     if (w, h) == (width, height):
         return image
     shrink = width * height < w * h
-    return cv2.resize(image, (width, height),
-                      interpolation=cv2.INTER_AREA if shrink else cv2.INTER_CUBIC)
+    return cast(NDArray[np.uint8], cv2.resize(image, (width, height),
+                interpolation=cv2.INTER_AREA if shrink else cv2.INTER_CUBIC))
 
 
 def square_tiles(image: NDArray[np.uint8]) -> list[NDArray[np.uint8]]:
@@ -127,7 +127,7 @@ def hf_offline() -> Iterator[None]:
     saved = {k: os.environ.get(k) for k in ("HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE")}
     os.environ["HF_HUB_OFFLINE"] = "1"
     os.environ["TRANSFORMERS_OFFLINE"] = "1"
-    constants = None
+    constants: Any = None  # huggingface_hub.constants when huggingface_hub is installed
     with suppress(ImportError):
         from huggingface_hub import constants
     old = getattr(constants, "HF_HUB_OFFLINE", None)

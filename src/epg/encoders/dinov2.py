@@ -40,6 +40,8 @@ from epg.errors import EncoderError
 
 if TYPE_CHECKING:
     import torch
+    from torch import Tensor
+    from torch.nn import Module
 
 WEIGHTS_ENV = "EPG_DINOV2_WEIGHTS"
 DEFAULT_MODEL = "vit_giant_patch14_reg4_dinov2"
@@ -201,7 +203,7 @@ class DinoV2VladEncoder(VladPcaEncoder):
         torch = import_torch()
 
         check_images(images)
-        net = self.model
+        net: Any = self.model  # a timm ViT: nn.Module's types know neither `blocks` nor `forward_features`
         w, h = self.image_size
         cw, ch = self.crop_size
         x0, y0 = (w - cw) // 2, (h - ch) // 2
@@ -211,9 +213,9 @@ class DinoV2VladEncoder(VladPcaEncoder):
         x = (x - torch.tensor(MEAN, device=self.device).view(1, 3, 1, 1)) / \
             torch.tensor(STD, device=self.device).view(1, 3, 1, 1)
         part = FACETS.index(self.facet)
-        captured: list[torch.Tensor] = []
+        captured: list[Tensor] = []
 
-        def hook(_: torch.nn.Module, __: Any, out: torch.Tensor) -> None:
+        def hook(_: Module, __: Any, out: Tensor) -> None:
             c = out.shape[-1] // 3
             captured.append(out[:, self.num_prefix_tokens:, part * c:(part + 1) * c])
             raise _StopForwardError

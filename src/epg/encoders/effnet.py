@@ -79,8 +79,11 @@ def load_backbone(device: str) -> torch.nn.Module:
     return model.eval().to(device)
 
 
-def feature_map(model: torch.nn.Module, x: torch.Tensor, block: int) -> torch.Tensor:
-    """Output [n, C, h, w] of MBConv `block` (0-15) or of the head conv (`HEAD`), stopping there."""
+def feature_map(model: Any, x: torch.Tensor, block: int) -> torch.Tensor:
+    """Output [n, C, h, w] of MBConv `block` (0-15) or of the head conv (`HEAD`), stopping there.
+
+    `model` is an efficientnet_lite_pytorch EfficientNet (`load_backbone`); that library ships
+    no type hints, so its layers (`_conv_stem`, `_blocks`, ...) are not typed."""
     x = model._swish(model._bn0(model._conv_stem(x)))
     for blk in model._blocks[:block + 1]:
         x = blk(x)

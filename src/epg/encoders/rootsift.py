@@ -45,7 +45,7 @@ class RootSiftVladEncoder(VladPcaEncoder):
         self._keypoints = [cv2.KeyPoint(float(x), float(y), float(self.patch))
                            for y in np.arange(half, h, self.step)
                            for x in np.arange(half, w, self.step)]
-        self._sift = cv2.SIFT_create()
+        self._sift = cv2.SIFT.create()
 
     @property
     def descriptor_dim(self) -> int:

@@ -90,6 +90,7 @@ def fit_vocabulary(descriptors: Iterable[NDArray[Any]], k: int = DEFAULT_CLUSTER
         kmeans.train(np.ascontiguousarray(pool))
     finally:
         faiss.omp_set_num_threads(threads)
+    assert kmeans.centroids is not None, "faiss.Kmeans.train sets the centroids"
     return l2_normalize(kmeans.centroids)
 
 

@@ -205,7 +205,7 @@ class FeatureCache:
         self.frames = 0
 
     def compute(self, kind: str, scenes: list[Scene], wanted: list[tuple[int, int]], label: str) -> None:
-        todo = sorted({w for w in wanted if (kind, *w) not in self.features})
+        todo = sorted({(s, r) for s, r in wanted if (kind, s, r) not in self.features})
         loaders = [scenes[s].sequence.frame(int(scenes[s].table.indices[r])).image for s, r in todo]
         bar = tqdm(total=len(todo), desc=label, unit="img", disable=not self.progress, leave=False)
         done = 0
@@ -213,15 +213,15 @@ class FeatureCache:
             t0 = time.perf_counter()
             raw = np.asarray(self.encoder.map_features(images), dtype=np.float32)
             self.seconds += time.perf_counter() - t0
-            for key, vector in zip(todo[done:done + len(images)], raw):
-                self.features[(kind, *key)] = vector
+            for (s, r), vector in zip(todo[done:done + len(images)], raw):
+                self.features[(kind, s, r)] = vector
             done += len(images)
             bar.update(len(images))
         bar.close()
         self.frames += len(todo)
 
     def matrix(self, kind: str, keys: list[tuple[int, int]]) -> NDArray[np.float32]:
-        return np.stack([self.features[(kind, *k)] for k in keys])
+        return np.stack([self.features[(kind, s, r)] for s, r in keys])
 
     @property
     def seconds_per_frame(self) -> float:
@@ -514,10 +514,10 @@ def score(ctx: EvalContext, methods: tuple[str, ...] | None = None, bundle: Bund
                                  float(err_m[0]), float(err_deg[0]), correct, conf))
         per_query = (run.seconds / max(len(queries), 1)
                      + METHOD_REGISTRY[name].frames_per_query(bundle) * cache.seconds_per_frame)
+        coarse_r1, coarse_r5, fine_r1, fine_r5 = (100 * float(np.mean(flags[k])) if queries else 0.0
+                                                  for k in ("coarse@1", "coarse@5", "fine@1", "fine@5"))
         results.append(MethodResult(
-            name, *(100 * float(np.mean(flags[k])) if queries else 0.0
-                    for k in ("coarse@1", "coarse@5", "fine@1", "fine@5")),
-            run.descriptors, run.nbytes, per_query,
+            name, coarse_r1, coarse_r5, fine_r1, fine_r5, run.descriptors, run.nbytes, per_query,
             precision_by_confidence(np.array(confidences), np.array(flags["coarse@1"]))))
     truth_stack = np.stack([truth[q] for q in queries]) if queries else np.zeros((0, 4, 4))
     chance = [chance_recall(graph.poses, truth_stack, m, thr.angle_deg, k, options.chance_draws)

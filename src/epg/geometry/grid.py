@@ -152,7 +152,7 @@ class Grid:
     def centres(self, keys: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Centre positions [N, 3] and central unit directions [N, 3] of keys [N, 5]."""
         k = np.asarray(keys, dtype=np.int64).reshape(-1, 5)
-        positions = (k[:, :3] + 0.5) * self.config.dl
+        positions = (k[:, :3].astype(np.float64) + 0.5) * self.config.dl
         yaw, pitch = self.angles.centre_angles(k[:, 3], k[:, 4])
         return positions, direction_from_yaw_pitch(yaw, pitch, self.up)
 

@@ -76,7 +76,8 @@ def key_centres(keys: NDArray[np.int64], voxel: float) -> NDArray[np.float64]:
     return (ijk - _HALF + 0.5) * voxel
 
 def _reduce(keys: NDArray[np.int64], sums: NDArray[np.float64], counts: NDArray[np.int64],
-            frames: NDArray[np.int64]) -> tuple[NDArray[np.int64], ...]:
+            frames: NDArray[np.int64]
+            ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.int64], NDArray[np.int64]]:
     """Rows with equal keys added together (keys sorted)."""
     unique, inverse = np.unique(keys, return_inverse=True)
     n = unique.size
@@ -105,7 +106,7 @@ class VoxelAccumulator:
             raise ValueError(f"voxel must be positive, got {voxel}")
         self.voxel = voxel
         self.keys = np.zeros(0, np.int64)
-        self.sums = np.zeros((0, 3))
+        self.sums: NDArray[np.float64] = np.zeros((0, 3))
         self.counts = np.zeros(0, np.int64)
         self.frames = np.zeros(0, np.int64)
         self._pending: list[tuple[NDArray[Any], ...]] = []

@@ -65,7 +65,7 @@ def pose_problems(T: ArrayLike, tol: float = DEFAULT_ROTATION_TOL) -> list[str |
     """
     T = np.asarray(T, dtype=np.float64).reshape(-1, 4, 4)
     problems: list[str | None] = [None] * T.shape[0]
-    finite = np.isfinite(T).all(axis=(1, 2))
+    finite = np.asarray(np.isfinite(T).all(axis=(1, 2)))
     R = np.where(finite[:, None, None], T[:, :3, :3], np.eye(3))
     ortho_err = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2))
     det = np.linalg.det(R)

@@ -39,4 +39,4 @@ def random_walk(n: int, rate_hz: float = 30.0, speed: float = 0.7, turn_deg_s: f
     poses = np.tile(np.eye(4), (n, 1, 1))
     poses[:, :3, :3] = forward_to_world @ camera_axes
     poses[:, :3, 3] = np.column_stack([xy, z])
-    return poses, np.arange(n) * dt
+    return poses, np.arange(n, dtype=np.float64) * dt

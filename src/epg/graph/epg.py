@@ -102,7 +102,7 @@ class EmbeddingPoseGraph:
     def validate(self) -> None:
         """Shapes and dtypes agree; raises MapFileError otherwise."""
         n = self.poses.shape[0]
-        expect = {
+        expect: dict[str, tuple[NDArray[Any], tuple[int, ...]]] = {
             "poses": (self.poses, (n, 4, 4)),
             "keys": (self.keys, (n, 5)),
             "timestamps": (self.timestamps, (n,)),
@@ -134,7 +134,7 @@ class EmbeddingPoseGraph:
 
     def node_table_bytes(self) -> int:
         """Bytes of the per-node arrays: poses, keys, times, frame refs, scores, embeddings."""
-        arrays = [self.poses[:, :3, :].astype(np.float64), self.keys, self.timestamps,
+        arrays: list[NDArray[Any]] = [self.poses[:, :3, :].astype(np.float64), self.keys, self.timestamps,
                   self.frame_index, self.sequence, self.scores, *self.embeddings.values()]
         from epg.graph.storage import path_affixes
 

@@ -95,8 +95,8 @@ class OnlineBuilder:
         poses = np.stack([f.pose for f in frames]) if frames else np.zeros((0, 4, 4))
         embeddings = {}
         for modality, encoder in self.encoders.items():
-            raw = np.stack([self.nodes[k][1][modality] for k in order]) if order else np.zeros((0, 0))
-            final = encoder.fit_map(raw) if len(order) else np.zeros((0, encoder.dim), np.float32)
+            final = (encoder.fit_map(np.stack([self.nodes[k][1][modality] for k in order])) if order
+                     else np.zeros((0, encoder.dim), np.float32))
             embeddings[modality] = np.asarray(final, dtype=np.float16)
         times = np.array([f.timestamp for f in frames], dtype=np.float64)
         sequence = np.zeros(len(frames), np.int16)

@@ -59,6 +59,7 @@ class EmbeddingIndex:
         if resolved == "ivf" and self.size < 1000:
             resolved = "exact"
         self.kind: str = resolved
+        self.index: faiss.Index
         if resolved == "exact":
             self.index = faiss.IndexFlatIP(self.dim)
         else:
@@ -67,7 +68,7 @@ class EmbeddingIndex:
             rng = np.random.default_rng(seed)
             sample = min(self.size, 40 * nlist)
             train = x if sample == self.size else x[np.sort(rng.choice(self.size, sample, replace=False))]
-            self.index.cp.seed = seed
+            faiss.extract_index_ivf(self.index).cp.seed = seed
             self.index.train(train)
         self.index.add(x)
         self.nprobe = nprobe

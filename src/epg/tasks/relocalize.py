@@ -165,12 +165,12 @@ def bundle_estimate(candidates: ArrayLike, odometry: ArrayLike, config: BundleCo
     scores = vote_scores(votes, config.sigma_xyz, config.sigma_ang_deg, weights)
     picks = distinct_modes(votes, scores, config.modes, 2 * config.sigma_xyz, 2 * config.sigma_ang_deg)
     modes = []
-    for rank, i in enumerate(picks):
+    for mode_rank, i in enumerate(picks):
         pose = votes[i]
         if config.estimate == "mean":
             pose = blend_near(votes, scores, i, config.sigma_xyz, config.sigma_ang_deg)
         modes.append(PoseEstimate(pose, float(scores[i]), method,
-                                  int(nodes[i]) if config.estimate == "best" or rank else -1))
+                                  int(nodes[i]) if config.estimate == "best" or mode_rank else -1))
     return BundleResult(modes, votes, scores, middle)
 
 

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import base64
 import html
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import cast
 
 import cv2
 import numpy as np
@@ -31,7 +33,8 @@ def image_data_uri(image_rgb: NDArray[np.uint8], max_side: int = 480, quality: i
     h, w = image_rgb.shape[:2]
     scale = min(1.0, max_side / max(h, w))
     if scale < 1.0:
-        image_rgb = cv2.resize(image_rgb, (int(w * scale), int(h * scale)), interpolation=cv2.INTER_AREA)
+        image_rgb = cast(NDArray[np.uint8], cv2.resize(image_rgb, (int(w * scale), int(h * scale)),
+                                                       interpolation=cv2.INTER_AREA))
     ok, data = cv2.imencode(".jpg", cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR),
                             [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:
@@ -59,7 +62,7 @@ class Report:
     def code(self, text: str) -> None:
         self.parts.append(f"<pre>{html.escape(text)}</pre>")
 
-    def table(self, header: list[str], rows: list[list[object]]) -> None:
+    def table(self, header: Sequence[str], rows: Sequence[Sequence[object]]) -> None:
         head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
         body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in row) + "</tr>"
                        for row in rows)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import cast
 
 import cv2
 import numpy as np
@@ -36,12 +37,13 @@ def contact_sheet(images: Sequence[NDArray[np.uint8] | None], labels: Sequence[s
     for n, (image, label) in enumerate(zip(images, labels)):
         r, c = divmod(n, cols)
         y, x = r * (h + 28), c * w
+        tile_img: NDArray[np.uint8]
         if image is None:
             tile_img = np.full((h, w, 3), 200, np.uint8)
             cv2.putText(tile_img, "image not found", (10, h // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.6,
                         (80, 80, 80), 1, cv2.LINE_AA)
         else:
-            tile_img = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+            tile_img = cast(NDArray[np.uint8], cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA))
         sheet[y:y + h, x:x + w] = tile_img
         cv2.putText(sheet, label, (x + 6, y + h + 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (20, 20, 20), 1,
                     cv2.LINE_AA)
@@ -51,4 +53,4 @@ def contact_sheet(images: Sequence[NDArray[np.uint8] | None], labels: Sequence[s
 def read_image_or_none(path: Path) -> NDArray[np.uint8] | None:
     """An RGB image, or None when the file is missing (the dataset moved)."""
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    return None if image is None else cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    return None if image is None else cast(NDArray[np.uint8], cv2.cvtColor(image, cv2.COLOR_BGR2RGB))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -38,8 +39,8 @@ def plot_topdown(graph: EmbeddingPoseGraph, path: str | Path, route: Sequence[in
     for (a, b), kind in zip(graph.edges, graph.edge_kind):
         ax.plot(*xy[[a, b]].T, color="#9ecae1" if kind == EDGE_TRAVERSAL else "#e0e0e0",
                 lw=0.8 if kind == EDGE_TRAVERSAL else 0.5, zorder=1)
-    arrows = {"angles": "xy", "scale_units": "xy", "scale": 1 / max(0.25, graph.grid.dl * 0.6),
-              "width": 0.003, "zorder": 2}
+    arrows: dict[str, Any] = {"angles": "xy", "scale_units": "xy",
+                              "scale": 1 / max(0.25, graph.grid.dl * 0.6), "width": 0.003, "zorder": 2}
     if scores is None:
         ax.quiver(xy[:, 0], xy[:, 1], d[:, 0], d[:, 1], color="#3182bd", **arrows)
     else:
@@ -49,11 +50,11 @@ def plot_topdown(graph: EmbeddingPoseGraph, path: str | Path, route: Sequence[in
         r = xy[list(route)]
         ax.plot(r[:, 0], r[:, 1], color="#e6550d", lw=2.5, zorder=4, label="path")
     if start_position is not None:
-        s = horizontal(graph, start_position)[0]
-        ax.scatter(*s, marker="o", s=120, facecolor="none", edgecolor="#31a354", lw=2.5, zorder=5,
+        sx, sy = horizontal(graph, start_position)[0]
+        ax.scatter(sx, sy, marker="o", s=120, facecolor="none", edgecolor="#31a354", lw=2.5, zorder=5,
                    label="start")
     if goal is not None:
-        ax.scatter(*xy[goal], marker="*", s=320, c="#de2d26", zorder=6, label="goal")
+        ax.scatter(xy[goal, 0], xy[goal, 1], marker="*", s=320, c="#de2d26", zorder=6, label="goal")
     ax.set_aspect("equal")
     ax.set_xlabel("horizontal axis 1 (m)")
     ax.set_ylabel("horizontal axis 2 (m)")

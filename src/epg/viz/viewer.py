@@ -15,7 +15,7 @@ import html
 import io
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -79,7 +79,8 @@ def _goal_segments(scene: Scene3D, scale: float) -> np.ndarray:
 def populate(server: viser.ViserServer, scene: Scene3D) -> SceneHandles:
     """Add every part of `scene` to `server.scene` and set the initial camera."""
     s = server.scene
-    s.set_up_direction(tuple(float(v) for v in scene.up))
+    ux, uy, uz = (float(v) for v in scene.up)
+    s.set_up_direction((ux, uy, uz))
     eye, target = scene.camera_view()
     lo, hi = scene.bounds()
     size = max(float(np.linalg.norm(hi - lo)), 1.0)
@@ -261,6 +262,10 @@ class LiveViewer:
         with _quiet():
             self.server.stop()
 
+    def _layer_toggle(self, name: str, box: viser.GuiCheckboxHandle) -> Callable[[object], None]:
+        """The callback of layer `name`'s checkbox: show the layer while `box` is ticked."""
+        return lambda _: self.show_layer(name, box.value)
+
     def _add_controls(self) -> None:
         gui, scene = self.server.gui, self.scene
         gui.add_markdown(f"**{scene.title}**" + (f"  \n{scene.caption}" if scene.caption else ""))
@@ -271,7 +276,7 @@ class LiveViewer:
         for name, nodes in self.handles.layers.items():
             if nodes:
                 box = gui.add_checkbox(f"show {name}", initial_value=True)
-                box.on_update(lambda _, name=name, box=box: self.show_layer(name, box.value))
+                box.on_update(self._layer_toggle(name, box))
         if self.query_problem is not None:
             gui.add_markdown(f"text queries unavailable: {self.query_problem}")
             self._results = gui.add_markdown("")

@@ -113,7 +113,8 @@ def create_egl_context() -> Any:
     except ImportError as exc:
         raise EpgError(f"moderngl is not installed ({exc}): pip install 'epg[world]'") from None
     try:
-        return moderngl.create_standalone_context(backend="egl", require=330)
+        settings: dict[str, Any] = {"backend": "egl"}  # the stubs type **settings as dicts
+        return moderngl.create_standalone_context(require=330, **settings)
     except Exception as exc:
         reason = " ".join(str(exc).split()) or type(exc).__name__
         raise EpgError(f"cannot create an OpenGL context with EGL ({reason}); on Debian/Ubuntu "
@@ -175,8 +176,8 @@ class Renderer:
                 self.prog, [(self.vbo, "3f 3f 2f 3f 1f", "in_pos", "in_normal", "in_uv",
                              "in_light", "in_label")], index_buffer=ibo, index_element_size=4)
             room = int(face_rooms[faces[0]])
-            material = int(scene.face_materials[faces[0]])
-            self.groups.setdefault(room, []).append((vao, self.textures[material]))
+            material_id = int(scene.face_materials[faces[0]])
+            self.groups.setdefault(room, []).append((vao, self.textures[material_id]))
         self.rooms = np.array([r.interior for r in scene.rooms], dtype=np.float64)
         self.color = ctx.renderbuffer(size, components=4)
         self.depth_label = ctx.renderbuffer(size, components=2, dtype="f4")

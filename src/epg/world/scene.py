@@ -216,7 +216,7 @@ def _colour(rng: np.random.Generator, hue: tuple[float, float], sat: tuple[float
 
 def _grid(size: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """Row and column coordinates in [0, 1) of a size x size texture."""
-    t = (np.arange(size, dtype=np.float32) + 0.5) / size
+    t = ((np.arange(size, dtype=np.float32) + 0.5) / size).astype(np.float32, copy=False)
     return t[:, None], t[None, :]
 
 
@@ -689,9 +689,9 @@ class _RoomFurnisher:
                 continue
             self.tall_spans[i].append((s0 - 0.1, s1 + 0.1))
             zc = max(float(self.rng.uniform(1.45, 1.65)), 1.12 + height / 2)
-            normal = tuple(round(float(c), 6) for c in side.normal)
+            nx, ny, nz = (round(float(c), 6) for c in side.normal)
             obj = self.mb.new_object(f"{self.room.name}/picture:{name}", f"picture:{name}",
-                                     self.room.index, normal=normal)
+                                     self.room.index, normal=(nx, ny, nz))
             mat = self.mb.material(Material(f"picture:{name}", image, None))
             z0, z1 = zc - height / 2, zc + height / 2
             self.mb.quad(side.point(s0, 0.025, z0), width * side.along, (z1 - z0) * UP, mat, obj)

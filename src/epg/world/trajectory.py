@@ -60,7 +60,7 @@ class FreeSpace:
 
 
 def _fill(mask: NDArray[np.generic], rect: Rect, origin: NDArray[np.float64], res: float,
-          value: object) -> None:
+          value: bool | int) -> None:
     """Set the cells whose centres lie in `rect` (x0, y0, x1, y1) to `value`."""
     j0, i0 = np.ceil((np.array(rect[:2]) - origin) / res - 1e-9).astype(int)
     j1, i1 = np.floor((np.array(rect[2:]) - origin) / res + 1e-9).astype(int)
