@@ -136,7 +136,8 @@ def main(dataset: str | Path, output: str | Path, voxel: float = 0.02, frames: s
     if voxel <= 0 or every < 1 or max_depth <= 0:
         raise EpgError("the voxel and the maximum depth must be positive and every at least 1")
     sequence = open_sequence(dataset, detect_format(dataset) if format == "auto" else format)
-    options = {"frames": frames, "every": every, "max_depth": max_depth, "min_frames": min_frames}
+    options: dict[str, Any] = {"frames": frames, "every": every, "max_depth": max_depth,
+                               "min_frames": min_frames}
     cloud = (fuse_scene_cloud(sequence, voxel=voxel, **options) if fuse
              else scene_cloud_for(sequence, voxel=voxel, **options))
     save_scene_cloud(cloud, output)
