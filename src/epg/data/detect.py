@@ -10,6 +10,8 @@ from epg.data.folder import FolderSequence
 from epg.data.frame import PosedSequence
 from epg.data.kitti import KittiSequence
 from epg.data.nerf import NerfSequence
+from epg.data.options import ReaderOptions
+from epg.data.rosbag import RosbagSequence, is_bag
 from epg.data.scannet import ScanNetSequence
 from epg.data.sevenscenes import SevenScenesSequence
 from epg.data.tum import TumSequence
@@ -18,11 +20,12 @@ from epg.errors import DatasetError
 FORMATS: dict[str, type[PosedSequence]] = {
     cls.format_name: cls
     for cls in (SevenScenesSequence, ScanNetSequence, KittiSequence, TumSequence,
-                NerfSequence, FolderSequence)
+                NerfSequence, FolderSequence, RosbagSequence)
 }
 """Reader class of each format name (`--format NAME`)."""
 
 _SIGNATURES = (
+    ("rosbag", "metadata.yaml"),
     ("nerf", "transforms.json"),
     ("folder", "poses.csv"),
     ("scannet", "color/ and pose/"),
@@ -33,6 +36,8 @@ _SIGNATURES = (
 
 
 def _matches(name: str, root: Path) -> bool:
+    if name == "rosbag":
+        return is_bag(root)
     if name == "nerf":
         return (root / "transforms.json").is_file()
     if name == "folder":
@@ -48,14 +53,18 @@ def _matches(name: str, root: Path) -> bool:
 
 
 def detect_format(path: str | Path) -> str:
-    """The format name of the dataset at `path` (a folder, or a NeRF `.json` file)."""
+    """The format name of the dataset at `path` (a folder, a NeRF `.json` file, or a ROS bag:
+    a `.bag`, `.mcap` or `.db3` file or a ROS 2 bag folder)."""
     root = Path(path)
     if not root.exists():
         raise DatasetError("dataset path does not exist", root)
     if root.is_file():
         if root.suffix == ".json":
             return "nerf"
-        raise DatasetError("expected a dataset folder (or a NeRF transforms .json file)", root)
+        if is_bag(root):
+            return "rosbag"
+        raise DatasetError("expected a dataset folder, a NeRF transforms .json file or a ROS bag "
+                           "(.bag, .mcap, .db3)", root)
     for name, _ in _SIGNATURES:
         if _matches(name, root):
             return name
@@ -63,8 +72,14 @@ def detect_format(path: str | Path) -> str:
     raise DatasetError(f"unknown dataset layout; looked for {looked_for}", root)
 
 
-def open_sequence(path: str | Path, format: str = "auto", **options: Any) -> PosedSequence:
-    """The reader of `format` (detected when "auto") opened on `path`, with reader `options`."""
+def open_sequence(path: str | Path, format: str = "auto", reader_options: ReaderOptions | None = None,
+                  **options: Any) -> PosedSequence:
+    """The reader of `format` (detected when "auto") opened on `path`.
+
+    `reader_options` are the user's settings (CLI flags, a protocol's `options`): readers that
+    take them get them, the others refuse any that are set. `options` are keyword arguments of
+    the reader class (e.g. `camera=2` for KITTI).
+    """
     if not Path(path).exists():
         raise DatasetError("dataset path does not exist", path)
     name = detect_format(path) if format == "auto" else format
@@ -72,6 +87,12 @@ def open_sequence(path: str | Path, format: str = "auto", **options: Any) -> Pos
         raise DatasetError(f"unknown dataset format '{name}'; known: auto, "
                            + ", ".join(FORMATS), path)
     cls = FORMATS[name]
+    if reader_options is not None:
+        if cls.takes_options:
+            options = {"options": reader_options, **options}
+        elif reader_options.changed():
+            flags = ", ".join(f"--{n.replace('_', '-')}" for n in reader_options.changed())
+            raise DatasetError(f"{flags} apply to ROS bags, not to a '{name}' dataset", path)
     try:
         inspect.signature(cls).bind(path, **options)
     except TypeError as e:

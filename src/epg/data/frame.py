@@ -134,11 +134,15 @@ class PosedSequence(ABC):
     format_name: ClassVar[str] = ""
     nominal_rate_hz: ClassVar[float | None] = None
     """Frame rate assumed when the dataset has no timestamps (then `timestamps_nominal`)."""
+    takes_options: ClassVar[bool] = False
+    """Whether the constructor takes `options` (an `epg.data.options.ReaderOptions`)."""
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
         self.skipped: list[SkippedPose] = []
         self.timestamps_nominal = False
+        self.notes: list[str] = []
+        """What the reader chose for the user to see (topics, frames, tolerances)."""
 
     @property
     @abstractmethod

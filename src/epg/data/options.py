@@ -1,0 +1,58 @@
+"""What a user may tell a reader about a dataset beyond its path (CLI flags, protocol files)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+from epg.errors import DatasetError
+
+DEFAULT_DEPTH_TOLERANCE_S = 0.02
+
+
+@dataclass(frozen=True)
+class ReaderOptions:
+    """Reader settings; today they pick what a ROS bag reader takes from the bag.
+
+    Unset topics are chosen by the reader when the bag leaves no doubt; `depth_topic="none"`
+    builds without depth. Readers that take no options refuse non-default ones, so a flag is
+    never ignored silently.
+    """
+
+    image_topic: str | None = None
+    depth_topic: str | None = None
+    camera_info_topic: str | None = None
+    pose_topic: str | None = None
+    """Poses from this PoseStamped / PoseWithCovarianceStamped / Odometry topic instead of tf."""
+    pose_frame: str | None = None
+    """The frame whose pose `pose_topic` gives (default: Odometry's child frame, else the image
+    frame); tf supplies the extrinsic from it to the image frame."""
+    fixed_frame: str | None = None
+    """World frame of the poses (default `map`, else `odom`, else the root of the image's tree)."""
+    camera_frame_is_body: bool = False
+    """The image frame is a REP-103 body frame (x forward, z up): rotate it to optical axes."""
+    depth_tolerance_s: float = DEFAULT_DEPTH_TOLERANCE_S
+    """Largest header-stamp difference between a colour frame and its depth image."""
+
+    def __post_init__(self) -> None:
+        if not self.depth_tolerance_s >= 0:
+            raise DatasetError(f"depth tolerance must be >= 0 s, got {self.depth_tolerance_s}")
+
+    def changed(self) -> list[str]:
+        """Names of the settings that differ from the defaults."""
+        default = ReaderOptions()
+        return [f.name for f in fields(self) if getattr(self, f.name) != getattr(default, f.name)]
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any] | None, where: str | None = None) -> ReaderOptions:
+        """Options from a JSON object (a protocol file's `options`); unknown keys are refused."""
+        if not d:
+            return cls()
+        if not isinstance(d, dict):
+            raise DatasetError(f"reader options must be a JSON object, got {d!r}", where)
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise DatasetError(f"unknown reader option(s) {', '.join(unknown)}; known: "
+                               + ", ".join(sorted(known)), where)
+        return replace(cls(), **d)

@@ -1,0 +1,808 @@
+"""ROS 1 `.bag` and ROS 2 bags (sqlite3 `.db3`, `.mcap`) read with `rosbags`, no ROS needed.
+
+A bag is a sequence of its colour image messages. Opening it reads, in one pass, only what the
+pose pass needs: the header stamp and frame of each image (parsed from the first bytes of the
+message, the pixels are not decoded), the stamps of the depth images, the tf tree (`/tf`,
+`/tf_static`) or a pose topic, and one camera_info. Pixels are decoded when a frame is asked
+for, by fetching that one message again (by topic and bag time).
+
+Conventions (REP-103): `*_optical_frame` frames have OpenCV axes (x right, y down, z forward);
+world up is +z of the fixed frame. Depth must be registered to the colour camera (same frame,
+e.g. `aligned_depth_to_color`); `16UC1` is millimetres, `32FC1` metres.
+"""
+
+from __future__ import annotations
+
+import struct
+import threading
+from collections import defaultdict
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+from functools import partial
+from pathlib import Path
+from typing import Any, ClassVar
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from epg.data.common import ListedSequence
+from epg.data.frame import Frame
+from epg.data.options import ReaderOptions
+from epg.data.tftree import SampledPoses, TfError, TfTree
+from epg.data.tum import nearest
+from epg.errors import DatasetError
+from epg.geometry.camera import Intrinsics
+
+IMAGE = "sensor_msgs/msg/Image"
+COMPRESSED = "sensor_msgs/msg/CompressedImage"
+CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
+TF = "tf2_msgs/msg/TFMessage"
+POSE_TYPES = ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped",
+              "nav_msgs/msg/Odometry")
+COLOUR_ENCODINGS = ("rgb8", "bgr8", "mono8", "rgba8", "bgra8")
+DEPTH_ENCODINGS = {"16UC1": 0.001, "32FC1": 1.0}
+"""Depth encodings and the scale from stored values to metres."""
+COMPRESSED_FORMATS = ("jpeg", "jpg", "png")
+BAG_SUFFIXES = (".bag", ".mcap", ".db3")
+TF_MSGDEF = "geometry_msgs/TransformStamped[] transforms"
+"""tf2_msgs/TFMessage, missing from rosbags' ROS 1 Noetic typestore."""
+OPTICAL_IN_BODY = np.array([[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0],
+                            [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+"""T_body_optical: the optical frame (x right, y down, z forward) in a REP-103 body frame."""
+
+
+def is_bag(path: str | Path) -> bool:
+    """A ROS 1 bag file, a ROS 2 storage file, or a ROS 2 bag folder (with metadata.yaml)."""
+    path = Path(path)
+    if path.is_dir():
+        return (path / "metadata.yaml").is_file()
+    return path.suffix.lower() in BAG_SUFFIXES
+
+
+def bag_typestore(ros1: bool) -> Any:
+    """The typestore for bags without embedded definitions (Noetic with TFMessage, or Humble)."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    if not ros1:
+        return get_typestore(Stores.ROS2_HUMBLE)
+    store = get_typestore(Stores.ROS1_NOETIC)
+    store.register(get_types_from_msg(TF_MSGDEF, TF))
+    return store
+
+
+def _read_errors() -> tuple[type[BaseException], ...]:
+    from rosbags.highlevel import AnyReaderError
+    from rosbags.rosbag1 import ReaderError as Reader1Error
+    from rosbags.rosbag2 import ReaderError as Reader2Error
+    from rosbags.serde import SerdeError
+    from rosbags.typesys import TypesysError
+
+    errors: list[type[BaseException]] = [AnyReaderError, Reader1Error, Reader2Error, SerdeError,
+                                         TypesysError, OSError, EOFError, struct.error, ValueError,
+                                         IndexError, KeyError, AssertionError, UnicodeDecodeError]
+    try:
+        import apsw
+
+        errors.append(apsw.Error)
+    except ImportError:  # pragma: no cover - rosbags depends on apsw
+        pass
+    return tuple(errors)
+
+
+@contextmanager
+def reading(path: Path, what: str = "cannot read bag") -> Iterator[None]:
+    """Turn whatever a damaged bag makes rosbags raise into one DatasetError line."""
+    try:
+        yield
+    except DatasetError:
+        raise
+    except _read_errors() as exc:
+        detail = " ".join(str(a) for a in exc.args) if exc.args else type(exc).__name__
+        raise DatasetError(f"{what} ({type(exc).__name__}: {detail.strip() or 'truncated?'})",
+                           path) from None
+
+
+def header_stamp(raw: bytes | memoryview, ros2: bool) -> tuple[int, str]:
+    """(stamp in ns, frame_id) of a message that starts with a std_msgs/Header, read from its
+    first bytes so that an image's pixels are never deserialized for the pose pass."""
+    if ros2:
+        little = raw[1] in (1, 3)
+        sec, nsec, size = struct.unpack_from("<iII" if little else ">iII", raw, 4)
+        frame = bytes(raw[16:16 + max(size - 1, 0)])
+    else:
+        _, sec, nsec, size = struct.unpack_from("<IIII", raw, 0)
+        frame = bytes(raw[16:16 + size])
+    return sec * 1_000_000_000 + nsec, frame.decode("utf-8", errors="replace")
+
+
+def stamp_ns(stamp: Any) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+class Bag:
+    """An open bag: topics, message iteration by topic, deserialization; errors are one line."""
+
+    def __init__(self, path: str | Path) -> None:
+        from rosbags.highlevel import AnyReader
+
+        self.path = Path(path)
+        if not self.path.exists():
+            raise DatasetError("bag does not exist", self.path)
+        if self.path.is_dir() and not (self.path / "metadata.yaml").is_file():
+            raise DatasetError("not a ROS 2 bag folder (no metadata.yaml)", self.path)
+        self.ros1 = self.path.is_file() and self.path.suffix.lower() == ".bag"
+        with reading(self.path):
+            self.reader = AnyReader([self.path], default_typestore=bag_typestore(self.ros1))
+            self.reader.open()
+            self._register_missing_types()
+            self.connections: dict[str, list[Any]] = defaultdict(list)
+            for connection in self.reader.connections:
+                self.connections[connection.topic].append(connection)
+            self.types = {t: c[0].msgtype for t, c in self.connections.items()}
+            self.counts = {t: int(sum(c.msgcount for c in cs)) for t, cs in self.connections.items()}
+            self.start_ns, self.end_ns = (int(self.reader.start_time), int(self.reader.end_time)) \
+                if self.reader.message_count else (0, 0)
+
+    def _register_missing_types(self) -> None:
+        """Types a bag uses without defining them, taken from the default typestore."""
+        store = self.reader.typestore
+        fallback = bag_typestore(self.ros1)
+        missing = {c.msgtype for c in self.reader.connections if c.msgtype not in store.fielddefs}
+        known = {t: fallback.fielddefs[t] for t in missing if t in fallback.fielddefs}
+        if known:
+            store.register(known)
+
+    @property
+    def storage(self) -> str:
+        if self.ros1:
+            return "rosbag1"
+        files = [self.path] if self.path.is_file() else list(self.path.iterdir())
+        return "rosbag2 mcap" if any(f.suffix == ".mcap" for f in files) else "rosbag2 sqlite3"
+
+    def close(self) -> None:
+        if self.reader.stack is not None:
+            self.reader.close()
+
+    def __enter__(self) -> Bag:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def topics_of(self, *msgtypes: str) -> list[str]:
+        return sorted(t for t, m in self.types.items() if m in msgtypes)
+
+    def messages(self, topics: Sequence[str], start: int | None = None,
+                 stop: int | None = None) -> Iterator[tuple[str, int, bytes]]:
+        """(topic, bag time ns, raw bytes) of `topics` in bag-time order."""
+        connections = [c for t in topics for c in self.connections.get(t, [])]
+        if not connections:
+            return
+        with reading(self.path):
+            for connection, time_ns, raw in self.reader.messages(connections, start, stop):
+                yield connection.topic, int(time_ns), raw
+
+    def first(self, topic: str) -> bytes | None:
+        for _, _, raw in self.messages([topic]):
+            return raw
+        return None
+
+    def message(self, topic: str, time_ns: int, ordinal: int) -> bytes:
+        """The `ordinal`-th message of `topic` at bag time `time_ns`."""
+        for k, (_, _, raw) in enumerate(self.messages([topic], time_ns, time_ns + 1)):
+            if k == ordinal:
+                return raw
+        raise DatasetError(f"message of {topic} at bag time {time_ns} ns is gone", self.path)
+
+    def decode(self, topic: str, raw: bytes) -> Any:
+        with reading(self.path, f"cannot deserialize a {topic} message"):
+            return self.reader.deserialize(raw, self.types[topic])
+
+
+# ---- pixels ---------------------------------------------------------------------------------
+
+def image_kind(topic: str, msgtype: str, msg: Any) -> tuple[str, str]:
+    """('colour' | 'depth' | 'unsupported', encoding) of an Image or CompressedImage message."""
+    if msgtype == COMPRESSED:
+        fmt = str(msg.format)
+        low = fmt.lower()
+        if "compresseddepth" in low:
+            return "depth", fmt
+        if not low.strip() or any(f in low for f in COMPRESSED_FORMATS):
+            return "colour", fmt or "compressed"
+        return "unsupported", fmt
+    encoding = str(msg.encoding)
+    if encoding in COLOUR_ENCODINGS:
+        return "colour", encoding
+    if encoding in DEPTH_ENCODINGS:
+        return "depth", encoding
+    return ("depth" if encoding in ("mono16", "16SC1", "32FC2") else "unsupported"), encoding
+
+
+def _rows(msg: Any, channels: int, dtype: Any) -> NDArray[Any]:
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    item = np.dtype(dtype).itemsize
+    data = np.frombuffer(memoryview(msg.data), dtype=np.uint8)
+    if step < w * channels * item or data.size < h * step:
+        raise ValueError(f"image data of {data.size} bytes does not hold {h} rows of {step} bytes")
+    rows = data[: h * step].reshape(h, step)[:, : w * channels * item]
+    big = bool(msg.is_bigendian) and item > 1
+    out = np.ascontiguousarray(rows).view(np.dtype(dtype).newbyteorder(">" if big else "<"))
+    return out.reshape(h, w, channels).astype(dtype) if channels > 1 else out.reshape(h, w).astype(dtype)
+
+
+def decode_colour(msgtype: str, msg: Any) -> NDArray[np.uint8]:
+    """RGB uint8 [H, W, 3] of a colour Image or CompressedImage message."""
+    if msgtype == COMPRESSED:
+        image = cv2.imdecode(np.frombuffer(memoryview(msg.data), np.uint8), cv2.IMREAD_COLOR)
+        if image is None:
+            raise ValueError(f"cannot decode the {msg.format or 'compressed'} image data")
+        return np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2RGB), dtype=np.uint8)
+    encoding = str(msg.encoding)
+    if encoding == "mono8":
+        return np.repeat(_rows(msg, 1, np.uint8)[:, :, None], 3, axis=2)
+    channels = 4 if encoding in ("rgba8", "bgra8") else 3
+    pixels = _rows(msg, channels, np.uint8)[:, :, :3]
+    return np.ascontiguousarray(pixels[:, :, ::-1] if encoding.startswith("bgr") else pixels)
+
+
+def decode_depth(msg: Any) -> NDArray[np.float32]:
+    """Depth in metres [H, W] float32, NaN where invalid (0, NaN, inf)."""
+    encoding = str(msg.encoding)
+    raw = _rows(msg, 1, np.uint16 if encoding == "16UC1" else np.float32)
+    depth = raw.astype(np.float32) * np.float32(DEPTH_ENCODINGS[encoding])
+    depth[~np.isfinite(depth) | (depth <= 0)] = np.nan
+    return depth
+
+
+# ---- camera ---------------------------------------------------------------------------------
+
+@dataclass
+class BagCamera:
+    """The colour camera from a CameraInfo: intrinsics of the frames epg serves, and the OpenCV
+    undistortion applied to raw images whose distortion is not zero."""
+
+    intrinsics: Intrinsics
+    K: NDArray[np.float64]
+    D: NDArray[np.float64]
+    model: str
+    undistort: bool
+    _maps: tuple[NDArray[np.float32], NDArray[np.float32]] | None = field(default=None, repr=False)
+
+    @classmethod
+    def from_camera_info(cls, msg: Any, topic: str, image_topic: str, size: tuple[int, int],
+                         path: Path) -> BagCamera:
+        K = np.asarray(getattr(msg, "k", getattr(msg, "K", None)), dtype=np.float64).reshape(3, 3)
+        P = np.asarray(getattr(msg, "p", getattr(msg, "P", None)), dtype=np.float64).reshape(3, 4)
+        D = np.asarray(getattr(msg, "d", getattr(msg, "D", [])), dtype=np.float64).reshape(-1)
+        width, height = int(msg.width) or size[0], int(msg.height) or size[1]
+        if (width, height) != size:
+            raise DatasetError(f"camera_info {topic} is for {width}x{height} images, but "
+                               f"{image_topic} has {size[0]}x{size[1]}; pass --camera-info-topic", path)
+        if not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise DatasetError(f"camera_info {topic} has no usable K (focal lengths must be "
+                               f"positive): {K.reshape(-1).tolist()}", path)
+        model = str(msg.distortion_model or "plumb_bob")
+        rectified = any(part.startswith("image_rect") for part in image_topic.split("/"))
+        if rectified and P[0, 0] > 0:
+            K, D = P[:, :3].copy(), np.zeros(0)
+        distorted = bool(D.size and np.any(D != 0))
+        if distorted and model not in ("plumb_bob", "rational_polynomial", "equidistant"):
+            raise DatasetError(f"camera_info {topic} has distortion model '{model}', which epg "
+                               "cannot undistort (plumb_bob, rational_polynomial, equidistant)", path)
+        new_K: Any = K
+        if distorted:
+            if model == "equidistant":
+                new_K = cv2.fisheye.estimateNewCameraMatrixForUndistortRectify(
+                    K, D[:4], size, np.eye(3), balance=0.0)
+            else:
+                new_K, _ = cv2.getOptimalNewCameraMatrix(K, D, size, 0.0, size)
+        intrinsics = Intrinsics(float(new_K[0, 0]), float(new_K[1, 1]), float(new_K[0, 2]),
+                                float(new_K[1, 2]), size[0], size[1])
+        return cls(intrinsics, K, D, model, distorted)
+
+    def maps(self) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        if self._maps is None:
+            maps: Any
+            i = self.intrinsics
+            size = (i.width, i.height)
+            new_K = np.array([[i.fx, 0, i.cx], [0, i.fy, i.cy], [0, 0, 1.0]])
+            if self.model == "equidistant":
+                maps = cv2.fisheye.initUndistortRectifyMap(self.K, self.D[:4], np.eye(3), new_K,
+                                                           size, cv2.CV_32FC1)
+            else:
+                maps = cv2.initUndistortRectifyMap(self.K, self.D, None, new_K, size, cv2.CV_32FC1)
+            self._maps = (np.asarray(maps[0], np.float32), np.asarray(maps[1], np.float32))
+        return self._maps
+
+    def rectify(self, image: NDArray[Any], nearest_pixel: bool = False) -> NDArray[Any]:
+        """The undistorted image (unchanged when the camera has no distortion)."""
+        if not self.undistort:
+            return image
+        mx, my = self.maps()
+        mode = cv2.INTER_NEAREST if nearest_pixel else cv2.INTER_LINEAR
+        value: Any = np.nan if image.dtype == np.float32 else 0
+        return cv2.remap(image, mx, my, mode, borderMode=cv2.BORDER_CONSTANT, borderValue=value)
+
+    def describe(self) -> str:
+        if not self.undistort:
+            return "no distortion"
+        return (f"{self.model} distortion {np.round(self.D, 5).tolist()}: frames are undistorted "
+                f"with OpenCV (fx {self.intrinsics.fx:.2f}, fy {self.intrinsics.fy:.2f})")
+
+
+# ---- topic choice ---------------------------------------------------------------------------
+
+def _stream(topic: str) -> str:
+    """The raw topic an image_transport topic republishes (`X/compressed` -> `X`)."""
+    for suffix in ("/compressed", "/compressedDepth"):
+        if topic.endswith(suffix):
+            return topic[: -len(suffix)]
+    return topic
+
+
+@dataclass
+class TopicChoice:
+    """The topics a build reads and the encodings of the image topics."""
+
+    image: str
+    image_type: str
+    image_encoding: str
+    camera_info: str
+    depth: str | None = None
+    depth_encoding: str | None = None
+    decided: list[str] = field(default_factory=list)
+    """How each was chosen, for the user ("only colour topic", "--image-topic")."""
+
+
+def classify_images(bag: Bag) -> dict[str, tuple[str, str]]:
+    """Topic -> (kind, encoding) of every image topic, from its first message."""
+    kinds = {}
+    for topic in bag.topics_of(IMAGE, COMPRESSED):
+        raw = bag.first(topic)
+        if raw is None:
+            continue
+        kinds[topic] = image_kind(topic, bag.types[topic], bag.decode(topic, raw))
+    return kinds
+
+
+def _prefer_raw(topics: list[str]) -> list[str]:
+    """A compressed republication of a listed raw topic is the same stream: keep the raw one."""
+    return [t for t in topics if not (_stream(t) != t and _stream(t) in topics)]
+
+
+def _listing(candidates: dict[str, tuple[str, str]], topics: list[str]) -> str:
+    return ", ".join(f"{t} ({candidates[t][1]})" for t in topics)
+
+
+def choose_topics(bag: Bag, options: ReaderOptions) -> TopicChoice:
+    """The colour, camera_info and depth topics: the flags, else the only candidates."""
+    kinds = classify_images(bag)
+    path = bag.path
+    colour = _prefer_raw([t for t, (k, _) in kinds.items() if k in ("colour", "unsupported")])
+    depth = _prefer_raw([t for t, (k, _) in kinds.items() if k == "depth"])
+    decided = []
+    if options.image_topic is not None:
+        image = options.image_topic
+        if image not in bag.types:
+            raise DatasetError(f"--image-topic {image} is not in the bag (image topics: "
+                               f"{_listing(kinds, sorted(kinds)) or 'none'})", path)
+        if image not in kinds:
+            raise DatasetError(f"--image-topic {image} is a {bag.types[image]} topic with no "
+                               "messages or not an Image/CompressedImage", path)
+        decided.append(f"image {image} (--image-topic)")
+    elif not colour:
+        found = f" (depth only: {_listing(kinds, depth)})" if depth else ""
+        raise DatasetError(f"no colour image topic (sensor_msgs/Image or CompressedImage){found}",
+                           path)
+    elif len(colour) > 1:
+        raise DatasetError(f"{len(colour)} colour image topics: {_listing(kinds, colour)}; "
+                           "pass --image-topic", path)
+    else:
+        image = colour[0]
+        decided.append(f"image {image} (the only colour topic)")
+    kind, encoding = kinds[image]
+    if kind != "colour":
+        supported = ", ".join(COLOUR_ENCODINGS) + "; CompressedImage " + "/".join(COMPRESSED_FORMATS[::2])
+        raise DatasetError(f"image topic {image} has encoding '{encoding}', which epg does not "
+                           f"support for colour (supported: {supported})", path)
+
+    depth_topic: str | None = None
+    if options.depth_topic is not None:
+        if options.depth_topic != "none":
+            depth_topic = options.depth_topic
+            if depth_topic not in kinds:
+                raise DatasetError(f"--depth-topic {depth_topic} is not an image topic of the bag "
+                                   f"(depth topics: {_listing(kinds, depth) or 'none'})", path)
+            decided.append(f"depth {depth_topic} (--depth-topic)")
+        else:
+            decided.append("no depth (--depth-topic none)")
+    elif len(depth) > 1:
+        raise DatasetError(f"{len(depth)} depth image topics: {_listing(kinds, depth)}; "
+                           "pass --depth-topic (or --depth-topic none)", path)
+    elif depth:
+        depth_topic = depth[0]
+        decided.append(f"depth {depth_topic} (the only depth topic)")
+    depth_encoding = None
+    if depth_topic is not None:
+        depth_encoding = kinds[depth_topic][1]
+        if bag.types[depth_topic] != IMAGE or depth_encoding not in DEPTH_ENCODINGS:
+            raise DatasetError(f"depth topic {depth_topic} has encoding '{depth_encoding}', which "
+                               f"epg does not support (supported: sensor_msgs/Image "
+                               f"{', '.join(DEPTH_ENCODINGS)}); or pass --depth-topic none", path)
+
+    infos = bag.topics_of(CAMERA_INFO)
+    sibling = _stream(image).rsplit("/", 1)[0] + "/camera_info"
+    if options.camera_info_topic is not None:
+        info = options.camera_info_topic
+        if info not in infos:
+            raise DatasetError(f"--camera-info-topic {info} is not a CameraInfo topic of the bag "
+                               f"(CameraInfo topics: {', '.join(infos) or 'none'})", path)
+        decided.append(f"camera_info {info} (--camera-info-topic)")
+    elif not infos:
+        raise DatasetError("no camera_info topic (sensor_msgs/CameraInfo): the intrinsics of "
+                           f"{image} are unknown", path)
+    elif sibling in infos:
+        info = sibling
+        decided.append(f"camera_info {info} (beside {image})")
+    elif len(infos) > 1:
+        raise DatasetError(f"{len(infos)} camera_info topics: {', '.join(infos)}; "
+                           "pass --camera-info-topic", path)
+    else:
+        info = infos[0]
+        decided.append(f"camera_info {info} (the only one)")
+    return TopicChoice(image, bag.types[image], encoding, info, depth_topic, depth_encoding, decided)
+
+
+# ---- the sequence ---------------------------------------------------------------------------
+
+@dataclass
+class _Scan:
+    """What one pass over the bag collects."""
+
+    image_stamps: list[int] = field(default_factory=list)
+    image_frames: list[str] = field(default_factory=list)
+    image_refs: list[tuple[int, int]] = field(default_factory=list)
+    depth_stamps: list[int] = field(default_factory=list)
+    depth_frames: set[str] = field(default_factory=set)
+    depth_refs: list[tuple[int, int]] = field(default_factory=list)
+    tf_static: list[tuple[str, str, list[float]]] = field(default_factory=list)
+    tf_dynamic: list[tuple[float, str, str, list[float]]] = field(default_factory=list)
+    pose_stamps: list[float] = field(default_factory=list)
+    pose_values: list[list[float]] = field(default_factory=list)
+    pose_frames: set[str] = field(default_factory=set)
+    pose_child: set[str] = field(default_factory=set)
+
+
+def _transform_values(t: Any) -> list[float]:
+    return [t.translation.x, t.translation.y, t.translation.z,
+            t.rotation.x, t.rotation.y, t.rotation.z, t.rotation.w]
+
+
+def _pose_values(msg: Any) -> list[float]:
+    pose = msg.pose.pose if hasattr(msg.pose, "pose") else msg.pose
+    return [pose.position.x, pose.position.y, pose.position.z,
+            pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w]
+
+
+def read_tf(bag: Bag) -> TfTree:
+    """The tf tree of every TFMessage topic (`*tf_static` ones are static)."""
+    scan = _Scan()
+    topics = bag.topics_of(TF)
+    for topic, _, raw in bag.messages(topics):
+        _add_tf(bag, scan, topic, raw)
+    return TfTree.from_transforms(scan.tf_static, scan.tf_dynamic)
+
+
+def _add_tf(bag: Bag, scan: _Scan, topic: str, raw: bytes) -> None:
+    static = topic.endswith("tf_static")
+    for t in bag.decode(topic, raw).transforms:
+        parent, child = t.header.frame_id.lstrip("/"), t.child_frame_id.lstrip("/")
+        values = _transform_values(t.transform)
+        if static:
+            scan.tf_static.append((parent, child, values))
+        else:
+            scan.tf_dynamic.append((stamp_ns(t.header.stamp) * 1e-9, parent, child, values))
+
+
+class RosbagSequence(ListedSequence):
+    """The colour frames of a ROS 1 or ROS 2 bag, posed from tf or a pose topic.
+
+    `root` is a `.bag`, `.mcap` or `.db3` file or a ROS 2 bag folder. Topics, frames and the
+    depth tolerance come from `options` (`ReaderOptions`); what was chosen, and how, is in
+    `notes`. A frame's `frame_id` is `TOPIC@SEC.NANOSEC` (its header stamp); its timestamp is
+    the header stamp in seconds. Frames whose pose the tf tree cannot give at their stamp are
+    skipped and recorded in `skipped`.
+    """
+
+    format_name: ClassVar[str] = "rosbag"
+    nominal_rate_hz: ClassVar[float | None] = None
+    takes_options: ClassVar[bool] = True
+
+    def __init__(self, root: str | Path, options: ReaderOptions | None = None) -> None:
+        super().__init__(root)
+        self.options = options or ReaderOptions()
+        self._lock = threading.Lock()
+        self._bag: Bag | None = None
+        with Bag(self.root) as bag:
+            self.storage = bag.storage
+            self.topics = choose_topics(bag, self.options)
+            self.notes += self.topics.decided
+            scan = self._scan(bag)
+            self._setup_camera(bag, scan)
+            self._setup_frames(bag, scan)
+
+    # -- the pass over the bag
+
+    def _pose_topic(self, bag: Bag) -> str | None:
+        if self.options.pose_topic is not None:
+            topic = self.options.pose_topic
+            if bag.types.get(topic) not in POSE_TYPES:
+                have = ", ".join(bag.topics_of(*POSE_TYPES)) or "none"
+                raise DatasetError(f"--pose-topic {topic} is not a PoseStamped, "
+                                   f"PoseWithCovarianceStamped or Odometry topic (pose topics: "
+                                   f"{have})", bag.path)
+            self.notes.append(f"poses from {topic} (--pose-topic)")
+            return topic
+        if bag.topics_of(TF):
+            return None
+        candidates = bag.topics_of(*POSE_TYPES)
+        if len(candidates) == 1:
+            self.notes.append(f"poses from {candidates[0]} (no tf; the only pose topic)")
+            return candidates[0]
+        if not candidates:
+            raise DatasetError("no poses: the bag has no /tf and no PoseStamped, "
+                               "PoseWithCovarianceStamped or Odometry topic", bag.path)
+        raise DatasetError(f"no tf and {len(candidates)} pose topics: {', '.join(candidates)}; "
+                           "pass --pose-topic", bag.path)
+
+    def _scan(self, bag: Bag) -> _Scan:
+        scan = _Scan()
+        choice = self.topics
+        self.pose_topic = self._pose_topic(bag)
+        tf_topics = bag.topics_of(TF)
+        topics = [choice.image, *([choice.depth] if choice.depth else []), *tf_topics,
+                  *([self.pose_topic] if self.pose_topic else [])]
+        tf_set = set(tf_topics)
+        ros2 = not bag.ros1
+        seen: dict[tuple[str, int], int] = defaultdict(int)
+        for topic, time_ns, raw in bag.messages(topics):
+            if topic == choice.image or topic == choice.depth:
+                ordinal = seen[topic, time_ns]
+                seen[topic, time_ns] = ordinal + 1
+                with reading(bag.path, f"cannot read the header of a {topic} message"):
+                    stamp, frame = header_stamp(raw, ros2)
+                if topic == choice.image:
+                    scan.image_stamps.append(stamp)
+                    scan.image_frames.append(frame.lstrip("/"))
+                    scan.image_refs.append((time_ns, ordinal))
+                else:
+                    scan.depth_stamps.append(stamp)
+                    scan.depth_frames.add(frame.lstrip("/"))
+                    scan.depth_refs.append((time_ns, ordinal))
+            elif topic in tf_set:
+                _add_tf(bag, scan, topic, raw)
+            else:
+                msg = bag.decode(topic, raw)
+                scan.pose_stamps.append(stamp_ns(msg.header.stamp) * 1e-9)
+                scan.pose_values.append(_pose_values(msg))
+                scan.pose_frames.add(msg.header.frame_id.lstrip("/"))
+                if hasattr(msg, "child_frame_id"):
+                    scan.pose_child.add(msg.child_frame_id.lstrip("/"))
+        if not scan.image_stamps:
+            raise DatasetError(f"image topic {choice.image} has no messages", bag.path)
+        return scan
+
+    def _setup_camera(self, bag: Bag, scan: _Scan) -> None:
+        choice = self.topics
+        first = bag.decode(choice.image, bag.message(choice.image, *scan.image_refs[0]))
+        with reading(bag.path, f"cannot decode the first image of {choice.image}"):
+            size = decode_colour(bag.types[choice.image], first).shape[1::-1]
+        raw = bag.first(choice.camera_info)
+        assert raw is not None
+        info = bag.decode(choice.camera_info, raw)
+        self.camera = BagCamera.from_camera_info(info, choice.camera_info, choice.image,
+                                                 (int(size[0]), int(size[1])), bag.path)
+        self.notes.append(f"intrinsics from {choice.camera_info}: {self.camera.describe()}")
+        if choice.depth is not None:
+            depth = bag.decode(choice.depth, bag.message(choice.depth, *scan.depth_refs[0]))
+            with reading(bag.path, f"cannot decode the first depth image of {choice.depth}"):
+                depth_size = decode_depth(depth).shape[::-1]
+            if tuple(depth_size) != tuple(size):
+                raise DatasetError(f"depth {choice.depth} is {depth_size[0]}x{depth_size[1]} but "
+                                   f"{choice.image} is {size[0]}x{size[1]}: epg needs depth "
+                                   "registered to the colour camera (e.g. aligned_depth_to_color), "
+                                   "or pass --depth-topic none", bag.path)
+
+    def _setup_frames(self, bag: Bag, scan: _Scan) -> None:
+        choice = self.topics
+        stamps = np.asarray(scan.image_stamps, dtype=np.int64)
+        order = np.argsort(stamps, kind="stable")
+        stamps = stamps[order]
+        self._image_refs = [scan.image_refs[i] for i in order]
+        frames = [scan.image_frames[i] for i in order]
+        times = stamps.astype(np.float64) * 1e-9
+        ids = [f"{choice.image}@{s // 1_000_000_000}.{s % 1_000_000_000:09d}" for s in stamps.tolist()]
+        self._depth_refs: list[tuple[int, int] | None] = [None] * len(ids)
+        depths: list[str | None] = [None] * len(ids)
+        if choice.depth is not None:
+            depths = self._match_depth(bag, scan, times, frames, ids)
+        poses = np.full((len(ids), 4, 4), np.nan)
+        tree = TfTree.from_transforms(scan.tf_static, scan.tf_dynamic)
+        for frame in sorted(set(frames)):
+            rows = np.flatnonzero(np.asarray(frames) == frame)
+            T, ok, why = self._frame_poses(bag.path, tree, scan, frame, times[rows])
+            poses[rows[ok]] = T[ok]
+            for r, good, reason in zip(rows, ok, why):
+                if not good:
+                    self._skip(int(r), ids[r], reason)
+        self._set_frames(ids, poses, ids, times, self.camera.intrinsics, depths=depths,
+                         depth_scale=1.0, where=bag.path)
+        if self.skipped:
+            self.notes.append(f"{len(self.skipped)} of {len(ids)} frames have no pose at their "
+                              f"stamp (first: {self.skipped[0].reason})")
+
+    def _match_depth(self, bag: Bag, scan: _Scan, times: NDArray[np.float64], frames: list[str],
+                     ids: list[str]) -> list[str | None]:
+        choice = self.topics
+        assert choice.depth is not None
+        other = scan.depth_frames - set(frames)
+        if other:
+            raise DatasetError(f"depth {choice.depth} is in frame '{sorted(other)[0]}' but "
+                               f"{choice.image} in '{frames[0]}': epg needs depth registered to the "
+                               "colour camera (e.g. aligned_depth_to_color), or pass "
+                               "--depth-topic none", bag.path)
+        d_times = np.asarray(scan.depth_stamps, dtype=np.int64).astype(np.float64) * 1e-9
+        d_order = np.argsort(d_times, kind="stable")
+        match = d_order[nearest(d_times[d_order], times)]
+        gap = np.abs(d_times[match] - times)
+        tol = self.options.depth_tolerance_s
+        close = gap <= tol
+        if not close.any():
+            raise DatasetError(f"depth without matching stamps: no {choice.depth} image within "
+                               f"{tol * 1e3:g} ms of any {choice.image} frame (closest "
+                               f"{gap.min() * 1e3:.1f} ms); pass --depth-tolerance S or "
+                               "--depth-topic none", bag.path)
+        depths: list[str | None] = [None] * len(ids)
+        for i in np.flatnonzero(close):
+            self._depth_refs[i] = scan.depth_refs[int(match[i])]
+            depths[i] = f"{choice.depth}@{int(match[i])}"
+        self.notes.append(f"depth matched for {int(close.sum())} of {len(ids)} frames within "
+                          f"{tol * 1e3:g} ms (largest gap {gap[close].max() * 1e3:.1f} ms)")
+        return depths
+
+    def _frame_poses(self, path: Path, tree: TfTree, scan: _Scan, frame: str,
+               times: NDArray[np.float64],
+               ) -> tuple[NDArray[np.float64], NDArray[np.bool_], list[str]]:
+        """T_fixed_cam at `times` for images in `frame`, where they exist, and why not."""
+        optical = frame.endswith("_optical_frame") or frame.endswith("_optical")
+        if optical and self.options.camera_frame_is_body:
+            raise DatasetError(f"image frame '{frame}' is an optical frame; "
+                               "--camera-frame-is-body does not apply", path)
+        if self.pose_topic is None:
+            fixed = self._fixed_frame(tree, frame, path)
+            T, ok, why = tree.lookup(fixed, frame, times)
+            self.notes.append(f"poses from tf: {' -> '.join(reversed(tree.ancestors(frame)))}, "
+                              f"in fixed frame '{fixed}'")
+        else:
+            T, ok, why = self._topic_poses(tree, scan, frame, times, path)
+        if self.options.camera_frame_is_body:
+            T = T @ OPTICAL_IN_BODY
+            self.notes.append(f"image frame '{frame}' taken as a REP-103 body frame and rotated "
+                              "to optical axes (--camera-frame-is-body)")
+        elif not optical:
+            self.notes.append(f"image frame '{frame}' is not an *_optical_frame: its axes are taken "
+                              "as OpenCV's (x right, y down, z forward); if it is a body frame "
+                              "(x forward, z up), pass --camera-frame-is-body")
+        return T, ok, why
+
+    def _fixed_frame(self, tree: TfTree, frame: str, path: Path) -> str:
+        if self.options.fixed_frame is not None:
+            return self.options.fixed_frame.lstrip("/")
+        if frame not in tree.frames:
+            known = ", ".join(tree.frames) or "none"
+            raise TfError(f"image frame '{frame}' is not in the tf tree (frames: {known})", path)
+        for candidate in ("map", "odom"):
+            if candidate in tree.frames:
+                if not tree.connects(candidate, frame):
+                    raise TfError(f"tf frames '{candidate}' and '{frame}' never connect (roots "
+                                  f"'{tree.root(candidate)}' and '{tree.root(frame)}'); pass "
+                                  "--fixed-frame", path)
+                return candidate
+        return tree.root(frame)
+
+    def _topic_poses(self, tree: TfTree, scan: _Scan, frame: str, times: NDArray[np.float64],
+                     path: Path) -> tuple[NDArray[np.float64], NDArray[np.bool_], list[str]]:
+        """Poses from the pose topic, with the tf extrinsic from its frame to the image frame."""
+        topic = self.pose_topic
+        if not scan.pose_stamps:
+            raise DatasetError(f"pose topic {topic} has no messages", path)
+        if len(scan.pose_frames) > 1:
+            raise DatasetError(f"pose topic {topic} changes frame ({', '.join(sorted(scan.pose_frames))})",
+                               path)
+        world = next(iter(scan.pose_frames))
+        body = self.options.pose_frame or (next(iter(scan.pose_child)) if scan.pose_child else frame)
+        values = np.asarray(scan.pose_values, dtype=np.float64)
+        samples = SampledPoses.from_samples(scan.pose_stamps, values[:, :3], values[:, 3:])
+        T, ok = samples.at(times)
+        why = ["" if good else f"no {topic} pose at {t:.3f} s (published {samples.span()})"
+               for t, good in zip(times, ok)]
+        chain = [world, body]
+        if body != frame:
+            T_ext, ok_ext, why_ext = tree.lookup(body, frame, times)
+            T, ok = T @ T_ext, ok & ok_ext
+            why = [a or b for a, b in zip(why, why_ext)]
+            chain.append(frame)
+        fixed = world
+        if self.options.fixed_frame and self.options.fixed_frame.lstrip("/") != world:
+            fixed = self.options.fixed_frame.lstrip("/")
+            T_fw, ok_fw, why_fw = tree.lookup(fixed, world, times)
+            T, ok = T_fw @ T, ok & ok_fw
+            why = [a or b for a, b in zip(why, why_fw)]
+            chain.insert(0, fixed)
+        self.notes.append(f"poses from {topic}: {' -> '.join(chain)}, in fixed frame '{fixed}'")
+        return T, ok, why
+
+    # -- frames
+
+    def _open_bag(self) -> Bag:
+        if self._bag is None:
+            self._bag = Bag(self.root)
+        return self._bag
+
+    def _fetch(self, topic: str, ref: tuple[int, int]) -> Any:
+        with self._lock:
+            bag = self._open_bag()
+            raw = bag.message(topic, *ref)
+            return bag.decode(topic, raw)
+
+    def _load_colour(self, index: int) -> NDArray[np.uint8]:
+        topic = self.topics.image
+        msg = self._fetch(topic, self._image_refs[index])
+        with reading(self.root, f"cannot decode {self._images[index]}"):
+            image = decode_colour(self.topics.image_type, msg)
+        return self.camera.rectify(image)
+
+    def _load_depth(self, index: int) -> NDArray[np.float32]:
+        topic = self.topics.depth
+        ref = self._depth_refs[index]
+        assert topic is not None and ref is not None
+        msg = self._fetch(topic, ref)
+        with reading(self.root, f"cannot decode the depth of {self._images[index]}"):
+            depth = decode_depth(msg)
+        return self.camera.rectify(depth, nearest_pixel=True)
+
+    def frame(self, index: int) -> Frame:
+        base = super().frame(index)
+        has_depth = self._depth_refs[index] is not None
+        return replace(base, image_path=self.root, depth_path=None,
+                       image_loader=partial(self._load_colour, index),
+                       depth_loader=partial(self._load_depth, index) if has_depth else None)
+
+    @property
+    def up(self) -> NDArray[np.float64]:
+        """REP-103: +z of the fixed frame."""
+        return np.array([0.0, 0.0, 1.0])
+
+    def close(self) -> None:
+        """Close the bag opened to decode frames (reopened when another frame is asked for)."""
+        with self._lock:
+            if self._bag is not None:
+                self._bag.close()
+                self._bag = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_bag"], state["_lock"] = None, None
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
+
+    def describe(self) -> dict[str, Any]:
+        return {**super().describe(), "storage": self.storage, "image_topic": self.topics.image,
+                "depth_topic": self.topics.depth, "camera_info_topic": self.topics.camera_info,
+                "pose_topic": self.pose_topic, "notes": list(self.notes)}
