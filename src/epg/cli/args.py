@@ -73,3 +73,34 @@ def existing_path(text: str) -> Path:
 def print_json(data: Any) -> None:
     json.dump(data, sys.stdout, indent=2)
     sys.stdout.write("\n")
+
+
+def add_reader_options(parser: argparse.ArgumentParser) -> None:
+    """The flags that tell a reader what to take from a dataset (ROS bags: topics and frames)."""
+    from epg.data.options import DEFAULT_DEPTH_TOLERANCE_S
+
+    g = parser.add_argument_group("ROS bags (chosen automatically when the bag leaves no doubt)")
+    g.add_argument("--image-topic", metavar="TOPIC", help="colour Image or CompressedImage topic")
+    g.add_argument("--depth-topic", metavar="TOPIC", help="depth Image topic (16UC1 mm, 32FC1 m), or 'none'")
+    g.add_argument("--camera-info-topic", metavar="TOPIC", help="CameraInfo topic of the colour camera")
+    g.add_argument("--pose-topic", metavar="TOPIC",
+                   help="poses from this PoseStamped/PoseWithCovarianceStamped/Odometry topic, not tf")
+    g.add_argument("--pose-frame", metavar="FRAME",
+                   help="frame whose pose --pose-topic gives (default: Odometry's child, else the image's)")
+    g.add_argument("--fixed-frame", metavar="FRAME",
+                   help="world frame of the poses (default map, else odom, else the tf root)")
+    g.add_argument("--camera-frame-is-body", action="store_true",
+                   help="the image frame is a body frame (x forward, z up), not an *_optical_frame")
+    g.add_argument("--depth-tolerance", type=float, default=DEFAULT_DEPTH_TOLERANCE_S, metavar="S",
+                   help=f"largest colour/depth stamp difference, seconds ({DEFAULT_DEPTH_TOLERANCE_S})")
+
+
+def reader_options(args: argparse.Namespace) -> Any:
+    """The `ReaderOptions` of the flags added by `add_reader_options`."""
+    from epg.data.options import ReaderOptions
+
+    return ReaderOptions(image_topic=args.image_topic, depth_topic=args.depth_topic,
+                         camera_info_topic=args.camera_info_topic, pose_topic=args.pose_topic,
+                         pose_frame=args.pose_frame, fixed_frame=args.fixed_frame,
+                         camera_frame_is_body=args.camera_frame_is_body,
+                         depth_tolerance_s=args.depth_tolerance)

@@ -7,7 +7,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from epg.cli.args import existing_path, float_list, frame_range, output_path
+from epg.cli.args import (
+    add_reader_options,
+    existing_path,
+    float_list,
+    frame_range,
+    output_path,
+    reader_options,
+)
 from epg.data.detect import FORMATS
 from epg.mapping import build
 from epg.mapping.sampler import POLICIES
@@ -49,6 +56,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--device", default=None, help="torch device for the encoders (auto)")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_reader_options(p)
     return p
 
 
@@ -63,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
         scene_cloud=args.scene_cloud, vocab=args.vocab, device=args.device, batch_size=args.batch_size,
         progress=not args.quiet, log=log, info=lambda m: print(m, file=sys.stderr),
         dl=args.dl, dtheta_deg=args.dtheta_deg, dphi_deg=args.dphi_deg,
-        min_revisit_s=args.min_revisit_s, policy=args.policy)
+        min_revisit_s=args.min_revisit_s, policy=args.policy, reader_options=reader_options(args))
     graph, report = result.graph, result.report
     stats = graph.build["stats"]
     timing = ", ".join(f"{m} {report.encode_s[m]:.1f} s" for m in report.encode_s)

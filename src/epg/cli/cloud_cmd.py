@@ -10,7 +10,7 @@ import argparse
 import sys
 from typing import Any
 
-from epg.cli.args import existing_path, frame_range, output_path
+from epg.cli.args import add_reader_options, existing_path, frame_range, output_path, reader_options
 from epg.data import fusion
 from epg.data.detect import FORMATS
 
@@ -29,11 +29,12 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--min-frames", type=int, default=2,
                    help="keep voxels seen in at least this many fused frames (2)")
     p.add_argument("--fuse", action="store_true", help="fuse depth even when a mesh ships")
+    add_reader_options(p)
     return p
 
 
 def run(args: argparse.Namespace) -> int:
     cloud = fusion.main(args.dataset, args.output, args.voxel, args.frames, args.every, args.max_depth,
-                        args.min_frames, args.fuse, args.format)
+                        args.min_frames, args.fuse, args.format, reader_options(args))
     print(f"wrote {args.output}: {cloud.describe()}", file=sys.stderr)
     return 0

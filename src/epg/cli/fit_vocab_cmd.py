@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from epg.cli.args import frame_range, output_path
+from epg.cli.args import add_reader_options, frame_range, output_path, reader_options
 from epg.data.detect import FORMATS
 from epg.mapping import vocab
 
@@ -23,11 +23,12 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="a VLAD encoder (effnet-vlad, rootsift-vlad, dinov2-vlad)")
     p.add_argument("--images", type=int, default=200, help="frames sampled evenly (200)")
     p.add_argument("--device", default=None)
+    add_reader_options(p)
     return p
 
 
 def run(args: argparse.Namespace) -> int:
     vocab.main(args.datasets, args.output, args.localization, args.images, args.frames, args.format,
-               args.device, log=lambda m: print(m, file=sys.stderr))
+               args.device, log=lambda m: print(m, file=sys.stderr), reader_options=reader_options(args))
     print(f"wrote {args.output}", file=sys.stderr)
     return 0

@@ -14,6 +14,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p = sub.add_parser("info", help="describe a map", description=__doc__)
     p.add_argument("map", type=Path, metavar="MAP.epg")
     p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.add_argument("--nodes", action="store_true",
+                   help="also list every node: position, yaw, pitch, timestamp, sequence, frame")
     return p
 
 
@@ -24,6 +26,8 @@ def _mb(n: int) -> str:
 def run(args: argparse.Namespace) -> int:
     graph = load_map(args.map)
     info = graph.summary() | {"file": str(args.map), "file_bytes": args.map.stat().st_size}
+    if args.nodes:
+        info["node_list"] = graph.node_list()
     if args.json:
         print_json(info)
         return 0
@@ -45,4 +49,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"  extras           {_mb(info['extras_bytes'])}  {info['extras']}")
     for s in info["sequences"]:
         print(f"  sequence         {s['name']} [{s['format']}] {s['root']} offset {s['offset']}")
+    if args.nodes:
+        print(f"{'node':>6} {'x':>9} {'y':>9} {'z':>9} {'yaw':>7} {'pitch':>6} {'time':>16}  "
+              "sequence  frame")
+        for n in info["node_list"]:
+            x, y, z = n["position"]
+            print(f"{n['node']:>6} {x:>9.3f} {y:>9.3f} {z:>9.3f} {n['yaw_deg']:>7.1f} "
+                  f"{n['pitch_deg']:>6.1f} {n['timestamp']:>16.6f}  {n['sequence']}  {n['frame']}")
     return 0

@@ -8,7 +8,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from epg.cli.args import existing_path, float_list, frame_range, print_json
+from epg.cli.args import (
+    add_reader_options,
+    existing_path,
+    float_list,
+    frame_range,
+    print_json,
+    reader_options,
+)
 from epg.data.detect import open_sequence
 from epg.data.frame import read_rgb
 from epg.errors import EpgError
@@ -48,6 +55,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="the sequence shares the map's world frame: also print the error of the estimate")
     p.add_argument("--device", default=None)
     p.add_argument("--json", action="store_true")
+    add_reader_options(p)
     return p
 
 
@@ -81,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         if args.stride < 1:
             raise EpgError(f"--stride must be at least 1, got {args.stride}")
-        sequence = open_sequence(args.sequence)
+        sequence = open_sequence(args.sequence, reader_options=reader_options(args))
         frames_range = args.frames or slice(None)
         table = sequence.pose_table().select(slice(frames_range.start, frames_range.stop, args.stride))
         if len(table) < 2:

@@ -21,6 +21,7 @@ COMMANDS = [
     "epg.cli.demo_cmd",
     "epg.cli.build_cmd",
     "epg.cli.info_cmd",
+    "epg.cli.bag_cmd",
     "epg.cli.merge_cmd",
     "epg.cli.cloud_cmd",
     "epg.cli.encoders_cmd",

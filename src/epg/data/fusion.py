@@ -19,6 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from epg.data.cloudfile import load_scene_cloud, read_mesh_faces
 from epg.data.frame import Frame, PosedSequence
+from epg.data.options import ReaderOptions
 from epg.errors import DatasetError, EpgError
 from epg.geometry.camera import Intrinsics, backproject
 from epg.geometry.points import SceneCloud, VoxelAccumulator, sample_mesh_surface, voxel_downsample
@@ -125,9 +126,10 @@ def scene_cloud_for(sequence: PosedSequence, voxel: float = 0.02,
 
 def main(dataset: str | Path, output: str | Path, voxel: float = 0.02, frames: slice | None = None,
          every: int = 5, max_depth: float = 4.0, min_frames: int = 2, fuse: bool = False,
-         format: str = "auto") -> SceneCloud:
+         format: str = "auto", reader_options: ReaderOptions | None = None) -> SceneCloud:
     """`epg cloud` as one call: the dataset's scene cloud (its mesh, or fused depth; `fuse`
-    fuses even when a mesh ships) written to `output` (.ply or .npz)."""
+    fuses even when a mesh ships) written to `output` (.ply or .npz); `reader_options` say
+    what to take from a ROS bag."""
     from epg.data.cloudfile import save_scene_cloud
     from epg.data.detect import detect_format, open_sequence
 
@@ -135,7 +137,8 @@ def main(dataset: str | Path, output: str | Path, voxel: float = 0.02, frames: s
         raise EpgError("output must end in .ply or .npz", output)
     if voxel <= 0 or every < 1 or max_depth <= 0:
         raise EpgError("the voxel and the maximum depth must be positive and every at least 1")
-    sequence = open_sequence(dataset, detect_format(dataset) if format == "auto" else format)
+    sequence = open_sequence(dataset, detect_format(dataset) if format == "auto" else format,
+                             reader_options)
     options: dict[str, Any] = {"frames": frames, "every": every, "max_depth": max_depth,
                                "min_frames": min_frames}
     cloud = (fuse_scene_cloud(sequence, voxel=voxel, **options) if fuse

@@ -596,21 +596,28 @@ class RosbagSequence(ListedSequence):
         return scan
 
     def _setup_camera(self, bag: Bag, scan: _Scan) -> None:
+        """Intrinsics from the camera_info; sizes from the message fields, so that no pixels are
+        decoded (a CompressedImage is decoded once only when its camera_info has no size)."""
         choice = self.topics
-        first = bag.decode(choice.image, bag.message(choice.image, *scan.image_refs[0]))
-        with reading(bag.path, f"cannot decode the first image of {choice.image}"):
-            size = decode_colour(bag.types[choice.image], first).shape[1::-1]
         raw = bag.first(choice.camera_info)
         assert raw is not None
         info = bag.decode(choice.camera_info, raw)
-        self.camera = BagCamera.from_camera_info(info, choice.camera_info, choice.image,
-                                                 (int(size[0]), int(size[1])), bag.path)
+        first = bag.decode(choice.image, bag.message(choice.image, *scan.image_refs[0]))
+        if choice.image_type == IMAGE:
+            size = (int(first.width), int(first.height))
+        elif int(info.width) and int(info.height):
+            size = (int(info.width), int(info.height))
+        else:
+            with reading(bag.path, f"cannot decode the first image of {choice.image}"):
+                h, w = decode_colour(choice.image_type, first).shape[:2]
+            size = (w, h)
+        self.camera = BagCamera.from_camera_info(info, choice.camera_info, choice.image, size,
+                                                 bag.path)
         self.notes.append(f"intrinsics from {choice.camera_info}: {self.camera.describe()}")
         if choice.depth is not None:
             depth = bag.decode(choice.depth, bag.message(choice.depth, *scan.depth_refs[0]))
-            with reading(bag.path, f"cannot decode the first depth image of {choice.depth}"):
-                depth_size = decode_depth(depth).shape[::-1]
-            if tuple(depth_size) != tuple(size):
+            depth_size = (int(depth.width), int(depth.height))
+            if depth_size != size:
                 raise DatasetError(f"depth {choice.depth} is {depth_size[0]}x{depth_size[1]} but "
                                    f"{choice.image} is {size[0]}x{size[1]}: epg needs depth "
                                    "registered to the colour camera (e.g. aligned_depth_to_color), "
@@ -806,3 +813,76 @@ class RosbagSequence(ListedSequence):
         return {**super().describe(), "storage": self.storage, "image_topic": self.topics.image,
                 "depth_topic": self.topics.depth, "camera_info_topic": self.topics.camera_info,
                 "pose_topic": self.pose_topic, "notes": list(self.notes)}
+
+
+# ---- what a bag holds -----------------------------------------------------------------------
+
+def tf_tree_lines(tree: TfTree) -> list[str]:
+    """The tf tree as indented text, one frame a line, with how each link is published."""
+    kids = tree.children()
+    lines: list[str] = []
+
+    def walk(frame: str, prefix: str, last: bool, top: bool) -> None:
+        if frame in tree.static:
+            how = "  (static)"
+        elif frame in tree.dynamic:
+            link = tree.dynamic[frame]
+            span = link.times[-1] - link.times[0] if len(link) > 1 else 0.0
+            rate = f", {(len(link) - 1) / span:.1f} Hz" if span > 0 else ""
+            how = f"  ({len(link)} samples{rate})"
+        else:
+            how = ""
+        lines.append(frame + how if top else f"{prefix}{'└─ ' if last else '├─ '}{frame}{how}")
+        below = prefix if top else prefix + ("   " if last else "│  ")
+        for k, child in enumerate(kids.get(frame, [])):
+            walk(child, below, k == len(kids[frame]) - 1, False)
+
+    for root in tree.roots():
+        walk(root, "", True, True)
+    return lines
+
+
+def bag_summary(path: str | Path, options: ReaderOptions | None = None) -> dict[str, Any]:
+    """What `epg bag info` prints: topics (type, count, rate), the tf tree, the time span and
+    what `epg build` would use (or why it cannot decide: `build_error`)."""
+    path = Path(path)
+    with Bag(path) as bag:
+        first: dict[str, int] = {}
+        last: dict[str, int] = {}
+        counts: dict[str, int] = defaultdict(int)
+        scan = _Scan()
+        tf_topics = set(bag.topics_of(TF))
+        for topic, time_ns, raw in bag.messages(sorted(bag.types)):
+            first.setdefault(topic, time_ns)
+            last[topic] = time_ns
+            counts[topic] += 1
+            if topic in tf_topics:
+                _add_tf(bag, scan, topic, raw)
+        tree = TfTree.from_transforms(scan.tf_static, scan.tf_dynamic)
+        topics = []
+        for topic in sorted(bag.types):
+            span = (last.get(topic, 0) - first.get(topic, 0)) * 1e-9
+            n = counts.get(topic, 0)
+            topics.append({"topic": topic, "type": bag.types[topic], "count": n,
+                           "rate_hz": round((n - 1) / span, 3) if n > 1 and span > 0 else None})
+        summary: dict[str, Any] = {
+            "path": str(path), "storage": bag.storage,
+            "start_s": bag.start_ns * 1e-9, "end_s": bag.end_ns * 1e-9,
+            "duration_s": (bag.end_ns - bag.start_ns) * 1e-9, "topics": topics,
+            "tf": {"frames": [{"frame": child, "parent": parent,
+                               "static": child in tree.static, "messages": tree.counts.get(child, 0)}
+                              for child, parent in sorted(tree.parent.items())],
+                   "roots": tree.roots(), "tree": tf_tree_lines(tree)}}
+    try:
+        sequence = RosbagSequence(path, options)
+    except DatasetError as exc:
+        summary["build_error"] = str(exc)
+        return summary
+    table = sequence.pose_table()
+    summary["build"] = {
+        "image_topic": sequence.topics.image, "depth_topic": sequence.topics.depth,
+        "camera_info_topic": sequence.topics.camera_info, "pose_topic": sequence.pose_topic,
+        "frames": sequence.num_frames, "frames_with_pose": len(table),
+        "skipped_poses": len(sequence.skipped), "intrinsics": sequence.intrinsics.to_dict(),
+        "notes": sequence.notes}
+    return summary

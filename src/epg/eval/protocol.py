@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 
 from epg.data.detect import open_sequence
 from epg.data.frame import PosedSequence, PoseTable
+from epg.data.options import ReaderOptions
 from epg.errors import DatasetError, EpgError
 from epg.eval.recall import Thresholds
 from epg.geometry.poses import translation
@@ -125,7 +126,10 @@ class Scene:
 
 
 def _open(spec: dict[str, Any], root: Path) -> PosedSequence:
-    return open_sequence(root / spec["path"], spec.get("format", "auto"))
+    """A protocol sequence: `path` under `root`, optional `format` and reader `options`
+    (e.g. `{"image_topic": "/camera/color/image_raw"}` for a bag)."""
+    options = ReaderOptions.from_dict(spec.get("options"), spec["path"])
+    return open_sequence(root / spec["path"], spec.get("format", "auto"), options)
 
 
 def _placed(spec: dict[str, Any], seq: PosedSequence, world: NDArray[np.float64]) -> Scene:

@@ -12,6 +12,7 @@ from numpy.typing import NDArray
 from epg.errors import MapFileError
 from epg.geometry.camera import Intrinsics
 from epg.geometry.grid import GridConfig
+from epg.geometry.poses import pose_yaw_pitch
 
 EDGE_TRAVERSAL = 0
 """Consecutive stored nodes of one sequence: the camera really moved between them."""
@@ -169,6 +170,18 @@ class EmbeddingPoseGraph:
             edges=remap[self.edges[keep]].astype(np.int32), edge_kind=self.edge_kind[keep],
             edge_length=self.edge_length[keep], sequences=self.sequences, build=self.build,
             extras=self.extras, software=self.software)
+
+    def node_list(self) -> list[dict[str, Any]]:
+        """Every node as `epg info --nodes` prints it: id, position, yaw and pitch (degrees, about
+        the map's up), timestamp, sequence name and frame (a path, or `TOPIC@STAMP` for bags)."""
+        yaw, pitch = pose_yaw_pitch(self.poses, self.grid.up) if len(self) else (np.zeros(0), np.zeros(0))
+        names = [s.get("name") or s.get("format") or str(i) for i, s in enumerate(self.sequences)]
+        return [{"node": n, "position": [round(float(v), 4) for v in self.poses[n, :3, 3]],
+                 "yaw_deg": round(float(np.degrees(yaw[n])), 2),
+                 "pitch_deg": round(float(np.degrees(pitch[n])), 2),
+                 "timestamp": float(self.timestamps[n]),
+                 "sequence": names[int(self.sequence[n])] if names else int(self.sequence[n]),
+                 "frame": self.frame_paths[n]} for n in range(len(self))]
 
     def summary(self) -> dict[str, Any]:
         """What `epg info --json` prints."""

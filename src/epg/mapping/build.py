@@ -15,6 +15,7 @@ from typing import Any
 from numpy.typing import ArrayLike
 
 from epg.data.detect import detect_format, open_sequence
+from epg.data.options import ReaderOptions
 from epg.encoders.base import Encoder, create_encoder
 from epg.errors import EpgError
 from epg.graph.epg import EmbeddingPoseGraph
@@ -55,15 +56,17 @@ class BuildResult:
 
 
 def open_datasets(paths: Sequence[str | Path], format: str = "auto", frames: slice | None = None,
-                  offsets: Sequence[tuple[float, float, float]] | None = None) -> list[OpenedDataset]:
-    """Open each dataset (its format detected unless given) as an input of one map."""
+                  offsets: Sequence[tuple[float, float, float]] | None = None,
+                  reader_options: ReaderOptions | None = None) -> list[OpenedDataset]:
+    """Open each dataset (its format detected unless given) as an input of one map;
+    `reader_options` say what to take from ROS bags (topics, frames)."""
     if offsets and len(offsets) != len(paths):
         raise EpgError(f"{len(offsets)} offsets for {len(paths)} datasets")
     opened = []
     for n, raw in enumerate(paths):
         path = Path(raw)
         fmt = detect_format(path) if format == "auto" else format
-        sequence = open_sequence(path, fmt)
+        sequence = open_sequence(path, fmt, reader_options)
         offset = tuple(float(v) for v in offsets[n]) if offsets else (0.0, 0.0, 0.0)
         opened.append(OpenedDataset(path, fmt, format == "auto",
                                     SequenceInput(sequence, name=path.name, frames=frames,
@@ -99,7 +102,7 @@ def main(datasets: Sequence[str | Path], output: str | Path, semantic: str | Non
          up: ArrayLike | None = None, scene_cloud: float | None = None, vocab: str | Path | None = None,
          device: str | None = None, batch_size: int = 16, progress: bool = True,
          log: Callable[[str], None] | None = None, info: Callable[[str], None] | None = None,
-         **settings: Any) -> BuildResult:
+         reader_options: ReaderOptions | None = None, **settings: Any) -> BuildResult:
     """Build and save the map of `datasets` exactly as `epg build` does.
 
     `settings` are BuildConfig fields or grid cell sizes (`dl`, `dtheta_deg`, `dphi_deg`);
@@ -109,7 +112,7 @@ def main(datasets: Sequence[str | Path], output: str | Path, semantic: str | Non
     """
     say = log or (lambda _m: None)
     tell = info or (lambda _m: None)
-    opened = open_datasets(datasets, format, frames, offsets)
+    opened = open_datasets(datasets, format, frames, offsets, reader_options)
     inputs = [d.input for d in opened]
     _, up_source = inputs_up(inputs, up)
     try:
@@ -122,6 +125,8 @@ def main(datasets: Sequence[str | Path], output: str | Path, semantic: str | Non
         skipped = f", {len(seq.skipped)} unusable poses skipped" if seq.skipped else ""
         tell(f"dataset {d.path}: format {d.format} ({'detected' if d.detected else 'given'}), "
              f"{seq.num_frames} frames{skipped}")
+        for note in seq.notes:
+            tell(f"  {note}")
     grid = config.grid
     tell(f"grid: dl {grid.dl} m, dtheta {grid.dtheta_deg} deg, dphi {grid.dphi_deg} deg, "
          f"up {tuple(round(v, 4) for v in grid.up)} ({up_source})")

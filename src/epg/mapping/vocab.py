@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from epg.data.detect import detect_format, open_sequence
+from epg.data.options import ReaderOptions
 from epg.encoders.base import Encoder, create_encoder
 from epg.errors import EpgError
 from epg.mapping.builder import image_batches
@@ -17,9 +18,10 @@ from epg.mapping.builder import image_batches
 
 def main(datasets: Sequence[str | Path], output: str | Path, localization: str = "effnet-vlad",
          images: int = 200, frames: slice | None = None, format: str = "auto", device: str | None = None,
-         log: Callable[[str], None] | None = None) -> Encoder:
+         log: Callable[[str], None] | None = None, reader_options: ReaderOptions | None = None,
+         ) -> Encoder:
     """Fit the vocabulary of `localization` on `images` frames spread evenly over the datasets'
-    posed frames, save it to `output` and return the fitted encoder."""
+    posed frames (`reader_options` for ROS bags), save it to `output` and return the encoder."""
     if images < 1:
         raise EpgError(f"the vocabulary needs at least 1 image, got {images}")
     encoder = create_encoder(localization, **({"device": device} if device else {}))
@@ -27,7 +29,8 @@ def main(datasets: Sequence[str | Path], output: str | Path, localization: str =
         raise EpgError(f"encoder '{localization}' has no vocabulary to fit")
     loaders = []
     for path in datasets:
-        sequence = open_sequence(path, detect_format(path) if format == "auto" else format)
+        sequence = open_sequence(path, detect_format(path) if format == "auto" else format,
+                                 reader_options)
         loaders += [sequence.frame(int(i)).image for i in sequence.pose_table().select(frames).indices]
     if not loaders:
         raise EpgError("no frames with poses in the given datasets")
