@@ -52,6 +52,8 @@ class BagRecipe:
     """First odom -> base_link sample, after the first image stamp minus 0.05 s."""
     mount: bool = True
     """Publish base_link -> camera_link; without it the chain never connects."""
+    odometry: bool = False
+    """Publish odom -> base_link as nav_msgs/Odometry on /odom instead of on /tf."""
     extra_image_topic: bool = False
     """A second colour topic (an infrared camera), so that the image topic must be named."""
     start_s: float = 1_700_000_000.0
@@ -125,6 +127,19 @@ class _Messages:
                     rotation=self.T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))))
         return self.T["tf2_msgs/msg/TFMessage"](transforms=transforms)
 
+    def odometry(self, stamp_ns: int, parent: str, child: str, T: NDArray[np.float64]) -> Any:
+        q = Rotation.from_matrix(T[:3, :3]).as_quat()
+        pose = self.T["geometry_msgs/msg/Pose"](
+            position=self.T["geometry_msgs/msg/Point"](x=T[0, 3], y=T[1, 3], z=T[2, 3]),
+            orientation=self.T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))
+        zero = self.T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
+        return self.T["nav_msgs/msg/Odometry"](
+            header=self.header(stamp_ns, parent), child_frame_id=child,
+            pose=self.T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
+            twist=self.T["geometry_msgs/msg/TwistWithCovariance"](
+                twist=self.T["geometry_msgs/msg/Twist"](linear=zero, angular=zero),
+                covariance=np.zeros(36)))
+
     def serialize(self, msg: Any, msgtype: str) -> Any:
         return (self.store.serialize_ros1(msg, msgtype) if self.ros1
                 else self.store.serialize_cdr(msg, msgtype))
@@ -182,8 +197,12 @@ def write_bag(sequence: PosedSequence, path: str | Path, recipe: BagRecipe = Bag
         statics.append((_ns(stamps[0]), "base_link", "camera_link", T_base_link))
     events.append((_ns(stamps[0]) - 100_000_000, "/tf_static", m.tf(statics), "tf2_msgs/msg/TFMessage"))
     for t, T in zip(tf_times, T_odom_base):
-        events.append((_ns(t) + 1_000_000, "/tf", m.tf([(_ns(t), "odom", "base_link", T)]),
-                       "tf2_msgs/msg/TFMessage"))
+        if recipe.odometry:
+            events.append((_ns(t) + 1_000_000, "/odom", m.odometry(_ns(t), "odom", "base_link", T),
+                           "nav_msgs/msg/Odometry"))
+        else:
+            events.append((_ns(t) + 1_000_000, "/tf", m.tf([(_ns(t), "odom", "base_link", T)]),
+                           "tf2_msgs/msg/TFMessage"))
     for row, index in enumerate(table.indices.tolist()):
         stamp = _ns(stamps[row])
         when = stamp + _ns(recipe.latency_s)
