@@ -546,16 +546,17 @@ class RosbagSequence(ListedSequence):
                                    f"{have})", bag.path)
             self.notes.append(f"poses from {topic} (--pose-topic)")
             return topic
-        if bag.topics_of(TF):
-            return None
         candidates = bag.topics_of(*POSE_TYPES)
+        moving = [t for t in bag.topics_of(TF) if not t.endswith("tf_static") and bag.counts[t]]
+        if moving or (bag.topics_of(TF) and not candidates):
+            return None
         if len(candidates) == 1:
-            self.notes.append(f"poses from {candidates[0]} (no tf; the only pose topic)")
+            self.notes.append(f"poses from {candidates[0]} (no /tf; the only pose topic)")
             return candidates[0]
         if not candidates:
             raise DatasetError("no poses: the bag has no /tf and no PoseStamped, "
                                "PoseWithCovarianceStamped or Odometry topic", bag.path)
-        raise DatasetError(f"no tf and {len(candidates)} pose topics: {', '.join(candidates)}; "
+        raise DatasetError(f"no /tf and {len(candidates)} pose topics: {', '.join(candidates)}; "
                            "pass --pose-topic", bag.path)
 
     def _scan(self, bag: Bag) -> _Scan:
