@@ -18,7 +18,7 @@ from epg.data.bagwrite import BagRecipe, write_bag
 from epg.data.detect import detect_format, open_sequence
 from epg.data.folder import FolderSequence
 from epg.data.options import ReaderOptions
-from epg.data.rosbag import OPTICAL_IN_BODY, RosbagSequence, bag_summary
+from epg.data.rosbag import OPTICAL_IN_BODY, Bag, RosbagSequence, bag_summary, parse_tf, parse_tf_batch
 from epg.data.tftree import SampledPoses, TfError, TfTree
 from epg.errors import DatasetError
 from epg.geometry.poses import pose_errors
@@ -176,6 +176,26 @@ class TestBagReader:
             monkeypatch.setattr(rosbag, name, refuse)
         for path in bags.values():
             assert len(RosbagSequence(path).pose_table()) == 400
+
+    @pytest.mark.parametrize("key", list(BAGS))
+    def test_tf_wire_parser_equals_rosbags(self, key: str, bags: dict[str, Path]) -> None:
+        with Bag(bags[key]) as bag:
+            raws = [raw for _, _, raw in bag.messages(["/tf"])]
+            static_raws = [raw for _, _, raw in bag.messages(["/tf_static"])]
+            blocks, rest = parse_tf_batch(raws + static_raws, not bag.ros1)
+            assert len(blocks) == 1 and len(rest) == 1  # /tf in one block, the static message alone
+            parent, child, stamps, values = blocks[0]
+            assert (parent, child) == ("odom", "base_link") and len(stamps) == len(raws)
+            for k in (0, 1, len(stamps) - 1):
+                t = bag.decode("/tf", raws[k]).transforms[0]
+                want = [t.transform.translation.x, t.transform.translation.y, t.transform.translation.z,
+                        t.transform.rotation.x, t.transform.rotation.y, t.transform.rotation.z,
+                        t.transform.rotation.w]
+                np.testing.assert_array_equal(values[k], want)
+                assert abs(stamps[k] - (t.header.stamp.sec + t.header.stamp.nanosec * 1e-9)) < 1e-6
+            static = parse_tf(rest[0], not bag.ros1)
+            assert [(p, c) for _, p, c, _ in static] == [("camera_link", "camera_color_optical_frame"),
+                                                         ("base_link", "camera_link")]
 
     def test_detected_and_picklable(self, bags: dict[str, Path]) -> None:
         assert detect_format(bags["ros1-raw"]) == "rosbag"

@@ -180,9 +180,11 @@ class Bag:
         connections = [c for t in topics for c in self.connections.get(t, [])]
         if not connections:
             return
+        readers = self.reader.readers
+        source = readers[0] if len(readers) == 1 else self.reader
         with reading(self.path):
-            for connection, time_ns, raw in self.reader.messages(connections, start, stop):
-                yield connection.topic, int(time_ns), raw
+            for connection, time_ns, raw in source.messages(connections, start, stop):
+                yield connection.topic, time_ns, raw
 
     def first(self, topic: str) -> bytes | None:
         for _, _, raw in self.messages([topic]):
@@ -470,6 +472,7 @@ class _Scan:
     depth_refs: list[tuple[int, int]] = field(default_factory=list)
     tf_static: list[tuple[str, str, list[float]]] = field(default_factory=list)
     tf_dynamic: list[tuple[float, str, str, list[float]]] = field(default_factory=list)
+    tf_blocks: list[TfBlock] = field(default_factory=list)
     pose_stamps: list[float] = field(default_factory=list)
     pose_values: list[list[float]] = field(default_factory=list)
     pose_frames: set[str] = field(default_factory=set)
@@ -487,24 +490,120 @@ def _pose_values(msg: Any) -> list[float]:
             pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w]
 
 
-def read_tf(bag: Bag) -> TfTree:
-    """The tf tree of every TFMessage topic (`*tf_static` ones are static)."""
-    scan = _Scan()
-    topics = bag.topics_of(TF)
-    for topic, _, raw in bag.messages(topics):
-        _add_tf(bag, scan, topic, raw)
-    return TfTree.from_transforms(scan.tf_static, scan.tf_dynamic)
-
-
-def _add_tf(bag: Bag, scan: _Scan, topic: str, raw: bytes) -> None:
-    static = topic.endswith("tf_static")
-    for t in bag.decode(topic, raw).transforms:
-        parent, child = t.header.frame_id.lstrip("/"), t.child_frame_id.lstrip("/")
-        values = _transform_values(t.transform)
-        if static:
-            scan.tf_static.append((parent, child, values))
+def _parse_tf(raw: bytes | memoryview, ros2: bool,
+              ) -> tuple[list[tuple[int, str, str, tuple[float, ...]]], list[int]]:
+    """The transforms of a TFMessage and the byte offset (in `raw`) of each one's 7 doubles."""
+    if ros2:
+        if len(raw) < 8 or raw[0] != 0 or raw[1] not in (0, 1):
+            raise ValueError("not CDR")
+        e, base = ("<" if raw[1] else ">"), 4
+    else:
+        e, base = "<", 0
+    data = memoryview(raw)[base:]
+    step4, step8 = (4, 8) if ros2 else (1, 1)
+    out, offsets = [], []
+    (count,), pos = struct.unpack_from(e + "I", data, 0), 4
+    for _ in range(count):
+        pos += -pos % step4
+        if ros2:
+            sec, nsec, size = struct.unpack_from(e + "iII", data, pos)
+            pos += 12
+            parent = bytes(data[pos:pos + size - 1])
         else:
-            scan.tf_dynamic.append((stamp_ns(t.header.stamp) * 1e-9, parent, child, values))
+            _, sec, nsec, size = struct.unpack_from(e + "IIII", data, pos)
+            pos += 16
+            parent = bytes(data[pos:pos + size])
+        pos += size
+        pos += -pos % step4
+        (size,) = struct.unpack_from(e + "I", data, pos)
+        pos += 4
+        child = bytes(data[pos:pos + size - 1 if ros2 else pos + size])
+        pos += size
+        pos += -pos % step8
+        values = struct.unpack_from(e + "7d", data, pos)
+        offsets.append(base + pos)
+        pos += 56
+        out.append((sec * 1_000_000_000 + nsec, parent.decode(), child.decode(), values))
+    if len(data) - pos > (3 if ros2 else 0):
+        raise ValueError("trailing bytes")
+    return out, offsets
+
+
+def parse_tf(raw: bytes | memoryview, ros2: bool) -> list[tuple[int, str, str, tuple[float, ...]]]:
+    """(stamp ns, parent, child, (tx ty tz qx qy qz qw)) of each transform of a TFMessage.
+
+    The fixed wire layout of tf2_msgs/TFMessage (ROS 1, or CDR with its alignment) read with
+    struct: rosbags' generic deserializer builds seven objects per transform, which made tf the
+    slowest part of opening a bag (about 100 us a message). Anything unexpected raises
+    ValueError or struct.error; callers then fall back to rosbags.
+    """
+    return _parse_tf(raw, ros2)[0]
+
+
+TfBlock = tuple[str, str, NDArray[np.float64], NDArray[np.float64]]
+"""(parent, child, stamps [n] s, values [n, 7]) of one link's samples."""
+
+
+def parse_tf_batch(raws: Sequence[bytes], ros2: bool) -> tuple[list[TfBlock], list[bytes]]:
+    """Single-transform TFMessages that share a layout (same publisher: same length and frame
+    names; only the stamp, ROS 1's seq and the values differ) parsed at once as arrays; the
+    messages that do not fit are returned for `parse_tf`."""
+    by_size: dict[int, list[bytes]] = defaultdict(list)
+    for raw in raws:
+        by_size[len(raw)].append(bytes(raw))
+    blocks: list[TfBlock] = []
+    rest: list[bytes] = []
+    for size, group in by_size.items():
+        try:
+            transforms, offsets = _parse_tf(group[0], ros2)
+        except (ValueError, struct.error, UnicodeDecodeError):
+            rest += group
+            continue
+        if len(transforms) != 1 or len(group) < 2:
+            rest += group
+            continue
+        e = "<" if not ros2 or group[0][1] else ">"
+        buf = np.frombuffer(b"".join(group), np.uint8).reshape(len(group), size)
+        at = offsets[0]
+        varying = np.zeros(size, bool)
+        varying[8:16] = True
+        varying[at:at + 56] = True
+        if not ros2:
+            varying[4:8] = True
+        same = (buf[:, ~varying] == buf[0, ~varying]).all(axis=1)
+        rows = buf[same]
+        sec = rows[:, 8:12].copy().view(e + ("i4" if ros2 else "u4"))[:, 0].astype(np.int64)
+        nsec = rows[:, 12:16].copy().view(e + "u4")[:, 0].astype(np.int64)
+        values = rows[:, at:at + 56].copy().view(e + "f8").astype(np.float64).reshape(-1, 7)
+        _, parent, child, _ = transforms[0]
+        blocks.append((parent.lstrip("/"), child.lstrip("/"),
+                       (sec * 1_000_000_000 + nsec).astype(np.float64) * 1e-9, values))
+        rest += [g for g, ok in zip(group, same) if not ok]
+    return blocks, rest
+
+
+def _add_tf(bag: Bag, scan: _Scan, topic: str, raws: Sequence[bytes]) -> None:
+    """The transforms of a tf topic's messages (`*tf_static` topics give static links)."""
+    static = topic.endswith("tf_static")
+    blocks, rest = ([], list(raws)) if static else parse_tf_batch(raws, not bag.ros1)
+    scan.tf_blocks += blocks
+    for raw in rest:
+        try:
+            transforms = parse_tf(raw, not bag.ros1)
+        except (ValueError, struct.error, UnicodeDecodeError):
+            transforms = [(stamp_ns(t.header.stamp), t.header.frame_id, t.child_frame_id,
+                           tuple(_transform_values(t.transform)))
+                          for t in bag.decode(topic, raw).transforms]
+        for stamp, parent, child, values in transforms:
+            parent, child = parent.lstrip("/"), child.lstrip("/")
+            if static:
+                scan.tf_static.append((parent, child, list(values)))
+            else:
+                scan.tf_dynamic.append((stamp * 1e-9, parent, child, list(values)))
+
+
+def _tf_tree(scan: _Scan) -> TfTree:
+    return TfTree.from_transforms(scan.tf_static, scan.tf_dynamic, scan.tf_blocks)
 
 
 class RosbagSequence(ListedSequence):
@@ -569,6 +668,7 @@ class RosbagSequence(ListedSequence):
         tf_set = set(tf_topics)
         ros2 = not bag.ros1
         seen: dict[tuple[str, int], int] = defaultdict(int)
+        tf_raws: dict[str, list[bytes]] = defaultdict(list)
         for topic, time_ns, raw in bag.messages(topics):
             if topic == choice.image or topic == choice.depth:
                 ordinal = seen[topic, time_ns]
@@ -584,7 +684,7 @@ class RosbagSequence(ListedSequence):
                     scan.depth_frames.add(frame.lstrip("/"))
                     scan.depth_refs.append((time_ns, ordinal))
             elif topic in tf_set:
-                _add_tf(bag, scan, topic, raw)
+                tf_raws[topic].append(raw)
             else:
                 msg = bag.decode(topic, raw)
                 scan.pose_stamps.append(stamp_ns(msg.header.stamp) * 1e-9)
@@ -592,6 +692,8 @@ class RosbagSequence(ListedSequence):
                 scan.pose_frames.add(msg.header.frame_id.lstrip("/"))
                 if hasattr(msg, "child_frame_id"):
                     scan.pose_child.add(msg.child_frame_id.lstrip("/"))
+        for topic, raws in tf_raws.items():
+            _add_tf(bag, scan, topic, raws)
         if not scan.image_stamps:
             raise DatasetError(f"image topic {choice.image} has no messages", bag.path)
         return scan
@@ -638,7 +740,7 @@ class RosbagSequence(ListedSequence):
         if choice.depth is not None:
             depths = self._match_depth(bag, scan, times, frames, ids)
         poses = np.full((len(ids), 4, 4), np.nan)
-        tree = TfTree.from_transforms(scan.tf_static, scan.tf_dynamic)
+        tree = _tf_tree(scan)
         for frame in sorted(set(frames)):
             rows = np.flatnonzero(np.asarray(frames) == frame)
             T, ok, why = self._frame_poses(bag.path, tree, scan, frame, times[rows])
@@ -853,13 +955,16 @@ def bag_summary(path: str | Path, options: ReaderOptions | None = None) -> dict[
         counts: dict[str, int] = defaultdict(int)
         scan = _Scan()
         tf_topics = set(bag.topics_of(TF))
+        tf_raws: dict[str, list[bytes]] = defaultdict(list)
         for topic, time_ns, raw in bag.messages(sorted(bag.types)):
             first.setdefault(topic, time_ns)
             last[topic] = time_ns
             counts[topic] += 1
             if topic in tf_topics:
-                _add_tf(bag, scan, topic, raw)
-        tree = TfTree.from_transforms(scan.tf_static, scan.tf_dynamic)
+                tf_raws[topic].append(raw)
+        for topic, raws in tf_raws.items():
+            _add_tf(bag, scan, topic, raws)
+        tree = _tf_tree(scan)
         topics = []
         for topic in sorted(bag.types):
             span = (last.get(topic, 0) - first.get(topic, 0)) * 1e-9

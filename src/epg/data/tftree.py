@@ -9,6 +9,7 @@ a link's samples (no extrapolation, as in tf2) or frames that do not connect giv
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -101,25 +102,38 @@ class TfTree:
     """Messages per child frame (how often each link was published)."""
 
     @classmethod
-    def from_transforms(cls, static: list[tuple[str, str, list[float]]],
-                        dynamic: list[tuple[float, str, str, list[float]]]) -> TfTree:
-        """A tree from `(parent, child, [tx ty tz qx qy qz qw])` static links and
-        `(stamp, parent, child, [...])` dynamic samples. A frame on both keeps its samples."""
+    def from_transforms(cls, static: Sequence[tuple[str, str, list[float]]],
+                        dynamic: Sequence[tuple[float, str, str, list[float]]],
+                        blocks: Sequence[tuple[str, str, NDArray[np.float64], NDArray[np.float64]]] = (),
+                        ) -> TfTree:
+        """A tree from `(parent, child, [tx ty tz qx qy qz qw])` static links, `(stamp, parent,
+        child, [...])` dynamic samples and `(parent, child, stamps [n], values [n, 7])` blocks
+        of samples. A frame published both ways keeps its samples."""
         tree = cls()
-        samples: dict[str, list[tuple[float, list[float]]]] = defaultdict(list)
+        parts: dict[str, list[tuple[NDArray[np.float64], NDArray[np.float64]]]] = defaultdict(list)
+        single: dict[str, list[tuple[float, list[float]]]] = defaultdict(list)
+        linked: set[tuple[str, str]] = set()
         for stamp, parent, child, values in dynamic:
+            if (parent, child) not in linked:
+                tree._link(parent, child)
+                linked.add((parent, child))
+            single[child].append((stamp, values))
+        for parent, child, stamps, table in blocks:
             tree._link(parent, child)
-            samples[child].append((stamp, values))
+            parts[child].append((np.asarray(stamps, np.float64), np.asarray(table, np.float64)))
+        for child, rows in single.items():
+            parts[child].append((np.asarray([t for t, _ in rows], np.float64),
+                                 np.asarray([v for _, v in rows], np.float64).reshape(-1, 7)))
         for parent, child, values in static:
             tree._link(parent, child)
-            if child not in samples:
+            if child not in parts:
                 tree.static[child] = rigid(np.asarray(values[:3]), np.asarray(values[3:]))[0]
                 tree.counts[child] = tree.counts.get(child, 0) + 1
-        for child, rows in samples.items():
-            table = np.asarray([v for _, v in rows], dtype=np.float64).reshape(-1, 7)
-            tree.dynamic[child] = SampledPoses.from_samples([t for t, _ in rows], table[:, :3],
-                                                            table[:, 3:])
-            tree.counts[child] = len(rows)
+        for child, chunks in parts.items():
+            times = np.concatenate([t for t, _ in chunks])
+            table = np.concatenate([v for _, v in chunks])
+            tree.dynamic[child] = SampledPoses.from_samples(times, table[:, :3], table[:, 3:])
+            tree.counts[child] = len(times)
         return tree
 
     def _link(self, parent: str, child: str) -> None:
