@@ -223,6 +223,21 @@ class TestBagReader:
         np.testing.assert_allclose(rotated.pose_table().poses,
                                    as_is.pose_table().poses @ OPTICAL_IN_BODY, atol=1e-12)
 
+    def test_distortion_is_undistorted_with_opencv(self, walk: FolderSequence, tmp_path: Path) -> None:
+        import cv2
+
+        D = (0.12, -0.05, 0.001, -0.002, 0.0)
+        bag = write_bag(walk, tmp_path / "distorted.bag", BagRecipe(distortion=D, frames=SHORT))
+        seq = open_sequence(bag)
+        assert any("plumb_bob distortion" in n for n in seq.notes)
+        i, k = seq.intrinsics, walk.intrinsics
+        K = np.array([[k.fx, 0, k.cx], [0, k.fy, k.cy], [0, 0, 1.0]])
+        new_K = np.array([[i.fx, 0, i.cx], [0, i.fy, i.cy], [0, 0, 1.0]])
+        assert not np.allclose(new_K, K)
+        want = cv2.undistort(walk.frame(3).image(), K, np.array(D), None, new_K)
+        got = seq.frame(3).image()
+        assert got.shape == want.shape and np.abs(got.astype(int) - want.astype(int)).mean() < 2.0
+
     def test_options_refused_for_other_formats(self, walk: FolderSequence) -> None:
         with pytest.raises(DatasetError, match="--image-topic apply to ROS bags"):
             open_sequence(walk.root, reader_options=ReaderOptions(image_topic="/x"))
