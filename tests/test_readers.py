@@ -551,7 +551,7 @@ class TestFolder:
 
 class TestDetect:
     def test_formats(self) -> None:
-        assert set(FORMATS) == {"7scenes", "scannet", "kitti", "tum", "nerf", "folder"}
+        assert set(FORMATS) == {"7scenes", "scannet", "kitti", "tum", "nerf", "folder", "rosbag"}
 
     def test_unknown_layout(self, tmp_path: Path) -> None:
         with pytest.raises(DatasetError, match=r"looked for transforms\.json") as info:

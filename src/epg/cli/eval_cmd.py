@@ -9,7 +9,14 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from epg.cli.args import existing_path, frame_range, output_path, print_json
+from epg.cli.args import (
+    add_reader_options,
+    existing_path,
+    frame_range,
+    output_path,
+    print_json,
+    reader_options,
+)
 from epg.eval import redundancy
 from epg.eval.protocol import QUERY_FILTERS, Protocol, builtin_protocols, default_data_root
 from epg.eval.reloc import METHODS, EvalOptions, evaluate, plot_confidence
@@ -128,6 +135,7 @@ def add_redundancy_arguments(parser: argparse.ArgumentParser) -> argparse.Argume
                         help="occlusion against each node's depth image instead of a z-buffer")
     parser.add_argument("--plot", type=output_path, metavar="PNG")
     parser.add_argument("--json", action="store_true", help="machine-readable rows")
+    add_reader_options(parser)
     return parser
 
 
@@ -136,7 +144,8 @@ def run_redundancy(args: argparse.Namespace) -> int:
     rows, cloud = redundancy.main(args.datasets, args.setting or redundancy.PAPER_SETTINGS,
                                   frames=args.frames, cloud=args.cloud, voxel=args.voxel,
                                   config=VisibilityConfig(max_range=args.max_range),
-                                  use_depth=args.use_depth, plot=args.plot)
+                                  use_depth=args.use_depth, plot=args.plot,
+                                  reader_options=reader_options(args))
     print(f"scene cloud: {cloud.describe()}", file=sys.stderr)
     if args.json:
         print_json([r.to_dict() for r in rows])

@@ -24,6 +24,7 @@ from scipy import sparse
 from epg.data.cloudfile import load_scene_cloud
 from epg.data.detect import open_sequence
 from epg.data.fusion import depth_intrinsics
+from epg.data.options import ReaderOptions
 from epg.errors import EpgError
 from epg.geometry.camera import Intrinsics
 from epg.geometry.grid import GridConfig
@@ -199,10 +200,12 @@ def plot_sweep(rows: Sequence[SweepRow], path: str | Path, title: str = "") -> P
 def main(datasets: Sequence[str | Path], settings: Sequence[tuple[float, float, float]] = PAPER_SETTINGS,
          frames: slice | None = None, cloud: str | Path | None = None, voxel: float = 0.05,
          config: VisibilityConfig = VisibilityConfig(), use_depth: bool = False,
-         plot: str | Path | None = None) -> tuple[list[SweepRow], SceneCloud]:
+         plot: str | Path | None = None, reader_options: ReaderOptions | None = None,
+         ) -> tuple[list[SweepRow], SceneCloud]:
     """Table I for one map of the datasets (offsets not applied): the sweep rows and the scene
     cloud they were measured on (`cloud` file, else each dataset's mesh or fused depth)."""
-    inputs = [SequenceInput(open_sequence(p), name=Path(p).name, frames=frames) for p in datasets]
+    inputs = [SequenceInput(open_sequence(p, reader_options=reader_options), name=Path(p).name,
+                            frames=frames) for p in datasets]
     scene = load_scene_cloud(cloud, voxel) if cloud else inputs_scene_cloud(inputs, voxel)
     rows = redundancy_sweep(inputs, scene, settings, config=config, use_depth=use_depth)
     if plot:
