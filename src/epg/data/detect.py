@@ -25,13 +25,13 @@ FORMATS: dict[str, type[PosedSequence]] = {
 """Reader class of each format name (`--format NAME`)."""
 
 _SIGNATURES = (
-    ("rosbag", "metadata.yaml"),
     ("nerf", "transforms.json"),
     ("folder", "poses.csv"),
     ("scannet", "color/ and pose/"),
     ("tum", "rgb.txt and groundtruth.txt"),
     ("kitti", "calib.txt and image_0/ or image_2/"),
     ("7scenes", "frame-XXXXXX.pose.txt"),
+    ("rosbag", "a ROS 2 bag's metadata.yaml"),
 )
 
 
