@@ -18,12 +18,13 @@ from typing import Any
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from epg.data.frame import PosedSequence
 from epg.data.rosbag import bag_typestore
-from epg.data.tftree import invert, rigid
+from epg.data.tftree import SampledPoses
 from epg.errors import DatasetError
+from epg.geometry.poses import tum_to_matrix
 
 STORAGES = ("rosbag1", "sqlite3", "mcap")
 MOUNT_BASE_CAMERA_LINK = (0.20, 0.0, 0.35, 0.0, 0.0871557, 0.0, 0.9961947)
@@ -159,13 +160,9 @@ def _open_writer(path: Path, storage: str) -> Any:
 
 def base_trajectory(times: NDArray[np.float64], poses: NDArray[np.float64],
                     query: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Poses interpolated at `query` (clamped to the span): linear position, slerp rotation."""
-    q = np.clip(query, times[0], times[-1])
-    T = np.tile(np.eye(4), (len(q), 1, 1))
-    T[:, :3, :3] = Slerp(times, Rotation.from_matrix(poses[:, :3, :3]))(q).as_matrix()
-    for axis in range(3):
-        T[:, axis, 3] = np.interp(q, times, poses[:, axis, 3])
-    return T
+    """Poses interpolated at `query` (clamped to the span), as the reader interpolates tf."""
+    quats = Rotation.from_matrix(poses[:, :3, :3]).as_quat()
+    return SampledPoses.from_samples(times, poses[:, :3, 3], quats).at(np.clip(query, times[0], times[-1]))[0]
 
 
 def write_bag(sequence: PosedSequence, path: str | Path, recipe: BagRecipe = BagRecipe(),
@@ -183,11 +180,11 @@ def write_bag(sequence: PosedSequence, path: str | Path, recipe: BagRecipe = Bag
         raise DatasetError("a bag needs at least 2 frames with poses", sequence.root)
     m = _Messages(recipe.storage == "rosbag1")
     stamps = recipe.start_s + table.timestamps - table.timestamps[0]
-    T_base_link = rigid(np.asarray(recipe.mount_base_camera[:3]), np.asarray(recipe.mount_base_camera[3:]))[0]
-    T_link_opt = rigid(np.asarray(CAMERA_LINK_OPTICAL[:3]), np.asarray(CAMERA_LINK_OPTICAL[3:]))[0]
+    T_base_link = tum_to_matrix(recipe.mount_base_camera)
+    T_link_opt = tum_to_matrix(CAMERA_LINK_OPTICAL)
     T_base_opt = T_base_link @ T_link_opt
     tf_times = np.arange(stamps[0] - 0.05 + recipe.tf_phase_s, stamps[-1] + 0.05, 1.0 / recipe.tf_rate_hz)
-    T_odom_base = base_trajectory(stamps, table.poses, tf_times) @ invert(T_base_opt[None])[0]
+    T_odom_base = base_trajectory(stamps, table.poses, tf_times) @ np.linalg.inv(T_base_opt)
     intr = sequence.intrinsics
     K = np.array([[intr.fx, 0, intr.cx], [0, intr.fy, intr.cy], [0, 0, 1.0]])
     with_depth = recipe.depth and image is None and sequence.has_depth

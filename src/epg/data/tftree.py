@@ -17,28 +17,11 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation, Slerp
 
 from epg.errors import DatasetError
+from epg.geometry.poses import tum_to_matrix
 
 
 class TfError(DatasetError):
     """Two frames of a tf tree never connect, or a frame has two parents."""
-
-
-def rigid(translation: NDArray[np.float64], quat_xyzw: NDArray[np.float64]) -> NDArray[np.float64]:
-    """[N, 4, 4] transforms from [N, 3] translations and [N, 4] quaternions (x, y, z, w)."""
-    translation = np.asarray(translation, dtype=np.float64).reshape(-1, 3)
-    T = np.tile(np.eye(4), (len(translation), 1, 1))
-    T[:, :3, :3] = Rotation.from_quat(np.asarray(quat_xyzw, dtype=np.float64).reshape(-1, 4)).as_matrix()
-    T[:, :3, 3] = translation
-    return T
-
-
-def invert(T: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Inverse of [N, 4, 4] rigid transforms."""
-    out = np.tile(np.eye(4), (len(T), 1, 1))
-    Rt = np.transpose(T[:, :3, :3], (0, 2, 1))
-    out[:, :3, :3] = Rt
-    out[:, :3, 3] = -np.einsum("nij,nj->ni", Rt, T[:, :3, 3])
-    return out
 
 
 @dataclass
@@ -78,7 +61,7 @@ class SampledPoses:
             return T, np.zeros(len(query), bool)
         if len(self) == 1:
             ok = query == self.times[0]
-            T[:] = rigid(self.translations, self.quats)[0]
+            T[:] = tum_to_matrix(np.concatenate([self.translations[0], self.quats[0]]))
             return T, ok
         ok = (query >= self.times[0]) & (query <= self.times[-1])
         t = np.clip(query, self.times[0], self.times[-1])
@@ -127,7 +110,7 @@ class TfTree:
         for parent, child, values in static:
             tree._link(parent, child)
             if child not in parts:
-                tree.static[child] = rigid(np.asarray(values[:3]), np.asarray(values[3:]))[0]
+                tree.static[child] = tum_to_matrix(values)
                 tree.counts[child] = tree.counts.get(child, 0) + 1
         for child, chunks in parts.items():
             times = np.concatenate([t for t, _ in chunks])
@@ -207,4 +190,4 @@ class TfTree:
         T_c_s, ok_s, why_s = self._down(common, source, times)
         T_c_t, ok_t, why_t = self._down(common, target, times)
         why = [a or b for a, b in zip(why_s, why_t)]
-        return invert(T_c_t) @ T_c_s, ok_s & ok_t, why
+        return np.linalg.inv(T_c_t) @ T_c_s, ok_s & ok_t, why
