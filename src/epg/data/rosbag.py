@@ -205,7 +205,7 @@ class Bag:
 
 # ---- pixels ---------------------------------------------------------------------------------
 
-def image_kind(topic: str, msgtype: str, msg: Any) -> tuple[str, str]:
+def image_kind(msgtype: str, msg: Any) -> tuple[str, str]:
     """('colour' | 'depth' | 'unsupported', encoding) of an Image or CompressedImage message."""
     if msgtype == COMPRESSED:
         fmt = str(msg.format)
@@ -366,7 +366,7 @@ def classify_images(bag: Bag) -> dict[str, tuple[str, str]]:
         raw = bag.first(topic)
         if raw is None:
             continue
-        kinds[topic] = image_kind(topic, bag.types[topic], bag.decode(topic, raw))
+        kinds[topic] = image_kind(bag.types[topic], bag.decode(topic, raw))
     return kinds
 
 
@@ -832,6 +832,9 @@ class RosbagSequence(ListedSequence):
         if len(scan.pose_frames) > 1:
             raise DatasetError(f"pose topic {topic} changes frame ({', '.join(sorted(scan.pose_frames))})",
                                path)
+        if len(scan.pose_child) > 1 and not self.options.pose_frame:
+            raise DatasetError(f"pose topic {topic} changes child frame "
+                               f"({', '.join(sorted(scan.pose_child))}); pass --pose-frame", path)
         world = next(iter(scan.pose_frames))
         body = self.options.pose_frame or (next(iter(scan.pose_child)) if scan.pose_child else frame)
         values = np.asarray(scan.pose_values, dtype=np.float64)
