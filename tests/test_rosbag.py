@@ -239,7 +239,7 @@ class TestBagReader:
         assert got.shape == want.shape and np.abs(got.astype(int) - want.astype(int)).mean() < 2.0
 
     def test_options_refused_for_other_formats(self, walk: FolderSequence) -> None:
-        with pytest.raises(DatasetError, match="--image-topic apply to ROS bags"):
+        with pytest.raises(DatasetError, match="--image-topic applies to ROS bags"):
             open_sequence(walk.root, reader_options=ReaderOptions(image_topic="/x"))
         with pytest.raises(DatasetError, match="unknown reader option"):
             ReaderOptions.from_dict({"image_topc": "/x"})

@@ -91,8 +91,10 @@ def open_sequence(path: str | Path, format: str = "auto", reader_options: Reader
         if cls.takes_options:
             options = {"options": reader_options, **options}
         elif reader_options.changed():
-            flags = ", ".join(f"--{n.replace('_', '-')}" for n in reader_options.changed())
-            raise DatasetError(f"{flags} apply to ROS bags, not to a '{name}' dataset", path)
+            changed = reader_options.changed()
+            flags = ", ".join(f"--{n.replace('_', '-')}" for n in changed)
+            verb = "apply" if len(changed) > 1 else "applies"
+            raise DatasetError(f"{flags} {verb} to ROS bags, not to a '{name}' dataset", path)
     try:
         inspect.signature(cls).bind(path, **options)
     except TypeError as e:
