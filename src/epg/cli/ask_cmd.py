@@ -8,6 +8,7 @@ from typing import Any
 from epg.cli.args import print_json
 from epg.cli.search_args import add_search_options, hit_line, open_search, save_grid
 from epg.errors import EpgError
+from epg.tasks.answers import ask_answer
 from epg.tasks.disambiguate import disambiguate
 from epg.tasks.extract import query_from_sentence
 
@@ -38,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
         save_grid(search, reps, args.save_grid, args.data_root,
                   [f"[{i + 1}] node {h.node} score {h.score:.3f}" for i, h in enumerate(reps)])
     if args.json:
-        print_json(result.to_json() | {"sentence": args.sentence})
+        print_json(ask_answer(result, args.sentence))
         return 0
     print(f'looking for "{query}"')
     if not reps:

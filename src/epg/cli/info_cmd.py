@@ -8,6 +8,7 @@ from typing import Any
 
 from epg.cli.args import print_json
 from epg.graph.storage import load_map
+from epg.tasks.answers import map_answer
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -25,7 +26,7 @@ def _mb(n: int) -> str:
 
 def run(args: argparse.Namespace) -> int:
     graph = load_map(args.map)
-    info = graph.summary() | {"file": str(args.map), "file_bytes": args.map.stat().st_size}
+    info = map_answer(graph, args.map)
     if args.nodes:
         info["node_list"] = graph.node_list()
     if args.json:

@@ -7,6 +7,7 @@ from typing import Any
 
 from epg.cli.args import float_list, output_path, print_json
 from epg.cli.search_args import add_search_options, hit_line, open_search, save_grid
+from epg.tasks.answers import navigate_answer
 from epg.tasks.extract import extract_query
 from epg.tasks.navigate import components, navigate
 from epg.viz.topdown import plot_topdown
@@ -34,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     if args.save_grid:
         save_grid(search, [nav.goal], args.save_grid, args.data_root)
     if args.json:
-        print_json(nav.to_json())
+        print_json(navigate_answer(nav))
         return 0 if nav.route.reachable else 1
     print(f'goal for "{query}":')
     print(hit_line(1, nav.goal))

@@ -9,6 +9,7 @@ from epg.cli.args import existing_path, print_json
 from epg.cli.search_args import add_search_options, hit_line, open_search, save_grid
 from epg.data.frame import read_rgb
 from epg.errors import EpgError
+from epg.tasks.answers import query_answer
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -35,8 +36,7 @@ def run(args: argparse.Namespace) -> int:
     if args.save_grid:
         save_grid(search, hits, args.save_grid, args.data_root)
     if args.json:
-        print_json({"query": query, "kind": "image" if args.image is not None else "text",
-                    "modality": modality, "results": [h.to_json() for h in hits]})
+        print_json(query_answer(query, "image" if args.image is not None else "text", modality, hits))
     else:
         what = f"image {args.image}" if args.image is not None else f'"{args.text}"'
         print(f"{what}: {len(hits)} results")

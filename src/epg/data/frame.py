@@ -35,8 +35,14 @@ def read_depth(path: Path, scale: float, invalid: Sequence[int] = (0,)) -> NDArr
     if raw is None:
         problem = "depth file is missing" if not Path(path).exists() else "cannot decode depth"
         raise DatasetError(problem, path)
+    return depth_in_metres(raw, scale, invalid, path)
+
+
+def depth_in_metres(raw: NDArray[Any], scale: float, invalid: Sequence[int] = (0,),
+                    source: str | Path = "depth") -> NDArray[np.float32]:
+    """Stored depth values [H, W] -> metres, NaN at invalid pixels (see `read_depth`)."""
     if raw.ndim != 2:
-        raise DatasetError(f"depth image must have one channel, got shape {raw.shape}", path)
+        raise DatasetError(f"depth image must have one channel, got shape {raw.shape}", source)
     depth = raw.astype(np.float32) * np.float32(scale)
     bad = ~np.isfinite(depth) | (depth <= 0)
     for value in invalid:

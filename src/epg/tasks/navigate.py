@@ -15,6 +15,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 
+from epg.errors import EpgError
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.tasks.query import MapSearch, QueryHit
 
@@ -120,3 +121,12 @@ def navigate(search: MapSearch, text: str, start_position: ArrayLike, start_yaw_
     if not hits:
         raise ValueError("the map has no nodes")
     return navigate_to(search, hits[0], start_position, start_yaw_deg, hits[1:], text)
+
+
+def navigate_to_node(search: MapSearch, node: int, start_position: ArrayLike,
+                     start_yaw_deg: float | None = None) -> Navigation:
+    """The route to stored node `node` (e.g. the place picked after "which one?"); its goal
+    score is 0 (no query was scored)."""
+    if not 0 <= node < len(search.graph):
+        raise EpgError(f"the map has no node {node} (nodes 0..{len(search.graph) - 1})")
+    return navigate_to(search, search.hit(node, 0.0), start_position, start_yaw_deg, query=f"node {node}")

@@ -1,0 +1,58 @@
+"""The answer of each task as JSON-ready data: one schema per task (DESIGN.md section 12).
+
+`epg query/ask/navigate/info --json` print what these functions return (`epg locate` prints
+`epg.tasks.locate.Location.to_json()`), and `epg serve` sends the same dictionaries (its
+pydantic models only describe and check them), so a client can switch between the CLI and the
+HTTP API without changing a line.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from epg.geometry.poses import horizontal_basis
+from epg.graph.epg import EDGE_KINDS, EmbeddingPoseGraph
+from epg.tasks.disambiguate import Disambiguation
+from epg.tasks.navigate import Navigation
+from epg.tasks.query import MapSearch, QueryHit
+
+
+def query_answer(query: str, kind: str, modality: str, hits: Sequence[QueryHit]) -> dict[str, Any]:
+    """`epg query --json`: the query (text, or the image's name), its kind and the ranked hits."""
+    return {"query": query, "kind": kind, "modality": modality, "results": [h.to_json() for h in hits]}
+
+
+def ask_answer(result: Disambiguation, sentence: str) -> dict[str, Any]:
+    """`epg ask --json`: the extracted phrase, whether it is ambiguous and the groups."""
+    return result.to_json() | {"sentence": sentence}
+
+
+def navigate_answer(nav: Navigation) -> dict[str, Any]:
+    """`epg navigate --json`: the goal node, the waypoints and the route's length."""
+    return nav.to_json()
+
+
+def map_answer(graph: EmbeddingPoseGraph, path: str | Path) -> dict[str, Any]:
+    """`epg info --json`: what a map holds, how it was built, its sizes and its file."""
+    return graph.summary() | {"file": str(path), "file_bytes": Path(path).stat().st_size}
+
+
+def nodes_answer(search: MapSearch) -> dict[str, Any]:
+    """Every node's pose (and its top-down `plan` coordinates on the map's horizontal plane,
+    metres) and every edge, for drawing the map."""
+    graph = search.graph
+    e1, e2 = horizontal_basis(graph.grid.up)
+    plan = graph.positions @ np.stack([e1, e2], axis=1)
+    direction = graph.directions @ np.stack([e1, e2], axis=1)
+    nodes = [{"node": h.node, "position": list(h.position), "yaw_deg": h.yaw_deg, "pitch_deg": h.pitch_deg,
+              "frame": h.frame, "plan": [float(plan[i, 0]), float(plan[i, 1])],
+              "plan_direction": [float(direction[i, 0]), float(direction[i, 1])]}
+             for i, h in enumerate(search.hit(n, 0.0) for n in range(len(graph)))]
+    edges = [{"a": int(a), "b": int(b), "kind": EDGE_KINDS.get(int(k), str(k)), "length_m": float(length)}
+             for (a, b), k, length in zip(graph.edges.tolist(), graph.edge_kind.tolist(),
+                                          graph.edge_length.tolist())]
+    return {"nodes": nodes, "edges": edges, "up": list(graph.grid.up)}
