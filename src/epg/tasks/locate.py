@@ -71,12 +71,14 @@ def refine_estimates(refiner: IcpRefiner, frame: Frame, estimates: Sequence[Pose
         est.pose, est.refined, est.method = res.pose, bool(res.accepted), "icp"
 
 
-def locate_image(search: MapSearch, image: NDArray[np.uint8], depth: str | Path | None = None,
+def locate_image(search: MapSearch, image: NDArray[np.uint8],
+                 depth: str | Path | NDArray[np.float32] | None = None,
                  depth_scale: float = 0.001, intrinsics: Intrinsics | None = None,
                  method: str | None = None, k: int = 5, cloud: str | Path | None = None,
-                 image_id: str = "query") -> Location:
-    """Re-localize one RGB image (with its depth image file for `icp`); default method: icp
-    with depth, simple without."""
+                 image_id: str = "query", refiner: IcpRefiner | None = None) -> Location:
+    """Re-localize one RGB image (with its depth for `icp`: an image file, or metres [H, W]
+    with NaN where invalid); default method: icp with depth, simple without. `refiner`: a
+    scene refiner kept from an earlier call (a server preprocesses the scene once)."""
     method = method or ("icp" if depth is not None else "simple")
     if method not in IMAGE_METHODS:
         raise EpgError(f"method '{method}' needs a bundle of frames (a sequence), not one image")
@@ -90,15 +92,20 @@ def locate_image(search: MapSearch, image: NDArray[np.uint8], depth: str | Path 
         if depth is None:
             raise EpgError("method icp needs a depth image")
         camera = intrinsics or search.graph.intrinsics(0)
-        frame = Frame(0, image_id, 0.0, np.eye(4), camera, Path(image_id), Path(depth), depth_scale)
-        refine_estimates(scene_refiner(search.graph, cloud), frame, estimates)
+        if isinstance(depth, np.ndarray):
+            metres = depth
+            frame = Frame(0, image_id, 0.0, np.eye(4), camera, Path(image_id), None, depth_scale,
+                          image_loader=lambda: image, depth_loader=lambda: metres)
+        else:
+            frame = Frame(0, image_id, 0.0, np.eye(4), camera, Path(image_id), Path(depth), depth_scale)
+        refine_estimates(refiner or scene_refiner(search.graph, cloud), frame, estimates)
     return Location(estimates[0], search.graph.grid.up, {"alternatives": len(estimates) - 1})
 
 
 def locate_bundle(search: MapSearch, frames: Sequence[Frame], odometry: ArrayLike | None = None,
                   method: str = "bundle", k: int = 5, sigma_xyz: float | None = None,
                   weighting: str = "uniform", cloud: str | Path | None = None,
-                  truth: bool = False) -> Location:
+                  truth: bool = False, refiner: IcpRefiner | None = None) -> Location:
     """Re-localize a bundle of frames whose relative poses (`odometry`, default the frames' own
     poses) are known; `truth` adds the estimate's error when those poses share the map's world."""
     if method not in BUNDLE_METHODS:
@@ -112,7 +119,8 @@ def locate_bundle(search: MapSearch, frames: Sequence[Frame], odometry: ArrayLik
     embeddings = search.encoder("localization").encode([f.image() for f in frames])
     refine = None
     if method == "icp-bundle":
-        refine = FrameClouds(scene_refiner(search.graph, cloud)).bundle_refine(range(len(frames)), frames)
+        scene = refiner or scene_refiner(search.graph, cloud)
+        refine = FrameClouds(scene).bundle_refine(range(len(frames)), frames)
     result = bundle_relocalize(search, embeddings, poses, config, refine)
     details: dict[str, Any] = {"frame": frames[result.middle].frame_id, "modes": len(result.modes)}
     if method == "icp-bundle":
