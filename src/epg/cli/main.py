@@ -31,6 +31,7 @@ COMMANDS = [
     "epg.cli.ask_cmd",
     "epg.cli.navigate_cmd",
     "epg.cli.view_cmd",
+    "epg.cli.serve_cmd",
     "epg.cli.index_cmd",
     "epg.cli.eval_cmd",
     "epg.cli.locate_cmd",

@@ -1,0 +1,385 @@
+"""The HTTP JSON API and the web app: `create_app(service)` -> a FastAPI application.
+
+Every answer is built by `epg.tasks.answers` (the CLI's `--json` prints the same), every
+mistake is a 4xx with one line of JSON (`{"error": "..."}`), uploads are capped, and with a
+token every /api call needs `Authorization: Bearer TOKEN`.
+"""
+
+from __future__ import annotations
+
+import json
+import secrets
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from fastapi import APIRouter, FastAPI, HTTPException, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.staticfiles import StaticFiles
+from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
+from starlette.datastructures import FormData, UploadFile
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from epg import __version__
+from epg.data.frame import Frame
+from epg.errors import EpgError
+from epg.serve.models import (
+    MAX_K,
+    AskAnswer,
+    AskRequest,
+    ErrorAnswer,
+    LocateAnswer,
+    MapEntry,
+    MapInfo,
+    NavigateAnswer,
+    NavigateRequest,
+    NodesAnswer,
+    QueryAnswer,
+    QueryRequest,
+)
+from epg.serve.service import MapService, NotFoundError, ServedMap, decode_depth, decode_image
+from epg.tasks.answers import ask_answer, map_answer, navigate_answer, nodes_answer, query_answer
+from epg.tasks.disambiguate import disambiguate
+from epg.tasks.extract import extract_query
+from epg.tasks.locate import locate_bundle, locate_image
+from epg.tasks.navigate import navigate, navigate_to_node
+
+STATIC = Path(__file__).parent / "static"
+DEFAULT_MAX_UPLOAD_MB = 20.0
+MAX_BUNDLE_FRAMES = 64
+PAGE_SECURITY = {
+    "Content-Security-Policy": "default-src 'self'; img-src 'self' blob: data:; style-src 'self'; "
+                               "script-src 'self'; connect-src 'self'; frame-ancestors 'none'",
+    "X-Content-Type-Options": "nosniff",
+    "Referrer-Policy": "no-referrer",
+}
+ERRORS: dict[int | str, dict[str, Any]] = {
+    code: {"model": ErrorAnswer, "description": text} for code, text in (
+        (400, "bad input (e.g. an image that does not decode)"), (401, "missing or wrong bearer token"),
+        (404, "unknown map or node"), (413, "upload too large"), (422, "malformed request body"))}
+
+
+def one_line(text: str, limit: int = 300) -> str:
+    line = " ".join(str(text).split())
+    return line if len(line) <= limit else line[: limit - 3] + "..."
+
+
+def error(status: int, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
+    return JSONResponse({"error": one_line(message)}, status_code=status, headers=headers)
+
+
+def validation_message(errors: list[Any]) -> str:
+    """Pydantic's errors as one line: `body.k: Input should be ...; ...`."""
+    parts = []
+    for e in errors[:3]:
+        loc = ".".join(str(p) for p in e.get("loc", ()))
+        parts.append(f"{loc}: {e.get('msg', 'invalid')}" if loc else str(e.get("msg", "invalid")))
+    return "; ".join(parts) + (f" (and {len(errors) - 3} more)" if len(errors) > 3 else "")
+
+
+class UploadLimit:
+    """ASGI middleware: a request body over `max_bytes` (by Content-Length, or counted as it
+    streams in) gets a 413 with a one-line JSON error."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        length = dict(scope["headers"]).get(b"content-length")
+        if length is not None and length.isdigit() and int(length) > self.max_bytes:
+            await error(413, self.message())(scope, receive, send)
+            return
+        received = 0
+
+        async def limited() -> Message:
+            nonlocal received
+            message = await receive()
+            received += len(message.get("body", b""))
+            if received > self.max_bytes:
+                raise HTTPException(413, self.message())
+            return message
+
+        await self.app(scope, limited, send)
+
+    def message(self) -> str:
+        return f"the request body is larger than the upload limit ({self.max_bytes / 1e6:g} MB)"
+
+
+class BearerToken:
+    """ASGI middleware: every /api request must carry `Authorization: Bearer TOKEN` (401
+    otherwise, before its body is read); the page and its static files stay public."""
+
+    def __init__(self, app: ASGIApp, token: str) -> None:
+        self.app = app
+        self.token = token.encode()
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        path = scope.get("path", "")
+        if scope["type"] == "http" and (path == "/api" or path.startswith("/api/")):
+            scheme, _, value = dict(scope["headers"]).get(b"authorization", b"").partition(b" ")
+            if scheme.lower() != b"bearer" or not secrets.compare_digest(value.strip(), self.token):
+                await error(401, "missing or wrong bearer token (send Authorization: Bearer TOKEN)",
+                            {"WWW-Authenticate": "Bearer"})(scope, receive, send)
+                return
+        await self.app(scope, receive, send)
+
+
+def _field(form: FormData, name: str, default: str | None = None) -> str | None:
+    value = form.get(name)
+    if value is None:
+        return default
+    if isinstance(value, UploadFile):
+        raise EpgError(f"form field '{name}' must be text, not a file")
+    return str(value)
+
+
+def _number(form: FormData, name: str, default: float, kind: type = int, low: float = 1,
+            high: float = MAX_K) -> Any:
+    text = _field(form, name)
+    if text is None or text == "":
+        return default
+    try:
+        value = kind(text)
+    except ValueError:
+        raise EpgError(f"form field '{name}' must be a number, got '{one_line(text, 40)}'") from None
+    if not low <= value <= high:
+        raise EpgError(f"form field '{name}' must be between {low:g} and {high:g}, got {value:g}")
+    return value
+
+
+def _files(form: FormData, name: str) -> list[UploadFile]:
+    values = form.getlist(name)
+    if any(not isinstance(v, UploadFile) for v in values):
+        raise EpgError(f"form field '{name}' must be a file upload")
+    return [v for v in values if isinstance(v, UploadFile)]
+
+
+async def _form(request: Request) -> FormData:
+    if not request.headers.get("content-type", "").startswith("multipart/form-data"):
+        raise EpgError("send a multipart/form-data body")
+    try:
+        return await request.form(max_files=2 * MAX_BUNDLE_FRAMES + 2, max_fields=16)
+    except HTTPException:
+        raise
+    except Exception as exc:  # the multipart parser's own errors name no class we can rely on
+        reason = one_line(str(exc), 120) or type(exc).__name__
+        raise EpgError(f"malformed multipart body ({reason})") from None
+
+
+def _odometry(text: str | None, count: int) -> Any:
+    """The `poses` form field: a JSON list of `count` 4x4 T_odom_cam matrices."""
+    if text is None:
+        raise EpgError("a bundle needs the form field 'poses': a JSON list of 4x4 odometry poses, one "
+                       "per image")
+    try:
+        poses = np.asarray(json.loads(text), dtype=np.float64)
+    except (ValueError, TypeError):
+        raise EpgError("'poses' must be a JSON list of 4x4 matrices of numbers") from None
+    if poses.shape != (count, 4, 4) or not np.isfinite(poses).all():
+        raise EpgError(f"'poses' must be {count} finite 4x4 matrices (one per image), got shape "
+                       f"{list(poses.shape)}")
+    return poses
+
+
+def create_app(service: MapService, token: str | None = None,
+               max_upload_mb: float = DEFAULT_MAX_UPLOAD_MB) -> FastAPI:
+    """The API on `service`'s maps (`token`: required as a bearer token on every /api call)."""
+    app = FastAPI(title="epg serve", version=__version__,
+                  description="Ask an Embedding Pose Graph in words or with a picture, disambiguate, "
+                              "navigate and re-localize. Answers share their schema with `epg ... --json`.")
+    app.add_middleware(UploadLimit, max_bytes=int(max_upload_mb * 1e6))
+    if token:
+        app.add_middleware(BearerToken, token=token)
+    _add_error_handlers(app)
+    api = APIRouter(prefix="/api", responses=ERRORS)
+
+    @api.get("/maps", response_model=list[MapEntry])
+    def list_maps() -> list[dict[str, Any]]:
+        """The maps served, by name (NAME=PATH on the command line, else the file stem)."""
+        return [m.entry() for m in service.maps.values()]
+
+    @api.get("/maps/{name}", response_model=MapInfo)
+    def map_info(name: str) -> dict[str, Any]:
+        """What `epg info --json` says about the map."""
+        served = service.get(name)
+        return map_answer(served.graph, served.path)
+
+    @api.get("/maps/{name}/nodes", response_model=NodesAnswer)
+    def nodes(name: str) -> dict[str, Any]:
+        """Every node's pose and top-down coordinates, and every edge (for drawing the map)."""
+        return nodes_answer(service.get(name).search)
+
+    @api.get("/maps/{name}/nodes/{node}/image", response_class=Response,
+             responses={200: {"content": {"image/jpeg": {}}, "description": "JPEG thumbnail"}})
+    def node_image(name: str, node: int,
+                   size: int = Query(320, description="longest side, pixels")) -> Response:
+        """A JPEG thumbnail of the node's frame (found by node id only)."""
+        data = service.thumbnail(name, node, size)
+        return Response(data, media_type="image/jpeg", headers={"Cache-Control": "max-age=3600"})
+
+    @api.post("/query", response_model=QueryAnswer, openapi_extra=QUERY_BODY)
+    async def query(request: Request) -> dict[str, Any]:
+        """A text query (JSON `{map, text, k}`) or an image query (multipart `map`, `image`, `k`):
+        the same answer as `epg query --json`."""
+        if request.headers.get("content-type", "").startswith("multipart/form-data"):
+            form = await _form(request)
+            images = _files(form, "image")
+            if len(images) != 1:
+                raise EpgError("an image query needs exactly one file in the form field 'image'")
+            name, k = _field(form, "map"), _number(form, "k", 5)
+            upload = images[0]
+            data = await upload.read()
+
+            def image_query() -> dict[str, Any]:
+                image = decode_image(data, upload.filename or "image")
+                with service.use(name) as served:
+                    hits = served.search.image(image, k)
+                return query_answer(upload.filename or "image", "image", "localization", hits)
+
+            return await run_in_threadpool(image_query)
+        body = QueryRequest.model_validate_json(await request.body())
+
+        def text_query() -> dict[str, Any]:
+            with service.use(body.map) as served:
+                hits = served.search.text(body.text, body.k)
+            return query_answer(body.text, "text", "semantic", hits)
+
+        return await run_in_threadpool(text_query)
+
+    @api.post("/ask", response_model=AskAnswer)
+    def ask(body: AskRequest) -> dict[str, Any]:
+        """The phrase a question asks for and the places it is seen, grouped: `ambiguous` when the
+        groups see different things (then ask the user "which one?"), as `epg ask --json`."""
+        phrase = extract_query(body.question)
+        with service.use(body.map) as served:
+            result = disambiguate(served.search, phrase, k=body.k)
+        return ask_answer(result, body.question)
+
+    @api.post("/navigate", response_model=NavigateAnswer, response_model_exclude_unset=True)
+    def navigate_route(body: NavigateRequest) -> dict[str, Any]:
+        """The route from `from` to a goal (a text's best match, or a node id) over the map's
+        graph: goal, waypoints and length, as `epg navigate --json`."""
+        start = [body.start.x, body.start.y, body.start.z]
+        with service.use(body.map) as served:
+            if isinstance(body.goal, int):
+                nav = navigate_to_node(served.search, served.check_node(body.goal), start, body.start.yaw_deg)
+            else:
+                if not body.goal.strip():
+                    raise EpgError("the goal text is empty")
+                nav = navigate(served.search, extract_query(body.goal), start, body.start.yaw_deg, k=body.k)
+        return navigate_answer(nav)
+
+    @api.post("/locate", response_model=LocateAnswer, response_model_exclude_unset=True,
+              openapi_extra=LOCATE_BODY)
+    async def locate(request: Request) -> dict[str, Any]:
+        """Where was this taken? One `image` (with `depth`: ICP against the scene cloud), or a
+        bundle of `images` with their odometry `poses` (and optional `depths`), as
+        `epg locate --json`."""
+        form = await _form(request)
+        name, k = _field(form, "map"), _number(form, "k", 5)
+        method = _field(form, "method")
+        depth_scale = _number(form, "depth_scale", 0.001, float, 1e-6, 1.0)
+        single, bundle = _files(form, "image"), _files(form, "images")
+        if bool(single) == bool(bundle) or len(single) > 1:
+            raise EpgError("send one file in 'image', or several in 'images' with their 'poses'")
+        if len(bundle) > MAX_BUNDLE_FRAMES:
+            raise EpgError(f"a bundle has at most {MAX_BUNDLE_FRAMES} images, got {len(bundle)}")
+        depths = _files(form, "depth" if single else "depths")
+        if depths and len(depths) != len(single or bundle):
+            raise EpgError("send one depth image per colour image")
+        uploads = [(u.filename or f"image{i}", await u.read()) for i, u in enumerate(single or bundle)]
+        depth_data = [await d.read() for d in depths]
+        poses = _odometry(_field(form, "poses"), len(bundle)) if bundle else np.zeros((0, 4, 4))
+
+        def run() -> dict[str, Any]:
+            images = [decode_image(data, filename) for filename, data in uploads]
+            depth = [decode_depth(data, depth_scale, f"depth of {uploads[i][0]}")
+                     for i, data in enumerate(depth_data)]
+            with service.use(name) as served:
+                needs_icp = (method or ("icp" if depth and single else "")).startswith("icp")
+                refiner = served.refiner() if needs_icp else None
+                if single:
+                    location = locate_image(served.search, images[0], depth[0] if depth else None,
+                                            method=method, k=k, image_id=uploads[0][0], refiner=refiner)
+                else:
+                    frames = _bundle_frames(served, uploads, images, depth, poses)
+                    location = locate_bundle(served.search, frames, None, method or "bundle", k,
+                                             refiner=refiner)
+                return location.to_json()
+
+        return await run_in_threadpool(run)
+
+    app.include_router(api)
+    if STATIC.is_dir():
+        app.mount("/static", StaticFiles(directory=STATIC), name="static")
+
+    @app.get("/", include_in_schema=False)
+    def page() -> FileResponse:
+        return FileResponse(STATIC / "index.html", headers=PAGE_SECURITY)
+
+    return app
+
+
+def _bundle_frames(served: ServedMap, uploads: list[tuple[str, bytes]], images: list[Any], depth: list[Any],
+                   poses: Any) -> list[Frame]:
+    """In-memory frames of an uploaded bundle (the map's camera; pixels from the uploads)."""
+    intr = served.graph.intrinsics(0)
+
+    def frame(i: int) -> Frame:
+        image, d = images[i], depth[i] if depth else None
+        return Frame(i, uploads[i][0], float(i), poses[i], intr, Path(uploads[i][0]),
+                     image_loader=lambda: image, depth_loader=(lambda: d) if d is not None else None)
+
+    return [frame(i) for i in range(len(images))]
+
+
+def _add_error_handlers(app: FastAPI) -> None:
+    def handler(status: int) -> Callable[[Request, Exception], Awaitable[JSONResponse]]:
+        async def handle(request: Request, exc: Exception) -> JSONResponse:
+            return error(status, str(exc))
+        return handle
+
+    async def http_error(request: Request, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, StarletteHTTPException)
+        return error(exc.status_code, str(exc.detail), getattr(exc, "headers", None))
+
+    async def invalid(request: Request, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, RequestValidationError | ValidationError)
+        return error(422, validation_message(list(exc.errors())))
+
+    async def crash(request: Request, exc: Exception) -> JSONResponse:
+        return error(500, f"internal error ({type(exc).__name__}); see the server's log")
+
+    app.add_exception_handler(NotFoundError, handler(404))
+    app.add_exception_handler(EpgError, handler(400))
+    app.add_exception_handler(StarletteHTTPException, http_error)
+    app.add_exception_handler(RequestValidationError, invalid)
+    app.add_exception_handler(ValidationError, invalid)
+    app.add_exception_handler(Exception, crash)
+
+
+QUERY_BODY: dict[str, Any] = {"requestBody": {"required": True, "content": {
+    "application/json": {"schema": QueryRequest.model_json_schema()},
+    "multipart/form-data": {"schema": {"type": "object", "required": ["image"], "properties": {
+        "map": {"type": "string"}, "k": {"type": "integer", "default": 5},
+        "image": {"type": "string", "format": "binary"}}}}}}}
+LOCATE_BODY: dict[str, Any] = {"requestBody": {"required": True, "content": {
+    "multipart/form-data": {"schema": {"type": "object", "properties": {
+        "map": {"type": "string"}, "k": {"type": "integer", "default": 5},
+        "method": {"type": "string", "enum": ["simple", "icp", "bundle", "icp-bundle"]},
+        "depth_scale": {"type": "number", "default": 0.001},
+        "image": {"type": "string", "format": "binary", "description": "one query image"},
+        "depth": {"type": "string", "format": "binary", "description": "its 16-bit depth PNG (ICP)"},
+        "images": {"type": "array", "items": {"type": "string", "format": "binary"},
+                   "description": "a bundle's images, in time order"},
+        "depths": {"type": "array", "items": {"type": "string", "format": "binary"}},
+        "poses": {"type": "string", "description": "JSON list of the images' 4x4 odometry poses "
+                                                   "(T_odom_cam, OpenCV axes, metres)"}}}}}}}

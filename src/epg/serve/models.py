@@ -1,0 +1,188 @@
+"""Typed requests and answers of the HTTP API (they are what /openapi.json and /docs show).
+
+The answers are the dictionaries of `epg.tasks.answers` (what the CLI's `--json` prints);
+these models describe and check them, field for field and in the same order, and routes
+serialise them with `response_model_exclude_unset` so that keys a CLI answer leaves out
+(e.g. `alternative` on a reachable route) stay out here too.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, StrictInt
+
+MAX_K = 100
+MAX_TEXT = 500
+
+
+class ErrorAnswer(BaseModel):
+    """Every 4xx: one line saying what was wrong."""
+
+    error: str
+
+
+class Hit(BaseModel):
+    """A ranked node: a pose that was really visited, its score and its image's frame path."""
+
+    node: int
+    score: float
+    position: list[float]
+    yaw_deg: float
+    pitch_deg: float
+    frame: str
+
+
+class MapEntry(BaseModel):
+    name: str
+    nodes: int
+    file: str
+    encoders: dict[str, str]
+    """Modality -> encoder name."""
+    scene_cloud: bool
+
+
+class MapInfo(BaseModel):
+    """What `epg info --json` prints."""
+
+    model_config = ConfigDict(extra="allow")
+    nodes: int
+    frames_seen: int
+    frames_encoded: int
+    encoded_fraction: float
+    node_table_bytes: int
+    edge_bytes: int
+    model_state_bytes: int
+    extras_bytes: int
+    edges: dict[str, int]
+    grid: dict[str, Any]
+    encoders: dict[str, dict[str, Any]]
+    sequences: list[dict[str, Any]]
+    build: dict[str, Any]
+    extras: dict[str, list[int]]
+    software: str
+    file: str
+    file_bytes: int
+
+
+class NodeEntry(BaseModel):
+    node: int
+    position: list[float]
+    yaw_deg: float
+    pitch_deg: float
+    frame: str
+    plan: list[float]
+    """Top-down coordinates (metres) on the map's horizontal plane."""
+    plan_direction: list[float]
+    """The viewing direction projected on that plane."""
+
+
+class EdgeEntry(BaseModel):
+    a: int
+    b: int
+    kind: str
+    length_m: float
+
+
+class NodesAnswer(BaseModel):
+    nodes: list[NodeEntry]
+    edges: list[EdgeEntry]
+    up: list[float]
+
+
+class QueryRequest(BaseModel):
+    """A text query (an image query is a multipart form with fields map, image, k)."""
+
+    model_config = ConfigDict(extra="forbid")
+    map: str | None = Field(None, description="map name (default: the first served map)")
+    text: str = Field(min_length=1, max_length=MAX_TEXT)
+    k: int = Field(5, ge=1, le=MAX_K)
+
+
+class QueryAnswer(BaseModel):
+    """What `epg query --json` prints."""
+
+    query: str
+    kind: str
+    modality: str
+    results: list[Hit]
+
+
+class AskRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    map: str | None = None
+    question: str = Field(min_length=1, max_length=MAX_TEXT, examples=["Where is the cat?"])
+    k: int = Field(10, ge=1, le=MAX_K)
+
+
+class Group(BaseModel):
+    """Results that see the same place; the representative is the best of them."""
+
+    representative: Hit
+    members: list[int]
+    best_score: float
+
+
+class AskAnswer(BaseModel):
+    """What `epg ask --json` prints: ambiguous when several groups see different places."""
+
+    query: str
+    ambiguous: bool
+    overlap: str
+    groups: list[Group]
+    sentence: str
+
+
+class StartPose(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    x: float
+    y: float
+    z: float
+    yaw_deg: float | None = None
+
+
+class NavigateRequest(BaseModel):
+    """`goal`: a text (its best match is the goal) or a node id (e.g. the group picked after
+    "which one?"); `from`: where the robot is."""
+
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+    map: str | None = None
+    goal: StrictInt | str = Field(examples=["the sofa", 12])
+    start: StartPose = Field(alias="from")
+    k: int = Field(10, ge=1, le=MAX_K)
+
+
+class Waypoint(BaseModel):
+    node: int
+    position: list[float]
+    yaw_deg: float
+
+
+class NavigateAnswer(BaseModel):
+    """What `epg navigate --json` prints; `alternative` only when the goal is unreachable."""
+
+    query: str
+    goal: Hit
+    reachable: bool
+    start_node: int
+    waypoints: list[Waypoint]
+    length_m: float | None
+    alternative: Hit | None = None
+
+
+class LocateAnswer(BaseModel):
+    """What `epg locate --json` prints: the estimate (T_world_cam), its confidence and method,
+    and the method's facts (alternatives for one image; frame, modes for a bundle)."""
+
+    method: str
+    confidence: float
+    node: int
+    refined: bool
+    position: list[float]
+    pose: list[list[float]]
+    yaw_deg: float
+    pitch_deg: float
+    alternatives: int | None = None
+    frame: str | None = None
+    modes: int | None = None
+    refined_candidates: int | None = None
