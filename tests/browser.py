@@ -25,6 +25,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -90,7 +91,11 @@ class _Pipe:
         self._next_id = 0
         self._replies: dict[int, dict[str, Any]] = {}
         self._cond = threading.Condition()
+        self._write_lock = threading.Lock()
+        self._unanswered: set[int] = set()
         self.events: queue.Queue[dict[str, Any]] = queue.Queue()
+        self.intercept: Callable[[dict[str, Any]], None] | None = None
+        """Called on the reader thread for each event before it is queued (it may `post`)."""
         self._reader = threading.Thread(target=self._read_loop, daemon=True)
         self._reader.start()
 
@@ -104,26 +109,43 @@ class _Pipe:
                     message = json.loads(raw)
                     if "id" in message:
                         with self._cond:
+                            if message["id"] in self._unanswered:
+                                self._unanswered.discard(message["id"])
+                                continue
                             self._replies[message["id"]] = message
                             self._cond.notify_all()
                     else:
+                        if self.intercept is not None:
+                            self.intercept(message)
                         self.events.put(message)
         with self._cond:
             self._cond.notify_all()
 
-    def send(self, method: str, params: dict[str, Any] | None = None, session: str | None = None,
-             timeout: float = 30.0) -> dict[str, Any]:
-        """Send one command and wait for its reply; raises BrowserError on a CDP error."""
+    def _write_command(self, method: str, params: dict[str, Any] | None, session: str | None,
+                       answered: bool = True) -> int:
         with self._cond:
             self._next_id += 1
             ident = self._next_id
+            if not answered:
+                self._unanswered.add(ident)
         message: dict[str, Any] = {"id": ident, "method": method, "params": params or {}}
         if session:
             message["sessionId"] = session
         try:
-            self._write.write(json.dumps(message).encode() + b"\0")
+            with self._write_lock:
+                self._write.write(json.dumps(message).encode() + b"\0")
         except OSError as exc:
             raise BrowserError(f"Chromium closed its debugging pipe ({exc})") from None
+        return ident
+
+    def post(self, method: str, params: dict[str, Any] | None = None, session: str | None = None) -> None:
+        """Send one command without waiting for its reply (safe on the reader thread)."""
+        self._write_command(method, params, session, answered=False)
+
+    def send(self, method: str, params: dict[str, Any] | None = None, session: str | None = None,
+             timeout: float = 30.0) -> dict[str, Any]:
+        """Send one command and wait for its reply; raises BrowserError on a CDP error."""
+        ident = self._write_command(method, params, session)
         deadline = time.monotonic() + timeout
         with self._cond:
             while ident not in self._replies:
@@ -153,10 +175,15 @@ def _exception_text(details: dict[str, Any]) -> str:
 
 
 class _Collector:
-    """Sorts CDP events into errors, warnings and network requests."""
+    """Sorts CDP events into errors, warnings and network requests (URLs under `allowed`
+    prefixes, e.g. a test's own server on 127.0.0.1, are not network requests)."""
 
-    def __init__(self, result: BrowserResult) -> None:
+    def __init__(self, result: BrowserResult, allowed: tuple[str, ...] = ()) -> None:
         self.result = result
+        self.allowed = allowed
+
+    def local(self, url: str) -> bool:
+        return url.startswith(OFFLINE_SCHEMES) or any(url.startswith(a) for a in self.allowed)
 
     def handle(self, event: dict[str, Any]) -> None:
         method, params = event.get("method"), event.get("params", {})
@@ -177,8 +204,178 @@ class _Collector:
                 self.result.console_warnings.append(text)
         elif method == "Network.requestWillBeSent":
             url = params.get("request", {}).get("url", "")
-            if not url.startswith(OFFLINE_SCHEMES):
+            if not self.local(url):
                 self.result.network_requests.append(url)
+
+
+class BrowserPage:
+    """Headless Chromium on one page, driven step by step (open, wait, type, press, click,
+    screenshot); what the page logs or fetches is collected in `result`.
+
+    Every http(s)/ws(s) request is blocked and recorded, except under `allow` URL prefixes
+    (e.g. `("http://127.0.0.1:PORT/",)` for a test's own server): those go through the Fetch
+    domain, which lets requests to the allowed origin continue and fails all others.
+    """
+
+    def __init__(self, png_path: str | Path, *, width: int = 1280, height: int = 800,
+                 timeout_s: float = 60.0, chromium: str | None = None, allow: tuple[str, ...] = ()) -> None:
+        self.executable = chromium or find_chromium()
+        if self.executable is None:
+            raise BrowserError("Chromium is not installed (apt-get install chromium)")
+        self.width, self.height, self.timeout_s, self.allow = width, height, timeout_s, allow
+        self.result = BrowserResult(screenshot_path=Path(png_path))
+        self.collector = _Collector(self.result, allow)
+        self.deadline = time.monotonic() + timeout_s
+
+    def __enter__(self) -> BrowserPage:
+        self.profile = tempfile.mkdtemp(prefix="epg-chromium-")
+        to_chrome_r, to_chrome_w = os.pipe()
+        from_chrome_r, from_chrome_w = os.pipe()
+        command = [sys.executable, "-c", _ONTO_FDS_3_4, str(to_chrome_r), str(from_chrome_w),
+                   str(self.executable), *CHROMIUM_FLAGS, f"--user-data-dir={self.profile}",
+                   f"--window-size={self.width},{self.height}", "about:blank"]
+        self.log = open(Path(self.profile) / "chromium.log", "wb")
+        self.process = subprocess.Popen(command, pass_fds=(to_chrome_r, from_chrome_w),
+                                        stdin=subprocess.DEVNULL, stdout=self.log, stderr=self.log)
+        os.close(to_chrome_r)
+        os.close(from_chrome_w)
+        self.pipe = _Pipe(to_chrome_w, from_chrome_r)
+        try:
+            self._attach()
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def _attach(self) -> None:
+        try:
+            target = self.pipe.send("Target.createTarget", {"url": "about:blank"}, timeout=self.timeout_s)
+        except BrowserError:
+            tail = (Path(self.profile) / "chromium.log").read_bytes()[-2000:].decode(errors="replace")
+            raise BrowserError(f"Chromium ({self.executable}) did not start: {tail}") from None
+        self.session = self.pipe.send("Target.attachToTarget",
+                                      {"targetId": target["targetId"], "flatten": True})["sessionId"]
+        for domain in ("Runtime", "Log", "Network", "Page"):
+            self.send(f"{domain}.enable")
+        if self.allow:
+            self.pipe.intercept = self._intercept
+            self.send("Fetch.enable", {"patterns": [{"urlPattern": "*"}]})
+        else:
+            self.send("Network.setBlockedURLs", {"urls": BLOCKED_URLS})
+        self.send("Emulation.setDeviceMetricsOverride",
+                  {"width": self.width, "height": self.height, "deviceScaleFactor": 1, "mobile": False})
+
+    def __exit__(self, *exc: object) -> None:
+        with contextlib.suppress(BrowserError, OSError):
+            self.pipe.send("Browser.close", timeout=10)
+        self.pipe.close()
+        try:
+            self.process.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            self.process.wait()
+        self.log.close()
+        shutil.rmtree(self.profile, ignore_errors=True)
+
+    def send(self, method: str, params: dict[str, Any] | None = None,
+             timeout: float = 30.0) -> dict[str, Any]:
+        return self.pipe.send(method, params, session=self.session, timeout=timeout)
+
+    def _intercept(self, event: dict[str, Any]) -> None:
+        """Let requests under `allow` through and fail the others (on the reader thread, so a
+        navigation waiting for its request never waits for the test's thread)."""
+        if event.get("method") != "Fetch.requestPaused":
+            return
+        params = event["params"]
+        url = params.get("request", {}).get("url", "")
+        with contextlib.suppress(BrowserError):
+            if self.collector.local(url):
+                self.pipe.post("Fetch.continueRequest", {"requestId": params["requestId"]}, self.session)
+            else:
+                self.pipe.post("Fetch.failRequest", {"requestId": params["requestId"],
+                                                     "errorReason": "BlockedByClient"}, self.session)
+
+    def _handle(self, event: dict[str, Any]) -> None:
+        self.collector.handle(event)
+
+    def pump(self, seconds: float = 0.0) -> None:
+        """Handle the page's events for `seconds` (at least those already queued)."""
+        until = time.monotonic() + seconds
+        while True:
+            left = until - time.monotonic()
+            try:
+                self._handle(self.pipe.events.get(timeout=max(0.0, min(left, 0.1))))
+            except queue.Empty:
+                if left <= 0:
+                    return
+
+    def evaluate(self, expression: str) -> Any:
+        """The expression's value; None when it throws or the page is between documents."""
+        try:
+            reply = self.send("Runtime.evaluate", {"expression": expression, "returnByValue": True,
+                                                   "awaitPromise": True})
+        except BrowserError:
+            return None
+        if "exceptionDetails" in reply:
+            return None
+        return reply.get("result", {}).get("value")
+
+    def wait_for(self, expression: str, timeout_s: float | None = None) -> bool:
+        """Pump events until the JS `expression` is truthy; False on timeout."""
+        deadline = min(self.deadline, time.monotonic() + (timeout_s or self.timeout_s))
+        while time.monotonic() < deadline:
+            if self.evaluate(expression):
+                return True
+            self.pump(0.1)
+        return bool(self.evaluate(expression))
+
+    def open(self, url: str) -> bool:
+        """Navigate to `url` and wait until its document has loaded."""
+        self.send("Page.navigate", {"url": url})
+        return self.wait_for(f"document.readyState === 'complete' && location.href === {json.dumps(url)}")
+
+    def type_text(self, text: str) -> None:
+        """Type into the focused element, as a keyboard would."""
+        self.send("Input.insertText", {"text": text})
+        self.pump()
+
+    def press(self, key: str = "Enter") -> None:
+        """Press and release one key (Enter, Tab, Escape, ArrowDown...)."""
+        codes = {"Enter": 13, "Tab": 9, "Escape": 27, "ArrowDown": 40, "ArrowUp": 38, " ": 32}
+        base = {"key": key, "code": key, "windowsVirtualKeyCode": codes.get(key, 0)}
+        text = {"Enter": "\r", " ": " "}.get(key)
+        self.send("Input.dispatchKeyEvent", {"type": "keyDown", **base, **({"text": text} if text else {})})
+        self.send("Input.dispatchKeyEvent", {"type": "keyUp", **base})
+        self.pump()
+
+    def click(self, selector: str) -> bool:
+        """A real mouse click at the centre of the first element matching `selector`."""
+        box = self.evaluate(f"(() => {{ const e = document.querySelector({json.dumps(selector)}); if (!e) "
+                            "return null; e.scrollIntoView({block: 'center'}); const r = "
+                            "e.getBoundingClientRect(); return [r.x + r.width / 2, r.y + r.height / 2]; })()")
+        if not box:
+            return False
+        x, y = box
+        for kind in ("mousePressed", "mouseReleased"):
+            self.send("Input.dispatchMouseEvent", {"type": kind, "x": x, "y": y, "button": "left",
+                                                   "clickCount": 1})
+        self.pump()
+        return True
+
+    def screenshot(self, path: str | Path | None = None, stable: bool = True) -> bytes:
+        """A PNG of the page (with `stable`: once two shots STABLE_INTERVAL_S apart agree)."""
+        def shot() -> bytes:
+            return base64.b64decode(self.send("Page.captureScreenshot", {"format": "png"},
+                                              timeout=self.timeout_s)["data"])
+
+        image, previous = shot(), b""
+        while stable and image != previous and time.monotonic() < self.deadline:
+            self.pump(STABLE_INTERVAL_S)
+            previous, image = image, shot()
+        self.result.stable = image == previous
+        out = Path(path) if path is not None else self.result.screenshot_path
+        out.write_bytes(image)
+        return image
 
 
 def render_in_browser(html_path: str | Path, png_path: str | Path, *, width: int = 1280,
@@ -194,96 +391,12 @@ def render_in_browser(html_path: str | Path, png_path: str | Path, *, width: int
     `evaluate` maps names to JS expressions whose values are read at the end (e.g.
     `document.querySelectorAll('canvas').length`).
     """
-    executable = chromium or find_chromium()
-    if executable is None:
-        raise BrowserError("Chromium is not installed (apt-get install chromium)")
-    url = Path(html_path).resolve().as_uri()
-    png = Path(png_path)
-    result = BrowserResult(screenshot_path=png)
-    collector = _Collector(result)
-    profile = tempfile.mkdtemp(prefix="epg-chromium-")
-    to_chrome_r, to_chrome_w = os.pipe()
-    from_chrome_r, from_chrome_w = os.pipe()
-    command = [sys.executable, "-c", _ONTO_FDS_3_4, str(to_chrome_r), str(from_chrome_w), executable,
-               *CHROMIUM_FLAGS, f"--user-data-dir={profile}", f"--window-size={width},{height}",
-               "about:blank"]
-    log = open(Path(profile) / "chromium.log", "wb")  # noqa: SIM115
-    process = subprocess.Popen(command, pass_fds=(to_chrome_r, from_chrome_w),
-                               stdin=subprocess.DEVNULL, stdout=log, stderr=log)
-    os.close(to_chrome_r)
-    os.close(from_chrome_w)
-    pipe = _Pipe(to_chrome_w, from_chrome_r)
-    try:
-        try:
-            target = pipe.send("Target.createTarget", {"url": "about:blank"}, timeout=timeout_s)
-        except BrowserError:
-            tail = (Path(profile) / "chromium.log").read_bytes()[-2000:].decode(errors="replace")
-            raise BrowserError(f"Chromium ({executable}) did not start: {tail}") from None
-        session = pipe.send("Target.attachToTarget", {"targetId": target["targetId"], "flatten": True})[
-            "sessionId"]
-        for domain in ("Runtime", "Log", "Network", "Page"):
-            pipe.send(f"{domain}.enable", session=session)
-        pipe.send("Network.setBlockedURLs", {"urls": BLOCKED_URLS}, session=session)
-        pipe.send("Emulation.setDeviceMetricsOverride",
-                  {"width": width, "height": height, "deviceScaleFactor": 1, "mobile": False},
-                  session=session)
-        pipe.send("Page.navigate", {"url": url}, session=session)
-
-        def evaluate_js(expression: str) -> Any:
-            """The expression's value; None when it throws or the page is between documents."""
-            try:
-                reply = pipe.send("Runtime.evaluate", {"expression": expression, "returnByValue": True,
-                                                       "awaitPromise": True}, session=session)
-            except BrowserError:
-                return None
-            if "exceptionDetails" in reply:
-                return None
-            return reply.get("result", {}).get("value")
-
-        def pump(until: float) -> None:
-            while True:
-                left = until - time.monotonic()
-                try:
-                    collector.handle(pipe.events.get(timeout=max(0.0, min(left, 0.1))))
-                except queue.Empty:
-                    if left <= 0:
-                        return
-
-        deadline = time.monotonic() + timeout_s
-        loaded_js = f"document.readyState === 'complete' && location.href === {json.dumps(url)}"
-        while not evaluate_js(loaded_js) and time.monotonic() < deadline:
-            pump(time.monotonic() + 0.1)
+    with BrowserPage(png_path, width=width, height=height, timeout_s=timeout_s, chromium=chromium) as page:
+        page.open(Path(html_path).resolve().as_uri())
         if ready_js is not None:
-            result.ready = False
-            while time.monotonic() < deadline:
-                if evaluate_js(ready_js):
-                    result.ready = True
-                    break
-                pump(time.monotonic() + 0.2)
-        pump(time.monotonic() + settle_s)
-
-        def screenshot() -> bytes:
-            shot = pipe.send("Page.captureScreenshot", {"format": "png"}, session=session,
-                             timeout=timeout_s)
-            return base64.b64decode(shot["data"])
-
-        image, previous = screenshot(), b""
-        while stable and image != previous and time.monotonic() < deadline:
-            pump(time.monotonic() + STABLE_INTERVAL_S)
-            previous, image = image, screenshot()
-        result.stable = image == previous
-        png.write_bytes(image)
-        result.evaluations = {name: evaluate_js(js) for name, js in (evaluate or {}).items()}
-        pump(time.monotonic())
-        with contextlib.suppress(BrowserError):
-            pipe.send("Browser.close", timeout=10)
-    finally:
-        pipe.close()
-        try:
-            process.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-        log.close()
-        shutil.rmtree(profile, ignore_errors=True)
-    return result
+            page.result.ready = page.wait_for(ready_js)
+        page.pump(settle_s)
+        page.screenshot(stable=stable)
+        page.result.evaluations = {name: page.evaluate(js) for name, js in (evaluate or {}).items()}
+        page.pump()
+    return page.result

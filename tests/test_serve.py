@@ -1,0 +1,339 @@
+"""`epg serve`: the real server (uvicorn on 127.0.0.1, a free port) on a map of a generated world,
+every endpoint called with httpx, each bad request, the token rule, and the web app in Chromium."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+
+pytest.importorskip("fastapi")
+pytest.importorskip("httpx")
+
+import httpx
+from browser import BrowserPage, find_chromium
+
+from epg.cli.main import main
+from epg.data.folder import FolderSequence
+from epg.errors import EpgError
+from epg.graph.storage import load_map
+from epg.serve.server import ServerThread, check_exposure
+from epg.serve.service import MapService, parse_map_specs
+
+START = {"x": 0.65, "y": 3.15, "z": 1.5}
+"""Where walk 1 of the small world begins."""
+
+
+@pytest.fixture(scope="module")
+def map_file(small_world: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """walk 1 with ConSE (the demo's semantic encoder: it tells the cat photo), a colour
+    histogram for image queries (fast) and a scene cloud for ICP."""
+    out = tmp_path_factory.mktemp("serve") / "small.epg"
+    assert main(["build", str(small_world / "walk1"), "-o", str(out), "--semantic", "conse",
+                 "--localization", "color-histogram", "--scene-cloud", "--quiet"]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def service(map_file: Path) -> MapService:
+    return MapService({"small": map_file}, device="cpu")
+
+
+@pytest.fixture(scope="module")
+def server(service: MapService) -> Iterator[ServerThread]:
+    with ServerThread(service) as running:
+        yield running
+
+
+@pytest.fixture(scope="module")
+def client(server: ServerThread) -> Iterator[Any]:
+    with httpx.Client(base_url=server.url, timeout=120) as c:
+        yield c
+
+
+def cli_json(capsys: pytest.CaptureFixture[str], *args: str) -> Any:
+    capsys.readouterr()
+    status = main(list(args))
+    out = capsys.readouterr().out
+    assert status in (0, 1), out
+    return json.loads(out)
+
+
+def same_json(a: Any, b: Any) -> bool:
+    """Equal values and the same key order."""
+    return json.dumps(a) == json.dumps(b)
+
+
+def frame_bytes(world: Path, index: int, kind: str = "images") -> bytes:
+    suffix = ".jpg" if kind == "images" else ".png"
+    return (world / "walk1" / kind / f"{index:06d}{suffix}").read_bytes()
+
+
+def assert_error(reply: Any, status: int, contains: str = "") -> None:
+    assert reply.status_code == status, reply.text
+    body = reply.json()
+    assert list(body) == ["error"] and "\n" not in body["error"] and "Traceback" not in body["error"]
+    assert contains.lower() in body["error"].lower(), body["error"]
+
+
+def test_server_binds_loopback_on_a_free_port(server: ServerThread) -> None:
+    assert server.host == "127.0.0.1" and server.port > 0
+    assert re.fullmatch(r"http://127\.0\.0\.1:\d+", server.url)
+
+
+class TestMaps:
+    def test_list_and_info_as_epg_info(self, client: Any, map_file: Path,
+                                       capsys: pytest.CaptureFixture[str]) -> None:
+        maps = client.get("/api/maps").json()
+        assert maps == [{"name": "small", "nodes": len(load_map(map_file)), "file": str(map_file),
+                         "encoders": {"semantic": "conse", "localization": "color-histogram"},
+                         "scene_cloud": True}]
+        info = client.get("/api/maps/small").json()
+        assert same_json(info, cli_json(capsys, "info", str(map_file), "--json"))
+
+    def test_nodes_and_thumbnails(self, client: Any, map_file: Path) -> None:
+        graph = load_map(map_file)
+        nodes = client.get("/api/maps/small/nodes").json()
+        assert [n["node"] for n in nodes["nodes"]] == list(range(len(graph)))
+        np.testing.assert_allclose([n["position"] for n in nodes["nodes"]], graph.positions, atol=1e-5)
+        np.testing.assert_allclose([n["plan"] for n in nodes["nodes"]], graph.positions[:, :2], atol=1e-5)
+        assert len(nodes["edges"]) == len(graph.edges) > 0
+        reply = client.get("/api/maps/small/nodes/3/image", params={"size": 100})
+        assert reply.status_code == 200 and reply.headers["content-type"] == "image/jpeg"
+        image = cv2.imdecode(np.frombuffer(reply.content, np.uint8), cv2.IMREAD_COLOR)
+        assert max(image.shape[:2]) == 100
+        assert_error(client.get("/api/maps/small/nodes/999/image"), 404, "no node 999")
+        assert_error(client.get("/api/maps/small/nodes/-1/image"), 404, "no node -1")
+        assert_error(client.get("/api/maps/small/nodes/3/image", params={"size": 5000}), 400, "size")
+        assert_error(client.get("/api/maps/small/nodes/..%2F..%2Fetc%2Fpasswd/image"), 404)
+
+
+class TestQuery:
+    def test_text_query_is_the_cli_answer(self, client: Any, map_file: Path,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+        api = client.post("/api/query", json={"map": "small", "text": "a cat", "k": 4}).json()
+        assert same_json(api, cli_json(capsys, "query", str(map_file), "a cat", "-k", "4", "--json"))
+        assert len(api["results"]) == 4 and api["kind"] == "text"
+
+    def test_image_query_finds_the_frame_and_is_the_cli_answer(
+            self, client: Any, map_file: Path, small_world: Path, capsys: pytest.CaptureFixture[str]) -> None:
+        graph = load_map(map_file)
+        node = 5
+        frame = small_world / "walk1" / graph.frame_paths[node]
+        api = client.post("/api/query", data={"k": "3"},
+                          files={"image": ("q.jpg", frame.read_bytes(), "image/jpeg")}).json()
+        assert api["query"] == "q.jpg" and api["kind"] == "image"
+        assert api["results"][0]["node"] == node
+        cli = cli_json(capsys, "query", str(map_file), "--image", str(frame), "-k", "3", "--json")
+        assert same_json(api | {"query": ""}, cli | {"query": ""})
+
+
+class TestAskAndNavigate:
+    def test_cat_is_in_two_places(self, client: Any, map_file: Path,
+                                  capsys: pytest.CaptureFixture[str]) -> None:
+        api = client.post("/api/ask", json={"question": "Where is the cat?"}).json()
+        assert api["query"] == "cat" and api["ambiguous"] and len(api["groups"]) == 2
+        assert same_json(api, cli_json(capsys, "ask", str(map_file), "Where is the cat?", "--json"))
+
+    def test_route_to_a_chosen_group(self, client: Any) -> None:
+        ask = client.post("/api/ask", json={"question": "Where is the cat?"}).json()
+        goal = ask["groups"][1]["representative"]["node"]
+        nav = client.post("/api/navigate", json={"goal": goal, "from": START}).json()
+        assert nav["reachable"] and nav["goal"]["node"] == goal and "alternative" not in nav
+        assert nav["waypoints"][-1]["node"] == goal and nav["length_m"] > 1.0
+
+    def test_text_goal_is_the_cli_answer(self, client: Any, map_file: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+        api = client.post("/api/navigate", json={"goal": "Take me to the sofa",
+                                                 "from": START | {"yaw_deg": 45.0}}).json()
+        cli = cli_json(capsys, "navigate", str(map_file), "Take me to the sofa",
+                       f"--from={START['x']},{START['y']},{START['z']},45", "--json")
+        assert same_json(api, cli)
+
+
+class TestLocate:
+    def test_one_image_and_with_depth(self, client: Any, map_file: Path, small_world: Path,
+                                      capsys: pytest.CaptureFixture[str]) -> None:
+        image = frame_bytes(small_world, 150)
+        simple = client.post("/api/locate", files={"image": ("q.jpg", image, "image/jpeg")}).json()
+        path = small_world / "walk1" / "images" / "000150.jpg"
+        assert same_json(simple, cli_json(capsys, "locate", str(map_file), "--image", str(path), "--json"))
+        icp = client.post("/api/locate", files={"image": ("q.jpg", image, "image/jpeg"),
+                                                "depth": ("d.png", frame_bytes(small_world, 150, "depth"),
+                                                          "image/png")}).json()
+        assert icp["method"] == "icp" and icp["refined"] in (True, False)
+        truth = FolderSequence(small_world / "walk1").frame(150).pose[:3, 3]
+        assert np.linalg.norm(np.array(icp["position"]) - truth) < 0.5
+
+    def test_bundle_with_odometry(self, client: Any, small_world: Path) -> None:
+        seq = FolderSequence(small_world / "walk1")
+        indices = list(range(140, 190, 10))
+        files = [("images", (f"{i}.jpg", frame_bytes(small_world, i), "image/jpeg")) for i in indices]
+        poses = [seq.frame(i).pose.tolist() for i in indices]
+        reply = client.post("/api/locate", data={"poses": json.dumps(poses), "k": "3"}, files=files)
+        answer = reply.json()
+        assert reply.status_code == 200, answer
+        assert answer["method"] == "bundle" and answer["frame"] == "160.jpg" and answer["modes"] >= 1
+        assert np.linalg.norm(np.array(answer["position"]) - seq.frame(160).pose[:3, 3]) < 1.0
+        bad = client.post("/api/locate", data={"poses": json.dumps(poses[:2])}, files=files)
+        assert_error(bad, 400, "5 finite 4x4")
+        assert_error(client.post("/api/locate", files=files), 400, "poses")
+
+
+class TestBadRequests:
+    def test_unknown_map_and_node(self, client: Any) -> None:
+        assert_error(client.get("/api/maps/nope"), 404, "no map named 'nope'")
+        assert_error(client.post("/api/query", json={"map": "nope", "text": "cat"}), 404, "nope")
+        assert_error(client.post("/api/ask", json={"map": "nope", "question": "cat"}), 404, "nope")
+        assert_error(client.post("/api/navigate", json={"goal": 10_000, "from": START}), 404, "no node")
+
+    def test_malformed_bodies(self, client: Any) -> None:
+        assert_error(client.post("/api/query", content=b"{bad", headers={"content-type": "application/json"}),
+                     422, "json")
+        assert_error(client.post("/api/query", json={"text": ""}), 422, "text")
+        assert_error(client.post("/api/query", json={"text": "cat", "k": 0}), 422, "k")
+        assert_error(client.post("/api/query", json={"text": "cat", "evil": 1}), 422, "evil")
+        assert_error(client.post("/api/query", json=["cat"]), 422)
+        assert_error(client.post("/api/ask", json={}), 422, "question")
+        assert_error(client.post("/api/navigate", json={"goal": "sofa"}), 422, "from")
+        assert_error(client.post("/api/navigate", json={"goal": 1.5, "from": START}), 422, "goal")
+        assert_error(client.post("/api/navigate", json={"goal": "sofa", "from": {"x": "a"}}), 422)
+        assert_error(client.post("/api/locate", json={"image": "x"}), 400, "multipart")
+        assert_error(client.post("/api/query", data={"text": "cat"}), 422, "json")  # urlencoded, not JSON
+        assert_error(client.post("/api/query", files={"k": (None, "3")}), 400, "image")
+        many = client.post("/api/query", data={"k": "many"}, files={"image": ("a.jpg", b"x")})
+        assert_error(many, 400, "k")
+        assert client.get("/api/nothing").status_code == 404
+
+    def test_bad_images(self, client: Any, small_world: Path) -> None:
+        assert_error(client.post("/api/query", files={"image": ("x.jpg", b"not an image", "image/jpeg")}),
+                     400, "cannot decode")
+        assert_error(client.post("/api/locate", files={"image": ("x.png", b"", "image/png")}), 400, "decode")
+        colour_as_depth = {"image": ("q.jpg", frame_bytes(small_world, 1), "image/jpeg"),
+                           "depth": ("d.jpg", frame_bytes(small_world, 1), "image/jpeg")}
+        assert_error(client.post("/api/locate", files=colour_as_depth), 400, "one channel")
+        assert_error(client.post("/api/locate", data={"method": "bundle"},
+                                 files={"image": ("q.jpg", frame_bytes(small_world, 1))}), 400, "bundle")
+
+    def test_uploads_are_limited(self, client: Any) -> None:
+        big = b"\xff" * 21_000_000
+        assert_error(client.post("/api/query", files={"image": ("big.jpg", big, "image/jpeg")}), 413, "20 MB")
+
+        def chunks() -> Iterator[bytes]:
+            for _ in range(22):
+                yield b"x" * 1_000_000
+
+        streamed = client.post("/api/query", content=chunks(), headers={"content-type": "application/json"})
+        assert_error(streamed, 413, "upload limit")
+
+
+class TestSafety:
+    def test_token_on_every_api_call(self, service: MapService) -> None:
+        with ServerThread(service, token="s3cret") as running, httpx.Client(base_url=running.url) as c:
+            assert_error(c.get("/api/maps"), 401, "bearer")
+            assert c.get("/api/maps").headers["www-authenticate"] == "Bearer"
+            assert_error(c.get("/api/maps", headers={"Authorization": "Bearer wrong"}), 401)
+            assert_error(c.post("/api/query", json={"text": "cat"}, headers={"Authorization": "s3cret"}), 401)
+            ok = c.get("/api/maps", headers={"Authorization": "Bearer s3cret"})
+            assert ok.status_code == 200 and ok.json()[0]["name"] == "small"
+            assert c.get("/").status_code == 200
+
+    def test_exposure_rule(self) -> None:
+        check_exposure("127.0.0.1", None, False)
+        check_exposure("::1", None, False)
+        check_exposure("localhost", None, False)
+        check_exposure("0.0.0.0", "tok", False)
+        check_exposure("0.0.0.0", None, True)
+        for host, token, no_auth in (("0.0.0.0", None, False), ("192.168.1.5", None, False),
+                                     ("0.0.0.0", "", False), ("0.0.0.0", "t", True)):
+            with pytest.raises(EpgError):
+                check_exposure(host, token, no_auth)
+
+    def test_cli_refuses_an_open_host_in_one_line(self, map_file: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+        assert main(["serve", str(map_file), "--host", "0.0.0.0"]) == 2
+        err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+        assert len(err) == 1 and "--token" in err[0] and "--no-auth" in err[0]
+
+    def test_map_names(self, tmp_path: Path) -> None:
+        expect = {"rk": Path("a/rk.epg"), "fox": Path("b/x.epg")}
+        assert parse_map_specs(["a/rk.epg", "fox=b/x.epg"]) == expect
+        with pytest.raises(EpgError, match="two maps"):
+            parse_map_specs(["a/rk.epg", "b/rk.epg"])
+
+    def test_page_and_openapi(self, client: Any) -> None:
+        page = client.get("/")
+        assert page.status_code == 200 and "default-src 'self'" in page.headers["content-security-policy"]
+        for asset in re.findall(r'(?:src|href)="(/static/[^"]+)"', page.text):
+            assert client.get(asset).status_code == 200
+        assert "innerHTML" not in client.get("/static/app.js").text
+        schema = client.get("/openapi.json").json()
+        assert {"/api/query", "/api/ask", "/api/navigate", "/api/locate", "/api/maps",
+                "/api/maps/{name}", "/api/maps/{name}/nodes", "/api/maps/{name}/nodes/{node}/image"} <= set(
+            schema["paths"])
+        assert "multipart/form-data" in schema["paths"]["/api/query"]["post"]["requestBody"]["content"]
+        assert client.get("/docs").status_code == 200
+
+
+@pytest.mark.slow
+def test_cli_serves_until_interrupted(map_file: Path) -> None:
+    command = [sys.executable, "-m", "epg.cli.main", "serve", f"kitchen={map_file}", "--port", "0"]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = process.stdout.readline() if process.stdout else ""
+        match = re.search(r"http://127\.0\.0\.1:\d+", line)
+        assert match, line + (process.stderr.read() if process.stderr else "")
+        reply = httpx.post(match.group(0) + "/api/query", json={"map": "kitchen", "text": "a cat"},
+                           timeout=60)
+        assert reply.status_code == 200 and reply.json()["results"]
+        process.send_signal(2)
+        assert process.wait(timeout=30) == 0
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(find_chromium() is None, reason="Chromium not installed (apt-get install chromium)")
+def test_web_app_asks_chooses_and_draws_the_route(server: ServerThread, tmp_path: Path) -> None:
+    """Type the question, press Enter, see two groups, click one, see the route; no console
+    error and no request beyond the server. EPG_SCREENSHOT=PATH keeps the screenshot."""
+    png = tmp_path / "serve.png"
+    with BrowserPage(png, width=1360, height=900, timeout_s=120, allow=(server.url + "/",)) as page:
+        assert page.open(server.url + "/")
+        assert page.wait_for("document.querySelectorAll('#plan circle.node').length > 10", 60)
+        assert page.evaluate("document.activeElement.id") == "question"
+        page.type_text("Where is the cat?")
+        page.press("Enter")
+        assert page.wait_for("document.querySelectorAll('.group-card').length > 0", 90)
+        assert page.evaluate("document.querySelectorAll('.group-card').length") == 2
+        assert "Which one?" in page.evaluate("document.getElementById('answer-title').textContent")
+        assert page.wait_for("document.querySelectorAll('.group-card img[src^=\"blob:\"]').length == 2", 30)
+        assert page.click(".group-card:nth-child(2)")
+        assert page.wait_for("document.querySelector('#route') !== null", 60)
+        route = page.evaluate("document.querySelector('#route').getAttribute('points').split(' ').length")
+        assert route >= 2
+        info = page.evaluate("document.getElementById('route-info').textContent")
+        assert re.search(r"Route to node \d+: \d+\.\d\d m", info), info
+        assert page.wait_for("document.querySelectorAll('#results img[src^=\"blob:\"]').length > 0", 30)
+        page.pump(0.5)
+        page.screenshot()
+    result = page.result
+    assert result.console_errors == []
+    assert result.network_requests == []
+    image = cv2.imread(str(png))
+    assert image.shape[:2] == (900, 1360) and image.std() > 20
+    keep = os.environ.get("EPG_SCREENSHOT")
+    if keep:
+        shutil.copyfile(png, keep)
