@@ -20,6 +20,9 @@ from epg.geometry.poses import pose_yaw_pitch
 from epg.graph.epg import STORED_INDEX_PREFIX, EmbeddingPoseGraph
 from epg.tasks.index import DEFAULT_NPROBE, EmbeddingIndex, IndexKind
 
+TEXT_CACHE = 256
+"""Text embeddings a `MapSearch` keeps (the oldest is dropped first)."""
+
 
 @dataclass(frozen=True)
 class QueryHit:
@@ -50,6 +53,7 @@ class MapSearch:
         self.nprobe = nprobe
         self._encoders: dict[str, Encoder] = dict(encoders or {})
         self._indexes: dict[str, EmbeddingIndex] = {}
+        self._texts: dict[str, NDArray[np.float32]] = {}
         yaw, pitch = pose_yaw_pitch(graph.poses, graph.grid.up) if len(graph) else ([], [])
         self._yaw_deg = np.degrees(np.asarray(yaw))
         self._pitch_deg = np.degrees(np.asarray(pitch))
@@ -87,11 +91,19 @@ class MapSearch:
                 for ids, scores in zip(result.ids.tolist(), result.scores.tolist())]
 
     def text_embedding(self, text: str) -> NDArray[np.float32]:
-        """`text` in the map's semantic space [1, d] (a clear error without a text tower)."""
+        """`text` in the map's semantic space [1, d] (a clear error without a text tower).
+        The last TEXT_CACHE texts are kept: `ask` scores a text twice, a client often repeats it."""
+        cached = self._texts.get(text)
+        if cached is not None:
+            return cached.copy()
         encoder = self.encoder("semantic")
         if not encoder.supports_text:
             raise EncoderError(f"the map's semantic encoder '{encoder.name}' cannot embed text")
-        return encoder.encode_text([text])
+        embedding = encoder.encode_text([text])
+        self._texts[text] = embedding
+        while len(self._texts) > TEXT_CACHE:
+            self._texts.pop(next(iter(self._texts)))
+        return embedding.copy()
 
     def text(self, text: str, k: int = 5) -> list[QueryHit]:
         """Nodes whose images best match `text` (semantic embeddings)."""
