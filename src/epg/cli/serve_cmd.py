@@ -29,6 +29,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--max-upload-mb", type=float, default=20.0, metavar="MB",
                    help="largest request body, e.g. an uploaded image (20)")
     p.add_argument("--device", default=None, help="torch device for the encoders (auto)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads per encoder call (1: a request per core; 0: torch's default)")
     p.add_argument("--log-level", default="warning",
                    choices=["critical", "error", "warning", "info", "debug"], help="log level (warning)")
     return p
@@ -49,7 +51,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         serve(parse_map_specs(args.maps), host=args.host, port=args.port, token=args.token,
               no_auth=args.no_auth, max_upload_mb=args.max_upload_mb, device=args.device,
-              log_level=args.log_level, announce=lambda line: print(line, flush=True))
+              log_level=args.log_level, announce=lambda line: print(line, flush=True),
+              threads=args.threads or None)
     except KeyboardInterrupt:  # uvicorn shut down cleanly, then re-raised Ctrl-C / SIGTERM
         print("epg serve: stopped", file=sys.stderr)
     return 0

@@ -24,6 +24,21 @@ DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
 
 
+DEFAULT_THREADS = 1
+"""A request's encoding runs on one core: requests to one map take turns anyway, and on a
+loaded 2-core machine one torch thread encoded a text 3-20x faster than two (bench_serve)."""
+
+
+def set_torch_threads(threads: int) -> None:
+    if threads < 1:
+        raise EpgError(f"--threads must be at least 1, got {threads}")
+    try:
+        import torch
+    except ImportError:
+        return
+    torch.set_num_threads(threads)
+
+
 def is_loopback(host: str) -> bool:
     if host == "localhost":
         return True
@@ -55,11 +70,15 @@ def _config(service: MapService, host: str, port: int, token: str | None, max_up
 
 def serve(maps: Mapping[str, str | Path], host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
           token: str | None = None, no_auth: bool = False, max_upload_mb: float = DEFAULT_MAX_UPLOAD_MB,
-          device: str | None = None, log_level: str = "warning", announce: Any = print) -> None:
-    """Load `maps` ({name: path}) and answer until Ctrl-C."""
+          device: str | None = None, log_level: str = "warning", announce: Any = print,
+          threads: int | None = DEFAULT_THREADS) -> None:
+    """Load `maps` ({name: path}) and answer until Ctrl-C. `threads`: torch threads per
+    encoder call in this process (None: torch's default)."""
     import uvicorn
 
     check_exposure(host, token, no_auth)
+    if threads is not None:
+        set_torch_threads(threads)
     service = MapService(maps, device=device)
     server = uvicorn.Server(_config(service, host, port, token, max_upload_mb, log_level))
     sock = listening_socket(host, port)
