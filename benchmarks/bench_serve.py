@@ -142,7 +142,8 @@ def main() -> None:
           "loaded, warmed)")
 
     def text(client: httpx.Client, i: int) -> httpx.Response:
-        return client.post("/api/query", json={"text": TEXTS[i % len(TEXTS)], "k": 5})
+        # a new text each time: the server keeps recent text embeddings, which would hide the encoder
+        return client.post("/api/query", json={"text": f"{TEXTS[i % len(TEXTS)]} {i}", "k": 5})
 
     def image(client: httpx.Client, i: int) -> httpx.Response:
         return client.post("/api/query", data={"k": "5"},
@@ -153,10 +154,10 @@ def main() -> None:
         if kind == 0:
             return image(client, i)
         if kind == 1:
-            return client.post("/api/ask", json={"question": QUESTIONS[i % len(QUESTIONS)]})
+            return client.post("/api/ask", json={"question": f"{QUESTIONS[i % len(QUESTIONS)]} {i}"})
         if kind == 2:
             p = graph.positions[i % nodes]
-            return client.post("/api/navigate", json={"goal": TEXTS[i % len(TEXTS)],
+            return client.post("/api/navigate", json={"goal": f"{TEXTS[i % len(TEXTS)]} {i}",
                                                       "from": {"x": p[0], "y": p[1], "z": p[2]}})
         if kind == 3:
             return client.get(f"/api/maps/{map_path.stem}/nodes/{i % nodes}/image", params={"size": 160})

@@ -161,12 +161,6 @@ function drawPlan() {
     const t = svg("title", {}, c);
     t.textContent = "node " + n.node + " " + poseText(n);
   }
-  state.groups.forEach((g, i) => {
-    const [x, y] = P(nodes[g.representative.node]);
-    svg("circle", { cx: x, cy: y, r: s * 1.1, class: "group-mark", "stroke-width": s * 0.2 }, plan);
-    const label = svg("text", { x, y, class: "label", "font-size": s * 1.3 }, plan);
-    label.textContent = String(i + 1);
-  });
   if (state.goal !== null) {
     const [x, y] = P(nodes[state.goal]);
     svg("circle", { id: "goal-mark", cx: x, cy: y, r: s * 1.1, class: "goal", "stroke-width": s * 0.25 }, plan);
@@ -175,6 +169,13 @@ function drawPlan() {
     const [x, y] = [state.start.plan[0], -state.start.plan[1]];
     svg("circle", { id: "start-mark", cx: x, cy: y, r: s * 1.0, class: "start", "stroke-width": s * 0.25 }, plan);
   }
+  state.groups.forEach((g, i) => {
+    const [nx, ny] = P(nodes[g.representative.node]);
+    const [x, y] = [nx + s * 1.6, ny - s * 1.6];  // beside the node, clear of start and goal marks
+    svg("circle", { cx: x, cy: y, r: s * 1.1, class: "group-mark", "stroke-width": s * 0.2 }, plan);
+    const label = svg("text", { x, y, class: "label", "font-size": s * 1.3 }, plan);
+    label.textContent = String(i + 1);
+  });
   const bar = Math.max(0.5, Math.pow(10, Math.floor(Math.log10(w / 5))));
   const bx = minX + pad * 0.4, by = maxY - pad * 0.35;
   svg("line", { x1: bx, y1: by, x2: bx + bar, y2: by, class: "scale", "stroke-width": s * 0.2 }, plan);
