@@ -34,6 +34,9 @@ import numpy as np
 TEXTS = ["a coffee machine", "a kettle", "a microwave", "a refrigerator", "a sink", "a toaster",
          "a dining table", "a coffee mug", "a dishwasher", "a stove", "a cabinet", "a bottle"]
 QUESTIONS = ["Where is the kettle?", "Where is the coffee machine?", "Where is my mug?"]
+SERIAL = itertools.count()
+"""Numbers that make each text new: the server keeps recent text embeddings, which would hide
+the encoder's time."""
 
 
 def rss_mb(pid: int) -> float:
@@ -69,8 +72,9 @@ def image_files(graph_root: Path, count: int) -> list[bytes]:
     return [f.read_bytes() for f in frames[::step][:count]]
 
 
-def start_server(map_path: Path) -> tuple[subprocess.Popen[str], str]:
-    command = [sys.executable, "-m", "epg.cli.main", "serve", str(map_path), "--port", "0"]
+def start_server(map_path: Path, threads: int) -> tuple[subprocess.Popen[str], str]:
+    command = [sys.executable, "-m", "epg.cli.main", "serve", str(map_path), "--port", "0",
+               "--threads", str(threads)]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, text=True)
     line = process.stdout.readline() if process.stdout else ""
     match = re.search(r"http://127\.0\.0\.1:\d+", line)
@@ -125,6 +129,8 @@ def main() -> None:
     parser.add_argument("--image", type=int, default=40, help="image queries per setting (40)")
     parser.add_argument("--soak", type=int, default=1000, help="requests in the soak (1000)")
     parser.add_argument("--cold-runs", type=int, default=3, help="cold CLI runs per query kind (3)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="the server's --threads (1; 0: torch's default)")
     args = parser.parse_args()
     map_path = args.map or build_map(args.work)
     from epg.graph.storage import load_map
@@ -137,13 +143,12 @@ def main() -> None:
           f"{ {m: e['name'] for m, e in graph.encoders.items()} }; {os.cpu_count()} CPUs")
 
     t0 = time.perf_counter()
-    process, url = start_server(map_path)
-    print(f"server {url} (pid {process.pid}) ready in {time.perf_counter() - t0:.1f} s (maps and encoders "
-          "loaded, warmed)")
+    process, url = start_server(map_path, args.threads)
+    print(f"server {url} (pid {process.pid}, --threads {args.threads}) ready in "
+          f"{time.perf_counter() - t0:.1f} s (maps and encoders loaded, warmed)")
 
     def text(client: httpx.Client, i: int) -> httpx.Response:
-        # a new text each time: the server keeps recent text embeddings, which would hide the encoder
-        return client.post("/api/query", json={"text": f"{TEXTS[i % len(TEXTS)]} {i}", "k": 5})
+        return client.post("/api/query", json={"text": f"{TEXTS[i % len(TEXTS)]} {next(SERIAL)}", "k": 5})
 
     def image(client: httpx.Client, i: int) -> httpx.Response:
         return client.post("/api/query", data={"k": "5"},
@@ -154,10 +159,11 @@ def main() -> None:
         if kind == 0:
             return image(client, i)
         if kind == 1:
-            return client.post("/api/ask", json={"question": f"{QUESTIONS[i % len(QUESTIONS)]} {i}"})
+            question = f"{QUESTIONS[i % len(QUESTIONS)]} {next(SERIAL)}"
+            return client.post("/api/ask", json={"question": question})
         if kind == 2:
             p = graph.positions[i % nodes]
-            return client.post("/api/navigate", json={"goal": f"{TEXTS[i % len(TEXTS)]} {i}",
+            return client.post("/api/navigate", json={"goal": f"{TEXTS[i % len(TEXTS)]} {next(SERIAL)}",
                                                       "from": {"x": p[0], "y": p[1], "z": p[2]}})
         if kind == 3:
             return client.get(f"/api/maps/{map_path.stem}/nodes/{i % nodes}/image", params={"size": 160})
