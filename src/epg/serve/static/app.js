@@ -171,9 +171,9 @@ function drawPlan() {
   }
   state.groups.forEach((g, i) => {
     const [nx, ny] = P(nodes[g.representative.node]);
-    const [x, y] = [nx + s * 1.6, ny - s * 1.6];  // beside the node, clear of start and goal marks
-    svg("circle", { cx: x, cy: y, r: s * 1.1, class: "group-mark", "stroke-width": s * 0.2 }, plan);
-    const label = svg("text", { x, y, class: "label", "font-size": s * 1.3 }, plan);
+    const [x, y] = [nx + s * 2.2, ny - s * 2.2];  // beside the node, clear of start and goal marks
+    svg("circle", { cx: x, cy: y, r: s * 1.5, class: "group-mark", "stroke-width": s * 0.25 }, plan);
+    const label = svg("text", { x, y, class: "label", "font-size": s * 2 }, plan);
     label.textContent = String(i + 1);
   });
   const bar = Math.max(0.5, Math.pow(10, Math.floor(Math.log10(w / 5))));
