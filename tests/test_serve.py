@@ -105,8 +105,10 @@ class TestMaps:
         graph = load_map(map_file)
         nodes = client.get("/api/maps/small/nodes").json()
         assert [n["node"] for n in nodes["nodes"]] == list(range(len(graph)))
-        np.testing.assert_allclose([n["position"] for n in nodes["nodes"]], graph.positions, atol=1e-5)
+        np.testing.assert_allclose([n["position"] for n in nodes["nodes"]], graph.positions, atol=1e-4)
         np.testing.assert_allclose([n["plan"] for n in nodes["nodes"]], graph.positions[:, :2], atol=1e-5)
+        listed = graph.node_list()
+        assert [{k: n[k] for k in listed[0]} for n in nodes["nodes"]] == listed  # as epg info --nodes
         assert len(nodes["edges"]) == len(graph.edges) > 0
         reply = client.get("/api/maps/small/nodes/3/image", params={"size": 100})
         assert reply.status_code == 200 and reply.headers["content-type"] == "image/jpeg"

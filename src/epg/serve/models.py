@@ -66,10 +66,14 @@ class MapInfo(BaseModel):
 
 
 class NodeEntry(BaseModel):
+    """A node as `epg info --nodes` lists it, with its top-down coordinates."""
+
     node: int
     position: list[float]
     yaw_deg: float
     pitch_deg: float
+    timestamp: float
+    sequence: str | int
     frame: str
     plan: list[float]
     """Top-down coordinates (metres) on the map's horizontal plane."""

@@ -42,16 +42,15 @@ def map_answer(graph: EmbeddingPoseGraph, path: str | Path) -> dict[str, Any]:
 
 
 def nodes_answer(search: MapSearch) -> dict[str, Any]:
-    """Every node's pose (and its top-down `plan` coordinates on the map's horizontal plane,
-    metres) and every edge, for drawing the map."""
+    """Every node as `epg info --nodes` lists it, plus its top-down `plan` coordinates and
+    viewing direction on the map's horizontal plane (metres), and every edge: for drawing."""
     graph = search.graph
     e1, e2 = horizontal_basis(graph.grid.up)
-    plan = graph.positions @ np.stack([e1, e2], axis=1)
-    direction = graph.directions @ np.stack([e1, e2], axis=1)
-    nodes = [{"node": h.node, "position": list(h.position), "yaw_deg": h.yaw_deg, "pitch_deg": h.pitch_deg,
-              "frame": h.frame, "plan": [float(plan[i, 0]), float(plan[i, 1])],
-              "plan_direction": [float(direction[i, 0]), float(direction[i, 1])]}
-             for i, h in enumerate(search.hit(n, 0.0) for n in range(len(graph)))]
+    basis = np.stack([e1, e2], axis=1)
+    plan, direction = graph.positions @ basis, graph.directions @ basis
+    nodes = [entry | {"plan": [float(plan[i, 0]), float(plan[i, 1])],
+                      "plan_direction": [float(direction[i, 0]), float(direction[i, 1])]}
+             for i, entry in enumerate(graph.node_list())]
     edges = [{"a": int(a), "b": int(b), "kind": EDGE_KINDS.get(int(k), str(k)), "length_m": float(length)}
              for (a, b), k, length in zip(graph.edges.tolist(), graph.edge_kind.tolist(),
                                           graph.edge_length.tolist())]
