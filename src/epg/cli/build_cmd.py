@@ -55,6 +55,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="a vocabulary from 'epg fit-vocab' for the localization encoder")
     p.add_argument("--device", default=None, help="torch device for the encoders (auto)")
     p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--codec", default=None, metavar="opqM|pqM",
+                   help="store the embeddings as product-quantised codes, M bytes per modality "
+                        "(e.g. opq64; see 'epg compress')")
+    p.add_argument("--keep-fp16", action="store_true", help="with --codec: keep fp16 beside the codes")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_reader_options(p)
     return p
@@ -71,7 +75,8 @@ def run(args: argparse.Namespace) -> int:
         scene_cloud=args.scene_cloud, vocab=args.vocab, device=args.device, batch_size=args.batch_size,
         progress=not args.quiet, log=log, info=lambda m: print(m, file=sys.stderr),
         dl=args.dl, dtheta_deg=args.dtheta_deg, dphi_deg=args.dphi_deg,
-        min_revisit_s=args.min_revisit_s, policy=args.policy, reader_options=reader_options(args))
+        min_revisit_s=args.min_revisit_s, policy=args.policy, reader_options=reader_options(args),
+        codec=args.codec, keep_fp16=args.keep_fp16)
     graph, report = result.graph, result.report
     stats = graph.build["stats"]
     timing = ", ".join(f"{m} {report.encode_s[m]:.1f} s" for m in report.encode_s)

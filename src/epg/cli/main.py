@@ -33,6 +33,7 @@ COMMANDS = [
     "epg.cli.view_cmd",
     "epg.cli.serve_cmd",
     "epg.cli.index_cmd",
+    "epg.cli.compress_cmd",
     "epg.cli.eval_cmd",
     "epg.cli.locate_cmd",
     "epg.cli.fit_vocab_cmd",

@@ -1,12 +1,23 @@
-"""`epg query MAP "TEXT"` or `epg query MAP --image PATH`: the nodes that best match."""
+"""`epg query MAP... "TEXT"` or `epg query MAP... --image PATH`: the nodes that best match.
+
+With several maps (one per building or drive) the answers are merged by score and each hit
+names its map."""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import Any
 
 from epg.cli.args import existing_path, print_json
-from epg.cli.search_args import add_search_options, hit_line, open_search, save_grid
+from epg.cli.search_args import (
+    add_search_options,
+    hit_line,
+    map_hit_line,
+    open_multi_search,
+    open_search,
+    save_grid,
+)
 from epg.data.frame import read_rgb
 from epg.errors import EpgError
 from epg.tasks.answers import query_answer
@@ -14,8 +25,9 @@ from epg.tasks.answers import query_answer
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
     p = sub.add_parser("query", help="ask a map in words or with a picture", description=__doc__)
-    add_search_options(p)
-    p.add_argument("text", nargs="?", help="what to look for (semantic embeddings)")
+    add_search_options(p, several=True)
+    p.add_argument("text", nargs="?", help="what to look for (semantic embeddings); the last "
+                   "positional argument unless --image is given")
     p.add_argument("--image", type=existing_path, metavar="PATH",
                    help="an image to look for instead (localization embeddings)")
     p.add_argument("--modality", choices=["localization", "semantic"], default="localization",
@@ -24,8 +36,13 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    if (args.text is None) == (args.image is None):
+    maps = list(args.maps) + ([] if args.text is None else [args.text])
+    text = None if args.image is not None else (str(maps.pop()) if len(maps) > 1 else None)
+    if (text is None) == (args.image is None):
         raise EpgError("give either a TEXT query or --image PATH")
+    args.text, args.map = text, maps[0]
+    if len(maps) > 1:
+        return run_several(args, [Path(m) for m in maps])
     search = open_search(args)
     if args.image is not None:
         hits = search.image(read_rgb(args.image), args.k, args.modality)
@@ -42,4 +59,27 @@ def run(args: argparse.Namespace) -> int:
         print(f"{what}: {len(hits)} results")
         for rank, hit in enumerate(hits, 1):
             print(hit_line(rank, hit))
+    return 0
+
+
+def run_several(args: argparse.Namespace, maps: list[Path]) -> int:
+    """One ranking over several maps, each hit naming its map."""
+    if args.save_grid:
+        raise EpgError("--save-grid takes one map")
+    search = open_multi_search(args, maps)
+    if args.image is not None:
+        hits = search.image(read_rgb(args.image), args.k, args.modality)
+        query, modality = str(args.image), args.modality
+    else:
+        hits = search.text(args.text, args.k)
+        query, modality = args.text, "semantic"
+    if args.json:
+        print_json({"query": query, "kind": "image" if args.image is not None else "text",
+                    "modality": modality, "maps": list(search.searches),
+                    "results": [h.to_json() for h in hits]})
+    else:
+        what = f"image {args.image}" if args.image is not None else f'"{args.text}"'
+        print(f"{what}: {len(hits)} results from {len(maps)} maps")
+        for rank, hit in enumerate(hits, 1):
+            print(map_hit_line(rank, hit))
     return 0

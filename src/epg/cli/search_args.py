@@ -9,12 +9,16 @@ from pathlib import Path
 from epg.cli.args import output_path
 from epg.graph.storage import load_map
 from epg.tasks.index import DEFAULT_NPROBE, INDEX_KINDS
-from epg.tasks.query import MapSearch, QueryHit
+from epg.tasks.query import MapHit, MapSearch, MultiMapSearch, QueryHit
 from epg.viz.sheet import contact_sheet, read_image_or_none, write_image
 
 
-def add_search_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("map", type=Path, metavar="MAP.epg")
+def add_search_options(p: argparse.ArgumentParser, several: bool = False) -> None:
+    """`several`: the positional `maps` takes one or more map files (multi-map commands)."""
+    if several:
+        p.add_argument("maps", type=Path, nargs="+", metavar="MAP.epg")
+    else:
+        p.add_argument("map", type=Path, metavar="MAP.epg")
     p.add_argument("-k", type=int, default=5, help="number of results (5)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--save-grid", type=output_path, metavar="IMAGE",
@@ -28,6 +32,10 @@ def add_search_options(p: argparse.ArgumentParser) -> None:
 
 def open_search(args: argparse.Namespace) -> MapSearch:
     return MapSearch(load_map(args.map), device=args.device, index_kind=args.index, nprobe=args.nprobe)
+
+
+def open_multi_search(args: argparse.Namespace, maps: list[Path]) -> MultiMapSearch:
+    return MultiMapSearch.open(maps, device=args.device, index_kind=args.index, nprobe=args.nprobe)
 
 
 def save_grid(search: MapSearch, hits: list[QueryHit], path: Path, data_root: Path | None,
@@ -45,3 +53,7 @@ def hit_line(rank: int, hit: QueryHit) -> str:
     x, y, z = hit.position
     return (f"{rank:>3}. node {hit.node:<6} score {hit.score:.4f}  at ({x:.2f}, {y:.2f}, {z:.2f}) "
             f"yaw {hit.yaw_deg:6.1f} pitch {hit.pitch_deg:5.1f}  {hit.frame}")
+
+
+def map_hit_line(rank: int, hit: MapHit) -> str:
+    return f"{hit_line(rank, hit.hit)}  [{hit.map}]"

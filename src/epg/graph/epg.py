@@ -13,6 +13,7 @@ from epg.errors import MapFileError
 from epg.geometry.camera import Intrinsics
 from epg.geometry.grid import GridConfig
 from epg.geometry.poses import pose_yaw_pitch
+from epg.graph.codec import PQCodec
 
 EDGE_TRAVERSAL = 0
 """Consecutive stored nodes of one sequence: the camera really moved between them."""
@@ -64,9 +65,14 @@ class EmbeddingPoseGraph:
     extras: dict[str, NDArray[Any]] = field(default_factory=dict)
     """Optional arrays stored with the map, e.g. `scene_points` [M, 3] float32."""
     software: str = ""
+    codes: dict[str, NDArray[np.uint8]] = field(default_factory=dict)
+    """Modality -> [N, code_size] product-quantised embeddings (beside or instead of fp16)."""
+    codecs: dict[str, PQCodec] = field(default_factory=dict)
+    """Modality -> the codec of `codes[modality]` (trained on this map's embeddings)."""
 
     def __post_init__(self) -> None:
         self.validate()
+        self._decoded: dict[str, NDArray[np.float16]] = {}
 
     def __len__(self) -> int:
         return int(self.poses.shape[0])
@@ -83,10 +89,21 @@ class EmbeddingPoseGraph:
     def directions(self) -> NDArray[np.float64]:
         return self.poses[:, :3, 2]
 
+    @property
+    def modalities(self) -> list[str]:
+        """Modalities with embeddings, stored as fp16, as codes, or both."""
+        return sorted(set(self.embeddings) | set(self.codes))
+
     def embedding(self, modality: str) -> NDArray[np.float16]:
-        """The [N, d] embeddings of `modality`; a clear error when the map has none."""
+        """The [N, d] embeddings of `modality` (decoded from its codes when the map keeps no
+        fp16); a clear error when the map has none."""
+        if modality not in self.embeddings and modality in self.codes:
+            if modality not in self._decoded:
+                self._decoded[modality] = self.codecs[modality].decode(
+                    self.codes[modality], np.float16)
+            return self._decoded[modality]
         if modality not in self.embeddings:
-            have = ", ".join(sorted(self.embeddings)) or "none"
+            have = ", ".join(self.modalities) or "none"
             raise MapFileError(f"map has no {modality} embeddings (it has: {have}); "
                                f"rebuild it with --{modality} ENCODER")
         return self.embeddings[modality]
@@ -125,6 +142,17 @@ class EmbeddingPoseGraph:
             if described is not None and int(described) != emb.shape[1]:
                 raise MapFileError(f"{modality} embeddings are {emb.shape[1]}-d but the encoder "
                                    f"'{self.encoders[modality].get('name')}' gives {described}-d")
+        for modality, code in self.codes.items():
+            codec = self.codecs.get(modality)
+            if codec is None:
+                raise MapFileError(f"{modality} codes have no codec")
+            if code.dtype != np.uint8 or code.shape != (n, codec.code_size):
+                raise MapFileError(f"{modality} codes are {code.dtype} {code.shape}, expected "
+                                   f"uint8 ({n}, {codec.code_size})")
+            described = self.encoders.get(modality, {}).get("dim")
+            if described is not None and int(described) != codec.dim:
+                raise MapFileError(f"{modality} codec is for {codec.dim}-d vectors but the encoder "
+                                   f"'{self.encoders[modality].get('name')}' gives {described}-d")
         e = self.edges.shape[0]
         if self.edges.shape != (e, 2) or self.edge_kind.shape != (e,) or self.edge_length.shape != (e,):
             raise MapFileError("edge arrays disagree in length")
@@ -136,7 +164,8 @@ class EmbeddingPoseGraph:
     def node_table_bytes(self) -> int:
         """Bytes of the per-node arrays: poses, keys, times, frame refs, scores, embeddings."""
         arrays: list[NDArray[Any]] = [self.poses[:, :3, :].astype(np.float64), self.keys, self.timestamps,
-                  self.frame_index, self.sequence, self.scores, *self.embeddings.values()]
+                  self.frame_index, self.sequence, self.scores, *self.embeddings.values(),
+                  *self.codes.values()]
         from epg.graph.storage import path_affixes
 
         prefix, suffix = path_affixes(self.frame_paths)
@@ -148,7 +177,8 @@ class EmbeddingPoseGraph:
         return int(self.edges.nbytes + self.edge_kind.nbytes + self.edge_length.nbytes)
 
     def model_state_bytes(self) -> int:
-        return int(sum(a.nbytes for s in self.encoder_state.values() for a in s.values()))
+        return int(sum(a.nbytes for s in self.encoder_state.values() for a in s.values())
+                   + sum(c.state_bytes for c in self.codecs.values()))
 
     def extras_bytes(self) -> int:
         return int(sum(a.nbytes for a in self.extras.values()))
@@ -169,7 +199,8 @@ class EmbeddingPoseGraph:
             encoders=self.encoders, encoder_state=self.encoder_state,
             edges=remap[self.edges[keep]].astype(np.int32), edge_kind=self.edge_kind[keep],
             edge_length=self.edge_length[keep], sequences=self.sequences, build=self.build,
-            extras=self.extras, software=self.software)
+            extras=self.extras, software=self.software,
+            codes={m: c[nodes] for m, c in self.codes.items()}, codecs=self.codecs)
 
     def node_list(self) -> list[dict[str, Any]]:
         """Every node as `epg info --nodes` prints it: id, position, yaw and pitch (degrees, about
@@ -208,5 +239,7 @@ class EmbeddingPoseGraph:
                           for s in self.sequences],
             "build": {k: v for k, v in self.build.items() if k != "stats"} | {"stats": stats},
             "extras": {k: list(v.shape) for k, v in self.extras.items()},
+            "codecs": {m: c.record() | {"fp16_kept": m in self.embeddings}
+                       for m, c in self.codecs.items()},
             "software": self.software,
         }

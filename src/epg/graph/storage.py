@@ -7,8 +7,11 @@ Layout: safetensors tensors plus a JSON document in the header metadata under th
   `node/path_bytes` uint8 [B] + `node/path_end` int32 [N] (UTF-8 frame paths, concatenated)
 - `embedding/<modality>` float16 [N, d]
 - `edge/index` int32 [E, 2], `edge/kind` uint8 [E], `edge/length` float32 [E]
+- `code/<modality>` uint8 [N, code_size]: product-quantised embeddings (`epg.graph.codec`),
+  beside or instead of `embedding/<modality>`; `codec/<modality>/<name>`: the codec's arrays
 - `state/<modality>/<name>`: fitted encoder arrays; `extra/<name>`: optional arrays
-- metadata `epg`: format name and version, software version, grid, encoders, sequences, build.
+- metadata `epg`: format name and version, software version, grid, encoders, codecs (one
+  record per coded modality, checked on load), sequences, build.
 
 Writes go to a hidden temporary file beside the target, then `os.replace`, so a crash or an
 interrupt never leaves a partial map under the target name. The file contains no wall-clock
@@ -30,6 +33,7 @@ from safetensors.numpy import save_file
 from epg import __version__
 from epg.errors import MapFileError
 from epg.geometry.grid import GridConfig
+from epg.graph.codec import PQCodec
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.io.atomic import atomic_output
 
@@ -75,6 +79,10 @@ def _tensors(graph: EmbeddingPoseGraph, affixes: tuple[str, str]) -> dict[str, N
     }
     for modality, emb in graph.embeddings.items():
         tensors[f"embedding/{modality}"] = np.ascontiguousarray(emb, dtype=np.float16)
+    for modality, codes in graph.codes.items():
+        tensors[f"code/{modality}"] = np.ascontiguousarray(codes, dtype=np.uint8)
+        for name, array in graph.codecs[modality].state().items():
+            tensors[f"codec/{modality}/{name}"] = array
     for modality, state in graph.encoder_state.items():
         for name, array in state.items():
             tensors[f"state/{modality}/{name}"] = np.ascontiguousarray(array)
@@ -92,6 +100,7 @@ def _metadata(graph: EmbeddingPoseGraph, affixes: tuple[str, str]) -> dict[str, 
         "nodes": len(graph),
         "grid": graph.grid.to_dict(),
         "encoders": graph.encoders,
+        "codecs": {m: c.record() for m, c in graph.codecs.items()},
         "sequences": graph.sequences,
         "build": graph.build,
     }
@@ -184,11 +193,20 @@ def load_map(path: str | Path, mmap: bool = True) -> EmbeddingPoseGraph:
     frame_paths = [prefix + raw_paths[s:e].decode("utf-8") + suffix
                    for s, e in zip(starts.tolist(), ends.tolist())]
     state: dict[str, dict[str, NDArray[Any]]] = {}
+    codec_state: dict[str, dict[str, NDArray[Any]]] = {}
     for name, array in arrays.items():
-        if name.startswith("state/"):
-            _, modality, key = name.split("/", 2)
-            state.setdefault(modality, {})[key] = array
+        if name.startswith(("state/", "codec/")):
+            kind, modality, key = name.split("/", 2)
+            (state if kind == "state" else codec_state).setdefault(modality, {})[key] = array
     try:
+        records = meta.get("codecs", {})
+        if not isinstance(records, dict):
+            raise MapFileError("map header 'codecs' is not an object")
+        codes = {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("code/")}
+        unrecorded = sorted(set(codes) - set(records))
+        if unrecorded:
+            raise MapFileError(f"map stores codes of {', '.join(unrecorded)} without a codec record")
+        codecs = {m: PQCodec.from_saved(r, codec_state.get(m, {})) for m, r in records.items()}
         return EmbeddingPoseGraph(
             grid=GridConfig.from_dict(meta["grid"]), poses=poses, keys=arrays["node/key"],
             timestamps=arrays["node/timestamp"], frame_index=arrays["node/frame"],
@@ -201,7 +219,7 @@ def load_map(path: str | Path, mmap: bool = True) -> EmbeddingPoseGraph:
             edge_length=arrays["edge/length"], sequences=meta.get("sequences", []),
             build=meta.get("build", {}),
             extras={k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("extra/")},
-            software=meta.get("software", ""))
+            software=meta.get("software", ""), codes=codes, codecs=codecs)
     except MapFileError as exc:
         raise MapFileError(str(exc), path) from None
     except (KeyError, ValueError, TypeError) as exc:

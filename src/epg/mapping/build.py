@@ -18,6 +18,7 @@ from epg.data.detect import detect_format, open_sequence
 from epg.data.options import ReaderOptions
 from epg.encoders.base import Encoder, create_encoder
 from epg.errors import EpgError
+from epg.graph.codec import CodecSpec, compress_graph
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.scene import attach_scene_cloud
 from epg.graph.storage import save_map
@@ -102,11 +103,14 @@ def main(datasets: Sequence[str | Path], output: str | Path, semantic: str | Non
          up: ArrayLike | None = None, scene_cloud: float | None = None, vocab: str | Path | None = None,
          device: str | None = None, batch_size: int = 16, progress: bool = True,
          log: Callable[[str], None] | None = None, info: Callable[[str], None] | None = None,
-         reader_options: ReaderOptions | None = None, **settings: Any) -> BuildResult:
+         reader_options: ReaderOptions | None = None, codec: str | CodecSpec | None = None,
+         keep_fp16: bool = False, **settings: Any) -> BuildResult:
     """Build and save the map of `datasets` exactly as `epg build` does.
 
     `settings` are BuildConfig fields or grid cell sizes (`dl`, `dtheta_deg`, `dphi_deg`);
     `scene_cloud` is the voxel (metres) of a scene cloud stored with the map, None for none.
+    `codec` (e.g. `opq64`): store the embeddings as product-quantised codes (`keep_fp16`:
+    beside the fp16 vectors), see `epg.graph.codec`.
     `info` receives what was decided before the work starts (formats, grid, encoders), `log`
     the progress messages of the build.
     """
@@ -119,6 +123,7 @@ def main(datasets: Sequence[str | Path], output: str | Path, semantic: str | Non
         config: BuildConfig = default_build_config(inputs, up, **settings)
     except ValueError as exc:
         raise EpgError(str(exc)) from None
+    spec = CodecSpec.parse(codec) if isinstance(codec, str) else codec
     encoders = create_map_encoders(semantic, localization, vocab, device)
     for d in opened:
         seq = d.input.sequence
@@ -138,5 +143,7 @@ def main(datasets: Sequence[str | Path], output: str | Path, semantic: str | Non
         cloud = inputs_scene_cloud(inputs, scene_cloud)
         attach_scene_cloud(graph, cloud)
         say(f"scene cloud: {len(cloud.points)} points, {cloud.nbytes / 1e6:.2f} MB")
+    if spec is not None:
+        graph = compress_graph(graph, spec, keep_fp16=keep_fp16, log=say)
     save_map(graph, output)
     return BuildResult(graph, report, opened, up_source, encoders)

@@ -5,6 +5,9 @@
   `nprobe` lists per query: what keeps million-node maps interactive (an exact scan is bound
   by memory bandwidth). Chosen over HNSW (slow to build at 1 M on 2 cores) and IVF-PQ (slow to
   train, lower recall) by measurement, see benchmarks/bench_query.py.
+- `pq`: asymmetric distance on a map's product-quantised codes (`epg.graph.codec`), the
+  query exact and the nodes decoded through per-query lookup tables (FAISS `IndexPQ`); with
+  fp16 vectors at hand, a short list of `rerank` candidates is re-scored exactly.
 - `auto`: exact below `AUTO_EXACT_MAX` nodes, ivf above.
 
 A built index serialises to a uint8 array, so `epg index` can store it in the map and loading
@@ -23,10 +26,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from epg.errors import EpgError
+from epg.graph.codec import PQCodec
 from epg.graph.epg import STORED_INDEX_PREFIX, EmbeddingPoseGraph
 
-IndexKind = Literal["auto", "exact", "ivf"]
-INDEX_KINDS: tuple[IndexKind, ...] = ("auto", "exact", "ivf")
+IndexKind = Literal["auto", "exact", "ivf", "pq"]
+INDEX_KINDS: tuple[IndexKind, ...] = ("auto", "exact", "ivf", "pq")
+DEFAULT_RERANK = 100
+"""Candidates a `pq` search re-scores with fp16 vectors when the map keeps them."""
 AUTO_EXACT_MAX = 50_000
 DEFAULT_NPROBE = 16
 
@@ -52,8 +58,9 @@ class EmbeddingIndex:
         x = np.ascontiguousarray(vectors, dtype=np.float32)
         if x.ndim != 2:
             raise EpgError(f"index needs a [N, d] matrix, got shape {x.shape}")
-        if kind not in INDEX_KINDS:
-            raise EpgError(f"unknown index kind '{kind}', expected one of {INDEX_KINDS}")
+        if kind not in INDEX_KINDS or kind == "pq":
+            raise EpgError(f"unknown index kind '{kind}' for vectors, expected auto, exact or ivf "
+                           "(pq searches a map's codes: PQIndex)")
         self.size, self.dim = x.shape
         resolved = ("exact" if self.size <= AUTO_EXACT_MAX else "ivf") if kind == "auto" else kind
         if resolved == "ivf" and self.size < 1000:
@@ -140,3 +147,54 @@ def store_indexes(graph: EmbeddingPoseGraph, kind: IndexKind | Literal["none"] =
         stored.append(StoredIndex(modality, index.kind, index.size, int(data.nbytes),
                                   time.perf_counter() - start))
     return stored
+
+
+class PQIndex:
+    """Asymmetric-distance inner-product search over product-quantised codes.
+
+    `vectors` (optional, e.g. the map's fp16 rows): the top `rerank` code matches of a query
+    are re-scored exactly, so the ranking is exact wherever the true top-k is in the list.
+    """
+
+    kind = "pq"
+
+    def __init__(self, codec: PQCodec, codes: ArrayLike, vectors: ArrayLike | None = None,
+                 rerank: int = DEFAULT_RERANK) -> None:
+        c = np.ascontiguousarray(codes, dtype=np.uint8)
+        if c.ndim != 2 or c.shape[1] != codec.code_size:
+            raise EpgError(f"codes have shape {c.shape}, expected [N, {codec.code_size}]")
+        self.codec = codec
+        self.size, self.dim = int(c.shape[0]), codec.dim
+        self.index = faiss.IndexPQ(codec.d_out, codec.m, codec.nbits, faiss.METRIC_INNER_PRODUCT)
+        faiss.copy_array_to_vector(codec.centroids.ravel(), self.index.pq.centroids)
+        self.index.is_trained = True
+        if self.size:
+            self.index.add_sa_codes(c)
+        self.vectors = None if vectors is None else np.asarray(vectors)
+        self.rerank = int(rerank)
+
+    def search(self, queries: ArrayLike, k: int = 10) -> SearchResult:
+        """Top-k nodes for each query row ([q, d] or [d])."""
+        q = np.ascontiguousarray(np.atleast_2d(queries), dtype=np.float32)
+        if q.shape[1] != self.dim:
+            raise EpgError(f"query embedding is {q.shape[1]}-d but the map's are {self.dim}-d")
+        if self.size == 0:
+            return SearchResult(np.zeros((len(q), 0), np.float32), np.zeros((len(q), 0), np.int64))
+        k = max(1, min(int(k), self.size))
+        wide = k if self.vectors is None else min(self.size, max(k, self.rerank))
+        scores, ids = self.index.search(self.codec.rotate(q), wide)
+        ids = ids.astype(np.int64)
+        if self.vectors is None:
+            return SearchResult(scores, ids)
+        out_s = np.full((len(q), k), -np.inf, np.float32)
+        out_i = np.full((len(q), k), -1, np.int64)
+        for r, (row, query) in enumerate(zip(ids, q)):
+            row = row[row >= 0]
+            exact = np.asarray(self.vectors[np.sort(row)], np.float32) @ query
+            order = np.argsort(-exact, kind="stable")[:k]
+            out_s[r, :len(order)], out_i[r, :len(order)] = exact[order], np.sort(row)[order]
+        return SearchResult(out_s, out_i)
+
+
+SearchIndex = EmbeddingIndex | PQIndex
+"""Either index; both answer `search(queries, k) -> SearchResult` and have `kind` and `size`."""

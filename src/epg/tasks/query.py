@@ -6,7 +6,9 @@ and one index per modality on first use, so a robot querying in a loop pays for 
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import hashlib
+import json
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -15,10 +17,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from epg.encoders.base import Encoder, encoder_from_saved
-from epg.errors import EncoderError
+from epg.errors import EncoderError, MapFileError
 from epg.geometry.poses import pose_yaw_pitch
 from epg.graph.epg import STORED_INDEX_PREFIX, EmbeddingPoseGraph
-from epg.tasks.index import DEFAULT_NPROBE, EmbeddingIndex, IndexKind
+from epg.graph.storage import load_map
+from epg.tasks.index import DEFAULT_NPROBE, EmbeddingIndex, IndexKind, PQIndex, SearchIndex
 
 TEXT_CACHE = 256
 """Text embeddings a `MapSearch` keeps (the oldest is dropped first)."""
@@ -52,7 +55,7 @@ class MapSearch:
         self.index_kind = index_kind
         self.nprobe = nprobe
         self._encoders: dict[str, Encoder] = dict(encoders or {})
-        self._indexes: dict[str, EmbeddingIndex] = {}
+        self._indexes: dict[str, SearchIndex] = {}
         self._texts: dict[str, NDArray[np.float32]] = {}
         yaw, pitch = pose_yaw_pitch(graph.poses, graph.grid.up) if len(graph) else ([], [])
         self._yaw_deg = np.degrees(np.asarray(yaw))
@@ -67,11 +70,22 @@ class MapSearch:
                 self.graph.encoders[modality], self.graph.encoder_state.get(modality, {}), **runtime)
         return self._encoders[modality]
 
-    def index(self, modality: str) -> EmbeddingIndex:
-        """The search index of `modality`: stored in the map when `epg index` put one there."""
+    def index(self, modality: str) -> SearchIndex:
+        """The search index of `modality`: stored in the map when `epg index` put one there;
+        asymmetric distance on the codes for `pq`, and for `auto` on a map that keeps only
+        codes (re-ranked with fp16 when the map keeps both)."""
         if modality not in self._indexes:
             stored = self.graph.extras.get(STORED_INDEX_PREFIX + modality)
-            if stored is not None and self.index_kind == "auto":
+            codes_only = modality in self.graph.codes and modality not in self.graph.embeddings
+            if self.index_kind == "pq" or (self.index_kind == "auto" and codes_only):
+                if modality not in self.graph.codes:
+                    self.graph.embedding(modality)
+                    raise MapFileError(f"map has no {modality} codes for a pq search; make them "
+                                       "with 'epg compress' or build with --codec")
+                self._indexes[modality] = PQIndex(self.graph.codecs[modality],
+                                                  self.graph.codes[modality],
+                                                  self.graph.embeddings.get(modality))
+            elif stored is not None and self.index_kind == "auto":
                 self._indexes[modality] = EmbeddingIndex.from_bytes(stored, self.nprobe)
             else:
                 self._indexes[modality] = EmbeddingIndex(self.graph.embedding(modality),
@@ -124,3 +138,94 @@ class MapSearch:
     def image_path(self, node: int, data_root: str | Path | None = None) -> Path:
         return self.graph.image_path(node, data_root)
 
+
+
+@dataclass(frozen=True)
+class MapHit:
+    """A hit of a search over several maps: which map, and the node in it."""
+
+    map: str
+    hit: QueryHit
+
+    @property
+    def score(self) -> float:
+        return self.hit.score
+
+    def to_json(self) -> dict[str, Any]:
+        return {"map": self.map} | self.hit.to_json()
+
+
+def _encoder_key(graph: EmbeddingPoseGraph, modality: str) -> str:
+    """Identity of a map's encoder for `modality`: description and fitted state."""
+    digest = hashlib.sha256(json.dumps(graph.encoders[modality], sort_keys=True).encode())
+    for name, array in sorted(graph.encoder_state.get(modality, {}).items()):
+        digest.update(name.encode())
+        digest.update(np.ascontiguousarray(array).tobytes())
+    return digest.hexdigest()
+
+
+class MultiMapSearch:
+    """Queries over several maps (one per building or drive) merged into one ranking.
+
+    Each map answers with its own index; hits are merged by score (ties: map order, then
+    rank), each naming its map. Maps must use the same encoder (name, config, dimension) for
+    the queried modality, so their scores are cosines in one space; a query is encoded once
+    per distinct fitted encoder state.
+    """
+
+    def __init__(self, searches: Mapping[str, MapSearch]) -> None:
+        if not searches:
+            raise MapFileError("no maps to search")
+        self.searches = dict(searches)
+
+    @classmethod
+    def open(cls, paths: Sequence[str | Path], **options: Any) -> MultiMapSearch:
+        """Memory-map each map file; names are the file stems (the path where stems repeat)."""
+        stems = [Path(p).stem for p in paths]
+        names = [Path(p).stem if stems.count(Path(p).stem) == 1 else str(p) for p in paths]
+        if len(set(names)) != len(names):
+            raise MapFileError("the same map is given twice")
+        return cls({name: MapSearch(load_map(p), **options) for name, p in zip(names, paths)})
+
+    def _check_encoders(self, modality: str) -> None:
+        described = {}
+        for name, search in self.searches.items():
+            if modality not in search.graph.modalities:
+                raise MapFileError(f"map '{name}' has no {modality} embeddings")
+            d = search.graph.encoders.get(modality, {})
+            described[name] = (d.get("name"), json.dumps(d.get("config"), sort_keys=True), d.get("dim"))
+        if len(set(described.values())) > 1:
+            listing = ", ".join(f"{n}: {v[0]} {v[2]}-d" for n, v in described.items())
+            raise MapFileError(f"the maps use different {modality} encoders ({listing}); their "
+                               "scores cannot be merged")
+
+    def _merged(self, modality: str, embed: Callable[[MapSearch], NDArray[np.float32]],
+                k: int) -> list[list[MapHit]]:
+        self._check_encoders(modality)
+        cache: dict[str, NDArray[np.float32]] = {}
+        merged: list[list[tuple[float, int, int, MapHit]]] = []
+        for order, (name, search) in enumerate(self.searches.items()):
+            key = _encoder_key(search.graph, modality)
+            if key not in cache:
+                cache[key] = embed(search)
+            for q, hits in enumerate(search.search(modality, cache[key], k)):
+                while len(merged) <= q:
+                    merged.append([])
+                merged[q] += [(-h.score, order, rank, MapHit(name, h)) for rank, h in enumerate(hits)]
+        return [[entry[3] for entry in sorted(rows, key=lambda e: e[:3])[:k]] for rows in merged]
+
+    def text(self, text: str, k: int = 5) -> list[MapHit]:
+        """The k best nodes over all maps for `text` (semantic embeddings)."""
+        return self._merged("semantic", lambda s: s.text_embedding(text), k)[0]
+
+    def images(self, images: list[NDArray[np.uint8]], k: int = 5,
+               modality: str = "localization") -> list[list[MapHit]]:
+        """The k best nodes over all maps for each image."""
+        return self._merged(modality, lambda s: s.encoder(modality).encode(images), k)
+
+    def image(self, image: NDArray[np.uint8], k: int = 5, modality: str = "localization") -> list[MapHit]:
+        return self.images([image], k, modality)[0]
+
+    def embeddings(self, modality: str, embeddings: NDArray[np.float32], k: int) -> list[list[MapHit]]:
+        """Merged hits for query rows already in the maps' (shared) embedding space."""
+        return self._merged(modality, lambda _s: np.asarray(embeddings, np.float32), k)

@@ -1,0 +1,46 @@
+"""`epg compress MAP -o SMALL.epg --bytes 64`: product-quantise a map's embeddings (OPQ + PQ)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from epg.cli.args import existing_path, output_path
+from epg.graph.codec import CodecSpec, compress_graph
+from epg.graph.storage import load_map, save_map
+
+
+def add_parser(sub: Any) -> argparse.ArgumentParser:
+    p = sub.add_parser("compress", help="store a map's embeddings as OPQ/PQ codes",
+                       description=__doc__)
+    p.add_argument("map", type=existing_path, metavar="MAP.epg")
+    p.add_argument("-o", "--output", required=True, type=output_path, metavar="SMALL.epg")
+    p.add_argument("--bytes", type=int, default=64,
+                   help="bytes per node and modality (sub-quantisers, 64)")
+    p.add_argument("--bits", type=int, default=8,
+                   help="bits per sub-quantiser (8; small maps use fewer automatically)")
+    p.add_argument("--no-opq", action="store_true", help="plain PQ (no learnt rotation)")
+    p.add_argument("--keep-fp16", action="store_true",
+                   help="keep the fp16 vectors beside the codes (exact re-ranking of a short list)")
+    p.add_argument("--modality", action="append", choices=["semantic", "localization"],
+                   help="compress only this modality (repeat; default all)")
+    return p
+
+
+def spec_of(opq: bool, m: int, nbits: int) -> CodecSpec:
+    return CodecSpec.parse(f"{'opq' if opq else 'pq'}{m}x{nbits}")
+
+
+def run(args: argparse.Namespace) -> int:
+    spec = spec_of(not args.no_opq, args.bytes, args.bits)
+    graph = load_map(args.map, mmap=True)
+    before = Path(args.map).stat().st_size
+    small = compress_graph(graph, spec, keep_fp16=args.keep_fp16, modalities=args.modality,
+                           log=lambda m: print(m, file=sys.stderr))
+    save_map(small, args.output)
+    after = Path(args.output).stat().st_size
+    print(f"wrote {args.output}: {len(small)} nodes, {before / 1e6:.2f} MB -> {after / 1e6:.2f} MB "
+          f"({spec.name}{', fp16 kept' if args.keep_fp16 else ''})", file=sys.stderr)
+    return 0

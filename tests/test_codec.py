@@ -1,0 +1,198 @@
+"""OPQ/PQ codecs: round trip, recall against exact search, maps with codes on disk, multi-map."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from safetensors.numpy import load_file, save_file
+from test_storage import make_graph
+
+from epg.cli.main import main
+from epg.errors import EpgError, MapFileError
+from epg.graph.codec import MIN_CODEC_NODES, CodecError, CodecSpec, compress_graph, train_codec
+from epg.graph.storage import load_map, read_header, save_map
+from epg.tasks.index import EmbeddingIndex, PQIndex
+from epg.tasks.query import MapHit, MapSearch, MultiMapSearch, QueryHit
+
+
+def structured(n: int, d: int, seed: int = 0, rank: int = 12) -> np.ndarray:
+    """Unit rows: cluster centres plus a low-rank within-place variation and a little noise
+    (what image embeddings of a map look like; i.i.d. noise is incompressible by design)."""
+    rng = np.random.default_rng(seed)
+    centres = rng.normal(size=(max(n // 100, 4), d))
+    basis = rng.normal(size=(rank, d)) / np.sqrt(rank)
+    x = (centres[rng.integers(0, len(centres), n)] + 0.6 * rng.normal(size=(n, rank)) @ basis
+         + 0.05 * rng.normal(size=(n, d)))
+    return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
+
+
+def recall_at(truth: np.ndarray, got: np.ndarray) -> float:
+    return float(np.mean([len(set(t) & set(g)) / len(t) for t, g in zip(truth, got)]))
+
+
+@pytest.fixture(scope="module")
+def data() -> tuple[np.ndarray, np.ndarray]:
+    x = structured(2100, 96, seed=3)
+    return x[100:], x[:100]
+
+
+class TestCodec:
+    def test_spec_parsing(self) -> None:
+        assert CodecSpec.parse("opq64") == CodecSpec(True, 64, 8)
+        assert CodecSpec.parse("pq16x6") == CodecSpec(False, 16, 6)
+        assert CodecSpec.parse("OPQ32").name == "opq32"
+        for bad in ("zip", "opq", "opq0", "pq8x9"):
+            with pytest.raises(CodecError):
+                CodecSpec.parse(bad)
+
+    def test_round_trip_and_recall_against_exact(self, data: tuple[np.ndarray, np.ndarray]) -> None:
+        base, queries = data
+        codec = train_codec(base, CodecSpec(True, 16, 8))
+        codes = codec.encode(base)
+        assert codes.dtype == np.uint8 and codes.shape == (len(base), 16)
+        decoded = codec.decode(codes)
+        rel = np.linalg.norm(decoded - base) / np.linalg.norm(base)
+        assert rel < 0.35
+        np.testing.assert_array_equal(codec.encode(decoded), codec.encode(codec.decode(codes)))
+        truth = EmbeddingIndex(base, "exact").search(queries, 10).ids
+        pq = PQIndex(codec, codes).search(queries, 10)
+        assert recall_at(truth, pq.ids) >= 0.6
+        reranked = PQIndex(codec, codes, base.astype(np.float16), rerank=100).search(queries, 10)
+        assert recall_at(truth, reranked.ids) >= 0.95
+        assert np.all(np.diff(reranked.scores, axis=1) <= 1e-6)
+        plain = train_codec(base, CodecSpec(False, 16, 8))
+        assert recall_at(truth, PQIndex(plain, plain.encode(base)).search(queries, 10).ids) >= 0.5
+
+    def test_deterministic(self, data: tuple[np.ndarray, np.ndarray]) -> None:
+        base = data[0][:300]
+        a, b = train_codec(base, CodecSpec(True, 8)), train_codec(base, CodecSpec(True, 8))
+        np.testing.assert_array_equal(a.encode(base), b.encode(base))
+
+    def test_small_sets_use_fewer_bits_and_odd_dims_pad(self) -> None:
+        x = structured(36, 35, seed=1)
+        codec = train_codec(x, CodecSpec(True, 64, 8))
+        assert codec.nbits == 5 and codec.m == 35 and codec.code_size == 22
+        assert np.linalg.norm(codec.decode(codec.encode(x)) - x) / np.linalg.norm(x) < 0.2
+        odd = train_codec(structured(64, 100), CodecSpec(True, 16))
+        assert odd.d_out == 112 and odd.m == 16 and odd.nbits == 6 and not odd.opq
+        with pytest.raises(CodecError, match="at least"):
+            train_codec(x[: MIN_CODEC_NODES - 1])
+
+    def test_bad_queries(self, data: tuple[np.ndarray, np.ndarray]) -> None:
+        codec = train_codec(data[0][:500], CodecSpec(True, 8))
+        with pytest.raises(EpgError, match="96-d"):
+            PQIndex(codec, codec.encode(data[0][:500])).search(np.zeros(5, np.float32))
+
+
+class TestCompressedMap:
+    def graph(self) -> object:
+        g = make_graph(600, {"semantic": 96, "localization": 64})
+        g.embeddings = {"semantic": structured(600, 96, 4).astype(np.float16),
+                        "localization": structured(600, 64, 5).astype(np.float16)}
+        return g
+
+    def test_saved_loaded_and_searched(self, tmp_path: Path) -> None:
+        g = self.graph()
+        small = compress_graph(g, CodecSpec(True, 16))
+        assert set(small.codes) == {"semantic", "localization"} and not small.embeddings
+        path = save_map(small, tmp_path / "small.epg")
+        h = load_map(path)
+        assert h.codecs["semantic"].record() == small.codecs["semantic"].record()
+        np.testing.assert_array_equal(h.codes["semantic"], small.codes["semantic"])
+        assert isinstance(h.codes["semantic"], np.memmap)
+        assert h.summary()["codecs"]["semantic"]["fp16_kept"] is False
+        assert h.node_table_bytes() < g.node_table_bytes()
+        search = MapSearch(h)
+        assert search.index("semantic").kind == "pq"
+        query = np.asarray(g.embeddings["semantic"][7], np.float32)
+        assert search.search("semantic", query[None], 1)[0][0].node == 7
+        assert h.embedding("semantic").shape == (600, 96)
+        assert save_map(h, tmp_path / "again.epg").read_bytes() == path.read_bytes()
+
+    def test_kept_fp16_reranks_exactly(self, tmp_path: Path) -> None:
+        g = self.graph()
+        both = load_map(save_map(compress_graph(g, CodecSpec(True, 8), keep_fp16=True), tmp_path / "b.epg"))
+        assert set(both.embeddings) == set(both.codes) == {"semantic", "localization"}
+        q = structured(20, 96, 9)
+        exact = EmbeddingIndex(g.embeddings["semantic"], "exact").search(q, 5).ids
+        assert recall_at(exact, MapSearch(both, index_kind="pq").index("semantic").search(q, 5).ids) >= 0.95
+
+    def test_unknown_codec_is_refused(self, tmp_path: Path) -> None:
+        path = save_map(compress_graph(self.graph(), CodecSpec(True, 8)), tmp_path / "m.epg")
+        tensors = load_file(str(path))
+        meta = read_header(path)[1]
+        meta["codecs"]["semantic"]["kind"] = "lattice-vq"
+        save_file(tensors, str(tmp_path / "bad.epg"), metadata={"epg": json.dumps(meta)})
+        with pytest.raises(MapFileError, match="codec 'lattice-vq', unknown"):
+            load_map(tmp_path / "bad.epg")
+        meta["codecs"]["semantic"] |= {"kind": "opq-pq", "format": 99}
+        save_file(tensors, str(tmp_path / "bad.epg"), metadata={"epg": json.dumps(meta)})
+        with pytest.raises(MapFileError, match="format 99"):
+            load_map(tmp_path / "bad.epg")
+        del meta["codecs"]["semantic"]
+        save_file(tensors, str(tmp_path / "bad.epg"), metadata={"epg": json.dumps(meta)})
+        with pytest.raises(MapFileError, match="without a codec record"):
+            load_map(tmp_path / "bad.epg")
+
+    def test_tiny_maps_keep_fp16(self) -> None:
+        g = make_graph(10, {"semantic": 32})
+        assert compress_graph(g, CodecSpec()) is g
+
+    def test_compress_command(self, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+        src = save_map(self.graph(), tmp_path / "m.epg")
+        out = tmp_path / "s.epg"
+        assert main(["compress", str(src), "-o", str(out), "--bytes", "16"]) == 0
+        assert load_map(out).node_table_bytes() < load_map(src).node_table_bytes() / 2
+        assert "16 B/node instead of 192 B" in capsys.readouterr().err
+        assert main(["compress", str(src), "-o", str(out), "--bytes", "0"]) == 2
+        assert main(["info", str(out), "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["codecs"]["localization"]["code_size"] == 16
+
+
+class TestMultiMap:
+    @staticmethod
+    def hit(node: int, score: float) -> QueryHit:
+        return QueryHit(node, score, (0.0, 0.0, 0.0), 0.0, 0.0, f"{node}.png")
+
+    def test_merge_order_by_score_with_map_names(self, tmp_path: Path) -> None:
+        a = make_graph(40, {"semantic": 16}, seed=1)
+        b = make_graph(30, {"semantic": 16}, seed=2)
+        q = np.asarray(b.embeddings["semantic"][4], np.float32)[None]
+        multi = MultiMapSearch({"a": MapSearch(a), "b": MapSearch(b)})
+        hits = multi.embeddings("semantic", q, 6)[0]
+        assert isinstance(hits[0], MapHit) and (hits[0].map, hits[0].hit.node) == ("b", 4)
+        scores = [h.score for h in hits]
+        assert scores == sorted(scores, reverse=True) and len(hits) == 6
+        every = sorted([(s.score, "a") for s in MapSearch(a).search("semantic", q, 6)[0]]
+                       + [(s.score, "b") for s in MapSearch(b).search("semantic", q, 6)[0]], reverse=True)
+        assert [h.map for h in hits] == [m for _, m in every[:6]]
+        assert hits[0].to_json()["map"] == "b" and hits[0].to_json()["node"] == 4
+
+    def test_ties_keep_map_order_and_encoders_must_match(self) -> None:
+        a = make_graph(20, {"semantic": 16}, seed=1)
+        q = np.asarray(a.embeddings["semantic"][0], np.float32)[None]
+        hits = MultiMapSearch({"x": MapSearch(a), "y": MapSearch(a)}).embeddings("semantic", q, 2)[0]
+        assert [(h.map, h.hit.node) for h in hits] == [("x", 0), ("y", 0)]
+        other = make_graph(20, {"semantic": 8}, seed=1)
+        with pytest.raises(MapFileError, match="different semantic encoders"):
+            MultiMapSearch({"x": MapSearch(a), "y": MapSearch(other)}).embeddings("semantic", q, 2)
+
+    def test_query_command_over_two_maps(self, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+        from test_cli_build import write_folder_dataset
+
+        data = write_folder_dataset(tmp_path / "d", n=120)
+        for name, frames in (("one", "0:60"), ("two", "60:120")):
+            assert main(["build", str(data), "-o", str(tmp_path / f"{name}.epg"), "--quiet",
+                         "--frames", frames]) == 0
+        image = str(load_map(tmp_path / "two.epg").image_path(2))
+        capsys.readouterr()
+        assert main(["query", str(tmp_path / "one.epg"), str(tmp_path / "two.epg"), "--image", image,
+                     "-k", "4", "--json"]) == 0
+        out = json.loads(capsys.readouterr().out)
+        assert out["maps"] == ["one", "two"] and out["results"][0]["map"] == "two"
+        assert out["results"][0]["node"] == 2
+        assert [r["score"] for r in out["results"]] == sorted((r["score"] for r in out["results"]),
+                                                              reverse=True)
