@@ -59,6 +59,12 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="store the embeddings as product-quantised codes, M bytes per modality "
                         "(e.g. opq64; see 'epg compress')")
     p.add_argument("--keep-fp16", action="store_true", help="with --codec: keep fp16 beside the codes")
+    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="encode node frames on a Ray cluster (ADDRESS, 'auto' for the cluster "
+                        "'ray start' joined, 'local' for one in this process; default: Ray's "
+                        "choice); needs pip install 'epg[ray]'")
+    p.add_argument("--ray-workers", type=int, default=None, metavar="N",
+                   help="encoder actors on Ray (default: one per GPU, else one per CPU)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_reader_options(p)
     return p
@@ -76,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.quiet, log=log, info=lambda m: print(m, file=sys.stderr),
         dl=args.dl, dtheta_deg=args.dtheta_deg, dphi_deg=args.dphi_deg,
         min_revisit_s=args.min_revisit_s, policy=args.policy, reader_options=reader_options(args),
-        codec=args.codec, keep_fp16=args.keep_fp16)
+        codec=args.codec, keep_fp16=args.keep_fp16, ray=args.ray, ray_workers=args.ray_workers)
     graph, report = result.graph, result.report
     stats = graph.build["stats"]
     timing = ", ".join(f"{m} {report.encode_s[m]:.1f} s" for m in report.encode_s)

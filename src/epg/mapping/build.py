@@ -104,13 +104,17 @@ def main(datasets: Sequence[str | Path], output: str | Path, semantic: str | Non
          device: str | None = None, batch_size: int = 16, progress: bool = True,
          log: Callable[[str], None] | None = None, info: Callable[[str], None] | None = None,
          reader_options: ReaderOptions | None = None, codec: str | CodecSpec | None = None,
-         keep_fp16: bool = False, **settings: Any) -> BuildResult:
+         keep_fp16: bool = False, ray: str | None = None, ray_workers: int | None = None,
+         **settings: Any) -> BuildResult:
     """Build and save the map of `datasets` exactly as `epg build` does.
 
     `settings` are BuildConfig fields or grid cell sizes (`dl`, `dtheta_deg`, `dphi_deg`);
     `scene_cloud` is the voxel (metres) of a scene cloud stored with the map, None for none.
     `codec` (e.g. `opq64`): store the embeddings as product-quantised codes (`keep_fp16`:
-    beside the fp16 vectors), see `epg.graph.codec`.
+    beside the fp16 vectors), see `epg.graph.codec`. `ray`: encode the node frames on a Ray
+    cluster at this address (`""` Ray's default, `auto`, `local`, `ray://...`) with
+    `ray_workers` encoder actors (default one per GPU, else per CPU), see
+    `epg.mapping.distributed`; Ray started here is shut down at the end.
     `info` receives what was decided before the work starts (formats, grid, encoders), `log`
     the progress messages of the build.
     """
@@ -138,7 +142,18 @@ def main(datasets: Sequence[str | Path], output: str | Path, semantic: str | Non
     for modality in ("semantic", "localization"):
         enc = encoders.get(modality)
         tell(f"{modality} encoder: " + (f"{enc.name} (weights: {enc.weights_source()})" if enc else "none"))
-    graph, report = build_map(inputs, encoders, config, batch_size=batch_size, progress=progress, log=log)
+    stage, started_ray = None, False
+    if ray is not None:
+        from epg.mapping import distributed
+
+        started_ray = distributed.connect(ray or None)
+        stage = distributed.ray_encode_stage(ray_workers, device)
+    try:
+        graph, report = build_map(inputs, encoders, config, batch_size=batch_size, progress=progress,
+                                  log=log, encode_stage=stage)
+    finally:
+        if started_ray:
+            distributed.shutdown()
     if scene_cloud is not None:
         cloud = inputs_scene_cloud(inputs, scene_cloud)
         attach_scene_cloud(graph, cloud)

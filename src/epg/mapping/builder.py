@@ -213,13 +213,45 @@ def _decode_batches(inputs: Sequence[SequenceInput], plan: NodePlan, rows: NDArr
     return image_batches(loaders, batch_size)
 
 
+EncodeStage = Callable[[Sequence[SequenceInput], NodePlan, Mapping[str, Encoder], int, bool, BuildReport],
+                      dict[str, list[NDArray[np.float32]]]]
+"""Runs `map_features` of every encoder over all node frames (in plan order, in batches of
+`batch_size`) and returns the raw features per modality; fills `report.encode_s`/`decode_s`."""
+
+
+def encode_locally(inputs: Sequence[SequenceInput], plan: NodePlan, encoders: Mapping[str, Encoder],
+                   batch_size: int, progress: bool, report: BuildReport,
+                   ) -> dict[str, list[NDArray[np.float32]]]:
+    """The encoding stage in this process: decode node frames in batches, encode each batch."""
+    n = plan.poses.shape[0]
+    features: dict[str, list[NDArray[np.float32]]] = {m: [] for m in encoders}
+    timers = {m: EncoderTimer() for m in encoders}
+    bar = tqdm(total=n, desc="encoding nodes", unit="img", disable=not progress, leave=False)
+    t_decode = time.perf_counter()
+    for images in _decode_batches(inputs, plan, np.arange(n), batch_size):
+        report.decode_s += time.perf_counter() - t_decode
+        for modality, encoder in encoders.items():
+            with timers[modality]:
+                features[modality].append(np.asarray(encoder.map_features(images), np.float32))
+        bar.update(len(images))
+        t_decode = time.perf_counter()
+    bar.close()
+    for modality in encoders:
+        report.encode_s.setdefault(modality, 0.0)
+    return features
+
+
 def build_map(inputs: Sequence[SequenceInput], encoders: Mapping[str, Encoder],
               config: BuildConfig | None = None, batch_size: int = 16, progress: bool = True,
-              log: Callable[[str], None] | None = None) -> tuple[EmbeddingPoseGraph, BuildReport]:
+              log: Callable[[str], None] | None = None, encode_stage: EncodeStage | None = None,
+              ) -> tuple[EmbeddingPoseGraph, BuildReport]:
     """Build a map of `inputs` with one encoder per modality (`semantic`, `localization`).
 
     Without `config`, the inputs' own defaults apply (`default_build_config`: the datasets'
-    up vector, as `epg build` does).
+    up vector, as `epg build` does). `encode_stage`: where node frames are encoded (default
+    here; `epg.mapping.distributed` runs it on a Ray cluster). The pose pass, vocabulary fit,
+    projection fit and the graph stay in this process, so the map is the same wherever the
+    frames were encoded.
     """
     config = config if config is not None else default_build_config(inputs)
     for modality, encoder in encoders.items():
@@ -234,7 +266,6 @@ def build_map(inputs: Sequence[SequenceInput], encoders: Mapping[str, Encoder],
     say = log or (lambda _msg: None)
     say(f"{plan.stats.frames} frames, {plan.stats.visits} cell visits -> {n} nodes to encode")
 
-    timers = {m: EncoderTimer() for m in encoders}
     prior_frames = 0
     for modality, encoder in encoders.items():
         if encoder.needs_prior_fit and not encoder.is_fitted and n:
@@ -248,17 +279,8 @@ def build_map(inputs: Sequence[SequenceInput], encoders: Mapping[str, Encoder],
 
     features: dict[str, list[NDArray[np.float32]]] = {m: [] for m in encoders}
     if encoders and n:
-        bar = tqdm(total=n, desc="encoding nodes", unit="img", disable=not progress, leave=False)
-        t_decode = time.perf_counter()
-        for images in _decode_batches(inputs, plan, np.arange(n), batch_size):
-            report.decode_s += time.perf_counter() - t_decode
-            for modality, encoder in encoders.items():
-                with timers[modality]:
-                    features[modality].append(np.asarray(encoder.map_features(images), np.float32))
-                timers[modality].images += len(images)
-            bar.update(len(images))
-            t_decode = time.perf_counter()
-        bar.close()
+        stage = encode_stage or encode_locally
+        features = stage(inputs, plan, encoders, batch_size, progress, report)
 
     embeddings: dict[str, NDArray[np.float16]] = {}
     for modality, encoder in encoders.items():
@@ -267,7 +289,7 @@ def build_map(inputs: Sequence[SequenceInput], encoders: Mapping[str, Encoder],
         final = encoder.fit_map(raw) if n else np.zeros((0, encoder.dim), np.float32)
         report.fit_s[modality] = report.fit_s.get(modality, 0.0) + time.perf_counter() - t0
         embeddings[modality] = np.asarray(final, dtype=np.float16)
-        report.encode_s[modality] = timers[modality].seconds
+        report.encode_s.setdefault(modality, 0.0)
 
     frames_seen = int(sum(item.sequence.num_frames if item.frames is None else
                           len(range(item.sequence.num_frames)[item.frames]) for item in inputs))
