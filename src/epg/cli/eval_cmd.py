@@ -36,7 +36,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     r.add_argument("--root", type=Path, default=None, metavar="DIR",
                    help="folder holding the protocol's datasets (default $EPG_DATA or ../shared/data)")
     r.add_argument("--semantic", default="none",
-                   help="accepted like epg build's; re-localization uses the localization encoder only")
+                   help="a semantic encoder to build in too (re-localization uses the localization "
+                        "encoder; with --codec the text-query top-10 overlap is reported)")
+    r.add_argument("--codec", default=None, metavar="opqM|pqM",
+                   help="compress the map's embeddings (e.g. opq64) and query the codes")
     r.add_argument("--localization", default="effnet-vlad", metavar="NAME")
     r.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset")
     r.add_argument("--bundle-estimate", choices=["best", "mean"], default=None,
@@ -88,7 +91,8 @@ def run_reloc(args: argparse.Namespace) -> int:
         raise EpgError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(METHODS)}")
     options = EvalOptions(localization=args.localization, methods=methods, device=args.device,
                           max_queries=args.max_queries, bundle_estimate=args.bundle_estimate,
-                          data_root=args.root or default_data_root(), alignment_file=args.alignment)
+                          data_root=args.root or default_data_root(), alignment_file=args.alignment,
+                          codec=args.codec, semantic=args.semantic)
 
     def log(message: str) -> None:
         if not args.quiet:

@@ -34,6 +34,7 @@ from epg.eval.protocol import Protocol, Scene, load_alignments, open_scenes
 from epg.eval.recall import chance_recall, correct_at_k, covered_by_map, thin_queries
 from epg.geometry.grid import GridConfig
 from epg.geometry.poses import pose_errors
+from epg.graph.codec import CodecSpec, compress_graph
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.mapping.builder import BuildConfig, SequenceInput, build_map, image_batches, world_up
 from epg.tasks.icp import FrameClouds
@@ -59,6 +60,14 @@ class EvalOptions:
     """Override of the protocol's bundle estimate (`best` or `mean`)."""
     data_root: Path = Path(".")
     alignment_file: Path | None = None
+    codec: str | None = None
+    """Compress the map's embeddings with this codec (e.g. `opq64`) before querying."""
+    semantic: str = "none"
+    """A semantic encoder to build into the map too; with `codec`, the text-query top-10
+    overlap between the fp16 and the compressed map is reported."""
+    texts: tuple[str, ...] = ("chair", "table", "sofa", "door", "window", "plant", "cup", "bottle",
+                              "kettle", "refrigerator", "sink", "oven", "shelf", "book", "lamp",
+                              "picture", "bed", "computer", "stairs", "car")
 
 
 def plot_confidence(rows: list[QueryRow], path: Path, key: str = "coarse@1") -> Path:
@@ -282,11 +291,28 @@ def prepare(protocol: Protocol, options: EvalOptions, progress: bool = True,
     if encoder.modality != "localization":
         raise EpgError(f"'{options.localization}' is not a localization encoder")
     inputs = [SequenceInput(s.sequence, s.name, s.frames, tuple(s.world[:3, 3])) for s in maps]
+    encoders = {"localization": encoder}
+    if options.semantic != "none":
+        encoders["semantic"] = create_encoder(options.semantic,
+                                              **({"device": options.device} if options.device else {}))
     t0 = time.perf_counter()
-    graph, _ = build_map(inputs, {"localization": encoder}, BuildConfig(grid=grid),
+    graph, _ = build_map(inputs, encoders, BuildConfig(grid=grid),
                          batch_size=options.batch_size, progress=progress, log=log)
     timings["build_s"] = time.perf_counter() - t0
-    search = MapSearch(graph, encoders={"localization": encoder})
+    if options.codec:
+        fp16 = graph
+        t0 = time.perf_counter()
+        graph = compress_graph(graph, CodecSpec.parse(options.codec), log=log)
+        timings["compress_s"] = time.perf_counter() - t0
+        notes.append(f"codec {options.codec}: " + (", ".join(
+            f"{m} {c.name} {c.code_size} B/node ({c.nbits} bits)" for m, c in graph.codecs.items())
+            or "map too small, fp16 kept"))
+        if "semantic" in encoders and "semantic" in graph.codes:
+            overlap = text_overlap(fp16, graph, encoders["semantic"], options.texts)
+            timings["text_top10_overlap"] = overlap
+            notes.append(f"text queries: top-10 overlap with the fp16 map {overlap:.3f} "
+                         f"(mean over {len(options.texts)} texts)")
+    search = MapSearch(graph, encoders=encoders)
     unknown = [m for m in options.methods if m not in METHOD_REGISTRY]
     if unknown:
         raise EpgError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(METHOD_REGISTRY)}")
@@ -478,6 +504,20 @@ def icp_bundle(scoring: Scoring) -> MethodRun:
 METHODS = tuple(METHOD_REGISTRY)
 """The table's methods, in order (the registry's keys)."""
 ICP_METHODS = tuple(m.name for m in METHOD_REGISTRY.values() if m.depth)
+
+
+def text_overlap(fp16: EmbeddingPoseGraph, coded: EmbeddingPoseGraph, encoder: Encoder,
+                 texts: tuple[str, ...], k: int = 10) -> float:
+    """Mean share of the fp16 map's top-k nodes that the compressed map also returns, over
+    text queries (how much compression changes the answer to a user's words)."""
+    exact = MapSearch(fp16, index_kind="exact", encoders={"semantic": encoder})
+    coded_search = MapSearch(coded, encoders={"semantic": encoder})
+    shares = []
+    for text in texts:
+        a = {h.node for h in exact.text(text, k)}
+        b = {h.node for h in coded_search.text(text, k)}
+        shares.append(len(a & b) / max(len(a), 1))
+    return float(np.mean(shares)) if shares else 1.0
 
 
 def score(ctx: EvalContext, methods: tuple[str, ...] | None = None, bundle: BundleConfig | None = None,

@@ -41,9 +41,13 @@ CODEC_KINDS = ("opq-pq", "pq")
 CODEC_FORMAT = 1
 MIN_CODEC_NODES = 16
 """Maps with fewer nodes keep fp16: a 4-bit codebook cannot be trained on them."""
-MAX_TRAIN_POINTS = 20_000
-"""Training sample (evenly spaced nodes); OPQ's SVDs and k-means cost grows with it."""
-OPQ_ITERATIONS = 10
+MAX_TRAIN_POINTS = 5_000
+"""Training sample (evenly spaced nodes): ~20 per centroid at 8 bits. Training cost grows
+linearly with it (10 k points took minutes for 768-d on the shared 2-core machine)."""
+PQ_ITERATIONS = 15
+OPQ_ITERATIONS = 8
+OPQ_FIRST_PQ_ITERATIONS = 10
+"""k-means iterations of OPQ's first PQ fit (FAISS's default 40 dominated training time)."""
 SPEC_PATTERN = re.compile(r"^(opq|pq)(\d+)(?:x(\d+))?$")
 
 
@@ -219,6 +223,7 @@ def train_codec(vectors: ArrayLike, spec: CodecSpec = CodecSpec(), seed: int = 0
     if use_opq:
         opq = faiss.OPQMatrix(d, m, d_out)
         opq.niter = OPQ_ITERATIONS
+        opq.niter_pq_0 = OPQ_FIRST_PQ_ITERATIONS
         inner = faiss.ProductQuantizer(d_out, m, nbits)
         inner.cp.seed = seed
         inner.cp.min_points_per_centroid = 1  # small maps: fewer bits already; no warning
@@ -230,6 +235,7 @@ def train_codec(vectors: ArrayLike, spec: CodecSpec = CodecSpec(), seed: int = 0
     pq = faiss.ProductQuantizer(d_out, m, nbits)
     pq.cp.seed = seed
     pq.cp.min_points_per_centroid = 1
+    pq.cp.niter = PQ_ITERATIONS
     pq.train(np.ascontiguousarray(train @ rotation.T))
     centroids = faiss.vector_to_array(pq.centroids).reshape(m, 1 << nbits, d_out // m)
     return PQCodec(dim=d, m=m, nbits=nbits, opq=use_opq, rotation=rotation, centroids=centroids,

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import itertools
 from typing import Any
 
 import numpy as np
@@ -39,18 +38,31 @@ def check_compatible(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph) -> None:
 
 
 def arc_lengths(graph: EmbeddingPoseGraph) -> NDArray[np.float64]:
-    """Distance travelled from its sequence's first node to each node, from traversal edges."""
-    arc = np.zeros(len(graph))
+    """Distance travelled from its sequence's first node to each node, from traversal edges
+    (straight-line distance where two consecutive nodes have none). Vectorised: linear in
+    the nodes plus a sort."""
+    n = len(graph)
+    arc = np.zeros(n)
+    if n < 2:
+        return arc
     trav = graph.edge_kind == EDGE_TRAVERSAL
-    length = {(int(i), int(j)): float(d)
-              for (i, j), d in zip(graph.edges[trav], graph.edge_length[trav])}
+    pairs = np.sort(np.asarray(graph.edges[trav], np.int64), axis=1)
+    codes = pairs[:, 0] * n + pairs[:, 1]
+    sort = np.argsort(codes, kind="stable")
+    codes, lengths = codes[sort], np.asarray(graph.edge_length[trav], np.float64)[sort]
     order = np.lexsort((graph.timestamps, graph.sequence))
-    for prev, cur in itertools.pairwise(order.tolist()):
-        if graph.sequence[prev] != graph.sequence[cur]:
-            continue
-        pair = (min(prev, cur), max(prev, cur))
-        step = length.get(pair, float(np.linalg.norm(graph.positions[cur] - graph.positions[prev])))
-        arc[cur] = arc[prev] + step
+    prev, cur = order[:-1], order[1:]
+    want = np.minimum(prev, cur) * n + np.maximum(prev, cur)
+    at = np.clip(np.searchsorted(codes, want), 0, max(len(codes) - 1, 0))
+    found = (codes[at] == want) if len(codes) else np.zeros(len(want), bool)
+    step = np.where(found, lengths[at] if len(codes) else 0.0,
+                    np.linalg.norm(graph.positions[cur] - graph.positions[prev], axis=1))
+    step[graph.sequence[prev] != graph.sequence[cur]] = 0.0
+    along = np.concatenate(([0.0], np.cumsum(step)))
+    seq_sorted = np.asarray(graph.sequence)[order]
+    starts = np.flatnonzero(np.concatenate(([True], seq_sorted[1:] != seq_sorted[:-1])))
+    group_start = np.repeat(along[starts], np.diff(np.concatenate((starts, [n]))))
+    arc[order] = along - group_start
     return arc
 
 

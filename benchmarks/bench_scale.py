@@ -1,0 +1,284 @@
+"""City-scale maps: 10 k, 100 k and 1 M nodes built, written, compressed, opened and queried.
+
+    python benchmarks/bench_scale.py [--sizes 10000,100000,1000000] [--json] [--out DIR]
+
+A synthetic city-scale pose stream: `vehicles` cars drive a Manhattan street grid (50 m
+blocks, right-hand lanes, 10 m/s at 10 Hz, a random turn at each intersection), so streets
+are revisited by the same and other cars. The grid is the outdoor preset (2 m cells, 30 deg).
+Embeddings have the paper's dimensions (semantic 768, localization 512): one cluster centre
+per 25 m of street (places look alike nearby), a low-rank within-place variation and a little
+noise, L2-normalised, fp16 (i.i.d. Gaussian vectors would be incompressible and unlike real
+image embeddings). Text queries are noisy copies of node embeddings.
+
+Per size, each in its own process (so peak RSS is that size's): build time without encoders
+(pose pass + edges), edge building alone, file size fp16 and compressed (opq64 per modality:
+128 B/node of embeddings instead of 2,560 B), time to open the compressed map (memory-mapped)
+and answer the first query, query p50/p99 of exact / IVF / PQ on the semantic embeddings with
+recall@10 against exact, a navigation route between two far nodes, the merge of two halves of
+the fleet, and peak RSS. The ratios between sizes show what grows faster than linearly.
+Targets at 1 M on the 2-core dev machine: open + first query < 1 s; approximate p50 < 5 ms at
+recall@10 >= 0.95; route < 1 s; compressed file <= 300 MB.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import faiss
+import numpy as np
+
+from epg.data.memory import InMemorySequence
+from epg.geometry.camera import Intrinsics
+from epg.geometry.grid import GridConfig
+from epg.graph.codec import CodecSpec, compress_graph
+from epg.graph.edges import build_edges
+from epg.graph.storage import load_map, save_map
+from epg.mapping.builder import BuildConfig, SequenceInput, build_map
+from epg.mapping.merge import arc_lengths, merge_maps
+from epg.tasks.index import EmbeddingIndex, PQIndex
+from epg.tasks.navigate import shortest_route
+from epg.tasks.query import MapSearch
+
+DIMS = {"semantic": 768, "localization": 512}
+BLOCK_M = 50.0
+RATE_HZ = 10.0
+SPEED_MS = 10.0
+INTRINSICS = Intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480)
+
+
+def street_drive(frames: int, blocks: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """One car: [frames, 4, 4] camera poses (z forward along the street, y down) and times."""
+    step = SPEED_MS / RATE_HZ
+    per_block = round(BLOCK_M / step)
+    node = rng.integers(0, blocks + 1, size=2)
+    heading = int(rng.integers(0, 4))
+    dirs = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]])
+    starts, heads = [], []
+    for _ in range(-(-frames // per_block)):
+        choice = rng.choice([0, 1, -1], p=[0.6, 0.2, 0.2])
+        heading = (heading + choice) % 4
+        nxt = node + dirs[heading]
+        if np.any(nxt < 0) or np.any(nxt > blocks):
+            heading = (heading + 2) % 4
+            nxt = node + dirs[heading]
+        starts.append(node * BLOCK_M)
+        heads.append(heading)
+        node = nxt
+    starts_a, heads_a = np.array(starts, float), np.array(heads)
+    k = np.arange(per_block) * step
+    forward = dirs[heads_a].astype(float)
+    right = np.stack([forward[:, 1], -forward[:, 0]], axis=1)
+    xy = (starts_a[:, None, :] + forward[:, None, :] * k[None, :, None] + 3.0 * right[:, None, :])
+    xy = xy.reshape(-1, 2)[:frames] + rng.normal(scale=0.2, size=(frames, 2))
+    yaw = (np.arctan2(forward[:, 1], forward[:, 0])[:, None] + np.zeros(per_block)).ravel()[:frames]
+    yaw = yaw + rng.normal(scale=np.radians(3), size=frames)
+    z = np.stack([np.cos(yaw), np.sin(yaw), np.zeros(frames)], axis=1)
+    y = np.tile([0.0, 0.0, -1.0], (frames, 1))
+    x = np.cross(y, z)
+    poses = np.zeros((frames, 4, 4))
+    poses[:, :3, 0], poses[:, :3, 1], poses[:, :3, 2] = x, y, z
+    poses[:, :2, 3], poses[:, 2, 3], poses[:, 3, 3] = xy, 1.5, 1.0
+    return poses, np.arange(frames) / RATE_HZ
+
+
+def city(nodes: int, vehicles: int, seed: int) -> list[SequenceInput]:
+    """The fleet's drives, sized so the map has about `nodes` nodes."""
+    rng = np.random.default_rng(seed)
+    blocks = max(2, int(np.ceil(np.sqrt(nodes / 55.0))))
+    frames = int(1.8 * nodes / vehicles)
+    out = []
+    for v in range(vehicles):
+        poses, times = street_drive(frames, blocks, rng)
+        seq = InMemorySequence(poses, times, lambda i: np.zeros((1, 1, 3), np.uint8), INTRINSICS,
+                               up=(0, 0, 1), name=f"car{v}")
+        out.append(SequenceInput(seq, name=f"car{v}"))
+    return out
+
+
+def place_embeddings(positions: np.ndarray, dim: int, seed: int, rank: int = 32) -> np.ndarray:
+    """fp16 unit rows: a centre per 25 m cell of street, low-rank variation, a little noise."""
+    rng = np.random.default_rng(seed)
+    cells = np.floor(positions[:, :2] / 25.0).astype(np.int64)
+    _, place = np.unique(cells, axis=0, return_inverse=True)
+    centres = rng.normal(size=(int(place.max()) + 1, dim)).astype(np.float32)
+    basis = (rng.normal(size=(rank, dim)) / np.sqrt(rank)).astype(np.float32)
+    out = np.empty((len(positions), dim), np.float16)
+    for a in range(0, len(positions), 65536):
+        b = min(a + 65536, len(positions))
+        x = (centres[place[a:b].ravel()] + 0.6 * rng.normal(size=(b - a, rank)).astype(np.float32) @ basis
+             + 0.05 * rng.normal(size=(b - a, dim)).astype(np.float32))
+        out[a:b] = x / np.linalg.norm(x, axis=1, keepdims=True)
+    return out
+
+
+def latencies(index: Any, queries: np.ndarray, k: int = 10) -> tuple[float, float, np.ndarray]:
+    """p50 and p99 ms of single queries, and their top-k ids."""
+    times, ids = [], []
+    for q in queries:
+        t0 = time.perf_counter()
+        ids.append(index.search(q[None], k).ids)
+        times.append(time.perf_counter() - t0)
+    ms = np.array(times) * 1e3
+    return float(np.percentile(ms, 50)), float(np.percentile(ms, 99)), np.concatenate(ids)
+
+
+def recall(truth: np.ndarray, got: np.ndarray) -> float:
+    return float(np.mean([len(set(t) & set(g)) / len(t) for t, g in zip(truth, got)]))
+
+
+def one_size(nodes: int, vehicles: int, out: Path, queries: int, seed: int = 0) -> dict[str, Any]:
+    """Every measurement of one map size (run in a fresh process)."""
+    say = lambda m: print(f"[{nodes}] {m}", file=sys.stderr, flush=True)  # noqa: E731
+    inputs = city(nodes, vehicles, seed)
+    config = BuildConfig(grid=GridConfig(2.0, 30.0, 30.0, (0.0, 0.0, 1.0)))
+    t0 = time.perf_counter()
+    graph, report = build_map(inputs, {}, config, progress=False)
+    build_s = time.perf_counter() - t0
+    n = len(graph)
+    say(f"{n} nodes from {sum(i.sequence.num_frames for i in inputs)} frames, build {build_s:.2f} s")
+    t0 = time.perf_counter()
+    build_edges(graph.sequence, graph.timestamps, arc_lengths(graph), graph.keys, graph.positions,
+                graph.directions, config.edge_angle_deg)
+    edges_s = time.perf_counter() - t0
+    graph.embeddings = {m: place_embeddings(graph.positions, d, seed + d) for m, d in DIMS.items()}
+    graph.encoders = {m: {"name": f"synthetic-{m}", "modality": m, "dim": d, "config": {}}
+                      for m, d in DIMS.items()}
+    fp16_path = save_map(graph, out / f"city{nodes}.epg")
+    t0 = time.perf_counter()
+    small = compress_graph(graph, CodecSpec(True, 64))
+    compress_s = time.perf_counter() - t0
+    pq_path = save_map(small, out / f"city{nodes}-opq64.epg")
+    say(f"files: fp16 {fp16_path.stat().st_size / 1e6:.1f} MB, opq64 {pq_path.stat().st_size / 1e6:.1f} MB "
+        f"(compress {compress_s:.1f} s)")
+
+    rng = np.random.default_rng(seed + 1)
+    sem = graph.embeddings["semantic"]
+    picks = rng.choice(n, queries, replace=False)
+    q = sem[picks].astype(np.float32) + rng.normal(scale=0.3 / np.sqrt(768), size=(queries, 768))
+    q = (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32)
+
+    t0 = time.perf_counter()
+    opened = MapSearch(load_map(pq_path))
+    opened.search("semantic", q[:1], 10)
+    open_s = time.perf_counter() - t0
+    del opened
+
+    faiss.omp_set_num_threads(1)  # single queries: OpenMP barriers only add latency on 2 shared cores
+    exact = EmbeddingIndex(sem, "exact")
+    e50, e99, truth = latencies(exact, q)
+    del exact
+    t0 = time.perf_counter()
+    ivf = EmbeddingIndex(sem, "ivf")
+    ivf_build_s = time.perf_counter() - t0
+    i50, i99, got_ivf = latencies(ivf, q)
+    del ivf
+    pq = PQIndex(small.codecs["semantic"], small.codes["semantic"])
+    p50, p99, got_pq = latencies(pq, q)
+    rerank = PQIndex(small.codecs["semantic"], small.codes["semantic"], sem)
+    r50, _, got_rr = latencies(rerank, q)
+    faiss.omp_set_num_threads(2)
+    say(f"query ms p50/p99: exact {e50:.2f}/{e99:.2f}, ivf {i50:.2f}/{i99:.2f} (build {ivf_build_s:.1f} s), "
+        f"pq {p50:.2f}/{p99:.2f}, pq+rerank {r50:.2f}")
+
+    far = np.argsort(graph.positions[:, 0] + graph.positions[:, 1])
+    t0 = time.perf_counter()
+    route = shortest_route(graph, int(far[0]), int(far[-1]))
+    route_s = time.perf_counter() - t0
+
+    half = len(graph.sequences) // 2
+    first = np.flatnonzero(graph.sequence < half)
+    a = graph.subset(first)
+    b = graph.subset(np.flatnonzero(graph.sequence >= half))
+    b.sequence = (b.sequence - half).astype(np.int16)
+    b.sequences = graph.sequences[half:]
+    a.sequences = graph.sequences[:half]
+    t0 = time.perf_counter()
+    merged = merge_maps(a, b)
+    merge_s = time.perf_counter() - t0
+    rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {"nodes": n, "file_mb": fp16_path.stat().st_size / 1e6, "file_mb_pq": pq_path.stat().st_size / 1e6,
+            "open_s": open_s, "query_ms": {"exact": e50, "ivf": i50, "pq": p50},
+            "recall10": {"ivf": recall(truth, got_ivf), "pq": recall(truth, got_pq)},
+            "route_s": route_s, "edges_s": edges_s, "merge_s": merge_s, "rss_mb": rss_mb,
+            "_extra": {"build_s": build_s, "pose_pass_s": report.pose_pass_s, "compress_s": compress_s,
+                       "p99_ms": {"exact": e99, "ivf": i99, "pq": p99}, "pq_rerank_ms": r50,
+                       "recall10_pq_rerank": recall(truth, got_rr), "ivf_build_s": ivf_build_s,
+                       "route_nodes": len(route.nodes), "merged_nodes": len(merged),
+                       "frames": int(sum(i.sequence.num_frames for i in inputs))}}
+
+
+TARGETS_1M = {"open_s": 1.0, "approx_p50_ms": 5.0, "approx_recall": 0.95, "route_s": 1.0, "file_mb_pq": 300.0}
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    head = ("| nodes | build s | edges s | fp16 MB | opq64 MB | open+1st q s | exact ms | ivf ms (R@10) | "
+            "pq ms (R@10) | pq+rerank ms (R@10) | route s | merge s | peak RSS MB |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in rows:
+        x = r["_extra"]
+        lines.append(
+            f"| {r['nodes']} | {x['build_s']:.2f} | {r['edges_s']:.2f} | {r['file_mb']:.1f} | "
+            f"{r['file_mb_pq']:.1f} | "
+            f"{r['open_s']:.3f} | {r['query_ms']['exact']:.2f} | {r['query_ms']['ivf']:.2f} "
+            f"({r['recall10']['ivf']:.3f}) | {r['query_ms']['pq']:.2f} ({r['recall10']['pq']:.3f}) | "
+            f"{x['pq_rerank_ms']:.2f} ({x['recall10_pq_rerank']:.3f}) | {r['route_s']:.3f} | "
+            f"{r['merge_s']:.2f} | {r['rss_mb']:.0f} |")
+    if len(rows) > 1:
+        lines.append("")
+        lines.append("Growth between sizes (time ratio / node ratio; 1.0 = linear):")
+        for a, b in itertools.pairwise(rows):
+            f = b["nodes"] / a["nodes"]
+            parts = [f"build {b['_extra']['build_s'] / max(a['_extra']['build_s'], 1e-9) / f:.2f}"]
+            for key in ("edges_s", "merge_s", "route_s", "open_s"):
+                parts.append(f"{key[:-2]} {b[key] / max(a[key], 1e-9) / f:.2f}")
+            lines.append(f"- {a['nodes']} -> {b['nodes']}: " + ", ".join(parts))
+    big = [r for r in rows if r["nodes"] >= 900_000]
+    for r in big:
+        approx = min(r["query_ms"]["ivf"] if r["recall10"]["ivf"] >= 0.95 else np.inf,
+                     r["query_ms"]["pq"] if r["recall10"]["pq"] >= 0.95 else np.inf)
+        marks = {"open + first query < 1 s": r["open_s"] < 1.0,
+                 "approximate p50 < 5 ms at recall@10 >= 0.95": approx < 5.0,
+                 "route < 1 s": r["route_s"] < 1.0, "compressed file <= 300 MB": r["file_mb_pq"] <= 300}
+        lines.append("")
+        lines += [f"- {k}: {'met' if v else 'NOT met'}" for k, v in marks.items()]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", default="10000,100000,1000000")
+    parser.add_argument("--vehicles", type=int, default=8)
+    parser.add_argument("--queries", type=int, default=100)
+    parser.add_argument("--json", action="store_true", help="print the JSON document instead of the table")
+    parser.add_argument("--out", type=Path, default=None, help="where the maps are written (a temp dir)")
+    parser.add_argument("--one", type=int, default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.one is not None:
+        print(json.dumps(one_size(args.one, args.vehicles, args.out, args.queries)))
+        return
+    rows = []
+    with tempfile.TemporaryDirectory(dir=args.out) as tmp:
+        for size in (int(s) for s in args.sizes.split(",")):
+            done = subprocess.run([sys.executable, __file__, "--one", str(size), "--out", tmp,
+                                   "--vehicles", str(args.vehicles), "--queries", str(args.queries)],
+                                  check=True, stdout=subprocess.PIPE, text=True)
+            rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
+            for f in Path(tmp).glob("*.epg"):
+                f.unlink()
+    print(table(rows), file=sys.stderr if args.json else sys.stdout)
+    if args.json:
+        print(json.dumps({"sizes": [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]},
+                         indent=2))
+
+
+if __name__ == "__main__":
+    main()
