@@ -96,7 +96,7 @@ class TestCompressedMap:
 
     def test_saved_loaded_and_searched(self, tmp_path: Path) -> None:
         g = self.graph()
-        small = compress_graph(g, CodecSpec(True, 16))
+        small = compress_graph(g, CodecSpec(True, 16), force=True)
         assert set(small.codes) == {"semantic", "localization"} and not small.embeddings
         path = save_map(small, tmp_path / "small.epg")
         h = load_map(path)
@@ -114,14 +114,15 @@ class TestCompressedMap:
 
     def test_kept_fp16_reranks_exactly(self, tmp_path: Path) -> None:
         g = self.graph()
-        both = load_map(save_map(compress_graph(g, CodecSpec(True, 8), keep_fp16=True), tmp_path / "b.epg"))
+        coded = compress_graph(g, CodecSpec(True, 8), keep_fp16=True, force=True)
+        both = load_map(save_map(coded, tmp_path / "b.epg"))
         assert set(both.embeddings) == set(both.codes) == {"semantic", "localization"}
         q = structured(20, 96, 9)
         exact = EmbeddingIndex(g.embeddings["semantic"], "exact").search(q, 5).ids
         assert recall_at(exact, MapSearch(both, index_kind="pq").index("semantic").search(q, 5).ids) >= 0.95
 
     def test_unknown_codec_is_refused(self, tmp_path: Path) -> None:
-        path = save_map(compress_graph(self.graph(), CodecSpec(True, 8)), tmp_path / "m.epg")
+        path = save_map(compress_graph(self.graph(), CodecSpec(True, 8), force=True), tmp_path / "m.epg")
         tensors = load_file(str(path))
         meta = read_header(path)[1]
         meta["codecs"]["semantic"]["kind"] = "lattice-vq"
@@ -137,14 +138,20 @@ class TestCompressedMap:
         with pytest.raises(MapFileError, match="without a codec record"):
             load_map(tmp_path / "bad.epg")
 
-    def test_tiny_maps_keep_fp16(self) -> None:
+    def test_small_maps_keep_fp16_unless_forced(self) -> None:
         g = make_graph(10, {"semantic": 32})
-        assert compress_graph(g, CodecSpec()) is g
+        assert compress_graph(g, CodecSpec(), force=True) is g
+        g = self.graph()
+        said: list[str] = []
+        kept = compress_graph(g, CodecSpec(True, 16), log=said.append)
+        assert not kept.codes and set(kept.embeddings) == set(g.embeddings)
+        assert "outweighs" in said[0]
+        assert set(compress_graph(g, CodecSpec(True, 4, 4)).codes) == {"semantic", "localization"}
 
     def test_compress_command(self, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
         src = save_map(self.graph(), tmp_path / "m.epg")
         out = tmp_path / "s.epg"
-        assert main(["compress", str(src), "-o", str(out), "--bytes", "16"]) == 0
+        assert main(["compress", str(src), "-o", str(out), "--bytes", "16", "--force"]) == 0
         assert load_map(out).node_table_bytes() < load_map(src).node_table_bytes() / 2
         assert "16 B/node instead of 192 B" in capsys.readouterr().err
         assert main(["compress", str(src), "-o", str(out), "--bytes", "0"]) == 2

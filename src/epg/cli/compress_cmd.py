@@ -24,6 +24,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--no-opq", action="store_true", help="plain PQ (no learnt rotation)")
     p.add_argument("--keep-fp16", action="store_true",
                    help="keep the fp16 vectors beside the codes (exact re-ranking of a short list)")
+    p.add_argument("--force", action="store_true",
+                   help="compress even where the codebook outweighs what the codes save (small maps)")
     p.add_argument("--modality", action="append", choices=["semantic", "localization"],
                    help="compress only this modality (repeat; default all)")
     return p
@@ -37,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     spec = spec_of(not args.no_opq, args.bytes, args.bits)
     graph = load_map(args.map, mmap=True)
     before = Path(args.map).stat().st_size
-    small = compress_graph(graph, spec, keep_fp16=args.keep_fp16, modalities=args.modality,
+    small = compress_graph(graph, spec, keep_fp16=args.keep_fp16, modalities=args.modality, force=args.force,
                            log=lambda m: print(m, file=sys.stderr))
     save_map(small, args.output)
     after = Path(args.output).stat().st_size

@@ -61,7 +61,8 @@ class EvalOptions:
     data_root: Path = Path(".")
     alignment_file: Path | None = None
     codec: str | None = None
-    """Compress the map's embeddings with this codec (e.g. `opq64`) before querying."""
+    """Compress the map's embeddings with this codec (e.g. `opq64`) before querying; forced,
+    so small protocol maps measure the codes rather than keep fp16."""
     semantic: str = "none"
     """A semantic encoder to build into the map too; with `codec`, the text-query top-10
     overlap between the fp16 and the compressed map is reported."""
@@ -302,7 +303,7 @@ def prepare(protocol: Protocol, options: EvalOptions, progress: bool = True,
     if options.codec:
         fp16 = graph
         t0 = time.perf_counter()
-        graph = compress_graph(graph, CodecSpec.parse(options.codec), log=log)
+        graph = compress_graph(graph, CodecSpec.parse(options.codec), log=log, force=True)
         timings["compress_s"] = time.perf_counter() - t0
         notes.append(f"codec {options.codec}: " + (", ".join(
             f"{m} {c.name} {c.code_size} B/node ({c.nbits} bits)" for m, c in graph.codecs.items())

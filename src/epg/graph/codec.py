@@ -13,10 +13,11 @@ dim, m, nbits, code_size, trained_on), checked on load.
 Small maps (decided and measured, see the README): an 8-bit codebook has 256 centroids, more
 than a small map has nodes. Below 256 nodes the codec uses `floor(log2(N))` bits per
 sub-quantiser (so k-means has at least one node per centroid; the codes then reproduce the
-nodes almost exactly), OPQ needs at least d_out nodes (fewer: plain PQ, recorded as `pq`),
-and below `MIN_CODEC_NODES` nodes a map keeps fp16 only. Sub-vectors
-that would be shorter than one value (d < m) use m = d; a d that m does not divide is
-zero-padded by the rotation (`d_out`).
+nodes almost exactly). Where the codebook outweighs the bytes the codes save (below about
+2,000 nodes at 768 or 512 dimensions) a map keeps fp16 unless compression is forced. OPQ
+needs at least d_out nodes (fewer: plain PQ, recorded as `pq`); below `MIN_CODEC_NODES`
+nodes a map always keeps fp16. Sub-vectors that would be shorter than one value (d < m) use
+m = d; a d that m does not divide is zero-padded by the rotation (`d_out`).
 """
 
 from __future__ import annotations
@@ -242,13 +243,29 @@ def train_codec(vectors: ArrayLike, spec: CodecSpec = CodecSpec(), seed: int = 0
                    trained_on=len(rows))
 
 
+def codebook_bytes(n: int, dim: int, spec: CodecSpec) -> int:
+    """Bytes of the codec arrays a map of n nodes and dim-d vectors would store."""
+    m = min(spec.m, dim)
+    d_out = -(-dim // m) * m
+    return 4 * (d_out * dim + (1 << bits_for(n, spec.nbits)) * d_out)
+
+
+def saves_bytes(n: int, dim: int, spec: CodecSpec) -> bool:
+    """Whether codes plus codebook are smaller than the n fp16 vectors they replace."""
+    m = min(spec.m, dim)
+    code = (m * bits_for(n, spec.nbits) + 7) // 8
+    return n * code + codebook_bytes(n, dim, spec) < n * dim * 2
+
+
 def compress_graph(graph: EmbeddingPoseGraph, spec: CodecSpec = CodecSpec(), keep_fp16: bool = False,
-                   modalities: list[str] | None = None, seed: int = 0,
+                   modalities: list[str] | None = None, seed: int = 0, force: bool = False,
                    log: Callable[[str], None] = lambda _m: None) -> EmbeddingPoseGraph:
     """The map with each modality's embeddings product-quantised by a codec trained on them.
 
     `keep_fp16`: keep the fp16 vectors beside the codes (queries re-rank a short list with
-    them); otherwise the codes replace them. Maps under MIN_CODEC_NODES nodes stay fp16.
+    them); otherwise the codes replace them. A modality whose codebook would outweigh what
+    its codes save (maps under ~2,000 nodes at the paper's dimensions) stays fp16 unless
+    `force`; maps under MIN_CODEC_NODES nodes always do.
     Stored search indexes of the compressed modalities (`extra/index/<modality>`, fp16
     copies) are dropped.
     """
@@ -263,6 +280,11 @@ def compress_graph(graph: EmbeddingPoseGraph, spec: CodecSpec = CodecSpec(), kee
     embeddings, codes, codecs = dict(graph.embeddings), dict(graph.codes), dict(graph.codecs)
     for modality in wanted:
         vectors = graph.embeddings[modality]
+        if not force and not saves_bytes(len(graph), vectors.shape[1], spec):
+            log(f"{modality}: kept fp16 ({len(graph)} nodes: a {spec.name} codebook of "
+                f"{codebook_bytes(len(graph), vectors.shape[1], spec) / 1e6:.2f} MB outweighs the "
+                f"{vectors.nbytes / 1e6:.2f} MB of fp16 it would replace; force to compress anyway)")
+            continue
         codec = train_codec(vectors, spec, seed)
         codes[modality] = codec.encode(vectors)
         codecs[modality] = codec
