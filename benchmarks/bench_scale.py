@@ -135,6 +135,35 @@ def recall(truth: np.ndarray, got: np.ndarray) -> float:
     return float(np.mean([len(set(t) & set(g)) / len(t) for t, g in zip(truth, got)]))
 
 
+def graph_only(nodes: int, vehicles: int, seed: int = 0) -> dict[str, Any]:
+    """The graph operations alone (no embeddings): build, edges, route, merge, peak RSS."""
+    inputs = city(nodes, vehicles, seed)
+    config = BuildConfig(grid=GridConfig(2.0, 30.0, 30.0, (0.0, 0.0, 1.0)))
+    t0 = time.perf_counter()
+    graph, report = build_map(inputs, {}, config, progress=False)
+    build_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    build_edges(graph.sequence, graph.timestamps, arc_lengths(graph), graph.keys, graph.positions,
+                graph.directions, config.edge_angle_deg)
+    edges_s = time.perf_counter() - t0
+    far = np.argsort(graph.positions[:, 0] + graph.positions[:, 1])
+    t0 = time.perf_counter()
+    route = shortest_route(graph, int(far[0]), int(far[-1]))
+    route_s = time.perf_counter() - t0
+    half = len(graph.sequences) // 2
+    a = graph.subset(np.flatnonzero(graph.sequence < half))
+    b = graph.subset(np.flatnonzero(graph.sequence >= half))
+    b.sequence = (b.sequence - half).astype(np.int16)
+    a.sequences, b.sequences = graph.sequences[:half], graph.sequences[half:]
+    t0 = time.perf_counter()
+    merge_maps(a, b)
+    merge_s = time.perf_counter() - t0
+    return {"nodes": len(graph), "frames": int(sum(i.sequence.num_frames for i in inputs)),
+            "build_s": build_s, "pose_pass_s": report.pose_pass_s, "edges_s": edges_s,
+            "route_s": route_s, "route_nodes": len(route.nodes), "merge_s": merge_s,
+            "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
 def one_size(nodes: int, vehicles: int, out: Path, queries: int, seed: int = 0) -> dict[str, Any]:
     """Every measurement of one map size (run in a fresh process)."""
     say = lambda m: print(f"[{nodes}] {m}", file=sys.stderr, flush=True)  # noqa: E731
@@ -260,8 +289,18 @@ def main() -> None:
     parser.add_argument("--queries", type=int, default=100)
     parser.add_argument("--json", action="store_true", help="print the JSON document instead of the table")
     parser.add_argument("--out", type=Path, default=None, help="where the maps are written (a temp dir)")
+    parser.add_argument("--graph-only", action="store_true",
+                        help="only the graph operations (build, edges, route, merge), no embeddings")
     parser.add_argument("--one", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.graph_only:
+        for size in (int(s) for s in args.sizes.split(",")):
+            done = subprocess.run([sys.executable, "-c", "import json, sys; sys.path.insert(0, sys.argv[1]); "
+                                   "import bench_scale as b; print(json.dumps(b.graph_only(int(sys.argv[2]), "
+                                   "int(sys.argv[3]))))", str(Path(__file__).parent), str(size),
+                                   str(args.vehicles)], check=True, stdout=subprocess.PIPE, text=True)
+            print(done.stdout.strip().splitlines()[-1], flush=True)
+        return
     if args.one is not None:
         print(json.dumps(one_size(args.one, args.vehicles, args.out, args.queries)))
         return
