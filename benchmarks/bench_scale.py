@@ -167,6 +167,7 @@ def graph_only(nodes: int, vehicles: int, seed: int = 0) -> dict[str, Any]:
 def one_size(nodes: int, vehicles: int, out: Path, queries: int, seed: int = 0) -> dict[str, Any]:
     """Every measurement of one map size (run in a fresh process)."""
     say = lambda m: print(f"[{nodes}] {m}", file=sys.stderr, flush=True)  # noqa: E731
+    faiss.omp_set_num_threads(1)  # on 2 shared cores OpenMP barriers cost more than they gain
     inputs = city(nodes, vehicles, seed)
     config = BuildConfig(grid=GridConfig(2.0, 30.0, 30.0, (0.0, 0.0, 1.0)))
     t0 = time.perf_counter()
@@ -201,7 +202,6 @@ def one_size(nodes: int, vehicles: int, out: Path, queries: int, seed: int = 0) 
     open_s = time.perf_counter() - t0
     del opened
 
-    faiss.omp_set_num_threads(1)  # single queries: OpenMP barriers only add latency on 2 shared cores
     exact = EmbeddingIndex(sem, "exact")
     e50, e99, truth = latencies(exact, q)
     del exact
@@ -214,7 +214,6 @@ def one_size(nodes: int, vehicles: int, out: Path, queries: int, seed: int = 0) 
     p50, p99, got_pq = latencies(pq, q)
     rerank = PQIndex(small.codecs["semantic"], small.codes["semantic"], sem)
     r50, _, got_rr = latencies(rerank, q)
-    faiss.omp_set_num_threads(2)
     say(f"query ms p50/p99: exact {e50:.2f}/{e99:.2f}, ivf {i50:.2f}/{i99:.2f} (build {ivf_build_s:.1f} s), "
         f"pq {p50:.2f}/{p99:.2f}, pq+rerank {r50:.2f}")
 
