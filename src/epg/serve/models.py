@@ -60,6 +60,8 @@ class MapInfo(BaseModel):
     sequences: list[dict[str, Any]]
     build: dict[str, Any]
     extras: dict[str, list[int]]
+    codecs: dict[str, dict[str, Any]]
+    """Modality -> codec record of product-quantised embeddings (empty for fp16 maps)."""
     software: str
     file: str
     file_bytes: int
