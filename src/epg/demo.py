@@ -28,9 +28,12 @@ from epg.data.folder import FolderSequence
 from epg.data.frame import read_rgb
 from epg.data.fusion import scene_cloud_for
 from epg.encoders.base import create_encoder
+from epg.errors import EpgError
 from epg.geometry.poses import pose_errors
 from epg.graph.scene import attach_scene_cloud
 from epg.graph.storage import save_map
+from epg.io.atomic import write_text_atomic
+from epg.io.images import read_image_file
 from epg.mapping.builder import SequenceInput, build_map
 from epg.tasks.disambiguate import disambiguate
 from epg.tasks.extract import extract_query
@@ -94,8 +97,11 @@ class Labels:
     def share(self, walk: Path, frame_path: str, label: str) -> float:
         """Fraction of the frame's pixels that show `label`."""
         name = Path(frame_path).with_suffix(".png").name
-        image = cv2.imread(str(walk / "labels" / name), cv2.IMREAD_UNCHANGED)
-        return float(np.mean(image == self.ids[label])) if image is not None else 0.0
+        try:
+            image = read_image_file(walk / "labels" / name, cv2.IMREAD_UNCHANGED)
+        except EpgError:
+            return 0.0
+        return float(np.mean(image == self.ids[label]))
 
 
 def _thumb(search: MapSearch, hit: QueryHit) -> str:
@@ -217,7 +223,7 @@ def run_demo(out_dir: str | Path = "epg-demo", progress: bool = True,
     report.paragraph(f"Build: pose pass {build.pose_pass_s * 1e3:.0f} ms, encoders "
                      + ", ".join(f"{m} {s:.1f} s" for m, s in build.encode_s.items()) + ".")
     path = report.write(out / "report.html")
-    (out / "demo.json").write_text(json.dumps({"timings": timings, "facts": facts}, indent=2))
+    write_text_atomic(out / "demo.json", json.dumps({"timings": timings, "facts": facts}, indent=2))
     return DemoResult(out, path, timings, facts)
 
 
@@ -230,9 +236,7 @@ def _richest_frame(sequence: FolderSequence, walk: Path) -> int:
     best, best_count = 0, -1
     for i in range(0, sequence.num_frames, 15):
         name = Path(sequence.frame(i).frame_id).with_suffix(".png").name
-        image = cv2.imread(str(walk / "labels" / name), cv2.IMREAD_UNCHANGED)
-        if image is None:
-            continue
+        image = read_image_file(walk / "labels" / name, cv2.IMREAD_UNCHANGED)
         _, counts = np.unique(image, return_counts=True)
         count = int(np.sum(counts > 0.02 * image.size))
         if count > best_count:

@@ -27,3 +27,7 @@ class EncoderError(EpgError):
 
 class CloudFileError(EpgError):
     """A scene cloud file is missing, of an unknown type, or holds no usable points."""
+
+
+class ConfigError(EpgError, ValueError):
+    """A configuration value is out of its range (a ValueError for Python callers)."""

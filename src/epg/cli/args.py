@@ -1,13 +1,98 @@
-"""Argument types shared by the commands (parsed once, with argparse's own error messages)."""
+"""Argument types shared by the commands (parsed once, with argparse's own error messages).
+
+Numbers follow the rules of `epg.io.checks` (the same the config dataclasses apply): every
+numeric flag is one of `finite`, `positive`, `non_negative`, `in_range` or `count`, so 0, -1,
+nan, inf and huge values are refused by argparse (exit 2) or are valid.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+import urllib.parse
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+from epg.errors import ConfigError
+from epg.io import checks
+from epg.io.text import printable
+
+
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got '{printable(text)}'") from None
+
+
+def _integer(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got '{printable(text)}'") from None
+
+
+def _typed(name: str, parse: Callable[[str], Any], check: Callable[[Any], Any]) -> Callable[[str], Any]:
+    def convert(text: str) -> Any:
+        try:
+            return check(parse(text))
+        except ConfigError as exc:
+            raise argparse.ArgumentTypeError(str(exc).replace("value ", "", 1)) from None
+
+    convert.__name__ = name  # argparse names the type in its messages
+    return convert
+
+
+def finite_float() -> Callable[[str], float]:
+    """argparse type: any finite number."""
+    return _typed("finite number", _number, lambda v: checks.finite("value", v))
+
+
+def positive_float(maximum: float | None = None) -> Callable[[str], float]:
+    """argparse type: a finite number > 0 (and <= maximum)."""
+    return _typed("positive number", _number, lambda v: checks.positive("value", v, maximum))
+
+
+def non_negative_float(maximum: float | None = None) -> Callable[[str], float]:
+    """argparse type: a finite number >= 0 (and <= maximum)."""
+    return _typed("non-negative number", _number, lambda v: checks.non_negative("value", v, maximum))
+
+
+def float_in(low: float, high: float, low_open: bool = False,
+             high_open: bool = False) -> Callable[[str], float]:
+    """argparse type: a finite number in [low, high] (open ends where asked)."""
+    return _typed("number in range", _number,
+                  lambda v: checks.in_range("value", v, low, high, low_open, high_open))
+
+
+def count(minimum: int = 1, maximum: int = checks.HUGE_COUNT) -> Callable[[str], int]:
+    """argparse type: an integer in [minimum, maximum]."""
+    return _typed("integer", _integer, lambda v: checks.count("value", v, minimum, maximum))
+
+
+def port_number(text: str) -> int:
+    """argparse type: a TCP port, 1..65535 (0: any free port)."""
+    return _typed("port", _integer, lambda v: checks.count("port", v, 0, 65535))(text)
+
+
+def http_url(text: str) -> str:
+    """argparse type: an http:// or https:// address with a host."""
+    try:
+        parts = urllib.parse.urlsplit(text)
+        parts.port  # noqa: B018 (raises ValueError for a bad port)
+    except ValueError:
+        parts = None
+    if parts is None or parts.scheme not in ("http", "https") or not parts.hostname:
+        raise argparse.ArgumentTypeError(f"expected an http:// or https:// URL, got '{printable(text)}'")
+    return text
+
+
+NUMERIC_TYPES = ("finite number", "positive number", "non-negative number", "number in range",
+                 "integer", "port", "numbers")
+"""`__name__` of the argparse types above: how tests find every numeric flag."""
 
 
 def float_list(n: int | tuple[int, ...]) -> Callable[[str], tuple[float, ...]]:
@@ -18,12 +103,17 @@ def float_list(n: int | tuple[int, ...]) -> Callable[[str], tuple[float, ...]]:
         try:
             values = tuple(float(v) for v in text.split(","))
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got '{text}'") from None
+            raise argparse.ArgumentTypeError(
+                f"expected comma-separated numbers, got '{printable(text)}'") from None
         if len(values) not in counts:
             want = " or ".join(str(c) for c in counts)
-            raise argparse.ArgumentTypeError(f"expected {want} comma-separated numbers, got '{text}'")
+            raise argparse.ArgumentTypeError(
+                f"expected {want} comma-separated numbers, got '{printable(text)}'")
+        if not all(math.isfinite(v) for v in values):
+            raise argparse.ArgumentTypeError(f"expected finite numbers, got '{printable(text)}'")
         return values
 
+    parse.__name__ = "numbers"
     return parse
 
 
@@ -35,20 +125,23 @@ def frame_range(text: str) -> slice:
             raise ValueError
         start = int(parts[0]) if parts[0] else None
         stop = int(parts[1]) if parts[1] else None
+        if any(v is not None and abs(v) > checks.HUGE_COUNT for v in (start, stop)):
+            raise ValueError
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a frame range A:B, got '{text}'") from None
+        raise argparse.ArgumentTypeError(f"expected a frame range A:B, got '{printable(text)}'") from None
     if start is not None and stop is not None and stop <= start:
         raise argparse.ArgumentTypeError(f"empty frame range '{text}'")
     return slice(start, stop)
 
 
 def output_path(text: str) -> Path:
-    """argparse type: a file to write whose folder must exist."""
+    """argparse type: a file to write whose folder must exist. The commands check the rest
+    (special files, inputs as outputs, extensions) with `epg.io.atomic.check_output`."""
     path = Path(text)
     if not path.parent.exists():
-        raise argparse.ArgumentTypeError(f"{path}: folder '{path.parent}' does not exist")
+        raise argparse.ArgumentTypeError(f"{printable(path)}: folder '{printable(path.parent)}' does not exist")
     if path.is_dir():
-        raise argparse.ArgumentTypeError(f"{path}: is a folder, expected a file name")
+        raise argparse.ArgumentTypeError(f"{printable(path)}: is a folder, expected a file name")
     return path
 
 
@@ -70,8 +163,20 @@ def existing_path(text: str) -> Path:
     return path
 
 
+def json_safe(data: Any) -> Any:
+    """`data` with NaN and infinities as null (JSON has no such numbers)."""
+    if isinstance(data, float):
+        return data if math.isfinite(data) else None
+    if isinstance(data, dict):
+        return {k: json_safe(v) for k, v in data.items()}
+    if isinstance(data, (list, tuple)):
+        return [json_safe(v) for v in data]
+    return data
+
+
 def print_json(data: Any) -> None:
-    json.dump(data, sys.stdout, indent=2)
+    """Strict JSON on stdout (NaN -> null; control characters escaped)."""
+    json.dump(json_safe(data), sys.stdout, indent=2, allow_nan=False)
     sys.stdout.write("\n")
 
 

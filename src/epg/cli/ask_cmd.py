@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from epg.cli.args import print_json
+from epg.cli.args import float_in, http_url, non_negative_float, positive_float, print_json
 from epg.cli.search_args import add_search_options, hit_line, open_search, save_grid
 from epg.errors import EpgError
 from epg.tasks.answers import ask_answer
@@ -18,13 +18,13 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     add_search_options(p)
     p.set_defaults(k=10)
     p.add_argument("sentence", help='e.g. "Where is my red backpack?"')
-    p.add_argument("--llm-url", metavar="URL",
+    p.add_argument("--llm-url", type=http_url, metavar="URL",
                    help="OpenAI-compatible endpoint to extract the query (e.g. http://127.0.0.1:8080/v1)")
     p.add_argument("--llm-model", default="default", help="model name sent to the endpoint")
-    p.add_argument("--llm-timeout", type=float, default=10.0, help="seconds (10)")
-    p.add_argument("--overlap", type=float, default=0.1,
+    p.add_argument("--llm-timeout", type=positive_float(3600.0), default=10.0, help="seconds (10)")
+    p.add_argument("--overlap", type=float_in(0, 1), default=0.1,
                    help="views sharing more than this part of the smaller view show the same place (0.1)")
-    p.add_argument("--margin", type=float, default=0.7,
+    p.add_argument("--margin", type=non_negative_float(100.0), default=0.7,
                    help="results count when above best - MARGIN * (best - median score) (0.7)")
     return p
 

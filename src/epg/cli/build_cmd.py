@@ -9,13 +9,18 @@ from typing import Any
 
 from epg.cli.args import (
     add_reader_options,
+    count,
     existing_path,
+    float_in,
     float_list,
     frame_range,
+    non_negative_float,
     output_path,
+    positive_float,
     reader_options,
 )
 from epg.data.detect import FORMATS
+from epg.geometry.points import VOXEL_RANGE
 from epg.mapping import build
 from epg.mapping.sampler import POLICIES
 
@@ -35,12 +40,14 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="frame indices A to B-1 of each dataset")
     p.add_argument("--offset", type=float_list(3), action="append", metavar="X,Y,Z",
                    help="world offset of each dataset, in order (repeat per dataset)")
-    p.add_argument("--dl", type=float, default=0.4, help="position cell size, metres (0.4)")
-    p.add_argument("--dtheta-deg", type=float, default=30.0, help="yaw cell size (30)")
-    p.add_argument("--dphi-deg", type=float, default=30.0, help="pitch ring height (30)")
+    p.add_argument("--dl", type=positive_float(), default=0.4, help="position cell size, metres (0.4)")
+    p.add_argument("--dtheta-deg", type=float_in(0, 180, low_open=True), default=30.0,
+                   help="yaw cell size (30)")
+    p.add_argument("--dphi-deg", type=float_in(0, 180, low_open=True), default=30.0,
+                   help="pitch ring height (30)")
     p.add_argument("--up", type=float_list(3), metavar="X,Y,Z",
                    help="world up vector (default: the dataset's, else 0,0,1)")
-    p.add_argument("--min-revisit-s", type=float, default=10.0,
+    p.add_argument("--min-revisit-s", type=non_negative_float(), default=10.0,
                    help="a cell written less than this ago is not rewritten (10)")
     p.add_argument("--policy", choices=POLICIES, default="latest",
                    help="on a revisit: replace the node (latest) or keep the better-centred")
@@ -48,13 +55,14 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help=f"semantic encoder or 'none' (default {DEFAULT_SEMANTIC})")
     p.add_argument("--localization", default=DEFAULT_LOCALIZATION, metavar="NAME",
                    help=f"localization encoder or 'none' (default {DEFAULT_LOCALIZATION})")
-    p.add_argument("--scene-cloud", type=float, nargs="?", const=0.05, default=None, metavar="VOXEL",
+    p.add_argument("--scene-cloud", type=float_in(*VOXEL_RANGE), nargs="?", const=0.05, default=None,
+                   metavar="VOXEL",
                    help="store a scene cloud (dataset mesh, else fused depth; voxel 0.05 m) for ICP "
                         "re-localization and visible-point disambiguation")
     p.add_argument("--vocab", type=existing_path, metavar="VOCAB.safetensors",
                    help="a vocabulary from 'epg fit-vocab' for the localization encoder")
     p.add_argument("--device", default=None, help="torch device for the encoders (auto)")
-    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--batch-size", type=count(1, 4096), default=16)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_reader_options(p)
     return p

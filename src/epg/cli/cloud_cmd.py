@@ -10,9 +10,19 @@ import argparse
 import sys
 from typing import Any
 
-from epg.cli.args import add_reader_options, existing_path, frame_range, output_path, reader_options
+from epg.cli.args import (
+    add_reader_options,
+    count,
+    existing_path,
+    float_in,
+    frame_range,
+    output_path,
+    positive_float,
+    reader_options,
+)
 from epg.data import fusion
 from epg.data.detect import FORMATS
+from epg.geometry.points import VOXEL_RANGE
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -22,11 +32,12 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, type=output_path, metavar="CLOUD.ply|.npz")
     p.add_argument("--format", default="auto", choices=["auto", *FORMATS],
                    help="dataset layout (default: detect it)")
-    p.add_argument("--voxel", type=float, default=0.02, help="voxel size, metres (0.02)")
+    p.add_argument("--voxel", type=float_in(*VOXEL_RANGE), default=0.02, help="voxel size, metres (0.02)")
     p.add_argument("--frames", type=frame_range, metavar="A:B", help="frame indices A to B-1")
-    p.add_argument("--every", type=int, default=5, help="fuse every N-th depth frame (5)")
-    p.add_argument("--max-depth", type=float, default=4.0, help="ignore farther depth, metres (4)")
-    p.add_argument("--min-frames", type=int, default=2,
+    p.add_argument("--every", type=count(1), default=5, help="fuse every N-th depth frame (5)")
+    p.add_argument("--max-depth", type=positive_float(1000.0), default=4.0,
+                   help="ignore farther depth, metres (4)")
+    p.add_argument("--min-frames", type=count(1), default=2,
                    help="keep voxels seen in at least this many fused frames (2)")
     p.add_argument("--fuse", action="store_true", help="fuse depth even when a mesh ships")
     add_reader_options(p)

@@ -11,17 +11,21 @@ from typing import Any
 
 from epg.cli.args import (
     add_reader_options,
+    count,
     existing_path,
+    float_in,
     frame_range,
     output_path,
+    positive_float,
     print_json,
     reader_options,
 )
+from epg.errors import EpgError
 from epg.eval import redundancy
 from epg.eval.protocol import QUERY_FILTERS, Protocol, builtin_protocols, default_data_root
 from epg.eval.reloc import METHODS, EvalOptions, evaluate, plot_confidence
+from epg.geometry.points import VOXEL_RANGE
 from epg.geometry.visibility import VisibilityConfig
-from epg.io.atomic import atomic_output
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -41,15 +45,15 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     r.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset")
     r.add_argument("--bundle-estimate", choices=["best", "mean"], default=None,
                    help="bundle estimate: best vote (paper) or mean of its neighbours (protocol's)")
-    r.add_argument("--k-c", type=int, default=None, help="candidates per bundle frame (protocol's)")
-    r.add_argument("--stride", type=int, default=None,
+    r.add_argument("--k-c", type=count(1, 1000), default=None, help="candidates per bundle frame (protocol's)")
+    r.add_argument("--stride", type=count(1), default=None,
                    help="frames between bundle frames (protocol's; 1 = consecutive, the paper)")
     r.add_argument("--weighting", choices=["uniform", "rank", "score"], default=None,
                    help="vote weights (protocol's; uniform = the paper)")
     r.add_argument("--query-filter", choices=list(QUERY_FILTERS), default=None,
                    help="keep queries with a map node within the coarse distance and angle (pose) "
                         "or the distance alone (position, the paper's rule); the protocol's by default")
-    r.add_argument("--max-queries", type=int, default=None)
+    r.add_argument("--max-queries", type=count(1), default=None)
     r.add_argument("--alignment", type=Path, default=None, metavar="JSON",
                    help="4x4 world transforms by scene name or sequence (e.g. KITTI \"07\" from GPS) "
                         "for cross-sequence pairs")
@@ -83,8 +87,6 @@ def run_reloc(args: argparse.Namespace) -> int:
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
-        from epg.errors import EpgError
-
         raise EpgError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(METHODS)}")
     options = EvalOptions(localization=args.localization, methods=methods, device=args.device,
                           max_queries=args.max_queries, bundle_estimate=args.bundle_estimate,
@@ -98,8 +100,7 @@ def run_reloc(args: argparse.Namespace) -> int:
     for note in report.notes:
         print(f"note: {note}", file=sys.stderr)
     if args.csv:
-        with atomic_output(args.csv) as tmp:
-            report.write_csv(tmp)
+        report.write_csv(args.csv)
         print(f"wrote {args.csv}", file=sys.stderr)
     if args.pr_curve:
         plot_confidence(report.rows, args.pr_curve)
@@ -128,9 +129,9 @@ def add_redundancy_arguments(parser: argparse.ArgumentParser) -> argparse.Argume
     parser.add_argument("--frames", type=frame_range, metavar="A:B")
     parser.add_argument("--cloud", type=existing_path, metavar="CLOUD.ply|.npz",
                         help="scene cloud (default: the dataset mesh, else fused from depth)")
-    parser.add_argument("--voxel", type=float, default=0.05,
+    parser.add_argument("--voxel", type=float_in(*VOXEL_RANGE), default=0.05,
                         help="voxel of the scene cloud used for visibility (0.05 m)")
-    parser.add_argument("--max-range", type=float, default=VisibilityConfig.max_range)
+    parser.add_argument("--max-range", type=positive_float(1e4), default=VisibilityConfig.max_range)
     parser.add_argument("--use-depth", action="store_true",
                         help="occlusion against each node's depth image instead of a z-buffer")
     parser.add_argument("--plot", type=output_path, metavar="PNG")

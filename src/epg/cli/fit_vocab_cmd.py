@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from epg.cli.args import add_reader_options, frame_range, output_path, reader_options
+from epg.cli.args import add_reader_options, count, frame_range, output_path, reader_options
 from epg.data.detect import FORMATS
 from epg.mapping import vocab
 
@@ -21,7 +21,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--frames", type=frame_range, metavar="A:B")
     p.add_argument("--localization", default="effnet-vlad", metavar="NAME",
                    help="a VLAD encoder (effnet-vlad, rootsift-vlad, dinov2-vlad)")
-    p.add_argument("--images", type=int, default=200, help="frames sampled evenly (200)")
+    p.add_argument("--images", type=count(1, 100_000), default=200, help="frames sampled evenly (200)")
     p.add_argument("--device", default=None)
     add_reader_options(p)
     return p

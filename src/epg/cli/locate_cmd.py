@@ -10,9 +10,11 @@ from typing import Any
 
 from epg.cli.args import (
     add_reader_options,
+    count,
     existing_path,
     float_list,
     frame_range,
+    positive_float,
     print_json,
     reader_options,
 )
@@ -33,21 +35,22 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--image", type=existing_path, metavar="PATH", help="one query image")
     p.add_argument("--depth", type=existing_path, metavar="PATH",
                    help="its depth image (uint16 PNG; with a scene cloud: ICP refinement)")
-    p.add_argument("--depth-scale", type=float, default=0.001, help="depth units to metres (0.001)")
+    p.add_argument("--depth-scale", type=positive_float(), default=0.001,
+                   help="depth units to metres (0.001)")
     p.add_argument("--intrinsics", type=float_list(4), metavar="FX,FY,CX,CY",
                    help="query camera (default: the map's camera)")
     p.add_argument("--sequence", type=existing_path, metavar="DATASET",
                    help="a posed sequence whose frames --frames form the bundle "
                         "(its poses serve as odometry)")
     p.add_argument("--frames", type=frame_range, metavar="A:B")
-    p.add_argument("--stride", type=int, default=1,
+    p.add_argument("--stride", type=count(1), default=1,
                    help="use every STRIDE-th frame of A:B in the bundle (1)")
     p.add_argument("--method", choices=METHODS, default=None,
                    help="default: icp with --depth and a cloud, simple for an image, bundle for a sequence")
     p.add_argument("--cloud", type=existing_path, metavar="CLOUD",
                    help="scene cloud for ICP (default: the one stored in the map)")
-    p.add_argument("-k", type=int, default=5, help="candidates per frame (K_c, 5)")
-    p.add_argument("--sigma-xyz", type=float, default=None,
+    p.add_argument("-k", type=count(1, 1000), default=5, help="candidates per frame (K_c, 5)")
+    p.add_argument("--sigma-xyz", type=positive_float(), default=None,
                    help=f"vote sigma, metres (default: the map's environment, {INDOOR.sigma_xyz} "
                         f"indoor, {OUTDOOR.sigma_xyz} outdoor)")
     p.add_argument("--weighting", choices=["uniform", "rank"], default="uniform")

@@ -1,7 +1,9 @@
 """`epg` entry point: one sub-command per module listed in COMMANDS.
 
 Each command module has `add_parser(subparsers) -> argparse.ArgumentParser` and
-`run(args) -> int`. User mistakes raise EpgError: printed as one line, exit status 2.
+`run(args) -> int`. User mistakes raise EpgError: printed as one line, exit status 2. Any
+other exception is a bug of ours: one line `epg: internal error: ...` and exit 1
+(`EPG_DEBUG=1` shows the traceback); tests treat that line as a failure.
 """
 
 from __future__ import annotations
@@ -11,11 +13,17 @@ import importlib
 import os
 import signal
 import sys
+import traceback
 from collections.abc import Callable, Sequence
 from types import FrameType
 
 from epg import __version__
 from epg.errors import EpgError
+from epg.io.images import quiet_opencv
+from epg.io.text import printable
+
+INTERNAL_ERROR = "epg: internal error:"
+"""How an unexpected exception is reported (tests look for it)."""
 
 COMMANDS = [
     "epg.cli.demo_cmd",
@@ -47,7 +55,7 @@ class OneLineErrorParser(argparse.ArgumentParser):
     """Reports a usage mistake as one line (`epg build: error: ...`) and exits with 2."""
 
     def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+        self.exit(2, f"{self.prog}: error: {printable(message)} (see '{self.prog} --help')\n")
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -65,10 +73,11 @@ def run_command(name: str, run: Callable[[], int | None]) -> int:
     """Run a command the way every epg entry point does: a user error is one line on stderr
     and exit 2, Ctrl-C or SIGTERM exit 130, a closed output pipe is not an error."""
     signal.signal(signal.SIGTERM, _raise_interrupt)
+    quiet_opencv()
     try:
         return int(run() or 0)
     except EpgError as exc:
-        print(f"{name}: error: {exc}", file=sys.stderr)
+        print(f"{name}: error: {printable(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"{name}: interrupted", file=sys.stderr)
@@ -76,10 +85,18 @@ def run_command(name: str, run: Callable[[], int | None]) -> int:
     except BrokenPipeError:  # output piped into a reader that stopped early (`| head`)
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except Exception as exc:
+        if os.environ.get("EPG_DEBUG") == "1":
+            traceback.print_exc()
+        where = traceback.extract_tb(exc.__traceback__)[-1] if exc.__traceback__ else None
+        at = f" at {os.path.basename(where.filename)}:{where.lineno}" if where else ""
+        print(f"{INTERNAL_ERROR} {type(exc).__name__}: {printable(exc)}{at} "
+              f"(EPG_DEBUG=1 shows the traceback)", file=sys.stderr)
+        return 1
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the CLI; returns the exit status (0 ok, 2 user error, 130 interrupted)."""
+    """Run the CLI; returns the exit status (0 ok, 1 internal error, 2 user error, 130 interrupted)."""
     args = make_parser().parse_args(argv)
     return run_command(f"epg {args.command}", lambda: args._run(args))
 

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from epg.cli.args import output_path
+from epg.cli.args import count, output_path
 from epg.graph.storage import load_map
 from epg.tasks.index import DEFAULT_NPROBE, INDEX_KINDS
 from epg.tasks.query import MapSearch, QueryHit
@@ -15,14 +15,14 @@ from epg.viz.sheet import contact_sheet, read_image_or_none, write_image
 
 def add_search_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("map", type=Path, metavar="MAP.epg")
-    p.add_argument("-k", type=int, default=5, help="number of results (5)")
+    p.add_argument("-k", type=count(1, 10_000), default=5, help="number of results (5)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--save-grid", type=output_path, metavar="IMAGE",
                    help="write a contact sheet of the result images (.jpg or .png)")
     p.add_argument("--data-root", type=Path, metavar="DIR",
                    help="where the map's dataset lies now, if it moved")
     p.add_argument("--index", choices=INDEX_KINDS, default="auto", help="search index (auto)")
-    p.add_argument("--nprobe", type=int, default=DEFAULT_NPROBE, help="ivf lists probed per query")
+    p.add_argument("--nprobe", type=count(1, 1 << 16), default=DEFAULT_NPROBE, help="ivf lists probed per query")
     p.add_argument("--device", default=None, help="torch device for the encoder (auto)")
 
 

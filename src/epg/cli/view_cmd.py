@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from epg.cli.args import existing_path, float_list, output_path
+from epg.cli.args import count, existing_path, float_list, output_path, port_number, positive_float
 from epg.errors import EpgError
 from epg.graph.storage import load_map
 from epg.tasks.query import MapSearch
@@ -32,16 +32,16 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--route-to", metavar="TEXT", help='the route\'s goal, e.g. "the sofa"')
     p.add_argument("--cloud", type=existing_path, metavar="PATH",
                    help="scene cloud to draw (.ply or .npz; default: the one stored in the map)")
-    p.add_argument("--max-points", type=int, default=200_000, metavar="N",
+    p.add_argument("--max-points", type=count(0), default=200_000, metavar="N",
                    help="scene cloud points drawn at most (200000)")
-    p.add_argument("--frustum-size", type=float, metavar="M",
+    p.add_argument("--frustum-size", type=positive_float(1e3), metavar="M",
                    help="frustum depth in metres (default: half the grid's dl)")
     p.add_argument("--no-partition", action="store_true", help="leave out the angular partition sphere")
-    p.add_argument("--port", type=int, default=8080, help="live viewer port (8080; the next free one "
+    p.add_argument("--port", type=port_number, default=8080, help="live viewer port (8080; the next free one "
                    "when taken)")
     p.add_argument("--host", default="127.0.0.1",
                    help="live viewer address (127.0.0.1; 0.0.0.0 to share on the network)")
-    p.add_argument("-k", type=int, default=5, help="results listed per live query (5)")
+    p.add_argument("-k", type=count(1, 1000), default=5, help="results listed per live query (5)")
     p.add_argument("--device", default=None, help="torch device for the encoder (auto)")
     return p
 

@@ -14,6 +14,9 @@ from numpy.typing import NDArray
 
 from epg.errors import CloudFileError, EpgError
 from epg.geometry.points import SceneCloud, voxel_downsample
+from epg.io.atomic import atomic_output
+
+CLOUD_SUFFIXES = (".ply", ".npz")
 
 _PLY_VOXEL = "epg voxel "
 
@@ -122,18 +125,20 @@ def save_scene_cloud(cloud: SceneCloud, path: str | Path) -> Path:
     """Write `cloud` to `.ply` (binary, float32 vertices) or `.npz` (points, normals, voxel)."""
     path = Path(path)
     suffix = path.suffix.lower()
-    if suffix == ".ply":
-        comments = [f"epg scene cloud: {cloud.source}"]
-        if cloud.voxel is not None:
-            comments.append(f"{_PLY_VOXEL}{cloud.voxel!r}")
-        _write_ply(path, cloud.points, cloud.normals, comments)
-    elif suffix == ".npz":
-        arrays: dict[str, NDArray[Any]] = {"points": np.asarray(cloud.points, np.float32)}
-        if cloud.normals is not None:
-            arrays["normals"] = np.asarray(cloud.normals, np.float32)
-        if cloud.voxel is not None:
-            arrays["voxel"] = np.float64(cloud.voxel)
-        np.savez(path, allow_pickle=False, **arrays)
-    else:
+    if suffix not in CLOUD_SUFFIXES:
         raise CloudFileError(f"unknown cloud file type '{path.suffix}' (expected .ply or .npz)", path)
+    with atomic_output(path, suffixes=CLOUD_SUFFIXES) as tmp:
+        if suffix == ".ply":
+            comments = [f"epg scene cloud: {cloud.source}"]
+            if cloud.voxel is not None:
+                comments.append(f"{_PLY_VOXEL}{cloud.voxel!r}")
+            _write_ply(tmp, cloud.points, cloud.normals, comments)
+        else:
+            arrays: dict[str, NDArray[Any]] = {"points": np.asarray(cloud.points, np.float32)}
+            if cloud.normals is not None:
+                arrays["normals"] = np.asarray(cloud.normals, np.float32)
+            if cloud.voxel is not None:
+                arrays["voxel"] = np.float64(cloud.voxel)
+            with open(tmp, "wb") as f:
+                np.savez(f, allow_pickle=False, **arrays)
     return path

@@ -20,6 +20,7 @@ from epg.data.frame import Frame, PosedSequence, PoseTable, SkippedPose
 from epg.errors import DatasetError
 from epg.geometry.camera import Intrinsics
 from epg.geometry.poses import normalize_vector, orthonormalize, pose_problems
+from epg.io.images import read_image_file
 
 
 def read_lines(path: Path, comment: str = "#") -> list[tuple[int, str]]:
@@ -128,8 +129,17 @@ def intrinsics_from_matrix(K: NDArray[np.float64], size: tuple[int, int], path: 
     """Intrinsics from a 3x3 (or larger, top-left used) camera matrix and (width, height)."""
     if not np.isfinite(K[:3, :3]).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise DatasetError("camera matrix must be finite with positive focal lengths", path)
-    return Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]),
-                      int(size[0]), int(size[1]))
+    return checked_intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]),
+                              size[0], size[1], path)
+
+
+def checked_intrinsics(fx: float, fy: float, cx: float, cy: float, width: float, height: float,
+                       path: Path) -> Intrinsics:
+    """Intrinsics whose values make sense (see `Intrinsics`); else DatasetError naming `path`."""
+    try:
+        return Intrinsics(fx, fy, cx, cy, width, height)  # type: ignore[arg-type]
+    except ValueError as exc:
+        raise DatasetError(f"camera: {exc}", path) from None
 
 
 def image_size(path: Path) -> tuple[int, int]:
@@ -142,12 +152,12 @@ def image_size(path: Path) -> tuple[int, int]:
             head = f.read(24)
     except FileNotFoundError:
         raise DatasetError("image file is missing", path) from None
+    except OSError as exc:
+        raise DatasetError(f"cannot read image ({exc.strerror or exc})", path) from None
     if head[:8] == b"\x89PNG\r\n\x1a\n" and len(head) == 24:
         width, height = struct.unpack(">II", head[16:24])
         return int(width), int(height)
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise DatasetError("cannot decode image", path)
+    image = read_image_file(path, cv2.IMREAD_COLOR, DatasetError, "image")
     return image.shape[1], image.shape[0]
 
 

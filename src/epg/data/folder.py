@@ -11,6 +11,7 @@ from numpy.typing import NDArray
 
 from epg.data.common import (
     ListedSequence,
+    checked_intrinsics,
     image_size,
     intrinsics_from_matrix,
     json_number,
@@ -77,8 +78,7 @@ class FolderSequence(ListedSequence):
             times = np.arange(len(images)) / self.rate_hz
         self._set_frames(images, poses, [f"poses.csv:{n}" for n in lines], times, intrinsics,
                          depths=depths,
-                         depth_scale=json_number(camera, "depth_scale", camera_file,
-                                                 DEFAULT_DEPTH_SCALE),
+                         depth_scale=self._depth_scale_of(camera, camera_file),
                          depth_invalid=(0,), where=poses_file)
 
     @staticmethod
@@ -86,12 +86,16 @@ class FolderSequence(ListedSequence):
                                          NDArray[np.float64], list[int]]:
         """Images, depths, timestamps (None without the column), poses and line numbers."""
         try:
-            with open(path, newline="", encoding="utf-8") as f:
+            with open(path, newline="", encoding="utf-8-sig") as f:
                 rows = list(csv.reader(f))
         except FileNotFoundError:
             raise DatasetError("file is missing", path) from None
         except csv.Error as e:
             raise DatasetError(f"malformed CSV: {e}", path) from None
+        except UnicodeDecodeError:
+            raise DatasetError("not UTF-8 text", path) from None
+        except OSError as e:
+            raise DatasetError(f"cannot read file ({e.strerror or e})", path) from None
         if not rows:
             raise DatasetError("file is empty (expected a header row)", path)
         header = [h.strip() for h in rows[0]]
@@ -138,14 +142,14 @@ class FolderSequence(ListedSequence):
         """From `camera.json`, else `intrinsics.txt` with the size from camera.json or an image."""
         def size() -> tuple[int, int]:
             if "width" in camera and "height" in camera:
-                return (int(json_number(camera, "width", camera_file)),
-                        int(json_number(camera, "height", camera_file)))
+                return (json_number(camera, "width", camera_file),  # type: ignore[return-value]
+                        json_number(camera, "height", camera_file))
             return image_size(self.root / first_image)
 
         if "fx" in camera:
             fx, fy, cx, cy = (json_number(camera, k, camera_file) for k in ("fx", "fy", "cx", "cy"))
             w, h = size()
-            return Intrinsics(fx, fy, cx, cy, w, h)
+            return checked_intrinsics(fx, fy, cx, cy, w, h, camera_file)
         path = self.root / "intrinsics.txt"
         if not path.exists():
             raise DatasetError("no intrinsics: expected camera.json with fx fy cx cy width "
@@ -160,6 +164,14 @@ class FolderSequence(ListedSequence):
             raise DatasetError(f"expected a 3x3 matrix (9 numbers) or 'fx fy cx cy', "
                                f"found {values.size} numbers", path)
         return intrinsics_from_matrix(K, size(), path)
+
+    @staticmethod
+    def _depth_scale_of(camera: dict[str, Any], camera_file: Path) -> float:
+        scale = json_number(camera, "depth_scale", camera_file, DEFAULT_DEPTH_SCALE)
+        if not scale > 0:
+            raise DatasetError(f"'depth_scale' must be positive (metres per stored unit), got {scale}",
+                               camera_file)
+        return scale
 
     @property
     def up(self) -> NDArray[np.float64] | None:

@@ -14,14 +14,17 @@ from numpy.typing import NDArray
 
 from epg.errors import DatasetError
 from epg.geometry.camera import Intrinsics
+from epg.io.images import read_image_file
+
+DEPTH_DTYPES = (np.uint16, np.float32)
+"""Depth images are 16-bit integers (PNG; value * depth_scale = metres) or float32 (TIFF)."""
 
 
 def read_rgb(path: Path) -> NDArray[np.uint8]:
-    """An RGB uint8 image [H, W, 3]; a missing or undecodable file raises DatasetError."""
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        problem = "image file is missing" if not Path(path).exists() else "cannot decode image"
-        raise DatasetError(problem, path)
+    """An RGB uint8 image [H, W, 3]; a missing, empty or undecodable file raises DatasetError.
+
+    The bytes are read by Python and decoded in memory (any file name works)."""
+    image = read_image_file(path, cv2.IMREAD_COLOR, DatasetError, "image")
     return cast(NDArray[np.uint8], cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
 
 
@@ -31,10 +34,7 @@ def read_depth(path: Path, scale: float, invalid: Sequence[int] = (0,)) -> NDArr
     `scale` converts stored values to metres (1/1000 for millimetre PNGs); stored values in
     `invalid` (e.g. 0 and 65535 for 7-Scenes) become NaN.
     """
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        problem = "depth file is missing" if not Path(path).exists() else "cannot decode depth"
-        raise DatasetError(problem, path)
+    raw = read_image_file(path, cv2.IMREAD_UNCHANGED, DatasetError, "depth")
     return depth_in_metres(raw, scale, invalid, path)
 
 
@@ -43,6 +43,12 @@ def depth_in_metres(raw: NDArray[Any], scale: float, invalid: Sequence[int] = (0
     """Stored depth values [H, W] -> metres, NaN at invalid pixels (see `read_depth`)."""
     if raw.ndim != 2:
         raise DatasetError(f"depth image must have one channel, got shape {raw.shape}", source)
+    if raw.dtype not in DEPTH_DTYPES:
+        bits = raw.dtype.itemsize * 8
+        raise DatasetError(f"depth image is {bits}-bit ({raw.dtype}); expected a 16-bit image "
+                           f"(uint16 PNG, value x depth_scale = metres) or float32", source)
+    if not (scale > 0 and np.isfinite(scale)):
+        raise DatasetError(f"depth scale must be positive, got {scale}", source)
     depth = raw.astype(np.float32) * np.float32(scale)
     bad = ~np.isfinite(depth) | (depth <= 0)
     for value in invalid:

@@ -22,7 +22,14 @@ from epg.data.frame import Frame, PosedSequence
 from epg.data.options import ReaderOptions
 from epg.errors import DatasetError, EpgError
 from epg.geometry.camera import Intrinsics, backproject
-from epg.geometry.points import SceneCloud, VoxelAccumulator, sample_mesh_surface, voxel_downsample
+from epg.geometry.points import (
+    VOXEL_RANGE,
+    SceneCloud,
+    VoxelAccumulator,
+    sample_mesh_surface,
+    voxel_downsample,
+)
+from epg.io import checks
 
 T = TypeVar("T")
 
@@ -70,6 +77,13 @@ def fuse_scene_cloud(sequence: PosedSequence, frames: slice | Sequence[int] | No
     everything): flying pixels and passing people rarely repeat. `offset` is
     added to the world coordinates (the sequence's offset in a multi-sequence map).
     """
+    checks.in_range("voxel", voxel, *VOXEL_RANGE)
+    checks.count("every", every)
+    checks.positive("max_depth", max_depth)
+    checks.count("min_frames", min_frames)
+    if stride is not None:
+        checks.count("stride", stride)
+    checks.finite_vector("offset", np.ravel(offset).tolist(), 3)
     if not sequence.has_depth:
         raise DatasetError("the dataset has no depth images to fuse a scene cloud from; "
                            "give a mesh or a cloud file instead", sequence.root)
@@ -109,6 +123,7 @@ def scene_cloud_for(sequence: PosedSequence, voxel: float = 0.02,
     Mesh points are averaged on `voxel` too (even density); the `fuse` options
     (`fuse_scene_cloud`'s frames, every, max_depth...) only apply to fusion.
     """
+    checks.in_range("voxel", voxel, *VOXEL_RANGE)
     mesh = sequence.scene_mesh_path
     if mesh is not None and Path(mesh).is_file():
         start = time.perf_counter()

@@ -11,7 +11,7 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
-from epg.data.common import ListedSequence, image_size, json_number, read_json
+from epg.data.common import ListedSequence, checked_intrinsics, image_size, json_number, read_json
 from epg.errors import DatasetError
 from epg.geometry.camera import Intrinsics
 from epg.geometry.poses import normalize_vector, opengl_to_opencv
@@ -103,7 +103,7 @@ class NerfSequence(ListedSequence):
         else:
             fy = fx
         cx, cy = json_number(d, "cx", path, w / 2), json_number(d, "cy", path, h / 2)
-        return Intrinsics(fx, fy, cx, cy, round(w), round(h))
+        return checked_intrinsics(fx, fy, cx, cy, round(w), round(h), path)
 
     @property
     def up(self) -> NDArray[np.float64] | None:

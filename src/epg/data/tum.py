@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from epg.data.common import (
     ListedSequence,
+    checked_intrinsics,
     json_number,
     parse_floats,
     read_json,
@@ -142,9 +143,12 @@ class TumSequence(ListedSequence):
             if not isinstance(d, dict):
                 raise DatasetError("expected a JSON object", camera_file)
             fx, fy, cx, cy = (json_number(d, k, camera_file) for k in ("fx", "fy", "cx", "cy"))
-            intrinsics = Intrinsics(fx, fy, cx, cy, int(json_number(d, "width", camera_file, 640)),
-                                    int(json_number(d, "height", camera_file, 480)))
-            return intrinsics, json_number(d, "depth_scale", camera_file, DEPTH_SCALE)
+            intrinsics = checked_intrinsics(fx, fy, cx, cy, json_number(d, "width", camera_file, 640),
+                                            json_number(d, "height", camera_file, 480), camera_file)
+            scale = json_number(d, "depth_scale", camera_file, DEPTH_SCALE)
+            if not scale > 0:
+                raise DatasetError(f"'depth_scale' must be positive, got {scale}", camera_file)
+            return intrinsics, scale
         name = self.root.resolve().name
         return next((k for key, k in DEFAULT_INTRINSICS.items() if key in name),
                     ROS_DEFAULT_INTRINSICS), DEPTH_SCALE

@@ -170,8 +170,11 @@ def save_vocabulary(path: str | Path, centroids: NDArray[Any],
     from safetensors.numpy import save_file
 
     meta = {"format": VOCAB_FORMAT, "info": json.dumps(metadata or {}, sort_keys=True)}
-    save_file({"centroids": np.ascontiguousarray(centroids, dtype=np.float32)}, str(path),
-              metadata=meta)
+    from epg.io.atomic import atomic_output
+
+    with atomic_output(path) as tmp:
+        save_file({"centroids": np.ascontiguousarray(centroids, dtype=np.float32)}, str(tmp),
+                  metadata=meta)
 
 
 def load_vocabulary(path: str | Path) -> tuple[NDArray[np.float32], dict[str, Any]]:

@@ -192,8 +192,14 @@ def plot_sweep(rows: Sequence[SweepRow], path: str | Path, title: str = "") -> P
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    from epg.io.atomic import atomic_output
+    from epg.io.images import PLOT_SUFFIXES
+
+    try:
+        with atomic_output(path, suffixes=PLOT_SUFFIXES) as tmp:
+            fig.savefig(tmp, dpi=120, format=path.suffix.lstrip(".").lower())
+    finally:
+        plt.close(fig)
     return path
 
 

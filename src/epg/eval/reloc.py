@@ -149,7 +149,10 @@ class EvalReport:
         return "\n".join(lines)
 
     def write_csv(self, path: Path) -> None:
-        with open(path, "w", newline="") as f:
+        """Per-query rows as CSV, written atomically."""
+        from epg.io.atomic import atomic_output
+
+        with atomic_output(path, suffixes=(".csv",)) as tmp, open(tmp, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(["query", "method", "x", "y", "z", "error_m", "error_deg", "coarse@1", "coarse@5",
                         "fine@1", "fine@5", "confidence"])

@@ -12,6 +12,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from epg.io import checks
+
+MAX_IMAGE_SIDE = 65_535
+"""Largest image width or height a camera may have (pixels)."""
+
 
 @dataclass(frozen=True)
 class Intrinsics:
@@ -23,6 +28,14 @@ class Intrinsics:
     cy: float
     width: int
     height: int
+
+    def __post_init__(self) -> None:
+        for name in ("fx", "fy"):
+            checks.positive(name, getattr(self, name))
+        for name in ("cx", "cy"):
+            checks.finite(name, getattr(self, name))
+        for name in ("width", "height"):
+            object.__setattr__(self, name, checks.count(name, getattr(self, name), 1, MAX_IMAGE_SIDE))
 
     @property
     def K(self) -> NDArray[np.float64]:  # noqa: N802

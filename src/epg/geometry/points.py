@@ -15,6 +15,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from epg.errors import ConfigError
+from epg.io import checks
+
+VOXEL_RANGE = (0.001, 10.0)
+"""Voxel sizes (metres) a scene cloud may use: below 1 mm a room needs more voxels than exist."""
+
 _BITS = 21
 
 _HALF = 1 << (_BITS - 1)
@@ -63,11 +69,14 @@ class SceneCloud:
 
 def voxel_keys(points: NDArray[np.floating[Any]], voxel: float) -> NDArray[np.int64]:
     """One int64 per point naming its voxel (21 bits per axis: +-1 M voxels around the origin)."""
-    ijk = np.floor(np.asarray(points, dtype=np.float64) / voxel).astype(np.int64)
-    if ijk.size and (ijk.min() < -_HALF or ijk.max() >= _HALF):
-        raise ValueError(f"points lie more than {_HALF * voxel:g} m from the origin; "
+    checks.positive("voxel", voxel)
+    scaled = np.floor(np.asarray(points, dtype=np.float64) / voxel)
+    if scaled.size and not np.isfinite(scaled).all():
+        raise ConfigError("points must be finite to be voxelised")
+    if scaled.size and (scaled.min() < -_HALF or scaled.max() >= _HALF):
+        raise ConfigError(f"points lie more than {_HALF * voxel:g} m from the origin; "
                          f"voxel {voxel:g} m cannot index them")
-    ijk += _HALF
+    ijk = scaled.astype(np.int64) + _HALF
     return (ijk[:, 0] << (2 * _BITS)) | (ijk[:, 1] << _BITS) | ijk[:, 2]
 
 def key_centres(keys: NDArray[np.int64], voxel: float) -> NDArray[np.float64]:
@@ -102,9 +111,7 @@ class VoxelAccumulator:
     """Running per-voxel point sums, point counts and frame counts (streaming fusion)."""
 
     def __init__(self, voxel: float) -> None:
-        if voxel <= 0:
-            raise ValueError(f"voxel must be positive, got {voxel}")
-        self.voxel = voxel
+        self.voxel = checks.in_range("voxel", voxel, *VOXEL_RANGE)
         self.keys = np.zeros(0, np.int64)
         self.sums: NDArray[np.float64] = np.zeros((0, 3))
         self.counts = np.zeros(0, np.int64)

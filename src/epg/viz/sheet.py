@@ -11,20 +11,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from epg.errors import EpgError
-from epg.io.atomic import atomic_output
+from epg.io.images import read_image_file, write_image_file
 
 TILE = (320, 240)
 
 
 def write_image(image_rgb: NDArray[np.uint8], path: str | Path) -> Path:
     """Write an RGB image atomically; the format follows the extension (.jpg, .png)."""
-    path = Path(path)
-    ok, data = cv2.imencode(path.suffix or ".png", cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise EpgError(f"cannot write an image with extension '{path.suffix}'", path)
-    with atomic_output(path) as tmp:
-        tmp.write_bytes(data.tobytes())
-    return path
+    return write_image_file(path, cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR))
 
 
 def contact_sheet(images: Sequence[NDArray[np.uint8] | None], labels: Sequence[str],
@@ -52,5 +46,8 @@ def contact_sheet(images: Sequence[NDArray[np.uint8] | None], labels: Sequence[s
 
 def read_image_or_none(path: Path) -> NDArray[np.uint8] | None:
     """An RGB image, or None when the file is missing (the dataset moved)."""
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    return None if image is None else cast(NDArray[np.uint8], cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
+    try:
+        image = read_image_file(path)
+    except EpgError:
+        return None
+    return cast(NDArray[np.uint8], cv2.cvtColor(image, cv2.COLOR_BGR2RGB))

@@ -12,6 +12,7 @@ from numpy.typing import ArrayLike, NDArray
 from epg.geometry.poses import horizontal_basis
 from epg.graph.epg import EDGE_TRAVERSAL, EmbeddingPoseGraph
 from epg.io.atomic import atomic_output
+from epg.io.images import PLOT_SUFFIXES
 
 
 def horizontal(graph: EmbeddingPoseGraph, points: ArrayLike) -> NDArray[np.float64]:
@@ -63,7 +64,9 @@ def plot_topdown(graph: EmbeddingPoseGraph, path: str | Path, route: Sequence[in
         ax.legend(loc="best")
     fig.tight_layout()
     out = Path(path)
-    with atomic_output(out) as tmp:
-        fig.savefig(tmp, format=out.suffix.lstrip(".") or "png")
-    plt.close(fig)
+    try:
+        with atomic_output(out, suffixes=PLOT_SUFFIXES) as tmp:
+            fig.savefig(tmp, format=out.suffix.lstrip(".").lower())
+    finally:
+        plt.close(fig)
     return out

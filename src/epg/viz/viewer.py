@@ -24,6 +24,8 @@ import numpy as np
 
 from epg.errors import EpgError
 from epg.io.atomic import atomic_output
+
+HTML_SUFFIXES = (".html", ".htm")
 from epg.viz.scene3d import (
     EDGE_RGB,
     GOAL_RGB,
@@ -182,7 +184,7 @@ def export_html(scene: Scene3D, path: str | Path, dark_mode: bool = False) -> Pa
     body_end = page.rindex("</body>")
     page = page[:body_end] + legend_html(scene) + page[body_end:]
     out = Path(path)
-    with atomic_output(out) as tmp:
+    with atomic_output(out, suffixes=HTML_SUFFIXES) as tmp:
         tmp.write_text(page, encoding="utf-8")
     return out
 

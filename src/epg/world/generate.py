@@ -40,6 +40,7 @@ from epg import __version__
 from epg.errors import EpgError
 from epg.geometry.camera import Intrinsics
 from epg.geometry.poses import tum_to_matrix
+from epg.io.images import write_image_bytes
 from epg.world import (
     DEFAULT_FRAMES,
     DEFAULT_HEIGHT,
@@ -122,8 +123,7 @@ def _write_frame(folder: Path, index: int, frame: RenderedFrame, image_ext: str,
             (folder / "depth" / f"{name}.png", depth_mm.astype(np.uint16), _DEPTH_PNG),
             (folder / "labels" / f"{name}.png", frame.labels.astype(label_dtype), _LABEL_PNG))
     for path, image, p in jobs:
-        if not cv2.imwrite(str(path), image, p):
-            raise EpgError("cannot write image", path)
+        write_image_bytes(path, image, p)
 
 
 def _write_json(path: Path, data: Any) -> None:

@@ -1,0 +1,92 @@
+"""Image files read and written as bytes and decoded by OpenCV in memory.
+
+`cv2.imread`/`cv2.imwrite` take a C string path: a file name that is not valid UTF-8 crashes
+OpenCV. Reading the bytes with Python and decoding them with `cv2.imdecode` works for any
+name, and writing goes through the atomic writer. OpenCV's own logger is silenced: every
+problem becomes one EpgError naming the file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from epg.errors import EpgError
+from epg.io.atomic import OutputError, atomic_output, check_output
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+PLOT_SUFFIXES = (".png", ".pdf", ".svg")
+"""What matplotlib plots may be saved as."""
+
+
+def quiet_opencv() -> None:
+    """Silence OpenCV's logger (its warnings would print beside our one-line errors)."""
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "OFF")
+    with contextlib.suppress(AttributeError):  # an OpenCV build without the logging module
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+
+
+quiet_opencv()
+
+
+def read_image_file(path: str | Path, flags: int = cv2.IMREAD_COLOR,
+                    error: type[EpgError] = EpgError, what: str = "image") -> NDArray[Any]:
+    """Decode an image file (OpenCV `flags`); missing, empty or undecodable files raise `error`."""
+    path = Path(path)
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except FileNotFoundError:
+        raise error(f"{what} file is missing", path) from None
+    except IsADirectoryError:
+        raise error(f"{what} path is a folder", path) from None
+    except OSError as exc:
+        raise error(f"cannot read {what} ({exc.strerror or exc})", path) from None
+    if data.size == 0:
+        raise error(f"{what} file is empty", path)
+    try:
+        image = cv2.imdecode(data, flags)
+    except cv2.error:
+        image = None
+    if image is None or image.size == 0:
+        raise error(f"cannot decode {what}", path)
+    return image
+
+
+def encode_image(image: NDArray[Any], suffix: str, params: Sequence[int] = ()) -> bytes:
+    """The bytes of `image` (BGR, or one channel) in the format of `suffix` (.png, .jpg)."""
+    try:
+        ok, data = cv2.imencode(suffix, image, list(params))
+    except cv2.error:
+        ok, data = False, None
+    if not ok or data is None:
+        raise EpgError(f"cannot encode an image as '{suffix}'")
+    return bytes(data.tobytes())
+
+
+def write_image_file(path: str | Path, image: NDArray[Any], params: Sequence[int] = (),
+                     inputs: Iterable[str | Path] = ()) -> Path:
+    """Encode `image` (BGR or one channel) by the extension of `path` and write it atomically."""
+    path = check_output(path, inputs, IMAGE_SUFFIXES, "image")
+    data = encode_image(image, path.suffix.lower(), params)
+    with atomic_output(path, inputs, IMAGE_SUFFIXES) as tmp:
+        tmp.write_bytes(data)
+    return path
+
+
+def write_image_bytes(path: str | Path, image: NDArray[Any], params: Sequence[int] = ()) -> Path:
+    """Encode and write an image inside a folder that is itself written atomically (a
+    generated dataset): no per-file rename, but any file name works."""
+    path = Path(path)
+    data = encode_image(image, path.suffix.lower(), params)
+    try:
+        path.write_bytes(data)
+    except OSError as exc:
+        raise OutputError(f"cannot be written ({exc.strerror or exc})", path) from None
+    return path
