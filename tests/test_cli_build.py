@@ -138,7 +138,7 @@ class TestUserMistakes:
 
     def test_bad_grid_values(self, folder: Path, tmp_path: Path) -> None:
         assert_one_line_error(run_cli("build", str(folder), "-o", str(tmp_path / "m.epg"), "--dl", "0"),
-                              "dl must be")
+                              "--dl", "must be positive")
         assert_one_line_error(run_cli("build", str(folder), "-o", str(tmp_path / "m.epg"),
                                       "--up", "0,0"), "--up")
 

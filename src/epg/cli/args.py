@@ -139,7 +139,8 @@ def output_path(text: str) -> Path:
     (special files, inputs as outputs, extensions) with `epg.io.atomic.check_output`."""
     path = Path(text)
     if not path.parent.exists():
-        raise argparse.ArgumentTypeError(f"{printable(path)}: folder '{printable(path.parent)}' does not exist")
+        raise argparse.ArgumentTypeError(
+            f"{printable(path)}: folder '{printable(path.parent)}' does not exist")
     if path.is_dir():
         raise argparse.ArgumentTypeError(f"{printable(path)}: is a folder, expected a file name")
     return path

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from typing import Any
 
 from epg.cli.args import float_in, http_url, non_negative_float, positive_float, print_json
 from epg.cli.search_args import add_search_options, hit_line, open_search, save_grid
 from epg.errors import EpgError
+from epg.io.text import printable
 from epg.tasks.answers import ask_answer
 from epg.tasks.disambiguate import disambiguate
 from epg.tasks.extract import query_from_sentence
@@ -32,7 +34,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     search = open_search(args)
     llm = {"model": args.llm_model, "timeout_s": args.llm_timeout} if args.llm_url else {}
-    query = query_from_sentence(args.sentence, args.llm_url, **llm)
+    query = query_from_sentence(args.sentence, args.llm_url,
+                                warn=lambda m: print(f"epg ask: {printable(m)}", file=sys.stderr), **llm)
     result = disambiguate(search, query, k=args.k, margin=args.margin, overlap_threshold=args.overlap)
     reps = [g.representative for g in result.groups]
     if args.save_grid and reps:
@@ -41,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print_json(ask_answer(result, args.sentence))
         return 0
-    print(f'looking for "{query}"')
+    print(f'looking for "{printable(query)}"')
     if not reps:
         print("nothing found: the map is empty")
         return 1

@@ -26,6 +26,8 @@ from epg.eval.protocol import QUERY_FILTERS, Protocol, builtin_protocols, defaul
 from epg.eval.reloc import METHODS, EvalOptions, evaluate, plot_confidence
 from epg.geometry.points import VOXEL_RANGE
 from epg.geometry.visibility import VisibilityConfig
+from epg.io.atomic import check_output
+from epg.io.images import PLOT_SUFFIXES
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -45,7 +47,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     r.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset")
     r.add_argument("--bundle-estimate", choices=["best", "mean"], default=None,
                    help="bundle estimate: best vote (paper) or mean of its neighbours (protocol's)")
-    r.add_argument("--k-c", type=count(1, 1000), default=None, help="candidates per bundle frame (protocol's)")
+    r.add_argument("--k-c", type=count(1, 1000), default=None,
+                   help="candidates per bundle frame (protocol's)")
     r.add_argument("--stride", type=count(1), default=None,
                    help="frames between bundle frames (protocol's; 1 = consecutive, the paper)")
     r.add_argument("--weighting", choices=["uniform", "rank", "score"], default=None,
@@ -77,6 +80,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def run_reloc(args: argparse.Namespace) -> int:
+    if args.csv:
+        check_output(args.csv, suffixes=(".csv",), what="table")
+    if args.pr_curve:
+        check_output(args.pr_curve, suffixes=PLOT_SUFFIXES, what="plot")
     protocol = Protocol.load(args.protocol)
     overrides = {k: v for k, v in (("k_c", args.k_c), ("stride", args.stride),
                                    ("weighting", args.weighting)) if v is not None}
@@ -142,6 +149,8 @@ def add_redundancy_arguments(parser: argparse.ArgumentParser) -> argparse.Argume
 
 def run_redundancy(args: argparse.Namespace) -> int:
     """Print Table I for the datasets (one map of all of them, offsets not applied)."""
+    if args.plot:
+        check_output(args.plot, args.datasets, PLOT_SUFFIXES, "plot")
     rows, cloud = redundancy.main(args.datasets, args.setting or redundancy.PAPER_SETTINGS,
                                   frames=args.frames, cloud=args.cloud, voxel=args.voxel,
                                   config=VisibilityConfig(max_range=args.max_range),

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from epg.graph.storage import load_map, save_map
+from epg.io.atomic import check_output
 from epg.tasks.index import StoredIndex, store_indexes
 
 
@@ -26,6 +27,7 @@ def describe(stored: StoredIndex) -> str:
 
 def run(args: argparse.Namespace) -> int:
     graph = load_map(args.map, mmap=False)
+    check_output(args.map, what="map")
     for stored in store_indexes(graph, args.kind):
         print(describe(stored), file=sys.stderr)
     save_map(graph, args.map)

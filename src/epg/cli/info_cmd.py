@@ -8,6 +8,7 @@ from typing import Any
 
 from epg.cli.args import print_json
 from epg.graph.storage import load_map
+from epg.io.text import printable
 from epg.tasks.answers import map_answer
 
 
@@ -33,13 +34,13 @@ def run(args: argparse.Namespace) -> int:
         print_json(info)
         return 0
     grid = info["grid"]
-    print(f"{args.map}  ({info['software']}, {_mb(info['file_bytes'])})")
+    print(printable(f"{args.map}  ({info['software']}, {_mb(info['file_bytes'])})"))
     print(f"  nodes            {info['nodes']}  (from {info['frames_seen']} frames; "
           f"{info['frames_encoded']} encoded = {info['encoded_fraction']:.1%})")
     print(f"  grid             dl {grid['dl']} m, dtheta {grid['dtheta_deg']} deg, "
           f"dphi {grid['dphi_deg']} deg, up {grid['up']}")
     for modality, enc in info["encoders"].items():
-        print(f"  {modality:<16} {enc['name']} ({enc['dim']}-d)")
+        print(printable(f"  {modality:<16} {enc['name']} ({enc['dim']}-d)"))
     if not info["encoders"]:
         print("  encoders         none (poses only)")
     edges = ", ".join(f"{c} {k}" for k, c in info["edges"].items()) or "none"
@@ -47,14 +48,14 @@ def run(args: argparse.Namespace) -> int:
     print(f"  node table       {_mb(info['node_table_bytes'])}")
     print(f"  model state      {_mb(info['model_state_bytes'])}")
     if info["extras"]:
-        print(f"  extras           {_mb(info['extras_bytes'])}  {info['extras']}")
+        print(printable(f"  extras           {_mb(info['extras_bytes'])}  {info['extras']}"))
     for s in info["sequences"]:
-        print(f"  sequence         {s['name']} [{s['format']}] {s['root']} offset {s['offset']}")
+        print(printable(f"  sequence         {s['name']} [{s['format']}] {s['root']} offset {s['offset']}"))
     if args.nodes:
         print(f"{'node':>6} {'x':>9} {'y':>9} {'z':>9} {'yaw':>7} {'pitch':>6} {'time':>16}  "
               "sequence  frame")
         for n in info["node_list"]:
             x, y, z = n["position"]
             print(f"{n['node']:>6} {x:>9.3f} {y:>9.3f} {z:>9.3f} {n['yaw_deg']:>7.1f} "
-                  f"{n['pitch_deg']:>6.1f} {n['timestamp']:>16.6f}  {n['sequence']}  {n['frame']}")
+                  f"{n['pitch_deg']:>6.1f} {n['timestamp']:>16.6f}  {n['sequence']}  {printable(n['frame'])}")
     return 0

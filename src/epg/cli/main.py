@@ -44,6 +44,7 @@ COMMANDS = [
     "epg.cli.eval_cmd",
     "epg.cli.locate_cmd",
     "epg.cli.fit_vocab_cmd",
+    "epg.cli.verify_cmd",
 ]
 
 

@@ -11,6 +11,7 @@ from epg.cli.args import float_list, output_path
 from epg.cli.index_cmd import describe
 from epg.graph.epg import STORED_INDEX_PREFIX
 from epg.graph.storage import load_map, save_map
+from epg.io.atomic import check_output
 from epg.mapping.merge import merge_maps
 from epg.mapping.sampler import POLICIES
 from epg.tasks.index import store_indexes
@@ -29,6 +30,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_output(args.output, [args.first, args.second], what="map")
     merged = merge_maps(load_map(args.first), load_map(args.second), args.offset, args.policy)
     info = merged.build["merged"]
     if any(name.startswith(STORED_INDEX_PREFIX) for name in info["dropped_extras"]):

@@ -7,6 +7,7 @@ from typing import Any
 
 from epg.cli.args import float_list, output_path, print_json
 from epg.cli.search_args import add_search_options, hit_line, open_search, save_grid
+from epg.io.text import printable
 from epg.tasks.answers import navigate_answer
 from epg.tasks.extract import extract_query
 from epg.tasks.navigate import components, navigate
@@ -37,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print_json(navigate_answer(nav))
         return 0 if nav.route.reachable else 1
-    print(f'goal for "{query}":')
+    print(f'goal for "{printable(query)}":')
     print(hit_line(1, nav.goal))
     if not nav.route.reachable:
         count, _ = components(search.graph)

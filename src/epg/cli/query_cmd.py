@@ -9,6 +9,7 @@ from epg.cli.args import existing_path, print_json
 from epg.cli.search_args import add_search_options, hit_line, open_search, save_grid
 from epg.data.frame import read_rgb
 from epg.errors import EpgError
+from epg.io.text import printable
 from epg.tasks.answers import query_answer
 
 
@@ -38,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print_json(query_answer(query, "image" if args.image is not None else "text", modality, hits))
     else:
-        what = f"image {args.image}" if args.image is not None else f'"{args.text}"'
+        what = printable(f"image {args.image}" if args.image is not None else f'"{args.text}"')
         print(f"{what}: {len(hits)} results")
         for rank, hit in enumerate(hits, 1):
             print(hit_line(rank, hit))

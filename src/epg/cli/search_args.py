@@ -8,6 +8,9 @@ from pathlib import Path
 
 from epg.cli.args import count, output_path
 from epg.graph.storage import load_map
+from epg.io.atomic import check_output
+from epg.io.images import IMAGE_SUFFIXES, PLOT_SUFFIXES
+from epg.io.text import printable
 from epg.tasks.index import DEFAULT_NPROBE, INDEX_KINDS
 from epg.tasks.query import MapSearch, QueryHit
 from epg.viz.sheet import contact_sheet, read_image_or_none, write_image
@@ -22,11 +25,22 @@ def add_search_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-root", type=Path, metavar="DIR",
                    help="where the map's dataset lies now, if it moved")
     p.add_argument("--index", choices=INDEX_KINDS, default="auto", help="search index (auto)")
-    p.add_argument("--nprobe", type=count(1, 1 << 16), default=DEFAULT_NPROBE, help="ivf lists probed per query")
+    p.add_argument("--nprobe", type=count(1, 1 << 16), default=DEFAULT_NPROBE,
+                   help="ivf lists probed per query")
     p.add_argument("--device", default=None, help="torch device for the encoder (auto)")
 
 
+def check_search_outputs(args: argparse.Namespace, plot: Path | None = None) -> None:
+    """Refuse unwritable --save-grid / --plot targets before any work."""
+    inputs = [args.map, *([args.image] if getattr(args, "image", None) else [])]
+    if args.save_grid:
+        check_output(args.save_grid, inputs, IMAGE_SUFFIXES, "contact sheet")
+    if plot:
+        check_output(plot, inputs, PLOT_SUFFIXES, "plot")
+
+
 def open_search(args: argparse.Namespace) -> MapSearch:
+    check_search_outputs(args, getattr(args, "plot", None))
     return MapSearch(load_map(args.map), device=args.device, index_kind=args.index, nprobe=args.nprobe)
 
 
@@ -38,10 +52,10 @@ def save_grid(search: MapSearch, hits: list[QueryHit], path: Path, data_root: Pa
     write_image(contact_sheet(images, labels), path)
     missing = sum(im is None for im in images)
     note = f" ({missing} images not found; pass --data-root)" if missing else ""
-    print(f"wrote {path}{note}", file=sys.stderr)
+    print(f"wrote {printable(path)}{note}", file=sys.stderr)
 
 
 def hit_line(rank: int, hit: QueryHit) -> str:
     x, y, z = hit.position
     return (f"{rank:>3}. node {hit.node:<6} score {hit.score:.4f}  at ({x:.2f}, {y:.2f}, {z:.2f}) "
-            f"yaw {hit.yaw_deg:6.1f} pitch {hit.pitch_deg:5.1f}  {hit.frame}")
+            f"yaw {hit.yaw_deg:6.1f} pitch {hit.pitch_deg:5.1f}  {printable(hit.frame)}")

@@ -16,6 +16,7 @@ from typing import Any
 from epg.cli.args import count, existing_path, float_list, output_path, port_number, positive_float
 from epg.errors import EpgError
 from epg.graph.storage import load_map
+from epg.io.atomic import check_output
 from epg.tasks.query import MapSearch
 
 
@@ -65,6 +66,10 @@ def run(args: argparse.Namespace) -> int:
         raise EpgError(f"--max-points must be 0 or more, got {args.max_points}")
     if args.frustum_size is not None and not args.frustum_size > 0:
         raise EpgError(f"--frustum-size must be positive, got {args.frustum_size}")
+    if args.html is not None:
+        from epg.viz.viewer import HTML_SUFFIXES
+
+        check_output(args.html, [args.map, *([args.cloud] if args.cloud else [])], HTML_SUFFIXES, "page")
     graph = load_map(args.map)
     search = MapSearch(graph, device=args.device)
     scores, captions, path, goal = None, [], [], None

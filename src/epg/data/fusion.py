@@ -20,7 +20,7 @@ from numpy.typing import ArrayLike, NDArray
 from epg.data.cloudfile import load_scene_cloud, read_mesh_faces
 from epg.data.frame import Frame, PosedSequence
 from epg.data.options import ReaderOptions
-from epg.errors import DatasetError, EpgError
+from epg.errors import DatasetError
 from epg.geometry.camera import Intrinsics, backproject
 from epg.geometry.points import (
     VOXEL_RANGE,
@@ -145,13 +145,11 @@ def main(dataset: str | Path, output: str | Path, voxel: float = 0.02, frames: s
     """`epg cloud` as one call: the dataset's scene cloud (its mesh, or fused depth; `fuse`
     fuses even when a mesh ships) written to `output` (.ply or .npz); `reader_options` say
     what to take from a ROS bag."""
-    from epg.data.cloudfile import save_scene_cloud
+    from epg.data.cloudfile import CLOUD_SUFFIXES, save_scene_cloud
     from epg.data.detect import detect_format, open_sequence
+    from epg.io.atomic import check_output
 
-    if Path(output).suffix.lower() not in (".ply", ".npz"):
-        raise EpgError("output must end in .ply or .npz", output)
-    if voxel <= 0 or every < 1 or max_depth <= 0:
-        raise EpgError("the voxel and the maximum depth must be positive and every at least 1")
+    check_output(output, [dataset], CLOUD_SUFFIXES, "cloud")
     sequence = open_sequence(dataset, detect_format(dataset) if format == "auto" else format,
                              reader_options)
     options: dict[str, Any] = {"frames": frames, "every": every, "max_depth": max_depth,

@@ -84,9 +84,13 @@ def plot_confidence(rows: list[QueryRow], path: Path, key: str = "coarse@1") -> 
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    with atomic_output(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+    from epg.io.images import PLOT_SUFFIXES
+
+    try:
+        with atomic_output(path, suffixes=PLOT_SUFFIXES) as tmp:
+            fig.savefig(tmp, format=Path(path).suffix.lstrip(".").lower())
+    finally:
+        plt.close(fig)
     return path
 
 

@@ -26,7 +26,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from epg.errors import ConfigError
 from epg.geometry.poses import direction_from_yaw_pitch, normalize_vector, yaw_pitch
+from epg.io import checks
 
 KEY_FIELDS = ("i", "j", "k", "l", "m")
 
@@ -45,13 +47,17 @@ class GridConfig:
     """World gravity up vector (unit)."""
 
     def __post_init__(self) -> None:
-        if not (self.dl > 0 and math.isfinite(self.dl)):
-            raise ValueError(f"dl must be a positive length in metres, got {self.dl}")
+        try:
+            object.__setattr__(self, "dl", checks.positive("dl", self.dl, 1e6))
+        except ConfigError:
+            raise ConfigError(f"dl must be a positive length in metres, got {self.dl!r}") from None
         for name in ("dtheta_deg", "dphi_deg"):
-            value = getattr(self, name)
-            if not 0 < value <= 180:
-                raise ValueError(f"{name} must be in (0, 180] degrees, got {value}")
-        object.__setattr__(self, "up", tuple(float(v) for v in normalize_vector(self.up, "up")))
+            object.__setattr__(self, name, checks.in_range(name, getattr(self, name), 0, 180, low_open=True))
+        up = checks.finite_vector("up", self.up, 3)
+        try:
+            object.__setattr__(self, "up", tuple(float(v) for v in normalize_vector(up, "up")))
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
 
     @property
     def dtheta(self) -> float:

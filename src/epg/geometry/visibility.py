@@ -25,6 +25,7 @@ from scipy.spatial import cKDTree
 
 from epg.geometry.camera import Intrinsics, project
 from epg.geometry.points import key_centres, voxel_keys
+from epg.io import checks
 
 
 @dataclass(frozen=True)
@@ -42,6 +43,16 @@ class VisibilityConfig:
     """Radius (cells) of a minimum filter over the z-buffer that closes remaining gaps."""
     tolerance: float = 0.05
     relative_tolerance: float = 0.03
+
+    def __post_init__(self) -> None:
+        checks.positive("max_range", self.max_range)
+        checks.in_range("near", self.near, 0, self.max_range, high_open=True)
+        if self.zbuffer_cell is not None:
+            checks.count("zbuffer_cell", self.zbuffer_cell, 1, 4096)
+        checks.positive("reference_depth", self.reference_depth)
+        checks.count("splat", self.splat, 0, 64)
+        checks.non_negative("tolerance", self.tolerance)
+        checks.non_negative("relative_tolerance", self.relative_tolerance)
 
     def cell_pixels(self, intrinsics: Intrinsics, spacing: float | None) -> int:
         """The z-buffer cell size for a cloud whose points are `spacing` metres apart."""

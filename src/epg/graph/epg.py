@@ -23,6 +23,19 @@ STORED_INDEX_PREFIX = "index/"
 """`extras` keys of search indexes stored with a map (`index/<modality>`, serialised FAISS)."""
 
 
+def first_non_finite_row(array: NDArray[Any], chunk_rows: int = 1 << 14) -> int | None:
+    """Index of the first row holding NaN or inf (None if all finite); reads in chunks, and
+    tests float16 by its exponent bits (faster than np.isfinite)."""
+    for start in range(0, array.shape[0], chunk_rows):
+        block = np.asarray(array[start:start + chunk_rows])
+        bad = ((block.view(np.uint16) & 0x7C00) == 0x7C00 if block.dtype == np.float16
+               else ~np.isfinite(block))
+        rows = np.flatnonzero(bad.reshape(bad.shape[0], -1).any(axis=1))
+        if rows.size:
+            return start + int(rows[0])
+    return None
+
+
 @dataclass
 class EmbeddingPoseGraph:
     """Nodes (visited poses, one per grid cell) with per-modality fp16 embeddings.
@@ -64,6 +77,9 @@ class EmbeddingPoseGraph:
     extras: dict[str, NDArray[Any]] = field(default_factory=dict)
     """Optional arrays stored with the map, e.g. `scene_points` [M, 3] float32."""
     software: str = ""
+    source: Any = field(default=None, init=False, repr=False, compare=False)
+    """The file a loaded map came from (`epg.graph.storage.MapSource`), None in memory."""
+    _finite_checked: set[str] = field(default_factory=set, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         self.validate()
@@ -89,7 +105,15 @@ class EmbeddingPoseGraph:
             have = ", ".join(sorted(self.embeddings)) or "none"
             raise MapFileError(f"map has no {modality} embeddings (it has: {have}); "
                                f"rebuild it with --{modality} ENCODER")
-        return self.embeddings[modality]
+        emb = self.embeddings[modality]
+        if modality not in self._finite_checked:
+            bad = first_non_finite_row(emb)
+            if bad is not None:
+                where = f" ({self.source.path})" if self.source is not None else ""
+                raise MapFileError(f"the map's {modality} embedding of node {bad} is not finite "
+                                   f"(NaN or inf): the map is damaged{where}")
+            self._finite_checked.add(modality)
+        return emb
 
     def image_path(self, node: int, data_root: str | Path | None = None) -> Path:
         """Where node `node`'s image lies: its sequence root (or `data_root`) / frame path."""

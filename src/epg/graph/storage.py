@@ -8,7 +8,16 @@ Layout: safetensors tensors plus a JSON document in the header metadata under th
 - `embedding/<modality>` float16 [N, d]
 - `edge/index` int32 [E, 2], `edge/kind` uint8 [E], `edge/length` float32 [E]
 - `state/<modality>/<name>`: fitted encoder arrays; `extra/<name>`: optional arrays
-- metadata `epg`: format name and version, software version, grid, encoders, sequences, build.
+- metadata `epg`: format name and version, software version, grid, encoders, sequences, build,
+  and (format 2) `checksums`: the CRC-32 of every tensor's bytes.
+
+Loading validates the header as a schema before using it (`validate_header`: types, dtypes,
+shapes and offsets consistent with the file size, list lengths, bounded nesting) and refuses
+non-finite poses. Checksums are compared whenever a tensor is read whole anyway: on load for
+the node table, the edges and the encoder state (`LOAD_CHECKED_PREFIXES`), when a stored
+search index is deserialised; `verify_map` (`epg verify`) compares all of them. Embeddings
+are checked for NaN and infinities on first use (`EmbeddingPoseGraph.embedding`). Format 1
+files (no checksums) still load.
 
 Writes go to a hidden temporary file beside the target, then `os.replace`, so a crash or an
 interrupt never leaves a partial map under the target name. The file contains no wall-clock
@@ -17,9 +26,14 @@ time, so building the same data twice gives identical bytes.
 
 from __future__ import annotations
 
+import itertools
 import json
+import math
 import os
+import stat
 import struct
+import zlib
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -29,12 +43,22 @@ from safetensors.numpy import save_file
 
 from epg import __version__
 from epg.errors import MapFileError
+from epg.geometry.camera import Intrinsics
 from epg.geometry.grid import GridConfig
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.io.atomic import atomic_output
 
 FORMAT_NAME = "epg"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
+"""Format 1 is format 2 without checksums."""
+CHECKSUM_ALGORITHM = "crc32"
+LOAD_CHECKED_PREFIXES = ("node/", "edge/", "state/")
+"""Tensors whose checksum is compared on every load (small: ~150 bytes per node)."""
+MAX_HEADER_BYTES = 256 << 20
+MAX_JSON_DEPTH = 64
+MAX_TENSOR_RANK = 8
+_CHUNK = 16 << 20
 _DTYPES = {"F64": np.float64, "F32": np.float32, "F16": np.float16, "I64": np.int64,
            "I32": np.int32, "I16": np.int16, "I8": np.int8, "U8": np.uint8, "U16": np.uint16,
            "U32": np.uint32, "U64": np.uint64, "BOOL": np.bool_}
@@ -83,8 +107,20 @@ def _tensors(graph: EmbeddingPoseGraph, affixes: tuple[str, str]) -> dict[str, N
     return tensors
 
 
-def _metadata(graph: EmbeddingPoseGraph, affixes: tuple[str, str]) -> dict[str, Any]:
+def tensor_checksum(array: NDArray[Any]) -> str:
+    """CRC-32 of an array's bytes (C order), as 8 hex digits; read in 16 MB chunks."""
+    flat = np.ascontiguousarray(array).reshape(-1).view(np.uint8)
+    crc = 0
+    for start in range(0, flat.size, _CHUNK):
+        crc = zlib.crc32(memoryview(flat[start:start + _CHUNK]), crc)
+    return f"{crc:08x}"
+
+
+def _metadata(graph: EmbeddingPoseGraph, affixes: tuple[str, str],
+              tensors: dict[str, NDArray[Any]]) -> dict[str, Any]:
     return {
+        "checksums": {"algorithm": CHECKSUM_ALGORITHM,
+                      "tensors": {name: tensor_checksum(a) for name, a in sorted(tensors.items())}},
         "frame_path_affixes": list(affixes),
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
@@ -104,92 +140,275 @@ def save_map(graph: EmbeddingPoseGraph, path: str | Path) -> Path:
     if not path.parent.is_dir():
         raise MapFileError(f"folder '{path.parent}' does not exist", path)
     affixes = path_affixes(graph.frame_paths)
-    meta = json.dumps(_metadata(graph, affixes), sort_keys=True, separators=(",", ":"))
+    tensors = _tensors(graph, affixes)
+    meta = json.dumps(_metadata(graph, affixes, tensors), sort_keys=True, separators=(",", ":"))
     with atomic_output(path) as tmp:
-        save_file(_tensors(graph, affixes), str(tmp), metadata={FORMAT_NAME: meta})
+        save_file(tensors, str(tmp), metadata={FORMAT_NAME: meta})
     return path
+
+
+def is_map_file(path: str | Path) -> bool:
+    """Whether `path` is a readable epg map (an earlier output that may be replaced)."""
+    try:
+        read_header(path)
+    except MapFileError:
+        return False
+    return True
+
+
+def _json_depth(value: Any, limit: int) -> int:
+    """Nesting depth of a parsed JSON value (stops counting past `limit`)."""
+    depth, level = 0, [value]
+    while level and depth <= limit:
+        depth += 1
+        level = [v for item in level if isinstance(item, (dict, list))
+                 for v in (item.values() if isinstance(item, dict) else item)]
+    return depth
+
+
+def _parse_json(text: Any, what: str, path: Path) -> Any:
+    if not isinstance(text, (str, bytes)):
+        raise MapFileError(f"not an epg map ({what} is not text)", path)
+    try:
+        value = json.loads(text)
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
+        raise MapFileError(f"not an epg map (unreadable {what})", path) from None
+    if _json_depth(value, MAX_JSON_DEPTH) > MAX_JSON_DEPTH:
+        raise MapFileError(f"{what} is nested more than {MAX_JSON_DEPTH} levels deep", path)
+    return value
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _require(ok: bool, message: str, path: Path) -> None:
+    if not ok:
+        raise MapFileError(message, path)
+
+
+def validate_tensor_table(header: dict[str, Any], data_size: int, path: Path) -> None:
+    """Every tensor entry: a known dtype, a shape of non-negative ints, offsets inside the data
+    and matching the shape, no two tensors sharing bytes. Raises MapFileError."""
+    spans = []
+    for name, info in header.items():
+        _require(isinstance(info, dict), f"tensor '{name}' has no description", path)
+        dtype, shape, offsets = info.get("dtype"), info.get("shape"), info.get("data_offsets")
+        _require(isinstance(dtype, str) and dtype in _DTYPES, f"tensor '{name}' has an unknown dtype "
+                 f"{str(dtype)[:20]!r}", path)
+        _require(isinstance(shape, list) and len(shape) <= MAX_TENSOR_RANK
+                 and all(_is_int(v) and v >= 0 for v in shape),
+                 f"tensor '{name}' has a malformed shape", path)
+        _require(isinstance(offsets, list) and len(offsets) == 2 and all(_is_int(v) for v in offsets)
+                 and 0 <= offsets[0] <= offsets[1], f"tensor '{name}' has malformed offsets", path)
+        nbytes = math.prod(shape) * np.dtype(_DTYPES[dtype]).itemsize
+        _require(offsets[1] <= data_size and offsets[1] - offsets[0] == nbytes,
+                 f"tensor '{name}' is corrupt or truncated (its shape and offsets do not fit the "
+                 f"file's {data_size} data bytes)", path)
+        spans.append((offsets[0], offsets[1], name))
+    spans.sort()
+    for (_, end, a), (begin, _, b) in itertools.pairwise(spans):
+        _require(begin >= end, f"tensors '{a}' and '{b}' overlap", path)
+
+
+def validate_metadata(meta: Any, names: set[str], path: Path) -> None:
+    """The epg metadata document: types and lengths of every field load_map uses."""
+    _require(isinstance(meta, dict) and meta.get("format") == FORMAT_NAME, "not an epg map", path)
+    version = meta.get("format_version")
+    if not _is_int(version) or version not in READABLE_VERSIONS:
+        shown = repr(version)[:40]
+        kind = "" if _is_int(version) else f" (a {type(version).__name__}, not a number)"
+        raise MapFileError(
+            f"map format version {shown}{kind}, written by {str(meta.get('software'))[:40]!r}, is not "
+            f"one this epg {__version__} reads (versions {', '.join(map(str, READABLE_VERSIONS))}); "
+            "rebuild the map", path)
+    _require(_is_int(meta.get("nodes")) and 0 <= meta["nodes"] < 1 << 40, "'nodes' must be a count", path)
+    grid = meta.get("grid")
+    _require(isinstance(grid, dict) and all(_is_number(grid.get(k)) for k in ("dl", "dtheta_deg", "dphi_deg"))
+             and isinstance(grid.get("up"), list) and len(grid["up"]) == 3
+             and all(_is_number(v) for v in grid["up"]), "'grid' is malformed", path)
+    try:
+        GridConfig.from_dict(grid)
+    except ValueError as exc:
+        raise MapFileError(f"'grid' is invalid ({exc})", path) from None
+    encoders = meta.get("encoders", {})
+    _require(isinstance(encoders, dict), "'encoders' must be an object", path)
+    for modality, enc in encoders.items():
+        _require(isinstance(enc, dict) and isinstance(enc.get("name"), str)
+                 and (enc.get("dim") is None or (_is_int(enc["dim"]) and enc["dim"] > 0))
+                 and isinstance(enc.get("config", {}), dict),
+                 f"encoder '{modality}' is malformed", path)
+    sequences = meta.get("sequences", [])
+    _require(isinstance(sequences, list), "'sequences' must be a list", path)
+    for i, seq in enumerate(sequences):
+        _require(isinstance(seq, dict) and isinstance(seq.get("root", ""), str),
+                 f"sequence {i} is malformed", path)
+        if "intrinsics" in seq:
+            intr = seq["intrinsics"]
+            _require(isinstance(intr, dict) and all(_is_number(intr.get(k)) for k in
+                                                    ("fx", "fy", "cx", "cy", "width", "height")),
+                     f"sequence {i} has malformed intrinsics", path)
+            try:
+                Intrinsics.from_dict(intr)
+            except ValueError as exc:
+                raise MapFileError(f"sequence {i} has invalid intrinsics ({exc})", path) from None
+    _require(isinstance(meta.get("build", {}), dict), "'build' must be an object", path)
+    _require(isinstance(meta.get("software", ""), str), "'software' must be text", path)
+    affixes = meta.get("frame_path_affixes", ["", ""])
+    _require(isinstance(affixes, list) and len(affixes) == 2 and all(isinstance(a, str) for a in affixes),
+             "'frame_path_affixes' must be two strings", path)
+    if version >= 2:
+        sums = meta.get("checksums")
+        _require(isinstance(sums, dict) and sums.get("algorithm") == CHECKSUM_ALGORITHM
+                 and isinstance(sums.get("tensors"), dict), "'checksums' is missing or malformed", path)
+        table = sums["tensors"]
+        _require(set(table) == names and all(isinstance(v, str) and len(v) == 8 for v in table.values()),
+                 "'checksums' does not list every tensor", path)
+
+
+def _file_size(path: Path) -> int:
+    """Size of a map file; a missing path, a folder, a special file or a symlink loop is one
+    clear MapFileError."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise MapFileError("no such map file", path) from None
+    except OSError as exc:
+        raise MapFileError(f"cannot open the map ({exc.strerror or exc})", path) from None
+    if stat.S_ISDIR(st.st_mode):
+        raise MapFileError("is a folder, not a map file", path)
+    if not stat.S_ISREG(st.st_mode):
+        raise MapFileError("is not a regular file", path)
+    return int(st.st_size)
 
 
 def read_header(path: str | Path) -> tuple[dict[str, Any], dict[str, Any], int]:
     """(tensor table, epg metadata, byte offset of the data) of a map file, without its data."""
     path = Path(path)
-    if not path.is_file():
-        raise MapFileError("no such map file", path)
+    file_size = _file_size(path)
     try:
         with open(path, "rb") as f:
             size_bytes = f.read(8)
             if len(size_bytes) != 8:
                 raise MapFileError("not an epg map (file too short)", path)
             (header_size,) = struct.unpack("<Q", size_bytes)
-            if header_size > min(path.stat().st_size, 1 << 30):
+            if header_size > min(file_size - 8, MAX_HEADER_BYTES):
                 raise MapFileError("not an epg map (bad header size)", path)
-            header = json.loads(f.read(header_size))
-    except (UnicodeDecodeError, json.JSONDecodeError):
-        raise MapFileError("not an epg map (unreadable header)", path) from None
-    meta_text = header.pop("__metadata__", {}).get(FORMAT_NAME)
+            text = f.read(header_size)
+    except OSError as exc:
+        raise MapFileError(f"cannot read the map ({exc.strerror or exc})", path) from None
+    header = _parse_json(text, "header", path)
+    _require(isinstance(header, dict), "not an epg map (the header is not an object)", path)
+    extra = header.pop("__metadata__", {})
+    _require(isinstance(extra, dict), "not an epg map (malformed metadata)", path)
+    meta_text = extra.get(FORMAT_NAME)
     if meta_text is None:
         raise MapFileError("not an epg map (a safetensors file without epg metadata)", path)
-    meta = json.loads(meta_text)
-    if meta.get("format") != FORMAT_NAME:
-        raise MapFileError("not an epg map", path)
-    version = meta.get("format_version")
-    if version != FORMAT_VERSION:
-        raise MapFileError(
-            f"map format version {version} (written by {meta.get('software')}) is not the "
-            f"version {FORMAT_VERSION} this epg {__version__} reads; rebuild the map", path)
+    meta = _parse_json(meta_text, "epg metadata", path)
+    validate_tensor_table(header, file_size - 8 - header_size, path)
+    validate_metadata(meta, set(header), path)
     return header, meta, 8 + header_size
 
 
-def load_map(path: str | Path, mmap: bool = True) -> EmbeddingPoseGraph:
-    """Read a map; node and embedding arrays are memory-mapped (read-only) when `mmap`."""
-    path = Path(path)
-    header, meta, data_start = read_header(path)
-    file_size = path.stat().st_size
+def _read_arrays(path: Path, header: dict[str, Any], data_start: int,
+                 mmap: bool) -> dict[str, NDArray[Any]]:
     arrays: dict[str, NDArray[Any]] = {}
     for name, info in header.items():
-        dtype = _DTYPES.get(info.get("dtype"))
+        dtype = _DTYPES[info["dtype"]]
         begin, end = info["data_offsets"]
         shape = tuple(info["shape"])
-        if dtype is None or data_start + end > file_size or end - begin != (
-                int(np.prod(shape)) * np.dtype(dtype).itemsize):
-            raise MapFileError(f"tensor '{name}' is corrupt or truncated", path)
         if end == begin:
             arrays[name] = np.zeros(shape, dtype=dtype)
         elif mmap:
-            arrays[name] = np.memmap(path, dtype=dtype, mode="r", offset=data_start + begin,
-                                     shape=shape)
+            arrays[name] = np.memmap(path, dtype=dtype, mode="r", offset=data_start + begin, shape=shape)
         else:
             with open(path, "rb") as f:
                 f.seek(data_start + begin)
                 arrays[name] = np.frombuffer(f.read(end - begin), dtype=dtype).reshape(shape)
+    return arrays
+
+
+def _expected_checksums(meta: dict[str, Any]) -> dict[str, str]:
+    sums = meta.get("checksums")
+    return dict(sums["tensors"]) if isinstance(sums, dict) else {}
+
+
+def check_tensor(name: str, array: NDArray[Any], expected: dict[str, str], path: str | Path | None) -> None:
+    """Compare `array` with its stored checksum (no-op for format 1 maps, which have none)."""
+    want = expected.get(name)
+    if want is not None and tensor_checksum(array) != want:
+        raise MapFileError(f"tensor '{name}' does not match its checksum: the file is damaged "
+                           "(run 'epg verify' for the full list)", path)
+
+
+def _check_node_arrays(arrays: dict[str, NDArray[Any]], n: int, path: Path) -> None:
     for name, dtype in _NODE_DTYPES.items():
         if name not in arrays:
             raise MapFileError(f"map lacks the tensor '{name}'", path)
         if arrays[name].dtype != dtype:
-            raise MapFileError(f"tensor '{name}' is {arrays[name].dtype}, expected "
-                               f"{np.dtype(dtype)}", path)
-    n = int(meta["nodes"])
-    pose34 = arrays["node/pose"]
-    if pose34.shape != (n, 3, 4):
-        raise MapFileError(f"node/pose has shape {pose34.shape}, expected ({n}, 3, 4)", path)
-    poses = np.zeros((n, 4, 4))
-    poses[:, :3, :] = pose34
-    poses[:, 3, 3] = 1.0
+            raise MapFileError(f"tensor '{name}' is {arrays[name].dtype}, expected {np.dtype(dtype)}", path)
+    shapes = {"node/pose": (n, 3, 4), "node/key": (n, 5), "node/timestamp": (n,), "node/frame": (n,),
+              "node/sequence": (n,), "node/score": (n,), "node/path_end": (n,)}
+    for name, shape in shapes.items():
+        if arrays[name].shape != shape:
+            raise MapFileError(f"{name} has shape {arrays[name].shape}, expected {shape}", path)
+    e = arrays["edge/index"].shape[0] if arrays["edge/index"].ndim else -1
+    if arrays["edge/index"].shape != (e, 2) or arrays["edge/kind"].shape != (e,) or \
+            arrays["edge/length"].shape != (e,):
+        raise MapFileError("edge tensors disagree in shape", path)
+    for name in ("node/pose", "node/timestamp", "node/score", "edge/length"):
+        if not np.isfinite(arrays[name]).all():
+            raise MapFileError(f"{name} holds non-finite values (NaN or inf)", path)
+    for name, array in arrays.items():
+        if name.startswith("embedding/") and (array.ndim != 2 or array.shape[0] != n or array.shape[1] < 1):
+            raise MapFileError(f"{name} has shape {array.shape}, expected ({n}, d)", path)
+        if name.startswith("state/") and name.count("/") < 2:
+            raise MapFileError(f"tensor name '{name}' lacks its modality", path)
+
+
+def _frame_paths(arrays: dict[str, NDArray[Any]], meta: dict[str, Any], n: int, path: Path) -> list[str]:
     raw_paths = bytes(arrays["node/path_bytes"])
     ends = np.asarray(arrays["node/path_end"], dtype=np.int64)
-    if ends.shape != (n,) or (n and ends[-1] != len(raw_paths)):
+    starts = np.concatenate(([0], ends[:-1])) if n else np.zeros(0, np.int64)
+    if n and (ends[-1] != len(raw_paths) or (ends < starts).any()):
         raise MapFileError("frame path table is corrupt", path)
-    starts = np.concatenate(([0], ends[:-1]))
     prefix, suffix = meta.get("frame_path_affixes", ["", ""])
-    frame_paths = [prefix + raw_paths[s:e].decode("utf-8") + suffix
-                   for s, e in zip(starts.tolist(), ends.tolist())]
+    try:
+        return [prefix + raw_paths[s:e].decode("utf-8") + suffix
+                for s, e in zip(starts.tolist(), ends.tolist())]
+    except UnicodeDecodeError:
+        raise MapFileError("frame path table is corrupt (not UTF-8)", path) from None
+
+
+def load_map(path: str | Path, mmap: bool = True) -> EmbeddingPoseGraph:
+    """Read a map; node and embedding arrays are memory-mapped (read-only) when `mmap`.
+
+    The header is validated first; the node table, edges and encoder state are compared with
+    their checksums; non-finite poses are refused. Any damage is one MapFileError."""
+    path = Path(path)
+    header, meta, data_start = read_header(path)
+    arrays = _read_arrays(path, header, data_start, mmap)
+    expected = _expected_checksums(meta)
+    for name, array in arrays.items():
+        if name.startswith(LOAD_CHECKED_PREFIXES):
+            check_tensor(name, array, expected, path)
+    n = int(meta["nodes"])
+    _check_node_arrays(arrays, n, path)
+    poses = np.zeros((n, 4, 4))
+    poses[:, :3, :] = arrays["node/pose"]
+    poses[:, 3, 3] = 1.0
+    frame_paths = _frame_paths(arrays, meta, n, path)
     state: dict[str, dict[str, NDArray[Any]]] = {}
     for name, array in arrays.items():
         if name.startswith("state/"):
             _, modality, key = name.split("/", 2)
             state.setdefault(modality, {})[key] = array
     try:
-        return EmbeddingPoseGraph(
+        graph = EmbeddingPoseGraph(
             grid=GridConfig.from_dict(meta["grid"]), poses=poses, keys=arrays["node/key"],
             timestamps=arrays["node/timestamp"], frame_index=arrays["node/frame"],
             sequence=arrays["node/sequence"], scores=arrays["node/score"],
@@ -206,3 +425,64 @@ def load_map(path: str | Path, mmap: bool = True) -> EmbeddingPoseGraph:
         raise MapFileError(str(exc), path) from None
     except (KeyError, ValueError, TypeError) as exc:
         raise MapFileError(f"map metadata is malformed ({exc})", path) from None
+    graph.source = MapSource(path, expected)
+    return graph
+
+
+@dataclass
+class MapSource:
+    """Where a loaded map came from and the checksums its file stores (empty for format 1)."""
+
+    path: Path
+    checksums: dict[str, str] = field(default_factory=dict)
+
+    def check(self, name: str, array: NDArray[Any]) -> None:
+        """Compare a tensor read whole later (a stored index) with its checksum."""
+        check_tensor(name, array, self.checksums, self.path)
+
+
+@dataclass
+class VerifyReport:
+    """What `epg verify` found: tensors checked, problems (empty: the file is intact)."""
+
+    path: Path
+    format_version: int
+    tensors: int
+    bytes: int
+    problems: list[str]
+    notes: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def verify_map(path: str | Path) -> VerifyReport:
+    """Validate a map completely: the header schema, every tensor against its checksum, and
+    the load-time checks (shapes, finite poses), plus finite embeddings. Raises MapFileError
+    when the header itself is unusable; damaged tensors are listed in the report."""
+    import time
+
+    start = time.perf_counter()
+    path = Path(path)
+    header, meta, data_start = read_header(path)
+    arrays = _read_arrays(path, header, data_start, mmap=True)
+    expected = _expected_checksums(meta)
+    problems: list[str] = []
+    notes = [] if expected else [f"format version {meta['format_version']} stores no checksums "
+                                 "(rebuild the map to add them); checked the structure only"]
+    for name, array in sorted(arrays.items()):
+        want = expected.get(name)
+        if want is not None and tensor_checksum(array) != want:
+            problems.append(f"tensor '{name}' does not match its checksum")
+    if not problems:
+        try:
+            graph = load_map(path)
+            for modality in graph.embeddings:
+                graph.embedding(modality)
+        except MapFileError as exc:
+            problems.append(str(exc).removeprefix(f"{path}: "))
+    return VerifyReport(path, int(meta["format_version"]), len(arrays),
+                        sum(int(a.nbytes) for a in arrays.values()), problems, notes,
+                        time.perf_counter() - start)

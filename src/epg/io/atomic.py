@@ -21,7 +21,7 @@ import os
 import re
 import secrets
 import stat
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 from epg.errors import EpgError
@@ -86,12 +86,14 @@ def _inside(path: Path, folder: Path) -> bool:
 
 
 def check_output(path: str | Path, inputs: Iterable[str | Path] = (),
-                 suffixes: Iterable[str] | None = None, what: str = "output") -> Path:
+                 suffixes: Iterable[str] | None = None, what: str = "output",
+                 replaceable: Callable[[Path], bool] | None = None) -> Path:
     """Refuse, before any work, a target that cannot or must not be written; returns it.
 
     `inputs` are the command's input files and folders: the target may not be one of them,
-    nor an existing file inside an input folder (a dataset's own files). `suffixes` are the
-    accepted extensions (lower case, with the dot).
+    nor an existing file inside an input folder (a dataset's own files) unless
+    `replaceable(target)` says it is an earlier output of the same kind (a map). `suffixes`
+    are the accepted extensions (lower case, with the dot).
     """
     target = Path(path)
     if suffixes is not None:
@@ -125,7 +127,8 @@ def check_output(path: str | Path, inputs: Iterable[str | Path] = (),
         source = Path(source)
         if st is not None and source.is_file() and _same_file(source, target):
             raise OutputError(f"is also an input of this command ({source}); write elsewhere", target)
-        if st is not None and source.is_dir() and _inside(target, source):
+        if st is not None and source.is_dir() and _inside(target, source) and not (
+                replaceable is not None and replaceable(target)):
             raise OutputError(f"would replace a file of the input dataset '{source}'; write the "
                               f"{what} outside it or under a new name", target)
     _probe(target)

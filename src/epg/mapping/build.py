@@ -20,7 +20,8 @@ from epg.encoders.base import Encoder, create_encoder
 from epg.errors import EpgError
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.scene import attach_scene_cloud
-from epg.graph.storage import save_map
+from epg.graph.storage import is_map_file, save_map
+from epg.io.atomic import check_output
 from epg.mapping.builder import (
     BuildConfig,
     BuildReport,
@@ -112,6 +113,7 @@ def main(datasets: Sequence[str | Path], output: str | Path, semantic: str | Non
     """
     say = log or (lambda _m: None)
     tell = info or (lambda _m: None)
+    check_output(output, [*datasets, *([vocab] if vocab else [])], what="map", replaceable=is_map_file)
     opened = open_datasets(datasets, format, frames, offsets, reader_options)
     inputs = [d.input for d in opened]
     _, up_source = inputs_up(inputs, up)

@@ -28,13 +28,14 @@ from tqdm import tqdm
 from epg.data.frame import PosedSequence
 from epg.data.fusion import scene_cloud_for
 from epg.encoders.base import Encoder, EncoderTimer
-from epg.errors import EpgError
+from epg.errors import ConfigError, DatasetError, EpgError
 from epg.geometry.grid import Grid, GridConfig
 from epg.geometry.points import SceneCloud, merge_clouds
 from epg.geometry.poses import normalize_vector, translation
 from epg.graph.assemble import assemble_graph
 from epg.graph.epg import EmbeddingPoseGraph
-from epg.mapping.sampler import POSE_CHUNK, CellSampler, Policy, SamplerStats, final_selection
+from epg.io import checks
+from epg.mapping.sampler import POLICIES, POSE_CHUNK, CellSampler, Policy, SamplerStats, final_selection
 
 
 @dataclass(frozen=True)
@@ -48,6 +49,16 @@ class BuildConfig:
     """Spatial edges join nodes whose directions differ by at most this; default 2 cells."""
     prior_fit_frames: int = 200
     """Node frames (evenly spaced) that fit a vocabulary for encoders that need one."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.grid, GridConfig):
+            raise ConfigError(f"grid must be a GridConfig, got {type(self.grid).__name__}")
+        object.__setattr__(self, "min_revisit_s", checks.non_negative("min_revisit_s", self.min_revisit_s))
+        if self.policy not in POLICIES:
+            raise ConfigError(f"policy must be one of {', '.join(POLICIES)}, got {self.policy!r}")
+        if self.edge_max_angle_deg is not None:
+            checks.in_range("edge_max_angle_deg", self.edge_max_angle_deg, 0, 180)
+        checks.count("prior_fit_frames", self.prior_fit_frames)
 
     @property
     def edge_angle_deg(self) -> float:
@@ -213,6 +224,24 @@ def _decode_batches(inputs: Sequence[SequenceInput], plan: NodePlan, rows: NDArr
     return image_batches(loaders, batch_size)
 
 
+def empty_build_reason(inputs: Sequence[SequenceInput]) -> str:
+    """Why a build has no node: no input, every pose unusable, or a frame range past the end."""
+    if not inputs:
+        return "no sequence to build a map from"
+    parts = []
+    for item in inputs:
+        seq = item.sequence
+        usable = len(seq.pose_table())
+        if item.frames is not None and usable:
+            start, stop = item.frames.start, item.frames.stop
+            parts.append(f"frames {'' if start is None else start}:{'' if stop is None else stop} hold no "
+                         f"usable pose (the sequence has {seq.num_frames} frames)")
+        elif usable == 0:
+            parts.append(f"none of its {seq.num_frames} poses is usable"
+                         + (f" (first: {seq.skipped[0].reason})" if seq.skipped else ""))
+    return "the map would have no nodes: " + ("; ".join(parts) or "no frame was selected")
+
+
 def build_map(inputs: Sequence[SequenceInput], encoders: Mapping[str, Encoder],
               config: BuildConfig | None = None, batch_size: int = 16, progress: bool = True,
               log: Callable[[str], None] | None = None) -> tuple[EmbeddingPoseGraph, BuildReport]:
@@ -231,6 +260,8 @@ def build_map(inputs: Sequence[SequenceInput], encoders: Mapping[str, Encoder],
     plan = plan_nodes(inputs, config)
     report.pose_pass_s = time.perf_counter() - start
     n = plan.poses.shape[0]
+    if n == 0:
+        raise DatasetError(empty_build_reason(inputs), inputs[0].sequence.root if inputs else None)
     say = log or (lambda _msg: None)
     say(f"{plan.stats.frames} frames, {plan.stats.visits} cell visits -> {n} nodes to encode")
 

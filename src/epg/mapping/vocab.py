@@ -13,6 +13,8 @@ from epg.data.detect import detect_format, open_sequence
 from epg.data.options import ReaderOptions
 from epg.encoders.base import Encoder, create_encoder
 from epg.errors import EpgError
+from epg.io import checks
+from epg.io.atomic import check_output
 from epg.mapping.builder import image_batches
 
 
@@ -22,8 +24,8 @@ def main(datasets: Sequence[str | Path], output: str | Path, localization: str =
          ) -> Encoder:
     """Fit the vocabulary of `localization` on `images` frames spread evenly over the datasets'
     posed frames (`reader_options` for ROS bags), save it to `output` and return the encoder."""
-    if images < 1:
-        raise EpgError(f"the vocabulary needs at least 1 image, got {images}")
+    checks.count("images", images, 1, 100_000)
+    check_output(output, datasets, what="vocabulary")
     encoder = create_encoder(localization, **({"device": device} if device else {}))
     if not hasattr(encoder, "save_vocabulary") or not encoder.needs_prior_fit:
         raise EpgError(f"encoder '{localization}' has no vocabulary to fit")

@@ -22,7 +22,7 @@ import faiss
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from epg.errors import EpgError
+from epg.errors import EpgError, MapFileError
 from epg.graph.epg import STORED_INDEX_PREFIX, EmbeddingPoseGraph
 
 IndexKind = Literal["auto", "exact", "ivf"]
@@ -101,7 +101,11 @@ class EmbeddingIndex:
     @classmethod
     def from_bytes(cls, data: NDArray[np.uint8], nprobe: int = DEFAULT_NPROBE) -> EmbeddingIndex:
         self = cls.__new__(cls)
-        self.index = faiss.deserialize_index(np.asarray(data, dtype=np.uint8))
+        try:
+            self.index = faiss.deserialize_index(np.asarray(data, dtype=np.uint8))
+        except (RuntimeError, MemoryError, ValueError):
+            raise MapFileError("the stored search index is corrupt; "
+                               "run 'epg index MAP' to rebuild it") from None
         self.size, self.dim = int(self.index.ntotal), int(self.index.d)
         try:
             faiss.extract_index_ivf(self.index)

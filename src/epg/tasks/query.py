@@ -72,6 +72,8 @@ class MapSearch:
         if modality not in self._indexes:
             stored = self.graph.extras.get(STORED_INDEX_PREFIX + modality)
             if stored is not None and self.index_kind == "auto":
+                if self.graph.source is not None:
+                    self.graph.source.check(f"extra/{STORED_INDEX_PREFIX}{modality}", stored)
                 self._indexes[modality] = EmbeddingIndex.from_bytes(stored, self.nprobe)
             else:
                 self._indexes[modality] = EmbeddingIndex(self.graph.embedding(modality),

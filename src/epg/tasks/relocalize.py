@@ -21,6 +21,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from epg.errors import ConfigError
+from epg.io import checks
 from epg.presets import INDOOR, OUTDOOR
 from epg.tasks.query import MapSearch
 
@@ -52,6 +54,18 @@ class BundleConfig:
     """Use every `stride`-th frame of the query sequence in a bundle (1: K_b consecutive frames,
     as the paper). Protocols space bundle frames about 1/3 s apart: consecutive 30 Hz frames
     are near duplicates whose retrieval errors agree, which voting cannot correct."""
+
+    def __post_init__(self) -> None:
+        checks.count("k_b", self.k_b)
+        checks.count("k_c", self.k_c, 1, 1000)
+        checks.positive("sigma_xyz", self.sigma_xyz)
+        checks.in_range("sigma_ang_deg", self.sigma_ang_deg, 0, 180, low_open=True)
+        checks.count("modes", self.modes)
+        checks.count("stride", self.stride)
+        if self.estimate not in ("best", "mean"):
+            raise ConfigError(f"estimate must be 'best' or 'mean', got {self.estimate!r}")
+        if self.weighting not in ("uniform", "rank", "score"):
+            raise ConfigError(f"weighting must be uniform, rank or score, got {self.weighting!r}")
 
 
 @dataclass

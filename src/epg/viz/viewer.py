@@ -24,8 +24,6 @@ import numpy as np
 
 from epg.errors import EpgError
 from epg.io.atomic import atomic_output
-
-HTML_SUFFIXES = (".html", ".htm")
 from epg.viz.scene3d import (
     EDGE_RGB,
     GOAL_RGB,
@@ -41,6 +39,7 @@ if TYPE_CHECKING:
 
     from epg.tasks.query import MapSearch
 
+HTML_SUFFIXES = (".html", ".htm")
 FRUSTUM_PX = 1.6
 PATH_PX = 5.0
 GOAL_SCALE = 1.6
