@@ -200,7 +200,7 @@ class TestFiles:
 class TestCli:
     def test_room_dataset_mistakes(self, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
         assert main(["cloud", str(tmp_path), "-o", str(tmp_path / "c.txt")]) == 2
-        assert "must end in .ply or .npz" in capsys.readouterr().err
+        assert "expected .ply or .npz" in capsys.readouterr().err
 
     @pytest.mark.realdata
     def test_redkitchen(self, redkitchen: Path, tmp_path: Path,
