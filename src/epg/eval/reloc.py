@@ -305,6 +305,10 @@ def prepare(protocol: Protocol, options: EvalOptions, progress: bool = True,
 
     queries = select_queries(protocol, query_scenes, graph, options.max_queries, log)
     log(f"{len(queries)} queries after filtering and thinning; map has {len(graph)} nodes")
+    if not queries:
+        raise EpgError(f"no query of protocol '{protocol.name}' is left after filtering "
+                       f"({protocol.query_filter} filter: no map node lies within the coarse threshold of "
+                       "any query); check the protocol's frames, thresholds and alignment")
     map_rows = [(s, r) for s, scene in enumerate(maps) for r in range(len(scene.table))]
     ctx = EvalContext(protocol, options, maps, query_scenes, graph, search, encoder, queries,
                       FeatureCache(encoder, options.batch_size, progress), map_rows, methods, notes, timings)

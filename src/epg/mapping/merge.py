@@ -8,13 +8,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from epg.errors import MapFileError
+from epg.errors import ConfigError, MapFileError
 from epg.geometry.grid import Grid
 from epg.geometry.points import SceneCloud, merge_clouds
 from epg.geometry.poses import translation
 from epg.graph.assemble import assemble_graph
 from epg.graph.epg import EDGE_TRAVERSAL, STORED_INDEX_PREFIX, EmbeddingPoseGraph
 from epg.graph.scene import graph_scene_cloud, scene_cloud_extras
+from epg.io import checks
 from epg.mapping.sampler import POLICIES, Policy
 
 
@@ -60,7 +61,8 @@ def merge_maps(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph,
     """One map of `a` and `b` (moved by `offset_b`). Where both hold the same cell, `latest`
     keeps b's node (b is the newer map) and `keep-best` the better-centred one."""
     if policy not in POLICIES:
-        raise ValueError(f"unknown policy '{policy}'")
+        raise ConfigError(f"unknown policy '{policy}'")
+    offset_b = checks.finite_vector("offset", offset_b, 3)  # type: ignore[assignment]
     check_compatible(a, b)
     grid = Grid(a.grid)
     poses_b = translation(offset_b) @ b.poses

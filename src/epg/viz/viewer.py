@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import html
 import io
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -23,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from epg.errors import EpgError
+from epg.io import checks
 from epg.io.atomic import atomic_output
 from epg.viz.scene3d import (
     EDGE_RGB,
@@ -294,12 +296,29 @@ class LiveViewer:
         text.on_update(on_text)
 
 
+def check_bindable(host: str) -> None:
+    """Refuse a host this machine cannot listen on before starting viser (whose server thread
+    would fail and leave the caller waiting forever)."""
+    try:
+        infos = socket.getaddrinfo(host, 0, type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError, OSError) as exc:
+        raise EpgError(f"cannot serve on host '{host}' ({getattr(exc, 'strerror', None) or exc})") from None
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as probe:
+        try:
+            probe.bind(address)
+        except OSError as exc:
+            raise EpgError(f"cannot serve on host '{host}' ({exc.strerror or exc})") from None
+
+
 def serve(scene: Scene3D, port: int = 8080, host: str = "127.0.0.1", search: MapSearch | None = None,
           k: int = 5, block: bool = False) -> LiveViewer:
     """Start a live viewer on `port` (0: any free one; a taken port moves to the next free one).
 
     With `block`, serve until Ctrl-C; otherwise return at once (call `.stop()` when done).
     """
+    port = checks.count("port", port, 0, 65535)
+    check_bindable(host)
     viser = _viser()
     with _quiet():
         server = viser.ViserServer(host=host, port=port, label="epg", verbose=False)
