@@ -219,8 +219,12 @@ def encoder_from_saved(description: dict[str, Any], state: dict[str, NDArray[Any
                        **runtime: Any) -> Encoder:
     """The encoder a map was built with, from its saved description and fitted state."""
     cls = encoder_class(description["name"])
-    encoder = cls.from_config(dict(description["config"]), **runtime)
-    encoder.load_state_dict(state)
+    try:
+        encoder = cls.from_config(dict(description.get("config", {})), **runtime)
+        encoder.load_state_dict(state)
+    except (TypeError, ValueError, KeyError, IndexError) as exc:
+        raise EncoderError(f"the map's {description['name']} encoder settings or fitted state "
+                           f"are unusable ({type(exc).__name__}: {str(exc)[:200]})") from None
     if encoder.dim != int(description["dim"]):
         raise EncoderError(
             f"encoder '{description['name']}' now gives {encoder.dim}-d embeddings but the map "

@@ -256,7 +256,11 @@ def validate_metadata(meta: Any, names: set[str], path: Path) -> None:
                 Intrinsics.from_dict(intr)
             except ValueError as exc:
                 raise MapFileError(f"sequence {i} has invalid intrinsics ({exc})", path) from None
-    _require(isinstance(meta.get("build", {}), dict), "'build' must be an object", path)
+    build = meta.get("build", {})
+    _require(isinstance(build, dict) and isinstance(build.get("stats", {}), dict),
+             "'build' must be an object with 'stats' an object", path)
+    _require(all(_is_int(build.get("stats", {}).get(k, 0)) for k in ("frames_seen", "frames_encoded")),
+             "'build.stats' frame counts must be integers", path)
     _require(isinstance(meta.get("software", ""), str), "'software' must be text", path)
     affixes = meta.get("frame_path_affixes", ["", ""])
     _require(isinstance(affixes, list) and len(affixes) == 2 and all(isinstance(a, str) for a in affixes),

@@ -1,0 +1,116 @@
+"""Shared pieces of the hardening (fuzz) tests: small datasets written byte-wise (any file name),
+a cheap prepared map, and the rule every CLI run must follow.
+
+Only APIs that existed before the hardening are imported at module level, so the suite can be
+run against older code to count what failed before (the new APIs are imported in the tests).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from epg.geometry.trajectory import random_walk
+
+INTERNAL = "internal error"
+CAMERA = {"fx": 40, "fy": 40, "cx": 32, "cy": 24, "width": 64, "height": 48, "up": [0, 0, 1]}
+
+
+def write_bytes(path: str | bytes | Path, data: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(data)
+
+
+def png_bytes(image: np.ndarray) -> bytes:
+    ok, data = cv2.imencode(".png", image)
+    assert ok
+    return data.tobytes()
+
+
+def write_dataset(root: str | bytes | Path, n: int = 40, seed: int = 0, depth: bool = False,
+                  image_name: bytes = b"f", camera: dict | None = None, shift: float = 0.0,
+                  bom: bool = False) -> bytes:
+    """A generic-folder dataset (camera.json, poses.csv, PNG images and optional uint16 depth),
+    written through bytes paths so names need not be UTF-8. Returns the root as bytes."""
+    root_b = os.fsencode(root)
+    for sub in (b"", b"/images", b"/depth"):
+        os.makedirs(root_b + sub, exist_ok=True)
+    write_bytes(root_b + b"/camera.json", json.dumps(camera or CAMERA).encode())
+    poses, times = random_walk(n, seed=seed, bound=2.0)
+    rng = np.random.default_rng(seed)
+    rows = []
+    for i, (T, t) in enumerate(zip(poses, times)):
+        name = b"images/" + image_name + b"%05d.png" % i
+        write_bytes(root_b + b"/" + name, png_bytes(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)))
+        depth_name = b""
+        if depth:
+            depth_name = b"depth/%05d.png" % i
+            d = rng.integers(500, 3000, (48, 64)).astype(np.uint16)
+            write_bytes(root_b + b"/" + depth_name, png_bytes(d))
+        q = Rotation.from_matrix(T[:3, :3]).as_quat()
+        p = T[:3, 3] + [shift, 0, 0]
+        rows.append([os.fsdecode(name), f"{t:.6f}", os.fsdecode(depth_name), *map(str, p), *map(str, q)])
+    with open(root_b + b"/poses.csv", "w", newline="", encoding="utf-8", errors="surrogateescape") as f:
+        if bom:
+            f.write("\ufeff")
+        w = csv.writer(f)
+        w.writerow(["image", "timestamp", "depth", "tx", "ty", "tz", "qx", "qy", "qz", "qw"])
+        w.writerows(rows)
+    return root_b
+
+
+def build_small_map(dataset: str | bytes | Path, out: Path) -> Path:
+    """A map of `dataset` with the weight-free localization encoder (poses only otherwise)."""
+    from epg.cli.main import main
+
+    assert main(["build", os.fsdecode(dataset), "-o", str(out), "--quiet", "--dl", "0.5"]) == 0
+    return out
+
+
+def add_word_embeddings(map_path: Path, out: Path) -> Path:
+    """The map with semantic embeddings of the tests' WordEncoder (text queries, no weights)."""
+    from fakes import WordEncoder
+
+    from epg.graph.storage import load_map, save_map
+
+    graph = load_map(map_path, mmap=False)
+    rng = np.random.default_rng(0)
+    words = [WordEncoder.words[i] for i in rng.integers(0, len(WordEncoder.words), len(graph))]
+    graph.embeddings["semantic"] = WordEncoder().encode_text(words).astype(np.float16)
+    graph.encoders["semantic"] = WordEncoder().describe()
+    return save_map(graph, out)
+
+
+def run_cli(*args: str | bytes, timeout: float = 120, env: dict | None = None) -> subprocess.CompletedProcess:
+    """The CLI in a child process (a crash or a hang cannot take the test run with it)."""
+    return subprocess.run([sys.executable, "-m", "epg.cli.main", *args], capture_output=True,
+                          timeout=timeout, env={**os.environ, **(env or {})})
+
+
+def assert_clean(rc: int, stderr: str | bytes, allowed: tuple[int, ...] = (0, 2)) -> None:
+    """The rule for every command on any input: exit 0 or 2 (a one-line error), never a
+    traceback, a crash or an internal error."""
+    text = stderr.decode("utf-8", "replace") if isinstance(stderr, bytes) else stderr
+    assert rc in allowed, f"exit {rc}: {text[-2000:]}"
+    assert "Traceback" not in text and INTERNAL not in text, text[-2000:]
+    if rc == 2:
+        errors = [line for line in text.splitlines() if ": error: " in line]
+        assert len(errors) == 1, text[-2000:]
+
+
+def assert_one_line_error(result: subprocess.CompletedProcess, *needles: str) -> str:
+    """Exit 2 and exactly one error line, containing the needles; returns that line."""
+    assert_clean(result.returncode, result.stderr, (2,))
+    text = result.stderr.decode("utf-8", "replace") if isinstance(result.stderr, bytes) else result.stderr
+    line = next(line for line in text.splitlines() if ": error: " in line)
+    for needle in needles:
+        assert needle in line, line
+    return line

@@ -1,0 +1,305 @@
+"""Crafted or damaged map files: every mutation of a real small map either loads or raises
+MapFileError (one line), never anything else; data damage is caught by `epg verify`."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hardening import assert_clean, build_small_map, run_cli, write_dataset
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from epg.cli.main import main
+from epg.errors import EpgError, MapFileError
+from epg.graph.storage import load_map
+
+FUZZ = settings(max_examples=60, deadline=None, derandomize=True,
+                suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+
+
+class MapBytes(bytes):
+    """A map file's bytes with a short repr (hypothesis prints the arguments of a failure)."""
+
+    def __repr__(self) -> str:
+        return f"<map, {len(self)} bytes>"
+
+
+@pytest.fixture(scope="module")
+def small_map(tmp_path_factory: pytest.TempPathFactory) -> bytes:
+    root = tmp_path_factory.mktemp("fuzzmap")
+    write_dataset(root / "ds", n=60)
+    return MapBytes(build_small_map(root / "ds", root / "m.epg").read_bytes())
+
+
+def split(data: bytes) -> tuple[dict, dict, int]:
+    (size,) = struct.unpack("<Q", data[:8])
+    header = json.loads(data[8:8 + size])
+    return header, json.loads(header["__metadata__"]["epg"]), 8 + size
+
+
+def join(header: dict, meta: dict | None, body: bytes) -> bytes:
+    header = dict(header)
+    if meta is not None:
+        header["__metadata__"] = {**header.get("__metadata__", {}), "epg": json.dumps(meta)}
+    text = json.dumps(header).encode()
+    text += b" " * (-len(text) % 8)
+    return struct.pack("<Q", len(text)) + text + body
+
+
+def load_or_map_error(path: Path) -> object:
+    """Load and use the map; only MapFileError (an EpgError) may come out."""
+    try:
+        graph = load_map(path)
+        graph.summary()
+        for modality in graph.embeddings:
+            graph.embedding(modality)
+        return graph
+    except MapFileError as exc:
+        assert "\n" not in str(exc)
+        return exc
+
+
+def regions(data: bytes) -> dict[str, tuple[int, int]]:
+    """Byte ranges of the size field, the header JSON and every tensor's data."""
+    header, _, start = split(data)
+    out = {"size": (0, 8), "header": (8, start)}
+    for name, info in header.items():
+        if name != "__metadata__":
+            a, b = info["data_offsets"]
+            if b > a:
+                out[name] = (start + a, start + b)
+    return out
+
+
+class TestTruncation:
+    @FUZZ
+    @given(cut=st.floats(0, 1, exclude_max=True), region=st.integers(0, 100))
+    def test_truncated_in_each_region(self, small_map: bytes, tmp_path: Path, cut: float, region: int) -> None:
+        spans = list(regions(small_map).values())
+        a, b = spans[region % len(spans)]
+        end = a + int(cut * (b - a))
+        path = tmp_path / "t.epg"
+        path.write_bytes(small_map[:end])
+        result = load_or_map_error(path)
+        assert isinstance(result, MapFileError), f"a map truncated at byte {end} loaded"
+
+
+class TestByteFlips:
+    @FUZZ
+    @given(offset=st.integers(0, 10**9), flip=st.integers(1, 255))
+    def test_flip_in_header(self, small_map: bytes, tmp_path: Path, offset: int, flip: int) -> None:
+        _, _, start = split(small_map)
+        data = bytearray(small_map)
+        data[offset % start] ^= flip
+        path = tmp_path / "h.epg"
+        path.write_bytes(bytes(data))
+        load_or_map_error(path)
+
+    @FUZZ
+    @given(offset=st.integers(0, 10**9), flip=st.integers(1, 255))
+    def test_flip_in_data_is_caught_by_verify(self, small_map: bytes, tmp_path: Path, offset: int,
+                                              flip: int) -> None:
+        from epg.graph.storage import verify_map
+
+        _, _, start = split(small_map)
+        data = bytearray(small_map)
+        data[start + offset % (len(data) - start)] ^= flip
+        path = tmp_path / "d.epg"
+        path.write_bytes(bytes(data))
+        load_or_map_error(path)
+        assert not verify_map(path).ok
+
+
+JSON_VALUES = st.recursive(
+    st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.floats(allow_nan=True)
+    | st.text(max_size=8), lambda inner: st.lists(inner, max_size=3)
+    | st.dictionaries(st.text(max_size=5), inner, max_size=3), max_leaves=8)
+
+
+def json_paths(value: object, prefix: tuple = ()) -> list[tuple]:
+    paths = [prefix]
+    if isinstance(value, dict):
+        for k, v in value.items():
+            paths += json_paths(v, (*prefix, k))
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            paths += json_paths(v, (*prefix, i))
+    return paths
+
+
+def replaced(value: object, path: tuple, new: object) -> object:
+    if not path:
+        return new
+    copy = dict(value) if isinstance(value, dict) else list(value)  # type: ignore[call-overload]
+    copy[path[0]] = replaced(copy[path[0]], path[1:], new)
+    return copy
+
+
+class TestHeaderMutations:
+    @FUZZ
+    @given(which=st.integers(0, 10**6), new=JSON_VALUES)
+    def test_metadata_field_of_any_type(self, small_map: bytes, tmp_path: Path, which: int, new: object) -> None:
+        header, meta, start = split(small_map)
+        paths = json_paths(meta)
+        target = paths[which % len(paths)]
+        path = tmp_path / "m.epg"
+        path.write_bytes(join(header, replaced(meta, target, new), small_map[start:]))
+        load_or_map_error(path)
+
+    @FUZZ
+    @given(which=st.integers(0, 10**6), new=JSON_VALUES)
+    def test_tensor_table_field_of_any_type(self, small_map: bytes, tmp_path: Path, which: int,
+                                            new: object) -> None:
+        header, meta, start = split(small_map)
+        table = {k: v for k, v in header.items() if k != "__metadata__"}
+        paths = json_paths(table)[1:]
+        target = paths[which % len(paths)]
+        mutated = replaced(table, target, new) | {"__metadata__": header["__metadata__"]}
+        path = tmp_path / "t.epg"
+        path.write_bytes(join(mutated, None, small_map[start:]))
+        load_or_map_error(path)
+
+    @pytest.mark.parametrize("shape", [[2**62, 4], [-1, 4], [1, 2**31, 2**31], ["3", 4], [1.5]])
+    def test_absurd_shapes(self, small_map: bytes, tmp_path: Path, shape: list) -> None:
+        header, meta, start = split(small_map)
+        header["node/pose"] = dict(header["node/pose"], shape=shape)
+        path = tmp_path / "s.epg"
+        path.write_bytes(join(header, None, small_map[start:]))
+        assert isinstance(load_or_map_error(path), MapFileError)
+
+    @pytest.mark.parametrize("depth", [100, 5000, 100_000])
+    def test_nested_metadata(self, small_map: bytes, tmp_path: Path, depth: int) -> None:
+        header, meta, start = split(small_map)
+        nested = "[" * depth + "]" * depth
+        header["__metadata__"]["epg"] = json.dumps(meta)[:-1] + f', "deep": {nested}}}'
+        path = tmp_path / "n.epg"
+        path.write_bytes(join(header, None, small_map[start:]))
+        result = load_or_map_error(path)
+        assert isinstance(result, MapFileError)
+
+    @pytest.mark.parametrize("field", ["nodes", "grid", "sequences", "encoders", "format_version"])
+    def test_missing_field(self, small_map: bytes, tmp_path: Path, field: str) -> None:
+        header, meta, start = split(small_map)
+        del meta[field]
+        path = tmp_path / "f.epg"
+        path.write_bytes(join(header, meta, small_map[start:]))
+        result = load_or_map_error(path)
+        if field in ("nodes", "grid", "format_version"):
+            assert isinstance(result, MapFileError)
+
+    def test_format_version_as_text_says_so(self, small_map: bytes, tmp_path: Path) -> None:
+        header, meta, start = split(small_map)
+        meta["format_version"] = "1"
+        path = tmp_path / "v.epg"
+        path.write_bytes(join(header, meta, small_map[start:]))
+        with pytest.raises(MapFileError) as info:
+            load_map(path)
+        assert "'1'" in str(info.value) and "str" in str(info.value)
+        assert "version 1 is not" not in str(info.value)
+
+
+def rewrite_tensor(data: bytes, name: str, change) -> bytes:
+    """The map with tensor `name` changed in place and its checksum updated (a valid file whose
+    content is bad, e.g. NaN poses)."""
+    header, meta, start = split(data)
+    info = header[name]
+    a, b = info["data_offsets"]
+    dtype = {"F64": np.float64, "F16": np.float16, "F32": np.float32}[info["dtype"]]
+    array = np.frombuffer(data[start + a:start + b], dtype=dtype).copy()
+    change(array)
+    body = bytearray(data[start:])
+    body[a:b] = array.tobytes()
+    sums = meta.get("checksums", {}).get("tensors", {})
+    if name in sums:
+        sums[name] = f"{zlib.crc32(array.tobytes()):08x}"
+    return join(header, meta, bytes(body))
+
+
+class TestNonFinite:
+    @pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+    def test_nan_pose_is_refused_on_load(self, small_map: bytes, tmp_path: Path, value: float,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+        path = tmp_path / "p.epg"
+        path.write_bytes(rewrite_tensor(small_map, "node/pose", lambda a: a.__setitem__(5, value)))
+        with pytest.raises(MapFileError, match="non-finite"):
+            load_map(path)
+        assert_clean(main(["info", str(path)]), capsys.readouterr().err, (2,))
+
+    @pytest.mark.parametrize("value", [math.nan, math.inf])
+    def test_nan_embedding_is_an_error_not_zero_results(self, small_map: bytes, tmp_path: Path,
+                                                        capsys: pytest.CaptureFixture[str],
+                                                        value: float) -> None:
+        path = tmp_path / "e.epg"
+        path.write_bytes(rewrite_tensor(small_map, "embedding/localization",
+                                        lambda a: a.__setitem__(slice(None), value)))
+        image = tmp_path / "q.png"
+        image.write_bytes(Path(load_map_frame(small_map, tmp_path)).read_bytes())
+        rc = main(["query", str(path), "--image", str(image)])
+        err = capsys.readouterr().err
+        assert rc == 2 and "not finite" in err, err
+
+
+def load_map_frame(data: bytes, tmp_path: Path) -> Path:
+    path = tmp_path / "ok.epg"
+    path.write_bytes(data)
+    graph = load_map(path)
+    return graph.image_path(0)
+
+
+class TestVerify:
+    def test_intact_map_verifies(self, small_map: bytes, tmp_path: Path) -> None:
+        path = tmp_path / "ok.epg"
+        path.write_bytes(small_map)
+        result = run_cli("verify", str(path))
+        assert result.returncode == 0 and b"ok" in result.stdout, result.stderr
+
+    def test_damaged_embedding_fails_verify_in_one_line(self, small_map: bytes, tmp_path: Path) -> None:
+        header, _, start = split(small_map)
+        a, _ = header["embedding/localization"]["data_offsets"]
+        data = bytearray(small_map)
+        data[start + a + 3] ^= 0x10
+        path = tmp_path / "bad.epg"
+        path.write_bytes(bytes(data))
+        result = run_cli("verify", str(path))
+        assert_clean(result.returncode, result.stderr, (2,))
+        assert b"checksum" in result.stderr
+
+    def test_checksums_cover_every_tensor(self, small_map: bytes) -> None:
+        header, meta, _ = split(small_map)
+        assert meta["format_version"] == 2
+        assert set(meta["checksums"]["tensors"]) == set(header) - {"__metadata__"}
+
+
+class TestMapPaths:
+    def test_folder_as_map(self, tmp_path: Path) -> None:
+        result = run_cli("info", str(tmp_path))
+        assert_clean(result.returncode, result.stderr, (2,))
+        assert b"folder" in result.stderr
+
+    def test_symlink_loop_as_map(self, tmp_path: Path) -> None:
+        loop = tmp_path / "loop.epg"
+        os.symlink(loop, loop)
+        result = run_cli("info", str(loop))
+        assert_clean(result.returncode, result.stderr, (2,))
+        assert b"no such map" not in result.stderr and b"symbolic links" in result.stderr
+
+    def test_info_json_is_strict_json(self, small_map: bytes, tmp_path: Path) -> None:
+        header, meta, start = split(small_map)
+        meta["build"]["stats"]["odd"] = float("nan")
+        meta["sequences"][0]["offset"] = [float("nan"), 0, 0]
+        path = tmp_path / "j.epg"
+        path.write_bytes(join(header, meta, small_map[start:]))
+        result = run_cli("info", str(path), "--json")
+        assert result.returncode == 0, result.stderr
+        json.loads(result.stdout, parse_constant=lambda c: pytest.fail(f"bare {c} in JSON"))
+
+
+def test_error_is_an_epg_error() -> None:
+    assert issubclass(MapFileError, EpgError)
