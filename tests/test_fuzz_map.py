@@ -81,7 +81,8 @@ def regions(data: bytes) -> dict[str, tuple[int, int]]:
 class TestTruncation:
     @FUZZ
     @given(cut=st.floats(0, 1, exclude_max=True), region=st.integers(0, 100))
-    def test_truncated_in_each_region(self, small_map: bytes, tmp_path: Path, cut: float, region: int) -> None:
+    def test_truncated_in_each_region(self, small_map: bytes, tmp_path: Path, cut: float,
+                                      region: int) -> None:
         spans = list(regions(small_map).values())
         a, b = spans[region % len(spans)]
         end = a + int(cut * (b - a))
@@ -145,7 +146,8 @@ def replaced(value: object, path: tuple, new: object) -> object:
 class TestHeaderMutations:
     @FUZZ
     @given(which=st.integers(0, 10**6), new=JSON_VALUES)
-    def test_metadata_field_of_any_type(self, small_map: bytes, tmp_path: Path, which: int, new: object) -> None:
+    def test_metadata_field_of_any_type(self, small_map: bytes, tmp_path: Path, which: int,
+                                        new: object) -> None:
         header, meta, start = split(small_map)
         paths = json_paths(meta)
         target = paths[which % len(paths)]
@@ -157,7 +159,7 @@ class TestHeaderMutations:
     @given(which=st.integers(0, 10**6), new=JSON_VALUES)
     def test_tensor_table_field_of_any_type(self, small_map: bytes, tmp_path: Path, which: int,
                                             new: object) -> None:
-        header, meta, start = split(small_map)
+        header, _, start = split(small_map)
         table = {k: v for k, v in header.items() if k != "__metadata__"}
         paths = json_paths(table)[1:]
         target = paths[which % len(paths)]
@@ -168,7 +170,7 @@ class TestHeaderMutations:
 
     @pytest.mark.parametrize("shape", [[2**62, 4], [-1, 4], [1, 2**31, 2**31], ["3", 4], [1.5]])
     def test_absurd_shapes(self, small_map: bytes, tmp_path: Path, shape: list) -> None:
-        header, meta, start = split(small_map)
+        header, _, start = split(small_map)
         header["node/pose"] = dict(header["node/pose"], shape=shape)
         path = tmp_path / "s.epg"
         path.write_bytes(join(header, None, small_map[start:]))

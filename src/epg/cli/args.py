@@ -114,6 +114,7 @@ def float_list(n: int | tuple[int, ...]) -> Callable[[str], tuple[float, ...]]:
         return values
 
     parse.__name__ = "numbers"
+    parse.counts = counts  # type: ignore[attr-defined]
     return parse
 
 

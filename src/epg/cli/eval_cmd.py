@@ -14,6 +14,7 @@ from epg.cli.args import (
     count,
     existing_path,
     float_in,
+    float_list,
     frame_range,
     output_path,
     positive_float,
@@ -24,6 +25,7 @@ from epg.errors import EpgError
 from epg.eval import redundancy
 from epg.eval.protocol import QUERY_FILTERS, Protocol, builtin_protocols, default_data_root
 from epg.eval.reloc import METHODS, EvalOptions, evaluate, plot_confidence
+from epg.geometry.grid import GridConfig
 from epg.geometry.points import VOXEL_RANGE
 from epg.geometry.visibility import VisibilityConfig
 from epg.io.atomic import check_output
@@ -120,11 +122,16 @@ def run_reloc(args: argparse.Namespace) -> int:
 
 
 def _setting(text: str) -> tuple[float, float, float]:
+    """argparse type: DL,DTHETA_DEG,DPHI_DEG, checked like a GridConfig."""
     try:
-        dl, dtheta, dphi = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected DL,DTHETA_DEG,DPHI_DEG, got '{text}'") from None
-    return dl, dtheta, dphi
+        dl, dtheta, dphi = float_list(3)(text)
+        grid = GridConfig(dl, dtheta, dphi)
+    except (argparse.ArgumentTypeError, ValueError) as exc:
+        raise argparse.ArgumentTypeError(f"expected DL,DTHETA_DEG,DPHI_DEG ({exc})") from None
+    return grid.dl, grid.dtheta_deg, grid.dphi_deg
+
+
+_setting.counts = (3,)  # type: ignore[attr-defined]
 
 
 def add_redundancy_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import argparse
-from collections.abc import Callable
 from typing import Any
 
-from epg.cli.args import output_folder, print_json
+from epg.cli.args import count, output_folder, print_json
 
 GENERATE_DESCRIPTION = (
     "Render a synthetic multi-room indoor world offscreen (moderngl + EGL, works on a CPU) and "
@@ -16,19 +15,8 @@ GENERATE_DESCRIPTION = (
     "Deterministic for a seed.")
 
 
-def _int_at_least(low: int, high: int | None = None) -> Callable[[str], int]:
-    """argparse type: an integer in [low, high]."""
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got '{text}'") from None
-        if value < low or (high is not None and value > high):
-            bound = f"between {low} and {high}" if high is not None else f"at least {low}"
-            raise argparse.ArgumentTypeError(f"must be {bound}, got {value}")
-        return value
-
-    return parse
+MAX_FRAMES = 100_000
+"""Frames per walk at most (about 55 minutes at 30 Hz)."""
 
 
 def add_generate_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,19 +25,19 @@ def add_generate_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("-o", "--output", required=True, type=output_folder, metavar="DIR",
                         help="folder to create (must not exist, see --overwrite)")
-    parser.add_argument("--seed", type=_int_at_least(0), default=g.DEFAULT_SEED,
+    parser.add_argument("--seed", type=count(0, 2**32 - 1), default=g.DEFAULT_SEED,
                         help="random seed (default %(default)s)")
-    parser.add_argument("--rooms", type=_int_at_least(1, g.MAX_ROOMS), default=g.DEFAULT_ROOMS,
+    parser.add_argument("--rooms", type=count(1, g.MAX_ROOMS), default=g.DEFAULT_ROOMS,
                         help="number of rooms: a row up to 3, then a grid (default %(default)s)")
-    parser.add_argument("--frames", type=_int_at_least(1), default=g.DEFAULT_FRAMES,
+    parser.add_argument("--frames", type=count(1, MAX_FRAMES), default=g.DEFAULT_FRAMES,
                         help="frames per walk at 30 Hz (default %(default)s)")
-    parser.add_argument("--width", type=_int_at_least(16, 4096), default=g.DEFAULT_WIDTH,
+    parser.add_argument("--width", type=count(16, 4096), default=g.DEFAULT_WIDTH,
                         help="image width in pixels (default %(default)s)")
-    parser.add_argument("--height", type=_int_at_least(16, 4096), default=g.DEFAULT_HEIGHT,
+    parser.add_argument("--height", type=count(16, 4096), default=g.DEFAULT_HEIGHT,
                         help="image height in pixels (default %(default)s)")
     parser.add_argument("--image-format", choices=("jpg", "png"), default="jpg",
                         help="colour image format (default %(default)s)")
-    parser.add_argument("--jpeg-quality", type=_int_at_least(1, 100),
+    parser.add_argument("--jpeg-quality", type=count(1, 100),
                         default=g.DEFAULT_JPEG_QUALITY, help="JPEG quality (default %(default)s)")
     parser.add_argument("--no-ceiling", action="store_true", help="leave the rooms open above")
     parser.add_argument("--overwrite", action="store_true",

@@ -31,6 +31,8 @@ from epg.geometry.poses import direction_from_yaw_pitch, normalize_vector, yaw_p
 from epg.io import checks
 
 KEY_FIELDS = ("i", "j", "k", "l", "m")
+MAX_CELL_INDEX = 2**31 - 1
+"""Keys are stored as int32: a position lies within this many cells of the origin."""
 
 
 @dataclass(frozen=True)
@@ -144,8 +146,12 @@ class Grid:
         p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
         yaw, pitch = yaw_pitch(directions, self.up)
         l, m = self.angles.cell_of(yaw, pitch)
+        cells = np.floor(p / self.config.dl)
+        if cells.size and not (np.isfinite(cells).all() and np.abs(cells).max() < MAX_CELL_INDEX):
+            raise ConfigError(f"positions must be finite and within {MAX_CELL_INDEX * self.config.dl:.3g} m "
+                              f"of the origin at dl {self.config.dl:g} m")
         keys = np.empty((p.shape[0], 5), dtype=np.int64)
-        keys[:, :3] = np.floor(p / self.config.dl)
+        keys[:, :3] = cells
         keys[:, 3] = l
         keys[:, 4] = m
         return keys

@@ -10,6 +10,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
+from epg.errors import ConfigError
+
 OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
 """Right-multiply an OpenGL/NeRF camera-to-world pose (y up, looking along -z) by this."""
 
@@ -95,7 +97,7 @@ def normalize_vector(v: ArrayLike, name: str = "vector") -> NDArray[np.float64]:
     a = np.asarray(v, dtype=np.float64).reshape(3)
     n = float(np.linalg.norm(a))
     if not np.isfinite(n) or n < 1e-12:
-        raise ValueError(f"{name} must be a finite non-zero 3-vector, got {a.tolist()}")
+        raise ConfigError(f"{name} must be a finite non-zero 3-vector, got {a.tolist()}")
     return a / n
 
 

@@ -23,6 +23,7 @@ from scipy import sparse
 from scipy.ndimage import minimum_filter
 from scipy.spatial import cKDTree
 
+from epg.errors import ConfigError
 from epg.geometry.camera import Intrinsics, project
 from epg.geometry.points import key_centres, voxel_keys
 from epg.io import checks
@@ -46,7 +47,9 @@ class VisibilityConfig:
 
     def __post_init__(self) -> None:
         checks.positive("max_range", self.max_range)
-        checks.in_range("near", self.near, 0, self.max_range, high_open=True)
+        checks.non_negative("near", self.near)
+        if not self.near < self.max_range:
+            raise ConfigError(f"near ({self.near:g} m) must be less than max_range ({self.max_range:g} m)")
         if self.zbuffer_cell is not None:
             checks.count("zbuffer_cell", self.zbuffer_cell, 1, 4096)
         checks.positive("reference_depth", self.reference_depth)

@@ -38,6 +38,15 @@ class OutputError(EpgError):
     """An output cannot be written there (or must not be replaced)."""
 
 
+def current_umask() -> int:
+    """The process umask, read without changing it (Linux), else by setting and restoring it."""
+    with contextlib.suppress(OSError, ValueError, StopIteration), open("/proc/self/status") as f:
+        return int(next(line for line in f if line.startswith("Umask:")).split()[1], 8)
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def _process_alive(pid: int) -> bool:
     if pid == os.getpid():
         return True
@@ -180,6 +189,7 @@ def atomic_output(path: str | Path, inputs: Iterable[str | Path] = (),
         yield tmp
         if not tmp.is_file():
             raise OutputError("the writer produced no file", target)
+        os.chmod(tmp, 0o666 & ~current_umask())  # writers that replace the file may use 0600
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp, target)

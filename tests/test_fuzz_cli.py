@@ -1,0 +1,233 @@
+"""Numbers on the command line and in the Python configs: every numeric flag of every command
+(found from the argparse parsers) with 0, -1, nan, inf and huge values exits 0 or 2 without a
+traceback; config dataclasses refuse what the flags refuse, naming the field; an unexpected
+exception is one `epg: internal error` line."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from hardening import INTERNAL, add_word_embeddings, assert_clean, build_small_map, run_cli, write_dataset
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from epg.cli.main import main, make_parser
+
+VALUES = ("0", "-1", "nan", "inf", "1e18", "99999999999999999999")
+NUMERIC_NAMES = {"finite number", "positive number", "non-negative number", "number in range", "integer",
+                 "port", "numbers", "parse", "_setting"}
+
+
+def leaf_parsers(parser: argparse.ArgumentParser, path: tuple[str, ...] = ()) -> Iterator[
+        tuple[tuple[str, ...], argparse.ArgumentParser]]:
+    subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    if not subs:
+        yield path, parser
+    for action in subs:
+        for name, child in action.choices.items():
+            yield from leaf_parsers(child, (*path, name))
+
+
+def arity(kind: object) -> int:
+    counts = getattr(kind, "counts", None)
+    if counts is None:
+        cells = [c.cell_contents for c in (getattr(kind, "__closure__", None) or ())]
+        counts = next((c for c in cells if isinstance(c, tuple) and c and all(isinstance(v, int) for v in c)),
+                      None)
+    return int(counts[0]) if counts else 1
+
+
+def numeric_flags() -> list[tuple[tuple[str, ...], str, int]]:
+    """(command path, flag, number of comma-separated values) of every numeric option."""
+    found = []
+    for path, parser in leaf_parsers(make_parser()):
+        for action in parser._actions:
+            kind = action.type
+            if not action.option_strings or kind is None:
+                continue
+            if kind in (int, float) or getattr(kind, "__name__", "") in NUMERIC_NAMES:
+                found.append((path, max(action.option_strings, key=len), arity(kind)))
+    return found
+
+
+FLAGS = numeric_flags()
+CASES = [pytest.param(path, flag, n, value, id=f"{' '.join(path)} {flag} {value}")
+         for path, flag, n in FLAGS for value in VALUES]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
+    root = tmp_path_factory.mktemp("flags")
+    ds = root / "ds"
+    write_dataset(ds, n=40, depth=True)
+    protocol_root = root / "protocol"
+    protocol_root.mkdir()
+    os.symlink(ds, protocol_root / "walk1")
+    write_dataset(protocol_root / "walk2", n=40, seed=1, depth=True)
+    plain = build_small_map(ds, root / "plain.epg")
+    text_map = add_word_embeddings(plain, root / "text.epg")
+    image = next((ds / "images").iterdir())
+    return {"DS": str(ds), "MAP": str(text_map), "IMG": str(image), "ROOT": str(protocol_root)}
+
+
+@pytest.fixture
+def words_registered(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The map's semantic encoder (the tests' WordEncoder) is found by name, as a plugin would be."""
+    from fakes import WordEncoder
+
+    from epg.encoders import base
+
+    real = base.registered_encoders
+    monkeypatch.setattr(base, "registered_encoders", lambda: {**real(), "words": WordEncoder})
+
+
+def base_argv(path: tuple[str, ...], d: dict[str, str], out: Path) -> list[str]:
+    bases = {
+        ("build",): [d["DS"], "-o", str(out / "m.epg"), "--quiet"],
+        ("info",): [d["MAP"]],
+        ("merge",): [d["MAP"], d["MAP"], "-o", str(out / "x.epg")],
+        ("cloud",): [d["DS"], "-o", str(out / "c.npz")],
+        ("embed",): ["--encoder", "color-histogram", "--image", d["IMG"]],
+        ("world", "generate"): ["-o", str(out / "w"), "--frames", "2", "--width", "16", "--height", "16",
+                                "--rooms", "1", "-q"],
+        ("query",): [d["MAP"], "--image", d["IMG"]],
+        ("ask",): [d["MAP"], "where is the cat", "--llm-url", "http://127.0.0.1:9/v1", "--json"],
+        ("navigate",): [d["MAP"], "the cat", "--from", "0,0,0"],
+        ("view",): [d["MAP"], "--html", str(out / "v.html")],
+        ("locate",): [d["MAP"], "--image", d["IMG"]],
+        ("eval", "reloc"): ["--protocol", "world", "--root", d["ROOT"], "--localization", "color-histogram",
+                            "--methods", "simple", "--quiet"],
+        ("eval", "redundancy"): [d["DS"], "--setting", "0.5,30,30"],
+        ("fit-vocab",): [d["DS"], "-o", str(out / "v.safetensors"), "--localization", "rootsift-vlad",
+                         "--images", "4"],
+    }
+    assert path in bases, f"no base arguments for 'epg {' '.join(path)}': add them to this test"
+    return [*path, *bases[path]]
+
+
+def run_main(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
+    try:
+        rc = main(argv)
+    except SystemExit as exc:  # argparse's usage errors
+        rc = int(exc.code or 0)
+    return rc, capsys.readouterr().err
+
+
+class TestNumericFlags:
+    def test_the_flags_are_found(self) -> None:
+        assert len(FLAGS) >= 30
+        assert {p for p, _, _ in FLAGS} >= {("build",), ("cloud",), ("locate",), ("ask",), ("view",)}
+
+    def test_every_numeric_flag_uses_the_validation_layer(self) -> None:
+        raw = [(p, a.option_strings) for p, parser in leaf_parsers(make_parser())
+               for a in parser._actions if a.option_strings and a.type in (int, float)]
+        assert not raw, f"flags parsed by bare int/float: {raw}"
+
+    @pytest.mark.parametrize(("path", "flag", "n", "value"), CASES)
+    def test_value(self, path: tuple[str, ...], flag: str, n: int, value: str, data: dict[str, str],
+                   tmp_path: Path, capsys: pytest.CaptureFixture[str], words_registered: None) -> None:
+        argv = [*base_argv(path, data, tmp_path), f"{flag}={','.join([value] * n)}"]
+        rc, err = run_main(argv, capsys)
+        assert_clean(rc, err, (0, 1, 2) if path == ("navigate",) else (0, 2))
+        assert INTERNAL not in err
+
+
+FIELDS = {
+    "epg.geometry.grid:GridConfig": ["dl", "dtheta_deg", "dphi_deg"],
+    "epg.mapping.builder:BuildConfig": ["min_revisit_s", "edge_max_angle_deg", "prior_fit_frames"],
+    "epg.tasks.relocalize:BundleConfig": ["k_b", "k_c", "sigma_xyz", "sigma_ang_deg", "modes", "stride"],
+    "epg.geometry.visibility:VisibilityConfig": ["max_range", "near", "zbuffer_cell", "reference_depth",
+                                                 "splat", "tolerance"],
+}
+NUMBERS = (st.floats(allow_nan=True, allow_infinity=True) | st.integers(-10, 10**20)
+           | st.sampled_from([0, -1, math.nan, math.inf, 1e300, -0.0]))
+
+
+def _class(spec: str) -> type:
+    import importlib
+
+    module, name = spec.split(":")
+    return getattr(importlib.import_module(module), name)
+
+
+class TestConfigs:
+    @pytest.mark.parametrize(("spec", "field"), [(c, f) for c, fs in FIELDS.items() for f in fs])
+    @settings(max_examples=25, deadline=None, derandomize=True,
+              suppress_health_check=[HealthCheck.function_scoped_fixture])
+    @given(value=NUMBERS)
+    def test_field_is_valid_or_refused_by_name(self, spec: str, field: str, value: float) -> None:
+        cls = _class(spec)
+        try:
+            config = cls(**{field: value})
+        except ValueError as exc:
+            assert field in str(exc), str(exc)
+            return
+        stored = getattr(config, field)
+        assert math.isfinite(stored) and stored >= 0, f"{cls.__name__}({field}={value!r}) accepted"
+
+    @pytest.mark.parametrize("field", ["fx", "fy", "width", "height"])
+    @settings(max_examples=25, deadline=None, derandomize=True)
+    @given(value=NUMBERS)
+    def test_intrinsics(self, field: str, value: float) -> None:
+        from epg.geometry.camera import Intrinsics
+
+        values = {"fx": 40.0, "fy": 40.0, "cx": 32.0, "cy": 24.0, "width": 64, "height": 48, field: value}
+        try:
+            intr = Intrinsics(**values)
+        except ValueError as exc:
+            assert field in str(exc)
+            return
+        assert getattr(intr, field) > 0 and math.isfinite(getattr(intr, field))
+        if field in ("width", "height"):
+            assert getattr(intr, field) <= 65535
+
+    def test_build_config_names_the_grid_field(self) -> None:
+        from epg.geometry.grid import GridConfig
+
+        with pytest.raises(ValueError, match="dl"):
+            GridConfig(dl=-1)
+
+
+class TestInternalError:
+    def test_a_bug_is_one_line_and_exit_1(self, monkeypatch: pytest.MonkeyPatch,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+        from epg.cli import info_cmd
+
+        def broken(args: argparse.Namespace) -> int:
+            raise RuntimeError("boom \x1b[31mred")
+
+        monkeypatch.setattr(info_cmd, "run", broken)
+        monkeypatch.delenv("EPG_DEBUG", raising=False)
+        rc, err = run_main(["info", "x.epg"], capsys)
+        lines = err.strip().splitlines()
+        assert rc == 1 and len(lines) == 1, err
+        assert lines[0].startswith("epg: internal error: RuntimeError: boom") and "EPG_DEBUG=1" in lines[0]
+        assert "\x1b" not in err
+
+    def test_debug_shows_the_traceback(self, monkeypatch: pytest.MonkeyPatch,
+                                       capsys: pytest.CaptureFixture[str]) -> None:
+        from epg.cli import info_cmd
+
+        monkeypatch.setattr(info_cmd, "run", lambda args: 1 / 0)
+        monkeypatch.setenv("EPG_DEBUG", "1")
+        rc, err = run_main(["info", "x.epg"], capsys)
+        assert rc == 1 and "Traceback" in err and "ZeroDivisionError" in err
+
+
+class TestView:
+    @pytest.mark.parametrize("port", ["99999", "-1", "65536", "nan"])
+    def test_bad_port_exits(self, data: dict[str, str], port: str) -> None:
+        result = run_cli("view", data["MAP"], f"--port={port}", timeout=30)
+        assert_clean(result.returncode, result.stderr, (2,))
+
+    @pytest.mark.parametrize("host", ["256.1.1.1", "not a host"])
+    def test_server_that_cannot_start_exits(self, data: dict[str, str], host: str) -> None:
+        pytest.importorskip("viser")
+        result = run_cli("view", data["MAP"], "--host", host, "--port", "0", timeout=30)
+        assert_clean(result.returncode, result.stderr, (2,))
+
