@@ -26,7 +26,7 @@ from epg.io.images import read_image_file
 def read_lines(path: Path, comment: str = "#") -> list[tuple[int, str]]:
     """(1-based line number, stripped text) of the non-blank, non-comment lines of a text file."""
     try:
-        text = Path(path).read_text(encoding="utf-8", errors="replace")
+        text = Path(path).read_text(encoding="utf-8-sig", errors="surrogateescape")
     except FileNotFoundError:
         raise DatasetError("file is missing", path) from None
     except OSError as e:

@@ -86,7 +86,7 @@ class FolderSequence(ListedSequence):
                                          NDArray[np.float64], list[int]]:
         """Images, depths, timestamps (None without the column), poses and line numbers."""
         try:
-            with open(path, newline="", encoding="utf-8-sig") as f:
+            with open(path, newline="", encoding="utf-8-sig", errors="surrogateescape") as f:
                 rows = list(csv.reader(f))
         except FileNotFoundError:
             raise DatasetError("file is missing", path) from None

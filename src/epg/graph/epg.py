@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -164,8 +165,8 @@ class EmbeddingPoseGraph:
         from epg.graph.storage import path_affixes
 
         prefix, suffix = path_affixes(self.frame_paths)
-        shared = len(prefix.encode()) + len(suffix.encode())
-        paths = sum(len(p.encode()) - shared + 4 for p in self.frame_paths)
+        shared = len(os.fsencode(prefix)) + len(os.fsencode(suffix))
+        paths = sum(len(os.fsencode(p)) - shared + 4 for p in self.frame_paths)
         return int(sum(a.nbytes for a in arrays) + paths)
 
     def edge_bytes(self) -> int:

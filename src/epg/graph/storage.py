@@ -80,7 +80,7 @@ def path_affixes(paths: list[str]) -> tuple[str, str]:
 
 def _tensors(graph: EmbeddingPoseGraph, affixes: tuple[str, str]) -> dict[str, NDArray[Any]]:
     prefix, suffix = affixes
-    paths = [p[len(prefix):len(p) - len(suffix)].encode("utf-8") for p in graph.frame_paths]
+    paths = [os.fsencode(p[len(prefix):len(p) - len(suffix)]) for p in graph.frame_paths]
     ends = np.cumsum([len(p) for p in paths], dtype=np.int64)
     if ends.size and ends[-1] > np.iinfo(np.int32).max:
         raise MapFileError("frame paths exceed 2 GiB")
@@ -382,7 +382,7 @@ def _frame_paths(arrays: dict[str, NDArray[Any]], meta: dict[str, Any], n: int, 
         raise MapFileError("frame path table is corrupt", path)
     prefix, suffix = meta.get("frame_path_affixes", ["", ""])
     try:
-        return [prefix + raw_paths[s:e].decode("utf-8") + suffix
+        return [prefix + raw_paths[s:e].decode("utf-8", "surrogateescape") + suffix
                 for s, e in zip(starts.tolist(), ends.tolist())]
     except UnicodeDecodeError:
         raise MapFileError("frame path table is corrupt (not UTF-8)", path) from None

@@ -20,7 +20,12 @@ _CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f]")
 def printable(text: object, keep_newlines: bool = False) -> str:
     """`text` without terminal escape sequences and control characters (tabs become spaces;
     newlines too unless `keep_newlines`)."""
-    s = _ESCAPE_SEQUENCE.sub("", str(text)).replace("\t", " ")
+    s = str(text)
+    try:  # a non-UTF-8 file name arrives with surrogate escapes: show its bytes' replacement
+        s = s.encode("utf-8", "surrogateescape").decode("utf-8", "replace")
+    except UnicodeEncodeError:
+        s = s.encode("utf-8", "replace").decode("utf-8")
+    s = _ESCAPE_SEQUENCE.sub("", s).replace("\t", " ")
     if not keep_newlines:
         s = s.replace("\r\n", " ").replace("\n", " ").replace("\r", " ")
     return _CONTROL.sub("", s)
