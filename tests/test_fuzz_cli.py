@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import subprocess
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -132,7 +133,14 @@ class TestNumericFlags:
     def test_value(self, path: tuple[str, ...], flag: str, n: int, value: str, data: dict[str, str],
                    tmp_path: Path, capsys: pytest.CaptureFixture[str], words_registered: None) -> None:
         argv = [*base_argv(path, data, tmp_path), f"{flag}={','.join([value] * n)}"]
-        rc, err = run_main(argv, capsys)
+        if os.environ.get("EPG_FUZZ_ISOLATE"):  # measuring older code, which may hang or crash
+            try:
+                result = run_cli(*argv, timeout=60)
+            except subprocess.TimeoutExpired:
+                pytest.fail(f"epg {' '.join(argv)} ran for more than 60 s")
+            rc, err = result.returncode, result.stderr.decode("utf-8", "replace")
+        else:
+            rc, err = run_main(argv, capsys)
         assert_clean(rc, err, (0, 1, 2) if path == ("navigate",) else (0, 2))
         assert INTERNAL not in err
 

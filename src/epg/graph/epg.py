@@ -29,8 +29,13 @@ def first_non_finite_row(array: NDArray[Any], chunk_rows: int = 1 << 14) -> int 
     tests float16 by its exponent bits (faster than np.isfinite)."""
     for start in range(0, array.shape[0], chunk_rows):
         block = np.asarray(array[start:start + chunk_rows])
-        bad = ((block.view(np.uint16) & 0x7C00) == 0x7C00 if block.dtype == np.float16
-               else ~np.isfinite(block))
+        if block.dtype == np.float16:
+            exponent = block.view(np.uint16) & np.uint16(0x7C00)
+            if exponent.max(initial=0) < 0x7C00:
+                continue
+            bad = exponent == 0x7C00
+        else:
+            bad = ~np.isfinite(block)
         rows = np.flatnonzero(bad.reshape(bad.shape[0], -1).any(axis=1))
         if rows.size:
             return start + int(rows[0])
