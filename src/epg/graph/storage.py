@@ -112,7 +112,8 @@ def tensor_checksum(array: NDArray[Any]) -> str:
     flat = np.ascontiguousarray(array).reshape(-1).view(np.uint8)
     crc = 0
     for start in range(0, flat.size, _CHUNK):
-        crc = zlib.crc32(memoryview(flat[start:start + _CHUNK]), crc)
+        chunk: Any = flat[start:start + _CHUNK]
+        crc = zlib.crc32(memoryview(chunk), crc)
     return f"{crc:08x}"
 
 
