@@ -92,27 +92,64 @@ def leftovers(folder: Path) -> list[str]:
     return [p.name for p in folder.iterdir() if p.name.startswith(".")]
 
 
-def make_fifo(folder: Path, suffix: str) -> Path:
+@contextlib.contextmanager
+def fifo_with_reader(folder: Path, suffix: str) -> Iterator[tuple[Path, list[bytes]]]:
+    """A FIFO with a reader draining it, so a writer that wrongly opens it cannot block."""
     path = folder / f"pipe{suffix}"
     os.mkfifo(path)
+    read: list[bytes] = []
+    stop = threading.Event()
+
+    def drain() -> None:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+        try:
+            while not stop.is_set():
+                with contextlib.suppress(BlockingIOError):
+                    chunk = os.read(fd, 65536)
+                    if chunk:
+                        read.append(chunk)
+                time.sleep(0.01)
+        finally:
+            os.close(fd)
+
+    thread = threading.Thread(target=drain, daemon=True)
+    thread.start()
+    try:
+        yield path, read
+    finally:
+        stop.set()
+        thread.join(5)
+
+
+def character_device(folder: Path) -> Path:
+    """A character device to write to: a private null device when root (never the real
+    /dev/null, which a broken writer running as root would replace), else /dev/null (which a
+    user cannot replace)."""
+    if os.geteuid() != 0:
+        return Path("/dev/null")
+    path = folder / "null.dev"
+    os.mknod(path, stat.S_IFCHR | 0o666, os.makedev(1, 3))
     return path
 
 
 class TestOutputRefusals:
     @pytest.mark.parametrize("command", COMMANDS)
-    def test_character_device(self, command: str, data: dict[str, Path], capsys: pytest.CaptureFixture[str],
-                              words_registered: None) -> None:
-        rc, err = run_main(output_commands(data)[command]("/dev/null"), capsys)
+    def test_character_device(self, command: str, data: dict[str, Path], tmp_path: Path,
+                              capsys: pytest.CaptureFixture[str], words_registered: None) -> None:
+        device = character_device(tmp_path)
+        rc, err = run_main(output_commands(data)[command](str(device)), capsys)
+        assert stat.S_ISCHR(os.stat(device).st_mode), "the device was replaced by a regular file"
         assert_clean(rc, err, (2,))
-        assert "/dev/null" in err and stat.S_ISCHR(os.stat("/dev/null").st_mode)
+        assert str(device) in err
 
     @pytest.mark.parametrize("command", COMMANDS)
     def test_fifo(self, command: str, data: dict[str, Path], tmp_path: Path, words_registered: None,
                   capsys: pytest.CaptureFixture[str]) -> None:
-        fifo = make_fifo(tmp_path, SUFFIX[command])
-        rc, err = run_main(output_commands(data)[command](str(fifo)), capsys)
+        with fifo_with_reader(tmp_path, SUFFIX[command]) as (fifo, read):
+            rc, err = run_main(output_commands(data)[command](str(fifo)), capsys)
+        assert stat.S_ISFIFO(os.stat(fifo).st_mode), "the FIFO was replaced by a regular file"
         assert_clean(rc, err, (2,))
-        assert stat.S_ISFIFO(os.stat(fifo).st_mode) and "FIFO" in err
+        assert "FIFO" in err and not read
 
     @pytest.mark.parametrize("command", COMMANDS)
     def test_proc(self, command: str, data: dict[str, Path], words_registered: None,
