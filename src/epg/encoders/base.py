@@ -212,7 +212,14 @@ def create_encoder(name: str, **options: Any) -> Encoder:
     """An encoder by registry name with the given settings and runtime options."""
     config = {k: v for k, v in options.items() if k not in RUNTIME_OPTIONS}
     runtime = {k: v for k, v in options.items() if k in RUNTIME_OPTIONS}
-    return encoder_class(name).from_config(config, **runtime)
+    cls = encoder_class(name)
+    try:
+        return cls.from_config(config, **runtime)
+    except EpgError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise EncoderError(f"encoder '{name}' does not accept these settings "
+                           f"({type(exc).__name__}: {str(exc)[:200]})") from None
 
 
 def encoder_from_saved(description: dict[str, Any], state: dict[str, NDArray[Any]],
