@@ -273,6 +273,17 @@ class TestVerify:
         assert_clean(result.returncode, result.stderr, (2,))
         assert b"checksum" in result.stderr
 
+    def test_format_1_still_loads_and_verify_says_it_has_no_checksums(self, small_map: bytes,
+                                                                       tmp_path: Path) -> None:
+        header, meta, start = split(small_map)
+        meta["format_version"] = 1
+        del meta["checksums"]
+        path = tmp_path / "v1.epg"
+        path.write_bytes(join(header, meta, small_map[start:]))
+        assert len(load_map(path)) > 0
+        result = run_cli("verify", str(path))
+        assert result.returncode == 0 and b"no checksums" in result.stderr, result.stderr
+
     def test_checksums_cover_every_tensor(self, small_map: bytes) -> None:
         header, meta, _ = split(small_map)
         assert meta["format_version"] == 2
