@@ -167,14 +167,13 @@ def fit_pca(x: NDArray[Any], dim: int, whiten: bool = True,
 def save_vocabulary(path: str | Path, centroids: NDArray[Any],
                     metadata: dict[str, Any] | None = None) -> None:
     """Write centroids [K, D] (and what made them) to a .safetensors file."""
-    from safetensors.numpy import save_file
+    from safetensors.numpy import save
+
+    from epg.io.atomic import write_bytes_atomic
 
     meta = {"format": VOCAB_FORMAT, "info": json.dumps(metadata or {}, sort_keys=True)}
-    from epg.io.atomic import atomic_output
-
-    with atomic_output(path) as tmp:
-        save_file({"centroids": np.ascontiguousarray(centroids, dtype=np.float32)}, str(tmp),
-                  metadata=meta)
+    write_bytes_atomic(path, save({"centroids": np.ascontiguousarray(centroids, dtype=np.float32)},
+                                  metadata=meta))
 
 
 def load_vocabulary(path: str | Path) -> tuple[NDArray[np.float32], dict[str, Any]]:

@@ -39,7 +39,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from safetensors.numpy import save_file
 
 from epg import __version__
 from epg.errors import MapFileError
@@ -105,6 +104,36 @@ def _tensors(graph: EmbeddingPoseGraph, affixes: tuple[str, str]) -> dict[str, N
     for name, array in graph.extras.items():
         tensors[f"extra/{name}"] = np.ascontiguousarray(array)
     return tensors
+
+
+_DTYPE_CODES = {np.dtype(v): k for k, v in _DTYPES.items()}
+
+
+def save_file(tensors: dict[str, NDArray[Any]], filename: str | Path,
+              metadata: dict[str, str] | None = None) -> None:
+    """Write `tensors` in the safetensors format, streaming each array to `filename`.
+
+    Written here rather than by `safetensors.numpy.save_file`, which stages the file in its own
+    `.tmpXXXXXX` beside the target (left behind, unrecognisable, when the process is killed)
+    and creates it with mode 0600; the bytes are what the safetensors library reads."""
+    order = sorted(tensors, key=lambda name: (-tensors[name].dtype.itemsize, name))
+    table: dict[str, Any] = {}
+    offset = 0
+    for name in order:
+        array = tensors[name]
+        table[name] = {"dtype": _DTYPE_CODES[array.dtype], "shape": list(array.shape),
+                       "data_offsets": [offset, offset + array.nbytes]}
+        offset += array.nbytes
+    if metadata:
+        table["__metadata__"] = metadata
+    header = json.dumps(table, separators=(",", ":")).encode()
+    header += b" " * (-len(header) % 8)
+    with open(filename, "wb") as f:
+        f.write(struct.pack("<Q", len(header)))
+        f.write(header)
+        for name in order:
+            data: Any = np.ascontiguousarray(tensors[name]).reshape(-1).view(np.uint8)
+            f.write(memoryview(data))
 
 
 def tensor_checksum(array: NDArray[Any]) -> str:

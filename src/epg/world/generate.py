@@ -40,6 +40,7 @@ from epg import __version__
 from epg.errors import EpgError
 from epg.geometry.camera import Intrinsics
 from epg.geometry.poses import tum_to_matrix
+from epg.io.atomic import process_alive
 from epg.io.images import write_image_bytes
 from epg.world import (
     DEFAULT_FRAMES,
@@ -235,8 +236,10 @@ def _generate(out_dir: str | Path, seed: int, rooms: int, frames: int, width: in
     intrinsics = default_intrinsics(width, height)
 
     tmp = out_dir.with_name(f"{out_dir.name}.partial-{os.getpid()}")
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    for stale in out_dir.parent.glob(f"{out_dir.name}.partial-*"):
+        pid = stale.name.rsplit("-", 1)[-1]
+        if stale == tmp or (pid.isdigit() and not process_alive(int(pid))):
+            shutil.rmtree(stale, ignore_errors=True)  # left by a killed generation
     try:
         tmp.mkdir()
         t0 = time.perf_counter()
