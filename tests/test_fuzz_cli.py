@@ -104,6 +104,7 @@ def base_argv(path: tuple[str, ...], d: dict[str, str], out: Path) -> list[str]:
         ("eval", "reloc"): ["--protocol", "world", "--root", d["ROOT"], "--localization", "color-histogram",
                             "--methods", "simple", "--quiet"],
         ("eval", "redundancy"): [d["DS"], "--setting", "0.5,30,30"],
+        ("bag", "info"): [d["DS"]],
         ("fit-vocab",): [d["DS"], "-o", str(out / "v.safetensors"), "--localization", "rootsift-vlad",
                          "--images", "4"],
     }

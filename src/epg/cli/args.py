@@ -198,7 +198,8 @@ def add_reader_options(parser: argparse.ArgumentParser) -> None:
                    help="world frame of the poses (default map, else odom, else the tf root)")
     g.add_argument("--camera-frame-is-body", action="store_true",
                    help="the image frame is a body frame (x forward, z up), not an *_optical_frame")
-    g.add_argument("--depth-tolerance", type=float, default=DEFAULT_DEPTH_TOLERANCE_S, metavar="S",
+    g.add_argument("--depth-tolerance", type=non_negative_float(60.0), default=DEFAULT_DEPTH_TOLERANCE_S,
+                   metavar="S",
                    help=f"largest colour/depth stamp difference, seconds ({DEFAULT_DEPTH_TOLERANCE_S})")
 
 

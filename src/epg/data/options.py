@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields, replace
 from typing import Any
 
@@ -35,8 +36,9 @@ class ReaderOptions:
     """Largest header-stamp difference between a colour frame and its depth image."""
 
     def __post_init__(self) -> None:
-        if not self.depth_tolerance_s >= 0:
-            raise DatasetError(f"depth tolerance must be >= 0 s, got {self.depth_tolerance_s}")
+        if not (isinstance(self.depth_tolerance_s, (int, float)) and 0 <= self.depth_tolerance_s < math.inf):
+            raise DatasetError(f"depth tolerance must be a finite number >= 0 s, "
+                               f"got {self.depth_tolerance_s}")
 
     def changed(self) -> list[str]:
         """Names of the settings that differ from the defaults."""
