@@ -105,6 +105,7 @@ def base_argv(path: tuple[str, ...], d: dict[str, str], out: Path) -> list[str]:
                             "--methods", "simple", "--quiet"],
         ("eval", "redundancy"): [d["DS"], "--setting", "0.5,30,30"],
         ("bag", "info"): [d["DS"]],
+        ("serve",): [str(out / "missing.epg")],  # valid numbers end at the missing map, not in a server
         ("fit-vocab",): [d["DS"], "-o", str(out / "v.safetensors"), "--localization", "rootsift-vlad",
                          "--images", "4"],
     }

@@ -12,6 +12,7 @@ import argparse
 import sys
 from typing import Any
 
+from epg.cli.args import count, port_number, positive_float
 from epg.errors import EpgError
 
 
@@ -21,15 +22,15 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("maps", nargs="+", metavar="[NAME=]MAP.epg",
                    help="maps to serve; a map's name is its file stem unless given as NAME=PATH")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (127.0.0.1: this machine only)")
-    p.add_argument("--port", type=int, default=8765, help="port (8765; 0 picks a free one)")
+    p.add_argument("--port", type=port_number, default=8765, help="port (8765; 0 picks a free one)")
     p.add_argument("--token", metavar="TOKEN",
                    help="require 'Authorization: Bearer TOKEN' on every /api call (needed off loopback)")
     p.add_argument("--no-auth", action="store_true",
                    help="allow a non-loopback --host without a token (anyone who reaches it can query)")
-    p.add_argument("--max-upload-mb", type=float, default=20.0, metavar="MB",
+    p.add_argument("--max-upload-mb", type=positive_float(4096.0), default=20.0, metavar="MB",
                    help="largest request body, e.g. an uploaded image (20)")
     p.add_argument("--device", default=None, help="torch device for the encoders (auto)")
-    p.add_argument("--threads", type=int, default=1,
+    p.add_argument("--threads", type=count(1, 256), default=1,
                    help="torch threads per encoder call (1: a request per core; 0: torch's default)")
     p.add_argument("--log-level", default="warning",
                    choices=["critical", "error", "warning", "info", "debug"], help="log level (warning)")
