@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from typing import Any
 
-from epg.cli.args import print_json
+from epg.cli.args import float_in, http_url, non_negative_float, positive_float, print_json
 from epg.cli.search_args import add_search_options, hit_line, open_search, save_grid
 from epg.errors import EpgError
+from epg.io.text import printable
 from epg.tasks.answers import ask_answer
 from epg.tasks.disambiguate import disambiguate
 from epg.tasks.extract import query_from_sentence
@@ -18,13 +20,13 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     add_search_options(p)
     p.set_defaults(k=10)
     p.add_argument("sentence", help='e.g. "Where is my red backpack?"')
-    p.add_argument("--llm-url", metavar="URL",
+    p.add_argument("--llm-url", type=http_url, metavar="URL",
                    help="OpenAI-compatible endpoint to extract the query (e.g. http://127.0.0.1:8080/v1)")
     p.add_argument("--llm-model", default="default", help="model name sent to the endpoint")
-    p.add_argument("--llm-timeout", type=float, default=10.0, help="seconds (10)")
-    p.add_argument("--overlap", type=float, default=0.1,
+    p.add_argument("--llm-timeout", type=positive_float(3600.0), default=10.0, help="seconds (10)")
+    p.add_argument("--overlap", type=float_in(0, 1), default=0.1,
                    help="views sharing more than this part of the smaller view show the same place (0.1)")
-    p.add_argument("--margin", type=float, default=0.7,
+    p.add_argument("--margin", type=non_negative_float(100.0), default=0.7,
                    help="results count when above best - MARGIN * (best - median score) (0.7)")
     return p
 
@@ -32,7 +34,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     search = open_search(args)
     llm = {"model": args.llm_model, "timeout_s": args.llm_timeout} if args.llm_url else {}
-    query = query_from_sentence(args.sentence, args.llm_url, **llm)
+    query = query_from_sentence(args.sentence, args.llm_url,
+                                warn=lambda m: print(f"epg ask: {printable(m)}", file=sys.stderr), **llm)
     result = disambiguate(search, query, k=args.k, margin=args.margin, overlap_threshold=args.overlap)
     reps = [g.representative for g in result.groups]
     if args.save_grid and reps:
@@ -41,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print_json(ask_answer(result, args.sentence))
         return 0
-    print(f'looking for "{query}"')
+    print(f'looking for "{printable(query)}"')
     if not reps:
         print("nothing found: the map is empty")
         return 1

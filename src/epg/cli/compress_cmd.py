@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from epg.cli.args import existing_path, output_path
+from epg.cli.args import count, existing_path, output_path
 from epg.graph.codec import CodecSpec, compress_graph
 from epg.graph.storage import load_map, save_map
 
@@ -17,9 +17,9 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                        description=__doc__)
     p.add_argument("map", type=existing_path, metavar="MAP.epg")
     p.add_argument("-o", "--output", required=True, type=output_path, metavar="SMALL.epg")
-    p.add_argument("--bytes", type=int, default=64,
+    p.add_argument("--bytes", type=count(1, 4096), default=64,
                    help="bytes per node and modality (sub-quantisers, 64)")
-    p.add_argument("--bits", type=int, default=8,
+    p.add_argument("--bits", type=count(1, 16), default=8,
                    help="bits per sub-quantiser (8; small maps use fewer automatically)")
     p.add_argument("--no-opq", action="store_true", help="plain PQ (no learnt rotation)")
     p.add_argument("--keep-fp16", action="store_true",

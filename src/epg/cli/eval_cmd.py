@@ -11,17 +11,25 @@ from typing import Any
 
 from epg.cli.args import (
     add_reader_options,
+    count,
     existing_path,
+    float_in,
+    float_list,
     frame_range,
     output_path,
+    positive_float,
     print_json,
     reader_options,
 )
+from epg.errors import EpgError
 from epg.eval import redundancy
 from epg.eval.protocol import QUERY_FILTERS, Protocol, builtin_protocols, default_data_root
 from epg.eval.reloc import METHODS, EvalOptions, evaluate, plot_confidence
+from epg.geometry.grid import GridConfig
+from epg.geometry.points import VOXEL_RANGE
 from epg.geometry.visibility import VisibilityConfig
-from epg.io.atomic import atomic_output
+from epg.io.atomic import check_output
+from epg.io.images import PLOT_SUFFIXES
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -44,15 +52,16 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     r.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset")
     r.add_argument("--bundle-estimate", choices=["best", "mean"], default=None,
                    help="bundle estimate: best vote (paper) or mean of its neighbours (protocol's)")
-    r.add_argument("--k-c", type=int, default=None, help="candidates per bundle frame (protocol's)")
-    r.add_argument("--stride", type=int, default=None,
+    r.add_argument("--k-c", type=count(1, 1000), default=None,
+                   help="candidates per bundle frame (protocol's)")
+    r.add_argument("--stride", type=count(1), default=None,
                    help="frames between bundle frames (protocol's; 1 = consecutive, the paper)")
     r.add_argument("--weighting", choices=["uniform", "rank", "score"], default=None,
                    help="vote weights (protocol's; uniform = the paper)")
     r.add_argument("--query-filter", choices=list(QUERY_FILTERS), default=None,
                    help="keep queries with a map node within the coarse distance and angle (pose) "
                         "or the distance alone (position, the paper's rule); the protocol's by default")
-    r.add_argument("--max-queries", type=int, default=None)
+    r.add_argument("--max-queries", type=count(1), default=None)
     r.add_argument("--alignment", type=Path, default=None, metavar="JSON",
                    help="4x4 world transforms by scene name or sequence (e.g. KITTI \"07\" from GPS) "
                         "for cross-sequence pairs")
@@ -76,6 +85,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def run_reloc(args: argparse.Namespace) -> int:
+    if args.csv:
+        check_output(args.csv, suffixes=(".csv",), what="table")
+    if args.pr_curve:
+        check_output(args.pr_curve, suffixes=PLOT_SUFFIXES, what="plot")
     protocol = Protocol.load(args.protocol)
     overrides = {k: v for k, v in (("k_c", args.k_c), ("stride", args.stride),
                                    ("weighting", args.weighting)) if v is not None}
@@ -86,8 +99,6 @@ def run_reloc(args: argparse.Namespace) -> int:
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
-        from epg.errors import EpgError
-
         raise EpgError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(METHODS)}")
     options = EvalOptions(localization=args.localization, methods=methods, device=args.device,
                           max_queries=args.max_queries, bundle_estimate=args.bundle_estimate,
@@ -102,8 +113,7 @@ def run_reloc(args: argparse.Namespace) -> int:
     for note in report.notes:
         print(f"note: {note}", file=sys.stderr)
     if args.csv:
-        with atomic_output(args.csv) as tmp:
-            report.write_csv(tmp)
+        report.write_csv(args.csv)
         print(f"wrote {args.csv}", file=sys.stderr)
     if args.pr_curve:
         plot_confidence(report.rows, args.pr_curve)
@@ -116,11 +126,16 @@ def run_reloc(args: argparse.Namespace) -> int:
 
 
 def _setting(text: str) -> tuple[float, float, float]:
+    """argparse type: DL,DTHETA_DEG,DPHI_DEG, checked like a GridConfig."""
     try:
-        dl, dtheta, dphi = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected DL,DTHETA_DEG,DPHI_DEG, got '{text}'") from None
-    return dl, dtheta, dphi
+        dl, dtheta, dphi = float_list(3)(text)
+        grid = GridConfig(dl, dtheta, dphi)
+    except (argparse.ArgumentTypeError, ValueError) as exc:
+        raise argparse.ArgumentTypeError(f"expected DL,DTHETA_DEG,DPHI_DEG ({exc})") from None
+    return grid.dl, grid.dtheta_deg, grid.dphi_deg
+
+
+_setting.counts = (3,)  # type: ignore[attr-defined]
 
 
 def add_redundancy_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -132,9 +147,9 @@ def add_redundancy_arguments(parser: argparse.ArgumentParser) -> argparse.Argume
     parser.add_argument("--frames", type=frame_range, metavar="A:B")
     parser.add_argument("--cloud", type=existing_path, metavar="CLOUD.ply|.npz",
                         help="scene cloud (default: the dataset mesh, else fused from depth)")
-    parser.add_argument("--voxel", type=float, default=0.05,
+    parser.add_argument("--voxel", type=float_in(*VOXEL_RANGE), default=0.05,
                         help="voxel of the scene cloud used for visibility (0.05 m)")
-    parser.add_argument("--max-range", type=float, default=VisibilityConfig.max_range)
+    parser.add_argument("--max-range", type=positive_float(1e4), default=VisibilityConfig.max_range)
     parser.add_argument("--use-depth", action="store_true",
                         help="occlusion against each node's depth image instead of a z-buffer")
     parser.add_argument("--plot", type=output_path, metavar="PNG")
@@ -145,6 +160,8 @@ def add_redundancy_arguments(parser: argparse.ArgumentParser) -> argparse.Argume
 
 def run_redundancy(args: argparse.Namespace) -> int:
     """Print Table I for the datasets (one map of all of them, offsets not applied)."""
+    if args.plot:
+        check_output(args.plot, args.datasets, PLOT_SUFFIXES, "plot")
     rows, cloud = redundancy.main(args.datasets, args.setting or redundancy.PAPER_SETTINGS,
                                   frames=args.frames, cloud=args.cloud, voxel=args.voxel,
                                   config=VisibilityConfig(max_range=args.max_range),

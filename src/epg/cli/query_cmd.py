@@ -20,6 +20,7 @@ from epg.cli.search_args import (
 )
 from epg.data.frame import read_rgb
 from epg.errors import EpgError
+from epg.io.text import printable
 from epg.tasks.answers import query_answer
 
 
@@ -55,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print_json(query_answer(query, "image" if args.image is not None else "text", modality, hits))
     else:
-        what = f"image {args.image}" if args.image is not None else f'"{args.text}"'
+        what = printable(f"image {args.image}" if args.image is not None else f'"{args.text}"')
         print(f"{what}: {len(hits)} results")
         for rank, hit in enumerate(hits, 1):
             print(hit_line(rank, hit))

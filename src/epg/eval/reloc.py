@@ -94,9 +94,13 @@ def plot_confidence(rows: list[QueryRow], path: Path, key: str = "coarse@1") -> 
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    with atomic_output(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+    from epg.io.images import PLOT_SUFFIXES
+
+    try:
+        with atomic_output(path, suffixes=PLOT_SUFFIXES) as tmp:
+            fig.savefig(tmp, format=Path(path).suffix.lstrip(".").lower())
+    finally:
+        plt.close(fig)
     return path
 
 
@@ -159,7 +163,10 @@ class EvalReport:
         return "\n".join(lines)
 
     def write_csv(self, path: Path) -> None:
-        with open(path, "w", newline="") as f:
+        """Per-query rows as CSV, written atomically."""
+        from epg.io.atomic import atomic_output
+
+        with atomic_output(path, suffixes=(".csv",)) as tmp, open(tmp, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(["query", "method", "x", "y", "z", "error_m", "error_deg", "coarse@1", "coarse@5",
                         "fine@1", "fine@5", "confidence"])
@@ -325,6 +332,10 @@ def prepare(protocol: Protocol, options: EvalOptions, progress: bool = True,
 
     queries = select_queries(protocol, query_scenes, graph, options.max_queries, log)
     log(f"{len(queries)} queries after filtering and thinning; map has {len(graph)} nodes")
+    if not queries:
+        raise EpgError(f"no query of protocol '{protocol.name}' is left after filtering "
+                       f"({protocol.query_filter} filter: no map node lies within the coarse threshold of "
+                       "any query); check the protocol's frames, thresholds and alignment")
     map_rows = [(s, r) for s, scene in enumerate(maps) for r in range(len(scene.table))]
     ctx = EvalContext(protocol, options, maps, query_scenes, graph, search, encoder, queries,
                       FeatureCache(encoder, options.batch_size, progress), map_rows, methods, notes, timings)

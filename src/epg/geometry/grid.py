@@ -26,9 +26,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from epg.errors import ConfigError
 from epg.geometry.poses import direction_from_yaw_pitch, normalize_vector, yaw_pitch
+from epg.io import checks
 
 KEY_FIELDS = ("i", "j", "k", "l", "m")
+MAX_CELL_INDEX = 2**31 - 1
+"""Keys are stored as int32: a position lies within this many cells of the origin."""
 
 
 @dataclass(frozen=True)
@@ -45,13 +49,17 @@ class GridConfig:
     """World gravity up vector (unit)."""
 
     def __post_init__(self) -> None:
-        if not (self.dl > 0 and math.isfinite(self.dl)):
-            raise ValueError(f"dl must be a positive length in metres, got {self.dl}")
+        try:
+            object.__setattr__(self, "dl", checks.positive("dl", self.dl, 1e6))
+        except ConfigError:
+            raise ConfigError(f"dl must be a positive length in metres, got {self.dl!r}") from None
         for name in ("dtheta_deg", "dphi_deg"):
-            value = getattr(self, name)
-            if not 0 < value <= 180:
-                raise ValueError(f"{name} must be in (0, 180] degrees, got {value}")
-        object.__setattr__(self, "up", tuple(float(v) for v in normalize_vector(self.up, "up")))
+            object.__setattr__(self, name, checks.in_range(name, getattr(self, name), 0, 180, low_open=True))
+        up = checks.finite_vector("up", self.up, 3)
+        try:
+            object.__setattr__(self, "up", tuple(float(v) for v in normalize_vector(up, "up")))
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
 
     @property
     def dtheta(self) -> float:
@@ -138,8 +146,12 @@ class Grid:
         p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
         yaw, pitch = yaw_pitch(directions, self.up)
         l, m = self.angles.cell_of(yaw, pitch)
+        cells = np.floor(p / self.config.dl)
+        if cells.size and not (np.isfinite(cells).all() and np.abs(cells).max() < MAX_CELL_INDEX):
+            raise ConfigError(f"positions must be finite and within {MAX_CELL_INDEX * self.config.dl:.3g} m "
+                              f"of the origin at dl {self.config.dl:g} m")
         keys = np.empty((p.shape[0], 5), dtype=np.int64)
-        keys[:, :3] = np.floor(p / self.config.dl)
+        keys[:, :3] = cells
         keys[:, 3] = l
         keys[:, 4] = m
         return keys

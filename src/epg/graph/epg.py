@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,6 +23,24 @@ EDGE_SPATIAL = 1
 EDGE_KINDS = {EDGE_TRAVERSAL: "traversal", EDGE_SPATIAL: "spatial"}
 STORED_INDEX_PREFIX = "index/"
 """`extras` keys of search indexes stored with a map (`index/<modality>`, serialised FAISS)."""
+
+
+def first_non_finite_row(array: NDArray[Any], chunk_rows: int = 1 << 14) -> int | None:
+    """Index of the first row holding NaN or inf (None if all finite); reads in chunks, and
+    tests float16 by its exponent bits (faster than np.isfinite)."""
+    for start in range(0, array.shape[0], chunk_rows):
+        block = np.asarray(array[start:start + chunk_rows])
+        if block.dtype == np.float16:
+            exponent = block.view(np.uint16) & np.uint16(0x7C00)
+            if exponent.max(initial=0) < 0x7C00:
+                continue
+            bad = exponent == 0x7C00
+        else:
+            bad = ~np.isfinite(block)
+        rows = np.flatnonzero(bad.reshape(bad.shape[0], -1).any(axis=1))
+        if rows.size:
+            return start + int(rows[0])
+    return None
 
 
 @dataclass
@@ -69,6 +88,9 @@ class EmbeddingPoseGraph:
     """Modality -> [N, code_size] product-quantised embeddings (beside or instead of fp16)."""
     codecs: dict[str, PQCodec] = field(default_factory=dict)
     """Modality -> the codec of `codes[modality]` (trained on this map's embeddings)."""
+    source: Any = field(default=None, init=False, repr=False, compare=False)
+    """The file a loaded map came from (`epg.graph.storage.MapSource`), None in memory."""
+    _finite_checked: set[str] = field(default_factory=set, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         self.validate()
@@ -106,7 +128,15 @@ class EmbeddingPoseGraph:
             have = ", ".join(self.modalities) or "none"
             raise MapFileError(f"map has no {modality} embeddings (it has: {have}); "
                                f"rebuild it with --{modality} ENCODER")
-        return self.embeddings[modality]
+        emb = self.embeddings[modality]
+        if modality not in self._finite_checked:
+            bad = first_non_finite_row(emb)
+            if bad is not None:
+                where = f" ({self.source.path})" if self.source is not None else ""
+                raise MapFileError(f"the map's {modality} embedding of node {bad} is not finite "
+                                   f"(NaN or inf): the map is damaged{where}")
+            self._finite_checked.add(modality)
+        return emb
 
     def image_path(self, node: int, data_root: str | Path | None = None) -> Path:
         """Where node `node`'s image lies: its sequence root (or `data_root`) / frame path."""
@@ -169,8 +199,8 @@ class EmbeddingPoseGraph:
         from epg.graph.storage import path_affixes
 
         prefix, suffix = path_affixes(self.frame_paths)
-        shared = len(prefix.encode()) + len(suffix.encode())
-        paths = sum(len(p.encode()) - shared + 4 for p in self.frame_paths)
+        shared = len(os.fsencode(prefix)) + len(os.fsencode(suffix))
+        paths = sum(len(os.fsencode(p)) - shared + 4 for p in self.frame_paths)
         return int(sum(a.nbytes for a in arrays) + paths)
 
     def edge_bytes(self) -> int:

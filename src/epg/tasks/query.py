@@ -86,6 +86,8 @@ class MapSearch:
                                                   self.graph.codes[modality],
                                                   self.graph.embeddings.get(modality))
             elif stored is not None and self.index_kind == "auto":
+                if self.graph.source is not None:
+                    self.graph.source.check(f"extra/{STORED_INDEX_PREFIX}{modality}", stored)
                 self._indexes[modality] = EmbeddingIndex.from_bytes(stored, self.nprobe)
             else:
                 self._indexes[modality] = EmbeddingIndex(self.graph.embedding(modality),

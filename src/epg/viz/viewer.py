@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import html
 import io
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -23,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from epg.errors import EpgError
+from epg.io import checks
 from epg.io.atomic import atomic_output
 from epg.viz.scene3d import (
     EDGE_RGB,
@@ -39,6 +41,7 @@ if TYPE_CHECKING:
 
     from epg.tasks.query import MapSearch
 
+HTML_SUFFIXES = (".html", ".htm")
 FRUSTUM_PX = 1.6
 PATH_PX = 5.0
 GOAL_SCALE = 1.6
@@ -182,7 +185,7 @@ def export_html(scene: Scene3D, path: str | Path, dark_mode: bool = False) -> Pa
     body_end = page.rindex("</body>")
     page = page[:body_end] + legend_html(scene) + page[body_end:]
     out = Path(path)
-    with atomic_output(out) as tmp:
+    with atomic_output(out, suffixes=HTML_SUFFIXES) as tmp:
         tmp.write_text(page, encoding="utf-8")
     return out
 
@@ -293,12 +296,29 @@ class LiveViewer:
         text.on_update(on_text)
 
 
+def check_bindable(host: str) -> None:
+    """Refuse a host this machine cannot listen on before starting viser (whose server thread
+    would fail and leave the caller waiting forever)."""
+    try:
+        infos = socket.getaddrinfo(host, 0, type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError, OSError) as exc:
+        raise EpgError(f"cannot serve on host '{host}' ({getattr(exc, 'strerror', None) or exc})") from None
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as probe:
+        try:
+            probe.bind(address)
+        except OSError as exc:
+            raise EpgError(f"cannot serve on host '{host}' ({exc.strerror or exc})") from None
+
+
 def serve(scene: Scene3D, port: int = 8080, host: str = "127.0.0.1", search: MapSearch | None = None,
           k: int = 5, block: bool = False) -> LiveViewer:
     """Start a live viewer on `port` (0: any free one; a taken port moves to the next free one).
 
     With `block`, serve until Ctrl-C; otherwise return at once (call `.stop()` when done).
     """
+    port = checks.count("port", port, 0, 65535)
+    check_bindable(host)
     viser = _viser()
     with _quiet():
         server = viser.ViserServer(host=host, port=port, label="epg", verbose=False)
