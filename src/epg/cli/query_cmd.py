@@ -1,4 +1,6 @@
-"""`epg query MAP "TEXT"` or `epg query MAP --image PATH`: the nodes that best match."""
+"""`epg query MAP "TEXT"`, `epg query MAP --image PATH` or `epg query MAP --sequence DATASET
+--frame N`: the nodes that best match. A text query also says whether the map holds what it
+names at all (relevance against the encoder's threshold; `--json` has `found`)."""
 
 from __future__ import annotations
 
@@ -6,8 +8,14 @@ import argparse
 from typing import Any
 
 from epg.cli.args import existing_path, print_json
-from epg.cli.search_args import add_search_options, hit_line, open_search, save_grid
-from epg.data.frame import read_rgb
+from epg.cli.search_args import (
+    add_frame_options,
+    add_search_options,
+    hit_line,
+    open_search,
+    query_image,
+    save_grid,
+)
 from epg.errors import EpgError
 from epg.tasks.answers import query_answer
 
@@ -18,28 +26,39 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("text", nargs="?", help="what to look for (semantic embeddings)")
     p.add_argument("--image", type=existing_path, metavar="PATH",
                    help="an image to look for instead (localization embeddings)")
+    add_frame_options(p)
     p.add_argument("--modality", choices=["localization", "semantic"], default="localization",
                    help="embeddings an image query uses (localization)")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
-    if (args.text is None) == (args.image is None):
-        raise EpgError("give either a TEXT query or --image PATH")
+    image = query_image(args)
+    if (args.text is None) == (image is None):
+        raise EpgError("give either a TEXT query, or --image PATH, or --sequence DATASET --frame N")
     search = open_search(args)
-    if args.image is not None:
-        hits = search.image(read_rgb(args.image), args.k, args.modality)
-        query, modality = str(args.image), args.modality
-    else:
-        hits = search.text(args.text, args.k)
-        query, modality = args.text, "semantic"
-    if args.save_grid:
-        save_grid(search, hits, args.save_grid, args.data_root)
-    if args.json:
-        print_json(query_answer(query, "image" if args.image is not None else "text", modality, hits))
-    else:
-        what = f"image {args.image}" if args.image is not None else f'"{args.text}"'
-        print(f"{what}: {len(hits)} results")
+    if image is not None:
+        pixels, name = image
+        hits = search.image(pixels, args.k, args.modality)
+        if args.save_grid:
+            save_grid(search, hits, args.save_grid, args.data_root)
+        if args.json:
+            print_json(query_answer(name, "image", args.modality, hits))
+            return 0
+        print(f"image {name}: {len(hits)} results")
         for rank, hit in enumerate(hits, 1):
             print(hit_line(rank, hit))
+        return 0
+    answer = search.answer(args.text, args.k)
+    if args.save_grid:
+        save_grid(search, answer.hits, args.save_grid, args.data_root)
+    if args.json:
+        print_json(query_answer(args.text, "text", "semantic", answer.hits) | answer.found_json())
+        return 0
+    if answer.found:
+        print(f'"{args.text}": {len(answer.hits)} results')
+    else:
+        print(answer.not_found_message() + "; the closest results:")
+    for rank, hit in enumerate(answer.hits, 1):
+        print(hit_line(rank, hit))
     return 0

@@ -6,7 +6,13 @@ import argparse
 import sys
 from pathlib import Path
 
-from epg.cli.args import output_path
+import numpy as np
+from numpy.typing import NDArray
+
+from epg.cli.args import existing_path, output_path
+from epg.data.detect import open_sequence
+from epg.data.frame import Frame, read_rgb
+from epg.errors import EpgError
 from epg.graph.storage import load_map
 from epg.tasks.index import DEFAULT_NPROBE, INDEX_KINDS
 from epg.tasks.query import MapSearch, QueryHit
@@ -27,7 +33,40 @@ def add_search_options(p: argparse.ArgumentParser) -> None:
 
 
 def open_search(args: argparse.Namespace) -> MapSearch:
-    return MapSearch(load_map(args.map), device=args.device, index_kind=args.index, nprobe=args.nprobe)
+    return MapSearch(load_map(args.map), device=args.device, index_kind=args.index, nprobe=args.nprobe,
+                     data_root=args.data_root)
+
+
+def add_frame_options(p: argparse.ArgumentParser) -> None:
+    """`--sequence DATASET --frame N`: take the query image (and depth) from a dataset."""
+    p.add_argument("--sequence", type=existing_path, metavar="DATASET",
+                   help="take the query from this dataset (any format 'epg build' reads)")
+    p.add_argument("--frame", type=int, metavar="N", help="frame index N of --sequence (0-based)")
+
+
+def dataset_frame(sequence_path: Path, index: int) -> Frame:
+    """Frame `index` of the dataset at `sequence_path` (a clear error when out of range)."""
+    sequence = open_sequence(sequence_path)
+    if not 0 <= index < sequence.num_frames:
+        raise EpgError(f"--frame {index} is out of range: the dataset has frames 0 to "
+                       f"{sequence.num_frames - 1}", sequence_path)
+    return sequence.frame(index)
+
+
+def query_image(args: argparse.Namespace) -> tuple[NDArray[np.uint8], str] | None:
+    """The image an image query uses (RGB array) and how to name it: `--image PATH` or
+    `--sequence DATASET --frame N`; None when neither is given."""
+    frame_given = getattr(args, "frame", None) is not None
+    if args.image is not None and (args.sequence is not None or frame_given):
+        raise EpgError("give either --image PATH or --sequence DATASET --frame N, not both")
+    if args.image is not None:
+        return read_rgb(args.image), str(args.image)
+    if args.sequence is None and not frame_given:
+        return None
+    if args.sequence is None or not frame_given:
+        raise EpgError("--sequence DATASET and --frame N go together")
+    frame = dataset_frame(args.sequence, args.frame)
+    return frame.image(), f"{args.sequence} frame {args.frame} ({frame.frame_id})"
 
 
 def save_grid(search: MapSearch, hits: list[QueryHit], path: Path, data_root: Path | None,
@@ -43,5 +82,6 @@ def save_grid(search: MapSearch, hits: list[QueryHit], path: Path, data_root: Pa
 
 def hit_line(rank: int, hit: QueryHit) -> str:
     x, y, z = hit.position
-    return (f"{rank:>3}. node {hit.node:<6} score {hit.score:.4f}  at ({x:.2f}, {y:.2f}, {z:.2f}) "
-            f"yaw {hit.yaw_deg:6.1f} pitch {hit.pitch_deg:5.1f}  {hit.frame}")
+    relevance = "" if hit.relevance is None else f" relevance {hit.relevance:.2f}"
+    return (f"{rank:>3}. node {hit.node:<6} score {hit.score:.4f}{relevance}  at ({x:.2f}, {y:.2f}, "
+            f"{z:.2f}) yaw {hit.yaw_deg:6.1f} pitch {hit.pitch_deg:5.1f}  {hit.image or hit.frame}")

@@ -21,12 +21,47 @@ from importlib.metadata import entry_points
 from typing import Any, ClassVar, Literal
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from epg.errors import EncoderError, EpgError
 
 Modality = Literal["semantic", "localization"]
 ENTRY_POINT_GROUP = "epg.encoders"
+
+
+@dataclass(frozen=True)
+class RelevanceRecipe:
+    """How a semantic encoder turns a text query's cosine into a relevance in [0, 1] that
+    means the same across queries and maps (after LERF, Kerr et al. 2023).
+
+    relevance = min over canonical embeddings c of sigmoid(temperature * (cos(x, q) - cos(x, c)
+    + margin)): LERF's pairwise softmax of the query against phrases that name nothing in
+    particular ("object", "things", "stuff", "texture"; margin 0). An encoder may compare
+    against other canonical embeddings (`Encoder.canonical_embeddings`) and shift the scale
+    with `margin` so that, for every encoder, a query is *found* when a result's relevance
+    reaches `threshold` (0.5).
+    """
+
+    canonical: tuple[str, ...] = ("object", "things", "stuff", "texture")
+    temperature: float = 10.0
+    """LERF's: softmax of 10 x the cosines."""
+    margin: float = 0.0
+    """Cosine by which the query may trail the canonical embeddings and still count as found."""
+    threshold: float = 0.5
+    source: str = "LERF's recipe (canonical phrases, temperature 10, margin 0), not measured here"
+
+    def relevance(self, query_scores: ArrayLike, canonical_scores: ArrayLike) -> NDArray[np.float32]:
+        """[n] relevance of nodes with cosines `query_scores` [n] and `canonical_scores` [n, C]."""
+        q = np.asarray(query_scores, dtype=np.float64).reshape(-1, 1)
+        c = np.asarray(canonical_scores, dtype=np.float64).reshape(q.shape[0], -1)
+        if c.shape[1] == 0:
+            return np.ones(q.shape[0], np.float32)
+        worst = (q - c).min(axis=1)
+        return (1.0 / (1.0 + np.exp(-self.temperature * (worst + self.margin)))).astype(np.float32)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"canonical": list(self.canonical), "temperature": self.temperature,
+                "margin": self.margin, "threshold": self.threshold, "source": self.source}
 
 
 def l2_normalize(x: NDArray[Any], axis: int = -1, eps: float = 1e-12) -> NDArray[np.float32]:
@@ -43,6 +78,9 @@ class Encoder(ABC):
     """Registry name (`epg build --localization NAME`)."""
     modality: ClassVar[Modality]
     """Which embedding of a node it fills: `semantic` (text + image) or `localization`."""
+    relevance_recipe: ClassVar[RelevanceRecipe] = RelevanceRecipe()
+    """How text-query cosines become a relevance with a "not found" threshold (semantic
+    encoders set their measured one)."""
 
     @property
     @abstractmethod
@@ -60,6 +98,11 @@ class Encoder(ABC):
     def encode_text(self, texts: Sequence[str]) -> NDArray[np.float32]:
         """Embeddings [n, dim] of `texts` in the image embedding space (semantic encoders)."""
         raise EncoderError(f"encoder '{self.name}' has no text tower; use a semantic encoder")
+
+    def canonical_embeddings(self) -> NDArray[np.float32]:
+        """[C, dim] what a text query is compared with for its relevance (`RelevanceRecipe`):
+        by default the recipe's canonical phrases through the text tower."""
+        return self.encode_text(list(self.relevance_recipe.canonical))
 
     @property
     def supports_text(self) -> bool:

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from epg.encoders.base import Encoder, l2_normalize
+from epg.encoders.base import Encoder, RelevanceRecipe, l2_normalize
 from epg.encoders.device import (
     DEFAULT_BATCH_SIZE,
     autocast,
@@ -157,6 +157,9 @@ class ClipEncoder(Encoder):
 
     name = "clip"
     modality = "semantic"
+    relevance_recipe = RelevanceRecipe(
+        source="LERF's recipe as published for CLIP (canonical phrases, temperature 10, margin 0, "
+               "found at 0.5); not re-measured here (no CLIP weights on the development machine)")
 
     def __init__(self, model: str = DEFAULT_MODEL, pretrained: str | None = DEFAULT_PRETRAINED,
                  weights: str | os.PathLike[str] | None = None, allow_download: bool = False,

@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from epg.encoders import effnet
-from epg.encoders.base import Encoder, l2_normalize
+from epg.encoders.base import Encoder, RelevanceRecipe, l2_normalize
 from epg.encoders.device import (
     DEFAULT_BATCH_SIZE,
     autocast,
@@ -47,6 +47,15 @@ if TYPE_CHECKING:
 
 DEFAULT_TEMPLATE = "a photo of a {}"
 LIMITATION = "image side knows only ImageNet's 1000 classes (ConSE over EfficientNet-Lite0)"
+RELEVANCE = RelevanceRecipe(
+    temperature=10.0, margin=-0.23, threshold=0.5,
+    source="LERF's phrases with a margin measured by benchmarks/bench_relevance.py on 7-Scenes "
+           "RedKitchen, the instant-ngp fox and a generated world: found when the query beats "
+           "every canonical phrase by 0.23 in cosine")
+"""ConSE text embeddings are MiniLM sentences, whose cosines run higher than CLIP's: with
+LERF's margin 0 nearly every query, present or absent, scored above 0.5 (33 of 53 right on the
+three maps); a margin of -0.23 puts the best single cut at 0.5 (43 of 53). Comparing with the
+image's best ImageNet class sentence instead of the generic phrases did no better (42 of 53)."""
 
 
 @lru_cache(maxsize=1)
@@ -110,6 +119,7 @@ class ConseEncoder(Encoder):
 
     name = "conse"
     modality = "semantic"
+    relevance_recipe = RELEVANCE
 
     def __init__(self, top_k: int = 10, template: str = DEFAULT_TEMPLATE,
                  image_size: int = 224, batch_size: int = DEFAULT_BATCH_SIZE,

@@ -6,15 +6,15 @@ and one index per modality on first use, so a robot querying in a loop pays for 
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from epg.encoders.base import Encoder, encoder_from_saved
+from epg.encoders.base import Encoder, RelevanceRecipe, encoder_from_saved
 from epg.errors import EncoderError
 from epg.geometry.poses import pose_yaw_pitch
 from epg.graph.epg import STORED_INDEX_PREFIX, EmbeddingPoseGraph
@@ -34,10 +34,41 @@ class QueryHit:
     yaw_deg: float
     pitch_deg: float
     frame: str
-    """Dataset-relative image path."""
+    """Dataset-relative image path (as stored in the map)."""
+    image: str = ""
+    """The image's path a script can open: the dataset root (or `data_root`) / `frame`."""
+    relevance: float | None = None
+    """Text queries: the encoder's relevance in [0, 1] (`RelevanceRecipe`); None otherwise."""
 
     def to_json(self) -> dict[str, Any]:
-        return asdict(self) | {"position": list(self.position)}
+        out = asdict(self) | {"position": list(self.position)}
+        if self.relevance is None:
+            del out["relevance"]
+        return out
+
+
+@dataclass(frozen=True)
+class TextAnswer:
+    """A text query's ranked hits and whether the map holds what it names: `found` when the
+    best hit's relevance reaches the encoder's threshold."""
+
+    query: str
+    hits: list[QueryHit]
+    found: bool
+    best_relevance: float
+    recipe: RelevanceRecipe
+
+    def found_json(self) -> dict[str, Any]:
+        """What `epg query --json` adds to a text query's answer (`tasks.answers.query_answer`)."""
+        return {"found": self.found, "best_relevance": round(self.best_relevance, 4),
+                "threshold": self.recipe.threshold}
+
+    def to_json(self) -> dict[str, Any]:
+        return {"query": self.query, **self.found_json(), "results": [h.to_json() for h in self.hits]}
+
+    def not_found_message(self) -> str:
+        return (f'I did not find "{self.query}" in this map (best relevance '
+                f"{self.best_relevance:.2f}, below the encoder's threshold {self.recipe.threshold:.2f})")
 
 
 class MapSearch:
@@ -45,15 +76,19 @@ class MapSearch:
 
     def __init__(self, graph: EmbeddingPoseGraph, device: str | None = None,
                  index_kind: IndexKind = "auto", nprobe: int = DEFAULT_NPROBE,
-                 encoders: Mapping[str, Encoder] | None = None) -> None:
-        """`encoders`: the map's encoders when already in memory (e.g. right after a build)."""
+                 encoders: Mapping[str, Encoder] | None = None,
+                 data_root: str | Path | None = None) -> None:
+        """`encoders`: the map's encoders when already in memory (e.g. right after a build);
+        `data_root`: where the map's dataset lies now, if it moved (for the hits' `image`)."""
         self.graph = graph
+        self.data_root = data_root
         self.device = device
         self.index_kind = index_kind
         self.nprobe = nprobe
         self._encoders: dict[str, Encoder] = dict(encoders or {})
         self._indexes: dict[str, EmbeddingIndex] = {}
         self._texts: dict[str, NDArray[np.float32]] = {}
+        self._canonical: NDArray[np.float32] | None = None
         yaw, pitch = pose_yaw_pitch(graph.poses, graph.grid.up) if len(graph) else ([], [])
         self._yaw_deg = np.degrees(np.asarray(yaw))
         self._pitch_deg = np.degrees(np.asarray(pitch))
@@ -78,11 +113,15 @@ class MapSearch:
                                                          self.index_kind, self.nprobe)
         return self._indexes[modality]
 
-    def hit(self, node: int, score: float) -> QueryHit:
+    def hit(self, node: int, score: float, relevance: float | None = None) -> QueryHit:
+        """Node `node` as a result; `score` is clipped to [-1, 1] (fp16 embeddings of a node's
+        own image give 1.0001)."""
         p = self.graph.positions[node]
-        return QueryHit(int(node), float(score), (float(p[0]), float(p[1]), float(p[2])),
+        return QueryHit(int(node), float(np.clip(score, -1.0, 1.0)),
+                        (float(p[0]), float(p[1]), float(p[2])),
                         float(self._yaw_deg[node]), float(self._pitch_deg[node]),
-                        self.graph.frame_paths[node])
+                        self.graph.frame_paths[node], str(self.image_path(node, self.data_root)),
+                        None if relevance is None else float(relevance))
 
     def search(self, modality: str, embeddings: NDArray[np.float32], k: int) -> list[list[QueryHit]]:
         """Ranked hits for each row of `embeddings` in the `modality` space."""
@@ -106,8 +145,31 @@ class MapSearch:
         return embedding.copy()
 
     def text(self, text: str, k: int = 5) -> list[QueryHit]:
-        """Nodes whose images best match `text` (semantic embeddings)."""
-        return self.search("semantic", self.text_embedding(text), k)[0]
+        """Nodes whose images best match `text` (semantic embeddings), with their relevance."""
+        hits = self.search("semantic", self.text_embedding(text), k)[0]
+        relevance = self.relevance([h.node for h in hits], [h.score for h in hits])
+        return [replace(h, relevance=float(r)) for h, r in zip(hits, relevance)]
+
+    @property
+    def relevance_recipe(self) -> RelevanceRecipe:
+        """The map's semantic encoder's relevance recipe (its canonical phrases, threshold)."""
+        return self.encoder("semantic").relevance_recipe
+
+    def relevance(self, nodes: Sequence[int], scores: Sequence[float]) -> NDArray[np.float32]:
+        """Relevance [len(nodes)] of nodes whose cosines with a text query are `scores`."""
+        recipe = self.relevance_recipe
+        if self._canonical is None:
+            self._canonical = self.encoder("semantic").canonical_embeddings()
+        node_ids = np.asarray(nodes, dtype=np.int64)
+        emb = np.asarray(self.graph.embedding("semantic")[node_ids], dtype=np.float32)
+        return recipe.relevance(np.clip(np.asarray(scores, np.float64), -1, 1), emb @ self._canonical.T)
+
+    def answer(self, text: str, k: int = 5) -> TextAnswer:
+        """`text`'s top-k hits and whether the map holds it at all (`found`)."""
+        hits = self.text(text, k)
+        best = max((h.relevance or 0.0 for h in hits), default=0.0)
+        recipe = self.relevance_recipe
+        return TextAnswer(text, hits, bool(hits) and best >= recipe.threshold, best, recipe)
 
     def text_scores(self, text: str) -> NDArray[np.float32]:
         """Cosine similarity of every node with `text` ([N], exact)."""
@@ -122,5 +184,5 @@ class MapSearch:
         return self.images([image], k, modality)[0]
 
     def image_path(self, node: int, data_root: str | Path | None = None) -> Path:
-        return self.graph.image_path(node, data_root)
+        return self.graph.image_path(node, data_root if data_root is not None else self.data_root)
 
