@@ -57,7 +57,8 @@ def accuracy(present: list[float], absent: list[float], threshold: float) -> str
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("maps", nargs="+", metavar="MAP.epg:KIND")
     parser.add_argument("--k", type=int, default=5)
     args = parser.parse_args()

@@ -42,9 +42,12 @@ def run(args: argparse.Namespace) -> int:
         print_json(ask_answer(result, args.sentence))
         return 0
     print(f'looking for "{query}"')
-    if not reps:
+    if not result.candidates:
         print("nothing found: the map is empty")
         return 1
+    if not result.found:
+        print(result.not_found_message())
+        return 0
     if not result.ambiguous:
         print("found it:")
         print(hit_line(1, reps[0]))

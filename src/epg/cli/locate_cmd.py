@@ -1,5 +1,10 @@
-"""`epg locate MAP --image Q.jpg [--depth Q.png]` or `epg locate MAP --sequence DATASET --frames A:B
---method bundle|icp-bundle`: where am I? (re-localization after a reboot)."""
+"""`epg locate MAP --image Q.jpg [--depth Q.png]`, `epg locate MAP --sequence DATASET --frame N`
+(one frame, with its depth) or `epg locate MAP --sequence DATASET --frames A:B --method
+bundle|icp-bundle`: where am I? (re-localization after a reboot).
+
+The confidence is on one scale for every method: the share, in [0, 1], of the rank-weighted
+candidate votes that agree with the estimate; the method's raw score (cosine, vote score)
+is printed beside it."""
 
 from __future__ import annotations
 
@@ -16,13 +21,14 @@ from epg.cli.args import (
     print_json,
     reader_options,
 )
+from epg.cli.search_args import dataset_frame
 from epg.data.detect import open_sequence
 from epg.data.frame import read_rgb
 from epg.errors import EpgError
 from epg.geometry.camera import Intrinsics
 from epg.graph.storage import load_map
 from epg.presets import INDOOR, OUTDOOR
-from epg.tasks.locate import METHODS, Location, locate_bundle, locate_image
+from epg.tasks.locate import METHODS, Location, locate_bundle, locate_frame, locate_image
 from epg.tasks.query import MapSearch
 
 
@@ -39,7 +45,9 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--sequence", type=existing_path, metavar="DATASET",
                    help="a posed sequence whose frames --frames form the bundle "
                         "(its poses serve as odometry)")
-    p.add_argument("--frames", type=frame_range, metavar="A:B")
+    p.add_argument("--frame", type=int, metavar="N",
+                   help="locate frame N of --sequence alone (its image, and its depth for icp)")
+    p.add_argument("--frames", type=frame_range, metavar="A:B", help="the bundle's frames of --sequence")
     p.add_argument("--stride", type=int, default=1,
                    help="use every STRIDE-th frame of A:B in the bundle (1)")
     p.add_argument("--method", choices=METHODS, default=None,
@@ -67,7 +75,8 @@ def _report(location: Location, as_json: bool) -> None:
     estimate = location.estimate
     x, y, z = estimate.pose[:3, 3]
     print(f"method {estimate.method}: at ({x:.3f}, {y:.3f}, {z:.3f}) yaw {out['yaw_deg']:.1f} pitch "
-          f"{out['pitch_deg']:.1f}, confidence {estimate.confidence:.4g}"
+          f"{out['pitch_deg']:.1f}, confidence {estimate.confidence:.2f} "
+          f"({out['raw_score_kind']} {estimate.raw_score:.4g})"
           + (f", from node {estimate.node}" if estimate.node >= 0 else "")
           + (" (ICP refined)" if estimate.refined else ""))
     for key, value in location.details.items():
@@ -76,9 +85,14 @@ def _report(location: Location, as_json: bool) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if (args.image is None) == (args.sequence is None):
-        raise EpgError("give either --image PATH or --sequence DATASET --frames A:B")
+        raise EpgError("give either --image PATH, or --sequence DATASET with --frame N or --frames A:B")
+    if args.sequence is not None and (args.frame is None) == (args.frames is None):
+        raise EpgError("--sequence needs either --frame N (one frame) or --frames A:B (a bundle)")
     search = MapSearch(load_map(args.map), device=args.device)
-    if args.image is not None:
+    if args.frame is not None:
+        location = locate_frame(search, dataset_frame(args.sequence, args.frame, reader_options(args)), args.method, args.k,
+                                args.cloud, args.truth)
+    elif args.image is not None:
         intrinsics = None
         if args.intrinsics:
             base = search.graph.intrinsics(0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from typing import Any
 
 from epg.cli.args import float_list, output_path, print_json
@@ -19,7 +20,11 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.set_defaults(k=10)
     p.add_argument("text", help='the goal, e.g. "the kitchen sink" or "Take me to the sofa"')
     p.add_argument("--from", dest="start", required=True, type=float_list((3, 4)),
-                   metavar="X,Y,Z[,YAW_DEG]", help="where the robot is (and its heading)")
+                   metavar="X,Y,Z[,YAW_DEG]",
+                   help="where the robot is, in the map's world frame (metres), and its heading: "
+                        "degrees from the map's yaw reference axis (+x when up is +z; the world "
+                        "axis least aligned with up, projected) towards up x that axis (+y); "
+                        "write --from=-1,2,0 when X is negative")
     p.add_argument("--plot", type=output_path, metavar="PNG", help="top-down plot of the route")
     return p
 
@@ -34,6 +39,8 @@ def run(args: argparse.Namespace) -> int:
                      title=f'route to "{query}"')
     if args.save_grid:
         save_grid(search, [nav.goal], args.save_grid, args.data_root)
+    if nav.warning:
+        print(f"epg navigate: warning: {nav.warning}", file=sys.stderr)
     if args.json:
         print_json(navigate_answer(nav))
         return 0 if nav.route.reachable else 1
@@ -47,8 +54,13 @@ def run(args: argparse.Namespace) -> int:
             print("best reachable alternative:")
             print(hit_line(1, nav.alternative))
         return 1
-    print(f"route: {len(nav.waypoints)} waypoints, {nav.route.length_m:.2f} m")
-    for i, w in enumerate(nav.waypoints):
+    print(f"route: the start and {len(nav.waypoints)} nodes, {nav.length_m:.2f} m "
+          f"({nav.start_leg_m:.2f} m from "
+          f"the start to node {nav.route.start}, then {nav.route.length_m:.2f} m along the graph)")
+    x, y, z = nav.start_position
+    yaw = "" if nav.start_yaw_deg is None else f" yaw {nav.start_yaw_deg:6.1f}"
+    print(f"  {0:>3}. start       ({x:.2f}, {y:.2f}, {z:.2f}){yaw}")
+    for i, w in enumerate(nav.waypoints, 1):
         x, y, z = w.position
         print(f"  {i:>3}. node {w.node:<6} ({x:.2f}, {y:.2f}, {z:.2f}) yaw {w.yaw_deg:6.1f}")
     return 0

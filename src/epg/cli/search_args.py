@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -44,9 +45,10 @@ def add_frame_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frame", type=int, metavar="N", help="frame index N of --sequence (0-based)")
 
 
-def dataset_frame(sequence_path: Path, index: int) -> Frame:
-    """Frame `index` of the dataset at `sequence_path` (a clear error when out of range)."""
-    sequence = open_sequence(sequence_path)
+def dataset_frame(sequence_path: Path, index: int, options: Any = None) -> Frame:
+    """Frame `index` of the dataset at `sequence_path` (a clear error when out of range);
+    `options`: the reader's `ReaderOptions` (ROS bag topics and frames)."""
+    sequence = open_sequence(sequence_path, reader_options=options)
     if not 0 <= index < sequence.num_frames:
         raise EpgError(f"--frame {index} is out of range: the dataset has frames 0 to "
                        f"{sequence.num_frames - 1}", sequence_path)

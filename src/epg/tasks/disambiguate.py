@@ -75,16 +75,33 @@ class Group:
 class Disambiguation:
     query: str
     groups: list[Group]
+    """Empty when the map does not hold what the query names (`found` False)."""
     overlap_method: str
     candidates: list[QueryHit] = field(default_factory=list)
+    found: bool = True
+    best_relevance: float = 1.0
+    threshold: float = 0.5
 
     @property
     def ambiguous(self) -> bool:
         return len(self.groups) > 1
 
     def to_json(self) -> dict[str, Any]:
-        return {"query": self.query, "ambiguous": self.ambiguous, "overlap": self.overlap_method,
-                "groups": [g.to_json() for g in self.groups]}
+        return {"query": self.query, "found": self.found, "best_relevance": round(self.best_relevance, 4),
+                "threshold": self.threshold, "ambiguous": self.ambiguous,
+                "overlap": self.overlap_method, "groups": [g.to_json() for g in self.groups]}
+
+    def not_found_message(self) -> str:
+        return (f"I did not find {_with_article(self.query)} in this map (best relevance "
+                f"{self.best_relevance:.2f}, below the threshold {self.threshold:.2f})")
+
+
+def _with_article(phrase: str) -> str:
+    """'red backpack' -> 'a red backpack' (phrases that have an article keep theirs)."""
+    words = phrase.split()
+    if not words or words[0].lower() in {"a", "an", "the", "my", "your", "some", "any"}:
+        return phrase
+    return ("an " if phrase[0].lower() in "aeiou" else "a ") + phrase
 
 
 def visible_point_overlaps(graph: EmbeddingPoseGraph, nodes: NDArray[np.int64], points: NDArray[np.float32],
@@ -129,6 +146,10 @@ def disambiguate(search: MapSearch, text: str, k: int = 10, margin: float = 0.7,
     """Group the relevant results of a text query by what their views see."""
     graph = search.graph
     hits = relevant_hits(search, text, k, margin)
+    threshold = search.relevance_recipe.threshold if hits else 0.5
+    best = max((h.relevance or 0.0 for h in hits), default=0.0)
+    if not hits or best < threshold:
+        return Disambiguation(text, [], "none", hits, False, best, threshold)
     scene = graph.extras.get(SCENE_POINTS_KEY)
     reach = max_range if max_range is not None else max(3.0, 7.5 * graph.grid.dl)
     if scene is not None:
@@ -139,4 +160,5 @@ def disambiguate(search: MapSearch, text: str, k: int = 10, margin: float = 0.7,
         def fn(g: EmbeddingPoseGraph, nodes: NDArray[np.int64]) -> NDArray[np.float64]:
             return frustum_overlaps(g, nodes, max_range=reach)
         method = "frustum"
-    return Disambiguation(text, group_hits(graph, hits, overlap_threshold, fn), method, hits)
+    return Disambiguation(text, group_hits(graph, hits, overlap_threshold, fn), method, hits,
+                          True, best, threshold)

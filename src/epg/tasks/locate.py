@@ -1,7 +1,8 @@
 """Where am I? One call per query kind, the same for `epg locate`, the HTTP API and Python.
 
-- `locate_image`: one image (simple: the top image-query node), optionally with depth (icp:
-  every candidate refined by ICP against the map's scene cloud, best first);
+- `locate_image` / `locate_frame`: one image or one dataset frame (simple: the top
+  image-query node), optionally with depth (icp: every candidate refined by ICP against the
+  map's scene cloud, best first);
 - `locate_bundle`: a short posed sequence, odometry between its frames (bundle: Spatial
   Gaussian Votes; icp-bundle: candidates ICP-refined before voting).
 The vote sigma follows the map's environment (`epg.presets`) unless given.
@@ -23,11 +24,17 @@ from epg.errors import EpgError
 from epg.geometry.camera import Intrinsics
 from epg.geometry.poses import pose_errors, pose_yaw_pitch
 from epg.graph.epg import EmbeddingPoseGraph
-from epg.graph.scene import graph_scene_cloud
+from epg.graph.scene import SCENE_POINTS_KEY, graph_scene_cloud
 from epg.presets import environment_of_grid
 from epg.tasks.icp import FrameClouds, IcpRefiner, frame_cloud
 from epg.tasks.query import MapSearch
-from epg.tasks.relocalize import BundleConfig, PoseEstimate, bundle_relocalize, simple_estimates
+from epg.tasks.relocalize import (
+    BundleConfig,
+    PoseEstimate,
+    bundle_relocalize,
+    set_confidences,
+    simple_estimates,
+)
 
 IMAGE_METHODS = ("simple", "icp")
 BUNDLE_METHODS = ("bundle", "icp-bundle")
@@ -80,26 +87,47 @@ def locate_image(search: MapSearch, image: NDArray[np.uint8],
     with NaN where invalid); default method: icp with depth, simple without. `refiner`: a
     scene refiner kept from an earlier call (a server preprocesses the scene once)."""
     method = method or ("icp" if depth is not None else "simple")
+    if method == "icp" and depth is None:
+        raise EpgError("method icp needs a depth image")
+    camera = intrinsics or search.graph.intrinsics(0)
+    if isinstance(depth, np.ndarray):
+        metres = depth
+        frame = Frame(0, image_id, 0.0, np.eye(4), camera, Path(image_id), None, depth_scale,
+                      image_loader=lambda: image, depth_loader=lambda: metres)
+    else:
+        frame = Frame(0, image_id, 0.0, np.eye(4), camera, Path(image_id),
+                      None if depth is None else Path(depth), depth_scale, image_loader=lambda: image)
+    return locate_frame(search, frame, method, k, cloud, refiner=refiner)
+
+
+def locate_frame(search: MapSearch, frame: Frame, method: str | None = None, k: int = 5,
+                 cloud: str | Path | None = None, truth: bool = False,
+                 refiner: IcpRefiner | None = None) -> Location:
+    """Re-localize one frame (e.g. `--sequence DATASET --frame N`): its image, and for `icp`
+    its depth against the scene cloud (default: icp when the frame has depth and a cloud is
+    at hand, else simple); `truth` adds the error against the frame's own pose."""
+    has_cloud = cloud is not None or refiner is not None or SCENE_POINTS_KEY in search.graph.extras
+    has_depth = frame.depth_path is not None or frame.depth_loader is not None
+    method = method or ("icp" if has_depth and has_cloud else "simple")
     if method not in IMAGE_METHODS:
         raise EpgError(f"method '{method}' needs a bundle of frames (a sequence), not one image")
     if k < 1:
         raise EpgError(f"k must be at least 1, got {k}")
-    embedding = search.encoder("localization").encode([image])[0]
-    estimates = simple_estimates(search, embedding, k)
+    if method == "icp" and not has_depth:
+        raise EpgError("method icp needs a depth image", frame.image_path)
+    embedding = search.encoder("localization").encode([frame.image()])[0]
+    sigma = bundle_sigma(search.graph)
+    estimates = simple_estimates(search, embedding, k, sigma)
     if not estimates:
         raise EpgError("the map has no nodes")
     if method == "icp":
-        if depth is None:
-            raise EpgError("method icp needs a depth image")
-        camera = intrinsics or search.graph.intrinsics(0)
-        if isinstance(depth, np.ndarray):
-            metres = depth
-            frame = Frame(0, image_id, 0.0, np.eye(4), camera, Path(image_id), None, depth_scale,
-                          image_loader=lambda: image, depth_loader=lambda: metres)
-        else:
-            frame = Frame(0, image_id, 0.0, np.eye(4), camera, Path(image_id), Path(depth), depth_scale)
         refine_estimates(refiner or scene_refiner(search.graph, cloud), frame, estimates)
-    return Location(estimates[0], search.graph.grid.up, {"alternatives": len(estimates) - 1})
+        set_confidences(estimates, sigma)
+    details: dict[str, Any] = {"alternatives": len(estimates) - 1}
+    if truth:
+        dxyz, dang = pose_errors(estimates[0].pose, frame.pose)
+        details["error_m"], details["error_deg"] = round(float(dxyz[0]), 4), round(float(dang[0]), 2)
+    return Location(estimates[0], search.graph.grid.up, details)
 
 
 def locate_bundle(search: MapSearch, frames: Sequence[Frame], odometry: ArrayLike | None = None,

@@ -1,7 +1,13 @@
 """Language-directed navigation over the node graph (paper Sec. IV-C, teach-and-repeat).
 
-The goal is a stored node, a pose that was really visited and so reachable; the waypoints are
-a shortest path (metres along the edges) from the node nearest to the robot to the goal.
+The goal is a stored node, a pose that was really visited and so reachable; the route is the
+leg from the robot's position to the node nearest to it (a straight line the map never
+walked, so it is warned about when longer than a cell) and then a shortest path (metres along
+the edges) to the goal.
+
+A start heading (yaw) is measured like every yaw of the map: in degrees on the horizontal
+plane, from the map's yaw reference axis e1 (the world axis least aligned with up, projected
+on the horizontal plane: +x for up = +z) towards e2 = up x e1 (+y for up = +z), in [0, 360).
 """
 
 from __future__ import annotations
@@ -83,16 +89,42 @@ class Navigation:
     goal: QueryHit
     route: Route
     waypoints: list[QueryHit]
+    """The route's nodes, from the node nearest the start to the goal."""
     alternative: QueryHit | None
     """When the best goal is unreachable: the best-scored goal that is reachable, if any."""
+    start_position: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    start_yaw_deg: float | None = None
+    start_leg_m: float = 0.0
+    """Straight-line distance from the start to the route's first node (off the graph)."""
+    cell_m: float = float("inf")
+    """The map's position cell size: a longer start leg earns a warning."""
+
+    @property
+    def length_m(self) -> float:
+        """The whole route: the start leg plus the path along the graph."""
+        return self.start_leg_m + self.route.length_m
+
+    @property
+    def warning(self) -> str | None:
+        """Why the route may not be walkable: the start lies off the graph."""
+        if self.start_leg_m <= self.cell_m:
+            return None
+        return (f"the start is {self.start_leg_m:.2f} m from the nearest map node (node "
+                f"{self.route.start}), farther than a cell ({self.cell_m:g} m): the first leg "
+                "leaves the places the map visited")
 
     def to_json(self) -> dict[str, Any]:
+        start = {"node": None, "position": list(self.start_position), "yaw_deg": self.start_yaw_deg}
         out: dict[str, Any] = {
             "query": self.query, "goal": self.goal.to_json(), "reachable": self.route.reachable,
+            "start": {"position": list(self.start_position), "yaw_deg": self.start_yaw_deg,
+                      "nearest_node": self.route.start, "leg_m": round(self.start_leg_m, 4)},
             "start_node": self.route.start,
-            "waypoints": [{"node": w.node, "position": list(w.position), "yaw_deg": w.yaw_deg}
-                          for w in self.waypoints],
-            "length_m": self.route.length_m if self.route.reachable else None}
+            "waypoints": [start] + [{"node": w.node, "position": list(w.position), "yaw_deg": w.yaw_deg}
+                                    for w in self.waypoints],
+            "length_m": self.length_m if self.route.reachable else None,
+            "graph_length_m": self.route.length_m if self.route.reachable else None,
+            "warning": self.warning}
         if not self.route.reachable:
             out["alternative"] = None if self.alternative is None else self.alternative.to_json()
         return out
@@ -103,7 +135,8 @@ def navigate_to(search: MapSearch, goal: QueryHit, start_position: ArrayLike,
                 query: str = "") -> Navigation:
     """The shortest route from the node nearest the robot to `goal` (e.g. the place the user
     picked after "which one?"); `alternatives` are offered when the goal is unreachable."""
-    start = nearest_node(search, start_position, start_yaw_deg)
+    position = np.asarray(start_position, dtype=np.float64).reshape(3)
+    start = nearest_node(search, position, start_yaw_deg)
     dist, pred = dijkstra(adjacency(search.graph), directed=False, indices=start,
                           return_predecessors=True)
     route = _route(dist, pred, start, goal.node)
@@ -111,7 +144,11 @@ def navigate_to(search: MapSearch, goal: QueryHit, start_position: ArrayLike,
     if not route.reachable:
         alternative = next((h for h in alternatives if np.isfinite(dist[h.node])), None)
     waypoints = [search.hit(n, 0.0) for n in route.nodes]
-    return Navigation(query, goal, route, waypoints, alternative)
+    leg = float(np.linalg.norm(search.graph.positions[start] - position))
+    return Navigation(query, goal, route, waypoints, alternative,
+                      (float(position[0]), float(position[1]), float(position[2])),
+                      None if start_yaw_deg is None else float(start_yaw_deg), leg,
+                      float(search.graph.grid.dl))
 
 
 def navigate(search: MapSearch, text: str, start_position: ArrayLike, start_yaw_deg: float | None = None,

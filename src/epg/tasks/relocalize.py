@@ -7,7 +7,8 @@ ICP and ICP-bundle.
   middle frame: `V = C inv(T_i) T_mid`. A vote's score is the sum over all votes of
   `exp(-|dx|^2 / 2 sigma_xyz^2) exp(-dang^2 / 2 sigma_ang^2)` (dang: angle between viewing
   directions, the paper's theta-phi space); the best-scored vote is the estimate and its
-  score the confidence; distinct modes (non-maximum suppression) rank the R@K estimates;
+  score (divided by the total vote weight: the share of votes that agree) the confidence;
+  distinct modes (non-maximum suppression) rank the R@K estimates;
 - icp / icp-bundle: each candidate refined by ICP of the frame's depth against the scene
   before ranking / voting (see `epg.tasks.icp`).
 """
@@ -54,9 +55,19 @@ class BundleConfig:
     are near duplicates whose retrieval errors agree, which voting cannot correct."""
 
 
+CONFIDENCE_SCALE = ("share of the rank-weighted candidate votes (one frame's top-k, or every "
+                    "frame's top-k for a bundle) that agree with the estimate within the vote "
+                    "kernel (sigma_xyz, 20 deg), in [0, 1]")
+"""What `PoseEstimate.confidence` means, the same for every method."""
+RAW_SCORE_KIND = {"simple": "cosine", "icp": "cosine", "bundle": "vote score",
+                  "icp-bundle": "vote score"}
+
+
 @dataclass
 class PoseEstimate:
-    """An estimated T_world_cam with a confidence (cosine for simple, vote score for bundles)."""
+    """An estimated T_world_cam with a confidence on one scale for every method
+    (CONFIDENCE_SCALE) and the method's own raw score beside it (cosine for simple and icp,
+    Spatial Gaussian Vote score for bundles)."""
 
     pose: NDArray[np.float64]
     confidence: float
@@ -64,11 +75,37 @@ class PoseEstimate:
     node: int = -1
     """Map node the estimate comes from (-1 when it is a blend)."""
     refined: bool = False
+    raw_score: float = float("nan")
 
     def to_json(self) -> dict[str, Any]:
-        return {"method": self.method, "confidence": self.confidence, "node": self.node,
+        return {"method": self.method, "confidence": round(float(self.confidence), 4),
+                "confidence_scale": CONFIDENCE_SCALE, "raw_score": float(self.raw_score),
+                "raw_score_kind": RAW_SCORE_KIND.get(self.method, "score"), "node": self.node,
                 "refined": self.refined, "position": self.pose[:3, 3].tolist(),
                 "pose": self.pose.tolist()}
+
+
+def rank_weights(ranks: ArrayLike) -> NDArray[np.float64]:
+    """Vote weight of a candidate by its retrieval rank (0 = best): 1 / (1 + rank)."""
+    return 1.0 / (1.0 + np.asarray(ranks, dtype=np.float64))
+
+
+def agreement(poses: ArrayLike, sigma_xyz: float, sigma_ang_deg: float = SIGMA_ANG_DEG,
+              weights: ArrayLike | None = None) -> NDArray[np.float64]:
+    """[n] share in [0, 1] of the (weighted) votes `poses` [n, 4, 4] that agree with each one
+    (the vote kernel, 1 for itself): the confidence scale of every method."""
+    P = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    w = np.ones(len(P)) if weights is None else np.asarray(weights, dtype=np.float64)
+    return np.clip(vote_scores(P, sigma_xyz, sigma_ang_deg, w) / max(float(w.sum()), 1e-12), 0.0, 1.0)
+
+
+def set_confidences(estimates: list[PoseEstimate], sigma_xyz: float) -> None:
+    """Confidence of ranked single-image estimates (best first): their rank-weighted agreement."""
+    if estimates:
+        shares = agreement(np.stack([e.pose for e in estimates]), sigma_xyz,
+                           weights=rank_weights(np.arange(len(estimates))))
+        for est, share in zip(estimates, shares):
+            est.confidence = float(share)
 
 
 @dataclass
@@ -153,7 +190,7 @@ def bundle_estimate(candidates: ArrayLike, odometry: ArrayLike, config: BundleCo
              else np.asarray(candidate_nodes).reshape(-1))
     rank = np.tile(np.arange(C.shape[1]), C.shape[0])
     if config.weighting == "rank":
-        weights = 1.0 / (1.0 + rank)
+        weights = rank_weights(rank)
     elif config.weighting == "score" and candidate_scores is not None:
         s = np.asarray(candidate_scores, dtype=np.float64)
         weights = np.exp((s - np.nanmax(s, axis=1, keepdims=True)) / SCORE_TEMPERATURE).reshape(-1)
@@ -169,8 +206,9 @@ def bundle_estimate(candidates: ArrayLike, odometry: ArrayLike, config: BundleCo
         pose = votes[i]
         if config.estimate == "mean":
             pose = blend_near(votes, scores, i, config.sigma_xyz, config.sigma_ang_deg)
-        modes.append(PoseEstimate(pose, float(scores[i]), method,
-                                  int(nodes[i]) if config.estimate == "best" or mode_rank else -1))
+        modes.append(PoseEstimate(pose, float(scores[i]) / max(float(weights.sum()), 1e-12), method,
+                                  int(nodes[i]) if config.estimate == "best" or mode_rank else -1,
+                                  raw_score=float(scores[i])))
     return BundleResult(modes, votes, scores, middle)
 
 
@@ -193,10 +231,14 @@ def node_poses(search: MapSearch, ids: NDArray[np.int64]) -> NDArray[np.float64]
     return poses
 
 
-def simple_estimates(search: MapSearch, embedding: NDArray[np.float32], k: int = 5) -> list[PoseEstimate]:
-    """The top-k nodes of an image query (its localization embedding) as ranked estimates."""
-    return [PoseEstimate(search.graph.poses[h.node].copy(), h.score, "simple", h.node)
-            for h in search.search("localization", np.atleast_2d(embedding), k)[0]]
+def simple_estimates(search: MapSearch, embedding: NDArray[np.float32], k: int = 5,
+                     sigma_xyz: float = INDOOR_SIGMA_XYZ) -> list[PoseEstimate]:
+    """The top-k nodes of an image query (its localization embedding) as ranked estimates;
+    confidence: their rank-weighted agreement (`agreement`), raw score: the cosine."""
+    estimates = [PoseEstimate(search.graph.poses[h.node].copy(), 0.0, "simple", h.node, raw_score=h.score)
+                 for h in search.search("localization", np.atleast_2d(embedding), k)[0]]
+    set_confidences(estimates, sigma_xyz)
+    return estimates
 
 
 Refine = Callable[[int, NDArray[np.float64]], tuple[NDArray[np.float64], bool]]
