@@ -164,14 +164,33 @@ def fit_pca(x: NDArray[Any], dim: int, whiten: bool = True,
                          scales.astype(np.float32))
 
 
+PCA_KEYS = ("pca_mean", "pca_components", "pca_scales")
+
+
 def save_vocabulary(path: str | Path, centroids: NDArray[Any],
-                    metadata: dict[str, Any] | None = None) -> None:
-    """Write centroids [K, D] (and what made them) to a .safetensors file."""
+                    metadata: dict[str, Any] | None = None, pca: PcaProjection | None = None) -> None:
+    """Write centroids [K, D] (and what made them, and optionally the PCA fitted with them) to a
+    .safetensors file."""
     from safetensors.numpy import save_file
 
     meta = {"format": VOCAB_FORMAT, "info": json.dumps(metadata or {}, sort_keys=True)}
-    save_file({"centroids": np.ascontiguousarray(centroids, dtype=np.float32)}, str(path),
-              metadata=meta)
+    tensors = {"centroids": np.ascontiguousarray(centroids, dtype=np.float32)}
+    if pca is not None:
+        tensors |= {k: np.ascontiguousarray(v, dtype=np.float32)
+                    for k, v in zip(PCA_KEYS, (pca.mean, pca.components, pca.scales))}
+    save_file(tensors, str(path), metadata=meta)
+
+
+def load_vocabulary_pca(path: str | Path) -> PcaProjection | None:
+    """The PCA stored beside the centroids by `save_vocabulary`, if any."""
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="numpy") as f:
+        names = set(f.keys())
+        if not all(k in names for k in PCA_KEYS):
+            return None
+        mean, components, scales = (f.get_tensor(k).astype(np.float32) for k in PCA_KEYS)
+    return PcaProjection(mean, components, scales)
 
 
 def load_vocabulary(path: str | Path) -> tuple[NDArray[np.float32], dict[str, Any]]:
@@ -278,7 +297,11 @@ class VladPcaEncoder(Encoder):
         return out
 
     def fit_map(self, features: NDArray[np.float32]) -> NDArray[np.float32]:
-        """Fit the PCA on the node VLADs (unless pca_dim=0); return the final embeddings."""
+        """Fit the PCA on the node VLADs (unless pca_dim=0, or a PCA came with a loaded
+        vocabulary: maps built with one vocabulary file share it and can be merged); return the
+        final embeddings."""
+        if getattr(self, "_pca_given", False) and self.pca is not None:
+            return l2_normalize(self.pca(features))
         if self.pca_dim == 0:
             return l2_normalize(features)
         self.pca = fit_pca(features, self.pca_dim, self.whiten)
@@ -336,11 +359,12 @@ class VladPcaEncoder(Encoder):
 
     # --- reusable (domain) vocabularies ----------------------------------------------------
     def save_vocabulary(self, path: str | Path) -> None:
-        """Write the fitted vocabulary with the descriptor settings it is valid for."""
+        """Write the fitted vocabulary (and PCA, when fitted) with the descriptor settings it is
+        valid for."""
         if self.centroids is None:
             raise EncoderError(f"encoder '{self.name}' has no vocabulary to save")
         save_vocabulary(path, self.centroids,
-                        {"encoder": self.name, "descriptor": self.descriptor_config()})
+                        {"encoder": self.name, "descriptor": self.descriptor_config()}, self.pca)
 
     def load_vocabulary(self, path: str | Path) -> None:
         """Use a vocabulary from `save_vocabulary`; it must come from the same descriptors."""
@@ -352,4 +376,8 @@ class VladPcaEncoder(Encoder):
             raise EncoderError(f"vocabulary was fitted for {json.dumps(got, sort_keys=True)}, "
                                f"not {json.dumps(want, sort_keys=True)}", path)
         self._set_centroids(centroids)
-        self.pca = None
+        self.pca = load_vocabulary_pca(path) if self.pca_dim else None
+        if self.pca is not None and self.pca.components.shape[1] != self.vlad_dim:
+            raise EncoderError(f"the vocabulary's PCA expects {self.pca.components.shape[1]}-d VLADs, "
+                               f"this encoder makes {self.vlad_dim}-d", path)
+        self._pca_given = self.pca is not None

@@ -27,15 +27,39 @@ def check_compatible(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph) -> None:
                            f"{sorted(b.encoders)})")
     for modality in a.encoders:
         da, db = a.encoders[modality], b.encoders[modality]
-        if (da["name"], da.get("config"), da["dim"]) != (db["name"], db.get("config"), db["dim"]):
+        if (da["name"], da.get("config")) != (db["name"], db.get("config")):
             raise MapFileError(f"{modality} encoders differ ({da['name']} {da.get('config')} vs "
-                               f"{db['name']} {db.get('config')})")
+                               f"{db['name']} {db.get('config')}); build both maps with the same "
+                               "encoder settings")
         sa, sb = a.encoder_state.get(modality, {}), b.encoder_state.get(modality, {})
-        if set(sa) != set(sb) or any(not np.array_equal(sa[k], sb[k]) for k in sa):
+        differ = fitted_state_differences(sa, sb, int(da["dim"]), int(db["dim"]))
+        if differ:
             raise MapFileError(
-                f"{modality} encoder '{da['name']}' was fitted separately for each map "
-                "(different vocabulary/PCA), so their embeddings are not comparable; build "
-                "both with the same --vocab or as one multi-sequence build")
+                f"{modality} encoder '{da['name']}' was fitted separately for each map ("
+                + "; ".join(differ) + "), so their embeddings are not comparable. Fit one "
+                "vocabulary and PCA for all of them once (epg fit-vocab DATASET... -o "
+                "vocab.safetensors) and build every map to be merged with --vocab "
+                "vocab.safetensors, or build them as one multi-dataset map")
+
+
+def fitted_state_differences(a: dict[str, Any], b: dict[str, Any], dim_a: int, dim_b: int) -> list[str]:
+    """What differs between two encoders' fitted states, in words (empty: nothing)."""
+    out = []
+    if dim_a != dim_b:
+        out.append(f"the PCA keeps {dim_a} dimensions in the first map and {dim_b} in the second; "
+                   "a map's PCA has at most nodes - 1")
+    same_vocab = "centroids" in a and "centroids" in b and np.array_equal(a["centroids"], b["centroids"])
+    if ("centroids" in a or "centroids" in b) and not same_vocab:
+        out.append("the VLAD vocabularies differ")
+    pca_a = {k: v for k, v in a.items() if k.startswith("pca_")}
+    pca_b = {k: v for k, v in b.items() if k.startswith("pca_")}
+    if dim_a == dim_b and (set(pca_a) != set(pca_b)
+                           or any(not np.array_equal(pca_a[k], pca_b[k]) for k in pca_a)):
+        out.append("the PCAs differ")
+    rest = (set(a) | set(b)) - {"centroids"} - set(pca_a) - set(pca_b)
+    if any(k not in a or k not in b or not np.array_equal(a[k], b[k]) for k in rest):
+        out.append("the fitted states differ (" + ", ".join(sorted(rest)) + ")")
+    return out
 
 
 def arc_lengths(graph: EmbeddingPoseGraph) -> NDArray[np.float64]:

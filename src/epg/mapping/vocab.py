@@ -1,6 +1,7 @@
-"""`epg fit-vocab` as one library call: a VLAD vocabulary fitted once on datasets, reused by
-every build that passes it (`build.main(..., vocab=PATH)`, `epg build --vocab`), so maps that
-will be merged share their localization embedding space."""
+"""`epg fit-vocab` as one library call: a VLAD vocabulary and its PCA fitted once on datasets,
+reused by every build that passes it (`build.main(..., vocab=PATH)`, `epg build --vocab`), so
+maps that will be merged share their localization embedding space (a map fitting its own PCA
+keeps at most nodes - 1 dimensions, so two maps would not even agree on the size)."""
 
 from __future__ import annotations
 
@@ -20,8 +21,9 @@ def main(datasets: Sequence[str | Path], output: str | Path, localization: str =
          images: int = 200, frames: slice | None = None, format: str = "auto", device: str | None = None,
          log: Callable[[str], None] | None = None, reader_options: ReaderOptions | None = None,
          ) -> Encoder:
-    """Fit the vocabulary of `localization` on `images` frames spread evenly over the datasets'
-    posed frames (`reader_options` for ROS bags), save it to `output` and return the encoder."""
+    """Fit the vocabulary of `localization` (and its PCA) on `images` frames spread evenly over
+    the datasets' posed frames (`reader_options` for ROS bags), save them to `output` and
+    return the fitted encoder."""
     if images < 1:
         raise EpgError(f"the vocabulary needs at least 1 image, got {images}")
     encoder = create_encoder(localization, **({"device": device} if device else {}))
@@ -38,5 +40,7 @@ def main(datasets: Sequence[str | Path], output: str | Path, localization: str =
     picked = [im for batch in image_batches([loaders[r] for r in rows], 16) for im in batch]
     (log or (lambda _m: None))(f"fitting the {encoder.name} vocabulary on {len(picked)} frames")
     encoder.fit_prior(picked)
+    if getattr(encoder, "pca_dim", 0) and len(picked) > 1:
+        encoder.fit_map(encoder.map_features(picked))
     encoder.save_vocabulary(output)
     return encoder
