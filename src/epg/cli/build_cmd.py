@@ -40,6 +40,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--dphi-deg", type=float, default=30.0, help="pitch ring height (30)")
     p.add_argument("--up", type=float_list(3), metavar="X,Y,Z",
                    help="world up vector (default: the dataset's, else 0,0,1)")
+    p.add_argument("--scale", type=float, metavar="METRES_PER_UNIT",
+                   help="for poses that are not metric (NeRF, colmap2nerf): metres per pose unit")
     p.add_argument("--min-revisit-s", type=float, default=10.0,
                    help="a cell written less than this ago is not rewritten (10)")
     p.add_argument("--policy", choices=POLICIES, default="latest",
@@ -70,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
         format=args.format, frames=args.frames, offsets=args.offset, up=args.up,
         scene_cloud=args.scene_cloud, vocab=args.vocab, device=args.device, batch_size=args.batch_size,
         progress=not args.quiet, log=log, info=lambda m: print(m, file=sys.stderr),
-        dl=args.dl, dtheta_deg=args.dtheta_deg, dphi_deg=args.dphi_deg,
+        scale=args.scale, dl=args.dl, dtheta_deg=args.dtheta_deg, dphi_deg=args.dphi_deg,
         min_revisit_s=args.min_revisit_s, policy=args.policy, reader_options=reader_options(args))
     graph, report = result.graph, result.report
     stats = graph.build["stats"]

@@ -25,6 +25,9 @@ from epg.geometry.poses import kitti_row_to_matrix, tum_to_matrix
 
 QUATERNION_COLUMNS = ("tx", "ty", "tz", "qx", "qy", "qz", "qw")
 MATRIX_COLUMNS = ("r00", "r01", "r02", "t0", "r10", "r11", "r12", "t1", "r20", "r21", "r22", "t2")
+QUATERNION_TOLERANCE = 0.05
+"""A quaternion whose norm is within this of 1 is normalised (with a warning beyond 1e-3, the
+rounding of printed values); farther off, the row is refused: it is not a rotation."""
 DEFAULT_RATE_HZ = 30.0
 DEFAULT_DEPTH_SCALE = 0.001
 
@@ -70,7 +73,7 @@ class FolderSequence(ListedSequence):
                 raise DatasetError(f"mesh '{camera['mesh']}' named in camera.json is missing",
                                    camera_file)
         poses_file = self.root / "poses.csv"
-        images, depths, times, poses, lines = self._read_poses(poses_file)
+        images, depths, times, poses, lines = self._read_poses(poses_file, self.notes)
         intrinsics = self._read_intrinsics(camera, camera_file, images[0])
         if times is None:
             self.timestamps_nominal = True
@@ -82,8 +85,8 @@ class FolderSequence(ListedSequence):
                          depth_invalid=(0,), where=poses_file)
 
     @staticmethod
-    def _read_poses(path: Path) -> tuple[list[str], list[str | None], NDArray[np.float64] | None,
-                                         NDArray[np.float64], list[int]]:
+    def _read_poses(path: Path, notes: list[str]) -> tuple[
+            list[str], list[str | None], NDArray[np.float64] | None, NDArray[np.float64], list[int]]:
         """Images, depths, timestamps (None without the column), poses and line numbers."""
         try:
             with open(path, newline="", encoding="utf-8") as f:
@@ -129,6 +132,8 @@ class FolderSequence(ListedSequence):
         if not images:
             raise DatasetError("no frames (only a header row)", path)
         table = np.asarray(values, dtype=np.float64).reshape(len(values), len(numeric))
+        if pose_columns == QUATERNION_COLUMNS:
+            _check_quaternions(table[:, 3:7], lines, path, notes)
         poses = to_matrix(table[:, : len(pose_columns)]).reshape(-1, 4, 4)
         times = table[:, len(pose_columns)] if "timestamp" in column else None
         return images, depths, times, poses, lines
@@ -171,3 +176,20 @@ class FolderSequence(ListedSequence):
 
     def describe(self) -> dict[str, Any]:
         return {**super().describe(), "nominal_rate_hz": self.rate_hz}
+
+
+def _check_quaternions(quaternions: NDArray[np.float64], lines: list[int], path: Path,
+                       notes: list[str]) -> None:
+    """Refuse rows whose `qx qy qz qw` is far from unit length; note the ones normalised."""
+    norms = np.linalg.norm(quaternions, axis=1)
+    off = np.abs(norms - 1.0)
+    bad = np.flatnonzero(np.isfinite(norms) & (off > QUATERNION_TOLERANCE))
+    if bad.size:
+        i = int(bad[0])
+        raise DatasetError(f"quaternion qx,qy,qz,qw on line {lines[i]} has norm {norms[i]:.4g}, not 1 "
+                           f"(tolerance {QUATERNION_TOLERANCE}; {bad.size} such rows): is the order "
+                           "x y z w and are all four columns there?", path)
+    fixed = np.flatnonzero(off > 1e-3)
+    if fixed.size:
+        notes.append(f"warning: {path.name}: normalised {fixed.size} quaternions whose norm was up to "
+                        f"{float(off.max()):.3g} from 1 (first on line {lines[int(fixed[0])]})")

@@ -15,6 +15,10 @@ from numpy.typing import NDArray
 from epg.errors import DatasetError
 from epg.geometry.camera import Intrinsics
 
+cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+"""OpenCV logs nothing: its WARN or ERROR line on an unreadable image would precede our one-line
+DatasetError (process-wide; every image read goes through this module or after it)."""
+
 
 def read_rgb(path: Path) -> NDArray[np.uint8]:
     """An RGB uint8 image [H, W, 3]; a missing or undecodable file raises DatasetError."""
@@ -148,7 +152,7 @@ class PosedSequence(ABC):
         self.skipped: list[SkippedPose] = []
         self.timestamps_nominal = False
         self.notes: list[str] = []
-        """What the reader chose for the user to see (topics, frames, tolerances)."""
+        """What the reader chose for the user to see (topics, frames, tolerances, warnings)."""
 
     @property
     @abstractmethod

@@ -33,7 +33,8 @@ class NerfSequence(ListedSequence):
 
     NeRF photos carry no time, so timestamps are nominal: frame order at 1 Hz. Poses are in the
     scene's own scale (colmap2nerf rescales them), not metres. Unusable poses are skipped and
-    recorded in `skipped` with source `transforms.json:frames[i]`.
+    recorded in `skipped` with source `transforms.json:frames[i]`. `scale` (metres per unit)
+makes them metric; without it the build warns.
 
     Up is +z by default (`up` argument to change it): colmap2nerf rotates the scene so that the
     mean camera up vector is +z, and the Blender scenes are +z up too. On the instant-ngp fox
@@ -44,7 +45,10 @@ class NerfSequence(ListedSequence):
     format_name: ClassVar[str] = "nerf"
     nominal_rate_hz: ClassVar[float | None] = 1.0
 
-    def __init__(self, root: str | Path, up: Sequence[float] | None = (0.0, 0.0, 1.0)) -> None:
+    def __init__(self, root: str | Path, up: Sequence[float] | None = (0.0, 0.0, 1.0),
+                 scale: float | None = None) -> None:
+        """`scale`: metres per pose unit (NeRF poses are not metric); positions are multiplied
+        by it and the sequence then counts as metric."""
         path = Path(root)
         transforms = path if path.suffix == ".json" else path / "transforms.json"
         super().__init__(transforms.parent)
@@ -69,6 +73,12 @@ class NerfSequence(ListedSequence):
                       for i, f in enumerate(frames)]
         self.distortion = {k: float(d[k]) for k in DISTORTION_KEYS if k in d}
         self._up = None if up is None else normalize_vector(up, "up")
+        if scale is not None and not (math.isfinite(scale) and scale > 0):
+            raise DatasetError(f"scale must be a positive number of metres per unit, got {scale}",
+                               transforms)
+        self.scale = scale
+        if scale is not None:
+            poses[:, :3, 3] *= scale
         self._set_frames(images, opengl_to_opencv(poses), sources,
                          self._nominal_times(np.arange(len(frames))), intrinsics,
                          where=transforms)
@@ -110,4 +120,5 @@ class NerfSequence(ListedSequence):
         return None if self._up is None else self._up.copy()
 
     def describe(self) -> dict[str, Any]:
-        return {**super().describe(), "distortion": self.distortion, "metric": False}
+        return {**super().describe(), "distortion": self.distortion, "metric": self.scale is not None,
+                "scale": self.scale}

@@ -57,16 +57,19 @@ class BuildResult:
 
 def open_datasets(paths: Sequence[str | Path], format: str = "auto", frames: slice | None = None,
                   offsets: Sequence[tuple[float, float, float]] | None = None,
-                  reader_options: ReaderOptions | None = None) -> list[OpenedDataset]:
+                  reader_options: ReaderOptions | None = None,
+                  scale: float | None = None) -> list[OpenedDataset]:
     """Open each dataset (its format detected unless given) as an input of one map;
-    `reader_options` say what to take from ROS bags (topics, frames)."""
+    `reader_options` say what to take from ROS bags (topics, frames); `scale` (metres per pose
+    unit) is for layouts whose poses are not metric (NeRF)."""
     if offsets and len(offsets) != len(paths):
         raise EpgError(f"{len(offsets)} offsets for {len(paths)} datasets")
     opened = []
     for n, raw in enumerate(paths):
         path = Path(raw)
         fmt = detect_format(path) if format == "auto" else format
-        sequence = open_sequence(path, fmt, reader_options)
+        sequence = open_sequence(path, fmt, reader_options,
+                                 **({"scale": scale} if scale is not None else {}))
         offset = tuple(float(v) for v in offsets[n]) if offsets else (0.0, 0.0, 0.0)
         opened.append(OpenedDataset(path, fmt, format == "auto",
                                     SequenceInput(sequence, name=path.name, frames=frames,
@@ -102,17 +105,19 @@ def main(datasets: Sequence[str | Path], output: str | Path, semantic: str | Non
          up: ArrayLike | None = None, scene_cloud: float | None = None, vocab: str | Path | None = None,
          device: str | None = None, batch_size: int = 16, progress: bool = True,
          log: Callable[[str], None] | None = None, info: Callable[[str], None] | None = None,
-         reader_options: ReaderOptions | None = None, **settings: Any) -> BuildResult:
+         reader_options: ReaderOptions | None = None, scale: float | None = None,
+         **settings: Any) -> BuildResult:
     """Build and save the map of `datasets` exactly as `epg build` does.
 
     `settings` are BuildConfig fields or grid cell sizes (`dl`, `dtheta_deg`, `dphi_deg`);
     `scene_cloud` is the voxel (metres) of a scene cloud stored with the map, None for none.
-    `info` receives what was decided before the work starts (formats, grid, encoders), `log`
-    the progress messages of the build.
+    `info` receives what was decided before the work starts (formats, grid, encoders, a
+    warning when poses are not metric and no `scale` says how to make them so), `log` the
+    progress messages of the build.
     """
     say = log or (lambda _m: None)
     tell = info or (lambda _m: None)
-    opened = open_datasets(datasets, format, frames, offsets, reader_options)
+    opened = open_datasets(datasets, format, frames, offsets, reader_options, scale)
     inputs = [d.input for d in opened]
     _, up_source = inputs_up(inputs, up)
     try:
@@ -128,6 +133,11 @@ def main(datasets: Sequence[str | Path], output: str | Path, semantic: str | Non
         for note in seq.notes:
             tell(f"  {note}")
     grid = config.grid
+    for d in opened:
+        if d.input.sequence.describe().get("metric") is False:
+            tell(f"warning: {d.path}: {d.format} poses are in the scene's own units, not metres, "
+                 f"yet the {grid.dl} m cell applies to them as if they were; pass --scale "
+                 "METRES_PER_UNIT (e.g. a known distance in metres / the same distance in the poses)")
     tell(f"grid: dl {grid.dl} m, dtheta {grid.dtheta_deg} deg, dphi {grid.dphi_deg} deg, "
          f"up {tuple(round(v, 4) for v in grid.up)} ({up_source})")
     for modality in ("semantic", "localization"):
