@@ -283,6 +283,6 @@ def _view(search: MapSearch, path: Path, cloud: np.ndarray, nav: Any) -> Path:
     from epg.viz.viewer import export_html
 
     scene = build_scene(search.graph, scores=search.text_scores("cat"), path=nav.route.nodes,
-                        goal=nav.goal.node, points=cloud, max_points=60_000,
+                        goal=nav.goal.node, points=cloud, max_points=60_000, thumbnails=True,
                         title="epg demo", caption="nodes coloured by the 'cat' query")
     return export_html(scene, path)

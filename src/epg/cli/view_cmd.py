@@ -1,8 +1,11 @@
 """`epg view MAP`: look at a map in 3-D, live in the browser or as one offline HTML file.
 
-Draws a frustum per node (coloured by --query similarity, grey without), the edges, a route
-(--route-from X,Y,Z --route-to "TEXT"), the scene cloud (stored in the map, or --cloud) and
-the grid's angular partition. Without --html it serves a live viewer until Ctrl-C; with
+Draws a frustum per node (coloured by --query similarity, else by time along the walk) with
+the node's image inside it (thumbnails within --image-budget; click one in the live viewer to
+see it large), the edges, a route (--route-from X,Y,Z --route-to "TEXT"), the scene cloud
+(stored in the map, or --cloud), a floor grid with its scale and, with --partition, the grid's
+angular partition as a labelled diagram beside the map. The view opens fitted to the map.
+Without --html it serves a live viewer until Ctrl-C; with
 --html it writes a self-contained page that opens offline and exits.
 """
 
@@ -36,7 +39,13 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="scene cloud points drawn at most (200000)")
     p.add_argument("--frustum-size", type=float, metavar="M",
                    help="frustum depth in metres (default: half the grid's dl)")
-    p.add_argument("--no-partition", action="store_true", help="leave out the angular partition sphere")
+    p.add_argument("--partition", action="store_true",
+                   help="draw the angular partition sphere beside the map (a diagram of directions)")
+    p.add_argument("--no-partition", action="store_true", help="leave it out (the default)")
+    p.add_argument("--image-budget", type=float, default=3.0, metavar="MB",
+                   help="node thumbnails drawn in all, megabytes (3; 0 for none)")
+    p.add_argument("--data-root", type=Path, metavar="DIR",
+                   help="where the map's dataset lies now, if it moved (for the node images)")
     p.add_argument("--port", type=int, default=8080, help="live viewer port (8080; the next free one "
                    "when taken)")
     p.add_argument("--host", default="127.0.0.1",
@@ -66,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     if args.frustum_size is not None and not args.frustum_size > 0:
         raise EpgError(f"--frustum-size must be positive, got {args.frustum_size}")
     graph = load_map(args.map)
-    search = MapSearch(graph, device=args.device)
+    search = MapSearch(graph, device=args.device, data_root=args.data_root)
     scores, captions, path, goal = None, [], [], None
     if args.query is not None:
         scores = text_scores(search, args.query)
@@ -87,7 +96,9 @@ def run(args: argparse.Namespace) -> int:
             scores = text_scores(search, query)
     scene = build_scene(graph, scores=scores, path=path, goal=goal, start=args.route_from,
                         points=_cloud_points(args.cloud), max_points=args.max_points,
-                        frustum_scale=args.frustum_size, partition=not args.no_partition,
+                        frustum_scale=args.frustum_size, partition=args.partition and not args.no_partition,
+                        thumbnails=args.image_budget > 0, thumbnail_budget=int(args.image_budget * 1e6),
+                        data_root=None if args.data_root is None else str(args.data_root),
                         title=f"{args.map.name}: {len(graph)} nodes", caption="; ".join(captions))
     from epg.viz.viewer import export_html, serve
 

@@ -97,6 +97,7 @@ class SequenceInput:
 
     sequence: PosedSequence
     name: str = ""
+    """Default: the dataset folder's name, as `epg build` names it."""
     frames: slice | None = None
     offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
@@ -281,7 +282,7 @@ def build_map(inputs: Sequence[SequenceInput], encoders: Mapping[str, Encoder],
     for item, used in zip(inputs, plan.frames_per_sequence):
         desc = item.sequence.describe()
         frames = item.frames or slice(None)
-        sequences.append(desc | {"name": item.name or desc.get("format", ""),
+        sequences.append(desc | {"name": item.name or item.sequence.root.name or desc.get("format", ""),
                                  "offset": [float(v) for v in item.offset],
                                  "frames": [frames.start, frames.stop], "frames_used": used})
     paths = [inputs[int(s)].sequence.frame(int(i)).frame_id

@@ -4,12 +4,16 @@ One description, built once by `build_scene`, so the live viewer (`epg.viz.viewe
 the offline page (`epg.viz.viewer.export_html`) always show the same thing:
 
 - one camera frustum per node (line segments, OpenCV camera axes, a small triangle on the
-  image's top edge), coloured by a per-node score (grey when there is no query);
+  image's top edge), coloured by a per-node score, or without one by time along the walk;
+- the node images as small thumbnails (within a byte budget, so the offline page stays small);
+- a floor grid under the map with a scale (its cell size in metres, a round number);
 - the traversal and spatial edges, an optional path of nodes (highlighted) with its goal;
 - the scene point cloud, subsampled to a point budget and coloured by height;
 - the angular partition of the grid (paper Fig. 3): a sphere with its pitch-ring and yaw-cell
   boundaries and the cell centres, coloured by how many nodes look into each cell, placed
-  beside the map.
+  beside the map and labelled; off by default (it is a diagram of directions, not a place).
+
+The initial camera fits the map (nodes and cloud, not the diagram) in the view.
 
 World units are metres; `up` is the map's gravity up.
 """
@@ -45,6 +49,15 @@ SCORE_COLORMAP = "turbo"
 """Dark blue (low) to red (high): both ends stay visible on viser's white background."""
 SCORE_RANGE = (0.05, 0.95)
 """Part of the colormap used, leaving out its darkest and palest ends."""
+TIME_COLORMAP = "viridis"
+TIME_RANGE = (0.0, 0.9)
+"""Without a query, frustums go from purple (start of the walk) to yellow-green (end)."""
+THUMBNAIL_BUDGET_BYTES = 3_000_000
+"""Encoded node thumbnails the scene may carry in all (the offline page embeds them)."""
+THUMBNAIL_WIDTHS = (128, 96, 64, 48)
+"""Thumbnail widths tried, largest first, until every node fits the budget (then fewer nodes)."""
+VIEW_FOV_DEG = 50.0
+"""Vertical field of view of the initial camera."""
 HEIGHT_COLORMAP = "bone"
 HEIGHT_RANGE = (0.45, 0.92)
 """The cloud is a muted blue-grey ramp by height, so the score colours stand out on it."""
@@ -73,6 +86,118 @@ def score_colors(scores: ArrayLike | None, n: int) -> NDArray[np.uint8]:
     if scores is None:
         return np.tile(np.array(NO_SCORE_RGB, np.uint8), (n, 1))
     return colormap_rgb(normalize_scores(scores), SCORE_COLORMAP, SCORE_RANGE)
+
+
+def time_order(graph: EmbeddingPoseGraph) -> NDArray[np.float64]:
+    """[N] each node's place along the walk in [0, 1] (sequences one after the other, each in
+    time order)."""
+    n = len(graph)
+    if n < 2:
+        return np.zeros(n)
+    order = np.lexsort((np.asarray(graph.timestamps), np.asarray(graph.sequence)))
+    rank = np.empty(n)
+    rank[order] = np.arange(n)
+    return rank / (n - 1)
+
+
+def time_colors(graph: EmbeddingPoseGraph) -> NDArray[np.uint8]:
+    """[N, 3] frustum colours by time along the walk (TIME_COLORMAP)."""
+    return colormap_rgb(time_order(graph), TIME_COLORMAP, TIME_RANGE)
+
+
+def nice_step(length: float, cells: int = 10) -> float:
+    """A round cell size (1, 2 or 5 x 10^k metres) that cuts `length` into about `cells`."""
+    raw = max(length, 1e-6) / cells
+    power = 10.0 ** math.floor(math.log10(raw))
+    return float(next(m * power for m in (1.0, 2.0, 5.0, 10.0) if m * power >= raw))
+
+
+@dataclass
+class FloorGrid:
+    """A square grid on the floor plane under the map (normal = up)."""
+
+    centre: NDArray[np.float64]
+    size: float
+    """Side length in metres."""
+    cell: float
+    """Cell size in metres (the scale)."""
+    wxyz: NDArray[np.float64]
+    """Rotation taking the grid's xy plane to the horizontal plane (z to up, x to e1)."""
+
+
+def floor_grid(positions: NDArray[np.float64], cloud: NDArray[np.float32], up: NDArray[np.float64]
+               ) -> FloorGrid:
+    """The grid under the map: at the lowest node or the cloud's floor (1st percentile of its
+    heights), centred under nodes and cloud bulk, a round number of round cells wide."""
+    from scipy.spatial.transform import Rotation
+
+    e1, e2 = horizontal_basis(up)
+    p = positions.reshape(-1, 3)
+    c = cloud.reshape(-1, 3).astype(np.float64)
+
+    def span(axis: NDArray[np.float64]) -> tuple[float, float]:
+        values = [p @ axis] + ([np.percentile(c @ axis, [1, 99])] if len(c) else [])
+        joined = np.concatenate(values)
+        return float(joined.min()), float(joined.max())
+
+    (a0, a1), (b0, b1) = span(e1), span(e2)
+    heights = ([float((p @ up).min())] if len(p) else []) + (
+        [float(np.percentile(c @ up, 1))] if len(c) else [])
+    height = min(heights or [0.0])
+    width = max(a1 - a0, b1 - b0, 1.0) * 1.3
+    cell = nice_step(width)
+    size = cell * math.ceil(width / cell)
+    centre = (a0 + a1) / 2 * e1 + (b0 + b1) / 2 * e2 + height * up
+    x, y, z, w = Rotation.from_matrix(np.stack([e1, e2, up], axis=1)).as_quat()
+    return FloorGrid(centre, float(size), cell, np.array([w, x, y, z]))
+
+
+@dataclass
+class Thumbnails:
+    """Small JPEGs of node images for the viewers (node -> RGB array), within a byte budget."""
+
+    images: dict[int, NDArray[np.uint8]]
+    width: int
+    nbytes: int
+
+
+def node_thumbnails(graph: EmbeddingPoseGraph, budget_bytes: int = THUMBNAIL_BUDGET_BYTES,
+                    data_root: str | None = None, jpeg_quality: int = 70) -> Thumbnails:
+    """Thumbnails of the nodes' images (those that can be read), as large as `budget_bytes`
+    allows for all of them; when even the smallest width does not fit, evenly spaced nodes."""
+    import cv2
+
+    from epg.viz.sheet import read_image_or_none
+
+    n = len(graph)
+    full: dict[int, NDArray[np.uint8]] = {}
+    for node in range(n):
+        image = read_image_or_none(graph.image_path(node, data_root))
+        if image is not None:
+            w = THUMBNAIL_WIDTHS[0]
+            full[node] = cv2.resize(image, (w, max(1, round(image.shape[0] * w / image.shape[1]))),
+                                    interpolation=cv2.INTER_AREA)
+    if not full or budget_bytes <= 0:
+        return Thumbnails({}, 0, 0)
+
+    def encoded_size(image: NDArray[np.uint8], width: int) -> int:
+        small = cv2.resize(image, (width, max(1, round(image.shape[0] * width / image.shape[1]))),
+                           interpolation=cv2.INTER_AREA)
+        return len(cv2.imencode(".jpg", small, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])[1])
+
+    sample = list(full)[:: max(1, len(full) // 20)]
+    for width in THUMBNAIL_WIDTHS:
+        per_image = float(np.mean([encoded_size(full[i], width) for i in sample])) * 4 / 3
+        if per_image * len(full) <= budget_bytes or width == THUMBNAIL_WIDTHS[-1]:
+            break
+    keep = list(full)
+    count = int(budget_bytes // max(per_image, 1.0))
+    if count < len(keep):
+        keep = [keep[int(i)] for i in np.unique(np.linspace(0, len(keep) - 1, max(count, 1)).astype(int))]
+    images = {node: cv2.resize(full[node], (width, max(1, round(full[node].shape[0] * width
+                                                                    / full[node].shape[1]))),
+                               interpolation=cv2.INTER_AREA) for node in keep}
+    return Thumbnails(images, width, int(per_image * len(images)))
 
 
 def frustum_unit_segments(poses: ArrayLike, intrinsics: Sequence[Intrinsics]) -> NDArray[np.float32]:
@@ -248,6 +373,10 @@ class Scene3D:
     point_size: float = 0.02
     """Metres."""
     partition: PartitionSphere | None = None
+    floor: FloorGrid | None = None
+    thumbnails: Thumbnails | None = None
+    color_meaning: str = "time"
+    """`score` (the colours show `scores`) or `time` (time along the walk)."""
     title: str = ""
     caption: str = ""
     """One line on what the colours mean (query, score range)."""
@@ -267,10 +396,15 @@ class Scene3D:
         c = self.node_colors if node_colors is None else node_colors
         return np.repeat(c[:, None, None, :], FRUSTUM_SEGMENTS, axis=1).repeat(2, axis=2).reshape(-1, 2, 3)
 
-    def bounds(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Axis-aligned box around nodes, cloud and partition sphere."""
-        parts = [self.positions.reshape(-1, 3), self.points.reshape(-1, 3).astype(np.float64)]
-        if self.partition is not None:
+    def bounds(self, partition: bool = False) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Axis-aligned box around the map: nodes, start and the cloud's bulk (1st to 99th
+        percentile, so stray points do not shrink the map); with `partition`, the sphere too."""
+        parts = [self.positions.reshape(-1, 3)]
+        if len(self.points) >= 100:
+            parts.append(np.percentile(self.points.astype(np.float64), [1, 99], axis=0))
+        elif len(self.points):
+            parts.append(self.points.astype(np.float64))
+        if partition and self.partition is not None:
             c, r = self.partition.centre, self.partition.radius
             parts += [np.stack([c - 1.25 * r, c + 1.25 * r])]
         if self.start is not None:
@@ -278,14 +412,16 @@ class Scene3D:
         allp = np.concatenate([p for p in parts if len(p)] or [np.zeros((1, 3))])
         return allp.min(axis=0), allp.max(axis=0)
 
-    def camera_view(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """(eye, target) of an oblique overview: from above one corner, looking at the middle."""
+    def camera_view(self, fov_deg: float = VIEW_FOV_DEG) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(eye, target) of an oblique overview that fits the map's bounding sphere in a view
+        of `fov_deg`: from above one side, looking down about 40 degrees at the middle."""
         lo, hi = self.bounds()
         target = (lo + hi) / 2
-        size = max(float(np.linalg.norm(hi - lo)), 1.0)
+        radius = max(float(np.linalg.norm(hi - lo)) / 2, 0.5)
+        distance = 1.05 * radius / math.sin(math.radians(fov_deg) / 2)
         e1, e2 = horizontal_basis(self.up)
-        eye = target + size * (0.5 * self.up - 0.2 * e1 - 0.55 * e2)
-        return eye, target
+        direction = 0.65 * self.up - 0.25 * e1 - 0.72 * e2
+        return target + distance * direction / np.linalg.norm(direction), target
 
 
 def _segments_between(positions: NDArray[np.float64], pairs: NDArray[np.int64]) -> NDArray[np.float32]:
@@ -297,11 +433,14 @@ def _segments_between(positions: NDArray[np.float64], pairs: NDArray[np.int64]) 
 def build_scene(graph: EmbeddingPoseGraph, scores: ArrayLike | None = None, path: Sequence[int] = (),
                 goal: int | None = None, start: ArrayLike | None = None,
                 points: ArrayLike | None = None, max_points: int = DEFAULT_MAX_POINTS,
-                frustum_scale: float | None = None, partition: bool = True, title: str = "",
-                caption: str = "", seed: int = 0) -> Scene3D:
-    """The scene of `graph`: frustums coloured by `scores` ([N], e.g. text-query similarity),
-    edges, `path` (node indices, e.g. a navigation route) ending at `goal`, the robot's `start`
-    position, and `points` (default: the map's stored `scene_points`, if any).
+                frustum_scale: float | None = None, partition: bool = False, title: str = "",
+                caption: str = "", seed: int = 0, thumbnails: bool = False,
+                thumbnail_budget: int = THUMBNAIL_BUDGET_BYTES, data_root: str | None = None) -> Scene3D:
+    """The scene of `graph`: frustums coloured by `scores` ([N], e.g. text-query similarity;
+    without them by time along the walk), edges, `path` (node indices, e.g. a navigation route)
+    ending at `goal`, the robot's `start` position, `points` (default: the map's stored
+    `scene_points`, if any), a floor grid, with `thumbnails` the node images (within
+    `thumbnail_budget` bytes) and with `partition` the angular partition diagram.
     """
     n = len(graph)
     up = np.asarray(graph.grid.up, dtype=np.float64)
@@ -335,11 +474,15 @@ def build_scene(graph: EmbeddingPoseGraph, scores: ArrayLike | None = None, path
     return Scene3D(
         up=up, positions=positions, frustum_unit=frustum_unit_segments(graph.poses, _node_intrinsics(graph)),
         frustum_scale=float(frustum_scale) if frustum_scale else 0.5 * graph.grid.dl,
-        node_colors=score_colors(score_array, n), scores=score_array, edges=edges, path=path,
+        node_colors=score_colors(score_array, n) if score_array is not None else time_colors(graph),
+        scores=score_array, color_meaning="score" if score_array is not None else "time",
+        edges=edges, path=path,
         path_segments=_segments_between(positions, pairs), goal=goal,
         start=None if start is None else np.asarray(start, dtype=np.float64).reshape(3),
         points=cloud, point_colors=height_colors(cloud, up),
         point_size=point_size_for(cloud, up), partition=sphere,
+        floor=floor_grid(positions, cloud, up) if n or len(cloud) else None,
+        thumbnails=node_thumbnails(graph, thumbnail_budget, data_root) if thumbnails else None,
         title=title or f"EPG: {n} nodes", caption=caption)
 
 

@@ -29,7 +29,11 @@ from epg.viz.scene3d import (
     GOAL_RGB,
     PATH_RGB,
     START_RGB,
+    TIME_COLORMAP,
+    TIME_RANGE,
+    VIEW_FOV_DEG,
     Scene3D,
+    colormap_rgb,
     score_colors,
     text_scores,
 )
@@ -52,7 +56,10 @@ class SceneHandles:
     frustums: Any
     goal: Any | None = None
     layers: dict[str, list[Any]] = field(default_factory=dict)
-    """Layer name (`cloud`, `edges`, `partition`) -> its scene nodes, for visibility toggles."""
+    """Layer name (`cloud`, `edges`, `partition`, `floor`, `images`) -> its scene nodes, for
+    visibility toggles."""
+    images: dict[int, Any] = field(default_factory=dict)
+    """Node -> its thumbnail frustum (clickable in the live viewer)."""
 
 
 def _viser() -> Any:
@@ -81,14 +88,26 @@ def populate(server: viser.ViserServer, scene: Scene3D) -> SceneHandles:
     s = server.scene
     ux, uy, uz = (float(v) for v in scene.up)
     s.set_up_direction((ux, uy, uz))
-    eye, target = scene.camera_view()
-    lo, hi = scene.bounds()
+    eye, target = scene.camera_view(VIEW_FOV_DEG)
+    lo, hi = scene.bounds(partition=True)
     size = max(float(np.linalg.norm(hi - lo)), 1.0)
+    server.initial_camera.fov = float(np.radians(VIEW_FOV_DEG))
     server.initial_camera.position = tuple(eye)
     server.initial_camera.look_at = tuple(target)
+    server.initial_camera.up = (ux, uy, uz)
     server.initial_camera.near = 0.001 * size
     server.initial_camera.far = 20.0 * size
-    layers: dict[str, list[Any]] = {"cloud": [], "edges": [], "partition": []}
+    layers: dict[str, list[Any]] = {"cloud": [], "edges": [], "partition": [], "floor": [], "images": []}
+    if scene.floor is not None:
+        f = scene.floor
+        layers["floor"] += [
+            s.add_grid("/floor", width=f.size, height=f.size, plane="xy", cell_size=f.cell,
+                       section_size=f.cell * 5, cell_color=(215, 215, 215), section_color=(160, 160, 160),
+                       wxyz=tuple(f.wxyz), position=tuple(f.centre), shadow_opacity=0.0),
+            s.add_label("/labels/floor", f"floor grid: {f.cell:g} m cells",
+                        position=tuple(f.centre + 0.5 * f.size * _floor_axis(scene, 0)
+                                       + 0.5 * f.size * _floor_axis(scene, 1))),
+        ]
     if len(scene.points):
         layers["cloud"].append(s.add_point_cloud(
             "/cloud", points=scene.points, colors=scene.point_colors, point_size=scene.point_size,
@@ -101,6 +120,7 @@ def populate(server: viser.ViserServer, scene: Scene3D) -> SceneHandles:
     handles = SceneHandles(frustums=s.add_line_segments(
         "/frustums", points=scene.frustums(), colors=scene.frustum_colors(), thickness=FRUSTUM_PX,
         thickness_units="screen"), layers=layers)
+    handles.images = _add_thumbnails(s, scene, layers["images"])
     if len(scene.path_segments):
         s.add_line_segments("/path", points=scene.path_segments, colors=PATH_RGB, thickness=PATH_PX,
                             thickness_units="screen")
@@ -138,6 +158,41 @@ def populate(server: viser.ViserServer, scene: Scene3D) -> SceneHandles:
     return handles
 
 
+def _floor_axis(scene: Scene3D, i: int) -> np.ndarray:
+    from epg.geometry.poses import horizontal_basis
+
+    return horizontal_basis(scene.up)[i]
+
+
+def _add_thumbnails(s: Any, scene: Scene3D, layer: list[Any]) -> dict[int, Any]:
+    """Each thumbnail inside its node's frustum (viser camera frustums, OpenCV axes)."""
+    from scipy.spatial.transform import Rotation
+
+    out: dict[int, Any] = {}
+    if scene.thumbnails is None or not scene.thumbnails.images:
+        return out
+    for node, image in scene.thumbnails.images.items():
+        seg = scene.frustum_unit[node]
+        corners = seg[4:8, 0]
+        width = float(np.linalg.norm(corners[1] - corners[0]))
+        height = float(np.linalg.norm(corners[2] - corners[1]))
+        direction = corners.mean(axis=0)
+        x = (corners[1] - corners[0]) / max(width, 1e-9)
+        z = direction / max(float(np.linalg.norm(direction)), 1e-9)
+        y = np.cross(z, x)
+        T = np.stack([x, y, z], axis=1)
+        qx, qy, qz, qw = Rotation.from_matrix(T).as_quat()
+        fov = 2.0 * float(np.arctan2(height / 2, float(np.linalg.norm(direction))))
+        color = tuple(int(c) for c in scene.node_colors[node])
+        handle = s.add_camera_frustum(
+            f"/images/{node}", fov=fov, aspect=width / max(height, 1e-9), scale=scene.frustum_scale * 0.9,
+            color=color, image=image, format="jpeg", jpeg_quality=70, thickness=0.001,
+            wxyz=(qw, qx, qy, qz), position=tuple(scene.positions[node]))
+        layer.append(handle)
+        out[int(node)] = handle
+    return out
+
+
 def _css_rgb(rgb: Any) -> str:
     return f"rgb({int(rgb[0])},{int(rgb[1])},{int(rgb[2])})"
 
@@ -153,7 +208,17 @@ def legend_html(scene: Scene3D) -> str:
                     f'<span style="display:inline-block;width:90px;height:10px;vertical-align:middle;'
                     f'background:linear-gradient(to right,{stops})"></span> {scene.scores.max():.3f}')
     else:
-        rows.append(f'frustums: <span style="color:{_css_rgb(score_colors(None, 1)[0])}">■</span> nodes')
+        stops = ",".join(_css_rgb(c) for c in colormap_rgb(np.linspace(0, 1, 9), TIME_COLORMAP, TIME_RANGE))
+        rows.append(f'frustums: time along the walk, start <span style="display:inline-block;width:90px;'
+                    f'height:10px;vertical-align:middle;background:linear-gradient(to right,{stops})">'
+                    "</span> end")
+    if scene.floor is not None:
+        rows.append(f"floor grid: {scene.floor.cell:g} m cells (bold lines every {5 * scene.floor.cell:g} m)")
+    if scene.thumbnails is not None and scene.thumbnails.images:
+        rows.append(f"node images: {len(scene.thumbnails.images)} of {scene.num_nodes} nodes, inside their "
+                    "frustums (zoom in; click one in the live viewer to see it large)")
+    if scene.partition is not None:
+        rows.append("angular partition: a diagram of viewing directions beside the map, not a place")
     marks = [("path", PATH_RGB, bool(len(scene.path_segments))), ("goal", GOAL_RGB, scene.goal is not None),
              ("start", START_RGB, scene.start is not None),
              ("traversal edges", EDGE_RGB["traversal"], bool(len(scene.edges.get("traversal", [])))),
@@ -211,6 +276,7 @@ class LiveViewer:
         self.handles = populate(server, scene)
         self.query_problem = text_query_problem(search)
         self._lock = threading.Lock()
+        self.shown_node: int | None = None
         self._add_controls()
 
     @property
@@ -242,6 +308,29 @@ class LiveViewer:
                 [f'"{text}": scores {scores.min():.3f} .. {scores.max():.3f}', ""]
                 + [f"{i + 1}. node {n} score {v:.3f}" for i, (n, v) in enumerate(top)])
             return top
+
+    def show_node(self, node: int) -> None:
+        """Show node `node`'s image (full size when the dataset is at hand) in the side panel."""
+        image = None
+        if self.search is not None:
+            from epg.viz.sheet import read_image_or_none
+
+            image = read_image_or_none(self.search.image_path(node))
+        if image is None and self.scene.thumbnails is not None:
+            image = self.scene.thumbnails.images.get(node)
+        x, y, z = self.scene.positions[node]
+        self._node_text.content = f"**node {node}** at ({x:.2f}, {y:.2f}, {z:.2f})" + (
+            "" if image is not None else ": image not found")
+        if image is not None:
+            self._node_image.image = image
+            self._node_image.visible = True
+        self.shown_node = node
+
+    def _on_image_click(self, node: int) -> Any:
+        def callback(_: Any) -> None:
+            self.show_node(node)
+
+        return callback
 
     def show_layer(self, name: str, visible: bool) -> None:
         """Show or hide a layer (`cloud`, `edges`, `partition`)."""
@@ -277,6 +366,12 @@ class LiveViewer:
             if nodes:
                 box = gui.add_checkbox(f"show {name}", initial_value=True)
                 box.on_update(self._layer_toggle(name, box))
+        self._node_text = gui.add_markdown("click a node's image (inside its frustum) to see it here"
+                                           if self.handles.images else "")
+        self._node_image = gui.add_image(np.full((2, 2, 3), 255, np.uint8), label="node image",
+                                         visible=False)
+        for node, handle in self.handles.images.items():
+            handle.on_click(self._on_image_click(node))
         if self.query_problem is not None:
             gui.add_markdown(f"text queries unavailable: {self.query_problem}")
             self._results = gui.add_markdown("")
