@@ -2,7 +2,7 @@
 
 On 7-Scenes RedKitchen when $EPG_DATA has it (the README's own dataset), otherwise on a small
 generated world (the `small_world` fixture) with the README's dataset paths replaced by the
-world's. A block opts out with a marker comment on the line before its fence, giving a reason:
+world's; EPG_README_WORLD=1 picks the world even when RedKitchen is there (faster). A block opts out with a marker comment on the line before its fence, giving a reason:
 
     <!-- readme-test: skip (needs a Ray cluster) -->
 
@@ -21,9 +21,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from conftest import REPO_ROOT, data_root
 
 import epg
-from conftest import REPO_ROOT, data_root
 
 README = REPO_ROOT / "README.md"
 RUN_LANGUAGES = ("bash", "python")
@@ -109,7 +109,8 @@ class Outcome:
 def readme_run(tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest
                ) -> dict[str, Outcome]:
     """Run every README block in order in one temporary folder; outcomes by block id."""
-    world = None if (data_root() / "7scenes-redkitchen").is_dir() else request.getfixturevalue("small_world")
+    on_redkitchen = (data_root() / "7scenes-redkitchen").is_dir() and not os.environ.get("EPG_README_WORLD")
+    world = None if on_redkitchen else request.getfixturevalue("small_world")
     table = substitutions(world)
     cwd = tmp_path_factory.mktemp("readme")
     src = str(Path(epg.__file__).resolve().parents[1])

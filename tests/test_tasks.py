@@ -154,7 +154,8 @@ class TestQuery:
         assert hits[0].node == 1
         assert hits[0].position == (3.0, 0.0, 1.0) and hits[0].yaw_deg == pytest.approx(90)
         assert hits[0].frame == "1.png" and hits[0].score > hits[1].score
-        assert set(hits[0].to_json()) == {"node", "score", "position", "yaw_deg", "pitch_deg", "frame"}
+        assert set(hits[0].to_json()) == {"node", "score", "position", "yaw_deg", "pitch_deg", "frame",
+                                          "image", "relevance"}
 
     def test_missing_embedding_is_a_clear_error(self) -> None:
         graph = make_map([[0, 0, 1]], [[0, 5, 1]], ["sofa"])
@@ -216,7 +217,8 @@ class TestNavigation:
             assert (min(a, b), max(a, b)) in neighbours
         assert nav.route.length_m == pytest.approx(2.0, abs=1e-5)
         out = nav.to_json()
-        assert out["waypoints"][0]["node"] == 0 and out["length_m"] == pytest.approx(2.0, abs=1e-5)
+        assert out["waypoints"][0]["node"] is None and out["waypoints"][1]["node"] == 0
+        assert out["length_m"] == pytest.approx(2.1, abs=1e-5) and out["graph_length_m"] == pytest.approx(2.0)
 
     def test_unreachable_goal_is_reported_with_an_alternative(self) -> None:
         graph = self.corridor(gap=True)

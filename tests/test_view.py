@@ -24,20 +24,23 @@ from epg.geometry.grid import AngularPartition, Grid, GridConfig
 from epg.geometry.poses import look_at
 from epg.graph.edges import build_edges
 from epg.graph.epg import EDGE_KINDS, EmbeddingPoseGraph
-from epg.graph.storage import save_map
+from epg.graph.storage import load_map, save_map
 from epg.tasks.navigate import navigate
 from epg.tasks.query import MapSearch
 from epg.viz.scene3d import (
     ARC_STEPS_PER_TURN,
     FRUSTUM_SEGMENTS,
-    NO_SCORE_RGB,
     SCORE_COLORMAP,
     SCORE_RANGE,
+    THUMBNAIL_WIDTHS,
     build_scene,
     colormap_rgb,
+    nice_step,
+    node_thumbnails,
     partition_sphere,
     score_colors,
     text_scores,
+    time_colors,
 )
 from epg.viz.viewer import export_html, serve, text_query_problem
 
@@ -162,10 +165,14 @@ class TestScene:
         np.testing.assert_allclose(double, 2 * (seg - graph.positions[:, None, None]), atol=1e-5)
         assert build_scene(graph).frustum_scale == pytest.approx(0.5 * graph.grid.dl)
 
-    def test_colours_follow_scores_and_are_grey_without(self) -> None:
+    def test_colours_follow_scores_and_time_without(self) -> None:
         graph = room_map()
         plain = build_scene(graph)
-        assert plain.scores is None and (plain.node_colors == NO_SCORE_RGB).all()
+        assert plain.scores is None and plain.color_meaning == "time"
+        np.testing.assert_array_equal(plain.node_colors, time_colors(graph))
+        order = np.lexsort((graph.timestamps, graph.sequence))
+        first, last = plain.node_colors[order[0]].astype(int), plain.node_colors[order[-1]].astype(int)
+        assert first[2] > first[1] and last[1] > last[2]
         scores = np.linspace(-1, 1, len(graph))[::-1].copy()
         scene = build_scene(graph, scores=scores)
         expect = colormap_rgb((scores + 1) / 2, SCORE_COLORMAP, SCORE_RANGE)
@@ -198,11 +205,59 @@ class TestScene:
 
     def test_partition_placed_beside_the_map(self) -> None:
         graph = room_map()
-        scene = build_scene(graph)
+        assert build_scene(graph).partition is None
+        scene = build_scene(graph, partition=True)
         assert scene.partition is not None
         p = scene.partition
         assert p.centre[0] - p.radius > max(graph.positions[:, 0].max(), scene.points[:, 0].max())
         assert build_scene(graph, partition=False).partition is None
+
+    def test_camera_fits_the_map_not_the_diagram(self) -> None:
+        graph = room_map()
+        scene = build_scene(graph, partition=True)
+        lo, hi = scene.bounds()
+        assert scene.partition is not None and hi[0] < scene.partition.centre[0]
+        eye, target = scene.camera_view(50.0)
+        radius = np.linalg.norm(hi - lo) / 2
+        distance = np.linalg.norm(eye - target)
+        assert radius / np.sin(np.radians(25)) <= distance <= 1.2 * radius / np.sin(np.radians(25))
+        assert (eye - target) @ scene.up > 0
+
+    def test_floor_grid_has_a_round_scale_under_the_map(self) -> None:
+        graph = room_map()
+        scene = build_scene(graph)
+        floor = scene.floor
+        assert floor is not None and floor.cell in (0.5, 1.0, 2.0)
+        lowest = min(graph.positions[:, 2].min(), np.percentile(scene.points[:, 2], 1))
+        assert floor.centre[2] <= lowest + 1e-6
+        cells = floor.size / floor.cell
+        assert floor.size >= np.ptp(graph.positions[:, 0]) and cells == pytest.approx(round(cells))
+        assert [nice_step(x) for x in (3.0, 7.0, 14.0, 0.3)] == pytest.approx([0.5, 1.0, 2.0, 0.05])
+
+    def test_thumbnails_fit_the_budget(self, tmp_path: Path) -> None:
+        from test_cli_build import write_folder_dataset
+
+        from epg.cli.main import main as cli
+
+        data = write_folder_dataset(tmp_path / "d", n=120)
+        assert cli(["build", str(data), "-o", str(tmp_path / "m.epg"), "--quiet"]) == 0
+        graph = load_map(tmp_path / "m.epg")
+        every = node_thumbnails(graph, budget_bytes=10_000_000)
+        assert len(every.images) == len(graph) and every.width == THUMBNAIL_WIDTHS[0]
+        tight = node_thumbnails(graph, budget_bytes=2500)
+        assert 0 < len(tight.images) < len(graph) and tight.width == THUMBNAIL_WIDTHS[-1]
+        assert node_thumbnails(room_map()).images == {}
+        scene = build_scene(graph, thumbnails=True)
+        page = export_html(scene, tmp_path / "v.html").read_text(encoding="utf-8")
+        assert "node images: " in page and "floor grid: " in page and "time along the walk" in page
+        viewer = serve(scene, port=0, host="127.0.0.1", search=MapSearch(graph))
+        try:
+            assert set(viewer.handles.images) == set(scene.thumbnails.images)
+            viewer.show_node(1)
+            assert viewer.shown_node == 1 and viewer._node_image.visible
+            assert np.asarray(viewer._node_image.image).shape == (48, 64, 3)
+        finally:
+            viewer.stop()
 
     def test_cloud_is_subsampled_and_coloured_by_height(self) -> None:
         graph = room_map()
@@ -299,6 +354,7 @@ class TestLiveViewer:
             np.testing.assert_allclose(np.asarray(viewer.handles.frustums.points), scene.frustums(1.0))
             viewer.show_layer("cloud", False)
             assert not viewer.handles.layers["cloud"][0].visible
+            assert viewer.handles.layers["floor"]
         finally:
             viewer.stop()
 
