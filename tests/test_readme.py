@@ -2,12 +2,13 @@
 
 On 7-Scenes RedKitchen when $EPG_DATA has it (the README's own dataset), otherwise on a small
 generated world (the `small_world` fixture) with the README's dataset paths replaced by the
-world's; EPG_README_WORLD=1 picks the world even when RedKitchen is there (faster). A block opts out with a marker comment on the line before its fence, giving a reason:
+world's; EPG_README_WORLD=1 picks the world even when RedKitchen is there (faster). A block
+opts out with a marker comment on the line before its fence, giving a reason:
 
     <!-- readme-test: skip (needs a Ray cluster) -->
 
 Blocks in other languages (json, csv, text...) are documentation and are not run. The Python
-snippet must write the same map, byte for byte, as the `epg build` command beside it.
+snippet must write the same map, byte for byte, as the first block's `epg build`.
 """
 
 from __future__ import annotations

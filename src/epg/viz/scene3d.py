@@ -169,21 +169,21 @@ def node_thumbnails(graph: EmbeddingPoseGraph, budget_bytes: int = THUMBNAIL_BUD
 
     from epg.viz.sheet import read_image_or_none
 
+    def resized(image: NDArray[np.uint8], width: int) -> NDArray[np.uint8]:
+        height = max(1, round(image.shape[0] * width / image.shape[1]))
+        return np.asarray(cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA), np.uint8)
+
     n = len(graph)
     full: dict[int, NDArray[np.uint8]] = {}
     for node in range(n):
         image = read_image_or_none(graph.image_path(node, data_root))
         if image is not None:
-            w = THUMBNAIL_WIDTHS[0]
-            full[node] = cv2.resize(image, (w, max(1, round(image.shape[0] * w / image.shape[1]))),
-                                    interpolation=cv2.INTER_AREA)
+            full[node] = resized(image, THUMBNAIL_WIDTHS[0])
     if not full or budget_bytes <= 0:
         return Thumbnails({}, 0, 0)
 
     def encoded_size(image: NDArray[np.uint8], width: int) -> int:
-        small = cv2.resize(image, (width, max(1, round(image.shape[0] * width / image.shape[1]))),
-                           interpolation=cv2.INTER_AREA)
-        return len(cv2.imencode(".jpg", small, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])[1])
+        return len(cv2.imencode(".jpg", resized(image, width), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])[1])
 
     sample = list(full)[:: max(1, len(full) // 20)]
     for width in THUMBNAIL_WIDTHS:
@@ -194,9 +194,7 @@ def node_thumbnails(graph: EmbeddingPoseGraph, budget_bytes: int = THUMBNAIL_BUD
     count = int(budget_bytes // max(per_image, 1.0))
     if count < len(keep):
         keep = [keep[int(i)] for i in np.unique(np.linspace(0, len(keep) - 1, max(count, 1)).astype(int))]
-    images = {node: cv2.resize(full[node], (width, max(1, round(full[node].shape[0] * width
-                                                                    / full[node].shape[1]))),
-                               interpolation=cv2.INTER_AREA) for node in keep}
+    images = {node: resized(full[node], width) for node in keep}
     return Thumbnails(images, width, int(per_image * len(images)))
 
 
