@@ -124,6 +124,19 @@ def folder_map(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     return data, out
 
 
+def test_build_map_defaults_equal_the_command(folder_map: tuple[Path, Path], tmp_path: Path) -> None:
+    """What the README's first hour relies on: the library call with its defaults (the dataset's
+    up vector and folder name) writes the bytes `epg build` writes."""
+    from epg.data.detect import open_sequence
+    from epg.graph.storage import save_map
+    from epg.mapping.builder import SequenceInput, build_map
+
+    data, cli_map = folder_map
+    graph, _ = build_map([SequenceInput(open_sequence(data))],
+                         {"localization": create_encoder("color-histogram")}, progress=False)
+    assert save_map(graph, tmp_path / "py.epg").read_bytes() == cli_map.read_bytes()
+
+
 class TestDatasetFrames:
     def test_query_and_locate_take_a_dataset_frame(self, folder_map: tuple[Path, Path],
                                                    capsys: pytest.CaptureFixture[str]) -> None:

@@ -180,16 +180,17 @@ class FolderSequence(ListedSequence):
 
 def _check_quaternions(quaternions: NDArray[np.float64], lines: list[int], path: Path,
                        notes: list[str]) -> None:
-    """Refuse rows whose `qx qy qz qw` is far from unit length; note the ones normalised."""
+    """Refuse rows whose `qx qy qz qw` is far from unit length; note the ones normalised. An
+    all-zero (or non-finite) quaternion stays an unusable pose, skipped and counted."""
     norms = np.linalg.norm(quaternions, axis=1)
     off = np.abs(norms - 1.0)
-    bad = np.flatnonzero(np.isfinite(norms) & (off > QUATERNION_TOLERANCE))
+    bad = np.flatnonzero(np.isfinite(norms) & (norms > 1e-9) & (off > QUATERNION_TOLERANCE))
     if bad.size:
         i = int(bad[0])
         raise DatasetError(f"quaternion qx,qy,qz,qw on line {lines[i]} has norm {norms[i]:.4g}, not 1 "
                            f"(tolerance {QUATERNION_TOLERANCE}; {bad.size} such rows): is the order "
                            "x y z w and are all four columns there?", path)
-    fixed = np.flatnonzero(off > 1e-3)
+    fixed = np.flatnonzero(np.isfinite(norms) & (norms > 1e-9) & (off > 1e-3))
     if fixed.size:
-        notes.append(f"warning: {path.name}: normalised {fixed.size} quaternions whose norm was up to "
-                        f"{float(off.max()):.3g} from 1 (first on line {lines[int(fixed[0])]})")
+        notes.append(f"warning: {path.name}: normalised {fixed.size} quaternions whose norm was up "
+                     f"to {float(off[fixed].max()):.3g} from 1 (first on line {lines[int(fixed[0])]})")
