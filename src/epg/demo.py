@@ -184,12 +184,13 @@ def run_demo(out_dir: str | Path = "epg-demo", progress: bool = True,
     report.paragraph(
         f"Goal: node {nav.goal.node}, a pose walk 1 really visited "
         f"({_share(labels, walk1, nav.goal, ASK[1])}). "
-        + (f"Route: {len(nav.waypoints)} waypoints along the graph, {nav.route.length_m:.1f} m."
+        + (f"Route: {len(nav.waypoints)} waypoints along the graph, {nav.length_m:.1f} m "
+           f"({nav.start_leg_m:.1f} m from the start to the graph)."
            if nav.route.reachable else "Unreachable from the start."))
     report.figures([(file_data_uri(plot, "image/png"), "top-down: nodes, edges, route, goal")], wide=True)
     report.figures([(_thumb(search, nav.goal), f"goal node {nav.goal.node}")])
     facts["navigation"] = {"reachable": nav.route.reachable, "waypoints": len(nav.waypoints),
-                           "length_m": nav.route.length_m}
+                           "length_m": nav.length_m, "start_leg_m": nav.start_leg_m}
 
     with _timed(timings, "re-localization", say):
         rows, reloc = _relocalize(search, query_seq, cloud.points)
@@ -272,7 +273,7 @@ def _relocalize(search: MapSearch, sequence: FolderSequence, cloud: np.ndarray
         icp = bundle_relocalize(search, embeddings, odometry, BUNDLE, refine)
         errs = [pose_errors(T, truth) for T in (simple, bundle.estimate.pose, icp.estimate.pose)]
         rows.append([centre] + [f"{e[0][0]:.2f} m / {e[1][0]:.0f} deg" for e in errs]
-                    + [f"{icp.estimate.confidence:.1f}"])
+                    + [f"{icp.estimate.confidence:.2f}"])
         facts.append({"frame": centre, "simple_m": float(errs[0][0][0]), "bundle_m": float(errs[1][0][0]),
                       "icp_bundle_m": float(errs[2][0][0]), "icp_bundle_deg": float(errs[2][1][0])})
     return rows, facts
