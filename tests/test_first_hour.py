@@ -226,7 +226,7 @@ class TestReaders:
         with pytest.raises(DatasetError, match=r"line 3 has norm 0\.5"):
             FolderSequence(self.write_quaternion_folder(tmp_path / "bad", 0.5))
         seq = FolderSequence(self.write_quaternion_folder(tmp_path / "near", 1.01))
-        assert seq.warnings and "normalised 1 quaternions" in seq.warnings[0]
+        assert any("normalised 1 quaternions" in note for note in seq.notes)
         np.testing.assert_allclose(seq.frame(1).pose[:3, :3], np.eye(3), atol=1e-9)
 
     def test_opencv_says_nothing_before_our_error(self, tmp_path: Path) -> None:

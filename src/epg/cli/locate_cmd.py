@@ -90,8 +90,8 @@ def run(args: argparse.Namespace) -> int:
         raise EpgError("--sequence needs either --frame N (one frame) or --frames A:B (a bundle)")
     search = MapSearch(load_map(args.map), device=args.device)
     if args.frame is not None:
-        location = locate_frame(search, dataset_frame(args.sequence, args.frame, reader_options(args)), args.method, args.k,
-                                args.cloud, args.truth)
+        frame = dataset_frame(args.sequence, args.frame, reader_options(args))
+        location = locate_frame(search, frame, args.method, args.k, args.cloud, args.truth)
     elif args.image is not None:
         intrinsics = None
         if args.intrinsics:
