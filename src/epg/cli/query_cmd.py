@@ -17,7 +17,7 @@ from epg.cli.search_args import (
     save_grid,
 )
 from epg.errors import EpgError
-from epg.tasks.answers import query_answer
+from epg.tasks.answers import query_answer, text_query_answer
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     if args.save_grid:
         save_grid(search, answer.hits, args.save_grid, args.data_root)
     if args.json:
-        print_json(query_answer(args.text, "text", "semantic", answer.hits) | answer.found_json())
+        print_json(text_query_answer(answer))
         return 0
     if answer.found:
         print(f'"{args.text}": {len(answer.hits)} results')

@@ -42,7 +42,14 @@ from epg.serve.models import (
     QueryRequest,
 )
 from epg.serve.service import MapService, NotFoundError, ServedMap, decode_depth, decode_image
-from epg.tasks.answers import ask_answer, map_answer, navigate_answer, nodes_answer, query_answer
+from epg.tasks.answers import (
+    ask_answer,
+    map_answer,
+    navigate_answer,
+    nodes_answer,
+    query_answer,
+    text_query_answer,
+)
 from epg.tasks.disambiguate import disambiguate
 from epg.tasks.extract import extract_query
 from epg.tasks.locate import locate_bundle, locate_image
@@ -225,7 +232,8 @@ def create_app(service: MapService, token: str | None = None,
         data = service.thumbnail(name, node, size)
         return Response(data, media_type="image/jpeg", headers={"Cache-Control": "max-age=3600"})
 
-    @api.post("/query", response_model=QueryAnswer, openapi_extra=QUERY_BODY)
+    @api.post("/query", response_model=QueryAnswer, response_model_exclude_none=True,
+              openapi_extra=QUERY_BODY)
     async def query(request: Request) -> dict[str, Any]:
         """A text query (JSON `{map, text, k}`) or an image query (multipart `map`, `image`, `k`):
         the same answer as `epg query --json`."""
@@ -249,8 +257,8 @@ def create_app(service: MapService, token: str | None = None,
 
         def text_query() -> dict[str, Any]:
             with service.use(body.map) as served:
-                hits = served.search.text(body.text, body.k)
-            return query_answer(body.text, "text", "semantic", hits)
+                answer = served.search.answer(body.text, body.k)
+            return text_query_answer(answer)
 
         return await run_in_threadpool(text_query)
 

@@ -31,6 +31,10 @@ class Hit(BaseModel):
     yaw_deg: float
     pitch_deg: float
     frame: str
+    image: str | None = None
+    """The image's path on the server (dataset root / frame)."""
+    relevance: float | None = None
+    """Text queries: relevance in [0, 1]; found when >= the threshold."""
 
 
 class MapEntry(BaseModel):
@@ -110,6 +114,10 @@ class QueryAnswer(BaseModel):
     kind: str
     modality: str
     results: list[Hit]
+    found: bool | None = None
+    """Text queries: whether the map holds what the text names (best relevance >= threshold)."""
+    best_relevance: float | None = None
+    threshold: float | None = None
 
 
 class AskRequest(BaseModel):
@@ -131,6 +139,10 @@ class AskAnswer(BaseModel):
     """What `epg ask --json` prints: ambiguous when several groups see different places."""
 
     query: str
+    found: bool = True
+    """False: the map does not hold it (no groups; "I did not find ...")."""
+    best_relevance: float | None = None
+    threshold: float | None = None
     ambiguous: bool
     overlap: str
     groups: list[Group]
@@ -157,9 +169,11 @@ class NavigateRequest(BaseModel):
 
 
 class Waypoint(BaseModel):
-    node: int
+    """A node of the route; the first waypoint is the start (node null)."""
+
+    node: int | None
     position: list[float]
-    yaw_deg: float
+    yaw_deg: float | None
 
 
 class NavigateAnswer(BaseModel):
@@ -168,9 +182,15 @@ class NavigateAnswer(BaseModel):
     query: str
     goal: Hit
     reachable: bool
+    start: dict[str, Any] | None = None
+    """position, yaw_deg, nearest_node and leg_m (the straight leg to the graph)."""
     start_node: int
     waypoints: list[Waypoint]
     length_m: float | None
+    """The whole route: start leg plus graph path."""
+    graph_length_m: float | None = None
+    warning: str | None = None
+    """Set when the start is farther than a cell from the graph."""
     alternative: Hit | None = None
 
 
@@ -180,6 +200,10 @@ class LocateAnswer(BaseModel):
 
     method: str
     confidence: float
+    """Share in [0, 1] of the rank-weighted candidate votes that agree (every method)."""
+    confidence_scale: str | None = None
+    raw_score: float | None = None
+    raw_score_kind: str | None = None
     node: int
     refined: bool
     position: list[float]
@@ -190,3 +214,5 @@ class LocateAnswer(BaseModel):
     frame: str | None = None
     modes: int | None = None
     refined_candidates: int | None = None
+    error_m: float | None = None
+    error_deg: float | None = None

@@ -18,12 +18,17 @@ from epg.geometry.poses import horizontal_basis
 from epg.graph.epg import EDGE_KINDS, EmbeddingPoseGraph
 from epg.tasks.disambiguate import Disambiguation
 from epg.tasks.navigate import Navigation
-from epg.tasks.query import MapSearch, QueryHit
+from epg.tasks.query import MapSearch, QueryHit, TextAnswer
 
 
 def query_answer(query: str, kind: str, modality: str, hits: Sequence[QueryHit]) -> dict[str, Any]:
     """`epg query --json`: the query (text, or the image's name), its kind and the ranked hits."""
     return {"query": query, "kind": kind, "modality": modality, "results": [h.to_json() for h in hits]}
+
+
+def text_query_answer(answer: TextAnswer) -> dict[str, Any]:
+    """`epg query TEXT --json`: `query_answer` plus whether the map holds it (`found`)."""
+    return query_answer(answer.query, "text", "semantic", answer.hits) | answer.found_json()
 
 
 def ask_answer(result: Disambiguation, sentence: str) -> dict[str, Any]:
