@@ -218,10 +218,11 @@ async function routeTo(hit) {
     const info = $("route-info");
     info.textContent = "";
     if (nav.reachable) {
-      state.route = nav.waypoints.map((w) => w.node);
+      state.route = nav.waypoints.filter((w) => w.node !== null).map((w) => w.node);
       info.appendChild(el("span", "", "Route to node " + nav.goal.node + ": "));
       info.appendChild(el("strong", "", fmt(nav.length_m) + " m"));
-      info.appendChild(el("span", "", ", " + nav.waypoints.length + " waypoints"));
+      info.appendChild(el("span", "", ", " + state.route.length + " waypoints"));
+      if (nav.warning) info.appendChild(el("span", "", " (" + nav.warning + ")"));
     } else {
       state.route = [];
       info.textContent = "Node " + nav.goal.node + " is not connected to the start.";
