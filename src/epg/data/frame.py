@@ -19,6 +19,10 @@ from epg.io.images import read_image_file
 DEPTH_DTYPES = (np.uint16, np.float32)
 """Depth images are 16-bit integers (PNG; value * depth_scale = metres) or float32 (TIFF)."""
 
+cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+"""OpenCV logs nothing: its WARN or ERROR line on an unreadable image would precede our one-line
+DatasetError (process-wide; every image read goes through this module or after it)."""
+
 
 def read_rgb(path: Path) -> NDArray[np.uint8]:
     """An RGB uint8 image [H, W, 3]; a missing, empty or undecodable file raises DatasetError.
@@ -154,7 +158,7 @@ class PosedSequence(ABC):
         self.skipped: list[SkippedPose] = []
         self.timestamps_nominal = False
         self.notes: list[str] = []
-        """What the reader chose for the user to see (topics, frames, tolerances)."""
+        """What the reader chose for the user to see (topics, frames, tolerances, warnings)."""
 
     @property
     @abstractmethod
