@@ -91,6 +91,8 @@ def run(args: argparse.Namespace) -> int:
         raise EpgError("give either --image PATH, or --sequence DATASET with --frame N or --frames A:B")
     if args.sequence is not None and (args.frame is None) == (args.frames is None):
         raise EpgError("--sequence needs either --frame N (one frame) or --frames A:B (a bundle)")
+    if args.sequence is None and (args.frame is not None or args.frames is not None):
+        raise EpgError("--frame and --frames pick frames of --sequence DATASET; give it")
     search = MapSearch(load_map(args.map), device=args.device)
     if args.frame is not None:
         frame = dataset_frame(args.sequence, args.frame, reader_options(args))
