@@ -212,3 +212,32 @@ def reader_options(args: argparse.Namespace) -> Any:
                          pose_frame=args.pose_frame, fixed_frame=args.fixed_frame,
                          camera_frame_is_body=args.camera_frame_is_body,
                          depth_tolerance_s=args.depth_tolerance)
+
+
+# --- one flag vocabulary: the same spelling and meaning in every command ----------------------
+
+def add_quiet(parser: argparse.ArgumentParser) -> None:
+    """`-q/--quiet`: no progress bars or progress lines (results and errors still print)."""
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+
+
+def add_json(parser: argparse.ArgumentParser, what: str = "the result") -> None:
+    """`--json`: print the result as JSON on stdout instead of text."""
+    parser.add_argument("--json", action="store_true", help=f"print {what} as JSON")
+
+
+def add_k(parser: argparse.ArgumentParser, default: int = 5, what: str = "results") -> None:
+    """`-k N`: how many ranked results (or candidates) to return."""
+    parser.add_argument("-k", type=int, default=default, help=f"number of {what} ({default})")
+
+
+def add_output(parser: argparse.ArgumentParser, metavar: str, required: bool = True,
+               help: str | None = None, folder: bool = False) -> None:
+    """`-o/--output PATH`: where the command writes its result (a file, or a folder)."""
+    parser.add_argument("-o", "--output", required=required, metavar=metavar,
+                        type=output_folder if folder else output_path, help=help)
+
+
+def add_device(parser: argparse.ArgumentParser) -> None:
+    """`--device`: the torch device for the encoders (cpu, cuda, cuda:1...; default: auto)."""
+    parser.add_argument("--device", default=None, help="torch device for the encoders (auto)")

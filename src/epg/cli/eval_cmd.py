@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from epg.cli.args import (
+    add_quiet,
     add_reader_options,
     count,
     existing_path,
@@ -23,8 +24,10 @@ from epg.cli.args import (
 )
 from epg.errors import EpgError
 from epg.eval import redundancy
+from epg.eval.html_report import write_report
 from epg.eval.protocol import QUERY_FILTERS, Protocol, builtin_protocols, default_data_root
 from epg.eval.reloc import METHODS, EvalOptions, evaluate, plot_confidence
+from epg.eval.seeds import evaluate_seeds
 from epg.geometry.grid import GridConfig
 from epg.geometry.points import VOXEL_RANGE
 from epg.geometry.visibility import VisibilityConfig
@@ -62,6 +65,9 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="keep queries with a map node within the coarse distance and angle (pose) "
                         "or the distance alone (position, the paper's rule); the protocol's by default")
     r.add_argument("--max-queries", type=count(1), default=None)
+    r.add_argument("--foreign", type=existing_path, action="append", default=[], metavar="DATASET",
+                   help="a sequence from a place the map never saw (repeatable): reports how often "
+                        "the map's verdict calls its bundles unknown")
     r.add_argument("--alignment", type=Path, default=None, metavar="JSON",
                    help="4x4 world transforms by scene name or sequence (e.g. KITTI \"07\" from GPS) "
                         "for cross-sequence pairs")
@@ -70,7 +76,14 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     r.add_argument("--csv", type=output_path, metavar="PATH", help="per-query results")
     r.add_argument("--pr-curve", type=output_path, metavar="PNG",
                    help="precision against coverage by confidence, per method")
-    r.add_argument("--quiet", action="store_true")
+    r.add_argument("--report", type=output_path, metavar="OUT.html",
+                   help="one self-contained page: the table, PR curves by confidence, error CDFs")
+    r.add_argument("--seeds", type=int, default=None, metavar="N",
+                   help="generated-world protocols: generate N worlds (seeds 0..N-1), evaluate each, "
+                        "report mean and spread of every figure")
+    r.add_argument("--worlds", type=Path, default=None, metavar="DIR",
+                   help="with --seeds: keep the generated worlds in DIR/seed-K (reused when present)")
+    add_quiet(r)
     r.set_defaults(_eval=run_reloc)
 
     d = inner.add_parser("redundancy", help="size and redundancy sweep (Table I)",
@@ -89,6 +102,8 @@ def run_reloc(args: argparse.Namespace) -> int:
         check_output(args.csv, suffixes=(".csv",), what="table")
     if args.pr_curve:
         check_output(args.pr_curve, suffixes=PLOT_SUFFIXES, what="plot")
+    if args.report:
+        check_output(args.report, suffixes=(".html",), what="report")
     protocol = Protocol.load(args.protocol)
     overrides = {k: v for k, v in (("k_c", args.k_c), ("stride", args.stride),
                                    ("weighting", args.weighting)) if v is not None}
@@ -103,15 +118,26 @@ def run_reloc(args: argparse.Namespace) -> int:
     options = EvalOptions(localization=args.localization, methods=methods, device=args.device,
                           max_queries=args.max_queries, bundle_estimate=args.bundle_estimate,
                           data_root=args.root or default_data_root(), alignment_file=args.alignment,
-                          codec=args.codec, semantic=args.semantic)
+                          codec=args.codec, semantic=args.semantic, foreign=tuple(args.foreign))
 
     def log(message: str) -> None:
         if not args.quiet:
             print(message, file=sys.stderr)
 
+    if args.seeds is not None:
+        if args.csv or args.pr_curve or args.foreign:
+            raise EpgError("--seeds writes the table, --json and --report; --csv, --pr-curve and "
+                           "--foreign work on one world (--root)")
+        seeds = evaluate_seeds(protocol, options, args.seeds, args.worlds, progress=not args.quiet, log=log)
+        if args.report:
+            print(f"wrote {write_report(seeds, args.report)}", file=sys.stderr)
+        print_json(seeds.to_json()) if args.json else print(seeds.markdown())
+        return 0
     report = evaluate(protocol, options, progress=not args.quiet, log=log)
     for note in report.notes:
         print(f"note: {note}", file=sys.stderr)
+    if args.report:
+        print(f"wrote {write_report(report, args.report)}", file=sys.stderr)
     if args.csv:
         report.write_csv(args.csv)
         print(f"wrote {args.csv}", file=sys.stderr)

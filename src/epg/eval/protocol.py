@@ -55,6 +55,9 @@ class Protocol:
     bundle: BundleConfig
     alignment: str = "same-frame"
     source: str = ""
+    generate: dict[str, Any] | None = None
+    """Settings of `epg.world.generate.generate_world` (rooms, frames, width, height) when the
+    protocol runs on generated worlds (`--seeds N` makes N of them)."""
     query_filter: str = "pose"
     """Which queries are kept before thinning: `pose` (default), those with a map node within
     the coarse threshold in distance and, when the thresholds set one, angle, so every query
@@ -91,7 +94,8 @@ class Protocol:
                                     sigma_ang_deg=float(b["sigma_ang_deg"]), stride=int(b.get("stride", 1)),
                                     weighting=b.get("weighting", "rank"), estimate=b.get("estimate", "mean")),
                 alignment=raw.get("alignment", "same-frame"), source=source,
-                query_filter=_query_filter(raw.get("query_filter", "pose")))
+                query_filter=_query_filter(raw.get("query_filter", "pose")),
+                generate=raw.get("generate"))
         except (KeyError, TypeError, ValueError) as exc:
             raise EpgError(f"protocol '{text}' is missing or has a bad field ({exc})") from None
 

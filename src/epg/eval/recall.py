@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,6 +42,29 @@ def recall_at_k(correct: ArrayLike) -> float:
     """Percentage of queries marked correct."""
     c = np.asarray(correct, dtype=bool)
     return 100.0 * float(c.mean()) if c.size else 0.0
+
+
+WILSON_Z95 = 1.959963984540054
+"""Standard normal quantile of a two-sided 95 % interval."""
+
+
+def wilson_interval(successes: int, trials: int, z: float = WILSON_Z95) -> tuple[float, float]:
+    """Wilson score interval (percent, [lo, hi]) of a proportion of `successes` in `trials`.
+
+    Unlike the normal approximation it stays inside [0, 100] and is not empty at 0 % or 100 %:
+    10 correct queries of 10 give [72.2, 100], not "100.0". No trials give the whole [0, 100].
+    """
+    if trials < 0 or not 0 <= successes <= trials:
+        raise ValueError(f"need 0 <= successes <= trials, got {successes} of {trials}")
+    if trials == 0:
+        return 0.0, 100.0
+    p = successes / trials
+    z2 = z * z
+    centre = (p + z2 / (2 * trials)) / (1 + z2 / trials)
+    half = z * math.sqrt(p * (1 - p) / trials + z2 / (4 * trials * trials)) / (1 + z2 / trials)
+    lo = 0.0 if successes == 0 else max(0.0, centre - half)
+    hi = 1.0 if successes == trials else min(1.0, centre + half)
+    return 100.0 * lo, 100.0 * hi
 
 
 def covered_by_map(query_poses: ArrayLike, map_poses: ArrayLike, max_m: float,

@@ -27,11 +27,12 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
+from epg.data.detect import open_sequence
 from epg.data.frame import Frame
 from epg.encoders.base import Encoder, create_encoder, l2_normalize
 from epg.errors import EpgError
 from epg.eval.protocol import Protocol, Scene, load_alignments, open_scenes
-from epg.eval.recall import chance_recall, correct_at_k, covered_by_map, thin_queries
+from epg.eval.recall import chance_recall, correct_at_k, covered_by_map, thin_queries, wilson_interval
 from epg.geometry.grid import GridConfig
 from epg.geometry.poses import pose_errors
 from epg.graph.codec import CodecSpec, compress_graph
@@ -41,6 +42,7 @@ from epg.tasks.icp import FrameClouds
 from epg.tasks.index import EmbeddingIndex
 from epg.tasks.query import MapSearch
 from epg.tasks.relocalize import BundleConfig, bundle_relocalize
+from epg.tasks.verdict import METHOD_STATISTIC, Thresholds, calibrate, judge
 
 KS = (1, 5)
 
@@ -69,6 +71,18 @@ class EvalOptions:
     texts: tuple[str, ...] = ("chair", "table", "sofa", "door", "window", "plant", "cup", "bottle",
                               "kettle", "refrigerator", "sink", "oven", "shelf", "book", "lamp",
                               "picture", "bed", "computer", "stairs", "car")
+    foreign: tuple[Path, ...] = ()
+    """Sequences of places the map never saw: their bundles should be judged `unknown`."""
+    max_foreign: int = 100
+    """Foreign queries per sequence at most (evenly spread after thinning)."""
+
+
+def precision_coverage(rows: list[QueryRow], key: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(coverage %, precision %) of one method's queries, the most confident kept first."""
+    order = np.argsort([-r.confidence for r in rows], kind="stable")
+    hits = np.array([rows[i].correct[key] for i in order], dtype=float)
+    n = np.arange(1, len(hits) + 1)
+    return 100 * n / max(len(hits), 1), 100 * np.cumsum(hits) / n
 
 
 def plot_confidence(rows: list[QueryRow], path: Path, key: str = "coarse@1") -> Path:
@@ -83,11 +97,7 @@ def plot_confidence(rows: list[QueryRow], path: Path, key: str = "coarse@1") -> 
 
     fig, ax = plt.subplots(figsize=(6, 4.5), dpi=110)
     for method in dict.fromkeys(r.method for r in rows):
-        mine = [r for r in rows if r.method == method]
-        order = np.argsort([-r.confidence for r in mine], kind="stable")
-        hits = np.array([mine[i].correct[key] for i in order], dtype=float)
-        n = np.arange(1, len(hits) + 1)
-        ax.plot(100 * n / len(hits), 100 * np.cumsum(hits) / n, label=method)
+        ax.plot(*precision_coverage([r for r in rows if r.method == method], key), label=method)
     ax.set_xlabel("queries kept, most confident first (%)")
     ax.set_ylabel(f"precision, {key} (%)")
     ax.set_ylim(0, 102)
@@ -104,6 +114,10 @@ def plot_confidence(rows: list[QueryRow], path: Path, key: str = "coarse@1") -> 
     return path
 
 
+RECALLS = {"coarse_r1": "coarse@1", "coarse_r5": "coarse@5", "fine_r1": "fine@1", "fine_r5": "fine@5"}
+"""MethodResult field -> QueryRow.correct key."""
+
+
 @dataclass
 class MethodResult:
     method: str
@@ -115,6 +129,79 @@ class MethodResult:
     bytes: int
     seconds_per_query: float
     confidence: dict[str, Any] = field(default_factory=dict)
+    queries: int = 0
+    """Queries behind each recall (the n of its interval)."""
+    coarse_r1_ci: tuple[float, float] = (0.0, 100.0)
+    coarse_r5_ci: tuple[float, float] = (0.0, 100.0)
+    fine_r1_ci: tuple[float, float] = (0.0, 100.0)
+    fine_r5_ci: tuple[float, float] = (0.0, 100.0)
+    """95 % Wilson intervals of the recalls, percent."""
+    median_error_m: float | None = None
+    median_error_deg: float | None = None
+    """Median position and rotation error of the top estimate over all queries."""
+    median_error_m_correct: float | None = None
+    median_error_deg_correct: float | None = None
+    """The same over the queries whose top estimate is coarse-correct (None when there are none)."""
+    known_rate: float | None = None
+    known_rate_ci: tuple[float, float] | None = None
+    """Percentage of the (real) queries the map's verdict calls `known`, with its interval."""
+    foreign_queries: int = 0
+    foreign_unknown_rate: float | None = None
+    foreign_unknown_rate_ci: tuple[float, float] | None = None
+    """Percentage of queries from places the map never saw (`--foreign`) called `unknown`."""
+
+    def recall_text(self, key: str) -> str:
+        """`81.0 [72.2, 87.5]`: the recall and its 95 % interval."""
+        lo, hi = getattr(self, f"{key}_ci")
+        return f"{getattr(self, key):.1f} [{lo:.1f}, {hi:.1f}]"
+
+
+def _rate_text(rate: float | None, ci: tuple[float, float] | None, n: int) -> str:
+    if rate is None or ci is None:
+        return "-"
+    return f"{rate:.1f} [{ci[0]:.1f}, {ci[1]:.1f}] of {n}"
+
+
+def _error_text(metres: float | None, degrees: float | None) -> str:
+    if metres is None or degrees is None:
+        return "-"
+    return f"{metres:.2f} m, {degrees:.1f} deg"
+
+
+def _median(values: list[float]) -> float | None:
+    finite = [v for v in values if np.isfinite(v)]
+    return float(np.median(finite)) if finite else None
+
+
+def method_result(name: str, rows: list[QueryRow], descriptors: int, nbytes: int,
+                  seconds_per_query: float) -> MethodResult:
+    """A table row from a method's per-query rows: recalls with their query count and Wilson
+    intervals, median errors (all queries, coarse-correct ones) and the confidence's precision."""
+    n = len(rows)
+    hits = {field: sum(r.correct[key] for r in rows) for field, key in RECALLS.items()}
+    recall = {field: 100.0 * h / n if n else 0.0 for field, h in hits.items()}
+    correct = [r for r in rows if r.correct["coarse@1"]]
+    result = MethodResult(
+        name, recall["coarse_r1"], recall["coarse_r5"], recall["fine_r1"], recall["fine_r5"],
+        descriptors, nbytes, seconds_per_query,
+        precision_by_confidence(np.array([r.confidence for r in rows]),
+                                np.array([r.correct["coarse@1"] for r in rows], dtype=bool)),
+        queries=n, median_error_m=_median([r.error_m for r in rows]),
+        median_error_deg=_median([r.error_deg for r in rows]),
+        median_error_m_correct=_median([r.error_m for r in correct]),
+        median_error_deg_correct=_median([r.error_deg for r in correct]))
+    for f in RECALLS:
+        setattr(result, f"{f}_ci", wilson_interval(hits[f], n))
+    known = [r.known for r in rows if r.known is not None]
+    if known:
+        result.known_rate, result.known_rate_ci = _rate(known, True)
+    return result
+
+
+def _rate(verdicts: list[bool], wanted: bool) -> tuple[float, tuple[float, float]]:
+    """Percentage of `verdicts` (not empty) equal to `wanted` and its Wilson interval."""
+    hits = sum(v == wanted for v in verdicts)
+    return 100.0 * hits / len(verdicts), wilson_interval(hits, len(verdicts))
 
 
 @dataclass
@@ -126,6 +213,8 @@ class QueryRow:
     error_deg: float
     correct: dict[str, bool]
     confidence: float
+    known: bool | None = None
+    """The map's verdict on the estimate (None for methods without one, e.g. AnyLoc)."""
 
 
 @dataclass
@@ -152,14 +241,28 @@ class EvalReport:
         lines = [f"Re-localization on {self.protocol.name} ({self.queries} queries, "
                  f"{self.protocol.query_filter} filter, encoder {self.encoder}; "
                  f"coarse {t.coarse_m:g} m{ang}, fine {t.fine_m:g} m{ang})", "",
-                 "| method | coarse R@1 | coarse R@5 | fine R@1 | fine R@5 | descriptors | size | s/query |",
-                 "|---|---|---|---|---|---|---|---|"]
+                 "Recall@K in percent with its 95 % Wilson interval over n queries; median error of "
+                 "the top estimate over all queries / over the coarse-correct ones.", "",
+                 "| method | n | coarse R@1 | coarse R@5 | fine R@1 | fine R@5 | median error | "
+                 "median error (correct) | descriptors | size | s/query |",
+                 "|---|---|---|---|---|---|---|---|---|---|---|"]
         for m in self.methods:
             size = f"{m.bytes / 2**20:.2f} MiB" if m.bytes else "-"
             desc = str(m.descriptors) if m.descriptors else "-"
             secs = f"{m.seconds_per_query:.3f}" if m.seconds_per_query else "-"
-            lines.append(f"| {m.method} | {m.coarse_r1:.1f} | {m.coarse_r5:.1f} | {m.fine_r1:.1f} | "
-                         f"{m.fine_r5:.1f} | {desc} | {size} | {secs} |")
+            lines.append(f"| {m.method} | {m.queries} | {' | '.join(m.recall_text(k) for k in RECALLS)} | "
+                         f"{_error_text(m.median_error_m, m.median_error_deg)} | "
+                         f"{_error_text(m.median_error_m_correct, m.median_error_deg_correct)} | "
+                         f"{desc} | {size} | {secs} |")
+        judged = [m for m in self.methods if m.known_rate is not None]
+        if judged:
+            lines += ["", "Verdict (threshold per method from the map's leave-one-out calibration): "
+                      "real queries called known, queries from places the map never saw called unknown.",
+                      "", "| method | known (real queries) | unknown (foreign) |", "|---|---|---|"]
+            for m in judged:
+                known = _rate_text(m.known_rate, m.known_rate_ci, m.queries)
+                foreign = _rate_text(m.foreign_unknown_rate, m.foreign_unknown_rate_ci, m.foreign_queries)
+                lines.append(f"| {m.method} | {known} | {foreign} |")
         return "\n".join(lines)
 
     def write_csv(self, path: Path) -> None:
@@ -169,12 +272,12 @@ class EvalReport:
         with atomic_output(path, suffixes=(".csv",)) as tmp, open(tmp, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(["query", "method", "x", "y", "z", "error_m", "error_deg", "coarse@1", "coarse@5",
-                        "fine@1", "fine@5", "confidence"])
+                        "fine@1", "fine@5", "confidence", "known"])
             for r in self.rows:
                 w.writerow([r.query, r.method, *(f"{v:.4f}" for v in r.estimate), f"{r.error_m:.4f}",
                             f"{r.error_deg:.2f}", *(int(r.correct[k]) for k in
                                                     ("coarse@1", "coarse@5", "fine@1", "fine@5")),
-                            f"{r.confidence:.5g}"])
+                            f"{r.confidence:.5g}", "" if r.known is None else int(r.known)])
 
 
 def precision_by_confidence(confidence: NDArray[np.float64], correct: NDArray[np.bool_]) -> dict[str, Any]:
@@ -266,11 +369,17 @@ class EvalContext:
     clouds: Any = None
     """`FrameClouds` of the query frames for the ICP methods (each frame prepared once)."""
     cloud_bytes: int = 0
+    thresholds: Thresholds | None = None
+    """The verdict thresholds of the map (leave-one-out calibration, as `epg build` stores)."""
+    foreign_scenes: list[Scene] = field(default_factory=list)
+    foreign: list[tuple[int, int]] = field(default_factory=list)
+    """(foreign scene, row) of the queries from places the map never saw."""
 
-    def window(self, q: tuple[int, int], bundle: BundleConfig) -> tuple[list[tuple[int, int]], int]:
+    def window(self, q: tuple[int, int], bundle: BundleConfig,
+               scenes: list[Scene] | None = None) -> tuple[list[tuple[int, int]], int]:
         """Frames of the bundle around query q (every `stride`-th) and the query's place in it."""
         s, r = q
-        n = len(self.query_scenes[s].table)
+        n = len((scenes or self.query_scenes)[s].table)
         span = (bundle.k_b - 1) * bundle.stride + 1
         if span > n:
             rows = list(range(0, n, max(1, n // bundle.k_b)))[: bundle.k_b]
@@ -344,6 +453,9 @@ def prepare(protocol: Protocol, options: EvalOptions, progress: bool = True,
         for q in queries:
             wanted.update(ctx.window(q, protocol.bundle)[0])
     ctx.cache.compute("query", query_scenes, sorted(wanted), "encoding queries")
+    ctx.thresholds = calibrate(graph, bundle=protocol.bundle)
+    if options.foreign:
+        _prepare_foreign(ctx, log)
     if any(METHOD_REGISTRY[m].map_frames for m in methods):
         ctx.cache.compute("map", maps, map_rows, "encoding map frames")
     timings["encode_s_per_frame"] = ctx.cache.seconds_per_frame
@@ -532,6 +644,54 @@ def text_overlap(fp16: EmbeddingPoseGraph, coded: EmbeddingPoseGraph, encoder: E
     return float(np.mean(shares)) if shares else 1.0
 
 
+def _prepare_foreign(ctx: EvalContext, log: Callable[[str], None]) -> None:
+    """Open and encode the `--foreign` sequences: thinned frames and their bundle windows."""
+    protocol, options = ctx.protocol, ctx.options
+    for path in options.foreign:
+        sequence = open_sequence(path)
+        table = sequence.pose_table()
+        scene = Scene({"scene": f"foreign:{Path(path).name}", "path": str(path)}, sequence, table)
+        kept = thin_queries(table.poses, protocol.thin_distance_m, protocol.thin_angle_deg)
+        if len(kept) > options.max_foreign:
+            kept = kept[np.linspace(0, len(kept) - 1, options.max_foreign).astype(np.int64)]
+        ctx.foreign += [(len(ctx.foreign_scenes), int(r)) for r in kept]
+        ctx.foreign_scenes.append(scene)
+        log(f"foreign {path}: {len(table)} frames, {len(kept)} queries after thinning")
+    wanted = set(ctx.foreign)
+    if "bundle" in ctx.methods:
+        for q in ctx.foreign:
+            wanted.update(ctx.window(q, protocol.bundle, ctx.foreign_scenes)[0])
+    ctx.cache.compute("foreign", ctx.foreign_scenes, sorted(wanted), "encoding foreign frames")
+
+
+def foreign_verdicts(ctx: EvalContext, bundle: BundleConfig,
+                     project: Callable[[NDArray[np.float32]], NDArray[np.float32]]) -> dict[str, list[bool]]:
+    """The map's verdicts (`known`?) on the foreign queries, for `simple` and `bundle`."""
+    out: dict[str, list[bool]] = {}
+    if not ctx.foreign or ctx.thresholds is None:
+        return out
+    keys = sorted({k[1:] for k in ctx.cache.features if k[0] == "foreign"})
+    emb = dict(zip(keys, project(ctx.cache.matrix("foreign", keys)), strict=True))
+    for method in ("simple", "bundle"):
+        if method not in ctx.methods:
+            continue
+        verdicts = []
+        for q in ctx.foreign:
+            if method == "simple":
+                result = ctx.search.index("localization").search(emb[q][None], 1)
+                verdict = judge(ctx.thresholds, method, float(result.scores[0][0]))
+            else:
+                frames, middle = ctx.window(q, bundle, ctx.foreign_scenes)
+                odometry = np.stack([ctx.foreign_scenes[k[0]].table.poses[k[1]] for k in frames])
+                found = bundle_relocalize(ctx.search, np.stack([emb[k] for k in frames]), odometry,
+                                          bundle, middle=middle)
+                verdict = judge(ctx.thresholds, method, found.estimate.confidence, len(frames))
+            if verdict.known is not None:
+                verdicts.append(verdict.known)
+        out[method] = verdicts
+    return out
+
+
 def score(ctx: EvalContext, methods: tuple[str, ...] | None = None, bundle: BundleConfig | None = None,
           progress: bool = False) -> EvalReport:
     """Recall@K of each method on the prepared queries (the table's rows)."""
@@ -548,33 +708,37 @@ def score(ctx: EvalContext, methods: tuple[str, ...] | None = None, bundle: Bund
 
     thr = protocol.thresholds
     results, rows = [], []
+    foreign = foreign_verdicts(ctx, bundle, ctx.encoder.project)
     labels = {q: f"{query_scenes[q[0]].name}:{int(query_scenes[q[0]].table.indices[q[1]])}" for q in queries}
     for name in methods:
         run = runs[name]
-        flags: dict[str, list[bool]] = {k: [] for k in ("coarse@1", "coarse@5", "fine@1", "fine@5")}
-        confidences = []
+        frames = METHOD_REGISTRY[name].frames_per_query(bundle)
+        mine = []
         for q in queries:
             poses, conf = run.estimates[q]
             coarse = correct_at_k(poses, truth[q], thr.coarse_m, thr.angle_deg, KS)
             fine = correct_at_k(poses, truth[q], thr.fine_m, thr.angle_deg, KS)
             correct = {"coarse@1": coarse[1], "coarse@5": coarse[5], "fine@1": fine[1], "fine@5": fine[5]}
-            for k, v in correct.items():
-                flags[k].append(v)
-            confidences.append(conf)
             err_m, err_deg = pose_errors(poses[0], truth[q]) if len(poses) else ([np.inf], [np.inf])
-            rows.append(QueryRow(labels[q], name, list(poses[0][:3, 3]) if len(poses) else [np.nan] * 3,
-                                 float(err_m[0]), float(err_deg[0]), correct, conf))
-        per_query = (run.seconds / max(len(queries), 1)
-                     + METHOD_REGISTRY[name].frames_per_query(bundle) * cache.seconds_per_frame)
-        coarse_r1, coarse_r5, fine_r1, fine_r5 = (100 * float(np.mean(flags[k])) if queries else 0.0
-                                                  for k in ("coarse@1", "coarse@5", "fine@1", "fine@5"))
-        results.append(MethodResult(
-            name, coarse_r1, coarse_r5, fine_r1, fine_r5, run.descriptors, run.nbytes, per_query,
-            precision_by_confidence(np.array(confidences), np.array(flags["coarse@1"]))))
+            known = (judge(ctx.thresholds, name, conf, frames).known
+                     if ctx.thresholds is not None and name in METHOD_STATISTIC else None)
+            mine.append(QueryRow(labels[q], name, list(poses[0][:3, 3]) if len(poses) else [np.nan] * 3,
+                                 float(err_m[0]), float(err_deg[0]), correct, conf, known))
+        rows += mine
+        per_query = run.seconds / max(len(queries), 1) + frames * cache.seconds_per_frame
+        result_m = method_result(name, mine, run.descriptors, run.nbytes, per_query)
+        if foreign.get(name):
+            result_m.foreign_queries = len(foreign[name])
+            result_m.foreign_unknown_rate, result_m.foreign_unknown_rate_ci = _rate(foreign[name], False)
+        results.append(result_m)
     truth_stack = np.stack([truth[q] for q in queries]) if queries else np.zeros((0, 4, 4))
     chance = [chance_recall(graph.poses, truth_stack, m, thr.angle_deg, k, options.chance_draws)
               for m in (thr.coarse_m, thr.fine_m) for k in KS]
-    results.append(MethodResult("chance", chance[0], chance[1], chance[2], chance[3], 0, 0, 0.0))
+    n = len(queries)
+    chance_row = MethodResult("chance", chance[0], chance[1], chance[2], chance[3], 0, 0, 0.0, queries=n)
+    for f, c in zip(RECALLS, chance, strict=True):
+        setattr(chance_row, f"{f}_ci", wilson_interval(round(c * n / 100), n))
+    results.append(chance_row)
     map_info = {"nodes": len(graph), "map_frames": len(ctx.map_rows),
                 "node_table_bytes": graph.node_table_bytes(), "encoder": graph.encoders["localization"],
                 "bundle": asdict(bundle)}
