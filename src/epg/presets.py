@@ -8,6 +8,7 @@ the numbers.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from epg.errors import EpgError
 
@@ -47,6 +48,26 @@ def environment(name: str) -> Environment:
         raise EpgError(f"unknown environment '{name}' (expected {' or '.join(ENVIRONMENTS)})") from None
 
 
+def resolve_environment(declared: list[str], override: str | None = None) -> tuple[Environment, str]:
+    """The preset of a build and where it came from: `override` (`--environment`), else what
+    the datasets declare (they must agree). `declared` holds each dataset's environment name."""
+    if override is not None:
+        return environment(override), "--environment"
+    names = list(dict.fromkeys(declared))
+    if len(names) > 1:
+        raise EpgError(f"the datasets declare different environments ({', '.join(names)}); "
+                       "pass --environment indoor|outdoor")
+    if not names:
+        return INDOOR, "default"
+    return environment(names[0]), "dataset"
+
+
 def environment_of_grid(dl: float) -> Environment:
-    """The preset a map's grid cell says it was built for (maps store dl, not the preset)."""
+    """The preset a map's grid cell says it was built for (for maps that do not store it)."""
     return OUTDOOR if dl >= OUTDOOR_DL_FROM_M else INDOOR
+
+
+def environment_of_build(build: dict[str, Any], dl: float) -> Environment:
+    """The preset a map was built for: the one its build config records, else by its cell."""
+    name = build.get("config", {}).get("environment")
+    return environment(name) if name in ENVIRONMENTS else environment_of_grid(dl)

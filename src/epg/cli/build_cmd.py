@@ -8,6 +8,9 @@ from pathlib import Path
 from typing import Any
 
 from epg.cli.args import (
+    add_device,
+    add_output,
+    add_quiet,
     add_reader_options,
     count,
     existing_path,
@@ -15,17 +18,16 @@ from epg.cli.args import (
     float_list,
     frame_range,
     non_negative_float,
-    output_path,
     positive_float,
     reader_options,
 )
 from epg.data.detect import FORMATS
 from epg.geometry.points import VOXEL_RANGE
+from epg.graph.epg import EmbeddingPoseGraph
 from epg.mapping import build
 from epg.mapping.sampler import POLICIES
-
-DEFAULT_SEMANTIC = build.DEFAULT_SEMANTIC or "none"
-DEFAULT_LOCALIZATION = build.DEFAULT_LOCALIZATION or "none"
+from epg.presets import ENVIRONMENTS, INDOOR, OUTDOOR
+from epg.tasks.verdict import Thresholds, calibrate, store_thresholds
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -33,14 +35,19 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                        description=__doc__)
     p.add_argument("datasets", nargs="+", type=Path, metavar="DATASET",
                    help="dataset folder(s); several make one map")
-    p.add_argument("-o", "--output", required=True, type=output_path, metavar="MAP.epg")
+    add_output(p, "MAP.epg")
     p.add_argument("--format", default="auto", choices=["auto", *FORMATS],
                    help="dataset layout (default: detect it)")
     p.add_argument("--frames", type=frame_range, metavar="A:B",
                    help="frame indices A to B-1 of each dataset")
     p.add_argument("--offset", type=float_list(3), action="append", metavar="X,Y,Z",
                    help="world offset of each dataset, in order (repeat per dataset)")
-    p.add_argument("--dl", type=positive_float(), default=0.4, help="position cell size, metres (0.4)")
+    p.add_argument("--environment", choices=list(ENVIRONMENTS), default=None,
+                   help="grid and vote presets (default: what the dataset declares: KITTI outdoor, "
+                        "the others indoor, a folder's camera.json 'environment')")
+    p.add_argument("--dl", type=positive_float(), default=None,
+                   help=f"position cell size, metres (the environment's: {INDOOR.dl} indoor, "
+                        f"{OUTDOOR.dl} outdoor)")
     p.add_argument("--dtheta-deg", type=float_in(0, 180, low_open=True), default=30.0,
                    help="yaw cell size (30)")
     p.add_argument("--dphi-deg", type=float_in(0, 180, low_open=True), default=30.0,
@@ -53,17 +60,22 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="a cell written less than this ago is not rewritten (10)")
     p.add_argument("--policy", choices=POLICIES, default="latest",
                    help="on a revisit: replace the node (latest) or keep the better-centred")
-    p.add_argument("--semantic", default=DEFAULT_SEMANTIC, metavar="NAME",
-                   help=f"semantic encoder or 'none' (default {DEFAULT_SEMANTIC})")
-    p.add_argument("--localization", default=DEFAULT_LOCALIZATION, metavar="NAME",
-                   help=f"localization encoder or 'none' (default {DEFAULT_LOCALIZATION})")
+    p.add_argument("--semantic", default=None, metavar="NAME",
+                   help="semantic encoder or 'none' (default: clip when its weights are here, "
+                        "else conse)")
+    p.add_argument("--localization", default=None, metavar="NAME",
+                   help="localization encoder or 'none' (default: dinov2-vlad when its weights are "
+                        "here, else effnet-vlad)")
+    p.add_argument("--allow-download", action="store_true",
+                   help="fetch missing weights of the encoders named (clip, dinov2-vlad) first; "
+                        "without it the build never downloads")
     p.add_argument("--scene-cloud", type=float_in(*VOXEL_RANGE), nargs="?", const=0.05, default=None,
                    metavar="VOXEL",
                    help="store a scene cloud (dataset mesh, else fused depth; voxel 0.05 m) for ICP "
                         "re-localization and visible-point disambiguation")
     p.add_argument("--vocab", type=existing_path, metavar="VOCAB.safetensors",
                    help="a vocabulary from 'epg fit-vocab' for the localization encoder")
-    p.add_argument("--device", default=None, help="torch device for the encoders (auto)")
+    add_device(p)
     p.add_argument("--batch-size", type=count(1, 4096), default=16)
     p.add_argument("--codec", default=None, metavar="opqM|pqM",
                    help="store the embeddings as product-quantised codes, M bytes per modality "
@@ -75,7 +87,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                         "choice); needs pip install 'epg[ray]'")
     p.add_argument("--ray-workers", type=count(1, 4096), default=None, metavar="N",
                    help="encoder actors on Ray (default: one per GPU, else one per CPU)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_quiet(p)
     add_reader_options(p)
     return p
 
@@ -85,6 +97,12 @@ def run(args: argparse.Namespace) -> int:
         if not args.quiet:
             print(message, file=sys.stderr)
 
+    thresholds: list[Thresholds] = []
+
+    def store_verdict(graph: EmbeddingPoseGraph) -> None:
+        thresholds.append(calibrate(graph))
+        store_thresholds(graph, thresholds[0])
+
     result = build.main(
         args.datasets, args.output, semantic=args.semantic, localization=args.localization,
         format=args.format, frames=args.frames, offsets=args.offset, up=args.up,
@@ -92,8 +110,14 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.quiet, log=log, info=lambda m: print(m, file=sys.stderr),
         scale=args.scale, dl=args.dl, dtheta_deg=args.dtheta_deg, dphi_deg=args.dphi_deg,
         min_revisit_s=args.min_revisit_s, policy=args.policy, reader_options=reader_options(args),
-        codec=args.codec, keep_fp16=args.keep_fp16, ray=args.ray, ray_workers=args.ray_workers)
+        codec=args.codec, keep_fp16=args.keep_fp16, ray=args.ray, ray_workers=args.ray_workers,
+        environment=args.environment, allow_download=args.allow_download, before_save=store_verdict)
     graph, report = result.graph, result.report
+    if thresholds and thresholds[0].simple is not None:
+        t = thresholds[0]
+        bundle = "-" if t.bundle is None else f"{t.bundle:.3f}"
+        log(f"known/unknown thresholds (leave-one-out on {t.samples['simple']} nodes): "
+            f"simple {t.simple:.3f} cosine, bundle {bundle} support per frame")
     stats = graph.build["stats"]
     timing = ", ".join(f"{m} {report.encode_s[m]:.1f} s" for m in report.encode_s)
     fraction = stats["frames_encoded"] / max(stats["frames_seen"], 1)

@@ -14,6 +14,8 @@ from pathlib import Path
 from typing import Any
 
 from epg.cli.args import (
+    add_device,
+    add_json,
     add_reader_options,
     count,
     existing_path,
@@ -64,8 +66,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--weighting", choices=["uniform", "rank"], default="uniform")
     p.add_argument("--truth", action="store_true",
                    help="the sequence shares the map's world frame: also print the error of the estimate")
-    p.add_argument("--device", default=None)
-    p.add_argument("--json", action="store_true")
+    add_device(p)
+    add_json(p, "the estimate and its known/unknown verdict")
     add_reader_options(p)
     return p
 
@@ -82,6 +84,12 @@ def _report(location: Location, as_json: bool) -> None:
           f"({out['raw_score_kind']} {estimate.raw_score:.4g})"
           + (f", from node {estimate.node}" if estimate.node >= 0 else "")
           + (" (ICP refined)" if estimate.refined else ""))
+    verdict = location.verdict
+    if verdict is not None:
+        known = {True: "known place", False: "UNKNOWN place: the map has probably not seen this",
+                 None: "cannot say (the map is too small to calibrate)"}[verdict.known]
+        threshold = "none" if verdict.threshold is None else f"{verdict.threshold:.4g}"
+        print(f"verdict: {known} (statistic {verdict.statistic:.4g}, threshold {threshold})")
     for key, value in location.details.items():
         print(f"  {key}: {value}")
 

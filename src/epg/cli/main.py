@@ -33,6 +33,7 @@ COMMANDS = [
     "epg.cli.merge_cmd",
     "epg.cli.cloud_cmd",
     "epg.cli.encoders_cmd",
+    "epg.cli.weights_cmd",
     "epg.cli.embed_cmd",
     "epg.cli.world_cmd",
     "epg.cli.query_cmd",

@@ -23,6 +23,7 @@ from epg.data.common import (
 from epg.errors import DatasetError
 from epg.geometry.camera import Intrinsics
 from epg.geometry.poses import kitti_row_to_matrix, tum_to_matrix
+from epg.presets import ENVIRONMENTS
 
 QUATERNION_COLUMNS = ("tx", "ty", "tz", "qx", "qy", "qz", "qw")
 MATRIX_COLUMNS = ("r00", "r01", "r02", "t0", "r10", "r11", "r12", "t1", "r20", "r21", "r22", "t2")
@@ -38,7 +39,8 @@ class FolderSequence(ListedSequence):
 
     `camera.json`: `fx fy cx cy width height`, optional `depth_scale` (stored value * scale =
     metres, default 0.001), `up` ([x, y, z] world up), `rate_hz` (used when there are no
-    timestamps, default 30) and `mesh` (scene mesh path relative to the folder). Instead of the
+    timestamps, default 30), `mesh` (scene mesh path relative to the folder) and
+    `environment` (`indoor`, the default, or `outdoor`: the map's grid and vote defaults). Instead of the
     intrinsics in `camera.json`, `intrinsics.txt` may hold a 3x3 matrix or one line
     `fx fy cx cy`; the image size then comes from `camera.json` or else the first image.
 
@@ -67,6 +69,10 @@ class FolderSequence(ListedSequence):
         if self.rate_hz <= 0:
             raise DatasetError(f"'rate_hz' must be positive, got {self.rate_hz}", camera_file)
         self._up = json_up(camera, camera_file)
+        self.environment = str(camera.get("environment", "indoor"))
+        if self.environment not in ENVIRONMENTS:
+            raise DatasetError(f"'environment' must be {' or '.join(ENVIRONMENTS)}, got "
+                               f"{camera['environment']!r}", camera_file)
         self._mesh: Path | None = None
         if camera.get("mesh"):
             self._mesh = self.root / str(camera["mesh"])

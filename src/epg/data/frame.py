@@ -152,6 +152,9 @@ class PosedSequence(ABC):
     """Frame rate assumed when the dataset has no timestamps (then `timestamps_nominal`)."""
     takes_options: ClassVar[bool] = False
     """Whether the constructor takes `options` (an `epg.data.options.ReaderOptions`)."""
+    environment: str = "indoor"
+    """`indoor` or `outdoor` (an `epg.presets` name): the grid and vote defaults a map of this
+    dataset gets. Readers of outdoor layouts (KITTI) override it; a folder may set it."""
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
@@ -205,5 +208,6 @@ class PosedSequence(ABC):
                 "timestamps_nominal": self.timestamps_nominal,
                 "nominal_rate_hz": self.nominal_rate_hz,
                 "has_depth": self.has_depth,
+                "environment": self.environment,
                 "up": None if up is None else [float(x) for x in up],
                 "intrinsics": self.intrinsics.to_dict()}

@@ -50,11 +50,16 @@ class KittiSequence(ListedSequence):
     `T_world_camk = T_world_cam0 @ translation(-t_k)`. Intrinsics come from `P_k`; the image
     size from its first image.
 
+    Images are matched to pose lines by frame number: `000123.png` is line 124 of the poses
+    file (and of `times.txt`), so a download of part of a sequence works with the full poses
+    file; an image whose frame number has no pose line is refused.
+
     Timestamps: `times.txt`, else nominal 10 Hz. Unusable poses are skipped and recorded in
     `skipped` with source `NN.txt:line`. Up is -y of camera 0's first frame. No depth.
     """
 
     format_name: ClassVar[str] = "kitti"
+    environment = "outdoor"
     nominal_rate_hz: ClassVar[float | None] = 10.0
 
     def __init__(self, root: str | Path, camera: int | None = None,
@@ -72,11 +77,19 @@ class KittiSequence(ListedSequence):
             names = sorted(n for n in os.listdir(image_dir) if n.endswith(".png"))
         except FileNotFoundError:
             raise DatasetError("image folder is missing", image_dir) from None
+        if not names:
+            raise DatasetError("no .png images", image_dir)
         pose_file = self._pose_file(poses)
         rows, lines = read_rows(pose_file, 12)
-        if len(names) != len(rows):
-            raise DatasetError(f"{len(rows)} poses but {len(names)} images in image_{camera}/",
-                               pose_file)
+        numbers = self._frame_numbers(names, image_dir)
+        beyond = numbers >= len(rows)
+        if beyond.any():
+            first = names[int(np.flatnonzero(beyond)[0])]
+            raise DatasetError(f"{int(beyond.sum())} images have no pose line (the file has "
+                               f"{len(rows)} lines; image_{camera}/{first} needs line "
+                               f"{int(numbers[beyond][0]) + 1})", pose_file)
+        self.frame_numbers = numbers
+        """KITTI frame number of each served image: its pose is line `number + 1`."""
         calib_file = self.root / "calib.txt"
         P = read_calib(calib_file).get(f"P{camera}")
         if P is None:
@@ -85,17 +98,28 @@ class KittiSequence(ListedSequence):
         intrinsics = intrinsics_from_matrix(K, image_size(image_dir / names[0]), calib_file)
         self.T_cam0_cam = translation(-np.linalg.solve(K, P[:, 3]))
         """Pose of the served camera in camera 0's frame (identity for camera 0)."""
-        world_poses = kitti_row_to_matrix(rows) @ self.T_cam0_cam
+        world_poses = kitti_row_to_matrix(rows[numbers]) @ self.T_cam0_cam
         times_file = self.root / "times.txt"
         if times_file.exists():
             times = read_rows(times_file, 1)[0][:, 0]
             if len(times) != len(rows):
                 raise DatasetError(f"{len(times)} timestamps but {len(rows)} poses", times_file)
+            times = times[numbers]
         else:
-            times = self._nominal_times(np.arange(len(rows)))
-        sources = [f"{pose_file.name}:{line}" for line in lines]
+            times = self._nominal_times(numbers)
+        sources = [f"{pose_file.name}:{lines[n]}" for n in numbers.tolist()]
         self._set_frames([f"image_{camera}/{n}" for n in names], world_poses, sources, times,
                          intrinsics, where=pose_file)
+
+    @staticmethod
+    def _frame_numbers(names: list[str], image_dir: Path) -> NDArray[np.int64]:
+        """Frame number of each image name (`000123.png` is frame 123, pose line 124)."""
+        try:
+            return np.array([int(Path(n).stem) for n in names], dtype=np.int64)
+        except ValueError:
+            bad = next(n for n in names if not Path(n).stem.isdigit())
+            raise DatasetError(f"image name '{bad}' is not a frame number (expected e.g. "
+                               "000123.png)", image_dir) from None
 
     def _pose_file(self, poses: str | Path | None) -> Path:
         candidates = ([Path(poses)] if poses is not None else

@@ -94,6 +94,15 @@ def _hub_repo(pretrained_cfg: dict[str, Any]) -> tuple[str, str | None]:
     return "/".join(parts[:2]), "/".join(parts[2:]) or None
 
 
+def hub_file(model: str = DEFAULT_MODEL, pretrained: str = DEFAULT_PRETRAINED) -> tuple[str, str]:
+    """(Hugging Face repository, file) holding the weights of an open_clip model and tag."""
+    cfg = _open_clip().get_pretrained_cfg(model, pretrained) or {}
+    repo, filename = _hub_repo(cfg)
+    if not repo:
+        raise EncoderError(f"clip: {model} / {pretrained} is not hosted on the Hugging Face hub")
+    return repo, filename or CHECKPOINT_NAMES[1]
+
+
 def resolve_weights(model: str, pretrained: str | None, weights: str | os.PathLike[str] | None,
                     allow_download: bool = False) -> ClipSource:
     """Find local weights for `model`/`pretrained` without touching the network."""
@@ -147,6 +156,8 @@ def resolve_weights(model: str, pretrained: str | None, weights: str | os.PathLi
         return ClipSource(model, None, f"download of open_clip tag {pretrained}", pretrained)
     fetch = (f"`hf download {repo} {filename or CHECKPOINT_NAMES[1]}` (fills the Hugging Face "
              "cache)" if repo else f"downloading {url}")
+    if (model, pretrained) == (DEFAULT_MODEL, DEFAULT_PRETRAINED):
+        fetch = f"`epg weights download clip` ({fetch[1:].split('`')[0]})"
     raise EncoderError(f"clip: no local weights for {model} / {pretrained or 'no tag'}; get "
                        f"them with {fetch}, or pass weights=PATH (or set ${WEIGHTS_ENV}), or "
                        "allow_download=True")

@@ -80,6 +80,18 @@ def architecture(model: str) -> tuple[int, int, int, int]:
             int(patch[0] if isinstance(patch, tuple | list) else patch))
 
 
+def _pretrained_cfg(model: str) -> Any:
+    try:
+        return _timm().models.get_pretrained_cfg(model if "." in model else f"{model}.lvd142m")
+    except (RuntimeError, KeyError):
+        return None
+
+
+def hub_file(model: str = DEFAULT_MODEL) -> tuple[str, str]:
+    """(Hugging Face repository, file) holding the timm weights of `model`."""
+    return getattr(_pretrained_cfg(model), "hf_hub_id", None) or f"timm/{model}", "model.safetensors"
+
+
 def resolve_weights(model: str, weights: str | os.PathLike[str] | None) -> str:
     """A local weights file for `model`, or RANDOM; EncoderError naming how to get one."""
     given = weights if weights is not None else os.environ.get(WEIGHTS_ENV) or None
@@ -91,12 +103,8 @@ def resolve_weights(model: str, weights: str | os.PathLike[str] | None) -> str:
             origin = "weights=" if weights is not None else f"${WEIGHTS_ENV}="
             raise EncoderError(f"dinov2-vlad: weights file {p} ({origin}) does not exist")
         return str(p)
-    timm = _timm()
-    try:
-        cfg = timm.models.get_pretrained_cfg(model if "." in model else f"{model}.lvd142m")
-    except (RuntimeError, KeyError):
-        cfg = None
-    repo = getattr(cfg, "hf_hub_id", None) or f"timm/{model}"
+    cfg = _pretrained_cfg(model)
+    repo = hub_file(model)[0]
     found = hf_cached_file(repo, ("model.safetensors", "pytorch_model.bin"))
     if found:
         return found
@@ -107,8 +115,10 @@ def resolve_weights(model: str, weights: str | os.PathLike[str] | None) -> str:
         cached = Path(torch.hub.get_dir()) / "checkpoints" / os.path.basename(url)
         if cached.is_file():
             return str(cached)
-    raise EncoderError(f"dinov2-vlad: no local weights for {model}; get them with "
-                       f"`hf download {repo} model.safetensors` (fills the Hugging Face cache), "
+    fetch = f"`hf download {repo} model.safetensors` (fills the Hugging Face cache)"
+    if model == DEFAULT_MODEL:
+        fetch = f"`epg weights download dinov2-vlad` (or {fetch})"
+    raise EncoderError(f"dinov2-vlad: no local weights for {model}; get them with {fetch}, "
                        f"or pass weights=PATH / set ${WEIGHTS_ENV} to a timm .safetensors or "
                        "the original DINOv2 .pth")
 

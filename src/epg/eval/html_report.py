@@ -80,7 +80,8 @@ def add_markdown(report: Report, text: str) -> None:
 
     def flush() -> None:
         if table:
-            report.table(table[0], [r for r in table[1:] if not all(set(c) <= {"-"} for c in r)])
+            report.table(list(table[0]), [list[object](r) for r in table[1:]
+                                          if not all(set(c) <= {"-"} for c in r)])
             table.clear()
 
     for line in text.splitlines():

@@ -16,7 +16,8 @@ from numpy.typing import ArrayLike
 
 from epg.data.detect import detect_format, open_sequence
 from epg.data.options import ReaderOptions
-from epg.encoders.base import Encoder, create_encoder
+from epg.encoders.base import Encoder, encoder_class
+from epg.encoders.choice import DOWNLOADABLE, EncoderChoice, choose_encoders
 from epg.errors import EpgError
 from epg.graph.codec import CodecSpec, compress_graph
 from epg.graph.epg import EmbeddingPoseGraph
@@ -29,12 +30,15 @@ from epg.mapping.builder import (
     SequenceInput,
     build_map,
     default_build_config,
+    inputs_environment,
     inputs_scene_cloud,
     inputs_up,
 )
+from epg.presets import environment as preset
 
 DEFAULT_SEMANTIC: str | None = None
-DEFAULT_LOCALIZATION: str | None = "color-histogram"
+DEFAULT_LOCALIZATION: str | None = None
+"""None: the best encoder this machine has (`epg.encoders.choice`); 'none': no encoder."""
 
 
 @dataclass
@@ -55,6 +59,9 @@ class BuildResult:
     up_source: str
     encoders: dict[str, Encoder]
     notes: list[str] = field(default_factory=list)
+    choices: list[EncoderChoice] = field(default_factory=list)
+    """Which encoder each modality got and why (named, or the default and its reason)."""
+    environment_source: str = ""
 
 
 def open_datasets(paths: Sequence[str | Path], format: str = "auto", frames: slice | None = None,
@@ -81,24 +88,26 @@ def open_datasets(paths: Sequence[str | Path], format: str = "auto", frames: sli
 
 def create_map_encoders(semantic: str | None = DEFAULT_SEMANTIC,
                         localization: str | None = DEFAULT_LOCALIZATION, vocab: str | Path | None = None,
-                        device: str | None = None) -> dict[str, Encoder]:
-    """The encoders of a map by registry name (None or 'none' for no encoder of a modality),
-    with a fitted vocabulary from `epg fit-vocab` loaded into the localization encoder."""
+                        device: str | None = None, allow_download: bool = False,
+                        progress: bool = True) -> tuple[dict[str, Encoder], list[EncoderChoice]]:
+    """The encoders of a map by registry name ('none' for no encoder of a modality, None for
+    the default of `epg.encoders.choice`) and why each was chosen, with a fitted vocabulary
+    from `epg fit-vocab` loaded into the localization encoder. With `allow_download`, missing
+    weights of a named paper encoder are fetched first (nothing is downloaded otherwise)."""
+    if allow_download:
+        from epg.encoders.weights import download_weights
+
+        for name in (semantic, localization):
+            if name in DOWNLOADABLE and not encoder_class(name).weights_available():
+                download_weights(name, progress=progress)
     runtime = {"device": device} if device is not None else {}
-    encoders: dict[str, Encoder] = {}
-    for modality, name in (("semantic", semantic), ("localization", localization)):
-        if name is None or name == "none":
-            continue
-        encoder = create_encoder(name, **runtime)
-        if encoder.modality != modality:
-            raise EpgError(f"'{name}' is a {encoder.modality} encoder; it cannot be the {modality} one")
-        encoders[modality] = encoder
+    encoders, choices = choose_encoders(semantic, localization, **runtime)
     if vocab is not None:
         loc = encoders.get("localization")
         if loc is None or not hasattr(loc, "load_vocabulary"):
             raise EpgError("a vocabulary needs a VLAD localization encoder", vocab)
         loc.load_vocabulary(vocab)
-    return encoders
+    return encoders, choices
 
 
 def main(datasets: Sequence[str | Path], output: str | Path, semantic: str | None = DEFAULT_SEMANTIC,
@@ -110,19 +119,23 @@ def main(datasets: Sequence[str | Path], output: str | Path, semantic: str | Non
          reader_options: ReaderOptions | None = None, scale: float | None = None,
          codec: str | CodecSpec | None = None,
          keep_fp16: bool = False, ray: str | None = None, ray_workers: int | None = None,
+         environment: str | None = None, allow_download: bool = False,
+         before_save: Callable[[EmbeddingPoseGraph], None] | None = None,
          **settings: Any) -> BuildResult:
     """Build and save the map of `datasets` exactly as `epg build` does.
 
-    `settings` are BuildConfig fields or grid cell sizes (`dl`, `dtheta_deg`, `dphi_deg`);
-    `scene_cloud` is the voxel (metres) of a scene cloud stored with the map, None for none.
+    `settings` are BuildConfig fields or grid cell sizes (`dl`, `dtheta_deg`, `dphi_deg`; None:
+    the environment's); `environment` overrides what the datasets declare; `scene_cloud` is
+    the voxel (metres) of a scene cloud stored with the map, None for none.
     `codec` (e.g. `opq64`): store the embeddings as product-quantised codes (`keep_fp16`:
     beside the fp16 vectors), see `epg.graph.codec`. `ray`: encode the node frames on a Ray
     cluster at this address (`""` Ray's default, `auto`, `local`, `ray://...`) with
     `ray_workers` encoder actors (default one per GPU, else per CPU), see
     `epg.mapping.distributed`; Ray started here is shut down at the end.
-    `info` receives what was decided before the work starts (formats, grid, encoders, a
-    warning when poses are not metric and no `scale` says how to make them so), `log` the
-    progress messages of the build.
+    `info` receives what was decided before the work starts (formats, environment, grid,
+    encoders and why, a warning when poses are not metric and no `scale` says how to make them
+    so), `log` the progress messages of the build. `before_save` runs on the built map before
+    it is written (`epg build` stores the map's known/unknown thresholds there).
     """
     say = log or (lambda _m: None)
     tell = info or (lambda _m: None)
@@ -130,30 +143,36 @@ def main(datasets: Sequence[str | Path], output: str | Path, semantic: str | Non
     opened = open_datasets(datasets, format, frames, offsets, reader_options, scale)
     inputs = [d.input for d in opened]
     _, up_source = inputs_up(inputs, up)
+    _, env_source = inputs_environment(inputs, environment)
     try:
-        config: BuildConfig = default_build_config(inputs, up, **settings)
+        config: BuildConfig = default_build_config(inputs, up, environment, **settings)
     except ValueError as exc:
         raise EpgError(str(exc)) from None
     spec = CodecSpec.parse(codec) if isinstance(codec, str) else codec
-    encoders = create_map_encoders(semantic, localization, vocab, device)
+    encoders, choices = create_map_encoders(semantic, localization, vocab, device, allow_download,
+                                            progress)
     for d in opened:
         seq = d.input.sequence
         skipped = f", {len(seq.skipped)} unusable poses skipped" if seq.skipped else ""
         tell(f"dataset {d.path}: format {d.format} ({'detected' if d.detected else 'given'}), "
-             f"{seq.num_frames} frames{skipped}")
+             f"{seq.num_frames} frames{skipped}, {seq.environment}")
         for note in seq.notes:
             tell(f"  {note}")
-    grid = config.grid
+    grid, env = config.grid, preset(config.environment)
     for d in opened:
         if d.input.sequence.describe().get("metric") is False:
             tell(f"warning: {d.path}: {d.format} poses are in the scene's own units, not metres, "
                  f"yet the {grid.dl} m cell applies to them as if they were; pass --scale "
                  "METRES_PER_UNIT (e.g. a known distance in metres / the same distance in the poses)")
+    tell(f"environment: {env.name} ({env_source}): dl {grid.dl} m"
+         f"{' (given)' if settings.get('dl') is not None else ''}, bundle vote sigma {env.sigma_xyz} m")
     tell(f"grid: dl {grid.dl} m, dtheta {grid.dtheta_deg} deg, dphi {grid.dphi_deg} deg, "
          f"up {tuple(round(v, 4) for v in grid.up)} ({up_source})")
+    reasons = {c.modality: c.reason for c in choices}
     for modality in ("semantic", "localization"):
         enc = encoders.get(modality)
-        tell(f"{modality} encoder: " + (f"{enc.name} (weights: {enc.weights_source()})" if enc else "none"))
+        tell(f"{modality} encoder: " + (f"{enc.name} ({reasons[modality]}; weights: "
+                                        f"{enc.weights_source()})" if enc else "none"))
     stage, started_ray = None, False
     if ray is not None:
         from epg.mapping import distributed
@@ -172,5 +191,8 @@ def main(datasets: Sequence[str | Path], output: str | Path, semantic: str | Non
         say(f"scene cloud: {len(cloud.points)} points, {cloud.nbytes / 1e6:.2f} MB")
     if spec is not None:
         graph = compress_graph(graph, spec, keep_fp16=keep_fp16, log=say)
+    if before_save is not None:
+        before_save(graph)
     save_map(graph, output)
-    return BuildResult(graph, report, opened, up_source, encoders)
+    return BuildResult(graph, report, opened, up_source, encoders, choices=choices,
+                       environment_source=env_source)

@@ -28,6 +28,7 @@ from tqdm import tqdm
 from epg.data.frame import PosedSequence
 from epg.data.fusion import scene_cloud_for
 from epg.encoders.base import Encoder, EncoderTimer
+from epg.encoders.choice import choose_encoders
 from epg.errors import ConfigError, DatasetError, EpgError
 from epg.geometry.grid import Grid, GridConfig
 from epg.geometry.points import SceneCloud, merge_clouds
@@ -36,6 +37,7 @@ from epg.graph.assemble import assemble_graph
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.io import checks
 from epg.mapping.sampler import POLICIES, POSE_CHUNK, CellSampler, Policy, SamplerStats, final_selection
+from epg.presets import Environment, resolve_environment
 
 
 @dataclass(frozen=True)
@@ -49,6 +51,8 @@ class BuildConfig:
     """Spatial edges join nodes whose directions differ by at most this; default 2 cells."""
     prior_fit_frames: int = 200
     """Node frames (evenly spaced) that fit a vocabulary for encoders that need one."""
+    environment: str = "indoor"
+    """The `epg.presets` environment the map is for (its vote sigma and thresholds)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.grid, GridConfig):
@@ -69,7 +73,7 @@ class BuildConfig:
     def to_dict(self) -> dict[str, Any]:
         return {"grid": self.grid.to_dict(), "min_revisit_s": self.min_revisit_s,
                 "policy": self.policy, "edge_max_angle_deg": self.edge_angle_deg,
-                "prior_fit_frames": self.prior_fit_frames}
+                "prior_fit_frames": self.prior_fit_frames, "environment": self.environment}
 
 
 DEFAULT_UP = (0.0, 0.0, 1.0)
@@ -119,14 +123,25 @@ def inputs_up(inputs: Sequence[SequenceInput], override: ArrayLike | None = None
     return world_up([item.sequence.up for item in inputs], override)
 
 
+def inputs_environment(inputs: Sequence[SequenceInput], override: str | None = None
+                       ) -> tuple[Environment, str]:
+    """The `epg.presets` environment of the inputs (what their readers declare, or
+    `override`) and where it came from."""
+    return resolve_environment([item.sequence.environment for item in inputs], override)
+
+
 def default_build_config(inputs: Sequence[SequenceInput], up: ArrayLike | None = None,
-                         **settings: Any) -> BuildConfig:
-    """The build configuration the CLI uses for these inputs: their up vector (see `world_up`)
-    and the default grid cells, with `settings` (BuildConfig fields, or `dl`, `dtheta_deg`,
-    `dphi_deg` for the grid) applied on top."""
+                         environment: str | None = None, **settings: Any) -> BuildConfig:
+    """The build configuration the CLI uses for these inputs: their up vector (see `world_up`),
+    their environment's presets (`inputs_environment`: the cell size) and the default angular
+    cells, with `settings` (BuildConfig fields, or `dl`, `dtheta_deg`, `dphi_deg` for the grid;
+    None means the default) applied on top."""
+    env = inputs_environment(inputs, environment)[0]
     grid_fields = {k: settings.pop(k) for k in ("dl", "dtheta_deg", "dphi_deg") if k in settings}
+    grid_fields = {k: v for k, v in grid_fields.items() if v is not None}
+    grid_fields.setdefault("dl", env.dl)
     grid = GridConfig(**grid_fields, up=inputs_up(inputs, up)[0])
-    return BuildConfig(grid=grid, **settings)
+    return BuildConfig(grid=grid, environment=env.name, **settings)
 
 
 def inputs_scene_cloud(inputs: Sequence[SequenceInput], voxel: float = 0.05, **fuse: Any) -> SceneCloud:
@@ -271,18 +286,23 @@ def empty_build_reason(inputs: Sequence[SequenceInput]) -> str:
     return "the map would have no nodes: " + ("; ".join(parts) or "no frame was selected")
 
 
-def build_map(inputs: Sequence[SequenceInput], encoders: Mapping[str, Encoder],
+def build_map(inputs: Sequence[SequenceInput], encoders: Mapping[str, Encoder] | None = None,
               config: BuildConfig | None = None, batch_size: int = 16, progress: bool = True,
               log: Callable[[str], None] | None = None, encode_stage: EncodeStage | None = None,
               ) -> tuple[EmbeddingPoseGraph, BuildReport]:
     """Build a map of `inputs` with one encoder per modality (`semantic`, `localization`).
 
-    Without `config`, the inputs' own defaults apply (`default_build_config`: the datasets'
-    up vector, as `epg build` does). `encode_stage`: where node frames are encoded (default
-    here; `epg.mapping.distributed` runs it on a Ray cluster). The pose pass, vocabulary fit,
-    projection fit and the graph stay in this process, so the map is the same wherever the
-    frames were encoded.
+    Without `encoders`, the defaults of `epg.encoders.choice` (the best this machine has);
+    without `config`, the inputs' own defaults (`default_build_config`: the datasets' up
+    vector and environment presets, as `epg build` does). `encode_stage`: where node frames
+    are encoded (default here; `epg.mapping.distributed` runs it on a Ray cluster). The pose
+    pass, vocabulary fit, projection fit and the graph stay in this process, so the map is the
+    same wherever the frames were encoded.
     """
+    if encoders is None:
+        encoders, choices = choose_encoders()
+        for c in choices:
+            (log or (lambda _m: None))(f"{c.modality} encoder: {c.name} ({c.reason})")
     config = config if config is not None else default_build_config(inputs)
     for modality, encoder in encoders.items():
         if encoder.modality != modality:

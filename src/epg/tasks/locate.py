@@ -5,7 +5,8 @@
   map's scene cloud, best first);
 - `locate_bundle`: a short posed sequence, odometry between its frames (bundle: Spatial
   Gaussian Votes; icp-bundle: candidates ICP-refined before voting).
-The vote sigma follows the map's environment (`epg.presets`) unless given.
+The vote sigma follows the map's environment (`epg.presets`) unless given. Every answer
+carries the map's verdict: is this a place the map has seen (`epg.tasks.verdict`)?
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from epg.geometry.camera import Intrinsics
 from epg.geometry.poses import pose_errors, pose_yaw_pitch
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.scene import SCENE_POINTS_KEY, graph_scene_cloud
-from epg.presets import environment_of_grid
+from epg.presets import environment_of_build
 from epg.tasks.icp import FrameClouds, IcpRefiner, frame_cloud
 from epg.tasks.query import MapSearch
 from epg.tasks.relocalize import (
@@ -35,6 +36,7 @@ from epg.tasks.relocalize import (
     set_confidences,
     simple_estimates,
 )
+from epg.tasks.verdict import Verdict, assess
 
 IMAGE_METHODS = ("simple", "icp")
 BUNDLE_METHODS = ("bundle", "icp-bundle")
@@ -49,16 +51,19 @@ class Location:
     up: tuple[float, float, float]
     details: dict[str, Any] = field(default_factory=dict)
     """Method-specific figures (alternatives, modes, refined candidates, the bundle's frame...)."""
+    verdict: Verdict | None = None
+    """`known` or not, with the statistic and the map's threshold."""
 
     def to_json(self) -> dict[str, Any]:
         yaw, pitch = pose_yaw_pitch(self.estimate.pose, self.up)
+        verdict = self.verdict.to_json() if self.verdict is not None else {}
         return self.estimate.to_json() | {"yaw_deg": float(np.degrees(yaw[0])),
-                                          "pitch_deg": float(np.degrees(pitch[0]))} | self.details
+                                          "pitch_deg": float(np.degrees(pitch[0]))} | verdict | self.details
 
 
 def bundle_sigma(graph: EmbeddingPoseGraph) -> float:
-    """The vote position sigma of a map's environment (indoor or outdoor, from its cell size)."""
-    return environment_of_grid(graph.grid.dl).sigma_xyz
+    """The vote position sigma of a map's environment (the one it records, else by its cell)."""
+    return environment_of_build(graph.build, graph.grid.dl).sigma_xyz
 
 
 def scene_refiner(graph: EmbeddingPoseGraph, cloud: str | Path | None = None) -> IcpRefiner:
@@ -127,7 +132,7 @@ def locate_frame(search: MapSearch, frame: Frame, method: str | None = None, k: 
     if truth:
         dxyz, dang = pose_errors(estimates[0].pose, frame.pose)
         details["error_m"], details["error_deg"] = round(float(dxyz[0]), 4), round(float(dang[0]), 2)
-    return Location(estimates[0], search.graph.grid.up, details)
+    return Location(estimates[0], search.graph.grid.up, details, assess(search.graph, estimates[0]))
 
 
 def locate_bundle(search: MapSearch, frames: Sequence[Frame], odometry: ArrayLike | None = None,
@@ -156,4 +161,5 @@ def locate_bundle(search: MapSearch, frames: Sequence[Frame], odometry: ArrayLik
     if truth:
         dxyz, dang = pose_errors(result.estimate.pose, poses[result.middle])
         details["error_m"], details["error_deg"] = round(float(dxyz[0]), 4), round(float(dang[0]), 2)
-    return Location(result.estimate, search.graph.grid.up, details)
+    return Location(result.estimate, search.graph.grid.up, details,
+                    assess(search.graph, result.estimate, len(frames)))

@@ -27,9 +27,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from epg.graph.epg import EmbeddingPoseGraph
-from epg.presets import Environment, environment_of_grid
+from epg.presets import Environment, environment_of_build
 from epg.tasks.index import EmbeddingIndex
-from epg.tasks.relocalize import BundleConfig, bundle_estimate
+from epg.tasks.relocalize import BundleConfig, PoseEstimate, bundle_estimate
 
 VERDICT_KEY = "verdict"
 """`EmbeddingPoseGraph.build` key of the stored thresholds."""
@@ -126,7 +126,7 @@ def loo_bundle_scores(graph: EmbeddingPoseGraph, nodes: NDArray[np.int64], confi
 
 def bundle_config_for(graph: EmbeddingPoseGraph, environment: Environment | None = None) -> BundleConfig:
     """The default bundle settings for a map (the vote sigma of its environment)."""
-    env = environment or environment_of_grid(graph.grid.dl)
+    env = environment or environment_of_build(graph.build, graph.grid.dl)
     return replace(BundleConfig(), sigma_xyz=env.sigma_xyz)
 
 
@@ -157,6 +157,12 @@ def map_thresholds(graph: EmbeddingPoseGraph) -> Thresholds:
     thresholds = calibrate(graph)
     store_thresholds(graph, thresholds)
     return thresholds
+
+
+def assess(graph: EmbeddingPoseGraph, estimate: PoseEstimate, frames: int = 1) -> Verdict:
+    """The map's verdict on a re-localization estimate (from `frames` bundle frames): one call
+    for Python users, what `epg locate` prints."""
+    return judge(map_thresholds(graph), estimate.method, estimate.confidence, frames)
 
 
 def statistic(method: str, confidence: float, frames: int = 1) -> float:

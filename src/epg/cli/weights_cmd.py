@@ -1,0 +1,46 @@
+"""`epg weights`: what each encoder needs, where it looks and what is present;
+`epg weights download clip|dinov2-vlad`: fetch the paper encoders' weights into the standard
+caches (Hugging Face hub cache, read by open_clip and timm) with a progress bar."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from epg.cli.args import add_json, add_quiet, print_json
+from epg.encoders.choice import DOWNLOADABLE
+from epg.encoders.weights import download_weights, weights_status
+
+
+def add_parser(sub: Any) -> argparse.ArgumentParser:
+    p = sub.add_parser("weights", help="encoder weights: what is needed and present; download",
+                       description=__doc__)
+    add_json(p, "the table")
+    inner = p.add_subparsers(dest="weights_command", metavar="download")
+    d = inner.add_parser("download", help="fetch an encoder's weights into the standard cache",
+                         description="Fetch the default weights of a paper encoder into the Hugging "
+                                     "Face hub cache, where epg (and open_clip, timm) find them.")
+    d.add_argument("encoder", choices=DOWNLOADABLE)
+    add_quiet(d)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.weights_command == "download":
+        path = download_weights(args.encoder, progress=not args.quiet)
+        print(f"{args.encoder} weights: {path}", file=sys.stderr)
+        return 0
+    rows = weights_status()
+    if args.json:
+        print_json([r.to_json() for r in rows])
+        return 0
+    for r in rows:
+        print(f"{r.encoder}: {'present' if r.present else 'MISSING'}")
+        print(f"  needs:    {r.needs}")
+        if r.looks_in:
+            print(f"  looks in: {'; '.join(r.looks_in)}")
+        print(f"  found:    {r.found}")
+        if r.download and not r.present:
+            print(f"  get them: {r.download}")
+    return 0
