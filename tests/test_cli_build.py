@@ -16,9 +16,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from epg.cli.main import main
+from epg.encoders import choice
 from epg.encoders.histogram import ColorHistogramEncoder
 from epg.geometry.trajectory import random_walk
-from epg.mapping import build
 
 
 def write_folder_dataset(root: Path, n: int = 300, seed: int = 0) -> Path:
@@ -38,6 +38,10 @@ def write_folder_dataset(root: Path, n: int = 300, seed: int = 0) -> Path:
             q = Rotation.from_matrix(T[:3, :3]).as_quat()
             w.writerow([name, f"{t:.6f}", *T[:3, 3], *q])
     return root
+
+
+TOY = ("--semantic", "none", "--localization", "color-histogram")
+"""Fast encoders for tests that are not about the encoders."""
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
@@ -65,7 +69,7 @@ def folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
 class TestBuildAndInfo:
     def test_build_then_info_json(self, folder: Path, tmp_path: Path) -> None:
         out = tmp_path / "m.epg"
-        assert main(["build", str(folder), "-o", str(out), "--quiet", "--dl", "0.5"]) == 0
+        assert main(["build", str(folder), "-o", str(out), "--quiet", "--dl", "0.5", *TOY]) == 0
         result = run_cli("info", str(out), "--json")
         assert result.returncode == 0, result.stderr
         info = json.loads(result.stdout)
@@ -79,11 +83,12 @@ class TestBuildAndInfo:
         assert "nodes" in text.stdout and "node table" in text.stdout
 
     def test_says_which_format_and_encoders_it_uses(self, folder: Path, tmp_path: Path) -> None:
-        result = run_cli("build", str(folder), "-o", str(tmp_path / "m.epg"), "--quiet")
+        result = run_cli("build", str(folder), "-o", str(tmp_path / "m.epg"), "--quiet", *TOY)
         assert result.returncode == 0, result.stderr
         assert "format folder (detected)" in result.stderr
-        assert "localization encoder: color-histogram" in result.stderr
+        assert "localization encoder: color-histogram (named" in result.stderr
         assert "semantic encoder: none" in result.stderr
+        assert "environment: indoor (dataset): dl 0.4 m, bundle vote sigma 0.45 m" in result.stderr
 
     def test_frames_and_policy_options(self, folder: Path, tmp_path: Path) -> None:
         out = tmp_path / "m.epg"
@@ -95,10 +100,10 @@ class TestBuildAndInfo:
 
     def test_two_datasets_with_offsets_then_merge(self, folder: Path, tmp_path: Path) -> None:
         both = tmp_path / "both.epg"
-        assert main(["build", str(folder), str(folder), "-o", str(both), "--quiet",
+        assert main(["build", str(folder), str(folder), "-o", str(both), "--quiet", *TOY,
                      "--offset", "0,0,0", "--offset", "20,0,0"]) == 0
         single = tmp_path / "one.epg"
-        assert main(["build", str(folder), "-o", str(single), "--quiet"]) == 0
+        assert main(["build", str(folder), "-o", str(single), "--quiet", *TOY]) == 0
         merged = tmp_path / "merged.epg"
         assert main(["merge", str(single), str(single), "-o", str(merged), "--offset", "20,0,0"]) == 0
         info_both = json.loads(run_cli("info", str(both), "--json").stdout)
@@ -165,11 +170,12 @@ class InterruptingEncoder(ColorHistogramEncoder):
 class TestInterrupt:
     def test_killed_build_leaves_no_map(self, folder: Path, tmp_path: Path,
                                         monkeypatch: pytest.MonkeyPatch) -> None:
-        monkeypatch.setattr(build, "create_encoder", lambda name, **kw: InterruptingEncoder())
+        monkeypatch.setattr(choice, "create_encoder", lambda name, **kw: InterruptingEncoder())
         out = tmp_path / "m.epg"
         previous = signal.getsignal(signal.SIGTERM)
         try:
-            assert main(["build", str(folder), "-o", str(out), "--quiet"]) == 130
+            assert main(["build", str(folder), "-o", str(out), "--quiet", "--semantic", "none",
+                         "--localization", "color-histogram"]) == 130
         finally:
             signal.signal(signal.SIGTERM, previous)
         assert list(tmp_path.iterdir()) == []

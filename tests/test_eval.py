@@ -119,7 +119,7 @@ class TestLocate:
                                     capsys: pytest.CaptureFixture) -> None:
         out = tmp_path / "m.epg"
         assert main(["build", str(small_world / "walk1"), "-o", str(out), "--quiet",
-                     "--scene-cloud"]) == 0
+                     "--scene-cloud", "--semantic", "none", "--localization", "color-histogram"]) == 0
         capsys.readouterr()
         walk = small_world / "walk1"
         image, depth = walk / "images" / "000120.jpg", walk / "depth" / "000120.png"
@@ -138,7 +138,8 @@ class TestLocate:
 
     def test_locate_mistakes(self, small_world: Path, tmp_path: Path) -> None:
         out = tmp_path / "m.epg"
-        assert main(["build", str(small_world / "walk1"), "-o", str(out), "--quiet"]) == 0
+        assert main(["build", str(small_world / "walk1"), "-o", str(out), "--quiet", "--semantic", "none",
+                     "--localization", "color-histogram"]) == 0
         image = small_world / "walk1" / "images" / "000010.jpg"
         depth = small_world / "walk1" / "depth" / "000010.png"
         assert main(["locate", str(out)]) == 2

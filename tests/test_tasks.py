@@ -242,7 +242,8 @@ class TestCommands:
 
         data = write_folder_dataset(tmp_path / "d", n=200)
         out = tmp_path / "m.epg"
-        assert main(["build", str(data), "-o", str(out), "--quiet"]) == 0
+        assert main(["build", str(data), "-o", str(out), "--quiet", "--semantic", "none",
+                     "--localization", "color-histogram"]) == 0
         capsys.readouterr()
         graph = load_map(out)
         image = str(graph.image_path(3))

@@ -6,15 +6,16 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from epg.cli.args import add_quiet
 from epg.demo import run_demo
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="run every capability on a generated world (no data needed)",
                        description=__doc__)
-    p.add_argument("--out", type=Path, default=Path("epg-demo"), metavar="DIR",
-                   help="where the world, the map and report.html go (default ./epg-demo)")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("-o", "--output", "--out", dest="out", type=Path, default=Path("epg-demo"),
+                   metavar="DIR", help="where the world, the map and report.html go (default ./epg-demo)")
+    add_quiet(p)
     return p
 
 

@@ -9,14 +9,14 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from epg.cli.args import print_json
+from epg.cli.args import add_json, print_json
 from epg.encoders.base import describe_encoders
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
     p = sub.add_parser("encoders", help="list installed encoders and their weights",
                        description=__doc__)
-    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    add_json(p, "the table")
     return p
 
 

@@ -10,6 +10,8 @@ from pathlib import Path
 from typing import Any
 
 from epg.cli.args import (
+    add_device,
+    add_json,
     add_quiet,
     add_reader_options,
     count,
@@ -71,8 +73,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     r.add_argument("--alignment", type=Path, default=None, metavar="JSON",
                    help="4x4 world transforms by scene name or sequence (e.g. KITTI \"07\" from GPS) "
                         "for cross-sequence pairs")
-    r.add_argument("--device", default=None)
-    r.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    add_device(r)
+    add_json(r, "the report (figures with their intervals)")
     r.add_argument("--csv", type=output_path, metavar="PATH", help="per-query results")
     r.add_argument("--pr-curve", type=output_path, metavar="PNG",
                    help="precision against coverage by confidence, per method")
@@ -179,7 +181,7 @@ def add_redundancy_arguments(parser: argparse.ArgumentParser) -> argparse.Argume
     parser.add_argument("--use-depth", action="store_true",
                         help="occlusion against each node's depth image instead of a z-buffer")
     parser.add_argument("--plot", type=output_path, metavar="PNG")
-    parser.add_argument("--json", action="store_true", help="machine-readable rows")
+    add_json(parser, "the rows")
     add_reader_options(parser)
     return parser
 

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from epg.cli.args import print_json
+from epg.cli.args import add_json, print_json
 from epg.graph.storage import load_map
 from epg.io.text import printable
 from epg.tasks.answers import map_answer
@@ -15,7 +15,7 @@ from epg.tasks.answers import map_answer
 def add_parser(sub: Any) -> argparse.ArgumentParser:
     p = sub.add_parser("info", help="describe a map", description=__doc__)
     p.add_argument("map", type=Path, metavar="MAP.epg")
-    p.add_argument("--json", action="store_true", help="machine-readable output")
+    add_json(p, "the summary")
     p.add_argument("--nodes", action="store_true",
                    help="also list every node: position, yaw, pitch, timestamp, sequence, frame")
     return p

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from epg.cli.args import float_list, output_path
+from epg.cli.args import add_output, float_list
 from epg.cli.index_cmd import describe
 from epg.graph.epg import STORED_INDEX_PREFIX
 from epg.graph.storage import load_map, save_map
@@ -21,7 +21,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p = sub.add_parser("merge", help="merge two maps", description=__doc__)
     p.add_argument("first", type=Path, metavar="A.epg")
     p.add_argument("second", type=Path, metavar="B.epg")
-    p.add_argument("-o", "--output", required=True, type=output_path, metavar="OUT.epg")
+    add_output(p, "OUT.epg")
     p.add_argument("--offset", type=float_list(3), default=(0.0, 0.0, 0.0), metavar="X,Y,Z",
                    help="world offset applied to B")
     p.add_argument("--policy", choices=POLICIES, default="latest",

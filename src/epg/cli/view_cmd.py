@@ -55,6 +55,9 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="node thumbnails drawn in all, megabytes (3; 0 for none)")
     p.add_argument("--data-root", type=Path, metavar="DIR",
                    help="where the map's dataset lies now, if it moved (for the node images)")
+    p.add_argument("--ceiling", action="store_true",
+                   help="draw the whole cloud (default: cut it above the highest camera, so the "
+                        "view looks into the rooms)")
     p.add_argument("--port", type=port_number, default=8080, help="live viewer port (8080; the next free one "
                    "when taken)")
     p.add_argument("--host", default="127.0.0.1",
@@ -112,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
                         frustum_scale=args.frustum_size, partition=args.partition and not args.no_partition,
                         thumbnails=args.image_budget > 0, thumbnail_budget=int(args.image_budget * 1e6),
                         data_root=None if args.data_root is None else str(args.data_root),
+                        clip_ceiling=not args.ceiling,
                         title=f"{args.map.name}: {len(graph)} nodes", caption="; ".join(captions))
     from epg.viz.viewer import export_html, serve
 

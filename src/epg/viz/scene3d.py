@@ -62,6 +62,8 @@ HEIGHT_COLORMAP = "bone"
 HEIGHT_RANGE = (0.45, 0.92)
 """The cloud is a muted blue-grey ramp by height, so the score colours stand out on it."""
 ARC_STEPS_PER_TURN = 96
+CEILING_MARGIN_M = 0.0
+"""Cloud points higher than the highest camera by more than this are cut by default."""
 FALLBACK_INTRINSICS = Intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480)
 """Used to draw nodes whose sequence records no intrinsics (60-degree-ish field of view)."""
 
@@ -310,6 +312,18 @@ def partition_sphere(grid: GridConfig, centre: ArrayLike = (0.0, 0.0, 0.0), radi
         num_meridians=len(meridians))
 
 
+def below_ceiling(points: NDArray[np.float32], positions: ArrayLike, up: ArrayLike,
+                  margin: float = CEILING_MARGIN_M) -> NDArray[np.float32]:
+    """The points no higher (along `up`) than the highest camera plus `margin`: without the
+    ceiling (and the top of the walls) the default view looks into the rooms, at the frustums
+    and the route, instead of at a closed box."""
+    cams = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    if not len(cams) or not len(points):
+        return points
+    u = np.asarray(up, dtype=np.float64)
+    return points[points.astype(np.float64) @ u <= float((cams @ u).max()) + margin]
+
+
 def subsample_points(points: ArrayLike, max_points: int, seed: int = 0) -> NDArray[np.float32]:
     """At most `max_points` finite points, drawn uniformly without replacement (reproducible)."""
     p = np.asarray(points, dtype=np.float32).reshape(-1, 3)
@@ -433,12 +447,14 @@ def build_scene(graph: EmbeddingPoseGraph, scores: ArrayLike | None = None, path
                 points: ArrayLike | None = None, max_points: int = DEFAULT_MAX_POINTS,
                 frustum_scale: float | None = None, partition: bool = False, title: str = "",
                 caption: str = "", seed: int = 0, thumbnails: bool = False,
-                thumbnail_budget: int = THUMBNAIL_BUDGET_BYTES, data_root: str | None = None) -> Scene3D:
+                thumbnail_budget: int = THUMBNAIL_BUDGET_BYTES, data_root: str | None = None,
+                clip_ceiling: bool = True) -> Scene3D:
     """The scene of `graph`: frustums coloured by `scores` ([N], e.g. text-query similarity;
     without them by time along the walk), edges, `path` (node indices, e.g. a navigation route)
     ending at `goal`, the robot's `start` position, `points` (default: the map's stored
     `scene_points`, if any), a floor grid, with `thumbnails` the node images (within
-    `thumbnail_budget` bytes) and with `partition` the angular partition diagram.
+    `thumbnail_budget` bytes) and with `partition` the angular partition diagram. The cloud is
+    cut above the highest camera unless `clip_ceiling` is False (`below_ceiling`).
     """
     n = len(graph)
     up = np.asarray(graph.grid.up, dtype=np.float64)
@@ -457,6 +473,8 @@ def build_scene(graph: EmbeddingPoseGraph, scores: ArrayLike | None = None, path
     if points is None:
         points = graph.extras.get("scene_points")  # epg.graph.scene.SCENE_POINTS_KEY
     cloud = subsample_points(points if points is not None else np.zeros((0, 3)), max_points, seed)
+    if clip_ceiling:
+        cloud = below_ceiling(cloud, positions, up)
     node_lo = positions.min(axis=0) if n else np.zeros(3)
     node_hi = positions.max(axis=0) if n else np.zeros(3)
     lo = np.minimum(node_lo, cloud.min(axis=0)) if len(cloud) else node_lo
