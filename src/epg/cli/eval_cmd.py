@@ -70,6 +70,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     r.add_argument("--foreign", type=existing_path, action="append", default=[], metavar="DATASET",
                    help="a sequence from a place the map never saw (repeatable): reports how often "
                         "the map's verdict calls its bundles unknown")
+    r.add_argument("--max-foreign", type=int, default=100, metavar="N",
+                   help="foreign queries per --foreign sequence at most (100)")
     r.add_argument("--alignment", type=Path, default=None, metavar="JSON",
                    help="4x4 world transforms by scene name or sequence (e.g. KITTI \"07\" from GPS) "
                         "for cross-sequence pairs")
@@ -120,7 +122,8 @@ def run_reloc(args: argparse.Namespace) -> int:
     options = EvalOptions(localization=args.localization, methods=methods, device=args.device,
                           max_queries=args.max_queries, bundle_estimate=args.bundle_estimate,
                           data_root=args.root or default_data_root(), alignment_file=args.alignment,
-                          codec=args.codec, semantic=args.semantic, foreign=tuple(args.foreign))
+                          codec=args.codec, semantic=args.semantic, foreign=tuple(args.foreign),
+                          max_foreign=args.max_foreign)
 
     def log(message: str) -> None:
         if not args.quiet:

@@ -11,9 +11,13 @@ itself, by leave-one-out re-localization of its own nodes:
   as odometry, each node's candidates exclude itself); its support per frame (best vote score
   / frames) is what a bundle through mapped places gets.
 
-The threshold is the `QUANTILE` quantile of those scores: a place the map saw is answered
-`known` about 1 - QUANTILE of the time when its views are no closer to a node than the nodes
-are to each other. `calibrate` runs in well under a second for thousands of nodes (no image is
+Thresholds (measured on generated worlds against another world, see the closing note of
+issue 13): `simple` uses the median of its leave-one-out scores (a query is known when it is
+at least as close to a node as a typical node is to its nearest neighbour; revisits score
+well above, views of unrelated places often do not); `bundle` uses BUNDLE_MARGIN times the
+5th percentile of its leave-one-out supports, because bundles of stored nodes, whose
+odometry is the nodes' own poses, agree more than live bundles of any frames do.
+`calibrate` runs in well under a second for thousands of nodes (no image is
 decoded: it uses the stored embeddings) and `epg build` stores its result in the map
 (`graph.build["verdict"]`); maps without one are calibrated when first asked.
 """
@@ -33,7 +37,9 @@ from epg.tasks.relocalize import BundleConfig, PoseEstimate, bundle_estimate
 
 VERDICT_KEY = "verdict"
 """`EmbeddingPoseGraph.build` key of the stored thresholds."""
-QUANTILE = 0.05
+SIMPLE_QUANTILE = 0.5
+BUNDLE_QUANTILE = 0.05
+BUNDLE_MARGIN = 0.5
 BUNDLE_NODES = 5
 """Nodes per leave-one-out bundle (a real bundle of ~5 s covers a few cells)."""
 MAX_CALIBRATION_NODES = 2000
@@ -51,9 +57,10 @@ class Thresholds:
     """Top cosine of an image query below which it is `unknown`."""
     bundle: float | None
     """Support per frame (best vote score / bundle frames) below which a bundle is `unknown`."""
-    quantile: float = QUANTILE
     samples: dict[str, int] = field(default_factory=dict)
-    rule: str = "leave-one-out re-localization of map nodes"
+    rule: str = (f"leave-one-out re-localization of map nodes: simple = quantile {SIMPLE_QUANTILE} "
+                 f"of the best other-node cosines; bundle = {BUNDLE_MARGIN} x quantile "
+                 f"{BUNDLE_QUANTILE} of the supports per frame of {BUNDLE_NODES}-node bundles")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -61,7 +68,6 @@ class Thresholds:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Thresholds:
         return cls(simple=data.get("simple"), bundle=data.get("bundle"),
-                   quantile=float(data.get("quantile", QUANTILE)),
                    samples=dict(data.get("samples", {})), rule=str(data.get("rule", "")))
 
 
@@ -130,18 +136,18 @@ def bundle_config_for(graph: EmbeddingPoseGraph, environment: Environment | None
     return replace(BundleConfig(), sigma_xyz=env.sigma_xyz)
 
 
-def calibrate(graph: EmbeddingPoseGraph, quantile: float = QUANTILE,
-              bundle: BundleConfig | None = None, max_nodes: int = MAX_CALIBRATION_NODES) -> Thresholds:
+def calibrate(graph: EmbeddingPoseGraph, bundle: BundleConfig | None = None,
+              max_nodes: int = MAX_CALIBRATION_NODES) -> Thresholds:
     """The map's thresholds by leave-one-out re-localization of its own nodes (module doc)."""
     if "localization" not in graph.embeddings or len(graph) < MIN_CALIBRATION_NODES:
-        return Thresholds(None, None, quantile, {"simple": 0, "bundle": 0})
+        return Thresholds(None, None, {"simple": 0, "bundle": 0})
     nodes = _sample_nodes(len(graph), max_nodes)
     simple = loo_simple_scores(graph.embedding("localization"), nodes)
     bundles = loo_bundle_scores(graph, nodes, bundle or bundle_config_for(graph))
     return Thresholds(
-        simple=float(np.quantile(simple, quantile)) if len(simple) else None,
-        bundle=float(np.quantile(bundles, quantile)) if len(bundles) else None,
-        quantile=quantile, samples={"simple": len(simple), "bundle": len(bundles)})
+        simple=float(np.quantile(simple, SIMPLE_QUANTILE)) if len(simple) else None,
+        bundle=BUNDLE_MARGIN * float(np.quantile(bundles, BUNDLE_QUANTILE)) if len(bundles) else None,
+        samples={"simple": len(simple), "bundle": len(bundles)})
 
 
 def store_thresholds(graph: EmbeddingPoseGraph, thresholds: Thresholds) -> None:

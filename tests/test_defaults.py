@@ -1,0 +1,141 @@
+"""Defaults a new user can trust: encoders, environments, weights messages, and the Wilson
+interval behind every published recall."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from test_cli_build import TOY, run_cli, write_folder_dataset
+
+from epg.cli.main import main
+from epg.encoders import choice
+from epg.encoders.base import encoder_class
+from epg.errors import DatasetError, EpgError
+from epg.eval.recall import wilson_interval
+from epg.presets import INDOOR, OUTDOOR, resolve_environment
+
+
+class TestWilsonInterval:
+    @pytest.mark.parametrize(("hits", "n", "lo", "hi"), [
+        (5, 10, 23.659, 76.341),   # (0.5 + z^2/20) / (1 + z^2/10) -/+ z sqrt(0.025 + z^2/400) / (1 + z^2/10)
+        (10, 10, 72.247, 100.0),   # 100.0 from 10 queries is [72.2, 100]
+        (0, 10, 0.0, 27.753),
+        (81, 100, 72.221, 87.485),
+        (1, 1, 20.655, 100.0),
+    ])
+    def test_hand_computed_cases(self, hits: int, n: int, lo: float, hi: float) -> None:
+        got = wilson_interval(hits, n)
+        assert got == pytest.approx((lo, hi), abs=1e-3)
+
+    def test_no_trials_is_the_whole_range_and_bad_counts_are_refused(self) -> None:
+        assert wilson_interval(0, 0) == (0.0, 100.0)
+        with pytest.raises(ValueError):
+            wilson_interval(3, 2)
+
+
+class TestDefaultEncoders:
+    def test_offline_encoders_when_the_paper_weights_are_missing(self, monkeypatch: pytest.MonkeyPatch,
+                                                                no_network: None) -> None:
+        for name in ("clip", "dinov2-vlad"):
+            monkeypatch.setattr(encoder_class(name), "weights_available", classmethod(lambda cls: False))
+        chosen = choice.default_encoder_names()
+        assert (chosen["semantic"].name, chosen["localization"].name) == ("conse", "effnet-vlad")
+        assert "`epg weights download clip`" in chosen["semantic"].reason
+        assert "`epg weights download dinov2-vlad`" in chosen["localization"].reason
+
+    def test_paper_encoders_when_their_weights_are_here(self, monkeypatch: pytest.MonkeyPatch) -> None:
+        for name in ("clip", "dinov2-vlad"):
+            monkeypatch.setattr(encoder_class(name), "weights_available", classmethod(lambda cls: True))
+        chosen = choice.default_encoder_names()
+        assert (chosen["semantic"].name, chosen["localization"].name) == ("clip", "dinov2-vlad")
+        assert chosen["semantic"].reason == "default: the paper's encoder, weights found"
+
+    def test_the_toy_is_never_a_default(self) -> None:
+        assert all("color-histogram" not in names for names in choice.PREFERRED.values())
+        encoders, choices = choice.choose_encoders("none", "color-histogram")
+        assert list(encoders) == ["localization"] and choices[0].reason == "named"
+
+    def test_build_without_encoder_flags_prints_the_choice(self, tmp_path: Path, no_network: None) -> None:
+        if encoder_class("clip").weights_available() or encoder_class("dinov2-vlad").weights_available():
+            pytest.skip("paper weights are on this machine: the default is clip / dinov2-vlad here")
+        data = write_folder_dataset(tmp_path / "walk", n=60)
+        out = tmp_path / "m.epg"
+        assert main(["build", str(data), "-o", str(out), "-q"]) == 0
+        info = json.loads(run_cli("info", str(out), "--json").stdout)
+        assert {m: e["name"] for m, e in info["encoders"].items()} == {
+            "semantic": "conse", "localization": "effnet-vlad"}
+
+
+class TestWeights:
+    def test_listing_says_what_is_needed_where_and_how_to_get_it(self, no_network: None,
+                                                                 capsys: pytest.CaptureFixture) -> None:
+        assert main(["weights", "--json"]) == 0
+        rows = {r["encoder"]: r for r in json.loads(capsys.readouterr().out)}
+        assert rows["clip"]["download"] == "epg weights download clip"
+        assert "Hugging Face cache" in " ".join(rows["dinov2-vlad"]["looks_in"])
+        assert rows["effnet-vlad"]["present"] and rows["effnet-vlad"]["download"] is None
+        assert main(["weights"]) == 0
+        assert "get them: epg weights download" in capsys.readouterr().out or all(
+            rows[n]["present"] for n in ("clip", "dinov2-vlad"))
+
+    def test_download_without_network_is_one_line(self, no_network: None, monkeypatch: pytest.MonkeyPatch,
+                                                  tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+        from huggingface_hub import constants
+
+        monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)
+        monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "hub"))
+        assert main(["weights", "download", "clip", "-q"]) == 2
+        assert "cannot download clip weights" in capsys.readouterr().err
+        with pytest.raises(EpgError, match="has no weights to download"):
+            from epg.encoders.weights import download_weights
+
+            download_weights("conse")
+
+    def test_missing_weights_name_the_command(self, tmp_path: Path, no_network: None,
+                                              capsys: pytest.CaptureFixture) -> None:
+        if encoder_class("clip").weights_available():
+            pytest.skip("clip weights are on this machine")
+        data = write_folder_dataset(tmp_path / "walk", n=20)
+        assert main(["build", str(data), "-o", str(tmp_path / "m.epg"), "-q", "--semantic", "clip",
+                     "--localization", "color-histogram"]) == 2
+        assert "`epg weights download clip`" in capsys.readouterr().err
+        assert not (tmp_path / "m.epg").exists()
+
+
+class TestEnvironments:
+    def test_presets_resolve(self) -> None:
+        assert resolve_environment(["outdoor", "outdoor"]) == (OUTDOOR, "dataset")
+        assert resolve_environment([]) == (INDOOR, "default")
+        assert resolve_environment(["outdoor"], "indoor") == (INDOOR, "--environment")
+        with pytest.raises(EpgError, match="different environments"):
+            resolve_environment(["indoor", "outdoor"])
+
+    def test_folder_declares_it_in_camera_json(self, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+        data = write_folder_dataset(tmp_path / "walk", n=40)
+        camera = json.loads((data / "camera.json").read_text())
+        (data / "camera.json").write_text(json.dumps(camera | {"environment": "outdoor"}))
+        out = tmp_path / "m.epg"
+        assert main(["build", str(data), "-o", str(out), "-q", *TOY]) == 0
+        assert f"environment: outdoor (dataset): dl {OUTDOOR.dl} m" in capsys.readouterr().err
+        info = json.loads(run_cli("info", str(out), "--json").stdout)
+        assert info["grid"]["dl"] == OUTDOOR.dl and info["build"]["config"]["environment"] == "outdoor"
+        assert main(["build", str(data), "-o", str(out), "-q", *TOY, "--environment", "indoor"]) == 0
+        assert json.loads(run_cli("info", str(out), "--json").stdout)["grid"]["dl"] == INDOOR.dl
+        (data / "camera.json").write_text(json.dumps(camera | {"environment": "space"}))
+        from epg.data.folder import FolderSequence
+
+        with pytest.raises(DatasetError, match="'environment' must be indoor or outdoor"):
+            FolderSequence(data)
+
+    def test_kitti_layout_builds_with_outdoor_cells(self, small_world: Path, tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture) -> None:
+        from layouts import write_kitti_sequence
+
+        write_kitti_sequence([small_world / "walk1"], tmp_path / "kitti", "00")
+        out = tmp_path / "k.epg"
+        assert main(["build", str(tmp_path / "kitti" / "sequences" / "00"), "-o", str(out), "-q", *TOY]) == 0
+        err = capsys.readouterr().err
+        assert "format kitti (detected)" in err and "environment: outdoor (dataset): dl 2.0 m" in err
+        assert json.loads(run_cli("info", str(out), "--json").stdout)["grid"]["dl"] == 2.0
