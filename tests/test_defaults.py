@@ -139,3 +139,37 @@ class TestEnvironments:
         err = capsys.readouterr().err
         assert "format kitti (detected)" in err and "environment: outdoor (dataset): dl 2.0 m" in err
         assert json.loads(run_cli("info", str(out), "--json").stdout)["grid"]["dl"] == 2.0
+
+
+class TestEvalFigures:
+    def test_seeds_report_mean_spread_and_pooled_intervals(self, tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture) -> None:
+        pytest.importorskip("moderngl")
+        from epg.eval.protocol import builtin_protocol_data
+
+        raw = builtin_protocol_data("world")
+        raw["name"] = "tiny-world"
+        raw["generate"] = {"rooms": 1, "frames": 150, "width": 96, "height": 72}
+        protocol = tmp_path / "tiny.json"
+        protocol.write_text(json.dumps(raw))
+        report = tmp_path / "seeds.html"
+        try:
+            code = main(["eval", "reloc", "--protocol", str(protocol), "--seeds", "2", "--worlds",
+                         str(tmp_path / "worlds"), "--localization", "color-histogram", "--methods",
+                         "simple,bundle", "--json", "-q", "--report", str(report)])
+        except EpgError as exc:
+            if "EGL" in str(exc):
+                pytest.skip(f"no EGL here: {exc}")
+            raise
+        assert code == 0
+        out = json.loads(capsys.readouterr().out)
+        assert out["seeds"] == [0, 1] and len(out["per_world"]) == 2
+        simple = next(m for m in out["methods"] if m["method"] == "simple")
+        assert simple["queries"] == sum(simple["queries_per_world"]) > 0
+        assert set(simple["coarse_r1"]) == {"mean", "std", "min", "max", "worlds"}
+        lo, hi = simple["pooled_coarse_r1_ci"]
+        assert 0 <= lo <= simple["pooled_coarse_r1"] <= hi <= 100
+        page = report.read_text()
+        assert "data:image/png;base64," in page and "pooled coarse R@1" in page
+        assert "http" not in page.replace("http-equiv", "")
+        assert main(["eval", "reloc", "--protocol", "7scenes-redkitchen", "--seeds", "2"]) == 2

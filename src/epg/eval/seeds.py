@@ -105,6 +105,7 @@ def evaluate_seeds(protocol: Protocol, options: EvalOptions, seeds: int, worlds_
         raise EpgError(f"--seeds must be at least 1, got {seeds}")
     with tempfile.TemporaryDirectory(prefix="epg-worlds-") as scratch:
         base = Path(worlds_dir) if worlds_dir is not None else Path(scratch)
+        base.mkdir(parents=True, exist_ok=True)
         roots = []
         for seed in range(seeds):
             root = base / f"seed-{seed}"
