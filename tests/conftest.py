@@ -53,6 +53,23 @@ def small_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.fixture(scope="session")
+def second_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Another generated world like `small_world` (seed 2): a place a map of the first never saw."""
+    pytest.importorskip("moderngl")
+    from epg.errors import EpgError
+    from epg.world.generate import generate_world
+
+    out = tmp_path_factory.mktemp("worlds") / "second"
+    try:
+        generate_world(out, seed=2, rooms=2, frames=400, width=160, height=120)
+    except EpgError as exc:
+        if "EGL" in str(exc):
+            pytest.skip(f"no EGL here: {exc}")
+        raise
+    return out
+
+
 @pytest.fixture
 def no_network(monkeypatch: pytest.MonkeyPatch) -> None:
     """Any socket connection fails the test: nothing may be downloaded."""

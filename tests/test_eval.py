@@ -151,17 +151,15 @@ ScanNetPairs = tuple[Path, Path, np.ndarray]
 
 
 @pytest.fixture(scope="module")
-def scannet_pairs(small_world: Path, tmp_path_factory: pytest.TempPathFactory) -> ScanNetPairs:
+def scannet_pairs(small_world: Path, second_world: Path,
+                  tmp_path_factory: pytest.TempPathFactory) -> ScanNetPairs:
     """Two ScanNet-layout scene pairs from two generated worlds (the rescans moved by a known
     yaw and shift, as real rescans have their own frames) and a 2-pair scannet-16 protocol."""
     from layouts import write_scannet_scene
     from scipy.spatial.transform import Rotation
 
-    from epg.world.generate import generate_world
-
     root = tmp_path_factory.mktemp("scannet")
-    second = root / "world2"
-    generate_world(second, seed=2, rooms=2, frames=400, width=160, height=120)
+    second = second_world
     moved = np.eye(4)
     moved[:3, :3] = Rotation.from_euler("z", 97, degrees=True).as_matrix()
     moved[:3, 3] = [1.5, -2.0, 0.0]

@@ -278,6 +278,27 @@ class TestKitti:
             KittiSequence(root)
         assert info.value.path == str(pose_file)
 
+    def test_part_of_a_sequence_matches_images_by_frame_number(
+            self, kitti: tuple[Path, NDArray[np.float64]]) -> None:
+        root, poses = kitti
+        (root / "image_2" / "000000.png").unlink()
+        seq = KittiSequence(root)  # 2 images, 3 pose lines: 000001.png is line 2
+        assert seq.num_frames == 2 and seq.frame_numbers.tolist() == [1, 2]
+        np.testing.assert_allclose(seq.frame(0).pose[:3, :3], poses[1][:3, :3], atol=1e-9)
+        np.testing.assert_allclose(seq.pose_table().timestamps, [0.103669])
+        assert [(s.index, s.source) for s in seq.skipped] == [(1, "00.txt:3")]
+        assert seq.environment == "outdoor"
+
+    def test_a_frame_number_without_a_pose_line_is_refused(
+            self, kitti: tuple[Path, NDArray[np.float64]]) -> None:
+        root, _ = kitti
+        write_image(root / "image_2" / "000007.png", 20, 10)
+        with pytest.raises(DatasetError, match=r"1 images have no pose line .*000007.png needs line 8"):
+            KittiSequence(root)
+        (root / "image_2" / "000007.png").rename(root / "image_2" / "left.png")
+        with pytest.raises(DatasetError, match="'left.png' is not a frame number"):
+            KittiSequence(root)
+
     def test_missing_poses(self, kitti: tuple[Path, NDArray[np.float64]]) -> None:
         root, _ = kitti
         (root.parents[1] / "poses" / "00.txt").unlink()

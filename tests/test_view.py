@@ -273,6 +273,14 @@ class TestScene:
         assert build_scene(graph, points=other).points.shape == (10, 3)
         assert len(build_scene(room_map(cloud=False)).points) == 0
 
+    def test_cloud_is_cut_above_the_highest_camera(self) -> None:
+        graph = room_map()
+        top = graph.positions[:, 2].max()
+        full = build_scene(graph, max_points=10**6, clip_ceiling=False).points
+        cut = build_scene(graph, max_points=10**6).points
+        assert full[:, 2].max() > top + 0.5 and cut[:, 2].max() <= top
+        assert len(cut) == int((full[:, 2] <= top).sum())
+
 
 def offline_violations(page: str) -> list[str]:
     """Script, stylesheet, image or frame references that would load from the network."""

@@ -472,9 +472,10 @@ def build_scene(graph: EmbeddingPoseGraph, scores: ArrayLike | None = None, path
     pairs = np.array([path[:-1], path[1:]], dtype=np.int64).T.reshape(-1, 2)
     if points is None:
         points = graph.extras.get("scene_points")  # epg.graph.scene.SCENE_POINTS_KEY
-    cloud = subsample_points(points if points is not None else np.zeros((0, 3)), max_points, seed)
+    cloud = np.asarray(points if points is not None else np.zeros((0, 3)), np.float32).reshape(-1, 3)
     if clip_ceiling:
         cloud = below_ceiling(cloud, positions, up)
+    cloud = subsample_points(cloud, max_points, seed)
     node_lo = positions.min(axis=0) if n else np.zeros(3)
     node_hi = positions.max(axis=0) if n else np.zeros(3)
     lo = np.minimum(node_lo, cloud.min(axis=0)) if len(cloud) else node_lo

@@ -1,0 +1,87 @@
+"""Known or unknown: a map calls bundles from its own place known and rejects bundles from a
+place it never saw (another generated world)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from epg.cli.main import main
+from epg.data.detect import open_sequence
+from epg.eval.recall import covered_by_map
+from epg.graph.storage import load_map
+from epg.tasks.query import MapSearch
+from epg.tasks.relocalize import BundleConfig, bundle_relocalize
+from epg.tasks.verdict import VERDICT_KEY, Thresholds, assess, calibrate, judge, map_thresholds
+
+STRIDE, K_B = 10, 15
+
+
+def bundle_verdicts(graph_path: Path, walk: Path, covered_only: bool) -> list[bool]:
+    """The map's verdict on bundles of `walk` (15 frames, every 10th) centred every 40 frames."""
+    graph = load_map(graph_path)
+    search = MapSearch(graph)
+    table = open_sequence(walk).pose_table()
+    encoder = search.encoder("localization")
+    span = (K_B - 1) * STRIDE + 1
+    verdicts = []
+    for start in range(0, len(table) - span, 40):
+        rows = np.arange(start, start + span, STRIDE)
+        middle = rows[len(rows) // 2]
+        if covered_only and not covered_by_map(table.poses[middle][None], graph.poses, 0.8, 30.0)[0]:
+            continue
+        sequence = open_sequence(walk)
+        images = [sequence.frame(int(table.indices[r])).image() for r in rows]
+        result = bundle_relocalize(search, encoder.encode(images), table.poses[rows],
+                                   BundleConfig(k_b=K_B), middle=len(rows) // 2)
+        verdict = assess(graph, result.estimate, len(rows))
+        assert verdict.threshold is not None
+        verdicts.append(bool(verdict.known))
+    return verdicts
+
+
+@pytest.fixture(scope="module")
+def world_map(small_world: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("verdict") / "m.epg"
+    assert main(["build", str(small_world / "walk1"), "-o", str(out), "-q", "--semantic", "none",
+                 "--localization", "effnet-vlad"]) == 0
+    return out
+
+
+class TestVerdict:
+    def test_thresholds_are_stored_with_the_map(self, world_map: Path) -> None:
+        graph = load_map(world_map)
+        stored = Thresholds.from_dict(graph.build[VERDICT_KEY])
+        assert stored.simple is not None and stored.bundle is not None
+        assert stored.samples["simple"] == len(graph)
+        assert map_thresholds(graph) == stored
+        graph.build.pop(VERDICT_KEY)
+        assert map_thresholds(graph) == calibrate(graph)  # maps without one are calibrated on demand
+
+    def test_a_map_rejects_bundles_from_another_world(self, world_map: Path, small_world: Path,
+                                                      second_world: Path) -> None:
+        foreign = bundle_verdicts(world_map, second_world / "walk2", covered_only=False)
+        own = bundle_verdicts(world_map, small_world / "walk2", covered_only=True)
+        assert len(foreign) >= 5 and len(own) >= 3
+        assert np.mean([not k for k in foreign]) >= 0.7, foreign
+        assert np.mean(own) >= 0.6, own
+
+    def test_locate_prints_the_verdict(self, world_map: Path, small_world: Path,
+                                       capsys: pytest.CaptureFixture) -> None:
+        capsys.readouterr()
+        assert main(["locate", str(world_map), "--sequence", str(small_world / "walk1"), "--frames",
+                     "100:250", "--stride", "10", "--json"]) == 0
+        out = json.loads(capsys.readouterr().out)
+        assert out["known"] is True and out["known_threshold"] > 0
+        assert out["known_statistic"] >= out["known_threshold"]
+
+    def test_judge_rules(self) -> None:
+        thresholds = Thresholds(simple=0.5, bundle=0.4)
+        assert judge(thresholds, "simple", 0.6).known and not judge(thresholds, "icp", 0.4).known
+        assert judge(thresholds, "bundle", 6.0, frames=15).statistic == pytest.approx(0.4)
+        assert judge(Thresholds(None, None), "bundle", 9.0, 15).known is None
+        with pytest.raises(ValueError):
+            judge(thresholds, "anyloc", 1.0)
