@@ -131,7 +131,7 @@ class TestUserMistakes:
         for image in (data / "images").iterdir():
             image.write_bytes(b"not a png")
         out = tmp_path / "m.epg"
-        assert_one_line_error(run_cli("build", str(data), "-o", str(out)), "cannot decode image")
+        assert_one_line_error(run_cli("build", str(data), "-o", str(out), *TOY), "cannot decode image")
         assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
 
     def test_bad_pose_file(self, tmp_path: Path) -> None:
@@ -183,7 +183,8 @@ class TestInterrupt:
 
 @pytest.mark.realdata
 class TestRedKitchen:
-    def test_two_builds_are_byte_identical(self, redkitchen: Path, tmp_path: Path) -> None:
+    def test_two_builds_without_flags_are_byte_identical_and_answer_text(
+            self, redkitchen: Path, tmp_path: Path) -> None:
         a, b = tmp_path / "a.epg", tmp_path / "b.epg"
         for out in (a, b):
             assert main(["build", str(redkitchen), "-o", str(out), "--quiet"]) == 0
@@ -191,6 +192,10 @@ class TestRedKitchen:
         info = json.loads(run_cli("info", str(a), "--json").stdout)
         assert info["frames_seen"] == 1000 and 20 < info["nodes"] < 200
         assert info["sequences"][0]["format"] == "7scenes"
+        assert {"semantic", "localization"} <= set(info["encoders"])  # a text query works
+        result = run_cli("query", str(a), "a coffee machine", "--json")
+        assert result.returncode == 0, result.stderr
+        assert len(json.loads(result.stdout)["results"]) == 5
 
 
 class TestFitVocab:
@@ -205,7 +210,7 @@ class TestFitVocab:
         assert meta["encoder"] == "rootsift-vlad" and centroids.shape[0] > 1
         out = tmp_path / "m.epg"
         assert main(["build", str(folder), "-o", str(out), "--quiet", "--localization", "rootsift-vlad",
-                     "--vocab", str(vocab)]) == 0
+                     "--semantic", "none", "--vocab", str(vocab)]) == 0
         state = load_map(out).encoder_state["localization"]
         stored = next(v for k, v in state.items() if "centroid" in k)
         np.testing.assert_array_equal(np.asarray(stored), centroids)

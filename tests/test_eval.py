@@ -272,7 +272,7 @@ class TestMergedMapKeepsItsCloud:
         a, b, merged = tmp_path / "a.epg", tmp_path / "b.epg", tmp_path / "ab.epg"
         for out, frames in ((a, "0:200"), (b, "200:400")):
             assert main(["build", str(walk), "-o", str(out), "--quiet", "--frames", frames,
-                         "--scene-cloud"]) == 0
+                         "--scene-cloud", "--semantic", "none", "--localization", "color-histogram"]) == 0
         assert main(["index", str(a), "--kind", "exact"]) == 0
         capsys.readouterr()
         assert main(["merge", str(a), str(b), "-o", str(merged)]) == 0

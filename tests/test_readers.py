@@ -296,7 +296,7 @@ class TestKitti:
         with pytest.raises(DatasetError, match=r"1 images have no pose line .*000007.png needs line 8"):
             KittiSequence(root)
         (root / "image_2" / "000007.png").rename(root / "image_2" / "left.png")
-        with pytest.raises(DatasetError, match="'left.png' is not a frame number"):
+        with pytest.raises(DatasetError, match=r"'left\.png' is not a frame number"):
             KittiSequence(root)
 
     def test_missing_poses(self, kitti: tuple[Path, NDArray[np.float64]]) -> None:

@@ -2,8 +2,9 @@
 
 Per modality, the paper's encoder when it is installed and its weights are on this machine
 (`clip`, `dinov2-vlad`), else the offline one whose weights ship in PyPI packages (`conse`,
-`effnet-vlad`). Nothing is downloaded to decide. The weight-free toys (`color-histogram`,
-`rootsift-vlad`) are used only when named. `epg build`, `epg.mapping.builder.build_map` and
+`effnet-vlad`); without torch, the weight-free `rootsift-vlad` and no semantic encoder (said
+so: such a map answers no text query). Nothing is downloaded to decide. The toy
+`color-histogram` is used only when named. `epg build`, `epg.mapping.builder.build_map` and
 anything else that builds a map decide here, and say why.
 """
 
@@ -13,11 +14,11 @@ from dataclasses import dataclass
 from typing import Any
 
 from epg.encoders.base import Encoder, create_encoder, registered_encoders
-from epg.errors import EncoderError
+from epg.errors import EncoderError, EpgError
 
 PREFERRED: dict[str, tuple[str, ...]] = {
     "semantic": ("clip", "conse"),
-    "localization": ("dinov2-vlad", "effnet-vlad"),
+    "localization": ("dinov2-vlad", "effnet-vlad", "rootsift-vlad"),
 }
 """Default encoders per modality, best first."""
 DOWNLOADABLE = ("clip", "dinov2-vlad")
@@ -51,23 +52,32 @@ def _why_not(name: str) -> str | None:
     except EncoderError as exc:
         return f"{name} is not usable ({exc})"
     if not ok:
-        hint = f": `{download_command(name)}`" if name in DOWNLOADABLE else ""
-        return f"{name} weights are not on this machine{hint}"
+        if name in DOWNLOADABLE:
+            return f"{name} weights are not on this machine: `{download_command(name)}`"
+        try:
+            source = cls().weights_source()
+        except EpgError as exc:
+            source = str(exc)
+        return f"{name} is not usable here ({source})"
     return None
 
 
 def default_encoder(modality: str) -> EncoderChoice:
-    """The default encoder of `modality` with the reason (module doc); EncoderError when no
-    candidate can run here."""
+    """The default encoder of `modality` with the reason (module doc): "none" for a semantic
+    encoder when no candidate can run here, EncoderError for a localization one."""
     skipped: list[str] = []
     for rank, name in enumerate(PREFERRED[modality]):
         problem = _why_not(name)
         if problem is None:
             why = ("default: the paper's encoder, weights found" if rank == 0 else
-                   f"default: {'; '.join(skipped)}, so the offline encoder (weights ship in PyPI "
-                   "packages)")
+                   f"default: {'; '.join(skipped)}, so the "
+                   + ("offline encoder (weights ship in PyPI packages)" if rank == 1 else
+                      "weight-free baseline"))
             return EncoderChoice(modality, name, why)
         skipped.append(problem)
+    if modality == "semantic":
+        return EncoderChoice(modality, NONE, f"default: {'; '.join(skipped)}; the map will answer no "
+                                              "text query")
     raise EncoderError(f"no {modality} encoder can run here: {'; '.join(skipped)}")
 
 
@@ -86,6 +96,9 @@ def choose_encoders(semantic: str | None = None, localization: str | None = None
         if name == NONE:
             continue
         choice = default_encoder(modality) if name is None else EncoderChoice(modality, name, "named")
+        if choice.name == NONE:
+            choices.append(choice)
+            continue
         encoder = create_encoder(choice.name, **runtime)
         if encoder.modality != modality:
             raise EncoderError(f"'{choice.name}' is a {encoder.modality} encoder; it cannot be the "

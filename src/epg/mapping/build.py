@@ -172,7 +172,8 @@ def main(datasets: Sequence[str | Path], output: str | Path, semantic: str | Non
     for modality in ("semantic", "localization"):
         enc = encoders.get(modality)
         tell(f"{modality} encoder: " + (f"{enc.name} ({reasons[modality]}; weights: "
-                                        f"{enc.weights_source()})" if enc else "none"))
+                                        f"{enc.weights_source()})" if enc else
+                                        f"none ({reasons.get(modality, 'named')})"))
     stage, started_ray = None, False
     if ray is not None:
         from epg.mapping import distributed
