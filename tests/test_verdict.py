@@ -81,7 +81,11 @@ class TestVerdict:
     def test_judge_rules(self) -> None:
         thresholds = Thresholds(simple=0.5, bundle=0.4)
         assert judge(thresholds, "simple", 0.6).known and not judge(thresholds, "icp", 0.4).known
-        assert judge(thresholds, "bundle", 6.0, frames=15).statistic == pytest.approx(0.4)
+        rank = BundleConfig(k_c=5, weighting="rank")
+        support = judge(thresholds, "bundle", 6.0 * 137 / 60, frames=15, bundle=rank).statistic
+        assert support == pytest.approx(0.4)  # rank weights of 5 candidates sum to 137/60
+        uniform = BundleConfig(k_c=5, weighting="uniform")
+        assert judge(thresholds, "bundle", 30.0, frames=15, bundle=uniform).statistic == pytest.approx(0.4)
         assert judge(Thresholds(None, None), "bundle", 9.0, 15).known is None
         with pytest.raises(ValueError):
             judge(thresholds, "anyloc", 1.0)

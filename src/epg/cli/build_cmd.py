@@ -117,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         t = thresholds[0]
         bundle = "-" if t.bundle is None else f"{t.bundle:.3f}"
         log(f"known/unknown thresholds (leave-one-out on {t.samples['simple']} nodes): "
-            f"simple {t.simple:.3f} cosine, bundle {bundle} support per frame")
+            f"simple {t.simple:.3f} cosine, bundle {bundle} support")
     stats = graph.build["stats"]
     timing = ", ".join(f"{m} {report.encode_s[m]:.1f} s" for m in report.encode_s)
     fraction = stats["frames_encoded"] / max(stats["frames_seen"], 1)

@@ -8,8 +8,8 @@ itself, by leave-one-out re-localization of its own nodes:
 - `simple`: each node's stored embedding is searched against the other nodes; its best score
   is what a query from just beside a stored view gets;
 - `bundle`: each run of `BUNDLE_NODES` consecutive nodes of a sequence is a bundle (node poses
-  as odometry, each node's candidates exclude itself); its support per frame (best vote score
-  / frames) is what a bundle through mapped places gets.
+  as odometry, each node's candidates exclude itself); its support (best vote score over the
+  vote weight of all its frames, `statistic`) is what a bundle through mapped places gets.
 
 Thresholds (measured on generated worlds against another world, see the closing note of
 issue 13): `simple` uses the median of its leave-one-out scores (a query is known when it is
@@ -56,11 +56,11 @@ class Thresholds:
     simple: float | None
     """Top cosine of an image query below which it is `unknown`."""
     bundle: float | None
-    """Support per frame (best vote score / bundle frames) below which a bundle is `unknown`."""
+    """Support (best vote score / the vote weight of all frames) below which a bundle is `unknown`."""
     samples: dict[str, int] = field(default_factory=dict)
     rule: str = (f"leave-one-out re-localization of map nodes: simple = quantile {SIMPLE_QUANTILE} "
                  f"of the best other-node cosines; bundle = {BUNDLE_MARGIN} x quantile "
-                 f"{BUNDLE_QUANTILE} of the supports per frame of {BUNDLE_NODES}-node bundles")
+                 f"{BUNDLE_QUANTILE} of the supports of {BUNDLE_NODES}-node bundles")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -102,7 +102,7 @@ def loo_simple_scores(embeddings: NDArray[Any], nodes: NDArray[np.int64]) -> NDA
 
 def loo_bundle_scores(graph: EmbeddingPoseGraph, nodes: NDArray[np.int64], config: BundleConfig,
                       width: int = BUNDLE_NODES) -> NDArray[np.float64]:
-    """Support per frame of leave-one-out bundles: `width` consecutive nodes of one sequence
+    """Supports of leave-one-out bundles: `width` consecutive nodes of one sequence
     centred on each of `nodes`, each node's candidates drawn from the other nodes."""
     x = np.asarray(graph.embedding("localization"), dtype=np.float32)
     index = EmbeddingIndex(x, "exact")
@@ -126,7 +126,7 @@ def loo_bundle_scores(graph: EmbeddingPoseGraph, nodes: NDArray[np.int64], confi
         candidates[ids < 0] = np.nan
         middle = int(np.flatnonzero(members == node)[0])
         result_b = bundle_estimate(candidates, graph.poses[members], config, ids, middle=middle)
-        out.append(result_b.estimate.confidence / len(members))
+        out.append(statistic("bundle", result_b.estimate.confidence, len(members), config))
     return np.asarray(out, dtype=np.float64)
 
 
@@ -165,23 +165,38 @@ def map_thresholds(graph: EmbeddingPoseGraph) -> Thresholds:
     return thresholds
 
 
-def assess(graph: EmbeddingPoseGraph, estimate: PoseEstimate, frames: int = 1) -> Verdict:
-    """The map's verdict on a re-localization estimate (from `frames` bundle frames): one call
-    for Python users, what `epg locate` prints."""
-    return judge(map_thresholds(graph), estimate.method, estimate.confidence, frames)
+def assess(graph: EmbeddingPoseGraph, estimate: PoseEstimate, frames: int = 1,
+           bundle: BundleConfig | None = None) -> Verdict:
+    """The map's verdict on a re-localization estimate (from `frames` bundle frames voted with
+    `bundle` settings): one call for Python users, what `epg locate` prints."""
+    return judge(map_thresholds(graph), estimate.method, estimate.confidence, frames, bundle)
 
 
-def statistic(method: str, confidence: float, frames: int = 1) -> float:
-    """What a method's confidence is compared with: the top cosine, or a bundle's support per
-    frame (its vote score grows with the number of frames)."""
-    return confidence / max(frames, 1) if METHOD_STATISTIC.get(method) == "bundle" else confidence
+def vote_weight_per_frame(bundle: BundleConfig) -> float:
+    """The total vote weight one bundle frame casts (its K_c candidates' weights)."""
+    if bundle.weighting == "rank":
+        return float(sum(1.0 / (1.0 + r) for r in range(bundle.k_c)))
+    if bundle.weighting == "score":
+        return 1.0
+    return float(bundle.k_c)
 
 
-def judge(thresholds: Thresholds, method: str, confidence: float, frames: int = 1) -> Verdict:
-    """The verdict on an estimate of `method` with `confidence` from a bundle of `frames`."""
+def statistic(method: str, confidence: float, frames: int = 1, bundle: BundleConfig | None = None) -> float:
+    """What a method's confidence is compared with: the top cosine, or a bundle's support, the
+    best vote's score over the vote weight of all its frames (a score grows with the number
+    of frames and the weights; the support is about 1 when every frame agrees)."""
+    if METHOD_STATISTIC.get(method) != "bundle":
+        return confidence
+    return confidence / (max(frames, 1) * vote_weight_per_frame(bundle or BundleConfig()))
+
+
+def judge(thresholds: Thresholds, method: str, confidence: float, frames: int = 1,
+          bundle: BundleConfig | None = None) -> Verdict:
+    """The verdict on an estimate of `method` with `confidence` from a bundle of `frames`
+    voted with `bundle` settings (default: the library's)."""
     kind = METHOD_STATISTIC.get(method)
     if kind is None:
         raise ValueError(f"no verdict rule for method '{method}'")
-    value = statistic(method, confidence, frames)
+    value = statistic(method, confidence, frames, bundle)
     threshold = getattr(thresholds, kind)
     return Verdict(None if threshold is None else bool(value >= threshold), float(value), threshold, method)
