@@ -93,7 +93,8 @@ class TestBuildAndInfo:
     def test_frames_and_policy_options(self, folder: Path, tmp_path: Path) -> None:
         out = tmp_path / "m.epg"
         assert main(["build", str(folder), "-o", str(out), "--quiet", "--frames", "0:100",
-                     "--policy", "keep-best", "--min-revisit-s", "2", "--localization", "none"]) == 0
+                     "--policy", "keep-best", "--min-revisit-s", "2", "--localization", "none",
+                     "--semantic", "none"]) == 0
         info = json.loads(run_cli("info", str(out), "--json").stdout)
         assert info["frames_seen"] == 100 and info["encoders"] == {}
         assert info["build"]["config"]["policy"] == "keep-best"
@@ -149,7 +150,8 @@ class TestUserMistakes:
 
     def test_unknown_encoder(self, folder: Path, tmp_path: Path) -> None:
         assert_one_line_error(run_cli("build", str(folder), "-o", str(tmp_path / "m.epg"),
-                                      "--localization", "nope"), "unknown encoder 'nope'")
+                                      "--semantic", "none", "--localization", "nope"),
+                              "unknown encoder 'nope'")
 
     def test_info_on_a_non_map(self, tmp_path: Path) -> None:
         junk = tmp_path / "x.epg"
