@@ -702,8 +702,10 @@ def score(ctx: EvalContext, methods: tuple[str, ...] | None = None, bundle: Bund
     queries, query_scenes = ctx.queries, ctx.query_scenes
     truth = {q: query_scenes[q[0]].table.poses[q[1]] for q in queries}
     keys = sorted(k[1:] for k in cache.features if k[0] == "query")
-    scoring = Scoring(ctx, bundle, dict(zip(keys, ctx.encoder.project(cache.matrix("query", keys)),
-                                            strict=True)), progress)
+    embeddings: dict[tuple[int, int], NDArray[np.float32]] = {}
+    if keys:  # a world whose queries were all filtered out scores an empty table
+        embeddings = dict(zip(keys, ctx.encoder.project(cache.matrix("query", keys)), strict=True))
+    scoring = Scoring(ctx, bundle, embeddings, progress)
     runs = {name: METHOD_REGISTRY[name].run(scoring) for name in methods}
 
     thr = protocol.thresholds

@@ -54,8 +54,8 @@ class SeedsReport:
             n = sum(m.queries for m in mine)
             row: dict[str, Any] = {"method": name, "queries": n,
                                    "queries_per_world": [m.queries for m in mine]}
-            for fig in FIGURES:
-                row[fig] = spread([getattr(m, fig) for m in mine])
+            for fig in FIGURES:  # a world without queries has no figures, not zeros
+                row[fig] = spread([getattr(m, fig) for m in mine if m.queries])
             for fig in RECALLS:
                 hits = sum(round(getattr(m, fig) * m.queries / 100) for m in mine)
                 row[f"pooled_{fig}"] = 100.0 * hits / n if n else 0.0
