@@ -139,7 +139,7 @@ def bundle_config_for(graph: EmbeddingPoseGraph, environment: Environment | None
 def calibrate(graph: EmbeddingPoseGraph, bundle: BundleConfig | None = None,
               max_nodes: int = MAX_CALIBRATION_NODES) -> Thresholds:
     """The map's thresholds by leave-one-out re-localization of its own nodes (module doc)."""
-    if "localization" not in graph.embeddings or len(graph) < MIN_CALIBRATION_NODES:
+    if "localization" not in graph.modalities or len(graph) < MIN_CALIBRATION_NODES:
         return Thresholds(None, None, {"simple": 0, "bundle": 0})
     nodes = _sample_nodes(len(graph), max_nodes)
     simple = loo_simple_scores(graph.embedding("localization"), nodes)
