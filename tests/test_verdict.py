@@ -14,8 +14,8 @@ from epg.data.detect import open_sequence
 from epg.eval.recall import covered_by_map
 from epg.graph.storage import load_map
 from epg.tasks.query import MapSearch
-from epg.tasks.relocalize import BundleConfig, bundle_relocalize
-from epg.tasks.verdict import VERDICT_KEY, Thresholds, assess, calibrate, judge, map_thresholds
+from epg.tasks.relocalize import BundleConfig, PoseEstimate, bundle_relocalize
+from epg.tasks.verdict import VERDICT_KEY, Thresholds, assess, calibrate, judge, map_thresholds, statistic_of
 
 STRIDE, K_B = 10, 15
 
@@ -37,7 +37,7 @@ def bundle_verdicts(graph_path: Path, walk: Path, covered_only: bool) -> list[bo
         images = [sequence.frame(int(table.indices[r])).image() for r in rows]
         result = bundle_relocalize(search, encoder.encode(images), table.poses[rows],
                                    BundleConfig(k_b=K_B), middle=len(rows) // 2)
-        verdict = assess(graph, result.estimate, len(rows))
+        verdict = assess(graph, result.estimate)
         assert verdict.threshold is not None
         verdicts.append(bool(verdict.known))
     return verdicts
@@ -81,14 +81,16 @@ class TestVerdict:
         assert out["known"] is True and out["known_threshold"] > 0
         assert out["known_statistic"] >= out["known_threshold"]
 
+    def test_the_statistic_is_the_cosine_of_an_image_and_the_support_of_a_bundle(self) -> None:
+        pose = np.eye(4)
+        image = PoseEstimate(pose, confidence=0.2, method="icp", raw_score=0.83)
+        bundle = PoseEstimate(pose, confidence=0.61, method="bundle", raw_score=27.5)
+        assert statistic_of(image) == pytest.approx(0.83) and statistic_of(bundle) == pytest.approx(0.61)
+
     def test_judge_rules(self) -> None:
         thresholds = Thresholds(simple=0.5, bundle=0.4)
         assert judge(thresholds, "simple", 0.6).known and not judge(thresholds, "icp", 0.4).known
-        rank = BundleConfig(k_c=5, weighting="rank")
-        support = judge(thresholds, "bundle", 6.0 * 137 / 60, frames=15, bundle=rank).statistic
-        assert support == pytest.approx(0.4)  # rank weights of 5 candidates sum to 137/60
-        uniform = BundleConfig(k_c=5, weighting="uniform")
-        assert judge(thresholds, "bundle", 30.0, frames=15, bundle=uniform).statistic == pytest.approx(0.4)
-        assert judge(Thresholds(None, None), "bundle", 9.0, 15).known is None
+        assert judge(thresholds, "bundle", 0.45).known and not judge(thresholds, "icp-bundle", 0.35).known
+        assert judge(Thresholds(None, None), "bundle", 0.9).known is None
         with pytest.raises(ValueError):
             judge(thresholds, "anyloc", 1.0)

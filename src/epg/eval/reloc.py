@@ -42,7 +42,7 @@ from epg.tasks.icp import FrameClouds
 from epg.tasks.index import EmbeddingIndex
 from epg.tasks.query import MapSearch
 from epg.tasks.relocalize import BundleConfig, bundle_relocalize
-from epg.tasks.verdict import METHOD_STATISTIC, Thresholds, calibrate, judge
+from epg.tasks.verdict import METHOD_STATISTIC, Thresholds, calibrate, judge, statistic_of
 
 KS = (1, 5)
 
@@ -685,7 +685,7 @@ def foreign_verdicts(ctx: EvalContext, bundle: BundleConfig,
                 odometry = np.stack([ctx.foreign_scenes[k[0]].table.poses[k[1]] for k in frames])
                 found = bundle_relocalize(ctx.search, np.stack([emb[k] for k in frames]), odometry,
                                           bundle, middle=middle)
-                verdict = judge(ctx.thresholds, method, found.estimate.confidence, len(frames), bundle)
+                verdict = judge(ctx.thresholds, method, statistic_of(found.estimate))
             if verdict.known is not None:
                 verdicts.append(verdict.known)
         out[method] = verdicts
@@ -722,7 +722,7 @@ def score(ctx: EvalContext, methods: tuple[str, ...] | None = None, bundle: Bund
             fine = correct_at_k(poses, truth[q], thr.fine_m, thr.angle_deg, KS)
             correct = {"coarse@1": coarse[1], "coarse@5": coarse[5], "fine@1": fine[1], "fine@5": fine[5]}
             err_m, err_deg = pose_errors(poses[0], truth[q]) if len(poses) else ([np.inf], [np.inf])
-            known = (judge(ctx.thresholds, name, conf, frames, bundle).known
+            known = (judge(ctx.thresholds, name, conf).known
                      if ctx.thresholds is not None and name in METHOD_STATISTIC else None)
             mine.append(QueryRow(labels[q], name, list(poses[0][:3, 3]) if len(poses) else [np.nan] * 3,
                                  float(err_m[0]), float(err_deg[0]), correct, conf, known))

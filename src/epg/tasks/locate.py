@@ -162,4 +162,4 @@ def locate_bundle(search: MapSearch, frames: Sequence[Frame], odometry: ArrayLik
         dxyz, dang = pose_errors(result.estimate.pose, poses[result.middle])
         details["error_m"], details["error_deg"] = round(float(dxyz[0]), 4), round(float(dang[0]), 2)
     return Location(result.estimate, search.graph.grid.up, details,
-                    assess(search.graph, result.estimate, len(frames), config))
+                    assess(search.graph, result.estimate))

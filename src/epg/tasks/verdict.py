@@ -9,7 +9,7 @@ itself, by leave-one-out re-localization of its own nodes:
   is what a query from just beside a stored view gets;
 - `bundle`: each run of `BUNDLE_NODES` consecutive nodes of a sequence is a bundle (node poses
   as odometry, each node's candidates exclude itself); its support (best vote score over the
-  vote weight of all its frames, `statistic`) is what a bundle through mapped places gets.
+  vote weight of all its frames, `statistic_of`) is what a bundle through mapped places gets.
 
 Thresholds (measured on generated worlds against another world, see the closing note of
 issue 13): `simple` uses the median of its leave-one-out scores (a query is known when it is
@@ -126,7 +126,7 @@ def loo_bundle_scores(graph: EmbeddingPoseGraph, nodes: NDArray[np.int64], confi
         candidates[ids < 0] = np.nan
         middle = int(np.flatnonzero(members == node)[0])
         result_b = bundle_estimate(candidates, graph.poses[members], config, ids, middle=middle)
-        out.append(statistic("bundle", result_b.estimate.confidence, len(members), config))
+        out.append(statistic_of(result_b.estimate))
     return np.asarray(out, dtype=np.float64)
 
 
@@ -165,38 +165,26 @@ def map_thresholds(graph: EmbeddingPoseGraph) -> Thresholds:
     return thresholds
 
 
-def assess(graph: EmbeddingPoseGraph, estimate: PoseEstimate, frames: int = 1,
-           bundle: BundleConfig | None = None) -> Verdict:
-    """The map's verdict on a re-localization estimate (from `frames` bundle frames voted with
-    `bundle` settings): one call for Python users, what `epg locate` prints."""
-    return judge(map_thresholds(graph), estimate.method, estimate.confidence, frames, bundle)
+def assess(graph: EmbeddingPoseGraph, estimate: PoseEstimate) -> Verdict:
+    """The map's verdict on a re-localization estimate: one call for Python users, what `epg
+    locate` prints. Judged by `statistic_of(estimate)`."""
+    return judge(map_thresholds(graph), estimate.method, statistic_of(estimate))
 
 
-def vote_weight_per_frame(bundle: BundleConfig) -> float:
-    """The total vote weight one bundle frame casts (its K_c candidates' weights)."""
-    if bundle.weighting == "rank":
-        return float(sum(1.0 / (1.0 + r) for r in range(bundle.k_c)))
-    if bundle.weighting == "score":
-        return 1.0
-    return float(bundle.k_c)
+def statistic_of(estimate: PoseEstimate) -> float:
+    """What an estimate is judged by: the top cosine (`raw_score`) of an image query, or a
+    bundle's support (its `confidence`: the best vote's score over the vote weight of all its
+    frames, about 1 when every frame agrees, whatever the bundle size or weighting)."""
+    if METHOD_STATISTIC.get(estimate.method) == "simple":
+        return float(estimate.raw_score)
+    return float(estimate.confidence)
 
 
-def statistic(method: str, confidence: float, frames: int = 1, bundle: BundleConfig | None = None) -> float:
-    """What a method's confidence is compared with: the top cosine, or a bundle's support, the
-    best vote's score over the vote weight of all its frames (a score grows with the number
-    of frames and the weights; the support is about 1 when every frame agrees)."""
-    if METHOD_STATISTIC.get(method) != "bundle":
-        return confidence
-    return confidence / (max(frames, 1) * vote_weight_per_frame(bundle or BundleConfig()))
-
-
-def judge(thresholds: Thresholds, method: str, confidence: float, frames: int = 1,
-          bundle: BundleConfig | None = None) -> Verdict:
-    """The verdict on an estimate of `method` with `confidence` from a bundle of `frames`
-    voted with `bundle` settings (default: the library's)."""
+def judge(thresholds: Thresholds, method: str, value: float) -> Verdict:
+    """The verdict on an estimate of `method` whose statistic (`statistic_of`: top cosine, or
+    bundle support) is `value`."""
     kind = METHOD_STATISTIC.get(method)
     if kind is None:
         raise ValueError(f"no verdict rule for method '{method}'")
-    value = statistic(method, confidence, frames, bundle)
     threshold = getattr(thresholds, kind)
     return Verdict(None if threshold is None else bool(value >= threshold), float(value), threshold, method)
