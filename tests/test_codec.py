@@ -154,7 +154,9 @@ class TestCompressedMap:
         assert main(["compress", str(src), "-o", str(out), "--bytes", "16", "--force"]) == 0
         assert load_map(out).node_table_bytes() < load_map(src).node_table_bytes() / 2
         assert "16 B/node instead of 192 B" in capsys.readouterr().err
-        assert main(["compress", str(src), "-o", str(out), "--bytes", "0"]) == 2
+        with pytest.raises(SystemExit) as refused:  # the shared number check, at parse time
+            main(["compress", str(src), "-o", str(out), "--bytes", "0"])
+        assert refused.value.code == 2 and "--bytes" in capsys.readouterr().err
         assert main(["info", str(out), "--json"]) == 0
         assert json.loads(capsys.readouterr().out)["codecs"]["localization"]["code_size"] == 16
 

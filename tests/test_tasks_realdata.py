@@ -46,9 +46,11 @@ class TestRedKitchen:
                           "--save-grid", str(tmp_path / "grid.jpg"))
         scores = [r["score"] for r in result["results"]]
         assert scores == sorted(scores, reverse=True) and (tmp_path / "grid.jpg").stat().st_size > 5000
-        ask = run_json(capsys, "ask", str(kitchen_map), "Where is the kettle?", "--json")
-        assert ask["query"] == "kettle" and len(ask["groups"]) >= 1
+        ask = run_json(capsys, "ask", str(kitchen_map), "Where is the kitchen cabinet?", "--json")
+        assert ask["query"] == "kitchen cabinet" and ask["found"] and len(ask["groups"]) >= 1
         assert ask["groups"][0]["representative"]["node"] == ask["groups"][0]["members"][0]
+        absent = run_json(capsys, "ask", str(kitchen_map), "Where is my red backpack?", "--json")
+        assert absent["found"] is False
 
     def test_navigation_waypoints_are_graph_neighbours(self, kitchen_map: Path,
                                                        capsys: pytest.CaptureFixture) -> None:
@@ -58,6 +60,7 @@ class TestRedKitchen:
                        f"--from={start[0]},{start[1]},{start[2]}", "--json")
         assert nav["reachable"] and nav["waypoints"][-1]["node"] == nav["goal"]["node"]
         edges = {tuple(sorted(e)) for e in graph.edges.tolist()}
-        nodes = [w["node"] for w in nav["waypoints"]]
+        assert nav["waypoints"][0]["node"] is None  # the leg from the start to the graph
+        nodes = [w["node"] for w in nav["waypoints"][1:]]
         assert all(tuple(sorted(p)) in edges for p in itertools.pairwise(nodes))
         assert nav["length_m"] >= np.linalg.norm(graph.positions[nodes[-1]] - start) - 1e-6
