@@ -120,21 +120,36 @@ def folder_map(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp("first-hour")
     data = write_folder_dataset(root / "data", n=150)
     out = root / "m.epg"
-    assert main(["build", str(data), "-o", str(out), "--quiet"]) == 0
+    assert main(["build", str(data), "-o", str(out), "--quiet", "--semantic", "none",
+                 "--localization", "color-histogram"]) == 0
     return data, out
 
 
 def test_build_map_defaults_equal_the_command(folder_map: tuple[Path, Path], tmp_path: Path) -> None:
     """What the README's first hour relies on: the library call with its defaults (the dataset's
     up vector and folder name) writes the bytes `epg build` writes."""
+    import hashlib
+
     from epg.data.detect import open_sequence
-    from epg.graph.storage import save_map
+    from epg.graph.storage import load_map
+    from epg.mapping import build
     from epg.mapping.builder import SequenceInput, build_map
 
     data, cli_map = folder_map
     graph, _ = build_map([SequenceInput(open_sequence(data))],
                          {"localization": create_encoder("color-histogram")}, progress=False)
-    assert save_map(graph, tmp_path / "py.epg").read_bytes() == cli_map.read_bytes()
+    cli = load_map(cli_map)
+    np.testing.assert_array_equal(graph.poses, cli.poses)
+    np.testing.assert_array_equal(graph.keys, cli.keys)
+    np.testing.assert_array_equal(graph.embeddings["localization"], cli.embeddings["localization"])
+    assert graph.grid == cli.grid and graph.sequences == cli.sequences
+    from epg.tasks.verdict import calibrate_and_store
+
+    py_map = build.main([data], tmp_path / "py.epg", semantic="none", localization="color-histogram",
+                        progress=False, before_save=calibrate_and_store).graph
+    assert len(py_map) == len(cli)
+    digest = hashlib.sha256((tmp_path / "py.epg").read_bytes()).hexdigest()
+    assert digest == hashlib.sha256(cli_map.read_bytes()).hexdigest()
 
 
 class TestDatasetFrames:
@@ -201,14 +216,16 @@ class TestMergeAdvice:
 class TestReaders:
     def test_nerf_warns_and_scales(self, nerf: Path, tmp_path: Path) -> None:  # noqa: F811
         told: list[str] = []
-        build_main([nerf], tmp_path / "n.epg", info=told.append, progress=False)
+        build_main([nerf], tmp_path / "n.epg", semantic="none", localization="color-histogram",
+                   info=told.append, progress=False)
         assert any("not metres" in m and "--scale" in m for m in told)
         plain, scaled = NerfSequence(nerf), NerfSequence(nerf, scale=2.0)
         np.testing.assert_allclose(scaled.pose_table().poses[:, :3, 3],
                                    2 * plain.pose_table().poses[:, :3, 3])
         assert scaled.describe()["metric"] is True
         told.clear()
-        build_main([nerf], tmp_path / "s.epg", info=told.append, progress=False, scale=2.0)
+        build_main([nerf], tmp_path / "s.epg", semantic="none", localization="color-histogram",
+                   info=told.append, progress=False, scale=2.0)
         assert not any("not metres" in m for m in told)
         with pytest.raises(DatasetError, match="scale"):
             NerfSequence(nerf, scale=-1.0)

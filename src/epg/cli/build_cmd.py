@@ -27,7 +27,7 @@ from epg.graph.epg import EmbeddingPoseGraph
 from epg.mapping import build
 from epg.mapping.sampler import POLICIES
 from epg.presets import ENVIRONMENTS, INDOOR, OUTDOOR
-from epg.tasks.verdict import Thresholds, calibrate, store_thresholds
+from epg.tasks.verdict import Thresholds, calibrate_and_store
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -100,8 +100,7 @@ def run(args: argparse.Namespace) -> int:
     thresholds: list[Thresholds] = []
 
     def store_verdict(graph: EmbeddingPoseGraph) -> None:
-        thresholds.append(calibrate(graph))
-        store_thresholds(graph, thresholds[0])
+        thresholds.append(calibrate_and_store(graph))
 
     result = build.main(
         args.datasets, args.output, semantic=args.semantic, localization=args.localization,

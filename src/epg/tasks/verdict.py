@@ -188,3 +188,12 @@ def judge(thresholds: Thresholds, method: str, value: float) -> Verdict:
         raise ValueError(f"no verdict rule for method '{method}'")
     threshold = getattr(thresholds, kind)
     return Verdict(None if threshold is None else bool(value >= threshold), float(value), threshold, method)
+
+
+def calibrate_and_store(graph: EmbeddingPoseGraph) -> Thresholds:
+    """Calibrate the map's known/unknown thresholds and keep them in it: what `epg build` runs
+    before it writes a map (pass it as `epg.mapping.build.main(..., before_save=...)` to write
+    the same bytes from Python)."""
+    thresholds = calibrate(graph)
+    store_thresholds(graph, thresholds)
+    return thresholds
