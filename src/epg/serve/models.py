@@ -212,6 +212,11 @@ class LocateAnswer(BaseModel):
     pose: list[list[float]]
     yaw_deg: float
     pitch_deg: float
+    known: bool | None = None
+    """The map's verdict: a place it has seen (None: too small to calibrate)."""
+    known_statistic: float | None = None
+    known_threshold: float | None = None
+    known_rule: str | None = None
     alternatives: int | None = None
     frame: str | None = None
     modes: int | None = None
