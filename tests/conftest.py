@@ -36,16 +36,15 @@ def nerf_fox() -> Path:
     return dataset_path("nerf-fox")
 
 
-@pytest.fixture(scope="session")
-def small_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def generated_world(tmp_path_factory: pytest.TempPathFactory, name: str, seed: int) -> Path:
     """A generated 2-room world (two walks of 400 frames at 160x120); skips without EGL."""
     pytest.importorskip("moderngl")
     from epg.errors import EpgError
     from epg.world.generate import generate_world
 
-    out = tmp_path_factory.mktemp("worlds") / "small"
+    out = tmp_path_factory.mktemp("worlds") / name
     try:
-        generate_world(out, seed=1, rooms=2, frames=400, width=160, height=120)
+        generate_world(out, seed=seed, rooms=2, frames=400, width=160, height=120)
     except EpgError as exc:
         if "EGL" in str(exc):
             pytest.skip(f"no EGL here: {exc}")
@@ -54,20 +53,15 @@ def small_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def small_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A generated 2-room world (two walks of 400 frames at 160x120); skips without EGL."""
+    return generated_world(tmp_path_factory, "small", seed=1)
+
+
+@pytest.fixture(scope="session")
 def second_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Another generated world like `small_world` (seed 2): a place a map of the first never saw."""
-    pytest.importorskip("moderngl")
-    from epg.errors import EpgError
-    from epg.world.generate import generate_world
-
-    out = tmp_path_factory.mktemp("worlds") / "second"
-    try:
-        generate_world(out, seed=2, rooms=2, frames=400, width=160, height=120)
-    except EpgError as exc:
-        if "EGL" in str(exc):
-            pytest.skip(f"no EGL here: {exc}")
-        raise
-    return out
+    return generated_world(tmp_path_factory, "second", seed=2)
 
 
 @pytest.fixture
