@@ -29,7 +29,7 @@ from epg.eval import redundancy
 from epg.eval.html_report import write_report
 from epg.eval.protocol import QUERY_FILTERS, Protocol, builtin_protocols, default_data_root
 from epg.eval.reloc import METHODS, EvalOptions, evaluate, plot_confidence
-from epg.eval.seeds import evaluate_seeds
+from epg.eval.seeds import MAX_SEEDS, evaluate_seeds
 from epg.geometry.grid import GridConfig
 from epg.geometry.points import VOXEL_RANGE
 from epg.geometry.visibility import VisibilityConfig
@@ -70,7 +70,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     r.add_argument("--foreign", type=existing_path, action="append", default=[], metavar="DATASET",
                    help="a sequence from a place the map never saw (repeatable): reports how often "
                         "the map's verdict calls its bundles unknown")
-    r.add_argument("--max-foreign", type=int, default=100, metavar="N",
+    r.add_argument("--max-foreign", type=count(1), default=100, metavar="N",
                    help="foreign queries per --foreign sequence at most (100)")
     r.add_argument("--alignment", type=Path, default=None, metavar="JSON",
                    help="4x4 world transforms by scene name or sequence (e.g. KITTI \"07\" from GPS) "
@@ -82,7 +82,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="precision against coverage by confidence, per method")
     r.add_argument("--report", type=output_path, metavar="OUT.html",
                    help="one self-contained page: the table, PR curves by confidence, error CDFs")
-    r.add_argument("--seeds", type=int, default=None, metavar="N",
+    r.add_argument("--seeds", type=count(1, MAX_SEEDS), default=None, metavar="N",
                    help="generated-world protocols: generate N worlds (seeds 0..N-1), evaluate each, "
                         "report mean and spread of every figure")
     r.add_argument("--worlds", type=Path, default=None, metavar="DIR",

@@ -92,6 +92,10 @@ class SeedsReport:
         return "\n".join(lines)
 
 
+MAX_SEEDS = 1000
+"""Generated worlds one `--seeds` run may ask for (each is generated and evaluated in turn)."""
+
+
 def evaluate_seeds(protocol: Protocol, options: EvalOptions, seeds: int, worlds_dir: Path | None = None,
                    progress: bool = True, log: Callable[[str], None] = lambda _m: None) -> SeedsReport:
     """Generate `seeds` worlds (kept under `worlds_dir/seed-K`, reused when already there; a
@@ -101,8 +105,8 @@ def evaluate_seeds(protocol: Protocol, options: EvalOptions, seeds: int, worlds_
     if protocol.generate is None:
         raise EpgError(f"--seeds needs a protocol on generated worlds ('{protocol.name}' has no "
                        "'generate' settings; the built-in one is 'world')")
-    if seeds < 1:
-        raise EpgError(f"--seeds must be at least 1, got {seeds}")
+    if not 1 <= seeds <= MAX_SEEDS:
+        raise EpgError(f"--seeds must be between 1 and {MAX_SEEDS}, got {seeds}")
     with tempfile.TemporaryDirectory(prefix="epg-worlds-") as scratch:
         base = Path(worlds_dir) if worlds_dir is not None else Path(scratch)
         base.mkdir(parents=True, exist_ok=True)
