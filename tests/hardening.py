@@ -89,6 +89,27 @@ def add_word_embeddings(map_path: Path, out: Path) -> Path:
     return save_map(graph, out)
 
 
+def write_old_format(current: Path, out: Path, version: int) -> Path:
+    """`current` (a map of this epg's format) rewritten as format 1 or 2: float64 [N, 3, 4]
+    `node/pose`, and for format 2 the per-tensor checksums."""
+    from safetensors.numpy import load_file
+
+    from epg.graph import storage
+
+    _, meta, _ = storage.read_header(current)
+    tensors = load_file(str(current))
+    pose = np.concatenate([tensors.pop("node/rotation").astype(np.float64),
+                           tensors.pop("node/position")[:, :, None]], axis=2)
+    tensors["node/pose"] = np.ascontiguousarray(pose)
+    meta["format_version"] = version
+    meta.pop("checksums", None)
+    if version >= 2:
+        meta["checksums"] = {"algorithm": "crc32", "tensors": {
+            name: storage.tensor_checksum(a) for name, a in sorted(tensors.items())}}
+    storage.save_file(tensors, out, metadata={"epg": json.dumps(meta)})
+    return out
+
+
 def run_cli(*args: str | bytes, timeout: float = 120, env: dict | None = None) -> subprocess.CompletedProcess:
     """The CLI in a child process (a crash or a hang cannot take the test run with it)."""
     return subprocess.run([sys.executable, "-m", "epg.cli.main", *args], capture_output=True,

@@ -139,7 +139,8 @@ def test_build_map_defaults_equal_the_command(folder_map: tuple[Path, Path], tmp
     graph, _ = build_map([SequenceInput(open_sequence(data))],
                          {"localization": create_encoder("color-histogram")}, progress=False)
     cli = load_map(cli_map)
-    np.testing.assert_array_equal(graph.poses, cli.poses)
+    np.testing.assert_array_equal(graph.positions, cli.positions)
+    np.testing.assert_array_equal(graph.poses[:, :3, :3].astype(np.float32), cli.poses[:, :3, :3])
     np.testing.assert_array_equal(graph.keys, cli.keys)
     np.testing.assert_array_equal(graph.embeddings["localization"], cli.embeddings["localization"])
     assert graph.grid == cli.grid and graph.sequences == cli.sequences

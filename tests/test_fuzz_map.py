@@ -12,13 +12,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hardening import assert_clean, build_small_map, run_cli, write_dataset
+from hardening import assert_clean, build_small_map, run_cli, write_dataset, write_old_format
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from epg.cli.main import main
 from epg.errors import EpgError, MapFileError
-from epg.graph.storage import load_map
+from epg.graph.storage import FORMAT_VERSION, load_map
 
 FUZZ = settings(max_examples=60, deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
@@ -171,7 +171,7 @@ class TestHeaderMutations:
     @pytest.mark.parametrize("shape", [[2**62, 4], [-1, 4], [1, 2**31, 2**31], ["3", 4], [1.5]])
     def test_absurd_shapes(self, small_map: bytes, tmp_path: Path, shape: list) -> None:
         header, _, start = split(small_map)
-        header["node/pose"] = dict(header["node/pose"], shape=shape)
+        header["node/rotation"] = dict(header["node/rotation"], shape=shape)
         path = tmp_path / "s.epg"
         path.write_bytes(join(header, None, small_map[start:]))
         assert isinstance(load_or_map_error(path), MapFileError)
@@ -226,10 +226,11 @@ def rewrite_tensor(data: bytes, name: str, change) -> bytes:
 
 class TestNonFinite:
     @pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+    @pytest.mark.parametrize("tensor", ["node/position", "node/rotation"])
     def test_nan_pose_is_refused_on_load(self, small_map: bytes, tmp_path: Path, value: float,
-                                         capsys: pytest.CaptureFixture[str]) -> None:
+                                         tensor: str, capsys: pytest.CaptureFixture[str]) -> None:
         path = tmp_path / "p.epg"
-        path.write_bytes(rewrite_tensor(small_map, "node/pose", lambda a: a.__setitem__(5, value)))
+        path.write_bytes(rewrite_tensor(small_map, tensor, lambda a: a.__setitem__(5, value)))
         with pytest.raises(MapFileError, match="non-finite"):
             load_map(path)
         assert_clean(main(["info", str(path)]), capsys.readouterr().err, (2,))
@@ -275,18 +276,16 @@ class TestVerify:
 
     def test_format_1_still_loads_and_verify_says_it_has_no_checksums(self, small_map: bytes,
                                                                        tmp_path: Path) -> None:
-        header, meta, start = split(small_map)
-        meta["format_version"] = 1
-        del meta["checksums"]
-        path = tmp_path / "v1.epg"
-        path.write_bytes(join(header, meta, small_map[start:]))
+        current = tmp_path / "v3.epg"
+        current.write_bytes(small_map)
+        path = write_old_format(current, tmp_path / "v1.epg", 1)
         assert len(load_map(path)) > 0
         result = run_cli("verify", str(path))
         assert result.returncode == 0 and b"no checksums" in result.stderr, result.stderr
 
     def test_checksums_cover_every_tensor(self, small_map: bytes) -> None:
         header, meta, _ = split(small_map)
-        assert meta["format_version"] == 2
+        assert meta["format_version"] == FORMAT_VERSION
         assert set(meta["checksums"]["tensors"]) == set(header) - {"__metadata__"}
 
 

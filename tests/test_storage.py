@@ -52,7 +52,9 @@ class TestRoundTrip:
         g.frame_paths[3] = "ünïcode/é.png"
         path = save_map(g, tmp_path / "m.epg")
         h = load_map(path)
-        np.testing.assert_array_equal(h.poses, g.poses)
+        np.testing.assert_array_equal(h.positions, g.positions)
+        np.testing.assert_array_equal(h.poses[:, :3, :3], g.poses[:, :3, :3].astype(np.float32))
+        np.testing.assert_array_equal(h.poses[:, 3], g.poses[:, 3])
         for name in ("keys", "timestamps", "frame_index", "sequence", "scores", "edges",
                      "edge_kind", "edge_length"):
             np.testing.assert_array_equal(getattr(h, name), getattr(g, name), err_msg=name)
@@ -82,7 +84,9 @@ class TestRoundTrip:
         g = make_graph()
         tensors = load_file(str(save_map(g, tmp_path / "m.epg")))
         np.testing.assert_array_equal(tensors["embedding/localization"], g.embeddings["localization"])
-        assert tensors["node/pose"].shape == (len(g), 3, 4)
+        position, rotation = tensors["node/position"], tensors["node/rotation"]
+        assert position.shape == (len(g), 3) and position.dtype == np.float64
+        assert rotation.shape == (len(g), 3, 3) and rotation.dtype == np.float32
 
     def test_empty_map(self, tmp_path: Path) -> None:
         g = make_graph(50).subset(np.zeros(0, np.int64))
@@ -153,6 +157,16 @@ class TestValidation:
         with pytest.raises(MapFileError, match=f"format version {FORMAT_VERSION + 1}"):
             load_map(path)
 
+    def test_a_format_2_map_with_float64_poses_still_loads(self, tmp_path: Path) -> None:
+        from hardening import write_old_format
+
+        path = save_map(make_graph(), tmp_path / "m.epg")
+        old = write_old_format(path, tmp_path / "v2.epg", 2)
+        h = load_map(old)
+        np.testing.assert_array_equal(h.poses, load_map(path).poses)
+        assert storage.verify_map(old).ok
+        assert save_map(h, tmp_path / "again.epg").read_bytes() == path.read_bytes()
+
     def test_dimension_mismatch_is_refused(self, tmp_path: Path) -> None:
         path = save_map(make_graph(), tmp_path / "m.epg")
         self.rewrite_meta(path, lambda m: m["encoders"]["semantic"].update(dim=1024))
@@ -175,7 +189,7 @@ class TestSize:
         n = 1200
         g = make_graph(n)
         path = save_map(g, tmp_path / "big.epg")
-        embeddings_and_poses = n * (768 + 512) * 2 + n * 12 * 8
+        embeddings_and_poses = n * (768 + 512) * 2 + n * (3 * 8 + 9 * 4)
         assert g.node_table_bytes() <= 1.05 * embeddings_and_poses
         stored = g.node_table_bytes() + g.edge_bytes() + g.model_state_bytes() + g.extras_bytes()
         overhead = path.stat().st_size - stored

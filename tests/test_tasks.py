@@ -23,7 +23,7 @@ from epg.graph.storage import load_map, save_map
 from epg.tasks.disambiguate import disambiguate, frustum_overlaps, group_hits
 from epg.tasks.extract import extract_query, extract_query_llm, query_from_sentence
 from epg.tasks.index import EmbeddingIndex
-from epg.tasks.navigate import components, navigate, nearest_node, shortest_route
+from epg.tasks.navigate import adjacency, components, navigate, nearest_node, shortest_route
 from epg.tasks.query import MapSearch
 
 INTR = {"fx": 300.0, "fy": 300.0, "cx": 160.0, "cy": 120.0, "width": 320, "height": 240}
@@ -234,6 +234,43 @@ class TestNavigation:
         assert nearest_node(search, [0.05, 0, 1]) == 1
         assert nearest_node(search, [0.05, 0, 1], yaw_deg=90.0) == 0
         assert shortest_route(graph, 0, 0).nodes == [0]
+
+
+    def random_walk(self, n: int, seed: int) -> EmbeddingPoseGraph:
+        """A wandering drive with revisits: routes between any two nodes bend around."""
+        rng = np.random.default_rng(seed)
+        steps = rng.normal(size=(n, 2)) * 0.3
+        xy = np.cumsum(steps, axis=0)
+        positions = [[x, y, 1.0] for x, y in xy]
+        return make_map(positions, [[x + 1, y, 1.0] for x, y, _ in positions], ["cat"] * n)
+
+    def test_the_bounded_search_finds_the_full_dijkstra_route(self) -> None:
+        from scipy.sparse.csgraph import dijkstra
+
+        for seed in range(3):
+            graph = self.random_walk(300, seed)
+            labels = components(graph)[1]
+            rng = np.random.default_rng(seed)
+            for start, goal in rng.integers(0, len(graph), size=(20, 2)).tolist():
+                route = shortest_route(graph, start, goal)
+                full = dijkstra(adjacency(graph), directed=False, indices=start)[goal]
+                if labels[start] != labels[goal]:
+                    assert not route.reachable and not np.isfinite(full)
+                    continue
+                assert route.nodes[0] == start and route.nodes[-1] == goal
+                assert route.length_m == pytest.approx(full, rel=1e-9)
+
+    def test_the_adjacency_is_built_once_per_graph_and_again_for_new_edges(self) -> None:
+        graph = self.corridor(gap=True)
+        first = adjacency(graph)
+        assert adjacency(graph) is first and components(graph) is components(graph)
+        assert shortest_route(graph, 0, 5).reachable and not shortest_route(graph, 0, 7).reachable
+        graph.edges = np.concatenate([graph.edges, [[5, 6]]]).astype(np.int32)
+        graph.edge_kind = np.concatenate([graph.edge_kind, [1]]).astype(np.uint8)
+        graph.edge_length = np.concatenate([graph.edge_length, [8.0]]).astype(np.float32)
+        assert adjacency(graph) is not first and components(graph)[0] == 1
+        route = shortest_route(graph, 0, 7)
+        assert route.reachable and route.nodes[-3:] == [5, 6, 7]
 
 
 class TestCommands:

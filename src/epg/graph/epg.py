@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -15,6 +16,8 @@ from epg.geometry.camera import Intrinsics
 from epg.geometry.grid import GridConfig
 from epg.geometry.poses import pose_yaw_pitch
 from epg.graph.codec import PQCodec
+
+T = TypeVar("T")
 
 EDGE_TRAVERSAL = 0
 """Consecutive stored nodes of one sequence: the camera really moved between them."""
@@ -95,6 +98,18 @@ class EmbeddingPoseGraph:
     def __post_init__(self) -> None:
         self.validate()
         self._decoded: dict[str, NDArray[np.float16]] = {}
+        self._derived: dict[str, tuple[tuple[object, ...], Any]] = {}
+
+    def derived(self, name: str, make: Callable[[EmbeddingPoseGraph], T], *inputs: object) -> T:
+        """`make(self)`, computed once and kept with the graph (a warm map answers many routes
+        from one adjacency); made again when one of `inputs`, the arrays it is computed from
+        (compared by identity), has been replaced since."""
+        held = self._derived.get(name)
+        if held is not None and len(held[0]) == len(inputs) and all(a is b for a, b in zip(held[0], inputs)):
+            return held[1]
+        value = make(self)
+        self._derived[name] = (inputs, value)
+        return value
 
     def __len__(self) -> int:
         return int(self.poses.shape[0])
@@ -192,10 +207,11 @@ class EmbeddingPoseGraph:
             raise MapFileError("a node refers to a sequence the map does not describe")
 
     def node_table_bytes(self) -> int:
-        """Bytes of the per-node arrays: poses, keys, times, frame refs, scores, embeddings."""
-        arrays: list[NDArray[Any]] = [self.poses[:, :3, :].astype(np.float64), self.keys, self.timestamps,
-                  self.frame_index, self.sequence, self.scores, *self.embeddings.values(),
-                  *self.codes.values()]
+        """Bytes of the per-node arrays as stored: poses (float64 positions, float32 rotations),
+        keys, times, frame refs, scores, embeddings."""
+        arrays: list[NDArray[Any]] = [
+            self.poses[:, :3, 3], self.poses[:, :3, :3].astype(np.float32), self.keys, self.timestamps,
+            self.frame_index, self.sequence, self.scores, *self.embeddings.values(), *self.codes.values()]
         from epg.graph.storage import path_affixes
 
         prefix, suffix = path_affixes(self.frame_paths)

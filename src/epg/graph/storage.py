@@ -2,7 +2,8 @@
 
 Layout: safetensors tensors plus a JSON document in the header metadata under the key `epg`.
 
-- `node/pose` float64 [N, 3, 4], `node/key` int32 [N, 5], `node/timestamp` float64 [N],
+- `node/position` float64 [N, 3] and `node/rotation` float32 [N, 3, 3] (T_world_cam; formats 1
+  and 2 stored `node/pose` float64 [N, 3, 4]), `node/key` int32 [N, 5], `node/timestamp` float64 [N],
   `node/frame` int32 [N], `node/sequence` int16 [N], `node/score` float32 [N],
   `node/path_bytes` uint8 [B] + `node/path_end` int32 [N] (UTF-8 frame paths, concatenated)
 - `embedding/<modality>` float16 [N, d]
@@ -14,13 +15,17 @@ Layout: safetensors tensors plus a JSON document in the header metadata under th
   record per coded modality, checked on load), sequences, build, and (format 2) `checksums`:
   the CRC-32 of every tensor's bytes.
 
+Format 3 stores rotations as float32 (about 1e-7 rad, far below any pose estimate's error)
+and positions as float64 (exact at any scale: metres in UTM coordinates stay exact), which
+takes a node's pose from 96 to 60 bytes; a million-node map saves 36 MB.
+
 Loading validates the header as a schema before using it (`validate_header`: types, dtypes,
 shapes and offsets consistent with the file size, list lengths, bounded nesting) and refuses
 non-finite poses. Checksums are compared whenever a tensor is read whole anyway: on load for
 the node table, the edges, the encoder state and the codecs (`LOAD_CHECKED_PREFIXES`), when a
 stored search index is deserialised; `verify_map` (`epg verify`) compares all of them.
 Embeddings are checked for NaN and infinities on first use (`EmbeddingPoseGraph.embedding`).
-Format 1 files (no checksums) still load.
+Format 1 files (no checksums) and format 2 files (float64 poses) still load.
 
 Writes go to a hidden temporary file beside the target, then `os.replace`, so a crash or an
 interrupt never leaves a partial map under the target name. The file contains no wall-clock
@@ -52,9 +57,10 @@ from epg.graph.epg import EmbeddingPoseGraph
 from epg.io.atomic import atomic_output
 
 FORMAT_NAME = "epg"
-FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
-"""Format 1 is format 2 without checksums."""
+FORMAT_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
+"""Format 1 is format 2 without checksums; format 3 splits format 2's float64 `node/pose` into
+float64 positions and float32 rotations."""
 CHECKSUM_ALGORITHM = "crc32"
 LOAD_CHECKED_PREFIXES = ("node/", "edge/", "state/", "codec/")
 """Tensors whose checksum is compared on every load (small: ~150 bytes per node)."""
@@ -65,7 +71,10 @@ _CHUNK = 16 << 20
 _DTYPES = {"F64": np.float64, "F32": np.float32, "F16": np.float16, "I64": np.int64,
            "I32": np.int32, "I16": np.int16, "I8": np.int8, "U8": np.uint8, "U16": np.uint16,
            "U32": np.uint32, "U64": np.uint64, "BOOL": np.bool_}
-_NODE_DTYPES = {"node/pose": np.float64, "node/key": np.int32, "node/timestamp": np.float64,
+_POSE_DTYPES = {"node/position": np.float64, "node/rotation": np.float32}
+_OLD_POSE_DTYPES = {"node/pose": np.float64}
+"""Formats 1 and 2: [N, 3, 4] float64."""
+_NODE_DTYPES = {"node/key": np.int32, "node/timestamp": np.float64,
                 "node/frame": np.int32, "node/sequence": np.int16, "node/score": np.float32,
                 "node/path_bytes": np.uint8, "node/path_end": np.int32, "edge/index": np.int32,
                 "edge/kind": np.uint8, "edge/length": np.float32}
@@ -88,7 +97,8 @@ def _tensors(graph: EmbeddingPoseGraph, affixes: tuple[str, str]) -> dict[str, N
     if ends.size and ends[-1] > np.iinfo(np.int32).max:
         raise MapFileError("frame paths exceed 2 GiB")
     tensors: dict[str, NDArray[Any]] = {
-        "node/pose": np.ascontiguousarray(graph.poses[:, :3, :], dtype=np.float64),
+        "node/position": np.ascontiguousarray(graph.poses[:, :3, 3], dtype=np.float64),
+        "node/rotation": np.ascontiguousarray(graph.poses[:, :3, :3], dtype=np.float32),
         "node/key": np.ascontiguousarray(graph.keys, dtype=np.int32),
         "node/timestamp": np.ascontiguousarray(graph.timestamps, dtype=np.float64),
         "node/frame": np.ascontiguousarray(graph.frame_index, dtype=np.int32),
@@ -388,13 +398,16 @@ def check_tensor(name: str, array: NDArray[Any], expected: dict[str, str], path:
                            "(run 'epg verify' for the full list)", path)
 
 
-def _check_node_arrays(arrays: dict[str, NDArray[Any]], n: int, path: Path) -> None:
-    for name, dtype in _NODE_DTYPES.items():
+def _check_node_arrays(arrays: dict[str, NDArray[Any]], n: int, version: int, path: Path) -> None:
+    pose_dtypes = _POSE_DTYPES if version >= 3 else _OLD_POSE_DTYPES
+    for name, dtype in (pose_dtypes | _NODE_DTYPES).items():
         if name not in arrays:
             raise MapFileError(f"map lacks the tensor '{name}'", path)
         if arrays[name].dtype != dtype:
             raise MapFileError(f"tensor '{name}' is {arrays[name].dtype}, expected {np.dtype(dtype)}", path)
-    shapes = {"node/pose": (n, 3, 4), "node/key": (n, 5), "node/timestamp": (n,), "node/frame": (n,),
+    pose_shapes = {"node/position": (n, 3), "node/rotation": (n, 3, 3)} if version >= 3 else \
+        {"node/pose": (n, 3, 4)}
+    shapes = pose_shapes | {"node/key": (n, 5), "node/timestamp": (n,), "node/frame": (n,),
               "node/sequence": (n,), "node/score": (n,), "node/path_end": (n,)}
     for name, shape in shapes.items():
         if arrays[name].shape != shape:
@@ -403,7 +416,7 @@ def _check_node_arrays(arrays: dict[str, NDArray[Any]], n: int, path: Path) -> N
     if arrays["edge/index"].shape != (e, 2) or arrays["edge/kind"].shape != (e,) or \
             arrays["edge/length"].shape != (e,):
         raise MapFileError("edge tensors disagree in shape", path)
-    for name in ("node/pose", "node/timestamp", "node/score", "edge/length"):
+    for name in (*pose_shapes, "node/timestamp", "node/score", "edge/length"):
         if not np.isfinite(arrays[name]).all():
             raise MapFileError(f"{name} holds non-finite values (NaN or inf)", path)
     for name, array in arrays.items():
@@ -440,9 +453,14 @@ def load_map(path: str | Path, mmap: bool = True) -> EmbeddingPoseGraph:
         if name.startswith(LOAD_CHECKED_PREFIXES):
             check_tensor(name, array, expected, path)
     n = int(meta["nodes"])
-    _check_node_arrays(arrays, n, path)
+    version = int(meta["format_version"])
+    _check_node_arrays(arrays, n, version, path)
     poses = np.zeros((n, 4, 4))
-    poses[:, :3, :] = arrays["node/pose"]
+    if version >= 3:
+        poses[:, :3, :3] = arrays["node/rotation"]
+        poses[:, :3, 3] = arrays["node/position"]
+    else:
+        poses[:, :3, :] = arrays["node/pose"]
     poses[:, 3, 3] = 1.0
     frame_paths = _frame_paths(arrays, meta, n, path)
     state: dict[str, dict[str, NDArray[Any]]] = {}

@@ -29,8 +29,7 @@ YAW_METRES_PER_DEG = 0.01
 """When a start yaw is given, 1 deg of heading difference counts like 1 cm of distance."""
 
 
-def adjacency(graph: EmbeddingPoseGraph) -> csr_matrix:
-    """Symmetric sparse matrix of edge lengths (metres; tiny positive for zero-length edges)."""
+def _adjacency(graph: EmbeddingPoseGraph) -> csr_matrix:
     n = len(graph)
     w = np.maximum(np.asarray(graph.edge_length, dtype=np.float64), 1e-6)
     i, j = graph.edges[:, 0], graph.edges[:, 1]
@@ -38,10 +37,20 @@ def adjacency(graph: EmbeddingPoseGraph) -> csr_matrix:
                       shape=(n, n))
 
 
-def components(graph: EmbeddingPoseGraph) -> tuple[int, NDArray[np.int32]]:
-    """Number of connected components and the component of each node."""
+def adjacency(graph: EmbeddingPoseGraph) -> csr_matrix:
+    """Symmetric sparse matrix of edge lengths (metres; tiny positive for zero-length edges),
+    built once per graph and kept with it."""
+    return graph.derived("route-adjacency", _adjacency, graph.edges, graph.edge_length)
+
+
+def _components(graph: EmbeddingPoseGraph) -> tuple[int, NDArray[np.int32]]:
     count, labels = connected_components(adjacency(graph), directed=False)
     return int(count), labels.astype(np.int32)
+
+
+def components(graph: EmbeddingPoseGraph) -> tuple[int, NDArray[np.int32]]:
+    """Number of connected components and the component of each node (kept with the graph)."""
+    return graph.derived("components", _components, graph.edges, graph.edge_length)
 
 
 def nearest_node(search: MapSearch, position: ArrayLike, yaw_deg: float | None = None) -> int:
@@ -78,9 +87,25 @@ def _route(dist: NDArray[np.float64], pred: NDArray[np.int32], start: int, goal:
 
 
 def shortest_route(graph: EmbeddingPoseGraph, start: int, goal: int) -> Route:
-    """Dijkstra over the node graph; an empty route when the goal is in another component."""
-    dist, pred = dijkstra(adjacency(graph), directed=False, indices=start, return_predecessors=True)
-    return _route(dist, pred, start, goal)
+    """Dijkstra over the node graph; an empty route when the goal is in another component.
+
+    The search stops at a radius: twice the straight line to the goal (no path along the
+    edges is shorter than it), then four times wider until the goal is reached, so a route
+    to a nearby place costs its neighbourhood, not the whole map."""
+    _, labels = components(graph)
+    if labels[start] != labels[goal]:
+        return Route(start, goal, [], float("inf"))
+    matrix = adjacency(graph)
+    straight = float(np.linalg.norm(graph.positions[goal] - graph.positions[start]))
+    limit = max(2.0 * straight, 4.0 * float(graph.grid.dl))
+    total = float(matrix.data.sum())
+    while True:
+        unbounded = limit >= total
+        dist, pred = dijkstra(matrix, directed=True, indices=start, return_predecessors=True,
+                              limit=np.inf if unbounded else limit)
+        if unbounded or np.isfinite(dist[goal]):
+            return _route(dist, pred, start, goal)
+        limit *= 4.0
 
 
 @dataclass
@@ -137,12 +162,11 @@ def navigate_to(search: MapSearch, goal: QueryHit, start_position: ArrayLike,
     picked after "which one?"); `alternatives` are offered when the goal is unreachable."""
     position = np.asarray(start_position, dtype=np.float64).reshape(3)
     start = nearest_node(search, position, start_yaw_deg)
-    dist, pred = dijkstra(adjacency(search.graph), directed=False, indices=start,
-                          return_predecessors=True)
-    route = _route(dist, pred, start, goal.node)
+    route = shortest_route(search.graph, start, goal.node)
     alternative = None
     if not route.reachable:
-        alternative = next((h for h in alternatives if np.isfinite(dist[h.node])), None)
+        _, labels = components(search.graph)
+        alternative = next((h for h in alternatives if labels[h.node] == labels[start]), None)
     waypoints = [search.hit(n, 0.0) for n in route.nodes]
     leg = float(np.linalg.norm(search.graph.positions[start] - position))
     return Navigation(query, goal, route, waypoints, alternative,
