@@ -15,8 +15,16 @@ from epg.geometry.camera import Intrinsics
 from epg.geometry.grid import Grid, GridConfig
 from epg.geometry.trajectory import random_walk
 from epg.graph.edges import build_edges
-from epg.graph.epg import EDGE_SPATIAL, EDGE_TRAVERSAL
+from epg.graph.epg import (
+    EDGE_SPATIAL,
+    EDGE_TRAVERSAL,
+    HELD_OUT_BUNDLE,
+    HELD_OUT_EMBEDDING,
+    HELD_OUT_POSE,
+    HELD_OUT_PREFIX,
+)
 from epg.mapping.builder import BuildConfig, SequenceInput, build_map, plan_nodes
+from epg.mapping.heldout import HELD_OUT_BUNDLES, HELD_OUT_WIDTH
 from epg.mapping.merge import merge_maps
 from epg.mapping.sampler import CellSampler, final_selection
 
@@ -108,11 +116,13 @@ class TestPlan:
 
 
 class TestBuild:
-    def test_encoder_runs_once_per_node_in_time_order(self) -> None:
+    def test_encoder_runs_once_per_node_in_time_order_then_on_the_held_out_frames(self) -> None:
         encoder = CountingEncoder()
         graph, report = build_map([SequenceInput(walk_sequence())], {"localization": encoder},
                                   BuildConfig(), batch_size=7, progress=False)
-        assert encoder.seen == graph.frame_index.tolist()
+        n = len(graph)
+        assert encoder.seen[:n] == graph.frame_index.tolist()
+        assert len(encoder.seen) == n + graph.build["stats"]["frames_encoded_held_out"] == n + 40
         assert graph.build["stats"]["frames_encoded"] == len(graph) < 3000 / 5
         assert graph.build["stats"]["frames_seen"] == 3000
         assert np.all(np.diff(graph.timestamps) >= 0)
@@ -201,6 +211,39 @@ class TestSeveralSequences:
         graph, _ = build_map([SequenceInput(a, "first"), SequenceInput(a, "second")], {},
                              progress=False)
         assert np.all(graph.sequence == 1)
+
+
+class TestHeldOut:
+    def test_frames_between_nodes_are_encoded_with_their_poses(self) -> None:
+        sequence = walk_sequence(1500)
+        graph, _ = build_map([SequenceInput(sequence)], {"localization": ColorHistogramEncoder()},
+                             progress=False)
+        emb, poses, runs = (graph.extras[n] for n in (HELD_OUT_EMBEDDING, HELD_OUT_POSE, HELD_OUT_BUNDLE))
+        assert len(np.unique(runs)) == HELD_OUT_BUNDLES and len(emb) == HELD_OUT_BUNDLES * HELD_OUT_WIDTH
+        assert emb.dtype == np.float16 and emb.shape[1] == graph.embeddings["localization"].shape[1]
+        assert graph.build["stats"]["frames_encoded_held_out"] == len(emb)
+        table = sequence.pose_table()
+        held = [i for i in range(len(table)) if any(np.array_equal(table.poses[i], p) for p in poses)]
+        assert len(held) == len(emb) and not set(held) & set(graph.frame_index.tolist())
+        images = [sequence.frame(int(table.indices[i])).image() for i in held]
+        np.testing.assert_allclose(emb, ColorHistogramEncoder().encode(images), atol=1e-3)
+
+    def test_no_localization_encoder_or_too_few_nodes_holds_nothing_out(self) -> None:
+        graph, _ = build_map([SequenceInput(walk_sequence(1500))], {}, progress=False)
+        assert not any(k.startswith(HELD_OUT_PREFIX) for k in graph.extras)
+        short, _ = build_map([SequenceInput(walk_sequence(30))], {"localization": ColorHistogramEncoder()},
+                             progress=False)
+        assert len(short) <= HELD_OUT_WIDTH or HELD_OUT_BUNDLE in short.extras
+        assert short.build["stats"]["frames_encoded_held_out"] == len(short.extras.get(HELD_OUT_BUNDLE, []))
+
+    def test_a_merge_keeps_both_maps_held_out_frames(self) -> None:
+        a, b = TestMerge().build(0), TestMerge().build(1)
+        merged = merge_maps(a, b, offset_b=(50, 0, 0))
+        runs = merged.extras[HELD_OUT_BUNDLE]
+        assert len(np.unique(runs)) == len(np.unique(a.extras[HELD_OUT_BUNDLE])) * 2
+        n = len(a.extras[HELD_OUT_BUNDLE])
+        moved = merged.extras[HELD_OUT_POSE][n:, 0, 3]
+        np.testing.assert_allclose(moved, b.extras[HELD_OUT_POSE][:, 0, 3] + 50)
 
 
 class TestMerge:

@@ -12,6 +12,7 @@ import pytest
 from epg.cli.main import main
 from epg.data.detect import open_sequence
 from epg.eval.recall import covered_by_map
+from epg.graph.epg import HELD_OUT_BUNDLE, HELD_OUT_PREFIX
 from epg.graph.storage import load_map
 from epg.tasks.query import MapSearch
 from epg.tasks.relocalize import BundleConfig, PoseEstimate, bundle_relocalize
@@ -20,15 +21,15 @@ from epg.tasks.verdict import VERDICT_KEY, Thresholds, assess, calibrate, judge,
 STRIDE, K_B = 10, 15
 
 
-def bundle_verdicts(graph_path: Path, walk: Path, covered_only: bool) -> list[bool]:
-    """The map's verdict on bundles of `walk` (15 frames, every 10th) centred every 40 frames."""
+def bundle_verdicts(graph_path: Path, walk: Path, covered_only: bool, every: int = 40) -> list[bool]:
+    """The map's verdict on bundles of `walk` (15 frames, every 10th) starting every `every` frames."""
     graph = load_map(graph_path)
     search = MapSearch(graph)
     table = open_sequence(walk).pose_table()
     encoder = search.encoder("localization")
     span = (K_B - 1) * STRIDE + 1
     verdicts = []
-    for start in range(0, len(table) - span, 40):
+    for start in range(0, len(table) - span, every):
         rows = np.arange(start, start + span, STRIDE)
         middle = rows[len(rows) // 2]
         if covered_only and not covered_by_map(table.poses[middle][None], graph.poses, 0.8, 30.0)[0]:
@@ -56,21 +57,28 @@ class TestVerdict:
         graph = load_map(world_map)
         stored = Thresholds.from_dict(graph.build[VERDICT_KEY])
         assert stored.simple is not None and stored.bundle is not None
-        assert stored.samples["simple"] == len(graph)
+        assert stored.source == "held-out"
+        assert stored.samples["simple"] == graph.build["stats"]["frames_encoded_held_out"] >= 10
+        assert stored.samples["bundle"] == len(np.unique(graph.extras[HELD_OUT_BUNDLE])) >= 2
         assert map_thresholds(graph) == stored
         graph.build.pop(VERDICT_KEY)
         assert map_thresholds(graph) == calibrate(graph)  # maps without one are calibrated on demand
 
-    @pytest.mark.xfail(strict=False, reason="on the 2-room 160x120 test world the leave-one-out "
-                       "thresholds are too low (5 of 7 foreign bundles were called known); on 3-room "
-                       "320x240 worlds 70 % are rejected (closing note of issue 13): to be tuned")
     def test_a_map_rejects_bundles_from_another_world(self, world_map: Path, small_world: Path,
                                                       second_world: Path) -> None:
         foreign = bundle_verdicts(world_map, second_world / "walk2", covered_only=False)
-        own = bundle_verdicts(world_map, small_world / "walk2", covered_only=True)
+        own = bundle_verdicts(world_map, small_world / "walk2", covered_only=True, every=10)
         assert len(foreign) >= 5 and len(own) >= 3
         assert np.mean([not k for k in foreign]) >= 0.7, foreign
         assert np.mean(own) >= 0.6, own
+
+    def test_a_map_without_held_out_frames_falls_back_to_leave_one_out(self, world_map: Path) -> None:
+        graph = load_map(world_map)
+        held = calibrate(graph)
+        graph.extras = {k: v for k, v in graph.extras.items() if not k.startswith(HELD_OUT_PREFIX)}
+        loo = calibrate(graph)
+        assert loo.source == "leave-one-out" and loo.samples["simple"] == len(graph)
+        assert loo.simple is not None and held.simple is not None and loo.simple < held.simple
 
     def test_locate_prints_the_verdict(self, world_map: Path, small_world: Path,
                                        capsys: pytest.CaptureFixture) -> None:

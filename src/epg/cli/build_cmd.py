@@ -92,6 +92,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     return p
 
 
+def held_out_note(frames: int) -> str:
+    return f", and {frames} held-out frames for the known/unknown thresholds" if frames else ""
+
+
 def run(args: argparse.Namespace) -> int:
     def log(message: str) -> None:
         if not args.quiet:
@@ -115,13 +119,16 @@ def run(args: argparse.Namespace) -> int:
     if thresholds and thresholds[0].simple is not None:
         t = thresholds[0]
         bundle = "-" if t.bundle is None else f"{t.bundle:.3f}"
-        log(f"known/unknown thresholds (leave-one-out on {t.samples['simple']} nodes): "
+        on = (f"{t.samples['simple']} held-out frames" if t.source == "held-out"
+              else f"leave-one-out on {t.samples['simple']} nodes")
+        log(f"known/unknown thresholds ({on}): "
             f"simple {t.simple:.3f} cosine, bundle {bundle} support")
     stats = graph.build["stats"]
     timing = ", ".join(f"{m} {report.encode_s[m]:.1f} s" for m in report.encode_s)
     fraction = stats["frames_encoded"] / max(stats["frames_seen"], 1)
     print(f"wrote {args.output}: {len(graph)} nodes from {stats['frames_seen']} frames "
-          f"(encoded {stats['frames_encoded']}, {fraction:.1%}); "
+          f"(encoded {stats['frames_encoded']}, {fraction:.1%}"
+          f"{held_out_note(stats.get('frames_encoded_held_out', 0))}); "
           f"node table {graph.node_table_bytes() / 1e6:.2f} MB; "
           f"pose pass {report.pose_pass_s:.2f} s{', encoders ' + timing if timing else ''}; "
           f"total {report.total_s:.1f} s", file=sys.stderr)

@@ -24,6 +24,15 @@ EDGE_TRAVERSAL = 0
 EDGE_SPATIAL = 1
 """Nodes in adjacent position cells with close viewing directions."""
 EDGE_KINDS = {EDGE_TRAVERSAL: "traversal", EDGE_SPATIAL: "spatial"}
+HELD_OUT_PREFIX = "heldout/"
+"""`extras` keys of the build's held-out frames (`epg.mapping.heldout`), which calibrate the
+map's known/unknown thresholds (`epg.tasks.verdict`)."""
+HELD_OUT_EMBEDDING = HELD_OUT_PREFIX + "localization"
+"""[H, d] float16 localization embeddings of the held-out frames."""
+HELD_OUT_POSE = HELD_OUT_PREFIX + "pose"
+"""[H, 4, 4] float64 their poses (T_world_cam)."""
+HELD_OUT_BUNDLE = HELD_OUT_PREFIX + "bundle"
+"""[H] int32 the held-out bundle (run of consecutive frames) of each."""
 STORED_INDEX_PREFIX = "index/"
 """`extras` keys of search indexes stored with a map (`index/<modality>`, serialised FAISS)."""
 

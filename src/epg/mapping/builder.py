@@ -34,8 +34,9 @@ from epg.geometry.grid import Grid, GridConfig
 from epg.geometry.points import SceneCloud, merge_clouds
 from epg.geometry.poses import normalize_vector, translation
 from epg.graph.assemble import assemble_graph
-from epg.graph.epg import EmbeddingPoseGraph
+from epg.graph.epg import HELD_OUT_BUNDLE, EmbeddingPoseGraph
 from epg.io import checks
+from epg.mapping.heldout import held_out_arrays, pick_held_out
 from epg.mapping.sampler import POLICIES, POSE_CHUNK, CellSampler, Policy, SamplerStats, final_selection
 from epg.presets import Environment, resolve_environment
 
@@ -268,6 +269,22 @@ def encode_locally(inputs: Sequence[SequenceInput], plan: NodePlan, encoders: Ma
     return features
 
 
+def held_out_extras(inputs: Sequence[SequenceInput], plan: NodePlan, encoders: Mapping[str, Encoder],
+                    batch_size: int) -> dict[str, NDArray[Any]]:
+    """The build's held-out frames (`epg.mapping.heldout`) encoded by its fitted localization
+    encoder, as map extras; {} without a localization encoder or a run of frames to hold out."""
+    encoder = encoders.get("localization")
+    if encoder is None:
+        return {}
+    runs = pick_held_out([(i.sequence, i.frames, i.offset) for i in inputs], plan.sequence, plan.frame_index)
+    if not runs:
+        return {}
+    loaders = [inputs[run.sequence].sequence.frame(int(i)).image for run in runs for i in run.frame_index]
+    embeddings = [np.asarray(encoder.encode(images), np.float32)
+                  for images in image_batches(loaders, batch_size)]
+    return held_out_arrays(runs, np.concatenate(embeddings))
+
+
 def empty_build_reason(inputs: Sequence[SequenceInput]) -> str:
     """Why a build has no node: no input, every pose unusable, or a frame range past the end."""
     if not inputs:
@@ -343,6 +360,7 @@ def build_map(inputs: Sequence[SequenceInput], encoders: Mapping[str, Encoder] |
         embeddings[modality] = np.asarray(final, dtype=np.float16)
         report.encode_s.setdefault(modality, 0.0)
 
+    extras = held_out_extras(inputs, plan, encoders, batch_size)
     frames_seen = int(sum(item.sequence.num_frames if item.frames is None else
                           len(range(item.sequence.num_frames)[item.frames]) for item in inputs))
     stats = asdict(plan.stats) | {
@@ -350,6 +368,7 @@ def build_map(inputs: Sequence[SequenceInput], encoders: Mapping[str, Encoder] |
         "frames_with_pose": int(sum(plan.frames_per_sequence)),
         "frames_encoded": int(n if encoders else 0),
         "prior_fit_frames": int(prior_frames),
+        "frames_encoded_held_out": len(extras.get(HELD_OUT_BUNDLE, ())),
     }
     sequences = []
     for item, used in zip(inputs, plan.frames_per_sequence):
@@ -364,6 +383,6 @@ def build_map(inputs: Sequence[SequenceInput], encoders: Mapping[str, Encoder] |
         config.grid, plan.poses, plan.timestamps, plan.frame_index, plan.sequence, plan.arc_length,
         paths, embeddings, {m: e.describe() for m, e in encoders.items()},
         {m: e.state_dict() for m, e in encoders.items()}, sequences,
-        {"config": config.to_dict(), "stats": stats}, config.edge_angle_deg)
+        {"config": config.to_dict(), "stats": stats}, config.edge_angle_deg, extras)
     report.total_s = time.perf_counter() - start
     return graph, report

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -12,7 +13,14 @@ from epg.geometry.grid import Grid
 from epg.geometry.points import SceneCloud, merge_clouds
 from epg.geometry.poses import translation
 from epg.graph.assemble import assemble_graph
-from epg.graph.epg import EDGE_TRAVERSAL, STORED_INDEX_PREFIX, EmbeddingPoseGraph
+from epg.graph.epg import (
+    EDGE_TRAVERSAL,
+    HELD_OUT_BUNDLE,
+    HELD_OUT_EMBEDDING,
+    HELD_OUT_POSE,
+    STORED_INDEX_PREFIX,
+    EmbeddingPoseGraph,
+)
 from epg.graph.scene import graph_scene_cloud, scene_cloud_extras
 from epg.io import checks
 from epg.mapping.sampler import POLICIES, Policy
@@ -141,14 +149,31 @@ def merge_maps(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph,
         edge_angle, extras)
 
 
+def merged_held_out(a: Mapping[str, NDArray[Any]], b: Mapping[str, NDArray[Any]],
+                    offset_b: tuple[float, float, float]) -> dict[str, NDArray[Any]]:
+    """Both maps' held-out frames (`epg.mapping.heldout`), or {} unless both have them alike."""
+    names = (HELD_OUT_EMBEDDING, HELD_OUT_POSE, HELD_OUT_BUNDLE)
+    if not all(n in a and n in b for n in names) or \
+            a[HELD_OUT_EMBEDDING].shape[1:] != b[HELD_OUT_EMBEDDING].shape[1:]:
+        return {}
+    first_run = int(a[HELD_OUT_BUNDLE].max(initial=-1)) + 1
+    return {
+        HELD_OUT_EMBEDDING: np.concatenate([a[HELD_OUT_EMBEDDING], b[HELD_OUT_EMBEDDING]]),
+        HELD_OUT_POSE: np.concatenate([a[HELD_OUT_POSE], translation(offset_b) @ b[HELD_OUT_POSE]]),
+        HELD_OUT_BUNDLE: np.concatenate([a[HELD_OUT_BUNDLE],
+                                         b[HELD_OUT_BUNDLE] + first_run]).astype(np.int32),
+    }
+
+
 def merged_extras(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph, offset_b: tuple[float, float, float]
                   ) -> tuple[dict[str, NDArray[Any]], list[str]]:
     """The extras of the merged map and the names of those that could not be kept.
 
     Scene clouds are joined (b's moved by its offset, re-averaged on the finer voxel) so ICP
     and visible-point grouping keep working; stored search indexes describe the old node sets
-    and are dropped (rebuild them with `epg index`); other extras are kept only when both maps
-    hold equal arrays.
+    and are dropped (rebuild them with `epg index`); held-out frames are joined (b's moved and
+    its runs numbered after a's) so the merged map calibrates its verdict on both; other extras
+    are kept only when both maps hold equal arrays.
     """
     ca, cb = graph_scene_cloud(a), graph_scene_cloud(b)
     extras: dict[str, NDArray[Any]] = {}
@@ -157,6 +182,7 @@ def merged_extras(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph, offset_b: tuple[
                            voxel=cb.voxel, source=cb.source)
         voxels = [v for v in (ca.voxel, cb.voxel) if v is not None]
         extras.update(scene_cloud_extras(merge_clouds([ca, moved], min(voxels) if voxels else None)))
+    extras.update(merged_held_out(a.extras, b.extras, offset_b))
     dropped = []
     for name in sorted(set(a.extras) | set(b.extras)):
         if name in extras:

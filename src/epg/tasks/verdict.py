@@ -1,24 +1,26 @@
 """Known or unknown: does a re-localization estimate come from a place the map has seen?
 
-Every estimate has a confidence (the top cosine for `simple` / `icp`, the best vote score for
-`bundle` / `icp-bundle`). Whether a confidence is high enough depends on the map (its encoder,
-its PCA, how alike its places look), so the threshold of each method comes from the map
-itself, by leave-one-out re-localization of its own nodes:
+Every estimate has a statistic (`statistic_of`: the top cosine for `simple` / `icp`, the
+support of the best vote for `bundle` / `icp-bundle`). Whether it is high enough depends on
+the map (its encoder, its PCA, how alike its places look), so the threshold of each method
+comes from the map itself:
 
-- `simple`: each node's stored embedding is searched against the other nodes; its best score
-  is what a query from just beside a stored view gets;
-- `bundle`: each run of `BUNDLE_NODES` consecutive nodes of a sequence is a bundle (node poses
-  as odometry, each node's candidates exclude itself); its support (best vote score over the
-  vote weight of all its frames, `statistic_of`) is what a bundle through mapped places gets.
+- **held-out frames** (maps built by this version, `epg.mapping.heldout`): a few frames the
+  grid did not keep, halfway between consecutive nodes, encoded at build time. They are live
+  queries of the map's own places: `simple` uses SIMPLE_MARGIN times the HELD_OUT_QUANTILE of
+  their top cosines; `bundle` uses BUNDLE_MARGIN times the HELD_OUT_QUANTILE of the supports
+  of their runs, re-localized as `epg locate` does (their own poses as odometry). The
+  margins leave room for queries from other trajectories through the same places, which
+  match less well than frames of the mapping walk.
+- **leave-one-out** (maps without held-out frames): each node's stored embedding is searched
+  against the other nodes (`simple`: the median of their best scores) and each run of
+  `BUNDLE_NODES` consecutive nodes is a bundle whose candidates exclude its own nodes
+  (`bundle`: LOO_BUNDLE_MARGIN times the 5th percentile of their supports). Nodes compared
+  with other nodes look less alike than a query beside a node, so these thresholds are lower.
 
-Thresholds (measured on generated worlds against another world, see the closing note of
-issue 13): `simple` uses the median of its leave-one-out scores (a query is known when it is
-at least as close to a node as a typical node is to its nearest neighbour; revisits score
-well above, views of unrelated places often do not); `bundle` uses BUNDLE_MARGIN times the
-5th percentile of its leave-one-out supports, because bundles of stored nodes, whose
-odometry is the nodes' own poses, agree more than live bundles of any frames do.
-`calibrate` runs in well under a second for thousands of nodes (no image is
-decoded: it uses the stored embeddings) and `epg build` stores its result in the map
+Measured on generated worlds against other worlds and on RedKitchen against the fox (closing
+notes of issues 12-13). `calibrate` decodes no image (it uses stored embeddings) and runs in
+well under a second for thousands of nodes; `epg build` stores its result in the map
 (`graph.build["verdict"]`); maps without one are calibrated when first asked.
 """
 
@@ -30,16 +32,21 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from epg.graph.epg import EmbeddingPoseGraph
+from epg.graph.epg import HELD_OUT_BUNDLE, HELD_OUT_EMBEDDING, HELD_OUT_POSE, EmbeddingPoseGraph
 from epg.presets import Environment, environment_of_build
 from epg.tasks.index import EmbeddingIndex
-from epg.tasks.relocalize import BundleConfig, PoseEstimate, bundle_estimate
+from epg.tasks.query import MapSearch
+from epg.tasks.relocalize import BundleConfig, PoseEstimate, bundle_estimate, bundle_relocalize
 
 VERDICT_KEY = "verdict"
 """`EmbeddingPoseGraph.build` key of the stored thresholds."""
+HELD_OUT_QUANTILE = 0.05
+SIMPLE_MARGIN = 0.8
+BUNDLE_MARGIN = 0.4
 SIMPLE_QUANTILE = 0.5
+"""Leave-one-out: the quantile of the nodes' best other-node cosines."""
 BUNDLE_QUANTILE = 0.05
-BUNDLE_MARGIN = 0.5
+LOO_BUNDLE_MARGIN = 0.5
 BUNDLE_NODES = 5
 """Nodes per leave-one-out bundle (a real bundle of ~5 s covers a few cells)."""
 MAX_CALIBRATION_NODES = 2000
@@ -47,6 +54,14 @@ MAX_CALIBRATION_NODES = 2000
 MIN_CALIBRATION_NODES = 3
 METHOD_STATISTIC = {"simple": "simple", "icp": "simple", "bundle": "bundle", "icp-bundle": "bundle"}
 """Which calibrated statistic a method is judged by (ICP refines poses, not the retrieval)."""
+
+
+LOO_RULE = (f"leave-one-out re-localization of map nodes: simple = quantile {SIMPLE_QUANTILE} of the "
+            f"best other-node cosines; bundle = {LOO_BUNDLE_MARGIN} x quantile {BUNDLE_QUANTILE} of the "
+            f"supports of {BUNDLE_NODES}-node bundles")
+HELD_OUT_RULE = (f"held-out frames of the build: simple = {SIMPLE_MARGIN} x quantile {HELD_OUT_QUANTILE} of "
+                 f"their top cosines; bundle = {BUNDLE_MARGIN} x quantile {HELD_OUT_QUANTILE} of the "
+                 "supports of their bundles")
 
 
 @dataclass(frozen=True)
@@ -58,9 +73,10 @@ class Thresholds:
     bundle: float | None
     """Support (best vote score / the vote weight of all frames) below which a bundle is `unknown`."""
     samples: dict[str, int] = field(default_factory=dict)
-    rule: str = (f"leave-one-out re-localization of map nodes: simple = quantile {SIMPLE_QUANTILE} "
-                 f"of the best other-node cosines; bundle = {BUNDLE_MARGIN} x quantile "
-                 f"{BUNDLE_QUANTILE} of the supports of {BUNDLE_NODES}-node bundles")
+    rule: str = LOO_RULE
+    source: str = "leave-one-out"
+    """What the thresholds were calibrated on: `held-out` frames of the build, or
+    `leave-one-out` re-localization of the map's nodes."""
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -68,7 +84,8 @@ class Thresholds:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Thresholds:
         return cls(simple=data.get("simple"), bundle=data.get("bundle"),
-                   samples=dict(data.get("samples", {})), rule=str(data.get("rule", "")))
+                   samples=dict(data.get("samples", {})), rule=str(data.get("rule", "")),
+                   source=str(data.get("source", "leave-one-out")))
 
 
 @dataclass(frozen=True)
@@ -80,12 +97,15 @@ class Verdict:
     statistic: float
     threshold: float | None
     method: str
+    source: str = "leave-one-out"
+    """What the threshold was calibrated on (`Thresholds.source`)."""
 
     def to_json(self) -> dict[str, Any]:
-        return {"known": self.known, "known_statistic": self.statistic,
-                "known_threshold": self.threshold,
-                "known_rule": f"{METHOD_STATISTIC.get(self.method, self.method)} statistic >= threshold "
-                              "(leave-one-out on the map's nodes)"}
+        on = ("held-out frames of the build" if self.source == "held-out"
+              else "leave-one-out on the map's nodes")
+        statistic = METHOD_STATISTIC.get(self.method, self.method)
+        return {"known": self.known, "known_statistic": self.statistic, "known_threshold": self.threshold,
+                "known_rule": f"{statistic} statistic >= threshold ({on})"}
 
 
 def _sample_nodes(n: int, limit: int) -> NDArray[np.int64]:
@@ -130,6 +150,28 @@ def loo_bundle_scores(graph: EmbeddingPoseGraph, nodes: NDArray[np.int64], confi
     return np.asarray(out, dtype=np.float64)
 
 
+def held_out_scores(graph: EmbeddingPoseGraph, config: BundleConfig
+                    ) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """Top cosines of the build's held-out frames and the supports of their bundles, each
+    re-localized against the map as a live query is; None when the map stores none (or they
+    do not match its localization embeddings)."""
+    held = graph.extras.get(HELD_OUT_EMBEDDING)
+    poses, runs = graph.extras.get(HELD_OUT_POSE), graph.extras.get(HELD_OUT_BUNDLE)
+    dim = graph.embedding("localization").shape[1]
+    if held is None or poses is None or runs is None or held.ndim != 2 or held.shape[1] != dim \
+            or not len(held) == len(poses) == len(runs):
+        return None
+    queries = np.asarray(held, dtype=np.float32)
+    search = MapSearch(graph, index_kind="exact")
+    top = np.asarray(search.index("localization").search(queries, 1).scores[:, 0], dtype=np.float64)
+    supports = []
+    for run in np.unique(runs).tolist():
+        rows = np.flatnonzero(runs == run)
+        found = bundle_relocalize(search, queries[rows], poses[rows], config)
+        supports.append(statistic_of(found.estimate))
+    return top, np.asarray(supports, dtype=np.float64)
+
+
 def bundle_config_for(graph: EmbeddingPoseGraph, environment: Environment | None = None) -> BundleConfig:
     """The default bundle settings for a map (the vote sigma of its environment)."""
     env = environment or environment_of_build(graph.build, graph.grid.dl)
@@ -138,15 +180,24 @@ def bundle_config_for(graph: EmbeddingPoseGraph, environment: Environment | None
 
 def calibrate(graph: EmbeddingPoseGraph, bundle: BundleConfig | None = None,
               max_nodes: int = MAX_CALIBRATION_NODES) -> Thresholds:
-    """The map's thresholds by leave-one-out re-localization of its own nodes (module doc)."""
+    """The map's thresholds: from its held-out frames when it has them, else by leave-one-out
+    re-localization of its own nodes (module doc)."""
     if "localization" not in graph.modalities or len(graph) < MIN_CALIBRATION_NODES:
         return Thresholds(None, None, {"simple": 0, "bundle": 0})
+    config = bundle or bundle_config_for(graph)
+    held = held_out_scores(graph, config)
+    if held is not None:
+        top, supports = held
+        return Thresholds(
+            simple=SIMPLE_MARGIN * float(np.quantile(top, HELD_OUT_QUANTILE)),
+            bundle=BUNDLE_MARGIN * float(np.quantile(supports, HELD_OUT_QUANTILE)) if len(supports) else None,
+            samples={"simple": len(top), "bundle": len(supports)}, rule=HELD_OUT_RULE, source="held-out")
     nodes = _sample_nodes(len(graph), max_nodes)
     simple = loo_simple_scores(graph.embedding("localization"), nodes)
-    bundles = loo_bundle_scores(graph, nodes, bundle or bundle_config_for(graph))
+    bundles = loo_bundle_scores(graph, nodes, config)
     return Thresholds(
         simple=float(np.quantile(simple, SIMPLE_QUANTILE)) if len(simple) else None,
-        bundle=BUNDLE_MARGIN * float(np.quantile(bundles, BUNDLE_QUANTILE)) if len(bundles) else None,
+        bundle=LOO_BUNDLE_MARGIN * float(np.quantile(bundles, BUNDLE_QUANTILE)) if len(bundles) else None,
         samples={"simple": len(simple), "bundle": len(bundles)})
 
 
@@ -187,7 +238,8 @@ def judge(thresholds: Thresholds, method: str, value: float) -> Verdict:
     if kind is None:
         raise ValueError(f"no verdict rule for method '{method}'")
     threshold = getattr(thresholds, kind)
-    return Verdict(None if threshold is None else bool(value >= threshold), float(value), threshold, method)
+    return Verdict(None if threshold is None else bool(value >= threshold), float(value), threshold, method,
+                   thresholds.source)
 
 
 def calibrate_and_store(graph: EmbeddingPoseGraph) -> Thresholds:

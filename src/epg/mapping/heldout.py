@@ -1,0 +1,72 @@
+"""Held-out frames: a few frames of the build that the grid did not keep, encoded so the map
+can calibrate its known/unknown thresholds on what live queries of its own places look like
+(`epg.tasks.verdict`), rather than on its nodes compared with each other.
+
+They are the frames halfway (in time) between consecutive nodes of a sequence, in runs of
+`HELD_OUT_WIDTH` (a held-out bundle, the frames' own poses as odometry); up to
+`HELD_OUT_BUNDLES` runs spread over the build. Stored in the map's extras under
+`HELD_OUT_PREFIX`: the localization embeddings, the poses and the run of each frame.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from epg.data.frame import PosedSequence
+from epg.geometry.poses import translation
+from epg.graph.epg import HELD_OUT_BUNDLE, HELD_OUT_EMBEDDING, HELD_OUT_POSE
+
+HELD_OUT_BUNDLES = 8
+HELD_OUT_WIDTH = 5
+"""Frames per held-out bundle (what a short `epg locate` bundle holds)."""
+
+
+@dataclass(frozen=True)
+class HeldOutRun:
+    """Consecutive held-out frames of one input sequence."""
+
+    sequence: int
+    frame_index: NDArray[np.int64]
+    poses: NDArray[np.float64]
+    """[W, 4, 4] T_world_cam, the sequence's world offset applied (as for its nodes)."""
+
+
+def pick_held_out(sequences: Sequence[tuple[PosedSequence, slice | None, tuple[float, float, float]]],
+                  node_sequence: NDArray[Any], node_frame: NDArray[Any], bundles: int = HELD_OUT_BUNDLES,
+                  width: int = HELD_OUT_WIDTH) -> list[HeldOutRun]:
+    """Up to `bundles` runs of `width` frames halfway between consecutive nodes (none when the
+    sequences are too short to hold one run). `sequences`: each input's sequence, frame range
+    and world offset; `node_sequence`, `node_frame`: the input and frame index of each node."""
+    runs: list[HeldOutRun] = []
+    for s, (sequence, frames, offset) in enumerate(sequences):
+        mine = node_frame[node_sequence == s]
+        if len(mine) < width + 1:
+            continue
+        table = sequence.pose_table().select(frames)
+        row_of = {int(i): r for r, i in enumerate(table.indices.tolist())}
+        node_rows = sorted(row_of[int(i)] for i in mine.tolist())
+        middles = [(a + b) // 2 for a, b in itertools.pairwise(node_rows) if b - a >= 2]
+        poses = translation(offset) @ table.poses
+        for k in range(0, len(middles) - width + 1, width):
+            rows = np.asarray(middles[k:k + width], np.int64)
+            runs.append(HeldOutRun(s, table.indices[rows].astype(np.int64), poses[rows]))
+    if not runs:
+        return []
+    chosen = np.unique(np.linspace(0, len(runs) - 1, min(len(runs), bundles)).astype(np.int64))
+    return [runs[i] for i in chosen.tolist()]
+
+
+def held_out_arrays(runs: Sequence[HeldOutRun], embeddings: NDArray[Any]) -> dict[str, NDArray[Any]]:
+    """The map extras of `runs` given their frames' final localization `embeddings` (in run order)."""
+    return {
+        HELD_OUT_EMBEDDING: np.asarray(embeddings, np.float32).astype(np.float16),
+        HELD_OUT_POSE: np.concatenate([run.poses for run in runs]).astype(np.float64),
+        HELD_OUT_BUNDLE: np.concatenate([np.full(len(run.frame_index), b, np.int32)
+                                         for b, run in enumerate(runs)]),
+    }
