@@ -112,6 +112,18 @@ class TestCompressedMap:
         assert h.embedding("semantic").shape == (600, 96)
         assert save_map(h, tmp_path / "again.epg").read_bytes() == path.read_bytes()
 
+    def test_compressed_maps_merge_into_decoded_fp16(self) -> None:
+        from epg.mapping.merge import merge_maps
+
+        small = compress_graph(self.graph(), CodecSpec(True, 16), force=True)
+        merged = merge_maps(small, small, offset_b=(100.0, 0.0, 0.0))
+        assert set(merged.embeddings) == {"semantic", "localization"} and not merged.codes
+        assert set(merged.sequence.tolist()) == {0, 1}
+        row_of = {int(f): r for r, f in enumerate(small.frame_index.tolist())}
+        for modality in ("semantic", "localization"):
+            rows = [row_of[int(f)] for f in merged.frame_index]
+            np.testing.assert_array_equal(merged.embeddings[modality], small.embedding(modality)[rows])
+
     def test_kept_fp16_reranks_exactly(self, tmp_path: Path) -> None:
         g = self.graph()
         coded = compress_graph(g, CodecSpec(True, 8), keep_fp16=True, force=True)

@@ -103,7 +103,11 @@ def merge_maps(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph,
                offset_b: tuple[float, float, float] = (0.0, 0.0, 0.0),
                policy: Policy = "latest") -> EmbeddingPoseGraph:
     """One map of `a` and `b` (moved by `offset_b`). Where both hold the same cell, `latest`
-    keeps b's node (b is the newer map) and `keep-best` the better-centred one."""
+    keeps b's node (b is the newer map) and `keep-best` the better-centred one.
+
+    Embeddings are merged as fp16: a modality a map stores only as product-quantised codes is
+    decoded (its codec was trained on that map alone), so compress the merged map again
+    (`epg compress`) to get codes trained on both."""
     if policy not in POLICIES:
         raise ConfigError(f"unknown policy '{policy}'")
     offset_b = checks.finite_vector("offset", offset_b, 3)  # type: ignore[assignment]
@@ -141,7 +145,7 @@ def merge_maps(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph,
     return assemble_graph(
         a.grid, poses, both(a.timestamps, b.timestamps), both(a.frame_index, b.frame_index),
         both(a.sequence, seq_b), both(arc_lengths(a), arc_lengths(b)),
-        [paths[i] for i in keep.tolist()], {m: both(a.embeddings[m], b.embeddings[m]) for m in a.embeddings},
+        [paths[i] for i in keep.tolist()], {m: both(a.embedding(m), b.embedding(m)) for m in a.modalities},
         a.encoders, a.encoder_state, [*a.sequences, *sequences_b],
         {"config": a.build.get("config", {}), "stats": stats,
          "merged": {"policy": policy, "nodes_a": len(a), "nodes_b": len(b),
