@@ -122,6 +122,39 @@ def run_main(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, 
     return rc, capsys.readouterr().err
 
 
+class TestFlagVocabulary:
+    """-q/--quiet, --json, -k, -o/--output and --device are spelled and parsed the same in every
+    command that has them (one definition each, in `epg.cli.args`)."""
+
+    def test_each_shared_flag_has_one_spelling_and_meaning(self) -> None:
+        spellings = {"-q": ["-q", "--quiet"], "--quiet": ["-q", "--quiet"], "-o": ["-o", "--output"],
+                     "--output": ["-o", "--output"], "--json": ["--json"], "-k": ["-k"],
+                     "--device": ["--device"]}
+        seen = set()
+        for path, parser in leaf_parsers(make_parser()):
+            for action in parser._actions:
+                shared = [o for o in action.option_strings if o in spellings]
+                if not shared or (path == ("demo",) and shared[0] == "-o"):
+                    continue
+                where = f"epg {' '.join(path)} {shared[0]}"
+                seen.add(shared[0])
+                assert action.option_strings == spellings[shared[0]], where
+                if shared[0] in ("-q", "--json"):
+                    assert isinstance(action, argparse._StoreTrueAction), where
+                if shared[0] == "-k":
+                    assert getattr(action.type, "__name__", "") == "integer", where
+                if shared[0] == "--device":
+                    assert action.default is None and "EPG_DEVICE" in (action.help or ""), where
+        assert seen == {"-q", "-o", "--json", "-k", "--device"}
+
+    def test_commands_that_print_progress_can_be_quiet(self) -> None:
+        flags = {path: {o for a in p._actions for o in a.option_strings}
+                 for path, p in leaf_parsers(make_parser())}
+        for path in [("build",), ("demo",), ("world", "generate"), ("eval", "reloc"), ("fit-vocab",),
+                     ("compress",), ("weights", "download")]:
+            assert "-q" in flags[path], path
+
+
 class TestNumericFlags:
     def test_the_flags_are_found(self) -> None:
         assert len(FLAGS) >= 30

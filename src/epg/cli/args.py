@@ -226,9 +226,10 @@ def add_json(parser: argparse.ArgumentParser, what: str = "the result") -> None:
     parser.add_argument("--json", action="store_true", help=f"print {what} as JSON")
 
 
-def add_k(parser: argparse.ArgumentParser, default: int = 5, what: str = "results") -> None:
-    """`-k N`: how many ranked results (or candidates) to return."""
-    parser.add_argument("-k", type=int, default=default, help=f"number of {what} ({default})")
+def add_k(parser: argparse.ArgumentParser, default: int = 5, what: str = "results",
+          maximum: int = 10_000) -> None:
+    """`-k N`: how many ranked results (or candidates) to return (1..maximum)."""
+    parser.add_argument("-k", type=count(1, maximum), default=default, help=f"number of {what} ({default})")
 
 
 def add_output(parser: argparse.ArgumentParser, metavar: str, required: bool = True,
@@ -240,4 +241,5 @@ def add_output(parser: argparse.ArgumentParser, metavar: str, required: bool = T
 
 def add_device(parser: argparse.ArgumentParser) -> None:
     """`--device`: the torch device for the encoders (cpu, cuda, cuda:1...; default: auto)."""
-    parser.add_argument("--device", default=None, help="torch device for the encoders (auto)")
+    parser.add_argument("--device", default=None,
+                        help="torch device for the encoders (default: $EPG_DEVICE, else cuda > mps > cpu)")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from epg.cli.args import add_reader_options, existing_path, print_json, reader_options
+from epg.cli.args import add_json, add_reader_options, existing_path, print_json, reader_options
 from epg.data.rosbag import bag_summary
 from epg.errors import EpgError
 
@@ -17,7 +17,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                             description=__doc__)
     info.add_argument("bag", type=existing_path, metavar="BAG",
                       help="a .bag, .mcap or .db3 file, or a ROS 2 bag folder")
-    info.add_argument("--json", action="store_true", help="machine-readable output")
+    add_json(info, "the topics, tf tree and build plan")
     add_reader_options(info)
     return p
 

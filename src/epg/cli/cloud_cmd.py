@@ -11,12 +11,12 @@ import sys
 from typing import Any
 
 from epg.cli.args import (
+    add_output,
     add_reader_options,
     count,
     existing_path,
     float_in,
     frame_range,
-    output_path,
     positive_float,
     reader_options,
 )
@@ -29,7 +29,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p = sub.add_parser("cloud", help="fuse a scene point cloud from a dataset",
                        description=__doc__)
     p.add_argument("dataset", type=existing_path, metavar="DATASET")
-    p.add_argument("-o", "--output", required=True, type=output_path, metavar="CLOUD.ply|.npz")
+    add_output(p, "CLOUD.ply|.npz")
     p.add_argument("--format", default="auto", choices=["auto", *FORMATS],
                    help="dataset layout (default: detect it)")
     p.add_argument("--voxel", type=float_in(*VOXEL_RANGE), default=0.02, help="voxel size, metres (0.02)")

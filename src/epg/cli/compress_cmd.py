@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from epg.cli.args import count, existing_path, output_path
+from epg.cli.args import add_output, add_quiet, count, existing_path
 from epg.graph.codec import CodecSpec, compress_graph
 from epg.graph.storage import load_map, save_map
 
@@ -16,7 +16,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p = sub.add_parser("compress", help="store a map's embeddings as OPQ/PQ codes",
                        description=__doc__)
     p.add_argument("map", type=existing_path, metavar="MAP.epg")
-    p.add_argument("-o", "--output", required=True, type=output_path, metavar="SMALL.epg")
+    add_output(p, "SMALL.epg")
     p.add_argument("--bytes", type=count(1, 4096), default=64,
                    help="bytes per node and modality (sub-quantisers, 64)")
     p.add_argument("--bits", type=count(1, 16), default=8,
@@ -28,6 +28,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="compress even where the codebook outweighs what the codes save (small maps)")
     p.add_argument("--modality", action="append", choices=["semantic", "localization"],
                    help="compress only this modality (repeat; default all)")
+    add_quiet(p)
     return p
 
 
@@ -40,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
     graph = load_map(args.map, mmap=True)
     before = Path(args.map).stat().st_size
     small = compress_graph(graph, spec, keep_fp16=args.keep_fp16, modalities=args.modality, force=args.force,
-                           log=lambda m: print(m, file=sys.stderr))
+                           log=(lambda _m: None) if args.quiet else lambda m: print(m, file=sys.stderr))
     save_map(small, args.output)
     after = Path(args.output).stat().st_size
     print(f"wrote {args.output}: {len(small)} nodes, {before / 1e6:.2f} MB -> {after / 1e6:.2f} MB "

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from epg.cli.args import count, existing_path, print_json
+from epg.cli.args import add_device, add_json, count, existing_path, print_json
 from epg.data.frame import read_rgb
 from epg.encoders.base import create_encoder
 from epg.errors import EncoderError
@@ -45,9 +45,9 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="an encoder setting, e.g. pca_dim=0 or weights=PATH (repeatable)")
     p.add_argument("--vocab", type=existing_path, metavar="FILE",
                    help="VLAD vocabulary (.safetensors from `epg fit-vocab`) to use")
-    p.add_argument("--device", help="torch device (default: $EPG_DEVICE, else cuda > mps > cpu)")
+    add_device(p)
     p.add_argument("--batch-size", type=count(1, 4096), help="images per forward pass")
-    p.add_argument("--json", action="store_true", help="print JSON")
+    add_json(p, "the embeddings")
     return p
 
 

@@ -16,6 +16,7 @@ from typing import Any
 from epg.cli.args import (
     add_device,
     add_json,
+    add_k,
     add_reader_options,
     count,
     existing_path,
@@ -59,7 +60,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="default: icp with --depth and a cloud, simple for an image, bundle for a sequence")
     p.add_argument("--cloud", type=existing_path, metavar="CLOUD",
                    help="scene cloud for ICP (default: the one stored in the map)")
-    p.add_argument("-k", type=count(1, 1000), default=5, help="candidates per frame (K_c, 5)")
+    add_k(p, 5, "candidates per frame (K_c)", maximum=1000)
     p.add_argument("--sigma-xyz", type=positive_float(), default=None,
                    help=f"vote sigma, metres (default: the map's environment, {INDOOR.sigma_xyz} "
                         f"indoor, {OUTDOOR.sigma_xyz} outdoor)")

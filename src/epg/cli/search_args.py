@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from epg.cli.args import count, existing_path, output_path
+from epg.cli.args import add_device, add_json, add_k, count, existing_path, output_path
 from epg.data.detect import open_sequence
 from epg.data.frame import Frame, read_rgb
 from epg.errors import EpgError
@@ -29,8 +29,8 @@ def add_search_options(p: argparse.ArgumentParser, several: bool = False) -> Non
         p.add_argument("maps", type=Path, nargs="+", metavar="MAP.epg")
     else:
         p.add_argument("map", type=Path, metavar="MAP.epg")
-    p.add_argument("-k", type=count(1, 10_000), default=5, help="number of results (5)")
-    p.add_argument("--json", action="store_true", help="machine-readable output")
+    add_k(p)
+    add_json(p, "the results")
     p.add_argument("--save-grid", type=output_path, metavar="IMAGE",
                    help="write a contact sheet of the result images (.jpg or .png)")
     p.add_argument("--data-root", type=Path, metavar="DIR",
@@ -38,7 +38,7 @@ def add_search_options(p: argparse.ArgumentParser, several: bool = False) -> Non
     p.add_argument("--index", choices=INDEX_KINDS, default="auto", help="search index (auto)")
     p.add_argument("--nprobe", type=count(1, 1 << 16), default=DEFAULT_NPROBE,
                    help="ivf lists probed per query")
-    p.add_argument("--device", default=None, help="torch device for the encoder (auto)")
+    add_device(p)
 
 
 def check_search_outputs(args: argparse.Namespace, plot: Path | None = None) -> None:

@@ -12,7 +12,7 @@ import argparse
 import sys
 from typing import Any
 
-from epg.cli.args import count, port_number, positive_float
+from epg.cli.args import add_device, count, port_number, positive_float
 from epg.errors import EpgError
 
 
@@ -29,7 +29,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="allow a non-loopback --host without a token (anyone who reaches it can query)")
     p.add_argument("--max-upload-mb", type=positive_float(4096.0), default=20.0, metavar="MB",
                    help="largest request body, e.g. an uploaded image (20)")
-    p.add_argument("--device", default=None, help="torch device for the encoders (auto)")
+    add_device(p)
     p.add_argument("--threads", type=count(1, 256), default=1,
                    help="torch threads per encoder call (1: a request per core; 0: torch's default)")
     p.add_argument("--log-level", default="warning",

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from epg.cli.args import print_json
+from epg.cli.args import add_json, print_json
 from epg.errors import MapFileError
 from epg.graph.storage import verify_map
 
@@ -16,7 +16,7 @@ from epg.graph.storage import verify_map
 def add_parser(sub: Any) -> argparse.ArgumentParser:
     p = sub.add_parser("verify", help="check a map file for damage", description=__doc__)
     p.add_argument("map", type=Path, metavar="MAP.epg")
-    p.add_argument("--json", action="store_true", help="machine-readable report")
+    add_json(p, "the report")
     return p
 
 

@@ -17,6 +17,8 @@ from pathlib import Path
 from typing import Any
 
 from epg.cli.args import (
+    add_device,
+    add_k,
     count,
     existing_path,
     float_list,
@@ -62,8 +64,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    "when taken)")
     p.add_argument("--host", default="127.0.0.1",
                    help="live viewer address (127.0.0.1; 0.0.0.0 to share on the network)")
-    p.add_argument("-k", type=count(1, 1000), default=5, help="results listed per live query (5)")
-    p.add_argument("--device", default=None, help="torch device for the encoder (auto)")
+    add_k(p, 5, "results listed per live query", maximum=1000)
+    add_device(p)
     return p
 
 

@@ -256,7 +256,8 @@ class EvalReport:
                          f"{desc} | {size} | {secs} |")
         judged = [m for m in self.methods if m.known_rate is not None]
         if judged:
-            lines += ["", "Verdict (threshold per method from the map's leave-one-out calibration): "
+            lines += ["", "Verdict (threshold per method calibrated by the map itself, as `epg build` stores "
+                      "it: held-out frames of the build, or leave-one-out on its nodes): "
                       "real queries called known, queries from places the map never saw called unknown.",
                       "", "| method | known (real queries) | unknown (foreign) |", "|---|---|---|"]
             for m in judged:
@@ -370,7 +371,7 @@ class EvalContext:
     """`FrameClouds` of the query frames for the ICP methods (each frame prepared once)."""
     cloud_bytes: int = 0
     thresholds: Thresholds | None = None
-    """The verdict thresholds of the map (leave-one-out calibration, as `epg build` stores)."""
+    """The verdict thresholds of the map (`epg.tasks.verdict.calibrate`, as `epg build` stores)."""
     foreign_scenes: list[Scene] = field(default_factory=list)
     foreign: list[tuple[int, int]] = field(default_factory=list)
     """(foreign scene, row) of the queries from places the map never saw."""
