@@ -24,6 +24,9 @@ def ray_cluster() -> Iterator[None]:
 
 
 def build_both(dataset: Path, tmp_path: Path, *extra: str) -> tuple[bytes, bytes]:
+    """The same build locally and on Ray, with the weight-free encoder (torch encoders give the
+    same bytes only with the same kernels and thread counts in the actors as on the driver)."""
+    extra = ("--semantic", "none", "--localization", "color-histogram", *extra)
     local, remote = tmp_path / "local.epg", tmp_path / "ray.epg"
     assert main(["build", str(dataset), "-o", str(local), "--quiet", *extra]) == 0
     assert main(["build", str(dataset), "-o", str(remote), "--quiet", "--ray", "--ray-workers", "2",
