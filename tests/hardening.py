@@ -89,6 +89,18 @@ def add_word_embeddings(map_path: Path, out: Path) -> Path:
     return save_map(graph, out)
 
 
+def assert_same_bytes(a: bytes | Path, b: bytes | Path) -> None:
+    """Two files (or byte strings) are identical. Compared by digest: pytest's diff of two
+    megabyte `bytes` takes hours (difflib is quadratic), which once stalled CI."""
+    import hashlib
+
+    x = a.read_bytes() if isinstance(a, Path) else a
+    y = b.read_bytes() if isinstance(b, Path) else b
+    if hashlib.sha256(x).digest() != hashlib.sha256(y).digest():
+        first = next((i for i, (u, v) in enumerate(zip(x, y)) if u != v), min(len(x), len(y)))
+        raise AssertionError(f"bytes differ: {len(x)} vs {len(y)} bytes, first difference at byte {first}")
+
+
 def write_old_format(current: Path, out: Path, version: int) -> Path:
     """`current` (a map of this epg's format) rewritten as format 1 or 2: float64 [N, 3, 4]
     `node/pose`, and for format 2 the per-tensor checksums."""

@@ -13,6 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from hardening import assert_same_bytes
 from scipy.spatial.transform import Rotation
 
 from epg.cli.main import main
@@ -190,7 +191,7 @@ class TestRedKitchen:
         a, b = tmp_path / "a.epg", tmp_path / "b.epg"
         for out in (a, b):
             assert main(["build", str(redkitchen), "-o", str(out), "--quiet"]) == 0
-        assert a.read_bytes() == b.read_bytes()
+        assert_same_bytes(a, b)
         info = json.loads(run_cli("info", str(a), "--json").stdout)
         assert info["frames_seen"] == 1000 and 20 < info["nodes"] < 200
         assert info["sequences"][0]["format"] == "7scenes"

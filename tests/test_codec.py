@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hardening import assert_same_bytes
 from safetensors.numpy import load_file, save_file
 from test_storage import make_graph
 
@@ -110,7 +111,7 @@ class TestCompressedMap:
         query = np.asarray(g.embeddings["semantic"][7], np.float32)
         assert search.search("semantic", query[None], 1)[0][0].node == 7
         assert h.embedding("semantic").shape == (600, 96)
-        assert save_map(h, tmp_path / "again.epg").read_bytes() == path.read_bytes()
+        assert_same_bytes(save_map(h, tmp_path / "again.epg"), path)
 
     def test_compressed_maps_merge_into_decoded_fp16(self) -> None:
         from epg.mapping.merge import merge_maps

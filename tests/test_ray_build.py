@@ -6,6 +6,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from hardening import assert_same_bytes
 
 from epg.cli.main import main
 
@@ -38,13 +39,13 @@ class TestRayBuild:
     def test_generated_world_equals_local_build(self, ray_cluster: None, small_world: Path,
                                                 tmp_path: Path) -> None:
         local, remote = build_both(small_world / "walk1", tmp_path, "--batch-size", "8")
-        assert local == remote
+        assert_same_bytes(local, remote)
 
     @pytest.mark.realdata
     def test_redkitchen_equals_local_build(self, ray_cluster: None, redkitchen: Path,
                                            tmp_path: Path) -> None:
         local, remote = build_both(redkitchen, tmp_path, "--frames", "0:500")
-        assert local == remote
+        assert_same_bytes(local, remote)
 
     def test_without_ray_says_what_to_install(self, monkeypatch: pytest.MonkeyPatch,
                                               tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

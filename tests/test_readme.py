@@ -23,6 +23,7 @@ from pathlib import Path
 
 import pytest
 from conftest import REPO_ROOT, data_root
+from hardening import assert_same_bytes
 
 import epg
 
@@ -174,7 +175,7 @@ def test_python_snippet_builds_the_same_map_as_the_command(readme_run: dict[str,
     cwd = Path(readme_run["_cwd"].output)
     first, second = (cwd / name for name in SAME_MAPS)
     assert first.is_file() and second.is_file()
-    assert first.read_bytes() == second.read_bytes()
+    assert_same_bytes(first, second)
 
 
 @pytest.mark.slow

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hardening import assert_same_bytes
 from safetensors.numpy import load_file, save_file
 
 from epg.errors import MapFileError
@@ -76,9 +77,8 @@ class TestRoundTrip:
         np.testing.assert_array_equal(copy.embeddings["semantic"], emb)
 
     def test_same_graph_same_bytes(self, tmp_path: Path) -> None:
-        a = save_map(make_graph(), tmp_path / "a.epg").read_bytes()
-        b = save_map(make_graph(), tmp_path / "b.epg").read_bytes()
-        assert a == b
+        assert_same_bytes(save_map(make_graph(), tmp_path / "a.epg"),
+                          save_map(make_graph(), tmp_path / "b.epg"))
 
     def test_readable_by_the_safetensors_library(self, tmp_path: Path) -> None:
         g = make_graph()
@@ -111,7 +111,8 @@ class TestAtomicWrite:
         monkeypatch.setattr(storage, "save_file", lambda *a, **k: (_ for _ in ()).throw(OSError("disk full")))
         with pytest.raises(OSError):
             save_map(make_graph(seed=2), path)
-        assert path.read_bytes() == before and len(list(tmp_path.iterdir())) == 1
+        assert_same_bytes(path.read_bytes(), before)
+        assert len(list(tmp_path.iterdir())) == 1
 
     def test_missing_folder(self, tmp_path: Path) -> None:
         with pytest.raises(MapFileError, match="does not exist"):
@@ -165,7 +166,7 @@ class TestValidation:
         h = load_map(old)
         np.testing.assert_array_equal(h.poses, load_map(path).poses)
         assert storage.verify_map(old).ok
-        assert save_map(h, tmp_path / "again.epg").read_bytes() == path.read_bytes()
+        assert_same_bytes(save_map(h, tmp_path / "again.epg"), path)
 
     def test_dimension_mismatch_is_refused(self, tmp_path: Path) -> None:
         path = save_map(make_graph(), tmp_path / "m.epg")
