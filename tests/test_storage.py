@@ -80,6 +80,19 @@ class TestRoundTrip:
         assert_same_bytes(save_map(make_graph(), tmp_path / "a.epg"),
                           save_map(make_graph(), tmp_path / "b.epg"))
 
+    def test_frame_paths_are_decoded_on_demand(self, tmp_path: Path) -> None:
+        from epg.graph.epg import FramePaths
+
+        g = make_graph()
+        g.frame_paths = [f"seq/ünï/{i:06d}.png" for i in range(len(g))]
+        h = load_map(save_map(g, tmp_path / "m.epg"))
+        assert isinstance(h.frame_paths, FramePaths) and len(h.frame_paths) == len(g)
+        assert h.frame_paths == g.frame_paths and list(h.frame_paths) == g.frame_paths
+        assert h.frame_paths[-1] == g.frame_paths[-1] and h.frame_paths[3:5] == g.frame_paths[3:5]
+        with pytest.raises(IndexError):
+            h.frame_paths[len(g)]
+        assert h.subset(np.array([2, 0])).frame_paths == [g.frame_paths[2], g.frame_paths[0]]
+
     def test_readable_by_the_safetensors_library(self, tmp_path: Path) -> None:
         g = make_graph()
         tensors = load_file(str(save_map(g, tmp_path / "m.epg")))

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, TypeVar, overload
 
 import numpy as np
 from numpy.typing import NDArray
@@ -35,6 +35,49 @@ HELD_OUT_BUNDLE = HELD_OUT_PREFIX + "bundle"
 """[H] int32 the held-out bundle (run of consecutive frames) of each."""
 STORED_INDEX_PREFIX = "index/"
 """`extras` keys of search indexes stored with a map (`index/<modality>`, serialised FAISS)."""
+
+
+class FramePaths(Sequence[str]):
+    """A loaded map's frame paths, decoded one at a time from the file's concatenated bytes:
+    opening a million-node map does not build a million strings (0.5 s) before the first query."""
+
+    def __init__(self, raw: bytes, ends: NDArray[np.int64], prefix: str = "", suffix: str = "") -> None:
+        self._raw, self._ends = raw, np.asarray(ends, np.int64)
+        self._prefix, self._suffix = prefix, suffix
+
+    def __len__(self) -> int:
+        return int(self._ends.shape[0])
+
+    def _one(self, i: int) -> str:
+        start = int(self._ends[i - 1]) if i else 0
+        text = self._raw[start:int(self._ends[i])].decode("utf-8", "surrogateescape")
+        return self._prefix + text + self._suffix
+
+    @overload
+    def __getitem__(self, index: int) -> str: ...
+
+    @overload
+    def __getitem__(self, index: slice) -> list[str]: ...
+
+    def __getitem__(self, index: int | slice) -> str | list[str]:
+        if isinstance(index, slice):
+            return [self._one(i) for i in range(*index.indices(len(self)))]
+        i = int(index) + (len(self) if index < 0 else 0)
+        if not 0 <= i < len(self):
+            raise IndexError(f"frame path {index} of {len(self)}")
+        return self._one(i)
+
+    def __iter__(self) -> Iterator[str]:
+        return (self._one(i) for i in range(len(self)))
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Sequence) and len(other) == len(self) and all(
+            a == b for a, b in zip(self, other))
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def __repr__(self) -> str:
+        return f"FramePaths({len(self)} paths)"
 
 
 def first_non_finite_row(array: NDArray[Any], chunk_rows: int = 1 << 14) -> int | None:
@@ -77,8 +120,8 @@ class EmbeddingPoseGraph:
     """[N] index into `sequences`."""
     scores: NDArray[np.float32]
     """[N] centering score of the node's frame in its cell."""
-    frame_paths: list[str]
-    """[N] dataset-relative image paths."""
+    frame_paths: Sequence[str]
+    """[N] dataset-relative image paths (a `FramePaths` on a loaded map)."""
     embeddings: dict[str, NDArray[np.float16]] = field(default_factory=dict)
     """Modality (`semantic`, `localization`) -> [N, d] fp16, L2-normalised rows."""
     encoders: dict[str, dict[str, Any]] = field(default_factory=dict)

@@ -41,6 +41,7 @@ import os
 import stat
 import struct
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -53,7 +54,7 @@ from epg.errors import MapFileError
 from epg.geometry.camera import Intrinsics
 from epg.geometry.grid import GridConfig
 from epg.graph.codec import PQCodec
-from epg.graph.epg import EmbeddingPoseGraph
+from epg.graph.epg import EmbeddingPoseGraph, FramePaths
 from epg.io.atomic import atomic_output
 
 FORMAT_NAME = "epg"
@@ -80,8 +81,9 @@ _NODE_DTYPES = {"node/key": np.int32, "node/timestamp": np.float64,
                 "edge/kind": np.uint8, "edge/length": np.float32}
 
 
-def path_affixes(paths: list[str]) -> tuple[str, str]:
+def path_affixes(paths: Sequence[str]) -> tuple[str, str]:
     """Longest prefix and suffix shared by all frame paths (stored once, not per node)."""
+    paths = list(paths)
     if not paths:
         return "", ""
     prefix = os.path.commonprefix(paths)
@@ -426,18 +428,14 @@ def _check_node_arrays(arrays: dict[str, NDArray[Any]], n: int, version: int, pa
             raise MapFileError(f"tensor name '{name}' lacks its modality", path)
 
 
-def _frame_paths(arrays: dict[str, NDArray[Any]], meta: dict[str, Any], n: int, path: Path) -> list[str]:
+def _frame_paths(arrays: dict[str, NDArray[Any]], meta: dict[str, Any], n: int, path: Path) -> FramePaths:
     raw_paths = bytes(arrays["node/path_bytes"])
     ends = np.asarray(arrays["node/path_end"], dtype=np.int64)
     starts = np.concatenate(([0], ends[:-1])) if n else np.zeros(0, np.int64)
-    if n and (ends[-1] != len(raw_paths) or (ends < starts).any()):
+    if n and (ends[-1] != len(raw_paths) or (ends < starts).any() or starts[0] < 0):
         raise MapFileError("frame path table is corrupt", path)
     prefix, suffix = meta.get("frame_path_affixes", ["", ""])
-    try:
-        return [prefix + raw_paths[s:e].decode("utf-8", "surrogateescape") + suffix
-                for s, e in zip(starts.tolist(), ends.tolist())]
-    except UnicodeDecodeError:
-        raise MapFileError("frame path table is corrupt (not UTF-8)", path) from None
+    return FramePaths(raw_paths, ends, str(prefix), str(suffix))
 
 
 def load_map(path: str | Path, mmap: bool = True) -> EmbeddingPoseGraph:
