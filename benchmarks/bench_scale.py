@@ -13,8 +13,9 @@ image embeddings). Text queries are noisy copies of node embeddings.
 Per size, each in its own process (so peak RSS is that size's): build time without encoders
 (pose pass + edges), edge building alone, file size fp16 and compressed (opq64 per modality:
 128 B/node of embeddings instead of 2,560 B), time to open the compressed map (memory-mapped)
-and answer the first query, query p50/p99 of exact / IVF / PQ on the semantic embeddings with
-recall@10 against exact, a navigation route between two far nodes, the merge of two halves of
+and answer the first query, query p50/p99 of exact / IVF / fast-scan PQ + re-rank / PQ on the
+semantic embeddings with recall@10 against exact, routes across the city (the first builds
+the adjacency, the second is timed), the merge of two halves of
 the fleet, and peak RSS. The ratios between sizes show what grows faster than linearly.
 Targets at 1 M on the 2-core dev machine: open + first query < 1 s; approximate p50 < 5 ms at
 recall@10 >= 0.95; route < 1 s; compressed file <= 300 MB.
@@ -223,12 +224,18 @@ def one_size(nodes: int, vehicles: int, out: Path, queries: int, seed: int = 0) 
     ivf_build_s = time.perf_counter() - t0
     i50, i99, got_ivf = latencies(ivf, q)
     del ivf
+    t0 = time.perf_counter()
+    fast = EmbeddingIndex(sem, "fastscan")
+    fast_build_s = time.perf_counter() - t0
+    f50, f99, got_fast = latencies(fast, q)
+    del fast
     pq = PQIndex(small.codecs["semantic"], small.codes["semantic"])
     p50, p99, got_pq = latencies(pq, q)
     rerank = PQIndex(small.codecs["semantic"], small.codes["semantic"], sem)
     r50, _, got_rr = latencies(rerank, q)
     say(f"query ms p50/p99: exact {e50:.2f}/{e99:.2f}, ivf {i50:.2f}/{i99:.2f} (build {ivf_build_s:.1f} s), "
-        f"pq {p50:.2f}/{p99:.2f}, pq+rerank {r50:.2f}")
+        f"fastscan {f50:.2f}/{f99:.2f} (build {fast_build_s:.1f} s), pq {p50:.2f}/{p99:.2f}, "
+        f"pq+rerank {r50:.2f}")
 
     route, route_s, route_first_s = far_routes(graph)
 
@@ -244,11 +251,13 @@ def one_size(nodes: int, vehicles: int, out: Path, queries: int, seed: int = 0) 
     merge_s = time.perf_counter() - t0
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return {"nodes": n, "file_mb": fp16_path.stat().st_size / 1e6, "file_mb_pq": pq_path.stat().st_size / 1e6,
-            "open_s": open_s, "query_ms": {"exact": e50, "ivf": i50, "pq": p50},
-            "recall10": {"ivf": recall(truth, got_ivf), "pq": recall(truth, got_pq)},
+            "open_s": open_s, "query_ms": {"exact": e50, "ivf": i50, "pq": p50, "fastscan": f50},
+            "recall10": {"ivf": recall(truth, got_ivf), "pq": recall(truth, got_pq),
+                         "fastscan": recall(truth, got_fast)},
             "route_s": route_s, "edges_s": edges_s, "merge_s": merge_s, "rss_mb": rss_mb,
             "_extra": {"build_s": build_s, "pose_pass_s": report.pose_pass_s, "compress_s": compress_s,
-                       "p99_ms": {"exact": e99, "ivf": i99, "pq": p99}, "pq_rerank_ms": r50,
+                       "p99_ms": {"exact": e99, "ivf": i99, "pq": p99, "fastscan": f99}, "pq_rerank_ms": r50,
+                       "fastscan_build_s": fast_build_s,
                        "recall10_pq_rerank": recall(truth, got_rr), "ivf_build_s": ivf_build_s,
                        "route_nodes": len(route.nodes), "route_first_s": route_first_s,
                        "merged_nodes": len(merged),
@@ -260,7 +269,8 @@ TARGETS_1M = {"open_s": 1.0, "approx_p50_ms": 5.0, "approx_recall": 0.95, "route
 
 def table(rows: list[dict[str, Any]]) -> str:
     head = ("| nodes | build s | edges s | fp16 MB | opq64 MB | open+1st q s | exact ms | ivf ms (R@10) | "
-            "pq ms (R@10) | pq+rerank ms (R@10) | route s (first) | merge s | peak RSS MB |")
+            "fastscan ms (R@10) | pq ms (R@10) | pq+rerank ms (R@10) | route s (first) | merge s | "
+            "peak RSS MB |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         x = r["_extra"]
@@ -268,7 +278,9 @@ def table(rows: list[dict[str, Any]]) -> str:
             f"| {r['nodes']} | {x['build_s']:.2f} | {r['edges_s']:.2f} | {r['file_mb']:.1f} | "
             f"{r['file_mb_pq']:.1f} | "
             f"{r['open_s']:.3f} | {r['query_ms']['exact']:.2f} | {r['query_ms']['ivf']:.2f} "
-            f"({r['recall10']['ivf']:.3f}) | {r['query_ms']['pq']:.2f} ({r['recall10']['pq']:.3f}) | "
+            f"({r['recall10']['ivf']:.3f}) | {r['query_ms']['fastscan']:.2f} "
+            f"({r['recall10']['fastscan']:.3f}) | "
+            f"{r['query_ms']['pq']:.2f} ({r['recall10']['pq']:.3f}) | "
             f"{x['pq_rerank_ms']:.2f} ({x['recall10_pq_rerank']:.3f}) | {r['route_s']:.3f} "
             f"({x['route_first_s']:.3f}) | "
             f"{r['merge_s']:.2f} | {r['rss_mb']:.0f} |")
@@ -283,8 +295,8 @@ def table(rows: list[dict[str, Any]]) -> str:
             lines.append(f"- {a['nodes']} -> {b['nodes']}: " + ", ".join(parts))
     big = [r for r in rows if r["nodes"] >= 900_000]
     for r in big:
-        approx = min(r["query_ms"]["ivf"] if r["recall10"]["ivf"] >= 0.95 else np.inf,
-                     r["query_ms"]["pq"] if r["recall10"]["pq"] >= 0.95 else np.inf)
+        approx = min(r["query_ms"][m] if r["recall10"][m] >= 0.95 else np.inf
+                     for m in ("ivf", "fastscan", "pq"))
         marks = {"open + first query < 1 s": r["open_s"] < 1.0,
                  "approximate p50 < 5 ms at recall@10 >= 0.95": approx < 5.0,
                  "route < 1 s": r["route_s"] < 1.0, "compressed file <= 300 MB": r["file_mb_pq"] <= 300}

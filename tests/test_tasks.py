@@ -84,10 +84,32 @@ class TestIndex:
         again = EmbeddingIndex.from_bytes(ivf.to_bytes())
         np.testing.assert_array_equal(again.search(q, 10).ids, got)
 
+    def test_fastscan_reranks_to_the_exact_answer_and_round_trips_with_its_vectors(self) -> None:
+        rng = np.random.default_rng(3)
+        places = l2_normalize(rng.normal(size=(300, 64)))
+        shared = rng.normal(size=(8, 64)) / np.sqrt(8)
+        x = l2_normalize(places[rng.integers(0, 300, 20000)] + 0.6 * rng.normal(size=(20000, 8)) @ shared
+                         ).astype(np.float16)
+        q = l2_normalize(x[:100].astype(np.float32) + 0.02 * rng.normal(size=(100, 64)))
+        exact = EmbeddingIndex(x, "exact").search(q, 10)
+        fast = EmbeddingIndex(x, "fastscan")
+        assert fast.kind == "fastscan" and fast.index.pq.M == 32
+        got = fast.search(q, 10)
+        recall = np.mean([len(set(a) & set(b)) / 10 for a, b in zip(exact.ids, got.ids)])
+        assert recall >= 0.95
+        top = np.asarray(x[got.ids[:, 0]], np.float32)
+        np.testing.assert_allclose(got.scores[:, 0], np.sum(top * q, axis=1), atol=1e-5)
+        again = EmbeddingIndex.from_bytes(fast.to_bytes(), vectors=x)
+        assert again.kind == "fastscan"
+        np.testing.assert_array_equal(again.search(q, 10).ids, got.ids)
+        with pytest.raises(MapFileError, match="does not match"):
+            EmbeddingIndex.from_bytes(fast.to_bytes(), vectors=x[:10])
+
     def test_auto_and_small_maps(self) -> None:
         x = l2_normalize(np.random.default_rng(2).normal(size=(10, 8)))
         assert EmbeddingIndex(x, "auto").kind == "exact"
         assert EmbeddingIndex(x, "ivf").kind == "exact"  # too few nodes to cluster
+        assert EmbeddingIndex(x, "fastscan").kind == "exact"
         assert EmbeddingIndex(x).search(x[:1], 50).ids.shape == (1, 10)
 
     def test_bad_input(self) -> None:

@@ -15,8 +15,8 @@ from epg.tasks.index import StoredIndex, store_indexes
 def add_parser(sub: Any) -> argparse.ArgumentParser:
     p = sub.add_parser("index", help="store search indexes in a map", description=__doc__)
     p.add_argument("map", type=Path, metavar="MAP.epg")
-    p.add_argument("--kind", choices=["auto", "exact", "ivf", "none"], default="auto",
-                   help="index to store; 'none' removes stored indexes (auto: ivf above 50 k nodes)")
+    p.add_argument("--kind", choices=["auto", "exact", "ivf", "fastscan", "none"], default="auto",
+                   help="index to store; 'none' removes stored indexes (auto: fastscan above 50 k nodes)")
     return p
 
 

@@ -8,7 +8,13 @@
 - `pq`: asymmetric distance on a map's product-quantised codes (`epg.graph.codec`), the
   query exact and the nodes decoded through per-query lookup tables (FAISS `IndexPQ`); with
   fp16 vectors at hand, a short list of `rerank` candidates is re-scored exactly.
-- `auto`: exact below `AUTO_EXACT_MAX` nodes, ivf above.
+- `fastscan`: 4-bit product quantisation scanned with SIMD (FAISS `IndexPQFastScan`, d/16
+  bytes a node), the best `DEFAULT_RERANK` re-scored exactly from the map's own (fp16,
+  memory-mapped) vectors. Measured at 1 M nodes of 768-d city embeddings (bench_scale, one
+  thread): 1.4 ms p50 at recall@10 1.00, built in 15 s; IVF reached recall 0.24 at nprobe 16
+  and 0.53 at nprobe 256 (30 ms), because embeddings that share their variation across places
+  split one place over many lists.
+- `auto`: exact below `AUTO_EXACT_MAX` nodes, fastscan above.
 
 A built index serialises to a uint8 array, so `epg index` can store it in the map and loading
 is instant.
@@ -29,12 +35,22 @@ from epg.errors import EpgError, MapFileError
 from epg.graph.codec import PQCodec
 from epg.graph.epg import STORED_INDEX_PREFIX, EmbeddingPoseGraph
 
-IndexKind = Literal["auto", "exact", "ivf", "pq"]
-INDEX_KINDS: tuple[IndexKind, ...] = ("auto", "exact", "ivf", "pq")
+IndexKind = Literal["auto", "exact", "ivf", "fastscan", "pq"]
+INDEX_KINDS: tuple[IndexKind, ...] = ("auto", "exact", "ivf", "fastscan", "pq")
 DEFAULT_RERANK = 100
 """Candidates a `pq` search re-scores with fp16 vectors when the map keeps them."""
 AUTO_EXACT_MAX = 50_000
 DEFAULT_NPROBE = 16
+FASTSCAN_TRAIN = 65_536
+"""Rows (evenly drawn) a `fastscan` quantiser is trained on."""
+_ADD_CHUNK = 131_072
+
+
+def fastscan_subquantizers(dim: int) -> int:
+    """Sub-quantisers of a `fastscan` index, dividing dim: dim / 16 (48 for 768-d) and at least
+    32 where dim allows (a 64-d PQ of 4 or 16 sub-quantisers re-ranks too coarse a short list)."""
+    target = max(1, dim // 16, min(dim // 2, 32))
+    return max(m for m in range(1, target + 1) if dim % m == 0)
 
 
 def ivf_lists(n: int) -> int:
@@ -54,25 +70,38 @@ class EmbeddingIndex:
     """Inner-product search over L2-normalised rows (cosine similarity)."""
 
     def __init__(self, vectors: ArrayLike, kind: IndexKind = "auto", nprobe: int = DEFAULT_NPROBE,
-                 seed: int = 0) -> None:
-        x = np.ascontiguousarray(vectors, dtype=np.float32)
-        if x.ndim != 2:
-            raise EpgError(f"index needs a [N, d] matrix, got shape {x.shape}")
+                 seed: int = 0, rerank: int = DEFAULT_RERANK) -> None:
+        shape = np.shape(vectors)
+        if len(shape) != 2:
+            raise EpgError(f"index needs a [N, d] matrix, got shape {shape}")
         if kind not in INDEX_KINDS or kind == "pq":
-            raise EpgError(f"unknown index kind '{kind}' for vectors, expected auto, exact or ivf "
-                           "(pq searches a map's codes: PQIndex)")
-        self.size, self.dim = x.shape
-        resolved = ("exact" if self.size <= AUTO_EXACT_MAX else "ivf") if kind == "auto" else kind
-        if resolved == "ivf" and self.size < 1000:
+            raise EpgError(f"unknown index kind '{kind}' for vectors, expected auto, exact, ivf or "
+                           "fastscan (pq searches a map's codes: PQIndex)")
+        self.size, self.dim = int(shape[0]), int(shape[1])
+        resolved = ("exact" if self.size <= AUTO_EXACT_MAX else "fastscan") if kind == "auto" else kind
+        if resolved in ("ivf", "fastscan") and self.size < 1000:
             resolved = "exact"
         self.kind: str = resolved
+        self.rerank = int(rerank)
+        self.vectors: ArrayLike | None = None
         self.index: faiss.Index
+        rng = np.random.default_rng(seed)
+        if resolved == "fastscan":
+            self.vectors = vectors
+            self.index = faiss.IndexPQFastScan(self.dim, fastscan_subquantizers(self.dim), 4,
+                                               faiss.METRIC_INNER_PRODUCT)
+            rows = np.sort(rng.choice(self.size, min(self.size, FASTSCAN_TRAIN), replace=False))
+            self.index.train(np.ascontiguousarray(np.asarray(vectors)[rows], dtype=np.float32))
+            for a in range(0, self.size, _ADD_CHUNK):
+                self.index.add(np.ascontiguousarray(np.asarray(vectors)[a:a + _ADD_CHUNK], dtype=np.float32))
+            self.nprobe = nprobe
+            return
+        x = np.ascontiguousarray(vectors, dtype=np.float32)
         if resolved == "exact":
             self.index = faiss.IndexFlatIP(self.dim)
         else:
             nlist = ivf_lists(self.size)
             self.index = faiss.index_factory(self.dim, f"IVF{nlist},SQfp16", faiss.METRIC_INNER_PRODUCT)
-            rng = np.random.default_rng(seed)
             sample = min(self.size, 40 * nlist)
             train = x if sample == self.size else x[np.sort(rng.choice(self.size, sample, replace=False))]
             faiss.extract_index_ivf(self.index).cp.seed = seed
@@ -98,6 +127,9 @@ class EmbeddingIndex:
         k = max(1, min(int(k), self.size)) if self.size else 1
         if self.size == 0:
             return SearchResult(np.zeros((len(q), 0), np.float32), np.zeros((len(q), 0), np.int64))
+        if self.kind == "fastscan" and self.vectors is not None:
+            _, ids = self.index.search(q, min(self.size, max(k, self.rerank)))
+            return rerank_exactly(self.vectors, q, ids.astype(np.int64), k)
         scores, ids = self.index.search(q, k)
         return SearchResult(scores, ids.astype(np.int64))
 
@@ -106,19 +138,28 @@ class EmbeddingIndex:
         return faiss.serialize_index(self.index)
 
     @classmethod
-    def from_bytes(cls, data: NDArray[np.uint8], nprobe: int = DEFAULT_NPROBE) -> EmbeddingIndex:
+    def from_bytes(cls, data: NDArray[np.uint8], nprobe: int = DEFAULT_NPROBE,
+                   vectors: ArrayLike | None = None, rerank: int = DEFAULT_RERANK) -> EmbeddingIndex:
+        """A stored index; a `fastscan` one re-ranks with `vectors` (the map's embeddings)."""
         self = cls.__new__(cls)
+        self.vectors, self.rerank = vectors, int(rerank)
         try:
             self.index = faiss.deserialize_index(np.asarray(data, dtype=np.uint8))
         except (RuntimeError, MemoryError, ValueError):
             raise MapFileError("the stored search index is corrupt; "
                                "run 'epg index MAP' to rebuild it") from None
         self.size, self.dim = int(self.index.ntotal), int(self.index.d)
-        try:
-            faiss.extract_index_ivf(self.index)
-            self.kind = "ivf"
-        except RuntimeError:
-            self.kind = "exact"
+        if isinstance(self.index, faiss.IndexPQFastScan):
+            self.kind = "fastscan"
+            if vectors is None or np.shape(vectors) != (self.size, self.dim):
+                raise MapFileError("the stored fastscan index does not match the map's embeddings; "
+                                   "run 'epg index MAP' to rebuild it")
+        else:
+            try:
+                faiss.extract_index_ivf(self.index)
+                self.kind = "ivf"
+            except RuntimeError:
+                self.kind = "exact"
         self.nprobe = nprobe
         return self
 
@@ -190,14 +231,21 @@ class PQIndex:
         ids = ids.astype(np.int64)
         if self.vectors is None:
             return SearchResult(scores, ids)
-        out_s = np.full((len(q), k), -np.inf, np.float32)
-        out_i = np.full((len(q), k), -1, np.int64)
-        for r, (row, query) in enumerate(zip(ids, q)):
-            row = row[row >= 0]
-            exact = np.asarray(self.vectors[np.sort(row)], np.float32) @ query
-            order = np.argsort(-exact, kind="stable")[:k]
-            out_s[r, :len(order)], out_i[r, :len(order)] = exact[order], np.sort(row)[order]
-        return SearchResult(out_s, out_i)
+        return rerank_exactly(self.vectors, q, ids, k)
+
+
+def rerank_exactly(vectors: ArrayLike, queries: NDArray[np.float32], candidates: NDArray[np.int64],
+                   k: int) -> SearchResult:
+    """The best `k` of each query's `candidates` (ids, -1 = none) by exact inner product with
+    their rows of `vectors` (read in id order, kind to a memory-mapped file)."""
+    out_s = np.full((len(queries), k), -np.inf, np.float32)
+    out_i = np.full((len(queries), k), -1, np.int64)
+    for r, (row, query) in enumerate(zip(candidates, queries)):
+        row = np.sort(row[row >= 0])
+        exact = np.asarray(np.asarray(vectors)[row], np.float32) @ query
+        order = np.argsort(-exact, kind="stable")[:k]
+        out_s[r, :len(order)], out_i[r, :len(order)] = exact[order], row[order]
+    return SearchResult(out_s, out_i)
 
 
 SearchIndex = EmbeddingIndex | PQIndex

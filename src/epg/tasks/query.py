@@ -123,7 +123,8 @@ class MapSearch:
             elif stored is not None and self.index_kind == "auto":
                 if self.graph.source is not None:
                     self.graph.source.check(f"extra/{STORED_INDEX_PREFIX}{modality}", stored)
-                self._indexes[modality] = EmbeddingIndex.from_bytes(stored, self.nprobe)
+                self._indexes[modality] = EmbeddingIndex.from_bytes(stored, self.nprobe,
+                                                                    self.graph.embedding(modality))
             else:
                 self._indexes[modality] = EmbeddingIndex(self.graph.embedding(modality),
                                                          self.index_kind, self.nprobe)
