@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -43,12 +44,11 @@ from epg.geometry.grid import GridConfig
 from epg.graph.codec import CodecSpec, compress_graph
 from epg.graph.edges import build_edges
 from epg.graph.epg import EmbeddingPoseGraph
-from epg.graph.storage import load_map, save_map
+from epg.graph.storage import save_map
 from epg.mapping.builder import BuildConfig, SequenceInput, build_map
 from epg.mapping.merge import arc_lengths, merge_maps
 from epg.tasks.index import EmbeddingIndex, PQIndex
 from epg.tasks.navigate import Route, shortest_route
-from epg.tasks.query import MapSearch
 
 DIMS = {"semantic": 768, "localization": 512}
 BLOCK_M = 50.0
@@ -137,6 +137,31 @@ def recall(truth: np.ndarray, got: np.ndarray) -> float:
     return float(np.mean([len(set(t) & set(g)) / len(t) for t, g in zip(truth, got)]))
 
 
+OPEN_AND_QUERY = """
+import sys, time
+import numpy as np
+from epg.graph.storage import load_map
+from epg.tasks.query import MapSearch
+query = np.load(sys.argv[2])
+t0 = time.perf_counter()
+MapSearch(load_map(sys.argv[1])).search("semantic", query[None], 10)
+print(time.perf_counter() - t0)
+"""
+
+
+def open_in_fresh_process(path: Path, query: np.ndarray) -> float:
+    """Seconds to open the map and answer one query, as a user's process does (imports not
+    counted; the file flushed to disk first). Timed in this process right after writing, the
+    figure is the kernel writing back gigabytes of dirty pages (2.3 s at 1 M against 0.27 s)."""
+    os.sync()
+    query_file = path.with_suffix(".query.npy")
+    np.save(query_file, query)
+    done = subprocess.run([sys.executable, "-c", OPEN_AND_QUERY, str(path), str(query_file)], check=True,
+                          stdout=subprocess.PIPE, text=True)
+    query_file.unlink()
+    return float(done.stdout.strip().splitlines()[-1])
+
+
 def far_routes(graph: EmbeddingPoseGraph) -> tuple[Route, float, float]:
     """Routes across the whole city, corner to corner (the search cannot stop early): the
     first one builds the adjacency a warm map keeps, the second (the other diagonal) is what
@@ -210,11 +235,7 @@ def one_size(nodes: int, vehicles: int, out: Path, queries: int, seed: int = 0) 
     q = sem[picks].astype(np.float32) + rng.normal(scale=0.3 / np.sqrt(768), size=(queries, 768))
     q = (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32)
 
-    t0 = time.perf_counter()
-    opened = MapSearch(load_map(pq_path))
-    opened.search("semantic", q[:1], 10)
-    open_s = time.perf_counter() - t0
-    del opened
+    open_s = open_in_fresh_process(pq_path, q[0])
 
     exact = EmbeddingIndex(sem, "exact")
     e50, e99, truth = latencies(exact, q)
