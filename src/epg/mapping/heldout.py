@@ -10,7 +10,6 @@ They are the frames halfway (in time) between consecutive nodes of a sequence, i
 
 from __future__ import annotations
 
-import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -49,12 +48,12 @@ def pick_held_out(sequences: Sequence[tuple[PosedSequence, slice | None, tuple[f
         if len(mine) < width + 1:
             continue
         table = sequence.pose_table().select(frames)
-        row_of = {int(i): r for r, i in enumerate(table.indices.tolist())}
-        node_rows = sorted(row_of[int(i)] for i in mine.tolist())
-        middles = [(a + b) // 2 for a, b in itertools.pairwise(node_rows) if b - a >= 2]
+        node_rows = np.flatnonzero(np.isin(table.indices, mine))
+        before, after = node_rows[:-1], node_rows[1:]
+        middles = ((before + after) // 2)[after - before >= 2]
         poses = translation(offset) @ table.poses
         for k in range(0, len(middles) - width + 1, width):
-            rows = np.asarray(middles[k:k + width], np.int64)
+            rows = middles[k:k + width]
             runs.append(HeldOutRun(s, table.indices[rows].astype(np.int64), poses[rows]))
     if not runs:
         return []
