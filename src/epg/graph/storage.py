@@ -432,7 +432,7 @@ def _frame_paths(arrays: dict[str, NDArray[Any]], meta: dict[str, Any], n: int, 
     raw_paths = bytes(arrays["node/path_bytes"])
     ends = np.asarray(arrays["node/path_end"], dtype=np.int64)
     starts = np.concatenate(([0], ends[:-1])) if n else np.zeros(0, np.int64)
-    if n and (ends[-1] != len(raw_paths) or (ends < starts).any() or starts[0] < 0):
+    if n and (ends[-1] != len(raw_paths) or (ends < starts).any()):
         raise MapFileError("frame path table is corrupt", path)
     prefix, suffix = meta.get("frame_path_affixes", ["", ""])
     return FramePaths(raw_paths, ends, str(prefix), str(suffix))
