@@ -137,7 +137,8 @@ class VoxelAccumulator:
             return
         parts = [(self.keys, self.sums, self.counts, self.frames), *self._pending]
         self.keys, self.sums, self.counts, self.frames = _reduce(
-            *(np.concatenate([p[i] for p in parts]) for i in range(4)))
+            np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
+            np.concatenate([p[2] for p in parts]), np.concatenate([p[3] for p in parts]))
         self._pending, self._pending_rows = [], 0
 
     def centroids(self, min_frames: int = 1) -> NDArray[np.float64]:
