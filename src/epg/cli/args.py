@@ -226,10 +226,12 @@ def add_json(parser: argparse.ArgumentParser, what: str = "the result") -> None:
     parser.add_argument("--json", action="store_true", help=f"print {what} as JSON")
 
 
-def add_k(parser: argparse.ArgumentParser, default: int = 5, what: str = "results",
+def add_k(parser: argparse.ArgumentParser, default: int | None = 5, what: str = "results",
           maximum: int = 10_000) -> None:
-    """`-k N`: how many ranked results (or candidates) to return (1..maximum)."""
-    parser.add_argument("-k", type=count(1, maximum), default=default, help=f"number of {what} ({default})")
+    """`-k N`: how many ranked results (or candidates) to return (1..maximum); a None default
+    leaves the choice to the library (e.g. the map's re-localization profile)."""
+    shown = "default: the map's profile" if default is None else str(default)
+    parser.add_argument("-k", type=count(1, maximum), default=default, help=f"number of {what} ({shown})")
 
 
 def add_output(parser: argparse.ArgumentParser, metavar: str, required: bool = True,

@@ -116,13 +116,9 @@ def run(args: argparse.Namespace) -> int:
         codec=args.codec, keep_fp16=args.keep_fp16, ray=args.ray, ray_workers=args.ray_workers,
         environment=args.environment, allow_download=args.allow_download, before_save=store_verdict)
     graph, report = result.graph, result.report
-    if thresholds and thresholds[0].simple is not None:
-        t = thresholds[0]
-        bundle = "-" if t.bundle is None else f"{t.bundle:.3f}"
-        on = (f"{t.samples['simple']} held-out frames" if t.source == "held-out"
-              else f"leave-one-out on {t.samples['simple']} nodes")
-        log(f"known/unknown thresholds ({on}): "
-            f"simple {t.simple:.3f} cosine, bundle {bundle} support")
+    if thresholds:
+        for line in thresholds[0].report():
+            log(line)
     stats = graph.build["stats"]
     timing = ", ".join(f"{m} {report.encode_s[m]:.1f} s" for m in report.encode_s)
     fraction = stats["frames_encoded"] / max(stats["frames_seen"], 1)

@@ -10,6 +10,7 @@ from typing import Any
 from epg.cli.args import add_output, add_quiet, count, existing_path
 from epg.graph.codec import CodecSpec, compress_graph
 from epg.graph.storage import load_map, save_map
+from epg.tasks.verdict import calibrate_and_store
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -42,6 +43,8 @@ def run(args: argparse.Namespace) -> int:
     before = Path(args.map).stat().st_size
     small = compress_graph(graph, spec, keep_fp16=args.keep_fp16, modalities=args.modality, force=args.force,
                            log=(lambda _m: None) if args.quiet else lambda m: print(m, file=sys.stderr))
+    if small is not graph:
+        calibrate_and_store(small)
     save_map(small, args.output)
     after = Path(args.output).stat().st_size
     print(f"wrote {args.output}: {len(small)} nodes, {before / 1e6:.2f} MB -> {after / 1e6:.2f} MB "

@@ -49,6 +49,22 @@ def run(args: argparse.Namespace) -> int:
     print(f"  model state      {_mb(info['model_state_bytes'])}")
     if info["extras"]:
         print(printable(f"  extras           {_mb(info['extras_bytes'])}  {info['extras']}"))
+    profile = info["reloc_profile"]
+    print(f"  re-localization  sigma {profile['sigma_xyz']:g} m / {profile['sigma_ang_deg']:g} deg, "
+          f"{profile['weighting']} weights, {profile['candidates']} candidates, bundles of "
+          f"{profile['bundle_frames']} (stride {profile['stride']}), {profile['estimate']} estimate, "
+          f"index {profile['index_kind']} [{profile['source']}]")
+    verdict = info["verdict"]
+    if verdict is None:
+        print("  verdict          not stored (calibrated when first asked)")
+    else:
+        shown = ", ".join(f"{k} {'undetermined' if verdict[k] is None else format(verdict[k], '.3f')}"
+                          for k in ("simple", "bundle"))
+        samples = ", ".join(f"{v} {k}" for k, v in verdict["samples"].items())
+        when = verdict["calibrated"] or "undated"
+        print(f"  verdict          {shown} (from {verdict['source']}: {samples}; {when})")
+        for statistic, why in verdict["undetermined"].items():
+            print(printable(f"                   {statistic} undetermined: {why}"))
     for s in info["sequences"]:
         print(printable(f"  sequence         {s['name']} [{s['format']}] {s['root']} offset {s['offset']}"))
     if args.nodes:

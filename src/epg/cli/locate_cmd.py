@@ -34,6 +34,7 @@ from epg.geometry.camera import Intrinsics
 from epg.graph.storage import load_map
 from epg.presets import INDOOR, OUTDOOR
 from epg.tasks.locate import METHODS, Location, locate_bundle, locate_frame, locate_image
+from epg.tasks.profile import map_profile
 from epg.tasks.query import MapSearch
 
 
@@ -54,17 +55,20 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--frame", type=count(0), metavar="N",
                    help="locate frame N of --sequence alone (its image, and its depth for icp)")
     p.add_argument("--frames", type=frame_range, metavar="A:B", help="the bundle's frames of --sequence")
-    p.add_argument("--stride", type=count(1), default=1,
-                   help="use every STRIDE-th frame of A:B in the bundle (1)")
+    p.add_argument("--stride", type=count(1), default=None,
+                   help="use every STRIDE-th frame of A:B in the bundle (default: the map's profile)")
     p.add_argument("--method", choices=METHODS, default=None,
-                   help="default: icp with --depth and a cloud, simple for an image, bundle for a sequence")
+                   help="default (the map's profile): icp with depth and a scene cloud, else simple "
+                        "for an image; icp-bundle or bundle likewise for a sequence")
     p.add_argument("--cloud", type=existing_path, metavar="CLOUD",
                    help="scene cloud for ICP (default: the one stored in the map)")
-    add_k(p, 5, "candidates per frame (K_c)", maximum=1000)
+    add_k(p, None, "candidates per frame (K_c)", maximum=1000)
     p.add_argument("--sigma-xyz", type=positive_float(), default=None,
-                   help=f"vote sigma, metres (default: the map's environment, {INDOOR.sigma_xyz} "
-                        f"indoor, {OUTDOOR.sigma_xyz} outdoor)")
-    p.add_argument("--weighting", choices=["uniform", "rank"], default="uniform")
+                   help=f"vote sigma, metres (default: the map's profile: the environment's, "
+                        f"{INDOOR.sigma_xyz} indoor or {OUTDOOR.sigma_xyz} outdoor, scaled to its cell)")
+    p.add_argument("--weighting", choices=["uniform", "rank", "score"], default=None,
+                   help="vote weights (default: the map's profile); overriding a setting the verdict "
+                        "depends on recalibrates it for this query")
     p.add_argument("--truth", action="store_true",
                    help="the sequence shares the map's world frame: also print the error of the estimate")
     add_device(p)
@@ -85,12 +89,8 @@ def _report(location: Location, as_json: bool) -> None:
           f"({out['raw_score_kind']} {estimate.raw_score:.4g})"
           + (f", from node {estimate.node}" if estimate.node >= 0 else "")
           + (" (ICP refined)" if estimate.refined else ""))
-    verdict = location.verdict
-    if verdict is not None:
-        known = {True: "known place", False: "UNKNOWN place: the map has probably not seen this",
-                 None: "cannot say (the map is too small to calibrate)"}[verdict.known]
-        threshold = "none" if verdict.threshold is None else f"{verdict.threshold:.4g}"
-        print(f"verdict: {known} (statistic {verdict.statistic:.4g}, threshold {threshold})")
+    if location.verdict is not None:
+        print(location.verdict.line())
     for key, value in location.details.items():
         print(f"  {key}: {value}")
 
@@ -115,17 +115,16 @@ def run(args: argparse.Namespace) -> int:
         location = locate_image(search, read_rgb(args.image), args.depth, args.depth_scale, intrinsics,
                                 args.method, args.k, args.cloud, image_id=str(args.image))
     else:
-        if args.stride < 1:
-            raise EpgError(f"--stride must be at least 1, got {args.stride}")
+        stride = args.stride or map_profile(search.graph).stride
         sequence = open_sequence(args.sequence, reader_options=reader_options(args))
         frames_range = args.frames or slice(None)
-        table = sequence.pose_table().select(slice(frames_range.start, frames_range.stop, args.stride))
+        table = sequence.pose_table().select(slice(frames_range.start, frames_range.stop, stride))
         if len(table) < 2:
             raise EpgError("the bundle needs at least 2 frames with poses (check --frames)", args.sequence)
         frames = [sequence.frame(int(i)) for i in table.indices]
-        print(f"bundle of {len(frames)} frames from {args.sequence}, {args.k} candidates each",
-              file=sys.stderr)
-        location = locate_bundle(search, frames, table.poses, args.method or "bundle", args.k,
+        print(f"bundle of {len(frames)} frames from {args.sequence}, "
+              f"{args.k or map_profile(search.graph).candidates} candidates each", file=sys.stderr)
+        location = locate_bundle(search, frames, table.poses, args.method, args.k,
                                  args.sigma_xyz, args.weighting, args.cloud, args.truth)
     _report(location, args.json)
     return 0

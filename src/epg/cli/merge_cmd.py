@@ -15,6 +15,7 @@ from epg.io.atomic import check_output
 from epg.mapping.merge import merge_maps
 from epg.mapping.sampler import POLICIES
 from epg.tasks.index import store_indexes
+from epg.tasks.verdict import calibrate_and_store
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -41,6 +42,7 @@ def run(args: argparse.Namespace) -> int:
     others = [n for n in info["dropped_extras"] if not n.startswith(STORED_INDEX_PREFIX)]
     if others:
         print(f"not kept (they differ between the maps): {', '.join(others)}", file=sys.stderr)
+    calibrate_and_store(merged)
     save_map(merged, args.output)
     print(f"wrote {args.output}: {len(merged)} nodes ({info['nodes_a']} + {info['nodes_b']} "
           f"before shared cells were resolved by '{args.policy}')", file=sys.stderr)

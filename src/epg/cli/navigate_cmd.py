@@ -1,4 +1,8 @@
-"""`epg navigate MAP "TEXT" --from X,Y,Z[,YAW]`: a visited goal pose and waypoints along the graph."""
+"""`epg navigate MAP "TEXT" --from X,Y,Z[,YAW]`: a visited goal pose and waypoints along the graph.
+
+Exit status: 0 a route was planned; 1 the goal is not connected to the start; 2 bad input;
+3 the map does not hold what TEXT names (no route; `--anyway` routes to the best match).
+"""
 
 from __future__ import annotations
 
@@ -16,7 +20,8 @@ from epg.viz.topdown import plot_topdown
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
-    p = sub.add_parser("navigate", help="plan a route to what a text names", description=__doc__)
+    p = sub.add_parser("navigate", help="plan a route to what a text names", description=__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     add_search_options(p)
     p.set_defaults(k=10)
     p.add_argument("text", help='the goal, e.g. "the kitchen sink" or "Take me to the sofa"')
@@ -27,14 +32,28 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                         "axis least aligned with up, projected) towards up x that axis (+y); "
                         "write --from=-1,2,0 when X is negative")
     p.add_argument("--plot", type=output_path, metavar="PNG", help="top-down plot of the route")
+    p.add_argument("--anyway", action="store_true",
+                   help="route to the best match even when the map does not hold what TEXT names "
+                        "(with a warning; exit 0)")
     return p
+
+
+NOT_FOUND_EXIT = 3
 
 
 def run(args: argparse.Namespace) -> int:
     search = open_search(args)
     query = extract_query(args.text)
     start, yaw = args.start[:3], (args.start[3] if len(args.start) == 4 else None)
-    nav = navigate(search, query, start, yaw, k=args.k)
+    nav = navigate(search, query, start, yaw, k=args.k, anyway=args.anyway)
+    if not nav.found and not nav.anyway:
+        if args.json:
+            print_json(navigate_answer(nav))
+        else:
+            print(f"not found: {printable(nav.not_found_message)}; no route. The closest match:")
+            print(hit_line(1, nav.goal))
+            print("(pass --anyway to go there regardless)")
+        return NOT_FOUND_EXIT
     if args.plot:
         plot_topdown(search.graph, args.plot, nav.route.nodes, nav.goal.node, start,
                      title=f'route to "{query}"')

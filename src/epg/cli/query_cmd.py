@@ -25,7 +25,7 @@ from epg.cli.search_args import (
 from epg.data.frame import read_rgb
 from epg.errors import EpgError
 from epg.io.text import printable
-from epg.tasks.answers import query_answer, text_query_answer
+from epg.tasks.answers import image_query_answer, image_verdict, text_query_answer
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -60,11 +60,13 @@ def run(args: argparse.Namespace) -> int:
         if args.save_grid:
             save_grid(search, hits, args.save_grid, args.data_root)
         if args.json:
-            print_json(query_answer(name, "image", args.modality, hits))
+            print_json(image_query_answer(search.graph, name, args.modality, hits))
             return 0
         print(printable(f"image {name}: {len(hits)} results"))
         for rank, hit in enumerate(hits, 1):
             print(hit_line(rank, hit))
+        if args.modality == "localization" and hits:
+            print(image_verdict(search.graph, hits[0].score).line())
         return 0
     answer = search.answer(args.text, args.k)
     if args.save_grid:

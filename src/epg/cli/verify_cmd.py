@@ -10,7 +10,8 @@ from typing import Any
 
 from epg.cli.args import add_json, print_json
 from epg.errors import MapFileError
-from epg.graph.storage import verify_map
+from epg.graph.storage import load_map, verify_map
+from epg.tasks.verdict import verdict_problem
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -22,12 +23,15 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     report = verify_map(args.map)
+    warnings = [problem] if report.ok and (problem := verdict_problem(load_map(args.map))) else []
     if args.json:
         print_json({"file": str(report.path), "ok": report.ok, "format_version": report.format_version,
                     "tensors": report.tensors, "bytes": report.bytes, "problems": report.problems,
-                    "notes": report.notes, "seconds": round(report.seconds, 3)})
+                    "notes": report.notes, "warnings": warnings, "seconds": round(report.seconds, 3)})
     for note in report.notes:
         print(f"note: {note}", file=sys.stderr)
+    for warning in warnings:
+        print(f"warning: {warning}", file=sys.stderr)
     if not report.ok:
         for problem in report.problems[1:]:
             print(f"  {problem}", file=sys.stderr)

@@ -40,6 +40,7 @@ from epg.graph.epg import EmbeddingPoseGraph
 from epg.mapping.builder import BuildConfig, SequenceInput, build_map, image_batches, world_up
 from epg.tasks.icp import FrameClouds
 from epg.tasks.index import EmbeddingIndex
+from epg.tasks.profile import map_profile
 from epg.tasks.query import MapSearch
 from epg.tasks.relocalize import BundleConfig, bundle_relocalize
 from epg.tasks.verdict import METHOD_STATISTIC, Thresholds, calibrate, judge, statistic_of
@@ -454,7 +455,7 @@ def prepare(protocol: Protocol, options: EvalOptions, progress: bool = True,
         for q in queries:
             wanted.update(ctx.window(q, protocol.bundle)[0])
     ctx.cache.compute("query", query_scenes, sorted(wanted), "encoding queries")
-    ctx.thresholds = calibrate(graph, bundle=protocol.bundle)
+    ctx.thresholds = calibrate(graph, map_profile(graph).with_bundle(protocol.bundle))
     if options.foreign:
         _prepare_foreign(ctx, log)
     if any(METHOD_REGISTRY[m].map_frames for m in methods):
@@ -479,6 +480,8 @@ class MethodRun:
     """Compute time over all queries, encoding excluded (added per frame in the table)."""
     descriptors: int
     nbytes: int
+    appearance: dict[tuple[int, int], float] = field(default_factory=dict)
+    """Bundles: the median top cosine of each query's frames (the verdict's second test)."""
 
 
 @dataclass
@@ -585,6 +588,7 @@ def simple(scoring: Scoring) -> MethodRun:
 def _bundle(scoring: Scoring, icp: bool) -> MethodRun:
     ctx = scoring.ctx
     estimates: Estimates = {}
+    appearance: dict[tuple[int, int], float] = {}
     seconds = 0.0
     for q in scoring.queries("icp-bundle" if icp else "bundle"):
         frames, middle = ctx.window(q, scoring.bundle)
@@ -595,7 +599,10 @@ def _bundle(scoring: Scoring, icp: bool) -> MethodRun:
                                    odometry, scoring.bundle, refine, middle)
         seconds += time.perf_counter() - t0
         estimates[q] = (np.stack([m.pose for m in result.modes]), result.estimate.confidence)
-    return scoring.map_run(estimates, seconds, with_cloud=icp)
+        appearance[q] = result.estimate.appearance
+    run = scoring.map_run(estimates, seconds, with_cloud=icp)
+    run.appearance = appearance
+    return run
 
 
 @register_method("bundle", bundle=True)
@@ -686,7 +693,8 @@ def foreign_verdicts(ctx: EvalContext, bundle: BundleConfig,
                 odometry = np.stack([ctx.foreign_scenes[k[0]].table.poses[k[1]] for k in frames])
                 found = bundle_relocalize(ctx.search, np.stack([emb[k] for k in frames]), odometry,
                                           bundle, middle=middle)
-                verdict = judge(ctx.thresholds, method, statistic_of(found.estimate))
+                verdict = judge(ctx.thresholds, method, statistic_of(found.estimate),
+                                found.estimate.appearance)
             if verdict.known is not None:
                 verdicts.append(verdict.known)
         out[method] = verdicts
@@ -723,7 +731,7 @@ def score(ctx: EvalContext, methods: tuple[str, ...] | None = None, bundle: Bund
             fine = correct_at_k(poses, truth[q], thr.fine_m, thr.angle_deg, KS)
             correct = {"coarse@1": coarse[1], "coarse@5": coarse[5], "fine@1": fine[1], "fine@5": fine[5]}
             err_m, err_deg = pose_errors(poses[0], truth[q]) if len(poses) else ([np.inf], [np.inf])
-            known = (judge(ctx.thresholds, name, conf).known
+            known = (judge(ctx.thresholds, name, conf, run.appearance.get(q)).known
                      if ctx.thresholds is not None and name in METHOD_STATISTIC else None)
             mine.append(QueryRow(labels[q], name, list(poses[0][:3, 3]) if len(poses) else [np.nan] * 3,
                                  float(err_m[0]), float(err_deg[0]), correct, conf, known))

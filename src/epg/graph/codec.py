@@ -267,7 +267,8 @@ def compress_graph(graph: EmbeddingPoseGraph, spec: CodecSpec = CodecSpec(), kee
     its codes save (maps under ~2,000 nodes at the paper's dimensions) stays fp16 unless
     `force`; maps under MIN_CODEC_NODES nodes always do.
     Stored search indexes of the compressed modalities (`extra/index/<modality>`, fp16
-    copies) are dropped.
+    copies) are dropped, and so are the known/unknown thresholds (calibrated on the fp16
+    embeddings: `epg compress` recalibrates them on the codes).
     """
     wanted = modalities if modalities is not None else sorted(graph.embeddings)
     unknown = [m for m in wanted if m not in graph.embeddings]
@@ -298,4 +299,5 @@ def compress_graph(graph: EmbeddingPoseGraph, spec: CodecSpec = CodecSpec(), kee
     from epg.graph.epg import STORED_INDEX_PREFIX
 
     extras = {k: v for k, v in graph.extras.items() if k not in {STORED_INDEX_PREFIX + m for m in wanted}}
-    return replace(graph, embeddings=embeddings, codes=codes, codecs=codecs, extras=extras)
+    return replace(graph, embeddings=embeddings, codes=codes, codecs=codecs, extras=extras,
+                   build=graph.uncalibrated_build())

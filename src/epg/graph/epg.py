@@ -24,6 +24,9 @@ EDGE_TRAVERSAL = 0
 EDGE_SPATIAL = 1
 """Nodes in adjacent position cells with close viewing directions."""
 EDGE_KINDS = {EDGE_TRAVERSAL: "traversal", EDGE_SPATIAL: "spatial"}
+VERDICT_KEY = "verdict"
+"""`build` key of the known/unknown thresholds (`epg.tasks.verdict`): they were calibrated on
+this map's embeddings and nodes, so whatever changes those drops them (`uncalibrated_build`)."""
 HELD_OUT_PREFIX = "heldout/"
 """`extras` keys of the build's held-out frames (`epg.mapping.heldout`), which calibrate the
 map's known/unknown thresholds (`epg.tasks.verdict`)."""
@@ -281,6 +284,11 @@ class EmbeddingPoseGraph:
     def extras_bytes(self) -> int:
         return int(sum(a.nbytes for a in self.extras.values()))
 
+    def uncalibrated_build(self) -> dict[str, Any]:
+        """`build` without what was calibrated on the embeddings and nodes (the verdict): for a
+        map whose embeddings or node set change (compress, subset; merge builds its own)."""
+        return {k: v for k, v in self.build.items() if k != VERDICT_KEY}
+
     def subset(self, nodes: NDArray[np.int64]) -> EmbeddingPoseGraph:
         """A map of the given nodes only (edges between kept nodes survive, renumbered)."""
         nodes = np.asarray(nodes, dtype=np.int64)
@@ -296,7 +304,7 @@ class EmbeddingPoseGraph:
             embeddings={m: e[nodes] for m, e in self.embeddings.items()},
             encoders=self.encoders, encoder_state=self.encoder_state,
             edges=remap[self.edges[keep]].astype(np.int32), edge_kind=self.edge_kind[keep],
-            edge_length=self.edge_length[keep], sequences=self.sequences, build=self.build,
+            edge_length=self.edge_length[keep], sequences=self.sequences, build=self.uncalibrated_build(),
             extras=self.extras, software=self.software,
             codes={m: c[nodes] for m, c in self.codes.items()}, codecs=self.codecs)
 

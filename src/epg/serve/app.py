@@ -44,16 +44,17 @@ from epg.serve.models import (
 from epg.serve.service import MapService, NotFoundError, ServedMap, decode_depth, decode_image
 from epg.tasks.answers import (
     ask_answer,
+    image_query_answer,
     map_answer,
     navigate_answer,
     nodes_answer,
-    query_answer,
     text_query_answer,
 )
 from epg.tasks.disambiguate import disambiguate
 from epg.tasks.extract import extract_query
 from epg.tasks.locate import locate_bundle, locate_image
 from epg.tasks.navigate import navigate, navigate_to_node
+from epg.tasks.profile import default_method, map_profile
 
 STATIC = Path(__file__).parent / "static"
 DEFAULT_MAX_UPLOAD_MB = 20.0
@@ -148,7 +149,7 @@ def _field(form: FormData, name: str, default: str | None = None) -> str | None:
     return str(value)
 
 
-def _number(form: FormData, name: str, default: float, kind: type = int, low: float = 1,
+def _number(form: FormData, name: str, default: float | None, kind: type = int, low: float = 1,
             high: float = MAX_K) -> Any:
     text = _field(form, name)
     if text is None or text == "":
@@ -250,7 +251,7 @@ def create_app(service: MapService, token: str | None = None,
                 image = decode_image(data, upload.filename or "image")
                 with service.use(name) as served:
                     hits = served.search.image(image, k)
-                return query_answer(upload.filename or "image", "image", "localization", hits)
+                    return image_query_answer(served.graph, upload.filename or "image", "localization", hits)
 
             return await run_in_threadpool(image_query)
         body = QueryRequest.model_validate_json(await request.body())
@@ -282,7 +283,8 @@ def create_app(service: MapService, token: str | None = None,
             else:
                 if not body.goal.strip():
                     raise EpgError("the goal text is empty")
-                nav = navigate(served.search, extract_query(body.goal), start, body.start.yaw_deg, k=body.k)
+                nav = navigate(served.search, extract_query(body.goal), start, body.start.yaw_deg, k=body.k,
+                               anyway=body.anyway)
         return navigate_answer(nav)
 
     @api.post("/locate", response_model=LocateAnswer, response_model_exclude_unset=True,
@@ -292,7 +294,7 @@ def create_app(service: MapService, token: str | None = None,
         bundle of `images` with their odometry `poses` (and optional `depths`), as
         `epg locate --json`."""
         form = await _form(request)
-        name, k = _field(form, "map"), _number(form, "k", 5)
+        name, k = _field(form, "map"), _number(form, "k", None)
         method = _field(form, "method")
         depth_scale = _number(form, "depth_scale", 0.001, float, 1e-6, 1.0)
         single, bundle = _files(form, "image"), _files(form, "images")
@@ -312,15 +314,16 @@ def create_app(service: MapService, token: str | None = None,
             depth = [decode_depth(data, depth_scale, f"depth of {uploads[i][0]}")
                      for i, data in enumerate(depth_data)]
             with service.use(name) as served:
-                needs_icp = (method or ("icp" if depth and single else "")).startswith("icp")
-                refiner = served.refiner() if needs_icp else None
+                profile = map_profile(served.graph)
+                cloud = served.scene_cloud
+                chosen, _ = default_method(profile, not single, bool(depth), cloud)
+                refiner = served.refiner() if (method or chosen).startswith("icp") and cloud else None
                 if single:
                     location = locate_image(served.search, images[0], depth[0] if depth else None,
                                             method=method, k=k, image_id=uploads[0][0], refiner=refiner)
                 else:
                     frames = _bundle_frames(served, uploads, images, depth, poses)
-                    location = locate_bundle(served.search, frames, None, method or "bundle", k,
-                                             refiner=refiner)
+                    location = locate_bundle(served.search, frames, None, method, k, refiner=refiner)
                 return location.to_json()
 
         return await run_in_threadpool(run)

@@ -120,6 +120,14 @@ class QueryAnswer(BaseModel):
     """Text queries: whether the map holds what the text names (best relevance >= threshold)."""
     best_relevance: float | None = None
     threshold: float | None = None
+    known: bool | None = None
+    """Image queries (localization): the map's verdict on the best match, as `epg locate`'s."""
+    verdict: str | None = None
+    verdict_reason: str | None = None
+    known_statistic: float | None = None
+    known_threshold: float | None = None
+    known_rule: str | None = None
+    known_calibration: str | None = None
 
 
 class AskRequest(BaseModel):
@@ -168,6 +176,8 @@ class NavigateRequest(BaseModel):
     goal: StrictInt | str = Field(examples=["the sofa", 12])
     start: StartPose = Field(alias="from")
     k: int = Field(10, ge=1, le=MAX_K)
+    anyway: bool = False
+    """Route to the best match even when the map does not hold the goal text (with a warning)."""
 
 
 class Waypoint(BaseModel):
@@ -182,7 +192,13 @@ class NavigateAnswer(BaseModel):
     """What `epg navigate --json` prints; `alternative` only when the goal is unreachable."""
 
     query: str
+    found: bool
+    """Whether the map holds what the goal names; when false there is no route (unless anyway)."""
+    best_relevance: float | None = None
+    threshold: float | None = None
+    anyway: bool = False
     goal: Hit
+    """The goal node, or (not found) the best match."""
     reachable: bool
     start: dict[str, Any] | None = None
     """position, yaw_deg, nearest_node and leg_m (the straight leg to the graph)."""
@@ -192,13 +208,14 @@ class NavigateAnswer(BaseModel):
     """The whole route: start leg plus graph path."""
     graph_length_m: float | None = None
     warning: str | None = None
-    """Set when the start is farther than a cell from the graph."""
+    """Set when the goal was not found, or the start is farther than a cell from the graph."""
     alternative: Hit | None = None
 
 
 class LocateAnswer(BaseModel):
     """What `epg locate --json` prints: the estimate (T_world_cam), its confidence and method,
-    and the method's facts (alternatives for one image; frame, modes for a bundle)."""
+    its verdict, the profile it was made under, and the method's facts (alternatives for one
+    image; frame, modes for a bundle). Fields in the CLI answer's order."""
 
     method: str
     confidence: float
@@ -206,6 +223,8 @@ class LocateAnswer(BaseModel):
     confidence_scale: str | None = None
     raw_score: float | None = None
     raw_score_kind: str | None = None
+    appearance: float | None = None
+    """Top cosine of the image, or the median of the bundle frames' top cosines."""
     node: int
     refined: bool
     position: list[float]
@@ -213,13 +232,22 @@ class LocateAnswer(BaseModel):
     yaw_deg: float
     pitch_deg: float
     known: bool | None = None
-    """The map's verdict: a place it has seen (None: too small to calibrate)."""
+    """The map's verdict: a place it has seen (None: undetermined)."""
+    verdict: str | None = None
+    """known, unknown or undetermined: act on the pose only when known."""
+    verdict_reason: str | None = None
     known_statistic: float | None = None
     known_threshold: float | None = None
     known_rule: str | None = None
+    known_calibration: str | None = None
+    """`stored` (the map's profile) or `recalibrated` (a request changed a profile setting)."""
+    reloc_profile: dict[str, Any] | None = None
+    """The re-localization settings used: the map's profile (`epg info`), with any override."""
     alternatives: int | None = None
     frame: str | None = None
     modes: int | None = None
+    method_note: str | None = None
+    """Why the default method was chosen when depth was given but not used."""
     refined_candidates: int | None = None
     error_m: float | None = None
     error_deg: float | None = None

@@ -48,6 +48,11 @@ class ServedMap:
     def graph(self) -> Any:
         return self.search.graph
 
+    @property
+    def scene_cloud(self) -> bool:
+        """Whether the map stores a scene cloud (ICP is possible)."""
+        return SCENE_POINTS_KEY in self.graph.extras
+
     def refiner(self) -> Any:
         """The ICP refiner on the map's scene cloud, preprocessed on first use."""
         if self._refiner is None:
@@ -62,7 +67,7 @@ class ServedMap:
     def entry(self) -> dict[str, Any]:
         return {"name": self.name, "nodes": len(self.graph), "file": str(self.path),
                 "encoders": {m: d["name"] for m, d in self.graph.encoders.items()},
-                "scene_cloud": SCENE_POINTS_KEY in self.graph.extras}
+                "scene_cloud": self.scene_cloud}
 
 
 def parse_map_specs(specs: list[str]) -> dict[str, Path]:

@@ -18,12 +18,29 @@ from epg.geometry.poses import horizontal_basis
 from epg.graph.epg import EDGE_KINDS, EmbeddingPoseGraph
 from epg.tasks.disambiguate import Disambiguation
 from epg.tasks.navigate import Navigation
+from epg.tasks.profile import PROFILE_KEY, map_profile
 from epg.tasks.query import MapSearch, QueryHit, TextAnswer
+from epg.tasks.verdict import Verdict, judge, map_thresholds, stored_thresholds
 
 
 def query_answer(query: str, kind: str, modality: str, hits: Sequence[QueryHit]) -> dict[str, Any]:
     """`epg query --json`: the query (text, or the image's name), its kind and the ranked hits."""
     return {"query": query, "kind": kind, "modality": modality, "results": [h.to_json() for h in hits]}
+
+
+def image_query_answer(graph: EmbeddingPoseGraph, query: str, modality: str,
+                       hits: Sequence[QueryHit]) -> dict[str, Any]:
+    """`epg query --image --json`: `query_answer` plus, for localization embeddings, the map's
+    verdict on the best match (is this a place the map has seen?), the rule `epg locate` uses."""
+    out = query_answer(query, "image", modality, hits)
+    if modality == "localization" and hits:
+        out |= {k: v for k, v in image_verdict(graph, hits[0].score).to_json().items() if v is not None}
+    return out
+
+
+def image_verdict(graph: EmbeddingPoseGraph, top_cosine: float) -> Verdict:
+    """The map's verdict on an image whose best localization match scored `top_cosine`."""
+    return judge(map_thresholds(graph), "simple", top_cosine)
 
 
 def text_query_answer(answer: TextAnswer) -> dict[str, Any]:
@@ -42,8 +59,13 @@ def navigate_answer(nav: Navigation) -> dict[str, Any]:
 
 
 def map_answer(graph: EmbeddingPoseGraph, path: str | Path) -> dict[str, Any]:
-    """`epg info --json`: what a map holds, how it was built, its sizes and its file."""
-    return graph.summary() | {"file": str(path), "file_bytes": Path(path).stat().st_size}
+    """`epg info --json`: what a map holds, how it was built, its sizes and its file, its
+    re-localization profile and its stored known/unknown verdict (None: calibrated when asked)."""
+    stored = stored_thresholds(graph)
+    profile_source = "stored" if PROFILE_KEY in graph.build else "resolved (the map stores none)"
+    return graph.summary() | {"file": str(path), "file_bytes": Path(path).stat().st_size,
+                              "reloc_profile": map_profile(graph).to_dict() | {"source": profile_source},
+                              "verdict": None if stored is None else stored.summary()}
 
 
 def nodes_answer(search: MapSearch) -> dict[str, Any]:

@@ -5,14 +5,16 @@
   map's scene cloud, best first);
 - `locate_bundle`: a short posed sequence, odometry between its frames (bundle: Spatial
   Gaussian Votes; icp-bundle: candidates ICP-refined before voting).
-The vote sigma follows the map's environment (`epg.presets`) unless given. Every answer
-carries the map's verdict: is this a place the map has seen (`epg.tasks.verdict`)?
+Every setting (vote sigma, weighting, candidates, the default method for the inputs given)
+comes from the map's re-localization profile (`epg.tasks.profile`) unless a caller overrides
+a field. Every answer carries the map's verdict, calibrated under that profile: is this a
+place the map has seen (`epg.tasks.verdict`)?
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -26,11 +28,10 @@ from epg.geometry.camera import Intrinsics
 from epg.geometry.poses import pose_errors, pose_yaw_pitch
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.scene import SCENE_POINTS_KEY, graph_scene_cloud
-from epg.presets import environment_of_build
 from epg.tasks.icp import FrameClouds, IcpRefiner, frame_cloud
+from epg.tasks.profile import RelocProfile, default_method, map_profile
 from epg.tasks.query import MapSearch
 from epg.tasks.relocalize import (
-    BundleConfig,
     PoseEstimate,
     bundle_relocalize,
     set_confidences,
@@ -53,17 +54,21 @@ class Location:
     """Method-specific figures (alternatives, modes, refined candidates, the bundle's frame...)."""
     verdict: Verdict | None = None
     """`known` or not, with the statistic and the map's threshold."""
+    profile: RelocProfile | None = None
+    """The re-localization settings used (the map's profile, with any override)."""
 
     def to_json(self) -> dict[str, Any]:
         yaw, pitch = pose_yaw_pitch(self.estimate.pose, self.up)
         verdict = self.verdict.to_json() if self.verdict is not None else {}
+        profile = {} if self.profile is None else {"reloc_profile": self.profile.to_dict()}
         return self.estimate.to_json() | {"yaw_deg": float(np.degrees(yaw[0])),
-                                          "pitch_deg": float(np.degrees(pitch[0]))} | verdict | self.details
+                                          "pitch_deg": float(np.degrees(pitch[0]))} | verdict | profile \
+            | self.details
 
 
 def bundle_sigma(graph: EmbeddingPoseGraph) -> float:
-    """The vote position sigma of a map's environment (the one it records, else by its cell)."""
-    return environment_of_build(graph.build, graph.grid.dl).sigma_xyz
+    """The vote position sigma of a map's profile."""
+    return map_profile(graph).sigma_xyz
 
 
 def scene_refiner(graph: EmbeddingPoseGraph, cloud: str | Path | None = None) -> IcpRefiner:
@@ -86,14 +91,13 @@ def refine_estimates(refiner: IcpRefiner, frame: Frame, estimates: Sequence[Pose
 def locate_image(search: MapSearch, image: NDArray[np.uint8],
                  depth: str | Path | NDArray[np.float32] | None = None,
                  depth_scale: float = 0.001, intrinsics: Intrinsics | None = None,
-                 method: str | None = None, k: int = 5, cloud: str | Path | None = None,
-                 image_id: str = "query", refiner: IcpRefiner | None = None) -> Location:
+                 method: str | None = None, k: int | None = None, cloud: str | Path | None = None,
+                 image_id: str = "query", refiner: IcpRefiner | None = None,
+                 profile: RelocProfile | None = None) -> Location:
     """Re-localize one RGB image (with its depth for `icp`: an image file, or metres [H, W]
-    with NaN where invalid); default method: icp with depth, simple without. `refiner`: a
-    scene refiner kept from an earlier call (a server preprocesses the scene once)."""
-    method = method or ("icp" if depth is not None else "simple")
-    if method == "icp" and depth is None:
-        raise EpgError("method icp needs a depth image")
+    with NaN where invalid); default method: the profile's rule (icp with depth and a scene
+    cloud, else simple). `refiner`: a scene refiner kept from an earlier call (a server
+    preprocesses the scene once)."""
     camera = intrinsics or search.graph.intrinsics(0)
     if isinstance(depth, np.ndarray):
         metres = depth
@@ -102,53 +106,72 @@ def locate_image(search: MapSearch, image: NDArray[np.uint8],
     else:
         frame = Frame(0, image_id, 0.0, np.eye(4), camera, Path(image_id),
                       None if depth is None else Path(depth), depth_scale, image_loader=lambda: image)
-    return locate_frame(search, frame, method, k, cloud, refiner=refiner)
+    return locate_frame(search, frame, method, k, cloud, refiner=refiner, profile=profile)
 
 
-def locate_frame(search: MapSearch, frame: Frame, method: str | None = None, k: int = 5,
+def _profile(search: MapSearch, profile: RelocProfile | None, **overrides: Any) -> RelocProfile:
+    return (profile or map_profile(search.graph)).override(**overrides)
+
+
+def _cloud_at_hand(search: MapSearch, cloud: str | Path | None, refiner: IcpRefiner | None) -> bool:
+    return cloud is not None or refiner is not None or SCENE_POINTS_KEY in search.graph.extras
+
+
+def locate_frame(search: MapSearch, frame: Frame, method: str | None = None, k: int | None = None,
                  cloud: str | Path | None = None, truth: bool = False,
-                 refiner: IcpRefiner | None = None) -> Location:
+                 refiner: IcpRefiner | None = None, profile: RelocProfile | None = None) -> Location:
     """Re-localize one frame (e.g. `--sequence DATASET --frame N`): its image, and for `icp`
-    its depth against the scene cloud (default: icp when the frame has depth and a cloud is
-    at hand, else simple); `truth` adds the error against the frame's own pose."""
-    has_cloud = cloud is not None or refiner is not None or SCENE_POINTS_KEY in search.graph.extras
+    its depth against the scene cloud (default: the profile's rule, icp when the frame has
+    depth and a cloud is at hand, else simple); `k` overrides the profile's candidates;
+    `truth` adds the error against the frame's own pose."""
+    settings = _profile(search, profile, candidates=k)
     has_depth = frame.depth_path is not None or frame.depth_loader is not None
-    method = method or ("icp" if has_depth and has_cloud else "simple")
+    chosen, why = default_method(settings, False, has_depth, _cloud_at_hand(search, cloud, refiner))
+    method = method or chosen
     if method not in IMAGE_METHODS:
         raise EpgError(f"method '{method}' needs a bundle of frames (a sequence), not one image")
-    if k < 1:
-        raise EpgError(f"k must be at least 1, got {k}")
     if method == "icp" and not has_depth:
         raise EpgError("method icp needs a depth image", frame.image_path)
     embedding = search.encoder("localization").encode([frame.image()])[0]
-    sigma = bundle_sigma(search.graph)
-    estimates = simple_estimates(search, embedding, k, sigma)
+    estimates = simple_estimates(search, embedding, settings.candidates, settings.sigma_xyz)
     if not estimates:
         raise EpgError("the map has no nodes")
     if method == "icp":
         refine_estimates(refiner or scene_refiner(search.graph, cloud), frame, estimates)
-        set_confidences(estimates, sigma)
+        set_confidences(estimates, settings.sigma_xyz)
     details: dict[str, Any] = {"alternatives": len(estimates) - 1}
+    if method == chosen and has_depth and method == "simple":
+        details["method_note"] = why
     if truth:
         dxyz, dang = pose_errors(estimates[0].pose, frame.pose)
         details["error_m"], details["error_deg"] = round(float(dxyz[0]), 4), round(float(dang[0]), 2)
-    return Location(estimates[0], search.graph.grid.up, details, assess(search.graph, estimates[0]))
+    return Location(estimates[0], search.graph.grid.up, details,
+                    assess(search.graph, estimates[0], settings), settings)
 
 
 def locate_bundle(search: MapSearch, frames: Sequence[Frame], odometry: ArrayLike | None = None,
-                  method: str = "bundle", k: int = 5, sigma_xyz: float | None = None,
-                  weighting: str = "uniform", cloud: str | Path | None = None,
-                  truth: bool = False, refiner: IcpRefiner | None = None) -> Location:
+                  method: str | None = None, k: int | None = None, sigma_xyz: float | None = None,
+                  weighting: str | None = None, cloud: str | Path | None = None,
+                  truth: bool = False, refiner: IcpRefiner | None = None,
+                  profile: RelocProfile | None = None) -> Location:
     """Re-localize a bundle of frames whose relative poses (`odometry`, default the frames' own
-    poses) are known; `truth` adds the estimate's error when those poses share the map's world."""
-    if method not in BUNDLE_METHODS:
-        raise EpgError(f"method '{method}' locates one image, not a bundle")
+    poses) are known. Settings: the map's profile (`profile`), with `k` (candidates per
+    frame), `sigma_xyz` and `weighting` overriding a field each; the verdict is then
+    recalibrated for the changed profile. Default method: icp-bundle when every frame has
+    depth and a scene cloud is at hand, else bundle. `truth` adds the estimate's error when
+    those poses share the map's world."""
     if len(frames) < 2:
         raise EpgError("a bundle needs at least 2 frames with poses")
+    settings = _profile(search, profile, candidates=k, sigma_xyz=sigma_xyz, weighting=weighting)
+    has_depth = all(f.depth_path is not None or f.depth_loader is not None for f in frames)
+    chosen, why = default_method(settings, True, has_depth, _cloud_at_hand(search, cloud, refiner))
+    method = method or chosen
+    if method not in BUNDLE_METHODS:
+        raise EpgError(f"method '{method}' locates one image, not a bundle")
+    if method == "icp-bundle" and not has_depth:
+        raise EpgError("method icp-bundle needs a depth image for every frame")
     poses = np.stack([f.pose for f in frames]) if odometry is None else np.asarray(odometry, np.float64)
-    config = replace(BundleConfig(), k_b=len(frames), k_c=k,
-                     sigma_xyz=sigma_xyz if sigma_xyz is not None else bundle_sigma(search.graph),
-                     weighting=weighting)
+    config = settings.bundle_config(len(frames))
     embeddings = search.encoder("localization").encode([f.image() for f in frames])
     refine = None
     if method == "icp-bundle":
@@ -156,10 +179,12 @@ def locate_bundle(search: MapSearch, frames: Sequence[Frame], odometry: ArrayLik
         refine = FrameClouds(scene).bundle_refine(range(len(frames)), frames)
     result = bundle_relocalize(search, embeddings, poses, config, refine)
     details: dict[str, Any] = {"frame": frames[result.middle].frame_id, "modes": len(result.modes)}
+    if method == chosen and has_depth and method == "bundle":
+        details["method_note"] = why
     if method == "icp-bundle":
         details["refined_candidates"] = result.extra["refined"]
     if truth:
         dxyz, dang = pose_errors(result.estimate.pose, poses[result.middle])
         details["error_m"], details["error_deg"] = round(float(dxyz[0]), 4), round(float(dang[0]), 2)
     return Location(result.estimate, search.graph.grid.up, details,
-                    assess(search.graph, result.estimate))
+                    assess(search.graph, result.estimate, settings), settings)

@@ -13,7 +13,7 @@ on the horizontal plane: +x for up = +z) towards e2 = up x e1 (+y for up = +z), 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -123,6 +123,13 @@ class Navigation:
     """Straight-line distance from the start to the route's first node (off the graph)."""
     cell_m: float = float("inf")
     """The map's position cell size: a longer start leg earns a warning."""
+    found: bool = True
+    """Whether the map holds what the goal text names (its best relevance reaches the semantic
+    encoder's threshold); a goal that is not found gets no route unless `anyway`."""
+    best_relevance: float | None = None
+    threshold: float | None = None
+    anyway: bool = False
+    """Routed to the best match although the goal was not found (the caller asked)."""
 
     @property
     def length_m(self) -> float:
@@ -130,18 +137,31 @@ class Navigation:
         return self.start_leg_m + self.route.length_m
 
     @property
+    def not_found_message(self) -> str:
+        return (f'the map does not hold "{self.query}" (best relevance {self.best_relevance or 0.0:.2f}, '
+                f"below the encoder's threshold {self.threshold or 0.0:.2f})")
+
+    @property
     def warning(self) -> str | None:
-        """Why the route may not be walkable: the start lies off the graph."""
-        if self.start_leg_m <= self.cell_m:
-            return None
-        return (f"the start is {self.start_leg_m:.2f} m from the nearest map node (node "
-                f"{self.route.start}), farther than a cell ({self.cell_m:g} m): the first leg "
-                "leaves the places the map visited")
+        """Why the route should not be trusted: the goal was not found (routed anyway), or the
+        start lies off the graph."""
+        notes = []
+        if not self.found:
+            then = ("routing to the best match anyway" if self.anyway
+                    else "no route (ask with anyway to go to the best match)")
+            notes.append(f"{self.not_found_message}; {then}")
+        if self.start_leg_m > self.cell_m:
+            notes.append(f"the start is {self.start_leg_m:.2f} m from the nearest map node (node "
+                         f"{self.route.start}), farther than a cell ({self.cell_m:g} m): the first leg "
+                         "leaves the places the map visited")
+        return "; ".join(notes) or None
 
     def to_json(self) -> dict[str, Any]:
         start = {"node": None, "position": list(self.start_position), "yaw_deg": self.start_yaw_deg}
         out: dict[str, Any] = {
-            "query": self.query, "goal": self.goal.to_json(), "reachable": self.route.reachable,
+            "query": self.query, "found": self.found, "best_relevance": self.best_relevance,
+            "threshold": self.threshold, "anyway": self.anyway,
+            "goal": self.goal.to_json(), "reachable": self.route.reachable,
             "start": {"position": list(self.start_position), "yaw_deg": self.start_yaw_deg,
                       "nearest_node": self.route.start, "leg_m": round(self.start_leg_m, 4)},
             "start_node": self.route.start,
@@ -150,8 +170,10 @@ class Navigation:
             "length_m": self.length_m if self.route.reachable else None,
             "graph_length_m": self.route.length_m if self.route.reachable else None,
             "warning": self.warning}
-        if not self.route.reachable:
+        if not self.route.reachable and self.found:
             out["alternative"] = None if self.alternative is None else self.alternative.to_json()
+        if not self.route.nodes:
+            out["waypoints"] = []
         return out
 
 
@@ -176,12 +198,27 @@ def navigate_to(search: MapSearch, goal: QueryHit, start_position: ArrayLike,
 
 
 def navigate(search: MapSearch, text: str, start_position: ArrayLike, start_yaw_deg: float | None = None,
-             k: int = 10) -> Navigation:
-    """Goal = the best match of `text`; waypoints = the shortest path to it from the robot."""
-    hits = search.text(text, k)
-    if not hits:
-        raise ValueError("the map has no nodes")
-    return navigate_to(search, hits[0], start_position, start_yaw_deg, hits[1:], text)
+             k: int = 10, anyway: bool = False) -> Navigation:
+    """Goal = the best match of `text`; waypoints = the shortest path to it from the robot.
+
+    When the map does not hold what `text` names (`MapSearch.answer`: the best relevance is
+    below the encoder's threshold) there is no route (`found` False, no waypoints), unless
+    `anyway`: then the route goes to the best match, with a warning."""
+    answer = search.answer(text, k)
+    if not answer.hits:
+        raise EpgError("the map has no nodes")
+    relevance: dict[str, Any] = {"found": answer.found, "best_relevance": round(answer.best_relevance, 4),
+                                 "threshold": answer.recipe.threshold}
+    if not answer.found and not anyway:
+        position = np.asarray(start_position, dtype=np.float64).reshape(3)
+        start = nearest_node(search, position, start_yaw_deg)
+        leg = float(np.linalg.norm(search.graph.positions[start] - position))
+        return Navigation(text, answer.hits[0], Route(start, answer.hits[0].node, [], float("inf")), [], None,
+                          (float(position[0]), float(position[1]), float(position[2])),
+                          None if start_yaw_deg is None else float(start_yaw_deg), leg,
+                          float(search.graph.grid.dl), **relevance)
+    nav = navigate_to(search, answer.hits[0], start_position, start_yaw_deg, answer.hits[1:], text)
+    return replace(nav, **relevance, anyway=anyway and not answer.found)
 
 
 def navigate_to_node(search: MapSearch, node: int, start_position: ArrayLike,

@@ -90,11 +90,16 @@ class PoseEstimate:
     """Map node the estimate comes from (-1 when it is a blend)."""
     refined: bool = False
     raw_score: float = float("nan")
+    appearance: float = float("nan")
+    """How well the query's frames match the map one by one: the top cosine of an image, the
+    median of its frames' top cosines for a bundle (the verdict's second test)."""
 
     def to_json(self) -> dict[str, Any]:
         return {"method": self.method, "confidence": round(float(self.confidence), 4),
                 "confidence_scale": CONFIDENCE_SCALE, "raw_score": float(self.raw_score),
-                "raw_score_kind": RAW_SCORE_KIND.get(self.method, "score"), "node": self.node,
+                "raw_score_kind": RAW_SCORE_KIND.get(self.method, "score"),
+                "appearance": float(self.appearance) if np.isfinite(self.appearance) else None,
+                "node": self.node,
                 "refined": self.refined, "position": self.pose[:3, 3].tolist(),
                 "pose": self.pose.tolist()}
 
@@ -249,8 +254,10 @@ def simple_estimates(search: MapSearch, embedding: NDArray[np.float32], k: int =
                      sigma_xyz: float = INDOOR_SIGMA_XYZ) -> list[PoseEstimate]:
     """The top-k nodes of an image query (its localization embedding) as ranked estimates;
     confidence: their rank-weighted agreement (`agreement`), raw score: the cosine."""
-    estimates = [PoseEstimate(search.graph.poses[h.node].copy(), 0.0, "simple", h.node, raw_score=h.score)
-                 for h in search.search("localization", np.atleast_2d(embedding), k)[0]]
+    hits = search.search("localization", np.atleast_2d(embedding), k)[0]
+    top = hits[0].score if hits else float("nan")
+    estimates = [PoseEstimate(search.graph.poses[h.node].copy(), 0.0, "simple", h.node, raw_score=h.score,
+                              appearance=top) for h in hits]
     set_confidences(estimates, sigma_xyz)
     return estimates
 
@@ -276,4 +283,8 @@ def bundle_relocalize(search: MapSearch, embeddings: NDArray[np.float32], odomet
     result = bundle_estimate(candidates, odometry, config, ids,
                              "icp-bundle" if refine is not None else "bundle", middle, scores)
     result.extra["refined"] = refined
+    top = scores[:, 0][np.isfinite(scores[:, 0])]
+    if len(top):
+        for mode in result.modes:
+            mode.appearance = float(np.median(top))
     return result

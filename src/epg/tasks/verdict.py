@@ -1,9 +1,10 @@
-"""Known or unknown: does a re-localization estimate come from a place the map has seen?
+"""Known, unknown or undetermined: does a re-localization estimate come from a place the map has seen?
 
 Every estimate has a statistic (`statistic_of`: the top cosine for `simple` / `icp`, the
 support of the best vote for `bundle` / `icp-bundle`). Whether it is high enough depends on
 the map (its encoder, its PCA, how alike its places look), so the threshold of each method
-comes from the map itself:
+comes from the map itself, calibrated under the map's re-localization profile
+(`epg.tasks.profile`), the settings every live query uses:
 
 - **held-out frames** (maps built by this version, `epg.mapping.heldout`): a few frames the
   grid did not keep, halfway between consecutive nodes, encoded at build time. They are live
@@ -15,31 +16,48 @@ comes from the map itself:
 - **leave-one-out** (maps without held-out frames): each node's stored embedding is searched
   against the other nodes (`simple`: the median of their best scores) and each run of
   `BUNDLE_NODES` consecutive nodes is a bundle whose candidates exclude its own nodes
-  (`bundle`: LOO_BUNDLE_MARGIN times the 5th percentile of their supports). Nodes compared
-  with other nodes look less alike than a query beside a node, so these thresholds are lower.
+  (`bundle`: LOO_BUNDLE_MARGIN times the 5th percentile of their supports).
 
-Measured on generated worlds against other worlds and on RedKitchen against the fox (closing
-notes of issues 12-13). `calibrate` decodes no image (it uses stored embeddings) and runs in
-well under a second for thousands of nodes; `epg build` stores its result in the map
-(`graph.build["verdict"]`); maps without one are calibrated when first asked.
+A bundle is `known` only when its support reaches the bundle threshold **and** its frames
+look like the map (the median of their top cosines, `PoseEstimate.appearance`, reaches the
+simple threshold): a coherent walk through a place that merely resembles the map (another
+street) can gather agreeing votes, but its frames match less well one by one.
+
+A map that cannot calibrate a meaningful verdict (fewer than MIN_VERDICT_NODES nodes,
+localization vectors of fewer than MIN_VERDICT_DIM dimensions, fewer than MIN_HELD_OUT_RUNS
+held-out runs or leave-one-out bundles) says `undetermined`, with the reason, and never
+`known`. `calibrate` decodes no image (it uses stored embeddings) and runs in well under a
+second for thousands of nodes; `epg build`, `epg compress` and `epg merge` store its result
+in the map (`graph.build["verdict"]`) with the profile it was calibrated under and a
+fingerprint of the embeddings it was calibrated on (`epg verify` compares it). Figures:
+docs/design.md, "Known, unknown or undetermined".
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+import os
+import time
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from epg.graph.epg import HELD_OUT_BUNDLE, HELD_OUT_EMBEDDING, HELD_OUT_POSE, EmbeddingPoseGraph
-from epg.presets import Environment, environment_of_build
+from epg import __version__
+from epg.graph.epg import (
+    HELD_OUT_BUNDLE,
+    HELD_OUT_EMBEDDING,
+    HELD_OUT_POSE,
+    VERDICT_KEY,
+    EmbeddingPoseGraph,
+)
+from epg.graph.storage import tensor_checksum
+from epg.presets import environment_of_build
 from epg.tasks.index import EmbeddingIndex
+from epg.tasks.profile import RelocProfile, map_profile, store_profile
 from epg.tasks.query import MapSearch
 from epg.tasks.relocalize import BundleConfig, PoseEstimate, bundle_estimate, bundle_relocalize
 
-VERDICT_KEY = "verdict"
-"""`EmbeddingPoseGraph.build` key of the stored thresholds."""
 HELD_OUT_QUANTILE = 0.05
 SIMPLE_MARGIN = 0.8
 BUNDLE_MARGIN = 0.4
@@ -51,17 +69,39 @@ BUNDLE_NODES = 5
 """Nodes per leave-one-out bundle (a real bundle of ~5 s covers a few cells)."""
 MAX_CALIBRATION_NODES = 2000
 """Nodes (evenly spread) used to calibrate a large map."""
-MIN_CALIBRATION_NODES = 3
+MIN_VERDICT_NODES = 30
+"""Fewer nodes: the verdict is undetermined (docs/design.md: where the verdict becomes trustworthy)."""
+MIN_VERDICT_DIM = 16
+"""Localization vectors of fewer dimensions (PCA of a tiny map) separate nothing."""
+MIN_HELD_OUT_RUNS = 4
+"""Fewer held-out runs (or leave-one-out bundles): the bundle verdict is undetermined."""
+MIN_HELD_OUT_FRAMES = 10
+LOOK_ALIKE_QUANTILE = 0.95
+"""Thresholds are raised to reject this share of what look-alike places score."""
+LOOK_ALIKE_RADIUS_COARSE = 2.0
+"""Look-alike places: nodes farther than this many coarse thresholds of the environment."""
+LOOK_ALIKE_SEARCH = 256
+SEPARATION_KNOWN_SHARE = 0.8
+"""A statistic whose raised threshold rejects more than 1 - this share of the held-out queries
+cannot separate the map's places from look-alikes: undetermined."""
 METHOD_STATISTIC = {"simple": "simple", "icp": "simple", "bundle": "bundle", "icp-bundle": "bundle"}
 """Which calibrated statistic a method is judged by (ICP refines poses, not the retrieval)."""
+STATES = ("known", "unknown", "undetermined")
 
 
 LOO_RULE = (f"leave-one-out re-localization of map nodes: simple = quantile {SIMPLE_QUANTILE} of the "
             f"best other-node cosines; bundle = {LOO_BUNDLE_MARGIN} x quantile {BUNDLE_QUANTILE} of the "
-            f"supports of {BUNDLE_NODES}-node bundles")
+            f"supports of {BUNDLE_NODES}-node bundles, and the frames' median top cosine >= simple")
 HELD_OUT_RULE = (f"held-out frames of the build: simple = {SIMPLE_MARGIN} x quantile {HELD_OUT_QUANTILE} of "
                  f"their top cosines; bundle = {BUNDLE_MARGIN} x quantile {HELD_OUT_QUANTILE} of the "
-                 "supports of their bundles")
+                 "supports of their bundles, and the frames' median top cosine >= simple")
+
+
+def calibration_date() -> str:
+    """The day a verdict is calibrated (UTC), or SOURCE_DATE_EPOCH's (reproducible builds)."""
+    epoch = os.environ.get("SOURCE_DATE_EPOCH", "")
+    stamp = int(epoch) if epoch.isdigit() else time.time()
+    return time.strftime("%Y-%m-%d", time.gmtime(stamp))
 
 
 @dataclass(frozen=True)
@@ -69,14 +109,24 @@ class Thresholds:
     """Per-statistic thresholds of a map and how they were obtained (stored with the map)."""
 
     simple: float | None
-    """Top cosine of an image query below which it is `unknown`."""
+    """Top cosine of an image query below which it is `unknown`; None: undetermined."""
     bundle: float | None
-    """Support (best vote score / the vote weight of all frames) below which a bundle is `unknown`."""
+    """Support (best vote score / the vote weight of all frames) below which a bundle is
+    `unknown`; None: undetermined."""
     samples: dict[str, int] = field(default_factory=dict)
     rule: str = LOO_RULE
     source: str = "leave-one-out"
     """What the thresholds were calibrated on: `held-out` frames of the build, or
     `leave-one-out` re-localization of the map's nodes."""
+    undetermined: dict[str, str] = field(default_factory=dict)
+    """Statistic -> why the map cannot calibrate it (its verdicts are `undetermined`)."""
+    profile: dict[str, Any] = field(default_factory=dict)
+    """The re-localization profile the thresholds were calibrated under."""
+    fingerprint: str = ""
+    """`embedding_fingerprint` of the map they were calibrated on."""
+    nodes: int = 0
+    calibrated: str = ""
+    """The day (UTC, YYYY-MM-DD) and the epg version that calibrated them."""
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -85,27 +135,73 @@ class Thresholds:
     def from_dict(cls, data: dict[str, Any]) -> Thresholds:
         return cls(simple=data.get("simple"), bundle=data.get("bundle"),
                    samples=dict(data.get("samples", {})), rule=str(data.get("rule", "")),
-                   source=str(data.get("source", "leave-one-out")))
+                   source=str(data.get("source", "leave-one-out")),
+                   undetermined={str(k): str(v) for k, v in dict(data.get("undetermined", {})).items()},
+                   profile=dict(data.get("profile", {})), fingerprint=str(data.get("fingerprint", "")),
+                   nodes=int(data.get("nodes", 0)), calibrated=str(data.get("calibrated", "")))
+
+    def report(self) -> list[str]:
+        """What `epg build` prints: the thresholds, and a warning for each undetermined verdict."""
+        on = (f"{self.samples.get('simple', 0)} held-out frames" if self.source == "held-out"
+              else f"leave-one-out on {self.samples.get('simple', 0)} nodes")
+        shown = {k: "undetermined" if v is None else f"{v:.3f}"
+                 for k, v in (("simple", self.simple), ("bundle", self.bundle))}
+        lines = [f"known/unknown thresholds ({on}): simple {shown['simple']} cosine, bundle "
+                 f"{shown['bundle']} support"]
+        for statistic, why in self.undetermined.items():
+            lines.append(f"warning: the {statistic} verdict is undetermined: {why}. Answers will say "
+                         f"'undetermined', never 'known'; a map of at least {MIN_VERDICT_NODES} nodes with "
+                         f"{MIN_HELD_OUT_RUNS} held-out runs (a walk of a few minutes through the place) "
+                         "can calibrate one")
+        return lines
+
+    def summary(self) -> dict[str, Any]:
+        """What `epg info` shows of the verdict: thresholds, source, samples, date, gaps."""
+        return {"simple": self.simple, "bundle": self.bundle, "source": self.source,
+                "samples": self.samples, "calibrated": self.calibrated, "undetermined": self.undetermined}
 
 
 @dataclass(frozen=True)
 class Verdict:
-    """`known` when the estimate's statistic reaches the map's threshold for its method."""
+    """`known` when the estimate's statistic reaches the map's threshold for its method (and,
+    for a bundle, its frames look like the map); `undetermined` when the map cannot say."""
 
     known: bool | None
-    """None when the map cannot say (too few nodes to calibrate)."""
+    """None when the map cannot say (`reason`)."""
     statistic: float
     threshold: float | None
     method: str
     source: str = "leave-one-out"
     """What the threshold was calibrated on (`Thresholds.source`)."""
+    reason: str = ""
+    """Why it is unknown or undetermined."""
+    calibration: str = "stored"
+    """`stored`: thresholds stored with the map under its profile; `recalibrated`: calibrated
+    now for a profile a request changed."""
+
+    @property
+    def state(self) -> str:
+        return "undetermined" if self.known is None else ("known" if self.known else "unknown")
+
+    def line(self) -> str:
+        """One line for people: `verdict: known place (...)`."""
+        threshold = "none" if self.threshold is None else f"{self.threshold:.4g}"
+        text = {"known": "known place",
+                "unknown": "UNKNOWN place: the map has probably not seen this",
+                "undetermined": "UNDETERMINED: the map cannot tell known from unknown places"}[self.state]
+        why = f"; {self.reason}" if self.reason and self.state != "known" else ""
+        return f"verdict: {text} (statistic {self.statistic:.4g}, threshold {threshold}{why})"
 
     def to_json(self) -> dict[str, Any]:
         on = ("held-out frames of the build" if self.source == "held-out"
               else "leave-one-out on the map's nodes")
         statistic = METHOD_STATISTIC.get(self.method, self.method)
-        return {"known": self.known, "known_statistic": self.statistic, "known_threshold": self.threshold,
-                "known_rule": f"{statistic} statistic >= threshold ({on})"}
+        rule = f"{statistic} statistic >= threshold ({on})"
+        if statistic == "bundle":
+            rule += " and the frames' median top cosine >= the simple threshold"
+        reason = {"verdict_reason": self.reason} if self.reason else {}
+        return {"known": self.known, "verdict": self.state, **reason, "known_statistic": self.statistic,
+                "known_threshold": self.threshold, "known_rule": rule, "known_calibration": self.calibration}
 
 
 def _sample_nodes(n: int, limit: int) -> NDArray[np.int64]:
@@ -172,33 +268,134 @@ def held_out_scores(graph: EmbeddingPoseGraph, config: BundleConfig
     return top, np.asarray(supports, dtype=np.float64)
 
 
-def bundle_config_for(graph: EmbeddingPoseGraph, environment: Environment | None = None) -> BundleConfig:
-    """The default bundle settings for a map (the vote sigma of its environment)."""
-    env = environment or environment_of_build(graph.build, graph.grid.dl)
-    return replace(BundleConfig(), sigma_xyz=env.sigma_xyz)
+def look_alike_scores(graph: EmbeddingPoseGraph, config: BundleConfig, radius_m: float,
+                      search_k: int = LOOK_ALIKE_SEARCH) -> tuple[NDArray[np.float64], ...] | None:
+    """What places the map did not see score: each held-out frame searched against the nodes
+    farther than `radius_m` from where it was taken (so its best match is another place that
+    merely looks alike), and each held-out run re-localized on those candidates. Returns the
+    frames' top cosines, the runs' supports and the runs' median top cosines; None without
+    held-out frames."""
+    held = graph.extras.get(HELD_OUT_EMBEDDING)
+    poses, runs = graph.extras.get(HELD_OUT_POSE), graph.extras.get(HELD_OUT_BUNDLE)
+    if held is None or poses is None or runs is None or not len(held) == len(poses) == len(runs):
+        return None
+    queries = np.asarray(held, dtype=np.float32)
+    index = EmbeddingIndex(np.asarray(graph.embedding("localization"), dtype=np.float32), "exact")
+    found = index.search(queries, min(len(graph), search_k))
+    ids = np.full((len(queries), config.k_c), -1, np.int64)
+    scores = np.full((len(queries), config.k_c), np.nan)
+    for row in range(len(queries)):
+        valid = found.ids[row] >= 0
+        far = np.linalg.norm(graph.positions[found.ids[row][valid]] - poses[row, :3, 3], axis=1) > radius_m
+        keep = np.flatnonzero(valid)[far][: config.k_c]
+        ids[row, : len(keep)], scores[row, : len(keep)] = found.ids[row][keep], found.scores[row][keep]
+    top = scores[:, 0][np.isfinite(scores[:, 0])]
+    supports, appearance = [], []
+    for run in np.unique(runs).tolist():
+        rows = np.flatnonzero(runs == run)
+        candidates = graph.poses[np.maximum(ids[rows], 0)].copy()
+        candidates[ids[rows] < 0] = np.nan
+        if not np.isfinite(candidates).any():
+            continue
+        result = bundle_estimate(candidates, poses[rows], config, ids[rows], candidate_scores=scores[rows])
+        supports.append(statistic_of(result.estimate))
+        run_top = scores[rows, 0][np.isfinite(scores[rows, 0])]
+        appearance.append(float(np.median(run_top)) if len(run_top) else np.nan)
+    return (np.asarray(top, np.float64), np.asarray(supports, np.float64), np.asarray(appearance, np.float64))
 
 
-def calibrate(graph: EmbeddingPoseGraph, bundle: BundleConfig | None = None,
+def embedding_fingerprint(graph: EmbeddingPoseGraph) -> str:
+    """What the thresholds were calibrated on: node count, the localization embeddings' crc32
+    (decoded from codes on a compressed map) and the held-out frames' crc32."""
+    if "localization" not in graph.modalities:
+        return f"{len(graph)}:none"
+    held = graph.extras.get(HELD_OUT_EMBEDDING)
+    held_sum = "none" if held is None else tensor_checksum(np.asarray(held))
+    return f"{len(graph)}:{tensor_checksum(np.asarray(graph.embedding('localization')))}:{held_sum}"
+
+
+def _undetermined_reasons(graph: EmbeddingPoseGraph) -> str | None:
+    """Why no statistic of this map can be calibrated, or None."""
+    if "localization" not in graph.modalities:
+        return "the map has no localization embeddings"
+    if len(graph) < MIN_VERDICT_NODES:
+        return (f"the map has {len(graph)} nodes; a verdict needs at least {MIN_VERDICT_NODES} (map more "
+                "of the place)")
+    dim = int(graph.embedding("localization").shape[1])
+    if dim < MIN_VERDICT_DIM:
+        return (f"its localization vectors have {dim} dimensions; a verdict needs at least "
+                f"{MIN_VERDICT_DIM} (a larger map gives its PCA more components)")
+    return None
+
+
+def calibrate(graph: EmbeddingPoseGraph, profile: RelocProfile | None = None,
               max_nodes: int = MAX_CALIBRATION_NODES) -> Thresholds:
-    """The map's thresholds: from its held-out frames when it has them, else by leave-one-out
-    re-localization of its own nodes (module doc)."""
-    if "localization" not in graph.modalities or len(graph) < MIN_CALIBRATION_NODES:
-        return Thresholds(None, None, {"simple": 0, "bundle": 0})
-    config = bundle or bundle_config_for(graph)
+    """The map's thresholds under `profile` (default: the map's): from its held-out frames when
+    it has them, else by leave-one-out re-localization of its own nodes (module doc); a
+    statistic the map cannot calibrate is left None with the reason in `undetermined`."""
+    profile = profile or map_profile(graph)
+    config = profile.bundle_config()
+    stamp: dict[str, Any] = {"profile": profile.to_dict(), "fingerprint": embedding_fingerprint(graph),
+                             "nodes": len(graph), "calibrated": f"{calibration_date()} epg {__version__}"}
+    why = _undetermined_reasons(graph)
+    if why is not None:
+        return Thresholds(None, None, {"simple": 0, "bundle": 0},
+                          undetermined={"simple": why, "bundle": why}, **stamp)
     held = held_out_scores(graph, config)
+    undetermined: dict[str, str] = {}
     if held is not None:
         top, supports = held
-        return Thresholds(
-            simple=SIMPLE_MARGIN * float(np.quantile(top, HELD_OUT_QUANTILE)),
-            bundle=BUNDLE_MARGIN * float(np.quantile(supports, HELD_OUT_QUANTILE)) if len(supports) else None,
-            samples={"simple": len(top), "bundle": len(supports)}, rule=HELD_OUT_RULE, source="held-out")
-    nodes = _sample_nodes(len(graph), max_nodes)
-    simple = loo_simple_scores(graph.embedding("localization"), nodes)
-    bundles = loo_bundle_scores(graph, nodes, config)
-    return Thresholds(
-        simple=float(np.quantile(simple, SIMPLE_QUANTILE)) if len(simple) else None,
-        bundle=LOO_BUNDLE_MARGIN * float(np.quantile(bundles, BUNDLE_QUANTILE)) if len(bundles) else None,
-        samples={"simple": len(simple), "bundle": len(bundles)})
+        simple = SIMPLE_MARGIN * float(np.quantile(top, HELD_OUT_QUANTILE)) if len(top) else None
+        bundle = BUNDLE_MARGIN * float(np.quantile(supports, HELD_OUT_QUANTILE)) if len(supports) else None
+        samples, rule, source = {"simple": len(top), "bundle": len(supports)}, HELD_OUT_RULE, "held-out"
+        radius = LOOK_ALIKE_RADIUS_COARSE * environment_of_build(graph.build, graph.grid.dl).coarse_m
+        alike = look_alike_scores(graph, config, radius)
+        if alike is not None:
+            simple, bundle = _raise_above_look_alikes(simple, bundle, top, supports, alike, undetermined)
+            samples["look_alike_frames"], samples["look_alike_bundles"] = len(alike[0]), len(alike[1])
+    else:
+        nodes = _sample_nodes(len(graph), max_nodes)
+        simple_scores = loo_simple_scores(graph.embedding("localization"), nodes)
+        bundles = loo_bundle_scores(graph, nodes, config)
+        simple = float(np.quantile(simple_scores, SIMPLE_QUANTILE)) if len(simple_scores) else None
+        bundle = LOO_BUNDLE_MARGIN * float(np.quantile(bundles, BUNDLE_QUANTILE)) if len(bundles) else None
+        samples = {"simple": len(simple_scores), "bundle": len(bundles)}
+        rule, source = LOO_RULE, "leave-one-out"
+    if samples["simple"] < MIN_HELD_OUT_FRAMES:
+        undetermined["simple"] = (f"only {samples['simple']} calibration queries (at least "
+                                  f"{MIN_HELD_OUT_FRAMES} needed)")
+    if samples["bundle"] < MIN_HELD_OUT_RUNS:
+        undetermined["bundle"] = (f"only {samples['bundle']} calibration bundles (at least "
+                                  f"{MIN_HELD_OUT_RUNS} needed: a longer build holds more)")
+    if "simple" in undetermined:
+        undetermined.setdefault("bundle", undetermined["simple"])
+    return Thresholds(None if "simple" in undetermined else simple,
+                      None if "bundle" in undetermined else bundle, samples, rule, source,
+                      undetermined, **stamp)
+
+
+def _raise_above_look_alikes(simple: float | None, bundle: float | None, top: NDArray[np.float64],
+                             supports: NDArray[np.float64], alike: tuple[NDArray[np.float64], ...],
+                             undetermined: dict[str, str]) -> tuple[float | None, float | None]:
+    """Thresholds that also reject LOOK_ALIKE_QUANTILE of what look-alike places score; a
+    statistic whose raised threshold would reject too many of the map's own held-out queries
+    goes into `undetermined` with the figures."""
+    alike_top, alike_support, _ = alike
+    if simple is not None and len(alike_top):
+        simple = max(simple, float(np.quantile(alike_top, LOOK_ALIKE_QUANTILE)))
+        share = float(np.mean(top >= simple))
+        if share < SEPARATION_KNOWN_SHARE:
+            undetermined["simple"] = (f"its places look too much like each other: a threshold that rejects "
+                                      f"{LOOK_ALIKE_QUANTILE:.0%} of look-alike views keeps only {share:.0%} "
+                                      "of its own held-out frames")
+    if bundle is not None and len(alike_support):
+        bundle = max(bundle, float(np.quantile(alike_support, LOOK_ALIKE_QUANTILE)))
+        share = float(np.mean(supports >= bundle))
+        if share < SEPARATION_KNOWN_SHARE:
+            undetermined["bundle"] = (f"its bundles' votes agree as well on look-alike places: a "
+                                      f"threshold that rejects {LOOK_ALIKE_QUANTILE:.0%} of them keeps only "
+                                      f"{share:.0%} of its own held-out bundles")
+    return simple, bundle
 
 
 def store_thresholds(graph: EmbeddingPoseGraph, thresholds: Thresholds) -> None:
@@ -206,20 +403,47 @@ def store_thresholds(graph: EmbeddingPoseGraph, thresholds: Thresholds) -> None:
     graph.build[VERDICT_KEY] = thresholds.to_dict()
 
 
-def map_thresholds(graph: EmbeddingPoseGraph) -> Thresholds:
-    """The thresholds stored with the map, else calibrated now (and kept in memory)."""
+def stored_thresholds(graph: EmbeddingPoseGraph) -> Thresholds | None:
     stored = graph.build.get(VERDICT_KEY)
-    if stored is not None:
-        return Thresholds.from_dict(stored)
-    thresholds = calibrate(graph)
-    store_thresholds(graph, thresholds)
-    return thresholds
+    return Thresholds.from_dict(stored) if isinstance(stored, dict) else None
 
 
-def assess(graph: EmbeddingPoseGraph, estimate: PoseEstimate) -> Verdict:
-    """The map's verdict on a re-localization estimate: one call for Python users, what `epg
-    locate` prints. Judged by `statistic_of(estimate)`."""
-    return judge(map_thresholds(graph), estimate.method, statistic_of(estimate))
+def map_thresholds(graph: EmbeddingPoseGraph, profile: RelocProfile | None = None) -> Thresholds:
+    """The thresholds for `profile` (default: the map's): the stored ones when they were
+    calibrated under an equivalent profile, else calibrated now and kept with the graph in
+    memory (never written into its `build`: a served map's metadata does not change under a
+    reader). Maps stored before profiles existed are recalibrated under today's rules."""
+    profile = profile or map_profile(graph)
+    stored = stored_thresholds(graph)
+    if stored is not None and stored.profile and \
+            profile.calibrated_like(RelocProfile.from_dict(stored.profile)):
+        return stored
+    key = "verdict:" + repr(sorted(profile.to_dict().items()))
+    return graph.derived(key, lambda g: calibrate(g, profile), *graph.embeddings.values(),
+                         *graph.codes.values(), graph.extras.get(HELD_OUT_EMBEDDING))
+
+
+def verdict_problem(graph: EmbeddingPoseGraph) -> str | None:
+    """Why the stored thresholds do not fit the map (`epg verify` warns), or None."""
+    stored = stored_thresholds(graph)
+    if stored is None:
+        return "the map stores no known/unknown thresholds (they are calibrated when first asked)"
+    if stored.fingerprint and stored.fingerprint != embedding_fingerprint(graph):
+        return ("the known/unknown thresholds were calibrated on other embeddings or nodes than the map "
+                "holds (recalibrate: epg compress/merge do; or rebuild)")
+    if stored.profile and not map_profile(graph).calibrated_like(RelocProfile.from_dict(stored.profile)):
+        return "the known/unknown thresholds were calibrated under another re-localization profile"
+    return None
+
+
+def assess(graph: EmbeddingPoseGraph, estimate: PoseEstimate, profile: RelocProfile | None = None) -> Verdict:
+    """The map's verdict on a re-localization estimate made under `profile` (default: the
+    map's): one call for Python users, what `epg locate` prints."""
+    thresholds = map_thresholds(graph, profile)
+    calibration = "stored" if thresholds == stored_thresholds(graph) else "recalibrated"
+    verdict = judge(thresholds, estimate.method, statistic_of(estimate), estimate.appearance)
+    return Verdict(verdict.known, verdict.statistic, verdict.threshold, verdict.method, verdict.source,
+                   verdict.reason, calibration)
 
 
 def statistic_of(estimate: PoseEstimate) -> float:
@@ -231,21 +455,36 @@ def statistic_of(estimate: PoseEstimate) -> float:
     return float(estimate.confidence)
 
 
-def judge(thresholds: Thresholds, method: str, value: float) -> Verdict:
+def judge(thresholds: Thresholds, method: str, value: float, appearance: float | None = None) -> Verdict:
     """The verdict on an estimate of `method` whose statistic (`statistic_of`: top cosine, or
-    bundle support) is `value`."""
+    bundle support) is `value`; a bundle's `appearance` (median top cosine of its frames) must
+    also reach the simple threshold when both are given."""
     kind = METHOD_STATISTIC.get(method)
     if kind is None:
         raise ValueError(f"no verdict rule for method '{method}'")
     threshold = getattr(thresholds, kind)
-    return Verdict(None if threshold is None else bool(value >= threshold), float(value), threshold, method,
-                   thresholds.source)
+    source = thresholds.source
+    if threshold is None:
+        reason = thresholds.undetermined.get(kind, "the map is too small to calibrate")
+        return Verdict(None, float(value), None, method, source, reason)
+    if value < threshold:
+        what = "top cosine" if kind == "simple" else "bundle support"
+        return Verdict(False, float(value), threshold, method, source,
+                       f"{what} {value:.3f} is below the map's threshold {threshold:.3f}")
+    if kind == "bundle" and appearance is not None and np.isfinite(appearance) \
+            and thresholds.simple is not None and appearance < thresholds.simple:
+        return Verdict(False, float(value), threshold, method, source,
+                       f"the votes agree, but the frames' median top cosine {appearance:.3f} is below the "
+                       f"map's image threshold {thresholds.simple:.3f}: a place that resembles the map")
+    return Verdict(True, float(value), threshold, method, source)
 
 
-def calibrate_and_store(graph: EmbeddingPoseGraph) -> Thresholds:
-    """Calibrate the map's known/unknown thresholds and keep them in it: what `epg build` runs
-    before it writes a map (pass it as `epg.mapping.build.main(..., before_save=...)` to write
-    the same bytes from Python)."""
-    thresholds = calibrate(graph)
+def calibrate_and_store(graph: EmbeddingPoseGraph, profile: RelocProfile | None = None) -> Thresholds:
+    """Calibrate the map's known/unknown thresholds under its profile and keep both in it: what
+    `epg build`, `epg compress` and `epg merge` run before they write a map (pass it as
+    `epg.mapping.build.main(..., before_save=...)` to write the same bytes from Python)."""
+    profile = profile or map_profile(graph)
+    store_profile(graph, profile)
+    thresholds = calibrate(graph, profile)
     store_thresholds(graph, thresholds)
     return thresholds

@@ -256,9 +256,13 @@ async function ask(question) {
     const panel = $("answer"), groups = $("groups");
     panel.hidden = false;
     groups.textContent = "";
-    if (!answer.groups.length) {
-      $("answer-title").textContent = "Nothing found for \u201c" + answer.query + "\u201d";
-      $("answer-note").textContent = "";
+    panel.classList.toggle("alert", !answer.found);
+    if (!answer.found || !answer.groups.length) {
+      $("answer-title").textContent = "Not found: \u201c" + answer.query + "\u201d is not in this map";
+      $("answer-note").textContent = answer.found === false
+        ? "Best relevance " + fmt(answer.best_relevance) + ", below the encoder\u2019s threshold " +
+          fmt(answer.threshold) + ". No route is planned; the closest views below are not a match."
+        : "The map is empty.";
     } else if (answer.ambiguous) {
       $("answer-title").textContent = "Which one? \u201c" + answer.query + "\u201d is in " +
         answer.groups.length + " places";
@@ -276,7 +280,8 @@ async function ask(question) {
     drawPlan();
     status("Answered in " + ms + " ms (" + answer.overlap + " overlap).");
     const q = await (await api("/api/query", { method: "POST", json: { map: state.map, text: answer.query, k: 8 } })).json();
-    showMatches("Best matching views for \u201c" + q.query + "\u201d", q.results);
+    showMatches((q.found === false ? "Closest views (not a match) for \u201c" : "Best matching views for \u201c") +
+                q.query + "\u201d", q.results);
     if (answer.groups.length === 1) await routeTo(answer.groups[0].representative);
     else if (answer.ambiguous) groups.querySelector(".card").focus();
   } catch (e) {
@@ -304,14 +309,36 @@ async function withImage(file) {
     img.alt = "your image";
     img.src = URL.createObjectURL(file);
     box.appendChild(img);
-    const text = el("div");
-    text.appendChild(el("strong", "", "You are here: "));
-    text.appendChild(el("span", "", poseText(loc) + " \u00b7 " + loc.method + " \u00b7 confidence " +
-                        fmt(loc.confidence, 3)));
-    box.appendChild(text);
-    setStart(loc.position, loc.yaw_deg, "re-localized from " + file.name);
+    box.appendChild(locationCard(loc, file.name));
     status("Searched and re-localized in " + Math.round(performance.now() - t0) + " ms.");
   } catch (e) { status(e.message, true); }
+}
+
+const VERDICT_TITLE = { known: "You are here: ", unknown: "Unknown place: ",
+                        undetermined: "Cannot tell whether the map knows this place: " };
+
+// A re-localization answer with its verdict: only a known place moves the start point; for an
+// unknown or undetermined one the user may choose "use anyway".
+function locationCard(loc, name) {
+  const verdict = loc.verdict || (loc.known === true ? "known" : loc.known === false ? "unknown" : "undetermined");
+  const text = el("div", "verdict verdict-" + verdict);
+  text.appendChild(el("strong", "", VERDICT_TITLE[verdict] || "Verdict: "));
+  text.appendChild(el("span", "", (verdict === "known" ? "" : "the closest node is ") + poseText(loc) +
+                      " \u00b7 " + loc.method + " \u00b7 confidence " + fmt(loc.confidence, 3)));
+  text.appendChild(el("div", "verdict-line", "Verdict: " + verdict +
+                      (loc.verdict_reason ? " \u2014 " + loc.verdict_reason : "")));
+  if (verdict === "known") {
+    setStart(loc.position, loc.yaw_deg, "re-localized from " + name);
+  } else {
+    const use = el("button", "use-anyway", "Use anyway");
+    use.type = "button";
+    use.addEventListener("click", () => {
+      setStart(loc.position, loc.yaw_deg, "re-localized from " + name + " (" + verdict + " place, used anyway)");
+      use.disabled = true;
+    });
+    text.appendChild(use);
+  }
+  return text;
 }
 
 async function loadMap(name) {
