@@ -65,7 +65,7 @@ def cli_json(capsys: pytest.CaptureFixture[str], *args: str) -> Any:
     capsys.readouterr()
     status = main(list(args))
     out = capsys.readouterr().out
-    assert status in (0, 1), out
+    assert status in (0, 1, 3), out  # 3: epg navigate's goal is not in the map
     return json.loads(out)
 
 
@@ -161,6 +161,19 @@ class TestAskAndNavigate:
         cli = cli_json(capsys, "navigate", str(map_file), "Take me to the sofa",
                        f"--from={START['x']},{START['y']},{START['z']},45", "--json")
         assert same_json(api, cli)
+
+    def test_a_goal_the_map_does_not_hold_gets_no_route(self, client: Any, map_file: Path,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
+        body = {"goal": "Take me to my red backpack", "from": START}
+        api = client.post("/api/navigate", json=body).json()
+        assert api["found"] is False and api["reachable"] is False and api["waypoints"] == []
+        assert api["best_relevance"] < api["threshold"] and "does not hold" in api["warning"]
+        cli = cli_json(capsys, "navigate", str(map_file), body["goal"],
+                       f"--from={START['x']},{START['y']},{START['z']}", "--json")
+        assert same_json(api, cli)
+        anyway = client.post("/api/navigate", json=body | {"anyway": True}).json()
+        assert anyway["found"] is False and anyway["anyway"] and anyway["reachable"]
+        assert anyway["waypoints"][-1]["node"] == anyway["goal"]["node"]
 
 
 class TestLocate:
