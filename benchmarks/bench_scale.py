@@ -41,7 +41,8 @@ import numpy as np
 from epg.data.memory import InMemorySequence
 from epg.geometry.camera import Intrinsics
 from epg.geometry.grid import GridConfig
-from epg.graph.codec import CodecSpec, compress_graph
+from epg.graph.codec import CodecSpec
+from epg.graph.compress import compress_graph
 from epg.graph.edges import build_edges
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.storage import save_map

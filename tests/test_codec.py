@@ -13,7 +13,8 @@ from test_storage import make_graph
 
 from epg.cli.main import main
 from epg.errors import EpgError, MapFileError
-from epg.graph.codec import MIN_CODEC_NODES, CodecError, CodecSpec, compress_graph, train_codec
+from epg.graph.codec import MIN_CODEC_NODES, CodecError, CodecSpec, train_codec
+from epg.graph.compress import compress_graph
 from epg.graph.storage import load_map, read_header, save_map
 from epg.tasks.index import EmbeddingIndex, PQIndex
 from epg.tasks.query import MapHit, MapSearch, MultiMapSearch, QueryHit

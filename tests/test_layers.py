@@ -2,12 +2,15 @@
 
 Every `import epg.X` / `from epg.X import` in a module (function-local imports included) is
 checked against the layer order below. A module may import its own subpackage and anything in
-a lower layer; nothing outside `epg.cli` imports `epg.cli`.
+a lower layer; nothing outside `epg.cli` imports `epg.cli`. Inside one subpackage the modules
+import each other without a circle (function-local and `TYPE_CHECKING` imports count: a circle
+hidden in a function is still two modules that cannot be understood one without the other).
 """
 
 from __future__ import annotations
 
 import ast
+import graphlib
 from pathlib import Path
 
 import pytest
@@ -55,6 +58,57 @@ def _modules() -> list[Path]:
     return sorted(SRC.rglob("*.py"))
 
 
+def _module_imports(path: Path) -> list[tuple[int, str]]:
+    """(line, dotted module) of every epg module `path` imports; `from epg.a import b` names
+    the module `epg.a.b` when b is one, else `epg.a`."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            for alias in node.names:
+                child = f"{node.module}.{alias.name}"
+                found.append((node.lineno, child if _module_path(child) else node.module))
+        elif isinstance(node, ast.Import):
+            found += [(node.lineno, a.name) for a in node.names]
+    return sorted((line, name) for line, name in found if name.startswith("epg."))
+
+
+def _module_path(dotted: str) -> Path | None:
+    """The source file of the epg module `dotted`, or None when there is none."""
+    base = SRC.joinpath(*dotted.split(".")[1:])
+    for candidate in (base.with_suffix(".py"), base / "__init__.py"):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def _dotted(path: Path) -> str:
+    parts = path.relative_to(SRC).with_suffix("").parts
+    return ".".join(("epg", *(parts[:-1] if parts[-1] == "__init__" else parts)))
+
+
+def package_circles(modules: list[Path]) -> list[list[str]]:
+    """One import circle per subpackage that has any, as `module:line` steps where each module
+    imports the next (`a:3 -> b:9 -> a`), starting at the alphabetically first module."""
+    packages: dict[str, dict[str, dict[str, int]]] = {}
+    for path in modules:
+        own = _dotted(path)
+        package = own.rsplit(".", 1)[0]
+        packages.setdefault(package, {})[own] = {
+            target: line for line, target in reversed(_module_imports(path))
+            if target != own and target.rsplit(".", 1)[0] == package}
+    circles = []
+    for graph in packages.values():
+        try:
+            graphlib.TopologicalSorter(graph).prepare()
+        except graphlib.CycleError as error:
+            loop = list(reversed(error.args[1]))[:-1]
+            first = loop.index(min(loop))
+            loop = loop[first:] + loop[:first]
+            circles.append([f"{m}:{graph[m][n]}" for m, n in zip(loop, loop[1:] + loop[:1])]
+                           + [loop[0]])
+    return sorted(circles)
+
+
 class TestLayers:
     def test_every_unit_has_a_layer(self) -> None:
         units = {_unit(p.relative_to(SRC).parts) for p in _modules()}
@@ -80,6 +134,10 @@ class TestLayers:
         cycles = sorted({tuple(sorted(e)) for e in edges if (e[1], e[0]) in edges})
         assert not cycles, f"mutual imports: {cycles}"
 
+    def test_no_import_circle_inside_a_package(self) -> None:
+        circles = package_circles(_modules())
+        assert not circles, "import circles: " + "; ".join(" -> ".join(c) for c in circles)
+
     def test_argparse_lives_in_cli(self) -> None:
         users = [str(p.relative_to(SRC)) for p in _modules()
                  if _unit(p.relative_to(SRC).parts) != "cli" and any(
@@ -92,3 +150,22 @@ class TestLayers:
         module = tmp_path / "m.py"
         module.write_text("def f():\n    from epg.cli.args import print_json\n\nimport epg.tasks.query\n")
         assert _imports(module) == [(2, "cli"), (4, "tasks")]
+
+    def test_circle_checker_sees_hidden_circles(self, tmp_path: Path) -> None:
+        root = tmp_path / "epg"
+        package = root / "pkg"
+        package.mkdir(parents=True)
+        (root / "__init__.py").write_text("")
+        (package / "__init__.py").write_text("")
+        (package / "a.py").write_text("from epg.pkg.b import thing\n")
+        (package / "b.py").write_text("from typing import TYPE_CHECKING\n"
+                                      "if TYPE_CHECKING:\n    from epg.pkg import c\n")
+        (package / "c.py").write_text("def f():\n    import epg.pkg.a\n")
+        (package / "d.py").write_text("from epg.pkg.a import thing\n")
+        global SRC
+        saved, SRC = SRC, root
+        try:
+            circles = package_circles(sorted(root.rglob("*.py")))
+        finally:
+            SRC = saved
+        assert circles == [["epg.pkg.a:1", "epg.pkg.b:3", "epg.pkg.c:2", "epg.pkg.a"]]

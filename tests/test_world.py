@@ -20,8 +20,8 @@ from epg.errors import EpgError
 from epg.geometry.poses import pose_problems, pose_yaw_pitch
 from epg.world import render
 from epg.world.generate import generate_world
-from epg.world.scene import LABELS, build_scene, read_mesh_ply
-from epg.world.trajectory import BODY_RADIUS, free_space, plan_walk
+from epg.world.scene import BODY_RADIUS, LABELS, build_scene, free_space, read_mesh_ply
+from epg.world.trajectory import plan_walk
 
 TINY = {"seed": 3, "rooms": 2, "frames": 90, "width": 160, "height": 120}
 

@@ -8,7 +8,8 @@ from pathlib import Path
 from typing import Any
 
 from epg.cli.args import add_output, add_quiet, count, existing_path
-from epg.graph.codec import CodecSpec, compress_graph
+from epg.graph.codec import CodecSpec
+from epg.graph.compress import compress_graph
 from epg.graph.storage import load_map, save_map
 
 

@@ -35,7 +35,8 @@ from epg.eval.protocol import Protocol, Scene, load_alignments, open_scenes
 from epg.eval.recall import chance_recall, correct_at_k, covered_by_map, thin_queries, wilson_interval
 from epg.geometry.grid import GridConfig
 from epg.geometry.poses import pose_errors
-from epg.graph.codec import CodecSpec, compress_graph
+from epg.graph.codec import CodecSpec
+from epg.graph.compress import compress_graph
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.mapping.builder import BuildConfig, SequenceInput, build_map, image_batches, world_up
 from epg.tasks.icp import FrameClouds

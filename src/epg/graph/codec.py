@@ -24,18 +24,14 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Callable
-from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Any
+from dataclasses import dataclass
+from typing import Any
 
 import faiss
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from epg.errors import EpgError, MapFileError
-
-if TYPE_CHECKING:
-    from epg.graph.epg import EmbeddingPoseGraph
 
 CODEC_KINDS = ("opq-pq", "pq")
 """Codec kinds this version reads."""
@@ -255,47 +251,3 @@ def saves_bytes(n: int, dim: int, spec: CodecSpec) -> bool:
     m = min(spec.m, dim)
     code = (m * bits_for(n, spec.nbits) + 7) // 8
     return n * code + codebook_bytes(n, dim, spec) < n * dim * 2
-
-
-def compress_graph(graph: EmbeddingPoseGraph, spec: CodecSpec = CodecSpec(), keep_fp16: bool = False,
-                   modalities: list[str] | None = None, seed: int = 0, force: bool = False,
-                   log: Callable[[str], None] = lambda _m: None) -> EmbeddingPoseGraph:
-    """The map with each modality's embeddings product-quantised by a codec trained on them.
-
-    `keep_fp16`: keep the fp16 vectors beside the codes (queries re-rank a short list with
-    them); otherwise the codes replace them. A modality whose codebook would outweigh what
-    its codes save (maps under ~2,000 nodes at the paper's dimensions) stays fp16 unless
-    `force`; maps under MIN_CODEC_NODES nodes always do.
-    Stored search indexes of the compressed modalities (`extra/index/<modality>`, fp16
-    copies) are dropped.
-    """
-    wanted = modalities if modalities is not None else sorted(graph.embeddings)
-    unknown = [m for m in wanted if m not in graph.embeddings]
-    if unknown:
-        raise CodecError(f"map has no fp16 {', '.join(unknown)} embeddings to compress "
-                         f"(it has: {', '.join(sorted(graph.embeddings)) or 'none'})")
-    if len(graph) < MIN_CODEC_NODES:
-        log(f"{len(graph)} nodes: fewer than {MIN_CODEC_NODES}, embeddings stay fp16")
-        return graph
-    embeddings, codes, codecs = dict(graph.embeddings), dict(graph.codes), dict(graph.codecs)
-    for modality in wanted:
-        vectors = graph.embeddings[modality]
-        if not force and not saves_bytes(len(graph), vectors.shape[1], spec):
-            log(f"{modality}: kept fp16 ({len(graph)} nodes: a {spec.name} codebook of "
-                f"{codebook_bytes(len(graph), vectors.shape[1], spec) / 1e6:.2f} MB outweighs the "
-                f"{vectors.nbytes / 1e6:.2f} MB of fp16 it would replace; force to compress anyway)")
-            continue
-        codec = train_codec(vectors, spec, seed)
-        codes[modality] = codec.encode(vectors)
-        codecs[modality] = codec
-        if not keep_fp16:
-            del embeddings[modality]
-        fewer = f" (fewer bits: {len(graph)} nodes < {1 << spec.nbits} centroids)" if (
-            codec.nbits < spec.nbits) else ""
-        log(f"{modality}: {codec.name} on {codec.dim}-d, {codec.code_size} B/node instead of "
-            f"{codec.dim * 2} B{fewer}, codebook {codec.state_bytes / 1e6:.2f} MB, "
-            f"trained on {codec.trained_on} nodes")
-    from epg.graph.epg import STORED_INDEX_PREFIX
-
-    extras = {k: v for k, v in graph.extras.items() if k not in {STORED_INDEX_PREFIX + m for m in wanted}}
-    return replace(graph, embeddings=embeddings, codes=codes, codecs=codecs, extras=extras)

@@ -37,6 +37,17 @@ STORED_INDEX_PREFIX = "index/"
 """`extras` keys of search indexes stored with a map (`index/<modality>`, serialised FAISS)."""
 
 
+def path_affixes(paths: Sequence[str]) -> tuple[str, str]:
+    """Longest prefix and suffix shared by all frame paths (stored once, not per node)."""
+    paths = list(paths)
+    if not paths:
+        return "", ""
+    prefix = os.path.commonprefix(paths)
+    rest = [p[len(prefix):] for p in paths]
+    suffix = os.path.commonprefix([r[::-1] for r in rest])[::-1]
+    return prefix, suffix
+
+
 class FramePaths(Sequence[str]):
     """A loaded map's frame paths, decoded one at a time from the file's concatenated bytes:
     opening a million-node map does not build a million strings (0.5 s) before the first query."""
@@ -264,8 +275,6 @@ class EmbeddingPoseGraph:
         arrays: list[NDArray[Any]] = [
             self.poses[:, :3, 3], self.poses[:, :3, :3].astype(np.float32), self.keys, self.timestamps,
             self.frame_index, self.sequence, self.scores, *self.embeddings.values(), *self.codes.values()]
-        from epg.graph.storage import path_affixes
-
         prefix, suffix = path_affixes(self.frame_paths)
         shared = len(os.fsencode(prefix)) + len(os.fsencode(suffix))
         paths = sum(len(os.fsencode(p)) - shared + 4 for p in self.frame_paths)

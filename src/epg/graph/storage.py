@@ -41,7 +41,6 @@ import os
 import stat
 import struct
 import zlib
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -54,7 +53,7 @@ from epg.errors import MapFileError
 from epg.geometry.camera import Intrinsics
 from epg.geometry.grid import GridConfig
 from epg.graph.codec import PQCodec
-from epg.graph.epg import EmbeddingPoseGraph, FramePaths
+from epg.graph.epg import EmbeddingPoseGraph, FramePaths, path_affixes
 from epg.io.atomic import atomic_output
 
 FORMAT_NAME = "epg"
@@ -79,17 +78,6 @@ _NODE_DTYPES = {"node/key": np.int32, "node/timestamp": np.float64,
                 "node/frame": np.int32, "node/sequence": np.int16, "node/score": np.float32,
                 "node/path_bytes": np.uint8, "node/path_end": np.int32, "edge/index": np.int32,
                 "edge/kind": np.uint8, "edge/length": np.float32}
-
-
-def path_affixes(paths: Sequence[str]) -> tuple[str, str]:
-    """Longest prefix and suffix shared by all frame paths (stored once, not per node)."""
-    paths = list(paths)
-    if not paths:
-        return "", ""
-    prefix = os.path.commonprefix(paths)
-    rest = [p[len(prefix):] for p in paths]
-    suffix = os.path.commonprefix([r[::-1] for r in rest])[::-1]
-    return prefix, suffix
 
 
 def _tensors(graph: EmbeddingPoseGraph, affixes: tuple[str, str]) -> dict[str, NDArray[Any]]:

@@ -19,7 +19,8 @@ from epg.data.options import ReaderOptions
 from epg.encoders.base import Encoder, encoder_class
 from epg.encoders.choice import DOWNLOADABLE, EncoderChoice, choose_encoders
 from epg.errors import EpgError
-from epg.graph.codec import CodecSpec, compress_graph
+from epg.graph.codec import CodecSpec
+from epg.graph.compress import compress_graph
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.scene import attach_scene_cloud
 from epg.graph.storage import is_map_file, save_map

@@ -5,7 +5,9 @@ floor at z = 0). Adjacent rooms share a wall with a door. Each room has its own 
 wall materials, furniture made of boxes and framed photos from scikit-image's bundled
 sample images. The cat photo hangs in two different rooms so that a text query for it has
 two distinct answers. Every triangle carries a material, a label id (`LABELS`) and the index
-of the object it belongs to (`Scene.objects`).
+of the object it belongs to (`Scene.objects`). `free_space` is the floor a walker of
+`BODY_RADIUS` can reach: `build_scene` refuses layouts that cut a room off, and
+`epg.world.trajectory` plans its walks on it.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from typing import Any
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
 
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -704,13 +707,81 @@ class _RoomFurnisher:
         return False
 
 
+BODY_RADIUS = 0.35
+"""Metres a walker keeps from walls and furniture (shoulders plus a margin)."""
+GRID_RESOLUTION = 0.05
+
+
+@dataclass
+class FreeSpace:
+    """Walkable floor on a grid: cell [i, j] is centred at `origin + (j, i) * resolution`."""
+
+    origin: NDArray[np.float64]
+    resolution: float
+    free: NDArray[np.bool_]
+    """Inside a room or a door opening and not under furniture."""
+    clearance: NDArray[np.float64]
+    """Metres from the cell centre to the nearest wall or furniture (0 outside `free`)."""
+    room: NDArray[np.int32]
+    """Room index of each cell, -1 outside the rooms (door openings are -1)."""
+    walkable: NDArray[np.bool_]
+    """Reachable from every room with `BODY_RADIUS` of clearance."""
+
+    def cell(self, xy: NDArray[np.float64]) -> tuple[int, int]:
+        """Grid index (row, column) of the cell containing the point `xy`."""
+        j, i = np.round((np.asarray(xy) - self.origin) / self.resolution).astype(int)
+        return int(i), int(j)
+
+    def centre(self, cells: NDArray[np.int64]) -> NDArray[np.float64]:
+        """World xy [N, 2] of grid cells [N, 2] (row, column)."""
+        return self.origin + np.asarray(cells)[:, ::-1] * self.resolution
+
+    def clearance_at(self, xy: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Clearance (metres, bilinear) at points [N, 2]; 0 off the grid."""
+        rc = ((np.asarray(xy) - self.origin) / self.resolution)[:, ::-1].T
+        return ndimage.map_coordinates(self.clearance, rc, order=1, mode="constant", cval=0.0)
+
+
+def _fill(mask: NDArray[np.generic], rect: Rect, origin: NDArray[np.float64], res: float,
+          value: bool | int) -> None:
+    """Set the cells whose centres lie in `rect` (x0, y0, x1, y1) to `value`."""
+    j0, i0 = np.ceil((np.array(rect[:2]) - origin) / res - 1e-9).astype(int)
+    j1, i1 = np.floor((np.array(rect[2:]) - origin) / res + 1e-9).astype(int)
+    mask[max(i0, 0): i1 + 1, max(j0, 0): j1 + 1] = value
+
+
+def free_space(scene: Scene, resolution: float = GRID_RESOLUTION) -> FreeSpace:
+    """The walkable grid of a scene; raises RuntimeError if furniture cuts a room off."""
+    lo, hi = scene.bounds
+    origin = lo[:2] - 0.5
+    shape = tuple(np.ceil((hi[:2] + 0.5 - origin) / resolution).astype(int)[::-1] + 1)
+    free = np.zeros(shape, dtype=bool)
+    room = np.full(shape, -1, dtype=np.int32)
+    for r in scene.rooms:
+        _fill(free, r.interior, origin, resolution, True)
+        _fill(room, r.interior, origin, resolution, r.index)
+    for door in scene.doors:
+        _fill(free, door.passage(), origin, resolution, True)
+    for obj in scene.objects:
+        if obj.obstacle:
+            rect = (obj.bbox_min[0], obj.bbox_min[1], obj.bbox_max[0], obj.bbox_max[1])
+            _fill(free, rect, origin, resolution, False)
+    clearance = np.clip(ndimage.distance_transform_edt(free) - 0.5, 0, None) * resolution
+    components, _ = ndimage.label(clearance >= BODY_RADIUS, structure=np.ones((3, 3)))
+    counts = np.bincount(components.ravel())
+    counts[0] = 0
+    walkable = components == int(np.argmax(counts))
+    for r in scene.rooms:
+        if not (walkable & (room == r.index)).any():
+            raise RuntimeError(f"furniture cuts {r.name} off the other rooms")
+    return FreeSpace(origin, resolution, free, clearance, room, walkable)
+
+
 def build_scene(seed: int = 0, rooms: int = 3, ceiling: bool = True) -> Scene:
     """A deterministic world of `rooms` furnished rooms for `seed`.
 
     A draw whose furniture blocks the way into a room (rare) is replaced by another draw.
     """
-    from epg.world.trajectory import free_space
-
     if rooms < 1:
         raise ValueError(f"rooms must be at least 1, got {rooms}")
     for attempt in range(20):

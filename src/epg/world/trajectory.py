@@ -20,78 +20,10 @@ from numpy.typing import NDArray
 from scipy import ndimage
 from scipy.interpolate import BSpline, make_interp_spline
 
-from epg.world.scene import DUPLICATED_PICTURE, Rect, Scene, SceneObject
+from epg.world.scene import BODY_RADIUS, DUPLICATED_PICTURE, FreeSpace, Scene, SceneObject, free_space
 
 RATE_HZ = 30.0
-BODY_RADIUS = 0.35
-"""Metres a walker keeps from walls and furniture (shoulders plus a margin)."""
-GRID_RESOLUTION = 0.05
 EYE_HEIGHT = 1.5
-
-
-@dataclass
-class FreeSpace:
-    """Walkable floor on a grid: cell [i, j] is centred at `origin + (j, i) * resolution`."""
-
-    origin: NDArray[np.float64]
-    resolution: float
-    free: NDArray[np.bool_]
-    """Inside a room or a door opening and not under furniture."""
-    clearance: NDArray[np.float64]
-    """Metres from the cell centre to the nearest wall or furniture (0 outside `free`)."""
-    room: NDArray[np.int32]
-    """Room index of each cell, -1 outside the rooms (door openings are -1)."""
-    walkable: NDArray[np.bool_]
-    """Reachable from every room with `BODY_RADIUS` of clearance."""
-
-    def cell(self, xy: NDArray[np.float64]) -> tuple[int, int]:
-        """Grid index (row, column) of the cell containing the point `xy`."""
-        j, i = np.round((np.asarray(xy) - self.origin) / self.resolution).astype(int)
-        return int(i), int(j)
-
-    def centre(self, cells: NDArray[np.int64]) -> NDArray[np.float64]:
-        """World xy [N, 2] of grid cells [N, 2] (row, column)."""
-        return self.origin + np.asarray(cells)[:, ::-1] * self.resolution
-
-    def clearance_at(self, xy: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Clearance (metres, bilinear) at points [N, 2]; 0 off the grid."""
-        rc = ((np.asarray(xy) - self.origin) / self.resolution)[:, ::-1].T
-        return ndimage.map_coordinates(self.clearance, rc, order=1, mode="constant", cval=0.0)
-
-
-def _fill(mask: NDArray[np.generic], rect: Rect, origin: NDArray[np.float64], res: float,
-          value: bool | int) -> None:
-    """Set the cells whose centres lie in `rect` (x0, y0, x1, y1) to `value`."""
-    j0, i0 = np.ceil((np.array(rect[:2]) - origin) / res - 1e-9).astype(int)
-    j1, i1 = np.floor((np.array(rect[2:]) - origin) / res + 1e-9).astype(int)
-    mask[max(i0, 0): i1 + 1, max(j0, 0): j1 + 1] = value
-
-
-def free_space(scene: Scene, resolution: float = GRID_RESOLUTION) -> FreeSpace:
-    """The walkable grid of a scene; raises RuntimeError if furniture cuts a room off."""
-    lo, hi = scene.bounds
-    origin = lo[:2] - 0.5
-    shape = tuple(np.ceil((hi[:2] + 0.5 - origin) / resolution).astype(int)[::-1] + 1)
-    free = np.zeros(shape, dtype=bool)
-    room = np.full(shape, -1, dtype=np.int32)
-    for r in scene.rooms:
-        _fill(free, r.interior, origin, resolution, True)
-        _fill(room, r.interior, origin, resolution, r.index)
-    for door in scene.doors:
-        _fill(free, door.passage(), origin, resolution, True)
-    for obj in scene.objects:
-        if obj.obstacle:
-            rect = (obj.bbox_min[0], obj.bbox_min[1], obj.bbox_max[0], obj.bbox_max[1])
-            _fill(free, rect, origin, resolution, False)
-    clearance = np.clip(ndimage.distance_transform_edt(free) - 0.5, 0, None) * resolution
-    components, _ = ndimage.label(clearance >= BODY_RADIUS, structure=np.ones((3, 3)))
-    counts = np.bincount(components.ravel())
-    counts[0] = 0
-    walkable = components == int(np.argmax(counts))
-    for r in scene.rooms:
-        if not (walkable & (room == r.index)).any():
-            raise RuntimeError(f"furniture cuts {r.name} off the other rooms")
-    return FreeSpace(origin, resolution, free, clearance, room, walkable)
 
 
 @dataclass
