@@ -1,6 +1,6 @@
 """Environment presets: the numbers that differ between indoor and outdoor maps, in one place.
 
-DESIGN.md section 12: indoor (ScanNet-like rooms) and outdoor (KITTI-like drives) are one named
+docs/design.md section 12: indoor (ScanNet-like rooms) and outdoor (KITTI-like drives) are one named
 preset each, chosen by the dataset and overridable; modules read them from here and never copy
 the numbers.
 """

@@ -1,4 +1,4 @@
-"""The 5-D grid over positions and viewing directions (paper eq. 1-2, DESIGN.md section 3).
+"""The 5-D grid over positions and viewing directions (paper eq. 1-2, docs/design.md section 4).
 
 Key `(i, j, k, l, m)`:
 - position cell `(i, j, k) = floor(p / dl)`;

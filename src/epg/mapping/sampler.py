@@ -1,4 +1,4 @@
-"""Which frames become nodes: the streaming cell sampler (paper Sec. III-B, DESIGN.md section 4).
+"""Which frames become nodes: the streaming cell sampler (paper Sec. III-B, docs/design.md section 5).
 
 Frames arrive in time order. A *visit* is a maximal run of consecutive frames in the same
 cell; it ends when the trajectory leaves the cell. Each visit proposes its best-centred frame.

@@ -1,4 +1,4 @@
-"""The answer of each task as JSON-ready data: one schema per task (DESIGN.md section 12).
+"""The answer of each task as JSON-ready data: one schema per task (docs/design.md section 13).
 
 `epg query/ask/navigate/info --json` print what these functions return (`epg locate` prints
 `epg.tasks.locate.Location.to_json()`), and `epg serve` sends the same dictionaries (its
