@@ -58,43 +58,44 @@ def _modules() -> list[Path]:
     return sorted(SRC.rglob("*.py"))
 
 
-def _module_imports(path: Path) -> list[tuple[int, str]]:
+def _module_imports(path: Path, src: Path) -> list[tuple[int, str]]:
     """(line, dotted module) of every epg module `path` imports; `from epg.a import b` names
-    the module `epg.a.b` when b is one, else `epg.a`."""
+    the module `epg.a.b` when b is one under `src`, else `epg.a`."""
     found = []
     for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
         if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
             for alias in node.names:
                 child = f"{node.module}.{alias.name}"
-                found.append((node.lineno, child if _module_path(child) else node.module))
+                found.append((node.lineno, child if _module_path(child, src) else node.module))
         elif isinstance(node, ast.Import):
             found += [(node.lineno, a.name) for a in node.names]
     return sorted((line, name) for line, name in found if name.startswith("epg."))
 
 
-def _module_path(dotted: str) -> Path | None:
-    """The source file of the epg module `dotted`, or None when there is none."""
-    base = SRC.joinpath(*dotted.split(".")[1:])
+def _module_path(dotted: str, src: Path) -> Path | None:
+    """The source file of the epg module `dotted` under `src`, or None when there is none."""
+    base = src.joinpath(*dotted.split(".")[1:])
     for candidate in (base.with_suffix(".py"), base / "__init__.py"):
         if candidate.is_file():
             return candidate
     return None
 
 
-def _dotted(path: Path) -> str:
-    parts = path.relative_to(SRC).with_suffix("").parts
+def _dotted(path: Path, src: Path) -> str:
+    parts = path.relative_to(src).with_suffix("").parts
     return ".".join(("epg", *(parts[:-1] if parts[-1] == "__init__" else parts)))
 
 
-def package_circles(modules: list[Path]) -> list[list[str]]:
-    """One import circle per subpackage that has any, as `module:line` steps where each module
-    imports the next (`a:3 -> b:9 -> a`), starting at the alphabetically first module."""
+def package_circles(modules: list[Path], src: Path = SRC) -> list[list[str]]:
+    """One import circle per subpackage that has any, among `modules` of the package at `src`,
+    as `module:line` steps where each module imports the next (`a:3 -> b:9 -> a`), starting at
+    the alphabetically first module."""
     packages: dict[str, dict[str, dict[str, int]]] = {}
     for path in modules:
-        own = _dotted(path)
+        own = _dotted(path, src)
         package = own.rsplit(".", 1)[0]
         packages.setdefault(package, {})[own] = {
-            target: line for line, target in reversed(_module_imports(path))
+            target: line for line, target in reversed(_module_imports(path, src))
             if target != own and target.rsplit(".", 1)[0] == package}
     circles = []
     for graph in packages.values():
@@ -162,10 +163,5 @@ class TestLayers:
                                       "if TYPE_CHECKING:\n    from epg.pkg import c\n")
         (package / "c.py").write_text("def f():\n    import epg.pkg.a\n")
         (package / "d.py").write_text("from epg.pkg.a import thing\n")
-        global SRC
-        saved, SRC = SRC, root
-        try:
-            circles = package_circles(sorted(root.rglob("*.py")))
-        finally:
-            SRC = saved
+        circles = package_circles(sorted(root.rglob("*.py")), root)
         assert circles == [["epg.pkg.a:1", "epg.pkg.b:3", "epg.pkg.c:2", "epg.pkg.a"]]
