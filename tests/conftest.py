@@ -9,6 +9,9 @@ from pathlib import Path
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+# Maps record the day their verdict was calibrated; a fixed day keeps builds made on either side
+# of midnight byte-identical (the reproducible-builds convention, honoured by epg.tasks.verdict).
+os.environ.setdefault("SOURCE_DATE_EPOCH", "1767225600")
 
 
 def data_root() -> Path:

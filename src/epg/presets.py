@@ -29,6 +29,11 @@ class Environment:
     thin_angle_deg: float
     """Queries are thinned to at least this far apart (distance or angle)."""
 
+    def sigma_for_cell(self, dl: float) -> float:
+        """The bundle vote sigma for a grid of cell `dl`: the preset's sigma scaled to the cell
+        (both presets vote with ~1.1 cells), so a coarser grid votes with a wider kernel."""
+        return round(self.sigma_xyz * dl / self.dl, 6)
+
 
 INDOOR = Environment("indoor", dl=0.4, sigma_xyz=0.45, coarse_m=0.8, fine_m=0.3,
                      thin_distance_m=0.3, thin_angle_deg=20.0)

@@ -166,7 +166,8 @@ def main(datasets: Sequence[str | Path], output: str | Path, semantic: str | Non
                  f"yet the {grid.dl} m cell applies to them as if they were; pass --scale "
                  "METRES_PER_UNIT (e.g. a known distance in metres / the same distance in the poses)")
     tell(f"environment: {env.name} ({env_source}): dl {grid.dl} m"
-         f"{' (given)' if settings.get('dl') is not None else ''}, bundle vote sigma {env.sigma_xyz} m")
+         f"{' (given)' if settings.get('dl') is not None else ''}, "
+         f"bundle vote sigma {env.sigma_for_cell(grid.dl)} m")
     tell(f"grid: dl {grid.dl} m, dtheta {grid.dtheta_deg} deg, dphi {grid.dphi_deg} deg, "
          f"up {tuple(round(v, 4) for v in grid.up)} ({up_source})")
     reasons = {c.modality: c.reason for c in choices}

@@ -6,8 +6,7 @@ size, vote estimate, index kind and the method rule) and stores it in the map be
 known/unknown thresholds, which are calibrated under exactly this profile
 (`epg.tasks.verdict`). `epg locate`, the `locate_*` calls, the server and the eval protocols
 read it (`map_profile`); a flag or request field overrides one field (`override`), and the
-verdict is then recalibrated for the changed profile (docs/design.md, "One re-localization
-profile per map").
+verdict is then recalibrated for the changed profile (docs/design.md section 21).
 """
 
 from __future__ import annotations
@@ -27,7 +26,7 @@ from epg.tasks.relocalize import SIGMA_ANG_DEG, BundleConfig
 PROFILE_KEY = "reloc_profile"
 """`EmbeddingPoseGraph.build` key of the stored profile."""
 BUNDLE_SPACING_S = 1 / 3
-"""Seconds between the frames of a bundle taken from a sequence (docs/design.md)."""
+"""Seconds between the frames of a bundle taken from a sequence (docs/design.md section 21)."""
 CALIBRATED_FIELDS = ("sigma_xyz", "sigma_ang_deg", "weighting", "candidates", "estimate")
 """Fields the bundle support depends on: changing one recalibrates the verdict."""
 
@@ -116,7 +115,7 @@ def resolve_profile(graph: EmbeddingPoseGraph, environment: Environment | None =
     env = environment or environment_of_build(graph.build, graph.grid.dl)
     rate = frame_rate(graph)
     stride = max(1, round(rate * BUNDLE_SPACING_S)) if rate else 1
-    return RelocProfile(sigma_xyz=round(env.sigma_xyz * graph.grid.dl / env.dl, 6), stride=stride)
+    return RelocProfile(sigma_xyz=env.sigma_for_cell(graph.grid.dl), stride=stride)
 
 
 def map_profile(graph: EmbeddingPoseGraph) -> RelocProfile:

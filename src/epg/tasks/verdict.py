@@ -30,7 +30,7 @@ held-out runs or leave-one-out bundles) says `undetermined`, with the reason, an
 second for thousands of nodes; `epg build`, `epg compress` and `epg merge` store its result
 in the map (`graph.build["verdict"]`) with the profile it was calibrated under and a
 fingerprint of the embeddings it was calibrated on (`epg verify` compares it). Figures:
-docs/design.md, "Known, unknown or undetermined".
+docs/design.md section 21.
 """
 
 from __future__ import annotations
@@ -70,7 +70,7 @@ BUNDLE_NODES = 5
 MAX_CALIBRATION_NODES = 2000
 """Nodes (evenly spread) used to calibrate a large map."""
 MIN_VERDICT_NODES = 30
-"""Fewer nodes: the verdict is undetermined (docs/design.md: where the verdict becomes trustworthy)."""
+"""Fewer nodes: the verdict is undetermined (docs/design.md section 21)."""
 MIN_VERDICT_DIM = 16
 """Localization vectors of fewer dimensions (PCA of a tiny map) separate nothing."""
 MIN_HELD_OUT_RUNS = 4
