@@ -187,7 +187,7 @@ def main() -> None:
                               "undetermined": thresholds.get("undetermined")},
                "supports": tally.supports, "seconds": round(time.perf_counter() - t0, 1)}
         rows.append(row)
-        print(json.dumps({k: v for k, v in row.items() if k != "supports"}), file=sys.stderr)
+        print(json.dumps(row), file=sys.stderr)
     print("| map | frames | nodes | dim | correct own bundles known | foreign bundles unknown | "
           "undetermined (own / foreign) | wrong own |")
     print("|---|---|---|---|---|---|---|---|")

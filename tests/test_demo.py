@@ -34,6 +34,8 @@ class TestDemo:
         assert facts["navigation"]["reachable"] and facts["navigation"]["waypoints"] > 2
         reloc = facts["relocalization"]
         assert sum(r["icp_bundle_m"] < 0.3 for r in reloc) >= len(reloc) // 2
+        assert {r["verdict"] for r in reloc} <= {"known", "unknown", "undetermined"}
+        assert "<th>verdict</th>" in (demo / "report.html").read_text()
         for name in ("report.html", "view.html", "map.epg", "route.png"):
             assert (demo / name).stat().st_size > 1000
 

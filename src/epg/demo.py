@@ -39,8 +39,10 @@ from epg.tasks.disambiguate import disambiguate
 from epg.tasks.extract import extract_query
 from epg.tasks.icp import FrameClouds, IcpRefiner
 from epg.tasks.navigate import navigate_to
+from epg.tasks.profile import map_profile
 from epg.tasks.query import MapSearch, QueryHit
-from epg.tasks.relocalize import BundleConfig, bundle_relocalize
+from epg.tasks.relocalize import bundle_relocalize
+from epg.tasks.verdict import assess
 from epg.viz.report import Report, file_data_uri, image_data_uri
 from epg.viz.topdown import plot_topdown
 
@@ -51,8 +53,6 @@ ASK = ("Where is the cat?", "picture:cat")
 """Then the user picks the first place and the robot navigates there."""
 RELOC_FRAMES = (0.1, 0.25, 0.4, 0.55, 0.7, 0.85)
 """Where along walk 2 the re-localized frames are (fractions of the walk)."""
-BUNDLE = BundleConfig(stride=10)
-"""15 frames 1/3 s apart (the world protocol's bundle)."""
 
 
 @dataclass
@@ -201,10 +201,14 @@ def run_demo(out_dir: str | Path = "epg-demo", progress: bool = True,
     with _timed(timings, "re-localization", say):
         rows, reloc = _relocalize(search, query_seq, cloud.points)
     report.heading("6. Re-localization of walk-2 frames after a 'reboot'")
-    report.paragraph(f"Each bundle: {BUNDLE.k_b} frames {BUNDLE.stride / 30:.2f} s apart, {BUNDLE.k_c} "
-                     "candidates each, Spatial Gaussian Votes (odometry: the walk's relative poses); "
-                     "ICP-bundle refines every candidate against the scene cloud first.")
-    report.table(["walk-2 frame", "simple error", "bundle error", "icp-bundle error", "confidence"], rows)
+    config = map_profile(search.graph).bundle_config()
+    report.paragraph(f"Each bundle (the map's re-localization profile): {config.k_b} frames "
+                     f"{config.stride / 30:.2f} s apart, {config.k_c} candidates each, Spatial Gaussian "
+                     "Votes (odometry: the walk's relative poses); ICP-bundle refines every candidate "
+                     "against the scene cloud first. The verdict says whether the map knows the place "
+                     "(known / unknown / undetermined): act on a pose only when it is known.")
+    report.table(["walk-2 frame", "simple error", "bundle error", "icp-bundle error", "confidence",
+                  "verdict"], rows)
     within = {m: sum(r[f"{m}_m"] <= 0.3 for r in reloc) for m in ("simple", "bundle", "icp_bundle")}
     report.paragraph(f"Within 0.3 m: simple {within['simple']}/{len(reloc)}, bundle {within['bundle']}/"
                      f"{len(reloc)}, ICP-bundle {within['icp_bundle']}/{len(reloc)}. The full benchmark on "
@@ -256,30 +260,33 @@ def _room_of(world: Path, position: tuple[float, float, float]) -> int:
 
 
 def _relocalize(search: MapSearch, sequence: FolderSequence, cloud: np.ndarray
-                ) -> tuple[list[list[str | int]], list[dict[str, float]]]:
+                ) -> tuple[list[list[str | int]], list[dict[str, Any]]]:
     """Simple, bundle and ICP-bundle estimates for bundles centred on RELOC_FRAMES."""
     clouds = FrameClouds(IcpRefiner(cloud))
     encoder = search.encoder("localization")
     rows: list[list[str | int]] = []
-    facts: list[dict[str, float]] = []
-    half = BUNDLE.k_b // 2
-    span = half * BUNDLE.stride
+    facts: list[dict[str, Any]] = []
+    config = map_profile(search.graph).bundle_config()
+    half = config.k_b // 2
+    span = half * config.stride
     for fraction in RELOC_FRAMES:
         centre = int(np.clip(fraction * sequence.num_frames, span, sequence.num_frames - 1 - span))
-        indices = list(range(centre - span, centre + span + 1, BUNDLE.stride))
+        indices = list(range(centre - span, centre + span + 1, config.stride))
         frames = [sequence.frame(i) for i in indices]
         embeddings = encoder.encode([f.image() for f in frames])
         odometry = np.stack([f.pose for f in frames])
         truth = frames[half].pose
         refine = clouds.bundle_refine(indices, frames)
         simple = search.graph.poses[search.search("localization", embeddings[half:half + 1], 1)[0][0].node]
-        bundle = bundle_relocalize(search, embeddings, odometry, BUNDLE)
-        icp = bundle_relocalize(search, embeddings, odometry, BUNDLE, refine)
+        bundle = bundle_relocalize(search, embeddings, odometry, config)
+        icp = bundle_relocalize(search, embeddings, odometry, config, refine)
         errs = [pose_errors(T, truth) for T in (simple, bundle.estimate.pose, icp.estimate.pose)]
+        verdict = assess(search.graph, icp.estimate).state
         rows.append([centre] + [f"{e[0][0]:.2f} m / {e[1][0]:.0f} deg" for e in errs]
-                    + [f"{icp.estimate.confidence:.2f}"])
+                    + [f"{icp.estimate.confidence:.2f}", verdict])
         facts.append({"frame": centre, "simple_m": float(errs[0][0][0]), "bundle_m": float(errs[1][0][0]),
-                      "icp_bundle_m": float(errs[2][0][0]), "icp_bundle_deg": float(errs[2][1][0])})
+                      "icp_bundle_m": float(errs[2][0][0]), "icp_bundle_deg": float(errs[2][1][0]),
+                      "verdict": verdict})
     return rows, facts
 
 

@@ -19,9 +19,11 @@ comes from the map itself, calibrated under the map's re-localization profile
   (`bundle`: LOO_BUNDLE_MARGIN times the 5th percentile of their supports).
 
 A bundle is `known` only when its support reaches the bundle threshold **and** its frames
-look like the map (the median of their top cosines, `PoseEstimate.appearance`, reaches the
-simple threshold): a coherent walk through a place that merely resembles the map (another
-street) can gather agreeing votes, but its frames match less well one by one.
+look like the map (the median of their top cosines, `PoseEstimate.appearance`, reaches
+APPEARANCE_MARGIN times the HELD_OUT_QUANTILE of the held-out runs' medians): a coherent walk
+through a place that merely resembles the map (another street) can gather agreeing votes, but
+its frames match less well one by one. The image and appearance thresholds are raised to
+reject LOOK_ALIKE_QUANTILE of what look-alike places score (`look_alike_scores`).
 
 A map that cannot calibrate a meaningful verdict (fewer than MIN_VERDICT_NODES nodes,
 localization vectors of fewer than MIN_VERDICT_DIM dimensions, fewer than MIN_HELD_OUT_RUNS
@@ -76,6 +78,9 @@ MIN_VERDICT_DIM = 16
 MIN_HELD_OUT_RUNS = 4
 """Fewer held-out runs (or leave-one-out bundles): the bundle verdict is undetermined."""
 MIN_HELD_OUT_FRAMES = 10
+APPEARANCE_MARGIN = 0.85
+"""A bundle's frames must match at least this share of the HELD_OUT_QUANTILE of the held-out
+runs' median top cosines."""
 LOOK_ALIKE_QUANTILE = 0.95
 """Thresholds are raised to reject this share of what look-alike places score."""
 LOOK_ALIKE_RADIUS_COARSE = 2.0
@@ -94,7 +99,9 @@ LOO_RULE = (f"leave-one-out re-localization of map nodes: simple = quantile {SIM
             f"supports of {BUNDLE_NODES}-node bundles, and the frames' median top cosine >= simple")
 HELD_OUT_RULE = (f"held-out frames of the build: simple = {SIMPLE_MARGIN} x quantile {HELD_OUT_QUANTILE} of "
                  f"their top cosines; bundle = {BUNDLE_MARGIN} x quantile {HELD_OUT_QUANTILE} of the "
-                 "supports of their bundles, and the frames' median top cosine >= simple")
+                 f"supports of their bundles, and the frames' median top cosine >= {APPEARANCE_MARGIN} x "
+                 f"quantile {HELD_OUT_QUANTILE} of the runs' medians; image and appearance raised to "
+                 f"reject {LOOK_ALIKE_QUANTILE:.0%} of look-alike places")
 
 
 def calibration_date() -> str:
@@ -120,6 +127,9 @@ class Thresholds:
     `leave-one-out` re-localization of the map's nodes."""
     undetermined: dict[str, str] = field(default_factory=dict)
     """Statistic -> why the map cannot calibrate it (its verdicts are `undetermined`)."""
+    appearance: float | None = None
+    """Median top cosine of a bundle's frames below which it is `unknown` (None: the simple
+    threshold is used, as for maps calibrated by leave-one-out)."""
     profile: dict[str, Any] = field(default_factory=dict)
     """The re-localization profile the thresholds were calibrated under."""
     fingerprint: str = ""
@@ -137,6 +147,7 @@ class Thresholds:
                    samples=dict(data.get("samples", {})), rule=str(data.get("rule", "")),
                    source=str(data.get("source", "leave-one-out")),
                    undetermined={str(k): str(v) for k, v in dict(data.get("undetermined", {})).items()},
+                   appearance=data.get("appearance"),
                    profile=dict(data.get("profile", {})), fingerprint=str(data.get("fingerprint", "")),
                    nodes=int(data.get("nodes", 0)), calibrated=str(data.get("calibrated", "")))
 
@@ -247,10 +258,10 @@ def loo_bundle_scores(graph: EmbeddingPoseGraph, nodes: NDArray[np.int64], confi
 
 
 def held_out_scores(graph: EmbeddingPoseGraph, config: BundleConfig
-                    ) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
-    """Top cosines of the build's held-out frames and the supports of their bundles, each
-    re-localized against the map as a live query is; None when the map stores none (or they
-    do not match its localization embeddings)."""
+                    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None:
+    """Top cosines of the build's held-out frames, the supports of their bundles and each
+    bundle's median top cosine, re-localized against the map as a live query is; None when
+    the map stores none (or they do not match its localization embeddings)."""
     held = graph.extras.get(HELD_OUT_EMBEDDING)
     poses, runs = graph.extras.get(HELD_OUT_POSE), graph.extras.get(HELD_OUT_BUNDLE)
     dim = graph.embedding("localization").shape[1]
@@ -260,12 +271,13 @@ def held_out_scores(graph: EmbeddingPoseGraph, config: BundleConfig
     queries = np.asarray(held, dtype=np.float32)
     search = MapSearch(graph, index_kind="exact")
     top = np.asarray(search.index("localization").search(queries, 1).scores[:, 0], dtype=np.float64)
-    supports = []
+    supports, medians = [], []
     for run in np.unique(runs).tolist():
         rows = np.flatnonzero(runs == run)
         found = bundle_relocalize(search, queries[rows], poses[rows], config)
         supports.append(statistic_of(found.estimate))
-    return top, np.asarray(supports, dtype=np.float64)
+        medians.append(float(np.median(top[rows])))
+    return top, np.asarray(supports, dtype=np.float64), np.asarray(medians, dtype=np.float64)
 
 
 def look_alike_scores(graph: EmbeddingPoseGraph, config: BundleConfig, radius_m: float,
@@ -343,16 +355,20 @@ def calibrate(graph: EmbeddingPoseGraph, profile: RelocProfile | None = None,
                           undetermined={"simple": why, "bundle": why}, **stamp)
     held = held_out_scores(graph, config)
     undetermined: dict[str, str] = {}
+    appearance: float | None = None
     if held is not None:
-        top, supports = held
+        top, supports, medians = held
         simple = SIMPLE_MARGIN * float(np.quantile(top, HELD_OUT_QUANTILE)) if len(top) else None
         bundle = BUNDLE_MARGIN * float(np.quantile(supports, HELD_OUT_QUANTILE)) if len(supports) else None
+        if len(medians):
+            appearance = APPEARANCE_MARGIN * float(np.quantile(medians, HELD_OUT_QUANTILE))
         samples, rule, source = {"simple": len(top), "bundle": len(supports)}, HELD_OUT_RULE, "held-out"
         radius = LOOK_ALIKE_RADIUS_COARSE * environment_of_build(graph.build, graph.grid.dl).coarse_m
         alike = look_alike_scores(graph, config, radius)
         if alike is not None:
-            simple, bundle = _raise_above_look_alikes(simple, bundle, top, supports, alike, undetermined)
-            samples["look_alike_frames"], samples["look_alike_bundles"] = len(alike[0]), len(alike[1])
+            simple, appearance = _raise_above_look_alikes(simple, appearance, top, medians, alike,
+                                                          undetermined)
+            samples["look_alike_frames"], samples["look_alike_bundles"] = len(alike[0]), len(alike[2])
     else:
         nodes = _sample_nodes(len(graph), max_nodes)
         simple_scores = loo_simple_scores(graph.embedding("localization"), nodes)
@@ -371,16 +387,17 @@ def calibrate(graph: EmbeddingPoseGraph, profile: RelocProfile | None = None,
         undetermined.setdefault("bundle", undetermined["simple"])
     return Thresholds(None if "simple" in undetermined else simple,
                       None if "bundle" in undetermined else bundle, samples, rule, source,
-                      undetermined, **stamp)
+                      undetermined, appearance=appearance, **stamp)
 
 
-def _raise_above_look_alikes(simple: float | None, bundle: float | None, top: NDArray[np.float64],
-                             supports: NDArray[np.float64], alike: tuple[NDArray[np.float64], ...],
+def _raise_above_look_alikes(simple: float | None, appearance: float | None, top: NDArray[np.float64],
+                             medians: NDArray[np.float64], alike: tuple[NDArray[np.float64], ...],
                              undetermined: dict[str, str]) -> tuple[float | None, float | None]:
-    """Thresholds that also reject LOOK_ALIKE_QUANTILE of what look-alike places score; a
-    statistic whose raised threshold would reject too many of the map's own held-out queries
-    goes into `undetermined` with the figures."""
-    alike_top, alike_support, _ = alike
+    """The image and bundle-appearance thresholds raised to reject LOOK_ALIKE_QUANTILE of what
+    look-alike places score; a statistic whose raised threshold would reject too many of the
+    map's own held-out queries goes into `undetermined` with the figures."""
+    alike_top, _, alike_medians = alike
+    alike_medians = alike_medians[np.isfinite(alike_medians)]
     if simple is not None and len(alike_top):
         simple = max(simple, float(np.quantile(alike_top, LOOK_ALIKE_QUANTILE)))
         share = float(np.mean(top >= simple))
@@ -388,14 +405,14 @@ def _raise_above_look_alikes(simple: float | None, bundle: float | None, top: ND
             undetermined["simple"] = (f"its places look too much like each other: a threshold that rejects "
                                       f"{LOOK_ALIKE_QUANTILE:.0%} of look-alike views keeps only {share:.0%} "
                                       "of its own held-out frames")
-    if bundle is not None and len(alike_support):
-        bundle = max(bundle, float(np.quantile(alike_support, LOOK_ALIKE_QUANTILE)))
-        share = float(np.mean(supports >= bundle))
+    if appearance is not None and len(alike_medians):
+        appearance = max(appearance, float(np.quantile(alike_medians, LOOK_ALIKE_QUANTILE)))
+        share = float(np.mean(medians >= appearance))
         if share < SEPARATION_KNOWN_SHARE:
-            undetermined["bundle"] = (f"its bundles' votes agree as well on look-alike places: a "
-                                      f"threshold that rejects {LOOK_ALIKE_QUANTILE:.0%} of them keeps only "
-                                      f"{share:.0%} of its own held-out bundles")
-    return simple, bundle
+            undetermined["bundle"] = (f"its bundles match look-alike places as well: a threshold that "
+                                      f"rejects {LOOK_ALIKE_QUANTILE:.0%} of them keeps only {share:.0%} of "
+                                      "its own held-out bundles")
+    return simple, appearance
 
 
 def store_thresholds(graph: EmbeddingPoseGraph, thresholds: Thresholds) -> None:
@@ -471,11 +488,12 @@ def judge(thresholds: Thresholds, method: str, value: float, appearance: float |
         what = "top cosine" if kind == "simple" else "bundle support"
         return Verdict(False, float(value), threshold, method, source,
                        f"{what} {value:.3f} is below the map's threshold {threshold:.3f}")
+    looks = thresholds.appearance if thresholds.appearance is not None else thresholds.simple
     if kind == "bundle" and appearance is not None and np.isfinite(appearance) \
-            and thresholds.simple is not None and appearance < thresholds.simple:
+            and looks is not None and appearance < looks:
         return Verdict(False, float(value), threshold, method, source,
                        f"the votes agree, but the frames' median top cosine {appearance:.3f} is below the "
-                       f"map's image threshold {thresholds.simple:.3f}: a place that resembles the map")
+                       f"map's threshold {looks:.3f}: a place that resembles the map")
     return Verdict(True, float(value), threshold, method, source)
 
 
