@@ -7,7 +7,7 @@ import sys
 from typing import Any
 
 from epg.cli.args import float_in, http_url, non_negative_float, positive_float, print_json
-from epg.cli.search_args import add_search_options, hit_line, open_search, save_grid
+from epg.cli.search_args import add_search_options, check_text_argument, hit_line, open_search, save_grid
 from epg.errors import EpgError
 from epg.io.text import printable
 from epg.tasks.answers import ask_answer
@@ -32,6 +32,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_text_argument(args.sentence, "a question",
+                        "to ask with a picture, use 'epg query MAP --image PATH' or 'epg locate'")
     search = open_search(args)
     llm = {"model": args.llm_model, "timeout_s": args.llm_timeout} if args.llm_url else {}
     query = query_from_sentence(args.sentence, args.llm_url,
@@ -45,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
         print_json(ask_answer(result, args.sentence))
         return 0
     print(f'looking for "{printable(query)}"')
-    if not result.candidates:
+    if not result.candidates and result.reason is None:
         print("nothing found: the map is empty")
         return 1
     if not result.found:

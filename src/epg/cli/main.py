@@ -9,6 +9,7 @@ other exception is a bug of ours: one line `epg: internal error: ...` and exit 1
 from __future__ import annotations
 
 import argparse
+import difflib
 import importlib
 import os
 import signal
@@ -61,6 +62,41 @@ class OneLineErrorParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {printable(message)} (see '{self.prog} --help')\n")
 
 
+def command_parser(parser: argparse.ArgumentParser, args: argparse.Namespace) -> argparse.ArgumentParser:
+    """The parser of the (sub)command `args` chose: the deepest sub-command named in it."""
+    while True:
+        chosen = [action.choices[getattr(args, action.dest)] for action in parser._actions
+                  if isinstance(action, argparse._SubParsersAction)
+                  and getattr(args, action.dest, None) in action.choices]
+        if not chosen:
+            return parser
+        parser = chosen[0]
+
+
+def unrecognized_message(parser: argparse.ArgumentParser, extras: Sequence[str]) -> str:
+    """argparse's "unrecognized arguments" for `parser`, naming the closest flag of that command
+    when one looks like a mistyped flag (`--k 5` -> `-k`, `--jsn` -> `--json`): Python 3.11's
+    argparse suggests nothing."""
+    flag = next((a.split("=", 1)[0] for a in extras if a.startswith("-") and a.lstrip("-")
+                 and not a.lstrip("-")[0].isdigit()), None)
+    if flag is None:
+        return f"unrecognized arguments: {' '.join(extras)}"
+    options = [o for action in parser._actions if action.help != argparse.SUPPRESS
+               for o in action.option_strings]
+    closest = difflib.get_close_matches(flag, options, n=1, cutoff=0.6)
+    return f"unrecognized flag {flag}" + (f" (did you mean {closest[0]}?)" if closest else "")
+
+
+def parse_command_line(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """The parsed command line; usage mistakes exit with 2 after one line on stderr."""
+    parser = make_parser()
+    args, extras = parser.parse_known_args(argv)
+    if extras:
+        command = command_parser(parser, args)
+        command.error(unrecognized_message(command, extras))
+    return args
+
+
 def make_parser() -> argparse.ArgumentParser:
     parser = OneLineErrorParser(
         prog="epg", description="Embedding Pose Graphs: build, query and evaluate compact maps.")
@@ -100,7 +136,7 @@ def run_command(name: str, run: Callable[[], int | None]) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit status (0 ok, 1 internal error, 2 user error, 130 interrupted)."""
-    args = make_parser().parse_args(argv)
+    args = parse_command_line(argv)
     return run_command(f"epg {args.command}", lambda: args._run(args))
 
 

@@ -15,6 +15,7 @@ from epg.cli.args import existing_path, print_json
 from epg.cli.search_args import (
     add_frame_options,
     add_search_options,
+    check_text_argument,
     hit_line,
     map_hit_line,
     open_multi_search,
@@ -46,6 +47,8 @@ def run(args: argparse.Namespace) -> int:
     image_given = args.image is not None or args.sequence is not None
     text = None if image_given else (str(maps.pop()) if len(maps) > 1 else None)
     args.text, args.map, args.maps = text, maps[0], maps
+    if text is not None:
+        check_text_argument(text)
     if len(maps) > 1:
         if (text is None) == (args.image is None):
             raise EpgError("give either a TEXT query or --image PATH")
@@ -72,10 +75,13 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print_json(text_query_answer(answer))
         return 0
+    if answer.reason is not None:
+        print(printable(answer.not_found_message()))
+        return 0
     if answer.found:
-        print(f'"{args.text}": {len(answer.hits)} results')
+        print(f'"{printable(args.text)}": {len(answer.hits)} results')
     else:
-        print(answer.not_found_message() + "; the closest results:")
+        print(printable(answer.not_found_message()) + "; the closest results:")
     for rank, hit in enumerate(answer.hits, 1):
         print(hit_line(rank, hit))
     return 0
@@ -86,6 +92,14 @@ def run_several(args: argparse.Namespace, maps: list[Path]) -> int:
     if args.save_grid:
         raise EpgError("--save-grid takes one map")
     search = open_multi_search(args, maps)
+    reason = None if args.image is not None else search.unreadable(args.text)
+    if reason is not None:
+        if args.json:
+            print_json({"query": args.text, "kind": "text", "modality": "semantic",
+                        "maps": list(search.searches), "results": [], "found": False, "reason": reason})
+        else:
+            print(printable(f'I cannot look for "{args.text}": {reason}'))
+        return 0
     if args.image is not None:
         hits = search.image(read_rgb(args.image), args.k, args.modality)
         query, modality = str(args.image), args.modality

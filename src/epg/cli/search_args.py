@@ -16,7 +16,7 @@ from epg.data.frame import Frame, read_rgb
 from epg.errors import EpgError
 from epg.graph.storage import load_map
 from epg.io.atomic import check_output
-from epg.io.images import IMAGE_SUFFIXES, PLOT_SUFFIXES
+from epg.io.images import IMAGE_SUFFIXES, PLOT_SUFFIXES, READABLE_IMAGE_SUFFIXES
 from epg.io.text import printable
 from epg.tasks.index import DEFAULT_NPROBE, INDEX_KINDS
 from epg.tasks.query import MapHit, MapSearch, MultiMapSearch, QueryHit
@@ -49,6 +49,32 @@ def check_search_outputs(args: argparse.Namespace, plot: Path | None = None) -> 
         check_output(args.save_grid, inputs, IMAGE_SUFFIXES, "contact sheet")
     if plot:
         check_output(plot, inputs, PLOT_SUFFIXES, "plot")
+
+
+def check_text_argument(text: str, what: str = "a text query",
+                        instead: str = "for an image query, pass it as --image PATH") -> None:
+    """Refuse words that name a file: `epg query MAP frame.jpg` would search the words
+    "frame.jpg". A one-word name ending like an image or a map (.jpg, .png, .epg...), or an
+    existing file named with a folder (`photos/IMG_01`), is a one-line error saying what to
+    type instead; a bare word that happens to be a file here ("sink") is still words."""
+    if any(c.isspace() for c in text):
+        return
+    path = Path(text)
+    suffix = path.suffix.lower()
+    try:
+        exists = path.is_file()
+    except (OSError, ValueError):  # a name too long for a path, or with a NUL
+        exists = False
+    if suffix == ".epg":
+        state = "is a map file" if exists else "names a map file that does not exist"
+        raise EpgError(f"'{printable(text)}' {state}, not {what}; the words to look for come after "
+                       "the maps")
+    if exists and (suffix in READABLE_IMAGE_SUFFIXES or len(path.parts) > 1):
+        kind = "an image file" if suffix in READABLE_IMAGE_SUFFIXES else "a file"
+        raise EpgError(f"'{printable(text)}' is {kind}, not {what}; {instead}")
+    if suffix in READABLE_IMAGE_SUFFIXES:
+        raise EpgError(f"'{printable(text)}' looks like an image file name, not {what}, and there is "
+                       f"no such file; {instead}")
 
 
 def open_search(args: argparse.Namespace) -> MapSearch:

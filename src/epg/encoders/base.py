@@ -81,6 +81,10 @@ class Encoder(ABC):
     relevance_recipe: ClassVar[RelevanceRecipe] = RelevanceRecipe()
     """How text-query cosines become a relevance with a "not found" threshold (semantic
     encoders set their measured one)."""
+    reads_english_only: ClassVar[bool] = True
+    """Its text tower reads English only (CLIP, ConSE): a text in another language is "not
+    found" without a search (`epg.tasks.extract.unreadable_reason`); a multilingual plugin
+    sets False."""
 
     @property
     @abstractmethod

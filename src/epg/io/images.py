@@ -22,6 +22,9 @@ from epg.errors import EpgError
 from epg.io.atomic import OutputError, atomic_output, check_output
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+READABLE_IMAGE_SUFFIXES = (*IMAGE_SUFFIXES, ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm", ".pnm",
+                           ".jp2", ".exr", ".hdr", ".pfm")
+"""What OpenCV decodes: a name ending in one of these names an image."""
 PLOT_SUFFIXES = (".png", ".pdf", ".svg")
 """What matplotlib plots may be saved as."""
 

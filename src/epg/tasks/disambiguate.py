@@ -81,17 +81,23 @@ class Disambiguation:
     found: bool = True
     best_relevance: float = 1.0
     threshold: float = 0.5
+    reason: str | None = None
+    """Why nothing was searched: the encoder cannot read the query (`MapSearch.unreadable`)."""
 
     @property
     def ambiguous(self) -> bool:
         return len(self.groups) > 1
 
     def to_json(self) -> dict[str, Any]:
+        """`reason` only when nothing was searched."""
+        reason = {} if self.reason is None else {"reason": self.reason}
         return {"query": self.query, "found": self.found, "best_relevance": round(self.best_relevance, 4),
                 "threshold": self.threshold, "ambiguous": self.ambiguous,
-                "overlap": self.overlap_method, "groups": [g.to_json() for g in self.groups]}
+                "overlap": self.overlap_method, "groups": [g.to_json() for g in self.groups]} | reason
 
     def not_found_message(self) -> str:
+        if self.reason is not None:
+            return f'I cannot look for "{self.query}": {self.reason}'
         return (f"I did not find {_with_article(self.query)} in this map (best relevance "
                 f"{self.best_relevance:.2f}, below the threshold {self.threshold:.2f})")
 
@@ -143,8 +149,12 @@ def relevant_hits(search: MapSearch, text: str, k: int, margin: float) -> list[Q
 
 def disambiguate(search: MapSearch, text: str, k: int = 10, margin: float = 0.7,
                  overlap_threshold: float = 0.1, max_range: float | None = None) -> Disambiguation:
-    """Group the relevant results of a text query by what their views see."""
+    """Group the relevant results of a text query by what their views see; a text the
+    encoder cannot read is not found, with the reason, and not searched."""
     graph = search.graph
+    reason = search.unreadable(text)
+    if reason is not None:
+        return Disambiguation(text, [], "none", [], False, 0.0, search.relevance_recipe.threshold, reason)
     hits = relevant_hits(search, text, k, margin)
     threshold = search.relevance_recipe.threshold if hits else 0.5
     best = max((h.relevance or 0.0 for h in hits), default=0.0)

@@ -14,6 +14,7 @@ import re
 import socket
 import threading
 import time
+import unicodedata
 import urllib.parse
 from collections.abc import Callable
 from typing import Any
@@ -27,45 +28,170 @@ LLM_SYSTEM_PROMPT = (
     "or notion the user wants to find, as a short noun phrase without articles or possessives. "
     "Answer with that phrase only, no punctuation, no explanation.")
 
-_LEADS = [
-    r"(?:can|could|would) you (?:please )?(?:tell me |show me )?",
-    r"please ",
-    r"(?:hey|ok|okay) (?:robot)?,? ",
-    r"i(?: am|'m) (?:looking|searching) for ",
-    r"i (?:need|want) to find ",
-    r"i (?:need|want) ",
-    r"where (?:is|are|was|were|'s) ",
-    r"where(?:'s| is) ",
-    r"where (?:can|could|do|did|would|should) (?:i|we|you) (?:find|get|see|put|leave|sit|go for) ",
-    r"where (?:did|have) (?:i|we) (?:leave|left|put|see|seen) ",
-    r"is there (?:any )?",
-    r"are there (?:any )?",
-    r"do (?:we|you|i) have ",
-    r"(?:find|locate|show|search for|look for|get) (?:me )?",
-    r"(?:take|bring|lead|guide|navigate) (?:me |us )?(?:to|towards) ",
-    r"(?:go|drive|walk|move|head) (?:to|towards) ",
-]
-_ARTICLES = r"(?:the|a|an|my|our|your|some|any|this|that|these|those|his|her|their)\s+"
-_TRAILERS = r"(?:\s+(?:please|for me|in (?:the|this) (?:house|room|map|place)|around here|here|now))+$"
+_FIND_VERBS = re.compile(r"^(?:find|get|see|buy|grab|borrow|fetch|locate|obtain|pick up|look for|"
+                         r"search for|spot) (?P<x>.+)$")
+"""Verbs of "where can I VERB X" / "I need to VERB X" that look for X itself; any other verb
+names an activity, and the searched phrase is a place for it ("where can I sit" -> "place to sit")."""
+
+NEEDS = {"hungry": "food", "starving": "food", "thirsty": "drink", "tired": "bed", "sleepy": "bed"}
+"""What a user who states a need ("I'm hungry") is looking for."""
+
+_CONTRACTIONS = [(r"\bwhere's\b", "where is"), (r"\bwhere're\b", "where are"), (r"\bi'm\b", "i am"),
+                 (r"\bwe're\b", "we are"), (r"\bwhat's\b", "what is"), (r"\bthere's\b", "there is"),
+                 (r"\bi'd\b", "i would"), (r"\bwe'd\b", "we would"), (r"\blet's\b", "let us")]
+_POLITE = re.compile(r"^(?:(?:hey|hi|hello|ok|okay|excuse me|robot)(?: robot)?,? |please,? |let us |"
+                     r"(?:can|could|would|will) you (?:please )?)(?P<x>.+)$")
+_TRAILERS = re.compile(r"(?:,?\s+(?:please|for me|if you can|in (?:the|this|our|my) (?:house|home|"
+                       r"flat|apartment|building|room|map|place)|around here|near here|nearby|here|"
+                       r"anywhere|right now|now))+$")
+_ARTICLES = re.compile(r"^(?:(?:the|a|an|my|our|your|some|any|this|that|these|those|his|her|their|"
+                       r"nearest|closest)\s+)+")
+_WORD_ARTICLES = re.compile(r"\b(?:the|a|an|my|our|your|his|her|their|some)\s+")
+_STATE = re.compile(r"(?:\s+(?:is|are|was|were))?(?:\s+(?:usually|normally))?"
+                    r"(?:\s+(?:kept|stored|located))?$")
+_WHO = r"(?:i|we|one|you|people)"
+_PLACE = r"(?:somewhere|anywhere|someplace|some place|any place|a place|a spot|place|spot)"
+
+
+def _same(x: str) -> str:
+    return x
+
+
+def _activity(x: str) -> str:
+    """"wash my hands" -> "wash hands", "sit down" -> "sit": what a place is for."""
+    x = re.sub(r"\s+for a (?:bit|while|moment|minute)$", "", x)
+    x = _WORD_ARTICLES.sub("", x)
+    return re.sub(r"^sit down\b", "sit", x)
+
+
+def _place_for(x: str) -> str:
+    """"where can I VERB ...": the object of a finding verb, else a place for the activity."""
+    found = _FIND_VERBS.match(x)
+    return found["x"] if found else "place to " + _activity(x)
+
+
+_RULES: list[tuple[re.Pattern[str], Callable[[str], str]]] = [(re.compile(p), f) for p, f in [
+    (r"^(?:tell|show) (?:me |us )?where (?P<x>.+)$", _same),
+    (r"^do you know where (?P<x>.+)$", _same),
+    (rf"^where (?:do|does) {_WHO} (?:keep|store|hang) (?P<x>.+)$", _same),
+    (rf"^where (?:did|have|had) {_WHO} (?:last )?(?:leave|left|put|see|seen|drop|dropped) (?P<x>.+)$",
+     _same),
+    (r"^(?:i|we) (?:left|put|dropped|saw) (?P<x>.+)$", _same),
+    (rf"^where (?:can|could|do|would|should|might|may|shall) {_WHO} (?P<x>.+)$", _place_for),
+    (r"^(?:can|could|may) (?:i|we) (?P<x>.+?)(?: somewhere)?$", _place_for),
+    (r"^where (?:is|are|was|were) (?P<x>.+)$", _same),
+    (r"^(?:is|are) there (?P<x>.+)$", _same),
+    (r"^(?:how (?:do|can|could|would|should) (?:i|we) (?:get|go|reach)(?: to)?|"
+     r"what is the (?:way|route|path) to|which way (?:is|to)) (?P<x>.+)$", _same),
+    (r"^(?:in )?which room (?:has|holds|contains|is|are) (?P<x>.+?)(?: in)?$", _same),
+    (r"^have you (?:seen|found|spotted) (?P<x>.+)$", _same),
+    (r"^(?:do|did) (?:we|you|i) (?:have|own|keep) (?P<x>.+)$", _same),
+    (r"^(?:i|we) (?:am|are) (?:looking|searching) for (?P<x>.+)$", _same),
+    (r"^(?:i|we) (?:need|want|would like|would love) to (?P<x>.+)$", _place_for),
+    (r"^(?:i|we) (?:need|want|would like) (?P<x>.+)$", _same),
+    (r"^(?:take|bring|lead|guide|drive|walk|navigate|get|show) (?:me |us )?(?:the way )?"
+     r"(?:to|towards|into|over to|back to) (?P<x>.+)$", _same),
+    (rf"^(?:take|bring|lead|guide|drive) (?:me|us) (?P<x>{_PLACE} .+)$", _same),
+    (r"^(?:go|drive|walk|move|head|navigate|return) (?:to|towards|into|over to|back to) (?P<x>.+)$",
+     _same),
+    (r"^(?:find|locate|show|search for|look for|get|fetch|bring|point me to) (?:me |us )?(?P<x>.+)$",
+     _same),
+    (rf"^{_PLACE}(?: where)? (?:i|we) (?:can|could|might) (?P<x>.+)$", lambda x: "place to " + _activity(x)),
+    (rf"^{_PLACE} to (?P<x>.+)$", lambda x: "place to " + _activity(x)),
+    (r"^(?:somewhere|someplace|anywhere) (?P<x>[a-z]+)$", lambda x: x + " place"),
+]]
+MAX_REWRITES = 6
+"""Rules applied one after the other at most ("could you tell me where I left my keys")."""
 
 
 def extract_query(sentence: str) -> str:
-    """The searched phrase of `sentence`, by rules; the sentence itself when no rule applies."""
-    text = " ".join(sentence.strip().split())
-    text = re.sub(r"[?!.,;:]+$", "", text).strip()
-    lowered = text.lower()
-    changed = True
-    while changed:
-        changed = False
-        for lead in _LEADS:
-            match = re.match(lead, lowered)
-            if match and match.end() < len(lowered):
-                lowered = lowered[match.end():]
-                changed = True
-    lowered = re.sub(_TRAILERS, "", lowered)
-    lowered = re.sub(r"^" + _ARTICLES, "", lowered)
-    lowered = re.sub(r"\s+(?:is|are) (?:located|kept)$", "", lowered)
-    return lowered.strip(" ?!.,;:'\"") or sentence.strip()
+    """The searched phrase of `sentence`, by rules; the sentence itself when no rule applies.
+
+    Questions become the thing they ask for ("Where did I leave my phone?" -> "phone"); an
+    activity becomes a place for it, in the user's words, which the semantic encoder matches
+    against whatever offers it ("Where can I sit down?" -> "place to sit": a chair, a sofa or a
+    bench); a stated need becomes what meets it (`NEEDS`: "I'm hungry" -> "food"). The
+    phrasings covered are listed in tests/test_extract.py."""
+    text = " ".join(sentence.replace("\u2019", "'").lower().split())
+    text = text.strip(" ?!.,;:'\"\u00bf\u00a1\uff1f\u3002")
+    for pattern, full in _CONTRACTIONS:
+        text = re.sub(pattern, full, text)
+    need = re.fullmatch(r"(?:i|we) (?:am|are|feel|get|getting)(?: (?:so|very|really|a bit|"
+                        r"quite|feeling|getting))* (?P<x>[a-z]+)", text)
+    if need and need["x"] in NEEDS:
+        return NEEDS[need["x"]]
+    for _ in range(MAX_REWRITES):
+        text = _TRAILERS.sub("", text)
+        rule = _POLITE.match(text)
+        if rule is None:
+            rule, rewrite = next(((m, f) for p, f in _RULES if (m := p.match(text))), (None, _same))
+        else:
+            rewrite = _same
+        if rule is None:
+            break
+        text = rewrite(rule["x"].strip())
+    text = _STATE.sub("", _TRAILERS.sub("", text))
+    text = _ARTICLES.sub("", text)
+    if text.startswith("place to "):
+        text = "place to " + _activity(text[len("place to "):])
+    return text.strip(" ?!.,;:'\"") or sentence.strip()
+
+
+ENGLISH_ONLY = "the semantic encoder reads English only"
+
+FOREIGN_WORDS = {
+    "German": "wo ist der das und ich nicht mein meine meinen meinem bitte gibt ein eine einen wie "
+              "wir sind zum zur auf mit habe hast wohin welche welcher welches finde kann mir mich "
+              "dem es",
+    "French": "où est le les je mon ma mes une des sont suis trouve trouver puis peux avez vous nous "
+              "dans avec pour du au aux ce cette qui que quoi il elle plaît voudrais cherche la de et "
+              "en",
+    "Spanish": "dónde donde está esta están estan el los las una mis por qué cómo cuál puedo "
+               "encuentro encontrar busco tengo quiero necesito del con la de en es",
+    "Italian": "dov è il lo gli la sono mio mia miei trovo posso della delle dei un una sta",
+    "Portuguese": "onde está meu minha você não fica em uma um de",
+    "Dutch": "waar ik mijn het een niet ligt staat vinden zijn de",
+}
+"""Common words of questions in other languages that are not English words, or rare in English
+questions ("die", "was", "bin", "hay", "um", "im", "dove", "per", "mi" and "van" are left out)."""
+_FOREIGN_SETS = {language: frozenset(listed.split()) for language, listed in FOREIGN_WORDS.items()}
+_FOREIGN = frozenset().union(*_FOREIGN_SETS.values())
+ENGLISH_WORDS = ("where what which how is are was were the a an my our your i me we you can could "
+                 "would should do does did have has there to of in on at for with and or it this that "
+                 "these those some any find show take go get need want please here")
+"""English function words: the weight against a foreign word in an English question."""
+_ENGLISH = frozenset(ENGLISH_WORDS.split())
+_NON_LATIN_NAMES = {"CJK": "Chinese or Japanese", "HIRAGANA": "Japanese", "KATAKANA": "Japanese",
+                    "HANGUL": "Korean"}
+
+
+def _script(letter: str) -> str:
+    """The script of a letter as Unicode names it ("LATIN", "CYRILLIC", "CJK", ...)."""
+    return unicodedata.name(letter, "UNKNOWN").split()[0]
+
+
+def unreadable_reason(text: str) -> str | None:
+    """Why the semantic encoder cannot read `text`, in one line, or None when it can.
+
+    The shipped semantic encoders (CLIP, ConSE) read English only. `text` is not English when
+    a word is written without a Latin letter (Cyrillic, Chinese, Arabic...), or when words
+    common in German, French, Spanish, Italian, Portuguese or Dutch questions (`FOREIGN_WORDS`,
+    and "¿", "¡") outnumber English function words and are at least two or half of the words.
+    A single foreign noun ("Küche") cannot be told from English and is searched."""
+    words = re.findall(r"[^\W\d_]+", text.lower())
+    for word in words:
+        scripts = {_script(c) for c in word}
+        if "LATIN" not in scripts:
+            name = next(iter(sorted(scripts)))
+            script = _NON_LATIN_NAMES.get(name, name.capitalize())
+            return f"it is written in {script} letters and {ENGLISH_ONLY}"
+    foreign = [w for w in words if w in _FOREIGN] + [c for c in text if c in "\u00bf\u00a1"]
+    english = sum(w in _ENGLISH for w in words)
+    if foreign and len(foreign) > english and (len(foreign) >= 2 or 2 * len(foreign) >= len(words)):
+        named = ", ".join(f'"{w}"' for w in dict.fromkeys(foreign))
+        language = max(_FOREIGN_SETS, key=lambda name: sum(w in _FOREIGN_SETS[name] for w in foreign))
+        return f"it looks {language}, not English ({named}), and {ENGLISH_ONLY}"
+    return None
 
 
 MAX_REPLY_BYTES = 1 << 20

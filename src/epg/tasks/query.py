@@ -21,6 +21,7 @@ from epg.errors import EncoderError, MapFileError
 from epg.geometry.poses import pose_yaw_pitch
 from epg.graph.epg import STORED_INDEX_PREFIX, EmbeddingPoseGraph
 from epg.graph.storage import load_map
+from epg.tasks.extract import unreadable_reason
 from epg.tasks.index import DEFAULT_NPROBE, EmbeddingIndex, IndexKind, PQIndex, SearchIndex
 
 TEXT_CACHE = 256
@@ -60,16 +61,22 @@ class TextAnswer:
     found: bool
     best_relevance: float
     recipe: RelevanceRecipe
+    reason: str | None = None
+    """Why nothing was searched: the encoder cannot read the text (`MapSearch.unreadable`)."""
 
     def found_json(self) -> dict[str, Any]:
-        """What `epg query --json` adds to a text query's answer (`tasks.answers.query_answer`)."""
+        """What `epg query --json` adds to a text query's answer (`tasks.answers.query_answer`);
+        `reason` only when nothing was searched."""
+        reason = {} if self.reason is None else {"reason": self.reason}
         return {"found": self.found, "best_relevance": round(self.best_relevance, 4),
-                "threshold": self.recipe.threshold}
+                "threshold": self.recipe.threshold} | reason
 
     def to_json(self) -> dict[str, Any]:
         return {"query": self.query, **self.found_json(), "results": [h.to_json() for h in self.hits]}
 
     def not_found_message(self) -> str:
+        if self.reason is not None:
+            return f'I cannot look for "{self.query}": {self.reason}'
         return (f'I did not find "{self.query}" in this map (best relevance '
                 f"{self.best_relevance:.2f}, below the encoder's threshold {self.recipe.threshold:.2f})")
 
@@ -181,8 +188,17 @@ class MapSearch:
         emb = np.asarray(self.graph.embedding("semantic")[node_ids], dtype=np.float32)
         return recipe.relevance(np.clip(np.asarray(scores, np.float64), -1, 1), emb @ self._canonical.T)
 
+    def unreadable(self, text: str) -> str | None:
+        """Why the map's semantic encoder cannot read `text` (one line: not English), or None."""
+        english_only = self.encoder("semantic").reads_english_only
+        return unreadable_reason(text) if english_only else None
+
     def answer(self, text: str, k: int = 5) -> TextAnswer:
-        """`text`'s top-k hits and whether the map holds it at all (`found`)."""
+        """`text`'s top-k hits and whether the map holds it at all (`found`); a text the
+        encoder cannot read is not found, with the reason, and not searched."""
+        reason = self.unreadable(text)
+        if reason is not None:
+            return TextAnswer(text, [], False, 0.0, self.relevance_recipe, reason)
         hits = self.text(text, k)
         best = max((h.relevance or 0.0 for h in hits), default=0.0)
         recipe = self.relevance_recipe
@@ -278,6 +294,11 @@ class MultiMapSearch:
                     merged.append([])
                 merged[q] += [(-h.score, order, rank, MapHit(name, h)) for rank, h in enumerate(hits)]
         return [[entry[3] for entry in sorted(rows, key=lambda e: e[:3])[:k]] for rows in merged]
+
+    def unreadable(self, text: str) -> str | None:
+        """Why the maps' semantic encoder cannot read `text` (`MapSearch.unreadable`), or None."""
+        self._check_encoders("semantic")
+        return next(iter(self.searches.values())).unreadable(text)
 
     def text(self, text: str, k: int = 5) -> list[MapHit]:
         """The k best nodes over all maps for `text` (semantic embeddings)."""
