@@ -21,7 +21,7 @@ from epg.graph.edges import build_edges
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.storage import load_map, save_map
 from epg.tasks.disambiguate import disambiguate, frustum_overlaps, group_hits
-from epg.tasks.extract import extract_query, extract_query_llm, query_from_sentence
+from epg.tasks.extract import extract_query_llm, query_from_sentence
 from epg.tasks.index import EmbeddingIndex
 from epg.tasks.navigate import adjacency, components, navigate, nearest_node, shortest_route
 from epg.tasks.query import MapSearch
@@ -120,17 +120,7 @@ class TestIndex:
 
 
 class TestExtraction:
-    @pytest.mark.parametrize("sentence,expected", [
-        ("Where is my red backpack?", "red backpack"),
-        ("Find a remote control.", "remote control"),
-        ("Is there a trip hazard?", "trip hazard"),
-        ("Where can I find a place to relax?", "place to relax"),
-        ("Take me to the kitchen sink, please", "kitchen sink"),
-        ("Could you show me the cat picture?", "cat picture"),
-        ("sofa", "sofa"),
-    ])
-    def test_rules(self, sentence: str, expected: str) -> None:
-        assert extract_query(sentence) == expected
+    """The rule-based phrasings are in test_extract.py."""
 
     def test_llm_endpoint_speaks_chat_completions(self) -> None:
         seen = {}
