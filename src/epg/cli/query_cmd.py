@@ -27,6 +27,7 @@ from epg.data.frame import read_rgb
 from epg.errors import EpgError
 from epg.io.text import printable
 from epg.tasks.answers import query_answer, text_query_answer
+from epg.tasks.extract import unreadable_message
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -98,7 +99,7 @@ def run_several(args: argparse.Namespace, maps: list[Path]) -> int:
             print_json({"query": args.text, "kind": "text", "modality": "semantic",
                         "maps": list(search.searches), "results": [], "found": False, "reason": reason})
         else:
-            print(printable(f'I cannot look for "{args.text}": {reason}'))
+            print(printable(unreadable_message(args.text, reason)))
         return 0
     if args.image is not None:
         hits = search.image(read_rgb(args.image), args.k, args.modality)

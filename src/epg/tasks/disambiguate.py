@@ -32,6 +32,7 @@ from epg.geometry.visibility import (
 )
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.scene import SCENE_POINTS_KEY, SCENE_VOXEL_KEY
+from epg.tasks.extract import unreadable_message
 from epg.tasks.query import MapSearch, QueryHit
 
 OverlapFn = Callable[[EmbeddingPoseGraph, NDArray[np.int64]], NDArray[np.float64]]
@@ -97,7 +98,7 @@ class Disambiguation:
 
     def not_found_message(self) -> str:
         if self.reason is not None:
-            return f'I cannot look for "{self.query}": {self.reason}'
+            return unreadable_message(self.query, self.reason)
         return (f"I did not find {_with_article(self.query)} in this map (best relevance "
                 f"{self.best_relevance:.2f}, below the threshold {self.threshold:.2f})")
 

@@ -31,10 +31,17 @@ LLM_SYSTEM_PROMPT = (
 _FIND_VERBS = re.compile(r"^(?:find|get|see|buy|grab|borrow|fetch|locate|obtain|pick up|look for|"
                          r"search for|spot) (?P<x>.+)$")
 """Verbs of "where can I VERB X" / "I need to VERB X" that look for X itself; any other verb
-names an activity, and the searched phrase is a place for it ("where can I sit" -> "place to sit")."""
+names an activity, and the searched phrase is a place for it ("where can I read" -> "place to read")."""
 
 NEEDS = {"hungry": "food", "starving": "food", "thirsty": "drink", "tired": "bed", "sleepy": "bed"}
 """What a user who states a need ("I'm hungry") is looking for."""
+
+ACTIVITY_OBJECTS = {"sit": "chair", "sleep": "bed", "lie down": "bed"}
+"""Activities with one usual object, searched as that object: ConSE, the offline semantic
+encoder, knows objects (ImageNet classes), not places. On RedKitchen (36 nodes, every one of
+the top 6 views for either phrase shows a chair) "chair" is found (relevance 0.50, threshold
+0.50) and "place to sit" is not (0.35); the activity's own words stay for the rest ("place to
+wash hands" 0.31 against "sink" 0.15, "place to cook" 0.44 against "stove" 0.27)."""
 
 _CONTRACTIONS = [(r"\bwhere's\b", "where is"), (r"\bwhere're\b", "where are"), (r"\bi'm\b", "i am"),
                  (r"\bwe're\b", "we are"), (r"\bwhat's\b", "what is"), (r"\bthere's\b", "there is"),
@@ -64,10 +71,16 @@ def _activity(x: str) -> str:
     return re.sub(r"^sit down\b", "sit", x)
 
 
+def _place(x: str) -> str:
+    """What to search for a place to do `x`: its usual object, else "place to ACTIVITY"."""
+    activity = _activity(x)
+    return ACTIVITY_OBJECTS.get(activity, "place to " + activity)
+
+
 def _place_for(x: str) -> str:
     """"where can I VERB ...": the object of a finding verb, else a place for the activity."""
     found = _FIND_VERBS.match(x)
-    return found["x"] if found else "place to " + _activity(x)
+    return found["x"] if found else _place(x)
 
 
 _RULES: list[tuple[re.Pattern[str], Callable[[str], str]]] = [(re.compile(p), f) for p, f in [
@@ -96,8 +109,8 @@ _RULES: list[tuple[re.Pattern[str], Callable[[str], str]]] = [(re.compile(p), f)
      _same),
     (r"^(?:find|locate|show|search for|look for|get|fetch|bring|point me to) (?:me |us )?(?P<x>.+)$",
      _same),
-    (rf"^{_PLACE}(?: where)? (?:i|we) (?:can|could|might) (?P<x>.+)$", lambda x: "place to " + _activity(x)),
-    (rf"^{_PLACE} to (?P<x>.+)$", lambda x: "place to " + _activity(x)),
+    (rf"^{_PLACE}(?: where)? (?:i|we) (?:can|could|might) (?P<x>.+)$", _place),
+    (rf"^{_PLACE} to (?P<x>.+)$", _place),
     (r"^(?:somewhere|someplace|anywhere) (?P<x>[a-z]+)$", lambda x: x + " place"),
 ]]
 MAX_REWRITES = 6
@@ -108,9 +121,9 @@ def extract_query(sentence: str) -> str:
     """The searched phrase of `sentence`, by rules; the sentence itself when no rule applies.
 
     Questions become the thing they ask for ("Where did I leave my phone?" -> "phone"); an
-    activity becomes a place for it, in the user's words, which the semantic encoder matches
-    against whatever offers it ("Where can I sit down?" -> "place to sit": a chair, a sofa or a
-    bench); a stated need becomes what meets it (`NEEDS`: "I'm hungry" -> "food"). The
+    activity becomes its usual object (`ACTIVITY_OBJECTS`: "Where can I sit down?" -> "chair"),
+    else a place for it in the user's words ("Where can I wash my hands?" -> "place to wash
+    hands"); a stated need becomes what meets it (`NEEDS`: "I'm hungry" -> "food"). The
     phrasings covered are listed in tests/test_extract.py."""
     text = " ".join(sentence.replace("\u2019", "'").lower().split())
     text = text.strip(" ?!.,;:'\"\u00bf\u00a1\uff1f\u3002")
@@ -133,7 +146,7 @@ def extract_query(sentence: str) -> str:
     text = _STATE.sub("", _TRAILERS.sub("", text))
     text = _ARTICLES.sub("", text)
     if text.startswith("place to "):
-        text = "place to " + _activity(text[len("place to "):])
+        text = _place(text[len("place to "):])
     return text.strip(" ?!.,;:'\"") or sentence.strip()
 
 
@@ -192,6 +205,11 @@ def unreadable_reason(text: str) -> str | None:
         language = max(_FOREIGN_SETS, key=lambda name: sum(w in _FOREIGN_SETS[name] for w in foreign))
         return f"it looks {language}, not English ({named}), and {ENGLISH_ONLY}"
     return None
+
+
+def unreadable_message(query: str, reason: str) -> str:
+    """The "not found" line of a text the encoder cannot read (`unreadable_reason`)."""
+    return f'I cannot look for "{query}": {reason}'
 
 
 MAX_REPLY_BYTES = 1 << 20

@@ -21,7 +21,7 @@ from epg.errors import EncoderError, MapFileError
 from epg.geometry.poses import pose_yaw_pitch
 from epg.graph.epg import STORED_INDEX_PREFIX, EmbeddingPoseGraph
 from epg.graph.storage import load_map
-from epg.tasks.extract import unreadable_reason
+from epg.tasks.extract import unreadable_message, unreadable_reason
 from epg.tasks.index import DEFAULT_NPROBE, EmbeddingIndex, IndexKind, PQIndex, SearchIndex
 
 TEXT_CACHE = 256
@@ -76,7 +76,7 @@ class TextAnswer:
 
     def not_found_message(self) -> str:
         if self.reason is not None:
-            return f'I cannot look for "{self.query}": {self.reason}'
+            return unreadable_message(self.query, self.reason)
         return (f'I did not find "{self.query}" in this map (best relevance '
                 f"{self.best_relevance:.2f}, below the encoder's threshold {self.recipe.threshold:.2f})")
 
