@@ -184,17 +184,18 @@ def run_demo(out_dir: str | Path = "epg-demo", progress: bool = True,
     picked = answer.groups[0].representative
     with _timed(timings, "navigation", say):
         nav = navigate_to(search, picked, start, query=question)
-        plot = plot_topdown(graph, out / "route.png", nav.route.nodes, nav.goal.node, start,
+        goal = picked
+        plot = plot_topdown(graph, out / "route.png", nav.route.nodes, goal.node, start,
                             title=f"route to the {question} the user picked")
     report.heading("5. Navigation: the user picks [1], the robot goes there from walk 2's start")
     report.paragraph(
-        f"Goal: node {nav.goal.node}, a pose walk 1 really visited "
-        f"({_share(labels, walk1, nav.goal, ASK[1])}). "
+        f"Goal: node {goal.node}, a pose walk 1 really visited "
+        f"({_share(labels, walk1, goal, ASK[1])}). "
         + (f"Route: {len(nav.waypoints)} waypoints along the graph, {nav.length_m:.1f} m "
            f"({nav.start_leg_m:.1f} m from the start to the graph)."
            if nav.route.reachable else "Unreachable from the start."))
     report.figures([(file_data_uri(plot, "image/png"), "top-down: nodes, edges, route, goal")], wide=True)
-    report.figures([(_thumb(search, nav.goal), f"goal node {nav.goal.node}")])
+    report.figures([(_thumb(search, goal), f"goal node {goal.node}")])
     facts["navigation"] = {"reachable": nav.route.reachable, "waypoints": len(nav.waypoints),
                            "length_m": nav.length_m, "start_leg_m": nav.start_leg_m}
 

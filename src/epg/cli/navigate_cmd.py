@@ -46,26 +46,29 @@ def run(args: argparse.Namespace) -> int:
     query = extract_query(args.text)
     start, yaw = args.start[:3], (args.start[3] if len(args.start) == 4 else None)
     nav = navigate(search, query, start, yaw, k=args.k, anyway=args.anyway)
-    if not nav.found and not nav.anyway:
+    if nav.goal is None or (not nav.found and not nav.anyway):
         if args.json:
             print_json(navigate_answer(nav))
         else:
-            print(f"not found: {printable(nav.not_found_message)}; no route. The closest match:")
-            print(hit_line(1, nav.goal))
-            print("(pass --anyway to go there regardless)")
+            print(f"not found: {printable(nav.not_found_message)}; no route.")
+            if nav.goal is not None:
+                print("The closest match:")
+                print(hit_line(1, nav.goal))
+                print("(pass --anyway to go there regardless)")
         return NOT_FOUND_EXIT
+    goal = nav.goal
     if args.plot:
-        plot_topdown(search.graph, args.plot, nav.route.nodes, nav.goal.node, start,
+        plot_topdown(search.graph, args.plot, nav.route.nodes, goal.node, start,
                      title=f'route to "{query}"')
     if args.save_grid:
-        save_grid(search, [nav.goal], args.save_grid, args.data_root)
+        save_grid(search, [goal], args.save_grid, args.data_root)
     if nav.warning:
         print(f"epg navigate: warning: {nav.warning}", file=sys.stderr)
     if args.json:
         print_json(navigate_answer(nav))
         return 0 if nav.route.reachable else 1
     print(f'goal for "{printable(query)}":')
-    print(hit_line(1, nav.goal))
+    print(hit_line(1, goal))
     if not nav.route.reachable:
         count, _ = components(search.graph)
         print(f"unreachable: the goal is not connected to the node nearest the start "

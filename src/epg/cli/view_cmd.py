@@ -103,6 +103,8 @@ def run(args: argparse.Namespace) -> int:
             raise EpgError("the map has no nodes to route over")
         query = extract_query(args.route_to)
         nav = navigate(search, query, args.route_from)
+        if nav.goal is None or not nav.found:
+            raise EpgError(f"--route-to: {nav.not_found_message}")
         goal, path = nav.goal.node, nav.route.nodes
         if nav.route.reachable:
             captions.append(f'route to "{query}": node {goal}, {len(path)} nodes, {nav.route.length_m:.2f} m')

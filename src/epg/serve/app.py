@@ -263,7 +263,7 @@ def create_app(service: MapService, token: str | None = None,
 
         return await run_in_threadpool(text_query)
 
-    @api.post("/ask", response_model=AskAnswer)
+    @api.post("/ask", response_model=AskAnswer, response_model_exclude_unset=True)
     def ask(body: AskRequest) -> dict[str, Any]:
         """The phrase a question asks for and the places it is seen, grouped: `ambiguous` when the
         groups see different things (then ask the user "which one?"), as `epg ask --json`."""

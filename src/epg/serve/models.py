@@ -120,6 +120,8 @@ class QueryAnswer(BaseModel):
     """Text queries: whether the map holds what the text names (best relevance >= threshold)."""
     best_relevance: float | None = None
     threshold: float | None = None
+    reason: str | None = None
+    """Why the text was not searched (the semantic encoder reads English only)."""
     known: bool | None = None
     """Image queries (localization): the map's verdict on the best match, as `epg locate`'s."""
     verdict: str | None = None
@@ -156,6 +158,8 @@ class AskAnswer(BaseModel):
     ambiguous: bool
     overlap: str
     groups: list[Group]
+    reason: str | None = None
+    """Why the text was not searched (the semantic encoder reads English only)."""
     sentence: str
 
 
@@ -197,8 +201,10 @@ class NavigateAnswer(BaseModel):
     best_relevance: float | None = None
     threshold: float | None = None
     anyway: bool = False
-    goal: Hit
-    """The goal node, or (not found) the best match."""
+    reason: str | None = None
+    """Why the goal text was not searched (e.g. not English)."""
+    goal: Hit | None
+    """The goal node, or (not found) the best match; null when nothing was searched."""
     reachable: bool
     start: dict[str, Any] | None = None
     """position, yaw_deg, nearest_node and leg_m (the straight leg to the graph)."""

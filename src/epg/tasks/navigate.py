@@ -23,6 +23,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 
 from epg.errors import EpgError
 from epg.graph.epg import EmbeddingPoseGraph
+from epg.tasks.extract import unreadable_message
 from epg.tasks.query import MapSearch, QueryHit
 
 YAW_METRES_PER_DEG = 0.01
@@ -111,7 +112,8 @@ def shortest_route(graph: EmbeddingPoseGraph, start: int, goal: int) -> Route:
 @dataclass
 class Navigation:
     query: str
-    goal: QueryHit
+    goal: QueryHit | None
+    """The goal node (not found: the best match; None when nothing was searched, `reason`)."""
     route: Route
     waypoints: list[QueryHit]
     """The route's nodes, from the node nearest the start to the goal."""
@@ -130,6 +132,8 @@ class Navigation:
     threshold: float | None = None
     anyway: bool = False
     """Routed to the best match although the goal was not found (the caller asked)."""
+    reason: str | None = None
+    """Why the goal text was not searched at all (e.g. the encoder reads English only)."""
 
     @property
     def length_m(self) -> float:
@@ -138,6 +142,8 @@ class Navigation:
 
     @property
     def not_found_message(self) -> str:
+        if self.reason is not None:
+            return unreadable_message(self.query, self.reason)
         return (f'the map does not hold "{self.query}" (best relevance {self.best_relevance or 0.0:.2f}, '
                 f"below the encoder's threshold {self.threshold or 0.0:.2f})")
 
@@ -161,7 +167,8 @@ class Navigation:
         out: dict[str, Any] = {
             "query": self.query, "found": self.found, "best_relevance": self.best_relevance,
             "threshold": self.threshold, "anyway": self.anyway,
-            "goal": self.goal.to_json(), "reachable": self.route.reachable,
+            **({} if self.reason is None else {"reason": self.reason}),
+            "goal": None if self.goal is None else self.goal.to_json(), "reachable": self.route.reachable,
             "start": {"position": list(self.start_position), "yaw_deg": self.start_yaw_deg,
                       "nearest_node": self.route.start, "leg_m": round(self.start_leg_m, 4)},
             "start_node": self.route.start,
@@ -205,16 +212,17 @@ def navigate(search: MapSearch, text: str, start_position: ArrayLike, start_yaw_
     below the encoder's threshold) there is no route (`found` False, no waypoints), unless
     `anyway`: then the route goes to the best match, with a warning."""
     answer = search.answer(text, k)
-    if not answer.hits:
+    if not answer.hits and answer.reason is None:
         raise EpgError("the map has no nodes")
     relevance: dict[str, Any] = {"found": answer.found, "best_relevance": round(answer.best_relevance, 4),
-                                 "threshold": answer.recipe.threshold}
-    if not answer.found and not anyway:
+                                 "threshold": answer.recipe.threshold, "reason": answer.reason}
+    if not answer.found and (not anyway or not answer.hits):
         position = np.asarray(start_position, dtype=np.float64).reshape(3)
         start = nearest_node(search, position, start_yaw_deg)
         leg = float(np.linalg.norm(search.graph.positions[start] - position))
-        return Navigation(text, answer.hits[0], Route(start, answer.hits[0].node, [], float("inf")), [], None,
-                          (float(position[0]), float(position[1]), float(position[2])),
+        best = answer.hits[0] if answer.hits else None
+        return Navigation(text, best, Route(start, -1 if best is None else best.node, [], float("inf")), [],
+                          None, (float(position[0]), float(position[1]), float(position[2])),
                           None if start_yaw_deg is None else float(start_yaw_deg), leg,
                           float(search.graph.grid.dl), **relevance)
     nav = navigate_to(search, answer.hits[0], start_position, start_yaw_deg, answer.hits[1:], text)
