@@ -174,6 +174,12 @@ class TestAskAndNavigate:
         anyway = client.post("/api/navigate", json=body | {"anyway": True}).json()
         assert anyway["found"] is False and anyway["anyway"] and anyway["reachable"]
         assert anyway["waypoints"][-1]["node"] == anyway["goal"]["node"]
+        german = client.post("/api/navigate", json={"goal": "Wo ist die Katze?", "from": START}).json()
+        assert german["found"] is False and german["goal"] is None and german["waypoints"] == []
+        assert "English" in german["reason"]
+        cli = cli_json(capsys, "navigate", str(map_file), "Wo ist die Katze?",
+                       f"--from={START['x']},{START['y']},{START['z']}", "--json")
+        assert same_json(german, cli)
 
 
 class TestLocate:

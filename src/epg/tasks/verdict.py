@@ -396,23 +396,21 @@ def _raise_above_look_alikes(simple: float | None, appearance: float | None, top
     """The image and bundle-appearance thresholds raised to reject LOOK_ALIKE_QUANTILE of what
     look-alike places score; a statistic whose raised threshold would reject too many of the
     map's own held-out queries goes into `undetermined` with the figures."""
-    alike_top, _, alike_medians = alike
-    alike_medians = alike_medians[np.isfinite(alike_medians)]
-    if simple is not None and len(alike_top):
-        simple = max(simple, float(np.quantile(alike_top, LOOK_ALIKE_QUANTILE)))
-        share = float(np.mean(top >= simple))
-        if share < SEPARATION_KNOWN_SHARE:
-            undetermined["simple"] = (f"its places look too much like each other: a threshold that rejects "
-                                      f"{LOOK_ALIKE_QUANTILE:.0%} of look-alike views keeps only {share:.0%} "
-                                      "of its own held-out frames")
-    if appearance is not None and len(alike_medians):
-        appearance = max(appearance, float(np.quantile(alike_medians, LOOK_ALIKE_QUANTILE)))
-        share = float(np.mean(medians >= appearance))
-        if share < SEPARATION_KNOWN_SHARE:
-            undetermined["bundle"] = (f"its bundles match look-alike places as well: a threshold that "
-                                      f"rejects {LOOK_ALIKE_QUANTILE:.0%} of them keeps only {share:.0%} of "
-                                      "its own held-out bundles")
-    return simple, appearance
+    raised = []
+    for statistic, threshold, own, others, what in (
+            ("simple", simple, top, alike[0], "held-out frames"),
+            ("bundle", appearance, medians, alike[2], "held-out bundles")):
+        others = others[np.isfinite(others)]
+        if threshold is not None and len(others):
+            threshold = max(threshold, float(np.quantile(others, LOOK_ALIKE_QUANTILE)))
+            share = float(np.mean(own >= threshold))
+            if share < SEPARATION_KNOWN_SHARE:
+                undetermined[statistic] = (
+                    f"its places look too much like places it did not see: a threshold that rejects "
+                    f"{LOOK_ALIKE_QUANTILE:.0%} of look-alike places keeps only {share:.0%} of its own "
+                    f"{what}")
+        raised.append(threshold)
+    return raised[0], raised[1]
 
 
 def store_thresholds(graph: EmbeddingPoseGraph, thresholds: Thresholds) -> None:
