@@ -147,3 +147,21 @@ def assert_one_line_error(result: subprocess.CompletedProcess, *needles: str) ->
     for needle in needles:
         assert needle in line, line
     return line
+
+
+def bomb_png(width: int, height: int, truncated: bool = False) -> bytes:
+    """A grey PNG of `width` x `height` zeros: a few hundred kB that decode to width x height
+    bytes per channel (a decompression bomb). `truncated`: only the header and a scrap of
+    data, so that nothing but the header can tell its size (a decoder gives up)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    header = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
+    packer = zlib.compressobj(9)
+    row = b"\0" * (width + 1)
+    rows = 1 if truncated else height
+    data = b"".join(packer.compress(row) for _ in range(rows)) + packer.flush()
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", data) + chunk(b"IEND", b"")

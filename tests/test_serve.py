@@ -95,9 +95,12 @@ class TestMaps:
     def test_list_and_info_as_epg_info(self, client: Any, map_file: Path,
                                        capsys: pytest.CaptureFixture[str]) -> None:
         maps = client.get("/api/maps").json()
+        loaded_at = maps[0].pop("loaded_at")
+        assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\+00:00", loaded_at), loaded_at
         assert maps == [{"name": "small", "nodes": len(load_map(map_file)), "file": str(map_file),
                          "encoders": {"semantic": "conse", "localization": "color-histogram"},
-                         "scene_cloud": True}]
+                         "scene_cloud": True, "file_bytes": map_file.stat().st_size, "stale": False,
+                         "changed": []}]
         info = client.get("/api/maps/small").json()
         assert same_json(info, cli_json(capsys, "info", str(map_file), "--json"))
 

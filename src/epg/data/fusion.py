@@ -39,6 +39,26 @@ def depth_intrinsics(frame: Frame, depth_shape: tuple[int, ...]) -> Intrinsics:
     height, width = depth_shape[:2]
     return intr if (intr.width, intr.height) == (width, height) else intr.scaled(width, height)
 
+MIN_DEPTH_SCALE = 0.25
+"""Smallest depth-to-colour size ratio used (ScanNet's depth is 0.49 of its colour)."""
+
+
+def depth_size_problem(depth_shape: tuple[int, ...], image_shape: tuple[int, ...],
+                       aspect_tol: float = 0.02) -> str | None:
+    """Why a depth image of `depth_shape` cannot go with a colour image of `image_shape`
+    (None when it can): it must have the colour image's size, or its aspect ratio (within
+    `aspect_tol`) at MIN_DEPTH_SCALE of its size or more, since its intrinsics are the colour
+    camera's scaled (`depth_intrinsics`)."""
+    (dh, dw), (ih, iw) = depth_shape[:2], image_shape[:2]
+    if (dh, dw) == (ih, iw):
+        return None
+    if abs((dw / dh) / (iw / ih) - 1) > aspect_tol:
+        return f"{dw}x{dh} pixels has another aspect ratio than the colour image ({iw}x{ih})"
+    if dw < MIN_DEPTH_SCALE * iw:
+        return f"{dw}x{dh} pixels is less than {MIN_DEPTH_SCALE:g} of the colour image's {iw}x{ih}"
+    return None
+
+
 def auto_stride(intrinsics: Intrinsics, voxel: float, max_depth: float) -> int:
     """Largest pixel stride whose sample spacing at `max_depth` is still below one voxel."""
     return max(1, int(voxel * min(intrinsics.fx, intrinsics.fy) / max_depth))

@@ -32,8 +32,9 @@ from epg.data.frame import Frame
 from epg.data.options import ReaderOptions
 from epg.data.tftree import SampledPoses, TfError, TfTree
 from epg.data.tum import nearest
-from epg.errors import DatasetError
+from epg.errors import DatasetError, EpgError
 from epg.geometry.camera import Intrinsics
+from epg.io.images import decode_image_bytes
 
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED = "sensor_msgs/msg/CompressedImage"
@@ -235,19 +236,29 @@ def _rows(msg: Any, channels: int, dtype: Any) -> NDArray[Any]:
     return out.reshape(h, w, channels).astype(dtype) if channels > 1 else out.reshape(h, w).astype(dtype)
 
 
-def decode_colour(msgtype: str, msg: Any) -> NDArray[np.uint8]:
-    """RGB uint8 [H, W, 3] of a colour Image or CompressedImage message."""
+def decode_colour(msgtype: str, msg: Any, size: tuple[int, int] | None = None) -> NDArray[np.uint8]:
+    """RGB uint8 [H, W, 3] of a colour Image or CompressedImage message; `size`: the (width,
+    height) the camera_info gives, which the decoded image must have. A CompressedImage's pixel
+    count is read from its header before it is decoded (`decode_image_bytes`)."""
     if msgtype == COMPRESSED:
-        image = cv2.imdecode(np.frombuffer(memoryview(msg.data), np.uint8), cv2.IMREAD_COLOR)
-        if image is None:
-            raise ValueError(f"cannot decode the {msg.format or 'compressed'} image data")
-        return np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2RGB), dtype=np.uint8)
-    encoding = str(msg.encoding)
-    if encoding == "mono8":
-        return np.repeat(_rows(msg, 1, np.uint8)[:, :, None], 3, axis=2)
-    channels = 4 if encoding in ("rgba8", "bgra8") else 3
-    pixels = _rows(msg, channels, np.uint8)[:, :, :3]
-    return np.ascontiguousarray(pixels[:, :, ::-1] if encoding.startswith("bgr") else pixels)
+        try:
+            bgr = decode_image_bytes(np.frombuffer(memoryview(msg.data), np.uint8), cv2.IMREAD_COLOR,
+                                     f"the {msg.format or 'compressed'} image data")
+        except EpgError as exc:
+            raise ValueError(str(exc)) from None
+        image = np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), dtype=np.uint8)
+    else:
+        encoding = str(msg.encoding)
+        if encoding == "mono8":
+            image = np.repeat(_rows(msg, 1, np.uint8)[:, :, None], 3, axis=2)
+        else:
+            channels = 4 if encoding in ("rgba8", "bgra8") else 3
+            pixels = _rows(msg, channels, np.uint8)[:, :, :3]
+            image = np.ascontiguousarray(pixels[:, :, ::-1] if encoding.startswith("bgr") else pixels)
+    if size is not None and (image.shape[1], image.shape[0]) != tuple(size):
+        raise ValueError(f"the image is {image.shape[1]}x{image.shape[0]} pixels, but the camera_info "
+                         f"is for {size[0]}x{size[1]}")
+    return image
 
 
 def decode_depth(msg: Any) -> NDArray[np.float32]:
@@ -875,7 +886,8 @@ class RosbagSequence(ListedSequence):
         topic = self.topics.image
         msg = self._fetch(topic, self._image_refs[index])
         with reading(self.root, f"cannot decode {self._images[index]}"):
-            image = decode_colour(self.topics.image_type, msg)
+            intr = self.camera.intrinsics
+            image = decode_colour(self.topics.image_type, msg, (intr.width, intr.height))
         return self.camera.rectify(image)
 
     def _load_depth(self, index: int) -> NDArray[np.float32]:

@@ -4,12 +4,22 @@
 OpenCV. Reading the bytes with Python and decoding them with `cv2.imdecode` works for any
 name, and writing goes through the atomic writer. OpenCV's own logger is silenced: every
 problem becomes one EpgError naming the file.
+
+Every image that enters epg (a dataset frame, `--image`, an upload, a bag's CompressedImage)
+is decoded by `decode_image_bytes`: its pixel count is read from the header first (Pillow's
+lazy open parses PNG IHDR, JPEG SOF and the other formats' headers without decoding), so a
+decompression bomb (a 389 kB PNG of 20000x20000 pixels decodes to 1.2 GB) is refused before
+any pixel is allocated.
 """
 
 from __future__ import annotations
 
 import contextlib
+import io
 import os
+import re
+import struct
+import warnings
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -17,6 +27,7 @@ from typing import Any
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from PIL import Image, UnidentifiedImageError
 
 from epg.errors import EpgError
 from epg.io.atomic import OutputError, atomic_output, check_output
@@ -34,11 +45,54 @@ def quiet_opencv() -> None:
 
 
 quiet_opencv()
+warnings.filterwarnings("ignore", category=Image.DecompressionBombWarning)
+"""`image_size` enforces epg's own, lower cap (MAX_IMAGE_PIXELS) with an error instead."""
+
+MAX_IMAGE_PIXELS = 40_000_000
+"""Largest image (width x height) epg decodes: 40 MP is 120 MB as RGB, far above any camera
+frame a map is built from, far below the gigabytes a small bomb file asks for."""
+
+
+def image_size(data: bytes | NDArray[np.uint8], what: str = "image", error: type[EpgError] = EpgError,
+               path: str | Path | None = None) -> tuple[int, int]:
+    """(width, height) of encoded image bytes, read from the header without decoding the
+    pixels; data that no image format recognises raises `error`."""
+    try:
+        with Image.open(io.BytesIO(data if isinstance(data, bytes) else data.data)) as image:
+            width, height = image.size
+    except Image.DecompressionBombError as exc:
+        found = re.search(r"\((\d+) pixels\)", str(exc))
+        pixels = f"{int(found.group(1)):,} pixels" if found else "too many pixels"
+        raise error(f"{what} has {pixels}, more than the limit of {MAX_IMAGE_PIXELS:,}", path) from None
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError, struct.error):
+        raise error(f"cannot decode {what} (not a PNG, JPEG or other image format)", path) from None
+    return int(width), int(height)
+
+
+def decode_image_bytes(data: bytes | NDArray[np.uint8], flags: int = cv2.IMREAD_COLOR,
+                       what: str = "image", error: type[EpgError] = EpgError,
+                       path: str | Path | None = None, max_pixels: int = MAX_IMAGE_PIXELS) -> NDArray[Any]:
+    """Decode encoded image bytes (OpenCV `flags`) after checking from the header that the
+    image has at most `max_pixels`; empty, undecodable or too large images raise `error`."""
+    buffer = np.frombuffer(data, np.uint8) if isinstance(data, bytes) else data
+    if buffer.size == 0:
+        raise error(f"cannot decode {what}: it is empty", path)
+    width, height = image_size(buffer, what, error, path)
+    if width * height > max_pixels:
+        raise error(f"{what} is {width}x{height} pixels, more than the limit of {max_pixels:,}", path)
+    try:
+        image = cv2.imdecode(buffer, flags)
+    except cv2.error:
+        image = None
+    if image is None or image.size == 0:
+        raise error(f"cannot decode {what}", path)
+    return image
 
 
 def read_image_file(path: str | Path, flags: int = cv2.IMREAD_COLOR,
                     error: type[EpgError] = EpgError, what: str = "image") -> NDArray[Any]:
-    """Decode an image file (OpenCV `flags`); missing, empty or undecodable files raise `error`."""
+    """Decode an image file (OpenCV `flags`); missing, empty, undecodable or too large
+    (`MAX_IMAGE_PIXELS`) files raise `error`."""
     path = Path(path)
     try:
         data = np.fromfile(path, dtype=np.uint8)
@@ -50,13 +104,7 @@ def read_image_file(path: str | Path, flags: int = cv2.IMREAD_COLOR,
         raise error(f"cannot read {what} ({exc.strerror or exc})", path) from None
     if data.size == 0:
         raise error(f"{what} file is empty", path)
-    try:
-        image = cv2.imdecode(data, flags)
-    except cv2.error:
-        image = None
-    if image is None or image.size == 0:
-        raise error(f"cannot decode {what}", path)
-    return image
+    return decode_image_bytes(data, flags, what, error, path)
 
 
 def encode_image(image: NDArray[Any], suffix: str, params: Sequence[int] = ()) -> bytes:

@@ -7,8 +7,10 @@ token every /api call needs `Authorization: Bearer TOKEN`.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import secrets
+import time
 from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any
@@ -26,8 +28,11 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from epg import __version__
 from epg.data.frame import Frame
-from epg.errors import EpgError
+from epg.data.fusion import depth_size_problem
+from epg.errors import EpgError, MapFileError
+from epg.geometry.poses import orthonormalize, pose_problems
 from epg.serve.models import (
+    MAX_COORDINATE_M,
     MAX_K,
     AskAnswer,
     AskRequest,
@@ -41,7 +46,14 @@ from epg.serve.models import (
     QueryAnswer,
     QueryRequest,
 )
-from epg.serve.service import MapService, NotFoundError, ServedMap, decode_depth, decode_image
+from epg.serve.service import (
+    BusyError,
+    MapService,
+    NotFoundError,
+    ServedMap,
+    decode_depth,
+    decode_image,
+)
 from epg.tasks.answers import (
     ask_answer,
     image_query_answer,
@@ -58,6 +70,8 @@ from epg.tasks.profile import default_method, map_profile
 
 STATIC = Path(__file__).parent / "static"
 DEFAULT_MAX_UPLOAD_MB = 20.0
+DEFAULT_BODY_TIMEOUT_S = 60.0
+"""A request body must arrive whole within this time (20 MB at 2.7 Mbit/s)."""
 MAX_BUNDLE_FRAMES = 64
 PAGE_SECURITY = {
     "Content-Security-Policy": "default-src 'self'; img-src 'self' blob: data:; style-src 'self'; "
@@ -68,7 +82,9 @@ PAGE_SECURITY = {
 ERRORS: dict[int | str, dict[str, Any]] = {
     code: {"model": ErrorAnswer, "description": text} for code, text in (
         (400, "bad input (e.g. an image that does not decode)"), (401, "missing or wrong bearer token"),
-        (404, "unknown map or node"), (413, "upload too large"), (422, "malformed request body"))}
+        (404, "unknown map or node"), (408, "the request body did not arrive in time"),
+        (413, "upload too large"), (422, "malformed request body"),
+        (503, "the map has too many requests waiting, or this client too many connections"))}
 
 
 def one_line(text: str, limit: int = 300) -> str:
@@ -119,6 +135,41 @@ class UploadLimit:
 
     def message(self) -> str:
         return f"the request body is larger than the upload limit ({self.max_bytes / 1e6:g} MB)"
+
+
+class BodyDeadline:
+    """ASGI middleware: a request body that has not arrived whole `timeout_s` after the app
+    first asks for it gets a 408 (and the connection is closed): a client that stops mid-body
+    cannot hold a connection and a request."""
+
+    def __init__(self, app: ASGIApp, timeout_s: float) -> None:
+        if not timeout_s > 0:
+            raise EpgError(f"the body timeout must be positive, got {timeout_s}")
+        self.app = app
+        self.timeout_s = timeout_s
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        deadline: float | None = None
+        complete = False
+
+        async def timed() -> Message:
+            nonlocal deadline, complete
+            if complete:
+                return await receive()
+            now = time.monotonic()
+            deadline = deadline or now + self.timeout_s
+            try:
+                message = await asyncio.wait_for(receive(), max(deadline - now, 0.0))
+            except asyncio.TimeoutError:
+                raise HTTPException(408, f"the request body did not arrive within {self.timeout_s:g} s",
+                                    headers={"Connection": "close"}) from None
+            complete = message["type"] != "http.request" or not message.get("more_body", False)
+            return message
+
+        await self.app(scope, timed, send)
 
 
 class BearerToken:
@@ -183,27 +234,46 @@ async def _form(request: Request) -> FormData:
 
 
 def _odometry(text: str | None, count: int) -> Any:
-    """The `poses` form field: a JSON list of `count` 4x4 T_odom_cam matrices."""
+    """The `poses` form field: a JSON list of `count` 4x4 T_odom_cam matrices, each a rigid
+    transform (orthonormal rotation, last row 0 0 0 1, position within MAX_COORDINATE_M)."""
     if text is None:
         raise EpgError("a bundle needs the form field 'poses': a JSON list of 4x4 odometry poses, one "
                        "per image")
     try:
         poses = np.asarray(json.loads(text), dtype=np.float64)
-    except (ValueError, TypeError):
+    except (ValueError, TypeError, RecursionError):
         raise EpgError("'poses' must be a JSON list of 4x4 matrices of numbers") from None
     if poses.shape != (count, 4, 4) or not np.isfinite(poses).all():
         raise EpgError(f"'poses' must be {count} finite 4x4 matrices (one per image), got shape "
                        f"{list(poses.shape)}")
-    return poses
+    far = np.flatnonzero(np.abs(poses[:, :3, 3]).max(axis=1) > MAX_COORDINATE_M)
+    if far.size:
+        raise EpgError(f"'poses' [{far[0]}]: position is beyond {MAX_COORDINATE_M:g} m")
+    with np.errstate(over="ignore", invalid="ignore"):
+        problems = pose_problems(poses)
+    bad = next((i for i, problem in enumerate(problems) if problem), None)
+    if bad is not None:
+        raise EpgError(f"'poses' [{bad}] is not a rigid transform: {problems[bad]}")
+    return orthonormalize(poses)
+
+
+def _check_depth_sizes(images: list[Any], depths: list[Any], names: list[str]) -> None:
+    for image, depth, name in zip(images, depths, names):
+        problem = depth_size_problem(depth.shape, image.shape)
+        if problem:
+            raise EpgError(f"depth of {name}: {problem}")
 
 
 def create_app(service: MapService, token: str | None = None,
-               max_upload_mb: float = DEFAULT_MAX_UPLOAD_MB) -> FastAPI:
-    """The API on `service`'s maps (`token`: required as a bearer token on every /api call)."""
+               max_upload_mb: float = DEFAULT_MAX_UPLOAD_MB,
+               body_timeout_s: float = DEFAULT_BODY_TIMEOUT_S) -> FastAPI:
+    """The API on `service`'s maps (`token`: required as a bearer token on every /api call;
+    a request body must arrive within `body_timeout_s`)."""
     app = FastAPI(title="epg serve", version=__version__,
                   description="Ask an Embedding Pose Graph in words or with a picture, disambiguate, "
                               "navigate and re-localize. Answers share their schema with `epg ... --json`.")
     app.add_middleware(UploadLimit, max_bytes=int(max_upload_mb * 1e6))
+    app.add_middleware(BodyDeadline, timeout_s=body_timeout_s)
     if token:
         app.add_middleware(BearerToken, token=token)
     _add_error_handlers(app)
@@ -216,9 +286,21 @@ def create_app(service: MapService, token: str | None = None,
 
     @api.get("/maps/{name}", response_model=MapInfo)
     def map_info(name: str) -> dict[str, Any]:
-        """What `epg info --json` says about the map."""
+        """What `epg info --json` says about the map as loaded (`file_bytes`: the file it was
+        read from, even if the file changed since: see /api/maps)."""
         served = service.get(name)
-        return map_answer(served.graph, served.path)
+        return map_answer(served.graph, served.path, file_bytes=served.stamp.size)
+
+    @api.post("/maps/{name}/reload", response_model=MapEntry)
+    async def reload_map(name: str) -> dict[str, Any]:
+        """Read the map's file again and serve it (whole, once warm); a file that does not load
+        is a 400 and the loaded map stays served. SIGHUP reloads every changed map."""
+        service.get(name)
+        try:
+            served = await run_in_threadpool(service.reload, name)
+        except MapFileError as exc:
+            raise EpgError(f"kept the loaded map '{name}': {exc}") from None
+        return served.entry()
 
     @api.get("/maps/{name}/nodes", response_model=NodesAnswer)
     def nodes(name: str) -> dict[str, Any]:
@@ -253,7 +335,7 @@ def create_app(service: MapService, token: str | None = None,
                     hits = served.search.image(image, k)
                     return image_query_answer(served.graph, upload.filename or "image", "localization", hits)
 
-            return await run_in_threadpool(image_query)
+            return await service.call(name, image_query)
         body = QueryRequest.model_validate_json(await request.body())
 
         def text_query() -> dict[str, Any]:
@@ -261,21 +343,28 @@ def create_app(service: MapService, token: str | None = None,
                 answer = served.search.answer(body.text, body.k)
             return text_query_answer(answer)
 
-        return await run_in_threadpool(text_query)
+        return await service.call(body.map, text_query)
 
     @api.post("/ask", response_model=AskAnswer)
-    def ask(body: AskRequest) -> dict[str, Any]:
+    async def ask(body: AskRequest) -> dict[str, Any]:
         """The phrase a question asks for and the places it is seen, grouped: `ambiguous` when the
         groups see different things (then ask the user "which one?"), as `epg ask --json`."""
         phrase = extract_query(body.question)
-        with service.use(body.map) as served:
-            result = disambiguate(served.search, phrase, k=body.k)
-        return ask_answer(result, body.question)
+
+        def run() -> dict[str, Any]:
+            with service.use(body.map) as served:
+                result = disambiguate(served.search, phrase, k=body.k)
+            return ask_answer(result, body.question)
+
+        return await service.call(body.map, run)
 
     @api.post("/navigate", response_model=NavigateAnswer, response_model_exclude_unset=True)
-    def navigate_route(body: NavigateRequest) -> dict[str, Any]:
+    async def navigate_route(body: NavigateRequest) -> dict[str, Any]:
         """The route from `from` to a goal (a text's best match, or a node id) over the map's
         graph: goal, waypoints and length, as `epg navigate --json`."""
+        return await service.call(body.map, lambda: navigate_work(body))
+
+    def navigate_work(body: NavigateRequest) -> dict[str, Any]:
         start = [body.start.x, body.start.y, body.start.z]
         with service.use(body.map) as served:
             if isinstance(body.goal, int):
@@ -313,6 +402,7 @@ def create_app(service: MapService, token: str | None = None,
             images = [decode_image(data, filename) for filename, data in uploads]
             depth = [decode_depth(data, depth_scale, f"depth of {uploads[i][0]}")
                      for i, data in enumerate(depth_data)]
+            _check_depth_sizes(images, depth, [filename for filename, _ in uploads])
             with service.use(name) as served:
                 profile = map_profile(served.graph)
                 cloud = served.scene_cloud
@@ -326,7 +416,7 @@ def create_app(service: MapService, token: str | None = None,
                     location = locate_bundle(served.search, frames, None, method, k, refiner=refiner)
                 return location.to_json()
 
-        return await run_in_threadpool(run)
+        return await service.call(name, run)
 
     app.include_router(api)
     if STATIC.is_dir():
@@ -370,6 +460,7 @@ def _add_error_handlers(app: FastAPI) -> None:
         return error(500, f"internal error ({type(exc).__name__}); see the server's log")
 
     app.add_exception_handler(NotFoundError, handler(404))
+    app.add_exception_handler(BusyError, handler(503))
     app.add_exception_handler(EpgError, handler(400))
     app.add_exception_handler(StarletteHTTPException, http_error)
     app.add_exception_handler(RequestValidationError, invalid)

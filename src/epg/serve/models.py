@@ -8,12 +8,26 @@ serialise them with `response_model_exclude_unset` so that keys a CLI answer lea
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, StrictInt
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StrictInt
 
 MAX_K = 100
 MAX_TEXT = 500
+MAX_COORDINATE_M = 1e6
+"""Largest |coordinate| (metres) a request may give: beyond it a position is a mistake, and
+squares of 1e308 overflow."""
+
+
+def has_words(text: str) -> str:
+    """`text` if it has a visible character (not only spaces, NULs or control characters)."""
+    if not any(ch.isprintable() and not ch.isspace() for ch in text):
+        raise ValueError("the text has no words (only spaces or control characters)")
+    return text
+
+
+Words = Annotated[str, Field(min_length=1, max_length=MAX_TEXT), AfterValidator(has_words)]
+Coordinate = Annotated[float, Field(allow_inf_nan=False, ge=-MAX_COORDINATE_M, le=MAX_COORDINATE_M)]
 
 
 class ErrorAnswer(BaseModel):
@@ -44,6 +58,15 @@ class MapEntry(BaseModel):
     encoders: dict[str, str]
     """Modality -> encoder name."""
     scene_cloud: bool
+    file_bytes: int
+    """The size of the file as it was loaded."""
+    loaded_at: str
+    """When the map was loaded (ISO 8601, UTC)."""
+    stale: bool
+    """The file changed since it was loaded; answers still come from the loaded map (POST
+    /api/maps/NAME/reload or SIGHUP loads the new file)."""
+    changed: list[str]
+    """What changed: inode (replaced, e.g. by mv), size, mtime, ctime, or missing."""
 
 
 class MapInfo(BaseModel):
@@ -105,7 +128,7 @@ class QueryRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     map: str | None = Field(None, description="map name (default: the first served map)")
-    text: str = Field(min_length=1, max_length=MAX_TEXT)
+    text: Words
     k: int = Field(5, ge=1, le=MAX_K)
 
 
@@ -133,7 +156,7 @@ class QueryAnswer(BaseModel):
 class AskRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
     map: str | None = None
-    question: str = Field(min_length=1, max_length=MAX_TEXT, examples=["Where is the cat?"])
+    question: Words = Field(examples=["Where is the cat?"])
     k: int = Field(10, ge=1, le=MAX_K)
 
 
@@ -161,10 +184,10 @@ class AskAnswer(BaseModel):
 
 class StartPose(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    x: float
-    y: float
-    z: float
-    yaw_deg: float | None = None
+    x: Coordinate
+    y: Coordinate
+    z: Coordinate
+    yaw_deg: float | None = Field(None, allow_inf_nan=False, ge=-360.0, le=360.0)
 
 
 class NavigateRequest(BaseModel):
@@ -173,7 +196,7 @@ class NavigateRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid", populate_by_name=True)
     map: str | None = None
-    goal: StrictInt | str = Field(examples=["the sofa", 12])
+    goal: StrictInt | Words = Field(examples=["the sofa", 12])
     start: StartPose = Field(alias="from")
     k: int = Field(10, ge=1, le=MAX_K)
     anyway: bool = False

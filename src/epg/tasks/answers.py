@@ -58,12 +58,14 @@ def navigate_answer(nav: Navigation) -> dict[str, Any]:
     return nav.to_json()
 
 
-def map_answer(graph: EmbeddingPoseGraph, path: str | Path) -> dict[str, Any]:
-    """`epg info --json`: what a map holds, how it was built, its sizes and its file, its
-    re-localization profile and its stored known/unknown verdict (None: calibrated when asked)."""
+def map_answer(graph: EmbeddingPoseGraph, path: str | Path, file_bytes: int | None = None) -> dict[str, Any]:
+    """`epg info --json`: what a map holds, how it was built, its sizes and its file (`file_bytes`:
+    the size of the file it was read from; default: the file's size now), its re-localization
+    profile and its stored known/unknown verdict (None: calibrated when asked)."""
     stored = stored_thresholds(graph)
     profile_source = "stored" if PROFILE_KEY in graph.build else "resolved (the map stores none)"
-    return graph.summary() | {"file": str(path), "file_bytes": Path(path).stat().st_size,
+    size = Path(path).stat().st_size if file_bytes is None else file_bytes
+    return graph.summary() | {"file": str(path), "file_bytes": size,
                               "reloc_profile": map_profile(graph).to_dict() | {"source": profile_source},
                               "verdict": None if stored is None else stored.summary()}
 
