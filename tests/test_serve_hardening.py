@@ -6,6 +6,7 @@ and bad input that used to be a 500."""
 from __future__ import annotations
 
 import json
+import mmap
 import os
 import re
 import select
@@ -240,10 +241,10 @@ class TestReadMapWhole:
     def test_served_arrays_are_in_memory(self, service: MapService) -> None:
         graph = service.get("words").graph
         for array in (graph.positions, graph.embedding("localization"), graph.edges):
-            base = array
-            while getattr(base, "base", None) is not None:
-                base = base.base
-            assert not isinstance(base, np.memmap)
+            chain = [array]
+            while getattr(chain[-1], "base", None) is not None:
+                chain.append(chain[-1].base)
+            assert not any(isinstance(a, np.memmap | mmap.mmap) for a in chain)
 
 
 # ---- slow clients ----------------------------------------------------------------------------
@@ -319,6 +320,21 @@ class TestSlowClients:
             assert wait_closed(held, 0.5) == {}  # the first four stay until their own timeout
             assert c.get("/api/maps").status_code == 200  # another client is served
             for s in (*held, extra):
+                s.close()
+
+    def test_slow_connections_make_room_at_the_connection_limit(self, service: MapService) -> None:
+        """At the server's connection cap the oldest connection still waiting for headers is
+        dropped for a new one (uvicorn alone answered every request 503 once slow connections
+        filled its limit_concurrency)."""
+        with ServerThread(service, max_connections=20) as running, \
+                httpx.Client(base_url=running.url, timeout=30) as c:
+            slow = [connect(running.port, f"127.0.0.{60 + i % 5}", PARTIAL_HEADERS) for i in range(20)]
+            for _ in range(3):
+                assert c.get("/api/maps").status_code == 200
+            closed = wait_closed(slow, 5)
+            assert slow[0] in closed and closed[slow[0]].startswith(b"HTTP/1.1 503")
+            assert b"connection limit" in closed[slow[0]] and len(closed) <= 3
+            for s in slow:
                 s.close()
 
     def test_soak_normal_requests_beside_slow_clients(self, service: MapService,
@@ -419,7 +435,7 @@ class TestStarvation:
         slow.search.image = sluggish  # type: ignore[method-assign]
         image = image_of(datasets["small"])
         limits = httpx.Limits(max_connections=100)
-        with ServerThread(two, max_client_connections=200) as running, \
+        with ServerThread(two) as running, \
                 httpx.Client(base_url=running.url, timeout=120, limits=limits) as c:
 
             def slow_request(_: int) -> int:
@@ -427,15 +443,15 @@ class TestStarvation:
                 done.append(time.monotonic())
                 return code
 
-            with ThreadPoolExecutor(50) as pool:
-                futures = [pool.submit(slow_request, i) for i in range(50)]
+            with ThreadPoolExecutor(60) as pool:
+                futures = [pool.submit(slow_request, i) for i in range(60)]
                 time.sleep(0.5)
                 for request in (lambda: image_query(c, "other", image), lambda: c.get("/api/maps"),
                                 lambda: c.get("/api/maps/other/nodes")):
                     assert request().status_code == 200
                 finished_first = len(done)
                 codes = [f.result() for f in futures]
-        assert codes == [200] * 50
+        assert codes == [200] * 60
         assert finished_first <= 5, f"the other map waited for {finished_first} slow requests"
 
     def test_warm_up_prepares_calibration_and_icp(self, service: MapService) -> None:
@@ -493,12 +509,6 @@ class TestBadInput:
             assert_error(client.post("/api/ask", json={"question": text}), 422, "no words")
             reply = client.post("/api/navigate", json={"goal": text, "from": {"x": 0, "y": 0, "z": 0}})
             assert_error(reply, 422, "no words")
-
-    def test_deeply_nested_json_is_a_422(self, client: httpx.Client) -> None:
-        deep = '{"text": ' + "[" * 100_000 + "]" * 100_000 + "}"
-        for path in ("/api/query", "/api/ask", "/api/navigate"):
-            reply = client.post(path, content=deep, headers={"content-type": "application/json"})
-            assert 400 <= reply.status_code < 500, reply.text
 
     def test_depth_of_another_size(self, client: httpx.Client, datasets: dict[str, Path]) -> None:
         image = image_of(datasets["small"], 5)

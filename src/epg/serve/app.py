@@ -24,6 +24,7 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import FormData, UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from epg import __version__
@@ -71,7 +72,9 @@ from epg.tasks.profile import default_method, map_profile
 STATIC = Path(__file__).parent / "static"
 DEFAULT_MAX_UPLOAD_MB = 20.0
 DEFAULT_BODY_TIMEOUT_S = 60.0
-"""A request body must arrive whole within this time (20 MB at 2.7 Mbit/s)."""
+"""A request body must arrive whole within this time (20 MB at 2.7 Mbit/s)..."""
+BODY_IDLE_TIMEOUT_S = 10.0
+"""... and never pause longer than this between two pieces."""
 MAX_BUNDLE_FRAMES = 64
 PAGE_SECURITY = {
     "Content-Security-Policy": "default-src 'self'; img-src 'self' blob: data:; style-src 'self'; "
@@ -139,8 +142,8 @@ class UploadLimit:
 
 class BodyDeadline:
     """ASGI middleware: a request body that has not arrived whole `timeout_s` after the app
-    first asks for it gets a 408 (and the connection is closed): a client that stops mid-body
-    cannot hold a connection and a request."""
+    first asks for it, or pauses longer than BODY_IDLE_TIMEOUT_S, gets a 408 (and the
+    connection is closed): a client that stops mid-body cannot hold a connection and a request."""
 
     def __init__(self, app: ASGIApp, timeout_s: float) -> None:
         if not timeout_s > 0:
@@ -161,10 +164,12 @@ class BodyDeadline:
                 return await receive()
             now = time.monotonic()
             deadline = deadline or now + self.timeout_s
+            wait_s = min(max(deadline - now, 0.0), BODY_IDLE_TIMEOUT_S)
             try:
-                message = await asyncio.wait_for(receive(), max(deadline - now, 0.0))
+                message = await asyncio.wait_for(receive(), wait_s)
             except asyncio.TimeoutError:
-                raise HTTPException(408, f"the request body did not arrive within {self.timeout_s:g} s",
+                raise HTTPException(408, f"the request body did not arrive (whole within "
+                                    f"{self.timeout_s:g} s, no pause over {BODY_IDLE_TIMEOUT_S:g} s)",
                                     headers={"Connection": "close"}) from None
             complete = message["type"] != "http.request" or not message.get("more_body", False)
             return message
@@ -463,6 +468,7 @@ def _add_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(BusyError, handler(503))
     app.add_exception_handler(EpgError, handler(400))
     app.add_exception_handler(StarletteHTTPException, http_error)
+    app.add_exception_handler(ClientDisconnect, handler(400))
     app.add_exception_handler(RequestValidationError, invalid)
     app.add_exception_handler(ValidationError, invalid)
     app.add_exception_handler(Exception, crash)

@@ -6,10 +6,12 @@ on every /api call) or an explicit `no_auth`, else `check_exposure` refuses.
 
 Slow or greedy clients cannot hold the server: a connection must finish a request's headers
 within `header_timeout_s` of its first byte (or of connecting), its body within
-`body_timeout_s` (`app.BodyDeadline`), and one client address holds at most
-`max_client_connections` connections (more are answered 503 and closed at once). uvicorn has
-no header timeout of its own, so `guarded_protocol` adds it and the per-client count to
-uvicorn's h11 protocol (h11 always: the same protocol wherever epg runs, and its cost is
+`body_timeout_s` (`app.BodyDeadline`), one client address holds at most
+`max_client_connections` connections (more are answered 503 and closed at once), and at
+DEFAULT_MAX_CONNECTIONS a new connection evicts the oldest one still waiting for headers.
+uvicorn has no header timeout and counts waiting connections against `limit_concurrency` (300
+connections that never sent headers made every request a 503), so `guarded_protocol` does
+this on uvicorn's h11 protocol (h11 always: the same protocol wherever epg runs; its cost is
 microseconds beside a query's milliseconds).
 """
 
@@ -37,10 +39,12 @@ DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
 DEFAULT_HEADER_TIMEOUT_S = 10.0
 """A request's headers must arrive within this time (a browser sends them in one packet)."""
-DEFAULT_MAX_CLIENT_CONNECTIONS = 32
-"""Connections one client address may hold (a browser opens about 6 per host)."""
-LIMIT_CONCURRENCY = 256
-"""Connections plus running requests of all clients; above it uvicorn answers 503."""
+DEFAULT_MAX_CLIENT_CONNECTIONS = 64
+"""Connections one client address may hold (a browser opens about 6 per host; a script's
+connection pool often 10-100)."""
+DEFAULT_MAX_CONNECTIONS = 1024
+"""Connections of all clients. At the cap a new connection evicts the oldest one still waiting
+for its headers (a slow client), so that slow clients cannot lock new ones out; only when every connection is busy with a request is the new one answered 503."""
 KEEP_ALIVE_S = 30
 
 
@@ -88,22 +92,32 @@ def _raw_response(status: int, reason: str, message: str) -> bytes:
 
 
 def guarded_protocol(header_timeout_s: float = DEFAULT_HEADER_TIMEOUT_S,
-                     max_client_connections: int = DEFAULT_MAX_CLIENT_CONNECTIONS) -> type[asyncio.Protocol]:
+                     max_client_connections: int = DEFAULT_MAX_CLIENT_CONNECTIONS,
+                     max_connections: int = DEFAULT_MAX_CONNECTIONS) -> type[asyncio.Protocol]:
     """uvicorn's h11 protocol with a header deadline (408 and close when a request's headers
-    are not complete `header_timeout_s` after connecting or after its first byte) and at most
-    `max_client_connections` per client address (503 and close beyond). One class per server:
-    the per-address counts are the class's."""
+    are not complete `header_timeout_s` after connecting or after its first byte), at most
+    `max_client_connections` per client address (503 and close beyond) and `max_connections`
+    in all (the oldest connection waiting for headers makes room). One class per server: the
+    counts are the class's."""
     from uvicorn.protocols.http.h11_impl import H11Protocol
 
     if not header_timeout_s > 0:
         raise EpgError(f"the header timeout must be positive, got {header_timeout_s}")
     if max_client_connections < 1:
         raise EpgError(f"the per-client connection limit must be at least 1, got {max_client_connections}")
+    if max_connections < 1:
+        raise EpgError(f"the connection limit must be at least 1, got {max_connections}")
     per_client: Counter[str] = Counter()
+    waiting: dict[Any, None] = {}
+    """Connections waiting for a request's headers, oldest first."""
     too_many = _raw_response(503, "Service Unavailable", f"this client already has {max_client_connections} "
                              "connections open; close some and retry")
     too_slow = _raw_response(408, "Request Timeout", f"the request headers did not arrive within "
                              f"{header_timeout_s:g} s")
+    evicted = _raw_response(503, "Service Unavailable", "the server is at its connection limit and this "
+                            "connection had sent no request; retry")
+    full = _raw_response(503, "Service Unavailable", f"the server has {max_connections} connections busy "
+                         "with requests; retry")
 
     class GuardedH11Protocol(H11Protocol):
         _refused = False
@@ -115,10 +129,13 @@ def guarded_protocol(header_timeout_s: float = DEFAULT_HEADER_TIMEOUT_S,
             peer = transport.get_extra_info("peername")
             key = str(peer[0]) if isinstance(peer, tuple) and peer else None
             if key is not None and per_client[key] >= max_client_connections:
-                self._refused = True
-                transport.write(too_many)
-                transport.close()
+                self._refuse(transport, too_many)
                 return
+            if len(self.connections) >= max_connections:
+                if not waiting:
+                    self._refuse(transport, full)
+                    return
+                next(iter(waiting))._drop(evicted)
             if key is not None:
                 per_client[key] += 1
                 self._client_key = key
@@ -146,19 +163,28 @@ def guarded_protocol(header_timeout_s: float = DEFAULT_HEADER_TIMEOUT_S,
             if self._header_timer is not None and self.cycle is not self._cycle_at_arm:
                 self._cancel_header_timer()
 
+        def _refuse(self, transport: asyncio.Transport, response: bytes) -> None:
+            self._refused = True
+            transport.write(response)
+            transport.close()
+
         def _arm_header_timer(self) -> None:
             self._cycle_at_arm = self.cycle
-            self._header_timer = self.loop.call_later(header_timeout_s, self._headers_too_slow)
+            self._header_timer = self.loop.call_later(header_timeout_s, self._drop, too_slow)
+            waiting[self] = None
 
         def _cancel_header_timer(self) -> None:
+            waiting.pop(self, None)
             if self._header_timer is not None:
                 self._header_timer.cancel()
                 self._header_timer = None
 
-        def _headers_too_slow(self) -> None:
-            self._header_timer = None
+        def _drop(self, response: bytes) -> None:
+            """Answer `response` and close (a connection waiting for its headers)."""
+            self._cancel_header_timer()
+            self.connections.discard(self)
             if not self.transport.is_closing():
-                self.transport.write(too_slow)
+                self.transport.write(response)
                 self.transport.close()
 
     return GuardedH11Protocol
@@ -167,14 +193,14 @@ def guarded_protocol(header_timeout_s: float = DEFAULT_HEADER_TIMEOUT_S,
 def _config(service: MapService, host: str, port: int, token: str | None, max_upload_mb: float,
             log_level: str, header_timeout_s: float = DEFAULT_HEADER_TIMEOUT_S,
             body_timeout_s: float = DEFAULT_BODY_TIMEOUT_S,
-            max_client_connections: int = DEFAULT_MAX_CLIENT_CONNECTIONS) -> Any:
+            max_client_connections: int = DEFAULT_MAX_CLIENT_CONNECTIONS,
+            max_connections: int = DEFAULT_MAX_CONNECTIONS) -> Any:
     import uvicorn
 
     app = create_app(service, token=token, max_upload_mb=max_upload_mb, body_timeout_s=body_timeout_s)
     return uvicorn.Config(app, host=host, port=port, log_level=log_level, access_log=False,
-                          server_header=False, limit_concurrency=LIMIT_CONCURRENCY,
-                          timeout_keep_alive=KEEP_ALIVE_S,
-                          http=guarded_protocol(header_timeout_s, max_client_connections))
+                          server_header=False, timeout_keep_alive=KEEP_ALIVE_S,
+                          http=guarded_protocol(header_timeout_s, max_client_connections, max_connections))
 
 
 def reload_on_hangup(service: MapService, report: Any) -> None:
@@ -239,12 +265,14 @@ class ServerThread:
                  log_level: str = "warning", start_timeout_s: float = 60.0,
                  header_timeout_s: float = DEFAULT_HEADER_TIMEOUT_S,
                  body_timeout_s: float = DEFAULT_BODY_TIMEOUT_S,
-                 max_client_connections: int = DEFAULT_MAX_CLIENT_CONNECTIONS) -> None:
+                 max_client_connections: int = DEFAULT_MAX_CLIENT_CONNECTIONS,
+                 max_connections: int = DEFAULT_MAX_CONNECTIONS) -> None:
         import uvicorn
 
         self.service = service
         self.server = uvicorn.Server(_config(service, host, port, token, max_upload_mb, log_level,
-                                             header_timeout_s, body_timeout_s, max_client_connections))
+                                             header_timeout_s, body_timeout_s, max_client_connections,
+                                             max_connections))
         self.thread = threading.Thread(target=self.server.run, name="epg-serve", daemon=True)
         self.thread.start()
         deadline = time.monotonic() + start_timeout_s
