@@ -1,6 +1,9 @@
 """`epg serve MAP.epg [NAME=MAP2.epg ...]`: keep maps warm behind an HTTP JSON API and a web app.
 
-Each map and its encoders load once; a query then takes milliseconds. The API (OpenAPI at
+Each map and its encoders load once (read into memory); a query then takes milliseconds. A map
+file changed under the server is not used until reloaded: /api/maps says `stale`, and POST
+/api/maps/NAME/reload or SIGHUP (`kill -HUP PID`: every changed map) loads it, or keeps the
+loaded map when the new file is bad. The API (OpenAPI at
 /openapi.json, docs at /docs) answers with the same JSON as `epg query/ask/navigate/locate/info
 --json`; the web app at / asks, shows "which one?" and draws the route. Listens on 127.0.0.1
 unless --host says otherwise, and then only with --token TOKEN (or --no-auth).
@@ -29,6 +32,12 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="allow a non-loopback --host without a token (anyone who reaches it can query)")
     p.add_argument("--max-upload-mb", type=positive_float(4096.0), default=20.0, metavar="MB",
                    help="largest request body, e.g. an uploaded image (20)")
+    p.add_argument("--header-timeout", type=positive_float(3600.0), metavar="S",
+                   help="seconds a request's headers may take to arrive (10)")
+    p.add_argument("--body-timeout", type=positive_float(3600.0), metavar="S",
+                   help="seconds a request's body may take to arrive whole (60)")
+    p.add_argument("--max-client-connections", type=count(1, 100_000), metavar="N",
+                   help="connections one client address may hold (64)")
     add_device(p)
     p.add_argument("--threads", type=count(1, 256), default=1,
                    help="torch threads per encoder call (1: a request per core; 0: torch's default)")
@@ -49,11 +58,14 @@ def run(args: argparse.Namespace) -> int:
         raise EpgError(f"epg serve needs FastAPI and uvicorn: pip install 'epg[serve]' ({exc.name} is "
                        "missing)") from None
     check_exposure(args.host, args.token, args.no_auth)
+    given = {"header_timeout_s": args.header_timeout, "body_timeout_s": args.body_timeout,
+             "max_client_connections": args.max_client_connections}
+    limits = {k: v for k, v in given.items() if v is not None}
     try:
         serve(parse_map_specs(args.maps), host=args.host, port=args.port, token=args.token,
               no_auth=args.no_auth, max_upload_mb=args.max_upload_mb, device=args.device,
               log_level=args.log_level, announce=lambda line: print(line, flush=True),
-              threads=args.threads or None)
+              threads=args.threads or None, **limits)
     except KeyboardInterrupt:  # uvicorn shut down cleanly, then re-raised Ctrl-C / SIGTERM
         print("epg serve: stopped", file=sys.stderr)
     return 0

@@ -44,7 +44,8 @@ DEFAULT_MAX_CLIENT_CONNECTIONS = 64
 connection pool often 10-100)."""
 DEFAULT_MAX_CONNECTIONS = 1024
 """Connections of all clients. At the cap a new connection evicts the oldest one still waiting
-for its headers (a slow client), so that slow clients cannot lock new ones out; only when every connection is busy with a request is the new one answered 503."""
+for its headers (a slow client), so that slow clients cannot lock new ones out; only when
+every connection is busy with a request is the new one answered 503."""
 KEEP_ALIVE_S = 30
 
 
