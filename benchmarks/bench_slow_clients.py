@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 import select
 import socket
 import subprocess
@@ -30,6 +29,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+from bench_serve import start_server
 
 PARTIAL_HEADERS = b"GET /api/maps HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: "
 PARTIAL_BODY = (b"POST /api/query HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
@@ -48,19 +48,6 @@ def build_map(work: Path) -> Path:
     subprocess.run([sys.executable, "-m", "epg.cli.main", "build", str(dataset), "-o", str(out),
                     "--semantic", "none", "--localization", "color-histogram", "--quiet"], check=True)
     return out
-
-
-def start_server(map_path: Path) -> tuple[subprocess.Popen[str], str]:
-    process = subprocess.Popen([sys.executable, "-m", "epg.cli.main", "serve", str(map_path), "--port", "0"],
-                               stdout=subprocess.PIPE, text=True)
-    assert process.stdout is not None
-    ready, _, _ = select.select([process.stdout], [], [], 180)
-    line = process.stdout.readline() if ready else ""
-    match = re.search(r"http://127\.0\.0\.1:\d+", line)
-    if not match:
-        process.kill()
-        sys.exit(f"bench_slow_clients: the server did not start: {line!r}")
-    return process, match.group(0)
 
 
 def normal_requests(url: str, image: bytes, count: int) -> tuple[list[float], int]:
@@ -136,7 +123,7 @@ def main() -> None:
 
     graph = load_map(map_path)
     image = (Path(graph.sequences[0]["root"]) / graph.frame_paths[0]).read_bytes()
-    process, url = start_server(map_path)
+    process, url = start_server(map_path, threads=1)
     sockets: list[socket.socket] = []
     try:
         port = int(url.rsplit(":", 1)[1])
