@@ -454,11 +454,25 @@ class TestStarvation:
         assert codes == [200] * 60
         assert finished_first <= 5, f"the other map waited for {finished_first} slow requests"
 
-    def test_warm_up_prepares_calibration_and_icp(self, service: MapService) -> None:
-        from epg.tasks.verdict import VERDICT_KEY
+    def test_warm_up_prepares_calibration_and_icp(self, maps: dict[str, Path], tmp_path: Path,
+                                                  words_registered: None,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+        """A request never calibrates the verdict or preprocesses the scene cloud: warm-up did
+        (a map that stores no thresholds is calibrated then)."""
+        from epg.graph.storage import save_map
+        from epg.tasks import verdict
 
-        served = service.get("words")
-        assert VERDICT_KEY in served.graph.build and served._refiner is not None
+        graph = load_map(maps["words"], mmap=False)
+        graph.build.pop(verdict.VERDICT_KEY, None)
+        bare = save_map(graph, tmp_path / "bare.epg")
+        served = MapService({"bare": bare}).get("bare")
+
+        def no_calibration(*args: Any, **kwargs: Any) -> Any:
+            raise AssertionError("calibrated during a request")
+
+        monkeypatch.setattr(verdict, "calibrate", no_calibration)
+        assert verdict.map_thresholds(served.graph) is not None
+        assert served._refiner is not None
 
 
 # ---- bad input that used to be a 500 ---------------------------------------------------------
