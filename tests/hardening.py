@@ -102,17 +102,18 @@ def assert_same_bytes(a: bytes | Path, b: bytes | Path) -> None:
 
 
 def write_old_format(current: Path, out: Path, version: int) -> Path:
-    """`current` (a map of this epg's format) rewritten as format 1 or 2: float64 [N, 3, 4]
-    `node/pose`, and for format 2 the per-tensor checksums."""
+    """`current` (a map of this epg's format) rewritten as format 1, 2 or 3: for 1 and 2 float64
+    [N, 3, 4] `node/pose`, for 2 and 3 the per-tensor checksums; none has a header checksum."""
     from safetensors.numpy import load_file
 
     from epg.graph import storage
 
     _, meta, _ = storage.read_header(current)
     tensors = load_file(str(current))
-    pose = np.concatenate([tensors.pop("node/rotation").astype(np.float64),
-                           tensors.pop("node/position")[:, :, None]], axis=2)
-    tensors["node/pose"] = np.ascontiguousarray(pose)
+    if version < 3:
+        pose = np.concatenate([tensors.pop("node/rotation").astype(np.float64),
+                               tensors.pop("node/position")[:, :, None]], axis=2)
+        tensors["node/pose"] = np.ascontiguousarray(pose)
     meta["format_version"] = version
     meta.pop("checksums", None)
     if version >= 2:

@@ -8,11 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from hardening import assert_same_bytes
-from safetensors.numpy import load_file, save_file
+from safetensors.numpy import load_file
 from test_storage import make_graph
 
 from epg.cli.main import main
 from epg.errors import EpgError, MapFileError
+from epg.graph import storage
 from epg.graph.codec import MIN_CODEC_NODES, CodecError, CodecSpec, train_codec
 from epg.graph.compress import compress_graph
 from epg.graph.storage import load_map, read_header, save_map
@@ -140,15 +141,18 @@ class TestCompressedMap:
         tensors = load_file(str(path))
         meta = read_header(path)[1]
         meta["codecs"]["semantic"]["kind"] = "lattice-vq"
-        save_file(tensors, str(tmp_path / "bad.epg"), metadata={"epg": json.dumps(meta)})
+        storage.save_file(tensors, tmp_path / "bad.epg", metadata={"epg": json.dumps(meta)},
+                          header_checksum=True)
         with pytest.raises(MapFileError, match="codec 'lattice-vq', unknown"):
             load_map(tmp_path / "bad.epg")
         meta["codecs"]["semantic"] |= {"kind": "opq-pq", "format": 99}
-        save_file(tensors, str(tmp_path / "bad.epg"), metadata={"epg": json.dumps(meta)})
+        storage.save_file(tensors, tmp_path / "bad.epg", metadata={"epg": json.dumps(meta)},
+                          header_checksum=True)
         with pytest.raises(MapFileError, match="format 99"):
             load_map(tmp_path / "bad.epg")
         del meta["codecs"]["semantic"]
-        save_file(tensors, str(tmp_path / "bad.epg"), metadata={"epg": json.dumps(meta)})
+        storage.save_file(tensors, tmp_path / "bad.epg", metadata={"epg": json.dumps(meta)},
+                          header_checksum=True)
         with pytest.raises(MapFileError, match="without a codec record"):
             load_map(tmp_path / "bad.epg")
 

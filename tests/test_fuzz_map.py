@@ -45,12 +45,14 @@ def split(data: bytes) -> tuple[dict, dict, int]:
 
 
 def join(header: dict, meta: dict | None, body: bytes) -> bytes:
+    """A crafted map: `header` (and `meta`) written with a matching header checksum, so what
+    is tested is the schema check behind it."""
+    from epg.graph.storage import encode_header
+
     header = dict(header)
     if meta is not None:
         header["__metadata__"] = {**header.get("__metadata__", {}), "epg": json.dumps(meta)}
-    text = json.dumps(header).encode()
-    text += b" " * (-len(text) % 8)
-    return struct.pack("<Q", len(text)) + text + body
+    return encode_header(header, header_checksum=True) + body
 
 
 def load_or_map_error(path: Path) -> object:
@@ -287,6 +289,90 @@ class TestVerify:
         header, meta, _ = split(small_map)
         assert meta["format_version"] == FORMAT_VERSION
         assert set(meta["checksums"]["tensors"]) == set(header) - {"__metadata__"}
+
+
+def verify_catches(path: Path) -> bool:
+    """Whether `epg verify` (the library call) finds the file damaged."""
+    from epg.graph.storage import verify_map
+
+    try:
+        return not verify_map(path).ok
+    except MapFileError:
+        return True
+
+
+SAME_JSON_EDITS = {
+    "grid dl": (rb'\"dl\":0.5', rb'\"dl\":0.7'),
+    "fx": (rb'\"fx\":40.0', rb'\"fx\":90.0'),
+    "dataset root": (rb'/ds\"', rb'/dt\"'),
+    "verdict threshold": (rb'\"simple\":0.', rb'\"simple\":1.'),
+    "conse template": (rb"a photo of a {}", rb"a photo of A {}"),
+    "encoder setting": (rb'\"clusters\":32', rb'\"clusters\":33'),
+    "conse setting": (rb'\"top_k\":10', rb'\"top_k\":90'),
+}
+
+
+class TestEveryByteClass:
+    """`epg verify` catches a change of any byte of the header (format 4 checksums it) and of
+    any tensor."""
+
+    def test_every_header_byte_flip_is_caught(self, small_map: bytes, tmp_path: Path) -> None:
+        _, _, start = split(small_map)
+        path = tmp_path / "h.epg"
+        missed = []
+        for offset in range(start):
+            data = bytearray(small_map)
+            data[offset] ^= 0x01
+            path.write_bytes(bytes(data))
+            if not verify_catches(path):
+                missed.append(offset)
+        assert not missed, f"{len(missed)} of {start} header flips pass verify, e.g. at {missed[:5]}"
+
+    @pytest.mark.parametrize("what", list(SAME_JSON_EDITS))
+    def test_metadata_edit_that_keeps_valid_json_is_caught(self, small_map: bytes, tmp_path: Path,
+                                                           what: str) -> None:
+        old, new = SAME_JSON_EDITS[what]
+        _, _, start = split(small_map)
+        assert small_map[:start].count(old) >= 1, what
+        edited = small_map[:start].replace(old, new) + small_map[start:]
+        split(edited)  # still valid JSON
+        path = tmp_path / "e.epg"
+        path.write_bytes(edited)
+        assert verify_catches(path), f"a changed {what} passes verify"
+        result = run_cli("info", str(path))
+        assert_clean(result.returncode, result.stderr, (2,))
+        assert b"header does not match its checksum" in result.stderr
+
+    def test_every_tensor_flip_is_caught(self, small_map: bytes, tmp_path: Path) -> None:
+        path = tmp_path / "t.epg"
+        for name, (a, b) in regions(small_map).items():
+            if name in ("size", "header"):
+                continue
+            for offset in sorted({a, (a + b) // 2, b - 1}):
+                data = bytearray(small_map)
+                data[offset] ^= 0x04
+                path.write_bytes(bytes(data))
+                assert verify_catches(path), f"a flip at byte {offset - a} of '{name}' passes verify"
+
+    def test_format_3_without_header_checksum_still_loads(self, small_map: bytes, tmp_path: Path) -> None:
+        current = tmp_path / "v4.epg"
+        current.write_bytes(small_map)
+        old = write_old_format(current, tmp_path / "v3.epg", 3)
+        assert split(old.read_bytes())[1]["format_version"] == 3
+        assert len(load_map(old)) == len(load_map(current))
+        result = run_cli("verify", str(old))
+        assert result.returncode == 0 and b"no header checksum" in result.stderr, result.stderr
+
+    def test_a_format_4_header_without_its_checksum_is_refused(self, small_map: bytes,
+                                                               tmp_path: Path) -> None:
+        header, _, start = split(small_map)
+        del header["__metadata__"]["epg_header_crc32"]
+        text = json.dumps(header, separators=(",", ":")).encode()
+        text += b" " * (-len(text) % 8)
+        path = tmp_path / "n.epg"
+        path.write_bytes(struct.pack("<Q", len(text)) + text + small_map[start:])
+        with pytest.raises(MapFileError, match="no checksum"):
+            load_map(path)
 
 
 class TestMapPaths:

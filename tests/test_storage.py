@@ -109,7 +109,7 @@ class TestRoundTrip:
 
 class TestAtomicWrite:
     def test_failure_leaves_nothing(self, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-        def broken(tensors, filename, metadata=None):
+        def broken(tensors, filename, metadata=None, header_checksum=False):
             Path(filename).write_bytes(b"half a map")
             raise KeyboardInterrupt
 
@@ -161,9 +161,7 @@ class TestValidation:
         meta = json.loads(header["__metadata__"]["epg"])
         change(meta)
         header["__metadata__"]["epg"] = json.dumps(meta)
-        text = json.dumps(header).encode()
-        text += b" " * (-len(text) % 8)
-        path.write_bytes(struct.pack("<Q", len(text)) + text + data[8 + size:])
+        path.write_bytes(storage.encode_header(header, header_checksum=True) + data[8 + size:])
 
     def test_other_format_version_is_refused(self, tmp_path: Path) -> None:
         path = save_map(make_graph(), tmp_path / "m.epg")

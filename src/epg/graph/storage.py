@@ -14,6 +14,10 @@ Layout: safetensors tensors plus a JSON document in the header metadata under th
 - metadata `epg`: format name and version, software version, grid, encoders, codecs (one
   record per coded modality, checked on load), sequences, build, and (format 2) `checksums`:
   the CRC-32 of every tensor's bytes.
+- metadata `epg_header_crc32` (format 4): the CRC-32 of the file's first bytes up to the end of
+  the header (the size field, the tensor table and all metadata, this value read as
+  `00000000`), so a flipped byte anywhere in the header is caught even where it leaves valid
+  JSON (a grid size, a focal length, a dataset root, an encoder setting).
 
 Format 3 stores rotations as float32 (about 1e-7 rad, far below any pose estimate's error)
 and positions as float64 (exact at any scale: metres in UTM coordinates stay exact), which
@@ -25,7 +29,9 @@ non-finite poses. Checksums are compared whenever a tensor is read whole anyway:
 the node table, the edges, the encoder state and the codecs (`LOAD_CHECKED_PREFIXES`), when a
 stored search index is deserialised; `verify_map` (`epg verify`) compares all of them.
 Embeddings are checked for NaN and infinities on first use (`EmbeddingPoseGraph.embedding`).
-Format 1 files (no checksums) and format 2 files (float64 poses) still load.
+The header checksum is compared on every read of the header (`read_header`), before the
+schema. Format 1 files (no checksums), format 2 files (float64 poses) and format 3 files (no
+header checksum) still load.
 
 Writes go to a hidden temporary file beside the target, then `os.replace`, so a crash or an
 interrupt never leaves a partial map under the target name. The file contains no wall-clock
@@ -57,11 +63,15 @@ from epg.graph.epg import EmbeddingPoseGraph, FramePaths, path_affixes
 from epg.io.atomic import atomic_output
 
 FORMAT_NAME = "epg"
-FORMAT_VERSION = 3
-READABLE_VERSIONS = (1, 2, 3)
+FORMAT_VERSION = 4
+READABLE_VERSIONS = (1, 2, 3, 4)
 """Format 1 is format 2 without checksums; format 3 splits format 2's float64 `node/pose` into
-float64 positions and float32 rotations."""
+float64 positions and float32 rotations; format 4 is format 3 with a header checksum."""
 CHECKSUM_ALGORITHM = "crc32"
+HEADER_CHECKSUM_KEY = "epg_header_crc32"
+"""Key of the header checksum in the safetensors metadata (format 4)."""
+HEADER_CHECKSUM_VERSION = 4
+_CHECKSUM_PLACEHOLDER = "00000000"
 LOAD_CHECKED_PREFIXES = ("node/", "edge/", "state/", "codec/")
 """Tensors whose checksum is compared on every load (small: ~150 bytes per node)."""
 MAX_HEADER_BYTES = 256 << 20
@@ -117,9 +127,45 @@ def _tensors(graph: EmbeddingPoseGraph, affixes: tuple[str, str]) -> dict[str, N
 _DTYPE_CODES = {np.dtype(v): k for k, v in _DTYPES.items()}
 
 
+def _checksum_span(header: bytes) -> tuple[int, int] | None:
+    """Byte range of the header checksum's 8 hex digits in the raw header (None when absent or
+    not exactly once)."""
+    marker = f'"{HEADER_CHECKSUM_KEY}":"'.encode()
+    first = header.find(marker)
+    if first < 0 or header.find(marker, first + 1) >= 0:
+        return None
+    start = first + len(marker)
+    return start, start + len(_CHECKSUM_PLACEHOLDER)
+
+
+def _header_crc(size_field: bytes, header: bytes, span: tuple[int, int]) -> str:
+    blanked = header[:span[0]] + _CHECKSUM_PLACEHOLDER.encode() + header[span[1]:]
+    return f"{zlib.crc32(blanked, zlib.crc32(size_field)):08x}"
+
+
+def encode_header(table: dict[str, Any], header_checksum: bool = False) -> bytes:
+    """The size field and the JSON header (padded to 8 bytes) of a safetensors file whose tensor
+    table and `__metadata__` are `table`; with `header_checksum`, the metadata also holds the
+    CRC-32 of these bytes (`HEADER_CHECKSUM_KEY`)."""
+    table = dict(table)
+    if header_checksum:
+        table["__metadata__"] = {**table.get("__metadata__", {}),
+                                 HEADER_CHECKSUM_KEY: _CHECKSUM_PLACEHOLDER}
+    header = json.dumps(table, separators=(",", ":")).encode()
+    header += b" " * (-len(header) % 8)
+    size_field = struct.pack("<Q", len(header))
+    if header_checksum:
+        span = _checksum_span(header)
+        if span is None:
+            raise MapFileError(f"the metadata may not contain the text '{HEADER_CHECKSUM_KEY}'")
+        header = header[:span[0]] + _header_crc(size_field, header, span).encode() + header[span[1]:]
+    return size_field + header
+
+
 def save_file(tensors: dict[str, NDArray[Any]], filename: str | Path,
-              metadata: dict[str, str] | None = None) -> None:
-    """Write `tensors` in the safetensors format, streaming each array to `filename`.
+              metadata: dict[str, str] | None = None, header_checksum: bool = False) -> None:
+    """Write `tensors` in the safetensors format, streaming each array to `filename`; with
+    `header_checksum`, the header carries its own CRC-32 (format 4 maps).
 
     Written here rather than by `safetensors.numpy.save_file`, which stages the file in its own
     `.tmpXXXXXX` beside the target (left behind, unrecognisable, when the process is killed)
@@ -134,11 +180,8 @@ def save_file(tensors: dict[str, NDArray[Any]], filename: str | Path,
         offset += array.nbytes
     if metadata:
         table["__metadata__"] = metadata
-    header = json.dumps(table, separators=(",", ":")).encode()
-    header += b" " * (-len(header) % 8)
     with open(filename, "wb") as f:
-        f.write(struct.pack("<Q", len(header)))
-        f.write(header)
+        f.write(encode_header(table, header_checksum))
         for name in order:
             data: Any = np.ascontiguousarray(tensors[name]).reshape(-1).view(np.uint8)
             f.write(memoryview(data))
@@ -182,7 +225,7 @@ def save_map(graph: EmbeddingPoseGraph, path: str | Path) -> Path:
     tensors = _tensors(graph, affixes)
     meta = json.dumps(_metadata(graph, affixes, tensors), sort_keys=True, separators=(",", ":"))
     with atomic_output(path) as tmp:
-        save_file(tensors, str(tmp), metadata={FORMAT_NAME: meta})
+        save_file(tensors, str(tmp), metadata={FORMAT_NAME: meta}, header_checksum=True)
     return path
 
 
@@ -351,10 +394,26 @@ def read_header(path: str | Path) -> tuple[dict[str, Any], dict[str, Any], int]:
     meta_text = extra.get(FORMAT_NAME)
     if meta_text is None:
         raise MapFileError("not an epg map (a safetensors file without epg metadata)", path)
+    sealed = HEADER_CHECKSUM_KEY in extra
+    if sealed:
+        check_header_checksum(size_bytes, text, extra[HEADER_CHECKSUM_KEY], path)
     meta = _parse_json(meta_text, "epg metadata", path)
     validate_tensor_table(header, file_size - 8 - header_size, path)
     validate_metadata(meta, set(header), path)
+    _require(sealed or meta["format_version"] < HEADER_CHECKSUM_VERSION,
+             f"the header has no checksum ('{HEADER_CHECKSUM_KEY}'), which format "
+             f"{meta['format_version']} requires: the file is damaged or was not written by epg", path)
     return header, meta, 8 + header_size
+
+
+def check_header_checksum(size_field: bytes, header: bytes, stored: Any, path: Path) -> None:
+    """Compare the raw header with the CRC-32 it stores; any changed byte is one MapFileError."""
+    span = _checksum_span(header)
+    if not isinstance(stored, str) or span is None or header[span[0]:span[1]].decode("ascii", "replace") \
+            != stored or _header_crc(size_field, header, span) != stored:
+        raise MapFileError("the header does not match its checksum: the file is damaged "
+                           "(its metadata, e.g. the grid, intrinsics or encoder settings, cannot "
+                           "be trusted)", path)
 
 
 def _read_arrays(path: Path, header: dict[str, Any], data_start: int,
@@ -515,9 +574,10 @@ class VerifyReport:
 
 
 def verify_map(path: str | Path) -> VerifyReport:
-    """Validate a map completely: the header schema, every tensor against its checksum, and
-    the load-time checks (shapes, finite poses), plus finite embeddings. Raises MapFileError
-    when the header itself is unusable; damaged tensors are listed in the report."""
+    """Validate a map completely: the header against its checksum and schema, every tensor
+    against its checksum, and the load-time checks (shapes, finite poses), plus finite
+    embeddings. Raises MapFileError when the header itself is damaged or unusable; damaged
+    tensors are listed in the report."""
     import time
 
     start = time.perf_counter()
@@ -526,8 +586,12 @@ def verify_map(path: str | Path) -> VerifyReport:
     arrays = _read_arrays(path, header, data_start, mmap=True)
     expected = _expected_checksums(meta)
     problems: list[str] = []
-    notes = [] if expected else [f"format version {meta['format_version']} stores no checksums "
+    version = int(meta["format_version"])
+    notes = [] if expected else [f"format version {version} stores no checksums "
                                  "(rebuild the map to add them); checked the structure only"]
+    if expected and version < HEADER_CHECKSUM_VERSION:
+        notes.append(f"format version {version} stores no header checksum (rebuild the map to add "
+                     "it); checked the tensors and the header's structure")
     for name, array in sorted(arrays.items()):
         want = expected.get(name)
         if want is not None and tensor_checksum(array) != want:
@@ -539,6 +603,6 @@ def verify_map(path: str | Path) -> VerifyReport:
                 graph.embedding(modality)
         except MapFileError as exc:
             problems.append(str(exc).removeprefix(f"{path}: "))
-    return VerifyReport(path, int(meta["format_version"]), len(arrays),
+    return VerifyReport(path, version, len(arrays),
                         sum(int(a.nbytes) for a in arrays.values()), problems, notes,
                         time.perf_counter() - start)
