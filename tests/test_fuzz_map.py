@@ -251,6 +251,68 @@ class TestNonFinite:
         assert rc == 2 and "not finite" in err, err
 
 
+def flip_exponent(data: bytes, name: str, node: int, fix_checksum: bool) -> bytes:
+    """The map with one exponent bit of node `node`'s largest component of fp16 tensor `name`
+    flipped (x 2^16): finite, so only its checksum or its impossible scores give it away."""
+    header, _, start = split(data)
+    a, _ = header[name]["data_offsets"]
+    dim = header[name]["shape"][1]
+    row = np.frombuffer(data[start + a + node * dim * 2:start + a + (node + 1) * dim * 2], np.float16)
+    at = start + a + (node * dim + int(np.argmax(np.abs(row)))) * 2 + 1
+    flipped = bytearray(data)
+    flipped[at] ^= 0x40
+    if not fix_checksum:
+        return bytes(flipped)
+    return rewrite_tensor(bytes(flipped), name, lambda _a: None)
+
+
+class TestDamageIsNeverAnswered:
+    """No command answers from a map whose read data fails its checks: embeddings are compared
+    with their checksum on first read, and a score no intact map gives is refused."""
+
+    @pytest.mark.parametrize("command", ["query", "locate"])
+    def test_exponent_flip_fails_the_checksum_before_any_answer(self, small_map: bytes, tmp_path: Path,
+                                                               command: str,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+        path = tmp_path / "x.epg"
+        path.write_bytes(flip_exponent(small_map, "embedding/localization", 8, fix_checksum=False))
+        image = load_map_frame(small_map, tmp_path)
+        rc = main([command, str(path), "--image", str(image)])
+        out, err = capsys.readouterr()
+        assert_clean(rc, err, (2,))
+        assert "embedding/localization" in err and "checksum" in err, err
+        assert "node" not in out
+
+    def test_text_query_on_a_flipped_semantic_embedding_is_refused(self, small_map: bytes, tmp_path: Path,
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
+        path = tmp_path / "s.epg"
+        path.write_bytes(flip_exponent(small_map, "embedding/semantic", 8, fix_checksum=False))
+        rc = main(["query", str(path), "a chair"])
+        assert_clean(rc, capsys.readouterr().err, (2,))
+
+    @pytest.mark.parametrize("command", ["query", "locate"])
+    def test_impossible_score_is_refused_where_the_checksum_agrees(
+            self, small_map: bytes, tmp_path: Path, command: str, capsys: pytest.CaptureFixture[str]) -> None:
+        path = tmp_path / "c.epg"
+        path.write_bytes(flip_exponent(small_map, "embedding/localization", 8, fix_checksum=True))
+        image = load_map_frame(small_map, tmp_path)
+        rc = main([command, str(path), "--image", str(image)])
+        _, err = capsys.readouterr()
+        assert_clean(rc, err, (2,))
+        assert "node 8 scores" in err and "no intact map gives" in err, err
+
+    def test_score_guard(self) -> None:
+        from epg.tasks.index import SearchResult, check_scores
+
+        ok = SearchResult(np.array([[1.0001, 0.3, -1.0]], np.float32), np.array([[4, 2, 7]]))
+        assert check_scores(ok) is ok
+        for bad in (1.5, -1.2, math.nan, math.inf):
+            with pytest.raises(MapFileError, match="node 2 scores"):
+                check_scores(SearchResult(np.array([[0.9, bad]], np.float32), np.array([[4, 2]])))
+        padded = SearchResult(np.array([[0.5, -np.inf]], np.float32), np.array([[3, -1]]))
+        assert check_scores(padded) is padded
+
+
 def load_map_frame(data: bytes, tmp_path: Path) -> Path:
     path = tmp_path / "ok.epg"
     path.write_bytes(data)

@@ -206,3 +206,18 @@ class TestSize:
         stored = g.node_table_bytes() + g.edge_bytes() + g.model_state_bytes() + g.extras_bytes()
         overhead = path.stat().st_size - stored
         assert 0 < overhead < 20_000
+
+
+class TestSubset:
+    def test_subset_drops_the_stored_index_of_the_full_map(self, tmp_path: Path) -> None:
+        from epg.tasks.index import store_indexes
+        from epg.tasks.query import MapSearch
+
+        g = make_graph(50)
+        store_indexes(g, "exact")
+        sub = load_map(save_map(g, tmp_path / "m.epg")).subset(np.arange(10))
+        assert not any(k.startswith("index/") for k in sub.extras)
+        q = np.asarray(g.embeddings["semantic"][30:40], np.float32)
+        ids = MapSearch(sub).index("semantic").search(q, 5).ids
+        assert ids.max() < 10 and ids.min() >= 0
+        assert len(load_map(save_map(sub, tmp_path / "s.epg"))) == 10

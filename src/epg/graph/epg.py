@@ -203,7 +203,7 @@ class EmbeddingPoseGraph:
         if modality not in self.embeddings and modality in self.codes:
             if modality not in self._decoded:
                 self._decoded[modality] = self.codecs[modality].decode(
-                    self.codes[modality], np.float16)
+                    self.stored_codes(modality), np.float16)
             return self._decoded[modality]
         if modality not in self.embeddings:
             have = ", ".join(self.modalities) or "none"
@@ -211,6 +211,7 @@ class EmbeddingPoseGraph:
                                f"rebuild it with --{modality} ENCODER")
         emb = self.embeddings[modality]
         if modality not in self._finite_checked:
+            self.checked(f"embedding/{modality}", emb)
             bad = first_non_finite_row(emb)
             if bad is not None:
                 where = f" ({self.source.path})" if self.source is not None else ""
@@ -218,6 +219,17 @@ class EmbeddingPoseGraph:
                                    f"(NaN or inf): the map is damaged{where}")
             self._finite_checked.add(modality)
         return emb
+
+    def stored_codes(self, modality: str) -> NDArray[np.uint8]:
+        """The [N, code_size] codes of `modality`, compared with the file's checksum on first use."""
+        return self.checked(f"code/{modality}", self.codes[modality])
+
+    def checked(self, name: str, array: NDArray[Any]) -> NDArray[Any]:
+        """`array`, the map file's tensor `name`, compared with its stored checksum the first time
+        it is read (a damaged map is one MapFileError, never an answer); as is in memory."""
+        if self.source is not None:
+            self.source.check(name, array)
+        return array
 
     def image_path(self, node: int, data_root: str | Path | None = None) -> Path:
         """Where node `node`'s image lies: its sequence root (or `data_root`) / frame path."""
@@ -299,7 +311,8 @@ class EmbeddingPoseGraph:
         return {k: v for k, v in self.build.items() if k != VERDICT_KEY}
 
     def subset(self, nodes: NDArray[np.int64]) -> EmbeddingPoseGraph:
-        """A map of the given nodes only (edges between kept nodes survive, renumbered)."""
+        """A map of the given nodes only (edges between kept nodes survive, renumbered; stored
+        search indexes, which index the full node table, are dropped)."""
         nodes = np.asarray(nodes, dtype=np.int64)
         remap = np.full(len(self), -1, dtype=np.int64)
         remap[nodes] = np.arange(nodes.size)
@@ -314,7 +327,8 @@ class EmbeddingPoseGraph:
             encoders=self.encoders, encoder_state=self.encoder_state,
             edges=remap[self.edges[keep]].astype(np.int32), edge_kind=self.edge_kind[keep],
             edge_length=self.edge_length[keep], sequences=self.sequences, build=self.uncalibrated_build(),
-            extras=self.extras, software=self.software,
+            extras={k: v for k, v in self.extras.items() if not k.startswith(STORED_INDEX_PREFIX)},
+            software=self.software,
             codes={m: c[nodes] for m, c in self.codes.items()}, codecs=self.codecs)
 
     def node_list(self) -> list[dict[str, Any]]:

@@ -25,10 +25,12 @@ takes a node's pose from 96 to 60 bytes; a million-node map saves 36 MB.
 
 Loading validates the header as a schema before using it (`validate_header`: types, dtypes,
 shapes and offsets consistent with the file size, list lengths, bounded nesting) and refuses
-non-finite poses. Checksums are compared whenever a tensor is read whole anyway: on load for
-the node table, the edges, the encoder state and the codecs (`LOAD_CHECKED_PREFIXES`), when a
-stored search index is deserialised; `verify_map` (`epg verify`) compares all of them.
-Embeddings are checked for NaN and infinities on first use (`EmbeddingPoseGraph.embedding`).
+non-finite poses. No command answers from a tensor that fails its checksum: the node table,
+the edges, the encoder state, the codecs and the extras are compared on load
+(`LOAD_CHECKED_PREFIXES`); embeddings and codes on their first read, with the test for NaN and
+infinities (`EmbeddingPoseGraph.embedding`: about 1.5 s per 768-d modality at a million nodes,
+paid by the first query of that modality, not by opening the map); a stored search index when
+deserialised. `verify_map` (`epg verify`) compares all of them.
 The header checksum is compared on every read of the header (`read_header`), before the
 schema. Format 1 files (no checksums), format 2 files (float64 poses) and format 3 files (no
 header checksum) still load.
@@ -72,8 +74,11 @@ HEADER_CHECKSUM_KEY = "epg_header_crc32"
 """Key of the header checksum in the safetensors metadata (format 4)."""
 HEADER_CHECKSUM_VERSION = 4
 _CHECKSUM_PLACEHOLDER = "00000000"
-LOAD_CHECKED_PREFIXES = ("node/", "edge/", "state/", "codec/")
-"""Tensors whose checksum is compared on every load (small: ~150 bytes per node)."""
+LOAD_CHECKED_PREFIXES = ("node/", "edge/", "state/", "codec/", "extra/")
+"""Tensors whose checksum is compared on every load (small: ~150 bytes per node, plus the
+extras: held-out frames, scene points). Embeddings and codes are compared on their first read
+(`EmbeddingPoseGraph.checked`), stored search indexes when deserialised."""
+LAZILY_CHECKED_PREFIXES = ("embedding/", "code/", "extra/index/")
 MAX_HEADER_BYTES = 256 << 20
 MAX_JSON_DEPTH = 64
 MAX_TENSOR_RANK = 8
@@ -495,7 +500,7 @@ def load_map(path: str | Path, mmap: bool = True) -> EmbeddingPoseGraph:
     arrays = _read_arrays(path, header, data_start, mmap)
     expected = _expected_checksums(meta)
     for name, array in arrays.items():
-        if name.startswith(LOAD_CHECKED_PREFIXES):
+        if name.startswith(LOAD_CHECKED_PREFIXES) and not name.startswith(LAZILY_CHECKED_PREFIXES):
             check_tensor(name, array, expected, path)
     n = int(meta["nodes"])
     version = int(meta["format_version"])
@@ -550,10 +555,15 @@ class MapSource:
 
     path: Path
     checksums: dict[str, str] = field(default_factory=dict)
+    checked: set[str] = field(default_factory=set)
+    """Tensors already found intact."""
 
     def check(self, name: str, array: NDArray[Any]) -> None:
-        """Compare a tensor read whole later (a stored index) with its checksum."""
-        check_tensor(name, array, self.checksums, self.path)
+        """Compare a tensor read later (embeddings, codes, a stored index) with its checksum,
+        once per tensor."""
+        if name not in self.checked:
+            check_tensor(name, array, self.checksums, self.path)
+            self.checked.add(name)
 
 
 @dataclass

@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 import faiss
@@ -250,3 +251,51 @@ def rerank_exactly(vectors: ArrayLike, queries: NDArray[np.float32], candidates:
 
 SearchIndex = EmbeddingIndex | PQIndex
 """Either index; both answer `search(queries, k) -> SearchResult` and have `kind` and `size`."""
+
+SCORE_TOLERANCE = 0.02
+"""How far beyond [-1, 1] a cosine of a map's fp16 unit rows with a unit query may stray (a
+node's own image gives 1.0001); anything further comes from a damaged embedding (one exponent
+bit flipped makes a component 2^k times larger, and that node the top hit of every query)."""
+APPROXIMATE_SCORE_TOLERANCE = 0.1
+"""The same for scores of decoded codes (a `pq` search without fp16 re-ranking)."""
+
+
+def check_scores(result: SearchResult, tolerance: float = SCORE_TOLERANCE,
+                 path: str | Path | None = None) -> SearchResult:
+    """`result` when every score is a finite cosine within `tolerance` of [-1, 1]; else one
+    MapFileError naming the node (a damaged map is never answered from)."""
+    scores = result.scores[result.ids >= 0]
+    bad = ~np.isfinite(scores) | (np.abs(scores) > 1.0 + tolerance)
+    if bad.any():
+        node = int(result.ids[result.ids >= 0][np.flatnonzero(bad)[0]])
+        value = float(scores[np.flatnonzero(bad)[0]])
+        raise MapFileError(f"node {node} scores {value:.4g}, which no intact map gives (cosines lie in "
+                           "[-1, 1]): its embedding is damaged; run 'epg verify'", path)
+    return result
+
+
+class MapIndex:
+    """A map's search index whose answers are checked (`check_scores`) before anyone ranks them."""
+
+    def __init__(self, index: SearchIndex, path: str | Path | None = None) -> None:
+        """`path`: the map file (named in the error)."""
+        self.index = index
+        self.path = path
+        approximate = isinstance(index, PQIndex) and index.vectors is None
+        self.tolerance = APPROXIMATE_SCORE_TOLERANCE if approximate else SCORE_TOLERANCE
+
+    @property
+    def kind(self) -> str:
+        return self.index.kind
+
+    @property
+    def size(self) -> int:
+        return self.index.size
+
+    @property
+    def dim(self) -> int:
+        return self.index.dim
+
+    def search(self, queries: ArrayLike, k: int = 10) -> SearchResult:
+        """Top-k nodes for each query row ([q, d] or [d]); MapFileError on impossible scores."""
+        return check_scores(self.index.search(queries, k), self.tolerance, self.path)

@@ -21,7 +21,7 @@ from epg.errors import EncoderError, MapFileError
 from epg.geometry.poses import pose_yaw_pitch
 from epg.graph.epg import STORED_INDEX_PREFIX, EmbeddingPoseGraph
 from epg.graph.storage import load_map
-from epg.tasks.index import DEFAULT_NPROBE, EmbeddingIndex, IndexKind, PQIndex, SearchIndex
+from epg.tasks.index import DEFAULT_NPROBE, EmbeddingIndex, IndexKind, MapIndex, PQIndex, SearchIndex
 
 TEXT_CACHE = 256
 """Text embeddings a `MapSearch` keeps (the oldest is dropped first)."""
@@ -89,7 +89,7 @@ class MapSearch:
         self.index_kind = index_kind
         self.nprobe = nprobe
         self._encoders: dict[str, Encoder] = dict(encoders or {})
-        self._indexes: dict[str, SearchIndex] = {}
+        self._indexes: dict[str, MapIndex] = {}
         self._texts: dict[str, NDArray[np.float32]] = {}
         self._canonical: NDArray[np.float32] | None = None
         yaw, pitch = pose_yaw_pitch(graph.poses, graph.grid.up) if len(graph) else ([], [])
@@ -105,30 +105,30 @@ class MapSearch:
                 self.graph.encoders[modality], self.graph.encoder_state.get(modality, {}), **runtime)
         return self._encoders[modality]
 
-    def index(self, modality: str) -> SearchIndex:
+    def index(self, modality: str) -> MapIndex:
         """The search index of `modality`: stored in the map when `epg index` put one there;
         asymmetric distance on the codes for `pq`, and for `auto` on a map that keeps only
-        codes (re-ranked with fp16 when the map keeps both)."""
+        codes (re-ranked with fp16 when the map keeps both). Its answers are checked
+        (`MapIndex`): a score no intact map gives is an error, not a hit."""
         if modality not in self._indexes:
-            stored = self.graph.extras.get(STORED_INDEX_PREFIX + modality)
-            codes_only = modality in self.graph.codes and modality not in self.graph.embeddings
-            if self.index_kind == "pq" or (self.index_kind == "auto" and codes_only):
-                if modality not in self.graph.codes:
-                    self.graph.embedding(modality)
-                    raise MapFileError(f"map has no {modality} codes for a pq search; make them "
-                                       "with 'epg compress' or build with --codec")
-                self._indexes[modality] = PQIndex(self.graph.codecs[modality],
-                                                  self.graph.codes[modality],
-                                                  self.graph.embeddings.get(modality))
-            elif stored is not None and self.index_kind == "auto":
-                if self.graph.source is not None:
-                    self.graph.source.check(f"extra/{STORED_INDEX_PREFIX}{modality}", stored)
-                self._indexes[modality] = EmbeddingIndex.from_bytes(stored, self.nprobe,
-                                                                    self.graph.embedding(modality))
-            else:
-                self._indexes[modality] = EmbeddingIndex(self.graph.embedding(modality),
-                                                         self.index_kind, self.nprobe)
+            self._indexes[modality] = MapIndex(self._make_index(modality),
+                                              getattr(self.graph.source, "path", None))
         return self._indexes[modality]
+
+    def _make_index(self, modality: str) -> SearchIndex:
+        stored = self.graph.extras.get(STORED_INDEX_PREFIX + modality)
+        codes_only = modality in self.graph.codes and modality not in self.graph.embeddings
+        if self.index_kind == "pq" or (self.index_kind == "auto" and codes_only):
+            if modality not in self.graph.codes:
+                self.graph.embedding(modality)
+                raise MapFileError(f"map has no {modality} codes for a pq search; make them "
+                                   "with 'epg compress' or build with --codec")
+            return PQIndex(self.graph.codecs[modality], self.graph.stored_codes(modality),
+                           self.graph.embedding(modality) if modality in self.graph.embeddings else None)
+        if stored is not None and self.index_kind == "auto":
+            self.graph.checked(f"extra/{STORED_INDEX_PREFIX}{modality}", stored)
+            return EmbeddingIndex.from_bytes(stored, self.nprobe, self.graph.embedding(modality))
+        return EmbeddingIndex(self.graph.embedding(modality), self.index_kind, self.nprobe)
 
     def hit(self, node: int, score: float, relevance: float | None = None) -> QueryHit:
         """Node `node` as a result; `score` is clipped to [-1, 1] (fp16 embeddings of a node's
