@@ -179,6 +179,46 @@ class TestCompressedMap:
         assert json.loads(capsys.readouterr().out)["codecs"]["localization"]["code_size"] == 16
 
 
+    def test_compressing_a_compressed_map_is_refused(self, tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture) -> None:
+        src = save_map(self.graph(), tmp_path / "m.epg")
+        once = tmp_path / "once.epg"
+        assert main(["compress", str(src), "-o", str(once), "--bytes", "16", "--force"]) == 0
+        capsys.readouterr()
+        rc = main(["compress", str(once), "-o", str(tmp_path / "twice.epg"), "--force"])
+        err = capsys.readouterr().err
+        assert rc == 2 and "already compressed" in err and "opq16" in err, err
+        assert not (tmp_path / "twice.epg").exists()
+
+    def test_compressing_onto_the_input_is_refused(self, tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture) -> None:
+        src = save_map(self.graph(), tmp_path / "m.epg")
+        before = src.read_bytes()
+        rc = main(["compress", str(src), "-o", str(src), "--bytes", "16", "--force"])
+        err = capsys.readouterr().err
+        assert rc == 2 and "also an input" in err, err
+        assert_same_bytes(src.read_bytes(), before)
+
+    @pytest.mark.parametrize("quiet", [False, True])
+    def test_the_message_names_the_codec_really_used(self, tmp_path: Path, quiet: bool,
+                                                     capsys: pytest.CaptureFixture) -> None:
+        src = save_map(self.graph(), tmp_path / "m.epg")
+        out = tmp_path / "s.epg"
+        assert main(["compress", str(src), "-o", str(out), "--bytes", "1024", "--force",
+                     *(["--quiet"] if quiet else [])]) == 0
+        err = capsys.readouterr().err
+        last = err.strip().splitlines()[-1]
+        used = {m: c.name for m, c in load_map(out).codecs.items()}
+        assert used == {"semantic": "opq96", "localization": "opq64"}
+        assert "semantic opq96" in last and "localization opq64" in last and "(opq1024" not in last, last
+        assert "96 B instead of 1024: one sub-quantiser per dimension" in err, err
+
+    def test_nothing_compressed_says_so(self, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+        src = save_map(make_graph(30, {"semantic": 96}), tmp_path / "m.epg")
+        assert main(["compress", str(src), "-o", str(tmp_path / "s.epg")]) == 0
+        assert "nothing compressed" in capsys.readouterr().err.strip().splitlines()[-1]
+
+
 class TestMultiMap:
     @staticmethod
     def hit(node: int, score: float) -> QueryHit:

@@ -313,6 +313,27 @@ class TestDamageIsNeverAnswered:
         assert check_scores(padded) is padded
 
 
+class TestNoLaundering:
+    """Commands that write a map back verify what they read: a damaged map is refused, never
+    rewritten with fresh checksums."""
+
+    @pytest.mark.parametrize("command", ["compress", "index", "merge"])
+    def test_damaged_map_is_refused_not_rewritten(self, small_map: bytes, tmp_path: Path,
+                                                 command: str) -> None:
+        bad = tmp_path / "bad.epg"
+        bad.write_bytes(flip_exponent(small_map, "embedding/semantic", 3, fix_checksum=False))
+        good = tmp_path / "good.epg"
+        good.write_bytes(small_map)
+        out = tmp_path / "out.epg"
+        args = {"compress": ["compress", str(bad), "-o", str(out)], "index": ["index", str(bad)],
+                "merge": ["merge", str(good), str(bad), "-o", str(out)]}[command]
+        result = run_cli(*args)
+        assert_clean(result.returncode, result.stderr, (2,))
+        assert b"embedding/semantic" in result.stderr and b"checksum" in result.stderr, result.stderr
+        assert not out.exists()
+        assert not verify_catches(good) and verify_catches(bad)
+
+
 def load_map_frame(data: bytes, tmp_path: Path) -> Path:
     path = tmp_path / "ok.epg"
     path.write_bytes(data)
@@ -449,6 +470,17 @@ class TestMapPaths:
         result = run_cli("info", str(loop))
         assert_clean(result.returncode, result.stderr, (2,))
         assert b"no such map" not in result.stderr and b"symbolic links" in result.stderr
+
+    def test_index_through_a_symlink_indexes_the_map_it_names(self, small_map: bytes,
+                                                               tmp_path: Path) -> None:
+        real = tmp_path / "real.epg"
+        real.write_bytes(small_map)
+        link = tmp_path / "link.epg"
+        link.symlink_to(real)
+        result = run_cli("index", str(link), "--kind", "exact")
+        assert result.returncode == 0, result.stderr
+        assert link.is_symlink()
+        assert any(k.startswith("index/") for k in load_map(real).extras)
 
     def test_info_json_is_strict_json(self, small_map: bytes, tmp_path: Path) -> None:
         header, meta, start = split(small_map)

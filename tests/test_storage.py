@@ -127,6 +127,26 @@ class TestAtomicWrite:
         assert_same_bytes(path.read_bytes(), before)
         assert len(list(tmp_path.iterdir())) == 1
 
+    def test_a_symlink_is_written_through(self, tmp_path: Path) -> None:
+        real = save_map(make_graph(seed=1), tmp_path / "real.epg")
+        (tmp_path / "maps").mkdir()
+        link = tmp_path / "maps" / "link.epg"
+        link.symlink_to(real)
+        save_map(make_graph(30, seed=2), link)
+        assert link.is_symlink() and link.resolve() == real.resolve()
+        assert len(load_map(real)) == 30
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["maps", "real.epg"]
+        assert [p.name for p in (tmp_path / "maps").iterdir()] == ["link.epg"]
+
+    def test_a_dangling_symlink_is_refused(self, tmp_path: Path) -> None:
+        from epg.io.atomic import OutputError
+
+        link = tmp_path / "link.epg"
+        link.symlink_to(tmp_path / "gone" / "m.epg")
+        with pytest.raises(OutputError, match=r"symbolic link .* does not exist"):
+            save_map(make_graph(), link)
+        assert link.is_symlink() and not (tmp_path / "gone").exists()
+
     def test_missing_folder(self, tmp_path: Path) -> None:
         with pytest.raises(MapFileError, match="does not exist"):
             save_map(make_graph(), tmp_path / "nope" / "m.epg")

@@ -1,4 +1,8 @@
-"""`epg compress MAP -o SMALL.epg --bytes 64`: product-quantise a map's embeddings (OPQ + PQ)."""
+"""`epg compress MAP -o SMALL.epg --bytes 64`: product-quantise a map's embeddings (OPQ + PQ).
+
+The input is verified whole first (a damaged map is refused, never rewritten with fresh
+checksums) and may not be the output; an already compressed map (codes without fp16) is
+refused."""
 
 from __future__ import annotations
 
@@ -8,9 +12,10 @@ from pathlib import Path
 from typing import Any
 
 from epg.cli.args import add_output, add_quiet, count, existing_path
-from epg.graph.codec import CodecSpec
+from epg.graph.codec import CodecSpec, codec_changes
 from epg.graph.compress import compress_graph
 from epg.graph.storage import load_map, save_map
+from epg.io.atomic import check_output
 from epg.tasks.verdict import calibrate_and_store
 
 
@@ -40,14 +45,19 @@ def spec_of(opq: bool, m: int, nbits: int) -> CodecSpec:
 
 def run(args: argparse.Namespace) -> int:
     spec = spec_of(not args.no_opq, args.bytes, args.bits)
-    graph = load_map(args.map, mmap=True)
+    check_output(args.output, [args.map], what="map")
+    graph = load_map(args.map, mmap=True, verify=True)
     before = Path(args.map).stat().st_size
     small = compress_graph(graph, spec, keep_fp16=args.keep_fp16, modalities=args.modality, force=args.force,
                            log=(lambda _m: None) if args.quiet else lambda m: print(m, file=sys.stderr))
     if small is not graph:
         calibrate_and_store(small)
+    made = [f"{m} {c.name}" + (codec_changes(c, spec, len(small)) if args.quiet else "")
+            for m, c in sorted(small.codecs.items()) if c is not graph.codecs.get(m)]
     save_map(small, args.output)
     after = Path(args.output).stat().st_size
+    what = (", ".join(made) + (", fp16 kept" if args.keep_fp16 else "")) if made else \
+        "nothing compressed: the embeddings stay fp16"
     print(f"wrote {args.output}: {len(small)} nodes, {before / 1e6:.2f} MB -> {after / 1e6:.2f} MB "
-          f"({spec.name}{', fp16 kept' if args.keep_fp16 else ''})", file=sys.stderr)
+          f"({what})", file=sys.stderr)
     return 0

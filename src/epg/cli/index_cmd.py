@@ -1,4 +1,5 @@
-"""`epg index MAP --kind ivf`: build the search indexes once and store them in the map."""
+"""`epg index MAP --kind ivf`: build the search indexes once and store them in the map (the
+whole map is verified first: a damaged map is refused, not rewritten with fresh checksums)."""
 
 from __future__ import annotations
 
@@ -26,8 +27,8 @@ def describe(stored: StoredIndex) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    graph = load_map(args.map, mmap=False)
     check_output(args.map, what="map")
+    graph = load_map(args.map, mmap=False, verify=True)
     for stored in store_indexes(graph, args.kind):
         print(describe(stored), file=sys.stderr)
     save_map(graph, args.map)

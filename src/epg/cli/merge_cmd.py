@@ -32,7 +32,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     check_output(args.output, [args.first, args.second], what="map")
-    merged = merge_maps(load_map(args.first), load_map(args.second), args.offset, args.policy)
+    merged = merge_maps(load_map(args.first, verify=True), load_map(args.second, verify=True),
+                        args.offset, args.policy)
     info = merged.build["merged"]
     if any(name.startswith(STORED_INDEX_PREFIX) for name in info["dropped_extras"]):
         print("the inputs' stored search indexes describe their old nodes: rebuilding them",

@@ -251,3 +251,16 @@ def saves_bytes(n: int, dim: int, spec: CodecSpec) -> bool:
     m = min(spec.m, dim)
     code = (m * bits_for(n, spec.nbits) + 7) // 8
     return n * code + codebook_bytes(n, dim, spec) < n * dim * 2
+
+
+def codec_changes(codec: PQCodec, spec: CodecSpec, nodes: int) -> str:
+    """Why a trained codec differs from the one asked for (empty when it does not)."""
+    notes = []
+    if codec.m < spec.m:
+        notes.append(f"{codec.m} B instead of {spec.m}: one sub-quantiser per dimension at most")
+    if spec.opq and not codec.opq:
+        notes.append(f"no OPQ rotation: it needs {codec.d_out} training nodes, the map has {nodes}")
+    if codec.nbits < spec.nbits:
+        notes.append(f"{codec.nbits} bits instead of {spec.nbits}: {nodes} nodes < "
+                     f"{1 << spec.nbits} centroids")
+    return f" (asked for {spec.name}; {'; '.join(notes)})" if notes else ""

@@ -15,6 +15,7 @@ from epg.graph.codec import (
     CodecError,
     CodecSpec,
     codebook_bytes,
+    codec_changes,
     saves_bytes,
     train_codec,
 )
@@ -35,9 +36,15 @@ def compress_graph(graph: EmbeddingPoseGraph, spec: CodecSpec = CodecSpec(), kee
     embeddings: `epg compress` recalibrates them on the codes).
     """
     wanted = modalities if modalities is not None else sorted(graph.embeddings)
+    coded = [f"{m} ({graph.codecs[m].name})" for m in (modalities or sorted(graph.codes))
+             if m in graph.codes and m not in graph.embeddings]
+    if coded and (not wanted or any(m not in graph.embeddings for m in wanted)):
+        raise CodecError(f"the map is already compressed: its {', '.join(coded)} embeddings are "
+                         "codes without fp16 vectors to train a codec on; compress the fp16 map "
+                         "to change the codec")
     unknown = [m for m in wanted if m not in graph.embeddings]
-    if unknown:
-        raise CodecError(f"map has no fp16 {', '.join(unknown)} embeddings to compress "
+    if unknown or not wanted:
+        raise CodecError(f"map has no fp16 {', '.join(unknown) or 'embeddings'} to compress "
                          f"(it has: {', '.join(sorted(graph.embeddings)) or 'none'})")
     if len(graph) < MIN_CODEC_NODES:
         log(f"{len(graph)} nodes: fewer than {MIN_CODEC_NODES}, embeddings stay fp16")
@@ -55,11 +62,10 @@ def compress_graph(graph: EmbeddingPoseGraph, spec: CodecSpec = CodecSpec(), kee
         codecs[modality] = codec
         if not keep_fp16:
             del embeddings[modality]
-        fewer = f" (fewer bits: {len(graph)} nodes < {1 << spec.nbits} centroids)" if (
-            codec.nbits < spec.nbits) else ""
-        log(f"{modality}: {codec.name} on {codec.dim}-d, {codec.code_size} B/node instead of "
-            f"{codec.dim * 2} B{fewer}, codebook {codec.state_bytes / 1e6:.2f} MB, "
-            f"trained on {codec.trained_on} nodes")
+        log(f"{modality}: {codec.name} on {codec.dim}-d{codec_changes(codec, spec, len(graph))}, "
+            f"{codec.code_size} B/node instead of {codec.dim * 2} B, codebook "
+            f"{codec.state_bytes / 1e6:.2f} MB, trained on {codec.trained_on} nodes"
+            + (f", replacing its {graph.codecs[modality].name} codes" if modality in graph.codes else ""))
     extras = {k: v for k, v in graph.extras.items() if k not in {STORED_INDEX_PREFIX + m for m in wanted}}
     return replace(graph, embeddings=embeddings, codes=codes, codecs=codecs, extras=extras,
                    build=graph.uncalibrated_build())

@@ -490,17 +490,21 @@ def _frame_paths(arrays: dict[str, NDArray[Any]], meta: dict[str, Any], n: int, 
     return FramePaths(raw_paths, ends, str(prefix), str(suffix))
 
 
-def load_map(path: str | Path, mmap: bool = True) -> EmbeddingPoseGraph:
+def load_map(path: str | Path, mmap: bool = True, verify: bool = False) -> EmbeddingPoseGraph:
     """Read a map; node and embedding arrays are memory-mapped (read-only) when `mmap`.
 
-    The header is validated first; the node table, edges and encoder state are compared with
-    their checksums; non-finite poses are refused. Any damage is one MapFileError."""
+    The header is validated first; the node table, edges, encoder state, codecs and extras are
+    compared with their checksums (embeddings and codes on first read); non-finite poses are
+    refused. `verify`: compare every tensor now and test the embeddings for NaN and inf, as
+    a command that writes the map back must (a damaged map is never rewritten with fresh
+    checksums). Any damage is one MapFileError."""
     path = Path(path)
     header, meta, data_start = read_header(path)
     arrays = _read_arrays(path, header, data_start, mmap)
     expected = _expected_checksums(meta)
     for name, array in arrays.items():
-        if name.startswith(LOAD_CHECKED_PREFIXES) and not name.startswith(LAZILY_CHECKED_PREFIXES):
+        if verify or (name.startswith(LOAD_CHECKED_PREFIXES)
+                      and not name.startswith(LAZILY_CHECKED_PREFIXES)):
             check_tensor(name, array, expected, path)
     n = int(meta["nodes"])
     version = int(meta["format_version"])
@@ -545,7 +549,10 @@ def load_map(path: str | Path, mmap: bool = True) -> EmbeddingPoseGraph:
         raise MapFileError(str(exc), path) from None
     except (KeyError, ValueError, TypeError) as exc:
         raise MapFileError(f"map metadata is malformed ({exc})", path) from None
-    graph.source = MapSource(path, expected)
+    graph.source = MapSource(path, expected, set(arrays) if verify else set())
+    if verify:
+        for modality in graph.embeddings:
+            graph.embedding(modality)
     return graph
 
 

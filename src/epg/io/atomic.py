@@ -5,7 +5,11 @@ the target's extension and is recognisable), are fsynced, and the file is rename
 target; on any failure the temporary file is removed. A crash, an interrupt or a full disk
 never leaves a partial file under the target's name, and never destroys what was there.
 
-Before any work, `check_output` refuses targets that must not be replaced: special files
+A symbolic link as the target is written through: the file it points to is replaced
+atomically (the temporary file is made beside it, so the rename stays on its filesystem) and
+the link is kept, so `epg index link.epg` indexes the map the link names, as `cp` or an
+editor would; a dangling link is refused. Before any work, `check_output` refuses targets
+that must not be replaced: special files
 (a character device, a FIFO, a socket), folders, an input of the same command, a folder that
 does not exist or cannot be written (a read-only mount, /proc), an unknown extension. Write
 errors during the work become one EpgError naming the path and the reason. Temporary files
@@ -95,10 +99,27 @@ def _inside(path: Path, folder: Path) -> bool:
     return True
 
 
+def symlink_target(path: Path) -> Path:
+    """The file a symbolic link `path` points to (through every link), which is what a writer
+    replaces, so the link keeps naming the new content; `path` itself when not a link. A
+    dangling link is refused (its target's folder may not be one the user meant to write to);
+    a link loop is left to the caller's stat, which reports it."""
+    if not os.path.islink(path):
+        return path
+    real = Path(os.path.realpath(path))
+    if os.path.islink(real):  # a loop: realpath stops inside it
+        return path
+    if not real.exists():
+        raise OutputError(f"is a symbolic link to '{real}', which does not exist; epg writes "
+                          "through links to existing files only", path)
+    return real
+
+
 def check_output(path: str | Path, inputs: Iterable[str | Path] = (),
                  suffixes: Iterable[str] | None = None, what: str = "output",
                  replaceable: Callable[[Path], bool] | None = None) -> Path:
-    """Refuse, before any work, a target that cannot or must not be written; returns it.
+    """Refuse, before any work, a target that cannot or must not be written; returns the file
+    to write: the target, or for a symbolic link the file it points to (`symlink_target`).
 
     `inputs` are the command's input files and folders: the target may not be one of them,
     nor an existing file inside an input folder (a dataset's own files) unless
@@ -111,6 +132,7 @@ def check_output(path: str | Path, inputs: Iterable[str | Path] = (),
         if target.suffix.lower() not in allowed:
             raise OutputError(f"unknown {what} extension '{target.suffix}' (expected "
                               f"{' or '.join(allowed)})", target)
+    target = symlink_target(target)
     folder = target.parent
     try:
         st_folder = os.stat(folder)
