@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import pickle
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import pytest
@@ -138,6 +139,93 @@ class TestTfTree:
             tree.lookup("a", "d", np.zeros(1))
         with pytest.raises(TfError, match="two parents"):
             TfTree.from_transforms([("a", "b", [0, 0, 0, *q0]), ("c", "b", [0, 0, 0, *q0])], [])
+
+
+Q0 = (0.0, 0.0, 0.0, 1.0)
+
+
+class TestTfRefusals:
+    """A tf tree that is not one (a cycle, a frame its own parent) or a rotation that is not
+    one (a quaternion far from unit norm) is refused, naming what is wrong."""
+
+    @pytest.mark.parametrize("links, cycle", [
+        ([("a", "b"), ("b", "c"), ("c", "a")], "cycle: a -> b -> c -> a"),
+        ([("c", "a"), ("a", "b"), ("b", "c")], "cycle: a -> b -> c -> a"),
+        ([("odom", "odom")], "cycle: odom -> odom"),
+        ([("odom", "base"), ("base", "odom")], "cycle: base -> odom -> base"),
+        ([("map", "odom"), ("odom", "base"), ("base", "odom")], "two parents"),
+    ])
+    def test_a_cycle_is_named(self, links: list[tuple[str, str]], cycle: str) -> None:
+        static = [(parent, child, [0.0, 0.0, 0.0, *Q0]) for parent, child in links[1:]]
+        dynamic = [(0.0, *links[0], [0.0, 0.0, 0.0, *Q0]), (1.0, *links[0], [0.0, 0.0, 0.0, *Q0])]
+        with pytest.raises(TfError, match=cycle):
+            TfTree.from_transforms(static, dynamic)
+
+    @pytest.mark.parametrize("scale", [2.0, 0.5, 1.06])
+    def test_a_scaled_quaternion_is_refused(self, scale: float) -> None:
+        q = [v * scale for v in Q0]
+        with pytest.raises(TfError, match=r"base -> cam \(static\) has a quaternion of norm"):
+            TfTree.from_transforms([("base", "cam", [0.0, 0.0, 0.0, *q])], [])
+        with pytest.raises(TfError, match=r"odom -> base at 1\.000 s has a quaternion of norm"):
+            TfTree.from_transforms([], [(0.0, "odom", "base", [0.0, 0.0, 0.0, *Q0]),
+                                        (1.0, "odom", "base", [0.0, 0.0, 0.0, *q])])
+
+    def test_a_nearly_unit_quaternion_is_normalised(self) -> None:
+        tree = TfTree.from_transforms([("base", "cam", [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.03])], [])
+        np.testing.assert_allclose(tree.static["cam"][:3, :3], np.eye(3), atol=1e-12)
+
+    def test_the_folder_reader_and_tf_share_one_rule(self) -> None:
+        from epg.data import folder, tftree
+        from epg.geometry import poses
+
+        assert folder.quaternions_off_unit is poses.quaternions_off_unit is tftree.quaternions_off_unit
+
+    def test_a_deep_chain_is_walked_without_recursion(self) -> None:
+        from epg.data.rosbag import tf_tree_lines
+
+        chain = [(f"f{i}", f"f{i + 1}", [0.0, 0.0, 0.1, *Q0]) for i in range(3000)]
+        tree = TfTree.from_transforms(chain, [])
+        lines = tf_tree_lines(tree)
+        assert len(lines) == 3001 and lines[0] == "f0"
+        assert lines[-1].endswith("└─ f3000  (static)")
+        T, ok, _ = tree.lookup("f0", "f3000", np.zeros(1))
+        assert ok.all() and T[0, 2, 3] == pytest.approx(300.0)
+
+
+def _camera_info(K: list[float], D: list[float], size: tuple[int, int] = (64, 48)) -> object:
+    from types import SimpleNamespace
+
+    P = [*K[:3], 0.0, *K[3:6], 0.0, *K[6:], 0.0]
+    return SimpleNamespace(k=K, p=P, d=D, width=size[0], height=size[1], distortion_model="plumb_bob")
+
+
+class TestCameraInfoRefusals:
+    K: ClassVar[list[float]] = [40.0, 0.0, 32.0, 0.0, 40.0, 24.0, 0.0, 0.0, 1.0]
+
+    def camera(self, K: list[float], D: list[float]) -> object:
+        from epg.data.rosbag import BagCamera
+
+        return BagCamera.from_camera_info(_camera_info(K, D), "/camera/color/camera_info",
+                                          "/camera/color/image_raw", (64, 48), Path("x.bag"))
+
+    def test_a_plausible_camera_is_kept(self) -> None:
+        camera = self.camera(self.K, [0.05, -0.01, 0.0, 0.0, 0.0])
+        assert 20 < camera.intrinsics.fx < 80  # type: ignore[attr-defined]
+
+    @pytest.mark.parametrize("value", [float("nan"), float("inf")])
+    def test_non_finite_distortion_is_refused(self, value: float) -> None:
+        with pytest.raises(DatasetError, match="non-finite distortion coefficients"):
+            self.camera(self.K, [value, 0.0, 0.0, 0.0, 0.0])
+
+    def test_a_distortion_that_breaks_the_undistorted_camera_is_refused(self) -> None:
+        with pytest.raises(DatasetError, match=r"undistorting with D .* gives an unusable camera"):
+            self.camera(self.K, [1e10, 0.0, 0.0, 0.0, 0.0])
+
+    @pytest.mark.parametrize("fx", [1e300, 1e-3, 0.5, 1e5])
+    def test_an_implausible_focal_length_is_refused(self, fx: float) -> None:
+        K = [fx, *self.K[1:]]
+        with pytest.raises(DatasetError, match=r"unusable K: fx .* implausible for a 64x48 image"):
+            self.camera(K, [0.0] * 5)
 
 
 class TestBagReader:
@@ -302,6 +390,35 @@ class TestBagCli:
         err = _one_line_error(["build", str(bad_bags[key]), "-o", str(out), "--quiet"], capsys)
         assert message in err and str(bad_bags[key]) in err
         assert not out.exists()
+
+    @pytest.mark.parametrize("links, flags, message", [
+        ([("camera_color_optical_frame", "odom", (0.0, 0.0, 0.0, *Q0))], [],
+         "cycle: base_link -> camera_link -> camera_color_optical_frame -> odom -> base_link"),
+        ([("camera_color_optical_frame", "odom", (0.0, 0.0, 0.0, *Q0))], ["--fixed-frame", "base_link"],
+         "cycle: base_link -> camera_link"),
+        ([("odom", "odom", (0.0, 0.0, 0.0, *Q0))], [], "cycle: odom -> odom"),
+        ([("base_link", "lidar", (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 2.0))], [],
+         "base_link -> lidar (static) has a quaternion of norm 2"),
+    ])
+    def test_bad_tf_is_refused(self, walk: FolderSequence, tmp_path: Path, links: list, flags: list[str],
+                               message: str, capsys: pytest.CaptureFixture[str]) -> None:
+        bag = write_bag(walk, tmp_path / "tf.bag", BagRecipe(frames=SHORT, depth=False,
+                                                             extra_static_tf=tuple(links)))
+        out = tmp_path / "x.epg"
+        err = _one_line_error(["build", str(bag), "-o", str(out), "--quiet", *flags], capsys)
+        assert message in err, err
+        assert not out.exists()
+        _one_line_error(["bag", "info", str(bag)], capsys)
+
+    def test_bag_info_on_a_tf_chain_1200_frames_deep(self, walk: FolderSequence, tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+        chain = tuple((("base_link" if i == 0 else f"link{i - 1}"), f"link{i}", (0.0, 0.0, 0.01, *Q0))
+                      for i in range(1200))
+        bag = write_bag(walk, tmp_path / "deep.bag", BagRecipe(frames=SHORT, depth=False,
+                                                               extra_static_tf=chain))
+        assert main(["bag", "info", str(bag)]) == 0
+        out = capsys.readouterr().out
+        assert "link1199" in out and "internal error" not in out
 
     def test_flags_resolve_a_choice(self, bad_bags: dict[str, Path], tmp_path: Path,
                                     capsys: pytest.CaptureFixture[str]) -> None:

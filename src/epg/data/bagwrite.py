@@ -10,7 +10,7 @@ on a bag.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -66,6 +66,9 @@ class BagRecipe:
     optical_frame: str = "camera_color_optical_frame"
     frames: slice | None = None
     mount_base_camera: tuple[float, ...] = field(default=MOUNT_BASE_CAMERA_LINK)
+    extra_static_tf: tuple[tuple[str, str, tuple[float, ...]], ...] = ()
+    """More /tf_static links (parent, child, x y z qx qy qz qw), written as given (the tests'
+    cycles, deep chains and scaled quaternions)."""
 
 
 def _ns(seconds: float) -> int:
@@ -117,15 +120,18 @@ class _Messages:
             header=self.header(stamp_ns, frame), height=size[1], width=size[0],
             distortion_model="plumb_bob", binning_x=0, binning_y=0, roi=roi, **values)
 
-    def tf(self, links: list[tuple[int, str, str, NDArray[np.float64]]]) -> Any:
+    def tf(self, links: list[tuple[int, str, str, NDArray[np.float64]]],
+           raw: Sequence[tuple[int, str, str, tuple[float, ...]]] = ()) -> Any:
+        """A TFMessage of `links` (4x4 transforms) and `raw` links (x y z qx qy qz qw as given)."""
+        values = [(stamp_ns, parent, child, (*T[:3, 3], *Rotation.from_matrix(T[:3, :3]).as_quat()))
+                  for stamp_ns, parent, child, T in links] + list(raw)
         transforms = []
-        for stamp_ns, parent, child, T in links:
-            q = Rotation.from_matrix(T[:3, :3]).as_quat()
+        for stamp_ns, parent, child, (x, y, z, qx, qy, qz, qw) in values:
             transforms.append(self.T["geometry_msgs/msg/TransformStamped"](
                 header=self.header(stamp_ns, parent), child_frame_id=child,
                 transform=self.T["geometry_msgs/msg/Transform"](
-                    translation=self.T["geometry_msgs/msg/Vector3"](x=T[0, 3], y=T[1, 3], z=T[2, 3]),
-                    rotation=self.T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))))
+                    translation=self.T["geometry_msgs/msg/Vector3"](x=x, y=y, z=z),
+                    rotation=self.T["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw))))
         return self.T["tf2_msgs/msg/TFMessage"](transforms=transforms)
 
     def odometry(self, stamp_ns: int, parent: str, child: str, T: NDArray[np.float64]) -> Any:
@@ -192,7 +198,10 @@ def write_bag(sequence: PosedSequence, path: str | Path, recipe: BagRecipe = Bag
     statics = [(_ns(stamps[0]), "camera_link", recipe.optical_frame, T_link_opt)]
     if recipe.mount:
         statics.append((_ns(stamps[0]), "base_link", "camera_link", T_base_link))
-    events.append((_ns(stamps[0]) - 100_000_000, "/tf_static", m.tf(statics), "tf2_msgs/msg/TFMessage"))
+    extra = [(_ns(stamps[0]), parent, child, tuple(map(float, values)))
+             for parent, child, values in recipe.extra_static_tf]
+    events.append((_ns(stamps[0]) - 100_000_000, "/tf_static", m.tf(statics, extra),
+                   "tf2_msgs/msg/TFMessage"))
     for t, T in zip(tf_times, T_odom_base):
         if recipe.odometry:
             events.append((_ns(t) + 1_000_000, "/odom", m.odometry(_ns(t), "odom", "base_link", T),

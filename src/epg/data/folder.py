@@ -22,14 +22,11 @@ from epg.data.common import (
 )
 from epg.errors import DatasetError
 from epg.geometry.camera import Intrinsics
-from epg.geometry.poses import kitti_row_to_matrix, tum_to_matrix
+from epg.geometry.poses import QUATERNION_TOLERANCE, kitti_row_to_matrix, quaternions_off_unit, tum_to_matrix
 from epg.presets import ENVIRONMENTS
 
 QUATERNION_COLUMNS = ("tx", "ty", "tz", "qx", "qy", "qz", "qw")
 MATRIX_COLUMNS = ("r00", "r01", "r02", "t0", "r10", "r11", "r12", "t1", "r20", "r21", "r22", "t2")
-QUATERNION_TOLERANCE = 0.05
-"""A quaternion whose norm is within this of 1 is normalised (with a warning beyond 1e-3, the
-rounding of printed values); farther off, the row is refused: it is not a rotation."""
 DEFAULT_RATE_HZ = 30.0
 DEFAULT_DEPTH_SCALE = 0.001
 
@@ -202,7 +199,7 @@ def _check_quaternions(quaternions: NDArray[np.float64], lines: list[int], path:
     all-zero (or non-finite) quaternion stays an unusable pose, skipped and counted."""
     norms = np.linalg.norm(quaternions, axis=1)
     off = np.abs(norms - 1.0)
-    bad = np.flatnonzero(np.isfinite(norms) & (norms > 1e-9) & (off > QUATERNION_TOLERANCE))
+    bad = np.flatnonzero(quaternions_off_unit(quaternions))
     if bad.size:
         i = int(bad[0])
         raise DatasetError(f"quaternion qx,qy,qz,qw on line {lines[i]} has norm {norms[i]:.4g}, not 1 "

@@ -33,7 +33,7 @@ from epg.data.options import ReaderOptions
 from epg.data.tftree import SampledPoses, TfError, TfTree
 from epg.data.tum import nearest
 from epg.errors import DatasetError
-from epg.geometry.camera import Intrinsics
+from epg.geometry.camera import Intrinsics, focal_problem
 
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED = "sensor_msgs/msg/CompressedImage"
@@ -290,6 +290,13 @@ class BagCamera:
         rectified = any(part.startswith("image_rect") for part in image_topic.split("/"))
         if rectified and P[0, 0] > 0:
             K, D = P[:, :3].copy(), np.zeros(0)
+        problem = focal_problem(K[0, 0], K[1, 1], K[0, 2], K[1, 2], *size)
+        if problem:
+            raise DatasetError(f"camera_info {topic} has an unusable {'P' if rectified else 'K'}: "
+                               f"{problem}", path)
+        if not np.isfinite(D).all():
+            raise DatasetError(f"camera_info {topic} has non-finite distortion coefficients D "
+                               f"{D.tolist()}", path)
         distorted = bool(D.size and np.any(D != 0))
         if distorted and model not in ("plumb_bob", "rational_polynomial", "equidistant"):
             raise DatasetError(f"camera_info {topic} has distortion model '{model}', which epg "
@@ -301,6 +308,11 @@ class BagCamera:
                     K, D[:4], size, np.eye(3), balance=0.0)
             else:
                 new_K, _ = cv2.getOptimalNewCameraMatrix(K, D, size, 0.0, size)
+            problem = focal_problem(new_K[0, 0], new_K[1, 1], new_K[0, 2], new_K[1, 2], *size)
+            if problem:
+                raise DatasetError(f"camera_info {topic}: undistorting with D {D.tolist()} gives "
+                                   f"an unusable camera ({problem}); the distortion coefficients "
+                                   "are broken", path)
         intrinsics = Intrinsics(float(new_K[0, 0]), float(new_K[1, 1]), float(new_K[0, 2]),
                                 float(new_K[1, 2]), size[0], size[1])
         return cls(intrinsics, K, D, model, distorted)
@@ -928,23 +940,24 @@ def tf_tree_lines(tree: TfTree) -> list[str]:
     kids = tree.children()
     lines: list[str] = []
 
-    def walk(frame: str, prefix: str, last: bool, top: bool) -> None:
+    def how(frame: str) -> str:
         if frame in tree.static:
-            how = "  (static)"
-        elif frame in tree.dynamic:
+            return "  (static)"
+        if frame in tree.dynamic:
             link = tree.dynamic[frame]
             span = link.times[-1] - link.times[0] if len(link) > 1 else 0.0
             rate = f", {(len(link) - 1) / span:.1f} Hz" if span > 0 else ""
-            how = f"  ({len(link)} samples{rate})"
-        else:
-            how = ""
-        lines.append(frame + how if top else f"{prefix}{'└─ ' if last else '├─ '}{frame}{how}")
-        below = prefix if top else prefix + ("   " if last else "│  ")
-        for k, child in enumerate(kids.get(frame, [])):
-            walk(child, below, k == len(kids[frame]) - 1, False)
+            return f"  ({len(link)} samples{rate})"
+        return ""
 
-    for root in tree.roots():
-        walk(root, "", True, True)
+    # an explicit stack, not recursion: a chain of thousands of frames is a valid tree
+    stack: list[tuple[str, str, bool, bool]] = [(root, "", True, True) for root in reversed(tree.roots())]
+    while stack:
+        frame, prefix, last, top = stack.pop()
+        lines.append(frame + how(frame) if top else f"{prefix}{'└─ ' if last else '├─ '}{frame}{how(frame)}")
+        below = prefix if top else prefix + ("   " if last else "│  ")
+        children = kids.get(frame, [])
+        stack += [(child, below, k == len(children) - 1, False) for k, child in enumerate(children)][::-1]
     return lines
 
 

@@ -17,11 +17,25 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation, Slerp
 
 from epg.errors import DatasetError
-from epg.geometry.poses import tum_to_matrix
+from epg.geometry.poses import QUATERNION_TOLERANCE, quaternions_off_unit, tum_to_matrix
 
 
 class TfError(DatasetError):
-    """Two frames of a tf tree never connect, or a frame has two parents."""
+    """Two frames of a tf tree never connect, a frame has two parents, the links form a cycle,
+    or a link's rotation is not one."""
+
+
+def check_rotations(parent: str, child: str, quats: NDArray[np.float64],
+                    times: NDArray[np.float64] | None = None) -> None:
+    """Refuse a link whose quaternions are far from unit norm (the readers' one rule,
+    `quaternions_off_unit`): a scaled quaternion is not a rotation, so it is not normalised."""
+    q = np.asarray(quats, dtype=np.float64).reshape(-1, 4)
+    bad = np.flatnonzero(quaternions_off_unit(q))
+    if bad.size:
+        i = int(bad[0])
+        at = f" at {times[i]:.3f} s" if times is not None else " (static)"
+        raise TfError(f"tf {parent} -> {child}{at} has a quaternion of norm {np.linalg.norm(q[i]):.4g}, "
+                      f"not 1 (tolerance {QUATERNION_TOLERANCE}; {bad.size} such samples)")
 
 
 @dataclass
@@ -110,14 +124,37 @@ class TfTree:
         for parent, child, values in static:
             tree._link(parent, child)
             if child not in parts:
+                check_rotations(parent, child, np.asarray(values, np.float64)[3:7])
                 tree.static[child] = tum_to_matrix(values)
                 tree.counts[child] = tree.counts.get(child, 0) + 1
         for child, chunks in parts.items():
             times = np.concatenate([t for t, _ in chunks])
             table = np.concatenate([v for _, v in chunks])
+            check_rotations(tree.parent[child], child, table[:, 3:], times)
             tree.dynamic[child] = SampledPoses.from_samples(times, table[:, :3], table[:, 3:])
             tree.counts[child] = len(times)
+        tree.check_acyclic()
         return tree
+
+    def check_acyclic(self) -> None:
+        """Refuse links that form a cycle (a -> b -> a, or a frame its own parent), naming it:
+        a tf tree has none, and a chain through one has no root to compose from."""
+        done: set[str] = set()
+        for start in sorted(self.parent):
+            path: list[str] = []
+            on_path: set[str] = set()
+            node = start
+            while node in self.parent and node not in done:
+                if node in on_path:
+                    loop = path[path.index(node):][::-1]
+                    first = loop.index(min(loop))
+                    cycle = [*loop[first:], *loop[:first], loop[first]]
+                    raise TfError(f"tf links form a cycle: {' -> '.join(cycle)}; a tf tree has "
+                                  "none (each frame has one parent, up to a root)")
+                on_path.add(node)
+                path.append(node)
+                node = self.parent[node]
+            done.update(path)
 
     def _link(self, parent: str, child: str) -> None:
         have = self.parent.setdefault(child, parent)

@@ -18,6 +18,30 @@ MAX_IMAGE_SIDE = 65_535
 """Largest image width or height a camera may have (pixels)."""
 
 
+FOCAL_RANGE = (0.05, 100.0)
+"""Plausible focal lengths in multiples of the image's larger side: a pinhole field of view of
+about 0.6 to 170 degrees. Outside, the calibration is broken (a NaN or huge distortion
+coefficient gives fx 4.7e-37 or 1.1e12 after OpenCV's undistortion)."""
+
+
+def focal_problem(fx: float, fy: float, cx: float, cy: float, width: int, height: int) -> str | None:
+    """Why these pinhole values cannot be a real camera's for a `width` x `height` image (focal
+    lengths not positive, finite and within FOCAL_RANGE, a non-finite principal point); None
+    when plausible."""
+    side = max(width, height)
+    low, high = FOCAL_RANGE[0] * side, FOCAL_RANGE[1] * side
+    for name, f in (("fx", fx), ("fy", fy)):
+        if not np.isfinite(f) or f <= 0:
+            return f"{name} {f:.4g} is not a positive number"
+        if not low <= f <= high:
+            return (f"{name} {f:.4g} px is implausible for a {width}x{height} image (expected "
+                    f"{low:.4g} to {high:.4g} px, a field of view of about 0.6 to 170 degrees)")
+    for name, c in (("cx", cx), ("cy", cy)):
+        if not np.isfinite(c):
+            return f"{name} {c} is not finite"
+    return None
+
+
 @dataclass(frozen=True)
 class Intrinsics:
     """Pinhole intrinsics in pixels for an image of `width` x `height` (no distortion)."""

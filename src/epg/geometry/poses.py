@@ -18,6 +18,20 @@ OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
 DEFAULT_ROTATION_TOL = 1e-3
 
 
+QUATERNION_TOLERANCE = 0.05
+"""A quaternion whose norm is within this of 1 is normalised (the rounding of printed or
+single-precision values); farther off it is refused: it is not a rotation (a wrong column
+order, a missing column, a scaled value). The one rule of every pose reader (folder csv, tf)."""
+
+
+def quaternions_off_unit(quaternions: ArrayLike) -> NDArray[np.bool_]:
+    """Rows [N] of `quaternions` [N, 4] that are finite and non-zero but farther than
+    QUATERNION_TOLERANCE from unit norm (all-zero or non-finite rows are unusable poses, which
+    readers skip, not refuse)."""
+    norms = np.linalg.norm(np.asarray(quaternions, dtype=np.float64).reshape(-1, 4), axis=1)
+    return np.isfinite(norms) & (norms > 1e-9) & (np.abs(norms - 1.0) > QUATERNION_TOLERANCE)
+
+
 def opengl_to_opencv(T_world_cam_gl: ArrayLike) -> NDArray[np.float64]:
     """NeRF / OpenGL camera-to-world pose(s) -> OpenCV camera axes (flip camera y and z)."""
     T = np.asarray(T_world_cam_gl, dtype=np.float64)
