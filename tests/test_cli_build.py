@@ -184,6 +184,64 @@ class TestInterrupt:
         assert list(tmp_path.iterdir()) == []
 
 
+BLOCKED_BUILD = """
+import sys
+from pathlib import Path
+
+import epg.data.frame as frame
+
+def blocking_read(path, *args, **kwargs):
+    Path(sys.argv[2]).write_text("reading")
+    with open(sys.argv[1], "rb") as f:  # a FIFO nobody writes to: blocks this worker thread
+        f.read()
+
+frame.read_image_file = blocking_read
+from epg.cli.main import main
+
+sys.exit(main(sys.argv[3:]))
+"""
+
+
+class TestBlockingInputs:
+    def test_a_fifo_as_image_is_refused_not_waited_for(self, tmp_path: Path) -> None:
+        root = write_folder_dataset(tmp_path / "ds", n=20)
+        image = root / "images" / "00007.png"
+        image.unlink()
+        os.mkfifo(image)
+        result = run_cli("build", str(root), "-o", str(tmp_path / "m.epg"), "--quiet", *TOY)
+        assert_one_line_error(result, "00007.png", "FIFO", "regular files only")
+        assert not (tmp_path / "m.epg").exists()
+
+    def test_sigterm_ends_a_build_blocked_in_a_worker_thread(self, tmp_path: Path) -> None:
+        import time
+
+        root = write_folder_dataset(tmp_path / "ds", n=20)
+        fifo, marker = tmp_path / "pipe", tmp_path / "reading"
+        os.mkfifo(fifo)
+        script = tmp_path / "blocked_build.py"
+        script.write_text(BLOCKED_BUILD)
+        out = tmp_path / "m.epg"
+        child = subprocess.Popen([sys.executable, str(script), str(fifo), str(marker), "build", str(root),
+                                  "-o", str(out), "--quiet", *TOY], stderr=subprocess.PIPE, text=True)
+        try:
+            for _ in range(1200):  # until a worker thread blocks in the read (at most 120 s)
+                if marker.exists() or child.poll() is not None:
+                    break
+                time.sleep(0.1)
+            assert marker.exists(), child.stderr.read() if child.poll() is not None else "never read"
+            time.sleep(0.2)
+            child.send_signal(signal.SIGTERM)
+            rc = child.wait(timeout=10)  # old code: waits for the blocked thread forever
+        finally:
+            if child.poll() is None:
+                child.kill()
+                child.wait()
+        err = child.stderr.read()
+        assert rc == 130, err
+        assert "terminated" in err or "interrupted" in err, err
+        assert "Traceback" not in err and not out.exists()
+
+
 @pytest.mark.realdata
 class TestRedKitchen:
     def test_two_builds_without_flags_are_byte_identical_and_answer_text(

@@ -13,6 +13,8 @@ import importlib
 import os
 import signal
 import sys
+import threading
+import time
 import traceback
 from collections.abc import Callable, Sequence
 from types import FrameType
@@ -50,8 +52,54 @@ COMMANDS = [
 ]
 
 
+TERMINATE_GRACE_S = 0.5
+"""After SIGTERM a command unwinds like Ctrl-C (finally blocks remove temporary files, exit 130);
+whatever still holds the process this much later (a worker thread blocked in a read, which the
+interpreter would wait for at exit, or a long C call in the main thread) does not: the process
+ends then."""
+_running: list[str] = []
+_watcher: list[threading.Thread] = []
+
+
 def _raise_interrupt(signum: int, frame: FrameType | None) -> None:
     raise KeyboardInterrupt
+
+
+def _end_after_terminate(read_fd: int) -> None:
+    """Watch the signal wake-up pipe: on SIGTERM, end the process after TERMINATE_GRACE_S if a
+    command still runs (the signal is seen even while the main thread is inside C code)."""
+    while True:
+        try:
+            data = os.read(read_fd, 64)
+        except OSError:
+            return
+        if not data:
+            return
+        if signal.SIGTERM in data:
+            time.sleep(TERMINATE_GRACE_S)
+            if _running:
+                os.write(2, f"{_running[-1]}: terminated\n".encode())
+                os._exit(130)
+
+
+def handle_terminate() -> None:
+    """SIGTERM ends every command within a second: KeyboardInterrupt in the main thread, and a
+    watcher thread (on the signal wake-up fd) that ends the process if unwinding hangs."""
+    signal.signal(signal.SIGTERM, _raise_interrupt)
+    if _watcher or threading.current_thread() is not threading.main_thread():
+        return
+    read_fd, write_fd = os.pipe()
+    os.set_blocking(write_fd, False)
+    try:
+        signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
+    except ValueError:
+        os.close(read_fd)
+        os.close(write_fd)
+        return
+    thread = threading.Thread(target=_end_after_terminate, args=(read_fd,), name="epg-sigterm",
+                              daemon=True)
+    thread.start()
+    _watcher.append(thread)
 
 
 class OneLineErrorParser(argparse.ArgumentParser):
@@ -74,9 +122,11 @@ def make_parser() -> argparse.ArgumentParser:
 
 def run_command(name: str, run: Callable[[], int | None]) -> int:
     """Run a command the way every epg entry point does: a user error is one line on stderr
-    and exit 2, Ctrl-C or SIGTERM exit 130, a closed output pipe is not an error."""
-    signal.signal(signal.SIGTERM, _raise_interrupt)
+    and exit 2, Ctrl-C or SIGTERM exit 130 (SIGTERM within a second: `handle_terminate`), a
+    closed output pipe is not an error."""
+    handle_terminate()
     quiet_opencv()
+    _running.append(name)
     try:
         return int(run() or 0)
     except EpgError as exc:
@@ -96,6 +146,8 @@ def run_command(name: str, run: Callable[[], int | None]) -> int:
         print(f"{INTERNAL_ERROR} {type(exc).__name__}: {printable(exc)}{at} "
               f"(EPG_DEBUG=1 shows the traceback)", file=sys.stderr)
         return 1
+    finally:
+        _running.remove(name)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -20,7 +20,7 @@ from epg.data.frame import Frame, PosedSequence, PoseTable, SkippedPose
 from epg.errors import DatasetError
 from epg.geometry.camera import Intrinsics
 from epg.geometry.poses import normalize_vector, orthonormalize, pose_problems
-from epg.io.images import read_image_file
+from epg.io.images import read_image_bytes, read_image_file
 
 
 def read_lines(path: Path, comment: str = "#") -> list[tuple[int, str]]:
@@ -147,13 +147,7 @@ def image_size(path: Path) -> tuple[int, int]:
 
     JPEGs are decoded because their EXIF orientation can swap the sides that `read_rgb` returns.
     """
-    try:
-        with open(path, "rb") as f:
-            head = f.read(24)
-    except FileNotFoundError:
-        raise DatasetError("image file is missing", path) from None
-    except OSError as exc:
-        raise DatasetError(f"cannot read image ({exc.strerror or exc})", path) from None
+    head = read_image_bytes(path, DatasetError, "image", 24)
     if head[:8] == b"\x89PNG\r\n\x1a\n" and len(head) == 24:
         width, height = struct.unpack(">II", head[16:24])
         return int(width), int(height)

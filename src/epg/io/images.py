@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import stat
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -36,18 +37,40 @@ def quiet_opencv() -> None:
 quiet_opencv()
 
 
-def read_image_file(path: str | Path, flags: int = cv2.IMREAD_COLOR,
-                    error: type[EpgError] = EpgError, what: str = "image") -> NDArray[Any]:
-    """Decode an image file (OpenCV `flags`); missing, empty or undecodable files raise `error`."""
+def read_image_bytes(path: str | Path, error: type[EpgError] = EpgError, what: str = "image",
+                     size: int = -1) -> bytes:
+    """The bytes of an image file (its first `size` bytes when given). Only a regular file is
+    read: it is opened without blocking and checked, so a FIFO, a device or a socket named as
+    an image is one `error`, never a read that waits forever."""
     path = Path(path)
     try:
-        data = np.fromfile(path, dtype=np.uint8)
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
     except FileNotFoundError:
         raise error(f"{what} file is missing", path) from None
     except IsADirectoryError:
         raise error(f"{what} path is a folder", path) from None
     except OSError as exc:
         raise error(f"cannot read {what} ({exc.strerror or exc})", path) from None
+    with os.fdopen(fd, "rb") as f:
+        mode = os.fstat(f.fileno()).st_mode
+        if stat.S_ISDIR(mode):
+            raise error(f"{what} path is a folder", path)
+        if not stat.S_ISREG(mode):
+            kind = "a FIFO" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else \
+                "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "not a regular file"
+            raise error(f"{what} path is {kind}; images are read from regular files only", path)
+        try:
+            return f.read(size)
+        except OSError as exc:
+            raise error(f"cannot read {what} ({exc.strerror or exc})", path) from None
+
+
+def read_image_file(path: str | Path, flags: int = cv2.IMREAD_COLOR,
+                    error: type[EpgError] = EpgError, what: str = "image") -> NDArray[Any]:
+    """Decode an image file (OpenCV `flags`); missing, empty, special (`read_image_bytes`) or
+    undecodable files raise `error`."""
+    path = Path(path)
+    data = np.frombuffer(read_image_bytes(path, error, what), dtype=np.uint8)
     if data.size == 0:
         raise error(f"{what} file is empty", path)
     try:
