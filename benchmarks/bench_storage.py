@@ -7,7 +7,9 @@ and then:
 - loaded as `load_map` does (header schema, CRC-32 of the node table, edges and encoder
   state, finite poses) beside the baseline in the same run: the same load with the checksum
   comparison switched off;
-- checked on first use of the embeddings (NaN/inf test by the float16 exponent bits);
+- checked on first use of the embeddings (NaN/inf test by the float16 exponent bits), and
+  the first read as a query pays it: the embeddings' CRC-32 and that test (`embedding()`);
+- loaded with `verify=True` (every tensor now, as compress, index and merge load);
 - verified whole (`verify_map`, every tensor's CRC-32, as `epg verify` does);
 - CRC-32 and SHA-256 throughput on the same bytes, for the choice of checksum.
 """
@@ -79,7 +81,8 @@ def main() -> None:
         size = path.stat().st_size
         header, _, _ = storage.read_header(path)
         checked = sum(int(np.prod(info["shape"])) * np.dtype(storage._DTYPES[info["dtype"]]).itemsize
-                      for name, info in header.items() if name.startswith(storage.LOAD_CHECKED_PREFIXES))
+                      for name, info in header.items() if name.startswith(storage.LOAD_CHECKED_PREFIXES)
+                      and not name.startswith(storage.LAZILY_CHECKED_PREFIXES))
         print(f"map: {args.nodes} nodes, {size / 1e9:.2f} GB ({checked / 1e6:.0f} MB checked on load); "
               f"saved in {save_s:.2f} s (checksums included)")
 
@@ -97,6 +100,18 @@ def main() -> None:
         finite_s = timed(lambda: [first_non_finite_row(e) for e in loaded.embeddings.values()], args.repeat)
         print(f"first use of the embeddings: finite check {finite_s:.2f} s for "
               f"{sum(e.nbytes for e in loaded.embeddings.values()) / 1e9:.2f} GB")
+
+        def first_reads() -> None:
+            fresh = storage.load_map(path)
+            for modality in fresh.embeddings:
+                fresh.embedding(modality)
+
+        first_s = timed(first_reads, args.repeat) - load_s
+        gigabytes = sum(e.nbytes for e in loaded.embeddings.values()) / 1e9
+        print(f"first read of every modality (checksum + finite check, paid by its first query): "
+              f"{first_s:.2f} s, {gigabytes / first_s:.2f} GB/s")
+        whole_s = timed(lambda: storage.load_map(path, verify=True), args.repeat)
+        print(f"load_map(verify=True) (compress, index, merge): {whole_s:.2f} s")
 
         t0 = time.perf_counter()
         report = storage.verify_map(path)

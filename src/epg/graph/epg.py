@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar, overload
@@ -199,7 +200,9 @@ class EmbeddingPoseGraph:
 
     def embedding(self, modality: str) -> NDArray[np.float16]:
         """The [N, d] embeddings of `modality` (decoded from its codes when the map keeps no
-        fp16); a clear error when the map has none."""
+        fp16); a clear error when the map has none. On first read they are compared with the
+        file's checksum and tested for NaN and inf (both at once): a damaged map is one
+        MapFileError, never an answer."""
         if modality not in self.embeddings and modality in self.codes:
             if modality not in self._decoded:
                 self._decoded[modality] = self.codecs[modality].decode(
@@ -211,8 +214,10 @@ class EmbeddingPoseGraph:
                                f"rebuild it with --{modality} ENCODER")
         emb = self.embeddings[modality]
         if modality not in self._finite_checked:
-            self.checked(f"embedding/{modality}", emb)
-            bad = first_non_finite_row(emb)
+            with ThreadPoolExecutor(max_workers=1) as pool:  # the CRC-32 (GIL released) beside the scan
+                intact = pool.submit(self.checked, f"embedding/{modality}", emb)
+                bad = first_non_finite_row(emb)
+                intact.result()
             if bad is not None:
                 where = f" ({self.source.path})" if self.source is not None else ""
                 raise MapFileError(f"the map's {modality} embedding of node {bad} is not finite "
