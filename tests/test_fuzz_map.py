@@ -45,12 +45,14 @@ def split(data: bytes) -> tuple[dict, dict, int]:
 
 
 def join(header: dict, meta: dict | None, body: bytes) -> bytes:
+    """A crafted map: `header` (and `meta`) written with a matching header checksum, so what
+    is tested is the schema check behind it."""
+    from epg.graph.storage import encode_header
+
     header = dict(header)
     if meta is not None:
         header["__metadata__"] = {**header.get("__metadata__", {}), "epg": json.dumps(meta)}
-    text = json.dumps(header).encode()
-    text += b" " * (-len(text) % 8)
-    return struct.pack("<Q", len(text)) + text + body
+    return encode_header(header, header_checksum=True) + body
 
 
 def load_or_map_error(path: Path) -> object:
@@ -249,6 +251,89 @@ class TestNonFinite:
         assert rc == 2 and "not finite" in err, err
 
 
+def flip_exponent(data: bytes, name: str, node: int, fix_checksum: bool) -> bytes:
+    """The map with one exponent bit of node `node`'s largest component of fp16 tensor `name`
+    flipped (x 2^16): finite, so only its checksum or its impossible scores give it away."""
+    header, _, start = split(data)
+    a, _ = header[name]["data_offsets"]
+    dim = header[name]["shape"][1]
+    row = np.frombuffer(data[start + a + node * dim * 2:start + a + (node + 1) * dim * 2], np.float16)
+    at = start + a + (node * dim + int(np.argmax(np.abs(row)))) * 2 + 1
+    flipped = bytearray(data)
+    flipped[at] ^= 0x40
+    if not fix_checksum:
+        return bytes(flipped)
+    return rewrite_tensor(bytes(flipped), name, lambda _a: None)
+
+
+class TestDamageIsNeverAnswered:
+    """No command answers from a map whose read data fails its checks: embeddings are compared
+    with their checksum on first read, and a score no intact map gives is refused."""
+
+    @pytest.mark.parametrize("command", ["query", "locate"])
+    def test_exponent_flip_fails_the_checksum_before_any_answer(self, small_map: bytes, tmp_path: Path,
+                                                               command: str,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+        path = tmp_path / "x.epg"
+        path.write_bytes(flip_exponent(small_map, "embedding/localization", 8, fix_checksum=False))
+        image = load_map_frame(small_map, tmp_path)
+        rc = main([command, str(path), "--image", str(image)])
+        out, err = capsys.readouterr()
+        assert_clean(rc, err, (2,))
+        assert "embedding/localization" in err and "checksum" in err, err
+        assert "node" not in out
+
+    def test_text_query_on_a_flipped_semantic_embedding_is_refused(self, small_map: bytes, tmp_path: Path,
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
+        path = tmp_path / "s.epg"
+        path.write_bytes(flip_exponent(small_map, "embedding/semantic", 8, fix_checksum=False))
+        rc = main(["query", str(path), "a chair"])
+        assert_clean(rc, capsys.readouterr().err, (2,))
+
+    @pytest.mark.parametrize("command", ["query", "locate"])
+    def test_impossible_score_is_refused_where_the_checksum_agrees(
+            self, small_map: bytes, tmp_path: Path, command: str, capsys: pytest.CaptureFixture[str]) -> None:
+        path = tmp_path / "c.epg"
+        path.write_bytes(flip_exponent(small_map, "embedding/localization", 8, fix_checksum=True))
+        image = load_map_frame(small_map, tmp_path)
+        rc = main([command, str(path), "--image", str(image)])
+        _, err = capsys.readouterr()
+        assert_clean(rc, err, (2,))
+        assert "node 8 scores" in err and "no intact map gives" in err, err
+
+    def test_score_guard(self) -> None:
+        from epg.tasks.index import SearchResult, check_scores
+
+        ok = SearchResult(np.array([[1.0001, 0.3, -1.0]], np.float32), np.array([[4, 2, 7]]))
+        assert check_scores(ok) is ok
+        for bad in (1.5, -1.2, math.nan, math.inf):
+            with pytest.raises(MapFileError, match="node 2 scores"):
+                check_scores(SearchResult(np.array([[0.9, bad]], np.float32), np.array([[4, 2]])))
+        padded = SearchResult(np.array([[0.5, -np.inf]], np.float32), np.array([[3, -1]]))
+        assert check_scores(padded) is padded
+
+
+class TestNoLaundering:
+    """Commands that write a map back verify what they read: a damaged map is refused, never
+    rewritten with fresh checksums."""
+
+    @pytest.mark.parametrize("command", ["compress", "index", "merge"])
+    def test_damaged_map_is_refused_not_rewritten(self, small_map: bytes, tmp_path: Path,
+                                                 command: str) -> None:
+        bad = tmp_path / "bad.epg"
+        bad.write_bytes(flip_exponent(small_map, "embedding/semantic", 3, fix_checksum=False))
+        good = tmp_path / "good.epg"
+        good.write_bytes(small_map)
+        out = tmp_path / "out.epg"
+        args = {"compress": ["compress", str(bad), "-o", str(out)], "index": ["index", str(bad)],
+                "merge": ["merge", str(good), str(bad), "-o", str(out)]}[command]
+        result = run_cli(*args)
+        assert_clean(result.returncode, result.stderr, (2,))
+        assert b"embedding/semantic" in result.stderr and b"checksum" in result.stderr, result.stderr
+        assert not out.exists()
+        assert not verify_catches(good) and verify_catches(bad)
+
+
 def load_map_frame(data: bytes, tmp_path: Path) -> Path:
     path = tmp_path / "ok.epg"
     path.write_bytes(data)
@@ -289,6 +374,90 @@ class TestVerify:
         assert set(meta["checksums"]["tensors"]) == set(header) - {"__metadata__"}
 
 
+def verify_catches(path: Path) -> bool:
+    """Whether `epg verify` (the library call) finds the file damaged."""
+    from epg.graph.storage import verify_map
+
+    try:
+        return not verify_map(path).ok
+    except MapFileError:
+        return True
+
+
+SAME_JSON_EDITS = {
+    "grid dl": (rb'\"dl\":0.5', rb'\"dl\":0.7'),
+    "fx": (rb'\"fx\":40.0', rb'\"fx\":90.0'),
+    "dataset root": (rb'/ds\"', rb'/dt\"'),
+    "verdict threshold": (rb'\"simple\":0.', rb'\"simple\":1.'),
+    "conse template": (rb"a photo of a {}", rb"a photo of A {}"),
+    "encoder setting": (rb'\"clusters\":32', rb'\"clusters\":33'),
+    "conse setting": (rb'\"top_k\":10', rb'\"top_k\":90'),
+}
+
+
+class TestEveryByteClass:
+    """`epg verify` catches a change of any byte of the header (format 4 checksums it) and of
+    any tensor."""
+
+    def test_every_header_byte_flip_is_caught(self, small_map: bytes, tmp_path: Path) -> None:
+        _, _, start = split(small_map)
+        path = tmp_path / "h.epg"
+        missed = []
+        for offset in range(start):
+            data = bytearray(small_map)
+            data[offset] ^= 0x01
+            path.write_bytes(bytes(data))
+            if not verify_catches(path):
+                missed.append(offset)
+        assert not missed, f"{len(missed)} of {start} header flips pass verify, e.g. at {missed[:5]}"
+
+    @pytest.mark.parametrize("what", list(SAME_JSON_EDITS))
+    def test_metadata_edit_that_keeps_valid_json_is_caught(self, small_map: bytes, tmp_path: Path,
+                                                           what: str) -> None:
+        old, new = SAME_JSON_EDITS[what]
+        _, _, start = split(small_map)
+        assert small_map[:start].count(old) >= 1, what
+        edited = small_map[:start].replace(old, new) + small_map[start:]
+        split(edited)  # still valid JSON
+        path = tmp_path / "e.epg"
+        path.write_bytes(edited)
+        assert verify_catches(path), f"a changed {what} passes verify"
+        result = run_cli("info", str(path))
+        assert_clean(result.returncode, result.stderr, (2,))
+        assert b"header does not match its checksum" in result.stderr
+
+    def test_every_tensor_flip_is_caught(self, small_map: bytes, tmp_path: Path) -> None:
+        path = tmp_path / "t.epg"
+        for name, (a, b) in regions(small_map).items():
+            if name in ("size", "header"):
+                continue
+            for offset in sorted({a, (a + b) // 2, b - 1}):
+                data = bytearray(small_map)
+                data[offset] ^= 0x04
+                path.write_bytes(bytes(data))
+                assert verify_catches(path), f"a flip at byte {offset - a} of '{name}' passes verify"
+
+    def test_format_3_without_header_checksum_still_loads(self, small_map: bytes, tmp_path: Path) -> None:
+        current = tmp_path / "v4.epg"
+        current.write_bytes(small_map)
+        old = write_old_format(current, tmp_path / "v3.epg", 3)
+        assert split(old.read_bytes())[1]["format_version"] == 3
+        assert len(load_map(old)) == len(load_map(current))
+        result = run_cli("verify", str(old))
+        assert result.returncode == 0 and b"no header checksum" in result.stderr, result.stderr
+
+    def test_a_format_4_header_without_its_checksum_is_refused(self, small_map: bytes,
+                                                               tmp_path: Path) -> None:
+        header, _, start = split(small_map)
+        del header["__metadata__"]["epg_header_crc32"]
+        text = json.dumps(header, separators=(",", ":")).encode()
+        text += b" " * (-len(text) % 8)
+        path = tmp_path / "n.epg"
+        path.write_bytes(struct.pack("<Q", len(text)) + text + small_map[start:])
+        with pytest.raises(MapFileError, match="no checksum"):
+            load_map(path)
+
+
 class TestMapPaths:
     def test_folder_as_map(self, tmp_path: Path) -> None:
         result = run_cli("info", str(tmp_path))
@@ -301,6 +470,17 @@ class TestMapPaths:
         result = run_cli("info", str(loop))
         assert_clean(result.returncode, result.stderr, (2,))
         assert b"no such map" not in result.stderr and b"symbolic links" in result.stderr
+
+    def test_index_through_a_symlink_indexes_the_map_it_names(self, small_map: bytes,
+                                                               tmp_path: Path) -> None:
+        real = tmp_path / "real.epg"
+        real.write_bytes(small_map)
+        link = tmp_path / "link.epg"
+        link.symlink_to(real)
+        result = run_cli("index", str(link), "--kind", "exact")
+        assert result.returncode == 0, result.stderr
+        assert link.is_symlink()
+        assert any(k.startswith("index/") for k in load_map(real).extras)
 
     def test_info_json_is_strict_json(self, small_map: bytes, tmp_path: Path) -> None:
         header, meta, start = split(small_map)

@@ -109,7 +109,7 @@ class TestRoundTrip:
 
 class TestAtomicWrite:
     def test_failure_leaves_nothing(self, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-        def broken(tensors, filename, metadata=None):
+        def broken(tensors, filename, metadata=None, header_checksum=False):
             Path(filename).write_bytes(b"half a map")
             raise KeyboardInterrupt
 
@@ -126,6 +126,26 @@ class TestAtomicWrite:
             save_map(make_graph(seed=2), path)
         assert_same_bytes(path.read_bytes(), before)
         assert len(list(tmp_path.iterdir())) == 1
+
+    def test_a_symlink_is_written_through(self, tmp_path: Path) -> None:
+        real = save_map(make_graph(seed=1), tmp_path / "real.epg")
+        (tmp_path / "maps").mkdir()
+        link = tmp_path / "maps" / "link.epg"
+        link.symlink_to(real)
+        save_map(make_graph(30, seed=2), link)
+        assert link.is_symlink() and link.resolve() == real.resolve()
+        assert len(load_map(real)) == 30
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["maps", "real.epg"]
+        assert [p.name for p in (tmp_path / "maps").iterdir()] == ["link.epg"]
+
+    def test_a_dangling_symlink_is_refused(self, tmp_path: Path) -> None:
+        from epg.io.atomic import OutputError
+
+        link = tmp_path / "link.epg"
+        link.symlink_to(tmp_path / "gone" / "m.epg")
+        with pytest.raises(OutputError, match=r"symbolic link .* does not exist"):
+            save_map(make_graph(), link)
+        assert link.is_symlink() and not (tmp_path / "gone").exists()
 
     def test_missing_folder(self, tmp_path: Path) -> None:
         with pytest.raises(MapFileError, match="does not exist"):
@@ -161,9 +181,7 @@ class TestValidation:
         meta = json.loads(header["__metadata__"]["epg"])
         change(meta)
         header["__metadata__"]["epg"] = json.dumps(meta)
-        text = json.dumps(header).encode()
-        text += b" " * (-len(text) % 8)
-        path.write_bytes(struct.pack("<Q", len(text)) + text + data[8 + size:])
+        path.write_bytes(storage.encode_header(header, header_checksum=True) + data[8 + size:])
 
     def test_other_format_version_is_refused(self, tmp_path: Path) -> None:
         path = save_map(make_graph(), tmp_path / "m.epg")
@@ -208,3 +226,18 @@ class TestSize:
         stored = g.node_table_bytes() + g.edge_bytes() + g.model_state_bytes() + g.extras_bytes()
         overhead = path.stat().st_size - stored
         assert 0 < overhead < 20_000
+
+
+class TestSubset:
+    def test_subset_drops_the_stored_index_of_the_full_map(self, tmp_path: Path) -> None:
+        from epg.tasks.index import store_indexes
+        from epg.tasks.query import MapSearch
+
+        g = make_graph(50)
+        store_indexes(g, "exact")
+        sub = load_map(save_map(g, tmp_path / "m.epg")).subset(np.arange(10))
+        assert not any(k.startswith("index/") for k in sub.extras)
+        q = np.asarray(g.embeddings["semantic"][30:40], np.float32)
+        ids = MapSearch(sub).index("semantic").search(q, 5).ids
+        assert ids.max() < 10 and ids.min() >= 0
+        assert len(load_map(save_map(sub, tmp_path / "s.epg"))) == 10
