@@ -169,7 +169,7 @@ def main() -> None:
                           lambda stride: bundles_of(fox, args.foreign * 2, 1)))
     for name, dataset, frames, own_of, foreign_of in cases:
         t0 = time.perf_counter()
-        graph = build_map(dataset, frames, scratch / "m.epg")
+        graph = build_map(dataset, frames, scratch / f"{name.replace(' ', '-')}-{frames.stop}.epg")
         search = MapSearch(graph)
         stride = map_profile(graph).stride
         tally = Tally()
@@ -183,8 +183,8 @@ def main() -> None:
                "foreign_undetermined": tally.foreign_undetermined,
                "known": [sum(tally.own_known), len(tally.own_known)],
                "unknown": [sum(tally.foreign_unknown), len(tally.foreign_unknown)],
-               "thresholds": {"simple": thresholds["simple"], "bundle": thresholds["bundle"],
-                              "undetermined": thresholds.get("undetermined")},
+               "thresholds": {k: thresholds.get(k) for k in ("simple", "bundle", "appearance",
+                                                             "undetermined")},
                "supports": tally.supports, "seconds": round(time.perf_counter() - t0, 1)}
         rows.append(row)
         print(json.dumps(row), file=sys.stderr)
