@@ -202,3 +202,23 @@ class TestUndetermined:
         assert judge(t, "bundle", 0.3).state == "unknown"
         gap = judge(Thresholds(None, None, undetermined={"bundle": "too few"}), "bundle", 0.9)
         assert gap.state == "undetermined" and gap.reason == "too few" and gap.known is None
+
+
+class TestLocateInputs:
+    def test_a_depth_image_of_another_size_is_refused_on_the_cli(self, tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+        import cv2
+
+        root = tmp_path / "rgbd"
+        write_dataset(root, n=60, seed=2, depth=True)
+        out = build(root, tmp_path / "rgbd.epg", "--scene-cloud")
+        tiny = tmp_path / "tiny.png"
+        cv2.imwrite(str(tiny), np.full((1, 1), 1000, np.uint16))
+        image = next((root / "images").iterdir())
+        capsys.readouterr()
+        assert main(["locate", str(out), "--image", str(image), "--depth", str(tiny)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "does not go with the colour image" in err and len(err.splitlines()) == 1
+        depth = next((root / "depth").iterdir())
+        answer = cli_json(capsys, "locate", str(out), "--image", str(image), "--depth", str(depth), "--json")
+        assert answer["method"] == "icp"

@@ -23,6 +23,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from epg.data.cloudfile import load_scene_cloud
 from epg.data.frame import Frame
+from epg.data.fusion import depth_size_problem
 from epg.errors import EpgError
 from epg.geometry.camera import Intrinsics
 from epg.geometry.poses import pose_errors, pose_yaw_pitch
@@ -132,7 +133,14 @@ def locate_frame(search: MapSearch, frame: Frame, method: str | None = None, k: 
         raise EpgError(f"method '{method}' needs a bundle of frames (a sequence), not one image")
     if method == "icp" and not has_depth:
         raise EpgError("method icp needs a depth image", frame.image_path)
-    embedding = search.encoder("localization").encode([frame.image()])[0]
+    image = frame.image()
+    if method == "icp":
+        depth = frame.depth()
+        problem = None if depth is None else depth_size_problem(depth.shape, image.shape)
+        if problem is not None:
+            raise EpgError(f"the depth image ({problem}) does not go with the colour image",
+                           frame.depth_path or frame.image_path)
+    embedding = search.encoder("localization").encode([image])[0]
     estimates = simple_estimates(search, embedding, settings.candidates, settings.sigma_xyz)
     if not estimates:
         raise EpgError("the map has no nodes")
