@@ -247,7 +247,7 @@ def describe_encoders() -> list[dict[str, Any]]:
     return rows
 
 
-RUNTIME_OPTIONS = ("device", "batch_size")
+RUNTIME_OPTIONS = ("device", "batch_size", "backend")
 """Options that say how to run an encoder, not what it computes; they never enter a map."""
 
 

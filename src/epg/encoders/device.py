@@ -108,17 +108,23 @@ def square_tiles(image: NDArray[np.uint8]) -> list[NDArray[np.uint8]]:
     return [image[y:y + s, (w - s) // 2:(w - s) // 2 + s] for y in starts]
 
 
+def to_array(images: Sequence[NDArray[np.uint8]], width: int, height: int,
+             mean: Sequence[float], std: Sequence[float]) -> NDArray[np.float32]:
+    """Resize RGB images to `width` x `height`, scale to [0, 1], normalise: [n, 3, H, W] float32."""
+    batch = np.stack([resize_rgb(np.asarray(im), width, height) for im in images])
+    x = batch.transpose(0, 3, 1, 2).astype(np.float32) / np.float32(255.0)
+    m = np.asarray(mean, dtype=np.float32).reshape(1, 3, 1, 1)
+    s = np.asarray(std, dtype=np.float32).reshape(1, 3, 1, 1)
+    return np.ascontiguousarray((x - m) / s)
+
+
 def to_tensor(images: Sequence[NDArray[np.uint8]], width: int, height: int,
               mean: Sequence[float], std: Sequence[float],
               device: torch.device) -> torch.Tensor:
-    """Resize RGB images to `width` x `height`, scale to [0, 1], normalise: [n, 3, H, W] float32."""
+    """`to_array` as a torch tensor on `device`."""
     torch = import_torch()
 
-    batch = np.stack([resize_rgb(np.asarray(im), width, height) for im in images])
-    x = torch.from_numpy(batch).to(device).permute(0, 3, 1, 2).float().div_(255.0)
-    m = torch.tensor(mean, dtype=torch.float32, device=device).view(1, 3, 1, 1)
-    s = torch.tensor(std, dtype=torch.float32, device=device).view(1, 3, 1, 1)
-    return (x - m) / s
+    return torch.from_numpy(to_array(images, width, height, mean, std)).to(device)
 
 
 @contextmanager

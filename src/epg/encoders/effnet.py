@@ -14,13 +14,31 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from functools import lru_cache
+from importlib.util import find_spec
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from epg.encoders.device import autocast, check_images, import_torch, select_device, to_tensor
+from epg.encoders.device import (
+    autocast,
+    check_images,
+    import_torch,
+    select_device,
+    to_array,
+    to_tensor,
+)
+from epg.encoders.runtime import (
+    Backend,
+    OnnxExport,
+    choose_backend,
+    example_input,
+    export_key,
+    onnx_model,
+    onnx_runtime_installed,
+    run_onnx,
+)
 from epg.encoders.vlad import DEFAULT_CLUSTERS, DEFAULT_PCA_DIM, VladPcaEncoder
 from epg.errors import EncoderError
 
@@ -50,13 +68,13 @@ def weights_path() -> str:
 
 
 def weights_available() -> bool:
-    """Whether torch, the model code and its packaged weights are all installed."""
+    """Whether the packaged weights and a runtime for them (torch and the model code, or ONNX
+    Runtime) are installed; imports neither."""
+    runs = onnx_runtime_installed() or all(
+        find_spec(m) is not None for m in ("torch", "efficientnet_lite_pytorch"))
     try:
-        import efficientnet_lite_pytorch  # noqa: F401
-        import torch  # noqa: F401
-
-        return Path(weights_path()).is_file()
-    except (ImportError, EncoderError):
+        return runs and Path(weights_path()).is_file()
+    except EncoderError:
         return False
 
 
@@ -92,6 +110,61 @@ def feature_map(model: Any, x: torch.Tensor, block: int) -> torch.Tensor:
     return x
 
 
+def classifier_onnx(image_size: int) -> Path:
+    """ImageNet probabilities [n, 1000] of [n, 3, S, S] images as an ONNX file (softmax inside),
+    exported once per machine (`epg.encoders.runtime`)."""
+    shape = (3, int(image_size), int(image_size))
+    key = export_key("effnet-lite0-classifier", weights_path(), input=list(shape))
+
+    def make() -> OnnxExport:
+        import torch
+
+        class Probabilities(torch.nn.Module):
+            def __init__(self, model: torch.nn.Module) -> None:
+                super().__init__()
+                self.model = model
+
+            def forward(self, x: torch.Tensor) -> torch.Tensor:
+                return self.model(x).float().softmax(dim=1)
+
+        return OnnxExport(Probabilities(load_backbone("cpu")).eval(), (example_input((2, *shape)),),
+                          ("images",), ("probabilities",),
+                          {"images": {0: "n"}, "probabilities": {0: "n"}})
+
+    return onnx_model("effnet-lite0-classifier", key, make)
+
+
+def descriptors_onnx(block: int, width: int, height: int) -> Path:
+    """L2-normalised local descriptors [n, h*w, C] of MBConv `block` for [n, 3, H, W] images as
+    an ONNX file, exported once per machine."""
+    shape = (3, int(height), int(width))
+    key = export_key("effnet-lite0-descriptors", weights_path(), block=int(block), input=list(shape))
+
+    def make() -> OnnxExport:
+        import torch
+
+        class Descriptors(torch.nn.Module):
+            def __init__(self, model: torch.nn.Module) -> None:
+                super().__init__()
+                self.model = model
+
+            def forward(self, x: torch.Tensor) -> torch.Tensor:
+                f = feature_map(self.model, x, block).float()
+                return torch.nn.functional.normalize(f.flatten(2).transpose(1, 2), dim=2)
+
+        return OnnxExport(Descriptors(load_backbone("cpu")).eval(), (example_input((2, *shape)),),
+                          ("images",), ("descriptors",),
+                          {"images": {0: "n"}, "descriptors": {0: "n"}})
+
+    return onnx_model("effnet-lite0-descriptors", key, make)
+
+
+def backend_and_device(backend: str | None, device: str | None) -> tuple[Backend, torch.device | None]:
+    """The runtime an encoder uses and, for torch, its device (torch is imported only then)."""
+    chosen = choose_backend(backend, device)
+    return chosen, (select_device(device) if chosen == "torch" else None)
+
+
 class EffNetVladEncoder(VladPcaEncoder):
     """EfficientNet-Lite0 block output (L2 per location) at `image_size` -> VLAD -> PCA."""
 
@@ -100,13 +173,14 @@ class EffNetVladEncoder(VladPcaEncoder):
     def __init__(self, block: int = 15, image_size: Sequence[int] = (320, 240),
                  clusters: int = DEFAULT_CLUSTERS, pca_dim: int = DEFAULT_PCA_DIM,
                  whiten: bool = False, vocab_descriptors: int = 200_000, seed: int = 0,
-                 batch_size: int = 8, device: str | None = None) -> None:
+                 batch_size: int = 8, device: str | None = None,
+                 backend: str | None = None) -> None:
         super().__init__(clusters, pca_dim, whiten, vocab_descriptors, seed, batch_size)
         if not 0 <= int(block) <= HEAD:
             raise EncoderError(f"effnet-vlad: block must be 0-15 or {HEAD} (head), got {block}")
         self.block = int(block)
         self.image_size = (int(image_size[0]), int(image_size[1]))
-        self.device = select_device(device)
+        self.backend, self.device = backend_and_device(backend, device)
         self._model: torch.nn.Module | None = None
 
     @classmethod
@@ -123,20 +197,27 @@ class EffNetVladEncoder(VladPcaEncoder):
     def descriptor_config(self) -> dict[str, Any]:
         return {"block": self.block, "image_size": list(self.image_size)}
 
+    def describe(self) -> dict[str, Any]:
+        return {**super().describe(), "backend": self.backend}
+
     @property
     def model(self) -> torch.nn.Module:
+        """The torch backbone (backend torch)."""
         if self._model is None:
-            self._model = load_backbone(str(self.device))
+            self._model = load_backbone(str(self.device or "cpu"))
         return self._model
 
     def local_descriptors(self, images: Sequence[NDArray[np.uint8]]) -> list[NDArray[np.float32]]:
-        torch = import_torch()
-
         check_images(images)
         if not images:
             return []
-        x = to_tensor(images, *self.image_size, MEAN, STD, self.device)
-        with torch.inference_mode(), autocast(self.device):
+        if self.backend == "onnx":
+            model = descriptors_onnx(self.block, *self.image_size)
+            return list(run_onnx(model, {"images": to_array(images, *self.image_size, MEAN, STD)}))
+        torch = import_torch()
+        device = self.device or select_device("cpu")
+        x = to_tensor(images, *self.image_size, MEAN, STD, device)
+        with torch.inference_mode(), autocast(device):
             f = feature_map(self.model, x, self.block).float()
         f = torch.nn.functional.normalize(f.flatten(2).transpose(1, 2), dim=2)
         return list(f.cpu().numpy())

@@ -1,0 +1,150 @@
+"""Which runtime executes the offline encoders' networks: ONNX Runtime or torch.
+
+torch is the reference and the only way to make the ONNX files: each network is exported once
+per machine from the weights that ship in the PyPI packages (at first use, or by
+`epg weights export`) into the epg cache (`epg.encoders.cache`), keyed by the weights'
+SHA-256 and the input shape. ONNX Runtime then runs it on the CPU without importing torch:
+a cold `epg query` no longer pays 3-6 s of `import torch` plus transformers.
+
+Choice (`backend=` or $EPG_BACKEND): `torch`, `onnx`, or `auto` (default): ONNX Runtime when it
+is installed and the encoder runs on the CPU (no device asked for and no GPU visible, or
+`cpu`), else torch. Both give the same embeddings to cosine >= 0.9999 (tests check), not
+the same bytes: a map records the backend that encoded it, and builds are byte-identical
+within one backend.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import sys
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from functools import lru_cache
+from importlib.util import find_spec
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from epg.encoders.cache import cached_file, file_digest
+from epg.encoders.device import DEVICE_ENV, TORCH_MISSING, select_device
+from epg.errors import EncoderError
+
+if TYPE_CHECKING:
+    import torch
+
+Backend = Literal["torch", "onnx"]
+BACKENDS = ("auto", "torch", "onnx")
+BACKEND_ENV = "EPG_BACKEND"
+OPSET = 17
+EXPORT_FORMAT = 1
+"""Bumped when the export recipe changes, so older cached files are not used."""
+
+
+def onnx_runtime_installed() -> bool:
+    return find_spec("onnxruntime") is not None
+
+
+def _gpu_visible() -> bool:
+    """Whether this machine shows a GPU torch could use (device nodes; Apple silicon)."""
+    if sys.platform == "darwin" and platform.machine() == "arm64":
+        return True
+    return any(Path(p).exists() for p in ("/dev/nvidiactl", "/dev/kfd"))
+
+
+def choose_backend(backend: str | None, device: str | None) -> Backend:
+    """The backend for `backend` ("auto", "torch", "onnx"; None: $EPG_BACKEND, else auto) on
+    `device` (None: $EPG_DEVICE, else the best one). Never imports torch on a CPU-only machine."""
+    wanted = backend or os.environ.get(BACKEND_ENV) or "auto"
+    if wanted not in BACKENDS:
+        raise EncoderError(f"unknown backend '{wanted}' (choose {', '.join(BACKENDS)})")
+    device = device if device is not None else os.environ.get(DEVICE_ENV) or None
+    on_cpu = (device is None and not _gpu_visible()) or (device is not None and str(device) == "cpu")
+    if wanted == "onnx":
+        if not onnx_runtime_installed():
+            raise EncoderError("the onnx backend needs ONNX Runtime: pip install 'epg[onnx]'")
+        if device is not None and str(device) != "cpu":
+            raise EncoderError(f"the onnx backend runs on the CPU, not on '{device}'; use "
+                               "backend torch there")
+        return "onnx"
+    if wanted == "torch" or not onnx_runtime_installed():
+        return "torch"
+    if on_cpu:
+        return "onnx"
+    if device is not None:
+        return "torch"
+    has_gpu = find_spec("torch") is not None and select_device(None).type != "cpu"
+    return "torch" if has_gpu else "onnx"
+
+
+@dataclass(frozen=True)
+class OnnxExport:
+    """How to export one network: the module, example inputs, names and dynamic axes."""
+
+    module: Any
+    """A torch.nn.Module in eval mode."""
+    inputs: tuple[Any, ...]
+    input_names: tuple[str, ...]
+    output_names: tuple[str, ...]
+    dynamic_axes: dict[str, dict[int, str]]
+
+
+def export_key(kind: str, weights: str | Path, **settings: Any) -> dict[str, Any]:
+    """The cache key of an exported network: what it is, the weights' SHA-256, its settings."""
+    return {"kind": kind, "weights_sha256": file_digest(weights), "opset": OPSET,
+            "export_format": EXPORT_FORMAT, **settings}
+
+
+def onnx_model(kind: str, key: dict[str, Any], make: Callable[[], OnnxExport]) -> Path:
+    """The ONNX file for `key`, exported from torch (`make()`) the first time on this machine."""
+
+    def produce(path: Path) -> None:
+        try:
+            import torch
+        except ImportError:
+            raise EncoderError(f"the {kind} network is not exported yet and its export "
+                               f"{TORCH_MISSING} (once; or copy the epg cache from a machine "
+                               "that ran `epg weights export`)") from None
+        spec = make()
+        with warnings.catch_warnings(), torch.inference_mode(False), torch.no_grad():
+            warnings.simplefilter("ignore")
+            torch.onnx.export(spec.module, spec.inputs, str(path), dynamo=False,
+                              input_names=list(spec.input_names),
+                              output_names=list(spec.output_names),
+                              dynamic_axes=spec.dynamic_axes, opset_version=OPSET)
+
+    return cached_file(f"onnx-{kind}", key, ".onnx", produce)
+
+
+@lru_cache(maxsize=8)
+def onnx_session(path: str) -> Any:
+    """An ONNX Runtime CPU session for `path`, shared within the process.
+
+    Sequential execution, threads left to ONNX Runtime (one per core)."""
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        raise EncoderError("the onnx backend needs ONNX Runtime: pip install 'epg[onnx]'") from None
+    options = ort.SessionOptions()
+    options.log_severity_level = 3
+    try:
+        return ort.InferenceSession(path, sess_options=options, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # a damaged file that still matched its record: say where it is
+        raise EncoderError(f"ONNX Runtime cannot load this file ({str(exc)[:200]}); delete it "
+                           "and it is exported again", path) from None
+
+
+def run_onnx(path: Path, inputs: dict[str, NDArray[Any]]) -> NDArray[np.float32]:
+    """The first output of the network in `path` for `inputs`, as float32."""
+    out = onnx_session(str(path)).run(None, inputs)[0]
+    return np.asarray(out, dtype=np.float32)
+
+
+def example_input(shape: Sequence[int]) -> torch.Tensor:
+    """A float32 example input of `shape` for an export (its values do not matter)."""
+    import torch
+
+    return torch.zeros(tuple(int(s) for s in shape), dtype=torch.float32)
