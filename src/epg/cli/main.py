@@ -61,12 +61,27 @@ class OneLineErrorParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {printable(message)} (see '{self.prog} --help')\n")
 
 
-def make_parser() -> argparse.ArgumentParser:
+def command_name(module_name: str) -> str:
+    """The sub-command a module of COMMANDS defines: epg.cli.fit_vocab_cmd -> fit-vocab."""
+    return module_name.rsplit(".", 1)[1].removesuffix("_cmd").replace("_", "-")
+
+
+def requested_command(argv: Sequence[str]) -> str | None:
+    """The sub-command named by `argv` (its first word that is not an option), if it is one."""
+    first = next((a for a in argv if not a.startswith("-")), None)
+    return first if first in {command_name(m) for m in COMMANDS} else None
+
+
+def make_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The epg parser; with `command`, only that sub-command's module is imported (what it
+    needs and nothing more: `epg info` loads no model library, a cold query no demo)."""
     parser = OneLineErrorParser(
         prog="epg", description="Embedding Pose Graphs: build, query and evaluate compact maps.")
     parser.add_argument("--version", action="version", version=f"epg {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module_name in COMMANDS:
+        if command is not None and command_name(module_name) != command:
+            continue
         module = importlib.import_module(module_name)
         module.add_parser(sub).set_defaults(_run=module.run)
     return parser
@@ -100,7 +115,8 @@ def run_command(name: str, run: Callable[[], int | None]) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit status (0 ok, 1 internal error, 2 user error, 130 interrupted)."""
-    args = make_parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = make_parser(requested_command(argv)).parse_args(argv)
     return run_command(f"epg {args.command}", lambda: args._run(args))
 
 

@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation, Slerp
 
 from epg.errors import DatasetError
 from epg.geometry.poses import tum_to_matrix
@@ -65,6 +64,8 @@ class SampledPoses:
             return T, ok
         ok = (query >= self.times[0]) & (query <= self.times[-1])
         t = np.clip(query, self.times[0], self.times[-1])
+        from scipy.spatial.transform import Rotation, Slerp
+
         T[:, :3, :3] = Slerp(self.times, Rotation.from_quat(self.quats))(t).as_matrix()
         for axis in range(3):
             T[:, axis, 3] = np.interp(t, self.times, self.translations[:, axis])

@@ -7,7 +7,6 @@ from typing import ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 from epg.data.common import (
     ListedSequence,
@@ -126,6 +125,8 @@ class TumSequence(ListedSequence):
             a, b = rows[left[interp]], rows[r[interp]]
             span = b[:, 0] - a[:, 0]
             alpha = np.where(span > 0, (times[interp] - a[:, 0]) / np.where(span > 0, span, 1), 0)
+            from scipy.spatial.transform import Rotation
+
             R0, R1 = Rotation.from_quat(a[:, 4:8]), Rotation.from_quat(b[:, 4:8])
             R = R0 * Rotation.from_rotvec(alpha[:, None] * (R0.inv() * R1).as_rotvec())
             T = np.tile(np.eye(4), (len(a), 1, 1))

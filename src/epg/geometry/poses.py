@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial.transform import Rotation
 
 from epg.errors import ConfigError
 
@@ -44,6 +43,8 @@ def tum_to_matrix(values: ArrayLike) -> NDArray[np.float64]:
     good = np.isfinite(norms[:, 0]) & (norms[:, 0] > 1e-12)
     T[~good] = np.nan
     if good.any():
+        from scipy.spatial.transform import Rotation
+
         T[good, :3, :3] = Rotation.from_quat(quat[good] / norms[good]).as_matrix()
         T[good, :3, 3] = v2[good, :3]
     return T[0] if v.ndim == 1 else T
@@ -52,6 +53,8 @@ def tum_to_matrix(values: ArrayLike) -> NDArray[np.float64]:
 def colmap_to_matrix(qvec_wxyz: ArrayLike, tvec: ArrayLike) -> NDArray[np.float64]:
     """COLMAP `cam_from_world` (quaternion w x y z, translation) -> `T_world_cam` 4x4."""
     q = np.asarray(qvec_wxyz, dtype=np.float64)
+    from scipy.spatial.transform import Rotation
+
     R_cam_world = Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()
     T = np.eye(4)
     T[:3, :3] = R_cam_world.T

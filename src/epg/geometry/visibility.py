@@ -16,17 +16,18 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy import sparse
-from scipy.ndimage import minimum_filter
-from scipy.spatial import cKDTree
 
 from epg.errors import ConfigError
 from epg.geometry.camera import Intrinsics, project
 from epg.geometry.points import key_centres, voxel_keys
 from epg.io import checks
+
+if TYPE_CHECKING:
+    from scipy import sparse
 
 
 @dataclass(frozen=True)
@@ -73,6 +74,8 @@ def point_spacing(points: ArrayLike, sample: int = 2000, seed: int = 0) -> float
         return 0.0
     rng = np.random.default_rng(seed)
     probe = p[rng.choice(p.shape[0], min(sample, p.shape[0]), replace=False)]
+    from scipy.spatial import cKDTree
+
     dist, _ = cKDTree(p).query(probe, k=2)
     return float(np.median(dist[:, 1]))
 
@@ -87,6 +90,8 @@ class PointBlocks:
         counts = np.bincount(inverse, minlength=keys.size)
         self.starts = np.concatenate(([0], np.cumsum(counts)))
         self.centres = key_centres(keys, block)
+        from scipy.spatial import cKDTree
+
         self.tree = cKDTree(self.centres) if keys.size else None
 
     def near(self, position: NDArray[np.float64], direction: NDArray[np.float64],
@@ -166,6 +171,8 @@ def visible_points(points: ArrayLike, pose: ArrayLike, intrinsics: Intrinsics,
     zbuf = np.full(width * height, np.inf)
     np.minimum.at(zbuf, flat, z)
     if config.splat > 0:
+        from scipy.ndimage import minimum_filter
+
         zbuf = minimum_filter(zbuf.reshape(height, width), size=2 * config.splat + 1,
                               mode="nearest").reshape(-1)
     return keep[z <= zbuf[flat] + tol]
@@ -204,6 +211,8 @@ def visibility_matrix(points: ArrayLike, poses: ArrayLike,
     indptr = np.concatenate(([0], np.cumsum([r.size for r in rows]))).astype(np.int64)
     indices = np.concatenate(rows) if rows else np.zeros(0, np.int64)
     data = np.ones(indices.size, dtype=bool)
+    from scipy import sparse
+
     return sparse.csr_matrix((data, indices, indptr), shape=(n, index.points.shape[0]))
 
 def _half_diagonal_slope(intr: Intrinsics) -> float:
@@ -214,6 +223,8 @@ def _half_diagonal_slope(intr: Intrinsics) -> float:
 
 def overlap_matrix(visibility: sparse.spmatrix, chunk: int = 1024) -> sparse.csr_matrix:
     """IoU of the visible point sets of every pair of views, sparse [N, N], zero diagonal."""
+    from scipy import sparse
+
     V = sparse.csr_matrix(visibility, dtype=np.int32)
     n = V.shape[0]
     sizes = np.asarray(V.sum(axis=1)).reshape(-1).astype(np.float64)
@@ -238,6 +249,8 @@ def shared_fraction(visibility: sparse.spmatrix) -> NDArray[np.float64]:
     Views of one object from two sides share little of the room, so IoU would split them;
     the share of the smaller set says they look at the same thing.
     """
+    from scipy import sparse
+
     V = sparse.csr_matrix(visibility, dtype=np.float64)
     inter = (V @ V.T).toarray()
     sizes = np.asarray(V.sum(axis=1)).reshape(-1)

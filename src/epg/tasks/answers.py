@@ -10,15 +10,17 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from epg.geometry.poses import horizontal_basis
 from epg.graph.epg import EDGE_KINDS, EmbeddingPoseGraph
-from epg.tasks.disambiguate import Disambiguation
-from epg.tasks.navigate import Navigation
 from epg.tasks.query import MapSearch, QueryHit, TextAnswer
+
+if TYPE_CHECKING:  # only annotations: `epg query` need not import the route planner and scipy
+    from epg.tasks.disambiguate import Disambiguation
+    from epg.tasks.navigate import Navigation
 
 
 def query_answer(query: str, kind: str, modality: str, hits: Sequence[QueryHit]) -> dict[str, Any]:

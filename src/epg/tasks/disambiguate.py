@@ -20,8 +20,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components
 
 from epg.geometry.visibility import (
     VisibilityConfig,
@@ -121,6 +119,9 @@ def group_hits(graph: EmbeddingPoseGraph, hits: list[QueryHit], overlap_threshol
         return []
     nodes = np.array([h.node for h in hits], dtype=np.int64)
     matrix = (overlap or frustum_overlaps)(graph, nodes)
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
     count, labels = connected_components(csr_matrix(matrix > overlap_threshold), directed=False)
     groups = []
     for label in range(count):
