@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import socket
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -22,6 +23,22 @@ def dataset_path(name: str) -> Path:
     if not path.is_dir():
         pytest.skip(f"dataset '{name}' not found under {data_root()} (set EPG_DATA)")
     return path
+
+
+@pytest.fixture(scope="session", autouse=True)
+def epg_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """The epg cache (class-sentence tables, ONNX exports) in a folder of this test session,
+    never the user's: shared by the session's tests and the CLI processes they start."""
+    from epg.encoders.cache import CACHE_ENV
+
+    path = tmp_path_factory.mktemp("epg-cache")
+    before = os.environ.get(CACHE_ENV)
+    os.environ[CACHE_ENV] = str(path)
+    yield path
+    if before is None:
+        os.environ.pop(CACHE_ENV, None)
+    else:
+        os.environ[CACHE_ENV] = before
 
 
 @pytest.fixture(scope="session")
