@@ -324,3 +324,21 @@ class TestOnlyTheCommandsModule:
         result = subprocess.run([sys.executable, "-m", "epg.cli.main", "qurey", "m.epg"],
                                 capture_output=True, text=True, env=env, timeout=120)
         assert result.returncode == 2 and "navigate" in result.stderr and "query" in result.stderr
+
+
+@pytest.mark.skipif(not (onnx_runtime_installed() and conse_ready()),
+                    reason="needs onnxruntime, torch and the offline weights")
+class TestWeightsExport:
+    def test_export_prints_cached_files(self, capsys: pytest.CaptureFixture[str]) -> None:
+        from epg.cli.main import main
+
+        assert main(["weights", "export", "effnet-vlad"]) == 0
+        printed = capsys.readouterr().out.split()
+        assert len(printed) == 1 and printed[0].endswith(".onnx") and Path(printed[0]).is_file()
+        assert Path(printed[0]).parent == cache_dir()
+
+    def test_unknown_encoder(self, capsys: pytest.CaptureFixture[str]) -> None:
+        from epg.cli.main import main
+
+        assert main(["weights", "export", "clip"]) == 2
+        assert "exportable: conse, effnet-vlad" in capsys.readouterr().err

@@ -9,7 +9,9 @@ only when asked (`epg build --allow-download`).
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 from epg.encoders.base import registered_encoders
@@ -96,6 +98,33 @@ def weights_status() -> list[WeightsStatus]:
         rows.append(WeightsStatus(name, needs, looks, present, found,
                                   download_command(name) if name in DOWNLOADABLE else None))
     return rows
+
+
+EXPORTABLE = ("conse", "effnet-vlad")
+"""Encoders whose networks `epg weights export` turns into ONNX files for ONNX Runtime."""
+
+
+def export_onnx(names: Sequence[str] = EXPORTABLE) -> list[Path]:
+    """Export the networks of the offline encoders (default settings) to ONNX and compute conse's
+    class-sentence table, all into the epg cache (`epg.encoders.cache`), so that later
+    processes, even without torch, start on ONNX Runtime at once. Returns the cached files; an
+    encoder whose files are cached already costs nothing."""
+    unknown = [n for n in names if n not in EXPORTABLE]
+    if unknown:
+        raise EpgError(f"cannot export '{unknown[0]}' (exportable: {', '.join(EXPORTABLE)})")
+    from epg.encoders import cache, conse, effnet
+
+    out: list[Path] = []
+    if "conse" in names:
+        defaults = conse.ConseEncoder(backend="onnx")
+        out += [conse.sentence_onnx(), effnet.classifier_onnx(defaults.image_size)]
+        conse.class_embeddings(defaults.template, "cpu", "onnx")
+        out.append(cache.entry_path("conse-classes", conse.class_table_key(defaults.template, "onnx"),
+                                    ".safetensors"))
+    if "effnet-vlad" in names:
+        vlad = effnet.EffNetVladEncoder(backend="onnx")
+        out.append(effnet.descriptors_onnx(vlad.block, *vlad.image_size))
+    return out
 
 
 def download_weights(name: str, progress: bool = True) -> str:
