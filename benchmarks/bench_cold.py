@@ -65,6 +65,30 @@ def build_map(out: Path, src: Path, cache: Path) -> Path:
     return out
 
 
+def encoding_throughput(n: int) -> None:
+    """Frames/s through conse (images) and effnet-vlad (local descriptors) on each backend."""
+    from epg.data.frame import read_rgb
+    from epg.encoders.base import create_encoder
+
+    frames = [read_rgb(DATA / "7scenes-redkitchen" / f"frame-{i:06d}.color.jpg")
+              for i in range(0, 10 * n, 10)]
+    rates = {}
+    for backend in ("torch", "onnx"):
+        semantic = create_encoder("conse", backend=backend, device="cpu")
+        localization = create_encoder("effnet-vlad", backend=backend, device="cpu")
+        semantic.class_probabilities(frames[:2])
+        localization.local_descriptors(frames[:2])
+        cpu0, t0 = time.process_time(), time.perf_counter()
+        semantic.class_probabilities(frames)
+        localization.local_descriptors(frames)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+        rates[backend] = (n / wall, n / cpu)
+        print(f"encoding {backend:5s}: {n / wall:5.1f} frames/s wall, {n / cpu:5.1f} frames/s of CPU "
+              f"(conse + effnet-vlad, {n} frames)")
+    print(f"encoding onnx / torch: {rates['onnx'][0] / rates['torch'][0]:.2f}x wall, "
+          f"{rates['onnx'][1] / rates['torch'][1]:.2f}x CPU (target >= 1.5x)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("map", nargs="?", type=Path)
@@ -73,6 +97,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--baseline-src", type=Path, help="source tree of today's epg (its src/)")
     parser.add_argument("--demo", action="store_true", help="also time `epg demo` (minutes)")
+    parser.add_argument("--throughput", type=int, default=16, metavar="N",
+                        help="frames/s of the build's encoders on N RedKitchen frames, per backend "
+                             "(in this process, after a warm-up; 0: skip)")
     args = parser.parse_args()
     src = REPO / "src"
     work = Path(tempfile.mkdtemp(prefix="bench-cold-"))
@@ -119,6 +146,8 @@ def main() -> None:
               f"{base_cpu:.2f}: {base_wall / wall:.1f}x wall, {base_cpu / cpu:.1f}x cpu; target "
               f"<= {target:.0f} s: {'met' if wall <= target else 'NOT met'} (wall), "
               f"{'met' if cpu <= target else 'NOT met'} (cpu)")
+    if args.throughput:
+        encoding_throughput(args.throughput)
     if args.demo:
         cpu0, t0 = child_cpu(), time.perf_counter()
         result = subprocess.run([sys.executable, "-m", "epg.cli.main", "demo", "-o", str(work / "demo")],
