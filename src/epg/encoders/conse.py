@@ -52,6 +52,7 @@ from epg.encoders.runtime import (
     onnx_model,
     onnx_runtime_installed,
     run_onnx,
+    wrapped,
 )
 from epg.errors import EncoderError
 
@@ -123,23 +124,18 @@ def sentence_onnx() -> Path:
     def make() -> OnnxExport:
         import torch
 
-        class Sentences(torch.nn.Module):
-            def __init__(self, model: torch.nn.Module) -> None:
-                super().__init__()
-                self.model = model
-
-            def forward(self, ids: torch.Tensor, mask: torch.Tensor,
-                        types: torch.Tensor) -> torch.Tensor:
-                h = self.model(input_ids=ids, attention_mask=mask, token_type_ids=types)
-                m = mask.unsqueeze(-1).to(h.last_hidden_state.dtype)
-                pooled = (h.last_hidden_state * m).sum(1) / m.sum(1).clamp(min=1e-9)
-                return torch.nn.functional.normalize(pooled, dim=1)
+        def sentences(model: Any, ids: torch.Tensor, mask: torch.Tensor,
+                      types: torch.Tensor) -> torch.Tensor:
+            h = model(input_ids=ids, attention_mask=mask, token_type_ids=types).last_hidden_state
+            m = mask.unsqueeze(-1).to(h.dtype)
+            pooled = (h * m).sum(1) / m.sum(1).clamp(min=1e-9)
+            return torch.nn.functional.normalize(pooled, dim=1)
 
         example = load_sentence_model("cpu").tokenizer(["a photo of a cat", "a dining table"],
                                                        padding=True, return_tensors="pt")
         inputs = ("input_ids", "attention_mask", "token_type_ids")
         axes = {name: {0: "n", 1: "t"} for name in inputs} | {"embeddings": {0: "n"}}
-        return OnnxExport(Sentences(load_sentence_model("cpu")[0].auto_model).eval(),
+        return OnnxExport(wrapped(load_sentence_model("cpu")[0].auto_model, sentences),
                           tuple(example[name] for name in inputs), inputs, ("embeddings",), axes)
 
     return onnx_model("minilm-l6-sentences", key, make)

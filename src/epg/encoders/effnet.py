@@ -38,6 +38,7 @@ from epg.encoders.runtime import (
     onnx_model,
     onnx_runtime_installed,
     run_onnx,
+    wrapped,
 )
 from epg.encoders.vlad import DEFAULT_CLUSTERS, DEFAULT_PCA_DIM, VladPcaEncoder
 from epg.errors import EncoderError
@@ -117,18 +118,8 @@ def classifier_onnx(image_size: int) -> Path:
     key = export_key("effnet-lite0-classifier", weights_path(), input=list(shape))
 
     def make() -> OnnxExport:
-        import torch
-
-        class Probabilities(torch.nn.Module):
-            def __init__(self, model: torch.nn.Module) -> None:
-                super().__init__()
-                self.model = model
-
-            def forward(self, x: torch.Tensor) -> torch.Tensor:
-                return self.model(x).float().softmax(dim=1)
-
-        return OnnxExport(Probabilities(load_backbone("cpu")).eval(), (example_input((2, *shape)),),
-                          ("images",), ("probabilities",),
+        module = wrapped(load_backbone("cpu"), lambda m, x: m(x).float().softmax(dim=1))
+        return OnnxExport(module, (example_input((2, *shape)),), ("images",), ("probabilities",),
                           {"images": {0: "n"}, "probabilities": {0: "n"}})
 
     return onnx_model("effnet-lite0-classifier", key, make)
@@ -143,16 +134,11 @@ def descriptors_onnx(block: int, width: int, height: int) -> Path:
     def make() -> OnnxExport:
         import torch
 
-        class Descriptors(torch.nn.Module):
-            def __init__(self, model: torch.nn.Module) -> None:
-                super().__init__()
-                self.model = model
+        def descriptors(model: Any, x: torch.Tensor) -> torch.Tensor:
+            f = feature_map(model, x, block).float()
+            return torch.nn.functional.normalize(f.flatten(2).transpose(1, 2), dim=2)
 
-            def forward(self, x: torch.Tensor) -> torch.Tensor:
-                f = feature_map(self.model, x, block).float()
-                return torch.nn.functional.normalize(f.flatten(2).transpose(1, 2), dim=2)
-
-        return OnnxExport(Descriptors(load_backbone("cpu")).eval(), (example_input((2, *shape)),),
+        return OnnxExport(wrapped(load_backbone("cpu"), descriptors), (example_input((2, *shape)),),
                           ("images",), ("descriptors",),
                           {"images": {0: "n"}, "descriptors": {0: "n"}})
 

@@ -92,6 +92,22 @@ class OnnxExport:
     dynamic_axes: dict[str, dict[int, str]]
 
 
+def wrapped(model: Any, forward: Callable[..., Any]) -> Any:
+    """A torch module whose forward is `forward(model, *inputs)` (what an export traces): the
+    network plus the pre/post-processing that belongs in the ONNX graph."""
+    import torch
+
+    class Wrapped(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.model = model
+
+        def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+            return forward(self.model, *inputs)
+
+    return Wrapped().eval()
+
+
 def export_key(kind: str, weights: str | Path, **settings: Any) -> dict[str, Any]:
     """The cache key of an exported network: what it is, the weights' SHA-256, its settings."""
     return {"kind": kind, "weights_sha256": file_digest(weights), "opset": OPSET,
