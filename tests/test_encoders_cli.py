@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+from importlib.util import find_spec
 from pathlib import Path
 
 import cv2
@@ -91,9 +93,14 @@ class TestWithoutTorch:
             "from epg.cli.main import main\n"
             "sys.exit(main(sys.argv[1:]))")
 
+    @pytest.fixture(autouse=True)
+    def empty_cache(self, tmp_path: Path) -> None:
+        """No ONNX exports either (with them, the offline encoders run without torch)."""
+        self.env = {**os.environ, "EPG_CACHE_DIR": str(tmp_path / "empty-cache")}
+
     def run(self, *args: str) -> subprocess.CompletedProcess[str]:
         return subprocess.run([sys.executable, "-c", self.HIDE, *args], capture_output=True, text=True,
-                              timeout=120)
+                              timeout=120, env=self.env)
 
     def test_encoders_lists_torch_encoders_as_unavailable(self) -> None:
         done = self.run("encoders", "--json")
@@ -103,6 +110,24 @@ class TestWithoutTorch:
             assert rows[name]["weights_available"] is False
             assert "epg[offline]" in rows[name]["weights"], rows[name]
         assert rows["rootsift-vlad"]["weights_available"] is True
+
+    @pytest.mark.skipif(not all(find_spec(m) for m in ("torch", "onnxruntime", "sentence_transformers")),
+                        reason="the export needs torch, running it needs onnxruntime")
+    def test_offline_encoders_run_without_torch_once_exported(self, epg_cache: Path) -> None:
+        from epg.encoders.conse import ConseEncoder
+        from epg.encoders.weights import export_onnx
+
+        if not ConseEncoder.weights_available():
+            pytest.skip("the offline encoders' weights are not installed")
+        export_onnx()
+        self.env["EPG_CACHE_DIR"] = str(epg_cache)
+        done = self.run("encoders", "--json")
+        assert done.returncode == 0, done.stderr
+        rows = {r["name"]: r for r in json.loads(done.stdout)}
+        for name in ("conse", "effnet-vlad"):
+            assert rows[name]["weights_available"] is True, rows[name]
+            assert "on ONNX Runtime" in rows[name]["weights"], rows[name]
+        assert rows["clip"]["weights_available"] is False
 
     def test_build_that_needs_torch_is_one_line(self, tmp_path: Path) -> None:
         from test_cli_build import write_folder_dataset

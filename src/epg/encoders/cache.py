@@ -161,6 +161,16 @@ def cached_arrays(name: str, key: dict[str, Any],
     return arrays
 
 
+def file_cached(name: str, key: dict[str, Any], suffix: str) -> bool:
+    """Whether the cache holds the file `name` for `key`, unchanged since it was recorded."""
+    path = entry_path(name, key, suffix)
+    with contextlib.suppress(OSError, ValueError):
+        stored = json.loads(path.with_name(path.name + ".json").read_text(encoding="utf-8"))
+        return (isinstance(stored, dict) and stored.get("key") == json.loads(json.dumps(key))
+                and path.is_file() and stored.get("sha256") == file_digest(path))
+    return False
+
+
 def cached_file(name: str, key: dict[str, Any], suffix: str,
                 produce: Callable[[Path], None]) -> Path:
     """A file made by `produce(path)` for `key`, from the cache when its recorded SHA-256 still
@@ -169,13 +179,10 @@ def cached_file(name: str, key: dict[str, Any], suffix: str,
     from epg.io.atomic import atomic_output
 
     path = entry_path(name, key, suffix)
+    if file_cached(name, key, suffix):
+        return path
     record = path.with_name(path.name + ".json")
     expected: dict[str, Any] = {"key": key}
-    with contextlib.suppress(OSError, ValueError):
-        stored = json.loads(record.read_text(encoding="utf-8"))
-        if (isinstance(stored, dict) and stored.get("key") == json.loads(json.dumps(key))
-                and path.is_file() and stored.get("sha256") == file_digest(path)):
-            return path
     try:
         cache_dir().mkdir(parents=True, exist_ok=True)
     except OSError as exc:

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from epg.encoders.cache import cached_file, file_digest
+from epg.encoders.cache import cached_file, file_cached, file_digest
 from epg.encoders.device import DEVICE_ENV, TORCH_MISSING, select_device
 from epg.errors import EncoderError
 
@@ -44,8 +44,17 @@ EXPORT_FORMAT = 1
 """Bumped when the export recipe changes, so older cached files are not used."""
 
 
+def installed(*modules: str) -> bool:
+    """Whether all `modules` can be imported, without importing them (a finder that refuses a
+    module, as a broken or hidden package does, counts as absent)."""
+    try:
+        return all(find_spec(m) is not None for m in modules)
+    except (ImportError, ValueError):
+        return False
+
+
 def onnx_runtime_installed() -> bool:
-    return find_spec("onnxruntime") is not None
+    return installed("onnxruntime")
 
 
 def _gpu_visible() -> bool:
@@ -76,7 +85,7 @@ def choose_backend(backend: str | None, device: str | None) -> Backend:
         return "onnx"
     if device is not None:
         return "torch"
-    has_gpu = find_spec("torch") is not None and select_device(None).type != "cpu"
+    has_gpu = installed("torch") and select_device(None).type != "cpu"
     return "torch" if has_gpu else "onnx"
 
 
@@ -112,6 +121,12 @@ def export_key(kind: str, weights: str | Path, **settings: Any) -> dict[str, Any
     """The cache key of an exported network: what it is, the weights' SHA-256, its settings."""
     return {"kind": kind, "weights_sha256": file_digest(weights), "opset": OPSET,
             "export_format": EXPORT_FORMAT, **settings}
+
+
+def onnx_ready(kind: str, key: dict[str, Any]) -> bool:
+    """Whether the network `kind` for `key` can run on ONNX Runtime here: exported already, or
+    torch is installed to export it."""
+    return installed("torch") or file_cached(f"onnx-{kind}", key, ".onnx")
 
 
 def onnx_model(kind: str, key: dict[str, Any], make: Callable[[], OnnxExport]) -> Path:
