@@ -227,11 +227,12 @@ class TestConseClassTable:
         conse.class_embeddings.cache_clear()
 
 
-def run_epg(args: list[str], env_extra: dict[str, str] | None = None) -> tuple[int, set[str], str]:
+def run_epg(args: list[str], env_extra: dict[str, str] | None = None,
+            module: str = "epg.cli.main") -> tuple[int, set[str], str]:
     """Run `epg ARGS` in a fresh interpreter; (exit status, top-level modules imported, stderr)."""
     env = {**os.environ, "PYTHONPATH": str(REPO / "src"), **(env_extra or {})}
     env.pop(BACKEND_ENV, None)
-    result = subprocess.run([sys.executable, "-X", "importtime", "-m", "epg.cli.main", *args],
+    result = subprocess.run([sys.executable, "-X", "importtime", "-m", module, *args],
                             capture_output=True, text=True, env=env, timeout=300)
     imported = {line.rsplit("|", 1)[1].strip().split(".")[0]
                 for line in result.stderr.splitlines() if line.startswith("import time:")}
@@ -273,6 +274,12 @@ class TestCommandsImportNoModelLibrary:
         assert rc == 0, err
         assert not imported & set(MODEL_LIBRARIES), sorted(imported & set(MODEL_LIBRARIES))
         assert "onnxruntime" not in imported
+
+    def test_python_m_epg(self, small_map: Path) -> None:
+        """The issue's check, as written: `python -X importtime -m epg info MAP`."""
+        rc, imported, err = run_epg(["info", str(small_map)], module="epg")
+        assert rc == 0, err
+        assert not imported & set(MODEL_LIBRARIES)
 
     def test_bag_info(self, tmp_path: Path) -> None:
         pytest.importorskip("rosbags")
