@@ -110,6 +110,17 @@ class OneLineErrorParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {printable(message)} (see '{self.prog} --help')\n")
 
 
+def command_name(module_name: str) -> str:
+    """The sub-command a module of COMMANDS defines: epg.cli.fit_vocab_cmd -> fit-vocab."""
+    return module_name.rsplit(".", 1)[1].removesuffix("_cmd").replace("_", "-")
+
+
+def requested_command(argv: Sequence[str]) -> str | None:
+    """The sub-command named by `argv` (its first word that is not an option), if it is one."""
+    first = next((a for a in argv if not a.startswith("-")), None)
+    return first if first in {command_name(m) for m in COMMANDS} else None
+
+
 def command_parser(parser: argparse.ArgumentParser, args: argparse.Namespace) -> argparse.ArgumentParser:
     """The parser of the (sub)command `args` chose: the deepest sub-command named in it."""
     while True:
@@ -136,8 +147,10 @@ def unrecognized_message(parser: argparse.ArgumentParser, extras: Sequence[str])
 
 
 def parse_command_line(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    """The parsed command line; usage mistakes exit with 2 after one line on stderr."""
-    parser = make_parser()
+    """The parsed command line (only the named sub-command's module imported); usage mistakes
+    exit with 2 after one line on stderr."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = make_parser(requested_command(argv))
     args, extras = parser.parse_known_args(argv)
     if extras:
         command = command_parser(parser, args)
@@ -145,12 +158,16 @@ def parse_command_line(argv: Sequence[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def make_parser() -> argparse.ArgumentParser:
+def make_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The epg parser; with `command`, only that sub-command's module is imported (what it
+    needs and nothing more: `epg info` loads no model library, a cold query no demo)."""
     parser = OneLineErrorParser(
         prog="epg", description="Embedding Pose Graphs: build, query and evaluate compact maps.")
     parser.add_argument("--version", action="version", version=f"epg {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module_name in COMMANDS:
+        if command is not None and command_name(module_name) != command:
+            continue
         module = importlib.import_module(module_name)
         module.add_parser(sub).set_defaults(_run=module.run)
     return parser
