@@ -304,7 +304,7 @@ class TestCommandsImportNoModelLibrary:
         class_embeddings("a photo of a {}", "cpu", "onnx")
         args = [command, str(small_map), "a kettle", "--json"]
         if command == "navigate":
-            args += ["--from", "0,0,0"]
+            args += ["--from", "0,0,0", "--anyway"]  # plan the route even if the map has no kettle
         rc, imported, err = run_epg(args, {"EPG_DEVICE": "cpu"})
         assert rc == 0, err
         assert "onnxruntime" in imported
