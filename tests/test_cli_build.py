@@ -279,3 +279,18 @@ class TestFitVocab:
     def test_encoder_without_vocabulary_is_refused(self, folder: Path, tmp_path: Path) -> None:
         assert_one_line_error(run_cli("fit-vocab", str(folder), "-o", str(tmp_path / "v.safetensors"),
                                       "--localization", "color-histogram"), "no vocabulary")
+
+
+def test_main_puts_back_the_callers_sigterm_handler(tmp_path: Path) -> None:
+    """A program that calls `epg.cli.main.main()` keeps its own SIGTERM handling afterwards."""
+    import signal
+
+    def mine(signum: int, frame: object) -> None:
+        return None
+
+    previous = signal.signal(signal.SIGTERM, mine)
+    try:
+        assert main(["info", str(tmp_path / "missing.epg")]) == 2
+        assert signal.getsignal(signal.SIGTERM) is mine
+    finally:
+        signal.signal(signal.SIGTERM, previous)

@@ -19,6 +19,7 @@ import time
 import traceback
 from collections.abc import Callable, Sequence
 from types import FrameType
+from typing import Any
 
 from epg import __version__
 from epg.errors import EpgError
@@ -83,12 +84,16 @@ def _end_after_terminate(read_fd: int) -> None:
                 os._exit(130)
 
 
-def handle_terminate() -> None:
+def handle_terminate() -> Any:
     """SIGTERM ends every command within a second: KeyboardInterrupt in the main thread, and a
-    watcher thread (on the signal wake-up fd) that ends the process if unwinding hangs."""
-    signal.signal(signal.SIGTERM, _raise_interrupt)
-    if _watcher or threading.current_thread() is not threading.main_thread():
-        return
+    watcher thread (on the signal wake-up fd) that ends the process if unwinding hangs. Returns
+    the handler it replaced (None outside the main thread, where handlers cannot be set), for
+    `run_command` to put back: a program that calls `main()` keeps its own SIGTERM handling."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    if _watcher:
+        return previous
     read_fd, write_fd = os.pipe()
     os.set_blocking(write_fd, False)
     try:
@@ -101,6 +106,7 @@ def handle_terminate() -> None:
                               daemon=True)
     thread.start()
     _watcher.append(thread)
+    return previous
 
 
 class OneLineErrorParser(argparse.ArgumentParser):
@@ -177,7 +183,7 @@ def run_command(name: str, run: Callable[[], int | None]) -> int:
     """Run a command the way every epg entry point does: a user error is one line on stderr
     and exit 2, Ctrl-C or SIGTERM exit 130 (SIGTERM within a second: `handle_terminate`), a
     closed output pipe is not an error."""
-    handle_terminate()
+    previous = handle_terminate()
     quiet_opencv()
     _running.append(name)
     try:
@@ -201,6 +207,8 @@ def run_command(name: str, run: Callable[[], int | None]) -> int:
         return 1
     finally:
         _running.remove(name)
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
