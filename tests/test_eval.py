@@ -130,7 +130,7 @@ class TestLocate:
         icp = json.loads(capsys.readouterr().out)
         assert icp["method"] == "icp"
         for method in ("bundle", "icp-bundle"):
-            assert main(["locate", str(out), "--sequence", str(walk), "--frames", "110:125",
+            assert main(["locate", str(out), "--sequence", str(walk), "--frames", "110:125", "--stride", "1",
                          "--method", method, "--truth", "--json"]) == 0
             result = json.loads(capsys.readouterr().out)
             assert result["method"] == method and result["frame"] == "images/000117.jpg"
@@ -143,8 +143,21 @@ class TestLocate:
         image = small_world / "walk1" / "images" / "000010.jpg"
         depth = small_world / "walk1" / "depth" / "000010.png"
         assert main(["locate", str(out)]) == 2
-        assert main(["locate", str(out), "--image", str(image), "--depth", str(depth)]) == 2  # no cloud
         assert main(["locate", str(out), "--image", str(image), "--method", "bundle"]) == 2
+        no_cloud = ["locate", str(out), "--image", str(image), "--depth", str(depth), "--method", "icp"]
+        assert main(no_cloud) == 2
+
+    def test_depth_without_a_cloud_falls_back_to_simple_with_a_note(self, small_world: Path, tmp_path: Path,
+                                                                     capsys: pytest.CaptureFixture) -> None:
+        out = tmp_path / "m.epg"
+        assert main(["build", str(small_world / "walk1"), "-o", str(out), "--quiet", "--semantic", "none",
+                     "--localization", "color-histogram"]) == 0
+        image = small_world / "walk1" / "images" / "000010.jpg"
+        depth = small_world / "walk1" / "depth" / "000010.png"
+        capsys.readouterr()
+        assert main(["locate", str(out), "--image", str(image), "--depth", str(depth), "--json"]) == 0
+        answer = json.loads(capsys.readouterr().out)
+        assert answer["method"] == "simple" and "no scene cloud" in answer["method_note"]
 
 
 ScanNetPairs = tuple[Path, Path, np.ndarray]
