@@ -87,7 +87,8 @@ def substitutions(world: Path | None) -> dict[str, str]:
     return {"--protocol 7scenes-redkitchen": f"--protocol world --root {world}",
             README_DATASET + "/frame-000000.color.jpg": f"{walk}/images/000000.jpg",
             README_DATASET + "/frame-000001.color.jpg": f"{walk}/images/000001.jpg",
-            README_DATASET: walk}
+            README_DATASET: walk,
+            "the kitchen cabinet": "the cat"}  # a goal the generated world holds (navigate exits 3 otherwise)
 
 
 def substitute(text: str, table: dict[str, str]) -> str:
