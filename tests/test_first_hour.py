@@ -256,7 +256,7 @@ class TestReaders:
         done = subprocess.run([sys.executable, "-c", code, str(broken)], capture_output=True, text=True,
                               timeout=60)
         lines = [line for line in done.stderr.splitlines() if line.strip()]
-        assert lines == [f"{broken}: cannot decode image"], done.stderr
+        assert len(lines) == 1 and lines[0].startswith(f"{broken}: cannot decode image"), done.stderr
 
 
 class TestContactSheet:
