@@ -188,6 +188,7 @@ class TestUndetermined:
 
     def test_few_dimensions_are_undetermined(self, walk_map: Path) -> None:
         graph = load_map(walk_map)
+        graph.source = None  # edited in memory below: no longer the file's tensors
         graph.embeddings["localization"] = np.ascontiguousarray(graph.embeddings["localization"][:, :10])
         graph.embeddings["localization"] /= np.linalg.norm(graph.embeddings["localization"], axis=1,
                                                            keepdims=True)
