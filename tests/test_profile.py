@@ -84,6 +84,13 @@ class TestProfile:
         rate = np.diff(graph.frame_index.astype(float)).sum() / np.diff(graph.timestamps).sum()
         assert map_profile(graph).stride == max(1, round(rate / 3))
 
+    def test_the_search_index_follows_the_profile(self, walk_map: Path) -> None:
+        graph = load_map(walk_map)
+        assert MapSearch(graph).index_kind == "auto"
+        graph.build[PROFILE_KEY] = map_profile(graph).override(index_kind="ivf").to_dict()
+        assert MapSearch(graph).index_kind == "ivf"
+        assert MapSearch(graph, index_kind="exact").index_kind == "exact"
+
     def test_the_default_method_is_one_rule(self) -> None:
         profile = RelocProfile(sigma_xyz=0.45)
         assert default_method(profile, False, True, True)[0] == "icp"

@@ -35,7 +35,8 @@ def add_search_options(p: argparse.ArgumentParser, several: bool = False) -> Non
                    help="write a contact sheet of the result images (.jpg or .png)")
     p.add_argument("--data-root", type=Path, metavar="DIR",
                    help="where the map's dataset lies now, if it moved")
-    p.add_argument("--index", choices=INDEX_KINDS, default="auto", help="search index (auto)")
+    p.add_argument("--index", choices=INDEX_KINDS, default=None,
+                   help="search index (default: the map's re-localization profile, auto)")
     p.add_argument("--nprobe", type=count(1, 1 << 16), default=DEFAULT_NPROBE,
                    help="ivf lists probed per query")
     add_device(p)

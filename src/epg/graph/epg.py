@@ -25,6 +25,8 @@ EDGE_TRAVERSAL = 0
 EDGE_SPATIAL = 1
 """Nodes in adjacent position cells with close viewing directions."""
 EDGE_KINDS = {EDGE_TRAVERSAL: "traversal", EDGE_SPATIAL: "spatial"}
+PROFILE_KEY = "reloc_profile"
+"""`build` key of the map's re-localization profile (`epg.tasks.profile`)."""
 VERDICT_KEY = "verdict"
 """`build` key of the known/unknown thresholds (`epg.tasks.verdict`): they were calibrated on
 this map's embeddings and nodes, so whatever changes those drops them (`uncalibrated_build`)."""

@@ -17,14 +17,12 @@ from typing import Any
 import numpy as np
 
 from epg.errors import EpgError
-from epg.graph.epg import EmbeddingPoseGraph
+from epg.graph.epg import PROFILE_KEY, EmbeddingPoseGraph
 from epg.graph.scene import SCENE_POINTS_KEY
 from epg.presets import Environment, environment_of_build
 from epg.tasks.index import INDEX_KINDS
 from epg.tasks.relocalize import SIGMA_ANG_DEG, BundleConfig
 
-PROFILE_KEY = "reloc_profile"
-"""`EmbeddingPoseGraph.build` key of the stored profile."""
 BUNDLE_SPACING_S = 1 / 3
 """Seconds between the frames of a bundle taken from a sequence (docs/design.md section 21)."""
 CALIBRATED_FIELDS = ("sigma_xyz", "sigma_ang_deg", "weighting", "candidates", "estimate")

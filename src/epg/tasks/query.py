@@ -19,10 +19,18 @@ from numpy.typing import NDArray
 from epg.encoders.base import Encoder, RelevanceRecipe, encoder_from_saved
 from epg.errors import EncoderError, MapFileError
 from epg.geometry.poses import pose_yaw_pitch
-from epg.graph.epg import STORED_INDEX_PREFIX, EmbeddingPoseGraph
+from epg.graph.epg import PROFILE_KEY, STORED_INDEX_PREFIX, EmbeddingPoseGraph
 from epg.graph.storage import load_map
 from epg.tasks.extract import unreadable_message, unreadable_reason
-from epg.tasks.index import DEFAULT_NPROBE, EmbeddingIndex, IndexKind, MapIndex, PQIndex, SearchIndex
+from epg.tasks.index import (
+    DEFAULT_NPROBE,
+    INDEX_KINDS,
+    EmbeddingIndex,
+    IndexKind,
+    MapIndex,
+    PQIndex,
+    SearchIndex,
+)
 
 TEXT_CACHE = 256
 """Text embeddings a `MapSearch` keeps (the oldest is dropped first)."""
@@ -81,19 +89,27 @@ class TextAnswer:
                 f"{self.best_relevance:.2f}, below the encoder's threshold {self.recipe.threshold:.2f})")
 
 
+def profile_index_kind(graph: EmbeddingPoseGraph) -> IndexKind:
+    """The index kind the map's stored re-localization profile names, else `auto`."""
+    stored = graph.build.get(PROFILE_KEY)
+    kind = stored.get("index_kind", "auto") if isinstance(stored, dict) else "auto"
+    return next((k for k in INDEX_KINDS if k == kind), "auto")
+
+
 class MapSearch:
     """Queries over one map; encoders and indexes are built lazily and cached."""
 
     def __init__(self, graph: EmbeddingPoseGraph, device: str | None = None,
-                 index_kind: IndexKind = "auto", nprobe: int = DEFAULT_NPROBE,
+                 index_kind: IndexKind | None = None, nprobe: int = DEFAULT_NPROBE,
                  encoders: Mapping[str, Encoder] | None = None,
                  data_root: str | Path | None = None) -> None:
         """`encoders`: the map's encoders when already in memory (e.g. right after a build);
-        `data_root`: where the map's dataset lies now, if it moved (for the hits' `image`)."""
+        `data_root`: where the map's dataset lies now, if it moved (for the hits' `image`);
+        `index_kind`: default the one the map's re-localization profile names (`auto`)."""
         self.graph = graph
         self.data_root = data_root
         self.device = device
-        self.index_kind = index_kind
+        self.index_kind: IndexKind = index_kind or profile_index_kind(graph)
         self.nprobe = nprobe
         self._encoders: dict[str, Encoder] = dict(encoders or {})
         self._indexes: dict[str, MapIndex] = {}
