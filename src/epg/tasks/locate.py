@@ -67,11 +67,6 @@ class Location:
             | self.details
 
 
-def bundle_sigma(graph: EmbeddingPoseGraph) -> float:
-    """The vote position sigma of a map's profile."""
-    return map_profile(graph).sigma_xyz
-
-
 def scene_refiner(graph: EmbeddingPoseGraph, cloud: str | Path | None = None) -> IcpRefiner:
     """An ICP refiner on the cloud file `cloud`, else on the scene cloud stored with the map."""
     scene = load_scene_cloud(cloud) if cloud else graph_scene_cloud(graph)

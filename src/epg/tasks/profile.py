@@ -18,7 +18,6 @@ import numpy as np
 
 from epg.errors import EpgError
 from epg.graph.epg import PROFILE_KEY, EmbeddingPoseGraph
-from epg.graph.scene import SCENE_POINTS_KEY
 from epg.presets import Environment, environment_of_build
 from epg.tasks.index import INDEX_KINDS
 from epg.tasks.relocalize import SIGMA_ANG_DEG, BundleConfig
@@ -143,6 +142,3 @@ def default_method(profile: RelocProfile, bundle: bool, depth: bool, cloud: bool
         why = "no depth" if not depth else "the profile does not use ICP"
     return method, why
 
-
-def has_scene_cloud(graph: EmbeddingPoseGraph) -> bool:
-    return SCENE_POINTS_KEY in graph.extras

@@ -257,10 +257,9 @@ def loo_bundle_scores(graph: EmbeddingPoseGraph, nodes: NDArray[np.int64], confi
     return np.asarray(out, dtype=np.float64)
 
 
-def held_out_scores(graph: EmbeddingPoseGraph, config: BundleConfig
-                    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None:
-    """Top cosines of the build's held-out frames, the supports of their bundles and each
-    bundle's median top cosine, re-localized against the map as a live query is; None when
+def held_out_frames(graph: EmbeddingPoseGraph
+                    ) -> tuple[NDArray[np.float32], NDArray[np.float64], NDArray[Any]] | None:
+    """The build's held-out frames: localization embeddings, poses and run of each; None when
     the map stores none (or they do not match its localization embeddings)."""
     held = graph.extras.get(HELD_OUT_EMBEDDING)
     poses, runs = graph.extras.get(HELD_OUT_POSE), graph.extras.get(HELD_OUT_BUNDLE)
@@ -268,8 +267,19 @@ def held_out_scores(graph: EmbeddingPoseGraph, config: BundleConfig
     if held is None or poses is None or runs is None or held.ndim != 2 or held.shape[1] != dim \
             or not len(held) == len(poses) == len(runs):
         return None
-    queries = np.asarray(held, dtype=np.float32)
-    search = MapSearch(graph, index_kind="exact")
+    return np.asarray(held, dtype=np.float32), np.asarray(poses, dtype=np.float64), runs
+
+
+def held_out_scores(graph: EmbeddingPoseGraph, config: BundleConfig, search: MapSearch | None = None
+                    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None:
+    """Top cosines of the build's held-out frames, the supports of their bundles and each
+    bundle's median top cosine, re-localized against the map as a live query is (`search`:
+    an exact search of the map, made here when not given); None without held-out frames."""
+    held = held_out_frames(graph)
+    if held is None:
+        return None
+    queries, poses, runs = held
+    search = search or MapSearch(graph, index_kind="exact")
     top = np.asarray(search.index("localization").search(queries, 1).scores[:, 0], dtype=np.float64)
     supports, medians = [], []
     for run in np.unique(runs).tolist():
@@ -280,40 +290,33 @@ def held_out_scores(graph: EmbeddingPoseGraph, config: BundleConfig
     return top, np.asarray(supports, dtype=np.float64), np.asarray(medians, dtype=np.float64)
 
 
-def look_alike_scores(graph: EmbeddingPoseGraph, config: BundleConfig, radius_m: float,
-                      search_k: int = LOOK_ALIKE_SEARCH) -> tuple[NDArray[np.float64], ...] | None:
-    """What places the map did not see score: each held-out frame searched against the nodes
-    farther than `radius_m` from where it was taken (so its best match is another place that
-    merely looks alike), and each held-out run re-localized on those candidates. Returns the
-    frames' top cosines, the runs' supports and the runs' median top cosines; None without
-    held-out frames."""
-    held = graph.extras.get(HELD_OUT_EMBEDDING)
-    poses, runs = graph.extras.get(HELD_OUT_POSE), graph.extras.get(HELD_OUT_BUNDLE)
-    if held is None or poses is None or runs is None or not len(held) == len(poses) == len(runs):
+def look_alike_scores(graph: EmbeddingPoseGraph, radius_m: float, search: MapSearch | None = None,
+                      search_k: int = LOOK_ALIKE_SEARCH
+                      ) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """What places the map did not see score: each held-out frame's best match among the nodes
+    farther than `radius_m` from where it was taken (another place that merely looks alike).
+    Returns those top cosines and each held-out run's median of them (runs with no far match
+    left out); None without held-out frames."""
+    held = held_out_frames(graph)
+    if held is None:
         return None
-    queries = np.asarray(held, dtype=np.float32)
-    index = EmbeddingIndex(np.asarray(graph.embedding("localization"), dtype=np.float32), "exact")
-    found = index.search(queries, min(len(graph), search_k))
-    ids = np.full((len(queries), config.k_c), -1, np.int64)
-    scores = np.full((len(queries), config.k_c), np.nan)
+    queries, poses, runs = held
+    search = search or MapSearch(graph, index_kind="exact")
+    found = search.index("localization").search(queries, min(len(graph), search_k))
+    best = np.full(len(queries), np.nan)
     for row in range(len(queries)):
         valid = found.ids[row] >= 0
         far = np.linalg.norm(graph.positions[found.ids[row][valid]] - poses[row, :3, 3], axis=1) > radius_m
-        keep = np.flatnonzero(valid)[far][: config.k_c]
-        ids[row, : len(keep)], scores[row, : len(keep)] = found.ids[row][keep], found.scores[row][keep]
-    top = scores[:, 0][np.isfinite(scores[:, 0])]
-    supports, appearance = [], []
+        keep = np.flatnonzero(valid)[far]
+        if len(keep):
+            best[row] = found.scores[row][keep[0]]
+    medians = []
     for run in np.unique(runs).tolist():
-        rows = np.flatnonzero(runs == run)
-        candidates = graph.poses[np.maximum(ids[rows], 0)].copy()
-        candidates[ids[rows] < 0] = np.nan
-        if not np.isfinite(candidates).any():
-            continue
-        result = bundle_estimate(candidates, poses[rows], config, ids[rows], candidate_scores=scores[rows])
-        supports.append(statistic_of(result.estimate))
-        run_top = scores[rows, 0][np.isfinite(scores[rows, 0])]
-        appearance.append(float(np.median(run_top)) if len(run_top) else np.nan)
-    return (np.asarray(top, np.float64), np.asarray(supports, np.float64), np.asarray(appearance, np.float64))
+        run_best = best[runs == run]
+        run_best = run_best[np.isfinite(run_best)]
+        if len(run_best):
+            medians.append(float(np.median(run_best)))
+    return best[np.isfinite(best)], np.asarray(medians, dtype=np.float64)
 
 
 def embedding_fingerprint(graph: EmbeddingPoseGraph) -> str:
@@ -353,7 +356,8 @@ def calibrate(graph: EmbeddingPoseGraph, profile: RelocProfile | None = None,
     if why is not None:
         return Thresholds(None, None, {"simple": 0, "bundle": 0},
                           undetermined={"simple": why, "bundle": why}, **stamp)
-    held = held_out_scores(graph, config)
+    search = MapSearch(graph, index_kind="exact")
+    held = held_out_scores(graph, config, search)
     undetermined: dict[str, str] = {}
     appearance: float | None = None
     if held is not None:
@@ -364,11 +368,11 @@ def calibrate(graph: EmbeddingPoseGraph, profile: RelocProfile | None = None,
             appearance = APPEARANCE_MARGIN * float(np.quantile(medians, HELD_OUT_QUANTILE))
         samples, rule, source = {"simple": len(top), "bundle": len(supports)}, HELD_OUT_RULE, "held-out"
         radius = LOOK_ALIKE_RADIUS_COARSE * environment_of_build(graph.build, graph.grid.dl).coarse_m
-        alike = look_alike_scores(graph, config, radius)
+        alike = look_alike_scores(graph, radius, search)
         if alike is not None:
             simple, appearance = _raise_above_look_alikes(simple, appearance, top, medians, alike,
                                                           undetermined)
-            samples["look_alike_frames"], samples["look_alike_bundles"] = len(alike[0]), len(alike[2])
+            samples["look_alike_frames"], samples["look_alike_bundles"] = len(alike[0]), len(alike[1])
     else:
         nodes = _sample_nodes(len(graph), max_nodes)
         simple_scores = loo_simple_scores(graph.embedding("localization"), nodes)
@@ -391,7 +395,8 @@ def calibrate(graph: EmbeddingPoseGraph, profile: RelocProfile | None = None,
 
 
 def _raise_above_look_alikes(simple: float | None, appearance: float | None, top: NDArray[np.float64],
-                             medians: NDArray[np.float64], alike: tuple[NDArray[np.float64], ...],
+                             medians: NDArray[np.float64],
+                             alike: tuple[NDArray[np.float64], NDArray[np.float64]],
                              undetermined: dict[str, str]) -> tuple[float | None, float | None]:
     """The image and bundle-appearance thresholds raised to reject LOOK_ALIKE_QUANTILE of what
     look-alike places score; a statistic whose raised threshold would reject too many of the
@@ -399,7 +404,7 @@ def _raise_above_look_alikes(simple: float | None, appearance: float | None, top
     raised = []
     for statistic, threshold, own, others, what in (
             ("simple", simple, top, alike[0], "held-out frames"),
-            ("bundle", appearance, medians, alike[2], "held-out bundles")):
+            ("bundle", appearance, medians, alike[1], "held-out bundles")):
         others = others[np.isfinite(others)]
         if threshold is not None and len(others):
             threshold = max(threshold, float(np.quantile(others, LOOK_ALIKE_QUANTILE)))
