@@ -189,19 +189,26 @@ def navigate_to(search: MapSearch, goal: QueryHit, start_position: ArrayLike,
                 query: str = "") -> Navigation:
     """The shortest route from the node nearest the robot to `goal` (e.g. the place the user
     picked after "which one?"); `alternatives` are offered when the goal is unreachable."""
-    position = np.asarray(start_position, dtype=np.float64).reshape(3)
-    start = nearest_node(search, position, start_yaw_deg)
-    route = shortest_route(search.graph, start, goal.node)
+    nav = _no_route(search, query, goal, start_position, start_yaw_deg)
+    route = shortest_route(search.graph, nav.route.start, goal.node)
     alternative = None
     if not route.reachable:
         _, labels = components(search.graph)
-        alternative = next((h for h in alternatives if labels[h.node] == labels[start]), None)
-    waypoints = [search.hit(n, 0.0) for n in route.nodes]
+        alternative = next((h for h in alternatives if labels[h.node] == labels[route.start]), None)
+    return replace(nav, route=route, waypoints=[search.hit(n, 0.0) for n in route.nodes],
+                   alternative=alternative)
+
+
+def _no_route(search: MapSearch, query: str, goal: QueryHit | None, start_position: ArrayLike,
+              start_yaw_deg: float | None, **answer: Any) -> Navigation:
+    """A navigation from the node nearest the start with no route yet (the start leg measured)."""
+    position = np.asarray(start_position, dtype=np.float64).reshape(3)
+    start = nearest_node(search, position, start_yaw_deg)
     leg = float(np.linalg.norm(search.graph.positions[start] - position))
-    return Navigation(query, goal, route, waypoints, alternative,
-                      (float(position[0]), float(position[1]), float(position[2])),
+    return Navigation(query, goal, Route(start, -1 if goal is None else goal.node, [], float("inf")), [],
+                      None, (float(position[0]), float(position[1]), float(position[2])),
                       None if start_yaw_deg is None else float(start_yaw_deg), leg,
-                      float(search.graph.grid.dl))
+                      float(search.graph.grid.dl), **answer)
 
 
 def navigate(search: MapSearch, text: str, start_position: ArrayLike, start_yaw_deg: float | None = None,
@@ -217,14 +224,8 @@ def navigate(search: MapSearch, text: str, start_position: ArrayLike, start_yaw_
     relevance: dict[str, Any] = {"found": answer.found, "best_relevance": round(answer.best_relevance, 4),
                                  "threshold": answer.recipe.threshold, "reason": answer.reason}
     if not answer.found and (not anyway or not answer.hits):
-        position = np.asarray(start_position, dtype=np.float64).reshape(3)
-        start = nearest_node(search, position, start_yaw_deg)
-        leg = float(np.linalg.norm(search.graph.positions[start] - position))
-        best = answer.hits[0] if answer.hits else None
-        return Navigation(text, best, Route(start, -1 if best is None else best.node, [], float("inf")), [],
-                          None, (float(position[0]), float(position[1]), float(position[2])),
-                          None if start_yaw_deg is None else float(start_yaw_deg), leg,
-                          float(search.graph.grid.dl), **relevance)
+        return _no_route(search, text, answer.hits[0] if answer.hits else None, start_position,
+                         start_yaw_deg, **relevance)
     nav = navigate_to(search, answer.hits[0], start_position, start_yaw_deg, answer.hits[1:], text)
     return replace(nav, **relevance, anyway=anyway and not answer.found)
 
