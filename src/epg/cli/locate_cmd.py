@@ -115,7 +115,8 @@ def run(args: argparse.Namespace) -> int:
         location = locate_image(search, read_rgb(args.image), args.depth, args.depth_scale, intrinsics,
                                 args.method, args.k, args.cloud, image_id=str(args.image))
     else:
-        stride = args.stride or map_profile(search.graph).stride
+        profile = map_profile(search.graph)
+        stride = args.stride or profile.stride
         sequence = open_sequence(args.sequence, reader_options=reader_options(args))
         frames_range = args.frames or slice(None)
         table = sequence.pose_table().select(slice(frames_range.start, frames_range.stop, stride))
@@ -123,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
             raise EpgError("the bundle needs at least 2 frames with poses (check --frames)", args.sequence)
         frames = [sequence.frame(int(i)) for i in table.indices]
         print(f"bundle of {len(frames)} frames from {args.sequence}, "
-              f"{args.k or map_profile(search.graph).candidates} candidates each", file=sys.stderr)
+              f"{args.k or profile.candidates} candidates each", file=sys.stderr)
         location = locate_bundle(search, frames, table.poses, args.method, args.k,
                                  args.sigma_xyz, args.weighting, args.cloud, args.truth)
     _report(location, args.json)
