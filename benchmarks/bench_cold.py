@@ -103,6 +103,10 @@ def main() -> None:
     args = parser.parse_args()
     src = REPO / "src"
     work = Path(tempfile.mkdtemp(prefix="bench-cold-"))
+    # every path with its bytecode cached, as an installed package has it (a dev machine that
+    # sets PYTHONDONTWRITEBYTECODE adds 0.5 s of compiling to each run otherwise)
+    os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
+    os.environ["PYTHONPYCACHEPREFIX"] = str(work / "pycache")
     cache = work / "cache"
     print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())} on "
           f"{os.cpu_count()} CPUs")

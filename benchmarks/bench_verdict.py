@@ -95,11 +95,14 @@ def judge_bundles(search: MapSearch, bundles: list[Any], own: bool, tally: Tally
         verdict = location.verdict
         assert verdict is not None
         key = "own" if own else "foreign"
-        tally.supports[key].append([round(verdict.statistic, 4), round(location.estimate.appearance, 4),
-                                    verdict.state])
+        correct = False
         if own:
             dxyz, dang = pose_errors(location.estimate.pose, odometry[len(frames) // 2])
-            if dxyz[0] > COARSE_M or dang[0] > COARSE_DEG:
+            correct = bool(dxyz[0] <= COARSE_M and dang[0] <= COARSE_DEG)
+        tally.supports[key].append([round(verdict.statistic, 4), round(location.estimate.appearance, 4),
+                                    verdict.state, correct])
+        if own:
+            if not correct:
                 tally.own_wrong += 1
                 continue
             if verdict.known is None:

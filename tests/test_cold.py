@@ -165,6 +165,39 @@ class TestCachedFile:
         assert not [p for p in own_cache.iterdir() if p.name.startswith("m-")]
 
 
+    def test_companions_made_beside_and_checked(self, own_cache: Path) -> None:
+        made: list[Path] = []
+
+        def produce(path: Path) -> None:
+            made.append(path)
+            path.write_bytes(b"graph naming its weights")
+            path.with_name(path.name + ".data").write_bytes(b"weights")
+
+        key = {"kind": "pair"}
+        path = cached_file("g", key, ".onnx", produce, companions=(".data",))
+        weights = path.with_name(path.name + ".data")
+        assert weights.read_bytes() == b"weights" and made[0].parent != own_cache
+        assert cached_file("g", key, ".onnx", produce, companions=(".data",)) == path
+        assert len(made) == 1
+        weights.write_bytes(b"damaged")
+        assert cached_file("g", key, ".onnx", produce, companions=(".data",)) == path
+        assert len(made) == 2 and weights.read_bytes() == b"weights"
+        assert sorted(p.name for p in own_cache.iterdir() if p.name.startswith("g-")) == [
+            path.name, weights.name, path.name + ".json"]
+
+
+class TestBuiltinEncoders:
+    def test_table_is_what_pyproject_registers(self) -> None:
+        """`encoder_class` finds epg's own encoders without the entry-point scan: its table must
+        say what pyproject.toml registers."""
+        import tomllib
+
+        from epg.encoders.base import BUILTIN_ENCODERS
+
+        project = tomllib.loads((REPO / "pyproject.toml").read_text(encoding="utf-8"))
+        assert project["project"]["entry-points"]["epg.encoders"] == BUILTIN_ENCODERS
+
+
 class TestChooseBackend:
     def test_explicit(self, monkeypatch: pytest.MonkeyPatch) -> None:
         monkeypatch.delenv(BACKEND_ENV, raising=False)
@@ -349,3 +382,25 @@ class TestWeightsExport:
 
         assert main(["weights", "export", "clip"]) == 2
         assert "exportable: conse, effnet-vlad" in capsys.readouterr().err
+
+    def test_weights_shows_each_export(self, own_cache: Path) -> None:
+        """What `epg weights` shows of each exportable network: not yet exported in an empty
+        cache; once its file is in the cache, exported with the file's path and SHA-256."""
+        from epg.encoders import effnet
+        from epg.encoders.weights import export_states
+
+        def states() -> dict[str, dict[str, Any]]:
+            return {e["network"]: e for name in ("conse", "effnet-vlad")
+                    for e in export_states(name) or []}
+
+        before = states()
+        assert sorted(before) == ["effnet-lite0-classifier", "effnet-lite0-descriptors",
+                                  "minilm-l6-sentences"]
+        assert not any(e["exported"] or e["sha256"] for e in before.values())
+        assert all(Path(e["path"]).parent == own_cache for e in before.values())
+        key = effnet.descriptors_key(effnet.DEFAULT_BLOCK, *effnet.DEFAULT_IMAGE_SIZE)
+        cached_file("onnx-effnet-lite0-descriptors", key, ".onnx",  # what an export leaves
+                    lambda path: path.write_bytes(b"an exported graph"))
+        after = states()["effnet-lite0-descriptors"]
+        assert after["exported"] and after["path"] == before["effnet-lite0-descriptors"]["path"]
+        assert after["sha256"] == file_digest(after["path"])

@@ -3,18 +3,26 @@ interval behind every published recall."""
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 from test_cli_build import TOY, run_cli, write_folder_dataset
 
-from epg.cli.main import main
+from epg.cli.main import main, make_parser
 from epg.encoders import choice
 from epg.encoders.base import encoder_class
 from epg.errors import DatasetError, EpgError
 from epg.eval.recall import wilson_interval
+from epg.geometry.grid import GridConfig
+from epg.graph.codec import MAX_NBITS, CodecSpec
+from epg.mapping.build import SCENE_CLOUD_VOXEL_M, BuildSettings, build_settings
+from epg.mapping.builder import BuildConfig
 from epg.presets import INDOOR, OUTDOOR, resolve_environment
+from epg.serve.settings import ServeSettings
 
 
 class TestWilsonInterval:
@@ -173,3 +181,57 @@ class TestEvalFigures:
         assert "data:image/png;base64," in page and "pooled coarse R@1" in page
         assert "http" not in page.replace("http-equiv", "")
         assert main(["eval", "reloc", "--protocol", "7scenes-redkitchen", "--seeds", "2"]) == 2
+
+
+def command_actions(command: str) -> dict[str, Any]:
+    """The flags of one `epg` command by destination."""
+    parser = make_parser(command)
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return {a.dest: a for a in sub.choices[command]._actions}
+
+
+NO_FLAG = {"build": {"reader_options", "edge_max_angle_deg", "prior_fit_frames"}, "serve": set()}
+"""Settings only a Python caller sets (reader options are several flags of their own)."""
+
+
+class TestSettingsDeclaredOnce:
+    """A flag's default is its settings field's default (docs/design.md section 3): the CLI, the
+    Python call and the server read one declaration, so they cannot drift apart."""
+
+    @pytest.mark.parametrize(("command", "settings"), [("build", BuildSettings), ("serve", ServeSettings)])
+    def test_every_flag_default_is_the_settings_default(self, command: str, settings: type) -> None:
+        actions = command_actions(command)
+        declared = {f.name: f.default for f in dataclasses.fields(settings)}
+        flagged = sorted(set(actions) & set(declared))
+        assert set(declared) - set(actions) == NO_FLAG[command]
+        drifted = {name: (actions[name].default, declared[name]) for name in flagged
+                   if actions[name].default != declared[name]}
+        assert not drifted, f"{command} flag defaults differ from {settings.__name__}: {drifted}"
+
+    def test_build_settings_defaults_are_the_grid_and_build_config_defaults(self) -> None:
+        grid, config, settings = GridConfig(), BuildConfig(), BuildSettings()
+        assert (settings.dtheta_deg, settings.dphi_deg) == (grid.dtheta_deg, grid.dphi_deg)
+        assert (settings.min_revisit_s, settings.policy, settings.prior_fit_frames) == (
+            config.min_revisit_s, config.policy, config.prior_fit_frames)
+        assert grid.dl == INDOOR.dl and settings.dl is None  # the environment decides
+
+    def test_the_scene_cloud_flag_without_a_voxel_uses_the_declared_voxel(self) -> None:
+        assert command_actions("build")["scene_cloud"].const == SCENE_CLOUD_VOXEL_M
+
+    def test_compress_flags_take_the_codec_defaults_and_range(self, capsys: pytest.CaptureFixture) -> None:
+        actions = command_actions("compress")
+        assert (actions["bytes"].default, actions["bits"].default) == (CodecSpec.m, CodecSpec.nbits)
+        with pytest.raises(SystemExit):
+            make_parser("compress").parse_args(["compress", str(Path(__file__)), "-o", "s.epg",
+                                                "--bits", str(MAX_NBITS + 1)])
+        assert "--bits" in capsys.readouterr().err
+
+    def test_python_build_refuses_a_setting_that_does_not_exist(self, tmp_path: Path) -> None:
+        with pytest.raises(TypeError, match="dtheta"):
+            build_settings(dtheta=10.0)
+        assert build_settings(frames=slice(0, 5)).frames == slice(0, 5)
+
+    def test_locate_flags_default_to_the_maps_profile(self) -> None:
+        actions = command_actions("locate")
+        for name in ("k", "sigma_xyz", "weighting", "stride"):
+            assert actions[name].default is None, f"--{name} must default to the map's profile"

@@ -13,8 +13,11 @@ pytest.importorskip("onnxruntime")
 pytest.importorskip("torch")
 
 from epg.data.frame import read_rgb
+from epg.encoders import effnet
 from epg.encoders.base import Encoder, create_encoder, encoder_from_saved
-from epg.encoders.conse import ConseEncoder
+from epg.encoders.conse import ConseEncoder, load_tokenizer, sentence_onnx
+from epg.encoders.device import to_array
+from epg.encoders.runtime import prepared_model, run_onnx
 
 pytestmark = [pytest.mark.realdata, pytest.mark.usefixtures("no_network")]
 if not ConseEncoder.weights_available():
@@ -77,3 +80,30 @@ class TestEffnetVladAgreement:
         c = cosines(onnx.encode(frames), ref.encode(frames))
         assert c.min() >= MIN_COSINE, c
         assert np.array_equal(onnx.encode(frames[:2]), onnx.encode(frames[:2]))
+
+
+class TestPreparedGraphs:
+    """What a session loads (the export optimised once, weights in a file beside it) gives the
+    export's own outputs bit for bit: maps stay byte-identical within the onnx backend."""
+
+    @staticmethod
+    def export_outputs(path: Path, feed: dict[str, np.ndarray]) -> np.ndarray:
+        import onnxruntime as ort
+
+        session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        return np.asarray(session.run(None, feed)[0])
+
+    def test_effnet_descriptors(self, frames: list[np.ndarray]) -> None:
+        path = effnet.descriptors_onnx(15, 320, 240)
+        feed = {"images": to_array(frames[:3], 320, 240, effnet.MEAN, effnet.STD)}
+        assert np.array_equal(run_onnx(path, feed), self.export_outputs(path, feed))
+        prepared = prepared_model(path)
+        assert prepared != path and prepared.with_name(prepared.name + ".data").is_file()
+
+    def test_minilm_sentences(self) -> None:
+        path = sentence_onnx()
+        tokens = load_tokenizer().encode_batch(TEXTS[:4])
+        feed = {name: np.array([getattr(t, field) for t in tokens], dtype=np.int64)
+                for name, field in (("input_ids", "ids"), ("attention_mask", "attention_mask"),
+                                    ("token_type_ids", "type_ids"))}
+        assert np.array_equal(run_onnx(path, feed), self.export_outputs(path, feed))

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import shutil
 import subprocess
 from collections.abc import Iterator
 from pathlib import Path
@@ -106,6 +107,10 @@ def base_argv(path: tuple[str, ...], d: dict[str, str], out: Path) -> list[str]:
         ("eval", "redundancy"): [d["DS"], "--setting", "0.5,30,30"],
         ("bag", "info"): [d["DS"]],
         ("compress",): [d["MAP"], "-o", str(out / "s.epg")],
+        ("update",): [d["MAP"], d["MAP"], "-o", str(out / "u.epg")],
+        ("changes",): [d["MAP"]],
+        ("thumbnails",): [str(shutil.copy(d["MAP"], out / "t.epg"))],  # writes into the map it is given
+        ("live",): [d["DS"], "--to", "http://127.0.0.1:9", "--map", "fuzz"],  # nothing listens on port 9
         ("serve",): [str(out / "missing.epg")],  # valid numbers end at the missing map, not in a server
         ("fit-vocab",): [d["DS"], "-o", str(out / "v.safetensors"), "--localization", "rootsift-vlad",
                          "--images", "4"],

@@ -5,12 +5,17 @@ checked against the layer order below. A module may import its own subpackage an
 a lower layer; nothing outside `epg.cli` imports `epg.cli`. Inside one subpackage the modules
 import each other without a circle (function-local and `TYPE_CHECKING` imports count: a circle
 hidden in a function is still two modules that cannot be understood one without the other).
+
+No function in `src/` is longer than `MAX_FUNCTION_LINES` unless its docstring has a line
+starting with `LONG_MARKER` that says why (docs/design.md section 3).
 """
 
 from __future__ import annotations
 
 import ast
+import functools
 import graphlib
+import textwrap
 from pathlib import Path
 
 import pytest
@@ -19,6 +24,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "epg"
 
 LAYERS: list[set[str]] = [
     {"__init__", "errors"},
+    {"checks"},
     {"io", "presets"},
     {"geometry"},
     {"data"},
@@ -166,3 +172,84 @@ class TestLayers:
         (package / "d.py").write_text("from epg.pkg.a import thing\n")
         circles = package_circles(sorted(root.rglob("*.py")), root)
         assert circles == [["epg.pkg.a:1", "epg.pkg.b:3", "epg.pkg.c:2", "epg.pkg.a"]]
+
+
+
+MAX_FUNCTION_LINES = 60
+"""From the `def` line to the function's last line (decorators not counted; a nested function
+counts in the one that holds it and on its own)."""
+LONG_MARKER = "Long because"
+"""A docstring line starting with this says why its function may be longer."""
+LONG_ALLOWED: dict[str, str] = {}
+"""Functions over the limit without a `LONG_MARKER` line, each with its reason; remove an entry
+when its function is split (the test fails on an entry that is no longer long)."""
+
+
+def long_functions(path: Path, limit: int = MAX_FUNCTION_LINES) -> list[tuple[str, int, bool]]:
+    """(qualified name, lines, whether its docstring says why) of every function in `path`
+    longer than `limit` lines, methods and nested functions included."""
+    found = []
+
+    def visit(node: ast.AST, prefix: str) -> None:
+        for child in ast.iter_child_nodes(node):
+            name = f"{prefix}{child.name}" if isinstance(
+                child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)) else None
+            if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)) and name:
+                lines = (child.end_lineno or child.lineno) - child.lineno + 1
+                if lines > limit:
+                    doc = ast.get_docstring(child) or ""
+                    said = any(line.strip().startswith(LONG_MARKER) for line in doc.splitlines())
+                    found.append((name, lines, said))
+            visit(child, f"{name}." if name else prefix)
+
+    visit(ast.parse(path.read_text(), filename=str(path)), "")
+    return found
+
+
+@functools.cache
+def _long_in_src() -> dict[str, tuple[int, bool]]:
+    """`path::qualified name` -> (lines, whether its docstring says why) of every long function
+    in src."""
+    return {f"{p.relative_to(SRC).as_posix()}::{name}": (lines, said)
+            for p in _modules() for name, lines, said in long_functions(p)}
+
+
+class TestFunctionLength:
+    def test_long_functions_say_why(self) -> None:
+        bad = [f"{key} is {lines} lines (limit {MAX_FUNCTION_LINES}): cut it along its steps "
+               f"or start a docstring line with '{LONG_MARKER}'"
+               for key, (lines, said) in _long_in_src().items() if not said and key not in LONG_ALLOWED]
+        assert not bad, "\n".join(bad)
+
+    def test_allowed_functions_are_still_long(self) -> None:
+        stale = sorted(key for key in LONG_ALLOWED if _long_in_src().get(key, (0, True))[1])
+        assert not stale, f"no longer over {MAX_FUNCTION_LINES} lines without a reason (or gone): " \
+                          f"remove {stale} from LONG_ALLOWED"
+
+    def test_checker_counts_nested_and_reads_the_marker(self, tmp_path: Path) -> None:
+        module = tmp_path / "m.py"
+        module.write_text(textwrap.dedent('''\
+            @decorator
+            def decorated():
+                x = 1
+                return x
+
+
+            class C:
+                def method(self):
+                    def inner():
+                        x = 1
+                        y = 2
+                        return x + y
+                    return inner
+
+
+            def said():
+                """What.
+
+                Long because one table.
+                """
+                return 1
+            '''))
+        assert long_functions(module, limit=3) == [
+            ("C.method", 6, False), ("C.method.inner", 4, False), ("said", 6, True)]

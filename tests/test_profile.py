@@ -205,8 +205,9 @@ class TestUndetermined:
     def test_judge_rules(self) -> None:
         t = Thresholds(simple=0.5, bundle=0.4)
         assert judge(t, "bundle", 0.45, appearance=0.6).state == "known"
-        look_alike = judge(t, "bundle", 0.45, appearance=0.45)
+        look_alike = judge(t, "bundle", 0.35 + 0.1, appearance=0.35)
         assert look_alike.state == "unknown" and "resembles" in look_alike.reason
+        assert judge(t, "bundle", 0.45, appearance=0.45).state == "undetermined"  # 0.82-1 x 0.5
         assert judge(t, "bundle", 0.3).state == "unknown"
         gap = judge(Thresholds(None, None, undetermined={"bundle": "too few"}), "bundle", 0.9)
         assert gap.state == "undetermined" and gap.reason == "too few" and gap.known is None

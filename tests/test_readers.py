@@ -11,11 +11,13 @@ import pytest
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from epg.cli.main import main
 from epg.data.detect import FORMATS, detect_format, open_sequence
 from epg.data.folder import FolderSequence
 from epg.data.frame import PoseTable
 from epg.data.kitti import KittiSequence
 from epg.data.nerf import NerfSequence
+from epg.data.options import ReaderOptions
 from epg.data.scannet import ScanNetSequence
 from epg.data.sevenscenes import SevenScenesSequence
 from epg.data.tum import TumSequence
@@ -311,7 +313,7 @@ class TestKitti:
 
 @pytest.fixture
 def tum(tmp_path: Path) -> Path:
-    root = tmp_path / "rgbd_dataset_freiburg1_xyz"
+    root = tmp_path / "rgbd_dataset_freiburg3_xyz"
     times = [100.0, 100.05, 100.10, 105.0]
     write_text(root / "rgb.txt", "# color images\n# timestamp filename\n"
                + "".join(f"{t:.6f} rgb/{t:.6f}.png\n" for t in times))
@@ -342,7 +344,9 @@ class TestTum:
         table = seq.pose_table()
         assert table.indices.tolist() == [0, 1, 2]
         np.testing.assert_allclose(table.timestamps, [100.0, 100.05, 100.10])
-        assert seq.intrinsics.fx == 517.3 and seq.intrinsics.cy == 255.3
+        assert seq.intrinsics.fx == 535.4 and seq.intrinsics.cy == 247.6
+        assert seq.camera_origin == "the published freiburg3 calibration (folder name)"
+        assert seq.camera_distortion == "no distortion"
         assert detect_format(tum) == "tum"
 
     def test_interpolated_and_nearest_poses(self, tum: Path) -> None:
@@ -377,6 +381,29 @@ class TestTum:
         write_text(tum / "camera.json", json.dumps({"fx": 1, "fy": 2, "cx": 3, "cy": 4}))
         assert TumSequence(tum).intrinsics.to_dict() == {"fx": 1, "fy": 2, "cx": 3, "cy": 4,
                                                          "width": 640, "height": 480}
+
+    def test_camera_is_never_silent(self, tum: Path, capsys: pytest.CaptureFixture[str]) -> None:
+        plain = tum.rename(tum.parent / "my_kitchen")
+        seq = TumSequence(plain)
+        assert seq.intrinsics.fx == 525.0 and seq.camera_origin == "the ROS default"
+        assert any("pass --camera fr1|fr2|fr3" in note for note in seq.notes)
+        fr1 = open_sequence(plain, reader_options=ReaderOptions(camera="fr1"))
+        assert fr1.camera_origin == "the published freiburg1 calibration (--camera fr1)"
+        assert "plumb_bob distortion [0.2624" in fr1.camera_distortion
+        assert fr1.intrinsics.fx != 517.3 and fr1.describe()["reader_options"] == {"camera": "fr1"}
+        with pytest.raises(DatasetError, match=r"image is 16x12 but the camera .* is for 640x480"):
+            fr1.frame(0).image()
+        write_text(plain / "camera.json", json.dumps({"fx": 500, "fy": 500, "cx": 319.5, "cy": 239.5,
+                                                      "distortion": [0.1, -0.2, 0, 0, 0]}))
+        seq = TumSequence(plain)
+        assert seq.camera_origin == str(plain / "camera.json") and seq.camera.undistort
+        with pytest.raises(DatasetError, match="--camera applies to TUM datasets"):
+            open_sequence(plain.parent, "folder", ReaderOptions(camera="fr2"))
+        (plain / "camera.json").unlink()
+        assert main(["build", str(plain), "-o", str(plain.parent / "m.epg"), "--camera", "fr1",
+                     "--semantic", "none", "--localization", "none", "--quiet"]) in (0, 2)
+        err = capsys.readouterr().err
+        assert "camera: fx" in err and "(--camera fr1); distortion: plumb_bob" in err
 
     def test_bad_groundtruth_line(self, tum: Path) -> None:
         with (tum / "groundtruth.txt").open("a") as f:

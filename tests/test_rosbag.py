@@ -203,9 +203,9 @@ class TestCameraInfoRefusals:
     K: ClassVar[list[float]] = [40.0, 0.0, 32.0, 0.0, 40.0, 24.0, 0.0, 0.0, 1.0]
 
     def camera(self, K: list[float], D: list[float]) -> object:
-        from epg.data.rosbag import BagCamera
+        from epg.data.rosbag import CameraModel
 
-        return BagCamera.from_camera_info(_camera_info(K, D), "/camera/color/camera_info",
+        return CameraModel.from_camera_info(_camera_info(K, D), "/camera/color/camera_info",
                                           "/camera/color/image_raw", (64, 48), Path("x.bag"))
 
     def test_a_plausible_camera_is_kept(self) -> None:
@@ -317,7 +317,8 @@ class TestBagReader:
         D = (0.12, -0.05, 0.001, -0.002, 0.0)
         bag = write_bag(walk, tmp_path / "distorted.bag", BagRecipe(distortion=D, frames=SHORT))
         seq = open_sequence(bag)
-        assert any("plumb_bob distortion" in n for n in seq.notes)
+        assert seq.camera_distortion.startswith("plumb_bob distortion")
+        assert seq.camera_origin == "camera_info /camera/color/camera_info"
         i, k = seq.intrinsics, walk.intrinsics
         K = np.array([[k.fx, 0, k.cx], [0, k.fy, k.cy], [0, 0, 1.0]])
         new_K = np.array([[i.fx, 0, i.cx], [0, i.fy, i.cy], [0, 0, 1.0]])

@@ -3,6 +3,7 @@ every endpoint called with httpx, each bad request, the token rule, and the web 
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 import re
@@ -103,6 +104,18 @@ class TestMaps:
                          "changed": []}]
         info = client.get("/api/maps/small").json()
         assert same_json(info, cli_json(capsys, "info", str(map_file), "--json"))
+
+    def test_floor_plan_of_the_cloud(self, client: Any, map_file: Path) -> None:
+        graph = load_map(map_file)
+        plan = client.get("/api/maps/small/floorplan").json()
+        assert plan["available"] and plan["points"] == len(graph.extras["scene_points"])
+        x0, y0, cell = plan["x0"], plan["y0"], plan["cell"]
+        xy = graph.positions[:, :2]  # up is +z: the plan is world x, y
+        assert (xy[:, 0] > x0).all() and (xy[:, 0] < x0 + plan["width"] * cell).all()
+        assert (xy[:, 1] > y0).all() and (xy[:, 1] < y0 + plan["height"] * cell).all()
+        png = base64.b64decode(plan["image"].split(",", 1)[1])
+        raster = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+        assert raster.shape == (plan["height"], plan["width"], 4) and (raster[..., 3] > 0).mean() > 0.2
 
     def test_nodes_and_thumbnails(self, client: Any, map_file: Path) -> None:
         graph = load_map(map_file)
@@ -337,6 +350,9 @@ def test_web_app_asks_chooses_and_draws_the_route(server: ServerThread, tmp_path
     with BrowserPage(png, width=1360, height=900, timeout_s=120, allow=(server.url + "/",)) as page:
         assert page.open(server.url + "/")
         assert page.wait_for("document.querySelectorAll('#plan circle.node').length > 10", 60)
+        assert page.wait_for("document.getElementById('floor-plan') !== null", 30)
+        plan_box = page.evaluate("(() => { const r = document.getElementById('floor-plan')"
+                                 ".getBoundingClientRect(); return [r.x, r.y, r.width, r.height]; })()")
         assert page.evaluate("document.activeElement.id") == "question"
         page.type_text("Where is the cat?")
         page.press("Enter")
@@ -358,6 +374,12 @@ def test_web_app_asks_chooses_and_draws_the_route(server: ServerThread, tmp_path
     assert result.network_requests == []
     image = cv2.imread(str(png))
     assert image.shape[:2] == (900, 1360) and image.std() > 20
+    x, y, w, h = (round(v) for v in plan_box)
+    assert w > 100 and h > 50
+    inside = image[max(y, 0):y + h, max(x, 0):x + w].astype(int)
+    floor = (np.abs(inside - (226, 234, 236)).max(axis=2) <= 6).mean()  # BGR of FLOOR_RGBA
+    walls = ((inside.max(axis=2) < 200) & (np.ptp(inside, axis=2) < 16)).mean()
+    assert floor > 0.2 and walls > 0.01, (floor, walls)
     keep = os.environ.get("EPG_SCREENSHOT")
     if keep:
         shutil.copyfile(png, keep)

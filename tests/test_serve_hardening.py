@@ -37,7 +37,7 @@ from epg.cli.main import main
 from epg.data.folder import FolderSequence
 from epg.errors import DatasetError, EpgError
 from epg.graph.storage import load_map
-from epg.serve.server import ServerThread
+from epg.serve.server import ServerThread, no_delay
 from epg.serve.service import MapService
 
 STARTUP_S = 180.0
@@ -548,3 +548,23 @@ class TestBadInput:
             assert reply.status_code == 200, reply.text
             assert cv2.imdecode(np.frombuffer(reply.content, np.uint8), cv2.IMREAD_COLOR).shape[1] == 32
 
+
+
+class TestNoDelay:
+    def test_connection_sends_at_once(self) -> None:
+        """A socket made without IPPROTO_TCP (proto 0), as the server's are, gets TCP_NODELAY:
+        without it Nagle's algorithm held each response body ~40 ms."""
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as server:
+            server.bind(("127.0.0.1", 0))
+            server.listen(1)
+            with socket.create_connection(server.getsockname(), timeout=5) as _client:
+                accepted, _ = server.accept()
+                with accepted:
+                    assert accepted.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) == 0
+
+                    class Transport:
+                        def get_extra_info(self, name: str) -> object:
+                            return accepted if name == "socket" else None
+
+                    no_delay(Transport())  # type: ignore[arg-type]
+                    assert accepted.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) != 0

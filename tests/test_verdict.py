@@ -16,13 +16,23 @@ from epg.graph.epg import HELD_OUT_BUNDLE, HELD_OUT_PREFIX
 from epg.graph.storage import load_map
 from epg.tasks.query import MapSearch
 from epg.tasks.relocalize import BundleConfig, PoseEstimate, bundle_relocalize
-from epg.tasks.verdict import VERDICT_KEY, Thresholds, assess, calibrate, judge, map_thresholds, statistic_of
+from epg.tasks.verdict import (
+    APPEARANCE_UNDETERMINED_SHARE,
+    VERDICT_KEY,
+    Thresholds,
+    assess,
+    calibrate,
+    judge,
+    map_thresholds,
+    statistic_of,
+)
 
 STRIDE, K_B = 10, 15
 
 
-def bundle_verdicts(graph_path: Path, walk: Path, covered_only: bool, every: int = 40) -> list[bool]:
-    """The map's verdict on bundles of `walk` (15 frames, every 10th) starting every `every` frames."""
+def bundle_verdicts(graph_path: Path, walk: Path, covered_only: bool, every: int = 40) -> list[bool | None]:
+    """The map's verdict on bundles of `walk` (15 frames, every 10th) starting every `every`
+    frames: known, unknown, or None (undetermined)."""
     graph = load_map(graph_path)
     search = MapSearch(graph)
     table = open_sequence(walk).pose_table()
@@ -40,7 +50,7 @@ def bundle_verdicts(graph_path: Path, walk: Path, covered_only: bool, every: int
                                    BundleConfig(k_b=K_B), middle=len(rows) // 2)
         verdict = assess(graph, result.estimate)
         assert verdict.threshold is not None
-        verdicts.append(bool(verdict.known))
+        verdicts.append(verdict.known)
     return verdicts
 
 
@@ -69,8 +79,10 @@ class TestVerdict:
         foreign = bundle_verdicts(world_map, second_world / "walk2", covered_only=False)
         own = bundle_verdicts(world_map, small_world / "walk2", covered_only=True, every=10)
         assert len(foreign) >= 5 and len(own) >= 3
-        assert np.mean([not k for k in foreign]) >= 0.7, foreign
-        assert np.mean(own) >= 0.6, own
+        assert np.mean([k is False for k in foreign]) >= 0.7, foreign
+        assert not any(k is True for k in foreign), foreign
+        said = [k for k in own if k is not None]
+        assert len(said) >= 3 and np.mean(said) >= 0.6, own
 
     def test_a_map_without_held_out_frames_falls_back_to_leave_one_out(self, world_map: Path) -> None:
         graph = load_map(world_map)
@@ -102,3 +114,14 @@ class TestVerdict:
         assert judge(Thresholds(None, None), "bundle", 0.9).known is None
         with pytest.raises(ValueError):
             judge(thresholds, "anyloc", 1.0)
+
+    def test_a_bundle_that_looks_partly_like_the_map_is_undetermined(self) -> None:
+        thresholds = Thresholds(simple=0.5, bundle=0.4, appearance=0.7)
+        floor = APPEARANCE_UNDETERMINED_SHARE * 0.7
+        assert judge(thresholds, "bundle", 0.45, appearance=0.75).known is True
+        between = judge(thresholds, "bundle", 0.45, appearance=(floor + 0.7) / 2)
+        assert between.known is None and between.state == "undetermined"
+        assert f"{floor:.3f}" in between.reason and "another route" in between.reason
+        below = judge(thresholds, "bundle", 0.45, appearance=floor - 0.01)
+        assert below.known is False and "resembles the map" in below.reason
+        assert judge(thresholds, "bundle", 0.3, appearance=0.75).known is False  # votes decide first

@@ -42,7 +42,7 @@ from epg.viz.scene3d import (
     text_scores,
     time_colors,
 )
-from epg.viz.viewer import export_html, serve, text_query_problem
+from epg.viz.viewer import LEGEND_WIDTH_PX, export_html, serve, text_query_problem
 
 WORDS = ["sofa", "sink", "door", "plant"]
 """What each wall shows: +y, -x, -y, +x."""
@@ -313,7 +313,7 @@ class TestHtml:
         assert main(["view", str(map_file), "--html", str(out), "--query", "plant",
                      f"--route-from={start}", "--route-to", "take me to the sofa"]) == 0
         page = out.read_text(encoding="utf-8")
-        assert 'similarity to &quot;plant&quot;' in page and "route to &quot;sofa&quot;" in page
+        assert 'relevance to &quot;plant&quot;' in page and "route to &quot;sofa&quot;" in page
         assert "wrote" in capsys.readouterr().err
 
     def test_cloud_file_and_point_budget(self, tmp_path: Path) -> None:
@@ -412,6 +412,7 @@ def test_page_renders_in_headless_chromium(tmp_path: Path) -> None:
     assert image.std() > 10.0
     x, y, w, h = (round(v) for v in result.evaluations["canvas_box"])
     assert w > 600 and h > 400
+    assert x >= LEGEND_WIDTH_PX - 1  # the legend is beside the map, not over it
     centre = image[y + h // 4: y + 3 * h // 4, x + w // 4: x + 3 * w // 4]
     assert coloured_fraction(centre) > 0.01
     assert math.isfinite(float(centre.std())) and centre.std() > 10.0

@@ -283,3 +283,14 @@ def test_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as exc:
         cli_main(["world", "generate", "-o", str(out), "--rooms", "0"])
     assert exc.value.code == 2
+
+
+class TestMovedObjects:
+    def test_walk2_sees_the_furniture_elsewhere(self, tmp_path: Path) -> None:
+        moved = _generate(tmp_path / "moved", frames=12, moved_objects=2)
+        record = json.loads((moved / "world.json").read_text())["moved_objects"]
+        assert len(record) == 2
+        assert all(np.linalg.norm(np.subtract(m["to"], m["from"])) > 0.1 for m in record)
+        assert json.loads((moved / "walk2" / "camera.json").read_text())["mesh"] == "mesh.ply"
+        before, after = read_mesh_ply(moved / "mesh.ply"), read_mesh_ply(moved / "walk2" / "mesh.ply")
+        assert before[0].shape == after[0].shape and not np.array_equal(before[0], after[0])

@@ -15,30 +15,31 @@ import json
 import sys
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
+from numpy.typing import NDArray
 
 from epg import __version__
 from epg.data.folder import FolderSequence
-from epg.data.frame import read_rgb
 from epg.data.fusion import scene_cloud_for
 from epg.encoders.base import create_encoder
 from epg.errors import EpgError
+from epg.geometry.points import SceneCloud
 from epg.geometry.poses import pose_errors
 from epg.graph.scene import attach_scene_cloud
 from epg.graph.storage import save_map
 from epg.io.atomic import write_text_atomic
 from epg.io.images import read_image_file
-from epg.mapping.builder import SequenceInput, build_map
-from epg.tasks.disambiguate import disambiguate
+from epg.mapping.builder import BuildReport, SequenceInput, build_map
+from epg.tasks.disambiguate import Disambiguation, disambiguate
 from epg.tasks.extract import extract_query
 from epg.tasks.icp import FrameClouds, IcpRefiner
-from epg.tasks.navigate import navigate_to
+from epg.tasks.navigate import Navigation, navigate_to
 from epg.tasks.profile import map_profile
 from epg.tasks.query import MapSearch, QueryHit
 from epg.tasks.relocalize import bundle_relocalize
@@ -105,132 +106,181 @@ class Labels:
 
 
 def _thumb(search: MapSearch, hit: QueryHit) -> str:
-    return image_data_uri(read_rgb(search.image_path(hit.node)), 320)
+    return image_data_uri(search.views.image(hit.node), 320)
+
+
+@dataclass
+class _DemoRun:
+    """What the demo's steps share: where it writes, the world, the map and what was found."""
+
+    out: Path
+    say: Callable[[str], None]
+    world: Path
+    labels: Labels
+    report: Report
+    timings: dict[str, float] = field(default_factory=dict)
+    facts: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def walk1(self) -> Path:
+        return self.world / "walk1"
+
+    def timed(self, name: str) -> AbstractContextManager[None]:
+        return _timed(self.timings, name, self.say)
 
 
 def run_demo(out_dir: str | Path = "epg-demo", progress: bool = True,
              log: Callable[[str], None] | None = None) -> DemoResult:
-    """Run the whole demo into `out_dir` and return where the report is."""
+    """Run the whole demo into `out_dir` and return where the report is: the map, a text query,
+    "which one?", an image query, navigation, re-localization and the 3-D view, one report
+    section each."""
     say = log or (lambda m: print(m, file=sys.stderr))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
-    facts: dict[str, Any] = {}
-    report = Report(f"epg {__version__} demo: an Embedding Pose Graph of a generated world")
-
     with _timed(timings, "world", say):
         world = _world(out, say)
-    walk1, walk2 = world / "walk1", world / "walk2"
-    labels = Labels(world)
-    map_seq, query_seq = FolderSequence(walk1), FolderSequence(walk2)
+    run = _DemoRun(out, say, world, Labels(world),
+                   Report(f"epg {__version__} demo: an Embedding Pose Graph of a generated world"), timings)
+    query_seq = FolderSequence(world / "walk2")
+    search, cloud, build = _map_section(run, progress)
+    _text_section(run, search)
+    answer, question = _ask_section(run, search)
+    _image_section(run, search, query_seq)
+    nav = _navigation_section(run, search, query_seq, answer, question)
+    _relocalization_section(run, search, query_seq, cloud.points)
+    with run.timed("3-D view"):
+        view = _view(search, out / "view.html", cloud.points, nav)
+    run.report.heading("7. The map in 3-D")
+    run.report.iframe(view.name, "node frustums coloured by the cat query, the route, the scene cloud "
+                      "and the grid's angular partition (drag to orbit; opens offline)")
+    path = _timings_section(run, build)
+    write_text_atomic(out / "demo.json", json.dumps({"timings": timings, "facts": run.facts}, indent=2))
+    return DemoResult(out, path, timings, run.facts)
 
-    with _timed(timings, "build map", say):
+
+def _map_section(run: _DemoRun, progress: bool) -> tuple[MapSearch, SceneCloud, BuildReport]:
+    """Build walk 1's map with a scene cloud and describe it."""
+    map_seq = FolderSequence(run.walk1)
+    with run.timed("build map"):
         encoders = {"semantic": create_encoder("conse"), "localization": create_encoder("effnet-vlad")}
-        graph, build = build_map([SequenceInput(map_seq, "walk1")], encoders, progress=progress, log=say)
+        graph, build = build_map([SequenceInput(map_seq, "walk1")], encoders, progress=progress, log=run.say)
         cloud = scene_cloud_for(map_seq, voxel=0.05)
         attach_scene_cloud(graph, cloud)
-        map_path = save_map(graph, out / "map.epg")
+        map_path = save_map(graph, run.out / "map.epg")
     stats = graph.build["stats"]
-    facts["map"] = {"nodes": len(graph), "frames_seen": stats["frames_seen"],
-                    "frames_encoded": stats["frames_encoded"], "file_bytes": map_path.stat().st_size,
-                    "node_table_bytes": graph.node_table_bytes(), "cloud_points": len(cloud.points)}
-    report.heading("1. The map")
+    run.facts["map"] = {"nodes": len(graph), "frames_seen": stats["frames_seen"],
+                        "frames_encoded": stats["frames_encoded"], "file_bytes": map_path.stat().st_size,
+                        "node_table_bytes": graph.node_table_bytes(), "cloud_points": len(cloud.points)}
+    run.report.heading("1. The map")
     seen, encoded = stats["frames_seen"], stats["frames_encoded"]
-    report.paragraph(
+    run.report.paragraph(
         f"Walk 1 of a {WORLD['rooms']}-room world ({seen} frames at 30 Hz) became {len(graph)} nodes, "
         "one per cell of the 5-D grid (dl 0.4 m, 30 deg x 30 deg); the encoders ran on "
         f"{encoded} frames only ({encoded / seen:.1%}). Node table {graph.node_table_bytes() / 1e3:.1f} kB, "
         f"map file {map_path.stat().st_size / 1e6:.2f} MB (with a {len(cloud.points)}-point scene cloud "
         "for ICP). Encoders: conse (offline ConSE: ImageNet classes only) and effnet-vlad "
         "(EfficientNet-Lite0 VLAD + PCA).")
-    search = MapSearch(graph, encoders=encoders)
+    return MapSearch(graph, encoders=encoders), cloud, build
 
+
+def _text_section(run: _DemoRun, search: MapSearch) -> None:
     text, target = TEXT_QUERY
-    with _timed(timings, "text query", say):
+    with run.timed("text query"):
         hits = search.text(text, 4)
-    report.heading(f'2. Text query: "{text}"')
-    report.figures([(_thumb(search, h), f"#{i + 1} node {h.node} score {h.score:.3f}; "
-                     f"{_share(labels, walk1, h, target)}") for i, h in enumerate(hits)])
-    facts["text_query"] = {"top_node": hits[0].node,
-                           "target_share": labels.share(walk1, hits[0].frame, target)}
+    run.report.heading(f'2. Text query: "{text}"')
+    run.report.figures([(_thumb(search, h), f"#{i + 1} node {h.node} score {h.score:.3f}; "
+                         f"{_share(run.labels, run.walk1, h, target)}") for i, h in enumerate(hits)])
+    run.facts["text_query"] = {"top_node": hits[0].node,
+                               "target_share": run.labels.share(run.walk1, hits[0].frame, target)}
 
+
+def _ask_section(run: _DemoRun, search: MapSearch) -> tuple[Disambiguation, str]:
+    """The question with two answers: the groups, their rooms, and "which one?"."""
     sentence, target = ASK
-    with _timed(timings, "disambiguation", say):
+    with run.timed("disambiguation"):
         question = extract_query(sentence)
         answer = disambiguate(search, question)
-    report.heading(f'3. Disambiguation: "{sentence}" -> "{question}"')
-    rooms = [_room_of(world, g.representative.position) for g in answer.groups]
-    report.paragraph(
+    run.report.heading(f'3. Disambiguation: "{sentence}" -> "{question}"')
+    rooms = [_room_of(run.world, g.representative.position) for g in answer.groups]
+    run.report.paragraph(
         f"{len(answer.groups)} groups of results whose views do not overlap ({answer.overlap_method} "
         f"IoU): {'the robot asks which one' if answer.ambiguous else 'one answer'}; rooms {rooms}.")
-    report.figures([(_thumb(search, g.representative), f"[{i + 1}] node {g.representative.node}, room "
-                     f"{rooms[i]}, {len(g.members)} views; {_share(labels, walk1, g.representative, target)}")
-                    for i, g in enumerate(answer.groups)])
-    facts["disambiguation"] = {"groups": len(answer.groups), "rooms": rooms}
+    run.report.figures([(_thumb(search, g.representative), f"[{i + 1}] node {g.representative.node}, "
+                         f"room {rooms[i]}, {len(g.members)} views; "
+                         f"{_share(run.labels, run.walk1, g.representative, target)}")
+                        for i, g in enumerate(answer.groups)])
+    run.facts["disambiguation"] = {"groups": len(answer.groups), "rooms": rooms}
+    return answer, question
 
-    query_index = _richest_frame(query_seq, walk2)
+
+def _image_section(run: _DemoRun, search: MapSearch, query_seq: FolderSequence) -> None:
+    query_index = _richest_frame(query_seq, run.world / "walk2")
     query_frame = query_seq.frame(query_index)
-    with _timed(timings, "image query", say):
+    with run.timed("image query"):
         image_hits = search.image(query_frame.image(), 3)
-    err = np.linalg.norm(graph.positions[image_hits[0].node] - query_frame.pose[:3, 3])
-    report.heading("4. Image query with a walk-2 frame")
-    report.figures([(image_data_uri(query_frame.image(), 320), f"query: walk 2 frame {query_index}")]
-                   + [(_thumb(search, h), f"#{i + 1} node {h.node} score {h.score:.3f}")
-                      for i, h in enumerate(image_hits)])
-    report.paragraph(f"The top node is {err:.2f} m from where the query was taken.")
-    facts["image_query"] = {"top1_distance_m": float(err)}
+    err = np.linalg.norm(search.graph.positions[image_hits[0].node] - query_frame.pose[:3, 3])
+    run.report.heading("4. Image query with a walk-2 frame")
+    run.report.figures([(image_data_uri(query_frame.image(), 320), f"query: walk 2 frame {query_index}")]
+                       + [(_thumb(search, h), f"#{i + 1} node {h.node} score {h.score:.3f}")
+                          for i, h in enumerate(image_hits)])
+    run.report.paragraph(f"The top node is {err:.2f} m from where the query was taken.")
+    run.facts["image_query"] = {"top1_distance_m": float(err)}
 
+
+def _navigation_section(run: _DemoRun, search: MapSearch, query_seq: FolderSequence,
+                        answer: Disambiguation, question: str) -> Navigation:
+    """The user picks the first group; the route there from walk 2's start, drawn top-down."""
     start = query_seq.frame(0).pose[:3, 3]
-    picked = answer.groups[0].representative
-    with _timed(timings, "navigation", say):
-        nav = navigate_to(search, picked, start, query=question)
-        goal = picked
-        plot = plot_topdown(graph, out / "route.png", nav.route.nodes, goal.node, start,
+    goal = answer.groups[0].representative
+    with run.timed("navigation"):
+        nav = navigate_to(search, goal, start, query=question)
+        plot = plot_topdown(search.graph, run.out / "route.png", nav.route.nodes, goal.node, start,
                             title=f"route to the {question} the user picked")
-    report.heading("5. Navigation: the user picks [1], the robot goes there from walk 2's start")
-    report.paragraph(
+    run.report.heading("5. Navigation: the user picks [1], the robot goes there from walk 2's start")
+    run.report.paragraph(
         f"Goal: node {goal.node}, a pose walk 1 really visited "
-        f"({_share(labels, walk1, goal, ASK[1])}). "
+        f"({_share(run.labels, run.walk1, goal, ASK[1])}). "
         + (f"Route: {len(nav.waypoints)} waypoints along the graph, {nav.length_m:.1f} m "
            f"({nav.start_leg_m:.1f} m from the start to the graph)."
            if nav.route.reachable else "Unreachable from the start."))
-    report.figures([(file_data_uri(plot, "image/png"), "top-down: nodes, edges, route, goal")], wide=True)
-    report.figures([(_thumb(search, goal), f"goal node {goal.node}")])
-    facts["navigation"] = {"reachable": nav.route.reachable, "waypoints": len(nav.waypoints),
-                           "length_m": nav.length_m, "start_leg_m": nav.start_leg_m}
+    run.report.figures([(file_data_uri(plot, "image/png"), "top-down: nodes, edges, route, goal")], wide=True)
+    run.report.figures([(_thumb(search, goal), f"goal node {goal.node}")])
+    run.facts["navigation"] = {"reachable": nav.route.reachable, "waypoints": len(nav.waypoints),
+                               "length_m": nav.length_m, "start_leg_m": nav.start_leg_m}
+    return nav
 
-    with _timed(timings, "re-localization", say):
-        rows, reloc = _relocalize(search, query_seq, cloud.points)
-    report.heading("6. Re-localization of walk-2 frames after a 'reboot'")
+
+def _relocalization_section(run: _DemoRun, search: MapSearch, query_seq: FolderSequence,
+                            cloud_points: NDArray[np.float32]) -> None:
+    with run.timed("re-localization"):
+        rows, reloc = _relocalize(search, query_seq, cloud_points)
+    run.report.heading("6. Re-localization of walk-2 frames after a 'reboot'")
     config = map_profile(search.graph).bundle_config()
-    report.paragraph(f"Each bundle (the map's re-localization profile): {config.k_b} frames "
-                     f"{config.stride / 30:.2f} s apart, {config.k_c} candidates each, Spatial Gaussian "
-                     "Votes (odometry: the walk's relative poses); ICP-bundle refines every candidate "
-                     "against the scene cloud first. The verdict says whether the map knows the place "
-                     "(known / unknown / undetermined): act on a pose only when it is known.")
-    report.table(["walk-2 frame", "simple error", "bundle error", "icp-bundle error", "confidence",
-                  "verdict"], rows)
+    run.report.paragraph(
+        f"Each bundle (the map's re-localization profile): {config.k_b} frames "
+        f"{config.stride / 30:.2f} s apart, {config.k_c} candidates each, Spatial Gaussian "
+        "Votes (odometry: the walk's relative poses); ICP-bundle refines every candidate "
+        "against the scene cloud first. The verdict says whether the map knows the place "
+        "(known / unknown / undetermined): act on a pose only when it is known.")
+    run.report.table(["walk-2 frame", "simple error", "bundle error", "icp-bundle error", "confidence",
+                      "verdict"], rows)
     within = {m: sum(r[f"{m}_m"] <= 0.3 for r in reloc) for m in ("simple", "bundle", "icp_bundle")}
-    report.paragraph(f"Within 0.3 m: simple {within['simple']}/{len(reloc)}, bundle {within['bundle']}/"
-                     f"{len(reloc)}, ICP-bundle {within['icp_bundle']}/{len(reloc)}. The full benchmark on "
-                     "this world: epg eval reloc --protocol world --root " + str(world))
-    facts["relocalization"] = reloc
+    run.report.paragraph(
+        f"Within 0.3 m: simple {within['simple']}/{len(reloc)}, bundle {within['bundle']}/"
+        f"{len(reloc)}, ICP-bundle {within['icp_bundle']}/{len(reloc)}. The full benchmark on "
+        "this world: epg eval reloc --protocol world --root " + str(run.world))
+    run.facts["relocalization"] = reloc
 
-    with _timed(timings, "3-D view", say):
-        view = _view(search, out / "view.html", cloud.points, nav)
-    report.heading("7. The map in 3-D")
-    report.iframe(view.name, "node frustums coloured by the cat query, the route, the scene cloud and "
-                  "the grid's angular partition (drag to orbit; opens offline)")
 
-    total = sum(timings.values())
-    report.heading("Timings")
-    report.table(["step", "seconds"], [[k, f"{v:.1f}"] for k, v in timings.items()]
-                 + [["total", f"{total:.1f}"]])
-    report.paragraph(f"Build: pose pass {build.pose_pass_s * 1e3:.0f} ms, encoders "
-                     + ", ".join(f"{m} {s:.1f} s" for m, s in build.encode_s.items()) + ".")
-    path = report.write(out / "report.html")
-    write_text_atomic(out / "demo.json", json.dumps({"timings": timings, "facts": facts}, indent=2))
-    return DemoResult(out, path, timings, facts)
+def _timings_section(run: _DemoRun, build: BuildReport) -> Path:
+    total = sum(run.timings.values())
+    run.report.heading("Timings")
+    run.report.table(["step", "seconds"], [[k, f"{v:.1f}"] for k, v in run.timings.items()]
+                     + [["total", f"{total:.1f}"]])
+    run.report.paragraph(f"Build: pose pass {build.pose_pass_s * 1e3:.0f} ms, encoders "
+                         + ", ".join(f"{m} {s:.1f} s" for m, s in build.encode_s.items()) + ".")
+    return run.report.write(run.out / "report.html")
 
 
 def _share(labels: Labels, walk: Path, hit: QueryHit, label: str) -> str:

@@ -1,6 +1,6 @@
 """Argument types shared by the commands (parsed once, with argparse's own error messages).
 
-Numbers follow the rules of `epg.io.checks` (the same the config dataclasses apply): every
+Numbers follow the rules of `epg.checks` (the same the config dataclasses apply): every
 numeric flag is one of `finite`, `positive`, `non_negative`, `in_range` or `count`, so 0, -1,
 nan, inf and huge values are refused by argparse (exit 2) or are valid.
 """
@@ -8,17 +8,20 @@ nan, inf and huge values are refused by argparse (exit 2) or are valid.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
 import urllib.parse
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
+from epg import checks
 from epg.errors import ConfigError
-from epg.io import checks
 from epg.io.text import printable
+
+T = TypeVar("T")
 
 
 def _number(text: str) -> float:
@@ -201,6 +204,9 @@ def add_reader_options(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--depth-tolerance", type=non_negative_float(60.0), default=DEFAULT_DEPTH_TOLERANCE_S,
                    metavar="S",
                    help=f"largest colour/depth stamp difference, seconds ({DEFAULT_DEPTH_TOLERANCE_S})")
+    parser.add_argument("--camera", choices=["fr1", "fr2", "fr3"], default=None,
+                        help="TUM RGB-D: the published freiburg1/2/3 calibration (intrinsics and "
+                             "distortion), whatever the folder is called")
 
 
 def reader_options(args: argparse.Namespace) -> Any:
@@ -211,7 +217,7 @@ def reader_options(args: argparse.Namespace) -> Any:
                          camera_info_topic=args.camera_info_topic, pose_topic=args.pose_topic,
                          pose_frame=args.pose_frame, fixed_frame=args.fixed_frame,
                          camera_frame_is_body=args.camera_frame_is_body,
-                         depth_tolerance_s=args.depth_tolerance)
+                         depth_tolerance_s=args.depth_tolerance, camera=args.camera)
 
 
 # --- one flag vocabulary: the same spelling and meaning in every command ----------------------
@@ -245,3 +251,11 @@ def add_device(parser: argparse.ArgumentParser) -> None:
     """`--device`: the torch device for the encoders (cpu, cuda, cuda:1...; default: auto)."""
     parser.add_argument("--device", default=None,
                         help="torch device for the encoders (default: $EPG_DEVICE, else cuda > mps > cpu)")
+
+
+def settings_from_args(cls: type[T], args: argparse.Namespace, **given: Any) -> T:
+    """The settings dataclass `cls` from the parsed flags named like its fields (`given` adds
+    the fields no flag carries); fields without a flag keep their declared default."""
+    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(cls)  # type: ignore[arg-type]
+              if hasattr(args, f.name)}
+    return cls(**(values | given))

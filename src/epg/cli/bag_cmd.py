@@ -43,6 +43,7 @@ def run(args: argparse.Namespace) -> int:
     if "build" in summary:
         b = summary["build"]
         print(f"  epg build would use {b['frames']} frames ({b['frames_with_pose']} with a pose):")
+        print(f"    camera from {b['camera']}")
         for note in b["notes"]:
             print(f"    {note}")
     else:

@@ -20,46 +20,59 @@ from epg.cli.args import (
     non_negative_float,
     positive_float,
     reader_options,
+    settings_from_args,
 )
 from epg.data.detect import FORMATS
 from epg.geometry.points import VOXEL_RANGE
 from epg.graph.epg import EmbeddingPoseGraph
+from epg.graph.views import THUMBNAIL_PX, THUMBNAILS_BY_DEFAULT_UP_TO
 from epg.mapping import build
+from epg.mapping.build import SCENE_CLOUD_VOXEL_M, BuildSettings
 from epg.mapping.sampler import POLICIES
 from epg.presets import ENVIRONMENTS, INDOOR, OUTDOOR
 from epg.tasks.verdict import Thresholds, calibrate_and_store
 
+DEFAULTS = BuildSettings()
 
-def add_parser(sub: Any) -> argparse.ArgumentParser:
-    p = sub.add_parser("build", help="build a map from posed image sequences",
-                       description=__doc__)
-    p.add_argument("datasets", nargs="+", type=Path, metavar="DATASET",
-                   help="dataset folder(s); several make one map")
-    add_output(p, "MAP.epg")
-    p.add_argument("--format", default="auto", choices=["auto", *FORMATS],
-                   help="dataset layout (default: detect it)")
-    p.add_argument("--frames", type=frame_range, metavar="A:B",
-                   help="frame indices A to B-1 of each dataset")
-    p.add_argument("--offset", type=float_list(3), action="append", metavar="X,Y,Z",
-                   help="world offset of each dataset, in order (repeat per dataset)")
+
+def add_grid_flags(p: argparse.ArgumentParser) -> None:
+    """The flags that decide the grid and which frames become nodes (`BuildSettings`)."""
     p.add_argument("--environment", choices=list(ENVIRONMENTS), default=None,
                    help="grid and vote presets (default: what the dataset declares: KITTI outdoor, "
                         "the others indoor, a folder's camera.json 'environment')")
     p.add_argument("--dl", type=positive_float(), default=None,
                    help=f"position cell size, metres (the environment's: {INDOOR.dl} indoor, "
                         f"{OUTDOOR.dl} outdoor)")
-    p.add_argument("--dtheta-deg", type=float_in(0, 180, low_open=True), default=30.0,
-                   help="yaw cell size (30)")
-    p.add_argument("--dphi-deg", type=float_in(0, 180, low_open=True), default=30.0,
-                   help="pitch ring height (30)")
+    p.add_argument("--dtheta-deg", type=float_in(0, 180, low_open=True), default=DEFAULTS.dtheta_deg,
+                   help=f"yaw cell size ({DEFAULTS.dtheta_deg:g})")
+    p.add_argument("--dphi-deg", type=float_in(0, 180, low_open=True), default=DEFAULTS.dphi_deg,
+                   help=f"pitch ring height ({DEFAULTS.dphi_deg:g})")
     p.add_argument("--up", type=float_list(3), metavar="X,Y,Z",
                    help="world up vector (default: the dataset's, else 0,0,1)")
     p.add_argument("--scale", type=positive_float(), metavar="METRES_PER_UNIT",
                    help="for poses that are not metric (NeRF, colmap2nerf): metres per pose unit")
-    p.add_argument("--min-revisit-s", type=non_negative_float(), default=10.0,
-                   help="a cell written less than this ago is not rewritten (10)")
-    p.add_argument("--policy", choices=POLICIES, default="latest",
+    p.add_argument("--min-revisit-s", type=non_negative_float(), default=DEFAULTS.min_revisit_s,
+                   help=f"a cell written less than this ago is not rewritten ({DEFAULTS.min_revisit_s:g})")
+    p.add_argument("--policy", choices=POLICIES, default=DEFAULTS.policy,
                    help="on a revisit: replace the node (latest) or keep the better-centred")
+
+
+def add_parser(sub: Any) -> argparse.ArgumentParser:
+    """The flags of `epg build`.
+
+    Long because each of its two dozen flags is one statement."""
+    p = sub.add_parser("build", help="build a map from posed image sequences",
+                       description=__doc__)
+    p.add_argument("datasets", nargs="+", type=Path, metavar="DATASET",
+                   help="dataset folder(s); several make one map")
+    add_output(p, "MAP.epg")
+    p.add_argument("--format", default=DEFAULTS.format, choices=["auto", *FORMATS],
+                   help="dataset layout (default: detect it)")
+    p.add_argument("--frames", type=frame_range, metavar="A:B",
+                   help="frame indices A to B-1 of each dataset")
+    p.add_argument("--offset", dest="offsets", type=float_list(3), action="append", metavar="X,Y,Z",
+                   help="world offset of each dataset, in order (repeat per dataset)")
+    add_grid_flags(p)
     p.add_argument("--semantic", default=None, metavar="NAME",
                    help="semantic encoder or 'none' (default: clip when its weights are here, "
                         "else conse)")
@@ -69,14 +82,19 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--allow-download", action="store_true",
                    help="fetch missing weights of the encoders named (clip, dinov2-vlad) first; "
                         "without it the build never downloads")
-    p.add_argument("--scene-cloud", type=float_in(*VOXEL_RANGE), nargs="?", const=0.05, default=None,
-                   metavar="VOXEL",
-                   help="store a scene cloud (dataset mesh, else fused depth; voxel 0.05 m) for ICP "
-                        "re-localization and visible-point disambiguation")
+    p.add_argument("--scene-cloud", type=float_in(*VOXEL_RANGE), nargs="?", const=SCENE_CLOUD_VOXEL_M,
+                   default=None, metavar="VOXEL",
+                   help="store a scene cloud (dataset mesh, else fused depth) for ICP "
+                        f"re-localization and visible-point disambiguation (voxel {SCENE_CLOUD_VOXEL_M:g} m)")
+    p.add_argument("--thumbnails", type=count(0, 1024), nargs="?", const=THUMBNAIL_PX,
+                   default=DEFAULTS.thumbnails, metavar="PX",
+                   help=f"store a JPEG thumbnail of every node (longest side PX, {THUMBNAIL_PX}) so "
+                        "the map shows its nodes without its dataset; 0: none (default: on up to "
+                        f"{THUMBNAILS_BY_DEFAULT_UP_TO} nodes)")
     p.add_argument("--vocab", type=existing_path, metavar="VOCAB.safetensors",
                    help="a vocabulary from 'epg fit-vocab' for the localization encoder")
     add_device(p)
-    p.add_argument("--batch-size", type=count(1, 4096), default=16)
+    p.add_argument("--batch-size", type=count(1, 4096), default=DEFAULTS.batch_size)
     p.add_argument("--codec", default=None, metavar="opqM|pqM",
                    help="store the embeddings as product-quantised codes, M bytes per modality "
                         "(e.g. opq64; see 'epg compress')")
@@ -106,15 +124,9 @@ def run(args: argparse.Namespace) -> int:
     def store_verdict(graph: EmbeddingPoseGraph) -> None:
         thresholds.append(calibrate_and_store(graph))
 
-    result = build.main(
-        args.datasets, args.output, semantic=args.semantic, localization=args.localization,
-        format=args.format, frames=args.frames, offsets=args.offset, up=args.up,
-        scene_cloud=args.scene_cloud, vocab=args.vocab, device=args.device, batch_size=args.batch_size,
-        progress=not args.quiet, log=log, info=lambda m: print(m, file=sys.stderr),
-        scale=args.scale, dl=args.dl, dtheta_deg=args.dtheta_deg, dphi_deg=args.dphi_deg,
-        min_revisit_s=args.min_revisit_s, policy=args.policy, reader_options=reader_options(args),
-        codec=args.codec, keep_fp16=args.keep_fp16, ray=args.ray, ray_workers=args.ray_workers,
-        environment=args.environment, allow_download=args.allow_download, before_save=store_verdict)
+    settings = settings_from_args(BuildSettings, args, reader_options=reader_options(args))
+    result = build.main(args.datasets, args.output, settings, progress=not args.quiet, log=log,
+                        info=lambda m: print(m, file=sys.stderr), before_save=store_verdict)
     graph, report = result.graph, result.report
     if thresholds:
         for line in thresholds[0].report():

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from epg.cli.args import add_output, add_quiet, count, existing_path
-from epg.graph.codec import CodecSpec, codec_changes
+from epg.graph.codec import MAX_NBITS, MAX_SUB_QUANTIZERS, CodecSpec, codec_changes
 from epg.graph.compress import compress_graph
 from epg.graph.storage import load_map, save_map
 from epg.io.atomic import check_output
@@ -24,10 +24,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                        description=__doc__)
     p.add_argument("map", type=existing_path, metavar="MAP.epg")
     add_output(p, "SMALL.epg")
-    p.add_argument("--bytes", type=count(1, 4096), default=64,
-                   help="bytes per node and modality (sub-quantisers, 64)")
-    p.add_argument("--bits", type=count(1, 16), default=8,
-                   help="bits per sub-quantiser (8; small maps use fewer automatically)")
+    p.add_argument("--bytes", type=count(1, MAX_SUB_QUANTIZERS), default=CodecSpec.m,
+                   help=f"bytes per node and modality (sub-quantisers, {CodecSpec.m})")
+    p.add_argument("--bits", type=count(1, MAX_NBITS), default=CodecSpec.nbits,
+                   help=f"bits per sub-quantiser ({CodecSpec.nbits}; small maps use fewer automatically)")
     p.add_argument("--no-opq", action="store_true", help="plain PQ (no learnt rotation)")
     p.add_argument("--keep-fp16", action="store_true",
                    help="keep the fp16 vectors beside the codes (exact re-ranking of a short list)")

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from epg.cli.args import add_json, print_json
 from epg.graph.storage import load_map
 from epg.io.text import printable
 from epg.tasks.answers import map_answer
+from epg.tasks.schema import NodeListEntry
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -29,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
     graph = load_map(args.map)
     info = map_answer(graph, args.map)
     if args.nodes:
-        info["node_list"] = graph.node_list()
+        info["node_list"] = cast(list[NodeListEntry], graph.node_list())
     if args.json:
         print_json(info)
         return 0
@@ -66,7 +67,10 @@ def run(args: argparse.Namespace) -> int:
         for statistic, why in verdict["undetermined"].items():
             print(printable(f"                   {statistic} undetermined: {why}"))
     for s in info["sequences"]:
-        print(printable(f"  sequence         {s['name']} [{s['format']}] {s['root']} offset {s['offset']}"))
+        span = s.get("time_span_s") or [None, None]
+        when = f", {span[0]:.3f} .. {span[1]:.3f} s" if span[0] is not None else ""
+        print(printable(f"  sequence         {s['name']} [{s['format']}] {s['root']} offset {s['offset']}, "
+                        f"frames {s['frames']}{when}"))
     if args.nodes:
         print(f"{'node':>6} {'x':>9} {'y':>9} {'z':>9} {'yaw':>7} {'pitch':>6} {'time':>16}  "
               "sequence  frame")

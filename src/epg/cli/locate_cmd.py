@@ -117,15 +117,16 @@ def run(args: argparse.Namespace) -> int:
     else:
         profile = map_profile(search.graph)
         stride = args.stride or profile.stride
-        sequence = open_sequence(args.sequence, reader_options=reader_options(args))
-        frames_range = args.frames or slice(None)
-        table = sequence.pose_table().select(slice(frames_range.start, frames_range.stop, stride))
-        if len(table) < 2:
-            raise EpgError("the bundle needs at least 2 frames with poses (check --frames)", args.sequence)
-        frames = [sequence.frame(int(i)) for i in table.indices]
-        print(f"bundle of {len(frames)} frames from {args.sequence}, "
-              f"{args.k or profile.candidates} candidates each", file=sys.stderr)
-        location = locate_bundle(search, frames, table.poses, args.method, args.k,
-                                 args.sigma_xyz, args.weighting, args.cloud, args.truth)
+        with open_sequence(args.sequence, reader_options=reader_options(args)) as sequence:
+            frames_range = args.frames or slice(None)
+            table = sequence.pose_table().select(slice(frames_range.start, frames_range.stop, stride))
+            if len(table) < 2:
+                raise EpgError("the bundle needs at least 2 frames with poses (check --frames)",
+                               args.sequence)
+            frames = [sequence.frame(int(i)) for i in table.indices]
+            print(f"bundle of {len(frames)} frames from {args.sequence}, "
+                  f"{args.k or profile.candidates} candidates each", file=sys.stderr)
+            location = locate_bundle(search, frames, table.poses, args.method, args.k,
+                                     args.sigma_xyz, args.weighting, args.cloud, args.truth)
     _report(location, args.json)
     return 0

@@ -21,7 +21,7 @@ from collections.abc import Callable, Sequence
 from types import FrameType
 from typing import Any
 
-from epg import __version__
+import epg
 from epg.errors import EpgError
 from epg.io.images import quiet_opencv
 from epg.io.text import printable
@@ -33,8 +33,13 @@ COMMANDS = [
     "epg.cli.demo_cmd",
     "epg.cli.build_cmd",
     "epg.cli.info_cmd",
+    "epg.cli.thumbnails_cmd",
     "epg.cli.bag_cmd",
     "epg.cli.merge_cmd",
+    "epg.cli.align_cmd",
+    "epg.cli.correct_cmd",
+    "epg.cli.update_cmd",
+    "epg.cli.changes_cmd",
     "epg.cli.cloud_cmd",
     "epg.cli.encoders_cmd",
     "epg.cli.weights_cmd",
@@ -51,6 +56,8 @@ COMMANDS = [
     "epg.cli.locate_cmd",
     "epg.cli.fit_vocab_cmd",
     "epg.cli.verify_cmd",
+    "epg.cli.live_cmd",
+    "epg.cli.compact_cmd",
 ]
 
 
@@ -116,6 +123,18 @@ class OneLineErrorParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {printable(message)} (see '{self.prog} --help')\n")
 
 
+class VersionAction(argparse.Action):
+    """`--version`: the installed version, looked up only when asked (`epg.__version__`)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str = argparse.SUPPRESS,
+                 default: str = argparse.SUPPRESS, help: str = "show epg's version and exit") -> None:
+        super().__init__(option_strings, dest, nargs=0, default=default, help=help)
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: Any, option_string: str | None = None) -> None:
+        parser.exit(message=f"epg {epg.__version__}\n")
+
+
 def command_name(module_name: str) -> str:
     """The sub-command a module of COMMANDS defines: epg.cli.fit_vocab_cmd -> fit-vocab."""
     return module_name.rsplit(".", 1)[1].removesuffix("_cmd").replace("_", "-")
@@ -169,7 +188,7 @@ def make_parser(command: str | None = None) -> argparse.ArgumentParser:
     needs and nothing more: `epg info` loads no model library, a cold query no demo)."""
     parser = OneLineErrorParser(
         prog="epg", description="Embedding Pose Graphs: build, query and evaluate compact maps.")
-    parser.add_argument("--version", action="version", version=f"epg {__version__}")
+    parser.add_argument("--version", action=VersionAction)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module_name in COMMANDS:
         if command is not None and command_name(module_name) != command:

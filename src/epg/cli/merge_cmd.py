@@ -1,4 +1,5 @@
-"""`epg merge A.epg B.epg -o OUT.epg`: one map from two built with the same encoders."""
+"""`epg merge A.epg B.epg -o OUT.epg [--align]`: one map from two built with the same encoders
+(`--align`: B moved into A's frame by `epg align B --to A` first)."""
 
 from __future__ import annotations
 
@@ -7,13 +8,16 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from epg.cli.align_cmd import report
 from epg.cli.args import add_output, float_list
 from epg.cli.index_cmd import describe
+from epg.errors import EpgError
 from epg.graph.epg import STORED_INDEX_PREFIX
 from epg.graph.storage import load_map, save_map
 from epg.io.atomic import check_output
 from epg.mapping.merge import merge_maps
 from epg.mapping.sampler import POLICIES
+from epg.tasks.align import align_sessions
 from epg.tasks.index import store_indexes
 from epg.tasks.verdict import calibrate_and_store
 
@@ -25,6 +29,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     add_output(p, "OUT.epg")
     p.add_argument("--offset", type=float_list(3), default=(0.0, 0.0, 0.0), metavar="X,Y,Z",
                    help="world offset applied to B")
+    p.add_argument("--align", action="store_true",
+                   help="find the transform that puts B in A's frame first (epg align B --to A); "
+                        "refuses when they do not overlap")
+    p.add_argument("--scale", action="store_true", help="with --align: also estimate a scale")
     p.add_argument("--policy", choices=POLICIES, default="latest",
                    help="on a shared cell keep B's node (latest) or the better-centred one")
     return p
@@ -32,8 +40,17 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     check_output(args.output, [args.first, args.second], what="map")
-    merged = merge_maps(load_map(args.first, verify=True), load_map(args.second, verify=True),
-                        args.offset, args.policy)
+    first, second = load_map(args.first, verify=True), load_map(args.second, verify=True)
+    alignment = None
+    if args.align:
+        alignment = align_sessions(second, first, scale=args.scale).require_overlap()
+        for line in report(alignment):
+            print(line, file=sys.stderr)
+    elif args.scale:
+        raise EpgError("--scale goes with --align")
+    merged = merge_maps(first, second, args.offset, args.policy,
+                        None if alignment is None else alignment.transform,
+                        None if alignment is None else alignment.to_json())
     info = merged.build["merged"]
     if any(name.startswith(STORED_INDEX_PREFIX) for name in info["dropped_extras"]):
         print("the inputs' stored search indexes describe their old nodes: rebuilding them",

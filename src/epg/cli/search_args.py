@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -15,12 +16,13 @@ from epg.data.detect import open_sequence
 from epg.data.frame import Frame, read_rgb
 from epg.errors import EpgError
 from epg.graph.storage import load_map
+from epg.graph.views import NodeViews
 from epg.io.atomic import check_output
 from epg.io.images import IMAGE_SUFFIXES, PLOT_SUFFIXES, READABLE_IMAGE_SUFFIXES
 from epg.io.text import printable
 from epg.tasks.index import DEFAULT_NPROBE, INDEX_KINDS
 from epg.tasks.query import MapHit, MapSearch, MultiMapSearch, QueryHit
-from epg.viz.sheet import contact_sheet, read_image_or_none, write_image
+from epg.viz.sheet import contact_sheet, write_image
 
 
 def add_search_options(p: argparse.ArgumentParser, several: bool = False) -> None:
@@ -93,12 +95,16 @@ def add_frame_options(p: argparse.ArgumentParser) -> None:
 
 def dataset_frame(sequence_path: Path, index: int, options: Any = None) -> Frame:
     """Frame `index` of the dataset at `sequence_path` (a clear error when out of range);
-    `options`: the reader's `ReaderOptions` (ROS bag topics and frames)."""
-    sequence = open_sequence(sequence_path, reader_options=options)
-    if not 0 <= index < sequence.num_frames:
-        raise EpgError(f"--frame {index} is out of range: the dataset has frames 0 to "
-                       f"{sequence.num_frames - 1}", sequence_path)
-    return sequence.frame(index)
+    `options`: the reader's `ReaderOptions` (ROS bag topics and frames). Its pixels are read
+    before the reader is closed (no bag stays open)."""
+    with open_sequence(sequence_path, reader_options=options) as sequence:
+        if not 0 <= index < sequence.num_frames:
+            raise EpgError(f"--frame {index} is out of range: the dataset has frames 0 to "
+                           f"{sequence.num_frames - 1}", sequence_path)
+        frame = sequence.frame(index)
+        image, depth = frame.image(), frame.depth()
+    return replace(frame, image_loader=lambda: image,
+                   depth_loader=None if depth is None else (lambda: depth))
 
 
 def query_image(args: argparse.Namespace) -> tuple[NDArray[np.uint8], str] | None:
@@ -125,7 +131,8 @@ def open_multi_search(args: argparse.Namespace, maps: list[Path]) -> MultiMapSea
 def save_grid(search: MapSearch, hits: list[QueryHit], path: Path, data_root: Path | None,
               captions: list[str] | None = None) -> None:
     """Contact sheet of the hits' images, captioned with rank, node and score."""
-    images = [read_image_or_none(search.image_path(h.node, data_root)) for h in hits]
+    with NodeViews(search.graph, data_root if data_root is not None else search.data_root) as views:
+        images = [views.image_or_none(h.node) for h in hits]
     labels = captions or [f"#{i + 1} node {h.node} score {h.score:.3f}" for i, h in enumerate(hits)]
     write_image(contact_sheet(images, labels), path)
     missing = sum(im is None for im in images)

@@ -13,59 +13,68 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 from typing import Any
 
-from epg.cli.args import add_device, count, port_number, positive_float
+from epg.cli.args import add_device, count, port_number, positive_float, settings_from_args
 from epg.errors import EpgError
+from epg.serve.settings import LIVE_FSYNC, LOG_LEVELS, ServeSettings
+
+DEFAULTS = ServeSettings()
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
     p = sub.add_parser("serve", help="HTTP API and web app on warm maps", description=__doc__,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("maps", nargs="+", metavar="[NAME=]MAP.epg",
+    p.add_argument("maps", nargs="*", metavar="[NAME=]MAP.epg",
                    help="maps to serve; a map's name is its file stem unless given as NAME=PATH")
-    p.add_argument("--host", default="127.0.0.1", help="address to listen on (127.0.0.1: this machine only)")
-    p.add_argument("--port", type=port_number, default=8765, help="port (8765; 0 picks a free one)")
-    p.add_argument("--token", metavar="TOKEN",
+    p.add_argument("--live-dir", type=Path, metavar="DIR", default=DEFAULTS.live_dir,
+                   help="live maps are created (POST /api/maps), journalled and compacted here; every "
+                        "map in DIR is served live (see 'epg live')")
+    p.add_argument("--fsync", choices=LIVE_FSYNC, default=DEFAULTS.fsync,
+                   help="live journal: fsync every request before its answer (batch), or every 0.2 s "
+                        "(interval: a crash loses at most that window)")
+    p.add_argument("--host", default=DEFAULTS.host,
+                   help=f"address to listen on ({DEFAULTS.host}: this machine only)")
+    p.add_argument("--port", type=port_number, default=DEFAULTS.port,
+                   help=f"port ({DEFAULTS.port}; 0 picks a free one)")
+    p.add_argument("--token", metavar="TOKEN", default=DEFAULTS.token,
                    help="require 'Authorization: Bearer TOKEN' on every /api call (needed off loopback)")
     p.add_argument("--no-auth", action="store_true",
                    help="allow a non-loopback --host without a token (anyone who reaches it can query)")
-    p.add_argument("--max-upload-mb", type=positive_float(4096.0), default=20.0, metavar="MB",
-                   help="largest request body, e.g. an uploaded image (20)")
-    p.add_argument("--header-timeout", type=positive_float(3600.0), metavar="S",
-                   help="seconds a request's headers may take to arrive (10)")
-    p.add_argument("--body-timeout", type=positive_float(3600.0), metavar="S",
-                   help="seconds a request's body may take to arrive whole (60)")
+    p.add_argument("--max-upload-mb", type=positive_float(4096.0), default=DEFAULTS.max_upload_mb,
+                   metavar="MB",
+                   help=f"largest request body, e.g. an uploaded image ({DEFAULTS.max_upload_mb:g})")
+    p.add_argument("--header-timeout", dest="header_timeout_s", type=positive_float(3600.0),
+                   default=DEFAULTS.header_timeout_s, metavar="S",
+                   help=f"seconds a request's headers may take to arrive ({DEFAULTS.header_timeout_s:g})")
+    p.add_argument("--body-timeout", dest="body_timeout_s", type=positive_float(3600.0),
+                   default=DEFAULTS.body_timeout_s, metavar="S",
+                   help=f"seconds a request's body may take to arrive whole ({DEFAULTS.body_timeout_s:g})")
     p.add_argument("--max-client-connections", type=count(1, 100_000), metavar="N",
-                   help="connections one client address may hold (64)")
+                   default=DEFAULTS.max_client_connections,
+                   help=f"connections one client address may hold ({DEFAULTS.max_client_connections})")
     add_device(p)
-    p.add_argument("--threads", type=count(1, 256), default=1,
-                   help="torch threads per encoder call (1: a request per core; 0: torch's default)")
-    p.add_argument("--log-level", default="warning",
-                   choices=["critical", "error", "warning", "info", "debug"], help="log level (warning)")
+    p.add_argument("--threads", type=count(0, 256), default=DEFAULTS.threads,
+                   help=f"torch and ONNX Runtime threads per encoder call ({DEFAULTS.threads}: a request "
+                        "per core; 0: their defaults)")
+    p.add_argument("--log-level", default=DEFAULTS.log_level, choices=LOG_LEVELS,
+                   help=f"log level ({DEFAULTS.log_level})")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
-    if not 0 <= args.port <= 65535:
-        raise EpgError(f"--port must be between 0 and 65535, got {args.port}")
-    if not args.max_upload_mb > 0:
-        raise EpgError(f"--max-upload-mb must be positive, got {args.max_upload_mb}")
+    if not args.maps and args.live_dir is None:
+        raise EpgError("give maps to serve, or --live-dir DIR")
     try:
-        from epg.serve.server import check_exposure, serve
+        from epg.serve.server import serve
         from epg.serve.service import parse_map_specs
     except ImportError as exc:
         raise EpgError(f"epg serve needs FastAPI and uvicorn: pip install 'epg[serve]' ({exc.name} is "
                        "missing)") from None
-    check_exposure(args.host, args.token, args.no_auth)
-    given = {"header_timeout_s": args.header_timeout, "body_timeout_s": args.body_timeout,
-             "max_client_connections": args.max_client_connections}
-    limits = {k: v for k, v in given.items() if v is not None}
+    settings = settings_from_args(ServeSettings, args, threads=args.threads or None)
     try:
-        serve(parse_map_specs(args.maps), host=args.host, port=args.port, token=args.token,
-              no_auth=args.no_auth, max_upload_mb=args.max_upload_mb, device=args.device,
-              log_level=args.log_level, announce=lambda line: print(line, flush=True),
-              threads=args.threads or None, **limits)
+        serve(parse_map_specs(args.maps), settings, announce=lambda line: print(line, flush=True))
     except KeyboardInterrupt:  # uvicorn shut down cleanly, then re-raised Ctrl-C / SIGTERM
         print("epg serve: stopped", file=sys.stderr)
     return 0

@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
     scores, captions, path, goal = None, [], [], None
     if args.query is not None:
         scores = text_scores(search, args.query)
-        captions.append(f'colour: similarity to "{args.query}"')
+        captions.append(f'colour: relevance to "{args.query}" (0-1, found from 0.5)')
     if args.route_to is not None:
         if not len(graph):
             raise EpgError("the map has no nodes to route over")
@@ -115,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
         if scores is None:
             scores = text_scores(search, query)
     scene = build_scene(graph, scores=scores, path=path, goal=goal, start=args.route_from,
+                        score_label="relevance" if scores is not None else "score",
                         points=_cloud_points(args.cloud), max_points=args.max_points,
                         frustum_scale=args.frustum_size, partition=args.partition and not args.no_partition,
                         thumbnails=args.image_budget > 0, thumbnail_budget=int(args.image_budget * 1e6),

@@ -56,4 +56,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"  found:    {r.found}")
         if r.download and not r.present:
             print(f"  get them: {r.download}")
+        for e in r.exports or []:
+            state = f"exported, sha256 {e['sha256'][:16]}" if e["exported"] else \
+                "not yet (`epg weights export`)"
+            print(f"  onnx {e['network']}: {state}; {e['path']}")
     return 0

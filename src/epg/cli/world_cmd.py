@@ -40,6 +40,8 @@ def add_generate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--jpeg-quality", type=count(1, 100),
                         default=g.DEFAULT_JPEG_QUALITY, help="JPEG quality (default %(default)s)")
     parser.add_argument("--no-ceiling", action="store_true", help="leave the rooms open above")
+    parser.add_argument("--moved-objects", type=count(0, 100), default=0, metavar="N",
+                        help="N pieces of furniture stand elsewhere during walk2 (a changed place)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace DIR if it holds an earlier generated world")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -63,7 +65,8 @@ def run_generate(args: argparse.Namespace, isolate: bool = True) -> int:
     info = generate_world(args.output, seed=args.seed, rooms=args.rooms, frames=args.frames,
                           width=args.width, height=args.height, image_format=args.image_format,
                           jpeg_quality=args.jpeg_quality, ceiling=not args.no_ceiling,
-                          overwrite=args.overwrite, progress=not args.quiet, isolate=isolate)
+                          overwrite=args.overwrite, progress=not args.quiet, isolate=isolate,
+                          moved_objects=args.moved_objects)
     print_json({"world": str(info.path), "walks": {k: str(v) for k, v in info.walks.items()},
                 "seed": info.seed, "rooms": info.rooms, "frames_per_walk": info.frames,
                 "size": [info.width, info.height], "timings": info.timings})

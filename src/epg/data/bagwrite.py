@@ -186,15 +186,26 @@ def write_bag(sequence: PosedSequence, path: str | Path, recipe: BagRecipe = Bag
         raise DatasetError("a bag needs at least 2 frames with poses", sequence.root)
     m = _Messages(recipe.storage == "rosbag1")
     stamps = recipe.start_s + table.timestamps - table.timestamps[0]
+    events = _tf_events(m, recipe, stamps, table.poses)
+    events += _frame_events(m, sequence, recipe, stamps, table.indices.tolist(), image)
+    events.sort(key=lambda e: e[0])
+    _write_events(path, recipe.storage, m, events)
+    return path
+
+
+Event = tuple[int, str, Any, str]
+"""(receive time ns, topic, message, message type)."""
+
+
+def _tf_events(m: _Messages, recipe: BagRecipe, stamps: NDArray[np.float64],
+               poses: NDArray[np.float64]) -> list[Event]:
+    """The static camera mount and the odometry (tf or /odom) at the recipe's rate."""
     T_base_link = tum_to_matrix(recipe.mount_base_camera)
     T_link_opt = tum_to_matrix(CAMERA_LINK_OPTICAL)
     T_base_opt = T_base_link @ T_link_opt
     tf_times = np.arange(stamps[0] - 0.05 + recipe.tf_phase_s, stamps[-1] + 0.05, 1.0 / recipe.tf_rate_hz)
-    T_odom_base = base_trajectory(stamps, table.poses, tf_times) @ np.linalg.inv(T_base_opt)
-    intr = sequence.intrinsics
-    K = np.array([[intr.fx, 0, intr.cx], [0, intr.fy, intr.cy], [0, 0, 1.0]])
-    with_depth = recipe.depth and image is None and sequence.has_depth
-    events: list[tuple[int, str, Any, str]] = []
+    T_odom_base = base_trajectory(stamps, poses, tf_times) @ np.linalg.inv(T_base_opt)
+    events: list[Event] = []
     statics = [(_ns(stamps[0]), "camera_link", recipe.optical_frame, T_link_opt)]
     if recipe.mount:
         statics.append((_ns(stamps[0]), "base_link", "camera_link", T_base_link))
@@ -209,7 +220,17 @@ def write_bag(sequence: PosedSequence, path: str | Path, recipe: BagRecipe = Bag
         else:
             events.append((_ns(t) + 1_000_000, "/tf", m.tf([(_ns(t), "odom", "base_link", T)]),
                            "tf2_msgs/msg/TFMessage"))
-    for row, index in enumerate(table.indices.tolist()):
+    return events
+
+
+def _frame_events(m: _Messages, sequence: PosedSequence, recipe: BagRecipe, stamps: NDArray[np.float64],
+                  indices: list[int], image: Callable[[int], NDArray[np.uint8]] | None) -> list[Event]:
+    """Each frame's colour image (raw or compressed), camera info and registered depth."""
+    intr = sequence.intrinsics
+    K = np.array([[intr.fx, 0, intr.cx], [0, intr.fy, intr.cy], [0, 0, 1.0]])
+    with_depth = recipe.depth and image is None and sequence.has_depth
+    events: list[Event] = []
+    for row, index in enumerate(indices):
         stamp = _ns(stamps[row])
         when = stamp + _ns(recipe.latency_s)
         frame = sequence.frame(int(index))
@@ -237,14 +258,16 @@ def write_bag(sequence: PosedSequence, path: str | Path, recipe: BagRecipe = Bag
             d_stamp = stamp + _ns(recipe.depth_offset_s)
             events.append((when + 1000, recipe.depth_topic,
                            m.image(d_stamp, recipe.optical_frame, mm, "16UC1"), "sensor_msgs/msg/Image"))
-    events.sort(key=lambda e: e[0])
-    with _open_writer(path, recipe.storage) as writer:
+    return events
+
+
+def _write_events(path: Path, storage: str, m: _Messages, events: list[Event]) -> None:
+    with _open_writer(path, storage) as writer:
         connections: dict[str, Any] = {}
         for when, topic, msg, msgtype in events:
             if topic not in connections:
                 connections[topic] = writer.add_connection(topic, msgtype, typestore=m.store)
             writer.write(connections[topic], when, m.serialize(msg, msgtype))
-    return path
 
 
 def _encode(rgb: NDArray[np.uint8], encoding: str) -> NDArray[np.uint8]:

@@ -176,6 +176,7 @@ class ListedSequence(PosedSequence):
         self._depth_invalid: tuple[int, ...] = (0,)
         self._skip_reason: dict[int, SkippedPose] = {}
         self._table: PoseTable | None = None
+        self._ids: dict[str, int] | None = None
 
     def _nominal_times(self, numbers: Sequence[int] | NDArray[np.int64]) -> NDArray[np.float64]:
         """Timestamps from frame numbers at the nominal rate; marks them as nominal."""
@@ -228,7 +229,7 @@ class ListedSequence(PosedSequence):
                                   else list(intrinsics))
         self._depth_scale, self._depth_invalid = float(depth_scale), tuple(depth_invalid)
         self._depth_intrinsics = depth_intrinsics
-        self._table = None
+        self._table, self._ids = None, None
 
     @property
     def num_frames(self) -> int:
@@ -257,6 +258,12 @@ class ListedSequence(PosedSequence):
                      depth_path=None if depth is None else self.root / depth,
                      depth_scale=self._depth_scale, depth_invalid=self._depth_invalid,
                      depth_intrinsics=self._depth_intrinsics)
+
+    def index_of(self, frame_id: str) -> int | None:
+        """The index of the frame whose `frame_id` is `frame_id` (None when there is none)."""
+        if self._ids is None or len(self._ids) != len(self._images):
+            self._ids = {name: i for i, name in enumerate(self._images)}
+        return self._ids.get(frame_id)
 
     def pose_table(self) -> PoseTable:
         if self._table is None:

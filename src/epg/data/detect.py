@@ -10,7 +10,7 @@ from epg.data.folder import FolderSequence
 from epg.data.frame import PosedSequence
 from epg.data.kitti import KittiSequence
 from epg.data.nerf import NerfSequence
-from epg.data.options import ReaderOptions
+from epg.data.options import TUM_OPTIONS, ReaderOptions
 from epg.data.rosbag import RosbagSequence, is_bag
 from epg.data.scannet import ScanNetSequence
 from epg.data.sevenscenes import SevenScenesSequence
@@ -88,13 +88,14 @@ def open_sequence(path: str | Path, format: str = "auto", reader_options: Reader
                            + ", ".join(FORMATS), path)
     cls = FORMATS[name]
     if reader_options is not None:
+        refused = reader_options.changed_for(cls.option_names)
+        if refused:
+            flags = ", ".join(f"--{n.replace('_', '-')}" for n in refused)
+            verb = "apply" if len(refused) > 1 else "applies"
+            where = "TUM datasets" if set(refused) <= TUM_OPTIONS else "ROS bags"
+            raise DatasetError(f"{flags} {verb} to {where}, not to a '{name}' dataset", path)
         if cls.takes_options:
             options = {"options": reader_options, **options}
-        elif reader_options.changed():
-            changed = reader_options.changed()
-            flags = ", ".join(f"--{n.replace('_', '-')}" for n in changed)
-            verb = "apply" if len(changed) > 1 else "applies"
-            raise DatasetError(f"{flags} {verb} to ROS bags, not to a '{name}' dataset", path)
     try:
         inspect.signature(cls).bind(path, **options)
     except TypeError as e:

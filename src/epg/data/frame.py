@@ -152,6 +152,8 @@ class PosedSequence(ABC):
     """Frame rate assumed when the dataset has no timestamps (then `timestamps_nominal`)."""
     takes_options: ClassVar[bool] = False
     """Whether the constructor takes `options` (an `epg.data.options.ReaderOptions`)."""
+    option_names: ClassVar[frozenset[str]] = frozenset()
+    """The `ReaderOptions` fields it uses (others set are refused by `open_sequence`)."""
     environment: str = "indoor"
     """`indoor` or `outdoor` (an `epg.presets` name): the grid and vote defaults a map of this
     dataset gets. Readers of outdoor layouts (KITTI) override it; a folder may set it."""
@@ -162,6 +164,10 @@ class PosedSequence(ABC):
         self.timestamps_nominal = False
         self.notes: list[str] = []
         """What the reader chose for the user to see (topics, frames, tolerances, warnings)."""
+        self.camera_origin = "the dataset's calibration"
+        """Where the intrinsics came from (printed by every build)."""
+        self.camera_distortion = "none"
+        """The distortion the reader undistorts frames with, or `none` (printed by every build)."""
 
     @property
     @abstractmethod
@@ -199,6 +205,16 @@ class PosedSequence(ABC):
         """Frames in order (all usable ones when `indices` is None), loaded lazily."""
         for i in self.pose_table().indices if indices is None else indices:
             yield self.frame(int(i))
+
+    def close(self) -> None:
+        """Release the files a reader holds open to decode frames (a bag); frames asked for
+        later open them again. Readers of plain files hold none."""
+
+    def __enter__(self) -> PosedSequence:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def describe(self) -> dict[str, Any]:
         """A JSON-able description saved in maps built from this sequence."""

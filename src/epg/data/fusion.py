@@ -17,6 +17,7 @@ from typing import Any, TypeVar
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from epg import checks
 from epg.data.cloudfile import load_scene_cloud, read_mesh_faces
 from epg.data.frame import Frame, PosedSequence
 from epg.data.options import ReaderOptions
@@ -29,7 +30,6 @@ from epg.geometry.points import (
     sample_mesh_surface,
     voxel_downsample,
 )
-from epg.io import checks
 
 T = TypeVar("T")
 
@@ -170,11 +170,11 @@ def main(dataset: str | Path, output: str | Path, voxel: float = 0.02, frames: s
     from epg.io.atomic import check_output
 
     check_output(output, [dataset], CLOUD_SUFFIXES, "cloud")
-    sequence = open_sequence(dataset, detect_format(dataset) if format == "auto" else format,
-                             reader_options)
     options: dict[str, Any] = {"frames": frames, "every": every, "max_depth": max_depth,
                                "min_frames": min_frames}
-    cloud = (fuse_scene_cloud(sequence, voxel=voxel, **options) if fuse
-             else scene_cloud_for(sequence, voxel=voxel, **options))
+    with open_sequence(dataset, detect_format(dataset) if format == "auto" else format,
+                       reader_options) as sequence:
+        cloud = (fuse_scene_cloud(sequence, voxel=voxel, **options) if fuse
+                 else scene_cloud_for(sequence, voxel=voxel, **options))
     save_scene_cloud(cloud, output)
     return cloud

@@ -72,6 +72,9 @@ makes them metric; without it the build warns.
                       if any(k in f for k in _INTRINSIC_KEYS) else shared
                       for i, f in enumerate(frames)]
         self.distortion = {k: float(d[k]) for k in DISTORTION_KEYS if k in d}
+        self.camera_origin = transforms.name
+        if any(self.distortion.values()):
+            self.camera_distortion = f"{self.distortion} recorded, not undistorted"
         self._up = None if up is None else normalize_vector(up, "up")
         if scale is not None and not (math.isfinite(scale) and scale > 0):
             raise DatasetError(f"scale must be a positive number of metres per unit, got {scale}",

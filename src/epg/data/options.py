@@ -9,6 +9,8 @@ from typing import Any
 from epg.errors import DatasetError
 
 DEFAULT_DEPTH_TOLERANCE_S = 0.02
+TUM_OPTIONS = frozenset({"camera"})
+"""The settings the TUM reader takes; the others are a ROS bag's."""
 
 
 @dataclass(frozen=True)
@@ -34,11 +36,18 @@ class ReaderOptions:
     """The image frame is a REP-103 body frame (x forward, z up): rotate it to optical axes."""
     depth_tolerance_s: float = DEFAULT_DEPTH_TOLERANCE_S
     """Largest header-stamp difference between a colour frame and its depth image."""
+    camera: str | None = None
+    """TUM RGB-D: the published calibration to use (`fr1`, `fr2`, `fr3`), whatever the folder
+    is called."""
 
     def __post_init__(self) -> None:
         if not (isinstance(self.depth_tolerance_s, (int, float)) and 0 <= self.depth_tolerance_s < math.inf):
             raise DatasetError(f"depth tolerance must be a finite number >= 0 s, "
                                f"got {self.depth_tolerance_s}")
+
+    def changed_for(self, names: frozenset[str]) -> list[str]:
+        """The changed settings a reader that takes `names` cannot use."""
+        return [n for n in self.changed() if n not in names]
 
     def changed(self) -> list[str]:
         """Names of the settings that differ from the defaults."""

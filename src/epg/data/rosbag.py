@@ -18,7 +18,7 @@ import threading
 from collections import defaultdict
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from functools import partial
 from pathlib import Path
 from typing import Any, ClassVar
@@ -29,11 +29,11 @@ from numpy.typing import NDArray
 
 from epg.data.common import ListedSequence
 from epg.data.frame import Frame
-from epg.data.options import ReaderOptions
+from epg.data.options import TUM_OPTIONS, ReaderOptions
 from epg.data.tftree import SampledPoses, TfError, TfTree
 from epg.data.tum import nearest
+from epg.data.undistort import CameraModel
 from epg.errors import DatasetError, EpgError
-from epg.geometry.camera import Intrinsics, focal_problem
 from epg.io.images import decode_image_bytes
 
 IMAGE = "sensor_msgs/msg/Image"
@@ -272,90 +272,25 @@ def decode_depth(msg: Any) -> NDArray[np.float32]:
 
 # ---- camera ---------------------------------------------------------------------------------
 
-@dataclass
-class BagCamera:
-    """The colour camera from a CameraInfo: intrinsics of the frames epg serves, and the OpenCV
-    undistortion applied to raw images whose distortion is not zero."""
-
-    intrinsics: Intrinsics
-    K: NDArray[np.float64]
-    D: NDArray[np.float64]
-    model: str
-    undistort: bool
-    _maps: tuple[NDArray[np.float32], NDArray[np.float32]] | None = field(default=None, repr=False)
-
-    @classmethod
-    def from_camera_info(cls, msg: Any, topic: str, image_topic: str, size: tuple[int, int],
-                         path: Path) -> BagCamera:
-        K = np.asarray(getattr(msg, "k", getattr(msg, "K", None)), dtype=np.float64).reshape(3, 3)
-        P = np.asarray(getattr(msg, "p", getattr(msg, "P", None)), dtype=np.float64).reshape(3, 4)
-        D = np.asarray(getattr(msg, "d", getattr(msg, "D", [])), dtype=np.float64).reshape(-1)
-        width, height = int(msg.width) or size[0], int(msg.height) or size[1]
-        if (width, height) != size:
-            raise DatasetError(f"camera_info {topic} is for {width}x{height} images, but "
-                               f"{image_topic} has {size[0]}x{size[1]}; pass --camera-info-topic", path)
-        if not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise DatasetError(f"camera_info {topic} has no usable K (focal lengths must be "
-                               f"positive): {K.reshape(-1).tolist()}", path)
-        model = str(msg.distortion_model or "plumb_bob")
-        rectified = any(part.startswith("image_rect") for part in image_topic.split("/"))
-        if rectified and P[0, 0] > 0:
-            K, D = P[:, :3].copy(), np.zeros(0)
-        problem = focal_problem(K[0, 0], K[1, 1], K[0, 2], K[1, 2], *size)
-        if problem:
-            raise DatasetError(f"camera_info {topic} has an unusable {'P' if rectified else 'K'}: "
-                               f"{problem}", path)
-        if not np.isfinite(D).all():
-            raise DatasetError(f"camera_info {topic} has non-finite distortion coefficients D "
-                               f"{D.tolist()}", path)
-        distorted = bool(D.size and np.any(D != 0))
-        if distorted and model not in ("plumb_bob", "rational_polynomial", "equidistant"):
-            raise DatasetError(f"camera_info {topic} has distortion model '{model}', which epg "
-                               "cannot undistort (plumb_bob, rational_polynomial, equidistant)", path)
-        new_K: Any = K
-        if distorted:
-            if model == "equidistant":
-                new_K = cv2.fisheye.estimateNewCameraMatrixForUndistortRectify(
-                    K, D[:4], size, np.eye(3), balance=0.0)
-            else:
-                new_K, _ = cv2.getOptimalNewCameraMatrix(K, D, size, 0.0, size)
-            problem = focal_problem(new_K[0, 0], new_K[1, 1], new_K[0, 2], new_K[1, 2], *size)
-            if problem:
-                raise DatasetError(f"camera_info {topic}: undistorting with D {D.tolist()} gives "
-                                   f"an unusable camera ({problem}); the distortion coefficients "
-                                   "are broken", path)
-        intrinsics = Intrinsics(float(new_K[0, 0]), float(new_K[1, 1]), float(new_K[0, 2]),
-                                float(new_K[1, 2]), size[0], size[1])
-        return cls(intrinsics, K, D, model, distorted)
-
-    def maps(self) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-        if self._maps is None:
-            maps: Any
-            i = self.intrinsics
-            size = (i.width, i.height)
-            new_K = np.array([[i.fx, 0, i.cx], [0, i.fy, i.cy], [0, 0, 1.0]])
-            if self.model == "equidistant":
-                maps = cv2.fisheye.initUndistortRectifyMap(self.K, self.D[:4], np.eye(3), new_K,
-                                                           size, cv2.CV_32FC1)
-            else:
-                maps = cv2.initUndistortRectifyMap(self.K, self.D, None, new_K, size, cv2.CV_32FC1)
-            self._maps = (np.asarray(maps[0], np.float32), np.asarray(maps[1], np.float32))
-        return self._maps
-
-    def rectify(self, image: NDArray[Any], nearest_pixel: bool = False) -> NDArray[Any]:
-        """The undistorted image (unchanged when the camera has no distortion)."""
-        if not self.undistort:
-            return image
-        mx, my = self.maps()
-        mode = cv2.INTER_NEAREST if nearest_pixel else cv2.INTER_LINEAR
-        value: Any = np.nan if image.dtype == np.float32 else 0
-        return cv2.remap(image, mx, my, mode, borderMode=cv2.BORDER_CONSTANT, borderValue=value)
-
-    def describe(self) -> str:
-        if not self.undistort:
-            return "no distortion"
-        return (f"{self.model} distortion {np.round(self.D, 5).tolist()}: frames are undistorted "
-                f"with OpenCV (fx {self.intrinsics.fx:.2f}, fy {self.intrinsics.fy:.2f})")
+def bag_camera(bag: Bag, image_topic: str, info_topic: str, first_image: bytes) -> CameraModel:
+    """The camera of `image_topic` from the first `info_topic` message; the image size comes
+    from the message fields, so that no pixels are decoded (a CompressedImage is decoded once
+    only when its camera_info has no size)."""
+    raw = bag.first(info_topic)
+    if raw is None:
+        raise DatasetError(f"camera_info topic {info_topic} has no messages", bag.path)
+    info = bag.decode(info_topic, raw)
+    image_type = bag.types[image_topic]
+    first = bag.decode(image_topic, first_image)
+    if image_type == IMAGE:
+        size = (int(first.width), int(first.height))
+    elif int(info.width) and int(info.height):
+        size = (int(info.width), int(info.height))
+    else:
+        with reading(bag.path, f"cannot decode the first image of {image_topic}"):
+            h, w = decode_colour(image_type, first).shape[:2]
+        size = (w, h)
+    return CameraModel.from_camera_info(info, info_topic, image_topic, size, bag.path)
 
 
 # ---- topic choice ---------------------------------------------------------------------------
@@ -405,10 +340,20 @@ def _listing(candidates: dict[str, tuple[str, str]], topics: list[str]) -> str:
 def choose_topics(bag: Bag, options: ReaderOptions) -> TopicChoice:
     """The colour, camera_info and depth topics: the flags, else the only candidates."""
     kinds = classify_images(bag)
-    path = bag.path
     colour = _prefer_raw([t for t, (k, _) in kinds.items() if k in ("colour", "unsupported")])
     depth = _prefer_raw([t for t, (k, _) in kinds.items() if k == "depth"])
-    decided = []
+    decided: list[str] = []
+    image, encoding = _choose_colour(bag, options, kinds, colour, depth, decided)
+    depth_topic, depth_encoding = _choose_depth(bag, options, kinds, depth, decided)
+    info = _choose_camera_info(bag, options, image, decided)
+    return TopicChoice(image, bag.types[image], encoding, info, depth_topic, depth_encoding, decided)
+
+
+def _choose_colour(bag: Bag, options: ReaderOptions, kinds: dict[str, tuple[str, str]],
+                   colour: list[str], depth: list[str], decided: list[str]) -> tuple[str, str]:
+    """The colour topic (`--image-topic`, else the only colour candidate) and its encoding,
+    refused unless epg decodes it; how it was chosen goes to `decided`."""
+    path = bag.path
     if options.image_topic is not None:
         image = options.image_topic
         if image not in bag.types:
@@ -433,7 +378,14 @@ def choose_topics(bag: Bag, options: ReaderOptions) -> TopicChoice:
         supported = ", ".join(COLOUR_ENCODINGS) + "; CompressedImage " + "/".join(COMPRESSED_FORMATS[::2])
         raise DatasetError(f"image topic {image} has encoding '{encoding}', which epg does not "
                            f"support for colour (supported: {supported})", path)
+    return image, encoding
 
+
+def _choose_depth(bag: Bag, options: ReaderOptions, kinds: dict[str, tuple[str, str]],
+                  depth: list[str], decided: list[str]) -> tuple[str | None, str | None]:
+    """The depth topic (`--depth-topic`, 'none', else the only depth candidate or none) and its
+    encoding, refused unless epg reads it; how it was chosen goes to `decided`."""
+    path = bag.path
     depth_topic: str | None = None
     if options.depth_topic is not None:
         if options.depth_topic != "none":
@@ -450,14 +402,20 @@ def choose_topics(bag: Bag, options: ReaderOptions) -> TopicChoice:
     elif depth:
         depth_topic = depth[0]
         decided.append(f"depth {depth_topic} (the only depth topic)")
-    depth_encoding = None
-    if depth_topic is not None:
-        depth_encoding = kinds[depth_topic][1]
-        if bag.types[depth_topic] != IMAGE or depth_encoding not in DEPTH_ENCODINGS:
-            raise DatasetError(f"depth topic {depth_topic} has encoding '{depth_encoding}', which "
-                               f"epg does not support (supported: sensor_msgs/Image "
-                               f"{', '.join(DEPTH_ENCODINGS)}); or pass --depth-topic none", path)
+    if depth_topic is None:
+        return None, None
+    depth_encoding = kinds[depth_topic][1]
+    if bag.types[depth_topic] != IMAGE or depth_encoding not in DEPTH_ENCODINGS:
+        raise DatasetError(f"depth topic {depth_topic} has encoding '{depth_encoding}', which "
+                           f"epg does not support (supported: sensor_msgs/Image "
+                           f"{', '.join(DEPTH_ENCODINGS)}); or pass --depth-topic none", path)
+    return depth_topic, depth_encoding
 
+
+def _choose_camera_info(bag: Bag, options: ReaderOptions, image: str, decided: list[str]) -> str:
+    """The CameraInfo topic of `image`: `--camera-info-topic`, else the one beside the image's
+    stream, else the only one; how it was chosen goes to `decided`."""
+    path = bag.path
     infos = bag.topics_of(CAMERA_INFO)
     sibling = _stream(image).rsplit("/", 1)[0] + "/camera_info"
     if options.camera_info_topic is not None:
@@ -478,7 +436,7 @@ def choose_topics(bag: Bag, options: ReaderOptions) -> TopicChoice:
     else:
         info = infos[0]
         decided.append(f"camera_info {info} (the only one)")
-    return TopicChoice(image, bag.types[image], encoding, info, depth_topic, depth_encoding, decided)
+    return info
 
 
 # ---- the sequence ---------------------------------------------------------------------------
@@ -642,6 +600,7 @@ class RosbagSequence(ListedSequence):
     format_name: ClassVar[str] = "rosbag"
     nominal_rate_hz: ClassVar[float | None] = None
     takes_options: ClassVar[bool] = True
+    option_names: ClassVar[frozenset[str]] = frozenset(f.name for f in fields(ReaderOptions)) - TUM_OPTIONS
 
     def __init__(self, root: str | Path, options: ReaderOptions | None = None) -> None:
         super().__init__(root)
@@ -722,24 +681,13 @@ class RosbagSequence(ListedSequence):
         return scan
 
     def _setup_camera(self, bag: Bag, scan: _Scan) -> None:
-        """Intrinsics from the camera_info; sizes from the message fields, so that no pixels are
-        decoded (a CompressedImage is decoded once only when its camera_info has no size)."""
+        """Intrinsics from the camera_info (`bag_camera`); the depth must have the colour size."""
         choice = self.topics
-        raw = bag.first(choice.camera_info)
-        assert raw is not None
-        info = bag.decode(choice.camera_info, raw)
-        first = bag.decode(choice.image, bag.message(choice.image, *scan.image_refs[0]))
-        if choice.image_type == IMAGE:
-            size = (int(first.width), int(first.height))
-        elif int(info.width) and int(info.height):
-            size = (int(info.width), int(info.height))
-        else:
-            with reading(bag.path, f"cannot decode the first image of {choice.image}"):
-                h, w = decode_colour(choice.image_type, first).shape[:2]
-            size = (w, h)
-        self.camera = BagCamera.from_camera_info(info, choice.camera_info, choice.image, size,
-                                                 bag.path)
-        self.notes.append(f"intrinsics from {choice.camera_info}: {self.camera.describe()}")
+        self.camera = bag_camera(bag, choice.image, choice.camera_info,
+                                 bag.message(choice.image, *scan.image_refs[0]))
+        size = (self.camera.intrinsics.width, self.camera.intrinsics.height)
+        self.camera_origin = f"camera_info {choice.camera_info}"
+        self.camera_distortion = self.camera.describe()
         if choice.depth is not None:
             depth = bag.decode(choice.depth, bag.message(choice.depth, *scan.depth_refs[0]))
             depth_size = (int(depth.width), int(depth.height))
@@ -942,7 +890,8 @@ class RosbagSequence(ListedSequence):
     def describe(self) -> dict[str, Any]:
         return {**super().describe(), "storage": self.storage, "image_topic": self.topics.image,
                 "depth_topic": self.topics.depth, "camera_info_topic": self.topics.camera_info,
-                "pose_topic": self.pose_topic, "notes": list(self.notes)}
+                "pose_topic": self.pose_topic,
+                "depth_tolerance_s": self.options.depth_tolerance_s, "notes": list(self.notes)}
 
 
 # ---- what a bag holds -----------------------------------------------------------------------
@@ -1018,5 +967,5 @@ def bag_summary(path: str | Path, options: ReaderOptions | None = None) -> dict[
         "camera_info_topic": sequence.topics.camera_info, "pose_topic": sequence.pose_topic,
         "frames": sequence.num_frames, "frames_with_pose": len(table),
         "skipped_poses": len(sequence.skipped), "intrinsics": sequence.intrinsics.to_dict(),
-        "notes": sequence.notes}
+        "camera": f"{sequence.camera_origin}: {sequence.camera_distortion}", "notes": sequence.notes}
     return summary

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -17,6 +18,9 @@ from epg.data.common import (
     read_lines,
     read_rows,
 )
+from epg.data.frame import Frame, read_depth, read_rgb
+from epg.data.options import TUM_OPTIONS, ReaderOptions
+from epg.data.undistort import CameraModel
 from epg.errors import DatasetError
 from epg.geometry.camera import Intrinsics
 from epg.geometry.poses import tum_to_matrix
@@ -26,6 +30,15 @@ DEFAULT_INTRINSICS: dict[str, Intrinsics] = {
     "freiburg2": Intrinsics(520.9, 521.0, 325.1, 249.7, 640, 480),
     "freiburg3": Intrinsics(535.4, 539.2, 320.1, 247.6, 640, 480),
 }
+NO_DISTORTION: tuple[float, ...] = ()
+DEFAULT_DISTORTION: dict[str, tuple[float, ...]] = {
+    "freiburg1": (0.2624, -0.9531, -0.0054, 0.0026, 1.1633),
+    "freiburg2": (0.2312, -0.7849, -0.0033, -0.0001, 0.9172),
+    "freiburg3": NO_DISTORTION,
+}
+"""plumb_bob k1 k2 p1 p2 k3 of the published calibrations (freiburg3 images ship undistorted)."""
+CAMERA_NAMES = {"fr1": "freiburg1", "fr2": "freiburg2", "fr3": "freiburg3"}
+"""`--camera` names of the published calibrations."""
 ROS_DEFAULT_INTRINSICS = Intrinsics(525.0, 525.0, 319.5, 239.5, 640, 480)
 DEPTH_SCALE = 1.0 / 5000.0
 
@@ -66,17 +79,23 @@ class TumSequence(ListedSequence):
     (reason "no groundtruth within ..."); so are unusable poses. Groundtruth rows with a zero
     quaternion are dropped.
 
-    Intrinsics: `camera.json` (`fx fy cx cy`, optional `width height` default 640x480 and
-    `depth_scale`) when present, else the published calibration of freiburg1/2/3 chosen by the
-    folder name, else the ROS default (525, 525, 319.5, 239.5). Up is None: the motion-capture
-    frame of TUM has no defined gravity axis.
+    Camera: `camera.json` (`fx fy cx cy`, optional `width height` default 640x480,
+    `depth_scale` and `distortion` [k1, k2, p1, p2, k3]) when present, else the published
+    calibration of `options.camera` (`fr1`, `fr2`, `fr3`), else the one the folder name
+    contains (freiburg1/2/3), else the ROS default (525, 525, 319.5, 239.5) with a warning in
+    `notes`. A distortion is undistorted with OpenCV as a bag's (`CameraModel`), colour and
+    depth alike. Up is None: the motion-capture frame of TUM has no defined gravity axis.
     """
 
     format_name: ClassVar[str] = "tum"
     nominal_rate_hz: ClassVar[float | None] = None
+    takes_options: ClassVar[bool] = True
+    option_names: ClassVar[frozenset[str]] = TUM_OPTIONS
 
-    def __init__(self, root: str | Path, max_dt: float = 0.02) -> None:
+    def __init__(self, root: str | Path, max_dt: float = 0.02,
+                 options: ReaderOptions | None = None) -> None:
         super().__init__(root)
+        self.options = options or ReaderOptions()
         if not self.root.is_dir():
             raise DatasetError("folder is missing", self.root)
         self.max_dt = float(max_dt)
@@ -94,8 +113,12 @@ class TumSequence(ListedSequence):
                           for m, ok in zip(match, close, strict=True)]
         sources = [f"rgb.txt:{n}" for n in lines]
         poses = self._groundtruth_poses(times, sources)
-        intrinsics, depth_scale = self._camera()
-        self._set_frames(images, poses, sources, times, intrinsics,
+        K, size, distortion, depth_scale = self._camera()
+        self.camera = CameraModel.from_calibration(K, np.asarray(distortion, np.float64), "plumb_bob",
+                                                   size, f"the camera of {self.camera_origin}",
+                                                   self.root)
+        self.camera_distortion = self.camera.describe()
+        self._set_frames(images, poses, sources, times, self.camera.intrinsics,
                          depths=depths, depth_scale=depth_scale, depth_invalid=(0,),
                          where=rgb_file)
 
@@ -137,7 +160,9 @@ class TumSequence(ListedSequence):
             self._skip(i, sources[i], f"no groundtruth pose within {self.max_dt:g} s")
         return poses
 
-    def _camera(self) -> tuple[Intrinsics, float]:
+    def _camera(self) -> tuple[NDArray[np.float64], tuple[int, int], tuple[float, ...], float]:
+        """(K, (width, height), distortion, depth scale) and `camera_origin`: camera.json, else
+        `--camera`, else the folder name, else the ROS default (said in `notes`)."""
         camera_file = self.root / "camera.json"
         if camera_file.exists():
             d = read_json(camera_file)
@@ -149,7 +174,55 @@ class TumSequence(ListedSequence):
             scale = json_number(d, "depth_scale", camera_file, DEPTH_SCALE)
             if not scale > 0:
                 raise DatasetError(f"'depth_scale' must be positive, got {scale}", camera_file)
-            return intrinsics, scale
-        name = self.root.resolve().name
-        return next((k for key, k in DEFAULT_INTRINSICS.items() if key in name),
-                    ROS_DEFAULT_INTRINSICS), DEPTH_SCALE
+            self.camera_origin = str(camera_file)
+            size = (intrinsics.width, intrinsics.height)
+            return intrinsics.K, size, _json_distortion(d, camera_file), scale
+        if self.options.camera is not None:
+            name = CAMERA_NAMES[self.options.camera]
+            self.camera_origin = f"the published {name} calibration (--camera {self.options.camera})"
+        else:
+            folder = self.root.resolve().name
+            name = next((key for key in DEFAULT_INTRINSICS if key in folder), "")
+            self.camera_origin = (f"the published {name} calibration (folder name)" if name else
+                                  "the ROS default")
+        if not name:
+            self.notes.append("warning: no camera.json, no --camera and the folder name has no "
+                              "freiburg1/2/3: the ROS default camera (fx = fy = 525, no distortion) "
+                              "is a guess; pass --camera fr1|fr2|fr3 or write camera.json")
+            intrinsics, distortion = ROS_DEFAULT_INTRINSICS, NO_DISTORTION
+        else:
+            intrinsics, distortion = DEFAULT_INTRINSICS[name], DEFAULT_DISTORTION[name]
+        return intrinsics.K, (intrinsics.width, intrinsics.height), distortion, DEPTH_SCALE
+
+    def frame(self, index: int) -> Frame:
+        frame = super().frame(index)
+        if not self.camera.undistort:
+            return frame
+        depth = frame.depth_path
+        return replace(frame, image_loader=lambda: self._rectified(read_rgb(frame.image_path),
+                                                                   frame.image_path),
+                       depth_loader=None if depth is None else lambda: self._rectified(
+                           read_depth(depth, frame.depth_scale, frame.depth_invalid), depth))
+
+    def _rectified(self, image: NDArray[Any], path: Path) -> NDArray[Any]:
+        """`image` undistorted; one that is not the calibration's size is refused."""
+        intr = self.camera.intrinsics
+        if image.shape[:2] != (intr.height, intr.width):
+            raise DatasetError(f"image is {image.shape[1]}x{image.shape[0]} but the camera "
+                               f"({self.camera_origin}) is for {intr.width}x{intr.height}", path)
+        return self.camera.rectify(image, nearest_pixel=image.ndim == 2)
+
+    def describe(self) -> dict[str, Any]:
+        return {**super().describe(), "camera_origin": self.camera_origin,
+                "distortion": self.camera.D.tolist(), "undistorted": self.camera.undistort,
+                "reader_options": {"camera": self.options.camera} if self.options.camera else {}}
+
+
+def _json_distortion(d: dict[str, Any], path: Path) -> tuple[float, ...]:
+    """camera.json's optional `distortion` [k1, k2, p1, p2, k3] (OpenCV plumb_bob)."""
+    value = d.get("distortion", [])
+    if (not isinstance(value, list) or len(value) not in (0, 4, 5, 8)
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
+        raise DatasetError(f"'distortion' must be a list of 4, 5 or 8 numbers (k1 k2 p1 p2 [k3 ...]), "
+                           f"got {value!r}", path)
+    return tuple(float(v) for v in value)

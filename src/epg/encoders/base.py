@@ -12,12 +12,12 @@ for every batch of node images (raw descriptors), and `fit_map(raw)` once all no
 
 from __future__ import annotations
 
+import importlib
 import inspect
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from importlib.metadata import entry_points
 from typing import Any, ClassVar, Literal
 
 import numpy as np
@@ -189,6 +189,8 @@ class EncoderTimer:
 
 def registered_encoders() -> dict[str, type[Encoder]]:
     """All encoders installed through the `epg.encoders` entry point group, by name."""
+    from importlib.metadata import entry_points
+
     found: dict[str, type[Encoder]] = {}
     for ep in entry_points(group=ENTRY_POINT_GROUP):
         try:
@@ -208,8 +210,28 @@ def _missing_encoder(name: str, reason: str) -> type[Encoder]:
                                         "weights_available": classmethod(lambda cls: False)})
 
 
+BUILTIN_ENCODERS = {
+    "color-histogram": "epg.encoders.histogram:ColorHistogramEncoder",
+    "rootsift-vlad": "epg.encoders.rootsift:RootSiftVladEncoder",
+    "effnet-vlad": "epg.encoders.effnet:EffNetVladEncoder",
+    "conse": "epg.encoders.conse:ConseEncoder",
+    "dinov2-vlad": "epg.encoders.dinov2:DinoV2VladEncoder",
+    "clip": "epg.encoders.clip:ClipEncoder",
+}
+"""epg's own encoders, as pyproject.toml registers them (a test checks): opening a map finds
+its encoder here without scanning every installed package's entry points (importlib.metadata
+and the scan took 0.1-0.3 s of every cold query, docs/design.md section 23)."""
+
+
 def encoder_class(name: str) -> type[Encoder]:
     """The encoder class registered as `name`; unknown names list the known ones."""
+    if name in BUILTIN_ENCODERS:
+        module, attribute = BUILTIN_ENCODERS[name].split(":")
+        try:
+            cls: type[Encoder] = getattr(importlib.import_module(module), attribute)
+        except ImportError as exc:  # an optional dependency is missing
+            return _missing_encoder(name, str(exc))
+        return cls
     known = registered_encoders()
     if name not in known:
         raise EncoderError(f"unknown encoder '{name}'; installed: {', '.join(sorted(known))}")

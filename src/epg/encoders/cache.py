@@ -18,7 +18,7 @@ import contextlib
 import hashlib
 import json
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -161,36 +161,55 @@ def cached_arrays(name: str, key: dict[str, Any],
     return arrays
 
 
-def file_cached(name: str, key: dict[str, Any], suffix: str) -> bool:
-    """Whether the cache holds the file `name` for `key`, unchanged since it was recorded."""
+def file_cached(name: str, key: dict[str, Any], suffix: str, companions: Sequence[str] = ()) -> bool:
+    """Whether the cache holds the file `name` for `key` (and its `companions`, the files
+    beside it that it names, such as an ONNX graph's external weights), unchanged since it
+    was recorded."""
     path = entry_path(name, key, suffix)
     with contextlib.suppress(OSError, ValueError):
         stored = json.loads(path.with_name(path.name + ".json").read_text(encoding="utf-8"))
         return (isinstance(stored, dict) and stored.get("key") == json.loads(json.dumps(key))
-                and path.is_file() and stored.get("sha256") == file_digest(path))
+                and path.is_file() and stored.get("sha256") == file_digest(path)
+                and stored.get("companions", {}) == _companion_digests(path, companions))
     return False
 
 
-def cached_file(name: str, key: dict[str, Any], suffix: str,
-                produce: Callable[[Path], None]) -> Path:
+def _companion_digests(path: Path, companions: Sequence[str]) -> dict[str, str]:
+    return {c: file_digest(path.with_name(path.name + c)) for c in companions}
+
+
+def cached_file(name: str, key: dict[str, Any], suffix: str, produce: Callable[[Path], None],
+                companions: Sequence[str] = ()) -> Path:
     """A file made by `produce(path)` for `key`, from the cache when its recorded SHA-256 still
-    matches, else produced again (atomically) and recorded. EpgError when the cache folder
-    cannot be written (a file has nowhere else to live)."""
-    from epg.io.atomic import atomic_output
+    matches, else produced again (atomically) and recorded. With `companions` (suffixes),
+    `produce` also writes PATH+SUFFIX beside its path: they are made in a private folder and
+    moved in before the file that names them. EpgError when the cache folder cannot be
+    written (a file has nowhere else to live)."""
+    import tempfile
+
+    from epg.io.atomic import TEMP_PREFIX, atomic_output
 
     path = entry_path(name, key, suffix)
-    if file_cached(name, key, suffix):
+    if file_cached(name, key, suffix, companions):
         return path
     record = path.with_name(path.name + ".json")
-    expected: dict[str, Any] = {"key": key}
     try:
         cache_dir().mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise EpgError(f"the epg cache folder cannot be created ({exc.strerror}); set "
                        f"${CACHE_ENV} to a writable folder", cache_dir()) from None
-    with atomic_output(path) as tmp:
-        produce(tmp)
-    expected["sha256"] = file_digest(path)
+    if companions:
+        with tempfile.TemporaryDirectory(prefix=TEMP_PREFIX, dir=cache_dir()) as folder:
+            made = Path(folder) / path.name
+            produce(made)
+            for part in (*(path.name + c for c in companions), path.name):
+                os.replace(made.with_name(part), path.with_name(part))
+    else:
+        with atomic_output(path) as tmp:
+            produce(tmp)
+    expected: dict[str, Any] = {"key": key, "sha256": file_digest(path)}
+    if companions:
+        expected["companions"] = _companion_digests(path, companions)
     if not _store(record.name, json.dumps(expected, sort_keys=True, indent=1).encode("utf-8")):
         raise EpgError(f"the epg cache folder cannot be written; set ${CACHE_ENV} to a writable "
                        "folder", cache_dir())

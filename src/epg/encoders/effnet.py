@@ -52,6 +52,8 @@ MODEL_NAME = "efficientnet-lite0"
 # EfficientNet-Lite was trained on inputs scaled as (x - 127) / 128 (TF Lite convention).
 MEAN = (127.0 / 255.0,) * 3
 STD = (128.0 / 255.0,) * 3
+DEFAULT_BLOCK = 15
+DEFAULT_IMAGE_SIZE = (320, 240)
 HEAD = 16
 """`block` index meaning the 1280-channel head convolution after the 16 MBConv blocks."""
 CHANNELS = (16, 24, 24, 40, 40, 80, 80, 80, 112, 112, 112, 192, 192, 192, 192, 320, 1280)
@@ -75,7 +77,8 @@ def torch_installed() -> bool:
     return installed("torch", "efficientnet_lite_pytorch")
 
 
-def weights_available(block: int = 15, image_size: Sequence[int] = (320, 240)) -> bool:
+def weights_available(block: int = DEFAULT_BLOCK,
+                      image_size: Sequence[int] = DEFAULT_IMAGE_SIZE) -> bool:
     """Whether the packaged weights are here and something runs them: torch and the model code,
     or ONNX Runtime with the network (at these settings) exported already; imports neither."""
     try:
@@ -183,7 +186,7 @@ class EffNetVladEncoder(VladPcaEncoder):
 
     name = "effnet-vlad"
 
-    def __init__(self, block: int = 15, image_size: Sequence[int] = (320, 240),
+    def __init__(self, block: int = DEFAULT_BLOCK, image_size: Sequence[int] = DEFAULT_IMAGE_SIZE,
                  clusters: int = DEFAULT_CLUSTERS, pca_dim: int = DEFAULT_PCA_DIM,
                  whiten: bool = False, vocab_descriptors: int = 200_000, seed: int = 0,
                  batch_size: int = 8, device: str | None = None,

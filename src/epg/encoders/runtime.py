@@ -29,9 +29,9 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from epg.encoders.cache import cached_file, file_cached, file_digest
+from epg.encoders.cache import cached_file, entry_path, file_cached, file_digest
 from epg.encoders.device import DEVICE_ENV, TORCH_MISSING, select_device
-from epg.errors import EncoderError
+from epg.errors import EncoderError, EpgError
 
 if TYPE_CHECKING:
     import torch
@@ -42,6 +42,10 @@ BACKEND_ENV = "EPG_BACKEND"
 OPSET = 17
 EXPORT_FORMAT = 1
 """Bumped when the export recipe changes, so older cached files are not used."""
+PREPARED_LEVEL = "ORT_ENABLE_EXTENDED"
+"""Optimisations saved in a prepared graph: those that hold on any CPU."""
+LOAD_LEVEL = "ORT_ENABLE_LAYOUT"
+"""Optimisations applied when a prepared graph is loaded: the CPU-specific layouts (NCHWc)."""
 
 
 def installed(*modules: str) -> bool:
@@ -129,6 +133,15 @@ def onnx_ready(kind: str, key: dict[str, Any]) -> bool:
     return installed("torch") or file_cached(f"onnx-{kind}", key, ".onnx")
 
 
+def export_state(kind: str, key: dict[str, Any]) -> dict[str, Any]:
+    """Whether the network `kind` for `key` is exported on this machine: where its file is (or
+    will be) and, when it is there and intact, its SHA-256 (`epg weights`)."""
+    path = entry_path(f"onnx-{kind}", key, ".onnx")
+    exported = file_cached(f"onnx-{kind}", key, ".onnx")
+    return {"network": kind, "exported": exported, "path": str(path),
+            "sha256": file_digest(path) if exported else None}
+
+
 def onnx_model(kind: str, key: dict[str, Any], make: Callable[[], OnnxExport]) -> Path:
     """The ONNX file for `key`, exported from torch (`make()`) the first time on this machine."""
 
@@ -150,22 +163,78 @@ def onnx_model(kind: str, key: dict[str, Any], make: Callable[[], OnnxExport]) -
     return cached_file(f"onnx-{kind}", key, ".onnx", produce)
 
 
-@lru_cache(maxsize=8)
-def onnx_session(path: str) -> Any:
-    """An ONNX Runtime CPU session for `path`, shared within the process.
-
-    Sequential execution, threads left to ONNX Runtime (one per core)."""
+def _import_ort() -> Any:
     try:
         import onnxruntime as ort
     except ImportError:
         raise EncoderError("the onnx backend needs ONNX Runtime: pip install 'epg[onnx]'") from None
+    return ort
+
+
+def _session_options(ort: Any) -> Any:
     options = ort.SessionOptions()
     options.log_severity_level = 3
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return options
+
+
+_THREADS: dict[str, int] = {}
+
+
+def set_onnx_threads(threads: int | None) -> None:
+    """Intra-op threads of every ONNX Runtime session from now on (None: one per core), as
+    `epg serve --threads` asks; sessions already made are dropped."""
+    if threads is None:
+        _THREADS.pop("intra_op", None)
+    else:
+        _THREADS["intra_op"] = max(1, int(threads))
+    onnx_session.cache_clear()
+
+
+def prepared_model(path: Path) -> Path:
+    """`path`'s graph as ONNX Runtime loads it fastest: its machine-independent optimisations
+    (ORT_ENABLE_EXTENDED: fusions, constant folding) done once and saved, with the weights in a
+    file beside it that ONNX Runtime maps instead of parsing and copying them. Made at first use
+    from the export (no torch needed), cached per ONNX Runtime version; the same outputs bit for
+    bit (docs/design.md section 23). On MiniLM it cut a session's start from 0.33 to 0.12 s of CPU."""
+    ort = _import_ort()
+    key = {"kind": "onnx-prepared", "source_sha256": file_digest(path),
+           "onnxruntime": ort.__version__, "level": PREPARED_LEVEL}
+
+    def produce(out: Path) -> None:
+        options = _session_options(ort)
+        options.graph_optimization_level = getattr(ort.GraphOptimizationLevel, PREPARED_LEVEL)
+        options.optimized_model_filepath = str(out)
+        options.add_session_config_entry(
+            "session.optimized_model_external_initializers_file_name", out.name + ".data")
+        options.add_session_config_entry(
+            "session.optimized_model_external_initializers_min_size_in_bytes", "1024")
+        ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
+
+    return cached_file("onnx-prepared", key, ".onnx", produce, companions=(".data",))
+
+
+@lru_cache(maxsize=8)
+def onnx_session(path: str) -> Any:
+    """An ONNX Runtime CPU session for the export `path` (its prepared form, `prepared_model`,
+    when the cache can hold it), shared within the process.
+
+    Sequential execution, one intra-op thread per core that sleeps instead of spinning when
+    idle: spinning doubled the CPU of each call on a loaded 2-core machine."""
+    ort = _import_ort()
     try:
-        return ort.InferenceSession(path, sess_options=options, providers=["CPUExecutionProvider"])
+        model, level = prepared_model(Path(path)), LOAD_LEVEL
+    except EpgError:
+        model, level = Path(path), "ORT_ENABLE_ALL"
+    options = _session_options(ort)
+    options.graph_optimization_level = getattr(ort.GraphOptimizationLevel, level)
+    options.intra_op_num_threads = _THREADS.get("intra_op", 0)
+    try:
+        return ort.InferenceSession(str(model), sess_options=options,
+                                    providers=["CPUExecutionProvider"])
     except Exception as exc:  # a damaged file that still matched its record: say where it is
         raise EncoderError(f"ONNX Runtime cannot load this file ({str(exc)[:200]}); delete it "
-                           "and it is exported again", path) from None
+                           "and it is made again", model) from None
 
 
 def run_onnx(path: Path, inputs: dict[str, NDArray[Any]]) -> NDArray[np.float32]:

@@ -31,6 +31,9 @@ class WeightsStatus:
     """The file or package used, or what is missing."""
     download: str | None
     """The command that fetches the weights (None: they ship with a package or none needed)."""
+    exports: list[dict[str, Any]] | None = None
+    """Encoders that run on ONNX Runtime: each network's export on this machine (`export_state`:
+    exported or not yet, its path in the epg cache, its SHA-256)."""
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -96,8 +99,26 @@ def weights_status() -> list[WeightsStatus]:
             except EpgError as exc:
                 present, found = False, f"not usable: {exc}"
         rows.append(WeightsStatus(name, needs, looks, present, found,
-                                  download_command(name) if name in DOWNLOADABLE else None))
+                                  download_command(name) if name in DOWNLOADABLE else None,
+                                  export_states(name) if name in EXPORTABLE and present else None))
     return rows
+
+
+def export_states(name: str) -> list[dict[str, Any]] | None:
+    """The ONNX exports `epg weights export NAME` makes (default settings), as they are now."""
+    from epg.encoders import conse, effnet
+    from epg.encoders.runtime import export_state
+
+    try:
+        if name == "conse":
+            return [export_state("minilm-l6-sentences", conse.sentence_key()),
+                    export_state("effnet-lite0-classifier",
+                                 effnet.classifier_key(conse.DEFAULT_IMAGE_SIZE))]
+        width, height = effnet.DEFAULT_IMAGE_SIZE
+        return [export_state("effnet-lite0-descriptors",
+                             effnet.descriptors_key(effnet.DEFAULT_BLOCK, width, height))]
+    except (EncoderError, OSError):
+        return None
 
 
 EXPORTABLE = ("conse", "effnet-vlad")
@@ -106,13 +127,15 @@ EXPORTABLE = ("conse", "effnet-vlad")
 
 def export_onnx(names: Sequence[str] = EXPORTABLE) -> list[Path]:
     """Export the networks of the offline encoders (default settings) to ONNX and compute conse's
-    class-sentence table, all into the epg cache (`epg.encoders.cache`), so that later
-    processes, even without torch, start on ONNX Runtime at once. Returns the cached files; an
-    encoder whose files are cached already costs nothing."""
+    class-sentence table, all into the epg cache (`epg.encoders.cache`), with the graphs ONNX
+    Runtime loads (`prepared_model`), so that later processes, even without torch, start on
+    ONNX Runtime at once. Returns the cached files; an encoder whose files are cached already
+    costs nothing."""
     unknown = [n for n in names if n not in EXPORTABLE]
     if unknown:
         raise EpgError(f"cannot export '{unknown[0]}' (exportable: {', '.join(EXPORTABLE)})")
     from epg.encoders import cache, conse, effnet
+    from epg.encoders.runtime import prepared_model
 
     out: list[Path] = []
     if "conse" in names:
@@ -124,6 +147,8 @@ def export_onnx(names: Sequence[str] = EXPORTABLE) -> list[Path]:
     if "effnet-vlad" in names:
         vlad = effnet.EffNetVladEncoder(backend="onnx")
         out.append(effnet.descriptors_onnx(vlad.block, *vlad.image_size))
+    for exported in [p for p in out if p.suffix == ".onnx"]:
+        prepared_model(exported)  # what a session loads, made now rather than by the first query
     return out
 
 

@@ -405,43 +405,12 @@ def prepare(protocol: Protocol, options: EvalOptions, progress: bool = True,
     timings: dict[str, float] = {}
     maps, query_scenes, notes = open_scenes(protocol, options.data_root,
                                             load_alignments(options.alignment_file))
-    up, _ = world_up([None if s.sequence.up is None else s.world[:3, :3] @ s.sequence.up for s in maps])
-    grid = GridConfig(protocol.grid["dl"], protocol.grid["dtheta_deg"], protocol.grid["dphi_deg"], up)
-    encoder = create_encoder(options.localization, **({"device": options.device} if options.device else {}))
-    if encoder.modality != "localization":
-        raise EpgError(f"'{options.localization}' is not a localization encoder")
-    inputs = [SequenceInput(s.sequence, s.name, s.frames, tuple(s.world[:3, 3])) for s in maps]
-    encoders = {"localization": encoder}
-    if options.semantic != "none":
-        encoders["semantic"] = create_encoder(options.semantic,
-                                              **({"device": options.device} if options.device else {}))
-    t0 = time.perf_counter()
-    graph, _ = build_map(inputs, encoders, BuildConfig(grid=grid),
-                         batch_size=options.batch_size, progress=progress, log=log)
-    timings["build_s"] = time.perf_counter() - t0
-    if options.codec:
-        fp16 = graph
-        t0 = time.perf_counter()
-        graph = compress_graph(graph, CodecSpec.parse(options.codec), log=log, force=True)
-        timings["compress_s"] = time.perf_counter() - t0
-        notes.append(f"codec {options.codec}: " + (", ".join(
-            f"{m} {c.name} {c.code_size} B/node ({c.nbits} bits)" for m, c in graph.codecs.items())
-            or "map too small, fp16 kept"))
-        if "semantic" in encoders and "semantic" in graph.codes:
-            overlap = text_overlap(fp16, graph, encoders["semantic"], options.texts)
-            timings["text_top10_overlap"] = overlap
-            notes.append(f"text queries: top-10 overlap with the fp16 map {overlap:.3f} "
-                         f"(mean over {len(options.texts)} texts)")
+    grid = _protocol_grid(protocol, maps)
+    encoders = _eval_encoders(options)
+    encoder = encoders["localization"]
+    graph = _build_eval_map(maps, grid, encoders, options, timings, notes, progress, log)
     search = MapSearch(graph, encoders=encoders)
-    unknown = [m for m in options.methods if m not in METHOD_REGISTRY]
-    if unknown:
-        raise EpgError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(METHOD_REGISTRY)}")
-    methods = tuple(options.methods)
-    if any(METHOD_REGISTRY[m].depth for m in methods) and not all(s.sequence.has_depth
-                                                                 for s in maps + query_scenes):
-        notes.append("icp methods skipped: the protocol's scenes have no depth")
-        methods = tuple(m for m in methods if not METHOD_REGISTRY[m].depth)
-
+    methods = _runnable_methods(options.methods, maps + query_scenes, notes)
     queries = select_queries(protocol, query_scenes, graph, options.max_queries, log)
     log(f"{len(queries)} queries after filtering and thinning; map has {len(graph)} nodes")
     if not queries:
@@ -451,21 +420,87 @@ def prepare(protocol: Protocol, options: EvalOptions, progress: bool = True,
     map_rows = [(s, r) for s, scene in enumerate(maps) for r in range(len(scene.table))]
     ctx = EvalContext(protocol, options, maps, query_scenes, graph, search, encoder, queries,
                       FeatureCache(encoder, options.batch_size, progress), map_rows, methods, notes, timings)
-    wanted = set(queries)
+    _encode_and_calibrate(ctx, log)
+    return ctx
+
+
+def _protocol_grid(protocol: Protocol, maps: list[Scene]) -> GridConfig:
+    """The protocol's grid, with the up vector of its map scenes (in the map's world)."""
+    up, _ = world_up([None if s.sequence.up is None else s.world[:3, :3] @ s.sequence.up for s in maps])
+    return GridConfig(protocol.grid["dl"], protocol.grid["dtheta_deg"], protocol.grid["dphi_deg"], up)
+
+
+def _eval_encoders(options: EvalOptions) -> dict[str, Encoder]:
+    """The localization encoder (refused unless it is one) and the semantic one unless 'none'."""
+    device = {"device": options.device} if options.device else {}
+    encoder = create_encoder(options.localization, **device)
+    if encoder.modality != "localization":
+        raise EpgError(f"'{options.localization}' is not a localization encoder")
+    encoders = {"localization": encoder}
+    if options.semantic != "none":
+        encoders["semantic"] = create_encoder(options.semantic, **device)
+    return encoders
+
+
+def _build_eval_map(maps: list[Scene], grid: GridConfig, encoders: dict[str, Encoder],
+                    options: EvalOptions, timings: dict[str, float], notes: list[str],
+                    progress: bool, log: Callable[[str], None]) -> EmbeddingPoseGraph:
+    """The EPG of the map scenes, compressed with `options.codec` when given (the codecs and
+    the text queries' top-10 overlap with the fp16 map go to `notes`, the times to `timings`)."""
+    inputs = [SequenceInput(s.sequence, s.name, s.frames, tuple(s.world[:3, 3])) for s in maps]
+    t0 = time.perf_counter()
+    graph, _ = build_map(inputs, encoders, BuildConfig(grid=grid),
+                         batch_size=options.batch_size, progress=progress, log=log)
+    timings["build_s"] = time.perf_counter() - t0
+    if not options.codec:
+        return graph
+    fp16 = graph
+    t0 = time.perf_counter()
+    graph = compress_graph(graph, CodecSpec.parse(options.codec), log=log, force=True)
+    timings["compress_s"] = time.perf_counter() - t0
+    notes.append(f"codec {options.codec}: " + (", ".join(
+        f"{m} {c.name} {c.code_size} B/node ({c.nbits} bits)" for m, c in graph.codecs.items())
+        or "map too small, fp16 kept"))
+    if "semantic" in encoders and "semantic" in graph.codes:
+        overlap = text_overlap(fp16, graph, encoders["semantic"], options.texts)
+        timings["text_top10_overlap"] = overlap
+        notes.append(f"text queries: top-10 overlap with the fp16 map {overlap:.3f} "
+                     f"(mean over {len(options.texts)} texts)")
+    return graph
+
+
+def _runnable_methods(names: tuple[str, ...], scenes: list[Scene], notes: list[str]) -> tuple[str, ...]:
+    """`names`, refused when one is not registered, less the ICP methods when some of the
+    `scenes` have no depth (said in `notes`)."""
+    unknown = [m for m in names if m not in METHOD_REGISTRY]
+    if unknown:
+        raise EpgError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(METHOD_REGISTRY)}")
+    methods = tuple(names)
+    if any(METHOD_REGISTRY[m].depth for m in methods) and not all(s.sequence.has_depth for s in scenes):
+        notes.append("icp methods skipped: the protocol's scenes have no depth")
+        methods = tuple(m for m in methods if not METHOD_REGISTRY[m].depth)
+    return methods
+
+
+def _encode_and_calibrate(ctx: EvalContext, log: Callable[[str], None]) -> None:
+    """Encode the queries and their bundles' frames, calibrate the map's verdict thresholds,
+    prepare the foreign queries, encode the map frames and the ICP target, as `ctx.methods`
+    need."""
+    methods, protocol, options = ctx.methods, ctx.protocol, ctx.options
+    wanted = set(ctx.queries)
     if any(METHOD_REGISTRY[m].bundle for m in methods):
-        for q in queries:
+        for q in ctx.queries:
             wanted.update(ctx.window(q, protocol.bundle)[0])
-    ctx.cache.compute("query", query_scenes, sorted(wanted), "encoding queries")
-    ctx.thresholds = calibrate(graph, map_profile(graph).with_bundle(protocol.bundle))
+    ctx.cache.compute("query", ctx.query_scenes, sorted(wanted), "encoding queries")
+    ctx.thresholds = calibrate(ctx.graph, map_profile(ctx.graph).with_bundle(protocol.bundle))
     if options.foreign:
         _prepare_foreign(ctx, log)
     if any(METHOD_REGISTRY[m].map_frames for m in methods):
-        ctx.cache.compute("map", maps, map_rows, "encoding map frames")
-    timings["encode_s_per_frame"] = ctx.cache.seconds_per_frame
+        ctx.cache.compute("map", ctx.maps, ctx.map_rows, "encoding map frames")
+    ctx.timings["encode_s_per_frame"] = ctx.cache.seconds_per_frame
     if any(METHOD_REGISTRY[m].depth for m in methods):
-        refiner, ctx.cloud_bytes = _icp_refiner(maps, options, timings, log)
+        refiner, ctx.cloud_bytes = _icp_refiner(ctx.maps, options, ctx.timings, log)
         ctx.clouds = FrameClouds(refiner, voxel=options.icp_voxel / 2)
-    return ctx
 
 
 Estimates = dict[tuple[int, int], tuple[NDArray[np.float64], float]]

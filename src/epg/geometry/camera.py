@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from epg.io import checks
+from epg import checks
 
 MAX_IMAGE_SIDE = 65_535
 """Largest image width or height a camera may have (pixels)."""

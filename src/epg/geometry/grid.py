@@ -26,9 +26,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from epg import checks
 from epg.errors import ConfigError
 from epg.geometry.poses import direction_from_yaw_pitch, normalize_vector, yaw_pitch
-from epg.io import checks
+from epg.presets import INDOOR
 
 KEY_FIELDS = ("i", "j", "k", "l", "m")
 MAX_CELL_INDEX = 2**31 - 1
@@ -39,8 +40,9 @@ MAX_CELL_INDEX = 2**31 - 1
 class GridConfig:
     """Cell sizes of the 5-D grid and the gravity `up` it measures pitch against."""
 
-    dl: float = 0.4
-    """Position cell size in metres (indoor default; 2.0 m outdoors)."""
+    dl: float = INDOOR.dl
+    """Position cell size in metres (default: the indoor preset's; builds take their
+    environment's, `epg.presets`)."""
     dtheta_deg: float = 30.0
     """Yaw cell size in degrees, along the equator."""
     dphi_deg: float = 30.0

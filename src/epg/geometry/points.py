@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from epg import checks
 from epg.errors import ConfigError
-from epg.io import checks
 
 VOXEL_RANGE = (0.001, 10.0)
 """Voxel sizes (metres) a scene cloud may use: below 1 mm a room needs more voxels than exist."""

@@ -202,3 +202,49 @@ def translation(offset: ArrayLike) -> NDArray[np.float64]:
     T = np.eye(4)
     T[:3, 3] = np.asarray(offset, dtype=np.float64).reshape(3)
     return T
+
+
+def similarity_scale(T: ArrayLike) -> float:
+    """The scale of a similarity transform `[s R, t]` (1 for a rigid one)."""
+    return float(np.cbrt(np.linalg.det(np.asarray(T, dtype=np.float64)[:3, :3])))
+
+
+def transform_poses(T: ArrayLike, poses: ArrayLike) -> NDArray[np.float64]:
+    """Camera poses [..., 4, 4] moved by a similarity `T` = `[s R, t]` (positions scaled by s,
+    orientations turned by R only, so the results stay rigid)."""
+    M = np.asarray(T, dtype=np.float64)
+    P = np.asarray(poses, dtype=np.float64)
+    R = M[:3, :3] / similarity_scale(M)
+    out = P.copy()
+    out[..., :3, :3] = R @ P[..., :3, :3]
+    out[..., :3, 3] = P[..., :3, 3] @ M[:3, :3].T + M[:3, 3]
+    return out
+
+
+def fit_similarity(source: ArrayLike, target: ArrayLike, weights: ArrayLike | None = None,
+                   directions: tuple[ArrayLike, ArrayLike] | None = None, with_scale: bool = False,
+                   ) -> NDArray[np.float64]:
+    """The transform `[s R, t]` (4x4) that best maps points `source` [N, 3] onto `target`
+    (Umeyama: least squares, `s` = 1 unless `with_scale`). `directions`: unit vectors
+    [N, 3] seen at the source and target points (viewing directions), fitted with the same
+    rotation, so two matched camera poses fix it. Rotation: scipy's Kabsch
+    (`Rotation.align_vectors`)."""
+    from scipy.spatial.transform import Rotation
+
+    p = np.asarray(source, dtype=np.float64).reshape(-1, 3)
+    q = np.asarray(target, dtype=np.float64).reshape(-1, 3)
+    w = np.ones(len(p)) if weights is None else np.asarray(weights, dtype=np.float64)
+    w = w / w.sum()
+    pc, qc = p - w @ p, q - w @ q
+    a, b, wv = qc, pc, w
+    if directions is not None:
+        seen, seen_target = (np.asarray(d, dtype=np.float64).reshape(-1, 3) for d in directions)
+        a, b, wv = np.vstack([qc, seen_target]), np.vstack([pc, seen]), np.concatenate([w, w])
+    rotation, _ = Rotation.align_vectors(a, b, weights=wv) if len(a) > 1 else (Rotation.identity(), 0)
+    R = rotation.as_matrix()
+    spread = float(w @ np.sum(pc ** 2, axis=1))
+    s = float(w @ np.sum(qc * (pc @ R.T), axis=1)) / spread if with_scale and spread > 0 else 1.0
+    T = np.eye(4)
+    T[:3, :3] = s * R
+    T[:3, 3] = w @ q - s * R @ (w @ p)
+    return T

@@ -21,10 +21,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from epg import checks
 from epg.errors import ConfigError
 from epg.geometry.camera import Intrinsics, project
 from epg.geometry.points import key_centres, voxel_keys
-from epg.io import checks
 
 if TYPE_CHECKING:
     from scipy import sparse

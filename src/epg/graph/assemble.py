@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from epg import __version__
+import epg
 from epg.geometry.grid import Grid, GridConfig
 from epg.graph.edges import build_edges
 from epg.graph.epg import EmbeddingPoseGraph
@@ -45,4 +45,4 @@ def assemble_graph(grid: GridConfig, poses: ArrayLike, timestamps: ArrayLike, fr
         embeddings={m: np.asarray(e, dtype=np.float16) for m, e in embeddings.items()},
         encoders=dict(encoders), encoder_state={m: s for m, s in encoder_state.items() if s},
         edges=edges, edge_kind=kind, edge_length=length, sequences=list(sequences), build=build,
-        extras=dict(extras or {}), software=f"epg {__version__}")
+        extras=dict(extras or {}), software=f"epg {epg.__version__}")

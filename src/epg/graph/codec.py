@@ -52,6 +52,11 @@ class CodecError(EpgError):
     """A codec name or record that this version cannot use."""
 
 
+MAX_SUB_QUANTIZERS = 1024
+MAX_NBITS = 8
+"""Codes are uint8: at most 8 bits per sub-quantiser."""
+
+
 @dataclass(frozen=True)
 class CodecSpec:
     """What `--codec opq64` asks for: OPQ or not, bytes (sub-quantisers) per modality, bits."""
@@ -68,8 +73,9 @@ class CodecSpec:
             raise CodecError(f"unknown codec '{text}'; expected opqM or pqM (e.g. opq64, pq32, "
                              "opq64x6 for 6-bit codes)")
         m, nbits = int(match.group(2)), int(match.group(3) or 8)
-        if not 1 <= m <= 1024 or not 1 <= nbits <= 8:
-            raise CodecError(f"codec '{text}': need 1 <= M <= 1024 sub-quantisers and 1..8 bits")
+        if not 1 <= m <= MAX_SUB_QUANTIZERS or not 1 <= nbits <= MAX_NBITS:
+            raise CodecError(f"codec '{text}': need 1 <= M <= {MAX_SUB_QUANTIZERS} sub-quantisers "
+                             f"and 1..{MAX_NBITS} bits")
         return cls(opq=match.group(1) == "opq", m=m, nbits=nbits)
 
     @property

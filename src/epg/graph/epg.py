@@ -371,7 +371,8 @@ class EmbeddingPoseGraph:
             "encoders": {m: {"name": d["name"], "dim": d["dim"], "config": d.get("config", {})}
                          for m, d in self.encoders.items()},
             "sequences": [{"name": s.get("name"), "format": s.get("format"), "root": s.get("root"),
-                           "offset": s.get("offset"), "frames": s.get("frames")}
+                           "offset": s.get("offset"), "frames": s.get("frames"),
+                           "time_span_s": s.get("time_span_s")}
                           for s in self.sequences],
             "build": {k: v for k, v in self.build.items() if k != "stats"} | {"stats": stats},
             "extras": {k: list(v.shape) for k, v in self.extras.items()},

@@ -56,7 +56,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from epg import __version__
+import epg
 from epg.errors import MapFileError
 from epg.geometry.camera import Intrinsics
 from epg.geometry.grid import GridConfig
@@ -77,8 +77,9 @@ _CHECKSUM_PLACEHOLDER = "00000000"
 LOAD_CHECKED_PREFIXES = ("node/", "edge/", "state/", "codec/", "extra/")
 """Tensors whose checksum is compared on every load (small: ~150 bytes per node, plus the
 extras: held-out frames, scene points). Embeddings and codes are compared on their first read
-(`EmbeddingPoseGraph.checked`), stored search indexes when deserialised."""
-LAZILY_CHECKED_PREFIXES = ("embedding/", "code/", "extra/index/")
+(`EmbeddingPoseGraph.checked`), stored search indexes when deserialised, stored thumbnails on
+the first one shown (`epg.graph.views`)."""
+LAZILY_CHECKED_PREFIXES = ("embedding/", "code/", "extra/index/", "extra/thumbnails/jpeg")
 MAX_HEADER_BYTES = 256 << 20
 MAX_JSON_DEPTH = 64
 MAX_TENSOR_RANK = 8
@@ -210,7 +211,7 @@ def _metadata(graph: EmbeddingPoseGraph, affixes: tuple[str, str],
         "frame_path_affixes": list(affixes),
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
-        "software": f"epg {__version__}",
+        "software": f"epg {epg.__version__}",
         "nodes": len(graph),
         "grid": graph.grid.to_dict(),
         "encoders": graph.encoders,
@@ -311,7 +312,7 @@ def validate_metadata(meta: Any, names: set[str], path: Path) -> None:
         kind = "" if _is_int(version) else f" (a {type(version).__name__}, not a number)"
         raise MapFileError(
             f"map format version {shown}{kind}, written by {str(meta.get('software'))[:40]!r}, is not "
-            f"one this epg {__version__} reads (versions {', '.join(map(str, READABLE_VERSIONS))}); "
+            f"one this epg {epg.__version__} reads (versions {', '.join(map(str, READABLE_VERSIONS))}); "
             "rebuild the map", path)
     _require(_is_int(meta.get("nodes")) and 0 <= meta["nodes"] < 1 << 40, "'nodes' must be a count", path)
     grid = meta.get("grid")
@@ -509,42 +510,11 @@ def load_map(path: str | Path, mmap: bool = True, verify: bool = False) -> Embed
     n = int(meta["nodes"])
     version = int(meta["format_version"])
     _check_node_arrays(arrays, n, version, path)
-    poses = np.zeros((n, 4, 4))
-    if version >= 3:
-        poses[:, :3, :3] = arrays["node/rotation"]
-        poses[:, :3, 3] = arrays["node/position"]
-    else:
-        poses[:, :3, :] = arrays["node/pose"]
-    poses[:, 3, 3] = 1.0
+    poses = _node_poses(arrays, n, version)
     frame_paths = _frame_paths(arrays, meta, n, path)
-    state: dict[str, dict[str, NDArray[Any]]] = {}
-    codec_state: dict[str, dict[str, NDArray[Any]]] = {}
-    for name, array in arrays.items():
-        if name.startswith(("state/", "codec/")):
-            kind, modality, key = name.split("/", 2)
-            (state if kind == "state" else codec_state).setdefault(modality, {})[key] = array
+    state, codec_state = _fitted_state(arrays)
     try:
-        records = meta.get("codecs", {})
-        if not isinstance(records, dict):
-            raise MapFileError("map header 'codecs' is not an object")
-        codes = {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("code/")}
-        unrecorded = sorted(set(codes) - set(records))
-        if unrecorded:
-            raise MapFileError(f"map stores codes of {', '.join(unrecorded)} without a codec record")
-        codecs = {m: PQCodec.from_saved(r, codec_state.get(m, {})) for m, r in records.items()}
-        graph = EmbeddingPoseGraph(
-            grid=GridConfig.from_dict(meta["grid"]), poses=poses, keys=arrays["node/key"],
-            timestamps=arrays["node/timestamp"], frame_index=arrays["node/frame"],
-            sequence=arrays["node/sequence"], scores=arrays["node/score"],
-            frame_paths=frame_paths,
-            embeddings={k.split("/", 1)[1]: v for k, v in arrays.items()
-                        if k.startswith("embedding/")},
-            encoders=meta.get("encoders", {}), encoder_state=state,
-            edges=arrays["edge/index"], edge_kind=arrays["edge/kind"],
-            edge_length=arrays["edge/length"], sequences=meta.get("sequences", []),
-            build=meta.get("build", {}),
-            extras={k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("extra/")},
-            software=meta.get("software", ""), codes=codes, codecs=codecs)
+        graph = _assemble_graph(arrays, meta, poses, frame_paths, state, codec_state)
     except MapFileError as exc:
         raise MapFileError(str(exc), path) from None
     except (KeyError, ValueError, TypeError) as exc:
@@ -554,6 +524,64 @@ def load_map(path: str | Path, mmap: bool = True, verify: bool = False) -> Embed
         for modality in graph.embeddings:
             graph.embedding(modality)
     return graph
+
+
+FittedState = dict[str, dict[str, NDArray[Any]]]
+"""Fitted arrays by modality, then by name."""
+
+
+def _node_poses(arrays: dict[str, NDArray[Any]], n: int, version: int) -> NDArray[np.float64]:
+    """The nodes' 4x4 T_world_cam from the stored rotations and positions (format 3 on) or
+    3x4 poses (formats 1 and 2)."""
+    poses = np.zeros((n, 4, 4))
+    if version >= 3:
+        poses[:, :3, :3] = arrays["node/rotation"]
+        poses[:, :3, 3] = arrays["node/position"]
+    else:
+        poses[:, :3, :] = arrays["node/pose"]
+    poses[:, 3, 3] = 1.0
+    return poses
+
+
+def _fitted_state(arrays: dict[str, NDArray[Any]]) -> tuple[FittedState, FittedState]:
+    """The encoders' fitted arrays (`state/<modality>/<name>`) and the codecs' arrays
+    (`codec/<modality>/<name>`), each {modality: {name: array}}."""
+    state: FittedState = {}
+    codec_state: FittedState = {}
+    for name, array in arrays.items():
+        if name.startswith(("state/", "codec/")):
+            kind, modality, key = name.split("/", 2)
+            (state if kind == "state" else codec_state).setdefault(modality, {})[key] = array
+    return state, codec_state
+
+
+def _assemble_graph(arrays: dict[str, NDArray[Any]], meta: dict[str, Any], poses: NDArray[np.float64],
+                    frame_paths: FramePaths, state: FittedState, codec_state: FittedState
+                    ) -> EmbeddingPoseGraph:
+    """The graph of checked `arrays` and `meta`; a code without its codec record is a
+    MapFileError (without the path: the caller adds it), malformed metadata a KeyError,
+    ValueError or TypeError."""
+    records = meta.get("codecs", {})
+    if not isinstance(records, dict):
+        raise MapFileError("map header 'codecs' is not an object")
+    codes = {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("code/")}
+    unrecorded = sorted(set(codes) - set(records))
+    if unrecorded:
+        raise MapFileError(f"map stores codes of {', '.join(unrecorded)} without a codec record")
+    codecs = {m: PQCodec.from_saved(r, codec_state.get(m, {})) for m, r in records.items()}
+    return EmbeddingPoseGraph(
+        grid=GridConfig.from_dict(meta["grid"]), poses=poses, keys=arrays["node/key"],
+        timestamps=arrays["node/timestamp"], frame_index=arrays["node/frame"],
+        sequence=arrays["node/sequence"], scores=arrays["node/score"],
+        frame_paths=frame_paths,
+        embeddings={k.split("/", 1)[1]: v for k, v in arrays.items()
+                    if k.startswith("embedding/")},
+        encoders=meta.get("encoders", {}), encoder_state=state,
+        edges=arrays["edge/index"], edge_kind=arrays["edge/kind"],
+        edge_length=arrays["edge/length"], sequences=meta.get("sequences", []),
+        build=meta.get("build", {}),
+        extras={k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("extra/")},
+        software=meta.get("software", ""), codes=codes, codecs=codecs)
 
 
 @dataclass

@@ -8,22 +8,26 @@ CLI only parses flags and prints. A Python user calling it gets the same bytes a
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
-from numpy.typing import ArrayLike
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 from epg.data.detect import detect_format, open_sequence
 from epg.data.options import ReaderOptions
 from epg.encoders.base import Encoder, encoder_class
 from epg.encoders.choice import DOWNLOADABLE, EncoderChoice, choose_encoders
 from epg.errors import EpgError
+from epg.geometry.grid import GridConfig
 from epg.graph.codec import CodecSpec
 from epg.graph.compress import compress_graph
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.scene import attach_scene_cloud
 from epg.graph.storage import is_map_file, save_map
+from epg.graph.views import attach_thumbnails, default_thumbnails
 from epg.io.atomic import check_output
 from epg.mapping.builder import (
     BuildConfig,
@@ -111,52 +115,152 @@ def create_map_encoders(semantic: str | None = DEFAULT_SEMANTIC,
     return encoders, choices
 
 
-def main(datasets: Sequence[str | Path], output: str | Path, semantic: str | None = DEFAULT_SEMANTIC,
-         localization: str | None = DEFAULT_LOCALIZATION, format: str = "auto",
-         frames: slice | None = None, offsets: Sequence[tuple[float, float, float]] | None = None,
-         up: ArrayLike | None = None, scene_cloud: float | None = None, vocab: str | Path | None = None,
-         device: str | None = None, batch_size: int = 16, progress: bool = True,
-         log: Callable[[str], None] | None = None, info: Callable[[str], None] | None = None,
-         reader_options: ReaderOptions | None = None, scale: float | None = None,
-         codec: str | CodecSpec | None = None,
-         keep_fp16: bool = False, ray: str | None = None, ray_workers: int | None = None,
-         environment: str | None = None, allow_download: bool = False,
+SCENE_CLOUD_VOXEL_M = 0.05
+"""Voxel of a scene cloud when `--scene-cloud` names none, metres."""
+
+
+@dataclass(frozen=True)
+class BuildSettings:
+    """Every setting of a build, declared once: `main` reads them and `epg build`'s flags take
+    their defaults from here (tests/test_defaults.py fails when a flag's default drifts).
+
+    None means "decided from the datasets": the encoders (`epg.encoders.choice`), the format
+    (detected), the up vector and environment (what the datasets declare), the cell size (the
+    environment's). The angular cells, revisit time and policy default to `GridConfig` and
+    `BuildConfig`, whose fields they are."""
+
+    semantic: str | None = DEFAULT_SEMANTIC
+    localization: str | None = DEFAULT_LOCALIZATION
+    format: str = "auto"
+    frames: slice | None = None
+    offsets: Sequence[tuple[float, float, float]] | None = None
+    """World offset of each dataset, in order."""
+    up: ArrayLike | None = None
+    environment: str | None = None
+    dl: float | None = None
+    dtheta_deg: float = GridConfig.dtheta_deg
+    dphi_deg: float = GridConfig.dphi_deg
+    min_revisit_s: float = BuildConfig.min_revisit_s
+    policy: str = BuildConfig.policy
+    edge_max_angle_deg: float | None = None
+    prior_fit_frames: int = BuildConfig.prior_fit_frames
+    scale: float | None = None
+    """Metres per pose unit, for poses that are not metric (NeRF)."""
+    scene_cloud: float | None = None
+    """Voxel (metres) of a scene cloud stored with the map; None for none."""
+    vocab: str | Path | None = None
+    device: str | None = None
+    batch_size: int = 16
+    codec: str | CodecSpec | None = None
+    """e.g. `opq64`: store the embeddings as product-quantised codes (`epg.graph.codec`)."""
+    keep_fp16: bool = False
+    ray: str | None = None
+    """Encode the node frames on a Ray cluster at this address (`""` Ray's default, `auto`,
+    `local`, `ray://...`), see `epg.mapping.distributed`; Ray started here is shut down after."""
+    ray_workers: int | None = None
+    allow_download: bool = False
+    reader_options: ReaderOptions | None = None
+    """What to take from ROS bags (topics, frames)."""
+    thumbnails: int | None = None
+    """Longest side (pixels) of the JPEG thumbnail stored per node; 0 for none, None for
+    `epg.graph.views.default_thumbnails` (on up to THUMBNAILS_BY_DEFAULT_UP_TO nodes)."""
+
+    def config_fields(self) -> dict[str, Any]:
+        """The grid and BuildConfig settings, for `default_build_config`."""
+        names = ("dl", "dtheta_deg", "dphi_deg", "min_revisit_s", "policy", "edge_max_angle_deg",
+                 "prior_fit_frames")
+        return {name: getattr(self, name) for name in names}
+
+
+def build_settings(settings: BuildSettings | None = None, **overrides: Any) -> BuildSettings:
+    """`settings` (default: every default) with `overrides` (BuildSettings fields) applied."""
+    unknown = sorted(set(overrides) - {f.name for f in fields(BuildSettings)})
+    if unknown:
+        raise TypeError(f"unknown build settings: {', '.join(unknown)}")
+    return replace(settings or BuildSettings(), **overrides)
+
+
+def main(datasets: Sequence[str | Path], output: str | Path, settings: BuildSettings | None = None, *,
+         progress: bool = True, log: Callable[[str], None] | None = None,
+         info: Callable[[str], None] | None = None,
          before_save: Callable[[EmbeddingPoseGraph], None] | None = None,
-         **settings: Any) -> BuildResult:
+         **overrides: Any) -> BuildResult:
     """Build and save the map of `datasets` exactly as `epg build` does.
 
-    `settings` are BuildConfig fields or grid cell sizes (`dl`, `dtheta_deg`, `dphi_deg`; None:
-    the environment's); `environment` overrides what the datasets declare; `scene_cloud` is
-    the voxel (metres) of a scene cloud stored with the map, None for none.
-    `codec` (e.g. `opq64`): store the embeddings as product-quantised codes (`keep_fp16`:
-    beside the fp16 vectors), see `epg.graph.codec`. `ray`: encode the node frames on a Ray
-    cluster at this address (`""` Ray's default, `auto`, `local`, `ray://...`) with
-    `ray_workers` encoder actors (default one per GPU, else per CPU), see
-    `epg.mapping.distributed`; Ray started here is shut down at the end.
-    `info` receives what was decided before the work starts (formats, environment, grid,
-    encoders and why, a warning when poses are not metric and no `scale` says how to make them
-    so), `log` the progress messages of the build. `before_save` runs on the built map before
-    it is written (`epg build` stores the map's known/unknown thresholds there).
-    """
+    `settings` (`BuildSettings`; `overrides` replace single fields, e.g. `frames=slice(0, 500)`)
+    say what to build. `info` receives what was decided before the work starts (formats,
+    environment, grid, encoders and why, a warning when poses are not metric and no `scale`
+    says how to make them so), `log` the progress messages of the build. `before_save` runs on
+    the built map before it is written (`epg build` stores the map's known/unknown thresholds
+    there). The readers are closed at the end (no bag stays open)."""
+    s = build_settings(settings, **overrides)
     say = log or (lambda _m: None)
     tell = info or (lambda _m: None)
-    check_output(output, [*datasets, *([vocab] if vocab else [])], what="map", replaceable=is_map_file)
-    opened = open_datasets(datasets, format, frames, offsets, reader_options, scale)
+    check_output(output, [*datasets, *([s.vocab] if s.vocab else [])], what="map", replaceable=is_map_file)
+    opened = open_datasets(datasets, s.format, s.frames, s.offsets, s.reader_options, s.scale)
     inputs = [d.input for d in opened]
-    _, up_source = inputs_up(inputs, up)
-    _, env_source = inputs_environment(inputs, environment)
     try:
-        config: BuildConfig = default_build_config(inputs, up, environment, **settings)
-    except ValueError as exc:
-        raise EpgError(str(exc)) from None
-    spec = CodecSpec.parse(codec) if isinstance(codec, str) else codec
-    encoders, choices = create_map_encoders(semantic, localization, vocab, device, allow_download,
-                                            progress)
+        try:
+            config: BuildConfig = default_build_config(inputs, s.up, s.environment, **s.config_fields())
+        except ValueError as exc:
+            raise EpgError(str(exc)) from None
+        spec = CodecSpec.parse(s.codec) if isinstance(s.codec, str) else s.codec
+        encoders, choices = create_map_encoders(s.semantic, s.localization, s.vocab, s.device,
+                                                s.allow_download, progress)
+        up_source, env_source = describe_build(opened, config, s, encoders, choices, tell)
+        graph, report = encode_map(inputs, encoders, config, s, progress, log)
+        if s.scene_cloud is not None:
+            cloud = inputs_scene_cloud(inputs, s.scene_cloud)
+            attach_scene_cloud(graph, cloud)
+            say(f"scene cloud: {len(cloud.points)} points, {cloud.nbytes / 1e6:.2f} MB")
+        if spec is not None:
+            graph = compress_graph(graph, spec, keep_fp16=s.keep_fp16, log=say)
+        store_thumbnails(graph, inputs, s.thumbnails, say)
+        if before_save is not None:
+            before_save(graph)
+        save_map(graph, output)
+        return BuildResult(graph, report, opened, up_source, encoders, choices=choices,
+                           environment_source=env_source)
+    finally:
+        for d in opened:
+            d.input.sequence.close()
+
+
+def store_thumbnails(graph: EmbeddingPoseGraph, inputs: Sequence[SequenceInput], px: int | None,
+                     say: Callable[[str], None]) -> None:
+    """Store the nodes' thumbnails (`px`: longest side; None: `default_thumbnails`), read
+    through the build's open readers (no lookup by frame id)."""
+    size = default_thumbnails(len(graph)) if px is None else px
+    if size:
+        stored = attach_thumbnails(graph, size, image_of=partial(node_frame_image, inputs, graph))
+        say(f"thumbnails: {size} px, {stored / 1e6:.2f} MB ({stored / max(len(graph), 1) / 1e3:.1f} kB "
+            "a node)")
+
+
+def node_frame_image(inputs: Sequence[SequenceInput], graph: EmbeddingPoseGraph,
+                     node: int) -> NDArray[np.uint8]:
+    """Node `node`'s frame, from the reader that built it."""
+    sequence = inputs[int(graph.sequence[node])].sequence
+    return sequence.frame(int(graph.frame_index[node])).image()
+
+
+def describe_build(opened: Sequence[OpenedDataset], config: BuildConfig, s: BuildSettings,
+                   encoders: dict[str, Encoder], choices: Sequence[EncoderChoice],
+                   tell: Callable[[str], None]) -> tuple[str, str]:
+    """Tell what the build decided before it works (datasets, units, environment, grid,
+    encoders and why); returns where the up vector and the environment came from."""
+    inputs = [d.input for d in opened]
+    _, up_source = inputs_up(inputs, s.up)
+    _, env_source = inputs_environment(inputs, s.environment)
     for d in opened:
         seq = d.input.sequence
         skipped = f", {len(seq.skipped)} unusable poses skipped" if seq.skipped else ""
         tell(f"dataset {d.path}: format {d.format} ({'detected' if d.detected else 'given'}), "
              f"{seq.num_frames} frames{skipped}, {seq.environment}")
+        intr = seq.intrinsics
+        tell(f"  camera: fx {intr.fx:.2f} fy {intr.fy:.2f} cx {intr.cx:.2f} cy {intr.cy:.2f} "
+             f"{intr.width}x{intr.height} from {seq.camera_origin}; distortion: "
+             f"{seq.camera_distortion}")
         for note in seq.notes:
             tell(f"  {note}")
     grid, env = config.grid, preset(config.environment)
@@ -166,7 +270,7 @@ def main(datasets: Sequence[str | Path], output: str | Path, semantic: str | Non
                  f"yet the {grid.dl} m cell applies to them as if they were; pass --scale "
                  "METRES_PER_UNIT (e.g. a known distance in metres / the same distance in the poses)")
     tell(f"environment: {env.name} ({env_source}): dl {grid.dl} m"
-         f"{' (given)' if settings.get('dl') is not None else ''}, "
+         f"{' (given)' if s.dl is not None else ''}, "
          f"bundle vote sigma {env.sigma_for_cell(grid.dl)} m")
     tell(f"grid: dl {grid.dl} m, dtheta {grid.dtheta_deg} deg, dphi {grid.dphi_deg} deg, "
          f"up {tuple(round(v, 4) for v in grid.up)} ({up_source})")
@@ -176,26 +280,22 @@ def main(datasets: Sequence[str | Path], output: str | Path, semantic: str | Non
         tell(f"{modality} encoder: " + (f"{enc.name} ({reasons[modality]}; weights: "
                                         f"{enc.weights_source()})" if enc else
                                         f"none ({reasons.get(modality, 'named')})"))
+    return up_source, env_source
+
+
+def encode_map(inputs: Sequence[SequenceInput], encoders: dict[str, Encoder], config: BuildConfig,
+               s: BuildSettings, progress: bool, log: Callable[[str], None] | None
+               ) -> tuple[EmbeddingPoseGraph, BuildReport]:
+    """Sample and encode the map here, or with the encoding stage on Ray (`s.ray`)."""
     stage, started_ray = None, False
-    if ray is not None:
+    if s.ray is not None:
         from epg.mapping import distributed
 
-        started_ray = distributed.connect(ray or None)
-        stage = distributed.ray_encode_stage(ray_workers, device)
+        started_ray = distributed.connect(s.ray or None)
+        stage = distributed.ray_encode_stage(s.ray_workers, s.device)
     try:
-        graph, report = build_map(inputs, encoders, config, batch_size=batch_size, progress=progress,
-                                  log=log, encode_stage=stage)
+        return build_map(inputs, encoders, config, batch_size=s.batch_size, progress=progress,
+                         log=log, encode_stage=stage)
     finally:
         if started_ray:
             distributed.shutdown()
-    if scene_cloud is not None:
-        cloud = inputs_scene_cloud(inputs, scene_cloud)
-        attach_scene_cloud(graph, cloud)
-        say(f"scene cloud: {len(cloud.points)} points, {cloud.nbytes / 1e6:.2f} MB")
-    if spec is not None:
-        graph = compress_graph(graph, spec, keep_fp16=keep_fp16, log=say)
-    if before_save is not None:
-        before_save(graph)
-    save_map(graph, output)
-    return BuildResult(graph, report, opened, up_source, encoders, choices=choices,
-                       environment_source=env_source)

@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from tqdm import tqdm
 
+from epg import checks
 from epg.data.frame import PosedSequence
 from epg.data.fusion import scene_cloud_for
 from epg.encoders.base import Encoder, EncoderTimer
@@ -35,7 +36,6 @@ from epg.geometry.points import SceneCloud, merge_clouds
 from epg.geometry.poses import normalize_vector, translation
 from epg.graph.assemble import assemble_graph
 from epg.graph.epg import HELD_OUT_BUNDLE, EmbeddingPoseGraph
-from epg.io import checks
 from epg.mapping.heldout import held_out_arrays, pick_held_out
 from epg.mapping.sampler import POLICIES, POSE_CHUNK, CellSampler, Policy, SamplerStats, final_selection
 from epg.presets import Environment, resolve_environment
@@ -303,6 +303,33 @@ def empty_build_reason(inputs: Sequence[SequenceInput]) -> str:
     return "the map would have no nodes: " + ("; ".join(parts) or "no frame was selected")
 
 
+def sequence_span(item: SequenceInput) -> dict[str, list[Any]]:
+    """The frames a map used of a sequence: `frames` [start, stop) resolved against the
+    sequence (a bag's too), `time_span_s` [first, last] timestamp of its usable frames."""
+    start, stop, _ = (item.frames or slice(None)).indices(item.sequence.num_frames)
+    times = item.sequence.pose_table().select(item.frames).timestamps
+    span = [float(times.min()), float(times.max())] if len(times) else [None, None]
+    return {"frames": [start, stop], "time_span_s": span}
+
+
+def fit_priors(inputs: Sequence[SequenceInput], plan: NodePlan, encoders: Mapping[str, Encoder],
+               config: BuildConfig, batch_size: int, report: BuildReport,
+               say: Callable[[str], None]) -> int:
+    """Fit the vocabulary of every encoder that needs one and has none, on node frames evenly
+    spaced over the plan; returns how many frames the largest fit used."""
+    n, prior_frames = plan.poses.shape[0], 0
+    for modality, encoder in encoders.items():
+        if encoder.needs_prior_fit and not encoder.is_fitted and n:
+            rows = np.unique(np.linspace(0, n - 1, min(n, config.prior_fit_frames)).astype(np.int64))
+            say(f"fitting the {encoder.name} vocabulary on {len(rows)} node frames")
+            images = [im for batch in _decode_batches(inputs, plan, rows, batch_size) for im in batch]
+            t0 = time.perf_counter()
+            encoder.fit_prior(images)
+            report.fit_s[modality] = time.perf_counter() - t0
+            prior_frames = max(prior_frames, len(rows))
+    return prior_frames
+
+
 def build_map(inputs: Sequence[SequenceInput], encoders: Mapping[str, Encoder] | None = None,
               config: BuildConfig | None = None, batch_size: int = 16, progress: bool = True,
               log: Callable[[str], None] | None = None, encode_stage: EncodeStage | None = None,
@@ -335,17 +362,7 @@ def build_map(inputs: Sequence[SequenceInput], encoders: Mapping[str, Encoder] |
     say = log or (lambda _msg: None)
     say(f"{plan.stats.frames} frames, {plan.stats.visits} cell visits -> {n} nodes to encode")
 
-    prior_frames = 0
-    for modality, encoder in encoders.items():
-        if encoder.needs_prior_fit and not encoder.is_fitted and n:
-            rows = np.unique(np.linspace(0, n - 1, min(n, config.prior_fit_frames)).astype(np.int64))
-            say(f"fitting the {encoder.name} vocabulary on {len(rows)} node frames")
-            images = [im for batch in _decode_batches(inputs, plan, rows, batch_size) for im in batch]
-            t0 = time.perf_counter()
-            encoder.fit_prior(images)
-            report.fit_s[modality] = time.perf_counter() - t0
-            prior_frames = max(prior_frames, len(rows))
-
+    prior_frames = fit_priors(inputs, plan, encoders, config, batch_size, report, say)
     features: dict[str, list[NDArray[np.float32]]] = {m: [] for m in encoders}
     if encoders and n:
         stage = encode_stage or encode_locally
@@ -361,28 +378,36 @@ def build_map(inputs: Sequence[SequenceInput], encoders: Mapping[str, Encoder] |
         report.encode_s.setdefault(modality, 0.0)
 
     extras = held_out_extras(inputs, plan, encoders, batch_size)
+    counts = {"frames_encoded": int(n if encoders else 0), "prior_fit_frames": int(prior_frames)}
+    graph = assemble_build(inputs, plan, config, encoders, embeddings, extras, counts)
+    report.total_s = time.perf_counter() - start
+    return graph, report
+
+
+def assemble_build(inputs: Sequence[SequenceInput], plan: NodePlan, config: BuildConfig,
+                   encoders: Mapping[str, Encoder], embeddings: Mapping[str, NDArray[Any]],
+                   extras: Mapping[str, NDArray[Any]], counts: Mapping[str, int]) -> EmbeddingPoseGraph:
+    """The map of a node plan whose frames are encoded (`embeddings`, in plan order): its
+    sequences' descriptions, statistics (`counts`: frames encoded and fitted on) and graph.
+    `build_map` and `epg.mapping.correct` (a rebuild on corrected poses) end here."""
     frames_seen = int(sum(item.sequence.num_frames if item.frames is None else
                           len(range(item.sequence.num_frames)[item.frames]) for item in inputs))
     stats = asdict(plan.stats) | {
         "frames_seen": frames_seen,
         "frames_with_pose": int(sum(plan.frames_per_sequence)),
-        "frames_encoded": int(n if encoders else 0),
-        "prior_fit_frames": int(prior_frames),
+        **counts,
         "frames_encoded_held_out": len(extras.get(HELD_OUT_BUNDLE, ())),
     }
     sequences = []
     for item, used in zip(inputs, plan.frames_per_sequence):
         desc = item.sequence.describe()
-        frames = item.frames or slice(None)
         sequences.append(desc | {"name": item.name or item.sequence.root.name or desc.get("format", ""),
                                  "offset": [float(v) for v in item.offset],
-                                 "frames": [frames.start, frames.stop], "frames_used": used})
+                                 **sequence_span(item), "frames_used": used})
     paths = [inputs[int(s)].sequence.frame(int(i)).frame_id
              for s, i in zip(plan.sequence, plan.frame_index)]
-    graph = assemble_graph(
+    return assemble_graph(
         config.grid, plan.poses, plan.timestamps, plan.frame_index, plan.sequence, plan.arc_length,
         paths, embeddings, {m: e.describe() for m, e in encoders.items()},
         {m: e.state_dict() for m, e in encoders.items()}, sequences,
         {"config": config.to_dict(), "stats": stats}, config.edge_angle_deg, extras)
-    report.total_s = time.perf_counter() - start
-    return graph, report

@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
+from epg import checks
 from epg.errors import ConfigError, MapFileError
+from epg.geometry.camera import transform_points
 from epg.geometry.grid import Grid
 from epg.geometry.points import SceneCloud, merge_clouds
-from epg.geometry.poses import translation
+from epg.geometry.poses import pose_problems, similarity_scale, transform_poses, translation
 from epg.graph.assemble import assemble_graph
 from epg.graph.epg import (
     EDGE_TRAVERSAL,
@@ -22,8 +24,7 @@ from epg.graph.epg import (
     EmbeddingPoseGraph,
 )
 from epg.graph.scene import graph_scene_cloud, scene_cloud_extras
-from epg.io import checks
-from epg.mapping.sampler import POLICIES, Policy
+from epg.mapping.sampler import POLICIES, Policy, one_per_cell
 
 
 def check_compatible(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph) -> None:
@@ -34,20 +35,29 @@ def check_compatible(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph) -> None:
         raise MapFileError(f"maps carry different embeddings ({sorted(a.encoders)} vs "
                            f"{sorted(b.encoders)})")
     for modality in a.encoders:
-        da, db = a.encoders[modality], b.encoders[modality]
-        if (da["name"], da.get("config")) != (db["name"], db.get("config")):
-            raise MapFileError(f"{modality} encoders differ ({da['name']} {da.get('config')} vs "
-                               f"{db['name']} {db.get('config')}); build both maps with the same "
-                               "encoder settings")
-        sa, sb = a.encoder_state.get(modality, {}), b.encoder_state.get(modality, {})
-        differ = fitted_state_differences(sa, sb, int(da["dim"]), int(db["dim"]))
-        if differ:
-            raise MapFileError(
-                f"{modality} encoder '{da['name']}' was fitted separately for each map ("
-                + "; ".join(differ) + "), so their embeddings are not comparable. Fit one "
-                "vocabulary and PCA for all of them once (epg fit-vocab DATASET... -o "
-                "vocab.safetensors) and build every map to be merged with --vocab "
-                "vocab.safetensors, or build them as one multi-dataset map")
+        check_comparable(a, b, modality)
+
+
+def check_comparable(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph, modality: str) -> None:
+    """Raise MapFileError unless both maps' `modality` embeddings come from one encoder with
+    one fitted state (so a vector of one can be searched in the other)."""
+    if modality not in a.encoders or modality not in b.encoders:
+        raise MapFileError(f"both maps need {modality} embeddings ({sorted(a.encoders)} vs "
+                           f"{sorted(b.encoders)})")
+    da, db = a.encoders[modality], b.encoders[modality]
+    if (da["name"], da.get("config")) != (db["name"], db.get("config")):
+        raise MapFileError(f"{modality} encoders differ ({da['name']} {da.get('config')} vs "
+                           f"{db['name']} {db.get('config')}); build both maps with the same "
+                           "encoder settings")
+    sa, sb = a.encoder_state.get(modality, {}), b.encoder_state.get(modality, {})
+    differ = fitted_state_differences(sa, sb, int(da["dim"]), int(db["dim"]))
+    if differ:
+        raise MapFileError(
+            f"{modality} encoder '{da['name']}' was fitted separately for each map ("
+            + "; ".join(differ) + "), so their embeddings are not comparable. Fit one "
+            "vocabulary and PCA for all of them once (epg fit-vocab DATASET... -o "
+            "vocab.safetensors) and build every map to be merged with --vocab "
+            "vocab.safetensors, or build them as one multi-dataset map")
 
 
 def fitted_state_differences(a: dict[str, Any], b: dict[str, Any], dim_a: int, dim_b: int) -> list[str]:
@@ -99,21 +109,68 @@ def arc_lengths(graph: EmbeddingPoseGraph) -> NDArray[np.float64]:
     return arc
 
 
+def session_transform(offset: Sequence[float] = (0.0, 0.0, 0.0), transform: ArrayLike | None = None
+                      ) -> NDArray[np.float64]:
+    """The 4x4 transform (a similarity `[s R, t]`) that moves a map: `transform` (default the
+    identity) followed by the translation `offset`."""
+    moved = translation(checks.finite_vector("offset", offset, 3))
+    if transform is None:
+        return moved
+    T = np.asarray(transform, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all() or not np.allclose(T[3], (0, 0, 0, 1)) \
+            or similarity_scale(T) <= 0 or pose_problems(transform_poses(T, np.eye(4)))[0] is not None:
+        raise ConfigError("a map transform must be a finite 4x4 similarity [s R, t; 0 0 0 1] with s > 0")
+    return moved @ T
+
+
+def moved_cloud(cloud: SceneCloud, transform: NDArray[np.float64]) -> SceneCloud:
+    """`cloud` moved by `transform` (its voxel scaled with it)."""
+    s = similarity_scale(transform)
+    return SceneCloud(points=transform_points(cloud.points, transform).astype(np.float32),
+                      voxel=None if cloud.voxel is None else cloud.voxel * s, source=cloud.source)
+
+
+def move_map(graph: EmbeddingPoseGraph, transform: ArrayLike) -> EmbeddingPoseGraph:
+    """The same map in another world frame: nodes, held-out frames and scene cloud moved by
+    `transform` (4x4 similarity), cells and edges recomputed on its grid (what a session
+    recorded in another odometry frame looks like; `epg align` finds the inverse)."""
+    T = session_transform(transform=transform)
+    s = similarity_scale(T)
+    extras = dict(graph.extras)
+    cloud = graph_scene_cloud(graph)
+    if cloud is not None:
+        extras.update(scene_cloud_extras(moved_cloud(cloud, T)))
+    if HELD_OUT_POSE in extras:
+        extras[HELD_OUT_POSE] = transform_poses(T, extras[HELD_OUT_POSE])
+    edge_angle = float(graph.build.get("config", {}).get(
+        "edge_max_angle_deg", 2 * max(graph.grid.dtheta_deg, graph.grid.dphi_deg)))
+    return assemble_graph(
+        graph.grid, transform_poses(T, graph.poses), graph.timestamps, graph.frame_index, graph.sequence,
+        arc_lengths(graph) * s, list(graph.frame_paths),
+        {m: graph.embedding(m) for m in graph.modalities}, graph.encoders, graph.encoder_state,
+        [seq | {"transform": (T @ translation(seq.get("offset", [0, 0, 0]))).tolist()}
+         for seq in graph.sequences], graph.uncalibrated_build(), edge_angle, extras)
+
+
 def merge_maps(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph,
                offset_b: tuple[float, float, float] = (0.0, 0.0, 0.0),
-               policy: Policy = "latest") -> EmbeddingPoseGraph:
-    """One map of `a` and `b` (moved by `offset_b`). Where both hold the same cell, `latest`
-    keeps b's node (b is the newer map) and `keep-best` the better-centred one.
+               policy: Policy = "latest", transform_b: ArrayLike | None = None,
+               alignment: dict[str, Any] | None = None) -> EmbeddingPoseGraph:
+    """One map of `a` and `b` (moved by `transform_b`, a 4x4 similarity such as `epg align`
+    finds, then by `offset_b`). Where both hold the same cell, `latest` keeps b's node (b is
+    the newer map) and `keep-best` the better-centred one. The merged map records the
+    transform applied to b (`build.merged.transform_b`) and `alignment`, the report of the
+    alignment that found it.
 
     Embeddings are merged as fp16: a modality a map stores only as product-quantised codes is
     decoded (its codec was trained on that map alone), so compress the merged map again
     (`epg compress`) to get codes trained on both."""
     if policy not in POLICIES:
         raise ConfigError(f"unknown policy '{policy}'")
-    offset_b = checks.finite_vector("offset", offset_b, 3)  # type: ignore[assignment]
+    T_b = session_transform(offset_b, transform_b)
     check_compatible(a, b)
     grid = Grid(a.grid)
-    poses_b = translation(offset_b) @ b.poses
+    poses_b = transform_poses(T_b, b.poses)
     keys_b = grid.pose_keys(poses_b).astype(np.int32) if len(b) else b.keys
     scores_b = grid.centering_scores(poses_b[:, :3, 3], poses_b[:, :3, 2], keys_b).astype(
         np.float32) if len(b) else b.scores
@@ -121,18 +178,15 @@ def merge_maps(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph,
     keys = np.concatenate([a.keys, keys_b])
     scores = np.concatenate([a.scores, scores_b])
     from_b = np.concatenate([np.zeros(len(a), bool), np.ones(len(b), bool)])
-    rank = scores if policy == "keep-best" else from_b.astype(np.float32)
-    order = np.lexsort((-rank, *keys.T[::-1]))
-    sorted_keys = keys[order]
-    first = np.ones(len(order), bool)
-    first[1:] = np.any(sorted_keys[1:] != sorted_keys[:-1], axis=1)
-    keep = np.sort(order[first])
+    keep = one_per_cell(keys, scores if policy == "keep-best" else from_b.astype(np.float32))
 
     def both(x: Any, y: Any) -> Any:
         return np.concatenate([np.asarray(x), np.asarray(y)])[keep]
 
     seq_b = (np.asarray(b.sequence, np.int64) + len(a.sequences)).astype(np.int16)
-    sequences_b = [s | {"offset": list(np.add(s.get("offset", [0, 0, 0]), offset_b))}
+    rigid_offset = np.allclose(T_b[:3, :3], np.eye(3))
+    sequences_b = [s | {"offset": list(np.add(s.get("offset", [0, 0, 0]), T_b[:3, 3]))} if rigid_offset
+                   else s | {"transform": (T_b @ translation(s.get("offset", [0, 0, 0]))).tolist()}
                    for s in b.sequences]
     poses = both(a.poses, poses_b)
     edge_angle = float(a.build.get("config", {}).get("edge_max_angle_deg",
@@ -141,20 +195,21 @@ def merge_maps(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph,
     stats_a, stats_b = a.build.get("stats", {}), b.build.get("stats", {})
     stats = {k: stats_a.get(k, 0) + stats_b.get(k, 0) for k in set(stats_a) | set(stats_b)
              if isinstance(stats_a.get(k, 0), int | float)}
-    extras, dropped = merged_extras(a, b, offset_b)
+    extras, dropped = merged_extras(a, b, T_b)
+    merged = {"policy": policy, "nodes_a": len(a), "nodes_b": len(b),
+              "offset_b": [float(v) for v in offset_b], "transform_b": T_b.tolist(),
+              "dropped_extras": dropped} | ({"alignment": alignment} if alignment else {})
     return assemble_graph(
         a.grid, poses, both(a.timestamps, b.timestamps), both(a.frame_index, b.frame_index),
-        both(a.sequence, seq_b), both(arc_lengths(a), arc_lengths(b)),
+        both(a.sequence, seq_b), both(arc_lengths(a), arc_lengths(b) * similarity_scale(T_b)),
         [paths[i] for i in keep.tolist()], {m: both(a.embedding(m), b.embedding(m)) for m in a.modalities},
         a.encoders, a.encoder_state, [*a.sequences, *sequences_b],
-        {"config": a.build.get("config", {}), "stats": stats,
-         "merged": {"policy": policy, "nodes_a": len(a), "nodes_b": len(b),
-                    "offset_b": [float(v) for v in offset_b], "dropped_extras": dropped}},
+        {"config": a.build.get("config", {}), "stats": stats, "merged": merged},
         edge_angle, extras)
 
 
 def merged_held_out(a: Mapping[str, NDArray[Any]], b: Mapping[str, NDArray[Any]],
-                    offset_b: tuple[float, float, float]) -> dict[str, NDArray[Any]]:
+                    transform_b: NDArray[np.float64]) -> dict[str, NDArray[Any]]:
     """Both maps' held-out frames (`epg.mapping.heldout`), or {} unless both have them alike."""
     names = (HELD_OUT_EMBEDDING, HELD_OUT_POSE, HELD_OUT_BUNDLE)
     if not all(n in a and n in b for n in names) or \
@@ -163,17 +218,17 @@ def merged_held_out(a: Mapping[str, NDArray[Any]], b: Mapping[str, NDArray[Any]]
     first_run = int(a[HELD_OUT_BUNDLE].max(initial=-1)) + 1
     return {
         HELD_OUT_EMBEDDING: np.concatenate([a[HELD_OUT_EMBEDDING], b[HELD_OUT_EMBEDDING]]),
-        HELD_OUT_POSE: np.concatenate([a[HELD_OUT_POSE], translation(offset_b) @ b[HELD_OUT_POSE]]),
+        HELD_OUT_POSE: np.concatenate([a[HELD_OUT_POSE], transform_poses(transform_b, b[HELD_OUT_POSE])]),
         HELD_OUT_BUNDLE: np.concatenate([a[HELD_OUT_BUNDLE],
                                          b[HELD_OUT_BUNDLE] + first_run]).astype(np.int32),
     }
 
 
-def merged_extras(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph, offset_b: tuple[float, float, float]
+def merged_extras(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph, transform_b: NDArray[np.float64]
                   ) -> tuple[dict[str, NDArray[Any]], list[str]]:
     """The extras of the merged map and the names of those that could not be kept.
 
-    Scene clouds are joined (b's moved by its offset, re-averaged on the finer voxel) so ICP
+    Scene clouds are joined (b's moved by its transform, re-averaged on the finer voxel) so ICP
     and visible-point grouping keep working; stored search indexes describe the old node sets
     and are dropped (rebuild them with `epg index`); held-out frames are joined (b's moved and
     its runs numbered after a's) so the merged map calibrates its verdict on both; other extras
@@ -182,11 +237,10 @@ def merged_extras(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph, offset_b: tuple[
     ca, cb = graph_scene_cloud(a), graph_scene_cloud(b)
     extras: dict[str, NDArray[Any]] = {}
     if ca is not None and cb is not None:
-        moved = SceneCloud(points=(cb.points + np.asarray(offset_b, np.float32)).astype(np.float32),
-                           voxel=cb.voxel, source=cb.source)
-        voxels = [v for v in (ca.voxel, cb.voxel) if v is not None]
+        moved = moved_cloud(cb, transform_b)
+        voxels = [v for v in (ca.voxel, moved.voxel) if v is not None]
         extras.update(scene_cloud_extras(merge_clouds([ca, moved], min(voxels) if voxels else None)))
-    extras.update(merged_held_out(a.extras, b.extras, offset_b))
+    extras.update(merged_held_out(a.extras, b.extras, transform_b))
     dropped = []
     for name in sorted(set(a.extras) | set(b.extras)):
         if name in extras:

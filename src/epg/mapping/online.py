@@ -9,13 +9,22 @@ except that replaced frames were encoded too (`frames_encoded` counts them).
 
 Encoders with a vocabulary must have it already (`load_vocabulary`, e.g. from
 `epg fit-vocab`): a live build cannot look at frames it has not seen yet.
+
+With `final=True` every encoder must be fitted whole (vocabulary and PCA), each node gets its
+final embedding when it is encoded (`Encoder.encode`, which for a fitted encoder equals what
+`fit_map` gives offline) and `snapshot()` is the map of the nodes encoded so far; that is what
+a live map (`epg.tasks.live`) serves. With `encode_inline=False` nothing is encoded in `add`:
+the caller takes the queue with `pop_pending()` and hands the embeddings back with `store()`
+(encoding in a background thread). `resume(graph, ...)` continues a map with a new sequence,
+as a multi-sequence offline build would (each sequence starts after the previous one's
+`min_revisit_s`, so every earlier cell may be rewritten).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from dataclasses import asdict
-from typing import Any
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -27,88 +36,172 @@ from epg.geometry.grid import Grid
 from epg.graph.assemble import assemble_graph
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.mapping.builder import BuildConfig
+from epg.mapping.merge import arc_lengths
 from epg.mapping.sampler import CellSampler, Key, Write
 
 
+@dataclass
+class OnlineNode:
+    """A node of a live build: its frame, sequence, arc length and embeddings."""
+
+    frame: Frame
+    sequence: int
+    arc: float
+    embeddings: dict[str, NDArray[np.float32]]
+
+
+class Pending(NamedTuple):
+    """A queued write with its frame and arc length, taken off the queue for encoding."""
+
+    write: Write
+    frame: Frame
+    arc: float
+
+
 class OnlineBuilder:
-    """Incremental EPG construction for one live sequence."""
+    """Incremental EPG construction for one live sequence (more after `resume`)."""
 
     def __init__(self, encoders: Mapping[str, Encoder], config: BuildConfig | None = None,
-                 batch_size: int = 8, sequence: dict[str, Any] | None = None) -> None:
+                 batch_size: int = 8, sequence: dict[str, Any] | None = None, final: bool = False,
+                 encode_inline: bool = True) -> None:
         config = config or BuildConfig()
         for modality, encoder in encoders.items():
             if encoder.needs_prior_fit and not encoder.is_fitted:
                 raise EncoderError(f"encoder '{encoder.name}' needs its vocabulary before a live build "
                                    "(load one fitted with 'epg fit-vocab')")
+            if final and not encoder.is_fitted:
+                raise EncoderError(f"encoder '{encoder.name}' needs its fitted state (vocabulary and PCA) "
+                                   "before a live map: fit them with 'epg fit-vocab'")
             if encoder.modality != modality:
                 raise ValueError(f"encoder '{encoder.name}' is not a {modality} encoder")
         self.encoders = dict(encoders)
         self.config = config
         self.batch_size = batch_size
+        self.final = final
+        self.encode_inline = encode_inline
         self.sequence = sequence or {"name": "live", "format": "live", "root": "", "offset": [0, 0, 0]}
+        self.sequences: list[dict[str, Any]] = [dict(self.sequence)]
+        self.session = 0
+        """Index of the sequence new frames belong to."""
         self.grid = Grid(config.grid)
         self.sampler = CellSampler(self.grid, config.min_revisit_s, config.policy)
         self.frames: dict[int, Frame] = {}
         """Frames that may still become nodes: the open visit's best and queued writes."""
         self.arc: dict[int, float] = {}
-        self.nodes: dict[Key, tuple[Frame, dict[str, NDArray[np.float32]]]] = {}
+        self.nodes: dict[Key, OnlineNode] = {}
         self.pending: list[Write] = []
         self.frames_encoded = 0
         self._last_position: NDArray[np.float64] | None = None
         self._distance = 0.0
 
-    def add(self, frame: Frame) -> None:
-        """The next frame in time order (its image is only read if it gets encoded)."""
+    @classmethod
+    def resume(cls, graph: EmbeddingPoseGraph, encoders: Mapping[str, Encoder], config: BuildConfig,
+               sequence: dict[str, Any], **options: Any) -> OnlineBuilder:
+        """A builder holding `graph`'s nodes (final embeddings) whose new frames form a new
+        sequence `sequence`; every cell of `graph` may be rewritten at once."""
+        builder = cls(encoders, config, sequence=sequence, final=True, **options)
+        builder.sequences = [dict(s) for s in graph.sequences] + [dict(sequence)]
+        builder.session = len(graph.sequences)
+        arcs = arc_lengths(graph)
+        stored = {m: np.asarray(graph.embedding(m), np.float32) for m in encoders}
+        for n in range(len(graph)):
+            a, b, c, d, e = (int(v) for v in graph.keys[n])
+            key: Key = (a, b, c, d, e)
+            frame = Frame(int(graph.frame_index[n]), graph.frame_paths[n], float(graph.timestamps[n]),
+                          np.asarray(graph.poses[n]), graph.intrinsics(n), graph.image_path(n))
+            builder.nodes[key] = OnlineNode(frame, int(graph.sequence[n]), float(arcs[n]),
+                                            {m: e[n] for m, e in stored.items()})
+            builder.sampler.cells[key] = (frame.index, float(graph.scores[n]), -np.inf)
+        return builder
+
+    def add(self, frame: Frame) -> list[Write]:
+        """The next frame in time order (its image is only read if it gets encoded); returns
+        the writes of the visit it ended, if any."""
         p = frame.pose[:3, 3]
         if self._last_position is not None:
             self._distance += float(np.linalg.norm(p - self._last_position))
         self._last_position = p
+        if self.sequences[self.session].get("intrinsics") is None:
+            self.sequences[self.session]["intrinsics"] = frame.intrinsics.to_dict()
         self.frames[frame.index] = frame
         self.arc[frame.index] = self._distance
-        self._take(self.sampler.push(frame.pose[None], [frame.timestamp], [frame.index]))
+        writes = self.sampler.push(frame.pose[None], [frame.timestamp], [frame.index])
+        self._take(writes)
+        self._forget()
+        return writes
+
+    def _forget(self) -> None:
         keep = {w.frame for w in self.pending} | {self.sampler.open_best_frame}
         for index in [i for i in self.frames if i not in keep]:
             del self.frames[index]
+            self.arc.pop(index, None)
 
     def _take(self, writes: list[Write]) -> None:
         self.pending += writes
-        if len(self.pending) >= self.batch_size:
+        if self.encode_inline and len(self.pending) >= self.batch_size:
             self._encode_pending()
 
-    def _encode_pending(self) -> None:
-        if not self.pending:
-            return
-        frames = [self.frames[w.frame] for w in self.pending]
+    def pop_pending(self, limit: int | None = None) -> list[Pending]:
+        """Up to `limit` queued writes with their frames, oldest first, off the queue."""
+        taken = self.pending[:limit] if limit else list(self.pending)
+        self.pending = self.pending[len(taken):]
+        return [Pending(w, self.frames[w.frame], self.arc[w.frame]) for w in taken]
+
+    def encode(self, frames: list[Frame]) -> dict[str, NDArray[np.float32]]:
+        """Embeddings of `frames` per modality (final ones with `final`, else raw features)."""
         images = [f.image() for f in frames] if self.encoders else []
-        raw = {m: np.asarray(e.map_features(images), np.float32) for m, e in self.encoders.items()}
-        for n, (write, frame) in enumerate(zip(self.pending, frames)):
-            self.nodes[write.key] = (frame, {m: r[n] for m, r in raw.items()})
-        self.frames_encoded += len(frames) if self.encoders else 0
-        self.pending = []
+        run: Callable[[Encoder], Any] = ((lambda e: e.encode(images)) if self.final
+                                         else (lambda e: e.map_features(images)))
+        return {m: np.asarray(run(e), np.float32) for m, e in self.encoders.items()}
+
+    def store(self, items: list[Pending], embeddings: Mapping[str, NDArray[np.float32]]) -> None:
+        """Make the popped writes `items` nodes with their `embeddings` (rows in item order)."""
+        for n, item in enumerate(items):
+            self.nodes[item.write.key] = OnlineNode(item.frame, self.session, item.arc,
+                                                    {m: r[n] for m, r in embeddings.items()})
+        self.frames_encoded += len(items) if self.encoders else 0
+        self._forget()
+
+    def _encode_pending(self) -> None:
+        items = self.pop_pending()
+        if items:
+            self.store(items, self.encode([p.frame for p in items]))
+
+    def close_visit(self) -> list[Write]:
+        """Flush the visit in progress (its write joins the queue)."""
+        writes = self.sampler.close()
+        self._take(writes)
+        return writes
 
     def finish(self) -> EmbeddingPoseGraph:
         """Flush the last visit, encode what is queued and return the map."""
-        self._take(self.sampler.close())
+        self.close_visit()
         self._encode_pending()
-        order = sorted(self.nodes, key=lambda k: self.nodes[k][0].index)
-        frames = [self.nodes[k][0] for k in order]
+        return self._graph(fit=not self.final)
+
+    def snapshot(self) -> EmbeddingPoseGraph:
+        """The map of the nodes encoded so far (final embeddings: `final=True` only)."""
+        if not self.final:
+            raise EncoderError("a snapshot needs final embeddings (OnlineBuilder(final=True))")
+        return self._graph(fit=False)
+
+    def _graph(self, fit: bool) -> EmbeddingPoseGraph:
+        order = sorted(self.nodes, key=lambda k: (self.nodes[k].sequence, self.nodes[k].frame.index))
+        nodes = [self.nodes[k] for k in order]
+        frames = [n.frame for n in nodes]
         poses = np.stack([f.pose for f in frames]) if frames else np.zeros((0, 4, 4))
         embeddings = {}
         for modality, encoder in self.encoders.items():
-            final = (encoder.fit_map(np.stack([self.nodes[k][1][modality] for k in order])) if order
-                     else np.zeros((0, encoder.dim), np.float32))
-            embeddings[modality] = np.asarray(final, dtype=np.float16)
-        times = np.array([f.timestamp for f in frames], dtype=np.float64)
-        sequence = np.zeros(len(frames), np.int16)
-        arc = np.array([self.arc[f.index] for f in frames])
+            rows = (np.stack([n.embeddings[modality] for n in nodes]) if nodes
+                    else np.zeros((0, encoder.dim), np.float32))
+            embeddings[modality] = np.asarray(encoder.fit_map(rows) if fit and nodes else rows, np.float16)
         stats = asdict(self.sampler.stats) | {"frames_seen": self.sampler.stats.frames,
                                               "frames_with_pose": self.sampler.stats.frames,
                                               "frames_encoded": self.frames_encoded, "prior_fit_frames": 0}
-        intrinsics = frames[0].intrinsics.to_dict() if frames else None
         return assemble_graph(
-            self.config.grid, poses, times, np.array([f.index for f in frames], np.int32), sequence,
-            arc, [f.frame_id for f in frames], embeddings,
+            self.config.grid, poses, np.array([f.timestamp for f in frames], np.float64),
+            np.array([f.index for f in frames], np.int32), np.array([n.sequence for n in nodes], np.int16),
+            np.array([n.arc for n in nodes]), [f.frame_id for f in frames], embeddings,
             {m: e.describe() for m, e in self.encoders.items()},
-            {m: e.state_dict() for m, e in self.encoders.items()},
-            [self.sequence | {"intrinsics": intrinsics}],
+            {m: e.state_dict() for m, e in self.encoders.items()}, [dict(s) for s in self.sequences],
             {"config": self.config.to_dict(), "stats": stats, "online": True}, self.config.edge_angle_deg)

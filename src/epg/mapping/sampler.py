@@ -14,7 +14,7 @@ so the sampler runs at millions of poses per second.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -127,6 +127,21 @@ class CellSampler:
         """Frame number of the best-centred frame of the visit in progress, if any."""
         return None if self._open is None else self._open[1]
 
+    @property
+    def open_key(self) -> Key | None:
+        """Cell of the visit in progress, if any."""
+        return None if self._open is None else self._open[0]
+
+    @property
+    def open_best_score(self) -> float:
+        """Centering score of the open visit's best frame (-inf without one)."""
+        return -np.inf if self._open is None else self._open[2]
+
+    @property
+    def last_time(self) -> float:
+        """Timestamp of the last frame pushed (-inf before any)."""
+        return self._last_time
+
     def close(self) -> list[Write]:
         """End the stream: flush the visit in progress."""
         writes: list[Write] = []
@@ -174,3 +189,15 @@ def final_selection(writes: list[Write]) -> dict[Key, Write]:
     for w in writes:
         table[w.key] = w
     return table
+
+
+def one_per_cell(keys: NDArray[Any], rank: NDArray[Any]) -> NDArray[np.int64]:
+    """Indices (sorted) of the one entry kept per cell: the highest `rank` of each key
+    (the sampler's rule applied afterwards: rank by time for `latest`, by centering score for
+    `keep-best`); ties keep the first."""
+    keys = np.asarray(keys)
+    order = np.lexsort((-np.asarray(rank), *keys.T[::-1]))
+    sorted_keys = keys[order]
+    first = np.ones(len(order), bool)
+    first[1:] = np.any(sorted_keys[1:] != sorted_keys[:-1], axis=1)
+    return np.sort(order[first])

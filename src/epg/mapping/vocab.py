@@ -6,15 +6,16 @@ keeps at most nodes - 1 dimensions, so two maps would not even agree on the size
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
 
+from epg import checks
 from epg.data.detect import detect_format, open_sequence
 from epg.data.options import ReaderOptions
 from epg.encoders.base import Encoder, create_encoder
 from epg.errors import EpgError
-from epg.io import checks
 from epg.io.atomic import check_output
 from epg.mapping.builder import image_batches
 
@@ -31,15 +32,17 @@ def main(datasets: Sequence[str | Path], output: str | Path, localization: str =
     encoder = create_encoder(localization, **({"device": device} if device else {}))
     if not hasattr(encoder, "save_vocabulary") or not encoder.needs_prior_fit:
         raise EpgError(f"encoder '{localization}' has no vocabulary to fit")
-    loaders = []
-    for path in datasets:
-        sequence = open_sequence(path, detect_format(path) if format == "auto" else format,
-                                 reader_options)
-        loaders += [sequence.frame(int(i)).image for i in sequence.pose_table().select(frames).indices]
-    if not loaders:
-        raise EpgError("no frames with poses in the given datasets")
-    rows = np.unique(np.linspace(0, len(loaders) - 1, min(images, len(loaders))).astype(int))
-    picked = [im for batch in image_batches([loaders[r] for r in rows], 16) for im in batch]
+    with ExitStack() as opened:
+        loaders = []
+        for path in datasets:
+            sequence = opened.enter_context(open_sequence(
+                path, detect_format(path) if format == "auto" else format, reader_options))
+            loaders += [sequence.frame(int(i)).image
+                        for i in sequence.pose_table().select(frames).indices]
+        if not loaders:
+            raise EpgError("no frames with poses in the given datasets")
+        rows = np.unique(np.linspace(0, len(loaders) - 1, min(images, len(loaders))).astype(int))
+        picked = [im for batch in image_batches([loaders[r] for r in rows], 16) for im in batch]
     (log or (lambda _m: None))(f"fitting the {encoder.name} vocabulary on {len(picked)} frames")
     encoder.fit_prior(picked)
     if getattr(encoder, "pca_dim", 0) and len(picked) > 1:

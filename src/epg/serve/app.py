@@ -31,20 +31,17 @@ from epg import __version__
 from epg.data.frame import Frame
 from epg.data.fusion import depth_size_problem
 from epg.errors import EpgError, MapFileError
+from epg.geometry.camera import Intrinsics
 from epg.geometry.poses import orthonormalize, pose_problems
 from epg.serve.models import (
     MAX_COORDINATE_M,
     MAX_K,
-    AskAnswer,
     AskRequest,
+    CreateMapRequest,
     ErrorAnswer,
-    LocateAnswer,
+    FrameMeta,
     MapEntry,
-    MapInfo,
-    NavigateAnswer,
     NavigateRequest,
-    NodesAnswer,
-    QueryAnswer,
     QueryRequest,
 )
 from epg.serve.service import (
@@ -55,8 +52,10 @@ from epg.serve.service import (
     decode_depth,
     decode_image,
 )
+from epg.serve.settings import ServeSettings
 from epg.tasks.answers import (
     ask_answer,
+    changes_answer,
     image_query_answer,
     map_answer,
     navigate_answer,
@@ -65,17 +64,31 @@ from epg.tasks.answers import (
 )
 from epg.tasks.disambiguate import disambiguate
 from epg.tasks.extract import extract_query
+from epg.tasks.live import LiveBusyError, LiveFrame, pose_from_position_quaternion
 from epg.tasks.locate import locate_bundle, locate_image
 from epg.tasks.navigate import navigate, navigate_to_node
 from epg.tasks.profile import default_method, map_profile
+from epg.tasks.schema import (
+    AskAnswer,
+    ChangesAnswer,
+    FloorPlanAnswer,
+    FramesAnswer,
+    LocateAnswer,
+    MapInfo,
+    NavigateAnswer,
+    NodesAnswer,
+    QueryAnswer,
+)
 
 STATIC = Path(__file__).parent / "static"
-DEFAULT_MAX_UPLOAD_MB = 20.0
-DEFAULT_BODY_TIMEOUT_S = 60.0
+DEFAULT_MAX_UPLOAD_MB = ServeSettings.max_upload_mb
+DEFAULT_BODY_TIMEOUT_S = ServeSettings.body_timeout_s
 """A request body must arrive whole within this time (20 MB at 2.7 Mbit/s)..."""
 BODY_IDLE_TIMEOUT_S = 10.0
 """... and never pause longer than this between two pieces."""
 MAX_BUNDLE_FRAMES = 64
+MAX_LIVE_BATCH = 64
+"""Frames one POST /api/maps/NAME/frames may carry."""
 PAGE_SECURITY = {
     "Content-Security-Policy": "default-src 'self'; img-src 'self' blob: data:; style-src 'self'; "
                                "script-src 'self'; connect-src 'self'; frame-ancestors 'none'",
@@ -87,6 +100,7 @@ ERRORS: dict[int | str, dict[str, Any]] = {
         (400, "bad input (e.g. an image that does not decode)"), (401, "missing or wrong bearer token"),
         (404, "unknown map or node"), (408, "the request body did not arrive in time"),
         (413, "upload too large"), (422, "malformed request body"),
+        (429, "a live map's encoding queue is full: retry after Retry-After seconds"),
         (503, "the map has too many requests waiting, or this client too many connections"))}
 
 
@@ -226,11 +240,11 @@ def _files(form: FormData, name: str) -> list[UploadFile]:
     return [v for v in values if isinstance(v, UploadFile)]
 
 
-async def _form(request: Request) -> FormData:
+async def _form(request: Request, max_files: int = 2 * MAX_BUNDLE_FRAMES + 2) -> FormData:
     if not request.headers.get("content-type", "").startswith("multipart/form-data"):
         raise EpgError("send a multipart/form-data body")
     try:
-        return await request.form(max_files=2 * MAX_BUNDLE_FRAMES + 2, max_fields=16)
+        return await request.form(max_files=max_files, max_fields=16)
     except HTTPException:
         raise
     except Exception as exc:  # the multipart parser's own errors name no class we can rely on
@@ -262,6 +276,49 @@ def _odometry(text: str | None, count: int) -> Any:
     return orthonormalize(poses)
 
 
+def _frame_metas(text: str | None) -> list[FrameMeta]:
+    """The `frames` form field: a JSON list of FrameMeta (or one object)."""
+    if text is None:
+        raise EpgError("send the form field 'frames': a JSON list of frame records")
+    try:
+        items = json.loads(text)
+    except (ValueError, RecursionError):
+        raise EpgError("'frames' must be JSON") from None
+    items = items if isinstance(items, list) else [items]
+    if not 1 <= len(items) <= MAX_LIVE_BATCH:
+        raise EpgError(f"'frames' must hold 1 to {MAX_LIVE_BATCH} frames, got {len(items)}")
+    return [FrameMeta.model_validate(item) for item in items]
+
+
+def _live_frame(meta: FrameMeta, parts: dict[str, bytes]) -> LiveFrame:
+    """A LiveFrame of one frame record and the file parts it names."""
+    def part(key: str) -> bytes:
+        if key not in parts:
+            raise EpgError(f"frame {meta.frame_id or meta.stamp}: no file part named '{key}'")
+        return parts[key]
+
+    if meta.pose is not None:
+        pose = np.asarray(meta.pose, np.float64)
+    elif meta.position is not None and meta.quaternion is not None:
+        pose = pose_from_position_quaternion(meta.position, meta.quaternion)
+    else:
+        raise EpgError("a frame needs 'pose' (4x4) or 'position' and 'quaternion'")
+    colour: bytes | np.ndarray = part(meta.image)
+    if meta.raw is not None:
+        width, height = meta.raw
+        if width * height * 3 != len(colour) or width < 1:
+            raise EpgError(f"raw image '{meta.image}' is not {width}x{height} RGB8 bytes")
+        colour = np.frombuffer(colour, np.uint8).reshape(height, width, 3)
+    depth: bytes | np.ndarray | None = part(meta.depth) if meta.depth else None
+    if depth is not None and meta.depth_raw:
+        if meta.intrinsics is None or len(depth) != 4 * int(meta.intrinsics.get("width", 0)) * int(
+                meta.intrinsics.get("height", 0)):
+            raise EpgError("raw float32 depth needs the frame's intrinsics and width x height x 4 bytes")
+        depth = np.frombuffer(depth, np.float32).reshape(int(meta.intrinsics["height"]), -1)
+    intrinsics = Intrinsics.from_dict(meta.intrinsics) if meta.intrinsics else None
+    return LiveFrame(colour, pose, meta.stamp, depth, meta.depth_scale, intrinsics, meta.frame_id)
+
+
 def _check_depth_sizes(images: list[Any], depths: list[Any], names: list[str]) -> None:
     for image, depth, name in zip(images, depths, names):
         problem = depth_size_problem(depth.shape, image.shape)
@@ -283,18 +340,39 @@ def create_app(service: MapService, token: str | None = None,
         app.add_middleware(BearerToken, token=token)
     _add_error_handlers(app)
     api = APIRouter(prefix="/api", responses=ERRORS)
+    _map_routes(api, service)
+    _live_routes(api, service)
+    _query_routes(api, service)
+    _ask_routes(api, service)
+    _locate_routes(api, service)
+    app.include_router(api)
+    if STATIC.is_dir():
+        app.mount("/static", StaticFiles(directory=STATIC), name="static")
 
+    @app.get("/", include_in_schema=False)
+    def page() -> FileResponse:
+        return FileResponse(STATIC / "index.html", headers=PAGE_SECURITY)
+
+    return app
+
+
+def _map_routes(api: APIRouter, service: MapService) -> None:
+    """The maps served: list, info, reload, nodes, floor plan, changes and thumbnails."""
     @api.get("/maps", response_model=list[MapEntry])
     def list_maps() -> list[dict[str, Any]]:
         """The maps served, by name (NAME=PATH on the command line, else the file stem)."""
         return [m.entry() for m in service.maps.values()]
 
-    @api.get("/maps/{name}", response_model=MapInfo)
-    def map_info(name: str) -> dict[str, Any]:
+    @api.get("/maps/{name}", response_model=MapInfo, response_model_exclude_unset=True)
+    def map_info(name: str) -> MapInfo:
         """What `epg info --json` says about the map as loaded (`file_bytes`: the file it was
-        read from, even if the file changed since: see /api/maps)."""
+        read from, even if the file changed since: see /api/maps); a live map's as of now,
+        with its ingest status (`live`: queue depth, lag)."""
         served = service.get(name)
-        return map_answer(served.graph, served.path, file_bytes=served.stamp.size)
+        answer = map_answer(served.graph, served.path, file_bytes=served.stamp.size)
+        if served.live is not None:
+            answer["live"] = served.live.status()
+        return answer
 
     @api.post("/maps/{name}/reload", response_model=MapEntry)
     async def reload_map(name: str) -> dict[str, Any]:
@@ -308,9 +386,20 @@ def create_app(service: MapService, token: str | None = None,
         return served.entry()
 
     @api.get("/maps/{name}/nodes", response_model=NodesAnswer)
-    def nodes(name: str) -> dict[str, Any]:
+    def nodes(name: str) -> NodesAnswer:
         """Every node's pose and top-down coordinates, and every edge (for drawing the map)."""
         return nodes_answer(service.get(name).search)
+
+    @api.get("/maps/{name}/floorplan", response_model=FloorPlanAnswer)
+    def floorplan(name: str) -> FloorPlanAnswer:
+        """The map's scene cloud seen from above, for the top-down map (computed once per map)."""
+        return service.get(name).floor_plan()
+
+    @api.get("/maps/{name}/changes", response_model=ChangesAnswer)
+    def changes(name: str, since: float = Query(0.0, description="seconds, as given to epg update --stamp",
+                                                allow_inf_nan=False)) -> ChangesAnswer:
+        """The nodes whose view a later session replaced, or that it added, at or after `since`."""
+        return changes_answer(service.get(name).graph, since)
 
     @api.get("/maps/{name}/nodes/{node}/image", response_class=Response,
              responses={200: {"content": {"image/jpeg": {}}, "description": "JPEG thumbnail"}})
@@ -320,9 +409,62 @@ def create_app(service: MapService, token: str | None = None,
         data = service.thumbnail(name, node, size)
         return Response(data, media_type="image/jpeg", headers={"Cache-Control": "max-age=3600"})
 
+
+def _live_routes(api: APIRouter, service: MapService) -> None:
+    """Live maps (`--live-dir`): create one, send it frames, fold its journal."""
+    @api.post("/maps", response_model=MapEntry, openapi_extra=CREATE_BODY)
+    async def create_map(request: Request) -> dict[str, Any]:
+        """Create an empty live map in the server's --live-dir (JSON, or multipart with a
+        `vocab` file). Its encoders must be fitted up front: a VLAD encoder without a
+        vocabulary is a 400 that says to run `epg fit-vocab`."""
+        vocab: bytes | None = None
+        if request.headers.get("content-type", "").startswith("multipart/form-data"):
+            form = await _form(request)
+            files = _files(form, "vocab")
+            vocab = await files[0].read() if files else None
+            fields = {k: _field(form, k) for k in ("name", "semantic", "localization", "environment")}
+            up = _field(form, "up")
+            body = CreateMapRequest.model_validate({**{k: v for k, v in fields.items() if v is not None},
+                                                    **({"up": json.loads(up)} if up else {})})
+        else:
+            body = CreateMapRequest.model_validate_json(await request.body())
+        served = await run_in_threadpool(service.create_live, body.name, semantic=body.semantic,
+                                         localization=body.localization, environment=body.environment,
+                                         up=body.up, vocab_bytes=vocab)
+        return served.entry()
+
+    @api.post("/maps/{name}/frames", response_model=FramesAnswer, openapi_extra=FRAMES_BODY)
+    async def add_frames(name: str, request: Request) -> Any:
+        """One frame or a batch (multipart: `frames`, a JSON list of frame records, and the
+        file parts they name). Answers at once what the sampler did with each; nodes are
+        encoded in the background. 429 with Retry-After when the encoding queue is full
+        (nothing of the batch was taken: send it again)."""
+        live = service.live(name)
+        form = await _form(request, max_files=2 * MAX_LIVE_BATCH)
+        metas = _frame_metas(_field(form, "frames"))
+        parts = {key: await value.read() for key, value in form.multi_items()
+                 if isinstance(value, UploadFile)}
+        frames = [_live_frame(meta, parts) for meta in metas]
+        try:
+            acks = await run_in_threadpool(live.add_many, frames)
+        except LiveBusyError as busy:
+            return error(429, str(busy), {"Retry-After": str(max(1, round(busy.retry_after_s)))})
+        return {"map": name, "acks": [a.to_json() for a in acks], "live": live.status()}
+
+    @api.post("/maps/{name}/compact", response_model=MapEntry)
+    async def compact_map(name: str) -> dict[str, Any]:
+        """Fold a live map's journal into its file now (as `epg compact` and a clean shutdown
+        do); later frames form a new session. Frames wait (429) while it runs."""
+        live = service.live(name)
+        await run_in_threadpool(live.compact)
+        return service.get(name).entry()
+
+
+def _query_routes(api: APIRouter, service: MapService) -> None:
+    """A query in words or with a picture."""
     @api.post("/query", response_model=QueryAnswer, response_model_exclude_none=True,
               openapi_extra=QUERY_BODY)
-    async def query(request: Request) -> dict[str, Any]:
+    async def query(request: Request) -> QueryAnswer:
         """A text query (JSON `{map, text, k}`) or an image query (multipart `map`, `image`, `k`):
         the same answer as `epg query --json`."""
         if request.headers.get("content-type", "").startswith("multipart/form-data"):
@@ -334,7 +476,7 @@ def create_app(service: MapService, token: str | None = None,
             upload = images[0]
             data = await upload.read()
 
-            def image_query() -> dict[str, Any]:
+            def image_query() -> QueryAnswer:
                 image = decode_image(data, upload.filename or "image")
                 with service.use(name) as served:
                     hits = served.search.image(image, k)
@@ -343,20 +485,23 @@ def create_app(service: MapService, token: str | None = None,
             return await service.call(name, image_query)
         body = QueryRequest.model_validate_json(await request.body())
 
-        def text_query() -> dict[str, Any]:
+        def text_query() -> QueryAnswer:
             with service.use(body.map) as served:
                 answer = served.search.answer(body.text, body.k)
             return text_query_answer(answer)
 
         return await service.call(body.map, text_query)
 
+
+def _ask_routes(api: APIRouter, service: MapService) -> None:
+    """"Which one?" and the route to the one picked."""
     @api.post("/ask", response_model=AskAnswer, response_model_exclude_unset=True)
-    async def ask(body: AskRequest) -> dict[str, Any]:
+    async def ask(body: AskRequest) -> AskAnswer:
         """The phrase a question asks for and the places it is seen, grouped: `ambiguous` when the
         groups see different things (then ask the user "which one?"), as `epg ask --json`."""
         phrase = extract_query(body.question)
 
-        def run() -> dict[str, Any]:
+        def run() -> AskAnswer:
             with service.use(body.map) as served:
                 result = disambiguate(served.search, phrase, k=body.k)
             return ask_answer(result, body.question)
@@ -364,12 +509,12 @@ def create_app(service: MapService, token: str | None = None,
         return await service.call(body.map, run)
 
     @api.post("/navigate", response_model=NavigateAnswer, response_model_exclude_unset=True)
-    async def navigate_route(body: NavigateRequest) -> dict[str, Any]:
+    async def navigate_route(body: NavigateRequest) -> NavigateAnswer:
         """The route from `from` to a goal (a text's best match, or a node id) over the map's
         graph: goal, waypoints and length, as `epg navigate --json`."""
         return await service.call(body.map, lambda: navigate_work(body))
 
-    def navigate_work(body: NavigateRequest) -> dict[str, Any]:
+    def navigate_work(body: NavigateRequest) -> NavigateAnswer:
         start = [body.start.x, body.start.y, body.start.z]
         with service.use(body.map) as served:
             if isinstance(body.goal, int):
@@ -381,9 +526,12 @@ def create_app(service: MapService, token: str | None = None,
                                anyway=body.anyway)
         return navigate_answer(nav)
 
+
+def _locate_routes(api: APIRouter, service: MapService) -> None:
+    """Re-localization: where was this image or bundle taken?"""
     @api.post("/locate", response_model=LocateAnswer, response_model_exclude_unset=True,
               openapi_extra=LOCATE_BODY)
-    async def locate(request: Request) -> dict[str, Any]:
+    async def locate(request: Request) -> LocateAnswer:
         """Where was this taken? One `image` (with `depth`: ICP against the scene cloud), or a
         bundle of `images` with their odometry `poses` (and optional `depths`), as
         `epg locate --json`."""
@@ -403,7 +551,7 @@ def create_app(service: MapService, token: str | None = None,
         depth_data = [await d.read() for d in depths]
         poses = _odometry(_field(form, "poses"), len(bundle)) if bundle else np.zeros((0, 4, 4))
 
-        def run() -> dict[str, Any]:
+        def run() -> LocateAnswer:
             images = [decode_image(data, filename) for filename, data in uploads]
             depth = [decode_depth(data, depth_scale, f"depth of {uploads[i][0]}")
                      for i, data in enumerate(depth_data)]
@@ -422,16 +570,6 @@ def create_app(service: MapService, token: str | None = None,
                 return location.to_json()
 
         return await service.call(name, run)
-
-    app.include_router(api)
-    if STATIC.is_dir():
-        app.mount("/static", StaticFiles(directory=STATIC), name="static")
-
-    @app.get("/", include_in_schema=False)
-    def page() -> FileResponse:
-        return FileResponse(STATIC / "index.html", headers=PAGE_SECURITY)
-
-    return app
 
 
 def _bundle_frames(served: ServedMap, uploads: list[tuple[str, bytes]], images: list[Any], depth: list[Any],
@@ -479,6 +617,17 @@ QUERY_BODY: dict[str, Any] = {"requestBody": {"required": True, "content": {
     "multipart/form-data": {"schema": {"type": "object", "required": ["image"], "properties": {
         "map": {"type": "string"}, "k": {"type": "integer", "default": 5},
         "image": {"type": "string", "format": "binary"}}}}}}}
+CREATE_BODY: dict[str, Any] = {"requestBody": {"required": True, "content": {
+    "application/json": {"schema": CreateMapRequest.model_json_schema()},
+    "multipart/form-data": {"schema": {"type": "object", "required": ["name"], "properties": {
+        "name": {"type": "string"}, "semantic": {"type": "string"}, "localization": {"type": "string"},
+        "environment": {"type": "string"}, "up": {"type": "string", "description": "JSON [x, y, z]"},
+        "vocab": {"type": "string", "format": "binary", "description": "a file from epg fit-vocab"}}}}}}}
+FRAMES_BODY: dict[str, Any] = {"requestBody": {"required": True, "content": {
+    "multipart/form-data": {"schema": {"type": "object", "required": ["frames"], "properties": {
+        "frames": {"type": "string", "description": "JSON list of frame records (FrameMeta)"}},
+        "additionalProperties": {"type": "string", "format": "binary",
+                                 "description": "the image and depth parts the records name"}}}}}}
 LOCATE_BODY: dict[str, Any] = {"requestBody": {"required": True, "content": {
     "multipart/form-data": {"schema": {"type": "object", "properties": {
         "map": {"type": "string"}, "k": {"type": "integer", "default": 5},

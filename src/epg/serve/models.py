@@ -1,14 +1,10 @@
-"""Typed requests and answers of the HTTP API (they are what /openapi.json and /docs show).
-
-The answers are the dictionaries of `epg.tasks.answers` (what the CLI's `--json` prints);
-these models describe and check them, field for field and in the same order, and routes
-serialise them with `response_model_exclude_unset` so that keys a CLI answer leaves out
-(e.g. `alternative` on a reachable route) stay out here too.
+"""Typed requests of the HTTP API, and the answers only the server gives (its map list and
+errors). The task answers are declared once in `epg.tasks.schema`, for the CLI and the server.
 """
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StrictInt
 
@@ -36,21 +32,6 @@ class ErrorAnswer(BaseModel):
     error: str
 
 
-class Hit(BaseModel):
-    """A ranked node: a pose that was really visited, its score and its image's frame path."""
-
-    node: int
-    score: float
-    position: list[float]
-    yaw_deg: float
-    pitch_deg: float
-    frame: str
-    image: str | None = None
-    """The image's path on the server (dataset root / frame)."""
-    relevance: float | None = None
-    """Text queries: relevance in [0, 1]; found when >= the threshold."""
-
-
 class MapEntry(BaseModel):
     name: str
     nodes: int
@@ -69,60 +50,6 @@ class MapEntry(BaseModel):
     """What changed: inode (replaced, e.g. by mv), size, mtime, ctime, or missing."""
 
 
-class MapInfo(BaseModel):
-    """What `epg info --json` prints."""
-
-    model_config = ConfigDict(extra="allow")
-    nodes: int
-    frames_seen: int
-    frames_encoded: int
-    encoded_fraction: float
-    node_table_bytes: int
-    edge_bytes: int
-    model_state_bytes: int
-    extras_bytes: int
-    edges: dict[str, int]
-    grid: dict[str, Any]
-    encoders: dict[str, dict[str, Any]]
-    sequences: list[dict[str, Any]]
-    build: dict[str, Any]
-    extras: dict[str, list[int]]
-    codecs: dict[str, dict[str, Any]]
-    """Modality -> codec record of product-quantised embeddings (empty for fp16 maps)."""
-    software: str
-    file: str
-    file_bytes: int
-
-
-class NodeEntry(BaseModel):
-    """A node as `epg info --nodes` lists it, with its top-down coordinates."""
-
-    node: int
-    position: list[float]
-    yaw_deg: float
-    pitch_deg: float
-    timestamp: float
-    sequence: str | int
-    frame: str
-    plan: list[float]
-    """Top-down coordinates (metres) on the map's horizontal plane."""
-    plan_direction: list[float]
-    """The viewing direction projected on that plane."""
-
-
-class EdgeEntry(BaseModel):
-    a: int
-    b: int
-    kind: str
-    length_m: float
-
-
-class NodesAnswer(BaseModel):
-    nodes: list[NodeEntry]
-    edges: list[EdgeEntry]
-    up: list[float]
-
-
 class QueryRequest(BaseModel):
     """A text query (an image query is a multipart form with fields map, image, k)."""
 
@@ -132,58 +59,11 @@ class QueryRequest(BaseModel):
     k: int = Field(5, ge=1, le=MAX_K)
 
 
-class QueryAnswer(BaseModel):
-    """What `epg query --json` prints."""
-
-    query: str
-    kind: str
-    modality: str
-    results: list[Hit]
-    found: bool | None = None
-    """Text queries: whether the map holds what the text names (best relevance >= threshold)."""
-    best_relevance: float | None = None
-    threshold: float | None = None
-    reason: str | None = None
-    """Why the text was not searched (the semantic encoder reads English only)."""
-    known: bool | None = None
-    """Image queries (localization): the map's verdict on the best match, as `epg locate`'s."""
-    verdict: str | None = None
-    verdict_reason: str | None = None
-    known_statistic: float | None = None
-    known_threshold: float | None = None
-    known_rule: str | None = None
-    known_calibration: str | None = None
-
-
 class AskRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
     map: str | None = None
     question: Words = Field(examples=["Where is the cat?"])
     k: int = Field(10, ge=1, le=MAX_K)
-
-
-class Group(BaseModel):
-    """Results that see the same place; the representative is the best of them."""
-
-    representative: Hit
-    members: list[int]
-    best_score: float
-
-
-class AskAnswer(BaseModel):
-    """What `epg ask --json` prints: ambiguous when several groups see different places."""
-
-    query: str
-    found: bool = True
-    """False: the map does not hold it (no groups; "I did not find ...")."""
-    best_relevance: float | None = None
-    threshold: float | None = None
-    ambiguous: bool
-    overlap: str
-    groups: list[Group]
-    reason: str | None = None
-    """Why the text was not searched (the semantic encoder reads English only)."""
-    sentence: str
 
 
 class StartPose(BaseModel):
@@ -207,76 +87,41 @@ class NavigateRequest(BaseModel):
     """Route to the best match even when the map does not hold the goal text (with a warning)."""
 
 
-class Waypoint(BaseModel):
-    """A node of the route; the first waypoint is the start (node null)."""
+class CreateMapRequest(BaseModel):
+    """POST /api/maps: a new empty live map (JSON; or multipart with these fields and a
+    `vocab` file from `epg fit-vocab`, which a VLAD localization encoder needs)."""
 
-    node: int | None
-    position: list[float]
-    yaw_deg: float | None
-
-
-class NavigateAnswer(BaseModel):
-    """What `epg navigate --json` prints; `alternative` only when the goal is unreachable."""
-
-    query: str
-    found: bool
-    """Whether the map holds what the goal names; when false there is no route (unless anyway)."""
-    best_relevance: float | None = None
-    threshold: float | None = None
-    anyway: bool = False
-    reason: str | None = None
-    """Why the goal text was not searched (e.g. not English)."""
-    goal: Hit | None
-    """The goal node, or (not found) the best match; null when nothing was searched."""
-    reachable: bool
-    start: dict[str, Any] | None = None
-    """position, yaw_deg, nearest_node and leg_m (the straight leg to the graph)."""
-    start_node: int
-    waypoints: list[Waypoint]
-    length_m: float | None
-    """The whole route: start leg plus graph path."""
-    graph_length_m: float | None = None
-    warning: str | None = None
-    """Set when the goal was not found, or the start is farther than a cell from the graph."""
-    alternative: Hit | None = None
+    model_config = ConfigDict(extra="forbid")
+    name: str = Field(min_length=1, max_length=64)
+    semantic: str | None = None
+    """Encoder name, `none`, or the default of `epg build`."""
+    localization: str | None = None
+    environment: str | None = None
+    """An `epg.presets` environment (indoor, outdoor, ...): the cell size and thresholds."""
+    up: list[Coordinate] | None = Field(None, min_length=3, max_length=3)
+    """The world's up vector (default +z)."""
 
 
-class LocateAnswer(BaseModel):
-    """What `epg locate --json` prints: the estimate (T_world_cam), its confidence and method,
-    its verdict, the profile it was made under, and the method's facts (alternatives for one
-    image; frame, modes for a bundle). Fields in the CLI answer's order."""
+class FrameMeta(BaseModel):
+    """One frame of POST /api/maps/NAME/frames (the `frames` form field is a JSON list of
+    these; the pixels are the form's file parts they name)."""
 
-    method: str
-    confidence: float
-    """Share in [0, 1] of the rank-weighted candidate votes that agree (every method)."""
-    confidence_scale: str | None = None
-    raw_score: float | None = None
-    raw_score_kind: str | None = None
-    appearance: float | None = None
-    """Top cosine of the image, or the median of the bundle frames' top cosines."""
-    node: int
-    refined: bool
-    position: list[float]
-    pose: list[list[float]]
-    yaw_deg: float
-    pitch_deg: float
-    known: bool | None = None
-    """The map's verdict: a place it has seen (None: undetermined)."""
-    verdict: str | None = None
-    """known, unknown or undetermined: act on the pose only when known."""
-    verdict_reason: str | None = None
-    known_statistic: float | None = None
-    known_threshold: float | None = None
-    known_rule: str | None = None
-    known_calibration: str | None = None
-    """`stored` (the map's profile) or `recalibrated` (a request changed a profile setting)."""
-    reloc_profile: dict[str, Any] | None = None
-    """The re-localization settings used: the map's profile (`epg info`), with any override."""
-    alternatives: int | None = None
-    frame: str | None = None
-    modes: int | None = None
-    method_note: str | None = None
-    """Why the default method was chosen when depth was given but not used."""
-    refined_candidates: int | None = None
-    error_m: float | None = None
-    error_deg: float | None = None
+    model_config = ConfigDict(extra="forbid")
+    stamp: float = Field(allow_inf_nan=False)
+    """Seconds, non-decreasing."""
+    pose: list[list[float]] | None = None
+    """T_world_cam 4x4 (OpenCV camera axes: x right, y down, z forward; metres)."""
+    position: list[Coordinate] | None = Field(None, min_length=3, max_length=3)
+    quaternion: list[float] | None = Field(None, min_length=4, max_length=4)
+    """x, y, z, w (ROS order), with `position` instead of `pose`."""
+    image: str
+    """Name of the file part with the colour image (JPEG/PNG, or raw RGB with `raw`)."""
+    raw: list[StrictInt] | None = Field(None, min_length=2, max_length=2)
+    """[width, height] when `image` is raw RGB8 bytes."""
+    depth: str | None = None
+    """Name of the file part with its depth (16-bit PNG, or raw float32 metres with `depth_raw`)."""
+    depth_raw: bool = False
+    depth_scale: float = Field(0.001, gt=0, le=1)
+    intrinsics: dict[str, float] | None = None
+    """fx, fy, cx, cy, width, height: needed on a session's first frame."""
+    frame_id: str | None = Field(None, max_length=256)

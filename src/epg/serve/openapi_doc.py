@@ -77,7 +77,7 @@ def fields_table(schema: dict[str, Any]) -> list[str]:
     rows += [f"| `{name}` | {_cell(type_name(field))} | {'yes' if name in required else 'no'} | "
              f"{_cell(_notes(field))} |" for name, field in properties.items()]
     if schema.get("additionalProperties") is False:
-        rows.append("\nOther fields are refused (422).")
+        rows.append("\nNo other fields (a request that sends others is refused, 422).")
     return rows
 
 

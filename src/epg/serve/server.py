@@ -18,6 +18,7 @@ microseconds beside a query's milliseconds).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import ipaddress
 import json
 import signal
@@ -27,21 +28,19 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import FrameType, TracebackType
 from typing import Any
 
+from epg.encoders.runtime import set_onnx_threads
 from epg.errors import EpgError
 from epg.serve.app import DEFAULT_BODY_TIMEOUT_S, DEFAULT_MAX_UPLOAD_MB, create_app
 from epg.serve.service import MapService
+from epg.serve.settings import ServeSettings
 
-DEFAULT_HOST = "127.0.0.1"
-DEFAULT_PORT = 8765
-DEFAULT_HEADER_TIMEOUT_S = 10.0
-"""A request's headers must arrive within this time (a browser sends them in one packet)."""
-DEFAULT_MAX_CLIENT_CONNECTIONS = 64
-"""Connections one client address may hold (a browser opens about 6 per host; a script's
-connection pool often 10-100)."""
+DEFAULT_HEADER_TIMEOUT_S = ServeSettings.header_timeout_s
+DEFAULT_MAX_CLIENT_CONNECTIONS = ServeSettings.max_client_connections
 DEFAULT_MAX_CONNECTIONS = 1024
 """Connections of all clients. At the cap a new connection evicts the oldest one still waiting
 for its headers (a slow client), so that slow clients cannot lock new ones out; only when
@@ -49,14 +48,11 @@ every connection is busy with a request is the new one answered 503."""
 KEEP_ALIVE_S = 30
 
 
-DEFAULT_THREADS = 1
-"""A request's encoding runs on one core: requests to one map take turns anyway, and on a
-loaded 2-core machine one torch thread encoded a text 3-20x faster than two (bench_serve)."""
-
-
-def set_torch_threads(threads: int) -> None:
+def set_encoder_threads(threads: int) -> None:
+    """Threads of each encoder call: torch's and ONNX Runtime's."""
     if threads < 1:
         raise EpgError(f"--threads must be at least 1, got {threads}")
+    set_onnx_threads(threads)
     try:
         import torch
     except ImportError:
@@ -92,6 +88,74 @@ def _raw_response(status: int, reason: str, message: str) -> bytes:
     return head.encode() + body
 
 
+def no_delay(transport: asyncio.BaseTransport) -> None:
+    """Send each write at once (TCP_NODELAY). asyncio sets it only on sockets whose protocol
+    number is IPPROTO_TCP, and a socket made without one has 0: Nagle's algorithm then held a
+    response's body until the client acknowledged its headers, 40 ms of every request
+    (docs/design.md section 23)."""
+    sock = transport.get_extra_info("socket")
+    if sock is not None and sock.family in (socket.AF_INET, socket.AF_INET6):
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+
+@dataclass
+class ConnectionGuard:
+    """One server's connection limits, its counts and the responses it refuses with: at most
+    `max_client_connections` per client address and `max_connections` in all, headers within
+    `header_timeout_s`. The protocol instances of one server share one guard."""
+
+    header_timeout_s: float
+    max_client_connections: int
+    max_connections: int
+    per_client: Counter[str] = field(default_factory=Counter)
+    waiting: dict[Any, None] = field(default_factory=dict)
+    """Connections waiting for a request's headers, oldest first."""
+    too_many: bytes = field(init=False)
+    too_slow: bytes = field(init=False)
+    evicted: bytes = field(init=False)
+    full: bytes = field(init=False)
+
+    def __post_init__(self) -> None:
+        if not self.header_timeout_s > 0:
+            raise EpgError(f"the header timeout must be positive, got {self.header_timeout_s}")
+        if self.max_client_connections < 1:
+            raise EpgError("the per-client connection limit must be at least 1, got "
+                           f"{self.max_client_connections}")
+        if self.max_connections < 1:
+            raise EpgError(f"the connection limit must be at least 1, got {self.max_connections}")
+        self.too_many = _raw_response(503, "Service Unavailable", "this client already has "
+                                      f"{self.max_client_connections} connections open; close some "
+                                      "and retry")
+        self.too_slow = _raw_response(408, "Request Timeout", "the request headers did not arrive "
+                                      f"within {self.header_timeout_s:g} s")
+        self.evicted = _raw_response(503, "Service Unavailable", "the server is at its connection "
+                                     "limit and this connection had sent no request; retry")
+        self.full = _raw_response(503, "Service Unavailable", f"the server has {self.max_connections} "
+                                  "connections busy with requests; retry")
+
+    def admit(self, key: str | None, open_connections: int) -> bytes | None:
+        """None when a new connection from client `key` (None: unknown) may stay, counted, else
+        the response refusing it. At the cap the oldest connection waiting for its headers is
+        dropped to make room; only when none waits is the new one refused."""
+        if key is not None and self.per_client[key] >= self.max_client_connections:
+            return self.too_many
+        if open_connections >= self.max_connections:
+            if not self.waiting:
+                return self.full
+            next(iter(self.waiting))._drop(self.evicted)
+        if key is not None:
+            self.per_client[key] += 1
+        return None
+
+    def release(self, key: str | None) -> None:
+        """A counted connection of client `key` closed."""
+        if key is not None:
+            self.per_client[key] -= 1
+            if self.per_client[key] <= 0:
+                del self.per_client[key]
+
+
 def guarded_protocol(header_timeout_s: float = DEFAULT_HEADER_TIMEOUT_S,
                      max_client_connections: int = DEFAULT_MAX_CLIENT_CONNECTIONS,
                      max_connections: int = DEFAULT_MAX_CONNECTIONS) -> type[asyncio.Protocol]:
@@ -99,26 +163,19 @@ def guarded_protocol(header_timeout_s: float = DEFAULT_HEADER_TIMEOUT_S,
     are not complete `header_timeout_s` after connecting or after its first byte), at most
     `max_client_connections` per client address (503 and close beyond) and `max_connections`
     in all (the oldest connection waiting for headers makes room). One class per server: the
-    counts are the class's."""
-    from uvicorn.protocols.http.h11_impl import H11Protocol
+    counts are the class's (its `ConnectionGuard`)."""
+    return _guarded_h11(ConnectionGuard(header_timeout_s, max_client_connections, max_connections))
 
-    if not header_timeout_s > 0:
-        raise EpgError(f"the header timeout must be positive, got {header_timeout_s}")
-    if max_client_connections < 1:
-        raise EpgError(f"the per-client connection limit must be at least 1, got {max_client_connections}")
-    if max_connections < 1:
-        raise EpgError(f"the connection limit must be at least 1, got {max_connections}")
-    per_client: Counter[str] = Counter()
-    waiting: dict[Any, None] = {}
-    """Connections waiting for a request's headers, oldest first."""
-    too_many = _raw_response(503, "Service Unavailable", f"this client already has {max_client_connections} "
-                             "connections open; close some and retry")
-    too_slow = _raw_response(408, "Request Timeout", f"the request headers did not arrive within "
-                             f"{header_timeout_s:g} s")
-    evicted = _raw_response(503, "Service Unavailable", "the server is at its connection limit and this "
-                            "connection had sent no request; retry")
-    full = _raw_response(503, "Service Unavailable", f"the server has {max_connections} connections busy "
-                         "with requests; retry")
+
+def client_address(transport: asyncio.BaseTransport) -> str | None:
+    """The peer's address a connection counts against (None when the transport has none)."""
+    peer = transport.get_extra_info("peername")
+    return str(peer[0]) if isinstance(peer, tuple) and peer else None
+
+
+def _guarded_h11(guard: ConnectionGuard) -> type[asyncio.Protocol]:
+    """uvicorn's h11 protocol, its connections admitted, timed and dropped by `guard`."""
+    from uvicorn.protocols.http.h11_impl import H11Protocol
 
     class GuardedH11Protocol(H11Protocol):
         _refused = False
@@ -127,19 +184,15 @@ def guarded_protocol(header_timeout_s: float = DEFAULT_HEADER_TIMEOUT_S,
         _cycle_at_arm: Any = None
 
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
-            peer = transport.get_extra_info("peername")
-            key = str(peer[0]) if isinstance(peer, tuple) and peer else None
-            if key is not None and per_client[key] >= max_client_connections:
-                self._refuse(transport, too_many)
+            no_delay(transport)
+            key = client_address(transport)
+            refusal = guard.admit(key, len(self.connections))
+            if refusal is not None:
+                self._refused = True
+                transport.write(refusal)
+                transport.close()
                 return
-            if len(self.connections) >= max_connections:
-                if not waiting:
-                    self._refuse(transport, full)
-                    return
-                next(iter(waiting))._drop(evicted)
-            if key is not None:
-                per_client[key] += 1
-                self._client_key = key
+            self._client_key = key
             super().connection_made(transport)
             self._arm_header_timer()
 
@@ -147,12 +200,8 @@ def guarded_protocol(header_timeout_s: float = DEFAULT_HEADER_TIMEOUT_S,
             if self._refused:
                 return
             self._cancel_header_timer()
-            key = self._client_key
-            if key is not None:
-                per_client[key] -= 1
-                if per_client[key] <= 0:
-                    del per_client[key]
-                self._client_key = None
+            guard.release(self._client_key)
+            self._client_key = None
             super().connection_lost(exc)
 
         def data_received(self, data: bytes) -> None:
@@ -164,18 +213,13 @@ def guarded_protocol(header_timeout_s: float = DEFAULT_HEADER_TIMEOUT_S,
             if self._header_timer is not None and self.cycle is not self._cycle_at_arm:
                 self._cancel_header_timer()
 
-        def _refuse(self, transport: asyncio.Transport, response: bytes) -> None:
-            self._refused = True
-            transport.write(response)
-            transport.close()
-
         def _arm_header_timer(self) -> None:
             self._cycle_at_arm = self.cycle
-            self._header_timer = self.loop.call_later(header_timeout_s, self._drop, too_slow)
-            waiting[self] = None
+            self._header_timer = self.loop.call_later(guard.header_timeout_s, self._drop, guard.too_slow)
+            guard.waiting[self] = None
 
         def _cancel_header_timer(self) -> None:
-            waiting.pop(self, None)
+            guard.waiting.pop(self, None)
             if self._header_timer is not None:
                 self._header_timer.cancel()
                 self._header_timer = None
@@ -220,28 +264,31 @@ def reload_on_hangup(service: MapService, report: Any) -> None:
     signal.signal(signal.SIGHUP, handle)
 
 
-def serve(maps: Mapping[str, str | Path], host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
-          token: str | None = None, no_auth: bool = False, max_upload_mb: float = DEFAULT_MAX_UPLOAD_MB,
-          device: str | None = None, log_level: str = "warning", announce: Any = print,
-          threads: int | None = DEFAULT_THREADS, header_timeout_s: float = DEFAULT_HEADER_TIMEOUT_S,
-          body_timeout_s: float = DEFAULT_BODY_TIMEOUT_S,
-          max_client_connections: int = DEFAULT_MAX_CLIENT_CONNECTIONS) -> None:
-    """Load `maps` ({name: path}) and answer until Ctrl-C; SIGHUP reloads the maps whose files
-    changed. `threads`: torch threads per encoder call in this process (None: torch's default)."""
+def serve(maps: Mapping[str, str | Path], settings: ServeSettings | None = None, announce: Any = print,
+          **overrides: Any) -> None:
+    """Load `maps` ({name: path}) and answer until Ctrl-C under `settings` (`overrides`
+    replace single fields); SIGHUP reloads the maps whose files changed. With `live_dir`, live
+    maps are created, journalled and (when the server stops) compacted there."""
     import uvicorn
 
-    check_exposure(host, token, no_auth)
-    if threads is not None:
-        set_torch_threads(threads)
-    service = MapService(maps, device=device)
-    server = uvicorn.Server(_config(service, host, port, token, max_upload_mb, log_level, header_timeout_s,
-                                    body_timeout_s, max_client_connections))
-    sock = listening_socket(host, port)
+    s = replace(settings or ServeSettings(), **overrides)
+    check_exposure(s.host, s.token, s.no_auth)
+    if s.threads is not None:
+        set_encoder_threads(s.threads)
+    live_options: dict[str, Any] = {"fsync": s.fsync} if s.live_dir is not None else {}
+    service = MapService(maps, device=s.device, live_dir=s.live_dir, **live_options)
+    server = uvicorn.Server(_config(service, s.host, s.port, s.token, s.max_upload_mb, s.log_level,
+                                    s.header_timeout_s, s.body_timeout_s, s.max_client_connections))
+    sock = listening_socket(s.host, s.port)
     bound = sock.getsockname()[1]
     reload_on_hangup(service, lambda line: print(line, file=sys.stderr, flush=True))
-    announce(f"epg serve: http://{host}:{bound}/ ({', '.join(service.maps)}; API docs at /docs; "
-             "Ctrl-C to stop, SIGHUP reloads changed maps)")
-    server.run(sockets=[sock])
+    live = f"; live maps in {s.live_dir}" if s.live_dir is not None else ""
+    announce(f"epg serve: http://{s.host}:{bound}/ ({', '.join(service.maps) or 'no map yet'}{live}; API "
+             "docs at /docs; Ctrl-C to stop, SIGHUP reloads changed maps)")
+    try:
+        server.run(sockets=[sock])
+    finally:
+        service.close()
 
 
 def listening_socket(host: str, port: int) -> socket.socket:
@@ -261,7 +308,7 @@ class ServerThread:
     """The real server (uvicorn) in a background thread on `host` and a free port (0) or
     `port`; `url` once started; `stop()` (or leaving the `with` block) shuts it down."""
 
-    def __init__(self, service: MapService, host: str = DEFAULT_HOST, port: int = 0,
+    def __init__(self, service: MapService, host: str = ServeSettings.host, port: int = 0,
                  token: str | None = None, max_upload_mb: float = DEFAULT_MAX_UPLOAD_MB,
                  log_level: str = "warning", start_timeout_s: float = 60.0,
                  header_timeout_s: float = DEFAULT_HEADER_TIMEOUT_S,

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import tempfile
 import threading
 import time
 from collections import OrderedDict
@@ -37,9 +38,14 @@ from epg.errors import EpgError, MapFileError
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.scene import SCENE_POINTS_KEY
 from epg.graph.storage import load_map
-from epg.io.images import decode_image_bytes, read_image_file
+from epg.graph.views import thumbnail_jpeg
+from epg.io.images import decode_image_bytes
+from epg.tasks.answers import floor_plan_answer
+from epg.tasks.floorplan import floor_plan
+from epg.tasks.live import LiveMap, create_live_map
 from epg.tasks.locate import scene_refiner
 from epg.tasks.query import MapSearch
+from epg.tasks.schema import FloorPlanAnswer
 from epg.tasks.verdict import map_thresholds
 
 THUMBNAIL_SIZES = (16, 1024)
@@ -119,7 +125,11 @@ class ServedMap:
     lock: threading.Lock = field(default_factory=threading.Lock)
     executor: ThreadPoolExecutor = field(init=False)
     queued: int = 0
+    live: LiveMap | None = None
+    """Set for a live map: `search` is then its latest snapshot, taken per request."""
     _refiner: Any = None
+    _floor_plan: FloorPlanAnswer | None = None
+    _plan_lock: threading.Lock = field(default_factory=threading.Lock)
 
     def __post_init__(self) -> None:
         self.executor = ThreadPoolExecutor(1, thread_name_prefix=f"epg-map-{self.name}")
@@ -139,16 +149,28 @@ class ServedMap:
             self._refiner = scene_refiner(self.graph)
         return self._refiner
 
+    def floor_plan(self) -> FloorPlanAnswer:
+        """The floor plan answer of the map, computed once (`epg.tasks.floorplan`)."""
+        with self._plan_lock:
+            if self._floor_plan is None:
+                self._floor_plan = floor_plan_answer(floor_plan(self.graph))
+            return self._floor_plan
+
     def check_node(self, node: int) -> int:
         if not 0 <= node < len(self.graph):
             raise NotFoundError(f"map '{self.name}' has no node {node} (nodes 0..{len(self.graph) - 1})")
         return node
 
     def changes(self) -> list[str]:
-        """How the file on disk differs from the one loaded (empty: the same)."""
+        """How the file on disk differs from the one loaded (empty: the same; a live map
+        writes its own file)."""
+        if self.live is not None:
+            return []
         return self.stamp.changes(FileStamp.of(self.path))
 
     def entry(self) -> dict[str, Any]:
+        if self.live is not None:
+            self.search = self.live.search()
         changed = self.changes()
         loaded = datetime.fromtimestamp(self.loaded_at, timezone.utc).isoformat(timespec="seconds")
         return {"name": self.name, "nodes": len(self.graph), "file": str(self.path),
@@ -176,14 +198,22 @@ class MapService:
     """Named maps, loaded once (`warm`: encoders, indexes, the verdict's calibration, the ICP
     refiner and one dummy query each, so the first request is as fast as the next)."""
 
-    def __init__(self, maps: Mapping[str, str | Path], device: str | None = None, warm: bool = True) -> None:
-        if not maps:
+    def __init__(self, maps: Mapping[str, str | Path], device: str | None = None, warm: bool = True,
+                 live_dir: str | Path | None = None, **live_options: Any) -> None:
+        if not maps and live_dir is None:
             raise EpgError("no map to serve")
         self.device = device
         self.warm_maps = warm
+        self.live_dir = Path(live_dir) if live_dir is not None else None
+        self.live_options = live_options
         self.maps: dict[str, ServedMap] = {}
         for name, path in maps.items():
             self.maps[name] = self.load(name, Path(path))
+        if self.live_dir is not None:
+            if not self.live_dir.is_dir():
+                raise EpgError("the live maps folder does not exist", self.live_dir)
+            for path in sorted(self.live_dir.glob("*.epg")):
+                self._add_live(LiveMap(path, device=device, **live_options))
         self._thumbnails: OrderedDict[tuple[str, float, int, int], bytes] = OrderedDict()
         self._thumb_lock = threading.Lock()
         self._reload_lock = threading.Lock()
@@ -212,13 +242,56 @@ class MapService:
         if SCENE_POINTS_KEY in served.graph.extras:
             served.refiner()
 
+    def _add_live(self, live: LiveMap) -> ServedMap:
+        if live.name in self.maps:
+            live.close(compact=False)
+            raise EpgError(f"a map named '{live.name}' is served already")
+        stamp = FileStamp.of(live.path) or FileStamp(0, 0, 0, 0, 0)
+        served = ServedMap(live.name, live.path, live.search(), stamp, live=live)
+        self.maps[live.name] = served
+        return served
+
+    def create_live(self, name: str, vocab_bytes: bytes | None = None, **settings: Any) -> ServedMap:
+        """A new live map `name` in the live folder (`settings`: `create_live_map`'s;
+        `vocab_bytes`: an uploaded `epg fit-vocab` file, kept in the map's encoder state)."""
+        if self.live_dir is None:
+            raise EpgError("this server has no --live-dir: it cannot create live maps")
+        if name in self.maps:
+            raise EpgError(f"a map named '{name}' exists already")
+        with self._reload_lock, tempfile.TemporaryDirectory(dir=self.live_dir) as scratch:
+            if vocab_bytes is not None:
+                settings["vocab"] = Path(scratch) / "vocab.safetensors"
+                settings["vocab"].write_bytes(vocab_bytes)
+            live = create_live_map(self.live_dir, name, device=self.device, **settings, **self.live_options)
+            return self._add_live(live)
+
+    def live(self, name: str) -> LiveMap:
+        """The live map `name` (an error for a map served from a file)."""
+        served = self.get(name)
+        if served.live is None:
+            raise EpgError(f"map '{name}' is not a live map (serve it with --live-dir to add frames)")
+        return served.live
+
+    def close(self) -> None:
+        """Fold every live map's journal into its file (a clean shutdown)."""
+        for served in self.maps.values():
+            if served.live is not None:
+                served.live.close(compact=True)
+
     def get(self, name: str | None) -> ServedMap:
-        """The map called `name` (None: the first one served)."""
+        """The map called `name` (None: the first one served); a live map with its latest
+        snapshot as `search`."""
         if name is None:
-            return next(iter(self.maps.values()))
-        if name not in self.maps:
-            raise NotFoundError(f"no map named '{name}' (serving: {', '.join(self.maps)})")
-        return self.maps[name]
+            if not self.maps:
+                raise NotFoundError("no map is served yet")
+            served = next(iter(self.maps.values()))
+        elif name not in self.maps:
+            raise NotFoundError(f"no map named '{name}' (serving: {', '.join(self.maps) or 'none'})")
+        else:
+            served = self.maps[name]
+        if served.live is not None and not served.lock.locked():
+            served.search = served.live.search()
+        return served
 
     @contextmanager
     def use(self, name: str | None) -> Iterator[ServedMap]:
@@ -226,6 +299,8 @@ class MapService:
         `call` runs work; a caller on another thread waits its turn)."""
         served = self.get(name)
         with served.lock:
+            if served.live is not None:
+                served.search = served.live.search()
             yield served
 
     async def call(self, name: str | None, work: Callable[[], T]) -> T:
@@ -247,8 +322,11 @@ class MapService:
         the old map served."""
         with self._reload_lock:
             old = self.get(name)
+            if old.live is not None:
+                raise EpgError(f"map '{name}' is live: it grows from its journal and needs no reload")
             new = self.load(name, old.path)
             self.maps[name] = new
+            old.executor.submit(old.search.close)  # after the requests already queued on it
             old.executor.shutdown(wait=False)
             return new
 
@@ -275,22 +353,22 @@ class MapService:
         lo, hi = THUMBNAIL_SIZES
         if not lo <= size <= hi:
             raise EpgError(f"size must be between {lo} and {hi} pixels, got {size}")
-        key = (name, served.loaded_at, node, size)
+        search = served.search
+        key = (name, served.loaded_at + (served.live.version if served.live else 0), node, size)
         with self._thumb_lock:
             if key in self._thumbnails:
                 self._thumbnails.move_to_end(key)
                 return self._thumbnails[key]
         try:
-            image = read_image_file(served.search.image_path(node))
+            if served.live is not None:
+                image = served.live.node_image(search, node)
+            else:
+                image = search.views.image(node)
         except EpgError as exc:
-            reason = str(exc).rsplit(": ", 1)[-1]
             raise NotFoundError(f"the image of node {node} ({served.graph.frame_paths[node]}) cannot be "
-                                f"read on this machine ({reason})") from None
-        scale = size / max(image.shape[:2])
-        if scale < 1:
-            image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-        _, encoded = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-        data = encoded.tobytes()
+                                f"read on this machine ({exc}) and the map stores no thumbnails "
+                                "('epg thumbnails MAP' where the data is)") from None
+        data = thumbnail_jpeg(image, size, JPEG_QUALITY)
         with self._thumb_lock:
             self._thumbnails[key] = data
             while len(self._thumbnails) > THUMBNAIL_CACHE:

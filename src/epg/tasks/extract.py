@@ -8,20 +8,21 @@ extractor (after a one-line warning).
 
 from __future__ import annotations
 
-import http.client
 import json
 import re
-import socket
 import threading
 import time
 import unicodedata
 import urllib.parse
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+from epg import checks
 from epg.errors import EpgError
-from epg.io import checks
 from epg.io.text import printable
+
+if TYPE_CHECKING:
+    import http.client
 
 LLM_SYSTEM_PROMPT = (
     "You help a robot search its map. From the user's message, extract only the object, place "
@@ -224,6 +225,8 @@ class LlmError(EpgError):
 def _read_reply(endpoint: str, data: bytes, headers: dict[str, str], deadline: float,
                 max_bytes: int, connection: list[http.client.HTTPConnection]) -> tuple[int, bytes]:
     """POST `data`, read the reply body under one deadline and a byte cap; (status, body)."""
+    import http.client  # here, not at the top: it brings ssl, 60 ms of every cold query
+
     parts = urllib.parse.urlsplit(endpoint)
     kind = http.client.HTTPSConnection if parts.scheme == "https" else http.client.HTTPConnection
     remaining = max(0.001, deadline - time.monotonic())
@@ -255,6 +258,8 @@ def post_json(endpoint: str, payload: Any, timeout_s: float, max_bytes: int = MA
               headers: dict[str, str] | None = None) -> Any:
     """POST `payload` as JSON and return the parsed JSON answer. `timeout_s` bounds the whole
     request (connect, send, headers and body), `max_bytes` the body; every failure is LlmError."""
+    import http.client
+
     deadline = time.monotonic() + timeout_s
     outcome: dict[str, Any] = {}
     connection: list[http.client.HTTPConnection] = []
@@ -277,7 +282,7 @@ def post_json(endpoint: str, payload: Any, timeout_s: float, max_bytes: int = MA
     error = outcome.get("error")
     if isinstance(error, LlmError):
         raise LlmError(f"LLM endpoint {endpoint}: {error}") from None
-    if isinstance(error, (TimeoutError, socket.timeout)):
+    if isinstance(error, TimeoutError):
         raise LlmError(f"LLM endpoint {endpoint} gave no complete answer within {timeout_s:g} s") from None
     if isinstance(error, (OSError, http.client.HTTPException, ValueError, UnicodeError)):
         reason = getattr(error, "strerror", None) or type(error).__name__

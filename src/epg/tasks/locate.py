@@ -16,7 +16,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -38,6 +38,7 @@ from epg.tasks.relocalize import (
     set_confidences,
     simple_estimates,
 )
+from epg.tasks.schema import LocateAnswer
 from epg.tasks.verdict import Verdict, assess
 
 IMAGE_METHODS = ("simple", "icp")
@@ -58,13 +59,14 @@ class Location:
     profile: RelocProfile | None = None
     """The re-localization settings used (the map's profile, with any override)."""
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> LocateAnswer:
+        """What `epg locate --json` prints (`epg.tasks.schema.LocateAnswer`)."""
         yaw, pitch = pose_yaw_pitch(self.estimate.pose, self.up)
         verdict = self.verdict.to_json() if self.verdict is not None else {}
         profile = {} if self.profile is None else {"reloc_profile": self.profile.to_dict()}
-        return self.estimate.to_json() | {"yaw_deg": float(np.degrees(yaw[0])),
-                                          "pitch_deg": float(np.degrees(pitch[0]))} | verdict | profile \
-            | self.details
+        return cast(LocateAnswer, self.estimate.to_json() | {
+            "yaw_deg": float(np.degrees(yaw[0])), "pitch_deg": float(np.degrees(pitch[0]))}
+            | verdict | profile | self.details)
 
 
 def scene_refiner(graph: EmbeddingPoseGraph, cloud: str | Path | None = None) -> IcpRefiner:

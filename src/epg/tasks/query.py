@@ -11,7 +11,7 @@ import json
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -21,6 +21,7 @@ from epg.errors import EncoderError, MapFileError
 from epg.geometry.poses import pose_yaw_pitch
 from epg.graph.epg import PROFILE_KEY, STORED_INDEX_PREFIX, EmbeddingPoseGraph
 from epg.graph.storage import load_map
+from epg.graph.views import NodeViews
 from epg.tasks.extract import unreadable_message, unreadable_reason
 from epg.tasks.index import (
     DEFAULT_NPROBE,
@@ -31,6 +32,7 @@ from epg.tasks.index import (
     PQIndex,
     SearchIndex,
 )
+from epg.tasks.schema import Hit
 
 TEXT_CACHE = 256
 """Text embeddings a `MapSearch` keeps (the oldest is dropped first)."""
@@ -46,17 +48,18 @@ class QueryHit:
     yaw_deg: float
     pitch_deg: float
     frame: str
-    """Dataset-relative image path (as stored in the map)."""
+    """The frame id as stored in the map (a dataset-relative path, or a bag's `TOPIC@STAMP`)."""
     image: str = ""
-    """The image's path a script can open: the dataset root (or `data_root`) / `frame`."""
+    """Where the frame is (`NodeViews.locator`): the dataset root (or `data_root`) / `frame`
+    for file readers, `BAG#TOPIC@STAMP` for a bag; `MapSearch.views.image(node)` reads it."""
     relevance: float | None = None
     """Text queries: the encoder's relevance in [0, 1] (`RelevanceRecipe`); None otherwise."""
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> Hit:
         out = asdict(self) | {"position": list(self.position)}
         if self.relevance is None:
             del out["relevance"]
-        return out
+        return cast(Hit, out)
 
 
 @dataclass(frozen=True)
@@ -108,6 +111,8 @@ class MapSearch:
         `index_kind`: default the one the map's re-localization profile names (`auto`)."""
         self.graph = graph
         self.data_root = data_root
+        self.views = NodeViews(graph, data_root)
+        """The nodes' pixels (`epg.graph.views`): from their source, else the stored thumbnails."""
         self.device = device
         self.index_kind: IndexKind = index_kind or profile_index_kind(graph)
         self.nprobe = nprobe
@@ -160,7 +165,7 @@ class MapSearch:
         return QueryHit(int(node), float(np.clip(score, -1.0, 1.0)),
                         (float(p[0]), float(p[1]), float(p[2])),
                         float(self._yaw_deg[node]), float(self._pitch_deg[node]),
-                        self.graph.frame_paths[node], str(self.image_path(node, self.data_root)),
+                        self.graph.frame_paths[node], self.views.locator(node),
                         None if relevance is None else float(relevance))
 
     def search(self, modality: str, embeddings: NDArray[np.float32], k: int) -> list[list[QueryHit]]:
@@ -232,8 +237,9 @@ class MapSearch:
     def image(self, image: NDArray[np.uint8], k: int = 5, modality: str = "localization") -> list[QueryHit]:
         return self.images([image], k, modality)[0]
 
-    def image_path(self, node: int, data_root: str | Path | None = None) -> Path:
-        return self.graph.image_path(node, data_root if data_root is not None else self.data_root)
+    def close(self) -> None:
+        """Release the files the node views hold open (bags)."""
+        self.views.close()
 
 
 

@@ -22,8 +22,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from epg import checks
 from epg.errors import ConfigError
-from epg.io import checks
 from epg.presets import INDOOR, OUTDOOR
 from epg.tasks.query import MapSearch
 

@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from epg import __version__
+import epg
 from epg.graph.epg import (
     HELD_OUT_BUNDLE,
     HELD_OUT_EMBEDDING,
@@ -81,6 +81,10 @@ MIN_HELD_OUT_FRAMES = 10
 APPEARANCE_MARGIN = 0.85
 """A bundle's frames must match at least this share of the HELD_OUT_QUANTILE of the held-out
 runs' median top cosines."""
+APPEARANCE_UNDETERMINED_SHARE = 0.82
+"""A bundle whose votes agree and whose appearance reaches this share of the appearance
+threshold, but not the threshold, is undetermined, not unknown: another route through the
+mapped rooms and a look-alike place both land there (docs/design.md section 21)."""
 LOOK_ALIKE_QUANTILE = 0.95
 """Thresholds are raised to reject this share of what look-alike places score."""
 LOOK_ALIKE_RADIUS_COARSE = 2.0
@@ -199,7 +203,7 @@ class Verdict:
         threshold = "none" if self.threshold is None else f"{self.threshold:.4g}"
         text = {"known": "known place",
                 "unknown": "UNKNOWN place: the map has probably not seen this",
-                "undetermined": "UNDETERMINED: the map cannot tell known from unknown places"}[self.state]
+                "undetermined": "UNDETERMINED: the map cannot tell whether it has seen this"}[self.state]
         why = f"; {self.reason}" if self.reason and self.state != "known" else ""
         return f"verdict: {text} (statistic {self.statistic:.4g}, threshold {threshold}{why})"
 
@@ -351,7 +355,7 @@ def calibrate(graph: EmbeddingPoseGraph, profile: RelocProfile | None = None,
     profile = profile or map_profile(graph)
     config = profile.bundle_config()
     stamp: dict[str, Any] = {"profile": profile.to_dict(), "fingerprint": embedding_fingerprint(graph),
-                             "nodes": len(graph), "calibrated": f"{calibration_date()} epg {__version__}"}
+                             "nodes": len(graph), "calibrated": f"{calibration_date()} epg {epg.__version__}"}
     why = _undetermined_reasons(graph)
     if why is not None:
         return Thresholds(None, None, {"simple": 0, "bundle": 0},
@@ -494,9 +498,17 @@ def judge(thresholds: Thresholds, method: str, value: float, appearance: float |
     looks = thresholds.appearance if thresholds.appearance is not None else thresholds.simple
     if kind == "bundle" and appearance is not None and np.isfinite(appearance) \
             and looks is not None and appearance < looks:
+        floor = APPEARANCE_UNDETERMINED_SHARE * looks
+        if appearance >= floor:
+            return Verdict(None, float(value), threshold, method, source,
+                           f"the votes agree and the frames' median top cosine {appearance:.3f} is between "
+                           f"{floor:.3f} and the map's threshold {looks:.3f}: the map's places seen from "
+                           "another route, or a place that resembles them (re-localize from a longer "
+                           "or another stretch)")
         return Verdict(False, float(value), threshold, method, source,
-                       f"the votes agree, but the frames' median top cosine {appearance:.3f} is below the "
-                       f"map's threshold {looks:.3f}: a place that resembles the map")
+                       f"the votes agree, but the frames' median top cosine {appearance:.3f} is below "
+                       f"{floor:.3f} ({APPEARANCE_UNDETERMINED_SHARE:g} x the map's threshold {looks:.3f}): "
+                       "a place that resembles the map")
     return Verdict(True, float(value), threshold, method, source)
 
 

@@ -32,6 +32,7 @@ from epg.geometry.camera import Intrinsics
 from epg.geometry.grid import AngularPartition, GridConfig
 from epg.geometry.poses import direction_from_yaw_pitch, horizontal_basis
 from epg.graph.epg import EDGE_KINDS, EmbeddingPoseGraph
+from epg.graph.views import NodeViews
 
 if TYPE_CHECKING:
     from epg.tasks.query import MapSearch
@@ -169,18 +170,17 @@ def node_thumbnails(graph: EmbeddingPoseGraph, budget_bytes: int = THUMBNAIL_BUD
     allows for all of them; when even the smallest width does not fit, evenly spaced nodes."""
     import cv2
 
-    from epg.viz.sheet import read_image_or_none
-
     def resized(image: NDArray[np.uint8], width: int) -> NDArray[np.uint8]:
         height = max(1, round(image.shape[0] * width / image.shape[1]))
         return np.asarray(cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA), np.uint8)
 
     n = len(graph)
     full: dict[int, NDArray[np.uint8]] = {}
-    for node in range(n):
-        image = read_image_or_none(graph.image_path(node, data_root))
-        if image is not None:
-            full[node] = resized(image, THUMBNAIL_WIDTHS[0])
+    with NodeViews(graph, data_root) as views:
+        for node in range(n):
+            image = views.image_or_none(node)
+            if image is not None:
+                full[node] = resized(image, THUMBNAIL_WIDTHS[0])
     if not full or budget_bytes <= 0:
         return Thumbnails({}, 0, 0)
 
@@ -389,6 +389,8 @@ class Scene3D:
     thumbnails: Thumbnails | None = None
     color_meaning: str = "time"
     """`score` (the colours show `scores`) or `time` (time along the walk)."""
+    score_label: str = "score"
+    """What the scores are, for the colour scale (`relevance` for a text query)."""
     title: str = ""
     caption: str = ""
     """One line on what the colours mean (query, score range)."""
@@ -448,14 +450,14 @@ def build_scene(graph: EmbeddingPoseGraph, scores: ArrayLike | None = None, path
                 frustum_scale: float | None = None, partition: bool = False, title: str = "",
                 caption: str = "", seed: int = 0, thumbnails: bool = False,
                 thumbnail_budget: int = THUMBNAIL_BUDGET_BYTES, data_root: str | None = None,
-                clip_ceiling: bool = True) -> Scene3D:
-    """The scene of `graph`: frustums coloured by `scores` ([N], e.g. text-query similarity;
+                clip_ceiling: bool = True, score_label: str = "score") -> Scene3D:
+    """The scene of `graph`: frustums coloured by `scores` ([N], e.g. a text query's relevance,
+    named `score_label` in the colour scale;
     without them by time along the walk), edges, `path` (node indices, e.g. a navigation route)
     ending at `goal`, the robot's `start` position, `points` (default: the map's stored
     `scene_points`, if any), a floor grid, with `thumbnails` the node images (within
     `thumbnail_budget` bytes) and with `partition` the angular partition diagram. The cloud is
-    cut above the highest camera unless `clip_ceiling` is False (`below_ceiling`).
-    """
+    cut above the highest camera unless `clip_ceiling` is False (`below_ceiling`)."""
     n = len(graph)
     up = np.asarray(graph.grid.up, dtype=np.float64)
     positions = np.asarray(graph.positions, dtype=np.float64)
@@ -493,6 +495,7 @@ def build_scene(graph: EmbeddingPoseGraph, scores: ArrayLike | None = None, path
         frustum_scale=float(frustum_scale) if frustum_scale else 0.5 * graph.grid.dl,
         node_colors=score_colors(score_array, n) if score_array is not None else time_colors(graph),
         scores=score_array, color_meaning="score" if score_array is not None else "time",
+        score_label=score_label,
         edges=edges, path=path,
         path_segments=_segments_between(positions, pairs), goal=goal,
         start=None if start is None else np.asarray(start, dtype=np.float64).reshape(3),
@@ -504,5 +507,7 @@ def build_scene(graph: EmbeddingPoseGraph, scores: ArrayLike | None = None, path
 
 
 def text_scores(search: MapSearch, text: str) -> NDArray[np.float32]:
-    """Cosine similarity of every node's semantic embedding with `text` ([N])."""
-    return search.text_scores(text)
+    """The relevance of every node to `text` ([N] in [0, 1], the encoder's `RelevanceRecipe`:
+    the same scale for every query and map, found from 0.5), not the raw cosine."""
+    cosines = search.text_scores(text)
+    return search.relevance(range(len(cosines)), cosines.tolist())

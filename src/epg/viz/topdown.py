@@ -61,7 +61,9 @@ def plot_topdown(graph: EmbeddingPoseGraph, path: str | Path, route: Sequence[in
     ax.set_ylabel("horizontal axis 2 (m)")
     ax.set_title(title or f"{len(graph)} nodes")
     if len(route) or goal is not None:
-        ax.legend(loc="best")
+        # beside the axes, never over a node: loc="best" scored every edge and arrow, 3 s of
+        # the demo's CPU (docs/design.md section 23)
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     out = Path(path)
     try:

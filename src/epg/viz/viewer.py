@@ -22,9 +22,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from numpy.typing import NDArray
 
+from epg import checks
 from epg.errors import EpgError
-from epg.io import checks
 from epg.io.atomic import atomic_output
 from epg.viz.scene3d import (
     EDGE_RGB,
@@ -34,6 +35,7 @@ from epg.viz.scene3d import (
     TIME_COLORMAP,
     TIME_RANGE,
     VIEW_FOV_DEG,
+    PartitionSphere,
     Scene3D,
     colormap_rgb,
     score_colors,
@@ -89,17 +91,7 @@ def _goal_segments(scene: Scene3D, scale: float) -> np.ndarray:
 def populate(server: viser.ViserServer, scene: Scene3D) -> SceneHandles:
     """Add every part of `scene` to `server.scene` and set the initial camera."""
     s = server.scene
-    ux, uy, uz = (float(v) for v in scene.up)
-    s.set_up_direction((ux, uy, uz))
-    eye, target = scene.camera_view(VIEW_FOV_DEG)
-    lo, hi = scene.bounds(partition=True)
-    size = max(float(np.linalg.norm(hi - lo)), 1.0)
-    server.initial_camera.fov = float(np.radians(VIEW_FOV_DEG))
-    server.initial_camera.position = tuple(eye)
-    server.initial_camera.look_at = tuple(target)
-    server.initial_camera.up = (ux, uy, uz)
-    server.initial_camera.near = 0.001 * size
-    server.initial_camera.far = 20.0 * size
+    _set_camera(server, scene)
     layers: dict[str, list[Any]] = {"cloud": [], "edges": [], "partition": [], "floor": [], "images": []}
     if scene.floor is not None:
         f = scene.floor
@@ -135,29 +127,50 @@ def populate(server: viser.ViserServer, scene: Scene3D) -> SceneHandles:
         s.add_icosphere("/start", radius=0.6 * scene.frustum_scale, color=START_RGB,
                         position=tuple(scene.start))
         s.add_label("/labels/start", "start", position=tuple(scene.start))
-    p = scene.partition
-    if p is not None:
-        layers["partition"] += [
-            s.add_icosphere("/partition/sphere", radius=0.995 * p.radius, color=(235, 235, 240),
-                            opacity=0.35, subdivisions=4, position=tuple(p.centre), cast_shadow=False,
-                            receive_shadow=False),
-            s.add_line_segments("/partition/rings", points=p.ring_segments, colors=(40, 40, 40),
-                                thickness=1.4, thickness_units="screen"),
-            s.add_line_segments("/partition/axes", points=p.axis_segments,
-                                colors=np.array([[[90, 90, 90]] * 2, [[214, 39, 40]] * 2], np.uint8),
-                                thickness=2.0, thickness_units="screen"),
-            s.add_point_cloud("/partition/centres", points=p.cell_centres, colors=p.cell_colors,
-                              point_size=0.05 * p.radius, precision="float32", point_shape="circle",
-                              point_shading="flat"),
-            s.add_label("/labels/partition",
-                        f"angular partition: dθ {p.dtheta_deg:g}°, dφ {p.dphi_deg:g}°, "
-                        f"{p.num_cells} cells",
-                        position=tuple(p.centre + 1.35 * p.radius * scene.up)),
-        ]
-        if len(p.cell_segments):
-            layers["partition"].append(s.add_line_segments(
-                "/partition/cells", points=p.cell_segments, colors=(110, 110, 110), thickness=1.0,
-                thickness_units="screen"))
+    if scene.partition is not None:
+        layers["partition"] += _add_partition(s, scene.partition, scene.up)
+    return handles
+
+
+def _set_camera(server: viser.ViserServer, scene: Scene3D) -> None:
+    """The scene's up, and an initial camera that sees the whole scene."""
+    s = server.scene
+    ux, uy, uz = (float(v) for v in scene.up)
+    s.set_up_direction((ux, uy, uz))
+    eye, target = scene.camera_view(VIEW_FOV_DEG)
+    lo, hi = scene.bounds(partition=True)
+    size = max(float(np.linalg.norm(hi - lo)), 1.0)
+    server.initial_camera.fov = float(np.radians(VIEW_FOV_DEG))
+    server.initial_camera.position = tuple(eye)
+    server.initial_camera.look_at = tuple(target)
+    server.initial_camera.up = (ux, uy, uz)
+    server.initial_camera.near = 0.001 * size
+    server.initial_camera.far = 20.0 * size
+
+
+def _add_partition(s: Any, p: PartitionSphere, up: NDArray[np.float64]) -> list[Any]:
+    """The grid's angular partition: a sphere with its pitch rings, axes and cell centres."""
+    handles = [
+        s.add_icosphere("/partition/sphere", radius=0.995 * p.radius, color=(235, 235, 240),
+                        opacity=0.35, subdivisions=4, position=tuple(p.centre), cast_shadow=False,
+                        receive_shadow=False),
+        s.add_line_segments("/partition/rings", points=p.ring_segments, colors=(40, 40, 40),
+                            thickness=1.4, thickness_units="screen"),
+        s.add_line_segments("/partition/axes", points=p.axis_segments,
+                            colors=np.array([[[90, 90, 90]] * 2, [[214, 39, 40]] * 2], np.uint8),
+                            thickness=2.0, thickness_units="screen"),
+        s.add_point_cloud("/partition/centres", points=p.cell_centres, colors=p.cell_colors,
+                          point_size=0.05 * p.radius, precision="float32", point_shape="circle",
+                          point_shading="flat"),
+        s.add_label("/labels/partition",
+                    f"angular partition: dθ {p.dtheta_deg:g}°, dφ {p.dphi_deg:g}°, "
+                    f"{p.num_cells} cells",
+                    position=tuple(p.centre + 1.35 * p.radius * up)),
+    ]
+    if len(p.cell_segments):
+        handles.append(s.add_line_segments(
+            "/partition/cells", points=p.cell_segments, colors=(110, 110, 110), thickness=1.0,
+            thickness_units="screen"))
     return handles
 
 
@@ -200,14 +213,20 @@ def _css_rgb(rgb: Any) -> str:
     return f"rgb({int(rgb[0])},{int(rgb[1])},{int(rgb[2])})"
 
 
+LEGEND_WIDTH_PX = 240
+"""The legend is a side panel this wide, and the 3-D view fills the rest of the page: an
+overlay covered part of the map (docs/design.md section 24)."""
+
+
 def legend_html(scene: Scene3D) -> str:
-    """A fixed overlay (plain HTML, no scripts) saying what the colours and marks mean."""
+    """A side panel (plain HTML and CSS, no scripts) saying what the colours and marks mean;
+    the viewer's root element is moved right of it, so it never covers the map."""
     rows = [f"<b>{html.escape(scene.title)}</b>"]
     if scene.caption:
         rows.append(html.escape(scene.caption))
     if scene.scores is not None:
         stops = ",".join(_css_rgb(c) for c in score_colors(np.linspace(0, 1, 9), 9))
-        rows.append(f"frustums: score {scene.scores.min():.3f} "
+        rows.append(f"frustums: {html.escape(scene.score_label)} {scene.scores.min():.3f} "
                     f'<span style="display:inline-block;width:90px;height:10px;vertical-align:middle;'
                     f'background:linear-gradient(to right,{stops})"></span> {scene.scores.max():.3f}')
     else:
@@ -229,10 +248,12 @@ def legend_html(scene: Scene3D) -> str:
     rows += [f'<span style="color:{_css_rgb(rgb)}">■</span> {name}' for name, rgb, shown in marks if shown]
     if len(scene.points):
         rows.append(f"scene cloud: {len(scene.points)} points, coloured by height")
-    return ('<div id="epg-legend" style="position:fixed;left:12px;bottom:12px;z-index:10000;'
-            "pointer-events:none;font:12px/1.45 system-ui,sans-serif;color:#222;"
-            'background:rgba(255,255,255,0.85);border-radius:6px;padding:8px 10px;'
-            'box-shadow:0 1px 4px rgba(0,0,0,0.2)">' + "<br>".join(rows) + "</div>")
+    return (f"<style>#root{{position:fixed!important;top:0;right:0;bottom:0;left:{LEGEND_WIDTH_PX}px;"
+            "width:auto!important;height:auto!important}</style>"
+            f'<div id="epg-legend" style="position:fixed;left:0;top:0;bottom:0;width:{LEGEND_WIDTH_PX}px;'
+            "box-sizing:border-box;overflow:auto;z-index:10000;font:12px/1.45 system-ui,sans-serif;"
+            'color:#222;background:#f7f7f5;border-right:1px solid #ddd;padding:10px 12px">'
+            + "<br>".join(rows) + "</div>")
 
 
 def export_html(scene: Scene3D, path: str | Path, dark_mode: bool = False) -> Path:
@@ -308,17 +329,15 @@ class LiveViewer:
             self.handles.frustums.colors = self.scene.frustum_colors(score_colors(scores, len(scores)))
             top = [(int(n), float(scores[n])) for n in np.argsort(-scores)[:self.k]]
             self._results.content = "\n".join(
-                [f'"{text}": scores {scores.min():.3f} .. {scores.max():.3f}', ""]
-                + [f"{i + 1}. node {n} score {v:.3f}" for i, (n, v) in enumerate(top)])
+                [f'"{text}": relevance {scores.min():.3f} .. {scores.max():.3f} (found from 0.5)', ""]
+                + [f"{i + 1}. node {n} relevance {v:.3f}" for i, (n, v) in enumerate(top)])
             return top
 
     def show_node(self, node: int) -> None:
         """Show node `node`'s image (full size when the dataset is at hand) in the side panel."""
         image = None
         if self.search is not None:
-            from epg.viz.sheet import read_image_or_none
-
-            image = read_image_or_none(self.search.image_path(node))
+            image = self.search.views.image_or_none(node)
         if image is None and self.scene.thumbnails is not None:
             image = self.scene.thumbnails.images.get(node)
         x, y, z = self.scene.positions[node]

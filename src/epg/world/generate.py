@@ -52,7 +52,7 @@ from epg.world import (
     MAX_ROOMS,
 )
 from epg.world.render import RenderedFrame, Renderer
-from epg.world.scene import LABELS, Scene, build_scene, write_mesh_ply
+from epg.world.scene import LABELS, Scene, build_scene, move_objects, write_mesh_ply
 from epg.world.trajectory import RATE_HZ, Walk, plan_walks
 
 GENERATOR_VERSION = 1
@@ -133,7 +133,7 @@ def _write_json(path: Path, data: Any) -> None:
 
 def _render_walk(renderer: Renderer, walk: Walk, folder: Path, image_ext: str,
                  jpeg_quality: int, pool: ThreadPoolExecutor, bar: tqdm,
-                 timings: dict[str, float]) -> None:
+                 timings: dict[str, float], mesh: str = "../mesh.ply") -> None:
     """Render and write all frames of a walk (encoding overlaps with the next renders)."""
     for sub in ("images", "depth", "labels"):
         (folder / sub).mkdir(parents=True)
@@ -153,7 +153,7 @@ def _render_walk(renderer: Renderer, walk: Walk, folder: Path, image_ext: str,
     K = renderer.intrinsics
     _write_json(folder / "camera.json", {
         "fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy, "width": K.width, "height": K.height,
-        "depth_scale": 0.001, "up": [0, 0, 1], "rate_hz": RATE_HZ, "mesh": "../mesh.ply"})
+        "depth_scale": 0.001, "up": [0, 0, 1], "rate_hz": RATE_HZ, "mesh": mesh})
 
 
 def _check_output(out_dir: Path, overwrite: bool) -> None:
@@ -173,20 +173,25 @@ def generate_world(out_dir: str | Path, seed: int = DEFAULT_SEED, rooms: int = D
                    frames: int = DEFAULT_FRAMES, width: int = DEFAULT_WIDTH,
                    height: int = DEFAULT_HEIGHT, image_format: str = "jpg",
                    jpeg_quality: int = DEFAULT_JPEG_QUALITY, ceiling: bool = True,
-                   overwrite: bool = False, progress: bool = False, isolate: bool = True) -> WorldInfo:
+                   overwrite: bool = False, progress: bool = False, isolate: bool = True,
+                   moved_objects: int = 0) -> WorldInfo:
     """Generate a world of `rooms` rooms and two walks of `frames` frames each into `out_dir`.
 
     Raises EpgError for bad arguments, an existing output (unless `overwrite` and it is an
     earlier world or empty) or a missing EGL/OpenGL driver. With `isolate` (default) the
     rendering runs in a fresh child process: Mesa's EGL/llvmpipe in a process crashes later
     imports of torch-based libraries there (segmentation fault seen with sentence-transformers).
+    `moved_objects`: that many pieces of furniture stand elsewhere (0.5-0.9 m away) during
+    walk2, which then has its own mesh (`walk2/mesh.ply`); `world.json` lists what moved (a
+    place that changed between two sessions, docs/design.md section 26).
     """
     if isolate:
         return _generate_in_child(Path(out_dir), seed=seed, rooms=rooms, frames=frames, width=width,
                                   height=height, image_format=image_format, jpeg_quality=jpeg_quality,
-                                  ceiling=ceiling, overwrite=overwrite, progress=progress)
+                                  ceiling=ceiling, overwrite=overwrite, progress=progress,
+                                  moved_objects=moved_objects)
     return _generate(out_dir, seed, rooms, frames, width, height, image_format, jpeg_quality, ceiling,
-                     overwrite, progress)
+                     overwrite, progress, moved_objects)
 
 
 def _generate_in_child(out_dir: Path, **options: Any) -> WorldInfo:
@@ -209,10 +214,9 @@ def _generate_in_child(out_dir: Path, **options: Any) -> WorldInfo:
                      meta.get("timings", {}))
 
 
-def _generate(out_dir: str | Path, seed: int, rooms: int, frames: int, width: int, height: int,
-              image_format: str, jpeg_quality: int, ceiling: bool, overwrite: bool,
-              progress: bool) -> WorldInfo:
-    out_dir = Path(out_dir)
+def _check_options(rooms: int, frames: int, width: int, height: int, image_format: str,
+                   jpeg_quality: int, moved_objects: int) -> None:
+    """One line naming the first generation option out of range."""
     if not 1 <= rooms <= MAX_ROOMS:
         raise EpgError(f"rooms must be between 1 and {MAX_ROOMS}, got {rooms}")
     if frames < 1:
@@ -221,8 +225,17 @@ def _generate(out_dir: str | Path, seed: int, rooms: int, frames: int, width: in
         raise EpgError(f"image size must be 16 to 4096 pixels a side, got {width}x{height}")
     if image_format not in ("jpg", "png"):
         raise EpgError(f"image format must be jpg or png, got '{image_format}'")
+    if not 0 <= moved_objects <= 100:
+        raise EpgError(f"moved objects must be 0 to 100, got {moved_objects}")
     if not 1 <= jpeg_quality <= 100:
         raise EpgError(f"JPEG quality must be 1 to 100, got {jpeg_quality}")
+
+
+def _generate(out_dir: str | Path, seed: int, rooms: int, frames: int, width: int, height: int,
+              image_format: str, jpeg_quality: int, ceiling: bool, overwrite: bool,
+              progress: bool, moved_objects: int = 0) -> WorldInfo:
+    out_dir = Path(out_dir)
+    _check_options(rooms, frames, width, height, image_format, jpeg_quality, moved_objects)
     _check_output(out_dir, overwrite)
     start = time.perf_counter()
     timings = {"render_s": 0.0}
@@ -246,17 +259,22 @@ def _generate(out_dir: str | Path, seed: int, rooms: int, frames: int, width: in
         write_mesh_ply(scene, tmp / "mesh.ply")
         labels = scene.labels_json()
         _write_json(tmp / "labels.json", labels)
-        with Renderer(scene, intrinsics) as renderer, ThreadPoolExecutor(2) as pool, \
+        later, moved = move_objects(scene, moved_objects, seed) if moved_objects else (scene, [])
+        with ThreadPoolExecutor(2) as pool, \
                 tqdm(total=frames * len(walks), desc="rendering", unit="frame", file=sys.stderr,
                      disable=not progress, leave=False) as bar:
             for name, walk in walks.items():
-                _render_walk(renderer, walk, tmp / name, image_format, jpeg_quality, pool, bar,
-                             timings)
+                seen = later if moved and name == "walk2" else scene
+                with Renderer(seen, intrinsics) as renderer:
+                    _render_walk(renderer, walk, tmp / name, image_format, jpeg_quality, pool, bar,
+                                 timings, "mesh.ply" if seen is later and moved else "../mesh.ply")
+                if seen is later and moved:
+                    write_mesh_ply(later, tmp / name / "mesh.ply")
         timings["write_s"] = time.perf_counter() - t0
         timings["total_s"] = time.perf_counter() - start
         timings["frames_per_s"] = frames * len(walks) / timings["write_s"]
         _write_json(tmp / "world.json", _world_json(scene, walks, seed, frames, intrinsics,
-                                                    image_format, timings))
+                                                    image_format, timings) | {"moved_objects": moved})
         _replace(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

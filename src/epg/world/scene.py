@@ -15,7 +15,7 @@ from __future__ import annotations
 import functools
 import itertools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -796,12 +796,26 @@ def build_scene(seed: int = 0, rooms: int = 3, ceiling: bool = True) -> Scene:
 
 
 def _build_scene(rng: np.random.Generator, seed: int, rooms: int, ceiling: bool) -> Scene:
+    """Rooms on a grid, doors between neighbours, materials, shells, then furniture: one random
+    stream in this order, so a seed gives the same world."""
     mb = _MeshBuilder()
+    room_list = _layout_rooms(rng, rooms)
+    doors = _place_doors(rng, room_list, _grid_shape(rooms)[1])
+    shared = _materials(mb, rng, room_list)
+    for room in room_list:
+        _build_shell(mb, room, doors, shared, ceiling)
+    for door in doors:
+        _build_doorway(mb, door, shared["doorway"])
+    _furnish(mb, rng, room_list, doors, shared)
+    return mb.build(room_list, doors, seed)
+
+
+def _layout_rooms(rng: np.random.Generator, rooms: int) -> list[Room]:
+    """The rooms' cells on a grid of random widths, with their light and floor and wall styles."""
     n_rows, n_cols = _grid_shape(rooms)
     xs = np.concatenate([[0.0], np.cumsum(rng.uniform(4.6, 6.2, n_cols))])
     ys = np.concatenate([[0.0], np.cumsum(rng.uniform(4.2, 5.6, n_rows))])
     half_t = WALL_THICKNESS / 2
-
     floor_offset, wall_offset = int(rng.integers(3)), int(rng.integers(3))
     room_list: list[Room] = []
     for r in range(rooms):
@@ -813,10 +827,15 @@ def _build_scene(rng: np.random.Generator, seed: int, rooms: int, ceiling: bool)
         room_list.append(Room(r, f"room{r}", interior, cell, ROOM_HEIGHT, light,
                               FLOOR_STYLES[(floor_offset + r) % 3],
                               WALL_STYLES[(wall_offset + r + r // 3) % 3]))
+    return room_list
 
+
+def _place_doors(rng: np.random.Generator, room_list: list[Room], n_cols: int) -> list[Door]:
+    """A door between each room and its right and lower neighbours, at a random place on the wall."""
+    rooms = len(room_list)
     doors: list[Door] = []
     for r, room in enumerate(room_list):
-        i, j = divmod(r, n_cols)
+        j = r % n_cols
         for nb, axis in ((r + 1, 0), (r + n_cols, 1)):
             if nb >= rooms or (axis == 0 and j + 1 >= n_cols):
                 continue
@@ -825,7 +844,11 @@ def _build_scene(rng: np.random.Generator, seed: int, rooms: int, ceiling: bool)
             c = float(rng.uniform(lo + 0.6 + DOOR_WIDTH / 2, hi - 0.6 - DOOR_WIDTH / 2))
             centre = (room.cell[2], c) if axis == 0 else (c, room.cell[3])
             doors.append(Door(len(doors), (r, nb), centre, axis, DOOR_WIDTH, DOOR_HEIGHT))
+    return doors
 
+
+def _materials(mb: _MeshBuilder, rng: np.random.Generator, room_list: list[Room]) -> dict[str, int]:
+    """The materials every room shares, then each room's floor, wall, fabric, paint and rug."""
     shared = {
         "ceiling": mb.material(Material("ceiling", plaster(rng, np.array([0.93, 0.93, 0.9],
                                                                           np.float32)), 2.0)),
@@ -861,11 +884,14 @@ def _build_scene(rng: np.random.Generator, seed: int, rooms: int, ceiling: bool)
                                          TEXTURE_SIZE // 2, 5))
         shared[f"rug{k}"] = mb.material(Material(f"rug{k}", rug_tex, 1.5))
 
-    for room in room_list:
-        _build_shell(mb, room, doors, shared, ceiling)
-    for door in doors:
-        _build_doorway(mb, door, shared["doorway"])
+    return shared
 
+
+def _furnish(mb: _MeshBuilder, rng: np.random.Generator, room_list: list[Room], doors: list[Door],
+             shared: dict[str, int]) -> None:
+    """Furniture against the walls, a table, a plant, a rug and pictures in every room; the
+    duplicated picture hangs in the first and last rooms (the "which one?" case)."""
+    rooms = len(room_list)
     pool = [p for p in PICTURE_SOURCES if p != DUPLICATED_PICTURE]
     pool = [pool[int(k)] for k in rng.permutation(len(pool))]
     twin_rooms = {0, rooms - 1}
@@ -890,7 +916,6 @@ def _build_scene(rng: np.random.Generator, seed: int, rooms: int, ceiling: bool)
         for n in range(2):
             furnisher.picture(pool[(dealt + n) % len(pool)])
         dealt += 2
-    return mb.build(room_list, doors, seed)
 
 
 def _door_spans(side: _Side, room: Room, doors: list[Door]) -> list[tuple[float, float]]:
@@ -992,3 +1017,36 @@ def read_mesh_ply(path: str | Path) -> tuple[NDArray[np.float32], NDArray[np.int
     faces = np.frombuffer(data, _FACE_DTYPE, n_f, end + n_v * 12)
     return (vertices.copy(), faces["v"].astype(np.int32), faces["label"].astype(np.int32),
             faces["object"].astype(np.int32))
+
+
+MOVABLE_LABELS = ("chair", "plant", "table", "sofa", "cabinet", "shelf")
+"""Furniture `move_objects` may displace (in this order of preference)."""
+MOVE_DISTANCE_M = (0.5, 0.9)
+
+
+def move_objects(scene: Scene, count: int, seed: int) -> tuple[Scene, list[dict[str, Any]]]:
+    """The scene with `count` pieces of furniture displaced horizontally by up to 0.5-0.9 m
+    (the longest of 8 random directions once kept inside their rooms; collisions with other
+    furniture are not avoided: this is a picture of a changed place, not a layout), and what
+    moved (name, label, centre before and after)."""
+    rng = np.random.default_rng([seed, 7])
+    candidates = [i for label in MOVABLE_LABELS for i, o in enumerate(scene.objects)
+                  if o.label == label and o.room is not None]
+    chosen = sorted(rng.permutation(candidates)[:count].tolist()) if candidates else []
+    vertices = scene.vertices.copy()
+    objects = list(scene.objects)
+    moved = []
+    for index in chosen:
+        obj = scene.objects[index]
+        x0, y0, x1, y1 = scene.rooms[int(obj.room)].interior
+        angles, distance = rng.uniform(0, 2 * np.pi, 8), rng.uniform(*MOVE_DISTANCE_M)
+        shifts = np.stack([np.cos(angles), np.sin(angles), np.zeros(8)], axis=1) * distance
+        shifts[:, 0] = np.clip(shifts[:, 0], x0 - obj.bbox_min[0], x1 - obj.bbox_max[0])
+        shifts[:, 1] = np.clip(shifts[:, 1], y0 - obj.bbox_min[1], y1 - obj.bbox_max[1])
+        shift = shifts[int(np.argmax(np.linalg.norm(shifts, axis=1)))]
+        corners = np.unique(scene.faces[scene.face_objects == index].reshape(-1))
+        vertices[corners] += shift.astype(np.float32)
+        objects[index] = replace(obj, bbox_min=obj.bbox_min + shift, bbox_max=obj.bbox_max + shift)
+        moved.append({"name": obj.name, "label": obj.label, "from": _rounded(obj.centre),
+                      "to": _rounded(obj.centre + shift)})
+    return replace(scene, vertices=vertices, objects=objects), moved

@@ -5,7 +5,8 @@
 const SVG = "http://www.w3.org/2000/svg";
 const EXAMPLES = ["Where is the cat?", "Take me to the sofa", "a plant", "the kitchen sink"];
 const state = { map: null, nodes: [], edges: [], start: null, route: [], goal: null, hits: [], groups: [],
-                estimate: null, token: sessionStorage.getItem("epg-token") || "", images: new Map() };
+                estimate: null, floorPlan: null, token: sessionStorage.getItem("epg-token") || "",
+                images: new Map() };
 const $ = (id) => document.getElementById(id);
 
 function el(tag, cls, text) {
@@ -84,11 +85,16 @@ function card(hit, title, badge, onChoose, size) {
   head.appendChild(el("span", "", title));
   if (badge) head.appendChild(el("span", "badge", badge));
   body.appendChild(head);
-  body.appendChild(el("div", "meta", "node " + hit.node + " \u00b7 score " + fmt(hit.score, 3)));
+  // a text hit's bar is its relevance (0-1, found from 0.5); an image hit's its cosine
+  const relevant = hit.relevance !== undefined && hit.relevance !== null;
+  const value = relevant ? hit.relevance : hit.score;
+  const label = relevant ? " \u00b7 relevance " : " \u00b7 cosine ";
+  body.appendChild(el("div", "meta", "node " + hit.node + label + fmt(value, 2)));
   body.appendChild(el("div", "meta", poseText(hit)));
   const bar = el("div", "bar-score");
+  bar.title = relevant ? "relevance to the question (0 to 1; found from 0.5)" : "cosine similarity";
   const fill = el("span");
-  fill.style.width = Math.max(0, Math.min(100, hit.score * 100)).toFixed(0) + "%";
+  fill.style.width = Math.max(0, Math.min(100, value * 100)).toFixed(0) + "%";
   bar.appendChild(fill);
   body.appendChild(bar);
   b.appendChild(body);
@@ -131,6 +137,11 @@ function drawPlan() {
   const nodes = state.nodes;
   if (!nodes.length) return;
   const xs = nodes.map((n) => n.plan[0]), ys = nodes.map((n) => -n.plan[1]);
+  const fp = state.floorPlan;
+  if (fp && fp.available) {
+    xs.push(fp.x0, fp.x0 + fp.width * fp.cell);
+    ys.push(-fp.y0, -(fp.y0 + fp.height * fp.cell));
+  }
   const pad = 0.8;
   const minX = Math.min(...xs) - pad, maxX = Math.max(...xs) + pad;
   const minY = Math.min(...ys) - pad, maxY = Math.max(...ys) + pad;
@@ -139,6 +150,12 @@ function drawPlan() {
   plan.setAttribute("preserveAspectRatio", "xMidYMid meet");
   const s = Math.max(w, h) / 60;  // marker size scales with the map
   const P = (node) => [node.plan[0], -node.plan[1]];
+  if (fp && fp.available) {
+    // the scene cloud seen from above, under everything else (row 0 is the largest plan y)
+    svg("image", { id: "floor-plan", href: fp.image, x: fp.x0, y: -(fp.y0 + fp.height * fp.cell),
+                   width: fp.width * fp.cell, height: fp.height * fp.cell,
+                   preserveAspectRatio: "none", class: "floor-plan" }, plan);
+  }
   const edges = svg("g", {}, plan);
   for (const e of state.edges) {
     const [x1, y1] = P(nodes[e.a]), [x2, y2] = P(nodes[e.b]);
@@ -341,15 +358,44 @@ function locationCard(loc, name) {
   return text;
 }
 
+function mapFacts(info) {
+  const enc = Object.entries(info.encoders).map(([m, e]) => m + ": " + e.name).join(", ");
+  const live = info.live ? " \u00b7 live: queue " + info.live.queue_depth + ", lag " + fmt(info.live.lag_s) + " s"
+    : "";
+  $("map-facts").textContent = info.nodes + " nodes \u00b7 " + enc + live;
+}
+
+const LIVE_POLL_MS = 1500;
+
+async function pollLive(name) {
+  // a live map grows while the robot drives: redraw the plan when its node count changes
+  if (state.map !== name) return;
+  try {
+    const info = await (await api(mapPath())).json();
+    mapFacts(info);
+    if (info.nodes !== state.nodes.length) {
+      const nodes = await (await api(mapPath() + "/nodes")).json();
+      state.nodes = nodes.nodes; state.edges = nodes.edges; state.up = nodes.up;
+      state.images.clear();
+      drawPlan();
+    }
+  } catch (e) {
+    status(e.message, true);
+  }
+  setTimeout(() => pollLive(name), LIVE_POLL_MS);
+}
+
 async function loadMap(name) {
   state.map = name;
   state.images.clear();
   state.hits = []; state.groups = []; state.route = []; state.goal = null;
   const info = await (await api(mapPath())).json();
-  const enc = Object.entries(info.encoders).map(([m, e]) => m + ": " + e.name).join(", ");
-  $("map-facts").textContent = info.nodes + " nodes \u00b7 " + enc;
+  mapFacts(info);
+  if (info.live) setTimeout(() => pollLive(name), LIVE_POLL_MS);
   const nodes = await (await api(mapPath() + "/nodes")).json();
   state.nodes = nodes.nodes; state.edges = nodes.edges; state.up = nodes.up;
+  state.floorPlan = await (await api(mapPath() + "/floorplan")).json();
+  $("legend-plan").hidden = !state.floorPlan.available;
   if (state.nodes.length) {
     const first = state.nodes[0];
     setStart(first.position, first.yaw_deg, "node 0, where the recording began (click the map to move it)");
@@ -367,6 +413,11 @@ async function loadMaps() {
       const o = el("option", "", m.name + " (" + m.nodes + " nodes)");
       o.value = m.name;
       select.appendChild(o);
+    }
+    if (!maps.length) {
+      status("No map yet: create a live map (POST /api/maps, or epg live).");
+      setTimeout(loadMaps, LIVE_POLL_MS);
+      return;
     }
     await loadMap(maps[0].name);
     status("Ready. Ask a question and press Enter.");

@@ -1,0 +1,153 @@
+"""Places that stay current: a later session of a map's place (in the map's frame: align it
+first) updates the map (docs/design.md section 26).
+
+- A session node in a cell the map holds is a revisit. When its localization embedding differs
+  from the stored view (cosine below `change_threshold`, measured on unchanged revisits: the
+  map's held-out frames against the node of their own cell), the place changed and the node
+  takes the new view (pose, embeddings, frame); otherwise the node is confirmed.
+- A session node in a cell the map lacks is a new node.
+- Each node records `first_seen`, `last_seen` and `confirmations`, and `changed` (the stamp of
+  the last change, CHANGED_NEVER when none) in `extra/life/*` (docs/format.md). Stamps are the
+  caller's (seconds, e.g. Unix time of the session); a map without a record was built at 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from epg.errors import EpgError
+from epg.geometry.grid import Grid
+from epg.graph.epg import HELD_OUT_EMBEDDING, HELD_OUT_POSE, EmbeddingPoseGraph
+from epg.mapping.merge import check_compatible, merge_maps
+
+LIFE_PREFIX = "life/"
+FIRST_SEEN = LIFE_PREFIX + "first_seen"
+LAST_SEEN = LIFE_PREFIX + "last_seen"
+CONFIRMATIONS = LIFE_PREFIX + "confirmations"
+CHANGED = LIFE_PREFIX + "changed"
+CHANGED_NEVER = -1.0
+REVISITS_KEY = "revisits"
+"""`build` key: one record per session applied (stamp, threshold, counts)."""
+CHANGE_QUANTILE = 0.02
+"""The change threshold is this quantile of the unchanged revisits' cosines."""
+MIN_REVISIT_SAMPLES = 5
+DEFAULT_CHANGE_COSINE = 0.5
+"""Used (and said so) when the map has too few held-out frames in node cells to measure one."""
+
+
+@dataclass
+class RevisitReport:
+    """What a session did to the map."""
+
+    stamp: float
+    threshold: float
+    threshold_source: str
+    revisited: int
+    changed: list[int]
+    """Node ids (in the updated map) whose view was replaced."""
+    confirmed: int
+    added: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def node_life(graph: EmbeddingPoseGraph) -> dict[str, NDArray[Any]]:
+    """The map's node records (first_seen, last_seen, confirmations, changed); a map without
+    them was seen once, at 0 (its build)."""
+    n = len(graph)
+    life: dict[str, NDArray[Any]] = {FIRST_SEEN: np.zeros(n), LAST_SEEN: np.zeros(n),
+                                     CONFIRMATIONS: np.zeros(n, np.int32), CHANGED: np.full(n, CHANGED_NEVER)}
+    for name in life:
+        stored = graph.extras.get(name)
+        if stored is not None and len(stored) == n:
+            life[name] = np.asarray(stored, dtype=life[name].dtype)
+    return life
+
+
+def change_threshold(graph: EmbeddingPoseGraph) -> tuple[float, str]:
+    """The cosine below which a revisit's view counts as changed, and how it was obtained:
+    CHANGE_QUANTILE of the cosines between the map's held-out frames (unchanged revisits of
+    its own places) and the node of the cell each falls in."""
+    held, poses = graph.extras.get(HELD_OUT_EMBEDDING), graph.extras.get(HELD_OUT_POSE)
+    vectors = np.asarray(graph.embedding("localization"), np.float32)
+    if held is not None and poses is not None and len(held) and held.shape[1] == vectors.shape[1]:
+        node_of = {tuple(k): i for i, k in enumerate(graph.keys.tolist())}
+        keys = Grid(graph.grid).pose_keys(np.asarray(poses, np.float64))
+        pairs = [(h, node_of[tuple(k)]) for h, k in enumerate(keys.tolist()) if tuple(k) in node_of]
+        if len(pairs) >= MIN_REVISIT_SAMPLES:
+            rows, nodes = np.array(pairs).T
+            cosines = np.sum(np.asarray(held, np.float32)[rows] * vectors[nodes], axis=1)
+            return (float(np.quantile(cosines, CHANGE_QUANTILE)),
+                    f"quantile {CHANGE_QUANTILE} of {len(pairs)} held-out frames against their cell's node")
+    return DEFAULT_CHANGE_COSINE, "default (the map has too few held-out frames in node cells)"
+
+
+def update_map(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, stamp: float,
+               threshold: float | None = None) -> tuple[EmbeddingPoseGraph, RevisitReport]:
+    """The map after a later `session` (same grid and encoders, in the map's frame) at `stamp`:
+    changed places take the session's view, unchanged ones are confirmed, new cells are added."""
+    check_compatible(graph, session)
+    if "localization" not in graph.encoders:
+        raise EpgError("tracking changes needs localization embeddings")
+    life = node_life(graph)
+    if len(graph) and stamp < float(life[LAST_SEEN].max()):
+        raise EpgError(f"stamp {stamp} is before the map's last update ({life[LAST_SEEN].max()})")
+    cut, source = (threshold, "given") if threshold is not None else change_threshold(graph)
+    node_of = {tuple(k): i for i, k in enumerate(graph.keys.tolist())}
+    session_keys = Grid(graph.grid).pose_keys(session.poses).tolist()
+    revisits = [(j, node_of[tuple(k)]) for j, k in enumerate(session_keys) if tuple(k) in node_of]
+    mine, theirs = np.asarray(graph.embedding("localization"), np.float32), \
+        np.asarray(session.embedding("localization"), np.float32)
+    changed_pairs = [(j, i) for j, i in revisits if float(mine[i] @ theirs[j]) < cut]
+    confirmed = [i for j, i in revisits if float(mine[i] @ theirs[j]) >= cut]
+    revisited_rows = {j for j, _ in revisits}
+    take = sorted({j for j, _ in changed_pairs} | (set(range(len(session))) - revisited_rows))
+    updated = merge_maps(graph, session.subset(np.asarray(take, np.int64)), policy="latest")
+    life[CONFIRMATIONS][confirmed] += 1
+    life[LAST_SEEN][[i for _, i in revisits]] = stamp
+    from_session = np.asarray(updated.sequence) >= len(graph.sequences)
+    old_of = {(int(s), int(f)): i for i, (s, f) in enumerate(zip(graph.sequence, graph.frame_index))}
+    replaced = {i for _, i in changed_pairs}
+    records = {name: np.empty(len(updated), values.dtype) for name, values in life.items()}
+    changed_ids = []
+    for node in range(len(updated)):
+        if not from_session[node]:
+            old = old_of[(int(updated.sequence[node]), int(updated.frame_index[node]))]
+            for name in records:
+                records[name][node] = life[name][old]
+            continue
+        key = tuple(updated.keys[node].tolist())
+        old = node_of.get(key, -1)
+        was_there = old >= 0 and old in replaced
+        records[FIRST_SEEN][node] = life[FIRST_SEEN][old] if was_there else stamp
+        records[LAST_SEEN][node] = stamp
+        records[CONFIRMATIONS][node] = life[CONFIRMATIONS][old] if was_there else 0
+        records[CHANGED][node] = stamp if was_there else CHANGED_NEVER
+        if was_there:
+            changed_ids.append(node)
+    updated.extras.update(records)
+    report = RevisitReport(float(stamp), float(cut), source, len(revisits), changed_ids, len(confirmed),
+                           len(take) - len(changed_pairs))
+    record = report.to_dict() | {"changed": len(changed_ids)}
+    updated.build[REVISITS_KEY] = [*graph.build.get(REVISITS_KEY, []), record]
+    return updated, report
+
+
+def changes_since(graph: EmbeddingPoseGraph, since: float) -> list[dict[str, Any]]:
+    """Nodes whose view changed, or that appeared, at or after `since` (oldest first)."""
+    life = node_life(graph)
+    changed = life[CHANGED] >= since
+    new = (life[FIRST_SEEN] >= since) & (life[FIRST_SEEN] > 0) & ~changed
+    rows = np.flatnonzero(changed | new)
+    when = np.where(changed[rows], life[CHANGED][rows], life[FIRST_SEEN][rows])
+    rows = rows[np.argsort(when, kind="stable")]
+    return [{"node": int(i), "change": "changed" if changed[i] else "new",
+             "stamp": float(life[CHANGED][i] if changed[i] else life[FIRST_SEEN][i]),
+             "position": graph.positions[i].tolist(), "first_seen": float(life[FIRST_SEEN][i]),
+             "last_seen": float(life[LAST_SEEN][i]), "confirmations": int(life[CONFIRMATIONS][i]),
+             "frame": graph.frame_paths[i]} for i in rows.tolist()]

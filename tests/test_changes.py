@@ -1,0 +1,92 @@
+"""Places that stay current (`epg update`, `epg changes`, GET /api/maps/{name}/changes): a later
+session whose view of a cell differs replaces it, unchanged cells are confirmed
+(docs/design.md section 26)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from places import FieldEncoder, build, walk
+
+from epg.cli.main import main
+from epg.errors import EpgError
+from epg.graph.storage import load_map, save_map
+from epg.mapping.revisit import CONFIRMATIONS, change_threshold, update_map
+
+MOVED = [((1.0, 1.0, 1.4), 1.0), ((-1.5, -0.5, 1.4), 1.0)]
+"""Where objects moved between the two sessions (the place looks different within 1 m)."""
+
+
+@pytest.fixture(scope="module")
+def sessions(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    out = tmp_path_factory.mktemp("changes")
+    later = walk(1800, 1, name="later", rows=slice(600, 1800))
+    graphs = {"map": build(walk(1800, 1, name="first", rows=slice(0, 1200)), FieldEncoder(0)),
+              "moved": build(later, FieldEncoder(0, changed=MOVED)), "same": build(later, FieldEncoder(0))}
+    for name, graph in graphs.items():
+        save_map(graph, out / f"{name}.epg")
+    return {name: out / f"{name}.epg" for name in graphs}
+
+
+def moved_cells(map_path: Path, session_path: Path) -> set[tuple[int, ...]]:
+    """The revisited cells whose place lies where objects moved (the truth)."""
+    graph, session = load_map(map_path), load_map(session_path)
+    node_of = {tuple(k): i for i, k in enumerate(graph.keys.tolist())}
+    inside = [any(np.linalg.norm(p - np.asarray(c)) < r for c, r in MOVED) for p in session.positions]
+    return {tuple(k) for j, k in enumerate(session.keys.tolist())
+            if tuple(k) in node_of and (inside[j] or any(
+                np.linalg.norm(graph.positions[node_of[tuple(k)]] - np.asarray(c)) < r for c, r in MOVED))}
+
+
+class TestChanges:
+    def test_changed_places_are_found_and_listed(self, sessions: dict[str, Path], tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture) -> None:
+        out = tmp_path / "updated.epg"
+        assert main(["update", str(sessions["map"]), str(sessions["moved"]), "-o", str(out),
+                     "--stamp", "100"]) == 0
+        capsys.readouterr()
+        assert main(["changes", str(out), "--since", "50", "--json"]) == 0
+        answer = json.loads(capsys.readouterr().out)
+        updated = load_map(out)
+        changed = {tuple(updated.keys[c["node"]].tolist())
+                   for c in answer["changes"] if c["change"] == "changed"}
+        truth = moved_cells(sessions["map"], sessions["moved"])
+        assert truth and changed == truth
+        assert all(c["stamp"] == 100 and c["last_seen"] == 100 for c in answer["changes"])
+        assert any(c["change"] == "new" for c in answer["changes"])
+        assert updated.build["revisits"][-1]["changed"] == len(changed)
+
+    def test_an_unchanged_revisit_confirms_and_flags_nothing(self, sessions: dict[str, Path]) -> None:
+        graph = load_map(sessions["map"])
+        updated, report = update_map(graph, load_map(sessions["same"]), 100.0)
+        assert report.changed == [] and report.confirmed == report.revisited > 10
+        assert updated.extras[CONFIRMATIONS].sum() == report.confirmed
+        again, _ = update_map(updated, load_map(sessions["same"]), 200.0)
+        assert again.extras[CONFIRMATIONS].max() == 2
+
+    def test_the_threshold_is_measured_on_the_maps_own_revisits(self, sessions: dict[str, Path]) -> None:
+        cosine, source = change_threshold(load_map(sessions["map"]))
+        assert 0.3 < cosine < 1.0 and "held-out" in source
+
+    def test_since_and_stamps(self, sessions: dict[str, Path]) -> None:
+        updated, _ = update_map(load_map(sessions["map"]), load_map(sessions["moved"]), 100.0)
+        from epg.tasks.answers import changes_answer
+        assert changes_answer(updated, 150.0)["count"] == 0
+        with pytest.raises(EpgError, match="before the map's last update"):
+            update_map(updated, load_map(sessions["same"]), 50.0)
+
+    def test_the_api_lists_the_changes(self, sessions: dict[str, Path], tmp_path: Path) -> None:
+        from fastapi.testclient import TestClient
+
+        from epg.serve.app import create_app
+        from epg.serve.service import MapService
+
+        updated, _ = update_map(load_map(sessions["map"]), load_map(sessions["moved"]), 100.0)
+        save_map(updated, tmp_path / "u.epg")
+        with TestClient(create_app(MapService({"u": tmp_path / "u.epg"}, warm=False))) as client:
+            answer = client.get("/api/maps/u/changes", params={"since": 50}).json()
+            assert answer["count"] > 0 and answer["changes"][0]["stamp"] == 100
+            assert client.get("/api/maps/u/changes", params={"since": "soon"}).status_code == 422

@@ -1,0 +1,233 @@
+"""Live maps through the server: `epg live` into `epg serve --live-dir`, the HTTP ingest API,
+and kill -9 during ingest (docs/design.md section 25)."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import random
+import re
+import select
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from epg.graph.storage import load_map, verify_map
+from epg.io.journal import scan
+from epg.mapping import build
+from epg.serve.server import ServerThread
+from epg.serve.service import MapService
+from epg.tasks.live import LiveMap, create_live_map, live_paths
+
+STARTUP_S = 120.0
+ENCODERS = ["--semantic", "none", "--localization", "color-histogram"]
+
+
+def start_serve(live_dir: Path, log: Path) -> tuple[subprocess.Popen[str], str]:
+    with open(log, "w") as err:
+        process = subprocess.Popen([sys.executable, "-m", "epg.cli.main", "serve", "--live-dir",
+                                    str(live_dir), "--port", "0"],
+                                   stdout=subprocess.PIPE, stderr=err, text=True)
+    assert process.stdout is not None
+    ready, _, _ = select.select([process.stdout], [], [], STARTUP_S)
+    line = process.stdout.readline() if ready else ""
+    match = re.search(r"http://127\.0\.0\.1:\d+", line)
+    assert match, line + log.read_text()
+    return process, match.group(0)
+
+
+def assert_same_nodes(live: Path, offline: Path) -> None:
+    a, b = load_map(live, verify=True), load_map(offline, verify=True)
+    np.testing.assert_array_equal(a.keys, b.keys)
+    np.testing.assert_allclose(a.poses, b.poses, atol=1e-6)
+    np.testing.assert_allclose(a.embeddings["localization"].astype(np.float32),
+                               b.embeddings["localization"].astype(np.float32), atol=1e-3)
+    np.testing.assert_array_equal(a.edges, b.edges)
+
+
+@pytest.mark.slow
+def test_epg_live_into_epg_serve(small_world: Path, tmp_path: Path) -> None:
+    walk = small_world / "walk1"
+    live_dir = tmp_path / "live"
+    live_dir.mkdir()
+    server, url = start_serve(live_dir, tmp_path / "serve.log")
+    streamer = None
+    try:
+        streamer = subprocess.Popen([sys.executable, "-m", "epg.cli.main", "live", str(walk), "--to", url,
+                                     "--map", "w1", *ENCODERS, "--rate", "3"],
+                                    stderr=subprocess.PIPE, text=True)
+        first_image = sorted((walk / "images").iterdir())[0].read_bytes()
+        found_during_ingest = False
+        with httpx.Client(base_url=url, timeout=60) as client:
+            deadline = time.monotonic() + STARTUP_S
+            while streamer.poll() is None and time.monotonic() < deadline:
+                info = client.get("/api/maps/w1")
+                driving = info.status_code == 200 and info.json()["live"]["frames"] < 380
+                if driving and info.json()["nodes"] >= 5:
+                    reply = client.post("/api/query", data={"map": "w1", "k": "1"},
+                                        files={"image": ("q.jpg", first_image, "image/jpeg")})
+                    assert reply.status_code == 200, reply.text
+                    top = reply.json()["results"][0]
+                    assert top["score"] > 0.95
+                    found_during_ingest = True
+                    break
+                time.sleep(0.1)
+            assert streamer.wait(timeout=STARTUP_S) == 0, streamer.stderr.read() if streamer.stderr else ""
+            assert found_during_ingest
+            info = client.get("/api/maps/w1").json()
+            assert info["live"]["queue_depth"] == 0 and info["live"]["frames"] == 400
+            assert client.get("/api/maps/w1/nodes/0/image").status_code == 200
+        server.send_signal(signal.SIGINT)
+        assert server.wait(timeout=STARTUP_S) == 0
+    finally:
+        for process in (streamer, server):
+            if process is not None and process.poll() is None:
+                process.kill()
+                process.wait()
+    assert not live_paths(live_dir / "w1.epg")[1].exists() and verify_map(live_dir / "w1.epg").ok
+    build.main([walk], tmp_path / "offline.epg", semantic="none", localization="color-histogram",
+               progress=False)
+    assert_same_nodes(live_dir / "w1.epg", tmp_path / "offline.epg")
+
+
+class TestIngestApi:
+    def test_frames_bad_input_and_busy(self, tmp_path: Path) -> None:
+        service = MapService({}, live_dir=tmp_path, warm=False, queue_limit=0)
+        with ServerThread(service) as server, httpx.Client(base_url=server.url, timeout=30) as client:
+            made = client.post("/api/maps", json={"name": "m", "semantic": "none",
+                                                  "localization": "color-histogram"})
+            assert made.status_code == 200, made.text
+            again = client.post("/api/maps", json={"name": "m"})
+            assert again.status_code == 400 and "exists" in again.json()["error"]
+            vlad = client.post("/api/maps", json={"name": "v", "semantic": "none",
+                                                  "localization": "rootsift-vlad"})
+            assert vlad.status_code == 400 and "vocabulary" in vlad.json()["error"]
+            image = np.zeros((4, 6, 3), np.uint8).tobytes()
+            record = {"stamp": 0.0, "pose": np.eye(4).tolist(), "image": "c", "raw": [6, 4],
+                      "intrinsics": {"fx": 5, "fy": 5, "cx": 3, "cy": 2, "width": 6, "height": 4}}
+            wrong_part = json.dumps([record | {"image": "x"}])
+            missing = client.post("/api/maps/m/frames", data={"frames": wrong_part},
+                                  files={"c": ("c", image)})
+            assert missing.status_code == 400 and "no file part" in missing.json()["error"]
+            busy = client.post("/api/maps/m/frames", data={"frames": json.dumps([record])},
+                               files={"c": ("c", image)})
+            assert busy.status_code == 429 and int(busy.headers["retry-after"]) >= 1
+            no_pose = client.post("/api/maps/m/frames", files={"c": ("c", image)},
+                                  data={"frames": json.dumps([{"stamp": 0, "image": "c"}])})
+            assert no_pose.status_code == 400
+            assert client.get("/api/maps/m").json()["live"]["queue_limit"] == 0
+        service.close()
+
+    def test_frames_are_acknowledged_and_queries_see_them(self, tmp_path: Path) -> None:
+        service = MapService({}, live_dir=tmp_path, warm=False)
+        with ServerThread(service) as server, httpx.Client(base_url=server.url, timeout=30) as client:
+            assert client.post("/api/maps", json={"name": "m", "semantic": "none",
+                                                  "localization": "color-histogram"}).status_code == 200
+            intr = {"fx": 5, "fy": 5, "cx": 3, "cy": 2, "width": 6, "height": 4}
+            records, files = [], {}
+            for i in range(20):
+                records.append({"stamp": i * 0.5, "position": [i * 0.5, 0, 0], "quaternion": [0, 0, 0, 1],
+                                "image": f"c{i}", "raw": [6, 4], "intrinsics": intr})
+                files[f"c{i}"] = (f"c{i}", np.full((4, 6, 3), i * 10, np.uint8).tobytes())
+            reply = client.post("/api/maps/m/frames", data={"frames": json.dumps(records)}, files=files)
+            assert reply.status_code == 200, reply.text
+            acks = reply.json()["acks"]
+            assert [a["seq"] for a in acks] == list(range(20)) and acks[0]["action"] == "new_cell"
+            assert service.maps["m"].live is not None and service.maps["m"].live.wait_encoded()
+            nodes = client.get("/api/maps/m/nodes").json()["nodes"]
+            assert len(nodes) >= 5
+            compacted = client.post("/api/maps/m/compact")
+            assert compacted.status_code == 200 and compacted.json()["nodes"] == len(nodes) + 1  # open visit
+            assert live_paths(tmp_path / "m.epg")[1].stat().st_size < 200  # a fresh session's journal
+            frames = client.post("/api/maps/nope/frames", data={"frames": "[]"})
+            assert frames.status_code == 404
+        service.close()
+        assert verify_map(tmp_path / "m.epg").ok
+
+
+def _ingest_child(folder: str, frames: int, ack_fd: int) -> None:
+    """Feed the walk's frames (from the first not yet accepted) and report each ack. The child
+    is forked from a pytest process whose earlier tests started FAISS's OpenMP pool, which a
+    fork does not carry over (searches in the child crashed): it searches on one thread."""
+    import faiss
+    from test_builder import INTRINSICS, walk_sequence
+
+    faiss.omp_set_num_threads(1)
+
+    live = LiveMap(Path(folder) / "walk.epg")
+    seq = walk_sequence(frames, seed=8)
+    for frame in list(seq.frames())[live.folded_frames + live.seq:]:
+        ack = live.add(frame.image(), frame.pose, frame.timestamp, intrinsics=INTRINSICS)
+        os.write(ack_fd, f"{ack.seq} {live.durable_seq}\n".encode())
+    live.close()
+    os.write(ack_fd, b"done\n")
+
+
+@pytest.mark.slow
+def test_kill_9_during_ingest_loses_at_most_the_window(tmp_path: Path) -> None:
+    """20+ kills at random moments (ingest, encoding, compaction); every restart replays the
+    journal, keeps every frame up to the last durable_seq and loses at most the 1 s window of
+    acknowledged frames, and the final map is the offline build of the walk."""
+    frames = 600
+    create_live_map(tmp_path, "walk", semantic="none", localization="color-histogram").close(compact=False)
+    context = multiprocessing.get_context("fork")
+    rng = random.Random(3)
+    acked, durable, kills, finished = -1, -1, 0, False
+    deadline = time.monotonic() + 300
+    while not finished and time.monotonic() < deadline:
+        read_fd, write_fd = os.pipe()
+        child = context.Process(target=_ingest_child, args=(str(tmp_path), frames, write_fd))
+        child.start()
+        os.close(write_fd)
+        stop_at = time.monotonic() + (rng.uniform(0.05, 1.2) if kills < 22 else 120)
+        buffer = b""
+        while time.monotonic() < stop_at and child.is_alive():
+            ready, _, _ = select.select([read_fd], [], [], 0.02)
+            if ready:
+                buffer += os.read(read_fd, 65536)
+        if child.is_alive():
+            os.kill(child.pid or 0, signal.SIGKILL)
+            kills += 1
+        child.join()
+        buffer += _drain(read_fd)
+        os.close(read_fd)
+        lines = buffer.decode().splitlines()
+        finished = "done" in lines
+        pairs = [tuple(int(v) for v in line.split()) for line in lines if line != "done"]
+        if pairs:
+            assert durable + 1 <= pairs[0][0] <= acked + 1, "a durable frame was lost"
+            assert pairs[0][0] >= acked + 1 - 31, "lost more than the 1 s window of 30 Hz frames"
+            acked, durable = max(acked, pairs[-1][0]), max(durable, pairs[-1][1])
+        journal = live_paths(tmp_path / "walk.epg")[1]
+        if journal.exists():
+            records, _, _ = scan(journal)
+            assert records, "the journal lost its session record"
+        assert verify_map(tmp_path / "walk.epg").ok
+    assert finished and kills >= 20 and acked == frames - 1
+    from test_builder import walk_sequence
+
+    from epg.encoders.histogram import ColorHistogramEncoder
+    from epg.graph.storage import save_map
+    from epg.mapping.builder import SequenceInput, build_map
+
+    offline, _ = build_map([SequenceInput(walk_sequence(frames, seed=8))],
+                           {"localization": ColorHistogramEncoder()}, progress=False)
+    save_map(offline, tmp_path / "offline.epg")
+    assert_same_nodes(tmp_path / "walk.epg", tmp_path / "offline.epg")
+
+
+def _drain(fd: int) -> bytes:
+    data = b""
+    while True:
+        ready, _, _ = select.select([fd], [], [], 0)
+        chunk = os.read(fd, 65536) if ready else b""
+        if not chunk:
+            return data
+        data += chunk
