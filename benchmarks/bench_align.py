@@ -10,7 +10,8 @@ has the 30 nodes a verdict needs, scene clouds stored):
 - the instant-ngp fox, built with RedKitchen's vocabulary (no depth: no cloud).
 Each trial moves the session by a random rigid transform (up to 20 m, any yaw, a tilt of up to
 5 deg) with `move_map` and aligns it with and without the clouds (`align_sessions`); errors are
-the rotation of `found @ moved` and the RMS position error over the session's nodes.
+the rotation of `found @ moved` and the RMS position error over the session's nodes (of the
+known alignments, and of the unverified ones `--unverified` would accept).
 Refusal cases (another world, fox against RedKitchen both ways) count how often `epg align`
 refused. The baseline beside them is the identity (what `epg merge` without `--offset` does).
 """
@@ -88,6 +89,7 @@ def own_rows(name: str, target: EmbeddingPoseGraph, session: EmbeddingPoseGraph,
             dxyz, dang = errors(found.transform, T, session)
             base = errors(np.eye(4), T, session)
             rows.append({"case": name, "clouds": clouds, "trial": trial, "verdict": found.verdict,
+                         "unverified": found.unverified,
                          "agreeing": found.agreeing, "bundles": found.bundles, "error_m": round(dxyz, 4),
                          "error_deg": round(dang, 3), "identity_m": round(base[0], 2),
                          "identity_deg": round(base[1], 1), "icp": found.icp,
@@ -104,33 +106,38 @@ def refusal_rows(name: str, target: EmbeddingPoseGraph, session: EmbeddingPoseGr
         for clouds in (True, False):
             found = align_sessions(moved, target, clouds=clouds)
             rows.append({"case": name, "clouds": clouds, "trial": trial, "verdict": found.verdict,
-                         "agreeing": found.agreeing, "known": found.known})
+                         "unverified": found.unverified, "agreeing": found.agreeing, "known": found.known})
             print(json.dumps(rows[-1]), file=sys.stderr)
     return rows
 
 
 def table(own: list[dict[str, Any]], refused: list[dict[str, Any]]) -> list[str]:
-    lines = ["| case | clouds | trials | aligned (known) | within 5 cm / 1 deg | within 25 cm / 3 deg | "
-             "median error | worst error | identity (baseline) |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| case | clouds | trials | aligned (known) | unverified | within 5 cm / 1 deg | "
+             "within 25 cm / 3 deg | median error | worst error | identity (baseline) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for case in dict.fromkeys(r["case"] for r in own):
         for clouds in (True, False):
             rs = [r for r in own if r["case"] == case and r["clouds"] == clouds]
-            ok = [r for r in rs if r["verdict"] == "known"]
+            known = sum(r["verdict"] == "known" for r in rs)
+            ok = [r for r in rs if r["verdict"] == "known" or r["unverified"]]
             m = np.array([r["error_m"] for r in ok]) if ok else np.array([np.nan])
             d = np.array([r["error_deg"] for r in ok]) if ok else np.array([np.nan])
             fine = sum(r["error_m"] <= 0.05 and r["error_deg"] <= 1 for r in ok)
             coarse = sum(r["error_m"] <= 0.25 and r["error_deg"] <= 3 for r in ok)
-            lines.append(f"| {case} | {'yes' if clouds else 'no'} | {len(rs)} | {len(ok)} | {fine} | "
+            lines.append(f"| {case} | {'yes' if clouds else 'no'} | {len(rs)} | {known} | "
+                         f"{sum(r['unverified'] for r in rs)} | {fine} | "
                          f"{coarse} | {np.median(m):.3f} m / {np.median(d):.2f} deg | "
                          f"{m.max():.3f} m / {d.max():.2f} deg | "
                          f"{np.median([r['identity_m'] for r in rs]):.1f} m / "
                          f"{np.median([r['identity_deg'] for r in rs]):.0f} deg |")
-    lines += ["", "| refusal case | clouds | trials | refused |", "|---|---|---|---|"]
+    lines += ["", "| refusal case | clouds | trials | refused | refused with --unverified |",
+              "|---|---|---|---|---|"]
     for case in dict.fromkeys(r["case"] for r in refused):
         for clouds in (True, False):
             rs = [r for r in refused if r["case"] == case and r["clouds"] == clouds]
             lines.append(f"| {case} | {'yes' if clouds else 'no'} | {len(rs)} | "
-                         f"{sum(r['verdict'] != 'known' for r in rs)} |")
+                         f"{sum(r['verdict'] != 'known' for r in rs)} | "
+                         f"{sum(r['verdict'] != 'known' and not r['unverified'] for r in rs)} |")
     return lines
 
 

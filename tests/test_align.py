@@ -12,7 +12,7 @@ from boxroom import room_points
 from places import FieldEncoder, build, walk
 
 from epg.cli.main import main
-from epg.errors import MapFileError
+from epg.errors import EpgError, MapFileError
 from epg.geometry.points import SceneCloud
 from epg.geometry.poses import pose_errors, transform_poses
 from epg.graph.epg import EmbeddingPoseGraph
@@ -75,18 +75,43 @@ class TestAlign:
         assert out["verdict"] == "known" and out["icp"]["accepted"]
         assert out["agreeing_bundles"] >= 3 and out["scale"] == pytest.approx(1.0)
 
-    def test_align_without_clouds_is_coarse(self, maps: dict[str, Path]) -> None:
+    def test_align_without_clouds_is_unverified_and_coarse(self, maps: dict[str, Path]) -> None:
         alignment = align_sessions(load_map(maps["bare"]), load_map(maps["map"]))
         dxyz, dang = recovered(alignment.transform)
-        assert alignment.verdict == "known" and not alignment.icp
+        assert alignment.verdict == "undetermined" and alignment.unverified and not alignment.icp
+        assert "cannot be verified" in alignment.reason
+        with pytest.raises(EpgError, match="--unverified accepts it"):
+            alignment.require_overlap()
+        assert alignment.require_overlap(accept_unverified=True) is alignment
         assert dxyz < 0.25 and dang < 3.0, (dxyz, dang)
+
+    def test_the_cli_refuses_an_unverified_alignment_unless_asked(self, maps: dict[str, Path],
+                                                                 capsys: pytest.CaptureFixture) -> None:
+        capsys.readouterr()
+        assert main(["align", str(maps["bare"]), "--to", str(maps["map"]), "--json"]) == 2
+        captured = capsys.readouterr()
+        assert captured.out == "" and len(captured.err.strip().splitlines()) == 1
+        assert "--unverified" in captured.err
+        assert main(["align", str(maps["bare"]), "--to", str(maps["map"]), "--json", "--unverified"]) == 0
+        out = json.loads(capsys.readouterr().out)
+        assert out["unverified"] and not out["verified"] and out["verdict"] == "undetermined"
+        assert main(["align", str(maps["again"]), "--to", str(maps["map"]), "--no-icp"]) == 2
+
+    def test_another_place_without_clouds_is_refused_even_unverified(self, maps: dict[str, Path]) -> None:
+        other = load_map(maps["other"])
+        other.extras = {k: v for k, v in other.extras.items() if not k.startswith("scene_")}
+        assert graph_scene_cloud(other) is None
+        alignment = align_sessions(other, load_map(maps["map"]))
+        assert not alignment.unverified and alignment.verdict != "known"
+        with pytest.raises(EpgError, match="cannot align"):
+            alignment.require_overlap(accept_unverified=True)
 
     def test_scale_is_estimated_for_maps_of_another_scale(self, maps: dict[str, Path]) -> None:
         session = move_map(load_map(maps["bare"]), np.diag([1.25, 1.25, 1.25, 1.0]))
         rigid = align_sessions(session, load_map(maps["map"]))
         scaled = align_sessions(session, load_map(maps["map"]), scale=True)
         assert rigid.scale == pytest.approx(1.0)
-        assert scaled.verdict == "known" and scaled.scale == pytest.approx(0.8, rel=0.02)
+        assert scaled.unverified and scaled.scale == pytest.approx(0.8, rel=0.02)
         dxyz, dang = recovered(scaled.transform @ np.diag([1.25, 1.25, 1.25, 1.0]))
         assert dxyz < 0.25 and dang < 3.0, (dxyz, dang)
 

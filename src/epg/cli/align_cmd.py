@@ -1,7 +1,8 @@
 """`epg align SESSION.epg --to MAP.epg [--json]`: the transform that puts a session recorded in
 another odometry frame into a map's world frame, found by the map's own re-localization of the
 session's bundles (and ICP of the two scene clouds when both have one). Refuses (exit 2) when
-the sessions do not overlap."""
+the sessions do not overlap, and when no scene clouds verify the transform unless
+`--unverified`."""
 
 from __future__ import annotations
 
@@ -24,8 +25,15 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--scale", action="store_true",
                    help="also estimate a scale (maps from monocular or NeRF poses)")
     p.add_argument("--no-icp", action="store_true", help="do not refine with the scene clouds")
+    add_unverified(p)
     add_json(p, "the transform (4x4, session to map), agreeing bundles, residual and verdict")
     return p
+
+
+def add_unverified(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--unverified", action="store_true",
+                   help="accept an alignment the bundles agree on that no scene clouds could verify "
+                        "(maps without depth); look-alike places can agree on a wrong one")
 
 
 def report(alignment: Alignment) -> list[str]:
@@ -36,6 +44,8 @@ def report(alignment: Alignment) -> list[str]:
              f"yaw {yaw:.1f} deg, scale {alignment.scale:.4f}",
              f"{alignment.agreeing} of {alignment.bundles} bundles agree ({alignment.known} known), "
              f"residual {alignment.residual_m:.3f} m / {alignment.residual_deg:.2f} deg"]
+    if alignment.unverified:
+        lines.append("unverified: no scene clouds to check the transform with")
     if alignment.icp:
         icp = alignment.icp
         lines.append(f"cloud ICP: fitness {icp['fitness']:.2f}, moved {icp['moved_m']:.3f} m / "
@@ -47,7 +57,7 @@ def report(alignment: Alignment) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     alignment = align_sessions(load_map(args.session, verify=True), load_map(args.to, verify=True),
-                               scale=args.scale, clouds=not args.no_icp).require_overlap()
+                               scale=args.scale, clouds=not args.no_icp).require_overlap(args.unverified)
     if args.json:
         print_json(alignment.to_json())
     else:

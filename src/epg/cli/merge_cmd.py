@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from epg.cli.align_cmd import report
+from epg.cli.align_cmd import add_unverified, report
 from epg.cli.args import add_output, float_list
 from epg.cli.index_cmd import describe
 from epg.errors import EpgError
@@ -33,6 +33,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="find the transform that puts B in A's frame first (epg align B --to A); "
                         "refuses when they do not overlap")
     p.add_argument("--scale", action="store_true", help="with --align: also estimate a scale")
+    add_unverified(p)
     p.add_argument("--policy", choices=POLICIES, default="latest",
                    help="on a shared cell keep B's node (latest) or the better-centred one")
     return p
@@ -43,11 +44,11 @@ def run(args: argparse.Namespace) -> int:
     first, second = load_map(args.first, verify=True), load_map(args.second, verify=True)
     alignment = None
     if args.align:
-        alignment = align_sessions(second, first, scale=args.scale).require_overlap()
+        alignment = align_sessions(second, first, scale=args.scale).require_overlap(args.unverified)
         for line in report(alignment):
             print(line, file=sys.stderr)
-    elif args.scale:
-        raise EpgError("--scale goes with --align")
+    elif args.scale or args.unverified:
+        raise EpgError(f"{'--scale' if args.scale else '--unverified'} goes with --align")
     merged = merge_maps(first, second, args.offset, args.policy,
                         None if alignment is None else alignment.transform,
                         None if alignment is None else alignment.to_json())

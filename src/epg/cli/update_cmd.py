@@ -11,8 +11,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from epg.cli.align_cmd import add_unverified
 from epg.cli.align_cmd import report as alignment_lines
 from epg.cli.args import add_output, existing_path, finite_float, float_in
+from epg.errors import EpgError
 from epg.graph.storage import load_map, save_map
 from epg.io.atomic import check_output
 from epg.mapping.merge import move_map
@@ -32,6 +34,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="cosine below which a revisit counts as changed (default: measured on the map)")
     p.add_argument("--align", action="store_true",
                    help="put the session into the map's frame first (epg align SESSION --to MAP)")
+    add_unverified(p)
     return p
 
 
@@ -39,10 +42,12 @@ def run(args: argparse.Namespace) -> int:
     check_output(args.output, [args.session], what="map")
     graph, session = load_map(Path(args.map), verify=True), load_map(Path(args.session), verify=True)
     if args.align:
-        alignment = align_sessions(session, graph).require_overlap()
+        alignment = align_sessions(session, graph).require_overlap(args.unverified)
         for line in alignment_lines(alignment):
             print(line, file=sys.stderr)
         session = move_map(session, alignment.transform)
+    elif args.unverified:
+        raise EpgError("--unverified goes with --align")
     updated, report = update_map(graph, session, time.time() if args.stamp is None else args.stamp,
                                  args.threshold)
     calibrate_and_store(updated)

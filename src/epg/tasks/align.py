@@ -14,9 +14,11 @@ found by the map's own re-localization (docs/design.md section 26).
 4. When both maps store a scene cloud, GICP of the session's cloud against the map's refines
    the transform (`IcpRefiner`, coarse to fine, bounded jump).
 
-Known when at least MIN_AGREEING_BUNDLES agreeing bundles are each judged known by the map;
-otherwise the sessions do not overlap (unknown) or the map cannot tell (undetermined), and
-`require_overlap` refuses.
+Known when at least MIN_AGREEING_BUNDLES agreeing bundles are each judged known by the map
+and the scene clouds fit there; otherwise the sessions do not overlap (unknown) or nothing can
+tell (undetermined), and `require_overlap` refuses. Without both clouds the bundles' consensus
+cannot be verified (look-alike worlds agree on a wrong transform): it is `unverified`,
+undetermined, and accepted only when asked for (`require_overlap(accept_unverified=True)`).
 """
 
 from __future__ import annotations
@@ -59,6 +61,9 @@ ICP_MIN_FITNESS = 0.2
 ICP_MAX_JUMP = (1.0, 10.0)
 """Metres / degrees the cloud refinement may move the consensus transform."""
 ALIGN_STATES = ("known", "unknown", "undetermined")
+UNVERIFIED_REASON = ("{known} agreeing bundles are places the map knows, but without both maps' scene "
+                     "clouds the transform cannot be verified: look-alike places agree on wrong transforms "
+                     "(docs/design.md section 26)")
 
 
 @dataclass(frozen=True)
@@ -111,6 +116,9 @@ class Alignment:
     chance: float = float("nan")
     """The consensus's p-value under random pairings (`chance_of_agreement`; NaN when not
     needed: enough agreeing bundles are known, or there are no clouds to verify with)."""
+    unverified: bool = False
+    """The bundles alone would accept the transform, but there were no scene clouds to verify
+    it with (the verdict is then undetermined)."""
 
     @property
     def scale(self) -> float:
@@ -121,12 +129,15 @@ class Alignment:
                 "bundles": self.bundles, "agreeing_bundles": self.agreeing, "supported_bundles": self.known,
                 "chance": round(self.chance, 4) if np.isfinite(self.chance) else None,
                 "residual_m": round(self.residual_m, 4), "residual_deg": round(self.residual_deg, 3),
-                "verdict": self.verdict, "reason": self.reason, "icp": self.icp}
+                "verdict": self.verdict, "reason": self.reason, "icp": self.icp,
+                "verified": self.verdict == "known", "unverified": self.unverified}
 
-    def require_overlap(self) -> Alignment:
-        """This alignment, or EpgError (one line) when the sessions were not found to overlap."""
-        if self.verdict != "known":
-            raise EpgError(f"cannot align the sessions ({self.verdict}): {self.reason}")
+    def require_overlap(self, accept_unverified: bool = False) -> Alignment:
+        """This alignment, or EpgError (one line) when the sessions were not found to overlap;
+        `accept_unverified`: also one the bundles agree on that no scene clouds could verify."""
+        if self.verdict != "known" and not (accept_unverified and self.unverified):
+            hint = " (--unverified accepts it)" if self.unverified else ""
+            raise EpgError(f"cannot align the sessions ({self.verdict}): {self.reason}{hint}")
         return self
 
 
@@ -262,7 +273,10 @@ def align_sessions(session: EmbeddingPoseGraph, target: EmbeddingPoseGraph, scal
     chance = chance_of_agreement(pool, profile) if needs_chance else float("nan")
     state, reason = _alignment_state(votes, int(members.sum()), known, chance, both_clouds)
     icp: dict[str, Any] = {}
-    if state == "known" and both_clouds:
+    unverified = state == "known" and not both_clouds
+    if unverified:
+        state, reason = "undetermined", UNVERIFIED_REASON.format(known=known)
+    elif state == "known":
         T, icp = refine_with_clouds(session, target, T)
         if not icp.get("accepted"):
             state, reason = "unknown", (f"the bundles agree on a transform but the scene clouds do not "
@@ -270,7 +284,7 @@ def align_sessions(session: EmbeddingPoseGraph, target: EmbeddingPoseGraph, scal
         members, _, _ = _explained(T, votes, profile)
     _, dxyz, dang = _explained(T, votes, profile)
     return Alignment(T, len(votes), int(members.sum()), known, _rms(dxyz[members]), _rms(dang[members]),
-                     state, reason, icp, chance)
+                     state, reason, icp, chance, unverified)
 
 
 def _rms(values: NDArray[np.float64]) -> float:
