@@ -151,6 +151,53 @@ class TestIngestApi:
         service.close()
         assert verify_map(tmp_path / "m.epg").ok
 
+    def test_a_corrected_trajectory_moves_the_live_map(self, tmp_path: Path) -> None:
+        """PUT /api/maps/NAME/trajectory: the journal is folded, every node moves with its frame
+        by its stamp (here SLAM found the walk 1 m further in y), the map stays a verified live
+        map, and later frames (in the corrected frame) form a new session."""
+        from epg.mapping.correct import CorrectionReport
+        from epg.tasks.schema import Correction
+        assert set(Correction.__annotations__) == set(CorrectionReport.__dataclass_fields__)
+        service = MapService({}, live_dir=tmp_path, warm=False)
+        intr = {"fx": 5, "fy": 5, "cx": 3, "cy": 2, "width": 6, "height": 4}
+
+        def send(start: int, stop: int, dy: float = 0.0) -> httpx.Response:
+            records = [{"stamp": i * 0.5, "position": [i * 0.5, dy, 0], "quaternion": [0, 0, 0, 1],
+                        "image": f"c{i}", "raw": [6, 4], "intrinsics": intr} for i in range(start, stop)]
+            files = {f"c{i}": (f"c{i}", np.full((4, 6, 3), i * 8, np.uint8).tobytes())
+                     for i in range(start, stop)}
+            return client.post("/api/maps/m/frames", data={"frames": json.dumps(records)}, files=files)
+
+        with ServerThread(service) as server, httpx.Client(base_url=server.url, timeout=60) as client:
+            assert client.post("/api/maps", json={"name": "m", "semantic": "none",
+                                                  "localization": "color-histogram"}).status_code == 200
+            assert send(0, 20).status_code == 200
+            live = service.maps["m"].live
+            assert live is not None and live.wait_encoded()
+            before = client.get("/api/maps/m/nodes").json()["nodes"]
+            tum = "# stamp tx ty tz qx qy qz qw\n" + "".join(
+                f"{i * 0.25} {i * 0.25} 1.0 0 0 0 0 1\n" for i in range(40))
+            reply = client.put("/api/maps/m/trajectory", content=tum, headers={"content-type": "text/plain"})
+            assert reply.status_code == 200, reply.text
+            corrected = reply.json()["corrected"]
+            assert corrected["approximate"] and corrected["not_covered"] == 0
+            assert corrected["nodes_before"] == len(before) + 1  # the open visit, folded
+            after = client.get("/api/maps/m/nodes").json()["nodes"]
+            assert len(after) == corrected["nodes_after"]
+            moved = {round(n["position"][0], 3): n["position"][1] for n in after}
+            assert all(abs(y - 1.0) < 1e-3 for y in moved.values()), moved
+            assert reply.json()["live"]["frames"] == 0
+            more = send(20, 30, dy=1.0)
+            assert more.status_code == 200 and more.json()["live"]["session"] == 1
+            bad = client.put("/api/maps/m/trajectory", content="0 1 2\n")
+            assert bad.status_code == 400 and "line 1" in bad.json()["error"]
+            assert client.put("/api/maps/nope/trajectory", content=tum).status_code == 404
+        service.close()
+        assert verify_map(tmp_path / "m.epg").ok
+        graph = load_map(tmp_path / "m.epg")
+        assert graph.build["corrected"]["approximate"] and len(graph.sequences) == 2
+        assert np.abs(graph.poses[:, 1, 3] - 1.0).max() < 1e-3
+
 
 def _ingest_child(folder: str, frames: int, ack_fd: int) -> None:
     """Feed the walk's frames (from the first not yet accepted) and report each ack. The child
@@ -172,7 +219,9 @@ def _ingest_child(folder: str, frames: int, ack_fd: int) -> None:
 
 @pytest.mark.slow
 def test_kill_9_during_ingest_loses_at_most_the_window(tmp_path: Path) -> None:
-    """20+ kills at random moments (ingest, encoding, compaction); every restart replays the
+    """20+ kills at random moments (ingest, encoding, compaction: after a random time or a
+    random number of acknowledged frames, whichever comes first, so a fast machine cannot
+    finish the walk in fewer kills); every restart replays the
     journal, keeps every frame up to the last durable_seq and loses at most the 1 s window of
     acknowledged frames, and the final map is the offline build of the walk."""
     frames = 600
@@ -187,8 +236,9 @@ def test_kill_9_during_ingest_loses_at_most_the_window(tmp_path: Path) -> None:
         child.start()
         os.close(write_fd)
         stop_at = time.monotonic() + (rng.uniform(0.05, 1.2) if kills < 22 else 120)
+        ack_budget = rng.randint(5, 25) if kills < 22 else frames
         buffer = b""
-        while time.monotonic() < stop_at and child.is_alive():
+        while time.monotonic() < stop_at and child.is_alive() and buffer.count(b"\n") < ack_budget:
             ready, _, _ = select.select([read_fd], [], [], 0.02)
             if ready:
                 buffer += os.read(read_fd, 65536)

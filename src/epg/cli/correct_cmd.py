@@ -35,11 +35,12 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 
 def reachable_sources(graph: EmbeddingPoseGraph) -> list[PosedSequence] | None:
-    """The map's datasets opened where it was built from, or None when one is not there."""
+    """The map's datasets opened where it was built from, or None when one is not there (a
+    live map's session keeps only its nodes' pixels: never a dataset)."""
     sources = []
     for description in graph.sequences:
         root = Path(str(description.get("root", "")))
-        if not description.get("root") or not root.exists():
+        if not description.get("root") or not root.exists() or description.get("format") == "live":
             return None
         sources.append(open_sequence(root, str(description.get("format", "auto"))))
     return sources

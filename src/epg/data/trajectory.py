@@ -70,6 +70,13 @@ def read_trajectory(path: str | Path) -> Trajectory:
         text = path.read_text(encoding="utf-8", errors="replace")
     except OSError as exc:
         raise DatasetError(f"cannot read the trajectory ({exc.strerror or exc})", path) from None
+    return parse_trajectory(text, path)
+
+
+def parse_trajectory(text: str, source: str | Path = "trajectory") -> Trajectory:
+    """A TUM trajectory's text (`stamp tx ty tz qx qy qz qw` lines, `#` comments); `source`
+    names it in errors (a file, or a request body)."""
+    path = Path(source)
     rows, lines = [], []
     for number, line in enumerate(text.splitlines(), 1):
         fields = line.replace(",", " ").split()

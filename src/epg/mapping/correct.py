@@ -7,11 +7,12 @@ map's own fitted encoders, whose state is kept, so reused and new vectors share 
 and the held-out frames and scene cloud are made again from the corrected poses. The result
 is the map `epg build` makes from the corrected poses with the map's encoder state.
 
-Without the frames, nodes move with their frames (poses by their stamps), nodes that now share
-a cell are resolved by the sampler's rule (`latest`: the later visit; `keep-best`: the better
-centred), and the map records that it is approximate; held-out frames (which have no stamps)
-and the scene cloud cannot follow and are dropped. Either way edges are rebuilt; the caller
-recalibrates the verdict (`calibrate_and_store`).
+Without the frames, nodes move with their frames (poses by their stamps; every sequence of one
+frame, such as a live map's sessions), nodes that now share a cell are resolved by the
+sampler's rule (`latest`: the later visit; `keep-best`: the better centred), and the map
+records that it is approximate; held-out frames (which have no stamps) and the scene cloud
+cannot follow and are dropped. Either way edges are rebuilt; the caller recalibrates the
+verdict (`calibrate_and_store`).
 """
 
 from __future__ import annotations
@@ -96,11 +97,12 @@ def correct_map(graph: EmbeddingPoseGraph, trajectory: Trajectory,
     """The map re-posed by a corrected trajectory of its (single) sequence: rebuilt from
     `sources` (the map's datasets, in its sequence order) when given, else approximate.
     `encoders`: the map's encoders (default: rebuilt from its description and fitted state)."""
-    if len(graph.sequences) != 1:
-        raise EpgError(f"the map holds {len(graph.sequences)} sequences; a trajectory corrects a map "
-                       "of one (correct each session's map before merging them)")
     if sources is None:
         return _moved_nodes(graph, trajectory)
+    if len(graph.sequences) != 1:
+        raise EpgError(f"the map holds {len(graph.sequences)} sequences; re-running the grid corrects a "
+                       "map of one (correct each session's map before merging them, or move the nodes "
+                       "only)")
     if len(sources) != 1:
         raise EpgError(f"the map has one sequence but {len(sources)} sources were given")
     return _rebuilt(graph, trajectory, sources[0], encoders, batch_size)
@@ -150,9 +152,21 @@ def _rebuilt(graph: EmbeddingPoseGraph, trajectory: Trajectory, source: PosedSeq
     return corrected, report
 
 
+def shared_frame(graph: EmbeddingPoseGraph) -> NDArray[np.float64]:
+    """The one transform every sequence of the map sits at (a live map's sessions, a merge
+    without an offset); EpgError when a merge or a move put them in different frames, where one
+    trajectory cannot correct them all."""
+    transforms = [sequence_transform(d) for d in graph.sequences] or [np.eye(4)]
+    if any(not np.allclose(T, transforms[0]) for T in transforms[1:]):
+        raise EpgError(f"the map's {len(transforms)} sequences lie in different frames (a merge moved "
+                       "one): one trajectory cannot correct them (correct each session's map before "
+                       "merging them)")
+    return transforms[0]
+
+
 def _moved_nodes(graph: EmbeddingPoseGraph, trajectory: Trajectory
                  ) -> tuple[EmbeddingPoseGraph, CorrectionReport]:
-    T = sequence_transform(graph.sequences[0])
+    T = shared_frame(graph)
     found, covered = trajectory.at(graph.timestamps)
     poses = graph.poses.copy()
     poses[covered] = T @ found[covered]
@@ -181,10 +195,12 @@ def _arc_along(poses: NDArray[np.float64], graph: EmbeddingPoseGraph) -> NDArray
     """Distance travelled to each node, scaled per step by how the correction stretched it
     (the straight-line distance between consecutive nodes, before and after)."""
     arc = arc_lengths(graph)
-    order = np.argsort(graph.timestamps, kind="stable")
-    before = np.linalg.norm(np.diff(graph.poses[order, :3, 3], axis=0), axis=1)
-    after = np.linalg.norm(np.diff(poses[order, :3, 3], axis=0), axis=1)
-    steps = np.diff(arc[order]) * np.where(before > 1e-9, after / np.maximum(before, 1e-9), 1.0)
     out = np.empty_like(arc)
-    out[order] = np.concatenate(([0.0], np.cumsum(steps)))
+    for seq in np.unique(graph.sequence).tolist():
+        order = np.flatnonzero(graph.sequence == seq)
+        order = order[np.argsort(graph.timestamps[order], kind="stable")]
+        before = np.linalg.norm(np.diff(graph.poses[order, :3, 3], axis=0), axis=1)
+        after = np.linalg.norm(np.diff(poses[order, :3, 3], axis=0), axis=1)
+        steps = np.diff(arc[order]) * np.where(before > 1e-9, after / np.maximum(before, 1e-9), 1.0)
+        out[order] = arc[order[0]] + np.concatenate(([0.0], np.cumsum(steps)))
     return out

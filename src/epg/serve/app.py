@@ -30,6 +30,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from epg import __version__
 from epg.data.frame import Frame
 from epg.data.fusion import depth_size_problem
+from epg.data.trajectory import parse_trajectory
 from epg.errors import EpgError, MapFileError
 from epg.geometry.camera import Intrinsics
 from epg.geometry.poses import orthonormalize, pose_problems
@@ -78,6 +79,7 @@ from epg.tasks.schema import (
     NavigateAnswer,
     NodesAnswer,
     QueryAnswer,
+    TrajectoryAnswer,
 )
 
 STATIC = Path(__file__).parent / "static"
@@ -342,6 +344,7 @@ def create_app(service: MapService, token: str | None = None,
     api = APIRouter(prefix="/api", responses=ERRORS)
     _map_routes(api, service)
     _live_routes(api, service)
+    _trajectory_routes(api, service)
     _query_routes(api, service)
     _ask_routes(api, service)
     _locate_routes(api, service)
@@ -458,6 +461,26 @@ def _live_routes(api: APIRouter, service: MapService) -> None:
         live = service.live(name)
         await run_in_threadpool(live.compact)
         return service.get(name).entry()
+
+
+def _trajectory_routes(api: APIRouter, service: MapService) -> None:
+    """SLAM's corrections for a live map."""
+    @api.put("/maps/{name}/trajectory", response_model=TrajectoryAnswer, openapi_extra=TRAJECTORY_BODY)
+    async def put_trajectory(name: str, request: Request) -> Any:
+        """Apply SLAM's corrected trajectory to a live map (the body: TUM text, `stamp tx ty tz
+        qx qy qz qw` per line, camera poses in the map's world frame, the stamps the frames were
+        sent with): the journal is folded in, nodes move with their frames (interpolated by
+        stamp), nodes that now share a cell are resolved by the sampler's rule, the verdict is
+        recalibrated, and later frames form a new session in the corrected frame. 429 while the
+        map is being compacted."""
+        live = service.live(name)
+        text = (await request.body()).decode("utf-8", errors="replace")
+        trajectory = parse_trajectory(text, f"the trajectory for map '{name}'")
+        try:
+            report = await run_in_threadpool(live.correct, trajectory)
+        except LiveBusyError as busy:
+            return error(429, str(busy), {"Retry-After": str(max(1, round(busy.retry_after_s)))})
+        return {"map": name, "corrected": report.to_dict(), "live": live.status()}
 
 
 def _query_routes(api: APIRouter, service: MapService) -> None:
@@ -628,6 +651,9 @@ FRAMES_BODY: dict[str, Any] = {"requestBody": {"required": True, "content": {
         "frames": {"type": "string", "description": "JSON list of frame records (FrameMeta)"}},
         "additionalProperties": {"type": "string", "format": "binary",
                                  "description": "the image and depth parts the records name"}}}}}}
+TRAJECTORY_BODY: dict[str, Any] = {"requestBody": {"required": True, "content": {
+    "text/plain": {"schema": {"type": "string", "description": "TUM trajectory: one `stamp tx ty tz qx "
+                                                             "qy qz qw` line per pose, # comments"}}}}}
 LOCATE_BODY: dict[str, Any] = {"requestBody": {"required": True, "content": {
     "multipart/form-data": {"schema": {"type": "object", "properties": {
         "map": {"type": "string"}, "k": {"type": "integer", "default": 5},

@@ -44,6 +44,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from epg.data.frame import Frame, read_rgb
+from epg.data.trajectory import Trajectory
 from epg.encoders.base import Encoder, encoder_from_saved
 from epg.errors import EpgError
 from epg.geometry.camera import Intrinsics
@@ -56,6 +57,7 @@ from epg.io.images import decode_image_bytes, encode_image
 from epg.io.journal import FsyncPolicy, Journal, Record, remove_journal, scan
 from epg.mapping.build import create_map_encoders
 from epg.mapping.builder import BuildConfig
+from epg.mapping.correct import CORRECTED_KEY, CorrectionReport, correct_map
 from epg.mapping.online import OnlineBuilder
 from epg.mapping.sampler import Key
 from epg.presets import resolve_environment
@@ -259,7 +261,9 @@ class LiveMap:
         self.encoders = saved()
         self._query_encoders = saved()
         """The snapshots' own encoders (queries and the ingest run on different threads)."""
-        self.build_extra = {k: v for k, v in graph.build.items() if k == "live"}
+        self.build_extra = {k: v for k, v in graph.build.items() if k in ("live", CORRECTED_KEY)}
+        """What the map's file records that the builder's snapshots do not: the journal folded
+        in, and the last trajectory correction."""
         self.folded_frames = int((graph.build.get("live") or {}).get("frames", 0))
         """Frames of earlier sessions, folded into the map file."""
         config = _build_config(graph)
@@ -577,20 +581,51 @@ class LiveMap:
     def compact(self) -> Path:
         """Fold the journal into the map file (atomically) and start a new session on it
         (frames meanwhile get LiveBusyError)."""
+        self._refold(lambda: None)
+        return self.path
+
+    def correct(self, trajectory: Trajectory) -> CorrectionReport:
+        """Apply SLAM's corrected trajectory (`PUT /api/maps/NAME/trajectory`): the journal is
+        folded in, the nodes move with their frames by their stamps (a live map keeps only its
+        nodes' pixels, so the correction is `epg correct`'s approximate one), the verdict is
+        recalibrated and the corrected map replaces the file atomically; a new session starts
+        on it, whose frames are in the corrected frame. A crash leaves the folded map or the
+        corrected one."""
+        reports: list[CorrectionReport] = []
+
+        def corrected() -> None:
+            fixed, report = correct_map(load_map(self.path, mmap=False, verify=True), trajectory)
+            calibrate_and_store(fixed)
+            save_map(fixed, self.path)
+            reports.append(report)
+            self.log(f"{self.path}: corrected by {trajectory.source}: {report.nodes_after} nodes "
+                     f"(was {report.nodes_before}), {report.not_covered} not covered")
+
+        self._refold(corrected)
+        return reports[0]
+
+    def _refold(self, then: Callable[[], None]) -> None:
+        """Encode what is queued, fold the journal into the map, run `then` on the folded
+        file, and start a new session on the result (frames meanwhile get LiveBusyError)."""
         with self._cond:
-            if self._compacting or self._closed:
-                raise EpgError(f"live map '{self.name}' is being compacted or closed")
+            if self._closed:
+                raise EpgError(f"live map '{self.name}' is closed")
+            if self._compacting:
+                raise LiveBusyError(f"live map '{self.name}' is being compacted; retry", 1.0)
             self._compacting = True
         try:
             self._drain()
             self._fold()
-            self._stop = False
-            self._open_session()
-            self._worker = threading.Thread(target=self._work, name=f"epg-live-{self.name}", daemon=True)
-            self._worker.start()
+            try:
+                then()
+            finally:
+                self._stop = False
+                self._open_session()
+                self._worker = threading.Thread(target=self._work, name=f"epg-live-{self.name}",
+                                                daemon=True)
+                self._worker.start()
         finally:
             self._compacting = False
-        return self.path
 
     def _fold(self) -> None:
         """Write the session's node images, then the map (profile and verdict stored), then
@@ -599,6 +634,7 @@ class LiveMap:
         with self._cond:
             self._write_node_images()
             graph = self.builder.snapshot()
+        graph.build.update(self.build_extra)
         graph.build["live"] = {"folded": self.journal_id, "frames": self.folded_frames + self.seq}
         calibrate_and_store(graph)
         save_map(graph, self.path)

@@ -206,6 +206,36 @@ class FramesAnswer(TypedDict):
     live: LiveStatus
 
 
+class Correction(TypedDict):
+    """What a corrected trajectory did to a map (`epg.mapping.correct.CorrectionReport`, stored
+    in the map's `build.corrected`)."""
+
+    approximate: bool
+    """True when the nodes moved with their frames (the map's frames were not at hand to
+    re-run the grid on: always for a live map, which keeps only its nodes' pixels)."""
+    trajectory: str
+    nodes_before: int
+    nodes_after: int
+    reencoded_frames: int
+    """Frames encoded now (re-run grid: frames that became nodes only)."""
+    reused_frames: int
+    held_out_encoded: int
+    not_covered: int
+    """Frames or nodes whose stamps the trajectory does not cover (kept where they were, or
+    left out when the grid is re-run)."""
+    merged_nodes: int
+    """Nodes dropped because another took their new cell."""
+    dropped_extras: list[str]
+
+
+class TrajectoryAnswer(TypedDict):
+    """PUT /api/maps/NAME/trajectory: what the correction did, and the live map's status."""
+
+    map: str
+    corrected: Correction
+    live: LiveStatus
+
+
 class MapInfo(TypedDict):
     """What `epg info --json` prints (more keys may follow: the summary grows with the format)."""
 
@@ -317,6 +347,6 @@ class ChangesAnswer(TypedDict):
 ANSWERS: tuple[type, ...] = (Hit, VerdictFields, QueryResults, QueryAnswer, Group, AskAnswer, Waypoint,
                              NavigateAnswer, LocatedPose, LocateAnswer, MapInfo, NodeListEntry, NodeEntry,
                              EdgeEntry, NodesAnswer, FloorPlanAnswer, ChangeEntry, ChangesAnswer,
-                             FrameAckAnswer, LiveStatus, FramesAnswer)
+                             FrameAckAnswer, LiveStatus, FramesAnswer, Correction, TrajectoryAnswer)
 for _answer in ANSWERS:
     _answer.__pydantic_config__ = dict(STRICT, extra="allow") if _answer is MapInfo else STRICT  # type: ignore[attr-defined]
