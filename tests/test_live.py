@@ -112,6 +112,32 @@ class TestLiveMap:
         graph = load_map(tmp_path / "walk.epg", verify=True)
         assert set(graph.sequence.tolist()) == {0, 1} and len(graph) >= first
 
+    def test_the_encoders_are_warmed_before_the_first_frame(self, tmp_path: Path,
+                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+        """Opening a live map runs its encoders once (their sessions and tables load then, not
+        on the first nodes); a warm-up that fails is said and the map still opens."""
+        seen: list[tuple[int, ...]] = []
+        encode = ColorHistogramEncoder.encode
+
+        def counted(self: ColorHistogramEncoder, images: list) -> np.ndarray:
+            seen.append(tuple(np.asarray(images[0]).shape))
+            return encode(self, images)
+
+        monkeypatch.setattr(ColorHistogramEncoder, "encode", counted)
+        live = create_live_map(tmp_path, "walk", semantic="none", localization="color-histogram",
+                               fsync="none")
+        assert seen == [(480, 640, 3)] and live.seq == 0
+        live.close(compact=False)
+
+        def broken(self: ColorHistogramEncoder, images: list) -> np.ndarray:
+            raise RuntimeError("no session")
+
+        monkeypatch.setattr(ColorHistogramEncoder, "encode", broken)
+        said: list[str] = []
+        live = LiveMap(tmp_path / "walk.epg", log=said.append)
+        assert any("warming the encoders failed (no session)" in m for m in said)
+        live.close(compact=False)
+
     def test_a_full_queue_says_busy(self, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
         frames = list(walk_sequence(300, seed=7).frames())
         live = create_live_map(tmp_path, "walk", semantic="none", localization="color-histogram",

@@ -78,6 +78,8 @@ MAX_BATCH_FRAMES = 256
 """Frames one `add_many` call (one HTTP request) may carry."""
 ACTIONS = ("new_cell", "visit_extended", "revisit", "revisit_ignored")
 LATENCY_WINDOW = 2000
+WARM_FRAME_SHAPE = (480, 640, 3)
+"""The blank frame the encoders are warmed on when the map has no camera yet (VGA)."""
 
 
 class LiveBusyError(EpgError):
@@ -261,6 +263,7 @@ class LiveMap:
         self.encoders = saved()
         self._query_encoders = saved()
         """The snapshots' own encoders (queries and the ingest run on different threads)."""
+        self._warm_encoders(graph)
         self.build_extra = {k: v for k, v in graph.build.items() if k in ("live", CORRECTED_KEY)}
         """What the map's file records that the builder's snapshots do not: the journal folded
         in, and the last trajectory correction."""
@@ -281,6 +284,25 @@ class LiveMap:
         self.journal_id = self._replay(graph)
         self.durable_seq = self.seq - 1
         self._publish()
+
+    def _warm_encoders(self, graph: EmbeddingPoseGraph) -> None:
+        """Run every encoder once on a blank frame (and a text), so that its runtime session,
+        class table and weights load now and not on the first nodes, whose visible latency
+        that cold start took past 10 s at 1x (docs/design.md section 25)."""
+        if len(graph) and graph.sequences[int(graph.sequence[0])].get("intrinsics"):
+            camera = graph.intrinsics(0)
+            shape = (camera.height, camera.width, 3)
+        else:
+            shape = WARM_FRAME_SHAPE
+        blank = np.zeros(shape, np.uint8)
+        try:
+            for encoder in self.encoders.values():
+                encoder.encode([blank])
+            for encoder in self._query_encoders.values():
+                if encoder.supports_text:
+                    encoder.encode_text(["warm up"])
+        except Exception as exc:  # the first node then pays the cold start, as before
+            self.log(f"live map '{self.name}': warming the encoders failed ({exc})")
 
     def _replay(self, graph: EmbeddingPoseGraph) -> str:
         """Replay the journal into the builder (a torn last record is dropped, said so);
