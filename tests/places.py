@@ -94,17 +94,3 @@ def build(sequence: InMemorySequence, encoder: FieldEncoder) -> EmbeddingPoseGra
     return graph
 
 
-def drifted(poses: NDArray[np.float64], scale: float = 1.02, yaw_deg_per_m: float = 0.5
-            ) -> NDArray[np.float64]:
-    """Odometry of a walk with drift: every step `scale` times too long and the heading
-    turning `yaw_deg_per_m` per metre travelled (about +z), from the walk's first pose."""
-    from scipy.spatial.transform import Rotation
-
-    steps = np.diff(poses[:, :3, 3], axis=0)
-    heading = np.radians(yaw_deg_per_m) * np.concatenate(([0.0], np.cumsum(np.linalg.norm(steps, axis=1))))
-    turn = Rotation.from_euler("z", heading[:, None]).as_matrix()
-    out = poses.copy()
-    out[:, :3, :3] = turn @ poses[:, :3, :3]
-    moved = np.einsum("nij,nj->ni", turn[1:], scale * steps)
-    out[:, :3, 3] = poses[0, :3, 3] + np.concatenate((np.zeros((1, 3)), np.cumsum(moved, axis=0)))
-    return out

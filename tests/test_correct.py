@@ -7,16 +7,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from places import FieldEncoder, build, drifted, walk
+from places import FieldEncoder, build, walk
 from scipy.spatial.transform import Rotation
 
 from epg.cli.main import main
 from epg.data.trajectory import Trajectory, read_trajectory
 from epg.errors import DatasetError
 from epg.geometry.poses import pose_errors
-from epg.geometry.trajectory import random_walk
+from epg.geometry.trajectory import drifted, random_walk
+from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.storage import load_map, save_map
 from epg.mapping.correct import correct_map
+from epg.tasks.query import MapSearch
+from epg.tasks.relocalize import simple_estimates
+from epg.tasks.verdict import held_out_frames
 
 FRAMES = 1500
 
@@ -60,6 +64,26 @@ class TestCorrect:
         assert 0 < report.reencoded_frames < len(truth) and not report.approximate
         assert report.reused_frames + report.reencoded_frames == len(truth)
         assert corrected.build["corrected"]["reencoded_frames"] == report.reencoded_frames
+
+    def test_the_corrected_map_relocalizes_as_the_true_map_does(self, walks: dict) -> None:
+        """Re-localization recall (top-1 node within 0.5 m and 30 deg of the true pose) of the
+        true walk's held-out frames: the corrected map's equals the true map's, the drifting
+        map's is lower."""
+        corrected, _ = correct_map(walks["drift_map"], Trajectory(walks["stamps"], walks["truth"]),
+                                   [walks["drift_sequence"]], {"localization": walks["encoder"]})
+        held = held_out_frames(walks["true_map"])
+        assert held is not None
+        embeddings, poses, _ = held
+
+        def recall(graph: EmbeddingPoseGraph) -> float:
+            search = MapSearch(graph)
+            found = np.stack([simple_estimates(search, e, k=1)[0].pose for e in embeddings])
+            dxyz, dang = pose_errors(found, poses)
+            return float(np.mean((dxyz <= 0.5) & (dang <= 30.0)))
+
+        true, fixed, drifting = recall(walks["true_map"]), recall(corrected), recall(walks["drift_map"])
+        assert len(embeddings) >= 20 and true > 0.5
+        assert fixed == true and drifting < true, (true, fixed, drifting)
 
     def test_without_the_source_nodes_move_with_their_frames(self, walks: dict, tmp_path: Path,
                                                              capsys: pytest.CaptureFixture) -> None:

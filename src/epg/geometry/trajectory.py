@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial.transform import Rotation
 
@@ -40,3 +40,19 @@ def random_walk(n: int, rate_hz: float = 30.0, speed: float = 0.7, turn_deg_s: f
     poses[:, :3, :3] = forward_to_world @ camera_axes
     poses[:, :3, 3] = np.column_stack([xy, z])
     return poses, np.arange(n, dtype=np.float64) * dt
+
+
+def drifted(poses: NDArray[np.float64], scale: float = 1.02, yaw_deg_per_m: float = 0.5,
+            up: ArrayLike = (0.0, 0.0, 1.0)) -> NDArray[np.float64]:
+    """Odometry of a walk with drift: every step `scale` times too long and the heading
+    turning `yaw_deg_per_m` per metre travelled (about `up`), from the walk's first pose: what
+    a SLAM system's loop closure later corrects (tests and bench_correct inject it)."""
+    steps = np.diff(poses[:, :3, 3], axis=0)
+    heading = np.radians(yaw_deg_per_m) * np.concatenate(([0.0], np.cumsum(np.linalg.norm(steps, axis=1))))
+    axis = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+    turn = Rotation.from_rotvec(heading[:, None] * axis[None]).as_matrix()
+    out = poses.copy()
+    out[:, :3, :3] = turn @ poses[:, :3, :3]
+    moved = np.einsum("nij,nj->ni", turn[1:], scale * steps)
+    out[:, :3, 3] = poses[0, :3, 3] + np.concatenate((np.zeros((1, 3)), np.cumsum(moved, axis=0)))
+    return out
