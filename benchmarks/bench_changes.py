@@ -1,13 +1,14 @@
 """Places that stay current (`epg update`): are the cells whose view changed found, and only them?
 
-    python benchmarks/bench_changes.py [--work DIR] [--moved 4]
+    python benchmarks/bench_changes.py [--work DIR] [--moved 4] [--seed 1]
 
-Generated world 1 (2 rooms, 400 frames at 160x120) is rendered twice: as is, and with `--moved`
-pieces of furniture displaced 0.5-0.9 m during walk2 (`epg world generate --moved-objects`).
+A generated world (--seed, default 1; 2 rooms, 400 frames at 160x120) is rendered twice: as
+is, and with `--moved` pieces of furniture displaced 0.5-0.9 m during walk2 (`epg world
+generate --moved-objects`).
 The map is walk1 of the unchanged world (another route: few cells are revisited) or its walk2
 (the same route patrolled again: every cell is); the sessions are walk2 of the unchanged world
 (the baseline: nothing changed, so every flag is a false alarm) and walk2 of the changed one
-(effnet-vlad, one vocabulary fitted on world 1's walks; maps built once into --work, reused).
+(effnet-vlad, one vocabulary fitted on the world's walks; maps built once into --work, reused).
 Both walk2 renders share every pose, so the truth is exact: a revisited cell changed when the
 session node's depth image differs from the unchanged render's at the same pose (more than
 CHANGED_PIXELS of its pixels by more than 5 cm). Prints precision and recall of the changed
@@ -36,11 +37,11 @@ from epg.tasks.verdict import calibrate_and_store
 CHANGED_PIXELS = 0.02
 
 
-def world(work: Path, name: str, moved: int) -> Path:
+def world(work: Path, name: str, moved: int, seed: int = 1) -> Path:
     out = work / name
     if not out.exists():
         from epg.world.generate import generate_world
-        generate_world(out, seed=1, rooms=2, frames=400, width=160, height=120, moved_objects=moved)
+        generate_world(out, seed=seed, rooms=2, frames=400, width=160, height=120, moved_objects=moved)
     return out
 
 
@@ -70,7 +71,8 @@ def score(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, before: Path, 
     return {"revisited": len(revisits), "truly_changed": len(truth), "flagged": len(found), "hits": hits,
             "precision": round(hits / len(found), 3) if found else None,
             "recall": round(hits / len(truth), 3) if truth else None,
-            "threshold": round(report.threshold, 4), "threshold_source": report.threshold_source}
+            "threshold": round(report.threshold, 4), "per_cell": round(report.threshold_per_cell, 4),
+            "threshold_source": report.threshold_source}
 
 
 def main() -> None:
@@ -78,17 +80,19 @@ def main() -> None:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--work", type=Path, default=None, help="where worlds and maps live (reused)")
     parser.add_argument("--moved", type=int, default=4)
+    parser.add_argument("--seed", type=int, default=1, help="the generated world's seed")
     args = parser.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="epg-changes-"))
-    plain, changed = world(work, "world-1", 0), world(work, "world-1m", args.moved)
+    w = f"world-{args.seed}"
+    plain, changed = world(work, w, 0, args.seed), world(work, f"{w}m", args.moved, args.seed)
     print(f"load average {os.getloadavg()[0]:.1f}; moved: "
           f"{json.loads((changed / 'world.json').read_text())['moved_objects']}", file=sys.stderr)
-    vocabulary = work / "w-vocab.safetensors"
+    vocabulary = work / f"{w}-vocab.safetensors"
     if not vocabulary.exists():
         vocab.main([plain / "walk1", plain / "walk2"], vocabulary, images=100)
-    graph = built(work, "w1-walk1", plain / "walk1", vocabulary)
-    same = built(work, "w1-walk2", plain / "walk2", vocabulary)
-    later = built(work, "w1m-walk2", changed / "walk2", vocabulary)
+    graph = built(work, f"{w}-walk1", plain / "walk1", vocabulary)
+    same = built(work, f"{w}-walk2", plain / "walk2", vocabulary)
+    later = built(work, f"{w}m-walk2", changed / "walk2", vocabulary)
     rows = {"walk1 map, unchanged walk2 (baseline)": score(graph, same, plain / "walk2", plain / "walk2"),
             f"walk1 map, walk2 with {args.moved} objects moved": score(graph, later, plain / "walk2",
                                                                        changed / "walk2"),
@@ -100,7 +104,8 @@ def main() -> None:
         print(f"| {name} | {r['revisited']} | {r['truly_changed']} | {r['flagged']} | {r['hits']} | "
               f"{r['precision']} | {r['recall']} |")
     for name, r in rows.items():
-        print(f"threshold for {name}: {r['threshold']} ({r['threshold_source']})")
+        print(f"threshold for {name}: {r['threshold']} at the node's pose, {r['per_cell']} lower per cell "
+              f"of pose offset ({r['threshold_source']})")
 
 
 if __name__ == "__main__":

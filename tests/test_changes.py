@@ -14,7 +14,7 @@ from places import FieldEncoder, build, walk
 from epg.cli.main import main
 from epg.errors import EpgError
 from epg.graph.storage import load_map, save_map
-from epg.mapping.revisit import CONFIRMATIONS, change_threshold, update_map
+from epg.mapping.revisit import CHANGE_NOISE, CONFIRMATIONS, change_rule, update_map
 
 MOVED = [((1.0, 1.0, 1.4), 1.0), ((-1.5, -0.5, 1.4), 1.0)]
 """Where objects moved between the two sessions (the place looks different within 1 m)."""
@@ -68,8 +68,32 @@ class TestChanges:
         assert again.extras[CONFIRMATIONS].max() == 2
 
     def test_the_threshold_is_measured_on_the_maps_own_revisits(self, sessions: dict[str, Path]) -> None:
-        cosine, source = change_threshold(load_map(sessions["map"]))
-        assert 0.3 < cosine < 1.0 and "held-out" in source
+        """At the node's pose a change is anything below 1 less the noise; further away the
+        threshold falls as the map's own unchanged revisits fall."""
+        rule = change_rule(load_map(sessions["map"]))
+        assert rule.same_pose == pytest.approx(1.0 - CHANGE_NOISE) and "held-out" in rule.source
+        assert rule.per_cell > 0
+        near, far = rule.thresholds(np.array([0.0, 1.0]))
+        assert near > far
+
+    def test_the_same_cosine_is_a_change_at_the_same_pose_only(self, sessions: dict[str, Path]) -> None:
+        """A session whose every revisit sees its place at the node's very pose with a view
+        only 0.97 like the stored one changed there (a fixed threshold of 0.9 says it did not)."""
+        graph = load_map(sessions["map"])
+        node_of = {tuple(k): i for i, k in enumerate(graph.keys.tolist())}
+        rows = np.array([i for i, k in enumerate(graph.keys.tolist()) if tuple(k) in node_of][:10])
+        session = graph.subset(rows)
+        vectors = np.asarray(session.embedding("localization"), np.float32)
+        noise = np.random.default_rng(0).normal(size=vectors.shape).astype(np.float32)
+        noise -= (noise * vectors).sum(axis=1, keepdims=True) * vectors
+        noise /= np.linalg.norm(noise, axis=1, keepdims=True)
+        blurred = 0.97 * vectors + np.sqrt(1 - 0.97 ** 2) * noise
+        session.embeddings["localization"] = blurred.astype(np.float16)
+        _, report = update_map(graph, session, 100.0)
+        assert len(report.changed) == report.revisited == 10
+        assert report.threshold > 0.97 and report.threshold_per_cell > 0
+        _, fixed = update_map(graph, session, 100.0, threshold=0.9)
+        assert fixed.changed == [] and fixed.threshold_per_cell == 0.0
 
     def test_since_and_stamps(self, sessions: dict[str, Path]) -> None:
         updated, _ = update_map(load_map(sessions["map"]), load_map(sessions["moved"]), 100.0)

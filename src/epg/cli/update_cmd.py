@@ -31,7 +31,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--stamp", type=finite_float(), default=None,
                    help="when the session was recorded, seconds (default: now, Unix time)")
     p.add_argument("--threshold", type=float_in(-1.0, 1.0), default=None,
-                   help="cosine below which a revisit counts as changed (default: measured on the map)")
+                   help="cosine below which a revisit counts as changed, whatever its pose (default: "
+                        "measured on the map, lower the further the revisit's pose is from the node's)")
     p.add_argument("--align", action="store_true",
                    help="put the session into the map's frame first (epg align SESSION --to MAP)")
     add_unverified(p)
@@ -53,6 +54,7 @@ def run(args: argparse.Namespace) -> int:
     calibrate_and_store(updated)
     save_map(updated, args.output)
     print(f"wrote {args.output}: {report.revisited} cells revisited, {len(report.changed)} changed "
-          f"(cosine below {report.threshold:.3f}, {report.threshold_source}), {report.confirmed} "
+          f"(cosine below {report.threshold:.3f} at the node's pose, {report.threshold_per_cell:.3f} lower "
+          f"per cell of pose offset; {report.threshold_source}), {report.confirmed} "
           f"confirmed, {report.added} added", file=sys.stderr)
     return 0

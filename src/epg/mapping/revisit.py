@@ -2,9 +2,10 @@
 first) updates the map (docs/design.md section 26).
 
 - A session node in a cell the map holds is a revisit. When its localization embedding differs
-  from the stored view (cosine below `change_threshold`, measured on unchanged revisits: the
-  map's held-out frames against the node of their own cell), the place changed and the node
-  takes the new view (pose, embeddings, frame); otherwise the node is confirmed.
+  from the stored view (cosine below `change_rule`'s threshold for how far its pose is from
+  the node's, measured on unchanged revisits: the map's held-out frames against the node of
+  their own cell), the place changed and the node takes the new view (pose, embeddings,
+  frame); otherwise the node is confirmed.
 - A session node in a cell the map lacks is a new node.
 - Each node records `first_seen`, `last_seen` and `confirmations`, and `changed` (the stamp of
   the last change, CHANGED_NEVER when none) in `extra/life/*` (docs/format.md). Stamps are the
@@ -20,7 +21,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from epg.errors import EpgError
-from epg.geometry.grid import Grid
+from epg.geometry.grid import Grid, GridConfig
+from epg.geometry.poses import pose_errors
 from epg.graph.epg import HELD_OUT_EMBEDDING, HELD_OUT_POSE, EmbeddingPoseGraph
 from epg.mapping.merge import check_compatible, merge_maps
 
@@ -33,10 +35,34 @@ CHANGED_NEVER = -1.0
 REVISITS_KEY = "revisits"
 """`build` key: one record per session applied (stamp, threshold, counts)."""
 CHANGE_QUANTILE = 0.02
-"""The change threshold is this quantile of the unchanged revisits' cosines."""
+"""Share of the map's unchanged revisits (held-out frames against their cell's node) that the
+change rule may call changed."""
+CHANGE_NOISE = 0.005
+"""Cosine an unchanged view may lose at the very same pose (fp16 storage, encoder jitter)."""
 MIN_REVISIT_SAMPLES = 5
 DEFAULT_CHANGE_COSINE = 0.5
 """Used (and said so) when the map has too few held-out frames in node cells to measure one."""
+
+
+@dataclass(frozen=True)
+class ChangeRule:
+    """When a revisit's view counts as changed: its cosine to the stored view is below
+    `same_pose - per_cell * offset`, where offset is how far the revisit's pose is from the
+    node's, in cells (metres / dl + degrees / dtheta). An unchanged view loses similarity as the
+    pose moves, so the same cosine means a change at the same pose and nothing a cell away."""
+
+    same_pose: float
+    per_cell: float
+    source: str
+
+    def thresholds(self, offsets: NDArray[np.float64]) -> NDArray[np.float64]:
+        return self.same_pose - self.per_cell * np.asarray(offsets, dtype=np.float64)
+
+
+def pose_offsets(grid: GridConfig, a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """How far poses `a` [n, 4, 4] are from poses `b`, in cells (metres / dl + degrees / dtheta)."""
+    dxyz, dang = pose_errors(a, b)
+    return np.asarray(dxyz / grid.dl + dang / grid.dtheta_deg, dtype=np.float64)
 
 
 @dataclass
@@ -45,6 +71,9 @@ class RevisitReport:
 
     stamp: float
     threshold: float
+    """Cosine below which a revisit at the node's very pose counts as changed."""
+    threshold_per_cell: float
+    """How much lower the threshold lies per cell of pose offset (`ChangeRule`)."""
     threshold_source: str
     revisited: int
     changed: list[int]
@@ -69,22 +98,29 @@ def node_life(graph: EmbeddingPoseGraph) -> dict[str, NDArray[Any]]:
     return life
 
 
-def change_threshold(graph: EmbeddingPoseGraph) -> tuple[float, str]:
-    """The cosine below which a revisit's view counts as changed, and how it was obtained:
-    CHANGE_QUANTILE of the cosines between the map's held-out frames (unchanged revisits of
-    its own places) and the node of the cell each falls in."""
+def change_rule(graph: EmbeddingPoseGraph) -> ChangeRule:
+    """The map's change rule, measured on its unchanged revisits (its held-out frames against
+    the node of the cell each falls in): `CHANGE_NOISE` below 1 at the same pose, and a slope
+    that leaves all but `CHANGE_QUANTILE` of those revisits above the line."""
     held, poses = graph.extras.get(HELD_OUT_EMBEDDING), graph.extras.get(HELD_OUT_POSE)
     vectors = np.asarray(graph.embedding("localization"), np.float32)
     if held is not None and poses is not None and len(held) and held.shape[1] == vectors.shape[1]:
         node_of = {tuple(k): i for i, k in enumerate(graph.keys.tolist())}
-        keys = Grid(graph.grid).pose_keys(np.asarray(poses, np.float64))
+        poses = np.asarray(poses, np.float64)
+        keys = Grid(graph.grid).pose_keys(poses)
         pairs = [(h, node_of[tuple(k)]) for h, k in enumerate(keys.tolist()) if tuple(k) in node_of]
         if len(pairs) >= MIN_REVISIT_SAMPLES:
             rows, nodes = np.array(pairs).T
             cosines = np.sum(np.asarray(held, np.float32)[rows] * vectors[nodes], axis=1)
-            return (float(np.quantile(cosines, CHANGE_QUANTILE)),
-                    f"quantile {CHANGE_QUANTILE} of {len(pairs)} held-out frames against their cell's node")
-    return DEFAULT_CHANGE_COSINE, "default (the map has too few held-out frames in node cells)"
+            offsets = pose_offsets(graph.grid, poses[rows], graph.poses[nodes])
+            apart = offsets > 1e-6
+            if apart.sum() >= MIN_REVISIT_SAMPLES:
+                lost = np.maximum(1.0 - CHANGE_NOISE - cosines[apart], 0.0) / offsets[apart]
+                slope = float(np.quantile(lost, 1.0 - CHANGE_QUANTILE))
+                return ChangeRule(1.0 - CHANGE_NOISE, slope,
+                                  f"measured on {len(pairs)} held-out frames against their cell's node")
+    return ChangeRule(DEFAULT_CHANGE_COSINE, 0.0,
+                      "default (the map has too few held-out frames in node cells)")
 
 
 def update_map(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, stamp: float,
@@ -97,14 +133,13 @@ def update_map(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, stamp: fl
     life = node_life(graph)
     if len(graph) and stamp < float(life[LAST_SEEN].max()):
         raise EpgError(f"stamp {stamp} is before the map's last update ({life[LAST_SEEN].max()})")
-    cut, source = (threshold, "given") if threshold is not None else change_threshold(graph)
+    rule = ChangeRule(threshold, 0.0, "given") if threshold is not None else change_rule(graph)
     node_of = {tuple(k): i for i, k in enumerate(graph.keys.tolist())}
     session_keys = Grid(graph.grid).pose_keys(session.poses).tolist()
     revisits = [(j, node_of[tuple(k)]) for j, k in enumerate(session_keys) if tuple(k) in node_of]
-    mine, theirs = np.asarray(graph.embedding("localization"), np.float32), \
-        np.asarray(session.embedding("localization"), np.float32)
-    changed_pairs = [(j, i) for j, i in revisits if float(mine[i] @ theirs[j]) < cut]
-    confirmed = [i for j, i in revisits if float(mine[i] @ theirs[j]) >= cut]
+    is_changed = _changed(graph, session, revisits, rule)
+    changed_pairs = [pair for pair, c in zip(revisits, is_changed) if c]
+    confirmed = [i for (_, i), c in zip(revisits, is_changed) if not c]
     revisited_rows = {j for j, _ in revisits}
     take = sorted({j for j, _ in changed_pairs} | (set(range(len(session))) - revisited_rows))
     updated = merge_maps(graph, session.subset(np.asarray(take, np.int64)), policy="latest")
@@ -131,11 +166,23 @@ def update_map(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, stamp: fl
         if was_there:
             changed_ids.append(node)
     updated.extras.update(records)
-    report = RevisitReport(float(stamp), float(cut), source, len(revisits), changed_ids, len(confirmed),
-                           len(take) - len(changed_pairs))
+    report = RevisitReport(float(stamp), float(rule.same_pose), rule.per_cell, rule.source, len(revisits),
+                           changed_ids, len(confirmed), len(take) - len(changed_pairs))
     record = report.to_dict() | {"changed": len(changed_ids)}
     updated.build[REVISITS_KEY] = [*graph.build.get(REVISITS_KEY, []), record]
     return updated, report
+
+
+def _changed(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, revisits: list[tuple[int, int]],
+             rule: ChangeRule) -> NDArray[np.bool_]:
+    """Whether each revisit (session row, map node) saw its place changed under `rule`."""
+    if not revisits:
+        return np.zeros(0, bool)
+    rows, nodes = (np.asarray(v, np.int64) for v in zip(*revisits))
+    mine = np.asarray(graph.embedding("localization"), np.float32)[nodes]
+    theirs = np.asarray(session.embedding("localization"), np.float32)[rows]
+    offsets = pose_offsets(graph.grid, session.poses[rows], graph.poses[nodes])
+    return np.asarray(np.sum(mine * theirs, axis=1) < rule.thresholds(offsets), bool)
 
 
 def changes_since(graph: EmbeddingPoseGraph, since: float) -> list[dict[str, Any]]:
