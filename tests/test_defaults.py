@@ -18,8 +18,9 @@ from epg.encoders.base import encoder_class
 from epg.errors import DatasetError, EpgError
 from epg.eval.recall import wilson_interval
 from epg.geometry.grid import GridConfig
+from epg.geometry.points import SCENE_CLOUD_VOXEL_M
 from epg.graph.codec import MAX_NBITS, CodecSpec
-from epg.mapping.build import SCENE_CLOUD_VOXEL_M, BuildSettings, build_settings
+from epg.mapping.build import BuildSettings, build_settings
 from epg.mapping.builder import BuildConfig
 from epg.presets import INDOOR, OUTDOOR, resolve_environment
 from epg.serve.settings import ServeSettings

@@ -7,14 +7,24 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from boxroom import CAMERA, room_points, room_sequence
+from scipy.spatial import cKDTree
 from test_builder import INTRINSICS, walk_sequence
 
 from epg.encoders.histogram import ColorHistogramEncoder
 from epg.errors import EncoderError, EpgError
+from epg.graph.scene import graph_scene_cloud
 from epg.graph.storage import load_map
 from epg.io.journal import Journal, scan
 from epg.mapping.builder import BuildConfig, SequenceInput, build_map
-from epg.tasks.live import LiveBusyError, LiveMap, create_live_map, live_paths, pose_from_position_quaternion
+from epg.tasks.live import (
+    LiveBusyError,
+    LiveMap,
+    create_live_map,
+    live_paths,
+    node_depth_path,
+    pose_from_position_quaternion,
+)
 
 
 def feed(live: LiveMap, frames: list, start: int = 0) -> list:
@@ -137,6 +147,33 @@ class TestLiveMap:
         live = LiveMap(tmp_path / "walk.epg", log=said.append)
         assert any("warming the encoders failed (no session)" in m for m in said)
         live.close(compact=False)
+
+    def test_a_live_map_fuses_its_nodes_depth_into_a_scene_cloud(self, tmp_path: Path) -> None:
+        """With scene_cloud, each compaction fuses every node's depth (kept beside its image in
+        NAME.frames/) into the map's cloud, on the walls the camera saw; without, none."""
+        sequence = room_sequence(40)
+        for name, voxel in (("room", 0.05), ("plain", None)):
+            live = create_live_map(tmp_path, name, semantic="none", localization="color-histogram",
+                                   fsync="none", scene_cloud=voxel)
+            for i in range(20):
+                f = sequence.frame(i)
+                live.add(f.image(), f.pose, f.timestamp, intrinsics=CAMERA, depth=f.depth())
+            live.compact()
+            for i in range(20, 40):
+                f = sequence.frame(i)
+                live.add(f.image(), f.pose, f.timestamp + 100, intrinsics=CAMERA, depth=f.depth())
+            live.close()
+        graph = load_map(tmp_path / "room.epg", verify=True)
+        cloud = graph_scene_cloud(graph)
+        assert cloud is not None and cloud.voxel == pytest.approx(0.05) and len(cloud.points) > 1000
+        assert set(graph.sequence.tolist()) == {0, 1} and graph.build["live"]["scene_cloud"] == 0.05
+        distance, _ = cKDTree(room_points(0.01)).query(cloud.points)
+        assert np.quantile(distance, 0.95) < 0.05
+        assert all(node_depth_path(graph.image_path(n)).is_file() for n in range(len(graph)))
+        plain = load_map(tmp_path / "plain.epg", verify=True)
+        assert graph_scene_cloud(plain) is None and "scene_cloud" not in plain.build["live"]
+        with pytest.raises(EpgError, match="scene_cloud"):
+            create_live_map(tmp_path, "bad", semantic="none", localization="color-histogram", scene_cloud=0.0)
 
     def test_a_full_queue_says_busy(self, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
         frames = list(walk_sequence(300, seed=7).frames())

@@ -18,7 +18,9 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
+from epg.graph.scene import graph_scene_cloud
 from epg.graph.storage import load_map, verify_map
 from epg.io.journal import scan
 from epg.mapping import build
@@ -61,7 +63,7 @@ def test_epg_live_into_epg_serve(small_world: Path, tmp_path: Path) -> None:
     streamer = None
     try:
         streamer = subprocess.Popen([sys.executable, "-m", "epg.cli.main", "live", str(walk), "--to", url,
-                                     "--map", "w1", *ENCODERS, "--rate", "3"],
+                                     "--map", "w1", *ENCODERS, "--rate", "3", "--scene-cloud"],
                                     stderr=subprocess.PIPE, text=True)
         first_image = sorted((walk / "images").iterdir())[0].read_bytes()
         found_during_ingest = False
@@ -93,8 +95,12 @@ def test_epg_live_into_epg_serve(small_world: Path, tmp_path: Path) -> None:
                 process.wait()
     assert not live_paths(live_dir / "w1.epg")[1].exists() and verify_map(live_dir / "w1.epg").ok
     build.main([walk], tmp_path / "offline.epg", semantic="none", localization="color-histogram",
-               progress=False)
+               progress=False, scene_cloud=0.05)
     assert_same_nodes(live_dir / "w1.epg", tmp_path / "offline.epg")
+    ours, theirs = (graph_scene_cloud(load_map(p)) for p in (live_dir / "w1.epg", tmp_path / "offline.epg"))
+    assert ours is not None and theirs is not None
+    distance, _ = cKDTree(theirs.points).query(ours.points)
+    assert np.median(distance) < 0.05, "the nodes' fused depth lies off the offline build's cloud"
 
 
 class TestIngestApi:

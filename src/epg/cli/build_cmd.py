@@ -23,11 +23,11 @@ from epg.cli.args import (
     settings_from_args,
 )
 from epg.data.detect import FORMATS
-from epg.geometry.points import VOXEL_RANGE
+from epg.geometry.points import SCENE_CLOUD_VOXEL_M, VOXEL_RANGE
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.views import THUMBNAIL_PX, THUMBNAILS_BY_DEFAULT_UP_TO
 from epg.mapping import build
-from epg.mapping.build import SCENE_CLOUD_VOXEL_M, BuildSettings
+from epg.mapping.build import BuildSettings
 from epg.mapping.sampler import POLICIES
 from epg.presets import ENVIRONMENTS, INDOOR, OUTDOOR
 from epg.tasks.verdict import Thresholds, calibrate_and_store

@@ -15,12 +15,14 @@ from typing import Any
 from epg.cli.args import (
     add_quiet,
     add_reader_options,
+    float_in,
     frame_range,
     http_url,
     non_negative_float,
     reader_options,
 )
 from epg.data.detect import FORMATS
+from epg.geometry.points import SCENE_CLOUD_VOXEL_M, VOXEL_RANGE
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -35,6 +37,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--vocab", type=Path, metavar="FILE", help="fitted vocabulary and PCA (epg fit-vocab)")
     p.add_argument("--environment", metavar="NAME",
                    help="environment preset of a new map (default: the dataset's)")
+    p.add_argument("--scene-cloud", type=float_in(*VOXEL_RANGE), nargs="?", const=SCENE_CLOUD_VOXEL_M,
+                   default=None, metavar="VOXEL",
+                   help="a new map fuses its nodes' depth into a scene cloud when compacted (ICP "
+                        f"re-localization, cloud-verified alignment; voxel {SCENE_CLOUD_VOXEL_M:g} m)")
     p.add_argument("--rate", type=non_negative_float(1000.0), default=1.0,
                    help="replay speed: 1 = recorded rate, 0 = as fast as accepted (1)")
     p.add_argument("--token", metavar="TOKEN", help="bearer token of the server")
@@ -54,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
 
     report = stream_dataset(args.dataset, args.to, args.map, args.semantic, args.localization, args.vocab,
                             args.environment, args.rate, args.token, args.format, args.frames,
-                            reader_options(args), log=log)
+                            reader_options(args), log=log, scene_cloud=args.scene_cloud)
     status = report.last_status
     print(f"streamed {report.acknowledged}/{report.frames} frames to '{args.map}' in {report.seconds:.1f} s: "
           f"{report.nodes} nodes; largest ingest lag {report.max_lag_s:.2f} s; node-visible latency p50 "

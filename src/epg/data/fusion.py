@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, TypeVar
@@ -107,17 +107,31 @@ def fuse_scene_cloud(sequence: PosedSequence, frames: slice | Sequence[int] | No
     if not sequence.has_depth:
         raise DatasetError("the dataset has no depth images to fuse a scene cloud from; "
                            "give a mesh or a cloud file instead", sequence.root)
-    start = time.perf_counter()
     indices = _frame_indices(sequence, frames, every)
-    shift = np.asarray(offset, dtype=np.float64).reshape(3)
-    acc = VoxelAccumulator(voxel)
 
     def load(index: int) -> tuple[Frame, NDArray[np.float32] | None]:
         frame = sequence.frame(index)
         return frame, frame.depth()
 
+    cloud = fuse_depth_frames(_prefetch(load, indices, workers), voxel, max_depth, stride, min_frames,
+                              offset, f"depth frames of {sequence.root}")
+    if cloud is None:
+        raise DatasetError("no depth frame in the selected range", sequence.root)
+    cloud.info["every"] = every
+    return cloud
+
+
+def fuse_depth_frames(frames: Iterable[tuple[Frame, NDArray[np.float32] | None]], voxel: float = 0.02,
+                      max_depth: float = 4.0, stride: int | None = None, min_frames: int = 2,
+                      offset: ArrayLike = (0.0, 0.0, 0.0), what: str = "depth frames"
+                      ) -> SceneCloud | None:
+    """One voxel cloud of (frame, depth in metres or None) pairs, as `fuse_scene_cloud` fuses
+    a sequence's (a live map fuses its nodes' frames with it); None when no frame had depth."""
+    start = time.perf_counter()
+    shift = np.asarray(offset, dtype=np.float64).reshape(3)
+    acc = VoxelAccumulator(voxel)
     used = 0
-    for frame, depth in _prefetch(load, indices, workers):
+    for frame, depth in frames:
         if depth is None:
             continue
         intr = depth_intrinsics(frame, depth.shape)
@@ -125,13 +139,12 @@ def fuse_scene_cloud(sequence: PosedSequence, frames: slice | Sequence[int] | No
         acc.add(backproject(depth, intr, frame.pose, step, max_depth) + shift)
         used += 1
     if used == 0:
-        raise DatasetError("no depth frame in the selected range", sequence.root)
+        return None
     points = acc.centroids(max(1, min(min_frames, used))).astype(np.float32)
     return SceneCloud(
-        points=points, voxel=voxel,
-        source=f"fused {used} depth frames of {sequence.root}",
+        points=points, voxel=voxel, source=f"fused {used} {what}",
         build_seconds=time.perf_counter() - start,
-        info={"frames": used, "every": every, "max_depth": max_depth, "min_frames": min_frames,
+        info={"frames": used, "max_depth": max_depth, "min_frames": min_frames,
               "raw_points": acc.points_in, "voxels": int(acc.keys.size),
               "accumulator_bytes": acc.nbytes})
 

@@ -20,6 +20,8 @@ from epg.errors import ConfigError
 
 VOXEL_RANGE = (0.001, 10.0)
 """Voxel sizes (metres) a scene cloud may use: below 1 mm a room needs more voxels than exist."""
+SCENE_CLOUD_VOXEL_M = 0.05
+"""Voxel of a scene cloud when `--scene-cloud` names none (epg build, epg live), metres."""
 
 _BITS = 21
 

@@ -115,8 +115,6 @@ def create_map_encoders(semantic: str | None = DEFAULT_SEMANTIC,
     return encoders, choices
 
 
-SCENE_CLOUD_VOXEL_M = 0.05
-"""Voxel of a scene cloud when `--scene-cloud` names none, metres."""
 
 
 @dataclass(frozen=True)

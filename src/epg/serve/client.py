@@ -100,10 +100,12 @@ class LiveClient:
 
     def create_map(self, name: str, semantic: str | None = None, localization: str | None = None,
                    environment: str | None = None, vocab: str | Path | None = None,
-                   up: Sequence[float] | None = None) -> dict[str, Any]:
+                   up: Sequence[float] | None = None, scene_cloud: float | None = None) -> dict[str, Any]:
         """POST /api/maps (multipart with the vocabulary file when one is given)."""
         fields = {k: v for k, v in {"name": name, "semantic": semantic, "localization": localization,
-                                    "environment": environment}.items() if v is not None}
+                                    "environment": environment,
+                                    "scene_cloud": None if scene_cloud is None else repr(float(scene_cloud)),
+                                    }.items() if v is not None}
         if up is not None:
             fields["up"] = json.dumps([float(v) for v in up])
         files = [("vocab", Path(vocab).read_bytes())] if vocab is not None else []
@@ -168,9 +170,11 @@ def stream_dataset(dataset: str | Path, url: str, name: str, semantic: str | Non
                    format: str = "auto", frames: slice | None = None,
                    reader_options: ReaderOptions | None = None,
                    log: Callable[[str], None] | None = None, report_every_s: float = 2.0,
-                   on_batch: Callable[[int, dict[str, Any]], None] | None = None) -> StreamReport:
+                   on_batch: Callable[[int, dict[str, Any]], None] | None = None,
+                   scene_cloud: float | None = None) -> StreamReport:
     """Replay `dataset` into live map `name` on the server at `url`: create the map if it does
-    not exist (its encoders, the dataset's environment and up vector), send each frame at its
+    not exist (its encoders, the dataset's environment and up vector, `scene_cloud`: fuse its
+    nodes' depth at that voxel), send each frame at its
     recorded time / `rate` (0: as fast as the server accepts), batching frames that are due,
     and wait until every frame is acknowledged and encoded. `on_batch(sent, answer)` sees
     every answer (tests query the map there)."""
@@ -182,7 +186,8 @@ def stream_dataset(dataset: str | Path, url: str, name: str, semantic: str | Non
     try:
         if client.status(name) is None:
             up = sequence.up.tolist() if sequence.up is not None else None
-            client.create_map(name, semantic, localization, environment or sequence.environment, vocab, up)
+            client.create_map(name, semantic, localization, environment or sequence.environment, vocab, up,
+                              scene_cloud)
             say(f"created live map '{name}' on {url}")
         start = time.monotonic()
         t0 = float(table.timestamps[0]) if len(table) else 0.0

@@ -8,6 +8,8 @@ from typing import Annotated
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StrictInt
 
+from epg.geometry.points import VOXEL_RANGE
+
 MAX_K = 100
 MAX_TEXT = 500
 MAX_COORDINATE_M = 1e6
@@ -100,6 +102,9 @@ class CreateMapRequest(BaseModel):
     """An `epg.presets` environment (indoor, outdoor, ...): the cell size and thresholds."""
     up: list[Coordinate] | None = Field(None, min_length=3, max_length=3)
     """The world's up vector (default +z)."""
+    scene_cloud: float | None = Field(None, ge=VOXEL_RANGE[0], le=VOXEL_RANGE[1])
+    """A voxel (metres): each compaction fuses the nodes' depth images into the map's scene
+    cloud (ICP re-localization, cloud-verified alignment); null for none."""
 
 
 class FrameMeta(BaseModel):

@@ -34,7 +34,7 @@ import secrets
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -43,14 +43,18 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from epg import checks
 from epg.data.frame import Frame, read_rgb
+from epg.data.fusion import fuse_depth_frames
 from epg.data.trajectory import Trajectory
 from epg.encoders.base import Encoder, encoder_from_saved
 from epg.errors import EpgError
 from epg.geometry.camera import Intrinsics
 from epg.geometry.grid import GridConfig
+from epg.geometry.points import VOXEL_RANGE
 from epg.geometry.poses import pose_problems, tum_to_matrix
 from epg.graph.epg import EmbeddingPoseGraph
+from epg.graph.scene import attach_scene_cloud
 from epg.graph.storage import load_map, save_map
 from epg.io.atomic import write_bytes_atomic
 from epg.io.images import decode_image_bytes, encode_image
@@ -163,9 +167,14 @@ def check_name(name: str) -> str:
 def create_live_map(folder: str | Path, name: str, semantic: str | None = None,
                     localization: str | None = None, environment: str | None = None,
                     vocab: str | Path | None = None, up: ArrayLike | None = None,
-                    device: str | None = None, **options: Any) -> LiveMap:
+                    device: str | None = None, scene_cloud: float | None = None, **options: Any) -> LiveMap:
     """A new empty live map FOLDER/NAME.epg with these encoders (None: the defaults of
-    `epg build`; a VLAD encoder needs `vocab`), open for frames (`options`: LiveMap's)."""
+    `epg build`; a VLAD encoder needs `vocab`), open for frames (`options`: LiveMap's).
+    `scene_cloud`: a voxel (metres): every compaction fuses the nodes' depth images into the
+    map's scene cloud (ICP re-localization, cloud-verified alignment), as `epg build
+    --scene-cloud` fuses a dataset's."""
+    if scene_cloud is not None:
+        checks.in_range("scene_cloud", scene_cloud, *VOXEL_RANGE)
     path = Path(folder) / f"{check_name(name)}.epg"
     if not Path(folder).is_dir():
         raise EpgError("the live maps folder does not exist", folder)
@@ -179,7 +188,7 @@ def create_live_map(folder: str | Path, name: str, semantic: str | None = None,
     builder = OnlineBuilder(encoders, config, final=True, encode_inline=False,
                             sequence=_sequence_entry(path, 0))
     graph = builder.snapshot()
-    graph.build["live"] = {"folded": None}
+    graph.build["live"] = {"folded": None} | ({"scene_cloud": float(scene_cloud)} if scene_cloud else {})
     save_map(graph, path)
     return LiveMap(path, device=device, **options)
 
@@ -281,6 +290,9 @@ class LiveMap:
         self.seq = 0
         self.intrinsics: Intrinsics | None = None
         self._held: _Held | None = None
+        self._depth_at: dict[int, tuple[int, int]] = {}
+        """Journal offset and length of each journalled frame's 16-bit depth PNG."""
+        self.scene_voxel: float | None = (graph.build.get("live") or {}).get("scene_cloud")
         self.journal_id = self._replay(graph)
         self.durable_seq = self.seq - 1
         self._publish()
@@ -364,8 +376,11 @@ class LiveMap:
         frame = self._frame(meta)
         self.builder.add(frame)
         if pixels is not None:
-            loader = self._loader(pixels.blob_offset, pixels.meta["image"]["length"])
+            length = pixels.meta["image"]["length"]
+            loader = self._loader(pixels.blob_offset, length)
             self.builder.frames[frame.index] = replace(frame, image_loader=loader)
+            if pixels.meta.get("depth"):
+                self._depth_at[frame.index] = (pixels.blob_offset + length, pixels.meta["depth"]["length"])
         self.seq = frame.index + 1
         self.intrinsics = frame.intrinsics
 
@@ -374,8 +389,9 @@ class LiveMap:
         ext = (meta.get("image") or {}).get("format", "jpg")
         frame_id = f"S{self.builder.session:03d}/{index:06d}.{ext}"
         pose = np.asarray(meta["pose"], np.float64).reshape(4, 4)
+        depth = node_depth_path(self.frames_dir / frame_id) if meta.get("depth") else None
         return Frame(index, frame_id, float(meta["stamp"]), pose, Intrinsics.from_dict(meta["intrinsics"]),
-                     self.frames_dir / frame_id)
+                     self.frames_dir / frame_id, depth_path=depth)
 
     def _loader(self, offset: int, length: int) -> Callable[[], NDArray[np.uint8]]:
         journal = self.journal
@@ -426,6 +442,8 @@ class LiveMap:
         meta = {"seq": held.seq, "image": {"format": held.ext, "length": len(held.image)},
                 "depth": {"format": "png16", "length": len(held.depth)} if held.depth else None}
         offset = self.journal.append(PIXELS, meta, held.image + held.depth)
+        if held.depth:
+            self._depth_at[held.seq] = (offset + len(held.image), len(held.depth))
         frame = self.builder.frames.get(held.seq)
         if frame is not None:
             self.builder.frames[held.seq] = replace(frame, image_loader=self._loader(offset, len(held.image)))
@@ -455,6 +473,7 @@ class LiveMap:
             image, ext = _colour_bytes(item.colour, intrinsics, self.seq)
             depth = _depth_bytes(item.depth, item.depth_scale, intrinsics, self.seq)
             meta["image"] = {"format": ext}
+            meta["depth"] = bool(depth)
         frame = self._frame(meta)
         writes = self.builder.add(frame)
         now = time.monotonic()
@@ -657,7 +676,10 @@ class LiveMap:
             self._write_node_images()
             graph = self.builder.snapshot()
         graph.build.update(self.build_extra)
-        graph.build["live"] = {"folded": self.journal_id, "frames": self.folded_frames + self.seq}
+        graph.build["live"] = {"folded": self.journal_id, "frames": self.folded_frames + self.seq} | (
+            {"scene_cloud": self.scene_voxel} if self.scene_voxel else {})
+        if self.scene_voxel:
+            self._attach_scene_cloud(graph, self.scene_voxel)
         calibrate_and_store(graph)
         save_map(graph, self.path)
         self.journal.close()
@@ -674,6 +696,25 @@ class LiveMap:
             rgb = node.frame.image()
             ext = target.suffix
             write_bytes_atomic(target, encode_image(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), ext))
+            depth = self._depth_at.get(node.frame.index)
+            if depth is not None:
+                write_bytes_atomic(node_depth_path(target), self.journal.read(*depth))
+
+    def _attach_scene_cloud(self, graph: EmbeddingPoseGraph, voxel: float) -> None:
+        """The nodes' depth images (every session's, in NAME.frames/) fused into the map's
+        scene cloud; the map keeps none when no node has depth."""
+        def frames() -> Iterator[tuple[Frame, NDArray[np.float32] | None]]:
+            for node in range(len(graph)):
+                depth = node_depth_path(graph.image_path(node))
+                if depth.is_file():
+                    frame = Frame(int(graph.frame_index[node]), graph.frame_paths[node],
+                                  float(graph.timestamps[node]), graph.poses[node], graph.intrinsics(node),
+                                  graph.image_path(node), depth_path=depth)
+                    yield frame, frame.depth()
+
+        cloud = fuse_depth_frames(frames(), voxel, min_frames=1, what=f"node depth images of {self.name}")
+        if cloud is not None:
+            attach_scene_cloud(graph, cloud)
 
     def close(self, compact: bool = True) -> None:
         """Encode what is queued, fold the journal into the map (`compact`) and release it."""
@@ -694,6 +735,11 @@ class LiveMap:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def node_depth_path(image: Path) -> Path:
+    """Where a live map keeps a node's 16-bit millimetre depth PNG: beside its image."""
+    return image.with_name(image.stem + ".depth.png")
 
 
 def compact_live_map(path: str | Path, log: Callable[[str], None] | None = None) -> bool:
