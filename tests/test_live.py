@@ -13,6 +13,7 @@ from test_builder import INTRINSICS, walk_sequence
 
 from epg.encoders.histogram import ColorHistogramEncoder
 from epg.errors import EncoderError, EpgError
+from epg.graph.epg import HELD_OUT_BUNDLE, HELD_OUT_EMBEDDING, HELD_OUT_POSE
 from epg.graph.scene import graph_scene_cloud
 from epg.graph.storage import load_map
 from epg.io.journal import Journal, scan
@@ -25,13 +26,17 @@ from epg.tasks.live import (
     node_depth_path,
     pose_from_position_quaternion,
 )
+from epg.tasks.verdict import calibrate_and_store
 
 
 def feed(live: LiveMap, frames: list, start: int = 0) -> list:
     return [live.add(f.image(), f.pose, f.timestamp, intrinsics=INTRINSICS) for f in frames[start:]]
 
 
-def assert_offline_equal(path: Path, frames: int, seed: int) -> None:
+def assert_offline_equal(path: Path, frames: int, seed: int, held_out: bool = True) -> None:
+    """The live map at `path` is the offline build of the walk: nodes, embeddings, edges and
+    (`held_out`, without a restart, which loses the frames a held-out frame is picked from) the
+    held-out frames and the thresholds calibrated on them."""
     graph = load_map(path, verify=True)
     offline, _ = build_map([SequenceInput(walk_sequence(frames, seed))],
                            {"localization": ColorHistogramEncoder()}, BuildConfig(), progress=False)
@@ -39,6 +44,14 @@ def assert_offline_equal(path: Path, frames: int, seed: int) -> None:
     np.testing.assert_allclose(graph.poses, offline.poses, atol=1e-6)
     np.testing.assert_array_equal(graph.embeddings["localization"], offline.embeddings["localization"])
     np.testing.assert_array_equal(graph.edges, offline.edges)
+    if held_out:
+        for key in (HELD_OUT_POSE, HELD_OUT_EMBEDDING, HELD_OUT_BUNDLE):
+            np.testing.assert_allclose(np.asarray(graph.extras[key], np.float64),
+                                       np.asarray(offline.extras[key], np.float64), atol=1e-6)
+        calibrate_and_store(offline)
+        assert graph.build["verdict"]["source"] == "held-out"
+        for key in ("simple", "bundle"):
+            assert graph.build["verdict"][key] == pytest.approx(offline.build["verdict"][key])
 
 
 class TestJournal:
@@ -107,7 +120,7 @@ class TestLiveMap:
         assert any("torn" in m for m in messages) and durable + 1 <= again.seq <= 180
         feed(again, frames, again.seq)
         again.close()
-        assert_offline_equal(tmp_path / "walk.epg", 300, 5)
+        assert_offline_equal(tmp_path / "walk.epg", 300, 5, held_out=False)
 
     def test_continuing_after_compaction_starts_a_sequence(self, tmp_path: Path) -> None:
         frames = list(walk_sequence(200, seed=6).frames())
@@ -121,6 +134,8 @@ class TestLiveMap:
         live.close()
         graph = load_map(tmp_path / "walk.epg", verify=True)
         assert set(graph.sequence.tolist()) == {0, 1} and len(graph) >= first
+        runs = np.unique(graph.extras[HELD_OUT_BUNDLE])
+        assert len(runs) == 4 and len(graph.extras[HELD_OUT_POSE]) == 20  # 1 from the first session
 
     def test_the_encoders_are_warmed_before_the_first_frame(self, tmp_path: Path,
                                                             monkeypatch: pytest.MonkeyPatch) -> None:

@@ -10,9 +10,10 @@ They are the frames halfway (in time) between consecutive nodes of a sequence, i
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,6 +25,8 @@ from epg.graph.epg import HELD_OUT_BUNDLE, HELD_OUT_EMBEDDING, HELD_OUT_POSE
 HELD_OUT_BUNDLES = 8
 HELD_OUT_WIDTH = 5
 """Frames per held-out bundle (what a short `epg locate` bundle holds)."""
+RECENT_FRAMES = 512
+"""Frames a live build keeps to pick its held-out frames from (`OnlineHeldOut`)."""
 
 
 @dataclass(frozen=True)
@@ -55,10 +58,45 @@ def pick_held_out(sequences: Sequence[tuple[PosedSequence, slice | None, tuple[f
         for k in range(0, len(middles) - width + 1, width):
             rows = middles[k:k + width]
             runs.append(HeldOutRun(s, table.indices[rows].astype(np.int64), poses[rows]))
+    return spread_runs(runs, bundles)
+
+
+T = TypeVar("T")
+
+
+def spread_runs(runs: Sequence[T], bundles: int = HELD_OUT_BUNDLES) -> list[T]:
+    """Up to `bundles` of `runs`, evenly spread over them (first and last included)."""
     if not runs:
         return []
     chosen = np.unique(np.linspace(0, len(runs) - 1, min(len(runs), bundles)).astype(np.int64))
     return [runs[i] for i in chosen.tolist()]
+
+
+class OnlineHeldOut(Generic[T]):
+    """Held-out frames of a live build, chosen as frames arrive: the frame halfway between
+    consecutive node writes, as `pick_held_out` takes the frames halfway between consecutive
+    nodes of a finished build. It keeps the last `limit` frames' items to pick from (a visit
+    longer than that loses its gap's frame); `written` returns the item of the frame a write
+    makes held out, or None."""
+
+    def __init__(self, limit: int = RECENT_FRAMES) -> None:
+        self.limit = limit
+        self.recent: OrderedDict[int, T] = OrderedDict()
+        self.last_write: int | None = None
+
+    def seen(self, index: int, item: T) -> None:
+        self.recent[index] = item
+        while len(self.recent) > self.limit:
+            self.recent.popitem(last=False)
+
+    def written(self, index: int) -> tuple[int, T] | None:
+        """The write of frame `index` (a node): the held-out frame of its gap, if any."""
+        previous, self.last_write = self.last_write, index
+        middle = (previous + index) // 2 if previous is not None and index - previous >= 2 else None
+        item = self.recent.get(middle) if middle is not None else None
+        for old in [i for i in self.recent if i < index]:
+            del self.recent[old]
+        return None if middle is None or item is None else (middle, item)
 
 
 def held_out_arrays(runs: Sequence[HeldOutRun], embeddings: NDArray[Any]) -> dict[str, NDArray[Any]]:

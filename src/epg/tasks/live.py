@@ -53,7 +53,13 @@ from epg.geometry.camera import Intrinsics
 from epg.geometry.grid import GridConfig
 from epg.geometry.points import VOXEL_RANGE
 from epg.geometry.poses import pose_problems, tum_to_matrix
-from epg.graph.epg import EmbeddingPoseGraph
+from epg.graph.epg import (
+    HELD_OUT_BUNDLE,
+    HELD_OUT_EMBEDDING,
+    HELD_OUT_POSE,
+    HELD_OUT_PREFIX,
+    EmbeddingPoseGraph,
+)
 from epg.graph.scene import attach_scene_cloud
 from epg.graph.storage import load_map, save_map
 from epg.io.atomic import write_bytes_atomic
@@ -62,6 +68,7 @@ from epg.io.journal import FsyncPolicy, Journal, Record, remove_journal, scan
 from epg.mapping.build import create_map_encoders
 from epg.mapping.builder import BuildConfig
 from epg.mapping.correct import CORRECTED_KEY, CorrectionReport, correct_map
+from epg.mapping.heldout import HELD_OUT_BUNDLES, HELD_OUT_WIDTH, OnlineHeldOut, spread_runs
 from epg.mapping.online import OnlineBuilder
 from epg.mapping.sampler import Key
 from epg.presets import resolve_environment
@@ -69,7 +76,7 @@ from epg.tasks.query import MapSearch
 from epg.tasks.schema import FrameAckAnswer, LiveStatus
 from epg.tasks.verdict import calibrate_and_store
 
-SESSION, FRAME, PIXELS = 1, 2, 3
+SESSION, FRAME, PIXELS, HELD_OUT = 1, 2, 3, 4
 """Journal record kinds."""
 DEFER_S = 1.0
 """A kept frame's pixels wait this long for a better frame of the same visit to supersede
@@ -290,6 +297,11 @@ class LiveMap:
         self.seq = 0
         self.intrinsics: Intrinsics | None = None
         self._held: _Held | None = None
+        self._held_out_picker: OnlineHeldOut[tuple[bytes | NDArray[np.uint8], dict[str, Any]]] = \
+            OnlineHeldOut()
+        self._held_out: list[tuple[dict[str, Any], int]] = []
+        """This session's journalled held-out frames: record fields and blob offset."""
+        self._folded_held_out = {k: v for k, v in graph.extras.items() if k.startswith(HELD_OUT_PREFIX)}
         self._depth_at: dict[int, tuple[int, int]] = {}
         """Journal offset and length of each journalled frame's 16-bit depth PNG."""
         self.scene_voxel: float | None = (graph.build.get("live") or {}).get("scene_cloud")
@@ -345,6 +357,8 @@ class LiveMap:
             for record in records[1:keep]:
                 if record.kind == FRAME:
                     self._replay_frame(record, pixels.get(record.meta["seq"]))
+                elif record.kind == HELD_OUT:
+                    self._held_out.append((record.meta, record.blob_offset))
             self.log(f"{self.journal_path}: replayed {self.seq} frames")
             return str(records[0].meta["id"])
         journal_id = secrets.token_hex(8)
@@ -374,7 +388,8 @@ class LiveMap:
     def _replay_frame(self, record: Record, pixels: Record | None) -> None:
         meta = record.meta
         frame = self._frame(meta)
-        self.builder.add(frame)
+        for write in self.builder.add(frame):
+            self._held_out_picker.written(write.frame)
         if pixels is not None:
             length = pixels.meta["image"]["length"]
             loader = self._loader(pixels.blob_offset, length)
@@ -477,8 +492,10 @@ class LiveMap:
         frame = self._frame(meta)
         writes = self.builder.add(frame)
         now = time.monotonic()
+        self._held_out_picker.seen(frame.index, (item.colour, meta))
         for write in writes:
             self._ended_at[write.frame] = now
+            self._journal_held_out(write.frame, intrinsics)
         held = self._held
         if held is not None and any(w.frame == held.seq for w in writes):
             self._save_held()
@@ -495,6 +512,19 @@ class LiveMap:
         self.journal.append(FRAME, meta)
         self.seq += 1
         return FrameAck(frame.index, action, bool(writes), kept)
+
+    def _journal_held_out(self, node_frame: int, intrinsics: Intrinsics) -> None:
+        """Journal the frame halfway between the previous node write and this one (the
+        offline build's held-out rule, `OnlineHeldOut`), pixels and pose, for calibration."""
+        picked = self._held_out_picker.written(node_frame)
+        if picked is None:
+            return
+        seq, (colour, frame_meta) = picked
+        image, ext = _colour_bytes(colour, intrinsics, seq)
+        meta = {"seq": seq, "stamp": frame_meta["stamp"], "pose": frame_meta["pose"],
+                "image": {"format": ext, "length": len(image)}}
+        offset = self.journal.append(HELD_OUT, meta, image)
+        self._held_out.append((meta, offset))
 
     def _would_keep(self, pose: NDArray[np.float64]) -> bool:
         """Whether the sampler will keep this frame as its visit's best (as `push` decides)."""
@@ -680,6 +710,7 @@ class LiveMap:
             {"scene_cloud": self.scene_voxel} if self.scene_voxel else {})
         if self.scene_voxel:
             self._attach_scene_cloud(graph, self.scene_voxel)
+        graph.extras.update(self._held_out_extras())
         calibrate_and_store(graph)
         save_map(graph, self.path)
         self.journal.close()
@@ -699,6 +730,34 @@ class LiveMap:
             depth = self._depth_at.get(node.frame.index)
             if depth is not None:
                 write_bytes_atomic(node_depth_path(target), self.journal.read(*depth))
+
+    def _held_out_extras(self) -> dict[str, NDArray[Any]]:
+        """Up to HELD_OUT_BUNDLES runs of HELD_OUT_WIDTH held-out frames spread over the
+        folded sessions' runs and this one's (journalled, encoded now with the ingest's
+        localization encoder), as map extras ({} without a localization encoder or a run)."""
+        old = self._folded_held_out
+        runs: list[tuple[NDArray[np.float64], NDArray[np.int64] | list[tuple[dict[str, Any], int]]]] = []
+        if old.get(HELD_OUT_BUNDLE) is not None and old.get(HELD_OUT_EMBEDDING) is not None:
+            for b in np.unique(old[HELD_OUT_BUNDLE]).tolist():
+                rows = np.flatnonzero(old[HELD_OUT_BUNDLE] == b)
+                runs.append((np.asarray(old[HELD_OUT_POSE], np.float64)[rows], rows))
+        for start in range(0, len(self._held_out) - HELD_OUT_WIDTH + 1, HELD_OUT_WIDTH):
+            chunk = self._held_out[start:start + HELD_OUT_WIDTH]
+            poses = np.stack([np.asarray(m["pose"], np.float64).reshape(4, 4) for m, _ in chunk])
+            runs.append((poses, chunk))
+        if "localization" not in self.encoders or not runs:
+            return {}
+        chosen = spread_runs(runs, HELD_OUT_BUNDLES)
+        vectors = [np.asarray(old[HELD_OUT_EMBEDDING], np.float32)[frames] if isinstance(frames, np.ndarray)
+                   else self._encode_held_out(frames) for _, frames in chosen]
+        return {HELD_OUT_EMBEDDING: np.concatenate(vectors).astype(np.float16),
+                HELD_OUT_POSE: np.concatenate([poses for poses, _ in chosen]),
+                HELD_OUT_BUNDLE: np.concatenate([np.full(len(poses), b, np.int32)
+                                                 for b, (poses, _) in enumerate(chosen)])}
+
+    def _encode_held_out(self, chunk: list[tuple[dict[str, Any], int]]) -> NDArray[np.float32]:
+        images = [self._loader(offset, meta["image"]["length"])() for meta, offset in chunk]
+        return np.asarray(self.encoders["localization"].encode(images), np.float32)
 
     def _attach_scene_cloud(self, graph: EmbeddingPoseGraph, voxel: float) -> None:
         """The nodes' depth images (every session's, in NAME.frames/) fused into the map's
