@@ -198,6 +198,11 @@ class TestIngestApi:
             bad = client.put("/api/maps/m/trajectory", content="0 1 2\n")
             assert bad.status_code == 400 and "line 1" in bad.json()["error"]
             assert client.put("/api/maps/nope/trajectory", content=tum).status_code == 404
+            live._compacting = True  # a compaction in progress: a correction or compaction waits
+            again = client.put("/api/maps/m/trajectory", content=tum)
+            for busy in (again, client.post("/api/maps/m/compact")):
+                assert busy.status_code == 429 and int(busy.headers["retry-after"]) >= 1, busy.text
+            live._compacting = False
         service.close()
         assert verify_map(tmp_path / "m.epg").ok
         graph = load_map(tmp_path / "m.epg")

@@ -449,16 +449,14 @@ def _live_routes(api: APIRouter, service: MapService) -> None:
         parts = {key: await value.read() for key, value in form.multi_items()
                  if isinstance(value, UploadFile)}
         frames = [_live_frame(meta, parts) for meta in metas]
-        try:
-            acks = await run_in_threadpool(live.add_many, frames)
-        except LiveBusyError as busy:
-            return error(429, str(busy), {"Retry-After": str(max(1, round(busy.retry_after_s)))})
+        acks = await run_in_threadpool(live.add_many, frames)
         return {"map": name, "acks": [a.to_json() for a in acks], "live": live.status()}
 
     @api.post("/maps/{name}/compact", response_model=MapEntry)
     async def compact_map(name: str) -> dict[str, Any]:
         """Fold a live map's journal into its file now (as `epg compact` and a clean shutdown
-        do); later frames form a new session. Frames wait (429) while it runs."""
+        do); later frames form a new session. Frames wait (429) while it runs, and so does a
+        second compaction or correction."""
         live = service.live(name)
         await run_in_threadpool(live.compact)
         return service.get(name).entry()
@@ -477,10 +475,7 @@ def _trajectory_routes(api: APIRouter, service: MapService) -> None:
         live = service.live(name)
         text = (await request.body()).decode("utf-8", errors="replace")
         trajectory = parse_trajectory(text, f"the trajectory for map '{name}'")
-        try:
-            report = await run_in_threadpool(live.correct, trajectory)
-        except LiveBusyError as busy:
-            return error(429, str(busy), {"Retry-After": str(max(1, round(busy.retry_after_s)))})
+        report = await run_in_threadpool(live.correct, trajectory)
         return {"map": name, "corrected": report.to_dict(), "live": live.status()}
 
 
@@ -623,11 +618,16 @@ def _add_error_handlers(app: FastAPI) -> None:
         assert isinstance(exc, RequestValidationError | ValidationError)
         return error(422, validation_message(list(exc.errors())))
 
+    async def busy(request: Request, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, LiveBusyError)
+        return error(429, str(exc), {"Retry-After": str(max(1, round(exc.retry_after_s)))})
+
     async def crash(request: Request, exc: Exception) -> JSONResponse:
         return error(500, f"internal error ({type(exc).__name__}); see the server's log")
 
     app.add_exception_handler(NotFoundError, handler(404))
     app.add_exception_handler(BusyError, handler(503))
+    app.add_exception_handler(LiveBusyError, busy)
     app.add_exception_handler(EpgError, handler(400))
     app.add_exception_handler(StarletteHTTPException, http_error)
     app.add_exception_handler(ClientDisconnect, handler(400))
