@@ -18,6 +18,7 @@ from epg.graph.scene import graph_scene_cloud
 from epg.graph.storage import load_map
 from epg.io.journal import Journal, scan
 from epg.mapping.builder import BuildConfig, SequenceInput, build_map
+from epg.mapping.revisit import CHANGED, CONFIRMATIONS, FIRST_SEEN, changes_since, node_life
 from epg.tasks.live import (
     LiveBusyError,
     LiveMap,
@@ -136,6 +137,32 @@ class TestLiveMap:
         assert set(graph.sequence.tolist()) == {0, 1} and len(graph) >= first
         runs = np.unique(graph.extras[HELD_OUT_BUNDLE])
         assert len(runs) == 4 and len(graph.extras[HELD_OUT_POSE]) == 20  # 1 from the first session
+
+    def test_revisits_keep_each_cells_life_record(self, tmp_path: Path) -> None:
+        """A later session through the same cells: where the view changed (half the place,
+        its colours inverted) the node records the change, elsewhere one more confirmation;
+        `changes_since` lists exactly the changed cells."""
+        frames = list(walk_sequence(300, seed=9).frames())
+        live = create_live_map(tmp_path, "walk", semantic="none", localization="color-histogram",
+                               fsync="none")
+        feed(live, frames)
+        live.compact()
+        split = float(np.median(load_map(tmp_path / "walk.epg").positions[:, 0]))
+        for f in frames:
+            image = f.image()
+            live.add(255 - image if f.pose[0, 3] > split else image, f.pose, f.timestamp + 1000,
+                     intrinsics=INTRINSICS)
+        live.close()
+        graph = load_map(tmp_path / "walk.epg", verify=True)
+        life = node_life(graph)
+        second = graph.sequence == 1
+        assert second.sum() > 10 and np.all(life[FIRST_SEEN][second] < 1000)
+        inverted = second & (graph.positions[:, 0] > split)
+        assert inverted.any() and np.all(life[CHANGED][inverted] >= 1000)
+        kept = second & ~inverted
+        assert kept.any() and np.all(life[CONFIRMATIONS][kept] >= 1) and np.all(life[CHANGED][kept] < 0)
+        listed = {c["node"] for c in changes_since(graph, 1000.0) if c["change"] == "changed"}
+        assert listed == set(np.flatnonzero(inverted).tolist())
 
     def test_the_encoders_are_warmed_before_the_first_frame(self, tmp_path: Path,
                                                             monkeypatch: pytest.MonkeyPatch) -> None:

@@ -43,6 +43,7 @@ from epg.mapping.builder import (
     plan_nodes,
 )
 from epg.mapping.merge import arc_lengths
+from epg.mapping.revisit import LIFE_PREFIX
 from epg.mapping.sampler import one_per_cell
 
 CORRECTED_KEY = "corrected"
@@ -178,7 +179,8 @@ def _moved_nodes(graph: EmbeddingPoseGraph, trajectory: Trajectory
     keep = one_per_cell(keys, np.asarray(rank, np.float64))
     dropped = sorted(k for k in graph.extras if k.startswith(HELD_OUT_PREFIX) or k.startswith("scene_")
                      or k.startswith("index/"))
-    extras = {k: v for k, v in graph.extras.items() if k not in dropped}
+    extras = {k: v[keep] if k.startswith(LIFE_PREFIX) and len(v) == len(graph) else v
+              for k, v in graph.extras.items() if k not in dropped}
     moved = assemble_graph(
         graph.grid, poses[keep], graph.timestamps[keep], graph.frame_index[keep], graph.sequence[keep],
         _arc_along(poses, graph)[keep], [graph.frame_paths[i] for i in keep.tolist()],

@@ -32,22 +32,55 @@ from numpy.typing import NDArray
 from epg.data.frame import Frame
 from epg.encoders.base import Encoder
 from epg.errors import EncoderError
-from epg.geometry.grid import Grid
+from epg.geometry.grid import Grid, GridConfig
 from epg.graph.assemble import assemble_graph
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.mapping.builder import BuildConfig
 from epg.mapping.merge import arc_lengths
+from epg.mapping.revisit import (
+    CHANGED,
+    CHANGED_NEVER,
+    CONFIRMATIONS,
+    DEFAULT_CHANGE_COSINE,
+    FIRST_SEEN,
+    LAST_SEEN,
+    ChangeRule,
+    change_rule,
+    node_life,
+    pose_offsets,
+)
 from epg.mapping.sampler import CellSampler, Key, Write
 
 
 @dataclass
 class OnlineNode:
-    """A node of a live build: its frame, sequence, arc length and embeddings."""
+    """A node of a live build: its frame, sequence, arc length, embeddings and life record
+    (`epg.mapping.revisit`: first and last seen, confirmations, last change; stamps are the
+    frames')."""
 
     frame: Frame
     sequence: int
     arc: float
     embeddings: dict[str, NDArray[np.float32]]
+    first_seen: float = 0.0
+    last_seen: float = 0.0
+    confirmations: int = 0
+    changed: float = CHANGED_NEVER
+
+    def revisited(self, new: OnlineNode, rule: ChangeRule, grid: GridConfig) -> OnlineNode:
+        """`new`, the revisit that replaces this node in its cell, with the cell's life record
+        carried on: a change (its localization view below `rule`'s threshold for its pose
+        offset) or one more confirmation."""
+        mine, theirs = self.embeddings.get("localization"), new.embeddings.get("localization")
+        if mine is None or theirs is None:
+            changed = False
+        else:
+            offset = pose_offsets(grid, new.frame.pose[None], self.frame.pose[None])
+            changed = bool(float(np.dot(mine, theirs)) < rule.thresholds(offset)[0])
+        new.first_seen, new.last_seen = self.first_seen, new.frame.timestamp
+        new.confirmations = self.confirmations + (0 if changed else 1)
+        new.changed = new.frame.timestamp if changed else self.changed
+        return new
 
 
 class Pending(NamedTuple):
@@ -89,6 +122,10 @@ class OnlineBuilder:
         """Frames that may still become nodes: the open visit's best and queued writes."""
         self.arc: dict[int, float] = {}
         self.nodes: dict[Key, OnlineNode] = {}
+        self.change_rule = ChangeRule(DEFAULT_CHANGE_COSINE, 0.0,
+                                      "default (a new map has no held-out frames)")
+        """When a revisit's view counts as changed (`epg.mapping.revisit`; measured on the map's
+        held-out frames when it is resumed)."""
         self.pending: list[Write] = []
         self.frames_encoded = 0
         self._last_position: NDArray[np.float64] | None = None
@@ -104,13 +141,18 @@ class OnlineBuilder:
         builder.session = len(graph.sequences)
         arcs = arc_lengths(graph)
         stored = {m: np.asarray(graph.embedding(m), np.float32) for m in encoders}
+        life = node_life(graph)
+        if "localization" in graph.embeddings:
+            builder.change_rule = change_rule(graph)
         for n in range(len(graph)):
             a, b, c, d, e = (int(v) for v in graph.keys[n])
             key: Key = (a, b, c, d, e)
             frame = Frame(int(graph.frame_index[n]), graph.frame_paths[n], float(graph.timestamps[n]),
                           np.asarray(graph.poses[n]), graph.intrinsics(n), graph.image_path(n))
             builder.nodes[key] = OnlineNode(frame, int(graph.sequence[n]), float(arcs[n]),
-                                            {m: e[n] for m, e in stored.items()})
+                                            {m: e[n] for m, e in stored.items()},
+                                            float(life[FIRST_SEEN][n]), float(life[LAST_SEEN][n]),
+                                            int(life[CONFIRMATIONS][n]), float(life[CHANGED][n]))
             builder.sampler.cells[key] = (frame.index, float(graph.scores[n]), -np.inf)
         return builder
 
@@ -157,8 +199,12 @@ class OnlineBuilder:
     def store(self, items: list[Pending], embeddings: Mapping[str, NDArray[np.float32]]) -> None:
         """Make the popped writes `items` nodes with their `embeddings` (rows in item order)."""
         for n, item in enumerate(items):
-            self.nodes[item.write.key] = OnlineNode(item.frame, self.session, item.arc,
-                                                    {m: r[n] for m, r in embeddings.items()})
+            stamp = item.frame.timestamp
+            node = OnlineNode(item.frame, self.session, item.arc, {m: r[n] for m, r in embeddings.items()},
+                              stamp, stamp)
+            old = self.nodes.get(item.write.key)
+            self.nodes[item.write.key] = node if old is None else old.revisited(node, self.change_rule,
+                                                                                self.config.grid)
         self.frames_encoded += len(items) if self.encoders else 0
         self._forget()
 
@@ -204,4 +250,8 @@ class OnlineBuilder:
             np.array([n.arc for n in nodes]), [f.frame_id for f in frames], embeddings,
             {m: e.describe() for m, e in self.encoders.items()},
             {m: e.state_dict() for m, e in self.encoders.items()}, [dict(s) for s in self.sequences],
-            {"config": self.config.to_dict(), "stats": stats, "online": True}, self.config.edge_angle_deg)
+            {"config": self.config.to_dict(), "stats": stats, "online": True}, self.config.edge_angle_deg,
+            {FIRST_SEEN: np.array([n.first_seen for n in nodes], np.float64),
+             LAST_SEEN: np.array([n.last_seen for n in nodes], np.float64),
+             CONFIRMATIONS: np.array([n.confirmations for n in nodes], np.int32),
+             CHANGED: np.array([n.changed for n in nodes], np.float64)})
