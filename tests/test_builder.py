@@ -24,7 +24,7 @@ from epg.graph.epg import (
     HELD_OUT_PREFIX,
 )
 from epg.mapping.builder import BuildConfig, SequenceInput, build_map, plan_nodes
-from epg.mapping.heldout import HELD_OUT_BUNDLES, HELD_OUT_WIDTH
+from epg.mapping.heldout import HELD_OUT_BUNDLES, HELD_OUT_WIDTH, OnlineHeldOut, spread_runs
 from epg.mapping.merge import merge_maps
 from epg.mapping.sampler import CellSampler, final_selection
 
@@ -244,6 +244,37 @@ class TestHeldOut:
         n = len(a.extras[HELD_OUT_BUNDLE])
         moved = merged.extras[HELD_OUT_POSE][n:, 0, 3]
         np.testing.assert_allclose(moved, b.extras[HELD_OUT_POSE][:, 0, 3] + 50)
+
+
+class TestOnlineHeldOut:
+    """The live build's held-out rule: the frame halfway between consecutive node writes."""
+
+    def test_the_middle_frame_of_each_gap(self) -> None:
+        picker: OnlineHeldOut[str] = OnlineHeldOut()
+        for i in range(30):
+            picker.seen(i, f"f{i}")
+            if i == 4:
+                assert picker.written(2) is None  # the first node: no gap before it
+            if i == 20:
+                assert picker.written(12) == (7, "f7")
+            if i == 29:
+                assert picker.written(13) is None  # neighbours: no frame between them
+        assert min(picker.recent) == 13
+
+    def test_memory_is_bounded_by_count_and_bytes(self) -> None:
+        picker: OnlineHeldOut[int] = OnlineHeldOut(limit=10, limit_bytes=1000)
+        for i in range(100):
+            picker.seen(i, i, size=300)
+        assert len(picker.recent) == 3 and picker.recent_bytes == 900
+        assert picker.written(0) is None and picker.written(99) is None  # frame 49 was dropped
+        picker = OnlineHeldOut(limit=10)
+        for i in range(100):
+            picker.seen(i, i)
+        assert len(picker.recent) == 10
+
+    def test_spread_runs_keeps_the_ends(self) -> None:
+        assert spread_runs(list(range(20)), 4) == [0, 6, 12, 19]
+        assert spread_runs([1, 2], 8) == [1, 2] and spread_runs([], 8) == []
 
 
 class TestMerge:

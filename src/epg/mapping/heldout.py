@@ -26,7 +26,9 @@ HELD_OUT_BUNDLES = 8
 HELD_OUT_WIDTH = 5
 """Frames per held-out bundle (what a short `epg locate` bundle holds)."""
 RECENT_FRAMES = 512
-"""Frames a live build keeps to pick its held-out frames from (`OnlineHeldOut`)."""
+"""Frames a live build keeps to pick its held-out frames from (`OnlineHeldOut`)..."""
+RECENT_BYTES = 64 * 2 ** 20
+"""... and at most this many bytes of them (raw VGA frames are 0.9 MB each)."""
 
 
 @dataclass(frozen=True)
@@ -75,28 +77,30 @@ def spread_runs(runs: Sequence[T], bundles: int = HELD_OUT_BUNDLES) -> list[T]:
 class OnlineHeldOut(Generic[T]):
     """Held-out frames of a live build, chosen as frames arrive: the frame halfway between
     consecutive node writes, as `pick_held_out` takes the frames halfway between consecutive
-    nodes of a finished build. It keeps the last `limit` frames' items to pick from (a visit
-    longer than that loses its gap's frame); `written` returns the item of the frame a write
-    makes held out, or None."""
+    nodes of a finished build. It keeps the last `limit` frames' items (at most `limit_bytes`
+    of them, by the sizes `seen` is given) to pick from: a visit longer than that loses its
+    gap's frame. `written` returns the item of the frame a write makes held out, or None."""
 
-    def __init__(self, limit: int = RECENT_FRAMES) -> None:
-        self.limit = limit
-        self.recent: OrderedDict[int, T] = OrderedDict()
+    def __init__(self, limit: int = RECENT_FRAMES, limit_bytes: int = RECENT_BYTES) -> None:
+        self.limit, self.limit_bytes = limit, limit_bytes
+        self.recent: OrderedDict[int, tuple[T, int]] = OrderedDict()
+        self.recent_bytes = 0
         self.last_write: int | None = None
 
-    def seen(self, index: int, item: T) -> None:
-        self.recent[index] = item
-        while len(self.recent) > self.limit:
-            self.recent.popitem(last=False)
+    def seen(self, index: int, item: T, size: int = 0) -> None:
+        self.recent[index] = (item, size)
+        self.recent_bytes += size
+        while self.recent and (len(self.recent) > self.limit or self.recent_bytes > self.limit_bytes):
+            self.recent_bytes -= self.recent.popitem(last=False)[1][1]
 
     def written(self, index: int) -> tuple[int, T] | None:
         """The write of frame `index` (a node): the held-out frame of its gap, if any."""
         previous, self.last_write = self.last_write, index
         middle = (previous + index) // 2 if previous is not None and index - previous >= 2 else None
-        item = self.recent.get(middle) if middle is not None else None
+        kept = self.recent.get(middle) if middle is not None else None
         for old in [i for i in self.recent if i < index]:
-            del self.recent[old]
-        return None if middle is None or item is None else (middle, item)
+            self.recent_bytes -= self.recent.pop(old)[1]
+        return None if middle is None or kept is None else (middle, kept[0])
 
 
 def held_out_arrays(runs: Sequence[HeldOutRun], embeddings: NDArray[Any]) -> dict[str, NDArray[Any]]:

@@ -492,7 +492,9 @@ class LiveMap:
         frame = self._frame(meta)
         writes = self.builder.add(frame)
         now = time.monotonic()
-        self._held_out_picker.seen(frame.index, (item.colour, meta))
+        colour = item.colour
+        size = len(colour) if isinstance(colour, bytes) else int(np.asarray(colour).nbytes)
+        self._held_out_picker.seen(frame.index, (colour, meta), size)
         for write in writes:
             self._ended_at[write.frame] = now
             self._journal_held_out(write.frame, intrinsics)
