@@ -47,7 +47,6 @@ from epg.mapping.revisit import (
     ChangeRule,
     change_rule,
     node_life,
-    pose_offsets,
 )
 from epg.mapping.sampler import CellSampler, Key, Write
 
@@ -72,11 +71,8 @@ class OnlineNode:
         carried on: a change (its localization view below `rule`'s threshold for its pose
         offset) or one more confirmation."""
         mine, theirs = self.embeddings.get("localization"), new.embeddings.get("localization")
-        if mine is None or theirs is None:
-            changed = False
-        else:
-            offset = pose_offsets(grid, new.frame.pose[None], self.frame.pose[None])
-            changed = bool(float(np.dot(mine, theirs)) < rule.thresholds(offset)[0])
+        changed = mine is not None and theirs is not None and bool(
+            rule.changed(grid, mine[None], theirs[None], self.frame.pose[None], new.frame.pose[None])[0])
         new.first_seen, new.last_seen = self.first_seen, new.frame.timestamp
         new.confirmations = self.confirmations + (0 if changed else 1)
         new.changed = new.frame.timestamp if changed else self.changed

@@ -58,6 +58,13 @@ class ChangeRule:
     def thresholds(self, offsets: NDArray[np.float64]) -> NDArray[np.float64]:
         return self.same_pose - self.per_cell * np.asarray(offsets, dtype=np.float64)
 
+    def changed(self, grid: GridConfig, stored: NDArray[np.float32], seen: NDArray[np.float32],
+                stored_poses: NDArray[np.float64], seen_poses: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """Whether each revisit's view (`seen` [n, d] localization vectors, taken at
+        `seen_poses`) changed from the stored one (`stored`, at `stored_poses`)."""
+        offsets = pose_offsets(grid, seen_poses, stored_poses)
+        return np.asarray(np.sum(stored * seen, axis=1) < self.thresholds(offsets), bool)
+
 
 def pose_offsets(grid: GridConfig, a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
     """How far poses `a` [n, 4, 4] are from poses `b`, in cells (metres / dl + degrees / dtheta)."""
@@ -179,10 +186,9 @@ def _changed(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, revisits: l
     if not revisits:
         return np.zeros(0, bool)
     rows, nodes = (np.asarray(v, np.int64) for v in zip(*revisits))
-    mine = np.asarray(graph.embedding("localization"), np.float32)[nodes]
-    theirs = np.asarray(session.embedding("localization"), np.float32)[rows]
-    offsets = pose_offsets(graph.grid, session.poses[rows], graph.poses[nodes])
-    return np.asarray(np.sum(mine * theirs, axis=1) < rule.thresholds(offsets), bool)
+    return rule.changed(graph.grid, np.asarray(graph.embedding("localization"), np.float32)[nodes],
+                        np.asarray(session.embedding("localization"), np.float32)[rows],
+                        graph.poses[nodes], session.poses[rows])
 
 
 def changes_since(graph: EmbeddingPoseGraph, since: float) -> list[dict[str, Any]]:
