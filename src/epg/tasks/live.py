@@ -654,7 +654,7 @@ class LiveMap:
     def compact(self) -> Path:
         """Fold the journal into the map file (atomically) and start a new session on it
         (frames meanwhile get LiveBusyError)."""
-        self._refold(lambda: None)
+        self._refold(lambda folded: None)
         return self.path
 
     def correct(self, trajectory: Trajectory) -> CorrectionReport:
@@ -666,8 +666,8 @@ class LiveMap:
         corrected one."""
         reports: list[CorrectionReport] = []
 
-        def corrected() -> None:
-            fixed, report = correct_map(load_map(self.path, mmap=False, verify=True), trajectory)
+        def corrected(folded: EmbeddingPoseGraph) -> None:
+            fixed, report = correct_map(folded, trajectory)
             calibrate_and_store(fixed)
             save_map(fixed, self.path)
             reports.append(report)
@@ -677,9 +677,10 @@ class LiveMap:
         self._refold(corrected)
         return reports[0]
 
-    def _refold(self, then: Callable[[], None]) -> None:
-        """Encode what is queued, fold the journal into the map, run `then` on the folded
-        file, and start a new session on the result (frames meanwhile get LiveBusyError)."""
+    def _refold(self, then: Callable[[EmbeddingPoseGraph], None]) -> None:
+        """Encode what is queued, fold the journal into the map, run `then` on the folded map
+        (as written to the file), and start a new session on the file it leaves (frames
+        meanwhile get LiveBusyError)."""
         with self._cond:
             if self._closed:
                 raise EpgError(f"live map '{self.name}' is closed")
@@ -688,9 +689,9 @@ class LiveMap:
             self._compacting = True
         try:
             self._drain()
-            self._fold()
+            folded = self._fold()
             try:
-                then()
+                then(folded)
             finally:
                 self._stop = False
                 self._open_session()
@@ -700,10 +701,10 @@ class LiveMap:
         finally:
             self._compacting = False
 
-    def _fold(self) -> None:
+    def _fold(self) -> EmbeddingPoseGraph:
         """Write the session's node images, then the map (profile and verdict stored), then
         drop the journal; a crash between the last two leaves a journal the map names as
-        folded, which the next open removes."""
+        folded, which the next open removes. Returns the map written."""
         with self._cond:
             self._write_node_images()
             graph = self.builder.snapshot()
@@ -718,6 +719,7 @@ class LiveMap:
         self.journal.close()
         remove_journal(self.journal_path)
         self.log(f"{self.path}: folded {self.seq} journalled frames; {len(graph)} nodes")
+        return graph
 
     def _write_node_images(self) -> None:
         session = [n for n in self.builder.nodes.values() if n.sequence == self.builder.session]
