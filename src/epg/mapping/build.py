@@ -115,8 +115,6 @@ def create_map_encoders(semantic: str | None = DEFAULT_SEMANTIC,
     return encoders, choices
 
 
-
-
 @dataclass(frozen=True)
 class BuildSettings:
     """Every setting of a build, declared once: `main` reads them and `epg build`'s flags take
