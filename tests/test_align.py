@@ -10,16 +10,21 @@ import numpy as np
 import pytest
 from boxroom import room_points
 from places import FieldEncoder, build, walk
+from scipy.spatial.transform import Rotation
 
 from epg.cli.main import main
 from epg.errors import EpgError, MapFileError
 from epg.geometry.points import SceneCloud
-from epg.geometry.poses import pose_errors, transform_poses
+from epg.geometry.poses import pose_errors, rotation_angle, similarity_scale, transform_poses
+from epg.geometry.twoview import RelativeView, plane_share, relative_view, view_features
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.scene import attach_scene_cloud, graph_scene_cloud
 from epg.graph.storage import load_map, save_map
+from epg.graph.views import NodeViews
 from epg.mapping.merge import move_map
 from epg.tasks.align import align_sessions
+from epg.tasks.align_views import MIN_VIEW_NODES, ViewPair, chosen_views, view_consensus
+from epg.tasks.query import MapSearch
 from epg.tasks.verdict import calibrate_and_store
 
 MOVE = np.array([[np.cos(2.0), -np.sin(2.0), 0.0, 12.0],
@@ -79,7 +84,7 @@ class TestAlign:
         alignment = align_sessions(load_map(maps["bare"]), load_map(maps["map"]))
         dxyz, dang = recovered(alignment.transform)
         assert alignment.verdict == "undetermined" and alignment.unverified and not alignment.icp
-        assert "cannot be verified" in alignment.reason
+        assert "neither scene clouds nor node images (no node images)" in alignment.reason
         with pytest.raises(EpgError, match="--unverified accepts it"):
             alignment.require_overlap()
         assert alignment.require_overlap(accept_unverified=True) is alignment
@@ -161,3 +166,186 @@ class TestMoveMap:
         from epg.errors import ConfigError
         with pytest.raises(ConfigError, match="similarity"):
             move_map(load_map(maps["map"]), np.diag([1.0, 2.0, 1.0, 1.0]))
+
+
+def views_map(folder: Path, out: Path, **settings: object) -> Path:
+    """A cloudless map of a posed folder (colour histograms: retrieval needs no weights)."""
+    from epg.mapping import build as build_map
+    build_map.main([folder], out, semantic="none", localization="color-histogram", progress=False,
+                   before_save=calibrate_and_store, **settings)
+    return out
+
+
+@pytest.fixture(scope="module")
+def walks(small_world: Path, second_world: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    out = tmp_path_factory.mktemp("views")
+    maps = {"map": views_map(small_world / "walk1", out / "map.epg"),
+            "other": views_map(second_world / "walk2", out / "other.epg")}
+    save_map(move_map(load_map(views_map(small_world / "walk2", out / "again.epg")), MOVE), out / "moved.epg")
+    return maps | {"again": out / "again.epg", "moved": out / "moved.epg"}
+
+
+class TestAlignByViews:
+    def test_a_session_without_clouds_is_aligned_by_its_node_images(self, walks: dict[str, Path],
+                                                                    capsys: pytest.CaptureFixture) -> None:
+        alignment = align_sessions(load_map(walks["moved"]), load_map(walks["map"]))
+        assert alignment.verdict == "known" and alignment.verified_by == "views" and not alignment.unverified
+        assert alignment.views["accepted"] and alignment.views["session_nodes"] >= MIN_VIEW_NODES
+        dxyz, dang = recovered(alignment.transform)
+        assert dxyz < 0.25 and dang < 3.0, (dxyz, dang)
+        capsys.readouterr()
+        assert main(["align", str(walks["moved"]), "--to", str(walks["map"]), "--json"]) == 0
+        printed = json.loads(capsys.readouterr().out)
+        assert printed["verified_by"] == "views" and printed["views"]["accepted"]
+        assert recovered(printed["transform"])[0] < 0.25
+
+    def test_the_node_images_of_another_world_do_not_verify(self, walks: dict[str, Path],
+                                                             capsys: pytest.CaptureFixture) -> None:
+        other = move_map(load_map(walks["other"]), MOVE)
+        alignment = align_sessions(other, load_map(walks["map"]))
+        assert alignment.verdict != "known" and not alignment.views["accepted"]
+        assert alignment.views["reason"] in alignment.reason
+        capsys.readouterr()
+        assert main(["align", str(walks["other"]), "--to", str(walks["map"]), "--json"]) == 2
+        assert "cannot align" in capsys.readouterr().err
+
+    def test_without_views_the_same_session_is_unverified(self, walks: dict[str, Path],
+                                                          capsys: pytest.CaptureFixture) -> None:
+        alignment = align_sessions(load_map(walks["moved"]), load_map(walks["map"]), views=False)
+        assert alignment.verdict != "known" and not alignment.views
+        assert main(["align", str(walks["moved"]), "--to", str(walks["map"]), "--no-views"]) == 2
+
+    def test_merge_align_takes_the_views_transform(self, walks: dict[str, Path], tmp_path: Path) -> None:
+        out = tmp_path / "merged.epg"
+        assert main(["merge", str(walks["map"]), str(walks["moved"]), "--align", "-o", str(out)]) == 0
+        record = load_map(out).build["merged"]
+        assert record["alignment"]["verified_by"] == "views"
+        assert recovered(record["transform_b"])[0] < 0.25
+
+
+class TestAlignRedKitchenByViews:
+    def test_the_second_half_without_clouds_is_put_back(self, redkitchen: Path, tmp_path: Path) -> None:
+        """RedKitchen frames 500-999 against 0-499, 0.2 m cells, no scene clouds: the bundles alone
+        cannot tell (no bundle known), the node images put the session back within 25 cm / 3 deg."""
+        first = load_map(views_map(redkitchen, tmp_path / "a.epg", frames=slice(0, 500), dl=0.2))
+        second = load_map(views_map(redkitchen, tmp_path / "b.epg", frames=slice(500, 1000), dl=0.2))
+        assert graph_scene_cloud(first) is None and graph_scene_cloud(second) is None
+        alignment = align_sessions(move_map(second, MOVE), first)
+        assert alignment.verdict == "known" and alignment.verified_by == "views", alignment.reason
+        assert align_sessions(move_map(second, MOVE), first, views=False).verdict != "known"
+        dxyz, dang = pose_errors(transform_poses(alignment.transform @ MOVE, second.poses), second.poses)
+        assert float(np.sqrt(np.mean(dxyz ** 2))) < 0.25 and float(dang.max()) < 3.0, (dxyz, dang)
+
+
+class TestRelativeView:
+    def test_an_image_against_itself_has_no_rotation(self, walks: dict[str, Path]) -> None:
+        graph = load_map(walks["map"])
+        features = view_features(NodeViews(graph).image(3), graph.intrinsics(3))
+        view = relative_view(features, features)
+        assert view is not None and view.inliers >= 15
+        assert np.degrees(rotation_angle(view.rotation)) < 0.5
+
+    def test_two_nodes_of_a_walk_give_their_relative_rotation(self, walks: dict[str, Path]) -> None:
+        graph = load_map(walks["map"])
+        views = NodeViews(graph)
+        checked = []
+        for a in range(len(graph) - 1):
+            b = a + 1
+            view = relative_view(view_features(views.image(a), graph.intrinsics(a)),
+                                 view_features(views.image(b), graph.intrinsics(b)))
+            if view is None or view.inliers < 40:
+                continue
+            truth = graph.poses[a][:3, :3].T @ graph.poses[b][:3, :3]
+            checked.append(float(np.degrees(rotation_angle(view.rotation @ truth.T))))
+        assert len(checked) >= 5 and float(np.median(checked)) < 3.0, checked
+
+    def test_points_on_a_plane_share_one_homography_and_a_scene_does_not(self) -> None:
+        rng = np.random.default_rng(2)
+        xy = rng.uniform(-1, 1, (200, 2))
+
+        def seen(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            points = np.column_stack([xy * depth[:, None], depth])
+            moved = points - [0.5, 0.0, 0.0]
+            return 500 * points[:, :2] / points[:, 2:], 500 * moved[:, :2] / moved[:, 2:]
+
+        assert plane_share(*seen(np.full(200, 3.0))) > 0.95
+        assert plane_share(*seen(rng.uniform(1.0, 6.0, 200))) < 0.5
+
+    def test_a_blank_image_has_no_relative_view(self, walks: dict[str, Path]) -> None:
+        graph = load_map(walks["map"])
+        blank = view_features(np.full((120, 160, 3), 128, np.uint8), graph.intrinsics(0))
+        seen = view_features(NodeViews(graph).image(0), graph.intrinsics(0))
+        assert len(blank.descriptors) == 0 and relative_view(seen, blank) is None
+
+
+def synthetic_pairs(T: np.ndarray, nodes: int, rng: np.random.Generator, noise_deg: float = 1.0,
+                    plane: float = 0.4) -> list[ViewPair]:
+    """Pairs of session nodes on a 4 m circle with map nodes near them, under map = T session;
+    `plane`: the share of each pair's matches on one plane."""
+    pairs = []
+    for i in range(nodes):
+        seen = np.eye(4)
+        seen[:3, :3] = Rotation.from_euler("z", rng.uniform(-np.pi, np.pi)).as_matrix()
+        seen[:3, 3] = [4 * np.cos(i), 4 * np.sin(i), 1.5]
+        truth = T @ seen
+        truth[:3, :3] /= np.cbrt(np.linalg.det(T[:3, :3]))
+        there = truth.copy()
+        there[:3, 3] += rng.normal(scale=0.5, size=3)
+        wobble = Rotation.from_rotvec(np.radians(noise_deg) * rng.normal(size=3) / np.sqrt(3)).as_matrix()
+        rotation = there[:3, :3].T @ truth[:3, :3] @ wobble
+        direction = there[:3, :3].T @ (truth[:3, 3] - there[:3, 3])
+        view = RelativeView(rotation, direction / np.linalg.norm(direction), 50, 80, plane)
+        pairs.append(_pair_of(seen, there, i, i + 100, view))
+    return pairs
+
+
+def _pair_of(seen: np.ndarray, there: np.ndarray, node: int, map_node: int, view: RelativeView) -> ViewPair:
+    return ViewPair(node, map_node, view, there[:3, :3] @ view.rotation @ seen[:3, :3].T, there[:3, 3],
+                    there[:3, :3] @ view.direction, seen[:3, 3])
+
+
+class TestViewConsensus:
+    def test_agreeing_pairs_give_the_transform_despite_outliers(self) -> None:
+        rng = np.random.default_rng(3)
+        pairs = synthetic_pairs(MOVE, 12, rng)
+        wrong = synthetic_pairs(np.linalg.inv(MOVE), 5, rng)
+        fit = view_consensus(pairs + wrong)
+        assert fit.accepted and fit.agreeing == 12 and fit.session_nodes == 12
+        dxyz, dang = pose_errors(fit.transform, MOVE)
+        assert dxyz[0] < 0.1 and dang[0] < 1.0, (dxyz, dang)
+
+    def test_scale_is_fitted_from_the_lines(self) -> None:
+        scaled = MOVE @ np.diag([0.8, 0.8, 0.8, 1.0])
+        fit = view_consensus(synthetic_pairs(scaled, 12, np.random.default_rng(4), noise_deg=0.2), scale=True)
+        assert fit.accepted and similarity_scale(fit.transform) == pytest.approx(0.8, rel=0.02)
+
+    def test_pairs_that_match_on_one_plane_only_are_not_accepted(self) -> None:
+        """A photograph hung in two worlds: many nodes agree, every match on its plane."""
+        fit = view_consensus(synthetic_pairs(MOVE, 12, np.random.default_rng(6), plane=0.95))
+        assert not fit.accepted and fit.session_nodes == 12 and fit.off_plane == 0
+        assert "one plane only" in fit.reason
+        mixed = synthetic_pairs(MOVE, 10, np.random.default_rng(6), plane=0.95)
+        mixed += synthetic_pairs(MOVE, 2, np.random.default_rng(7), plane=0.5)
+        assert view_consensus(mixed).accepted
+
+    def test_pairs_from_too_few_nodes_are_not_accepted(self) -> None:
+        pairs = synthetic_pairs(MOVE, 3, np.random.default_rng(5))
+        fit = view_consensus(pairs + pairs)
+        assert not fit.accepted and fit.agreeing == 6 and "only 3 session" in fit.reason
+        assert not view_consensus([]).accepted
+
+
+class TestChosenViews:
+    def test_half_spread_half_most_like_the_map(self, maps: dict[str, Path]) -> None:
+        session, target = load_map(maps["again"]), load_map(maps["map"])
+        search = MapSearch(target)
+        chosen = chosen_views(session, search, max_views=10)
+        assert len(chosen) == 10 and len(np.unique(chosen)) == 10 and len(session) > 10
+        scores = np.array([h[0].score for h in search.search(
+            "localization", np.asarray(session.embedding("localization"), np.float32), 1)])
+        assert int(np.argmax(scores)) in chosen.tolist()
+
+    def test_a_small_session_matches_every_node(self, maps: dict[str, Path]) -> None:
+        session = load_map(maps["again"])
+        chosen = chosen_views(session, MapSearch(load_map(maps["map"])), max_views=len(session))
+        assert sorted(chosen.tolist()) == list(range(len(session)))

@@ -1,12 +1,13 @@
 """`epg align SESSION.epg --to MAP.epg [--json]`: the transform that puts a session recorded in
 another odometry frame into a map's world frame, found by the map's own re-localization of the
-session's bundles (and ICP of the two scene clouds when both have one). Refuses (exit 2) when
-the sessions do not overlap, and when no scene clouds verify the transform unless
-`--unverified`."""
+session's bundles, then ICP of the two scene clouds when both have one, else two-view geometry
+of the maps' node images. Refuses (exit 2) when the sessions do not overlap, and when neither
+clouds nor images verify the transform unless `--unverified`."""
 
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--scale", action="store_true",
                    help="also estimate a scale (maps from monocular or NeRF poses)")
     p.add_argument("--no-icp", action="store_true", help="do not refine with the scene clouds")
+    p.add_argument("--no-views", action="store_true",
+                   help="do not verify with the node images when the maps have no scene clouds")
     add_unverified(p)
     add_json(p, "the transform (4x4, session to map), agreeing bundles, residual and verdict")
     return p
@@ -32,8 +35,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 def add_unverified(p: argparse.ArgumentParser) -> None:
     p.add_argument("--unverified", action="store_true",
-                   help="accept an alignment the bundles agree on that no scene clouds could verify "
-                        "(maps without depth); look-alike places can agree on a wrong one")
+                   help="accept an alignment the bundles agree on that neither scene clouds nor node "
+                        "images could verify; look-alike places can agree on a wrong one")
 
 
 def report(alignment: Alignment) -> list[str]:
@@ -45,7 +48,14 @@ def report(alignment: Alignment) -> list[str]:
              f"{alignment.agreeing} of {alignment.bundles} bundles agree ({alignment.known} known), "
              f"residual {alignment.residual_m:.3f} m / {alignment.residual_deg:.2f} deg"]
     if alignment.unverified:
-        lines.append("unverified: no scene clouds to check the transform with")
+        lines.append("unverified: neither scene clouds nor node images checked the transform")
+    if alignment.views:
+        views = alignment.views
+        residual = (f", residual {views['residual_m']:.3f} m / {views['residual_deg']:.2f} deg"
+                    if views["agreeing_pairs"] else "")
+        lines.append(f"node images: {views['agreeing_pairs']} of {views['pairs']} matched pairs agree "
+                     f"({views['session_nodes']} session / {views['map_nodes']} map nodes){residual}, " +
+                     ("accepted" if views["accepted"] else f"not used ({views['reason']})"))
     if alignment.icp:
         icp = alignment.icp
         lines.append(f"cloud ICP: fitness {icp['fitness']:.2f}, moved {icp['moved_m']:.3f} m / "
@@ -57,7 +67,8 @@ def report(alignment: Alignment) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     alignment = align_sessions(load_map(args.session, verify=True), load_map(args.to, verify=True),
-                               scale=args.scale, clouds=not args.no_icp).require_overlap(args.unverified)
+                               scale=args.scale, clouds=not args.no_icp, views=not args.no_views,
+                               progress=sys.stderr.isatty()).require_overlap(args.unverified)
     if args.json:
         print_json(alignment.to_json())
     else:

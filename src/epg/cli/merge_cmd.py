@@ -44,7 +44,8 @@ def run(args: argparse.Namespace) -> int:
     first, second = load_map(args.first, verify=True), load_map(args.second, verify=True)
     alignment = None
     if args.align:
-        alignment = align_sessions(second, first, scale=args.scale).require_overlap(args.unverified)
+        alignment = align_sessions(second, first, scale=args.scale, progress=sys.stderr.isatty()
+                                   ).require_overlap(args.unverified)
         for line in report(alignment):
             print(line, file=sys.stderr)
     elif args.scale or args.unverified:

@@ -43,7 +43,8 @@ def run(args: argparse.Namespace) -> int:
     check_output(args.output, [args.session], what="map")
     graph, session = load_map(Path(args.map), verify=True), load_map(Path(args.session), verify=True)
     if args.align:
-        alignment = align_sessions(session, graph).require_overlap(args.unverified)
+        alignment = align_sessions(session, graph, progress=sys.stderr.isatty()
+                                   ).require_overlap(args.unverified)
         for line in alignment_lines(alignment):
             print(line, file=sys.stderr)
         session = move_map(session, alignment.transform)

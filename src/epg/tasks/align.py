@@ -13,12 +13,16 @@ found by the map's own re-localization (docs/design.md section 26).
    directions, `fit_similarity`).
 4. When both maps store a scene cloud, GICP of the session's cloud against the map's refines
    the transform (`IcpRefiner`, coarse to fine, bounded jump).
+5. Otherwise the two maps' node images do (`epg.tasks.align_views`): essential matrices of
+   session nodes against their nearest map nodes, the rotation and translation most of them
+   agree on.
 
 Known when at least MIN_AGREEING_BUNDLES agreeing bundles are each judged known by the map
-and the scene clouds fit there; otherwise the sessions do not overlap (unknown) or nothing can
-tell (undetermined), and `require_overlap` refuses. Without both clouds the bundles' consensus
-cannot be verified (look-alike worlds agree on a wrong transform): it is `unverified`,
-undetermined, and accepted only when asked for (`require_overlap(accept_unverified=True)`).
+and the scene clouds fit there, or (without clouds) when enough node images agree; otherwise the
+sessions do not overlap (unknown) or nothing can tell (undetermined), and `require_overlap`
+refuses. When neither clouds nor images verify it, the bundles' consensus alone (look-alike
+worlds agree on a wrong transform) is `unverified`, undetermined, and accepted only when asked
+for (`require_overlap(accept_unverified=True)`).
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.scene import graph_scene_cloud
 from epg.mapping.heldout import HELD_OUT_WIDTH
 from epg.mapping.merge import check_comparable
+from epg.tasks.align_views import ViewAlignment, align_by_views, rms
 from epg.tasks.icp import IcpRefiner
 from epg.tasks.profile import RelocProfile, map_profile
 from epg.tasks.query import MapSearch
@@ -61,9 +66,9 @@ ICP_MIN_FITNESS = 0.2
 ICP_MAX_JUMP = (1.0, 10.0)
 """Metres / degrees the cloud refinement may move the consensus transform."""
 ALIGN_STATES = ("known", "unknown", "undetermined")
-UNVERIFIED_REASON = ("{known} agreeing bundles are places the map knows, but without both maps' scene "
-                     "clouds the transform cannot be verified: look-alike places agree on wrong transforms "
-                     "(docs/design.md section 26)")
+UNVERIFIED_REASON = ("{known} agreeing bundles are places the map knows, but neither scene clouds nor "
+                     "node images ({images}) verify the transform: look-alike places agree on wrong "
+                     "transforms (docs/design.md section 27)")
 
 
 @dataclass(frozen=True)
@@ -117,8 +122,18 @@ class Alignment:
     """The consensus's p-value under random pairings (`chance_of_agreement`; NaN when not
     needed: enough agreeing bundles are known, or there are no clouds to verify with)."""
     unverified: bool = False
-    """The bundles alone would accept the transform, but there were no scene clouds to verify
-    it with (the verdict is then undetermined)."""
+    """The bundles alone would accept the transform, but neither scene clouds nor node images
+    verified it (the verdict is then undetermined)."""
+    views: dict[str, Any] = field(default_factory=dict)
+    """The node images' alignment without clouds (`ViewAlignment.to_json`; {} when the images
+    are not here or both maps have clouds)."""
+
+    @property
+    def verified_by(self) -> str | None:
+        """`clouds` or `views`, or None when the alignment is not known."""
+        if self.verdict != "known":
+            return None
+        return "views" if self.views.get("accepted") else "clouds"
 
     @property
     def scale(self) -> float:
@@ -130,11 +145,13 @@ class Alignment:
                 "chance": round(self.chance, 4) if np.isfinite(self.chance) else None,
                 "residual_m": round(self.residual_m, 4), "residual_deg": round(self.residual_deg, 3),
                 "verdict": self.verdict, "reason": self.reason, "icp": self.icp,
-                "verified": self.verdict == "known", "unverified": self.unverified}
+                "views": self.views, "verified": self.verdict == "known", "verified_by": self.verified_by,
+                "unverified": self.unverified}
 
     def require_overlap(self, accept_unverified: bool = False) -> Alignment:
         """This alignment, or EpgError (one line) when the sessions were not found to overlap;
-        `accept_unverified`: also one the bundles agree on that no scene clouds could verify."""
+        `accept_unverified`: also one the bundles agree on that neither scene clouds nor node
+        images verified."""
         if self.verdict != "known" and not (accept_unverified and self.unverified):
             hint = " (--unverified accepts it)" if self.unverified else ""
             raise EpgError(f"cannot align the sessions ({self.verdict}): {self.reason}{hint}")
@@ -251,11 +268,14 @@ def refine_with_clouds(session: EmbeddingPoseGraph, target: EmbeddingPoseGraph, 
 
 def align_sessions(session: EmbeddingPoseGraph, target: EmbeddingPoseGraph, scale: bool = False,
                    clouds: bool = True, search: MapSearch | None = None,
-                   profile: RelocProfile | None = None) -> Alignment:
+                   profile: RelocProfile | None = None, views: bool = True, progress: bool = False
+                   ) -> Alignment:
     """The transform putting `session` into `target`'s world frame (with `scale`, a similarity,
     for maps from monocular or NeRF poses), from the target's re-localization of the session's
-    bundles; `clouds`: refine (and verify) by ICP when both maps store a scene cloud. The
-    verdict says whether the sessions overlap (`require_overlap` refuses otherwise)."""
+    bundles; `clouds`: refine (and verify) by ICP when both maps store a scene cloud; `views`:
+    otherwise by the two maps' node images (`align_views`; `progress`: a bar on stderr while
+    they are matched). The verdict says whether the sessions overlap (`require_overlap`
+    refuses otherwise)."""
     check_comparable(target, session, "localization")
     search = search or MapSearch(target)
     profile = profile or map_profile(target)
@@ -272,23 +292,43 @@ def align_sessions(session: EmbeddingPoseGraph, target: EmbeddingPoseGraph, scal
     needs_chance = both_clouds and known < MIN_AGREEING_BUNDLES
     chance = chance_of_agreement(pool, profile) if needs_chance else float("nan")
     state, reason = _alignment_state(votes, int(members.sum()), known, chance, both_clouds)
-    icp: dict[str, Any] = {}
-    unverified = state == "known" and not both_clouds
-    if unverified:
-        state, reason = "undetermined", UNVERIFIED_REASON.format(known=known)
-    elif state == "known":
-        T, icp = refine_with_clouds(session, target, T)
-        if not icp.get("accepted"):
-            state, reason = "unknown", (f"the bundles agree on a transform but the scene clouds do not "
-                                        f"fit there ({icp.get('reason')})")
-        members, _, _ = _explained(T, votes, profile)
-    _, dxyz, dang = _explained(T, votes, profile)
-    return Alignment(T, len(votes), int(members.sum()), known, _rms(dxyz[members]), _rms(dang[members]),
-                     state, reason, icp, chance, unverified)
+    alignment = Alignment(T, len(votes), 0, known, float("nan"), float("nan"), state, reason, chance=chance)
+    if both_clouds:
+        _verify_by_clouds(alignment, session, target)
+    else:
+        by_views = align_by_views(session, target, search, scale, progress) if views else None
+        _verify_by_views(alignment, by_views)
+    members, dxyz, dang = _explained(alignment.transform, votes, profile)
+    alignment.agreeing = int(members.sum())
+    alignment.residual_m, alignment.residual_deg = rms(dxyz[members]), rms(dang[members])
+    return alignment
 
 
-def _rms(values: NDArray[np.float64]) -> float:
-    return float(np.sqrt(np.mean(values ** 2))) if len(values) else float("nan")
+def _verify_by_clouds(alignment: Alignment, session: EmbeddingPoseGraph, target: EmbeddingPoseGraph) -> None:
+    """A known alignment refined by ICP of the scene clouds, unknown when they do not fit."""
+    if alignment.verdict != "known":
+        return
+    alignment.transform, alignment.icp = refine_with_clouds(session, target, alignment.transform)
+    if not alignment.icp.get("accepted"):
+        alignment.verdict = "unknown"
+        alignment.reason = (f"the bundles agree on a transform but the scene clouds do not fit there "
+                            f"({alignment.icp.get('reason')})")
+
+
+def _verify_by_views(alignment: Alignment, by_views: ViewAlignment | None) -> None:
+    """Without clouds: the node images' transform when enough of them agree (known), else what
+    the bundles found, unverified when they alone would accept it."""
+    if by_views is not None:
+        alignment.views = by_views.to_json()
+        if by_views.accepted:
+            alignment.transform, alignment.verdict, alignment.reason = by_views.transform, "known", ""
+            return
+    images = "no node images" if by_views is None else by_views.reason
+    if alignment.verdict == "known":
+        alignment.verdict, alignment.unverified = "undetermined", True
+        alignment.reason = UNVERIFIED_REASON.format(known=alignment.known, images=images)
+    else:
+        alignment.reason += f" ({images})"
 
 
 def _agreement_counts(session: NDArray[np.float64], found: NDArray[np.float64], profile: RelocProfile

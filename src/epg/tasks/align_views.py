@@ -1,0 +1,249 @@
+"""Session alignment from the nodes' images, for maps without scene clouds (docs/design.md
+section 27).
+
+Each of up to MAX_SESSION_VIEWS session nodes (`chosen_views`) is paired with its
+VIEW_CANDIDATES nearest map nodes in the localization space (the first step of the map's own
+re-localization), and each pair's essential matrix (`epg.geometry.twoview`) gives the session
+camera's rotation in the map's world and the line its centre lies on. The transform is the
+rotation most pairs agree on (within VIEW_AGREE_DEG, averaged by scipy) and the translation
+(and scale) closest to those pairs' lines. It is accepted when the agreeing pairs come from at
+least MIN_VIEW_NODES session nodes and as many map nodes, and MIN_OFF_PLANE_PAIRS of them match
+off a single plane: a photograph hung in two worlds makes a few pairs agree, all on its plane;
+the same place seen again makes many, on several surfaces.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+from tqdm import tqdm
+
+from epg.errors import EpgError
+from epg.geometry.poses import rotation_angle
+from epg.geometry.twoview import RelativeView, ViewFeatures, relative_view, view_features
+from epg.graph.epg import EmbeddingPoseGraph
+from epg.graph.views import NodeViews
+from epg.tasks.query import MapSearch
+
+MAX_SESSION_VIEWS = 60
+"""Session nodes matched (`chosen_views`)."""
+SCORED_VIEWS = 20_000
+"""Session nodes (spread evenly) whose nearest map node is looked up to choose the rest."""
+VIEW_CANDIDATES = 6
+VIEW_AGREE_DEG = 3.0
+"""Pairs agree on a rotation within this angle (matched pairs' rotations scatter 1-4 deg)."""
+VIEW_TRIM_M = 0.05
+"""Pairs farther than max(3 x the median, this) from the fitted point leave the fit."""
+MIN_VIEW_NODES = 4
+"""Distinct session nodes, and distinct map nodes, the agreeing pairs must come from."""
+OFF_PLANE_SHARE = 0.8
+MIN_OFF_PLANE_PAIRS = 2
+"""Agreeing pairs whose inliers one homography explains at most OFF_PLANE_SHARE of: a picture
+hung in two worlds matches on its plane alone (0.93-1.0), a place seen again off it too
+(RedKitchen 0.3-0.4; the generated walks 0.0-0.8). Figures: docs/design.md section 27."""
+
+
+@dataclass(frozen=True)
+class ViewPair:
+    """A session node matched to a map node, in the map's world."""
+
+    session_node: int
+    map_node: int
+    view: RelativeView
+    rotation: NDArray[np.float64]
+    """The session-to-map rotation this pair alone implies."""
+    centre: NDArray[np.float64]
+    """The map node's camera centre: the session camera lies on `centre + l * direction`."""
+    direction: NDArray[np.float64]
+    session_centre: NDArray[np.float64]
+
+
+@dataclass
+class ViewAlignment:
+    """The transform the node images agree on, and how well."""
+
+    transform: NDArray[np.float64]
+    pairs: int
+    agreeing: int
+    session_nodes: int
+    map_nodes: int
+    residual_m: float
+    residual_deg: float
+    accepted: bool
+    reason: str
+    members: list[ViewPair] = field(default_factory=list)
+    """The agreeing pairs."""
+    off_plane: int = 0
+    """Agreeing pairs whose matches do not lie on one plane (`RelativeView.plane`)."""
+
+    def to_json(self) -> dict[str, Any]:
+        return {"pairs": self.pairs, "agreeing_pairs": self.agreeing, "off_plane_pairs": self.off_plane,
+                "session_nodes": self.session_nodes,
+                "map_nodes": self.map_nodes, "residual_m": _rounded(self.residual_m, 4),
+                "residual_deg": _rounded(self.residual_deg, 3), "accepted": self.accepted,
+                "reason": self.reason}
+
+
+def _rounded(value: float, digits: int) -> float | None:
+    return round(value, digits) if np.isfinite(value) else None
+
+
+class _Features:
+    """Each node's features, computed once (None when its image is not here)."""
+
+    def __init__(self, graph: EmbeddingPoseGraph) -> None:
+        self.graph, self.views = graph, NodeViews(graph)
+        self._done: dict[int, ViewFeatures | None] = {}
+
+    def __call__(self, node: int) -> ViewFeatures | None:
+        if node not in self._done:
+            image = self.views.image_or_none(node)
+            self._done[node] = None if image is None else view_features(image, self.graph.intrinsics(node))
+        return self._done[node]
+
+    def found(self) -> bool:
+        """Whether any node's image was here."""
+        return any(f is not None for f in self._done.values())
+
+    def close(self) -> None:
+        self.views.close()
+
+
+def _spread(nodes: NDArray[np.int64], count: int) -> NDArray[np.int64]:
+    return nodes[np.unique(np.linspace(0, len(nodes) - 1, min(count, len(nodes))).astype(int))]
+
+
+def chosen_views(session: EmbeddingPoseGraph, search: MapSearch, max_views: int = MAX_SESSION_VIEWS
+                 ) -> NDArray[np.int64]:
+    """The session nodes to match: half spread evenly over time, half those most like some map
+    node (where a session overlapping the map in part overlaps it), all when there are few."""
+    order = np.argsort(session.timestamps, kind="stable").astype(np.int64)
+    if len(order) <= max_views:
+        return order
+    even = _spread(order, max_views // 2)
+    rest = np.setdiff1d(_spread(order, SCORED_VIEWS), even)
+    vectors = np.asarray(session.embedding("localization"), dtype=np.float32)[rest]
+    best = np.array([hits[0].score if hits else -1.0 for hits in search.search("localization", vectors, 1)])
+    liked = rest[np.argsort(-best, kind="stable")[:max_views - len(even)]]
+    return np.sort(np.concatenate([even, liked]))
+
+
+def view_pairs(session: EmbeddingPoseGraph, target: EmbeddingPoseGraph, search: MapSearch,
+               max_views: int = MAX_SESSION_VIEWS, candidates: int = VIEW_CANDIDATES,
+               progress: bool = False) -> list[ViewPair]:
+    """Session nodes matched to their nearest map nodes by two-view geometry; EpgError when
+    either map's node images are not here (neither source nor thumbnails)."""
+    chosen = chosen_views(session, search, max_views)
+    vectors = np.asarray(session.embedding("localization"), dtype=np.float32)[chosen]
+    ours, theirs = _Features(session), _Features(target)
+    pairs = []
+    try:
+        found = search.search("localization", vectors, candidates)
+        for node, hits in tqdm(list(zip(chosen.tolist(), found)), desc="matching node images",
+                               unit="node", disable=not progress, leave=False):
+            mine = ours(node)
+            if mine is None:
+                continue
+            for hit in hits:
+                features = theirs(hit.node)
+                view = None if features is None else relative_view(features, mine)
+                if view is not None:
+                    pairs.append(_pair(session, target, node, hit.node, view))
+    finally:
+        ours.close()
+        theirs.close()
+    if not (ours.found() and theirs.found()):
+        raise EpgError("the node images of " + ("the session" if not ours.found() else "the map") +
+                       " are not here")
+    return pairs
+
+
+def _pair(session: EmbeddingPoseGraph, target: EmbeddingPoseGraph, node: int, map_node: int,
+          view: RelativeView) -> ViewPair:
+    seen, there = session.poses[node], target.poses[map_node]
+    return ViewPair(node, map_node, view, there[:3, :3] @ view.rotation @ seen[:3, :3].T,
+                    there[:3, 3].copy(), there[:3, :3] @ view.direction, seen[:3, 3].copy())
+
+
+def _line_fit(pairs: list[ViewPair], R: NDArray[np.float64], scale: bool
+              ) -> tuple[NDArray[np.float64], float]:
+    """Translation (and scale) putting each rotated session centre nearest its pair's line."""
+    rows, rhs = [], []
+    for p in pairs:
+        across = np.eye(3) - np.outer(p.direction, p.direction)
+        moved = across @ R @ p.session_centre
+        rows.append(np.column_stack([moved, across]) if scale else across)
+        rhs.append(across @ (p.centre - (0 if scale else R @ p.session_centre)))
+    A, b = np.vstack(rows), np.concatenate(rhs)
+    solution, _, rank, _ = np.linalg.lstsq(A, b, rcond=None)
+    solution = solution.astype(np.float64)
+    if scale and rank < 4:
+        return _line_fit(pairs, R, False)
+    return (solution[1:], float(solution[0])) if scale else (solution, 1.0)
+
+
+def _line_distances(pairs: list[ViewPair], T: NDArray[np.float64]) -> NDArray[np.float64]:
+    out = []
+    for p in pairs:
+        offset = T[:3, :3] @ p.session_centre + T[:3, 3] - p.centre
+        out.append(np.linalg.norm(offset - (offset @ p.direction) * p.direction))
+    return np.asarray(out)
+
+
+def view_consensus(pairs: list[ViewPair], scale: bool = False) -> ViewAlignment:
+    """The transform most pairs agree on (see the module), accepted or not."""
+    if not pairs:
+        return ViewAlignment(np.eye(4), 0, 0, 0, 0, float("nan"), float("nan"), False,
+                             "no session node image matched a map node image")
+    rotations = np.stack([p.rotation for p in pairs])
+    spread = np.degrees(rotation_angle(rotations[:, None] @ np.swapaxes(rotations, 1, 2)[None]))
+    members = np.flatnonzero(spread[int(np.argmax((spread <= VIEW_AGREE_DEG).sum(axis=1)))] <= VIEW_AGREE_DEG)
+    T = np.eye(4)
+    for attempt in range(3):
+        chosen = [pairs[i] for i in members]
+        weights = np.array([p.view.inliers for p in chosen], dtype=np.float64)
+        R = Rotation.from_matrix(np.stack([p.rotation for p in chosen])).mean(weights=weights).as_matrix()
+        t, s = _line_fit(chosen, R, scale)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = s * R, t
+        distances = _line_distances(chosen, T)
+        keep = distances <= max(3 * float(np.median(distances)), VIEW_TRIM_M)
+        if keep.all() or keep.sum() < 2 or attempt == 2:
+            break
+        members = members[keep]
+    chosen = [pairs[i] for i in members]
+    angles = np.degrees(rotation_angle(np.stack([p.rotation for p in chosen]) @ R.T))
+    nodes = (len({p.session_node for p in chosen}), len({p.map_node for p in chosen}))
+    off_plane = sum(p.view.plane <= OFF_PLANE_SHARE for p in chosen)
+    return ViewAlignment(T, len(pairs), len(chosen), nodes[0], nodes[1], rms(_line_distances(chosen, T)),
+                         rms(angles), *_judged(nodes, off_plane), chosen, off_plane)
+
+
+def _judged(nodes: tuple[int, int], off_plane: int) -> tuple[bool, str]:
+    """Accepted, or why not (see the module)."""
+    if min(nodes) < MIN_VIEW_NODES:
+        return False, (f"the node images agree on one transform from only {nodes[0]} session and "
+                       f"{nodes[1]} map nodes ({MIN_VIEW_NODES} of each needed)")
+    if off_plane < MIN_OFF_PLANE_PAIRS:
+        return False, (f"the agreeing node images match on one plane only ({off_plane} of their pairs "
+                       f"off a plane, {MIN_OFF_PLANE_PAIRS} needed): a picture or a wall both places have")
+    return True, ""
+
+
+def rms(values: NDArray[np.float64]) -> float:
+    """Root mean square, NaN for none."""
+    return float(np.sqrt(np.mean(values ** 2))) if len(values) else float("nan")
+
+
+def align_by_views(session: EmbeddingPoseGraph, target: EmbeddingPoseGraph, search: MapSearch,
+                   scale: bool = False, progress: bool = False) -> ViewAlignment | None:
+    """The node images' alignment, or None when either map's node images are not here."""
+    try:
+        pairs = view_pairs(session, target, search, progress=progress)
+    except EpgError:
+        return None
+    return view_consensus(pairs, scale)
