@@ -6,10 +6,11 @@ Maps (built once into --work, reused when there; effnet-vlad with one vocabulary
 fitted with `epg fit-vocab` on both sessions, 0.2 m cells for RedKitchen so a 500-frame half
 has the 30 nodes a verdict needs, scene clouds stored):
 - RedKitchen (EPG_DATA 7-Scenes): the map is frames 0-499, the session frames 500-999;
-- two walks of generated world 1 (walk1 the map, walk2 the session), and walk2 of world 2;
+- two walks of generated world 1 (walk1 the map, walk2 the session), and walk2 of worlds 2, 3;
 - the instant-ngp fox, built with RedKitchen's vocabulary (no depth: no cloud).
 Each trial moves the session by a random rigid transform (up to 20 m, any yaw, a tilt of up to
-5 deg) with `move_map` and aligns it with and without the clouds (`align_sessions`); errors are
+5 deg) with `move_map` and aligns it with and without the clouds (`align_sessions`; without,
+the node images verify and refine it, `epg.tasks.align_views`); errors are
 the rotation of `found @ moved` and the RMS position error over the session's nodes (of the
 known alignments, and of the unverified ones `--unverified` would accept).
 Refusal cases (another world, fox against RedKitchen both ways) count how often `epg align`
@@ -92,7 +93,8 @@ def own_rows(name: str, target: EmbeddingPoseGraph, session: EmbeddingPoseGraph,
                          "unverified": found.unverified,
                          "agreeing": found.agreeing, "bundles": found.bundles, "error_m": round(dxyz, 4),
                          "error_deg": round(dang, 3), "identity_m": round(base[0], 2),
-                         "identity_deg": round(base[1], 1), "icp": found.icp,
+                         "identity_deg": round(base[1], 1), "icp": found.icp, "views": found.views,
+                         "verified_by": found.verified_by,
                          "seconds": round(time.perf_counter() - t0, 2)})
             print(json.dumps(rows[-1]), file=sys.stderr)
     return rows
@@ -106,7 +108,8 @@ def refusal_rows(name: str, target: EmbeddingPoseGraph, session: EmbeddingPoseGr
         for clouds in (True, False):
             found = align_sessions(moved, target, clouds=clouds)
             rows.append({"case": name, "clouds": clouds, "trial": trial, "verdict": found.verdict,
-                         "unverified": found.unverified, "agreeing": found.agreeing, "known": found.known})
+                         "unverified": found.unverified, "agreeing": found.agreeing, "known": found.known,
+                         "views": found.views})
             print(json.dumps(rows[-1]), file=sys.stderr)
     return rows
 
@@ -153,7 +156,7 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     root = Path(os.environ.get("EPG_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
     rk, fox = root / "7scenes-redkitchen", root / "nerf-fox"
-    for seed in (1, 2):
+    for seed in (1, 2, 3):
         if not (work / f"world-{seed}").exists():
             from epg.world.generate import generate_world
             generate_world(work / f"world-{seed}", seed=seed, rooms=2, frames=400, width=160, height=120)
@@ -166,12 +169,15 @@ def main() -> None:
             "fox": built(work, "fox", fox, rk_vocab, cloud=None, dl=0.2),
             "w1-walk1": built(work, "w1-walk1", work / "world-1" / "walk1", w_vocab),
             "w1-walk2": built(work, "w1-walk2", work / "world-1" / "walk2", w_vocab),
-            "w2-walk2": built(work, "w2-walk2", work / "world-2" / "walk2", w_vocab)}
+            "w2-walk2": built(work, "w2-walk2", work / "world-2" / "walk2", w_vocab),
+            "w3-walk2": built(work, "w3-walk2", work / "world-3" / "walk2", w_vocab)}
     rng = np.random.default_rng(0)
     own = own_rows("RedKitchen 500-999 -> 0-499", maps["rk-a"], maps["rk-b"], args.trials, rng)
     own += own_rows("world 1 walk2 -> walk1", maps["w1-walk1"], maps["w1-walk2"], args.trials, rng)
     refused = refusal_rows("world 2 walk2 -> world 1 walk1", maps["w1-walk1"], maps["w2-walk2"],
                            args.refusal_trials, rng)
+    refused += refusal_rows("world 3 walk2 -> world 1 walk1", maps["w1-walk1"], maps["w3-walk2"],
+                            args.refusal_trials, rng)
     refused += refusal_rows("fox -> RedKitchen 0-499", maps["rk-a"], maps["fox"], args.refusal_trials, rng)
     refused += refusal_rows("RedKitchen 500-999 -> fox", maps["fox"], maps["rk-b"], args.refusal_trials, rng)
     print("\n".join(table(own, refused)))
