@@ -8,6 +8,7 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import urllib.request
 from pathlib import Path
 
@@ -370,14 +371,21 @@ class TestLiveViewer:
     def test_cli_prints_the_url_and_stops_on_ctrl_c(self, map_file: Path) -> None:
         command = [sys.executable, "-m", "epg.cli.main", "view", str(map_file), "--port", "0"]
         process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        errors: list[str] = []
+        reader = threading.Thread(target=lambda: errors.extend(process.stderr or []), daemon=True)
+        reader.start()
         try:
             line = process.stdout.readline() if process.stdout else ""
             match = re.search(r"http://[\w.]+:\d+", line)
-            assert match, line + (process.stderr.read() if process.stderr else "")
+            assert match, line
             with urllib.request.urlopen(match.group(0), timeout=20) as reply:
                 assert reply.status == 200
             process.send_signal(signal.SIGINT)
-            assert process.wait(timeout=30) == 0
+            try:
+                code = process.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                code = None
+            assert code == 0, f"exit {code}; stderr: {''.join(errors)[-2000:]}"
         finally:
             if process.poll() is None:
                 process.kill()

@@ -48,6 +48,8 @@ if TYPE_CHECKING:
     from epg.tasks.query import MapSearch
 
 HTML_SUFFIXES = (".html", ".htm")
+STOP_WAIT_S = 10.0
+"""How long Ctrl-C waits for the viewer's server to stop (viser bounds its own joins at 6 s)."""
 FRUSTUM_PX = 1.6
 PATH_PX = 5.0
 GOAL_SCALE = 1.6
@@ -360,14 +362,17 @@ class LiveViewer:
             node.visible = visible
 
     def wait(self) -> None:
-        """Serve until Ctrl-C (or SIGTERM raised as KeyboardInterrupt), then stop."""
+        """Serve until Ctrl-C (or SIGTERM raised as KeyboardInterrupt), then stop, waiting at
+        most STOP_WAIT_S for viser to wind down (its threads are daemons: the process ends)."""
         try:
             while True:
                 time.sleep(1.0)
         except KeyboardInterrupt:
             pass
         finally:
-            self.stop()
+            stopping = threading.Thread(target=self.stop, name="epg-view-stop", daemon=True)
+            stopping.start()
+            stopping.join(timeout=STOP_WAIT_S)
 
     def stop(self) -> None:
         with _quiet():
