@@ -369,8 +369,11 @@ class TestLiveViewer:
 
     @pytest.mark.slow
     def test_cli_prints_the_url_and_stops_on_ctrl_c(self, map_file: Path) -> None:
+        """Also when started with SIGINT ignored, as a script's background job is (`epg view &`):
+        Python then installs no KeyboardInterrupt of its own."""
         command = [sys.executable, "-m", "epg.cli.main", "view", str(map_file), "--port", "0"]
-        process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                   preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
         errors: list[str] = []
         reader = threading.Thread(target=lambda: errors.extend(process.stderr or []), daemon=True)
         reader.start()

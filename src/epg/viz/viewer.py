@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import html
 import io
+import signal
 import socket
 import threading
 import time
@@ -48,8 +49,6 @@ if TYPE_CHECKING:
     from epg.tasks.query import MapSearch
 
 HTML_SUFFIXES = (".html", ".htm")
-STOP_WAIT_S = 10.0
-"""How long Ctrl-C waits for the viewer's server to stop (viser bounds its own joins at 6 s)."""
 FRUSTUM_PX = 1.6
 PATH_PX = 5.0
 GOAL_SCALE = 1.6
@@ -362,17 +361,20 @@ class LiveViewer:
             node.visible = visible
 
     def wait(self) -> None:
-        """Serve until Ctrl-C (or SIGTERM raised as KeyboardInterrupt), then stop, waiting at
-        most STOP_WAIT_S for viser to wind down (its threads are daemons: the process ends)."""
+        """Serve until Ctrl-C or SIGINT (or SIGTERM raised as KeyboardInterrupt), then stop.
+        SIGINT is handled even when the viewer was started where it is ignored (a script's
+        background job, `nohup`), as `epg serve` (uvicorn) handles it."""
+        main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, signal.default_int_handler) if main else None
         try:
             while True:
                 time.sleep(1.0)
         except KeyboardInterrupt:
             pass
         finally:
-            stopping = threading.Thread(target=self.stop, name="epg-view-stop", daemon=True)
-            stopping.start()
-            stopping.join(timeout=STOP_WAIT_S)
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
+            self.stop()
 
     def stop(self) -> None:
         with _quiet():
