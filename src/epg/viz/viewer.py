@@ -362,8 +362,8 @@ class LiveViewer:
 
     def wait(self) -> None:
         """Serve until Ctrl-C or SIGINT (or SIGTERM raised as KeyboardInterrupt), then stop.
-        SIGINT is handled even when the viewer was started where it is ignored (a script's
-        background job, `nohup`), as `epg serve` (uvicorn) handles it."""
+        SIGINT is handled even when the viewer was started with it ignored (a script's
+        background job, `epg view MAP &`), as `epg serve` (uvicorn) handles it."""
         main = threading.current_thread() is threading.main_thread()
         previous = signal.signal(signal.SIGINT, signal.default_int_handler) if main else None
         try:
