@@ -66,12 +66,16 @@ def pick_held_out(sequences: Sequence[tuple[PosedSequence, slice | None, tuple[f
 T = TypeVar("T")
 
 
+def spread_indices(total: int, count: int) -> NDArray[np.int64]:
+    """Up to `count` of the indices 0 .. `total` - 1, evenly spread (first and last included)."""
+    return np.unique(np.linspace(0, total - 1, min(total, count)).astype(np.int64))
+
+
 def spread_runs(runs: Sequence[T], bundles: int = HELD_OUT_BUNDLES) -> list[T]:
     """Up to `bundles` of `runs`, evenly spread over them (first and last included)."""
     if not runs:
         return []
-    chosen = np.unique(np.linspace(0, len(runs) - 1, min(len(runs), bundles)).astype(np.int64))
-    return [runs[i] for i in chosen.tolist()]
+    return [runs[i] for i in spread_indices(len(runs), bundles).tolist()]
 
 
 class OnlineHeldOut(Generic[T]):

@@ -27,6 +27,7 @@ from epg.geometry.poses import rotation_angle
 from epg.geometry.twoview import RelativeView, ViewFeatures, relative_view, view_features
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.views import NodeViews
+from epg.mapping.heldout import spread_indices
 from epg.tasks.query import MapSearch
 
 MAX_SESSION_VIEWS = 60
@@ -113,10 +114,6 @@ class _Features:
         self.views.close()
 
 
-def _spread(nodes: NDArray[np.int64], count: int) -> NDArray[np.int64]:
-    return nodes[np.unique(np.linspace(0, len(nodes) - 1, min(count, len(nodes))).astype(int))]
-
-
 def chosen_views(session: EmbeddingPoseGraph, search: MapSearch, max_views: int = MAX_SESSION_VIEWS
                  ) -> NDArray[np.int64]:
     """The session nodes to match: half spread evenly over time, half those most like some map
@@ -124,8 +121,8 @@ def chosen_views(session: EmbeddingPoseGraph, search: MapSearch, max_views: int 
     order = np.argsort(session.timestamps, kind="stable").astype(np.int64)
     if len(order) <= max_views:
         return order
-    even = _spread(order, max_views // 2)
-    rest = np.setdiff1d(_spread(order, SCORED_VIEWS), even)
+    even = order[spread_indices(len(order), max_views // 2)]
+    rest = np.setdiff1d(order[spread_indices(len(order), SCORED_VIEWS)], even)
     vectors = np.asarray(session.embedding("localization"), dtype=np.float32)[rest]
     best = np.array([hits[0].score if hits else -1.0 for hits in search.search("localization", vectors, 1)])
     liked = rest[np.argsort(-best, kind="stable")[:max_views - len(even)]]
