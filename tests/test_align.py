@@ -295,13 +295,8 @@ def synthetic_pairs(T: np.ndarray, nodes: int, rng: np.random.Generator, noise_d
         rotation = there[:3, :3].T @ truth[:3, :3] @ wobble
         direction = there[:3, :3].T @ (truth[:3, 3] - there[:3, 3])
         view = RelativeView(rotation, direction / np.linalg.norm(direction), 50, 80, plane)
-        pairs.append(_pair_of(seen, there, i, i + 100, view))
+        pairs.append(ViewPair.between(seen, there, i, i + 100, view))
     return pairs
-
-
-def _pair_of(seen: np.ndarray, there: np.ndarray, node: int, map_node: int, view: RelativeView) -> ViewPair:
-    return ViewPair(node, map_node, view, there[:3, :3] @ view.rotation @ seen[:3, :3].T, there[:3, 3],
-                    there[:3, :3] @ view.direction, seen[:3, 3])
 
 
 class TestViewConsensus:

@@ -62,6 +62,14 @@ class ViewPair:
     direction: NDArray[np.float64]
     session_centre: NDArray[np.float64]
 
+    @classmethod
+    def between(cls, seen: NDArray[np.float64], there: NDArray[np.float64], node: int, map_node: int,
+                view: RelativeView) -> ViewPair:
+        """The pair of a session node at pose `seen` and a map node at pose `there` (4x4, each in
+        its map's world) whose images gave `view` (the session camera seen from the map's)."""
+        return cls(node, map_node, view, there[:3, :3] @ view.rotation @ seen[:3, :3].T,
+                   there[:3, 3].copy(), there[:3, :3] @ view.direction, seen[:3, 3].copy())
+
 
 @dataclass
 class ViewAlignment:
@@ -149,7 +157,8 @@ def view_pairs(session: EmbeddingPoseGraph, target: EmbeddingPoseGraph, search: 
                 features = theirs(hit.node)
                 view = None if features is None else relative_view(features, mine)
                 if view is not None:
-                    pairs.append(_pair(session, target, node, hit.node, view))
+                    pairs.append(ViewPair.between(session.poses[node], target.poses[hit.node], node,
+                                                  hit.node, view))
     finally:
         ours.close()
         theirs.close()
@@ -157,13 +166,6 @@ def view_pairs(session: EmbeddingPoseGraph, target: EmbeddingPoseGraph, search: 
         raise EpgError("the node images of " + ("the session" if not ours.found() else "the map") +
                        " are not here")
     return pairs
-
-
-def _pair(session: EmbeddingPoseGraph, target: EmbeddingPoseGraph, node: int, map_node: int,
-          view: RelativeView) -> ViewPair:
-    seen, there = session.poses[node], target.poses[map_node]
-    return ViewPair(node, map_node, view, there[:3, :3] @ view.rotation @ seen[:3, :3].T,
-                    there[:3, 3].copy(), there[:3, :3] @ view.direction, seen[:3, 3].copy())
 
 
 def _line_fit(pairs: list[ViewPair], R: NDArray[np.float64], scale: bool
