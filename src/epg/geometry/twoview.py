@@ -96,13 +96,13 @@ def relative_view(first: ViewFeatures, second: ViewFeatures) -> RelativeView | N
         return None
     focal = min(first.focal, second.focal)
     camera = np.array([[focal, 0, 0], [0, focal, 0], [0, 0, 1.0]])
-    ours, theirs = second.points[mine], first.points[nearest]
+    ours, theirs = focal * second.points[mine], focal * first.points[nearest]
     try:
-        E, mask = cv2.findEssentialMat(focal * ours, focal * theirs, camera, method=cv2.USAC_MAGSAC,
-                                       prob=0.999, threshold=PIXEL_THRESHOLD)
+        E, mask = cv2.findEssentialMat(ours, theirs, camera, method=cv2.USAC_MAGSAC, prob=0.999,
+                                       threshold=PIXEL_THRESHOLD)
         if E is None or E.shape[0] < 3:
             return _rotation_only(ours, theirs, focal)
-        inliers, R, t, posed = cv2.recoverPose(E[:3], focal * ours, focal * theirs, camera, mask=mask.copy())
+        inliers, R, t, posed = cv2.recoverPose(E[:3], ours, theirs, camera, mask=mask.copy())
     except cv2.error:
         return _rotation_only(ours, theirs, focal)
     if inliers < max(MIN_INLIERS, (mask.ravel() > 0).sum() / 2):
@@ -110,7 +110,7 @@ def relative_view(first: ViewFeatures, second: ViewFeatures) -> RelativeView | N
     direction = np.asarray(t, dtype=np.float64).reshape(3) / max(float(np.linalg.norm(t)), 1e-12)
     kept = posed.ravel() > 0
     return RelativeView(np.asarray(R, dtype=np.float64), direction, int(inliers), len(mine),
-                        plane_share(focal * ours[kept], focal * theirs[kept]))
+                        plane_share(ours[kept], theirs[kept]))
 
 
 def plane_share(ours: NDArray[np.float64], theirs: NDArray[np.float64]) -> float:
@@ -129,9 +129,10 @@ def _rotation_only(ours: NDArray[np.float64], theirs: NDArray[np.float64], focal
                    ) -> RelativeView | None:
     """Views from (nearly) one centre, where the essential matrix degenerates: the homography
     of a pure rotation (OpenCV's RANSAC), kept when its nearest rotation maps 80 % of its
-    inliers' rays onto each other. The direction is zero: the second centre is the first's."""
+    inliers' rays onto each other. Points are in pixels of a camera of `focal`, principal point
+    0. The direction is zero: the second centre is the first's."""
     try:
-        H, mask = cv2.findHomography(focal * ours, focal * theirs, cv2.RANSAC, 2 * PIXEL_THRESHOLD)
+        H, mask = cv2.findHomography(ours, theirs, cv2.RANSAC, 2 * PIXEL_THRESHOLD)
     except cv2.error:
         return None
     if H is None or mask is None or int(mask.sum()) < MIN_INLIERS:
@@ -141,7 +142,7 @@ def _rotation_only(ours: NDArray[np.float64], theirs: NDArray[np.float64], focal
     U, _, Vt = np.linalg.svd(turn if np.linalg.det(turn) > 0 else -turn)
     R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
     kept = mask.ravel() > 0
-    rays = [np.column_stack([p[kept], np.ones(int(kept.sum()))]) for p in (ours, theirs)]
+    rays = [np.column_stack([p[kept] / focal, np.ones(int(kept.sum()))]) for p in (ours, theirs)]
     turned = rays[0] @ R.T
     off = np.linalg.norm(turned[:, :2] / turned[:, 2:] - rays[1][:, :2], axis=1) * focal
     fitting = int((off <= 2 * PIXEL_THRESHOLD).sum())
