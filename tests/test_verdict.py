@@ -4,6 +4,7 @@ place it never saw (another generated world)."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,7 @@ from epg.tasks.query import MapSearch
 from epg.tasks.relocalize import BundleConfig, PoseEstimate, bundle_relocalize
 from epg.tasks.verdict import (
     APPEARANCE_UNDETERMINED_SHARE,
+    METHOD_STATISTIC,
     VERDICT_KEY,
     Thresholds,
     assess,
@@ -25,6 +27,7 @@ from epg.tasks.verdict import (
     judge,
     map_thresholds,
     statistic_of,
+    verdict_rule,
 )
 
 STRIDE, K_B = 10, 15
@@ -125,3 +128,88 @@ class TestVerdict:
         below = judge(thresholds, "bundle", 0.45, appearance=floor - 0.01)
         assert below.known is False and "resembles the map" in below.reason
         assert judge(thresholds, "bundle", 0.3, appearance=0.75).known is False  # votes decide first
+
+
+RULE_NUMBER = r"(\d+\.\d+)"
+
+
+def rule_numbers(rule: str) -> dict[str, float]:
+    """The numbers `known_rule` states: the statistic's threshold and, for a bundle, the
+    appearance threshold and the floor of its undetermined band."""
+    found = {"threshold": re.search(rf"(?:top cosine|bundle support) >= {RULE_NUMBER}", rule),
+             "appearance": re.search(rf"median top cosine >= {RULE_NUMBER}", rule),
+             "floor": re.search(rf"median is >= {RULE_NUMBER}", rule)}
+    return {k: float(m.group(1)) for k, m in found.items() if m is not None}
+
+
+def state_by_rule(numbers: dict[str, float], value: float, appearance: float | None) -> str:
+    """What the rule's text says the verdict is, from its stated numbers alone."""
+    if value < numbers["threshold"]:
+        return "unknown"
+    if "appearance" not in numbers or appearance is None or appearance >= numbers["appearance"]:
+        return "known"
+    return "undetermined" if appearance >= numbers["floor"] else "unknown"
+
+
+class TestKnownRule:
+    """`known_rule` states the numbers and comparisons `judge` decides by (issue 37, item 1)."""
+
+    HELD_OUT = Thresholds(simple=0.511, bundle=0.3, appearance=0.657, source="held-out")
+
+    def test_a_bundle_rule_names_the_appearance_threshold_not_the_image_one(self) -> None:
+        rule = verdict_rule(self.HELD_OUT, "bundle")
+        numbers = rule_numbers(rule.text())
+        assert numbers == pytest.approx({"threshold": 0.3, "appearance": 0.657,
+                                         "floor": APPEARANCE_UNDETERMINED_SHARE * 0.657}, abs=5e-5)
+        assert "0.511" not in rule.text() and "appearance threshold" in rule.text()
+
+    @pytest.mark.parametrize(("support", "appearance", "state"), [
+        (0.45, 0.70, "known"), (0.45, 0.60, "undetermined"), (0.45, 0.52, "unknown"),
+        (0.20, 0.70, "unknown"), (0.45, None, "known")])
+    def test_the_verdict_is_what_its_rule_says(self, support: float, appearance: float | None,
+                                               state: str) -> None:
+        verdict = judge(self.HELD_OUT, "bundle", support, appearance)
+        assert verdict.state == state
+        stated = verdict.to_json()["known_rule"]
+        assert stated == verdict_rule(self.HELD_OUT, "bundle").text()
+        assert state_by_rule(rule_numbers(stated), support, appearance) == state
+
+    def test_decisions_and_rule_agree_over_a_grid(self) -> None:
+        for thresholds in (self.HELD_OUT, Thresholds(simple=0.62, bundle=0.25)):  # + leave-one-out
+            for method in ("simple", "bundle", "icp", "icp-bundle"):
+                numbers = rule_numbers(verdict_rule(thresholds, method).text())
+                for value in np.linspace(0.0, 1.0, 41):
+                    for appearance in (None, *np.linspace(0.3, 0.9, 25)):
+                        verdict = judge(thresholds, method, float(value), appearance)
+                        shown = appearance if METHOD_STATISTIC[method] == "bundle" else None
+                        assert verdict.state == state_by_rule(numbers, float(value), shown), \
+                            (method, value, appearance, verdict.rule)
+
+    def test_leave_one_out_bundles_are_held_to_the_image_threshold(self) -> None:
+        rule = verdict_rule(Thresholds(simple=0.62, bundle=0.25), "bundle").text()
+        assert rule_numbers(rule)["appearance"] == pytest.approx(0.62)
+        assert "image threshold" in rule and "leave-one-out" in rule
+
+    def test_an_undetermined_map_says_why_in_its_rule(self) -> None:
+        thresholds = Thresholds(None, None, undetermined={"bundle": "the map has 12 nodes"})
+        verdict = judge(thresholds, "bundle", 0.9, 0.9)
+        assert verdict.state == "undetermined" and "the map has 12 nodes" in verdict.to_json()["known_rule"]
+        assert not rule_numbers(verdict.rule)
+
+    def test_locate_and_query_state_the_map_s_thresholds(self, world_map: Path, small_world: Path,
+                                                         capsys: pytest.CaptureFixture) -> None:
+        stored = Thresholds.from_dict(load_map(world_map).build[VERDICT_KEY])
+        assert stored.appearance is not None and stored.simple is not None
+        capsys.readouterr()
+        assert main(["locate", str(world_map), "--sequence", str(small_world / "walk2"), "--frames",
+                     "100:250", "--stride", "10", "--method", "bundle", "--json"]) == 0
+        bundle = json.loads(capsys.readouterr().out)
+        assert rule_numbers(bundle["known_rule"]) == pytest.approx(
+            {"threshold": stored.bundle, "appearance": stored.appearance,
+             "floor": APPEARANCE_UNDETERMINED_SHARE * stored.appearance}, abs=5e-5)
+        image = small_world / "walk2" / "images" / "000175.jpg"
+        assert main(["query", str(world_map), "--image", str(image), "--json"]) == 0
+        query = json.loads(capsys.readouterr().out)
+        assert rule_numbers(query["known_rule"]) == pytest.approx({"threshold": stored.simple}, abs=5e-5)
+        assert query["verdict"] == state_by_rule(rule_numbers(query["known_rule"]),
+                                                 query["known_statistic"], None)

@@ -20,10 +20,14 @@ comes from the map itself, calibrated under the map's re-localization profile
 
 A bundle is `known` only when its support reaches the bundle threshold **and** its frames
 look like the map (the median of their top cosines, `PoseEstimate.appearance`, reaches
-APPEARANCE_MARGIN times the HELD_OUT_QUANTILE of the held-out runs' medians): a coherent walk
+the *appearance* threshold, APPEARANCE_MARGIN times the HELD_OUT_QUANTILE of the held-out
+runs' medians; maps calibrated by leave-one-out use the image threshold): a coherent walk
 through a place that merely resembles the map (another street) can gather agreeing votes, but
-its frames match less well one by one. The image and appearance thresholds are raised to
-reject LOOK_ALIKE_QUANTILE of what look-alike places score (`look_alike_scores`).
+its frames match less well one by one. A bundle whose votes agree and whose median lies from
+APPEARANCE_UNDETERMINED_SHARE times that threshold up to it is `undetermined`. The image and
+appearance thresholds are raised to reject LOOK_ALIKE_QUANTILE of what look-alike places score
+(`look_alike_scores`). `verdict_rule` gives the rule and numbers a map applies to a method:
+the one record that decides a verdict (`judge`) and states it (`known_rule`).
 
 A map that cannot calibrate a meaningful verdict (fewer than MIN_VERDICT_NODES nodes,
 localization vectors of fewer than MIN_VERDICT_DIM dimensions, fewer than MIN_HELD_OUT_RUNS
@@ -39,7 +43,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -193,6 +197,8 @@ class Verdict:
     calibration: str = "stored"
     """`stored`: thresholds stored with the map under its profile; `recalibrated`: calibrated
     now for a profile a request changed."""
+    rule: str = ""
+    """The rule and the numbers the verdict was decided by (`VerdictRule.text`)."""
 
     @property
     def state(self) -> str:
@@ -208,15 +214,101 @@ class Verdict:
         return f"verdict: {text} (statistic {self.statistic:.4g}, threshold {threshold}{why})"
 
     def to_json(self) -> dict[str, Any]:
-        on = ("held-out frames of the build" if self.source == "held-out"
-              else "leave-one-out on the map's nodes")
-        statistic = METHOD_STATISTIC.get(self.method, self.method)
-        rule = f"{statistic} statistic >= threshold ({on})"
-        if statistic == "bundle":
-            rule += " and the frames' median top cosine >= the simple threshold"
         reason = {"verdict_reason": self.reason} if self.reason else {}
         return {"known": self.known, "verdict": self.state, **reason, "known_statistic": self.statistic,
-                "known_threshold": self.threshold, "known_rule": rule, "known_calibration": self.calibration}
+                "known_threshold": self.threshold, "known_rule": self.rule,
+                "known_calibration": self.calibration}
+
+
+STATISTIC_NAMES = {"simple": "top cosine", "bundle": "bundle support"}
+
+
+@dataclass(frozen=True)
+class VerdictRule:
+    """What a verdict compares and with which numbers, for one method on one map: `decide`
+    makes the decision and `text` explains it (`known_rule`), both from these fields alone,
+    so the explanation cannot drift from the decision."""
+
+    method: str
+    statistic: str
+    """`simple` (top cosine of an image) or `bundle` (support of a bundle's best vote)."""
+    threshold: float | None
+    """The statistic's threshold; None: the map cannot calibrate it (`undetermined`)."""
+    source: str
+    appearance: float | None = None
+    """Bundles: the threshold their frames' median top cosine must reach (None: the support
+    alone decides)."""
+    appearance_name: str = "appearance"
+    """`appearance` (calibrated on held-out runs) or `image` (the simple threshold, used on
+    maps calibrated by leave-one-out)."""
+    undetermined: str = ""
+    """Why the map cannot calibrate the statistic (when `threshold` is None)."""
+
+    @property
+    def floor(self) -> float | None:
+        """Bundles: below this median top cosine an agreeing vote is `unknown`; from it up to
+        `appearance`, `undetermined`."""
+        return None if self.appearance is None else APPEARANCE_UNDETERMINED_SHARE * self.appearance
+
+    def _verdict(self, known: bool | None, value: float, reason: str = "") -> Verdict:
+        return Verdict(known, float(value), self.threshold, self.method, self.source, reason,
+                       rule=self.text())
+
+    def decide(self, value: float, appearance: float | None = None) -> Verdict:
+        """The verdict on statistic `value` (and, for a bundle, its frames' median top cosine)."""
+        if self.threshold is None:
+            return self._verdict(None, value, self.undetermined)
+        if value < self.threshold:
+            return self._verdict(False, value, f"{STATISTIC_NAMES[self.statistic]} {value:.3f} is below "
+                                               f"the map's threshold {self.threshold:.3f}")
+        looks, floor = self.appearance, self.floor
+        if self.statistic != "bundle" or looks is None or floor is None or appearance is None \
+                or not np.isfinite(appearance) or appearance >= looks:
+            return self._verdict(True, value)
+        median = f"the frames' median top cosine {appearance:.3f}"
+        if appearance >= floor:
+            return self._verdict(None, value, f"the votes agree and {median} is between {floor:.3f} and the "
+                                              f"map's threshold {looks:.3f}: the map's places seen from "
+                                              "another route, or a place that resembles them (re-localize "
+                                              "from a longer or another stretch)")
+        return self._verdict(False, value, f"the votes agree, but {median} is below {floor:.3f} "
+                                           f"({APPEARANCE_UNDETERMINED_SHARE:g} x the map's threshold "
+                                           f"{looks:.3f}): a place that resembles the map")
+
+    def text(self) -> str:
+        """The rule as `known_rule` states it, with the numbers `decide` compares with."""
+        on = ("held-out frames of the build" if self.source == "held-out"
+              else "leave-one-out on the map's nodes")
+        name = STATISTIC_NAMES[self.statistic]
+        if self.threshold is None:
+            return f"undetermined whatever the {name}: the map cannot calibrate it ({self.undetermined})"
+        t = f"{self.threshold:.4f}"
+        if self.statistic != "bundle" or self.appearance is None or self.floor is None:
+            alone = ("; the support alone decides (no appearance threshold)"
+                     if self.statistic == "bundle" else "")
+            return f"known when the {name} >= {t}, else unknown{alone} (thresholds from {on})"
+        a, f = f"{self.appearance:.4f}", f"{self.floor:.4f}"
+        return (f"known when the {name} >= {t} and the frames' median top cosine >= {a} (the map's "
+                f"{self.appearance_name} threshold); undetermined when the {name} >= {t} and that median "
+                f"is >= {f} ({APPEARANCE_UNDETERMINED_SHARE:g} x {a}) but < {a}; unknown when the {name} "
+                f"< {t} or the median < {f} (thresholds from {on}; a bundle without per-frame cosines is "
+                "judged by its support alone)")
+
+
+def verdict_rule(thresholds: Thresholds, method: str) -> VerdictRule:
+    """The rule the map's `thresholds` apply to estimates of `method`."""
+    statistic = METHOD_STATISTIC.get(method)
+    if statistic is None:
+        raise ValueError(f"no verdict rule for method '{method}'")
+    threshold = getattr(thresholds, statistic)
+    why = thresholds.undetermined.get(statistic, "the map is too small to calibrate")
+    appearance, name = None, "appearance"
+    if statistic == "bundle":
+        appearance = thresholds.appearance
+        if appearance is None:
+            appearance, name = thresholds.simple, "image"
+    return VerdictRule(method, statistic, threshold, thresholds.source, appearance, name,
+                       why if threshold is None else "")
 
 
 def _sample_nodes(n: int, limit: int) -> NDArray[np.int64]:
@@ -466,8 +558,7 @@ def assess(graph: EmbeddingPoseGraph, estimate: PoseEstimate, profile: RelocProf
     thresholds = map_thresholds(graph, profile)
     calibration = "stored" if thresholds == stored_thresholds(graph) else "recalibrated"
     verdict = judge(thresholds, estimate.method, statistic_of(estimate), estimate.appearance)
-    return Verdict(verdict.known, verdict.statistic, verdict.threshold, verdict.method, verdict.source,
-                   verdict.reason, calibration)
+    return replace(verdict, calibration=calibration)
 
 
 def statistic_of(estimate: PoseEstimate) -> float:
@@ -482,34 +573,8 @@ def statistic_of(estimate: PoseEstimate) -> float:
 def judge(thresholds: Thresholds, method: str, value: float, appearance: float | None = None) -> Verdict:
     """The verdict on an estimate of `method` whose statistic (`statistic_of`: top cosine, or
     bundle support) is `value`; a bundle's `appearance` (median top cosine of its frames) must
-    also reach the simple threshold when both are given."""
-    kind = METHOD_STATISTIC.get(method)
-    if kind is None:
-        raise ValueError(f"no verdict rule for method '{method}'")
-    threshold = getattr(thresholds, kind)
-    source = thresholds.source
-    if threshold is None:
-        reason = thresholds.undetermined.get(kind, "the map is too small to calibrate")
-        return Verdict(None, float(value), None, method, source, reason)
-    if value < threshold:
-        what = "top cosine" if kind == "simple" else "bundle support"
-        return Verdict(False, float(value), threshold, method, source,
-                       f"{what} {value:.3f} is below the map's threshold {threshold:.3f}")
-    looks = thresholds.appearance if thresholds.appearance is not None else thresholds.simple
-    if kind == "bundle" and appearance is not None and np.isfinite(appearance) \
-            and looks is not None and appearance < looks:
-        floor = APPEARANCE_UNDETERMINED_SHARE * looks
-        if appearance >= floor:
-            return Verdict(None, float(value), threshold, method, source,
-                           f"the votes agree and the frames' median top cosine {appearance:.3f} is between "
-                           f"{floor:.3f} and the map's threshold {looks:.3f}: the map's places seen from "
-                           "another route, or a place that resembles them (re-localize from a longer "
-                           "or another stretch)")
-        return Verdict(False, float(value), threshold, method, source,
-                       f"the votes agree, but the frames' median top cosine {appearance:.3f} is below "
-                       f"{floor:.3f} ({APPEARANCE_UNDETERMINED_SHARE:g} x the map's threshold {looks:.3f}): "
-                       "a place that resembles the map")
-    return Verdict(True, float(value), threshold, method, source)
+    also reach the map's appearance threshold (`verdict_rule`: the rule and its numbers)."""
+    return verdict_rule(thresholds, method).decide(value, appearance)
 
 
 def calibrate_and_store(graph: EmbeddingPoseGraph, profile: RelocProfile | None = None) -> Thresholds:
