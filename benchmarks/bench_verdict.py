@@ -7,14 +7,17 @@ For every generated world (seed) and map size (the first N frames of walk1), the
 `epg build` builds it (effnet-vlad localization, thresholds calibrated under the map's
 profile) and bundles are re-localized as `epg locate --sequence ... --frames A:B` does, with
 the profile's defaults (`epg.tasks.locate.locate_bundle`):
-- own bundles: 15 frames of the same world's walk2 (another route through the same rooms);
-  those whose estimate is coarse-correct (0.8 m, 30 deg) should be judged known;
+- own bundles: 15 frames of the same world's walk2 (another route through the same rooms):
+  they should be judged known (those whose estimate is not coarse-correct, 0.8 m / 30 deg,
+  are counted too, and how many of them were called known);
 - foreign bundles: 15 frames of the other seeds' walk2 (places the map never saw): unknown.
 With `--redkitchen`, the same on 7-Scenes RedKitchen (map: the first N of frames 0-499, own
-bundles from frames 500-999) against the instant-ngp fox. Rates come with 95 % Wilson
-intervals; `undetermined` verdicts are counted apart (they are neither right nor wrong: the
-map said it cannot tell). Local descriptors of an image are computed once and reused across
-map sizes (they do not depend on the map), so the figures are those of separate builds.
+bundles from frames 500-999) against the instant-ngp fox. Known, unknown and undetermined
+are each a share of ALL the own (or foreign) bundles, with 95 % Wilson intervals
+(`epg.eval.reloc.VerdictShares`, what `epg eval reloc` prints): an undetermined bundle is one
+the robot cannot act on, so it stays in the denominator. Local descriptors of an image are
+computed once and reused across map sizes (they do not depend on the map), so the figures
+are those of separate builds.
 """
 
 from __future__ import annotations
@@ -34,13 +37,13 @@ import numpy as np
 
 from epg.data.detect import open_sequence
 from epg.encoders.effnet import EffNetVladEncoder
-from epg.eval.recall import wilson_interval
+from epg.eval.reloc import VerdictShares
 from epg.geometry.poses import pose_errors
 from epg.mapping import build
 from epg.tasks.locate import locate_bundle
 from epg.tasks.profile import map_profile
 from epg.tasks.query import MapSearch
-from epg.tasks.verdict import calibrate_and_store
+from epg.tasks.verdict import STATES, calibrate_and_store
 
 COARSE_M, COARSE_DEG = 0.8, 30.0
 BUNDLE = 15
@@ -64,12 +67,18 @@ def cache_local_descriptors() -> None:
 
 @dataclass
 class Tally:
-    own_known: list[bool] = field(default_factory=list)
-    own_wrong: int = 0
-    own_undetermined: int = 0
-    foreign_unknown: list[bool] = field(default_factory=list)
-    foreign_undetermined: int = 0
+    """Every bundle's verdict state, own bundles with whether their estimate was coarse-correct."""
+
+    own: list[str] = field(default_factory=list)
+    own_wrong: list[str] = field(default_factory=list)
+    """States of the own bundles whose estimate was not coarse-correct (also in `own`)."""
+    foreign: list[str] = field(default_factory=list)
     supports: dict[str, list[Any]] = field(default_factory=lambda: {"own": [], "foreign": []})
+
+    def counts(self) -> dict[str, Any]:
+        return {"own": {s: self.own.count(s) for s in STATES},
+                "own_wrong": {s: self.own_wrong.count(s) for s in STATES},
+                "foreign": {s: self.foreign.count(s) for s in STATES}}
 
 
 def bundles_of(path: Path, count: int, stride: int, first: int = 0) -> list[tuple[Any, list[Any], Any]]:
@@ -101,26 +110,24 @@ def judge_bundles(search: MapSearch, bundles: list[Any], own: bool, tally: Tally
             correct = bool(dxyz[0] <= COARSE_M and dang[0] <= COARSE_DEG)
         tally.supports[key].append([round(verdict.statistic, 4), round(location.estimate.appearance, 4),
                                     verdict.state, correct])
-        if own:
-            if not correct:
-                tally.own_wrong += 1
-                continue
-            if verdict.known is None:
-                tally.own_undetermined += 1
-            else:
-                tally.own_known.append(verdict.known)
-        elif verdict.known is None:
-            tally.foreign_undetermined += 1
-        else:
-            tally.foreign_unknown.append(not verdict.known)
+        (tally.own if own else tally.foreign).append(verdict.state)
+        if own and not correct:
+            tally.own_wrong.append(verdict.state)
 
 
-def rate(values: list[bool]) -> str:
-    if not values:
-        return "-"
-    hits = sum(values)
-    lo, hi = wilson_interval(hits, len(values))
-    return f"{100 * hits / len(values):.0f} % [{lo:.0f}, {hi:.0f}] of {len(values)}"
+def shares_cells(counts: dict[str, int]) -> list[str]:
+    """The three states' shares of all the bundles counted, with intervals and counts."""
+    shares = VerdictShares.from_counts(counts)
+    return ["-"] * len(STATES) if shares is None else [shares.text(s) for s in STATES]
+
+
+def wrong_cell(counts: dict[str, int]) -> str:
+    """Own bundles with a wrong estimate, and how many of them the map called known."""
+    return f"{sum(counts.values())} ({counts['known']} known)"
+
+
+def add_counts(rows: list[dict[str, Any]], key: str) -> dict[str, int]:
+    return {s: sum(r["counts"][key][s] for r in rows) for s in STATES}
 
 
 def build_map(dataset: Path, frames: slice, out: Path) -> Any:
@@ -180,39 +187,31 @@ def main() -> None:
         judge_bundles(search, foreign_of(stride), False, tally)
         thresholds = graph.build["verdict"]
         row = {"map": name, "frames": frames.stop, "nodes": len(graph),
-               "dim": int(graph.embedding("localization").shape[1]),
-               "own_correct_known": rate(tally.own_known), "own_wrong": tally.own_wrong,
-               "own_undetermined": tally.own_undetermined, "foreign_unknown": rate(tally.foreign_unknown),
-               "foreign_undetermined": tally.foreign_undetermined,
-               "known": [sum(tally.own_known), len(tally.own_known)],
-               "unknown": [sum(tally.foreign_unknown), len(tally.foreign_unknown)],
+               "dim": int(graph.embedding("localization").shape[1]), "counts": tally.counts(),
                "thresholds": {k: thresholds.get(k) for k in ("simple", "bundle", "appearance",
                                                              "undetermined")},
                "supports": tally.supports, "seconds": round(time.perf_counter() - t0, 1)}
         rows.append(row)
         print(json.dumps(row), file=sys.stderr)
-    print("| map | frames | nodes | dim | correct own bundles known | foreign bundles unknown | "
-          "undetermined (own / foreign) | wrong own |")
-    print("|---|---|---|---|---|---|---|---|")
+    header = ("| own: known | own: unknown | own: undetermined | own, wrong estimate | foreign: known | "
+              "foreign: unknown | foreign: undetermined |")
+    print(f"| map | frames | nodes | dim {header}")
+    print("|---|---|---|---" + "|---" * 7 + "|")
     for r in rows:
-        print(f"| {r['map']} | {r['frames']} | {r['nodes']} | {r['dim']} | {r['own_correct_known']} | "
-              f"{r['foreign_unknown']} | {r['own_undetermined']} / {r['foreign_undetermined']} | "
-              f"{r['own_wrong']} |")
+        c = r["counts"]
+        cells = [*shares_cells(c["own"]), wrong_cell(c["own_wrong"]), *shares_cells(c["foreign"])]
+        print(f"| {r['map']} | {r['frames']} | {r['nodes']} | {r['dim']} | {' | '.join(cells)} |")
     by_size: dict[tuple[str, int], list[dict[str, Any]]] = {}
     for r in rows:
         kind = "world" if r["map"].startswith("world") else r["map"]
         by_size.setdefault((kind, r["frames"]), []).append(r)
-    print("\n| maps | frames | nodes (range) | correct own bundles known | foreign bundles unknown | "
-          "undetermined |")
-    print("|---|---|---|---|---|---|")
+    print(f"\n| maps | frames | nodes (range) {header}")
+    print("|---|---|---" + "|---" * 7 + "|")
     for (kind, n), group in sorted(by_size.items()):
-        known = [sum(r["known"][0] for r in group), sum(r["known"][1] for r in group)]
-        unknown = [sum(r["unknown"][0] for r in group), sum(r["unknown"][1] for r in group)]
         nodes = [r["nodes"] for r in group]
-        und = sum(r["own_undetermined"] + r["foreign_undetermined"] for r in group)
-        print(f"| {kind} x{len(group)} | {n} | {min(nodes)}-{max(nodes)} | "
-              f"{rate([True] * known[0] + [False] * (known[1] - known[0]))} | "
-              f"{rate([True] * unknown[0] + [False] * (unknown[1] - unknown[0]))} | {und} |")
+        cells = [*shares_cells(add_counts(group, "own")), wrong_cell(add_counts(group, "own_wrong")),
+                 *shares_cells(add_counts(group, "foreign"))]
+        print(f"| {kind} x{len(group)} | {n} | {min(nodes)}-{max(nodes)} | {' | '.join(cells)} |")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
 

@@ -178,8 +178,12 @@ class TestEvalFigures:
         assert set(simple["coarse_r1"]) == {"mean", "std", "min", "max", "worlds"}
         lo, hi = simple["pooled_coarse_r1_ci"]
         assert 0 <= lo <= simple["pooled_coarse_r1"] <= hi <= 100
+        pooled = simple["pooled_verdicts"]  # three shares of all queries, undetermined included
+        assert sum(pooled[s]["count"] for s in ("known", "unknown", "undetermined")) == pooled["queries"] \
+            == simple["queries"]
         page = report.read_text()
         assert "data:image/png;base64," in page and "pooled coarse R@1" in page
+        assert "undetermined" in page and "foreign: unknown" in page
         assert "http" not in page.replace("http-equiv", "")
         assert main(["eval", "reloc", "--protocol", "7scenes-redkitchen", "--seeds", "2"]) == 2
 

@@ -14,9 +14,20 @@ from epg.cli.main import main
 from epg.data.folder import FolderSequence
 from epg.errors import DatasetError, EpgError
 from epg.eval.protocol import Protocol, builtin_protocol_data, builtin_protocols, open_scenes
-from epg.eval.recall import within
-from epg.eval.reloc import EvalOptions, evaluate, precision_by_confidence, prepare, select_queries
+from epg.eval.recall import wilson_interval, within
+from epg.eval.reloc import (
+    EvalOptions,
+    QueryRow,
+    VerdictShares,
+    evaluate,
+    method_result,
+    precision_by_confidence,
+    prepare,
+    select_queries,
+    verdict_table,
+)
 from epg.geometry.poses import translation
+from epg.tasks.verdict import STATES
 
 
 class TestProtocols:
@@ -301,3 +312,41 @@ class TestMergedMapKeepsItsCloud:
         assert main(["merge", str(a), str(b), "-o", str(merged), "--offset", "100,0,0"]) == 0
         shifted = graph_scene_cloud(load_map(merged))
         assert shifted is not None and shifted.points[:, 0].max() > 90 > cloud_a.points[:, 0].max()
+
+
+class TestVerdictShares:
+    """Known, unknown and undetermined are each a share of all queries (issue 36)."""
+
+    def rows(self, states: list[str]) -> list[QueryRow]:
+        return [QueryRow(f"q:{i}", "bundle", [0.0, 0.0, 0.0], 0.1, 1.0,
+                         {"coarse@1": True, "coarse@5": True, "fine@1": True, "fine@5": True}, 0.5, state)
+                for i, state in enumerate(states)]
+
+    def test_undetermined_queries_stay_in_the_denominator(self) -> None:
+        states = ["known"] * 5 + ["undetermined"] * 2 + ["unknown"]
+        result = method_result("bundle", self.rows(states), 10, 100, 0.1)
+        shares = result.verdicts
+        assert shares is not None and shares.queries == 8
+        assert shares.known.count == 5 and shares.known.rate == pytest.approx(62.5)
+        assert shares.undetermined.rate == pytest.approx(25.0) and shares.unknown.rate == pytest.approx(12.5)
+        assert shares.known.ci == wilson_interval(5, 8)
+        assert sum(shares.share(s).rate for s in STATES) == pytest.approx(100.0)
+        assert shares.text("known") == "62.5 [30.6, 86.3] (5/8)"
+
+    def test_methods_without_a_verdict_have_no_shares(self) -> None:
+        rows = self.rows(["known"])
+        rows[0].verdict = None
+        assert method_result("anyloc", rows, 1, 1, 0.0).verdicts is None
+        assert VerdictShares.of([]) is None
+        with pytest.raises(ValueError, match="unknown verdict state"):
+            VerdictShares.of(["maybe"])
+
+    def test_the_table_prints_three_shares_for_real_and_foreign_queries(self) -> None:
+        real = VerdictShares.of(["known", "undetermined"])
+        foreign = VerdictShares.of(["unknown"] * 3 + ["undetermined"])
+        lines = verdict_table([("bundle", real, foreign), ("anyloc", None, None)])
+        assert lines[-1] == ("| bundle | 50.0 [9.5, 90.5] (1/2) | 0.0 [0.0, 65.8] (0/2) "
+                             "| 50.0 [9.5, 90.5] (1/2) | 0.0 [0.0, 49.0] (0/4) "
+                             "| 75.0 [30.1, 95.4] (3/4) | 25.0 [4.6, 69.9] (1/4) |")
+        assert not any(line.startswith("| anyloc") for line in lines)
+        assert verdict_table([("anyloc", None, None)]) == []

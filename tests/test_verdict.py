@@ -3,6 +3,7 @@ place it never saw (another generated world)."""
 
 from __future__ import annotations
 
+import csv
 import json
 import re
 from pathlib import Path
@@ -12,6 +13,7 @@ import pytest
 
 from epg.cli.main import main
 from epg.data.detect import open_sequence
+from epg.eval.protocol import builtin_protocol_data
 from epg.eval.recall import covered_by_map
 from epg.graph.epg import HELD_OUT_BUNDLE, HELD_OUT_PREFIX
 from epg.graph.storage import load_map
@@ -20,6 +22,7 @@ from epg.tasks.relocalize import BundleConfig, PoseEstimate, bundle_relocalize
 from epg.tasks.verdict import (
     APPEARANCE_UNDETERMINED_SHARE,
     METHOD_STATISTIC,
+    STATES,
     VERDICT_KEY,
     Thresholds,
     assess,
@@ -213,3 +216,50 @@ class TestKnownRule:
         assert rule_numbers(query["known_rule"]) == pytest.approx({"threshold": stored.simple}, abs=5e-5)
         assert query["verdict"] == state_by_rule(rule_numbers(query["known_rule"]),
                                                  query["known_statistic"], None)
+
+
+class TestEvalVerdictsAreLocateVerdicts:
+    """`epg eval reloc` counts each query's verdict as `epg locate` gives it on the same map and
+    bundle, and its three shares cover all queries (issue 36)."""
+
+    def test_eval_csv_verdicts_equal_locate_and_shares_sum_to_100(
+            self, small_world: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+        protocol = builtin_protocol_data("world")
+        protocol["thin"] = {"min_distance_m": 0.1, "min_angle_deg": 10.0}  # more queries, same rule
+        (tmp_path / "p.json").write_text(json.dumps(protocol))
+        out_map, out_csv = tmp_path / "eval.epg", tmp_path / "q.csv"
+        capsys.readouterr()
+        assert main(["eval", "reloc", "--protocol", str(tmp_path / "p.json"), "--root", str(small_world),
+                     "--localization", "effnet-vlad", "--methods", "simple,bundle", "--json", "--quiet",
+                     "--csv", str(out_csv), "--save-map", str(out_map),
+                     "--report", str(tmp_path / "r.html")]) == 0
+        report = json.loads(capsys.readouterr().out)
+        page = (tmp_path / "r.html").read_text()
+        headers = ("known", "unknown", "undetermined", "foreign: undetermined")
+        assert all(f"<th>{h}</th>" in page for h in headers)
+        for method in report["methods"][:2]:
+            shares = method["verdicts"]
+            assert sum(shares[s]["count"] for s in STATES) == shares["queries"] == report["queries"]
+            assert sum(shares[s]["rate"] for s in STATES) == pytest.approx(100.0)
+        rows = {(r["query"], r["method"]): r for r in csv.DictReader(out_csv.open())}
+        span, n = (K_B - 1) * STRIDE, len(open_sequence(small_world / "walk2").pose_table())
+        centred = sorted({int(q.split(":")[1]) for q, _ in rows
+                          if span // 2 <= int(q.split(":")[1]) < n - span // 2})  # locate's middle frame
+        assert len(centred) >= 4, centred
+        for frame in centred:
+            start = frame - span // 2
+            assert main(["locate", str(out_map), "--sequence", str(small_world / "walk2"), "--frames",
+                         f"{start}:{start + 150}", "--stride", str(STRIDE), "--method", "bundle", "--truth",
+                         "--json"]) == 0
+            located = json.loads(capsys.readouterr().out)
+            row = rows[(f"walk2:{frame}", "bundle")]
+            assert located["frame"] == f"images/{frame:06d}.jpg"
+            assert located["known_calibration"] == "stored"
+            assert located["verdict"] == row["verdict"], (frame, located, row)
+            assert located["known_statistic"] == pytest.approx(float(row["confidence"]), rel=1e-3)
+            assert located["error_m"] == pytest.approx(float(row["error_m"]), abs=1e-3)
+            image = small_world / "walk2" / "images" / f"{frame:06d}.jpg"
+            assert main(["locate", str(out_map), "--image", str(image), "--json"]) == 0
+            simple = json.loads(capsys.readouterr().out)
+            assert simple["verdict"] == rows[(f"walk2:{frame}", "simple")]["verdict"]
+        assert {r["verdict"] for r in rows.values()} <= set(STATES)

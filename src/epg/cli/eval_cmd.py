@@ -33,6 +33,7 @@ from epg.eval.seeds import MAX_SEEDS, evaluate_seeds
 from epg.geometry.grid import GridConfig
 from epg.geometry.points import VOXEL_RANGE
 from epg.geometry.visibility import VisibilityConfig
+from epg.graph.storage import is_map_file
 from epg.io.atomic import check_output
 from epg.io.images import PLOT_SUFFIXES
 
@@ -80,6 +81,9 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     r.add_argument("--csv", type=output_path, metavar="PATH", help="per-query results")
     r.add_argument("--pr-curve", type=output_path, metavar="PNG",
                    help="precision against coverage by confidence, per method")
+    r.add_argument("--save-map", type=output_path, metavar="OUT.epg",
+                   help="write the map the evaluation built, with the profile and verdict thresholds it "
+                        "judged under: `epg locate OUT.epg ...` re-runs any query of the table")
     r.add_argument("--report", type=output_path, metavar="OUT.html",
                    help="one self-contained page: the table, PR curves by confidence, error CDFs")
     r.add_argument("--seeds", type=count(1, MAX_SEEDS), default=None, metavar="N",
@@ -108,6 +112,8 @@ def run_reloc(args: argparse.Namespace) -> int:
         check_output(args.pr_curve, suffixes=PLOT_SUFFIXES, what="plot")
     if args.report:
         check_output(args.report, suffixes=(".html",), what="report")
+    if args.save_map:
+        check_output(args.save_map, what="map", replaceable=is_map_file)
     protocol = Protocol.load(args.protocol)
     overrides = {k: v for k, v in (("k_c", args.k_c), ("stride", args.stride),
                                    ("weighting", args.weighting)) if v is not None}
@@ -123,16 +129,16 @@ def run_reloc(args: argparse.Namespace) -> int:
                           max_queries=args.max_queries, bundle_estimate=args.bundle_estimate,
                           data_root=args.root or default_data_root(), alignment_file=args.alignment,
                           codec=args.codec, semantic=args.semantic, foreign=tuple(args.foreign),
-                          max_foreign=args.max_foreign)
+                          max_foreign=args.max_foreign, save_map=args.save_map)
 
     def log(message: str) -> None:
         if not args.quiet:
             print(message, file=sys.stderr)
 
     if args.seeds is not None:
-        if args.csv or args.pr_curve or args.foreign:
-            raise EpgError("--seeds writes the table, --json and --report; --csv, --pr-curve and "
-                           "--foreign work on one world (--root)")
+        if args.csv or args.pr_curve or args.foreign or args.save_map:
+            raise EpgError("--seeds writes the table, --json and --report; --csv, --pr-curve, "
+                           "--foreign and --save-map work on one world (--root)")
         seeds = evaluate_seeds(protocol, options, args.seeds, args.worlds, progress=not args.quiet, log=log)
         if args.report:
             print(f"wrote {write_report(seeds, args.report)}", file=sys.stderr)

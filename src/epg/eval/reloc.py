@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import csv
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -38,13 +38,22 @@ from epg.geometry.poses import pose_errors
 from epg.graph.codec import CodecSpec
 from epg.graph.compress import compress_graph
 from epg.graph.epg import EmbeddingPoseGraph
+from epg.graph.storage import save_map
 from epg.mapping.builder import BuildConfig, SequenceInput, build_map, image_batches, world_up
 from epg.tasks.icp import FrameClouds
 from epg.tasks.index import EmbeddingIndex
-from epg.tasks.profile import map_profile
+from epg.tasks.profile import map_profile, store_profile
 from epg.tasks.query import MapSearch
 from epg.tasks.relocalize import BundleConfig, bundle_relocalize
-from epg.tasks.verdict import METHOD_STATISTIC, Thresholds, calibrate, judge, statistic_of
+from epg.tasks.verdict import (
+    METHOD_STATISTIC,
+    STATES,
+    Thresholds,
+    calibrate,
+    judge,
+    statistic_of,
+    store_thresholds,
+)
 
 KS = (1, 5)
 
@@ -77,6 +86,9 @@ class EvalOptions:
     """Sequences of places the map never saw: their bundles should be judged `unknown`."""
     max_foreign: int = 100
     """Foreign queries per sequence at most (evenly spread after thinning)."""
+    save_map: Path | None = None
+    """Write the map the evaluation built here, with the profile and verdict thresholds it
+    judged under, so that `epg locate` re-runs any query of the table on the same map."""
 
 
 def precision_coverage(rows: list[QueryRow], key: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -144,13 +156,11 @@ class MethodResult:
     median_error_m_correct: float | None = None
     median_error_deg_correct: float | None = None
     """The same over the queries whose top estimate is coarse-correct (None when there are none)."""
-    known_rate: float | None = None
-    known_rate_ci: tuple[float, float] | None = None
-    """Percentage of the (real) queries the map's verdict calls `known`, with its interval."""
-    foreign_queries: int = 0
-    foreign_unknown_rate: float | None = None
-    foreign_unknown_rate_ci: tuple[float, float] | None = None
-    """Percentage of queries from places the map never saw (`--foreign`) called `unknown`."""
+    verdicts: VerdictShares | None = None
+    """How the map's verdict split the (real) queries: known, unknown, undetermined, each a
+    share of all of them (None for methods without a verdict)."""
+    foreign_verdicts: VerdictShares | None = None
+    """The same over the queries from places the map never saw (`--foreign`)."""
 
     def recall_text(self, key: str) -> str:
         """`81.0 [72.2, 87.5]`: the recall and its 95 % interval."""
@@ -158,10 +168,77 @@ class MethodResult:
         return f"{getattr(self, key):.1f} [{lo:.1f}, {hi:.1f}]"
 
 
-def _rate_text(rate: float | None, ci: tuple[float, float] | None, n: int) -> str:
-    if rate is None or ci is None:
-        return "-"
-    return f"{rate:.1f} [{ci[0]:.1f}, {ci[1]:.1f}] of {n}"
+@dataclass(frozen=True)
+class Share:
+    """How many queries got one verdict state: the count, its percentage of all queries and
+    the 95 % Wilson interval of that percentage."""
+
+    count: int
+    rate: float
+    ci: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class VerdictShares:
+    """The map's verdicts on a set of queries: known, unknown and undetermined, each a share of
+    ALL the queries (they sum to 100 %). An undetermined query is one the robot cannot act on,
+    so it stays in the denominator."""
+
+    queries: int
+    known: Share
+    unknown: Share
+    undetermined: Share
+
+    @classmethod
+    def from_counts(cls, counts: Mapping[str, int]) -> VerdictShares | None:
+        """Shares from a count per state (None when there is no query)."""
+        extra = sorted(set(counts) - set(STATES))
+        if extra:
+            raise ValueError(f"unknown verdict state(s) {', '.join(extra)}")
+        n = sum(counts.values())
+        if not n:
+            return None
+        return cls(n, *(Share(c, 100.0 * c / n, wilson_interval(c, n))
+                        for c in (int(counts.get(state, 0)) for state in STATES)))
+
+    @classmethod
+    def of(cls, states: Sequence[str]) -> VerdictShares | None:
+        """Shares of a list of verdict states (`Verdict.state`)."""
+        counts = dict.fromkeys(STATES, 0)
+        for state in states:
+            counts[state] = counts.get(state, 0) + 1
+        return cls.from_counts(counts)
+
+    def share(self, state: str) -> Share:
+        return {"known": self.known, "unknown": self.unknown, "undetermined": self.undetermined}[state]
+
+    def text(self, state: str) -> str:
+        """`92.3 [83.2, 96.7] (60/65)`: a state's share, its interval and count of all queries."""
+        s = self.share(state)
+        return f"{s.rate:.1f} [{s.ci[0]:.1f}, {s.ci[1]:.1f}] ({s.count}/{self.queries})"
+
+
+VERDICT_TABLE_HEADER = [
+    "Verdict (thresholds calibrated by the map itself, as `epg build` stores them): each state's "
+    "share of ALL queries in percent, with its 95 % Wilson interval and (count/n). Real queries should "
+    "be known, queries from places the map never saw (`--foreign`) unknown; undetermined is the map "
+    "saying it cannot tell, which a robot cannot act on.", "",
+    "| method | known | unknown | undetermined | foreign: known | foreign: unknown | foreign: undetermined |",
+    "|---|---|---|---|---|---|---|"]
+
+
+def verdict_table(rows: Sequence[tuple[str, VerdictShares | None, VerdictShares | None]]) -> list[str]:
+    """The verdict table's lines: per method, the three shares of its real and foreign queries
+    (no lines when no method has a verdict)."""
+    judged = [r for r in rows if r[1] is not None or r[2] is not None]
+    if not judged:
+        return []
+    lines = list(VERDICT_TABLE_HEADER)
+    for method, real, foreign in judged:
+        cells = [("-" if shares is None else shares.text(state))
+                 for shares in (real, foreign) for state in STATES]
+        lines.append(f"| {method} | {' | '.join(cells)} |")
+    return lines
 
 
 def _error_text(metres: float | None, degrees: float | None) -> str:
@@ -194,16 +271,10 @@ def method_result(name: str, rows: list[QueryRow], descriptors: int, nbytes: int
         median_error_deg_correct=_median([r.error_deg for r in correct]))
     for f in RECALLS:
         setattr(result, f"{f}_ci", wilson_interval(hits[f], n))
-    known = [r.known for r in rows if r.known is not None]
-    if known:
-        result.known_rate, result.known_rate_ci = _rate(known, True)
+    states = [r.verdict for r in rows if r.verdict is not None]
+    if states:
+        result.verdicts = VerdictShares.of(states)
     return result
-
-
-def _rate(verdicts: list[bool], wanted: bool) -> tuple[float, tuple[float, float]]:
-    """Percentage of `verdicts` (not empty) equal to `wanted` and its Wilson interval."""
-    hits = sum(v == wanted for v in verdicts)
-    return 100.0 * hits / len(verdicts), wilson_interval(hits, len(verdicts))
 
 
 @dataclass
@@ -215,8 +286,14 @@ class QueryRow:
     error_deg: float
     correct: dict[str, bool]
     confidence: float
-    known: bool | None = None
-    """The map's verdict on the estimate (None for methods without one, e.g. AnyLoc)."""
+    verdict: str | None = None
+    """The map's verdict on the estimate: known, unknown or undetermined (None for methods
+    without one, e.g. AnyLoc)."""
+
+    @property
+    def known(self) -> bool | None:
+        """True, False, or None (undetermined, or a method without a verdict)."""
+        return None if self.verdict in (None, "undetermined") else self.verdict == "known"
 
 
 @dataclass
@@ -256,17 +333,8 @@ class EvalReport:
                          f"{_error_text(m.median_error_m, m.median_error_deg)} | "
                          f"{_error_text(m.median_error_m_correct, m.median_error_deg_correct)} | "
                          f"{desc} | {size} | {secs} |")
-        judged = [m for m in self.methods if m.known_rate is not None]
-        if judged:
-            lines += ["", "Verdict (threshold per method calibrated by the map itself, as `epg build` stores "
-                      "it: held-out frames of the build, or leave-one-out on its nodes): "
-                      "real queries called known, queries from places the map never saw called unknown.",
-                      "", "| method | known (real queries) | unknown (foreign) |", "|---|---|---|"]
-            for m in judged:
-                known = _rate_text(m.known_rate, m.known_rate_ci, m.queries)
-                foreign = _rate_text(m.foreign_unknown_rate, m.foreign_unknown_rate_ci, m.foreign_queries)
-                lines.append(f"| {m.method} | {known} | {foreign} |")
-        return "\n".join(lines)
+        table = verdict_table([(m.method, m.verdicts, m.foreign_verdicts) for m in self.methods])
+        return "\n".join(lines + ([""] + table if table else []))
 
     def write_csv(self, path: Path) -> None:
         """Per-query rows as CSV, written atomically."""
@@ -275,12 +343,12 @@ class EvalReport:
         with atomic_output(path, suffixes=(".csv",)) as tmp, open(tmp, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(["query", "method", "x", "y", "z", "error_m", "error_deg", "coarse@1", "coarse@5",
-                        "fine@1", "fine@5", "confidence", "known"])
+                        "fine@1", "fine@5", "confidence", "known", "verdict"])
             for r in self.rows:
                 w.writerow([r.query, r.method, *(f"{v:.4f}" for v in r.estimate), f"{r.error_m:.4f}",
                             f"{r.error_deg:.2f}", *(int(r.correct[k]) for k in
                                                     ("coarse@1", "coarse@5", "fine@1", "fine@5")),
-                            f"{r.confidence:.5g}", "" if r.known is None else int(r.known)])
+                            f"{r.confidence:.5g}", "" if r.known is None else int(r.known), r.verdict or ""])
 
 
 def precision_by_confidence(confidence: NDArray[np.float64], correct: NDArray[np.bool_]) -> dict[str, Any]:
@@ -492,7 +560,12 @@ def _encode_and_calibrate(ctx: EvalContext, log: Callable[[str], None]) -> None:
         for q in ctx.queries:
             wanted.update(ctx.window(q, protocol.bundle)[0])
     ctx.cache.compute("query", ctx.query_scenes, sorted(wanted), "encoding queries")
-    ctx.thresholds = calibrate(ctx.graph, map_profile(ctx.graph).with_bundle(protocol.bundle))
+    profile = map_profile(ctx.graph).with_bundle(protocol.bundle)
+    ctx.thresholds = calibrate(ctx.graph, profile)
+    if options.save_map is not None:
+        store_profile(ctx.graph, profile)
+        store_thresholds(ctx.graph, ctx.thresholds)
+        log(f"wrote {save_map(ctx.graph, options.save_map)}")
     if options.foreign:
         _prepare_foreign(ctx, log)
     if any(METHOD_REGISTRY[m].map_frames for m in methods):
@@ -709,9 +782,10 @@ def _prepare_foreign(ctx: EvalContext, log: Callable[[str], None]) -> None:
 
 
 def foreign_verdicts(ctx: EvalContext, bundle: BundleConfig,
-                     project: Callable[[NDArray[np.float32]], NDArray[np.float32]]) -> dict[str, list[bool]]:
-    """The map's verdicts (`known`?) on the foreign queries, for `simple` and `bundle`."""
-    out: dict[str, list[bool]] = {}
+                     project: Callable[[NDArray[np.float32]], NDArray[np.float32]]) -> dict[str, list[str]]:
+    """The map's verdict states on the foreign queries, for `simple` and `bundle` (every query:
+    known, unknown or undetermined)."""
+    out: dict[str, list[str]] = {}
     if not ctx.foreign or ctx.thresholds is None:
         return out
     keys = sorted({k[1:] for k in ctx.cache.features if k[0] == "foreign"})
@@ -731,8 +805,7 @@ def foreign_verdicts(ctx: EvalContext, bundle: BundleConfig,
                                           bundle, middle=middle)
                 verdict = judge(ctx.thresholds, method, statistic_of(found.estimate),
                                 found.estimate.appearance)
-            if verdict.known is not None:
-                verdicts.append(verdict.known)
+            verdicts.append(verdict.state)
         out[method] = verdicts
     return out
 
@@ -767,16 +840,15 @@ def score(ctx: EvalContext, methods: tuple[str, ...] | None = None, bundle: Bund
             fine = correct_at_k(poses, truth[q], thr.fine_m, thr.angle_deg, KS)
             correct = {"coarse@1": coarse[1], "coarse@5": coarse[5], "fine@1": fine[1], "fine@5": fine[5]}
             err_m, err_deg = pose_errors(poses[0], truth[q]) if len(poses) else ([np.inf], [np.inf])
-            known = (judge(ctx.thresholds, name, conf, run.appearance.get(q)).known
+            state = (judge(ctx.thresholds, name, conf, run.appearance.get(q)).state
                      if ctx.thresholds is not None and name in METHOD_STATISTIC else None)
             mine.append(QueryRow(labels[q], name, list(poses[0][:3, 3]) if len(poses) else [np.nan] * 3,
-                                 float(err_m[0]), float(err_deg[0]), correct, conf, known))
+                                 float(err_m[0]), float(err_deg[0]), correct, conf, state))
         rows += mine
         per_query = run.seconds / max(len(queries), 1) + frames * cache.seconds_per_frame
         result_m = method_result(name, mine, run.descriptors, run.nbytes, per_query)
         if foreign.get(name):
-            result_m.foreign_queries = len(foreign[name])
-            result_m.foreign_unknown_rate, result_m.foreign_unknown_rate_ci = _rate(foreign[name], False)
+            result_m.foreign_verdicts = VerdictShares.of(foreign[name])
         results.append(result_m)
     truth_stack = np.stack([truth[q] for q in queries]) if queries else np.zeros((0, 4, 4))
     chance = [chance_recall(graph.poses, truth_stack, m, thr.angle_deg, k, options.chance_draws)

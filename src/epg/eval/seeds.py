@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import tempfile
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -20,13 +20,40 @@ import numpy as np
 from epg.errors import EpgError
 from epg.eval.protocol import Protocol
 from epg.eval.recall import wilson_interval
-from epg.eval.reloc import RECALLS, EvalOptions, EvalReport, evaluate
+from epg.eval.reloc import (
+    RECALLS,
+    EvalOptions,
+    EvalReport,
+    MethodResult,
+    VerdictShares,
+    evaluate,
+    verdict_table,
+)
+from epg.tasks.verdict import STATES
 
-FIGURES = (*RECALLS, "median_error_m", "median_error_deg", "known_rate", "foreign_unknown_rate")
+FIGURES = (*RECALLS, "median_error_m", "median_error_deg")
 """MethodResult fields summarised over the worlds."""
+VERDICT_FIGURES = {f"{where}{state}_rate": (f"{where}verdicts", state)
+                   for where in ("", "foreign_") for state in STATES}
+"""Verdict shares summarised over the worlds: figure -> (MethodResult field, state)."""
 
 
-def spread(values: list[float]) -> dict[str, float] | None:
+def verdict_rate(result: MethodResult, field_name: str, state: str) -> float | None:
+    shares: VerdictShares | None = getattr(result, field_name)
+    return None if shares is None else shares.share(state).rate
+
+
+def pooled_verdicts(results: list[MethodResult], field_name: str) -> VerdictShares | None:
+    """The verdict shares of every world's queries together."""
+    counts = dict.fromkeys(STATES, 0)
+    for shares in (getattr(r, field_name) for r in results):
+        if shares is not None:
+            for state in STATES:
+                counts[state] += shares.share(state).count
+    return VerdictShares.from_counts(counts)
+
+
+def spread(values: list[float | None]) -> dict[str, float] | None:
     """Mean, sample standard deviation, min and max (None when there is no value)."""
     v = np.array([x for x in values if x is not None], dtype=np.float64)
     if not v.size:
@@ -56,6 +83,10 @@ class SeedsReport:
                                    "queries_per_world": [m.queries for m in mine]}
             for fig in FIGURES:  # a world without queries has no figures, not zeros
                 row[fig] = spread([getattr(m, fig) for m in mine if m.queries])
+            for fig, (field_name, state) in VERDICT_FIGURES.items():
+                row[fig] = spread([verdict_rate(m, field_name, state) for m in mine if m.queries])
+            row["pooled_verdicts"] = pooled_verdicts(mine, "verdicts")
+            row["pooled_foreign_verdicts"] = pooled_verdicts(mine, "foreign_verdicts")
             for fig in RECALLS:
                 hits = sum(round(getattr(m, fig) * m.queries / 100) for m in mine)
                 row[f"pooled_{fig}"] = 100.0 * hits / n if n else 0.0
@@ -64,8 +95,10 @@ class SeedsReport:
         return out
 
     def to_json(self) -> dict[str, Any]:
+        methods = [{k: asdict(v) if isinstance(v, VerdictShares) else v for k, v in row.items()}
+                   for row in self.summary()]
         return {"protocol": self.protocol.name, "seeds": self.seeds, "generate": self.protocol.generate,
-                "methods": self.summary(), "per_world": [r.to_json() for r in self.reports]}
+                "methods": methods, "per_world": [r.to_json() for r in self.reports]}
 
     def markdown(self) -> str:
         queries = [r.queries for r in self.reports]
@@ -76,11 +109,12 @@ class SeedsReport:
                  "| method | n | coarse R@1 | coarse R@5 | fine R@1 | fine R@5 | pooled coarse R@1 | "
                  "pooled fine R@1 | median error | known | unknown (foreign) |",
                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        summary = self.summary()
 
         def ms(fig: dict[str, float] | None, digits: int = 1) -> str:
             return "-" if fig is None else f"{fig['mean']:.{digits}f} ± {fig['std']:.{digits}f}"
 
-        for row in self.summary():
+        for row in summary:
             pooled = [f"{row[f'pooled_{k}']:.1f} [{row[f'pooled_{k}_ci'][0]:.1f}, "
                       f"{row[f'pooled_{k}_ci'][1]:.1f}]" for k in ("coarse_r1", "fine_r1")]
             error = ("-" if row["median_error_m"] is None else
@@ -89,6 +123,11 @@ class SeedsReport:
                          + " | ".join(ms(row[k]) for k in RECALLS)
                          + f" | {pooled[0]} | {pooled[1]} | {error} | {ms(row['known_rate'])} | "
                          f"{ms(row['foreign_unknown_rate'])} |")
+        table = verdict_table([(r["method"], r["pooled_verdicts"], r["pooled_foreign_verdicts"])
+                               for r in summary])
+        if table:
+            lines += ["", "Pooled over the worlds' queries (known / unknown columns above: each world's "
+                      "share of all its queries, mean ± sd)."] + table
         return "\n".join(lines)
 
 
