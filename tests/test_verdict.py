@@ -216,6 +216,9 @@ class TestKnownRule:
         assert rule_numbers(query["known_rule"]) == pytest.approx({"threshold": stored.simple}, abs=5e-5)
         assert query["verdict"] == state_by_rule(rule_numbers(query["known_rule"]),
                                                  query["known_statistic"], None)
+        assert main(["info", str(world_map), "--json"]) == 0  # epg info shows the appearance one too
+        info = json.loads(capsys.readouterr().out)
+        assert info["verdict"]["appearance"] == pytest.approx(stored.appearance)
 
 
 class TestEvalVerdictsAreLocateVerdicts:

@@ -61,6 +61,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         shown = ", ".join(f"{k} {'undetermined' if verdict[k] is None else format(verdict[k], '.3f')}"
                           for k in ("simple", "bundle"))
+        if verdict.get("appearance") is not None:
+            shown += f", bundle appearance {verdict['appearance']:.3f}"
         samples = ", ".join(f"{v} {k}" for k, v in verdict["samples"].items())
         when = verdict["calibrated"] or "undated"
         print(f"  verdict          {shown} (from {verdict['source']}: {samples}; {when})")

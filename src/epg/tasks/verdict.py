@@ -175,8 +175,10 @@ class Thresholds:
         return lines
 
     def summary(self) -> dict[str, Any]:
-        """What `epg info` shows of the verdict: thresholds, source, samples, date, gaps."""
-        return {"simple": self.simple, "bundle": self.bundle, "source": self.source,
+        """What `epg info` shows of the verdict: thresholds (`appearance`: what a bundle's
+        frames' median top cosine must reach; None: the simple one), source, samples, date, gaps."""
+        return {"simple": self.simple, "bundle": self.bundle, "appearance": self.appearance,
+                "source": self.source,
                 "samples": self.samples, "calibrated": self.calibrated, "undetermined": self.undetermined}
 
 
