@@ -77,6 +77,20 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="4x4 world transforms by scene name or sequence (e.g. KITTI \"07\" from GPS) "
                         "for cross-sequence pairs")
     add_device(r)
+    add_reloc_outputs(r)
+    add_quiet(r)
+    r.set_defaults(_eval=run_reloc)
+
+    d = inner.add_parser("redundancy", help="size and redundancy sweep (Table I)",
+                         description="N_p, size, R_50 and R_25 for a sweep of grid sizes.")
+    add_redundancy_arguments(d)
+    d.set_defaults(_eval=run_redundancy)
+    return p
+
+
+def add_reloc_outputs(r: argparse.ArgumentParser) -> None:
+    """What `epg eval reloc` writes besides its table: JSON, per-query CSV, plots, the report,
+    the map it built, and the generated-world seeds."""
     add_json(r, "the report (figures with their intervals)")
     r.add_argument("--csv", type=output_path, metavar="PATH", help="per-query results")
     r.add_argument("--pr-curve", type=output_path, metavar="PNG",
@@ -91,14 +105,6 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                         "report mean and spread of every figure")
     r.add_argument("--worlds", type=Path, default=None, metavar="DIR",
                    help="with --seeds: keep the generated worlds in DIR/seed-K (reused when present)")
-    add_quiet(r)
-    r.set_defaults(_eval=run_reloc)
-
-    d = inner.add_parser("redundancy", help="size and redundancy sweep (Table I)",
-                         description="N_p, size, R_50 and R_25 for a sweep of grid sizes.")
-    add_redundancy_arguments(d)
-    d.set_defaults(_eval=run_redundancy)
-    return p
 
 
 def run(args: argparse.Namespace) -> int:
