@@ -88,6 +88,24 @@ def test_pca_whitened_rank_and_projection() -> None:
         fit_pca(x[:1], 8)
 
 
+@pytest.mark.parametrize(("features", "dim"), [(8192, 39), (2048, 128), (300, 7)])
+def test_a_rows_projection_does_not_depend_on_its_batch(features: int, dim: int) -> None:
+    """A live map encodes its nodes in other batches than `epg build`; the same row must give
+    the same float32 (hence fp16) projection alone, in any batch and at any place in it."""
+    rng = np.random.default_rng(features)
+    p = fit_pca(rng.normal(size=(dim + 20, features)).astype(np.float32), dim)
+    x = rng.normal(size=(300, features)).astype(np.float32)
+    whole = p(x)
+    assert whole.dtype == np.float32 and whole.shape == (300, p.dim)
+    for k in range(0, 300, 13):
+        np.testing.assert_array_equal(p(x[k:k + 1])[0], whole[k])
+        np.testing.assert_array_equal(p(x[k])[None][0], whole[k])
+    for a, m in [(3, 5), (17, 100), (250, 50), (1, 299)]:
+        np.testing.assert_array_equal(p(x[a:a + m]), whole[a:a + m])
+    expected = ((x.astype(np.float64) - p.mean) @ p.components.T.astype(np.float64)) * p.scales
+    np.testing.assert_allclose(whole, expected, rtol=1e-5, atol=1e-5)
+
+
 def test_rootsift_rows_unit_norm() -> None:
     d = rootsift(np.abs(np.random.default_rng(0).normal(size=(5, 128))))
     assert np.allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-5)

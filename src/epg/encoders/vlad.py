@@ -27,6 +27,7 @@ import json
 from abc import abstractmethod
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -123,8 +124,25 @@ class PcaProjection:
         return int(self.components.shape[0])
 
     def __call__(self, x: NDArray[Any]) -> NDArray[np.float32]:
+        """The projection of each row, in float64 before it is rounded to float32: a float32
+        product rounds a row by the batch it comes in (its place in BLAS's blocks), and a
+        live map encodes its nodes in other batches than `epg build` (docs/design.md
+        section 25); float64's differences are far below float32's step."""
         x = np.asarray(x, dtype=np.float32)
-        return ((x - self.mean) @ self.components.T) * self.scales
+        rows = x.reshape(-1, x.shape[-1])
+        out = np.empty((len(rows), self.dim), np.float32)
+        for a in range(0, len(rows), PROJECTION_ROWS):
+            part = rows[a:a + PROJECTION_ROWS].astype(np.float64) - self.mean
+            out[a:a + len(part)] = (part @ self._components_t64) * self.scales
+        return out.reshape(*x.shape[:-1], self.dim)
+
+    @cached_property
+    def _components_t64(self) -> NDArray[np.float64]:
+        return self.components.T.astype(np.float64)
+
+
+PROJECTION_ROWS = 4096
+"""Rows `PcaProjection` converts to float64 at a time (bounds its memory)."""
 
 
 WHITEN_EPS = 0.1

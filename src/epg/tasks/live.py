@@ -497,7 +497,7 @@ class LiveMap:
         self._held_out_picker.seen(frame.index, (colour, meta), size)
         for write in writes:
             self._ended_at[write.frame] = now
-            self._journal_held_out(write.frame, intrinsics)
+            self._journal_held_out(write.frame)
         held = self._held
         if held is not None and any(w.frame == held.seq for w in writes):
             self._save_held()
@@ -515,14 +515,15 @@ class LiveMap:
         self.seq += 1
         return FrameAck(frame.index, action, bool(writes), kept)
 
-    def _journal_held_out(self, node_frame: int, intrinsics: Intrinsics) -> None:
+    def _journal_held_out(self, node_frame: int) -> None:
         """Journal the frame halfway between the previous node write and this one (the
-        offline build's held-out rule, `OnlineHeldOut`), pixels and pose, for calibration."""
+        offline build's held-out rule, `OnlineHeldOut`), pixels and pose, for calibration;
+        the last visit's write, flushed when the session drains, picks one too."""
         picked = self._held_out_picker.written(node_frame)
-        if picked is None:
+        if picked is None or self.intrinsics is None:
             return
         seq, (colour, frame_meta) = picked
-        image, ext = _colour_bytes(colour, intrinsics, seq)
+        image, ext = _colour_bytes(colour, self.intrinsics, seq)
         meta = {"seq": seq, "stamp": frame_meta["stamp"], "pose": frame_meta["pose"],
                 "image": {"format": ext, "length": len(image)}}
         offset = self.journal.append(HELD_OUT, meta, image)
@@ -645,8 +646,9 @@ class LiveMap:
         """Stop the worker after it encoded every queued node (the open visit closed first)."""
         with self._cond:
             self._save_held()
+            for write in self.builder.close_visit():
+                self._journal_held_out(write.frame)
             self.journal.sync(force=True)
-            self.builder.close_visit()
             self._stop = True
             self._cond.notify_all()
         self._worker.join()
