@@ -84,12 +84,19 @@ class TestBuildAndInfo:
         assert "nodes" in text.stdout and "node table" in text.stdout
 
     def test_says_which_format_and_encoders_it_uses(self, folder: Path, tmp_path: Path) -> None:
-        result = run_cli("build", str(folder), "-o", str(tmp_path / "m.epg"), "--quiet", *TOY)
+        result = run_cli("build", str(folder), "-o", str(tmp_path / "m.epg"), *TOY)
         assert result.returncode == 0, result.stderr
         assert "format folder (detected)" in result.stderr
         assert "localization encoder: color-histogram (named" in result.stderr
         assert "semantic encoder: none" in result.stderr
         assert "environment: indoor (dataset): dl 0.4 m, bundle vote sigma 0.45 m" in result.stderr
+
+    def test_quiet_prints_its_result_and_warnings_only(self, folder: Path, tmp_path: Path) -> None:
+        result = run_cli("build", str(folder), "-o", str(tmp_path / "m.epg"), "-q", *TOY)
+        assert result.returncode == 0 and result.stdout == ""
+        lines = result.stderr.splitlines()
+        assert lines[-1].startswith(f"wrote {tmp_path / 'm.epg'}: ")
+        assert all(line.startswith("warning: ") for line in lines[:-1]), lines
 
     def test_frames_and_policy_options(self, folder: Path, tmp_path: Path) -> None:
         out = tmp_path / "m.epg"

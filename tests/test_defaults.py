@@ -126,7 +126,7 @@ class TestEnvironments:
         camera = json.loads((data / "camera.json").read_text())
         (data / "camera.json").write_text(json.dumps(camera | {"environment": "outdoor"}))
         out = tmp_path / "m.epg"
-        assert main(["build", str(data), "-o", str(out), "-q", *TOY]) == 0
+        assert main(["build", str(data), "-o", str(out), *TOY]) == 0
         assert f"environment: outdoor (dataset): dl {OUTDOOR.dl} m" in capsys.readouterr().err
         info = json.loads(run_cli("info", str(out), "--json").stdout)
         assert info["grid"]["dl"] == OUTDOOR.dl and info["build"]["config"]["environment"] == "outdoor"
@@ -144,7 +144,7 @@ class TestEnvironments:
 
         write_kitti_sequence([small_world / "walk1"], tmp_path / "kitti", "00")
         out = tmp_path / "k.epg"
-        assert main(["build", str(tmp_path / "kitti" / "sequences" / "00"), "-o", str(out), "-q", *TOY]) == 0
+        assert main(["build", str(tmp_path / "kitti" / "sequences" / "00"), "-o", str(out), *TOY]) == 0
         err = capsys.readouterr().err
         assert "format kitti (detected)" in err and "environment: outdoor (dataset): dl 2.0 m" in err
         assert json.loads(run_cli("info", str(out), "--json").stdout)["grid"]["dl"] == 2.0

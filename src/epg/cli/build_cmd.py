@@ -116,7 +116,7 @@ def held_out_note(frames: int) -> str:
 
 def run(args: argparse.Namespace) -> int:
     def log(message: str) -> None:
-        if not args.quiet:
+        if not args.quiet or message.startswith("warning:"):
             print(message, file=sys.stderr)
 
     thresholds: list[Thresholds] = []
@@ -126,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
 
     settings = settings_from_args(BuildSettings, args, reader_options=reader_options(args))
     result = build.main(args.datasets, args.output, settings, progress=not args.quiet, log=log,
-                        info=lambda m: print(m, file=sys.stderr), before_save=store_verdict)
+                        info=log, before_save=store_verdict)
     graph, report = result.graph, result.report
     if thresholds:
         for line in thresholds[0].report():
