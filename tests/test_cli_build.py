@@ -191,6 +191,46 @@ class TestInterrupt:
         assert list(tmp_path.iterdir()) == []
 
 
+SLOW_TEARDOWN_BUILD = """
+import atexit
+import os
+import signal
+import sys
+import time
+
+import epg.encoders.choice as choice
+from epg.encoders.histogram import ColorHistogramEncoder
+
+
+class Interrupting(ColorHistogramEncoder):
+    def encode(self, images):
+        out = super().encode(images)
+        os.kill(os.getpid(), signal.SIGTERM)
+        return out
+
+
+choice.create_encoder = lambda name, **kw: Interrupting()
+atexit.register(time.sleep, 60)  # a teardown as slow as torch's last garbage collection under load
+from epg.cli.main import main
+
+sys.argv = ["epg", *sys.argv[1:]]
+sys.exit(main())
+"""
+
+
+def test_sigterm_ends_the_epg_process_without_its_teardown(folder: Path, tmp_path: Path) -> None:
+    """As the `epg` program, a build that SIGTERM interrupted ends once it unwound: the
+    interpreter's teardown (atexit, the last garbage collection) is not waited for."""
+    script = tmp_path / "slow_teardown.py"
+    script.write_text(SLOW_TEARDOWN_BUILD)
+    out = tmp_path / "m.epg"
+    result = subprocess.run([sys.executable, str(script), "build", str(folder), "-o", str(out), "-q", *TOY],
+                            capture_output=True, text=True, timeout=45)  # old code: sleeps 60 s at exit
+    assert result.returncode == 130, result.stderr
+    assert "epg build: interrupted" in result.stderr or "epg build: terminated" in result.stderr
+    assert "Traceback" not in result.stderr and not out.exists()
+
+
 BLOCKED_BUILD = """
 import sys
 from pathlib import Path

@@ -68,9 +68,12 @@ interpreter would wait for at exit, or a long C call in the main thread) does no
 ends then."""
 _running: list[str] = []
 _watcher: list[threading.Thread] = []
+_terminated = threading.Event()
+"""Set by SIGTERM: the `epg` process then ends as soon as its command has unwound (`main`)."""
 
 
 def _raise_interrupt(signum: int, frame: FrameType | None) -> None:
+    _terminated.set()
     raise KeyboardInterrupt
 
 
@@ -231,9 +234,17 @@ def run_command(name: str, run: Callable[[], int | None]) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the CLI; returns the exit status (0 ok, 1 internal error, 2 user error, 130 interrupted)."""
+    """Run the CLI; returns the exit status (0 ok, 1 internal error, 2 user error, 130 interrupted).
+    As the `epg` program (no `argv`), a command that SIGTERM interrupted ends the process once it
+    has unwound, without the interpreter's teardown: its last garbage collection (torch's objects,
+    once a build imported it) took 1-8 s on a loaded machine, past section 22's second."""
     args = parse_command_line(argv)
-    return run_command(f"epg {args.command}", lambda: args._run(args))
+    status = run_command(f"epg {args.command}", lambda: args._run(args))
+    if argv is None and _terminated.is_set():
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+    return status
 
 
 if __name__ == "__main__":
