@@ -5,7 +5,6 @@ held-out frames and thresholds as `epg build` (docs/design.md section 25)."""
 
 from __future__ import annotations
 
-import os
 import time
 import types
 from collections.abc import Iterator
@@ -14,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import dataset_path
 from test_builder import INTRINSICS, walk_sequence
 
 import epg.tasks.live as live_module
@@ -124,9 +124,7 @@ class TestHeldOutAtTwoRates:
                                                      monkeypatch: pytest.MonkeyPatch) -> None:
         """RedKitchen 0:300: 12 nodes, 10 held-out frames offline; a live map lost the gap
         before its last node (flushed when the session drains) and kept 5."""
-        data = Path(os.environ.get("EPG_DATA", "")) / "7scenes-redkitchen"
-        if not os.environ.get("EPG_DATA") or not data.is_dir():
-            pytest.skip("needs EPG_DATA with 7scenes-redkitchen")
+        data = dataset_path("7scenes-redkitchen")
         sequence = open_sequence(data, detect_format(data))
         built = assert_two_rates_match_the_build(tmp_path, sequence, slice(0, 300), monkeypatch)
         assert len(built) == 12 and len(built.extras[HELD_OUT_BUNDLE]) == 10
