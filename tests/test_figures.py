@@ -90,6 +90,8 @@ FIGURES = [
     Figure("docs/design.md", "frames 0:250: 12 nodes, 10", 10, lambda: redkitchen_held_out(0, 250)),
     Figure("docs/design.md", "RedKitchen 0:300 (12 nodes) keeps 10 held-out frames", 10,
            lambda: redkitchen_held_out(0, 300)),
+    Figure("docs/design.md", "RedKitchen 0:300 (12 nodes)", 12, lambda: redkitchen_nodes(0, 300)),
+    Figure("README.md", "35 held-out frames live, 30 built", 30, lambda: redkitchen_held_out(0, 1000)),
     Figure("docs/design.md", "(0.4 m, 30 deg, 30 deg) gives 36 nodes", 36, lambda: redkitchen_nodes(0, 1000)),
     Figure("docs/design.md", "`constraints.txt` (150 packages on", 150, constraints_pins),
 ]
