@@ -23,7 +23,7 @@ import pytest
 from conftest import REPO_ROOT, dataset_path
 
 from epg.data.detect import detect_format, open_sequence
-from epg.mapping.builder import NodePlan, SequenceInput, default_build_config, plan_nodes
+from epg.mapping.builder import NodePlan, SequenceInput, default_build_config, inputs_scene_cloud, plan_nodes
 from epg.mapping.heldout import pick_held_out
 
 PAGES = ("README.md", "docs/design.md")
@@ -74,6 +74,13 @@ def redkitchen_held_out(start: int, stop: int) -> int:
     return sum(len(run.frame_index) for run in runs)
 
 
+def redkitchen_cloud_kpoints() -> float:
+    """Thousands of points of `epg build ../shared/data/7scenes-redkitchen --scene-cloud` (0.05 m)."""
+    root = dataset_path("7scenes-redkitchen")
+    cloud = inputs_scene_cloud([SequenceInput(open_sequence(root, detect_format(root)))])
+    return len(cloud.points) / 1000
+
+
 def constraints_pins() -> int:
     """`grep -vc '^#' constraints.txt`."""
     lines = (REPO_ROOT / "constraints.txt").read_text(encoding="utf-8").splitlines()
@@ -81,6 +88,10 @@ def constraints_pins() -> int:
 
 
 FIGURES = [
+    Figure("README.md", "RedKitchen 1000 frames give 36 nodes (3.6 % encoded)", 36,
+           lambda: redkitchen_nodes(0, 1000)),
+    Figure("README.md", "1000 frames give 36 nodes (3.6 % encoded)", 3.6,
+           lambda: round(100 * redkitchen_nodes(0, 1000) / 1000, 1)),
     Figure("README.md", "RedKitchen's 1000 frames give 36 nodes", 36, lambda: redkitchen_nodes(0, 1000)),
     Figure("README.md", "36 nodes and 30 held-out frames (6 runs)", 30, lambda: redkitchen_held_out(0, 1000)),
     Figure("docs/design.md", "RedKitchen's 1000 frames: 36 nodes, 30 held-out frames", 30,
@@ -93,6 +104,7 @@ FIGURES = [
     Figure("docs/design.md", "RedKitchen 0:300 (12 nodes)", 12, lambda: redkitchen_nodes(0, 300)),
     Figure("README.md", "35 held-out frames live, 30 built", 30, lambda: redkitchen_held_out(0, 1000)),
     Figure("docs/design.md", "(0.4 m, 30 deg, 30 deg) gives 36 nodes", 36, lambda: redkitchen_nodes(0, 1000)),
+    Figure("docs/design.md", "on RedKitchen 18.8 k points", 18.8, redkitchen_cloud_kpoints, tolerance=0.05),
     Figure("docs/design.md", "`constraints.txt` (150 packages on", 150, constraints_pins),
 ]
 
