@@ -53,15 +53,16 @@ def live_frames(sequence: PosedSequence, frames: slice | None) -> Iterator[LiveF
 
 
 def stream(folder: Path, sequence: PosedSequence, frames: slice | None, recorded_rate: bool,
-           monkeypatch: pytest.MonkeyPatch) -> EmbeddingPoseGraph:
+           monkeypatch: pytest.MonkeyPatch, localization: str = "color-histogram",
+           vocab: Path | None = None) -> EmbeddingPoseGraph:
     """The compacted live map of `frames`, streamed at the recorded rate or as fast as accepted."""
     clock = RecordedClock()
     if recorded_rate:
         monkeypatch.setattr(live_module, "time", types.SimpleNamespace(
             monotonic=clock.monotonic, perf_counter=clock.perf_counter, sleep=clock.sleep))
     up = None if sequence.up is None else sequence.up.tolist()
-    live = create_live_map(folder, "map", semantic="none", localization="color-histogram", up=up,
-                           fsync="none")
+    live = create_live_map(folder, "map", semantic="none", localization=localization, up=up,
+                           fsync="none", vocab=vocab)
     items = list(live_frames(sequence, frames))
     if recorded_rate:
         for item in items:
@@ -128,3 +129,28 @@ class TestHeldOutAtTwoRates:
         sequence = open_sequence(data, detect_format(data))
         built = assert_two_rates_match_the_build(tmp_path, sequence, slice(0, 300), monkeypatch)
         assert len(built) == 12 and len(built.extras[HELD_OUT_BUNDLE]) == 10
+
+
+@pytest.mark.realdata
+def test_a_vlad_live_map_has_the_builds_bits(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """effnet-vlad (its PCA from the vocabulary file), RedKitchen 0:600 at the recorded rate
+    (the worker encodes one node at a time, the build 16): node and held-out embeddings are
+    bit-identical to the build's. Before the PCA projection went float64, 1 of the 780 node
+    elements was one fp16 step off (issue 37)."""
+    from epg.encoders.base import create_encoder
+    from epg.encoders.vlad import VladPcaEncoder
+    from epg.mapping import vocab
+
+    data = dataset_path("7scenes-redkitchen")
+    sequence = open_sequence(data, detect_format(data))
+    path = tmp_path / "vocab.safetensors"
+    vocab.main([data], path, images=40)  # as `epg fit-vocab ../shared/data/7scenes-redkitchen --images 40`
+    live = stream(tmp_path, sequence, slice(0, 600), True, monkeypatch, "effnet-vlad", path)  # batches of 1
+    encoder = create_encoder("effnet-vlad")
+    assert isinstance(encoder, VladPcaEncoder)
+    encoder.load_vocabulary(path)
+    built, _ = build_map([SequenceInput(sequence, frames=slice(0, 600))], {"localization": encoder},
+                         progress=False)
+    np.testing.assert_array_equal(live.keys, built.keys)
+    np.testing.assert_array_equal(live.embeddings["localization"], built.embeddings["localization"])
+    np.testing.assert_array_equal(held_out(live)[HELD_OUT_EMBEDDING], held_out(built)[HELD_OUT_EMBEDDING])
