@@ -114,3 +114,50 @@ class TestChanges:
             answer = client.get("/api/maps/u/changes", params={"since": 50}).json()
             assert answer["count"] > 0 and answer["changes"][0]["stamp"] == 100
             assert client.get("/api/maps/u/changes", params={"since": "soon"}).status_code == 422
+
+
+class TestUpdateAgain:
+    """A map that was updated (its life records are read-only views of its file) updates again,
+    the command never writes over its inputs, and its counts are what happened to the map."""
+
+    def test_a_map_updated_twice_from_files(self, sessions: dict[str, Path], tmp_path: Path) -> None:
+        once, twice = tmp_path / "once.epg", tmp_path / "twice.epg"
+        assert main(["update", str(sessions["map"]), str(sessions["map"]), "-o", str(once),
+                     "--stamp", "100"]) == 0
+        assert main(["update", str(once), str(sessions["same"]), "-o", str(twice), "--stamp", "200"]) == 0
+        assert load_map(twice).extras[CONFIRMATIONS].max() == 2
+
+    @pytest.mark.parametrize("which", ["map", "session"])
+    def test_an_input_is_never_the_output(self, sessions: dict[str, Path], tmp_path: Path, which: str,
+                                          capsys: pytest.CaptureFixture) -> None:
+        paths = {"map": tmp_path / "m.epg", "session": tmp_path / "s.epg"}
+        paths["map"].write_bytes(sessions["map"].read_bytes())
+        paths["session"].write_bytes(sessions["same"].read_bytes())
+        before = paths[which].read_bytes()
+        assert main(["update", str(paths["map"]), str(paths["session"]), "-o", str(paths[which])]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "input of this command" in err and len(err.splitlines()) == 1
+        assert paths[which].read_bytes() == before
+
+    def test_counts_match_the_map_and_changes(self, sessions: dict[str, Path]) -> None:
+        """A session moved into the map's frame (turned 7 deg, shifted 5 cm) puts several nodes
+        in one cell: what is reported added and changed is what the map gained and what `epg
+        changes` lists."""
+        from scipy.spatial.transform import Rotation
+
+        from epg.mapping.merge import move_map
+        from epg.mapping.revisit import changes_since
+
+        graph = load_map(sessions["map"])
+        turn = np.eye(4)
+        turn[:3, :3] = Rotation.from_euler("z", 7, degrees=True).as_matrix()
+        turn[:3, 3] = (0.05, 0.03, 0.0)
+        session = move_map(load_map(sessions["moved"]), turn)
+        assert len({tuple(k) for k in session.keys.tolist()}) < len(session)
+        updated, report = update_map(graph, session, 100.0)
+        assert report.shared_cells > 0 and report.session_nodes == len(session)
+        assert len(updated) == len(graph) + report.added
+        assert report.revisited == len(report.changed) + report.confirmed
+        listed = changes_since(updated, 100.0)
+        assert sum(c["change"] == "new" for c in listed) == report.added
+        assert sorted(c["node"] for c in listed if c["change"] == "changed") == sorted(report.changed)

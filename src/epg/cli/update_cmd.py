@@ -40,7 +40,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    check_output(args.output, [args.session], what="map")
+    check_output(args.output, [args.map, args.session], what="map")
     graph, session = load_map(Path(args.map), verify=True), load_map(Path(args.session), verify=True)
     if args.align:
         alignment = align_sessions(session, graph, progress=sys.stderr.isatty()
@@ -54,8 +54,10 @@ def run(args: argparse.Namespace) -> int:
                                  args.threshold)
     calibrate_and_store(updated)
     save_map(updated, args.output)
-    print(f"wrote {args.output}: {report.revisited} cells revisited, {len(report.changed)} changed "
-          f"(cosine below {report.threshold:.3f} at the node's pose, {report.threshold_per_cell:.3f} lower "
-          f"per cell of pose offset; {report.threshold_source}), {report.confirmed} "
-          f"confirmed, {report.added} added", file=sys.stderr)
+    shared = (f"; {report.shared_cells} of its {report.session_nodes} nodes shared a cell with a later "
+              "one (the latest applied)" if report.shared_cells else "")
+    print(f"wrote {args.output}: {len(updated)} nodes (was {len(graph)}): {report.added} added, "
+          f"{report.revisited} cells revisited: {len(report.changed)} changed (cosine below "
+          f"{report.threshold:.3f} at the node's pose, {report.threshold_per_cell:.3f} lower per cell of "
+          f"pose offset; {report.threshold_source}), {report.confirmed} confirmed{shared}", file=sys.stderr)
     return 0

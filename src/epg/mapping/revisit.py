@@ -25,6 +25,7 @@ from epg.geometry.grid import Grid, GridConfig
 from epg.geometry.poses import pose_errors
 from epg.graph.epg import HELD_OUT_EMBEDDING, HELD_OUT_POSE, EmbeddingPoseGraph
 from epg.mapping.merge import check_compatible, merge_maps
+from epg.mapping.sampler import one_per_cell
 
 LIFE_PREFIX = "life/"
 FIRST_SEEN = LIFE_PREFIX + "first_seen"
@@ -74,7 +75,9 @@ def pose_offsets(grid: GridConfig, a: NDArray[np.float64], b: NDArray[np.float64
 
 @dataclass
 class RevisitReport:
-    """What a session did to the map."""
+    """What a session did to the map. Counted on the result: `revisited` = `len(changed)` +
+    `confirmed` distinct map cells, and the updated map has `added` more nodes than the map
+    (`epg changes --since STAMP` lists the changed and the added ones)."""
 
     stamp: float
     threshold: float
@@ -87,21 +90,27 @@ class RevisitReport:
     """Node ids (in the updated map) whose view was replaced."""
     confirmed: int
     added: int
+    session_nodes: int = 0
+    """Nodes the session brought."""
+    shared_cells: int = 0
+    """Session nodes that fell in a cell with a later session node (a session moved into the
+    map's frame can put two in one cell): only the latest of a cell is applied."""
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
 
 def node_life(graph: EmbeddingPoseGraph) -> dict[str, NDArray[Any]]:
-    """The map's node records (first_seen, last_seen, confirmations, changed); a map without
-    them was seen once, at 0 (its build)."""
+    """The map's node records (first_seen, last_seen, confirmations, changed), as arrays of the
+    caller's own (a loaded map's extras are read-only views of its file); a map without them
+    was seen once, at 0 (its build)."""
     n = len(graph)
     life: dict[str, NDArray[Any]] = {FIRST_SEEN: np.zeros(n), LAST_SEEN: np.zeros(n),
                                      CONFIRMATIONS: np.zeros(n, np.int32), CHANGED: np.full(n, CHANGED_NEVER)}
     for name in life:
         stored = graph.extras.get(name)
         if stored is not None and len(stored) == n:
-            life[name] = np.asarray(stored, dtype=life[name].dtype)
+            life[name] = np.array(stored, dtype=life[name].dtype)
     return life
 
 
@@ -133,7 +142,8 @@ def change_rule(graph: EmbeddingPoseGraph) -> ChangeRule:
 def update_map(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, stamp: float,
                threshold: float | None = None) -> tuple[EmbeddingPoseGraph, RevisitReport]:
     """The map after a later `session` (same grid and encoders, in the map's frame) at `stamp`:
-    changed places take the session's view, unchanged ones are confirmed, new cells are added."""
+    changed places take the session's view, unchanged ones are confirmed, new cells are added.
+    Of session nodes that share a cell of the map's grid, the latest is applied."""
     check_compatible(graph, session)
     if "localization" not in graph.encoders:
         raise EpgError("tracking changes needs localization embeddings")
@@ -141,20 +151,39 @@ def update_map(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, stamp: fl
     if len(graph) and stamp < float(life[LAST_SEEN].max()):
         raise EpgError(f"stamp {stamp} is before the map's last update ({life[LAST_SEEN].max()})")
     rule = ChangeRule(threshold, 0.0, "given") if threshold is not None else change_rule(graph)
+    session_keys = Grid(graph.grid).pose_keys(session.poses)
+    latest = one_per_cell(session_keys, session.timestamps) if len(session) else np.zeros(0, np.int64)
+    applied = session.subset(latest)
     node_of = {tuple(k): i for i, k in enumerate(graph.keys.tolist())}
-    session_keys = Grid(graph.grid).pose_keys(session.poses).tolist()
-    revisits = [(j, node_of[tuple(k)]) for j, k in enumerate(session_keys) if tuple(k) in node_of]
-    is_changed = _changed(graph, session, revisits, rule)
-    changed_pairs = [pair for pair, c in zip(revisits, is_changed) if c]
+    revisits = [(j, node_of[tuple(k)]) for j, k in enumerate(session_keys[latest].tolist())
+                if tuple(k) in node_of]
+    is_changed = _changed(graph, applied, revisits, rule)
+    replaced = {i for (_, i), c in zip(revisits, is_changed) if c}
     confirmed = [i for (_, i), c in zip(revisits, is_changed) if not c]
     revisited_rows = {j for j, _ in revisits}
-    take = sorted({j for j, _ in changed_pairs} | (set(range(len(session))) - revisited_rows))
-    updated = merge_maps(graph, session.subset(np.asarray(take, np.int64)), policy="latest")
+    take = sorted({j for (j, _), c in zip(revisits, is_changed) if c}
+                  | (set(range(len(applied))) - revisited_rows))
+    updated = merge_maps(graph, applied.subset(np.asarray(take, np.int64)), policy="latest")
     life[CONFIRMATIONS][confirmed] += 1
     life[LAST_SEEN][[i for _, i in revisits]] = stamp
+    records, changed_ids = _life_after(graph, updated, life, replaced, stamp)
+    updated.extras.update(records)
+    report = RevisitReport(float(stamp), float(rule.same_pose), rule.per_cell, rule.source, len(revisits),
+                           changed_ids, len(confirmed), len(updated) - len(graph), len(session),
+                           len(session) - len(applied))
+    record = report.to_dict() | {"changed": len(changed_ids)}
+    updated.build[REVISITS_KEY] = [*graph.build.get(REVISITS_KEY, []), record]
+    return updated, report
+
+
+def _life_after(graph: EmbeddingPoseGraph, updated: EmbeddingPoseGraph, life: dict[str, NDArray[Any]],
+                replaced: set[int], stamp: float) -> tuple[dict[str, NDArray[Any]], list[int]]:
+    """The updated map's node records (the map's nodes keep theirs in `life`; a session node
+    that replaced map node `i in replaced` keeps its first sighting and confirmations and is
+    changed at `stamp`; any other session node is new at `stamp`) and the changed node ids."""
     from_session = np.asarray(updated.sequence) >= len(graph.sequences)
     old_of = {(int(s), int(f)): i for i, (s, f) in enumerate(zip(graph.sequence, graph.frame_index))}
-    replaced = {i for _, i in changed_pairs}
+    node_of = {tuple(k): i for i, k in enumerate(graph.keys.tolist())}
     records = {name: np.empty(len(updated), values.dtype) for name, values in life.items()}
     changed_ids = []
     for node in range(len(updated)):
@@ -163,8 +192,7 @@ def update_map(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, stamp: fl
             for name in records:
                 records[name][node] = life[name][old]
             continue
-        key = tuple(updated.keys[node].tolist())
-        old = node_of.get(key, -1)
+        old = node_of.get(tuple(updated.keys[node].tolist()), -1)
         was_there = old >= 0 and old in replaced
         records[FIRST_SEEN][node] = life[FIRST_SEEN][old] if was_there else stamp
         records[LAST_SEEN][node] = stamp
@@ -172,12 +200,7 @@ def update_map(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, stamp: fl
         records[CHANGED][node] = stamp if was_there else CHANGED_NEVER
         if was_there:
             changed_ids.append(node)
-    updated.extras.update(records)
-    report = RevisitReport(float(stamp), float(rule.same_pose), rule.per_cell, rule.source, len(revisits),
-                           changed_ids, len(confirmed), len(take) - len(changed_pairs))
-    record = report.to_dict() | {"changed": len(changed_ids)}
-    updated.build[REVISITS_KEY] = [*graph.build.get(REVISITS_KEY, []), record]
-    return updated, report
+    return records, changed_ids
 
 
 def _changed(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, revisits: list[tuple[int, int]],
