@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from epg.cli.main import main
 from epg.data.trajectory import Trajectory, read_trajectory
-from epg.errors import DatasetError
+from epg.errors import DatasetError, EpgError
 from epg.geometry.poses import pose_errors
 from epg.geometry.trajectory import drifted, random_walk
 from epg.graph.epg import EmbeddingPoseGraph
@@ -115,3 +115,21 @@ class TestCorrect:
         (tmp_path / "bad.tum").write_text(text)
         with pytest.raises(DatasetError, match=problem):
             read_trajectory(tmp_path / "bad.tum")
+
+    @pytest.mark.parametrize("rows, problem", [(slice(0, 1), "one pose"), (slice(0, FRAMES // 2), "covers")])
+    def test_a_trajectory_that_cannot_cover_the_map_is_refused(self, walks: dict, tmp_path: Path,
+                                                              rows: slice, problem: str,
+                                                              capsys: pytest.CaptureFixture) -> None:
+        """One pose, or the first half of the walk: exit 2 with one line, nothing written (the
+        map shrank from its nodes to the ones the trajectory covered before)."""
+        save_map(walks["drift_map"], tmp_path / "drift.epg")
+        tum = write_tum(tmp_path / "part.tum", walks["stamps"][rows], walks["truth"][rows])
+        for extra in ([], ["--no-source"]):
+            assert main(["correct", str(tmp_path / "drift.epg"), str(tum), "-o", str(tmp_path / "out.epg"),
+                         *extra]) == 2
+            err = capsys.readouterr().err.strip().splitlines()
+            assert len(err) == 1 and problem in err[0] and "part.tum" in err[0], err
+            assert not (tmp_path / "out.epg").exists()
+        with pytest.raises(EpgError, match=problem):
+            correct_map(walks["drift_map"], read_trajectory(tum), [walks["drift_sequence"]],
+                        {"localization": walks["encoder"]})

@@ -18,7 +18,7 @@ from epg.data.trajectory import read_trajectory
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.storage import load_map, save_map
 from epg.io.atomic import check_output
-from epg.mapping.correct import correct_map
+from epg.mapping.correct import check_covers, correct_map
 from epg.tasks.verdict import calibrate_and_store
 
 
@@ -50,6 +50,7 @@ def run(args: argparse.Namespace) -> int:
     check_output(args.output, [args.map, args.trajectory], what="map")
     graph = load_map(args.map, verify=True)
     trajectory = read_trajectory(args.trajectory)
+    check_covers(trajectory, graph)
     sources = None if args.no_source else reachable_sources(graph)
     if sources is None:
         print("the map's dataset is not at hand: moving its nodes with their frames (approximate)",

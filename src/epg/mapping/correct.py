@@ -48,6 +48,10 @@ from epg.mapping.sampler import one_per_cell
 
 CORRECTED_KEY = "corrected"
 """`build` key of what a correction did (CorrectionReport)."""
+MIN_COVERED_SHARE = 0.9
+"""Share of the map's nodes whose stamps a correcting trajectory must cover: SLAM may start a
+little late or lose the last seconds (those nodes are left out, or stay, and are counted), but a
+trajectory of a part of the map would silently shrink or tear it."""
 
 
 @dataclass
@@ -71,6 +75,23 @@ class CorrectionReport:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def check_covers(trajectory: Trajectory, graph: EmbeddingPoseGraph) -> None:
+    """Refuse a trajectory that cannot correct `graph`: one pose (nothing to interpolate), or
+    stamps covering fewer than MIN_COVERED_SHARE of the map's nodes."""
+    if len(trajectory.stamps) < 2:
+        raise EpgError("the trajectory holds one pose; a correction needs the corrected trajectory of the "
+                       "map's whole sequence (poses spanning its nodes' stamps)", trajectory.source or None)
+    if not len(graph):
+        return
+    covered = int(trajectory.at(graph.timestamps)[1].sum())
+    if covered < MIN_COVERED_SHARE * len(graph):
+        first, last = float(graph.timestamps.min()), float(graph.timestamps.max())
+        raise EpgError(f"the trajectory covers {covered} of the map's {len(graph)} nodes (its stamps "
+                       f"{trajectory.stamps[0]:.3f}-{trajectory.stamps[-1]:.3f} s, the nodes' {first:.3f}-"
+                       f"{last:.3f} s; at least {MIN_COVERED_SHARE:.0%} needed): is it this map's "
+                       "trajectory, on the same clock?", trajectory.source or None)
 
 
 def build_config_of(graph: EmbeddingPoseGraph) -> BuildConfig:
@@ -97,7 +118,9 @@ def correct_map(graph: EmbeddingPoseGraph, trajectory: Trajectory,
                 ) -> tuple[EmbeddingPoseGraph, CorrectionReport]:
     """The map re-posed by a corrected trajectory of its (single) sequence: rebuilt from
     `sources` (the map's datasets, in its sequence order) when given, else approximate.
-    `encoders`: the map's encoders (default: rebuilt from its description and fitted state)."""
+    `encoders`: the map's encoders (default: rebuilt from its description and fitted state).
+    EpgError for a trajectory that does not cover the map (`check_covers`)."""
+    check_covers(trajectory, graph)
     if sources is None:
         return _moved_nodes(graph, trajectory)
     if len(graph.sequences) != 1:
