@@ -30,6 +30,7 @@ from epg.errors import EpgError
 from epg.graph.storage import load_map
 from epg.serve.server import ServerThread, check_exposure
 from epg.serve.service import MapService, parse_map_specs
+from epg.serve.settings import TOKEN_ENV, chosen_token
 
 START = {"x": 0.65, "y": 3.15, "z": 1.5}
 """Where walk 1 of the small world begins."""
@@ -301,6 +302,46 @@ class TestSafety:
         assert main(["serve", str(map_file), "--host", "0.0.0.0"]) == 2
         err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
         assert len(err) == 1 and "--token" in err[0] and "--no-auth" in err[0]
+
+    def test_the_token_comes_from_a_flag_a_file_or_the_environment(self, tmp_path: Path) -> None:
+        """`ps` shows a command line to every user: the token can stay off it."""
+        (tmp_path / "token").write_text("  fil3-token\n")
+        assert chosen_token("flag", None, environ={TOKEN_ENV: "env"}) == "flag"
+        assert chosen_token(None, tmp_path / "token", environ={TOKEN_ENV: "env"}) == "fil3-token"
+        assert chosen_token(None, None, environ={TOKEN_ENV: " env-token "}) == "env-token"
+        assert chosen_token(None, None, environ={}) is None
+        assert chosen_token(None, None, no_auth=True, environ={TOKEN_ENV: "env"}) is None
+        (tmp_path / "two").write_text("a\nb\n")
+        (tmp_path / "empty").write_text("\n")
+        for args, problem in (((None, tmp_path / "missing"), "cannot read"),
+                              ((None, tmp_path / "two"), "one line"), ((None, tmp_path / "empty"), "empty"),
+                              (("flag", tmp_path / "token"), "contradict")):
+            with pytest.raises(EpgError, match=problem):
+                chosen_token(*args, environ={})
+        with pytest.raises(EpgError, match=TOKEN_ENV):
+            chosen_token(None, None, environ={TOKEN_ENV: " "})
+
+    def test_the_cli_serves_with_the_files_or_environments_token(
+            self, map_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+            capsys: pytest.CaptureFixture[str]) -> None:
+        import epg.serve.server
+
+        started: list[Any] = []
+        monkeypatch.setattr(epg.serve.server, "serve",
+                            lambda maps, settings, announce: started.append(settings))
+        (tmp_path / "token").write_text("fil3-token\n")
+        token_file = str(tmp_path / "token")
+        assert main(["serve", str(map_file), "--host", "0.0.0.0", "--token-file", token_file]) == 0
+        monkeypatch.setenv(TOKEN_ENV, "env-token")
+        assert main(["serve", str(map_file), "--host", "0.0.0.0"]) == 0
+        assert [s.token for s in started] == ["fil3-token", "env-token"]
+        assert main(["serve", str(map_file), "--token-file", str(tmp_path / "missing")]) == 2
+        err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+        assert len(err) == 1 and "missing" in err[0] and "token file" in err[0]
+        with pytest.raises(SystemExit):
+            main(["serve", "--help"])
+        help_text = capsys.readouterr().out
+        assert "--token-file" in help_text and TOKEN_ENV in help_text
 
     def test_map_names(self, tmp_path: Path) -> None:
         expect = {"rk": Path("a/rk.epg"), "fox": Path("b/x.epg")}

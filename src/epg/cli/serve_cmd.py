@@ -6,7 +6,9 @@ file changed under the server is not used until reloaded: /api/maps says `stale`
 loaded map when the new file is bad. The API (OpenAPI at
 /openapi.json, docs at /docs) answers with the same JSON as `epg query/ask/navigate/locate/info
 --json`; the web app at / asks, shows "which one?" and draws the route. Listens on 127.0.0.1
-unless --host says otherwise, and then only with --token TOKEN (or --no-auth).
+unless --host says otherwise, and then only with a token (or --no-auth): --token TOKEN,
+--token-file FILE (its one line), or the environment's EPG_TOKEN, which unlike a flag's value
+other users cannot read in `ps`.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from typing import Any
 
 from epg.cli.args import add_device, count, port_number, positive_float, settings_from_args
 from epg.errors import EpgError
-from epg.serve.settings import LIVE_FSYNC, LOG_LEVELS, ServeSettings
+from epg.serve.settings import LIVE_FSYNC, LOG_LEVELS, TOKEN_ENV, ServeSettings, chosen_token
 
 DEFAULTS = ServeSettings()
 
@@ -39,7 +41,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--port", type=port_number, default=DEFAULTS.port,
                    help=f"port ({DEFAULTS.port}; 0 picks a free one)")
     p.add_argument("--token", metavar="TOKEN", default=DEFAULTS.token,
-                   help="require 'Authorization: Bearer TOKEN' on every /api call (needed off loopback)")
+                   help="require 'Authorization: Bearer TOKEN' on every /api call (needed off loopback); "
+                        f"visible in 'ps': prefer --token-file or ${TOKEN_ENV}")
+    p.add_argument("--token-file", type=Path, metavar="FILE", default=None,
+                   help=f"read the token from FILE (one line); without either flag ${TOKEN_ENV} is the token")
     p.add_argument("--no-auth", action="store_true",
                    help="allow a non-loopback --host without a token (anyone who reaches it can query)")
     p.add_argument("--max-upload-mb", type=positive_float(4096.0), default=DEFAULTS.max_upload_mb,
@@ -72,7 +77,8 @@ def run(args: argparse.Namespace) -> int:
     except ImportError as exc:
         raise EpgError(f"epg serve needs FastAPI and uvicorn: pip install 'epg[serve]' ({exc.name} is "
                        "missing)") from None
-    settings = settings_from_args(ServeSettings, args, threads=args.threads or None)
+    settings = settings_from_args(ServeSettings, args, threads=args.threads or None,
+                                  token=chosen_token(args.token, args.token_file, args.no_auth))
     try:
         serve(parse_map_specs(args.maps), settings, announce=lambda line: print(line, flush=True))
     except KeyboardInterrupt:  # uvicorn shut down cleanly, then re-raised Ctrl-C / SIGTERM

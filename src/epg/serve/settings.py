@@ -4,10 +4,17 @@ framework is imported here, so `epg serve --help` stays fast and works without t
 
 from __future__ import annotations
 
+import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
+from epg.errors import EpgError
+
 LOG_LEVELS = ("critical", "error", "warning", "info", "debug")
+TOKEN_ENV = "EPG_TOKEN"
+"""The environment variable `epg serve` reads its token from when no flag gives one (a
+command line is visible to every user of the machine in `ps`; the environment is not)."""
 LIVE_FSYNC = ("batch", "interval")
 """The live journal's fsync policies a server offers (`epg.io.journal.FSYNC_POLICIES`)."""
 
@@ -44,3 +51,37 @@ class ServeSettings:
     fsync: str = "batch"
     """Live journal: fsync every request before its answer (batch), or every 0.2 s (interval: a
     crash loses at most that window)."""
+
+
+def read_token_file(path: str | Path) -> str:
+    """The token in `path`: its first line, without surrounding whitespace; EpgError naming the
+    file when it cannot be read, is empty or holds more than one line."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise EpgError(f"cannot read the token file ({reason})", path) from None
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    if len(lines) != 1:
+        held = "it is empty" if not lines else f"it has {len(lines)}"
+        raise EpgError(f"the token file must hold one line, the token ({held})", path)
+    return lines[0]
+
+
+def chosen_token(token: str | None, token_file: str | Path | None, no_auth: bool = False,
+                 environ: Mapping[str, str] | None = None) -> str | None:
+    """The server's token: `token` (--token), else the one in `token_file` (--token-file), else
+    the environment's TOKEN_ENV unless `no_auth`; None for none. Both flags at once, or an empty
+    token, are an EpgError."""
+    if token is not None and token_file is not None:
+        raise EpgError("--token and --token-file contradict each other; give one")
+    if token is not None:
+        return token
+    if token_file is not None:
+        return read_token_file(token_file)
+    value = (os.environ if environ is None else environ).get(TOKEN_ENV)
+    if value is None or no_auth:
+        return None
+    if not value.strip():
+        raise EpgError(f"{TOKEN_ENV} is set but empty; unset it or give the token")
+    return value.strip()
