@@ -280,3 +280,129 @@ class TestView:
         result = run_cli("view", data["MAP"], "--host", host, "--port", "0", timeout=30)
         assert_clean(result.returncode, result.stderr, (2,))
 
+
+
+@pytest.fixture(scope="module")
+def lifelong(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A map, a later session of its place, the map updated twice, a trajectory of the whole walk
+    (both sessions), odd trajectories, and a session of another place (synthetic place fields:
+    no images, built in a second)."""
+    import numpy as np
+    from places import FieldEncoder, build, walk
+
+    from epg.graph.storage import load_map, save_map
+    from epg.mapping.revisit import update_map
+
+    root = tmp_path_factory.mktemp("lifelong")
+    first = walk(1800, 1, name="first", rows=slice(0, 1200))
+    graph = build(first, FieldEncoder(0))
+    session = build(walk(1800, 1, name="later", rows=slice(600, 1800)), FieldEncoder(0))
+    save_map(graph, root / "map.epg")
+    save_map(session, root / "session.epg")
+    save_map(build(walk(1800, 3, name="other"), FieldEncoder(0, dim=24)), root / "other.epg")
+    once, _ = update_map(graph, session, 100.0)
+    save_map(once, root / "once.epg")
+    save_map(update_map(load_map(root / "once.epg"), load_map(root / "session.epg"), 200.0)[0],
+             root / "twice.epg")
+    table = walk(1800, 1, name="whole").pose_table()
+    rows = [" ".join(f"{v:.9f}" for v in (t, *T[:3, 3], *rotation_quat(T))) for t, T in
+            zip(table.timestamps, table.poses)]
+    (root / "trajectory.tum").write_text("\n".join(rows) + "\n")
+    (root / "one.tum").write_text(rows[0] + "\n")
+    (root / "nan.tum").write_text("\n".join([*rows[:3], "5.0 nan 0 0 0 0 0 1", *rows[3:]]) + "\n")
+    shifted = [" ".join([f"{float(r.split()[0]) + 1e6:.6f}", *r.split()[1:]]) for r in rows]
+    (root / "other-clock.tum").write_text("\n".join(shifted) + "\n")
+    (root / "notes.txt").write_text("not a map\n")
+    assert np.isfinite(table.poses).all()
+    return {p.stem: p for p in root.iterdir()}
+
+
+def rotation_quat(T: object) -> list[float]:
+    from scipy.spatial.transform import Rotation
+    return [float(v) for v in Rotation.from_matrix(T[:3, :3]).as_quat()]  # type: ignore[index]
+
+
+def lifelong_case(name: str, argv: list[str]) -> object:
+    return pytest.param(argv, id=name)
+
+
+LIFELONG_REFUSED = [
+    lifelong_case("update -o its map", ["update", "{map}", "{session}", "-o", "{map}"]),
+    lifelong_case("update -o its session", ["update", "{map}", "{session}", "-o", "{session}"]),
+    lifelong_case("update -o a link to its map", ["update", "{map}", "{session}", "-o", "{link}"]),
+    lifelong_case("update twice, stamp before the last", ["update", "{twice}", "{session}", "-o", "{out}",
+                                                          "--stamp", "150"]),
+    lifelong_case("update another place", ["update", "{map}", "{other}", "-o", "{out}"]),
+    lifelong_case("update a text file", ["update", "{notes}", "{session}", "-o", "{out}"]),
+    lifelong_case("update into a read-only folder", ["update", "{map}", "{session}", "-o", "{locked}"]),
+    lifelong_case("merge -o its input", ["merge", "{map}", "{session}", "-o", "{session}"]),
+    lifelong_case("correct -o its map", ["correct", "{map}", "{trajectory}", "-o", "{map}"]),
+    lifelong_case("correct one pose", ["correct", "{map}", "{one}", "-o", "{out}"]),
+    lifelong_case("correct a NaN pose", ["correct", "{map}", "{nan}", "-o", "{out}"]),
+    lifelong_case("correct another clock", ["correct", "{map}", "{other-clock}", "-o", "{out}"]),
+    lifelong_case("correct an updated map with one pose", ["correct", "{twice}", "{one}", "-o", "{out}"]),
+    lifelong_case("align a text file", ["align", "{notes}", "--to", "{map}"]),
+    lifelong_case("align to a missing map", ["align", "{session}", "--to", "{missing}"]),
+    lifelong_case("align another place", ["align", "{other}", "--to", "{map}"]),
+    lifelong_case("changes of a text file", ["changes", "{notes}"]),
+    lifelong_case("changes since nan", ["changes", "{twice}", "--since", "nan"]),
+]
+
+
+class TestLifelongCommands:
+    """update, merge, correct, align and changes on odd inputs: exit 2 with one line, no
+    traceback, no output written and no input changed; read-only inputs and maps updated twice
+    work."""
+
+    @staticmethod
+    def paths(lifelong: dict[str, Path], tmp_path: Path) -> dict[str, str]:
+        link = tmp_path / "link.epg"
+        link.symlink_to(lifelong["map"])
+        locked = tmp_path / "locked"
+        locked.mkdir()
+        locked.chmod(0o555)
+        return {k: str(v) for k, v in lifelong.items()} | {
+            "link": str(link), "out": str(tmp_path / "out.epg"), "locked": str(locked / "out.epg"),
+            "missing": str(tmp_path / "missing.epg")}
+
+    @staticmethod
+    def run(argv: list[str], capsys: pytest.CaptureFixture) -> tuple[int, str]:
+        capsys.readouterr()
+        try:
+            rc = main(argv)
+        except SystemExit as exc:
+            rc = int(exc.code or 0)
+        return rc, capsys.readouterr().err
+
+    @pytest.mark.parametrize("argv", LIFELONG_REFUSED)
+    def test_refused_in_one_line_and_nothing_changes(self, argv: list[str], lifelong: dict[str, Path],
+                                                     tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+        if os.geteuid() == 0 and "{locked}" in argv:
+            pytest.skip("root writes into a read-only folder")
+        paths = self.paths(lifelong, tmp_path)
+        before = {p: p.read_bytes() for p in lifelong.values()}
+        rc, err = self.run([a.format(**paths) for a in argv], capsys)
+        assert rc == 2, err
+        assert_clean(rc, err, (2,))
+        assert len([line for line in err.splitlines() if line.strip()]) == 1, err
+        assert {p: p.read_bytes() for p in lifelong.values()} == before
+        assert not (tmp_path / "out.epg").exists()
+
+    def test_read_only_inputs_and_maps_updated_twice_work(self, lifelong: dict[str, Path], tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture) -> None:
+        inputs = [tmp_path / "twice.epg", tmp_path / "session.epg", tmp_path / "trajectory.tum"]
+        for source, target in zip((lifelong["twice"], lifelong["session"], lifelong["trajectory"]), inputs):
+            shutil.copyfile(source, target)
+            target.chmod(0o444)
+        before = {p: p.read_bytes() for p in inputs}
+        twice, session, trajectory = (str(p) for p in inputs)
+        for argv in (["update", twice, session, "-o", str(tmp_path / "u.epg"), "--stamp", "300"],
+                     ["update", str(tmp_path / "u.epg"), session, "-o", str(tmp_path / "v.epg"),
+                      "--stamp", "400"],
+                     ["changes", str(tmp_path / "v.epg"), "--since", "300", "--json"],
+                     ["correct", twice, trajectory, "-o", str(tmp_path / "c.epg"), "--no-source"],
+                     ["merge", twice, session, "-o", str(tmp_path / "m.epg")]):
+            rc, err = self.run(argv, capsys)
+            assert rc == 0, (argv, err)
+            assert_clean(rc, err, (0,))
+        assert {p: p.read_bytes() for p in inputs} == before
