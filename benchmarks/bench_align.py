@@ -1,13 +1,16 @@
 """Session alignment (`epg align`): is a session moved into another odometry frame put back?
 
-    python benchmarks/bench_align.py [--work DIR] [--trials 10] [--json OUT.json]
+    python benchmarks/bench_align.py [--work DIR] [--trials 10] [--json OUT.json] [--worlds-only]
 
 Maps (built once into --work, reused when there; effnet-vlad with one vocabulary per place,
 fitted with `epg fit-vocab` on both sessions, 0.2 m cells for RedKitchen so a 500-frame half
 has the 30 nodes a verdict needs, scene clouds stored):
 - RedKitchen (EPG_DATA 7-Scenes): the map is frames 0-499, the session frames 500-999;
 - two walks of generated world 1 (walk1 the map, walk2 the session), and walk2 of worlds 2, 3;
-- the instant-ngp fox, built with RedKitchen's vocabulary (no depth: no cloud).
+- the instant-ngp fox, built with RedKitchen's vocabulary (no depth: no cloud);
+- the two walks of world 4 with 3 rooms and 300 frames (its own vocabulary, no clouds): they see
+  no common place, but two of its rooms look alike turned by 180 deg (a refusal case);
+`--worlds-only` leaves RedKitchen and the fox out.
 Each trial moves the session by a random rigid transform (up to 20 m, any yaw, a tilt of up to
 5 deg) with `move_map` and aligns it with and without the clouds (`align_sessions`; without,
 the node images verify and refine it, `epg.tasks.align_views`); errors are
@@ -151,6 +154,7 @@ def main() -> None:
     parser.add_argument("--trials", type=int, default=10)
     parser.add_argument("--refusal-trials", type=int, default=5)
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--worlds-only", action="store_true", help="leave RedKitchen and the fox out")
     args = parser.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="epg-align-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -160,26 +164,39 @@ def main() -> None:
         if not (work / f"world-{seed}").exists():
             from epg.world.generate import generate_world
             generate_world(work / f"world-{seed}", seed=seed, rooms=2, frames=400, width=160, height=120)
+    alike = work / "world-4-rooms-3"
+    if not alike.exists():
+        from epg.world.generate import generate_world
+        generate_world(alike, seed=4, rooms=3, frames=300, width=160, height=120)
     print(f"load average {os.getloadavg()[0]:.1f}; maps in {work}", file=sys.stderr)
-    rk_vocab = fitted(work, "rk-vocab", [rk], slice(0, 1000))
     w_vocab = fitted(work, "w-vocab", [work / "world-1" / "walk1", work / "world-1" / "walk2"],
                      images=100)
-    maps = {"rk-a": built(work, "rk-a", rk, rk_vocab, slice(0, 500), dl=0.2),
-            "rk-b": built(work, "rk-b", rk, rk_vocab, slice(500, 1000), dl=0.2),
-            "fox": built(work, "fox", fox, rk_vocab, cloud=None, dl=0.2),
-            "w1-walk1": built(work, "w1-walk1", work / "world-1" / "walk1", w_vocab),
+    alike_vocab = fitted(work, "w4-vocab", [alike / "walk1", alike / "walk2"], images=100)
+    maps = {"w1-walk1": built(work, "w1-walk1", work / "world-1" / "walk1", w_vocab),
             "w1-walk2": built(work, "w1-walk2", work / "world-1" / "walk2", w_vocab),
             "w2-walk2": built(work, "w2-walk2", work / "world-2" / "walk2", w_vocab),
-            "w3-walk2": built(work, "w3-walk2", work / "world-3" / "walk2", w_vocab)}
+            "w3-walk2": built(work, "w3-walk2", work / "world-3" / "walk2", w_vocab),
+            "w4-walk1": built(work, "w4-walk1", alike / "walk1", alike_vocab, cloud=None),
+            "w4-walk2": built(work, "w4-walk2", alike / "walk2", alike_vocab, cloud=None)}
     rng = np.random.default_rng(0)
-    own = own_rows("RedKitchen 500-999 -> 0-499", maps["rk-a"], maps["rk-b"], args.trials, rng)
+    own, refused = [], []
+    if not args.worlds_only:
+        rk_vocab = fitted(work, "rk-vocab", [rk], slice(0, 1000))
+        maps |= {"rk-a": built(work, "rk-a", rk, rk_vocab, slice(0, 500), dl=0.2),
+                 "rk-b": built(work, "rk-b", rk, rk_vocab, slice(500, 1000), dl=0.2),
+                 "fox": built(work, "fox", fox, rk_vocab, cloud=None, dl=0.2)}
+        own += own_rows("RedKitchen 500-999 -> 0-499", maps["rk-a"], maps["rk-b"], args.trials, rng)
     own += own_rows("world 1 walk2 -> walk1", maps["w1-walk1"], maps["w1-walk2"], args.trials, rng)
-    refused = refusal_rows("world 2 walk2 -> world 1 walk1", maps["w1-walk1"], maps["w2-walk2"],
-                           args.refusal_trials, rng)
+    refused += refusal_rows("world 2 walk2 -> world 1 walk1", maps["w1-walk1"], maps["w2-walk2"],
+                            args.refusal_trials, rng)
     refused += refusal_rows("world 3 walk2 -> world 1 walk1", maps["w1-walk1"], maps["w3-walk2"],
                             args.refusal_trials, rng)
-    refused += refusal_rows("fox -> RedKitchen 0-499", maps["rk-a"], maps["fox"], args.refusal_trials, rng)
-    refused += refusal_rows("RedKitchen 500-999 -> fox", maps["fox"], maps["rk-b"], args.refusal_trials, rng)
+    refused += refusal_rows("world 4 (3 rooms) walk2 -> walk1, no common place", maps["w4-walk1"],
+                            maps["w4-walk2"], args.refusal_trials, rng)
+    if not args.worlds_only:
+        trials = args.refusal_trials
+        refused += refusal_rows("fox -> RedKitchen 0-499", maps["rk-a"], maps["fox"], trials, rng)
+        refused += refusal_rows("RedKitchen 500-999 -> fox", maps["fox"], maps["rk-b"], trials, rng)
     print("\n".join(table(own, refused)))
     if args.json:
         args.json.write_text(json.dumps({"own": own, "refused": refused}, indent=1))

@@ -23,7 +23,18 @@ from epg.graph.storage import load_map, save_map
 from epg.graph.views import NodeViews
 from epg.mapping.merge import move_map
 from epg.tasks.align import align_sessions
-from epg.tasks.align_views import MIN_VIEW_NODES, ViewPair, chosen_views, view_consensus
+from epg.tasks.align_views import (
+    MAX_PREDICTED,
+    MIN_CONFIRMED_SHARE,
+    MIN_VIEW_NODES,
+    PREDICT_DEG,
+    PREDICT_M,
+    ViewPair,
+    chosen_views,
+    confirms,
+    predicted_pairs,
+    view_consensus,
+)
 from epg.tasks.query import MapSearch
 from epg.tasks.verdict import calibrate_and_store
 
@@ -221,6 +232,86 @@ class TestAlignByViews:
         record = load_map(out).build["merged"]
         assert record["alignment"]["verified_by"] == "views"
         assert recovered(record["transform_b"])[0] < 0.25
+
+
+@pytest.fixture(scope="module")
+def look_alike_walks(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """World 4 of 3 rooms, walks of 300 frames: walk1 stays in rooms 0-1, walk2 in rooms 1-2 and
+    they see no common place (no walk2 node lies within 1 m and 30 deg of a walk1 node), but
+    rooms 0 and 2 look alike turned by 180 deg. effnet-vlad with one vocabulary for both walks,
+    no scene clouds."""
+    pytest.importorskip("moderngl")
+    from epg.mapping import build as build_map
+    from epg.mapping import vocab
+    from epg.world.generate import generate_world
+
+    out = tmp_path_factory.mktemp("look-alike")
+    try:
+        generate_world(out / "world", seed=4, rooms=3, frames=300, width=160, height=120)
+    except EpgError as exc:
+        if "EGL" in str(exc):
+            pytest.skip(f"no EGL here: {exc}")
+        raise
+    walks = [out / "world" / "walk1", out / "world" / "walk2"]
+    vocab.main(walks, out / "vocab.safetensors", images=100)
+    for folder in walks:
+        build_map.main([folder], out / f"{folder.name}.epg", semantic="none", localization="effnet-vlad",
+                       vocab=out / "vocab.safetensors", progress=False, before_save=calibrate_and_store)
+    return {"map": out / "walk1.epg", "session": out / "walk2.epg"}
+
+
+class TestLookAlikeRooms:
+    def test_a_transform_the_images_do_not_confirm_is_refused(self, look_alike_walks: dict[str, Path],
+                                                               tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture) -> None:
+        """A few neighbouring nodes of walk2 agree on 170 deg and 17 m (the images of two rooms that
+        look alike); everywhere else that transform puts walk2 beside walk1 nodes, the images do
+        not match. Before the check: known, verified by views."""
+        session, target = load_map(look_alike_walks["session"]), load_map(look_alike_walks["map"])
+        alignment = align_sessions(move_map(session, MOVE), target)
+        assert alignment.verdict != "known" and not alignment.views["accepted"], alignment.views
+        views = alignment.views
+        assert views["session_nodes"] >= MIN_VIEW_NODES and views["off_plane_pairs"] >= 2
+        assert views["confirmed_pairs"] < MIN_CONFIRMED_SHARE * views["predicted_pairs"]
+        assert "do not support" in alignment.reason
+        capsys.readouterr()
+        args = [str(look_alike_walks["session"]), "--to", str(look_alike_walks["map"])]
+        assert main(["align", *args]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "do not support" in err[0]
+        out = tmp_path / "updated.epg"
+        assert main(["update", str(look_alike_walks["map"]), str(look_alike_walks["session"]), "--align",
+                     "-o", str(out)]) == 2
+        assert not out.exists()
+
+    def test_the_walks_of_one_world_are_confirmed(self, walks: dict[str, Path]) -> None:
+        alignment = align_sessions(load_map(walks["moved"]), load_map(walks["map"]))
+        views = alignment.views
+        assert views["accepted"] and views["predicted_pairs"] >= MIN_VIEW_NODES
+        assert views["confirmed_pairs"] >= MIN_CONFIRMED_SHARE * views["predicted_pairs"]
+
+
+class TestPredictedPairs:
+    def test_a_session_predicts_the_map_nodes_it_stands_beside(self, maps: dict[str, Path]) -> None:
+        target, moved = load_map(maps["map"]), load_map(maps["again"])
+        back = np.linalg.inv(MOVE)
+        pairs = predicted_pairs(moved, target, back)
+        assert len(pairs) >= MIN_VIEW_NODES and len(pairs) <= MAX_PREDICTED
+        poses = transform_poses(back, moved.poses)
+        for node, map_node in pairs:
+            dxyz, _ = pose_errors(poses[node], target.poses[map_node])
+            assert dxyz[0] <= PREDICT_M
+            assert poses[node, :3, 2] @ target.poses[map_node, :3, 2] >= np.cos(np.radians(PREDICT_DEG))
+        assert predicted_pairs(moved, target, np.eye(4)) == []
+        assert len(predicted_pairs(moved, target, back, max_pairs=5)) == 5
+
+    def test_pairs_agreeing_with_the_transform_confirm_it(self) -> None:
+        T = np.array(MOVE)
+        good = synthetic_pairs(T, 6, np.random.default_rng(1), noise_deg=1.0)
+        turned = np.eye(4)
+        turned[:3, :3] = Rotation.from_euler("z", 10, degrees=True).as_matrix()
+        assert all(confirms(p, T) for p in good)
+        assert not any(confirms(p, T @ turned) for p in good)
 
 
 class TestAlignRedKitchenByViews:

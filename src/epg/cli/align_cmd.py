@@ -53,9 +53,12 @@ def report(alignment: Alignment) -> list[str]:
         views = alignment.views
         residual = (f", residual {views['residual_m']:.3f} m / {views['residual_deg']:.2f} deg"
                     if views["agreeing_pairs"] else "")
+        predicted = (f", {views['confirmed_pairs']} of {views['predicted_pairs']} pairs it puts side by side "
+                     "confirm it" if views.get("predicted_pairs") else "")
+        nodes = f"{views['session_nodes']} session / {views['map_nodes']} map nodes"
         lines.append(f"node images: {views['agreeing_pairs']} of {views['pairs']} matched pairs agree "
-                     f"({views['session_nodes']} session / {views['map_nodes']} map nodes){residual}, " +
-                     ("accepted" if views["accepted"] else f"not used ({views['reason']})"))
+                     f"({nodes}){residual}{predicted}, "
+                     + ("accepted" if views["accepted"] else f"not used ({views['reason']})"))
     if alignment.icp:
         icp = alignment.icp
         lines.append(f"cloud ICP: fitness {icp['fitness']:.2f}, moved {icp['moved_m']:.3f} m / "

@@ -7,9 +7,14 @@ re-localization), and each pair's essential matrix (`epg.geometry.twoview`) give
 camera's rotation in the map's world and the line its centre lies on. The transform is the
 rotation most pairs agree on (within VIEW_AGREE_DEG, averaged by scipy) and the translation
 (and scale) closest to those pairs' lines. It is accepted when the agreeing pairs come from at
-least MIN_VIEW_NODES session nodes and as many map nodes, and MIN_OFF_PLANE_PAIRS of them match
-off a single plane: a photograph hung in two worlds makes a few pairs agree, all on its plane;
-the same place seen again makes many, on several surfaces.
+least MIN_VIEW_NODES session nodes and as many map nodes, MIN_OFF_PLANE_PAIRS of them match
+off a single plane (a photograph hung in two worlds makes a few pairs agree, all on its plane;
+the same place seen again makes many, on several surfaces), and the transform's predictions
+come true (`confirm_prediction`): where it puts a session node beside a map node facing the
+same way, their images must match and agree with it, for at least MIN_CONFIRMED_SHARE of those
+nodes. Two rooms that look alike turned by 180 deg make a few neighbouring nodes agree on a
+wrong transform, but the transform then puts the rest of the session beside map nodes whose
+images do not match theirs.
 """
 
 from __future__ import annotations
@@ -19,11 +24,12 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from epg.errors import EpgError
-from epg.geometry.poses import rotation_angle
+from epg.geometry.poses import rotation_angle, similarity_scale, transform_poses
 from epg.geometry.twoview import RelativeView, ViewFeatures, relative_view, view_features
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.views import NodeViews
@@ -46,6 +52,19 @@ MIN_OFF_PLANE_PAIRS = 2
 """Agreeing pairs whose inliers one homography explains at most OFF_PLANE_SHARE of: a picture
 hung in two worlds matches on its plane alone (0.93-1.0), a place seen again off it too
 (RedKitchen 0.3-0.4; the generated walks 0.0-0.8). Figures: docs/design.md section 27."""
+PREDICT_M = 1.0
+PREDICT_DEG = 30.0
+"""A session node the transform puts within this distance of a map node, viewing within this
+angle of its direction, sees what that node sees (`predicted_pairs`)."""
+CONFIRM_DEG = 2 * VIEW_AGREE_DEG
+CONFIRM_M = 0.25
+"""A predicted pair confirms the transform when its images' rotation is within CONFIRM_DEG of
+it and its line passes within CONFIRM_M of the moved session node."""
+MIN_CONFIRMED_SHARE = 0.5
+"""Predicted pairs that must confirm the transform (the same walks 0.67-0.75, two look-alike
+rooms 0.11: docs/design.md section 27)."""
+MAX_PREDICTED = MAX_SESSION_VIEWS
+"""Predicted pairs matched at most (spread evenly over the session's time)."""
 
 
 @dataclass(frozen=True)
@@ -88,9 +107,14 @@ class ViewAlignment:
     """The agreeing pairs."""
     off_plane: int = 0
     """Agreeing pairs whose matches do not lie on one plane (`RelativeView.plane`)."""
+    predicted: int = 0
+    """Pairs of nodes the transform says see one place (`predicted_pairs`), when checked."""
+    confirmed: int = 0
+    """Of those, the pairs whose images match and agree with the transform."""
 
     def to_json(self) -> dict[str, Any]:
         return {"pairs": self.pairs, "agreeing_pairs": self.agreeing, "off_plane_pairs": self.off_plane,
+                "predicted_pairs": self.predicted, "confirmed_pairs": self.confirmed,
                 "session_nodes": self.session_nodes,
                 "map_nodes": self.map_nodes, "residual_m": _rounded(self.residual_m, 4),
                 "residual_deg": _rounded(self.residual_deg, 3), "accepted": self.accepted,
@@ -142,30 +166,88 @@ def view_pairs(session: EmbeddingPoseGraph, target: EmbeddingPoseGraph, search: 
                progress: bool = False) -> list[ViewPair]:
     """Session nodes matched to their nearest map nodes by two-view geometry; EpgError when
     either map's node images are not here (neither source nor thumbnails)."""
-    chosen = chosen_views(session, search, max_views)
-    vectors = np.asarray(session.embedding("localization"), dtype=np.float32)[chosen]
     ours, theirs = _Features(session), _Features(target)
-    pairs = []
     try:
-        found = search.search("localization", vectors, candidates)
-        for node, hits in tqdm(list(zip(chosen.tolist(), found)), desc="matching node images",
-                               unit="node", disable=not progress, leave=False):
-            mine = ours(node)
-            if mine is None:
-                continue
-            for hit in hits:
-                features = theirs(hit.node)
-                view = None if features is None else relative_view(features, mine)
-                if view is not None:
-                    pairs.append(ViewPair.between(session.poses[node], target.poses[hit.node], node,
-                                                  hit.node, view))
+        return _matched_pairs(session, target, search, ours, theirs, max_views, candidates, progress)
     finally:
         ours.close()
         theirs.close()
+
+
+def _matched_pairs(session: EmbeddingPoseGraph, target: EmbeddingPoseGraph, search: MapSearch,
+                   ours: _Features, theirs: _Features, max_views: int, candidates: int,
+                   progress: bool) -> list[ViewPair]:
+    chosen = chosen_views(session, search, max_views)
+    vectors = np.asarray(session.embedding("localization"), dtype=np.float32)[chosen]
+    found = search.search("localization", vectors, candidates)
+    pairs: list[ViewPair] = []
+    for node, hits in tqdm(list(zip(chosen.tolist(), found)), desc="matching node images",
+                           unit="node", disable=not progress, leave=False):
+        pairs.extend(p for p in (_pair(session, target, ours, theirs, node, hit.node) for hit in hits)
+                     if p is not None)
     if not (ours.found() and theirs.found()):
         raise EpgError("the node images of " + ("the session" if not ours.found() else "the map") +
                        " are not here")
     return pairs
+
+
+def _pair(session: EmbeddingPoseGraph, target: EmbeddingPoseGraph, ours: _Features, theirs: _Features,
+          node: int, map_node: int) -> ViewPair | None:
+    """Session node `node` matched to map node `map_node`, None when their images do not match."""
+    mine = ours(node)
+    features = None if mine is None else theirs(map_node)
+    view = None if mine is None or features is None else relative_view(features, mine)
+    return None if view is None else ViewPair.between(session.poses[node], target.poses[map_node], node,
+                                                      map_node, view)
+
+
+def predicted_pairs(session: EmbeddingPoseGraph, target: EmbeddingPoseGraph, T: NDArray[np.float64],
+                    max_pairs: int = MAX_PREDICTED) -> list[tuple[int, int]]:
+    """(session node, map node) pairs that `T` says see one place: each session node, moved by
+    `T`, with its nearest map node within PREDICT_M viewing within PREDICT_DEG of its direction;
+    at most `max_pairs`, spread evenly over the session's time."""
+    if not len(session) or not len(target):
+        return []
+    moved = transform_poses(T, session.poses)
+    order = np.argsort(session.timestamps, kind="stable")
+    near = cKDTree(target.positions).query_ball_point(moved[order, :3, 3], PREDICT_M * similarity_scale(T))
+    facing = np.cos(np.radians(PREDICT_DEG))
+    out = []
+    for node, candidates in zip(order.tolist(), near):
+        if not candidates:
+            continue
+        candidates = np.asarray(candidates, np.int64)
+        candidates = candidates[target.poses[candidates, :3, 2] @ moved[node, :3, 2] >= facing]
+        if len(candidates):
+            distance = np.linalg.norm(target.positions[candidates] - moved[node, :3, 3], axis=1)
+            out.append((node, int(candidates[int(np.argmin(distance))])))
+    return [out[i] for i in spread_indices(len(out), max_pairs)] if len(out) > max_pairs else out
+
+
+def confirm_prediction(alignment: ViewAlignment, session: EmbeddingPoseGraph, target: EmbeddingPoseGraph,
+                       ours: _Features, theirs: _Features, matched: list[ViewPair]) -> None:
+    """Check an accepted `alignment` where it predicts what the images show (`predicted_pairs`):
+    it stays accepted when at least MIN_CONFIRMED_SHARE of those pairs (and MIN_VIEW_NODES)
+    match and agree with it (`confirms`); `matched` are the pairs already matched."""
+    known = {(p.session_node, p.map_node): p for p in matched}
+    predicted = predicted_pairs(session, target, alignment.transform)
+    checked = [known[pair] if pair in known else _pair(session, target, ours, theirs, *pair)
+               for pair in predicted]
+    alignment.predicted = len(predicted)
+    alignment.confirmed = sum(p is not None and confirms(p, alignment.transform) for p in checked)
+    needed = max(MIN_VIEW_NODES, int(np.ceil(MIN_CONFIRMED_SHARE * len(predicted))))
+    if alignment.confirmed < needed:
+        alignment.accepted = False
+        alignment.reason = (f"the transform puts {len(predicted)} session nodes beside map nodes facing the "
+                            f"same way, but only {alignment.confirmed} of those pairs' images match there "
+                            f"({needed} needed): the views do not support it (look-alike places?)")
+
+
+def confirms(pair: ViewPair, T: NDArray[np.float64]) -> bool:
+    """Whether `pair`'s images agree with transform `T` (CONFIRM_DEG, CONFIRM_M)."""
+    R = T[:3, :3] / similarity_scale(T)
+    angle = float(np.degrees(rotation_angle((pair.rotation @ R.T)[None]))[0])
+    return angle <= CONFIRM_DEG and float(_line_distances([pair], T)[0]) <= CONFIRM_M * similarity_scale(T)
 
 
 def _line_fit(pairs: list[ViewPair], R: NDArray[np.float64], scale: bool
@@ -241,8 +323,17 @@ def rms(values: NDArray[np.float64]) -> float:
 def align_by_views(session: EmbeddingPoseGraph, target: EmbeddingPoseGraph, search: MapSearch,
                    scale: bool = False, progress: bool = False) -> ViewAlignment | None:
     """The node images' alignment, or None when either map's node images are not here."""
+    ours, theirs = _Features(session), _Features(target)
     try:
-        pairs = view_pairs(session, target, search, progress=progress)
-    except EpgError:
-        return None
-    return view_consensus(pairs, scale)
+        try:
+            pairs = _matched_pairs(session, target, search, ours, theirs, MAX_SESSION_VIEWS,
+                                   VIEW_CANDIDATES, progress)
+        except EpgError:
+            return None
+        alignment = view_consensus(pairs, scale)
+        if alignment.accepted:
+            confirm_prediction(alignment, session, target, ours, theirs, pairs)
+        return alignment
+    finally:
+        ours.close()
+        theirs.close()
