@@ -61,8 +61,8 @@ CONFIRM_M = 0.25
 """A predicted pair confirms the transform when its images' rotation is within CONFIRM_DEG of
 it and its line passes within CONFIRM_M of the moved session node."""
 MIN_CONFIRMED_SHARE = 0.5
-"""Predicted pairs that must confirm the transform (the same walks 0.67-0.75, two look-alike
-rooms 0.11: docs/design.md section 27)."""
+"""Predicted pairs that must confirm the transform (one world's two walks 0.70-0.75, RedKitchen's
+halves 0.96, two look-alike rooms 0.11-0.21: docs/design.md section 27)."""
 MAX_PREDICTED = MAX_SESSION_VIEWS
 """Predicted pairs matched at most (spread evenly over the session's time)."""
 
