@@ -16,6 +16,10 @@ from epg.errors import ConfigError
 
 HUGE_COUNT = 1 << 31
 """Counts above this are refused (no array of 2**31 rows fits a machine we run on)."""
+STAMP_RANGE_S = (0.0, float(2**32 - 1))
+"""Plausible frame stamps, seconds: what a ROS header stamp can carry (unsigned 32-bit
+seconds, up to the year 2106). A stamp of 1e308 would otherwise end a live session: every real
+stamp after it is "before the previous frame"."""
 
 
 def _as_float(name: str, value: Any) -> float:
@@ -60,6 +64,11 @@ def in_range(name: str, value: Any, low: float, high: float, low_open: bool = Fa
         left, right = "(" if low_open else "[", ")" if high_open else "]"
         raise ConfigError(f"{name} must be in {left}{low:g}, {high:g}{right}, got {value!r}")
     return number
+
+
+def stamp(name: str, value: Any) -> float:
+    """A frame stamp in seconds, within STAMP_RANGE_S."""
+    return in_range(name, value, *STAMP_RANGE_S)
 
 
 def count(name: str, value: Any, minimum: int = 1, maximum: int = HUGE_COUNT) -> int:

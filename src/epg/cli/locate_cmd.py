@@ -35,7 +35,7 @@ from epg.graph.storage import load_map
 from epg.presets import INDOOR, OUTDOOR
 from epg.tasks.locate import METHODS, Location, locate_bundle, locate_frame, locate_image
 from epg.tasks.profile import map_profile
-from epg.tasks.query import MapSearch
+from epg.tasks.query import NO_NODES, MapSearch
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -83,6 +83,9 @@ def _report(location: Location, as_json: bool) -> None:
         print_json(out)
         return
     estimate = location.estimate
+    if estimate is None:
+        print(location.verdict.line() if location.verdict else NO_NODES)
+        return
     x, y, z = estimate.pose[:3, 3]
     print(f"method {estimate.method}: at ({x:.3f}, {y:.3f}, {z:.3f}) yaw {out['yaw_deg']:.1f} pitch "
           f"{out['pitch_deg']:.1f}, confidence {estimate.confidence:.2f} "

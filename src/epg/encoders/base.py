@@ -53,6 +53,8 @@ class RelevanceRecipe:
     def relevance(self, query_scores: ArrayLike, canonical_scores: ArrayLike) -> NDArray[np.float32]:
         """[n] relevance of nodes with cosines `query_scores` [n] and `canonical_scores` [n, C]."""
         q = np.asarray(query_scores, dtype=np.float64).reshape(-1, 1)
+        if q.shape[0] == 0:  # no hits: a map without nodes yet
+            return np.zeros(0, np.float32)
         c = np.asarray(canonical_scores, dtype=np.float64).reshape(q.shape[0], -1)
         if c.shape[1] == 0:
             return np.ones(q.shape[0], np.float32)

@@ -13,9 +13,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from epg import checks
+from epg.errors import ConfigError
 
 MAX_IMAGE_SIDE = 65_535
 """Largest image width or height a camera may have (pixels)."""
+INTRINSICS_FIELDS = ("fx", "fy", "cx", "cy", "width", "height")
 
 
 FOCAL_RANGE = (0.05, 100.0)
@@ -76,8 +78,19 @@ class Intrinsics:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Intrinsics:
-        return cls(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]),
-                   int(d["width"]), int(d["height"]))
+        """From `to_dict`'s fields; a ConfigError naming what is missing or not a number (a
+        width of NaN or infinity is not an integer)."""
+        if not isinstance(d, dict):
+            raise ConfigError(f"intrinsics must be an object with {', '.join(INTRINSICS_FIELDS)}")
+        missing = [k for k in INTRINSICS_FIELDS if k not in d]
+        if missing:
+            raise ConfigError(f"intrinsics need {', '.join(INTRINSICS_FIELDS)}: {', '.join(missing)} missing")
+        try:
+            fx, fy, cx, cy, width, height = (float(d[k]) for k in INTRINSICS_FIELDS)
+        except (TypeError, ValueError):
+            raise ConfigError(f"intrinsics {', '.join(INTRINSICS_FIELDS)} must be numbers") from None
+        return cls(fx, fy, cx, cy, checks.count("width", width, 1, MAX_IMAGE_SIDE),
+                   checks.count("height", height, 1, MAX_IMAGE_SIDE))
 
 
 def backproject(depth: ArrayLike, intrinsics: Intrinsics, pose: ArrayLike | None = None,

@@ -278,6 +278,17 @@ def _odometry(text: str | None, count: int) -> Any:
     return orthonormalize(poses)
 
 
+def _json_field(form: Any, key: str) -> dict[str, Any]:
+    """{key: the form field parsed as JSON}, {} when absent; a 400 when it is not JSON."""
+    text = _field(form, key)
+    if not text:
+        return {}
+    try:
+        return {key: json.loads(text)}
+    except (ValueError, RecursionError):
+        raise EpgError(f"the form field '{key}' must be JSON") from None
+
+
 def _frame_metas(text: str | None) -> list[FrameMeta]:
     """The `frames` form field: a JSON list of FrameMeta (or one object)."""
     if text is None:
@@ -299,25 +310,25 @@ def _live_frame(meta: FrameMeta, parts: dict[str, bytes]) -> LiveFrame:
             raise EpgError(f"frame {meta.frame_id or meta.stamp}: no file part named '{key}'")
         return parts[key]
 
+    pose: Any
     if meta.pose is not None:
-        pose = np.asarray(meta.pose, np.float64)
+        pose = meta.pose  # checked (4x4, rigid) with the rest of the frame by `check_live_frame`
     elif meta.position is not None and meta.quaternion is not None:
         pose = pose_from_position_quaternion(meta.position, meta.quaternion)
     else:
         raise EpgError("a frame needs 'pose' (4x4) or 'position' and 'quaternion'")
+    intrinsics = Intrinsics.from_dict(meta.intrinsics) if meta.intrinsics else None
     colour: bytes | np.ndarray = part(meta.image)
     if meta.raw is not None:
         width, height = meta.raw
-        if width * height * 3 != len(colour) or width < 1:
+        if width < 1 or height < 1 or width * height * 3 != len(colour):
             raise EpgError(f"raw image '{meta.image}' is not {width}x{height} RGB8 bytes")
         colour = np.frombuffer(colour, np.uint8).reshape(height, width, 3)
     depth: bytes | np.ndarray | None = part(meta.depth) if meta.depth else None
     if depth is not None and meta.depth_raw:
-        if meta.intrinsics is None or len(depth) != 4 * int(meta.intrinsics.get("width", 0)) * int(
-                meta.intrinsics.get("height", 0)):
+        if intrinsics is None or len(depth) != 4 * intrinsics.width * intrinsics.height:
             raise EpgError("raw float32 depth needs the frame's intrinsics and width x height x 4 bytes")
-        depth = np.frombuffer(depth, np.float32).reshape(int(meta.intrinsics["height"]), -1)
-    intrinsics = Intrinsics.from_dict(meta.intrinsics) if meta.intrinsics else None
+        depth = np.frombuffer(depth, np.float32).reshape(intrinsics.height, intrinsics.width)
     return LiveFrame(colour, pose, meta.stamp, depth, meta.depth_scale, intrinsics, meta.frame_id)
 
 
@@ -427,9 +438,8 @@ def _live_routes(api: APIRouter, service: MapService) -> None:
             vocab = await files[0].read() if files else None
             fields = {k: _field(form, k) for k in ("name", "semantic", "localization", "environment",
                                                     "scene_cloud")}
-            up = _field(form, "up")
             body = CreateMapRequest.model_validate({**{k: v for k, v in fields.items() if v is not None},
-                                                    **({"up": json.loads(up)} if up else {})})
+                                                    **_json_field(form, "up")})
         else:
             body = CreateMapRequest.model_validate_json(await request.body())
         served = await run_in_threadpool(service.create_live, body.name, semantic=body.semantic,
@@ -441,8 +451,10 @@ def _live_routes(api: APIRouter, service: MapService) -> None:
     async def add_frames(name: str, request: Request) -> Any:
         """One frame or a batch (multipart: `frames`, a JSON list of frame records, and the
         file parts they name). Answers at once what the sampler did with each; nodes are
-        encoded in the background. 429 with Retry-After when the encoding queue is full
-        (nothing of the batch was taken: send it again)."""
+        encoded in the background. A batch is all or nothing: every frame is checked (pose,
+        stamp, camera, pixels and depth decoded) before any is taken, so a 4xx naming a bad
+        frame means no frame of the batch was taken (fix it and send the whole batch again);
+        429 with Retry-After when the encoding queue is full (nothing taken: send it again)."""
         live = service.live(name)
         form = await _form(request, max_files=2 * MAX_LIVE_BATCH)
         metas = _frame_metas(_field(form, "frames"))

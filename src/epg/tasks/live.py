@@ -28,7 +28,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import fcntl
-import math
 import re
 import secrets
 import threading
@@ -49,7 +48,7 @@ from epg.data.fusion import fuse_depth_frames
 from epg.data.trajectory import Trajectory
 from epg.encoders.base import Encoder, encoder_from_saved
 from epg.errors import EpgError
-from epg.geometry.camera import Intrinsics
+from epg.geometry.camera import Intrinsics, focal_problem
 from epg.geometry.grid import GridConfig
 from epg.geometry.points import VOXEL_RANGE
 from epg.geometry.poses import pose_problems, tum_to_matrix
@@ -241,6 +240,8 @@ class LiveMap:
         self.encode_seconds = 0.0
         self.version = 0
         self.error: str | None = None
+        self._failed: str | None = None
+        """Why the map takes no more frames (its journal could not be written)."""
         try:
             self._open_session()
         except BaseException:
@@ -426,22 +427,44 @@ class LiveMap:
 
     def add_many(self, frames: Sequence[LiveFrame]) -> list[FrameAck]:
         """A batch of frames in time order, journalled (and synced under the `batch` policy)
-        before this returns; LiveBusyError when the encoding queue is full (nothing is taken)."""
+        before this returns. All or nothing: every frame is checked first (`check_live_frame`:
+        pose, stamp, camera, pixels and depth decoded), and a frame that fails refuses the
+        whole batch with an EpgError naming it, having changed nothing; LiveBusyError when the
+        encoding queue is full (nothing is taken either)."""
         if len(frames) > MAX_BATCH_FRAMES:
             raise EpgError(f"a batch has at most {MAX_BATCH_FRAMES} frames, got {len(frames)}")
         with self._cond:
             if self._closed:
                 raise EpgError(f"live map '{self.name}' is closed")
+            if self._failed:
+                raise EpgError(f"live map '{self.name}' takes no frames: {self._failed}")
             if self._compacting:
                 raise LiveBusyError(f"live map '{self.name}' is being compacted; retry", 1.0)
             if self.queue_depth >= self.queue_limit:
                 raise LiveBusyError(f"live map '{self.name}' has {self.queue_depth} nodes waiting for the "
                                "encoders; retry", self.retry_after_s())
-            acks = [self._ingest(frame) for frame in frames]
-            self._save_held(old_only=True)
-            self._sync()
+            checked = self._check_batch(frames)
+            try:
+                acks = [self._ingest(frame) for frame in checked]
+                self._save_held(old_only=True)
+                self._sync()
+            except Exception as exc:  # the journal cannot be written: memory and disk would part
+                self._failed = f"{exc} (the journal on disk is the truth: reopen the map to replay it)"
+                self.error = self._failed
+                raise
             self._cond.notify_all()
         return acks
+
+    def _check_batch(self, frames: Sequence[LiveFrame]) -> list[CheckedFrame]:
+        """Every frame of a batch checked against the session (its camera, its last stamp) and
+        the frames before it in the batch; nothing changes."""
+        camera, last = self.intrinsics, self.builder.sampler.last_time
+        checked = []
+        for i, frame in enumerate(frames):
+            item = check_live_frame(frame, camera, last, self.seq + i)
+            camera, last = item.intrinsics, item.stamp
+            checked.append(item)
+        return checked
 
     def _sync(self) -> None:
         """Sync the journal per the policy; the durable watermark follows."""
@@ -464,35 +487,24 @@ class LiveMap:
             self.builder.frames[held.seq] = replace(frame, image_loader=self._loader(offset, len(held.image)))
         self._held = None
 
-    def _ingest(self, item: LiveFrame) -> FrameAck:
-        pose = _checked_pose(item.pose)
-        stamp = float(item.stamp)
-        if not math.isfinite(stamp):
-            raise EpgError(f"frame {self.seq}: the stamp must be a finite number of seconds")
-        last = self.builder.sampler.last_time
-        if stamp < last:
-            raise EpgError(f"frame {self.seq}: stamp {stamp} is before the previous frame's ({last})")
-        intrinsics = item.intrinsics or self.intrinsics
-        if intrinsics is None:
-            raise EpgError("the first frame of a live session needs its camera intrinsics")
-        if self.intrinsics not in (None, intrinsics):
-            raise EpgError(f"frame {self.seq}: the intrinsics differ from this session's camera "
-                           "(one camera per session; compact and start a new session to change it)")
+    def _ingest(self, item: CheckedFrame) -> FrameAck:
+        """One checked frame into the sampler and the journal (nothing here refuses it)."""
+        pose, stamp, intrinsics = item.pose, item.stamp, item.intrinsics
         self.intrinsics = intrinsics
         action = self._action(pose, stamp)
         meta: dict[str, Any] = {"seq": self.seq, "stamp": stamp, "pose": pose.reshape(-1).tolist(),
-                                "intrinsics": intrinsics.to_dict(), "frame_id": item.frame_id}
+                                "intrinsics": intrinsics.to_dict(), "frame_id": item.frame.frame_id}
         image, ext, depth = b"", "jpg", b""
         predicted = self._would_keep(pose)
         if predicted:
-            image, ext = _colour_bytes(item.colour, intrinsics, self.seq)
-            depth = _depth_bytes(item.depth, item.depth_scale, intrinsics, self.seq)
+            image, ext = _colour_bytes(item.frame.colour)
+            depth = _depth_bytes(item.frame.depth, item.frame.depth_scale, self.seq)
             meta["image"] = {"format": ext}
             meta["depth"] = bool(depth)
         frame = self._frame(meta)
         writes = self.builder.add(frame)
         now = time.monotonic()
-        colour = item.colour
+        colour = item.frame.colour
         size = len(colour) if isinstance(colour, bytes) else int(np.asarray(colour).nbytes)
         self._held_out_picker.seen(frame.index, (colour, meta), size)
         for write in writes:
@@ -522,7 +534,7 @@ class LiveMap:
         if picked is None:
             return
         seq, (colour, frame_meta) = picked
-        image, ext = _colour_bytes(colour, intrinsics, seq)
+        image, ext = _colour_bytes(colour)
         meta = {"seq": seq, "stamp": frame_meta["stamp"], "pose": frame_meta["pose"],
                 "image": {"format": ext, "length": len(image)}}
         offset = self.journal.append(HELD_OUT, meta, image)
@@ -829,54 +841,116 @@ def _key(row: ArrayLike) -> Key:
     return (a, b, c, d, e)
 
 
-def _checked_pose(pose: ArrayLike) -> NDArray[np.float64]:
+@dataclass(frozen=True)
+class CheckedFrame:
+    """A frame `check_live_frame` passed: its pose, stamp and camera as numbers, the frame as sent."""
+
+    frame: LiveFrame
+    pose: NDArray[np.float64]
+    stamp: float
+    intrinsics: Intrinsics
+
+
+def check_live_frame(frame: LiveFrame, camera: Intrinsics | None, after: float, seq: int) -> CheckedFrame:
+    """Frame `seq` checked whole before anything takes it (every feed's one rule: HTTP, ROS 2,
+    Python): a rigid finite pose, a stamp in `checks.STAMP_RANGE_S` and not before `after`, a
+    plausible camera (`focal_problem`, the readers' rule) that is the session's `camera` when
+    it has one, colour pixels that decode to the camera's size, and depth that decodes to it.
+    An EpgError naming the frame otherwise."""
+    pose = _checked_pose(frame.pose, seq)
+    stamp = checks.stamp(f"frame {seq}: stamp", frame.stamp)
+    if stamp < after:
+        raise EpgError(f"frame {seq}: stamp {stamp} is before the previous frame's ({after})")
+    intrinsics = _checked_camera(frame.intrinsics, camera, seq)
+    checks.in_range(f"frame {seq}: depth_scale", frame.depth_scale, 0.0, 1.0, low_open=True)
+    if frame.frame_id is not None and not isinstance(frame.frame_id, str):
+        raise EpgError(f"frame {seq}: frame_id must be a string")
+    size = _colour_size(frame.colour, seq)
+    if size != (intrinsics.width, intrinsics.height):
+        raise EpgError(f"frame {seq}: the image is {size[0]}x{size[1]} but the camera is "
+                       f"{intrinsics.width}x{intrinsics.height}")
+    metres = _depth_metres(frame.depth, frame.depth_scale, seq)
+    if metres is not None and metres.shape != (intrinsics.height, intrinsics.width):
+        raise EpgError(f"frame {seq}: depth is {metres.shape[1]}x{metres.shape[0]}, the camera "
+                       f"{intrinsics.width}x{intrinsics.height}")
+    return CheckedFrame(frame, pose, stamp, intrinsics)
+
+
+def _checked_camera(given: Intrinsics | None, camera: Intrinsics | None, seq: int) -> Intrinsics:
+    intrinsics = given or camera
+    if intrinsics is None:
+        raise EpgError("the first frame of a live session needs its camera intrinsics")
+    if not isinstance(intrinsics, Intrinsics):
+        raise EpgError(f"frame {seq}: intrinsics must be an Intrinsics, got {type(intrinsics).__name__}")
+    i = intrinsics
+    problem = focal_problem(i.fx, i.fy, i.cx, i.cy, i.width, i.height)
+    if problem:
+        raise EpgError(f"frame {seq}: the camera is not plausible: {problem}")
+    if camera not in (None, intrinsics):
+        raise EpgError(f"frame {seq}: the intrinsics differ from this session's camera "
+                       "(one camera per session; compact and start a new session to change it)")
+    return intrinsics
+
+
+def _checked_pose(pose: ArrayLike, seq: int) -> NDArray[np.float64]:
     try:
         T = np.asarray(pose, dtype=np.float64).reshape(4, 4)
     except (ValueError, TypeError):
-        raise EpgError("a pose must be a 4x4 matrix (or position + quaternion)") from None
+        raise EpgError(f"frame {seq}: a pose must be a 4x4 matrix (or position + quaternion)") from None
     if not np.isfinite(T).all():
-        raise EpgError("the pose has non-finite values")
-    problem = pose_problems(T[None])[0]
+        raise EpgError(f"frame {seq}: the pose has non-finite values")
+    with np.errstate(over="ignore", invalid="ignore"):
+        problem = pose_problems(T[None])[0]
     if problem:
-        raise EpgError(f"the pose is not a rigid transform: {problem}")
+        raise EpgError(f"frame {seq}: the pose is not a rigid transform: {problem}")
     return T
 
 
-def _colour_bytes(colour: bytes | NDArray[np.uint8], intrinsics: Intrinsics, seq: int) -> tuple[bytes, str]:
-    """The bytes journalled for a kept frame's colour image and their format (JPEG/PNG as
-    sent, an array as PNG); its size must be the intrinsics'."""
+def _colour_size(colour: bytes | NDArray[np.uint8], seq: int) -> tuple[int, int]:
+    """Width and height of a frame's colour image, decoded whole (bytes) or checked (an array)."""
     if isinstance(colour, bytes | bytearray | memoryview):
-        data = bytes(colour)
-        image = decode_image_bytes(data, cv2.IMREAD_COLOR, f"colour image of frame {seq}")
-        ext = "png" if data[:4] == b"\x89PNG" else "jpg"
+        image = decode_image_bytes(bytes(colour), cv2.IMREAD_COLOR, f"colour image of frame {seq}")
     else:
         image = np.asarray(colour)
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise EpgError(f"frame {seq}: a raw colour image must be RGB uint8 [H, W, 3], got "
                            f"{image.dtype} {list(image.shape)}")
-        bgr = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
-        data, ext = encode_image(bgr, ".png", [cv2.IMWRITE_PNG_COMPRESSION, 1]), "png"
-    if image.shape[:2] != (intrinsics.height, intrinsics.width):
-        raise EpgError(f"frame {seq}: the image is {image.shape[1]}x{image.shape[0]} but the camera is "
-                       f"{intrinsics.width}x{intrinsics.height}")
-    return data, ext
+    return int(image.shape[1]), int(image.shape[0])
 
 
-def _depth_bytes(depth: bytes | NDArray[Any] | None, scale: float, intrinsics: Intrinsics, seq: int) -> bytes:
-    """A kept frame's depth as a 16-bit millimetre PNG (b'' without depth)."""
+def _colour_bytes(colour: bytes | NDArray[np.uint8]) -> tuple[bytes, str]:
+    """The bytes journalled for a checked frame's colour image and their format (JPEG/PNG as
+    sent, an array as PNG)."""
+    if isinstance(colour, bytes | bytearray | memoryview):
+        data = bytes(colour)
+        return data, "png" if data[:4] == b"\x89PNG" else "jpg"
+    bgr = cv2.cvtColor(np.asarray(colour), cv2.COLOR_RGB2BGR)
+    return encode_image(bgr, ".png", [cv2.IMWRITE_PNG_COMPRESSION, 1]), "png"
+
+
+def _depth_metres(depth: bytes | NDArray[Any] | None, scale: float, seq: int) -> NDArray[np.float32] | None:
+    """A frame's depth in metres [H, W] (None without depth), decoded and checked."""
     if depth is None:
-        return b""
+        return None
     if isinstance(depth, bytes | bytearray | memoryview):
         raw = decode_image_bytes(bytes(depth), cv2.IMREAD_UNCHANGED, f"depth of frame {seq}")
         if raw.dtype != np.uint16 or raw.ndim != 2:
             raise EpgError(f"frame {seq}: depth must be a one-channel 16-bit PNG")
-        metres = raw.astype(np.float32) * np.float32(scale)
-    else:
+        return raw.astype(np.float32) * np.float32(scale)
+    try:
         metres = np.asarray(depth, np.float32)
-        if metres.ndim != 2:
-            raise EpgError(f"frame {seq}: depth must be [H, W] metres")
-    if metres.shape != (intrinsics.height, intrinsics.width):
-        raise EpgError(f"frame {seq}: depth is {metres.shape[1]}x{metres.shape[0]}, the camera "
-                       f"{intrinsics.width}x{intrinsics.height}")
-    mm = np.where(np.isfinite(metres) & (metres > 0), np.clip(metres * 1000.0 + 0.5, 0, 65535), 0)
+    except (ValueError, TypeError):
+        raise EpgError(f"frame {seq}: depth must be [H, W] metres") from None
+    if metres.ndim != 2:
+        raise EpgError(f"frame {seq}: depth must be [H, W] metres")
+    return metres
+
+
+def _depth_bytes(depth: bytes | NDArray[Any] | None, scale: float, seq: int) -> bytes:
+    """A checked frame's depth as a 16-bit millimetre PNG (b'' without depth)."""
+    metres = _depth_metres(depth, scale, seq)
+    if metres is None:
+        return b""
+    with np.errstate(over="ignore", invalid="ignore"):
+        mm = np.where(np.isfinite(metres) & (metres > 0), np.clip(metres * 1000.0 + 0.5, 0, 65535), 0)
     return encode_image(mm.astype(np.uint16), ".png", [cv2.IMWRITE_PNG_COMPRESSION, 1])

@@ -31,7 +31,7 @@ from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.scene import SCENE_POINTS_KEY, graph_scene_cloud
 from epg.tasks.icp import FrameClouds, IcpRefiner, frame_cloud
 from epg.tasks.profile import RelocProfile, default_method, map_profile
-from epg.tasks.query import MapSearch
+from epg.tasks.query import NO_NODES, MapSearch
 from epg.tasks.relocalize import (
     PoseEstimate,
     bundle_relocalize,
@@ -50,7 +50,8 @@ METHODS = (*IMAGE_METHODS, *BUNDLE_METHODS)
 class Location:
     """An answer of `epg locate`: the best estimate and what it was made from."""
 
-    estimate: PoseEstimate
+    estimate: PoseEstimate | None
+    """None when the map has no nodes yet (the verdict is then unknown, saying so)."""
     up: tuple[float, float, float]
     details: dict[str, Any] = field(default_factory=dict)
     """Method-specific figures (alternatives, modes, refined candidates, the bundle's frame...)."""
@@ -61,12 +62,23 @@ class Location:
 
     def to_json(self) -> LocateAnswer:
         """What `epg locate --json` prints (`epg.tasks.schema.LocateAnswer`)."""
-        yaw, pitch = pose_yaw_pitch(self.estimate.pose, self.up)
         verdict = self.verdict.to_json() if self.verdict is not None else {}
         profile = {} if self.profile is None else {"reloc_profile": self.profile.to_dict()}
+        if self.estimate is None:
+            none = {"method": self.verdict.method if self.verdict else "simple", "confidence": 0.0,
+                    "node": -1, "refined": False}
+            return cast(LocateAnswer, none | verdict | profile | self.details)
+        yaw, pitch = pose_yaw_pitch(self.estimate.pose, self.up)
         return cast(LocateAnswer, self.estimate.to_json() | {
             "yaw_deg": float(np.degrees(yaw[0])), "pitch_deg": float(np.degrees(pitch[0]))}
             | verdict | profile | self.details)
+
+
+def no_nodes_location(search: MapSearch, method: str, profile: RelocProfile | None) -> Location:
+    """The answer on a map without nodes (a new live map's first seconds): no estimate, the
+    verdict unknown with the reason, not an error."""
+    verdict = Verdict(False, 0.0, None, method, reason=NO_NODES)
+    return Location(None, search.graph.grid.up, {}, verdict, profile)
 
 
 def scene_refiner(graph: EmbeddingPoseGraph, cloud: str | Path | None = None) -> IcpRefiner:
@@ -96,7 +108,9 @@ def locate_image(search: MapSearch, image: NDArray[np.uint8],
     with NaN where invalid); default method: the profile's rule (icp with depth and a scene
     cloud, else simple). `refiner`: a scene refiner kept from an earlier call (a server
     preprocesses the scene once)."""
-    camera = intrinsics or search.graph.intrinsics(0)
+    height, width = image.shape[:2]
+    camera = intrinsics or (search.graph.intrinsics(0) if len(search.graph) else  # no camera yet
+                            Intrinsics(width, width, width / 2, height / 2, width, height))
     if isinstance(depth, np.ndarray):
         metres = depth
         frame = Frame(0, image_id, 0.0, np.eye(4), camera, Path(image_id), None, depth_scale,
@@ -130,6 +144,8 @@ def locate_frame(search: MapSearch, frame: Frame, method: str | None = None, k: 
         raise EpgError(f"method '{method}' needs a bundle of frames (a sequence), not one image")
     if method == "icp" and not has_depth:
         raise EpgError("method icp needs a depth image", frame.image_path)
+    if not len(search.graph):
+        return no_nodes_location(search, method, settings)
     image = frame.image()
     if method == "icp":
         depth = frame.depth()
@@ -139,8 +155,6 @@ def locate_frame(search: MapSearch, frame: Frame, method: str | None = None, k: 
                            frame.depth_path or frame.image_path)
     embedding = search.encoder("localization").encode([image])[0]
     estimates = simple_estimates(search, embedding, settings.candidates, settings.sigma_xyz)
-    if not estimates:
-        raise EpgError("the map has no nodes")
     if method == "icp":
         refine_estimates(refiner or scene_refiner(search.graph, cloud), frame, estimates)
         set_confidences(estimates, settings.sigma_xyz)
@@ -175,6 +189,8 @@ def locate_bundle(search: MapSearch, frames: Sequence[Frame], odometry: ArrayLik
         raise EpgError(f"method '{method}' locates one image, not a bundle")
     if method == "icp-bundle" and not has_depth:
         raise EpgError("method icp-bundle needs a depth image for every frame")
+    if not len(search.graph):
+        return no_nodes_location(search, method, settings)
     poses = np.stack([f.pose for f in frames]) if odometry is None else np.asarray(odometry, np.float64)
     config = settings.bundle_config(len(frames))
     embeddings = search.encoder("localization").encode([f.image() for f in frames])

@@ -24,7 +24,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from epg.errors import EpgError
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.tasks.extract import unreadable_message
-from epg.tasks.query import MapSearch, QueryHit
+from epg.tasks.query import NO_NODES, MapSearch, QueryHit
 
 YAW_METRES_PER_DEG = 0.01
 """When a start yaw is given, 1 deg of heading difference counts like 1 cm of distance."""
@@ -151,6 +151,8 @@ class Navigation:
     def warning(self) -> str | None:
         """Why the route should not be trusted: the goal was not found (routed anyway), or the
         start lies off the graph."""
+        if self.route.start < 0:
+            return NO_NODES
         notes = []
         if not self.found:
             then = ("routing to the best match anyway" if self.anyway
@@ -203,8 +205,11 @@ def _no_route(search: MapSearch, query: str, goal: QueryHit | None, start_positi
               start_yaw_deg: float | None, **answer: Any) -> Navigation:
     """A navigation from the node nearest the start with no route yet (the start leg measured)."""
     position = np.asarray(start_position, dtype=np.float64).reshape(3)
-    start = nearest_node(search, position, start_yaw_deg)
-    leg = float(np.linalg.norm(search.graph.positions[start] - position))
+    if not len(search.graph):  # a live map's first seconds: start node -1, no leg
+        start, leg = -1, 0.0
+    else:
+        start = nearest_node(search, position, start_yaw_deg)
+        leg = float(np.linalg.norm(search.graph.positions[start] - position))
     return Navigation(query, goal, Route(start, -1 if goal is None else goal.node, [], float("inf")), [],
                       None, (float(position[0]), float(position[1]), float(position[2])),
                       None if start_yaw_deg is None else float(start_yaw_deg), leg,
@@ -219,8 +224,6 @@ def navigate(search: MapSearch, text: str, start_position: ArrayLike, start_yaw_
     below the encoder's threshold) there is no route (`found` False, no waypoints), unless
     `anyway`: then the route goes to the best match, with a warning."""
     answer = search.answer(text, k)
-    if not answer.hits and answer.reason is None:
-        raise EpgError("the map has no nodes")
     relevance: dict[str, Any] = {"found": answer.found, "best_relevance": round(answer.best_relevance, 4),
                                  "threshold": answer.recipe.threshold, "reason": answer.reason}
     if not answer.found and (not anyway or not answer.hits):

@@ -36,6 +36,8 @@ from epg.tasks.schema import Hit
 
 TEXT_CACHE = 256
 """Text embeddings a `MapSearch` keeps (the oldest is dropped first)."""
+NO_NODES = "the map has no nodes yet"
+"""What a query on a map without nodes (a new live map's first seconds) answers: not found."""
 
 
 @dataclass(frozen=True)

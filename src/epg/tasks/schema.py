@@ -127,7 +127,8 @@ class NavigateAnswer(TypedDict):
 
 
 class LocatedPose(TypedDict):
-    """An estimate: its method and confidence, the node it came from, and the pose (T_world_cam)."""
+    """An estimate: its method and confidence, the node it came from, and the pose (T_world_cam).
+    A map without nodes yet has no estimate: node -1, no pose, verdict unknown with the reason."""
 
     method: str
     confidence: float
@@ -139,10 +140,10 @@ class LocatedPose(TypedDict):
     """Top cosine of the image, or the median of the bundle frames' top cosines."""
     node: int
     refined: bool
-    position: list[float]
-    pose: list[list[float]]
-    yaw_deg: float
-    pitch_deg: float
+    position: NotRequired[list[float]]
+    pose: NotRequired[list[list[float]]]
+    yaw_deg: NotRequired[float]
+    pitch_deg: NotRequired[float]
 
 
 class LocateAnswer(LocatedPose, VerdictFields):
@@ -199,10 +200,13 @@ class LiveStatus(TypedDict):
 
 
 class FramesAnswer(TypedDict):
-    """POST /api/maps/NAME/frames: one answer per frame, in order, and the map's status."""
+    """POST /api/maps/NAME/frames: one answer per frame, in order, and the map's status. A batch
+    is all or nothing: an answer acknowledges every frame sent, and an error (4xx, 429) means
+    none of the batch was taken."""
 
     map: str
     acks: list[FrameAckAnswer]
+    """Exactly one per frame of the batch, in the order sent."""
     live: LiveStatus
 
 
