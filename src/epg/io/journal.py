@@ -4,9 +4,10 @@ docs/format.md "Live map journal").
 Each record is `EPGJ` (4 bytes), kind (u8), payload length (u32 LE), CRC-32 of kind, length
 and payload (u32 LE), then the payload: a u32 LE length, that many bytes of UTF-8 JSON (the
 record's fields) and the record's binary blob (image bytes; its parts' sizes are in the JSON).
-Records are only ever appended. Reading stops at the first record that is short, has the
-wrong magic or the wrong checksum: that is a torn last record (a crash during its write),
-reported and cut off before anything is appended again; every record before it is whole.
+Records are only ever appended. A record that is short, has the wrong magic or the wrong
+checksum is skipped to the next whole record (damage in the middle, e.g. one flipped byte,
+costs that record only); with no whole record after it, it is a torn last record (a crash
+during its write), reported and cut off before anything is appended again.
 
 `fsync` policy: `batch` syncs after every `Journal.sync()` call (a live map calls it once per
 batch of frames, before their answer: an acknowledged frame is on disk), `interval` syncs at
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import mmap
 import os
 import struct
 import time
@@ -51,6 +53,8 @@ class Record:
     blob_length: int
     end: int
     """File offset just past the record."""
+    start: int = -1
+    """File offset of its magic."""
 
 
 def _crc(kind: int, length: int, payload: bytes) -> int:
@@ -64,40 +68,95 @@ def encode_record(kind: int, meta: dict[str, Any], blob: bytes = b"") -> bytes:
     return HEAD.pack(MAGIC, kind, len(payload), _crc(kind, len(payload), payload)) + payload
 
 
-def scan(path: str | Path) -> tuple[list[Record], int, str | None]:
-    """The whole records of the journal at `path`, the offset where they end, and what was
-    wrong past it (None: the file ends cleanly)."""
+@dataclass(frozen=True)
+class JournalScan:
+    """What reading a journal found: its whole records, where they end, the damaged stretches
+    it skipped in the middle (offset, length, what was wrong) and what was wrong past the last
+    whole record (a torn tail; None: the file ends cleanly)."""
+
+    records: list[Record]
+    end: int
+    skipped: list[tuple[int, int, str]]
+    tail: str | None
+
+    def problem(self) -> str | None:
+        """Everything that was not read, in one line (None: every byte was a whole record)."""
+        parts = [f"{why} at byte {at} ({length} bytes skipped)" for at, length, why in self.skipped]
+        if self.tail:
+            parts.append(self.tail)
+        return "; ".join(parts) or None
+
+
+def _record_at(data: bytes | mmap.mmap, offset: int) -> tuple[Record | None, str]:
+    """The whole record at `offset`, or None and what is wrong there."""
+    size = len(data)
+    if size - offset < HEAD.size:
+        return None, "a short record header"
+    magic, kind, length, crc = HEAD.unpack_from(data, offset)
+    if magic != MAGIC or length > MAX_RECORD or length < META_LEN.size:
+        return None, "a damaged record header"
+    start = offset + HEAD.size
+    if size - start < length:
+        return None, f"a short record ({size - start} of {length} payload bytes)"
+    payload = data[start:start + length]
+    if _crc(kind, length, payload) != crc:
+        return None, "a record with a wrong checksum"
+    (meta_len,) = META_LEN.unpack_from(payload)
+    try:
+        meta = json.loads(payload[META_LEN.size:META_LEN.size + meta_len])
+    except (ValueError, RecursionError):
+        return None, "a record with unreadable fields"
+    if not isinstance(meta, dict):
+        return None, "a record whose fields are not an object"
+    blob_at = start + META_LEN.size + meta_len
+    end = start + length
+    return Record(kind, meta, blob_at, end - blob_at, end, offset), ""
+
+
+def read_journal(path: str | Path) -> JournalScan:
+    """Every whole record of the journal at `path`. A record that is damaged (wrong magic,
+    length or checksum) is skipped up to the next offset where a whole record starts (its own
+    header, length and CRC-32 hold): a flipped byte costs the record it hit, not the ones after
+    it. Damage with no whole record after it is the torn tail of a crash."""
     records: list[Record] = []
+    skipped: list[tuple[int, int, str]] = []
     with open(path, "rb") as f:
         size = os.fstat(f.fileno()).st_size
-        offset = 0
-        while offset < size:
-            problem = None
-            head = f.read(HEAD.size)
-            if len(head) < HEAD.size:
-                problem = "a short record header"
-            else:
-                magic, kind, length, crc = HEAD.unpack(head)
-                if magic != MAGIC or length > MAX_RECORD or length < META_LEN.size:
-                    problem = "a damaged record header"
-                else:
-                    payload = f.read(length)
-                    if len(payload) < length:
-                        problem = f"a short record ({len(payload)} of {length} payload bytes)"
-                    elif _crc(kind, length, payload) != crc:
-                        problem = "a record with a wrong checksum"
-            if problem is not None:
-                return records, offset, f"{problem} at byte {offset} ({size - offset} bytes dropped)"
-            (meta_len,) = META_LEN.unpack_from(payload)
-            try:
-                meta = json.loads(payload[META_LEN.size:META_LEN.size + meta_len])
-            except ValueError:
-                return records, offset, f"a record with unreadable fields at byte {offset}"
-            blob_at = offset + HEAD.size + META_LEN.size + meta_len
-            end = offset + HEAD.size + length
-            records.append(Record(kind, meta, blob_at, end - blob_at, end))
-            offset = end
-    return records, offset, None
+        if size == 0:
+            return JournalScan([], 0, [], None)
+        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
+            offset = end = 0
+            while offset < size:
+                record, why = _record_at(data, offset)
+                if record is not None:
+                    records.append(record)
+                    offset = end = record.end
+                    continue
+                found = _next_record(data, offset + 1)
+                if found is None:
+                    return JournalScan(records, end, skipped, f"{why} at byte {offset} ({size - offset} "
+                                                              "bytes dropped)")
+                skipped.append((offset, found - offset, why))
+                offset = found
+    return JournalScan(records, end, skipped, None)
+
+
+def _next_record(data: mmap.mmap, offset: int) -> int | None:
+    """The first offset at or after `offset` where a whole record starts."""
+    while True:
+        offset = data.find(MAGIC, offset)
+        if offset < 0:
+            return None
+        if _record_at(data, offset)[0] is not None:
+            return offset
+        offset += 1
+
+
+def scan(path: str | Path) -> tuple[list[Record], int, str | None]:
+    """The whole records of the journal at `path`, the offset where they end, and what was not
+    read (None: every byte was a whole record); `read_journal` tells damage from a torn tail."""
+    found = read_journal(path)
+    return found.records, found.end, found.problem()
 
 
 class Journal:
@@ -177,6 +236,21 @@ def _sync_folder(folder: Path) -> None:
             os.fsync(fd)
         finally:
             os.close(fd)
+
+
+def rewrite_journal(source: str | Path, target: str | Path, records: list[Record]) -> None:
+    """Write `records` of the journal `source`, byte for byte and in order, as the journal
+    `target` (atomically: a temporary file synced, then renamed)."""
+    target = Path(target)
+    temporary = target.with_name(f".{target.name}.rewrite")
+    with open(source, "rb") as src, open(temporary, "wb") as out:
+        for record in records:
+            src.seek(record.start)
+            out.write(src.read(record.end - record.start))
+        out.flush()
+        os.fsync(out.fileno())
+    os.replace(temporary, target)
+    _sync_folder(target.parent)
 
 
 def remove_journal(path: str | Path) -> None:

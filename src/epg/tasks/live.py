@@ -28,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import fcntl
+import os
 import re
 import secrets
 import threading
@@ -60,10 +61,10 @@ from epg.graph.epg import (
     EmbeddingPoseGraph,
 )
 from epg.graph.scene import attach_scene_cloud
-from epg.graph.storage import load_map, save_map
+from epg.graph.storage import load_map, read_header, save_map
 from epg.io.atomic import write_bytes_atomic
 from epg.io.images import decode_image_bytes, encode_image
-from epg.io.journal import FsyncPolicy, Journal, Record, remove_journal, scan
+from epg.io.journal import FsyncPolicy, Journal, JournalScan, Record, read_journal, remove_journal, rewrite_journal
 from epg.mapping.build import create_map_encoders
 from epg.mapping.builder import BuildConfig
 from epg.mapping.correct import CORRECTED_KEY, CorrectionReport, correct_map
@@ -240,6 +241,8 @@ class LiveMap:
         self.encode_seconds = 0.0
         self.version = 0
         self.error: str | None = None
+        self.damage: str | None = None
+        """What a damaged journal lost when the map opened (None: nothing)."""
         self._failed: str | None = None
         """Why the map takes no more frames (its journal could not be written)."""
         try:
@@ -330,32 +333,32 @@ class LiveMap:
             self.log(f"live map '{self.name}': warming the encoders failed ({exc})")
 
     def _replay(self, graph: EmbeddingPoseGraph) -> str:
-        """Replay the journal into the builder (a torn last record is dropped, said so);
-        a journal the map already folded in (a crash during compaction) is removed."""
+        """Replay the journal into the builder (a torn last record is dropped, said so; a
+        damaged record in the middle is skipped and the journal rewritten without it, the
+        damaged file kept aside); a journal the map already folded in (a crash during
+        compaction) is removed."""
         folded = (graph.build.get("live") or {}).get("folded")
         records: list[Record] = []
-        if self.journal_path.exists():
-            records, end, problem = scan(self.journal_path)
+        if self.journal_path.exists() or self.journal_path.is_symlink():
+            if not self.journal_path.is_file():
+                raise EpgError("the journal is not a regular file", self.journal_path)
+            found = read_journal(self.journal_path)
+            records = found.records
             if records and records[0].kind == SESSION and records[0].meta.get("id") == folded:
                 self.log(f"{self.journal_path}: already folded into the map; removed")
                 remove_journal(self.journal_path)
                 records = []
             elif not records or records[0].kind != SESSION:
-                raise EpgError("not a live map journal (no session record first)", self.journal_path)
-            if problem:
-                self.log(f"{self.journal_path}: dropped a torn last record: {problem}")
+                raise EpgError("not a live map journal (no whole session record first"
+                               + (f"; {found.problem()}" if found.problem() else "") + "); it is kept as it is",
+                               self.journal_path)
+            else:
+                self._check_journal_base(records[0], folded)
+                records = self._recovered(found)
         self.journal = Journal(self.journal_path, self.fsync, self.fsync_interval_s)
         if records:
-            keep = self._whole_prefix(records)
-            if keep < len(records):
-                lost = [r.meta["seq"] for r in records[keep:] if r.kind == FRAME]
-                self.log(f"{self.journal_path}: frames {lost[0]}-{lost[-1]} dropped: their visit's best "
-                         f"frame had not been journalled (the {DEFER_S:g} s window)")
-                end = records[keep - 1].end
-            if problem or keep < len(records):
-                self.journal.truncate(end)
-            pixels = {r.meta["seq"]: r for r in records[1:keep] if r.kind == PIXELS}
-            for record in records[1:keep]:
+            pixels = {r.meta["seq"]: r for r in records[1:] if r.kind == PIXELS}
+            for record in records[1:]:
                 if record.kind == FRAME:
                     self._replay_frame(record, pixels.get(record.meta["seq"]))
                 elif record.kind == HELD_OUT:
@@ -363,28 +366,75 @@ class LiveMap:
             self.log(f"{self.journal_path}: replayed {self.seq} frames")
             return str(records[0].meta["id"])
         journal_id = secrets.token_hex(8)
-        self.journal.append(SESSION, {"id": journal_id, "map": self.name, "session": self.builder.session})
+        self.journal.append(SESSION, {"id": journal_id, "map": self.name, "session": self.builder.session,
+                                      "base": folded})
         self.journal.sync(force=True)
         return journal_id
 
-    def _whole_prefix(self, records: list[Record]) -> int:
-        """How many records replay to a state whose every needed frame (queued writes, nodes,
-        the open visit's best) has its pixels journalled: a crash inside the DEFER_S window
-        loses the frames from the first candidate whose pixels were never written."""
-        keep = len(records)
+    def _check_journal_base(self, session: Record, folded: str | None) -> None:
+        """A journal started on another version of the map file (one copied over it) must not
+        be replayed onto this one."""
+        if "base" in session.meta and session.meta["base"] != folded:
+            raise EpgError(f"the journal was started on another version of {self.path.name} (it follows "
+                           f"journal {session.meta['base']}, the map file has folded {folded}); it is "
+                           "kept as it is: put the map file it belongs to back, or move the journal away",
+                           self.journal_path)
+
+    def _recovered(self, found: JournalScan) -> list[Record]:
+        """The records to replay: a torn tail and the frames from the first one whose needed
+        pixels never reached the journal (the DEFER_S window) are cut off; a damaged stretch in
+        the middle costs its own records and the frames whose pixels it held, and the journal is
+        rewritten without them (the damaged file kept aside as NAME.journal.damaged-STAMP)."""
+        records, lost = self._replayable(found.records, max((a + n for a, n, _ in found.skipped), default=0))
+        if lost:
+            self.log(f"{self.journal_path}: frames {_ranges(lost)} dropped: their visit's best frame's "
+                     f"pixels are not in the journal (the {DEFER_S:g} s window, or damage)")
+        if found.skipped:
+            aside = self.journal_path.with_name(f"{self.journal_path.name}.damaged-{int(time.time())}")
+            os.replace(self.journal_path, aside)
+            seqs = {r.meta["seq"] for r in found.records if r.kind == FRAME}
+            gone = sorted(set(range(max(seqs, default=-1) + 1)) - seqs)
+            self.log(f"{self.journal_path}: skipped {found.problem()}"
+                     + (f" (frames {_ranges(gone)} with them)" if gone else "")
+                     + f"; the damaged journal is kept as {aside.name}")
+            self.damage = found.problem()
+            rewrite_journal(aside, self.journal_path, records)
+            return read_journal(self.journal_path).records
+        if found.tail:
+            self.log(f"{self.journal_path}: dropped a torn last record: {found.tail}")
+        if found.tail or len(records) < len(found.records):
+            with open(self.journal_path, "r+b") as f:
+                f.truncate(records[-1].end)
+                os.fsync(f.fileno())
+        return records
+
+    def _replayable(self, records: list[Record], damaged_until: int) -> tuple[list[Record], list[int]]:
+        """Records that replay to a state whose every needed frame (queued writes, nodes, the
+        open visit's best) has its pixels journalled, and the frames left out: a needed frame
+        without pixels inside the damaged stretch (up to byte `damaged_until`) is left out alone;
+        past it (the DEFER_S window of a crash) the frames from it on are cut off."""
+        lost: list[int] = []
         while True:
-            saved = {r.meta["seq"] for r in records[1:keep] if r.kind == PIXELS}
+            saved = {r.meta["seq"] for r in records[1:] if r.kind == PIXELS}
             sampler = copy.deepcopy(self.builder.sampler)
             needed: set[int] = set()
-            for r in records[1:keep]:
+            for r in records[1:]:
                 if r.kind == FRAME:
                     pose = np.asarray(r.meta["pose"], np.float64).reshape(1, 4, 4)
                     needed |= {w.frame for w in sampler.push(pose, [r.meta["stamp"]], [r.meta["seq"]])}
             needed.add(-1 if sampler.open_best_frame is None else sampler.open_best_frame)
-            missing = sorted(n for n in needed - saved if n >= 0)
+            missing = {n for n in needed - saved if n >= 0}
             if not missing:
-                return keep
-            keep = next(i for i, r in enumerate(records) if r.kind == FRAME and r.meta["seq"] == missing[0])
+                return records, sorted(lost)
+            at = {r.meta["seq"]: i for i, r in enumerate(records) if r.kind == FRAME}
+            inside = {n for n in missing if records[at[n]].end <= damaged_until}
+            if inside:
+                lost += sorted(inside)
+                records = [r for r in records if not (r.kind == FRAME and r.meta["seq"] in inside)]
+                continue
+            cut = at[min(missing)]
+            lost += [r.meta["seq"] for r in records[cut:] if r.kind == FRAME]
+            records = records[:cut]
 
     def _replay_frame(self, record: Record, pixels: Record | None) -> None:
         meta = record.meta
@@ -820,12 +870,25 @@ def node_depth_path(image: Path) -> Path:
 def compact_live_map(path: str | Path, log: Callable[[str], None] | None = None) -> bool:
     """What `epg compact DIR/NAME.epg` does: fold NAME.journal into the map; False (nothing
     done) when there is no journal."""
-    if not live_paths(path)[1].exists():
-        if not Path(path).is_file():
-            raise EpgError("no such map", path)
+    _, meta, _ = read_header(path)
+    if not isinstance(meta.get("build"), dict) or "live" not in meta["build"]:
+        raise EpgError("not a live map (no build.live record: made by 'epg build', not a live map)", path)
+    journal = live_paths(path)[1]
+    if not journal.exists() and not journal.is_symlink():
         return False
     LiveMap(path, log=log).close(compact=True)
     return True
+
+
+def _ranges(numbers: list[int]) -> str:
+    """`3-7, 12` for [3, 4, 5, 6, 7, 12]."""
+    parts: list[str] = []
+    for n in numbers:
+        if parts and n == int(parts[-1].split("-")[-1]) + 1:
+            parts[-1] = f"{parts[-1].split('-')[0]}-{n}"
+        else:
+            parts.append(str(n))
+    return ", ".join(parts)
 
 
 def _memory_loader(data: bytes) -> Callable[[], NDArray[np.uint8]]:
