@@ -9,15 +9,17 @@ other exception is a bug of ours: one line `epg: internal error: ...` and exit 1
 from __future__ import annotations
 
 import argparse
+import contextlib
 import difflib
 import importlib
 import os
+import select
 import signal
 import sys
 import threading
 import time
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from types import FrameType
 from typing import Any
 
@@ -67,6 +69,7 @@ whatever still holds the process this much later (a worker thread blocked in a r
 interpreter would wait for at exit, or a long C call in the main thread) does not: the process
 ends then."""
 _running: list[str] = []
+_finishing: list[str] = []
 _watcher: list[threading.Thread] = []
 
 
@@ -76,7 +79,8 @@ def _raise_interrupt(signum: int, frame: FrameType | None) -> None:
 
 def _end_after_terminate(read_fd: int) -> None:
     """Watch the signal wake-up pipe: on SIGTERM, end the process after TERMINATE_GRACE_S if a
-    command still runs (the signal is seen even while the main thread is inside C code)."""
+    command still runs (the signal is seen even while the main thread is inside C code); inside
+    `finish_on_terminate` only once the block is done, or at a second SIGTERM."""
     while True:
         try:
             data = os.read(read_fd, 64)
@@ -85,10 +89,42 @@ def _end_after_terminate(read_fd: int) -> None:
         if not data:
             return
         if signal.SIGTERM in data:
+            if _finishing and _second_terminate(read_fd):
+                _end(f"{_running[-1] if _running else 'epg'}: terminated again while {_finishing[-1]}")
             time.sleep(TERMINATE_GRACE_S)
             if _running:
-                os.write(2, f"{_running[-1]}: terminated\n".encode())
-                os._exit(130)
+                _end(f"{_running[-1]}: terminated")
+
+
+def _second_terminate(read_fd: int) -> bool:
+    """Wait until every `finish_on_terminate` block is done (False) or another SIGTERM comes (True)."""
+    while _finishing:
+        ready, _, _ = select.select([read_fd], [], [], 0.05)
+        if ready:
+            try:
+                if signal.SIGTERM in os.read(read_fd, 64):
+                    return True
+            except OSError:
+                return False
+    return False
+
+
+def _end(line: str) -> None:
+    os.write(2, f"{line}\n".encode())
+    os._exit(130)
+
+
+@contextlib.contextmanager
+def finish_on_terminate(what: str) -> Iterator[None]:
+    """A block that SIGTERM unwinds like Ctrl-C without the TERMINATE_GRACE_S cut: its cleanup
+    (`epg serve` compacting its live maps, seconds) runs to its end, as Ctrl-C's does; a second
+    SIGTERM ends the process at once (what kill -9 does: a live map's journal keeps every
+    durable frame). `what` names the work for that message."""
+    _finishing.append(what)
+    try:
+        yield
+    finally:
+        _finishing.remove(what)
 
 
 def handle_terminate() -> Any:

@@ -72,9 +72,12 @@ def run(args: argparse.Namespace) -> int:
     except ImportError as exc:
         raise EpgError(f"epg serve needs FastAPI and uvicorn: pip install 'epg[serve]' ({exc.name} is "
                        "missing)") from None
+    from epg.cli.main import finish_on_terminate
+
     settings = settings_from_args(ServeSettings, args, threads=args.threads or None)
     try:
-        serve(parse_map_specs(args.maps), settings, announce=lambda line: print(line, flush=True))
+        with finish_on_terminate("compacting the live maps"):
+            serve(parse_map_specs(args.maps), settings, announce=lambda line: print(line, flush=True))
     except KeyboardInterrupt:  # uvicorn shut down cleanly, then re-raised Ctrl-C / SIGTERM
         print("epg serve: stopped", file=sys.stderr)
     return 0

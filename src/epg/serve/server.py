@@ -268,17 +268,16 @@ def serve(maps: Mapping[str, str | Path], settings: ServeSettings | None = None,
           **overrides: Any) -> None:
     """Load `maps` ({name: path}) and answer until Ctrl-C under `settings` (`overrides`
     replace single fields); SIGHUP reloads the maps whose files changed. With `live_dir`, live
-    maps are created, journalled and (when the server stops) compacted there."""
-    import uvicorn
-
+    maps are created, journalled and (when the server stops: Ctrl-C or SIGTERM alike) compacted
+    there; then KeyboardInterrupt."""
     s = replace(settings or ServeSettings(), **overrides)
     check_exposure(s.host, s.token, s.no_auth)
     if s.threads is not None:
         set_encoder_threads(s.threads)
     live_options: dict[str, Any] = {"fsync": s.fsync} if s.live_dir is not None else {}
     service = MapService(maps, device=s.device, live_dir=s.live_dir, **live_options)
-    server = uvicorn.Server(_config(service, s.host, s.port, s.token, s.max_upload_mb, s.log_level,
-                                    s.header_timeout_s, s.body_timeout_s, s.max_client_connections))
+    server = _stopped_by_signal()(_config(service, s.host, s.port, s.token, s.max_upload_mb, s.log_level,
+                                          s.header_timeout_s, s.body_timeout_s, s.max_client_connections))
     sock = listening_socket(s.host, s.port)
     bound = sock.getsockname()[1]
     reload_on_hangup(service, lambda line: print(line, file=sys.stderr, flush=True))
@@ -289,6 +288,27 @@ def serve(maps: Mapping[str, str | Path], settings: ServeSettings | None = None,
         server.run(sockets=[sock])
     finally:
         service.close()
+    if server.stopped_by is not None:
+        raise KeyboardInterrupt
+
+
+def _stopped_by_signal() -> type[Any]:
+    import uvicorn
+
+    class StoppedBySignal(uvicorn.Server):
+        """uvicorn's server that, stopped by SIGINT or SIGTERM, does not raise the signal again
+        once it has shut down (uvicorn >= 0.29 does: under SIGTERM's handler that ended the
+        process before `serve` compacted the live maps, docs/design.md section 25); `serve`
+        raises KeyboardInterrupt after its cleanup instead, for both signals alike."""
+
+        stopped_by: int | None = None
+
+        def handle_exit(self, sig: int, frame: FrameType | None) -> None:
+            super().handle_exit(sig, frame)
+            self.stopped_by = sig
+            getattr(self, "_captured_signals", []).clear()
+
+    return StoppedBySignal
 
 
 def listening_socket(host: str, port: int) -> socket.socket:

@@ -16,7 +16,6 @@ inode, size, mtime, ctime) is kept from load time: `/api/maps` says when the fil
 from __future__ import annotations
 
 import asyncio
-import os
 import tempfile
 import threading
 import time
@@ -39,6 +38,7 @@ from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.scene import SCENE_POINTS_KEY
 from epg.graph.storage import load_map
 from epg.graph.views import thumbnail_jpeg
+from epg.io.filestamp import FileStamp
 from epg.io.images import decode_image_bytes
 from epg.tasks.answers import floor_plan_answer
 from epg.tasks.floorplan import floor_plan
@@ -63,41 +63,6 @@ class NotFoundError(EpgError):
 
 class BusyError(EpgError):
     """A map has MAX_QUEUED requests waiting (HTTP 503)."""
-
-
-@dataclass(frozen=True)
-class FileStamp:
-    """What identifies a file's content without reading it: a change to any field means the
-    file on disk is no longer the one loaded (ctime catches a copy that keeps the mtime)."""
-
-    device: int
-    inode: int
-    size: int
-    mtime_ns: int
-    ctime_ns: int
-
-    @classmethod
-    def of(cls, path: Path) -> FileStamp | None:
-        try:
-            st = os.stat(path)
-        except OSError:
-            return None
-        return cls(st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
-
-    def changes(self, now: FileStamp | None) -> list[str]:
-        """What differs in `now` (["missing"] when the file is gone)."""
-        if now is None:
-            return ["missing"]
-        changed = []
-        if (now.device, now.inode) != (self.device, self.inode):
-            changed.append("inode")
-        if now.size != self.size:
-            changed.append("size")
-        if now.mtime_ns != self.mtime_ns:
-            changed.append("mtime")
-        if not changed and now.ctime_ns != self.ctime_ns:
-            changed.append("ctime")
-        return changed
 
 
 def read_map_whole(path: Path) -> tuple[EmbeddingPoseGraph, FileStamp]:
@@ -162,10 +127,10 @@ class ServedMap:
         return node
 
     def changes(self) -> list[str]:
-        """How the file on disk differs from the one loaded (empty: the same; a live map
-        writes its own file)."""
+        """How the file on disk differs from the one loaded (a live map: from the one it last
+        read or wrote itself; empty: the same)."""
         if self.live is not None:
-            return []
+            self.stamp, self.loaded_at = self.live.file_stamp, self.live.file_at
         return self.stamp.changes(FileStamp.of(self.path))
 
     def entry(self) -> dict[str, Any]:
@@ -246,8 +211,7 @@ class MapService:
         if live.name in self.maps:
             live.close(compact=False)
             raise EpgError(f"a map named '{live.name}' is served already")
-        stamp = FileStamp.of(live.path) or FileStamp(0, 0, 0, 0, 0)
-        served = ServedMap(live.name, live.path, live.search(), stamp, live=live)
+        served = ServedMap(live.name, live.path, live.search(), live.file_stamp, live.file_at, live=live)
         self.maps[live.name] = served
         return served
 
@@ -273,10 +237,18 @@ class MapService:
         return served.live
 
     def close(self) -> None:
-        """Fold every live map's journal into its file (a clean shutdown)."""
+        """Fold every live map's journal into its file (a clean shutdown); a map that cannot
+        be (its file changed under it) keeps its journal, the others are still folded, and
+        the first such error is raised at the end."""
+        errors: list[EpgError] = []
         for served in self.maps.values():
             if served.live is not None:
-                served.live.close(compact=True)
+                try:
+                    served.live.close(compact=True)
+                except EpgError as exc:
+                    errors.append(exc)
+        if errors:
+            raise errors[0]
 
     def get(self, name: str | None) -> ServedMap:
         """The map called `name` (None: the first one served); a live map with its latest
@@ -289,8 +261,10 @@ class MapService:
             raise NotFoundError(f"no map named '{name}' (serving: {', '.join(self.maps) or 'none'})")
         else:
             served = self.maps[name]
-        if served.live is not None and not served.lock.locked():
-            served.search = served.live.search()
+        if served.live is not None:
+            served.stamp, served.loaded_at = served.live.file_stamp, served.live.file_at
+            if not served.lock.locked():
+                served.search = served.live.search()
         return served
 
     @contextmanager

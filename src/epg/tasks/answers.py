@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
+from epg import checks
 from epg.geometry.poses import horizontal_basis
 from epg.graph.epg import EDGE_KINDS, EmbeddingPoseGraph
 from epg.tasks.floorplan import FloorPlan
@@ -117,8 +118,10 @@ def floor_plan_answer(plan: FloorPlan | None) -> FloorPlanAnswer:
 
 def changes_answer(graph: EmbeddingPoseGraph, since: float) -> ChangesAnswer:
     """`epg changes MAP --since STAMP --json`: the nodes whose view changed, or that appeared, at
-    or after `since` (`epg.mapping.revisit`)."""
+    or after `since` (`epg.mapping.revisit`), a stamp in `checks.STAMP_RANGE_S` (a negative one
+    would name every node, each "changed" before any session)."""
     from epg.mapping.revisit import changes_since
 
+    since = checks.stamp("since", since)
     changes = changes_since(graph, since)
     return cast(ChangesAnswer, {"since": float(since), "count": len(changes), "changes": changes})

@@ -63,8 +63,17 @@ from epg.graph.epg import (
 from epg.graph.scene import attach_scene_cloud
 from epg.graph.storage import load_map, read_header, save_map
 from epg.io.atomic import write_bytes_atomic
+from epg.io.filestamp import FileStamp
 from epg.io.images import decode_image_bytes, encode_image
-from epg.io.journal import FsyncPolicy, Journal, JournalScan, Record, read_journal, remove_journal, rewrite_journal
+from epg.io.journal import (
+    FsyncPolicy,
+    Journal,
+    JournalScan,
+    Record,
+    read_journal,
+    remove_journal,
+    rewrite_journal,
+)
 from epg.mapping.build import create_map_encoders
 from epg.mapping.builder import BuildConfig
 from epg.mapping.correct import CORRECTED_KEY, CorrectionReport, correct_map
@@ -91,6 +100,10 @@ ACTIONS = ("new_cell", "visit_extended", "revisit", "revisit_ignored")
 LATENCY_WINDOW = 2000
 WARM_FRAME_SHAPE = (480, 640, 3)
 """The blank frame the encoders are warmed on when the map has no camera yet (VGA)."""
+
+
+class MapChangedError(EpgError):
+    """The map file changed on disk since the live map read or wrote it: it is not overwritten."""
 
 
 class LiveBusyError(EpgError):
@@ -273,7 +286,10 @@ class LiveMap:
 
     def _open_session(self) -> None:
         """Load the map, start the builder on it and replay (or start) the journal."""
+        stamp = FileStamp.of(self.path)
         graph = load_map(self.path, mmap=False, verify=True)
+        self.file_stamp, self.file_at = stamp or FileStamp(0, 0, 0, 0, 0), time.time()
+        """The file as this live map last read or wrote it: a copy over it is noticed."""
         runtime = {"device": self.device} if self.device else {}
 
         def saved() -> dict[str, Encoder]:
@@ -349,9 +365,9 @@ class LiveMap:
                 remove_journal(self.journal_path)
                 records = []
             elif not records or records[0].kind != SESSION:
-                raise EpgError("not a live map journal (no whole session record first"
-                               + (f"; {found.problem()}" if found.problem() else "") + "); it is kept as it is",
-                               self.journal_path)
+                damage = f"; {found.problem()}" if found.problem() else ""
+                raise EpgError(f"not a live map journal (no whole session record first{damage}); it is "
+                               "kept as it is", self.journal_path)
             else:
                 self._check_journal_base(records[0], folded)
                 records = self._recovered(found)
@@ -727,17 +743,34 @@ class LiveMap:
         on it, whose frames are in the corrected frame. A crash leaves the folded map or the
         corrected one."""
         reports: list[CorrectionReport] = []
+        self._check_trajectory(trajectory)
 
         def corrected(folded: EmbeddingPoseGraph) -> None:
-            fixed, report = correct_map(folded, trajectory)
+            fixed, report = _kept_extras(folded, *correct_map(folded, trajectory))
             calibrate_and_store(fixed)
-            save_map(fixed, self.path)
+            self._save(fixed)
             reports.append(report)
             self.log(f"{self.path}: corrected by {trajectory.source}: {report.nodes_after} nodes "
                      f"(was {report.nodes_before}), {report.not_covered} not covered")
 
         self._refold(corrected)
         return reports[0]
+
+    def _check_trajectory(self, trajectory: Trajectory) -> None:
+        """Refuse a trajectory before anything is folded: poses that are not finite rigid
+        transforms, or a correction `correct_map` refuses on the map as it is now (the nodes
+        encoded so far)."""
+        finite = np.isfinite(trajectory.poses).all(axis=(1, 2))
+        with np.errstate(over="ignore", invalid="ignore"):
+            rigid = pose_problems(trajectory.poses)
+        problems = [p if ok else "not finite" for p, ok in zip(rigid, finite)]
+        bad = next((i for i, problem in enumerate(problems) if problem), None)
+        if bad is not None:
+            raise EpgError(f"pose {bad} of the trajectory is not a rigid transform: {problems[bad]}",
+                           trajectory.source)
+        snapshot = self.graph
+        if len(snapshot):
+            correct_map(snapshot, trajectory)
 
     def _refold(self, then: Callable[[EmbeddingPoseGraph], None]) -> None:
         """Encode what is queued, fold the journal into the map, run `then` on the folded map
@@ -777,11 +810,25 @@ class LiveMap:
             self._attach_scene_cloud(graph, self.scene_voxel)
         graph.extras.update(self._held_out_extras())
         calibrate_and_store(graph)
-        save_map(graph, self.path)
+        self._save(graph)
         self.journal.close()
         remove_journal(self.journal_path)
         self.log(f"{self.path}: folded {self.seq} journalled frames; {len(graph)} nodes")
         return graph
+
+    def _save(self, graph: EmbeddingPoseGraph) -> None:
+        """Write the map file atomically, unless it changed on disk since this live map read or
+        wrote it (a file copied over it): then MapChangedError, the file and the journal kept,
+        and the map takes no more frames."""
+        changed = self.file_stamp.changes(FileStamp.of(self.path))
+        if changed:
+            self._failed = self.error = (
+                f"{self.path}: the map file changed on disk since this live map read or wrote it "
+                f"({', '.join(changed)}); not overwritten, the journal {self.journal_path.name} is kept "
+                "(move the new file away and restart, or serve it under another name)")
+            raise MapChangedError(self._failed)
+        save_map(graph, self.path)
+        self.file_stamp, self.file_at = FileStamp.of(self.path) or self.file_stamp, time.time()
 
     def _write_node_images(self) -> None:
         session = [n for n in self.builder.nodes.values() if n.sequence == self.builder.session]
@@ -860,6 +907,19 @@ class LiveMap:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _kept_extras(folded: EmbeddingPoseGraph, fixed: EmbeddingPoseGraph, report: CorrectionReport
+                 ) -> tuple[EmbeddingPoseGraph, CorrectionReport]:
+    """A correction that moved no node (an identity trajectory) keeps what `correct_map`
+    drops as no longer in the map's frame: the held-out runs, the scene cloud, the indexes."""
+    same = len(fixed) == len(folded) and np.allclose(fixed.poses, folded.poses, rtol=0, atol=1e-9)
+    if not same or not report.dropped_extras:
+        return fixed, report
+    fixed.extras.update({k: folded.extras[k] for k in report.dropped_extras})
+    report = replace(report, dropped_extras=[])
+    fixed.build[CORRECTED_KEY] = report.to_dict()
+    return fixed, report
 
 
 def node_depth_path(image: Path) -> Path:
