@@ -166,3 +166,49 @@ def bomb_png(width: int, height: int, truncated: bool = False) -> bytes:
     rows = 1 if truncated else height
     data = b"".join(packer.compress(row) for _ in range(rows)) + packer.flush()
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", data) + chunk(b"IEND", b"")
+
+
+def crashed_live_map(folder: Path, frames: int, seed: int) -> Path:
+    """A live map FOLDER/walk.epg fed `frames` frames of the tests' walk (color-histogram), then
+    left as a crash leaves it: journal unfolded, lock let go. Returns the map's path."""
+    from test_builder import INTRINSICS, walk_sequence
+
+    from epg.tasks.live import create_live_map
+
+    folder.mkdir(parents=True, exist_ok=True)
+    live = create_live_map(folder, "walk", semantic="none", localization="color-histogram")
+    for f in walk_sequence(frames, seed=seed).frames():
+        live.add(f.image(), f.pose, f.timestamp, intrinsics=INTRINSICS)
+    live._stop = True
+    with live._cond:
+        live._cond.notify_all()
+    live._worker.join()
+    live.journal.close()
+    live._release_lock()
+    return folder / "walk.epg"
+
+
+def flip_byte(path: Path, offset: int) -> bytes:
+    """`path` with the byte at `offset` inverted; returns the new content."""
+    data = bytearray(path.read_bytes())
+    data[offset] ^= 0xFF
+    path.write_bytes(bytes(data))
+    return bytes(data)
+
+
+def frame_records(journal: Path) -> dict[int, dict]:
+    """seq -> fields of every whole frame record of a live map's journal."""
+    from epg.io.journal import read_journal
+    from epg.tasks.live import FRAME
+
+    return {r.meta["seq"]: r.meta for r in read_journal(journal).records if r.kind == FRAME}
+
+
+def register_word_encoder(patch: object) -> None:
+    """Make the tests' WordEncoder (text queries without weights) an encoder by name ("words")."""
+    from fakes import WordEncoder
+
+    from epg.encoders import base
+
+    real = base.registered_encoders
+    patch.setattr(base, "registered_encoders", lambda: {**real(), "words": WordEncoder})  # type: ignore[attr-defined]

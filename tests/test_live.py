@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+import math
+import shutil
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 from boxroom import CAMERA, room_points, room_sequence
+from hardening import crashed_live_map, flip_byte, frame_records, register_word_encoder
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 from test_builder import INTRINSICS, walk_sequence
 
@@ -15,14 +21,19 @@ from epg.encoders.histogram import ColorHistogramEncoder
 from epg.errors import EncoderError, EpgError
 from epg.graph.epg import HELD_OUT_BUNDLE, HELD_OUT_EMBEDDING, HELD_OUT_POSE
 from epg.graph.scene import graph_scene_cloud
-from epg.graph.storage import load_map
-from epg.io.journal import Journal, scan
+from epg.graph.storage import load_map, verify_map
+from epg.geometry.camera import Intrinsics
+from epg.io.journal import Journal, read_journal, scan
 from epg.mapping.builder import BuildConfig, SequenceInput, build_map
 from epg.mapping.revisit import CHANGED, CONFIRMATIONS, FIRST_SEEN, changes_since, node_life
 from epg.tasks.live import (
+    FRAME,
+    SESSION,
     LiveBusyError,
+    LiveFrame,
     LiveMap,
     create_live_map,
+    compact_live_map,
     live_paths,
     node_depth_path,
     pose_from_position_quaternion,
@@ -253,3 +264,183 @@ class TestLiveMap:
     def test_a_vlad_encoder_needs_its_vocabulary(self, tmp_path: Path) -> None:
         with pytest.raises(EncoderError, match="vocabulary"):
             create_live_map(tmp_path, "walk", semantic="none", localization="rootsift-vlad")
+
+
+class TestHostileFrames:
+    """Issue 35: a frame is checked whole before it is acknowledged, and a refused frame or
+    batch changes nothing (the sampler included), so that memory always matches the journal."""
+
+    def test_a_refused_frame_changes_nothing(self, tmp_path: Path) -> None:
+        frames = list(walk_sequence(120, seed=8).frames())
+        live = create_live_map(tmp_path, "walk", semantic="none", localization="color-histogram",
+                               fsync="none")
+        feed(live, frames[:40])
+        i = 40
+        while live._would_keep(np.asarray(frames[i].pose)):  # a frame the sampler would not keep
+            feed(live, frames[i:i + 1])
+            i += 1
+        sampler = live.builder.sampler
+        state = (live.seq, sampler.last_time, sampler.open_best_frame, live.journal.size)
+        with pytest.raises(EpgError, match=f"colour image of frame {i}"):
+            live.add(b"\xff\xd8 not a jpeg", frames[i].pose, frames[i].timestamp)
+        with pytest.raises(EpgError, match=f"depth of frame {i}"):
+            live.add(frames[i].image(), frames[i].pose, frames[i].timestamp, depth=b"junk")
+        assert (live.seq, sampler.last_time, sampler.open_best_frame, live.journal.size) == state
+        feed(live, frames, i)
+        live.close()
+        assert_offline_equal(tmp_path / "walk.epg", 120, 8)
+
+    def test_a_batch_is_all_or_nothing(self, tmp_path: Path) -> None:
+        frames = list(walk_sequence(80, seed=9).frames())
+        live = create_live_map(tmp_path, "walk", semantic="none", localization="color-histogram",
+                               fsync="none")
+        feed(live, frames[:30])
+        batch = [LiveFrame(f.image(), f.pose, f.timestamp, intrinsics=INTRINSICS) for f in frames[30:50]]
+        before = (live.seq, live.journal.size, live.builder.sampler.last_time)
+        for bad in (replace(batch[10], pose=np.full((4, 4), 2.0)), replace(batch[10], pose=[[1, 0], [0]]),
+                    replace(batch[10], stamp=batch[9].stamp - 1.0), replace(batch[10], colour=b"")):
+            with pytest.raises(EpgError, match="frame 40"):
+                live.add_many(batch[:10] + [bad] + batch[11:])
+            assert (live.seq, live.journal.size, live.builder.sampler.last_time) == before
+        acks = live.add_many(batch)
+        assert [a.seq for a in acks] == list(range(30, 50))
+        feed(live, frames, 50)
+        live.close()
+        assert_offline_equal(tmp_path / "walk.epg", 80, 9, held_out=False)
+
+    def test_hostile_values_do_not_lock_the_session(self, tmp_path: Path) -> None:
+        frames = list(walk_sequence(60, seed=10).frames())
+        live = create_live_map(tmp_path, "walk", semantic="none", localization="color-histogram",
+                               fsync="none")
+        first = frames[0]
+        image, pose, stamp = first.image(), first.pose, first.timestamp
+        for camera in (Intrinsics(1e9, 1e9, 32, 24, 64, 48), Intrinsics(1e-3, 1e-3, 32, 24, 64, 48)):
+            with pytest.raises(EpgError, match="implausible"):
+                live.add(image, pose, stamp, intrinsics=camera)
+        for hostile in (1e308, -1.0, math.nan, math.inf, "0"):
+            with pytest.raises(EpgError, match="stamp"):
+                live.add(image, pose, hostile, intrinsics=INTRINSICS)  # type: ignore[arg-type]
+        with pytest.raises(EpgError, match="depth is 4x4"):
+            live.add(image, pose, stamp, intrinsics=INTRINSICS, depth=np.ones((4, 4), np.float32))
+        with pytest.raises(EpgError, match="depth_scale"):
+            live.add(image, pose, stamp, intrinsics=INTRINSICS, depth=np.ones((48, 64)), depth_scale=0.0)
+        with pytest.raises(EpgError, match="non-finite"):
+            live.add(image, np.full((4, 4), np.nan), stamp, intrinsics=INTRINSICS)
+        assert live.seq == 0 and live.intrinsics is None and live.journal.size < 200
+        feed(live, frames)
+        live.close()
+        assert_offline_equal(tmp_path / "walk.epg", 60, 10, held_out=False)
+
+
+class TestEmptyLiveMap:
+    def test_queries_on_a_map_without_nodes_answer_not_found(self, tmp_path: Path,
+                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+        """Issue 35: a new live map's first seconds (no node yet) answer through the typed
+        answers: not found, no route, verdict unknown; never an exception."""
+        from epg.data.frame import Frame
+        from epg.tasks.disambiguate import disambiguate
+        from epg.tasks.locate import locate_bundle, locate_image
+        from epg.tasks.navigate import navigate
+        from epg.tasks.query import NO_NODES
+
+        register_word_encoder(monkeypatch)
+        live = create_live_map(tmp_path, "m", semantic="words", localization="color-histogram", fsync="none")
+        search = live.search()
+        assert len(search.graph) == 0
+        answer = search.answer("a cat", 5)
+        assert not answer.found and answer.hits == []
+        asked = disambiguate(search, "cat", k=5).to_json()
+        assert asked["found"] is False and asked["groups"] == []
+        for anyway in (False, True):
+            route = navigate(search, "cat", [0, 0, 0], 0.0, anyway=anyway).to_json()
+            assert route["found"] is False and route["waypoints"] == [] and route["warning"] == NO_NODES
+        image = np.zeros((48, 64, 3), np.uint8)
+        bundle = [Frame(i, "q", float(i), np.eye(4), INTRINSICS, Path("q"), image_loader=lambda: image)
+                  for i in range(3)]
+        for location in (locate_image(search, image), locate_bundle(search, bundle)):
+            out = location.to_json()
+            assert out["verdict"] == "unknown" and out["known"] is False and out["node"] == -1
+            assert out["verdict_reason"] == NO_NODES and "pose" not in out
+        live.close()
+
+
+class TestDamagedJournal:
+    """Issue 35: a damaged record in the middle of a journal costs that record only; the damaged
+    journal is kept aside, never deleted; the session record damaged is a clean error."""
+
+    def test_a_flipped_byte_costs_its_record_only(self, tmp_path: Path) -> None:
+        path = crashed_live_map(tmp_path / "a", 90, seed=3)
+        journal = live_paths(path)[1]
+        shutil.copytree(tmp_path / "a", tmp_path / "b")
+        clean = LiveMap(tmp_path / "b" / "walk.epg")
+        clean_frames = frame_records(live_paths(tmp_path / "b" / "walk.epg")[1])
+        clean.close(compact=False)
+        original = frame_records(journal)
+        hit = [r for r in read_journal(journal).records if r.kind == FRAME][45]
+        damaged = flip_byte(journal, hit.start + 20)
+        messages: list[str] = []
+        assert compact_live_map(path, log=messages.append)
+        assert any("skipped a record with a wrong checksum" in m for m in messages), messages
+        aside = [p for p in path.parent.iterdir() if ".journal.damaged-" in p.name]
+        assert len(aside) == 1 and aside[0].read_bytes() == damaged
+        folded = load_map(path, verify=True).build["live"]["frames"]
+        assert folded == clean.seq  # the later frames are all there (before: 45 of 90)
+        lost = set(clean_frames) - set(range(folded)) | {hit.meta["seq"]}
+        assert len(lost) <= 3, lost
+
+    def test_a_damaged_session_record_is_refused_and_kept(self, tmp_path: Path) -> None:
+        path = crashed_live_map(tmp_path, 30, seed=4)
+        journal = live_paths(path)[1]
+        damaged = flip_byte(journal, 5)
+        with pytest.raises(EpgError, match="no whole session record"):
+            compact_live_map(path)
+        assert journal.read_bytes() == damaged
+
+    @settings(max_examples=10, deadline=None, derandomize=True,
+              suppress_health_check=[HealthCheck.function_scoped_fixture])
+    @given(where=st.floats(0.0, 1.0), truncate=st.booleans())
+    def test_random_damage_recovers_what_the_checksums_allow(self, crashed: tuple[Path, set[int]],
+                                                             tmp_path_factory: pytest.TempPathFactory,
+                                                             where: float, truncate: bool) -> None:
+        """A flipped byte anywhere costs at most one visit's frames (measured: 0-11 of 84, median
+        1, over 40 flips spread over a 90-frame journal); a truncation is a crash (a prefix
+        recovered); the session record damaged is a clean error, the journal untouched; no
+        recovered frame differs from the one sent."""
+        folder = tmp_path_factory.mktemp("j")
+        shutil.copytree(crashed[0], folder, dirs_exist_ok=True)
+        path, journal = folder / "walk.epg", live_paths(folder / "walk.epg")[1]
+        original, size = frame_records(journal), journal.stat().st_size
+        session_end = read_journal(journal).records[0].end
+        offset = min(int(where * size), size - 1)
+        if truncate:
+            with open(journal, "r+b") as f:
+                f.truncate(offset)
+            damaged = journal.read_bytes()
+        else:
+            damaged = flip_byte(journal, offset)
+        try:
+            live = LiveMap(path)
+        except EpgError:
+            assert offset < session_end and journal.read_bytes() == damaged
+            return
+        recovered = frame_records(journal)
+        assert all(original[seq] == meta for seq, meta in recovered.items())
+        if truncate:
+            assert sorted(recovered) == list(range(len(recovered)))
+        else:
+            assert len(crashed[1] - set(recovered)) <= 12
+            kept = [p for p in folder.iterdir() if ".journal.damaged-" in p.name]
+            assert not kept or kept[0].read_bytes() == damaged
+        live.close()
+        assert verify_map(path).ok
+
+
+@pytest.fixture(scope="module")
+def crashed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, set[int]]:
+    """A crashed 90-frame live map's folder, and the frames a clean replay of it recovers."""
+    folder = tmp_path_factory.mktemp("crashed")
+    crashed_live_map(folder / "map", 90, seed=11)
+    replay = tmp_path_factory.mktemp("replay")
+    shutil.copytree(folder / "map", replay, dirs_exist_ok=True)
+    LiveMap(replay / "walk.epg").close(compact=False)
+    return folder / "map", set(frame_records(live_paths(replay / "walk.epg")[1]))

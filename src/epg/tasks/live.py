@@ -401,7 +401,7 @@ class LiveMap:
         pixels never reached the journal (the DEFER_S window) are cut off; a damaged stretch in
         the middle costs its own records and the frames whose pixels it held, and the journal is
         rewritten without them (the damaged file kept aside as NAME.journal.damaged-STAMP)."""
-        records, lost = self._replayable(found.records, max((a + n for a, n, _ in found.skipped), default=0))
+        records, lost = self._replayable(found.records)
         if lost:
             self.log(f"{self.journal_path}: frames {_ranges(lost)} dropped: their visit's best frame's "
                      f"pixels are not in the journal (the {DEFER_S:g} s window, or damage)")
@@ -424,11 +424,12 @@ class LiveMap:
                 os.fsync(f.fileno())
         return records
 
-    def _replayable(self, records: list[Record], damaged_until: int) -> tuple[list[Record], list[int]]:
+    def _replayable(self, records: list[Record]) -> tuple[list[Record], list[int]]:
         """Records that replay to a state whose every needed frame (queued writes, nodes, the
-        open visit's best) has its pixels journalled, and the frames left out: a needed frame
-        without pixels inside the damaged stretch (up to byte `damaged_until`) is left out alone;
-        past it (the DEFER_S window of a crash) the frames from it on are cut off."""
+        open visit's best) has its pixels journalled, and the frames left out. A needed frame
+        without pixels after every pixels record is the DEFER_S window of a crash: the frames
+        from it on are cut off. One before is damage (its pixels record was lost): it is left
+        out alone, and the sampler run again without it."""
         lost: list[int] = []
         while True:
             saved = {r.meta["seq"] for r in records[1:] if r.kind == PIXELS}
@@ -442,13 +443,12 @@ class LiveMap:
             missing = {n for n in needed - saved if n >= 0}
             if not missing:
                 return records, sorted(lost)
-            at = {r.meta["seq"]: i for i, r in enumerate(records) if r.kind == FRAME}
-            inside = {n for n in missing if records[at[n]].end <= damaged_until}
-            if inside:
-                lost += sorted(inside)
-                records = [r for r in records if not (r.kind == FRAME and r.meta["seq"] in inside)]
+            damaged = {n for n in missing if n < max(saved, default=-1)}
+            if damaged:
+                lost += sorted(damaged)
+                records = [r for r in records if not (r.kind == FRAME and r.meta["seq"] in damaged)]
                 continue
-            cut = at[min(missing)]
+            cut = next(i for i, r in enumerate(records) if r.kind == FRAME and r.meta["seq"] == min(missing))
             lost += [r.meta["seq"] for r in records[cut:] if r.kind == FRAME]
             records = records[:cut]
 
