@@ -19,21 +19,20 @@ from test_builder import INTRINSICS, walk_sequence
 
 from epg.encoders.histogram import ColorHistogramEncoder
 from epg.errors import EncoderError, EpgError
+from epg.geometry.camera import Intrinsics
 from epg.graph.epg import HELD_OUT_BUNDLE, HELD_OUT_EMBEDDING, HELD_OUT_POSE
 from epg.graph.scene import graph_scene_cloud
 from epg.graph.storage import load_map, verify_map
-from epg.geometry.camera import Intrinsics
 from epg.io.journal import Journal, read_journal, scan
 from epg.mapping.builder import BuildConfig, SequenceInput, build_map
 from epg.mapping.revisit import CHANGED, CONFIRMATIONS, FIRST_SEEN, changes_since, node_life
 from epg.tasks.live import (
     FRAME,
-    SESSION,
     LiveBusyError,
     LiveFrame,
     LiveMap,
-    create_live_map,
     compact_live_map,
+    create_live_map,
     live_paths,
     node_depth_path,
     pose_from_position_quaternion,
@@ -375,7 +374,6 @@ class TestDamagedJournal:
         clean = LiveMap(tmp_path / "b" / "walk.epg")
         clean_frames = frame_records(live_paths(tmp_path / "b" / "walk.epg")[1])
         clean.close(compact=False)
-        original = frame_records(journal)
         hit = [r for r in read_journal(journal).records if r.kind == FRAME][45]
         damaged = flip_byte(journal, hit.start + 20)
         messages: list[str] = []
