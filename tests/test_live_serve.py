@@ -4,22 +4,30 @@ and kill -9 during ingest (docs/design.md section 25)."""
 from __future__ import annotations
 
 import json
+import math
 import multiprocessing
 import os
 import random
 import re
 import select
+import shutil
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import cv2
 import httpx
 import numpy as np
 import pytest
+from hardening import register_word_encoder
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
+from epg.errors import EpgError
+from epg.graph.epg import HELD_OUT_POSE
 from epg.graph.scene import graph_scene_cloud
 from epg.graph.storage import load_map, verify_map
 from epg.io.journal import scan
@@ -292,3 +300,184 @@ def _drain(fd: int) -> bytes:
         if not chunk:
             return data
         data += chunk
+
+
+INTR = {"fx": 5, "fy": 5, "cx": 3, "cy": 2, "width": 6, "height": 4}
+
+
+def frames_form(start: int, stop: int, step: float = 0.5) -> tuple[dict, dict]:
+    """Form data and files of frames start..stop of a straight walk, `step` metres apart and
+    0.5 s (raw 6x4 RGB)."""
+    records = [{"stamp": i * 0.5, "position": [i * step, 0, 0], "quaternion": [0, 0, 0, 1], "image": f"c{i}",
+                "raw": [6, 4], "intrinsics": INTR} for i in range(start, stop)]
+    files = {f"c{i}": (f"c{i}", np.full((4, 6, 3), i * 8 % 256, np.uint8).tobytes())
+             for i in range(start, stop)}
+    return {"frames": json.dumps(records)}, files
+
+
+def one_line_4xx(reply: httpx.Response) -> str:
+    assert 400 <= reply.status_code < 500, (reply.status_code, reply.text)
+    message = reply.json()["error"]
+    assert isinstance(message, str) and "\n" not in message
+    return message
+
+
+class TestHostileClients:
+    """Issue 35: every bad field is a 4xx with a one-line message and takes nothing; a new
+    live map answers queries; SIGTERM compacts; a file copied over a live map is kept."""
+
+    def test_bad_fields_are_4xx_and_take_nothing(self, tmp_path: Path) -> None:
+        service = MapService({}, live_dir=tmp_path, warm=False)
+        with ServerThread(service) as server, httpx.Client(base_url=server.url, timeout=30) as client:
+            fields = {"name": "m", "semantic": "none", "localization": "color-histogram", "up": "notjson"}
+            made = client.post("/api/maps", data=fields, files={"x": ("x", b"")})
+            assert "'up' must be JSON" in one_line_4xx(made)
+            assert client.post("/api/maps", json={"name": "m", "semantic": "none",
+                                                  "localization": "color-histogram"}).status_code == 200
+            image = np.zeros((4, 6, 3), np.uint8).tobytes()
+            good = {"stamp": 1.0, "pose": np.eye(4).tolist(), "image": "c", "raw": [6, 4], "intrinsics": INTR}
+            hostile = [{"pose": [[1, 0, 0, 0], [0, 1, 0]]}, {"intrinsics": {k: v for k, v in INTR.items()
+                                                                           if k != "fx"}},
+                       {"intrinsics": INTR | {"width": math.nan}}, {"intrinsics": INTR | {"width": math.inf}},
+                       {"intrinsics": INTR | {"fx": 1e9}}, {"stamp": 1e308}, {"stamp": -5.0},
+                       {"depth": "d", "depth_raw": True, "intrinsics": INTR | {"width": 0}},
+                       {"depth": "d", "depth_raw": True, "intrinsics": INTR | {"height": -4}},
+                       {"raw": [-6, -4]}, {"raw": [0, 4]}]
+            for change in hostile:
+                body = json.dumps([good | change])  # json writes NaN and Infinity, as a hostile client may
+                one_line_4xx(client.post("/api/maps/m/frames", data={"frames": body},
+                                         files={"c": ("c", image), "d": ("d", b"")}))
+            junk = json.dumps([good | {"raw": None, "stamp": 0.5}, good | {"raw": None, "image": "j"}])
+            one_line_4xx(client.post("/api/maps/m/frames", data={"frames": junk},
+                                     files={"c": ("c", b"\x89PNG"), "j": ("j", b"junk")}))
+            assert client.get("/api/maps/m").json()["live"]["frames"] == 0
+            ok = client.post("/api/maps/m/frames", data={"frames": json.dumps([good])},
+                             files={"c": ("c", image)})
+            assert ok.status_code == 200 and [a["seq"] for a in ok.json()["acks"]] == [0]
+            for since in ("-1", "nan", "1e308"):
+                one_line_4xx(client.get("/api/maps/m/changes", params={"since": since}))
+            self._fuzz(client, service)
+        service.close()
+        assert verify_map(tmp_path / "m.epg").ok
+
+    @staticmethod
+    def _fuzz(client: httpx.Client, service: MapService) -> None:
+        """Random values in a frame record's fields: 200 or a one-line 4xx, and a refused
+        record takes nothing."""
+        live = service.live("m")
+        values = (st.none() | st.booleans() | st.floats(allow_nan=True, allow_infinity=True)
+                  | st.integers(-10**20, 10**20) | st.text(max_size=5)
+                  | st.lists(st.floats(-1e3, 1e3) | st.integers(-3, 3), max_size=5)
+                  | st.lists(st.lists(st.floats(-2, 2), max_size=5), max_size=5))
+        fields = st.sampled_from(["stamp", "pose", "position", "quaternion", "raw", "depth_scale",
+                                  "intrinsics", "image", "depth", "depth_raw", "frame_id"])
+        stamp = [10.0]
+
+        @settings(max_examples=40, deadline=None, derandomize=True)
+        @given(changes=st.dictionaries(fields, values, min_size=1, max_size=3),
+               camera=st.dictionaries(st.sampled_from(list(INTR)), values, max_size=2))
+        def one(changes: dict, camera: dict) -> None:
+            stamp[0] += 1.0
+            record = {"stamp": stamp[0], "pose": np.eye(4).tolist(), "image": "c", "raw": [6, 4],
+                      "intrinsics": INTR | camera} | changes
+            frames = live.seq
+            reply = client.post("/api/maps/m/frames", data={"frames": json.dumps([record])},
+                                files={"c": ("c", np.zeros((4, 6, 3), np.uint8).tobytes())})
+            if reply.status_code == 200:
+                assert live.seq == frames + 1
+            else:
+                one_line_4xx(reply)
+                assert live.seq == frames
+
+        one()
+
+    def test_queries_on_a_new_live_map_answer_not_found(self, tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+        register_word_encoder(monkeypatch)
+        service = MapService({}, live_dir=tmp_path, warm=False)
+        with ServerThread(service) as server, httpx.Client(base_url=server.url, timeout=30) as client:
+            assert client.post("/api/maps", json={"name": "m", "semantic": "words",
+                                                  "localization": "color-histogram"}).status_code == 200
+            text = client.post("/api/query", json={"map": "m", "text": "a cat", "k": 3})
+            assert text.status_code == 200 and text.json()["found"] is False, text.text
+            ask = client.post("/api/ask", json={"map": "m", "question": "where is the cat?"})
+            assert ask.status_code == 200 and ask.json()["found"] is False, ask.text
+            route = client.post("/api/navigate", json={"map": "m", "goal": "cat",
+                                                       "start": {"x": 0, "y": 0, "z": 0}})
+            assert route.status_code == 200 and route.json()["waypoints"] == [], route.text
+            jpeg = cv2.imencode(".jpg", np.zeros((4, 6, 3), np.uint8))[1].tobytes()
+            where = client.post("/api/locate", data={"map": "m"}, files={"image": ("q.jpg", jpeg)})
+            assert where.status_code == 200 and where.json()["verdict"] == "unknown", where.text
+            seen = client.post("/api/query", data={"map": "m"}, files={"image": ("q.jpg", jpeg)})
+            assert seen.status_code == 200 and seen.json()["results"] == [], seen.text
+        service.close()
+
+    def test_sigterm_compacts_like_ctrl_c(self, tmp_path: Path) -> None:
+        live_dir = tmp_path / "live"
+        live_dir.mkdir()
+        server, url = start_serve(live_dir, tmp_path / "serve.log")
+        try:
+            with httpx.Client(base_url=url, timeout=60) as client:
+                assert client.post("/api/maps", json={"name": "m", "semantic": "none",
+                                                      "localization": "color-histogram"}).status_code == 200
+                assert client.post("/api/maps/m/frames", data=frames_form(0, 20)[0],
+                                   files=frames_form(0, 20)[1]).status_code == 200
+            server.send_signal(signal.SIGTERM)
+            assert server.wait(timeout=STARTUP_S) == 0, (tmp_path / "serve.log").read_text()
+        finally:
+            if server.poll() is None:
+                server.kill()
+                server.wait()
+        assert not live_paths(live_dir / "m.epg")[1].exists(), (tmp_path / "serve.log").read_text()
+        assert load_map(live_dir / "m.epg", verify=True).build["live"]["frames"] == 20
+
+    def test_a_file_copied_over_a_live_map_is_stale_and_kept(self, tmp_path: Path) -> None:
+        service = MapService({}, live_dir=tmp_path, warm=False)
+        other = tmp_path / "other"
+        other.mkdir()
+        create_live_map(other, "x", semantic="none", localization="color-histogram").close()
+        with ServerThread(service) as server, httpx.Client(base_url=server.url, timeout=30) as client:
+            created = client.post("/api/maps", json={"name": "m", "semantic": "none",
+                                                     "localization": "color-histogram"}).json()
+            assert client.post("/api/maps/m/frames", data=frames_form(0, 20)[0],
+                               files=frames_form(0, 20)[1]).status_code == 200
+            compacted = client.post("/api/maps/m/compact").json()
+            assert compacted["file_bytes"] == (tmp_path / "m.epg").stat().st_size != created["file_bytes"]
+            assert not compacted["stale"]
+            assert client.post("/api/maps/m/frames", data=frames_form(20, 30)[0],
+                               files=frames_form(20, 30)[1]).status_code == 200
+            shutil.copyfile(other / "x.epg", tmp_path / "m.epg")
+            copied = (tmp_path / "m.epg").read_bytes()
+            entry = next(m for m in client.get("/api/maps").json() if m["name"] == "m")
+            assert entry["stale"] and entry["changed"], entry
+            assert "changed on disk" in one_line_4xx(client.post("/api/maps/m/compact"))
+            data, files = frames_form(30, 31)
+            more = client.post("/api/maps/m/frames", data=data, files=files)
+            assert "changed on disk" in one_line_4xx(more)
+        with pytest.raises(EpgError, match="changed on disk"):
+            service.close()
+        assert (tmp_path / "m.epg").read_bytes() == copied
+        assert len(scan(live_paths(tmp_path / "m.epg")[1])[0]) > 10  # the journal is kept
+
+    def test_a_trajectory_is_checked_first_and_identity_keeps_the_extras(self, tmp_path: Path) -> None:
+        service = MapService({}, live_dir=tmp_path, warm=False)
+        with ServerThread(service) as server, httpx.Client(base_url=server.url, timeout=60) as client:
+            assert client.post("/api/maps", json={"name": "m", "semantic": "none",
+                                                  "localization": "color-histogram"}).status_code == 200
+            for start in range(0, 200, 50):
+                data, files = frames_form(start, start + 50, 0.1)
+                assert client.post("/api/maps/m/frames", data=data, files=files).status_code == 200
+            live = service.live("m")
+            assert live.wait_encoded()
+            journal, size = live.journal_id, live.journal.size
+            for bad in ("0 nan 0 0 0 0 0 1\n1 1 0 0 0 0 0 1\n", "0 0 0 0 0 0 0 0\n1 0 0 0 0 0 0 1\n"):
+                one_line_4xx(client.put("/api/maps/m/trajectory", content=bad))
+                assert (live.journal_id, live.journal.size, live.builder.session) == (journal, size, 0)
+            assert client.post("/api/maps/m/compact").status_code == 200
+            assert HELD_OUT_POSE in load_map(tmp_path / "m.epg").extras
+            identity = "".join(f"{i * 0.5} {i * 0.1} 0 0 0 0 0 1\n" for i in range(200))
+            reply = client.put("/api/maps/m/trajectory", content=identity)
+            assert reply.status_code == 200 and reply.json()["corrected"]["dropped_extras"] == [], reply.text
+        service.close()
+        graph = load_map(tmp_path / "m.epg", verify=True)
+        assert HELD_OUT_POSE in graph.extras and graph.build["verdict"]["source"] == "held-out"

@@ -273,4 +273,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # `python -m epg.cli.main` runs this file as __main__; the commands import epg.cli.main,
+    # and its SIGTERM state (`finish_on_terminate`) must be the one the watcher reads
+    from epg.cli import main as cli
+
+    sys.exit(cli.main())
