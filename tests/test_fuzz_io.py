@@ -25,6 +25,8 @@ from hardening import (
     assert_clean,
     assert_one_line_error,
     build_small_map,
+    crashed_live_map,
+    flip_byte,
     png_bytes,
     run_cli,
     write_bytes,
@@ -35,6 +37,7 @@ from hypothesis import strategies as st
 
 from epg.cli.main import main
 from epg.errors import DatasetError, EpgError
+from epg.graph.storage import verify_map
 
 FUZZ = settings(max_examples=30, deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
@@ -573,3 +576,85 @@ class TestPrintedText:
         line = hit_line(1, QueryHit(0, 0.5, (0.0, 0.0, 0.0), 0.0, 0.0, "\x1b[31m" + name + "\x1b]0;t\x07"))
         assert not any(ord(ch) < 32 or 0x7F <= ord(ch) <= 0x9F for ch in line), repr(line)
 
+
+
+# --------------------------------------------------------------------------- lifelong commands
+
+@pytest.fixture(scope="module")
+def crashed_map(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The folder of a live map left by a crash (90 frames journalled, not folded)."""
+    folder = tmp_path_factory.mktemp("crashed")
+    crashed_live_map(folder, 90, seed=12)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def offline_map(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small map made by a build (not a live map), with the weight-free encoder."""
+    from test_builder import walk_sequence
+
+    from epg.encoders.histogram import ColorHistogramEncoder
+    from epg.graph.storage import save_map
+    from epg.mapping.builder import BuildConfig, SequenceInput, build_map
+
+    encoders = {"localization": ColorHistogramEncoder()}
+    graph, _ = build_map([SequenceInput(walk_sequence(60, seed=1))], encoders, BuildConfig(), progress=False)
+    return save_map(graph, tmp_path_factory.mktemp("offline") / "walk.epg")
+
+
+def copy_of(folder: Path, tmp_path: Path) -> tuple[Path, Path]:
+    """A copy of a live map's folder: its map and its journal."""
+    shutil.copytree(folder, tmp_path / "live")
+    return tmp_path / "live" / "walk.epg", tmp_path / "live" / "walk.journal"
+
+
+class TestLiveMapCommands:
+    """Issue 35: `epg compact` and `epg changes` on what a careless operator gives them: exit 0
+    or a one-line exit 2, and a journal is folded or kept, never deleted unfolded."""
+
+    def test_compact_refuses_what_is_not_a_live_map(self, offline_map: Path, tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+        tum = tmp_path / "some.tum"
+        tum.write_text("0 0 0 0 0 0 0 1\n")
+        for path, needle in ((tum, "not an epg map"), (offline_map, "not a live map"),
+                             (tmp_path / "none.epg", "no such map file")):
+            rc, err = run_main(["compact", str(path)], capsys)
+            assert_clean(rc, err, (2,))
+            assert needle in err, err
+
+    def test_compact_with_a_journal_folder(self, crashed_map: Path, tmp_path: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+        path, journal = copy_of(crashed_map, tmp_path)
+        journal.rename(tmp_path / "aside")
+        journal.mkdir()
+        rc, err = run_main(["compact", str(path)], capsys)
+        assert_clean(rc, err, (2,))
+        assert "not a regular file" in err and journal.is_dir()
+
+    def test_changes_since_must_be_a_stamp(self, offline_map: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+        for since in ("-1", "nan", "1e308"):
+            rc, err = run_main(["changes", str(offline_map), f"--since={since}"], capsys)
+            assert_clean(rc, err, (2,))
+
+    @settings(max_examples=8, deadline=None, derandomize=True,
+              suppress_health_check=[HealthCheck.function_scoped_fixture])
+    @given(where=st.floats(0.0, 0.999), flips=st.integers(1, 3))
+    def test_compact_of_a_damaged_journal(self, crashed_map: Path, tmp_path_factory: pytest.TempPathFactory,
+                                          capsys: pytest.CaptureFixture[str], where: float,
+                                          flips: int) -> None:
+        """Flipped bytes anywhere: exit 0 with the damage reported and the damaged journal kept
+        aside, or (the session record hit) exit 2 with the journal as it was."""
+        path, journal = copy_of(crashed_map, tmp_path_factory.mktemp("c"))
+        size = journal.stat().st_size
+        for k in range(flips):
+            damaged = flip_byte(journal, int((where + 0.01 * k) % 1.0 * size))
+        rc, err = run_main(["compact", str(path)], capsys)
+        assert_clean(rc, err)
+        if rc == 2:
+            assert "session record" in err and journal.read_bytes() == damaged
+            return
+        aside = [p for p in path.parent.iterdir() if ".journal.damaged-" in p.name]
+        assert not journal.exists() and verify_map(path).ok
+        assert ("skipped" in err) == bool(aside), err
+        assert not aside or aside[0].read_bytes() == damaged
