@@ -568,3 +568,57 @@ class TestNoDelay:
 
                     no_delay(Transport())  # type: ignore[arg-type]
                     assert accepted.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) != 0
+
+
+CLEANUP_CHILD = """
+import sys, time
+from epg.cli.main import finish_on_terminate, run_command
+
+def work():
+    with finish_on_terminate("cleaning up") if sys.argv[1] == "finish" else open("/dev/null"):
+        try:
+            print("ready", flush=True)
+            time.sleep(60)
+        except KeyboardInterrupt:
+            time.sleep(1.5)  # a cleanup longer than TERMINATE_GRACE_S (a live map's compaction)
+            print("cleaned", flush=True)
+            raise
+
+sys.exit(run_command("epg child", work))
+"""
+
+
+def terminated(mode: str, signals: int) -> tuple[int, str, str]:
+    """A child running a command with a 1.5 s cleanup, sent SIGTERM `signals` times 0.3 s apart:
+    its exit status, stdout and stderr."""
+    child = subprocess.Popen([sys.executable, "-c", CLEANUP_CHILD, mode], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout is not None and child.stdout.readline() == "ready\n"
+        for _ in range(signals):
+            child.send_signal(signal.SIGTERM)
+            time.sleep(0.3)
+        out, err = child.communicate(timeout=60)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+    return child.returncode, out, err
+
+
+class TestSignals:
+    """Issue 35: SIGTERM ends a command within a second, except inside `finish_on_terminate`
+    (`epg serve` compacting its live maps), whose cleanup runs to its end; a second SIGTERM
+    ends it at once."""
+
+    def test_a_cleanup_is_cut_after_the_grace(self) -> None:
+        rc, out, err = terminated("plain", 1)
+        assert rc == 130 and "cleaned" not in out and "terminated" in err
+
+    def test_finish_on_terminate_lets_the_cleanup_end(self) -> None:
+        rc, out, err = terminated("finish", 1)
+        assert rc == 130 and "cleaned" in out and "interrupted" in err, err
+
+    def test_a_second_sigterm_ends_it_at_once(self) -> None:
+        rc, out, err = terminated("finish", 2)  # the watcher ends it, or the interrupt cuts the cleanup
+        assert rc == 130 and "cleaned" not in out, err
