@@ -760,7 +760,7 @@ class LiveMap:
         """Refuse a trajectory before anything is folded: poses that are not finite rigid
         transforms, or a correction `correct_map` refuses on the map as it is now (the nodes
         encoded so far)."""
-        finite = np.isfinite(trajectory.poses).all(axis=(1, 2))
+        finite = [bool(np.isfinite(pose).all()) for pose in trajectory.poses]
         with np.errstate(over="ignore", invalid="ignore"):
             rigid = pose_problems(trajectory.poses)
         problems = [p if ok else "not finite" for p, ok in zip(rigid, finite)]
