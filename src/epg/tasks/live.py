@@ -98,6 +98,8 @@ MAX_BATCH_FRAMES = 256
 """Frames one `add_many` call (one HTTP request) may carry."""
 ACTIONS = ("new_cell", "visit_extended", "revisit", "revisit_ignored")
 LATENCY_WINDOW = 2000
+MILLIMETRES = 0.001
+"""The depth scale of the 16-bit PNGs a live map journals (and of most RGB-D cameras)."""
 WARM_FRAME_SHAPE = (480, 640, 3)
 """The blank frame the encoders are warmed on when the map has no camera yet (VGA)."""
 
@@ -1070,7 +1072,10 @@ def _depth_metres(depth: bytes | NDArray[Any] | None, scale: float, seq: int) ->
 
 
 def _depth_bytes(depth: bytes | NDArray[Any] | None, scale: float, seq: int) -> bytes:
-    """A checked frame's depth as a 16-bit millimetre PNG (b'' without depth)."""
+    """A checked frame's depth as a 16-bit millimetre PNG (b'' without depth): a millimetre
+    PNG as sent (checked already), anything else converted."""
+    if isinstance(depth, bytes | bytearray | memoryview) and scale == MILLIMETRES:
+        return bytes(depth)
     metres = _depth_metres(depth, scale, seq)
     if metres is None:
         return b""
