@@ -148,7 +148,8 @@ class LocatedPose(TypedDict):
 
 class LocateAnswer(LocatedPose, VerdictFields):
     """What `epg locate --json` prints: the estimate, its verdict, the profile it was made under,
-    and the method's facts (alternatives for one image; frame, modes for a bundle)."""
+    and the method's facts (alternatives for one image; frame, modes for a bundle). On a map
+    without nodes yet (a new live map): node -1, no pose, verdict unknown with the reason."""
 
     reloc_profile: NotRequired[dict[str, Any]]
     """The re-localization settings used: the map's profile (`epg info`), with any override."""
