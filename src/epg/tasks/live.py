@@ -407,8 +407,9 @@ class LiveMap:
         if lost:
             self.log(f"{self.journal_path}: frames {_ranges(lost)} dropped: their visit's best frame's "
                      f"pixels are not in the journal (the {DEFER_S:g} s window, or damage)")
-        if found.skipped:
-            aside = self.journal_path.with_name(f"{self.journal_path.name}.damaged-{int(time.time())}")
+        if found.skipped or records != found.records[:len(records)]:
+            aside = _unused(self.journal_path.with_name(f"{self.journal_path.name}.damaged-"
+                                                        f"{int(time.time())}"))
             os.replace(self.journal_path, aside)
             seqs = {r.meta["seq"] for r in found.records if r.kind == FRAME}
             gone = sorted(set(range(max(seqs, default=-1) + 1)) - seqs)
@@ -940,6 +941,15 @@ def compact_live_map(path: str | Path, log: Callable[[str], None] | None = None)
         return False
     LiveMap(path, log=log).close(compact=True)
     return True
+
+
+def _unused(path: Path) -> Path:
+    """`path`, or `path`-1, -2, ... : the first that does not exist (an earlier copy is kept)."""
+    candidate, n = path, 0
+    while candidate.exists():
+        n += 1
+        candidate = path.with_name(f"{path.name}-{n}")
+    return candidate
 
 
 def _ranges(numbers: list[int]) -> str:
