@@ -359,7 +359,7 @@ class TestEmptyLiveMap:
         for location in (locate_image(search, image), locate_bundle(search, bundle)):
             out = location.to_json()
             assert out["verdict"] == "unknown" and out["known"] is False and out["node"] == -1
-            assert out["verdict_reason"] == NO_NODES and "pose" not in out
+            assert out["verdict_reason"] == NO_NODES and out["known_rule"] and "pose" not in out
         live.close()
 
 

@@ -77,7 +77,8 @@ class Location:
 def no_nodes_location(search: MapSearch, method: str, profile: RelocProfile | None) -> Location:
     """The answer on a map without nodes (a new live map's first seconds): no estimate, the
     verdict unknown with the reason, not an error."""
-    verdict = Verdict(False, 0.0, None, method, reason=NO_NODES)
+    verdict = Verdict(False, 0.0, None, method, reason=NO_NODES,
+                      rule="unknown: the map has no node to compare the query with")
     return Location(None, search.graph.grid.up, {}, verdict, profile)
 
 
