@@ -28,7 +28,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import fcntl
-import math
+import os
 import re
 import secrets
 import threading
@@ -49,7 +49,7 @@ from epg.data.fusion import fuse_depth_frames
 from epg.data.trajectory import Trajectory
 from epg.encoders.base import Encoder, encoder_from_saved
 from epg.errors import EpgError
-from epg.geometry.camera import Intrinsics
+from epg.geometry.camera import Intrinsics, focal_problem
 from epg.geometry.grid import GridConfig
 from epg.geometry.points import VOXEL_RANGE
 from epg.geometry.poses import pose_problems, tum_to_matrix
@@ -61,10 +61,19 @@ from epg.graph.epg import (
     EmbeddingPoseGraph,
 )
 from epg.graph.scene import attach_scene_cloud
-from epg.graph.storage import load_map, save_map
+from epg.graph.storage import load_map, read_header, save_map
 from epg.io.atomic import write_bytes_atomic
+from epg.io.filestamp import FileStamp
 from epg.io.images import decode_image_bytes, encode_image
-from epg.io.journal import FsyncPolicy, Journal, Record, remove_journal, scan
+from epg.io.journal import (
+    FsyncPolicy,
+    Journal,
+    JournalScan,
+    Record,
+    read_journal,
+    remove_journal,
+    rewrite_journal,
+)
 from epg.mapping.build import create_map_encoders
 from epg.mapping.builder import BuildConfig
 from epg.mapping.correct import CORRECTED_KEY, CorrectionReport, correct_map
@@ -89,8 +98,14 @@ MAX_BATCH_FRAMES = 256
 """Frames one `add_many` call (one HTTP request) may carry."""
 ACTIONS = ("new_cell", "visit_extended", "revisit", "revisit_ignored")
 LATENCY_WINDOW = 2000
+MILLIMETRES = 0.001
+"""The depth scale of the 16-bit PNGs a live map journals (and of most RGB-D cameras)."""
 WARM_FRAME_SHAPE = (480, 640, 3)
 """The blank frame the encoders are warmed on when the map has no camera yet (VGA)."""
+
+
+class MapChangedError(EpgError):
+    """The map file changed on disk since the live map read or wrote it: it is not overwritten."""
 
 
 class LiveBusyError(EpgError):
@@ -241,6 +256,10 @@ class LiveMap:
         self.encode_seconds = 0.0
         self.version = 0
         self.error: str | None = None
+        self.damage: str | None = None
+        """What a damaged journal lost when the map opened (None: nothing)."""
+        self._failed: str | None = None
+        """Why the map takes no more frames (its journal could not be written)."""
         try:
             self._open_session()
         except BaseException:
@@ -269,7 +288,10 @@ class LiveMap:
 
     def _open_session(self) -> None:
         """Load the map, start the builder on it and replay (or start) the journal."""
+        stamp = FileStamp.of(self.path)
         graph = load_map(self.path, mmap=False, verify=True)
+        self.file_stamp, self.file_at = stamp or FileStamp(0, 0, 0, 0, 0), time.time()
+        """The file as this live map last read or wrote it: a copy over it is noticed."""
         runtime = {"device": self.device} if self.device else {}
 
         def saved() -> dict[str, Encoder]:
@@ -329,32 +351,32 @@ class LiveMap:
             self.log(f"live map '{self.name}': warming the encoders failed ({exc})")
 
     def _replay(self, graph: EmbeddingPoseGraph) -> str:
-        """Replay the journal into the builder (a torn last record is dropped, said so);
-        a journal the map already folded in (a crash during compaction) is removed."""
+        """Replay the journal into the builder (a torn last record is dropped, said so; a
+        damaged record in the middle is skipped and the journal rewritten without it, the
+        damaged file kept aside); a journal the map already folded in (a crash during
+        compaction) is removed."""
         folded = (graph.build.get("live") or {}).get("folded")
         records: list[Record] = []
-        if self.journal_path.exists():
-            records, end, problem = scan(self.journal_path)
+        if self.journal_path.exists() or self.journal_path.is_symlink():
+            if not self.journal_path.is_file():
+                raise EpgError("the journal is not a regular file", self.journal_path)
+            found = read_journal(self.journal_path)
+            records = found.records
             if records and records[0].kind == SESSION and records[0].meta.get("id") == folded:
                 self.log(f"{self.journal_path}: already folded into the map; removed")
                 remove_journal(self.journal_path)
                 records = []
             elif not records or records[0].kind != SESSION:
-                raise EpgError("not a live map journal (no session record first)", self.journal_path)
-            if problem:
-                self.log(f"{self.journal_path}: dropped a torn last record: {problem}")
+                damage = f"; {found.problem()}" if found.problem() else ""
+                raise EpgError(f"not a live map journal (no whole session record first{damage}); it is "
+                               "kept as it is", self.journal_path)
+            else:
+                self._check_journal_base(records[0], folded)
+                records = self._recovered(found)
         self.journal = Journal(self.journal_path, self.fsync, self.fsync_interval_s)
         if records:
-            keep = self._whole_prefix(records)
-            if keep < len(records):
-                lost = [r.meta["seq"] for r in records[keep:] if r.kind == FRAME]
-                self.log(f"{self.journal_path}: frames {lost[0]}-{lost[-1]} dropped: their visit's best "
-                         f"frame had not been journalled (the {DEFER_S:g} s window)")
-                end = records[keep - 1].end
-            if problem or keep < len(records):
-                self.journal.truncate(end)
-            pixels = {r.meta["seq"]: r for r in records[1:keep] if r.kind == PIXELS}
-            for record in records[1:keep]:
+            pixels = {r.meta["seq"]: r for r in records[1:] if r.kind == PIXELS}
+            for record in records[1:]:
                 if record.kind == FRAME:
                     self._replay_frame(record, pixels.get(record.meta["seq"]))
                 elif record.kind == HELD_OUT:
@@ -362,28 +384,76 @@ class LiveMap:
             self.log(f"{self.journal_path}: replayed {self.seq} frames")
             return str(records[0].meta["id"])
         journal_id = secrets.token_hex(8)
-        self.journal.append(SESSION, {"id": journal_id, "map": self.name, "session": self.builder.session})
+        self.journal.append(SESSION, {"id": journal_id, "map": self.name, "session": self.builder.session,
+                                      "base": folded})
         self.journal.sync(force=True)
         return journal_id
 
-    def _whole_prefix(self, records: list[Record]) -> int:
-        """How many records replay to a state whose every needed frame (queued writes, nodes,
-        the open visit's best) has its pixels journalled: a crash inside the DEFER_S window
-        loses the frames from the first candidate whose pixels were never written."""
-        keep = len(records)
+    def _check_journal_base(self, session: Record, folded: str | None) -> None:
+        """A journal started on another version of the map file (one copied over it) must not
+        be replayed onto this one."""
+        if "base" in session.meta and session.meta["base"] != folded:
+            raise EpgError(f"the journal was started on another version of {self.path.name} (it follows "
+                           f"journal {session.meta['base']}, the map file has folded {folded}); it is "
+                           "kept as it is: put the map file it belongs to back, or move the journal away",
+                           self.journal_path)
+
+    def _recovered(self, found: JournalScan) -> list[Record]:
+        """The records to replay: a torn tail and the frames from the first one whose needed
+        pixels never reached the journal (the DEFER_S window) are cut off; a damaged stretch in
+        the middle costs its own records and the frames whose pixels it held, and the journal is
+        rewritten without them (the damaged file kept aside as NAME.journal.damaged-STAMP)."""
+        records, lost = self._replayable(found.records)
+        if lost:
+            self.log(f"{self.journal_path}: frames {_ranges(lost)} dropped: their visit's best frame's "
+                     f"pixels are not in the journal (the {DEFER_S:g} s window, or damage)")
+        if found.skipped or records != found.records[:len(records)]:
+            aside = _unused(self.journal_path.with_name(f"{self.journal_path.name}.damaged-"
+                                                        f"{int(time.time())}"))
+            os.replace(self.journal_path, aside)
+            seqs = {r.meta["seq"] for r in found.records if r.kind == FRAME}
+            gone = sorted(set(range(max(seqs, default=-1) + 1)) - seqs)
+            self.log(f"{self.journal_path}: skipped {found.problem()}"
+                     + (f" (frames {_ranges(gone)} with them)" if gone else "")
+                     + f"; the damaged journal is kept as {aside.name}")
+            self.damage = found.problem()
+            rewrite_journal(aside, self.journal_path, records)
+            return read_journal(self.journal_path).records
+        if found.tail:
+            self.log(f"{self.journal_path}: dropped a torn last record: {found.tail}")
+        if found.tail or len(records) < len(found.records):
+            with open(self.journal_path, "r+b") as f:
+                f.truncate(records[-1].end)
+                os.fsync(f.fileno())
+        return records
+
+    def _replayable(self, records: list[Record]) -> tuple[list[Record], list[int]]:
+        """Records that replay to a state whose every needed frame (queued writes, nodes, the
+        open visit's best) has its pixels journalled, and the frames left out. A needed frame
+        without pixels after every pixels record is the DEFER_S window of a crash: the frames
+        from it on are cut off. One before is damage (its pixels record was lost): it is left
+        out alone, and the sampler run again without it."""
+        lost: list[int] = []
         while True:
-            saved = {r.meta["seq"] for r in records[1:keep] if r.kind == PIXELS}
+            saved = {r.meta["seq"] for r in records[1:] if r.kind == PIXELS}
             sampler = copy.deepcopy(self.builder.sampler)
             needed: set[int] = set()
-            for r in records[1:keep]:
+            for r in records[1:]:
                 if r.kind == FRAME:
                     pose = np.asarray(r.meta["pose"], np.float64).reshape(1, 4, 4)
                     needed |= {w.frame for w in sampler.push(pose, [r.meta["stamp"]], [r.meta["seq"]])}
             needed.add(-1 if sampler.open_best_frame is None else sampler.open_best_frame)
-            missing = sorted(n for n in needed - saved if n >= 0)
+            missing = {n for n in needed - saved if n >= 0}
             if not missing:
-                return keep
-            keep = next(i for i, r in enumerate(records) if r.kind == FRAME and r.meta["seq"] == missing[0])
+                return records, sorted(lost)
+            damaged = {n for n in missing if n < max(saved, default=-1)}
+            if damaged:
+                lost += sorted(damaged)
+                records = [r for r in records if not (r.kind == FRAME and r.meta["seq"] in damaged)]
+                continue
+            cut = next(i for i, r in enumerate(records) if r.kind == FRAME and r.meta["seq"] == min(missing))
+            lost += [r.meta["seq"] for r in records[cut:] if r.kind == FRAME]
+            records = records[:cut]
 
     def _replay_frame(self, record: Record, pixels: Record | None) -> None:
         meta = record.meta
@@ -426,22 +496,44 @@ class LiveMap:
 
     def add_many(self, frames: Sequence[LiveFrame]) -> list[FrameAck]:
         """A batch of frames in time order, journalled (and synced under the `batch` policy)
-        before this returns; LiveBusyError when the encoding queue is full (nothing is taken)."""
+        before this returns. All or nothing: every frame is checked first (`check_live_frame`:
+        pose, stamp, camera, pixels and depth decoded), and a frame that fails refuses the
+        whole batch with an EpgError naming it, having changed nothing; LiveBusyError when the
+        encoding queue is full (nothing is taken either)."""
         if len(frames) > MAX_BATCH_FRAMES:
             raise EpgError(f"a batch has at most {MAX_BATCH_FRAMES} frames, got {len(frames)}")
         with self._cond:
             if self._closed:
                 raise EpgError(f"live map '{self.name}' is closed")
+            if self._failed:
+                raise EpgError(f"live map '{self.name}' takes no frames: {self._failed}")
             if self._compacting:
                 raise LiveBusyError(f"live map '{self.name}' is being compacted; retry", 1.0)
             if self.queue_depth >= self.queue_limit:
                 raise LiveBusyError(f"live map '{self.name}' has {self.queue_depth} nodes waiting for the "
                                "encoders; retry", self.retry_after_s())
-            acks = [self._ingest(frame) for frame in frames]
-            self._save_held(old_only=True)
-            self._sync()
+            checked = self._check_batch(frames)
+            try:
+                acks = [self._ingest(frame) for frame in checked]
+                self._save_held(old_only=True)
+                self._sync()
+            except Exception as exc:  # the journal cannot be written: memory and disk would part
+                self._failed = f"{exc} (the journal on disk is the truth: reopen the map to replay it)"
+                self.error = self._failed
+                raise
             self._cond.notify_all()
         return acks
+
+    def _check_batch(self, frames: Sequence[LiveFrame]) -> list[CheckedFrame]:
+        """Every frame of a batch checked against the session (its camera, its last stamp) and
+        the frames before it in the batch; nothing changes."""
+        camera, last = self.intrinsics, self.builder.sampler.last_time
+        checked = []
+        for i, frame in enumerate(frames):
+            item = check_live_frame(frame, camera, last, self.seq + i)
+            camera, last = item.intrinsics, item.stamp
+            checked.append(item)
+        return checked
 
     def _sync(self) -> None:
         """Sync the journal per the policy; the durable watermark follows."""
@@ -464,35 +556,24 @@ class LiveMap:
             self.builder.frames[held.seq] = replace(frame, image_loader=self._loader(offset, len(held.image)))
         self._held = None
 
-    def _ingest(self, item: LiveFrame) -> FrameAck:
-        pose = _checked_pose(item.pose)
-        stamp = float(item.stamp)
-        if not math.isfinite(stamp):
-            raise EpgError(f"frame {self.seq}: the stamp must be a finite number of seconds")
-        last = self.builder.sampler.last_time
-        if stamp < last:
-            raise EpgError(f"frame {self.seq}: stamp {stamp} is before the previous frame's ({last})")
-        intrinsics = item.intrinsics or self.intrinsics
-        if intrinsics is None:
-            raise EpgError("the first frame of a live session needs its camera intrinsics")
-        if self.intrinsics not in (None, intrinsics):
-            raise EpgError(f"frame {self.seq}: the intrinsics differ from this session's camera "
-                           "(one camera per session; compact and start a new session to change it)")
+    def _ingest(self, item: CheckedFrame) -> FrameAck:
+        """One checked frame into the sampler and the journal (nothing here refuses it)."""
+        pose, stamp, intrinsics = item.pose, item.stamp, item.intrinsics
         self.intrinsics = intrinsics
         action = self._action(pose, stamp)
         meta: dict[str, Any] = {"seq": self.seq, "stamp": stamp, "pose": pose.reshape(-1).tolist(),
-                                "intrinsics": intrinsics.to_dict(), "frame_id": item.frame_id}
+                                "intrinsics": intrinsics.to_dict(), "frame_id": item.frame.frame_id}
         image, ext, depth = b"", "jpg", b""
         predicted = self._would_keep(pose)
         if predicted:
-            image, ext = _colour_bytes(item.colour, intrinsics, self.seq)
-            depth = _depth_bytes(item.depth, item.depth_scale, intrinsics, self.seq)
+            image, ext = _colour_bytes(item.frame.colour)
+            depth = _depth_bytes(item.frame.depth, item.frame.depth_scale, self.seq)
             meta["image"] = {"format": ext}
             meta["depth"] = bool(depth)
         frame = self._frame(meta)
         writes = self.builder.add(frame)
         now = time.monotonic()
-        colour = item.colour
+        colour = item.frame.colour
         size = len(colour) if isinstance(colour, bytes) else int(np.asarray(colour).nbytes)
         self._held_out_picker.seen(frame.index, (colour, meta), size)
         for write in writes:
@@ -523,7 +604,7 @@ class LiveMap:
         if picked is None or self.intrinsics is None:
             return
         seq, (colour, frame_meta) = picked
-        image, ext = _colour_bytes(colour, self.intrinsics, seq)
+        image, ext = _colour_bytes(colour)
         meta = {"seq": seq, "stamp": frame_meta["stamp"], "pose": frame_meta["pose"],
                 "image": {"format": ext, "length": len(image)}}
         offset = self.journal.append(HELD_OUT, meta, image)
@@ -667,17 +748,34 @@ class LiveMap:
         on it, whose frames are in the corrected frame. A crash leaves the folded map or the
         corrected one."""
         reports: list[CorrectionReport] = []
+        self._check_trajectory(trajectory)
 
         def corrected(folded: EmbeddingPoseGraph) -> None:
-            fixed, report = correct_map(folded, trajectory)
+            fixed, report = _kept_extras(folded, *correct_map(folded, trajectory))
             calibrate_and_store(fixed)
-            save_map(fixed, self.path)
+            self._save(fixed)
             reports.append(report)
             self.log(f"{self.path}: corrected by {trajectory.source}: {report.nodes_after} nodes "
                      f"(was {report.nodes_before}), {report.not_covered} not covered")
 
         self._refold(corrected)
         return reports[0]
+
+    def _check_trajectory(self, trajectory: Trajectory) -> None:
+        """Refuse a trajectory before anything is folded: poses that are not finite rigid
+        transforms, or a correction `correct_map` refuses on the map as it is now (the nodes
+        encoded so far)."""
+        finite = [bool(np.isfinite(pose).all()) for pose in trajectory.poses]
+        with np.errstate(over="ignore", invalid="ignore"):
+            rigid = pose_problems(trajectory.poses)
+        problems = [p if ok else "not finite" for p, ok in zip(rigid, finite)]
+        bad = next((i for i, problem in enumerate(problems) if problem), None)
+        if bad is not None:
+            raise EpgError(f"pose {bad} of the trajectory is not a rigid transform: {problems[bad]}",
+                           trajectory.source)
+        snapshot = self.graph
+        if len(snapshot):
+            correct_map(snapshot, trajectory)
 
     def _refold(self, then: Callable[[EmbeddingPoseGraph], None]) -> None:
         """Encode what is queued, fold the journal into the map, run `then` on the folded map
@@ -717,11 +815,25 @@ class LiveMap:
             self._attach_scene_cloud(graph, self.scene_voxel)
         graph.extras.update(self._held_out_extras())
         calibrate_and_store(graph)
-        save_map(graph, self.path)
+        self._save(graph)
         self.journal.close()
         remove_journal(self.journal_path)
         self.log(f"{self.path}: folded {self.seq} journalled frames; {len(graph)} nodes")
         return graph
+
+    def _save(self, graph: EmbeddingPoseGraph) -> None:
+        """Write the map file atomically, unless it changed on disk since this live map read or
+        wrote it (a file copied over it): then MapChangedError, the file and the journal kept,
+        and the map takes no more frames."""
+        changed = self.file_stamp.changes(FileStamp.of(self.path))
+        if changed:
+            self._failed = self.error = (
+                f"{self.path}: the map file changed on disk since this live map read or wrote it "
+                f"({', '.join(changed)}); not overwritten, the journal {self.journal_path.name} is kept "
+                "(move the new file away and restart, or serve it under another name)")
+            raise MapChangedError(self._failed)
+        save_map(graph, self.path)
+        self.file_stamp, self.file_at = FileStamp.of(self.path) or self.file_stamp, time.time()
 
     def _write_node_images(self) -> None:
         session = [n for n in self.builder.nodes.values() if n.sequence == self.builder.session]
@@ -802,6 +914,19 @@ class LiveMap:
         self.close()
 
 
+def _kept_extras(folded: EmbeddingPoseGraph, fixed: EmbeddingPoseGraph, report: CorrectionReport
+                 ) -> tuple[EmbeddingPoseGraph, CorrectionReport]:
+    """A correction that moved no node (an identity trajectory) keeps what `correct_map`
+    drops as no longer in the map's frame: the held-out runs, the scene cloud, the indexes."""
+    same = len(fixed) == len(folded) and np.allclose(fixed.poses, folded.poses, rtol=0, atol=1e-9)
+    if not same or not report.dropped_extras:
+        return fixed, report
+    fixed.extras.update({k: folded.extras[k] for k in report.dropped_extras})
+    report = replace(report, dropped_extras=[])
+    fixed.build[CORRECTED_KEY] = report.to_dict()
+    return fixed, report
+
+
 def node_depth_path(image: Path) -> Path:
     """Where a live map keeps a node's 16-bit millimetre depth PNG: beside its image."""
     return image.with_name(image.stem + ".depth.png")
@@ -810,12 +935,34 @@ def node_depth_path(image: Path) -> Path:
 def compact_live_map(path: str | Path, log: Callable[[str], None] | None = None) -> bool:
     """What `epg compact DIR/NAME.epg` does: fold NAME.journal into the map; False (nothing
     done) when there is no journal."""
-    if not live_paths(path)[1].exists():
-        if not Path(path).is_file():
-            raise EpgError("no such map", path)
+    _, meta, _ = read_header(path)
+    if not isinstance(meta.get("build"), dict) or "live" not in meta["build"]:
+        raise EpgError("not a live map (no build.live record: made by 'epg build', not a live map)", path)
+    journal = live_paths(path)[1]
+    if not journal.exists() and not journal.is_symlink():
         return False
     LiveMap(path, log=log).close(compact=True)
     return True
+
+
+def _unused(path: Path) -> Path:
+    """`path`, or `path`-1, -2, ... : the first that does not exist (an earlier copy is kept)."""
+    candidate, n = path, 0
+    while candidate.exists():
+        n += 1
+        candidate = path.with_name(f"{path.name}-{n}")
+    return candidate
+
+
+def _ranges(numbers: list[int]) -> str:
+    """`3-7, 12` for [3, 4, 5, 6, 7, 12]."""
+    parts: list[str] = []
+    for n in numbers:
+        if parts and n == int(parts[-1].split("-")[-1]) + 1:
+            parts[-1] = f"{parts[-1].split('-')[0]}-{n}"
+        else:
+            parts.append(str(n))
+    return ", ".join(parts)
 
 
 def _memory_loader(data: bytes) -> Callable[[], NDArray[np.uint8]]:
@@ -831,54 +978,119 @@ def _key(row: ArrayLike) -> Key:
     return (a, b, c, d, e)
 
 
-def _checked_pose(pose: ArrayLike) -> NDArray[np.float64]:
+@dataclass(frozen=True)
+class CheckedFrame:
+    """A frame `check_live_frame` passed: its pose, stamp and camera as numbers, the frame as sent."""
+
+    frame: LiveFrame
+    pose: NDArray[np.float64]
+    stamp: float
+    intrinsics: Intrinsics
+
+
+def check_live_frame(frame: LiveFrame, camera: Intrinsics | None, after: float, seq: int) -> CheckedFrame:
+    """Frame `seq` checked whole before anything takes it (every feed's one rule: HTTP, ROS 2,
+    Python): a rigid finite pose, a stamp in `checks.STAMP_RANGE_S` and not before `after`, a
+    plausible camera (`focal_problem`, the readers' rule) that is the session's `camera` when
+    it has one, colour pixels that decode to the camera's size, and depth that decodes to it.
+    An EpgError naming the frame otherwise."""
+    pose = _checked_pose(frame.pose, seq)
+    stamp = checks.stamp(f"frame {seq}: stamp", frame.stamp)
+    if stamp < after:
+        raise EpgError(f"frame {seq}: stamp {stamp} is before the previous frame's ({after})")
+    intrinsics = _checked_camera(frame.intrinsics, camera, seq)
+    checks.in_range(f"frame {seq}: depth_scale", frame.depth_scale, 0.0, 1.0, low_open=True)
+    if frame.frame_id is not None and not isinstance(frame.frame_id, str):
+        raise EpgError(f"frame {seq}: frame_id must be a string")
+    size = _colour_size(frame.colour, seq)
+    if size != (intrinsics.width, intrinsics.height):
+        raise EpgError(f"frame {seq}: the image is {size[0]}x{size[1]} but the camera is "
+                       f"{intrinsics.width}x{intrinsics.height}")
+    metres = _depth_metres(frame.depth, frame.depth_scale, seq)
+    if metres is not None and metres.shape != (intrinsics.height, intrinsics.width):
+        raise EpgError(f"frame {seq}: depth is {metres.shape[1]}x{metres.shape[0]}, the camera "
+                       f"{intrinsics.width}x{intrinsics.height}")
+    return CheckedFrame(frame, pose, stamp, intrinsics)
+
+
+def _checked_camera(given: Intrinsics | None, camera: Intrinsics | None, seq: int) -> Intrinsics:
+    intrinsics = given or camera
+    if intrinsics is None:
+        raise EpgError("the first frame of a live session needs its camera intrinsics")
+    if not isinstance(intrinsics, Intrinsics):
+        raise EpgError(f"frame {seq}: intrinsics must be an Intrinsics, got {type(intrinsics).__name__}")
+    i = intrinsics
+    problem = focal_problem(i.fx, i.fy, i.cx, i.cy, i.width, i.height)
+    if problem:
+        raise EpgError(f"frame {seq}: the camera is not plausible: {problem}")
+    if camera not in (None, intrinsics):
+        raise EpgError(f"frame {seq}: the intrinsics differ from this session's camera "
+                       "(one camera per session; compact and start a new session to change it)")
+    return intrinsics
+
+
+def _checked_pose(pose: ArrayLike, seq: int) -> NDArray[np.float64]:
     try:
         T = np.asarray(pose, dtype=np.float64).reshape(4, 4)
     except (ValueError, TypeError):
-        raise EpgError("a pose must be a 4x4 matrix (or position + quaternion)") from None
+        raise EpgError(f"frame {seq}: a pose must be a 4x4 matrix (or position + quaternion)") from None
     if not np.isfinite(T).all():
-        raise EpgError("the pose has non-finite values")
-    problem = pose_problems(T[None])[0]
+        raise EpgError(f"frame {seq}: the pose has non-finite values")
+    with np.errstate(over="ignore", invalid="ignore"):
+        problem = pose_problems(T[None])[0]
     if problem:
-        raise EpgError(f"the pose is not a rigid transform: {problem}")
+        raise EpgError(f"frame {seq}: the pose is not a rigid transform: {problem}")
     return T
 
 
-def _colour_bytes(colour: bytes | NDArray[np.uint8], intrinsics: Intrinsics, seq: int) -> tuple[bytes, str]:
-    """The bytes journalled for a kept frame's colour image and their format (JPEG/PNG as
-    sent, an array as PNG); its size must be the intrinsics'."""
+def _colour_size(colour: bytes | NDArray[np.uint8], seq: int) -> tuple[int, int]:
+    """Width and height of a frame's colour image, decoded whole (bytes) or checked (an array)."""
     if isinstance(colour, bytes | bytearray | memoryview):
-        data = bytes(colour)
-        image = decode_image_bytes(data, cv2.IMREAD_COLOR, f"colour image of frame {seq}")
-        ext = "png" if data[:4] == b"\x89PNG" else "jpg"
+        image = decode_image_bytes(bytes(colour), cv2.IMREAD_COLOR, f"colour image of frame {seq}")
     else:
         image = np.asarray(colour)
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise EpgError(f"frame {seq}: a raw colour image must be RGB uint8 [H, W, 3], got "
                            f"{image.dtype} {list(image.shape)}")
-        bgr = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
-        data, ext = encode_image(bgr, ".png", [cv2.IMWRITE_PNG_COMPRESSION, 1]), "png"
-    if image.shape[:2] != (intrinsics.height, intrinsics.width):
-        raise EpgError(f"frame {seq}: the image is {image.shape[1]}x{image.shape[0]} but the camera is "
-                       f"{intrinsics.width}x{intrinsics.height}")
-    return data, ext
+    return int(image.shape[1]), int(image.shape[0])
 
 
-def _depth_bytes(depth: bytes | NDArray[Any] | None, scale: float, intrinsics: Intrinsics, seq: int) -> bytes:
-    """A kept frame's depth as a 16-bit millimetre PNG (b'' without depth)."""
+def _colour_bytes(colour: bytes | NDArray[np.uint8]) -> tuple[bytes, str]:
+    """The bytes journalled for a checked frame's colour image and their format (JPEG/PNG as
+    sent, an array as PNG)."""
+    if isinstance(colour, bytes | bytearray | memoryview):
+        data = bytes(colour)
+        return data, "png" if data[:4] == b"\x89PNG" else "jpg"
+    bgr = cv2.cvtColor(np.asarray(colour), cv2.COLOR_RGB2BGR)
+    return encode_image(bgr, ".png", [cv2.IMWRITE_PNG_COMPRESSION, 1]), "png"
+
+
+def _depth_metres(depth: bytes | NDArray[Any] | None, scale: float, seq: int) -> NDArray[np.float32] | None:
+    """A frame's depth in metres [H, W] (None without depth), decoded and checked."""
     if depth is None:
-        return b""
+        return None
     if isinstance(depth, bytes | bytearray | memoryview):
         raw = decode_image_bytes(bytes(depth), cv2.IMREAD_UNCHANGED, f"depth of frame {seq}")
         if raw.dtype != np.uint16 or raw.ndim != 2:
             raise EpgError(f"frame {seq}: depth must be a one-channel 16-bit PNG")
-        metres = raw.astype(np.float32) * np.float32(scale)
-    else:
+        return raw.astype(np.float32) * np.float32(scale)
+    try:
         metres = np.asarray(depth, np.float32)
-        if metres.ndim != 2:
-            raise EpgError(f"frame {seq}: depth must be [H, W] metres")
-    if metres.shape != (intrinsics.height, intrinsics.width):
-        raise EpgError(f"frame {seq}: depth is {metres.shape[1]}x{metres.shape[0]}, the camera "
-                       f"{intrinsics.width}x{intrinsics.height}")
-    mm = np.where(np.isfinite(metres) & (metres > 0), np.clip(metres * 1000.0 + 0.5, 0, 65535), 0)
+    except (ValueError, TypeError):
+        raise EpgError(f"frame {seq}: depth must be [H, W] metres") from None
+    if metres.ndim != 2:
+        raise EpgError(f"frame {seq}: depth must be [H, W] metres")
+    return metres
+
+
+def _depth_bytes(depth: bytes | NDArray[Any] | None, scale: float, seq: int) -> bytes:
+    """A checked frame's depth as a 16-bit millimetre PNG (b'' without depth): a millimetre
+    PNG as sent (checked already), anything else converted."""
+    if isinstance(depth, bytes | bytearray | memoryview) and scale == MILLIMETRES:
+        return bytes(depth)
+    metres = _depth_metres(depth, scale, seq)
+    if metres is None:
+        return b""
+    with np.errstate(over="ignore", invalid="ignore"):
+        mm = np.where(np.isfinite(metres) & (metres > 0), np.clip(metres * 1000.0 + 0.5, 0, 65535), 0)
     return encode_image(mm.astype(np.uint16), ".png", [cv2.IMWRITE_PNG_COMPRESSION, 1])
