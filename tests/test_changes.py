@@ -127,6 +127,21 @@ class TestUpdateAgain:
         assert main(["update", str(once), str(sessions["same"]), "-o", str(twice), "--stamp", "200"]) == 0
         assert load_map(twice).extras[CONFIRMATIONS].max() == 2
 
+    def test_a_repeated_session_does_not_weigh_its_held_out_frames_up(self, sessions: dict[str, Path],
+                                                                      tmp_path: Path) -> None:
+        """Updating with the same session again adds none of its held-out runs a second time:
+        the change rule is measured on each held-out frame once."""
+        from epg.graph.epg import HELD_OUT_EMBEDDING
+
+        graph, same = load_map(sessions["map"]), load_map(sessions["same"])
+        if HELD_OUT_EMBEDDING not in same.extras or not len(same.extras[HELD_OUT_EMBEDDING]):
+            pytest.skip("the session has no held-out frames")
+        once, _ = update_map(graph, same, 100.0)
+        twice, _ = update_map(once, same, 200.0)
+        held = {n: len(m.extras[HELD_OUT_EMBEDDING]) for n, m in (("once", once), ("twice", twice))}
+        assert held["once"] == len(graph.extras[HELD_OUT_EMBEDDING]) + len(same.extras[HELD_OUT_EMBEDDING])
+        assert held["twice"] == held["once"]
+
     @pytest.mark.parametrize("which", ["map", "session"])
     def test_an_input_is_never_the_output(self, sessions: dict[str, Path], tmp_path: Path, which: str,
                                           capsys: pytest.CaptureFixture) -> None:

@@ -210,18 +210,31 @@ def merge_maps(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph,
 
 def merged_held_out(a: Mapping[str, NDArray[Any]], b: Mapping[str, NDArray[Any]],
                     transform_b: NDArray[np.float64]) -> dict[str, NDArray[Any]]:
-    """Both maps' held-out frames (`epg.mapping.heldout`), or {} unless both have them alike."""
+    """Both maps' held-out frames (`epg.mapping.heldout`), or {} unless both have them alike.
+    A run of b's that a already holds (every embedding equal: the same session merged or
+    updated in again) is not added twice, so repeating a session cannot weigh its frames up."""
     names = (HELD_OUT_EMBEDDING, HELD_OUT_POSE, HELD_OUT_BUNDLE)
     if not all(n in a and n in b for n in names) or \
             a[HELD_OUT_EMBEDDING].shape[1:] != b[HELD_OUT_EMBEDDING].shape[1:]:
         return {}
+    keep = ~held_runs_already_in(a, b)
     first_run = int(a[HELD_OUT_BUNDLE].max(initial=-1)) + 1
+    runs_b = np.unique(np.asarray(b[HELD_OUT_BUNDLE])[keep], return_inverse=True)[1].reshape(-1)
     return {
-        HELD_OUT_EMBEDDING: np.concatenate([a[HELD_OUT_EMBEDDING], b[HELD_OUT_EMBEDDING]]),
-        HELD_OUT_POSE: np.concatenate([a[HELD_OUT_POSE], transform_poses(transform_b, b[HELD_OUT_POSE])]),
-        HELD_OUT_BUNDLE: np.concatenate([a[HELD_OUT_BUNDLE],
-                                         b[HELD_OUT_BUNDLE] + first_run]).astype(np.int32),
+        HELD_OUT_EMBEDDING: np.concatenate([a[HELD_OUT_EMBEDDING], np.asarray(b[HELD_OUT_EMBEDDING])[keep]]),
+        HELD_OUT_POSE: np.concatenate([a[HELD_OUT_POSE],
+                                       transform_poses(transform_b, np.asarray(b[HELD_OUT_POSE])[keep])]),
+        HELD_OUT_BUNDLE: np.concatenate([a[HELD_OUT_BUNDLE], runs_b + first_run]).astype(np.int32),
     }
+
+
+def held_runs_already_in(a: Mapping[str, NDArray[Any]], b: Mapping[str, NDArray[Any]]) -> NDArray[np.bool_]:
+    """Per held-out frame of b: it belongs to a run whose every embedding a holds already."""
+    seen = {row.tobytes() for row in np.ascontiguousarray(a[HELD_OUT_EMBEDDING])}
+    held = np.asarray([row.tobytes() in seen for row in np.ascontiguousarray(b[HELD_OUT_EMBEDDING])], bool)
+    runs = np.asarray(b[HELD_OUT_BUNDLE])
+    repeated = [r for r in np.unique(runs) if held[runs == r].all()]
+    return np.isin(runs, repeated)
 
 
 def merged_extras(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph, transform_b: NDArray[np.float64]
