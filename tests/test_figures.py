@@ -13,6 +13,7 @@ something that file defines.
 
 from __future__ import annotations
 
+import ast
 import re
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -23,8 +24,30 @@ import pytest
 from conftest import REPO_ROOT, dataset_path
 
 from epg.data.detect import detect_format, open_sequence
-from epg.mapping.builder import NodePlan, SequenceInput, default_build_config, inputs_scene_cloud, plan_nodes
-from epg.mapping.heldout import pick_held_out
+from epg.data.options import DEFAULT_DEPTH_TOLERANCE_S
+from epg.encoders.conse import RELEVANCE as CONSE_RELEVANCE
+from epg.graph.codec import MAX_TRAIN_POINTS, OPQ_FIRST_PQ_ITERATIONS
+from epg.graph.views import THUMBNAIL_PX, THUMBNAILS_BY_DEFAULT_UP_TO, thumbnail_jpeg
+from epg.io.images import MAX_IMAGE_PIXELS
+from epg.mapping.builder import (
+    BuildConfig,
+    NodePlan,
+    SequenceInput,
+    default_build_config,
+    inputs_scene_cloud,
+    plan_nodes,
+)
+from epg.mapping.heldout import HELD_OUT_BUNDLES, HELD_OUT_WIDTH, pick_held_out
+from epg.presets import INDOOR, OUTDOOR
+from epg.serve.app import BODY_IDLE_TIMEOUT_S
+from epg.serve.server import DEFAULT_MAX_CONNECTIONS
+from epg.serve.service import THUMBNAIL_CACHE
+from epg.serve.settings import ServeSettings
+from epg.tasks import verdict
+from epg.tasks.extract import MAX_REPLY_BYTES
+from epg.tasks.index import AUTO_EXACT_MAX, DEFAULT_RERANK, SCORE_TOLERANCE
+from epg.tasks.profile import BUNDLE_SPACING_S, RelocProfile
+from epg.tasks.relocalize import SIGMA_ANG_DEG
 
 PAGES = ("README.md", "docs/design.md")
 CITED_NAME = re.compile(r"`((?:[\w-]+/)*[\w-]+\.py): ([A-Za-z_]\w*)(?:\.([A-Za-z_]\w*))?")
@@ -81,6 +104,28 @@ def redkitchen_cloud_kpoints() -> float:
     return len(cloud.points) / 1000
 
 
+def redkitchen_thumbnail_kb() -> float:
+    """kB a node of the 128 px thumbnails `epg build ../shared/data/7scenes-redkitchen` prints."""
+    root = dataset_path("7scenes-redkitchen")
+    sequence = open_sequence(root, detect_format(root))
+    frames = redkitchen_plan(0, 1000).frame_index
+    stored = sum(len(thumbnail_jpeg(sequence.frame(int(i)).image(), THUMBNAIL_PX)) for i in frames)
+    return stored / len(frames) / 1e3
+
+
+def extract_phrasings() -> int:
+    """Phrasings `tests/test_extract.py` covers (its `PHRASINGS` list, read without importing it)."""
+    tree = ast.parse((REPO_ROOT / "tests" / "test_extract.py").read_text(encoding="utf-8"))
+    lists = [node.value for node in tree.body if isinstance(node, ast.Assign)
+             and any(isinstance(t, ast.Name) and t.id == "PHRASINGS" for t in node.targets)]
+    return len(lists[0].elts) if lists and isinstance(lists[0], ast.List) else 0
+
+
+def bundle_stride(rate_hz: float) -> int:
+    """`stride` of the profile `epg build` stores for a map recorded at `rate_hz`."""
+    return max(1, round(rate_hz * BUNDLE_SPACING_S))
+
+
 def constraints_pins() -> int:
     """`grep -vc '^#' constraints.txt`."""
     lines = (REPO_ROOT / "constraints.txt").read_text(encoding="utf-8").splitlines()
@@ -106,13 +151,82 @@ FIGURES = [
     Figure("docs/design.md", "(0.4 m, 30 deg, 30 deg) gives 36 nodes", 36, lambda: redkitchen_nodes(0, 1000)),
     Figure("docs/design.md", "on RedKitchen 18.8 k points", 18.8, redkitchen_cloud_kpoints, tolerance=0.05),
     Figure("docs/design.md", "`constraints.txt` (150 packages on", 150, constraints_pins),
+    Figure("README.md", "3.7 kB a node at 128 px on RedKitchen", 3.7, redkitchen_thumbnail_kb,
+           tolerance=0.05),
 ]
+"""Figures recomputed from the data."""
+
+DEFAULTS = [
+    Figure("README.md", "the query must beat every phrase by 0.23 in cosine", 0.23,
+           lambda: -CONSE_RELEVANCE.margin),
+    Figure("README.md", "Gaussian vote kernel: sigma 0.45 m indoors", 0.45, lambda: INDOOR.sigma_xyz),
+    Figure("README.md", "sigma 0.45 m indoors, 20 deg", 20, lambda: SIGMA_ANG_DEG),
+    Figure("README.md", "indoor dl 0.4 m and vote sigma", 0.4, lambda: INDOOR.dl),
+    Figure("README.md", "indoor dl 0.4 m and vote sigma 0.45 m", 0.45, lambda: INDOOR.sigma_xyz),
+    Figure("README.md", "outdoor 2.0 m and 2.2 m", 2.0, lambda: OUTDOOR.dl),
+    Figure("README.md", "outdoor 2.0 m and 2.2 m", 2.2, lambda: OUTDOOR.sigma_xyz),
+    Figure("README.md", "`--depth-tolerance` (0.02 s)", 0.02, lambda: DEFAULT_DEPTH_TOLERANCE_S),
+    Figure("docs/design.md", "0.02 s (`DEFAULT_DEPTH_TOLERANCE_S`)", 0.02, lambda: DEFAULT_DEPTH_TOLERANCE_S),
+    Figure("README.md", "(`--max-upload-mb`, 20", 20, lambda: ServeSettings.max_upload_mb),
+    Figure("README.md", "when it has more than 40 M pixels", 40, lambda: MAX_IMAGE_PIXELS / 1e6),
+    Figure("docs/design.md", "**Pixel cap before decoding**: 40 MP", 40, lambda: MAX_IMAGE_PIXELS / 1e6),
+    Figure("README.md", "`--header-timeout` (10 s)", 10, lambda: ServeSettings.header_timeout_s),
+    Figure("README.md", "`--body-timeout` (60 s", 60, lambda: ServeSettings.body_timeout_s),
+    Figure("README.md", "(60 s, no pause over 10 s)", 10, lambda: BODY_IDLE_TIMEOUT_S),
+    Figure("README.md", "`--max-client-connections` (64)", 64, lambda: ServeSettings.max_client_connections),
+    Figure("README.md", "and at 1024 connections the oldest", 1024, lambda: DEFAULT_MAX_CONNECTIONS),
+    Figure("docs/design.md", "**Slow clients**: headers within 10 s", 10,
+           lambda: ServeSettings.header_timeout_s),
+    Figure("docs/design.md", "a body within 60 s with no pause", 60, lambda: ServeSettings.body_timeout_s),
+    Figure("docs/design.md", "with no pause over 10 s, 64", 10, lambda: BODY_IDLE_TIMEOUT_S),
+    Figure("docs/design.md", "64 connections per client", 64, lambda: ServeSettings.max_client_connections),
+    Figure("docs/design.md", "per client, 1024 in", 1024, lambda: DEFAULT_MAX_CONNECTIONS),
+    Figure("docs/design.md", "Thumbnails in an LRU of 1024", 1024, lambda: THUMBNAIL_CACHE),
+    Figure("README.md", "`--min-revisit-s` (10 s)", 10, lambda: BuildConfig.min_revisit_s),
+    Figure("docs/design.md", "`min_revisit_s` (10 s)", 10, lambda: BuildConfig.min_revisit_s),
+    Figure("README.md", "above 50 k nodes a 4-bit PQ", 50, lambda: AUTO_EXACT_MAX / 1000),
+    Figure("README.md", "index whose best 100 are re-scored", 100, lambda: DEFAULT_RERANK),
+    Figure("docs/design.md", "exact up to 50 k nodes", 50, lambda: AUTO_EXACT_MAX / 1000),
+    Figure("docs/design.md", "the best 100 re-scored exactly", 100, lambda: DEFAULT_RERANK),
+    Figure("README.md", "lists the 74 phrasings covered", 74, extract_phrasings),
+    Figure("README.md", "at most 1 MB is read", 1, lambda: MAX_REPLY_BYTES / 2 ** 20),
+    Figure("README.md", "or a cosine beyond 1.02", 1.02, lambda: 1 + SCORE_TOLERANCE),
+    Figure("README.md", "maps of up to 10,000 nodes, or `--thumbnails PX`", 10000,
+           lambda: THUMBNAILS_BY_DEFAULT_UP_TO),
+    Figure("README.md", "3.7 kB a node at 128 px", 128, lambda: THUMBNAIL_PX),
+    Figure("README.md", "encodes up to 40 held-out frames", 40, lambda: HELD_OUT_BUNDLES * HELD_OUT_WIDTH),
+    Figure("README.md", "in runs of 5, at most", 5, lambda: HELD_OUT_WIDTH),
+    Figure("README.md", "at most 8 runs spread over the map", 8, lambda: HELD_OUT_BUNDLES),
+    Figure("README.md", "so 8 runs need 41 nodes", 41, lambda: HELD_OUT_BUNDLES * HELD_OUT_WIDTH + 1),
+    Figure("README.md", "simple = 0.8 x the 5th", 0.8, lambda: verdict.SIMPLE_MARGIN),
+    Figure("README.md", "simple = 0.8 x the 5th", 5, lambda: 100 * verdict.HELD_OUT_QUANTILE),
+    Figure("README.md", "bundle = 0.4 x the 5th", 0.4, lambda: verdict.BUNDLE_MARGIN),
+    Figure("README.md", "bundle = 0.4 x the 5th", 5, lambda: 100 * verdict.BUNDLE_QUANTILE),
+    Figure("README.md", "each raised to reject 95 %", 95, lambda: 100 * verdict.LOOK_ALIKE_QUANTILE),
+    Figure("README.md", "threshold (0.85 x the 5th", 0.85, lambda: verdict.APPEARANCE_MARGIN),
+    Figure("README.md", "from 0.82 x the appearance", 0.82, lambda: verdict.APPEARANCE_UNDETERMINED_SHARE),
+    Figure("README.md", "fewer than 30 nodes, localization", 30, lambda: verdict.MIN_VERDICT_NODES),
+    Figure("README.md", "vectors of fewer than 16 dimensions", 16, lambda: verdict.MIN_VERDICT_DIM),
+    Figure("README.md", "fewer than 4 held-out runs", 4, lambda: verdict.MIN_HELD_OUT_RUNS),
+    Figure("README.md", "1.0` indoors votes with 1.125 m", 1.125, lambda: INDOOR.sigma_for_cell(1.0)),
+    Figure("README.md", "stride 10 at 30 Hz", 10, lambda: bundle_stride(30)),
+    Figure("README.md", "3 at 10 Hz", 3, lambda: bundle_stride(10)),
+    Figure("README.md", "rank-weighted votes, 5 candidates per frame", 5, lambda: RelocProfile.candidates),
+    Figure("README.md", "(K_b = 15 frames", 15, lambda: RelocProfile.bundle_frames),
+    Figure("README.md", "K_c = 5 candidates each", 5, lambda: RelocProfile.candidates),
+    Figure("docs/design.md", "`MAX_TRAIN_POINTS` = 5,000", 5000, lambda: MAX_TRAIN_POINTS),
+    Figure("docs/design.md", "first PQ fit runs 10 k-means iterations", 10, lambda: OPQ_FIRST_PQ_ITERATIONS),
+]
+"""Parameter defaults the pages quote, against the code's constants (no data needed)."""
 
 
 def stated_in(figure: Figure) -> bool:
-    """Whether the figure's text states its value (as a whole number where it is one)."""
-    value = f"{figure.stated:g}"
-    return re.search(rf"(?<![\d.]){re.escape(value)}(?![\d])", figure.text) is not None
+    """Whether the figure's text states its value (as a whole number where it is one, with or
+    without thousands commas)."""
+    values = {f"{figure.stated:g}"}
+    if figure.stated == int(figure.stated):
+        values.add(f"{figure.stated:,.0f}")
+    return any(re.search(rf"(?<![\d.,]){re.escape(value)}(?![\d])", figure.text) for value in values)
 
 
 def drift(figure: Figure) -> str | None:
@@ -148,7 +262,7 @@ def broken_names(pages: tuple[str, ...] = PAGES) -> list[str]:
 
 
 class TestFigures:
-    @pytest.mark.parametrize("figure", FIGURES, ids=lambda f: f.label)
+    @pytest.mark.parametrize("figure", FIGURES + DEFAULTS, ids=lambda f: f.label)
     def test_the_page_states_it_and_the_code_gives_it(self, figure: Figure) -> None:
         assert drift(figure) is None, drift(figure)
 
