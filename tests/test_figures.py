@@ -261,6 +261,55 @@ def broken_names(pages: tuple[str, ...] = PAGES) -> list[str]:
     return broken
 
 
+TIMING = re.compile(r"\d\s?(?:ms|µs|s wall)\b|\bp(?:50|95|99)\b"
+                    r"|\d\s?(?:[Mk] )?(?:poses|frames|images|queries|requests|req)/s\b")
+"""A timing figure: milliseconds, seconds of wall time, a percentile, a rate."""
+PROVENANCE = re.compile(r"`[^`]*(?:\bepg |bench_\w+\.py|benchmarks/|python |pytest|\.ci/)[^`]*`"
+                        r"|measured on|command not recorded|\b20\d\d-\d\d-\d\d\b")
+"""What names where a figure came from: a command, a benchmark, or when it was measured."""
+UNCHECKED_SECTIONS = ("## Live maps", "## Lifelong maps", "## 25.", "## 26.", "## 27.", "## 28.", "## 29.")
+"""Sections whose figures this check does not read yet (their own work states them)."""
+NO_PROVENANCE_NEEDED: tuple[str, ...] = ()
+"""Start of a paragraph whose timing figures are not measurements (none today)."""
+
+
+def covered_text(page: str) -> str:
+    """The page without its `UNCHECKED_SECTIONS` (a section runs to the next `## ` heading)."""
+    text = (REPO_ROOT / page).read_text(encoding="utf-8")
+    return "".join(s for s in re.split(r"(?m)^(?=## )", text) if not s.startswith(UNCHECKED_SECTIONS))
+
+
+def paragraphs(text: str) -> list[str]:
+    """Paragraphs and list items, each on one line; a table joined to the paragraph before it
+    (the text that introduces a table names its command)."""
+    blocks: list[list[str]] = []
+    current: list[str] = []
+    for line in [*text.splitlines(), ""]:
+        if (not line.strip() or re.match(r"\s*(?:[-*]|\d+\.) ", line)) and current:
+            blocks.append(current)
+            current = []
+        if line.strip():
+            current.append(line)
+    joined: list[str] = []
+    for block in blocks:
+        paragraph = " ".join(" ".join(block).split())
+        if paragraph.startswith("|") and joined:
+            joined[-1] += " " + paragraph
+        else:
+            joined.append(paragraph)
+    return joined
+
+
+def unsourced_timings(page: str, text: str | None = None) -> list[str]:
+    """`page: paragraph start` for each paragraph with a timing figure and no `PROVENANCE`."""
+    found = []
+    for paragraph in paragraphs(covered_text(page) if text is None else text):
+        if TIMING.search(paragraph) and not PROVENANCE.search(paragraph) \
+                and not paragraph.startswith(NO_PROVENANCE_NEEDED):
+            found.append(f"{page}: {paragraph[:100]}")
+    return found
+
+
 class TestFigures:
     @pytest.mark.parametrize("figure", FIGURES + DEFAULTS, ids=lambda f: f.label)
     def test_the_page_states_it_and_the_code_gives_it(self, figure: Figure) -> None:
@@ -285,3 +334,22 @@ class TestCitedNames:
                         "(`service.py: ServedMap.lock`), (`service.py: ServedMap.nothing`)")
         assert broken_names((str(page),)) == [f"{page}: serve/service.py: MAX_PIXELS",
                                               f"{page}: service.py: ServedMap.nothing"]
+
+
+class TestProvenance:
+    @pytest.mark.parametrize("page", PAGES)
+    def test_every_timing_names_its_command_or_date(self, page: str) -> None:
+        assert unsourced_timings(page) == []
+
+    def test_a_timing_without_provenance_is_caught(self) -> None:
+        text = ("## 3. Fast\n\nA query takes 4 ms.\n\n"
+                "- **Warm**: p50 6 ms\n  (`benchmarks/bench_serve.py`).\n"
+                "- Cold: 2.1 s wall, measured on 2026-12-25.\n\nThe table (`epg eval reloc`):\n\n"
+                "| a | b |\n|---|---|\n| 3 ms | 4 ms |\n\nAnother table:\n\n| c |\n|---|\n| 5 ms |\n")
+        assert unsourced_timings("page.md", text) == ["page.md: A query takes 4 ms.",
+                                                      "page.md: Another table: | c | |---| | 5 ms |"]
+
+    def test_unchecked_sections_are_left_out(self) -> None:
+        assert "## 25." not in covered_text("docs/design.md")
+        assert "## 24." in covered_text("docs/design.md")
+        assert "## Live maps" not in covered_text("README.md")
