@@ -14,6 +14,7 @@ something that file defines.
 from __future__ import annotations
 
 import ast
+import inspect
 import re
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,10 +27,15 @@ from conftest import REPO_ROOT, dataset_path
 from epg.data.detect import detect_format, open_sequence
 from epg.data.options import DEFAULT_DEPTH_TOLERANCE_S
 from epg.encoders.conse import RELEVANCE as CONSE_RELEVANCE
+from epg.encoders.vlad import DEFAULT_PCA_DIM
+from epg.eval.redundancy import redundancy_sweep
+from epg.eval.seeds import MAX_SEEDS
+from epg.geometry.points import SceneCloud
 from epg.graph.codec import MAX_TRAIN_POINTS, OPQ_FIRST_PQ_ITERATIONS
 from epg.graph.views import THUMBNAIL_PX, THUMBNAILS_BY_DEFAULT_UP_TO, thumbnail_jpeg
 from epg.io.images import MAX_IMAGE_PIXELS
 from epg.mapping.builder import (
+    UP_AGREEMENT_DEG,
     BuildConfig,
     NodePlan,
     SequenceInput,
@@ -44,9 +50,11 @@ from epg.serve.server import DEFAULT_MAX_CONNECTIONS
 from epg.serve.service import THUMBNAIL_CACHE
 from epg.serve.settings import ServeSettings
 from epg.tasks import verdict
+from epg.tasks.disambiguate import disambiguate, group_hits
 from epg.tasks.extract import MAX_REPLY_BYTES
 from epg.tasks.index import AUTO_EXACT_MAX, DEFAULT_RERANK, SCORE_TOLERANCE
 from epg.tasks.profile import BUNDLE_SPACING_S, RelocProfile
+from epg.tasks.query import TEXT_CACHE
 from epg.tasks.relocalize import SIGMA_ANG_DEG
 
 PAGES = ("README.md", "docs/design.md")
@@ -97,11 +105,29 @@ def redkitchen_held_out(start: int, stop: int) -> int:
     return sum(len(run.frame_index) for run in runs)
 
 
-def redkitchen_cloud_kpoints() -> float:
-    """Thousands of points of `epg build ../shared/data/7scenes-redkitchen --scene-cloud` (0.05 m)."""
+@cache
+def redkitchen_cloud() -> SceneCloud:
+    """The cloud of `epg build ../shared/data/7scenes-redkitchen --scene-cloud` (0.05 m)."""
     root = dataset_path("7scenes-redkitchen")
-    cloud = inputs_scene_cloud([SequenceInput(open_sequence(root, detect_format(root)))])
-    return len(cloud.points) / 1000
+    return inputs_scene_cloud([SequenceInput(open_sequence(root, detect_format(root)))])
+
+
+def redkitchen_cloud_kpoints() -> float:
+    """Thousands of points of `epg build ../shared/data/7scenes-redkitchen --scene-cloud`."""
+    return len(redkitchen_cloud().points) / 1000
+
+
+@cache
+def redkitchen_redundancy() -> dict[float, float]:
+    """R_50 and R_25 of `epg eval redundancy ../shared/data/7scenes-redkitchen` at (0.4 m, 30, 30)."""
+    root = dataset_path("7scenes-redkitchen")
+    inputs = [SequenceInput(open_sequence(root, detect_format(root)))]
+    return redundancy_sweep(inputs, redkitchen_cloud(), [(0.4, 30.0, 30.0)])[0].r
+
+
+def default_of(function: Callable[..., object], parameter: str) -> float:
+    """The default value of `function`'s `parameter`."""
+    return float(inspect.signature(function).parameters[parameter].default)
 
 
 def redkitchen_thumbnail_kb() -> float:
@@ -153,6 +179,14 @@ FIGURES = [
     Figure("docs/design.md", "`constraints.txt` (150 packages on", 150, constraints_pins),
     Figure("README.md", "3.7 kB a node at 128 px on RedKitchen", 3.7, redkitchen_thumbnail_kb,
            tolerance=0.05),
+    Figure("docs/design.md", "36 nodes, R_50 3.06", 3.06, lambda: redkitchen_redundancy()[50.0],
+           tolerance=0.005),
+    Figure("docs/design.md", "R_50 3.06, R_25 14.17", 14.17, lambda: redkitchen_redundancy()[25.0],
+           tolerance=0.005),
+    Figure("docs/design.md", "RedKitchen's 36 nodes give 35", 35,
+           lambda: min(DEFAULT_PCA_DIM, redkitchen_nodes(0, 1000) - 1)),
+    Figure("README.md", "(a 36-node map keeps at most 35 PCA dimensions)", 35,
+           lambda: min(DEFAULT_PCA_DIM, redkitchen_nodes(0, 1000) - 1)),
 ]
 """Figures recomputed from the data."""
 
@@ -216,6 +250,26 @@ DEFAULTS = [
     Figure("README.md", "K_c = 5 candidates each", 5, lambda: RelocProfile.candidates),
     Figure("docs/design.md", "`MAX_TRAIN_POINTS` = 5,000", 5000, lambda: MAX_TRAIN_POINTS),
     Figure("docs/design.md", "first PQ fit runs 10 k-means iterations", 10, lambda: OPQ_FIRST_PQ_ITERATIONS),
+    Figure("docs/design.md", "`MapSearch` caches 256 text embeddings", 256, lambda: TEXT_CACHE),
+    Figure("docs/design.md", "\"texture\" at temperature 10", 10, lambda: CONSE_RELEVANCE.temperature),
+    Figure("docs/design.md", "`conse`'s margin is **-0.23**", -0.23, lambda: CONSE_RELEVANCE.margin),
+    Figure("docs/design.md", "(`disambiguate(margin=0.7)`)", 0.7, lambda: default_of(disambiguate, "margin")),
+    Figure("docs/design.md", "(`group_hits(overlap_threshold=0.1)`", 0.1,
+           lambda: default_of(group_hits, "overlap_threshold")),
+    Figure("docs/design.md", "(at most `MAX_SEEDS` = 1000", 1000, lambda: MAX_SEEDS),
+    Figure("docs/design.md", "must agree within 5 deg (`UP_AGREEMENT_DEG`", 5, lambda: UP_AGREEMENT_DEG),
+    Figure("docs/design.md", "60 deg by default", 60, lambda: BuildConfig().edge_angle_deg),
+    Figure("docs/design.md", "indoor `dl` 0.4 m", 0.4, lambda: INDOOR.dl),
+    Figure("docs/design.md", "indoor `dl` 0.4 m, vote sigma 0.45 m", 0.45, lambda: INDOOR.sigma_xyz),
+    Figure("docs/design.md", "thresholds 0.8 / 0.3 m", 0.8, lambda: INDOOR.coarse_m),
+    Figure("docs/design.md", "thresholds 0.8 / 0.3 m", 0.3, lambda: INDOOR.fine_m),
+    Figure("docs/design.md", "query thinning 0.3 m / 20 deg", 0.3, lambda: INDOOR.thin_distance_m),
+    Figure("docs/design.md", "query thinning 0.3 m / 20 deg", 20, lambda: INDOOR.thin_angle_deg),
+    Figure("docs/design.md", "outdoor 2.0 m, 2.2 m", 2.2, lambda: OUTDOOR.sigma_xyz),
+    Figure("docs/design.md", "outdoor 2.0 m, 2.2 m, 15 / 3 m", 15, lambda: OUTDOOR.coarse_m),
+    Figure("docs/design.md", "2.2 m, 15 / 3 m, 3 m", 3, lambda: OUTDOOR.fine_m),
+    Figure("docs/design.md", "15 / 3 m, 3 m / 10 deg", 3, lambda: OUTDOOR.thin_distance_m),
+    Figure("docs/design.md", "15 / 3 m, 3 m / 10 deg", 10, lambda: OUTDOOR.thin_angle_deg),
 ]
 """Parameter defaults the pages quote, against the code's constants (no data needed)."""
 
