@@ -24,14 +24,17 @@ from pathlib import Path
 import pytest
 from conftest import REPO_ROOT, dataset_path
 
+from epg.cli.world_cmd import MAX_FRAMES as MAX_WORLD_FRAMES
 from epg.data.detect import detect_format, open_sequence
 from epg.data.options import DEFAULT_DEPTH_TOLERANCE_S
+from epg.data.views import FRAME_CACHE, SOURCE_CACHE
 from epg.encoders.conse import RELEVANCE as CONSE_RELEVANCE
 from epg.encoders.vlad import DEFAULT_PCA_DIM
 from epg.eval.redundancy import redundancy_sweep
 from epg.eval.seeds import MAX_SEEDS
+from epg.geometry.grid import GridConfig
 from epg.geometry.points import SceneCloud
-from epg.graph.codec import MAX_TRAIN_POINTS, OPQ_FIRST_PQ_ITERATIONS
+from epg.graph.codec import MAX_TRAIN_POINTS, MIN_CODEC_NODES, OPQ_FIRST_PQ_ITERATIONS
 from epg.graph.views import THUMBNAIL_PX, THUMBNAILS_BY_DEFAULT_UP_TO, thumbnail_jpeg
 from epg.io.images import MAX_IMAGE_PIXELS
 from epg.mapping.builder import (
@@ -152,6 +155,11 @@ def bundle_stride(rate_hz: float) -> int:
     return max(1, round(rate_hz * BUNDLE_SPACING_S))
 
 
+def pyproject_setting(pattern: str) -> list[str]:
+    """What `pattern`'s group matches in pyproject.toml (read as text: tomllib needs Python 3.11)."""
+    return re.findall(pattern, (REPO_ROOT / "pyproject.toml").read_text(encoding="utf-8"), re.MULTILINE)
+
+
 def constraints_pins() -> int:
     """`grep -vc '^#' constraints.txt`."""
     lines = (REPO_ROOT / "constraints.txt").read_text(encoding="utf-8").splitlines()
@@ -251,6 +259,36 @@ DEFAULTS = [
     Figure("docs/design.md", "`MAX_TRAIN_POINTS` = 5,000", 5000, lambda: MAX_TRAIN_POINTS),
     Figure("docs/design.md", "first PQ fit runs 10 k-means iterations", 10, lambda: OPQ_FIRST_PQ_ITERATIONS),
     Figure("docs/design.md", "`MapSearch` caches 256 text embeddings", 256, lambda: TEXT_CACHE),
+    Figure("docs/design.md", "Defaults `dtheta = dphi = 30 deg`", 30, lambda: GridConfig.dtheta_deg),
+    Figure("docs/design.md", "Defaults `dtheta = dphi = 30 deg`", 30, lambda: GridConfig.dphi_deg),
+    Figure("docs/design.md", "`SIMPLE_MARGIN` 0.8 x", 0.8, lambda: verdict.SIMPLE_MARGIN),
+    Figure("docs/design.md", "`BUNDLE_MARGIN` 0.4 x", 0.4, lambda: verdict.BUNDLE_MARGIN),
+    Figure("docs/design.md", "(`LOO_BUNDLE_MARGIN` 0.5)", 0.5, lambda: verdict.LOO_BUNDLE_MARGIN),
+    Figure("docs/design.md", "`MIN_VERDICT_NODES` = 30 nodes", 30, lambda: verdict.MIN_VERDICT_NODES),
+    Figure("docs/design.md", "`MIN_VERDICT_DIM` = 16 dimensions", 16, lambda: verdict.MIN_VERDICT_DIM),
+    Figure("docs/design.md", "`MIN_HELD_OUT_RUNS` = 4 held-out runs", 4, lambda: verdict.MIN_HELD_OUT_RUNS),
+    Figure("docs/design.md", "held-out runs or 10 held-out frames", 10, lambda: verdict.MIN_HELD_OUT_FRAMES),
+    Figure("docs/design.md", "`SEPARATION_KNOWN_SHARE` = 80 %", 80,
+           lambda: 100 * verdict.SEPARATION_KNOWN_SHARE),
+    Figure("docs/design.md", "`LOOK_ALIKE_RADIUS_COARSE` = 2 coarse", 2,
+           lambda: verdict.LOOK_ALIKE_RADIUS_COARSE),
+    Figure("docs/design.md", "coarse thresholds (1.6 m indoors", 1.6,
+           lambda: verdict.LOOK_ALIKE_RADIUS_COARSE * INDOOR.coarse_m),
+    Figure("docs/design.md", "1.6 m indoors, 30 m", 30,
+           lambda: verdict.LOOK_ALIKE_RADIUS_COARSE * OUTDOOR.coarse_m),
+    Figure("docs/design.md", "`APPEARANCE_MARGIN` = 0.85", 0.85, lambda: verdict.APPEARANCE_MARGIN),
+    Figure("docs/design.md", "(`APPEARANCE_UNDETERMINED_SHARE` = 0.82", 0.82,
+           lambda: verdict.APPEARANCE_UNDETERMINED_SHARE),
+    Figure("docs/design.md", "`MIN_CODEC_NODES` = 16", 16, lambda: MIN_CODEC_NODES),
+    Figure("docs/design.md", "`world generate --frames` at most 100,000", 100000, lambda: MAX_WORLD_FRAMES),
+    Figure("docs/design.md", "`eval reloc --seeds` at most 1000", 1000, lambda: MAX_SEEDS),
+    Figure("docs/design.md", "Caches: 4 open sources", 4, lambda: SOURCE_CACHE),
+    Figure("docs/design.md", "4 open sources, 32 decoded frames", 32, lambda: FRAME_CACHE),
+    Figure("docs/design.md", "on by default up to 10,000 nodes at 128 px", 10000,
+           lambda: THUMBNAILS_BY_DEFAULT_UP_TO),
+    Figure("docs/design.md", "up to 10,000 nodes at 128 px", 128, lambda: THUMBNAIL_PX),
+    Figure("docs/design.md", "fails a hung test alone at 900 s", 900,
+           lambda: float(pyproject_setting(r"^timeout = (\d+)$")[0])),
     Figure("docs/design.md", "\"texture\" at temperature 10", 10, lambda: CONSE_RELEVANCE.temperature),
     Figure("docs/design.md", "`conse`'s margin is **-0.23**", -0.23, lambda: CONSE_RELEVANCE.margin),
     Figure("docs/design.md", "(`disambiguate(margin=0.7)`)", 0.7, lambda: default_of(disambiguate, "margin")),
@@ -376,6 +414,24 @@ class TestFigures:
         assert "does not state 149" in str(drift(Figure("docs/design.md", pins, 149, lambda: 149)))
         assert "no longer says" in str(drift(Figure("README.md", "a figure nobody wrote 7", 7, lambda: 7)))
         assert drift(Figure("docs/design.md", pins, 150, lambda: 152, tolerance=2)) is None
+
+
+QUOTED_TOOL_PINS = ("ruff", "mypy", "pytest", "pytest-timeout", "hypothesis", "httpx")
+
+
+def quoted_tool_pins() -> list[str]:
+    """`NAME VERSION` of each `QUOTED_TOOL_PINS` tool that design section 18 quotes."""
+    text = page_text("docs/design.md")
+    return [m.group(0) for name in QUOTED_TOOL_PINS
+            for m in re.finditer(rf"(?<![\w-]){re.escape(name)} \d[\d.]*\d", text)]
+
+
+class TestToolPins:
+    def test_the_quoted_pins_are_the_dev_extra(self) -> None:
+        pins = set(pyproject_setting(r'"([\w-]+==[\d.]+)"'))
+        quoted = quoted_tool_pins()
+        assert len(quoted) == len(QUOTED_TOOL_PINS), quoted
+        assert [q for q in quoted if q.replace(" ", "==") not in pins] == []
 
 
 class TestCitedNames:
