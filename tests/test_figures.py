@@ -14,12 +14,15 @@ something that file defines.
 from __future__ import annotations
 
 import ast
+import dataclasses
 import inspect
 import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
+from types import SimpleNamespace
+from typing import cast
 
 import pytest
 from conftest import REPO_ROOT, dataset_path
@@ -30,11 +33,14 @@ from epg.data.options import DEFAULT_DEPTH_TOLERANCE_S
 from epg.data.views import FRAME_CACHE, SOURCE_CACHE
 from epg.encoders.conse import RELEVANCE as CONSE_RELEVANCE
 from epg.encoders.vlad import DEFAULT_PCA_DIM
+from epg.eval.protocol import Protocol, open_scenes
 from epg.eval.redundancy import redundancy_sweep
+from epg.eval.reloc import _protocol_grid, select_queries
 from epg.eval.seeds import MAX_SEEDS
 from epg.geometry.grid import GridConfig
 from epg.geometry.points import SceneCloud
 from epg.graph.codec import MAX_TRAIN_POINTS, MIN_CODEC_NODES, OPQ_FIRST_PQ_ITERATIONS
+from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.views import THUMBNAIL_PX, THUMBNAILS_BY_DEFAULT_UP_TO, thumbnail_jpeg
 from epg.io.images import MAX_IMAGE_PIXELS
 from epg.mapping.builder import (
@@ -128,6 +134,27 @@ def redkitchen_redundancy() -> dict[float, float]:
     return redundancy_sweep(inputs, redkitchen_cloud(), [(0.4, 30.0, 30.0)])[0].r
 
 
+@cache
+def protocol_pose_pass(name: str, query_filter: str) -> tuple[int, int]:
+    """(map nodes, queries kept) of `epg eval reloc --protocol NAME --query-filter F`: the
+    queries are chosen from the map's node poses alone, so the pose pass gives them."""
+    protocol = dataclasses.replace(Protocol.load(name), query_filter=query_filter)
+    maps, queries, _ = open_scenes(protocol, dataset_path("7scenes-redkitchen").parent)
+    inputs = [SequenceInput(s.sequence, s.name, s.frames, tuple(s.world[:3, 3])) for s in maps]
+    plan = plan_nodes(inputs, BuildConfig(grid=_protocol_grid(protocol, maps)))
+    nodes = cast(EmbeddingPoseGraph, SimpleNamespace(poses=plan.poses))  # select_queries reads .poses only
+    return len(plan.poses), len(select_queries(protocol, queries, nodes, None))
+
+
+def protocol_queries(name: str, query_filter: str = "pose") -> int:
+    return protocol_pose_pass(name, query_filter)[1]
+
+
+def facing_away(name: str) -> int:
+    """Queries the position filter keeps and the pose filter drops (no node faces their way)."""
+    return protocol_queries(name, "position") - protocol_queries(name)
+
+
 def default_of(function: Callable[..., object], parameter: str) -> float:
     """The default value of `function`'s `parameter`."""
     return float(inspect.signature(function).parameters[parameter].default)
@@ -191,6 +218,36 @@ FIGURES = [
            tolerance=0.005),
     Figure("docs/design.md", "R_50 3.06, R_25 14.17", 14.17, lambda: redkitchen_redundancy()[25.0],
            tolerance=0.005),
+    Figure("README.md", "`7scenes-redkitchen` (paper thinning, 10 queries)", 10,
+           lambda: protocol_queries("7scenes-redkitchen")),
+    Figure("README.md", "(2 cm / 2 deg thinning, 111 queries)", 111,
+           lambda: protocol_queries("7scenes-redkitchen-dense")),
+    Figure("docs/design.md", "(11 queries under the position filter", 11,
+           lambda: protocol_queries("7scenes-redkitchen", "position")),
+    Figure("docs/design.md", "10 under the pose filter", 10, lambda: protocol_queries("7scenes-redkitchen")),
+    Figure("docs/design.md", "1 of 11 on 7-Scenes", 1,
+           lambda: facing_away("7scenes-redkitchen")),
+    Figure("docs/design.md", "33 of 144 on dense", 33,
+           lambda: facing_away("7scenes-redkitchen-dense")),
+    Figure("docs/design.md", "dense 7-Scenes (144 and 111)", 144,
+           lambda: protocol_queries("7scenes-redkitchen-dense", "position")),
+    Figure("docs/design.md", "(144 and 111)", 111, lambda: protocol_queries("7scenes-redkitchen-dense")),
+    Figure("docs/design.md", "coarse R@1 over 111 queries", 111,
+           lambda: protocol_queries("7scenes-redkitchen-dense")),
+    Figure("docs/design.md", "`--query-filter position` for the 144", 144,
+           lambda: protocol_queries("7scenes-redkitchen-dense", "position")),
+    Figure("docs/design.md", "RedKitchen 81.8 (11 queries", 11,
+           lambda: protocol_queries("7scenes-redkitchen", "position")),
+    Figure("docs/design.md", "the dense set 75.0 (144 queries", 144,
+           lambda: protocol_queries("7scenes-redkitchen-dense", "position")),
+    Figure("docs/design.md", "effnet-vlad`, 10 queries, 18 nodes", 10,
+           lambda: protocol_queries("7scenes-redkitchen")),
+    Figure("docs/design.md", "10 queries, 18 nodes from 500 frames", 18,
+           lambda: protocol_pose_pass("7scenes-redkitchen", "pose")[0]),
+    Figure("docs/design.md", "thinning; 111 queries under the pose filter", 111,
+           lambda: protocol_queries("7scenes-redkitchen-dense")),
+    Figure("docs/design.md", "144 under the position filter", 144,
+           lambda: protocol_queries("7scenes-redkitchen-dense", "position")),
     Figure("docs/design.md", "RedKitchen's 36 nodes give 35", 35,
            lambda: min(DEFAULT_PCA_DIM, redkitchen_nodes(0, 1000) - 1)),
     Figure("README.md", "(a 36-node map keeps at most 35 PCA dimensions)", 35,
