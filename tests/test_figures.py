@@ -38,7 +38,7 @@ from epg.eval.redundancy import redundancy_sweep
 from epg.eval.reloc import _protocol_grid, select_queries
 from epg.eval.seeds import MAX_SEEDS
 from epg.geometry.grid import GridConfig
-from epg.geometry.points import SceneCloud
+from epg.geometry.points import SCENE_CLOUD_VOXEL_M, SceneCloud
 from epg.graph.codec import MAX_TRAIN_POINTS, MIN_CODEC_NODES, OPQ_FIRST_PQ_ITERATIONS
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.views import THUMBNAIL_PX, THUMBNAILS_BY_DEFAULT_UP_TO, thumbnail_jpeg
@@ -115,15 +115,15 @@ def redkitchen_held_out(start: int, stop: int) -> int:
 
 
 @cache
-def redkitchen_cloud() -> SceneCloud:
-    """The cloud of `epg build ../shared/data/7scenes-redkitchen --scene-cloud` (0.05 m)."""
+def redkitchen_cloud(voxel: float = SCENE_CLOUD_VOXEL_M) -> SceneCloud:
+    """The cloud of `epg build ../shared/data/7scenes-redkitchen --scene-cloud [VOXEL]`."""
     root = dataset_path("7scenes-redkitchen")
-    return inputs_scene_cloud([SequenceInput(open_sequence(root, detect_format(root)))])
+    return inputs_scene_cloud([SequenceInput(open_sequence(root, detect_format(root)))], voxel)
 
 
-def redkitchen_cloud_kpoints() -> float:
-    """Thousands of points of `epg build ../shared/data/7scenes-redkitchen --scene-cloud`."""
-    return len(redkitchen_cloud().points) / 1000
+def redkitchen_cloud_kpoints(voxel: float = SCENE_CLOUD_VOXEL_M) -> float:
+    """Thousands of points of `epg build ../shared/data/7scenes-redkitchen --scene-cloud [VOXEL]`."""
+    return len(redkitchen_cloud(voxel).points) / 1000
 
 
 @cache
@@ -210,7 +210,14 @@ FIGURES = [
     Figure("docs/design.md", "RedKitchen 0:300 (12 nodes)", 12, lambda: redkitchen_nodes(0, 300)),
     Figure("README.md", "35 held-out frames live, 30 built", 30, lambda: redkitchen_held_out(0, 1000)),
     Figure("docs/design.md", "(0.4 m, 30 deg, 30 deg) gives 36 nodes", 36, lambda: redkitchen_nodes(0, 1000)),
-    Figure("docs/design.md", "on RedKitchen 18.8 k points", 18.8, redkitchen_cloud_kpoints, tolerance=0.05),
+    Figure("docs/design.md", "on RedKitchen 18.8 k", 18.8, redkitchen_cloud_kpoints, tolerance=0.05),
+    Figure("docs/design.md", "18.8 k points, 0.2 MB", 0.2, lambda: redkitchen_cloud().nbytes / 1e6,
+           tolerance=0.05),
+    Figure("docs/design.md", "against 191.8 k points", 191.8, lambda: redkitchen_cloud_kpoints(0.02),
+           tolerance=0.05),
+    Figure("docs/design.md", "191.8 k points, 2.3 MB at 0.02 m", 2.3,
+           lambda: redkitchen_cloud(0.02).nbytes / 1e6, tolerance=0.05),
+    Figure("docs/design.md", "Default voxel 0.05 m", 0.05, lambda: SCENE_CLOUD_VOXEL_M),
     Figure("docs/design.md", "`constraints.txt` (150 packages on", 150, constraints_pins),
     Figure("README.md", "3.7 kB a node at 128 px on RedKitchen", 3.7, redkitchen_thumbnail_kb,
            tolerance=0.05),
