@@ -187,6 +187,14 @@ def pyproject_setting(pattern: str) -> list[str]:
     return re.findall(pattern, (REPO_ROOT / "pyproject.toml").read_text(encoding="utf-8"), re.MULTILINE)
 
 
+def bench_default(bench: str, flag: str) -> float:
+    """The default of `benchmarks/BENCH.py`'s `--FLAG` (the first number of a list default)."""
+    text = (REPO_ROOT / "benchmarks" / f"{bench}.py").read_text(encoding="utf-8")
+    found = re.search(rf'add_argument\("--{flag}"[^)]*?default="?([\d_.]+)', text)
+    assert found is not None, f"benchmarks/{bench}.py has no --{flag} default"
+    return float(found.group(1).replace("_", ""))
+
+
 def constraints_pins() -> int:
     """`grep -vc '^#' constraints.txt`."""
     lines = (REPO_ROOT / "constraints.txt").read_text(encoding="utf-8").splitlines()
@@ -351,6 +359,14 @@ DEFAULTS = [
     Figure("docs/design.md", "on by default up to 10,000 nodes at 128 px", 10000,
            lambda: THUMBNAILS_BY_DEFAULT_UP_TO),
     Figure("docs/design.md", "up to 10,000 nodes at 128 px", 128, lambda: THUMBNAIL_PX),
+    Figure("README.md", "normal requests beside 300 slow connections", 300,
+           lambda: bench_default("bench_slow_clients", "slow")),
+    Figure("README.md", "over a ROS bag of 10 k frames", 10,
+           lambda: bench_default("bench_bag", "frames") / 1000),
+    Figure("README.md", "(10 k / 100 k / 1 M node city maps", 10,
+           lambda: bench_default("bench_scale", "sizes") / 1000),
+    Figure("docs/design.md", "grew 8 MB over a 1,000-request soak", 1000,
+           lambda: bench_default("bench_serve", "soak")),
     Figure("docs/design.md", "fails a hung test alone at 900 s", 900,
            lambda: float(pyproject_setting(r"^timeout = (\d+)$")[0])),
     Figure("docs/design.md", "\"texture\" at temperature 10", 10, lambda: CONSE_RELEVANCE.temperature),
