@@ -1,14 +1,20 @@
 """The figures README.md and docs/design.md quote are what epg gives today.
 
-Each checked figure is declared once in `FIGURES`: the page, the exact text it appears in
-(whitespace as Markdown reflows it does not count), the value that text states, the function
-that recomputes it and the noise it may drift by. The checks: the text is still on its page and
-states that value, and the function still gives it. Only figures that recompute in a few
-seconds belong here (pose passes, counts, files); a figure that needs encoders, an evaluation or
-a timing names its command on the page, with when and on what it was measured.
+Each checked figure is declared once, in `FIGURES` (recomputed from the shared data: pose
+passes, protocol query selections, scene clouds, thumbnails; skipped without EPG_DATA) or in
+`DEFAULTS` (parameter defaults and constants the pages quote, against the code): the page, the
+exact text it appears in (whitespace as Markdown reflows it does not count), the value that
+text states, the function that recomputes it and the noise it may drift by. The checks: the
+text is still on its page and states that value, and the function still gives it. Only figures
+that recompute in a few seconds belong here; a figure that needs encoders, an evaluation or a
+timing names its command on the page, with when and on what it was measured, and
+`unsourced_timings` fails on a paragraph with a timing figure (ms, s wall, p50/p95/p99, a rate)
+that names neither a command nor a date (README and design sections 1-24; the sections in
+`UNCHECKED_SECTIONS` are not read yet).
 
 `CITED_NAME` citations (`` `io/images.py: MAX_IMAGE_PIXELS` ``) on both pages must name
-something that file defines.
+something that file defines, and the tool versions design section 18 quotes must be the `dev`
+extra's pins.
 """
 
 from __future__ import annotations
