@@ -71,6 +71,8 @@ from epg.tasks.index import AUTO_EXACT_MAX, DEFAULT_RERANK, SCORE_TOLERANCE
 from epg.tasks.profile import BUNDLE_SPACING_S, RelocProfile
 from epg.tasks.query import TEXT_CACHE
 from epg.tasks.relocalize import SIGMA_ANG_DEG
+from epg.viz.scene3d import THUMBNAIL_BUDGET_BYTES
+from epg.world.scene import BODY_RADIUS
 
 PAGES = ("README.md", "docs/design.md")
 CITED_NAME = re.compile(r"`((?:[\w-]+/)*[\w-]+\.py): ([A-Za-z_]\w*)(?:\.([A-Za-z_]\w*))?")
@@ -201,6 +203,12 @@ def bench_default(bench: str, flag: str) -> float:
     return float(found.group(1).replace("_", ""))
 
 
+def onnx_agreement_tested() -> float:
+    """The cosine `tests/test_encoders_onnx.py` requires between the ONNX and torch encoders."""
+    text = (REPO_ROOT / "tests" / "test_encoders_onnx.py").read_text(encoding="utf-8")
+    return float(re.findall(r"^MIN_COSINE = ([\d.]+)$", text, re.MULTILINE)[0])
+
+
 def constraints_pins() -> int:
     """`grep -vc '^#' constraints.txt`."""
     lines = (REPO_ROOT / "constraints.txt").read_text(encoding="utf-8").splitlines()
@@ -213,6 +221,10 @@ FIGURES = [
     Figure("README.md", "1000 frames give 36 nodes (3.6 % encoded)", 3.6,
            lambda: round(100 * redkitchen_nodes(0, 1000) / 1000, 1)),
     Figure("README.md", "RedKitchen's 1000 frames give 36 nodes", 36, lambda: redkitchen_nodes(0, 1000)),
+    Figure("docs/design.md", "On 7-Scenes RedKitchen 1000 frames give 36 nodes", 36,
+           lambda: redkitchen_nodes(0, 1000)),
+    Figure("docs/design.md", "1000 frames give 36 nodes (3.6 % encoded).", 3.6,
+           lambda: round(100 * redkitchen_nodes(0, 1000) / 1000, 1)),
     Figure("README.md", "36 nodes and 30 held-out frames (6 runs)", 30, lambda: redkitchen_held_out(0, 1000)),
     Figure("docs/design.md", "RedKitchen's 1000 frames: 36 nodes, 30 held-out frames", 30,
            lambda: redkitchen_held_out(0, 1000)),
@@ -373,6 +385,9 @@ DEFAULTS = [
            lambda: bench_default("bench_scale", "sizes") / 1000),
     Figure("docs/design.md", "grew 8 MB over a 1,000-request soak", 1000,
            lambda: bench_default("bench_serve", "soak")),
+    Figure("README.md", "the two agree to cosine 0.9999", 0.9999, onnx_agreement_tested),
+    Figure("docs/design.md", "`free_space` with `BODY_RADIUS` 0.35 m", 0.35, lambda: BODY_RADIUS),
+    Figure("docs/design.md", "(`--image-budget`, 3 MB)", 3, lambda: THUMBNAIL_BUDGET_BYTES / 1e6),
     Figure("docs/design.md", "fails a hung test alone at 900 s", 900,
            lambda: float(pyproject_setting(r"^timeout = (\d+)$")[0])),
     Figure("docs/design.md", "\"texture\" at temperature 10", 10, lambda: CONSE_RELEVANCE.temperature),
