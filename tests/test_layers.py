@@ -37,6 +37,7 @@ LAYERS: list[set[str]] = [
     {"eval"},
     {"demo"},
     {"serve"},
+    {"ros2"},
     {"cli"},
     {"__main__"},
 ]

@@ -57,6 +57,7 @@ COMMANDS = [
     "epg.cli.fit_vocab_cmd",
     "epg.cli.verify_cmd",
     "epg.cli.live_cmd",
+    "epg.cli.ros2_cmd",
     "epg.cli.compact_cmd",
 ]
 

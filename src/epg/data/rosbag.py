@@ -21,7 +21,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field, fields, replace
 from functools import partial
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Protocol
 
 import cv2
 import numpy as np
@@ -303,6 +303,21 @@ def _stream(topic: str) -> str:
     return topic
 
 
+class TopicSource(Protocol):
+    """What topic choice reads: a bag, or the topics seen on a live bus (`epg.ros2`)."""
+
+    types: dict[str, str]
+
+    @property
+    def path(self) -> str | Path: ...
+
+    def topics_of(self, *msgtypes: str) -> list[str]: ...
+
+    def first(self, topic: str) -> Any: ...
+
+    def decode(self, topic: str, raw: Any) -> Any: ...
+
+
 @dataclass
 class TopicChoice:
     """The topics a build reads and the encodings of the image topics."""
@@ -317,7 +332,7 @@ class TopicChoice:
     """How each was chosen, for the user ("only colour topic", "--image-topic")."""
 
 
-def classify_images(bag: Bag) -> dict[str, tuple[str, str]]:
+def classify_images(bag: TopicSource) -> dict[str, tuple[str, str]]:
     """Topic -> (kind, encoding) of every image topic, from its first message."""
     kinds = {}
     for topic in bag.topics_of(IMAGE, COMPRESSED):
@@ -337,7 +352,7 @@ def _listing(candidates: dict[str, tuple[str, str]], topics: list[str]) -> str:
     return ", ".join(f"{t} ({candidates[t][1]})" for t in topics)
 
 
-def choose_topics(bag: Bag, options: ReaderOptions) -> TopicChoice:
+def choose_topics(bag: TopicSource, options: ReaderOptions) -> TopicChoice:
     """The colour, camera_info and depth topics: the flags, else the only candidates."""
     kinds = classify_images(bag)
     colour = _prefer_raw([t for t, (k, _) in kinds.items() if k in ("colour", "unsupported")])
@@ -349,7 +364,7 @@ def choose_topics(bag: Bag, options: ReaderOptions) -> TopicChoice:
     return TopicChoice(image, bag.types[image], encoding, info, depth_topic, depth_encoding, decided)
 
 
-def _choose_colour(bag: Bag, options: ReaderOptions, kinds: dict[str, tuple[str, str]],
+def _choose_colour(bag: TopicSource, options: ReaderOptions, kinds: dict[str, tuple[str, str]],
                    colour: list[str], depth: list[str], decided: list[str]) -> tuple[str, str]:
     """The colour topic (`--image-topic`, else the only colour candidate) and its encoding,
     refused unless epg decodes it; how it was chosen goes to `decided`."""
@@ -381,7 +396,7 @@ def _choose_colour(bag: Bag, options: ReaderOptions, kinds: dict[str, tuple[str,
     return image, encoding
 
 
-def _choose_depth(bag: Bag, options: ReaderOptions, kinds: dict[str, tuple[str, str]],
+def _choose_depth(bag: TopicSource, options: ReaderOptions, kinds: dict[str, tuple[str, str]],
                   depth: list[str], decided: list[str]) -> tuple[str | None, str | None]:
     """The depth topic (`--depth-topic`, 'none', else the only depth candidate or none) and its
     encoding, refused unless epg reads it; how it was chosen goes to `decided`."""
@@ -412,7 +427,7 @@ def _choose_depth(bag: Bag, options: ReaderOptions, kinds: dict[str, tuple[str, 
     return depth_topic, depth_encoding
 
 
-def _choose_camera_info(bag: Bag, options: ReaderOptions, image: str, decided: list[str]) -> str:
+def _choose_camera_info(bag: TopicSource, options: ReaderOptions, image: str, decided: list[str]) -> str:
     """The CameraInfo topic of `image`: `--camera-info-topic`, else the one beside the image's
     stream, else the only one; how it was chosen goes to `decided`."""
     path = bag.path
@@ -460,7 +475,8 @@ class _Scan:
     pose_child: set[str] = field(default_factory=set)
 
 
-def _transform_values(t: Any) -> list[float]:
+def transform_values(t: Any) -> list[float]:
+    """[tx ty tz qx qy qz qw] of a geometry_msgs/Transform (a bag's or the bus's)."""
     return [t.translation.x, t.translation.y, t.translation.z,
             t.rotation.x, t.rotation.y, t.rotation.z, t.rotation.w]
 
@@ -573,7 +589,7 @@ def _add_tf(bag: Bag, scan: _Scan, topic: str, raws: Sequence[bytes]) -> None:
             transforms = parse_tf(raw, not bag.ros1)
         except (ValueError, struct.error, UnicodeDecodeError):
             transforms = [(stamp_ns(t.header.stamp), t.header.frame_id, t.child_frame_id,
-                           tuple(_transform_values(t.transform)))
+                           tuple(transform_values(t.transform)))
                           for t in bag.decode(topic, raw).transforms]
         for stamp, parent, child, values in transforms:
             parent, child = parent.lstrip("/"), child.lstrip("/")
@@ -585,6 +601,24 @@ def _add_tf(bag: Bag, scan: _Scan, topic: str, raws: Sequence[bytes]) -> None:
 
 def _tf_tree(scan: _Scan) -> TfTree:
     return TfTree.from_transforms(scan.tf_static, scan.tf_dynamic, scan.tf_blocks)
+
+
+def fixed_frame_of(tree: TfTree, frame: str, fixed: str | None, path: str | Path) -> str:
+    """The world frame of images in `frame`: `fixed` (--fixed-frame), else `map`, else `odom`,
+    else the root of the frame's tree (REP-105), refused when it never connects."""
+    if fixed is not None:
+        return fixed.lstrip("/")
+    if frame not in tree.frames:
+        known = ", ".join(tree.frames) or "none"
+        raise TfError(f"image frame '{frame}' is not in the tf tree (frames: {known})", path)
+    for candidate in ("map", "odom"):
+        if candidate in tree.frames:
+            if not tree.connects(candidate, frame):
+                raise TfError(f"tf frames '{candidate}' and '{frame}' never connect (roots "
+                              f"'{tree.root(candidate)}' and '{tree.root(frame)}'); pass "
+                              "--fixed-frame", path)
+            return candidate
+    return tree.root(frame)
 
 
 class RosbagSequence(ListedSequence):
@@ -780,19 +814,7 @@ class RosbagSequence(ListedSequence):
         return T, ok, why
 
     def _fixed_frame(self, tree: TfTree, frame: str, path: Path) -> str:
-        if self.options.fixed_frame is not None:
-            return self.options.fixed_frame.lstrip("/")
-        if frame not in tree.frames:
-            known = ", ".join(tree.frames) or "none"
-            raise TfError(f"image frame '{frame}' is not in the tf tree (frames: {known})", path)
-        for candidate in ("map", "odom"):
-            if candidate in tree.frames:
-                if not tree.connects(candidate, frame):
-                    raise TfError(f"tf frames '{candidate}' and '{frame}' never connect (roots "
-                                  f"'{tree.root(candidate)}' and '{tree.root(frame)}'); pass "
-                                  "--fixed-frame", path)
-                return candidate
-        return tree.root(frame)
+        return fixed_frame_of(tree, frame, self.options.fixed_frame, path)
 
     def _topic_poses(self, tree: TfTree, scan: _Scan, frame: str, times: NDArray[np.float64],
                      path: Path) -> tuple[NDArray[np.float64], NDArray[np.bool_], list[str]]:
