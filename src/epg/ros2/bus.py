@@ -70,6 +70,7 @@ class Bus:
         except Exception as exc:  # the C library refuses a bad CYCLONEDDS_URI or domain
             raise EpgError(f"cannot join DDS domain {self.domain}: {exc}") from None
         self._topics: dict[str, Any] = {}
+        self._readers: dict[tuple[str, type], Any] = {}
 
     def topic(self, name: str, kind: type) -> Any:
         from cyclonedds.topic import Topic
@@ -80,9 +81,14 @@ class Bus:
         return self._topics[key]
 
     def reader(self, name: str, kind: type, qos: Any) -> Any:
+        """A reader of `name` (one per topic and type: asking again gives the same reader, so
+        a reader made while choosing topics keeps its match and its samples)."""
         from cyclonedds.sub import DataReader
 
-        return DataReader(self.participant, self.topic(name, kind), qos=qos)
+        key = (dds_topic(name), kind)
+        if key not in self._readers:
+            self._readers[key] = DataReader(self.participant, self.topic(name, kind), qos=qos)
+        return self._readers[key]
 
     def writer(self, name: str, kind: type, qos: Any) -> Any:
         from cyclonedds.pub import DataWriter
@@ -93,6 +99,7 @@ class Bus:
         """Leave the domain (every reader and writer of this participant goes with it)."""
         participant, self.participant = self.participant, None
         self._topics.clear()
+        self._readers.clear()
         if participant is not None:
             del participant
 

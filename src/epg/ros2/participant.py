@@ -74,6 +74,9 @@ from epg.tasks.live import LiveBusyError, LiveFrame
 DEFAULT_BACKLOG = 30
 """Paired frames waiting for the map (one second at 30 Hz); more drop the oldest."""
 BATCH = 8
+READ_DEPTH = 30
+"""Samples a sensor reader holds between takes: a second at 30 Hz, so that a stall of the
+taking loop loses nothing while memory stays bounded."""
 
 
 @dataclass
@@ -150,7 +153,7 @@ class BusTopics:
         self.samples: dict[str, Any] = {}
         kinds = {IMAGE: m.Image, COMPRESSED: m.CompressedImage}
         readers = {
-            t: (bus.reader(t, kinds[k], sensor_qos()), kinds[k]) for t, k in self.types.items() if k in kinds
+            t: (bus.reader(t, kinds[k], sensor_qos(READ_DEPTH)), kinds[k]) for t, k in self.types.items() if k in kinds
         }
         deadline = time.monotonic() + seconds
         while readers and len(self.samples) < len(readers) and time.monotonic() < deadline:
@@ -305,6 +308,7 @@ class Participant:
         self.choice: TopicChoice | None = None
         self.pairer: Pairer | None = None
         self._writers: dict[str, Any] = {}
+        self._open_readers: dict[str, tuple[Any, Any, str]] = {}
         self.answer_times: deque[float] = deque(maxlen=1000)
         """Seconds from taking a /epg/query to publishing its answer."""
 
@@ -329,9 +333,9 @@ class Participant:
         choice = self.choice or self.choose()
         colour_kind = m.CompressedImage if choice.image_type == COMPRESSED else m.Image
         readers: dict[str, tuple[Any, Any, str]] = {
-            "colour": (self.bus.reader(choice.image, colour_kind, sensor_qos()), colour_kind, choice.image),
+            "colour": (self.bus.reader(choice.image, colour_kind, sensor_qos(READ_DEPTH)), colour_kind, choice.image),
             "camera_info": (
-                self.bus.reader(choice.camera_info, m.CameraInfo, sensor_qos()),
+                self.bus.reader(choice.camera_info, m.CameraInfo, sensor_qos(READ_DEPTH)),
                 m.CameraInfo,
                 choice.camera_info,
             ),
@@ -352,7 +356,7 @@ class Participant:
             ),
         }
         if choice.depth is not None:
-            readers["depth"] = (self.bus.reader(choice.depth, m.Image, sensor_qos()), m.Image, choice.depth)
+            readers["depth"] = (self.bus.reader(choice.depth, m.Image, sensor_qos(READ_DEPTH)), m.Image, choice.depth)
         out = self.config.out
         self._writers = {
             "goal": self.bus.writer(out.goal, m.PoseStamped, default_qos()),
@@ -367,6 +371,7 @@ class Participant:
     def run(self, stop: threading.Event, report_every_s: float = 10.0) -> None:
         """Read the bus, feed the map and answer, until `stop` is set."""
         readers = self._open()
+        self._open_readers = readers
         queries: deque[tuple[str, float]] = deque(maxlen=32)
         threads = [
             threading.Thread(target=self._feed, args=(stop,), name="epg-ros2-feed", daemon=True),
@@ -609,6 +614,14 @@ class Participant:
         self.counters.graphs += 1
 
     # --- state ---------------------------------------------------------------------------------
+    def lost(self) -> int:
+        """Samples DDS reports lost in transport (best effort) on the image topics."""
+        total = 0
+        for kind in ("colour", "depth"):
+            if kind in self._open_readers:
+                total += int(self._open_readers[kind][0].get_sample_lost_status().total_count)
+        return total
+
     def status(self) -> dict[str, Any]:
         return self.sink.status()
 

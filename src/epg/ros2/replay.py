@@ -119,14 +119,33 @@ class Replayer:
         self.sent = 0
         self.bad_sent = 0
 
-    def wait_for_reader(self) -> bool:
+    def wait_for_reader(self, first: Frame, stamp_s: float) -> bool:
+        """Wait until every topic has a subscriber. Meanwhile, once the colour topic has one,
+        send a greeting every half second: `first`'s images one second before its stamp,
+        with no tf, so that a node choosing topics by their first message (`epg ros2`) sees
+        the encodings; it drops the greeting (no tf at its stamp)."""
         deadline = time.monotonic() + self.options.wait_s
         writers = [w for w in (self.colour, self.info, self.depth, self.tf) if w is not None]
+        greeted = 0.0
         while time.monotonic() < deadline:
             if all(w.get_publication_matched_status().current_count > 0 for w in writers):
                 return True
+            if (
+                self.colour.get_publication_matched_status().current_count
+                and time.monotonic() > greeted + 0.5
+            ):
+                self._images(first, m.Time.of_ns(round((stamp_s - 1.0) * 1e9)))
+                greeted = time.monotonic()
             time.sleep(0.05)
         return False
+
+    def _images(self, frame: Frame, stamp: m.Time) -> None:
+        if self.depth is not None:
+            depth = frame.depth()
+            if depth is not None:
+                self.depth.write(depth_message(depth, stamp))
+        self.colour.write(colour_message(frame.image(), stamp, self.options.compressed))
+        self.info.write(camera_info(frame.intrinsics, stamp))
 
     def start(self) -> None:
         self.tf_static.write(m.TFMessage(m.seq([transform("base_link", CAMERA_FRAME, T_BASE_CAM, m.Time())])))
@@ -135,12 +154,7 @@ class Replayer:
         stamp = m.Time.of_ns(round(stamp_s * 1e9))
         T_map_base = np.asarray(frame.pose, np.float64) @ np.linalg.inv(T_BASE_CAM)
         self.tf.write(m.TFMessage(m.seq([transform("map", "base_link", T_map_base, stamp)])))
-        if self.depth is not None:
-            depth = frame.depth()
-            if depth is not None:
-                self.depth.write(depth_message(depth, stamp))
-        self.colour.write(colour_message(frame.image(), stamp, self.options.compressed))
-        self.info.write(camera_info(frame.intrinsics, stamp))
+        self._images(frame, stamp)
         self.sent += 1
         if self.options.bad and self.sent % self.options.bad_every == 0:
             self.send_bad(frame, stamp_s)
@@ -178,10 +192,11 @@ def replay(
     bus = Bus(domain)
     try:
         player = Replayer(bus, options)
-        if not player.wait_for_reader():
-            say(f"no subscriber for {COLOUR_TOPIC} within {options.wait_s:g} s; sending anyway")
-        player.start()
         stamps = _stamps(table.timestamps, options)
+        first = sequence.frame(int(table.indices[0]))
+        if not player.wait_for_reader(first, stamps[0] + options.stamp_offset_s):
+            say(f"not every topic has a subscriber after {options.wait_s:g} s; sending anyway")
+        player.start()
         start = time.monotonic()
         for k, index in enumerate(table.indices):
             if options.rate > 0:
