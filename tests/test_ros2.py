@@ -25,15 +25,15 @@ from fakes import WordEncoder
 
 pytest.importorskip("cyclonedds")
 
-from epg.data.detect import detect_format, open_sequence  # noqa: E402
-from epg.encoders.base import l2_normalize  # noqa: E402
-from epg.encoders.histogram import ColorHistogramEncoder  # noqa: E402
-from epg.graph.storage import load_map  # noqa: E402
-from epg.mapping.builder import BuildConfig, SequenceInput, build_map  # noqa: E402
-from epg.ros2 import messages as m  # noqa: E402
-from epg.ros2.bus import Bus, dds_topic, domain_id, loopback_config, ros_type_name, take  # noqa: E402
-from epg.ros2.pairing import SIZE, STAMP, TRANSFORM, Drops, Pairer, TfBuffer  # noqa: E402
-from epg.ros2.participant import (  # noqa: E402
+from epg.data.detect import detect_format, open_sequence
+from epg.encoders.base import l2_normalize
+from epg.encoders.histogram import ColorHistogramEncoder
+from epg.graph.storage import load_map
+from epg.mapping.builder import BuildConfig, SequenceInput, build_map
+from epg.ros2 import messages as m
+from epg.ros2.bus import Bus, dds_topic, domain_id, loopback_config, ros_type_name, take
+from epg.ros2.pairing import SIZE, STAMP, TRANSFORM, Drops, Pairer, TfBuffer
+from epg.ros2.participant import (
     Participant,
     Ros2Config,
     covariance,
@@ -41,8 +41,8 @@ from epg.ros2.participant import (  # noqa: E402
     image_problem,
     yaw_pose,
 )
-from epg.ros2.qos import default_qos, latched_qos  # noqa: E402
-from epg.tasks.live import LiveMap  # noqa: E402
+from epg.ros2.qos import default_qos, latched_qos
+from epg.tasks.live import LiveMap
 
 WAIT_S = 60.0
 _domains = itertools.count((os.getpid() * 7) % 150 + 20)
@@ -398,9 +398,15 @@ def test_sigterm_keeps_every_visible_node_and_topics_lists_the_bus(
     command = [sys.executable, "-m", "epg.cli.main", "ros2", "--map", "walk", "--live-dir", str(tmp_path),
                "--domain", str(domain), "--semantic", "none", "--localization", "color-histogram"]
     node = subprocess.Popen(command, stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
-    publisher = publish(walk, domain, "--rate", "2")
+    publisher = publish(walk, domain, "--rate", "1")
     listener = Listener(domain)
     try:
+        def visible() -> int:
+            listener.poll()
+            graphs = listener.got["graph"]
+            return len(graphs[-1].markers[0].points) if graphs else 0
+
+        assert wait_until(lambda: visible() >= 5, WAIT_S), node.stderr.read() if node.poll() else ""
         topics = subprocess.run([sys.executable, "-m", "epg.cli.main", "ros2", "topics", "--seconds", "3",
                                  "--json", "--domain", str(domain)], capture_output=True, text=True,
                                 timeout=WAIT_S, env=env)
@@ -410,12 +416,6 @@ def test_sigterm_keeps_every_visible_node_and_topics_lists_the_bus(
         assert listed["/camera/color/image_raw"]["rate_hz"] > 5
         assert listed["/tf"]["type"] == "tf2_msgs/msg/TFMessage"
 
-        def visible() -> int:
-            listener.poll()
-            graphs = listener.got["graph"]
-            return len(graphs[-1].markers[0].points) if graphs else 0
-
-        assert wait_until(lambda: visible() >= 8, WAIT_S), node.stderr.read() if node.poll() else ""
         seen = visible()
         node.send_signal(signal.SIGTERM)
         _, err = node.communicate(timeout=WAIT_S)

@@ -153,7 +153,9 @@ class BusTopics:
         self.samples: dict[str, Any] = {}
         kinds = {IMAGE: m.Image, COMPRESSED: m.CompressedImage}
         readers = {
-            t: (bus.reader(t, kinds[k], sensor_qos(READ_DEPTH)), kinds[k]) for t, k in self.types.items() if k in kinds
+            t: (bus.reader(t, kinds[k], sensor_qos(READ_DEPTH)), kinds[k])
+            for t, k in self.types.items()
+            if k in kinds
         }
         deadline = time.monotonic() + seconds
         while readers and len(self.samples) < len(readers) and time.monotonic() < deadline:
@@ -333,7 +335,11 @@ class Participant:
         choice = self.choice or self.choose()
         colour_kind = m.CompressedImage if choice.image_type == COMPRESSED else m.Image
         readers: dict[str, tuple[Any, Any, str]] = {
-            "colour": (self.bus.reader(choice.image, colour_kind, sensor_qos(READ_DEPTH)), colour_kind, choice.image),
+            "colour": (
+                self.bus.reader(choice.image, colour_kind, sensor_qos(READ_DEPTH)),
+                colour_kind,
+                choice.image,
+            ),
             "camera_info": (
                 self.bus.reader(choice.camera_info, m.CameraInfo, sensor_qos(READ_DEPTH)),
                 m.CameraInfo,
@@ -356,7 +362,11 @@ class Participant:
             ),
         }
         if choice.depth is not None:
-            readers["depth"] = (self.bus.reader(choice.depth, m.Image, sensor_qos(READ_DEPTH)), m.Image, choice.depth)
+            readers["depth"] = (
+                self.bus.reader(choice.depth, m.Image, sensor_qos(READ_DEPTH)),
+                m.Image,
+                choice.depth,
+            )
         out = self.config.out
         self._writers = {
             "goal": self.bus.writer(out.goal, m.PoseStamped, default_qos()),

@@ -10,6 +10,7 @@ what `POST /api/navigate` answers.
 from __future__ import annotations
 
 import json
+import threading
 import urllib.parse
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -125,6 +126,9 @@ class RemoteSink:
         self, url: str, name: str, log: Callable[[str], None], token: str | None = None, **create: Any
     ) -> None:
         self.client, self.name = LiveClient(url, token), name
+        self.asker = LiveClient(url, token)
+        """Answers go over a connection of their own: a question never waits behind frames."""
+        self._ask_lock = threading.Lock()
         self._quoted = urllib.parse.quote(name)
         if self.client.status(name) is None:
             self.client.create_map(
@@ -157,7 +161,8 @@ class RemoteSink:
     def _call(
         self, method: str, path: str, body: bytes | None = None, kind: str = "application/json"
     ) -> dict[str, Any]:
-        status, answer, _ = self.client.request(method, path, body, kind)
+        with self._ask_lock:
+            status, answer, _ = self.asker.request(method, path, body, kind)
         if status >= 400:
             return {"error": answer.get("error", f"HTTP {status}")}
         return answer
@@ -177,11 +182,13 @@ class RemoteSink:
         return self._call("GET", f"/api/maps/{self._quoted}/nodes")
 
     def status(self) -> dict[str, Any]:
-        info = self.client.status(self.name) or {}
+        with self._ask_lock:
+            info = self.asker.status(self.name) or {}
         return dict(info.get("live", {}))
 
     def close(self) -> None:
         self.client.close()
+        self.asker.close()
 
 
 def _png(rgb: Any) -> bytes:
