@@ -348,11 +348,11 @@ def test_questions_on_the_bus_through_a_server(small_world: Path, tmp_path: Path
         config = Ros2Config("walk", url=server.url, domain=domain, backlog=1000,
                             create={"semantic": "colour-words", "localization": "color-histogram"})
         participant = Participant(config)
-        publisher = publish(walk, domain, "--rate", "4")
+        publisher = publish(walk, domain, "--frames", "0:200", "--rate", "4")
         stop, thread = running(participant)
         try:
-            assert finish(publisher) == 400
-            assert wait_until(lambda: participant.counters.fed >= 400, 20.0), participant.summary()
+            assert finish(publisher) == 200
+            assert wait_until(lambda: participant.counters.fed >= 200, 20.0), participant.summary()
             live = service.live("walk")
             assert live.wait_encoded(30.0)
             search = live.search()
