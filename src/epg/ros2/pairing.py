@@ -155,6 +155,8 @@ class Paired:
     depth: Any | None
     pose: NDArray[np.float64]
     frame: str
+    taken: float = 0.0
+    """When the colour message was taken off the bus (time.monotonic)."""
 
 
 class Pairer:
@@ -228,7 +230,7 @@ class Pairer:
             elif self.with_depth and depth is None:
                 drops.add(UNPAIRED, f"no depth within {self.slop_ns * 1e-6:g} ms of its stamp")
             else:
-                out.append(Paired(item.stamp_ns, item.msg, depth, pose, item.frame))
+                out.append(Paired(item.stamp_ns, item.msg, depth, pose, item.frame, item.since))
         return out
 
     def _pose(self, item: Pending) -> tuple[NDArray[np.float64] | None, str]:

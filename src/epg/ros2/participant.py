@@ -311,6 +311,8 @@ class Participant:
         self.pairer: Pairer | None = None
         self._writers: dict[str, Any] = {}
         self._open_readers: dict[str, tuple[Any, Any, str]] = {}
+        self.feed_delays: deque[float] = deque(maxlen=2000)
+        """Seconds from taking a colour image off the bus to the map's acknowledgement."""
         self.answer_times: deque[float] = deque(maxlen=1000)
         """Seconds from taking a /epg/query to publishing its answer."""
 
@@ -474,11 +476,12 @@ class Participant:
                 while not self._ready and not stop.is_set():
                     self._have_frames.wait(0.1)
                 batch = [self._ready.popleft() for _ in range(min(BATCH, len(self._ready)))]
-            frames = [f for f in (self._live_frame(p) for p in batch) if f is not None]
+            decoded = [(p.taken, self._live_frame(p)) for p in batch]
+            frames = [f for _, f in decoded if f is not None]
             if frames:
-                self._send(frames, stop)
+                self._send(frames, stop, [t for t, f in decoded if f is not None])
 
-    def _send(self, frames: list[LiveFrame], stop: threading.Event) -> None:
+    def _send(self, frames: list[LiveFrame], stop: threading.Event, taken: list[float]) -> None:
         while not stop.is_set():
             try:
                 answers = self.sink.add(frames)
@@ -490,8 +493,10 @@ class Participant:
                 break
         else:
             return
-        for frame, why in zip(frames, answers):
+        now = time.monotonic()
+        for frame, why, since in zip(frames, answers, taken):
             if why is None:
+                self.feed_delays.append(now - since)
                 self.counters.fed += 1
                 self.latest_pose = np.asarray(frame.pose, np.float64)
                 self._recent.append(frame)

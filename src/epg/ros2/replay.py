@@ -56,6 +56,12 @@ class ReplayOptions:
     hz: float | None = None
     """Publish at this rate instead of the recorded stamps' (stamps follow it)."""
     stamp_offset_s: float = 0.0
+    loops: int = 1
+    """Send the frames this many times, each loop's stamps after the last's (a robot driving
+    the same rooms again)."""
+    preload: bool = False
+    """Decode every frame before sending the first, so that disk and JPEG decoding do not
+    hold the publisher below its rate (memory: width x height x 5 bytes per frame)."""
 
 
 def transform(parent: str, child: str, T: NDArray[np.float64], stamp: m.Time) -> m.TransformStamped:
@@ -197,18 +203,35 @@ def replay(
         if not player.wait_for_reader(first, stamps[0] + options.stamp_offset_s):
             say(f"not every topic has a subscriber after {options.wait_s:g} s; sending anyway")
         player.start()
+        frames_out = [sequence.frame(int(i)) for i in table.indices]
+        if options.preload:
+            frames_out = [_in_memory(f) for f in frames_out]
         start = time.monotonic()
-        for k, index in enumerate(table.indices):
-            if options.rate > 0:
-                wait = start + (stamps[k] - stamps[0]) / options.rate - time.monotonic()
-                if wait > 0:
-                    time.sleep(wait)
-            player.send(sequence.frame(int(index)), stamps[k] + options.stamp_offset_s)
+        period = float(stamps[-1] - stamps[0]) + (
+            float(np.median(np.diff(stamps))) if len(stamps) > 1 else 1.0
+        )
+        for loop in range(max(options.loops, 1)):
+            for k, frame in enumerate(frames_out):
+                at = stamps[k] - stamps[0] + loop * period
+                if options.rate > 0:
+                    wait = start + at / options.rate - time.monotonic()
+                    if wait > 0:
+                        time.sleep(wait)
+                player.send(frame, stamps[0] + at + options.stamp_offset_s)
         time.sleep(0.5)
         say(f"sent {player.sent} frames and {player.bad_sent} bad messages")
         return player.sent
     finally:
         bus.close()
+
+
+def _in_memory(frame: Frame) -> Frame:
+    from dataclasses import replace
+
+    image, depth = frame.image(), frame.depth()
+    return replace(
+        frame, image_loader=lambda: image, depth_loader=(lambda: depth) if depth is not None else None
+    )
 
 
 def _stamps(recorded: Sequence[float] | NDArray[np.float64], options: ReplayOptions) -> NDArray[np.float64]:
@@ -230,6 +253,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--bad", action="store_true")
     p.add_argument("--stamp-offset", type=float, default=0.0)
     p.add_argument("--wait", type=float, default=20.0)
+    p.add_argument("--preload", action="store_true")
+    p.add_argument("--loops", type=int, default=1)
     a = p.parse_args(argv)
     options = ReplayOptions(
         a.rate, a.compressed, not a.no_depth, a.bad, wait_s=a.wait, hz=a.hz, stamp_offset_s=a.stamp_offset
