@@ -2,7 +2,7 @@
 
     python benchmarks/bench_ros2.py [--minutes 10] [--dataset DIR] [--semantic conse]
 
-A publisher process (`python -m epg.ros2.replay`, looped with shifted stamps for as long as
+A publisher process (`epg ros2 replay`, looped with shifted stamps for as long as
 asked) sends the 7-Scenes RedKitchen frames (640x480 rgb8 + 16UC1 depth, tf, CameraInfo) at
 30 Hz; the participant runs in this process into a live map (`--live-dir`, the offline
 encoders `conse` + `color-histogram`), and a second node of this process asks a question on
@@ -34,21 +34,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from bench_live import rss_mb
 
 from epg.ros2 import messages as m
 from epg.ros2.bus import Bus, loopback_config, take
 from epg.ros2.participant import Participant, Ros2Config
 from epg.ros2.qos import default_qos
 
-QUESTIONS = ["a kettle", "a sink", "a refrigerator", "a coffee machine", "a window", "a chair"]
-
-
-def rss_mb() -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
+QUESTIONS = ["a kettle", "a sink", "a refrigerator", "a coffee machine", "a window", "a chair", "a cupboard",
+             "a kitchen", "a shelf", "a table", "a microwave", "a door", "a computer", "a bottle"]
 
 
 def cpu_s() -> float:
@@ -70,7 +64,9 @@ def publisher(dataset: Path, domain: int, hz: float, minutes: float, frames: int
     cmd = [
         sys.executable,
         "-m",
-        "epg.ros2.replay",
+        "epg.cli.main",
+        "ros2",
+        "replay",
         str(dataset),
         "--domain",
         str(domain),
@@ -162,10 +158,16 @@ def main() -> None:
     samples: list[tuple[float, float, float, int]] = []
     t0, c0 = time.monotonic(), cpu_s()
     last_t, last_c, next_sample = t0, c0, t0 + 10.0
-    questions = itertools.cycle(QUESTIONS)
+    questions: Any = None
+    load = os.getloadavg()
     try:
         while time.monotonic() < until:
-            if participant.status().get("nodes"):
+            if questions is None and participant.status().get("nodes", 0) >= 5:
+                holds = [participant.sink.navigate(q, [0.0, 0.0, 0.0], None).get("found") for q in QUESTIONS]
+                found = [q for q, yes in zip(QUESTIONS, holds) if yes]
+                print(f"questions the map holds now: {found}", file=sys.stderr, flush=True)
+                questions = itertools.cycle(found[:3] + [q for q in QUESTIONS if q not in found][:3])
+            if questions is not None:
                 asker.once(next(questions))
             now = time.monotonic()
             if now >= next_sample:
@@ -186,6 +188,8 @@ def main() -> None:
         sender.kill()
         sender.wait()
     report(participant, asker, samples, a)
+    print(f"machine load average (1, 5, 15 min) at the start {load}, at the end {os.getloadavg()} "
+          f"on {os.cpu_count()} cores")
     baseline = [_direct(participant, q) for q in QUESTIONS * 3]
     print(f"baseline: the same question by a direct call (no bus): {percentiles(baseline)}")
     participant.close()

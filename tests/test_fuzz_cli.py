@@ -111,6 +111,7 @@ def base_argv(path: tuple[str, ...], d: dict[str, str], out: Path) -> list[str]:
         ("changes",): [d["MAP"]],
         ("thumbnails",): [str(shutil.copy(d["MAP"], out / "t.epg"))],  # writes into the map it is given
         ("live",): [d["DS"], "--to", "http://127.0.0.1:9", "--map", "fuzz"],  # nothing listens on port 9
+        ("ros2",): ["--map", "fuzz"],  # valid numbers end at the missing --to / --live-dir, not on a bus
         ("serve",): [str(out / "missing.epg")],  # valid numbers end at the missing map, not in a server
         ("fit-vocab",): [d["DS"], "-o", str(out / "v.safetensors"), "--localization", "rootsift-vlad",
                          "--images", "4"],

@@ -235,8 +235,9 @@ def colour_words(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def publish(dataset: Path, domain: int, *flags: str) -> subprocess.Popen[str]:
-    """The publisher helper process (`python -m epg.ros2.replay`)."""
-    return subprocess.Popen([sys.executable, "-m", "epg.ros2.replay", str(dataset), "--domain", str(domain),
+    """The publisher helper process (`epg ros2 replay`)."""
+    return subprocess.Popen([sys.executable, "-m", "epg.cli.main", "ros2", "replay", str(dataset),
+                             "--domain", str(domain),
                              "--wait", "30", *flags], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env=os.environ.copy())
 
@@ -300,7 +301,7 @@ def test_live_dir_map_matches_build_through_a_restart_and_bad_messages(
         participant.close()
     assert participant.counters.fed == 400, participant.summary()
     dropped = participant.drops.to_json()
-    assert dropped.get(SIZE) and dropped.get("encoding") and dropped.get(TRANSFORM) and dropped.get(STAMP), dropped
+    assert all(dropped.get(kind) for kind in (SIZE, "encoding", TRANSFORM, STAMP)), dropped
     assert participant.counters.backlog_dropped == 0 and participant.counters.graphs > 0
     assert_matches_build(tmp_path / "walk.epg", offline_nodes(walk))
 
@@ -363,7 +364,7 @@ def test_questions_on_the_bus_through_a_server(small_world: Path, tmp_path: Path
             goal = listener.got["goal"][-1]
             np.testing.assert_allclose([goal.pose.position.x, goal.pose.position.y, goal.pose.position.z],
                                        found["goal"]["position"], atol=1e-9)
-            assert goal.header.frame_id == "map"
+            assert goal.header.frame_id == "odom"  # no map frame on this bus: odom (REP-105)
             assert wait_until(lambda: (listener.poll(), bool(listener.got["path"]))[1], 5.0)
             assert len(listener.got["path"][-1].poses) == len(found["waypoints"])
             assert participant.sink.navigate(word, *_start(participant)) == found
@@ -407,7 +408,7 @@ def test_sigterm_keeps_every_visible_node_and_topics_lists_the_bus(
             return len(graphs[-1].markers[0].points) if graphs else 0
 
         assert wait_until(lambda: visible() >= 5, WAIT_S), node.stderr.read() if node.poll() else ""
-        topics = subprocess.run([sys.executable, "-m", "epg.cli.main", "ros2", "topics", "--seconds", "3",
+        topics = subprocess.run([sys.executable, "-m", "epg.cli.main", "ros2", "topics", "--seconds", "4",
                                  "--json", "--domain", str(domain)], capture_output=True, text=True,
                                 timeout=WAIT_S, env=env)
         assert topics.returncode == 0, topics.stderr
@@ -450,7 +451,8 @@ def test_redkitchen_slice_matches_build(redkitchen: Path, tmp_path: Path, domain
         thread.join(timeout=WAIT_S)
         participant.close()
     graph = load_map(tmp_path / "kitchen.epg", verify=True)
-    offline, _ = build_map([SequenceInput(sequence, frames=slice(0, 90))], {"localization": ColorHistogramEncoder()},
-                           BuildConfig(grid=graph.grid), progress=False)
+    offline, _ = build_map([SequenceInput(sequence, frames=slice(0, 90))],
+                           {"localization": ColorHistogramEncoder()}, BuildConfig(grid=graph.grid),
+                           progress=False)
     assert len(graph) == len(offline)
     np.testing.assert_allclose(graph.poses, offline.poses, atol=1e-5)

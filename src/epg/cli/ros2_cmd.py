@@ -8,6 +8,10 @@ every node that was visible.
 `epg ros2 topics [--seconds S]`: the ROS 2 topics published on the domain, with their types,
 publishers and rates.
 
+`epg ros2 replay DATASET|BAG`: publish a recorded dataset on the bus as a robot's driver would
+(colour, registered depth, CameraInfo, /tf odom -> base_link, /tf_static mount), to try `epg
+ros2` without a robot; --bad mixes in messages a node must drop.
+
 The domain is ROS_DOMAIN_ID (or --domain); CYCLONEDDS_URI configures Cyclone DDS as for any ROS 2
 node (--loopback: stay on 127.0.0.1, for a robot simulated on this machine)."""
 
@@ -21,7 +25,15 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from epg.cli.args import add_json, add_quiet, count, http_url, non_negative_float, positive_float
+from epg.cli.args import (
+    add_json,
+    add_quiet,
+    count,
+    frame_range,
+    http_url,
+    non_negative_float,
+    positive_float,
+)
 
 DEFAULT_SLOP_S = 0.02
 
@@ -33,7 +45,15 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("action", nargs="?", choices=["topics"], help="'topics': list what the bus publishes")
+    p.add_argument(
+        "action",
+        nargs="?",
+        choices=["topics", "replay"],
+        help="'topics': list what the bus publishes; 'replay': publish a dataset",
+    )
+    p.add_argument(
+        "dataset", nargs="?", type=Path, metavar="DATASET|BAG", help="epg ros2 replay: what to publish"
+    )
     p.add_argument(
         "--seconds", type=positive_float(600.0), default=3.0, help="epg ros2 topics: listen this long (3)"
     )
@@ -50,6 +70,16 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--loopback", action="store_true", help="Cyclone DDS on 127.0.0.1 only (unless CYCLONEDDS_URI is set)"
     )
+    _add_inputs(p)
+    _add_answers(p)
+    _add_new_map(p)
+    _add_replay(p)
+    add_json(p, "the topics (epg ros2 topics) or the final counts")
+    add_quiet(p)
+    return p
+
+
+def _add_inputs(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("inputs (chosen automatically when the bus leaves no doubt)")
     g.add_argument("--image-topic", metavar="TOPIC", help="colour Image or CompressedImage topic")
     g.add_argument("--depth-topic", metavar="TOPIC", help="depth Image topic (16UC1 mm, 32FC1 m), or 'none'")
@@ -77,9 +107,12 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     g.add_argument(
         "--backlog",
         type=count(1, 10000),
-        default=30,
-        help="paired frames waiting for the map; more drop the oldest (30)",
+        default=10,
+        help="paired frames waiting for the map; more drop the oldest (10)",
     )
+
+
+def _add_answers(p: argparse.ArgumentParser) -> None:
     o = p.add_argument_group("answers (topic names)")
     for name, default in (
         ("query", "/epg/query"),
@@ -97,14 +130,39 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         metavar="S",
         help="re-localize the latest frames this often (2 s)",
     )
+
+
+def _add_new_map(p: argparse.ArgumentParser) -> None:
     n = p.add_argument_group("a new map")
     n.add_argument("--semantic", metavar="NAME", help="semantic encoder (default: epg build's)")
     n.add_argument("--localization", metavar="NAME", help="localization encoder")
     n.add_argument("--vocab", type=Path, metavar="FILE", help="fitted vocabulary and PCA (epg fit-vocab)")
     n.add_argument("--environment", metavar="NAME", help="environment preset (default indoor)")
-    add_json(p, "the topics (epg ros2 topics) or the final counts")
-    add_quiet(p)
-    return p
+
+
+def _add_replay(p: argparse.ArgumentParser) -> None:
+    r = p.add_argument_group("epg ros2 replay")
+    r.add_argument(
+        "--rate",
+        type=non_negative_float(1000.0),
+        default=1.0,
+        help="1 = recorded speed, 0 = as fast as it can send (1)",
+    )
+    r.add_argument("--hz", type=positive_float(1000.0), default=None, help="publish at this rate instead")
+    r.add_argument("--frames", type=frame_range, metavar="A:B", help="a range of the posed frames")
+    r.add_argument("--loops", type=count(1, 100000), default=1, help="send the frames this many times")
+    r.add_argument("--compressed", action="store_true", help="JPEG CompressedImage instead of rgb8")
+    r.add_argument("--no-depth", action="store_true")
+    r.add_argument("--bad", action="store_true", help="mix in messages a node must drop")
+    r.add_argument("--preload", action="store_true", help="decode every frame before sending")
+    r.add_argument(
+        "--wait",
+        type=non_negative_float(3600.0),
+        default=20.0,
+        metavar="S",
+        help="wait this long for subscribers before sending (20)",
+    )
+    r.add_argument("--stamp-offset", type=non_negative_float(), default=0.0, metavar="S")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -115,9 +173,39 @@ def run(args: argparse.Namespace) -> int:
         os.environ["CYCLONEDDS_URI"] = loopback_config()
     if args.action == "topics":
         return _topics(args)
+    if args.action == "replay":
+        return _replay(args)
     if not args.map or (args.to is None and args.live_dir is None):
         raise EpgError("epg ros2 needs --map NAME and one of --to URL or --live-dir DIR")
     return _participate(args)
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from epg.errors import EpgError
+    from epg.ros2.replay import ReplayOptions, replay
+
+    if args.dataset is None:
+        raise EpgError("epg ros2 replay needs a DATASET or BAG")
+    options = ReplayOptions(
+        args.rate,
+        args.compressed,
+        not args.no_depth,
+        args.bad,
+        wait_s=args.wait,
+        hz=args.hz,
+        stamp_offset_s=args.stamp_offset,
+        loops=args.loops,
+        preload=args.preload,
+    )
+    sent = replay(
+        args.dataset,
+        args.domain,
+        options,
+        args.frames,
+        log=None if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True)),
+    )
+    print(sent, flush=True)
+    return 0
 
 
 def _topics(args: argparse.Namespace) -> int:

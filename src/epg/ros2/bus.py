@@ -145,27 +145,29 @@ def publications(bus: Bus, seconds: float) -> dict[str, TopicSeen]:
 
 
 def topic_rates(bus: Bus, seen: dict[str, TopicSeen], seconds: float) -> None:
-    """Fill `rate_hz` of every topic whose type epg declares, from the samples one best-effort
-    reader per topic takes over `seconds`."""
+    """Fill `rate_hz` of every topic whose type epg declares, from the source timestamps of the
+    samples one best-effort reader per topic receives over `seconds` (nothing is deserialized)."""
+    from cyclonedds._clayer import ddspy_take
+    from cyclonedds.core import InstanceState, SampleState, ViewState
+
     from epg.ros2.messages import ROS_TYPES
     from epg.ros2.qos import sensor_qos
 
-    readers = {
-        t: bus.reader(t, ROS_TYPES[s.type], sensor_qos(64)) for t, s in seen.items() if s.type in ROS_TYPES
-    }
-    stamps: dict[str, list[float]] = defaultdict(list)
+    known = {t: ROS_TYPES[s.type] for t, s in seen.items() if s.type in ROS_TYPES}
+    readers = {t: bus.reader(t, kind, sensor_qos(64)) for t, kind in known.items()}
+    stamps: dict[str, list[int]] = defaultdict(list)
+    mask = SampleState.Any | ViewState.Any | InstanceState.Any
     deadline = time.monotonic() + max(seconds, 0.0)
     while time.monotonic() < deadline:
         for topic, reader in readers.items():
-            try:
-                count = len(reader.take(N=64))
-            except Exception:  # a sample that does not deserialize still counts as traffic
-                count = 1
-            stamps[topic] += [time.monotonic()] * count
+            got = ddspy_take(reader._ref, mask, 64)
+            if not isinstance(got, int):
+                stamps[topic] += [int(info.source_timestamp) for _, info in got if info.valid_data]
         time.sleep(0.01)
     for topic, times in stamps.items():
-        if len(times) > 1 and times[-1] > times[0]:
-            seen[topic].rate_hz = round((len(times) - 1) / (times[-1] - times[0]), 2)
+        span = (max(times) - min(times)) * 1e-9 if times else 0.0
+        if len(times) > 1 and span > 0:
+            seen[topic].rate_hz = round((len(times) - 1) / span, 2)
 
 
 def list_topics(domain: int | None = None, seconds: float = 2.0) -> list[TopicSeen]:

@@ -9,6 +9,7 @@ reason), never an exception out of the bus loop.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections import defaultdict, deque
 from collections.abc import Callable
@@ -56,24 +57,30 @@ class Drops:
     _pending: dict[str, tuple[int, str]] = field(default_factory=dict)
     _last_log: dict[str, float] = field(default_factory=dict)
 
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
     def add(self, kind: str, reason: str, count: int = 1) -> None:
-        self.counts[kind] += count
-        n, first = self._pending.get(kind, (0, reason))
-        self._pending[kind] = (n + count, first)
+        """Count `count` drops of `kind` (the bus, feeding and answering threads all do)."""
+        with self._lock:
+            self.counts[kind] += count
+            n, first = self._pending.get(kind, (0, reason))
+            self._pending[kind] = (n + count, first)
         self.flush(kind)
 
     def flush(self, kind: str | None = None, force: bool = False) -> None:
         now = time.monotonic()
         for k in [kind] if kind is not None else list(self._pending):
-            if k not in self._pending:
-                continue
-            if force or now - self._last_log.get(k, -math.inf) >= self.every_s:
+            with self._lock:
+                due = k in self._pending and (force or now - self._last_log.get(k, -math.inf) >= self.every_s)
+                if not due:
+                    continue
                 n, first = self._pending.pop(k)
                 self._last_log[k] = now
                 self.log(f"dropped {n} ({k}) in {self.every_s:g} s, e.g. {first}; {self.counts[k]} in all")
 
     def to_json(self) -> dict[str, int]:
-        return dict(sorted(self.counts.items()))
+        with self._lock:
+            return dict(sorted(self.counts.items()))
 
 
 def finite_transform(values: list[float]) -> str | None:

@@ -71,8 +71,9 @@ from epg.ros2.qos import default_qos, latched_qos, sensor_qos, static_qos
 from epg.ros2.sink import BUNDLE_MIN, LocalSink, MapSink, RemoteSink
 from epg.tasks.live import LiveBusyError, LiveFrame
 
-DEFAULT_BACKLOG = 30
-"""Paired frames waiting for the map (one second at 30 Hz); more drop the oldest."""
+DEFAULT_BACKLOG = 10
+"""Paired frames waiting for the map (a third of a second at 30 Hz); more drop the oldest: a
+slower map sees fewer frames, never older ones (the wait bounds the node-visible latency)."""
 BATCH = 8
 READ_DEPTH = 30
 """Samples a sensor reader holds between takes: a second at 30 Hz, so that a stall of the
@@ -311,6 +312,7 @@ class Participant:
         self.pairer: Pairer | None = None
         self._writers: dict[str, Any] = {}
         self._open_readers: dict[str, tuple[Any, Any, str]] = {}
+        self._asked = threading.Event()
         self.feed_delays: deque[float] = deque(maxlen=2000)
         """Seconds from taking a colour image off the bus to the map's acknowledgement."""
         self.answer_times: deque[float] = deque(maxlen=1000)
@@ -388,6 +390,7 @@ class Participant:
         threads = [
             threading.Thread(target=self._feed, args=(stop,), name="epg-ros2-feed", daemon=True),
             threading.Thread(target=self._answer, args=(stop, queries), name="epg-ros2-answer", daemon=True),
+            threading.Thread(target=self._publish, args=(stop,), name="epg-ros2-publish", daemon=True),
         ]
         for t in threads:
             t.start()
@@ -441,6 +444,7 @@ class Participant:
             self.pairer.tf.add(msg, kind == "tf_static", self.drops)
         else:
             queries.append((str(msg.data), time.perf_counter()))
+            self._asked.set()
 
     def _camera_info(self, msg: Any, topic: str) -> None:
         size = (int(msg.width), int(msg.height))
@@ -536,14 +540,21 @@ class Participant:
 
     # --- answers -------------------------------------------------------------------------------
     def _answer(self, stop: threading.Event, queries: deque[tuple[str, float]]) -> None:
-        """Questions first (a robot waits on them), then the pose and the graph when due."""
+        """Questions, as soon as they come (a robot waits on them)."""
+        while not stop.is_set():
+            if not queries:
+                self._asked.wait(0.05)
+                self._asked.clear()
+                continue
+            self._guarded("query", partial(self.answer_query, *queries.popleft()))
+
+    def _publish(self, stop: threading.Event) -> None:
+        """The pose and the graph when due, on a thread of their own: a re-localization (it
+        encodes a bundle) never delays a question."""
         next_pose = time.monotonic() + self.config.locate_every_s
         next_graph = time.monotonic()
         shown = -1
         while not stop.is_set():
-            if queries:
-                self._guarded("query", partial(self.answer_query, *queries.popleft()))
-                continue
             now = time.monotonic()
             if now >= next_pose:
                 next_pose = now + self.config.locate_every_s
@@ -554,7 +565,7 @@ class Participant:
                 if fed != shown:
                     self._guarded("graph", self.publish_graph)
                     shown = fed
-            stop.wait(0.005)
+            stop.wait(0.05)
 
     def _guarded(self, what: str, work: Callable[[], Any]) -> None:
         """An answer that fails is a counted drop with its reason, never a dead thread."""
@@ -607,7 +618,7 @@ class Participant:
         located = self.sink.locate(recent[-self.config.bundle :])
         if located.get("known") is not True:
             return located
-        cell = float(self.config.create.get("cell_m", 0.0)) or 0.5
+        cell = self.sink.cell_m() or 0.5
         T_map_middle = np.asarray(located["pose"], np.float64)
         msg = m.PoseWithCovarianceStamped(
             self._header(),

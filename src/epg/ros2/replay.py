@@ -1,19 +1,18 @@
 """Replay a dataset onto a ROS 2 bus as a robot's driver would publish it: what the tests and
-`benchmarks/bench_ros2.py` run in a process of their own (`python -m epg.ros2.replay`).
+`benchmarks/bench_ros2.py` run in a process of their own (`epg ros2 replay`).
 
-Per frame, at its recorded time / rate: `/tf` map -> base_link at the frame's stamp, the depth
+Per frame, at its recorded time / rate: `/tf` odom -> base_link at the frame's stamp, the depth
 image (16UC1 millimetres, registered to colour), the colour image (rgb8, or JPEG
 CompressedImage with `compressed`) and its CameraInfo; once at start, `/tf_static`
-base_link -> camera_color_optical_frame (transient local, as robot_state_publisher sends it).
-`T_map_base = T_map_cam @ inv(T_base_cam)`, so the camera's pose through the tf chain is the
+base_link -> camera_link -> camera_color_optical_frame (the mount `epg.data.bagwrite`
+records; transient local, as robot_state_publisher sends it).
+`T_odom_base = T_odom_cam @ inv(T_base_cam)`, so the camera's pose through the tf chain is the
 dataset's. `bad=True` also sends one message of each kind the participant must drop (wrong
 step, unknown encoding, NaN transform, stamp backwards) every `bad_every` frames.
 """
 
 from __future__ import annotations
 
-import argparse
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -24,9 +23,11 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from epg.data.bagwrite import CAMERA_LINK_OPTICAL, MOUNT_BASE_CAMERA_LINK
 from epg.data.detect import detect_format, open_sequence
 from epg.data.frame import Frame
 from epg.geometry.camera import Intrinsics
+from epg.geometry.poses import tum_to_matrix
 from epg.io.images import encode_image
 from epg.ros2 import messages as m
 from epg.ros2.bus import Bus
@@ -37,10 +38,10 @@ COMPRESSED_TOPIC = "/camera/color/image_raw/compressed"
 INFO_TOPIC = "/camera/color/camera_info"
 DEPTH_TOPIC = "/camera/aligned_depth_to_color/image_raw"
 CAMERA_FRAME = "camera_color_optical_frame"
-T_BASE_CAM = np.array(
-    [[0.0, 0.0, 1.0, 0.10], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.25], [0.0, 0.0, 0.0, 1.0]]
-)
-"""The camera 10 cm ahead of and 25 cm above base_link, optical axes (REP-103 body -> optical)."""
+T_BASE_LINK = tum_to_matrix(MOUNT_BASE_CAMERA_LINK)
+T_LINK_CAM = tum_to_matrix(CAMERA_LINK_OPTICAL)
+T_BASE_CAM = T_BASE_LINK @ T_LINK_CAM
+"""The robot `epg.data.bagwrite` records: base_link -> camera_link -> the optical frame."""
 
 
 @dataclass
@@ -154,12 +155,14 @@ class Replayer:
         self.info.write(camera_info(frame.intrinsics, stamp))
 
     def start(self) -> None:
-        self.tf_static.write(m.TFMessage(m.seq([transform("base_link", CAMERA_FRAME, T_BASE_CAM, m.Time())])))
+        links = [transform("base_link", "camera_link", T_BASE_LINK, m.Time()),
+                 transform("camera_link", CAMERA_FRAME, T_LINK_CAM, m.Time())]
+        self.tf_static.write(m.TFMessage(m.seq(links)))
 
     def send(self, frame: Frame, stamp_s: float) -> None:
         stamp = m.Time.of_ns(round(stamp_s * 1e9))
-        T_map_base = np.asarray(frame.pose, np.float64) @ np.linalg.inv(T_BASE_CAM)
-        self.tf.write(m.TFMessage(m.seq([transform("map", "base_link", T_map_base, stamp)])))
+        T_odom_base = np.asarray(frame.pose, np.float64) @ np.linalg.inv(T_BASE_CAM)
+        self.tf.write(m.TFMessage(m.seq([transform("odom", "base_link", T_odom_base, stamp)])))
         self._images(frame, stamp)
         self.sent += 1
         if self.options.bad and self.sent % self.options.bad_every == 0:
@@ -177,7 +180,7 @@ class Replayer:
             self.bad_sent += 2
         nan = np.eye(4)
         nan[0, 3] = np.nan
-        self.tf.write(m.TFMessage(m.seq([transform("map", "base_link", nan, stamp)])))
+        self.tf.write(m.TFMessage(m.seq([transform("odom", "base_link", nan, stamp)])))
         back = m.Time.of_ns(max(round(stamp_s * 1e9) - 5_000_000_000, 0))
         self.colour.write(colour_message(rgb, back, self.options.compressed))
         self.bad_sent += 2
@@ -239,31 +242,3 @@ def _stamps(recorded: Sequence[float] | NDArray[np.float64], options: ReplayOpti
     if options.hz:
         return np.arange(len(t), dtype=np.float64) / options.hz
     return t
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m epg.ros2.replay", description=__doc__)
-    p.add_argument("dataset", type=Path)
-    p.add_argument("--domain", type=int, default=None)
-    p.add_argument("--rate", type=float, default=1.0)
-    p.add_argument("--hz", type=float, default=None)
-    p.add_argument("--frames", default=None, metavar="A:B", help="a slice of the pose table")
-    p.add_argument("--compressed", action="store_true")
-    p.add_argument("--no-depth", action="store_true")
-    p.add_argument("--bad", action="store_true")
-    p.add_argument("--stamp-offset", type=float, default=0.0)
-    p.add_argument("--wait", type=float, default=20.0)
-    p.add_argument("--preload", action="store_true")
-    p.add_argument("--loops", type=int, default=1)
-    a = p.parse_args(argv)
-    options = ReplayOptions(
-        a.rate, a.compressed, not a.no_depth, a.bad, wait_s=a.wait, hz=a.hz, stamp_offset_s=a.stamp_offset
-    )
-    frames = slice(*(int(v) if v else None for v in a.frames.split(":"))) if a.frames else None
-    sent = replay(a.dataset, a.domain, options, frames, log=lambda s: print(s, file=sys.stderr, flush=True))
-    print(sent, flush=True)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -44,6 +44,9 @@ class MapSink(Protocol):
 
     def status(self) -> dict[str, Any]: ...
 
+    def cell_m(self) -> float:
+        """The map's position cell (metres): the scale of a pose's covariance."""
+
     def close(self) -> None: ...
 
 
@@ -89,6 +92,9 @@ class LocalSink:
 
     def status(self) -> dict[str, Any]:
         return dict(self.live.status())
+
+    def cell_m(self) -> float:
+        return float(self.live.search().graph.grid.dl)
 
     def close(self) -> None:
         self.live.close()
@@ -185,6 +191,11 @@ class RemoteSink:
         with self._ask_lock:
             info = self.asker.status(self.name) or {}
         return dict(info.get("live", {}))
+
+    def cell_m(self) -> float:
+        with self._ask_lock:
+            info = self.asker.status(self.name) or {}
+        return float(info.get("grid", {}).get("dl", 0.0))
 
     def close(self) -> None:
         self.client.close()
