@@ -261,28 +261,12 @@ def graph_markers(nodes: dict[str, Any], frame: str, stamp: m.Time) -> m.MarkerA
         for p in (points[int(e["a"])], points[int(e["b"])])
         if max(int(e["a"]), int(e["b"])) < len(points)
     ]
-    sphere = m.Marker(
-        header,
-        "epg_nodes",
-        0,
-        m.SPHERE_LIST,
-        m.ADD,
-        m.Pose(),
-        m.Vector3(0.08, 0.08, 0.08),
-        m.ColorRGBA(0.1, 0.6, 1.0, 1.0),
-        points=m.seq(points),
-    )
-    edges = m.Marker(
-        header,
-        "epg_edges",
-        1,
-        m.LINE_LIST,
-        m.ADD,
-        m.Pose(),
-        m.Vector3(0.015, 0.0, 0.0),
-        m.ColorRGBA(0.8, 0.8, 0.8, 0.8),
-        points=m.seq(lines),
-    )
+    def marker(ns: str, ident: int, kind: int, size: float, rgba: tuple[float, ...], at: list[Any]) -> Any:
+        scale = m.Vector3(size, size, size) if kind == m.SPHERE_LIST else m.Vector3(size, 0.0, 0.0)
+        return m.Marker(header, ns, ident, kind, m.ADD, m.Pose(), scale, m.ColorRGBA(*rgba), points=m.seq(at))
+
+    sphere = marker("epg_nodes", 0, m.SPHERE_LIST, 0.08, (0.1, 0.6, 1.0, 1.0), points)
+    edges = marker("epg_edges", 1, m.LINE_LIST, 0.015, (0.8, 0.8, 0.8, 0.8), lines)
     return m.MarkerArray(m.seq([sphere, edges]))
 
 
