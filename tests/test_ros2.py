@@ -42,6 +42,7 @@ from epg.ros2.participant import (
     yaw_pose,
 )
 from epg.ros2.qos import default_qos, latched_qos
+from epg.ros2.sink import BUNDLE_MIN
 from epg.tasks.live import LiveMap
 
 WAIT_S = 60.0
@@ -315,7 +316,9 @@ class Listener:
         self.readers = {"goal": (self.bus.reader("/epg/goal", m.PoseStamped, default_qos()), m.PoseStamped),
                         "path": (self.bus.reader("/epg/path", m.Path, default_qos()), m.Path),
                         "status": (self.bus.reader("/epg/status", m.String, default_qos()), m.String),
-                        "graph": (self.bus.reader("/epg/graph", m.MarkerArray, latched_qos()), m.MarkerArray)}
+                        "graph": (self.bus.reader("/epg/graph", m.MarkerArray, latched_qos()), m.MarkerArray),
+                        "pose": (self.bus.reader("/epg/pose", m.PoseWithCovarianceStamped, default_qos()),
+                                 m.PoseWithCovarianceStamped)}
         self.got: dict[str, list[Any]] = {k: [] for k in self.readers}
 
     def poll(self) -> None:
@@ -375,6 +378,15 @@ def test_questions_on_the_bus_through_a_server(small_world: Path, tmp_path: Path
             listener.poll()
             assert len(listener.got["goal"]) == goals
             assert listener.got["graph"] and len(listener.got["graph"][-1].markers[0].points) > 5
+            participant._fresh = BUNDLE_MIN
+            poses = participant.counters.poses
+            located = participant.publish_pose()
+            assert located is not None and "verdict" in located, located
+            assert participant.counters.poses == poses + (located.get("known") is True)
+            if located.get("known") is True:
+                assert wait_until(lambda: (listener.poll(), bool(listener.got["pose"]))[1], 5.0)
+                cov = np.reshape(listener.got["pose"][-1].pose.covariance, (6, 6))
+                assert np.all(np.linalg.eigvalsh(cov) > 0)
         finally:
             stop.set()
             thread.join(timeout=WAIT_S)
