@@ -468,3 +468,41 @@ def test_redkitchen_slice_matches_build(redkitchen: Path, tmp_path: Path, domain
                            progress=False)
     assert len(graph) == len(offline)
     np.testing.assert_allclose(graph.poses, offline.poses, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_compressed_colour_without_depth(small_world: Path, tmp_path: Path, domain: int) -> None:
+    walk = small_world / "walk1"
+    lines: list[str] = []
+    config = Ros2Config("jpeg", live_dir=tmp_path, domain=domain, backlog=1000,
+                        create={"semantic": "none", "localization": "color-histogram"})
+    participant = Participant(config, lines.append)
+    publisher = publish(walk, domain, "--frames", "0:60", "--rate", "4", "--compressed", "--no-depth")
+    stop, thread = running(participant)
+    try:
+        assert finish(publisher) == 60
+        assert wait_until(lambda: participant.counters.fed >= 60, 20.0), participant.summary()
+    finally:
+        stop.set()
+        thread.join(timeout=WAIT_S)
+        participant.close()
+    assert participant.choice is not None and participant.choice.image == "/camera/color/image_raw/compressed"
+    assert participant.choice.depth is None
+    assert any("(the only colour topic)" in line for line in lines)
+    assert len(load_map(tmp_path / "jpeg.epg")) > 0
+
+
+def test_a_full_backlog_drops_the_oldest(tmp_path: Path, domain: int) -> None:
+    from epg.ros2.pairing import Paired
+
+    config = Ros2Config("b", live_dir=tmp_path, domain=domain, backlog=3,
+                        create={"semantic": "none", "localization": "color-histogram"})
+    participant = Participant(config)
+    try:
+        frames = [Paired(k, None, None, np.eye(4), "cam") for k in range(5)]
+        participant._enqueue(frames[:2])
+        participant._enqueue(frames[2:])
+        assert [p.stamp_ns for p in participant._ready] == [2, 3, 4]
+        assert participant.counters.backlog_dropped == 2 and participant.drops.counts["backlog"] == 2
+    finally:
+        participant.close()
