@@ -250,11 +250,8 @@ def finish(process: subprocess.Popen[str]) -> int:
 
 
 def running(participant: Participant) -> tuple[threading.Event, threading.Thread]:
-    participant.choose()
     stop = threading.Event()
-    thread = threading.Thread(target=participant.run, args=(stop, 60.0), daemon=True)
-    thread.start()
-    return stop, thread
+    return stop, participant.start(stop)
 
 
 def wait_until(check: Callable[[], bool], timeout_s: float = WAIT_S) -> bool:

@@ -281,17 +281,17 @@ def _participate(args: argparse.Namespace) -> int:
     participant = Participant(config_of(args), log)
     stop = threading.Event()
     try:
-        participant.choose()
-        log(f"on domain {participant.bus.domain}: answering {args.query_topic}; Ctrl-C stops")
-        participant.run(stop)
+        bus = participant.start(stop)
+        while bus.is_alive():  # Ctrl-C and SIGTERM land here, never inside a DDS call
+            bus.join(0.2)
+        if participant.failure is not None:
+            raise participant.failure
     finally:
         stop.set()
+        participant.join()
         summary = participant.summary()
         counts = participant.counters.to_json() | {"dropped": participant.drops.to_json()}
         participant.close()
-        print(
-            json.dumps(counts) if args.json else summary,
-            file=sys.stdout if args.json else sys.stderr,
-            flush=True,
-        )
+        print(json.dumps(counts) if args.json else summary, file=sys.stdout if args.json else sys.stderr,
+              flush=True)
     return 0

@@ -297,6 +297,8 @@ class Participant:
         self._writers: dict[str, Any] = {}
         self._open_readers: dict[str, tuple[Any, Any, str]] = {}
         self._asked = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.failure: Exception | None = None
         self.feed_delays: deque[float] = deque(maxlen=2000)
         """Seconds from taking a colour image off the bus to the map's acknowledgement."""
         self.answer_times: deque[float] = deque(maxlen=1000)
@@ -366,6 +368,32 @@ class Participant:
         return readers
 
     # --- the loop ------------------------------------------------------------------------------
+    def start(self, stop: threading.Event) -> threading.Thread:
+        """Choose the topics (unless chosen) and `run` on a thread of its own until `stop`, so
+        that the caller's thread only waits: a signal's exception (Ctrl-C, SIGTERM) then never
+        lands inside a DDS call, which Cyclone's C code does not survive. A failure (no topics
+        in time) is kept in `failure` and ends the thread."""
+
+        def work() -> None:
+            try:
+                if self.choice is None:
+                    self.choose()
+                self.log(f"on domain {self.bus.domain}: answering {self.config.out.query}; Ctrl-C stops")
+                self.run(stop)
+            except Exception as exc:  # handed to the caller's thread
+                self.failure = exc
+            finally:
+                stop.set()
+
+        self._thread = threading.Thread(target=work, name="epg-ros2-bus", daemon=True)
+        self._thread.start()
+        return self._thread
+
+    def join(self, timeout_s: float = 60.0) -> None:
+        """Wait for the thread `start` began (after `stop` is set)."""
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+
     def run(self, stop: threading.Event, report_every_s: float = 10.0) -> None:
         """Read the bus, feed the map and answer, until `stop` is set."""
         readers = self._open()
