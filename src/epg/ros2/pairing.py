@@ -32,17 +32,19 @@ TF_HORIZON_S = 30.0
 TF_SAMPLES = 4096
 LOG_EVERY_S = 5.0
 SIZE, ENCODING, TRANSFORM, STAMP = "size", "encoding", "transform", "stamp"
-UNPAIRED, BACKLOG, UNDECODABLE, REFUSED, CAMERA, ANSWER = (
+UNPAIRED, BACKLOG, UNDECODABLE, REFUSED, CAMERA, ANSWER, FAILED = (
     "unpaired",
     "backlog",
     "undecodable",
     "refused",
     "camera_info",
     "answer",
+    "failed",
 )
 """The kinds of drop: a message's size or step is wrong, its encoding unknown, its transform NaN/inf,
 its stamp goes backwards; a colour frame found no depth or tf, the backlog was full, a sample did not
-deserialize or decode, the map refused a frame, a CameraInfo was unusable, an answer failed."""
+deserialize or decode, the map refused a frame, a CameraInfo was unusable, an answer failed,
+feeding failed unexpectedly (a bug: counted with its exception, the feeding goes on)."""
 BUS = "the ROS 2 bus"
 """Where a bus error happened (in place of a bag's path)."""
 

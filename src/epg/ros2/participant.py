@@ -59,6 +59,7 @@ from epg.ros2.pairing import (
     DEFAULT_SLOP_S,
     DEFAULT_WAIT_S,
     ENCODING,
+    FAILED,
     REFUSED,
     SIZE,
     UNDECODABLE,
@@ -492,10 +493,13 @@ class Participant:
                 while not self._ready and not stop.is_set():
                     self._have_frames.wait(0.1)
                 batch = [self._ready.popleft() for _ in range(min(BATCH, len(self._ready)))]
-            decoded = [(p.taken, self._live_frame(p)) for p in batch]
-            frames = [f for _, f in decoded if f is not None]
-            if frames:
-                self._send(frames, stop, [t for t, f in decoded if f is not None])
+            try:
+                decoded = [(p.taken, self._live_frame(p)) for p in batch]
+                frames = [f for _, f in decoded if f is not None]
+                if frames:
+                    self._send(frames, stop, [t for t, f in decoded if f is not None])
+            except Exception as exc:  # a bug here must cost these frames, not the feeding
+                self.drops.add(FAILED, f"{len(batch)} frames: {type(exc).__name__}: {exc}", len(batch))
 
     def _send(self, frames: list[LiveFrame], stop: threading.Event, taken: list[float]) -> None:
         while not stop.is_set():
@@ -583,8 +587,8 @@ class Participant:
         """An answer that fails is a counted drop with its reason, never a dead thread."""
         try:
             work()
-        except (EpgError, ValueError, OSError) as exc:
-            self.drops.add(ANSWER, f"{what}: {exc}")
+        except Exception as exc:  # noqa: BLE001 (a failed answer is counted; the answering goes on)
+            self.drops.add(ANSWER, f"{what}: {type(exc).__name__}: {exc}")
 
     def _header(self) -> m.Header:
         frame = (

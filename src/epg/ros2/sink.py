@@ -23,7 +23,7 @@ from epg.data.frame import Frame
 from epg.errors import EpgError
 from epg.io.images import encode_image
 from epg.serve.client import LiveClient, multipart
-from epg.tasks.live import LiveBusyError, LiveFrame, LiveMap, _depth_bytes, create_live_map
+from epg.tasks.live import LiveBusyError, LiveFrame, LiveMap, create_live_map
 
 BUNDLE_MIN = 3
 """Frames a re-localization bundle needs (more is steadier; `locate_bundle` needs 2)."""
@@ -206,6 +206,15 @@ def _png(rgb: Any) -> bytes:
     return encode_image(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), ".png", [cv2.IMWRITE_PNG_COMPRESSION, 1])
 
 
+def millimetre_png(metres: Any) -> bytes:
+    """Depth in metres as the wire's 16-bit millimetre PNG (0 where invalid). The live map
+    keeps its own copy of this rule private (`epg.tasks.live`); one public helper there would
+    serve both."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        mm = np.where(np.isfinite(metres) & (metres > 0), np.clip(metres * 1000.0 + 0.5, 0, 65535), 0)
+    return encode_image(mm.astype(np.uint16), ".png", [cv2.IMWRITE_PNG_COMPRESSION, 1])
+
+
 def live_record(frame: LiveFrame, part: str) -> tuple[dict[str, Any], dict[str, bytes]]:
     """A LiveFrame (RGB array, float32 metres depth) as a wire record and its file parts
     (docs/format.md "Live maps"): the colour as JPEG bytes as sent or PNG, depth as 16-bit mm PNG."""
@@ -220,6 +229,6 @@ def live_record(frame: LiveFrame, part: str) -> tuple[dict[str, Any], dict[str, 
         "frame_id": frame.frame_id,
     }
     if frame.depth is not None:
-        parts[f"{part}d"] = _depth_bytes(frame.depth, frame.depth_scale, frame.intrinsics, 0)
+        parts[f"{part}d"] = millimetre_png(np.asarray(frame.depth, np.float32))
         record |= {"depth": f"{part}d", "depth_scale": 0.001}
     return record, parts
