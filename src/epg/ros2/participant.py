@@ -587,7 +587,7 @@ class Participant:
         """An answer that fails is a counted drop with its reason, never a dead thread."""
         try:
             work()
-        except Exception as exc:  # noqa: BLE001 (a failed answer is counted; the answering goes on)
+        except Exception as exc:
             self.drops.add(ANSWER, f"{what}: {type(exc).__name__}: {exc}")
 
     def _header(self) -> m.Header:
