@@ -272,6 +272,7 @@ def config_of(args: argparse.Namespace) -> Any:
 
 
 def _participate(args: argparse.Namespace) -> int:
+    from epg.cli.main import finish_on_terminate
     from epg.ros2.participant import Participant
 
     def log(message: str) -> None:
@@ -280,18 +281,19 @@ def _participate(args: argparse.Namespace) -> int:
 
     participant = Participant(config_of(args), log)
     stop = threading.Event()
-    try:
-        bus = participant.start(stop)
-        while bus.is_alive():  # Ctrl-C and SIGTERM land here, never inside a DDS call
-            bus.join(0.2)
-        if participant.failure is not None:
-            raise participant.failure
-    finally:
-        stop.set()
-        participant.join()
-        summary = participant.summary()
-        counts = participant.counters.to_json() | {"dropped": participant.drops.to_json()}
-        participant.close()
-        print(json.dumps(counts) if args.json else summary, file=sys.stdout if args.json else sys.stderr,
-              flush=True)
+    with finish_on_terminate("closing the live map"):
+        try:
+            bus = participant.start(stop)
+            while bus.is_alive():  # Ctrl-C and SIGTERM land here, never inside a DDS call
+                bus.join(0.2)
+            if participant.failure is not None:
+                raise participant.failure
+        finally:
+            stop.set()
+            participant.join()
+            summary = participant.summary()
+            counts = participant.counters.to_json() | {"dropped": participant.drops.to_json()}
+            participant.close()
+            print(json.dumps(counts) if args.json else summary, file=sys.stdout if args.json else sys.stderr,
+                  flush=True)
     return 0

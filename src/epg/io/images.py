@@ -143,6 +143,15 @@ def encode_image(image: NDArray[Any], suffix: str, params: Sequence[int] = ()) -
     return bytes(data.tobytes())
 
 
+def millimetre_png(metres: NDArray[Any]) -> bytes:
+    """Depth in metres as a 16-bit millimetre PNG (0 where invalid or not positive): how live
+    maps journal depth and how the wire sends it."""
+    metres = np.asarray(metres, np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):
+        mm = np.where(np.isfinite(metres) & (metres > 0), np.clip(metres * 1000.0 + 0.5, 0, 65535), 0)
+    return encode_image(mm.astype(np.uint16), ".png", [cv2.IMWRITE_PNG_COMPRESSION, 1])
+
+
 def write_image_file(path: str | Path, image: NDArray[Any], params: Sequence[int] = (),
                      inputs: Iterable[str | Path] = ()) -> Path:
     """Encode `image` (BGR or one channel) by the extension of `path` and write it atomically."""

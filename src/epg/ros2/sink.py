@@ -21,7 +21,7 @@ import numpy as np
 
 from epg.data.frame import Frame
 from epg.errors import EpgError
-from epg.io.images import encode_image
+from epg.io.images import encode_image, millimetre_png
 from epg.serve.client import LiveClient, multipart
 from epg.tasks.live import LiveBusyError, LiveFrame, LiveMap, create_live_map
 
@@ -204,15 +204,6 @@ class RemoteSink:
 
 def _png(rgb: Any) -> bytes:
     return encode_image(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), ".png", [cv2.IMWRITE_PNG_COMPRESSION, 1])
-
-
-def millimetre_png(metres: Any) -> bytes:
-    """Depth in metres as the wire's 16-bit millimetre PNG (0 where invalid). The live map
-    keeps its own copy of this rule private (`epg.tasks.live`); one public helper there would
-    serve both."""
-    with np.errstate(over="ignore", invalid="ignore"):
-        mm = np.where(np.isfinite(metres) & (metres > 0), np.clip(metres * 1000.0 + 0.5, 0, 65535), 0)
-    return encode_image(mm.astype(np.uint16), ".png", [cv2.IMWRITE_PNG_COMPRESSION, 1])
 
 
 def live_record(frame: LiveFrame, part: str) -> tuple[dict[str, Any], dict[str, bytes]]:

@@ -64,7 +64,7 @@ from epg.graph.scene import attach_scene_cloud
 from epg.graph.storage import load_map, read_header, save_map
 from epg.io.atomic import write_bytes_atomic
 from epg.io.filestamp import FileStamp
-from epg.io.images import decode_image_bytes, encode_image
+from epg.io.images import decode_image_bytes, encode_image, millimetre_png
 from epg.io.journal import (
     FsyncPolicy,
     Journal,
@@ -1089,8 +1089,4 @@ def _depth_bytes(depth: bytes | NDArray[Any] | None, scale: float, seq: int) -> 
     if isinstance(depth, bytes | bytearray | memoryview) and scale == MILLIMETRES:
         return bytes(depth)
     metres = _depth_metres(depth, scale, seq)
-    if metres is None:
-        return b""
-    with np.errstate(over="ignore", invalid="ignore"):
-        mm = np.where(np.isfinite(metres) & (metres > 0), np.clip(metres * 1000.0 + 0.5, 0, 65535), 0)
-    return encode_image(mm.astype(np.uint16), ".png", [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    return b"" if metres is None else millimetre_png(metres)
