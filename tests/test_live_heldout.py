@@ -59,7 +59,8 @@ def stream(folder: Path, sequence: PosedSequence, frames: slice | None, recorded
     clock = RecordedClock()
     if recorded_rate:
         monkeypatch.setattr(live_module, "time", types.SimpleNamespace(
-            monotonic=clock.monotonic, perf_counter=clock.perf_counter, sleep=clock.sleep))
+            monotonic=clock.monotonic, perf_counter=clock.perf_counter, sleep=clock.sleep,
+            time=clock.monotonic))
     up = None if sequence.up is None else sequence.up.tolist()
     live = create_live_map(folder, "map", semantic="none", localization=localization, up=up,
                            fsync="none", vocab=vocab)

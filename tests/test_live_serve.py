@@ -207,7 +207,8 @@ class TestIngestApi:
             assert bad.status_code == 400 and "line 1" in bad.json()["error"]
             assert client.put("/api/maps/nope/trajectory", content=tum).status_code == 404
             live._compacting = True  # a compaction in progress: a correction or compaction waits
-            again = client.put("/api/maps/m/trajectory", content=tum)
+            whole = "".join(f"{i * 0.25} {i * 0.25} 1.0 0 0 0 0 1\n" for i in range(60))
+            again = client.put("/api/maps/m/trajectory", content=whole)
             for busy in (again, client.post("/api/maps/m/compact")):
                 assert busy.status_code == 429 and int(busy.headers["retry-after"]) >= 1, busy.text
             live._compacting = False
