@@ -48,11 +48,54 @@ def drifted(poses: NDArray[np.float64], scale: float = 1.02, yaw_deg_per_m: floa
     turning `yaw_deg_per_m` per metre travelled (about `up`), from the walk's first pose: what
     a SLAM system's loop closure later corrects (tests and bench_correct inject it)."""
     steps = np.diff(poses[:, :3, 3], axis=0)
-    heading = np.radians(yaw_deg_per_m) * np.concatenate(([0.0], np.cumsum(np.linalg.norm(steps, axis=1))))
+    lengths = np.linalg.norm(steps, axis=1)
+    return _integrated(poses, (scale - 1.0) * steps, np.radians(yaw_deg_per_m) * lengths, up)
+
+
+def random_drift(poses: NDArray[np.float64], seed: int = 0, translation_pct: float = 2.0,
+                 yaw_deg_per_m: float = 1.0, up: ArrayLike = (0.0, 0.0, 1.0)) -> NDArray[np.float64]:
+    """Odometry of a walk with seeded, realistic drift: a random walk in translation and yaw.
+
+    Each step of length d (metres) gets a position error of `translation_pct` % of d, pointing
+    along a direction that wanders slowly (smoothed noise, so errors add up like a wheel's
+    slip or a visual odometry's scale drift rather than cancel), and a yaw error whose rate
+    wanders within 0.5-1.5 x `yaw_deg_per_m` deg/m with a random sign (a gyro bias that
+    changes). The
+    errors are integrated from the first pose, turned with the accumulated heading: typical
+    settings are 1-3 % and 0.5-2 deg/m (docs/design.md section "Loop closure")."""
+    rng = np.random.default_rng(seed)
+    steps = np.diff(poses[:, :3, 3], axis=0)
+    lengths = np.linalg.norm(steps, axis=1)
+    n = len(steps)
+    if n == 0:
+        return np.asarray(poses, dtype=np.float64).copy()
+    arc = max(float(lengths.sum()), 1e-9)
+    window = max(1.0, n / max(arc, 1.0))  # about a metre of steps
+    axis = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+    a, b = _plane_basis(axis)
+    angle = rng.uniform(0, 2 * np.pi) + np.cumsum(smooth_noise(rng, n, 3 * window)) * (0.5 / window)
+    direction = np.cos(angle)[:, None] * a + np.sin(angle)[:, None] * b
+    errors = (translation_pct / 100.0) * lengths[:, None] * direction
+    rate = rng.choice([-1.0, 1.0]) * np.clip(1.0 + 0.25 * smooth_noise(rng, n, 3 * window), 0.5, 1.5)
+    return _integrated(poses, errors, np.radians(yaw_deg_per_m) * rate * lengths, axis)
+
+
+def _plane_basis(axis: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    a = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    return a, np.cross(axis, a)
+
+
+def _integrated(poses: NDArray[np.float64], step_errors: NDArray[np.float64],
+                yaw_steps: NDArray[np.float64], up: ArrayLike) -> NDArray[np.float64]:
+    """`poses` re-integrated with each step off by `step_errors` [n-1, 3] and the heading
+    turned by the running sum of `yaw_steps` [n-1] radians about `up`."""
+    steps = np.diff(poses[:, :3, 3], axis=0)
+    heading = np.concatenate(([0.0], np.cumsum(yaw_steps)))
     axis = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
     turn = Rotation.from_rotvec(heading[:, None] * axis[None]).as_matrix()
-    out = poses.copy()
+    out = np.asarray(poses, dtype=np.float64).copy()
     out[:, :3, :3] = turn @ poses[:, :3, :3]
-    moved = np.einsum("nij,nj->ni", turn[1:], scale * steps)
+    moved = np.einsum("nij,nj->ni", turn[1:], steps + step_errors)
     out[:, :3, 3] = poses[0, :3, 3] + np.concatenate((np.zeros((1, 3)), np.cumsum(moved, axis=0)))
     return out
