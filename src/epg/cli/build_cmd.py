@@ -105,6 +105,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                         "choice); needs pip install 'epg[ray]'")
     p.add_argument("--ray-workers", type=count(1, 4096), default=None, metavar="N",
                    help="encoder actors on Ray (default: one per GPU, else one per CPU)")
+    p.add_argument("--close-loops", action="store_true",
+                   help="then close the map's loops from its embeddings (as 'epg loops'; needs depth)")
     add_quiet(p)
     add_reader_options(p)
     return p
@@ -140,4 +142,13 @@ def run(args: argparse.Namespace) -> int:
           f"node table {graph.node_table_bytes() / 1e6:.2f} MB; "
           f"pose pass {report.pose_pass_s:.2f} s{', encoders ' + timing if timing else ''}; "
           f"total {report.total_s:.1f} s", file=sys.stderr)
+    if args.close_loops:
+        from epg.cli.loops_cmd import summary
+        from epg.graph.storage import save_map
+        from epg.mapping.correct import reachable_sources
+        from epg.tasks.loops import close_loops
+
+        closed, loops = close_loops(graph, reachable_sources(graph))
+        save_map(closed, args.output)
+        print(f"wrote {args.output}: {summary(loops)}", file=sys.stderr)
     return 0

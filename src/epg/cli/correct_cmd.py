@@ -8,17 +8,14 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 from typing import Any
 
-from epg.cli.args import add_output, existing_path
-from epg.data.detect import open_sequence
-from epg.data.frame import PosedSequence
+from epg.cli.args import add_output, count, existing_path, float_list
 from epg.data.trajectory import read_trajectory
-from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.storage import load_map, save_map
 from epg.io.atomic import check_output
-from epg.mapping.correct import correct_map
+from epg.errors import EpgError
+from epg.mapping.correct import correct_map, drifting_trajectory, reachable_sources
 from epg.tasks.verdict import calibrate_and_store
 
 
@@ -26,31 +23,31 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p = sub.add_parser("correct", help="apply a corrected (loop-closed) trajectory to a map",
                        description=__doc__)
     p.add_argument("map", type=existing_path, metavar="MAP.epg")
-    p.add_argument("trajectory", type=existing_path, metavar="TRAJECTORY",
-                   help="TUM trajectory (stamp tx ty tz qx qy qz qw), or a poses.csv / its folder")
+    p.add_argument("trajectory", type=existing_path, metavar="TRAJECTORY", nargs="?",
+                   help="TUM or KITTI trajectory (stamp tx ty tz qx qy qz qw), or a poses.csv / its folder")
+    p.add_argument("--drift", type=float_list(2), default=None, metavar="PCT,DEG_PER_M",
+                   help="instead of a trajectory: the map's dataset poses with seeded odometry drift "
+                        "(a random walk of PCT %% of the distance and DEG_PER_M deg/m of yaw, e.g. 2,1), "
+                        "to test loop closure")
+    p.add_argument("--seed", type=count(0, 2**32 - 1), default=0, help="the drift's seed")
     add_output(p, "OUT.epg")
     p.add_argument("--no-source", action="store_true",
                    help="do not read the map's dataset: move the nodes only (approximate)")
     return p
 
 
-def reachable_sources(graph: EmbeddingPoseGraph) -> list[PosedSequence] | None:
-    """The map's datasets opened where it was built from, or None when one is not there (a
-    live map's session keeps only its nodes' pixels: never a dataset)."""
-    sources = []
-    for description in graph.sequences:
-        root = Path(str(description.get("root", "")))
-        if not description.get("root") or not root.exists() or description.get("format") == "live":
-            return None
-        sources.append(open_sequence(root, str(description.get("format", "auto"))))
-    return sources
-
-
 def run(args: argparse.Namespace) -> int:
-    check_output(args.output, [args.map, args.trajectory], what="map")
+    if (args.trajectory is None) == (args.drift is None):
+        raise EpgError("give a TRAJECTORY or --drift PCT,DEG_PER_M (one of them)")
+    check_output(args.output, [args.map, *([args.trajectory] if args.trajectory else [])], what="map")
     graph = load_map(args.map, verify=True)
-    trajectory = read_trajectory(args.trajectory)
     sources = None if args.no_source else reachable_sources(graph)
+    if args.drift is not None:
+        if sources is None or len(sources) != 1:
+            raise EpgError("--drift needs the map's dataset at hand (a map of one sequence)", args.map)
+        trajectory = drifting_trajectory(sources[0], *args.drift, seed=args.seed)
+    else:
+        trajectory = read_trajectory(args.trajectory)
     if sources is None:
         print("the map's dataset is not at hand: moving its nodes with their frames (approximate)",
               file=sys.stderr)

@@ -24,12 +24,14 @@ from epg.cli.args import (
     print_json,
     reader_options,
 )
+from epg.data.trajectory import read_trajectory
 from epg.errors import EpgError
 from epg.eval import redundancy
 from epg.eval.html_report import write_report
 from epg.eval.protocol import QUERY_FILTERS, Protocol, builtin_protocols, default_data_root
 from epg.eval.reloc import METHODS, EvalOptions, evaluate, plot_confidence
 from epg.eval.seeds import MAX_SEEDS, evaluate_seeds
+from epg.eval.trajectory import ALIGNMENTS, trajectory_error
 from epg.geometry.grid import GridConfig
 from epg.geometry.points import VOXEL_RANGE
 from epg.geometry.visibility import VisibilityConfig
@@ -94,7 +96,30 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                          description="N_p, size, R_50 and R_25 for a sweep of grid sizes.")
     add_redundancy_arguments(d)
     d.set_defaults(_eval=run_redundancy)
+
+    t = inner.add_parser("trajectory", help="APE and RPE of a trajectory against ground truth (evo's)",
+                         description="APE: translation RMSE after Umeyama alignment; RPE over 1 m "
+                                     "segments, in metres and degrees per metre (evo's definitions). "
+                                     "TUM or KITTI files (KITTI rows are matched by index).")
+    t.add_argument("estimate", type=existing_path, metavar="EST")
+    t.add_argument("--gt", type=existing_path, required=True, metavar="GT")
+    t.add_argument("--align", choices=ALIGNMENTS, default="se3",
+                   help="se3 (rigid), sim3 (with scale, for monocular) or none")
+    add_json(t)
+    t.set_defaults(_eval=run_trajectory)
     return p
+
+
+def run_trajectory(args: argparse.Namespace) -> int:
+    error = trajectory_error(read_trajectory(args.estimate), read_trajectory(args.gt), args.align)
+    if args.json:
+        print_json(error.to_dict())
+        return 0
+    print(f"APE ({error.alignment}, {error.matched} poses): RMSE {error.ape_rmse_m:.4f} m, mean "
+          f"{error.ape_mean_m:.4f} m, median {error.ape_median_m:.4f} m, max {error.ape_max_m:.4f} m")
+    print(f"RPE over 1 m ({error.rpe_pairs} pairs): {error.rpe_trans_rmse_m_per_m:.4f} m/m, "
+          f"{error.rpe_rot_rmse_deg_per_m:.3f} deg/m")
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:

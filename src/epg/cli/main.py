@@ -38,6 +38,8 @@ COMMANDS = [
     "epg.cli.merge_cmd",
     "epg.cli.align_cmd",
     "epg.cli.correct_cmd",
+    "epg.cli.loops_cmd",
+    "epg.cli.trajectory_cmd",
     "epg.cli.update_cmd",
     "epg.cli.changes_cmd",
     "epg.cli.cloud_cmd",

@@ -19,17 +19,20 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from epg.data.detect import open_sequence
 from epg.data.frame import PosedSequence
 from epg.data.trajectory import RePosedSequence, Trajectory
 from epg.encoders.base import Encoder, encoder_from_saved
 from epg.errors import EpgError
 from epg.geometry.grid import Grid
 from epg.geometry.poses import translation
+from epg.geometry.trajectory import random_drift
 from epg.graph.assemble import assemble_graph
 from epg.graph.epg import HELD_OUT_PREFIX, EmbeddingPoseGraph
 from epg.graph.scene import SCENE_POINTS_KEY, SCENE_VOXEL_KEY, scene_cloud_extras
@@ -151,6 +154,30 @@ def _rebuilt(graph: EmbeddingPoseGraph, trajectory: Trajectory, source: PosedSeq
                               reposed.uncovered)
     corrected.build[CORRECTED_KEY] = report.to_dict()
     return corrected, report
+
+
+def reachable_sources(graph: EmbeddingPoseGraph) -> list[PosedSequence] | None:
+    """The map's datasets opened where it was built from, or None when one is not there (a
+    live map's session keeps only its nodes' pixels: never a dataset)."""
+    sources = []
+    for description in graph.sequences:
+        root = Path(str(description.get("root", "")))
+        if not description.get("root") or not root.exists() or description.get("format") == "live":
+            return None
+        sources.append(open_sequence(root, str(description.get("format", "auto"))))
+    return sources
+
+
+def drifting_trajectory(source: PosedSequence, translation_pct: float, yaw_deg_per_m: float,
+                        seed: int = 0) -> Trajectory:
+    """The source's poses with seeded odometry drift (`random_drift`): what `epg correct
+    --drift` re-poses a map by, to test and measure loop closure."""
+    table = source.pose_table()
+    order = np.argsort(table.timestamps, kind="stable")
+    poses = random_drift(table.poses[order], seed, translation_pct, yaw_deg_per_m,
+                         source.up if source.up is not None else (0.0, 0.0, 1.0))
+    return Trajectory(table.timestamps[order], poses,
+                      f"drift {translation_pct:g} %, {yaw_deg_per_m:g} deg/m, seed {seed}")
 
 
 def shared_frame(graph: EmbeddingPoseGraph) -> NDArray[np.float64]:

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from epg.data.frame import PosedSequence
+from epg.data.trajectory import Trajectory
 from epg.errors import EpgError
 from epg.geometry.poses import rotation_angle
 from epg.graph.epg import EmbeddingPoseGraph
@@ -191,3 +193,28 @@ def pose_changes(before: NDArray[np.float64], after: NDArray[np.float64]
     moved = np.linalg.norm(after[:, :3, 3] - before[:, :3, 3], axis=1)
     turned = np.degrees(rotation_angle(np.einsum("nji,njk->nik", before[:, :3, :3], after[:, :3, :3])))
     return moved, turned
+
+
+def _stamps(stamps: NDArray[np.float64], indices: NDArray[np.int64], nominal: bool) -> NDArray[np.float64]:
+    return indices.astype(np.float64) if nominal else stamps
+
+
+def map_trajectory(graph: EmbeddingPoseGraph) -> Trajectory:
+    """The map's node poses in time order as a trajectory: stamps are the frames' own, or
+    their frame indices where the dataset has no stamps (all sequences of the map together,
+    which must then not repeat a stamp)."""
+    nominal = any(bool(d.get("timestamps_nominal")) for d in graph.sequences)
+    stamps = _stamps(graph.timestamps, graph.frame_index, nominal)
+    order = np.argsort(stamps, kind="stable")
+    if len(order) > 1 and np.any(np.diff(stamps[order]) <= 0):
+        raise EpgError("two of the map's nodes share a stamp (several sequences?): one trajectory "
+                       "cannot hold them")
+    return Trajectory(stamps[order], graph.poses[order], "map")
+
+
+def dataset_trajectory(sequence: PosedSequence) -> Trajectory:
+    """A dataset's frame poses as a trajectory (stamps as in `map_trajectory`)."""
+    table = sequence.pose_table()
+    stamps = _stamps(table.timestamps, table.indices, bool(sequence.timestamps_nominal))
+    order = np.argsort(stamps, kind="stable")
+    return Trajectory(stamps[order], table.poses[order], str(sequence.root))
