@@ -12,9 +12,9 @@ from typing import Any
 
 from epg.cli.args import add_output, count, existing_path, float_list
 from epg.data.trajectory import read_trajectory
+from epg.errors import EpgError
 from epg.graph.storage import load_map, save_map
 from epg.io.atomic import check_output
-from epg.errors import EpgError
 from epg.mapping.correct import correct_map, drifting_trajectory, reachable_sources
 from epg.tasks.verdict import calibrate_and_store
 
