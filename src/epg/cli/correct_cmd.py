@@ -45,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
     if args.drift is not None:
         if sources is None or len(sources) != 1:
             raise EpgError("--drift needs the map's dataset at hand (a map of one sequence)", args.map)
-        trajectory = drifting_trajectory(sources[0], *args.drift, seed=args.seed)
+        trajectory = drifting_trajectory(sources[0], args.drift[0], args.drift[1], args.seed)
     else:
         trajectory = read_trajectory(args.trajectory)
     if sources is None:

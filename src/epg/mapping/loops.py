@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -195,7 +196,7 @@ def pose_changes(before: NDArray[np.float64], after: NDArray[np.float64]
     return moved, turned
 
 
-def _stamps(stamps: NDArray[np.float64], indices: NDArray[np.int64], nominal: bool) -> NDArray[np.float64]:
+def _stamps(stamps: NDArray[np.float64], indices: NDArray[np.integer[Any]], nominal: bool) -> NDArray[np.float64]:
     return indices.astype(np.float64) if nominal else stamps
 
 
