@@ -51,7 +51,8 @@ class TestAgainstEvo:
         truth = walk()
         write_trajectory(truth, tmp_path / "gt.tum")
         write_trajectory(drifting(truth), tmp_path / "est.tum")
-        ours = trajectory_error(read_trajectory(tmp_path / "est.tum"), read_trajectory(tmp_path / "gt.tum"), align)
+        ours = trajectory_error(read_trajectory(tmp_path / "est.tum"), read_trajectory(tmp_path / "gt.tum"),
+                                align)
         ref = file_interface.read_tum_trajectory_file(str(tmp_path / "gt.tum"))
         est = file_interface.read_tum_trajectory_file(str(tmp_path / "est.tum"))
         ref, est = sync.associate_trajectories(ref, est)
@@ -73,7 +74,8 @@ class TestAgainstEvo:
         assert main(["eval", "trajectory", str(tmp_path / "est.txt"), "--gt", str(tmp_path / "gt.txt"),
                      "--align", "sim3", "--json"]) == 0
         out = capsys.readouterr().out
-        ours = trajectory_error(read_trajectory(tmp_path / "est.txt"), read_trajectory(tmp_path / "gt.txt"), "sim3")
+        ours = trajectory_error(read_trajectory(tmp_path / "est.txt"), read_trajectory(tmp_path / "gt.txt"),
+                                "sim3")
         assert f"{ours.ape_rmse_m}" in out.replace(" ", "")
 
 
@@ -84,7 +86,8 @@ class TestBadFiles:
         ("0 0 0 0 0 0 0 1\n0 1 0 0 0 0 0 1\n", "repeats a stamp"),
         ("0 0 0 0 0 0 1\n", "7 values"),
     ])
-    def test_one_line_and_exit_2(self, tmp_path: Path, capsys: pytest.CaptureFixture, text: str, problem: str) -> None:
+    def test_one_line_and_exit_2(self, tmp_path: Path, capsys: pytest.CaptureFixture, text: str,
+                                 problem: str) -> None:
         bad = tmp_path / "bad.tum"
         bad.write_text(text)
         with pytest.raises(DatasetError, match=problem):

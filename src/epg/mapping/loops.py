@@ -34,9 +34,11 @@ ODOMETRY_FLOOR_DEG = 0.2
 LOOP_SIGMA_M = 0.05
 LOOP_SIGMA_DEG = 2.0
 """A verified loop's sigmas (ICP of two depth views agrees to a few cm and a degree or two)."""
-LOOP_KERNEL = 1.0
+LOOP_KERNEL = 3.0
 """Cauchy kernel width, in sigmas of the loop edge."""
 PRIOR_SIGMA = 1e-4
+ISAM_EXTRA_UPDATES = 4
+"""iSAM2 relinearises once per update: a loop that moves many nodes takes a few to settle."""
 
 
 def _gtsam():  # type: ignore[no-untyped-def]
@@ -156,7 +158,8 @@ class IncrementalPoseGraph:
         factors = self._gtsam.NonlinearFactorGraph()
         factors.add(_loop_factor(self._gtsam, edge))
         self.isam.update(factors, self._gtsam.Values())
-        self.isam.update()
+        for _ in range(ISAM_EXTRA_UPDATES):
+            self.isam.update()
         self._refresh()
 
     def _refresh(self) -> None:
@@ -196,7 +199,8 @@ def pose_changes(before: NDArray[np.float64], after: NDArray[np.float64]
     return moved, turned
 
 
-def _stamps(stamps: NDArray[np.float64], indices: NDArray[np.integer[Any]], nominal: bool) -> NDArray[np.float64]:
+def _stamps(stamps: NDArray[np.float64], indices: NDArray[np.integer[Any]], nominal: bool
+            ) -> NDArray[np.float64]:
     return indices.astype(np.float64) if nominal else stamps
 
 

@@ -1,0 +1,136 @@
+"""Loop closure (`epg loops`, `close_loops`): a generated world walked with injected odometry
+drift gets its loops closed (APE falls, every accepted loop is right by ground truth, the
+rejected ones keep their reason); a map without revisits is left as it was; RedKitchen's
+first 1000 frames (skipped without EPG_DATA)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from epg.cli.main import main
+from epg.data.detect import open_sequence
+from epg.data.trajectory import read_trajectory
+from epg.eval.trajectory import trajectory_error
+from epg.geometry.poses import pose_errors
+from epg.graph.storage import load_map
+from epg.mapping.loops import IncrementalPoseGraph, LoopEdge, map_trajectory, optimise_poses
+from epg.tasks.loops import NO_LOOPS, close_loops
+
+CORRECT_M, CORRECT_DEG = 0.3, 5.0
+"""An accepted loop is right when its measured relative pose is this close to the truth."""
+
+
+def build_drifting(folder: Path, out: Path, frames: str | None = None) -> tuple[Path, Path]:
+    """The true map and the map built on drifting odometry (2 %, 1 deg/m, seed 0)."""
+    extra = ["--frames", frames] if frames else []
+    assert main(["build", str(folder), "-o", str(out / "true.epg"), "-q", "--semantic", "none",
+                 "--localization", "color-histogram", *extra]) == 0
+    assert main(["correct", str(out / "true.epg"), "--drift", "2,1", "--seed", "0",
+                 "-o", str(out / "drift.epg")]) == 0
+    assert main(["trajectory", str(folder), "--out", str(out / "gt.tum")]) == 0
+    return out / "drift.epg", out / "gt.tum"
+
+
+def check_loops(report_path: Path, drift_map: Path, folder: Path) -> tuple[int, int]:
+    """(accepted, wrong) loops of a report, judged by the dataset's true poses."""
+    report = json.loads(report_path.read_text())
+    graph = load_map(drift_map)
+    truth = open_sequence(folder, "auto").pose_table()
+    row = {int(i): r for r, i in enumerate(truth.indices.tolist())}
+    wrong = 0
+    for loop in report["loops"]:
+        assert loop["accepted"] or loop["reason"], loop
+        if loop["accepted"]:
+            a, b = (truth.poses[row[int(graph.frame_index[n])]] for n in (loop["earlier"], loop["later"]))
+            dt, da = pose_errors(np.asarray(loop["relative"]), np.linalg.inv(a) @ b)
+            wrong += int(dt[0] > CORRECT_M or da[0] > CORRECT_DEG)
+    return report["accepted"], wrong
+
+
+@pytest.fixture(scope="module")
+def revisiting_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 2-room world walked for 50 s (it tours back to the first room)."""
+    pytest.importorskip("moderngl")
+    pytest.importorskip("gtsam")
+    from epg.errors import EpgError
+    from epg.world.generate import generate_world
+
+    out = tmp_path_factory.mktemp("loops") / "world"
+    try:
+        generate_world(out, seed=1, rooms=2, frames=1500, width=160, height=120)
+    except EpgError as exc:
+        if "EGL" in str(exc):
+            pytest.skip(f"no EGL here: {exc}")
+        raise
+    return out
+
+
+class TestPoseGraph:
+    def test_a_loop_pulls_a_drifting_square_shut(self) -> None:
+        truth = np.tile(np.eye(4), (9, 1, 1))
+        truth[:, 0, 3] = [0, 1, 2, 2, 2, 1, 0, 0, 0]
+        truth[:, 1, 3] = [0, 0, 0, 1, 2, 2, 2, 1, 0]
+        drift = truth.copy()
+        drift[:, :3, 3] += np.linspace(0, 0.25, 9)[:, None] * [1, 0, 0]
+        chain = [np.arange(9, dtype=np.int64)]
+        fixed = optimise_poses(drift, chain, [LoopEdge(0, 8, np.linalg.inv(truth[0]) @ truth[8])])
+        assert np.linalg.norm(fixed[8, :3, 3] - truth[8, :3, 3]) < 0.05 < np.linalg.norm(drift[8, :3, 3])
+        live = IncrementalPoseGraph()
+        for k in range(9):
+            live.add_node(k, drift[k])
+        live.add_loop(LoopEdge(0, 8, np.linalg.inv(truth[0]) @ truth[8]))
+        assert np.linalg.norm(live.poses()[8][:3, 3] - truth[8, :3, 3]) < 0.08  # iSAM2: a few steps
+
+
+class TestGeneratedWorld:
+    def test_closing_loops_undoes_the_drift(self, revisiting_world: Path, tmp_path: Path) -> None:
+        folder = revisiting_world / "walk1"
+        drift_map, gt = build_drifting(folder, tmp_path)
+        assert main(["loops", str(drift_map), "--out", str(tmp_path / "fixed.epg"),
+                     "--report", str(tmp_path / "loops.json")]) == 0
+        accepted, wrong = check_loops(tmp_path / "loops.json", drift_map, folder)
+        assert accepted >= 3 and wrong == 0
+        for name in ("drift", "fixed"):
+            assert main(["trajectory", str(tmp_path / f"{name}.epg"),
+                         "--out", str(tmp_path / f"{name}.tum")]) == 0
+        before, after = (trajectory_error(read_trajectory(tmp_path / f"{n}.tum"), read_trajectory(gt))
+                         for n in ("drift", "fixed"))
+        assert after.ape_rmse_m * 3 < before.ape_rmse_m, (before.ape_rmse_m, after.ape_rmse_m)
+        fixed = load_map(tmp_path / "fixed.epg", verify=True)
+        assert fixed.build["loops"]["accepted"] == accepted
+        assert "thresholds" in json.dumps(fixed.build) or fixed.build.get("verdict") is not None
+
+    def test_a_walk_without_revisits_is_left_as_it_was(self, revisiting_world: Path, tmp_path: Path,
+                                                        capsys: pytest.CaptureFixture) -> None:
+        assert main(["build", str(revisiting_world / "walk1"), "-o", str(tmp_path / "short.epg"), "-q",
+                     "--semantic", "none", "--localization", "color-histogram", "--frames", "0:240"]) == 0
+        capsys.readouterr()
+        assert main(["loops", str(tmp_path / "short.epg"), "--out", str(tmp_path / "same.epg")]) == 0
+        assert NO_LOOPS in capsys.readouterr().err
+        before, after = load_map(tmp_path / "short.epg"), load_map(tmp_path / "same.epg")
+        assert np.array_equal(before.poses, after.poses)
+        assert np.array_equal(before.frame_index, after.frame_index)
+        graph, report = close_loops(before)
+        assert graph is before and report.accepted == 0 and report.message == NO_LOOPS
+        assert np.allclose(map_trajectory(after).poses, map_trajectory(before).poses)
+
+
+@pytest.mark.slow
+class TestRedKitchen:
+    def test_a_slice_with_drift(self, redkitchen: Path, tmp_path: Path) -> None:
+        pytest.importorskip("gtsam")
+        drift_map, gt = build_drifting(redkitchen, tmp_path, "0:1000")
+        assert main(["loops", str(drift_map), "--out", str(tmp_path / "fixed.epg"),
+                     "--report", str(tmp_path / "loops.json")]) == 0
+        accepted, wrong = check_loops(tmp_path / "loops.json", drift_map, redkitchen)
+        assert wrong == 0
+        for name in ("drift", "fixed"):
+            assert main(["trajectory", str(tmp_path / f"{name}.epg"),
+                         "--out", str(tmp_path / f"{name}.tum")]) == 0
+        before, after = (trajectory_error(read_trajectory(tmp_path / f"{n}.tum"), read_trajectory(gt))
+                         for n in ("drift", "fixed"))
+        assert accepted == 0 or after.ape_rmse_m < before.ape_rmse_m
