@@ -67,6 +67,7 @@ from epg.tasks.disambiguate import disambiguate
 from epg.tasks.extract import extract_query
 from epg.tasks.live import LiveBusyError, LiveFrame, pose_from_position_quaternion
 from epg.tasks.locate import locate_bundle, locate_image
+from epg.tasks.loops import loops_answer
 from epg.tasks.navigate import navigate, navigate_to_node
 from epg.tasks.profile import default_method, map_profile
 from epg.tasks.schema import (
@@ -75,6 +76,7 @@ from epg.tasks.schema import (
     FloorPlanAnswer,
     FramesAnswer,
     LocateAnswer,
+    LoopsAnswer,
     MapInfo,
     NavigateAnswer,
     NodesAnswer,
@@ -403,6 +405,12 @@ def _map_routes(api: APIRouter, service: MapService) -> None:
                                                 allow_inf_nan=False)) -> ChangesAnswer:
         """The nodes whose view a later session replaced, or that it added, at or after `since`."""
         return changes_answer(service.get(name).graph, since)
+
+    @api.get("/maps/{name}/loops", response_model=LoopsAnswer)
+    def loops(name: str) -> LoopsAnswer:
+        """The loop closures the map's embeddings and depth find, each with its evidence and
+        the pose change it would cause (`epg loops` applies them; this only reports)."""
+        return loops_answer(service.get(name).graph)
 
     @api.get("/maps/{name}/nodes/{node}/image", response_class=Response,
              responses={200: {"content": {"image/jpeg": {}}, "description": "JPEG thumbnail"}})

@@ -37,7 +37,7 @@ from epg.geometry.points import voxel_downsample
 from epg.geometry.poses import pose_errors
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.views import NodeViews, attach_thumbnails, has_thumbnails
-from epg.mapping.correct import correct_map, sequence_transform
+from epg.mapping.correct import correct_map, reachable_sources, sequence_transform
 from epg.mapping.loops import (
     LoopEdge,
     correction_at,
@@ -49,6 +49,7 @@ from epg.mapping.merge import arc_lengths
 from epg.tasks.icp import IcpRefiner, PreparedCloud
 from epg.tasks.index import store_indexes
 from epg.tasks.query import MapSearch
+from epg.tasks.schema import LoopEntry, LoopsAnswer
 from epg.tasks.verdict import calibrate_and_store, stored_thresholds
 
 LOOPS_KEY = "loops"
@@ -354,6 +355,20 @@ def close_loops(graph: EmbeddingPoseGraph, sources: Sequence[PosedSequence] | No
     if accepted:
         graph.build[LOOPS_KEY] = {k: v for k, v in report.to_dict().items() if k != "loops"}
     return graph, report
+
+
+def loops_answer(graph: EmbeddingPoseGraph) -> LoopsAnswer:
+    """The loops `close_loops` would close on `graph` (with its dataset when at hand), as the
+    API's answer; the map is not changed."""
+    sources = reachable_sources(graph)
+    optimised, candidates = find_loops(graph, sources)
+    moved, _ = pose_changes(graph.poses, optimised)
+    accepted = sum(c.accepted for c in candidates)
+    return LoopsAnswer(candidates=len(candidates), accepted=accepted,
+                       message=f"{accepted} loops found" if accepted else NO_LOOPS,
+                       max_moved_m=round(float(moved.max()), 4) if len(moved) else 0.0,
+                       mean_moved_m=round(float(moved.mean()), 4) if len(moved) else 0.0,
+                       loops=[LoopEntry(**asdict(c)) for c in candidates])  # type: ignore[typeddict-item]
 
 
 def refollow(old: EmbeddingPoseGraph, new: EmbeddingPoseGraph,

@@ -350,3 +350,41 @@ ANSWERS: tuple[type, ...] = (Hit, VerdictFields, QueryResults, QueryAnswer, Grou
                              FrameAckAnswer, LiveStatus, FramesAnswer, Correction, TrajectoryAnswer)
 for _answer in ANSWERS:
     _answer.__pydantic_config__ = dict(STRICT, extra="allow") if _answer is MapInfo else STRICT  # type: ignore[attr-defined]
+
+
+class LoopEntry(TypedDict):
+    """One candidate loop closure and its evidence (`epg loops --report`)."""
+
+    earlier: int
+    later: int
+    travelled_m: float
+    appearance: float
+    appearance_margin: float | None
+    accepted: bool
+    reason: str | None
+    """Why it was rejected (None when accepted)."""
+    fitness: float | None
+    rmse_m: float | None
+    relative: list[list[float]] | None
+    """Measured T_earlier^-1 T_later."""
+    correction_m: float | None
+    correction_deg: float | None
+    moved_m: float | None
+    turned_deg: float | None
+    residual_m: float | None
+    residual_deg: float | None
+
+
+class LoopsAnswer(TypedDict):
+    """The loops a map's own embeddings and depth close (GET /api/maps/NAME/loops: found, not applied)."""
+
+    candidates: int
+    accepted: int
+    message: str
+    max_moved_m: float
+    mean_moved_m: float
+    loops: list[LoopEntry]
+
+
+for _answer in (LoopEntry, LoopsAnswer):
+    _answer.__pydantic_config__ = STRICT  # type: ignore[union-attr]

@@ -1,0 +1,106 @@
+"""Loop closure benchmark (docs/design.md section "Loop closure").
+
+For each dataset: build the true map, re-pose it by seeded odometry drift (`epg correct
+--drift`), close its loops (`epg loops`), and compare APE/RPE (`epg eval trajectory`, evo's
+definitions) of the drifting map (the baseline) and the closed one against the dataset's
+poses; every accepted loop is judged by ground truth (wrong: > 0.3 m or 5 deg off). Cost:
+the pose graph of a generated chain of `--nodes` nodes with loops, solved whole (LM) and grown
+node by node (iSAM2).
+
+    python benchmarks/bench_loops.py --data /work/shared/data/7scenes-redkitchen --frames 0:3000 \
+        --drift 3,2 --seed 0 --nodes 10000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from epg.cli.main import main as epg
+from epg.data.detect import open_sequence
+from epg.data.trajectory import read_trajectory
+from epg.eval.trajectory import trajectory_error
+from epg.geometry.poses import pose_errors
+from epg.geometry.trajectory import random_walk
+from epg.graph.storage import load_map
+from epg.mapping.loops import IncrementalPoseGraph, LoopEdge, optimise_poses
+
+
+def run(cmd: list[str]) -> None:
+    if epg(cmd) != 0:
+        sys.exit(f"failed: epg {' '.join(cmd)}")
+
+
+def closure(data: Path, out: Path, frames: str | None, drift: str, seed: int, localization: str) -> dict:
+    extra = ["--frames", frames] if frames else []
+    run(["build", str(data), "-o", str(out / "true.epg"), "-q", "--semantic", "none",
+         "--localization", localization, *extra])
+    run(["correct", str(out / "true.epg"), "--drift", drift, "--seed", str(seed), "-o", str(out / "drift.epg")])
+    start = time.perf_counter()
+    run(["loops", str(out / "drift.epg"), "--out", str(out / "fixed.epg"), "--report", str(out / "loops.json")])
+    seconds = time.perf_counter() - start
+    run(["trajectory", str(data), "--out", str(out / "gt.tum")])
+    errors = {}
+    for name in ("drift", "fixed"):
+        run(["trajectory", str(out / f"{name}.epg"), "--out", str(out / f"{name}.tum")])
+        errors[name] = trajectory_error(read_trajectory(out / f"{name}.tum"), read_trajectory(out / "gt.tum"))
+    report = json.loads((out / "loops.json").read_text())
+    graph, truth = load_map(out / "drift.epg"), open_sequence(data, "auto").pose_table()
+    row = {int(i): r for r, i in enumerate(truth.indices.tolist())}
+    wrong = 0
+    for loop in report["loops"]:
+        if loop["accepted"]:
+            a, b = (truth.poses[row[int(graph.frame_index[n])]] for n in (loop["earlier"], loop["later"]))
+            dt, da = pose_errors(np.asarray(loop["relative"]), np.linalg.inv(a) @ b)
+            wrong += int(dt[0] > 0.3 or da[0] > 5.0)
+    return {"nodes": report["nodes_before"], "candidates": report["candidates"], "accepted": report["accepted"],
+            "wrong": wrong, "ape_drift_m": round(errors["drift"].ape_rmse_m, 4),
+            "ape_closed_m": round(errors["fixed"].ape_rmse_m, 4),
+            "ratio": round(errors["drift"].ape_rmse_m / max(errors["fixed"].ape_rmse_m, 1e-12), 2),
+            "rpe_drift_deg_per_m": round(errors["drift"].rpe_rot_rmse_deg_per_m, 3),
+            "rpe_closed_deg_per_m": round(errors["fixed"].rpe_rot_rmse_deg_per_m, 3),
+            "loops_s": round(seconds, 1)}
+
+
+def cost(nodes: int) -> dict:
+    """Pose-graph cost on a generated chain with a loop every 50 nodes back 500 nodes."""
+    poses, _ = random_walk(nodes, rate_hz=3.0, seed=0)
+    loops = [LoopEdge(i - 500, i, np.linalg.inv(poses[i - 500]) @ poses[i]) for i in range(500, nodes, 50)]
+    start = time.perf_counter()
+    optimise_poses(poses, [np.arange(nodes, dtype=np.int64)], loops)
+    whole = time.perf_counter() - start
+    live, by_later = IncrementalPoseGraph(), {e.later: e for e in loops}
+    start = time.perf_counter()
+    for k in range(nodes):
+        live.add_node(k, poses[k])
+        if k in by_later:
+            live.add_loop(by_later[k])
+    return {"nodes": nodes, "loops": len(loops), "whole_map_lm_s": round(whole, 2),
+            "live_per_node_ms": round(1000 * (time.perf_counter() - start) / nodes, 3)}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", type=Path, action="append", default=[], help="a dataset (repeatable)")
+    p.add_argument("--frames", default=None)
+    p.add_argument("--drift", default="2,1", help="PCT,DEG_PER_M")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--localization", default="color-histogram")
+    p.add_argument("--nodes", type=int, default=10000, help="pose-graph cost at this many nodes (0: skip)")
+    args = p.parse_args()
+    for data in args.data:
+        with tempfile.TemporaryDirectory() as tmp:
+            print(data.name, json.dumps(closure(data, Path(tmp), args.frames, args.drift, args.seed,
+                                                args.localization)), flush=True)
+    if args.nodes:
+        print("cost", json.dumps(cost(args.nodes)), flush=True)
+
+
+if __name__ == "__main__":
+    main()
