@@ -41,9 +41,11 @@ def closure(data: Path, out: Path, frames: str | None, drift: str, seed: int, lo
     extra = ["--frames", frames] if frames else []
     run(["build", str(data), "-o", str(out / "true.epg"), "-q", "--semantic", "none",
          "--localization", localization, *extra])
-    run(["correct", str(out / "true.epg"), "--drift", drift, "--seed", str(seed), "-o", str(out / "drift.epg")])
+    run(["correct", str(out / "true.epg"), "--drift", drift, "--seed", str(seed),
+         "-o", str(out / "drift.epg")])
     start = time.perf_counter()
-    run(["loops", str(out / "drift.epg"), "--out", str(out / "fixed.epg"), "--report", str(out / "loops.json")])
+    run(["loops", str(out / "drift.epg"), "--out", str(out / "fixed.epg"),
+         "--report", str(out / "loops.json")])
     seconds = time.perf_counter() - start
     run(["trajectory", str(data), "--out", str(out / "gt.tum")])
     errors = {}
@@ -59,7 +61,8 @@ def closure(data: Path, out: Path, frames: str | None, drift: str, seed: int, lo
             a, b = (truth.poses[row[int(graph.frame_index[n])]] for n in (loop["earlier"], loop["later"]))
             dt, da = pose_errors(np.asarray(loop["relative"]), np.linalg.inv(a) @ b)
             wrong += int(dt[0] > 0.3 or da[0] > 5.0)
-    return {"nodes": report["nodes_before"], "candidates": report["candidates"], "accepted": report["accepted"],
+    return {"nodes": report["nodes_before"], "candidates": report["candidates"],
+            "accepted": report["accepted"],
             "wrong": wrong, "ape_drift_m": round(errors["drift"].ape_rmse_m, 4),
             "ape_closed_m": round(errors["fixed"].ape_rmse_m, 4),
             "ratio": round(errors["drift"].ape_rmse_m / max(errors["fixed"].ape_rmse_m, 1e-12), 2),
