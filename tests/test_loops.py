@@ -134,3 +134,32 @@ class TestRedKitchen:
         before, after = (trajectory_error(read_trajectory(tmp_path / f"{n}.tum"), read_trajectory(gt))
                          for n in ("drift", "fixed"))
         assert accepted == 0 or after.ape_rmse_m < before.ape_rmse_m
+
+
+class TestLiveMap:
+    def test_a_live_map_closes_its_loops_as_it_grows(self, revisiting_world: Path, tmp_path: Path) -> None:
+        from epg.data.trajectory import Trajectory
+        from epg.mapping.correct import drifting_trajectory
+        from epg.mapping.loops import dataset_trajectory
+        from epg.tasks.live import LiveFrame, create_live_map
+
+        sequence = open_sequence(revisiting_world / "walk1", "auto")
+        drift = drifting_trajectory(sequence, 2.0, 1.0, seed=0)
+        live = create_live_map(tmp_path, "walk", semantic="none", localization="color-histogram",
+                               fsync="none", close_loops=True)
+        frames = [sequence.frame(i) for i in range(sequence.num_frames)]
+        for half in (frames[:750], frames[750:]):
+            for start in range(0, len(half), 50):
+                live.add_many([LiveFrame(f.image(), drift.poses[f.index], f.timestamp, depth=f.depth(),
+                                         intrinsics=f.intrinsics) for f in half[start:start + 50]])
+            live.compact()
+        live.close()
+        graph = load_map(tmp_path / "walk.epg", verify=True)
+        assert graph.build["live"]["close_loops"] is True
+        truth = dataset_trajectory(sequence)
+        found, _ = drift.at(graph.timestamps)
+        order = np.argsort(graph.timestamps)
+        drifting = Trajectory(graph.timestamps[order], found[order])
+        before = trajectory_error(drifting, truth).ape_rmse_m
+        after = trajectory_error(map_trajectory(graph), truth).ape_rmse_m
+        assert after * 2 < before, (before, after)

@@ -44,7 +44,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from epg import checks
-from epg.data.frame import Frame, read_rgb
+from epg.data.frame import Frame, read_depth, read_rgb
 from epg.data.fusion import fuse_depth_frames
 from epg.data.trajectory import Trajectory
 from epg.encoders.base import Encoder, encoder_from_saved
@@ -174,12 +174,14 @@ def check_name(name: str) -> str:
 def create_live_map(folder: str | Path, name: str, semantic: str | None = None,
                     localization: str | None = None, environment: str | None = None,
                     vocab: str | Path | None = None, up: ArrayLike | None = None,
-                    device: str | None = None, scene_cloud: float | None = None, **options: Any) -> LiveMap:
+                    device: str | None = None, scene_cloud: float | None = None, close_loops: bool = False,
+                    **options: Any) -> LiveMap:
     """A new empty live map FOLDER/NAME.epg with these encoders (None: the defaults of
     `epg build`; a VLAD encoder needs `vocab`), open for frames (`options`: LiveMap's).
     `scene_cloud`: a voxel (metres): every compaction fuses the nodes' depth images into the
     map's scene cloud (ICP re-localization, cloud-verified alignment), as `epg build
-    --scene-cloud` fuses a dataset's."""
+    --scene-cloud` fuses a dataset's. `close_loops`: every compaction closes the loops the new
+    nodes make (`epg.tasks.loops.LiveLoops`, iSAM2) and re-poses the map as `correct` does."""
     if scene_cloud is not None:
         checks.in_range("scene_cloud", scene_cloud, *VOXEL_RANGE)
     path = Path(folder) / f"{check_name(name)}.epg"
@@ -195,7 +197,8 @@ def create_live_map(folder: str | Path, name: str, semantic: str | None = None,
     builder = OnlineBuilder(encoders, config, final=True, encode_inline=False,
                             sequence=_sequence_entry(path, 0))
     graph = builder.snapshot()
-    graph.build["live"] = {"folded": None} | ({"scene_cloud": float(scene_cloud)} if scene_cloud else {})
+    graph.build["live"] = {"folded": None} | ({"scene_cloud": float(scene_cloud)} if scene_cloud else {}) | (
+        {"close_loops": True} if close_loops else {})
     save_map(graph, path)
     return LiveMap(path, device=device, **options)
 
@@ -653,9 +656,23 @@ class LiveMap:
 
     def compact(self) -> Path:
         """Fold the journal into the map file (atomically) and start a new session on it
-        (frames meanwhile get LiveBusyError)."""
-        self._refold(lambda folded: None)
+        (frames meanwhile get LiveBusyError); with the map's `close_loops` setting, the loops
+        the new nodes close are folded into its pose graph and the map corrected by it."""
+        self._refold(self._close_loops if (self.build_extra.get("live") or {}).get("close_loops")
+                     else lambda folded: None)
         return self.path
+
+    def _close_loops(self, folded: EmbeddingPoseGraph) -> None:
+        from epg.tasks.loops import LiveLoops
+
+        if not hasattr(self, "loop_closer"):
+            self.loop_closer = LiveLoops(depth_of=lambda graph, node: node_depth(graph.image_path(node)))
+        trajectory, found = self.loop_closer.step(folded)
+        self.log(f"{self.path}: {sum(c.accepted for c in found)} of {len(found)} candidate loops closed")
+        if trajectory is not None:
+            fixed, _ = correct_map(folded, trajectory)
+            calibrate_and_store(fixed)
+            save_map(fixed, self.path)
 
     def correct(self, trajectory: Trajectory) -> CorrectionReport:
         """Apply SLAM's corrected trajectory (`PUT /api/maps/NAME/trajectory`): the journal is
@@ -710,7 +727,8 @@ class LiveMap:
             graph = self.builder.snapshot()
         graph.build.update(self.build_extra)
         graph.build["live"] = {"folded": self.journal_id, "frames": self.folded_frames + self.seq} | (
-            {"scene_cloud": self.scene_voxel} if self.scene_voxel else {})
+            {"scene_cloud": self.scene_voxel} if self.scene_voxel else {}) | (
+            {"close_loops": True} if (self.build_extra.get("live") or {}).get("close_loops") else {})
         if self.scene_voxel:
             self._attach_scene_cloud(graph, self.scene_voxel)
         graph.extras.update(self._held_out_extras())
@@ -803,6 +821,12 @@ class LiveMap:
 def node_depth_path(image: Path) -> Path:
     """Where a live map keeps a node's 16-bit millimetre depth PNG: beside its image."""
     return image.with_name(image.stem + ".depth.png")
+
+
+def node_depth(image: Path) -> NDArray[np.float32] | None:
+    """A live map node's depth in metres (None when it was sent without one)."""
+    path = node_depth_path(image)
+    return read_depth(path, 0.001) if path.is_file() else None
 
 
 def compact_live_map(path: str | Path, log: Callable[[str], None] | None = None) -> bool:

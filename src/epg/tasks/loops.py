@@ -39,6 +39,7 @@ from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.views import NodeViews, attach_thumbnails, has_thumbnails
 from epg.mapping.correct import correct_map, reachable_sources, sequence_transform
 from epg.mapping.loops import (
+    IncrementalPoseGraph,
     LoopEdge,
     correction_at,
     optimise_poses,
@@ -151,10 +152,11 @@ def travelled(graph: EmbeddingPoseGraph, sources: Sequence[PosedSequence] | None
 
 
 def loop_candidates(graph: EmbeddingPoseGraph, settings: LoopSettings = LoopSettings(),
-                    search: MapSearch | None = None, arc: NDArray[np.float64] | None = None
-                    ) -> list[LoopCandidate]:
+                    search: MapSearch | None = None, arc: NDArray[np.float64] | None = None,
+                    one_stream: bool = False) -> list[LoopCandidate]:
     """Earlier nodes near in the localization space and far back along the trajectory
-    (`arc`: the distance travelled to each node, default `travelled(graph)`)."""
+    (`arc`: the distance travelled to each node, default `travelled(graph)`); of the same
+    sequence, or of any (`one_stream`: a live map's sessions are one robot's stream)."""
     if len(graph) < 3:
         return []
     search = search or MapSearch(graph)
@@ -168,7 +170,7 @@ def loop_candidates(graph: EmbeddingPoseGraph, settings: LoopSettings = LoopSett
     for later, hits in enumerate(found):
         for hit in hits:
             earlier = int(hit.node)
-            if (graph.sequence[earlier] != graph.sequence[later]
+            if ((not one_stream and graph.sequence[earlier] != graph.sequence[later])
                     or graph.timestamps[earlier] >= graph.timestamps[later]
                     or arc[later] - arc[earlier] < settings.min_travel_m):
                 continue
@@ -178,11 +180,17 @@ def loop_candidates(graph: EmbeddingPoseGraph, settings: LoopSettings = LoopSett
     return out
 
 
-class NodeClouds:
-    """Each node's depth as a camera-frame cloud, read once (None without depth)."""
+DepthOf = Callable[[EmbeddingPoseGraph, int], "NDArray[np.float32] | None"]
+"""A node's depth in metres where the map's own views cannot read it (a live map's node files)."""
 
-    def __init__(self, graph: EmbeddingPoseGraph, sources: Sequence[PosedSequence] | None = None) -> None:
-        self.graph, self.sources = graph, sources
+
+class NodeClouds:
+    """Each node's depth as a camera-frame cloud, read once (None without depth): from the
+    map's datasets (`sources`), else `depth_of`, else the map's node views."""
+
+    def __init__(self, graph: EmbeddingPoseGraph, sources: Sequence[PosedSequence] | None = None,
+                 depth_of: DepthOf | None = None) -> None:
+        self.graph, self.sources, self.depth_of = graph, sources, depth_of
         self.views = NodeViews(graph)
         self._clouds: dict[int, NDArray[np.float64] | None] = {}
         self._refiners: dict[int, IcpRefiner] = {}
@@ -194,7 +202,9 @@ class NodeClouds:
             depth = frame.depth()
             intr = frame.depth_intrinsics or frame.intrinsics
         else:
-            depth, intr = self.views.depth(node), self.graph.intrinsics(node)
+            depth = (self.depth_of(self.graph, node) if self.depth_of is not None
+                     else self.views.depth(node))
+            intr = self.graph.intrinsics(node)
         if depth is not None and (intr.width, intr.height) != depth.shape[1::-1]:
             intr = intr.scaled(depth.shape[1], depth.shape[0])
         return depth, intr
@@ -369,6 +379,62 @@ def loops_answer(graph: EmbeddingPoseGraph) -> LoopsAnswer:
                        max_moved_m=round(float(moved.max()), 4) if len(moved) else 0.0,
                        mean_moved_m=round(float(moved.mean()), 4) if len(moved) else 0.0,
                        loops=[LoopEntry(**asdict(c)) for c in candidates])  # type: ignore[typeddict-item]
+
+
+class LiveLoops:
+    """Loop closure of a growing map (a live map, each time its journal is folded): the nodes
+    added since the last step join an iSAM2 pose graph (keyed by their stamps, odometry from
+    their input poses), the loops they close are verified against the current estimate and
+    folded in without solving from scratch, and the estimate comes back as a trajectory for
+    the live map's correction (`LiveMap.correct`'s path)."""
+
+    def __init__(self, settings: LoopSettings = LoopSettings(), depth_of: DepthOf | None = None) -> None:
+        self.settings, self.depth_of = settings, depth_of
+        self.pose_graph = IncrementalPoseGraph()
+        self.keys: dict[float, int] = {}
+        self.travelled: dict[int, float] = {}
+        self.loops: list[LoopCandidate] = []
+
+    def _add_nodes(self, graph: EmbeddingPoseGraph) -> set[int]:
+        new = set()
+        for node in np.argsort(graph.timestamps, kind="stable").tolist():
+            stamp = float(graph.timestamps[node])
+            if stamp in self.keys:
+                continue
+            key = len(self.keys)
+            last = self.pose_graph.input.get(key - 1)
+            step = 0.0 if last is None else float(np.linalg.norm(graph.poses[node, :3, 3] - last[:3, 3]))
+            self.travelled[key] = self.travelled.get(key - 1, 0.0) + step
+            self.keys[stamp] = key
+            self.pose_graph.add_node(key, graph.poses[node])
+            new.add(node)
+        return new
+
+    def step(self, graph: EmbeddingPoseGraph) -> tuple[Trajectory | None, list[LoopCandidate]]:
+        """Fold `graph`'s new nodes and the loops they close; the corrected trajectory (None
+        when no new loop was accepted) and this step's candidates."""
+        new = self._add_nodes(graph)
+        keys = np.array([self.keys[float(t)] for t in graph.timestamps], np.int64)
+        estimate = self.pose_graph.poses()
+        current = np.stack([estimate[int(k)] for k in keys]) if len(keys) else graph.poses
+        arc = np.array([self.travelled[int(k)] for k in keys])
+        candidates = [c for c in loop_candidates(graph, self.settings, arc=arc, one_stream=True)
+                      if c.later in new]
+        clouds = NodeClouds(graph, depth_of=self.depth_of)
+        try:
+            for candidate in candidates:
+                if verify_candidate(candidate, current, clouds, self.settings).accepted:
+                    ends = int(keys[candidate.earlier]), int(keys[candidate.later])
+                    self.pose_graph.add_loop(LoopEdge(*ends, np.asarray(candidate.relative, np.float64)))
+        finally:
+            clouds.close()
+        self.loops += candidates
+        if not any(c.accepted for c in candidates):
+            return None, candidates
+        estimate = self.pose_graph.poses()
+        order = np.argsort(graph.timestamps, kind="stable")
+        return Trajectory(graph.timestamps[order], np.stack([estimate[int(keys[n])] for n in order]),
+                          "live loop closure"), candidates
 
 
 def refollow(old: EmbeddingPoseGraph, new: EmbeddingPoseGraph,
