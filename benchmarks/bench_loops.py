@@ -1,4 +1,4 @@
-"""Loop closure benchmark (docs/design.md section "Loop closure").
+"""Loop closure benchmark (docs/design.md section 28).
 
 For each dataset: build the true map, re-pose it by seeded odometry drift (`epg correct
 --drift`), close its loops (`epg loops`), and compare APE/RPE (`epg eval trajectory`, evo's
@@ -8,7 +8,7 @@ the pose graph of a generated chain of `--nodes` nodes with loops, solved whole 
 node by node (iSAM2).
 
     python benchmarks/bench_loops.py --data /work/shared/data/7scenes-redkitchen --frames 0:3000 \
-        --drift 3,2 --seed 0 --nodes 10000
+        --drift 3,2 --seed 0 --dl 0.2 --nodes 10000
 """
 
 from __future__ import annotations
@@ -28,8 +28,14 @@ from epg.data.trajectory import read_trajectory
 from epg.eval.trajectory import trajectory_error
 from epg.geometry.poses import pose_errors
 from epg.geometry.trajectory import random_walk
+from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.storage import load_map
 from epg.mapping.loops import IncrementalPoseGraph, LoopEdge, optimise_poses
+from epg.tasks.loops import MIN_TRAVEL_M, travelled
+from epg.tasks.verdict import held_out_frames
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_correct import recalls
 
 
 def run(cmd: list[str]) -> None:
@@ -37,8 +43,9 @@ def run(cmd: list[str]) -> None:
         sys.exit(f"failed: epg {' '.join(cmd)}")
 
 
-def closure(data: Path, out: Path, frames: str | None, drift: str, seed: int, localization: str) -> dict:
-    extra = ["--frames", frames] if frames else []
+def closure(data: Path, out: Path, frames: str | None, drift: str, seed: int, localization: str,
+            dl: float | None) -> dict:
+    extra = (["--frames", frames] if frames else []) + (["--dl", str(dl)] if dl else [])
     run(["build", str(data), "-o", str(out / "true.epg"), "-q", "--semantic", "none",
          "--localization", localization, *extra])
     run(["correct", str(out / "true.epg"), "--drift", drift, "--seed", str(seed),
@@ -55,12 +62,22 @@ def closure(data: Path, out: Path, frames: str | None, drift: str, seed: int, lo
     report = json.loads((out / "loops.json").read_text())
     graph, truth = load_map(out / "drift.epg"), open_sequence(data, "auto").pose_table()
     row = {int(i): r for r, i in enumerate(truth.indices.tolist())}
-    wrong = 0
+    true_poses = truth.poses[[row[int(f)] for f in graph.frame_index]]
+    wrong, closed = 0, set()
     for loop in report["loops"]:
         if loop["accepted"]:
-            a, b = (truth.poses[row[int(graph.frame_index[n])]] for n in (loop["earlier"], loop["later"]))
+            a, b = true_poses[loop["earlier"]], true_poses[loop["later"]]
             dt, da = pose_errors(np.asarray(loop["relative"]), np.linalg.inv(a) @ b)
             wrong += int(dt[0] > 0.3 or da[0] > 5.0)
+            closed.add((loop["earlier"], loop["later"]))
+    revisits = true_revisits(graph, true_poses)
+    held = held_out_frames(load_map(out / "true.epg"))
+    recall = {}
+    if held is not None:
+        emb, poses, runs = held
+        bundles = [np.flatnonzero(runs == r) for r in np.unique(runs)]
+        recall = {name: recalls(load_map(out / f"{name}.epg"), emb, poses, bundles)
+                  for name in ("true", "drift", "fixed")}
     return {"nodes": report["nodes_before"], "candidates": report["candidates"],
             "accepted": report["accepted"],
             "wrong": wrong, "ape_drift_m": round(errors["drift"].ape_rmse_m, 4),
@@ -68,7 +85,27 @@ def closure(data: Path, out: Path, frames: str | None, drift: str, seed: int, lo
             "ratio": round(errors["drift"].ape_rmse_m / max(errors["fixed"].ape_rmse_m, 1e-12), 2),
             "rpe_drift_deg_per_m": round(errors["drift"].rpe_rot_rmse_deg_per_m, 3),
             "rpe_closed_deg_per_m": round(errors["fixed"].rpe_rot_rmse_deg_per_m, 3),
-            "loops_s": round(seconds, 1)}
+            "loops_s": round(seconds, 1), "true_revisits": len(revisits),
+            "revisits_closed": len(revisits & closed),
+            "revisit_recall": round(len(revisits & closed) / max(len(revisits), 1), 3),
+            "held_out_recall_0.5m_30deg": {k: {m: round(v[m][0], 3) for m in v} for k, v in recall.items()}}
+
+
+def true_revisits(graph: EmbeddingPoseGraph, poses: np.ndarray, within_m: float = 0.5,
+                  within_deg: float = 30.0, travel_m: float = MIN_TRAVEL_M) -> set[tuple[int, int]]:
+    """Node pairs that truly see one place again (true poses within 0.5 m / 30 deg) after at
+    least `travel_m` of travel: the loops a perfect closer would find."""
+    arc = travelled(graph, [open_sequence(graph.sequences[0]["root"], "auto")])
+    order = np.argsort(graph.timestamps)
+    out = set()
+    for x, later in enumerate(order.tolist()):
+        for earlier in order[:x].tolist():
+            if arc[later] - arc[earlier] < travel_m:
+                continue
+            dt, da = pose_errors(poses[earlier], poses[later])
+            if dt[0] <= within_m and da[0] <= within_deg:
+                out.add((earlier, later))
+    return out
 
 
 def cost(nodes: int) -> dict:
@@ -95,12 +132,13 @@ def main() -> None:
     p.add_argument("--drift", default="2,1", help="PCT,DEG_PER_M")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--localization", default="color-histogram")
+    p.add_argument("--dl", type=float, default=None, help="grid cell, metres (default: the environment's)")
     p.add_argument("--nodes", type=int, default=10000, help="pose-graph cost at this many nodes (0: skip)")
     args = p.parse_args()
     for data in args.data:
         with tempfile.TemporaryDirectory() as tmp:
             print(data.name, json.dumps(closure(data, Path(tmp), args.frames, args.drift, args.seed,
-                                                args.localization)), flush=True)
+                                                args.localization, args.dl)), flush=True)
     if args.nodes:
         print("cost", json.dumps(cost(args.nodes)), flush=True)
 

@@ -96,7 +96,12 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                          description="N_p, size, R_50 and R_25 for a sweep of grid sizes.")
     add_redundancy_arguments(d)
     d.set_defaults(_eval=run_redundancy)
+    add_trajectory_parser(inner)
+    return p
 
+
+def add_trajectory_parser(inner: Any) -> None:
+    """`epg eval trajectory EST --gt GT [--align se3|sim3|none]`."""
     t = inner.add_parser("trajectory", help="APE and RPE of a trajectory against ground truth (evo's)",
                          description="APE: translation RMSE after Umeyama alignment; RPE over 1 m "
                                      "segments, in metres and degrees per metre (evo's definitions). "
@@ -107,7 +112,6 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="se3 (rigid), sim3 (with scale, for monocular) or none")
     add_json(t)
     t.set_defaults(_eval=run_trajectory)
-    return p
 
 
 def run_trajectory(args: argparse.Namespace) -> int:

@@ -1,5 +1,5 @@
 """Trajectory error the way the SLAM field measures it (evo's definitions, docs/design.md
-section "Loop closure").
+section 28).
 
 APE: the estimate's poses matched to the reference's by stamp (within `max_diff` seconds, evo's
 `associate_trajectories` default 0.01), aligned by Umeyama (SE(3), or Sim(3) with scale), and

@@ -62,7 +62,7 @@ def random_drift(poses: NDArray[np.float64], seed: int = 0, translation_pct: flo
     wanders within 0.5-1.5 x `yaw_deg_per_m` deg/m with a random sign (a gyro bias that
     changes). The
     errors are integrated from the first pose, turned with the accumulated heading: typical
-    settings are 1-3 % and 0.5-2 deg/m (docs/design.md section "Loop closure")."""
+    settings are 1-3 % and 0.5-2 deg/m (docs/design.md section 28)."""
     rng = np.random.default_rng(seed)
     steps = np.diff(poses[:, :3, 3], axis=0)
     lengths = np.linalg.norm(steps, axis=1)

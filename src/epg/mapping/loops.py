@@ -1,4 +1,4 @@
-"""The pose graph of a map's nodes, optimised with GTSAM (docs/design.md section "Loop closure").
+"""The pose graph of a map's nodes, optimised with GTSAM (docs/design.md section 28).
 
 Odometry edges link each node to the next of its sequence (by stamp): the relative pose of
 their input poses, trusted less the farther apart they are (`odometry_sigmas`: ODOMETRY_FRACTION

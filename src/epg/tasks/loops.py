@@ -1,4 +1,4 @@
-"""Loop closure from the map's own embeddings (docs/design.md section "Loop closure").
+"""Loop closure from the map's own embeddings (docs/design.md section 28).
 
 1. Candidates (`loop_candidates`): for each node, its CANDIDATES_PER_NODE nearest nodes in the
    localization space (the map's index, `MapSearch`) that came earlier in the same sequence and
