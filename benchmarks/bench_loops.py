@@ -91,9 +91,9 @@ def closure(data: Path, out: Path, frames: str | None, drift: str, seed: int, lo
             "held_out_recall_0.5m_30deg": {k: {m: round(v[m][0], 3) for m in v} for k, v in recall.items()}}
 
 
-def true_revisits(graph: EmbeddingPoseGraph, poses: np.ndarray, within_m: float = 0.5,
+def true_revisits(graph: EmbeddingPoseGraph, poses: np.ndarray, within_m: float = 1.0,
                   within_deg: float = 30.0, travel_m: float = MIN_TRAVEL_M) -> set[tuple[int, int]]:
-    """Node pairs that truly see one place again (true poses within 0.5 m / 30 deg) after at
+    """Node pairs that truly see one place again (true poses within 1 m / 30 deg) after at
     least `travel_m` of travel: the loops a perfect closer would find."""
     arc = travelled(graph, [open_sequence(graph.sequences[0]["root"], "auto")])
     order = np.argsort(graph.timestamps)

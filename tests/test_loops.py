@@ -24,12 +24,13 @@ CORRECT_M, CORRECT_DEG = 0.3, 5.0
 """An accepted loop is right when its measured relative pose is this close to the truth."""
 
 
-def build_drifting(folder: Path, out: Path, frames: str | None = None) -> tuple[Path, Path]:
-    """The true map and the map built on drifting odometry (2 %, 1 deg/m, seed 0)."""
+def build_drifting(folder: Path, out: Path, frames: str | None = None, drift: str = "2,1"
+                   ) -> tuple[Path, Path]:
+    """The true map and the map built on drifting odometry (`drift`: PCT,DEG_PER_M; seed 0)."""
     extra = ["--frames", frames] if frames else []
     assert main(["build", str(folder), "-o", str(out / "true.epg"), "-q", "--semantic", "none",
                  "--localization", "color-histogram", *extra]) == 0
-    assert main(["correct", str(out / "true.epg"), "--drift", "2,1", "--seed", "0",
+    assert main(["correct", str(out / "true.epg"), "--drift", drift, "--seed", "0",
                  "-o", str(out / "drift.epg")]) == 0
     assert main(["trajectory", str(folder), "--out", str(out / "gt.tum")]) == 0
     return out / "drift.epg", out / "gt.tum"
@@ -123,7 +124,7 @@ class TestGeneratedWorld:
 class TestRedKitchen:
     def test_a_slice_with_drift(self, redkitchen: Path, tmp_path: Path) -> None:
         pytest.importorskip("gtsam")
-        drift_map, gt = build_drifting(redkitchen, tmp_path, "0:1000")
+        drift_map, gt = build_drifting(redkitchen, tmp_path, "0:1000", drift="3,2")
         assert main(["loops", str(drift_map), "--out", str(tmp_path / "fixed.epg"),
                      "--report", str(tmp_path / "loops.json")]) == 0
         accepted, wrong = check_loops(tmp_path / "loops.json", drift_map, redkitchen)
@@ -133,7 +134,9 @@ class TestRedKitchen:
                          "--out", str(tmp_path / f"{name}.tum")]) == 0
         before, after = (trajectory_error(read_trajectory(tmp_path / f"{n}.tum"), read_trajectory(gt))
                          for n in ("drift", "fixed"))
-        assert accepted == 0 or after.ape_rmse_m < before.ape_rmse_m
+        # 7-Scenes' poses disagree with its depth by 1-3 cm (docs/design.md section 28): the
+        # drift must be the larger error for the closed map to come nearer to them
+        assert accepted > 0 and after.ape_rmse_m < before.ape_rmse_m
 
 
 class TestLiveMap:
@@ -147,8 +150,8 @@ class TestLiveMap:
         drift = drifting_trajectory(sequence, 2.0, 1.0, seed=0)
         live = create_live_map(tmp_path, "walk", semantic="none", localization="color-histogram",
                                fsync="none", close_loops=True)
-        frames = [sequence.frame(i) for i in range(sequence.num_frames)]
-        for half in (frames[:750], frames[750:]):
+        frames = [sequence.frame(i) for i in range(0, sequence.num_frames, 2)]  # 15 Hz
+        for half in (frames[:len(frames) // 2], frames[len(frames) // 2:]):
             for start in range(0, len(half), 50):
                 live.add_many([LiveFrame(f.image(), drift.poses[f.index], f.timestamp, depth=f.depth(),
                                          intrinsics=f.intrinsics) for f in half[start:start + 50]])

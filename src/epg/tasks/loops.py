@@ -4,8 +4,9 @@
    localization space (the map's index, `MapSearch`) that came earlier in the same sequence and
    at least `min_travel_m` back along the trajectory.
 2. Verification (`verify_candidate`): ICP of the later node's depth cloud onto the earlier
-   one's (GICP, small_gicp, coarse to fine), from the odometry's relative pose and from the
-   identity (a revisit sees the place from about where it was seen); accepted when the fit
+   one's (GICP, small_gicp, coarse to fine), from the odometry's relative pose, and when that
+   fails also from the identity (a revisit sees the place from about where it was seen),
+   keeping the better fit; accepted when the fit
    covers MIN_FITNESS of the points and the correction it implies is one the odometry could
    have drifted (`drift_bound`: DRIFT_FRACTION of the distance travelled between the two
    visits plus DRIFT_FLOOR_M, DRIFT_DEG_PER_M per metre plus DRIFT_FLOOR_DEG): a look-alike
@@ -55,7 +56,10 @@ from epg.tasks.verdict import calibrate_and_store, stored_thresholds
 
 LOOPS_KEY = "loops"
 """`build` key of the last loop closure's summary."""
-CANDIDATES_PER_NODE = 5
+CANDIDATES_PER_NODE = 3
+SEARCHED_PER_CANDIDATE = 6
+"""Nearest nodes searched per candidate kept: most of a node's look-alikes are the nodes just
+before it, which the travel rule drops."""
 MIN_TRAVEL_M = 2.0
 MIN_FITNESS = 0.6
 INLIER_M = 0.05
@@ -69,6 +73,7 @@ CLOUD_VOXEL = 0.04
 MAX_DEPTH_M = 4.0
 ICP_STAGES = ((0.2, 0.8), (0.1, 0.3), (0.04, 0.1))
 NO_LOOPS = "no loops found"
+NOT_CHECKED = "not checked: the node closed a loop already"
 
 
 @dataclass(frozen=True)
@@ -165,15 +170,19 @@ def loop_candidates(graph: EmbeddingPoseGraph, settings: LoopSettings = LoopSett
     thresholds = stored_thresholds(graph)
     line = None if thresholds is None else (thresholds.appearance if thresholds.appearance is not None
                                             else thresholds.simple)
-    found = search.search("localization", vectors, settings.candidates_per_node + 1)
+    found = search.search("localization", vectors, SEARCHED_PER_CANDIDATE * settings.candidates_per_node + 1)
     out = []
     for later, hits in enumerate(found):
+        kept = 0
         for hit in hits:
+            if kept == settings.candidates_per_node:
+                break
             earlier = int(hit.node)
             if ((not one_stream and graph.sequence[earlier] != graph.sequence[later])
                     or graph.timestamps[earlier] >= graph.timestamps[later]
                     or arc[later] - arc[earlier] < settings.min_travel_m):
                 continue
+            kept += 1
             out.append(LoopCandidate(earlier, later, round(float(arc[later] - arc[earlier]), 3),
                                      round(float(hit.score), 4),
                                      None if line is None else round(float(hit.score) - line, 4)))
@@ -256,13 +265,15 @@ def verify_candidate(candidate: LoopCandidate, poses: NDArray[np.float64], cloud
     odometry = np.linalg.inv(poses[candidate.earlier]) @ poses[candidate.later]
     refiner = clouds.refiner(candidate.earlier, settings)
     prepared = clouds.prepared(candidate.later, settings)
-    results = refiner.refine_many(prepared, np.stack([odometry, np.eye(4)]))
-    best = max(results, key=lambda r: (r.fitness, -r.rmse))
+    bound_m, bound_deg = drift_bound(candidate.travelled_m, settings)
+    best = refiner.refine(prepared, odometry)
     dt, da = (float(v[0]) for v in pose_errors(best.T, odometry))
+    if not best.accepted or dt > bound_m or da > bound_deg:
+        best = max(best, refiner.refine(prepared, np.eye(4)), key=lambda r: (r.fitness, -r.rmse))
+        dt, da = (float(v[0]) for v in pose_errors(best.T, odometry))
     candidate.fitness, candidate.rmse_m = round(best.fitness, 4), round(best.rmse, 4)
     candidate.relative = np.round(best.T, 9).tolist()
     candidate.correction_m, candidate.correction_deg = round(dt, 4), round(da, 3)
-    bound_m, bound_deg = drift_bound(candidate.travelled_m, settings)
     if not best.accepted:
         candidate.reason = f"ICP: {best.reason}"
     elif dt > bound_m or da > bound_deg:
@@ -272,6 +283,21 @@ def verify_candidate(candidate: LoopCandidate, poses: NDArray[np.float64], cloud
     else:
         candidate.accepted = True
     return candidate
+
+
+def verify_in_turn(candidates: list[LoopCandidate], poses: NDArray[np.float64], clouds: NodeClouds,
+                   settings: LoopSettings, progress: Callable[[int, int], None] | None = None) -> None:
+    """Verify the candidates, most alike first for each node, until one of the node's is
+    accepted: the rest of that node's are left unchecked (one loop per node is what the pose
+    graph needs; its neighbours close their own)."""
+    closed: set[int] = set()
+    for i, candidate in enumerate(candidates):
+        if candidate.later in closed:
+            candidate.reason = NOT_CHECKED
+        elif verify_candidate(candidate, poses, clouds, settings).accepted:
+            closed.add(candidate.later)
+        if progress is not None:
+            progress(i + 1, len(candidates))
 
 
 def solve_loops(poses: NDArray[np.float64], chains: list[NDArray[np.int64]],
@@ -308,10 +334,7 @@ def find_loops(graph: EmbeddingPoseGraph, sources: Sequence[PosedSequence] | Non
     candidates = loop_candidates(graph, settings, arc=travelled(graph, sources))
     clouds = NodeClouds(graph, sources)
     try:
-        for i, candidate in enumerate(candidates):
-            verify_candidate(candidate, graph.poses, clouds, settings)
-            if progress is not None:
-                progress(i + 1, len(candidates))
+        verify_in_turn(candidates, graph.poses, clouds, settings, progress)
     finally:
         clouds.close()
     return solve_loops(graph.poses, sequence_chains(graph), candidates), candidates
@@ -422,12 +445,13 @@ class LiveLoops:
                       if c.later in new]
         clouds = NodeClouds(graph, depth_of=self.depth_of)
         try:
-            for candidate in candidates:
-                if verify_candidate(candidate, current, clouds, self.settings).accepted:
-                    ends = int(keys[candidate.earlier]), int(keys[candidate.later])
-                    self.pose_graph.add_loop(LoopEdge(*ends, np.asarray(candidate.relative, np.float64)))
+            verify_in_turn(candidates, current, clouds, self.settings)
         finally:
             clouds.close()
+        for candidate in candidates:
+            if candidate.accepted:
+                ends = int(keys[candidate.earlier]), int(keys[candidate.later])
+                self.pose_graph.add_loop(LoopEdge(*ends, np.asarray(candidate.relative, np.float64)))
         self.loops += candidates
         if not any(c.accepted for c in candidates):
             return None, candidates
