@@ -118,6 +118,16 @@ class TestGeneratedWorld:
         graph, report = close_loops(before)
         assert graph is before and report.accepted == 0 and report.message == NO_LOOPS
         assert np.allclose(map_trajectory(after).poses, map_trajectory(before).poses)
+        from fastapi.testclient import TestClient
+
+        from epg.serve.app import create_app
+        from epg.serve.service import MapService
+
+        client = TestClient(create_app(MapService({"short": tmp_path / "short.epg"}, device="cpu")))
+        answer = client.get("/api/maps/short/loops")
+        assert answer.status_code == 200 and answer.json()["message"] == NO_LOOPS
+        assert answer.json()["candidates"] == len(answer.json()["loops"]) == report.candidates
+        assert client.get("/api/maps/nowhere/loops").status_code == 404
 
 
 @pytest.mark.slow
