@@ -91,7 +91,9 @@ class TestGeneratedWorld:
     def test_closing_loops_undoes_the_drift(self, revisiting_world: Path, tmp_path: Path) -> None:
         folder = revisiting_world / "walk1"
         drift_map, gt = build_drifting(folder, tmp_path)
-        assert main(["loops", str(drift_map), "--out", str(tmp_path / "fixed.epg"),
+        # one candidate per node (the most alike): a quarter of the ICP of the default three,
+        # and still 9 loops on this walk (docs/design.md section 28)
+        assert main(["loops", str(drift_map), "--out", str(tmp_path / "fixed.epg"), "--candidates", "1",
                      "--report", str(tmp_path / "loops.json")]) == 0
         accepted, wrong = check_loops(tmp_path / "loops.json", drift_map, folder)
         assert accepted >= 3 and wrong == 0
@@ -160,7 +162,7 @@ class TestLiveMap:
         drift = drifting_trajectory(sequence, 2.0, 1.0, seed=0)
         live = create_live_map(tmp_path, "walk", semantic="none", localization="color-histogram",
                                fsync="none", close_loops=True)
-        frames = [sequence.frame(i) for i in range(0, sequence.num_frames, 2)]  # 15 Hz
+        frames = [sequence.frame(i) for i in range(0, sequence.num_frames, 3)]  # 10 Hz
         for half in (frames[:len(frames) // 2], frames[len(frames) // 2:]):
             for start in range(0, len(half), 50):
                 live.add_many([LiveFrame(f.image(), drift.poses[f.index], f.timestamp, depth=f.depth(),

@@ -72,6 +72,7 @@ MAX_RESIDUAL_DEG = 10.0
 CLOUD_VOXEL = 0.04
 MAX_DEPTH_M = 4.0
 ICP_STAGES = ((0.2, 0.8), (0.1, 0.3), (0.04, 0.1))
+IDENTITY_REACH_DEG = 30.0
 NO_LOOPS = "no loops found"
 NOT_CHECKED = "not checked: the node closed a loop already"
 
@@ -255,6 +256,14 @@ def drift_bound(travelled_m: float, settings: LoopSettings) -> tuple[float, floa
             DRIFT_FLOOR_DEG + settings.drift_deg_per_m * travelled_m)
 
 
+def identity_in_reach(odometry: NDArray[np.float64], bound_m: float, bound_deg: float) -> bool:
+    """Whether ICP from the identity could end within the drift bound of the odometry: the
+    identity is no farther from it than the bound plus ICP's reach (the coarse stage's
+    correspondence distance, IDENTITY_REACH_DEG); farther, its fit could not be accepted."""
+    dt, da = (float(v[0]) for v in pose_errors(np.eye(4), odometry))
+    return dt <= bound_m + ICP_STAGES[0][1] and da <= bound_deg + IDENTITY_REACH_DEG
+
+
 def verify_candidate(candidate: LoopCandidate, poses: NDArray[np.float64], clouds: NodeClouds,
                      settings: LoopSettings = LoopSettings()) -> LoopCandidate:
     """Check one candidate by ICP of the two nodes' depth clouds (fills its evidence)."""
@@ -268,7 +277,8 @@ def verify_candidate(candidate: LoopCandidate, poses: NDArray[np.float64], cloud
     bound_m, bound_deg = drift_bound(candidate.travelled_m, settings)
     best = refiner.refine(prepared, odometry)
     dt, da = (float(v[0]) for v in pose_errors(best.T, odometry))
-    if not best.accepted or dt > bound_m or da > bound_deg:
+    failed = not best.accepted or dt > bound_m or da > bound_deg
+    if failed and identity_in_reach(odometry, bound_m, bound_deg):
         best = max(best, refiner.refine(prepared, np.eye(4)), key=lambda r: (r.fitness, -r.rmse))
         dt, da = (float(v[0]) for v in pose_errors(best.T, odometry))
     candidate.fitness, candidate.rmse_m = round(best.fitness, 4), round(best.rmse, 4)
