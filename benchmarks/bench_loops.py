@@ -21,16 +21,23 @@ import time
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import NDArray
 
 from epg.cli.main import main as epg
 from epg.data.detect import open_sequence
-from epg.data.trajectory import read_trajectory
-from epg.eval.trajectory import trajectory_error
+from epg.data.trajectory import Trajectory, read_trajectory
+from epg.eval.trajectory import associate, trajectory_error, umeyama
 from epg.geometry.poses import pose_errors
 from epg.geometry.trajectory import random_walk
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.storage import load_map
-from epg.mapping.loops import IncrementalPoseGraph, LoopEdge, optimise_poses
+from epg.mapping.loops import (
+    IncrementalPoseGraph,
+    LoopEdge,
+    dataset_trajectory,
+    map_trajectory,
+    optimise_poses,
+)
 from epg.tasks.loops import MIN_TRAVEL_M, travelled
 from epg.tasks.verdict import held_out_frames
 
@@ -71,13 +78,8 @@ def closure(data: Path, out: Path, frames: str | None, drift: str, seed: int, lo
             wrong += int(dt[0] > 0.3 or da[0] > 5.0)
             closed.add((loop["earlier"], loop["later"]))
     revisits = true_revisits(graph, true_poses)
-    held = held_out_frames(load_map(out / "true.epg"))
-    recall = {}
-    if held is not None:
-        emb, poses, runs = held
-        bundles = [np.flatnonzero(runs == r) for r in np.unique(runs)]
-        recall = {name: recalls(load_map(out / f"{name}.epg"), emb, poses, bundles)
-                  for name in ("true", "drift", "fixed")}
+    reference = dataset_trajectory(open_sequence(data, "auto"))
+    recall = held_out_recalls(out, reference)
     return {"nodes": report["nodes_before"], "candidates": report["candidates"],
             "accepted": report["accepted"],
             "wrong": wrong, "ape_drift_m": round(errors["drift"].ape_rmse_m, 4),
@@ -88,7 +90,45 @@ def closure(data: Path, out: Path, frames: str | None, drift: str, seed: int, lo
             "loops_s": round(seconds, 1), "true_revisits": len(revisits),
             "revisits_closed": len(revisits & closed),
             "revisit_recall": round(len(revisits & closed) / max(len(revisits), 1), 3),
-            "held_out_recall_0.5m_30deg": {k: {m: round(v[m][0], 3) for m in v} for k, v in recall.items()}}
+            "held_out_recall_0.5m_30deg": {k: {m: round(v[m][0], 3) for m in v} for k, v in recall.items()},
+            "map_frame_offset": {k: offset(load_map(out / f"{k}.epg"), reference)
+                                 for k in ("drift", "fixed")}}
+
+
+def held_out_recalls(out: Path, reference: Trajectory) -> dict[str, dict[str, list[float]]]:
+    """Held-out re-localization recall on the true, drifting and closed maps of `out`, each
+    judged against the true poses as they are and as moved into the map's own gauge
+    (`NAME_aligned`, `map_frame`)."""
+    held = held_out_frames(load_map(out / "true.epg"))
+    recall: dict[str, dict[str, list[float]]] = {}
+    if held is None:
+        return recall
+    emb, poses, runs = held
+    bundles = [np.flatnonzero(runs == r) for r in np.unique(runs)]
+    for name in ("true", "drift", "fixed"):
+        graph = load_map(out / f"{name}.epg")
+        recall[name] = recalls(graph, emb, poses, bundles)
+        recall[f"{name}_aligned"] = recalls(graph, emb, map_frame(graph, reference) @ poses, bundles)
+    return recall
+
+
+def map_frame(graph: EmbeddingPoseGraph, reference: Trajectory) -> NDArray[np.float64]:
+    """The rigid transform [4, 4] from the reference's frame into the map's: the inverse of the
+    SE(3) (Umeyama) alignment APE puts the map's node trajectory through. Held-out true poses
+    moved by it are the truth in the map's own gauge, so re-localization is judged as APE is."""
+    estimate = map_trajectory(graph)
+    rows, ref_rows = associate(estimate, reference)
+    R, t, _ = umeyama(estimate.poses[rows, :3, 3], reference.poses[ref_rows, :3, 3], False)
+    A = np.eye(4)
+    A[:3, :3], A[:3, 3] = R, t
+    return np.linalg.inv(A)
+
+
+def offset(graph: EmbeddingPoseGraph, reference: Trajectory) -> dict[str, float]:
+    """How far the map's frame is from the reference's (metres, degrees): the gauge APE's
+    alignment removes and unaligned re-localization does not."""
+    dt, da = pose_errors(map_frame(graph, reference), np.eye(4))
+    return {"m": round(float(dt[0]), 3), "deg": round(float(da[0]), 2)}
 
 
 def true_revisits(graph: EmbeddingPoseGraph, poses: np.ndarray, within_m: float = 1.0,
