@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 
 from epg.cli.main import main as epg
 from epg.data.detect import open_sequence
+from epg.data.frame import PosedSequence
 from epg.data.trajectory import Trajectory, read_trajectory
 from epg.eval.trajectory import associate, trajectory_error, umeyama
 from epg.geometry.poses import pose_errors
@@ -38,7 +39,7 @@ from epg.mapping.loops import (
     map_trajectory,
     optimise_poses,
 )
-from epg.tasks.loops import MIN_TRAVEL_M, travelled
+from epg.tasks.loops import MIN_TRAVEL_M, corrected_trajectory, find_loops, travelled
 from epg.tasks.verdict import held_out_frames
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -51,7 +52,7 @@ def run(cmd: list[str]) -> None:
 
 
 def closure(data: Path, out: Path, frames: str | None, drift: str, seed: int, localization: str,
-            dl: float | None) -> dict:
+            dl: float | None, icp_reference: bool = False) -> dict:
     extra = (["--frames", frames] if frames else []) + (["--dl", str(dl)] if dl else [])
     run(["build", str(data), "-o", str(out / "true.epg"), "-q", "--semantic", "none",
          "--localization", localization, *extra])
@@ -80,6 +81,7 @@ def closure(data: Path, out: Path, frames: str | None, drift: str, seed: int, lo
     revisits = true_revisits(graph, true_poses)
     reference = dataset_trajectory(open_sequence(data, "auto"))
     recall = held_out_recalls(out, reference)
+    against_icp = ape_against_icp(out, open_sequence(data, "auto"), reference) if icp_reference else {}
     return {"nodes": report["nodes_before"], "candidates": report["candidates"],
             "accepted": report["accepted"],
             "wrong": wrong, "ape_drift_m": round(errors["drift"].ape_rmse_m, 4),
@@ -91,8 +93,28 @@ def closure(data: Path, out: Path, frames: str | None, drift: str, seed: int, lo
             "revisits_closed": len(revisits & closed),
             "revisit_recall": round(len(revisits & closed) / max(len(revisits), 1), 3),
             "held_out_recall_0.5m_30deg": {k: {m: round(v[m][0], 3) for m in v} for k, v in recall.items()},
+            "ape_against_icp_consistent_poses": against_icp,
             "map_frame_offset": {k: offset(load_map(out / f"{k}.epg"), reference)
                                  for k in ("drift", "fixed")}}
+
+
+def icp_consistent(true_map: EmbeddingPoseGraph, sequence: PosedSequence) -> Trajectory:
+    """The dataset's trajectory corrected by the loops of its own (undrifted) map: poses its
+    depth agrees with, where the dataset's own disagree with it by a few cm. Made by the same
+    ICP the closer uses, so it favours the closed map; a second reference, not the truth."""
+    optimised, _ = find_loops(true_map, [sequence])
+    corrected = corrected_trajectory(true_map, optimised, sequence)
+    table, truth = sequence.pose_table(), dataset_trajectory(sequence)
+    order = np.argsort(table.indices if sequence.timestamps_nominal else table.timestamps, kind="stable")
+    return Trajectory(truth.stamps, corrected.poses[order], "ICP-consistent")
+
+
+def ape_against_icp(out: Path, sequence: PosedSequence, reference: Trajectory) -> dict[str, float]:
+    """APE of the drifting and closed maps of `out` against `icp_consistent` poses."""
+    icp = icp_consistent(load_map(out / "true.epg"), sequence)
+    a, b = (trajectory_error(read_trajectory(out / f"{n}.tum"), icp).ape_rmse_m for n in ("drift", "fixed"))
+    return {"reference_vs_dataset_m": round(trajectory_error(icp, reference).ape_rmse_m, 4),
+            "ape_drift_m": round(a, 4), "ape_closed_m": round(b, 4), "ratio": round(a / max(b, 1e-12), 2)}
 
 
 def held_out_recalls(out: Path, reference: Trajectory) -> dict[str, dict[str, list[float]]]:
@@ -121,7 +143,7 @@ def map_frame(graph: EmbeddingPoseGraph, reference: Trajectory) -> NDArray[np.fl
     R, t, _ = umeyama(estimate.poses[rows, :3, 3], reference.poses[ref_rows, :3, 3], False)
     A = np.eye(4)
     A[:3, :3], A[:3, 3] = R, t
-    return np.linalg.inv(A)
+    return np.asarray(np.linalg.inv(A), np.float64)
 
 
 def offset(graph: EmbeddingPoseGraph, reference: Trajectory) -> dict[str, float]:
@@ -173,12 +195,14 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--localization", default="color-histogram")
     p.add_argument("--dl", type=float, default=None, help="grid cell, metres (default: the environment's)")
+    p.add_argument("--icp-reference", action="store_true",
+                   help="also APE against the dataset's poses corrected by its own map's loops")
     p.add_argument("--nodes", type=int, default=10000, help="pose-graph cost at this many nodes (0: skip)")
     args = p.parse_args()
     for data in args.data:
         with tempfile.TemporaryDirectory() as tmp:
             print(data.name, json.dumps(closure(data, Path(tmp), args.frames, args.drift, args.seed,
-                                                args.localization, args.dl)), flush=True)
+                                                args.localization, args.dl, args.icp_reference)), flush=True)
     if args.nodes:
         print("cost", json.dumps(cost(args.nodes)), flush=True)
 
