@@ -18,7 +18,7 @@ from epg.eval.trajectory import trajectory_error
 from epg.geometry.poses import pose_errors
 from epg.graph.storage import load_map
 from epg.mapping.loops import IncrementalPoseGraph, LoopEdge, map_trajectory, optimise_poses
-from epg.tasks.loops import NO_LOOPS, close_loops
+from epg.tasks.loops import NO_LOOPS, close_loops, identity_in_reach
 
 CORRECT_M, CORRECT_DEG = 0.3, 5.0
 """An accepted loop is right when its measured relative pose is this close to the truth."""
@@ -85,6 +85,19 @@ class TestPoseGraph:
             live.add_node(k, drift[k])
         live.add_loop(LoopEdge(0, 8, np.linalg.inv(truth[0]) @ truth[8]))
         assert np.linalg.norm(live.poses()[8][:3, 3] - truth[8, :3, 3]) < 0.08  # iSAM2: a few steps
+
+
+class TestIdentityInReach:
+    def test_the_identity_is_tried_only_near_the_odometry(self) -> None:
+        odometry = np.eye(4)
+        odometry[:3, 3] = [0.5, 0.2, 0.0]
+        assert identity_in_reach(odometry, 0.2, 5.0)
+        odometry[:3, 3] = [3.0, 0.0, 0.0]
+        assert not identity_in_reach(odometry, 0.2, 5.0)
+        assert identity_in_reach(odometry, 2.5, 5.0)
+        turned = np.eye(4)
+        turned[:2, :2] = [[0.0, -1.0], [1.0, 0.0]]
+        assert not identity_in_reach(turned, 0.2, 5.0)
 
 
 class TestGeneratedWorld:
