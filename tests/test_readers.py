@@ -401,7 +401,7 @@ class TestTum:
             open_sequence(plain.parent, "folder", ReaderOptions(camera="fr2"))
         (plain / "camera.json").unlink()
         assert main(["build", str(plain), "-o", str(plain.parent / "m.epg"), "--camera", "fr1",
-                     "--semantic", "none", "--localization", "none", "--quiet"]) in (0, 2)
+                     "--semantic", "none", "--localization", "none"]) in (0, 2)
         err = capsys.readouterr().err
         assert "camera: fx" in err and "(--camera fr1); distortion: plumb_bob" in err
 

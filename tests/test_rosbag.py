@@ -338,7 +338,7 @@ class TestBagCli:
     def test_build_info_nodes_and_bag_info(self, bags: dict[str, Path], walk: FolderSequence,
                                            tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
         out = tmp_path / "bag.epg"
-        assert main(["build", str(bags["ros1-raw"]), "-o", str(out), "--quiet"]) == 0
+        assert main(["build", str(bags["ros1-raw"]), "-o", str(out)]) == 0
         err = capsys.readouterr().err
         assert "image /camera/color/image_raw (the only colour topic)" in err
         assert "fixed frame 'odom'" in err

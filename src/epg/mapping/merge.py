@@ -211,27 +211,33 @@ def merge_maps(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph,
 def merged_held_out(a: Mapping[str, NDArray[Any]], b: Mapping[str, NDArray[Any]],
                     transform_b: NDArray[np.float64]) -> dict[str, NDArray[Any]]:
     """Both maps' held-out frames (`epg.mapping.heldout`), or {} unless both have them alike.
-    A run of b's that a already holds (every embedding equal: the same session merged or
-    updated in again) is not added twice, so repeating a session cannot weigh its frames up."""
+    A run of b's that a already holds (every frame's embedding and pose equal: the same session
+    merged or updated in again) is not added twice, so repeating a session cannot weigh its frames up."""
     names = (HELD_OUT_EMBEDDING, HELD_OUT_POSE, HELD_OUT_BUNDLE)
     if not all(n in a and n in b for n in names) or \
             a[HELD_OUT_EMBEDDING].shape[1:] != b[HELD_OUT_EMBEDDING].shape[1:]:
         return {}
-    keep = ~held_runs_already_in(a, b)
+    moved_b = transform_poses(transform_b, np.asarray(b[HELD_OUT_POSE]))
+    keep = ~held_runs_already_in(a, b, moved_b)
     first_run = int(a[HELD_OUT_BUNDLE].max(initial=-1)) + 1
     runs_b = np.unique(np.asarray(b[HELD_OUT_BUNDLE])[keep], return_inverse=True)[1].reshape(-1)
     return {
         HELD_OUT_EMBEDDING: np.concatenate([a[HELD_OUT_EMBEDDING], np.asarray(b[HELD_OUT_EMBEDDING])[keep]]),
-        HELD_OUT_POSE: np.concatenate([a[HELD_OUT_POSE],
-                                       transform_poses(transform_b, np.asarray(b[HELD_OUT_POSE])[keep])]),
+        HELD_OUT_POSE: np.concatenate([a[HELD_OUT_POSE], moved_b[keep]]),
         HELD_OUT_BUNDLE: np.concatenate([a[HELD_OUT_BUNDLE], runs_b + first_run]).astype(np.int32),
     }
 
 
-def held_runs_already_in(a: Mapping[str, NDArray[Any]], b: Mapping[str, NDArray[Any]]) -> NDArray[np.bool_]:
-    """Per held-out frame of b: it belongs to a run whose every embedding a holds already."""
-    seen = {row.tobytes() for row in np.ascontiguousarray(a[HELD_OUT_EMBEDDING])}
-    held = np.asarray([row.tobytes() in seen for row in np.ascontiguousarray(b[HELD_OUT_EMBEDDING])], bool)
+def held_runs_already_in(a: Mapping[str, NDArray[Any]], b: Mapping[str, NDArray[Any]],
+                         moved_b_poses: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Per held-out frame of b: it belongs to a run every frame of which a holds already (the
+    same embedding at the same pose, b's moved into a's frame)."""
+    def key(embedding: NDArray[Any], pose: NDArray[Any]) -> bytes:
+        where = np.round(np.asarray(pose, np.float64)[:3], 6) + 0.0
+        return bytes(np.ascontiguousarray(embedding).tobytes()) + where.tobytes()
+
+    seen = {key(e, p) for e, p in zip(a[HELD_OUT_EMBEDDING], a[HELD_OUT_POSE])}
+    held = np.asarray([key(e, p) in seen for e, p in zip(b[HELD_OUT_EMBEDDING], moved_b_poses)], bool)
     runs = np.asarray(b[HELD_OUT_BUNDLE])
     repeated = [r for r in np.unique(runs) if held[runs == r].all()]
     return np.isin(runs, repeated)
