@@ -18,6 +18,7 @@ from hardening import INTERNAL, add_word_embeddings, assert_clean, build_small_m
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from epg.cli.args import OUTPUT_ALIASES
 from epg.cli.main import main, make_parser
 
 VALUES = ("0", "-1", "nan", "inf", "1e18", "99999999999999999999")
@@ -111,6 +112,8 @@ def base_argv(path: tuple[str, ...], d: dict[str, str], out: Path) -> list[str]:
         ("changes",): [d["MAP"]],
         ("thumbnails",): [str(shutil.copy(d["MAP"], out / "t.epg"))],  # writes into the map it is given
         ("live",): [d["DS"], "--to", "http://127.0.0.1:9", "--map", "fuzz"],  # nothing listens on port 9
+        ("loops",): [d["MAP"], "-o", str(out / "l.epg")],
+        ("correct",): [d["MAP"], "--drift", "2,1", "-o", str(out / "c.epg")],
         ("ros2",): ["--map", "fuzz"],  # valid numbers end at the missing --to / --live-dir, not on a bus
         ("serve",): [str(out / "missing.epg")],  # valid numbers end at the missing map, not in a server
         ("fit-vocab",): [d["DS"], "-o", str(out / "v.safetensors"), "--localization", "rootsift-vlad",
@@ -144,7 +147,9 @@ class TestFlagVocabulary:
                     continue
                 where = f"epg {' '.join(path)} {shared[0]}"
                 seen.add(shared[0])
-                assert action.option_strings == spellings[shared[0]], where
+                spelled = [o for o in action.option_strings if not (shared[0] in ("-o", "--output")
+                                                                    and o in OUTPUT_ALIASES)]
+                assert spelled == spellings[shared[0]], where
                 if shared[0] in ("-q", "--json"):
                     assert isinstance(action, argparse._StoreTrueAction), where
                 if shared[0] == "-k":

@@ -240,10 +240,17 @@ def add_k(parser: argparse.ArgumentParser, default: int | None = 5, what: str = 
     parser.add_argument("-k", type=count(1, maximum), default=default, help=f"number of {what} ({shown})")
 
 
+OUTPUT_ALIASES = ("--out",)
+"""The other spelling of `-o/--output` a command may also take (`epg loops`, `epg trajectory`:
+the names the SLAM tools use)."""
+
+
 def add_output(parser: argparse.ArgumentParser, metavar: str, required: bool = True,
-               help: str | None = None, folder: bool = False) -> None:
-    """`-o/--output PATH`: where the command writes its result (a file, or a folder)."""
-    parser.add_argument("-o", "--output", required=required, metavar=metavar,
+               help: str | None = None, folder: bool = False, also_out: bool = False) -> None:
+    """`-o/--output PATH`: where the command writes its result (a file, or a folder);
+    `also_out`: `--out` spells it too."""
+    parser.add_argument("-o", "--output", *(OUTPUT_ALIASES if also_out else ()), dest="output",
+                        required=required, metavar=metavar,
                         type=output_folder if folder else output_path, help=help)
 
 

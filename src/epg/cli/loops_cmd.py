@@ -12,7 +12,7 @@ import json
 import sys
 from typing import Any
 
-from epg.cli.args import add_quiet, count, existing_path, output_path
+from epg.cli.args import add_output, add_quiet, count, existing_path, output_path
 from epg.graph.storage import load_map, save_map
 from epg.io.atomic import check_output, write_text_atomic
 from epg.mapping.correct import reachable_sources
@@ -22,7 +22,7 @@ from epg.tasks.loops import CANDIDATES_PER_NODE, NO_LOOPS, LoopReport, LoopSetti
 def add_parser(sub: Any) -> argparse.ArgumentParser:
     p = sub.add_parser("loops", help="close the map's loops (pose-graph optimisation)", description=__doc__)
     p.add_argument("map", type=existing_path, metavar="MAP.epg")
-    p.add_argument("-o", "--out", dest="output", required=True, type=output_path, metavar="OUT.epg")
+    add_output(p, "OUT.epg", also_out=True)
     p.add_argument("--report", type=output_path, default=None, metavar="LOOPS.json",
                    help="write every candidate loop with its evidence here")
     p.add_argument("--candidates", type=count(1, 100), default=CANDIDATES_PER_NODE, metavar="N",

@@ -8,7 +8,7 @@ import argparse
 import sys
 from typing import Any
 
-from epg.cli.args import existing_path, output_path
+from epg.cli.args import add_output, existing_path
 from epg.data.trajectory import TRAJECTORY_FORMATS, write_trajectory
 from epg.graph.storage import is_map_file, load_map
 from epg.io.atomic import check_output
@@ -19,7 +19,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p = sub.add_parser("trajectory", help="write a map's (or a dataset's) poses as TUM or KITTI",
                        description=__doc__)
     p.add_argument("source", type=existing_path, metavar="MAP.epg|DATASET")
-    p.add_argument("-o", "--out", dest="output", required=True, type=output_path, metavar="FILE")
+    add_output(p, "FILE", also_out=True)
     p.add_argument("--format", choices=TRAJECTORY_FORMATS, default="tum")
     return p
 
