@@ -9,8 +9,8 @@ text is still on its page and states that value, and the function still gives it
 that recompute in a few seconds belong here; a figure that needs encoders, an evaluation or a
 timing names its command on the page, with when and on what it was measured, and
 `unsourced_timings` fails on a paragraph with a timing figure (ms, s wall, p50/p95/p99, a rate)
-that names neither a command nor a date (README and design sections 1-24; the sections in
-`UNCHECKED_SECTIONS` are not read yet).
+that names neither a command nor a date (README and design; the sections in `UNCHECKED_SECTIONS`
+are not read yet).
 
 `CITED_NAME` citations (`` `io/images.py: MAX_IMAGE_PIXELS` ``) on both pages must name
 something that file defines, and the tool versions design section 18 quotes must be the `dev`
@@ -460,10 +460,10 @@ TIMING = re.compile(r"\d\s?(?:ms|µs|s wall)\b|\bp(?:50|95|99)\b"
 PROVENANCE = re.compile(r"`[^`]*(?:\bepg |bench_\w+\.py|benchmarks/|python |pytest|\.ci/)[^`]*`"
                         r"|measured on|command not recorded|\b20\d\d-\d\d-\d\d\b")
 """What names where a figure came from: a command, a benchmark, or when it was measured."""
-UNCHECKED_SECTIONS = ("## Live maps", "## Lifelong maps", "## 25.", "## 26.", "## 27.", "## 28.", "## 29.")
+UNCHECKED_SECTIONS = ("## 29.",)
 """Sections whose figures this check does not read yet (their own work states them)."""
-NO_PROVENANCE_NEEDED: tuple[str, ...] = ()
-"""Start of a paragraph whose timing figures are not measurements (none today)."""
+NO_PROVENANCE_NEEDED: tuple[str, ...] = ("- **Pairing** (`ros2/pairing.py`)",)
+"""Start of a paragraph whose timing figures are not measurements (the pairing's settings)."""
 
 
 def covered_text(page: str) -> str:
@@ -561,6 +561,5 @@ class TestProvenance:
                                                       "page.md: Another table: | c | |---| | 5 ms |"]
 
     def test_unchecked_sections_are_left_out(self) -> None:
-        assert "## 25." not in covered_text("docs/design.md")
-        assert "## 24." in covered_text("docs/design.md")
-        assert "## Live maps" not in covered_text("README.md")
+        assert "## 29." not in covered_text("docs/design.md")
+        assert "## 28." in covered_text("docs/design.md")
