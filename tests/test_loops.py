@@ -191,3 +191,31 @@ class TestLiveMap:
         before = trajectory_error(drifting, truth).ape_rmse_m
         after = trajectory_error(map_trajectory(graph), truth).ape_rmse_m
         assert after * 2 < before, (before, after)
+
+
+class TestServerLiveSetting:
+    def test_the_create_map_body_takes_close_loops(self, tmp_path: Path) -> None:
+        """POST /api/maps with `close_loops` (JSON or multipart) records the live setting that
+        makes each compaction close loops; a value that is not a boolean is a 422, as any invalid body."""
+        from fastapi.testclient import TestClient
+
+        from epg.serve.app import create_app
+        from epg.serve.client import multipart
+        from epg.serve.service import MapService
+
+        service = MapService({}, live_dir=tmp_path, warm=False)
+        with TestClient(create_app(service)) as client:
+            plain = {"semantic": "none", "localization": "color-histogram"}
+            made = client.post("/api/maps", json={"name": "a", **plain, "close_loops": True})
+            assert made.status_code == 200, made.text
+            assert client.post("/api/maps", json={"name": "b", **plain}).status_code == 200
+            body, kind = multipart({"name": "c", **plain, "close_loops": "true"}, [])
+            assert client.post("/api/maps", content=body, headers={"content-type": kind}).status_code == 200
+            bad = client.post("/api/maps", json={"name": "d", **plain, "close_loops": "maybe"})
+            assert bad.status_code == 422 and "close_loops" in bad.json()["error"]
+            loops = client.get("/api/maps/a/loops")
+            assert loops.status_code == 200 and loops.json()["message"] == NO_LOOPS
+        service.close()
+        settings = {n: load_map(tmp_path / f"{n}.epg").build["live"] for n in "abc"}
+        assert settings["a"].get("close_loops") is True and settings["c"].get("close_loops") is True
+        assert "close_loops" not in settings["b"]

@@ -445,14 +445,15 @@ def _live_routes(api: APIRouter, service: MapService) -> None:
             files = _files(form, "vocab")
             vocab = await files[0].read() if files else None
             fields = {k: _field(form, k) for k in ("name", "semantic", "localization", "environment",
-                                                    "scene_cloud")}
+                                                    "scene_cloud", "close_loops")}
             body = CreateMapRequest.model_validate({**{k: v for k, v in fields.items() if v is not None},
                                                     **_json_field(form, "up")})
         else:
             body = CreateMapRequest.model_validate_json(await request.body())
         served = await run_in_threadpool(service.create_live, body.name, semantic=body.semantic,
                                          localization=body.localization, environment=body.environment,
-                                         up=body.up, vocab_bytes=vocab, scene_cloud=body.scene_cloud)
+                                         up=body.up, vocab_bytes=vocab, scene_cloud=body.scene_cloud,
+                                         close_loops=body.close_loops)
         return served.entry()
 
     @api.post("/maps/{name}/frames", response_model=FramesAnswer, openapi_extra=FRAMES_BODY)
@@ -667,6 +668,7 @@ CREATE_BODY: dict[str, Any] = {"requestBody": {"required": True, "content": {
         "name": {"type": "string"}, "semantic": {"type": "string"}, "localization": {"type": "string"},
         "environment": {"type": "string"}, "up": {"type": "string", "description": "JSON [x, y, z]"},
         "scene_cloud": {"type": "number", "description": "voxel, metres: fuse the nodes' depth"},
+        "close_loops": {"type": "boolean", "description": "close loops as the map grows"},
         "vocab": {"type": "string", "format": "binary", "description": "a file from epg fit-vocab"}}}}}}}
 FRAMES_BODY: dict[str, Any] = {"requestBody": {"required": True, "content": {
     "multipart/form-data": {"schema": {"type": "object", "required": ["frames"], "properties": {

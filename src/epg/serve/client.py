@@ -100,11 +100,13 @@ class LiveClient:
 
     def create_map(self, name: str, semantic: str | None = None, localization: str | None = None,
                    environment: str | None = None, vocab: str | Path | None = None,
-                   up: Sequence[float] | None = None, scene_cloud: float | None = None) -> dict[str, Any]:
+                   up: Sequence[float] | None = None, scene_cloud: float | None = None,
+                   close_loops: bool = False) -> dict[str, Any]:
         """POST /api/maps (multipart with the vocabulary file when one is given)."""
         fields = {k: v for k, v in {"name": name, "semantic": semantic, "localization": localization,
                                     "environment": environment,
                                     "scene_cloud": None if scene_cloud is None else repr(float(scene_cloud)),
+                                    "close_loops": "true" if close_loops else None,
                                     }.items() if v is not None}
         if up is not None:
             fields["up"] = json.dumps([float(v) for v in up])

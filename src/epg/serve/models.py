@@ -105,6 +105,9 @@ class CreateMapRequest(BaseModel):
     scene_cloud: float | None = Field(None, ge=VOXEL_RANGE[0], le=VOXEL_RANGE[1])
     """A voxel (metres): each compaction fuses the nodes' depth images into the map's scene
     cloud (ICP re-localization, cloud-verified alignment); null for none."""
+    close_loops: bool = False
+    """Each compaction closes the loops the new nodes make (iSAM2) and re-poses the map
+    (docs/design.md section 29); GET /api/maps/NAME/loops reports them."""
 
 
 class FrameMeta(BaseModel):
