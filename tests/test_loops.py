@@ -14,7 +14,7 @@ import pytest
 from epg.cli.main import main
 from epg.data.detect import open_sequence
 from epg.data.trajectory import read_trajectory
-from epg.eval.trajectory import trajectory_error
+from epg.eval.trajectory import trajectory_error, umeyama
 from epg.geometry.poses import pose_errors
 from epg.graph.storage import load_map
 from epg.mapping.loops import IncrementalPoseGraph, LoopEdge, map_trajectory, optimise_poses
@@ -191,6 +191,77 @@ class TestLiveMap:
         before = trajectory_error(drifting, truth).ape_rmse_m
         after = trajectory_error(map_trajectory(graph), truth).ape_rmse_m
         assert after * 2 < before, (before, after)
+
+
+def true_node_poses(graph_path: Path, folders: list[Path]) -> np.ndarray:
+    """Each node's true pose: its frame's in its sequence's dataset (`folders`, in the map's
+    sequence order; a merge without an offset keeps them in the world frame)."""
+    graph = load_map(graph_path)
+    tables = [open_sequence(f, "auto").pose_table() for f in folders]
+    rows = [{int(i): r for r, i in enumerate(t.indices.tolist())} for t in tables]
+    return np.stack([tables[s].poses[rows[s][int(f)]]
+                     for s, f in zip(graph.sequence.tolist(), graph.frame_index)])
+
+
+def node_ape(poses: np.ndarray, truth: np.ndarray) -> float:
+    """APE (RMSE after SE(3) Umeyama alignment) of node positions: a merged map's sequences
+    share stamps, so they make no one trajectory."""
+    R, t, _ = umeyama(poses[:, :3, 3], truth[:, :3, 3], False)
+    return float(np.sqrt(np.mean(np.sum((poses[:, :3, 3] @ R.T + t - truth[:, :3, 3]) ** 2, axis=1))))
+
+
+class TestMergedMap:
+    def test_loops_close_across_the_sequences_of_a_merged_map(self, revisiting_world: Path,
+                                                              tmp_path: Path) -> None:
+        """Two drifting walks of one world, merged: loops between them are found, every accepted
+        loop is right by ground truth, and the merged map comes nearer the truth."""
+        walks = [revisiting_world / "walk1", revisiting_world / "walk2"]
+        for name, walk, seed, frames in (("a", walks[0], "0", "0:1500"), ("b", walks[1], "1", "0:750")):
+            assert main(["build", str(walk), "-o", str(tmp_path / f"{name}_true.epg"), "-q", "--semantic",
+                         "none", "--localization", "color-histogram", "--frames", frames]) == 0
+            assert main(["correct", str(tmp_path / f"{name}_true.epg"), "--drift", "2,1", "--seed", seed,
+                         "-o", str(tmp_path / f"{name}.epg")]) == 0
+        merged = tmp_path / "merged.epg"
+        assert main(["merge", str(tmp_path / "a.epg"), str(tmp_path / "b.epg"), "-o", str(merged)]) == 0
+        assert main(["loops", str(merged), "--out", str(tmp_path / "fixed.epg"), "--candidates", "1",
+                     "--report", str(tmp_path / "loops.json")]) == 0
+        report = json.loads((tmp_path / "loops.json").read_text())
+        truth = true_node_poses(merged, walks)
+        accepted = [loop for loop in report["loops"] if loop["accepted"]]
+        for loop in accepted:
+            dt, da = pose_errors(np.asarray(loop["relative"]),
+                                 np.linalg.inv(truth[loop["earlier"]]) @ truth[loop["later"]])
+            assert dt[0] <= CORRECT_M and da[0] <= CORRECT_DEG, loop
+        assert sum(loop["across"] for loop in accepted) >= 2
+        before = node_ape(load_map(merged).poses, truth)
+        after = node_ape(load_map(tmp_path / "fixed.epg", verify=True).poses,
+                         true_node_poses(tmp_path / "fixed.epg", walks))
+        assert after * 3 < before, (before, after)
+
+    def test_a_loop_across_sequences_needs_another_that_agrees(self) -> None:
+        """Two loops between two sequences agree when the cycle through both sequences'
+        odometry closes; a lone one, or one 1 m off its partner, is rejected."""
+        from epg.tasks.loops import LoopCandidate, LoopSettings, agree_across
+
+        poses = np.tile(np.eye(4), (4, 1, 1))
+        poses[:, 0, 3] = [0.0, 2.0, 0.1, 2.1]  # sequence 0: nodes 0, 1; sequence 1: nodes 2, 3
+        graph = type("G", (), {"sequence": np.array([0, 0, 1, 1]), "poses": poses})()
+
+        def loop(earlier: int, later: int, shift: float = 0.0) -> LoopCandidate:
+            relative = np.linalg.inv(poses[earlier]) @ poses[later]
+            relative[1, 3] += shift
+            return LoopCandidate(earlier, later, 4.0, 0.9, None, True, True, relative=relative.tolist())
+
+        arc = np.array([0.0, 2.0, 0.0, 2.0])
+        good = [loop(0, 2), loop(1, 3)]
+        agree_across(good, graph, arc, LoopSettings())  # type: ignore[arg-type]
+        assert all(c.accepted for c in good)
+        off = [loop(0, 2), loop(1, 3, shift=1.0)]
+        agree_across(off, graph, arc, LoopSettings())  # type: ignore[arg-type]
+        assert not any(c.accepted for c in off) and "agree" in str(off[0].reason)
+        alone = [loop(0, 2)]
+        agree_across(alone, graph, arc, LoopSettings())  # type: ignore[arg-type]
+        assert not alone[0].accepted
 
 
 class TestServerLiveSetting:

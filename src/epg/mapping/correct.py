@@ -221,6 +221,14 @@ def _moved_nodes(graph: EmbeddingPoseGraph, trajectory: Trajectory
     found, covered = trajectory.at(graph.timestamps)
     poses = graph.poses.copy()
     poses[covered] = T @ found[covered]
+    return move_nodes(graph, poses, trajectory.source, int((~covered).sum()))
+
+
+def move_nodes(graph: EmbeddingPoseGraph, poses: NDArray[np.float64], source: str,
+               not_covered: int = 0) -> tuple[EmbeddingPoseGraph, CorrectionReport]:
+    """The map with its nodes at `poses` [N, 4, 4] (world frame), approximate as a correction
+    without the frames: nodes now sharing a cell resolved by the sampler's rule, edges rebuilt,
+    held-out frames and the scene cloud dropped. Any number of sequences (a merged map's loops)."""
     grid = Grid(graph.grid)
     keys = grid.pose_keys(poses)
     config = build_config_of(graph)
@@ -236,8 +244,8 @@ def _moved_nodes(graph: EmbeddingPoseGraph, trajectory: Trajectory
         _arc_along(poses, graph)[keep], [graph.frame_paths[i] for i in keep.tolist()],
         {m: graph.embedding(m)[keep] for m in graph.modalities}, graph.encoders, graph.encoder_state,
         graph.sequences, graph.uncalibrated_build(), config.edge_angle_deg, extras)
-    report = CorrectionReport(True, trajectory.source, len(graph), len(moved),
-                              not_covered=int((~covered).sum()), merged_nodes=len(graph) - len(keep),
+    report = CorrectionReport(True, source, len(graph), len(moved),
+                              not_covered=not_covered, merged_nodes=len(graph) - len(keep),
                               dropped_extras=dropped)
     moved.build[CORRECTED_KEY] = report.to_dict()
     return moved, report

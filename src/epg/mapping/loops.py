@@ -91,14 +91,35 @@ def _loop_factor(gtsam, edge: LoopEdge):  # type: ignore[no-untyped-def]
     return _between(gtsam, edge.earlier, edge.later, edge.relative, sigmas, robust=True)
 
 
-def odometry_factors(poses: NDArray[np.float64], chains: Sequence[NDArray[np.int64]]):  # type: ignore[no-untyped-def]
-    """The factor graph of the chains: a prior holding each chain's first node and a between
-    factor per consecutive pair."""
+def anchored_chains(chains: Sequence[NDArray[np.int64]], loops: Sequence[LoopEdge]) -> list[int]:
+    """The chains whose first node is held by a prior: the first chain of each group the loops
+    join (a merged map's sequences linked by loops between them). The others are placed by
+    those loops, not by where the merge put them."""
+    chain_of = {int(n): c for c, chain in enumerate(chains) for n in chain.tolist()}
+    root = list(range(len(chains)))
+
+    def find(c: int) -> int:
+        while root[c] != c:
+            c = root[c]
+        return c
+
+    for edge in loops:
+        if edge.earlier in chain_of and edge.later in chain_of:
+            a, b = find(chain_of[edge.earlier]), find(chain_of[edge.later])
+            root[max(a, b)] = min(a, b)
+    return [c for c in range(len(chains)) if find(c) == c]
+
+
+def odometry_factors(poses: NDArray[np.float64], chains: Sequence[NDArray[np.int64]],  # type: ignore[no-untyped-def]
+                     loops: Sequence[LoopEdge] = ()):
+    """The factor graph of the chains: a prior holding the first node of each chain in
+    `anchored_chains` and a between factor per consecutive pair."""
     gtsam = _gtsam()
     graph = gtsam.NonlinearFactorGraph()
     prior = gtsam.noiseModel.Isotropic.Sigma(6, PRIOR_SIGMA)
+    for c in anchored_chains(chains, loops):
+        graph.add(gtsam.PriorFactorPose3(int(chains[c][0]), gtsam.Pose3(poses[chains[c][0]]), prior))
     for chain in chains:
-        graph.add(gtsam.PriorFactorPose3(int(chain[0]), gtsam.Pose3(poses[chain[0]]), prior))
         for a, b in zip(chain[:-1].tolist(), chain[1:].tolist()):
             relative = np.linalg.inv(poses[a]) @ poses[b]
             graph.add(_between(gtsam, a, b, relative, odometry_sigmas(relative)))
@@ -110,7 +131,7 @@ def optimise_poses(poses: NDArray[np.float64], chains: Sequence[NDArray[np.int64
     """The node poses [N, 4, 4] that best explain the odometry and the loops (Levenberg-Marquardt
     from the input poses); nodes in no chain keep their pose."""
     gtsam = _gtsam()
-    graph = odometry_factors(poses, chains)
+    graph = odometry_factors(poses, chains, loops)
     for edge in loops:
         graph.add(_loop_factor(gtsam, edge))
     initial = gtsam.Values()

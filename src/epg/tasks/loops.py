@@ -38,7 +38,7 @@ from epg.geometry.points import voxel_downsample
 from epg.geometry.poses import pose_errors
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.views import NodeViews, attach_thumbnails, has_thumbnails
-from epg.mapping.correct import correct_map, reachable_sources, sequence_transform
+from epg.mapping.correct import correct_map, move_nodes, reachable_sources, sequence_transform
 from epg.mapping.loops import (
     IncrementalPoseGraph,
     LoopEdge,
@@ -73,6 +73,13 @@ CLOUD_VOXEL = 0.04
 MAX_DEPTH_M = 4.0
 ICP_STAGES = ((0.2, 0.8), (0.1, 0.3), (0.04, 0.1))
 IDENTITY_REACH_DEG = 30.0
+ACROSS_MIN_FITNESS = 0.75
+ACROSS_FLOOR_M = 0.5
+ACROSS_FLOOR_DEG = 10.0
+"""Across sequences: the merge's placement may be off by this much beyond both walks' drift."""
+ACROSS_AGREEING = 2
+"""Loops between two sequences accepted only in groups this large whose cycles through both
+sequences' odometry close within the drift bound."""
 NO_LOOPS = "no loops found"
 NOT_CHECKED = "not checked: the node closed a loop already"
 
@@ -99,6 +106,9 @@ class LoopCandidate:
     """Cosine of the two nodes' localization embeddings."""
     appearance_margin: float | None
     """`appearance` minus the map's verdict threshold (None: the map has none)."""
+    across: bool = False
+    """Between two sequences of a merged map: judged against the merge's placement and the
+    other loops between them (`agree_across`), not against odometry."""
     accepted: bool = False
     reason: str | None = None
     fitness: float | None = None
@@ -162,7 +172,9 @@ def loop_candidates(graph: EmbeddingPoseGraph, settings: LoopSettings = LoopSett
                     one_stream: bool = False) -> list[LoopCandidate]:
     """Earlier nodes near in the localization space and far back along the trajectory
     (`arc`: the distance travelled to each node, default `travelled(graph)`); of the same
-    sequence, or of any (`one_stream`: a live map's sessions are one robot's stream)."""
+    sequence, or of any (`one_stream`: a live map's sessions are one robot's stream). Nodes of
+    an earlier sequence of a merged map are candidates too (`across`; their travel is both
+    nodes' distance from their sequences' starts, over which both walks may have drifted)."""
     if len(graph) < 3:
         return []
     search = search or MapSearch(graph)
@@ -179,14 +191,19 @@ def loop_candidates(graph: EmbeddingPoseGraph, settings: LoopSettings = LoopSett
             if kept == settings.candidates_per_node:
                 break
             earlier = int(hit.node)
-            if ((not one_stream and graph.sequence[earlier] != graph.sequence[later])
-                    or graph.timestamps[earlier] >= graph.timestamps[later]
+            across = not one_stream and bool(graph.sequence[earlier] != graph.sequence[later])
+            if across:
+                if graph.sequence[earlier] > graph.sequence[later]:
+                    continue
+                travel = float(arc[later] + arc[earlier])
+            elif (graph.timestamps[earlier] >= graph.timestamps[later]
                     or arc[later] - arc[earlier] < settings.min_travel_m):
                 continue
+            else:
+                travel = float(arc[later] - arc[earlier])
             kept += 1
-            out.append(LoopCandidate(earlier, later, round(float(arc[later] - arc[earlier]), 3),
-                                     round(float(hit.score), 4),
-                                     None if line is None else round(float(hit.score) - line, 4)))
+            out.append(LoopCandidate(earlier, later, round(travel, 3), round(float(hit.score), 4),
+                                     None if line is None else round(float(hit.score) - line, 4), across))
     return out
 
 
@@ -250,10 +267,11 @@ class NodeClouds:
         self.views.close()
 
 
-def drift_bound(travelled_m: float, settings: LoopSettings) -> tuple[float, float]:
-    """The most (metres, degrees) odometry can have drifted over `travelled_m`."""
-    return (DRIFT_FLOOR_M + settings.drift_fraction * travelled_m,
-            DRIFT_FLOOR_DEG + settings.drift_deg_per_m * travelled_m)
+def drift_bound(travelled_m: float, settings: LoopSettings, across: bool = False) -> tuple[float, float]:
+    """The most (metres, degrees) odometry can have drifted over `travelled_m` (`across`: plus
+    how far a merge may have misplaced one sequence against the other)."""
+    floor_m, floor_deg = (ACROSS_FLOOR_M, ACROSS_FLOOR_DEG) if across else (DRIFT_FLOOR_M, DRIFT_FLOOR_DEG)
+    return floor_m + settings.drift_fraction * travelled_m, floor_deg + settings.drift_deg_per_m * travelled_m
 
 
 def identity_in_reach(odometry: NDArray[np.float64], bound_m: float, bound_deg: float) -> bool:
@@ -274,7 +292,7 @@ def verify_candidate(candidate: LoopCandidate, poses: NDArray[np.float64], cloud
     odometry = np.linalg.inv(poses[candidate.earlier]) @ poses[candidate.later]
     refiner = clouds.refiner(candidate.earlier, settings)
     prepared = clouds.prepared(candidate.later, settings)
-    bound_m, bound_deg = drift_bound(candidate.travelled_m, settings)
+    bound_m, bound_deg = drift_bound(candidate.travelled_m, settings, candidate.across)
     best = refiner.refine(prepared, odometry)
     dt, da = (float(v[0]) for v in pose_errors(best.T, odometry))
     failed = not best.accepted or dt > bound_m or da > bound_deg
@@ -286,8 +304,11 @@ def verify_candidate(candidate: LoopCandidate, poses: NDArray[np.float64], cloud
     candidate.correction_m, candidate.correction_deg = round(dt, 4), round(da, 3)
     if not best.accepted:
         candidate.reason = f"ICP: {best.reason}"
+    elif candidate.across and best.fitness < ACROSS_MIN_FITNESS:
+        candidate.reason = f"ICP: fitness {best.fitness:.2f} < {ACROSS_MIN_FITNESS:.2f} (across sequences)"
     elif dt > bound_m or da > bound_deg:
-        candidate.reason = (f"inconsistent with odometry: {dt:.2f} m / {da:.1f} deg from it, more than "
+        against = "the merge's placement" if candidate.across else "odometry"
+        candidate.reason = (f"inconsistent with {against}: {dt:.2f} m / {da:.1f} deg from it, more than "
                             f"{bound_m:.2f} m / {bound_deg:.1f} deg can drift over "
                             f"{candidate.travelled_m:.1f} m")
     else:
@@ -308,6 +329,44 @@ def verify_in_turn(candidates: list[LoopCandidate], poses: NDArray[np.float64], 
             closed.add(candidate.later)
         if progress is not None:
             progress(i + 1, len(candidates))
+
+
+def cycle_closes(a: LoopCandidate, b: LoopCandidate, poses: NDArray[np.float64],
+                 arc: NDArray[np.float64], settings: LoopSettings) -> bool:
+    """Whether two loops between the same two sequences agree: going out by one, along the
+    later sequence's odometry, back by the other and along the earlier's odometry ends within
+    the drift bound of both stretches of odometry."""
+    odometry_earlier = np.linalg.inv(poses[a.earlier]) @ poses[b.earlier]
+    odometry_later = np.linalg.inv(poses[a.later]) @ poses[b.later]
+    cycle = (np.asarray(a.relative) @ odometry_later @ np.linalg.inv(np.asarray(b.relative))
+             @ np.linalg.inv(odometry_earlier))
+    dt, da = (float(v[0]) for v in pose_errors(cycle, np.eye(4)))
+    bound_m, bound_deg = drift_bound(abs(arc[a.earlier] - arc[b.earlier]) + abs(arc[a.later] - arc[b.later]),
+                                     settings)
+    return dt <= bound_m and da <= bound_deg
+
+
+def agree_across(candidates: list[LoopCandidate], graph: EmbeddingPoseGraph, arc: NDArray[np.float64],
+                 settings: LoopSettings) -> None:
+    """Keep a verified loop between two sequences only if ACROSS_AGREEING - 1 others between
+    the same two, at other nodes, close a cycle with it (`cycle_closes`): no odometry links
+    the sequences, so one ICP fit (a look-alike room) is not evidence enough."""
+    groups: dict[tuple[int, int], list[LoopCandidate]] = {}
+    for c in candidates:
+        if c.across and c.accepted:
+            groups.setdefault((int(graph.sequence[c.earlier]), int(graph.sequence[c.later])), []).append(c)
+    for group in groups.values():
+        changed = True
+        while changed:
+            kept = [c for c in group if c.accepted]
+            changed = False
+            for c in kept:
+                partners = sum(o is not c and o.earlier != c.earlier and o.later != c.later
+                               and cycle_closes(c, o, graph.poses, arc, settings) for o in kept)
+                if partners + 1 < ACROSS_AGREEING:
+                    c.accepted, changed = False, True
+                    c.reason = (f"across sequences: {partners} of the {len(kept) - 1} other loops between "
+                                f"them agree with it, {ACROSS_AGREEING - 1} needed")
 
 
 def solve_loops(poses: NDArray[np.float64], chains: list[NDArray[np.int64]],
@@ -341,12 +400,14 @@ def find_loops(graph: EmbeddingPoseGraph, sources: Sequence[PosedSequence] | Non
                settings: LoopSettings = LoopSettings(), progress: Callable[[int, int], None] | None = None
                ) -> tuple[NDArray[np.float64], list[LoopCandidate]]:
     """The optimised node poses and every candidate with its verdict (the map is not changed)."""
-    candidates = loop_candidates(graph, settings, arc=travelled(graph, sources))
+    arc = travelled(graph, sources)
+    candidates = loop_candidates(graph, settings, arc=arc)
     clouds = NodeClouds(graph, sources)
     try:
         verify_in_turn(candidates, graph.poses, clouds, settings, progress)
     finally:
         clouds.close()
+    agree_across(candidates, graph, arc, settings)
     return solve_loops(graph.poses, sequence_chains(graph), candidates), candidates
 
 
@@ -389,8 +450,11 @@ def close_loops(graph: EmbeddingPoseGraph, sources: Sequence[PosedSequence] | No
         moved, _ = pose_changes(graph.poses, optimised)
         report.max_moved_m, report.mean_moved_m = round(float(moved.max()), 4), round(float(moved.mean()), 4)
         exact = sources is not None and len(graph.sequences) == 1
-        trajectory = corrected_trajectory(graph, optimised, sources[0] if exact and sources else None)
-        fixed, correction = correct_map(graph, trajectory, sources if exact else None)
+        if len(graph.sequences) > 1:
+            fixed, correction = move_nodes(graph, optimised, "loop closure")
+        else:
+            trajectory = corrected_trajectory(graph, optimised, sources[0] if exact and sources else None)
+            fixed, correction = correct_map(graph, trajectory, sources if exact else None)
         refollow(graph, fixed, sources if exact else None)
         report.nodes_after, report.correction = len(fixed), correction.to_dict()
         graph = fixed

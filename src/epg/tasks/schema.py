@@ -365,6 +365,8 @@ class LoopEntry(TypedDict):
     travelled_m: float
     appearance: float
     appearance_margin: float | None
+    across: bool
+    """Between two sequences of a merged map."""
     accepted: bool
     reason: str | None
     """Why it was rejected (None when accepted)."""
