@@ -116,3 +116,16 @@ class TestRandomDrift:
         dt, _ = pose_errors(random_drift(truth.poses, 1, 2.0, 0.0), truth.poses)
         assert 0.001 * length < dt[-1] <= 0.02 * length + 1e-9
         assert np.allclose(a[0], truth.poses[0])
+
+    def test_a_scale_error_stretches_every_step(self) -> None:
+        """`scale_pct` adds a systematic part: each step that much too long or too short, on
+        top of the same seed's random walk (which it leaves as it was)."""
+        truth = walk(600)
+        steps = np.linalg.norm(np.diff(truth.poses[:, :3, 3], axis=0), axis=1)
+        plain = random_drift(truth.poses, 3, 0.0, 0.0)
+        scaled = random_drift(truth.poses, 3, 0.0, 0.0, scale_pct=2.0)
+        assert np.allclose(plain, truth.poses)
+        ratio = np.linalg.norm(np.diff(scaled[:, :3, 3], axis=0), axis=1)[steps > 1e-6] / steps[steps > 1e-6]
+        assert np.allclose(ratio, ratio[0]) and abs(abs(ratio[0] - 1.0) - 0.02) < 1e-9
+        both = random_drift(truth.poses, 3, 2.0, 1.0, scale_pct=2.0)
+        assert np.allclose(both[:, :3, :3], random_drift(truth.poses, 3, 2.0, 1.0)[:, :3, :3])

@@ -25,10 +25,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("map", type=existing_path, metavar="MAP.epg")
     p.add_argument("trajectory", type=existing_path, metavar="TRAJECTORY", nargs="?",
                    help="TUM or KITTI trajectory (stamp tx ty tz qx qy qz qw), or a poses.csv / its folder")
-    p.add_argument("--drift", type=float_list(2), default=None, metavar="PCT,DEG_PER_M",
+    p.add_argument("--drift", type=float_list((2, 3)), default=None, metavar="PCT,DEG_PER_M[,SCALE_PCT]",
                    help="instead of a trajectory: the map's dataset poses with seeded odometry drift "
-                        "(a random walk of PCT %% of the distance and DEG_PER_M deg/m of yaw, e.g. 2,1), "
-                        "to test loop closure")
+                        "(a random walk of PCT %% of the distance and DEG_PER_M deg/m of yaw, e.g. 2,1, "
+                        "and a systematic scale error of SCALE_PCT %%), to test loop closure")
     p.add_argument("--seed", type=count(0, 2**32 - 1), default=0, help="the drift's seed")
     add_output(p, "OUT.epg")
     p.add_argument("--no-source", action="store_true",
@@ -45,7 +45,8 @@ def run(args: argparse.Namespace) -> int:
     if args.drift is not None:
         if sources is None or len(sources) != 1:
             raise EpgError("--drift needs the map's dataset at hand (a map of one sequence)", args.map)
-        trajectory = drifting_trajectory(sources[0], args.drift[0], args.drift[1], args.seed)
+        pct, deg_per_m, *scale = args.drift
+        trajectory = drifting_trajectory(sources[0], pct, deg_per_m, args.seed, scale[0] if scale else 0.0)
     else:
         trajectory = read_trajectory(args.trajectory)
     check_covers(trajectory, graph)

@@ -53,14 +53,16 @@ def drifted(poses: NDArray[np.float64], scale: float = 1.02, yaw_deg_per_m: floa
 
 
 def random_drift(poses: NDArray[np.float64], seed: int = 0, translation_pct: float = 2.0,
-                 yaw_deg_per_m: float = 1.0, up: ArrayLike = (0.0, 0.0, 1.0)) -> NDArray[np.float64]:
+                 yaw_deg_per_m: float = 1.0, up: ArrayLike = (0.0, 0.0, 1.0),
+                 scale_pct: float = 0.0) -> NDArray[np.float64]:
     """Odometry of a walk with seeded, realistic drift: a random walk in translation and yaw.
 
     Each step of length d (metres) gets a position error of `translation_pct` % of d, pointing
     along a direction that wanders slowly (smoothed noise, so errors add up like a wheel's
     slip or a visual odometry's scale drift rather than cancel), and a yaw error whose rate
     wanders within 0.5-1.5 x `yaw_deg_per_m` deg/m with a random sign (a gyro bias that
-    changes). The
+    changes). `scale_pct`: a systematic scale error besides, every step that much too long
+    or too short (the sign seeded; a wheel radius or a monocular scale that is off). The
     errors are integrated from the first pose, turned with the accumulated heading: typical
     settings are 1-3 % and 0.5-2 deg/m (docs/design.md section 29)."""
     rng = np.random.default_rng(seed)
@@ -77,6 +79,8 @@ def random_drift(poses: NDArray[np.float64], seed: int = 0, translation_pct: flo
     direction = np.cos(angle)[:, None] * a + np.sin(angle)[:, None] * b
     errors = (translation_pct / 100.0) * lengths[:, None] * direction
     rate = rng.choice([-1.0, 1.0]) * np.clip(1.0 + 0.25 * smooth_noise(rng, n, 3 * window), 0.5, 1.5)
+    if scale_pct:
+        errors = errors + rng.choice([-1.0, 1.0]) * (scale_pct / 100.0) * steps
     return _integrated(poses, errors, np.radians(yaw_deg_per_m) * rate * lengths, axis)
 
 

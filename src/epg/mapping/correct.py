@@ -192,15 +192,17 @@ def reachable_sources(graph: EmbeddingPoseGraph) -> list[PosedSequence] | None:
 
 
 def drifting_trajectory(source: PosedSequence, translation_pct: float, yaw_deg_per_m: float,
-                        seed: int = 0) -> Trajectory:
-    """The source's poses with seeded odometry drift (`random_drift`): what `epg correct
-    --drift` re-poses a map by, to test and measure loop closure."""
+                        seed: int = 0, scale_pct: float = 0.0) -> Trajectory:
+    """The source's poses with seeded odometry drift (`random_drift`, `scale_pct`: its
+    systematic scale error): what `epg correct --drift` re-poses a map by, to test and measure
+    loop closure."""
     table = source.pose_table()
     order = np.argsort(table.timestamps, kind="stable")
     poses = random_drift(table.poses[order], seed, translation_pct, yaw_deg_per_m,
-                         source.up if source.up is not None else (0.0, 0.0, 1.0))
+                         source.up if source.up is not None else (0.0, 0.0, 1.0), scale_pct)
+    scale = f", scale {scale_pct:g} %" if scale_pct else ""
     return Trajectory(table.timestamps[order], poses,
-                      f"drift {translation_pct:g} %, {yaw_deg_per_m:g} deg/m, seed {seed}")
+                      f"drift {translation_pct:g} %, {yaw_deg_per_m:g} deg/m{scale}, seed {seed}")
 
 
 def shared_frame(graph: EmbeddingPoseGraph) -> NDArray[np.float64]:

@@ -26,9 +26,12 @@ from epg.errors import EpgError
 from epg.geometry.poses import rotation_angle
 from epg.graph.epg import EmbeddingPoseGraph
 
-ODOMETRY_FRACTION = 0.05
-"""Odometry's translation sigma per metre between two nodes (a drift of up to a few %)."""
-ODOMETRY_DEG_PER_M = 2.0
+ODOMETRY_FRACTION = 0.03
+"""Odometry's translation sigma per metre between two nodes: one sigma at the top of a
+realistic drift (1-3 %, 0.5-2 deg/m; docs/design.md section 29: 5 % and 2 deg/m let loops
+that are off by a few cm bend RedKitchen more, 2 % and 1 deg/m hold back loops that undo a
+steady 3 % drift)."""
+ODOMETRY_DEG_PER_M = 1.5
 ODOMETRY_FLOOR_M = 0.005
 ODOMETRY_FLOOR_DEG = 0.2
 LOOP_SIGMA_M = 0.05
@@ -38,7 +41,8 @@ LOOP_KERNEL = 3.0
 """Cauchy kernel width, in sigmas of the loop edge."""
 PRIOR_SIGMA = 1e-4
 ISAM_EXTRA_UPDATES = 4
-"""iSAM2 relinearises once per update: a loop that moves many nodes takes a few to settle."""
+"""iSAM2 relinearises once per update (`relinearizeSkip` 1): a loop that moves many nodes
+takes a few to settle."""
 
 
 def _gtsam():  # type: ignore[no-untyped-def]
@@ -154,7 +158,9 @@ class IncrementalPoseGraph:
     def __init__(self) -> None:
         gtsam = _gtsam()
         self._gtsam = gtsam
-        self.isam = gtsam.ISAM2(gtsam.ISAM2Params())
+        params = gtsam.ISAM2Params()
+        params.relinearizeSkip = 1  # the default, 10, left a loop's pull half undone for 10 updates
+        self.isam = gtsam.ISAM2(params)
         self.input: dict[int, NDArray[np.float64]] = {}
         self._last: int | None = None
         self._estimate: dict[int, NDArray[np.float64]] = {}
