@@ -20,6 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -52,9 +53,9 @@ def run(cmd: list[str]) -> None:
 
 
 def closure(data: Path, out: Path, frames: str | None, drift: str, seed: int, localization: str,
-            dl: float | None, icp_reference: bool = False) -> dict:
+            dl: float | None, icp_reference: bool = False, semantic: str = "none") -> dict:
     extra = (["--frames", frames] if frames else []) + (["--dl", str(dl)] if dl else [])
-    run(["build", str(data), "-o", str(out / "true.epg"), "-q", "--semantic", "none",
+    run(["build", str(data), "-o", str(out / "true.epg"), "-q", "--semantic", semantic,
          "--localization", localization, *extra])
     run(["correct", str(out / "true.epg"), "--drift", drift, "--seed", str(seed),
          "-o", str(out / "drift.epg")])
@@ -94,6 +95,7 @@ def closure(data: Path, out: Path, frames: str | None, drift: str, seed: int, lo
             "revisit_recall": round(len(revisits & closed) / max(len(revisits), 1), 3),
             "held_out_recall_0.5m_30deg": {k: {m: round(v[m][0], 3) for m in v} for k, v in recall.items()},
             "ape_against_icp_consistent_poses": against_icp,
+            "query_answers": query_answers(out, data, reference) if semantic != "none" else {},
             "map_frame_offset": {k: offset(load_map(out / f"{k}.epg"), reference)
                                  for k in ("drift", "fixed")}}
 
@@ -132,6 +134,42 @@ def held_out_recalls(out: Path, reference: Trajectory) -> dict[str, dict[str, li
         recall[name] = recalls(graph, emb, poses, bundles)
         recall[f"{name}_aligned"] = recalls(graph, emb, map_frame(graph, reference) @ poses, bundles)
     return recall
+
+
+def query_answers(out: Path, data: Path, reference: Trajectory) -> dict[str, dict[str, float]]:
+    """Text queries of a generated world's objects (`bench_relevance.WORLD_NAMES`, those its
+    labels.json has) on the true, drifting and closed maps of `out`: an answer (the top node)
+    is `seen` when its frame's label image shows the object (>= 1 % of the pixels) and `right`
+    when it is seen and the map's pose of it, moved into the truth's frame (`map_frame`), lies
+    within 0.5 m / 30 deg of that frame's true pose: the place the map sends one to."""
+    from bench_relevance import WORLD_NAMES
+
+    from epg.tasks.query import MapSearch
+
+    if not (data.parent / "labels.json").exists():
+        return {}
+    labels = json.loads((data.parent / "labels.json").read_text())
+    ids = {name: int(i) for i, name in labels["labels"].items()}
+    wanted = {o["label"] for o in labels["objects"]} & set(WORLD_NAMES)
+    truth = open_sequence(data, "auto").pose_table()
+    row = {int(i): r for r, i in enumerate(truth.indices.tolist())}
+    out_rows: dict[str, dict[str, float]] = {}
+    for name in ("true", "drift", "fixed"):
+        graph = load_map(out / f"{name}.epg")
+        to_truth = np.linalg.inv(map_frame(graph, reference))
+        search, seen, right = MapSearch(graph), 0, 0
+        for label in sorted(wanted):
+            node = search.text(WORLD_NAMES[label], k=1)[0].node
+            frame = int(graph.frame_index[node])
+            image = cv2.imread(str(data / "labels" / f"{frame:06d}.png"), cv2.IMREAD_UNCHANGED)
+            shows = image is not None and float(np.mean(image == ids[label])) >= 0.01
+            dt, da = pose_errors(to_truth @ graph.poses[node], truth.poses[row[frame]])
+            seen += int(shows)
+            right += int(shows and dt[0] <= 0.5 and da[0] <= 30.0)
+        search.close()
+        out_rows[name] = {"queries": len(wanted), "seen": round(seen / len(wanted), 3),
+                          "right": round(right / len(wanted), 3)}
+    return out_rows
 
 
 def map_frame(graph: EmbeddingPoseGraph, reference: Trajectory) -> NDArray[np.float64]:
@@ -194,6 +232,9 @@ def main() -> None:
     p.add_argument("--drift", default="2,1", help="PCT,DEG_PER_M")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--localization", default="color-histogram")
+    p.add_argument("--semantic", default="none",
+                   help="semantic encoder (e.g. conse): then text queries of a generated world's objects are "
+                        "judged on the true, drifting and closed maps")
     p.add_argument("--dl", type=float, default=None, help="grid cell, metres (default: the environment's)")
     p.add_argument("--icp-reference", action="store_true",
                    help="also APE against the dataset's poses corrected by its own map's loops")
@@ -202,7 +243,8 @@ def main() -> None:
     for data in args.data:
         with tempfile.TemporaryDirectory() as tmp:
             print(data.name, json.dumps(closure(data, Path(tmp), args.frames, args.drift, args.seed,
-                                                args.localization, args.dl, args.icp_reference)), flush=True)
+                                                args.localization, args.dl, args.icp_reference,
+                                                args.semantic)), flush=True)
     if args.nodes:
         print("cost", json.dumps(cost(args.nodes)), flush=True)
 

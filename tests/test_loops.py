@@ -87,6 +87,19 @@ class TestPoseGraph:
         assert np.linalg.norm(live.poses()[8][:3, 3] - truth[8, :3, 3]) < 0.08  # iSAM2: a few steps
 
 
+class TestWithoutDepth:
+    def test_a_candidate_without_depth_says_it_needs_depth(self) -> None:
+        from epg.tasks.loops import NEEDS_DEPTH, LoopCandidate, verify_candidate
+
+        class NoDepth:
+            def __call__(self, node: int) -> None:
+                return None
+
+        candidate = verify_candidate(LoopCandidate(0, 1, 3.0, 0.9, None), np.tile(np.eye(4), (2, 1, 1)),
+                                     NoDepth())  # type: ignore[arg-type]
+        assert not candidate.accepted and candidate.reason == NEEDS_DEPTH and candidate.relative is None
+
+
 class TestIdentityInReach:
     def test_the_identity_is_tried_only_near_the_odometry(self) -> None:
         odometry = np.eye(4)

@@ -82,6 +82,8 @@ ACROSS_AGREEING = 2
 sequences' odometry close within the drift bound."""
 NO_LOOPS = "no loops found"
 NOT_CHECKED = "not checked: the node closed a loop already"
+NEEDS_DEPTH = ("needs depth: two-view geometry would give the turn and the direction but not the "
+               "distance, and the odometry's distance is the drifting one this loop should correct")
 
 
 @dataclass(frozen=True)
@@ -287,7 +289,7 @@ def verify_candidate(candidate: LoopCandidate, poses: NDArray[np.float64], cloud
     """Check one candidate by ICP of the two nodes' depth clouds (fills its evidence)."""
     target, source = clouds(candidate.earlier), clouds(candidate.later)
     if target is None or source is None or len(target) < 50 or len(source) < 50:
-        candidate.reason = "no depth to verify it"
+        candidate.reason = NEEDS_DEPTH
         return candidate
     odometry = np.linalg.inv(poses[candidate.earlier]) @ poses[candidate.later]
     refiner = clouds.refiner(candidate.earlier, settings)
