@@ -215,14 +215,18 @@ def cost(nodes: int) -> dict:
     start = time.perf_counter()
     optimise_poses(poses, [np.arange(nodes, dtype=np.int64)], loops)
     whole = time.perf_counter() - start
-    live, by_later = IncrementalPoseGraph(), {e.later: e for e in loops}
-    start = time.perf_counter()
-    for k in range(nodes):
-        live.add_node(k, poses[k])
-        if k in by_later:
-            live.add_loop(by_later[k])
+    by_later = {e.later: e for e in loops}
+    per_node = {}
+    for skip in (1, 10):  # ours, and GTSAM's default as the baseline
+        live = IncrementalPoseGraph(relinearize_skip=skip)
+        start = time.perf_counter()
+        for k in range(nodes):
+            live.add_node(k, poses[k])
+            if k in by_later:
+                live.add_loop(by_later[k])
+        per_node[skip] = round(1000 * (time.perf_counter() - start) / nodes, 3)
     return {"nodes": nodes, "loops": len(loops), "whole_map_lm_s": round(whole, 2),
-            "live_per_node_ms": round(1000 * (time.perf_counter() - start) / nodes, 3)}
+            "live_per_node_ms": per_node[1], "live_per_node_ms_relinearize_skip_10": per_node[10]}
 
 
 def main() -> None:

@@ -155,11 +155,11 @@ class IncrementalPoseGraph:
     """A growing pose graph in iSAM2: `add_node` appends a node with its odometry edge to the
     previous one, `add_loop` folds a closure in; `poses()` is the current estimate."""
 
-    def __init__(self) -> None:
+    def __init__(self, relinearize_skip: int = 1) -> None:
         gtsam = _gtsam()
         self._gtsam = gtsam
         params = gtsam.ISAM2Params()
-        params.relinearizeSkip = 1  # the default, 10, left a loop's pull half undone for 10 updates
+        params.relinearizeSkip = relinearize_skip  # GTSAM's 10 left a loop's pull half undone for 10 updates
         self.isam = gtsam.ISAM2(params)
         self.input: dict[int, NDArray[np.float64]] = {}
         self._last: int | None = None
