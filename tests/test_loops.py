@@ -303,3 +303,18 @@ class TestServerLiveSetting:
         settings = {n: load_map(tmp_path / f"{n}.epg").build["live"] for n in "abc"}
         assert settings["a"].get("close_loops") is True and settings["c"].get("close_loops") is True
         assert "close_loops" not in settings["b"]
+
+    def test_epg_live_close_loops_makes_a_map_that_closes_them(self, revisiting_world: Path,
+                                                                tmp_path: Path) -> None:
+        """`epg live --close-loops` creates the server's map with the setting (frames streamed
+        as fast as the server takes them)."""
+        from epg.serve.server import ServerThread
+        from epg.serve.service import MapService
+
+        service = MapService({}, live_dir=tmp_path, warm=False)
+        with ServerThread(service) as server:
+            assert main(["live", str(revisiting_world / "walk1"), "--to", server.url, "--map", "w",
+                         "--semantic", "none", "--localization", "color-histogram", "--rate", "0",
+                         "--frames", "0:20", "--close-loops", "-q"]) == 0
+        service.close()
+        assert load_map(tmp_path / "w.epg").build["live"].get("close_loops") is True

@@ -41,6 +41,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    default=None, metavar="VOXEL",
                    help="a new map fuses its nodes' depth into a scene cloud when compacted (ICP "
                         f"re-localization, cloud-verified alignment; voxel {SCENE_CLOUD_VOXEL_M:g} m)")
+    p.add_argument("--close-loops", action="store_true",
+                   help="a new map closes its loops as it grows (each compaction; docs/design.md section 29)")
     p.add_argument("--rate", type=non_negative_float(1000.0), default=1.0,
                    help="replay speed: 1 = recorded rate, 0 = as fast as accepted (1)")
     p.add_argument("--token", metavar="TOKEN", help="bearer token of the server")
@@ -60,7 +62,8 @@ def run(args: argparse.Namespace) -> int:
 
     report = stream_dataset(args.dataset, args.to, args.map, args.semantic, args.localization, args.vocab,
                             args.environment, args.rate, args.token, args.format, args.frames,
-                            reader_options(args), log=log, scene_cloud=args.scene_cloud)
+                            reader_options(args), log=log, scene_cloud=args.scene_cloud,
+                            close_loops=args.close_loops)
     status = report.last_status
     print(f"streamed {report.acknowledged}/{report.frames} frames to '{args.map}' in {report.seconds:.1f} s: "
           f"{report.nodes} nodes; largest ingest lag {report.max_lag_s:.2f} s; node-visible latency p50 "

@@ -173,10 +173,10 @@ def stream_dataset(dataset: str | Path, url: str, name: str, semantic: str | Non
                    reader_options: ReaderOptions | None = None,
                    log: Callable[[str], None] | None = None, report_every_s: float = 2.0,
                    on_batch: Callable[[int, dict[str, Any]], None] | None = None,
-                   scene_cloud: float | None = None) -> StreamReport:
+                   scene_cloud: float | None = None, close_loops: bool = False) -> StreamReport:
     """Replay `dataset` into live map `name` on the server at `url`: create the map if it does
     not exist (its encoders, the dataset's environment and up vector, `scene_cloud`: fuse its
-    nodes' depth at that voxel), send each frame at its
+    nodes' depth at that voxel, `close_loops`: close its loops as it grows), send each frame at its
     recorded time / `rate` (0: as fast as the server accepts), batching frames that are due,
     and wait until every frame is acknowledged and encoded. `on_batch(sent, answer)` sees
     every answer (tests query the map there)."""
@@ -189,7 +189,7 @@ def stream_dataset(dataset: str | Path, url: str, name: str, semantic: str | Non
         if client.status(name) is None:
             up = sequence.up.tolist() if sequence.up is not None else None
             client.create_map(name, semantic, localization, environment or sequence.environment, vocab, up,
-                              scene_cloud)
+                              scene_cloud, close_loops)
             say(f"created live map '{name}' on {url}")
         start = time.monotonic()
         t0 = float(table.timestamps[0]) if len(table) else 0.0
