@@ -14,7 +14,7 @@ import pytest
 from epg.cli.main import main
 from epg.data.detect import open_sequence
 from epg.data.trajectory import read_trajectory
-from epg.eval.trajectory import trajectory_error
+from epg.eval.trajectory import trajectory_error, umeyama
 from epg.geometry.poses import pose_errors
 from epg.graph.storage import load_map
 from epg.mapping.loops import IncrementalPoseGraph, LoopEdge, map_trajectory, optimise_poses
@@ -85,6 +85,19 @@ class TestPoseGraph:
             live.add_node(k, drift[k])
         live.add_loop(LoopEdge(0, 8, np.linalg.inv(truth[0]) @ truth[8]))
         assert np.linalg.norm(live.poses()[8][:3, 3] - truth[8, :3, 3]) < 0.08  # iSAM2: a few steps
+
+
+class TestWithoutDepth:
+    def test_a_candidate_without_depth_says_it_needs_depth(self) -> None:
+        from epg.tasks.loops import NEEDS_DEPTH, LoopCandidate, verify_candidate
+
+        class NoDepth:
+            def __call__(self, node: int) -> None:
+                return None
+
+        candidate = verify_candidate(LoopCandidate(0, 1, 3.0, 0.9, None), np.tile(np.eye(4), (2, 1, 1)),
+                                     NoDepth())  # type: ignore[arg-type]
+        assert not candidate.accepted and candidate.reason == NEEDS_DEPTH and candidate.relative is None
 
 
 class TestIdentityInReach:
@@ -191,3 +204,117 @@ class TestLiveMap:
         before = trajectory_error(drifting, truth).ape_rmse_m
         after = trajectory_error(map_trajectory(graph), truth).ape_rmse_m
         assert after * 2 < before, (before, after)
+
+
+def true_node_poses(graph_path: Path, folders: list[Path]) -> np.ndarray:
+    """Each node's true pose: its frame's in its sequence's dataset (`folders`, in the map's
+    sequence order; a merge without an offset keeps them in the world frame)."""
+    graph = load_map(graph_path)
+    tables = [open_sequence(f, "auto").pose_table() for f in folders]
+    rows = [{int(i): r for r, i in enumerate(t.indices.tolist())} for t in tables]
+    return np.stack([tables[s].poses[rows[s][int(f)]]
+                     for s, f in zip(graph.sequence.tolist(), graph.frame_index)])
+
+
+def node_ape(poses: np.ndarray, truth: np.ndarray) -> float:
+    """APE (RMSE after SE(3) Umeyama alignment) of node positions: a merged map's sequences
+    share stamps, so they make no one trajectory."""
+    R, t, _ = umeyama(poses[:, :3, 3], truth[:, :3, 3], False)
+    return float(np.sqrt(np.mean(np.sum((poses[:, :3, 3] @ R.T + t - truth[:, :3, 3]) ** 2, axis=1))))
+
+
+class TestMergedMap:
+    def test_loops_close_across_the_sequences_of_a_merged_map(self, revisiting_world: Path,
+                                                              tmp_path: Path) -> None:
+        """Two drifting walks of one world, merged: loops between them are found, every accepted
+        loop is right by ground truth, and the merged map comes nearer the truth."""
+        walks = [revisiting_world / "walk1", revisiting_world / "walk2"]
+        for name, walk, seed, frames in (("a", walks[0], "0", "0:1500"), ("b", walks[1], "1", "0:750")):
+            assert main(["build", str(walk), "-o", str(tmp_path / f"{name}_true.epg"), "-q", "--semantic",
+                         "none", "--localization", "color-histogram", "--frames", frames]) == 0
+            assert main(["correct", str(tmp_path / f"{name}_true.epg"), "--drift", "2,1", "--seed", seed,
+                         "-o", str(tmp_path / f"{name}.epg")]) == 0
+        merged = tmp_path / "merged.epg"
+        assert main(["merge", str(tmp_path / "a.epg"), str(tmp_path / "b.epg"), "-o", str(merged)]) == 0
+        assert main(["loops", str(merged), "--out", str(tmp_path / "fixed.epg"), "--candidates", "1",
+                     "--report", str(tmp_path / "loops.json")]) == 0
+        report = json.loads((tmp_path / "loops.json").read_text())
+        truth = true_node_poses(merged, walks)
+        accepted = [loop for loop in report["loops"] if loop["accepted"]]
+        for loop in accepted:
+            dt, da = pose_errors(np.asarray(loop["relative"]),
+                                 np.linalg.inv(truth[loop["earlier"]]) @ truth[loop["later"]])
+            assert dt[0] <= CORRECT_M and da[0] <= CORRECT_DEG, loop
+        assert sum(loop["across"] for loop in accepted) >= 2
+        before = node_ape(load_map(merged).poses, truth)
+        after = node_ape(load_map(tmp_path / "fixed.epg", verify=True).poses,
+                         true_node_poses(tmp_path / "fixed.epg", walks))
+        assert after * 3 < before, (before, after)
+
+    def test_a_loop_across_sequences_needs_another_that_agrees(self) -> None:
+        """Two loops between two sequences agree when the cycle through both sequences'
+        odometry closes; a lone one, or one 1 m off its partner, is rejected."""
+        from epg.tasks.loops import LoopCandidate, LoopSettings, agree_across
+
+        poses = np.tile(np.eye(4), (4, 1, 1))
+        poses[:, 0, 3] = [0.0, 2.0, 0.1, 2.1]  # sequence 0: nodes 0, 1; sequence 1: nodes 2, 3
+        graph = type("G", (), {"sequence": np.array([0, 0, 1, 1]), "poses": poses})()
+
+        def loop(earlier: int, later: int, shift: float = 0.0) -> LoopCandidate:
+            relative = np.linalg.inv(poses[earlier]) @ poses[later]
+            relative[1, 3] += shift
+            return LoopCandidate(earlier, later, 4.0, 0.9, None, True, True, relative=relative.tolist())
+
+        arc = np.array([0.0, 2.0, 0.0, 2.0])
+        good = [loop(0, 2), loop(1, 3)]
+        agree_across(good, graph, arc, LoopSettings())  # type: ignore[arg-type]
+        assert all(c.accepted for c in good)
+        off = [loop(0, 2), loop(1, 3, shift=1.0)]
+        agree_across(off, graph, arc, LoopSettings())  # type: ignore[arg-type]
+        assert not any(c.accepted for c in off) and "agree" in str(off[0].reason)
+        alone = [loop(0, 2)]
+        agree_across(alone, graph, arc, LoopSettings())  # type: ignore[arg-type]
+        assert not alone[0].accepted
+
+
+class TestServerLiveSetting:
+    def test_the_create_map_body_takes_close_loops(self, tmp_path: Path) -> None:
+        """POST /api/maps with `close_loops` (JSON or multipart) records the live setting that
+        makes each compaction close loops; a value that is not a boolean is a 422, as any invalid body."""
+        from fastapi.testclient import TestClient
+
+        from epg.serve.app import create_app
+        from epg.serve.client import multipart
+        from epg.serve.service import MapService
+
+        service = MapService({}, live_dir=tmp_path, warm=False)
+        with TestClient(create_app(service)) as client:
+            plain = {"semantic": "none", "localization": "color-histogram"}
+            made = client.post("/api/maps", json={"name": "a", **plain, "close_loops": True})
+            assert made.status_code == 200, made.text
+            assert client.post("/api/maps", json={"name": "b", **plain}).status_code == 200
+            body, kind = multipart({"name": "c", **plain, "close_loops": "true"}, [])
+            assert client.post("/api/maps", content=body, headers={"content-type": kind}).status_code == 200
+            bad = client.post("/api/maps", json={"name": "d", **plain, "close_loops": "maybe"})
+            assert bad.status_code == 422 and "close_loops" in bad.json()["error"]
+            loops = client.get("/api/maps/a/loops")
+            assert loops.status_code == 200 and loops.json()["message"] == NO_LOOPS
+        service.close()
+        settings = {n: load_map(tmp_path / f"{n}.epg").build["live"] for n in "abc"}
+        assert settings["a"].get("close_loops") is True and settings["c"].get("close_loops") is True
+        assert "close_loops" not in settings["b"]
+
+    def test_epg_live_close_loops_makes_a_map_that_closes_them(self, revisiting_world: Path,
+                                                                tmp_path: Path) -> None:
+        """`epg live --close-loops` creates the server's map with the setting (frames streamed
+        as fast as the server takes them)."""
+        from epg.serve.server import ServerThread
+        from epg.serve.service import MapService
+
+        service = MapService({}, live_dir=tmp_path, warm=False)
+        with ServerThread(service) as server:
+            assert main(["live", str(revisiting_world / "walk1"), "--to", server.url, "--map", "w",
+                         "--semantic", "none", "--localization", "color-histogram", "--rate", "0",
+                         "--frames", "0:20", "--close-loops", "-q"]) == 0
+        service.close()
+        assert load_map(tmp_path / "w.epg").build["live"].get("close_loops") is True

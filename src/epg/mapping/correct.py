@@ -192,15 +192,17 @@ def reachable_sources(graph: EmbeddingPoseGraph) -> list[PosedSequence] | None:
 
 
 def drifting_trajectory(source: PosedSequence, translation_pct: float, yaw_deg_per_m: float,
-                        seed: int = 0) -> Trajectory:
-    """The source's poses with seeded odometry drift (`random_drift`): what `epg correct
-    --drift` re-poses a map by, to test and measure loop closure."""
+                        seed: int = 0, scale_pct: float = 0.0) -> Trajectory:
+    """The source's poses with seeded odometry drift (`random_drift`, `scale_pct`: its
+    systematic scale error): what `epg correct --drift` re-poses a map by, to test and measure
+    loop closure."""
     table = source.pose_table()
     order = np.argsort(table.timestamps, kind="stable")
     poses = random_drift(table.poses[order], seed, translation_pct, yaw_deg_per_m,
-                         source.up if source.up is not None else (0.0, 0.0, 1.0))
+                         source.up if source.up is not None else (0.0, 0.0, 1.0), scale_pct)
+    scale = f", scale {scale_pct:g} %" if scale_pct else ""
     return Trajectory(table.timestamps[order], poses,
-                      f"drift {translation_pct:g} %, {yaw_deg_per_m:g} deg/m, seed {seed}")
+                      f"drift {translation_pct:g} %, {yaw_deg_per_m:g} deg/m{scale}, seed {seed}")
 
 
 def shared_frame(graph: EmbeddingPoseGraph) -> NDArray[np.float64]:
@@ -221,6 +223,14 @@ def _moved_nodes(graph: EmbeddingPoseGraph, trajectory: Trajectory
     found, covered = trajectory.at(graph.timestamps)
     poses = graph.poses.copy()
     poses[covered] = T @ found[covered]
+    return move_nodes(graph, poses, trajectory.source, int((~covered).sum()))
+
+
+def move_nodes(graph: EmbeddingPoseGraph, poses: NDArray[np.float64], source: str,
+               not_covered: int = 0) -> tuple[EmbeddingPoseGraph, CorrectionReport]:
+    """The map with its nodes at `poses` [N, 4, 4] (world frame), approximate as a correction
+    without the frames: nodes now sharing a cell resolved by the sampler's rule, edges rebuilt,
+    held-out frames and the scene cloud dropped. Any number of sequences (a merged map's loops)."""
     grid = Grid(graph.grid)
     keys = grid.pose_keys(poses)
     config = build_config_of(graph)
@@ -236,8 +246,8 @@ def _moved_nodes(graph: EmbeddingPoseGraph, trajectory: Trajectory
         _arc_along(poses, graph)[keep], [graph.frame_paths[i] for i in keep.tolist()],
         {m: graph.embedding(m)[keep] for m in graph.modalities}, graph.encoders, graph.encoder_state,
         graph.sequences, graph.uncalibrated_build(), config.edge_angle_deg, extras)
-    report = CorrectionReport(True, trajectory.source, len(graph), len(moved),
-                              not_covered=int((~covered).sum()), merged_nodes=len(graph) - len(keep),
+    report = CorrectionReport(True, source, len(graph), len(moved),
+                              not_covered=not_covered, merged_nodes=len(graph) - len(keep),
                               dropped_extras=dropped)
     moved.build[CORRECTED_KEY] = report.to_dict()
     return moved, report

@@ -26,9 +26,12 @@ from epg.errors import EpgError
 from epg.geometry.poses import rotation_angle
 from epg.graph.epg import EmbeddingPoseGraph
 
-ODOMETRY_FRACTION = 0.05
-"""Odometry's translation sigma per metre between two nodes (a drift of up to a few %)."""
-ODOMETRY_DEG_PER_M = 2.0
+ODOMETRY_FRACTION = 0.03
+"""Odometry's translation sigma per metre between two nodes: one sigma at the top of a
+realistic drift (1-3 %, 0.5-2 deg/m; docs/design.md section 29: 5 % and 2 deg/m let loops
+that are off by a few cm bend RedKitchen more, 2 % and 1 deg/m hold back loops that undo a
+steady 3 % drift)."""
+ODOMETRY_DEG_PER_M = 1.5
 ODOMETRY_FLOOR_M = 0.005
 ODOMETRY_FLOOR_DEG = 0.2
 LOOP_SIGMA_M = 0.05
@@ -38,7 +41,8 @@ LOOP_KERNEL = 3.0
 """Cauchy kernel width, in sigmas of the loop edge."""
 PRIOR_SIGMA = 1e-4
 ISAM_EXTRA_UPDATES = 4
-"""iSAM2 relinearises once per update: a loop that moves many nodes takes a few to settle."""
+"""iSAM2 relinearises once per update (`relinearizeSkip` 1): a loop that moves many nodes
+takes a few to settle."""
 
 
 def _gtsam():  # type: ignore[no-untyped-def]
@@ -91,14 +95,35 @@ def _loop_factor(gtsam, edge: LoopEdge):  # type: ignore[no-untyped-def]
     return _between(gtsam, edge.earlier, edge.later, edge.relative, sigmas, robust=True)
 
 
-def odometry_factors(poses: NDArray[np.float64], chains: Sequence[NDArray[np.int64]]):  # type: ignore[no-untyped-def]
-    """The factor graph of the chains: a prior holding each chain's first node and a between
-    factor per consecutive pair."""
+def anchored_chains(chains: Sequence[NDArray[np.int64]], loops: Sequence[LoopEdge]) -> list[int]:
+    """The chains whose first node is held by a prior: the first chain of each group the loops
+    join (a merged map's sequences linked by loops between them). The others are placed by
+    those loops, not by where the merge put them."""
+    chain_of = {int(n): c for c, chain in enumerate(chains) for n in chain.tolist()}
+    root = list(range(len(chains)))
+
+    def find(c: int) -> int:
+        while root[c] != c:
+            c = root[c]
+        return c
+
+    for edge in loops:
+        if edge.earlier in chain_of and edge.later in chain_of:
+            a, b = find(chain_of[edge.earlier]), find(chain_of[edge.later])
+            root[max(a, b)] = min(a, b)
+    return [c for c in range(len(chains)) if find(c) == c]
+
+
+def odometry_factors(poses: NDArray[np.float64], chains: Sequence[NDArray[np.int64]],  # type: ignore[no-untyped-def]
+                     loops: Sequence[LoopEdge] = ()):
+    """The factor graph of the chains: a prior holding the first node of each chain in
+    `anchored_chains` and a between factor per consecutive pair."""
     gtsam = _gtsam()
     graph = gtsam.NonlinearFactorGraph()
     prior = gtsam.noiseModel.Isotropic.Sigma(6, PRIOR_SIGMA)
+    for c in anchored_chains(chains, loops):
+        graph.add(gtsam.PriorFactorPose3(int(chains[c][0]), gtsam.Pose3(poses[chains[c][0]]), prior))
     for chain in chains:
-        graph.add(gtsam.PriorFactorPose3(int(chain[0]), gtsam.Pose3(poses[chain[0]]), prior))
         for a, b in zip(chain[:-1].tolist(), chain[1:].tolist()):
             relative = np.linalg.inv(poses[a]) @ poses[b]
             graph.add(_between(gtsam, a, b, relative, odometry_sigmas(relative)))
@@ -110,7 +135,7 @@ def optimise_poses(poses: NDArray[np.float64], chains: Sequence[NDArray[np.int64
     """The node poses [N, 4, 4] that best explain the odometry and the loops (Levenberg-Marquardt
     from the input poses); nodes in no chain keep their pose."""
     gtsam = _gtsam()
-    graph = odometry_factors(poses, chains)
+    graph = odometry_factors(poses, chains, loops)
     for edge in loops:
         graph.add(_loop_factor(gtsam, edge))
     initial = gtsam.Values()
@@ -130,10 +155,12 @@ class IncrementalPoseGraph:
     """A growing pose graph in iSAM2: `add_node` appends a node with its odometry edge to the
     previous one, `add_loop` folds a closure in; `poses()` is the current estimate."""
 
-    def __init__(self) -> None:
+    def __init__(self, relinearize_skip: int = 1) -> None:
         gtsam = _gtsam()
         self._gtsam = gtsam
-        self.isam = gtsam.ISAM2(gtsam.ISAM2Params())
+        params = gtsam.ISAM2Params()
+        params.relinearizeSkip = relinearize_skip  # GTSAM's 10 left a loop's pull half undone for 10 updates
+        self.isam = gtsam.ISAM2(params)
         self.input: dict[int, NDArray[np.float64]] = {}
         self._last: int | None = None
         self._estimate: dict[int, NDArray[np.float64]] = {}
