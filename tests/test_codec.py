@@ -119,13 +119,28 @@ class TestCompressedMap:
         from epg.mapping.merge import merge_maps
 
         small = compress_graph(self.graph(), CodecSpec(True, 16), force=True)
-        merged = merge_maps(small, small, offset_b=(100.0, 0.0, 0.0))
+        other = compress_graph(self.graph(), CodecSpec(True, 8), force=True)
+        merged = merge_maps(small, other, offset_b=(100.0, 0.0, 0.0))
         assert set(merged.embeddings) == {"semantic", "localization"} and not merged.codes
         assert set(merged.sequence.tolist()) == {0, 1}
         row_of = {int(f): r for r, f in enumerate(small.frame_index.tolist())}
         for modality in ("semantic", "localization"):
             rows = [row_of[int(f)] for f in merged.frame_index]
-            np.testing.assert_array_equal(merged.embeddings[modality], small.embedding(modality)[rows])
+            a, b = small.embedding(modality)[rows], other.embedding(modality)[rows]
+            np.testing.assert_array_equal(merged.embeddings[modality],
+                                          np.where((merged.sequence == 0)[:, None], a, b))
+
+    def test_maps_of_one_codec_merge_their_codes(self) -> None:
+        from epg.mapping.merge import merge_maps
+
+        small = compress_graph(self.graph(), CodecSpec(True, 16), force=True)
+        merged = merge_maps(small, small, offset_b=(100.0, 0.0, 0.0))
+        assert set(merged.codes) == {"semantic", "localization"} and not merged.embeddings
+        assert not small._decoded and set(merged.sequence.tolist()) == {0, 1}
+        row_of = {int(f): r for r, f in enumerate(small.frame_index.tolist())}
+        rows = [row_of[int(f)] for f in merged.frame_index]
+        np.testing.assert_array_equal(merged.codes["semantic"], small.codes["semantic"][rows])
+        assert merged.codecs["semantic"] is small.codecs["semantic"]
 
     def test_kept_fp16_reranks_exactly(self, tmp_path: Path) -> None:
         g = self.graph()
@@ -263,3 +278,68 @@ class TestMultiMap:
         assert out["results"][0]["node"] == 2
         assert [r["score"] for r in out["results"]] == sorted((r["score"] for r in out["results"]),
                                                               reverse=True)
+
+
+@pytest.fixture(scope="module")
+def coded() -> object:
+    """A codes-only map of 2,500 nodes (plain PQ: OPQ training would cost the test 30 s)."""
+    g = make_graph(2500, {"semantic": 64, "localization": 32})
+    g.embeddings = {"semantic": structured(2500, 64, 6).astype(np.float16),
+                    "localization": structured(2500, 32, 7).astype(np.float16)}
+    return compress_graph(g, CodecSpec(False, 16), force=True)
+
+
+class TestCodesOnlyAtScale:
+    """Maps that keep only codes (what 10 M nodes fit in): a fast-scan index built from the
+    codes in chunks, stored in the map, re-scored by the codes; nothing decodes a whole map."""
+
+    def test_stored_fastscan_matches_the_codes_ranking(self, coded: object, tmp_path: Path) -> None:
+        from epg.tasks.index import CodeScanIndex, store_indexes
+
+        stored = store_indexes(coded, "fastscan")  # type: ignore[arg-type]
+        assert {s.modality: s.kind for s in stored} == {"semantic": "fastscan", "localization": "fastscan"}
+        h = load_map(save_map(coded, tmp_path / "indexed.epg"))  # type: ignore[arg-type]
+        search = MapSearch(h)
+        assert isinstance(search.index("semantic").index, CodeScanIndex)
+        q = structured(30, 64, 8)
+        pq = PQIndex(h.codecs["semantic"], h.codes["semantic"]).search(q, 10)
+        got = search.index("semantic").search(q, 10)
+        assert recall_at(pq.ids, got.ids) >= 0.95
+        same = got.ids[:, 0] == pq.ids[:, 0]
+        np.testing.assert_allclose(got.scores[same, 0], pq.scores[same, 0], rtol=1e-4, atol=1e-5)
+        assert not h._decoded  # the search read candidates' codes, never all of them decoded
+
+    def test_built_in_chunks(self, coded: object, monkeypatch: pytest.MonkeyPatch) -> None:
+        from epg.graph.codec import PQCodec
+        from epg.tasks import index
+
+        rows: list[int] = []
+        real = PQCodec.decode_rotated
+
+        def counted(self: PQCodec, codes: np.ndarray) -> np.ndarray:
+            rows.append(len(codes))
+            return real(self, codes)
+
+        monkeypatch.setattr(index, "_ADD_CHUNK", 512)
+        monkeypatch.setattr(index, "FASTSCAN_TRAIN", 1000)
+        monkeypatch.setattr(PQCodec, "decode_rotated", counted)
+        built = index.CodeScanIndex(coded.codecs["localization"], coded.codes["localization"])  # type: ignore[attr-defined]
+        assert built.index.ntotal == 2500 and max(rows) <= 1000 and sum(rows) == 1000 + 2500
+
+    def test_rows_decode_only_what_is_asked(self, coded: object) -> None:
+        from dataclasses import replace
+
+        fresh = replace(coded)  # type: ignore[type-var]
+        rows = np.array([5, 3, 2400])
+        got = fresh.embedding_rows("semantic", rows)
+        assert not fresh._decoded
+        np.testing.assert_array_equal(got, fresh.embedding("semantic")[rows].astype(np.float32))
+
+    def test_a_stored_index_of_other_codes_is_refused(self, coded: object) -> None:
+        from epg.tasks.index import CodeScanIndex
+
+        data = CodeScanIndex(coded.codecs["semantic"], coded.codes["semantic"]).to_bytes()  # type: ignore[attr-defined]
+        with pytest.raises(MapFileError, match="does not match the map's codes"):
+            CodeScanIndex.from_bytes(data, coded.codecs["semantic"], coded.codes["semantic"][:100])  # type: ignore[attr-defined]
+        with pytest.raises(MapFileError, match="corrupt"):
+            CodeScanIndex.from_bytes(data[:50], coded.codecs["semantic"], coded.codes["semantic"])  # type: ignore[attr-defined]

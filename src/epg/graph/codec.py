@@ -156,6 +156,13 @@ class PQCodec:
             out[a:a + chunk] = self.quantizer().compute_codes(self.rotate(np.asarray(x[a:a + chunk])))  # type: ignore[index]
         return out
 
+    def decode_rotated(self, codes: ArrayLike) -> NDArray[np.float32]:
+        """Reconstructed vectors [n, d_out] of codes in the quantiser's space: `decode` without
+        the rotation back (a d x d product per row); inner products with `rotate`d queries
+        equal those of `decode`d vectors with the queries."""
+        c = np.ascontiguousarray(np.atleast_2d(np.asarray(codes, dtype=np.uint8)))
+        return np.asarray(self.quantizer().decode(c), np.float32)
+
     def decode(self, codes: ArrayLike, dtype: Any = np.float32, chunk: int = 65536) -> NDArray[Any]:
         """Reconstructed vectors [n, d] of codes [n, code_size] (in chunks, as `dtype`)."""
         c = np.atleast_2d(np.asarray(codes, dtype=np.uint8))

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any, TypeVar, overload
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from epg.errors import MapFileError
 from epg.geometry.camera import Intrinsics
@@ -226,6 +226,16 @@ class EmbeddingPoseGraph:
                                    f"(NaN or inf): the map is damaged{where}")
             self._finite_checked.add(modality)
         return emb
+
+    def embedding_rows(self, modality: str, nodes: ArrayLike) -> NDArray[np.float32]:
+        """The embeddings of `nodes` as float32: their fp16 rows, or on a map that keeps only
+        codes those nodes' codes decoded (as `embedding` would give them, without decoding a
+        10 M-node map whole)."""
+        rows = np.asarray(nodes, dtype=np.int64)
+        if modality not in self.embeddings and modality in self.codes and modality not in self._decoded:
+            codes = self.stored_codes(modality)[rows]
+            return self.codecs[modality].decode(codes, np.float16).astype(np.float32)
+        return np.asarray(self.embedding(modality)[rows], dtype=np.float32)
 
     def stored_codes(self, modality: str) -> NDArray[np.uint8]:
         """The [N, code_size] codes of `modality`, compared with the file's checksum on first use."""

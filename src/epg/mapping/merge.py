@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -164,7 +165,9 @@ def merge_maps(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph,
 
     Embeddings are merged as fp16: a modality a map stores only as product-quantised codes is
     decoded (its codec was trained on that map alone), so compress the merged map again
-    (`epg compress`) to get codes trained on both."""
+    (`epg compress`) to get codes trained on both; where both maps keep a modality only as
+    codes of one codec (halves of one compressed map, a fleet sharing a codec) the codes are
+    merged as they are (`merged_codes`), so a 10 M-node merge never decodes them."""
     if policy not in POLICIES:
         raise ConfigError(f"unknown policy '{policy}'")
     T_b = session_transform(offset_b, transform_b)
@@ -196,16 +199,42 @@ def merge_maps(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph,
     stats = {k: stats_a.get(k, 0) + stats_b.get(k, 0) for k in set(stats_a) | set(stats_b)
              if isinstance(stats_a.get(k, 0), int | float)}
     extras, dropped = merged_extras(a, b, T_b)
+    codes = merged_codes(a, b, keep)
     merged = {"policy": policy, "nodes_a": len(a), "nodes_b": len(b),
               "offset_b": [float(v) for v in offset_b], "transform_b": T_b.tolist(),
               "dropped_extras": dropped} | ({"alignment": alignment} if alignment else {})
-    return assemble_graph(
+    graph = assemble_graph(
         a.grid, poses, both(a.timestamps, b.timestamps), both(a.frame_index, b.frame_index),
         both(a.sequence, seq_b), both(arc_lengths(a), arc_lengths(b) * similarity_scale(T_b)),
-        [paths[i] for i in keep.tolist()], {m: both(a.embedding(m), b.embedding(m)) for m in a.modalities},
+        [paths[i] for i in keep.tolist()],
+        {m: both(a.embedding(m), b.embedding(m)) for m in a.modalities if m not in codes},
         a.encoders, a.encoder_state, [*a.sequences, *sequences_b],
         {"config": a.build.get("config", {}), "stats": stats, "merged": merged},
         edge_angle, extras)
+    return replace(graph, codes=codes, codecs={m: a.codecs[m] for m in codes}) if codes else graph
+
+
+def shares_codec(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph, modality: str) -> bool:
+    """Both maps keep `modality` only as codes, of the same codec (record and arrays)."""
+    if any(modality in g.embeddings or modality not in g.codes for g in (a, b)):
+        return False
+    ca, cb = a.codecs[modality], b.codecs[modality]
+    return ca.record() == cb.record() and all(np.array_equal(x, y) for x, y in zip(ca.state().values(),
+                                                                                 cb.state().values()))
+
+
+def merged_codes(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph, keep: NDArray[np.int64]
+                 ) -> dict[str, NDArray[np.uint8]]:
+    """The kept nodes' codes of each modality the maps share a codec for, copied once into the
+    merged array (no [N, d] decode, no concatenated copy)."""
+    out = {}
+    from_a = keep < len(a)
+    for modality in (m for m in a.modalities if shares_codec(a, b, m)):
+        codes = np.empty((len(keep), a.codecs[modality].code_size), np.uint8)
+        codes[from_a] = a.stored_codes(modality)[keep[from_a]]
+        codes[~from_a] = b.stored_codes(modality)[keep[~from_a] - len(a)]
+        out[modality] = codes
+    return out
 
 
 def merged_held_out(a: Mapping[str, NDArray[Any]], b: Mapping[str, NDArray[Any]],

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -178,21 +179,38 @@ class StoredIndex:
 
 def store_indexes(graph: EmbeddingPoseGraph, kind: IndexKind | Literal["none"] = "auto") -> list[StoredIndex]:
     """Build a search index per modality and keep it in `graph.extras` (saved with the map,
-    so loading it is instant); `none` removes stored indexes. Returns what was stored."""
+    so loading it is instant); `none` removes stored indexes. A modality kept only as codes
+    gets a `CodeScanIndex` where its codes alone would be scanned too slowly (`_index_to_store`).
+    Returns what was stored."""
     if kind != "none" and kind not in INDEX_KINDS:
         raise EpgError(f"unknown index kind '{kind}' (expected {', '.join(INDEX_KINDS)} or none)")
     graph.extras = {k: v for k, v in graph.extras.items() if not k.startswith(STORED_INDEX_PREFIX)}
     stored: list[StoredIndex] = []
     if kind == "none":
         return stored
-    for modality, embedding in graph.embeddings.items():
+    for modality in [*graph.embeddings, *(m for m in sorted(graph.codes) if m not in graph.embeddings)]:
         start = time.perf_counter()
-        index = EmbeddingIndex(embedding, kind)
+        index = _index_to_store(graph, modality, kind)
+        if index is None:
+            continue
         data = index.to_bytes()
         graph.extras[STORED_INDEX_PREFIX + modality] = data
         stored.append(StoredIndex(modality, index.kind, index.size, int(data.nbytes),
                                   time.perf_counter() - start))
     return stored
+
+
+def _index_to_store(graph: EmbeddingPoseGraph, modality: str, kind: IndexKind
+                    ) -> EmbeddingIndex | CodeScanIndex | None:
+    """The index `store_indexes` keeps for `modality`: over its fp16 rows, or for a modality
+    kept only as codes a `CodeScanIndex` (`auto` above AUTO_EXACT_MAX nodes, or `fastscan`);
+    None where a codes-only modality is searched on its codes directly (`pq`)."""
+    if modality in graph.embeddings:
+        return EmbeddingIndex(graph.embeddings[modality], kind)
+    size = len(graph)
+    if (kind == "fastscan" and size >= 1000) or (kind == "auto" and size > AUTO_EXACT_MAX):
+        return CodeScanIndex(graph.codecs[modality], graph.stored_codes(modality))
+    return None
 
 
 class PQIndex:
@@ -239,17 +257,77 @@ def rerank_exactly(vectors: ArrayLike, queries: NDArray[np.float32], candidates:
                    k: int) -> SearchResult:
     """The best `k` of each query's `candidates` (ids, -1 = none) by exact inner product with
     their rows of `vectors` (read in id order, kind to a memory-mapped file)."""
+    return rescore(lambda rows: np.asarray(np.asarray(vectors)[rows], np.float32), queries, candidates, k)
+
+
+def rescore(read: Callable[[NDArray[np.int64]], NDArray[np.float32]], queries: NDArray[np.float32],
+            candidates: NDArray[np.int64], k: int) -> SearchResult:
+    """The best `k` of each query's `candidates` (ids, -1 = none) by inner product with the
+    rows `read(ids)` gives (ids ascending)."""
     out_s = np.full((len(queries), k), -np.inf, np.float32)
     out_i = np.full((len(queries), k), -1, np.int64)
     for r, (row, query) in enumerate(zip(candidates, queries)):
         row = np.sort(row[row >= 0])
-        exact = np.asarray(np.asarray(vectors)[row], np.float32) @ query
+        exact = read(row) @ query
         order = np.argsort(-exact, kind="stable")[:k]
         out_s[r, :len(order)], out_i[r, :len(order)] = exact[order], row[order]
     return SearchResult(out_s, out_i)
 
 
-SearchIndex = EmbeddingIndex | PQIndex
+class CodeScanIndex:
+    """`fastscan` for a modality a map keeps only as codes (10 M nodes have no fp16 rows to
+    re-rank with): a 4-bit fast-scan PQ of the codes' reconstructions in the codec's rotated
+    space (`fastscan_subquantizers(d)` / 2 bytes a node), the best `rerank` re-scored with
+    their codes (the inner product with the decoded vector, what `pq` ranks by). Built in
+    chunks from the codes, so no [N, d] matrix is ever held."""
+
+    kind = "fastscan"
+
+    def __init__(self, codec: PQCodec, codes: NDArray[np.uint8], rerank: int = DEFAULT_RERANK,
+                 seed: int = 0, index: faiss.Index | None = None) -> None:
+        if codes.ndim != 2 or codes.shape[1] != codec.code_size:
+            raise EpgError(f"codes have shape {codes.shape}, expected [N, {codec.code_size}]")
+        self.codec, self.codes, self.rerank = codec, codes, int(rerank)
+        self.size, self.dim = int(codes.shape[0]), codec.dim
+        if index is None:
+            index = faiss.IndexPQFastScan(codec.d_out, fastscan_subquantizers(codec.d_out), 4,
+                                          faiss.METRIC_INNER_PRODUCT)
+            rng = np.random.default_rng(seed)
+            rows = np.sort(rng.choice(self.size, min(self.size, FASTSCAN_TRAIN), replace=False))
+            index.train(codec.decode_rotated(codes[rows]))
+            for a in range(0, self.size, _ADD_CHUNK):
+                index.add(codec.decode_rotated(codes[a:a + _ADD_CHUNK]))
+        self.index = index
+
+    def search(self, queries: ArrayLike, k: int = 10) -> SearchResult:
+        """Top-k nodes for each query row ([q, d] or [d])."""
+        q = self.codec.rotate(queries)
+        if self.size == 0:
+            return SearchResult(np.zeros((len(q), 0), np.float32), np.zeros((len(q), 0), np.int64))
+        k = max(1, min(int(k), self.size))
+        _, ids = self.index.search(q, min(self.size, max(k, self.rerank)))
+        return rescore(lambda rows: self.codec.decode_rotated(self.codes[rows]), q, ids.astype(np.int64), k)
+
+    def to_bytes(self) -> NDArray[np.uint8]:
+        return faiss.serialize_index(self.index)
+
+    @classmethod
+    def from_bytes(cls, data: NDArray[np.uint8], codec: PQCodec, codes: NDArray[np.uint8],
+                   rerank: int = DEFAULT_RERANK) -> CodeScanIndex:
+        """A stored index over `codes` (the map's); a clear error when it does not match them."""
+        try:
+            index = faiss.deserialize_index(np.asarray(data, dtype=np.uint8))
+        except (RuntimeError, MemoryError, ValueError):
+            raise MapFileError("the stored search index is corrupt; "
+                               "run 'epg index MAP' to rebuild it") from None
+        if (not isinstance(index, faiss.IndexPQFastScan) or index.ntotal != len(codes)
+                or index.d != codec.d_out):
+            raise MapFileError("the stored search index does not match the map's codes; "
+                               "run 'epg index MAP' to rebuild it")
+        return cls(codec, codes, rerank, index=index)
+
+
+SearchIndex = EmbeddingIndex | PQIndex | CodeScanIndex
 """Either index; both answer `search(queries, k) -> SearchResult` and have `kind` and `size`."""
 
 SCORE_TOLERANCE = 0.02
@@ -281,7 +359,8 @@ class MapIndex:
         """`path`: the map file (named in the error)."""
         self.index = index
         self.path = path
-        approximate = isinstance(index, PQIndex) and index.vectors is None
+        approximate = isinstance(index, CodeScanIndex) or (
+            isinstance(index, PQIndex) and index.vectors is None)
         self.tolerance = APPROXIMATE_SCORE_TOLERANCE if approximate else SCORE_TOLERANCE
 
     @property

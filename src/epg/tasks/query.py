@@ -26,6 +26,7 @@ from epg.tasks.extract import unreadable_message, unreadable_reason
 from epg.tasks.index import (
     DEFAULT_NPROBE,
     INDEX_KINDS,
+    CodeScanIndex,
     EmbeddingIndex,
     IndexKind,
     MapIndex,
@@ -129,7 +130,8 @@ class MapSearch:
     def encoder(self, modality: str) -> Encoder:
         """The map's own encoder for `modality` (a clear error when missing or not installed)."""
         if modality not in self._encoders:
-            self.graph.embedding(modality)
+            if modality not in self.graph.modalities:
+                self.graph.embedding(modality)
             runtime = {"device": self.device} if self.device else {}
             self._encoders[modality] = encoder_from_saved(
                 self.graph.encoders[modality], self.graph.encoder_state.get(modality, {}), **runtime)
@@ -148,13 +150,17 @@ class MapSearch:
     def _make_index(self, modality: str) -> SearchIndex:
         stored = self.graph.extras.get(STORED_INDEX_PREFIX + modality)
         codes_only = modality in self.graph.codes and modality not in self.graph.embeddings
-        if self.index_kind == "pq" or (self.index_kind == "auto" and codes_only):
+        if self.index_kind == "pq" or (self.index_kind == "auto" and codes_only and stored is None):
             if modality not in self.graph.codes:
                 self.graph.embedding(modality)
                 raise MapFileError(f"map has no {modality} codes for a pq search; make them "
                                    "with 'epg compress' or build with --codec")
             return PQIndex(self.graph.codecs[modality], self.graph.stored_codes(modality),
                            self.graph.embedding(modality) if modality in self.graph.embeddings else None)
+        if stored is not None and self.index_kind == "auto" and codes_only:
+            self.graph.checked(f"extra/{STORED_INDEX_PREFIX}{modality}", stored)
+            return CodeScanIndex.from_bytes(stored, self.graph.codecs[modality],
+                                            self.graph.stored_codes(modality))
         if stored is not None and self.index_kind == "auto":
             self.graph.checked(f"extra/{STORED_INDEX_PREFIX}{modality}", stored)
             return EmbeddingIndex.from_bytes(stored, self.nprobe, self.graph.embedding(modality))
@@ -208,7 +214,7 @@ class MapSearch:
         if self._canonical is None:
             self._canonical = self.encoder("semantic").canonical_embeddings()
         node_ids = np.asarray(nodes, dtype=np.int64)
-        emb = np.asarray(self.graph.embedding("semantic")[node_ids], dtype=np.float32)
+        emb = self.graph.embedding_rows("semantic", node_ids)
         return recipe.relevance(np.clip(np.asarray(scores, np.float64), -1, 1), emb @ self._canonical.T)
 
     def unreadable(self, text: str) -> str | None:
