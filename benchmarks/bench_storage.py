@@ -18,17 +18,29 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import json
+import os
+import subprocess
+import sys
 import tempfile
 import time
 import zlib
 from pathlib import Path
+from typing import Any
 
+import faiss
 import numpy as np
+from numpy.typing import NDArray
 
 from epg.geometry.grid import Grid, GridConfig
 from epg.geometry.trajectory import random_walk
 from epg.graph import storage
-from epg.graph.epg import EmbeddingPoseGraph, first_non_finite_row
+from epg.graph.codec import MAX_TRAIN_POINTS, CodecSpec, PQCodec, train_codec
+from epg.graph.epg import EDGE_SPATIAL, EDGE_TRAVERSAL, EmbeddingPoseGraph, FramePaths, first_non_finite_row
+from epg.tasks.index import store_indexes
+
+BLOCK_M = 50.0
+RATE_HZ = 10.0
 
 
 def synthetic_map(n: int, dims: dict[str, int]) -> EmbeddingPoseGraph:
@@ -63,6 +75,338 @@ def timed(fn, repeat: int = 3) -> float:  # type: ignore[no-untyped-def]
     return float(best)
 
 
+# --- City scale (issue 33): a 10 M-node map generated, compressed and served in streams. ---
+
+CITY_DIMS = {"semantic": 768, "localization": 512}
+LANE_NODES = 25
+"""Nodes along one lane of a 50 m block: one per 2 m cell."""
+CHUNK_LANES = 2048
+"""Lanes generated at once (51,200 nodes: ~260 MB of float32 embeddings in flight)."""
+QUERY_CHUNKS = 10
+VEHICLES = 64
+
+
+def city_blocks(nodes: int) -> int:
+    """Blocks per side of a street grid with about `nodes` nodes (100 B (B + 1))."""
+    return max(2, int(np.ceil((-1.0 + np.sqrt(1.0 + 0.04 * nodes)) / 2.0)))
+
+
+def city_lanes(blocks: int) -> dict[str, NDArray[Any]]:
+    """Every lane of a Manhattan grid of `blocks` x `blocks` 50 m blocks, both directions of
+    each street segment: start intersection (x, y index), heading (0 +x, 1 +y, 2 -x, 3 -y),
+    and the intersections it starts and ends at."""
+    steps = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]])
+    i, j = np.meshgrid(np.arange(blocks), np.arange(blocks + 1), indexing="ij")
+    horizontal = np.stack([i.ravel(), j.ravel()], 1)
+    vertical = horizontal[:, ::-1]
+    a = np.concatenate([horizontal, vertical])
+    b = a + np.concatenate([np.tile(steps[0], (len(horizontal), 1)), np.tile(steps[1], (len(vertical), 1))])
+    heading = np.concatenate([np.zeros(len(horizontal), int), np.ones(len(vertical), int)])
+    start = np.stack([a, b], 1).reshape(-1, 2)
+    end = np.stack([b, a], 1).reshape(-1, 2)
+    head = np.stack([heading, heading + 2], 1).ravel()
+    side = blocks + 1
+    return {"start": start, "heading": head, "from": start[:, 0] * side + start[:, 1],
+            "to": end[:, 0] * side + end[:, 1]}
+
+
+def node_xy(lanes: dict[str, NDArray[Any]], nodes: NDArray[np.int64]) -> tuple[NDArray[np.float64],
+                                                                         NDArray[np.float64]]:
+    """Positions [n, 2] and unit headings [n, 2] of nodes (lane-major, LANE_NODES a lane): the
+    middle of each 2 m cell, 3 m right of the street's centre line."""
+    dirs = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+    lane, step = np.divmod(nodes, LANE_NODES)
+    forward = dirs[lanes["heading"][lane]]
+    right = np.stack([forward[:, 1], -forward[:, 0]], 1)
+    xy = lanes["start"][lane] * BLOCK_M + forward * (2.0 * step + 1.0)[:, None] + 3.0 * right
+    return xy, forward
+
+
+def lane_poses(lanes: dict[str, NDArray[Any]], nodes: NDArray[np.int64]) -> NDArray[np.float64]:
+    """[n, 4, 4] camera poses of nodes (z along the lane, y down, 1.5 m up)."""
+    xy, forward = node_xy(lanes, nodes)
+    z = np.concatenate([forward, np.zeros((len(forward), 1))], 1)
+    y = np.tile([0.0, 0.0, -1.0], (len(z), 1))
+    poses = np.zeros((len(z), 4, 4))
+    poses[:, :3, 0], poses[:, :3, 1], poses[:, :3, 2] = np.cross(y, z), y, z
+    poses[:, :2, 3], poses[:, 2, 3], poses[:, 3, 3] = xy, 1.5, 1.0
+    return poses
+
+
+def city_edges(lanes: dict[str, NDArray[Any]], blocks: int) -> tuple[NDArray[np.int32], NDArray[np.uint8],
+                                                                     NDArray[np.float32]]:
+    """Edges along each lane (2 m, traversal) and from each lane's last node to the first node
+    of every lane leaving its end intersection but the U-turn (spatial, straight distance)."""
+    count = len(lanes["heading"])
+    outgoing = np.full(((blocks + 1) ** 2, 4), -1, np.int64)
+    outgoing[lanes["from"], lanes["heading"]] = np.arange(count)
+    turns = outgoing[lanes["to"]]
+    turns[np.arange(count), (lanes["heading"] + 2) % 4] = -1
+    ends = np.broadcast_to(np.arange(count)[:, None] * LANE_NODES + LANE_NODES - 1, turns.shape)
+    src, dst = ends[turns >= 0], turns[turns >= 0] * LANE_NODES
+    along = np.arange(count * LANE_NODES).reshape(count, LANE_NODES)
+    pairs = np.concatenate([np.stack([along[:, :-1].ravel(), along[:, 1:].ravel()], 1),
+                            np.sort(np.stack([src, dst], 1), axis=1)]).astype(np.int32)
+    kind = np.concatenate([np.full(count * (LANE_NODES - 1), EDGE_TRAVERSAL, np.uint8),
+                           np.full(len(src), EDGE_SPATIAL, np.uint8)])
+    turn = np.linalg.norm(node_xy(lanes, src)[0] - node_xy(lanes, dst)[0], axis=1)
+    length = np.concatenate([np.full(count * (LANE_NODES - 1), 2.0), turn]).astype(np.float32)
+    return pairs, kind, length
+
+
+def chunk_embeddings(lanes: dict[str, NDArray[Any]], chunk: int, dim: int, basis: NDArray[np.float32],
+                     seed: int) -> NDArray[np.float16]:
+    """fp16 unit rows of chunk `chunk`'s nodes (a function of the chunk alone, so any chunk can
+    be made again): a centre per half street segment (both lanes of a 25 m stretch look alike),
+    low-rank variation shared by all places (`basis`), a little noise; as bench_scale's."""
+    first, last = chunk * CHUNK_LANES, min((chunk + 1) * CHUNK_LANES, len(lanes["heading"]))
+    rng = np.random.default_rng([seed, dim, chunk])
+    segment0 = first // 2
+    segments = (last + 1) // 2 - segment0
+    centres = rng.normal(size=(2 * segments, dim)).astype(np.float32)
+    nodes = np.arange(first * LANE_NODES, last * LANE_NODES)
+    lane, step = np.divmod(nodes, LANE_NODES)
+    along = np.where(lane % 2 == 0, step, LANE_NODES - 1 - step)
+    place = 2 * (lane // 2 - segment0) + (along >= LANE_NODES // 2)
+    x = (centres[place] + 0.6 * rng.normal(size=(len(nodes), len(basis))).astype(np.float32) @ basis
+         + 0.05 * rng.normal(size=(len(nodes), dim)).astype(np.float32))
+    return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float16)
+
+
+def chunk_codes(lanes: dict[str, NDArray[Any]], chunk: int, codec: PQCodec, seed: int) -> NDArray[np.uint8]:
+    """`--code-model`: chunk `chunk`'s codes drawn in code space (encoding 10 M embeddings takes
+    hours of this machine's CPU): a random code per half street segment, each node keeping
+    three quarters of its place's sub-codes and drawing the rest."""
+    first, last = chunk * CHUNK_LANES, min((chunk + 1) * CHUNK_LANES, len(lanes["heading"]))
+    rng = np.random.default_rng([seed, codec.dim, chunk, 1])
+    segment0 = first // 2
+    centres = rng.integers(0, 1 << codec.nbits, size=(2 * ((last + 1) // 2 - segment0), codec.code_size))
+    lane, step = np.divmod(np.arange(first * LANE_NODES, last * LANE_NODES), LANE_NODES)
+    along = np.where(lane % 2 == 0, step, LANE_NODES - 1 - step)
+    codes = centres[2 * (lane // 2 - segment0) + (along >= LANE_NODES // 2)]
+    fresh = rng.random(codes.shape) < 0.25
+    codes[fresh] = rng.integers(0, 1 << codec.nbits, size=int(fresh.sum()))
+    return codes.astype(np.uint8)
+
+
+def chunk_rows(lanes: dict[str, NDArray[Any]], chunk: int, modality: str, codecs: dict[str, PQCodec],
+               basis: dict[str, NDArray[np.float32]], seed: int, code_model: bool
+               ) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
+    """A chunk's codes and the rows exact search ranks: its fp16 embeddings, or with
+    `code_model` the codes' reconstructions (a plain PQ codec: its rotation is the identity)."""
+    if code_model:
+        codes = chunk_codes(lanes, chunk, codecs[modality], seed)
+        return codes, codecs[modality].decode_rotated(codes)
+    emb = chunk_embeddings(lanes, chunk, CITY_DIMS[modality], basis[modality], seed)
+    return codecs[modality].encode(emb), emb.astype(np.float32)
+
+
+def city_samples(lanes: dict[str, NDArray[Any]], basis: dict[str, NDArray[np.float32]], seed: int,
+                 queries: int) -> dict[str, NDArray[np.float16]]:
+    """Per modality, the codec's training rows (MAX_TRAIN_POINTS) drawn from QUERY_CHUNKS chunks
+    spread over the city."""
+    out, per_chunk = {}, MAX_TRAIN_POINTS // QUERY_CHUNKS
+    for modality, dim in CITY_DIMS.items():
+        out[modality] = np.concatenate([
+            chunk_embeddings(lanes, chunk, dim, basis[modality], seed)[::10][:per_chunk]
+            for chunk in query_chunks(lanes)])
+    return out
+
+
+def query_chunks(lanes: dict[str, NDArray[Any]]) -> list[int]:
+    chunks = -(-len(lanes["heading"]) // CHUNK_LANES)
+    return [int(c) for c in np.unique(np.linspace(0, chunks - 1, QUERY_CHUNKS).round().astype(int))]
+
+
+def city_queries(lanes: dict[str, NDArray[Any]], codecs: dict[str, PQCodec],
+                 basis: dict[str, NDArray[np.float32]], seed: int, count: int,
+                 code_model: bool) -> dict[str, NDArray[np.float32]]:
+    """Per modality, `count` queries: noisy copies of the rows of nodes in QUERY_CHUNKS chunks."""
+    rng = np.random.default_rng(seed + 1)
+    out = {}
+    for modality in CITY_DIMS:
+        picked = query_chunks(lanes)
+        rows = [chunk_rows(lanes, c, modality, codecs, basis, seed, code_model)[1] for c in picked]
+        each = -(-count // len(picked))
+        q = np.concatenate([r[rng.choice(len(r), each, replace=False)] for r in rows])[:count]
+        q += rng.normal(scale=0.3 / np.sqrt(q.shape[1]), size=q.shape).astype(np.float32)
+        out[modality] = q / np.linalg.norm(q, axis=1, keepdims=True)
+    return out
+
+
+def top_k_merge(best: tuple[NDArray[np.float32], NDArray[np.int64]], scores: NDArray[np.float32],
+                offset: int, k: int = 10) -> tuple[NDArray[np.float32], NDArray[np.int64]]:
+    """The running exact top-k ([q, k] scores and ids) joined with a chunk's [q, n] scores."""
+    ids = np.broadcast_to(np.arange(offset, offset + scores.shape[1]), scores.shape)
+    s, i = np.concatenate([best[0], scores], 1), np.concatenate([best[1], ids], 1)
+    top = np.argsort(-s, axis=1, kind="stable")[:, :k]
+    return np.take_along_axis(s, top, 1), np.take_along_axis(i, top, 1)
+
+
+def stream_codes(lanes: dict[str, NDArray[Any]], codecs: dict[str, PQCodec],
+                 basis: dict[str, NDArray[np.float32]], queries: dict[str, NDArray[np.float32]],
+                 seed: int, code_model: bool, say: Any
+                 ) -> tuple[dict[str, NDArray[np.uint8]], dict[str, NDArray[np.int64]]]:
+    """Every chunk's embeddings made once, encoded into the codes and scanned for the queries'
+    exact top-10 (the truth recall is measured against), then dropped: no [N, d] array."""
+    n = len(lanes["heading"]) * LANE_NODES
+    codes = {m: np.empty((n, c.code_size), np.uint8) for m, c in codecs.items()}
+    best = {m: (np.full((len(q), 10), -np.inf, np.float32), np.full((len(q), 10), -1, np.int64))
+            for m, q in queries.items()}
+    chunks = -(-len(lanes["heading"]) // CHUNK_LANES)
+    for chunk in range(chunks):
+        a = chunk * CHUNK_LANES * LANE_NODES
+        for modality in CITY_DIMS:
+            part, rows = chunk_rows(lanes, chunk, modality, codecs, basis, seed, code_model)
+            codes[modality][a:a + len(part)] = part
+            best[modality] = top_k_merge(best[modality], queries[modality] @ rows.T, a)
+        if chunk % 20 == 0:
+            say(f"chunk {chunk + 1}/{chunks}, RSS {rss_mb():.0f} MB")
+    return codes, {m: b[1] for m, b in best.items()}
+
+
+def rss_mb() -> float:
+    """Resident memory now (MB)."""
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process image (VmHWM: ru_maxrss survives exec on Linux, so a
+    child would report its parent's peak)."""
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) / 1024 for line in f if line.startswith("VmHWM"))
+
+
+def city_graph(lanes: dict[str, NDArray[Any]], blocks: int, codes: dict[str, NDArray[np.uint8]],
+               codecs: dict[str, PQCodec]) -> EmbeddingPoseGraph:
+    """The codes-only map of the street grid: poses, keys and centering scores made in chunks,
+    cars (`VEHICLES` sequences) driving the lanes in turn, 10 Hz frames, 6-digit frame paths."""
+    config = GridConfig(2.0, 30.0, 30.0, (0.0, 0.0, 1.0))
+    grid = Grid(config)
+    n = len(lanes["heading"]) * LANE_NODES
+    poses, keys, scores = np.empty((n, 4, 4)), np.empty((n, 5), np.int32), np.empty(n, np.float32)
+    for a in range(0, n, 1 << 20):
+        part = lane_poses(lanes, np.arange(a, min(n, a + (1 << 20))))
+        k = grid.pose_keys(part)
+        poses[a:a + len(part)], keys[a:a + len(part)] = part, k
+        scores[a:a + len(part)] = grid.centering_scores(part[:, :3, 3], part[:, :3, 2], k)
+    lane, step = np.divmod(np.arange(n), LANE_NODES)
+    frame = ((lane // VEHICLES) * LANE_NODES + step).astype(np.int32)
+    digits = (frame[:, None] // 10 ** np.arange(5, -1, -1)) % 10 + ord("0")
+    paths = FramePaths(digits.astype(np.uint8).tobytes(), np.arange(1, n + 1, dtype=np.int64) * 6)
+    edges, kind, length = city_edges(lanes, blocks)
+    return EmbeddingPoseGraph(
+        grid=config, poses=poses, keys=keys, timestamps=frame / RATE_HZ, frame_index=frame,
+        sequence=(lane % VEHICLES).astype(np.int16), scores=scores, frame_paths=paths,
+        encoders={m: {"name": f"synthetic-{m}", "modality": m, "dim": d, "config": {}}
+                  for m, d in CITY_DIMS.items()},
+        edges=edges, edge_kind=kind, edge_length=length,
+        sequences=[{"name": f"car{v}", "format": "memory", "root": f"/data/city/car{v}",
+                    "offset": [0.0, 0.0, 0.0]} for v in range(VEHICLES)],
+        codes=codes, codecs=codecs)
+
+
+CITY_SERVE = """
+import json, sys, time
+import numpy as np
+sys.path.insert(0, sys.argv[3])
+from bench_storage import far_corners, peak_rss_mb, rss_mb
+from epg.graph.storage import load_map
+from epg.tasks.navigate import shortest_route
+from epg.tasks.query import MapSearch
+queries = np.load(sys.argv[2])
+out = {}
+t0 = time.perf_counter()
+search = MapSearch(load_map(sys.argv[1]))
+search.search("semantic", queries["semantic"][:1], 10)
+out["open_s"] = time.perf_counter() - t0
+out["rss_open_mb"] = rss_mb()
+for modality in ("semantic", "localization"):
+    q, times, ids = queries[modality], [], []
+    search.search(modality, q[:1], 10)
+    for row in q:
+        t0 = time.perf_counter()
+        ids.append([h.node for h in search.search(modality, row[None], 10)[0]])
+        times.append(time.perf_counter() - t0)
+    truth = queries["truth_" + modality]
+    recall = np.mean([len(set(t) & set(g)) / 10 for t, g in zip(truth.tolist(), ids)])
+    out[modality] = {"p50_ms": float(np.percentile(times, 50) * 1e3),
+                     "p99_ms": float(np.percentile(times, 99) * 1e3), "recall10": float(recall)}
+graph = search.graph
+a, b, c, d = far_corners(graph.positions)
+t0 = time.perf_counter(); shortest_route(graph, a, b); out["route_first_s"] = time.perf_counter() - t0
+t0 = time.perf_counter(); route = shortest_route(graph, c, d); out["route_s"] = time.perf_counter() - t0
+out["route_nodes"] = len(route.nodes)
+out["rss_mb"], out["peak_rss_mb"] = rss_mb(), peak_rss_mb()
+print(json.dumps(out))
+"""
+
+
+def far_corners(positions: NDArray[np.float64]) -> tuple[int, int, int, int]:
+    """The ends of both diagonals of the map (routes across it: the search cannot stop early)."""
+    diagonal, other = positions[:, 0] + positions[:, 1], positions[:, 0] - positions[:, 1]
+    return (int(np.argmin(diagonal)), int(np.argmax(diagonal)), int(np.argmin(other)), int(np.argmax(other)))
+
+
+def tensor_bytes(path: Path, nodes: int) -> dict[str, float]:
+    """Bytes per node of each stored tensor (index extras included), and of the header."""
+    header, _, data_start = storage.read_header(path)
+    out = {name: (info["data_offsets"][1] - info["data_offsets"][0]) / nodes for name, info in header.items()}
+    return out | {"header": data_start / nodes}
+
+
+def city_build(nodes: int, path: Path, queries: int, seed: int, code_model: bool, say: Any) -> dict[str, Any]:
+    """Generate, encode and index the city map in streams; write it to `path`. Returns the
+    build's figures and the queries with their exact top-10."""
+    blocks = city_blocks(nodes)
+    lanes = city_lanes(blocks)
+    rng = np.random.default_rng(seed)
+    basis = {m: (rng.normal(size=(32, d)) / np.sqrt(32)).astype(np.float32) for m, d in CITY_DIMS.items()}
+    times = {}
+    t0 = time.perf_counter()
+    train = city_samples(lanes, basis, seed, queries)
+    codecs = {m: train_codec(train[m], CodecSpec(not code_model, 64), seed) for m in CITY_DIMS}
+    q = city_queries(lanes, codecs, basis, seed, queries, code_model)
+    times["train_s"] = time.perf_counter() - t0
+    say(f"codecs trained; peak RSS {peak_rss_mb():.0f} MB")
+    t0 = time.perf_counter()
+    codes, truth = stream_codes(lanes, codecs, basis, q, seed, code_model, say)
+    times["encode_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    graph = city_graph(lanes, blocks, codes, codecs)
+    times["graph_s"] = time.perf_counter() - t0
+    say(f"{len(graph)} nodes, {len(graph.edges)} edges; RSS {rss_mb():.0f} MB, peak {peak_rss_mb():.0f} MB")
+    t0 = time.perf_counter()
+    stored = store_indexes(graph)
+    times["index_s"] = time.perf_counter() - t0
+    say(f"indexed; RSS {rss_mb():.0f} MB, peak {peak_rss_mb():.0f} MB")
+    t0 = time.perf_counter()
+    storage.save_map(graph, path)
+    times["save_s"] = time.perf_counter() - t0
+    say(f"saved {path.stat().st_size / 1e6:.1f} MB; " + ", ".join(f"{k} {v:.1f}" for k, v in times.items()))
+    return {"nodes": len(graph), "edges": len(graph.edges), "blocks": blocks, "build": times,
+            "index_mb": {s.modality: s.nbytes / 1e6 for s in stored}, "build_peak_rss_mb": peak_rss_mb(),
+            "queries": q, "truth": truth}
+
+
+def city_main(nodes: int, folder: Path, queries: int, code_model: bool = False,
+              seed: int = 0) -> dict[str, Any]:
+    """The city figures: build in one process, open and serve in a fresh one."""
+    say = lambda m: print(f"[city {nodes}] {m}", file=sys.stderr, flush=True)  # noqa: E731
+    faiss.omp_set_num_threads(1)
+    path = folder / f"city{nodes}.epg"
+    built = city_build(nodes, path, queries, seed, code_model, say)
+    per_node = tensor_bytes(path, built["nodes"])
+    query_file = folder / "queries.npz"
+    np.savez(query_file, **built.pop("queries"), **{f"truth_{m}": t for m, t in built.pop("truth").items()})
+    os.sync()
+    done = subprocess.run([sys.executable, "-c", CITY_SERVE, str(path), str(query_file),
+                           str(Path(__file__).parent)], check=True, stdout=subprocess.PIPE, text=True)
+    served = json.loads(done.stdout.strip().splitlines()[-1])
+    return built | {"file_mb": path.stat().st_size / 1e6, "bytes_per_node": per_node} | served
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -70,7 +414,20 @@ def main() -> None:
     parser.add_argument("--semantic", type=int, default=768)
     parser.add_argument("--localization", type=int, default=512)
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--city", type=int, default=None, metavar="NODES",
+                        help="instead: a codes-only street-grid map of about NODES nodes, generated, "
+                             "encoded and indexed in streams, then opened, queried and routed on in a "
+                             "fresh process (issue 33: 10000000)")
+    parser.add_argument("--queries", type=int, default=100, help="--city: queries per modality")
+    parser.add_argument("--code-model", action="store_true",
+                        help="--city: draw the codes in code space instead of encoding embeddings "
+                             "(recall is then against exact search over the codes' reconstructions)")
+    parser.add_argument("--out", type=Path, default=Path("."), help="--city: where the map is written")
     args = parser.parse_args()
+    if args.city is not None:
+        with tempfile.TemporaryDirectory(dir=args.out) as folder:
+            print(json.dumps(city_main(args.city, Path(folder), args.queries, args.code_model), indent=2))
+        return
     dims = {"semantic": args.semantic, "localization": args.localization}
     graph = synthetic_map(args.nodes, dims)
     with tempfile.TemporaryDirectory(dir=".") as folder:
