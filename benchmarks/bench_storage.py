@@ -275,7 +275,7 @@ def peak_rss_mb() -> float:
     """Peak resident memory of this process image (VmHWM: ru_maxrss survives exec on Linux, so a
     child would report its parent's peak)."""
     with open("/proc/self/status") as f:
-        return next(int(line.split()[1]) / 1024 for line in f if line.startswith("VmHWM"))
+        return next(int(line.split()[1]) * 1024 / 1e6 for line in f if line.startswith("VmHWM"))
 
 
 def city_graph(lanes: dict[str, NDArray[Any]], blocks: int, codes: dict[str, NDArray[np.uint8]],
