@@ -226,9 +226,12 @@ def city_queries(lanes: dict[str, NDArray[Any]], codecs: dict[str, PQCodec],
     out = {}
     for modality in CITY_DIMS:
         picked = query_chunks(lanes)
-        rows = [chunk_rows(lanes, c, modality, codecs, basis, seed, code_model)[1] for c in picked]
         each = -(-count // len(picked))
-        q = np.concatenate([r[rng.choice(len(r), each, replace=False)] for r in rows])[:count]
+        qs = []
+        for chunk in picked:  # one chunk's rows at a time (ten at once peaked at 2.6 GB)
+            rows = chunk_rows(lanes, chunk, modality, codecs, basis, seed, code_model)[1]
+            qs.append(rows[rng.choice(len(rows), each, replace=False)])
+        q = np.concatenate(qs)[:count]
         q += rng.normal(scale=0.3 / np.sqrt(q.shape[1]), size=q.shape).astype(np.float32)
         out[modality] = q / np.linalg.norm(q, axis=1, keepdims=True)
     return out
