@@ -8,8 +8,10 @@ import pytest
 from epg.encoders.base import create_encoder, encoder_from_saved, l2_normalize
 from epg.encoders.rootsift import RootSiftVladEncoder, rootsift
 from epg.encoders.vlad import (
+    DescriptorMemo,
     fit_pca,
     fit_vocabulary,
+    image_digest,
     load_vocabulary,
     sample_descriptors,
     save_vocabulary,
@@ -184,3 +186,47 @@ def test_unknown_encoder_one_line_error() -> None:
     assert "unknown encoder 'no-such-encoder'" in msg and "rootsift-vlad" in msg
     assert "\n" not in msg
 
+
+
+class TestDescriptorMemo:
+    """A vocabulary fit keeps its images' descriptors for the encoding pass that follows."""
+
+    @staticmethod
+    def counting(**options: object) -> tuple[RootSiftVladEncoder, list[int]]:
+        enc = RootSiftVladEncoder(image_size=(160, 120), clusters=8, batch_size=3, **options)
+        computed: list[int] = []
+        inner = enc.local_descriptors
+
+        def counted(images: list[np.ndarray]) -> list[np.ndarray]:
+            computed.append(len(images))
+            return inner(images)
+
+        enc.local_descriptors = counted  # type: ignore[method-assign]
+        return enc, computed
+
+    def test_fit_frames_are_not_computed_twice_and_the_features_are_the_same(self) -> None:
+        images = [textured(s) for s in range(7)]
+        reference = RootSiftVladEncoder(image_size=(160, 120), clusters=8, batch_size=3)
+        reference.fit_prior(images[:4])
+        reference._fit_memo = None  # everything computed again, as before the memo
+        enc, computed = self.counting()
+        enc.fit_prior(images[:4])
+        assert sum(computed) == 4
+        features = enc.map_features(images)
+        assert sum(computed) == 7  # only the three frames the fit did not see
+        assert computed == [3, 1, 3]  # the fit in batches of 3, then the three missing ones in one
+        assert np.array_equal(features, reference.map_features(images))
+        assert np.array_equal(enc.fit_map(features), reference.fit_map(reference.map_features(images)))
+        assert enc.state_dict().keys() == reference.state_dict().keys()
+        enc.map_features(images[:2])
+        assert sum(computed) == 9  # handed out once, and forgotten after fit_map
+
+    def test_the_memo_is_bounded_and_keyed_by_pixels(self) -> None:
+        memo = DescriptorMemo(max_bytes=100)
+        image = textured(0)
+        memo.keep(image, np.zeros((5, 4), np.float32))
+        memo.keep(textured(1), np.zeros((5, 4), np.float32))  # 80 + 80 bytes: over the bound
+        assert len(memo) == 1 and memo.nbytes == 80
+        assert memo.take(textured(1)) is None
+        assert memo.take(image.copy()) is not None and memo.take(image) is None and memo.nbytes == 0
+        assert image_digest(image) != image_digest(image.astype(np.int16))

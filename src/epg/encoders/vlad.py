@@ -23,6 +23,7 @@ components and scales are plain arrays, so a map reloads bit for bit).
 
 from __future__ import annotations
 
+import hashlib
 import json
 from abc import abstractmethod
 from collections.abc import Iterable, Iterator, Sequence
@@ -43,6 +44,10 @@ DEFAULT_PCA_DIM = 512
 DEFAULT_MAX_VOCAB_DESCRIPTORS = 200_000
 KMEANS_ITERATIONS = 25
 VOCAB_FORMAT = "epg-vlad-vocabulary-1"
+FIT_MEMO_BYTES = 256 << 20
+"""Local descriptors a vocabulary fit keeps for the map's encoding pass that follows
+(`DescriptorMemo`): at most this many bytes, so a build over large images or a ViT stays
+bounded (the demo's 88 frames need 9 MB)."""
 
 
 def sample_descriptors(descriptors: Iterable[NDArray[Any]], max_total: int = 200_000,
@@ -72,6 +77,45 @@ def sample_descriptors(descriptors: Iterable[NDArray[Any]], max_total: int = 200
     if len(pool) > max_total:
         pool = pool[rng.choice(len(pool), max_total, replace=False)]
     return pool
+
+
+def image_digest(image: NDArray[Any]) -> bytes:
+    """A digest of an image's pixels, shape and dtype: equal digests, equal images."""
+    a = np.ascontiguousarray(image)
+    digest = hashlib.blake2b(f"{a.dtype.str}{a.shape}".encode(), digest_size=20)
+    digest.update(a.view(np.uint8).data if a.size else b"")
+    return digest.digest()
+
+
+class DescriptorMemo:
+    """Local descriptors of images, by pixel digest, up to `max_bytes`: a build fits the
+    vocabulary on node frames and then encodes the same frames, and a network's output for an
+    image does not depend on the batch it came in (checked bit for bit on ONNX Runtime), so
+    the second pass reuses the first's descriptors. Each is handed out once."""
+
+    def __init__(self, max_bytes: int = FIT_MEMO_BYTES) -> None:
+        self.max_bytes = int(max_bytes)
+        self.nbytes = 0
+        self._kept: dict[bytes, NDArray[np.float32]] = {}
+
+    def keep(self, image: NDArray[Any], descriptors: NDArray[np.float32]) -> None:
+        if self.nbytes + descriptors.nbytes <= self.max_bytes:
+            key = image_digest(image)
+            if key not in self._kept:
+                self._kept[key] = descriptors
+                self.nbytes += descriptors.nbytes
+
+    def take(self, image: NDArray[Any]) -> NDArray[np.float32] | None:
+        """The kept descriptors of `image` (forgotten now), or None."""
+        if not self._kept:
+            return None
+        found = self._kept.pop(image_digest(image), None)
+        if found is not None:
+            self.nbytes -= found.nbytes
+        return found
+
+    def __len__(self) -> int:
+        return len(self._kept)
 
 
 def fit_vocabulary(descriptors: Iterable[NDArray[Any]], k: int = DEFAULT_CLUSTERS,
@@ -255,6 +299,7 @@ class VladPcaEncoder(Encoder):
         self.batch_size = max(1, int(batch_size))
         self.centroids: NDArray[np.float32] | None = None
         self.pca: PcaProjection | None = None
+        self._fit_memo: DescriptorMemo | None = None
 
     # --- what subclasses provide -----------------------------------------------------------
     @property
@@ -297,13 +342,36 @@ class VladPcaEncoder(Encoder):
 
     def _descriptor_stream(self, images: Sequence[NDArray[np.uint8]]
                            ) -> Iterator[NDArray[np.float32]]:
-        for start in range(0, len(images), self.batch_size):
-            yield from self.local_descriptors(images[start:start + self.batch_size])
+        """Each image's local descriptors in order, computed in batches; those the last
+        vocabulary fit kept (`DescriptorMemo`) are not computed again."""
+        memo = self._fit_memo
+        kept = [memo.take(im) if memo is not None else None for im in images]
+        missing = [i for i, d in enumerate(kept) if d is None]
+        computed: dict[int, NDArray[np.float32]] = {}
+        done = 0
+        for i, d in enumerate(kept):
+            if d is None:
+                if i not in computed:
+                    batch = missing[done:done + self.batch_size]
+                    computed = dict(zip(batch, self.local_descriptors([images[j] for j in batch]),
+                                        strict=True))
+                    done += len(batch)
+                d = computed.pop(i)
+            yield d
 
     def fit_prior(self, images: Sequence[NDArray[np.uint8]]) -> None:
-        """Fit the vocabulary on (a sample of) the map's images; resets any fitted PCA."""
-        self.centroids = fit_vocabulary(self._descriptor_stream(images), self.clusters,
-                                        self.seed, self.vocab_descriptors)
+        """Fit the vocabulary on (a sample of) the map's images; resets any fitted PCA. Their
+        descriptors are kept (up to `FIT_MEMO_BYTES`) for the encoding pass that follows."""
+        self._fit_memo = None
+        memo = DescriptorMemo(FIT_MEMO_BYTES)
+
+        def recorded() -> Iterator[NDArray[np.float32]]:
+            for image, d in zip(images, self._descriptor_stream(images), strict=True):
+                memo.keep(image, d)
+                yield d
+
+        self.centroids = fit_vocabulary(recorded(), self.clusters, self.seed, self.vocab_descriptors)
+        self._fit_memo = memo
         self.pca = None
 
     def map_features(self, images: Sequence[NDArray[np.uint8]]) -> NDArray[np.float32]:
@@ -320,6 +388,7 @@ class VladPcaEncoder(Encoder):
         """Fit the PCA on the node VLADs (unless pca_dim=0, or a PCA came with a loaded
         vocabulary: maps built with one vocabulary file share it and can be merged); return the
         final embeddings."""
+        self._fit_memo = None
         if getattr(self, "_pca_given", False) and self.pca is not None:
             return l2_normalize(self.pca(features))
         if self.pca_dim == 0:
