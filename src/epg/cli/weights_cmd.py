@@ -57,7 +57,18 @@ def run(args: argparse.Namespace) -> int:
         if r.download and not r.present:
             print(f"  get them: {r.download}")
         for e in r.exports or []:
-            state = f"exported, sha256 {e['sha256'][:16]}" if e["exported"] else \
-                "not yet (`epg weights export`)"
-            print(f"  onnx {e['network']}: {state}; {e['path']}")
+            print(f"  onnx {e['network']}: {export_line(e)}")
     return 0
+
+
+def export_line(state: dict[str, Any]) -> str:
+    """One export as `epg weights` shows it: there or not, size, which weights, where."""
+    weights = f"{state['weights']}, sha256 {str(state['weights_sha256'])[:16]}"
+    if state["exported"]:
+        return (f"exported, {state['bytes'] / 1e6:.1f} MB, sha256 {state['sha256'][:16]}, "
+                f"matches the torch weights ({weights}); {state['path']}")
+    stale = state["other_exports"]
+    found = (f"; {len(stale)} export(s) of {' or '.join(sorted({o['reason'] for o in stale}))} "
+             f"in the cache, not used: {', '.join(o['path'] for o in stale)}") if stale else ""
+    return (f"not exported for the torch weights ({weights}): run `epg weights export`; will be "
+            f"{state['path']}{found}")

@@ -15,6 +15,7 @@ within one backend.
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import sys
@@ -29,7 +30,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from epg.encoders.cache import cached_file, entry_path, file_cached, file_digest
+from epg.encoders.cache import cache_dir, cached_file, entry_path, file_cached, file_digest
 from epg.encoders.device import DEVICE_ENV, TORCH_MISSING, select_device
 from epg.errors import EncoderError, EpgError
 
@@ -134,12 +135,37 @@ def onnx_ready(kind: str, key: dict[str, Any]) -> bool:
 
 
 def export_state(kind: str, key: dict[str, Any]) -> dict[str, Any]:
-    """Whether the network `kind` for `key` is exported on this machine: where its file is (or
-    will be) and, when it is there and intact, its SHA-256 (`epg weights`)."""
+    """Whether the network `kind` for `key` is exported on this machine (`epg weights`): where
+    its file is (or will be); when it is there and intact, its size and SHA-256; the SHA-256
+    of the torch weights it must come from; whether it does (`matches_weights`: True, an
+    export of these weights is here; False, only exports of other weights or settings are,
+    listed in `other_exports` with their reason; None, no export at all)."""
     path = entry_path(f"onnx-{kind}", key, ".onnx")
     exported = file_cached(f"onnx-{kind}", key, ".onnx")
+    others = other_exports(kind, key)
     return {"network": kind, "exported": exported, "path": str(path),
-            "sha256": file_digest(path) if exported else None}
+            "bytes": path.stat().st_size if exported else None,
+            "sha256": file_digest(path) if exported else None,
+            "weights_sha256": key.get("weights_sha256"),
+            "matches_weights": True if exported else (False if others else None),
+            "other_exports": others}
+
+
+def other_exports(kind: str, key: dict[str, Any]) -> list[dict[str, str]]:
+    """Exports of the network `kind` in the epg cache made for another key: from other torch
+    weights (an upgraded weights package) or other settings (input size, export recipe)."""
+    found, wanted = [], json.loads(json.dumps(key))
+    for record in sorted(cache_dir().glob(f"onnx-{kind}-*.onnx.json")):
+        try:
+            stored = json.loads(record.read_text(encoding="utf-8")).get("key", {})
+        except (OSError, ValueError, AttributeError):
+            continue
+        if not isinstance(stored, dict) or stored.get("kind") != kind or stored == wanted:
+            continue
+        reason = "other weights" if stored.get("weights_sha256") != key.get("weights_sha256") \
+            else "other settings"
+        found.append({"path": str(record.with_suffix("")), "reason": reason})
+    return found
 
 
 def onnx_model(kind: str, key: dict[str, Any], make: Callable[[], OnnxExport]) -> Path:
