@@ -156,6 +156,33 @@ def _render_walk(renderer: Renderer, walk: Walk, folder: Path, image_ext: str,
         "depth_scale": 0.001, "up": [0, 0, 1], "rate_hz": RATE_HZ, "mesh": mesh})
 
 
+class _Renderers:
+    """One renderer at a time, made again only when the scene changes: walks of one scene share
+    its GL context, uploaded textures and mipmaps (the same frames, made once instead of per
+    walk)."""
+
+    def __init__(self, intrinsics: Intrinsics) -> None:
+        self.intrinsics = intrinsics
+        self.current: tuple[Scene, Renderer] | None = None
+
+    def of(self, scene: Scene) -> Renderer:
+        if self.current is None or self.current[0] is not scene:
+            self.close()
+            self.current = (scene, Renderer(scene, self.intrinsics).__enter__())
+        return self.current[1]
+
+    def close(self) -> None:
+        if self.current is not None:
+            self.current[1].__exit__(None, None, None)
+            self.current = None
+
+    def __enter__(self) -> _Renderers:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 def _check_output(out_dir: Path, overwrite: bool) -> None:
     """Refuse to replace anything but an empty folder or an earlier world (with overwrite)."""
     if not out_dir.parent.is_dir():
@@ -262,12 +289,11 @@ def _generate(out_dir: str | Path, seed: int, rooms: int, frames: int, width: in
         later, moved = move_objects(scene, moved_objects, seed) if moved_objects else (scene, [])
         with ThreadPoolExecutor(2) as pool, \
                 tqdm(total=frames * len(walks), desc="rendering", unit="frame", file=sys.stderr,
-                     disable=not progress, leave=False) as bar:
+                     disable=not progress, leave=False) as bar, _Renderers(intrinsics) as renderers:
             for name, walk in walks.items():
                 seen = later if moved and name == "walk2" else scene
-                with Renderer(seen, intrinsics) as renderer:
-                    _render_walk(renderer, walk, tmp / name, image_format, jpeg_quality, pool, bar,
-                                 timings, "mesh.ply" if seen is later and moved else "../mesh.ply")
+                _render_walk(renderers.of(seen), walk, tmp / name, image_format, jpeg_quality, pool,
+                             bar, timings, "mesh.ply" if seen is later and moved else "../mesh.ply")
                 if seen is later and moved:
                     write_mesh_ply(later, tmp / name / "mesh.ply")
         timings["write_s"] = time.perf_counter() - t0
