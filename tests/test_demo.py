@@ -36,6 +36,10 @@ class TestDemo:
         assert sum(r["icp_bundle_m"] < 0.3 for r in reloc) >= len(reloc) // 2
         assert {r["verdict"] for r in reloc} <= {"known", "unknown", "undetermined"}
         assert "<th>verdict</th>" in (demo / "report.html").read_text()
+        record = json.loads((demo / "demo.json").read_text())
+        assert record["cpu_s"].keys() == record["timings"].keys()
+        assert record["cpu_s"]["world"] > 1.0  # the rendering child's CPU counts
+        assert "<th>CPU seconds</th>" in (demo / "report.html").read_text()
         for name in ("report.html", "view.html", "map.epg", "route.png"):
             assert (demo / name).stat().st_size > 1000
 

@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -62,15 +63,24 @@ class DemoResult:
     report: Path
     timings: dict[str, float] = field(default_factory=dict)
     facts: dict[str, Any] = field(default_factory=dict)
+    cpu: dict[str, float] = field(default_factory=dict)
+    """CPU seconds (user + system, the world's rendering child included) of each step."""
+
+
+def _cpu_seconds() -> float:
+    """CPU time of this process and of its finished children."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
 
 
 @contextmanager
-def _timed(timings: dict[str, float], name: str, say: Callable[[str], None]) -> Iterator[None]:
+def _timed(timings: dict[str, float], cpu: dict[str, float], name: str,
+           say: Callable[[str], None]) -> Iterator[None]:
     say(f"[demo] {name} ...")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), _cpu_seconds()
     yield
-    timings[name] = time.perf_counter() - t0
-    say(f"[demo] {name}: {timings[name]:.1f} s")
+    timings[name], cpu[name] = time.perf_counter() - t0, _cpu_seconds() - c0
+    say(f"[demo] {name}: {timings[name]:.1f} s ({cpu[name]:.1f} s CPU)")
 
 
 def _world(out: Path, say: Callable[[str], None]) -> Path:
@@ -119,6 +129,7 @@ class _DemoRun:
     labels: Labels
     report: Report
     timings: dict[str, float] = field(default_factory=dict)
+    cpu: dict[str, float] = field(default_factory=dict)
     facts: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -126,7 +137,7 @@ class _DemoRun:
         return self.world / "walk1"
 
     def timed(self, name: str) -> AbstractContextManager[None]:
-        return _timed(self.timings, name, self.say)
+        return _timed(self.timings, self.cpu, name, self.say)
 
 
 def run_demo(out_dir: str | Path = "epg-demo", progress: bool = True,
@@ -138,10 +149,11 @@ def run_demo(out_dir: str | Path = "epg-demo", progress: bool = True,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
-    with _timed(timings, "world", say):
+    cpu: dict[str, float] = {}
+    with _timed(timings, cpu, "world", say):
         world = _world(out, say)
-    run = _DemoRun(out, say, world, Labels(world),
-                   Report(f"epg {__version__} demo: an Embedding Pose Graph of a generated world"), timings)
+    title = f"epg {__version__} demo: an Embedding Pose Graph of a generated world"
+    run = _DemoRun(out, say, world, Labels(world), Report(title), timings, cpu)
     query_seq = FolderSequence(world / "walk2")
     search, cloud, build = _map_section(run, progress)
     _text_section(run, search)
@@ -155,8 +167,9 @@ def run_demo(out_dir: str | Path = "epg-demo", progress: bool = True,
     run.report.iframe(view.name, "node frustums coloured by the cat query, the route, the scene cloud "
                       "and the grid's angular partition (drag to orbit; opens offline)")
     path = _timings_section(run, build)
-    write_text_atomic(out / "demo.json", json.dumps({"timings": timings, "facts": run.facts}, indent=2))
-    return DemoResult(out, path, timings, run.facts)
+    write_text_atomic(out / "demo.json", json.dumps({"timings": timings, "cpu_s": cpu, "facts": run.facts},
+                                                    indent=2))
+    return DemoResult(out, path, timings, run.facts, cpu)
 
 
 def _map_section(run: _DemoRun, progress: bool) -> tuple[MapSearch, SceneCloud, BuildReport]:
@@ -274,10 +287,11 @@ def _relocalization_section(run: _DemoRun, search: MapSearch, query_seq: FolderS
 
 
 def _timings_section(run: _DemoRun, build: BuildReport) -> Path:
-    total = sum(run.timings.values())
+    total, cpu = sum(run.timings.values()), sum(run.cpu.values())
     run.report.heading("Timings")
-    run.report.table(["step", "seconds"], [[k, f"{v:.1f}"] for k, v in run.timings.items()]
-                     + [["total", f"{total:.1f}"]])
+    run.report.table(["step", "seconds", "CPU seconds"],
+                     [[k, f"{v:.1f}", f"{run.cpu.get(k, 0.0):.1f}"] for k, v in run.timings.items()]
+                     + [["total", f"{total:.1f}", f"{cpu:.1f}"]])
     run.report.paragraph(f"Build: pose pass {build.pose_pass_s * 1e3:.0f} ms, encoders "
                          + ", ".join(f"{m} {s:.1f} s" for m, s in build.encode_s.items()) + ".")
     return run.report.write(run.out / "report.html")

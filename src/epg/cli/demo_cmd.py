@@ -21,6 +21,6 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     result = run_demo(args.out, progress=not args.quiet)
-    total = sum(result.timings.values())
-    print(f"demo finished in {total:.0f} s; open the report: {result.report.resolve()}")
+    total, cpu = sum(result.timings.values()), sum(result.cpu.values())
+    print(f"demo finished in {total:.0f} s ({cpu:.0f} s of CPU); open the report: {result.report.resolve()}")
     return 0
