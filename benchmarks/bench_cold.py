@@ -3,6 +3,7 @@ a fresh process, on ONNX Runtime with the epg cache filled, beside today's torch
 the same run; optionally `epg demo`.
 
     python benchmarks/bench_cold.py [MAP.epg] [--repeats 3] [--baseline-src ../main/src] [--demo]
+                                    [--busy 2]
 
 Without MAP it builds one from 7-Scenes RedKitchen frames 0-299 ($EPG_DATA, default
 ../shared/data) with the offline encoders (conse + effnet-vlad). Paths timed:
@@ -96,7 +97,10 @@ def main() -> None:
     parser.add_argument("--image", type=Path, help="query image (default RedKitchen frame 500)")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--baseline-src", type=Path, help="source tree of today's epg (its src/)")
-    parser.add_argument("--demo", action="store_true", help="also time `epg demo` (minutes)")
+    parser.add_argument("--demo", action="store_true", help="also time `epg demo` (minutes; with "
+                        "--baseline-src, that tree's demo too)")
+    parser.add_argument("--busy", type=int, default=0, metavar="N",
+                        help="N busy-loop processes compete with the demo (CI-like load; 0: none)")
     parser.add_argument("--throughput", type=int, default=16, metavar="N",
                         help="frames/s of the build's encoders on N RedKitchen frames, per backend "
                              "(in this process, after a warm-up; 0: skip)")
@@ -153,14 +157,33 @@ def main() -> None:
     if args.throughput:
         encoding_throughput(args.throughput)
     if args.demo:
+        trees = [("this tree", src)] + ([("baseline", args.baseline_src)] if args.baseline_src else [])
+        for name, tree in trees:
+            time_demo(name, tree, work / f"demo-{len(name)}", warm, args.busy)
+    print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+
+
+BUSY_LOOP = "while True: pass"
+
+
+def time_demo(name: str, src: Path, out: Path, env: dict[str, str], busy: int) -> None:
+    """Wall and CPU of `epg demo` from `src` into a fresh `out`, with `busy` busy-loop
+    processes competing for the cores meanwhile (CI-like load; stopped after)."""
+    loops = [subprocess.Popen([sys.executable, "-c", BUSY_LOOP]) for _ in range(busy)]
+    try:
+        load = os.getloadavg()[0]
         cpu0, t0 = child_cpu(), time.perf_counter()
-        result = subprocess.run([sys.executable, "-m", "epg.cli.main", "demo", "-o", str(work / "demo")],
-                                env={**os.environ, **warm, "PYTHONPATH": str(src)},
+        result = subprocess.run([sys.executable, "-m", "epg.cli.main", "demo", "-o", str(out)],
+                                env={**os.environ, **env, "PYTHONPATH": str(src)},
                                 capture_output=True, text=True, timeout=1800)
         wall, cpu = time.perf_counter() - t0, child_cpu() - cpu0
-        print(f"epg demo: {'ok' if result.returncode == 0 else f'FAILED ({result.returncode})'} "
-              f"wall {wall:.1f} s, cpu {cpu:.1f} s (target <= 60 s idle)")
-    print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    finally:
+        for loop in loops:
+            loop.kill()
+            loop.wait()
+    print(f"epg demo ({name}, {busy} busy loops): "
+          f"{'ok' if result.returncode == 0 else f'FAILED ({result.returncode})'} wall {wall:.1f} s, "
+          f"cpu {cpu:.1f} s, load {load:.1f} -> {os.getloadavg()[0]:.1f} (target <= 60 s)")
 
 
 if __name__ == "__main__":
