@@ -7,7 +7,9 @@ Without --map, builds the 7-Scenes RedKitchen map (EPG_DATA) with the offline en
 (`epg serve MAP --port 0`, a subprocess on 127.0.0.1), warms it with a few requests, then:
 
 - text and image queries (POST /api/query), p50/p99 latency with 1 client and with 16
-  concurrent clients (httpx, one connection each), and requests/s;
+  concurrent clients (httpx, one connection each), requests/s, and the server's CPU per
+  request (user + system of all its threads, from /proc: the figure a loaded machine does not
+  inflate the way it inflates latency);
 - the baseline: the same text and image query as a cold `epg query` subprocess (what a caller
   without the server pays: interpreter, torch, encoders and map load per query);
 - a soak: 16 clients, a bounded count of mixed requests (text and image queries, ask,
@@ -44,6 +46,12 @@ def rss_mb(pid: int) -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     return float("nan")
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process `pid` so far (all its threads)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def percentiles(seconds: list[float]) -> str:
@@ -176,10 +184,12 @@ def main() -> None:
         rows = []
         for name, make, count in (("text", text, args.text), ("image", image, args.image)):
             for clients in (1, 16):
+                cpu0 = cpu_seconds(process.pid)
                 lat, errors, wall = timed_requests(url, make, count, clients)
+                cpu_ms = 1e3 * (cpu_seconds(process.pid) - cpu0) / count
                 plural = "s" if clients > 1 else " "
                 rows.append(f"  {name:<5} {clients:>2} client{plural}  {percentiles(lat)}  "
-                            f"{count / wall:6.1f} req/s  errors {errors}")
+                            f"{count / wall:6.1f} req/s  server CPU {cpu_ms:5.1f} ms/req  errors {errors}")
         cold_text = cold_cli(map_path, [TEXTS[0]], args.cold_runs)
         query_image = args.work / "query.jpg"
         args.work.mkdir(parents=True, exist_ok=True)
