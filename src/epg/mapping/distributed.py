@@ -7,6 +7,13 @@ has GPUs, one CPU each otherwise. Each actor rebuilds the driver's encoders from
 and fitted state (the vocabulary fitted on the driver), reads its frames itself (the dataset
 must be reachable from every node: a shared file system), and returns raw features; the
 driver orders them by batch and fits the projection, so the map equals the local build.
+Relative dataset paths are read from the driver's working directory, which the actors enter
+(the same path on every node).
+
+Each result carries the frame ids (sequence, frame index) it encoded, and the driver checks
+that every batch came back exactly once with exactly its plan rows: an actor killed mid-batch
+is restarted and its batch rerun by Ray (`RETRIES` times at most, then the build fails with
+that count), never dropped or written twice.
 
 Ray is optional (`pip install 'epg[ray]'`).
 """
@@ -14,8 +21,9 @@ Ray is optional (`pip install 'epg[ray]'`).
 from __future__ import annotations
 
 import math
+import os
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,6 +33,10 @@ from numpy.typing import NDArray
 from epg.encoders.base import Encoder, encoder_class
 from epg.errors import EpgError
 from epg.mapping.builder import BuildReport, EncodeStage, NodePlan, SequenceInput
+
+RETRIES = 3
+"""Restarts of a dead encoder actor and reruns of the batch it held (Ray's `max_restarts` and
+`max_task_retries`): a killed worker or node is retried, a batch that kills every actor fails."""
 
 INSTALL_HINT = "Ray is not installed; install it with: pip install 'epg[ray]' (or pip install 'ray[data]')"
 
@@ -68,7 +80,9 @@ class _EncoderActor:
 
     def __init__(self, encoders: dict[str, tuple[dict[str, Any], dict[str, NDArray[Any]]]],
                  inputs: list[SequenceInput], frames: list[tuple[int, int]], batch_size: int,
-                 device: str | None) -> None:
+                 device: str | None, cwd: str) -> None:
+        if os.path.isdir(cwd):
+            os.chdir(cwd)
         self.encoders: dict[str, Encoder] = {}
         runtime = {"device": device} if device else {}
         for modality, (description, state) in encoders.items():
@@ -78,16 +92,17 @@ class _EncoderActor:
         self.inputs, self.frames, self.batch_size = inputs, frames, batch_size
 
     def __call__(self, batch: dict[str, NDArray[Any]]) -> dict[str, NDArray[Any]]:
-        out: dict[str, list[NDArray[Any]]] = {"batch": []}
+        out: dict[str, list[NDArray[Any]]] = {"batch": [], "frames": []}
         for b in np.asarray(batch["batch"]).tolist():
             rows = self.frames[b * self.batch_size:(b + 1) * self.batch_size]
+            out["frames"].append(np.asarray(rows, np.int64))
             images = [self.inputs[s].sequence.frame(i).image() for s, i in rows]
             for modality, encoder in self.encoders.items():
                 t0 = time.perf_counter()
                 out.setdefault(modality, []).append(np.asarray(encoder.map_features(images), np.float32))
                 out.setdefault(f"seconds/{modality}", []).append(np.float64(time.perf_counter() - t0))
             out["batch"].append(np.int64(b))
-        return {k: np.array(v, dtype=object) if k in self.encoders else np.stack(v)
+        return {k: np.array(v, dtype=object) if k in self.encoders or k == "frames" else np.stack(v)
                 for k, v in out.items()}
 
 
@@ -125,14 +140,16 @@ class RayStage:
                                       override_num_blocks=min(batches, 4 * actors))
         encoded = dataset.map_batches(
             _EncoderActor, batch_size=1, concurrency=min(actors, batches), num_gpus=gpus,
-            num_cpus=cpus,
+            num_cpus=cpus, max_restarts=RETRIES, max_task_retries=RETRIES,
             fn_constructor_kwargs={"encoders": saved, "inputs": list(inputs), "frames": frames,
-                                   "batch_size": batch_size, "device": device})
+                                   "batch_size": batch_size, "device": device, "cwd": os.getcwd()})
         t0 = time.perf_counter()
         results: dict[int, dict[str, NDArray[np.float32]]] = {}
         seconds = dict.fromkeys(encoders, 0.0)
-        for row in encoded.iter_rows():
-            results[int(row["batch"])] = {m: np.asarray(row[m], np.float32) for m in encoders}
+        for row in rows_or_error(encoded):
+            b = int(row["batch"])
+            check_batch_frames(b, np.asarray(row["frames"]), frames, batch_size, b in results)
+            results[b] = {m: np.asarray(row[m], np.float32) for m in encoders}
             for m in encoders:
                 seconds[m] += float(row[f"seconds/{m}"])
         report.decode_s = time.perf_counter() - t0
@@ -140,6 +157,35 @@ class RayStage:
             raise EpgError(f"the Ray encoding stage returned {len(results)} of {batches} batches")
         report.encode_s.update(seconds)
         return {m: [results[b][m] for b in range(batches)] for m in encoders}
+
+
+def rows_or_error(dataset: Any) -> Iterator[dict[str, Any]]:
+    """The dataset's rows; an EpgError raised on the cluster (a frame a node cannot read)
+    comes back as itself, one line, not as Ray's wrapped traceback."""
+    ray = import_ray()
+    try:
+        yield from dataset.iter_rows()
+    except ray.exceptions.RayError as exc:
+        cause: BaseException | None = exc
+        for _ in range(8):
+            if cause is None or isinstance(cause, EpgError):
+                break
+            cause = getattr(cause, "cause", None) or cause.__cause__
+        if not isinstance(cause, EpgError):
+            raise
+        raise EpgError(f"on the Ray cluster: {cause}") from None
+
+
+def check_batch_frames(batch: int, got: NDArray[np.int64], frames: Sequence[tuple[int, int]],
+                       batch_size: int, seen: bool) -> None:
+    """Raise unless batch `batch` arrives for the first time with exactly its plan's frame ids
+    (sequence, frame index), so no frame of a retried batch is lost, duplicated or swapped."""
+    want = np.asarray(frames[batch * batch_size:(batch + 1) * batch_size], np.int64).reshape(-1, 2)
+    if seen:
+        raise EpgError(f"the Ray encoding stage returned batch {batch} twice")
+    if not np.array_equal(np.asarray(got, np.int64).reshape(-1, 2), want):
+        raise EpgError(f"the Ray encoding stage returned other frames for batch {batch} than "
+                       "the plan's")
 
 
 def ray_encode_stage(workers: int | None = None, device: str | None = None) -> EncodeStage:
