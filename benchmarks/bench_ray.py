@@ -1,11 +1,14 @@
 """Encoding throughput of `epg build`: local against Ray Data with 1 and 2 encoder actors.
 
     python benchmarks/bench_ray.py [--frames 600] [--localization effnet-vlad] [--batch-size 8]
+        [--address HOST:PORT]
 
 One synthetic sequence (textured frames along a random walk, decoded per frame like a
 dataset) is built three times in the same run: locally, and with `--ray` on a local 2-CPU
-cluster with 1 and 2 workers. Prints node frames encoded per second of the encoding stage
-and checks that the three maps are identical. On a real cluster the same stage runs with one
+cluster (or the running cluster at `--address`, e.g. `ray start --head` plus a `ray start
+--address` worker node: separate processes, as on real machines) with 1 and 2 workers.
+Prints node frames encoded per second of the encoding stage and checks that the three maps
+are identical. On a real cluster the same stage runs with one
 GPU per actor (`ray start` on every node, then `epg build ... --ray auto`).
 """
 
@@ -49,6 +52,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=600)
     parser.add_argument("--localization", default="effnet-vlad")
     parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--address", default=None, help="an existing Ray cluster (default: a local one)")
     args = parser.parse_args()
     poses, times = random_walk(args.frames, seed=0)
     sequence = InMemorySequence(poses, times, textured, Intrinsics(250, 250, 160, 120, 320, 240),
@@ -58,7 +62,8 @@ def main() -> None:
     results = {}
     import ray
 
-    started = connect("local", num_cpus=2, _node_ip_address="127.0.0.1", log_to_driver=False)
+    started = (connect(args.address, log_to_driver=False) if args.address else
+               connect("local", num_cpus=2, _node_ip_address="127.0.0.1", log_to_driver=False))
     try:
         stages = (("local", None), ("ray x1", ray_encode_stage(1)), ("ray x2", ray_encode_stage(2)))
         for label, stage in stages:

@@ -94,6 +94,7 @@ def base_argv(path: tuple[str, ...], d: dict[str, str], out: Path) -> list[str]:
         ("build",): [d["DS"], "-o", str(out / "m.epg"), "--quiet"],
         ("info",): [d["MAP"]],
         ("merge",): [d["MAP"], d["MAP"], "-o", str(out / "x.epg")],
+        ("fleet",): [str(out / "missing"), "-o", str(out / "f.epg")],  # ends at the missing session
         ("cloud",): [d["DS"], "-o", str(out / "c.npz")],
         ("embed",): ["--encoder", "color-histogram", "--image", d["IMG"]],
         ("world", "generate"): ["-o", str(out / "w"), "--frames", "2", "--width", "16", "--height", "16",

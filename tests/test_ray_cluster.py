@@ -4,6 +4,7 @@ is restarted by Ray with no frame lost or duplicated."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -15,16 +16,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from moved import moved_session, yaw_move
 from raycluster import RayCluster, cluster_env
 
 from epg.cli.main import main
 from epg.errors import EpgError
+from epg.geometry.poses import pose_errors, transform_poses
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.storage import load_map
 from epg.mapping.distributed import check_batch_frames
 
 ENCODERS = ("--semantic", "none", "--localization", "effnet-vlad", "--batch-size", "2",
             "--frames", "0:240")
+FLEET_ENCODERS = ("--semantic", "none", "--localization", "color-histogram", "--scene-cloud")
 ACTOR = "MapBatches(_EncoderActor)"
 BUILD_TIMEOUT_S = 420
 
@@ -134,3 +138,52 @@ class TestBatchFrames:
         with pytest.raises(EpgError, match="other frames for batch 1"):
             check_batch_frames(1, np.array(got), self.FRAMES, 2, seen=False)
 
+
+def fleet(sessions: list[Path], out: Path, address: str, *extra: str) -> subprocess.CompletedProcess[str]:
+    """`epg fleet SESSION... --ray ADDRESS` in a driver process of its own."""
+    return subprocess.run([sys.executable, "-m", "epg", "fleet", *map(str, sessions), "-o", str(out),
+                           "--ray", address, *FLEET_ENCODERS, "--json", "-q", *extra],
+                          env=cluster_env(), capture_output=True, text=True, timeout=BUILD_TIMEOUT_S,
+                          check=False)
+
+
+def transform_error(found: np.ndarray, moved_by: np.ndarray) -> tuple[float, float]:
+    """Worst position (metres, over a 6 m box) and angle (degrees) error of `found` as the
+    inverse of `moved_by`."""
+    poses = np.tile(np.eye(4), (4, 1, 1))
+    poses[:, :3, 3] = [[x, y, 1.4] for x in (-3, 3) for y in (-3, 3)]
+    dxyz, dang = pose_errors(transform_poses(found @ moved_by, poses), poses)
+    return float(dxyz.max()), float(dang.max())
+
+
+@pytest.mark.slow
+class TestFleet:
+    def test_sessions_built_on_the_cluster_merge_in_the_first_ones_frame(
+            self, cluster: RayCluster, small_world: Path, second_world: Path, tmp_path: Path) -> None:
+        """A reference walk, the other walk of the place recorded in another frame, and a walk
+        of another place, with scene clouds from their depth: built in parallel on the
+        cluster; the second is put back in the first's frame (verified by ICP), the stranger is
+        left out and said so; --require-all refuses it."""
+        move = yaw_move(2.0, 12.0, -3.0)
+        sessions = [small_world / "walk1", moved_session(small_world / "walk2", tmp_path / "robot2", move),
+                    moved_session(second_world / "walk1", tmp_path / "stranger", yaw_move(1.0, 5.0, 5.0))]
+        out = tmp_path / "fleet.epg"
+        done = fleet(sessions, out, cluster.address)
+        assert done.returncode == 0, done.stderr
+        record = json.loads(done.stdout)["sessions"]
+        assert [s["state"] for s in record] == ["reference", "merged", "left out"]
+        assert "left out 02-stranger" in done.stderr and "cannot align" in record[2]["reason"]
+        dxyz, dang = transform_error(np.array(record[1]["transform"]), move)
+        assert dxyz < 0.1 and dang < 1.0, (dxyz, dang)
+        graph = load_map(out)
+        assert graph.build["fleet"]["sessions"] == record
+        assert sorted(set(graph.sequence.tolist())) == [0, 1]
+        maps = [load_map(s["map"]) for s in record]
+        assert all(s["seconds"] > 0 for s in record)
+        assert [len(m) for m in maps] == [s["nodes"] for s in record]
+        assert len(graph) >= max(len(m) for m in maps[:2])
+
+        refused = tmp_path / "all.epg"
+        again = fleet([Path(s["map"]) for s in record], refused, cluster.address, "--require-all")
+        assert again.returncode == 2 and "1 of 3 sessions do not align" in again.stderr
+        assert not refused.exists()

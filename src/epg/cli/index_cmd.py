@@ -10,7 +10,7 @@ from typing import Any
 
 from epg.graph.storage import load_map, save_map
 from epg.io.atomic import check_output
-from epg.tasks.index import StoredIndex, store_indexes
+from epg.tasks.index import store_indexes
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -21,16 +21,11 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     return p
 
 
-def describe(stored: StoredIndex) -> str:
-    return (f"{stored.modality}: {stored.kind} index over {stored.nodes} nodes, "
-            f"{stored.nbytes / 1e6:.2f} MB, built in {stored.build_seconds:.1f} s")
-
-
 def run(args: argparse.Namespace) -> int:
     check_output(args.map, what="map")
     graph = load_map(args.map, mmap=False, verify=True)
     for stored in store_indexes(graph, args.kind):
-        print(describe(stored), file=sys.stderr)
+        print(stored.describe(), file=sys.stderr)
     save_map(graph, args.map)
     print(f"wrote {args.map}", file=sys.stderr)
     return 0

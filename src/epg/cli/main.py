@@ -38,6 +38,7 @@ COMMANDS = [
     "epg.cli.thumbnails_cmd",
     "epg.cli.bag_cmd",
     "epg.cli.merge_cmd",
+    "epg.cli.fleet_cmd",
     "epg.cli.align_cmd",
     "epg.cli.correct_cmd",
     "epg.cli.loops_cmd",

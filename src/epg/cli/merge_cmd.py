@@ -10,16 +10,13 @@ from typing import Any
 
 from epg.cli.align_cmd import add_unverified, report
 from epg.cli.args import add_output, float_list
-from epg.cli.index_cmd import describe
 from epg.errors import EpgError
-from epg.graph.epg import STORED_INDEX_PREFIX
 from epg.graph.storage import load_map, save_map
 from epg.io.atomic import check_output
 from epg.mapping.merge import merge_maps
 from epg.mapping.sampler import POLICIES
 from epg.tasks.align import align_sessions
-from epg.tasks.index import store_indexes
-from epg.tasks.verdict import calibrate_and_store
+from epg.tasks.fleet import finish_merged
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -54,15 +51,7 @@ def run(args: argparse.Namespace) -> int:
                         None if alignment is None else alignment.transform,
                         None if alignment is None else alignment.to_json())
     info = merged.build["merged"]
-    if any(name.startswith(STORED_INDEX_PREFIX) for name in info["dropped_extras"]):
-        print("the inputs' stored search indexes describe their old nodes: rebuilding them",
-              file=sys.stderr)
-        for stored in store_indexes(merged, "auto"):
-            print(describe(stored), file=sys.stderr)
-    others = [n for n in info["dropped_extras"] if not n.startswith(STORED_INDEX_PREFIX)]
-    if others:
-        print(f"not kept (they differ between the maps): {', '.join(others)}", file=sys.stderr)
-    calibrate_and_store(merged)
+    finish_merged(merged, lambda message: print(message, file=sys.stderr))
     save_map(merged, args.output)
     print(f"wrote {args.output}: {len(merged)} nodes ({info['nodes_a']} + {info['nodes_b']} "
           f"before shared cells were resolved by '{args.policy}')", file=sys.stderr)

@@ -175,6 +175,11 @@ class StoredIndex:
     nbytes: int
     build_seconds: float
 
+    def describe(self) -> str:
+        """One line for people (`epg index`, `epg merge`)."""
+        return (f"{self.modality}: {self.kind} index over {self.nodes} nodes, "
+                f"{self.nbytes / 1e6:.2f} MB, built in {self.build_seconds:.1f} s")
+
 
 def store_indexes(graph: EmbeddingPoseGraph, kind: IndexKind | Literal["none"] = "auto") -> list[StoredIndex]:
     """Build a search index per modality and keep it in `graph.extras` (saved with the map,

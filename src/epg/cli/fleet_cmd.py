@@ -1,0 +1,92 @@
+"""`epg fleet SESSION... -o MAP.epg --ray ADDRESS`: build a fleet's sessions (datasets, ROS
+bags, live maps, built maps) in parallel on a Ray cluster, then merge them aligned into the
+first session's frame (as `epg merge --align` would, one after another). `--policy` decides
+both a revisit within a session and a cell two sessions share."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from epg.cli.align_cmd import add_unverified
+from epg.cli.args import (
+    add_device,
+    add_json,
+    add_output,
+    add_quiet,
+    add_reader_options,
+    count,
+    existing_path,
+    float_in,
+    frame_range,
+    reader_options,
+    settings_from_args,
+)
+from epg.cli.build_cmd import DEFAULTS, add_grid_flags
+from epg.data.detect import FORMATS
+from epg.geometry.points import SCENE_CLOUD_VOXEL_M, VOXEL_RANGE
+from epg.mapping.build import BuildSettings
+from epg.tasks.fleet import build_fleet
+
+
+def add_parser(sub: Any) -> argparse.ArgumentParser:
+    """The flags of `epg fleet`: where to build, what every session shares, how to merge."""
+    p = sub.add_parser("fleet", help="build many sessions on a Ray cluster and merge them aligned",
+                       description=__doc__)
+    p.add_argument("sessions", nargs="+", type=Path, metavar="SESSION",
+                   help="dataset folder, ROS bag, live map DIR/NAME.epg or built map; the first is "
+                        "the reference frame")
+    add_output(p, "MAP.epg")
+    p.add_argument("--ray", default="", metavar="ADDRESS",
+                   help="the Ray cluster ('auto' for the one 'ray start' joined, HOST:PORT, "
+                        "ray://HOST:10001, 'local' for one in this process; default: Ray's choice)")
+    p.add_argument("--sessions-dir", type=Path, metavar="DIR",
+                   help="where the session maps are written (default: MAP.sessions/, on a file "
+                        "system every node shares)")
+    p.add_argument("--format", default=DEFAULTS.format, choices=["auto", *FORMATS])
+    p.add_argument("--frames", type=frame_range, metavar="A:B", help="frames A to B-1 of each session")
+    add_grid_flags(p)
+    p.add_argument("--semantic", default=None, metavar="NAME", help="as 'epg build'")
+    p.add_argument("--localization", default=None, metavar="NAME", help="as 'epg build'")
+    p.add_argument("--vocab", type=existing_path, metavar="VOCAB.safetensors",
+                   help="the fleet's VLAD vocabulary (default: fitted once on all the datasets)")
+    p.add_argument("--scene-cloud", type=float_in(*VOXEL_RANGE), nargs="?", const=SCENE_CLOUD_VOXEL_M,
+                   default=None, metavar="VOXEL",
+                   help="store a scene cloud in every session map (as 'epg build'): the merge then "
+                        f"verifies each alignment by ICP (voxel {SCENE_CLOUD_VOXEL_M:g} m)")
+    add_device(p)
+    p.add_argument("--batch-size", type=count(1, 4096), default=DEFAULTS.batch_size)
+    p.add_argument("--align-scale", action="store_true",
+                   help="also estimate each session's scale (as 'epg merge --align --scale')")
+    add_unverified(p)
+    p.add_argument("--require-all", action="store_true",
+                   help="fail, writing nothing, when a session does not align (default: leave it "
+                        "out and say so)")
+    add_json(p, "the sessions and what the merge did with each")
+    add_quiet(p)
+    add_reader_options(p)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    def log(message: str) -> None:
+        if not args.quiet or message.startswith("warning:"):
+            print(message, file=sys.stderr)
+
+    settings = settings_from_args(BuildSettings, args, reader_options=reader_options(args))
+    result = build_fleet(args.sessions, args.output, settings, address=args.ray,
+                         sessions_dir=args.sessions_dir, scale=args.align_scale,
+                         unverified=args.unverified, policy=args.policy,
+                         require_all=args.require_all, log=log)
+    if args.json:
+        print(json.dumps(result.graph.build["fleet"], indent=2))
+    merged = [s for s in result.sessions if s.state != "left out"]
+    left = [s.name for s in result.sessions if s.state == "left out"]
+    print(f"wrote {args.output}: {len(result.graph)} nodes from {len(merged)} of "
+          f"{len(result.sessions)} sessions{' (left out: ' + ', '.join(left) + ')' if left else ''}; "
+          f"built in {result.build_s:.1f} s on the cluster, merged in {result.merge_s:.1f} s",
+          file=sys.stderr)
+    return 0
