@@ -1,11 +1,11 @@
 """A fleet of robot sessions built in parallel on a Ray cluster and merged aligned (`epg fleet`),
 against the same sessions built one after another in this process.
 
-    python benchmarks/bench_fleet.py [--sessions 8] [--frames 120] [--workers 2]
+    python benchmarks/bench_fleet.py [--sessions 8] [--frames 400] [--walk-frames 800] [--workers 2]
         [--address HOST:PORT] [--localization effnet-vlad]
 
 The sessions are overlapping stretches of a generated world's two walks (seed 1, 2 rooms,
-400 frames a walk at 160x120), each but the first moved into a frame of its own (a random
+`--walk-frames` a walk at 160x120), each but the first moved into a frame of its own (a random
 yaw and floor-plane offset, as robots with their own odometry origins record), with scene
 clouds fused from their depth (so each alignment is verified by ICP). Without
 `--address` a cluster of `--workers` one-CPU worker nodes (and a head with no CPUs) is started
@@ -44,13 +44,13 @@ from epg.tasks.fleet import (
 from epg.world.generate import generate_world
 
 
-def make_sessions(world: Path, out: Path, count: int, frames: int, seed: int = 0
+def make_sessions(world: Path, out: Path, count: int, frames: int, walk_frames: int, seed: int = 0
                   ) -> tuple[list[Path], list[np.ndarray]]:
     """`count` sessions of `frames` frames, alternating between the walks, spread over each;
     the first in the world frame, the others moved. Returns the folders and their moves."""
     rng = np.random.default_rng(seed)
     per_walk = (count + 1) // 2
-    starts = np.linspace(0, 400 - frames, per_walk).astype(int)
+    starts = np.linspace(0, walk_frames - frames, per_walk).astype(int)
     folders, moves = [], []
     for i in range(count):
         walk, start = world / f"walk{i % 2 + 1}", int(starts[i // 2])
@@ -82,15 +82,16 @@ def sequential(folders: list[Path], out: Path, settings: BuildSettings) -> float
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sessions", type=int, default=8)
-    parser.add_argument("--frames", type=int, default=120, help="frames a session")
+    parser.add_argument("--frames", type=int, default=400, help="frames a session")
+    parser.add_argument("--walk-frames", type=int, default=800, help="frames of each generated walk")
     parser.add_argument("--workers", type=int, default=2, help="worker nodes of the local cluster")
     parser.add_argument("--address", default=None, help="an existing cluster instead")
     parser.add_argument("--localization", default="effnet-vlad")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
-        generate_world(root / "world", seed=1, rooms=2, frames=400, width=160, height=120)
-        folders, moves = make_sessions(root / "world", root, args.sessions, args.frames)
+        generate_world(root / "world", seed=1, rooms=2, frames=args.walk_frames, width=160, height=120)
+        folders, moves = make_sessions(root / "world", root, args.sessions, args.frames, args.walk_frames)
         settings = BuildSettings(semantic="none", localization=args.localization,
                                  scene_cloud=SCENE_CLOUD_VOXEL_M)
         (root / "seq").mkdir()
@@ -103,8 +104,8 @@ def main() -> None:
         if address is None:
             from ray.cluster_utils import Cluster
 
-            cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0},
-                              enable_token_auth=False)
+            cluster = Cluster(initialize_head=True, enable_token_auth=False,
+                              head_node_args={"num_cpus": 0, "temp_dir": str(root / "ray")})
             for _ in range(args.workers):
                 cluster.add_node(num_cpus=1, object_store_memory=150 * 2**20)
             address = cluster.address

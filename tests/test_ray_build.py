@@ -65,3 +65,19 @@ class TestRayBuild:
         assert main(["build", str(data), "-o", str(tmp_path / "m.epg"), "--quiet", "--ray"]) == 2
         assert "pip install 'epg[ray]'" in capsys.readouterr().err
         assert not (tmp_path / "m.epg").exists()
+
+    def test_a_frame_the_cluster_cannot_read_is_one_line(self, ray_cluster: None, tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture) -> None:
+        """An image missing when the actors read it: exit 2 with the file named, no traceback
+        and no map."""
+        from test_cli_build import write_folder_dataset
+
+        data = write_folder_dataset(tmp_path / "d", n=30)
+        for image in (data / "images").iterdir():
+            image.unlink()
+        out = tmp_path / "m.epg"
+        assert main(["build", str(data), "-o", str(out), "--quiet", "--ray", "--semantic", "none",
+                     "--localization", "color-histogram", "--thumbnails", "0"]) == 2
+        err = capsys.readouterr().err
+        assert "on the Ray cluster" in err and "image file is missing" in err and "Traceback" not in err
+        assert not out.exists()

@@ -133,6 +133,7 @@ class RayStage:
         actors, gpus, cpus = self.resources()
         context = ray.data.DataContext.get_current()
         context.enable_progress_bars = progress and self.progress
+        context.raise_original_map_exception = True
         frames = [(int(s), int(i)) for s, i in zip(plan.sequence, plan.frame_index)]
         saved = {m: (e.describe(), e.state_dict()) for m, e in encoders.items()}
         device = self.device or ("cuda" if gpus else None)
@@ -168,10 +169,11 @@ def rows_or_error(dataset: Any) -> Iterator[dict[str, Any]]:
     except ray.exceptions.RayError as exc:
         cause: BaseException | None = exc
         for _ in range(8):
-            if cause is None or isinstance(cause, EpgError):
+            if cause is None or (isinstance(cause, EpgError)
+                                 and not isinstance(cause, ray.exceptions.RayError)):
                 break
             cause = getattr(cause, "cause", None) or cause.__cause__
-        if not isinstance(cause, EpgError):
+        if cause is None:
             raise
         raise EpgError(f"on the Ray cluster: {cause}") from None
 
