@@ -224,7 +224,7 @@ def build_fleet(sources: Sequence[str | Path], output: str | Path, settings: Bui
                 *, address: str | None = "", sessions_dir: str | Path | None = None,
                 scale: bool = False, unverified: bool = False, policy: Policy = "latest",
                 require_all: bool = False, log: Callable[[str], None] | None = None) -> FleetResult:
-    """What `epg fleet`: build the `sources` on the Ray cluster at `address` (as
+    """What `epg fleet` does: build the `sources` on the Ray cluster at `address` (as
     `distributed.connect`), merge them aligned and write the map to `output`; the session
     maps go to `sessions_dir` (default OUTPUT's name + `.sessions/`)."""
     say = log or (lambda _m: None)
