@@ -6,21 +6,27 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import shlex
 from pathlib import Path
 from typing import Any
 
 import pytest
 from test_cli_build import TOY, run_cli, write_folder_dataset
 
+from epg.cli.args import settings_from_args
 from epg.cli.main import main, make_parser
+from epg.data.options import ReaderOptions
 from epg.encoders import choice
 from epg.encoders.base import encoder_class
 from epg.errors import DatasetError, EpgError
 from epg.eval.recall import wilson_interval
+from epg.flags import changed_flags, option_name, settings_record
 from epg.geometry.grid import GridConfig
 from epg.geometry.points import SCENE_CLOUD_VOXEL_M
 from epg.graph.codec import MAX_NBITS, CodecSpec
-from epg.mapping.build import BuildSettings, build_settings
+from epg.graph.storage import load_map
+from epg.mapping import build
+from epg.mapping.build import SETTINGS_KEY, BuildSettings, build_settings
 from epg.mapping.builder import BuildConfig
 from epg.presets import INDOOR, OUTDOOR, resolve_environment
 from epg.serve.settings import ServeSettings
@@ -195,7 +201,8 @@ def command_actions(command: str) -> dict[str, Any]:
     return {a.dest: a for a in sub.choices[command]._actions}
 
 
-NO_FLAG = {"build": {"reader_options", "edge_max_angle_deg", "prior_fit_frames"}, "serve": set()}
+NO_FLAG = {"build": {"reader_options", "edge_max_angle_deg", "prior_fit_frames"}, "serve": set(),
+           "BuildSettings": {"reader_options", "edge_max_angle_deg", "prior_fit_frames"}}
 """Settings only a Python caller sets (reader options are several flags of their own)."""
 
 
@@ -212,6 +219,49 @@ class TestSettingsDeclaredOnce:
         drifted = {name: (actions[name].default, declared[name]) for name in flagged
                    if actions[name].default != declared[name]}
         assert not drifted, f"{command} flag defaults differ from {settings.__name__}: {drifted}"
+
+    @pytest.mark.parametrize("settings", [BuildSettings, ReaderOptions])
+    def test_fields_without_a_flag_are_the_declared_ones(self, settings: type) -> None:
+        """A setting gets its flag from its field: only the fields declared flag-less have none."""
+        flagless = {f.name for f in dataclasses.fields(settings) if option_name(f) is None}
+        assert flagless == NO_FLAG.get(settings.__name__, set())
+
+    def test_cli_python_and_saved_settings_agree(self, tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture) -> None:
+        """The issue's check: a setting's CLI default (base arguments only), its dataclass default
+        and what a built map saves are one value, for the CLI's map and the Python call's."""
+        data = write_folder_dataset(tmp_path / "walk", n=40)
+        cli_map, py_map = tmp_path / "cli.epg", tmp_path / "py.epg"
+        parsed = make_parser("build").parse_args(["build", str(data), "-o", str(cli_map)])
+        assert settings_record(settings_from_args(BuildSettings, parsed)) == settings_record(BuildSettings())
+        assert settings_from_args(ReaderOptions, parsed) == ReaderOptions()
+        assert main(["build", str(data), "-o", str(cli_map), "-q", *TOY]) == 0
+        named = {"semantic": "none", "localization": "color-histogram"}
+        build.main([data], py_map, BuildSettings(**named), progress=False)
+        saved = [load_map(p).build[SETTINGS_KEY] for p in (cli_map, py_map)]
+        assert saved[0] == saved[1] == settings_record(BuildSettings()) | named
+        assert not {"device", "ray", "ray_workers", "allow_download"} & set(saved[0])  # how, not what
+        capsys.readouterr()
+        assert main(["info", str(cli_map)]) == 0
+        assert "built with       --semantic none --localization color-histogram\n" in capsys.readouterr().out
+        assert main(["info", str(cli_map), "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["build"][SETTINGS_KEY] == saved[0]
+
+    def test_the_printed_flags_rebuild_the_saved_settings(self, tmp_path: Path) -> None:
+        """`epg info`'s `built with` flags, given to `epg build` again, make the same settings."""
+        def parsed(flags: list[str]) -> dict[str, Any]:
+            args = make_parser("build").parse_args(["build", str(tmp_path), "-o", str(tmp_path / "m.epg"),
+                                                    *flags])
+            return settings_record(settings_from_args(BuildSettings, args))
+
+        given = ["--dl", "0.1234567", "--offset", "1,2,3", "--offset", "0,0,-1.5", "--frames", ":30",
+                 "--keep-fp16", "--codec", "PQ8", "--image-topic", "/cam name", "--depth-tolerance", "0.05",
+                 "--thumbnails", "--scene-cloud", "--policy", "keep-best", "--device", "cpu", "--ray", "auto"]
+        record = parsed(given)
+        flags = changed_flags(BuildSettings, record)
+        assert "--codec pq8" in flags and "--frames :30" in flags and "--device cpu" not in flags
+        assert parsed(shlex.split(" ".join(shlex.quote(part) for flag in flags
+                                           for part in flag.split(" ", 1)))) == record
 
     def test_build_settings_defaults_are_the_grid_and_build_config_defaults(self) -> None:
         grid, config, settings = GridConfig(), BuildConfig(), BuildSettings()

@@ -26,6 +26,7 @@ LAYERS: list[set[str]] = [
     {"__init__", "errors"},
     {"checks"},
     {"io", "presets"},
+    {"flags"},
     {"geometry"},
     {"data"},
     {"encoders"},

@@ -1,14 +1,15 @@
-"""Argument types shared by the commands (parsed once, with argparse's own error messages).
+"""The flags shared by the commands, and the generator of a settings dataclass's flags.
 
-Numbers follow the rules of `epg.checks` (the same the config dataclasses apply): every
-numeric flag is one of `finite`, `positive`, `non_negative`, `in_range` or `count`, so 0, -1,
-nan, inf and huge values are refused by argparse (exit 2) or are valid.
+The flag types (`count`, `positive_float`, ...) live in `epg.flags` beside the `setting`
+fields that name them and are imported from here by the commands; `add_flags` adds a
+settings dataclass's flags from its fields and `settings_from_args` builds it back.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import sys
@@ -17,68 +18,64 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
-from epg import checks
-from epg.errors import ConfigError
+from epg import flags
+from epg.flags import DEVICE_HELP, NUMERIC_TYPES, FlagError, declared, flag_help, option_name
 from epg.io.text import printable
 
 T = TypeVar("T")
 
-
-def _number(text: str) -> float:
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got '{printable(text)}'") from None
+__all__ = ["NUMERIC_TYPES"]
 
 
-def _integer(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got '{printable(text)}'") from None
+def argparse_type(parse: Callable[[str], T]) -> Callable[[str], T]:
+    """`parse` (an `epg.flags` type) for argparse: its `FlagError` becomes argparse's one-line
+    error (exit 2); the name argparse shows and the value counts the tests read are kept."""
+    if getattr(parse, "__wrapped__", None) is not None:
+        return parse
 
-
-def _typed(name: str, parse: Callable[[str], Any], check: Callable[[Any], Any]) -> Callable[[str], Any]:
-    def convert(text: str) -> Any:
+    def convert(text: str) -> T:
         try:
-            return check(parse(text))
-        except ConfigError as exc:
-            raise argparse.ArgumentTypeError(str(exc).replace("value ", "", 1)) from None
+            return parse(text)
+        except FlagError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
 
-    convert.__name__ = name  # argparse names the type in its messages
-    return convert
+    return functools.update_wrapper(convert, parse)
 
 
 def finite_float() -> Callable[[str], float]:
     """argparse type: any finite number."""
-    return _typed("finite number", _number, lambda v: checks.finite("value", v))
+    return argparse_type(flags.finite_float())
 
 
 def positive_float(maximum: float | None = None) -> Callable[[str], float]:
     """argparse type: a finite number > 0 (and <= maximum)."""
-    return _typed("positive number", _number, lambda v: checks.positive("value", v, maximum))
+    return argparse_type(flags.positive_float(maximum))
 
 
 def non_negative_float(maximum: float | None = None) -> Callable[[str], float]:
     """argparse type: a finite number >= 0 (and <= maximum)."""
-    return _typed("non-negative number", _number, lambda v: checks.non_negative("value", v, maximum))
+    return argparse_type(flags.non_negative_float(maximum))
 
 
 def float_in(low: float, high: float, low_open: bool = False,
              high_open: bool = False) -> Callable[[str], float]:
     """argparse type: a finite number in [low, high] (open ends where asked)."""
-    return _typed("number in range", _number,
-                  lambda v: checks.in_range("value", v, low, high, low_open, high_open))
+    return argparse_type(flags.float_in(low, high, low_open, high_open))
 
 
-def count(minimum: int = 1, maximum: int = checks.HUGE_COUNT) -> Callable[[str], int]:
+def count(minimum: int = 1, maximum: int = flags.checks.HUGE_COUNT) -> Callable[[str], int]:
     """argparse type: an integer in [minimum, maximum]."""
-    return _typed("integer", _integer, lambda v: checks.count("value", v, minimum, maximum))
+    return argparse_type(flags.count(minimum, maximum))
 
 
-def port_number(text: str) -> int:
-    """argparse type: a TCP port, 1..65535 (0: any free port)."""
-    return _typed("port", _integer, lambda v: checks.count("port", v, 0, 65535))(text)
+def float_list(n: int | tuple[int, ...]) -> Callable[[str], tuple[float, ...]]:
+    """argparse type: comma-separated floats, e.g. `0,0,1` (n values, or one of the counts)."""
+    return argparse_type(flags.float_list(n))
+
+
+port_number = argparse_type(flags.port_number)
+frame_range = argparse_type(flags.frame_range)
+existing_path = argparse_type(flags.existing_path)
 
 
 def http_url(text: str) -> str:
@@ -91,51 +88,6 @@ def http_url(text: str) -> str:
     if parts is None or parts.scheme not in ("http", "https") or not parts.hostname:
         raise argparse.ArgumentTypeError(f"expected an http:// or https:// URL, got '{printable(text)}'")
     return text
-
-
-NUMERIC_TYPES = ("finite number", "positive number", "non-negative number", "number in range",
-                 "integer", "port", "numbers")
-"""`__name__` of the argparse types above: how tests find every numeric flag."""
-
-
-def float_list(n: int | tuple[int, ...]) -> Callable[[str], tuple[float, ...]]:
-    """argparse type: comma-separated floats, e.g. `0,0,1` (n values, or one of the counts)."""
-    counts = (n,) if isinstance(n, int) else n
-
-    def parse(text: str) -> tuple[float, ...]:
-        try:
-            values = tuple(float(v) for v in text.split(","))
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"expected comma-separated numbers, got '{printable(text)}'") from None
-        if len(values) not in counts:
-            want = " or ".join(str(c) for c in counts)
-            raise argparse.ArgumentTypeError(
-                f"expected {want} comma-separated numbers, got '{printable(text)}'")
-        if not all(math.isfinite(v) for v in values):
-            raise argparse.ArgumentTypeError(f"expected finite numbers, got '{printable(text)}'")
-        return values
-
-    parse.__name__ = "numbers"
-    parse.counts = counts  # type: ignore[attr-defined]
-    return parse
-
-
-def frame_range(text: str) -> slice:
-    """argparse type: `A:B` (B exclusive; either may be empty) selecting frame indices."""
-    parts = text.split(":")
-    try:
-        if len(parts) != 2:
-            raise ValueError
-        start = int(parts[0]) if parts[0] else None
-        stop = int(parts[1]) if parts[1] else None
-        if any(v is not None and abs(v) > checks.HUGE_COUNT for v in (start, stop)):
-            raise ValueError
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a frame range A:B, got '{printable(text)}'") from None
-    if start is not None and stop is not None and stop <= start:
-        raise argparse.ArgumentTypeError(f"empty frame range '{text}'")
-    return slice(start, stop)
 
 
 def output_path(text: str) -> Path:
@@ -160,14 +112,6 @@ def output_folder(text: str) -> Path:
     return path
 
 
-def existing_path(text: str) -> Path:
-    """argparse type: a file or folder that must exist."""
-    path = Path(text)
-    if not path.exists():
-        raise argparse.ArgumentTypeError(f"{path}: no such file or folder")
-    return path
-
-
 def json_safe(data: Any) -> Any:
     """`data` with NaN and infinities as null (JSON has no such numbers)."""
     if isinstance(data, float):
@@ -186,38 +130,21 @@ def print_json(data: Any) -> None:
 
 
 def add_reader_options(parser: argparse.ArgumentParser) -> None:
-    """The flags that tell a reader what to take from a dataset (ROS bags: topics and frames)."""
-    from epg.data.options import DEFAULT_DEPTH_TOLERANCE_S
+    """The flags that tell a reader what to take from a dataset (ROS bags: topics and frames;
+    TUM: the camera), from `ReaderOptions`' fields."""
+    from epg.data.options import ReaderOptions
 
     g = parser.add_argument_group("ROS bags (chosen automatically when the bag leaves no doubt)")
-    g.add_argument("--image-topic", metavar="TOPIC", help="colour Image or CompressedImage topic")
-    g.add_argument("--depth-topic", metavar="TOPIC", help="depth Image topic (16UC1 mm, 32FC1 m), or 'none'")
-    g.add_argument("--camera-info-topic", metavar="TOPIC", help="CameraInfo topic of the colour camera")
-    g.add_argument("--pose-topic", metavar="TOPIC",
-                   help="poses from this PoseStamped/PoseWithCovarianceStamped/Odometry topic, not tf")
-    g.add_argument("--pose-frame", metavar="FRAME",
-                   help="frame whose pose --pose-topic gives (default: Odometry's child, else the image's)")
-    g.add_argument("--fixed-frame", metavar="FRAME",
-                   help="world frame of the poses (default map, else odom, else the tf root)")
-    g.add_argument("--camera-frame-is-body", action="store_true",
-                   help="the image frame is a body frame (x forward, z up), not an *_optical_frame")
-    g.add_argument("--depth-tolerance", type=non_negative_float(60.0), default=DEFAULT_DEPTH_TOLERANCE_S,
-                   metavar="S",
-                   help=f"largest colour/depth stamp difference, seconds ({DEFAULT_DEPTH_TOLERANCE_S})")
-    parser.add_argument("--camera", choices=["fr1", "fr2", "fr3"], default=None,
-                        help="TUM RGB-D: the published freiburg1/2/3 calibration (intrinsics and "
-                             "distortion), whatever the folder is called")
+    add_flags(g, ReaderOptions, "image_topic", "depth_topic", "camera_info_topic", "pose_topic",
+              "pose_frame", "fixed_frame", "camera_frame_is_body", "depth_tolerance_s")
+    add_flags(parser, ReaderOptions, "camera")
 
 
 def reader_options(args: argparse.Namespace) -> Any:
     """The `ReaderOptions` of the flags added by `add_reader_options`."""
     from epg.data.options import ReaderOptions
 
-    return ReaderOptions(image_topic=args.image_topic, depth_topic=args.depth_topic,
-                         camera_info_topic=args.camera_info_topic, pose_topic=args.pose_topic,
-                         pose_frame=args.pose_frame, fixed_frame=args.fixed_frame,
-                         camera_frame_is_body=args.camera_frame_is_body,
-                         depth_tolerance_s=args.depth_tolerance, camera=args.camera)
+    return settings_from_args(ReaderOptions, args)
 
 
 # --- one flag vocabulary: the same spelling and meaning in every command ----------------------
@@ -256,13 +183,44 @@ def add_output(parser: argparse.ArgumentParser, metavar: str, required: bool = T
 
 def add_device(parser: argparse.ArgumentParser) -> None:
     """`--device`: the torch device for the encoders (cpu, cuda, cuda:1...; default: auto)."""
-    parser.add_argument("--device", default=None,
-                        help="torch device for the encoders (default: $EPG_DEVICE, else cuda > mps > cpu)")
+    parser.add_argument("--device", default=None, help=DEVICE_HELP)
+
+
+def add_flags(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls: type, *names: str) -> None:
+    """Add the flags of the settings dataclass `cls` to `parser` (or an argument group): the
+    fields `names` in that order, default every field that has a flag in declaration order;
+    each flag's name, type, choices, metavar, help and default come from its `setting`."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for name in names or [n for n, f in fields.items() if option_name(f)]:
+        field = fields[name]
+        option, meta = option_name(field), declared(field)
+        if option is None:
+            raise ValueError(f"{cls.__name__}.{name} has no flag")
+        options = [a for a in meta.aliases if not a.startswith("--")] + [option] + [
+            a for a in meta.aliases if a.startswith("--")]
+        given = {"type": meta.parse and argparse_type(meta.parse), "choices": meta.choices,
+                 "metavar": meta.metavar, "nargs": meta.nargs, "const": meta.const, "action": meta.action}
+        parser.add_argument(*options, dest=name, default=field_default(field), help=flag_help(field),
+                            **{k: v for k, v in given.items() if v is not None})
+
+
+def field_default(field: dataclasses.Field[Any]) -> Any:
+    """A dataclass field's default value (its factory's product where it has one)."""
+    if field.default_factory is not dataclasses.MISSING:
+        return field.default_factory()
+    return None if field.default is dataclasses.MISSING else field.default
 
 
 def settings_from_args(cls: type[T], args: argparse.Namespace, **given: Any) -> T:
     """The settings dataclass `cls` from the parsed flags named like its fields (`given` adds
-    the fields no flag carries); fields without a flag keep their declared default."""
-    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(cls)  # type: ignore[arg-type]
-              if hasattr(args, f.name)}
+    the fields no flag carries; a nested settings field is built from its own flags); fields
+    without a flag keep their declared default."""
+    values: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+        nested = declared(f).nested
+        if hasattr(args, f.name):
+            values[f.name] = getattr(args, f.name)
+        elif nested is not None and all(hasattr(args, n.name) for n in dataclasses.fields(nested)
+                                        if option_name(n)):
+            values[f.name] = settings_from_args(nested, args)
     return cls(**(values | given))

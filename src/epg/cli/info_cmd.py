@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any, cast
 
 from epg.cli.args import add_json, print_json
+from epg.flags import changed_flags
 from epg.graph.storage import load_map
 from epg.io.text import printable
 from epg.tasks.answers import map_answer
@@ -26,6 +27,18 @@ def _mb(n: int) -> str:
     return f"{n / 1e6:.3f} MB" if n >= 1e5 else f"{n / 1e3:.1f} kB"
 
 
+def settings_line(build_record: dict[str, Any]) -> str | None:
+    """How the map was built, as the `epg build` flags that differ from the defaults (its saved
+    `BuildSettings`); None for a map that records none (merged, live, or older maps)."""
+    from epg.mapping.build import SETTINGS_KEY, BuildSettings  # only for a map that records them
+
+    record = build_record.get(SETTINGS_KEY)
+    if not isinstance(record, dict):
+        return None
+    flags = changed_flags(BuildSettings, record)
+    return printable(f"  built with       {' '.join(flags) if flags else 'the defaults'}")
+
+
 def run(args: argparse.Namespace) -> int:
     graph = load_map(args.map)
     info = map_answer(graph, args.map)
@@ -40,6 +53,9 @@ def run(args: argparse.Namespace) -> int:
           f"{info['frames_encoded']} encoded = {info['encoded_fraction']:.1%})")
     print(f"  grid             dl {grid['dl']} m, dtheta {grid['dtheta_deg']} deg, "
           f"dphi {grid['dphi_deg']} deg, up {grid['up']}")
+    built = settings_line(info["build"])
+    if built is not None:
+        print(built)
     for modality, enc in info["encoders"].items():
         print(printable(f"  {modality:<16} {enc['name']} ({enc['dim']}-d)"))
     if not info["encoders"]:
