@@ -220,7 +220,7 @@ class TestSettingsDeclaredOnce:
                    if actions[name].default != declared[name]}
         assert not drifted, f"{command} flag defaults differ from {settings.__name__}: {drifted}"
 
-    @pytest.mark.parametrize("settings", [BuildSettings, ReaderOptions])
+    @pytest.mark.parametrize("settings", [BuildSettings, ReaderOptions, ServeSettings])
     def test_fields_without_a_flag_are_the_declared_ones(self, settings: type) -> None:
         """A setting gets its flag from its field: only the fields declared flag-less have none."""
         flagless = {f.name for f in dataclasses.fields(settings) if option_name(f) is None}

@@ -29,8 +29,9 @@ __all__ = ["NUMERIC_TYPES"]
 
 def argparse_type(parse: Callable[[str], T]) -> Callable[[str], T]:
     """`parse` (an `epg.flags` type) for argparse: its `FlagError` becomes argparse's one-line
-    error (exit 2); the name argparse shows and the value counts the tests read are kept."""
-    if getattr(parse, "__wrapped__", None) is not None:
+    error (exit 2); the name argparse shows and the value counts the tests read are kept.
+    Another type (`Path`, an argparse type) is returned as it is."""
+    if getattr(parse, "__module__", None) != flags.__name__ or hasattr(parse, "__wrapped__"):
         return parse
 
     def convert(text: str) -> T:

@@ -1,5 +1,6 @@
-"""The settings of `epg serve`, declared once: `serve()` reads them and the command's flags take
-their defaults from them (tests/test_defaults.py fails when a flag's default drifts). No web
+"""The settings of `epg serve`, declared once: `serve()` reads them and the command's flags are
+generated from their fields (`epg.flags.setting`; tests/test_defaults.py fails when a flag's
+default drifts). No web
 framework is imported here, so `epg serve --help` stays fast and works without the extra."""
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from epg.errors import EpgError
+from epg.flags import DEVICE_HELP, count, port_number, positive_float, setting
 
 LOG_LEVELS = ("critical", "error", "warning", "info", "debug")
 TOKEN_ENV = "EPG_TOKEN"
@@ -23,32 +25,49 @@ LIVE_FSYNC = ("batch", "interval")
 class ServeSettings:
     """Where the server listens, who may call it, and the limits every client is held to."""
 
-    host: str = "127.0.0.1"
-    port: int = 8765
+    host: str = setting("127.0.0.1", help="address to listen on ({default}: this machine only)")
+    port: int = setting(8765, type=port_number, help="port ({default}; 0 picks a free one)")
     """0 picks a free port."""
-    token: str | None = None
+    token: str | None = setting(
+        metavar="TOKEN",
+        help="require 'Authorization: Bearer TOKEN' on every /api call (needed off loopback); "
+             f"visible in 'ps': prefer --token-file or ${TOKEN_ENV}")
     """Require `Authorization: Bearer TOKEN` on every /api call (needed off loopback)."""
-    no_auth: bool = False
+    no_auth: bool = setting(
+        False, action="store_true",
+        help="allow a non-loopback --host without a token (anyone who reaches it can query)")
     """Allow a non-loopback host without a token."""
-    max_upload_mb: float = 20.0
+    max_upload_mb: float = setting(20.0, type=positive_float(4096.0), metavar="MB",
+                                   help="largest request body, e.g. an uploaded image ({default:g})")
     """Largest request body, e.g. an uploaded image."""
-    header_timeout_s: float = 10.0
+    header_timeout_s: float = setting(10.0, flag="--header-timeout", type=positive_float(3600.0), metavar="S",
+                                      help="seconds a request's headers may take to arrive ({default:g})")
     """A request's headers must arrive within this time (a browser sends them in one packet)."""
-    body_timeout_s: float = 60.0
+    body_timeout_s: float = setting(60.0, flag="--body-timeout", type=positive_float(3600.0), metavar="S",
+                                    help="seconds a request's body may take to arrive whole ({default:g})")
     """A request's body must arrive whole within this time."""
-    max_client_connections: int = 64
+    max_client_connections: int = setting(64, type=count(1, 100_000), metavar="N",
+                                          help="connections one client address may hold ({default})")
     """Connections one client address may hold (a browser opens about 6 per host; a script's
     connection pool often 10-100)."""
-    device: str | None = None
-    threads: int | None = 1
+    device: str | None = setting(help=DEVICE_HELP)
+    threads: int | None = setting(
+        1, type=count(0, 256),
+        help="torch and ONNX Runtime threads per encoder call ({default}: a request per core; 0: their "
+             "defaults)")
     """Torch and ONNX Runtime threads per encoder call (None: their defaults). A request's
     encoding runs on one core: requests to one map take turns anyway, and on a loaded 2-core
     machine one torch thread encoded a text 3-20x faster than two (bench_serve)."""
-    log_level: str = "warning"
-    live_dir: Path | None = None
+    log_level: str = setting("warning", choices=LOG_LEVELS, help="log level ({default})")
+    live_dir: Path | None = setting(  # noqa: RUF009 (a field: setting() is dataclasses.field)
+        type=Path, metavar="DIR",
+        help="live maps are created (POST /api/maps), journalled and compacted here; every map in DIR is "
+             "served live (see 'epg live')")
     """Live maps are created (POST /api/maps), journalled and compacted here; every map in it is
     served live (docs/design.md section 25)."""
-    fsync: str = "batch"
+    fsync: str = setting("batch", choices=LIVE_FSYNC,
+                         help="live journal: fsync every request before its answer (batch), or every 0.2 s "
+                              "(interval: a crash loses at most that window)")
     """Live journal: fsync every request before its answer (batch), or every 0.2 s (interval: a
     crash loses at most that window)."""
 
