@@ -228,6 +228,15 @@ class TestFunctionLength:
         assert not stale, f"no longer over {MAX_FUNCTION_LINES} lines without a reason (or gone): " \
                           f"remove {stale} from LONG_ALLOWED"
 
+    def test_a_reason_is_given_only_where_a_function_is_long(self) -> None:
+        """The exceptions are exactly the functions over the limit: a `Long because` line left on
+        a function that was cut (or never was long) fails, so the list docs/design.md gives of
+        them (section 34) is complete when this passes."""
+        stale = [f"{p.relative_to(SRC).as_posix()}::{name} is {lines} lines: remove its '{LONG_MARKER}' line"
+                 for p in _modules() for name, lines, said in long_functions(p, 0)
+                 if said and lines <= MAX_FUNCTION_LINES]
+        assert not stale, "\n".join(stale)
+
     def test_checker_counts_nested_and_reads_the_marker(self, tmp_path: Path) -> None:
         module = tmp_path / "m.py"
         module.write_text(textwrap.dedent('''\

@@ -63,6 +63,7 @@ from epg.tasks.index import EmbeddingIndex
 from epg.tasks.profile import RelocProfile, map_profile, store_profile
 from epg.tasks.query import MapSearch
 from epg.tasks.relocalize import BundleConfig, PoseEstimate, bundle_estimate, bundle_relocalize
+from epg.tasks.schema import VerdictFields
 
 HELD_OUT_QUANTILE = 0.05
 SIMPLE_MARGIN = 0.8
@@ -215,11 +216,15 @@ class Verdict:
         why = f"; {self.reason}" if self.reason and self.state != "known" else ""
         return f"verdict: {text} (statistic {self.statistic:.4g}, threshold {threshold}{why})"
 
-    def to_json(self) -> dict[str, Any]:
-        reason = {"verdict_reason": self.reason} if self.reason else {}
-        return {"known": self.known, "verdict": self.state, **reason, "known_statistic": self.statistic,
-                "known_threshold": self.threshold, "known_rule": self.rule,
-                "known_calibration": self.calibration}
+    def to_json(self) -> VerdictFields:
+        """The verdict keys of a query or locate answer (`epg.tasks.schema.VerdictFields`, their one
+        declaration: mypy checks every key written here against it)."""
+        answer: VerdictFields = {"known": self.known, "verdict": self.state}
+        if self.reason:
+            answer["verdict_reason"] = self.reason
+        answer.update({"known_statistic": self.statistic, "known_threshold": self.threshold,
+                       "known_rule": self.rule, "known_calibration": self.calibration})
+        return answer
 
 
 STATISTIC_NAMES = {"simple": "top cosine", "bundle": "bundle support"}
