@@ -20,7 +20,8 @@ from epg.encoders import choice
 from epg.encoders.base import encoder_class
 from epg.errors import DatasetError, EpgError
 from epg.eval.recall import wilson_interval
-from epg.flags import changed_flags, option_name, settings_record
+from epg.eval.reloc import EvalOptions
+from epg.flags import changed_flags, flag_help, option_name, settings_record
 from epg.geometry.grid import GridConfig
 from epg.geometry.points import SCENE_CLOUD_VOXEL_M
 from epg.graph.codec import MAX_NBITS, CodecSpec
@@ -194,11 +195,18 @@ class TestEvalFigures:
         assert main(["eval", "reloc", "--protocol", "7scenes-redkitchen", "--seeds", "2"]) == 2
 
 
-def command_actions(command: str) -> dict[str, Any]:
-    """The flags of one `epg` command by destination."""
+def command_actions(command: str, *inner: str) -> dict[str, Any]:
+    """The flags of one `epg` command (or of its subcommand `inner`) by destination."""
     parser = make_parser(command)
-    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    return {a.dest: a for a in sub.choices[command]._actions}
+    for name in (command, *inner):
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        parser = sub.choices[name]
+    return {a.dest: a for a in parser._actions}
+
+
+GENERATED = [(("build",), BuildSettings), (("build",), ReaderOptions), (("cloud",), ReaderOptions),
+             (("serve",), ServeSettings), (("eval", "reloc"), EvalOptions)]
+"""Commands whose flags `add_flags` generates from a settings dataclass."""
 
 
 NO_FLAG = {"build": {"reader_options", "edge_max_angle_deg", "prior_fit_frames"}, "serve": set(),
@@ -219,6 +227,19 @@ class TestSettingsDeclaredOnce:
         drifted = {name: (actions[name].default, declared[name]) for name in flagged
                    if actions[name].default != declared[name]}
         assert not drifted, f"{command} flag defaults differ from {settings.__name__}: {drifted}"
+
+    @pytest.mark.parametrize(("path", "settings"), GENERATED,
+                             ids=lambda v: v.__name__ if isinstance(v, type) else " ".join(v))
+    def test_a_generated_flag_is_its_field(self, path: tuple[str, ...], settings: type) -> None:
+        """Name, default and help of every generated flag are its field's (help with the default)."""
+        actions = command_actions(*path)
+        for f in dataclasses.fields(settings):
+            if option_name(f) is None:
+                continue
+            action = actions[f.name]
+            default = f.default_factory() if f.default is dataclasses.MISSING else f.default  # type: ignore[misc]
+            assert (option_name(f) in action.option_strings, action.default, action.help) == (
+                True, default, flag_help(f)), f"{' '.join(path)} --{f.name}"
 
     @pytest.mark.parametrize("settings", [BuildSettings, ReaderOptions, ServeSettings])
     def test_fields_without_a_flag_are_the_declared_ones(self, settings: type) -> None:

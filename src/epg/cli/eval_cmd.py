@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from epg.cli.args import (
-    add_device,
+    add_flags,
     add_json,
     add_quiet,
     add_reader_options,
@@ -23,6 +23,7 @@ from epg.cli.args import (
     positive_float,
     print_json,
     reader_options,
+    settings_from_args,
 )
 from epg.data.trajectory import read_trajectory
 from epg.errors import EpgError
@@ -51,15 +52,9 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help=f"built-in ({', '.join(builtin_protocols())}) or a protocol .json")
     r.add_argument("--root", type=Path, default=None, metavar="DIR",
                    help="folder holding the protocol's datasets (default $EPG_DATA or ../shared/data)")
-    r.add_argument("--semantic", default="none",
-                   help="a semantic encoder to build in too (re-localization uses the localization "
-                        "encoder; with --codec the text-query top-10 overlap is reported)")
-    r.add_argument("--codec", default=None, metavar="opqM|pqM",
-                   help="compress the map's embeddings (e.g. opq64) and query the codes")
-    r.add_argument("--localization", default="effnet-vlad", metavar="NAME")
+    add_flags(r, EvalOptions, "semantic", "codec", "localization")
     r.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset")
-    r.add_argument("--bundle-estimate", choices=["best", "mean"], default=None,
-                   help="bundle estimate: best vote (paper) or mean of its neighbours (protocol's)")
+    add_flags(r, EvalOptions, "bundle_estimate")
     r.add_argument("--k-c", type=count(1, 1000), default=None,
                    help="candidates per bundle frame (protocol's)")
     r.add_argument("--stride", type=count(1), default=None,
@@ -69,16 +64,11 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     r.add_argument("--query-filter", choices=list(QUERY_FILTERS), default=None,
                    help="keep queries with a map node within the coarse distance and angle (pose) "
                         "or the distance alone (position, the paper's rule); the protocol's by default")
-    r.add_argument("--max-queries", type=count(1), default=None)
+    add_flags(r, EvalOptions, "max_queries")
     r.add_argument("--foreign", type=existing_path, action="append", default=[], metavar="DATASET",
                    help="a sequence from a place the map never saw (repeatable): reports how often "
                         "the map's verdict calls its bundles unknown")
-    r.add_argument("--max-foreign", type=count(1), default=100, metavar="N",
-                   help="foreign queries per --foreign sequence at most (100)")
-    r.add_argument("--alignment", type=Path, default=None, metavar="JSON",
-                   help="4x4 world transforms by scene name or sequence (e.g. KITTI \"07\" from GPS) "
-                        "for cross-sequence pairs")
-    add_device(r)
+    add_flags(r, EvalOptions, "max_foreign", "alignment_file", "device")
     add_reloc_outputs(r)
     add_quiet(r)
     r.set_defaults(_eval=run_reloc)
@@ -160,11 +150,8 @@ def run_reloc(args: argparse.Namespace) -> int:
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise EpgError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(METHODS)}")
-    options = EvalOptions(localization=args.localization, methods=methods, device=args.device,
-                          max_queries=args.max_queries, bundle_estimate=args.bundle_estimate,
-                          data_root=args.root or default_data_root(), alignment_file=args.alignment,
-                          codec=args.codec, semantic=args.semantic, foreign=tuple(args.foreign),
-                          max_foreign=args.max_foreign, save_map=args.save_map)
+    options = settings_from_args(EvalOptions, args, methods=methods, foreign=tuple(args.foreign),
+                                 data_root=args.root or default_data_root(), save_map=args.save_map)
 
     def log(message: str) -> None:
         if not args.quiet:

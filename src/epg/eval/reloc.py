@@ -33,6 +33,7 @@ from epg.encoders.base import Encoder, create_encoder, l2_normalize
 from epg.errors import EpgError
 from epg.eval.protocol import Protocol, Scene, load_alignments, open_scenes
 from epg.eval.recall import chance_recall, correct_at_k, covered_by_map, thin_queries, wilson_interval
+from epg.flags import DEVICE_HELP, count, setting
 from epg.geometry.grid import GridConfig
 from epg.geometry.poses import pose_errors
 from epg.graph.codec import CodecSpec
@@ -60,23 +61,33 @@ KS = (1, 5)
 
 @dataclass
 class EvalOptions:
-    localization: str = "effnet-vlad"
+    """How `epg eval reloc` evaluates a protocol (its flags are declared on the fields)."""
+
+    localization: str = setting("effnet-vlad", metavar="NAME")
     methods: tuple[str, ...] = field(default_factory=lambda: tuple(METHOD_REGISTRY))
     """Methods to score (default: every registered one, see `register_method`)."""
-    device: str | None = None
+    device: str | None = setting(help=DEVICE_HELP)
     batch_size: int = 16
-    max_queries: int | None = None
+    max_queries: int | None = setting(type=count(1))
     chance_draws: int = 200
     icp_voxel: float = 0.1
     cloud_voxel: float = 0.05
-    bundle_estimate: str | None = None
+    bundle_estimate: str | None = setting(
+        choices=["best", "mean"],
+        help="bundle estimate: best vote (paper) or mean of its neighbours (protocol's)")
     """Override of the protocol's bundle estimate (`best` or `mean`)."""
     data_root: Path = Path(".")
-    alignment_file: Path | None = None
-    codec: str | None = None
+    alignment_file: Path | None = setting(  # noqa: RUF009 (a field: setting() is dataclasses.field)
+        flag="--alignment", type=Path, metavar="JSON",
+        help="4x4 world transforms by scene name or sequence (e.g. KITTI \"07\" from GPS) for "
+             "cross-sequence pairs")
+    codec: str | None = setting(metavar="opqM|pqM",
+                                help="compress the map's embeddings (e.g. opq64) and query the codes")
     """Compress the map's embeddings with this codec (e.g. `opq64`) before querying; forced,
     so small protocol maps measure the codes rather than keep fp16."""
-    semantic: str = "none"
+    semantic: str = setting(
+        "none", help="a semantic encoder to build in too (re-localization uses the localization encoder; "
+                     "with --codec the text-query top-10 overlap is reported)")
     """A semantic encoder to build into the map too; with `codec`, the text-query top-10
     overlap between the fp16 and the compressed map is reported."""
     texts: tuple[str, ...] = ("chair", "table", "sofa", "door", "window", "plant", "cup", "bottle",
@@ -84,7 +95,8 @@ class EvalOptions:
                               "picture", "bed", "computer", "stairs", "car")
     foreign: tuple[Path, ...] = ()
     """Sequences of places the map never saw: their bundles should be judged `unknown`."""
-    max_foreign: int = 100
+    max_foreign: int = setting(100, type=count(1), metavar="N",
+                               help="foreign queries per --foreign sequence at most ({default})")
     """Foreign queries per sequence at most (evenly spread after thinning)."""
     save_map: Path | None = None
     """Write the map the evaluation built here, with the profile and verdict thresholds it
