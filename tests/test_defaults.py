@@ -13,7 +13,7 @@ from typing import Any
 import pytest
 from test_cli_build import TOY, run_cli, write_folder_dataset
 
-from epg.cli.args import settings_from_args
+from epg.cli.args import field_default, settings_from_args
 from epg.cli.main import main, make_parser
 from epg.data.options import ReaderOptions
 from epg.encoders import choice
@@ -30,6 +30,7 @@ from epg.mapping import build
 from epg.mapping.build import SETTINGS_KEY, BuildSettings, build_settings
 from epg.mapping.builder import BuildConfig
 from epg.presets import INDOOR, OUTDOOR, resolve_environment
+from epg.ros2.settings import OutTopics, ReplayOptions, Ros2Config
 from epg.serve.settings import ServeSettings
 
 
@@ -205,12 +206,16 @@ def command_actions(command: str, *inner: str) -> dict[str, Any]:
 
 
 GENERATED = [(("build",), BuildSettings), (("build",), ReaderOptions), (("cloud",), ReaderOptions),
-             (("serve",), ServeSettings), (("eval", "reloc"), EvalOptions)]
+             (("serve",), ServeSettings), (("eval", "reloc"), EvalOptions), (("ros2",), Ros2Config),
+             (("ros2",), OutTopics), (("ros2",), ReplayOptions)]
 """Commands whose flags `add_flags` generates from a settings dataclass."""
 
 
 NO_FLAG = {"build": {"reader_options", "edge_max_angle_deg", "prior_fit_frames"}, "serve": set(),
-           "BuildSettings": {"reader_options", "edge_max_angle_deg", "prior_fit_frames"}}
+           "BuildSettings": {"reader_options", "edge_max_angle_deg", "prior_fit_frames"},
+           "Ros2Config": {"options", "out", "wait_s", "topics_timeout_s", "bundle", "graph_every_s",
+                          "create"},
+           "ReplayOptions": {"bad_every"}}
 """Settings only a Python caller sets (reader options are several flags of their own)."""
 
 
@@ -237,11 +242,24 @@ class TestSettingsDeclaredOnce:
             if option_name(f) is None:
                 continue
             action = actions[f.name]
-            default = f.default_factory() if f.default is dataclasses.MISSING else f.default  # type: ignore[misc]
             assert (option_name(f) in action.option_strings, action.default, action.help) == (
-                True, default, flag_help(f)), f"{' '.join(path)} --{f.name}"
+                True, field_default(f), flag_help(f)), f"{' '.join(path)} --{f.name}"
 
-    @pytest.mark.parametrize("settings", [BuildSettings, ReaderOptions, ServeSettings])
+    def test_ros2_flags_alone_make_the_python_defaults(self, tmp_path: Path) -> None:
+        """`epg ros2` and `epg ros2 replay` with their base arguments only: the dataclasses'
+        defaults (the topics, backlog, pairing tolerance, replay rate and wait)."""
+        from epg.cli.ros2_cmd import config_of
+
+        parser = make_parser("ros2")
+        args = parser.parse_args(["ros2", "--map", "m", "--live-dir", str(tmp_path)])
+        assert config_of(args) == Ros2Config("m", live_dir=tmp_path)
+        replay = parser.parse_args(["ros2", "replay", str(tmp_path)])
+        assert settings_from_args(ReplayOptions, replay) == ReplayOptions()
+        changed = parser.parse_args(["ros2", "replay", str(tmp_path), "--no-depth", "--wait", "3"])
+        assert settings_from_args(ReplayOptions, changed) == ReplayOptions(depth=False, wait_s=3.0)
+
+    @pytest.mark.parametrize("settings", [BuildSettings, ReaderOptions, ServeSettings, Ros2Config,
+                                          OutTopics, ReplayOptions])
     def test_fields_without_a_flag_are_the_declared_ones(self, settings: type) -> None:
         """A setting gets its flag from its field: only the fields declared flag-less have none."""
         flagless = {f.name for f in dataclasses.fields(settings) if option_name(f) is None}

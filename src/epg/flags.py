@@ -66,12 +66,14 @@ def setting(default: Any = None, *, flag: str | bool | None = True, help: str | 
             choices: Sequence[str] | None = None, metavar: str | None = None,
             nargs: str | int | None = None, const: Any = None, action: str | None = None,
             saved: bool = True, record: Callable[[Any], Any] | None = None,
-            nested: builtins.type | None = None) -> Any:
+            nested: builtins.type | None = None, factory: Callable[[], Any] | None = None) -> Any:
     """A dataclass field with its default and its `Setting`: `flag` True derives the option
     from the field's name (`dtheta_deg` -> `--dtheta-deg`), a string names it, False gives the
-    field no flag."""
+    field no flag; `factory` makes the default of a mutable field, as `default_factory`."""
     declared = Setting(flag if isinstance(flag, str) else ("" if flag else None), help, aliases, type,
                        choices, metavar, nargs, const, action, saved, record, nested)
+    if factory is not None:
+        return dataclasses.field(default_factory=factory, metadata={SETTING_KEY: declared})
     return dataclasses.field(default=default, metadata={SETTING_KEY: declared})
 
 
@@ -153,8 +155,8 @@ def _spelled(option: str | None, name: str, meta: Setting, value: Any) -> list[s
     """One saved value as its flag(s) (`--offset` once per item), or `name=value` without one."""
     if option is None:
         return [f"{name}={value}"]
-    if meta.action == "store_true":
-        return [option] if value else []
+    if meta.action in ("store_true", "store_false"):
+        return [option]  # a switch is shown only where it differs from its default
     items = value if meta.action == "append" and isinstance(value, list) else [value]
     return [f"{option} {_text(item)}" for item in items]
 

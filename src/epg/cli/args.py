@@ -213,13 +213,14 @@ def field_default(field: dataclasses.Field[Any]) -> Any:
 
 
 def settings_from_args(cls: type[T], args: argparse.Namespace, **given: Any) -> T:
-    """The settings dataclass `cls` from the parsed flags named like its fields (`given` adds
+    """The settings dataclass `cls` from the parsed values of its fields' flags (`given` adds
     the fields no flag carries; a nested settings field is built from its own flags); fields
-    without a flag keep their declared default."""
+    without a flag keep their declared default, even where another settings class of the same
+    command has a flag of that name (`epg ros2`: the participant's `wait_s` and replay's)."""
     values: dict[str, Any] = {}
     for f in dataclasses.fields(cls):  # type: ignore[arg-type]
         nested = declared(f).nested
-        if hasattr(args, f.name):
+        if option_name(f) is not None and hasattr(args, f.name):
             values[f.name] = getattr(args, f.name)
         elif nested is not None and all(hasattr(args, n.name) for n in dataclasses.fields(nested)
                                         if option_name(n)):

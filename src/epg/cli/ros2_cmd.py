@@ -22,20 +22,22 @@ import json
 import os
 import sys
 import threading
+from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
 from epg.cli.args import (
+    add_flags,
     add_json,
     add_quiet,
-    count,
     frame_range,
     http_url,
     non_negative_float,
     positive_float,
+    settings_from_args,
 )
-
-DEFAULT_SLOP_S = 0.02
+from epg.flags import flag_help
+from epg.ros2.settings import DEFAULT_SLOP_S, OutTopics, ReplayOptions, Ros2Config
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -57,16 +59,11 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--seconds", type=positive_float(600.0), default=3.0, help="epg ros2 topics: listen this long (3)"
     )
-    p.add_argument("--map", metavar="NAME", help="the live map's name")
+    add_flags(p, Ros2Config, "map")
     where = p.add_mutually_exclusive_group()
-    where.add_argument("--to", type=http_url, metavar="URL", help="a running `epg serve --live-dir`")
-    where.add_argument(
-        "--live-dir", type=Path, metavar="DIR", help="open (or create) the live map in DIR here"
-    )
-    p.add_argument("--token", metavar="TOKEN", help="bearer token of the server (--to)")
-    p.add_argument(
-        "--domain", type=count(0, 232), default=None, help="DDS domain (default ROS_DOMAIN_ID, else 0)"
-    )
+    where.add_argument("--to", dest="url", type=http_url, metavar="URL", help=flag_help(url_field()))
+    add_flags(where, Ros2Config, "live_dir")
+    add_flags(p, Ros2Config, "token", "domain")
     p.add_argument(
         "--loopback", action="store_true", help="Cyclone DDS on 127.0.0.1 only (unless CYCLONEDDS_URI is set)"
     )
@@ -84,7 +81,7 @@ def _add_inputs(p: argparse.ArgumentParser) -> None:
     g.add_argument("--image-topic", metavar="TOPIC", help="colour Image or CompressedImage topic")
     g.add_argument("--depth-topic", metavar="TOPIC", help="depth Image topic (16UC1 mm, 32FC1 m), or 'none'")
     g.add_argument("--camera-info-topic", metavar="TOPIC", help="CameraInfo topic of the colour camera")
-    g.add_argument("--frame", metavar="FRAME", help="the camera's tf frame (default: the image header's)")
+    add_flags(g, Ros2Config, "frame")
     g.add_argument(
         "--fixed-frame", metavar="FRAME", help="world frame (default map, else odom, else the tf root)"
     )
@@ -102,34 +99,13 @@ def _add_inputs(p: argparse.ArgumentParser) -> None:
         metavar="S",
         help=f"largest colour/depth stamp difference of a pair, seconds ({DEFAULT_SLOP_S})",
     )
-    g.add_argument("--tf-topic", default="/tf", metavar="TOPIC")
-    g.add_argument("--tf-static-topic", default="/tf_static", metavar="TOPIC")
-    g.add_argument(
-        "--backlog",
-        type=count(1, 10000),
-        default=10,
-        help="paired frames waiting for the map; more drop the oldest (10)",
-    )
+    add_flags(g, Ros2Config, "tf", "tf_static", "backlog")
 
 
 def _add_answers(p: argparse.ArgumentParser) -> None:
     o = p.add_argument_group("answers (topic names)")
-    for name, default in (
-        ("query", "/epg/query"),
-        ("goal", "/epg/goal"),
-        ("path", "/epg/path"),
-        ("status", "/epg/status"),
-        ("pose", "/epg/pose"),
-        ("graph", "/epg/graph"),
-    ):
-        o.add_argument(f"--{name}-topic", default=default, metavar="TOPIC", help=f"({default})")
-    o.add_argument(
-        "--locate-every",
-        type=positive_float(3600.0),
-        default=2.0,
-        metavar="S",
-        help="re-localize the latest frames this often (2 s)",
-    )
+    add_flags(o, OutTopics)
+    add_flags(o, Ros2Config, "locate_every_s")
 
 
 def _add_new_map(p: argparse.ArgumentParser) -> None:
@@ -142,27 +118,9 @@ def _add_new_map(p: argparse.ArgumentParser) -> None:
 
 def _add_replay(p: argparse.ArgumentParser) -> None:
     r = p.add_argument_group("epg ros2 replay")
-    r.add_argument(
-        "--rate",
-        type=non_negative_float(1000.0),
-        default=1.0,
-        help="1 = recorded speed, 0 = as fast as it can send (1)",
-    )
-    r.add_argument("--hz", type=positive_float(1000.0), default=None, help="publish at this rate instead")
+    add_flags(r, ReplayOptions, "rate", "hz")
     r.add_argument("--frames", type=frame_range, metavar="A:B", help="a range of the posed frames")
-    r.add_argument("--loops", type=count(1, 100000), default=1, help="send the frames this many times")
-    r.add_argument("--compressed", action="store_true", help="JPEG CompressedImage instead of rgb8")
-    r.add_argument("--no-depth", action="store_true")
-    r.add_argument("--bad", action="store_true", help="mix in messages a node must drop")
-    r.add_argument("--preload", action="store_true", help="decode every frame before sending")
-    r.add_argument(
-        "--wait",
-        type=non_negative_float(3600.0),
-        default=20.0,
-        metavar="S",
-        help="wait this long for subscribers before sending (20)",
-    )
-    r.add_argument("--stamp-offset", type=non_negative_float(), default=0.0, metavar="S")
+    add_flags(r, ReplayOptions, "loops", "compressed", "depth", "bad", "preload", "wait_s", "stamp_offset_s")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -175,28 +133,18 @@ def run(args: argparse.Namespace) -> int:
         return _topics(args)
     if args.action == "replay":
         return _replay(args)
-    if not args.map or (args.to is None and args.live_dir is None):
+    if not args.map or (args.url is None and args.live_dir is None):
         raise EpgError("epg ros2 needs --map NAME and one of --to URL or --live-dir DIR")
     return _participate(args)
 
 
 def _replay(args: argparse.Namespace) -> int:
     from epg.errors import EpgError
-    from epg.ros2.replay import ReplayOptions, replay
+    from epg.ros2.replay import replay
 
     if args.dataset is None:
         raise EpgError("epg ros2 replay needs a DATASET or BAG")
-    options = ReplayOptions(
-        args.rate,
-        args.compressed,
-        not args.no_depth,
-        args.bad,
-        wait_s=args.wait,
-        hz=args.hz,
-        stamp_offset_s=args.stamp_offset,
-        loops=args.loops,
-        preload=args.preload,
-    )
+    options = settings_from_args(ReplayOptions, args)
     sent = replay(
         args.dataset,
         args.domain,
@@ -223,52 +171,22 @@ def _topics(args: argparse.Namespace) -> int:
     return 0
 
 
-def config_of(args: argparse.Namespace) -> Any:
+def url_field() -> Any:
+    """`Ros2Config.url`: its flag (`--to`) is in a group with `--live-dir` and takes http_url."""
+    return next(f for f in fields(Ros2Config) if f.name == "url")
+
+
+def config_of(args: argparse.Namespace) -> Ros2Config:
     """The `Ros2Config` of the flags."""
     from epg.data.options import ReaderOptions
-    from epg.ros2.participant import OutTopics, Ros2Config
 
-    options = ReaderOptions(
-        image_topic=args.image_topic,
-        depth_topic=args.depth_topic,
-        camera_info_topic=args.camera_info_topic,
-        fixed_frame=args.fixed_frame,
-        camera_frame_is_body=args.camera_frame_is_body,
-        depth_tolerance_s=args.slop,
-    )
-    out = OutTopics(
-        args.query_topic,
-        args.goal_topic,
-        args.path_topic,
-        args.status_topic,
-        args.pose_topic,
-        args.graph_topic,
-    )
-    create = {
-        k: v
-        for k, v in {
-            "semantic": args.semantic,
-            "localization": args.localization,
-            "vocab": args.vocab,
-            "environment": args.environment,
-        }.items()
-        if v is not None
-    }
-    return Ros2Config(
-        args.map,
-        args.live_dir,
-        args.to,
-        args.token,
-        args.domain,
-        options,
-        args.frame,
-        args.tf_topic,
-        args.tf_static_topic,
-        out,
-        args.backlog,
-        locate_every_s=args.locate_every,
-        create=create,
-    )
+    options = ReaderOptions(image_topic=args.image_topic, depth_topic=args.depth_topic,
+                            camera_info_topic=args.camera_info_topic, fixed_frame=args.fixed_frame,
+                            camera_frame_is_body=args.camera_frame_is_body, depth_tolerance_s=args.slop)
+    new_map = {"semantic": args.semantic, "localization": args.localization, "vocab": args.vocab,
+               "environment": args.environment}
+    return settings_from_args(Ros2Config, args, options=options,
+                              create={k: v for k, v in new_map.items() if v is not None})
 
 
 def _participate(args: argparse.Namespace) -> int:

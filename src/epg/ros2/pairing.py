@@ -22,11 +22,8 @@ from numpy.typing import NDArray
 from epg.data.rosbag import OPTICAL_IN_BODY, fixed_frame_of, transform_values
 from epg.data.tftree import TfError, TfTree
 from epg.errors import DatasetError
+from epg.ros2.settings import DEFAULT_SLOP_S, DEFAULT_WAIT_S
 
-DEFAULT_SLOP_S = 0.02
-"""Largest colour/depth stamp difference of a pair (ApproximateTime's max interval)."""
-DEFAULT_WAIT_S = 1.0
-"""How long a colour frame waits (wall time) for its depth and for tf to cover its stamp."""
 TF_HORIZON_S = 30.0
 """Seconds of /tf samples kept per link (tf2's default cache is 10 s)."""
 TF_SAMPLES = 4096

@@ -26,9 +26,8 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import partial
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -56,8 +55,6 @@ from epg.ros2.pairing import (
     BACKLOG,
     BUS,
     CAMERA,
-    DEFAULT_SLOP_S,
-    DEFAULT_WAIT_S,
     ENCODING,
     FAILED,
     REFUSED,
@@ -69,62 +66,15 @@ from epg.ros2.pairing import (
     Pairer,
 )
 from epg.ros2.qos import default_qos, latched_qos, sensor_qos, static_qos
+from epg.ros2.settings import OutTopics as OutTopics
+from epg.ros2.settings import Ros2Config
 from epg.ros2.sink import BUNDLE_MIN, LocalSink, MapSink, RemoteSink
 from epg.tasks.live import LiveBusyError, LiveFrame
 
-DEFAULT_BACKLOG = 10
-"""Paired frames waiting for the map (a third of a second at 30 Hz); more drop the oldest: a
-slower map sees fewer frames, never older ones (the wait bounds the node-visible latency)."""
 BATCH = 8
 READ_DEPTH = 30
 """Samples a sensor reader holds between takes: a second at 30 Hz, so that a stall of the
 taking loop loses nothing while memory stays bounded."""
-
-
-@dataclass
-class OutTopics:
-    """The answer topics (flags rename them)."""
-
-    query: str = "/epg/query"
-    goal: str = "/epg/goal"
-    path: str = "/epg/path"
-    status: str = "/epg/status"
-    pose: str = "/epg/pose"
-    graph: str = "/epg/graph"
-
-
-@dataclass
-class Ros2Config:
-    """What `epg ros2` runs: the map, where it lives, the bus and the topics."""
-
-    map: str
-    live_dir: Path | None = None
-    url: str | None = None
-    token: str | None = None
-    domain: int | None = None
-    options: ReaderOptions = field(default_factory=lambda: ReaderOptions(depth_tolerance_s=DEFAULT_SLOP_S))
-    """Input topics (image/depth/camera_info), fixed frame, body-frame camera and the pairing
-    tolerance (`depth_tolerance_s`, the `--slop` flag)."""
-    frame: str | None = None
-    """The camera frame (default: the image header's frame_id)."""
-    tf: str = "/tf"
-    tf_static: str = "/tf_static"
-    out: OutTopics = field(default_factory=OutTopics)
-    backlog: int = DEFAULT_BACKLOG
-    wait_s: float = DEFAULT_WAIT_S
-    topics_timeout_s: float = 30.0
-    """How long to wait for the input topics to appear before giving up."""
-    locate_every_s: float = 2.0
-    bundle: int = 5
-    graph_every_s: float = 1.0
-    create: dict[str, Any] = field(default_factory=dict)
-    """Encoders etc. of a new map (`create_live_map`'s arguments)."""
-
-    def __post_init__(self) -> None:
-        if (self.live_dir is None) == (self.url is None):
-            raise EpgError("give exactly one of --to URL and --live-dir DIR")
-        if self.backlog < 1:
-            raise EpgError(f"the backlog must hold at least 1 frame, got {self.backlog}")
 
 
 @dataclass

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +31,7 @@ from epg.io.images import encode_image
 from epg.ros2 import messages as m
 from epg.ros2.bus import Bus
 from epg.ros2.qos import sensor_qos, static_qos
+from epg.ros2.settings import ReplayOptions
 
 COLOUR_TOPIC = "/camera/color/image_raw"
 COMPRESSED_TOPIC = "/camera/color/image_raw/compressed"
@@ -42,27 +42,6 @@ T_BASE_LINK = tum_to_matrix(MOUNT_BASE_CAMERA_LINK)
 T_LINK_CAM = tum_to_matrix(CAMERA_LINK_OPTICAL)
 T_BASE_CAM = T_BASE_LINK @ T_LINK_CAM
 """The robot `epg.data.bagwrite` records: base_link -> camera_link -> the optical frame."""
-
-
-@dataclass
-class ReplayOptions:
-    rate: float = 1.0
-    """1: recorded speed; 0: as fast as it can send."""
-    compressed: bool = False
-    depth: bool = True
-    bad: bool = False
-    bad_every: int = 10
-    wait_s: float = 20.0
-    """How long to wait for a subscriber before sending the first frame."""
-    hz: float | None = None
-    """Publish at this rate instead of the recorded stamps' (stamps follow it)."""
-    stamp_offset_s: float = 0.0
-    loops: int = 1
-    """Send the frames this many times, each loop's stamps after the last's (a robot driving
-    the same rooms again)."""
-    preload: bool = False
-    """Decode every frame before sending the first, so that disk and JPEG decoding do not
-    hold the publisher below its rate (memory: width x height x 5 bytes per frame)."""
 
 
 def transform(parent: str, child: str, T: NDArray[np.float64], stamp: m.Time) -> m.TransformStamped:
