@@ -30,7 +30,7 @@ def _mb(n: int) -> str:
 def settings_line(build_record: dict[str, Any]) -> str | None:
     """How the map was built, as the `epg build` flags that differ from the defaults (its saved
     `BuildSettings`); None for a map that records none (merged, live, or older maps)."""
-    from epg.mapping.build import SETTINGS_KEY, BuildSettings  # only for a map that records them
+    from epg.mapping.settings import SETTINGS_KEY, BuildSettings  # light: no build stack
 
     record = build_record.get(SETTINGS_KEY)
     if not isinstance(record, dict):

@@ -37,7 +37,17 @@ from epg.geometry.poses import normalize_vector, translation
 from epg.graph.assemble import assemble_graph
 from epg.graph.epg import HELD_OUT_BUNDLE, EmbeddingPoseGraph
 from epg.mapping.heldout import held_out_arrays, pick_held_out
-from epg.mapping.sampler import POLICIES, POSE_CHUNK, CellSampler, Policy, SamplerStats, final_selection
+from epg.mapping.sampler import (
+    DEFAULT_POLICY,
+    MIN_REVISIT_S,
+    POLICIES,
+    POSE_CHUNK,
+    CellSampler,
+    Policy,
+    SamplerStats,
+    final_selection,
+)
+from epg.mapping.settings import PRIOR_FIT_FRAMES
 from epg.presets import Environment, resolve_environment
 
 
@@ -46,11 +56,11 @@ class BuildConfig:
     """Everything that decides which frames become nodes and how they are joined."""
 
     grid: GridConfig = field(default_factory=GridConfig)
-    min_revisit_s: float = 10.0
-    policy: Policy = "latest"
+    min_revisit_s: float = MIN_REVISIT_S
+    policy: Policy = DEFAULT_POLICY
     edge_max_angle_deg: float | None = None
     """Spatial edges join nodes whose directions differ by at most this; default 2 cells."""
-    prior_fit_frames: int = 200
+    prior_fit_frames: int = PRIOR_FIT_FRAMES
     """Node frames (evenly spaced) that fit a vocabulary for encoders that need one."""
     environment: str = "indoor"
     """The `epg.presets` environment the map is for (its vote sigma and thresholds)."""

@@ -22,6 +22,9 @@ from numpy.typing import ArrayLike, NDArray
 from epg.geometry.grid import Grid
 
 Policy = Literal["latest", "keep-best"]
+MIN_REVISIT_S = 10.0
+"""A cell written less than this ago is not rewritten (a revisit needs time away)."""
+DEFAULT_POLICY: Policy = "latest"
 POLICIES: tuple[Policy, ...] = ("latest", "keep-best")
 POSE_CHUNK = 65536
 """Poses per `push` when a whole sequence is streamed (bounded memory, vectorised)."""
@@ -58,7 +61,8 @@ class SamplerStats:
 class CellSampler:
     """Streams poses chunk by chunk and emits the writes of finished visits."""
 
-    def __init__(self, grid: Grid, min_revisit_s: float = 10.0, policy: Policy = "latest") -> None:
+    def __init__(self, grid: Grid, min_revisit_s: float = MIN_REVISIT_S,
+                 policy: Policy = DEFAULT_POLICY) -> None:
         if policy not in POLICIES:
             raise ValueError(f"unknown policy '{policy}', expected one of {POLICIES}")
         if min_revisit_s < 0:
