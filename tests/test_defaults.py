@@ -6,23 +6,31 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import shlex
 from pathlib import Path
 from typing import Any
 
 import pytest
 from test_cli_build import TOY, run_cli, write_folder_dataset
 
+from epg.cli.args import field_default, settings_from_args
 from epg.cli.main import main, make_parser
+from epg.data.options import ReaderOptions
 from epg.encoders import choice
 from epg.encoders.base import encoder_class
 from epg.errors import DatasetError, EpgError
 from epg.eval.recall import wilson_interval
+from epg.eval.reloc import EvalOptions
+from epg.flags import changed_flags, flag_help, option_name, settings_record
 from epg.geometry.grid import GridConfig
 from epg.geometry.points import SCENE_CLOUD_VOXEL_M
 from epg.graph.codec import MAX_NBITS, CodecSpec
-from epg.mapping.build import BuildSettings, build_settings
+from epg.graph.storage import load_map
+from epg.mapping import build
+from epg.mapping.build import SETTINGS_KEY, BuildSettings, build_settings
 from epg.mapping.builder import BuildConfig
 from epg.presets import INDOOR, OUTDOOR, resolve_environment
+from epg.ros2.settings import OutTopics, ReplayOptions, Ros2Config
 from epg.serve.settings import ServeSettings
 
 
@@ -188,14 +196,26 @@ class TestEvalFigures:
         assert main(["eval", "reloc", "--protocol", "7scenes-redkitchen", "--seeds", "2"]) == 2
 
 
-def command_actions(command: str) -> dict[str, Any]:
-    """The flags of one `epg` command by destination."""
+def command_actions(command: str, *inner: str) -> dict[str, Any]:
+    """The flags of one `epg` command (or of its subcommand `inner`) by destination."""
     parser = make_parser(command)
-    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    return {a.dest: a for a in sub.choices[command]._actions}
+    for name in (command, *inner):
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        parser = sub.choices[name]
+    return {a.dest: a for a in parser._actions}
 
 
-NO_FLAG = {"build": {"reader_options", "edge_max_angle_deg", "prior_fit_frames"}, "serve": set()}
+GENERATED = [(("build",), BuildSettings), (("build",), ReaderOptions), (("cloud",), ReaderOptions),
+             (("serve",), ServeSettings), (("eval", "reloc"), EvalOptions), (("ros2",), Ros2Config),
+             (("ros2",), OutTopics), (("ros2",), ReplayOptions)]
+"""Commands whose flags `add_flags` generates from a settings dataclass."""
+
+
+NO_FLAG = {"build": {"reader_options", "edge_max_angle_deg", "prior_fit_frames"}, "serve": set(),
+           "BuildSettings": {"reader_options", "edge_max_angle_deg", "prior_fit_frames"},
+           "Ros2Config": {"options", "out", "wait_s", "topics_timeout_s", "bundle", "graph_every_s",
+                          "create"},
+           "ReplayOptions": {"bad_every"}}
 """Settings only a Python caller sets (reader options are several flags of their own)."""
 
 
@@ -212,6 +232,75 @@ class TestSettingsDeclaredOnce:
         drifted = {name: (actions[name].default, declared[name]) for name in flagged
                    if actions[name].default != declared[name]}
         assert not drifted, f"{command} flag defaults differ from {settings.__name__}: {drifted}"
+
+    @pytest.mark.parametrize(("path", "settings"), GENERATED,
+                             ids=lambda v: v.__name__ if isinstance(v, type) else " ".join(v))
+    def test_a_generated_flag_is_its_field(self, path: tuple[str, ...], settings: type) -> None:
+        """Name, default and help of every generated flag are its field's (help with the default)."""
+        actions = command_actions(*path)
+        for f in dataclasses.fields(settings):
+            if option_name(f) is None:
+                continue
+            action = actions[f.name]
+            assert (option_name(f) in action.option_strings, action.default, action.help) == (
+                True, field_default(f), flag_help(f)), f"{' '.join(path)} --{f.name}"
+
+    def test_ros2_flags_alone_make_the_python_defaults(self, tmp_path: Path) -> None:
+        """`epg ros2` and `epg ros2 replay` with their base arguments only: the dataclasses'
+        defaults (the topics, backlog, pairing tolerance, replay rate and wait)."""
+        from epg.cli.ros2_cmd import config_of
+
+        parser = make_parser("ros2")
+        args = parser.parse_args(["ros2", "--map", "m", "--live-dir", str(tmp_path)])
+        assert config_of(args) == Ros2Config("m", live_dir=tmp_path)
+        replay = parser.parse_args(["ros2", "replay", str(tmp_path)])
+        assert settings_from_args(ReplayOptions, replay) == ReplayOptions()
+        changed = parser.parse_args(["ros2", "replay", str(tmp_path), "--no-depth", "--wait", "3"])
+        assert settings_from_args(ReplayOptions, changed) == ReplayOptions(depth=False, wait_s=3.0)
+
+    @pytest.mark.parametrize("settings", [BuildSettings, ReaderOptions, ServeSettings, Ros2Config,
+                                          OutTopics, ReplayOptions])
+    def test_fields_without_a_flag_are_the_declared_ones(self, settings: type) -> None:
+        """A setting gets its flag from its field: only the fields declared flag-less have none."""
+        flagless = {f.name for f in dataclasses.fields(settings) if option_name(f) is None}
+        assert flagless == NO_FLAG.get(settings.__name__, set())
+
+    def test_cli_python_and_saved_settings_agree(self, tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture) -> None:
+        """The issue's check: a setting's CLI default (base arguments only), its dataclass default
+        and what a built map saves are one value, for the CLI's map and the Python call's."""
+        data = write_folder_dataset(tmp_path / "walk", n=40)
+        cli_map, py_map = tmp_path / "cli.epg", tmp_path / "py.epg"
+        parsed = make_parser("build").parse_args(["build", str(data), "-o", str(cli_map)])
+        assert settings_record(settings_from_args(BuildSettings, parsed)) == settings_record(BuildSettings())
+        assert settings_from_args(ReaderOptions, parsed) == ReaderOptions()
+        assert main(["build", str(data), "-o", str(cli_map), "-q", *TOY]) == 0
+        named = {"semantic": "none", "localization": "color-histogram"}
+        build.main([data], py_map, BuildSettings(**named), progress=False)
+        saved = [load_map(p).build[SETTINGS_KEY] for p in (cli_map, py_map)]
+        assert saved[0] == saved[1] == settings_record(BuildSettings()) | named
+        assert not {"device", "ray", "ray_workers", "allow_download"} & set(saved[0])  # how, not what
+        capsys.readouterr()
+        assert main(["info", str(cli_map)]) == 0
+        assert "built with       --semantic none --localization color-histogram\n" in capsys.readouterr().out
+        assert main(["info", str(cli_map), "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["build"][SETTINGS_KEY] == saved[0]
+
+    def test_the_printed_flags_rebuild_the_saved_settings(self, tmp_path: Path) -> None:
+        """`epg info`'s `built with` flags, given to `epg build` again, make the same settings."""
+        def parsed(flags: list[str]) -> dict[str, Any]:
+            args = make_parser("build").parse_args(["build", str(tmp_path), "-o", str(tmp_path / "m.epg"),
+                                                    *flags])
+            return settings_record(settings_from_args(BuildSettings, args))
+
+        given = ["--dl", "0.1234567", "--offset", "1,2,3", "--offset", "0,0,-1.5", "--frames", ":30",
+                 "--keep-fp16", "--codec", "PQ8", "--image-topic", "/cam name", "--depth-tolerance", "0.05",
+                 "--thumbnails", "--scene-cloud", "--policy", "keep-best", "--device", "cpu", "--ray", "auto"]
+        record = parsed(given)
+        flags = changed_flags(BuildSettings, record)
+        assert "--codec pq8" in flags and "--frames :30" in flags and "--device cpu" not in flags
+        assert parsed(shlex.split(" ".join(shlex.quote(part) for flag in flags
+                                           for part in flag.split(" ", 1)))) == record
 
     def test_build_settings_defaults_are_the_grid_and_build_config_defaults(self) -> None:
         grid, config, settings = GridConfig(), BuildConfig(), BuildSettings()

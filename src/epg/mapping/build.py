@@ -14,14 +14,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
 from epg.data.detect import detect_format, open_sequence
 from epg.data.options import ReaderOptions
 from epg.encoders.base import Encoder, encoder_class
 from epg.encoders.choice import DOWNLOADABLE, EncoderChoice, choose_encoders
 from epg.errors import EpgError
-from epg.geometry.grid import GridConfig
+from epg.flags import (
+    settings_record,
+)
 from epg.graph.codec import CodecSpec
 from epg.graph.compress import compress_graph
 from epg.graph.epg import EmbeddingPoseGraph
@@ -39,11 +41,11 @@ from epg.mapping.builder import (
     inputs_scene_cloud,
     inputs_up,
 )
+from epg.mapping.settings import DEFAULT_LOCALIZATION as DEFAULT_LOCALIZATION
+from epg.mapping.settings import DEFAULT_SEMANTIC as DEFAULT_SEMANTIC
+from epg.mapping.settings import SETTINGS_KEY as SETTINGS_KEY
+from epg.mapping.settings import BuildSettings as BuildSettings
 from epg.presets import environment as preset
-
-DEFAULT_SEMANTIC: str | None = None
-DEFAULT_LOCALIZATION: str | None = None
-"""None: the best encoder this machine has (`epg.encoders.choice`); 'none': no encoder."""
 
 
 @dataclass
@@ -115,59 +117,6 @@ def create_map_encoders(semantic: str | None = DEFAULT_SEMANTIC,
     return encoders, choices
 
 
-@dataclass(frozen=True)
-class BuildSettings:
-    """Every setting of a build, declared once: `main` reads them and `epg build`'s flags take
-    their defaults from here (tests/test_defaults.py fails when a flag's default drifts).
-
-    None means "decided from the datasets": the encoders (`epg.encoders.choice`), the format
-    (detected), the up vector and environment (what the datasets declare), the cell size (the
-    environment's). The angular cells, revisit time and policy default to `GridConfig` and
-    `BuildConfig`, whose fields they are."""
-
-    semantic: str | None = DEFAULT_SEMANTIC
-    localization: str | None = DEFAULT_LOCALIZATION
-    format: str = "auto"
-    frames: slice | None = None
-    offsets: Sequence[tuple[float, float, float]] | None = None
-    """World offset of each dataset, in order."""
-    up: ArrayLike | None = None
-    environment: str | None = None
-    dl: float | None = None
-    dtheta_deg: float = GridConfig.dtheta_deg
-    dphi_deg: float = GridConfig.dphi_deg
-    min_revisit_s: float = BuildConfig.min_revisit_s
-    policy: str = BuildConfig.policy
-    edge_max_angle_deg: float | None = None
-    prior_fit_frames: int = BuildConfig.prior_fit_frames
-    scale: float | None = None
-    """Metres per pose unit, for poses that are not metric (NeRF)."""
-    scene_cloud: float | None = None
-    """Voxel (metres) of a scene cloud stored with the map; None for none."""
-    vocab: str | Path | None = None
-    device: str | None = None
-    batch_size: int = 16
-    codec: str | CodecSpec | None = None
-    """e.g. `opq64`: store the embeddings as product-quantised codes (`epg.graph.codec`)."""
-    keep_fp16: bool = False
-    ray: str | None = None
-    """Encode the node frames on a Ray cluster at this address (`""` Ray's default, `auto`,
-    `local`, `ray://...`), see `epg.mapping.distributed`; Ray started here is shut down after."""
-    ray_workers: int | None = None
-    allow_download: bool = False
-    reader_options: ReaderOptions | None = None
-    """What to take from ROS bags (topics, frames)."""
-    thumbnails: int | None = None
-    """Longest side (pixels) of the JPEG thumbnail stored per node; 0 for none, None for
-    `epg.graph.views.default_thumbnails` (on up to THUMBNAILS_BY_DEFAULT_UP_TO nodes)."""
-
-    def config_fields(self) -> dict[str, Any]:
-        """The grid and BuildConfig settings, for `default_build_config`."""
-        names = ("dl", "dtheta_deg", "dphi_deg", "min_revisit_s", "policy", "edge_max_angle_deg",
-                 "prior_fit_frames")
-        return {name: getattr(self, name) for name in names}
-
-
 def build_settings(settings: BuildSettings | None = None, **overrides: Any) -> BuildSettings:
     """`settings` (default: every default) with `overrides` (BuildSettings fields) applied."""
     unknown = sorted(set(overrides) - {f.name for f in fields(BuildSettings)})
@@ -212,6 +161,7 @@ def main(datasets: Sequence[str | Path], output: str | Path, settings: BuildSett
         if spec is not None:
             graph = compress_graph(graph, spec, keep_fp16=s.keep_fp16, log=say)
         store_thumbnails(graph, inputs, s.thumbnails, say)
+        graph.build[SETTINGS_KEY] = settings_record(s)
         if before_save is not None:
             before_save(graph)
         save_map(graph, output)
