@@ -1,6 +1,7 @@
 """Session alignment (`epg align`): is a session moved into another odometry frame put back?
 
     python benchmarks/bench_align.py [--work DIR] [--trials 10] [--json OUT.json] [--worlds-only]
+                                     [--kitti SEQUENCE_DIR [--kitti-dl M]] [--kitti-only]
 
 Maps (built once into --work, reused when there; effnet-vlad with one vocabulary per place,
 fitted with `epg fit-vocab` on both sessions, 0.2 m cells for RedKitchen so a 500-frame half
@@ -11,6 +12,10 @@ has the 30 nodes a verdict needs, scene clouds stored):
 - the two walks of world 4 with 3 rooms and 300 frames (its own vocabulary, no clouds): they see
   no common place, but two of its rooms look alike turned by 180 deg (a refusal case);
 `--worlds-only` leaves RedKitchen and the fox out.
+- `--kitti SEQUENCE_DIR` (a KITTI odometry sequence, `.../sequences/NN` with its poses; no
+  depth, so no clouds): the map is its first half, the session its second (they share the
+  places the drive passes twice), with the sequence's own vocabulary and the outdoor grid
+  (`--kitti-dl` sets another cell size); `--kitti-only` runs that case alone.
 Each trial moves the session by a random rigid transform (up to 20 m, any yaw, a tilt of up to
 5 deg) with `move_map` and aligns it with and without the clouds (`align_sessions`; without,
 the node images verify and refine it, `epg.tasks.align_views`); errors are
@@ -82,12 +87,13 @@ def errors(found: np.ndarray, moved: np.ndarray, session: EmbeddingPoseGraph) ->
 
 
 def own_rows(name: str, target: EmbeddingPoseGraph, session: EmbeddingPoseGraph, trials: int,
-             rng: np.random.Generator) -> list[dict[str, Any]]:
+             rng: np.random.Generator, with_clouds: tuple[bool, ...] = (True, False)
+             ) -> list[dict[str, Any]]:
     rows = []
     for trial in range(trials):
         T = random_move(rng, np.asarray(target.grid.up))
         moved = move_map(session, T)
-        for clouds in (True, False):
+        for clouds in with_clouds:
             t0 = time.perf_counter()
             found = align_sessions(moved, target, clouds=clouds)
             dxyz, dang = errors(found.transform, T, session)
@@ -124,6 +130,8 @@ def table(own: list[dict[str, Any]], refused: list[dict[str, Any]]) -> list[str]
     for case in dict.fromkeys(r["case"] for r in own):
         for clouds in (True, False):
             rs = [r for r in own if r["case"] == case and r["clouds"] == clouds]
+            if not rs:
+                continue
             known = sum(r["verdict"] == "known" for r in rs)
             ok = [r for r in rs if r["verdict"] == "known" or r["unverified"]]
             m = np.array([r["error_m"] for r in ok]) if ok else np.array([np.nan])
@@ -147,6 +155,22 @@ def table(own: list[dict[str, Any]], refused: list[dict[str, Any]]) -> list[str]
     return lines
 
 
+def kitti_rows(work: Path, sequence: Path, trials: int, rng: np.random.Generator, dl: float | None
+               ) -> list[dict[str, Any]]:
+    """The KITTI case: the sequence's second half aligned to its first, without clouds."""
+    from epg.data.kitti import KittiSequence
+
+    frames = KittiSequence(sequence).num_frames
+    half = frames // 2
+    name = f"kitti-{sequence.name}"
+    kvocab = fitted(work, f"{name}-vocab", [sequence], slice(0, frames), images=200)
+    cells = {} if dl is None else {"dl": dl}
+    first = built(work, f"{name}-a", sequence, kvocab, slice(0, half), cloud=None, **cells)
+    second = built(work, f"{name}-b", sequence, kvocab, slice(half, frames), cloud=None, **cells)
+    case = f"KITTI {sequence.name} {half}-{frames - 1} -> 0-{half - 1}"
+    return own_rows(case, first, second, trials, rng, with_clouds=(False,))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -155,9 +179,19 @@ def main() -> None:
     parser.add_argument("--refusal-trials", type=int, default=5)
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--worlds-only", action="store_true", help="leave RedKitchen and the fox out")
+    parser.add_argument("--kitti", type=Path, default=None, metavar="SEQUENCE_DIR",
+                        help="a KITTI odometry sequence: its second half aligned to its first")
+    parser.add_argument("--kitti-dl", type=float, default=None, help="cell size for the KITTI maps")
+    parser.add_argument("--kitti-only", action="store_true", help="run the KITTI case alone")
     args = parser.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="epg-align-"))
     work.mkdir(parents=True, exist_ok=True)
+    if args.kitti_only:
+        if args.kitti is None:
+            parser.error("--kitti-only needs --kitti SEQUENCE_DIR")
+        rows = kitti_rows(work, args.kitti, args.trials, np.random.default_rng(0), args.kitti_dl)
+        report(rows, [], args.json)
+        return
     root = Path(os.environ.get("EPG_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
     rk, fox = root / "7scenes-redkitchen", root / "nerf-fox"
     for seed in (1, 2, 3):
@@ -197,9 +231,15 @@ def main() -> None:
         trials = args.refusal_trials
         refused += refusal_rows("fox -> RedKitchen 0-499", maps["rk-a"], maps["fox"], trials, rng)
         refused += refusal_rows("RedKitchen 500-999 -> fox", maps["fox"], maps["rk-b"], trials, rng)
+    if args.kitti is not None:
+        own += kitti_rows(work, args.kitti, args.trials, rng, args.kitti_dl)
+    report(own, refused, args.json)
+
+
+def report(own: list[dict[str, Any]], refused: list[dict[str, Any]], out: Path | None) -> None:
     print("\n".join(table(own, refused)))
-    if args.json:
-        args.json.write_text(json.dumps({"own": own, "refused": refused}, indent=1))
+    if out:
+        out.write_text(json.dumps({"own": own, "refused": refused}, indent=1))
 
 
 if __name__ == "__main__":

@@ -13,6 +13,12 @@ Both walk2 renders share every pose, so the truth is exact: a revisited cell cha
 session node's depth image differs from the unchanged render's at the same pose (more than
 CHANGED_PIXELS of its pixels by more than 5 cm). Prints precision and recall of the changed
 cells against that truth.
+
+Changes seen from the session's depth (`seen_changes`, docs/design.md section 31) are judged per
+map node, wherever the session looks from: the truth for a node is its view rendered again in
+the changed world (the changed scene, rebuilt from the seed in a child process, at the node's
+pose) against its own depth, by the same rule. Rows count the nodes judged changed, unchanged
+and undetermined, and precision and recall over the nodes judged.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -32,6 +39,7 @@ from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.storage import load_map
 from epg.mapping import build, vocab
 from epg.mapping.revisit import update_map
+from epg.mapping.seen_changes import seen_changes
 from epg.tasks.verdict import calibrate_and_store
 
 CHANGED_PIXELS = 0.02
@@ -60,12 +68,12 @@ def view_changed(before: Path, after: Path, frame: str) -> bool:
     return float(np.mean(np.abs(a - b) > 50)) > CHANGED_PIXELS
 
 
-def score(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, before: Path, after: Path
-          ) -> dict[str, Any]:
+def score(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, before: Path, after: Path,
+          depth: bool = True) -> dict[str, Any]:
     node_of = {tuple(k): i for i, k in enumerate(graph.keys.tolist())}
     revisits = [(j, tuple(k)) for j, k in enumerate(session.keys.tolist()) if tuple(k) in node_of]
     truth = {key for j, key in revisits if view_changed(before, after, session.frame_paths[j])}
-    updated, report = update_map(graph, session, 1.0)
+    updated, report = update_map(graph, session, 1.0, depth=depth)
     found = {tuple(updated.keys[i].tolist()) for i in report.changed}
     hits = len(found & truth)
     return {"revisited": len(revisits), "truly_changed": len(truth), "flagged": len(found), "hits": hits,
@@ -75,13 +83,66 @@ def score(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, before: Path, 
             "threshold_source": report.threshold_source}
 
 
+def rendered_changed(work: Path, seed: int, moved: int, poses: np.ndarray, width: int, height: int,
+                     name: str) -> np.ndarray:
+    """Depth [n, h, w] of the world with `moved` objects moved, seen from `poses` (rendered in a
+    child process: OpenGL there, encoders here; cached in --work)."""
+    out = work / f"{name}-truth.npy"
+    if not out.exists():
+        np.save(work / f"{name}-poses.npy", poses)
+        spec = {"seed": seed, "moved": moved, "poses": str(work / f"{name}-poses.npy"), "out": str(out),
+                "width": width, "height": height}
+        subprocess.run([sys.executable, __file__, "--render", json.dumps(spec)], check=True)
+    return np.load(out)
+
+
+def render(spec: dict[str, Any]) -> None:
+    from epg.world.generate import default_intrinsics
+    from epg.world.render import Renderer
+    from epg.world.scene import build_scene, move_objects
+
+    later, _ = move_objects(build_scene(spec["seed"], 2, True), spec["moved"], spec["seed"])
+    with Renderer(later, default_intrinsics(spec["width"], spec["height"])) as renderer:
+        np.save(spec["out"], np.stack([renderer.render(T).depth for T in np.load(spec["poses"])]))
+
+
+def depth_changed(before: np.ndarray, after: np.ndarray) -> bool:
+    return float(np.mean(np.abs(before - after) > 0.05)) > CHANGED_PIXELS
+
+
+def seen_score(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, dataset: Path,
+               changed_depth: np.ndarray | None) -> dict[str, Any]:
+    """The depth judgement of every map node against the truth (`changed_depth`: each node's
+    view in the changed world; None: nothing changed)."""
+    truth = []
+    for i, frame in enumerate(graph.frame_paths):
+        before = cv2.imread(str(dataset / f"depth/{Path(frame).stem}.png"), cv2.IMREAD_UNCHANGED) / 1000.0
+        truth.append(changed_depth is not None and depth_changed(before, changed_depth[i]))
+    found = seen_changes(graph, session)
+    state = {c.node: c.state for c in found}
+    flagged = {i for i, s in state.items() if s == "changed"}
+    judged = {i for i, s in state.items() if s != "undetermined"}
+    true = {i for i, t in enumerate(truth) if t}
+    hits = len(flagged & true)
+    return {"nodes": len(graph), "truly_changed": len(true), "judged": len(judged),
+            "changed_judged": len(true & judged), "flagged": len(flagged), "hits": hits,
+            "unchanged": len(judged - flagged), "undetermined": len(graph) - len(judged),
+            "precision": round(hits / len(flagged), 3) if flagged else None,
+            "recall": round(hits / len(true & judged), 3) if true & judged else None,
+            "false_alarms": sorted(flagged - true), "missed": sorted((true & judged) - flagged)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--work", type=Path, default=None, help="where worlds and maps live (reused)")
     parser.add_argument("--moved", type=int, default=4)
     parser.add_argument("--seed", type=int, default=1, help="the generated world's seed")
+    parser.add_argument("--render", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.render:
+        render(json.loads(args.render))
+        return
     work = args.work or Path(tempfile.mkdtemp(prefix="epg-changes-"))
     w = f"world-{args.seed}"
     plain, changed = world(work, w, 0, args.seed), world(work, f"{w}m", args.moved, args.seed)
@@ -93,11 +154,14 @@ def main() -> None:
     graph = built(work, f"{w}-walk1", plain / "walk1", vocabulary)
     same = built(work, f"{w}-walk2", plain / "walk2", vocabulary)
     later = built(work, f"{w}m-walk2", changed / "walk2", vocabulary)
-    rows = {"walk1 map, unchanged walk2 (baseline)": score(graph, same, plain / "walk2", plain / "walk2"),
-            f"walk1 map, walk2 with {args.moved} objects moved": score(graph, later, plain / "walk2",
-                                                                       changed / "walk2"),
-            f"walk2 map, walk2 again with {args.moved} objects moved": score(same, later, plain / "walk2",
-                                                                             changed / "walk2")}
+    rows = {}
+    for depth, how in ((False, "views only"), (True, "depth where it judges")):
+        rows |= {f"walk1 map, unchanged walk2 (baseline), {how}":
+                 score(graph, same, plain / "walk2", plain / "walk2", depth),
+                 f"walk1 map, walk2 with {args.moved} objects moved, {how}":
+                 score(graph, later, plain / "walk2", changed / "walk2", depth),
+                 f"walk2 map, walk2 again with {args.moved} objects moved, {how}":
+                 score(same, later, plain / "walk2", changed / "walk2", depth)}
     print("| session | revisited cells | changed (truth) | flagged | correct | precision | recall |")
     print("|---|---|---|---|---|---|---|")
     for name, r in rows.items():
@@ -106,6 +170,24 @@ def main() -> None:
     for name, r in rows.items():
         print(f"threshold for {name}: {r['threshold']} at the node's pose, {r['per_cell']} lower per cell "
               f"of pose offset ({r['threshold_source']})")
+    meta = json.loads((plain / "world.json").read_text())
+    size = (int(meta["width"]), int(meta["height"]))
+    truth1 = rendered_changed(work, args.seed, args.moved, graph.poses, *size, f"{w}m-walk1-nodes")
+    truth2 = rendered_changed(work, args.seed, args.moved, same.poses, *size, f"{w}m-walk2-nodes")
+    seen = {"walk1 map, unchanged walk2 (baseline)": seen_score(graph, same, plain / "walk1", None),
+            f"walk1 map, walk2 with {args.moved} objects moved (another route)":
+                seen_score(graph, later, plain / "walk1", truth1),
+            f"walk2 map, walk2 again with {args.moved} objects moved":
+                seen_score(same, later, plain / "walk2", truth2)}
+    print("\nseen from the session's depth (every map node):")
+    print("| session | map nodes | changed (truth) | judged | changed and judged | flagged | correct | "
+          "unchanged | undetermined | precision | recall |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for name, r in seen.items():
+        print(f"| {name} | {r['nodes']} | {r['truly_changed']} | {r['judged']} | {r['changed_judged']} | "
+              f"{r['flagged']} | {r['hits']} | {r['unchanged']} | {r['undetermined']} | {r['precision']} | "
+              f"{r['recall']} |")
+    print(json.dumps(seen), file=sys.stderr)
 
 
 if __name__ == "__main__":

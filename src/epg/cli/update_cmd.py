@@ -33,6 +33,9 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--threshold", type=float_in(-1.0, 1.0), default=None,
                    help="cosine below which a revisit counts as changed, whatever its pose (default: "
                         "measured on the map, lower the further the revisit's pose is from the node's)")
+    p.add_argument("--no-depth", action="store_true",
+                   help="judge revisited cells by their views alone (default: by the sessions' depth where "
+                        "both have it, which also judges the map's nodes the session saw from elsewhere)")
     p.add_argument("--align", action="store_true",
                    help="put the session into the map's frame first (epg align SESSION --to MAP)")
     add_unverified(p)
@@ -51,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     elif args.unverified:
         raise EpgError("--unverified goes with --align")
     updated, report = update_map(graph, session, time.time() if args.stamp is None else args.stamp,
-                                 args.threshold)
+                                 args.threshold, depth=not args.no_depth)
     calibrate_and_store(updated)
     save_map(updated, args.output)
     shared = (f"; {report.shared_cells} of its {report.session_nodes} nodes shared a cell with a later "
@@ -60,4 +63,9 @@ def run(args: argparse.Namespace) -> int:
           f"{report.revisited} cells revisited: {len(report.changed)} changed (cosine below "
           f"{report.threshold:.3f} at the node's pose, {report.threshold_per_cell:.3f} lower per cell of "
           f"pose offset; {report.threshold_source}), {report.confirmed} confirmed{shared}", file=sys.stderr)
+    if report.change_floor:
+        undetermined = ", ".join(f"{n} {why}" for why, n in report.undetermined.items()) or "none"
+        print(f"by the session's depth, of the other map nodes: {len(report.seen_changed)} seen changed "
+              f"from elsewhere, {report.seen_unchanged} seen unchanged; undetermined: {undetermined} "
+              f"(changed share {report.change_floor})", file=sys.stderr)
     return 0

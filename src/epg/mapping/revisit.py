@@ -14,7 +14,7 @@ first) updates the map (docs/design.md section 26).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -26,6 +26,7 @@ from epg.geometry.poses import pose_errors
 from epg.graph.epg import HELD_OUT_EMBEDDING, HELD_OUT_POSE, EmbeddingPoseGraph
 from epg.mapping.merge import check_compatible, merge_maps
 from epg.mapping.sampler import one_per_cell
+from epg.mapping.seen_changes import NodeChange, change_floor, seen_changes
 
 LIFE_PREFIX = "life/"
 FIRST_SEEN = LIFE_PREFIX + "first_seen"
@@ -95,6 +96,15 @@ class RevisitReport:
     shared_cells: int = 0
     """Session nodes that fell in a cell with a later session node (a session moved into the
     map's frame can put two in one cell): only the latest of a cell is applied."""
+    seen_changed: list[int] = field(default_factory=list)
+    """Node ids (in the updated map) the session's depth saw changed from another viewpoint
+    (`seen_changes`): marked changed, their stored view kept (the session has none from there)."""
+    seen_unchanged: int = 0
+    """Map nodes outside the revisited cells the session's depth saw unchanged (confirmed)."""
+    undetermined: dict[str, int] = field(default_factory=dict)
+    """Map nodes outside the revisited cells nothing could judge, counted by why."""
+    change_floor: str = ""
+    """Where the depth's changed share came from (`ChangeFloor.source`), "" when not used."""
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -140,10 +150,14 @@ def change_rule(graph: EmbeddingPoseGraph) -> ChangeRule:
 
 
 def update_map(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, stamp: float,
-               threshold: float | None = None) -> tuple[EmbeddingPoseGraph, RevisitReport]:
+               threshold: float | None = None, depth: bool = True
+               ) -> tuple[EmbeddingPoseGraph, RevisitReport]:
     """The map after a later `session` (same grid and encoders, in the map's frame) at `stamp`:
     changed places take the session's view, unchanged ones are confirmed, new cells are added.
-    Of session nodes that share a cell of the map's grid, the latest is applied."""
+    Of session nodes that share a cell of the map's grid, the latest is applied. With `depth`
+    (and depth in both maps' sources), every map node the session looks at from anywhere is
+    judged by `seen_changes`: that judgement decides a revisit (else the change rule does), and
+    a node outside the revisited cells is marked changed, or confirmed, or left undetermined."""
     check_compatible(graph, session)
     if "localization" not in graph.encoders:
         raise EpgError("tracking changes needs localization embeddings")
@@ -157,7 +171,8 @@ def update_map(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, stamp: fl
     node_of = {tuple(k): i for i, k in enumerate(graph.keys.tolist())}
     revisits = [(j, node_of[tuple(k)]) for j, k in enumerate(session_keys[latest].tolist())
                 if tuple(k) in node_of]
-    is_changed = _changed(graph, applied, revisits, rule)
+    seen, floor = _seen(graph, session, depth)
+    is_changed = _by_depth(seen, revisits, _changed(graph, applied, revisits, rule))
     replaced = {i for (_, i), c in zip(revisits, is_changed) if c}
     confirmed = [i for (_, i), c in zip(revisits, is_changed) if not c]
     revisited_rows = {j for j, _ in revisits}
@@ -166,14 +181,63 @@ def update_map(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, stamp: fl
     updated = merge_maps(graph, applied.subset(np.asarray(take, np.int64)), policy="latest")
     life[CONFIRMATIONS][confirmed] += 1
     life[LAST_SEEN][[i for _, i in revisits]] = stamp
+    elsewhere = [seen[i] for i in sorted(seen) if i not in {n for _, n in revisits}]
+    _mark_seen(life, elsewhere, stamp)
     records, changed_ids = _life_after(graph, updated, life, replaced, stamp)
     updated.extras.update(records)
+    seen_ids = _ids_after(graph, updated, [c.node for c in elsewhere if c.state == "changed"])
     report = RevisitReport(float(stamp), float(rule.same_pose), rule.per_cell, rule.source, len(revisits),
                            changed_ids, len(confirmed), len(updated) - len(graph), len(session),
-                           len(session) - len(applied))
-    record = report.to_dict() | {"changed": len(changed_ids)}
+                           len(session) - len(applied), seen_ids,
+                           sum(c.state == "unchanged" for c in elsewhere), _reasons(elsewhere), floor)
+    record = report.to_dict() | {"changed": len(changed_ids), "seen_changed": len(seen_ids)}
     updated.build[REVISITS_KEY] = [*graph.build.get(REVISITS_KEY, []), record]
     return updated, report
+
+
+def _seen(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, depth: bool
+          ) -> tuple[dict[int, NodeChange], str]:
+    """`seen_changes` of every map node by node id ({} without `depth`), and the floor's source."""
+    if not depth or not len(graph) or not len(session):
+        return {}, ""
+    floor = change_floor(graph)
+    return {c.node: c for c in seen_changes(graph, session, floor=floor)}, floor.source
+
+
+def _by_depth(seen: dict[int, NodeChange], revisits: list[tuple[int, int]], by_views: NDArray[np.bool_]
+              ) -> NDArray[np.bool_]:
+    """Whether each revisit changed: the depth's judgement of its node where it has one, else
+    the change rule's (`by_views`)."""
+    judged = [seen.get(i) for _, i in revisits]
+    return np.array([c.state == "changed" if c is not None and c.state != "undetermined" else bool(v)
+                     for c, v in zip(judged, by_views)], bool)
+
+
+def _ids_after(graph: EmbeddingPoseGraph, updated: EmbeddingPoseGraph, nodes: list[int]) -> list[int]:
+    """The ids in `updated` of map nodes `nodes` it kept (matched by sequence and frame)."""
+    new_of = {(int(s), int(f)): i for i, (s, f) in enumerate(zip(updated.sequence, updated.frame_index))}
+    keys = [(int(graph.sequence[n]), int(graph.frame_index[n])) for n in nodes]
+    return sorted(new_of[k] for k in keys if k in new_of)
+
+
+def _mark_seen(life: dict[str, NDArray[Any]], judged: list[NodeChange], stamp: float) -> None:
+    """Map nodes the session's depth judged from elsewhere: changed ones stamped changed,
+    unchanged ones confirmed; both seen at `stamp`."""
+    changed = [c.node for c in judged if c.state == "changed"]
+    unchanged = [c.node for c in judged if c.state == "unchanged"]
+    life[CHANGED][changed] = stamp
+    life[CONFIRMATIONS][unchanged] += 1
+    life[LAST_SEEN][changed + unchanged] = stamp
+
+
+def _reasons(judged: list[NodeChange]) -> dict[str, int]:
+    """How many undetermined nodes for each reason."""
+    out: dict[str, int] = {}
+    for c in judged:
+        if c.state == "undetermined":
+            key = c.reason.split(" (")[0]
+            out[key] = out.get(key, 0) + 1
+    return out
 
 
 def _life_after(graph: EmbeddingPoseGraph, updated: EmbeddingPoseGraph, life: dict[str, NDArray[Any]],

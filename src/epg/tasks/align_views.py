@@ -65,6 +65,13 @@ MIN_CONFIRMED_SHARE = 0.5
 halves 0.96, two look-alike rooms 0.11-0.21: docs/design.md section 27)."""
 MAX_PREDICTED = MAX_SESSION_VIEWS
 """Predicted pairs matched at most (spread evenly over the session's time)."""
+ACCURACY_M = 0.25
+ACCURACY_DEG = 3.0
+"""The accuracy an accepted alignment must reach (`accuracy_bounds`): issue 32's target."""
+BOUND_SIGMAS = 3.0
+"""Standard errors an accuracy bound spans."""
+MIN_LINE_SIGMA_M = 0.01
+"""Floor of the lines' scatter (a few pairs can fit their lines exactly)."""
 
 
 @dataclass(frozen=True)
@@ -111,13 +118,17 @@ class ViewAlignment:
     """Pairs of nodes the transform says see one place (`predicted_pairs`), when checked."""
     confirmed: int = 0
     """Of those, the pairs whose images match and agree with the transform."""
+    bound_m: float = float("nan")
+    bound_deg: float = float("nan")
+    """How far off the transform may be (`accuracy_bounds`), NaN when not reached."""
 
     def to_json(self) -> dict[str, Any]:
         return {"pairs": self.pairs, "agreeing_pairs": self.agreeing, "off_plane_pairs": self.off_plane,
                 "predicted_pairs": self.predicted, "confirmed_pairs": self.confirmed,
                 "session_nodes": self.session_nodes,
                 "map_nodes": self.map_nodes, "residual_m": _rounded(self.residual_m, 4),
-                "residual_deg": _rounded(self.residual_deg, 3), "accepted": self.accepted,
+                "residual_deg": _rounded(self.residual_deg, 3), "bound_m": _rounded(self.bound_m, 4),
+                "bound_deg": _rounded(self.bound_deg, 3), "accepted": self.accepted,
                 "reason": self.reason}
 
 
@@ -300,8 +311,48 @@ def view_consensus(pairs: list[ViewPair], scale: bool = False) -> ViewAlignment:
     angles = np.degrees(rotation_angle(np.stack([p.rotation for p in chosen]) @ R.T))
     nodes = (len({p.session_node for p in chosen}), len({p.map_node for p in chosen}))
     off_plane = sum(p.view.plane <= OFF_PLANE_SHARE for p in chosen)
+    bounds = accuracy_bounds(chosen, T)
     return ViewAlignment(T, len(pairs), len(chosen), nodes[0], nodes[1], rms(_line_distances(chosen, T)),
-                         rms(angles), *_judged(nodes, off_plane), chosen, off_plane)
+                         rms(angles), *_judged(nodes, off_plane), chosen, off_plane,
+                         bound_m=bounds[0], bound_deg=bounds[1])
+
+
+def accuracy_bounds(members: list[ViewPair], T: NDArray[np.float64],
+                    positions: NDArray[np.float64] | None = None) -> tuple[float, float]:
+    """How far off (metres, over the session `positions` [n, 3], default the members' session
+    centres; degrees) the transform fitted to `members` may be: BOUND_SIGMAS standard errors of
+    the rotation (the members' scatter, over the session nodes they come from) and of the
+    translation (the line fit's covariance: lines that all run one way, as along a road, leave
+    the translation along them unfixed), plus the rotation's error carried from the members'
+    centre to the session's nodes."""
+    nodes = len({p.session_node for p in members})
+    if len(members) < 2 or nodes < 2:
+        return float("inf"), float("inf")
+    R = T[:3, :3] / similarity_scale(T)
+    angles = np.degrees(rotation_angle(np.stack([p.rotation for p in members]) @ R.T))
+    degrees = BOUND_SIGMAS * rms(angles) / np.sqrt(nodes - 1)
+    normal = sum(np.eye(3) - np.outer(p.direction, p.direction) for p in members)
+    scatter = max(float(np.sum(_line_distances(members, T) ** 2)) / max(2 * len(members) - 3, 1),
+                  MIN_LINE_SIGMA_M ** 2)
+    smallest = float(np.linalg.eigvalsh(normal)[0])
+    along = BOUND_SIGMAS * np.sqrt(scatter / smallest) if smallest > 1e-9 else float("inf")
+    centres = np.stack([p.session_centre for p in members])
+    spots = centres if positions is None else np.asarray(positions, np.float64).reshape(-1, 3)
+    extent = float(np.sqrt(np.mean(np.sum((spots - centres.mean(axis=0)) ** 2, axis=1))))
+    return float(along + np.radians(degrees) * similarity_scale(T) * extent), float(degrees)
+
+
+def require_accuracy(alignment: ViewAlignment, positions: NDArray[np.float64]) -> None:
+    """Refuse an accepted `alignment` whose `accuracy_bounds` over the session's node
+    `positions` exceed ACCURACY_M / ACCURACY_DEG, saying so: an alignment that may be off by
+    more than that is not given as known."""
+    bounds = accuracy_bounds(alignment.members, alignment.transform, positions)
+    alignment.bound_m, alignment.bound_deg = bounds
+    if alignment.accepted and (alignment.bound_m > ACCURACY_M or alignment.bound_deg > ACCURACY_DEG):
+        alignment.accepted = False
+        alignment.reason = (f"the node images fix the transform only to {alignment.bound_m:.2f} m / "
+                            f"{alignment.bound_deg:.1f} deg ({ACCURACY_M:g} m / {ACCURACY_DEG:g} deg "
+                            f"needed; {BOUND_SIGMAS:g} standard errors)")
 
 
 def _judged(nodes: tuple[int, int], off_plane: int) -> tuple[bool, str]:
@@ -333,6 +384,8 @@ def align_by_views(session: EmbeddingPoseGraph, target: EmbeddingPoseGraph, sear
         alignment = view_consensus(pairs, scale)
         if alignment.accepted:
             confirm_prediction(alignment, session, target, ours, theirs, pairs)
+        if alignment.accepted:
+            require_accuracy(alignment, session.positions)
         return alignment
     finally:
         ours.close()
