@@ -103,7 +103,7 @@ def own_rows(name: str, target: EmbeddingPoseGraph, session: EmbeddingPoseGraph,
                          "agreeing": found.agreeing, "bundles": found.bundles, "error_m": round(dxyz, 4),
                          "error_deg": round(dang, 3), "identity_m": round(base[0], 2),
                          "identity_deg": round(base[1], 1), "icp": found.icp, "views": found.views,
-                         "verified_by": found.verified_by,
+                         "verified_by": found.verified_by, "reason": found.reason,
                          "seconds": round(time.perf_counter() - t0, 2)})
             print(json.dumps(rows[-1]), file=sys.stderr)
     return rows

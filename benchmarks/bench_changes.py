@@ -1,6 +1,6 @@
 """Places that stay current (`epg update`): are the cells whose view changed found, and only them?
 
-    python benchmarks/bench_changes.py [--work DIR] [--moved 4] [--seed 1]
+    python benchmarks/bench_changes.py [--work DIR] [--moved 4] [--seed 1] [--worlds-only]
 
 A generated world (--seed, default 1; 2 rooms, 400 frames at 160x120) is rendered twice: as
 is, and with `--moved` pieces of furniture displaced 0.5-0.9 m during walk2 (`epg world
@@ -18,7 +18,10 @@ Changes seen from the session's depth (`seen_changes`, docs/design.md section 31
 map node, wherever the session looks from: the truth for a node is its view rendered again in
 the changed world (the changed scene, rebuilt from the seed in a child process, at the node's
 pose) against its own depth, by the same rule. Rows count the nodes judged changed, unchanged
-and undetermined, and precision and recall over the nodes judged.
+and undetermined, and precision and recall over the nodes judged. With EPG_DATA's RedKitchen
+(unless --worlds-only) its frames 500-999 are judged against a map of frames 0-499 (0.2 m cells,
+colour histograms: the depth judgement does not use the embeddings): nothing changed there, so
+every node called changed is a false alarm of real depth and real poses.
 """
 
 from __future__ import annotations
@@ -35,11 +38,14 @@ from typing import Any
 import cv2
 import numpy as np
 
+from epg.geometry.poses import rotation_angle
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.storage import load_map
 from epg.mapping import build, vocab
+from epg.mapping.merge import move_map
 from epg.mapping.revisit import update_map
 from epg.mapping.seen_changes import seen_changes
+from epg.tasks.align import align_sessions
 from epg.tasks.verdict import calibrate_and_store
 
 CHANGED_PIXELS = 0.02
@@ -83,6 +89,28 @@ def score(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, before: Path, 
             "threshold_source": report.threshold_source}
 
 
+MOVE = np.array([[0.0, -1.0, 0.0, 7.0], [1.0, 0.0, 0.0, -3.0], [0.0, 0.0, 1.0, 0.2], [0.0, 0.0, 0.0, 1.0]])
+"""Where the aligned row's session starts: turned 90 deg and 7.6 m away."""
+
+
+def aligned_session(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph) -> EmbeddingPoseGraph | None:
+    """The session moved by MOVE and put back by `align_sessions` without clouds (the node
+    images), as `epg update --align` would; None (and why, on stderr) when it is refused."""
+    found = align_sessions(move_map(session, MOVE), graph, clouds=False)
+    E = found.transform @ MOVE
+    print(f"alignment for the aligned row: {found.verdict}, off by {np.linalg.norm(E[:3, 3]):.3f} m at the "
+          f"origin, {np.degrees(rotation_angle(E[:3, :3])):.2f} deg; {found.reason}", file=sys.stderr)
+    return move_map(move_map(session, MOVE), found.transform) if found.verdict == "known" else None
+
+
+def redkitchen_half(work: Path, dataset: Path, frames: slice) -> EmbeddingPoseGraph:
+    out = work / f"rk-{frames.start}-{frames.stop}.epg"
+    if not out.exists():
+        build.main([dataset], out, semantic="none", localization="color-histogram", frames=frames, dl=0.2,
+                   progress=False)
+    return load_map(out)
+
+
 def rendered_changed(work: Path, seed: int, moved: int, poses: np.ndarray, width: int, height: int,
                      name: str) -> np.ndarray:
     """Depth [n, h, w] of the world with `moved` objects moved, seen from `poses` (rendered in a
@@ -114,10 +142,10 @@ def seen_score(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, dataset: 
                changed_depth: np.ndarray | None) -> dict[str, Any]:
     """The depth judgement of every map node against the truth (`changed_depth`: each node's
     view in the changed world; None: nothing changed)."""
-    truth = []
-    for i, frame in enumerate(graph.frame_paths):
+    truth = [False] * len(graph)
+    for i, frame in enumerate(graph.frame_paths if changed_depth is not None else []):
         before = cv2.imread(str(dataset / f"depth/{Path(frame).stem}.png"), cv2.IMREAD_UNCHANGED) / 1000.0
-        truth.append(changed_depth is not None and depth_changed(before, changed_depth[i]))
+        truth[i] = depth_changed(before, changed_depth[i])
     found = seen_changes(graph, session)
     state = {c.node: c.state for c in found}
     flagged = {i for i, s in state.items() if s == "changed"}
@@ -138,6 +166,7 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=None, help="where worlds and maps live (reused)")
     parser.add_argument("--moved", type=int, default=4)
     parser.add_argument("--seed", type=int, default=1, help="the generated world's seed")
+    parser.add_argument("--worlds-only", action="store_true", help="leave RedKitchen out")
     parser.add_argument("--render", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.render:
@@ -179,6 +208,10 @@ def main() -> None:
                 seen_score(graph, later, plain / "walk1", truth1),
             f"walk2 map, walk2 again with {args.moved} objects moved":
                 seen_score(same, later, plain / "walk2", truth2)}
+    aligned = aligned_session(graph, later)
+    if aligned is not None:
+        seen[f"walk1 map, walk2 with {args.moved} objects moved, moved and aligned by its node images"] = \
+            seen_score(graph, aligned, plain / "walk1", truth1)
     print("\nseen from the session's depth (every map node):")
     print("| session | map nodes | changed (truth) | judged | changed and judged | flagged | correct | "
           "unchanged | undetermined | precision | recall |")
@@ -188,6 +221,13 @@ def main() -> None:
               f"{r['flagged']} | {r['hits']} | {r['unchanged']} | {r['undetermined']} | {r['precision']} | "
               f"{r['recall']} |")
     print(json.dumps(seen), file=sys.stderr)
+    rk = Path(os.environ.get("EPG_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")) / \
+        "7scenes-redkitchen"
+    if not args.worlds_only and rk.is_dir():
+        halves = [redkitchen_half(work, rk, part) for part in (slice(0, 500), slice(500, 1000))]
+        r = seen_score(halves[0], halves[1], rk, None)
+        print(f"| RedKitchen 0-499 map, 500-999 (nothing changed) | {r['nodes']} | 0 | {r['judged']} | 0 | "
+              f"{r['flagged']} | 0 | {r['unchanged']} | {r['undetermined']} | - | - |")
 
 
 if __name__ == "__main__":

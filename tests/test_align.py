@@ -24,15 +24,19 @@ from epg.graph.views import NodeViews
 from epg.mapping.merge import move_map
 from epg.tasks.align import align_sessions
 from epg.tasks.align_views import (
+    ACCURACY_DEG,
+    ACCURACY_M,
     MAX_PREDICTED,
     MIN_CONFIRMED_SHARE,
     MIN_VIEW_NODES,
     PREDICT_DEG,
     PREDICT_M,
     ViewPair,
+    accuracy_bounds,
     chosen_views,
     confirms,
     predicted_pairs,
+    require_accuracy,
     view_consensus,
 )
 from epg.tasks.query import MapSearch
@@ -435,3 +439,32 @@ class TestChosenViews:
         session = load_map(maps["again"])
         chosen = chosen_views(session, MapSearch(load_map(maps["map"])), max_views=len(session))
         assert sorted(chosen.tolist()) == list(range(len(session)))
+
+
+class TestAccuracyBound:
+    def test_lines_that_all_run_one_way_do_not_fix_the_translation(self) -> None:
+        """A road: every session camera seen straight ahead of (or behind) its map node."""
+        pairs = synthetic_pairs(MOVE, 12, np.random.default_rng(8), noise_deg=0.2)
+        road = [ViewPair(p.session_node, p.map_node, p.view, p.rotation, p.centre,
+                         np.array([1.0, 0.0, 0.0]), p.session_centre) for p in pairs]
+        fit = view_consensus(road)
+        assert fit.accepted and not np.isfinite(accuracy_bounds(fit.members, fit.transform)[0])
+        require_accuracy(fit, np.stack([p.session_centre for p in pairs]))
+        assert not fit.accepted and "fix the transform only" in fit.reason
+
+    def test_agreeing_pairs_bound_their_own_error(self) -> None:
+        fit = view_consensus(synthetic_pairs(MOVE, 12, np.random.default_rng(3)))
+        require_accuracy(fit, np.stack([p.session_centre for p in fit.members]))
+        centres = np.stack([p.session_centre for p in fit.members])
+        gap = fit.transform - MOVE
+        off = np.linalg.norm(centres @ gap[:3, :3].T + gap[:3, 3], axis=1)
+        _, dang = pose_errors(fit.transform, MOVE)
+        assert fit.accepted and dang[0] <= fit.bound_deg <= ACCURACY_DEG
+        assert np.sqrt(np.mean(off ** 2)) <= fit.bound_m <= ACCURACY_M
+        assert fit.to_json()["bound_m"] == round(fit.bound_m, 4)
+
+    def test_scattered_rotations_are_refused(self) -> None:
+        fit = view_consensus(synthetic_pairs(MOVE, 5, np.random.default_rng(9), noise_deg=2.5))
+        require_accuracy(fit, np.stack([p.session_centre for p in fit.members]))
+        assert fit.bound_deg > 1.0
+        assert fit.accepted == (fit.bound_deg <= ACCURACY_DEG and fit.bound_m <= ACCURACY_M)
