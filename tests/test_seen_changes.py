@@ -17,6 +17,7 @@ from scipy.spatial.transform import Rotation
 
 from epg.cli.main import main
 from epg.geometry.camera import Intrinsics
+from epg.geometry.poses import rotation_angle
 from epg.graph.storage import load_map
 from epg.mapping import build
 from epg.mapping.revisit import update_map
@@ -27,6 +28,7 @@ from epg.mapping.seen_changes import (
     _judged,
     change_floor,
     seen_changes,
+    settled,
 )
 
 CAMERA = Intrinsics(40.0, 40.0, 31.5, 23.5, 64, 48)
@@ -177,3 +179,35 @@ class TestUpdateFromAnotherRoute:
         assert main(["changes", str(out), "--since", "10", "--json"]) == 0
         listed = json.loads(capsys.readouterr().out)
         assert {c["node"] for c in listed["changes"] if c["change"] == "changed"} >= set(report.seen_changed)
+
+
+class TestSettled:
+    OFF = Rotation.from_euler("xyz", [0.2, -0.3, 0.5], degrees=True)
+
+    def off_by(self) -> np.ndarray:
+        """An alignment error: 6 cm and 0.6 deg."""
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = self.OFF.as_matrix(), [0.05, -0.03, 0.01]
+        return T
+
+    def test_a_session_a_few_centimetres_off_is_settled_back(self) -> None:
+        ours = [view(T, False) for T in MAP_ROUTE]
+        error = self.off_by()
+        theirs = [view(T, False).moved(error) for T in OTHER_ROUTE]
+        back = settled(ours, theirs) @ error
+        assert np.linalg.norm(back[:3, 3]) < 0.5 * np.linalg.norm(error[:3, 3])
+        assert np.degrees(rotation_angle(back[:3, :3])) < 0.5 * self.OFF.magnitude() * 180 / np.pi
+
+    def test_an_unchanged_place_stays_unchanged_under_that_error(self) -> None:
+        error = self.off_by()
+        mine = view(pose(3.0, 1.0, 90.0), False)
+        theirs = [view(T, False).moved(error) for T in OTHER_ROUTE[8:16]]
+        snap = settled([view(T, False) for T in MAP_ROUTE], theirs)
+        judged = _judged(0, mine, [v.moved(snap) for v in theirs])
+        assert judged.state == "unchanged" and judged.changed < CHANGED_SHARE, judged
+
+    def test_depth_that_corresponds_nowhere_is_left_alone(self) -> None:
+        far = np.eye(4)
+        far[:3, 3] = [0.0, 0.0, 10.0]
+        ours = [view(T, False) for T in MAP_ROUTE]
+        assert np.array_equal(settled(ours, [view(T, False).moved(far) for T in OTHER_ROUTE]), np.eye(4))

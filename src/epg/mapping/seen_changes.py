@@ -26,9 +26,11 @@ from typing import Any
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
 from epg.errors import EpgError
 from epg.geometry.camera import Intrinsics
+from epg.geometry.poses import fit_similarity, rotation_angle
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.views import NodeViews
 from epg.mapping.heldout import spread_indices
@@ -64,6 +66,13 @@ MIN_NEW_VIEWS = 3
 that look there, for it to be new: a depth sensor's stray pixels at edges put points in
 front of surfaces in one view at a time (RedKitchen: 1-6 % of every node's pixels, all of
 them new, when one view sufficed)."""
+SETTLE_CORRESPONDENCE_M = 0.15
+SETTLE_ITERATIONS = 20
+SETTLE_POINTS = 20_000
+SETTLE_MIN_POINTS = 500
+SETTLE_MAX = (0.3, 3.0)
+"""`settled`: correspondences within this many metres, at most this many iterations and
+points a side, at least this many pairs, a move of at most this many metres / degrees."""
 CHANGE_STATES = ("changed", "unchanged", "undetermined")
 
 
@@ -121,6 +130,11 @@ class _DepthView:
         farthest = np.asarray(cv2.dilate(d, kernel), np.float32)
         return cls(d, nearest, farthest, camera, pose, flat.astype(np.int64),
                    local @ pose[:3, :3].T + pose[:3, 3])
+
+    def moved(self, T: NDArray[np.float64]) -> _DepthView:
+        """The same view with its camera moved by `T` (4x4 rigid, in the world)."""
+        return _DepthView(self.depth, self.nearest, self.farthest, self.camera, T @ self.pose, self.rows,
+                          self.points @ T[:3, :3].T + T[:3, 3])
 
     def project(self, points: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
         """Flat pixel index (-1 outside the image or behind the camera) and depth of world points."""
@@ -220,7 +234,40 @@ def seen_changes(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, nodes: 
         return [NodeChange(i, "undetermined", 0.0, 0.0, 0, why) for i in chosen]
     ours = _depth_views(graph, chosen)
     share = (floor or change_floor(graph)).share
+    snap = settled(list(ours.values()), list(theirs.values()))
+    theirs = {j: v.moved(snap) for j, v in theirs.items()}
     return [_judged(i, ours.get(i), [theirs[j] for j in facing[i] if j in theirs], share) for i in chosen]
+
+
+def settled(ours: list[_DepthView], theirs: list[_DepthView]) -> NDArray[np.float64]:
+    """The small rigid move (4x4) that settles the session's depth onto the map's (trimmed
+    point-to-point ICP, scipy's cKDTree and Kabsch): an alignment a few centimetres and a
+    fraction of a degree off puts every depth edge beside itself (world 1's walk2 aligned by its
+    node images, 5.5 cm / 0.55 deg off: 2 of 6 nodes called changed were not). The identity when
+    too few points correspond or the move would exceed SETTLE_MAX (then the alignment is not
+    one this refines)."""
+    if not ours or not theirs:
+        return np.eye(4)
+    target = _thinned(np.concatenate([v.points for v in ours]))
+    source = _thinned(np.concatenate([v.points for v in theirs]))
+    tree, T = cKDTree(target), np.eye(4)
+    for _ in range(SETTLE_ITERATIONS):
+        moved = source @ T[:3, :3].T + T[:3, 3]
+        distance, nearest = tree.query(moved, distance_upper_bound=SETTLE_CORRESPONDENCE_M)
+        paired = np.isfinite(distance)
+        if paired.sum() < SETTLE_MIN_POINTS:
+            return np.eye(4)
+        step = fit_similarity(moved[paired], target[nearest[paired]])
+        T = step @ T
+        if np.linalg.norm(step[:3, 3]) < 1e-4:
+            break
+    angle = float(np.degrees(rotation_angle(T[:3, :3])))
+    return T if np.linalg.norm(T[:3, 3]) <= SETTLE_MAX[0] and angle <= SETTLE_MAX[1] else np.eye(4)
+
+
+def _thinned(points: NDArray[np.float64]) -> NDArray[np.float64]:
+    step = max(1, len(points) // SETTLE_POINTS)
+    return points[::step]
 
 
 def _judged(node: int, mine: _DepthView | None, views: list[_DepthView], share: float = CHANGED_SHARE
