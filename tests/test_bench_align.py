@@ -27,6 +27,7 @@ def kitti(small_world: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root / "sequences" / "00"
 
 
+@pytest.mark.slow
 class TestKittiCase:
     def test_the_second_half_is_aligned_to_the_first_or_refused_with_a_reason(
             self, kitti: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
