@@ -75,3 +75,34 @@ def write_kitti_sequence(walks: list[Path], root: Path, number: str) -> NDArray[
     (root / "poses" / f"{number}.txt").write_text("\n".join(rows) + "\n")
     (out / "times.txt").write_text("".join(f"{i / 10:.6e}\n" for i in range(len(frames))))
     return first
+
+
+def write_tum_sequence(walk: Path, out: Path, every: int = 1) -> Path:
+    """A TUM RGB-D folder `out` (rgb.txt, depth.txt, groundtruth.txt, camera.json; images linked)
+    from a world walk, keeping every `every`-th frame at the walk's times and poses (the world's
+    frame: walks of one world share it, as TUM's fr1 sequences share the motion-capture frame)."""
+    import json
+
+    from scipy.spatial.transform import Rotation
+
+    seq = FolderSequence(walk)
+    rgb, depth, truth = [], [], []
+    for i in range(0, seq.num_frames, every):
+        frame = seq.frame(i)
+        stamp = f"{100.0 + i / 30:.6f}"
+        _link(frame.image_path, out / "rgb" / f"{i:06d}{frame.image_path.suffix}")
+        rgb.append(f"{stamp} rgb/{i:06d}{frame.image_path.suffix}")
+        if frame.depth_path is not None:
+            _link(frame.depth_path, out / "depth" / f"{i:06d}.png")
+            depth.append(f"{stamp} depth/{i:06d}.png")
+        q = Rotation.from_matrix(frame.pose[:3, :3]).as_quat()
+        truth.append(" ".join([stamp, *(f"{v:.9f}" for v in (*frame.pose[:3, 3], *q))]))
+    (out / "rgb.txt").write_text("# timestamp filename\n" + "\n".join(rgb) + "\n")
+    if depth:
+        (out / "depth.txt").write_text("# timestamp filename\n" + "\n".join(depth) + "\n")
+    (out / "groundtruth.txt").write_text("# timestamp tx ty tz qx qy qz qw\n" + "\n".join(truth) + "\n")
+    K, scale = seq.intrinsics, seq.frame(0).depth_scale
+    (out / "camera.json").write_text(json.dumps({"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy,
+                                                 "width": K.width, "height": K.height,
+                                                 "depth_scale": scale}))
+    return out
