@@ -4,7 +4,7 @@
                                        [--redkitchen] [--rk-sizes 250,500]
                                        [--kitti SEQ ...] [--tum SEQ ...] [--tum-map DATASET]
                                        [--node-sizes 10,30,100,1000 --sweep-world DIR]
-                                       [--images] [--json OUT.json]
+                                       [--images] [--maps DIR] [--json OUT.json]
 
 Every map is built as `epg build` builds it (effnet-vlad localization, thresholds calibrated
 under the map's profile) and queried as `epg locate` queries it: bundles of 15 frames, the
@@ -60,6 +60,7 @@ from epg.encoders.effnet import EffNetVladEncoder
 from epg.eval.reloc import VerdictShares
 from epg.geometry.poses import pose_errors
 from epg.graph.epg import EmbeddingPoseGraph
+from epg.graph.storage import load_map
 from epg.mapping import build
 from epg.mapping.builder import default_build_config, plan_nodes
 from epg.presets import environment_of_build
@@ -110,6 +111,8 @@ class Case:
     dataset: Path
     frames: slice | None
     queries: tuple[QuerySet, ...]
+    dl: float | None = None
+    """Position cell of the map (None: the environment's)."""
 
 
 @dataclass
@@ -222,9 +225,10 @@ def calibrate_map(graph: EmbeddingPoseGraph) -> None:
     calibrate_and_store(graph)
 
 
-def build_map(dataset: Path, frames: slice | None, out: Path) -> EmbeddingPoseGraph:
+def build_map(dataset: Path, frames: slice | None, out: Path, dl: float | None = None) -> EmbeddingPoseGraph:
     graph: EmbeddingPoseGraph = build.main([dataset], out, semantic=None, localization="effnet-vlad",
-                                           frames=frames, progress=False, before_save=calibrate_map).graph
+                                           frames=frames, progress=False, before_save=calibrate_map,
+                                           dl=dl).graph
     return graph
 
 
@@ -271,20 +275,21 @@ def real_cases(args: argparse.Namespace) -> list[Case]:
     if args.redkitchen:
         for n in (int(s) for s in args.rk_sizes.split(",") if s):
             cases.append(Case("redkitchen", rk, slice(0, n), (
-                QuerySet(rk, "auto", args.own, 0.5, 1.0), QuerySet(fox, "foreign", args.foreign * 2))))
+                QuerySet(rk, "auto", args.own, 0.5, 1.0), QuerySet(fox, "foreign", args.foreign * 2)),
+                args.dl))
     for seq in args.kitti:
         half = len(open_sequence(seq).pose_table()) // 2
         others = tuple(QuerySet(o, "foreign", args.foreign * 2) for o in args.kitti if o != seq)
         cases.append(Case(f"kitti {seq.name}", seq, slice(0, half),
-                          (QuerySet(seq, "auto", args.own, 0.5, 1.0), *others)))
+                          (QuerySet(seq, "auto", args.own, 0.5, 1.0), *others), args.dl))
     if args.tum:
         tum_map = args.tum_map or rk
         cases.append(Case(f"{tum_map.name} (tum foreign)", tum_map, None,
-                          tuple(QuerySet(t, "foreign", args.foreign * 2) for t in args.tum)))
+                          tuple(QuerySet(t, "foreign", args.foreign * 2) for t in args.tum), args.dl))
         for seq in args.tum:
             others = tuple(QuerySet(o, "auto", args.own) for o in args.tum if o != seq)
             if others:
-                cases.append(Case(f"tum {seq.name}", seq, None, others))
+                cases.append(Case(f"tum {seq.name}", seq, None, others, args.dl))
     return cases
 
 
@@ -308,11 +313,14 @@ def sweep_cases(args: argparse.Namespace, worlds: Path) -> tuple[list[Case], lis
     return cases, notes
 
 
-def run_case(case: Case, scratch: Path, images: bool) -> dict[str, Any]:
+def run_case(case: Case, maps: Path, images: bool) -> dict[str, Any]:
+    """Judge the case's queries against its map (built into `maps`, or read from there when an
+    earlier run built it: builds are deterministic)."""
     t0 = time.perf_counter()
     stop = "all" if case.frames is None else case.frames.stop
     name = case.name.replace(" ", "-").replace("/", "-")
-    graph = build_map(case.dataset, case.frames, scratch / f"{name}-{stop}.epg")
+    path = maps / f"{name}-{stop}{'' if case.dl is None else f'-dl{case.dl:g}'}.epg"
+    graph = load_map(path) if path.exists() else build_map(case.dataset, case.frames, path, case.dl)
     search = MapSearch(graph)
     stride = map_profile(graph).stride
     tally = Tally()
@@ -363,10 +371,14 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--kitti", type=Path, action="append", default=[], metavar="SEQ")
     parser.add_argument("--tum", type=Path, action="append", default=[], metavar="SEQ")
     parser.add_argument("--tum-map", type=Path, default=None, help="the map TUM sequences are foreign to")
+    parser.add_argument("--dl", type=float, default=None,
+                        help="position cell of the real-data maps (default: the environment's)")
     parser.add_argument("--node-sizes", default="",
                         help="map sizes in nodes for the sweep, e.g. 10,30,100,1000")
     parser.add_argument("--sweep-world", type=Path, default=None, help="the generated world of the sweep")
     parser.add_argument("--images", action="store_true", help="also judge each bundle's middle frame alone")
+    parser.add_argument("--maps", type=Path, default=None,
+                        help="folder the maps are built into, and read from when a run built them")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     if args.node_sizes and args.sweep_world is None:
@@ -387,10 +399,11 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     sweep, notes = sweep_cases(args, worlds)
     cases += real_cases(args) + sweep
     print(f"load average {os.getloadavg()[0]:.1f} at start; worlds in {worlds}", file=sys.stderr)
-    scratch = Path(tempfile.mkdtemp(prefix="epg-verdict-maps-"))
+    maps = args.maps or Path(tempfile.mkdtemp(prefix="epg-verdict-maps-"))
+    maps.mkdir(parents=True, exist_ok=True)
     rows = []
     for case in cases:
-        row = run_case(case, scratch, args.images)
+        row = run_case(case, maps, args.images)
         rows.append(row)
         print(json.dumps({k: v for k, v in row.items() if k != "details"}), file=sys.stderr)
     print_tables(rows, ("bundle", "image") if args.images else ("bundle",))

@@ -21,6 +21,7 @@ from epg.tasks.query import MapSearch
 from epg.tasks.relocalize import BundleConfig, PoseEstimate, bundle_relocalize
 from epg.tasks.verdict import (
     APPEARANCE_UNDETERMINED_SHARE,
+    CONSISTENCY_SHARE,
     METHOD_STATISTIC,
     STATES,
     VERDICT_KEY,
@@ -141,14 +142,18 @@ def rule_numbers(rule: str) -> dict[str, float]:
     appearance threshold and the floor of its undetermined band."""
     found = {"threshold": re.search(rf"(?:top cosine|bundle support) >= {RULE_NUMBER}", rule),
              "appearance": re.search(rf"median top cosine >= {RULE_NUMBER}", rule),
-             "floor": re.search(rf"median is >= {RULE_NUMBER}", rule)}
+             "floor": re.search(rf"median is >= {RULE_NUMBER}", rule),
+             "consistency": re.search(rf"where the estimate puts them >= {RULE_NUMBER}", rule)}
     return {k: float(m.group(1)) for k, m in found.items() if m is not None}
 
 
-def state_by_rule(numbers: dict[str, float], value: float, appearance: float | None) -> str:
+def state_by_rule(numbers: dict[str, float], value: float, appearance: float | None,
+                  consistency: float | None = None) -> str:
     """What the rule's text says the verdict is, from its stated numbers alone."""
     if value < numbers["threshold"]:
         return "unknown"
+    if "consistency" in numbers and consistency is not None:
+        return "known" if consistency >= numbers["consistency"] else "unknown"
     if "appearance" not in numbers or appearance is None or appearance >= numbers["appearance"]:
         return "known"
     return "undetermined" if appearance >= numbers["floor"] else "unknown"
@@ -163,7 +168,8 @@ class TestKnownRule:
         rule = verdict_rule(self.HELD_OUT, "bundle")
         numbers = rule_numbers(rule.text())
         assert numbers == pytest.approx({"threshold": 0.3, "appearance": 0.657,
-                                         "floor": APPEARANCE_UNDETERMINED_SHARE * 0.657}, abs=5e-5)
+                                         "floor": APPEARANCE_UNDETERMINED_SHARE * 0.657,
+                                         "consistency": CONSISTENCY_SHARE * 0.511}, abs=5e-5)
         assert "0.511" not in rule.text() and "appearance threshold" in rule.text()
 
     @pytest.mark.parametrize(("support", "appearance", "state"), [
@@ -177,16 +183,28 @@ class TestKnownRule:
         assert stated == verdict_rule(self.HELD_OUT, "bundle").text()
         assert state_by_rule(rule_numbers(stated), support, appearance) == state
 
+    @pytest.mark.parametrize(("support", "consistency", "state"), [
+        (0.45, 0.49, "known"), (0.45, 0.48, "unknown"), (0.20, 0.90, "unknown")])
+    def test_a_bundle_whose_frames_match_where_it_puts_them_is_known(
+            self, support: float, consistency: float, state: str) -> None:
+        verdict = judge(self.HELD_OUT, "bundle", support, 0.60, consistency)  # 0.60: undetermined band
+        assert verdict.state == state
+        assert state_by_rule(rule_numbers(verdict.rule), support, 0.60, consistency) == state
+        if state == "unknown" and support >= 0.3:
+            assert "where the estimate puts them" in verdict.reason and f"{consistency:.3f}" in verdict.reason
+
     def test_decisions_and_rule_agree_over_a_grid(self) -> None:
         for thresholds in (self.HELD_OUT, Thresholds(simple=0.62, bundle=0.25)):  # + leave-one-out
             for method in ("simple", "bundle", "icp", "icp-bundle"):
                 numbers = rule_numbers(verdict_rule(thresholds, method).text())
                 for value in np.linspace(0.0, 1.0, 41):
                     for appearance in (None, *np.linspace(0.3, 0.9, 25)):
-                        verdict = judge(thresholds, method, float(value), appearance)
-                        shown = appearance if METHOD_STATISTIC[method] == "bundle" else None
-                        assert verdict.state == state_by_rule(numbers, float(value), shown), \
-                            (method, value, appearance, verdict.rule)
+                        for consistency in (None, float(appearance or 0.5) - 0.1):
+                            verdict = judge(thresholds, method, float(value), appearance, consistency)
+                            bundle = METHOD_STATISTIC[method] == "bundle"
+                            shown = (appearance, consistency) if bundle else (None, None)
+                            assert verdict.state == state_by_rule(numbers, float(value), *shown), \
+                                (method, value, appearance, consistency, verdict.rule)
 
     def test_leave_one_out_bundles_are_held_to_the_image_threshold(self) -> None:
         rule = verdict_rule(Thresholds(simple=0.62, bundle=0.25), "bundle").text()
@@ -209,7 +227,8 @@ class TestKnownRule:
         bundle = json.loads(capsys.readouterr().out)
         assert rule_numbers(bundle["known_rule"]) == pytest.approx(
             {"threshold": stored.bundle, "appearance": stored.appearance,
-             "floor": APPEARANCE_UNDETERMINED_SHARE * stored.appearance}, abs=5e-5)
+             "floor": APPEARANCE_UNDETERMINED_SHARE * stored.appearance,
+             "consistency": CONSISTENCY_SHARE * stored.simple}, abs=5e-5)
         image = small_world / "walk2" / "images" / "000175.jpg"
         assert main(["query", str(world_map), "--image", str(image), "--json"]) == 0
         query = json.loads(capsys.readouterr().out)

@@ -590,7 +590,10 @@ class MethodRun:
     descriptors: int
     nbytes: int
     appearance: dict[tuple[int, int], float] = field(default_factory=dict)
-    """Bundles: the median top cosine of each query's frames (the verdict's second test)."""
+    """Bundles: the median top cosine of each query's frames."""
+    consistency: dict[tuple[int, int], float] = field(default_factory=dict)
+    """Bundles: how each query's frames match the map where its estimate puts them (the
+    verdict's second test, `PoseEstimate.consistency`)."""
 
 
 @dataclass
@@ -698,6 +701,7 @@ def _bundle(scoring: Scoring, icp: bool) -> MethodRun:
     ctx = scoring.ctx
     estimates: Estimates = {}
     appearance: dict[tuple[int, int], float] = {}
+    consistency: dict[tuple[int, int], float] = {}
     seconds = 0.0
     for q in scoring.queries("icp-bundle" if icp else "bundle"):
         frames, middle = ctx.window(q, scoring.bundle)
@@ -708,9 +712,9 @@ def _bundle(scoring: Scoring, icp: bool) -> MethodRun:
                                    odometry, scoring.bundle, refine, middle)
         seconds += time.perf_counter() - t0
         estimates[q] = (np.stack([m.pose for m in result.modes]), result.estimate.confidence)
-        appearance[q] = result.estimate.appearance
+        appearance[q], consistency[q] = result.estimate.appearance, result.estimate.consistency
     run = scoring.map_run(estimates, seconds, with_cloud=icp)
-    run.appearance = appearance
+    run.appearance, run.consistency = appearance, consistency
     return run
 
 
@@ -804,7 +808,7 @@ def foreign_verdicts(ctx: EvalContext, bundle: BundleConfig,
                 found = bundle_relocalize(ctx.search, np.stack([emb[k] for k in frames]), odometry,
                                           bundle, middle=middle)
                 verdict = judge(ctx.thresholds, method, statistic_of(found.estimate),
-                                found.estimate.appearance)
+                                found.estimate.appearance, found.estimate.consistency)
             verdicts.append(verdict.state)
         out[method] = verdicts
     return out
@@ -840,7 +844,7 @@ def score(ctx: EvalContext, methods: tuple[str, ...] | None = None, bundle: Bund
             fine = correct_at_k(poses, truth[q], thr.fine_m, thr.angle_deg, KS)
             correct = {"coarse@1": coarse[1], "coarse@5": coarse[5], "fine@1": fine[1], "fine@5": fine[5]}
             err_m, err_deg = pose_errors(poses[0], truth[q]) if len(poses) else ([np.inf], [np.inf])
-            state = (judge(ctx.thresholds, name, conf, run.appearance.get(q)).state
+            state = (judge(ctx.thresholds, name, conf, run.appearance.get(q), run.consistency.get(q)).state
                      if ctx.thresholds is not None and name in METHOD_STATISTIC else None)
             mine.append(QueryRow(labels[q], name, list(poses[0][:3, 3]) if len(poses) else [np.nan] * 3,
                                  float(err_m[0]), float(err_deg[0]), correct, conf, state))

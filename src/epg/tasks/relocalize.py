@@ -24,13 +24,15 @@ from numpy.typing import ArrayLike, NDArray
 
 from epg import checks
 from epg.errors import ConfigError
-from epg.presets import INDOOR, OUTDOOR
+from epg.presets import INDOOR, OUTDOOR, environment_of_build
 from epg.tasks.query import MapSearch
 
 INDOOR_SIGMA_XYZ = INDOOR.sigma_xyz
 OUTDOOR_SIGMA_XYZ = OUTDOOR.sigma_xyz
 SIGMA_ANG_DEG = 20.0
 SCORE_TEMPERATURE = 0.02
+CONSISTENCY_ANGLE_DEG = 30.0
+"""`place_consistency`: nodes within this viewing angle of a placed frame (the coarse recall angle)."""
 """`score` weighting: a candidate 0.02 below its frame's best cosine counts e^-1 as much."""
 
 
@@ -92,13 +94,17 @@ class PoseEstimate:
     raw_score: float = float("nan")
     appearance: float = float("nan")
     """How well the query's frames match the map one by one: the top cosine of an image, the
-    median of its frames' top cosines for a bundle (the verdict's second test)."""
+    median of its frames' top cosines for a bundle."""
+    consistency: float = float("nan")
+    """Bundles: how well the frames match the map's nodes where this estimate puts them
+    (`place_consistency`; the verdict's second test)."""
 
     def to_json(self) -> dict[str, Any]:
         return {"method": self.method, "confidence": round(float(self.confidence), 4),
                 "confidence_scale": CONFIDENCE_SCALE, "raw_score": float(self.raw_score),
                 "raw_score_kind": RAW_SCORE_KIND.get(self.method, "score"),
                 "appearance": float(self.appearance) if np.isfinite(self.appearance) else None,
+                "consistency": float(self.consistency) if np.isfinite(self.consistency) else None,
                 "node": self.node,
                 "refined": self.refined, "position": self.pose[:3, 3].tolist(),
                 "pose": self.pose.tolist()}
@@ -284,7 +290,37 @@ def bundle_relocalize(search: MapSearch, embeddings: NDArray[np.float32], odomet
                              "icp-bundle" if refine is not None else "bundle", middle, scores)
     result.extra["refined"] = refined
     top = scores[:, 0][np.isfinite(scores[:, 0])]
-    if len(top):
-        for mode in result.modes:
+    radius = environment_of_build(search.graph.build, search.graph.grid.dl).coarse_m
+    for mode in result.modes:
+        if len(top):
             mode.appearance = float(np.median(top))
+        mode.consistency = place_consistency(search, embeddings, odometry, mode.pose, result.middle, radius)
     return result
+
+
+def place_consistency(search: MapSearch, embeddings: NDArray[np.float32], odometry: ArrayLike,
+                      pose: NDArray[np.float64], middle: int, radius_m: float,
+                      angle_deg: float = CONSISTENCY_ANGLE_DEG) -> float:
+    """Do a bundle's frames look like the map where `pose` (the estimate of frame `middle`)
+    puts them? The mean over the frames of the best cosine between the frame's embedding and
+    the map's nodes within `radius_m` and `angle_deg` of the frame's pose so placed (0 for a
+    frame with no node there). Votes that agree by chance (a place that resembles the map)
+    put most frames where the map's nodes look otherwise, or where it has none; a correct
+    estimate puts them beside nodes that look like them, even when another node won their
+    retrieval (docs/design.md section 30)."""
+    graph = search.graph
+    if not len(graph):
+        return float("nan")
+    T = np.asarray(odometry, dtype=np.float64)
+    placed = pose @ np.linalg.inv(T[middle]) @ T
+    positions, views = graph.positions, graph.poses[:, :3, 2]
+    x = np.asarray(embeddings, dtype=np.float32)
+    cos_limit = np.cos(np.radians(angle_deg))
+    best = np.zeros(len(T))
+    for i, frame_pose in enumerate(placed):
+        near = np.flatnonzero(np.linalg.norm(positions - frame_pose[:3, 3], axis=1) <= radius_m)
+        near = near[views[near] @ frame_pose[:3, 2] >= cos_limit]
+        if len(near):
+            nodes = np.asarray(graph.embedding("localization")[near], dtype=np.float32)
+            best[i] = max(0.0, float(np.max(nodes @ x[i])))
+    return float(np.mean(best))

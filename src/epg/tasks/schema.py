@@ -138,6 +138,9 @@ class LocatedPose(TypedDict):
     raw_score_kind: NotRequired[str]
     appearance: NotRequired[float]
     """Top cosine of the image, or the median of the bundle frames' top cosines."""
+    consistency: NotRequired[float | None]
+    """Bundles: the frames' mean best cosine with the map's nodes where the estimate puts them
+    (the verdict's second test); None for an image."""
     node: int
     refined: bool
     position: NotRequired[list[float]]

@@ -19,12 +19,15 @@ comes from the map itself, calibrated under the map's re-localization profile
   (`bundle`: LOO_BUNDLE_MARGIN times the 5th percentile of their supports).
 
 A bundle is `known` only when its support reaches the bundle threshold **and** its frames
-look like the map (the median of their top cosines, `PoseEstimate.appearance`, reaches
-the *appearance* threshold, APPEARANCE_MARGIN times the HELD_OUT_QUANTILE of the held-out
-runs' medians; maps calibrated by leave-one-out use the image threshold): a coherent walk
-through a place that merely resembles the map (another street) can gather agreeing votes, but
-its frames match less well one by one. A bundle whose votes agree and whose median lies from
-APPEARANCE_UNDETERMINED_SHARE times that threshold up to it is `undetermined`. The image and
+look like the map where its estimate puts them (`PoseEstimate.consistency`: the mean over the
+frames of the best cosine with the map's nodes near each frame's placed pose reaches
+CONSISTENCY_SHARE times the image threshold): votes that agree by chance, in a place that
+merely resembles the map, put the frames beside nodes that look otherwise (docs/design.md
+section 30). A bundle without that figure is judged by the median of its frames' top cosines
+(`PoseEstimate.appearance`) against the *appearance* threshold, APPEARANCE_MARGIN times the
+HELD_OUT_QUANTILE of the held-out runs' medians (maps calibrated by leave-one-out use the image
+threshold); a median from APPEARANCE_UNDETERMINED_SHARE times that threshold up to it is
+`undetermined`. The image and
 appearance thresholds are raised to reject LOOK_ALIKE_QUANTILE of what look-alike places score
 (`look_alike_scores`). `verdict_rule` gives the rule and numbers a map applies to a method:
 the one record that decides a verdict (`judge`) and states it (`known_rule`).
@@ -89,6 +92,10 @@ APPEARANCE_UNDETERMINED_SHARE = 0.82
 """A bundle whose votes agree and whose appearance reaches this share of the appearance
 threshold, but not the threshold, is undetermined, not unknown: another route through the
 mapped rooms and a look-alike place both land there (docs/design.md section 21)."""
+CONSISTENCY_SHARE = 0.95
+"""A bundle is known only when its frames match the map's nodes where its estimate puts them
+(`PoseEstimate.consistency`) at least this share of the image threshold (docs/design.md
+section 30: chosen on seven generated worlds, checked on four others)."""
 LOOK_ALIKE_QUANTILE = 0.95
 """Thresholds are raised to reject this share of what look-alike places score."""
 LOOK_ALIKE_RADIUS_COARSE = 2.0
@@ -245,6 +252,9 @@ class VerdictRule:
     maps calibrated by leave-one-out)."""
     undetermined: str = ""
     """Why the map cannot calibrate the statistic (when `threshold` is None)."""
+    consistency: float | None = None
+    """Bundles: what their frames' match with the map's nodes where the estimate puts them
+    must reach (CONSISTENCY_SHARE x the image threshold; None: the appearance test decides)."""
 
     @property
     def floor(self) -> float | None:
@@ -256,13 +266,23 @@ class VerdictRule:
         return Verdict(known, float(value), self.threshold, self.method, self.source, reason,
                        rule=self.text())
 
-    def decide(self, value: float, appearance: float | None = None) -> Verdict:
-        """The verdict on statistic `value` (and, for a bundle, its frames' median top cosine)."""
+    def decide(self, value: float, appearance: float | None = None,
+               consistency: float | None = None) -> Verdict:
+        """The verdict on statistic `value` and, for a bundle, how its frames match the map where
+        the estimate puts them (`consistency`) or, without that, their median top cosine."""
         if self.threshold is None:
             return self._verdict(None, value, self.undetermined)
         if value < self.threshold:
             return self._verdict(False, value, f"{STATISTIC_NAMES[self.statistic]} {value:.3f} is below "
                                                f"the map's threshold {self.threshold:.3f}")
+        if self.statistic == "bundle" and self.consistency is not None and consistency is not None \
+                and np.isfinite(consistency):
+            if consistency >= self.consistency:
+                return self._verdict(True, value)
+            return self._verdict(False, value, f"the votes agree, but the frames match the map's nodes where "
+                                               f"the estimate puts them with {consistency:.3f}, below "
+                                               f"{self.consistency:.3f}: a place that resembles the map, "
+                                               "or a view of it the map lacks")
         looks, floor = self.appearance, self.floor
         if self.statistic != "bundle" or looks is None or floor is None or appearance is None \
                 or not np.isfinite(appearance) or appearance >= looks:
@@ -290,6 +310,14 @@ class VerdictRule:
                      if self.statistic == "bundle" else "")
             return f"known when the {name} >= {t}, else unknown{alone} (thresholds from {on})"
         a, f = f"{self.appearance:.4f}", f"{self.floor:.4f}"
+        if self.consistency is not None:
+            c = f"{self.consistency:.4f}"
+            return (f"known when the {name} >= {t} and the frames' mean best cosine with the map's nodes "
+                    f"where the estimate puts them >= {c} ({CONSISTENCY_SHARE:g} x the image threshold); "
+                    f"unknown when the {name} < {t} or that mean < {c} (thresholds from {on}); a bundle "
+                    f"without that mean: known when the frames' median top cosine >= {a} (the map's "
+                    f"{self.appearance_name} threshold), undetermined when that median is >= {f} but < {a}, "
+                    "else unknown")
         return (f"known when the {name} >= {t} and the frames' median top cosine >= {a} (the map's "
                 f"{self.appearance_name} threshold); undetermined when the {name} >= {t} and that median "
                 f"is >= {f} ({APPEARANCE_UNDETERMINED_SHARE:g} x {a}) but < {a}; unknown when the {name} "
@@ -304,13 +332,15 @@ def verdict_rule(thresholds: Thresholds, method: str) -> VerdictRule:
         raise ValueError(f"no verdict rule for method '{method}'")
     threshold = getattr(thresholds, statistic)
     why = thresholds.undetermined.get(statistic, "the map is too small to calibrate")
-    appearance, name = None, "appearance"
+    appearance, name, consistency = None, "appearance", None
     if statistic == "bundle":
         appearance = thresholds.appearance
         if appearance is None:
             appearance, name = thresholds.simple, "image"
+        if thresholds.simple is not None:
+            consistency = CONSISTENCY_SHARE * thresholds.simple
     return VerdictRule(method, statistic, threshold, thresholds.source, appearance, name,
-                       why if threshold is None else "")
+                       why if threshold is None else "", consistency)
 
 
 def _sample_nodes(n: int, limit: int) -> NDArray[np.int64]:
@@ -559,7 +589,8 @@ def assess(graph: EmbeddingPoseGraph, estimate: PoseEstimate, profile: RelocProf
     map's): one call for Python users, what `epg locate` prints."""
     thresholds = map_thresholds(graph, profile)
     calibration = "stored" if thresholds == stored_thresholds(graph) else "recalibrated"
-    verdict = judge(thresholds, estimate.method, statistic_of(estimate), estimate.appearance)
+    verdict = judge(thresholds, estimate.method, statistic_of(estimate), estimate.appearance,
+                    estimate.consistency)
     return replace(verdict, calibration=calibration)
 
 
@@ -572,11 +603,13 @@ def statistic_of(estimate: PoseEstimate) -> float:
     return float(estimate.confidence)
 
 
-def judge(thresholds: Thresholds, method: str, value: float, appearance: float | None = None) -> Verdict:
+def judge(thresholds: Thresholds, method: str, value: float, appearance: float | None = None,
+          consistency: float | None = None) -> Verdict:
     """The verdict on an estimate of `method` whose statistic (`statistic_of`: top cosine, or
-    bundle support) is `value`; a bundle's `appearance` (median top cosine of its frames) must
-    also reach the map's appearance threshold (`verdict_rule`: the rule and its numbers)."""
-    return verdict_rule(thresholds, method).decide(value, appearance)
+    bundle support) is `value`; a bundle's frames must also match the map's nodes where the
+    estimate puts them (`consistency`) or, without that, reach the map's appearance threshold
+    with their median top cosine (`appearance`) (`verdict_rule`: the rule and its numbers)."""
+    return verdict_rule(thresholds, method).decide(value, appearance, consistency)
 
 
 def calibrate_and_store(graph: EmbeddingPoseGraph, profile: RelocProfile | None = None) -> Thresholds:
