@@ -14,20 +14,15 @@ from typing import Any
 from epg.cli.align_cmd import add_unverified
 from epg.cli.args import (
     add_device,
+    add_flags,
     add_json,
     add_output,
     add_quiet,
     add_reader_options,
-    count,
-    existing_path,
-    float_in,
-    frame_range,
     reader_options,
     settings_from_args,
 )
-from epg.cli.build_cmd import DEFAULTS, add_grid_flags
-from epg.data.detect import FORMATS
-from epg.geometry.points import SCENE_CLOUD_VOXEL_M, VOXEL_RANGE
+from epg.cli.build_cmd import add_grid_flags
 from epg.mapping.build import BuildSettings
 from epg.tasks.fleet import build_fleet
 
@@ -46,19 +41,11 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--sessions-dir", type=Path, metavar="DIR",
                    help="where the session maps are written (default: MAP.sessions/, on a file "
                         "system every node shares)")
-    p.add_argument("--format", default=DEFAULTS.format, choices=["auto", *FORMATS])
-    p.add_argument("--frames", type=frame_range, metavar="A:B", help="frames A to B-1 of each session")
+    add_flags(p, BuildSettings, "format", "frames")
     add_grid_flags(p)
-    p.add_argument("--semantic", default=None, metavar="NAME", help="as 'epg build'")
-    p.add_argument("--localization", default=None, metavar="NAME", help="as 'epg build'")
-    p.add_argument("--vocab", type=existing_path, metavar="VOCAB.safetensors",
-                   help="the fleet's VLAD vocabulary (default: fitted once on all the datasets)")
-    p.add_argument("--scene-cloud", type=float_in(*VOXEL_RANGE), nargs="?", const=SCENE_CLOUD_VOXEL_M,
-                   default=None, metavar="VOXEL",
-                   help="store a scene cloud in every session map (as 'epg build'): the merge then "
-                        f"verifies each alignment by ICP (voxel {SCENE_CLOUD_VOXEL_M:g} m)")
+    add_flags(p, BuildSettings, "semantic", "localization", "vocab", "scene_cloud")
     add_device(p)
-    p.add_argument("--batch-size", type=count(1, 4096), default=DEFAULTS.batch_size)
+    add_flags(p, BuildSettings, "batch_size")
     p.add_argument("--align-scale", action="store_true",
                    help="also estimate each session's scale (as 'epg merge --align --scale')")
     add_unverified(p)
