@@ -41,6 +41,7 @@ from epg.tasks.fleet import (
     pinned_settings,
     store_verdict,
 )
+from epg.tasks.settings import FleetSettings
 from epg.world.generate import generate_world
 
 
@@ -111,7 +112,7 @@ def main() -> None:
             address = cluster.address
         try:
             result = build_fleet(folders, root / "fleet.epg", replace(settings, vocab=pinned.vocab),
-                                 address=address, sessions_dir=root / "fleet")
+                                 FleetSettings(address=address, sessions_dir=root / "fleet"))
         finally:
             if cluster is not None:
                 cluster.shutdown()

@@ -40,7 +40,8 @@ from epg.mapping.loops import (
     map_trajectory,
     optimise_poses,
 )
-from epg.tasks.loops import MIN_TRAVEL_M, corrected_trajectory, find_loops, travelled
+from epg.tasks.loops import corrected_trajectory, find_loops, travelled
+from epg.tasks.settings import MIN_TRAVEL_M
 from epg.tasks.verdict import held_out_frames
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

@@ -13,7 +13,7 @@ from typing import Any
 import pytest
 from test_cli_build import TOY, run_cli, write_folder_dataset
 
-from epg.cli.args import field_default, settings_from_args
+from epg.cli.args import add_flags, field_default, settings_from_args
 from epg.cli.main import main, make_parser
 from epg.data.options import ReaderOptions
 from epg.encoders import choice
@@ -32,6 +32,7 @@ from epg.mapping.builder import BuildConfig
 from epg.presets import INDOOR, OUTDOOR, resolve_environment
 from epg.ros2.settings import OutTopics, ReplayOptions, Ros2Config
 from epg.serve.settings import ServeSettings
+from epg.tasks.settings import FleetSettings, LoopSettings
 
 
 class TestWilsonInterval:
@@ -207,7 +208,8 @@ def command_actions(command: str, *inner: str) -> dict[str, Any]:
 
 GENERATED = [(("build",), BuildSettings), (("build",), ReaderOptions), (("cloud",), ReaderOptions),
              (("serve",), ServeSettings), (("eval", "reloc"), EvalOptions), (("ros2",), Ros2Config),
-             (("ros2",), OutTopics), (("ros2",), ReplayOptions)]
+             (("ros2",), OutTopics), (("ros2",), ReplayOptions), (("loops",), LoopSettings),
+             (("fleet",), FleetSettings), (("fleet",), ReaderOptions)]
 """Commands whose flags `add_flags` generates from a settings dataclass."""
 
 
@@ -258,8 +260,33 @@ class TestSettingsDeclaredOnce:
         changed = parser.parse_args(["ros2", "replay", str(tmp_path), "--no-depth", "--wait", "3"])
         assert settings_from_args(ReplayOptions, changed) == ReplayOptions(depth=False, wait_s=3.0)
 
+    @pytest.mark.parametrize(("argv", "settings", "changed", "expected"), [
+        (["loops", "MAP", "-o", "OUT"], LoopSettings, ["--candidates", "5", "--min-travel", "3",
+                                                       "--drift-deg-per-m", "1.5"],
+         LoopSettings(candidates_per_node=5, min_travel_m=3.0, drift_deg_per_m=1.5)),
+        (["fleet", "a", "b", "-o", "OUT"], FleetSettings, ["--ray", "auto", "--align-scale", "--require-all"],
+         FleetSettings(address="auto", align_scale=True, require_all=True))], ids=["loops", "fleet"])
+    def test_base_arguments_make_the_python_defaults(self, tmp_path: Path, argv: list[str], settings: type,
+                                                     changed: list[str], expected: Any) -> None:
+        """`epg loops` and `epg fleet` with their base arguments only: the settings' defaults, so
+        the CLI and `close_loops(graph, sources)` / `build_fleet(...)` run alike; a flag given
+        lands on its field."""
+        argv = [str(Path(__file__)) if a == "MAP" else str(tmp_path / "o.epg") if a == "OUT" else a
+                for a in argv]
+        parser = make_parser(argv[0])
+        assert settings_from_args(settings, parser.parse_args(argv)) == settings()
+        assert settings_from_args(settings, parser.parse_args(argv + changed)) == expected
+
+    def test_two_flags_cannot_land_on_one_field(self) -> None:
+        """`add_flags` refuses a field whose destination a flag of the command already has (fleet's
+        `--align-scale` named `scale` would have taken `--scale`'s default, None)."""
+        parser = argparse.ArgumentParser()
+        add_flags(parser, BuildSettings, "scale")
+        with pytest.raises(ValueError, match="lands on 'scale'"):
+            add_flags(parser, BuildSettings, "scale")
+
     @pytest.mark.parametrize("settings", [BuildSettings, ReaderOptions, ServeSettings, Ros2Config,
-                                          OutTopics, ReplayOptions])
+                                          OutTopics, ReplayOptions, LoopSettings, FleetSettings])
     def test_fields_without_a_flag_are_the_declared_ones(self, settings: type) -> None:
         """A setting gets its flag from its field: only the fields declared flag-less have none."""
         flagless = {f.name for f in dataclasses.fields(settings) if option_name(f) is None}

@@ -16,6 +16,7 @@ import numpy as np
 from epg.cli.args import add_json, print_json
 from epg.graph.storage import load_map
 from epg.tasks.align import Alignment, align_sessions
+from epg.tasks.settings import UNVERIFIED_HELP
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -34,9 +35,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 
 def add_unverified(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--unverified", action="store_true",
-                   help="accept an alignment the bundles agree on that neither scene clouds nor node "
-                        "images could verify; look-alike places can agree on a wrong one")
+    p.add_argument("--unverified", action="store_true", help=UNVERIFIED_HELP)
 
 
 def report(alignment: Alignment) -> list[str]:

@@ -197,6 +197,8 @@ def add_flags(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls: ty
         option, meta = option_name(field), declared(field)
         if option is None:
             raise ValueError(f"{cls.__name__}.{name} has no flag")
+        if any(a.dest == name for a in parser._actions):
+            raise ValueError(f"{cls.__name__}.{name}: another flag of this command lands on '{name}'")
         options = [a for a in meta.aliases if not a.startswith("--")] + [option] + [
             a for a in meta.aliases if a.startswith("--")]
         given = {"type": meta.parse and argparse_type(meta.parse), "choices": meta.choices,

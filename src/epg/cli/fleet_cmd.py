@@ -11,7 +11,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from epg.cli.align_cmd import add_unverified
 from epg.cli.args import (
     add_device,
     add_flags,
@@ -25,33 +24,25 @@ from epg.cli.args import (
 from epg.cli.build_cmd import add_grid_flags
 from epg.mapping.build import BuildSettings
 from epg.tasks.fleet import build_fleet
+from epg.tasks.settings import FleetSettings
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
-    """The flags of `epg fleet`: where to build, what every session shares, how to merge."""
+    """The flags of `epg fleet`: where to build and how to merge (`FleetSettings`), what every
+    session shares (`BuildSettings`)."""
     p = sub.add_parser("fleet", help="build many sessions on a Ray cluster and merge them aligned",
                        description=__doc__)
     p.add_argument("sessions", nargs="+", type=Path, metavar="SESSION",
                    help="dataset folder, ROS bag, live map DIR/NAME.epg or built map; the first is "
                         "the reference frame")
     add_output(p, "MAP.epg")
-    p.add_argument("--ray", default="", metavar="ADDRESS",
-                   help="the Ray cluster ('auto' for the one 'ray start' joined, HOST:PORT, "
-                        "ray://HOST:10001, 'local' for one in this process; default: Ray's choice)")
-    p.add_argument("--sessions-dir", type=Path, metavar="DIR",
-                   help="where the session maps are written (default: MAP.sessions/, on a file "
-                        "system every node shares)")
+    add_flags(p, FleetSettings, "address", "sessions_dir")
     add_flags(p, BuildSettings, "format", "frames")
     add_grid_flags(p)
     add_flags(p, BuildSettings, "semantic", "localization", "vocab", "scene_cloud")
     add_device(p)
     add_flags(p, BuildSettings, "batch_size")
-    p.add_argument("--align-scale", action="store_true",
-                   help="also estimate each session's scale (as 'epg merge --align --scale')")
-    add_unverified(p)
-    p.add_argument("--require-all", action="store_true",
-                   help="fail, writing nothing, when a session does not align (default: leave it "
-                        "out and say so)")
+    add_flags(p, FleetSettings, "align_scale", "unverified", "require_all")
     add_json(p, "the sessions and what the merge did with each")
     add_quiet(p)
     add_reader_options(p)
@@ -64,10 +55,8 @@ def run(args: argparse.Namespace) -> int:
             print(message, file=sys.stderr)
 
     settings = settings_from_args(BuildSettings, args, reader_options=reader_options(args))
-    result = build_fleet(args.sessions, args.output, settings, address=args.ray,
-                         sessions_dir=args.sessions_dir, scale=args.align_scale,
-                         unverified=args.unverified, policy=args.policy,
-                         require_all=args.require_all, log=log)
+    result = build_fleet(args.sessions, args.output, settings, settings_from_args(FleetSettings, args),
+                         log=log)
     if args.json:
         print(json.dumps(result.graph.build["fleet"], indent=2))
     merged = [s for s in result.sessions if s.state != "left out"]

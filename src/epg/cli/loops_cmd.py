@@ -12,22 +12,22 @@ import json
 import sys
 from typing import Any
 
-from epg.cli.args import add_output, add_quiet, count, existing_path, output_path
+from epg.cli.args import add_flags, add_output, add_quiet, existing_path, output_path, settings_from_args
 from epg.graph.storage import load_map, save_map
 from epg.io.atomic import check_output, write_text_atomic
 from epg.mapping.correct import reachable_sources
-from epg.tasks.loops import CANDIDATES_PER_NODE, NO_LOOPS, LoopReport, LoopSettings, close_loops
+from epg.tasks.loops import NO_LOOPS, LoopReport, close_loops
+from epg.tasks.settings import LoopSettings
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
+    """The flags of `epg loops`: the map, the outputs and every `LoopSettings` field's flag."""
     p = sub.add_parser("loops", help="close the map's loops (pose-graph optimisation)", description=__doc__)
     p.add_argument("map", type=existing_path, metavar="MAP.epg")
     add_output(p, "OUT.epg", also_out=True)
     p.add_argument("--report", type=output_path, default=None, metavar="LOOPS.json",
                    help="write every candidate loop with its evidence here")
-    p.add_argument("--candidates", type=count(1, 100), default=CANDIDATES_PER_NODE, metavar="N",
-                   help="candidates verified per node, most alike first, until one is accepted "
-                        f"(default {CANDIDATES_PER_NODE}; fewer: faster, fewer loops)")
+    add_flags(p, LoopSettings)
     add_quiet(p)
     return p
 
@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     if sources is None and not args.quiet:
         print("the map's dataset is not at hand: loops are verified with stored depth where there is "
               "some, and the nodes move with their frames", file=sys.stderr)
-    closed, report = close_loops(graph, sources, LoopSettings(candidates_per_node=args.candidates))
+    closed, report = close_loops(graph, sources, settings_from_args(LoopSettings, args))
     save_map(closed, args.output)
     if args.report is not None:
         write_text_atomic(args.report, json.dumps(report.to_dict(), indent=1) + "\n")

@@ -1,7 +1,7 @@
 """A fleet's sessions in one map: build every robot's session on a Ray cluster in parallel,
 then merge them aligned, as a chain of `epg merge --align` would.
 
-`build_fleet(sessions, output, settings, address=...)` is `epg fleet`. A session is a dataset
+`build_fleet(sessions, output, settings, FleetSettings(address=...))` is `epg fleet`. A session is a dataset
 `epg build` reads (a folder, a ROS bag), a live map `DIR/NAME.epg` whose journal is compacted
 first (`epg compact`), or a map already built. Each session to build or compact is one Ray task
 (one CPU, or one GPU where the cluster has GPUs), retried by Ray when its worker dies; the
@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -40,6 +40,7 @@ from epg.mapping.vocab import main as fit_vocabulary
 from epg.tasks.align import Alignment, align_sessions
 from epg.tasks.index import store_indexes
 from epg.tasks.live import compact_live_map
+from epg.tasks.settings import FleetSettings
 from epg.tasks.verdict import calibrate_and_store
 
 MAP_SUFFIX = ".epg"
@@ -221,30 +222,30 @@ def merge_sessions(sessions: Sequence[FleetSession], scale: bool = False, unveri
 
 
 def build_fleet(sources: Sequence[str | Path], output: str | Path, settings: BuildSettings | None = None,
-                *, address: str | None = "", sessions_dir: str | Path | None = None,
-                scale: bool = False, unverified: bool = False, policy: Policy = "latest",
-                require_all: bool = False, log: Callable[[str], None] | None = None) -> FleetResult:
-    """What `epg fleet` does: build the `sources` on the Ray cluster at `address` (as
-    `distributed.connect`), merge them aligned and write the map to `output`; the session
-    maps go to `sessions_dir` (default OUTPUT's name + `.sessions/`)."""
+                fleet: FleetSettings | None = None, *,
+                log: Callable[[str], None] | None = None) -> FleetResult:
+    """What `epg fleet` does: build the `sources` with `settings` on the Ray cluster at
+    `fleet.address` (as `distributed.connect`), merge them aligned (`settings.policy` decides a
+    cell two sessions share) and write the map to `output`; the session maps go to
+    `fleet.sessions_dir` (default OUTPUT's name + `.sessions/`)."""
     say = log or (lambda _m: None)
-    s = settings or BuildSettings()
-    folder = Path(sessions_dir) if sessions_dir is not None else Path(output).with_suffix(".sessions")
+    s, f = settings or BuildSettings(), fleet or FleetSettings()
+    folder = Path(f.sessions_dir) if f.sessions_dir is not None else Path(output).with_suffix(".sessions")
     check_output(output, list(sources), what="map", replaceable=is_map_file)
     folder.mkdir(parents=True, exist_ok=True)
     sessions = fleet_sessions(sources, folder)
     datasets = [x.source for x in sessions if not is_map(x.source)]
     pinned = pinned_settings(s, datasets, folder, say)
-    started = distributed.connect(address or None)
+    started = distributed.connect(f.address or None)
     try:
         build_s = build_sessions(sessions, pinned, say)
     finally:
         if started:
             distributed.shutdown()
     t0 = time.perf_counter()
-    graph = merge_sessions(sessions, scale, unverified, policy, say)
+    graph = merge_sessions(sessions, f.align_scale, f.unverified, cast(Policy, s.policy), say)
     left = [x for x in sessions if x.state == "left out"]
-    if left and require_all:
+    if left and f.require_all:
         raise EpgError(f"{len(left)} of {len(sessions)} sessions do not align with the others: "
                        + "; ".join(f"{x.name}: {x.reason}" for x in left))
     graph.build["fleet"] = {"sessions": [x.to_json() for x in sessions]}

@@ -1,5 +1,8 @@
 """Loop closure from the map's own embeddings (docs/design.md section 29).
 
+The settings and their defaults (`LoopSettings`, CANDIDATES_PER_NODE, MIN_FITNESS, the drift
+bound's constants) are declared with their `epg loops` flags in `epg.tasks.settings`.
+
 1. Candidates (`loop_candidates`): for each node, its CANDIDATES_PER_NODE nearest nodes in the
    localization space (the map's index, `MapSearch`) that came earlier in the same sequence and
    at least `min_travel_m` back along the trajectory.
@@ -52,28 +55,26 @@ from epg.tasks.icp import IcpRefiner, PreparedCloud
 from epg.tasks.index import store_indexes
 from epg.tasks.query import MapSearch
 from epg.tasks.schema import LoopEntry, LoopsAnswer
+from epg.tasks.settings import (
+    ACROSS_MIN_FITNESS,
+    DRIFT_FLOOR_DEG,
+    DRIFT_FLOOR_M,
+    INLIER_M,
+    LoopSettings,
+)
 from epg.tasks.verdict import calibrate_and_store, stored_thresholds
 
 LOOPS_KEY = "loops"
 """`build` key of the last loop closure's summary."""
-CANDIDATES_PER_NODE = 3
 SEARCHED_PER_CANDIDATE = 6
 """Nearest nodes searched per candidate kept: most of a node's look-alikes are the nodes just
 before it, which the travel rule drops."""
-MIN_TRAVEL_M = 2.0
-MIN_FITNESS = 0.6
-INLIER_M = 0.05
-DRIFT_FRACTION = 0.05
-DRIFT_FLOOR_M = 0.2
-DRIFT_DEG_PER_M = 3.0
-DRIFT_FLOOR_DEG = 5.0
 MAX_RESIDUAL_M = 0.3
 MAX_RESIDUAL_DEG = 10.0
 CLOUD_VOXEL = 0.04
 MAX_DEPTH_M = 4.0
 ICP_STAGES = ((0.2, 0.8), (0.1, 0.3), (0.04, 0.1))
 IDENTITY_REACH_DEG = 30.0
-ACROSS_MIN_FITNESS = 0.75
 ACROSS_FLOOR_M = 0.5
 ACROSS_FLOOR_DEG = 10.0
 """Across sequences: the merge's placement may be off by this much beyond both walks' drift."""
@@ -84,17 +85,6 @@ NO_LOOPS = "no loops found"
 NOT_CHECKED = "not checked: the node closed a loop already"
 NEEDS_DEPTH = ("needs depth: two-view geometry would give the turn and the direction but not the "
                "distance, and the odometry's distance is the drifting one this loop should correct")
-
-
-@dataclass(frozen=True)
-class LoopSettings:
-    """How loops are looked for and judged (defaults: the module constants)."""
-
-    candidates_per_node: int = CANDIDATES_PER_NODE
-    min_travel_m: float = MIN_TRAVEL_M
-    min_fitness: float = MIN_FITNESS
-    drift_fraction: float = DRIFT_FRACTION
-    drift_deg_per_m: float = DRIFT_DEG_PER_M
 
 
 @dataclass
