@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import inspect
 import json
 import shlex
 from pathlib import Path
@@ -16,11 +17,13 @@ from test_cli_build import TOY, run_cli, write_folder_dataset
 from epg.cli.args import add_flags, field_default, settings_from_args
 from epg.cli.main import main, make_parser
 from epg.data.options import ReaderOptions
+from epg.data.trajectory import write_trajectory
 from epg.encoders import choice
 from epg.encoders.base import encoder_class
 from epg.errors import DatasetError, EpgError
 from epg.eval.recall import wilson_interval
 from epg.eval.reloc import EvalOptions
+from epg.eval.trajectory import trajectory_error
 from epg.flags import changed_flags, flag_help, option_name, settings_record
 from epg.geometry.grid import GridConfig
 from epg.geometry.points import SCENE_CLOUD_VOXEL_M
@@ -29,6 +32,7 @@ from epg.graph.storage import load_map
 from epg.mapping import build
 from epg.mapping.build import SETTINGS_KEY, BuildSettings, build_settings
 from epg.mapping.builder import BuildConfig
+from epg.mapping.correct import drifting_trajectory
 from epg.presets import INDOOR, OUTDOOR, resolve_environment
 from epg.ros2.settings import OutTopics, ReplayOptions, Ros2Config
 from epg.serve.settings import ServeSettings
@@ -276,6 +280,17 @@ class TestSettingsDeclaredOnce:
         parser = make_parser(argv[0])
         assert settings_from_args(settings, parser.parse_args(argv)) == settings()
         assert settings_from_args(settings, parser.parse_args(argv + changed)) == expected
+
+    @pytest.mark.parametrize(("path", "dest", "function", "parameter"), [
+        (("trajectory",), "format", write_trajectory, "format"),
+        (("eval", "trajectory"), "align", trajectory_error, "alignment"),
+        (("correct",), "seed", drifting_trajectory, "seed")], ids=lambda v: v if isinstance(v, str) else None)
+    def test_a_one_call_flag_defaults_to_its_parameter(self, path: tuple[str, ...], dest: str,
+                                                       function: Any, parameter: str) -> None:
+        """Commands without a settings dataclass (one function, a flag or two): each flag's
+        default is the Python call's."""
+        expected = inspect.signature(function).parameters[parameter].default
+        assert command_actions(*path)[dest].default == expected
 
     def test_two_flags_cannot_land_on_one_field(self) -> None:
         """`add_flags` refuses a field whose destination a flag of the command already has (fleet's

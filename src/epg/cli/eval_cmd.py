@@ -32,7 +32,7 @@ from epg.eval.html_report import write_report
 from epg.eval.protocol import QUERY_FILTERS, Protocol, builtin_protocols, default_data_root
 from epg.eval.reloc import METHODS, EvalOptions, evaluate, plot_confidence
 from epg.eval.seeds import MAX_SEEDS, evaluate_seeds
-from epg.eval.trajectory import ALIGNMENTS, trajectory_error
+from epg.eval.trajectory import ALIGNMENTS, DEFAULT_ALIGNMENT, trajectory_error
 from epg.geometry.grid import GridConfig
 from epg.geometry.points import VOXEL_RANGE
 from epg.geometry.visibility import VisibilityConfig
@@ -108,7 +108,7 @@ def add_trajectory_parser(inner: Any) -> None:
                                      "TUM or KITTI files (KITTI rows are matched by index).")
     t.add_argument("estimate", type=existing_path, metavar="EST")
     t.add_argument("--gt", type=existing_path, required=True, metavar="GT")
-    t.add_argument("--align", choices=ALIGNMENTS, default="se3",
+    t.add_argument("--align", choices=ALIGNMENTS, default=DEFAULT_ALIGNMENT,
                    help="se3 (rigid), sim3 (with scale, for monocular) or none")
     add_json(t)
     t.set_defaults(_eval=run_trajectory)

@@ -9,7 +9,7 @@ import sys
 from typing import Any
 
 from epg.cli.args import add_output, existing_path
-from epg.data.trajectory import TRAJECTORY_FORMATS, write_trajectory
+from epg.data.trajectory import DEFAULT_FORMAT, TRAJECTORY_FORMATS, write_trajectory
 from epg.graph.storage import is_map_file, load_map
 from epg.io.atomic import check_output
 from epg.mapping.loops import dataset_trajectory, map_trajectory
@@ -20,7 +20,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                        description=__doc__)
     p.add_argument("source", type=existing_path, metavar="MAP.epg|DATASET")
     add_output(p, "FILE", also_out=True)
-    p.add_argument("--format", choices=TRAJECTORY_FORMATS, default="tum")
+    p.add_argument("--format", choices=TRAJECTORY_FORMATS, default=DEFAULT_FORMAT)
     return p
 
 

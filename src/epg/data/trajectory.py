@@ -26,6 +26,8 @@ from epg.io.atomic import write_text_atomic
 STAMP_TOLERANCE_S = 1e-6
 """A stamp this close to the trajectory's first or last one is covered by it."""
 TRAJECTORY_FORMATS = ("tum", "kitti")
+DEFAULT_FORMAT = "tum"
+"""What a trajectory file is read and written as unless told (`epg trajectory --format`)."""
 
 
 @dataclass(frozen=True)
@@ -78,7 +80,8 @@ def read_trajectory(path: str | Path, format: str = "auto") -> Trajectory:
     return parse_trajectory(text, path, format)
 
 
-def parse_trajectory(text: str, source: str | Path = "trajectory", format: str = "tum") -> Trajectory:
+def parse_trajectory(text: str, source: str | Path = "trajectory",
+                     format: str = DEFAULT_FORMAT) -> Trajectory:
     """A TUM trajectory's text (`stamp tx ty tz qx qy qz qw` lines, `#` comments), or a KITTI
     one's (`format` "kitti", or "auto": KITTI when the first row holds 12 values); `source`
     names it in errors (a file, or a request body)."""
@@ -132,7 +135,7 @@ def _checked_poses(stamps: NDArray[np.float64], poses: NDArray[np.float64], line
     return _checked(stamps, poses, path)
 
 
-def trajectory_text(trajectory: Trajectory, format: str = "tum") -> str:
+def trajectory_text(trajectory: Trajectory, format: str = DEFAULT_FORMAT) -> str:
     """A trajectory as TUM (`stamp tx ty tz qx qy qz qw`) or KITTI (3x4 row-major) lines."""
     from scipy.spatial.transform import Rotation
 
@@ -147,7 +150,7 @@ def trajectory_text(trajectory: Trajectory, format: str = "tum") -> str:
         f"{r[0]:.6f} " + " ".join(f"{v:.9g}" for v in r[1:]) + "\n" for r in rows)
 
 
-def write_trajectory(trajectory: Trajectory, path: str | Path, format: str = "tum") -> None:
+def write_trajectory(trajectory: Trajectory, path: str | Path, format: str = DEFAULT_FORMAT) -> None:
     """Write a trajectory file atomically (TUM or KITTI: what `evo_ape tum|kitti` reads)."""
     write_text_atomic(path, trajectory_text(trajectory, format))
 

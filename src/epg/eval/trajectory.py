@@ -25,6 +25,8 @@ from epg.geometry.poses import rotation_angle
 
 Alignment = Literal["se3", "sim3", "none"]
 ALIGNMENTS: tuple[str, ...] = ("se3", "sim3", "none")
+DEFAULT_ALIGNMENT: Alignment = "se3"
+"""Rigid: what a stereo or RGB-D trajectory is aligned by (`epg eval trajectory --align`)."""
 MAX_STAMP_DIFF_S = 0.01
 """Poses of the two trajectories this close in time are the same instant (evo's default)."""
 RPE_DELTA_M = 1.0
@@ -122,7 +124,7 @@ def relative_errors(estimate: NDArray[np.float64], reference: NDArray[np.float64
     return np.linalg.norm(E[:, :3, 3], axis=1), np.degrees(rotation_angle(E[:, :3, :3]))
 
 
-def trajectory_error(estimate: Trajectory, reference: Trajectory, alignment: Alignment = "se3",
+def trajectory_error(estimate: Trajectory, reference: Trajectory, alignment: Alignment = DEFAULT_ALIGNMENT,
                      max_diff: float = MAX_STAMP_DIFF_S) -> TrajectoryError:
     """APE and RPE of `estimate` against `reference` (module docstring)."""
     if alignment not in ALIGNMENTS:
