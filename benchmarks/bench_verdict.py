@@ -293,6 +293,17 @@ def real_cases(args: argparse.Namespace) -> list[Case]:
     return cases
 
 
+def ensure_worlds(worlds: Path, seeds: Sequence[int]) -> None:
+    """Generate the 900-frame 320x240 world of each seed that `worlds` lacks: the maps of
+    `--sizes` and the foreign queries of every case (the sweep's too) read them."""
+    from epg.world.generate import generate_world
+
+    worlds.mkdir(parents=True, exist_ok=True)
+    for seed in seeds:
+        if not (worlds / f"world-{seed}" / "walk2").exists():
+            generate_world(worlds / f"world-{seed}", seed=seed, frames=900, width=320, height=240)
+
+
 def sweep_cases(args: argparse.Namespace, worlds: Path) -> tuple[list[Case], list[str]]:
     """Maps of `--sweep-world` walk1 prefixes holding about `--node-sizes` nodes; notes for the
     sizes the walk cannot reach."""
@@ -391,11 +402,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     cache_local_descriptors()
     worlds = args.worlds or Path(tempfile.mkdtemp(prefix="epg-verdict-"))
     cases = world_cases(args, worlds)
-    for case in cases:
-        if not case.dataset.exists():
-            from epg.world.generate import generate_world
-            generate_world(case.dataset.parent, seed=int(case.name.split()[-1]), frames=900, width=320,
-                           height=240)
+    if args.sizes or args.node_sizes:
+        ensure_worlds(worlds, [int(s) for s in args.seeds.split(",") if s])
     sweep, notes = sweep_cases(args, worlds)
     cases += real_cases(args) + sweep
     print(f"load average {os.getloadavg()[0]:.1f} at start; worlds in {worlds}", file=sys.stderr)
