@@ -314,7 +314,7 @@ CITY_SERVE = """
 import json, sys, time
 import numpy as np
 sys.path.insert(0, sys.argv[3])
-from bench_storage import far_corners, peak_rss_mb, rss_mb
+from bench_storage import far_corners, near_node, peak_rss_mb, rss_mb
 from epg.graph.storage import load_map
 from epg.tasks.navigate import shortest_route
 from epg.tasks.query import MapSearch
@@ -341,6 +341,9 @@ a, b, c, d = far_corners(graph.positions)
 t0 = time.perf_counter(); shortest_route(graph, a, b); out["route_first_s"] = time.perf_counter() - t0
 t0 = time.perf_counter(); route = shortest_route(graph, c, d); out["route_s"] = time.perf_counter() - t0
 out["route_nodes"] = len(route.nodes)
+near = near_node(graph.positions, a)
+t0 = time.perf_counter(); route = shortest_route(graph, a, near); out["route_near_s"] = time.perf_counter() - t0
+out["route_near_m"] = route.length_m
 out["rss_mb"], out["peak_rss_mb"] = rss_mb(), peak_rss_mb()
 print(json.dumps(out))
 """
@@ -350,6 +353,12 @@ def far_corners(positions: NDArray[np.float64]) -> tuple[int, int, int, int]:
     """The ends of both diagonals of the map (routes across it: the search cannot stop early)."""
     diagonal, other = positions[:, 0] + positions[:, 1], positions[:, 0] - positions[:, 1]
     return (int(np.argmin(diagonal)), int(np.argmax(diagonal)), int(np.argmin(other)), int(np.argmax(other)))
+
+
+def near_node(positions: NDArray[np.float64], start: int, metres: float = 10.0) -> int:
+    """The node whose straight distance from `start` is closest to `metres` (a short route, a
+    few cells away: the radius-bounded search must stay local)."""
+    return int(np.argmin(np.abs(np.linalg.norm(positions - positions[start], axis=1) - metres)))
 
 
 def tensor_bytes(path: Path, nodes: int) -> dict[str, float]:

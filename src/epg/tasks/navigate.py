@@ -19,9 +19,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.sparse.csgraph import connected_components
 
 from epg.errors import EpgError
+from epg.graph.chains import ChainGraph, chain_route, contract
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.tasks.extract import unreadable_message
 from epg.tasks.query import NO_NODES, MapSearch, QueryHit
@@ -78,17 +79,19 @@ class Route:
         return bool(self.nodes)
 
 
-def _route(dist: NDArray[np.float64], pred: NDArray[np.int32], start: int, goal: int) -> Route:
-    if not np.isfinite(dist[goal]):
-        return Route(start, goal, [], float("inf"))
-    path = [goal]
-    while path[-1] != start:
-        path.append(int(pred[path[-1]]))
-    return Route(start, goal, path[::-1], float(dist[goal]))
+def _route_graph(graph: EmbeddingPoseGraph) -> ChainGraph:
+    return contract(adjacency(graph), symmetric=True)
+
+
+def route_graph(graph: EmbeddingPoseGraph) -> ChainGraph:
+    """The adjacency contracted to its junctions, one edge per chain of two-neighbour nodes
+    (`epg.graph.chains`): what routes are searched on, built once per graph and kept with it."""
+    return graph.derived("route-chains", _route_graph, graph.edges, graph.edge_length)
 
 
 def shortest_route(graph: EmbeddingPoseGraph, start: int, goal: int) -> Route:
-    """Dijkstra over the node graph; an empty route when the goal is in another component.
+    """Dijkstra over the contracted node graph (the full graph's shortest path, its chains
+    expanded); an empty route when the goal is in another component.
 
     The search stops at a radius: twice the straight line to the goal (no path along the
     edges is shorter than it), then four times wider until the goal is reached, so a route
@@ -96,16 +99,14 @@ def shortest_route(graph: EmbeddingPoseGraph, start: int, goal: int) -> Route:
     _, labels = components(graph)
     if labels[start] != labels[goal]:
         return Route(start, goal, [], float("inf"))
-    matrix = adjacency(graph)
+    chains = route_graph(graph)
     straight = float(np.linalg.norm(graph.positions[goal] - graph.positions[start]))
     limit = max(2.0 * straight, 4.0 * float(graph.grid.dl))
-    total = float(matrix.data.sum())
     while True:
-        unbounded = limit >= total
-        dist, pred = dijkstra(matrix, directed=True, indices=start, return_predecessors=True,
-                              limit=np.inf if unbounded else limit)
-        if unbounded or np.isfinite(dist[goal]):
-            return _route(dist, pred, start, goal)
+        unbounded = limit >= chains.total
+        length, nodes = chain_route(chains, start, goal, np.inf if unbounded else limit)
+        if unbounded or nodes:
+            return Route(start, goal, nodes, length)
         limit *= 4.0
 
 

@@ -1,0 +1,155 @@
+"""The contracted (chain) graph's routes equal scipy's Dijkstra over the full graph."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from epg.graph.chains import ChainGraph, chain_route, contract
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+
+def random_graph(seed: int) -> csr_matrix:
+    """Junctions joined by random chains (two-way, one-way, parallel, loops back to their
+    junction), pure cycles of chain nodes, self-loops, lone nodes and a second part."""
+    rng = np.random.default_rng(seed)
+    junctions = int(rng.integers(1, 8))
+    src: list[int] = []
+    dst: list[int] = []
+    n = junctions
+
+    def edge(a: int, b: int, both: bool) -> None:
+        src.append(a), dst.append(b)
+        if both:
+            src.append(b), dst.append(a)
+
+    for _ in range(int(rng.integers(0, 12))):
+        a, b = (int(x) for x in rng.integers(0, junctions, 2))
+        both = bool(rng.random() < 0.6)
+        inner = list(range(n, n + int(rng.integers(0, 6))))
+        n += len(inner)
+        for u, v in zip([a] + inner, inner + [b]):
+            edge(u, v, both)
+    for _ in range(int(rng.integers(0, 3))):
+        ring = list(range(n, n + int(rng.integers(3, 7))))
+        n += len(ring)
+        both = bool(rng.random() < 0.5)
+        for u, v in zip(ring, ring[1:] + ring[:1]):
+            edge(u, v, both)
+    for _ in range(int(rng.integers(0, 3))):
+        v = int(rng.integers(0, n))
+        edge(v, v, False)
+    n += int(rng.integers(0, 3))
+    w = rng.uniform(0.1, 3.0, len(src))
+    return csr_matrix((w, (src, dst)), shape=(n, n))
+
+
+def city_matrix(blocks: int) -> csr_matrix:
+    """The benchmark's street grid as the route adjacency builds it (both ways, summed)."""
+    from bench_storage import city_edges, city_lanes
+
+    edges, _, length = city_edges(city_lanes(blocks), blocks)
+    n = int(edges.max()) + 1
+    w = np.maximum(length.astype(np.float64), 1e-6)
+    return csr_matrix((np.concatenate([w, w]), (np.concatenate([edges[:, 0], edges[:, 1]]),
+                                                np.concatenate([edges[:, 1], edges[:, 0]]))), shape=(n, n))
+
+
+def assert_routes_match(matrix: csr_matrix, chains: ChainGraph, pairs: NDArray[np.int64]) -> None:
+    """Each pair's route has plain Dijkstra's length and is a walk of existing edges."""
+    dense = matrix.toarray() if matrix.shape[0] <= 400 else None
+    for start, goal in pairs.tolist():
+        truth = dijkstra(matrix, directed=True, indices=start)[goal]
+        length, nodes = chain_route(chains, start, goal)
+        if not np.isfinite(truth):
+            assert not np.isfinite(length) and nodes == []
+            continue
+        assert length == pytest.approx(truth, rel=1e-9, abs=1e-12)
+        assert nodes[0] == start and nodes[-1] == goal
+        steps = [matrix[a, b] if dense is None else dense[a, b] for a, b in zip(nodes[:-1], nodes[1:])]
+        assert all(s > 0 for s in steps), (start, goal, nodes)
+        assert sum(steps) == pytest.approx(truth, rel=1e-9, abs=1e-12)
+
+
+class TestContract:
+    def test_smoke_a_corridor_keeps_its_two_ends(self) -> None:
+        matrix = csr_matrix((np.ones(8), ([0, 1, 2, 3, 1, 2, 3, 4], [1, 2, 3, 4, 0, 1, 2, 3])), shape=(5, 5))
+        chains = contract(matrix)
+        assert chains.junction.tolist() == [0, 4]
+        assert chains.flat.tolist() == [1, 2, 3] and chains.matrix.shape == (3, 3)
+        assert chain_route(chains, 1, 4) == (3.0, [1, 2, 3, 4])
+        assert chain_route(chains, 3, 1) == (2.0, [3, 2, 1])
+
+    def test_shapes_every_node_is_a_junction_or_on_one_chain(self) -> None:
+        chains = contract(random_graph(3))
+        n = len(chains.chain_of)
+        assert len(chains.junction) + len(chains.flat) == n
+        assert sorted(np.concatenate([chains.junction, chains.flat]).tolist()) == list(range(n))
+        assert len(chains.edge_chain) == chains.matrix.nnz
+        assert len(chains.ptr) == len(chains.head) + 1 == len(chains.tail) + 1
+
+    @pytest.mark.parametrize("n", [0, 1, 2])
+    def test_tiny_maps(self, n: int) -> None:
+        for edges in ([], [(0, 1)], [(0, 1), (1, 0)], [(0, 0)]):
+            edges = [(a, b) for a, b in edges if max(a, b) < n]
+            matrix = csr_matrix((np.ones(len(edges)), ([a for a, _ in edges], [b for _, b in edges])),
+                                shape=(n, n))
+            chains = contract(matrix)
+            pairs = np.array([(s, t) for s in range(n) for t in range(n)], np.int64).reshape(-1, 2)
+            assert_routes_match(matrix, chains, pairs)
+
+    def test_a_ring_without_junction_gets_one(self) -> None:
+        ring = [0, 1, 2, 3, 4]
+        for both in (False, True):
+            src = ring + (ring[1:] + ring[:1] if both else [])
+            dst = ring[1:] + ring[:1] + (ring if both else [])
+            matrix = csr_matrix((np.arange(1.0, len(src) + 1), (src, dst)), shape=(5, 5))
+            chains = contract(matrix)
+            assert len(chains.junction) == 1
+            assert_routes_match(matrix, chains, np.array([(s, t) for s in ring for t in ring]))
+
+    def test_parallel_chains_keep_the_shorter(self) -> None:
+        # 0 -> 1 -> 3 (2 + 2) and 0 -> 2 -> 3 (1 + 1), both one-way, plus a junction edge 3 -> 0
+        matrix = csr_matrix(([2.0, 2.0, 1.0, 1.0, 5.0], ([0, 1, 0, 2, 3], [1, 3, 2, 3, 0])), shape=(4, 4))
+        chains = contract(matrix)
+        assert chain_route(chains, 0, 3) == (2.0, [0, 2, 3])
+        assert chain_route(chains, 1, 2) == (8.0, [1, 3, 0, 2])
+
+    def test_one_way_chains_are_not_walked_backwards(self) -> None:
+        matrix = csr_matrix((np.ones(4), ([0, 1, 2, 3], [1, 2, 3, 4])), shape=(5, 5))
+        chains = contract(matrix)
+        assert chain_route(chains, 1, 3) == (2.0, [1, 2, 3])
+        assert chain_route(chains, 3, 1) == (np.inf, [])
+
+    @pytest.mark.parametrize("seed", range(40))
+    def test_random_graphs_route_like_dijkstra(self, seed: int) -> None:
+        matrix = random_graph(seed)
+        chains = contract(matrix)
+        n = matrix.shape[0]
+        pairs = np.random.default_rng(seed).integers(0, n, size=(min(60, n * n), 2))
+        assert_routes_match(matrix, chains, pairs)
+
+    def test_a_street_grid_routes_like_dijkstra(self) -> None:
+        matrix = city_matrix(4)
+        chains = contract(matrix)
+        assert len(chains.junction) == 2 * len(chains.head)
+        pairs = np.random.default_rng(0).integers(0, matrix.shape[0], size=(40, 2))
+        assert_routes_match(matrix, chains, pairs)
+
+    def test_a_limit_below_the_route_finds_nothing(self) -> None:
+        matrix = city_matrix(3)
+        chains = contract(matrix)
+        length, nodes = chain_route(chains, 0, matrix.shape[0] - 1)
+        assert nodes and chain_route(chains, 0, matrix.shape[0] - 1, 0.5 * length) == (np.inf, [])
+
+    def test_bad_input_negative_or_unknown_nodes(self) -> None:
+        chains = contract(city_matrix(2))
+        with pytest.raises(IndexError):
+            chain_route(chains, len(chains.chain_of), 0)
