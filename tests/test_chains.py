@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
+from scipy.sparse.csgraph import connected_components, dijkstra
 
-from epg.graph.chains import ChainGraph, chain_route, contract
+from epg.graph.chains import ChainGraph, chain_route, contract, node_components
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
@@ -89,7 +89,7 @@ class TestContract:
 
     def test_shapes_every_node_is_a_junction_or_on_one_chain(self) -> None:
         chains = contract(random_graph(3))
-        n = len(chains.chain_of)
+        n = len(chains.slot)
         assert len(chains.junction) + len(chains.flat) == n
         assert sorted(np.concatenate([chains.junction, chains.flat]).tolist()) == list(range(n))
         assert len(chains.edge_chain) == chains.matrix.nnz
@@ -136,9 +136,26 @@ class TestContract:
         pairs = np.random.default_rng(seed).integers(0, n, size=(min(60, n * n), 2))
         assert_routes_match(matrix, chains, pairs)
 
+    @pytest.mark.parametrize("seed", range(20))
+    def test_components_are_the_full_graphs(self, seed: int) -> None:
+        matrix = random_graph(seed)
+        count, labels = node_components(contract(matrix))
+        truth_count, truth = connected_components(matrix, directed=False)
+        assert count == truth_count and labels.shape == (matrix.shape[0],)
+        assert len(set(zip(labels.tolist(), truth.tolist()))) == count
+        assert set(labels.tolist()) == set(range(count))
+
+    def test_symmetric_contraction_routes_like_dijkstra(self) -> None:
+        for seed in range(10):
+            half = random_graph(seed)
+            matrix = (half + half.T).tocsr()
+            pairs = np.random.default_rng(seed).integers(0, matrix.shape[0], size=(30, 2))
+            assert_routes_match(matrix, contract(matrix, symmetric=True), pairs)
+
     def test_a_street_grid_routes_like_dijkstra(self) -> None:
         matrix = city_matrix(4)
-        chains = contract(matrix)
+        chains = contract(matrix, symmetric=True)
+        assert node_components(chains)[0] == 1
         assert len(chains.junction) == 2 * len(chains.head)
         pairs = np.random.default_rng(0).integers(0, matrix.shape[0], size=(40, 2))
         assert_routes_match(matrix, chains, pairs)
@@ -152,4 +169,4 @@ class TestContract:
     def test_bad_input_negative_or_unknown_nodes(self) -> None:
         chains = contract(city_matrix(2))
         with pytest.raises(IndexError):
-            chain_route(chains, len(chains.chain_of), 0)
+            chain_route(chains, len(chains.slot), 0)

@@ -11,7 +11,7 @@ full graph (the same edges, summed in another order).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -27,20 +27,19 @@ DIRECT = -1
 class ChainGraph:
     """A directed graph contracted to its junctions.
 
-    `matrix` is [m + 1, m + 1] over the m junctions and one spare row (a start inside a chain);
-    `edge_chain[e]` says what matrix entry e stands for: `DIRECT`, 2c (chain c from its head to
-    its tail) or 2c + 1 (tail to head). Chain c's nodes are `flat[ptr[c]:ptr[c + 1]]` from head
-    to tail; `fwd[i]` is the length of the edge into `flat[i]` from the node before it (the
-    head for the first), `bwd[i]` of the edge back (inf on one-way chains); `tail_fwd`,
+    `matrix` is [m + 1, m + 1] over the m junctions (`junction`: their nodes) and one spare
+    row (a start inside a chain); `edge_chain[e]` says what matrix entry e stands for: `DIRECT`,
+    2c (chain c from its head to its tail) or 2c + 1 (tail to head). `slot[v]` is node v's
+    junction index, or -1 - i for `flat[i]`. Chain c's nodes are `flat[ptr[c]:ptr[c + 1]]` from
+    head to tail; `fwd[i]` is the length of the edge into `flat[i]` from the node before it
+    (the head for the first), `bwd[i]` of the edge back (inf on one-way chains); `tail_fwd`,
     `tail_bwd` are the last node's edges to and from the tail."""
 
     matrix: csr_matrix
     edge_chain: NDArray[np.int64]
     junction: NDArray[np.int64]
-    junction_of: NDArray[np.int64]
-    chain_of: NDArray[np.int64]
-    place: NDArray[np.int64]
-    flat: NDArray[np.int64]
+    slot: NDArray[np.integer[Any]]
+    flat: NDArray[np.integer[Any]]
     fwd: NDArray[np.float64]
     bwd: NDArray[np.float64]
     ptr: NDArray[np.int64]
@@ -51,106 +50,108 @@ class ChainGraph:
     total: float
     """Sum of the full graph's edge lengths: no shortest path is longer."""
 
+    def place(self, node: int) -> tuple[int, int]:
+        """(chain, index in `flat`) of a node inside a chain; (-1, -1) for a junction."""
+        slot = int(self.slot[node])
+        if slot >= 0:
+            return -1, -1
+        i = -1 - slot
+        return int(np.searchsorted(self.ptr, i, side="right")) - 1, i
+
 
 @dataclass(frozen=True)
-class _Nodes:
-    """Per node of the full graph: first and last out-neighbour and in-neighbour with their
-    edge lengths, and whether it is inside a chain (two-way or one-way)."""
+class _Inner:
+    """The chain nodes `node` [k], their neighbours `a` and `b` (a before b on a one-way chain)
+    and the edge lengths `a_in` (a to the node), `a_out` (back), `b_in`, `b_out` (inf where
+    there is no such edge)."""
 
-    out: tuple[NDArray[np.int32], NDArray[np.int32]]
-    out_w: tuple[NDArray[np.float64], NDArray[np.float64]]
-    into: tuple[NDArray[np.int32], NDArray[np.int32]]
-    into_w: tuple[NDArray[np.float64], NDArray[np.float64]]
+    node: NDArray[np.int64]
+    a: NDArray[np.integer[Any]]
+    b: NDArray[np.integer[Any]]
+    a_in: NDArray[np.float64]
+    a_out: NDArray[np.float64]
+    b_in: NDArray[np.float64]
+    b_out: NDArray[np.float64]
     two_way: NDArray[np.bool_]
-    one_way: NDArray[np.bool_]
 
 
-def _canonical(matrix: csr_matrix) -> tuple[csr_matrix, NDArray[np.int32]]:
+def _canonical(matrix: csr_matrix) -> csr_matrix:
     """Canonical CSR (sorted, duplicates summed) without self-loops (no shortest path uses
-    one) and the row of each entry; the input is not changed."""
+    one); the input is not changed."""
     m = csr_matrix(matrix, dtype=np.float64)
     if not m.has_canonical_format:
         m = m.copy()
         m.sum_duplicates()
+    if m.diagonal().any():
+        m = m.copy()
+        m.setdiag(0.0)
+        m.eliminate_zeros()
+    return m
+
+
+def _inner_symmetric(m: csr_matrix, forced: NDArray[np.bool_]) -> _Inner:
+    """Chain nodes of a symmetric matrix: two neighbours (the edges both ways, one length)."""
+    node = np.flatnonzero((np.diff(m.indptr) == 2) & ~forced)
+    e = m.indptr[node]
+    wa, wb = m.data[e], m.data[e + 1]
+    return _Inner(node, m.indices[e], m.indices[e + 1], wa, wa, wb, wb, np.ones(len(node), bool))
+
+
+def _inner_directed(m: csr_matrix, forced: NDArray[np.bool_]) -> _Inner:
+    """Chain nodes: two distinct neighbours, either both ways to each (two-way) or in from one
+    and out to the other (one-way)."""
     n = m.shape[0]
-    rows = np.repeat(np.arange(n, dtype=np.int32), np.diff(m.indptr))
-    keep = rows != m.indices
-    if keep.all():
-        return m, rows
-    indptr = np.concatenate([[0], np.cumsum(np.bincount(rows[keep], minlength=n))])
-    return csr_matrix((m.data[keep], m.indices[keep], indptr), shape=m.shape), rows[keep]
+    out_deg = np.diff(m.indptr)
+    in_deg = np.bincount(m.indices, minlength=n)
+    cand = (((out_deg == 2) & (in_deg == 2)) | ((out_deg == 1) & (in_deg == 1))) & ~forced
+    node = np.flatnonzero(cand)
+    k = len(node)
+    local = np.full(n, -1, np.int64)
+    local[node] = np.arange(k)
+    sel = cand[m.indices]
+    c, r, w = local[m.indices[sel]], np.repeat(np.arange(n), out_deg)[sel], m.data[sel]
+    in0, in1 = np.full(k, n, np.int64), np.full(k, -1, np.int64)
+    np.minimum.at(in0, c, r)
+    np.maximum.at(in1, c, r)
+    w0, w1 = np.full(k, np.inf), np.full(k, np.inf)
+    at0, at1 = r == in0[c], r == in1[c]
+    w0[c[at0]], w1[c[at1]] = w[at0], w[at1]
+    e = m.indptr[node]
+    two = out_deg[node] == 2
+    o0, o1, ow0, ow1 = m.indices[e], m.indices[e + two], m.data[e], m.data[e + two]
+    one_way = ~two & (o0 != in0)
+    keep = (two & (o0 == in0) & (o1 == in1)) | one_way
+    inner = _Inner(node, np.where(one_way, in0, o0), np.where(one_way, o0, o1), w0,
+                   np.where(one_way, np.inf, ow0), np.where(one_way, np.inf, w1),
+                   np.where(one_way, ow0, ow1), ~one_way)
+    return _Inner(*(getattr(inner, f.name)[keep] for f in fields(inner)))
 
 
-def _gather(values: NDArray[Any], at: NDArray[np.int64], has: NDArray[np.bool_], fill: float) -> NDArray[Any]:
-    """`values[at]` where `has`, else `fill` (also for an empty `values`)."""
-    if not len(values):
-        return np.full(len(at), fill, dtype=values.dtype)
-    return np.where(has, values[np.minimum(at, len(values) - 1)], fill)
-
-
-def _nodes(m: csr_matrix, rows: NDArray[np.int32], forced: NDArray[np.bool_], symmetric: bool) -> _Nodes:
-    """Neighbours of every node and the chain interiors: two distinct neighbours, either both
-    ways to each (two-way) or in from one and out to the other (one-way); `forced` stay
-    junctions. A `symmetric` matrix's in-neighbours are its out-neighbours."""
-    n = m.shape[0]
-    out_deg = np.diff(m.indptr).astype(np.int32)
-    cols = m.indices
-    has = out_deg > 0
-    out = (_gather(cols, m.indptr[:-1], has, -1), _gather(cols, m.indptr[1:] - 1, has, -1))
-    out_w = (_gather(m.data, m.indptr[:-1], has, np.inf), _gather(m.data, m.indptr[1:] - 1, has, np.inf))
-    if symmetric:
-        two_way = (out_deg == 2) & ~forced
-        return _Nodes(out, out_w, out, out_w, two_way, np.zeros(n, bool))
-    in_deg = np.bincount(cols, minlength=n)
-    in0, in1 = np.full(n, n, np.int32), np.full(n, -1, np.int32)
-    np.minimum.at(in0, cols, rows)
-    np.maximum.at(in1, cols, rows)
-    w0, w1 = np.full(n, np.inf), np.full(n, np.inf)
-    at0, at1 = rows == in0[cols], rows == in1[cols]
-    w0[cols[at0]], w1[cols[at1]] = m.data[at0], m.data[at1]
-    two_way = (out_deg == 2) & (in_deg == 2) & (out[0] == in0) & (out[1] == in1) & ~forced
-    one_way = (out_deg == 1) & (in_deg == 1) & (out[0] != in0) & ~forced
-    return _Nodes(out, out_w, (in0, in1), (w0, w1), two_way, one_way)
-
-
-def _ends(nodes: _Nodes) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
-    """Each chain node's two neighbours, the one a one-way chain comes in from first."""
-    a = np.where(nodes.one_way, nodes.into[0], nodes.out[0])
-    b = np.where(nodes.one_way, nodes.out[0], nodes.out[1])
-    return a, b
-
-
-def _inner_graph(nodes: _Nodes, ones: NDArray[np.float64]
-                 ) -> tuple[NDArray[np.int64], csr_matrix, NDArray[np.bool_]]:
-    """The chain nodes, the CSR of the edges between them (their local indices; `ones`, at
-    least twice as many as the nodes, lends its data) and which of them may start their chain
-    (next to a junction, upstream on a one-way chain)."""
-    inner = np.flatnonzero(nodes.two_way | nodes.one_way)
-    k = len(inner)
-    local = np.full(len(nodes.two_way) + 1, -1, np.int32)
-    local[inner] = np.arange(k, dtype=np.int32)
-    a, b = _ends(nodes)
+def _inner_graph(inner: _Inner, n: int) -> tuple[csr_matrix, NDArray[np.bool_]]:
+    """The CSR of the edges between chain nodes (their indices in `inner`) and which of them
+    may start their chain (next to a junction, upstream on a one-way chain)."""
+    k = len(inner.node)
+    local = np.full(n, -1, np.int32)
+    local[inner.node] = np.arange(k, dtype=np.int32)
     pair = np.empty(2 * k, np.int32)
-    pair[0::2], pair[1::2] = local[a[inner]], local[b[inner]]
+    pair[0::2], pair[1::2] = local[inner.a], local[inner.b]
     linked = pair >= 0
-    indptr = np.zeros(k + 1, np.int64)
-    np.cumsum(linked[0::2].astype(np.int64) + linked[1::2], out=indptr[1:])
-    graph = csr_matrix((ones[:int(indptr[-1])], pair[linked], indptr), shape=(k, k))
-    upstream = ~linked[0::2] | (~linked[1::2] & nodes.two_way[inner])
-    return inner, graph, upstream
+    indptr = np.zeros(k + 1, np.int32)
+    np.cumsum(linked[0::2].astype(np.int32) + linked[1::2], out=indptr[1:])
+    ones = np.broadcast_to(np.float64(1.0), (int(indptr[-1]),))
+    upstream = ~linked[0::2] | (~linked[1::2] & inner.two_way)
+    return csr_matrix((ones, pair[linked], indptr), shape=(k, k)), upstream
 
 
-def _chains(m: csr_matrix, rows: NDArray[np.int32], symmetric: bool) -> tuple[_Nodes, NDArray[np.int64], NDArray[np.int64],
-                                                               NDArray[np.int64]]:
-    """The chain nodes, each chain's nodes in order from one end (the upstream end of a
-    one-way chain) and where each chain starts: (nodes, flat, ptr, label of each chain node).
-    A cycle of chain nodes with no junction gets its lowest node made a junction."""
+def _chains(m: csr_matrix, symmetric: bool) -> tuple[_Inner, NDArray[np.int64], NDArray[np.int64]]:
+    """The chain nodes, their order (indices in the first) chain by chain from one end (the
+    upstream end of a one-way chain), and where each chain starts in that order. A cycle of
+    chain nodes with no junction gets its lowest node made a junction."""
     forced = np.zeros(m.shape[0], bool)
-    ones = np.ones(3 * m.shape[0])
     while True:
-        nodes = _nodes(m, rows, forced, symmetric)
-        inner, graph, upstream = _inner_graph(nodes, ones)
-        k = len(inner)
+        inner = (_inner_symmetric if symmetric else _inner_directed)(m, forced)
+        graph, upstream = _inner_graph(inner, m.shape[0])
+        k = len(inner.node)
         count, label = connected_components(graph, directed=True, connection="strong")
         start = np.full(count, k, np.int64)
         np.minimum.at(start, label[upstream], np.flatnonzero(upstream))
@@ -158,57 +159,62 @@ def _chains(m: csr_matrix, rows: NDArray[np.int32], symmetric: bool) -> tuple[_N
             break
         loose = np.full(count, k, np.int64)
         np.minimum.at(loose, label, np.arange(k))
-        forced[inner[loose[start == k]]] = True
-    seeded = csr_matrix((ones[:graph.nnz + count], np.concatenate([graph.indices, start]),
-                         np.concatenate([graph.indptr, [graph.nnz + count]])), shape=(k + 1, k + 1))
+        forced[inner.node[loose[start == k]]] = True
+    seeded = csr_matrix((np.broadcast_to(np.float64(1.0), (graph.nnz + count,)),
+                         np.concatenate([graph.indices, start.astype(np.int32)]),
+                         np.concatenate([graph.indptr, [graph.nnz + count]]).astype(np.int32)),
+                        shape=(k + 1, k + 1))
     order = breadth_first_order(seeded, k, directed=True, return_predecessors=False)[1:]
-    order = order[np.argsort(label[order], kind="stable")]
-    ptr = np.concatenate([[0], np.cumsum(np.bincount(label, minlength=count))]).astype(np.int64)
-    return nodes, inner[order], ptr, label[order]
+    order = order[np.argsort(label[order], kind="stable")].astype(np.int64)
+    ptr = np.zeros(count + 1, np.int64)
+    np.cumsum(np.bincount(label, minlength=count), out=ptr[1:])
+    return inner, order, ptr
 
 
-def _chain_weights(nodes: _Nodes, flat: NDArray[np.int64], ptr: NDArray[np.int64]
+def _chain_weights(inner: _Inner, order: NDArray[np.int64], ptr: NDArray[np.int64], symmetric: bool
                    ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64],
                               NDArray[np.float64], NDArray[np.float64]]:
-    """Head and tail junction of each chain and the lengths along it (`ChainGraph`'s fields)."""
-    a, b = _ends(nodes)
-    firsts, lasts = flat[ptr[:-1]], flat[ptr[1:] - 1]
-    single = ptr[1:] - ptr[:-1] == 1
-    second = np.where(single, -1, flat[np.minimum(ptr[:-1] + 1, len(flat) - 1)])
-    head = np.where(a[firsts] != second, a[firsts], b[firsts])
-    before_last = np.where(single, head, flat[np.maximum(ptr[1:] - 2, 0)])
-    tail = np.where(b[lasts] != before_last, b[lasts], a[lasts])
-    prev = np.empty_like(flat)
-    prev[1:] = flat[:-1]
-    prev[ptr[:-1]] = head
-    fwd = np.where(nodes.into[0][flat] == prev, nodes.into_w[0][flat], nodes.into_w[1][flat])
-    bwd = np.where(nodes.out[0][flat] == prev, nodes.out_w[0][flat], nodes.out_w[1][flat])
-    bwd[nodes.one_way[flat]] = np.inf
-    tail_fwd = np.where(nodes.out[0][lasts] == tail, nodes.out_w[0][lasts], nodes.out_w[1][lasts])
-    tail_bwd = np.where(nodes.into[0][lasts] == tail, nodes.into_w[0][lasts], nodes.into_w[1][lasts])
-    tail_bwd[nodes.one_way[lasts]] = np.inf
+    """Head and tail junction of each chain and the lengths along it (`ChainGraph`'s fields;
+    a symmetric graph's `bwd` is its `fwd`)."""
+    nodes, a, b = inner.node[order], inner.a[order], inner.b[order]
+    starts, ends = ptr[:-1], ptr[1:] - 1
+    single = ends == starts
+    second = np.where(single, -1, nodes[np.minimum(starts + 1, max(len(nodes) - 1, 0))])
+    head = np.where(a[starts] != second, a[starts], b[starts]).astype(np.int64)
+    before_last = np.where(single, head, nodes[np.maximum(ends - 1, 0)])
+    tail = np.where(b[ends] != before_last, b[ends], a[ends]).astype(np.int64)
+    prev = np.empty_like(nodes)
+    prev[1:] = nodes[:-1]
+    prev[starts] = head
+    from_a = a == prev
+    fwd = np.where(from_a, inner.a_in[order], inner.b_in[order])
+    bwd = fwd if symmetric else np.where(from_a, inner.a_out[order], inner.b_out[order])
+    last, to_b = order[ends], b[ends] == tail
+    tail_fwd = np.where(to_b, inner.b_out[last], inner.a_out[last])
+    tail_bwd = np.where(to_b, inner.b_in[last], inner.a_in[last])
     return head, tail, fwd, bwd, tail_fwd, tail_bwd
 
 
-def _junction_matrix(m: csr_matrix, rows: NDArray[np.int32], junction_of: NDArray[np.int64], count: int,
+def _junction_matrix(m: csr_matrix, junction: NDArray[np.int64],
                      chain_edges: tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64],
                                         NDArray[np.int64]]) -> tuple[csr_matrix, NDArray[np.int64]]:
-    """[count + 1]^2 CSR of the junction-to-junction edges and the chains' edges, the shortest
+    """[m + 1]^2 CSR of the junction-to-junction edges and the chains' edges, the shortest
     kept where several join the same two junctions (self-loops dropped), and each entry's tag."""
-    u, v = junction_of[rows], junction_of[m.indices]
-    direct = (u >= 0) & (v >= 0)
+    count = len(junction)
+    direct = m[junction][:, junction]
     cu, cv, cw, ctag = chain_edges
     keep = (cu != cv) & np.isfinite(cw)
-    u = np.concatenate([u[direct], cu[keep]])
-    v = np.concatenate([v[direct], cv[keep]])
-    w = np.concatenate([m.data[direct], cw[keep]])
-    tag = np.concatenate([np.full(int(direct.sum()), DIRECT, np.int64), ctag[keep]])
+    u = np.concatenate([np.repeat(np.arange(count, dtype=np.int64), np.diff(direct.indptr)), cu[keep]])
+    v = np.concatenate([direct.indices, cv[keep]])
+    w = np.concatenate([direct.data, cw[keep]])
+    tag = np.concatenate([np.full(direct.nnz, DIRECT, np.int64), ctag[keep]])
     key = u * (count + 1) + v
     order = np.lexsort((w, key))
     first = np.ones(len(order), bool)
     first[1:] = key[order][1:] != key[order][:-1]
     order = order[first]
-    indptr = np.concatenate([[0], np.cumsum(np.bincount(u[order], minlength=count + 1))])
+    indptr = np.zeros(count + 2, np.int64)
+    np.cumsum(np.bincount(u[order], minlength=count + 1), out=indptr[1:])
     matrix = csr_matrix((w[order], v[order].astype(np.int32), indptr.astype(np.int32)),
                         shape=(count + 1, count + 1))
     return matrix, tag[order]
@@ -217,32 +223,47 @@ def _junction_matrix(m: csr_matrix, rows: NDArray[np.int32], junction_of: NDArra
 def contract(matrix: csr_matrix, symmetric: bool = False) -> ChainGraph:
     """The chain graph of directed sparse graph `matrix` (positive edge lengths); `symmetric`
     (each edge's length the same both ways, as the route adjacency's) skips the in-neighbours."""
-    m, rows = _canonical(matrix)
+    m = _canonical(matrix)
     n = m.shape[0]
-    nodes, flat, ptr, label = _chains(m, rows, symmetric)
-    head, tail, fwd, bwd, tail_fwd, tail_bwd = _chain_weights(nodes, flat, ptr)
-    chain_of = np.full(n, -1, np.int64)
-    chain_of[flat] = label
-    place = np.full(n, -1, np.int64)
-    place[flat] = np.arange(len(flat))
-    junction = np.flatnonzero(chain_of < 0)
-    junction_of = np.full(n, -1, np.int64)
-    junction_of[junction] = np.arange(len(junction))
+    inner, order, ptr = _chains(m, symmetric)
+    head, tail, fwd, bwd, tail_fwd, tail_bwd = _chain_weights(inner, order, ptr, symmetric)
+    index = np.int32 if n < 2**31 - 1 else np.int64
+    flat = inner.node[order].astype(index)
+    is_junction = np.ones(n, bool)
+    is_junction[flat] = False
+    junction = np.flatnonzero(is_junction)
+    slot = np.empty(n, index)
+    slot[junction] = np.arange(len(junction))
+    slot[flat] = -1 - np.arange(len(flat))
     fwd_total = _segment_sums(fwd, ptr) + tail_fwd
     bwd_total = _segment_sums(bwd, ptr) + tail_bwd
     chains = np.arange(len(head), dtype=np.int64)
-    hj, tj = junction_of[head], junction_of[tail]
+    hj, tj = slot[head].astype(np.int64), slot[tail].astype(np.int64)
     edges = (np.concatenate([hj, tj]), np.concatenate([tj, hj]), np.concatenate([fwd_total, bwd_total]),
              np.concatenate([2 * chains, 2 * chains + 1]))
-    small, tag = _junction_matrix(m, rows, junction_of, len(junction), edges)
-    return ChainGraph(small, tag, junction, junction_of, chain_of, place, flat, fwd, bwd, ptr, head,
-                      tail, tail_fwd, tail_bwd, float(m.data.sum()))
+    small, tag = _junction_matrix(m, junction, edges)
+    return ChainGraph(small, tag, junction, slot, flat, fwd, bwd, ptr, head, tail, tail_fwd, tail_bwd,
+                      float(m.data.sum()))
+
+
+def node_components(g: ChainGraph) -> tuple[int, NDArray[np.int32]]:
+    """Connected components of the full graph, edge directions ignored: those of the junctions
+    (a chain joins its two ends), each chain node in its head's."""
+    count, labels = connected_components(g.matrix, directed=False)
+    labels = labels[:len(g.junction)]
+    if len(labels) and labels.max() >= count - 1:
+        labels = np.unique(labels, return_inverse=True)[1]
+    out = np.empty(len(g.slot), np.int32)
+    out[g.junction] = labels
+    out[g.flat] = labels[g.slot[np.repeat(g.head, np.diff(g.ptr))]]
+    return int(count) - 1, out
 
 
 def _segment_sums(values: NDArray[np.float64], ptr: NDArray[np.int64]) -> NDArray[np.float64]:
+    """Sum of each `values[ptr[c]:ptr[c + 1]]` (all non-empty)."""
     if len(ptr) <= 1:
         return np.zeros(0)
-    return np.add.reduceat(values, ptr[:-1]) if len(values) else np.zeros(len(ptr) - 1)
+    return np.add.reduceat(values, ptr[:-1])
 
 
 @dataclass(frozen=True)
@@ -257,31 +278,31 @@ class _Leg:
 
 def _legs_out(g: ChainGraph, node: int) -> list[_Leg]:
     """From `node` (inside chain c) along its chain to the tail and back to the head."""
-    c, i = int(g.chain_of[node]), int(g.place[node])
+    c, i = g.place(node)
     p0, p1 = int(g.ptr[c]), int(g.ptr[c + 1])
-    ahead = _Leg(float(g.fwd[i + 1:p1].sum() + g.tail_fwd[c]), int(g.junction_of[g.tail[c]]),
+    ahead = _Leg(float(g.fwd[i + 1:p1].sum() + g.tail_fwd[c]), int(g.slot[g.tail[c]]),
                  np.concatenate([g.flat[i:p1], [g.tail[c]]]))
-    back = _Leg(float(g.bwd[p0:i + 1].sum()), int(g.junction_of[g.head[c]]),
+    back = _Leg(float(g.bwd[p0:i + 1].sum()), int(g.slot[g.head[c]]),
                 np.concatenate([g.flat[p0:i + 1][::-1], [g.head[c]]]))
     return [leg for leg in (ahead, back) if np.isfinite(leg.length)]
 
 
 def _legs_in(g: ChainGraph, node: int) -> list[_Leg]:
     """Into `node` (inside chain c) from its chain's head and from its tail."""
-    c, i = int(g.chain_of[node]), int(g.place[node])
+    c, i = g.place(node)
     p0, p1 = int(g.ptr[c]), int(g.ptr[c + 1])
-    ahead = _Leg(float(g.fwd[p0:i + 1].sum()), int(g.junction_of[g.head[c]]),
+    ahead = _Leg(float(g.fwd[p0:i + 1].sum()), int(g.slot[g.head[c]]),
                  np.concatenate([[g.head[c]], g.flat[p0:i + 1]]))
-    back = _Leg(float(g.bwd[i + 1:p1].sum() + g.tail_bwd[c]), int(g.junction_of[g.tail[c]]),
+    back = _Leg(float(g.bwd[i + 1:p1].sum() + g.tail_bwd[c]), int(g.slot[g.tail[c]]),
                 np.concatenate([[g.tail[c]], g.flat[i:p1][::-1]]))
     return [leg for leg in (ahead, back) if np.isfinite(leg.length)]
 
 
 def _along(g: ChainGraph, start: int, goal: int) -> list[_Leg]:
     """The way from `start` to `goal` inside their common chain, if they share one."""
-    if g.chain_of[start] < 0 or g.chain_of[start] != g.chain_of[goal]:
+    (c, i), (d, j) = g.place(start), g.place(goal)
+    if c < 0 or c != d:
         return []
-    i, j = int(g.place[start]), int(g.place[goal])
     if i < j:
         return [_Leg(float(g.fwd[i + 1:j + 1].sum()), -1, g.flat[i:j + 1])]
     leg = _Leg(float(g.bwd[j + 1:i + 1].sum()), -1, g.flat[j:i + 1][::-1])
@@ -320,8 +341,8 @@ def _goal_way(g: ChainGraph, dist: NDArray[np.float64], start: int, goal: int
               ) -> tuple[float, int, NDArray[np.int64]]:
     """The shortest way to `goal` given the contracted distances `dist`: (length, junction it
     leaves the contracted graph at or -1 inside the start's chain, the full nodes after it)."""
-    if g.chain_of[goal] < 0:
-        j = int(g.junction_of[goal])
+    if g.slot[goal] >= 0:
+        j = int(g.slot[goal])
         ways = [(float(dist[j]), j, np.zeros(0, np.int64))]
     else:
         ways = [(float(dist[leg.junction]) + leg.length, leg.junction, leg.nodes[1:])
@@ -336,8 +357,9 @@ def chain_route(g: ChainGraph, start: int, goal: int, limit: float = np.inf) -> 
     if start == goal:
         return 0.0, [start]
     outer = len(g.junction)
-    starts = [] if g.chain_of[start] < 0 else _legs_out(g, start)
-    source = outer if starts or g.chain_of[start] >= 0 else int(g.junction_of[start])
+    inside = bool(g.slot[start] < 0)
+    starts = _legs_out(g, start) if inside else []
+    source = outer if inside else int(g.slot[start])
     matrix = _with_start(g, starts) if source == outer else g.matrix
     dist, pred = dijkstra(matrix, directed=True, indices=source, return_predecessors=True, limit=limit)
     length, end, tail = _goal_way(g, dist, start, goal)

@@ -44,6 +44,7 @@ from epg.tasks.answers import floor_plan_answer
 from epg.tasks.floorplan import floor_plan
 from epg.tasks.live import LiveMap, create_live_map
 from epg.tasks.locate import scene_refiner
+from epg.tasks.navigate import components
 from epg.tasks.query import MapSearch
 from epg.tasks.schema import FloorPlanAnswer
 from epg.tasks.verdict import map_thresholds
@@ -204,6 +205,7 @@ class MapService:
                 shape = (intr.height, intr.width, 3) if intr else (240, 320, 3)
                 search.image(np.zeros(shape, np.uint8), 1)
         map_thresholds(served.graph)
+        components(served.graph)  # builds the contracted route graph: the first route is warm too
         if SCENE_POINTS_KEY in served.graph.extras:
             served.refiner()
 

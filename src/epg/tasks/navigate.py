@@ -19,10 +19,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components
 
 from epg.errors import EpgError
-from epg.graph.chains import ChainGraph, chain_route, contract
+from epg.graph.chains import ChainGraph, chain_route, contract, node_components
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.tasks.extract import unreadable_message
 from epg.tasks.query import NO_NODES, MapSearch, QueryHit
@@ -46,12 +45,12 @@ def adjacency(graph: EmbeddingPoseGraph) -> csr_matrix:
 
 
 def _components(graph: EmbeddingPoseGraph) -> tuple[int, NDArray[np.int32]]:
-    count, labels = connected_components(adjacency(graph), directed=False)
-    return int(count), labels.astype(np.int32)
+    return node_components(route_graph(graph))
 
 
 def components(graph: EmbeddingPoseGraph) -> tuple[int, NDArray[np.int32]]:
-    """Number of connected components and the component of each node (kept with the graph)."""
+    """Number of connected components and the component of each node (kept with the graph;
+    computed on the contracted graph, a tenth of the nodes of a street map)."""
     return graph.derived("components", _components, graph.edges, graph.edge_length)
 
 
@@ -80,12 +79,13 @@ class Route:
 
 
 def _route_graph(graph: EmbeddingPoseGraph) -> ChainGraph:
-    return contract(adjacency(graph), symmetric=True)
+    return contract(_adjacency(graph), symmetric=True)
 
 
 def route_graph(graph: EmbeddingPoseGraph) -> ChainGraph:
     """The adjacency contracted to its junctions, one edge per chain of two-neighbour nodes
-    (`epg.graph.chains`): what routes are searched on, built once per graph and kept with it."""
+    (`epg.graph.chains`): what routes and components are computed on, built once per graph
+    and kept with it (the full adjacency is not kept)."""
     return graph.derived("route-chains", _route_graph, graph.edges, graph.edge_length)
 
 
