@@ -342,8 +342,8 @@ t0 = time.perf_counter(); shortest_route(graph, a, b); out["route_first_s"] = ti
 t0 = time.perf_counter(); route = shortest_route(graph, c, d); out["route_s"] = time.perf_counter() - t0
 out["route_nodes"] = len(route.nodes)
 near = near_node(graph.positions, a)
-t0 = time.perf_counter(); route = shortest_route(graph, a, near); out["route_near_s"] = time.perf_counter() - t0
-out["route_near_m"] = route.length_m
+t0 = time.perf_counter(); near_route = shortest_route(graph, a, near)
+out["route_near_s"], out["route_near_m"] = time.perf_counter() - t0, near_route.length_m
 out["rss_mb"], out["peak_rss_mb"] = rss_mb(), peak_rss_mb()
 print(json.dumps(out))
 """

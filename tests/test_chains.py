@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import sys
 from pathlib import Path
 
@@ -73,7 +74,7 @@ def assert_routes_match(matrix: csr_matrix, chains: ChainGraph, pairs: NDArray[n
             continue
         assert length == pytest.approx(truth, rel=1e-9, abs=1e-12)
         assert nodes[0] == start and nodes[-1] == goal
-        steps = [matrix[a, b] if dense is None else dense[a, b] for a, b in zip(nodes[:-1], nodes[1:])]
+        steps = [matrix[a, b] if dense is None else dense[a, b] for a, b in itertools.pairwise(nodes)]
         assert all(s > 0 for s in steps), (start, goal, nodes)
         assert sum(steps) == pytest.approx(truth, rel=1e-9, abs=1e-12)
 

@@ -11,6 +11,7 @@ full graph (the same edges, summed in another order).
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -273,7 +274,7 @@ class _Leg:
 
     length: float
     junction: int
-    nodes: NDArray[np.int64]
+    nodes: NDArray[np.integer[Any]]
 
 
 def _legs_out(g: ChainGraph, node: int) -> list[_Leg]:
@@ -322,10 +323,10 @@ def _with_start(g: ChainGraph, legs: list[_Leg]) -> csr_matrix:
                        np.concatenate([g.matrix.indices, cols]), indptr), shape=g.matrix.shape)
 
 
-def _expand(g: ChainGraph, path: list[int]) -> list[NDArray[np.int64]]:
+def _expand(g: ChainGraph, path: list[int]) -> list[NDArray[np.integer[Any]]]:
     """The full nodes after the first of contracted path `path` (junction indices)."""
     out = []
-    for u, v in zip(path[:-1], path[1:]):
+    for u, v in itertools.pairwise(path):
         row = slice(g.matrix.indptr[u], g.matrix.indptr[u + 1])
         e = int(g.matrix.indptr[u] + np.searchsorted(g.matrix.indices[row], v))
         tag = int(g.edge_chain[e])
@@ -338,15 +339,16 @@ def _expand(g: ChainGraph, path: list[int]) -> list[NDArray[np.int64]]:
 
 
 def _goal_way(g: ChainGraph, dist: NDArray[np.float64], start: int, goal: int
-              ) -> tuple[float, int, NDArray[np.int64]]:
+              ) -> tuple[float, int, NDArray[np.integer[Any]]]:
     """The shortest way to `goal` given the contracted distances `dist`: (length, junction it
     leaves the contracted graph at or -1 inside the start's chain, the full nodes after it)."""
+    ways: list[tuple[float, int, NDArray[np.integer[Any]]]] = []
     if g.slot[goal] >= 0:
         j = int(g.slot[goal])
-        ways = [(float(dist[j]), j, np.zeros(0, np.int64))]
+        ways.append((float(dist[j]), j, np.zeros(0, np.int64)))
     else:
-        ways = [(float(dist[leg.junction]) + leg.length, leg.junction, leg.nodes[1:])
-                for leg in _legs_in(g, goal)]
+        ways += [(float(dist[leg.junction]) + leg.length, leg.junction, leg.nodes[1:])
+                 for leg in _legs_in(g, goal)]
     ways += [(leg.length, -1, leg.nodes) for leg in _along(g, start, goal)]
     return min(ways, key=lambda w: w[0], default=(np.inf, -1, np.zeros(0, np.int64)))
 
@@ -371,9 +373,8 @@ def chain_route(g: ChainGraph, start: int, goal: int, limit: float = np.inf) -> 
     while path[-1] != source:
         path.append(int(pred[path[-1]]))
     path.reverse()
+    head: list[NDArray[np.integer[Any]]] = [np.array([start], np.int64)]
     if source == outer:
         leg = min((leg for leg in starts if leg.junction == path[1]), key=lambda leg: leg.length)
         head, path = [leg.nodes], path[1:]
-    else:
-        head = [np.array([start], np.int64)]
     return length, np.concatenate(head + _expand(g, path) + [tail]).astype(np.int64).tolist()
