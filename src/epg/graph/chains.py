@@ -144,7 +144,7 @@ def _inner_graph(inner: _Inner, n: int) -> tuple[csr_matrix, NDArray[np.bool_]]:
     return csr_matrix((ones, pair[linked], indptr), shape=(k, k)), upstream
 
 
-def _chains(m: csr_matrix, symmetric: bool) -> tuple[_Inner, NDArray[np.int64], NDArray[np.int64]]:
+def _chains(m: csr_matrix, symmetric: bool) -> tuple[_Inner, NDArray[np.int32], NDArray[np.int64]]:
     """The chain nodes, their order (indices in the first) chain by chain from one end (the
     upstream end of a one-way chain), and where each chain starts in that order. A cycle of
     chain nodes with no junction gets its lowest node made a junction."""
@@ -166,13 +166,13 @@ def _chains(m: csr_matrix, symmetric: bool) -> tuple[_Inner, NDArray[np.int64], 
                          np.concatenate([graph.indptr, [graph.nnz + count]]).astype(np.int32)),
                         shape=(k + 1, k + 1))
     order = breadth_first_order(seeded, k, directed=True, return_predecessors=False)[1:]
-    order = order[np.argsort(label[order], kind="stable")].astype(np.int64)
+    order = order[np.argsort(label[order], kind="stable")]
     ptr = np.zeros(count + 1, np.int64)
     np.cumsum(np.bincount(label, minlength=count), out=ptr[1:])
     return inner, order, ptr
 
 
-def _chain_weights(inner: _Inner, order: NDArray[np.int64], ptr: NDArray[np.int64], symmetric: bool
+def _chain_weights(inner: _Inner, order: NDArray[np.int32], ptr: NDArray[np.int64], symmetric: bool
                    ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64],
                               NDArray[np.float64], NDArray[np.float64]]:
     """Head and tail junction of each chain and the lengths along it (`ChainGraph`'s fields;
@@ -188,8 +188,13 @@ def _chain_weights(inner: _Inner, order: NDArray[np.int64], ptr: NDArray[np.int6
     prev[1:] = nodes[:-1]
     prev[starts] = head
     from_a = a == prev
-    fwd = np.where(from_a, inner.a_in[order], inner.b_in[order])
-    bwd = fwd if symmetric else np.where(from_a, inner.a_out[order], inner.b_out[order])
+    del nodes, prev
+    fwd = inner.b_in[order]
+    fwd[from_a] = inner.a_in[order[from_a]]
+    bwd = fwd
+    if not symmetric:
+        bwd = inner.b_out[order]
+        bwd[from_a] = inner.a_out[order[from_a]]
     last, to_b = order[ends], b[ends] == tail
     tail_fwd = np.where(to_b, inner.b_out[last], inner.a_out[last])
     tail_bwd = np.where(to_b, inner.b_in[last], inner.a_in[last])
@@ -230,6 +235,7 @@ def contract(matrix: csr_matrix, symmetric: bool = False) -> ChainGraph:
     head, tail, fwd, bwd, tail_fwd, tail_bwd = _chain_weights(inner, order, ptr, symmetric)
     index = np.int32 if n < 2**31 - 1 else np.int64
     flat = inner.node[order].astype(index)
+    del inner, order
     is_junction = np.ones(n, bool)
     is_junction[flat] = False
     junction = np.flatnonzero(is_junction)
