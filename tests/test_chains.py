@@ -129,6 +129,12 @@ class TestContract:
         assert chain_route(chains, 1, 3) == (2.0, [1, 2, 3])
         assert chain_route(chains, 3, 1) == (np.inf, [])
 
+
+class TestChainRoute:
+    def test_smoke_start_equals_goal(self) -> None:
+        chains = contract(city_matrix(2), symmetric=True)
+        assert chain_route(chains, 3, 3) == (0.0, [3])
+
     @pytest.mark.parametrize("seed", range(40))
     def test_random_graphs_route_like_dijkstra(self, seed: int) -> None:
         matrix = random_graph(seed)
@@ -136,15 +142,6 @@ class TestContract:
         n = matrix.shape[0]
         pairs = np.random.default_rng(seed).integers(0, n, size=(min(60, n * n), 2))
         assert_routes_match(matrix, chains, pairs)
-
-    @pytest.mark.parametrize("seed", range(20))
-    def test_components_are_the_full_graphs(self, seed: int) -> None:
-        matrix = random_graph(seed)
-        count, labels = node_components(contract(matrix))
-        truth_count, truth = connected_components(matrix, directed=False)
-        assert count == truth_count and labels.shape == (matrix.shape[0],)
-        assert len(set(zip(labels.tolist(), truth.tolist()))) == count
-        assert set(labels.tolist()) == set(range(count))
 
     def test_symmetric_contraction_routes_like_dijkstra(self) -> None:
         for seed in range(10):
@@ -167,7 +164,22 @@ class TestContract:
         length, nodes = chain_route(chains, 0, matrix.shape[0] - 1)
         assert nodes and chain_route(chains, 0, matrix.shape[0] - 1, 0.5 * length) == (np.inf, [])
 
-    def test_bad_input_negative_or_unknown_nodes(self) -> None:
+    def test_bad_input_unknown_nodes(self) -> None:
         chains = contract(city_matrix(2))
         with pytest.raises(IndexError):
             chain_route(chains, len(chains.slot), 0)
+
+
+class TestNodeComponents:
+    @pytest.mark.parametrize("seed", range(20))
+    def test_components_are_the_full_graphs(self, seed: int) -> None:
+        matrix = random_graph(seed)
+        count, labels = node_components(contract(matrix))
+        truth_count, truth = connected_components(matrix, directed=False)
+        assert count == truth_count and labels.shape == (matrix.shape[0],)
+        assert len(set(zip(labels.tolist(), truth.tolist()))) == count
+        assert set(labels.tolist()) == set(range(count))
+
+    def test_bad_input_an_empty_graph_has_no_components(self) -> None:
+        count, labels = node_components(contract(csr_matrix((0, 0))))
+        assert count == 0 and labels.shape == (0,)

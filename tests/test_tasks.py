@@ -23,7 +23,7 @@ from epg.graph.storage import load_map, save_map
 from epg.tasks.disambiguate import disambiguate, frustum_overlaps, group_hits
 from epg.tasks.extract import extract_query_llm, query_from_sentence
 from epg.tasks.index import EmbeddingIndex
-from epg.tasks.navigate import adjacency, components, navigate, nearest_node, shortest_route
+from epg.tasks.navigate import adjacency, components, navigate, nearest_node, route_graph, shortest_route
 from epg.tasks.query import MapSearch
 
 INTR = {"fx": 300.0, "fy": 300.0, "cx": 160.0, "cy": 120.0, "width": 320, "height": 240}
@@ -276,11 +276,14 @@ class TestNavigation:
         graph = self.corridor(gap=True)
         first = adjacency(graph)
         assert adjacency(graph) is first and components(graph) is components(graph)
+        chains = route_graph(graph)
+        assert route_graph(graph) is chains
         assert shortest_route(graph, 0, 5).reachable and not shortest_route(graph, 0, 7).reachable
         graph.edges = np.concatenate([graph.edges, [[5, 6]]]).astype(np.int32)
         graph.edge_kind = np.concatenate([graph.edge_kind, [1]]).astype(np.uint8)
         graph.edge_length = np.concatenate([graph.edge_length, [8.0]]).astype(np.float32)
         assert adjacency(graph) is not first and components(graph)[0] == 1
+        assert route_graph(graph) is not chains
         route = shortest_route(graph, 0, 7)
         assert route.reachable and route.nodes[-3:] == [5, 6, 7]
 
