@@ -1,0 +1,386 @@
+"""Routes over a contracted graph: the junctions of a node graph, one edge per chain between them.
+
+Most nodes of a pose graph lie on chains (a corridor, a street lane between two crossings):
+they have exactly two neighbours and pass a route straight through. `contract` keeps the other
+nodes (junctions) and replaces each chain by one edge per direction of travel carrying the
+chain's summed length and remembering its nodes; `chain_route` attaches a start and goal that
+lie inside chains to the ends of their chain and runs scipy's Dijkstra on the small graph, then
+expands the chains back into the full node list. Its lengths are those of Dijkstra over the
+full graph (the same edges, summed in another order).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import breadth_first_order, connected_components, dijkstra
+
+DIRECT = -1
+"""`ChainGraph.edge_chain` of a contracted edge that is an edge of the full graph."""
+
+
+@dataclass(frozen=True)
+class ChainGraph:
+    """A directed graph contracted to its junctions.
+
+    `matrix` is [m + 1, m + 1] over the m junctions (`junction`: their nodes) and one spare
+    row (a start inside a chain); `edge_chain[e]` says what matrix entry e stands for: `DIRECT`,
+    2c (chain c from its head to its tail) or 2c + 1 (tail to head). `slot[v]` is node v's
+    junction index, or -1 - i for `flat[i]`. Chain c's nodes are `flat[ptr[c]:ptr[c + 1]]` from
+    head to tail; `fwd[i]` is the length of the edge into `flat[i]` from the node before it
+    (the head for the first), `bwd[i]` of the edge back (inf on one-way chains); `tail_fwd`,
+    `tail_bwd` are the last node's edges to and from the tail."""
+
+    matrix: csr_matrix
+    edge_chain: NDArray[np.int64]
+    junction: NDArray[np.int64]
+    slot: NDArray[np.integer[Any]]
+    flat: NDArray[np.integer[Any]]
+    fwd: NDArray[np.float64]
+    bwd: NDArray[np.float64]
+    ptr: NDArray[np.int64]
+    head: NDArray[np.int64]
+    tail: NDArray[np.int64]
+    tail_fwd: NDArray[np.float64]
+    tail_bwd: NDArray[np.float64]
+    total: float
+    """Sum of the full graph's edge lengths: no shortest path is longer."""
+
+    def place(self, node: int) -> tuple[int, int]:
+        """(chain, index in `flat`) of a node inside a chain; (-1, -1) for a junction."""
+        slot = int(self.slot[node])
+        if slot >= 0:
+            return -1, -1
+        i = -1 - slot
+        return int(np.searchsorted(self.ptr, i, side="right")) - 1, i
+
+
+@dataclass(frozen=True)
+class _Inner:
+    """The chain nodes `node` [k], their neighbours `a` and `b` (a before b on a one-way chain)
+    and the edge lengths `a_in` (a to the node), `a_out` (back), `b_in`, `b_out` (inf where
+    there is no such edge)."""
+
+    node: NDArray[np.int64]
+    a: NDArray[np.integer[Any]]
+    b: NDArray[np.integer[Any]]
+    a_in: NDArray[np.float64]
+    a_out: NDArray[np.float64]
+    b_in: NDArray[np.float64]
+    b_out: NDArray[np.float64]
+    two_way: NDArray[np.bool_]
+
+
+def _canonical(matrix: csr_matrix) -> csr_matrix:
+    """Canonical CSR (sorted, duplicates summed) without self-loops (no shortest path uses
+    one); the input is not changed."""
+    m = csr_matrix(matrix, dtype=np.float64)
+    if not m.has_canonical_format:
+        m = m.copy()
+        m.sum_duplicates()
+    if m.diagonal().any():
+        m = m.copy()
+        m.setdiag(0.0)
+        m.eliminate_zeros()
+    return m
+
+
+def _inner_symmetric(m: csr_matrix, forced: NDArray[np.bool_]) -> _Inner:
+    """Chain nodes of a symmetric matrix: two neighbours (the edges both ways, one length)."""
+    node = np.flatnonzero((np.diff(m.indptr) == 2) & ~forced)
+    e = m.indptr[node]
+    wa, wb = m.data[e], m.data[e + 1]
+    return _Inner(node, m.indices[e], m.indices[e + 1], wa, wa, wb, wb, np.ones(len(node), bool))
+
+
+def _inner_directed(m: csr_matrix, forced: NDArray[np.bool_]) -> _Inner:
+    """Chain nodes: two distinct neighbours, either both ways to each (two-way) or in from one
+    and out to the other (one-way)."""
+    n = m.shape[0]
+    out_deg = np.diff(m.indptr)
+    in_deg = np.bincount(m.indices, minlength=n)
+    cand = (((out_deg == 2) & (in_deg == 2)) | ((out_deg == 1) & (in_deg == 1))) & ~forced
+    node = np.flatnonzero(cand)
+    k = len(node)
+    local = np.full(n, -1, np.int64)
+    local[node] = np.arange(k)
+    sel = cand[m.indices]
+    c, r, w = local[m.indices[sel]], np.repeat(np.arange(n), out_deg)[sel], m.data[sel]
+    in0, in1 = np.full(k, n, np.int64), np.full(k, -1, np.int64)
+    np.minimum.at(in0, c, r)
+    np.maximum.at(in1, c, r)
+    w0, w1 = np.full(k, np.inf), np.full(k, np.inf)
+    at0, at1 = r == in0[c], r == in1[c]
+    w0[c[at0]], w1[c[at1]] = w[at0], w[at1]
+    e = m.indptr[node]
+    two = out_deg[node] == 2
+    o0, o1, ow0, ow1 = m.indices[e], m.indices[e + two], m.data[e], m.data[e + two]
+    one_way = ~two & (o0 != in0)
+    keep = (two & (o0 == in0) & (o1 == in1)) | one_way
+    inner = _Inner(node, np.where(one_way, in0, o0), np.where(one_way, o0, o1), w0,
+                   np.where(one_way, np.inf, ow0), np.where(one_way, np.inf, w1),
+                   np.where(one_way, ow0, ow1), ~one_way)
+    return _Inner(*(getattr(inner, f.name)[keep] for f in fields(inner)))
+
+
+def _inner_graph(inner: _Inner, n: int) -> tuple[csr_matrix, NDArray[np.bool_]]:
+    """The CSR of the edges between chain nodes (their indices in `inner`) and which of them
+    may start their chain (next to a junction, upstream on a one-way chain)."""
+    k = len(inner.node)
+    local = np.full(n, -1, np.int32)
+    local[inner.node] = np.arange(k, dtype=np.int32)
+    pair = np.empty(2 * k, np.int32)
+    pair[0::2], pair[1::2] = local[inner.a], local[inner.b]
+    linked = pair >= 0
+    indptr = np.zeros(k + 1, np.int32)
+    np.cumsum(linked[0::2].astype(np.int32) + linked[1::2], out=indptr[1:])
+    ones = np.broadcast_to(np.float64(1.0), (int(indptr[-1]),))
+    upstream = ~linked[0::2] | (~linked[1::2] & inner.two_way)
+    return csr_matrix((ones, pair[linked], indptr), shape=(k, k)), upstream
+
+
+def _chains(m: csr_matrix, symmetric: bool) -> tuple[_Inner, NDArray[np.int32], NDArray[np.int64]]:
+    """The chain nodes, their order (indices in the first) chain by chain from one end (the
+    upstream end of a one-way chain), and where each chain starts in that order. A cycle of
+    chain nodes with no junction gets its lowest node made a junction."""
+    forced = np.zeros(m.shape[0], bool)
+    while True:
+        inner = (_inner_symmetric if symmetric else _inner_directed)(m, forced)
+        graph, upstream = _inner_graph(inner, m.shape[0])
+        k = len(inner.node)
+        count, label = connected_components(graph, directed=True, connection="strong")
+        start = np.full(count, k, np.int64)
+        np.minimum.at(start, label[upstream], np.flatnonzero(upstream))
+        if (start < k).all():
+            break
+        loose = np.full(count, k, np.int64)
+        np.minimum.at(loose, label, np.arange(k))
+        forced[inner.node[loose[start == k]]] = True
+    seeded = csr_matrix((np.broadcast_to(np.float64(1.0), (graph.nnz + count,)),
+                         np.concatenate([graph.indices, start.astype(np.int32)]),
+                         np.concatenate([graph.indptr, [graph.nnz + count]]).astype(np.int32)),
+                        shape=(k + 1, k + 1))
+    order = breadth_first_order(seeded, k, directed=True, return_predecessors=False)[1:]
+    order = order[np.argsort(label[order], kind="stable")]
+    ptr = np.zeros(count + 1, np.int64)
+    np.cumsum(np.bincount(label, minlength=count), out=ptr[1:])
+    return inner, order, ptr
+
+
+def _chain_weights(inner: _Inner, order: NDArray[np.int32], ptr: NDArray[np.int64], symmetric: bool
+                   ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64],
+                              NDArray[np.float64], NDArray[np.float64]]:
+    """Head and tail junction of each chain and the lengths along it (`ChainGraph`'s fields;
+    a symmetric graph's `bwd` is its `fwd`)."""
+    nodes, a, b = inner.node[order], inner.a[order], inner.b[order]
+    starts, ends = ptr[:-1], ptr[1:] - 1
+    single = ends == starts
+    second = np.where(single, -1, nodes[np.minimum(starts + 1, max(len(nodes) - 1, 0))])
+    head = np.where(a[starts] != second, a[starts], b[starts]).astype(np.int64)
+    before_last = np.where(single, head, nodes[np.maximum(ends - 1, 0)])
+    tail = np.where(b[ends] != before_last, b[ends], a[ends]).astype(np.int64)
+    prev = np.empty_like(nodes)
+    prev[1:] = nodes[:-1]
+    prev[starts] = head
+    from_a = a == prev
+    del nodes, prev
+    fwd = inner.b_in[order]
+    fwd[from_a] = inner.a_in[order[from_a]]
+    bwd = fwd
+    if not symmetric:
+        bwd = inner.b_out[order]
+        bwd[from_a] = inner.a_out[order[from_a]]
+    last, to_b = order[ends], b[ends] == tail
+    tail_fwd = np.where(to_b, inner.b_out[last], inner.a_out[last])
+    tail_bwd = np.where(to_b, inner.b_in[last], inner.a_in[last])
+    return head, tail, fwd, bwd, tail_fwd, tail_bwd
+
+
+def _junction_matrix(m: csr_matrix, junction: NDArray[np.int64],
+                     chain_edges: tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64],
+                                        NDArray[np.int64]]) -> tuple[csr_matrix, NDArray[np.int64]]:
+    """[m + 1]^2 CSR of the junction-to-junction edges and the chains' edges, the shortest
+    kept where several join the same two junctions (self-loops dropped), and each entry's tag."""
+    count = len(junction)
+    direct = m[junction][:, junction]
+    cu, cv, cw, ctag = chain_edges
+    keep = (cu != cv) & np.isfinite(cw)
+    u = np.concatenate([np.repeat(np.arange(count, dtype=np.int64), np.diff(direct.indptr)), cu[keep]])
+    v = np.concatenate([direct.indices, cv[keep]])
+    w = np.concatenate([direct.data, cw[keep]])
+    tag = np.concatenate([np.full(direct.nnz, DIRECT, np.int64), ctag[keep]])
+    key = u * (count + 1) + v
+    order = np.lexsort((w, key))
+    first = np.ones(len(order), bool)
+    first[1:] = key[order][1:] != key[order][:-1]
+    order = order[first]
+    indptr = np.zeros(count + 2, np.int64)
+    np.cumsum(np.bincount(u[order], minlength=count + 1), out=indptr[1:])
+    matrix = csr_matrix((w[order], v[order].astype(np.int32), indptr.astype(np.int32)),
+                        shape=(count + 1, count + 1))
+    return matrix, tag[order]
+
+
+def contract(matrix: csr_matrix, symmetric: bool = False) -> ChainGraph:
+    """The chain graph of directed sparse graph `matrix` (positive edge lengths); `symmetric`
+    (each edge's length the same both ways, as the route adjacency's) skips the in-neighbours."""
+    m = _canonical(matrix)
+    n = m.shape[0]
+    inner, order, ptr = _chains(m, symmetric)
+    head, tail, fwd, bwd, tail_fwd, tail_bwd = _chain_weights(inner, order, ptr, symmetric)
+    index = np.int32 if n < 2**31 - 1 else np.int64
+    flat = inner.node[order].astype(index)
+    del inner, order
+    is_junction = np.ones(n, bool)
+    is_junction[flat] = False
+    junction = np.flatnonzero(is_junction)
+    slot = np.empty(n, index)
+    slot[junction] = np.arange(len(junction))
+    slot[flat] = -1 - np.arange(len(flat))
+    fwd_total = _segment_sums(fwd, ptr) + tail_fwd
+    bwd_total = _segment_sums(bwd, ptr) + tail_bwd
+    chains = np.arange(len(head), dtype=np.int64)
+    hj, tj = slot[head].astype(np.int64), slot[tail].astype(np.int64)
+    edges = (np.concatenate([hj, tj]), np.concatenate([tj, hj]), np.concatenate([fwd_total, bwd_total]),
+             np.concatenate([2 * chains, 2 * chains + 1]))
+    small, tag = _junction_matrix(m, junction, edges)
+    return ChainGraph(small, tag, junction, slot, flat, fwd, bwd, ptr, head, tail, tail_fwd, tail_bwd,
+                      float(m.data.sum()))
+
+
+def node_components(g: ChainGraph) -> tuple[int, NDArray[np.int32]]:
+    """Connected components of the full graph, edge directions ignored: those of the junctions
+    (a chain joins its two ends), each chain node in its head's."""
+    count, labels = connected_components(g.matrix, directed=False)
+    labels = labels[:len(g.junction)]
+    if len(labels) and labels.max() >= count - 1:
+        labels = np.unique(labels, return_inverse=True)[1]
+    out = np.empty(len(g.slot), np.int32)
+    out[g.junction] = labels
+    out[g.flat] = labels[g.slot[np.repeat(g.head, np.diff(g.ptr))]]
+    return int(count) - 1, out
+
+
+def _segment_sums(values: NDArray[np.float64], ptr: NDArray[np.int64]) -> NDArray[np.float64]:
+    """Sum of each `values[ptr[c]:ptr[c + 1]]` (all non-empty)."""
+    if len(ptr) <= 1:
+        return np.zeros(0)
+    return np.add.reduceat(values, ptr[:-1])
+
+
+@dataclass(frozen=True)
+class _Leg:
+    """A way between a node inside a chain and a junction (or to the other node on its chain):
+    its length, the junction (contracted index, -1 for none) and the full nodes passed."""
+
+    length: float
+    junction: int
+    nodes: NDArray[np.integer[Any]]
+
+
+def _legs_out(g: ChainGraph, node: int) -> list[_Leg]:
+    """From `node` (inside chain c) along its chain to the tail and back to the head."""
+    c, i = g.place(node)
+    p0, p1 = int(g.ptr[c]), int(g.ptr[c + 1])
+    ahead = _Leg(float(g.fwd[i + 1:p1].sum() + g.tail_fwd[c]), int(g.slot[g.tail[c]]),
+                 np.concatenate([g.flat[i:p1], [g.tail[c]]]))
+    back = _Leg(float(g.bwd[p0:i + 1].sum()), int(g.slot[g.head[c]]),
+                np.concatenate([g.flat[p0:i + 1][::-1], [g.head[c]]]))
+    return [leg for leg in (ahead, back) if np.isfinite(leg.length)]
+
+
+def _legs_in(g: ChainGraph, node: int) -> list[_Leg]:
+    """Into `node` (inside chain c) from its chain's head and from its tail."""
+    c, i = g.place(node)
+    p0, p1 = int(g.ptr[c]), int(g.ptr[c + 1])
+    ahead = _Leg(float(g.fwd[p0:i + 1].sum()), int(g.slot[g.head[c]]),
+                 np.concatenate([[g.head[c]], g.flat[p0:i + 1]]))
+    back = _Leg(float(g.bwd[i + 1:p1].sum() + g.tail_bwd[c]), int(g.slot[g.tail[c]]),
+                np.concatenate([[g.tail[c]], g.flat[i:p1][::-1]]))
+    return [leg for leg in (ahead, back) if np.isfinite(leg.length)]
+
+
+def _along(g: ChainGraph, start: int, goal: int) -> list[_Leg]:
+    """The way from `start` to `goal` inside their common chain, if they share one."""
+    (c, i), (d, j) = g.place(start), g.place(goal)
+    if c < 0 or c != d:
+        return []
+    if i < j:
+        return [_Leg(float(g.fwd[i + 1:j + 1].sum()), -1, g.flat[i:j + 1])]
+    leg = _Leg(float(g.bwd[j + 1:i + 1].sum()), -1, g.flat[j:i + 1][::-1])
+    return [leg] if np.isfinite(leg.length) else []
+
+
+def _with_start(g: ChainGraph, legs: list[_Leg]) -> csr_matrix:
+    """`g.matrix` with its spare row holding the start's legs (the shorter where both reach
+    one junction)."""
+    best: dict[int, float] = {}
+    for leg in legs:
+        best[leg.junction] = min(best.get(leg.junction, np.inf), leg.length)
+    cols = np.array(sorted(best), np.int32)
+    indptr = g.matrix.indptr.copy()
+    indptr[-1] += len(cols)
+    return csr_matrix((np.concatenate([g.matrix.data, [best[c] for c in cols]]),
+                       np.concatenate([g.matrix.indices, cols]), indptr), shape=g.matrix.shape)
+
+
+def _expand(g: ChainGraph, path: list[int]) -> list[NDArray[np.integer[Any]]]:
+    """The full nodes after the first of contracted path `path` (junction indices)."""
+    out = []
+    for u, v in itertools.pairwise(path):
+        row = slice(g.matrix.indptr[u], g.matrix.indptr[u + 1])
+        e = int(g.matrix.indptr[u] + np.searchsorted(g.matrix.indices[row], v))
+        tag = int(g.edge_chain[e])
+        if tag >= 0:
+            c = tag // 2
+            inner = g.flat[g.ptr[c]:g.ptr[c + 1]]
+            out.append(inner if tag % 2 == 0 else inner[::-1])
+        out.append(g.junction[[v]])
+    return out
+
+
+def _goal_way(g: ChainGraph, dist: NDArray[np.float64], start: int, goal: int
+              ) -> tuple[float, int, NDArray[np.integer[Any]]]:
+    """The shortest way to `goal` given the contracted distances `dist`: (length, junction it
+    leaves the contracted graph at or -1 inside the start's chain, the full nodes after it)."""
+    ways: list[tuple[float, int, NDArray[np.integer[Any]]]] = []
+    if g.slot[goal] >= 0:
+        j = int(g.slot[goal])
+        ways.append((float(dist[j]), j, np.zeros(0, np.int64)))
+    else:
+        ways += [(float(dist[leg.junction]) + leg.length, leg.junction, leg.nodes[1:])
+                 for leg in _legs_in(g, goal)]
+    ways += [(leg.length, -1, leg.nodes) for leg in _along(g, start, goal)]
+    return min(ways, key=lambda w: w[0], default=(np.inf, -1, np.zeros(0, np.int64)))
+
+
+def chain_route(g: ChainGraph, start: int, goal: int, limit: float = np.inf) -> tuple[float, list[int]]:
+    """(length, nodes) of a shortest path from node `start` to node `goal` of the full graph
+    found within `limit` metres; (inf, []) when there is none that short."""
+    if start == goal:
+        return 0.0, [start]
+    outer = len(g.junction)
+    inside = bool(g.slot[start] < 0)
+    starts = _legs_out(g, start) if inside else []
+    source = outer if inside else int(g.slot[start])
+    matrix = _with_start(g, starts) if source == outer else g.matrix
+    dist, pred = dijkstra(matrix, directed=True, indices=source, return_predecessors=True, limit=limit)
+    length, end, tail = _goal_way(g, dist, start, goal)
+    if not (np.isfinite(length) and length <= limit):
+        return np.inf, []
+    if end < 0:
+        return length, tail.tolist()
+    path = [end]
+    while path[-1] != source:
+        path.append(int(pred[path[-1]]))
+    path.reverse()
+    head: list[NDArray[np.integer[Any]]] = [np.array([start], np.int64)]
+    if source == outer:
+        leg = min((leg for leg in starts if leg.junction == path[1]), key=lambda leg: leg.length)
+        head, path = [leg.nodes], path[1:]
+    return length, np.concatenate(head + _expand(g, path) + [tail]).astype(np.int64).tolist()
