@@ -18,7 +18,6 @@ from epg.cli.args import (
     add_output,
     add_quiet,
     add_reader_options,
-    reader_options,
     settings_from_args,
 )
 from epg.cli.build_cmd import add_grid_flags
@@ -54,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.quiet or message.startswith("warning:"):
             print(message, file=sys.stderr)
 
-    settings = settings_from_args(BuildSettings, args, reader_options=reader_options(args))
+    settings = settings_from_args(BuildSettings, args)
     result = build_fleet(args.sessions, args.output, settings, settings_from_args(FleetSettings, args),
                          log=log)
     if args.json:

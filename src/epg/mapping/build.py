@@ -21,9 +21,7 @@ from epg.data.options import ReaderOptions
 from epg.encoders.base import Encoder, encoder_class
 from epg.encoders.choice import DOWNLOADABLE, EncoderChoice, choose_encoders
 from epg.errors import EpgError
-from epg.flags import (
-    settings_record,
-)
+from epg.flags import settings_record
 from epg.graph.codec import CodecSpec
 from epg.graph.compress import compress_graph
 from epg.graph.epg import EmbeddingPoseGraph

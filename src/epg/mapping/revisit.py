@@ -181,7 +181,8 @@ def update_map(graph: EmbeddingPoseGraph, session: EmbeddingPoseGraph, stamp: fl
     updated = merge_maps(graph, applied.subset(np.asarray(take, np.int64)), policy="latest")
     life[CONFIRMATIONS][confirmed] += 1
     life[LAST_SEEN][[i for _, i in revisits]] = stamp
-    elsewhere = [seen[i] for i in sorted(seen) if i not in {n for _, n in revisits}]
+    revisited_nodes = {n for _, n in revisits}
+    elsewhere = [seen[i] for i in sorted(seen) if i not in revisited_nodes]
     _mark_seen(life, elsewhere, stamp)
     records, changed_ids = _life_after(graph, updated, life, replaced, stamp)
     updated.extras.update(records)

@@ -95,6 +95,11 @@ class NodeChange:
                 "changed": round(self.changed, 3), "views": self.views, "reason": self.reason}
 
 
+def _sample_stride(width: int) -> int:
+    """Pixels between the sampled pixels of a depth image `width` wide (SAMPLE_COLUMNS a row)."""
+    return max(1, round(width / SAMPLE_COLUMNS))
+
+
 @dataclass
 class _DepthView:
     """A node's depth for the comparisons: the image, its window minimum and maximum, its
@@ -119,7 +124,7 @@ class _DepthView:
         kernel = np.ones((EDGE_WINDOW, EDGE_WINDOW), np.uint8)
         height, width = d.shape
         camera = camera.scaled(width, height)
-        stride = max(1, round(width / SAMPLE_COLUMNS))
+        stride = _sample_stride(width)
         v, u = np.mgrid[0:height:stride, 0:width:stride]
         flat = (v * width + u).ravel()
         flat = flat[d.ravel()[flat] > 0]
@@ -306,7 +311,7 @@ def _sampled(mine: _DepthView, points: NDArray[np.float64], index: dict[int, int
     """The sampled pixels of `mine` nearest where world points fall in its image."""
     pixel, _ = mine.project(points)
     width = mine.depth.shape[1]
-    stride = max(1, round(width / SAMPLE_COLUMNS))
+    stride = _sample_stride(width)
     u, v = pixel % width, pixel // width
     snapped = (v // stride * stride) * width + u // stride * stride
     found = [index.get(int(p), -1) for p in snapped[pixel >= 0].tolist()]

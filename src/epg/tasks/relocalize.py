@@ -31,9 +31,9 @@ INDOOR_SIGMA_XYZ = INDOOR.sigma_xyz
 OUTDOOR_SIGMA_XYZ = OUTDOOR.sigma_xyz
 SIGMA_ANG_DEG = 20.0
 SCORE_TEMPERATURE = 0.02
+"""`score` weighting: a candidate 0.02 below its frame's best cosine counts e^-1 as much."""
 CONSISTENCY_ANGLE_DEG = 30.0
 """`place_consistency`: nodes within this viewing angle of a placed frame (the coarse recall angle)."""
-"""`score` weighting: a candidate 0.02 below its frame's best cosine counts e^-1 as much."""
 
 
 @dataclass(frozen=True)
