@@ -274,6 +274,15 @@ def rss_mb() -> float:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
 
 
+def rss_parts_mb() -> dict[str, float]:
+    """Resident memory now by kind (MB): `anon` the process's own (heap, arrays), `file` pages
+    of mapped files (the map's tensors read), which the kernel may reclaim and read back."""
+    with open("/proc/self/status") as f:
+        fields = dict(line.split(":", 1) for line in f if line.startswith(("RssAnon", "RssFile")))
+    return {"anon": int(fields["RssAnon"].split()[0]) * 1024 / 1e6,
+            "file": int(fields["RssFile"].split()[0]) * 1024 / 1e6}
+
+
 def peak_rss_mb() -> float:
     """Peak resident memory of this process image (VmHWM: ru_maxrss survives exec on Linux, so a
     child would report its parent's peak)."""
@@ -314,7 +323,7 @@ CITY_SERVE = """
 import json, sys, time
 import numpy as np
 sys.path.insert(0, sys.argv[3])
-from bench_storage import far_corners, near_node, peak_rss_mb, rss_mb
+from bench_storage import far_corners, near_node, peak_rss_mb, rss_mb, rss_parts_mb
 from epg.graph.storage import load_map
 from epg.tasks.navigate import shortest_route
 from epg.tasks.query import MapSearch
@@ -324,7 +333,7 @@ t0 = time.perf_counter()
 search = MapSearch(load_map(sys.argv[1]))
 search.search("semantic", queries["semantic"][:1], 10)
 out["open_s"] = time.perf_counter() - t0
-out["rss_open_mb"] = rss_mb()
+out["rss_open_mb"], out["rss_open_parts_mb"] = rss_mb(), rss_parts_mb()
 for modality in ("semantic", "localization"):
     q, times, ids = queries[modality], [], []
     search.search(modality, q[:1], 10)
@@ -344,7 +353,7 @@ out["route_nodes"] = len(route.nodes)
 near = near_node(graph.positions, a)
 t0 = time.perf_counter(); near_route = shortest_route(graph, a, near)
 out["route_near_s"], out["route_near_m"] = time.perf_counter() - t0, near_route.length_m
-out["rss_mb"], out["peak_rss_mb"] = rss_mb(), peak_rss_mb()
+out["rss_mb"], out["peak_rss_mb"], out["rss_parts_mb"] = rss_mb(), peak_rss_mb(), rss_parts_mb()
 print(json.dumps(out))
 """
 

@@ -241,3 +241,111 @@ class TestSubset:
         ids = MapSearch(sub).index("semantic").search(q, 5).ids
         assert ids.max() < 10 and ids.min() >= 0
         assert len(load_map(save_map(sub, tmp_path / "s.epg"))) == 10
+
+
+def mapped_resident_bytes(array: np.ndarray) -> int:
+    """Resident bytes of the memory mapping holding `array` (/proc/self/smaps `Rss`)."""
+    address = array.ctypes.data
+    inside = False
+    with open("/proc/self/smaps") as f:
+        for line in f:
+            head = line.split()[0]
+            if "-" in head and not head.endswith(":"):
+                lo, hi = (int(x, 16) for x in head.split("-"))
+                inside = lo <= address < hi
+            elif inside and head == "Rss:":
+                return int(line.split()[1]) * 1024
+    raise AssertionError("array is not in a mapping")
+
+
+class TestPageRelease:
+    """A map's checks read every byte once; the pages they read must not stay resident."""
+
+    @pytest.fixture
+    def mapped(self, tmp_path: Path) -> np.memmap:
+        path = tmp_path / "bytes.bin"
+        np.random.default_rng(0).integers(0, 255, 48 << 20, dtype=np.uint8).tofile(path)
+        return np.memmap(path, dtype=np.uint8, mode="r", offset=4099, shape=((48 << 20) - 4099,))
+
+    def test_checksum_keeps_at_most_a_chunk(self, mapped: np.memmap) -> None:
+        want = f"{__import__('zlib').crc32(bytes(mapped)):08x}"
+        from epg.io.pages import release
+
+        release(mapped)
+        assert mapped_resident_bytes(mapped) < 1 << 20
+        assert storage.tensor_checksum(mapped) == want
+        assert mapped_resident_bytes(mapped) <= (16 << 20) + 8192
+        np.asarray(mapped).sum()
+        assert mapped_resident_bytes(mapped) > 40 << 20, "touching a mapping makes it resident"
+
+    def test_finite_scan_releases_and_still_finds_the_row(self, tmp_path: Path) -> None:
+        from epg.graph.epg import first_non_finite_row
+
+        rows = np.ones((1 << 16, 128), np.float32)
+        rows[60_000, 7] = np.nan
+        rows.tofile(tmp_path / "rows.bin")
+        mapped = np.memmap(tmp_path / "rows.bin", dtype=np.float32, mode="r", shape=rows.shape)
+        assert first_non_finite_row(mapped) == 60_000
+        assert mapped_resident_bytes(mapped) <= (1 << 14) * 128 * 4 + 8192
+
+    def test_writable_and_in_memory_arrays_are_left_alone(self, mapped: np.memmap, tmp_path: Path) -> None:
+        from epg.io.pages import file_mapping, scan_chunks
+
+        private = np.memmap(mapped.filename, dtype=np.uint8, mode="c", shape=(1 << 20,))
+        private[:10] = 7
+        assert file_mapping(private) is None
+        for _ in scan_chunks(private, 4096):
+            pass
+        assert (private[:10] == 7).all(), "a copy-on-write page was dropped with its edit"
+        assert file_mapping(np.zeros(10)) is None and file_mapping(mapped) is not None
+        assert list(map(len, scan_chunks(np.arange(10), 4))) == [4, 4, 2]
+
+
+class TestStoredPoses:
+    """A loaded map keeps its poses as stored and makes [N, 4, 4] matrices only when read."""
+
+    def test_loaded_map_answers_without_matrices(self, tmp_path: Path) -> None:
+        from epg.graph.epg import StoredPoses
+        from epg.tasks.navigate import nearest_node, shortest_route
+        from epg.tasks.query import MapSearch
+
+        g = make_graph(200)
+        h = load_map(save_map(g, tmp_path / "m.epg"))
+        assert isinstance(h.__dict__["_poses"], StoredPoses)
+        search = MapSearch(h)
+        hits = search.search("localization", np.asarray(g.embeddings["localization"][:2], np.float32), 5)
+        shortest_route(h, 0, len(h) - 1)
+        start = nearest_node(search, g.positions[10], 30.0)
+        assert isinstance(h.__dict__["_poses"], StoredPoses), "answering made the [N, 4, 4] poses"
+        assert start == nearest_node(MapSearch(g), g.positions[10], 30.0)
+        from epg.geometry.poses import pose_yaw_pitch
+
+        yaw, pitch = pose_yaw_pitch(h.poses, h.grid.up)
+        for hit in hits[0]:
+            assert hit.yaw_deg == float(np.degrees(yaw[hit.node]))
+            assert hit.pitch_deg == float(np.degrees(pitch[hit.node]))
+        np.testing.assert_array_equal(h.positions, g.positions)
+        np.testing.assert_array_equal(h.directions, g.poses[:, :3, 2].astype(np.float32))
+        assert len(h) == len(g) and h.node_list()[5]["yaw_deg"] == g.node_list()[5]["yaw_deg"]
+
+    def test_matrices_made_once_and_edits_kept(self, tmp_path: Path) -> None:
+        path = save_map(make_graph(), tmp_path / "m.epg")
+        h = load_map(path)
+        poses = h.poses
+        assert poses is h.poses and poses.shape == (len(h), 4, 4) and poses.flags.writeable
+        np.testing.assert_array_equal(poses[:, 3], np.tile([0.0, 0.0, 0.0, 1.0], (len(h), 1)))
+        poses[0, :3, 3] += 1.0
+        np.testing.assert_array_equal(h.positions[0], poses[0, :3, 3])
+        assert load_map(save_map(h, tmp_path / "n.epg")).positions[0, 0] == poses[0, 0, 3]
+
+    def test_resaved_map_keeps_its_bytes(self, tmp_path: Path) -> None:
+        path = save_map(make_graph(), tmp_path / "m.epg")
+        assert_same_bytes(path, save_map(load_map(path), tmp_path / "again.epg"))
+
+    def test_damaged_rotation_refused(self, tmp_path: Path) -> None:
+        g = make_graph()
+        g.poses[4, 1, 1] = np.inf
+        tensors = storage._tensors(g, ("", ""))
+        assert not np.isfinite(tensors["node/rotation"]).all()
+        with pytest.raises(MapFileError, match="node/rotation holds non-finite"):
+            storage._check_node_arrays(tensors, len(g), FORMAT_VERSION, tmp_path / "m.epg")

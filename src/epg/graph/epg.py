@@ -15,8 +15,9 @@ from numpy.typing import ArrayLike, NDArray
 from epg.errors import MapFileError
 from epg.geometry.camera import Intrinsics
 from epg.geometry.grid import GridConfig
-from epg.geometry.poses import pose_yaw_pitch
+from epg.geometry.poses import yaw_pitch
 from epg.graph.codec import PQCodec
+from epg.io.pages import scan_chunks
 
 T = TypeVar("T")
 
@@ -98,10 +99,11 @@ class FramePaths(Sequence[str]):
 
 
 def first_non_finite_row(array: NDArray[Any], chunk_rows: int = 1 << 14) -> int | None:
-    """Index of the first row holding NaN or inf (None if all finite); reads in chunks, and
-    tests float16 by its exponent bits (faster than np.isfinite)."""
-    for start in range(0, array.shape[0], chunk_rows):
-        block = np.asarray(array[start:start + chunk_rows])
+    """Index of the first row holding NaN or inf (None if all finite); reads in chunks (a
+    memory-mapped array's pages released after each: `epg.io.pages`), and tests float16 by its
+    exponent bits (faster than np.isfinite)."""
+    for start, chunk in zip(range(0, array.shape[0], chunk_rows), scan_chunks(array, chunk_rows)):
+        block = np.asarray(chunk)
         if block.dtype == np.float16:
             exponent = block.view(np.uint16) & np.uint16(0x7C00)
             if exponent.max(initial=0) < 0x7C00:
@@ -115,6 +117,44 @@ def first_non_finite_row(array: NDArray[Any], chunk_rows: int = 1 << 14) -> int 
     return None
 
 
+@dataclass(frozen=True)
+class StoredPoses:
+    """A map file's poses as it stores them, usually memory-mapped: rotations [N, 3, 3]
+    float32 and positions [N, 3] float64. A loaded map answers queries and routes from these;
+    the [N, 4, 4] float64 matrices (128 B a node: 1.28 GB at 10 M) are made on the first read of
+    `EmbeddingPoseGraph.poses`."""
+
+    rotation: NDArray[np.float32]
+    position: NDArray[np.float64]
+
+    def __len__(self) -> int:
+        return int(self.position.shape[0])
+
+    def matrices(self) -> NDArray[np.float64]:
+        """[N, 4, 4] T_world_cam."""
+        poses = np.zeros((len(self), 4, 4))
+        poses[:, :3, :3] = self.rotation
+        poses[:, :3, 3] = self.position
+        poses[:, 3, 3] = 1.0
+        return poses
+
+
+class _PoseMatrices:
+    """`EmbeddingPoseGraph.poses`: set to [N, 4, 4] matrices or to `StoredPoses`, read as
+    matrices (made from the stored arrays once, then kept, so in-place edits persist)."""
+
+    def __get__(self, graph: EmbeddingPoseGraph | None, owner: type | None = None) -> Any:
+        if graph is None:
+            return self
+        held = graph.__dict__["_poses"]
+        if isinstance(held, StoredPoses):
+            held = graph.__dict__["_poses"] = held.matrices()
+        return held
+
+    def __set__(self, graph: EmbeddingPoseGraph, value: NDArray[np.float64] | StoredPoses) -> None:
+        graph.__dict__["_poses"] = value
+
+
 @dataclass
 class EmbeddingPoseGraph:
     """Nodes (visited poses, one per grid cell) with per-modality fp16 embeddings.
@@ -126,7 +166,9 @@ class EmbeddingPoseGraph:
 
     grid: GridConfig
     poses: NDArray[np.float64]
-    """[N, 4, 4] T_world_cam (world offsets of the sequences applied)."""
+    """[N, 4, 4] T_world_cam (world offsets of the sequences applied); a loaded map is given
+    `StoredPoses` and makes the matrices on first read (`positions`, `directions` and
+    `rotations` read the stored arrays without them)."""
     keys: NDArray[np.int32]
     """[N, 5] grid keys (i, j, k, l, m)."""
     timestamps: NDArray[np.float64]
@@ -181,7 +223,7 @@ class EmbeddingPoseGraph:
         return value
 
     def __len__(self) -> int:
-        return int(self.poses.shape[0])
+        return len(self.__dict__["_poses"])
 
     @property
     def num_nodes(self) -> int:
@@ -189,11 +231,20 @@ class EmbeddingPoseGraph:
 
     @property
     def positions(self) -> NDArray[np.float64]:
-        return self.poses[:, :3, 3]
+        """[N, 3] camera centres (the stored array on a loaded map: read-only)."""
+        held = self.__dict__["_poses"]
+        return held.position if isinstance(held, StoredPoses) else held[:, :3, 3]
+
+    @property
+    def rotations(self) -> NDArray[np.floating[Any]]:
+        """[N, 3, 3] R_world_cam (float32 as stored on a loaded map, else the matrices' float64)."""
+        held = self.__dict__["_poses"]
+        return held.rotation if isinstance(held, StoredPoses) else held[:, :3, :3]
 
     @property
     def directions(self) -> NDArray[np.float64]:
-        return self.poses[:, :3, 2]
+        """[N, 3] viewing directions (R[:, 2])."""
+        return np.asarray(self.rotations[:, :, 2], dtype=np.float64)
 
     @property
     def modalities(self) -> list[str]:
@@ -259,9 +310,11 @@ class EmbeddingPoseGraph:
 
     def validate(self) -> None:
         """Shapes and dtypes agree; raises MapFileError otherwise."""
-        n = self.poses.shape[0]
+        n = len(self)
+        held = self.__dict__["_poses"]
         expect: dict[str, tuple[NDArray[Any], tuple[int, ...]]] = {
-            "poses": (self.poses, (n, 4, 4)),
+            "poses": (held.position, (n, 3)) if isinstance(held, StoredPoses) else (held, (n, 4, 4)),
+            "rotations": (self.rotations, (n, 3, 3)),
             "keys": (self.keys, (n, 5)),
             "timestamps": (self.timestamps, (n,)),
             "frame_index": (self.frame_index, (n,)),
@@ -305,7 +358,8 @@ class EmbeddingPoseGraph:
         """Bytes of the per-node arrays as stored: poses (float64 positions, float32 rotations),
         keys, times, frame refs, scores, embeddings."""
         arrays: list[NDArray[Any]] = [
-            self.poses[:, :3, 3], self.poses[:, :3, :3].astype(np.float32), self.keys, self.timestamps,
+            self.positions.astype(np.float64, copy=False), self.rotations.astype(np.float32, copy=False),
+            self.keys, self.timestamps,
             self.frame_index, self.sequence, self.scores, *self.embeddings.values(), *self.codes.values()]
         prefix, suffix = path_affixes(self.frame_paths)
         shared = len(os.fsencode(prefix)) + len(os.fsencode(suffix))
@@ -351,9 +405,10 @@ class EmbeddingPoseGraph:
     def node_list(self) -> list[dict[str, Any]]:
         """Every node as `epg info --nodes` prints it: id, position, yaw and pitch (degrees, about
         the map's up), timestamp, sequence name and frame (a path, or `TOPIC@STAMP` for bags)."""
-        yaw, pitch = pose_yaw_pitch(self.poses, self.grid.up) if len(self) else (np.zeros(0), np.zeros(0))
+        yaw, pitch = yaw_pitch(self.directions, self.grid.up) if len(self) else (np.zeros(0), np.zeros(0))
         names = [s.get("name") or s.get("format") or str(i) for i, s in enumerate(self.sequences)]
-        return [{"node": n, "position": [round(float(v), 4) for v in self.poses[n, :3, 3]],
+        positions = self.positions
+        return [{"node": n, "position": [round(float(v), 4) for v in positions[n]],
                  "yaw_deg": round(float(np.degrees(yaw[n])), 2),
                  "pitch_deg": round(float(np.degrees(pitch[n])), 2),
                  "timestamp": float(self.timestamps[n]),
@@ -390,3 +445,6 @@ class EmbeddingPoseGraph:
                        for m, c in self.codecs.items()},
             "software": self.software,
         }
+
+
+EmbeddingPoseGraph.poses = _PoseMatrices()  # type: ignore[assignment]

@@ -51,7 +51,7 @@ import struct
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -61,8 +61,9 @@ from epg.errors import MapFileError
 from epg.geometry.camera import Intrinsics
 from epg.geometry.grid import GridConfig
 from epg.graph.codec import PQCodec
-from epg.graph.epg import EmbeddingPoseGraph, FramePaths, path_affixes
+from epg.graph.epg import EmbeddingPoseGraph, FramePaths, StoredPoses, first_non_finite_row, path_affixes
 from epg.io.atomic import atomic_output
+from epg.io.pages import scan_chunks
 
 FORMAT_NAME = "epg"
 FORMAT_VERSION = 4
@@ -103,8 +104,8 @@ def _tensors(graph: EmbeddingPoseGraph, affixes: tuple[str, str]) -> dict[str, N
     if ends.size and ends[-1] > np.iinfo(np.int32).max:
         raise MapFileError("frame paths exceed 2 GiB")
     tensors: dict[str, NDArray[Any]] = {
-        "node/position": np.ascontiguousarray(graph.poses[:, :3, 3], dtype=np.float64),
-        "node/rotation": np.ascontiguousarray(graph.poses[:, :3, :3], dtype=np.float32),
+        "node/position": np.ascontiguousarray(graph.positions, dtype=np.float64),
+        "node/rotation": np.ascontiguousarray(graph.rotations, dtype=np.float32),
         "node/key": np.ascontiguousarray(graph.keys, dtype=np.int32),
         "node/timestamp": np.ascontiguousarray(graph.timestamps, dtype=np.float64),
         "node/frame": np.ascontiguousarray(graph.frame_index, dtype=np.int32),
@@ -194,11 +195,12 @@ def save_file(tensors: dict[str, NDArray[Any]], filename: str | Path,
 
 
 def tensor_checksum(array: NDArray[Any]) -> str:
-    """CRC-32 of an array's bytes (C order), as 8 hex digits; read in 16 MB chunks."""
+    """CRC-32 of an array's bytes (C order), as 8 hex digits; read in 16 MB chunks, a
+    memory-mapped tensor's pages released after each (`epg.io.pages`)."""
     flat = np.ascontiguousarray(array).reshape(-1).view(np.uint8)
     crc = 0
-    for start in range(0, flat.size, _CHUNK):
-        chunk: Any = flat[start:start + _CHUNK]
+    chunk: Any
+    for chunk in scan_chunks(flat, _CHUNK):
         crc = zlib.crc32(memoryview(chunk), crc)
     return f"{crc:08x}"
 
@@ -472,7 +474,7 @@ def _check_node_arrays(arrays: dict[str, NDArray[Any]], n: int, version: int, pa
             arrays["edge/length"].shape != (e,):
         raise MapFileError("edge tensors disagree in shape", path)
     for name in (*pose_shapes, "node/timestamp", "node/score", "edge/length"):
-        if not np.isfinite(arrays[name]).all():
+        if first_non_finite_row(arrays[name]) is not None:
             raise MapFileError(f"{name} holds non-finite values (NaN or inf)", path)
     for name, array in arrays.items():
         if name.startswith("embedding/") and (array.ndim != 2 or array.shape[0] != n or array.shape[1] < 1):
@@ -530,15 +532,14 @@ FittedState = dict[str, dict[str, NDArray[Any]]]
 """Fitted arrays by modality, then by name."""
 
 
-def _node_poses(arrays: dict[str, NDArray[Any]], n: int, version: int) -> NDArray[np.float64]:
-    """The nodes' 4x4 T_world_cam from the stored rotations and positions (format 3 on) or
-    3x4 poses (formats 1 and 2)."""
-    poses = np.zeros((n, 4, 4))
+def _node_poses(arrays: dict[str, NDArray[Any]], n: int, version: int) -> NDArray[np.float64] | StoredPoses:
+    """The nodes' poses: the stored rotations and positions as they are (format 3 on: the
+    graph makes 4x4 matrices only when asked), or 4x4 T_world_cam from the 3x4 poses of
+    formats 1 and 2."""
     if version >= 3:
-        poses[:, :3, :3] = arrays["node/rotation"]
-        poses[:, :3, 3] = arrays["node/position"]
-    else:
-        poses[:, :3, :] = arrays["node/pose"]
+        return StoredPoses(arrays["node/rotation"], arrays["node/position"])
+    poses = np.zeros((n, 4, 4))
+    poses[:, :3, :] = arrays["node/pose"]
     poses[:, 3, 3] = 1.0
     return poses
 
@@ -555,7 +556,8 @@ def _fitted_state(arrays: dict[str, NDArray[Any]]) -> tuple[FittedState, FittedS
     return state, codec_state
 
 
-def _assemble_graph(arrays: dict[str, NDArray[Any]], meta: dict[str, Any], poses: NDArray[np.float64],
+def _assemble_graph(arrays: dict[str, NDArray[Any]], meta: dict[str, Any],
+                    poses: NDArray[np.float64] | StoredPoses,
                     frame_paths: FramePaths, state: FittedState, codec_state: FittedState
                     ) -> EmbeddingPoseGraph:
     """The graph of checked `arrays` and `meta`; a code without its codec record is a
@@ -570,7 +572,8 @@ def _assemble_graph(arrays: dict[str, NDArray[Any]], meta: dict[str, Any], poses
         raise MapFileError(f"map stores codes of {', '.join(unrecorded)} without a codec record")
     codecs = {m: PQCodec.from_saved(r, codec_state.get(m, {})) for m, r in records.items()}
     return EmbeddingPoseGraph(
-        grid=GridConfig.from_dict(meta["grid"]), poses=poses, keys=arrays["node/key"],
+        grid=GridConfig.from_dict(meta["grid"]), poses=cast(NDArray[np.float64], poses),
+        keys=arrays["node/key"],
         timestamps=arrays["node/timestamp"], frame_index=arrays["node/frame"],
         sequence=arrays["node/sequence"], scores=arrays["node/score"],
         frame_paths=frame_paths,

@@ -59,7 +59,7 @@ def nearest_node(search: MapSearch, position: ArrayLike, yaw_deg: float | None =
     graph = search.graph
     cost = np.linalg.norm(graph.positions - np.asarray(position, dtype=np.float64), axis=1)
     if yaw_deg is not None:
-        dyaw = np.abs((search._yaw_deg - yaw_deg + 180.0) % 360.0 - 180.0)
+        dyaw = np.abs((search.node_yaw_deg - yaw_deg + 180.0) % 360.0 - 180.0)
         cost = cost + YAW_METRES_PER_DEG * dyaw
     return int(np.argmin(cost))
 

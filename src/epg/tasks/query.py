@@ -10,15 +10,16 @@ import hashlib
 import json
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
+from functools import cached_property
 from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from epg.encoders.base import Encoder, RelevanceRecipe, encoder_from_saved
 from epg.errors import EncoderError, MapFileError
-from epg.geometry.poses import pose_yaw_pitch
+from epg.geometry.poses import yaw_pitch
 from epg.graph.epg import PROFILE_KEY, STORED_INDEX_PREFIX, EmbeddingPoseGraph
 from epg.graph.storage import load_map
 from epg.graph.views import NodeViews
@@ -123,9 +124,6 @@ class MapSearch:
         self._indexes: dict[str, MapIndex] = {}
         self._texts: dict[str, NDArray[np.float32]] = {}
         self._canonical: NDArray[np.float32] | None = None
-        yaw, pitch = pose_yaw_pitch(graph.poses, graph.grid.up) if len(graph) else ([], [])
-        self._yaw_deg = np.degrees(np.asarray(yaw))
-        self._pitch_deg = np.degrees(np.asarray(pitch))
 
     def encoder(self, modality: str) -> Encoder:
         """The map's own encoder for `modality` (a clear error when missing or not installed)."""
@@ -166,13 +164,27 @@ class MapSearch:
             return EmbeddingIndex.from_bytes(stored, self.nprobe, self.graph.embedding(modality))
         return EmbeddingIndex(self.graph.embedding(modality), self.index_kind, self.nprobe)
 
+    def yaw_pitch_deg(self, nodes: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Yaw and pitch (degrees, about the map's up) of the viewing direction of `nodes`,
+        computed for those nodes only (a 10 M-node map is not turned into angles to answer)."""
+        rows = np.asarray(nodes, dtype=np.int64).reshape(-1)
+        yaw, pitch = yaw_pitch(np.asarray(self.graph.rotations[rows][:, :, 2], dtype=np.float64),
+                               self.graph.grid.up)
+        return np.degrees(yaw), np.degrees(pitch)
+
+    @cached_property
+    def node_yaw_deg(self) -> NDArray[np.float64]:
+        """[N] every node's yaw (degrees), made on first use (a start given with a heading)."""
+        return np.degrees(yaw_pitch(self.graph.directions, self.graph.grid.up)[0]) if len(
+            self.graph) else np.zeros(0)
+
     def hit(self, node: int, score: float, relevance: float | None = None) -> QueryHit:
         """Node `node` as a result; `score` is clipped to [-1, 1] (fp16 embeddings of a node's
         own image give 1.0001)."""
         p = self.graph.positions[node]
+        yaw, pitch = self.yaw_pitch_deg(node)
         return QueryHit(int(node), float(np.clip(score, -1.0, 1.0)),
-                        (float(p[0]), float(p[1]), float(p[2])),
-                        float(self._yaw_deg[node]), float(self._pitch_deg[node]),
+                        (float(p[0]), float(p[1]), float(p[2])), float(yaw[0]), float(pitch[0]),
                         self.graph.frame_paths[node], self.views.locator(node),
                         None if relevance is None else float(relevance))
 
