@@ -288,6 +288,17 @@ class TestPageRelease:
         assert first_non_finite_row(mapped) == 60_000
         assert mapped_resident_bytes(mapped) <= (1 << 14) * 128 * 4 + 8192
 
+    def test_gathered_rows_leave_nothing_mapped(self, mapped: np.memmap) -> None:
+        from epg.io.pages import gather_rows
+
+        table = mapped[:(len(mapped) // 64) * 64].reshape(-1, 64)
+        rows = np.random.default_rng(1).integers(0, len(table), 2000)
+        np.testing.assert_array_equal(gather_rows(table, rows), np.asarray(table)[rows])
+        np.asarray(table).sum()
+        assert mapped_resident_bytes(table) > 40 << 20
+        gather_rows(table, rows)
+        assert mapped_resident_bytes(table) < 1 << 20
+
     def test_writable_and_in_memory_arrays_are_left_alone(self, mapped: np.memmap, tmp_path: Path) -> None:
         from epg.io.pages import file_mapping, scan_chunks
 

@@ -17,7 +17,7 @@ from epg.geometry.camera import Intrinsics
 from epg.geometry.grid import GridConfig
 from epg.geometry.poses import yaw_pitch
 from epg.graph.codec import PQCodec
-from epg.io.pages import scan_chunks
+from epg.io.pages import gather_rows, scan_chunks
 
 T = TypeVar("T")
 
@@ -57,10 +57,12 @@ def path_affixes(paths: Sequence[str]) -> tuple[str, str]:
 
 class FramePaths(Sequence[str]):
     """A loaded map's frame paths, decoded one at a time from the file's concatenated bytes:
-    opening a million-node map does not build a million strings (0.5 s) before the first query."""
+    opening a million-node map does not build a million strings (0.5 s) before the first query,
+    and the bytes and their ends may stay memory-mapped (no copy of a 10 M-node table)."""
 
-    def __init__(self, raw: bytes, ends: NDArray[np.int64], prefix: str = "", suffix: str = "") -> None:
-        self._raw, self._ends = raw, np.asarray(ends, np.int64)
+    def __init__(self, raw: bytes | NDArray[np.uint8], ends: NDArray[np.integer[Any]],
+                 prefix: str = "", suffix: str = "") -> None:
+        self._raw, self._ends = raw, ends
         self._prefix, self._suffix = prefix, suffix
 
     def __len__(self) -> int:
@@ -68,7 +70,7 @@ class FramePaths(Sequence[str]):
 
     def _one(self, i: int) -> str:
         start = int(self._ends[i - 1]) if i else 0
-        text = self._raw[start:int(self._ends[i])].decode("utf-8", "surrogateescape")
+        text = bytes(self._raw[start:int(self._ends[i])]).decode("utf-8", "surrogateescape")
         return self._prefix + text + self._suffix
 
     @overload
@@ -284,7 +286,7 @@ class EmbeddingPoseGraph:
         10 M-node map whole)."""
         rows = np.asarray(nodes, dtype=np.int64)
         if modality not in self.embeddings and modality in self.codes and modality not in self._decoded:
-            codes = self.stored_codes(modality)[rows]
+            codes = gather_rows(self.stored_codes(modality), rows)
             return self.codecs[modality].decode(codes, np.float16).astype(np.float32)
         return np.asarray(self.embedding(modality)[rows], dtype=np.float32)
 

@@ -483,11 +483,14 @@ def _check_node_arrays(arrays: dict[str, NDArray[Any]], n: int, version: int, pa
             raise MapFileError(f"tensor name '{name}' lacks its modality", path)
 
 
+def _decreases(values: NDArray[Any], chunk: int = 1 << 20) -> bool:
+    """Whether any value is below the one before it (read in chunks: no N-sized temporaries)."""
+    return any(bool((np.diff(values[a:a + chunk + 1]) < 0).any()) for a in range(0, len(values), chunk))
+
+
 def _frame_paths(arrays: dict[str, NDArray[Any]], meta: dict[str, Any], n: int, path: Path) -> FramePaths:
-    raw_paths = bytes(arrays["node/path_bytes"])
-    ends = np.asarray(arrays["node/path_end"], dtype=np.int64)
-    starts = np.concatenate(([0], ends[:-1])) if n else np.zeros(0, np.int64)
-    if n and (ends[-1] != len(raw_paths) or (ends < starts).any()):
+    raw_paths, ends = arrays["node/path_bytes"], arrays["node/path_end"]
+    if n and (ends[0] < 0 or ends[-1] != len(raw_paths) or _decreases(ends)):
         raise MapFileError("frame path table is corrupt", path)
     prefix, suffix = meta.get("frame_path_affixes", ["", ""])
     return FramePaths(raw_paths, ends, str(prefix), str(suffix))

@@ -58,3 +58,12 @@ def scan_chunks(array: NDArray[Any], chunk_rows: int) -> Iterator[NDArray[Any]]:
         yield array[start:start + chunk_rows] if array.ndim else array
         if contiguous:
             release(array, start * row_bytes, (start + chunk_rows) * row_bytes)
+
+
+def gather_rows(array: NDArray[Any], rows: NDArray[np.int64]) -> NDArray[Any]:
+    """`array[rows]` (a copy); a memory-mapped array's mapping is released afterwards, since a
+    read fault maps the pages around each row too (64 KB on Linux): a re-ranking service reading
+    100 scattered rows a query would otherwise end with a 10 M-node map's codes all resident."""
+    picked = array[rows]
+    release(array)
+    return picked

@@ -36,6 +36,7 @@ from numpy.typing import ArrayLike, NDArray
 from epg.errors import EpgError, MapFileError
 from epg.graph.codec import PQCodec
 from epg.graph.epg import STORED_INDEX_PREFIX, EmbeddingPoseGraph
+from epg.io.pages import gather_rows
 
 IndexKind = Literal["auto", "exact", "ivf", "fastscan", "pq"]
 INDEX_KINDS: tuple[IndexKind, ...] = ("auto", "exact", "ivf", "fastscan", "pq")
@@ -311,7 +312,8 @@ class CodeScanIndex:
             return SearchResult(np.zeros((len(q), 0), np.float32), np.zeros((len(q), 0), np.int64))
         k = max(1, min(int(k), self.size))
         _, ids = self.index.search(q, min(self.size, max(k, self.rerank)))
-        return rescore(lambda rows: self.codec.decode_rotated(self.codes[rows]), q, ids.astype(np.int64), k)
+        return rescore(lambda rows: self.codec.decode_rotated(gather_rows(self.codes, rows)), q,
+                       ids.astype(np.int64), k)
 
     def to_bytes(self) -> NDArray[np.uint8]:
         return faiss.serialize_index(self.index)

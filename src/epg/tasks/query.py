@@ -23,6 +23,7 @@ from epg.geometry.poses import yaw_pitch
 from epg.graph.epg import PROFILE_KEY, STORED_INDEX_PREFIX, EmbeddingPoseGraph
 from epg.graph.storage import load_map
 from epg.graph.views import NodeViews
+from epg.io.pages import release
 from epg.tasks.extract import unreadable_message, unreadable_reason
 from epg.tasks.index import (
     DEFAULT_NPROBE,
@@ -155,13 +156,13 @@ class MapSearch:
                                    "with 'epg compress' or build with --codec")
             return PQIndex(self.graph.codecs[modality], self.graph.stored_codes(modality),
                            self.graph.embedding(modality) if modality in self.graph.embeddings else None)
-        if stored is not None and self.index_kind == "auto" and codes_only:
-            self.graph.checked(f"extra/{STORED_INDEX_PREFIX}{modality}", stored)
-            return CodeScanIndex.from_bytes(stored, self.graph.codecs[modality],
-                                            self.graph.stored_codes(modality))
         if stored is not None and self.index_kind == "auto":
             self.graph.checked(f"extra/{STORED_INDEX_PREFIX}{modality}", stored)
-            return EmbeddingIndex.from_bytes(stored, self.nprobe, self.graph.embedding(modality))
+            index: SearchIndex = CodeScanIndex.from_bytes(
+                stored, self.graph.codecs[modality], self.graph.stored_codes(modality)) if codes_only \
+                else EmbeddingIndex.from_bytes(stored, self.nprobe, self.graph.embedding(modality))
+            release(stored)
+            return index
         return EmbeddingIndex(self.graph.embedding(modality), self.index_kind, self.nprobe)
 
     def yaw_pitch_deg(self, nodes: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
