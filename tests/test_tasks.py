@@ -247,6 +247,30 @@ class TestNavigation:
         assert nearest_node(search, [0.05, 0, 1], yaw_deg=90.0) == 0
         assert shortest_route(graph, 0, 0).nodes == [0]
 
+    def test_nearest_node_in_chunks_is_the_full_scan(self, monkeypatch: pytest.MonkeyPatch) -> None:
+        import epg.tasks.navigate as navigation
+
+        graph = self.random_walk(500, 3)
+        search = search_of(graph)
+        rng = np.random.default_rng(0)
+        monkeypatch.setattr(navigation, "NEAREST_CHUNK", 7)
+        for _ in range(20):
+            p, yaw = graph.positions[rng.integers(500)] + rng.normal(size=3) * 0.2, float(rng.uniform(0, 360))
+            cost = np.linalg.norm(graph.positions - p, axis=1)
+            assert nearest_node(search, p) == int(np.argmin(cost))
+            dyaw = np.abs((search.node_yaw_deg - yaw + 180.0) % 360.0 - 180.0)
+            assert nearest_node(search, p, yaw) == int(np.argmin(cost + navigation.YAW_METRES_PER_DEG * dyaw))
+        with pytest.raises(EpgError, match="no nodes"):
+            nearest_node(search_of(graph.subset(np.zeros(0, np.int64))), [0, 0, 0])
+
+    def test_hits_in_one_pass_are_the_single_hits(self) -> None:
+        search = search_of(self.random_walk(60, 4))
+        nodes, scores = [5, -1, 0, 59, 5], [0.5, 0.1, 1.2, -3.0, 0.25]
+        many = search.hits(nodes, scores, [0.1, 0.2, 0.3, 0.4, 0.5])
+        single = [search.hit(n, s, r) for n, s, r in zip(nodes, scores, [0.1, 0.2, 0.3, 0.4, 0.5]) if n >= 0]
+        assert many == single and [h.node for h in many] == [5, 0, 59, 5]
+        assert [h.score for h in many] == [0.5, 1.0, -1.0, 0.25] and search.hits([], []) == []
+
 
     def random_walk(self, n: int, seed: int) -> EmbeddingPoseGraph:
         """A wandering drive with revisits: routes between any two nodes bend around."""

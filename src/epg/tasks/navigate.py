@@ -27,6 +27,8 @@ from epg.tasks.extract import unreadable_message
 from epg.tasks.query import NO_NODES, MapSearch, QueryHit
 
 YAW_METRES_PER_DEG = 0.01
+NEAREST_CHUNK = 1 << 18
+"""Nodes compared at a time by `nearest_node` (a 10 M-node map's scan without [N, 3] temporaries)."""
 """When a start yaw is given, 1 deg of heading difference counts like 1 cm of distance."""
 
 
@@ -56,12 +58,20 @@ def components(graph: EmbeddingPoseGraph) -> tuple[int, NDArray[np.int32]]:
 
 def nearest_node(search: MapSearch, position: ArrayLike, yaw_deg: float | None = None) -> int:
     """The node closest to `position` (and, when given, to heading `yaw_deg`)."""
-    graph = search.graph
-    cost = np.linalg.norm(graph.positions - np.asarray(position, dtype=np.float64), axis=1)
-    if yaw_deg is not None:
-        dyaw = np.abs((search.node_yaw_deg - yaw_deg + 180.0) % 360.0 - 180.0)
-        cost = cost + YAW_METRES_PER_DEG * dyaw
-    return int(np.argmin(cost))
+    graph, target = search.graph, np.asarray(position, dtype=np.float64)
+    if not len(graph):
+        raise EpgError("the map has no nodes to start from")
+    best, best_cost = 0, np.inf
+    for a in range(0, len(graph), NEAREST_CHUNK):
+        offset = graph.positions[a:a + NEAREST_CHUNK] - target
+        cost = np.sqrt(np.add.reduce(offset * offset, axis=1))
+        if yaw_deg is not None:
+            dyaw = np.abs((search.node_yaw_deg[a:a + NEAREST_CHUNK] - yaw_deg + 180.0) % 360.0 - 180.0)
+            cost = cost + YAW_METRES_PER_DEG * dyaw
+        i = int(np.argmin(cost))
+        if cost[i] < best_cost:
+            best, best_cost = a + i, float(cost[i])
+    return best
 
 
 @dataclass
@@ -198,7 +208,7 @@ def navigate_to(search: MapSearch, goal: QueryHit, start_position: ArrayLike,
     if not route.reachable:
         _, labels = components(search.graph)
         alternative = next((h for h in alternatives if labels[h.node] == labels[route.start]), None)
-    return replace(nav, route=route, waypoints=[search.hit(n, 0.0) for n in route.nodes],
+    return replace(nav, route=route, waypoints=search.hits(route.nodes, [0.0] * len(route.nodes)),
                    alternative=alternative)
 
 

@@ -182,18 +182,26 @@ class MapSearch:
     def hit(self, node: int, score: float, relevance: float | None = None) -> QueryHit:
         """Node `node` as a result; `score` is clipped to [-1, 1] (fp16 embeddings of a node's
         own image give 1.0001)."""
-        p = self.graph.positions[node]
-        yaw, pitch = self.yaw_pitch_deg(node)
-        return QueryHit(int(node), float(np.clip(score, -1.0, 1.0)),
-                        (float(p[0]), float(p[1]), float(p[2])), float(yaw[0]), float(pitch[0]),
-                        self.graph.frame_paths[node], self.views.locator(node),
-                        None if relevance is None else float(relevance))
+        return self.hits([node], [score], None if relevance is None else [relevance])[0]
+
+    def hits(self, nodes: Sequence[int], scores: Sequence[float],
+             relevance: Sequence[float] | None = None) -> list[QueryHit]:
+        """`hit` for each of `nodes` (negative ids, FAISS's "no hit", skipped); their angles
+        computed in one pass (a route's thousands of waypoints, a query's k hits)."""
+        kept = [i for i, n in enumerate(nodes) if n >= 0]
+        rows = np.asarray([nodes[i] for i in kept], dtype=np.int64)
+        yaw, pitch = self.yaw_pitch_deg(rows)
+        positions = np.asarray(self.graph.positions[rows], dtype=np.float64)
+        return [QueryHit(int(rows[j]), float(np.clip(scores[i], -1.0, 1.0)),
+                         (float(positions[j, 0]), float(positions[j, 1]), float(positions[j, 2])),
+                         float(yaw[j]), float(pitch[j]), self.graph.frame_paths[int(rows[j])],
+                         self.views.locator(int(rows[j])), None if relevance is None else float(relevance[i]))
+                for j, i in enumerate(kept)]
 
     def search(self, modality: str, embeddings: NDArray[np.float32], k: int) -> list[list[QueryHit]]:
         """Ranked hits for each row of `embeddings` in the `modality` space."""
         result = self.index(modality).search(embeddings, k)
-        return [[self.hit(n, s) for n, s in zip(ids, scores) if n >= 0]
-                for ids, scores in zip(result.ids.tolist(), result.scores.tolist())]
+        return [self.hits(ids, scores) for ids, scores in zip(result.ids.tolist(), result.scores.tolist())]
 
     def text_embedding(self, text: str) -> NDArray[np.float32]:
         """`text` in the map's semantic space [1, d] (a clear error without a text tower).
