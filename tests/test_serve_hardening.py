@@ -474,6 +474,32 @@ class TestStarvation:
         assert verdict.map_thresholds(served.graph) is not None
         assert served._refiner is not None
 
+    def test_warm_up_prepares_codes_only_modalities(self, maps: dict[str, Path], datasets: dict[str, Path],
+                                                     tmp_path: Path) -> None:
+        """A map that keeps only codes (a 10 M-node map does) gets its index and encoder warmed,
+        even when its sequences store no intrinsics (the format allows it); a codes-only
+        modality whose encoder no server runs is served, and its queries get a one-line 400."""
+        from epg.graph.codec import CodecSpec
+        from epg.graph.compress import compress_graph
+        from epg.graph.storage import save_map
+
+        graph = compress_graph(load_map(maps["large"], mmap=False), CodecSpec(False, 8), force=True)
+        assert "localization" in graph.codes and "localization" not in graph.embeddings
+        for sequence in graph.sequences:
+            sequence.pop("intrinsics", None)
+        coded = save_map(graph, tmp_path / "coded.epg")
+        graph.encoders["localization"] = graph.encoders["localization"] | {"name": "no-such-encoder"}
+        unknown = save_map(graph, tmp_path / "unknown.epg")
+        service = MapService({"coded": coded, "unknown": unknown})
+        warmed = service.get("coded").search
+        assert "localization" in warmed._indexes and "localization" in warmed._encoders
+        image = image_of(datasets["large"])
+        with ServerThread(service) as running, httpx.Client(base_url=running.url, timeout=60) as c:
+            reply = image_query(c, "coded", image)
+            assert reply.status_code == 200 and reply.json()["results"], reply.text
+            assert_error(image_query(c, "unknown", image), 400, "no-such-encoder")
+            assert c.get("/api/maps/unknown").status_code == 200
+
 
 # ---- bad input that used to be a 500 ---------------------------------------------------------
 

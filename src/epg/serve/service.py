@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from epg.data.frame import depth_in_metres
-from epg.errors import EpgError, MapFileError
+from epg.errors import EncoderError, EpgError, MapFileError
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.scene import SCENE_POINTS_KEY
 from epg.graph.storage import load_map
@@ -145,6 +145,15 @@ class ServedMap:
                 "stale": bool(changed), "changed": changed}
 
 
+def warm_image_shape(graph: EmbeddingPoseGraph) -> tuple[int, int, int]:
+    """The warm-up image's shape: the first node's camera, else 240 x 320 (the format lets a
+    sequence store no intrinsics, as the synthetic city maps of bench_storage do)."""
+    if not len(graph) or "intrinsics" not in graph.sequences[int(graph.sequence[0])]:
+        return (240, 320, 3)
+    intr = graph.intrinsics(0)
+    return (intr.height, intr.width, 3)
+
+
 def parse_map_specs(specs: list[str]) -> dict[str, Path]:
     """`PATH` or `NAME=PATH` arguments -> {name: path}; a map's default name is its file stem."""
     maps: dict[str, Path] = {}
@@ -194,16 +203,22 @@ class MapService:
 
     @staticmethod
     def warm(served: ServedMap) -> None:
+        """Every modality's index and encoder, codes-only ones included (a 10 M-node map keeps
+        only codes: its first query would read the stored index). A codes-only modality whose
+        encoder cannot run here stays unwarmed, as before, and its queries get the encoder's 400."""
         search = served.search
-        for modality in served.graph.embeddings:
+        for modality in served.graph.modalities:
             search.index(modality)
-            encoder = search.encoder(modality)
+            try:
+                encoder = search.encoder(modality)
+            except EncoderError:
+                if modality in served.graph.embeddings:
+                    raise
+                continue
             if modality == "semantic" and encoder.supports_text:
                 search.text("warm up", 1)
             if modality == "localization":
-                intr = served.graph.intrinsics(0) if len(served.graph) else None
-                shape = (intr.height, intr.width, 3) if intr else (240, 320, 3)
-                search.image(np.zeros(shape, np.uint8), 1)
+                search.image(np.zeros(warm_image_shape(served.graph), np.uint8), 1)
         map_thresholds(served.graph)
         components(served.graph)  # builds the contracted route graph: the first route is warm too
         if SCENE_POINTS_KEY in served.graph.extras:
