@@ -23,6 +23,7 @@ import argparse
 import itertools
 import os
 import re
+import select
 import subprocess
 import sys
 import time
@@ -41,9 +42,10 @@ SERIAL = itertools.count()
 the encoder's time."""
 
 
-def rss_mb(pid: int) -> float:
+def rss_mb(pid: int, field: str = "VmRSS") -> float:
+    """Resident memory of process `pid` now (MB; `field` VmHWM: its peak)."""
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
+        if line.startswith(field + ":"):
             return int(line.split()[1]) / 1024
     return float("nan")
 
@@ -80,16 +82,30 @@ def image_files(graph_root: Path, count: int) -> list[bytes]:
     return [f.read_bytes() for f in frames[::step][:count]]
 
 
-def start_server(map_path: Path, threads: int) -> tuple[subprocess.Popen[str], str]:
+def start_server(map_path: Path, threads: int, timeout_s: float = 600.0) -> tuple[subprocess.Popen[str], str]:
+    """`epg serve MAP --port 0` and its URL, once it says it listens (maps loaded and warmed);
+    killed and an exit when it has not within `timeout_s`."""
     command = [sys.executable, "-m", "epg.cli.main", "serve", str(map_path), "--port", "0",
                "--threads", str(threads)]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, text=True)
-    line = process.stdout.readline() if process.stdout else ""
+    ready = process.stdout is not None and select.select([process.stdout], [], [], timeout_s)[0]
+    line = process.stdout.readline() if ready and process.stdout else ""
     match = re.search(r"http://127\.0\.0\.1:\d+", line)
     if not match:
         process.kill()
-        sys.exit(f"bench_serve: the server did not start: {line!r}")
+        process.wait()
+        sys.exit(f"bench_serve: the server did not start within {timeout_s:g} s: {line!r}")
     return process, match.group(0)
+
+
+def stop_server(process: subprocess.Popen[str], timeout_s: float = 30.0) -> None:
+    """SIGTERM, then SIGKILL when the server has not stopped within `timeout_s`."""
+    process.terminate()
+    try:
+        process.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
 
 
 def timed_requests(url: str, make: Callable[[httpx.Client, int], httpx.Response], count: int,
@@ -210,12 +226,7 @@ def main() -> None:
         if errors:
             sys.exit(1)
     finally:
-        process.terminate()
-        try:
-            process.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
+        stop_server(process)
 
 
 if __name__ == "__main__":
