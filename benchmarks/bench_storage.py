@@ -12,6 +12,17 @@ and then:
 - loaded with `verify=True` (every tensor now, as compress, index and merge load);
 - verified whole (`verify_map`, every tensor's CRC-32, as `epg verify` does);
 - CRC-32 and SHA-256 throughput on the same bytes, for the choice of checksum.
+
+    python benchmarks/bench_storage.py --city NODES [--code-model] [--serve] [--keep --out DIR]
+    python benchmarks/bench_storage.py --city-map DIR/cityNODES.epg [--serve]
+
+`--city` (issue 33, docs/design.md section 14): a codes-only street-grid map built in streams,
+then opened, queried and routed on in a fresh process; `--serve` then starts `epg serve` on it
+(bench_serve's server) and times its HTTP answers: an image query (the map's localization
+encoder is the weight-free colour histogram, so the server encodes the upload and searches
+every code), corner-to-corner and short routes, the map's info and list, and its nodes up to
+NODES_ANSWER_MAX; with the server's warm-up and resident memory. `--city-map` measures a map
+kept by `--keep` again without building it.
 """
 
 from __future__ import annotations
@@ -28,10 +39,14 @@ import zlib
 from pathlib import Path
 from typing import Any
 
+import bench_serve
+import cv2
 import faiss
+import httpx
 import numpy as np
 from numpy.typing import NDArray
 
+from epg.encoders.histogram import ColorHistogramEncoder
 from epg.geometry.grid import Grid, GridConfig
 from epg.geometry.trajectory import random_walk
 from epg.graph import storage
@@ -302,12 +317,24 @@ def city_graph(lanes: dict[str, NDArray[Any]], blocks: int, codes: dict[str, NDA
     return EmbeddingPoseGraph(
         grid=config, poses=poses, keys=keys, timestamps=frame / RATE_HZ, frame_index=frame,
         sequence=(lane % VEHICLES).astype(np.int16), scores=scores, frame_paths=paths,
-        encoders={m: {"name": f"synthetic-{m}", "modality": m, "dim": d, "config": {}}
-                  for m, d in CITY_DIMS.items()},
-        edges=edges, edge_kind=kind, edge_length=length,
+        encoders=city_encoders(), edges=edges, edge_kind=kind, edge_length=length,
         sequences=[{"name": f"car{v}", "format": "memory", "root": f"/data/city/car{v}",
                     "offset": [0.0, 0.0, 0.0]} for v in range(VEHICLES)],
         codes=codes, codecs=codecs)
+
+
+def city_encoders() -> dict[str, dict[str, Any]]:
+    """The city map's encoder records. Localization names the weight-free `color-histogram`
+    (512-d, CITY_DIMS's), so a server on the map encodes an uploaded image and an image query
+    runs through HTTP end to end (decode, encode, search of every code, answer); no offline
+    encoder reads text into 768-d, so semantic stays a name no server can run."""
+    histogram = ColorHistogramEncoder()
+    if histogram.dim != CITY_DIMS["localization"]:
+        raise ValueError(f"color-histogram gives {histogram.dim}-d, the city's localization is "
+                         f"{CITY_DIMS['localization']}-d")
+    return {"semantic": {"name": "synthetic-semantic", "modality": "semantic", "dim": CITY_DIMS["semantic"],
+                         "config": {}},
+            "localization": histogram.describe()}
 
 
 CITY_SERVE = """
@@ -402,21 +429,145 @@ def city_build(nodes: int, path: Path, queries: int, seed: int, code_model: bool
             "queries": q, "truth": truth}
 
 
-def city_main(nodes: int, folder: Path, queries: int, code_model: bool = False,
-              seed: int = 0) -> dict[str, Any]:
-    """The city figures: build in one process, open and serve in a fresh one."""
-    say = lambda m: print(f"[city {nodes}] {m}", file=sys.stderr, flush=True)  # noqa: E731
+# --- The city map served: `epg serve` answering over HTTP (bench_serve's server and client). ---
+
+NODES_ANSWER_MAX = 200_000
+"""Largest map whose GET /api/maps/NAME/nodes (every node's pose and every edge in one JSON
+answer, growing with N) is timed."""
+
+
+def city_images(count: int, seed: int = 0) -> list[bytes]:
+    """`count` different 640 x 480 JPEGs of random colour blocks: query images for the map's
+    colour-histogram encoder (different, so no cache answers a repeat)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(count):
+        blocks = rng.integers(0, 256, size=(6, 8, 3), dtype=np.uint8)
+        image = cv2.resize(blocks, (640, 480), interpolation=cv2.INTER_NEAREST)
+        out.append(cv2.imencode(".jpg", image)[1].tobytes())
+    return out
+
+
+def stored_positions(path: Path) -> NDArray[np.float64]:
+    """The nodes' positions [N, 3] memory-mapped from the map file: the benchmark picks its
+    routes without loading a second copy of the map beside the server's."""
+    header, _, start = storage.read_header(path)
+    info = header["node/position"]
+    return np.memmap(path, np.float64, "r", start + info["data_offsets"][0], tuple(info["shape"]))
+
+
+def route_bodies(positions: NDArray[np.float64]) -> dict[str, list[dict[str, Any]]]:
+    """POST /api/navigate bodies: corner to corner along both diagonals, and the short route
+    (`near_node`), each from a corner's position to a node id."""
+    a, b, c, d = far_corners(positions)
+
+    def body(start: int, goal: int) -> dict[str, Any]:
+        x, y, z = (float(v) for v in positions[start])
+        return {"goal": goal, "from": {"x": x, "y": y, "z": z}}
+
+    return {"corner": [body(a, b), body(c, d)], "near": [body(a, near_node(positions, a))]}
+
+
+def city_requests(name: str, nodes: int, routes: dict[str, list[dict[str, Any]]], count: int
+                  ) -> dict[str, tuple[Any, int]]:
+    """What the benchmark asks the served map, by name: (make(client, i) -> response, count)."""
+    images = city_images(24)
+
+    def image(client: httpx.Client, i: int) -> httpx.Response:
+        return client.post("/api/query", data={"map": name, "k": "10"},
+                           files={"image": (f"q{i}.jpg", images[i % len(images)], "image/jpeg")})
+
+    def route(kind: str) -> Any:
+        bodies = routes[kind]
+        return lambda client, i: client.post("/api/navigate", json={"map": name} | bodies[i % len(bodies)])
+
+    asked: dict[str, tuple[Any, int]] = {  # the server's first answer (~0.5 s, any kind) is the list's
+        "maps": (lambda client, i: client.get("/api/maps"), count),
+        "map_info": (lambda client, i: client.get(f"/api/maps/{name}"), count),
+        "image_query": (image, count), "navigate_corner": (route("corner"), max(2, count // 5)),
+        "navigate_near": (route("near"), count)}
+    if nodes <= NODES_ANSWER_MAX:
+        asked["nodes"] = (lambda client, i: client.get(f"/api/maps/{name}/nodes"), max(2, count // 20))
+    return asked
+
+
+def served_figures(url: str, asked: dict[str, tuple[Any, int]]) -> dict[str, Any]:
+    """Per request kind: the first request's time (checked: a refusal is reported, not timed
+    further) and the warm p50/p99 of `count` more from one client."""
+    out: dict[str, Any] = {}
+    with httpx.Client(base_url=url, timeout=600) as client:
+        for kind, (make, count) in asked.items():
+            t0 = time.perf_counter()
+            first = make(client, count)
+            out[kind] = {"first_ms": (time.perf_counter() - t0) * 1e3, "bytes": len(first.content)}
+            if first.status_code != 200:
+                out[kind]["refused"] = f"{first.status_code}: {first.text[:300]}"
+                continue
+            seconds, errors, _ = bench_serve.timed_requests(url, make, count, 1)
+            ms = np.asarray(seconds) * 1e3
+            out[kind] |= {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
+                          "requests": count, "errors": errors}
+    return out
+
+
+def city_http(path: Path, count: int, say: Any) -> dict[str, Any]:
+    """`epg serve` on the city map (bench_serve's server, one thread): seconds until it
+    listens (map read whole and warmed), then `served_figures` of `city_requests`, and the
+    server's resident memory when ready and after the requests (VmRSS, peak VmHWM)."""
+    positions = stored_positions(path)
+    nodes, routes = len(positions), route_bodies(positions)
+    del positions
+    t0 = time.perf_counter()
+    process, url = bench_serve.start_server(path, 1)
+    out: dict[str, Any] = {"ready_s": time.perf_counter() - t0,
+                           "rss_ready_mb": bench_serve.rss_mb(process.pid)}
+    say(f"server ready in {out['ready_s']:.1f} s, RSS {out['rss_ready_mb']:.0f} MB")
+    try:
+        out |= served_figures(url, city_requests(path.stem, nodes, routes, count))
+        out["rss_mb"] = bench_serve.rss_mb(process.pid)
+        out["peak_rss_mb"] = bench_serve.rss_mb(process.pid, "VmHWM")
+    finally:
+        bench_serve.stop_server(process)
+    return out
+
+
+def city_main(nodes: int, folder: Path, queries: int, code_model: bool = False, seed: int = 0,
+              serve: bool = False, requests: int = 100) -> dict[str, Any]:
+    """The city figures: build in one process, open and serve in a fresh one (`city_figures`)."""
+    say = city_say(f"city {nodes}")
     faiss.omp_set_num_threads(1)
     path = folder / f"city{nodes}.epg"
     built = city_build(nodes, path, queries, seed, code_model, say)
-    per_node = tensor_bytes(path, built["nodes"])
-    query_file = folder / "queries.npz"
+    query_file = queries_file(path)
     np.savez(query_file, **built.pop("queries"), **{f"truth_{m}": t for m, t in built.pop("truth").items()})
     os.sync()
-    done = subprocess.run([sys.executable, "-c", CITY_SERVE, str(path), str(query_file),
-                           str(Path(__file__).parent)], check=True, stdout=subprocess.PIPE, text=True)
-    served = json.loads(done.stdout.strip().splitlines()[-1])
-    return built | {"file_mb": path.stat().st_size / 1e6, "bytes_per_node": per_node} | served
+    return built | city_figures(path, query_file, serve, requests, say)
+
+
+def city_say(prefix: str) -> Any:
+    return lambda m: print(f"[{prefix}] {m}", file=sys.stderr, flush=True)
+
+
+def queries_file(path: Path) -> Path:
+    """Where the queries and their exact top-10 of the city map at `path` are kept."""
+    return path.with_suffix(".queries.npz")
+
+
+def city_figures(path: Path, query_file: Path, serve: bool, requests: int, say: Any) -> dict[str, Any]:
+    """A city map's figures: bytes per tensor; open, queries and routes in a fresh process
+    (CITY_SERVE, when `query_file` is there); with `serve`, `epg serve`'s over HTTP."""
+    header, _, _ = storage.read_header(path)
+    out: dict[str, Any] = {"file_mb": path.stat().st_size / 1e6,
+                           "bytes_per_node": tensor_bytes(path, header["node/position"]["shape"][0])}
+    if query_file.is_file():
+        done = subprocess.run([sys.executable, "-c", CITY_SERVE, str(path), str(query_file),
+                               str(Path(__file__).parent)], check=True, stdout=subprocess.PIPE, text=True)
+        out |= json.loads(done.stdout.strip().splitlines()[-1])
+    else:
+        say(f"no {query_file}: the in-process queries are skipped")
+    if serve:
+        out["http"] = city_http(path, requests, say)
+    return out
 
 
 def main() -> None:
@@ -435,10 +586,28 @@ def main() -> None:
                         help="--city: draw the codes in code space instead of encoding embeddings "
                              "(recall is then against exact search over the codes' reconstructions)")
     parser.add_argument("--out", type=Path, default=Path("."), help="--city: where the map is written")
+    parser.add_argument("--keep", action="store_true",
+                        help="--city: keep the map and its queries file in --out (for --city-map)")
+    parser.add_argument("--serve", action="store_true",
+                        help="--city, --city-map: also time `epg serve`'s HTTP answers on the map")
+    parser.add_argument("--requests", type=int, default=100, help="--serve: requests per kind")
+    parser.add_argument("--city-map", type=Path, default=None, metavar="PATH",
+                        help="instead: the figures of a city map built before (--keep), without building: "
+                             "the fresh-process ones when its queries file is beside it, and with --serve "
+                             "the HTTP ones")
     args = parser.parse_args()
+    if args.city_map is not None:
+        faiss.omp_set_num_threads(1)
+        print(json.dumps(city_figures(args.city_map, queries_file(args.city_map), args.serve, args.requests,
+                                      city_say(args.city_map.name)), indent=2))
+        return
     if args.city is not None:
+        city = (args.city, args.queries, args.code_model, 0, args.serve, args.requests)
+        if args.keep:
+            print(json.dumps(city_main(args.city, args.out, *city[1:]), indent=2))
+            return
         with tempfile.TemporaryDirectory(dir=args.out) as folder:
-            print(json.dumps(city_main(args.city, Path(folder), args.queries, args.code_model), indent=2))
+            print(json.dumps(city_main(args.city, Path(folder), *city[1:]), indent=2))
         return
     dims = {"semantic": args.semantic, "localization": args.localization}
     graph = synthetic_map(args.nodes, dims)

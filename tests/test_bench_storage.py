@@ -1,0 +1,53 @@
+"""`benchmarks/bench_storage.py --city N --serve` and `--city-map PATH`: the city benchmark's
+code path on a street grid of 2,000 nodes, its map served by a real `epg serve` and asked over
+HTTP (an image query end to end through the map's colour-histogram encoder, routes, the map's
+info and nodes)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+pytest.importorskip("fastapi")
+pytest.importorskip("httpx")
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+import bench_storage
+
+KINDS = ("maps", "map_info", "image_query", "navigate_corner", "navigate_near", "nodes")
+
+
+@pytest.fixture(scope="module")
+def city(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
+    folder = tmp_path_factory.mktemp("city")
+    return folder / "city2000.epg", bench_storage.city_main(2000, folder, 10, code_model=True, serve=True,
+                                                             requests=3)
+
+
+@pytest.mark.slow
+class TestCityServed:
+    def test_every_answer_is_timed_over_http(self, city: tuple[Path, dict[str, Any]]) -> None:
+        _, figures = city
+        http = figures["http"]
+        assert http["ready_s"] > 0 and http["rss_mb"] >= http["rss_ready_mb"] > 0
+        assert http["peak_rss_mb"] >= http["rss_mb"]
+        for kind in KINDS:
+            assert "refused" not in http[kind], http[kind]
+            assert http[kind]["errors"] == 0 and 0 < http[kind]["p50_ms"] <= http[kind]["p99_ms"], kind
+        assert figures["localization"]["recall10"] >= 0.9
+
+    def test_a_kept_map_is_measured_again_without_building(self, city: tuple[Path, dict[str, Any]]) -> None:
+        path, figures = city
+        again = bench_storage.city_figures(path, bench_storage.queries_file(path), False, 3, lambda _m: None)
+        assert "http" not in again and again["file_mb"] == figures["file_mb"]
+        assert again["localization"]["recall10"] == figures["localization"]["recall10"]
+
+    def test_the_localization_encoder_is_one_a_server_runs(self) -> None:
+        from epg.encoders.base import encoder_from_saved
+
+        record = bench_storage.city_encoders()["localization"]
+        assert encoder_from_saved(record, {}).dim == bench_storage.CITY_DIMS["localization"]
