@@ -53,6 +53,7 @@ from epg.graph import storage
 from epg.graph.codec import MAX_TRAIN_POINTS, CodecSpec, PQCodec, train_codec
 from epg.graph.epg import EDGE_SPATIAL, EDGE_TRAVERSAL, EmbeddingPoseGraph, FramePaths, first_non_finite_row
 from epg.tasks.index import store_indexes
+from epg.tasks.verdict import calibrate, store_thresholds
 
 BLOCK_M = 50.0
 RATE_HZ = 10.0
@@ -323,6 +324,19 @@ def city_graph(lanes: dict[str, NDArray[Any]], blocks: int, codes: dict[str, NDA
         codes=codes, codecs=codecs)
 
 
+CALIBRATION_LANES = 400
+"""Lanes (10,000 nodes, whole places) of the sub-map the city's verdict is calibrated on."""
+
+
+def city_thresholds(graph: EmbeddingPoseGraph) -> None:
+    """Store the verdict's thresholds in the city map, as `epg build` does for a map, calibrated
+    on its first CALIBRATION_LANES lanes: calibrating the whole map, which `epg serve`'s warm-up
+    does for a map without them, scans the decoded localization embeddings exactly (118 s of a
+    141 s warm-up at 100 k nodes; 20 GB of float32 at 10 M)."""
+    sub = graph.subset(np.arange(min(len(graph), CALIBRATION_LANES * LANE_NODES)))
+    store_thresholds(graph, calibrate(sub))
+
+
 def city_encoders() -> dict[str, dict[str, Any]]:
     """The city map's encoder records. Localization names the weight-free `color-histogram`
     (512-d, CITY_DIMS's), so a server on the map encodes an uploaded image and an image query
@@ -416,6 +430,9 @@ def city_build(nodes: int, path: Path, queries: int, seed: int, code_model: bool
     graph = city_graph(lanes, blocks, codes, codecs)
     times["graph_s"] = time.perf_counter() - t0
     say(f"{len(graph)} nodes, {len(graph.edges)} edges; RSS {rss_mb():.0f} MB, peak {peak_rss_mb():.0f} MB")
+    t0 = time.perf_counter()
+    city_thresholds(graph)
+    times["verdict_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     stored = store_indexes(graph)
     times["index_s"] = time.perf_counter() - t0

@@ -46,6 +46,14 @@ class TestCityServed:
         assert "http" not in again and again["file_mb"] == figures["file_mb"]
         assert again["localization"]["recall10"] == figures["localization"]["recall10"]
 
+    def test_the_map_stores_the_thresholds_a_server_uses(self, city: tuple[Path, dict[str, Any]]) -> None:
+        """As a built map does: `epg serve`'s warm-up does not calibrate the whole map."""
+        from epg.graph.storage import load_map
+        from epg.tasks.verdict import map_thresholds, stored_thresholds
+
+        graph = load_map(city[0])
+        assert stored_thresholds(graph) is not None and map_thresholds(graph) == stored_thresholds(graph)
+
     def test_the_localization_encoder_is_one_a_server_runs(self) -> None:
         from epg.encoders.base import encoder_from_saved
 
