@@ -227,6 +227,19 @@ class TestSize:
         overhead = path.stat().st_size - stored
         assert 0 < overhead < 20_000
 
+    def test_a_loaded_maps_node_table_is_counted_without_decoding_its_paths(
+            self, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+        """GET /api/maps/NAME and `epg info` at 10 M nodes: the paths' bytes come from the file's
+        path table (decoding each path cost 6 us a node); the count is the in-memory one."""
+        from epg.graph.epg import FramePaths
+
+        g = make_graph(300)
+        loaded = load_map(save_map(g, tmp_path / "m.epg"))
+        assert isinstance(loaded.frame_paths, FramePaths)
+        expected = g.node_table_bytes()
+        monkeypatch.setattr(FramePaths, "_one", lambda self, i: pytest.fail("a path was decoded"))
+        assert loaded.node_table_bytes() == expected
+
 
 class TestSubset:
     def test_subset_drops_the_stored_index_of_the_full_map(self, tmp_path: Path) -> None:

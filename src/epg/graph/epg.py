@@ -96,6 +96,11 @@ class FramePaths(Sequence[str]):
     def __repr__(self) -> str:
         return f"FramePaths({len(self)} paths)"
 
+    def stored_bytes(self) -> int:
+        """Bytes of the paths as the map file stores them (affixes once, an int32 end each),
+        without decoding a path: `epg info` and GET /api/maps/NAME at 10 M nodes."""
+        return len(self._raw) + 4 * len(self)
+
 
 def first_non_finite_row(array: NDArray[Any], chunk_rows: int = 1 << 14) -> int | None:
     """Index of the first row holding NaN or inf (None if all finite); reads in chunks, and
@@ -307,6 +312,8 @@ class EmbeddingPoseGraph:
         arrays: list[NDArray[Any]] = [
             self.poses[:, :3, 3], self.poses[:, :3, :3].astype(np.float32), self.keys, self.timestamps,
             self.frame_index, self.sequence, self.scores, *self.embeddings.values(), *self.codes.values()]
+        if isinstance(self.frame_paths, FramePaths):
+            return int(sum(a.nbytes for a in arrays) + self.frame_paths.stored_bytes())
         prefix, suffix = path_affixes(self.frame_paths)
         shared = len(os.fsencode(prefix)) + len(os.fsencode(suffix))
         paths = sum(len(os.fsencode(p)) - shared + 4 for p in self.frame_paths)
