@@ -230,7 +230,7 @@ class TestSize:
     def test_a_loaded_maps_node_table_is_counted_without_decoding_its_paths(
             self, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
         """GET /api/maps/NAME and `epg info` at 10 M nodes: the paths' bytes come from the file's
-        path table (decoding each path cost 6 us a node); the count is the in-memory one."""
+        path table (decoding each path made the answer 0.27 s at 100 k); the count is the same."""
         from epg.graph.epg import FramePaths
 
         g = make_graph(300)
