@@ -51,7 +51,14 @@ from epg.geometry.grid import Grid, GridConfig
 from epg.geometry.trajectory import random_walk
 from epg.graph import storage
 from epg.graph.codec import MAX_TRAIN_POINTS, CodecSpec, PQCodec, train_codec
-from epg.graph.epg import EDGE_SPATIAL, EDGE_TRAVERSAL, EmbeddingPoseGraph, FramePaths, first_non_finite_row
+from epg.graph.epg import (
+    EDGE_SPATIAL,
+    EDGE_TRAVERSAL,
+    VERDICT_KEY,
+    EmbeddingPoseGraph,
+    FramePaths,
+    first_non_finite_row,
+)
 from epg.tasks.index import store_indexes
 from epg.tasks.verdict import calibrate, store_thresholds
 
@@ -573,7 +580,10 @@ def queries_file(path: Path) -> Path:
 def city_figures(path: Path, query_file: Path, serve: bool, requests: int, say: Any) -> dict[str, Any]:
     """A city map's figures: bytes per tensor; open, queries and routes in a fresh process
     (CITY_SERVE, when `query_file` is there); with `serve`, `epg serve`'s over HTTP."""
-    header, _, _ = storage.read_header(path)
+    header, meta, _ = storage.read_header(path)
+    if serve and VERDICT_KEY not in meta.get("build", {}):
+        sys.exit(f"bench_storage: {path} stores no verdict thresholds (built before --serve existed): "
+                 "epg serve's warm-up would calibrate the whole map (20 GB of float32 at 10 M); rebuild it")
     out: dict[str, Any] = {"file_mb": path.stat().st_size / 1e6,
                            "bytes_per_node": tensor_bytes(path, header["node/position"]["shape"][0])}
     if query_file.is_file():

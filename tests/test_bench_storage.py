@@ -54,6 +54,17 @@ class TestCityServed:
         graph = load_map(city[0])
         assert stored_thresholds(graph) is not None and map_thresholds(graph) == stored_thresholds(graph)
 
+    def test_a_map_without_thresholds_is_not_served(self, city: tuple[Path, dict[str, Any]],
+                                                     tmp_path: Path) -> None:
+        """A city map built before --serve: the server would calibrate all of it at warm-up."""
+        from epg.graph.storage import load_map, save_map
+
+        graph = load_map(city[0], mmap=False)
+        graph.build = graph.uncalibrated_build()
+        old = save_map(graph, tmp_path / "old.epg")
+        with pytest.raises(SystemExit, match="no verdict thresholds"):
+            bench_storage.city_figures(old, bench_storage.queries_file(old), True, 3, lambda _m: None)
+
     def test_the_localization_encoder_is_one_a_server_runs(self) -> None:
         from epg.encoders.base import encoder_from_saved
 
