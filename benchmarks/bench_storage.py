@@ -577,6 +577,41 @@ def city_main(nodes: int, folder: Path, queries: int, code_model: bool = False, 
     return built | city_figures(path, query_file, serve, requests, say)
 
 
+CITY_MERGE = """
+import json, sys, time
+sys.path.insert(0, sys.argv[3])
+from bench_storage import peak_rss_mb, rss_mb
+from epg.graph.storage import load_map, save_map
+from epg.mapping.merge import merge_maps
+t0 = time.perf_counter()
+a, b = load_map(sys.argv[1] + "/a.epg"), load_map(sys.argv[1] + "/b.epg")
+t1 = time.perf_counter(); merged = merge_maps(a, b); t2 = time.perf_counter()
+after = rss_mb()
+save_map(merged, sys.argv[2])
+print(json.dumps({"nodes": len(merged), "codes_only": not merged.embeddings, "open_s": t1 - t0,
+                  "merge_s": t2 - t1, "save_s": time.perf_counter() - t2, "rss_after_merge_mb": after,
+                  "peak_rss_mb": peak_rss_mb()}))
+"""
+
+
+def city_merge(path: Path, say: Any) -> dict[str, Any]:
+    """Merge at city scale (issue 33): the map split by node order into two halves that share
+    its codec, then `merge_maps` of the halves and the save, timed in a fresh process (its
+    peak RSS is the merge's, not the split's)."""
+    graph = storage.load_map(path)
+    half = len(graph) // 2
+    with tempfile.TemporaryDirectory(dir=path.parent) as folder:
+        t0 = time.perf_counter()
+        for name, rows in (("a", np.arange(half)), ("b", np.arange(half, len(graph)))):
+            storage.save_map(graph.subset(rows), Path(folder) / f"{name}.epg")
+        split_s = time.perf_counter() - t0
+        del graph
+        say(f"split into two halves in {split_s:.1f} s; merging")
+        done = subprocess.run([sys.executable, "-c", CITY_MERGE, folder, str(Path(folder) / "merged.epg"),
+                               str(Path(__file__).parent)], check=True, stdout=subprocess.PIPE, text=True)
+    return {"split_s": split_s} | json.loads(done.stdout.strip().splitlines()[-1])
+
+
 def city_say(prefix: str) -> Any:
     return lambda m: print(f"[{prefix}] {m}", file=sys.stderr, flush=True)
 
@@ -627,11 +662,16 @@ def main() -> None:
     parser.add_argument("--serve", action="store_true",
                         help="--city, --city-map: also time `epg serve`'s HTTP answers on the map")
     parser.add_argument("--requests", type=int, default=100, help="--serve: requests per kind")
+    parser.add_argument("--merge", action="store_true",
+                        help="--city-map: instead, split the map into halves and time merging them back")
     parser.add_argument("--city-map", type=Path, default=None, metavar="PATH",
                         help="instead: the figures of a city map built before (--keep), without building: "
                              "the fresh-process ones when its queries file is beside it, and with --serve "
                              "the HTTP ones")
     args = parser.parse_args()
+    if args.city_map is not None and args.merge:
+        print(json.dumps(city_merge(args.city_map, city_say(args.city_map.name)), indent=2))
+        return
     if args.city_map is not None:
         faiss.omp_set_num_threads(1)
         print(json.dumps(city_figures(args.city_map, queries_file(args.city_map), args.serve, args.requests,
