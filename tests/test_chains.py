@@ -12,7 +12,7 @@ from numpy.typing import NDArray
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 
-from epg.graph.chains import ChainGraph, chain_route, contract, node_components
+from epg.graph.chains import ChainGraph, chain_arrays, chain_graph, chain_route, contract, node_components
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
@@ -183,3 +183,62 @@ class TestNodeComponents:
     def test_bad_input_an_empty_graph_has_no_components(self) -> None:
         count, labels = node_components(contract(csr_matrix((0, 0))))
         assert count == 0 and labels.shape == (0,)
+
+
+class TestChainArrays:
+    def test_smoke_a_round_trip_routes_alike(self) -> None:
+        matrix = city_matrix(3)
+        built = contract(matrix, symmetric=True)
+        arrays = chain_arrays(built)
+        assert "bwd" not in arrays and all(a.ndim == 1 for a in arrays.values())
+        again = chain_graph(arrays, matrix.shape[0])
+        assert again.bwd is again.fwd
+        for start, goal in np.random.default_rng(0).integers(0, matrix.shape[0], size=(30, 2)).tolist():
+            assert chain_route(again, start, goal) == chain_route(built, start, goal)
+
+    @pytest.mark.parametrize("seed", range(10))
+    def test_shapes_directed_graphs_keep_their_backward_lengths(self, seed: int) -> None:
+        matrix = random_graph(seed)
+        built = contract(matrix)
+        arrays = chain_arrays(built)
+        assert "bwd" in arrays
+        again = chain_graph(arrays, matrix.shape[0])
+        assert node_components(again)[0] == node_components(built)[0]
+        pairs = np.random.default_rng(seed).integers(0, matrix.shape[0], size=(30, 2))
+        assert_routes_match(matrix, again, pairs)
+
+    def test_tiny_graphs(self) -> None:
+        for n in (0, 1, 2):
+            arrays = chain_arrays(contract(csr_matrix((n, n)), symmetric=True))
+            assert len(chain_graph(arrays, n).slot) == n
+
+    @pytest.mark.parametrize(("name", "change", "message"), [
+        ("flat", lambda a: a + 10_000, "chain nodes"),
+        ("slot", lambda a: a[::-1].copy(), "node slots"),
+        ("junction", lambda a: -a - 1, "junctions"),
+        ("matrix_indices", lambda a: a + 10_000, "matrix columns"),
+        ("matrix_indptr", lambda a: a[::-1].copy(), "matrix rows"),
+        ("edge_chain", lambda a: a + 10_000, "contracted edges"),
+        ("ptr", lambda a: a * 0, "chain offsets"),
+        ("fwd", lambda a: -a, "lengths"),
+        ("matrix_data", lambda a: a * np.nan, "lengths"),
+        ("total", lambda a: a * np.inf, "lengths"),
+        ("head", lambda a: a[:-1], "entries"),
+        ("tail_fwd", lambda a: a.astype(np.int64), "float"),
+        ("slot", lambda a: a.reshape(1, -1), "1-d"),
+    ])
+    def test_bad_input_out_of_range_arrays_are_refused(self, name: str, change: object, message: str) -> None:
+        matrix = city_matrix(2)
+        arrays = chain_arrays(contract(matrix, symmetric=True))
+        arrays[name] = change(arrays[name])  # type: ignore[operator]
+        with pytest.raises(ValueError, match=message):
+            chain_graph(arrays, matrix.shape[0])
+
+    def test_bad_input_a_missing_array_or_another_node_count(self) -> None:
+        matrix = city_matrix(2)
+        arrays = chain_arrays(contract(matrix, symmetric=True))
+        with pytest.raises(ValueError, match=r"entries|junctions"):
+            chain_graph(arrays, matrix.shape[0] + 1)
+        del arrays["ptr"]
+        with pytest.raises(ValueError, match="lacks ptr"):
+            chain_graph(arrays, matrix.shape[0])

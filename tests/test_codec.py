@@ -294,10 +294,11 @@ class TestCodesOnlyAtScale:
     codes in chunks, stored in the map, re-scored by the codes; nothing decodes a whole map."""
 
     def test_stored_fastscan_matches_the_codes_ranking(self, coded: object, tmp_path: Path) -> None:
-        from epg.tasks.index import CodeScanIndex, store_indexes
+        from epg.tasks.index import ROUTES, CodeScanIndex, store_indexes
 
         stored = store_indexes(coded, "fastscan")  # type: ignore[arg-type]
-        assert {s.modality: s.kind for s in stored} == {"semantic": "fastscan", "localization": "fastscan"}
+        assert {s.modality: s.kind for s in stored if s.modality != ROUTES} == {
+            "semantic": "fastscan", "localization": "fastscan"}
         h = load_map(save_map(coded, tmp_path / "indexed.epg"))  # type: ignore[arg-type]
         search = MapSearch(h)
         assert isinstance(search.index("semantic").index, CodeScanIndex)

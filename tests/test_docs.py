@@ -146,6 +146,8 @@ def documented_name(name: str) -> str:
         parts[2:] = ["<name>"]
     if parts[:2] == ["extra", "index"]:
         parts[2:] = ["<modality>"]
+    if parts[:2] == ["extra", "route"]:
+        parts[2:] = ["<name>"]
     return "/".join(parts)
 
 

@@ -384,3 +384,103 @@ def chain_route(g: ChainGraph, start: int, goal: int, limit: float = np.inf) -> 
         leg = min((leg for leg in starts if leg.junction == path[1]), key=lambda leg: leg.length)
         head, path = [leg.nodes], path[1:]
     return length, np.concatenate(head + _expand(g, path) + [tail]).astype(np.int64).tolist()
+
+
+_INDEX_ARRAYS = ("edge_chain", "junction", "slot", "flat", "ptr", "head", "tail")
+_LENGTH_ARRAYS = ("fwd", "bwd", "tail_fwd", "tail_bwd")
+
+
+def chain_arrays(g: ChainGraph) -> dict[str, NDArray[Any]]:
+    """`g` as plain numeric arrays (to store in a map file): the matrix as its CSR triple, `total`
+    as one float; `bwd` left out where it is `fwd` (a symmetric contraction's)."""
+    out: dict[str, NDArray[Any]] = {
+        "matrix_data": np.asarray(g.matrix.data, np.float64),
+        "matrix_indices": np.asarray(g.matrix.indices, np.int32),
+        "matrix_indptr": np.asarray(g.matrix.indptr, np.int32),
+        "total": np.array([g.total], np.float64)}
+    out |= {name: np.asarray(getattr(g, name)) for name in _INDEX_ARRAYS + _LENGTH_ARRAYS}
+    if g.bwd is g.fwd:
+        del out["bwd"]
+    return out
+
+
+def chain_graph(arrays: dict[str, NDArray[Any]], nodes: int) -> ChainGraph:
+    """The `ChainGraph` of `chain_arrays`' output for a graph of `nodes` nodes, the arrays used as
+    given (memory-mapped stays memory-mapped). Shapes, dtypes and ranges are checked first, so
+    arrays from a damaged or hostile file raise ValueError instead of crashing scipy or
+    indexing out of range."""
+    a = dict(arrays)
+    if "bwd" not in a and "fwd" in a:
+        a["bwd"] = a["fwd"]
+    floats = ("matrix_data", "total", *_LENGTH_ARRAYS)
+    names = ("matrix_indices", "matrix_indptr", *_INDEX_ARRAYS, *floats)
+    missing = [n for n in names if a.get(n) is None]
+    if missing:
+        raise ValueError(f"lacks {', '.join(missing)}")
+    for name in names:
+        array, kind = a[name], "f" if name in floats else "i"
+        if array.ndim != 1 or array.dtype.kind != kind:
+            raise ValueError(f"{name} is {array.dtype} {array.shape}, expected a 1-d "
+                             f"{'float' if kind == 'f' else 'integer'} array")
+    _check_chain_sizes(a, nodes)
+    _check_chain_values(a, nodes)
+    m = len(a["junction"])
+    matrix = csr_matrix((a["matrix_data"], a["matrix_indices"], a["matrix_indptr"]), shape=(m + 1, m + 1))
+    return ChainGraph(matrix, a["edge_chain"], a["junction"], a["slot"], a["flat"], a["fwd"], a["bwd"],
+                      a["ptr"], a["head"], a["tail"], a["tail_fwd"], a["tail_bwd"], float(a["total"][0]))
+
+
+def _check_chain_sizes(a: dict[str, NDArray[Any]], nodes: int) -> None:
+    """The arrays' lengths agree with each other and with `nodes`."""
+    m, f, c = len(a["junction"]), len(a["flat"]), len(a["head"])
+    nnz = len(a["matrix_data"])
+    want = {"slot": nodes, "fwd": f, "bwd": f, "ptr": c + 1, "tail": c, "tail_fwd": c, "tail_bwd": c,
+            "matrix_indices": nnz, "matrix_indptr": m + 2, "edge_chain": nnz, "total": 1}
+    wrong = [f"{name} has {len(a[name])} entries, expected {size}"
+             for name, size in want.items() if len(a[name]) != size]
+    if m + f != nodes:
+        wrong.append(f"{m} junctions and {f} chain nodes for {nodes} nodes")
+    if wrong:
+        raise ValueError("; ".join(wrong))
+
+
+def _check_chain_values(a: dict[str, NDArray[Any]], nodes: int) -> None:
+    """Node and junction indices in range, the CSR canonical with an empty spare row, chains
+    non-empty, every node a junction or on one chain, lengths not NaN and >= 0 (finite but
+    where a one-way chain cannot be walked back)."""
+    m, f, c = len(a["junction"]), len(a["flat"]), len(a["head"])
+    indptr, indices = a["matrix_indptr"].astype(np.int64), a["matrix_indices"]
+    rows = np.repeat(np.arange(m + 1), np.diff(indptr)) if (np.diff(indptr) >= 0).all() else None
+    checks = {
+        "the matrix rows": rows is not None and indptr[0] == 0 and indptr[-1] == len(indices)
+        and indptr[-2] == indptr[-1],
+        "the matrix columns": rows is not None and _within(indices, 0, m)
+        and bool((np.diff(rows * (m + 1) + indices) > 0).all()),
+        "the contracted edges' chains": _within(a["edge_chain"], DIRECT, 2 * c),
+        "the junctions": _within(a["junction"], 0, nodes),
+        "the chain nodes": _within(a["flat"], 0, nodes),
+        "the chain ends": _within(a["head"], 0, nodes) and _within(a["tail"], 0, nodes),
+        "the chain offsets": a["ptr"][0] == 0 and a["ptr"][-1] == f and bool((np.diff(a["ptr"]) > 0).all()),
+        "the node slots": _within(a["slot"], -f, m),
+        "the lengths": all(_within(a[n], 0.0, np.inf, finite=True) for n in ("matrix_data", "fwd", "total"))
+        and all(_within(a[n], 0.0, np.inf) for n in ("bwd", "tail_fwd", "tail_bwd")),
+    }
+    bad = [what for what, ok in checks.items() if not ok]
+    if not bad:
+        slot = a["slot"]
+        ends = np.concatenate([a["head"], a["tail"]])
+        if not ((slot[a["junction"]] == np.arange(m)).all() and (slot[a["flat"]] == -1 - np.arange(f)).all()
+                and (slot[ends] >= 0).all()):
+            bad.append("the node slots")
+    if bad:
+        raise ValueError(f"{', '.join(bad)} out of range")
+
+
+def _within(values: NDArray[Any], low: float, high: float, finite: bool = False) -> bool:
+    """Every value in [low, high) (integers) or [low, high] (floats, NaN never; `finite`: no inf)."""
+    if not len(values):
+        return True
+    if values.dtype.kind == "f":
+        ok = bool((values >= low).all() and (values <= high).all())
+        return ok and (not finite or bool(np.isfinite(values).all()))
+    return bool(values.min() >= low and values.max() < high)

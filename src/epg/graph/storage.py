@@ -79,7 +79,7 @@ LOAD_CHECKED_PREFIXES = ("node/", "edge/", "state/", "codec/", "extra/")
 extras: held-out frames, scene points). Embeddings and codes are compared on their first read
 (`EmbeddingPoseGraph.checked`), stored search indexes when deserialised, stored thumbnails on
 the first one shown (`epg.graph.views`)."""
-LAZILY_CHECKED_PREFIXES = ("embedding/", "code/", "extra/index/", "extra/thumbnails/jpeg")
+LAZILY_CHECKED_PREFIXES = ("embedding/", "code/", "extra/index/", "extra/route/", "extra/thumbnails/jpeg")
 MAX_HEADER_BYTES = 256 << 20
 MAX_JSON_DEPTH = 64
 MAX_TENSOR_RANK = 8

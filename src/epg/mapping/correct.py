@@ -35,6 +35,7 @@ from epg.geometry.poses import translation
 from epg.geometry.trajectory import random_drift
 from epg.graph.assemble import assemble_graph
 from epg.graph.epg import HELD_OUT_PREFIX, EmbeddingPoseGraph
+from epg.graph.routes import ROUTE_PREFIX
 from epg.graph.scene import SCENE_POINTS_KEY, SCENE_VOXEL_KEY, scene_cloud_extras
 from epg.mapping.builder import (
     BuildConfig,
@@ -230,7 +231,8 @@ def move_nodes(graph: EmbeddingPoseGraph, poses: NDArray[np.float64], source: st
                not_covered: int = 0) -> tuple[EmbeddingPoseGraph, CorrectionReport]:
     """The map with its nodes at `poses` [N, 4, 4] (world frame), approximate as a correction
     without the frames: nodes now sharing a cell resolved by the sampler's rule, edges rebuilt,
-    held-out frames and the scene cloud dropped. Any number of sequences (a merged map's loops)."""
+    held-out frames, the scene cloud and the stored route graph (of the old edges) dropped.
+    Any number of sequences (a merged map's loops)."""
     grid = Grid(graph.grid)
     keys = grid.pose_keys(poses)
     config = build_config_of(graph)
@@ -240,7 +242,7 @@ def move_nodes(graph: EmbeddingPoseGraph, poses: NDArray[np.float64], source: st
     dropped = sorted(k for k in graph.extras if k.startswith(HELD_OUT_PREFIX) or k.startswith("scene_")
                      or k.startswith("index/"))
     extras = {k: v[keep] if k.startswith(LIFE_PREFIX) and len(v) == len(graph) else v
-              for k, v in graph.extras.items() if k not in dropped}
+              for k, v in graph.extras.items() if k not in dropped and not k.startswith(ROUTE_PREFIX)}
     moved = assemble_graph(
         graph.grid, poses[keep], graph.timestamps[keep], graph.frame_index[keep], graph.sequence[keep],
         _arc_along(poses, graph)[keep], [graph.frame_paths[i] for i in keep.tolist()],

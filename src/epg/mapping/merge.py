@@ -24,6 +24,7 @@ from epg.graph.epg import (
     STORED_INDEX_PREFIX,
     EmbeddingPoseGraph,
 )
+from epg.graph.routes import ROUTE_PREFIX
 from epg.graph.scene import graph_scene_cloud, scene_cloud_extras
 from epg.mapping.sampler import POLICIES, Policy, one_per_cell
 
@@ -278,7 +279,8 @@ def merged_extras(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph, transform_b: NDA
 
     Scene clouds are joined (b's moved by its transform, re-averaged on the finer voxel) so ICP
     and visible-point grouping keep working; stored search indexes describe the old node sets
-    and are dropped (rebuild them with `epg index`); held-out frames are joined (b's moved and
+    and are dropped (rebuild them with `epg index`), the stored route graph too (not listed:
+    routes contract the merged edges, `epg index` stores them); held-out frames are joined (b's moved and
     its runs numbered after a's) so the merged map calibrates its verdict on both; other extras
     are kept only when both maps hold equal arrays.
     """
@@ -291,7 +293,7 @@ def merged_extras(a: EmbeddingPoseGraph, b: EmbeddingPoseGraph, transform_b: NDA
     extras.update(merged_held_out(a.extras, b.extras, transform_b))
     dropped = []
     for name in sorted(set(a.extras) | set(b.extras)):
-        if name in extras:
+        if name in extras or name.startswith(ROUTE_PREFIX):
             continue
         va, vb = a.extras.get(name), b.extras.get(name)
         if (not name.startswith(STORED_INDEX_PREFIX) and va is not None and vb is not None

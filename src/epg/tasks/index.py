@@ -36,6 +36,7 @@ from numpy.typing import ArrayLike, NDArray
 from epg.errors import EpgError, MapFileError
 from epg.graph.codec import PQCodec
 from epg.graph.epg import STORED_INDEX_PREFIX, EmbeddingPoseGraph
+from epg.graph.routes import ROUTE_PREFIX, drop_route_graph, store_route_graph
 
 IndexKind = Literal["auto", "exact", "ivf", "fastscan", "pq"]
 INDEX_KINDS: tuple[IndexKind, ...] = ("auto", "exact", "ivf", "fastscan", "pq")
@@ -46,6 +47,8 @@ DEFAULT_NPROBE = 16
 FASTSCAN_TRAIN = 65_536
 """Rows (evenly drawn) a `fastscan` quantiser is trained on."""
 _ADD_CHUNK = 131_072
+ROUTES = "routes"
+"""`StoredIndex.modality` of the stored route graph."""
 
 
 def fastscan_subquantizers(dim: int) -> int:
@@ -168,7 +171,7 @@ class EmbeddingIndex:
 
 @dataclass
 class StoredIndex:
-    """What `store_indexes` put in a map for one modality."""
+    """What `store_indexes` put in a map for one modality (or the route graph: `ROUTES`)."""
 
     modality: str
     kind: str
@@ -183,13 +186,15 @@ class StoredIndex:
 
 
 def store_indexes(graph: EmbeddingPoseGraph, kind: IndexKind | Literal["none"] = "auto") -> list[StoredIndex]:
-    """Build a search index per modality and keep it in `graph.extras` (saved with the map,
-    so loading it is instant); `none` removes stored indexes. A modality kept only as codes
-    gets a `CodeScanIndex` where its codes alone would be scanned too slowly (`_index_to_store`).
-    Returns what was stored."""
+    """Build a search index per modality and the contracted route graph (`epg.graph.routes`)
+    and keep them in `graph.extras` (saved with the map, so loading them is instant); `none`
+    removes both. A modality kept only as codes gets a `CodeScanIndex` where its codes alone
+    would be scanned too slowly (`_index_to_store`). Returns what was stored, the route graph
+    last (modality `ROUTES`)."""
     if kind != "none" and kind not in INDEX_KINDS:
         raise EpgError(f"unknown index kind '{kind}' (expected {', '.join(INDEX_KINDS)} or none)")
     graph.extras = {k: v for k, v in graph.extras.items() if not k.startswith(STORED_INDEX_PREFIX)}
+    drop_route_graph(graph)
     stored: list[StoredIndex] = []
     if kind == "none":
         return stored
@@ -202,6 +207,11 @@ def store_indexes(graph: EmbeddingPoseGraph, kind: IndexKind | Literal["none"] =
         graph.extras[STORED_INDEX_PREFIX + modality] = data
         stored.append(StoredIndex(modality, index.kind, index.size, int(data.nbytes),
                                   time.perf_counter() - start))
+    start = time.perf_counter()
+    chains = store_route_graph(graph)
+    nbytes = sum(v.nbytes for k, v in graph.extras.items() if k.startswith(ROUTE_PREFIX))
+    stored.append(StoredIndex(ROUTES, f"contracted ({len(chains.junction)} junctions)", len(graph),
+                              int(nbytes), time.perf_counter() - start))
     return stored
 
 

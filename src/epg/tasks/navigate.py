@@ -21,8 +21,9 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.sparse import csr_matrix
 
 from epg.errors import EpgError
-from epg.graph.chains import ChainGraph, chain_route, contract, node_components
+from epg.graph.chains import ChainGraph, chain_route, node_components
 from epg.graph.epg import EmbeddingPoseGraph
+from epg.graph.routes import route_adjacency, route_chains
 from epg.tasks.extract import unreadable_message
 from epg.tasks.query import NO_NODES, MapSearch, QueryHit
 
@@ -30,18 +31,10 @@ YAW_METRES_PER_DEG = 0.01
 """When a start yaw is given, 1 deg of heading difference counts like 1 cm of distance."""
 
 
-def _adjacency(graph: EmbeddingPoseGraph) -> csr_matrix:
-    n = len(graph)
-    w = np.maximum(np.asarray(graph.edge_length, dtype=np.float64), 1e-6)
-    i, j = graph.edges[:, 0], graph.edges[:, 1]
-    return csr_matrix((np.concatenate([w, w]), (np.concatenate([i, j]), np.concatenate([j, i]))),
-                      shape=(n, n))
-
-
 def adjacency(graph: EmbeddingPoseGraph) -> csr_matrix:
     """Symmetric sparse matrix of edge lengths (metres; tiny positive for zero-length edges),
     built once per graph and kept with it."""
-    return graph.derived("route-adjacency", _adjacency, graph.edges, graph.edge_length)
+    return graph.derived("route-adjacency", route_adjacency, graph.edges, graph.edge_length)
 
 
 def _components(graph: EmbeddingPoseGraph) -> tuple[int, NDArray[np.int32]]:
@@ -78,15 +71,13 @@ class Route:
         return bool(self.nodes)
 
 
-def _route_graph(graph: EmbeddingPoseGraph) -> ChainGraph:
-    return contract(_adjacency(graph), symmetric=True)
-
-
 def route_graph(graph: EmbeddingPoseGraph) -> ChainGraph:
     """The adjacency contracted to its junctions, one edge per chain of two-neighbour nodes
-    (`epg.graph.chains`): what routes and components are computed on, built once per graph
-    and kept with it (the full adjacency is not kept)."""
-    return graph.derived("route-chains", _route_graph, graph.edges, graph.edge_length)
+    (`epg.graph.chains`): what routes and components are computed on, kept with the graph
+    (the full adjacency is not kept). The one stored in the map by `epg index` when it
+    matches the map's edges (`epg.graph.routes`: a fresh process's first route then reads
+    it instead of contracting), else contracted here."""
+    return graph.derived("route-chains", route_chains, graph.edges, graph.edge_length)
 
 
 def shortest_route(graph: EmbeddingPoseGraph, start: int, goal: int) -> Route:
