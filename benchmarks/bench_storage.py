@@ -315,6 +315,7 @@ import json, sys, time
 import numpy as np
 sys.path.insert(0, sys.argv[3])
 from bench_storage import far_corners, near_node, peak_rss_mb, rss_mb
+from epg.graph.routes import route_graph_state
 from epg.graph.storage import load_map
 from epg.tasks.navigate import shortest_route
 from epg.tasks.query import MapSearch
@@ -344,6 +345,7 @@ out["route_nodes"] = len(route.nodes)
 near = near_node(graph.positions, a)
 t0 = time.perf_counter(); near_route = shortest_route(graph, a, near)
 out["route_near_s"], out["route_near_m"] = time.perf_counter() - t0, near_route.length_m
+out["route_graph"] = route_graph_state(graph)
 out["rss_mb"], out["peak_rss_mb"] = rss_mb(), peak_rss_mb()
 print(json.dumps(out))
 """
@@ -392,7 +394,7 @@ def city_build(nodes: int, path: Path, queries: int, seed: int, code_model: bool
     t0 = time.perf_counter()
     stored = store_indexes(graph)
     times["index_s"] = time.perf_counter() - t0
-    say(f"indexed; RSS {rss_mb():.0f} MB, peak {peak_rss_mb():.0f} MB")
+    say(f"search indexes and route graph stored; RSS {rss_mb():.0f} MB, peak {peak_rss_mb():.0f} MB")
     t0 = time.perf_counter()
     storage.save_map(graph, path)
     times["save_s"] = time.perf_counter() - t0
