@@ -105,6 +105,18 @@ class TestStoredRouteGraph:
         assert all(graph.extras[k].ndim == 1 and graph.extras[k].dtype.kind in "fi" for k in names)
         assert store_indexes(graph, "none") == [] and route_graph_state(graph) == "none"
 
+    def test_epg_info_says_whether_it_is_stored_and_current(self, tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+        path = indexed(tmp_path)
+        assert main(["info", str(path)]) == 0
+        assert "route graph      stored (the first route reads it" in capsys.readouterr().out
+        graph = load_map(path, mmap=False)
+        graph.edge_length = (graph.edge_length + 1.0).astype(np.float32)
+        assert main(["info", str(save_map(graph, tmp_path / "changed.epg"))]) == 0
+        assert "route graph      stored for other edges: not used" in capsys.readouterr().out
+        assert main(["info", str(save_map(street_map(), tmp_path / "plain.epg"))]) == 0
+        assert "route graph" not in capsys.readouterr().out
+
     def test_a_map_without_one_builds_it_as_before(self, tmp_path: Path) -> None:
         graph = load_map(save_map(street_map(), tmp_path / "m.epg"))
         assert route_graph_state(graph) == "none"

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, cast
 
 from epg.cli.args import add_json, print_json
 from epg.flags import changed_flags
+from epg.graph.epg import EmbeddingPoseGraph
+from epg.graph.routes import route_graph_state
 from epg.graph.storage import load_map
 from epg.io.text import printable
 from epg.tasks.answers import map_answer
@@ -21,6 +24,12 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--nodes", action="store_true",
                    help="also list every node: position, yaw, pitch, timestamp, sequence, frame")
     return p
+
+
+ROUTE_GRAPH_LINES = {
+    "stored": "stored (the first route reads it instead of contracting the edges)",
+    "stale": "stored for other edges: not used ('epg index MAP' stores it again)",
+}
 
 
 def _mb(n: int) -> str:
@@ -37,6 +46,15 @@ def settings_line(build_record: dict[str, Any]) -> str | None:
         return None
     flags = changed_flags(BuildSettings, record)
     return printable(f"  built with       {' '.join(flags) if flags else 'the defaults'}")
+
+
+def extras_lines(graph: EmbeddingPoseGraph, info: Mapping[str, Any]) -> list[str]:
+    """The extras' size and shapes and, where one is stored, whether the route graph is used."""
+    lines = [f"  extras           {_mb(info['extras_bytes'])}  {info['extras']}"] if info["extras"] else []
+    routes = route_graph_state(graph)
+    if routes in ROUTE_GRAPH_LINES:
+        lines.append(f"  route graph      {ROUTE_GRAPH_LINES[routes]}")
+    return lines
 
 
 def run(args: argparse.Namespace) -> int:
@@ -64,8 +82,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"  edges            {edges}")
     print(f"  node table       {_mb(info['node_table_bytes'])}")
     print(f"  model state      {_mb(info['model_state_bytes'])}")
-    if info["extras"]:
-        print(printable(f"  extras           {_mb(info['extras_bytes'])}  {info['extras']}"))
+    for line in extras_lines(graph, info):
+        print(printable(line))
     profile = info["reloc_profile"]
     print(f"  re-localization  sigma {profile['sigma_xyz']:g} m / {profile['sigma_ang_deg']:g} deg, "
           f"{profile['weighting']} weights, {profile['candidates']} candidates, bundles of "
