@@ -87,6 +87,17 @@ class TestStoredRouteGraph:
         assert isinstance(chains.flat, np.memmap) and isinstance(chains.slot, np.memmap)
         assert f"extra/{ROUTE_SOURCE}" in graph.source.checked
 
+    def test_serve_warm_up_reads_it_without_contracting(self, tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+        from epg.graph import routes
+        from epg.serve.service import MapService
+
+        path = indexed(tmp_path)
+        monkeypatch.setattr(routes, "contract", lambda *a, **k: pytest.fail("contracted again"))
+        graph = MapService({"m": path}, device="cpu").maps["m"].graph
+        assert "route-chains" in graph._derived
+        assert shortest_route(graph, 0, len(graph) - 1).reachable
+
     def test_routes_are_exactly_the_built_graphs(self, tmp_path: Path) -> None:
         stored, built = load_map(indexed(tmp_path)), street_map()
         assert stored_route_graph(stored) is not None and stored_route_graph(built) is None

@@ -205,7 +205,7 @@ class MapService:
                 shape = (intr.height, intr.width, 3) if intr else (240, 320, 3)
                 search.image(np.zeros(shape, np.uint8), 1)
         map_thresholds(served.graph)
-        components(served.graph)  # builds the contracted route graph: the first route is warm too
+        components(served.graph)  # reads the stored route graph or contracts the edges: routes are warm
         if SCENE_POINTS_KEY in served.graph.extras:
             served.refiner()
 
