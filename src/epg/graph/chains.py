@@ -262,7 +262,7 @@ def node_components(g: ChainGraph) -> tuple[int, NDArray[np.int32]]:
         labels = np.unique(labels, return_inverse=True)[1]
     out = np.empty(len(g.slot), np.int32)
     out[g.junction] = labels
-    out[g.flat] = labels[g.slot[np.repeat(g.head, np.diff(g.ptr))]]
+    out[g.flat] = np.repeat(labels[g.slot[g.head]], np.diff(g.ptr))
     return int(count) - 1, out
 
 
