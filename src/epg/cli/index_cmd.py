@@ -1,5 +1,6 @@
-"""`epg index MAP --kind ivf`: build the search indexes once and store them in the map (the
-whole map is verified first: a damaged map is refused, not rewritten with fresh checksums)."""
+"""`epg index MAP --kind ivf`: build the search indexes and the contracted route graph once and
+store them in the map (the whole map is verified first: a damaged map is refused, not
+rewritten with fresh checksums)."""
 
 from __future__ import annotations
 
@@ -14,10 +15,11 @@ from epg.tasks.index import store_indexes
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
-    p = sub.add_parser("index", help="store search indexes in a map", description=__doc__)
+    p = sub.add_parser("index", help="store search indexes and the route graph in a map", description=__doc__)
     p.add_argument("map", type=Path, metavar="MAP.epg")
     p.add_argument("--kind", choices=["auto", "exact", "ivf", "fastscan", "none"], default="auto",
-                   help="index to store; 'none' removes stored indexes (auto: fastscan above 50 k nodes)")
+                   help="index to store; 'none' removes stored indexes and the route graph "
+                        "(auto: fastscan above 50 k nodes)")
     return p
 
 
