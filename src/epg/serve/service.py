@@ -220,7 +220,7 @@ class MapService:
             if modality == "localization":
                 search.image(np.zeros(warm_image_shape(served.graph), np.uint8), 1)
         map_thresholds(served.graph)
-        components(served.graph)  # builds the contracted route graph: the first route is warm too
+        components(served.graph)  # reads the stored route graph or contracts the edges: routes are warm
         if SCENE_POINTS_KEY in served.graph.extras:
             served.refiner()
 
