@@ -160,7 +160,8 @@ class TestStaleRouteGraph:
         graph = load_map(indexed(tmp_path))
         crop = graph.subset(np.arange(0, len(graph), 2))
         crop = load_map(save_map(crop, tmp_path / "crop.epg"))
-        assert route_graph_state(crop) in ("none", "stale") and stored_route_graph(crop) is None
+        assert route_graph_state(crop) == "none" and stored_route_graph(crop) is None
+        assert not any(k.startswith("route/") for k in crop.extras), "a crop carries a dead route graph"
         assert_plain_dijkstra(crop, pairs_of(crop))
 
     def test_a_merged_map_keeps_neither_inputs(self) -> None:

@@ -42,6 +42,8 @@ HELD_OUT_BUNDLE = HELD_OUT_PREFIX + "bundle"
 """[H] int32 the held-out bundle (run of consecutive frames) of each."""
 STORED_INDEX_PREFIX = "index/"
 """`extras` keys of search indexes stored with a map (`index/<modality>`, serialised FAISS)."""
+ROUTE_PREFIX = "route/"
+"""`extras` keys of the contracted route graph stored with a map (`epg.graph.routes`)."""
 
 
 def path_affixes(paths: Sequence[str]) -> tuple[str, str]:
@@ -392,7 +394,7 @@ class EmbeddingPoseGraph:
 
     def subset(self, nodes: NDArray[np.int64]) -> EmbeddingPoseGraph:
         """A map of the given nodes only (edges between kept nodes survive, renumbered; stored
-        search indexes, which index the full node table, are dropped)."""
+        search indexes and the route graph, made for the full node table, are dropped)."""
         nodes = np.asarray(nodes, dtype=np.int64)
         remap = np.full(len(self), -1, dtype=np.int64)
         remap[nodes] = np.arange(nodes.size)
@@ -407,7 +409,8 @@ class EmbeddingPoseGraph:
             encoders=self.encoders, encoder_state=self.encoder_state,
             edges=remap[self.edges[keep]].astype(np.int32), edge_kind=self.edge_kind[keep],
             edge_length=self.edge_length[keep], sequences=self.sequences, build=self.uncalibrated_build(),
-            extras={k: v for k, v in self.extras.items() if not k.startswith(STORED_INDEX_PREFIX)},
+            extras={k: v for k, v in self.extras.items()
+                    if not k.startswith((STORED_INDEX_PREFIX, ROUTE_PREFIX))},
             software=self.software,
             codes={m: c[nodes] for m, c in self.codes.items()}, codecs=self.codecs)
 

@@ -21,11 +21,9 @@ from scipy.sparse import csr_matrix
 
 from epg.errors import MapFileError
 from epg.graph.chains import ChainGraph, chain_arrays, chain_graph, contract
-from epg.graph.epg import EmbeddingPoseGraph
+from epg.graph.epg import ROUTE_PREFIX, EmbeddingPoseGraph
 from epg.graph.storage import tensor_checksum
 
-ROUTE_PREFIX = "route/"
-"""`extras` keys of the stored route graph (`route/<ChainGraph array>`, `route/source`)."""
 ROUTE_SOURCE = ROUTE_PREFIX + "source"
 ROUTE_FILE_PREFIX = "extra/" + ROUTE_PREFIX
 """The map file's tensors of the stored route graph (compared with their checksums on first use)."""
