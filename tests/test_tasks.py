@@ -247,13 +247,18 @@ class TestNavigation:
         assert nearest_node(search, [0.05, 0, 1], yaw_deg=90.0) == 0
         assert shortest_route(graph, 0, 0).nodes == [0]
 
-    def test_nearest_node_in_chunks_is_the_full_scan(self, monkeypatch: pytest.MonkeyPatch) -> None:
+    @pytest.mark.parametrize("through", ["chunks", "tree"])
+    def test_nearest_node_is_the_full_scan(self, through: str, monkeypatch: pytest.MonkeyPatch) -> None:
         import epg.tasks.navigate as navigation
 
         graph = self.random_walk(500, 3)
         search = search_of(graph)
         rng = np.random.default_rng(0)
         monkeypatch.setattr(navigation, "NEAREST_CHUNK", 7)
+        monkeypatch.setattr(navigation, "NEAREST_TREE_MIN", 1 if through == "tree" else 10**9)
+        twin = self.random_walk(500, 3)
+        twin.poses[250:] = twin.poses[:250]
+        assert nearest_node(search_of(twin), twin.positions[260]) == 10, "a tie goes to the first node"
         for _ in range(20):
             p, yaw = graph.positions[rng.integers(500)] + rng.normal(size=3) * 0.2, float(rng.uniform(0, 360))
             cost = np.linalg.norm(graph.positions - p, axis=1)

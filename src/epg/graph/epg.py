@@ -239,6 +239,13 @@ class EmbeddingPoseGraph:
         return len(self)
 
     @property
+    def pose_table(self) -> NDArray[np.float64] | StoredPoses:
+        """What holds the poses (`StoredPoses`, or the matrices once made or given): what a
+        cache of something made from every pose is keyed on."""
+        held: NDArray[np.float64] | StoredPoses = self.__dict__["_poses"]
+        return held
+
+    @property
     def positions(self) -> NDArray[np.float64]:
         """[N, 3] camera centres (the stored array on a loaded map: read-only)."""
         held = self.__dict__["_poses"]

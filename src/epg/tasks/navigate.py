@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.sparse import csr_matrix
+from scipy.spatial import cKDTree
 
 from epg.errors import EpgError
 from epg.graph.chains import ChainGraph, chain_route, node_components
@@ -28,9 +29,12 @@ from epg.tasks.extract import unreadable_message
 from epg.tasks.query import NO_NODES, MapSearch, QueryHit
 
 YAW_METRES_PER_DEG = 0.01
-NEAREST_CHUNK = 1 << 18
-"""Nodes compared at a time by `nearest_node` (a 10 M-node map's scan without [N, 3] temporaries)."""
 """When a start yaw is given, 1 deg of heading difference counts like 1 cm of distance."""
+NEAREST_CHUNK = 1 << 18
+"""Nodes compared at a time by `nearest_node`'s scan (no [N, 3] temporaries)."""
+NEAREST_TREE_MIN = 100_000
+"""Maps from this many nodes find the nearest node through a k-d tree of the positions, built
+once per map (1.2 s at 10 M nodes), instead of a scan (0.25-0.30 s a request at 10 M)."""
 
 
 def adjacency(graph: EmbeddingPoseGraph) -> csr_matrix:
@@ -50,21 +54,51 @@ def components(graph: EmbeddingPoseGraph) -> tuple[int, NDArray[np.int32]]:
 
 
 def nearest_node(search: MapSearch, position: ArrayLike, yaw_deg: float | None = None) -> int:
-    """The node closest to `position` (and, when given, to heading `yaw_deg`)."""
+    """The node closest to `position` (and, when given, to heading `yaw_deg`): the first of
+    the lowest cost, as a scan of every node finds it (on a large map the scan is of the
+    nodes a k-d tree puts within reach of that cost)."""
     graph, target = search.graph, np.asarray(position, dtype=np.float64)
     if not len(graph):
         raise EpgError("the map has no nodes to start from")
+    if len(graph) >= NEAREST_TREE_MIN and np.isfinite(target).all():
+        tree = position_tree(graph)
+        reach = float(tree.query(target)[0]) + (0.0 if yaw_deg is None else 180.0 * YAW_METRES_PER_DEG)
+        near = np.sort(np.asarray(tree.query_ball_point(target, reach * (1 + 1e-9) + 1e-9), dtype=np.int64))
+        cost = _start_costs(search, near, target, yaw_deg)
+        return int(near[int(np.argmin(cost))])
     best, best_cost = 0, np.inf
     for a in range(0, len(graph), NEAREST_CHUNK):
-        offset = graph.positions[a:a + NEAREST_CHUNK] - target
-        cost = np.sqrt(np.add.reduce(offset * offset, axis=1))
-        if yaw_deg is not None:
-            dyaw = np.abs((search.node_yaw_deg[a:a + NEAREST_CHUNK] - yaw_deg + 180.0) % 360.0 - 180.0)
-            cost = cost + YAW_METRES_PER_DEG * dyaw
+        cost = _start_costs(search, np.arange(a, min(a + NEAREST_CHUNK, len(graph))), target, yaw_deg)
         i = int(np.argmin(cost))
         if cost[i] < best_cost:
             best, best_cost = a + i, float(cost[i])
     return best
+
+
+def _start_costs(search: MapSearch, nodes: NDArray[np.int64], target: NDArray[np.float64],
+                 yaw_deg: float | None) -> NDArray[np.float64]:
+    """Distance from `target` to each of `nodes` (metres), plus the heading term."""
+    positions = search.graph.positions
+    offset = (positions[nodes[0]:nodes[-1] + 1] if _is_run(nodes) else positions[nodes]) - target
+    cost = np.sqrt(np.add.reduce(offset * offset, axis=1))
+    if yaw_deg is not None:
+        yaw = search.node_yaw_deg[nodes] if _is_run(nodes) else search.yaw_pitch_deg(nodes)[0]
+        cost = cost + YAW_METRES_PER_DEG * np.abs((yaw - yaw_deg + 180.0) % 360.0 - 180.0)
+    return cost
+
+
+def _is_run(nodes: NDArray[np.int64]) -> bool:
+    return bool(len(nodes)) and int(nodes[-1]) - int(nodes[0]) + 1 == len(nodes)
+
+
+def _position_tree(graph: EmbeddingPoseGraph) -> cKDTree:
+    return cKDTree(np.asarray(graph.positions, dtype=np.float64), leafsize=32, balanced_tree=False,
+                   compact_nodes=False)
+
+
+def position_tree(graph: EmbeddingPoseGraph) -> cKDTree:
+    """A k-d tree of the nodes' positions, built once per graph (a map re-posed is a new graph)."""
+    return graph.derived("position-tree", _position_tree, graph.pose_table)
 
 
 @dataclass
