@@ -186,7 +186,13 @@ def judge_queries(search: MapSearch, queries: QuerySet, stride: int, images: boo
                                   "state": verdict.state, "correct": correct,
                                   "statistic": round(verdict.statistic, 4),
                                   "appearance": round(float(estimate.appearance), 4),
+                                  "consistency": finite(estimate.consistency),
                                   "reason": verdict.reason})
+
+
+def finite(value: float) -> float | None:
+    """`value` rounded for the JSON, None where NaN (an image query has no consistency)."""
+    return round(float(value), 4) if np.isfinite(value) else None
 
 
 def share_cell(counts: dict[str, int] | None, state: str) -> str:

@@ -58,6 +58,7 @@ def assert_counted(row: dict) -> None:
         own = counts.get(f"{kind}:own", none)
         split = [counts.get(f"{kind}:own_{c}", none) for c in ("correct", "wrong")]
         assert own == {s: split[0][s] + split[1][s] for s in STATES}
+        assert all((d["consistency"] is None) == (kind == "image") for d in mine)
 
 
 @pytest.mark.slow
