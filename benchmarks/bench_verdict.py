@@ -32,10 +32,13 @@ node lies within LOOK_ALIKE_RADIUS_COARSE coarse thresholds (a place the map nev
 should be unknown); in between it is left out (`edge`). Own queries are split by whether their
 estimate is coarse-correct: the figure a robot needs is the share of own CORRECT queries called
 known; an own query with a WRONG estimate called known is the worst error and is counted
-apart. Each state is a share of ALL the queries of its group, with its 95 % Wilson interval
-(`epg.eval.reloc.VerdictShares`): undetermined stays in the denominator (a robot cannot act on
-it). Local descriptors of an image are computed once and reused across maps (they do not
-depend on the map), so the figures are those of separate builds.
+apart. Own correct bundles whose every frame's true pose has such a node (the map saw the
+whole stretch, not only its middle) are also counted apart (`own_correct_whole`): those the
+verdict can check frame by frame (docs/design.md section 30). Each state is a share of ALL
+the queries of its group, with its 95 % Wilson interval (`epg.eval.reloc.VerdictShares`):
+undetermined stays in the denominator (a robot cannot act on it). Local descriptors of an
+image are computed once and reused across maps (they do not depend on the map), so the
+figures are those of separate builds.
 """
 
 from __future__ import annotations
@@ -164,6 +167,14 @@ def place_role(graph: EmbeddingPoseGraph, pose: NDArray[np.float64], role: str) 
     return "foreign" if np.all(dxyz > LOOK_ALIKE_RADIUS_COARSE * coarse) else "edge"
 
 
+def frames_beside_nodes(graph: EmbeddingPoseGraph, poses: NDArray[np.float64]) -> int:
+    """How many of a bundle's true `poses` have a node within the coarse threshold and COARSE_DEG:
+    the part of its stretch the map saw."""
+    coarse = environment_of_build(graph.build, graph.grid.dl).coarse_m
+    return sum(bool(np.any((d <= coarse) & (a <= COARSE_DEG)))
+               for d, a in (pose_errors(graph.poses, p) for p in poses))
+
+
 def judge_queries(search: MapSearch, queries: QuerySet, stride: int, images: bool, tally: Tally) -> None:
     """Judge the bundles of `queries` (and their middle frames alone with `images`)."""
     graph = search.graph
@@ -171,6 +182,7 @@ def judge_queries(search: MapSearch, queries: QuerySet, stride: int, images: boo
     for frames, odometry in bundles_of(queries.path, queries.count, stride, queries.first, queries.last):
         middle = len(frames) // 2
         group = place_role(graph, odometry[middle], queries.role)
+        seen = frames_beside_nodes(graph, odometry)
         located = [("bundle", locate_bundle(search, frames, odometry))]
         if images:
             located.append(("image", locate_frame(search, frames[middle], method="simple")))
@@ -182,11 +194,14 @@ def judge_queries(search: MapSearch, queries: QuerySet, stride: int, images: boo
             tally.add(kind, group, verdict.state)
             if group == "own":
                 tally.add(kind, "own_correct" if correct else "own_wrong", verdict.state)
+                if correct and kind == "bundle" and seen == len(frames):
+                    tally.add(kind, "own_correct_whole", verdict.state)
             tally.details.append({"kind": kind, "group": group, "from": queries.path.name,
                                   "state": verdict.state, "correct": correct,
                                   "statistic": round(verdict.statistic, 4),
                                   "appearance": round(float(estimate.appearance), 4),
                                   "consistency": finite(estimate.consistency),
+                                  "seen": seen, "frames": len(frames),
                                   "reason": verdict.reason})
 
 
@@ -206,15 +221,16 @@ def wrong_cell(counts: dict[str, int] | None) -> str:
 
 
 TABLE_COLUMNS = ("own correct: known", "own correct: undetermined", "own correct: unknown",
-                 "own wrong (called known)", "foreign: unknown", "foreign: known", "foreign: undetermined")
+                 "own correct, whole stretch seen: known", "own wrong (called known)", "foreign: unknown",
+                 "foreign: known", "foreign: undetermined")
 
 
 def table_cells(counts: dict[str, dict[str, int]], kind: str) -> list[str]:
     correct, wrong = counts.get(f"{kind}:own_correct"), counts.get(f"{kind}:own_wrong")
-    foreign = counts.get(f"{kind}:foreign")
+    foreign, whole = counts.get(f"{kind}:foreign"), counts.get(f"{kind}:own_correct_whole")
     return [share_cell(correct, "known"), share_cell(correct, "undetermined"), share_cell(correct, "unknown"),
-            wrong_cell(wrong), share_cell(foreign, "unknown"), share_cell(foreign, "known"),
-            share_cell(foreign, "undetermined")]
+            share_cell(whole, "known"), wrong_cell(wrong), share_cell(foreign, "unknown"),
+            share_cell(foreign, "known"), share_cell(foreign, "undetermined")]
 
 
 def add_counts(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, int]]:

@@ -59,6 +59,11 @@ def assert_counted(row: dict) -> None:
         split = [counts.get(f"{kind}:own_{c}", none) for c in ("correct", "wrong")]
         assert own == {s: split[0][s] + split[1][s] for s in STATES}
         assert all((d["consistency"] is None) == (kind == "image") for d in mine)
+        assert all(0 <= d["seen"] <= d["frames"] for d in mine)
+        whole = [d["state"] for d in mine
+                 if d["group"] == "own" and d["correct"] and d["seen"] == d["frames"]]
+        if kind == "bundle":
+            assert counts.get(f"{kind}:own_correct_whole", none) == {s: whole.count(s) for s in STATES}
 
 
 @pytest.mark.slow
