@@ -247,6 +247,135 @@ class TestReadMapWhole:
             assert not any(isinstance(a, np.memmap | mmap.mmap) for a in chain)
 
 
+def mapped_files(pid: int) -> set[str]:
+    """The files process `pid` has memory-mapped, as /proc/PID/maps names them."""
+    lines = Path(f"/proc/{pid}/maps").read_text().splitlines()
+    return {parts[5] for parts in (line.split(None, 5) for line in lines) if len(parts) == 6}
+
+
+def private_copies(pid: int, copies: Path) -> set[str]:
+    """The unlinked private copies in `copies` that process `pid` maps."""
+    return {f for f in mapped_files(pid) if f.startswith(str(copies)) and f.endswith(" (deleted)")}
+
+
+def private_serve(tmp_path: Path, *specs: str) -> Any:
+    """`epg_serve` serving every map from a private copy in tmp_path/copies."""
+    return epg_serve(tmp_path, *specs, "--map-memory", "private-copy", "--copy-dir", str(tmp_path / "copies"))
+
+
+@pytest.mark.skipif(not Path("/proc/self/maps").is_file(), reason="reads /proc/PID/maps")
+class TestPrivateCopy:
+    """--map-memory private-copy: the map is memory-mapped from an unlinked copy in a 0700
+    folder of the server's, so a file copied over the given one cannot reach it."""
+
+    def test_copy_over_the_same_inode(self, maps: dict[str, Path], datasets: dict[str, Path],
+                                      tmp_path: Path) -> None:
+        served, copies = tmp_path / "served.epg", tmp_path / "copies"
+        copies.mkdir()
+        shutil.copyfile(maps["large"], served)
+        nodes = len(load_map(maps["large"]))
+        with private_serve(tmp_path, f"m={served}") as (process, url, _), \
+                httpx.Client(base_url=url, timeout=60) as c:
+            [folder] = copies.iterdir()
+            assert folder.stat().st_mode & 0o777 == 0o700 and [p.name for p in folder.iterdir()] == [".owner"]
+            assert len(private_copies(process.pid, copies)) == 1
+            assert str(served) not in mapped_files(process.pid)
+            shutil.copyfile(maps["small"], served)
+            assert_serves(c, "m", nodes, image_of(datasets["large"]))
+            entry = served_entry(c, "m")
+            assert entry["stale"] and "size" in entry["changed"] and entry["file"] == str(served)
+            assert process.poll() is None
+        assert list(copies.iterdir()) == []
+
+    def test_reload_swaps_in_a_new_copy(self, maps: dict[str, Path], datasets: dict[str, Path],
+                                        tmp_path: Path) -> None:
+        served, new, copies = tmp_path / "served.epg", tmp_path / "new.epg", tmp_path / "copies"
+        copies.mkdir()
+        shutil.copyfile(maps["large"], served)
+        with private_serve(tmp_path, f"m={served}") as (process, url, _), \
+                httpx.Client(base_url=url, timeout=60) as c:
+            [before] = private_copies(process.pid, copies)
+            shutil.copyfile(maps["small"], new)
+            os.replace(new, served)
+            reloaded = c.post("/api/maps/m/reload")
+            assert reloaded.status_code == 200, reloaded.text
+            assert not reloaded.json()["stale"]
+            assert_serves(c, "m", len(load_map(maps["small"])), image_of(datasets["small"]))
+            deadline = time.monotonic() + 30
+            while before in private_copies(process.pid, copies) and time.monotonic() < deadline:
+                time.sleep(0.2)
+            after = private_copies(process.pid, copies)
+            assert len(after) == 1 and before not in after
+            served.write_bytes(b"not a map at all" * 100)
+            assert_error(c.post("/api/maps/m/reload"), 400, "kept the loaded map")
+            [folder] = copies.iterdir()
+            assert [p.name for p in folder.iterdir()] == [".owner"]
+
+    def test_killed_server_leaves_nothing_past_the_next_start(self, maps: dict[str, Path],
+                                                              tmp_path: Path) -> None:
+        """SIGKILL after loading leaves the folder and its lock (the copy is unlinked); a copy
+        left by a server killed while copying is removed with its folder at the next start."""
+        copies = tmp_path / "copies"
+        copies.mkdir()
+        with private_serve(tmp_path, f"m={maps['small']}") as (process, _, _):
+            process.kill()
+            process.wait()
+        [folder] = copies.iterdir()
+        assert [p.name for p in folder.iterdir()] == [".owner"]
+        abandoned = copies / "epg-private-dead"
+        abandoned.mkdir()
+        (abandoned / "copy-half.epg").write_bytes(b"half a map")
+        with private_serve(tmp_path, f"m={maps['small']}") as (process, _, _):
+            [mine] = copies.iterdir()
+            assert mine not in (folder, abandoned)
+        assert list(copies.iterdir()) == []
+
+
+class TestPrivateCopyInProcess:
+    def test_answers_equal_the_read_whole_ones(self, maps: dict[str, Path], datasets: dict[str, Path],
+                                                words_registered: None, tmp_path: Path) -> None:
+        answers = []
+        for memory in ("read", "private-copy"):
+            service = MapService({"m": maps["words"]}, map_memory=memory, copy_dir=tmp_path)
+            with ServerThread(service) as running, httpx.Client(base_url=running.url, timeout=60) as c:
+                answers.append([image_query(c, "m", image_of(datasets["small"], 3)).json(),
+                                c.post("/api/ask", data={"map": "m", "text": "red chair"}).json(),
+                                c.get("/api/maps/m/nodes").json(), c.get("/api/maps/m").json()])
+            service.close()
+        assert answers[0] == answers[1]
+        assert list(tmp_path.iterdir()) == []
+
+    def test_auto_copies_above_the_threshold(self, maps: dict[str, Path], tmp_path: Path) -> None:
+        from epg.io.pages import file_mapping
+
+        size_mb = maps["small"].stat().st_size / 1e6
+        for limit, copied in ((size_mb * 2, False), (size_mb / 2, True)):
+            service = MapService({"m": maps["small"]}, warm=False, read_whole_max_mb=limit, copy_dir=tmp_path)
+            assert service.copied(maps["small"]) is copied
+            assert (file_mapping(service.get("m").graph.positions) is not None) is copied
+            assert service.get("m").graph.source.path == maps["small"]
+            service.close()
+
+    def test_not_enough_space(self, maps: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                              monkeypatch: pytest.MonkeyPatch) -> None:
+        """A disk without room for the copy: one line and exit 2 at start, 400 on reload (the
+        loaded map stays)."""
+        from epg.io import privatecopy
+
+        full = SimpleNamespace(total=1, used=1, free=1)
+        service = MapService({"m": maps["small"]}, warm=False, map_memory="private-copy", copy_dir=tmp_path)
+        monkeypatch.setattr(privatecopy.shutil, "disk_usage", lambda path: full)
+        assert main(["serve", str(maps["small"]), "--port", "0", "--map-memory", "private-copy",
+                     "--copy-dir", str(tmp_path)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and "not enough space" in err and "Traceback" not in err, err
+        with ServerThread(service) as running, httpx.Client(base_url=running.url, timeout=60) as c:
+            assert_error(c.post("/api/maps/m/reload"), 400, "not enough space")
+            assert c.get("/api/maps/m").json()["nodes"] == len(load_map(maps["small"]))
+        service.close()
+        assert list(tmp_path.iterdir()) == []
+
+
 # ---- slow clients ----------------------------------------------------------------------------
 
 def connect(port: int, source: str, payload: bytes) -> socket.socket:

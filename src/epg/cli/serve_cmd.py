@@ -1,6 +1,7 @@
 """`epg serve MAP.epg [NAME=MAP2.epg ...]`: keep maps warm behind an HTTP JSON API and a web app.
 
-Each map and its encoders load once (read into memory); a query then takes milliseconds. A map
+Each map and its encoders load once (read into memory, or a large one memory-mapped from a
+private copy: --map-memory); a query then takes milliseconds. A map
 file changed under the server is not used until reloaded: /api/maps says `stale`, and POST
 /api/maps/NAME/reload or SIGHUP (`kill -HUP PID`: every changed map) loads it, or keeps the
 loaded map when the new file is bad. The API (OpenAPI at
@@ -33,7 +34,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--token-file", type=Path, metavar="FILE", default=None,
                    help=f"read the token from FILE (one line); without either flag ${TOKEN_ENV} is the token")
     add_flags(p, ServeSettings, "no_auth", "max_upload_mb", "header_timeout_s", "body_timeout_s",
-              "max_client_connections", "device", "threads", "log_level")
+              "max_client_connections", "device", "threads", "log_level", "map_memory",
+              "read_whole_max_mb", "copy_dir")
     return p
 
 

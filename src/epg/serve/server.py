@@ -268,23 +268,24 @@ def serve(maps: Mapping[str, str | Path], settings: ServeSettings | None = None,
           **overrides: Any) -> None:
     """Load `maps` ({name: path}) and answer until Ctrl-C under `settings` (`overrides`
     replace single fields); SIGHUP reloads the maps whose files changed. With `live_dir`, live
-    maps are created, journalled and (when the server stops: Ctrl-C or SIGTERM alike) compacted
-    there; then KeyboardInterrupt."""
+    maps are created, journalled and (when the server stops: Ctrl-C or SIGTERM alike, even one
+    that comes before it listens) compacted there; then KeyboardInterrupt."""
     s = replace(settings or ServeSettings(), **overrides)
     check_exposure(s.host, s.token, s.no_auth)
     if s.threads is not None:
         set_encoder_threads(s.threads)
     live_options: dict[str, Any] = {"fsync": s.fsync} if s.live_dir is not None else {}
-    service = MapService(maps, device=s.device, live_dir=s.live_dir, **live_options)
-    server = _stopped_by_signal()(_config(service, s.host, s.port, s.token, s.max_upload_mb, s.log_level,
-                                          s.header_timeout_s, s.body_timeout_s, s.max_client_connections))
-    sock = listening_socket(s.host, s.port)
-    bound = sock.getsockname()[1]
-    reload_on_hangup(service, lambda line: print(line, file=sys.stderr, flush=True))
-    live = f"; live maps in {s.live_dir}" if s.live_dir is not None else ""
-    announce(f"epg serve: http://{s.host}:{bound}/ ({', '.join(service.maps) or 'no map yet'}{live}; API "
-             "docs at /docs; Ctrl-C to stop, SIGHUP reloads changed maps)")
+    service = MapService(maps, device=s.device, live_dir=s.live_dir, map_memory=s.map_memory,
+                         read_whole_max_mb=s.read_whole_max_mb, copy_dir=s.copy_dir, **live_options)
     try:
+        server = _stopped_by_signal()(_config(service, s.host, s.port, s.token, s.max_upload_mb, s.log_level,
+                                              s.header_timeout_s, s.body_timeout_s, s.max_client_connections))
+        sock = listening_socket(s.host, s.port)
+        reload_on_hangup(service, lambda line: print(line, file=sys.stderr, flush=True))
+        live = f"; live maps in {s.live_dir}" if s.live_dir is not None else ""
+        served = ", ".join(service.maps) or "no map yet"
+        announce(f"epg serve: http://{s.host}:{sock.getsockname()[1]}/ ({served}{live}; API docs at /docs; "
+                 "Ctrl-C to stop, SIGHUP reloads changed maps)")
         server.run(sockets=[sock])
     finally:
         service.close()

@@ -6,10 +6,13 @@ executor (`MapService.call`): the encoders and caches are not shared between thr
 to one map take turns without holding a server thread while they wait, and a slow map (ICP)
 never starves the other maps or the endpoints that only read.
 
-A served map is read into memory, not memory-mapped: a file copied over it (same inode;
-smaller: SIGBUS, larger: wrong offsets) cannot reach the server. The file's identity (device,
-inode, size, mtime, ctime) is kept from load time: `/api/maps` says when the file changed
-(`stale`), the server keeps answering from what it loaded, and `reload` (POST
+A served map is never memory-mapped from the file it was given: a file copied over it (same
+inode; smaller: SIGBUS, larger: wrong offsets) must not reach the server. It is read into
+memory, or (`map_memory`: a file over `read_whole_max_mb` by default) copied to a private
+file of the server's, memory-mapped from there and unlinked (`epg.io.privatecopy`): no path
+reaches the mapped inode, and only the pages in use are resident. The file's identity
+(device, inode, size, mtime, ctime) is kept from load time: `/api/maps` says when the file
+changed (`stale`), the server keeps answering from what it loaded, and `reload` (POST
 /api/maps/NAME/reload, SIGHUP) swaps in the new file, whole or not at all.
 """
 
@@ -40,6 +43,8 @@ from epg.graph.storage import load_map
 from epg.graph.views import thumbnail_jpeg
 from epg.io.filestamp import FileStamp
 from epg.io.images import decode_image_bytes
+from epg.io.privatecopy import PrivateCopies
+from epg.serve.settings import ServeSettings
 from epg.tasks.answers import floor_plan_answer
 from epg.tasks.floorplan import floor_plan
 from epg.tasks.live import LiveMap, create_live_map
@@ -76,6 +81,18 @@ def read_map_whole(path: Path) -> tuple[EmbeddingPoseGraph, FileStamp]:
     if before.changes(FileStamp.of(path)):
         raise MapFileError("the map file changed while it was read; try again", path)
     return graph, before
+
+
+def read_map_copied(path: Path, copies: PrivateCopies) -> tuple[EmbeddingPoseGraph, FileStamp]:
+    """The map at `path` memory-mapped from a private copy in `copies` (unlinked once mapped),
+    and the stamp of the file it was copied from; a file that changed while it was copied is
+    refused. The graph's source keeps `path` for its messages: nothing reads the file by path
+    once it is loaded (the tensors checked later are mapped already)."""
+    with copies.copy(path) as (copy, stamp):
+        graph = load_map(copy, mmap=True)
+    if graph.source is not None:
+        graph.source.path = path
+    return graph, stamp
 
 
 @dataclass
@@ -174,11 +191,18 @@ class MapService:
     refiner and one dummy query each, so the first request is as fast as the next)."""
 
     def __init__(self, maps: Mapping[str, str | Path], device: str | None = None, warm: bool = True,
-                 live_dir: str | Path | None = None, **live_options: Any) -> None:
+                 live_dir: str | Path | None = None, map_memory: str = ServeSettings.map_memory,
+                 read_whole_max_mb: float = ServeSettings.read_whole_max_mb,
+                 copy_dir: str | Path | None = None, **live_options: Any) -> None:
+        """`map_memory`, `read_whole_max_mb`, `copy_dir`: how a map file is held (ServeSettings')."""
         if not maps and live_dir is None:
             raise EpgError("no map to serve")
         self.device = device
         self.warm_maps = warm
+        self.map_memory = map_memory
+        self.read_whole_max_bytes = read_whole_max_mb * 1e6
+        self.copy_dir = copy_dir
+        self._copies: PrivateCopies | None = None
         self.live_dir = Path(live_dir) if live_dir is not None else None
         self.live_options = live_options
         self.maps: dict[str, ServedMap] = {}
@@ -193,9 +217,22 @@ class MapService:
         self._thumb_lock = threading.Lock()
         self._reload_lock = threading.Lock()
 
+    def copied(self, path: Path) -> bool:
+        """Whether the map at `path` is served from a private copy (else read whole)."""
+        if self.map_memory != "auto":
+            return self.map_memory == "private-copy"
+        stamp = FileStamp.of(path)
+        return stamp is not None and stamp.size > self.read_whole_max_bytes
+
     def load(self, name: str, path: Path) -> ServedMap:
-        """Map `name` read whole from `path` (warm unless the service was made with warm=False)."""
-        graph, stamp = read_map_whole(path)
+        """Map `name` from `path`, read whole or memory-mapped from a private copy (`copied`),
+        warm unless the service was made with warm=False."""
+        if self.copied(path):
+            if self._copies is None:
+                self._copies = PrivateCopies(self.copy_dir)
+            graph, stamp = read_map_copied(path, self._copies)
+        else:
+            graph, stamp = read_map_whole(path)
         served = ServedMap(name, path, MapSearch(graph, device=self.device), stamp)
         if self.warm_maps:
             self.warm(served)
@@ -254,7 +291,8 @@ class MapService:
         return served.live
 
     def close(self) -> None:
-        """Fold every live map's journal into its file (a clean shutdown); a map that cannot
+        """Fold every live map's journal into its file (a clean shutdown) and remove the
+        private copies' folder (the copies are unlinked already); a live map that cannot
         be (its file changed under it) keeps its journal, the others are still folded, and
         the first such error is raised at the end."""
         errors: list[EpgError] = []
@@ -264,6 +302,8 @@ class MapService:
                     served.live.close(compact=True)
                 except EpgError as exc:
                     errors.append(exc)
+        if self._copies is not None:
+            self._copies.close()
         if errors:
             raise errors[0]
 

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from epg.errors import EpgError
-from epg.flags import DEVICE_HELP, count, port_number, positive_float, setting
+from epg.flags import DEVICE_HELP, count, non_negative_float, port_number, positive_float, setting
 
 LOG_LEVELS = ("critical", "error", "warning", "info", "debug")
 TOKEN_ENV = "EPG_TOKEN"
@@ -19,6 +19,9 @@ TOKEN_ENV = "EPG_TOKEN"
 command line is visible to every user of the machine in `ps`; the environment is not)."""
 LIVE_FSYNC = ("batch", "interval")
 """The live journal's fsync policies a server offers (`epg.io.journal.FSYNC_POLICIES`)."""
+MAP_MEMORY = ("auto", "read", "private-copy")
+"""How a served map file is held: read into memory, memory-mapped from a private copy of the
+server's (`epg.io.privatecopy`), or by size (`read_whole_max_mb`)."""
 
 
 @dataclass(frozen=True)
@@ -59,6 +62,25 @@ class ServeSettings:
     encoding runs on one core: requests to one map take turns anyway, and on a loaded 2-core
     machine one torch thread encoded a text 3-20x faster than two (bench_serve)."""
     log_level: str = setting("warning", choices=LOG_LEVELS, help="log level ({default})")
+    map_memory: str = setting(
+        "auto", choices=MAP_MEMORY,
+        help="hold a map file read into RAM (read), or memory-mapped from a private copy on disk that no "
+             "other process can change (private-copy: only the pages in use are resident); {default}: a "
+             "copy above --read-whole-max-mb")
+    """How a map file is held (docs/design.md section 22): read whole (RAM equal to the file),
+    or memory-mapped from an unlinked private copy (disk equal to the file, RAM for the pages in
+    use); `auto` picks by size. Never a mapping of the given file: `cp` over it would kill the
+    server (SIGBUS)."""
+    read_whole_max_mb: float = setting(512.0, type=non_negative_float(1e9), metavar="MB",
+                                       help="--map-memory auto: a larger map file is served from a "
+                                            "private copy ({default:g})")
+    """`map_memory` auto: a larger map file is served from a private copy."""
+    copy_dir: Path | None = setting(  # noqa: RUF009 (a field: setting() is dataclasses.field)
+        type=Path, metavar="DIR",
+        help="where the private copies go, in a 0700 folder of the server's (default: the system's "
+             "temporary folder; needs the map's size free)")
+    """Where the private copies go, in a 0700 folder of the server's (default: the system's
+    temporary folder)."""
     live_dir: Path | None = setting(  # noqa: RUF009 (a field: setting() is dataclasses.field)
         type=Path, metavar="DIR",
         help="live maps are created (POST /api/maps), journalled and compacted here; every map in DIR is "
