@@ -82,11 +82,12 @@ def image_files(graph_root: Path, count: int) -> list[bytes]:
     return [f.read_bytes() for f in frames[::step][:count]]
 
 
-def start_server(map_path: Path, threads: int, timeout_s: float = 600.0) -> tuple[subprocess.Popen[str], str]:
-    """`epg serve MAP --port 0` and its URL, once it says it listens (maps loaded and warmed);
-    killed and an exit when it has not within `timeout_s`."""
+def start_server(map_path: Path, threads: int, timeout_s: float = 600.0,
+                 flags: tuple[str, ...] = ()) -> tuple[subprocess.Popen[str], str]:
+    """`epg serve MAP --port 0 FLAGS` and its URL, once it says it listens (maps loaded and
+    warmed); killed and an exit when it has not within `timeout_s`."""
     command = [sys.executable, "-m", "epg.cli.main", "serve", str(map_path), "--port", "0",
-               "--threads", str(threads)]
+               "--threads", str(threads), *flags]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, text=True)
     ready = process.stdout is not None and select.select([process.stdout], [], [], timeout_s)[0]
     line = process.stdout.readline() if ready and process.stdout else ""

@@ -14,7 +14,7 @@ and then:
 - CRC-32 and SHA-256 throughput on the same bytes, for the choice of checksum.
 
     python benchmarks/bench_storage.py --city NODES [--code-model] [--serve] [--keep --out DIR]
-    python benchmarks/bench_storage.py --city-map DIR/cityNODES.epg [--serve]
+    python benchmarks/bench_storage.py --city-map DIR/cityNODES.epg [--serve [--map-memory MODE]]
 
 `--city` (issue 33, docs/design.md section 14): a codes-only street-grid map built in streams,
 then opened, queried and routed on in a fresh process; `--serve` then starts `epg serve` on it
@@ -545,15 +545,17 @@ def served_figures(url: str, asked: dict[str, tuple[Any, int]]) -> dict[str, Any
     return out
 
 
-def city_http(path: Path, count: int, say: Any) -> dict[str, Any]:
+def city_http(path: Path, count: int, say: Any, flags: tuple[str, ...] = ()) -> dict[str, Any]:
     """`epg serve` on the city map (bench_serve's server, one thread): seconds until it
-    listens (map read whole and warmed), then `served_figures` of `city_requests`, and the
-    server's resident memory when ready and after the requests (VmRSS, peak VmHWM)."""
+    listens (map held as `--map-memory auto` decides: a city map is privately copied and
+    mapped; and warmed), then `served_figures` of `city_requests`, and the
+    server's resident memory when ready and after the requests (VmRSS, peak VmHWM); `flags`:
+    more `epg serve` flags (`--map-memory read` for the figures of a map read whole)."""
     positions = stored_positions(path)
     nodes, routes = len(positions), route_bodies(positions)
     del positions
     t0 = time.perf_counter()
-    process, url = bench_serve.start_server(path, 1)
+    process, url = bench_serve.start_server(path, 1, flags=flags)
     out: dict[str, Any] = {"ready_s": time.perf_counter() - t0,
                            "rss_ready_mb": bench_serve.rss_mb(process.pid)}
     say(f"server ready in {out['ready_s']:.1f} s, RSS {out['rss_ready_mb']:.0f} MB")
@@ -623,7 +625,8 @@ def queries_file(path: Path) -> Path:
     return path.with_suffix(".queries.npz")
 
 
-def city_figures(path: Path, query_file: Path, serve: bool, requests: int, say: Any) -> dict[str, Any]:
+def city_figures(path: Path, query_file: Path, serve: bool, requests: int, say: Any,
+                 serve_flags: tuple[str, ...] = ()) -> dict[str, Any]:
     """A city map's figures: bytes per tensor; open, queries and routes in a fresh process
     (CITY_SERVE, when `query_file` is there); with `serve`, `epg serve`'s over HTTP."""
     header, meta, _ = storage.read_header(path)
@@ -639,7 +642,7 @@ def city_figures(path: Path, query_file: Path, serve: bool, requests: int, say: 
     else:
         say(f"no {query_file}: the in-process queries are skipped")
     if serve:
-        out["http"] = city_http(path, requests, say)
+        out["http"] = city_http(path, requests, say, serve_flags)
     return out
 
 
@@ -664,6 +667,8 @@ def main() -> None:
     parser.add_argument("--serve", action="store_true",
                         help="--city, --city-map: also time `epg serve`'s HTTP answers on the map")
     parser.add_argument("--requests", type=int, default=100, help="--serve: requests per kind")
+    parser.add_argument("--map-memory", choices=("auto", "read", "private-copy"), default="auto",
+                        help="--city-map --serve: how the server holds the map (epg serve --map-memory)")
     parser.add_argument("--merge", action="store_true",
                         help="--city-map: instead, split the map into halves and time merging them back")
     parser.add_argument("--city-map", type=Path, default=None, metavar="PATH",
@@ -677,7 +682,8 @@ def main() -> None:
     if args.city_map is not None:
         faiss.omp_set_num_threads(1)
         print(json.dumps(city_figures(args.city_map, queries_file(args.city_map), args.serve, args.requests,
-                                      city_say(args.city_map.name)), indent=2))
+                                      city_say(args.city_map.name), ("--map-memory", args.map_memory)),
+                         indent=2))
         return
     if args.city is not None:
         city = (args.city, args.queries, args.code_model, 0, args.serve, args.requests)
