@@ -356,6 +356,33 @@ class TestPrivateCopyInProcess:
             assert service.get("m").graph.source.path == maps["small"]
             service.close()
 
+    def test_a_held_folder_is_kept_and_a_changing_file_refused(self, maps: dict[str, Path], tmp_path: Path,
+                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+        """A second server in the same parent leaves the first one's folder alone; a file
+        written while it is copied is refused and its copy removed."""
+        from epg.errors import MapFileError
+        from epg.io import privatecopy
+
+        first = privatecopy.PrivateCopies(tmp_path)
+        second = privatecopy.PrivateCopies(tmp_path)
+        assert first.root.is_dir() and second.root.is_dir()
+        source = tmp_path / "m.epg"
+        shutil.copyfile(maps["small"], source)
+        real_copy = privatecopy.shutil.copyfile
+
+        def copy_while_written(src: Path, dst: Path) -> None:
+            real_copy(src, dst)
+            with open(src, "ab") as f:
+                f.write(b"more")
+
+        monkeypatch.setattr(privatecopy.shutil, "copyfile", copy_while_written)
+        with pytest.raises(MapFileError, match="changed while it was copied"), second.copy(source):
+            pass
+        assert [p.name for p in second.root.iterdir()] == [".owner"]
+        first.close()
+        second.close()
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["m.epg"]
+
     def test_not_enough_space(self, maps: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str],
                               monkeypatch: pytest.MonkeyPatch) -> None:
         """A disk without room for the copy: one line and exit 2 at start, 400 on reload (the
