@@ -60,35 +60,31 @@ def nearest_node(search: MapSearch, position: ArrayLike, yaw_deg: float | None =
     graph, target = search.graph, np.asarray(position, dtype=np.float64)
     if not len(graph):
         raise EpgError("the map has no nodes to start from")
-    if len(graph) >= NEAREST_TREE_MIN and np.isfinite(target).all():
-        tree = position_tree(graph)
+    tree = position_tree(graph) if np.isfinite(target).all() else None
+    if tree is not None:
         reach = float(tree.query(target)[0]) + (0.0 if yaw_deg is None else 180.0 * YAW_METRES_PER_DEG)
         near = np.sort(np.asarray(tree.query_ball_point(target, reach * (1 + 1e-9) + 1e-9), dtype=np.int64))
         cost = _start_costs(search, near, target, yaw_deg)
         return int(near[int(np.argmin(cost))])
     best, best_cost = 0, np.inf
     for a in range(0, len(graph), NEAREST_CHUNK):
-        cost = _start_costs(search, np.arange(a, min(a + NEAREST_CHUNK, len(graph))), target, yaw_deg)
+        cost = _start_costs(search, slice(a, a + NEAREST_CHUNK), target, yaw_deg)
         i = int(np.argmin(cost))
         if cost[i] < best_cost:
             best, best_cost = a + i, float(cost[i])
     return best
 
 
-def _start_costs(search: MapSearch, nodes: NDArray[np.int64], target: NDArray[np.float64],
+def _start_costs(search: MapSearch, nodes: slice | NDArray[np.int64], target: NDArray[np.float64],
                  yaw_deg: float | None) -> NDArray[np.float64]:
-    """Distance from `target` to each of `nodes` (metres), plus the heading term."""
-    positions = search.graph.positions
-    offset = (positions[nodes[0]:nodes[-1] + 1] if _is_run(nodes) else positions[nodes]) - target
+    """Distance from `target` to each of `nodes` (a run of the scan, or the tree's picks;
+    metres), plus the heading term."""
+    offset = search.graph.positions[nodes] - target
     cost = np.sqrt(np.add.reduce(offset * offset, axis=1))
     if yaw_deg is not None:
-        yaw = search.node_yaw_deg[nodes] if _is_run(nodes) else search.yaw_pitch_deg(nodes)[0]
+        yaw = search.node_yaw_deg[nodes] if isinstance(nodes, slice) else search.yaw_pitch_deg(nodes)[0]
         cost = cost + YAW_METRES_PER_DEG * np.abs((yaw - yaw_deg + 180.0) % 360.0 - 180.0)
     return cost
-
-
-def _is_run(nodes: NDArray[np.int64]) -> bool:
-    return bool(len(nodes)) and int(nodes[-1]) - int(nodes[0]) + 1 == len(nodes)
 
 
 def _position_tree(graph: EmbeddingPoseGraph) -> cKDTree:
@@ -96,8 +92,11 @@ def _position_tree(graph: EmbeddingPoseGraph) -> cKDTree:
                    compact_nodes=False)
 
 
-def position_tree(graph: EmbeddingPoseGraph) -> cKDTree:
-    """A k-d tree of the nodes' positions, built once per graph (a map re-posed is a new graph)."""
+def position_tree(graph: EmbeddingPoseGraph) -> cKDTree | None:
+    """A k-d tree of the nodes' positions for `nearest_node` on a map of `NEAREST_TREE_MIN`
+    nodes or more (None below: scanned), built once per graph (a map re-posed is a new graph)."""
+    if len(graph) < NEAREST_TREE_MIN:
+        return None
     return graph.derived("position-tree", _position_tree, graph.pose_table)
 
 
