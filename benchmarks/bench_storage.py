@@ -625,10 +625,22 @@ def queries_file(path: Path) -> Path:
     return path.with_suffix(".queries.npz")
 
 
+def evict_from_page_cache(path: Path) -> None:
+    """Drop the file's pages from the page cache (posix_fadvise DONTNEED; this file only, the
+    machine's other files keep theirs), so the next open reads it from disk, as after a boot."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+        os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+    finally:
+        os.close(fd)
+
+
 def city_figures(path: Path, query_file: Path, serve: bool, requests: int, say: Any,
-                 serve_flags: tuple[str, ...] = ()) -> dict[str, Any]:
+                 serve_flags: tuple[str, ...] = (), cold: bool = False) -> dict[str, Any]:
     """A city map's figures: bytes per tensor; open, queries and routes in a fresh process
-    (CITY_SERVE, when `query_file` is there); with `serve`, `epg serve`'s over HTTP."""
+    (CITY_SERVE, when `query_file` is there; `cold`: the file evicted from the page cache
+    first); with `serve`, `epg serve`'s over HTTP."""
     header, meta, _ = storage.read_header(path)
     if serve and VERDICT_KEY not in meta.get("build", {}):
         sys.exit(f"bench_storage: {path} stores no verdict thresholds (built before --serve existed): "
@@ -636,6 +648,9 @@ def city_figures(path: Path, query_file: Path, serve: bool, requests: int, say: 
     out: dict[str, Any] = {"file_mb": path.stat().st_size / 1e6,
                            "bytes_per_node": tensor_bytes(path, header["node/position"]["shape"][0])}
     if query_file.is_file():
+        if cold:
+            evict_from_page_cache(path)
+        out["cold"] = cold
         done = subprocess.run([sys.executable, "-c", CITY_SERVE, str(path), str(query_file),
                                str(Path(__file__).parent)], check=True, stdout=subprocess.PIPE, text=True)
         out |= json.loads(done.stdout.strip().splitlines()[-1])
@@ -669,6 +684,9 @@ def main() -> None:
     parser.add_argument("--requests", type=int, default=100, help="--serve: requests per kind")
     parser.add_argument("--map-memory", choices=("auto", "read", "private-copy"), default="auto",
                         help="--city-map --serve: how the server holds the map (epg serve --map-memory)")
+    parser.add_argument("--cold", action="store_true",
+                        help="--city-map: evict the map file from the page cache before the fresh "
+                             "process opens it (the figures after a boot)")
     parser.add_argument("--merge", action="store_true",
                         help="--city-map: instead, split the map into halves and time merging them back")
     parser.add_argument("--city-map", type=Path, default=None, metavar="PATH",
@@ -682,7 +700,8 @@ def main() -> None:
     if args.city_map is not None:
         faiss.omp_set_num_threads(1)
         print(json.dumps(city_figures(args.city_map, queries_file(args.city_map), args.serve, args.requests,
-                                      city_say(args.city_map.name), ("--map-memory", args.map_memory)),
+                                      city_say(args.city_map.name), ("--map-memory", args.map_memory),
+                                      args.cold),
                          indent=2))
         return
     if args.city is not None:

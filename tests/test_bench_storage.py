@@ -42,8 +42,10 @@ class TestCityServed:
 
     def test_a_kept_map_is_measured_again_without_building(self, city: tuple[Path, dict[str, Any]]) -> None:
         path, figures = city
-        again = bench_storage.city_figures(path, bench_storage.queries_file(path), False, 3, lambda _m: None)
-        assert "http" not in again and again["file_mb"] == figures["file_mb"]
+        again = bench_storage.city_figures(path, bench_storage.queries_file(path), False, 3, lambda _m: None,
+                                           cold=True)
+        assert "http" not in again and again["file_mb"] == figures["file_mb"] and again["cold"]
+        assert again["route_graph"] == "stored" and again["route_first_s"] > 0
         assert again["localization"]["recall10"] == figures["localization"]["recall10"]
 
     def test_the_map_stores_the_thresholds_a_server_uses(self, city: tuple[Path, dict[str, Any]]) -> None:

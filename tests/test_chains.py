@@ -214,7 +214,8 @@ class TestChainArrays:
 
     @pytest.mark.parametrize(("name", "change", "message"), [
         ("flat", lambda a: a + 10_000, "chain nodes"),
-        ("slot", lambda a: a[::-1].copy(), "node slots"),
+        ("flat", lambda a: np.concatenate([a[1:2], a[1:]]), "node slots"),
+        ("junction", lambda a: np.concatenate([a[1:2], a[1:]]), "node slots"),
         ("junction", lambda a: -a - 1, "junctions"),
         ("matrix_indices", lambda a: a + 10_000, "matrix columns"),
         ("matrix_indptr", lambda a: a[::-1].copy(), "matrix rows"),
@@ -225,13 +226,55 @@ class TestChainArrays:
         ("total", lambda a: a * np.inf, "lengths"),
         ("head", lambda a: a[:-1], "entries"),
         ("tail_fwd", lambda a: a.astype(np.int64), "float"),
-        ("slot", lambda a: a.reshape(1, -1), "1-d"),
+        ("flat", lambda a: a.reshape(1, -1), "1-d"),
     ])
     def test_bad_input_out_of_range_arrays_are_refused(self, name: str, change: object, message: str) -> None:
         matrix = city_matrix(2)
         arrays = chain_arrays(contract(matrix, symmetric=True))
         arrays[name] = change(arrays[name])  # type: ignore[operator]
         with pytest.raises(ValueError, match=message):
+            chain_graph(arrays, matrix.shape[0])
+
+    def test_shapes_slots_are_rebuilt_not_stored(self) -> None:
+        matrix = city_matrix(2)
+        built = contract(matrix, symmetric=True)
+        arrays = chain_arrays(built)
+        assert "slot" not in arrays
+        indices = ("edge_chain", "junction", "flat", "ptr", "head", "tail", "labels")
+        assert {arrays[n].dtype for n in indices} == {np.dtype(np.int32)}
+        arrays["slot"] = np.full(matrix.shape[0], 10**6, np.int64)
+        again = chain_graph(arrays, matrix.shape[0])
+        np.testing.assert_array_equal(again.slot, built.slot)
+
+    def test_shapes_maps_stored_before_labels_compute_them(self) -> None:
+        matrix = city_matrix(3)
+        built = contract(matrix, symmetric=True)
+        arrays = chain_arrays(built)
+        np.testing.assert_array_equal(arrays["labels"], built.labels)
+        wide = ("edge_chain", "junction", "flat", "ptr", "head", "tail")
+        old = {k: v.astype(np.int64) if k in wide else v for k, v in arrays.items() if k != "labels"}
+        old["slot"] = built.slot.astype(np.int64)
+        again = chain_graph(old, matrix.shape[0])
+        np.testing.assert_array_equal(again.labels, built.labels)
+        assert node_components(again)[0] == node_components(built)[0] == 1
+        for start, goal in np.random.default_rng(1).integers(0, matrix.shape[0], size=(20, 2)).tolist():
+            assert chain_route(again, start, goal) == chain_route(built, start, goal)
+
+    @pytest.mark.parametrize("labels", [lambda a: a + 10_000, lambda a: a[:-1],
+                                        lambda a: a.astype(np.float32)])
+    def test_bad_input_stored_components_out_of_range(self, labels: object) -> None:
+        matrix = city_matrix(2)
+        arrays = chain_arrays(contract(matrix, symmetric=True))
+        arrays["labels"] = labels(arrays["labels"])  # type: ignore[operator]
+        with pytest.raises(ValueError, match="components"):
+            chain_graph(arrays, matrix.shape[0])
+
+    def test_bad_input_a_chain_ending_inside_a_chain(self) -> None:
+        matrix = city_matrix(2)
+        arrays = chain_arrays(contract(matrix, symmetric=True))
+        arrays["tail"] = arrays["tail"].copy()
+        arrays["tail"][0] = arrays["flat"][-1]
+        with pytest.raises(ValueError, match="node slots"):
             chain_graph(arrays, matrix.shape[0])
 
     def test_bad_input_a_missing_array_or_another_node_count(self) -> None:

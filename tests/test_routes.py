@@ -84,7 +84,7 @@ class TestStoredRouteGraph:
         graph = load_map(path)
         assert route_graph_state(graph) == "stored" and not graph.source.checked
         chains = route_graph(graph)
-        assert isinstance(chains.flat, np.memmap) and isinstance(chains.slot, np.memmap)
+        assert isinstance(chains.flat, np.memmap) and isinstance(chains.fwd, np.memmap)
         assert f"extra/{ROUTE_SOURCE}" in graph.source.checked
 
     def test_serve_warm_up_reads_it_without_contracting(self, tmp_path: Path,

@@ -15,7 +15,7 @@ from epg.cli.search_args import add_search_options, hit_line, open_search, save_
 from epg.io.text import printable
 from epg.tasks.answers import navigate_answer
 from epg.tasks.extract import extract_query
-from epg.tasks.navigate import components, navigate
+from epg.tasks.navigate import navigate, route_graph
 from epg.viz.topdown import plot_topdown
 
 
@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     print(f'goal for "{printable(query)}":')
     print(hit_line(1, goal))
     if not nav.route.reachable:
-        count, _ = components(search.graph)
+        count = route_graph(search.graph).component_count
         print(f"unreachable: the goal is not connected to the node nearest the start "
               f"(node {nav.route.start}; the map has {count} separate components)")
         if nav.alternative is not None:

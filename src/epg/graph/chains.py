@@ -34,7 +34,8 @@ class ChainGraph:
     junction index, or -1 - i for `flat[i]`. Chain c's nodes are `flat[ptr[c]:ptr[c + 1]]` from
     head to tail; `fwd[i]` is the length of the edge into `flat[i]` from the node before it
     (the head for the first), `bwd[i]` of the edge back (inf on one-way chains); `tail_fwd`,
-    `tail_bwd` are the last node's edges to and from the tail."""
+    `tail_bwd` are the last node's edges to and from the tail; `labels[j]` is junction j's
+    connected component (edge directions ignored), numbered from 0."""
 
     matrix: csr_matrix
     edge_chain: NDArray[np.int64]
@@ -50,6 +51,19 @@ class ChainGraph:
     tail_bwd: NDArray[np.float64]
     total: float
     """Sum of the full graph's edge lengths: no shortest path is longer."""
+    labels: NDArray[np.int32]
+
+    @property
+    def component_count(self) -> int:
+        """Connected components of the full graph."""
+        return int(self.labels.max()) + 1 if len(self.labels) else 0
+
+    def component(self, node: int) -> int:
+        """Node `node`'s connected component (a chain node is in its chain head's)."""
+        slot = int(self.slot[node])
+        if slot < 0:
+            slot = int(self.slot[self.head[self.place(node)[0]]])
+        return int(self.labels[slot])
 
     def place(self, node: int) -> tuple[int, int]:
         """(chain, index in `flat`) of a node inside a chain; (-1, -1) for a junction."""
@@ -239,9 +253,7 @@ def contract(matrix: csr_matrix, symmetric: bool = False) -> ChainGraph:
     is_junction = np.ones(n, bool)
     is_junction[flat] = False
     junction = np.flatnonzero(is_junction)
-    slot = np.empty(n, index)
-    slot[junction] = np.arange(len(junction))
-    slot[flat] = -1 - np.arange(len(flat))
+    slot = node_slots(junction, flat, n)
     fwd_total = _segment_sums(fwd, ptr) + tail_fwd
     bwd_total = _segment_sums(bwd, ptr) + tail_bwd
     chains = np.arange(len(head), dtype=np.int64)
@@ -250,20 +262,37 @@ def contract(matrix: csr_matrix, symmetric: bool = False) -> ChainGraph:
              np.concatenate([2 * chains, 2 * chains + 1]))
     small, tag = _junction_matrix(m, junction, edges)
     return ChainGraph(small, tag, junction, slot, flat, fwd, bwd, ptr, head, tail, tail_fwd, tail_bwd,
-                      float(m.data.sum()))
+                      float(m.data.sum()), junction_components(small))
+
+
+def node_slots(junction: NDArray[np.integer[Any]], flat: NDArray[np.integer[Any]], nodes: int
+               ) -> NDArray[np.integer[Any]]:
+    """`ChainGraph.slot` of junctions and chain nodes (indices in range): each node's junction
+    index, or -1 - i for `flat[i]`; a node that is neither keeps the largest value of the dtype."""
+    index = np.int32 if nodes < np.iinfo(np.int32).max else np.int64
+    slot = np.full(nodes, np.iinfo(index).max, index)
+    slot[junction] = np.arange(len(junction), dtype=index)
+    slot[flat] = np.arange(-1, -1 - len(flat), -1, dtype=index)
+    return slot
+
+
+def junction_components(matrix: csr_matrix) -> NDArray[np.int32]:
+    """`ChainGraph.labels` of a contracted `matrix` (its spare row left out): the junctions'
+    connected components, edge directions ignored (a chain joins its two ends)."""
+    count, labels = connected_components(matrix, directed=False)
+    labels = labels[:matrix.shape[0] - 1]
+    if len(labels) and labels.max() >= count - 1:
+        labels = np.unique(labels, return_inverse=True)[1]
+    return np.asarray(labels, np.int32)
 
 
 def node_components(g: ChainGraph) -> tuple[int, NDArray[np.int32]]:
-    """Connected components of the full graph, edge directions ignored: those of the junctions
-    (a chain joins its two ends), each chain node in its head's."""
-    count, labels = connected_components(g.matrix, directed=False)
-    labels = labels[:len(g.junction)]
-    if len(labels) and labels.max() >= count - 1:
-        labels = np.unique(labels, return_inverse=True)[1]
+    """Connected components of the full graph and each node's: its junction's, or its chain
+    head's."""
     out = np.empty(len(g.slot), np.int32)
-    out[g.junction] = labels
-    out[g.flat] = np.repeat(labels[g.slot[g.head]], np.diff(g.ptr))
-    return int(count) - 1, out
+    out[g.junction] = g.labels
+    out[g.flat] = np.repeat(g.labels[g.slot[g.head]], np.diff(g.ptr))
+    return g.component_count, out
 
 
 def _segment_sums(values: NDArray[np.float64], ptr: NDArray[np.int64]) -> NDArray[np.float64]:
@@ -386,19 +415,25 @@ def chain_route(g: ChainGraph, start: int, goal: int, limit: float = np.inf) -> 
     return length, np.concatenate(head + _expand(g, path) + [tail]).astype(np.int64).tolist()
 
 
-_INDEX_ARRAYS = ("edge_chain", "junction", "slot", "flat", "ptr", "head", "tail")
+_INDEX_ARRAYS = ("edge_chain", "junction", "flat", "ptr", "head", "tail")
 _LENGTH_ARRAYS = ("fwd", "bwd", "tail_fwd", "tail_bwd")
 
 
 def chain_arrays(g: ChainGraph) -> dict[str, NDArray[Any]]:
     """`g` as plain numeric arrays (to store in a map file): the matrix as its CSR triple, `total`
-    as one float; `bwd` left out where it is `fwd` (a symmetric contraction's)."""
+    as one float, indices as int32 where the graph allows; `bwd` left out where it is `fwd` (a
+    symmetric contraction's) and `slot` always (`chain_graph` rebuilds it from `junction` and
+    `flat` while checking that they hold every node once, in less time than checking a stored
+    one)."""
+    index = np.int32 if len(g.slot) < np.iinfo(np.int32).max // 2 else np.int64
     out: dict[str, NDArray[Any]] = {
         "matrix_data": np.asarray(g.matrix.data, np.float64),
         "matrix_indices": np.asarray(g.matrix.indices, np.int32),
         "matrix_indptr": np.asarray(g.matrix.indptr, np.int32),
         "total": np.array([g.total], np.float64)}
-    out |= {name: np.asarray(getattr(g, name)) for name in _INDEX_ARRAYS + _LENGTH_ARRAYS}
+    out |= {name: np.asarray(getattr(g, name), index) for name in _INDEX_ARRAYS}
+    out |= {name: np.asarray(getattr(g, name)) for name in _LENGTH_ARRAYS}
+    out["labels"] = np.asarray(g.labels, np.int32)
     if g.bwd is g.fwd:
         del out["bwd"]
     return out
@@ -406,10 +441,11 @@ def chain_arrays(g: ChainGraph) -> dict[str, NDArray[Any]]:
 
 def chain_graph(arrays: dict[str, NDArray[Any]], nodes: int) -> ChainGraph:
     """The `ChainGraph` of `chain_arrays`' output for a graph of `nodes` nodes, the arrays used as
-    given (memory-mapped stays memory-mapped). Shapes, dtypes and ranges are checked first, so
-    arrays from a damaged or hostile file raise ValueError instead of crashing scipy or
-    indexing out of range."""
-    a = dict(arrays)
+    given (memory-mapped stays memory-mapped). Maps stored before 2026-12-25 hold a `slot`
+    array, not read (it is rebuilt), and no `labels` (computed). Shapes, dtypes and ranges are
+    checked first, so arrays from a damaged or hostile file raise ValueError instead of crashing
+    scipy or indexing out of range."""
+    a = {name: array for name, array in arrays.items() if name != "slot"}
     if "bwd" not in a and "fwd" in a:
         a["bwd"] = a["fwd"]
     floats = ("matrix_data", "total", *_LENGTH_ARRAYS)
@@ -423,18 +459,25 @@ def chain_graph(arrays: dict[str, NDArray[Any]], nodes: int) -> ChainGraph:
             raise ValueError(f"{name} is {array.dtype} {array.shape}, expected a 1-d "
                              f"{'float' if kind == 'f' else 'integer'} array")
     _check_chain_sizes(a, nodes)
-    _check_chain_values(a, nodes)
+    slot = _check_chain_values(a, nodes)
     m = len(a["junction"])
     matrix = csr_matrix((a["matrix_data"], a["matrix_indices"], a["matrix_indptr"]), shape=(m + 1, m + 1))
-    return ChainGraph(matrix, a["edge_chain"], a["junction"], a["slot"], a["flat"], a["fwd"], a["bwd"],
-                      a["ptr"], a["head"], a["tail"], a["tail_fwd"], a["tail_bwd"], float(a["total"][0]))
+    labels = a.get("labels")
+    if labels is None:
+        labels = junction_components(matrix)
+    elif labels.ndim != 1 or labels.dtype.kind != "i" or len(labels) != m or not _within(labels, 0, m):
+        raise ValueError(f"the junctions' components are {labels.dtype} {labels.shape}, expected "
+                         f"{m} labels in [0, {m})")
+    return ChainGraph(matrix, a["edge_chain"], a["junction"], slot, a["flat"], a["fwd"], a["bwd"],
+                      a["ptr"], a["head"], a["tail"], a["tail_fwd"], a["tail_bwd"], float(a["total"][0]),
+                      labels)
 
 
 def _check_chain_sizes(a: dict[str, NDArray[Any]], nodes: int) -> None:
     """The arrays' lengths agree with each other and with `nodes`."""
     m, f, c = len(a["junction"]), len(a["flat"]), len(a["head"])
     nnz = len(a["matrix_data"])
-    want = {"slot": nodes, "fwd": f, "bwd": f, "ptr": c + 1, "tail": c, "tail_fwd": c, "tail_bwd": c,
+    want = {"fwd": f, "bwd": f, "ptr": c + 1, "tail": c, "tail_fwd": c, "tail_bwd": c,
             "matrix_indices": nnz, "matrix_indptr": m + 2, "edge_chain": nnz, "total": 1}
     wrong = [f"{name} has {len(a[name])} entries, expected {size}"
              for name, size in want.items() if len(a[name]) != size]
@@ -444,43 +487,56 @@ def _check_chain_sizes(a: dict[str, NDArray[Any]], nodes: int) -> None:
         raise ValueError("; ".join(wrong))
 
 
-def _check_chain_values(a: dict[str, NDArray[Any]], nodes: int) -> None:
+def _check_chain_values(a: dict[str, NDArray[Any]], nodes: int) -> NDArray[np.integer[Any]]:
     """Node and junction indices in range, the CSR canonical with an empty spare row, chains
     non-empty, every node a junction or on one chain, lengths not NaN and >= 0 (finite but
-    where a one-way chain cannot be walked back)."""
-    m, f, c = len(a["junction"]), len(a["flat"]), len(a["head"])
-    indptr, indices = a["matrix_indptr"].astype(np.int64), a["matrix_indices"]
-    rows = np.repeat(np.arange(m + 1), np.diff(indptr)) if (np.diff(indptr) >= 0).all() else None
+    where a one-way chain cannot be walked back); returns the node slots. One pass or two over
+    each array, no temporaries of its size but the slots (a 10 M-node map's first route)."""
+    m, f = len(a["junction"]), len(a["flat"])
+    indptr, indices = a["matrix_indptr"], a["matrix_indices"]
+    rows = _offsets(indptr, len(indices)) and indptr[-2] == indptr[-1]
+    finite = ("matrix_data", "fwd", "total")
+    walkable = ("tail_fwd", "tail_bwd") + (() if a["bwd"] is a["fwd"] else ("bwd",))
     checks = {
-        "the matrix rows": rows is not None and indptr[0] == 0 and indptr[-1] == len(indices)
-        and indptr[-2] == indptr[-1],
-        "the matrix columns": rows is not None and _within(indices, 0, m)
-        and bool((np.diff(rows * (m + 1) + indices) > 0).all()),
-        "the contracted edges' chains": _within(a["edge_chain"], DIRECT, 2 * c),
+        "the matrix rows": rows,
+        "the matrix columns": rows and _within(indices, 0, m) and _rows_ascending(indices, indptr),
+        "the contracted edges' chains": _within(a["edge_chain"], DIRECT, 2 * len(a["head"])),
         "the junctions": _within(a["junction"], 0, nodes),
         "the chain nodes": _within(a["flat"], 0, nodes),
         "the chain ends": _within(a["head"], 0, nodes) and _within(a["tail"], 0, nodes),
-        "the chain offsets": a["ptr"][0] == 0 and a["ptr"][-1] == f and bool((np.diff(a["ptr"]) > 0).all()),
-        "the node slots": _within(a["slot"], -f, m),
-        "the lengths": all(_within(a[n], 0.0, np.inf, finite=True) for n in ("matrix_data", "fwd", "total"))
-        and all(_within(a[n], 0.0, np.inf) for n in ("bwd", "tail_fwd", "tail_bwd")),
+        "the chain offsets": _offsets(a["ptr"], f) and bool((np.diff(a["ptr"]) > 0).all()),
+        "the lengths": all(_within(a[n], 0.0, np.inf, finite=True) for n in finite)
+        and all(_within(a[n], 0.0, np.inf) for n in walkable),
     }
     bad = [what for what, ok in checks.items() if not ok]
-    if not bad:
-        slot = a["slot"]
-        ends = np.concatenate([a["head"], a["tail"]])
-        if not ((slot[a["junction"]] == np.arange(m)).all() and (slot[a["flat"]] == -1 - np.arange(f)).all()
-                and (slot[ends] >= 0).all()):
-            bad.append("the node slots")
     if bad:
         raise ValueError(f"{', '.join(bad)} out of range")
+    slot = node_slots(a["junction"], a["flat"], nodes)
+    covered = not nodes or int(slot.max()) < m
+    if not (covered and (slot[a["head"]] >= 0).all() and (slot[a["tail"]] >= 0).all()):
+        raise ValueError("the node slots out of range: the junctions and chain nodes do not hold "
+                         "every node once, or a chain ends inside a chain")
+    return slot
+
+
+def _offsets(ptr: NDArray[Any], total: int) -> bool:
+    """`ptr` runs from 0 to `total` without going back (CSR row or chain offsets)."""
+    return bool(len(ptr) and ptr[0] == 0 and ptr[-1] == total and (np.diff(ptr) >= 0).all())
+
+
+def _rows_ascending(indices: NDArray[Any], indptr: NDArray[Any]) -> bool:
+    """Each CSR row's columns strictly ascending (canonical: sorted, no duplicates); `indptr`
+    already checked as offsets."""
+    row_start = np.zeros(len(indices) + 1, bool)
+    row_start[indptr] = True
+    return bool(((np.diff(indices) > 0) | row_start[1:-1]).all()) if len(indices) > 1 else True
 
 
 def _within(values: NDArray[Any], low: float, high: float, finite: bool = False) -> bool:
     """Every value in [low, high) (integers) or [low, high] (floats, NaN never; `finite`: no inf)."""
     if not len(values):
         return True
+    lowest, highest = values.min(), values.max()
     if values.dtype.kind == "f":
-        ok = bool((values >= low).all() and (values <= high).all())
-        return ok and (not finite or bool(np.isfinite(values).all()))
-    return bool(values.min() >= low and values.max() < high)
+        return bool(lowest >= low and highest <= high and (not finite or highest < np.inf))
+    return bool(lowest >= low and highest < high)

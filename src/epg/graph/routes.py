@@ -88,7 +88,7 @@ def stored_route_graph(graph: EmbeddingPoseGraph) -> ChainGraph | None:
     if source is None or not np.array_equal(graph.checked(ROUTE_FILE_PREFIX + "source", source),
                                             edges_record(graph)):
         return None
-    arrays = {k: graph.checked(ROUTE_FILE_PREFIX + k, v) for k, v in arrays.items()}
+    arrays = {k: graph.checked(ROUTE_FILE_PREFIX + k, v) for k, v in arrays.items() if k != "slot"}
     try:
         return chain_graph(arrays, len(graph))
     except ValueError as exc:

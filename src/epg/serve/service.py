@@ -49,7 +49,7 @@ from epg.tasks.answers import floor_plan_answer
 from epg.tasks.floorplan import floor_plan
 from epg.tasks.live import LiveMap, create_live_map
 from epg.tasks.locate import scene_refiner
-from epg.tasks.navigate import components, position_tree
+from epg.tasks.navigate import position_tree, route_graph
 from epg.tasks.query import MapSearch
 from epg.tasks.schema import FloorPlanAnswer
 from epg.tasks.verdict import map_thresholds
@@ -257,7 +257,7 @@ class MapService:
             if modality == "localization":
                 search.image(np.zeros(warm_image_shape(served.graph), np.uint8), 1)
         map_thresholds(served.graph)
-        components(served.graph)  # reads the stored route graph or contracts the edges: routes are warm
+        route_graph(served.graph)  # reads the stored route graph or contracts the edges: routes are warm
         position_tree(served.graph)  # a large map's nearest start node: navigation is warm
         if SCENE_POINTS_KEY in served.graph.extras:
             served.refiner()

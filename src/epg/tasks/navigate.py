@@ -130,10 +130,9 @@ def shortest_route(graph: EmbeddingPoseGraph, start: int, goal: int) -> Route:
     The search stops at a radius: twice the straight line to the goal (no path along the
     edges is shorter than it), then four times wider until the goal is reached, so a route
     to a nearby place costs its neighbourhood, not the whole map."""
-    _, labels = components(graph)
-    if labels[start] != labels[goal]:
-        return Route(start, goal, [], float("inf"))
     chains = route_graph(graph)
+    if chains.component(start) != chains.component(goal):
+        return Route(start, goal, [], float("inf"))
     straight = float(np.linalg.norm(graph.positions[goal] - graph.positions[start]))
     limit = max(2.0 * straight, 4.0 * float(graph.grid.dl))
     while True:
@@ -230,8 +229,9 @@ def navigate_to(search: MapSearch, goal: QueryHit, start_position: ArrayLike,
     route = shortest_route(search.graph, nav.route.start, goal.node)
     alternative = None
     if not route.reachable:
-        _, labels = components(search.graph)
-        alternative = next((h for h in alternatives if labels[h.node] == labels[route.start]), None)
+        chains = route_graph(search.graph)
+        home = chains.component(route.start)
+        alternative = next((h for h in alternatives if chains.component(h.node) == home), None)
     return replace(nav, route=route, waypoints=search.hits(route.nodes, [0.0] * len(route.nodes)),
                    alternative=alternative)
 
