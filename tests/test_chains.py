@@ -164,6 +164,35 @@ class TestChainRoute:
         length, nodes = chain_route(chains, 0, matrix.shape[0] - 1)
         assert nodes and chain_route(chains, 0, matrix.shape[0] - 1, 0.5 * length) == (np.inf, [])
 
+    def test_routes_from_inside_chains_reuse_one_start_row_and_leave_the_matrix_as_it_was(self) -> None:
+        matrix = city_matrix(3)
+        chains = contract(matrix, symmetric=True)
+        inner = chains.flat[::7].tolist()
+        before = chains.matrix.copy()
+        pairs = np.array([[a, b] for a, b in zip(inner, inner[::-1])])
+        assert_routes_match(matrix, chains, pairs)
+        row = chains.scratch["start-row"]
+        assert_routes_match(matrix, chains, pairs)
+        assert chains.scratch["start-row"] is row and not row.lock.locked()
+        assert row.indptr[-1] == row.nnz == chains.matrix.nnz
+        assert (chains.matrix != before).nnz == 0
+
+    def test_concurrent_routes_from_inside_chains_equal_sequential_ones(self) -> None:
+        """A route finding the start row held by another thread copies the matrix instead."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        matrix = city_matrix(4)
+        chains = contract(matrix, symmetric=True)
+        pairs = [(int(a), int(b)) for a, b in zip(chains.flat[::5], chains.flat[::-3])]
+        alone = [chain_route(chains, a, b) for a, b in pairs]
+        with ThreadPoolExecutor(4) as pool:
+            together = list(pool.map(lambda ab: chain_route(chains, *ab), pairs * 4))
+        assert together == alone * 4
+        row = chains.scratch["start-row"]
+        with row.holding([]) as held:
+            assert held is not None
+            assert [chain_route(chains, a, b) for a, b in pairs] == alone
+
     def test_bad_input_unknown_nodes(self) -> None:
         chains = contract(city_matrix(2))
         with pytest.raises(IndexError):

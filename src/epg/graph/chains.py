@@ -12,7 +12,10 @@ full graph (the same edges, summed in another order).
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, fields
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -52,6 +55,8 @@ class ChainGraph:
     total: float
     """Sum of the full graph's edge lengths: no shortest path is longer."""
     labels: NDArray[np.int32]
+    scratch: dict[str, Any] = field(default_factory=dict, init=False, repr=False, compare=False)
+    """What routes keep between calls (`_StartRow`)."""
 
     @property
     def component_count(self) -> int:
@@ -71,7 +76,7 @@ class ChainGraph:
         if slot >= 0:
             return -1, -1
         i = -1 - slot
-        return int(np.searchsorted(self.ptr, i, side="right")) - 1, i
+        return int(np.searchsorted(self.ptr, self.ptr.dtype.type(i), side="right")) - 1, i
 
 
 @dataclass(frozen=True)
@@ -345,17 +350,68 @@ def _along(g: ChainGraph, start: int, goal: int) -> list[_Leg]:
     return [leg] if np.isfinite(leg.length) else []
 
 
-def _with_start(g: ChainGraph, legs: list[_Leg]) -> csr_matrix:
-    """`g.matrix` with its spare row holding the start's legs (the shorter where both reach
-    one junction)."""
+def _start_entries(legs: list[_Leg]) -> tuple[NDArray[np.int32], NDArray[np.float64]]:
+    """The spare row's columns (ascending) and lengths for a start with `legs` (the shorter
+    where both reach one junction)."""
     best: dict[int, float] = {}
     for leg in legs:
         best[leg.junction] = min(best.get(leg.junction, np.inf), leg.length)
-    cols = np.array(sorted(best), np.int32)
+    cols = sorted(best)
+    return np.array(cols, np.int32), np.array([best[c] for c in cols], np.float64)
+
+
+def _with_start(g: ChainGraph, legs: list[_Leg]) -> csr_matrix:
+    """`g.matrix` with its spare row holding the start's legs, in new arrays."""
+    cols, lengths = _start_entries(legs)
     indptr = g.matrix.indptr.copy()
     indptr[-1] += len(cols)
-    return csr_matrix((np.concatenate([g.matrix.data, [best[c] for c in cols]]),
-                       np.concatenate([g.matrix.indices, cols]), indptr), shape=g.matrix.shape)
+    return csr_matrix((np.concatenate([g.matrix.data, lengths]), np.concatenate([g.matrix.indices, cols]),
+                       indptr), shape=g.matrix.shape)
+
+
+class _StartRow:
+    """A writable copy of a contracted matrix with room for a start's legs (at most two) in its
+    spare row, used by one route at a time: a route from inside a chain then writes two entries
+    instead of copying the matrix (40 MB at 10 M nodes, 3-15 ms a route, most of it page faults
+    of the fresh allocation)."""
+
+    def __init__(self, matrix: csr_matrix) -> None:
+        nnz = matrix.nnz
+        self.nnz, self.shape = nnz, matrix.shape
+        self.data = np.empty(nnz + 2, np.float64)
+        self.data[:nnz] = matrix.data
+        self.indices = np.empty(nnz + 2, np.int32)
+        self.indices[:nnz] = matrix.indices
+        self.indptr = np.array(matrix.indptr, np.int32)
+        self.lock = threading.Lock()
+
+    @contextmanager
+    def holding(self, legs: list[_Leg]) -> Iterator[csr_matrix | None]:
+        """The matrix with the start's legs while no other route holds it, else None."""
+        if not self.lock.acquire(blocking=False):
+            yield None
+            return
+        try:
+            cols, lengths = _start_entries(legs)
+            end = self.nnz + len(cols)
+            self.indices[self.nnz:end], self.data[self.nnz:end] = cols, lengths
+            self.indptr[-1] = end
+            yield csr_matrix((self.data[:end], self.indices[:end], self.indptr), shape=self.shape, copy=False)
+        finally:
+            self.indptr[-1] = self.nnz
+            self.lock.release()
+
+
+_START_ROWS_LOCK = threading.Lock()
+
+
+def _start_row(g: ChainGraph) -> _StartRow:
+    """`g`'s `_StartRow`, made on a first route from inside a chain."""
+    with _START_ROWS_LOCK:
+        row = g.scratch.get("start-row")
+        if row is None:
+            row = g.scratch["start-row"] = _StartRow(g.matrix)
+        return row
 
 
 def _expand(g: ChainGraph, path: list[int]) -> list[NDArray[np.integer[Any]]]:
@@ -397,8 +453,12 @@ def chain_route(g: ChainGraph, start: int, goal: int, limit: float = np.inf) -> 
     inside = bool(g.slot[start] < 0)
     starts = _legs_out(g, start) if inside else []
     source = outer if inside else int(g.slot[start])
-    matrix = _with_start(g, starts) if source == outer else g.matrix
-    dist, pred = dijkstra(matrix, directed=True, indices=source, return_predecessors=True, limit=limit)
+    search = {"directed": True, "indices": source, "return_predecessors": True, "limit": limit}
+    if source == outer:
+        with _start_row(g).holding(starts) as held:
+            dist, pred = dijkstra(held if held is not None else _with_start(g, starts), **search)
+    else:
+        dist, pred = dijkstra(g.matrix, **search)
     length, end, tail = _goal_way(g, dist, start, goal)
     if not (np.isfinite(length) and length <= limit):
         return np.inf, []
