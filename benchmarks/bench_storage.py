@@ -20,8 +20,9 @@ and then:
 then opened, queried and routed on in a fresh process; `--serve` then starts `epg serve` on it
 (bench_serve's server) and times its HTTP answers: an image query (the map's localization
 encoder is the weight-free colour histogram, so the server encodes the upload and searches
-every code), corner-to-corner and short routes, the map's info and list, and its nodes up to
-NODES_ANSWER_MAX; with the server's warm-up and resident memory. `--city-map` measures a map
+every code), corner-to-corner and short routes, the map's info and list, and its nodes (the
+server's even sample of a large map, and every node of a NODES_BOX_M box); with the server's
+warm-up and resident memory. `--city-map` measures a map
 kept by `--keep` again without building it.
 """
 
@@ -466,9 +467,9 @@ def city_build(nodes: int, path: Path, queries: int, seed: int, code_model: bool
 
 # --- The city map served: `epg serve` answering over HTTP (bench_serve's server and client). ---
 
-NODES_ANSWER_MAX = 200_000
-"""Largest map whose GET /api/maps/NAME/nodes (every node's pose and every edge in one JSON
-answer, growing with N) is timed."""
+NODES_BOX_M = 200.0
+"""Side of the box of the city whose nodes GET /api/maps/NAME/nodes is asked for (a zoomed-in
+map view: four blocks a side, every node and edge in it), at the first corner."""
 
 
 def city_images(count: int, seed: int = 0) -> list[bytes]:
@@ -521,8 +522,11 @@ def city_requests(name: str, nodes: int, routes: dict[str, list[dict[str, Any]]]
         "map_info": (lambda client, i: client.get(f"/api/maps/{name}"), count),
         "image_query": (image, count), "navigate_corner": (route("corner"), max(2, count // 5)),
         "navigate_near": (route("near"), count)}
-    if nodes <= NODES_ANSWER_MAX:
-        asked["nodes"] = (lambda client, i: client.get(f"/api/maps/{name}/nodes"), max(2, count // 20))
+    x, y = routes["corner"][0]["from"]["x"], routes["corner"][0]["from"]["y"]
+    box = {"x0": x, "y0": y, "x1": x + NODES_BOX_M, "y1": y + NODES_BOX_M}
+    nodes_url = f"/api/maps/{name}/nodes"
+    asked["nodes"] = (lambda client, i: client.get(nodes_url), max(2, count // 20))
+    asked["nodes_box"] = (lambda client, i: client.get(nodes_url, params=box), max(2, count // 5))
     return asked
 
 

@@ -18,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 import bench_storage
 
-KINDS = ("maps", "map_info", "image_query", "navigate_corner", "navigate_near", "nodes")
+KINDS = ("maps", "map_info", "image_query", "navigate_corner", "navigate_near", "nodes", "nodes_box")
 
 
 @pytest.fixture(scope="module")

@@ -14,10 +14,12 @@ import pytest
 from epg.cli.main import main
 from epg.data.detect import open_sequence
 from epg.data.trajectory import read_trajectory
+from epg.errors import EpgError
 from epg.eval.trajectory import trajectory_error, umeyama
 from epg.geometry.poses import pose_errors
 from epg.graph.storage import load_map
 from epg.mapping.loops import IncrementalPoseGraph, LoopEdge, map_trajectory, optimise_poses
+from epg.tasks import loops
 from epg.tasks.loops import NO_LOOPS, close_loops, identity_in_reach
 
 CORRECT_M, CORRECT_DEG = 0.3, 5.0
@@ -134,7 +136,8 @@ class TestGeneratedWorld:
         assert "thresholds" in json.dumps(fixed.build) or fixed.build.get("verdict") is not None
 
     def test_a_walk_without_revisits_is_left_as_it_was(self, revisiting_world: Path, tmp_path: Path,
-                                                        capsys: pytest.CaptureFixture) -> None:
+                                                        capsys: pytest.CaptureFixture,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
         assert main(["build", str(revisiting_world / "walk1"), "-o", str(tmp_path / "short.epg"), "-q",
                      "--semantic", "none", "--localization", "color-histogram", "--frames", "0:240"]) == 0
         capsys.readouterr()
@@ -156,6 +159,12 @@ class TestGeneratedWorld:
         assert answer.status_code == 200 and answer.json()["message"] == NO_LOOPS
         assert answer.json()["candidates"] == len(answer.json()["loops"]) == report.candidates
         assert client.get("/api/maps/nowhere/loops").status_code == 404
+        monkeypatch.setattr(loops, "LOOPS_ANSWER_MAX_NODES", len(before) - 1)
+        monkeypatch.setattr(before, "embedding", lambda *a: pytest.fail("read the embeddings"))
+        refused = client.get("/api/maps/short/loops")
+        assert refused.status_code == 400 and "epg loops MAP" in refused.json()["error"]
+        with pytest.raises(EpgError, match="limited to"):
+            loops.loops_answer(before)
 
 
 @pytest.mark.slow

@@ -204,9 +204,12 @@ class TestFaults:
         assert pose.orientation.z == pytest.approx(np.sqrt(0.5))
         tight, loose = np.reshape(covariance(1.0, 1.0), (6, 6)), np.reshape(covariance(0.0, 1.0), (6, 6))
         assert np.all(np.diag(tight) > 0) and np.all(np.diag(loose) > np.diag(tight))
-        markers = graph_markers({"nodes": [{"position": [0, 0, 0]}, {"position": [1, 0, 0]}],
-                                 "edges": [{"a": 0, "b": 1}]}, "map", m.Time())
+        two = [{"node": 0, "position": [0, 0, 0]}, {"node": 1, "position": [1, 0, 0]}]
+        markers = graph_markers({"nodes": two, "edges": [{"a": 0, "b": 1}]}, "map", m.Time())
         assert [len(k.points) for k in markers.markers] == [2, 2]
+        box = [{"node": 5, "position": [0, 0, 0]}, {"node": 9, "position": [2, 0, 0]}]
+        boxed = graph_markers({"nodes": box, "edges": [{"a": 9, "b": 5}, {"a": 5, "b": 7}]}, "map", m.Time())
+        assert [(p.x, p.y) for p in boxed.markers[1].points] == [(2.0, 0.0), (0.0, 0.0)]
         assert markers.markers[0].header.frame_id == "map"
 
 

@@ -118,6 +118,42 @@ class TestMaps:
         raster = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
         assert raster.shape == (plan["height"], plan["width"], 4) and (raster[..., 3] > 0).mean() > 0.2
 
+    def test_nodes_beyond_the_limit_are_an_even_sample(self, client: Any, map_file: Path) -> None:
+        graph = load_map(map_file)
+        limit = max(1, len(graph) // 3)
+        nodes = client.get("/api/maps/small/nodes", params={"limit": limit}).json()
+        stride = -(-len(graph) // limit)
+        assert (nodes["total"], nodes["stride"], nodes["sampled"]) == (len(graph), stride, True)
+        assert [n["node"] for n in nodes["nodes"]] == list(range(0, len(graph), stride))
+        assert len(nodes["nodes"]) <= limit and nodes["edges"] == []
+
+    def test_nodes_in_a_box_and_the_edges_between_them(self, client: Any, map_file: Path) -> None:
+        graph = load_map(map_file)
+        xy = graph.positions[:, :2]
+        (x0, y0), y1, x1 = xy.min(axis=0), xy[:, 1].max(), np.median(xy[:, 0])
+        box = {"x0": x0, "y0": y0, "x1": x1, "y1": y1}
+        nodes = client.get("/api/maps/small/nodes", params=box).json()
+        inside = np.flatnonzero((xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1))
+        assert 0 < len(inside) < len(graph)
+        assert [n["node"] for n in nodes["nodes"]] == inside.tolist() and nodes["total"] == len(inside)
+        listed = graph.node_list(inside)
+        assert [{k: n[k] for k in listed[0]} for n in nodes["nodes"]] == listed
+        assert listed == [graph.node_list()[i] for i in inside]
+        both = np.isin(graph.edges, inside).all(axis=1)
+        expected = sorted(map(tuple, graph.edges[both].tolist()))
+        assert sorted((e["a"], e["b"]) for e in nodes["edges"]) == expected
+        far = {"x0": 1e6, "y0": 1e6, "x1": 2e6, "y1": 2e6}
+        empty = client.get("/api/maps/small/nodes", params=far).json()
+        assert (empty["nodes"], empty["edges"], empty["total"]) == ([], [], 0)
+
+    def test_bad_input_nodes_box_and_limit(self, client: Any) -> None:
+        assert_error(client.get("/api/maps/small/nodes", params={"x0": 0, "y0": 0}), 400, "all four")
+        backwards = {"x0": 1, "y0": 0, "x1": 0, "y1": 1}
+        assert_error(client.get("/api/maps/small/nodes", params=backwards), 400, "empty")
+        for params in ({"limit": 0}, {"limit": 10**9}, {"x0": "nan", "y0": 0, "x1": 1, "y1": 1}):
+            reply = client.get("/api/maps/small/nodes", params=params)
+            assert 400 <= reply.status_code < 500 and list(reply.json()) == ["error"], reply.text
+
     def test_nodes_and_thumbnails(self, client: Any, map_file: Path) -> None:
         graph = load_map(map_file)
         nodes = client.get("/api/maps/small/nodes").json()
@@ -127,6 +163,7 @@ class TestMaps:
         listed = graph.node_list()
         assert [{k: n[k] for k in listed[0]} for n in nodes["nodes"]] == listed  # as epg info --nodes
         assert len(nodes["edges"]) == len(graph.edges) > 0
+        assert (nodes["total"], nodes["stride"], nodes["sampled"]) == (len(graph), 1, False)
         reply = client.get("/api/maps/small/nodes/3/image", params={"size": 100})
         assert reply.status_code == 200 and reply.headers["content-type"] == "image/jpeg"
         image = cv2.imdecode(np.frombuffer(reply.content, np.uint8), cv2.IMREAD_COLOR)

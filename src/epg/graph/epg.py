@@ -421,18 +421,22 @@ class EmbeddingPoseGraph:
             software=self.software,
             codes={m: c[nodes] for m, c in self.codes.items()}, codecs=self.codecs)
 
-    def node_list(self) -> list[dict[str, Any]]:
-        """Every node as `epg info --nodes` prints it: id, position, yaw and pitch (degrees, about
-        the map's up), timestamp, sequence name and frame (a path, or `TOPIC@STAMP` for bags)."""
-        yaw, pitch = yaw_pitch(self.directions, self.grid.up) if len(self) else (np.zeros(0), np.zeros(0))
+    def node_list(self, nodes: ArrayLike | None = None) -> list[dict[str, Any]]:
+        """Every node (or `nodes`, in their order) as `epg info --nodes` prints it: id, position,
+        yaw and pitch (degrees, about the map's up), timestamp, sequence name and frame (a path,
+        or `TOPIC@STAMP` for bags)."""
+        ids = np.arange(len(self)) if nodes is None else np.asarray(nodes, dtype=np.int64).reshape(-1)
+        rotations = self.rotations if nodes is None else self.rotations[ids]
+        directions = np.asarray(rotations[:, :, 2], dtype=np.float64)
+        yaw, pitch = yaw_pitch(directions, self.grid.up) if len(ids) else (np.zeros(0), np.zeros(0))
         names = [s.get("name") or s.get("format") or str(i) for i, s in enumerate(self.sequences)]
-        positions = self.positions
-        return [{"node": n, "position": [round(float(v), 4) for v in positions[n]],
-                 "yaw_deg": round(float(np.degrees(yaw[n])), 2),
-                 "pitch_deg": round(float(np.degrees(pitch[n])), 2),
+        positions = np.asarray(self.positions[ids])
+        return [{"node": n, "position": [round(float(v), 4) for v in positions[i]],
+                 "yaw_deg": round(float(np.degrees(yaw[i])), 2),
+                 "pitch_deg": round(float(np.degrees(pitch[i])), 2),
                  "timestamp": float(self.timestamps[n]),
                  "sequence": names[int(self.sequence[n])] if names else int(self.sequence[n]),
-                 "frame": self.frame_paths[n]} for n in range(len(self))]
+                 "frame": self.frame_paths[n]} for i, n in enumerate(ids.tolist())]
 
     def summary(self) -> dict[str, Any]:
         """What `epg info --json` prints."""

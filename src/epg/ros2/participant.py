@@ -205,12 +205,13 @@ def covariance(confidence: float, cell_m: float) -> list[float]:
 def graph_markers(nodes: dict[str, Any], frame: str, stamp: m.Time) -> m.MarkerArray:
     """Nodes (a sphere list) and edges (a line list) of a `NodesAnswer`, in `frame`."""
     header = m.Header(stamp, frame)
-    points = [m.Point(*(float(v) for v in n["position"])) for n in nodes.get("nodes", [])]
+    at = {int(n["node"]): m.Point(*(float(v) for v in n["position"])) for n in nodes.get("nodes", [])}
+    points = list(at.values())
     lines = [
         p
         for e in nodes.get("edges", [])
-        for p in (points[int(e["a"])], points[int(e["b"])])
-        if max(int(e["a"]), int(e["b"])) < len(points)
+        if int(e["a"]) in at and int(e["b"]) in at
+        for p in (at[int(e["a"])], at[int(e["b"])])
     ]
     def marker(ns: str, ident: int, kind: int, size: float, rgba: tuple[float, ...], at: list[Any]) -> Any:
         scale = m.Vector3(size, size, size) if kind == m.SPHERE_LIST else m.Vector3(size, 0.0, 0.0)

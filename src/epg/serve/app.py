@@ -55,6 +55,7 @@ from epg.serve.service import (
 )
 from epg.serve.settings import ServeSettings
 from epg.tasks.answers import (
+    NODES_ANSWER_MAX,
     ask_answer,
     changes_answer,
     image_query_answer,
@@ -356,6 +357,7 @@ def create_app(service: MapService, token: str | None = None,
     _add_error_handlers(app)
     api = APIRouter(prefix="/api", responses=ERRORS)
     _map_routes(api, service)
+    _drawing_routes(api, service)
     _live_routes(api, service)
     _trajectory_routes(api, service)
     _query_routes(api, service)
@@ -373,7 +375,7 @@ def create_app(service: MapService, token: str | None = None,
 
 
 def _map_routes(api: APIRouter, service: MapService) -> None:
-    """The maps served: list, info, reload, nodes, floor plan, changes and thumbnails."""
+    """The maps served: list, info, reload, changes and loops."""
     @api.get("/maps", response_model=list[MapEntry])
     def list_maps() -> list[dict[str, Any]]:
         """The maps served, by name (NAME=PATH on the command line, else the file stem)."""
@@ -401,16 +403,6 @@ def _map_routes(api: APIRouter, service: MapService) -> None:
             raise EpgError(f"kept the loaded map '{name}': {exc}") from None
         return served.entry()
 
-    @api.get("/maps/{name}/nodes", response_model=NodesAnswer)
-    def nodes(name: str) -> NodesAnswer:
-        """Every node's pose and top-down coordinates, and every edge (for drawing the map)."""
-        return nodes_answer(service.get(name).search)
-
-    @api.get("/maps/{name}/floorplan", response_model=FloorPlanAnswer)
-    def floorplan(name: str) -> FloorPlanAnswer:
-        """The map's scene cloud seen from above, for the top-down map (computed once per map)."""
-        return service.get(name).floor_plan()
-
     @api.get("/maps/{name}/changes", response_model=ChangesAnswer)
     def changes(name: str, since: float = Query(0.0, description="seconds, as given to epg update --stamp",
                                                 allow_inf_nan=False)) -> ChangesAnswer:
@@ -422,6 +414,33 @@ def _map_routes(api: APIRouter, service: MapService) -> None:
         """The loop closures the map's embeddings and depth find, each with its evidence and
         the pose change it would cause (`epg loops` applies them; this only reports)."""
         return loops_answer(service.get(name).graph)
+
+def _drawing_routes(api: APIRouter, service: MapService) -> None:
+    """What the web app draws a map with: its nodes (all, a box, or an even sample), its floor
+    plan and the nodes' thumbnails."""
+    @api.get("/maps/{name}/nodes", response_model=NodesAnswer)
+    def nodes(name: str,
+              x0: float | None = Query(None, description="with y0, x1, y1: only the nodes whose top-down "
+                                       "coordinates lie in this box (metres)", allow_inf_nan=False),
+              y0: float | None = Query(None, allow_inf_nan=False),
+              x1: float | None = Query(None, allow_inf_nan=False),
+              y1: float | None = Query(None, allow_inf_nan=False),
+              limit: int = Query(NODES_ANSWER_MAX, ge=1, le=NODES_ANSWER_MAX,
+                                 description="most nodes listed; beyond it an even sample")) -> NodesAnswer:
+        """The nodes' poses and top-down coordinates and the edges between them (for drawing the
+        map): every node, or those in a box; an even sample without edges where more than
+        `limit` qualify (a city-scale map's shape in one answer, its detail box by box)."""
+        box = None
+        if x0 is not None and y0 is not None and x1 is not None and y1 is not None:
+            box = (x0, y0, x1, y1)
+        elif any(c is not None for c in (x0, y0, x1, y1)):
+            raise EpgError("a box needs all four of x0, y0, x1 and y1")
+        return nodes_answer(service.get(name).search, box, limit)
+
+    @api.get("/maps/{name}/floorplan", response_model=FloorPlanAnswer)
+    def floorplan(name: str) -> FloorPlanAnswer:
+        """The map's scene cloud seen from above, for the top-down map (computed once per map)."""
+        return service.get(name).floor_plan()
 
     @api.get("/maps/{name}/nodes/{node}/image", response_class=Response,
              responses={200: {"content": {"image/jpeg": {}}, "description": "JPEG thumbnail"}})

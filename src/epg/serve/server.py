@@ -312,13 +312,20 @@ def _stopped_by_signal() -> type[Any]:
     return StoppedBySignal
 
 
+LISTEN_BACKLOG = 2048
+"""uvicorn's own default backlog, given before uvicorn listens again on the socket."""
+
+
 def listening_socket(host: str, port: int) -> socket.socket:
-    """A socket bound to `host`:`port` (0: a free port), so the real port is known up front."""
+    """A socket bound to `host`:`port` (0: a free port) and listening, so the real port is
+    known up front and a client that connects as soon as it is announced waits in the backlog
+    until uvicorn, still starting, accepts (it was refused before)."""
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
         sock.bind((host, port))
+        sock.listen(LISTEN_BACKLOG)
     except OSError as exc:
         sock.close()
         raise EpgError(f"cannot listen on {host}:{port} ({exc.strerror or exc})") from None

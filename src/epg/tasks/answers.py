@@ -15,8 +15,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, cast
 
 import numpy as np
+from numpy.typing import NDArray
 
 from epg import checks
+from epg.errors import ConfigError
 from epg.geometry.poses import horizontal_basis
 from epg.graph.epg import EDGE_KINDS, EmbeddingPoseGraph
 from epg.tasks.floorplan import FloorPlan
@@ -25,6 +27,7 @@ from epg.tasks.query import MapSearch, QueryHit, TextAnswer
 from epg.tasks.schema import (
     AskAnswer,
     ChangesAnswer,
+    EdgeEntry,
     FloorPlanAnswer,
     MapInfo,
     NavigateAnswer,
@@ -89,20 +92,68 @@ def map_answer(graph: EmbeddingPoseGraph, path: str | Path, file_bytes: int | No
         "verdict": None if stored is None else stored.summary()})
 
 
-def nodes_answer(search: MapSearch) -> NodesAnswer:
-    """Every node as `epg info --nodes` lists it, plus its top-down `plan` coordinates and
-    viewing direction on the map's horizontal plane (metres), and every edge: for drawing."""
+NODES_ANSWER_MAX = 20_000
+"""Most nodes one `nodes_answer` lists (about 6 MB of JSON): a 10 M-node map's whole list would
+be tens of GB of Python objects, enough to stop a server; beyond it, an even sample."""
+_PLAN_CHUNK = 1 << 20
+"""Nodes projected on the plan at a time when a box is asked for (no [N, 2] temporaries)."""
+
+
+def nodes_answer(search: MapSearch, box: Sequence[float] | None = None,
+                 limit: int = NODES_ANSWER_MAX) -> NodesAnswer:
+    """The nodes as `epg info --nodes` lists them, plus their top-down `plan` coordinates and
+    viewing direction on the map's horizontal plane (metres), and the edges between them: for
+    drawing. `box` (x0, y0, x1, y1 on the plan): only the nodes that lie in it. Where more than
+    `limit` qualify, every `stride`-th of them in node order (`sampled`, no edges): the whole
+    shape of a city-scale map in one answer, its detail by boxes."""
     graph = search.graph
+    limit = checks.count("limit", limit, maximum=NODES_ANSWER_MAX)
     e1, e2 = horizontal_basis(graph.grid.up)
     basis = np.stack([e1, e2], axis=1)
-    plan, direction = graph.positions @ basis, graph.directions @ basis
+    chosen = np.arange(len(graph)) if box is None else _nodes_in_box(graph, basis, _plan_box(box))
+    total, stride = len(chosen), max(1, -(-len(chosen) // limit))
+    chosen = chosen[::stride]
+    plan = np.asarray(graph.positions[chosen]) @ basis
+    direction = np.asarray(graph.rotations[chosen][:, :, 2], np.float64) @ basis
     nodes = [entry | {"plan": [float(plan[i, 0]), float(plan[i, 1])],
                       "plan_direction": [float(direction[i, 0]), float(direction[i, 1])]}
-             for i, entry in enumerate(graph.node_list())]
-    edges = [{"a": int(a), "b": int(b), "kind": EDGE_KINDS.get(int(k), str(k)), "length_m": float(length)}
-             for (a, b), k, length in zip(graph.edges.tolist(), graph.edge_kind.tolist(),
-                                          graph.edge_length.tolist())]
-    return cast(NodesAnswer, {"nodes": nodes, "edges": edges, "up": list(graph.grid.up)})
+             for i, entry in enumerate(graph.node_list(chosen))]
+    edges = [] if stride > 1 else _edges_among(graph, chosen, whole=box is None)
+    return cast(NodesAnswer, {"nodes": nodes, "edges": edges, "up": list(graph.grid.up), "total": total,
+                              "stride": stride, "sampled": stride > 1})
+
+
+def _plan_box(box: Sequence[float]) -> tuple[float, float, float, float]:
+    """(x0, y0, x1, y1), finite, x0 <= x1 and y0 <= y1."""
+    x0, y0, x1, y1 = checks.finite_vector("box", box, 4)
+    if x0 > x1 or y0 > y1:
+        raise ConfigError(f"the box ({x0:g}, {y0:g}) - ({x1:g}, {y1:g}) is empty: "
+                          "it needs x0 <= x1 and y0 <= y1")
+    return x0, y0, x1, y1
+
+
+def _nodes_in_box(graph: EmbeddingPoseGraph, basis: NDArray[np.float64],
+                  box: tuple[float, float, float, float]) -> NDArray[np.int64]:
+    """The nodes whose plan coordinates lie in `box`, in node order."""
+    x0, y0, x1, y1 = box
+    found = []
+    for a in range(0, len(graph), _PLAN_CHUNK):
+        plan = np.asarray(graph.positions[a:a + _PLAN_CHUNK]) @ basis
+        inside = (plan[:, 0] >= x0) & (plan[:, 0] <= x1) & (plan[:, 1] >= y0) & (plan[:, 1] <= y1)
+        found.append(np.flatnonzero(inside) + a)
+    return np.concatenate(found) if found else np.zeros(0, np.int64)
+
+
+def _edges_among(graph: EmbeddingPoseGraph, nodes: NDArray[np.int64], whole: bool) -> list[EdgeEntry]:
+    """The edges with both ends among `nodes` (`whole`: all of them)."""
+    pairs, kinds, lengths = graph.edges, graph.edge_kind, graph.edge_length
+    if not whole:
+        member = np.zeros(len(graph), bool)
+        member[nodes] = True
+        keep = member[pairs[:, 0]] & member[pairs[:, 1]] if len(pairs) else np.zeros(0, bool)
+        pairs, kinds, lengths = pairs[keep], kinds[keep], lengths[keep]
+    return [{"a": int(a), "b": int(b), "kind": EDGE_KINDS.get(int(k), str(k)), "length_m": float(length)}
+            for (a, b), k, length in zip(pairs.tolist(), kinds.tolist(), lengths.tolist())]
 
 
 def floor_plan_answer(plan: FloorPlan | None) -> FloorPlanAnswer:

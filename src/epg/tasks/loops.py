@@ -456,9 +456,19 @@ def close_loops(graph: EmbeddingPoseGraph, sources: Sequence[PosedSequence] | No
     return graph, report
 
 
+LOOPS_ANSWER_MAX_NODES = 100_000
+"""Largest map `loops_answer` searches: the search asks the map for every node's neighbours
+from its decoded localization embeddings (20 GB of float32 at 10 M nodes, enough to stop a
+server); a larger map's loops are `epg loops`' work, which shows its progress."""
+
+
 def loops_answer(graph: EmbeddingPoseGraph) -> LoopsAnswer:
     """The loops `close_loops` would close on `graph` (with its dataset when at hand), as the
-    API's answer; the map is not changed."""
+    API's answer; the map is not changed. A map of more than LOOPS_ANSWER_MAX_NODES nodes is
+    refused (EpgError) before anything is read."""
+    if len(graph) > LOOPS_ANSWER_MAX_NODES:
+        raise EpgError(f"the map has {len(graph):,} nodes: a loop search here is limited to "
+                       f"{LOOPS_ANSWER_MAX_NODES:,} (it searches from every node); run 'epg loops MAP'")
     sources = reachable_sources(graph)
     optimised, candidates = find_loops(graph, sources)
     moved, _ = pose_changes(graph.poses, optimised)

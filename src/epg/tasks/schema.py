@@ -308,7 +308,14 @@ class EdgeEntry(TypedDict):
 class NodesAnswer(TypedDict):
     nodes: list[NodeEntry]
     edges: list[EdgeEntry]
+    """The edges between the listed nodes (none when `sampled`)."""
     up: list[float]
+    total: int
+    """Nodes in the map, or in the box asked for."""
+    stride: int
+    """1: every one of them is listed; k: every k-th in node order (more than the answer's limit)."""
+    sampled: bool
+    """`stride` > 1: an even sample of the nodes, without edges (ask for a box for the detail)."""
 
 
 class FloorPlanAnswer(TypedDict):

@@ -4,7 +4,8 @@
 
 const SVG = "http://www.w3.org/2000/svg";
 const EXAMPLES = ["Where is the cat?", "Take me to the sofa", "a plant", "the kitchen sink"];
-const state = { map: null, nodes: [], edges: [], start: null, route: [], goal: null, hits: [], groups: [],
+const state = { map: null, nodes: [], edges: [], total: 0, stride: 1, known: new Map(), start: null, route: [],
+                goal: null, hits: [], groups: [],
                 estimate: null, floorPlan: null, token: sessionStorage.getItem("epg-token") || "",
                 images: new Map() };
 const $ = (id) => document.getElementById(id);
@@ -149,7 +150,9 @@ function drawPlan() {
   plan.setAttribute("viewBox", [minX, minY, w, h].join(" "));
   plan.setAttribute("preserveAspectRatio", "xMidYMid meet");
   const s = Math.max(w, h) / 60;  // marker size scales with the map
-  const P = (node) => [node.plan[0], -node.plan[1]];
+  // plan coordinates by node id: the listed nodes (a large map lists an even sample) and every
+  // node an answer placed (route waypoints, goals, hits)
+  const P = (id) => { const p = state.known.get(id); return p ? [p[0], -p[1]] : null; };
   if (fp && fp.available) {
     // the scene cloud seen from above, under everything else (row 0 is the largest plan y)
     svg("image", { id: "floor-plan", href: fp.image, x: fp.x0, y: -(fp.y0 + fp.height * fp.cell),
@@ -158,17 +161,18 @@ function drawPlan() {
   }
   const edges = svg("g", {}, plan);
   for (const e of state.edges) {
-    const [x1, y1] = P(nodes[e.a]), [x2, y2] = P(nodes[e.b]);
-    svg("line", { x1, y1, x2, y2, class: "edge", "stroke-width": s * 0.25 }, edges);
+    const a = P(e.a), b = P(e.b);
+    if (!a || !b) continue;
+    svg("line", { x1: a[0], y1: a[1], x2: b[0], y2: b[1], class: "edge", "stroke-width": s * 0.25 }, edges);
   }
   if (state.route.length > 1) {
-    const pts = state.route.map((i) => P(nodes[i]).join(",")).join(" ");
+    const pts = state.route.map(P).filter((p) => p).map((p) => p.join(",")).join(" ");
     svg("polyline", { id: "route", points: pts, class: "route", "stroke-width": s * 0.9 }, plan);
   }
   const hitSet = new Set(state.hits.map((h) => h.node));
   const dots = svg("g", {}, plan);
   for (const n of nodes) {
-    const [x, y] = P(n);
+    const [x, y] = [n.plan[0], -n.plan[1]];
     const [dx, dy] = n.plan_direction;
     const norm = Math.hypot(dx, dy) || 1;
     svg("line", { x1: x, y1: y, x2: x + (dx / norm) * s * 1.6, y2: y - (dy / norm) * s * 1.6, class: "tick",
@@ -178,8 +182,8 @@ function drawPlan() {
     const t = svg("title", {}, c);
     t.textContent = "node " + n.node + " " + poseText(n);
   }
-  if (state.goal !== null) {
-    const [x, y] = P(nodes[state.goal]);
+  if (state.goal !== null && P(state.goal)) {
+    const [x, y] = P(state.goal);
     svg("circle", { id: "goal-mark", cx: x, cy: y, r: s * 1.1, class: "goal", "stroke-width": s * 0.25 }, plan);
   }
   if (state.start) {
@@ -187,7 +191,9 @@ function drawPlan() {
     svg("circle", { id: "start-mark", cx: x, cy: y, r: s * 1.0, class: "start", "stroke-width": s * 0.25 }, plan);
   }
   state.groups.forEach((g, i) => {
-    const [nx, ny] = P(nodes[g.representative.node]);
+    const at = P(g.representative.node);
+    if (!at) return;
+    const [nx, ny] = at;
     const [x, y] = [nx + s * 2.2, ny - s * 2.2];  // beside the node, clear of start and goal marks
     svg("circle", { cx: x, cy: y, r: s * 1.5, class: "group-mark", "stroke-width": s * 0.25 }, plan);
     const label = svg("text", { x, y, class: "label", "font-size": s * 2 }, plan);
@@ -232,6 +238,7 @@ async function routeTo(hit) {
               yaw_deg: state.start.yaw_deg } } });
     const nav = await r.json();
     state.goal = nav.goal.node;
+    remember([nav.goal, ...nav.waypoints]);
     const info = $("route-info");
     info.textContent = "";
     if (nav.reachable) {
@@ -268,6 +275,7 @@ async function ask(question) {
     const answer = await (await api("/api/ask", { method: "POST", json: { map: state.map, question, k: 10 } })).json();
     const ms = Math.round(performance.now() - t0);
     state.groups = answer.groups;
+    remember(answer.groups.map((g) => g.representative));
     state.hits = answer.groups.flatMap((g) => g.members.map((node) => ({ node })));
     state.route = []; state.goal = null;
     const panel = $("answer"), groups = $("groups");
@@ -358,6 +366,24 @@ function locationCard(loc, name) {
   return text;
 }
 
+function showNodes(answer) {
+  // a map of more nodes than one answer lists comes as every stride-th node, without edges
+  state.nodes = answer.nodes; state.edges = answer.edges; state.up = answer.up;
+  state.total = answer.total; state.stride = answer.stride;
+  state.known = new Map(answer.nodes.map((n) => [n.node, n.plan]));
+  $("map-sample").textContent = answer.sampled
+    ? "Drawn: every " + answer.stride + "th of " + answer.total + " nodes, without edges." : "";
+}
+
+function remember(hits) {
+  // where an answer's nodes lie on the plan, for the ones the node list left out
+  for (const h of hits) {
+    if (h && h.node !== null && h.node !== undefined && h.position && !state.known.has(h.node)) {
+      state.known.set(h.node, planOf(h.position));
+    }
+  }
+}
+
 function mapFacts(info) {
   const enc = Object.entries(info.encoders).map(([m, e]) => m + ": " + e.name).join(", ");
   const live = info.live ? " \u00b7 live: queue " + info.live.queue_depth + ", lag " + fmt(info.live.lag_s) + " s"
@@ -373,9 +399,8 @@ async function pollLive(name) {
   try {
     const info = await (await api(mapPath())).json();
     mapFacts(info);
-    if (info.nodes !== state.nodes.length) {
-      const nodes = await (await api(mapPath() + "/nodes")).json();
-      state.nodes = nodes.nodes; state.edges = nodes.edges; state.up = nodes.up;
+    if (info.nodes !== state.total) {
+      showNodes(await (await api(mapPath() + "/nodes")).json());
       state.images.clear();
       drawPlan();
     }
@@ -392,8 +417,7 @@ async function loadMap(name) {
   const info = await (await api(mapPath())).json();
   mapFacts(info);
   if (info.live) setTimeout(() => pollLive(name), LIVE_POLL_MS);
-  const nodes = await (await api(mapPath() + "/nodes")).json();
-  state.nodes = nodes.nodes; state.edges = nodes.edges; state.up = nodes.up;
+  showNodes(await (await api(mapPath() + "/nodes")).json());
   state.floorPlan = await (await api(mapPath() + "/floorplan")).json();
   $("legend-plan").hidden = !state.floorPlan.available;
   if (state.nodes.length) {
