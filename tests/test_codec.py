@@ -344,3 +344,67 @@ class TestCodesOnlyAtScale:
             CodeScanIndex.from_bytes(data, coded.codecs["semantic"], coded.codes["semantic"][:100])  # type: ignore[attr-defined]
         with pytest.raises(MapFileError, match="corrupt"):
             CodeScanIndex.from_bytes(data[:50], coded.codecs["semantic"], coded.codes["semantic"])  # type: ignore[attr-defined]
+
+
+class TestFastScanShards:
+    """One query's fast scan split over the cores (`FastScanShards`): the same candidates,
+    ranking and stored bytes as the whole index, and the same errors for damaged data."""
+
+    def test_same_candidates_and_ranking_as_the_whole_index(self, coded: object) -> None:
+        from epg.tasks.index import CodeScanIndex, FastScanShards
+
+        codec, codes = coded.codecs["semantic"], coded.codes["semantic"]  # type: ignore[attr-defined]
+        whole = CodeScanIndex(codec, codes, shards=1)
+        split = CodeScanIndex(codec, codes, shards=3)
+        assert isinstance(split.index, FastScanShards) and len(split.index.shards) == 3
+        assert sum(s.ntotal for s in split.index.shards) == 2500
+        q = codec.rotate(structured(30, 64, 8))
+        s1, i1 = whole.index.search(q, 100)
+        s3, i3 = split.index.search(q, 100)
+        np.testing.assert_array_equal(s1, s3)
+        for scores, a, b in zip(s1, i1, i3):  # ties at the 100th score may pick either node
+            above = scores > scores[-1]
+            assert set(a[above]) == set(b[above])
+        a, b = whole.search(structured(30, 64, 8), 10), split.search(structured(30, 64, 8), 10)
+        np.testing.assert_array_equal(a.ids, b.ids)
+        np.testing.assert_array_equal(a.scores, b.scores)
+
+    def test_stores_the_bytes_of_the_whole_index(self, coded: object) -> None:
+        from epg.tasks.index import CodeScanIndex, FastScanShards
+
+        codec, codes = coded.codecs["localization"], coded.codes["localization"]  # type: ignore[attr-defined]
+        data = CodeScanIndex(codec, codes, shards=1).to_bytes()
+        split = CodeScanIndex.from_bytes(data, codec, codes, shards=2)
+        assert isinstance(split.index, FastScanShards)
+        np.testing.assert_array_equal(split.to_bytes(), data)
+
+    @pytest.mark.parametrize("shards", [1, 3])
+    def test_damaged_or_mismatched_data_is_refused_as_before(self, coded: object, shards: int) -> None:
+        from epg.tasks.index import CodeScanIndex
+
+        codec, codes = coded.codecs["semantic"], coded.codes["semantic"]  # type: ignore[attr-defined]
+        data = CodeScanIndex(codec, codes, shards=1).to_bytes()
+        with pytest.raises(MapFileError, match="does not match the map's codes"):
+            CodeScanIndex.from_bytes(data, codec, codes[:100], shards=shards)
+        with pytest.raises(MapFileError, match="corrupt"):
+            CodeScanIndex.from_bytes(data[:50], codec, codes, shards=shards)
+
+    def test_shards_follow_the_cores_above_the_floor(self, monkeypatch: pytest.MonkeyPatch) -> None:
+        from epg.tasks import index
+
+        monkeypatch.setattr(index.os, "sched_getaffinity", lambda pid: {0, 1, 2}, raising=False)
+        assert [index.scan_shards(n * index.SHARD_MIN) for n in (0, 1, 2, 3, 10)] == [1, 1, 2, 3, 3]
+
+    def test_a_stored_map_searches_split_by_default(self, coded: object, tmp_path: Path,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+        from epg.tasks import index
+
+        index.store_indexes(coded, "fastscan")  # type: ignore[arg-type]
+        h = load_map(save_map(coded, tmp_path / "indexed.epg"))  # type: ignore[arg-type]
+        whole = MapSearch(h).index("semantic").search(structured(20, 64, 9), 10)
+        monkeypatch.setattr(index, "SHARD_MIN", 1000)
+        monkeypatch.setattr(index.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+        search = MapSearch(load_map(tmp_path / "indexed.epg"))
+        assert len(search.index("semantic").index.index.shards) == 2  # type: ignore[union-attr]
+        split = search.index("semantic").search(structured(20, 64, 9), 10)
+        np.testing.assert_array_equal(whole.ids, split.ids)

@@ -23,9 +23,12 @@ is instant.
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from itertools import pairwise
 from pathlib import Path
 from typing import Literal
 
@@ -50,6 +53,9 @@ FASTSCAN_TRAIN = 65_536
 _ADD_CHUNK = 131_072
 ROUTES = "routes"
 """`StoredIndex.modality` of the stored route graph."""
+SHARD_MIN = 1_000_000
+"""Nodes a `FastScanShards` shard holds at least: below, handing a scan to another thread
+costs what it saves (measured on 2 cores: 1 M nodes 0.63 -> 0.40 ms in two halves)."""
 
 
 def fastscan_subquantizers(dim: int) -> int:
@@ -290,17 +296,85 @@ def rescore(read: Callable[[NDArray[np.int64]], NDArray[np.float32]], queries: N
     return SearchResult(out_s, out_i)
 
 
+def scan_shards(size: int) -> int:
+    """Shards one query's fast scan of `size` nodes is split into: one per core this process
+    may run on, each of at least SHARD_MIN nodes."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, min(cores, size // SHARD_MIN))
+
+
+def _code_bytes(index: faiss.IndexPQFastScan) -> NDArray[np.uint8]:
+    """The packed codes of a fast-scan index as a writable view (no copy)."""
+    return faiss.rev_swig_ptr(index.codes.get(), index.codes.size())
+
+
+def _blocks(index: faiss.IndexPQFastScan) -> int:
+    """Packed blocks of `bbs` codes in a fast-scan index (the last one padded)."""
+    return -(-index.ntotal // index.bbs)
+
+
+def _fastscan_like(index: faiss.IndexPQFastScan, blocks: int, ntotal: int) -> faiss.IndexPQFastScan:
+    """A fast-scan index with `index`'s quantiser and room for `blocks` packed blocks."""
+    out = faiss.IndexPQFastScan(index.d, index.M, index.nbits, index.metric_type, index.bbs)
+    out.pq = index.pq
+    out.is_trained = True
+    out.ntotal = ntotal
+    out.ntotal2 = blocks * index.bbs  # type: ignore[attr-defined]  # (missing from FAISS's stubs)
+    out.codes.resize(blocks * index.bbs * index.M2 // 2)
+    return out
+
+
+class FastScanShards:
+    """An `IndexPQFastScan` split by node ranges (whole blocks of `bbs` codes, copied once,
+    the original then dropped) into `parts` shards that one search scans in parallel
+    threads (FAISS releases the GIL, and scans a single query on one core), their top-k
+    merged by score: the same candidates the whole index gives, in a fraction of the time."""
+
+    def __init__(self, index: faiss.IndexPQFastScan, parts: int) -> None:
+        blocks = _blocks(index)
+        block_bytes = index.bbs * index.M2 // 2
+        codes = _code_bytes(index)
+        bounds = [blocks * i // parts for i in range(parts + 1)]
+        self.d, self.ntotal = index.d, index.ntotal
+        self.starts = [b * index.bbs for b in bounds[:-1]]
+        self.shards: list[faiss.IndexPQFastScan] = []
+        for a, b in pairwise(bounds):
+            shard = _fastscan_like(index, b - a, min(index.ntotal, b * index.bbs) - a * index.bbs)
+            _code_bytes(shard)[:] = codes[a * block_bytes:b * block_bytes]
+            self.shards.append(shard)
+        self._pool = ThreadPoolExecutor(parts - 1, thread_name_prefix="fastscan")
+
+    def search(self, queries: NDArray[np.float32], k: int) -> tuple[NDArray[np.float32], NDArray[np.int64]]:
+        """Top-k (scores, ids; -1 = none) of each query row over all shards."""
+        pending = [self._pool.submit(shard.search, queries, k) for shard in self.shards[1:]]
+        found = [self.shards[0].search(queries, k), *(p.result() for p in pending)]
+        scores = np.concatenate([s for s, _ in found], axis=1)
+        ids = np.concatenate([np.where(i >= 0, i + start, -1) for (_, i), start in zip(found, self.starts)],
+                             axis=1)
+        best = np.argsort(-scores, axis=1, kind="stable")[:, :k]
+        return np.take_along_axis(scores, best, axis=1), np.take_along_axis(ids, best, axis=1)
+
+    def joined(self) -> faiss.IndexPQFastScan:
+        """The shards as one index again (what `to_bytes` stores: the format of an unsplit one)."""
+        first = self.shards[0]
+        whole = _fastscan_like(first, sum(_blocks(s) for s in self.shards), self.ntotal)
+        _code_bytes(whole)[:] = np.concatenate([_code_bytes(s) for s in self.shards])
+        return whole
+
+
 class CodeScanIndex:
     """`fastscan` for a modality a map keeps only as codes (10 M nodes have no fp16 rows to
     re-rank with): a 4-bit fast-scan PQ of the codes' reconstructions in the codec's rotated
     space (`fastscan_subquantizers(d)` / 2 bytes a node), the best `rerank` re-scored with
     their codes (the inner product with the decoded vector, what `pq` ranks by). Built in
-    chunks from the codes, so no [N, d] matrix is ever held."""
+    chunks from the codes, so no [N, d] matrix is ever held. Scanned in `shards` parallel
+    parts (`FastScanShards`; default `scan_shards`) where the map is large enough."""
 
     kind = "fastscan"
 
     def __init__(self, codec: PQCodec, codes: NDArray[np.uint8], rerank: int = DEFAULT_RERANK,
-                 seed: int = 0, index: faiss.Index | None = None) -> None:
+                 seed: int = 0, index: faiss.IndexPQFastScan | None = None,
+                 shards: int | None = None) -> None:
         if codes.ndim != 2 or codes.shape[1] != codec.code_size:
             raise EpgError(f"codes have shape {codes.shape}, expected [N, {codec.code_size}]")
         self.codec, self.codes, self.rerank = codec, codes, int(rerank)
@@ -313,7 +387,9 @@ class CodeScanIndex:
             index.train(codec.decode_rotated(codes[rows]))
             for a in range(0, self.size, _ADD_CHUNK):
                 index.add(codec.decode_rotated(codes[a:a + _ADD_CHUNK]))
-        self.index = index
+        parts = scan_shards(self.size) if shards is None else max(1, min(int(shards), self.size // index.bbs))
+        self.index: faiss.IndexPQFastScan | FastScanShards = (
+            FastScanShards(index, parts) if parts > 1 else index)
 
     def search(self, queries: ArrayLike, k: int = 10) -> SearchResult:
         """Top-k nodes for each query row ([q, d] or [d])."""
@@ -326,11 +402,14 @@ class CodeScanIndex:
                        ids.astype(np.int64), k)
 
     def to_bytes(self) -> NDArray[np.uint8]:
-        return faiss.serialize_index(self.index)
+        """The index serialised as one `IndexPQFastScan` (shards joined: the stored format is one
+        whatever the cores)."""
+        index = self.index.joined() if isinstance(self.index, FastScanShards) else self.index
+        return faiss.serialize_index(index)
 
     @classmethod
     def from_bytes(cls, data: NDArray[np.uint8], codec: PQCodec, codes: NDArray[np.uint8],
-                   rerank: int = DEFAULT_RERANK) -> CodeScanIndex:
+                   rerank: int = DEFAULT_RERANK, shards: int | None = None) -> CodeScanIndex:
         """A stored index over `codes` (the map's); a clear error when it does not match them."""
         try:
             index = faiss.deserialize_index(np.asarray(data, dtype=np.uint8))
@@ -341,7 +420,7 @@ class CodeScanIndex:
                 or index.d != codec.d_out):
             raise MapFileError("the stored search index does not match the map's codes; "
                                "run 'epg index MAP' to rebuild it")
-        return cls(codec, codes, rerank, index=index)
+        return cls(codec, codes, rerank, index=index, shards=shards)
 
 
 SearchIndex = EmbeddingIndex | PQIndex | CodeScanIndex
