@@ -301,6 +301,29 @@ class TestPageRelease:
         assert first_non_finite_row(mapped) == 60_000
         assert mapped_resident_bytes(mapped) <= (1 << 14) * 128 * 4 + 8192
 
+    def test_a_large_maps_nodes_answer_leaves_its_arrays_unmapped(self, tmp_path: Path) -> None:
+        """GET /nodes of a city-scale map reads a sample or a box, not its node table's pages."""
+        import sys
+
+        from epg.io.pages import release
+        from epg.tasks.answers import nodes_answer
+        from epg.tasks.query import MapSearch
+
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+        from bench_storage import synthetic_map
+
+        graph = load_map(storage.save_map(synthetic_map(300_000, {"localization": 4}), tmp_path / "big.epg"))
+        arrays = (graph.positions, graph.rotations, graph.timestamps, graph.edges)
+        inside = int((np.abs(np.asarray(graph.positions[:, :2])) <= 5.0).all(axis=1).sum())
+        for array in arrays:
+            release(array)
+        sample = nodes_answer(MapSearch(graph), limit=1000)
+        assert sample["sampled"] and len(sample["nodes"]) == 1000 and sample["total"] == len(graph)
+        box = nodes_answer(MapSearch(graph), (-5.0, -5.0, 5.0, 5.0))
+        assert box["total"] == inside > 0 and box["edges"] and not box["sampled"]
+        resident = [mapped_resident_bytes(a) for a in arrays]
+        assert all(r < 1 << 20 for r in resident), resident
+
     def test_gathered_rows_leave_nothing_mapped(self, mapped: np.memmap) -> None:
         from epg.io.pages import gather_rows
 

@@ -17,7 +17,7 @@ from epg.geometry.camera import Intrinsics
 from epg.geometry.grid import GridConfig
 from epg.geometry.poses import yaw_pitch
 from epg.graph.codec import PQCodec
-from epg.io.pages import gather_rows, scan_chunks
+from epg.io.pages import gather_rows, release, scan_chunks
 
 T = TypeVar("T")
 
@@ -69,6 +69,12 @@ class FramePaths(Sequence[str]):
 
     def __len__(self) -> int:
         return int(self._ends.shape[0])
+
+    def release(self) -> None:
+        """Drop the process's mapping of the memory-mapped bytes and ends read so far (`epg.io.pages`)."""
+        for array in (self._raw, self._ends):
+            if isinstance(array, np.ndarray):
+                release(array)
 
     def _one(self, i: int) -> str:
         start = int(self._ends[i - 1]) if i else 0
@@ -422,21 +428,29 @@ class EmbeddingPoseGraph:
             codes={m: c[nodes] for m, c in self.codes.items()}, codecs=self.codecs)
 
     def node_list(self, nodes: ArrayLike | None = None) -> list[dict[str, Any]]:
-        """Every node (or `nodes`, in their order) as `epg info --nodes` prints it: id, position,
-        yaw and pitch (degrees, about the map's up), timestamp, sequence name and frame (a path,
-        or `TOPIC@STAMP` for bags)."""
-        ids = np.arange(len(self)) if nodes is None else np.asarray(nodes, dtype=np.int64).reshape(-1)
-        rotations = self.rotations if nodes is None else self.rotations[ids]
-        directions = np.asarray(rotations[:, :, 2], dtype=np.float64)
+        """Every node (or `nodes`, in their order, read without keeping a loaded map's pages:
+        `gather_rows`) as `epg info --nodes` prints it: id, position, yaw and pitch (degrees,
+        about the map's up), timestamp, sequence name and frame (a path, or `TOPIC@STAMP` for
+        bags)."""
+        arrays = (self.positions, self.rotations, self.timestamps, self.sequence)
+        if nodes is None:
+            ids = np.arange(len(self))
+            positions, rotations, stamps, sequence = arrays
+        else:
+            ids = np.asarray(nodes, dtype=np.int64).reshape(-1)
+            positions, rotations, stamps, sequence = (gather_rows(a, ids) for a in arrays)
+        directions = np.asarray(rotations[:, :, 2], np.float64)
         yaw, pitch = yaw_pitch(directions, self.grid.up) if len(ids) else (np.zeros(0), np.zeros(0))
         names = [s.get("name") or s.get("format") or str(i) for i, s in enumerate(self.sequences)]
-        positions = np.asarray(self.positions[ids])
-        return [{"node": n, "position": [round(float(v), 4) for v in positions[i]],
-                 "yaw_deg": round(float(np.degrees(yaw[i])), 2),
-                 "pitch_deg": round(float(np.degrees(pitch[i])), 2),
-                 "timestamp": float(self.timestamps[n]),
-                 "sequence": names[int(self.sequence[n])] if names else int(self.sequence[n]),
-                 "frame": self.frame_paths[n]} for i, n in enumerate(ids.tolist())]
+        listed = [{"node": n, "position": [round(float(v), 4) for v in positions[i]],
+                   "yaw_deg": round(float(np.degrees(yaw[i])), 2),
+                   "pitch_deg": round(float(np.degrees(pitch[i])), 2),
+                   "timestamp": float(stamps[i]),
+                   "sequence": names[int(sequence[i])] if names else int(sequence[i]),
+                   "frame": self.frame_paths[n]} for i, n in enumerate(ids.tolist())]
+        if nodes is not None and isinstance(self.frame_paths, FramePaths):
+            self.frame_paths.release()
+        return listed
 
     def summary(self) -> dict[str, Any]:
         """What `epg info --json` prints."""

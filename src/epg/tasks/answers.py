@@ -21,6 +21,7 @@ from epg import checks
 from epg.errors import ConfigError
 from epg.geometry.poses import horizontal_basis
 from epg.graph.epg import EDGE_KINDS, EmbeddingPoseGraph
+from epg.io.pages import gather_rows, scan_chunks
 from epg.tasks.floorplan import FloorPlan
 from epg.tasks.profile import PROFILE_KEY, map_profile
 from epg.tasks.query import MapSearch, QueryHit, TextAnswer
@@ -113,8 +114,8 @@ def nodes_answer(search: MapSearch, box: Sequence[float] | None = None,
     chosen = np.arange(len(graph)) if box is None else _nodes_in_box(graph, basis, _plan_box(box))
     total, stride = len(chosen), max(1, -(-len(chosen) // limit))
     chosen = chosen[::stride]
-    plan = np.asarray(graph.positions[chosen]) @ basis
-    direction = np.asarray(graph.rotations[chosen][:, :, 2], np.float64) @ basis
+    plan = gather_rows(graph.positions, chosen) @ basis
+    direction = np.asarray(gather_rows(graph.rotations, chosen)[:, :, 2], np.float64) @ basis
     nodes = [entry | {"plan": [float(plan[i, 0]), float(plan[i, 1])],
                       "plan_direction": [float(direction[i, 0]), float(direction[i, 1])]}
              for i, entry in enumerate(graph.node_list(chosen))]
@@ -137,8 +138,8 @@ def _nodes_in_box(graph: EmbeddingPoseGraph, basis: NDArray[np.float64],
     """The nodes whose plan coordinates lie in `box`, in node order."""
     x0, y0, x1, y1 = box
     found = []
-    for a in range(0, len(graph), _PLAN_CHUNK):
-        plan = np.asarray(graph.positions[a:a + _PLAN_CHUNK]) @ basis
+    for a, rows in zip(range(0, len(graph), _PLAN_CHUNK), scan_chunks(graph.positions, _PLAN_CHUNK)):
+        plan = np.asarray(rows) @ basis
         inside = (plan[:, 0] >= x0) & (plan[:, 0] <= x1) & (plan[:, 1] >= y0) & (plan[:, 1] <= y1)
         found.append(np.flatnonzero(inside) + a)
     return np.concatenate(found) if found else np.zeros(0, np.int64)
@@ -150,8 +151,9 @@ def _edges_among(graph: EmbeddingPoseGraph, nodes: NDArray[np.int64], whole: boo
     if not whole:
         member = np.zeros(len(graph), bool)
         member[nodes] = True
-        keep = member[pairs[:, 0]] & member[pairs[:, 1]] if len(pairs) else np.zeros(0, bool)
-        pairs, kinds, lengths = pairs[keep], kinds[keep], lengths[keep]
+        both = [member[rows[:, 0]] & member[rows[:, 1]] for rows in scan_chunks(pairs, _PLAN_CHUNK)]
+        kept = np.flatnonzero(np.concatenate([*both, np.zeros(0, bool)]))
+        pairs, kinds, lengths = (gather_rows(a, kept) for a in (pairs, kinds, lengths))
     return [{"a": int(a), "b": int(b), "kind": EDGE_KINDS.get(int(k), str(k)), "length_m": float(length)}
             for (a, b), k, length in zip(pairs.tolist(), kinds.tolist(), lengths.tolist())]
 
