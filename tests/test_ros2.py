@@ -213,6 +213,12 @@ class TestFaults:
         assert markers.markers[0].header.frame_id == "map"
 
 
+BUSY_WAIT_S = 5.0
+"""How long the tests' participants wait for a frame's tf (the default 1 s, as message_filters'
+queue, drops a frame whose tf a loaded CI machine's publisher sends more than 1 s after it;
+the tests count every frame fed)."""
+
+
 # --- on the bus -------------------------------------------------------------------------------
 
 class ColourWords(WordEncoder):
@@ -285,7 +291,7 @@ def assert_matches_build(live_map: Path, offline: Any) -> None:
 def test_live_dir_map_matches_build_through_a_restart_and_bad_messages(
         small_world: Path, tmp_path: Path, domain: int) -> None:
     walk = small_world / "walk1"
-    config = Ros2Config("walk", live_dir=tmp_path, domain=domain, backlog=1000,
+    config = Ros2Config("walk", wait_s=BUSY_WAIT_S, live_dir=tmp_path, domain=domain, backlog=1000,
                         create={"semantic": "none", "localization": "color-histogram"})
     participant = Participant(config)
     first = publish(walk, domain, "--frames", "0:200", "--rate", "2", "--bad")
@@ -349,7 +355,7 @@ def test_questions_on_the_bus_through_a_server(small_world: Path, tmp_path: Path
     service = MapService({}, live_dir=tmp_path, warm=False)
     listener = Listener(domain)
     with ServerThread(service) as server:
-        config = Ros2Config("walk", url=server.url, domain=domain, backlog=1000,
+        config = Ros2Config("walk", wait_s=BUSY_WAIT_S, url=server.url, domain=domain, backlog=1000,
                             create={"semantic": "colour-words", "localization": "color-histogram"})
         participant = Participant(config)
         publisher = publish(walk, domain, "--frames", "0:200", "--rate", "4")
@@ -450,7 +456,7 @@ def test_sigterm_keeps_every_visible_node_and_topics_lists_the_bus(
 def test_redkitchen_slice_matches_build(redkitchen: Path, tmp_path: Path, domain: int) -> None:
     sequence = open_sequence(redkitchen, detect_format(redkitchen))
     up = [float(v) for v in np.asarray(sequence.up)]
-    config = Ros2Config("kitchen", live_dir=tmp_path, domain=domain, backlog=1000,
+    config = Ros2Config("kitchen", wait_s=BUSY_WAIT_S, live_dir=tmp_path, domain=domain, backlog=1000,
                         create={"semantic": "none", "localization": "color-histogram", "up": up})
     participant = Participant(config)
     publisher = publish(redkitchen, domain, "--frames", "0:90", "--rate", "1")
@@ -474,7 +480,7 @@ def test_redkitchen_slice_matches_build(redkitchen: Path, tmp_path: Path, domain
 def test_compressed_colour_without_depth(small_world: Path, tmp_path: Path, domain: int) -> None:
     walk = small_world / "walk1"
     lines: list[str] = []
-    config = Ros2Config("jpeg", live_dir=tmp_path, domain=domain, backlog=1000,
+    config = Ros2Config("jpeg", wait_s=BUSY_WAIT_S, live_dir=tmp_path, domain=domain, backlog=1000,
                         create={"semantic": "none", "localization": "color-histogram"})
     participant = Participant(config, lines.append)
     publisher = publish(walk, domain, "--frames", "0:60", "--rate", "4", "--compressed", "--no-depth")
