@@ -90,6 +90,35 @@ class TestCodec:
             PQIndex(codec, codec.encode(data[0][:500])).search(np.zeros(5, np.float32))
 
 
+class TestMappedInput:
+    """A map's fp16 rows, memory-mapped, are read in chunks whose pages are released: training
+    and encoding hold one chunk of them, not the map (10 M nodes: 25.6 GB)."""
+
+    def test_encode_and_train_keep_at_most_a_chunk_resident(self, tmp_path: Path) -> None:
+        from test_storage import mapped_resident_bytes
+
+        x = structured(40_000, 128, seed=6).astype(np.float16)
+        x.tofile(tmp_path / "rows.bin")
+        mapped = np.memmap(tmp_path / "rows.bin", dtype=np.float16, mode="r", shape=x.shape)
+        codec = train_codec(mapped, CodecSpec(False, 16))
+        assert mapped_resident_bytes(mapped) < 1 << 20, "training left the sampled rows' pages mapped"
+        codes = codec.encode(mapped, chunk=4096)
+        assert mapped_resident_bytes(mapped) < 1 << 20, "encoding left the rows' pages mapped"
+        np.testing.assert_array_equal(codes, codec.encode(x))
+        np.testing.assert_array_equal(codec.encode(x.tolist()[:10]), codes[:10])
+
+    def test_compressing_a_loaded_map_reads_its_rows_once(self, tmp_path: Path) -> None:
+        from test_storage import mapped_resident_bytes
+
+        g = make_graph(40_000, {"semantic": 128})
+        g.embeddings = {"semantic": structured(40_000, 128, 7).astype(np.float16)}
+        h = load_map(save_map(g, tmp_path / "m.epg"), verify=True)
+        small = compress_graph(h, CodecSpec(True, 16))
+        assert mapped_resident_bytes(h.embeddings["semantic"]) < 1 << 20
+        in_memory = compress_graph(g, CodecSpec(True, 16))
+        np.testing.assert_array_equal(small.codes["semantic"], in_memory.codes["semantic"])
+
+
 class TestCompressedMap:
     def graph(self) -> object:
         g = make_graph(600, {"semantic": 96, "localization": 64})
@@ -344,3 +373,20 @@ class TestCodesOnlyAtScale:
             CodeScanIndex.from_bytes(data, coded.codecs["semantic"], coded.codes["semantic"][:100])  # type: ignore[attr-defined]
         with pytest.raises(MapFileError, match="corrupt"):
             CodeScanIndex.from_bytes(data[:50], coded.codecs["semantic"], coded.codes["semantic"])  # type: ignore[attr-defined]
+
+
+def test_the_verdict_fingerprint_of_codes_decodes_nothing_whole() -> None:
+    """`epg verify` compares the stored thresholds' fingerprint: on a codes-only map its CRC-32
+    is of the decode made chunk by chunk (10 M nodes: 10 GB of fp16 never made), the same bytes
+    as the whole decode's, across a chunk boundary."""
+    from epg.graph.codec import DECODE_CHUNK
+    from epg.tasks.verdict import embedding_fingerprint, localization_dim
+
+    codec = train_codec(structured(2000, 64, seed=8), CodecSpec(False, 8))
+    n = DECODE_CHUNK + 1000
+    g = make_graph(n, {})
+    g.codes = {"localization": np.random.default_rng(0).integers(0, 256, (n, 8), dtype=np.uint8)}
+    g.codecs = {"localization": codec}
+    fingerprint = embedding_fingerprint(g)
+    assert localization_dim(g) == 64 and not g._decoded
+    assert fingerprint == f"{n}:{storage.tensor_checksum(g.embedding('localization'))}:none"

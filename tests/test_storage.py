@@ -300,6 +300,9 @@ class TestPageRelease:
         mapped = np.memmap(tmp_path / "rows.bin", dtype=np.float32, mode="r", shape=rows.shape)
         assert first_non_finite_row(mapped) == 60_000
         assert mapped_resident_bytes(mapped) <= (1 << 14) * 128 * 4 + 8192
+        finite = np.memmap(tmp_path / "rows.bin", dtype=np.float32, mode="r", shape=(50_000, 128))
+        assert first_non_finite_row(finite) is None
+        assert mapped_resident_bytes(finite) < 1 << 16, "the last chunk's pages stayed mapped"
 
     def test_gathered_rows_leave_nothing_mapped(self, mapped: np.memmap) -> None:
         from epg.io.pages import gather_rows
@@ -311,6 +314,29 @@ class TestPageRelease:
         assert mapped_resident_bytes(table) > 40 << 20
         gather_rows(table, rows)
         assert mapped_resident_bytes(table) < 1 << 20
+
+    def test_spread_rows_are_gathered_a_span_at_a_time(self, mapped: np.memmap,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+        """A codec's training sample: a read fault may map a whole folio around a row, so rows
+        spread over the tensor are read span by span, each span released before the next."""
+        from epg.io import pages
+
+        table = mapped[:(len(mapped) // 1024) * 1024].reshape(-1, 1024)
+        rows = np.unique(np.linspace(0, len(table) - 1, 3000).astype(np.int64))[::-1].copy()
+        resident: list[int] = []
+        real = pages.release
+
+        def measured(array: np.ndarray, begin: int = 0, end: int | None = None) -> None:
+            resident.append(mapped_resident_bytes(array))
+            real(array, begin, end)
+
+        monkeypatch.setattr(pages, "release", measured)
+        got = pages.gather_rows(table, rows, 1 << 20)
+        assert len(resident) >= 40 and max(resident) <= 4 << 20 < table.nbytes // 8
+        assert mapped_resident_bytes(table) < 1 << 20
+        np.testing.assert_array_equal(got, np.asarray(table)[rows])
+        np.testing.assert_array_equal(pages.gather_rows(np.asarray(table)[:100], np.array([-1, 3]), 1 << 20),
+                                      np.asarray(table)[[99, 3]])
 
     def test_writable_and_in_memory_arrays_are_left_alone(self, mapped: np.memmap, tmp_path: Path) -> None:
         from epg.io.pages import file_mapping, scan_chunks
@@ -351,6 +377,23 @@ class TestStoredPoses:
         np.testing.assert_array_equal(h.positions, g.positions)
         np.testing.assert_array_equal(h.directions, g.poses[:, :3, 2].astype(np.float32))
         assert len(h) == len(g) and h.node_list()[5]["yaw_deg"] == g.node_list()[5]["yaw_deg"]
+
+    def test_a_subset_or_a_compressed_copy_makes_no_matrices(self, tmp_path: Path) -> None:
+        """At 10 M nodes the matrices are 1.28 GB: a sub-map (calibration, a split) and
+        `compress_graph` keep the stored arrays."""
+        from epg.graph.codec import CodecSpec
+        from epg.graph.compress import compress_graph
+        from epg.graph.epg import StoredPoses
+
+        g = make_graph(300, {"semantic": 32})
+        h = load_map(save_map(g, tmp_path / "m.epg"))
+        nodes = np.arange(0, 300, 7)
+        sub = h.subset(nodes)
+        small = compress_graph(h, CodecSpec(True, 8), force=True)
+        for made in (h, sub, small):
+            assert isinstance(made.__dict__["_poses"], StoredPoses)
+        np.testing.assert_array_equal(sub.poses, h.poses[nodes])
+        assert_same_bytes(save_map(sub, tmp_path / "s.epg"), save_map(g.subset(nodes), tmp_path / "t.epg"))
 
     def test_matrices_made_once_and_edits_kept(self, tmp_path: Path) -> None:
         path = save_map(make_graph(), tmp_path / "m.epg")

@@ -32,6 +32,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from epg.errors import EpgError, MapFileError
+from epg.io.pages import gather_rows, scan_chunks
 
 CODEC_KINDS = ("opq-pq", "pq")
 """Codec kinds this version reads."""
@@ -45,6 +46,11 @@ PQ_ITERATIONS = 15
 OPQ_ITERATIONS = 8
 OPQ_FIRST_PQ_ITERATIONS = 10
 """k-means iterations of OPQ's first PQ fit (FAISS's default 40 dominated training time)."""
+TRAIN_SPAN_BYTES = 16 << 20
+"""A memory-mapped map's training rows are read this many bytes of it at a time, the pages
+released after each (`epg.io.pages.gather_rows`)."""
+DECODE_CHUNK = 65536
+"""Rows `PQCodec.decode` reconstructs at once (a decode in these chunks gives its bytes)."""
 SPEC_PATTERN = re.compile(r"^(opq|pq)(\d+)(?:x(\d+))?$")
 
 
@@ -149,11 +155,13 @@ class PQCodec:
         return np.ascontiguousarray(v @ self.rotation.T)
 
     def encode(self, x: ArrayLike, chunk: int = 65536) -> NDArray[np.uint8]:
-        """Codes [n, code_size] of vectors [n, d] (in chunks, so fp16 memmaps stay small)."""
-        n = len(x)  # type: ignore[arg-type]
-        out = np.empty((n, self.code_size), np.uint8)
-        for a in range(0, n, chunk):
-            out[a:a + chunk] = self.quantizer().compute_codes(self.rotate(np.asarray(x[a:a + chunk])))  # type: ignore[index]
+        """Codes [n, code_size] of vectors [n, d], in chunks: a memory-mapped input (a map's fp16
+        rows) is read once with each chunk's pages released after it is encoded
+        (`epg.io.pages.scan_chunks`), so the process holds one chunk of it, not the map."""
+        rows = x if isinstance(x, np.ndarray) else np.asarray(x)
+        out = np.empty((len(rows), self.code_size), np.uint8)
+        for i, part in enumerate(scan_chunks(rows, chunk)):  # the generator releases each chunk
+            out[i * chunk:(i + 1) * chunk] = self.quantizer().compute_codes(self.rotate(np.asarray(part)))
         return out
 
     def decode_rotated(self, codes: ArrayLike) -> NDArray[np.float32]:
@@ -163,7 +171,7 @@ class PQCodec:
         c = np.ascontiguousarray(np.atleast_2d(np.asarray(codes, dtype=np.uint8)))
         return np.asarray(self.quantizer().decode(c), np.float32)
 
-    def decode(self, codes: ArrayLike, dtype: Any = np.float32, chunk: int = 65536) -> NDArray[Any]:
+    def decode(self, codes: ArrayLike, dtype: Any = np.float32, chunk: int = DECODE_CHUNK) -> NDArray[Any]:
         """Reconstructed vectors [n, d] of codes [n, code_size] (in chunks, as `dtype`)."""
         c = np.atleast_2d(np.asarray(codes, dtype=np.uint8))
         out = np.empty((len(c), self.dim), dtype)
@@ -228,7 +236,7 @@ def train_codec(vectors: ArrayLike, spec: CodecSpec = CodecSpec(), seed: int = 0
     nbits = bits_for(n, spec.nbits)
     d_out = -(-d // m) * m
     rows = np.unique(np.linspace(0, n - 1, min(n, max_train)).astype(np.int64))
-    train = np.ascontiguousarray(x[rows], dtype=np.float32)
+    train = np.ascontiguousarray(gather_rows(x, rows, TRAIN_SPAN_BYTES), dtype=np.float32)
     use_opq = spec.opq and len(rows) >= d_out
     if use_opq:
         opq = faiss.OPQMatrix(d, m, d_out)

@@ -9,6 +9,10 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import replace
+from typing import cast
+
+import numpy as np
+from numpy.typing import NDArray
 
 from epg.graph.codec import (
     MIN_CODEC_NODES,
@@ -31,6 +35,9 @@ def compress_graph(graph: EmbeddingPoseGraph, spec: CodecSpec = CodecSpec(), kee
     them); otherwise the codes replace them. A modality whose codebook would outweigh what
     its codes save (maps under ~2,000 nodes at the paper's dimensions) stays fp16 unless
     `force`; maps under MIN_CODEC_NODES nodes always do.
+    A loaded map's fp16 rows are read once, in chunks whose pages are released
+    (`PQCodec.encode`), and its poses stay as stored: the process holds the codes and one chunk,
+    not a copy of the embeddings.
     Stored search indexes of the compressed modalities (`extra/index/<modality>`, fp16
     copies) are dropped, and so are the known/unknown thresholds (calibrated on the fp16
     embeddings: `epg compress` recalibrates them on the codes).
@@ -67,5 +74,6 @@ def compress_graph(graph: EmbeddingPoseGraph, spec: CodecSpec = CodecSpec(), kee
             f"{codec.state_bytes / 1e6:.2f} MB, trained on {codec.trained_on} nodes"
             + (f", replacing its {graph.codecs[modality].name} codes" if modality in graph.codes else ""))
     extras = {k: v for k, v in graph.extras.items() if k not in {STORED_INDEX_PREFIX + m for m in wanted}}
-    return replace(graph, embeddings=embeddings, codes=codes, codecs=codecs, extras=extras,
+    poses = cast(NDArray[np.float64], graph.pose_table)  # as stored: no [N, 4, 4] matrices made
+    return replace(graph, poses=poses, embeddings=embeddings, codes=codes, codecs=codecs, extras=extras,
                    build=graph.uncalibrated_build())

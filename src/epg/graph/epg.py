@@ -7,7 +7,7 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar, overload
+from typing import Any, TypeVar, cast, overload
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -111,8 +111,9 @@ def first_non_finite_row(array: NDArray[Any], chunk_rows: int = 1 << 14) -> int 
     """Index of the first row holding NaN or inf (None if all finite); reads in chunks (a
     memory-mapped array's pages released after each: `epg.io.pages`), and tests float16 by its
     exponent bits (faster than np.isfinite)."""
-    for start, chunk in zip(range(0, array.shape[0], chunk_rows), scan_chunks(array, chunk_rows)):
-        block = np.asarray(chunk)
+    # enumerate, not a zip with a range: a zip that stops on the range skips the last release
+    for i, chunk in enumerate(scan_chunks(array, chunk_rows)):
+        start, block = i * chunk_rows, np.asarray(chunk)
         if block.dtype == np.float16:
             exponent = block.view(np.uint16) & np.uint16(0x7C00)
             if exponent.max(initial=0) < 0x7C00:
@@ -138,6 +139,10 @@ class StoredPoses:
 
     def __len__(self) -> int:
         return int(self.position.shape[0])
+
+    def __getitem__(self, nodes: NDArray[np.int64]) -> StoredPoses:
+        """The poses of `nodes` (copies of their stored rows, no matrices made)."""
+        return StoredPoses(np.asarray(self.rotation[nodes]), np.asarray(self.position[nodes]))
 
     def matrices(self) -> NDArray[np.float64]:
         """[N, 4, 4] T_world_cam."""
@@ -408,7 +413,7 @@ class EmbeddingPoseGraph:
         keep = (remap[self.edges[:, 0]] >= 0) & (remap[self.edges[:, 1]] >= 0) if len(
             self.edges) else np.zeros(0, bool)
         return EmbeddingPoseGraph(
-            grid=self.grid, poses=self.poses[nodes], keys=self.keys[nodes],
+            grid=self.grid, poses=cast(NDArray[np.float64], self.pose_table[nodes]), keys=self.keys[nodes],
             timestamps=self.timestamps[nodes], frame_index=self.frame_index[nodes],
             sequence=self.sequence[nodes], scores=self.scores[nodes],
             frame_paths=[self.frame_paths[i] for i in nodes.tolist()],

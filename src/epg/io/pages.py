@@ -60,10 +60,28 @@ def scan_chunks(array: NDArray[Any], chunk_rows: int) -> Iterator[NDArray[Any]]:
             release(array, start * row_bytes, (start + chunk_rows) * row_bytes)
 
 
-def gather_rows(array: NDArray[Any], rows: NDArray[np.int64]) -> NDArray[Any]:
+def gather_rows(array: NDArray[Any], rows: NDArray[np.int64], span_bytes: int | None = None) -> NDArray[Any]:
     """`array[rows]` (a copy); a memory-mapped array's mapping is released afterwards, since a
     read fault maps the pages around each row too (64 KB on Linux): a re-ranking service reading
-    100 scattered rows a query would otherwise end with a 10 M-node map's codes all resident."""
-    picked = array[rows]
-    release(array)
-    return picked
+    100 scattered rows a query would otherwise end with a 10 M-node map's codes all resident.
+
+    `span_bytes`: many rows spread over a large tensor (a codec's training sample) are read a
+    span of the array at a time, each span's pages released before the next, so at most about
+    one span is resident at once: a fault may map the whole page-cache folio around a row,
+    and 5,000 rows spread over a 1 GB tensor left all of it resident (measured, 2026-12-25)."""
+    picked = np.asarray(rows, dtype=np.int64)
+    row_bytes = array.strides[0] if array.ndim else 0
+    if span_bytes is None or not picked.size or row_bytes <= 0 or not array.flags.c_contiguous \
+            or picked.min() < 0 or file_mapping(array) is None:
+        out = array[rows]
+        release(array)
+        return out
+    out = np.empty((len(picked), *array.shape[1:]), array.dtype)
+    span = max(1, span_bytes // row_bytes)
+    block = picked // span
+    order = np.argsort(block, kind="stable")
+    for group in np.split(order, np.flatnonzero(np.diff(block[order])) + 1):
+        out[group] = array[picked[group]]
+        first = int(block[group[0]]) * span
+        release(array, first * row_bytes, (first + span) * row_bytes)
+    return out

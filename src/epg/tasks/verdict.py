@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import os
 import time
+import zlib
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
@@ -53,6 +54,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 import epg
+from epg.graph.codec import DECODE_CHUNK
 from epg.graph.epg import (
     HELD_OUT_BUNDLE,
     HELD_OUT_EMBEDDING,
@@ -61,6 +63,7 @@ from epg.graph.epg import (
     EmbeddingPoseGraph,
 )
 from epg.graph.storage import tensor_checksum
+from epg.io.pages import scan_chunks
 from epg.presets import environment_of_build
 from epg.tasks.index import EmbeddingIndex
 from epg.tasks.profile import RelocProfile, map_profile, store_profile
@@ -396,7 +399,7 @@ def held_out_frames(graph: EmbeddingPoseGraph
     the map stores none (or they do not match its localization embeddings)."""
     held = graph.extras.get(HELD_OUT_EMBEDDING)
     poses, runs = graph.extras.get(HELD_OUT_POSE), graph.extras.get(HELD_OUT_BUNDLE)
-    dim = graph.embedding("localization").shape[1]
+    dim = localization_dim(graph)
     if held is None or poses is None or runs is None or held.ndim != 2 or held.shape[1] != dim \
             or not len(held) == len(poses) == len(runs):
         return None
@@ -459,7 +462,28 @@ def embedding_fingerprint(graph: EmbeddingPoseGraph) -> str:
         return f"{len(graph)}:none"
     held = graph.extras.get(HELD_OUT_EMBEDDING)
     held_sum = "none" if held is None else tensor_checksum(np.asarray(held))
-    return f"{len(graph)}:{tensor_checksum(np.asarray(graph.embedding('localization')))}:{held_sum}"
+    return f"{len(graph)}:{localization_checksum(graph)}:{held_sum}"
+
+
+def localization_checksum(graph: EmbeddingPoseGraph) -> str:
+    """CRC-32 of the fp16 localization embeddings `graph.embedding` gives; on a map keeping
+    only codes, of their decode made chunk by chunk as `PQCodec.decode` makes it (the same
+    bytes), so `epg verify` does not decode a 10 M-node map whole (10 GB of fp16)."""
+    if "localization" in graph.embeddings or "localization" not in graph.codes:
+        return tensor_checksum(np.asarray(graph.embedding("localization")))
+    codec, crc = graph.codecs["localization"], 0
+    for part in scan_chunks(graph.stored_codes("localization"), DECODE_CHUNK):
+        decoded: Any = codec.decode(part, np.float16).reshape(-1).view(np.uint8)
+        crc = zlib.crc32(memoryview(decoded), crc)
+    return f"{crc:08x}"
+
+
+def localization_dim(graph: EmbeddingPoseGraph) -> int:
+    """Dimensions of the map's localization vectors (its codec's on a map keeping codes only:
+    nothing decoded)."""
+    if "localization" not in graph.embeddings and "localization" in graph.codecs:
+        return graph.codecs["localization"].dim
+    return int(graph.embedding("localization").shape[1])
 
 
 def _undetermined_reasons(graph: EmbeddingPoseGraph) -> str | None:
@@ -469,7 +493,7 @@ def _undetermined_reasons(graph: EmbeddingPoseGraph) -> str | None:
     if len(graph) < MIN_VERDICT_NODES:
         return (f"the map has {len(graph)} nodes; a verdict needs at least {MIN_VERDICT_NODES} (map more "
                 "of the place)")
-    dim = int(graph.embedding("localization").shape[1])
+    dim = localization_dim(graph)
     if dim < MIN_VERDICT_DIM:
         return (f"its localization vectors have {dim} dimensions; a verdict needs at least "
                 f"{MIN_VERDICT_DIM} (a larger map gives its PCA more components)")
