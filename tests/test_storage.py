@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import struct
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -349,6 +350,58 @@ class TestPageRelease:
         assert (private[:10] == 7).all(), "a copy-on-write page was dropped with its edit"
         assert file_mapping(np.zeros(10)) is None and file_mapping(mapped) is not None
         assert list(map(len, scan_chunks(np.arange(10), 4))) == [4, 4, 2]
+
+
+class TestStreamedEmbeddings:
+    """`save_map(..., streamed=...)`: fp16 rows written chunk by chunk as they are made."""
+
+    def test_same_bytes_as_the_held_embeddings(self, tmp_path: Path) -> None:
+        g = make_graph(70)
+        held = save_map(g, tmp_path / "held.epg")
+        made: list[int] = []
+
+        def rows(modality: str) -> storage.ChunkedRows:
+            emb = g.embeddings[modality]
+            return storage.ChunkedRows(len(g), emb.shape[1], 16,
+                                       lambda i: made.append(i) or emb[16 * i:16 * (i + 1)])
+
+        streamed = {m: rows(m) for m in g.embeddings}
+        bare = replace(g, embeddings={})
+        path = save_map(bare, tmp_path / "streamed.epg", streamed=streamed)
+        assert path.read_bytes() == held.read_bytes()
+        assert made == [0, 1, 2, 3, 4] * 2, "each chunk is made once, in order"
+        loaded = load_map(path, verify=True)
+        np.testing.assert_array_equal(loaded.embedding("semantic"), g.embeddings["semantic"])
+
+    def test_a_wrong_chunk_leaves_no_map(self, tmp_path: Path) -> None:
+        g = make_graph(40, {"semantic": 8})
+        rows = storage.ChunkedRows(40, 8, 16, lambda i: np.zeros((16, 8), np.float16))
+        with pytest.raises(MapFileError, match=r"chunk 2 .* shape"):
+            save_map(replace(g, embeddings={}), tmp_path / "bad.epg", streamed={"semantic": rows})
+        assert list(tmp_path.iterdir()) == []
+
+    def test_streamed_rows_must_fit_the_map(self, tmp_path: Path) -> None:
+        g = make_graph(40, {"semantic": 8})
+        with pytest.raises(MapFileError, match="both held and streamed"):
+            save_map(g, tmp_path / "x.epg", streamed={"semantic": storage.ChunkedRows(40, 8, 16, np.zeros)})
+        with pytest.raises(MapFileError, match="rows of 40 nodes"):
+            save_map(replace(g, embeddings={}), tmp_path / "x.epg",
+                     streamed={"semantic": storage.ChunkedRows(39, 8, 16, np.zeros)})
+        with pytest.raises(MapFileError, match="encoder gives 8-d"):
+            save_map(replace(g, embeddings={}), tmp_path / "x.epg",
+                     streamed={"semantic": storage.ChunkedRows(40, 9, 16, np.zeros)})
+
+    def test_saving_a_mapped_map_keeps_at_most_a_chunk_resident(self, tmp_path: Path) -> None:
+        """`save_file` writes a memory-mapped tensor in chunks and releases their pages."""
+        g = make_graph(30_000, {"semantic": 768})
+        loaded = load_map(save_map(g, tmp_path / "a.epg"))
+        emb = loaded.embeddings["semantic"]
+        from epg.io.pages import release
+
+        release(emb)
+        save_map(loaded, tmp_path / "b.epg")
+        assert mapped_resident_bytes(emb) <= (16 << 20) + 8192 < emb.nbytes // 2
+        assert (tmp_path / "b.epg").read_bytes() == (tmp_path / "a.epg").read_bytes()
 
 
 class TestStoredPoses:

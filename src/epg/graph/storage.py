@@ -49,6 +49,7 @@ import os
 import stat
 import struct
 import zlib
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, cast
@@ -95,6 +96,41 @@ _NODE_DTYPES = {"node/key": np.int32, "node/timestamp": np.float64,
                 "node/frame": np.int32, "node/sequence": np.int16, "node/score": np.float32,
                 "node/path_bytes": np.uint8, "node/path_end": np.int32, "edge/index": np.int32,
                 "edge/kind": np.uint8, "edge/length": np.float32}
+
+
+@dataclass(frozen=True)
+class ChunkedRows:
+    """An [rows, dim] tensor that `save_map` writes chunk by chunk as `make` gives it and never
+    holds whole (`save_map(..., streamed=...)`): a map whose fp16 embeddings do not fit in
+    memory (10 M nodes of 768 + 512 dimensions are 25.6 GB) is written without a temporary
+    copy. `make(i)` gives rows [i * chunk_rows, (i + 1) * chunk_rows) (fewer for the last)."""
+
+    rows: int
+    dim: int
+    chunk_rows: int
+    make: Callable[[int], NDArray[Any]]
+    dtype: np.dtype[Any] = field(default_factory=lambda: np.dtype(np.float16))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.rows, self.dim
+
+    @property
+    def nbytes(self) -> int:
+        return self.rows * self.dim * self.dtype.itemsize
+
+    def chunks(self) -> Iterator[NDArray[Any]]:
+        """Each chunk, checked for its shape and converted to `dtype` (C order)."""
+        for i, start in enumerate(range(0, self.rows, self.chunk_rows)):
+            part = np.ascontiguousarray(self.make(i), dtype=self.dtype)
+            want = (min(self.chunk_rows, self.rows - start), self.dim)
+            if part.shape != want:
+                raise MapFileError(f"chunk {i} of a streamed tensor has shape {part.shape}, expected {want}")
+            yield part
+
+
+Tensor = NDArray[Any] | ChunkedRows
+"""What `save_file` writes: an array, or rows made chunk by chunk."""
 
 
 def _tensors(graph: EmbeddingPoseGraph, affixes: tuple[str, str]) -> dict[str, NDArray[Any]]:
@@ -169,29 +205,66 @@ def encode_header(table: dict[str, Any], header_checksum: bool = False) -> bytes
     return size_field + header
 
 
-def save_file(tensors: dict[str, NDArray[Any]], filename: str | Path,
-              metadata: dict[str, str] | None = None, header_checksum: bool = False) -> None:
-    """Write `tensors` in the safetensors format, streaming each array to `filename`; with
-    `header_checksum`, the header carries its own CRC-32 (format 4 maps).
-
-    Written here rather than by `safetensors.numpy.save_file`, which stages the file in its own
-    `.tmpXXXXXX` beside the target (left behind, unrecognisable, when the process is killed)
-    and creates it with mode 0600; the bytes are what the safetensors library reads."""
+def _table(tensors: dict[str, Tensor], metadata: dict[str, str] | None) -> tuple[list[str], dict[str, Any]]:
+    """The write order (widest dtype first) and the safetensors tensor table of `tensors`."""
     order = sorted(tensors, key=lambda name: (-tensors[name].dtype.itemsize, name))
     table: dict[str, Any] = {}
     offset = 0
     for name in order:
         array = tensors[name]
-        table[name] = {"dtype": _DTYPE_CODES[array.dtype], "shape": list(array.shape),
+        table[name] = {"dtype": _DTYPE_CODES[np.dtype(array.dtype)], "shape": list(array.shape),
                        "data_offsets": [offset, offset + array.nbytes]}
         offset += array.nbytes
     if metadata:
         table["__metadata__"] = metadata
+    return order, table
+
+
+def save_file(tensors: dict[str, Tensor], filename: str | Path,
+              metadata: dict[str, str] | None = None, header_checksum: bool = False) -> dict[str, str]:
+    """Write `tensors` in the safetensors format, streaming each array to `filename`; with
+    `header_checksum`, the header carries its own CRC-32 (format 4 maps). Arrays are written
+    in chunks, a memory-mapped one's pages released after each (`epg.io.pages`), and
+    `ChunkedRows` as they are made; returns the CRC-32 of each `ChunkedRows`'s bytes (their
+    checksums can only be known once written: `rewrite_header`).
+
+    Written here rather than by `safetensors.numpy.save_file`, which stages the file in its own
+    `.tmpXXXXXX` beside the target (left behind, unrecognisable, when the process is killed)
+    and creates it with mode 0600; the bytes are what the safetensors library reads."""
+    order, table = _table(tensors, metadata)
+    made: dict[str, str] = {}
     with open(filename, "wb") as f:
         f.write(encode_header(table, header_checksum))
         for name in order:
-            data: Any = np.ascontiguousarray(tensors[name]).reshape(-1).view(np.uint8)
-            f.write(memoryview(data))
+            tensor = tensors[name]
+            if isinstance(tensor, ChunkedRows):
+                crc = 0
+                for part in tensor.chunks():
+                    raw: Any = part.reshape(-1).view(np.uint8)
+                    crc = zlib.crc32(memoryview(raw), crc)
+                    f.write(memoryview(raw))
+                made[name] = f"{crc:08x}"
+                continue
+            data: Any = np.ascontiguousarray(tensor).reshape(-1).view(np.uint8)
+            chunk: Any
+            for chunk in scan_chunks(data, _CHUNK):
+                f.write(memoryview(chunk))
+    return made
+
+
+def rewrite_header(tensors: dict[str, Tensor], filename: str | Path, metadata: dict[str, str],
+                   header_checksum: bool = False) -> None:
+    """Write the header of a file `save_file` wrote with the same `tensors` again, with new
+    `metadata` of the same length (the checksums of streamed tensors in place of placeholders
+    of as many digits), so the data offsets stay."""
+    _, table = _table(tensors, metadata)
+    header = encode_header(table, header_checksum)
+    with open(filename, "r+b") as f:
+        (size,) = struct.unpack("<Q", f.read(8))
+        if size + 8 != len(header):
+            raise MapFileError("the header changed length when its checksums were filled in", filename)
+        f.seek(0)
+        f.write(header)
 
 
 def tensor_checksum(array: NDArray[Any]) -> str:
@@ -206,10 +279,13 @@ def tensor_checksum(array: NDArray[Any]) -> str:
 
 
 def _metadata(graph: EmbeddingPoseGraph, affixes: tuple[str, str],
-              tensors: dict[str, NDArray[Any]]) -> dict[str, Any]:
+              tensors: dict[str, Tensor], streamed: dict[str, str] | None = None) -> dict[str, Any]:
+    """The `epg` metadata of a map; `streamed`: the checksums of its `ChunkedRows` tensors
+    (placeholders before they are written)."""
+    sums = {name: tensor_checksum(a) for name, a in tensors.items() if not isinstance(a, ChunkedRows)}
+    sums |= streamed or {}
     return {
-        "checksums": {"algorithm": CHECKSUM_ALGORITHM,
-                      "tensors": {name: tensor_checksum(a) for name, a in sorted(tensors.items())}},
+        "checksums": {"algorithm": CHECKSUM_ALGORITHM, "tensors": dict(sorted(sums.items()))},
         "frame_path_affixes": list(affixes),
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
@@ -223,18 +299,45 @@ def _metadata(graph: EmbeddingPoseGraph, affixes: tuple[str, str],
     }
 
 
-def save_map(graph: EmbeddingPoseGraph, path: str | Path) -> Path:
-    """Write `graph` to `path` atomically; returns the path."""
+def save_map(graph: EmbeddingPoseGraph, path: str | Path, streamed: Mapping[str, ChunkedRows] | None = None
+             ) -> Path:
+    """Write `graph` to `path` atomically; returns the path. `streamed`: fp16 embeddings by
+    modality that the graph does not hold, written as `embedding/<modality>` chunk by chunk
+    (`ChunkedRows`; their checksums are filled into the header once written)."""
     graph.validate()
     path = Path(path)
     if not path.parent.is_dir():
         raise MapFileError(f"folder '{path.parent}' does not exist", path)
     affixes = path_affixes(graph.frame_paths)
-    tensors = _tensors(graph, affixes)
-    meta = json.dumps(_metadata(graph, affixes, tensors), sort_keys=True, separators=(",", ":"))
+    tensors: dict[str, Tensor] = dict(_tensors(graph, affixes))
+    for modality, rows in (streamed or {}).items():
+        _check_streamed(graph, modality, rows)
+        tensors[f"embedding/{modality}"] = rows
+    blank = {name: _CHECKSUM_PLACEHOLDER for name, a in tensors.items() if isinstance(a, ChunkedRows)}
+
+    def metadata(sums: dict[str, str]) -> dict[str, str]:
+        meta = _metadata(graph, affixes, tensors, sums)
+        return {FORMAT_NAME: json.dumps(meta, sort_keys=True, separators=(",", ":"))}
+
     with atomic_output(path) as tmp:
-        save_file(tensors, str(tmp), metadata={FORMAT_NAME: meta}, header_checksum=True)
+        made = save_file(tensors, str(tmp), metadata=metadata(blank), header_checksum=True)
+        if made:
+            rewrite_header(tensors, str(tmp), metadata(made), header_checksum=True)
     return path
+
+
+def _check_streamed(graph: EmbeddingPoseGraph, modality: str, rows: ChunkedRows) -> None:
+    """Streamed embeddings must be fp16 rows of every node, of the encoder's dimension, of a
+    modality the graph does not already hold."""
+    if modality in graph.embeddings:
+        raise MapFileError(f"{modality} embeddings are both held and streamed")
+    if rows.dtype != np.float16 or rows.rows != len(graph) or rows.chunk_rows < 1:
+        raise MapFileError(f"streamed {modality} embeddings are {rows.dtype} [{rows.rows}, {rows.dim}] "
+                           f"in chunks of {rows.chunk_rows}, expected float16 rows of {len(graph)} nodes")
+    described = graph.encoders.get(modality, {}).get("dim")
+    if described is not None and int(described) != rows.dim:
+        raise MapFileError(f"streamed {modality} embeddings are {rows.dim}-d but the encoder gives "
+                           f"{described}-d")
 
 
 def is_map_file(path: str | Path) -> bool:
