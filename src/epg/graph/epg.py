@@ -329,6 +329,11 @@ class EmbeddingPoseGraph:
         """Colour intrinsics of the camera that took node `node`."""
         return Intrinsics.from_dict(self.sequences[int(self.sequence[node])]["intrinsics"])
 
+    def encoder_dim(self, modality: str) -> int | None:
+        """The dimension the encoder record of `modality` gives (None without one)."""
+        described = self.encoders.get(modality, {}).get("dim")
+        return None if described is None else int(described)
+
     def validate(self) -> None:
         """Shapes and dtypes agree; raises MapFileError otherwise."""
         n = len(self)
@@ -352,8 +357,7 @@ class EmbeddingPoseGraph:
                 raise MapFileError(f"{modality} embeddings have shape {emb.shape}, expected ({n}, d)")
             if emb.dtype != np.float16:
                 raise MapFileError(f"{modality} embeddings are {emb.dtype}, expected float16")
-            described = self.encoders.get(modality, {}).get("dim")
-            if described is not None and int(described) != emb.shape[1]:
+            if (described := self.encoder_dim(modality)) not in (None, emb.shape[1]):
                 raise MapFileError(f"{modality} embeddings are {emb.shape[1]}-d but the encoder "
                                    f"'{self.encoders[modality].get('name')}' gives {described}-d")
         for modality, code in self.codes.items():
@@ -363,8 +367,7 @@ class EmbeddingPoseGraph:
             if code.dtype != np.uint8 or code.shape != (n, codec.code_size):
                 raise MapFileError(f"{modality} codes are {code.dtype} {code.shape}, expected "
                                    f"uint8 ({n}, {codec.code_size})")
-            described = self.encoders.get(modality, {}).get("dim")
-            if described is not None and int(described) != codec.dim:
+            if (described := self.encoder_dim(modality)) not in (None, codec.dim):
                 raise MapFileError(f"{modality} codec is for {codec.dim}-d vectors but the encoder "
                                    f"'{self.encoders[modality].get('name')}' gives {described}-d")
         e = self.edges.shape[0]

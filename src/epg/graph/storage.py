@@ -334,8 +334,7 @@ def _check_streamed(graph: EmbeddingPoseGraph, modality: str, rows: ChunkedRows)
     if rows.dtype != np.float16 or rows.rows != len(graph) or rows.chunk_rows < 1:
         raise MapFileError(f"streamed {modality} embeddings are {rows.dtype} [{rows.rows}, {rows.dim}] "
                            f"in chunks of {rows.chunk_rows}, expected float16 rows of {len(graph)} nodes")
-    described = graph.encoders.get(modality, {}).get("dim")
-    if described is not None and int(described) != rows.dim:
+    if (described := graph.encoder_dim(modality)) not in (None, rows.dim):
         raise MapFileError(f"streamed {modality} embeddings are {rows.dim}-d but the encoder gives "
                            f"{described}-d")
 
