@@ -15,6 +15,7 @@ and then:
 
     python benchmarks/bench_storage.py --city NODES [--code-model] [--serve] [--keep --out DIR]
     python benchmarks/bench_storage.py --city-map DIR/cityNODES.epg [--serve [--map-memory MODE]]
+    python benchmarks/bench_storage.py --city NODES --compress [--keep --out DIR]
 
 `--city` (issue 33, docs/design.md section 14): a codes-only street-grid map built in streams,
 then opened, queried and routed on in a fresh process; `--serve` then starts `epg serve` on it
@@ -22,7 +23,9 @@ then opened, queried and routed on in a fresh process; `--serve` then starts `ep
 encoder is the weight-free colour histogram, so the server encodes the upload and searches
 every code), corner-to-corner and short routes, the map's info and list, and its nodes up to
 NODES_ANSWER_MAX; with the server's warm-up and resident memory. `--city-map` measures a map
-kept by `--keep` again without building it.
+kept by `--keep` again without building it. `--compress`: the city map with fp16 embeddings
+instead of codes, written chunk by chunk, then `compress_graph` of it timed in a fresh process
+(`--city-map PATH --compress` on an fp16 map kept by `--keep`).
 """
 
 from __future__ import annotations
@@ -427,13 +430,18 @@ def tensor_bytes(path: Path, nodes: int) -> dict[str, float]:
     return out | {"header": data_start / nodes}
 
 
+def city_basis(seed: int) -> dict[str, NDArray[np.float32]]:
+    """Per modality, the low-rank variation all the city's places share (`chunk_embeddings`)."""
+    rng = np.random.default_rng(seed)
+    return {m: (rng.normal(size=(32, d)) / np.sqrt(32)).astype(np.float32) for m, d in CITY_DIMS.items()}
+
+
 def city_build(nodes: int, path: Path, queries: int, seed: int, code_model: bool, say: Any) -> dict[str, Any]:
     """Generate, encode and index the city map in streams; write it to `path`. Returns the
     build's figures and the queries with their exact top-10."""
     blocks = city_blocks(nodes)
     lanes = city_lanes(blocks)
-    rng = np.random.default_rng(seed)
-    basis = {m: (rng.normal(size=(32, d)) / np.sqrt(32)).astype(np.float32) for m, d in CITY_DIMS.items()}
+    basis = city_basis(seed)
     times = {}
     t0 = time.perf_counter()
     train = city_samples(lanes, basis, seed, queries)
@@ -616,6 +624,83 @@ def city_merge(path: Path, say: Any) -> dict[str, Any]:
     return {"split_s": split_s} | json.loads(done.stdout.strip().splitlines()[-1])
 
 
+def city_fp16_map(nodes: int, path: Path, seed: int, say: Any) -> dict[str, Any]:
+    """`--compress`'s input: the city map with the fp16 embeddings `city_build` encodes (the same
+    rows, chunk by chunk) and no codes, as `epg build` would write it; each chunk is made and
+    written to the file as `save_map` reaches it (`storage.ChunkedRows`), so neither an [N, d]
+    array nor a temporary copy of the 25.6 GB a 10 M map holds exists."""
+    blocks = city_blocks(nodes)
+    lanes = city_lanes(blocks)
+    basis = city_basis(seed)
+    t0 = time.perf_counter()
+    graph = city_graph(lanes, blocks, {}, {})
+    rows = CHUNK_LANES * LANE_NODES
+    streamed = {m: storage.ChunkedRows(len(graph), d, rows, lambda i, m=m, d=d: chunk_embeddings(
+        lanes, i, d, basis[m], seed)) for m, d in CITY_DIMS.items()}
+    say(f"{len(graph)} nodes; writing {sum(r.nbytes for r in streamed.values()) / 1e9:.2f} GB of fp16 "
+        f"embeddings in chunks of {rows}")
+    storage.save_map(graph, path, streamed=streamed)
+    return {"nodes": len(graph), "write_s": time.perf_counter() - t0, "file_mb": path.stat().st_size / 1e6,
+            "fp16_mb": sum(r.nbytes for r in streamed.values()) / 1e6, "write_peak_rss_mb": peak_rss_mb()}
+
+
+CITY_COMPRESS = """
+import json, sys, time
+sys.path.insert(0, sys.argv[3])
+from bench_storage import city_thresholds, peak_rss_mb, rss_mb, rss_parts_mb
+from epg.graph.compress import compress_graph
+from epg.graph.storage import load_map, save_map
+out = {}
+t0 = time.perf_counter()
+graph = load_map(sys.argv[1], verify=True)
+out["load_s"], out["rss_load_mb"] = time.perf_counter() - t0, rss_mb()
+t0 = time.perf_counter()
+small = compress_graph(graph, log=lambda m: print(m, file=sys.stderr, flush=True))
+out["compress_s"], out["rss_compress_mb"], out["rss_compress_parts_mb"] = (
+    time.perf_counter() - t0, rss_mb(), rss_parts_mb())
+out["peak_compress_rss_mb"] = peak_rss_mb()
+t0 = time.perf_counter()
+city_thresholds(small)
+out["verdict_s"] = time.perf_counter() - t0
+t0 = time.perf_counter()
+save_map(small, sys.argv[2])
+out["save_s"] = time.perf_counter() - t0
+out["codes_only"] = not small.embeddings and sorted(small.codes) == ["localization", "semantic"]
+out["codes_mb"] = sum(c.nbytes for c in small.codes.values()) / 1e6
+out["poses_as_stored"] = not hasattr(small.pose_table, "shape")
+out["rss_mb"], out["peak_rss_mb"], out["rss_parts_mb"] = rss_mb(), peak_rss_mb(), rss_parts_mb()
+print(json.dumps(out))
+"""
+
+
+def city_compress(path: Path, say: Any) -> dict[str, Any]:
+    """Compress at city scale (issue 33): `compress_graph` (opq64) of an fp16 city map, as `epg
+    compress` does (loaded with `verify=True`, thresholds recalibrated, saved), in a fresh
+    process whose peak RSS is the compression's; the verdict is calibrated as the city build's
+    (`city_thresholds`: the whole map's exact scans do not fit at 10 M). The output is removed."""
+    out_path = path.with_name(path.stem + ".opq64.epg")
+    say(f"compressing {path.name} ({path.stat().st_size / 1e9:.2f} GB) in a fresh process")
+    try:
+        t0 = time.perf_counter()
+        done = subprocess.run([sys.executable, "-c", CITY_COMPRESS, str(path), str(out_path),
+                               str(Path(__file__).parent)], check=True, stdout=subprocess.PIPE, text=True)
+        figures = json.loads(done.stdout.strip().splitlines()[-1])
+        return {"input_mb": path.stat().st_size / 1e6, "output_mb": out_path.stat().st_size / 1e6,
+                "process_s": time.perf_counter() - t0} | figures
+    finally:
+        out_path.unlink(missing_ok=True)
+
+
+def city_compress_main(nodes: int, folder: Path, seed: int = 0) -> dict[str, Any]:
+    """`--city N --compress`: the fp16 city map written in streams, then compressed in a fresh
+    process (`city_compress`)."""
+    say = city_say(f"city {nodes} fp16")
+    path = folder / f"city{nodes}.fp16.epg"
+    written = city_fp16_map(nodes, path, seed, say)
+    os.sync()
+    return {"written": written, "compress": city_compress(path, say)}
+
+
 def city_say(prefix: str) -> Any:
     return lambda m: print(f"[{prefix}] {m}", file=sys.stderr, flush=True)
 
@@ -671,6 +756,10 @@ def main() -> None:
                         help="--city-map --serve: how the server holds the map (epg serve --map-memory)")
     parser.add_argument("--merge", action="store_true",
                         help="--city-map: instead, split the map into halves and time merging them back")
+    parser.add_argument("--compress", action="store_true",
+                        help="--city: instead, write the city map with fp16 embeddings (in streams) and "
+                             "time `compress_graph` of it in a fresh process; --city-map: compress that "
+                             "fp16 map")
     parser.add_argument("--city-map", type=Path, default=None, metavar="PATH",
                         help="instead: the figures of a city map built before (--keep), without building: "
                              "the fresh-process ones when its queries file is beside it, and with --serve "
@@ -679,11 +768,21 @@ def main() -> None:
     if args.city_map is not None and args.merge:
         print(json.dumps(city_merge(args.city_map, city_say(args.city_map.name)), indent=2))
         return
+    if args.city_map is not None and args.compress:
+        print(json.dumps(city_compress(args.city_map, city_say(args.city_map.name)), indent=2))
+        return
     if args.city_map is not None:
         faiss.omp_set_num_threads(1)
         print(json.dumps(city_figures(args.city_map, queries_file(args.city_map), args.serve, args.requests,
                                       city_say(args.city_map.name), ("--map-memory", args.map_memory)),
                          indent=2))
+        return
+    if args.city is not None and args.compress:
+        if args.keep:
+            print(json.dumps(city_compress_main(args.city, args.out), indent=2))
+            return
+        with tempfile.TemporaryDirectory(dir=args.out) as folder:
+            print(json.dumps(city_compress_main(args.city, Path(folder)), indent=2))
         return
     if args.city is not None:
         city = (args.city, args.queries, args.code_model, 0, args.serve, args.requests)

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 pytest.importorskip("fastapi")
@@ -70,3 +71,23 @@ class TestCityServed:
 
         record = bench_storage.city_encoders()["localization"]
         assert encoder_from_saved(record, {}).dim == bench_storage.CITY_DIMS["localization"]
+
+
+@pytest.mark.slow
+def test_city_compress_streams_the_fp16_map_and_compresses_it(tmp_path: Path) -> None:
+    """`--city N --compress`: the fp16 city map (the build's embeddings, written chunk by chunk)
+    compressed in a fresh process to codes only, the output removed, the figures reported."""
+    from epg.graph.storage import load_map
+
+    nodes = 3000  # the smallest street grid whose codebooks save bytes (2,000 nodes keep fp16)
+    figures = bench_storage.city_compress_main(nodes, tmp_path)
+    written, compressed = figures["written"], figures["compress"]
+    assert written["nodes"] == nodes and written["fp16_mb"] == nodes * (768 + 512) * 2 / 1e6
+    assert compressed["codes_only"] and compressed["poses_as_stored"]
+    assert compressed["codes_mb"] == nodes * 128 / 1e6 and compressed["output_mb"] < written["file_mb"]
+    assert compressed["peak_rss_mb"] >= compressed["rss_mb"] > 0
+    fp16 = load_map(tmp_path / f"city{nodes}.fp16.epg", verify=True)
+    lanes = bench_storage.city_lanes(bench_storage.city_blocks(nodes))
+    np.testing.assert_array_equal(fp16.embedding("localization")[:2000], bench_storage.chunk_embeddings(
+        lanes, 0, 512, bench_storage.city_basis(0)["localization"], 0)[:2000])
+    assert not fp16.codes and sorted(p.name for p in tmp_path.iterdir()) == [f"city{nodes}.fp16.epg"]
