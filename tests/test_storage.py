@@ -404,6 +404,49 @@ class TestStreamedEmbeddings:
         assert (tmp_path / "b.epg").read_bytes() == (tmp_path / "a.epg").read_bytes()
 
 
+class TestFramePaths:
+    """A 10 M-node map's paths are never all Python strings at once when it is saved."""
+
+    def test_iteration_decodes_blocks_as_indexing_does(self, monkeypatch: pytest.MonkeyPatch) -> None:
+        from epg.graph import epg as epg_module
+        from epg.graph.epg import FramePaths
+
+        monkeypatch.setattr(epg_module, "_ITER_BLOCK", 3)
+        texts = ["a", "é/ü", "", "frame-0001.jpg", "b", "c", "dd"]
+        raw = b"".join(t.encode() for t in texts)
+        ends = np.cumsum([len(t.encode()) for t in texts])
+        paths = FramePaths(np.frombuffer(raw, np.uint8), ends.astype(np.int32), "root/", ".x")
+        assert list(paths) == [paths[i] for i in range(len(texts))] == [f"root/{t}.x" for t in texts]
+        assert list(FramePaths(b"", np.zeros(0, np.int32))) == []
+
+    def test_affixes_hold_no_list_of_the_paths(self) -> None:
+        import os
+        import random
+        import tracemalloc
+
+        from epg.graph.epg import FramePaths, path_affixes
+
+        def listed(paths: list[str]) -> tuple[str, str]:  # the definition: all paths at once
+            prefix = os.path.commonprefix(paths) if paths else ""
+            return prefix, os.path.commonprefix([p[len(prefix):][::-1] for p in paths])[::-1]
+
+        rng = random.Random(0)
+        pool = ["", "a", "ab", "b", "color/frame-1.jpg", "color/frame-12.jpg", ".jpg", "é.png"]
+        for _ in range(2000):
+            paths = [rng.choice(pool) + rng.choice(pool) for _ in range(rng.randint(0, 5))]
+            assert path_affixes(paths) == listed(paths), paths
+        n = 200_000
+        raw = "".join(f"color/frame-{i:06d}.jpg" for i in range(n)).encode()
+        many = FramePaths(raw, np.arange(1, n + 1, dtype=np.int64) * 22)
+        tracemalloc.start()
+        try:
+            assert path_affixes(many) == ("color/frame-", ".jpg")
+            peak = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+        assert peak < 10 << 20, f"{peak / 1e6:.1f} MB traced: the paths were listed (one block: ~5)"
+
+
 class TestStoredPoses:
     """A loaded map keeps its poses as stored and makes [N, 4, 4] matrices only when read."""
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,14 +47,31 @@ ROUTE_PREFIX = "route/"
 
 
 def path_affixes(paths: Sequence[str]) -> tuple[str, str]:
-    """Longest prefix and suffix shared by all frame paths (stored once, not per node)."""
-    paths = list(paths)
-    if not paths:
+    """Longest prefix and suffix shared by all frame paths (stored once, not per node). The
+    least and the greatest path decide the prefix (as in `os.path.commonprefix`), and the
+    least and greatest reversed remainder the suffix, so two passes find them without a list
+    of the paths: three lists of a 10 M-node map's paths as strings were 1.7 GB."""
+    if not len(paths):
         return "", ""
-    prefix = os.path.commonprefix(paths)
-    rest = [p[len(prefix):] for p in paths]
-    suffix = os.path.commonprefix([r[::-1] for r in rest])[::-1]
-    return prefix, suffix
+    prefix = os.path.commonprefix(list(_least_and_greatest(paths)))
+    tails = _least_and_greatest(p[len(prefix):][::-1] for p in paths)
+    return prefix, os.path.commonprefix(list(tails))[::-1]
+
+
+def _least_and_greatest(texts: Iterable[str]) -> tuple[str, str]:
+    """min and max of non-empty `texts` in one pass."""
+    items = iter(texts)
+    least = greatest = next(items)
+    for text in items:
+        if text < least:
+            least = text
+        elif text > greatest:
+            greatest = text
+    return least, greatest
+
+
+_ITER_BLOCK = 65536
+"""Paths `FramePaths` decodes per read of its table when iterated."""
 
 
 class FramePaths(Sequence[str]):
@@ -90,7 +107,16 @@ class FramePaths(Sequence[str]):
         return self._one(i)
 
     def __iter__(self) -> Iterator[str]:
-        return (self._one(i) for i in range(len(self)))
+        """Every path in order, decoded from a block of the bytes at a time (slicing the mapped
+        table once per path cost more than the decoding)."""
+        for first in range(0, len(self), _ITER_BLOCK):
+            ends = np.asarray(self._ends[first:first + _ITER_BLOCK], dtype=np.int64)
+            base = int(self._ends[first - 1]) if first else 0
+            block = bytes(self._raw[base:int(ends[-1])])
+            start = 0
+            for end in (ends - base).tolist():
+                yield self._prefix + block[start:end].decode("utf-8", "surrogateescape") + self._suffix
+                start = end
 
     def __eq__(self, other: object) -> bool:
         return isinstance(other, Sequence) and len(other) == len(self) and all(
