@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import struct
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -300,6 +301,9 @@ class TestPageRelease:
         mapped = np.memmap(tmp_path / "rows.bin", dtype=np.float32, mode="r", shape=rows.shape)
         assert first_non_finite_row(mapped) == 60_000
         assert mapped_resident_bytes(mapped) <= (1 << 14) * 128 * 4 + 8192
+        finite = np.memmap(tmp_path / "rows.bin", dtype=np.float32, mode="r", shape=(50_000, 128))
+        assert first_non_finite_row(finite) is None
+        assert mapped_resident_bytes(finite) < 1 << 16, "the last chunk's pages stayed mapped"
 
     def test_a_large_maps_nodes_answer_leaves_its_arrays_unmapped(self, tmp_path: Path) -> None:
         """GET /nodes of a city-scale map reads a sample or a box, not its node table's pages."""
@@ -335,6 +339,29 @@ class TestPageRelease:
         gather_rows(table, rows)
         assert mapped_resident_bytes(table) < 1 << 20
 
+    def test_spread_rows_are_gathered_a_span_at_a_time(self, mapped: np.memmap,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+        """A codec's training sample: a read fault may map a whole folio around a row, so rows
+        spread over the tensor are read span by span, each span released before the next."""
+        from epg.io import pages
+
+        table = mapped[:(len(mapped) // 1024) * 1024].reshape(-1, 1024)
+        rows = np.unique(np.linspace(0, len(table) - 1, 3000).astype(np.int64))[::-1].copy()
+        resident: list[int] = []
+        real = pages.release
+
+        def measured(array: np.ndarray, begin: int = 0, end: int | None = None) -> None:
+            resident.append(mapped_resident_bytes(array))
+            real(array, begin, end)
+
+        monkeypatch.setattr(pages, "release", measured)
+        got = pages.gather_rows(table, rows, 1 << 20)
+        assert len(resident) >= 40 and max(resident) <= 4 << 20 < table.nbytes // 8
+        assert mapped_resident_bytes(table) < 1 << 20
+        np.testing.assert_array_equal(got, np.asarray(table)[rows])
+        np.testing.assert_array_equal(pages.gather_rows(np.asarray(table)[:100], np.array([-1, 3]), 1 << 20),
+                                      np.asarray(table)[[99, 3]])
+
     def test_writable_and_in_memory_arrays_are_left_alone(self, mapped: np.memmap, tmp_path: Path) -> None:
         from epg.io.pages import file_mapping, scan_chunks
 
@@ -346,6 +373,101 @@ class TestPageRelease:
         assert (private[:10] == 7).all(), "a copy-on-write page was dropped with its edit"
         assert file_mapping(np.zeros(10)) is None and file_mapping(mapped) is not None
         assert list(map(len, scan_chunks(np.arange(10), 4))) == [4, 4, 2]
+
+
+class TestStreamedEmbeddings:
+    """`save_map(..., streamed=...)`: fp16 rows written chunk by chunk as they are made."""
+
+    def test_same_bytes_as_the_held_embeddings(self, tmp_path: Path) -> None:
+        g = make_graph(70)
+        held = save_map(g, tmp_path / "held.epg")
+        made: list[int] = []
+
+        def rows(modality: str) -> storage.ChunkedRows:
+            emb = g.embeddings[modality]
+            return storage.ChunkedRows(len(g), emb.shape[1], 16,
+                                       lambda i: made.append(i) or emb[16 * i:16 * (i + 1)])
+
+        streamed = {m: rows(m) for m in g.embeddings}
+        bare = replace(g, embeddings={})
+        path = save_map(bare, tmp_path / "streamed.epg", streamed=streamed)
+        assert path.read_bytes() == held.read_bytes()
+        assert made == [0, 1, 2, 3, 4] * 2, "each chunk is made once, in order"
+        loaded = load_map(path, verify=True)
+        np.testing.assert_array_equal(loaded.embedding("semantic"), g.embeddings["semantic"])
+
+    def test_a_wrong_chunk_leaves_no_map(self, tmp_path: Path) -> None:
+        g = make_graph(40, {"semantic": 8})
+        rows = storage.ChunkedRows(40, 8, 16, lambda i: np.zeros((16, 8), np.float16))
+        with pytest.raises(MapFileError, match=r"chunk 2 .* shape"):
+            save_map(replace(g, embeddings={}), tmp_path / "bad.epg", streamed={"semantic": rows})
+        assert list(tmp_path.iterdir()) == []
+
+    def test_streamed_rows_must_fit_the_map(self, tmp_path: Path) -> None:
+        g = make_graph(40, {"semantic": 8})
+        with pytest.raises(MapFileError, match="both held and streamed"):
+            save_map(g, tmp_path / "x.epg", streamed={"semantic": storage.ChunkedRows(40, 8, 16, np.zeros)})
+        with pytest.raises(MapFileError, match="rows of 40 nodes"):
+            save_map(replace(g, embeddings={}), tmp_path / "x.epg",
+                     streamed={"semantic": storage.ChunkedRows(39, 8, 16, np.zeros)})
+        with pytest.raises(MapFileError, match="encoder gives 8-d"):
+            save_map(replace(g, embeddings={}), tmp_path / "x.epg",
+                     streamed={"semantic": storage.ChunkedRows(40, 9, 16, np.zeros)})
+
+    def test_saving_a_mapped_map_keeps_at_most_a_chunk_resident(self, tmp_path: Path) -> None:
+        """`save_file` writes a memory-mapped tensor in chunks and releases their pages."""
+        g = make_graph(30_000, {"semantic": 768})
+        loaded = load_map(save_map(g, tmp_path / "a.epg"))
+        emb = loaded.embeddings["semantic"]
+        from epg.io.pages import release
+
+        release(emb)
+        save_map(loaded, tmp_path / "b.epg")
+        assert mapped_resident_bytes(emb) <= (16 << 20) + 8192 < emb.nbytes // 2
+        assert (tmp_path / "b.epg").read_bytes() == (tmp_path / "a.epg").read_bytes()
+
+
+class TestFramePaths:
+    """A 10 M-node map's paths are never all Python strings at once when it is saved."""
+
+    def test_iteration_decodes_blocks_as_indexing_does(self, monkeypatch: pytest.MonkeyPatch) -> None:
+        from epg.graph import epg as epg_module
+        from epg.graph.epg import FramePaths
+
+        monkeypatch.setattr(epg_module, "_ITER_BLOCK", 3)
+        texts = ["a", "é/ü", "", "frame-0001.jpg", "b", "c", "dd"]
+        raw = b"".join(t.encode() for t in texts)
+        ends = np.cumsum([len(t.encode()) for t in texts])
+        paths = FramePaths(np.frombuffer(raw, np.uint8), ends.astype(np.int32), "root/", ".x")
+        assert list(paths) == [paths[i] for i in range(len(texts))] == [f"root/{t}.x" for t in texts]
+        assert list(FramePaths(b"", np.zeros(0, np.int32))) == []
+
+    def test_affixes_hold_no_list_of_the_paths(self) -> None:
+        import os
+        import random
+        import tracemalloc
+
+        from epg.graph.epg import FramePaths, path_affixes
+
+        def listed(paths: list[str]) -> tuple[str, str]:  # the definition: all paths at once
+            prefix = os.path.commonprefix(paths) if paths else ""
+            return prefix, os.path.commonprefix([p[len(prefix):][::-1] for p in paths])[::-1]
+
+        rng = random.Random(0)
+        pool = ["", "a", "ab", "b", "color/frame-1.jpg", "color/frame-12.jpg", ".jpg", "é.png"]
+        for _ in range(2000):
+            paths = [rng.choice(pool) + rng.choice(pool) for _ in range(rng.randint(0, 5))]
+            assert path_affixes(paths) == listed(paths), paths
+        n = 200_000
+        raw = "".join(f"color/frame-{i:06d}.jpg" for i in range(n)).encode()
+        many = FramePaths(raw, np.arange(1, n + 1, dtype=np.int64) * 22)
+        tracemalloc.start()
+        try:
+            assert path_affixes(many) == ("color/frame-", ".jpg")
+            peak = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+        assert peak < 10 << 20, f"{peak / 1e6:.1f} MB traced: the paths were listed (one block: ~5)"
 
 
 class TestStoredPoses:
@@ -374,6 +496,23 @@ class TestStoredPoses:
         np.testing.assert_array_equal(h.positions, g.positions)
         np.testing.assert_array_equal(h.directions, g.poses[:, :3, 2].astype(np.float32))
         assert len(h) == len(g) and h.node_list()[5]["yaw_deg"] == g.node_list()[5]["yaw_deg"]
+
+    def test_a_subset_or_a_compressed_copy_makes_no_matrices(self, tmp_path: Path) -> None:
+        """At 10 M nodes the matrices are 1.28 GB: a sub-map (calibration, a split) and
+        `compress_graph` keep the stored arrays."""
+        from epg.graph.codec import CodecSpec
+        from epg.graph.compress import compress_graph
+        from epg.graph.epg import StoredPoses
+
+        g = make_graph(300, {"semantic": 32})
+        h = load_map(save_map(g, tmp_path / "m.epg"))
+        nodes = np.arange(0, 300, 7)
+        sub = h.subset(nodes)
+        small = compress_graph(h, CodecSpec(True, 8), force=True)
+        for made in (h, sub, small):
+            assert isinstance(made.__dict__["_poses"], StoredPoses)
+        np.testing.assert_array_equal(sub.poses, h.poses[nodes])
+        assert_same_bytes(save_map(sub, tmp_path / "s.epg"), save_map(g.subset(nodes), tmp_path / "t.epg"))
 
     def test_matrices_made_once_and_edits_kept(self, tmp_path: Path) -> None:
         path = save_map(make_graph(), tmp_path / "m.epg")

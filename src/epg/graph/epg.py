@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar, overload
+from typing import Any, TypeVar, cast, overload
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -47,14 +47,31 @@ ROUTE_PREFIX = "route/"
 
 
 def path_affixes(paths: Sequence[str]) -> tuple[str, str]:
-    """Longest prefix and suffix shared by all frame paths (stored once, not per node)."""
-    paths = list(paths)
-    if not paths:
+    """Longest prefix and suffix shared by all frame paths (stored once, not per node). The
+    least and the greatest path decide the prefix (as in `os.path.commonprefix`), and the
+    least and greatest reversed remainder the suffix, so two passes find them without a list
+    of the paths: three lists of a 10 M-node map's paths as strings were 1.7 GB."""
+    if not len(paths):
         return "", ""
-    prefix = os.path.commonprefix(paths)
-    rest = [p[len(prefix):] for p in paths]
-    suffix = os.path.commonprefix([r[::-1] for r in rest])[::-1]
-    return prefix, suffix
+    prefix = os.path.commonprefix(list(_least_and_greatest(paths)))
+    tails = _least_and_greatest(p[len(prefix):][::-1] for p in paths)
+    return prefix, os.path.commonprefix(list(tails))[::-1]
+
+
+def _least_and_greatest(texts: Iterable[str]) -> tuple[str, str]:
+    """min and max of non-empty `texts` in one pass."""
+    items = iter(texts)
+    least = greatest = next(items)
+    for text in items:
+        if text < least:
+            least = text
+        elif text > greatest:
+            greatest = text
+    return least, greatest
+
+
+_ITER_BLOCK = 65536
+"""Paths `FramePaths` decodes per read of its table when iterated."""
 
 
 class FramePaths(Sequence[str]):
@@ -96,7 +113,16 @@ class FramePaths(Sequence[str]):
         return self._one(i)
 
     def __iter__(self) -> Iterator[str]:
-        return (self._one(i) for i in range(len(self)))
+        """Every path in order, decoded from a block of the bytes at a time (slicing the mapped
+        table once per path cost more than the decoding)."""
+        for first in range(0, len(self), _ITER_BLOCK):
+            ends = np.asarray(self._ends[first:first + _ITER_BLOCK], dtype=np.int64)
+            base = int(self._ends[first - 1]) if first else 0
+            block = bytes(self._raw[base:int(ends[-1])])
+            start = 0
+            for end in (ends - base).tolist():
+                yield self._prefix + block[start:end].decode("utf-8", "surrogateescape") + self._suffix
+                start = end
 
     def __eq__(self, other: object) -> bool:
         return isinstance(other, Sequence) and len(other) == len(self) and all(
@@ -117,8 +143,9 @@ def first_non_finite_row(array: NDArray[Any], chunk_rows: int = 1 << 14) -> int 
     """Index of the first row holding NaN or inf (None if all finite); reads in chunks (a
     memory-mapped array's pages released after each: `epg.io.pages`), and tests float16 by its
     exponent bits (faster than np.isfinite)."""
-    for start, chunk in zip(range(0, array.shape[0], chunk_rows), scan_chunks(array, chunk_rows)):
-        block = np.asarray(chunk)
+    # enumerate, not a zip with a range: a zip that stops on the range skips the last release
+    for i, chunk in enumerate(scan_chunks(array, chunk_rows)):
+        start, block = i * chunk_rows, np.asarray(chunk)
         if block.dtype == np.float16:
             exponent = block.view(np.uint16) & np.uint16(0x7C00)
             if exponent.max(initial=0) < 0x7C00:
@@ -144,6 +171,10 @@ class StoredPoses:
 
     def __len__(self) -> int:
         return int(self.position.shape[0])
+
+    def __getitem__(self, nodes: NDArray[np.int64]) -> StoredPoses:
+        """The poses of `nodes` (copies of their stored rows, no matrices made)."""
+        return StoredPoses(np.asarray(self.rotation[nodes]), np.asarray(self.position[nodes]))
 
     def matrices(self) -> NDArray[np.float64]:
         """[N, 4, 4] T_world_cam."""
@@ -330,6 +361,11 @@ class EmbeddingPoseGraph:
         """Colour intrinsics of the camera that took node `node`."""
         return Intrinsics.from_dict(self.sequences[int(self.sequence[node])]["intrinsics"])
 
+    def encoder_dim(self, modality: str) -> int | None:
+        """The dimension the encoder record of `modality` gives (None without one)."""
+        described = self.encoders.get(modality, {}).get("dim")
+        return None if described is None else int(described)
+
     def validate(self) -> None:
         """Shapes and dtypes agree; raises MapFileError otherwise."""
         n = len(self)
@@ -353,8 +389,7 @@ class EmbeddingPoseGraph:
                 raise MapFileError(f"{modality} embeddings have shape {emb.shape}, expected ({n}, d)")
             if emb.dtype != np.float16:
                 raise MapFileError(f"{modality} embeddings are {emb.dtype}, expected float16")
-            described = self.encoders.get(modality, {}).get("dim")
-            if described is not None and int(described) != emb.shape[1]:
+            if (described := self.encoder_dim(modality)) not in (None, emb.shape[1]):
                 raise MapFileError(f"{modality} embeddings are {emb.shape[1]}-d but the encoder "
                                    f"'{self.encoders[modality].get('name')}' gives {described}-d")
         for modality, code in self.codes.items():
@@ -364,8 +399,7 @@ class EmbeddingPoseGraph:
             if code.dtype != np.uint8 or code.shape != (n, codec.code_size):
                 raise MapFileError(f"{modality} codes are {code.dtype} {code.shape}, expected "
                                    f"uint8 ({n}, {codec.code_size})")
-            described = self.encoders.get(modality, {}).get("dim")
-            if described is not None and int(described) != codec.dim:
+            if (described := self.encoder_dim(modality)) not in (None, codec.dim):
                 raise MapFileError(f"{modality} codec is for {codec.dim}-d vectors but the encoder "
                                    f"'{self.encoders[modality].get('name')}' gives {described}-d")
         e = self.edges.shape[0]
@@ -414,7 +448,7 @@ class EmbeddingPoseGraph:
         keep = (remap[self.edges[:, 0]] >= 0) & (remap[self.edges[:, 1]] >= 0) if len(
             self.edges) else np.zeros(0, bool)
         return EmbeddingPoseGraph(
-            grid=self.grid, poses=self.poses[nodes], keys=self.keys[nodes],
+            grid=self.grid, poses=cast(NDArray[np.float64], self.pose_table[nodes]), keys=self.keys[nodes],
             timestamps=self.timestamps[nodes], frame_index=self.frame_index[nodes],
             sequence=self.sequence[nodes], scores=self.scores[nodes],
             frame_paths=[self.frame_paths[i] for i in nodes.tolist()],
