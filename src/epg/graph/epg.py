@@ -461,18 +461,27 @@ class EmbeddingPoseGraph:
             software=self.software,
             codes={m: c[nodes] for m, c in self.codes.items()}, codecs=self.codecs)
 
-    def node_list(self, nodes: ArrayLike | None = None) -> list[dict[str, Any]]:
+    def node_poses(self, nodes: ArrayLike) -> StoredPoses:
+        """The rotations and positions of `nodes`, read without keeping a loaded map's pages
+        (`gather_rows`)."""
+        ids = np.asarray(nodes, dtype=np.int64).reshape(-1)
+        return StoredPoses(gather_rows(self.rotations, ids), gather_rows(self.positions, ids))
+
+    def node_list(self, nodes: ArrayLike | None = None, poses: StoredPoses | None = None
+                  ) -> list[dict[str, Any]]:
         """Every node (or `nodes`, in their order, read without keeping a loaded map's pages:
-        `gather_rows`) as `epg info --nodes` prints it: id, position, yaw and pitch (degrees,
-        about the map's up), timestamp, sequence name and frame (a path, or `TOPIC@STAMP` for
-        bags)."""
-        arrays = (self.positions, self.rotations, self.timestamps, self.sequence)
+        `gather_rows`; `poses`: their `node_poses`, when the caller has them) as `epg info
+        --nodes` prints it: id, position, yaw and pitch (degrees, about the map's up),
+        timestamp, sequence name and frame (a path, or `TOPIC@STAMP` for bags)."""
         if nodes is None:
             ids = np.arange(len(self))
-            positions, rotations, stamps, sequence = arrays
+            positions, rotations, stamps, sequence = self.positions, self.rotations, self.timestamps, \
+                self.sequence
         else:
             ids = np.asarray(nodes, dtype=np.int64).reshape(-1)
-            positions, rotations, stamps, sequence = (gather_rows(a, ids) for a in arrays)
+            poses = poses if poses is not None else self.node_poses(ids)
+            positions, rotations = poses.position, poses.rotation
+            stamps, sequence = gather_rows(self.timestamps, ids), gather_rows(self.sequence, ids)
         directions = np.asarray(rotations[:, :, 2], np.float64)
         yaw, pitch = yaw_pitch(directions, self.grid.up) if len(ids) else (np.zeros(0), np.zeros(0))
         names = [s.get("name") or s.get("format") or str(i) for i, s in enumerate(self.sequences)]

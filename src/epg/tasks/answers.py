@@ -114,11 +114,12 @@ def nodes_answer(search: MapSearch, box: Sequence[float] | None = None,
     chosen = np.arange(len(graph)) if box is None else _nodes_in_box(graph, basis, _plan_box(box))
     total, stride = len(chosen), max(1, -(-len(chosen) // limit))
     chosen = chosen[::stride]
-    plan = gather_rows(graph.positions, chosen) @ basis
-    direction = np.asarray(gather_rows(graph.rotations, chosen)[:, :, 2], np.float64) @ basis
+    poses = graph.node_poses(chosen)
+    plan = poses.position @ basis
+    direction = np.asarray(poses.rotation[:, :, 2], np.float64) @ basis
     nodes = [entry | {"plan": [float(plan[i, 0]), float(plan[i, 1])],
                       "plan_direction": [float(direction[i, 0]), float(direction[i, 1])]}
-             for i, entry in enumerate(graph.node_list(chosen))]
+             for i, entry in enumerate(graph.node_list(chosen, poses))]
     edges = [] if stride > 1 else _edges_among(graph, chosen, whole=box is None)
     return cast(NodesAnswer, {"nodes": nodes, "edges": edges, "up": list(graph.grid.up), "total": total,
                               "stride": stride, "sampled": stride > 1})
@@ -138,10 +139,11 @@ def _nodes_in_box(graph: EmbeddingPoseGraph, basis: NDArray[np.float64],
     """The nodes whose plan coordinates lie in `box`, in node order."""
     x0, y0, x1, y1 = box
     found = []
-    for a, rows in zip(range(0, len(graph), _PLAN_CHUNK), scan_chunks(graph.positions, _PLAN_CHUNK)):
+    # enumerate, not a zip with a range: a zip that stops on the range skips the last release
+    for i, rows in enumerate(scan_chunks(graph.positions, _PLAN_CHUNK)):
         plan = np.asarray(rows) @ basis
         inside = (plan[:, 0] >= x0) & (plan[:, 0] <= x1) & (plan[:, 1] >= y0) & (plan[:, 1] <= y1)
-        found.append(np.flatnonzero(inside) + a)
+        found.append(np.flatnonzero(inside) + i * _PLAN_CHUNK)
     return np.concatenate(found) if found else np.zeros(0, np.int64)
 
 
