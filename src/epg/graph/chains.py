@@ -252,8 +252,7 @@ def contract(matrix: csr_matrix, symmetric: bool = False) -> ChainGraph:
     n = m.shape[0]
     inner, order, ptr = _chains(m, symmetric)
     head, tail, fwd, bwd, tail_fwd, tail_bwd = _chain_weights(inner, order, ptr, symmetric)
-    index = np.int32 if n < 2**31 - 1 else np.int64
-    flat = inner.node[order].astype(index)
+    flat = inner.node[order].astype(_index_dtype(n))
     del inner, order
     is_junction = np.ones(n, bool)
     is_junction[flat] = False
@@ -270,11 +269,16 @@ def contract(matrix: csr_matrix, symmetric: bool = False) -> ChainGraph:
                       float(m.data.sum()), junction_components(small))
 
 
+def _index_dtype(count: int) -> type[np.signedinteger[Any]]:
+    """int32 for indices below `count` while it fits, else int64."""
+    return np.int32 if count < np.iinfo(np.int32).max else np.int64
+
+
 def node_slots(junction: NDArray[np.integer[Any]], flat: NDArray[np.integer[Any]], nodes: int
                ) -> NDArray[np.integer[Any]]:
     """`ChainGraph.slot` of junctions and chain nodes (indices in range): each node's junction
     index, or -1 - i for `flat[i]`; a node that is neither keeps the largest value of the dtype."""
-    index = np.int32 if nodes < np.iinfo(np.int32).max else np.int64
+    index = _index_dtype(nodes)
     slot = np.full(nodes, np.iinfo(index).max, index)
     slot[junction] = np.arange(len(junction), dtype=index)
     slot[flat] = np.arange(-1, -1 - len(flat), -1, dtype=index)
@@ -485,7 +489,7 @@ def chain_arrays(g: ChainGraph) -> dict[str, NDArray[Any]]:
     symmetric contraction's) and `slot` always (`chain_graph` rebuilds it from `junction` and
     `flat` while checking that they hold every node once, in less time than checking a stored
     one)."""
-    index = np.int32 if len(g.slot) < np.iinfo(np.int32).max // 2 else np.int64
+    index = _index_dtype(2 * len(g.slot))  # edge_chain's tags reach 2c + 1
     out: dict[str, NDArray[Any]] = {
         "matrix_data": np.asarray(g.matrix.data, np.float64),
         "matrix_indices": np.asarray(g.matrix.indices, np.int32),
