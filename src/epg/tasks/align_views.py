@@ -19,21 +19,24 @@ images do not match theirs.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from epg.errors import EpgError
-from epg.geometry.poses import rotation_angle, similarity_scale, transform_poses
+from epg.geometry.camera import Intrinsics
+from epg.geometry.poses import pose_errors, rotation_angle, similarity_scale, transform_poses
 from epg.geometry.twoview import RelativeView, ViewFeatures, relative_view, view_features
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.views import NodeViews
 from epg.mapping.heldout import spread_indices
+from epg.presets import environment_of_build
 from epg.tasks.query import MapSearch
 
 MAX_SESSION_VIEWS = 60
@@ -214,25 +217,34 @@ def _pair(session: EmbeddingPoseGraph, target: EmbeddingPoseGraph, ours: _Featur
 
 def predicted_pairs(session: EmbeddingPoseGraph, target: EmbeddingPoseGraph, T: NDArray[np.float64],
                     max_pairs: int = MAX_PREDICTED) -> list[tuple[int, int]]:
-    """(session node, map node) pairs that `T` says see one place: each session node, moved by
-    `T`, with its nearest map node within PREDICT_M viewing within PREDICT_DEG of its direction;
-    at most `max_pairs`, spread evenly over the session's time."""
+    """(session node, map node) pairs that `T` says see one place (`beside_nodes` of the session's
+    nodes moved by `T`, in time order); at most `max_pairs`, spread evenly over the session's time."""
     if not len(session) or not len(target):
         return []
-    moved = transform_poses(T, session.poses)
     order = np.argsort(session.timestamps, kind="stable")
-    near = cKDTree(target.positions).query_ball_point(moved[order, :3, 3], PREDICT_M * similarity_scale(T))
+    placed = beside_nodes(target, transform_poses(T, session.poses[order]), similarity_scale(T))
+    out = [(int(order[row]), node) for row, node in placed]
+    return [out[i] for i in spread_indices(len(out), max_pairs)] if len(out) > max_pairs else out
+
+
+def beside_nodes(target: EmbeddingPoseGraph, poses: NDArray[np.float64], scale: float = 1.0
+                 ) -> list[tuple[int, int]]:
+    """(row, map node) for each of `poses` [n, 4, 4] (in the map's world) that has a map node
+    within PREDICT_M (times `scale`) viewing within PREDICT_DEG of its direction: the nearest."""
+    if not len(poses) or not len(target):
+        return []
+    near = cKDTree(target.positions).query_ball_point(poses[:, :3, 3], PREDICT_M * scale)
     facing = np.cos(np.radians(PREDICT_DEG))
     out = []
-    for node, candidates in zip(order.tolist(), near):
+    for row, candidates in enumerate(near):
         if not candidates:
             continue
         candidates = np.asarray(candidates, np.int64)
-        candidates = candidates[target.poses[candidates, :3, 2] @ moved[node, :3, 2] >= facing]
+        candidates = candidates[target.poses[candidates, :3, 2] @ poses[row, :3, 2] >= facing]
         if len(candidates):
-            distance = np.linalg.norm(target.positions[candidates] - moved[node, :3, 3], axis=1)
-            out.append((node, int(candidates[int(np.argmin(distance))])))
-    return [out[i] for i in spread_indices(len(out), max_pairs)] if len(out) > max_pairs else out
+            distance = np.linalg.norm(target.positions[candidates] - poses[row, :3, 3], axis=1)
+            out.append((row, int(candidates[int(np.argmin(distance))])))
+    return out
 
 
 def confirm_prediction(alignment: ViewAlignment, session: EmbeddingPoseGraph, target: EmbeddingPoseGraph,
@@ -390,3 +402,56 @@ def align_by_views(session: EmbeddingPoseGraph, target: EmbeddingPoseGraph, sear
     finally:
         ours.close()
         theirs.close()
+
+
+def bundle_views(target: EmbeddingPoseGraph, images: Sequence[NDArray[np.uint8]],
+                 intrinsics: Sequence[Intrinsics], odometry: ArrayLike, pose: NDArray[np.float64],
+                 middle: int) -> ViewAlignment | None:
+    """Do the map's node images confirm a bundle's estimate `pose` (of frame `middle`)? Each frame
+    the estimate and `odometry` put beside a map node (`beside_nodes`) is matched with that
+    node's image, and the pairs' consensus (`view_consensus`, the rules that accept a session
+    alignment) must hold, confirm at least MIN_CONFIRMED_SHARE of those frames, and put the
+    middle frame within the map's coarse threshold and PREDICT_DEG of `pose`. The alignment's
+    `transform` takes the bundle's odometry into the map (its pose of the middle frame is
+    `transform @ odometry[middle]`); None when the map's node images are not here. A stretch
+    the map saw only in part is checked on the part it saw, where the frames' embeddings cannot
+    tell a part seen from a place that resembles it (docs/design.md section 30)."""
+    T = np.asarray(odometry, dtype=np.float64)
+    estimate = pose @ np.linalg.inv(T[middle])
+    placed = beside_nodes(target, transform_poses(estimate, T))
+    theirs = _Features(target)
+    try:
+        pairs = [p for p in (_frame_pair(target, theirs, images, intrinsics, T, row, node)
+                             for row, node in placed) if p is not None]
+        if placed and not theirs.found():
+            return None
+    finally:
+        theirs.close()
+    alignment = view_consensus(pairs)
+    alignment.predicted = len(placed)
+    alignment.confirmed = sum(confirms(p, alignment.transform) for p in pairs)
+    if not alignment.accepted:
+        return alignment
+    needed = int(np.ceil(MIN_CONFIRMED_SHARE * len(placed)))
+    dxyz, dang = pose_errors(alignment.transform @ T[middle], pose)
+    coarse = environment_of_build(target.build, target.grid.dl).coarse_m
+    if alignment.confirmed < needed:
+        alignment.accepted = False
+        alignment.reason = (f"the estimate puts {len(placed)} frames beside map nodes facing the same way, "
+                            f"but only {alignment.confirmed} of their images match there ({needed} needed)")
+    elif dxyz[0] > coarse or dang[0] > PREDICT_DEG:
+        alignment.accepted = False
+        alignment.reason = (f"the node images agree on a pose {dxyz[0]:.2f} m / {dang[0]:.0f} deg from the "
+                            f"estimate ({coarse:g} m / {PREDICT_DEG:g} deg allowed)")
+    return alignment
+
+
+def _frame_pair(target: EmbeddingPoseGraph, theirs: _Features, images: Sequence[NDArray[np.uint8]],
+                intrinsics: Sequence[Intrinsics], odometry: NDArray[np.float64], row: int, node: int
+                ) -> ViewPair | None:
+    """Bundle frame `row` matched with map node `node`'s image, None when they do not match."""
+    features = theirs(node)
+    if features is None:
+        return None
+    view = relative_view(features, view_features(images[row], intrinsics[row]))
+    return None if view is None else ViewPair.between(odometry[row], target.poses[node], row, node, view)

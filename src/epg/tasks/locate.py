@@ -14,7 +14,7 @@ place the map has seen (`epg.tasks.verdict`)?
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, cast
 
@@ -29,6 +29,7 @@ from epg.geometry.camera import Intrinsics
 from epg.geometry.poses import pose_errors, pose_yaw_pitch
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.scene import SCENE_POINTS_KEY, graph_scene_cloud
+from epg.tasks.align_views import ViewAlignment, bundle_views
 from epg.tasks.icp import FrameClouds, IcpRefiner, frame_cloud
 from epg.tasks.profile import RelocProfile, default_method, map_profile
 from epg.tasks.query import NO_NODES, MapSearch
@@ -194,7 +195,8 @@ def locate_bundle(search: MapSearch, frames: Sequence[Frame], odometry: ArrayLik
         return no_nodes_location(search, method, settings)
     poses = np.stack([f.pose for f in frames]) if odometry is None else np.asarray(odometry, np.float64)
     config = settings.bundle_config(len(frames))
-    embeddings = search.encoder("localization").encode([f.image() for f in frames])
+    images = [f.image() for f in frames]
+    embeddings = search.encoder("localization").encode(images)
     refine = None
     if method == "icp-bundle":
         scene = refiner or scene_refiner(search.graph, cloud)
@@ -205,8 +207,33 @@ def locate_bundle(search: MapSearch, frames: Sequence[Frame], odometry: ArrayLik
         details["method_note"] = why
     if method == "icp-bundle":
         details["refined_candidates"] = result.extra["refined"]
+    views = _BundleViews(search.graph, images, [f.intrinsics for f in frames], poses, result.estimate.pose,
+                         result.middle)
+    verdict = assess(search.graph, result.estimate, settings, views)
+    estimate = result.estimate
+    if views.alignment is not None:
+        details["views"] = views.alignment.to_json()
+        if verdict.known and views.alignment.accepted:
+            estimate = replace(estimate, pose=views.alignment.transform @ poses[result.middle])
+            details["views"]["pose_from"] = "node images"
     if truth:
-        dxyz, dang = pose_errors(result.estimate.pose, poses[result.middle])
+        dxyz, dang = pose_errors(estimate.pose, poses[result.middle])
         details["error_m"], details["error_deg"] = round(float(dxyz[0]), 4), round(float(dang[0]), 2)
-    return Location(result.estimate, search.graph.grid.up, details,
-                    assess(search.graph, result.estimate, settings), settings)
+    return Location(estimate, search.graph.grid.up, details, verdict, settings)
+
+
+class _BundleViews:
+    """`bundle_views` of one bundle's estimate, computed when the verdict first asks for it."""
+
+    def __init__(self, graph: EmbeddingPoseGraph, images: list[NDArray[np.uint8]],
+                 intrinsics: list[Intrinsics], odometry: NDArray[np.float64], pose: NDArray[np.float64],
+                 middle: int) -> None:
+        self.graph, self.images, self.intrinsics = graph, images, intrinsics
+        self.odometry, self.pose, self.middle = odometry, pose, middle
+        self.alignment: ViewAlignment | None = None
+
+    def __call__(self) -> ViewAlignment | None:
+        if self.alignment is None:
+            self.alignment = bundle_views(self.graph, self.images, self.intrinsics, self.odometry, self.pose,
+                                          self.middle)
+        return self.alignment

@@ -162,6 +162,10 @@ class LocateAnswer(LocatedPose, VerdictFields):
     method_note: NotRequired[str]
     """Why the default method was chosen when depth was given but not used."""
     refined_candidates: NotRequired[int]
+    views: NotRequired[dict[str, Any]]
+    """A bundle whose frames' consistency fell short: how the map's node images judged its estimate
+    (`epg.tasks.align_views.bundle_views`: pairs, agreeing and confirmed frames, accepted, reason);
+    `pose_from` is `node images` when they made it known and set its pose."""
     error_m: NotRequired[float]
     error_deg: NotRequired[float]
 

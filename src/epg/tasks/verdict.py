@@ -47,6 +47,7 @@ from __future__ import annotations
 import os
 import time
 import zlib
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
@@ -65,6 +66,7 @@ from epg.graph.epg import (
 from epg.graph.storage import tensor_checksum
 from epg.io.pages import scan_chunks
 from epg.presets import environment_of_build
+from epg.tasks.align_views import MIN_CONFIRMED_SHARE, MIN_OFF_PLANE_PAIRS, MIN_VIEW_NODES, ViewAlignment
 from epg.tasks.index import EmbeddingIndex
 from epg.tasks.profile import RelocProfile, map_profile, store_profile
 from epg.tasks.query import MapSearch
@@ -238,6 +240,13 @@ class Verdict:
 
 
 STATISTIC_NAMES = {"simple": "top cosine", "bundle": "bundle support"}
+ViewCheck = Callable[[], ViewAlignment | None]
+"""How the map's node images judge a bundle's estimate, computed when first asked (None: the
+images are not here)."""
+VIEWS_RULE = (f"the frames the estimate puts beside a node, matched with those nodes' images, agree on one "
+              f"pose from at least {MIN_VIEW_NODES} frames and {MIN_VIEW_NODES} nodes, {MIN_OFF_PLANE_PAIRS} "
+              f"of those pairs off a plane, confirmed by {MIN_CONFIRMED_SHARE:g} of those frames, within the "
+              "coarse threshold of the estimate")
 
 
 @dataclass(frozen=True)
@@ -275,9 +284,11 @@ class VerdictRule:
                        rule=self.text())
 
     def decide(self, value: float, appearance: float | None = None,
-               consistency: float | None = None) -> Verdict:
+               consistency: float | None = None, views: ViewCheck | None = None) -> Verdict:
         """The verdict on statistic `value` and, for a bundle, how its frames match the map where
-        the estimate puts them (`consistency`) or, without that, their median top cosine."""
+        the estimate puts them (`consistency`; when that falls short, whether the map's node
+        images confirm the estimate: `views`, asked only then) or, without that, their median
+        top cosine."""
         if self.threshold is None:
             return self._verdict(None, value, self.undetermined)
         if value < self.threshold:
@@ -287,10 +298,14 @@ class VerdictRule:
                 and np.isfinite(consistency):
             if consistency >= self.consistency:
                 return self._verdict(True, value)
+            checked = None if views is None else views()
+            if checked is not None and checked.accepted:
+                return self._verdict(True, value)
+            images = "" if checked is None else f"; the node images: {checked.reason}"
             return self._verdict(False, value, f"the votes agree, but the frames match the map's nodes where "
                                                f"the estimate puts them with {consistency:.3f}, below "
                                                f"{self.consistency:.3f}: a place that resembles the map, "
-                                               "or a view of it the map lacks")
+                                               f"or a view of it the map lacks{images}")
         looks, floor = self.appearance, self.floor
         if self.statistic != "bundle" or looks is None or floor is None or appearance is None \
                 or not np.isfinite(appearance) or appearance >= looks:
@@ -321,8 +336,9 @@ class VerdictRule:
         if self.consistency is not None:
             c = f"{self.consistency:.4f}"
             return (f"known when the {name} >= {t} and the frames' mean best cosine with the map's nodes "
-                    f"where the estimate puts them >= {c} ({CONSISTENCY_SHARE:g} x the image threshold); "
-                    f"unknown when the {name} < {t} or that mean < {c} (thresholds from {on}); a bundle "
+                    f"where the estimate puts them >= {c} ({CONSISTENCY_SHARE:g} x the image threshold) or, "
+                    f"below that mean, the map's node images confirm the estimate ({VIEWS_RULE}); "
+                    f"unknown when the {name} < {t} or neither holds (thresholds from {on}); a bundle "
                     f"without that mean: known when the frames' median top cosine >= {a} (the map's "
                     f"{self.appearance_name} threshold), undetermined when that median is >= {f} but < {a}, "
                     "else unknown")
@@ -613,13 +629,16 @@ def verdict_problem(graph: EmbeddingPoseGraph) -> str | None:
     return None
 
 
-def assess(graph: EmbeddingPoseGraph, estimate: PoseEstimate, profile: RelocProfile | None = None) -> Verdict:
+def assess(graph: EmbeddingPoseGraph, estimate: PoseEstimate, profile: RelocProfile | None = None,
+           views: ViewCheck | None = None) -> Verdict:
     """The map's verdict on a re-localization estimate made under `profile` (default: the
-    map's): one call for Python users, what `epg locate` prints."""
+    map's): one call for Python users, what `epg locate` prints. `views`: how the map's node
+    images judge a bundle's estimate (`epg.tasks.align_views.bundle_views`), asked only when its
+    frames' consistency falls short."""
     thresholds = map_thresholds(graph, profile)
     calibration = "stored" if thresholds == stored_thresholds(graph) else "recalibrated"
     verdict = judge(thresholds, estimate.method, statistic_of(estimate), estimate.appearance,
-                    estimate.consistency)
+                    estimate.consistency, views)
     return replace(verdict, calibration=calibration)
 
 
@@ -633,12 +652,13 @@ def statistic_of(estimate: PoseEstimate) -> float:
 
 
 def judge(thresholds: Thresholds, method: str, value: float, appearance: float | None = None,
-          consistency: float | None = None) -> Verdict:
+          consistency: float | None = None, views: ViewCheck | None = None) -> Verdict:
     """The verdict on an estimate of `method` whose statistic (`statistic_of`: top cosine, or
     bundle support) is `value`; a bundle's frames must also match the map's nodes where the
-    estimate puts them (`consistency`) or, without that, reach the map's appearance threshold
-    with their median top cosine (`appearance`) (`verdict_rule`: the rule and its numbers)."""
-    return verdict_rule(thresholds, method).decide(value, appearance, consistency)
+    estimate puts them (`consistency`, or else the node images confirm it: `views`) or, without
+    that, reach the map's appearance threshold with their median top cosine (`appearance`)
+    (`verdict_rule`: the rule and its numbers)."""
+    return verdict_rule(thresholds, method).decide(value, appearance, consistency, views)
 
 
 def calibrate_and_store(graph: EmbeddingPoseGraph, profile: RelocProfile | None = None) -> Thresholds:
