@@ -202,7 +202,17 @@ def judge_queries(search: MapSearch, queries: QuerySet, stride: int, images: boo
                                   "appearance": round(float(estimate.appearance), 4),
                                   "consistency": finite(estimate.consistency),
                                   "seen": seen, "frames": len(frames),
+                                  "views": _views_state(location.details.get("views")),
+                                  "error_m": round(float(dxyz[0]), 3), "error_deg": round(float(dang[0]), 2),
                                   "reason": verdict.reason})
+
+
+def _views_state(views: dict[str, Any] | None) -> str | None:
+    """How the node images judged a bundle whose consistency fell short: `confirmed` (they made
+    it known and set its pose), `refused`, or None (not asked, or no node images)."""
+    if views is None:
+        return None
+    return "confirmed" if views.get("pose_from") else "refused"
 
 
 def finite(value: float) -> float | None:
