@@ -16,7 +16,14 @@ from epg.data.frame import Frame
 from epg.geometry.poses import pose_errors
 from epg.graph.epg import EmbeddingPoseGraph
 from epg.graph.storage import load_map
-from epg.tasks.align_views import MIN_VIEW_NODES, ViewAlignment, bundle_views
+from epg.tasks.align_views import (
+    MIN_VIEW_NODES,
+    PREDICT_DEG,
+    PREDICT_M,
+    ViewAlignment,
+    beside_nodes,
+    bundle_views,
+)
 from epg.tasks.locate import locate_bundle
 from epg.tasks.query import MapSearch
 from epg.tasks.verdict import (
@@ -114,6 +121,28 @@ class TestBundleViews:
         frames = bundle(small_world / "walk1", 100)
         views = views_of(graph, frames, off(frames[len(frames) // 2].pose, 100.0, 0.0))
         assert views is not None and not views.accepted and views.predicted == 0
+
+
+class TestBesideNodes:
+    def test_each_pose_gets_its_nearest_nodes_beside_it_facing_its_way(self, world_map: Path) -> None:
+        graph = load_map(world_map)
+        poses = np.stack([off(graph.poses[n], 0.2, 5.0) for n in range(0, len(graph), 3)])
+        for per_pose in (1, 2, 3):
+            placed = beside_nodes(graph, poses, per_pose=per_pose)
+            rows = [row for row, _ in placed]
+            assert set(rows) == set(range(len(poses))) and max(rows.count(r) for r in rows) <= per_pose
+            for row, node in placed:
+                assert np.linalg.norm(graph.positions[node] - poses[row, :3, 3]) <= PREDICT_M
+                assert graph.poses[node, :3, 2] @ poses[row, :3, 2] >= np.cos(np.radians(PREDICT_DEG))
+            for row in range(len(poses)):
+                mine = [n for r, n in placed if r == row]
+                distance = np.linalg.norm(graph.positions[mine] - poses[row, :3, 3], axis=1)
+                assert np.all(np.diff(distance) >= 0)
+
+    def test_nothing_is_beside_a_pose_far_away_or_an_empty_list(self, world_map: Path) -> None:
+        graph = load_map(world_map)
+        assert beside_nodes(graph, off(graph.poses[0], 100.0, 0.0)[None]) == []
+        assert beside_nodes(graph, np.zeros((0, 4, 4))) == []
 
 
 class _Asked:

@@ -68,6 +68,11 @@ MIN_CONFIRMED_SHARE = 0.5
 halves 0.96, two look-alike rooms 0.11-0.21: docs/design.md section 27)."""
 MAX_PREDICTED = MAX_SESSION_VIEWS
 """Predicted pairs matched at most (spread evenly over the session's time)."""
+BUNDLE_NODES_PER_FRAME = 2
+"""Map nodes each frame of a bundle is matched with (`bundle_views`): the nearest beside it. Two,
+not one: a short stretch stands beside few nodes, and 4 distinct ones must agree (seeds 30-33:
+own correct bundles known 68/74 with one, 71/74 with two, nothing else changed; docs/design.md
+section 30)."""
 ACCURACY_M = 0.25
 ACCURACY_DEG = 3.0
 """The accuracy an accepted alignment must reach (`accuracy_bounds`): issue 32's target."""
@@ -227,10 +232,11 @@ def predicted_pairs(session: EmbeddingPoseGraph, target: EmbeddingPoseGraph, T: 
     return [out[i] for i in spread_indices(len(out), max_pairs)] if len(out) > max_pairs else out
 
 
-def beside_nodes(target: EmbeddingPoseGraph, poses: NDArray[np.float64], scale: float = 1.0
-                 ) -> list[tuple[int, int]]:
-    """(row, map node) for each of `poses` [n, 4, 4] (in the map's world) that has a map node
-    within PREDICT_M (times `scale`) viewing within PREDICT_DEG of its direction: the nearest."""
+def beside_nodes(target: EmbeddingPoseGraph, poses: NDArray[np.float64], scale: float = 1.0,
+                 per_pose: int = 1) -> list[tuple[int, int]]:
+    """(row, map node) for each of `poses` [n, 4, 4] (in the map's world) and the map nodes within
+    PREDICT_M (times `scale`) viewing within PREDICT_DEG of its direction: the `per_pose`
+    nearest."""
     if not len(poses) or not len(target):
         return []
     near = cKDTree(target.positions).query_ball_point(poses[:, :3, 3], PREDICT_M * scale)
@@ -243,7 +249,7 @@ def beside_nodes(target: EmbeddingPoseGraph, poses: NDArray[np.float64], scale: 
         candidates = candidates[target.poses[candidates, :3, 2] @ poses[row, :3, 2] >= facing]
         if len(candidates):
             distance = np.linalg.norm(target.positions[candidates] - poses[row, :3, 3], axis=1)
-            out.append((row, int(candidates[int(np.argmin(distance))])))
+            out += [(row, int(c)) for c in candidates[np.argsort(distance, kind="stable")[:per_pose]]]
     return out
 
 
@@ -418,7 +424,7 @@ def bundle_views(target: EmbeddingPoseGraph, images: Sequence[NDArray[np.uint8]]
     tell a part seen from a place that resembles it (docs/design.md section 30)."""
     T = np.asarray(odometry, dtype=np.float64)
     estimate = pose @ np.linalg.inv(T[middle])
-    placed = beside_nodes(target, transform_poses(estimate, T))
+    placed = beside_nodes(target, transform_poses(estimate, T), per_pose=BUNDLE_NODES_PER_FRAME)
     theirs = _Features(target)
     try:
         pairs = [p for p in (_frame_pair(target, theirs, images, intrinsics, T, row, node)
@@ -428,17 +434,17 @@ def bundle_views(target: EmbeddingPoseGraph, images: Sequence[NDArray[np.uint8]]
     finally:
         theirs.close()
     alignment = view_consensus(pairs)
-    alignment.predicted = len(placed)
-    alignment.confirmed = sum(confirms(p, alignment.transform) for p in pairs)
+    alignment.predicted = len({row for row, _ in placed})
+    alignment.confirmed = len({p.session_node for p in pairs if confirms(p, alignment.transform)})
     if not alignment.accepted:
         return alignment
-    needed = int(np.ceil(MIN_CONFIRMED_SHARE * len(placed)))
+    needed = int(np.ceil(MIN_CONFIRMED_SHARE * alignment.predicted))
     dxyz, dang = pose_errors(alignment.transform @ T[middle], pose)
     coarse = environment_of_build(target.build, target.grid.dl).coarse_m
     if alignment.confirmed < needed:
         alignment.accepted = False
-        alignment.reason = (f"the estimate puts {len(placed)} frames beside map nodes facing the same way, "
-                            f"but only {alignment.confirmed} of their images match there ({needed} needed)")
+        alignment.reason = (f"the estimate puts {alignment.predicted} frames beside map nodes facing the "
+                            f"same way, but only {alignment.confirmed} of them match there ({needed} needed)")
     elif dxyz[0] > coarse or dang[0] > PREDICT_DEG:
         alignment.accepted = False
         alignment.reason = (f"the node images agree on a pose {dxyz[0]:.2f} m / {dang[0]:.0f} deg from the "
