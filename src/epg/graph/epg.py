@@ -341,6 +341,19 @@ class EmbeddingPoseGraph:
             return self.codecs[modality].decode(codes, np.float16).astype(np.float32)
         return np.asarray(self.embedding(modality)[rows], dtype=np.float32)
 
+    def embedding_chunks(self, modality: str, rows: int) -> Iterator[NDArray[np.float16]]:
+        """The [N, d] embeddings of `modality`, `rows` of them at a time in node order, as
+        `embedding` gives them, without holding the map's whole: fp16 rows of a memory-mapped
+        tensor have their pages released after each chunk (`scan_chunks`), and on a map keeping
+        only codes each chunk's codes are decoded alone (`embedding_rows`'s decode, the same
+        bytes as the whole decode's rows; nothing kept in the decode cache)."""
+        if modality not in self.embeddings and modality in self.codes and modality not in self._decoded:
+            codec = self.codecs[modality]
+            for part in scan_chunks(self.stored_codes(modality), rows):
+                yield codec.decode(part, np.float16)
+            return
+        yield from scan_chunks(self.embedding(modality), rows)
+
     def stored_codes(self, modality: str) -> NDArray[np.uint8]:
         """The [N, code_size] codes of `modality`, compared with the file's checksum on first use."""
         return self.checked(f"code/{modality}", self.codes[modality])

@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from itertools import pairwise
@@ -421,6 +421,69 @@ class CodeScanIndex:
             raise MapFileError("the stored search index does not match the map's codes; "
                                "run 'epg index MAP' to rebuild it")
         return cls(codec, codes, rerank, index=index, shards=shards)
+
+
+SCAN_QUERY_BLOCK = 256
+"""Queries `exact_scan` scores against a tile at once (the last block padded with zeros)."""
+SCAN_TILE = 1024
+"""Rows `exact_scan` scores at once: every product it makes has the same shape
+([SCAN_QUERY_BLOCK, d] x [d, SCAN_TILE], the map's last tile padded with zeros), so a row's
+score does not depend on how the rows were chunked (a BLAS product's rounding depends on its
+shape: one product over a whole chunk would score a row differently in another chunking)."""
+
+_HEAP_ROWS = 64
+"""Queries whose heaps one FAISS `addn` call feeds: 64 x SCAN_TILE scores stay below the size
+(100,000) from which FAISS spreads the call over OpenMP threads, which cost 3-30 times the
+work itself on 2 busy cores (measured 2026-12-25: 20 ns a score in a calibration, 0.64 alone)."""
+
+
+def exact_scan(chunks: Iterable[ArrayLike], queries: ArrayLike, k: int) -> SearchResult:
+    """Exact top-k by inner product of each query row over the rows `chunks` gives in turn (a
+    map's rows in node order, e.g. `EmbeddingPoseGraph.embedding_chunks`), holding one chunk,
+    one float32 tile of SCAN_TILE rows and one block of scores at a time, whatever the rows'
+    number: an `exact` `EmbeddingIndex`'s answer over all of them without its float32 copy of
+    all. The same answer whatever the chunking (SCAN_TILE), bit for bit; each query keeps a
+    FAISS heap of its best k (ids -1, scores -inf where fewer rows exist) fed in row order
+    and sorted as FAISS sorts its own, so ties resolve as in a FAISS search of the whole. The
+    scores are those of FAISS's within float rounding (it computes them another way)."""
+    q = np.ascontiguousarray(np.atleast_2d(queries), dtype=np.float32)
+    blocks = -(-len(q) // SCAN_QUERY_BLOCK)
+    padded = np.zeros((blocks * SCAN_QUERY_BLOCK, q.shape[1]), np.float32)
+    padded[:len(q)] = q
+    heap = faiss.ResultHeap(len(q), max(1, int(k)), keep_max=True)
+    tile = np.zeros((SCAN_TILE, q.shape[1]), np.float32)
+    filled = start = 0
+    for chunk in chunks:
+        rows = np.asarray(chunk)
+        if rows.ndim != 2 or rows.shape[1] != q.shape[1]:
+            raise EpgError(f"query embedding is {q.shape[1]}-d but the map's are {rows.shape[-1]}-d")
+        taken = 0
+        while taken < len(rows):
+            n = min(SCAN_TILE - filled, len(rows) - taken)
+            tile[filled:filled + n] = rows[taken:taken + n]
+            filled, taken = filled + n, taken + n
+            if filled == SCAN_TILE:
+                _score_tile(heap, padded, tile, filled, start)
+                start, filled = start + filled, 0
+    if filled:
+        tile[filled:] = 0.0
+        _score_tile(heap, padded, tile, filled, start)
+        start += filled
+    heap.finalize()
+    keep = min(heap.k, start)
+    return SearchResult(np.where(heap.I >= 0, heap.D, -np.inf).astype(np.float32)[:, :keep],
+                        heap.I[:, :keep].copy())
+
+
+def _score_tile(heap: faiss.ResultHeap, queries: NDArray[np.float32], tile: NDArray[np.float32],
+                rows: int, start: int) -> None:
+    """Feed `heap` the scores of the first `rows` rows of `tile` (node ids from `start`) with
+    each block of SCAN_QUERY_BLOCK `queries` (padded: the last block's extra rows unused)."""
+    for a in range(0, heap.nq, SCAN_QUERY_BLOCK):
+        scores = queries[a:a + SCAN_QUERY_BLOCK] @ tile.T
+        for b in range(a, min(a + SCAN_QUERY_BLOCK, heap.nq), _HEAP_ROWS):
+            used = np.ascontiguousarray(scores[b - a:min(b - a + _HEAP_ROWS, heap.nq - a), :rows])
+            heap.heaps.addn(rows, faiss.swig_ptr(used), start, b, len(used))
 
 
 SearchIndex = EmbeddingIndex | PQIndex | CodeScanIndex

@@ -25,6 +25,7 @@ from numpy.typing import ArrayLike, NDArray
 from epg import checks
 from epg.errors import ConfigError
 from epg.presets import INDOOR, OUTDOOR, environment_of_build
+from epg.tasks.index import SearchResult
 from epg.tasks.query import MapSearch
 
 INDOOR_SIGMA_XYZ = INDOOR.sigma_xyz
@@ -241,9 +242,15 @@ def candidates_of(search: MapSearch, embeddings: NDArray[np.float32], k: int,
                   modality: str = "localization") -> tuple[NDArray[np.int64], NDArray[np.float64]]:
     """Top-k node ids [n, k] of each embedding row (-1 where the map has fewer nodes) and their
     cosine scores (NaN there)."""
-    result = search.index(modality).search(embeddings, k)
-    ids = np.full((len(embeddings), k), -1, np.int64)
-    scores = np.full((len(embeddings), k), np.nan)
+    return padded_candidates(search.index(modality).search(embeddings, k), k)
+
+
+def padded_candidates(result: SearchResult, k: int) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """A search's first `k` ids [n, k] and scores of each row, padded with -1 and NaN where it
+    found fewer."""
+    result = SearchResult(result.scores[:, :k], result.ids[:, :k])
+    ids = np.full((len(result.ids), k), -1, np.int64)
+    scores = np.full((len(result.ids), k), np.nan)
     ids[:, : result.ids.shape[1]] = result.ids
     scores[:, : result.ids.shape[1]] = result.scores
     return ids, scores
@@ -274,10 +281,13 @@ Refine = Callable[[int, NDArray[np.float64]], tuple[NDArray[np.float64], bool]]
 
 def bundle_relocalize(search: MapSearch, embeddings: NDArray[np.float32], odometry: ArrayLike,
                       config: BundleConfig = BundleConfig(), refine: Refine | None = None,
-                      middle: int | None = None) -> BundleResult:
+                      middle: int | None = None, found: SearchResult | None = None) -> BundleResult:
     """Bundle (or, with `refine`, ICP-bundle) re-localization of frame `middle` of a bundle
-    given each frame's localization embedding [K_b, d] and odometry poses [K_b, 4, 4]."""
-    ids, scores = candidates_of(search, embeddings, config.k_c)
+    given each frame's localization embedding [K_b, d] and odometry poses [K_b, 4, 4];
+    `found`: the frames' localization search already made (at least `config.k_c` a frame, the
+    verdict's calibration searches all its frames at once), else `search`'s index is asked."""
+    ids, scores = candidates_of(search, embeddings, config.k_c) if found is None else \
+        padded_candidates(found, config.k_c)
     candidates = node_poses(search, ids)
     refined = 0
     if refine is not None:
@@ -321,6 +331,6 @@ def place_consistency(search: MapSearch, embeddings: NDArray[np.float32], odomet
         near = np.flatnonzero(np.linalg.norm(positions - frame_pose[:3, 3], axis=1) <= radius_m)
         near = near[views[near] @ frame_pose[:3, 2] >= cos_limit]
         if len(near):
-            nodes = np.asarray(graph.embedding("localization")[near], dtype=np.float32)
+            nodes = graph.embedding_rows("localization", near)
             best[i] = max(0.0, float(np.max(nodes @ x[i])))
     return float(np.mean(best))

@@ -51,7 +51,7 @@ from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 import epg
 from epg.graph.codec import DECODE_CHUNK
@@ -65,7 +65,7 @@ from epg.graph.epg import (
 from epg.graph.storage import tensor_checksum
 from epg.io.pages import scan_chunks
 from epg.presets import environment_of_build
-from epg.tasks.index import EmbeddingIndex
+from epg.tasks.index import SearchResult, exact_scan
 from epg.tasks.profile import RelocProfile, map_profile, store_profile
 from epg.tasks.query import MapSearch
 from epg.tasks.relocalize import BundleConfig, PoseEstimate, bundle_estimate, bundle_relocalize
@@ -82,6 +82,14 @@ BUNDLE_NODES = 5
 """Nodes per leave-one-out bundle (a real bundle of ~5 s covers a few cells)."""
 MAX_CALIBRATION_NODES = 2000
 """Nodes (evenly spread) used to calibrate a large map."""
+CALIBRATION_SCAN_ROWS = DECODE_CHUNK
+"""Map rows a calibration search holds at once (`calibration_search`). Every search the
+calibration makes is an exact scan of the whole map, one for all its queries, reading the
+localization embeddings this many rows at a time (decoded chunk by chunk on a map keeping
+only codes): the thresholds are the whole map's exact ones (a foreign query's top cosine grows
+with the nodes searched, so a sub-map or an approximate index would give others), in memory
+one chunk (65,536 x 512 fp16 and float32: 200 MB) beside the map, not 10.2 GB of fp16 and a
+20.5 GB float32 copy at 10 M nodes (docs/design.md section 14)."""
 MIN_VERDICT_NODES = 30
 """Fewer nodes: the verdict is undetermined (docs/design.md section 21)."""
 MIN_VERDICT_DIM = 16
@@ -355,42 +363,73 @@ def _sample_nodes(n: int, limit: int) -> NDArray[np.int64]:
     return np.unique(np.linspace(0, n - 1, min(n, limit)).astype(np.int64)) if n else np.zeros(0, np.int64)
 
 
-def loo_simple_scores(embeddings: NDArray[Any], nodes: NDArray[np.int64]) -> NDArray[np.float64]:
-    """Best cosine of each node in `nodes` against all other nodes."""
-    x = np.asarray(embeddings, dtype=np.float32)
-    result = EmbeddingIndex(x, "exact").search(x[nodes], 2)
-    best = np.where(result.ids[:, 0] == nodes, result.scores[:, 1], result.scores[:, 0])
-    return np.asarray(best, dtype=np.float64)
+def calibration_search(graph: EmbeddingPoseGraph, queries: ArrayLike, k: int) -> SearchResult:
+    """The exact top-k of each query over the map's localization embeddings, read
+    CALIBRATION_SCAN_ROWS rows at a time (`epg.tasks.index.exact_scan`): the scan every
+    calibration search makes (module doc: bounded in memory whatever the map's size)."""
+    return exact_scan(graph.embedding_chunks("localization", CALIBRATION_SCAN_ROWS), queries,
+                      min(int(k), len(graph)))
 
 
-def loo_bundle_scores(graph: EmbeddingPoseGraph, nodes: NDArray[np.int64], config: BundleConfig,
-                      width: int = BUNDLE_NODES) -> NDArray[np.float64]:
-    """Supports of leave-one-out bundles: `width` consecutive nodes of one sequence
-    centred on each of `nodes`, each node's candidates drawn from the other nodes."""
-    x = np.asarray(graph.embedding("localization"), dtype=np.float32)
-    index = EmbeddingIndex(x, "exact")
+def loo_bundle_members(graph: EmbeddingPoseGraph, nodes: NDArray[np.int64],
+                       width: int = BUNDLE_NODES) -> list[NDArray[np.int64]]:
+    """The leave-one-out bundle centred on each of `nodes`: up to `width` consecutive nodes of
+    its sequence (in time), the node included."""
     order = np.lexsort((graph.timestamps, graph.sequence))
     position = np.empty(len(order), np.int64)
     position[order] = np.arange(len(order))
-    k = config.k_c
+    sequence = np.asarray(graph.sequence)
     out = []
     for node in nodes.tolist():
         p = position[node]
         same = order[max(0, p - width // 2): p + width // 2 + 1]
-        members = same[graph.sequence[same] == graph.sequence[node]]
-        if len(members) < 2:
+        out.append(same[sequence[same] == sequence[node]])
+    return out
+
+
+def loo_simple_scores(nodes: NDArray[np.int64], found: SearchResult) -> NDArray[np.float64]:
+    """Best cosine of each node in `nodes` against all other nodes, from `found`: each node's
+    own exact search (at least its top 2)."""
+    best = np.where(found.ids[:, 0] == nodes, found.scores[:, 1], found.scores[:, 0])
+    return np.asarray(best, dtype=np.float64)
+
+
+def loo_bundle_scores(graph: EmbeddingPoseGraph, nodes: NDArray[np.int64],
+                      members: list[NDArray[np.int64]], rows: NDArray[np.int64], found: SearchResult,
+                      config: BundleConfig) -> NDArray[np.float64]:
+    """Supports of leave-one-out bundles: `members[i]`, the consecutive nodes of one sequence
+    around `nodes[i]` (`loo_bundle_members`), each node's candidates drawn from the other
+    nodes; `found[j]`: the exact search of node `rows[j]` (at least its top `config.k_c` + 1)."""
+    k = config.k_c
+    out = []
+    for node, group in zip(nodes.tolist(), members, strict=True):
+        if len(group) < 2:
             continue
-        result = index.search(x[members], k + 1)
-        ids = np.full((len(members), k), -1, np.int64)
-        for row, (member, found) in enumerate(zip(members, result.ids, strict=True)):
-            others = found[(found != member) & (found >= 0)][:k]
+        hits = found.ids[np.searchsorted(rows, group), :k + 1]
+        ids = np.full((len(group), k), -1, np.int64)
+        for row, (member, near) in enumerate(zip(group, hits, strict=True)):
+            others = near[(near != member) & (near >= 0)][:k]
             ids[row, :len(others)] = others
         candidates = graph.poses[np.maximum(ids, 0)].copy()
         candidates[ids < 0] = np.nan
-        middle = int(np.flatnonzero(members == node)[0])
-        result_b = bundle_estimate(candidates, graph.poses[members], config, ids, middle=middle)
+        middle = int(np.flatnonzero(group == node)[0])
+        result_b = bundle_estimate(candidates, graph.poses[group], config, ids, middle=middle)
         out.append(statistic_of(result_b.estimate))
     return np.asarray(out, dtype=np.float64)
+
+
+def loo_scores(graph: EmbeddingPoseGraph, max_nodes: int, config: BundleConfig
+               ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Leave-one-out scores of up to `max_nodes` nodes (evenly spread): their best other-node
+    cosines and the supports of the bundles around them, from one exact scan of the map for
+    every node of those bundles (`calibration_search`)."""
+    nodes = _sample_nodes(len(graph), max_nodes)
+    members = loo_bundle_members(graph, nodes)
+    rows = np.unique(np.concatenate([nodes, *members]))
+    found = calibration_search(graph, graph.embedding_rows("localization", rows), max(2, config.k_c + 1))
+    at = np.searchsorted(rows, nodes)
+    simple = loo_simple_scores(nodes, SearchResult(found.scores[at], found.ids[at]))
+    return simple, loo_bundle_scores(graph, nodes, members, rows, found, config)
 
 
 def held_out_frames(graph: EmbeddingPoseGraph
@@ -406,43 +445,56 @@ def held_out_frames(graph: EmbeddingPoseGraph
     return np.asarray(held, dtype=np.float32), np.asarray(poses, dtype=np.float64), runs
 
 
-def held_out_scores(graph: EmbeddingPoseGraph, config: BundleConfig, search: MapSearch | None = None
+def held_out_search(graph: EmbeddingPoseGraph, config: BundleConfig,
+                    search_k: int = LOOK_ALIKE_SEARCH) -> SearchResult | None:
+    """The held-out frames' exact search of the map, deep enough for their bundles
+    (`config.k_c`) and their look-alikes (`search_k`): one scan for all (`calibration_search`);
+    None without held-out frames."""
+    held = held_out_frames(graph)
+    return None if held is None else calibration_search(graph, held[0], max(1, config.k_c, search_k))
+
+
+def held_out_scores(graph: EmbeddingPoseGraph, config: BundleConfig, found: SearchResult | None = None
                     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None:
     """Top cosines of the build's held-out frames, the supports of their bundles and each
-    bundle's median top cosine, re-localized against the map as a live query is (`search`:
-    an exact search of the map, made here when not given); None without held-out frames."""
+    bundle's median top cosine, re-localized against the map as a live query is (`found`:
+    their exact search, `held_out_search`'s, made here when not given); None without
+    held-out frames."""
     held = held_out_frames(graph)
     if held is None:
         return None
     queries, poses, runs = held
-    search = search or MapSearch(graph, index_kind="exact")
-    top = np.asarray(search.index("localization").search(queries, 1).scores[:, 0], dtype=np.float64)
+    found = found or calibration_search(graph, queries, max(1, config.k_c))
+    search = MapSearch(graph, index_kind="exact")  # for the graph: its index is never built
+    top = np.asarray(found.scores[:, 0], dtype=np.float64)
     supports, medians = [], []
     for run in np.unique(runs).tolist():
         rows = np.flatnonzero(runs == run)
-        found = bundle_relocalize(search, queries[rows], poses[rows], config)
-        supports.append(statistic_of(found.estimate))
+        mine = SearchResult(found.scores[rows], found.ids[rows])
+        relocalized = bundle_relocalize(search, queries[rows], poses[rows], config, found=mine)
+        supports.append(statistic_of(relocalized.estimate))
         medians.append(float(np.median(top[rows])))
     return top, np.asarray(supports, dtype=np.float64), np.asarray(medians, dtype=np.float64)
 
 
-def look_alike_scores(graph: EmbeddingPoseGraph, radius_m: float, search: MapSearch | None = None,
+def look_alike_scores(graph: EmbeddingPoseGraph, radius_m: float, found: SearchResult | None = None,
                       search_k: int = LOOK_ALIKE_SEARCH
                       ) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
     """What places the map did not see score: each held-out frame's best match among the nodes
-    farther than `radius_m` from where it was taken (another place that merely looks alike).
+    farther than `radius_m` from where it was taken (another place that merely looks alike),
+    among its best `search_k` (`found`: the frames' exact search, made here when not given).
     Returns those top cosines and each held-out run's median of them (runs with no far match
     left out); None without held-out frames."""
     held = held_out_frames(graph)
     if held is None:
         return None
     queries, poses, runs = held
-    search = search or MapSearch(graph, index_kind="exact")
-    found = search.index("localization").search(queries, min(len(graph), search_k))
+    found = found or calibration_search(graph, queries, search_k)
     best = np.full(len(queries), np.nan)
     for row in range(len(queries)):
-        valid = found.ids[row] >= 0
-        far = np.linalg.norm(graph.positions[found.ids[row][valid]] - poses[row, :3, 3], axis=1) > radius_m
+        near = found.ids[row][:search_k]
+        valid = near >= 0
+        far = np.linalg.norm(graph.positions[near[valid]] - poses[row, :3, 3], axis=1) > radius_m
         keep = np.flatnonzero(valid)[far]
         if len(keep):
             best[row] = found.scores[row][keep[0]]
@@ -513,8 +565,8 @@ def calibrate(graph: EmbeddingPoseGraph, profile: RelocProfile | None = None,
     if why is not None:
         return Thresholds(None, None, {"simple": 0, "bundle": 0},
                           undetermined={"simple": why, "bundle": why}, **stamp)
-    search = MapSearch(graph, index_kind="exact")
-    held = held_out_scores(graph, config, search)
+    found = held_out_search(graph, config)
+    held = held_out_scores(graph, config, found)
     undetermined: dict[str, str] = {}
     appearance: float | None = None
     if held is not None:
@@ -525,15 +577,13 @@ def calibrate(graph: EmbeddingPoseGraph, profile: RelocProfile | None = None,
             appearance = APPEARANCE_MARGIN * float(np.quantile(medians, HELD_OUT_QUANTILE))
         samples, rule, source = {"simple": len(top), "bundle": len(supports)}, HELD_OUT_RULE, "held-out"
         radius = LOOK_ALIKE_RADIUS_COARSE * environment_of_build(graph.build, graph.grid.dl).coarse_m
-        alike = look_alike_scores(graph, radius, search)
+        alike = look_alike_scores(graph, radius, found)
         if alike is not None:
             simple, appearance = _raise_above_look_alikes(simple, appearance, top, medians, alike,
                                                           undetermined)
             samples["look_alike_frames"], samples["look_alike_bundles"] = len(alike[0]), len(alike[1])
     else:
-        nodes = _sample_nodes(len(graph), max_nodes)
-        simple_scores = loo_simple_scores(graph.embedding("localization"), nodes)
-        bundles = loo_bundle_scores(graph, nodes, config)
+        simple_scores, bundles = loo_scores(graph, max_nodes, config)
         simple = float(np.quantile(simple_scores, SIMPLE_QUANTILE)) if len(simple_scores) else None
         bundle = LOO_BUNDLE_MARGIN * float(np.quantile(bundles, BUNDLE_QUANTILE)) if len(bundles) else None
         samples = {"simple": len(simple_scores), "bundle": len(bundles)}
