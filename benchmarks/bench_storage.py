@@ -64,7 +64,7 @@ from epg.graph.epg import (
     first_non_finite_row,
 )
 from epg.tasks.index import store_indexes
-from epg.tasks.verdict import calibrate, store_thresholds
+from epg.tasks.verdict import calibrate_and_store
 
 BLOCK_M = 50.0
 RATE_HZ = 10.0
@@ -317,6 +317,13 @@ def peak_rss_mb() -> float:
         return next(int(line.split()[1]) * 1024 / 1e6 for line in f if line.startswith("VmHWM"))
 
 
+def reset_peak_rss() -> None:
+    """Start `peak_rss_mb` afresh from the resident memory now (Linux `clear_refs` 5), so a
+    step's peak is measured apart from the steps before it."""
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+
+
 def city_graph(lanes: dict[str, NDArray[Any]], blocks: int, codes: dict[str, NDArray[np.uint8]],
                codecs: dict[str, PQCodec]) -> EmbeddingPoseGraph:
     """The codes-only map of the street grid: poses, keys and centering scores made in chunks,
@@ -342,19 +349,6 @@ def city_graph(lanes: dict[str, NDArray[Any]], blocks: int, codes: dict[str, NDA
         sequences=[{"name": f"car{v}", "format": "memory", "root": f"/data/city/car{v}",
                     "offset": [0.0, 0.0, 0.0]} for v in range(VEHICLES)],
         codes=codes, codecs=codecs)
-
-
-CALIBRATION_LANES = 400
-"""Lanes (10,000 nodes, whole places) of the sub-map the city's verdict is calibrated on."""
-
-
-def city_thresholds(graph: EmbeddingPoseGraph) -> None:
-    """Store the verdict's thresholds in the city map, as `epg build` does for a map, calibrated
-    on its first CALIBRATION_LANES lanes: calibrating the whole map, which `epg serve`'s warm-up
-    does for a map without them, scans the decoded localization embeddings exactly (118 s of a
-    141 s warm-up at 100 k nodes; 20 GB of float32 at 10 M)."""
-    sub = graph.subset(np.arange(min(len(graph), CALIBRATION_LANES * LANE_NODES)))
-    store_thresholds(graph, calibrate(sub))
 
 
 def city_encoders() -> dict[str, dict[str, Any]]:
@@ -458,7 +452,7 @@ def city_build(nodes: int, path: Path, queries: int, seed: int, code_model: bool
     times["graph_s"] = time.perf_counter() - t0
     say(f"{len(graph)} nodes, {len(graph.edges)} edges; RSS {rss_mb():.0f} MB, peak {peak_rss_mb():.0f} MB")
     t0 = time.perf_counter()
-    city_thresholds(graph)
+    calibrate_and_store(graph)  # as `epg build` does: the whole map, scanned in chunks
     times["verdict_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     stored = store_indexes(graph)
@@ -651,37 +645,45 @@ def city_fp16_map(nodes: int, path: Path, seed: int, say: Any) -> dict[str, Any]
 CITY_COMPRESS = """
 import json, sys, time
 sys.path.insert(0, sys.argv[3])
-from bench_storage import city_thresholds, peak_rss_mb, rss_mb, rss_parts_mb
+from bench_storage import peak_rss_mb, reset_peak_rss, rss_mb, rss_parts_mb
 from epg.graph.compress import compress_graph
 from epg.graph.storage import load_map, save_map
+from epg.tasks.verdict import calibrate_and_store
 out = {}
 t0 = time.perf_counter()
-graph = load_map(sys.argv[1], verify=True)
+graph = load_map(sys.argv[1], mmap=True, verify=True)
 out["load_s"], out["rss_load_mb"] = time.perf_counter() - t0, rss_mb()
 t0 = time.perf_counter()
 small = compress_graph(graph, log=lambda m: print(m, file=sys.stderr, flush=True))
 out["compress_s"], out["rss_compress_mb"], out["rss_compress_parts_mb"] = (
     time.perf_counter() - t0, rss_mb(), rss_parts_mb())
 out["peak_compress_rss_mb"] = peak_rss_mb()
+reset_peak_rss()
 t0 = time.perf_counter()
-city_thresholds(small)
-out["verdict_s"] = time.perf_counter() - t0
+thresholds = calibrate_and_store(small)
+out["verdict_s"], out["peak_verdict_rss_mb"] = time.perf_counter() - t0, peak_rss_mb()
+out["rss_verdict_mb"], out["rss_verdict_parts_mb"] = rss_mb(), rss_parts_mb()
+out["thresholds"] = {k: getattr(thresholds, k) for k in ("simple", "bundle", "appearance", "source",
+                                                          "samples", "undetermined", "nodes")}
+out["decoded_whole"] = sorted(small._decoded)
 t0 = time.perf_counter()
 save_map(small, sys.argv[2])
 out["save_s"] = time.perf_counter() - t0
 out["codes_only"] = not small.embeddings and sorted(small.codes) == ["localization", "semantic"]
 out["codes_mb"] = sum(c.nbytes for c in small.codes.values()) / 1e6
 out["poses_as_stored"] = not hasattr(small.pose_table, "shape")
-out["rss_mb"], out["peak_rss_mb"], out["rss_parts_mb"] = rss_mb(), peak_rss_mb(), rss_parts_mb()
+out["rss_mb"], out["rss_parts_mb"] = rss_mb(), rss_parts_mb()
+out["peak_since_compress_rss_mb"] = peak_rss_mb()
 print(json.dumps(out))
 """
 
 
 def city_compress(path: Path, say: Any) -> dict[str, Any]:
-    """Compress at city scale (issue 33): `compress_graph` (opq64) of an fp16 city map, as `epg
-    compress` does (loaded with `verify=True`, thresholds recalibrated, saved), in a fresh
-    process whose peak RSS is the compression's; the verdict is calibrated as the city build's
-    (`city_thresholds`: the whole map's exact scans do not fit at 10 M). The output is removed."""
+    """Compress at city scale (issue 33): what `epg compress MAP -o SMALL` runs (cli/compress_cmd:
+    `load_map(mmap=True, verify=True)`, `compress_graph` to opq64, `calibrate_and_store` on the
+    whole compressed map, `save_map`), step by step in a fresh process, with each step's time
+    and the peak RSS of the compress and, separately (the peak reset between), of the
+    verdict's calibration. The output is removed."""
     out_path = path.with_name(path.stem + ".opq64.epg")
     say(f"compressing {path.name} ({path.stat().st_size / 1e9:.2f} GB) in a fresh process")
     try:
@@ -733,7 +735,7 @@ def city_figures(path: Path, query_file: Path, serve: bool, requests: int, say: 
     header, meta, _ = storage.read_header(path)
     if serve and VERDICT_KEY not in meta.get("build", {}):
         sys.exit(f"bench_storage: {path} stores no verdict thresholds (built before --serve existed): "
-                 "epg serve's warm-up would calibrate the whole map (20 GB of float32 at 10 M); rebuild it")
+                 "epg serve's warm-up would calibrate it, an exact scan of the whole map; rebuild it")
     out: dict[str, Any] = {"file_mb": path.stat().st_size / 1e6,
                            "bytes_per_node": tensor_bytes(path, header["node/position"]["shape"][0])}
     if query_file.is_file():

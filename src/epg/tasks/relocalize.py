@@ -24,6 +24,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from epg import checks
 from epg.errors import ConfigError
+from epg.graph.epg import EmbeddingPoseGraph
 from epg.presets import INDOOR, OUTDOOR, environment_of_build
 from epg.tasks.index import SearchResult
 from epg.tasks.query import MapSearch
@@ -258,8 +259,16 @@ def padded_candidates(result: SearchResult, k: int) -> tuple[NDArray[np.int64], 
 
 def node_poses(search: MapSearch, ids: NDArray[np.int64]) -> NDArray[np.float64]:
     """Poses [..., 4, 4] of node ids (NaN where id is -1)."""
-    poses = search.graph.poses[np.maximum(ids, 0)].copy()
-    poses[ids < 0] = np.nan
+    return pose_matrices(search.graph, ids)
+
+
+def pose_matrices(graph: EmbeddingPoseGraph, ids: ArrayLike) -> NDArray[np.float64]:
+    """Poses [..., 4, 4] of node ids (NaN where id is -1), made from those nodes' stored rows
+    only (`EmbeddingPoseGraph.node_poses`): `graph.poses` would make and keep every node's
+    matrix (1.28 GB at 10 M nodes)."""
+    picked = np.asarray(ids, dtype=np.int64)
+    poses = graph.node_poses(np.maximum(picked, 0).reshape(-1)).matrices().reshape(*picked.shape, 4, 4)
+    poses[picked < 0] = np.nan
     return poses
 
 
@@ -269,8 +278,9 @@ def simple_estimates(search: MapSearch, embedding: NDArray[np.float32], k: int =
     confidence: their rank-weighted agreement (`agreement`), raw score: the cosine."""
     hits = search.search("localization", np.atleast_2d(embedding), k)[0]
     top = hits[0].score if hits else float("nan")
-    estimates = [PoseEstimate(search.graph.poses[h.node].copy(), 0.0, "simple", h.node, raw_score=h.score,
-                              appearance=top) for h in hits]
+    poses = pose_matrices(search.graph, [h.node for h in hits])
+    estimates = [PoseEstimate(pose, 0.0, "simple", h.node, raw_score=h.score, appearance=top)
+                 for pose, h in zip(poses, hits, strict=True)]
     set_confidences(estimates, sigma_xyz)
     return estimates
 
@@ -323,13 +333,14 @@ def place_consistency(search: MapSearch, embeddings: NDArray[np.float32], odomet
         return float("nan")
     T = np.asarray(odometry, dtype=np.float64)
     placed = pose @ np.linalg.inv(T[middle]) @ T
-    positions, views = graph.positions, graph.poses[:, :3, 2]
+    positions = graph.positions
     x = np.asarray(embeddings, dtype=np.float32)
     cos_limit = np.cos(np.radians(angle_deg))
     best = np.zeros(len(T))
     for i, frame_pose in enumerate(placed):
         near = np.flatnonzero(np.linalg.norm(positions - frame_pose[:3, 3], axis=1) <= radius_m)
-        near = near[views[near] @ frame_pose[:3, 2] >= cos_limit]
+        views = np.asarray(graph.rotations[near][:, :, 2], dtype=np.float64)
+        near = near[views @ frame_pose[:3, 2] >= cos_limit]
         if len(near):
             nodes = graph.embedding_rows("localization", near)
             best[i] = max(0.0, float(np.max(nodes @ x[i])))

@@ -68,7 +68,13 @@ from epg.presets import environment_of_build
 from epg.tasks.index import SearchResult, exact_scan
 from epg.tasks.profile import RelocProfile, map_profile, store_profile
 from epg.tasks.query import MapSearch
-from epg.tasks.relocalize import BundleConfig, PoseEstimate, bundle_estimate, bundle_relocalize
+from epg.tasks.relocalize import (
+    BundleConfig,
+    PoseEstimate,
+    bundle_estimate,
+    bundle_relocalize,
+    pose_matrices,
+)
 from epg.tasks.schema import VerdictFields
 
 HELD_OUT_QUANTILE = 0.05
@@ -410,10 +416,9 @@ def loo_bundle_scores(graph: EmbeddingPoseGraph, nodes: NDArray[np.int64],
         for row, (member, near) in enumerate(zip(group, hits, strict=True)):
             others = near[(near != member) & (near >= 0)][:k]
             ids[row, :len(others)] = others
-        candidates = graph.poses[np.maximum(ids, 0)].copy()
-        candidates[ids < 0] = np.nan
         middle = int(np.flatnonzero(group == node)[0])
-        result_b = bundle_estimate(candidates, graph.poses[group], config, ids, middle=middle)
+        result_b = bundle_estimate(pose_matrices(graph, ids), pose_matrices(graph, group), config, ids,
+                                   middle=middle)
         out.append(statistic_of(result_b.estimate))
     return np.asarray(out, dtype=np.float64)
 
