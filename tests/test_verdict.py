@@ -15,8 +15,13 @@ from epg.cli.main import main
 from epg.data.detect import open_sequence
 from epg.eval.protocol import builtin_protocol_data
 from epg.eval.recall import covered_by_map
-from epg.graph.epg import HELD_OUT_BUNDLE, HELD_OUT_PREFIX
+from epg.graph.codec import CodecSpec
+from epg.graph.compress import compress_graph
+from epg.graph.epg import HELD_OUT_BUNDLE, HELD_OUT_PREFIX, StoredPoses
 from epg.graph.storage import load_map
+from epg.tasks import verdict
+from epg.tasks.index import SCAN_QUERY_BLOCK, SCAN_TILE, EmbeddingIndex, exact_scan
+from epg.tasks.profile import map_profile
 from epg.tasks.query import MapSearch
 from epg.tasks.relocalize import BundleConfig, PoseEstimate, bundle_relocalize
 from epg.tasks.verdict import (
@@ -28,6 +33,8 @@ from epg.tasks.verdict import (
     Thresholds,
     assess,
     calibrate,
+    held_out_frames,
+    held_out_search,
     judge,
     map_thresholds,
     statistic_of,
@@ -285,3 +292,72 @@ class TestEvalVerdictsAreLocateVerdicts:
             simple = json.loads(capsys.readouterr().out)
             assert simple["verdict"] == rows[(f"walk2:{frame}", "simple")]["verdict"]
         assert {r["verdict"] for r in rows.values()} <= set(STATES)
+
+
+def unit_rows(n: int, d: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(n, d)).astype(np.float32)
+    return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float16)
+
+
+class TestExactScan:
+    """`exact_scan`: a chunked exact search, FAISS's exact answer without a float32 copy of the
+    rows, and the same bits whatever the chunking (issue 33)."""
+
+    def test_equals_an_exact_index_ties_included(self) -> None:
+        x = unit_rows(5000, 64)
+        x[100:104] = x[7]
+        x[4000:4003] = x[7]  # 8 nodes tie for the top of query 0
+        queries = np.concatenate([x[[7, 8]].astype(np.float32), unit_rows(300, 64, 1).astype(np.float32)])
+        whole = EmbeddingIndex(x, "exact").search(queries, 20)
+        found = exact_scan((x[a:a + 1500] for a in range(0, len(x), 1500)), queries, 20)
+        assert np.array_equal(found.ids, whole.ids)
+        np.testing.assert_allclose(found.scores, whole.scores, atol=1e-5)
+
+    def test_the_same_bits_whatever_the_chunking(self) -> None:
+        x = unit_rows(3 * SCAN_TILE + 77, 32)
+        queries = unit_rows(SCAN_QUERY_BLOCK + 5, 32, 2)
+        ref = exact_scan([x], queries, 9)
+        for rows in (1, 100, SCAN_TILE, 2 * SCAN_TILE + 1):
+            got = exact_scan((x[a:a + rows] for a in range(0, len(x), rows)), queries, 9)
+            assert np.array_equal(got.scores, ref.scores) and np.array_equal(got.ids, ref.ids), rows
+
+    def test_fewer_rows_than_k_and_none(self) -> None:
+        x = unit_rows(3, 16)
+        found = exact_scan([x], x, 10)
+        assert found.ids.shape == (3, 3) and (found.ids[:, 0] == np.arange(3)).all()
+        empty = exact_scan([], x, 4)
+        assert empty.ids.shape == (3, 0) and empty.scores.shape == (3, 0)
+
+
+class TestBoundedCalibration:
+    """The verdict is calibrated on the whole map by exact scans read CALIBRATION_SCAN_ROWS rows
+    at a time: the thresholds of a whole-map exact search, nothing decoded or made whole."""
+
+    def test_held_out_search_is_the_whole_maps_exact_search(self, world_map: Path) -> None:
+        graph = load_map(world_map)
+        config = map_profile(graph).bundle_config()
+        held = held_out_frames(graph)
+        found = held_out_search(graph, config)
+        assert held is not None and found is not None
+        whole = MapSearch(graph, index_kind="exact").index("localization").search(held[0], found.ids.shape[1])
+        assert np.array_equal(found.ids, whole.ids)
+        np.testing.assert_allclose(found.scores, whole.scores, atol=1e-5)
+
+    @pytest.mark.parametrize("held_out", [True, False])
+    def test_thresholds_do_not_depend_on_the_chunk(self, world_map: Path, held_out: bool,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+        graph = load_map(world_map)
+        if not held_out:
+            graph.extras = {k: v for k, v in graph.extras.items() if not k.startswith(HELD_OUT_PREFIX)}
+        whole = calibrate(graph)
+        monkeypatch.setattr(verdict, "CALIBRATION_SCAN_ROWS", 7)
+        assert calibrate(graph) == whole
+
+    def test_a_codes_only_map_is_calibrated_without_a_whole_decode(self, world_map: Path) -> None:
+        small = compress_graph(load_map(world_map), CodecSpec.parse("pq16x4"), force=True)
+        assert not small.embeddings and isinstance(small.pose_table, StoredPoses)
+        thresholds = calibrate(small)
+        assert small._decoded == {} and isinstance(small.pose_table, StoredPoses)
+        small.embedding("localization")  # the decode the exact index of before made
+        assert calibrate(small) == thresholds and thresholds.simple is not None
