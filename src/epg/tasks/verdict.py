@@ -36,7 +36,10 @@ A map that cannot calibrate a meaningful verdict (fewer than MIN_VERDICT_NODES n
 localization vectors of fewer than MIN_VERDICT_DIM dimensions, fewer than MIN_HELD_OUT_RUNS
 held-out runs or leave-one-out bundles) says `undetermined`, with the reason, and never
 `known`. `calibrate` decodes no image (it uses stored embeddings) and runs in well under a
-second for thousands of nodes; `epg build`, `epg compress` and `epg merge` store its result
+second for thousands of nodes. Its searches are exact scans of the whole map, one for all its
+queries, in chunks of CALIBRATION_SCAN_ROWS (`calibration_search`): memory bounded whatever
+the map's size, thresholds those of an exact search of the whole map, time linear in nodes x
+queries. `epg build`, `epg compress` and `epg merge` store its result
 in the map (`graph.build["verdict"]`) with the profile it was calibrated under and a
 fingerprint of the embeddings it was calibrated on (`epg verify` compares it). Figures:
 docs/design.md section 21.
@@ -90,12 +93,17 @@ MAX_CALIBRATION_NODES = 2000
 """Nodes (evenly spread) used to calibrate a large map."""
 CALIBRATION_SCAN_ROWS = DECODE_CHUNK
 """Map rows a calibration search holds at once (`calibration_search`). Every search the
-calibration makes is an exact scan of the whole map, one for all its queries, reading the
-localization embeddings this many rows at a time (decoded chunk by chunk on a map keeping
-only codes): the thresholds are the whole map's exact ones (a foreign query's top cosine grows
-with the nodes searched, so a sub-map or an approximate index would give others), in memory
-one chunk (65,536 x 512 fp16 and float32: 200 MB) beside the map, not 10.2 GB of fp16 and a
-20.5 GB float32 copy at 10 M nodes (docs/design.md section 14)."""
+calibration makes is an exact scan of the whole map, one for all its queries (held-out frames,
+or leave-one-out nodes and their bundles), reading the localization embeddings this many rows
+at a time (a memory-mapped tensor's pages released after each chunk, or each chunk's codes
+decoded alone on a map keeping only codes) and scoring them in fixed tiles (`exact_scan`, the
+same bits whatever this number). Why exact and whole: thresholds are quantiles of top cosines,
+and a query's top cosine grows with the nodes searched, so a sub-map around the queries or
+the map's approximate index would give other thresholds than the map answers with (the city
+map's first 400 lanes: bundle 0.0767 against the whole 105,600 nodes' 0.0730). Why chunks:
+the exact index of before decoded a codes-only map whole and copied it to float32, 10.2 + 20.5
+GB at 10 M nodes; a chunk is 65,536 rows (about 0.3 GB with the decode's float32 arrays)
+whatever the map's size (docs/design.md section 14)."""
 MIN_VERDICT_NODES = 30
 """Fewer nodes: the verdict is undetermined (docs/design.md section 21)."""
 MIN_VERDICT_DIM = 16
