@@ -673,7 +673,7 @@ out["codes_only"] = not small.embeddings and sorted(small.codes) == ["localizati
 out["codes_mb"] = sum(c.nbytes for c in small.codes.values()) / 1e6
 out["poses_as_stored"] = not hasattr(small.pose_table, "shape")
 out["rss_mb"], out["rss_parts_mb"] = rss_mb(), rss_parts_mb()
-out["peak_since_compress_rss_mb"] = peak_rss_mb()
+out["peak_rss_mb"] = max(out["peak_compress_rss_mb"], peak_rss_mb())
 print(json.dumps(out))
 """
 

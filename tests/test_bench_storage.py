@@ -78,7 +78,8 @@ class TestCityServed:
 @pytest.mark.slow
 def test_city_compress_streams_the_fp16_map_and_compresses_it(tmp_path: Path) -> None:
     """`--city N --compress`: the fp16 city map (the build's embeddings, written chunk by chunk)
-    compressed in a fresh process to codes only, the output removed, the figures reported."""
+    compressed in a fresh process to codes only, its verdict calibrated on the whole map
+    without decoding it, the output removed, the figures reported."""
     from epg.graph.storage import load_map
 
     nodes = 3000  # the smallest street grid whose codebooks save bytes (2,000 nodes keep fp16)
@@ -88,6 +89,10 @@ def test_city_compress_streams_the_fp16_map_and_compresses_it(tmp_path: Path) ->
     assert compressed["codes_only"] and compressed["poses_as_stored"]
     assert compressed["codes_mb"] == nodes * 128 / 1e6 and compressed["output_mb"] < written["file_mb"]
     assert compressed["peak_rss_mb"] >= compressed["rss_mb"] > 0
+    assert compressed["peak_rss_mb"] >= compressed["peak_verdict_rss_mb"] > 0
+    verdict = compressed["thresholds"]  # calibrated on the whole map, as `epg compress` does
+    assert verdict["nodes"] == nodes and verdict["simple"] is not None and verdict["bundle"] is not None
+    assert compressed["decoded_whole"] == []
     fp16 = load_map(tmp_path / f"city{nodes}.fp16.epg", verify=True)
     lanes = bench_storage.city_lanes(bench_storage.city_blocks(nodes))
     np.testing.assert_array_equal(fp16.embedding("localization")[:2000], bench_storage.chunk_embeddings(
