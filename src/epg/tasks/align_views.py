@@ -68,6 +68,9 @@ MIN_CONFIRMED_SHARE = 0.5
 halves 0.96, two look-alike rooms 0.11-0.21: docs/design.md section 27)."""
 MAX_PREDICTED = MAX_SESSION_VIEWS
 """Predicted pairs matched at most (spread evenly over the session's time)."""
+BRUTE_FORCE_POSES = 64
+"""`beside_nodes` compares at most this many poses with every map position (a bundle's frames);
+more build a k-d tree (an alignment's session)."""
 BUNDLE_NODES_PER_FRAME = 2
 """Map nodes each frame of a bundle is matched with (`bundle_views`): the nearest beside it. Two,
 not one: a short stretch stands beside few nodes, and 4 distinct ones must agree (seeds 30-33:
@@ -236,19 +239,25 @@ def beside_nodes(target: EmbeddingPoseGraph, poses: NDArray[np.float64], scale: 
                  per_pose: int = 1) -> list[tuple[int, int]]:
     """(row, map node) for each of `poses` [n, 4, 4] (in the map's world) and the map nodes within
     PREDICT_M (times `scale`) viewing within PREDICT_DEG of its direction: the `per_pose`
-    nearest."""
+    nearest. Reads the map's positions and the candidates' rotations only (no [N, 4, 4] poses);
+    a few poses (a bundle) are compared with every position, more go through a k-d tree."""
     if not len(poses) or not len(target):
         return []
-    near = cKDTree(target.positions).query_ball_point(poses[:, :3, 3], PREDICT_M * scale)
+    positions, radius = target.positions, PREDICT_M * scale
+    if len(poses) > BRUTE_FORCE_POSES:
+        near = cKDTree(positions).query_ball_point(poses[:, :3, 3], radius)
+    else:
+        near = [np.flatnonzero(np.linalg.norm(positions - p[:3, 3], axis=1) <= radius) for p in poses]
     facing = np.cos(np.radians(PREDICT_DEG))
     out = []
-    for row, candidates in enumerate(near):
-        if not candidates:
+    for row, found in enumerate(near):
+        candidates = np.asarray(found, np.int64)
+        if not len(candidates):
             continue
-        candidates = np.asarray(candidates, np.int64)
-        candidates = candidates[target.poses[candidates, :3, 2] @ poses[row, :3, 2] >= facing]
+        views = np.asarray(target.rotations[candidates][:, :, 2], dtype=np.float64)
+        candidates = candidates[views @ poses[row, :3, 2] >= facing]
         if len(candidates):
-            distance = np.linalg.norm(target.positions[candidates] - poses[row, :3, 3], axis=1)
+            distance = np.linalg.norm(positions[candidates] - poses[row, :3, 3], axis=1)
             out += [(row, int(c)) for c in candidates[np.argsort(distance, kind="stable")[:per_pose]]]
     return out
 
@@ -460,4 +469,5 @@ def _frame_pair(target: EmbeddingPoseGraph, theirs: _Features, images: Sequence[
     if features is None:
         return None
     view = relative_view(features, view_features(images[row], intrinsics[row]))
-    return None if view is None else ViewPair.between(odometry[row], target.poses[node], row, node, view)
+    there = target.node_poses(np.array([node])).matrices()[0]
+    return None if view is None else ViewPair.between(odometry[row], there, row, node, view)
