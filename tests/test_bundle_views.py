@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
+from test_align import views_map
 
 from epg.data.detect import open_sequence
 from epg.data.frame import Frame
@@ -34,7 +35,6 @@ from epg.tasks.verdict import (
     stored_thresholds,
     verdict_rule,
 )
-from tests.test_align import views_map
 
 BUNDLE = 15
 
