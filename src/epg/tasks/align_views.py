@@ -25,7 +25,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
@@ -38,6 +37,7 @@ from epg.graph.views import NodeViews
 from epg.mapping.heldout import spread_indices
 from epg.presets import environment_of_build
 from epg.tasks.query import MapSearch
+from epg.tasks.relocalize import facing_nodes
 
 MAX_SESSION_VIEWS = 60
 """Session nodes matched (`chosen_views`)."""
@@ -68,9 +68,6 @@ MIN_CONFIRMED_SHARE = 0.5
 halves 0.96, two look-alike rooms 0.11-0.21: docs/design.md section 27)."""
 MAX_PREDICTED = MAX_SESSION_VIEWS
 """Predicted pairs matched at most (spread evenly over the session's time)."""
-BRUTE_FORCE_POSES = 64
-"""`beside_nodes` compares at most this many poses with every map position (a bundle's frames);
-more build a k-d tree (an alignment's session)."""
 BUNDLE_NODES_PER_FRAME = 2
 """Map nodes each frame of a bundle is matched with (`bundle_views`): the nearest beside it. Two,
 not one: a short stretch stands beside few nodes, and 4 distinct ones must agree (seeds 30-33:
@@ -238,26 +235,14 @@ def predicted_pairs(session: EmbeddingPoseGraph, target: EmbeddingPoseGraph, T: 
 def beside_nodes(target: EmbeddingPoseGraph, poses: NDArray[np.float64], scale: float = 1.0,
                  per_pose: int = 1) -> list[tuple[int, int]]:
     """(row, map node) for each of `poses` [n, 4, 4] (in the map's world) and the map nodes within
-    PREDICT_M (times `scale`) viewing within PREDICT_DEG of its direction: the `per_pose`
-    nearest. Reads the map's positions and the candidates' rotations only (no [N, 4, 4] poses);
-    a few poses (a bundle) are compared with every position, more go through a k-d tree."""
+    PREDICT_M (times `scale`) viewing within PREDICT_DEG of its direction (`facing_nodes`): the
+    `per_pose` nearest."""
     if not len(poses) or not len(target):
         return []
-    positions, radius = target.positions, PREDICT_M * scale
-    if len(poses) > BRUTE_FORCE_POSES:
-        near = cKDTree(positions).query_ball_point(poses[:, :3, 3], radius)
-    else:
-        near = [np.flatnonzero(np.linalg.norm(positions - p[:3, 3], axis=1) <= radius) for p in poses]
-    facing = np.cos(np.radians(PREDICT_DEG))
     out = []
-    for row, found in enumerate(near):
-        candidates = np.asarray(found, np.int64)
-        if not len(candidates):
-            continue
-        views = np.asarray(target.rotations[candidates][:, :, 2], dtype=np.float64)
-        candidates = candidates[views @ poses[row, :3, 2] >= facing]
+    for row, candidates in enumerate(facing_nodes(target, poses, PREDICT_M * scale, PREDICT_DEG)):
         if len(candidates):
-            distance = np.linalg.norm(positions[candidates] - poses[row, :3, 3], axis=1)
+            distance = np.linalg.norm(target.positions[candidates] - poses[row, :3, 3], axis=1)
             out += [(row, int(c)) for c in candidates[np.argsort(distance, kind="stable")[:per_pose]]]
     return out
 
@@ -434,10 +419,10 @@ def bundle_views(target: EmbeddingPoseGraph, images: Sequence[NDArray[np.uint8]]
     T = np.asarray(odometry, dtype=np.float64)
     estimate = pose @ np.linalg.inv(T[middle])
     placed = beside_nodes(target, transform_poses(estimate, T), per_pose=BUNDLE_NODES_PER_FRAME)
-    theirs = _Features(target)
+    theirs, ours = _Features(target), _FrameFeatures(images, intrinsics)
     try:
-        pairs = [p for p in (_frame_pair(target, theirs, images, intrinsics, T, row, node)
-                             for row, node in placed) if p is not None]
+        pairs = [p for p in (_frame_pair(target, theirs, ours, T, row, node) for row, node in placed)
+                 if p is not None]
         if placed and not theirs.found():
             return None
     finally:
@@ -461,13 +446,25 @@ def bundle_views(target: EmbeddingPoseGraph, images: Sequence[NDArray[np.uint8]]
     return alignment
 
 
-def _frame_pair(target: EmbeddingPoseGraph, theirs: _Features, images: Sequence[NDArray[np.uint8]],
-                intrinsics: Sequence[Intrinsics], odometry: NDArray[np.float64], row: int, node: int
-                ) -> ViewPair | None:
+class _FrameFeatures:
+    """Each bundle frame's features, computed once (a frame is matched with several nodes)."""
+
+    def __init__(self, images: Sequence[NDArray[np.uint8]], intrinsics: Sequence[Intrinsics]) -> None:
+        self.images, self.intrinsics = images, intrinsics
+        self._done: dict[int, ViewFeatures] = {}
+
+    def __call__(self, row: int) -> ViewFeatures:
+        if row not in self._done:
+            self._done[row] = view_features(self.images[row], self.intrinsics[row])
+        return self._done[row]
+
+
+def _frame_pair(target: EmbeddingPoseGraph, theirs: _Features, ours: _FrameFeatures,
+                odometry: NDArray[np.float64], row: int, node: int) -> ViewPair | None:
     """Bundle frame `row` matched with map node `node`'s image, None when they do not match."""
     features = theirs(node)
-    if features is None:
+    view = None if features is None else relative_view(features, ours(row))
+    if view is None:
         return None
-    view = relative_view(features, view_features(images[row], intrinsics[row]))
     there = target.node_poses(np.array([node])).matrices()[0]
-    return None if view is None else ViewPair.between(odometry[row], there, row, node, view)
+    return ViewPair.between(odometry[row], there, row, node, view)

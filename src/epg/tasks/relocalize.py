@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
 
 from epg import checks
 from epg.errors import ConfigError
@@ -36,6 +37,8 @@ SCORE_TEMPERATURE = 0.02
 """`score` weighting: a candidate 0.02 below its frame's best cosine counts e^-1 as much."""
 CONSISTENCY_ANGLE_DEG = 30.0
 """`place_consistency`: nodes within this viewing angle of a placed frame (the coarse recall angle)."""
+BRUTE_FORCE_POSES = 64
+"""`facing_nodes` compares at most this many poses with every map position; more build a k-d tree."""
 
 
 @dataclass(frozen=True)
@@ -333,15 +336,30 @@ def place_consistency(search: MapSearch, embeddings: NDArray[np.float32], odomet
         return float("nan")
     T = np.asarray(odometry, dtype=np.float64)
     placed = pose @ np.linalg.inv(T[middle]) @ T
-    positions = graph.positions
     x = np.asarray(embeddings, dtype=np.float32)
-    cos_limit = np.cos(np.radians(angle_deg))
     best = np.zeros(len(T))
-    for i, frame_pose in enumerate(placed):
-        near = np.flatnonzero(np.linalg.norm(positions - frame_pose[:3, 3], axis=1) <= radius_m)
-        views = np.asarray(graph.rotations[near][:, :, 2], dtype=np.float64)
-        near = near[views @ frame_pose[:3, 2] >= cos_limit]
+    for i, near in enumerate(facing_nodes(graph, placed, radius_m, angle_deg)):
         if len(near):
             nodes = graph.embedding_rows("localization", near)
             best[i] = max(0.0, float(np.max(nodes @ x[i])))
     return float(np.mean(best))
+
+
+def facing_nodes(graph: EmbeddingPoseGraph, poses: NDArray[np.float64], radius_m: float, angle_deg: float
+                 ) -> list[NDArray[np.int64]]:
+    """For each of `poses` [n, 4, 4] (in the map's world), the nodes within `radius_m` of it viewing
+    within `angle_deg` of its direction. Reads the positions and the candidates' rotations only
+    (no [N, 4, 4] poses); a few poses (a bundle's frames) are compared with every position, more
+    go through a k-d tree (an alignment's session)."""
+    positions = graph.positions
+    if len(poses) > BRUTE_FORCE_POSES:
+        near = [np.asarray(found, np.int64)
+                for found in cKDTree(positions).query_ball_point(poses[:, :3, 3], radius_m)]
+    else:
+        near = [np.flatnonzero(np.linalg.norm(positions - p[:3, 3], axis=1) <= radius_m) for p in poses]
+    facing = np.cos(np.radians(angle_deg))
+    out = []
+    for pose, candidates in zip(poses, near):
+        views = np.asarray(graph.rotations[candidates][:, :, 2], dtype=np.float64).reshape(-1, 3)
+        out.append(candidates[views @ pose[:3, 2] >= facing])
+    return out
