@@ -67,7 +67,6 @@ from epg.graph.epg import (
     EmbeddingPoseGraph,
 )
 from epg.graph.storage import tensor_checksum
-from epg.io.pages import scan_chunks
 from epg.presets import environment_of_build
 from epg.tasks.align_views import MIN_CONFIRMED_SHARE, MIN_OFF_PLANE_PAIRS, MIN_VIEW_NODES, ViewAlignment
 from epg.tasks.index import SearchResult, exact_scan
@@ -547,15 +546,13 @@ def embedding_fingerprint(graph: EmbeddingPoseGraph) -> str:
 
 
 def localization_checksum(graph: EmbeddingPoseGraph) -> str:
-    """CRC-32 of the fp16 localization embeddings `graph.embedding` gives; on a map keeping
-    only codes, of their decode made chunk by chunk as `PQCodec.decode` makes it (the same
-    bytes), so `epg verify` does not decode a 10 M-node map whole (10 GB of fp16)."""
-    if "localization" in graph.embeddings or "localization" not in graph.codes:
-        return tensor_checksum(np.asarray(graph.embedding("localization")))
-    codec, crc = graph.codecs["localization"], 0
-    for part in scan_chunks(graph.stored_codes("localization"), DECODE_CHUNK):
-        decoded: Any = codec.decode(part, np.float16).reshape(-1).view(np.uint8)
-        crc = zlib.crc32(memoryview(decoded), crc)
+    """CRC-32 of the fp16 localization embeddings `graph.embedding` gives, read a chunk at a time
+    (`embedding_chunks`: on a map keeping only codes, each chunk's decode, the same bytes as the
+    whole decode's), so `epg verify` does not decode a 10 M-node map whole (10 GB of fp16)."""
+    crc = 0
+    for part in graph.embedding_chunks("localization", DECODE_CHUNK):
+        raw: Any = np.ascontiguousarray(part).reshape(-1).view(np.uint8)
+        crc = zlib.crc32(memoryview(raw), crc)
     return f"{crc:08x}"
 
 
