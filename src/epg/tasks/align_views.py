@@ -37,7 +37,7 @@ from epg.graph.views import NodeViews
 from epg.mapping.heldout import spread_indices
 from epg.presets import environment_of_build
 from epg.tasks.query import MapSearch
-from epg.tasks.relocalize import facing_nodes
+from epg.tasks.relocalize import facing_nodes, pose_matrices
 
 MAX_SESSION_VIEWS = 60
 """Session nodes matched (`chosen_views`)."""
@@ -466,5 +466,4 @@ def _frame_pair(target: EmbeddingPoseGraph, theirs: _Features, ours: _FrameFeatu
     view = None if features is None else relative_view(features, ours(row))
     if view is None:
         return None
-    there = target.node_poses(np.array([node])).matrices()[0]
-    return ViewPair.between(odometry[row], there, row, node, view)
+    return ViewPair.between(odometry[row], pose_matrices(target, node), row, node, view)

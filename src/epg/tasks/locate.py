@@ -231,9 +231,11 @@ class _BundleViews:
         self.graph, self.images, self.intrinsics = graph, images, intrinsics
         self.odometry, self.pose, self.middle = odometry, pose, middle
         self.alignment: ViewAlignment | None = None
+        self.asked = False
 
     def __call__(self) -> ViewAlignment | None:
-        if self.alignment is None:
+        if not self.asked:
             self.alignment = bundle_views(self.graph, self.images, self.intrinsics, self.odometry, self.pose,
                                           self.middle)
+            self.asked = True
         return self.alignment
